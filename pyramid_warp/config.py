@@ -1,0 +1,186 @@
+"""Solver settings: every knob of the deformer, with its documented default."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass, fields
+
+SOLVERS = ("jacobi", "chebyshev")
+HEIGHT_MODES = ("absolute", "scale_safe")
+PRECISIONS = ("float32", "float64")
+
+
+@dataclass
+class SolverConfig:
+    """All solver settings.  Every field can also be set from USD (``pyramid:<field>`` on the skin
+    prim), a TOML file or the command line; see README.md "Solver settings".
+
+    Iteration control
+        iterations: maximum local/global iterations per solve (0 returns the input unchanged).
+        tolerance: stop once the residual (RMS of the un-accelerated update, divided by the input's
+            bounding-box diagonal) falls to this value; 0 disables the test.
+        solver: ``"jacobi"`` (plain iterations) or ``"chebyshev"`` (Wang 2015 semi-iterative
+            acceleration on top of the same sweep).
+
+    Chebyshev
+        rho: spectral-radius estimate of the plain iteration, in (0, 1); 0 estimates it automatically
+            by a probe run (power iteration on the linearised sweep) the first time a weight set is
+            solved.
+        rho_margin: subtracted from an automatic estimate (erring low is safe, erring high rings).
+        chebyshev_delay: iterations S run unaccelerated before the omega recurrence starts.
+        gamma: under-relaxation of the sweep inside the Chebyshev update (1 = none).
+
+    Safeguard (device-side, no host synchronisation)
+        check_interval: iterations between energy checkpoints; 0 disables the safeguard.
+        divergence_ratio: an energy above ``divergence_ratio`` times the last checkpoint's, or a
+            non-finite value, rolls the iterate back to the checkpoint, restarts Chebyshev and
+            lowers rho.
+
+    Pyramid coordinates
+        height_mode: ``"absolute"`` (signed height, StretchMesh's default; rigid invariant) or
+            ``"scale_safe"`` (per-edge slopes; invariant under similarity transforms).
+        pyramid_weight: weight of the pyramid-coordinate constraint (times the painted map).
+        degenerate_tolerance: relative tolerance (to the local edge length) under which a vertex's
+            ring counts as degenerate at bind time; such vertices are frozen to follow the input.
+
+    Art-directable constraints (each a weight multiplied by an optional painted per-vertex map)
+        attract_weight: closeness to the animated input.
+        stiffness: StretchMesh stiffness, per-vertex damping toward the current position in [0, 1]
+            (1 freezes the vertex at its input).
+        edge_strain_weight: edge-strain constraint (ShapeOp EdgeStrain) weight; > 0 makes the global
+            step a Jacobi sweep of the coupled system.
+        edge_strain_min, edge_strain_max: allowed stretch range, as fractions of the rest length.
+        volume_weight: weight of global volume preservation (closed meshes), 0 = off.
+
+    Dynamics
+        dynamics: add inertia (Projective Dynamics implicit Euler) to the energy.
+        mass: per-vertex mass (times the painted mass map).
+        time_step: seconds per solve; 0 takes it from the stage frame rate.
+        damping: fraction of the velocity removed per second, in [0, 1].
+        gravity: acceleration in scene units per second squared, along -up.
+
+    Numerics and device
+        precision: ``"float32"`` or ``"float64"`` (the same kernels, reference runs).
+        cuda_graph: capture the iteration loop in a CUDA graph on CUDA devices.
+    """
+
+    iterations: int = 20
+    tolerance: float = 0.0
+    solver: str = "chebyshev"
+
+    rho: float = 0.0
+    rho_margin: float = 0.002
+    chebyshev_delay: int = 5
+    gamma: float = 1.0
+
+    check_interval: int = 8
+    divergence_ratio: float = 1.5
+
+    height_mode: str = "scale_safe"
+    pyramid_weight: float = 1.0
+    degenerate_tolerance: float = 1e-6
+
+    attract_weight: float = 0.1
+    stiffness: float = 0.0
+    edge_strain_weight: float = 0.0
+    edge_strain_min: float = 0.9
+    edge_strain_max: float = 1.1
+    volume_weight: float = 0.0
+
+    dynamics: bool = False
+    mass: float = 1.0
+    time_step: float = 0.0
+    damping: float = 0.0
+    gravity: float = 0.0
+
+    precision: str = "float32"
+    cuda_graph: bool = True
+
+    def __post_init__(self) -> None:
+        self.validate()
+
+    def validate(self) -> None:
+        """Raise ``ValueError`` naming the first field whose value is out of range."""
+
+        def need(ok: bool, name: str, what: str) -> None:
+            if not ok:
+                raise ValueError(f"SolverConfig.{name} = {getattr(self, name)!r}: {what}")
+
+        for f in fields(self):
+            value = getattr(self, f.name)
+            if isinstance(value, float):
+                need(math.isfinite(value), f.name, "must be finite")
+        need(int(self.iterations) == self.iterations and self.iterations >= 0, "iterations", "must be an integer >= 0")
+        need(self.tolerance >= 0.0, "tolerance", "must be >= 0")
+        need(self.solver in SOLVERS, "solver", f"must be one of {SOLVERS}")
+        need(0.0 <= self.rho < 1.0, "rho", "must be in [0, 1) (0 = estimate automatically)")
+        need(0.0 <= self.rho_margin < 1.0, "rho_margin", "must be in [0, 1)")
+        need(self.chebyshev_delay >= 0, "chebyshev_delay", "must be >= 0")
+        need(0.0 < self.gamma <= 2.0, "gamma", "must be in (0, 2]")
+        need(self.check_interval >= 0, "check_interval", "must be >= 0")
+        need(self.divergence_ratio >= 1.0, "divergence_ratio", "must be >= 1")
+        need(self.height_mode in HEIGHT_MODES, "height_mode", f"must be one of {HEIGHT_MODES}")
+        need(self.pyramid_weight >= 0.0, "pyramid_weight", "must be >= 0")
+        need(0.0 < self.degenerate_tolerance < 1.0, "degenerate_tolerance", "must be in (0, 1)")
+        need(self.attract_weight >= 0.0, "attract_weight", "must be >= 0")
+        need(0.0 <= self.stiffness <= 1.0, "stiffness", "must be in [0, 1]")
+        need(self.edge_strain_weight >= 0.0, "edge_strain_weight", "must be >= 0")
+        need(0.0 < self.edge_strain_min <= 1.0 <= self.edge_strain_max, "edge_strain_min",
+             "need 0 < edge_strain_min <= 1 <= edge_strain_max")
+        need(self.volume_weight >= 0.0, "volume_weight", "must be >= 0")
+        need(self.mass > 0.0, "mass", "must be > 0")
+        need(self.time_step >= 0.0, "time_step", "must be >= 0 (0 = from the stage frame rate)")
+        need(0.0 <= self.damping <= 1.0, "damping", "must be in [0, 1]")
+        need(self.precision in PRECISIONS, "precision", f"must be one of {PRECISIONS}")
+
+    def replace(self, **changes) -> "SolverConfig":
+        """A copy with ``changes`` applied (validated)."""
+        return dataclasses.replace(self, **changes)
+
+    @classmethod
+    def field_names(cls) -> tuple[str, ...]:
+        return tuple(f.name for f in fields(cls))
+
+    @classmethod
+    def from_mapping(cls, values: dict, source: str = "settings") -> "SolverConfig":
+        """Build from a name -> value mapping (TOML table, USD attributes), converting types and
+        rejecting unknown names with a message that names ``source``."""
+        known = {f.name: f for f in fields(cls)}
+        kwargs = {}
+        for name, value in values.items():
+            if name not in known:
+                raise ValueError(f"{source}: unknown solver setting {name!r}; known: {', '.join(known)}")
+            kwargs[name] = _coerce(known[name], value, source)
+        return cls(**kwargs)
+
+    def updated(self, values: dict, source: str = "settings") -> "SolverConfig":
+        """A copy with the name -> value mapping applied (same checks as :meth:`from_mapping`)."""
+        merged = dataclasses.asdict(self)
+        merged.update(values)
+        return SolverConfig.from_mapping(merged, source)
+
+
+def _coerce(f: dataclasses.Field, value, source: str):
+    kind = type(f.default)
+    try:
+        if kind is bool:
+            if isinstance(value, str):
+                lowered = value.strip().lower()
+                if lowered in ("1", "true", "yes", "on"):
+                    return True
+                if lowered in ("0", "false", "no", "off"):
+                    return False
+                raise ValueError(value)
+            return bool(value)
+        if kind is int:
+            as_float = float(value)
+            if as_float != int(as_float):
+                raise ValueError(value)
+            return int(as_float)
+        if kind is float:
+            return float(value)
+        return str(value)
+    except (TypeError, ValueError):
+        raise ValueError(f"{source}: solver setting {f.name!r} expects {kind.__name__}, got {value!r}") from None
+
