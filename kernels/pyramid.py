@@ -1,0 +1,447 @@
+"""The pyramid-coordinate local/global iteration and its device-side control.
+
+One thread per vertex, gather only (no atomics): every kernel reads the current iterate and writes
+only its own vertex, so results are deterministic and identical between runs.  Kernels are generic
+over the float type (``float32`` by default, ``float64`` for reference runs); the overloads are
+instantiated at the bottom of the module, before any launch.
+
+Iteration k (``pyramid_iteration``) fuses three steps per vertex i:
+
+1. local step: the pyramid projection z_i of Algorithm 1 from the ring of x_k, plus the projections
+   of the other constraints (closeness to the input, inertia, edge strain, volume);
+2. global step: the weighted mean of the projections (a direct assignment when only per-vertex
+   constraints are active, one matrix-free Jacobi sweep once edge strain couples vertices), damped by
+   the StretchMesh stiffness;
+3. Chebyshev semi-iterative mixing with x_{k-1} (Wang 2015), omega from the closed form of the
+   recurrence so that no per-iteration host work is needed.
+
+Convergence checks, divergence rollback and the tolerance stop all run on the device
+(``reduce_measures`` -> ``finalize_check`` -> ``apply_checkpoint``), so the host never synchronises
+inside the loop and the whole loop can be captured in a CUDA graph.
+"""
+
+from typing import Any
+
+import warp as wp
+
+#: Columns of the per-vertex measure array filled on measuring iterations.
+MEASURE_RESIDUAL = wp.constant(0)  # |x_hat - x|^2 of the un-accelerated update (free vertices only)
+MEASURE_ENERGY = wp.constant(1)  # the vertex's share of the projective energy sum_c w_c/2 |x - p_c|^2
+MEASURE_VOLUME = wp.constant(2)  # x_i . grad_i V, whose sum is 3 V (the ring-fan volume estimator)
+MEASURE_GRAD2 = wp.constant(3)  # |grad_i V|^2
+NUM_MEASURES = wp.constant(4)
+
+ACTION_NONE = wp.constant(0)
+ACTION_ROLLBACK = wp.constant(1)
+ACTION_SAVE = wp.constant(2)
+
+#: After this many rollbacks in one solve the solver stops at the last good checkpoint.
+MAX_ROLLBACKS = wp.constant(10)
+
+
+@wp.struct
+class SolverControl:
+    """Device-resident iteration state (one element), written only by ``finalize_check``."""
+
+    rho: wp.float64  # current Chebyshev spectral-radius estimate (lowered after a rollback)
+    gamma: wp.float64  # current under-relaxation
+    checkpoint_energy: wp.float64
+    restart_iteration: wp.int32  # Chebyshev counts its delay from here
+    stop_iteration: wp.int32  # iterations after this index are skipped (tolerance reached)
+    rollbacks: wp.int32
+    action: wp.int32  # what apply_checkpoint does after the current check
+    diagonal: wp.float64  # bounding-box diagonal of the input (residual normalisation)
+    volume_lambda: wp.float64  # volume multiplier from the last measurement
+    rest_volume: wp.float64
+
+
+@wp.func
+def chebyshev_omega(accelerated_step: int, rho: wp.float64):
+    """omega_{m+1} = 2 T_m(1/rho) / (rho T_{m+1}(1/rho)) for m >= 1 (m = 1 gives 2/(2 - rho^2)),
+    written with decaying exponentials so it never overflows; 1 before acceleration starts."""
+    if accelerated_step < 1 or rho <= wp.float64(0.0):
+        return wp.float64(1.0)
+    inv = wp.float64(1.0) / rho
+    a = wp.log(inv + wp.sqrt(inv * inv - wp.float64(1.0)))  # acosh(1/rho)
+    m = wp.float64(accelerated_step)
+    ratio = wp.exp(-a) * (wp.float64(1.0) + wp.exp(wp.float64(-2.0) * m * a)) / (
+        wp.float64(1.0) + wp.exp(wp.float64(-2.0) * (m + wp.float64(1.0)) * a)
+    )
+    return wp.float64(2.0) * ratio / rho
+
+
+@wp.kernel
+def pyramid_iteration(
+    iteration: int,
+    ring_offsets: wp.array(dtype=wp.int32),
+    ring_neighbors: wp.array(dtype=wp.int32),
+    mvc_weights: wp.array(dtype=Any),
+    slopes: wp.array(dtype=Any),
+    heights: wp.array(dtype=Any),
+    scale_safe: int,
+    pyramid_weight: wp.array(dtype=Any),
+    attract_weight: wp.array(dtype=Any),
+    stiffness: wp.array(dtype=Any),
+    locked: wp.array(dtype=wp.uint8),
+    target: wp.array(dtype=Any),
+    use_inertia: int,
+    inertia_weight: wp.array(dtype=Any),
+    inertia_target: wp.array(dtype=Any),
+    use_edges: int,
+    edge_weight: wp.array(dtype=Any),
+    edge_rest_length: wp.array(dtype=Any),
+    strain_min: float,
+    strain_max: float,
+    volume_weight: float,
+    chebyshev: int,
+    chebyshev_delay: int,
+    x_prev: wp.array(dtype=Any),
+    x_curr: wp.array(dtype=Any),
+    x_next: wp.array(dtype=Any),
+    control: wp.array(dtype=SolverControl),
+    measure: int,
+    measures: wp.array2d(dtype=wp.float64),
+):
+    i = wp.tid()
+    ctl = control[0]
+    if iteration > ctl.stop_iteration:
+        return
+    t = target[i]
+    x = x_curr[i]
+    zero = x[0] - x[0]
+    one = zero + type(zero)(1.0)
+    begin = ring_offsets[i]
+    end = ring_offsets[i + 1]
+    k = end - begin
+    is_locked = locked[i] != wp.uint8(0)
+    w_pyr = pyramid_weight[i]
+
+    # Ring normal (cyclic cross-product sum, which is also 6x the volume gradient) and centroid,
+    # relative to x so that far-off scenes keep their digits.
+    area_vec = x - x
+    centroid = x - x
+    if k >= 3:
+        last = x_curr[ring_neighbors[end - 1]] - x
+        for s in range(begin, end):
+            u = x_curr[ring_neighbors[s]] - x
+            centroid += u
+            area_vec += wp.cross(last, u)
+            last = u
+        centroid = centroid / type(zero)(k)
+
+    if is_locked:
+        x_next[i] = t
+        if measure != 0:
+            grad_locked = area_vec * type(zero)(1.0 / 6.0)
+            measures[i, MEASURE_RESIDUAL] = wp.float64(0.0)
+            measures[i, MEASURE_ENERGY] = wp.float64(0.0)
+            measures[i, MEASURE_VOLUME] = wp.float64(wp.dot(x, grad_locked))
+            measures[i, MEASURE_GRAD2] = wp.float64(0.0)
+        return
+
+    # Local step, pyramid projection (Algorithm 1).
+    z = x
+    has_pyramid = 0
+    if k >= 3 and w_pyr > zero:
+        spread = zero
+        for s in range(begin, end):
+            d = x_curr[ring_neighbors[s]] - x - centroid
+            spread += wp.dot(d, d)
+        area = wp.length(area_vec)
+        # A ring that collapsed at run time has no normal: keep the vertex where it is.
+        if area > type(zero)(1.0e-6) * spread and area > zero:
+            normal = area_vec / area
+            y = x - x
+            for s in range(begin, end):
+                u = x_curr[ring_neighbors[s]] - x
+                h = wp.dot(u - centroid, normal)
+                y += mvc_weights[s] * (u - h * normal)
+            height = heights[i]
+            if scale_safe != 0:
+                height = zero
+                for s in range(begin, end):
+                    u = x_curr[ring_neighbors[s]] - x
+                    h = wp.dot(u - centroid, normal)
+                    p = u - h * normal
+                    height += mvc_weights[s] * (wp.length(y - p) * slopes[s] + h)
+            z = x + y + height * normal
+            has_pyramid = 1
+
+    numerator = x - x
+    denominator = zero
+    energy = zero
+    if has_pyramid != 0:
+        numerator += w_pyr * z
+        denominator += w_pyr
+        energy += w_pyr * wp.length_sq(x - z)
+    w_att = attract_weight[i]
+    numerator += w_att * t
+    denominator += w_att
+    energy += w_att * wp.length_sq(x - t)
+    if use_inertia != 0:
+        w_in = inertia_weight[i]
+        s_in = inertia_target[i]
+        numerator += w_in * s_in
+        denominator += w_in
+        energy += w_in * wp.length_sq(x - s_in)
+    if use_edges != 0:
+        # ShapeOp EdgeStrain: the edge vector clamped to [min, max] x rest length; a Jacobi sweep of
+        # the coupled system uses the neighbour's current position.
+        for s in range(begin, end):
+            w_e = edge_weight[s]
+            if w_e > zero:
+                u = x_curr[ring_neighbors[s]]
+                e = x - u
+                length = wp.length(e)
+                rest = edge_rest_length[s]
+                allowed = wp.clamp(length, rest * type(zero)(strain_min), rest * type(zero)(strain_max))
+                projected = x - x
+                if length > zero:
+                    projected = e * (allowed / length)
+                numerator += w_e * (u + projected)
+                denominator += w_e
+                energy += type(zero)(0.5) * w_e * wp.length_sq(e - projected)
+    if volume_weight > 0.0 and k >= 3:
+        w_vol = type(zero)(volume_weight)
+        grad = area_vec * type(zero)(1.0 / 6.0)
+        numerator += w_vol * (x + type(zero)(ctl.volume_lambda) * grad)
+        denominator += w_vol
+
+    x_hat = x
+    if denominator > zero:
+        x_hat = numerator / denominator
+    step = x_hat - x
+    s_i = stiffness[i]
+    x_hat = x + (one - s_i) * step
+
+    result = x_hat
+    if chebyshev != 0:
+        omega = chebyshev_omega(iteration - ctl.restart_iteration - chebyshev_delay + 1, ctl.rho)
+        gamma = type(zero)(ctl.gamma)
+        xp = x_prev[i]
+        result = type(zero)(omega) * (gamma * (x_hat - x) + x - xp) + xp
+    else:
+        result = x + type(zero)(ctl.gamma) * (x_hat - x)
+    x_next[i] = result
+
+    if measure != 0:
+        free = wp.float64(0.0)
+        if s_i < one:
+            free = wp.float64(1.0)
+        measures[i, MEASURE_RESIDUAL] = free * wp.float64(wp.length_sq(step))
+        measures[i, MEASURE_ENERGY] = wp.float64(0.5) * wp.float64(energy)
+        grad = area_vec * type(zero)(1.0 / 6.0)
+        measures[i, MEASURE_VOLUME] = wp.float64(wp.dot(x, grad))
+        measures[i, MEASURE_GRAD2] = wp.float64(wp.length_sq(grad))
+
+
+@wp.kernel
+def reduce_measures(measures: wp.array2d(dtype=wp.float64), partials: wp.array2d(dtype=wp.float64)):
+    """Strided partial sums: thread p adds rows p, p + P, p + 2P, ...  (P = len(partials)); the
+    fixed order keeps the sums deterministic."""
+    p = wp.tid()
+    num_partials = partials.shape[0]
+    n = measures.shape[0]
+    for c in range(NUM_MEASURES):
+        acc = wp.float64(0.0)
+        row = p
+        while row < n:
+            acc += measures[row, c]
+            row += num_partials
+        partials[p, c] = acc
+
+
+@wp.kernel
+def finalize_check(
+    iteration: int,
+    check: int,
+    partials: wp.array2d(dtype=wp.float64),
+    num_free: float,
+    tolerance: float,
+    divergence_ratio: float,
+    volume_weight: float,
+    control: wp.array(dtype=SolverControl),
+    residual_history: wp.array(dtype=wp.float64),
+    energy_history: wp.array(dtype=wp.float64),
+):
+    """Single thread: turn the partial sums of iteration ``iteration`` into its residual and energy,
+    decide rollback / checkpoint / stop, and update the volume multiplier."""
+    ctl = control[0]
+    if iteration > ctl.stop_iteration:
+        return
+    residual2 = wp.float64(0.0)
+    energy = wp.float64(0.0)
+    volume3 = wp.float64(0.0)
+    grad2 = wp.float64(0.0)
+    for p in range(partials.shape[0]):
+        residual2 += partials[p, MEASURE_RESIDUAL]
+        energy += partials[p, MEASURE_ENERGY]
+        volume3 += partials[p, MEASURE_VOLUME]
+        grad2 += partials[p, MEASURE_GRAD2]
+    if volume_weight > 0.0 and grad2 > wp.float64(0.0):
+        volume = volume3 / wp.float64(3.0)
+        ctl.volume_lambda = (ctl.rest_volume - volume) / grad2
+    ctl.action = ACTION_NONE
+    if check != 0:
+        residual = wp.sqrt(residual2 / wp.max(wp.float64(num_free), wp.float64(1.0))) / ctl.diagonal
+        residual_history[iteration] = residual
+        energy_history[iteration] = energy
+        finite = wp.isfinite(residual) and wp.isfinite(energy)
+        if not finite or (ctl.checkpoint_energy >= wp.float64(0.0) and energy > wp.float64(divergence_ratio) * ctl.checkpoint_energy + wp.float64(1.0e-300)):
+            # Diverging: go back to the checkpoint, restart Chebyshev with a smaller rho and step.
+            ctl.action = ACTION_ROLLBACK
+            ctl.rollbacks = ctl.rollbacks + 1
+            ctl.restart_iteration = iteration + 1
+            ctl.rho = wp.max(wp.float64(2.0) * ctl.rho - wp.float64(1.0), wp.float64(0.0))
+            ctl.gamma = ctl.gamma * wp.float64(0.7)
+            if ctl.rollbacks >= MAX_ROLLBACKS:
+                ctl.stop_iteration = iteration
+        else:
+            ctl.action = ACTION_SAVE
+            ctl.checkpoint_energy = energy
+            if residual <= wp.float64(tolerance):
+                ctl.stop_iteration = iteration
+    control[0] = ctl
+
+
+@wp.kernel
+def apply_checkpoint(
+    control: wp.array(dtype=SolverControl),
+    x_curr: wp.array(dtype=Any),
+    x_next: wp.array(dtype=Any),
+    checkpoint: wp.array(dtype=Any),
+):
+    """After a check: save x_k as the checkpoint, or roll x_k and x_{k+1} back to it."""
+    i = wp.tid()
+    action = control[0].action
+    if action == ACTION_SAVE:
+        checkpoint[i] = x_curr[i]
+    elif action == ACTION_ROLLBACK:
+        x_curr[i] = checkpoint[i]
+        x_next[i] = checkpoint[i]
+
+
+@wp.kernel
+def bounds_partials(points: wp.array(dtype=Any), lower: wp.array(dtype=wp.vec3d), upper: wp.array(dtype=wp.vec3d)):
+    """Strided per-thread bounding boxes of ``points`` (finished by ``finalize_bounds``)."""
+    p = wp.tid()
+    num_partials = lower.shape[0]
+    big = wp.float64(1.0e300)
+    lo = wp.vec3d(big, big, big)
+    hi = wp.vec3d(-big, -big, -big)
+    row = p
+    while row < points.shape[0]:
+        q = points[row]
+        for c in range(3):
+            v = wp.float64(q[c])
+            lo[c] = wp.min(lo[c], v)
+            hi[c] = wp.max(hi[c], v)
+        row += num_partials
+    lower[p] = lo
+    upper[p] = hi
+
+
+@wp.kernel
+def finalize_bounds(lower: wp.array(dtype=wp.vec3d), upper: wp.array(dtype=wp.vec3d), control: wp.array(dtype=SolverControl)):
+    """Single thread: store the input's bounding-box diagonal (at least a tiny positive value)."""
+    big = wp.float64(1.0e300)
+    lo = wp.vec3d(big, big, big)
+    hi = wp.vec3d(-big, -big, -big)
+    for p in range(lower.shape[0]):
+        for c in range(3):
+            lo[c] = wp.min(lo[c], lower[p][c])
+            hi[c] = wp.max(hi[c], upper[p][c])
+    ctl = control[0]
+    diagonal = wp.length(hi - lo)
+    if not wp.isfinite(diagonal) or diagonal <= wp.float64(1.0e-300):
+        diagonal = wp.float64(1.0)
+    ctl.diagonal = diagonal
+    control[0] = ctl
+
+
+@wp.kernel
+def initial_iterate(
+    locked: wp.array(dtype=wp.uint8),
+    target: wp.array(dtype=Any),
+    start: wp.array(dtype=Any),
+    x_prev: wp.array(dtype=Any),
+    x_curr: wp.array(dtype=Any),
+    checkpoint: wp.array(dtype=Any),
+):
+    """x_0 = x_{-1} = checkpoint = start (the input, or the inertial prediction), locked at target."""
+    i = wp.tid()
+    x = start[i]
+    if locked[i] != wp.uint8(0):
+        x = target[i]
+    x_prev[i] = x
+    x_curr[i] = x
+    checkpoint[i] = x
+
+
+@wp.kernel
+def inertial_prediction(
+    position: wp.array(dtype=Any),
+    velocity: wp.array(dtype=Any),
+    time_step: float,
+    gravity: wp.vec3d,
+    prediction: wp.array(dtype=Any),
+):
+    """Projective Dynamics' s = x_n + h v_n + h^2 g."""
+    i = wp.tid()
+    x = position[i]
+    zero = x[0] - x[0]
+    h = type(zero)(time_step)
+    g = type(x)(type(zero)(gravity[0]), type(zero)(gravity[1]), type(zero)(gravity[2]))
+    prediction[i] = x + h * velocity[i] + (h * h) * g
+
+
+@wp.kernel
+def update_velocity(
+    position_new: wp.array(dtype=Any),
+    position_old: wp.array(dtype=Any),
+    time_step: float,
+    retain: float,
+    velocity: wp.array(dtype=Any),
+):
+    """v = retain * (x_{n+1} - x_n) / h, with ``retain`` the damping over one step."""
+    i = wp.tid()
+    x = position_new[i]
+    zero = x[0] - x[0]
+    velocity[i] = (x - position_old[i]) * (type(zero)(retain) / type(zero)(time_step))
+    position_old[i] = x
+
+
+def _instantiate() -> None:
+    """Float32 and float64 overloads of every generic kernel, compiled as one module."""
+    for scalar, vec in ((wp.float32, wp.vec3f), (wp.float64, wp.vec3d)):
+        wp.overload(
+            pyramid_iteration,
+            {
+                "mvc_weights": wp.array(dtype=scalar),
+                "slopes": wp.array(dtype=scalar),
+                "heights": wp.array(dtype=scalar),
+                "pyramid_weight": wp.array(dtype=scalar),
+                "attract_weight": wp.array(dtype=scalar),
+                "stiffness": wp.array(dtype=scalar),
+                "target": wp.array(dtype=vec),
+                "inertia_weight": wp.array(dtype=scalar),
+                "inertia_target": wp.array(dtype=vec),
+                "edge_weight": wp.array(dtype=scalar),
+                "edge_rest_length": wp.array(dtype=scalar),
+                "x_prev": wp.array(dtype=vec),
+                "x_curr": wp.array(dtype=vec),
+                "x_next": wp.array(dtype=vec),
+            },
+        )
+        wp.overload(apply_checkpoint, {"x_curr": wp.array(dtype=vec), "x_next": wp.array(dtype=vec), "checkpoint": wp.array(dtype=vec)})
+        wp.overload(bounds_partials, {"points": wp.array(dtype=vec)})
+        wp.overload(
+            initial_iterate,
+            {"target": wp.array(dtype=vec), "start": wp.array(dtype=vec), "x_prev": wp.array(dtype=vec),
+             "x_curr": wp.array(dtype=vec), "checkpoint": wp.array(dtype=vec)},
+        )
+        wp.overload(inertial_prediction, {"position": wp.array(dtype=vec), "velocity": wp.array(dtype=vec), "prediction": wp.array(dtype=vec)})
+        wp.overload(update_velocity, {"position_new": wp.array(dtype=vec), "position_old": wp.array(dtype=vec), "velocity": wp.array(dtype=vec)})
+
+
+_instantiate()

@@ -1,0 +1,218 @@
+"""Bind-time pyramid coordinates (Sheffer & Kraevoy 2004, as StretchMesh computes them), in float64.
+
+For every vertex v with ordered one-ring u_0..u_{k-1} the rest pose gives:
+
+* the ring normal n (cyclic sum of cross products of consecutive neighbours, about the centroid c),
+* the projection plane through c with normal n,
+* mean-value weights of v's projection relative to the projected neighbours (Floater), computed in
+  polar order (StretchMesh's "polar fix") but stored aligned with the cyclic ring order, so that the
+  kernel needs one neighbour list only,
+* the normal offset: the signed height ``b`` of v above the plane (``absolute`` mode) and per-edge
+  slopes ``sigma_j = (b - h_j) / r_j`` (``scale_safe`` mode, similarity invariant).
+
+Degenerate vertices are detected here, with tolerances relative to the local edge length, and frozen:
+they follow the input (see :data:`DEGENERACY_REASONS`).  Every frozen vertex is reported.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .topology import Topology
+
+#: Why a vertex was frozen at bind time (bit flags in :attr:`PyramidCoordinates.degeneracy`).
+DEGENERACY_REASONS = {
+    1: "valence below 3 (no ring normal: isolated vertex, or a boundary corner of valence 2)",
+    2: "collinear ring or zero-area fan (ring normal undefined)",
+    4: "coincident neighbours in the projection plane (zero projected distance)",
+    8: "ill-conditioned mean-value weights (sum of |w| above the float32-safe bound)",
+    16: "rest pose not reproduced by its own coordinates",
+}
+
+#: A weight vector whose absolute sum exceeds this amplifies float32 round-off beyond the 1e-6 rest
+#: reproduction budget (concave fans whose tangents nearly cancel).
+MAX_ABS_WEIGHT_SUM = 1e2
+
+
+@dataclass(frozen=True)
+class PyramidCoordinates:
+    """Per-vertex pyramid coordinates, aligned with ``Topology.ring_neighbors``.
+
+    Attributes:
+        weights: (E,) mean-value weights of each ring slot (zero for frozen vertices).
+        slopes: (E,) scale-safe per-edge slopes ``sigma`` (zero for frozen vertices).
+        heights: (N,) signed height above the ring plane (absolute mode).
+        degeneracy: (N,) bit mask of :data:`DEGENERACY_REASONS`; non-zero means frozen.
+        straight_wedge: (N,) bool, a wedge of the projected ring is within tolerance of pi and the
+            vertex uses the exact limit weights (a 1-D blend of the two neighbours bounding it).
+        edge_length: (N,) mean rest length of the vertex's ring edges (the local length scale).
+    """
+
+    weights: np.ndarray
+    slopes: np.ndarray
+    heights: np.ndarray
+    degeneracy: np.ndarray
+    straight_wedge: np.ndarray
+    edge_length: np.ndarray
+
+    @property
+    def frozen(self) -> np.ndarray:
+        return self.degeneracy != 0
+
+    def frozen_ids(self) -> np.ndarray:
+        return np.flatnonzero(self.degeneracy)
+
+
+def compute_pyramid_coordinates(topology: Topology, rest_points, tolerance: float = 1e-6) -> PyramidCoordinates:
+    """Bind: pyramid coordinates of every vertex of ``rest_points`` (float64 throughout).
+
+    ``tolerance`` is relative to each vertex's mean ring edge length: rings whose normal, projected
+    distances or straight wedges fall within it are degenerate or handled by the limit policy.
+    """
+    rest = np.asarray(rest_points, dtype=np.float64)
+    n_pts = topology.num_points
+    offsets = topology.ring_offsets.astype(np.int64)
+    ring = topology.ring_neighbors.astype(np.int64)
+    valence = np.diff(offsets)
+    owner = np.repeat(np.arange(n_pts), valence)
+    local = np.arange(ring.size) - offsets[owner]
+    next_slot = offsets[owner] + (local + 1) % np.maximum(valence[owner], 1)
+
+    degeneracy = np.zeros(n_pts, dtype=np.int32)
+    degeneracy[valence < 3] |= 1
+    safe_valence = np.maximum(valence, 1)
+
+    # Work relative to the vertex itself: exact for the cyclic sums, and it keeps far-from-origin
+    # scenes (scale 1e5) from cancelling digits.
+    rel = rest[ring] - rest[owner]
+    edge_length = _segment_sum(np.linalg.norm(rel, axis=1), owner, n_pts) / safe_valence
+    centroid = np.stack([_segment_sum(rel[:, d], owner, n_pts) for d in range(3)], axis=1) / safe_valence[:, None]
+    cross = np.cross(rel, rel[next_slot])
+    area_vector = np.stack([_segment_sum(cross[:, d], owner, n_pts) for d in range(3)], axis=1)
+    area_norm = np.linalg.norm(area_vector, axis=1)
+    scale2 = np.maximum(edge_length, np.finfo(np.float64).tiny) ** 2
+    degeneracy[(area_norm <= tolerance * scale2 * safe_valence) | ~(edge_length > 0)] |= 2
+    normal = area_vector / np.where(area_norm > 0, area_norm, 1.0)[:, None]
+
+    # Heights above the plane through the centroid, and projections onto it.
+    height_v = -np.einsum("ij,ij->i", centroid, normal)  # v sits at the origin of its own frame
+    height_u = np.einsum("ij,ij->i", rel - centroid[owner], normal[owner])
+    proj_v = -height_v[:, None] * normal  # = origin - b n
+    proj_u = rel - height_u[:, None] * normal[owner]
+    offset = proj_u - proj_v[owner]
+    radius = np.linalg.norm(offset, axis=1)
+    degeneracy[np.bincount(owner[radius <= tolerance * edge_length[owner]], minlength=n_pts) > 0] |= 4
+
+    weights, straight = _mean_value_weights(offset, radius, normal, owner, offsets, valence, tolerance)
+    slopes = (height_v[owner] - height_u) / np.where(radius > 0, radius, 1.0)
+
+    abs_sum = _segment_sum(np.abs(weights), owner, n_pts)
+    finite = np.bincount(owner[~(np.isfinite(weights) & np.isfinite(slopes))], minlength=n_pts) == 0
+    degeneracy[(abs_sum > MAX_ABS_WEIGHT_SUM) | ~finite] |= 8
+
+    coords = PyramidCoordinates(
+        weights=weights, slopes=slopes, heights=height_v, degeneracy=degeneracy,
+        straight_wedge=straight & (degeneracy == 0), edge_length=edge_length,
+    )
+    error = np.maximum(
+        np.linalg.norm(reconstruct(topology, coords, rest, "absolute") - rest, axis=1),
+        np.linalg.norm(reconstruct(topology, coords, rest, "scale_safe") - rest, axis=1),
+    )
+    degeneracy[(degeneracy == 0) & ~(error <= 1e3 * np.finfo(np.float64).eps * (1.0 + _magnitude(rest)) + tolerance * 1e-2 * edge_length)] |= 16
+    return _zero_frozen(coords, owner)
+
+
+def reconstruct(topology: Topology, coords: PyramidCoordinates, points, height_mode: str) -> np.ndarray:
+    """Algorithm 1 in float64 for every vertex: the pyramid-coordinate position of each vertex given
+    its neighbours in ``points`` (frozen vertices return their own position).  The reference the
+    bind uses to check itself; the Warp kernel computes the same thing per thread."""
+    x = np.asarray(points, dtype=np.float64)
+    n_pts = topology.num_points
+    offsets = topology.ring_offsets.astype(np.int64)
+    ring = topology.ring_neighbors.astype(np.int64)
+    valence = np.diff(offsets)
+    owner = np.repeat(np.arange(n_pts), valence)
+    local = np.arange(ring.size) - offsets[owner]
+    next_slot = offsets[owner] + (local + 1) % np.maximum(valence[owner], 1)
+    safe_valence = np.maximum(valence, 1)[:, None]
+
+    rel = x[ring] - x[owner]
+    area_vector = np.stack([_segment_sum(c, owner, n_pts) for c in np.cross(rel, rel[next_slot]).T], axis=1)
+    norm = np.linalg.norm(area_vector, axis=1)
+    normal = area_vector / np.where(norm > 0, norm, 1.0)[:, None]
+    centroid = np.stack([_segment_sum(rel[:, d], owner, n_pts) for d in range(3)], axis=1) / safe_valence
+    h_u = np.einsum("ij,ij->i", rel - centroid[owner], normal[owner])
+    p_u = rel - h_u[:, None] * normal[owner]
+    y = np.stack([_segment_sum(coords.weights * p_u[:, d], owner, n_pts) for d in range(3)], axis=1)
+    if height_mode == "absolute":
+        h = coords.heights
+    else:
+        dist = np.linalg.norm(y[owner] - p_u, axis=1)
+        h = _segment_sum(coords.weights * (dist * coords.slopes + h_u), owner, n_pts)
+    z = x + y + h[:, None] * normal
+    frozen = (coords.degeneracy != 0) | (norm <= 0)
+    z[frozen] = x[frozen]
+    return z
+
+
+def _mean_value_weights(offset, radius, normal, owner, offsets, valence, tolerance):
+    """Floater mean-value weights of the origin (the projected vertex) w.r.t. the projected ring,
+    in polar order with StretchMesh's tolerance (the first neighbour is exactly at angle 0), returned
+    per cyclic slot.  A wedge within ``tolerance`` of pi makes tan(alpha/2) blow up; there the
+    weights take their exact limit, the 1-D blend of the two neighbours bounding that wedge."""
+    n_pts = valence.size
+    first = offsets[:-1][owner]
+    e1 = offset[first] / np.where(radius[first] > 0, radius[first], 1.0)[:, None]
+    e2 = np.cross(normal[owner], e1)
+    angle = np.arctan2(np.einsum("ij,ij->i", offset, e2), np.einsum("ij,ij->i", offset, e1))
+    angle = np.mod(angle, 2.0 * np.pi)
+    angle[np.arange(owner.size) == first] = 0.0
+
+    order = np.lexsort((angle, owner))  # polar order within each vertex's segment
+    sorted_angle = angle[order]
+    pos = np.arange(owner.size) - offsets[:-1][owner]  # owner is sorted, so segments line up
+    prev = np.where(pos == 0, offsets[1:][owner] - 1, np.arange(owner.size) - 1)
+    wedge = sorted_angle - sorted_angle[prev]  # wedge before each sorted neighbour
+    wedge[pos == 0] += 2.0 * np.pi
+    nxt = np.where(pos == valence[owner] - 1, offsets[:-1][owner], np.arange(owner.size) + 1)
+    half_tan = np.tan(0.5 * wedge)
+    sorted_radius = radius[order]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        raw = (half_tan + half_tan[nxt]) / sorted_radius
+        sorted_w = raw / _segment_sum(raw, owner, n_pts)[owner]
+
+    # Straight-wedge limit: neighbours a (before) and b (after) bound a wedge of ~pi.
+    straight_slot = np.abs(wedge - np.pi) <= tolerance
+    straight = np.bincount(owner[straight_slot], minlength=n_pts) > 0
+    if straight.any():
+        limit = np.zeros_like(sorted_w)
+        after = np.flatnonzero(straight_slot)
+        before = prev[after]
+        total = sorted_radius[after] + sorted_radius[before]
+        limit[after] = sorted_radius[before] / total
+        limit[before] = sorted_radius[after] / total
+        in_straight = straight[owner]
+        sorted_w = np.where(in_straight, limit, sorted_w)
+
+    weights = np.empty_like(sorted_w)
+    weights[order] = sorted_w
+    return weights, straight
+
+
+def _zero_frozen(coords: PyramidCoordinates, owner: np.ndarray) -> PyramidCoordinates:
+    frozen_slot = coords.degeneracy[owner] != 0
+    weights = np.where(frozen_slot, 0.0, coords.weights)
+    slopes = np.where(frozen_slot, 0.0, coords.slopes)
+    heights = np.where(coords.degeneracy != 0, 0.0, coords.heights)
+    return PyramidCoordinates(weights, slopes, heights, coords.degeneracy,
+                              coords.straight_wedge & (coords.degeneracy == 0), coords.edge_length)
+
+
+def _segment_sum(values, owner, n):
+    return np.bincount(owner, weights=values, minlength=n)
+
+
+def _magnitude(points):
+    return np.abs(points).max(axis=1)

@@ -1,0 +1,160 @@
+"""The public entry point: bind a rest mesh once, then deform input poses with :meth:`Deformer.solve`."""
+
+from __future__ import annotations
+
+import numpy as np
+import warp as wp
+
+from .config import SolverConfig
+from .kernels import pyramid as K
+from .model import Model, build_model
+from .solver import ConstraintWeights, PyramidSolver, SolveStats
+
+__all__ = ["Deformer", "SolveStats"]
+
+
+class Deformer:
+    """A pyramid-coordinate soft-tissue deformer bound to one rest mesh.
+
+    Args:
+        rest_points: (N, 3) bind pose.
+        face_vertex_counts, face_vertex_indices: polygons as USD describes them (triangles, quads,
+            n-gons; open boundaries allowed).
+        config: solver settings (:class:`SolverConfig`; its defaults when omitted).
+        device: Warp device, ``"cpu"`` or ``"cuda:N"``.
+        up_axis: unit vector of "up" for gravity in dynamics.
+
+    Raises ``ValueError`` naming faces, edges or vertices for non-manifold or invalid meshes.
+
+    With ``config.dynamics`` successive :meth:`solve` calls are successive frames: the deformer keeps
+    positions and velocities (:meth:`reset` forgets them).
+    """
+
+    def __init__(self, rest_points, face_vertex_counts, face_vertex_indices, config: SolverConfig | None = None,
+                 device: str = "cpu", up_axis=(0.0, 1.0, 0.0)):
+        self.config = config if config is not None else SolverConfig()
+        self.config.validate()
+        self.device = str(wp.get_device(device))
+        self.model: Model = build_model(rest_points, face_vertex_counts, face_vertex_indices,
+                                        precision=self.config.precision,
+                                        degenerate_tolerance=self.config.degenerate_tolerance, device=self.device)
+        self.solver = PyramidSolver(self.model, self.config)
+        up = np.asarray(up_axis, dtype=np.float64)
+        self.up_axis = up / np.linalg.norm(up)
+        self.stats = SolveStats(frozen_vertices=self.model.coords.frozen_ids())
+        self._previous: wp.array | None = None
+        self._velocity: wp.array | None = None
+
+    @property
+    def num_points(self) -> int:
+        return self.model.num_points
+
+    def reset(self) -> None:
+        """Forget the dynamics history (the next solve starts at rest velocity from its input)."""
+        self._previous = None
+        self._velocity = None
+
+    def constraint_weights(self, attract=None, stiffness=None, edge_strain=None, mass=None, pinned=None,
+                           time_step: float | None = None) -> ConstraintWeights:
+        """Combine the config weights with optional painted per-vertex maps (each (N,), finite, >= 0;
+        stiffness in [0, 1]) into the per-vertex weights of the energy."""
+        cfg, n = self.config, self.num_points
+        frozen = self.model.coords.frozen
+        locked = frozen.copy()
+        if pinned is not None:
+            locked |= _vertex_map(pinned, n, "pinned", dtype=bool)
+        pyramid = np.where(frozen, 0.0, cfg.pyramid_weight)
+        attract_map = cfg.attract_weight * _vertex_map(attract, n, "attract")
+        stiffness_map = cfg.stiffness * np.ones(n) if stiffness is None else _vertex_map(stiffness, n, "stiffness", upper=1.0)
+        inertia = None
+        if cfg.dynamics:
+            h = self._time_step(time_step)
+            inertia = cfg.mass * _vertex_map(mass, n, "mass") / (h * h)
+        edge = None
+        if cfg.edge_strain_weight > 0.0:
+            painted = _vertex_map(edge_strain, n, "edge_strain")
+            owner = self.model.ring_owner
+            edge = cfg.edge_strain_weight * 0.5 * (painted[owner] + painted[self.model.topology.ring_neighbors])
+            if not np.any(edge > 0.0):
+                edge = None  # nothing couples vertices: keep the direct assignment
+        return ConstraintWeights(pyramid=pyramid, attract=attract_map, stiffness=stiffness_map, locked=locked,
+                                 inertia=inertia, edge=edge)
+
+    def solve(self, input_points, *, attract=None, stiffness=None, edge_strain=None, mass=None, pinned=None,
+              contacts=None, time_step: float | None = None) -> np.ndarray:
+        """Deform one input pose.
+
+        Args:
+            input_points: (N, 3) numpy array or ``wp.array`` of vec3 on this device, world space.
+            attract, stiffness, edge_strain, mass: optional painted (N,) maps multiplying the config
+                weights (stiffness is used as is, in [0, 1]).
+            pinned: optional (N,) bool, vertices that stay exactly at the input.
+            contacts: optional collision pass 2, an object with ``resolve_iterate(x_prev, x_next)``
+                launched after every iteration.
+            time_step: seconds since the previous solve, for dynamics (default ``config.time_step``).
+
+        Returns the deformed points, numpy (N, 3) float64 in the input's vertex order; ``self.stats``
+        describes the solve.  Raises ``ValueError`` naming the vertex for non-finite input.
+        """
+        solver, model = self.solver, self.model
+        self._upload_input(input_points)
+        solver.set_weights(self.constraint_weights(attract, stiffness, edge_strain, mass, pinned, time_step))
+        if self.config.dynamics:
+            h = self._time_step(time_step)
+            if self._previous is None:
+                self._previous = wp.clone(solver.target)
+                self._velocity = wp.zeros_like(solver.target)
+            gravity = wp.vec3d(*(-self.config.gravity * self.up_axis))
+            wp.launch(K.inertial_prediction, dim=model.num_points, device=self.device,
+                      inputs=[self._previous, self._velocity, float(h), gravity, solver.inertia_target])
+            wp.copy(solver.start, solver.inertia_target)
+        else:
+            wp.copy(solver.start, solver.target)
+        result, self.stats = solver.solve(contacts)
+        if self.config.dynamics:
+            retain = (1.0 - self.config.damping) ** h if self.config.damping < 1.0 else 0.0
+            wp.launch(K.update_velocity, dim=model.num_points, device=self.device,
+                      inputs=[result, self._previous, float(h), float(retain), self._velocity])
+        return result.numpy().astype(np.float64)
+
+    def _upload_input(self, input_points) -> None:
+        target = self.solver.target
+        if isinstance(input_points, wp.array) and input_points.dtype == target.dtype and str(input_points.device) == self.device:
+            if input_points.shape[0] != self.num_points:
+                raise ValueError(f"input has {input_points.shape[0]} points, the bound mesh has {self.num_points}")
+            wp.copy(target, input_points)
+            host = None
+        else:
+            host = input_points.numpy() if isinstance(input_points, wp.array) else input_points
+            host = np.asarray(host, dtype=np.float64)
+            if host.shape != (self.num_points, 3):
+                raise ValueError(f"input points have shape {host.shape}, expected ({self.num_points}, 3)")
+            target.assign(host.astype(self.model.numpy_dtype))
+        check = host if host is not None else target.numpy()
+        bad = np.flatnonzero(~np.isfinite(check).all(axis=1))
+        if bad.size:
+            raise ValueError(f"input point of vertex {int(bad[0])} is not finite: {np.asarray(check[bad[0]]).tolist()} "
+                             f"({bad.size} such vertices)")
+
+    def _time_step(self, time_step: float | None) -> float:
+        h = self.config.time_step if time_step is None else float(time_step)
+        if not (h > 0.0 and np.isfinite(h)):
+            raise ValueError(f"dynamics needs a positive time step, got {h!r} (set SolverConfig.time_step or pass time_step)")
+        return h
+
+
+def _vertex_map(values, n: int, name: str, dtype=float, upper: float | None = None) -> np.ndarray:
+    """A painted per-vertex map: ones when absent, else validated (N,) values."""
+    if values is None:
+        return np.ones(n, dtype=dtype) if dtype is not bool else np.zeros(n, dtype=bool)
+    arr = np.asarray(values.numpy() if isinstance(values, wp.array) else values)
+    if arr.shape != (n,):
+        raise ValueError(f"weight map {name!r} has shape {arr.shape}, expected ({n},)")
+    if dtype is bool:
+        return arr.astype(bool)
+    arr = arr.astype(np.float64)
+    bad = np.flatnonzero(~np.isfinite(arr) | (arr < 0.0) | ((arr > upper) if upper is not None else False))
+    if bad.size:
+        bound = f"[0, {upper}]" if upper is not None else ">= 0"
+        raise ValueError(f"weight map {name!r} at vertex {int(bad[0])} is {arr[bad[0]]!r}; values must be finite and {bound}")
+    return arr

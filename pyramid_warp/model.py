@@ -1,0 +1,120 @@
+"""Static data of a bound mesh (the Newton-style ``Model``): topology and pyramid coordinates on the
+device, plus the host-side float64 copies that the bind computed them from."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import warp as wp
+
+from .bind import PyramidCoordinates, compute_pyramid_coordinates
+from .topology import Topology, build_topology
+
+SCALAR_TYPES = {"float32": (wp.float32, wp.vec3f, np.float32), "float64": (wp.float64, wp.vec3d, np.float64)}
+
+
+@dataclass
+class Model:
+    """Everything about a mesh that does not change while it deforms.
+
+    Host side (float64): ``topology``, ``coords``, ``rest_points``, ``rest_diagonal``,
+    ``rest_volume`` (the ring-fan volume estimator the solver uses, so that rest is its fixed point),
+    ``edge_rest_length`` (per ring slot).  Device side: the same data in the solver's precision.
+    """
+
+    topology: Topology
+    coords: PyramidCoordinates
+    rest_points: np.ndarray
+    rest_diagonal: float
+    rest_volume: float
+    edge_rest_length: np.ndarray
+    device: str
+    precision: str
+    ring_offsets: wp.array
+    ring_neighbors: wp.array
+    mvc_weights: wp.array
+    slopes: wp.array
+    heights: wp.array
+    edge_rest_length_device: wp.array
+    rest_points_device: wp.array
+
+    @property
+    def num_points(self) -> int:
+        return self.topology.num_points
+
+    @property
+    def scalar(self):
+        return SCALAR_TYPES[self.precision][0]
+
+    @property
+    def vec3(self):
+        return SCALAR_TYPES[self.precision][1]
+
+    @property
+    def numpy_dtype(self):
+        return SCALAR_TYPES[self.precision][2]
+
+    @property
+    def ring_owner(self) -> np.ndarray:
+        """(E,) the vertex each ring slot belongs to."""
+        return np.repeat(np.arange(self.num_points), self.topology.valence)
+
+
+def build_model(rest_points, face_vertex_counts, face_vertex_indices, *, precision: str = "float32",
+                degenerate_tolerance: float = 1e-6, device: str = "cpu") -> Model:
+    """Bind: validate the mesh, order its rings, compute pyramid coordinates (float64) and upload them.
+
+    Raises ``ValueError`` for invalid topology (naming faces, edges or vertices) and for rest points
+    that are not finite (naming the first vertex).
+    """
+    rest = np.asarray(rest_points, dtype=np.float64)
+    if rest.ndim != 2 or rest.shape[1] != 3:
+        raise ValueError(f"rest points must have shape (N, 3), got {rest.shape}")
+    bad = np.flatnonzero(~np.isfinite(rest).all(axis=1))
+    if bad.size:
+        raise ValueError(f"rest point of vertex {int(bad[0])} is not finite: {rest[bad[0]].tolist()} ({bad.size} such vertices)")
+    topology = build_topology(len(rest), face_vertex_counts, face_vertex_indices)
+    coords = compute_pyramid_coordinates(topology, rest, degenerate_tolerance)
+
+    owner = np.repeat(np.arange(topology.num_points), topology.valence)
+    neighbors = topology.ring_neighbors.astype(np.int64)
+    edge_rest = np.linalg.norm(rest[neighbors] - rest[owner], axis=1)
+    diagonal = float(np.linalg.norm(rest.max(axis=0) - rest.min(axis=0))) if len(rest) else 0.0
+
+    scalar, vec3, np_dtype = SCALAR_TYPES[precision]
+    with wp.ScopedDevice(device):
+        return Model(
+            topology=topology,
+            coords=coords,
+            rest_points=rest,
+            rest_diagonal=diagonal,
+            rest_volume=ring_fan_volume(topology, rest),
+            edge_rest_length=edge_rest,
+            device=str(wp.get_device(device)),
+            precision=precision,
+            ring_offsets=wp.array(topology.ring_offsets, dtype=wp.int32),
+            ring_neighbors=wp.array(topology.ring_neighbors, dtype=wp.int32),
+            mvc_weights=wp.array(coords.weights.astype(np_dtype), dtype=scalar),
+            slopes=wp.array(coords.slopes.astype(np_dtype), dtype=scalar),
+            heights=wp.array(coords.heights.astype(np_dtype), dtype=scalar),
+            edge_rest_length_device=wp.array(edge_rest.astype(np_dtype), dtype=scalar),
+            rest_points_device=wp.array(rest.astype(np_dtype), dtype=vec3),
+        )
+
+
+def ring_fan_volume(topology: Topology, points) -> float:
+    """Volume estimate (1/18) sum_i x_i . sum_j u_j x u_{j+1}: the enclosed volume on a closed
+    triangle mesh, and on any mesh the quantity whose gradient the solver's volume term follows."""
+    x = np.asarray(points, dtype=np.float64)
+    offsets = topology.ring_offsets.astype(np.int64)
+    valence = np.diff(offsets)
+    owner = np.repeat(np.arange(topology.num_points), valence)
+    local = np.arange(owner.size) - offsets[owner]
+    next_slot = offsets[owner] + (local + 1) % np.maximum(valence[owner], 1)
+    ring = topology.ring_neighbors.astype(np.int64)
+    rel = x[ring] - x[owner]
+    cross = np.cross(rel, rel[next_slot])
+    area = np.stack([np.bincount(owner, weights=cross[:, d], minlength=topology.num_points) for d in range(3)], 1)
+    area[valence < 3] = 0.0
+    return float(np.einsum("ij,ij->", x, area) / 18.0)

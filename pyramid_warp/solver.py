@@ -1,0 +1,287 @@
+"""The projective constraint solver: owns the device buffers, composes the constraints and launches
+the iteration loop (captured in a CUDA graph on CUDA devices).
+
+Precompute (``PyramidSolver.__init__``, ``set_weights``) is kept apart from the solve
+(``PyramidSolver.solve``): painted weights are turned into per-vertex device arrays once, and the
+loop itself only launches kernels.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import warp as wp
+
+from .config import SolverConfig
+from .kernels import pyramid as K
+from .model import Model
+
+#: Plain iterations of the automatic rho probe (a power iteration on the linearised sweep).
+RHO_PROBE_ITERATIONS = 96
+#: Upper bound for rho: omega_inf <= 1.94 (solvers.md §1.8: err low, clamp near 0.9995).
+RHO_MAX = 0.9995
+#: Threads of the strided reductions (partials summed by one thread afterwards).
+NUM_PARTIALS = 256
+
+
+@dataclass
+class ConstraintWeights:
+    """Per-vertex constraint weights of one solve, already multiplied by the config weights.
+
+    Each constraint of the energy ``sum_c w_c/2 |x - p_c|^2`` is a projection (computed by the kernel)
+    plus the weight stored here: pyramid (per vertex), attraction to the input, inertia (mass/h^2),
+    edge strain (per ring slot), and the StretchMesh stiffness damping.  ``locked`` vertices (pinned
+    or frozen at bind) take the input position exactly.
+    """
+
+    pyramid: np.ndarray
+    attract: np.ndarray
+    stiffness: np.ndarray
+    locked: np.ndarray
+    inertia: np.ndarray | None
+    edge: np.ndarray | None
+
+    def signature(self) -> tuple:
+        arrays = (self.pyramid, self.attract, self.stiffness, self.locked, self.inertia, self.edge)
+        return tuple(None if a is None else hash(a.tobytes()) for a in arrays)
+
+
+@dataclass
+class SolveStats:
+    """What one solve did.
+
+    Attributes:
+        iterations: iterations run (fewer than configured when the tolerance stopped it).
+        residual_history: residual at each check (RMS of the un-accelerated update of the free
+            vertices, divided by the input's bounding-box diagonal).
+        residual_iterations: the iteration index of each entry of ``residual_history``.
+        energy_history: projective energy at each check.
+        frozen_vertices: vertex ids frozen at bind (degenerate rings); they follow the input.
+        rollbacks: divergence rollbacks of the safeguard.
+        rho: the Chebyshev rho used (after the automatic estimate, before rollbacks lowered it).
+        converged: the tolerance was reached.
+        solve_ms: wall time of the solve, including the result's copy to the host.
+    """
+
+    iterations: int = 0
+    residual_history: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    residual_iterations: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+    energy_history: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    frozen_vertices: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+    rollbacks: int = 0
+    rho: float = 0.0
+    converged: bool = False
+    solve_ms: float = 0.0
+
+    @property
+    def final_residual(self) -> float:
+        return float(self.residual_history[-1]) if self.residual_history.size else float("nan")
+
+
+class PyramidSolver:
+    """Local/global pyramid-coordinate solver for one bound mesh on one device."""
+
+    def __init__(self, model: Model, config: SolverConfig):
+        config.validate()
+        self.model = model
+        self.config = config
+        self.device = wp.get_device(model.device)
+        n = model.num_points
+        vec3, scalar = model.vec3, model.scalar
+        with wp.ScopedDevice(self.device):
+            self._x = [wp.zeros(n, dtype=vec3) for _ in range(3)]
+            self._checkpoint = wp.zeros(n, dtype=vec3)
+            self.target = wp.zeros(n, dtype=vec3)
+            self.start = wp.zeros(n, dtype=vec3)
+            self.inertia_target = wp.zeros(n, dtype=vec3)
+            self._pyramid_w = wp.zeros(n, dtype=scalar)
+            self._attract_w = wp.zeros(n, dtype=scalar)
+            self._stiffness = wp.zeros(n, dtype=scalar)
+            self._locked = wp.zeros(n, dtype=wp.uint8)
+            self._inertia_w = wp.zeros(n, dtype=scalar)
+            self._edge_w = wp.zeros(max(len(model.topology.ring_neighbors), 1), dtype=scalar)
+            self._measures = wp.zeros((n, K.NUM_MEASURES), dtype=wp.float64)
+            self._partials = wp.zeros((min(NUM_PARTIALS, max(n, 1)), K.NUM_MEASURES), dtype=wp.float64)
+            self._bounds_lo = wp.zeros(self._partials.shape[0], dtype=wp.vec3d)
+            self._bounds_hi = wp.zeros(self._partials.shape[0], dtype=wp.vec3d)
+            self._control = wp.zeros(1, dtype=K.SolverControl)
+            self._residuals = wp.zeros(max(config.iterations, 1), dtype=wp.float64)
+            self._energies = wp.zeros(max(config.iterations, 1), dtype=wp.float64)
+            self._residuals_probe = wp.zeros(RHO_PROBE_ITERATIONS, dtype=wp.float64)
+            self._energies_probe = wp.zeros(RHO_PROBE_ITERATIONS, dtype=wp.float64)
+        self._weights: ConstraintWeights | None = None
+        self._num_free = 0.0
+        self._rho_cache: dict[tuple, float] = {}
+        self._graphs: dict[tuple, object] = {}
+        self.last_rho = 0.0
+
+    # ------------------------------------------------------------------ precompute
+    def set_weights(self, weights: ConstraintWeights) -> None:
+        """Upload per-vertex constraint weights (no-op when unchanged)."""
+        if self._weights is not None and self._weights.signature() == weights.signature():
+            return
+        dtype = self.model.numpy_dtype
+        self._pyramid_w.assign(weights.pyramid.astype(dtype))
+        self._attract_w.assign(weights.attract.astype(dtype))
+        self._stiffness.assign(weights.stiffness.astype(dtype))
+        self._locked.assign(weights.locked.astype(np.uint8))
+        if weights.inertia is not None:
+            self._inertia_w.assign(weights.inertia.astype(dtype))
+        if weights.edge is not None:
+            self._edge_w.assign(weights.edge.astype(dtype))
+        self._weights = weights
+        self._num_free = float(np.count_nonzero((weights.stiffness < 1.0) & (weights.locked == 0)))
+
+    @property
+    def uses_edges(self) -> bool:
+        return self._weights is not None and self._weights.edge is not None
+
+    @property
+    def uses_inertia(self) -> bool:
+        return self._weights is not None and self._weights.inertia is not None
+
+    # ------------------------------------------------------------------ solve
+    def solve(self, contacts=None) -> tuple[wp.array, SolveStats]:
+        """Run the iteration from ``self.start`` toward the constraints of ``self.target`` (and
+        ``self.inertia_target``), both filled by the caller.  Returns the device buffer holding the
+        result (valid until the next solve) and the stats."""
+        assert self._weights is not None, "set_weights() first"
+        cfg = self.config
+        began = time.perf_counter()
+        rho = 0.0
+        if cfg.solver == "chebyshev" and cfg.iterations > cfg.chebyshev_delay:
+            rho = cfg.rho if cfg.rho > 0.0 else self.estimate_rho()
+        self.last_rho = rho
+        self._start_iteration(self.target, self.start, rho, cfg.gamma, cfg.iterations)
+        if cfg.iterations > 0:
+            self._launch_loop(cfg.iterations, cfg.solver == "chebyshev", contacts)
+        control = self._control.numpy()[0]
+        run = min(int(control["stop_iteration"]) + 1, cfg.iterations)
+        result = self._x[run % 3]
+        checks = self._check_iterations(cfg.iterations)
+        checks = checks[checks < run]
+        stats = SolveStats(
+            iterations=run,
+            residual_history=self._residuals.numpy()[checks] if checks.size else np.zeros(0),
+            residual_iterations=checks,
+            energy_history=self._energies.numpy()[checks] if checks.size else np.zeros(0),
+            frozen_vertices=self.model.coords.frozen_ids(),
+            rollbacks=int(control["rollbacks"]),
+            rho=rho,
+            converged=run < cfg.iterations or (checks.size > 0 and cfg.tolerance > 0 and self._residuals.numpy()[checks[-1]] <= cfg.tolerance),
+            solve_ms=(time.perf_counter() - began) * 1e3,
+        )
+        return result, stats
+
+    def estimate_rho(self) -> float:
+        """Spectral radius of the plain iteration for the current weights, measured by running it on
+        the rest pose plus a small random perturbation (its fixed point is the rest pose) and taking
+        the geometric-mean decay of the update norm over the second half; cached per weight set."""
+        key = self._weights.signature()
+        if key in self._rho_cache:
+            return self._rho_cache[key]
+        model = self.model
+        rng = np.random.default_rng(12345)
+        scale = float(np.mean(model.coords.edge_length[model.coords.edge_length > 0])) if model.num_points else 1.0
+        noise = rng.standard_normal((model.num_points, 3)) * 1e-3 * scale
+        probe_start = wp.array((model.rest_points + noise).astype(model.numpy_dtype), dtype=model.vec3, device=self.device)
+        rest = model.rest_points_device
+        self._start_iteration(rest, probe_start, 0.0, 1.0, RHO_PROBE_ITERATIONS)
+        for k in range(RHO_PROBE_ITERATIONS):
+            self._launch_iteration(k, False, True, 1e30, 0.0, rest, rest, self._residuals_probe, self._energies_probe)
+        residuals = self._residuals_probe.numpy()
+        tail = residuals[RHO_PROBE_ITERATIONS // 2:]
+        rho = 0.0
+        if tail[0] > 0 and np.all(np.isfinite(tail)) and tail[-1] > 0:
+            rho = float((tail[-1] / tail[0]) ** (1.0 / (len(tail) - 1)))
+        rho = float(np.clip(rho - self.config.rho_margin, 0.0, RHO_MAX))
+        self._rho_cache[key] = rho
+        return rho
+
+    # ------------------------------------------------------------------ launches
+    def _check_iterations(self, iterations: int) -> np.ndarray:
+        interval = self.config.check_interval
+        if interval <= 0 or iterations <= 0:
+            return np.zeros(0, dtype=np.int64)
+        checks = set(range(0, iterations, interval)) | {iterations - 1}
+        return np.array(sorted(checks), dtype=np.int64)
+
+    def _start_iteration(self, target: wp.array, start: wp.array, rho: float, gamma: float, iterations: int) -> None:
+        """Initial iterate, input bounds and the control block (host writes, before the loop)."""
+        model = self.model
+        n = model.num_points
+        wp.launch(K.initial_iterate, dim=n, device=self.device,
+                  inputs=[self._locked, target, start, self._x[2], self._x[0], self._checkpoint])
+        control = K.SolverControl()
+        control.rho = rho
+        control.gamma = gamma
+        control.checkpoint_energy = -1.0
+        control.restart_iteration = 0
+        control.stop_iteration = iterations
+        control.rollbacks = 0
+        control.action = K.ACTION_NONE
+        control.diagonal = 1.0
+        control.volume_lambda = 0.0
+        control.rest_volume = model.rest_volume
+        self._control.assign(wp.array([control], dtype=K.SolverControl, device="cpu"))
+        wp.launch(K.bounds_partials, dim=self._bounds_lo.shape[0], device=self.device,
+                  inputs=[target, self._bounds_lo, self._bounds_hi])
+        wp.launch(K.finalize_bounds, dim=1, device=self.device, inputs=[self._bounds_lo, self._bounds_hi, self._control])
+
+    def _launch_loop(self, iterations: int, chebyshev: bool, contacts) -> None:
+        use_graph = self.device.is_cuda and self.config.cuda_graph
+        if not use_graph:
+            self._record_loop(iterations, chebyshev, contacts)
+            return
+        key = (iterations, chebyshev, id(contacts), self.uses_edges, self.uses_inertia)
+        graph = self._graphs.get(key)
+        if graph is None:
+            with wp.ScopedCapture(device=self.device) as capture:
+                self._record_loop(iterations, chebyshev, contacts)
+            graph = capture.graph
+            self._graphs[key] = graph
+        wp.capture_launch(graph)
+
+    def _record_loop(self, iterations: int, chebyshev: bool, contacts) -> None:
+        checks = set(self._check_iterations(iterations).tolist())
+        cfg = self.config
+        for k in range(iterations):
+            self._launch_iteration(k, chebyshev, k in checks, cfg.divergence_ratio, cfg.tolerance,
+                                   self.target, self.inertia_target, self._residuals, self._energies, contacts)
+
+    def _launch_iteration(self, k: int, chebyshev: bool, check: bool, divergence_ratio: float, tolerance: float,
+                          target: wp.array, inertia_target: wp.array, residuals: wp.array, energies: wp.array,
+                          contacts=None) -> None:
+        """Launch iteration k: the fused sweep, collision pass 2, and on measuring iterations the
+        device-side reduction, check and checkpoint."""
+        model, cfg = self.model, self.config
+        n = model.num_points
+        x_prev, x_curr, x_next = self._x[(k - 1) % 3], self._x[k % 3], self._x[(k + 1) % 3]
+        measure = check or cfg.volume_weight > 0.0
+        wp.launch(
+            K.pyramid_iteration, dim=n, device=self.device,
+            inputs=[
+                k, model.ring_offsets, model.ring_neighbors, model.mvc_weights, model.slopes, model.heights,
+                int(cfg.height_mode == "scale_safe"),
+                self._pyramid_w, self._attract_w, self._stiffness, self._locked, target,
+                int(self.uses_inertia), self._inertia_w, inertia_target,
+                int(self.uses_edges), self._edge_w, model.edge_rest_length_device,
+                float(cfg.edge_strain_min), float(cfg.edge_strain_max), float(cfg.volume_weight),
+                int(chebyshev), int(cfg.chebyshev_delay),
+                x_prev, x_curr, x_next, self._control, int(measure), self._measures,
+            ],
+        )
+        if contacts is not None:
+            contacts.resolve_iterate(x_curr, x_next)
+        if not measure:
+            return
+        wp.launch(K.reduce_measures, dim=self._partials.shape[0], device=self.device, inputs=[self._measures, self._partials])
+        wp.launch(
+            K.finalize_check, dim=1, device=self.device,
+            inputs=[k, int(check), self._partials, self._num_free, float(tolerance), float(divergence_ratio),
+                    float(cfg.volume_weight), self._control, residuals, energies],
+        )
+        if check:
+            wp.launch(K.apply_checkpoint, dim=n, device=self.device, inputs=[self._control, x_curr, x_next, self._checkpoint])

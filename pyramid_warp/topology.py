@@ -1,0 +1,214 @@
+"""Mesh topology as USD describes it, and each vertex's ordered one-ring built from half-edges.
+
+The ring order matters: the pyramid-coordinate normal is a cyclic sum of cross products over the ring,
+and a non-cyclic order tilts it by up to 90 degrees (pyramid_coords.md §1.5).  Rings therefore come
+from walking half-edges around each vertex, never from an unordered adjacency list.
+
+Everything here is vectorised numpy (no per-vertex Python loop) so that a million-vertex bind stays
+in seconds.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class Topology:
+    """Static connectivity of a polygon mesh.
+
+    Attributes:
+        num_points: vertex count.
+        face_vertex_counts, face_vertex_indices: the polygons, as in USD.
+        triangles: (T, 3) int32 fan triangulation of the polygons (same winding).
+        ring_offsets: (N+1,) int32 CSR offsets into ``ring_neighbors``.
+        ring_neighbors: (E,) int32 edge neighbours of each vertex in counter-clockwise order (seen from
+            the side the face winding points to).  A boundary vertex's ring is its open fan, from one
+            boundary neighbour to the other.
+        is_boundary: (N,) bool, the vertex lies on an open boundary.
+        edges: (M, 2) int32 unique undirected edges, ``edges[:, 0] < edges[:, 1]``.
+    """
+
+    num_points: int
+    face_vertex_counts: np.ndarray
+    face_vertex_indices: np.ndarray
+    triangles: np.ndarray
+    ring_offsets: np.ndarray
+    ring_neighbors: np.ndarray
+    is_boundary: np.ndarray
+    edges: np.ndarray
+
+    @property
+    def valence(self) -> np.ndarray:
+        return np.diff(self.ring_offsets)
+
+
+def build_topology(num_points: int, face_vertex_counts, face_vertex_indices) -> Topology:
+    """Validate a polygon mesh and build its ordered one-rings.
+
+    Raises ``ValueError`` naming the offending face, edge or vertex indices for: faces with fewer than
+    three vertices or a repeated vertex, indices out of range, non-manifold edges (shared by more than
+    two faces), inconsistently wound neighbouring faces, and non-manifold ("bow-tie") vertices whose
+    faces form more than one fan.  Vertices used by no face are allowed: they get an empty ring (and
+    the solver freezes them to follow the input).
+    """
+    counts = np.asarray(face_vertex_counts, dtype=np.int64).ravel()
+    indices = np.asarray(face_vertex_indices, dtype=np.int64).ravel()
+    num_points = int(num_points)
+    _validate_faces(num_points, counts, indices)
+
+    starts = np.concatenate(([0], np.cumsum(counts)[:-1]))
+    face_of_corner = np.repeat(np.arange(len(counts)), counts)
+    local = np.arange(len(indices)) - np.repeat(starts, counts)
+    nxt = starts[face_of_corner] + (local + 1) % counts[face_of_corner]
+    prv = starts[face_of_corner] + (local - 1) % counts[face_of_corner]
+    vertex = indices
+    next_vertex = indices[nxt]
+    prev_vertex = indices[prv]
+
+    _check_manifold_edges(vertex, next_vertex, face_of_corner)
+    ring_offsets, ring_neighbors, is_boundary = _order_rings(num_points, vertex, next_vertex, prev_vertex)
+
+    edge_pairs = np.sort(np.stack([vertex, next_vertex], axis=1), axis=1)
+    edges = np.unique(edge_pairs, axis=0).astype(np.int32)
+
+    return Topology(
+        num_points=num_points,
+        face_vertex_counts=counts.astype(np.int32),
+        face_vertex_indices=indices.astype(np.int32),
+        triangles=triangulate(counts, indices),
+        ring_offsets=ring_offsets,
+        ring_neighbors=ring_neighbors,
+        is_boundary=is_boundary,
+        edges=edges,
+    )
+
+
+def triangulate(face_vertex_counts, face_vertex_indices) -> np.ndarray:
+    """Fan triangulation of polygons, keeping their winding: (T, 3) int32."""
+    counts = np.asarray(face_vertex_counts, dtype=np.int64)
+    indices = np.asarray(face_vertex_indices, dtype=np.int64)
+    starts = np.concatenate(([0], np.cumsum(counts)[:-1]))
+    per_face = np.maximum(counts - 2, 0)
+    face = np.repeat(np.arange(len(counts)), per_face)
+    k = np.arange(per_face.sum()) - np.repeat(np.cumsum(per_face) - per_face, per_face)
+    first = starts[face]
+    tris = np.stack([indices[first], indices[first + k + 1], indices[first + k + 2]], axis=1)
+    return tris.astype(np.int32)
+
+
+def _validate_faces(num_points: int, counts: np.ndarray, indices: np.ndarray) -> None:
+    if counts.size == 0:
+        raise ValueError("mesh has no faces")
+    small = np.flatnonzero(counts < 3)
+    if small.size:
+        raise ValueError(f"faces {small[:10].tolist()} have fewer than 3 vertices")
+    if counts.sum() != indices.size:
+        raise ValueError(f"face_vertex_counts sum to {int(counts.sum())} but there are {indices.size} face_vertex_indices")
+    bad = np.flatnonzero((indices < 0) | (indices >= num_points))
+    if bad.size:
+        raise ValueError(f"face_vertex_indices at positions {bad[:10].tolist()} are outside [0, {num_points})")
+    # A repeated vertex inside one face shows up as a duplicate (face, vertex) pair.
+    face_of_corner = np.repeat(np.arange(len(counts)), counts)
+    pairs = face_of_corner * np.int64(num_points) + indices
+    uniq, first, dup_count = np.unique(pairs, return_index=True, return_counts=True)
+    if np.any(dup_count > 1):
+        faces = np.unique(face_of_corner[first[dup_count > 1]])
+        raise ValueError(f"faces {faces[:10].tolist()} use the same vertex twice")
+
+
+def _check_manifold_edges(vertex: np.ndarray, next_vertex: np.ndarray, face_of_corner: np.ndarray) -> None:
+    """Each directed half-edge may exist once; a second copy means an edge shared by more than two
+    faces, or two neighbouring faces wound in opposite directions."""
+    key = vertex * (np.int64(vertex.max()) + 1) + next_vertex
+    order = np.argsort(key, kind="stable")
+    sorted_key = key[order]
+    dup = np.flatnonzero(sorted_key[1:] == sorted_key[:-1])
+    if dup.size:
+        c0, c1 = order[dup[0]], order[dup[0] + 1]
+        a, b = int(vertex[c0]), int(next_vertex[c0])
+        undirected = np.sort(np.stack([vertex, next_vertex], 1), 1)
+        users = np.flatnonzero((undirected[:, 0] == min(a, b)) & (undirected[:, 1] == max(a, b)))
+        faces = sorted(set(face_of_corner[users].tolist()))
+        if len(faces) > 2:
+            reason = f"is shared by {len(faces)} faces {faces[:10]} (non-manifold edge)"
+        else:
+            reason = f"is traversed in the same direction by faces {int(face_of_corner[c0])} and {int(face_of_corner[c1])} (inconsistent winding or non-manifold edge)"
+        raise ValueError(f"edge ({a}, {b}) {reason}")
+
+
+def _order_rings(num_points: int, vertex: np.ndarray, next_vertex: np.ndarray, prev_vertex: np.ndarray):
+    """Order each vertex's neighbours by walking its corners face to face.
+
+    Corner c sits at ``vertex[c]`` between its outgoing neighbour ``next_vertex[c]`` and incoming
+    neighbour ``prev_vertex[c]``.  Rotating counter-clockwise around the vertex goes from
+    ``next_vertex[c]`` to ``prev_vertex[c]``, and the corner that continues the walk is the one at the
+    same vertex whose outgoing neighbour is ``prev_vertex[c]``.  Chains are ranked with pointer jumping,
+    so the work is O(E log valence) in numpy.
+    """
+    num_corners = vertex.size
+    base = np.int64(num_points)
+    out_key = vertex * base + next_vertex
+    order = np.argsort(out_key)
+    sorted_out = out_key[order]
+    want = vertex * base + prev_vertex
+    pos = np.searchsorted(sorted_out, want)
+    pos_clipped = np.minimum(pos, num_corners - 1)
+    found = sorted_out[pos_clipped] == want
+    successor = np.where(found, order[pos_clipped], -1)
+    predecessor = np.full(num_corners, -1, dtype=np.int64)
+    has_succ = successor >= 0
+    predecessor[successor[has_succ]] = np.flatnonzero(has_succ)
+
+    # Chain heads: corners without a predecessor start an open fan.  A closed fan (a cycle) is cut at
+    # its smallest corner id, found by min-propagation with pointer jumping along the successors.
+    valence_bound = max(int(np.bincount(vertex, minlength=num_points).max()), 1)
+    rounds = int(np.ceil(np.log2(valence_bound + 1))) + 1
+    cycle_min = np.arange(num_corners)
+    jump = np.where(has_succ, successor, np.arange(num_corners))
+    for _ in range(rounds):
+        cycle_min = np.minimum(cycle_min, cycle_min[jump])
+        jump = jump[jump]
+    on_open_chain = _reaches_end(successor, rounds)
+    head = (predecessor < 0) | ((~on_open_chain) & (cycle_min == np.arange(num_corners)))
+    link = np.where(head, -1, predecessor)
+
+    # Rank of each corner along its chain, and the chain's head (pointer jumping over predecessors).
+    rank = np.where(link >= 0, 1, 0).astype(np.int64)
+    chain_head = np.where(link >= 0, link, np.arange(num_corners))
+    ptr = link.copy()
+    for _ in range(rounds):
+        valid = ptr >= 0
+        rank = rank + np.where(valid, rank[np.where(valid, ptr, 0)], 0)
+        chain_head = np.where(valid, chain_head[np.where(valid, ptr, 0)], chain_head)
+        ptr = np.where(valid, ptr[np.where(valid, ptr, 0)], -1)
+
+    heads_per_vertex = np.bincount(vertex[head], minlength=num_points)
+    bowtie = np.flatnonzero(heads_per_vertex > 1)
+    if bowtie.size:
+        raise ValueError(f"vertices {bowtie[:10].tolist()} are non-manifold: their faces form more than one fan")
+
+    corners_per_vertex = np.bincount(vertex, minlength=num_points)
+    is_boundary = np.zeros(num_points, dtype=bool)
+    is_boundary[vertex[head & (predecessor < 0)]] = True
+    valence = corners_per_vertex + is_boundary  # an open fan of m faces has m + 1 neighbours
+    ring_offsets = np.concatenate(([0], np.cumsum(valence))).astype(np.int32)
+    ring_neighbors = np.empty(int(ring_offsets[-1]), dtype=np.int32)
+    ring_neighbors[ring_offsets[vertex] + rank] = next_vertex
+    # The open fan ends at the incoming neighbour of its last corner.
+    last = np.flatnonzero(successor < 0)
+    ring_neighbors[ring_offsets[vertex[last]] + rank[last] + 1] = prev_vertex[last]
+    return ring_offsets, ring_neighbors, is_boundary
+
+
+def _reaches_end(successor: np.ndarray, rounds: int) -> np.ndarray:
+    """True for corners whose successor chain ends (open fans); False on closed cycles."""
+    ptr = np.where(successor >= 0, successor, -1)
+    ends = successor < 0
+    for _ in range(rounds):
+        valid = ptr >= 0
+        ends = ends | np.where(valid, ends[np.where(valid, ptr, 0)], False)
+        ptr = np.where(valid, ptr[np.where(valid, ptr, 0)], -1)
+    return ends
