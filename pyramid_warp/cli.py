@@ -130,6 +130,9 @@ def _run_demo(args) -> int:
 def main(argv=None) -> int:
     """Entry point of the ``pyramid-warp`` console script; returns the exit code."""
     args = _build_parser().parse_args(argv)
+    import warp as wp
+
+    wp.config.log_level = wp.LOG_WARNING  # Warp's start-up banner would mix into stdout (inspect --json)
     run = {"deform": _run_deform, "inspect": _run_inspect, "demo": _run_demo}[args.command]
     try:
         return run(args)

@@ -1,0 +1,123 @@
+"""Writing: the delta layer's content, metadata, skeleton blocking, partial ranges, validators, atomicity."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from pxr import Sdf, Usd, UsdGeom, UsdSkel
+
+from pyramid_warp import pipeline, scenes, usd_io
+from usd_test_helpers import composed_world_points, diagonal, skinned_prim_paths, validation_errors, write_sheet_stage
+
+
+@pytest.fixture(scope="module")
+def arm_run(tmp_path_factory):
+    """The arm scene deformed with the default settings over a partial range, frames 5 to 12."""
+    folder = tmp_path_factory.mktemp("arm")
+    scene = scenes.write_arm_scene(folder / "arm.usda")
+    report = pipeline.deform(pipeline.DeformOptions(input=scene, output=folder / "arm_out.usdc", frames="5:12",
+                                                    device="cpu", save_every=3))
+    return scene, report
+
+
+def test_delta_layer_holds_only_overs_with_points_extent_velocities(arm_run):
+    scene, report = arm_run
+    layer = Sdf.Layer.FindOrOpen(report["output"])
+    specs = []
+    layer.Traverse(Sdf.Path.absoluteRootPath, lambda p: specs.append(p) if p.IsPrimPath() else None)
+    assert sorted(map(str, specs)) == ["/Arm", "/Arm/Body"]
+    assert all(layer.GetPrimAtPath(p).specifier == Sdf.SpecifierOver for p in specs)
+    body = layer.GetPrimAtPath("/Arm/Body")
+    assert sorted(body.attributes.keys()) == ["extent", "points", "velocities"]
+    assert list(body.relationships["skel:skeleton"].targetPathList.explicitItems) == []
+    times = layer.ListTimeSamplesForPath("/Arm/Body.points")
+    assert list(times) == list(map(float, range(1, 25)))  # whole stage range, solved or copied
+    # Extent bounds the written points at every frame.
+    points = np.asarray(layer.QueryTimeSample("/Arm/Body.points", 9.0))
+    extent = np.asarray(layer.QueryTimeSample("/Arm/Body.extent", 9.0))
+    assert np.allclose(extent, [points.min(0), points.max(0)])
+
+
+def test_velocities_are_central_differences_per_second(arm_run):
+    _, report = arm_run
+    layer = Sdf.Layer.FindOrOpen(report["output"])
+    p = {t: np.asarray(layer.QueryTimeSample("/Arm/Body.points", t), np.float64) for t in (8.0, 9.0, 10.0, 24.0, 23.0)}
+    v9 = np.asarray(layer.QueryTimeSample("/Arm/Body.velocities", 9.0))
+    assert np.abs(v9 - (p[10.0] - p[8.0]) / 2.0 * 24.0).max() < 1e-3
+    v24 = np.asarray(layer.QueryTimeSample("/Arm/Body.velocities", 24.0))
+    assert np.abs(v24 - (p[24.0] - p[23.0]) * 24.0).max() < 1e-3
+    assert np.abs(v9).max() > 1.0  # the arm moves
+
+
+def test_metadata_is_copied_into_both_output_layers(arm_run):
+    scene, report = arm_run
+    for path in (report["output"], report["preview"]):
+        stage = Usd.Stage.Open(path)
+        assert UsdGeom.GetStageUpAxis(stage) == "Y" and UsdGeom.GetStageMetersPerUnit(stage) == 0.01
+        assert UsdGeom.StageHasAuthoredMetersPerUnit(stage)
+        assert stage.GetTimeCodesPerSecond() == 24.0
+        assert (stage.GetStartTimeCode(), stage.GetEndTimeCode()) == (1.0, 24.0)
+        assert stage.GetRootLayer().defaultPrim == "Arm"
+    preview = Sdf.Layer.FindOrOpen(report["preview"])
+    assert list(preview.subLayerPaths) == ["arm_out.usdc", "arm.usda"]
+
+
+def test_preview_is_not_skinned_twice_and_validates(arm_run):
+    scene, report = arm_run
+    preview = Usd.Stage.Open(report["preview"])
+    assert skinned_prim_paths(preview) == []  # UsdSkel finds no skinning target for the written mesh
+    assert skinned_prim_paths(Usd.Stage.Open(str(scene))) == ["/Arm/Body"]
+    assert validation_errors(preview) == []
+    assert validation_errors(Usd.Stage.Open(report["output"])) == []
+
+
+def test_partial_range_keeps_the_input_animation_elsewhere(arm_run):
+    scene, report = arm_run
+    source = Usd.Stage.Open(str(scene))
+    preview = Usd.Stage.Open(report["preview"])
+    assert report["frames"]["solved"] == [5.0, 12.0] and report["frames"]["written"] == [1.0, 24.0]
+    for t in (1, 4, 13, 24):  # copied frames equal the input as a viewer sees it
+        expected = composed_world_points(source, "/Arm/Body", t)
+        shown = composed_world_points(preview, "/Arm/Body", t)
+        assert np.abs(shown - expected).max() <= 1e-5 * diagonal(expected), t
+    solved = composed_world_points(preview, "/Arm/Body", 12)
+    assert np.abs(solved - composed_world_points(source, "/Arm/Body", 12)).max() > 1e-3  # really deformed
+
+
+def test_stale_normals_are_blocked(tmp_path):
+    path = write_sheet_stage(tmp_path / "sheet.usda")
+    stage = Usd.Stage.Open(str(path))
+    mesh = UsdGeom.Mesh(stage.GetPrimAtPath("/World/Sheet"))
+    mesh.CreateNormalsAttr().Set([(0.0, 1.0, 0.0)] * 25, 1.0)
+    stage.GetRootLayer().Save()
+    source = usd_io.open_stage(path)
+    (skin,) = usd_io.load_skins(source, usd_io.select_skin_prims(source), "cpu", 1)
+    output = usd_io.MeshOutput.for_skin(skin)
+    assert output.stale_attributes == ("normals",) and not output.skinned
+    writer = usd_io.DeltaLayerWriter(tmp_path / "out.usdc", path, source, usd_io.read_stage_metrics(source), [output])
+    with writer:
+        for t in (1.0, 2.0):
+            writer.write(skin.path, t, skin.input_local_points(t))
+            writer.end_frame(t)
+        out_path, preview_path = writer.commit()
+    composed = Usd.Stage.Open(str(preview_path))
+    normals = UsdGeom.Mesh(composed.GetPrimAtPath("/World/Sheet")).GetNormalsAttr()
+    assert normals.Get(1.0) is None and not normals.HasValue()
+
+
+def test_writer_is_atomic_and_abort_leaves_nothing(tmp_path):
+    path = write_sheet_stage(tmp_path / "sheet.usda", frames=6)
+    source = usd_io.open_stage(path)
+    (skin,) = usd_io.load_skins(source, usd_io.select_skin_prims(source), "cpu", 1)
+    target = tmp_path / "out.usdc"
+    with pytest.raises(RuntimeError, match="stop"):
+        with usd_io.DeltaLayerWriter(target, path, source, usd_io.read_stage_metrics(source),
+                                     [usd_io.MeshOutput.for_skin(skin)], save_every=2) as writer:
+            for t in (1.0, 2.0, 3.0):
+                writer.write(skin.path, t, skin.input_local_points(t))
+                writer.end_frame(t)
+            partial = [p.name for p in tmp_path.iterdir() if p.name.startswith(".out.")]
+            assert len(partial) == 1 and partial[0].endswith(".partial.usdc")  # saved periodically, hidden
+            assert not target.exists()
+            raise RuntimeError("stop")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["sheet.usda"]
