@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 from pxr import Gf, Sdf, UsdGeom, UsdSkel, Vt
 
-from pyramid_warp import scenes, usd_io
+from pyramid_warp import SolverConfig, scenes, usd_io
 from pyramid_warp.pipeline import load_config_file, skin_config
 from usd_test_helpers import asset, composed_world_points, diagonal, skinned_prim_paths, write_sheet_stage
 
@@ -213,3 +215,18 @@ def test_skel_bindings_respect_a_blocked_skeleton(scene_dir):
     stage.SetEditTarget(stage.GetSessionLayer())  # keep the shared scene file's layer clean
     UsdSkel.BindingAPI(stage.GetPrimAtPath("/Arm/Body")).GetSkeletonRel().SetTargets([])
     assert usd_io.find_skel_bindings(stage) == {}
+
+
+def test_committed_scenes_match_their_generator(scene_dir):
+    committed = Path(__file__).resolve().parents[1] / "scenes"
+    for _, name in scenes.SCENES.values():
+        assert (committed / name).read_bytes() == (scene_dir / name).read_bytes(), name
+
+
+def test_every_usd_name_is_documented():
+    text = (Path(__file__).resolve().parents[1] / "docs" / "cli.md").read_text()
+    for name in SolverConfig.field_names():
+        assert f"`pyramid:{name}`" in text, name
+    for name in usd_io.WEIGHT_PRIMVARS:
+        assert f"`primvars:pyramid:{name}`" in text, name
+    assert f"`{usd_io.ROLE_ATTR}`" in text and "`pyramid:restPoints`" in text
