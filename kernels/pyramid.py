@@ -45,13 +45,13 @@ class SolverControl:
 
     rho: wp.float64  # current Chebyshev spectral-radius estimate (lowered after a rollback)
     gamma: wp.float64  # current under-relaxation
-    checkpoint_energy: wp.float64
+    checkpoint_residual: wp.float64  # residual of the checkpoint (the lowest seen so far)
     restart_iteration: wp.int32  # Chebyshev counts its delay from here
     stop_iteration: wp.int32  # iterations after this index are skipped (tolerance reached)
     rollbacks: wp.int32
     action: wp.int32  # what apply_checkpoint does after the current check
     diagonal: wp.float64  # bounding-box diagonal of the input (residual normalisation)
-    volume_lambda: wp.float64  # volume multiplier from the last measurement
+    volume_lambda: wp.float64  # multiplier of the volume projection at the current iterate
     rest_volume: wp.float64
 
 
@@ -68,6 +68,24 @@ def chebyshev_omega(accelerated_step: int, rho: wp.float64):
         wp.float64(1.0) + wp.exp(wp.float64(-2.0) * (m + wp.float64(1.0)) * a)
     )
     return wp.float64(2.0) * ratio / rho
+
+
+@wp.func
+def ring_area_and_centroid(x_curr: wp.array(dtype=Any), ring_neighbors: wp.array(dtype=wp.int32), begin: int, end: int, x: Any):
+    """Cyclic cross-product sum of the ring (twice its vector area, six times the volume gradient)
+    and the ring centroid, both relative to x so that far-off scenes keep their digits."""
+    area_vec = x - x
+    centroid = x - x
+    k = end - begin
+    if k >= 3:
+        last = x_curr[ring_neighbors[end - 1]] - x
+        for s in range(begin, end):
+            u = x_curr[ring_neighbors[s]] - x
+            centroid += u
+            area_vec += wp.cross(last, u)
+            last = u
+        centroid = centroid / type(x[0])(k)
+    return area_vec, centroid
 
 
 @wp.kernel
@@ -90,9 +108,9 @@ def pyramid_iteration(
     use_edges: int,
     edge_weight: wp.array(dtype=Any),
     edge_rest_length: wp.array(dtype=Any),
-    strain_min: float,
-    strain_max: float,
-    volume_weight: float,
+    strain_min: wp.float64,
+    strain_max: wp.float64,
+    volume_weight: wp.float64,
     chebyshev: int,
     chebyshev_delay: int,
     x_prev: wp.array(dtype=Any),
@@ -116,27 +134,13 @@ def pyramid_iteration(
     is_locked = locked[i] != wp.uint8(0)
     w_pyr = pyramid_weight[i]
 
-    # Ring normal (cyclic cross-product sum, which is also 6x the volume gradient) and centroid,
-    # relative to x so that far-off scenes keep their digits.
-    area_vec = x - x
-    centroid = x - x
-    if k >= 3:
-        last = x_curr[ring_neighbors[end - 1]] - x
-        for s in range(begin, end):
-            u = x_curr[ring_neighbors[s]] - x
-            centroid += u
-            area_vec += wp.cross(last, u)
-            last = u
-        centroid = centroid / type(zero)(k)
+    area_vec, centroid = ring_area_and_centroid(x_curr, ring_neighbors, begin, end, x)
 
     if is_locked:
         x_next[i] = t
         if measure != 0:
-            grad_locked = area_vec * type(zero)(1.0 / 6.0)
             measures[i, MEASURE_RESIDUAL] = wp.float64(0.0)
             measures[i, MEASURE_ENERGY] = wp.float64(0.0)
-            measures[i, MEASURE_VOLUME] = wp.float64(wp.dot(x, grad_locked))
-            measures[i, MEASURE_GRAD2] = wp.float64(0.0)
         return
 
     # Local step, pyramid projection (Algorithm 1).
@@ -201,7 +205,7 @@ def pyramid_iteration(
                 numerator += w_e * (u + projected)
                 denominator += w_e
                 energy += type(zero)(0.5) * w_e * wp.length_sq(e - projected)
-    if volume_weight > 0.0 and k >= 3:
+    if volume_weight > wp.float64(0.0) and k >= 3:
         w_vol = type(zero)(volume_weight)
         grad = area_vec * type(zero)(1.0 / 6.0)
         numerator += w_vol * (x + type(zero)(ctl.volume_lambda) * grad)
@@ -230,9 +234,6 @@ def pyramid_iteration(
             free = wp.float64(1.0)
         measures[i, MEASURE_RESIDUAL] = free * wp.float64(wp.length_sq(step))
         measures[i, MEASURE_ENERGY] = wp.float64(0.5) * wp.float64(energy)
-        grad = area_vec * type(zero)(1.0 / 6.0)
-        measures[i, MEASURE_VOLUME] = wp.float64(wp.dot(x, grad))
-        measures[i, MEASURE_GRAD2] = wp.float64(wp.length_sq(grad))
 
 
 @wp.kernel
@@ -254,53 +255,96 @@ def reduce_measures(measures: wp.array2d(dtype=wp.float64), partials: wp.array2d
 @wp.kernel
 def finalize_check(
     iteration: int,
-    check: int,
     partials: wp.array2d(dtype=wp.float64),
     num_free: float,
     tolerance: float,
     divergence_ratio: float,
-    volume_weight: float,
+    residual_floor: float,
     control: wp.array(dtype=SolverControl),
     residual_history: wp.array(dtype=wp.float64),
     energy_history: wp.array(dtype=wp.float64),
 ):
-    """Single thread: turn the partial sums of iteration ``iteration`` into its residual and energy,
-    decide rollback / checkpoint / stop, and update the volume multiplier."""
+    """Single thread: turn the partial sums of iteration ``iteration`` into its residual and energy
+    and decide rollback / checkpoint / stop."""
     ctl = control[0]
     if iteration > ctl.stop_iteration:
         return
     residual2 = wp.float64(0.0)
     energy = wp.float64(0.0)
-    volume3 = wp.float64(0.0)
-    grad2 = wp.float64(0.0)
     for p in range(partials.shape[0]):
         residual2 += partials[p, MEASURE_RESIDUAL]
         energy += partials[p, MEASURE_ENERGY]
+    ctl.action = ACTION_NONE
+    residual = wp.sqrt(residual2 / wp.max(wp.float64(num_free), wp.float64(1.0))) / ctl.diagonal
+    residual_history[iteration] = residual
+    energy_history[iteration] = energy
+    finite = wp.isfinite(residual) and wp.isfinite(energy)
+    # The merit is the residual (the update of the un-accelerated sweep, i.e. the projective
+    # energy's preconditioned gradient), not the energy itself: the pyramid projection depends on
+    # the neighbours, so the iteration is not a descent on the energy and the energy may rise on
+    # the way to the fixed point, while the residual of a convergent sweep shrinks.  The
+    # checkpoint is the lowest-residual iterate seen, so slow growth cannot ratchet it upward.
+    # Fluctuations below the round-off floor of the precision are not divergence.
+    grew = residual > wp.float64(divergence_ratio) * ctl.checkpoint_residual and residual > wp.float64(residual_floor)
+    if not finite or (ctl.checkpoint_residual >= wp.float64(0.0) and grew):
+        # Diverging: go back to the checkpoint and restart Chebyshev more cautiously: a ten times
+        # wider gap 1 - rho (erring low is safe), or, once unaccelerated, a shorter step.
+        ctl.action = ACTION_ROLLBACK
+        ctl.rollbacks = ctl.rollbacks + 1
+        ctl.restart_iteration = iteration + 1
+        if ctl.rho > wp.float64(0.0):
+            ctl.rho = wp.float64(1.0) - wp.float64(10.0) * (wp.float64(1.0) - ctl.rho)
+            if ctl.rho < wp.float64(0.5):
+                ctl.rho = wp.float64(0.0)
+        else:
+            ctl.gamma = ctl.gamma * wp.float64(0.7)
+        if ctl.rollbacks >= MAX_ROLLBACKS:
+            ctl.stop_iteration = iteration
+    else:
+        if ctl.checkpoint_residual < wp.float64(0.0) or residual <= ctl.checkpoint_residual:
+            ctl.action = ACTION_SAVE
+            ctl.checkpoint_residual = residual
+        if residual <= wp.float64(tolerance):
+            ctl.stop_iteration = iteration
+    control[0] = ctl
+
+
+@wp.kernel
+def volume_measures(
+    ring_offsets: wp.array(dtype=wp.int32),
+    ring_neighbors: wp.array(dtype=wp.int32),
+    x_curr: wp.array(dtype=Any),
+    control: wp.array(dtype=SolverControl),
+    iteration: int,
+    measures: wp.array2d(dtype=wp.float64),
+):
+    """Per-vertex terms of the ring-fan volume V = sum_i x_i . g_i / 3 and of sum_i |g_i|^2, with
+    g_i = (ring area vector) / 6 the volume gradient, at the current iterate."""
+    i = wp.tid()
+    if iteration > control[0].stop_iteration:
+        return
+    x = x_curr[i]
+    area_vec, centroid = ring_area_and_centroid(x_curr, ring_neighbors, ring_offsets[i], ring_offsets[i + 1], x)
+    grad = area_vec * type(x[0])(1.0 / 6.0)
+    measures[i, MEASURE_VOLUME] = wp.float64(wp.dot(x, grad))
+    measures[i, MEASURE_GRAD2] = wp.float64(wp.length_sq(grad))
+
+
+@wp.kernel
+def finalize_volume(iteration: int, partials: wp.array2d(dtype=wp.float64), control: wp.array(dtype=SolverControl)):
+    """Single thread: the multiplier of the linearised volume projection, x_i -> x_i + lambda g_i
+    with lambda = (V_rest - V) / sum |g|^2, for this iteration's sweep."""
+    ctl = control[0]
+    if iteration > ctl.stop_iteration:
+        return
+    volume3 = wp.float64(0.0)
+    grad2 = wp.float64(0.0)
+    for p in range(partials.shape[0]):
         volume3 += partials[p, MEASURE_VOLUME]
         grad2 += partials[p, MEASURE_GRAD2]
-    if volume_weight > 0.0 and grad2 > wp.float64(0.0):
-        volume = volume3 / wp.float64(3.0)
-        ctl.volume_lambda = (ctl.rest_volume - volume) / grad2
-    ctl.action = ACTION_NONE
-    if check != 0:
-        residual = wp.sqrt(residual2 / wp.max(wp.float64(num_free), wp.float64(1.0))) / ctl.diagonal
-        residual_history[iteration] = residual
-        energy_history[iteration] = energy
-        finite = wp.isfinite(residual) and wp.isfinite(energy)
-        if not finite or (ctl.checkpoint_energy >= wp.float64(0.0) and energy > wp.float64(divergence_ratio) * ctl.checkpoint_energy + wp.float64(1.0e-300)):
-            # Diverging: go back to the checkpoint, restart Chebyshev with a smaller rho and step.
-            ctl.action = ACTION_ROLLBACK
-            ctl.rollbacks = ctl.rollbacks + 1
-            ctl.restart_iteration = iteration + 1
-            ctl.rho = wp.max(wp.float64(2.0) * ctl.rho - wp.float64(1.0), wp.float64(0.0))
-            ctl.gamma = ctl.gamma * wp.float64(0.7)
-            if ctl.rollbacks >= MAX_ROLLBACKS:
-                ctl.stop_iteration = iteration
-        else:
-            ctl.action = ACTION_SAVE
-            ctl.checkpoint_energy = energy
-            if residual <= wp.float64(tolerance):
-                ctl.stop_iteration = iteration
+    ctl.volume_lambda = wp.float64(0.0)
+    if grad2 > wp.float64(0.0):
+        ctl.volume_lambda = (ctl.rest_volume - volume3 / wp.float64(3.0)) / grad2
     control[0] = ctl
 
 
@@ -433,6 +477,7 @@ def _instantiate() -> None:
                 "x_next": wp.array(dtype=vec),
             },
         )
+        wp.overload(volume_measures, {"x_curr": wp.array(dtype=vec)})
         wp.overload(apply_checkpoint, {"x_curr": wp.array(dtype=vec), "x_next": wp.array(dtype=vec), "checkpoint": wp.array(dtype=vec)})
         wp.overload(bounds_partials, {"points": wp.array(dtype=vec)})
         wp.overload(

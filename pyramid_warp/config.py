@@ -32,10 +32,12 @@ class SolverConfig:
         gamma: under-relaxation of the sweep inside the Chebyshev update (1 = none).
 
     Safeguard (device-side, no host synchronisation)
-        check_interval: iterations between energy checkpoints; 0 disables the safeguard.
-        divergence_ratio: an energy above ``divergence_ratio`` times the last checkpoint's, or a
-            non-finite value, rolls the iterate back to the checkpoint, restarts Chebyshev and
-            lowers rho.
+        check_interval: iterations between residual checks and checkpoints; 0 disables the
+            safeguard, the residual history and the tolerance test.
+        divergence_ratio: a residual above ``divergence_ratio`` times the checkpoint's (the lowest
+            seen), or a non-finite residual or energy, rolls the iterate back to the checkpoint,
+            restarts Chebyshev and widens 1 - rho tenfold (or shortens the step once
+            unaccelerated).
 
     Pyramid coordinates
         height_mode: ``"absolute"`` (signed height, StretchMesh's default; rigid invariant) or

@@ -20,6 +20,12 @@ from .model import Model
 
 #: Plain iterations of the automatic rho probe (a power iteration on the linearised sweep).
 RHO_PROBE_ITERATIONS = 96
+#: Probe perturbation, in mean edge lengths (large enough to stay far above round-off).
+PROBE_AMPLITUDE = 0.1
+#: The probe's decay is read only while the update norm is above this fraction of its start.
+PROBE_FLOOR = {"float32": 1e-4, "float64": 1e-10}
+#: Relative residual below which growth is round-off noise, not divergence.
+RESIDUAL_FLOOR = {"float32": 1e-6, "float64": 1e-14}
 #: Upper bound for rho: omega_inf <= 1.94 (solvers.md §1.8: err low, clamp near 0.9995).
 RHO_MAX = 0.9995
 #: Threads of the strided reductions (partials summed by one thread afterwards).
@@ -78,6 +84,20 @@ class SolveStats:
     @property
     def final_residual(self) -> float:
         return float(self.residual_history[-1]) if self.residual_history.size else float("nan")
+
+
+def decay_rate(residuals: np.ndarray, floor: float) -> float:
+    """Geometric-mean decay per step of a residual sequence, over the second half of its part that
+    stays above ``floor`` times the first value (0 when it decays too fast to measure)."""
+    r = np.asarray(residuals, dtype=np.float64)
+    if r.size < 4 or not (r[0] > 0) or not np.all(np.isfinite(r)):
+        return 0.0
+    below = np.flatnonzero(r <= floor * r[0])
+    end = int(below[0]) - 1 if below.size else r.size - 1
+    start = end // 2
+    if end - start < 2:
+        return 0.0
+    return float((r[end] / r[start]) ** (1.0 / (end - start)))
 
 
 class PyramidSolver:
@@ -162,40 +182,39 @@ class PyramidSolver:
         result = self._x[run % 3]
         checks = self._check_iterations(cfg.iterations)
         checks = checks[checks < run]
+        residuals = self._residuals.numpy()[checks] if checks.size else np.zeros(0)
         stats = SolveStats(
             iterations=run,
-            residual_history=self._residuals.numpy()[checks] if checks.size else np.zeros(0),
+            residual_history=residuals,
             residual_iterations=checks,
             energy_history=self._energies.numpy()[checks] if checks.size else np.zeros(0),
             frozen_vertices=self.model.coords.frozen_ids(),
             rollbacks=int(control["rollbacks"]),
             rho=rho,
-            converged=run < cfg.iterations or (checks.size > 0 and cfg.tolerance > 0 and self._residuals.numpy()[checks[-1]] <= cfg.tolerance),
+            converged=bool(cfg.tolerance > 0.0 and residuals.size and residuals[-1] <= cfg.tolerance),
             solve_ms=(time.perf_counter() - began) * 1e3,
         )
         return result, stats
 
     def estimate_rho(self) -> float:
         """Spectral radius of the plain iteration for the current weights, measured by running it on
-        the rest pose plus a small random perturbation (its fixed point is the rest pose) and taking
-        the geometric-mean decay of the update norm over the second half; cached per weight set."""
+        the rest pose plus a random perturbation (its fixed point is the rest pose): a power
+        iteration whose update norm decays by rho per step.  The decay is read over the second half
+        of the run, cut off where round-off would flatten it; cached per weight set."""
         key = self._weights.signature()
         if key in self._rho_cache:
             return self._rho_cache[key]
         model = self.model
         rng = np.random.default_rng(12345)
-        scale = float(np.mean(model.coords.edge_length[model.coords.edge_length > 0])) if model.num_points else 1.0
-        noise = rng.standard_normal((model.num_points, 3)) * 1e-3 * scale
+        lengths = model.coords.edge_length[model.coords.edge_length > 0]
+        scale = float(np.mean(lengths)) if lengths.size else 1.0
+        noise = rng.standard_normal((model.num_points, 3)) * PROBE_AMPLITUDE * scale
         probe_start = wp.array((model.rest_points + noise).astype(model.numpy_dtype), dtype=model.vec3, device=self.device)
         rest = model.rest_points_device
         self._start_iteration(rest, probe_start, 0.0, 1.0, RHO_PROBE_ITERATIONS)
         for k in range(RHO_PROBE_ITERATIONS):
             self._launch_iteration(k, False, True, 1e30, 0.0, rest, rest, self._residuals_probe, self._energies_probe)
-        residuals = self._residuals_probe.numpy()
-        tail = residuals[RHO_PROBE_ITERATIONS // 2:]
-        rho = 0.0
-        if tail[0] > 0 and np.all(np.isfinite(tail)) and tail[-1] > 0:
-            rho = float((tail[-1] / tail[0]) ** (1.0 / (len(tail) - 1)))
+        rho = decay_rate(self._residuals_probe.numpy(), floor=PROBE_FLOOR[model.precision])
         rho = float(np.clip(rho - self.config.rho_margin, 0.0, RHO_MAX))
         self._rho_cache[key] = rho
         return rho
@@ -217,7 +236,7 @@ class PyramidSolver:
         control = K.SolverControl()
         control.rho = rho
         control.gamma = gamma
-        control.checkpoint_energy = -1.0
+        control.checkpoint_residual = -1.0
         control.restart_iteration = 0
         control.stop_iteration = iterations
         control.rollbacks = 0
@@ -259,7 +278,11 @@ class PyramidSolver:
         model, cfg = self.model, self.config
         n = model.num_points
         x_prev, x_curr, x_next = self._x[(k - 1) % 3], self._x[k % 3], self._x[(k + 1) % 3]
-        measure = check or cfg.volume_weight > 0.0
+        if cfg.volume_weight > 0.0:
+            wp.launch(K.volume_measures, dim=n, device=self.device,
+                      inputs=[model.ring_offsets, model.ring_neighbors, x_curr, self._control, k, self._measures])
+            wp.launch(K.reduce_measures, dim=self._partials.shape[0], device=self.device, inputs=[self._measures, self._partials])
+            wp.launch(K.finalize_volume, dim=1, device=self.device, inputs=[k, self._partials, self._control])
         wp.launch(
             K.pyramid_iteration, dim=n, device=self.device,
             inputs=[
@@ -268,20 +291,19 @@ class PyramidSolver:
                 self._pyramid_w, self._attract_w, self._stiffness, self._locked, target,
                 int(self.uses_inertia), self._inertia_w, inertia_target,
                 int(self.uses_edges), self._edge_w, model.edge_rest_length_device,
-                float(cfg.edge_strain_min), float(cfg.edge_strain_max), float(cfg.volume_weight),
+                wp.float64(cfg.edge_strain_min), wp.float64(cfg.edge_strain_max), wp.float64(cfg.volume_weight),
                 int(chebyshev), int(cfg.chebyshev_delay),
-                x_prev, x_curr, x_next, self._control, int(measure), self._measures,
+                x_prev, x_curr, x_next, self._control, int(check), self._measures,
             ],
         )
         if contacts is not None:
             contacts.resolve_iterate(x_curr, x_next)
-        if not measure:
+        if not check:
             return
         wp.launch(K.reduce_measures, dim=self._partials.shape[0], device=self.device, inputs=[self._measures, self._partials])
         wp.launch(
             K.finalize_check, dim=1, device=self.device,
-            inputs=[k, int(check), self._partials, self._num_free, float(tolerance), float(divergence_ratio),
-                    float(cfg.volume_weight), self._control, residuals, energies],
+            inputs=[k, self._partials, self._num_free, float(tolerance), float(divergence_ratio),
+                    RESIDUAL_FLOOR[model.precision], self._control, residuals, energies],
         )
-        if check:
-            wp.launch(K.apply_checkpoint, dim=n, device=self.device, inputs=[self._control, x_curr, x_next, self._checkpoint])
+        wp.launch(K.apply_checkpoint, dim=n, device=self.device, inputs=[self._control, x_curr, x_next, self._checkpoint])

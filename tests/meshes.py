@@ -1,0 +1,115 @@
+"""Small procedural test meshes (numpy only) in USD's polygon layout: (points, counts, indices)."""
+
+import numpy as np
+import trimesh
+
+
+def icosphere(subdivisions=2, radius=1.0):
+    m = trimesh.creation.icosphere(subdivisions, radius=radius)
+    return m.vertices.copy(), np.full(len(m.faces), 3), m.faces.ravel().copy()
+
+
+def bumpy_grid(n=8, quads=False, size=1.0):
+    """Open n x n grid with a smooth bump: boundary, valence-2 (quads) or valence-2/3 (triangles) corners."""
+    x, y = np.meshgrid(np.linspace(0.0, size, n), np.linspace(0.0, size, n))
+    z = 0.15 * size * np.sin(3.0 * x / size) * np.cos(2.0 * y / size)
+    points = np.stack([x.ravel(), y.ravel(), z.ravel()], axis=1)
+    counts, indices = [], []
+    for i in range(n - 1):
+        for j in range(n - 1):
+            a = i * n + j
+            if quads:
+                counts.append(4)
+                indices += [a, a + 1, a + n + 1, a + n]
+            else:
+                counts += [3, 3]
+                indices += [a, a + 1, a + n + 1, a, a + n + 1, a + n]
+    return points, np.array(counts), np.array(indices)
+
+
+def quad_sphere(n=6):
+    """Closed all-quad mesh (a subdivided cube pushed to a sphere): valence-3 corners, valence 4 elsewhere."""
+    points, counts, indices = _cube_quads(n)
+    return points / np.linalg.norm(points, axis=1, keepdims=True), counts, indices
+
+
+def _cube_quads(n):
+    verts = {}
+    pts = []
+    faces = []
+
+    def vid(p):
+        key = tuple(np.round(p, 9))
+        if key not in verts:
+            verts[key] = len(pts)
+            pts.append(p)
+        return verts[key]
+
+    t = np.linspace(-1.0, 1.0, n + 1)
+    for axis in range(3):
+        for sign in (-1.0, 1.0):
+            u_axis, v_axis = [a for a in range(3) if a != axis]
+            for i in range(n):
+                for j in range(n):
+                    quad = []
+                    for du, dv in ((0, 0), (1, 0), (1, 1), (0, 1)):
+                        p = np.zeros(3)
+                        p[axis] = sign
+                        p[u_axis] = t[i + du]
+                        p[v_axis] = t[j + dv]
+                        quad.append(vid(p))
+                    # Outward winding on every face.
+                    normal = np.zeros(3)
+                    normal[axis] = sign
+                    a, b, c = (np.array(pts[q]) for q in quad[:3])
+                    if np.dot(np.cross(b - a, c - a), normal) < 0:
+                        quad = quad[::-1]
+                    faces.append(quad)
+    return np.array(pts), np.full(len(faces), 4), np.array(faces).ravel()
+
+
+def mixed_cone(segments=20, height=1.0):
+    """A closed cone mixing triangles and quads: a band of quads, then triangle fans to an apex and
+    to a base centre, both of valence `segments` (>= 12)."""
+    ang = np.linspace(0.0, 2.0 * np.pi, segments, endpoint=False)
+    ring_lo = np.stack([np.cos(ang), np.sin(ang), np.zeros(segments)], 1)
+    ring_hi = np.stack([0.6 * np.cos(ang), 0.6 * np.sin(ang), np.full(segments, 0.5 * height)], 1)
+    apex = np.array([[0.0, 0.0, height]])
+    base = np.array([[0.0, 0.0, 0.0]])
+    points = np.concatenate([ring_lo, ring_hi, apex, base])
+    lo, hi, top, bottom = 0, segments, 2 * segments, 2 * segments + 1
+    counts, indices = [], []
+    for s in range(segments):
+        t = (s + 1) % segments
+        counts.append(4)
+        indices += [lo + s, lo + t, hi + t, hi + s]
+        counts.append(3)
+        indices += [hi + s, hi + t, top]
+        counts.append(3)
+        indices += [lo + t, lo + s, bottom]
+    return points, np.array(counts), np.array(indices)
+
+
+def tube(rings=40, segments=32, length=4.0, radius=0.5):
+    """Open quad cylinder along x (two boundary loops)."""
+    ang = np.linspace(0.0, 2.0 * np.pi, segments, endpoint=False)
+    xs = np.linspace(0.0, length, rings)
+    points = np.array([[x, radius * np.cos(a), radius * np.sin(a)] for x in xs for a in ang])
+    counts, indices = [], []
+    for r in range(rings - 1):
+        for s in range(segments):
+            a = r * segments + s
+            b = r * segments + (s + 1) % segments
+            counts.append(4)
+            indices += [a, b, b + segments, a + segments]
+    return points, np.array(counts), np.array(indices)
+
+
+def diagonal(points):
+    points = np.asarray(points)
+    return float(np.linalg.norm(points.max(axis=0) - points.min(axis=0)))
+
+
+def random_rotation(rng):
+    q, _ = np.linalg.qr(rng.standard_normal((3, 3)))
+    return q * np.sign(np.linalg.det(q))

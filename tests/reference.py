@@ -1,0 +1,93 @@
+"""An independent float64 implementation of the bind and one iteration, written per vertex in plain
+numpy with loops (it calls neither the kernels nor pyramid_warp.bind), to check both against."""
+
+import math
+
+import numpy as np
+
+
+def ring_of(topology, v):
+    return topology.ring_neighbors[topology.ring_offsets[v]:topology.ring_offsets[v + 1]].astype(int)
+
+
+def ring_frame(points, ring, v):
+    """Normal, centroid of the ring (StretchMesh's cyclic cross-product normal)."""
+    u = points[ring]
+    m = np.zeros(3)
+    for j in range(len(ring)):
+        m += np.cross(u[j], u[(j + 1) % len(ring)])
+    c = u.mean(axis=0)
+    return m / np.linalg.norm(m), c
+
+
+def bind_vertex(points, ring, v):
+    """Mean-value weights (cyclic slot order), slopes and height of vertex v at rest."""
+    n, c = ring_frame(points, ring, v)
+    h = [(points[q] - c) @ n for q in ring]
+    b = (points[v] - c) @ n
+    yv = points[v] - b * n
+    proj = [points[q] - h[j] * n for j, q in enumerate(ring)]
+    e1 = proj[0] - yv
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(n, e1)
+    angles, radii = [], []
+    for j, p in enumerate(proj):
+        d = p - yv
+        radii.append(math.hypot(d @ e1, d @ e2))
+        a = 0.0 if j == 0 else math.atan2(d @ e2, d @ e1) % (2 * math.pi)
+        angles.append(a)
+    order = sorted(range(len(ring)), key=lambda j: angles[j])
+    k = len(ring)
+    raw = {}
+    for pos, j in enumerate(order):
+        before = angles[j] - angles[order[pos - 1]] if pos > 0 else angles[j] + 2 * math.pi - angles[order[-1]]
+        nxt = order[(pos + 1) % k]
+        after = angles[nxt] - angles[j] if pos < k - 1 else angles[order[0]] + 2 * math.pi - angles[j]
+        raw[j] = (math.tan(before / 2) + math.tan(after / 2)) / radii[j]
+    total = sum(raw.values())
+    weights = np.array([raw[j] / total for j in range(k)])
+    slopes = np.array([(b - h[j]) / radii[j] for j in range(k)])
+    return weights, slopes, b
+
+
+def pyramid_position(points, ring, v, weights, slopes, b, height_mode):
+    n, c = ring_frame(points, ring, v)
+    y = np.zeros(3)
+    proj, hs = [], []
+    for j, q in enumerate(ring):
+        h = (points[q] - c) @ n
+        p = points[q] - h * n
+        proj.append(p)
+        hs.append(h)
+        y += weights[j] * p
+    if height_mode == "absolute":
+        height = b
+    else:
+        height = sum(weights[j] * (np.linalg.norm(y - proj[j]) * slopes[j] + hs[j]) for j in range(len(ring)))
+    return y + height * n
+
+
+def one_iteration(topology, coords, x, target, attract, height_mode, stiffness=0.0, edge_weight=0.0,
+                  edge_rest=None, strain=(0.9, 1.1)):
+    """One local/global step (Jacobi; no Chebyshev) from iterate x, weights as in the energy."""
+    out = x.copy()
+    for v in range(topology.num_points):
+        ring = ring_of(topology, v)
+        if coords.degeneracy[v]:
+            out[v] = target[v]
+            continue
+        lo, hi = topology.ring_offsets[v], topology.ring_offsets[v + 1]
+        z = pyramid_position(x, ring, v, coords.weights[lo:hi], coords.slopes[lo:hi], coords.heights[v], height_mode)
+        num = z + attract * target[v]
+        den = 1.0 + attract
+        if edge_weight > 0:
+            for j, q in enumerate(ring):
+                e = x[v] - x[q]
+                length = np.linalg.norm(e)
+                rest = edge_rest[lo + j]
+                allowed = min(max(length, strain[0] * rest), strain[1] * rest)
+                num += edge_weight * (x[q] + e * allowed / length)
+                den += edge_weight
+        x_hat = num / den
+        out[v] = x[v] + (1.0 - stiffness) * (x_hat - x[v])
+    return out

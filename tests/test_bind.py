@@ -1,0 +1,83 @@
+"""Bind-time pyramid coordinates against the independent per-vertex reference, and the degenerate
+vertex policy."""
+
+import numpy as np
+import pytest
+
+import meshes
+import reference
+from pyramid_warp.bind import compute_pyramid_coordinates, reconstruct
+from pyramid_warp.topology import build_topology
+
+
+@pytest.mark.parametrize("mesh", [meshes.icosphere(1), meshes.quad_sphere(3), meshes.mixed_cone(14)])
+def test_weights_slopes_heights_match_the_reference(mesh):
+    points, counts, indices = mesh
+    rng = np.random.default_rng(3)
+    points = points + rng.normal(scale=0.005, size=points.shape)  # irregular, still well conditioned
+    topo = build_topology(len(points), counts, indices)
+    coords = compute_pyramid_coordinates(topo, points)
+    assert not coords.frozen.any()
+    for v in range(len(points)):
+        w, s, b = reference.bind_vertex(points, reference.ring_of(topo, v), v)
+        lo, hi = topo.ring_offsets[v], topo.ring_offsets[v + 1]
+        np.testing.assert_allclose(coords.weights[lo:hi], w, rtol=1e-9, atol=1e-12)
+        np.testing.assert_allclose(coords.slopes[lo:hi], s, rtol=1e-9, atol=1e-12)
+        assert coords.heights[v] == pytest.approx(b, rel=1e-9, abs=1e-12)
+
+
+@pytest.mark.parametrize("mode", ["absolute", "scale_safe"])
+def test_rest_pose_is_its_own_reconstruction_in_float64(mode):
+    points, counts, indices = meshes.bumpy_grid(7)
+    topo = build_topology(len(points), counts, indices)
+    coords = compute_pyramid_coordinates(topo, points)
+    free = ~coords.frozen
+    assert np.abs(reconstruct(topo, coords, points, mode) - points)[free].max() < 1e-13
+
+
+def test_degenerate_vertices_are_frozen_with_their_reason():
+    # Quad grid: four valence-2 corners.  Plus a vertex whose ring is collinear (a flat fan folded
+    # onto a line) and a ring with coincident neighbours.
+    points, counts, indices = meshes.bumpy_grid(5, quads=True)
+    topo = build_topology(len(points), counts, indices)
+    coords = compute_pyramid_coordinates(topo, points)
+    assert sorted(coords.frozen_ids().tolist()) == [0, 4, 20, 24]
+    assert all(coords.degeneracy[v] & 1 for v in (0, 4, 20, 24))
+
+    collinear = points.copy()
+    collinear[[1, 5, 7, 11], :] = collinear[6] + np.array([[0, 0, 0.1], [0, 0, 0.2], [0, 0, -0.1], [0, 0, -0.2]])  # ring of 6 on a line
+    coords = compute_pyramid_coordinates(build_topology(len(points), counts, indices), collinear)
+    assert coords.degeneracy[6] & 2
+
+    coincident = points.copy()
+    coincident[7] = coincident[5]  # two neighbours of vertex 6 at one place
+    coincident[11] = coincident[1]
+    coords = compute_pyramid_coordinates(build_topology(len(points), counts, indices), coincident)
+    assert coords.frozen[6]
+    for c in (coords.weights, coords.slopes, coords.heights):
+        assert np.isfinite(c).all()
+
+
+def test_ill_conditioned_weights_are_frozen():
+    # Noise pushes two crease vertices of the cone outside their projected rings: the mean-value
+    # weights extrapolate with |w| sums of 114 and 388, which float32 cannot reproduce.
+    points, counts, indices = meshes.mixed_cone(14)
+    points = points + np.random.default_rng(3).normal(scale=0.02, size=points.shape)
+    coords = compute_pyramid_coordinates(build_topology(len(points), counts, indices), points)
+    assert coords.frozen_ids().tolist() == [8, 9]
+    assert all(coords.degeneracy[v] == 8 for v in (8, 9))
+
+
+def test_straight_wedge_uses_the_exact_limit_weights():
+    # A flat grid: every non-corner boundary vertex has an open wedge of exactly pi.
+    points, counts, indices = meshes.bumpy_grid(5)
+    points[:, 2] = 0.0
+    topo = build_topology(len(points), counts, indices)
+    coords = compute_pyramid_coordinates(topo, points)
+    v = 2  # middle of the bottom edge: neighbours 3 and 1 bound the straight wedge
+    ring = reference.ring_of(topo, v)
+    assert coords.straight_wedge[v]
+    w = dict(zip(ring.tolist(), coords.weights[topo.ring_offsets[v]:topo.ring_offsets[v + 1]]))
+    assert w[1] == pytest.approx(0.5) and w[3] == pytest.approx(0.5)
+    assert sum(abs(w[q]) for q in ring if q not in (1, 3)) < 1e-12
+    assert np.abs(reconstruct(topo, coords, points, "scale_safe") - points).max() < 1e-14

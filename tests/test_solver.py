@@ -1,0 +1,333 @@
+"""The solver's numerical contract: rest reproduction, invariances, convergence, the reference
+implementation, the safeguard and the extremes."""
+
+import numpy as np
+import pytest
+
+import meshes
+import reference
+import pyramid_warp as pw
+
+MESHES = {
+    "closed-tri": lambda: meshes.icosphere(3),
+    "open-tri": lambda: meshes.bumpy_grid(9),
+    "quad-open": lambda: meshes.bumpy_grid(9, quads=True),
+    "quad-closed-valence3": lambda: meshes.quad_sphere(5),
+    "mixed-valence20": lambda: meshes.mixed_cone(20),
+}
+MODES = ["absolute", "scale_safe"]
+
+
+def deformer(mesh, **config):
+    points, counts, indices = mesh
+    return pw.Deformer(points, counts, indices, config=pw.SolverConfig(**config))
+
+
+@pytest.mark.parametrize("name", MESHES)
+@pytest.mark.parametrize("mode", MODES)
+def test_rest_is_reproduced(name, mode):
+    mesh = MESHES[name]()
+    rest = mesh[0]
+    d = deformer(mesh, height_mode=mode, iterations=40)
+    out = d.solve(rest)
+    assert np.abs(out - rest).max() <= 1e-6 * meshes.diagonal(rest)
+    assert d.stats.iterations == 40
+
+
+@pytest.mark.parametrize("mode", MODES)
+@pytest.mark.parametrize("name", ["closed-tri", "quad-open", "mixed-valence20"])
+def test_rigid_motion_is_followed(name, mode):
+    mesh = MESHES[name]()
+    rest = mesh[0]
+    rng = np.random.default_rng(7)
+    rotation = meshes.random_rotation(rng)
+    moved = rest @ rotation.T + rng.uniform(-5.0, 5.0, 3)
+    out = deformer(mesh, height_mode=mode, iterations=40).solve(moved)
+    assert np.abs(out - moved).max() <= 1e-5 * meshes.diagonal(rest)
+
+
+@pytest.mark.parametrize("scale", [1e-4, 1e5])
+def test_scale_safe_is_similarity_invariant(scale):
+    mesh = MESHES["closed-tri"]()
+    rest = mesh[0]
+    rng = np.random.default_rng(11)
+    moved = scale * rest @ meshes.random_rotation(rng).T + scale * 3.0
+    out = deformer(mesh, height_mode="scale_safe", iterations=40).solve(moved)
+    assert np.abs(out - moved).max() <= 1e-5 * meshes.diagonal(moved)
+    # The same scene modelled at that scale: bind and solve both scaled.
+    scaled_mesh = (scale * rest, mesh[1], mesh[2])
+    out = deformer(scaled_mesh, height_mode="scale_safe", iterations=40).solve(moved)
+    assert np.abs(out - moved).max() <= 1e-5 * meshes.diagonal(moved)
+
+
+def test_absolute_heights_keep_their_size_under_scaling():
+    # StretchMesh's default mode stores world-space heights: a scaled input is not a fixed point.
+    mesh = MESHES["open-tri"]()
+    rest = mesh[0]
+    out = deformer(mesh, height_mode="absolute", iterations=40).solve(2.0 * rest)
+    assert np.abs(out - 2.0 * rest).max() > 1e-3 * meshes.diagonal(rest)
+
+
+def test_zero_iterations_return_the_input_exactly():
+    mesh = MESHES["closed-tri"]()
+    rng = np.random.default_rng(0)
+    pose = mesh[0] + rng.normal(scale=0.05, size=mesh[0].shape)
+    out = deformer(mesh, iterations=0).solve(pose)
+    np.testing.assert_array_equal(out, pose.astype(np.float32).astype(np.float64))
+
+
+# ----------------------------------------------------------------------------- reference
+
+
+@pytest.mark.parametrize("mode", MODES)
+@pytest.mark.parametrize(
+    "extra",
+    [{}, {"stiffness": 0.3}, {"edge_strain_weight": 2.0, "edge_strain_min": 0.95, "edge_strain_max": 1.02}],
+    ids=["pyramid+attract", "stiffness", "edge-strain-jacobi"],
+)
+@pytest.mark.parametrize("precision, rtol", [("float32", 1e-5), ("float64", 1e-10)])
+def test_one_iteration_matches_the_float64_reference(mode, extra, precision, rtol):
+    points, counts, indices = meshes.icosphere(2)
+    rng = np.random.default_rng(5)
+    rest = points + rng.normal(scale=0.01, size=points.shape)
+    pose = rest * np.array([1.3, 0.8, 1.0]) + rng.normal(scale=0.02, size=points.shape)
+    d = pw.Deformer(rest, counts, indices, config=pw.SolverConfig(
+        iterations=1, solver="jacobi", height_mode=mode, attract_weight=0.25, precision=precision, check_interval=0, **extra))
+    out = d.solve(pose)
+    expected = reference.one_iteration(
+        d.model.topology, d.model.coords, pose.astype(np.float64), pose, 0.25, mode,
+        stiffness=extra.get("stiffness", 0.0), edge_weight=extra.get("edge_strain_weight", 0.0),
+        edge_rest=d.model.edge_rest_length, strain=(extra.get("edge_strain_min", 0.9), extra.get("edge_strain_max", 1.1)))
+    if precision == "float32":
+        pose32 = pose.astype(np.float32).astype(np.float64)
+        expected = reference.one_iteration(
+            d.model.topology, d.model.coords, pose32, pose32, 0.25, mode,
+            stiffness=extra.get("stiffness", 0.0), edge_weight=extra.get("edge_strain_weight", 0.0),
+            edge_rest=d.model.edge_rest_length, strain=(extra.get("edge_strain_min", 0.9), extra.get("edge_strain_max", 1.1)))
+    step = np.abs(expected - pose).max()
+    assert step > 1e-3  # the iteration really moves the pose
+    assert np.abs(out - expected).max() <= rtol * meshes.diagonal(pose)
+
+
+# ----------------------------------------------------------------------------- convergence
+
+
+def iterations_to(stats, fraction):
+    r = stats.residual_history
+    hit = np.flatnonzero(r <= fraction * r[0])
+    return int(stats.residual_iterations[hit[0]]) if hit.size else None
+
+
+@pytest.mark.parametrize("solver", ["jacobi", "chebyshev"])
+def test_residual_falls_with_attraction(solver):
+    mesh = meshes.icosphere(3)
+    rng = np.random.default_rng(1)
+    noisy = mesh[0] + rng.normal(scale=0.05, size=mesh[0].shape)
+    d = deformer(mesh, iterations=600, solver=solver, attract_weight=0.02, tolerance=0.0)
+    out = d.solve(noisy)
+    assert iterations_to(d.stats, 1e-5) is not None
+    assert np.isfinite(out).all() and d.stats.rollbacks == 0
+
+
+def test_residual_falls_with_pinned_vertices_only():
+    points, counts, indices = meshes.tube(10, 12, length=2.0)
+    rng = np.random.default_rng(2)
+    noisy = points + rng.normal(scale=0.02, size=points.shape)
+    pinned = (points[:, 0] < 0.25) | (points[:, 0] > 1.75)
+    noisy[pinned] = points[pinned]
+    d = pw.Deformer(points, counts, indices, config=pw.SolverConfig(iterations=3000, attract_weight=0.0, precision="float64"))
+    out = d.solve(noisy, pinned=pinned)
+    assert iterations_to(d.stats, 1e-5) is not None
+    np.testing.assert_array_equal(out[pinned], noisy[pinned])
+    # Pinned at rest on both ends, the tube relaxes back to its rest shape.
+    assert np.abs(out - points).max() < 1e-4 * meshes.diagonal(points)
+
+
+def test_tolerance_stops_early_and_reports_convergence():
+    mesh = meshes.icosphere(3)
+    noisy = mesh[0] + np.random.default_rng(4).normal(scale=0.05, size=mesh[0].shape)
+    d = deformer(mesh, iterations=2000, attract_weight=0.05, tolerance=1e-6)
+    d.solve(noisy)
+    assert d.stats.converged and d.stats.iterations < 2000
+    assert d.stats.final_residual <= 1e-6
+
+
+def test_chebyshev_needs_three_times_fewer_iterations_on_10k_vertices():
+    mesh = meshes.icosphere(5)
+    assert len(mesh[0]) >= 10_000
+    noisy = mesh[0] + np.random.default_rng(0).normal(scale=0.01, size=mesh[0].shape)
+    counts = {}
+    for solver in ("jacobi", "chebyshev"):
+        d = deformer(mesh, iterations=1500, solver=solver, attract_weight=0.01, precision="float64", check_interval=1)
+        d.solve(noisy)
+        counts[solver] = iterations_to(d.stats, 1e-5)
+    assert counts["jacobi"] is not None and counts["chebyshev"] is not None
+    assert counts["jacobi"] >= 3 * counts["chebyshev"], counts
+
+
+def test_overestimated_rho_is_caught_by_the_safeguard():
+    # An irregular mesh has a non-normal iteration; omega near 2 from the first step makes it blow up.
+    points, counts, indices = meshes.icosphere(3)
+    rest = points + np.random.default_rng(1).normal(scale=0.02, size=points.shape)
+    noisy = rest + np.random.default_rng(2).normal(scale=0.05, size=points.shape)
+    settings = dict(iterations=300, rho=0.99999, chebyshev_delay=0, attract_weight=0.01)
+    unguarded = pw.Deformer(rest, counts, indices, config=pw.SolverConfig(check_interval=0, **settings)).solve(noisy)
+    assert not np.isfinite(unguarded).all() or np.abs(unguarded - rest).max() > 10.0 * meshes.diagonal(rest)
+    guarded = pw.Deformer(rest, counts, indices, config=pw.SolverConfig(check_interval=8, **settings))
+    out = guarded.solve(noisy)
+    assert guarded.stats.rollbacks >= 1
+    assert np.isfinite(out).all() and np.abs(out - rest).max() < 0.05 * meshes.diagonal(rest)
+
+
+def test_automatic_rho_is_below_one_and_cached():
+    d = deformer(meshes.icosphere(3), iterations=30, attract_weight=0.01)
+    d.solve(d.model.rest_points)
+    first = d.stats.rho
+    assert 0.5 < first < 1.0
+    d.solve(d.model.rest_points)
+    assert d.stats.rho == first
+
+
+# ----------------------------------------------------------------------------- extremes
+
+
+def test_degenerate_vertices_follow_the_input_and_are_reported():
+    points, counts, indices = meshes.bumpy_grid(6, quads=True)
+    points = points.copy()
+    points[8] = points[7]  # coincident neighbours of vertex 13 and others
+    d = pw.Deformer(points, counts, indices, config=pw.SolverConfig(iterations=50))
+    pose = points * 1.1 + np.random.default_rng(0).normal(scale=0.01, size=points.shape)
+    out = d.solve(pose)
+    frozen = d.stats.frozen_vertices
+    assert {0, 5, 30, 35} <= set(frozen.tolist()) and len(frozen) > 4
+    assert np.isfinite(out).all()
+    np.testing.assert_allclose(out[frozen], pose[frozen], atol=1e-6)
+
+
+@pytest.mark.parametrize("weights", [dict(attract_weight=0.0, pyramid_weight=0.0), dict(attract_weight=0.0),
+                                     dict(attract_weight=1e8), dict(pyramid_weight=1e8, attract_weight=1e-8),
+                                     dict(edge_strain_weight=1e8), dict(stiffness=1.0)])
+def test_extreme_weights_stay_finite(weights):
+    mesh = meshes.icosphere(2)
+    pose = mesh[0] * np.array([1.5, 1.0, 0.7])
+    d = deformer(mesh, iterations=200, **weights)
+    out = d.solve(pose)
+    assert np.isfinite(out).all()
+    if weights.get("attract_weight", 0.0) >= 1e8 or weights.get("stiffness") == 1.0 or weights.get("pyramid_weight") == 0.0:
+        assert np.abs(out - pose).max() <= 1e-5 * meshes.diagonal(pose)
+
+
+def test_ten_thousand_iterations_stay_finite_and_converged():
+    mesh = meshes.bumpy_grid(8)
+    noisy = mesh[0] + np.random.default_rng(3).normal(scale=0.05, size=mesh[0].shape)
+    d = deformer(mesh, iterations=10_000, attract_weight=0.01)
+    out = d.solve(noisy)
+    assert np.isfinite(out).all() and d.stats.iterations == 10_000
+    assert d.stats.final_residual < 1e-5
+
+
+def test_coincident_and_collapsed_inputs_stay_finite():
+    mesh = meshes.icosphere(2)
+    d = deformer(mesh, iterations=50)
+    collapsed = np.tile([[0.3, -2.0, 7.0]], (len(mesh[0]), 1))
+    out = d.solve(collapsed)
+    assert np.isfinite(out).all()
+    np.testing.assert_allclose(out, collapsed, atol=1e-6)
+    pairs = mesh[0].copy()
+    pairs[1::2] = pairs[0::2][: len(pairs[1::2])]  # every other vertex on top of its predecessor
+    out = d.solve(pairs)
+    assert np.isfinite(out).all()
+
+
+def test_degenerate_triangles_in_the_rest_mesh_stay_finite():
+    points, counts, indices = meshes.icosphere(2)
+    points = points.copy()
+    tri = indices.reshape(-1, 3)[0]
+    points[tri[2]] = 0.5 * (points[tri[0]] + points[tri[1]])  # a zero-area triangle
+    d = pw.Deformer(points, counts, indices, config=pw.SolverConfig(iterations=100))
+    out = d.solve(points * 1.2)
+    assert np.isfinite(out).all()
+
+
+def test_bad_inputs_name_the_vertex():
+    mesh = meshes.icosphere(1)
+    d = deformer(mesh)
+    pose = mesh[0].copy()
+    pose[17, 1] = np.nan
+    with pytest.raises(ValueError, match="vertex 17"):
+        d.solve(pose)
+    with pytest.raises(ValueError, match=r"expected \(42, 3\)"):
+        d.solve(pose[:10])
+    with pytest.raises(ValueError, match="'attract' at vertex 3"):
+        d.solve(mesh[0], attract=np.where(np.arange(42) == 3, -1.0, 1.0))
+    with pytest.raises(ValueError, match="SolverConfig.rho"):
+        pw.SolverConfig(rho=1.5)
+
+
+# ----------------------------------------------------------------------------- art direction and dynamics
+
+
+def test_float64_reproduces_rest_to_round_off():
+    mesh = MESHES["quad-closed-valence3"]()
+    d = deformer(mesh, precision="float64", iterations=50)
+    assert np.abs(d.solve(mesh[0]) - mesh[0]).max() < 1e-12
+
+
+def test_edge_strain_limits_stretch():
+    points, counts, indices = meshes.tube(12, 12, length=2.0)
+    stretched = points * np.array([1.6, 1.0, 1.0])
+
+    def max_strain(out):
+        e = np.linalg.norm(out[indices[1::4]] - out[indices[0::4]], axis=1)
+        r = np.linalg.norm(points[indices[1::4]] - points[indices[0::4]], axis=1)
+        e2 = np.linalg.norm(out[indices[3::4]] - out[indices[0::4]], axis=1)
+        r2 = np.linalg.norm(points[indices[3::4]] - points[indices[0::4]], axis=1)
+        return max((e / r).max(), (e2 / r2).max())
+
+    loose = pw.Deformer(points, counts, indices, config=pw.SolverConfig(iterations=200, attract_weight=1.0)).solve(stretched)
+    tight = pw.Deformer(points, counts, indices, config=pw.SolverConfig(
+        iterations=200, attract_weight=1.0, edge_strain_weight=20.0, edge_strain_max=1.1)).solve(stretched)
+    assert max_strain(tight) < max_strain(loose) - 0.1
+
+
+def test_volume_preservation_restores_volume():
+    mesh = meshes.icosphere(3)
+    rest_volume = pw.model.ring_fan_volume(pw.build_topology(len(mesh[0]), mesh[1], mesh[2]), mesh[0])
+    squashed = mesh[0] * np.array([1.0, 1.0, 0.5])
+    topo = pw.build_topology(len(mesh[0]), mesh[1], mesh[2])
+
+    def volume(points):
+        return pw.model.ring_fan_volume(topo, points)
+
+    plain = deformer(mesh, iterations=300, attract_weight=1.0).solve(squashed)
+    kept = deformer(mesh, iterations=300, attract_weight=1.0, volume_weight=5.0).solve(squashed)
+    assert abs(volume(kept) - rest_volume) < 0.5 * abs(volume(plain) - rest_volume)
+    assert np.isfinite(kept).all()
+
+
+@pytest.mark.parametrize("time_step", [1e-6, 1.0 / 24.0, 1e6])
+def test_dynamics_time_steps_stay_finite(time_step):
+    mesh = meshes.icosphere(2)
+    d = deformer(mesh, dynamics=True, iterations=50, attract_weight=1.0, time_step=time_step)
+    out0 = d.solve(mesh[0])
+    out1 = d.solve(mesh[0] + [1.0, 0.0, 0.0])
+    assert np.isfinite(out1).all()
+    if time_step == 1e-6:  # inertia dominates: the skin cannot follow a jump in a microsecond
+        assert np.abs(out1 - out0).max() < 1e-3
+    if time_step == 1e6:  # inertia vanishes: the static solution
+        static = deformer(mesh, iterations=50, attract_weight=1.0).solve(mesh[0] + [1.0, 0.0, 0.0])
+        assert np.abs(out1 - static).max() < 1e-4
+
+
+def test_dynamics_overshoot_and_settle():
+    mesh = meshes.icosphere(2)
+    d = deformer(mesh, dynamics=True, iterations=60, attract_weight=50.0, time_step=1.0 / 24.0, damping=0.5)
+    offsets = []
+    for frame in range(60):
+        shift = min(frame, 10) * 0.1  # moves for 10 frames, then stops at x = 1
+        out = d.solve(mesh[0] + [shift, 0.0, 0.0])
+        offsets.append(out[:, 0].mean() - shift)
+    offsets = np.array(offsets)
+    assert offsets[5] < -1e-3  # lags behind while the input moves
+    assert offsets[10:30].max() > 1e-3  # overshoots after the input stops
+    assert abs(offsets[-1]) < 0.1 * offsets[10:30].max()  # and settles

@@ -1,0 +1,61 @@
+"""One-rings from half-edges, and the errors for invalid meshes."""
+
+import numpy as np
+import pytest
+
+import meshes
+import pyramid_warp as pw
+
+
+@pytest.mark.parametrize("mesh", [meshes.icosphere(2), meshes.quad_sphere(4), meshes.mixed_cone(), meshes.bumpy_grid(6, True), meshes.tube(6, 8)])
+def test_rings_are_cyclic_and_counter_clockwise(mesh):
+    points, counts, indices = mesh
+    topo = pw.build_topology(len(points), counts, indices)
+    edges = set(map(tuple, topo.edges.tolist()))
+    face_normal_sum = np.zeros((len(points), 3))
+    tris = topo.triangles
+    fn = np.cross(points[tris[:, 1]] - points[tris[:, 0]], points[tris[:, 2]] - points[tris[:, 0]])
+    for c in range(3):
+        np.add.at(face_normal_sum, tris[:, c], fn)
+    for v in range(len(points)):
+        ring = topo.ring_neighbors[topo.ring_offsets[v]:topo.ring_offsets[v + 1]]
+        closed = not topo.is_boundary[v]
+        pairs = zip(ring, np.roll(ring, -1)) if closed else zip(ring[:-1], ring[1:])
+        # Consecutive ring neighbours share a face, so they are joined by an edge on triangle meshes;
+        # on polygons they are at least distinct edge neighbours of v.
+        for a, b in pairs:
+            assert a != b
+            if counts.max() == 3:
+                assert (min(a, b), max(a, b)) in edges
+        rel = points[ring] - points[v]
+        turning = np.cross(rel, np.roll(rel, -1, axis=0)).sum(axis=0) if closed else np.cross(rel[:-1], rel[1:]).sum(axis=0)
+        assert np.dot(turning, face_normal_sum[v]) > 0.0  # counter-clockwise about the winding normal
+
+
+def test_boundary_fan_runs_from_boundary_to_boundary():
+    points, counts, indices = meshes.bumpy_grid(4, quads=True)
+    topo = pw.build_topology(len(points), counts, indices)
+    assert topo.is_boundary.sum() == 12
+    assert topo.ring_neighbors[topo.ring_offsets[1]:topo.ring_offsets[2]].tolist() == [2, 5, 0]
+    assert topo.ring_neighbors[topo.ring_offsets[5]:topo.ring_offsets[6]].tolist() == [4, 1, 6, 9]
+
+
+@pytest.mark.parametrize(
+    "counts, indices, message",
+    [
+        ([3, 3, 3], [0, 1, 2, 0, 1, 3, 0, 1, 4], r"edge \(0, 1\) is shared by 3 faces"),
+        ([3, 3], [0, 1, 2, 0, 3, 4], r"vertices \[0\] are non-manifold"),
+        ([3, 3], [0, 1, 2, 0, 1, 3], r"edge \(0, 1\) is traversed in the same direction"),
+        ([3, 2], [0, 1, 2, 3, 4], r"faces \[1\] have fewer than 3 vertices"),
+        ([3], [0, 1, 9], r"outside \[0, 5\)"),
+        ([3], [0, 1, 1], r"faces \[0\] use the same vertex twice"),
+    ],
+)
+def test_invalid_meshes_name_the_offending_elements(counts, indices, message):
+    with pytest.raises(ValueError, match=message):
+        pw.build_topology(5, counts, indices)
+
+
+def test_unused_vertices_get_empty_rings():
+    topo = pw.build_topology(4, [3], [0, 1, 2])
+    assert topo.valence.tolist() == [2, 2, 2, 0]
