@@ -1,0 +1,140 @@
+"""End-to-end throughput of ``pyramid-warp deform``: frames per second, split into read, solve, write.
+
+    python benchmarks/bench_pipeline.py [--points 100000] [--frames 100] [--device cuda:0]
+                                        [--input skel|points] [--iterations N] [--folder DIR]
+
+Builds a tube of about ``--points`` points bending over ``--frames`` frames, either skinned with
+UsdSkel (read = skinning on the device) or as time-sampled points in a usdc file (read = USD reads),
+runs a short warm-up (kernel compilation), then the timed deform, and prints the device, frames per
+second and the read/solve/write split.  The target on a GPU: the solver is not the bottleneck
+(read + write >= solve).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a source checkout
+
+import numpy as np  # noqa: E402
+import warp as wp  # noqa: E402
+from pxr import Sdf, Usd, UsdGeom, Vt  # noqa: E402
+
+from pyramid_warp import pipeline, scenes  # noqa: E402
+from pyramid_warp.usd_io import ROLE_ATTR, SKIN_ROLE  # noqa: E402
+
+SEGMENTS = 200
+
+
+def tube_size(points: int) -> tuple[int, int]:
+    return max(points // SEGMENTS, 2), SEGMENTS
+
+
+def write_points_input(path: Path, points: int, frames: int) -> Path:
+    """A capped tube bending about Z, as time-sampled points in a usdc layer (Sdf writes)."""
+    rings, segments = tube_size(points)
+    rest, counts, indices = scenes.tube_mesh(rings, segments, 30.0, 4.0)
+    stage = Usd.Stage.CreateNew(str(path))
+    UsdGeom.SetStageUpAxis(stage, UsdGeom.Tokens.y)
+    UsdGeom.SetStageMetersPerUnit(stage, 0.01)
+    stage.SetTimeCodesPerSecond(24)
+    stage.SetStartTimeCode(1)
+    stage.SetEndTimeCode(frames)
+    root = UsdGeom.Xform.Define(stage, "/Bench")
+    stage.SetDefaultPrim(root.GetPrim())
+    mesh = UsdGeom.Mesh.Define(stage, "/Bench/Tube")
+    mesh.CreateFaceVertexCountsAttr(Vt.IntArray.FromNumpy(counts))
+    mesh.CreateFaceVertexIndicesAttr(Vt.IntArray.FromNumpy(indices))
+    mesh.GetPrim().CreateAttribute(ROLE_ATTR, Sdf.ValueTypeNames.String, custom=True).Set(SKIN_ROLE)
+    attr = mesh.CreatePointsAttr()
+    layer = stage.GetRootLayer()
+    share = np.clip((rest[:, 0] - 10.0) / 10.0, 0.0, 1.0)[:, None]  # 0 before the elbow, 1 after
+    for f in range(1, frames + 1):
+        rotation = scenes.rotation_z(90.0 * (f - 1) / max(frames - 1, 1))
+        bent = (1.0 - share) * rest + share * ((rest - [15.0, 0, 0]) @ rotation + [15.0, 0, 0])
+        layer.SetTimeSample(attr.GetPath(), f, Vt.Vec3fArray.FromNumpy(bent.astype(np.float32)))
+        if f % 25 == 0:
+            layer.Save()
+    layer.Save()
+    return path
+
+
+def build_input(kind: str, folder: Path, points: int, frames: int) -> Path:
+    if kind == "skel":
+        rings, segments = tube_size(points)
+        return scenes.write_arm_scene(folder / "bench_arm.usdc", frames=frames, rings=rings, segments=segments)
+    return write_points_input(folder / "bench_points.usdc", points, frames)
+
+
+def run(args) -> dict:
+    folder = Path(args.folder) if args.folder else Path(tempfile.mkdtemp(prefix="pyramid_warp_bench_"))
+    folder.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    source = build_input(args.input, folder, args.points, args.frames)
+    build_s = time.perf_counter() - t0
+    settings = {} if args.iterations is None else {"iterations": args.iterations}
+    # Warm-up: compile and load every kernel on this device, outside the timing.
+    pipeline.deform(pipeline.DeformOptions(input=source, output=folder / "warmup.usdc", frames="1:2",
+                                           device=args.device, settings=settings))
+    report = pipeline.deform(pipeline.DeformOptions(input=source, output=folder / "bench_out.usdc", device=args.device,
+                                                    settings=settings))
+    s = report["summary"]
+    frames = s["frames"]
+    points = report["meshes"][0]["points"]
+    setup_s = s["total_s"] - s["read_s"] - s["solve_s"] - s["write_s"]
+    result = {
+        "device": s["device"],
+        "device_name": wp.get_device(s["device"]).name,
+        "input": args.input,
+        "points": points,
+        "frames": frames,
+        "iterations": report["meshes"][0]["settings"]["iterations"],
+        "fps": frames / s["total_s"],
+        "fps_frame_loop": frames / (s["read_s"] + s["solve_s"] + s["write_s"]),
+        "total_s": s["total_s"],
+        "setup_s": setup_s,
+        "read_ms_per_frame": 1e3 * s["read_s"] / frames,
+        "solve_ms_per_frame": 1e3 * s["solve_s"] / frames,
+        "write_ms_per_frame": 1e3 * s["write_s"] / frames,
+        "io_over_solve": (s["read_s"] + s["write_s"]) / max(s["solve_s"], 1e-12),
+        "output_mb": s["output_bytes"] / 1e6,
+        "input_build_s": build_s,
+    }
+    if not args.keep:
+        for path in folder.iterdir():
+            path.unlink()
+        if not args.folder:
+            folder.rmdir()
+    return result
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--points", type=int, default=100_000)
+    parser.add_argument("--frames", type=int, default=100)
+    parser.add_argument("--device", default=None, help="default: cuda:0 if present, else cpu")
+    parser.add_argument("--input", choices=("skel", "points"), default="skel")
+    parser.add_argument("--iterations", type=int, default=None, help="default: SolverConfig's")
+    parser.add_argument("--folder", help="where to write the input and output (default: a temporary folder)")
+    parser.add_argument("--keep", action="store_true", help="keep the files")
+    args = parser.parse_args(argv)
+    wp.config.log_level = wp.LOG_WARNING
+    r = run(args)
+    print(f"device {r['device']} ({r['device_name']}), {r['input']} input, {r['points']} points, "
+          f"{r['frames']} frames, {r['iterations']} iterations")
+    print(f"  {r['fps']:.1f} frames/s end to end ({r['total_s']:.2f} s, setup {r['setup_s']:.2f} s); "
+          f"frame loop {r['fps_frame_loop']:.1f} frames/s")
+    print(f"  per frame: read {r['read_ms_per_frame']:.2f} ms, solve {r['solve_ms_per_frame']:.2f} ms, "
+          f"write {r['write_ms_per_frame']:.2f} ms; (read + write) / solve = {r['io_over_solve']:.2f}")
+    print(f"  output {r['output_mb']:.1f} MB")
+    print(json.dumps(r))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
