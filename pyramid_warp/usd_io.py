@@ -301,8 +301,8 @@ class SkinSource:
         self.mesh = UsdGeom.Mesh(prim)
         self.device = wp.get_device(device)
         self.warnings: list[str] = []
-        self._points_query = Usd.AttributeQuery(self.mesh.GetPointsAttr())
-        points = self._points_query.Get(Usd.TimeCode(reference_time))
+        self.points_query = Usd.AttributeQuery(self.mesh.GetPointsAttr())
+        points = self.points_query.Get(Usd.TimeCode(reference_time))
         if points is None or len(points) == 0:
             raise InputError(f"prim {self.path}: the mesh has no points")
         self.num_points = len(points)
@@ -312,7 +312,7 @@ class SkinSource:
         if skel_binding is not None:
             self.kind = "skel"
             self._skin = _LinearBlendSkinner(self, skel_binding, reference_time)
-        elif self._points_query.ValueMightBeTimeVarying():
+        elif self.points_query.ValueMightBeTimeVarying():
             self.kind = "points"
         elif UsdGeom.Xformable(prim).TransformMightBeTimeVarying():
             self.kind = "xform"
@@ -361,7 +361,7 @@ class SkinSource:
         """World-space input points at ``t`` as a new ``wp.array(dtype=wp.vec3)`` on the device."""
         if self.kind == "skel":
             return self._skin.skin(t)
-        local = self._local_input_points(t)
+        local = self.authored_points(t)
         out = wp.empty(self.num_points, dtype=wp.vec3, device=self.device)
         wp.launch(skinning.transform_points, dim=self.num_points,
                   inputs=[wp.array(local, dtype=wp.vec3, device=self.device),
@@ -373,10 +373,11 @@ class SkinSource:
         """The input's points at ``t`` in the mesh's local space (what the output shows unsolved)."""
         if self.kind == "skel":
             return world_to_local(self._skin.skin(t).numpy(), self.local_to_world(t))
-        return self._local_input_points(t)
+        return self.authored_points(t)
 
-    def _local_input_points(self, t: float) -> np.ndarray:
-        points = self._points_query.Get(Usd.TimeCode(t))
+    def authored_points(self, t: float) -> np.ndarray:
+        """The mesh's own ``points`` at ``t``, mesh-local (unskinned for skel inputs), checked."""
+        points = self.points_query.Get(Usd.TimeCode(t))
         return self._checked_points(points, t)
 
     def _checked_points(self, points, t: float) -> np.ndarray:
@@ -412,7 +413,7 @@ class SkinSource:
             _finite_or_raise(local, f"prim {self.path}: {REST_POINTS_ATTR}")
             return self._place_like_input(local, first_time), REST_POINTS_ATTR
         if self.kind == "skel":
-            local = self._checked_points(self._points_query.Get(Usd.TimeCode(first_time)), first_time)
+            local = self.authored_points(first_time)
             return self._place_like_input(local, first_time), "UsdSkel bind pose"
         return self.world_points(first_time).numpy().astype(np.float64), f"first frame ({_fmt_time(first_time)})"
 
@@ -470,11 +471,11 @@ class _LinearBlendSkinner:
         weights = np.asarray(weights, np.float32).reshape(skin.num_points, per_point)
         self._joint_indices = wp.array(indices, dtype=wp.int32, device=device)
         self._joint_weights = wp.array(weights, dtype=wp.float32, device=device)
-        self._rest_time_varying = skin._points_query.ValueMightBeTimeVarying()
+        self._rest_time_varying = skin.points_query.ValueMightBeTimeVarying()
         self._rest = None if self._rest_time_varying else self._upload_rest(t)
 
     def _upload_rest(self, t: float) -> wp.array:
-        points = self._skin_source._local_input_points(t)
+        points = self._skin_source.authored_points(t)
         return wp.array(points, dtype=wp.vec3, device=self._skin_source.device)
 
     def geom_bind(self, t: float) -> np.ndarray:
@@ -498,7 +499,7 @@ class _LinearBlendSkinner:
         transforms = self._skinning_transforms(t)
         skel_to_world = self.skeleton_to_world(t)
         if not self._linear:
-            points = source._local_input_points(t)
+            points = source.authored_points(t)
             vt_points = Vt.Vec3fArray.FromNumpy(points)
             if not self._query.ComputeSkinnedPoints(transforms, vt_points, Usd.TimeCode(t)):
                 raise InputError(f"prim {source.path}, frame {_fmt_time(t)}: UsdSkel could not skin the points")
@@ -702,8 +703,9 @@ class DeltaLayerWriter:
     def commit(self) -> tuple[Path, Path]:
         """Finish velocities and metadata, save, rename into place, write the preview stage."""
         for path, history in self._history.items():
-            if len(history) == 1:
-                self._write_velocity(path, history[0], history[0], (history[0][0] + 1.0, history[0][1]))
+            if len(history) == 1:  # a single frame does not move
+                self._layer.SetTimeSample(self._attrs[path]["velocities"].path, history[0][0],
+                                          Vt.Vec3fArray.FromNumpy(np.zeros_like(history[0][1])))
             elif history:
                 self._write_velocity(path, history[-1], history[-2], history[-1])
         if self.times:

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from pxr import Usd
+from pxr import Sdf, Usd
 
 from pyramid_warp import pipeline, scenes
 from pyramid_warp.cli import main
@@ -138,6 +138,20 @@ def test_dynamics_lags_behind_the_static_solve(scene_dir, tmp_path):
     assert np.abs(a - b).max() > 1e-3 * diagonal(a)
 
 
+def test_two_skins_in_one_stage(tmp_path):
+    path = write_sheet_stage(tmp_path / "two.usda")
+    layer = Sdf.Layer.FindOrOpen(str(path))
+    assert Sdf.CopySpec(layer, "/World/Sheet", layer, "/World/Other")
+    layer.Save()
+    report = pipeline.deform(pipeline.DeformOptions(input=path, output=tmp_path / "two_out.usdc", device="cpu",
+                                                    settings={"iterations": 3}))
+    assert [m["path"] for m in report["meshes"]] == ["/World/Sheet", "/World/Other"]  # stage order
+    assert all(sorted(row["meshes"]) == ["/World/Other", "/World/Sheet"] for row in report["per_frame"])
+    out = Sdf.Layer.FindOrOpen(report["output"])
+    for mesh in ("/World/Other", "/World/Sheet"):
+        assert list(out.ListTimeSamplesForPath(f"{mesh}.points")) == [1.0, 2.0, 3.0, 4.0]
+
+
 def test_progress_lines_and_alf_progress(scene_dir, tmp_path):
     lines, alf = io.StringIO(), io.StringIO()
     progress = pipeline.Progress(stream=lines, alf=True, alf_stream=alf, bar=False)
@@ -147,6 +161,13 @@ def test_progress_lines_and_alf_progress(scene_dir, tmp_path):
     assert len(rows) == 4 and rows[0].startswith("frame 1 (1/4)  iterations ") and " ms  ETA " in rows[0]
     assert alf.getvalue().splitlines() == ["ALF_PROGRESS 25%", "ALF_PROGRESS 50%", "ALF_PROGRESS 75%",
                                            "ALF_PROGRESS 100%"]
+    terminal = io.StringIO()
+    bar = pipeline.Progress(stream=terminal, bar=True)
+    bar.start(2)
+    bar.frame(1.0, 20, 1e-3, 5.0)
+    bar.frame(2.0, 20, 1e-3, 5.0)
+    assert terminal.getvalue().startswith("\r[############------------] frame 1 (1/2)")
+    assert terminal.getvalue().endswith("\n") and terminal.getvalue().count("\n") == 1
 
 
 def test_inspect_lists_what_would_be_deformed(scene_dir, capsys):
