@@ -111,8 +111,7 @@ def pyramid_iteration(
     strain_min: wp.float64,
     strain_max: wp.float64,
     volume_weight: wp.float64,
-    chebyshev: int,
-    chebyshev_delay: int,
+    omega_schedule: wp.array(dtype=wp.float64),
     x_prev: wp.array(dtype=Any),
     x_curr: wp.array(dtype=Any),
     x_next: wp.array(dtype=Any),
@@ -134,8 +133,6 @@ def pyramid_iteration(
     is_locked = locked[i] != wp.uint8(0)
     w_pyr = pyramid_weight[i]
 
-    area_vec, centroid = ring_area_and_centroid(x_curr, ring_neighbors, begin, end, x)
-
     if is_locked:
         x_next[i] = t
         if measure != 0:
@@ -143,31 +140,44 @@ def pyramid_iteration(
             measures[i, MEASURE_ENERGY] = wp.float64(0.0)
         return
 
-    # Local step, pyramid projection (Algorithm 1).
+    # Local step, the pyramid projection (Algorithm 1), in one pass over the ring for absolute heights
+    # and two for scale-safe ones.  With U = sum_s w_s u_s and W = sum_s w_s, the mean-value position
+    # of the projected ring is y = U - (n . (U - W c)) n, since every projection removes the
+    # neighbour's height n . (u_s - c) along n.  Positions are relative to x so that far-off scenes
+    # keep their digits.
     z = x
+    area_vec = x - x
     has_pyramid = 0
-    if k >= 3 and w_pyr > zero:
-        spread = zero
+    if k >= 3 and (w_pyr > zero or volume_weight > wp.float64(0.0)):
+        centroid = x - x
+        weighted = x - x
+        weight_sum = zero
+        sum_sq = zero
+        last = x_curr[ring_neighbors[end - 1]] - x
         for s in range(begin, end):
-            d = x_curr[ring_neighbors[s]] - x - centroid
-            spread += wp.dot(d, d)
+            u = x_curr[ring_neighbors[s]] - x
+            w = mvc_weights[s]
+            centroid += u
+            sum_sq += wp.dot(u, u)
+            area_vec += wp.cross(last, u)
+            weighted += w * u
+            weight_sum += w
+            last = u
+        centroid = centroid / type(zero)(k)
+        spread = sum_sq - type(zero)(k) * wp.dot(centroid, centroid)
         area = wp.length(area_vec)
         # A ring that collapsed at run time has no normal: keep the vertex where it is.
-        if area > type(zero)(1.0e-6) * spread and area > zero:
+        if w_pyr > zero and area > type(zero)(1.0e-6) * spread and area > zero:
             normal = area_vec / area
-            y = x - x
-            for s in range(begin, end):
-                u = x_curr[ring_neighbors[s]] - x
-                h = wp.dot(u - centroid, normal)
-                y += mvc_weights[s] * (u - h * normal)
+            mean_height = wp.dot(normal, weighted - weight_sum * centroid)
+            y = weighted - mean_height * normal
             height = heights[i]
             if scale_safe != 0:
-                height = zero
+                height = mean_height
                 for s in range(begin, end):
                     u = x_curr[ring_neighbors[s]] - x
-                    h = wp.dot(u - centroid, normal)
-                    p = u - h * normal
-                    height += mvc_weights[s] * (wp.length(y - p) * slopes[s] + h)
+                    p = u - wp.dot(u - centroid, normal) * normal
+                    height += mvc_weights[s] * slopes[s] * wp.length(y - p)
             z = x + y + height * normal
             has_pyramid = 1
 
@@ -218,15 +228,11 @@ def pyramid_iteration(
     s_i = stiffness[i]
     x_hat = x + (one - s_i) * step
 
-    result = x_hat
-    if chebyshev != 0:
-        omega = chebyshev_omega(iteration - ctl.restart_iteration - chebyshev_delay + 1, ctl.rho)
-        gamma = type(zero)(ctl.gamma)
-        xp = x_prev[i]
-        result = type(zero)(omega) * (gamma * (x_hat - x) + x - xp) + xp
-    else:
-        result = x + type(zero)(ctl.gamma) * (x_hat - x)
-    x_next[i] = result
+    # Chebyshev: x_{k+1} = omega (gamma (x_hat - x_k) + x_k - x_{k-1}) + x_{k-1}; omega = 1 is the
+    # plain (under-relaxed) sweep.
+    omega = type(zero)(omega_schedule[iteration])
+    xp = x_prev[i]
+    x_next[i] = omega * (type(zero)(ctl.gamma) * (x_hat - x) + x - xp) + xp
 
     if measure != 0:
         free = wp.float64(0.0)
@@ -234,6 +240,27 @@ def pyramid_iteration(
             free = wp.float64(1.0)
         measures[i, MEASURE_RESIDUAL] = free * wp.float64(wp.length_sq(step))
         measures[i, MEASURE_ENERGY] = wp.float64(0.5) * wp.float64(energy)
+
+
+@wp.kernel
+def chebyshev_schedule(
+    control: wp.array(dtype=SolverControl),
+    chebyshev: int,
+    delay: int,
+    force: int,
+    omega_schedule: wp.array(dtype=wp.float64),
+):
+    """omega for every iteration index from the current restart point and rho, so the sweep reads
+    one value instead of evaluating the recurrence.  Rewritten only at the start (``force``) and
+    after a rollback changed rho and the restart point."""
+    j = wp.tid()
+    ctl = control[0]
+    if force == 0 and ctl.action != ACTION_ROLLBACK:
+        return
+    omega = wp.float64(1.0)
+    if chebyshev != 0 and j >= ctl.restart_iteration:
+        omega = chebyshev_omega(j - ctl.restart_iteration - delay + 1, ctl.rho)
+    omega_schedule[j] = omega
 
 
 @wp.kernel

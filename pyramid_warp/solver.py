@@ -130,6 +130,7 @@ class PyramidSolver:
             self._residuals = wp.zeros(max(config.iterations, 1), dtype=wp.float64)
             self._energies = wp.zeros(max(config.iterations, 1), dtype=wp.float64)
             self._residuals_probe = wp.zeros(RHO_PROBE_ITERATIONS, dtype=wp.float64)
+            self._omega = wp.ones(max(config.iterations, RHO_PROBE_ITERATIONS, 1), dtype=wp.float64)
             self._energies_probe = wp.zeros(RHO_PROBE_ITERATIONS, dtype=wp.float64)
         self._weights: ConstraintWeights | None = None
         self._num_free = 0.0
@@ -174,9 +175,9 @@ class PyramidSolver:
         if cfg.solver == "chebyshev" and cfg.iterations > cfg.chebyshev_delay:
             rho = cfg.rho if cfg.rho > 0.0 else self.estimate_rho()
         self.last_rho = rho
-        self._start_iteration(self.target, self.start, rho, cfg.gamma, cfg.iterations)
+        self._start_iteration(self.target, self.start, rho, cfg.gamma, cfg.iterations, cfg.solver == "chebyshev")
         if cfg.iterations > 0:
-            self._launch_loop(cfg.iterations, cfg.solver == "chebyshev", contacts)
+            self._launch_loop(cfg.iterations, contacts)
         control = self._control.numpy()[0]
         run = min(int(control["stop_iteration"]) + 1, cfg.iterations)
         result = self._x[run % 3]
@@ -211,9 +212,9 @@ class PyramidSolver:
         noise = rng.standard_normal((model.num_points, 3)) * PROBE_AMPLITUDE * scale
         probe_start = wp.array((model.rest_points + noise).astype(model.numpy_dtype), dtype=model.vec3, device=self.device)
         rest = model.rest_points_device
-        self._start_iteration(rest, probe_start, 0.0, 1.0, RHO_PROBE_ITERATIONS)
+        self._start_iteration(rest, probe_start, 0.0, 1.0, RHO_PROBE_ITERATIONS, False)
         for k in range(RHO_PROBE_ITERATIONS):
-            self._launch_iteration(k, False, True, 1e30, 0.0, rest, rest, self._residuals_probe, self._energies_probe)
+            self._launch_iteration(k, True, 1e30, 0.0, rest, rest, self._residuals_probe, self._energies_probe)
         rho = decay_rate(self._residuals_probe.numpy(), floor=PROBE_FLOOR[model.precision])
         rho = float(np.clip(rho - self.config.rho_margin, 0.0, RHO_MAX))
         self._rho_cache[key] = rho
@@ -227,8 +228,9 @@ class PyramidSolver:
         checks = set(range(0, iterations, interval)) | {iterations - 1}
         return np.array(sorted(checks), dtype=np.int64)
 
-    def _start_iteration(self, target: wp.array, start: wp.array, rho: float, gamma: float, iterations: int) -> None:
-        """Initial iterate, input bounds and the control block (host writes, before the loop)."""
+    def _start_iteration(self, target: wp.array, start: wp.array, rho: float, gamma: float, iterations: int,
+                         chebyshev: bool) -> None:
+        """Initial iterate, input bounds, the control block and the omega schedule (before the loop)."""
         model = self.model
         n = model.num_points
         wp.launch(K.initial_iterate, dim=n, device=self.device,
@@ -248,29 +250,35 @@ class PyramidSolver:
         wp.launch(K.bounds_partials, dim=self._bounds_lo.shape[0], device=self.device,
                   inputs=[target, self._bounds_lo, self._bounds_hi])
         wp.launch(K.finalize_bounds, dim=1, device=self.device, inputs=[self._bounds_lo, self._bounds_hi, self._control])
+        self._chebyshev = chebyshev
+        self._launch_schedule(force=True)
 
-    def _launch_loop(self, iterations: int, chebyshev: bool, contacts) -> None:
+    def _launch_schedule(self, force: bool) -> None:
+        wp.launch(K.chebyshev_schedule, dim=self._omega.shape[0], device=self.device,
+                  inputs=[self._control, int(self._chebyshev), int(self.config.chebyshev_delay), int(force), self._omega])
+
+    def _launch_loop(self, iterations: int, contacts) -> None:
         use_graph = self.device.is_cuda and self.config.cuda_graph
         if not use_graph:
-            self._record_loop(iterations, chebyshev, contacts)
+            self._record_loop(iterations, contacts)
             return
-        key = (iterations, chebyshev, id(contacts), self.uses_edges, self.uses_inertia)
+        key = (iterations, id(contacts), self.uses_edges, self.uses_inertia)
         graph = self._graphs.get(key)
         if graph is None:
             with wp.ScopedCapture(device=self.device) as capture:
-                self._record_loop(iterations, chebyshev, contacts)
+                self._record_loop(iterations, contacts)
             graph = capture.graph
             self._graphs[key] = graph
         wp.capture_launch(graph)
 
-    def _record_loop(self, iterations: int, chebyshev: bool, contacts) -> None:
+    def _record_loop(self, iterations: int, contacts) -> None:
         checks = set(self._check_iterations(iterations).tolist())
         cfg = self.config
         for k in range(iterations):
-            self._launch_iteration(k, chebyshev, k in checks, cfg.divergence_ratio, cfg.tolerance,
+            self._launch_iteration(k, k in checks, cfg.divergence_ratio, cfg.tolerance,
                                    self.target, self.inertia_target, self._residuals, self._energies, contacts)
 
-    def _launch_iteration(self, k: int, chebyshev: bool, check: bool, divergence_ratio: float, tolerance: float,
+    def _launch_iteration(self, k: int, check: bool, divergence_ratio: float, tolerance: float,
                           target: wp.array, inertia_target: wp.array, residuals: wp.array, energies: wp.array,
                           contacts=None) -> None:
         """Launch iteration k: the fused sweep, collision pass 2, and on measuring iterations the
@@ -292,8 +300,7 @@ class PyramidSolver:
                 int(self.uses_inertia), self._inertia_w, inertia_target,
                 int(self.uses_edges), self._edge_w, model.edge_rest_length_device,
                 wp.float64(cfg.edge_strain_min), wp.float64(cfg.edge_strain_max), wp.float64(cfg.volume_weight),
-                int(chebyshev), int(cfg.chebyshev_delay),
-                x_prev, x_curr, x_next, self._control, int(check), self._measures,
+                self._omega, x_prev, x_curr, x_next, self._control, int(check), self._measures,
             ],
         )
         if contacts is not None:
@@ -307,3 +314,4 @@ class PyramidSolver:
                     RESIDUAL_FLOOR[model.precision], self._control, residuals, energies],
         )
         wp.launch(K.apply_checkpoint, dim=n, device=self.device, inputs=[self._control, x_curr, x_next, self._checkpoint])
+        self._launch_schedule(force=False)
