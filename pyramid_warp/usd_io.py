@@ -197,6 +197,9 @@ def select_skin_prims(stage: Usd.Stage, paths=()) -> list[Usd.Prim]:
     for prim in prims:
         if not prim.IsA(UsdGeom.Mesh):
             raise InputError(f"prim {prim.GetPath()} is a {prim.GetTypeName() or 'typeless prim'}, not a Mesh; only meshes deform")
+        if prim.IsInstanceProxy():
+            raise InputError(f"prim {prim.GetPath()} is inside an instance, where overrides do not apply; "
+                             "make its instance editable (instanceable = false)")
     if not prims:
         candidates = mesh_paths(stage)
         listing = "\n  ".join(candidates) if candidates else "(the stage has no Mesh prim)"

@@ -55,15 +55,16 @@ def test_zero_iterations_reproduce_the_input(scene_dir, tmp_path, scene, mesh):
     assert _max_error_over_frames(scene_dir / scene, preview, mesh, np.arange(frames[0], frames[1] + 1)) <= 1e-5
 
 
-def test_zero_iterations_reproduce_cesium_man(tmp_path):
-    source = asset("CesiumMan.usdz")
+@pytest.mark.parametrize("name, frames", [("CesiumMan.usdz", range(1, 49)), ("RiggedSimple.usdz", range(1, 51))])
+def test_zero_iterations_reproduce_real_characters(tmp_path, name, frames):
+    source = asset(name)
     (mesh,) = skinned_prim_paths(Usd.Stage.Open(str(source)))
-    out = tmp_path / "cesium.usdc"
+    out = tmp_path / "character.usdc"
     before = file_hash(source)
     assert main(["deform", str(source), "-o", str(out), "--mesh", mesh, "--iterations", "0", "--quiet",
                  "--device", "cpu"]) == 0
-    preview = out.with_name("cesium.preview.usda")
-    assert _max_error_over_frames(source, preview, mesh, range(1, 49)) <= 1e-5
+    preview = out.with_name("character.preview.usda")
+    assert _max_error_over_frames(source, preview, mesh, frames) <= 1e-5
     assert skinned_prim_paths(Usd.Stage.Open(str(preview))) == []
     assert validation_errors(Usd.Stage.Open(str(preview))) == []
     assert file_hash(source) == before

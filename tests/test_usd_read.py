@@ -121,6 +121,17 @@ def test_selection_by_role_by_path_and_errors(scene_dir):
         usd_io.select_skin_prims(unlabelled)
 
 
+def test_meshes_inside_instances_are_refused(tmp_path):
+    stage = usd_io.open_stage(write_sheet_stage(tmp_path / "s.usda"))
+    stage.SetEditTarget(stage.GetSessionLayer())
+    instance = stage.DefinePrim("/Copy")
+    instance.GetReferences().AddInternalReference("/World")
+    instance.SetInstanceable(True)
+    assert stage.GetPrimAtPath("/Copy/Sheet").IsInstanceProxy()
+    with pytest.raises(usd_io.InputError, match="prim /Copy/Sheet is inside an instance"):
+        usd_io.select_skin_prims(stage, ["/Copy/Sheet"])
+
+
 def test_painted_weights_vertex_constant_and_errors(tmp_path):
     stage = usd_io.open_stage(write_sheet_stage(tmp_path / "s.usda", weight_values=np.linspace(0, 1, 25)))
     prim = stage.GetPrimAtPath("/World/Sheet")
