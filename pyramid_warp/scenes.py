@@ -220,10 +220,10 @@ def write_belly_scene(path, frames: int = 24, resolution: int = 12, size: float 
     return _save(stage, path)
 
 
-def write_fast_collider_scene(path, frames: int = 8, rings: int = 11, segments: int = 12,
-                              length: float = 20.0, radius: float = 2.0, ball_radius: float = 0.75) -> Path:
-    """A swaying tube (/Fast/Tube, time-sampled points) and a small sphere (/Fast/Ball) that drops
-    from far above onto the tube's top in one frame (several radii per frame), then presses in."""
+def write_fast_collider_scene(path, frames: int = 8, rings: int = 21, segments: int = 16,
+                              length: float = 20.0, radius: float = 2.0, ball_radius: float = 1.5) -> Path:
+    """A swaying tube (/Fast/Tube, time-sampled points) and a sphere (/Fast/Ball) that drops from
+    far above into the tube's top in one frame (about 12 radii), then presses 0.8 deep."""
     stage = _new_stage(frames, "Fast")
     rest, counts, indices = tube_mesh(rings, segments, length, radius)
     rest = rest - np.array([0.5 * length, 0.0, 0.0])
@@ -242,7 +242,7 @@ def write_fast_collider_scene(path, frames: int = 8, rings: int = 11, segments: 
     translate = ball.AddTranslateOp()
     top = radius + ball_radius
     for f in range(1, frames + 1):
-        height = 6.0 * top if f == 1 else top - 0.5 * ball_radius * min(f - 1, 2)
+        height = 6.0 * top if f == 1 else top - 0.4 * min(f - 1, 2)
         translate.Set(Gf.Vec3d(0.0, height, 0.0), f)
     return _save(stage, path)
 

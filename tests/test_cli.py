@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from pxr import Sdf, Usd
+from pxr import Sdf, Usd, UsdGeom
 
 from pyramid_warp import pipeline, scenes
 from pyramid_warp.cli import main
@@ -115,6 +115,22 @@ def test_collider_counts_reach_the_report(scene_dir, tmp_path):
     assert len(counts) == 7 and counts[-1]["pass1_resolved"] > 0
     assert report["meshes"][0]["colliders"] == ["/Belly/Pusher"]
     assert report["meshes"][0]["painted"] == ["pinned"]
+
+
+@pytest.mark.parametrize("scene, skin, ball", [("belly.usda", "/Belly/Skin", "/Belly/Pusher"),
+                                               ("fast_collider.usda", "/Fast/Tube", "/Fast/Ball")])
+def test_no_output_vertex_ends_inside_a_sphere_collider(scene_dir, tmp_path, scene, skin, ball):
+    report = pipeline.deform(pipeline.DeformOptions(input=scene_dir / scene, output=tmp_path / "c.usdc", device="cpu"))
+    source, preview = Usd.Stage.Open(str(scene_dir / scene)), Usd.Stage.Open(report["preview"])
+    sphere = UsdGeom.Sphere(source.GetPrimAtPath(ball))
+    entered = 0
+    for t in range(int(source.GetStartTimeCode()), int(source.GetEndTimeCode()) + 1):
+        centre = np.array(sphere.ComputeLocalToWorldTransform(t))[3, :3]
+        radius = sphere.GetRadiusAttr().Get(t)
+        entered += int((np.linalg.norm(composed_world_points(source, skin, t) - centre, axis=1) < radius).sum())
+        depth = radius - np.linalg.norm(composed_world_points(preview, skin, t) - centre, axis=1)
+        assert depth.max() <= 1e-4 * radius, t
+    assert entered > 0  # the input does cross the collider
 
 
 def test_without_colliders_the_collision_module_is_never_needed(scene_dir, tmp_path, monkeypatch):
