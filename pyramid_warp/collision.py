@@ -1,0 +1,790 @@
+"""Two-pass collision handling against animated kinematic colliders.
+
+Pass 1 (``CollisionPipeline.resolve_input``) runs before the solve: every skin vertex walks from its
+resolved position of the previous frame to this frame's input in ``substeps`` steps, against the
+colliders interpolated between their previous and current pose, with friction.  Pass 2
+(``CollisionPipeline.resolve_iterate``) runs inside the solve after every iteration and resolves the
+move of that iteration hard, against the colliders at the current frame.  See docs/collisions.md.
+
+Data layout (Newton-like): collider objects describe geometry and settings; ``CollisionModel`` holds
+the static device data (triangles, BVHs, settings); ``CollisionState`` holds the per-frame data
+(poses at the previous and current time, bounds, per-vertex results).  Kernels live in
+``pyramid_warp.kernels.collision``.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass
+from typing import Callable, Sequence, Union
+
+import numpy as np
+import warp as wp
+
+from .kernels import collision as kc
+
+logger = logging.getLogger(__name__)
+
+#: Relative default thickness: this fraction of the collider's bounding-box diagonal.
+DEFAULT_THICKNESS_FRACTION = 0.01
+
+PointsSource = Union[np.ndarray, Sequence, Callable[[float], np.ndarray]]
+
+
+# ------------------------------------------------------------------------------------------------
+# Collider descriptions (host side, numpy)
+# ------------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class ColliderSettings:
+    """Contact settings of one collider.
+
+    thickness: contact offset in scene units; resolved vertices stay at least this far from the
+        surface (outside a closed collider, on their own side of an open one).
+    friction_static: mu_s; a vertex pressed into the collider sticks to its surface while its
+        tangential move relative to the surface is below mu_s times the penetration depth.
+    friction_kinetic: mu_k; otherwise the tangential move is shortened by mu_k times the depth.
+    """
+
+    thickness: float
+    friction_static: float = 0.0
+    friction_kinetic: float = 0.0
+
+    def validated(self, name: str) -> "ColliderSettings":
+        for field, value, ok, what in (
+            ("thickness", self.thickness, self.thickness > 0.0, "must be > 0"),
+            ("friction_static", self.friction_static, self.friction_static >= 0.0, "must be >= 0"),
+            ("friction_kinetic", self.friction_kinetic, self.friction_kinetic >= 0.0, "must be >= 0"),
+        ):
+            if not (math.isfinite(value) and ok):
+                raise ValueError(f"collider {name}: {field} = {value!r} {what} and finite")
+        return self
+
+
+def _settings(name: str, thickness, friction_static, friction_kinetic, diagonal: float) -> ColliderSettings:
+    if thickness is None:
+        thickness = DEFAULT_THICKNESS_FRACTION * diagonal
+    return ColliderSettings(float(thickness), float(friction_static), float(friction_kinetic)).validated(name)
+
+
+def _source(value) -> Callable:
+    """A time -> value callable; a constant for static data."""
+    if callable(value):
+        return value
+    constant = np.array(value, dtype=np.float64)
+    return lambda time: constant
+
+
+def _finite(array: np.ndarray, name: str, what: str, time) -> np.ndarray:
+    bad = ~np.isfinite(array).all(axis=1)
+    if bad.any():
+        raise ValueError(f"collider {name}: {what} at time {time}: entry {int(np.flatnonzero(bad)[0])} is not finite")
+    return array
+
+
+def _bbox_diagonal(points: np.ndarray) -> float:
+    return float(np.linalg.norm(points.max(axis=0) - points.min(axis=0)))
+
+
+class MeshCollider:
+    """A triangle-mesh collider, closed or open.
+
+    triangles: (T, 3) vertex indices.
+    points: (M, 3) world-space points (a static collider) or a callable ``time -> (M, 3)``.
+    thickness: contact offset; default ``0.01 x`` the bounding-box diagonal at ``reference_time``.
+    friction_static, friction_kinetic: Coulomb coefficients (default 0: frictionless sliding).
+
+    A mesh whose every edge is shared by exactly two triangles traversing it in opposite directions
+    is *closed*: its components are oriented outward and vertices are kept outside.  Any other mesh
+    is *open*: a vertex is kept on the side it comes from.
+    """
+
+    def __init__(
+        self,
+        triangles,
+        points: PointsSource,
+        *,
+        thickness: float | None = None,
+        friction_static: float = 0.0,
+        friction_kinetic: float = 0.0,
+        name: str = "mesh",
+        reference_time: float = 0.0,
+    ):
+        self.name = name
+        tris = np.asarray(triangles)
+        if tris.ndim != 2 or tris.shape[1] != 3 or len(tris) == 0 or not np.issubdtype(tris.dtype, np.integer):
+            raise ValueError(f"collider {name}: triangles must be a non-empty (T, 3) integer array, got {tris.shape}")
+        self._points = _source(points)
+        self.num_points = -1
+        reference = self.points_at(reference_time)
+        self.num_points = len(reference)
+        if tris.min() < 0 or tris.max() >= self.num_points:
+            bad = int(np.flatnonzero((tris < 0).any(axis=1) | (tris >= self.num_points).any(axis=1))[0])
+            raise ValueError(f"collider {name}: triangle {bad} indexes a point outside 0..{self.num_points - 1}")
+        self.closed, self.triangles = orient_closed_mesh(tris.astype(np.int64), reference)
+        if not self.closed:
+            logger.info("collider %s is open (not a closed, consistently wound surface): no inside", name)
+        self.reference_points = reference
+        self.settings = _settings(name, thickness, friction_static, friction_kinetic, _bbox_diagonal(reference))
+
+    def points_at(self, time) -> np.ndarray:
+        """World-space points at ``time`` as (M, 3) float64."""
+        pts = np.asarray(self._points(time), dtype=np.float64)
+        if pts.ndim != 2 or pts.shape[1] != 3 or (self.num_points >= 0 and len(pts) != self.num_points):
+            raise ValueError(
+                f"collider {self.name}: points at time {time} have shape {pts.shape}, "
+                f"expected ({self.num_points if self.num_points >= 0 else 'M'}, 3)"
+            )
+        return _finite(pts, self.name, "points", time)
+
+
+class CapsuleCollider:
+    """An analytic capsule: the points within ``radius`` of the segment between two end points.
+
+    end_points: (2, 3) world-space end points or a callable ``time -> (2, 3)``.
+    radius: a float or a callable ``time -> float``.
+    thickness, friction_static, friction_kinetic: as for :class:`MeshCollider`.
+    """
+
+    def __init__(
+        self,
+        end_points: PointsSource,
+        radius,
+        *,
+        thickness: float | None = None,
+        friction_static: float = 0.0,
+        friction_kinetic: float = 0.0,
+        name: str = "capsule",
+        reference_time: float = 0.0,
+    ):
+        self.name = name
+        self._end_points = _source(end_points)
+        self._radius = _source(radius)
+        a, b, r = self.pose(reference_time)
+        extent = np.abs(b - a) + 2.0 * r
+        self.settings = _settings(name, thickness, friction_static, friction_kinetic, float(np.linalg.norm(extent)))
+
+    def pose(self, time) -> tuple[np.ndarray, np.ndarray, float]:
+        """End points a, b and radius at ``time``."""
+        ends = np.asarray(self._end_points(time), dtype=np.float64)
+        if ends.shape != (2, 3):
+            raise ValueError(f"collider {self.name}: end points at time {time} have shape {ends.shape}, expected (2, 3)")
+        _finite(ends, self.name, "end points", time)
+        r = float(np.asarray(self._radius(time)))
+        if not (math.isfinite(r) and r > 0.0):
+            raise ValueError(f"collider {self.name}: radius at time {time} is {r!r}, must be > 0 and finite")
+        return ends[0], ends[1], r
+
+
+class SphereCollider(CapsuleCollider):
+    """An analytic sphere (a capsule whose end points coincide).
+
+    center: (3,) world-space center or a callable ``time -> (3,)``; radius: float or callable.
+    """
+
+    def __init__(self, center: PointsSource, radius, **kwargs):
+        kwargs.setdefault("name", "sphere")
+        center_at = _source(center)
+        super().__init__(lambda time: np.stack([center_at(time)] * 2), radius, **kwargs)
+
+
+Collider = Union[MeshCollider, CapsuleCollider]
+
+
+def orient_closed_mesh(triangles: np.ndarray, points: np.ndarray) -> tuple[bool, np.ndarray]:
+    """(closed, triangles): a mesh is closed when every directed edge appears once and its reverse
+    once (watertight, manifold, consistently wound).  Closed components of negative signed volume
+    are flipped so that face normals point outward.  Open meshes come back unchanged."""
+    t = len(triangles)
+    m = int(points.shape[0])
+    directed = triangles[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)
+    key = directed[:, 0] * m + directed[:, 1]
+    reverse = directed[:, 1] * m + directed[:, 0]
+    order = np.argsort(key, kind="stable")
+    sorted_keys = key[order]
+    if np.any(sorted_keys[1:] == sorted_keys[:-1]):
+        return False, triangles.astype(np.int32)
+    slot = np.minimum(np.searchsorted(sorted_keys, reverse), len(key) - 1)
+    if not np.array_equal(sorted_keys[slot], reverse):
+        return False, triangles.astype(np.int32)
+
+    # Connected components over shared edges (vectorised union-find with pointer jumping).
+    tri_a = np.arange(3 * t) // 3
+    tri_b = order[slot] // 3
+    parent = np.arange(t)
+    while True:
+        pa, pb = parent[tri_a], parent[tri_b]
+        if np.array_equal(pa, pb):
+            break
+        low = np.minimum(pa, pb)
+        np.minimum.at(parent, pa, low)
+        np.minimum.at(parent, pb, low)
+        while True:
+            jumped = parent[parent]
+            if np.array_equal(jumped, parent):
+                break
+            parent = jumped
+    v0, v1, v2 = (points[triangles[:, k]] for k in range(3))
+    volume = np.einsum("ij,ij->i", v0, np.cross(v1, v2))
+    component_volume = np.bincount(parent, weights=volume, minlength=t)
+    oriented = triangles.copy()
+    flip = component_volume[parent] < 0.0
+    oriented[flip] = oriented[flip][:, ::-1]
+    return True, oriented.astype(np.int32)
+
+
+# ------------------------------------------------------------------------------------------------
+# USD
+# ------------------------------------------------------------------------------------------------
+
+#: Custom attributes read on a collider prim, with the settings field they set.
+USD_SETTING_ATTRIBUTES = {
+    "pyramid:thickness": "thickness",
+    "pyramid:frictionStatic": "friction_static",
+    "pyramid:frictionKinetic": "friction_kinetic",
+}
+
+
+def triangulate(counts, indices, holes=(), left_handed: bool = False) -> np.ndarray:
+    """Fan triangulation of a polygon mesh, without hole faces; winding flipped for leftHanded."""
+    counts = np.asarray(counts, np.int64)
+    indices = np.asarray(indices, np.int64)
+    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    keep = counts >= 3
+    if len(holes):
+        keep[np.asarray(holes, np.int64)] = False
+    per_face = np.where(keep, counts - 2, 0)
+    face = np.repeat(np.arange(len(counts)), per_face)
+    k = np.arange(per_face.sum()) - np.repeat(np.cumsum(per_face) - per_face, per_face)
+    s = starts[face]
+    tri = np.stack([indices[s], indices[s + k + 1], indices[s + k + 2]], 1)
+    return tri[:, ::-1] if left_handed else tri
+
+
+def _usd_settings(prim, reference_time) -> dict:
+    values = {}
+    for attr_name, field in USD_SETTING_ATTRIBUTES.items():
+        attr = prim.GetAttribute(attr_name)
+        if attr and attr.HasAuthoredValue():
+            value = attr.Get(reference_time)
+            try:
+                values[field] = float(value)
+            except (TypeError, ValueError):
+                raise ValueError(f"collider {prim.GetPath()}: {attr_name} = {value!r} is not a number") from None
+    return values
+
+
+def _world_matrix(xformable, time) -> np.ndarray:
+    return np.array(xformable.ComputeLocalToWorldTransform(time), dtype=np.float64)
+
+
+def _uniform_scale(matrix: np.ndarray, path, time) -> float:
+    """The scale of a similarity transform; analytic shapes cannot follow shear or non-uniform scale."""
+    linear = matrix[:3, :3]
+    gram = linear @ linear.T
+    scale2 = float(np.trace(gram)) / 3.0
+    if not np.allclose(gram, scale2 * np.eye(3), rtol=0.0, atol=1e-5 * scale2):
+        raise ValueError(
+            f"collider {path}: transform at time {time} has shear or non-uniform scale; "
+            "Sphere and Capsule colliders need a uniform scale (use a Mesh collider instead)"
+        )
+    return math.sqrt(scale2)
+
+
+def _usd_mesh_collider(prim, reference_time, settings: dict) -> MeshCollider:
+    from pxr import UsdGeom
+
+    path = str(prim.GetPath())
+    mesh = UsdGeom.Mesh(prim)
+    counts_attr, indices_attr = mesh.GetFaceVertexCountsAttr(), mesh.GetFaceVertexIndicesAttr()
+    points_attr = mesh.GetPointsAttr()
+    counts = np.asarray(counts_attr.Get(reference_time) or [], np.int64)
+    indices = np.asarray(indices_attr.Get(reference_time) or [], np.int64)
+    reference_points = points_attr.Get(reference_time)
+    if reference_points is None or len(reference_points) == 0:
+        raise ValueError(f"collider {path}: mesh has no points at time {reference_time}")
+    ok, reason = UsdGeom.Mesh.ValidateTopology(indices, counts, len(reference_points))
+    if not ok:
+        raise ValueError(f"collider {path}: invalid mesh topology: {reason}")
+    holes = mesh.GetHoleIndicesAttr().Get(reference_time) or []
+    left_handed = mesh.GetOrientationAttr().Get() == UsdGeom.Tokens.leftHanded
+    triangles = triangulate(counts, indices, holes, left_handed)
+    if len(triangles) == 0:
+        raise ValueError(f"collider {path}: mesh has no faces with 3 or more vertices")
+    topology_varies = counts_attr.ValueMightBeTimeVarying() or indices_attr.ValueMightBeTimeVarying()
+    xformable = UsdGeom.Xformable(prim)
+
+    def points_at(time):
+        if topology_varies and not (
+            np.array_equal(np.asarray(counts_attr.Get(time) or [], np.int64), counts)
+            and np.array_equal(np.asarray(indices_attr.Get(time) or [], np.int64), indices)
+        ):
+            raise ValueError(
+                f"collider {path}: topology at time {time} differs from time {reference_time} "
+                "(faceVertexCounts/faceVertexIndices); collider topology must be fixed"
+            )
+        local = points_attr.Get(time)
+        if local is None or len(local) != len(reference_points):
+            raise ValueError(
+                f"collider {path}: point count at time {time} is {0 if local is None else len(local)}, "
+                f"expected {len(reference_points)}; collider topology must be fixed"
+            )
+        matrix = _world_matrix(xformable, time)
+        return np.asarray(local, np.float64) @ matrix[:3, :3] + matrix[3, :3]
+
+    return MeshCollider(triangles, points_at, name=path, reference_time=reference_time, **settings)
+
+
+def _usd_cube_collider(prim, reference_time, settings: dict) -> MeshCollider:
+    from pxr import UsdGeom
+
+    path = str(prim.GetPath())
+    cube = UsdGeom.Cube(prim)
+    corners = np.array([[x, y, z] for x in (-0.5, 0.5) for y in (-0.5, 0.5) for z in (-0.5, 0.5)])
+    quads = [(0, 1, 3, 2), (4, 6, 7, 5), (0, 4, 5, 1), (2, 3, 7, 6), (0, 2, 6, 4), (1, 5, 7, 3)]
+    triangles = triangulate([4] * 6, np.ravel(quads))
+    xformable = UsdGeom.Xformable(prim)
+
+    def points_at(time):
+        matrix = _world_matrix(xformable, time)
+        return (corners * float(cube.GetSizeAttr().Get(time))) @ matrix[:3, :3] + matrix[3, :3]
+
+    return MeshCollider(triangles, points_at, name=path, reference_time=reference_time, **settings)
+
+
+def _usd_round_collider(prim, reference_time, settings: dict) -> CapsuleCollider:
+    from pxr import UsdGeom
+
+    path = str(prim.GetPath())
+    xformable = UsdGeom.Xformable(prim)
+    if prim.IsA(UsdGeom.Sphere):
+        shape = UsdGeom.Sphere(prim)
+
+        def local_ends(time):
+            return np.zeros((2, 3))
+
+    else:
+        shape = UsdGeom.Capsule(prim)
+        axis = "XYZ".index(str(shape.GetAxisAttr().Get()))
+
+        def local_ends(time):
+            ends = np.zeros((2, 3))
+            half = 0.5 * float(shape.GetHeightAttr().Get(time))
+            ends[0, axis], ends[1, axis] = -half, half
+            return ends
+
+    def end_points(time):
+        matrix = _world_matrix(xformable, time)
+        return local_ends(time) @ matrix[:3, :3] + matrix[3, :3]
+
+    def radius(time):
+        return float(shape.GetRadiusAttr().Get(time)) * _uniform_scale(_world_matrix(xformable, time), path, time)
+
+    return CapsuleCollider(end_points, radius, name=path, reference_time=reference_time, **settings)
+
+
+def read_colliders(stage, collider_paths, reference_time=None) -> list:
+    """Collider objects for the given prims: UsdGeom.Mesh, Cube, Sphere and Capsule, world space.
+
+    ``reference_time`` (default: the stage's start time code) is where topology and the default
+    thickness are taken.  Raises ValueError naming the prim for a missing or unsupported prim."""
+    from pxr import Usd, UsdGeom
+
+    if reference_time is None:
+        reference_time = stage.GetStartTimeCode() if stage.HasAuthoredTimeCodeRange() else Usd.TimeCode.EarliestTime()
+    colliders = []
+    for path in collider_paths:
+        prim = stage.GetPrimAtPath(str(path))
+        if not prim or not prim.IsValid():
+            raise ValueError(f"collider {path}: no such prim on the stage")
+        settings = _usd_settings(prim, reference_time)
+        if prim.IsA(UsdGeom.Mesh):
+            colliders.append(_usd_mesh_collider(prim, reference_time, settings))
+        elif prim.IsA(UsdGeom.Cube):
+            colliders.append(_usd_cube_collider(prim, reference_time, settings))
+        elif prim.GetTypeName() in ("Sphere", "Capsule"):
+            colliders.append(_usd_round_collider(prim, reference_time, settings))
+        else:
+            raise ValueError(
+                f"collider {path}: prim type {prim.GetTypeName() or '(none)'!r} is not supported; "
+                "use a Mesh, Cube, Sphere or Capsule"
+            )
+    return colliders
+
+
+# ------------------------------------------------------------------------------------------------
+# Device data
+# ------------------------------------------------------------------------------------------------
+
+
+def _vec3_array(values, device) -> wp.array:
+    return wp.array(np.asarray(values, np.float32).reshape(-1, 3), dtype=wp.vec3, device=device)
+
+
+def _float_array(values, device) -> wp.array:
+    return wp.array(np.asarray(values, np.float32).reshape(-1), dtype=float, device=device)
+
+
+class CollisionModel:
+    """Static collider data on the device: triangle BVHs (``wp.Mesh``) and settings.
+
+    Each mesh collider has a BVH built once at its reference pose; per frame only its points are
+    rewritten and the BVH refitted (the tree topology never changes).  A collider that moves gets a
+    second BVH on its first move, holding the pose at the start of each pass-1 substep."""
+
+    def __init__(self, colliders: Sequence[Collider], device):
+        self.device = wp.get_device(device)
+        self.meshes = [c for c in colliders if isinstance(c, MeshCollider)]
+        self.capsules = [c for c in colliders if isinstance(c, CapsuleCollider)]
+        unknown = [c for c in colliders if not isinstance(c, (MeshCollider, CapsuleCollider))]
+        if unknown:
+            raise TypeError(f"unsupported collider object {unknown[0]!r}; use MeshCollider, SphereCollider or CapsuleCollider")
+        self._indices = [wp.array(c.triangles.reshape(-1), dtype=wp.int32, device=self.device) for c in self.meshes]
+        # Points' displacement over the frame, shared by a collider's BVHs (a Mesh built without
+        # velocities cannot get them later).
+        self.displacement = [wp.zeros(c.num_points, dtype=wp.vec3, device=self.device) for c in self.meshes]
+        self.bvh = [self._build(k) for k in range(len(self.meshes))]
+        self.bvh_start: list[wp.Mesh | None] = [None] * len(self.meshes)
+
+    def _build(self, k: int) -> wp.Mesh:
+        points = _vec3_array(self.meshes[k].reference_points, self.device)
+        return wp.Mesh(points=points, indices=self._indices[k], velocities=self.displacement[k])
+
+    def start_bvh(self, k: int) -> wp.Mesh:
+        """The second BVH of mesh collider k, built on first use."""
+        if self.bvh_start[k] is None:
+            self.bvh_start[k] = self._build(k)
+        return self.bvh_start[k]
+
+    def settings_arrays(self, colliders) -> tuple[wp.array, wp.array, wp.array]:
+        s = [c.settings for c in colliders]
+        return (
+            _float_array([x.thickness for x in s], self.device),
+            _float_array([x.friction_static for x in s], self.device),
+            _float_array([x.friction_kinetic for x in s], self.device),
+        )
+
+
+class CollisionState:
+    """Per-frame data: collider poses at the previous and current time, their bounds and motion,
+    and per-vertex results (resolved positions, flags, remaining penetration)."""
+
+    def __init__(self, model: CollisionModel, num_skin_points: int):
+        d = model.device
+        nm, nc = len(model.meshes), len(model.capsules)
+        self.mesh_prev = [wp.zeros(c.num_points, dtype=wp.vec3, device=d) for c in model.meshes]
+        self.mesh_curr = [wp.zeros(c.num_points, dtype=wp.vec3, device=d) for c in model.meshes]
+        self.mesh_moving = [False] * nm
+        self.mesh_ids = wp.array([m.id for m in model.bvh], dtype=wp.uint64, device=d)
+        self.mesh_other_ids = wp.array([m.id for m in model.bvh], dtype=wp.uint64, device=d)  # start BVH when moving
+        self.mesh_motion = wp.zeros(nm, dtype=float, device=d)
+        self.mesh_depth_reach = wp.zeros(nm, dtype=float, device=d)
+        self.mesh_bounds = [wp.zeros(nm, dtype=wp.vec3, device=d) for _ in range(4)]  # swept lo/hi, lo/hi
+        self.capsule_pose = [wp.zeros(nc, dtype=t, device=d) for t in (wp.vec3, wp.vec3, float) * 2]
+        self.capsule_bounds = [wp.zeros(nc, dtype=wp.vec3, device=d) for _ in range(4)]
+
+        n = num_skin_points
+        self.positions = wp.zeros(n, dtype=wp.vec3, device=d)
+        self.previous = wp.zeros(n, dtype=wp.vec3, device=d)
+        self.target = wp.zeros(n, dtype=wp.vec3, device=d)
+        self.weight = wp.full(n, 1.0, dtype=float, device=d)
+        self.flags = wp.zeros(n, dtype=wp.int32, device=d)
+        self.penetration = wp.zeros(n, dtype=float, device=d)
+        self.candidates = wp.zeros(n, dtype=wp.int32, device=d)
+        self.candidate_count = wp.zeros(1, dtype=wp.int32, device=d)
+        self.report_counts = wp.zeros(3, dtype=wp.int32, device=d)
+        self.report_deepest = wp.zeros(1, dtype=float, device=d)
+
+
+# ------------------------------------------------------------------------------------------------
+# Pipeline
+# ------------------------------------------------------------------------------------------------
+
+
+class CollisionPipeline:
+    """Two-pass collision handling of one skin against a set of colliders.
+
+    Per frame::
+
+        cp.begin_frame(time_prev, time)                  # poses at both times, upload, refit
+        resolved = cp.resolve_input(previous, target)    # pass 1 (wp.array vec3, owned by cp)
+        out = deformer.solve(resolved, contacts=cp)      # pass 2 inside the solve
+        cp.frame_report()
+
+    Build one only when the scene has colliders (an empty collider list is an error).
+    """
+
+    #: Name of the per-vertex collision weight primvar on the skin (0 ignores collisions).
+    collision_weight_primvar = "primvars:pyramid:collisionWeight"
+
+    def __init__(self, colliders: Sequence[Collider], num_skin_points: int, device="cpu", substeps: int = 4):
+        colliders = list(colliders)
+        if not colliders:
+            raise ValueError("CollisionPipeline needs at least one collider (build none for a scene without colliders)")
+        if int(substeps) != substeps or substeps < 1:
+            raise ValueError(f"collision substeps = {substeps!r}: must be an integer >= 1")
+        if int(num_skin_points) != num_skin_points or num_skin_points < 1:
+            raise ValueError(f"num_skin_points = {num_skin_points!r}: must be an integer >= 1")
+        self.substeps = int(substeps)
+        self.num_skin_points = int(num_skin_points)
+        self.model = CollisionModel(colliders, device)
+        self.device = self.model.device
+        self.state = CollisionState(self.model, self.num_skin_points)
+        self._mesh_views, self._capsules = self._collider_structs()
+        self._bvh_pose: dict[int, float] = {}  # id(wp.Mesh) -> frame parameter its points hold
+        self._poses: dict[int, tuple] = {}  # collider index -> (time, pose), reused when time_prev repeats
+        self._time_prev = None
+        self._time = None
+        self._frame_started = False
+
+    @classmethod
+    def from_stage(cls, stage, collider_paths, num_skin_points: int, device="cpu", substeps: int = 4, reference_time=None):
+        """A pipeline for the collider prims of a Usd.Stage (see :func:`read_colliders`)."""
+        return cls(read_colliders(stage, collider_paths, reference_time), num_skin_points, device, substeps)
+
+    def _collider_structs(self):
+        """Kernel views of the colliders.  Pass-1 substeps alternate two BVHs per moving mesh, so
+        there are two mesh views: ``[0]`` ends a step on the main BVHs (what pass 2 uses), ``[1]``
+        on the second ones."""
+        model, state = self.model, self.state
+        views = []
+        for ids, prev_ids in ((state.mesh_ids, state.mesh_other_ids), (state.mesh_other_ids, state.mesh_ids)):
+            meshes = kc.MeshColliders()
+            meshes.count = len(model.meshes)
+            meshes.ids, meshes.prev_ids = ids, prev_ids
+            meshes.closed = wp.array([int(c.closed) for c in model.meshes], dtype=wp.int32, device=self.device)
+            meshes.thickness, meshes.friction_static, meshes.friction_kinetic = model.settings_arrays(model.meshes)
+            meshes.motion = state.mesh_motion
+            meshes.depth_reach = state.mesh_depth_reach
+            meshes.swept_lower, meshes.swept_upper, meshes.lower, meshes.upper = state.mesh_bounds
+            views.append(meshes)
+
+        capsules = kc.CapsuleColliders()
+        capsules.count = len(model.capsules)
+        capsules.a0, capsules.b0, capsules.r0, capsules.a1, capsules.b1, capsules.r1 = state.capsule_pose
+        capsules.thickness, capsules.friction_static, capsules.friction_kinetic = model.settings_arrays(model.capsules)
+        capsules.swept_lower, capsules.swept_upper, capsules.lower, capsules.upper = state.capsule_bounds
+        return views, capsules
+
+    def _pose_bvh(self, mesh: wp.Mesh, k: int, s: float) -> None:
+        """Refit ``mesh`` to mesh collider k interpolated at frame parameter s (skipped if it is there)."""
+        if self._bvh_pose.get(id(mesh)) == s:
+            return
+        state = self.state
+        wp.launch(kc.interpolate_points, dim=len(mesh.points), inputs=[state.mesh_prev[k], state.mesh_curr[k], s],
+                  outputs=[mesh.points], device=self.device)
+        mesh.refit()
+        self._bvh_pose[id(mesh)] = s
+
+    # -- per frame --------------------------------------------------------------------------------
+
+    def _pose(self, index: int, collider, time):
+        cached = self._poses.get(index)
+        if cached is not None and cached[0] == time:
+            return cached[1]
+        return collider.points_at(time) if isinstance(collider, MeshCollider) else collider.pose(time)
+
+    def begin_frame(self, time_prev, time) -> None:
+        """Evaluate every collider at ``time_prev`` (None on the first frame) and ``time``, upload the
+        poses and refit the mesh BVHs to the current pose.  Call outside any graph capture."""
+        state, model = self.state, self.model
+        colliders = model.meshes + model.capsules
+        curr = [self._pose(k, c, time) for k, c in enumerate(colliders)]
+        prev = curr if time_prev is None else [self._pose(k, c, time_prev) for k, c in enumerate(colliders)]
+        self._poses = {k: (time, pose) for k, pose in enumerate(curr)}
+
+        nm = len(model.meshes)
+        motion, reach = np.zeros(nm), np.zeros(nm)
+        bounds = np.zeros((4, nm, 3))
+        other_ids = [m.id for m in model.bvh]
+        for k, collider in enumerate(model.meshes):
+            p0, p1 = prev[k], curr[k]
+            step = p1 - p0
+            state.mesh_moving[k] = bool(np.any(step))
+            if state.mesh_moving[k]:
+                other_ids[k] = model.start_bvh(k).id
+            motion[k] = float(np.sqrt((step * step).sum(axis=1).max()))
+            pad = collider.settings.thickness
+            lo0, hi0, lo1, hi1 = p0.min(0), p0.max(0), p1.min(0), p1.max(0)
+            bounds[:, k] = [np.minimum(lo0, lo1) - pad, np.maximum(hi0, hi1) + pad, lo1 - pad, hi1 + pad]
+            reach[k] = float(np.linalg.norm(hi1 - lo1)) + 2.0 * pad
+            state.mesh_prev[k].assign(p0.astype(np.float32))
+            state.mesh_curr[k].assign(p1.astype(np.float32))
+            model.displacement[k].assign(step.astype(np.float32))
+        self._bvh_pose.clear()
+        for k in range(nm):
+            self._pose_bvh(model.bvh[k], k, 1.0)
+        if nm:
+            state.mesh_other_ids.assign(np.array(other_ids, dtype=np.uint64))
+            state.mesh_motion.assign(motion.astype(np.float32))
+            state.mesh_depth_reach.assign(reach.astype(np.float32))
+            for array, values in zip(state.mesh_bounds, bounds):
+                array.assign(values.astype(np.float32))
+
+        nc = len(model.capsules)
+        if nc:
+            poses = np.zeros((2, nc, 7))  # a, b, r at the previous and current time
+            cap_bounds = np.zeros((4, nc, 3))
+            for k, collider in enumerate(model.capsules):
+                for j, (a, b, r) in enumerate((prev[nm + k], curr[nm + k])):
+                    poses[j, k] = [*a, *b, r]
+                pad = collider.settings.thickness
+                lo = [np.minimum(poses[j, k, :3], poses[j, k, 3:6]) - poses[j, k, 6] - pad for j in (0, 1)]
+                hi = [np.maximum(poses[j, k, :3], poses[j, k, 3:6]) + poses[j, k, 6] + pad for j in (0, 1)]
+                cap_bounds[:, k] = [np.minimum(lo[0], lo[1]), np.maximum(hi[0], hi[1]), lo[1], hi[1]]
+            a0, b0, r0, a1, b1, r1 = state.capsule_pose
+            for j, (a, b, r) in enumerate(((a0, b0, r0), (a1, b1, r1))):
+                a.assign(poses[j, :, :3].astype(np.float32))
+                b.assign(poses[j, :, 3:6].astype(np.float32))
+                r.assign(poses[j, :, 6].astype(np.float32))
+            for array, values in zip(state.capsule_bounds, cap_bounds):
+                array.assign(values.astype(np.float32))
+
+        state.flags.zero_()
+        state.penetration.zero_()
+        state.candidate_count.zero_()
+        self._time_prev, self._time = time_prev, time
+        self._frame_started = True
+
+    def _skin_points(self, points, staging: wp.array, what: str) -> wp.array:
+        """``points`` as a vec3f array on the device: used directly when it already is one, else
+        converted into ``staging``."""
+        n = self.num_skin_points
+        if isinstance(points, wp.array):
+            if points.shape != (n,) or points.dtype not in (wp.vec3f, wp.vec3d):
+                raise ValueError(f"{what}: expected a wp.array of {n} vec3, got shape {points.shape} dtype {points.dtype}")
+            if points.dtype == wp.vec3f and points.device == self.device:
+                return points
+            if points.device != self.device:
+                points = points.to(self.device)
+            wp.launch(kc.to_vec3f, dim=n, inputs=[points, staging], device=self.device)
+            return staging
+        array = np.asarray(points, dtype=np.float64)
+        if array.shape != (n, 3):
+            raise ValueError(f"{what}: expected shape ({n}, 3), got {array.shape}")
+        bad = ~np.isfinite(array).all(axis=1)
+        if bad.any():
+            raise ValueError(f"{what}: vertex {int(np.flatnonzero(bad)[0])} is not finite")
+        staging.assign(array.astype(np.float32))
+        return staging
+
+    def _set_weight(self, collision_weight) -> None:
+        n = self.num_skin_points
+        if collision_weight is None:
+            self.state.weight.fill_(1.0)
+        elif isinstance(collision_weight, wp.array):
+            if collision_weight.shape != (n,) or collision_weight.dtype != wp.float32:
+                raise ValueError(
+                    f"collision weight: expected a float32 wp.array of {n} values, got shape "
+                    f"{collision_weight.shape} dtype {collision_weight.dtype}"
+                )
+            wp.copy(self.state.weight, collision_weight)
+        else:
+            w = np.asarray(collision_weight, dtype=np.float64).reshape(-1)
+            if w.shape != (n,):
+                raise ValueError(f"collision weight: expected {n} values, got {w.shape[0]}")
+            bad = ~(np.isfinite(w) & (w >= 0.0) & (w <= 1.0))
+            if bad.any():
+                k = int(np.flatnonzero(bad)[0])
+                raise ValueError(f"collision weight of vertex {k} is {w[k]!r}; must be in [0, 1]")
+            self.state.weight.assign(w.astype(np.float32))
+
+    def resolve_input(self, previous, target, collision_weight=None) -> wp.array:
+        """Pass 1: move every vertex from ``previous`` (this skin's resolved output of the previous
+        frame; None on the first frame) to ``target`` (this frame's input, world space) in
+        ``substeps`` steps against the colliders moving from their previous to their current pose.
+
+        On the first frame the input is pushed out of the colliders (from any depth for closed
+        meshes).  ``collision_weight`` (N,) in [0, 1] scales each vertex's corrections (0 ignores
+        collisions).  Returns a wp.array of vec3 owned by the pipeline (overwritten next frame)."""
+        if not self._frame_started:
+            raise RuntimeError("CollisionPipeline.resolve_input: call begin_frame(time_prev, time) first")
+        state, n, dev = self.state, self.num_skin_points, self.device
+        target = self._skin_points(target, state.target, "collision target points")
+        has_previous = previous is not None
+        previous = self._skin_points(previous, state.previous, "collision previous points") if has_previous else target
+        self._set_weight(collision_weight)
+
+        state.candidate_count.zero_()
+        wp.launch(
+            kc.broad_phase,
+            dim=n,
+            inputs=[previous, target, int(has_previous), self._mesh_views[0], self._capsules],
+            outputs=[state.positions, state.candidates, state.candidate_count],
+            device=dev,
+        )
+        substeps = self.substeps if has_previous else 1
+        displacement_scale = 1.0 / substeps if has_previous else 0.0
+        moving = [k for k, m in enumerate(state.mesh_moving) if m] if has_previous else []
+        for k in range(1, substeps + 1):
+            s = k / substeps if has_previous else 1.0
+            # Alternate the two BVHs of a moving mesh so that the step ends on the main one at s = 1.
+            view = (substeps - k) % 2
+            for m in moving:
+                end_bvh, start_bvh = (self.model.bvh[m], self.model.bvh_start[m])[:: 1 - 2 * view]
+                self._pose_bvh(start_bvh, m, (k - 1) / substeps)
+                self._pose_bvh(end_bvh, m, s)
+            wp.launch(
+                kc.pass1_substep,
+                dim=n,
+                inputs=[
+                    state.candidates, state.candidate_count, target, state.weight,
+                    1.0 / (substeps - k + 1), s, displacement_scale, int(not has_previous),
+                    self._mesh_views[view], self._capsules,
+                ],
+                outputs=[state.positions, state.flags, state.penetration],
+                device=dev,
+            )
+        return state.positions
+
+    def resolve_iterate(self, x_prev: wp.array, x_next: wp.array) -> None:
+        """Pass 2: resolve the move ``x_prev -> x_next`` of one solver iteration hard, in place on
+        ``x_next`` (vec3f or vec3d arrays of the skin on the pipeline's device).  Only launches a
+        kernel: no host synchronisation, no allocation, so it can sit inside a captured graph."""
+        if x_prev.dtype != x_next.dtype or x_prev.shape != (self.num_skin_points,) or x_next.shape != x_prev.shape:
+            raise ValueError(
+                f"resolve_iterate: expected two arrays of {self.num_skin_points} vec3 of one dtype, "
+                f"got {x_prev.shape} {x_prev.dtype} and {x_next.shape} {x_next.dtype}"
+            )
+        state = self.state
+        wp.launch(
+            kc.pass2_resolve,
+            dim=self.num_skin_points,
+            inputs=[x_prev, x_next, state.weight, self._mesh_views[0], self._capsules],
+            outputs=[state.flags, state.penetration],
+            device=self.device,
+        )
+
+    def frame_report(self) -> dict:
+        """This frame's collision statistics (reads the device counters back):
+
+        pass1_resolved / pass2_resolved: vertices moved by pass 1 / by pass 2; pinched: vertices no
+        sequential resolution could free (placed softly); max_penetration: deepest remaining intrusion
+        into a collider's thickness after the last collision pass; candidates: vertices the pass-1
+        broad phase sent to the narrow phase."""
+        state = self.state
+        state.report_counts.zero_()
+        state.report_deepest.zero_()
+        wp.launch(
+            kc.summarize,
+            dim=self.num_skin_points,
+            inputs=[state.flags, state.penetration],
+            outputs=[state.report_counts, state.report_deepest],
+            device=self.device,
+        )
+        counts = state.report_counts.numpy()
+        report = {
+            "pass1_resolved": int(counts[kc.REPORT_PASS1]),
+            "pass2_resolved": int(counts[kc.REPORT_PASS2]),
+            "pinched": int(counts[kc.REPORT_PINCHED]),
+            "max_penetration": float(state.report_deepest.numpy()[0]),
+            "candidates": int(state.candidate_count.numpy()[0]),
+        }
+        if report["pinched"]:
+            logger.warning(
+                "collisions at time %s: %d pinched vertices resolved softly (deepest remaining penetration %.3g)",
+                self._time, report["pinched"], report["max_penetration"],
+            )
+        return report

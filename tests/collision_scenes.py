@@ -1,0 +1,65 @@
+"""Generated collision scenes and an independent inside test (numpy only), shared by the
+tests/test_collision_*.py files."""
+
+import numpy as np
+import trimesh
+
+
+def grid_sheet(n=21, size=2.0):
+    """An n x n quad grid in the plane z = 0, centred on the origin: (points, counts, indices)."""
+    g = np.linspace(-0.5 * size, 0.5 * size, n)
+    x, y = np.meshgrid(g, g)
+    points = np.stack([x.ravel(), y.ravel(), np.zeros(n * n)], axis=1)
+    a = (np.arange(n - 1)[:, None] * n + np.arange(n - 1)[None, :]).ravel()
+    indices = np.stack([a, a + 1, a + n + 1, a + n], axis=1).ravel()
+    return points, np.full(len(a), 4), indices
+
+
+def tube(rings=16, segments=24, radius=1.0, length=3.0):
+    """An open cylinder of quads along x, centred on the origin: (points, counts, indices)."""
+    xs = np.linspace(-0.5 * length, 0.5 * length, rings)
+    phi = np.linspace(0.0, 2.0 * np.pi, segments, endpoint=False)
+    points = np.array([[x, radius * np.cos(p), radius * np.sin(p)] for x in xs for p in phi])
+    indices = []
+    for i in range(rings - 1):
+        for j in range(segments):
+            a, b = i * segments + j, i * segments + (j + 1) % segments
+            indices += [a, b, b + segments, a + segments]
+    return points, np.full(len(indices) // 4, 4), np.array(indices)
+
+
+def icosphere(radius=0.5, subdivisions=2):
+    m = trimesh.creation.icosphere(subdivisions=subdivisions, radius=radius)
+    return np.asarray(m.vertices, dtype=np.float64), np.asarray(m.faces, dtype=np.int64)
+
+
+def box(lower, upper):
+    lower, upper = np.asarray(lower, float), np.asarray(upper, float)
+    m = trimesh.creation.box(extents=upper - lower)
+    return np.asarray(m.vertices) + 0.5 * (lower + upper), np.asarray(m.faces, dtype=np.int64)
+
+
+def convex_depth(points, vertices, faces):
+    """Signed depth of each point inside a convex polytope given by its triangles: the smallest
+    distance to a face plane, positive inside.  Written from the face planes only (no Warp, no
+    winding assumption: each plane is oriented away from the centroid)."""
+    v0, v1, v2 = (vertices[faces[:, k]] for k in range(3))
+    normals = np.cross(v1 - v0, v2 - v0)
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+    centroid = vertices.mean(axis=0)
+    outward = np.sign(np.einsum("ij,ij->i", normals, v0 - centroid))[:, None] * normals
+    # distance below each plane (positive on the inner side), minimum over planes
+    below = np.einsum("fj,fj->f", outward, v0)[None, :] - points @ outward.T
+    return below.min(axis=1)
+
+
+def inscribed_radius(vertices, faces, center):
+    """Radius of the largest ball around ``center`` inside the convex polytope."""
+    return float(convex_depth(np.asarray(center, float)[None, :], vertices, faces)[0])
+
+
+def capsule_depth(points, a, b, radius):
+    """Depth of each point inside the capsule (a, b, radius), positive inside."""
+    ab = b - a
+    t = np.clip(((points - a) @ ab) / max(ab @ ab, 1e-300), 0.0, 1.0)
+    return radius - np.linalg.norm(points - (a + t[:, None] * ab), axis=1)
