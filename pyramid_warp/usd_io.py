@@ -317,7 +317,7 @@ class SkinSource:
             self._skin = _LinearBlendSkinner(self, skel_binding, reference_time)
         elif self.points_query.ValueMightBeTimeVarying():
             self.kind = "points"
-        elif UsdGeom.Xformable(prim).TransformMightBeTimeVarying():
+        elif _world_transform_might_vary(prim):
             self.kind = "xform"
         else:
             raise InputError(
@@ -440,6 +440,18 @@ class SkinSource:
         else:
             times = UsdGeom.Xformable(self.prim).GetTimeSamples()
         return (float(min(times)), float(max(times))) if times else None
+
+
+def _world_transform_might_vary(prim: Usd.Prim) -> bool:
+    """Whether the prim's local-to-world may change over time (its own ops or an ancestor's)."""
+    while prim and not prim.IsPseudoRoot():
+        xformable = UsdGeom.Xformable(prim)
+        if xformable and xformable.TransformMightBeTimeVarying():
+            return True
+        if xformable and xformable.GetResetXformStack():
+            return False
+        prim = prim.GetParent()
+    return False
 
 
 def _drop_faces(counts: np.ndarray, indices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

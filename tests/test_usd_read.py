@@ -105,6 +105,17 @@ def test_time_sampled_points_go_to_world_space_through_parents(tmp_path):
     assert np.abs(round_trip - local).max() < 1e-5
 
 
+def test_static_points_under_an_animated_parent_are_an_xform_input(tmp_path):
+    stage = usd_io.open_stage(write_sheet_stage(tmp_path / "s.usda", animate=False))
+    stage.SetEditTarget(stage.GetSessionLayer())
+    op = UsdGeom.Xformable(stage.GetPrimAtPath("/World")).AddTranslateOp()
+    op.Set(Gf.Vec3d(0, 0, 0), 1)
+    op.Set(Gf.Vec3d(3, 0, 0), 4)
+    (skin,) = usd_io.load_skins(stage, usd_io.select_skin_prims(stage), "cpu", 1)
+    assert skin.kind == "xform"
+    assert np.allclose(skin.world_points(4).numpy() - skin.world_points(1).numpy(), [3.0, 0.0, 0.0])
+
+
 def test_selection_by_role_by_path_and_errors(scene_dir):
     stage = usd_io.open_stage(scene_dir / "belly.usda")
     assert [str(p.GetPath()) for p in usd_io.select_skin_prims(stage)] == ["/Belly/Skin"]
