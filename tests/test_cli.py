@@ -133,6 +133,31 @@ def test_no_output_vertex_ends_inside_a_sphere_collider(scene_dir, tmp_path, sce
     assert entered > 0  # the input does cross the collider
 
 
+def test_no_output_vertex_ends_inside_a_mesh_collider(scene_dir, tmp_path):
+    report = pipeline.deform(pipeline.DeformOptions(input=scene_dir / "belly_mesh_collider.usda",
+                                                    output=tmp_path / "m.usdc", device="cpu"))
+    source, preview = Usd.Stage.Open(str(scene_dir / "belly_mesh_collider.usda")), Usd.Stage.Open(report["preview"])
+    pusher = UsdGeom.Mesh(source.GetPrimAtPath("/Belly/Pusher"))
+    triangles = np.asarray(pusher.GetFaceVertexIndicesAttr().Get()).reshape(-1, 3)
+    entered = 0
+    for t in range(1, 25):
+        corners = composed_world_points(source, "/Belly/Pusher", t)[triangles]
+        entered += int((_convex_depth(composed_world_points(source, "/Belly/Skin", t), corners) > 0).sum())
+        assert _convex_depth(composed_world_points(preview, "/Belly/Skin", t), corners).max() <= 1e-4, t
+    assert entered > 0
+
+
+def _convex_depth(points: np.ndarray, corners: np.ndarray) -> np.ndarray:
+    """Convex-plane inside test: how far each point lies behind every face plane of a convex
+    triangle mesh (``corners`` (F, 3, 3)); > 0 means inside."""
+    normals = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+    if np.dot(normals[0], corners[0, 0] - corners.reshape(-1, 3).mean(axis=0)) < 0:
+        normals = -normals  # wound inwards
+    offsets = np.einsum("fk,fk->f", normals, corners[:, 0])
+    return (offsets[None, :] - points @ normals.T).min(axis=1)
+
+
 def test_without_colliders_the_collision_module_is_never_needed(scene_dir, tmp_path, monkeypatch):
     monkeypatch.setitem(sys.modules, "pyramid_warp.collision", None)  # any import of it now fails
     report = pipeline.deform(pipeline.DeformOptions(input=scene_dir / "rigid.usda", output=tmp_path / "r.usdc",
