@@ -29,6 +29,7 @@ DEGENERACY_REASONS = {
     4: "coincident neighbours in the projection plane (zero projected distance)",
     8: "ill-conditioned mean-value weights (sum of |w| above the float32-safe bound)",
     16: "rest pose not reproduced by its own coordinates",
+    32: "non-manifold vertex (frozen by the non_manifold = 'freeze' policy)",
 }
 
 #: A weight vector whose absolute sum exceeds this amplifies float32 round-off beyond the 1e-6 rest
@@ -82,6 +83,7 @@ def compute_pyramid_coordinates(topology: Topology, rest_points, tolerance: floa
 
     degeneracy = np.zeros(n_pts, dtype=np.int32)
     degeneracy[valence < 3] |= 1
+    degeneracy[topology.non_manifold] = 32
     safe_valence = np.maximum(valence, 1)
 
     # Work relative to the vertex itself: exact for the cyclic sums, and it keeps far-from-origin

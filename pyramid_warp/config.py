@@ -9,6 +9,7 @@ from dataclasses import dataclass, fields
 SOLVERS = ("jacobi", "chebyshev")
 HEIGHT_MODES = ("absolute", "scale_safe")
 PRECISIONS = ("float32", "float64")
+NON_MANIFOLD_POLICIES = ("error", "freeze")
 
 
 @dataclass
@@ -45,6 +46,9 @@ class SolverConfig:
         pyramid_weight: weight of the pyramid-coordinate constraint (times the painted map).
         degenerate_tolerance: relative tolerance (to the local edge length) under which a vertex's
             ring counts as degenerate at bind time; such vertices are frozen to follow the input.
+        non_manifold: ``"error"`` rejects non-manifold meshes naming the vertices and edges;
+            ``"freeze"`` lets the vertices at non-manifold edges and bow-tie vertices follow the
+            input (reported with the frozen vertices).
 
     Art-directable constraints (each a weight multiplied by an optional painted per-vertex map)
         attract_weight: closeness to the animated input.
@@ -82,6 +86,7 @@ class SolverConfig:
     height_mode: str = "scale_safe"
     pyramid_weight: float = 1.0
     degenerate_tolerance: float = 1e-6
+    non_manifold: str = "error"
 
     attract_weight: float = 0.1
     stiffness: float = 0.0
@@ -125,6 +130,7 @@ class SolverConfig:
         need(self.height_mode in HEIGHT_MODES, "height_mode", f"must be one of {HEIGHT_MODES}")
         need(self.pyramid_weight >= 0.0, "pyramid_weight", "must be >= 0")
         need(0.0 < self.degenerate_tolerance < 1.0, "degenerate_tolerance", "must be in (0, 1)")
+        need(self.non_manifold in NON_MANIFOLD_POLICIES, "non_manifold", f"must be one of {NON_MANIFOLD_POLICIES}")
         need(self.attract_weight >= 0.0, "attract_weight", "must be >= 0")
         need(0.0 <= self.stiffness <= 1.0, "stiffness", "must be in [0, 1]")
         need(self.edge_strain_weight >= 0.0, "edge_strain_weight", "must be >= 0")

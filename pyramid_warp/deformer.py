@@ -24,7 +24,8 @@ class Deformer:
         device: Warp device, ``"cpu"`` or ``"cuda:N"``.
         up_axis: unit vector of "up" for gravity in dynamics.
 
-    Raises ``ValueError`` naming faces, edges or vertices for non-manifold or invalid meshes.
+    Raises ``ValueError`` naming faces, edges or vertices for invalid meshes, and for non-manifold
+    ones unless ``config.non_manifold == "freeze"``.
 
     With ``config.dynamics`` successive :meth:`solve` calls are successive frames: the deformer keeps
     positions and velocities (:meth:`reset` forgets them).
@@ -37,7 +38,8 @@ class Deformer:
         self.device = str(wp.get_device(device))
         self.model: Model = build_model(rest_points, face_vertex_counts, face_vertex_indices,
                                         precision=self.config.precision,
-                                        degenerate_tolerance=self.config.degenerate_tolerance, device=self.device)
+                                        degenerate_tolerance=self.config.degenerate_tolerance,
+                                        non_manifold=self.config.non_manifold, device=self.device)
         self.solver = PyramidSolver(self.model, self.config)
         up = np.asarray(up_axis, dtype=np.float64)
         self.up_axis = up / np.linalg.norm(up)

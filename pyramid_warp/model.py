@@ -62,7 +62,7 @@ class Model:
 
 
 def build_model(rest_points, face_vertex_counts, face_vertex_indices, *, precision: str = "float32",
-                degenerate_tolerance: float = 1e-6, device: str = "cpu") -> Model:
+                degenerate_tolerance: float = 1e-6, non_manifold: str = "error", device: str = "cpu") -> Model:
     """Bind: validate the mesh, order its rings, compute pyramid coordinates (float64) and upload them.
 
     Raises ``ValueError`` for invalid topology (naming faces, edges or vertices) and for rest points
@@ -74,7 +74,7 @@ def build_model(rest_points, face_vertex_counts, face_vertex_indices, *, precisi
     bad = np.flatnonzero(~np.isfinite(rest).all(axis=1))
     if bad.size:
         raise ValueError(f"rest point of vertex {int(bad[0])} is not finite: {rest[bad[0]].tolist()} ({bad.size} such vertices)")
-    topology = build_topology(len(rest), face_vertex_counts, face_vertex_indices)
+    topology = build_topology(len(rest), face_vertex_counts, face_vertex_indices, non_manifold)
     coords = compute_pyramid_coordinates(topology, rest, degenerate_tolerance)
 
     owner = np.repeat(np.arange(topology.num_points), topology.valence)

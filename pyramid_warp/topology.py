@@ -29,6 +29,8 @@ class Topology:
             boundary neighbour to the other.
         is_boundary: (N,) bool, the vertex lies on an open boundary.
         edges: (M, 2) int32 unique undirected edges, ``edges[:, 0] < edges[:, 1]``.
+        non_manifold: (N,) bool, vertices left without a ring by the ``"freeze"`` policy (an edge
+            shared by more than two faces or wound inconsistently, or faces forming more than one fan).
     """
 
     num_points: int
@@ -39,21 +41,29 @@ class Topology:
     ring_neighbors: np.ndarray
     is_boundary: np.ndarray
     edges: np.ndarray
+    non_manifold: np.ndarray
 
     @property
     def valence(self) -> np.ndarray:
         return np.diff(self.ring_offsets)
 
 
-def build_topology(num_points: int, face_vertex_counts, face_vertex_indices) -> Topology:
+NON_MANIFOLD_POLICIES = ("error", "freeze")
+
+
+def build_topology(num_points: int, face_vertex_counts, face_vertex_indices, non_manifold: str = "error") -> Topology:
     """Validate a polygon mesh and build its ordered one-rings.
 
     Raises ``ValueError`` naming the offending face, edge or vertex indices for: faces with fewer than
-    three vertices or a repeated vertex, indices out of range, non-manifold edges (shared by more than
-    two faces), inconsistently wound neighbouring faces, and non-manifold ("bow-tie") vertices whose
-    faces form more than one fan.  Vertices used by no face are allowed: they get an empty ring (and
-    the solver freezes them to follow the input).
+    three vertices or a repeated vertex, and indices out of range.  Non-manifold edges (shared by
+    more than two faces), inconsistently wound neighbouring faces and non-manifold ("bow-tie")
+    vertices whose faces form more than one fan follow ``non_manifold``: ``"error"`` raises naming
+    them, ``"freeze"`` leaves the vertices involved without a ring (the solver then freezes them to
+    follow the input) and lists them in ``Topology.non_manifold``.  Vertices used by no face are
+    allowed: they get an empty ring.
     """
+    if non_manifold not in NON_MANIFOLD_POLICIES:
+        raise ValueError(f"non_manifold policy {non_manifold!r} is not one of {NON_MANIFOLD_POLICIES}")
     counts = np.asarray(face_vertex_counts, dtype=np.int64).ravel()
     indices = np.asarray(face_vertex_indices, dtype=np.int64).ravel()
     num_points = int(num_points)
@@ -68,8 +78,9 @@ def build_topology(num_points: int, face_vertex_counts, face_vertex_indices) -> 
     next_vertex = indices[nxt]
     prev_vertex = indices[prv]
 
-    _check_manifold_edges(vertex, next_vertex, face_of_corner)
-    ring_offsets, ring_neighbors, is_boundary = _order_rings(num_points, vertex, next_vertex, prev_vertex)
+    bad_edge_vertices = _non_manifold_edges(vertex, next_vertex, face_of_corner, raise_error=non_manifold == "error")
+    ring_offsets, ring_neighbors, is_boundary, bad = _order_rings(
+        num_points, vertex, next_vertex, prev_vertex, bad_edge_vertices, raise_error=non_manifold == "error")
 
     edge_pairs = np.sort(np.stack([vertex, next_vertex], axis=1), axis=1)
     edges = np.unique(edge_pairs, axis=0).astype(np.int32)
@@ -83,6 +94,7 @@ def build_topology(num_points: int, face_vertex_counts, face_vertex_indices) -> 
         ring_neighbors=ring_neighbors,
         is_boundary=is_boundary,
         edges=edges,
+        non_manifold=bad,
     )
 
 
@@ -119,13 +131,18 @@ def _validate_faces(num_points: int, counts: np.ndarray, indices: np.ndarray) ->
         raise ValueError(f"faces {faces[:10].tolist()} use the same vertex twice")
 
 
-def _check_manifold_edges(vertex: np.ndarray, next_vertex: np.ndarray, face_of_corner: np.ndarray) -> None:
+def _non_manifold_edges(vertex: np.ndarray, next_vertex: np.ndarray, face_of_corner: np.ndarray,
+                        raise_error: bool) -> np.ndarray:
     """Each directed half-edge may exist once; a second copy means an edge shared by more than two
-    faces, or two neighbouring faces wound in opposite directions."""
+    faces, or two neighbouring faces wound in opposite directions.  Returns the vertices at such
+    edges (or raises naming the first edge)."""
     key = vertex * (np.int64(vertex.max()) + 1) + next_vertex
     order = np.argsort(key, kind="stable")
     sorted_key = key[order]
     dup = np.flatnonzero(sorted_key[1:] == sorted_key[:-1])
+    if dup.size and not raise_error:
+        corners = order[np.concatenate([dup, dup + 1])]
+        return np.unique(np.concatenate([vertex[corners], next_vertex[corners]]))
     if dup.size:
         c0, c1 = order[dup[0]], order[dup[0] + 1]
         a, b = int(vertex[c0]), int(next_vertex[c0])
@@ -136,10 +153,15 @@ def _check_manifold_edges(vertex: np.ndarray, next_vertex: np.ndarray, face_of_c
             reason = f"is shared by {len(faces)} faces {faces[:10]} (non-manifold edge)"
         else:
             reason = f"is traversed in the same direction by faces {int(face_of_corner[c0])} and {int(face_of_corner[c1])} (inconsistent winding or non-manifold edge)"
-        raise ValueError(f"edge ({a}, {b}) {reason}")
+        raise ValueError(f"edge ({a}, {b}) {reason}; {dup.size} such edges ({FREEZE_HINT})")
+    return np.zeros(0, dtype=np.int64)
 
 
-def _order_rings(num_points: int, vertex: np.ndarray, next_vertex: np.ndarray, prev_vertex: np.ndarray):
+FREEZE_HINT = "set the non_manifold setting to 'freeze' to let such vertices follow the input"
+
+
+def _order_rings(num_points: int, vertex: np.ndarray, next_vertex: np.ndarray, prev_vertex: np.ndarray,
+                 bad_edge_vertices: np.ndarray, raise_error: bool):
     """Order each vertex's neighbours by walking its corners face to face.
 
     Corner c sits at ``vertex[c]`` between its outgoing neighbour ``next_vertex[c]`` and incoming
@@ -187,20 +209,25 @@ def _order_rings(num_points: int, vertex: np.ndarray, next_vertex: np.ndarray, p
 
     heads_per_vertex = np.bincount(vertex[head], minlength=num_points)
     bowtie = np.flatnonzero(heads_per_vertex > 1)
-    if bowtie.size:
-        raise ValueError(f"vertices {bowtie[:10].tolist()} are non-manifold: their faces form more than one fan")
+    if bowtie.size and raise_error:
+        raise ValueError(f"vertices {bowtie[:10].tolist()} are non-manifold: their faces form more than one fan; "
+                         f"{bowtie.size} such vertices ({FREEZE_HINT})")
+    bad = np.zeros(num_points, dtype=bool)
+    bad[bowtie] = True
+    bad[bad_edge_vertices] = True
 
-    corners_per_vertex = np.bincount(vertex, minlength=num_points)
+    good = ~bad[vertex]
+    corners_per_vertex = np.bincount(vertex[good], minlength=num_points)
     is_boundary = np.zeros(num_points, dtype=bool)
-    is_boundary[vertex[head & (predecessor < 0)]] = True
+    is_boundary[vertex[head & (predecessor < 0) & good]] = True
     valence = corners_per_vertex + is_boundary  # an open fan of m faces has m + 1 neighbours
     ring_offsets = np.concatenate(([0], np.cumsum(valence))).astype(np.int32)
     ring_neighbors = np.empty(int(ring_offsets[-1]), dtype=np.int32)
-    ring_neighbors[ring_offsets[vertex] + rank] = next_vertex
+    ring_neighbors[ring_offsets[vertex[good]] + rank[good]] = next_vertex[good]
     # The open fan ends at the incoming neighbour of its last corner.
-    last = np.flatnonzero(successor < 0)
+    last = np.flatnonzero((successor < 0) & good)
     ring_neighbors[ring_offsets[vertex[last]] + rank[last] + 1] = prev_vertex[last]
-    return ring_offsets, ring_neighbors, is_boundary
+    return ring_offsets, ring_neighbors, is_boundary, bad
 
 
 def _reaches_end(successor: np.ndarray, rounds: int) -> np.ndarray:

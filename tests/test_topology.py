@@ -59,3 +59,33 @@ def test_invalid_meshes_name_the_offending_elements(counts, indices, message):
 def test_unused_vertices_get_empty_rings():
     topo = pw.build_topology(4, [3], [0, 1, 2])
     assert topo.valence.tolist() == [2, 2, 2, 0]
+
+
+def test_freeze_policy_leaves_non_manifold_vertices_without_a_ring():
+    # Two triangle fans sharing vertex 0 (a bow-tie) plus a fin: edge (5, 6) shared by three faces.
+    counts = [3, 3, 3, 3, 3]
+    indices = [0, 1, 2, 0, 3, 4, 5, 6, 7, 6, 5, 8, 5, 6, 9]
+    topo = pw.build_topology(10, counts, indices, non_manifold="freeze")
+    assert np.flatnonzero(topo.non_manifold).tolist() == [0, 5, 6]
+    assert topo.valence[[0, 5, 6]].tolist() == [0, 0, 0]
+    assert topo.valence[[1, 2, 3, 4]].tolist() == [2, 2, 2, 2]
+    with pytest.raises(ValueError, match="freeze"):
+        pw.build_topology(10, counts, indices)
+
+
+def test_frozen_non_manifold_vertices_follow_the_input():
+    points, counts, indices = meshes.icosphere(2)
+    # Glue a second sphere to the first at one vertex: a bow-tie vertex in a closed mesh.
+    other = points + np.array([2.0, 0.0, 0.0])
+    shared = np.argmax(points[:, 0])
+    joined_points = np.concatenate([points, other])
+    second = indices + len(points)
+    target = np.argmin(other[:, 0]) + len(points)
+    second[second == target] = shared
+    config = pw.SolverConfig(non_manifold="freeze", iterations=30)
+    d = pw.Deformer(joined_points, np.concatenate([counts, counts]), np.concatenate([indices, second]), config=config)
+    assert shared in d.stats.frozen_vertices
+    pose = joined_points * 1.05
+    out = d.solve(pose)
+    np.testing.assert_allclose(out[shared], pose[shared], atol=1e-6)
+    assert np.isfinite(out).all()
