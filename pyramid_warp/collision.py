@@ -294,18 +294,19 @@ def _uniform_scale(matrix: np.ndarray, path, time) -> float:
 
 
 def _usd_mesh_collider(prim, reference_time, settings: dict) -> MeshCollider:
-    from pxr import UsdGeom
+    from pxr import UsdGeom, Vt
 
     path = str(prim.GetPath())
     mesh = UsdGeom.Mesh(prim)
     counts_attr, indices_attr = mesh.GetFaceVertexCountsAttr(), mesh.GetFaceVertexIndicesAttr()
     points_attr = mesh.GetPointsAttr()
-    counts = np.asarray(counts_attr.Get(reference_time) or [], np.int64)
-    indices = np.asarray(indices_attr.Get(reference_time) or [], np.int64)
+    counts_vt = counts_attr.Get(reference_time) or Vt.IntArray()
+    indices_vt = indices_attr.Get(reference_time) or Vt.IntArray()
+    counts, indices = np.asarray(counts_vt, np.int64), np.asarray(indices_vt, np.int64)
     reference_points = points_attr.Get(reference_time)
     if reference_points is None or len(reference_points) == 0:
         raise ValueError(f"collider {path}: mesh has no points at time {reference_time}")
-    ok, reason = UsdGeom.Mesh.ValidateTopology(indices, counts, len(reference_points))
+    ok, reason = UsdGeom.Mesh.ValidateTopology(indices_vt, counts_vt, len(reference_points))
     if not ok:
         raise ValueError(f"collider {path}: invalid mesh topology: {reason}")
     holes = mesh.GetHoleIndicesAttr().Get(reference_time) or []

@@ -1,0 +1,158 @@
+"""Pass 2 (inside the solve): the iterate segment test standalone, through pw.Deformer, and the
+"no colliders, no collision work" rule."""
+
+import numpy as np
+import pytest
+import warp as wp
+
+import pyramid_warp as pw
+from collision_scenes import box, convex_depth, grid_sheet, icosphere
+from pyramid_warp.collision import CapsuleCollider, CollisionPipeline, MeshCollider, SphereCollider
+from pyramid_warp.kernels import collision as collision_kernels
+
+THICKNESS = 0.01
+
+
+def open_plate():
+    """An open square plate [-1, 1]^2 in z = 0 (4 triangles around a centre point)."""
+    points = np.array([[-1.0, -1.0, 0.0], [1.0, -1.0, 0.0], [1.0, 1.0, 0.0], [-1.0, 1.0, 0.0], [0.0, 0.0, 0.0]])
+    return MeshCollider(np.array([[0, 1, 4], [1, 2, 4], [2, 3, 4], [3, 0, 4]]), points, thickness=THICKNESS)
+
+
+# (x_prev, x_next, expected x_next after pass 2)
+PLATE_CASES = [
+    ([0.1, 0.2, 0.10], [0.15, 0.2, -0.10], [0.15, 0.2, THICKNESS]),  # crosses from the front
+    ([0.3, -0.4, -0.1], [0.3, -0.4, 0.20], [0.3, -0.4, -THICKNESS]),  # crosses from the back: stays back
+    ([0.2, 0.3, 0.10], [0.2, 0.3, 0.0], [0.2, 0.3, THICKNESS]),  # ends exactly on the face
+    ([0.2, 0.5, 0.10], [0.2, 0.5, 0.004], [0.2, 0.5, THICKNESS]),  # ends inside the thickness
+    ([-0.5, 0.5, -0.002], [-0.5, 0.5, -0.003], [-0.5, 0.5, -THICKNESS]),  # rests inside, back side
+    ([0.4, 0.4, 0.5], [0.4, 0.4, 0.3], [0.4, 0.4, 0.3]),  # far: untouched
+    ([1.5, 0.0, 0.1], [1.5, 0.0, -0.1], [1.5, 0.0, -0.1]),  # beside the plate: untouched
+]
+
+
+@pytest.mark.parametrize("vec", [wp.vec3f, wp.vec3d])
+def test_pass2_resolves_iterate_segments_against_an_open_plate(vec):
+    x_prev = np.array([c[0] for c in PLATE_CASES])
+    x_next = np.array([c[1] for c in PLATE_CASES])
+    expected = np.array([c[2] for c in PLATE_CASES])
+    pipeline = CollisionPipeline([open_plate()], len(x_prev))
+    pipeline.begin_frame(None, 0.0)
+    prev_wp, next_wp = wp.array(x_prev, dtype=vec), wp.array(x_next, dtype=vec)
+    pipeline.resolve_iterate(prev_wp, next_wp)
+    out = next_wp.numpy()
+    np.testing.assert_allclose(out, expected, atol=2e-7)
+    # vertices that touch nothing keep their value bit for bit (float64 stays float64)
+    np.testing.assert_array_equal(out[5:], x_next[5:].astype(out.dtype))
+    report = pipeline.frame_report()
+    assert report["pass2_resolved"] == 5 and report["pinched"] == 0
+    assert report["max_penetration"] < 1e-3 * THICKNESS
+
+
+def test_pass2_closed_box_pushes_out_along_the_crossed_face():
+    vertices, faces = box([-0.5, -0.5, -0.5], [0.5, 0.5, 0.5])
+    collider = MeshCollider(faces, vertices, thickness=THICKNESS)
+    assert collider.closed
+    x_prev = np.array([[0.1, 0.2, 0.9], [0.9, 0.0, 0.1], [0.1, 0.1, 0.6]])
+    x_next = np.array([[0.1, 0.2, 0.3], [0.2, 0.0, 0.1], [0.1, 0.1, 0.505]])
+    pipeline = CollisionPipeline([collider], 3)
+    pipeline.begin_frame(None, 0.0)
+    result = wp.array(x_next, dtype=wp.vec3)
+    pipeline.resolve_iterate(wp.array(x_prev, dtype=wp.vec3), result)
+    np.testing.assert_allclose(result.numpy(), [[0.1, 0.2, 0.51], [0.51, 0.0, 0.1], [0.1, 0.1, 0.51]], atol=1e-6)
+
+
+def test_pass2_only_launches_one_kernel_and_never_reads_back(monkeypatch):
+    """What lets the solver capture its loop in a CUDA graph: one launch, no host synchronisation."""
+    pipeline = CollisionPipeline([open_plate(), SphereCollider([0.0, 0.0, 2.0], 0.5)], len(PLATE_CASES))
+    pipeline.begin_frame(None, 0.0)
+    x_prev = wp.array([c[0] for c in PLATE_CASES], dtype=wp.vec3)
+    x_next = wp.array([c[1] for c in PLATE_CASES], dtype=wp.vec3)
+    launched = []
+    real_launch = wp.launch
+    monkeypatch.setattr(wp, "launch", lambda kernel, *a, **k: (launched.append(kernel.key), real_launch(kernel, *a, **k)))
+
+    def no_sync(self, *args, **kwargs):
+        raise AssertionError("host read-back inside resolve_iterate")
+
+    monkeypatch.setattr(wp.array, "numpy", no_sync)
+    monkeypatch.setattr(wp, "synchronize", no_sync)
+    monkeypatch.setattr(wp, "zeros", no_sync)
+    monkeypatch.setattr(wp, "empty", no_sync)
+    pipeline.resolve_iterate(x_prev, x_next)
+    assert launched == ["pass2_resolve"]
+
+
+def sheet_and_sphere_frames(precision):
+    """A 25 x 25 sheet pushed 0.3 deep by a descending sphere, through the Deformer with both passes."""
+    sheet, counts, indices = grid_sheet(25, 2.0)
+    vertices, faces = icosphere(0.4, 3)
+    centers = {f: np.array([0.02, -0.03, 0.55 - 0.1 * f]) for f in range(6)}
+    collider = MeshCollider(faces, lambda t: vertices + centers[int(t)], thickness=0.02)
+    deformer = pw.Deformer(sheet, counts, indices, config=pw.SolverConfig(iterations=20, precision=precision))
+    pipeline = CollisionPipeline([collider], len(sheet))
+    previous, outputs, reports = None, [], []
+    for f in range(6):
+        pipeline.begin_frame(None if f == 0 else f - 1, f)
+        resolved = pipeline.resolve_input(previous, sheet)
+        out = deformer.solve(resolved, contacts=pipeline)
+        previous = out
+        outputs.append(out)
+        reports.append(pipeline.frame_report())
+    return sheet, vertices, faces, centers, outputs, reports
+
+
+@pytest.mark.parametrize("precision", ["float32", "float64"])
+def test_deformer_with_both_passes_wraps_the_sheet_around_the_collider(precision):
+    sheet, vertices, faces, centers, outputs, reports = sheet_and_sphere_frames(precision)
+    for f, out in enumerate(outputs):
+        assert np.isfinite(out).all()
+        assert convex_depth(out, vertices + centers[f], faces).max() < -0.02 * (1.0 - 1e-3), f"frame {f}"
+        assert reports[f]["max_penetration"] < 1e-3 * 0.02
+    assert reports[-1]["pass2_resolved"] > 20  # the solver's iterates push into the sphere and get resolved
+    final = outputs[-1]
+    radial = np.linalg.norm(sheet[:, :2] - centers[5][:2], axis=1)
+    # soft: the dent spreads a little beyond the contact disc (radius ~0.37) and fades out
+    assert final[(radial > 0.45) & (radial < 0.55), 2].min() < -0.01
+    assert np.abs(final[radial > 0.85] - sheet[radial > 0.85]).max() < 0.01
+    assert final[:, 2].min() < -0.3
+
+
+def test_without_colliders_the_deformer_launches_no_collision_kernel(monkeypatch):
+    sheet, counts, indices = grid_sheet(6, 1.0)
+    deformer = pw.Deformer(sheet, counts, indices, config=pw.SolverConfig(iterations=5))
+    modules = []
+    real_launch = wp.launch
+    monkeypatch.setattr(wp, "launch", lambda kernel, *a, **k: (modules.append(kernel.module.name), real_launch(kernel, *a, **k)))
+    deformer.solve(sheet + [0.0, 0.0, 0.1])
+    assert modules and collision_kernels.__name__ not in modules
+    with pytest.raises(ValueError, match="at least one collider"):
+        CollisionPipeline([], len(sheet))
+
+
+def test_bvhs_are_built_only_for_mesh_colliders_and_a_second_one_only_when_they_move(monkeypatch):
+    built = []
+    real_mesh = wp.Mesh
+
+    def counting_mesh(*args, **kwargs):
+        built.append(kwargs["points"].shape[0])
+        return real_mesh(*args, **kwargs)
+
+    monkeypatch.setattr(wp, "Mesh", counting_mesh)
+    sheet, _, _ = grid_sheet(5, 1.0)
+    analytic = CollisionPipeline([SphereCollider([0.0, 0.0, 0.0], 0.2), CapsuleCollider([[0, 0, 0], [1, 0, 0]], 0.1)], len(sheet))
+    for f in range(3):
+        analytic.begin_frame(None if f == 0 else f - 1, f)
+        analytic.resolve_input(None, sheet)
+    assert built == []
+
+    vertices, faces = icosphere(0.2, 1)
+    still = MeshCollider(faces, vertices + [0.0, 0.0, 1.0])
+    moving = MeshCollider(faces, lambda t: vertices + [0.0, 0.0, 0.5 - 0.1 * t])
+    pipeline = CollisionPipeline([still, moving], len(sheet))
+    assert built == [len(vertices)] * 2
+    previous = None
+    for f in range(3):
+        pipeline.begin_frame(None if f == 0 else f - 1, f)
+        previous = pipeline.resolve_input(previous, sheet).numpy()
+    assert built == [len(vertices)] * 3  # one more, for the moving collider's substep starts
