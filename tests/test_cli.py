@@ -62,11 +62,14 @@ def test_zero_iterations_reproduce_real_characters(tmp_path, name, frames):
     out = tmp_path / "character.usdc"
     before = file_hash(source)
     assert main(["deform", str(source), "-o", str(out), "--mesh", mesh, "--iterations", "0", "--quiet",
-                 "--device", "cpu"]) == 0
+                 "--set", "non_manifold=freeze", "--device", "cpu"]) == 0  # CesiumMan has bow-tie vertices
     preview = out.with_name("character.preview.usda")
     assert _max_error_over_frames(source, preview, mesh, frames) <= 1e-5
     assert skinned_prim_paths(Usd.Stage.Open(str(preview))) == []
-    assert validation_errors(Usd.Stage.Open(str(preview))) == []
+    # The composed preview adds no validation error to those of the input itself (CesiumMan's
+    # material has one), and the delta layer alone has none.
+    assert set(validation_errors(Usd.Stage.Open(str(preview)))) <= set(validation_errors(Usd.Stage.Open(str(source))))
+    assert validation_errors(Usd.Stage.Open(str(out))) == []
     assert file_hash(source) == before
 
 
