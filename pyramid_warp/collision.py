@@ -532,6 +532,8 @@ class CollisionPipeline:
         self.num_skin_points = int(num_skin_points)
         self.model = CollisionModel(colliders, device)
         self.device = self.model.device
+        # Loaded now, so that the first resolve_iterate never compiles or loads inside a graph capture.
+        wp.load_module(kc, device=self.device)
         self.state = CollisionState(self.model, self.num_skin_points)
         self._mesh_views, self._capsules = self._collider_structs()
         self._bvh_pose: dict[int, float] = {}  # id(wp.Mesh) -> frame parameter its points hold
