@@ -538,7 +538,6 @@ class CollisionPipeline:
         self._mesh_views, self._capsules = self._collider_structs()
         self._bvh_pose: dict[int, float] = {}  # id(wp.Mesh) -> frame parameter its points hold
         self._poses: dict[int, tuple] = {}  # collider index -> (time, pose), reused when time_prev repeats
-        self._time_prev = None
         self._time = None
         self._frame_started = False
 
@@ -648,7 +647,7 @@ class CollisionPipeline:
         state.flags.zero_()
         state.penetration.zero_()
         state.candidate_count.zero_()
-        self._time_prev, self._time = time_prev, time
+        self._time = time
         self._frame_started = True
 
     def _skin_points(self, points, staging: wp.array, what: str) -> wp.array:

@@ -77,7 +77,8 @@ def test_reads_spheres_capsules_cubes_and_animated_meshes_in_world_space():
 
     assert block.closed and len(block.triangles) == 12
     corners = block.points_at(0.0)
-    np.testing.assert_allclose(corners.min(0), [-1, 4, -1]) and np.testing.assert_allclose(corners.max(0), [1, 6, 1])
+    np.testing.assert_allclose(corners.min(0), [-1, 4, -1])
+    np.testing.assert_allclose(corners.max(0), [1, 6, 1])
 
 
 def test_pipeline_from_stage_pushes_a_point_out_of_the_moving_ball():
