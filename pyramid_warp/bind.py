@@ -30,6 +30,7 @@ DEGENERACY_REASONS = {
     8: "ill-conditioned mean-value weights (sum of |w| above the float32-safe bound)",
     16: "rest pose not reproduced by its own coordinates",
     32: "non-manifold vertex (frozen by the non_manifold = 'freeze' policy)",
+    64: "unstable under the pyramid iteration (bind-time stability probe)",
 }
 
 #: A weight vector whose absolute sum exceeds this amplifies float32 round-off beyond the 1e-6 rest
@@ -64,6 +65,11 @@ class PyramidCoordinates:
 
     def frozen_ids(self) -> np.ndarray:
         return np.flatnonzero(self.degeneracy)
+
+    def frozen_reasons(self) -> dict[str, int]:
+        """How many vertices are frozen for each reason of :data:`DEGENERACY_REASONS`."""
+        return {text: int(np.count_nonzero(self.degeneracy & bit)) for bit, text in DEGENERACY_REASONS.items()
+                if np.any(self.degeneracy & bit)}
 
 
 def compute_pyramid_coordinates(topology: Topology, rest_points, tolerance: float = 1e-6) -> PyramidCoordinates:

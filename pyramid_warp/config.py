@@ -43,9 +43,12 @@ class SolverConfig:
     Pyramid coordinates
         height_mode: ``"absolute"`` (signed height, StretchMesh's default; rigid invariant) or
             ``"scale_safe"`` (per-edge slopes; invariant under similarity transforms).
-        pyramid_weight: weight of the pyramid-coordinate constraint (times the painted map).
+        pyramid_weight: weight of the pyramid-coordinate constraint.
         degenerate_tolerance: relative tolerance (to the local edge length) under which a vertex's
             ring counts as degenerate at bind time; such vertices are frozen to follow the input.
+        stability_probe: at bind, run the pure pyramid iteration from the rest pose plus a tiny
+            perturbation and freeze the vertices where it grows (extrapolating concave fans, steep
+            spikes): the StretchMesh iteration is not a contraction on every real mesh.
         non_manifold: ``"error"`` rejects non-manifold meshes naming the vertices and edges;
             ``"freeze"`` lets the vertices at non-manifold edges and bow-tie vertices follow the
             input (reported with the frozen vertices).
@@ -87,6 +90,7 @@ class SolverConfig:
     pyramid_weight: float = 1.0
     degenerate_tolerance: float = 1e-6
     non_manifold: str = "error"
+    stability_probe: bool = True
 
     attract_weight: float = 0.1
     stiffness: float = 0.0

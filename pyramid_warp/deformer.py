@@ -7,10 +7,13 @@ import warp as wp
 
 from .config import SolverConfig
 from .kernels import pyramid as K
+from .bind import DEGENERACY_REASONS
 from .model import Model, build_model
 from .solver import ConstraintWeights, PyramidSolver, SolveStats
 
 __all__ = ["Deformer", "SolveStats"]
+
+UNSTABLE_BIT = next(bit for bit, text in DEGENERACY_REASONS.items() if text.startswith("unstable"))
 
 
 class Deformer:
@@ -41,6 +44,8 @@ class Deformer:
                                         degenerate_tolerance=self.config.degenerate_tolerance,
                                         non_manifold=self.config.non_manifold, device=self.device)
         self.solver = PyramidSolver(self.model, self.config)
+        if self.config.stability_probe:
+            self.model.coords.degeneracy[self.solver.find_unstable_vertices()] |= UNSTABLE_BIT
         up = np.asarray(up_axis, dtype=np.float64)
         self.up_axis = up / np.linalg.norm(up)
         self.stats = SolveStats(frozen_vertices=self.model.coords.frozen_ids())
@@ -50,6 +55,10 @@ class Deformer:
     @property
     def num_points(self) -> int:
         return self.model.num_points
+
+    def frozen_reasons(self) -> dict[str, int]:
+        """How many vertices are frozen (follow the input) for each reason."""
+        return self.model.coords.frozen_reasons()
 
     def reset(self) -> None:
         """Forget the dynamics history (the next solve starts at rest velocity from its input)."""

@@ -24,6 +24,13 @@ RHO_PROBE_ITERATIONS = 96
 PROBE_AMPLITUDE = 0.1
 #: The probe's decay is read only while the update norm is above this fraction of its start.
 PROBE_FLOOR = {"float32": 1e-4, "float64": 1e-10}
+#: Stability probe: iterations per round, perturbation (in mean edge lengths), the growth of the
+#: largest deviation over the perturbation's largest value that counts as unstable, and a bound on
+#: the rounds (each freezes the vertices at the centre of the growing modes).
+STABILITY_ITERATIONS = 64
+STABILITY_AMPLITUDE = 1e-3
+STABILITY_GROWTH = 4.0
+STABILITY_ROUNDS = 24
 #: Relative residual below which growth is round-off noise, not divergence.
 RESIDUAL_FLOOR = {"float32": 1e-6, "float64": 1e-14}
 #: Upper bound for rho: omega_inf <= 1.94 (solvers.md §1.8: err low, clamp near 0.9995).
@@ -219,6 +226,49 @@ class PyramidSolver:
         rho = float(np.clip(rho - self.config.rho_margin, 0.0, RHO_MAX))
         self._rho_cache[key] = rho
         return rho
+
+    def find_unstable_vertices(self) -> np.ndarray:
+        """Vertices whose pyramid reconstruction makes the plain iteration grow (a real mesh's
+        concave boundary fans and steep spikes can give the linearised sweep eigenvalues above 1).
+
+        Rounds of the pure pyramid iteration (no attraction, so stability never depends on painted
+        weights) run from the rest pose plus a random perturbation; while the largest deviation grows
+        beyond ``STABILITY_GROWTH`` times the largest perturbation, the vertices carrying the growth
+        (deviation above a quarter of the largest) are locked and the round repeats.  Returns the
+        boolean mask of vertices to freeze."""
+        model = self.model
+        n = model.num_points
+        lengths = model.coords.edge_length[model.coords.edge_length > 0]
+        if n == 0 or lengths.size == 0:
+            return np.zeros(n, dtype=bool)
+        amplitude = STABILITY_AMPLITUDE * float(np.mean(lengths))
+        rng = np.random.default_rng(2024)
+        frozen = model.coords.frozen
+        unstable = np.zeros(n, dtype=bool)
+        rest = model.rest_points_device
+        start = wp.empty_like(rest)
+        saved = self._weights
+        for _ in range(STABILITY_ROUNDS):
+            locked = frozen | unstable
+            self._weights = None
+            self.set_weights(ConstraintWeights(pyramid=np.where(locked, 0.0, 1.0), attract=np.zeros(n), stiffness=np.zeros(n),
+                                               locked=locked, inertia=None, edge=None))
+            noise = rng.uniform(-amplitude, amplitude, size=(n, 3))
+            noise[locked] = 0.0
+            start.assign((model.rest_points + noise).astype(model.numpy_dtype))
+            self._start_iteration(rest, start, 0.0, 1.0, STABILITY_ITERATIONS, False)
+            for k in range(STABILITY_ITERATIONS):
+                self._launch_iteration(k, False, 1e30, 0.0, rest, rest, self._residuals_probe, self._energies_probe)
+            deviation = np.linalg.norm(self._x[STABILITY_ITERATIONS % 3].numpy().astype(np.float64) - model.rest_points, axis=1)
+            worst = float(np.nanmax(deviation)) if np.any(np.isfinite(deviation)) else np.inf
+            growing = ~np.isfinite(deviation) | (deviation > 0.25 * worst)
+            if np.isfinite(worst) and worst <= STABILITY_GROWTH * amplitude * np.sqrt(3.0):
+                break
+            unstable |= growing & ~locked
+        self._weights = None
+        if saved is not None:
+            self.set_weights(saved)
+        return unstable
 
     # ------------------------------------------------------------------ launches
     def _check_iterations(self, iterations: int) -> np.ndarray:

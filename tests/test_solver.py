@@ -1,6 +1,8 @@
 """The solver's numerical contract: rest reproduction, invariances, convergence, the reference
 implementation, the safeguard and the extremes."""
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -331,3 +333,46 @@ def test_dynamics_overshoot_and_settle():
     assert offsets[5] < -1e-3  # lags behind while the input moves
     assert offsets[10:30].max() > 1e-3  # overshoots after the input stops
     assert abs(offsets[-1]) < 0.1 * offsets[10:30].max()  # and settles
+
+
+# ----------------------------------------------------------------------------- real characters
+
+ASSETS = Path(__file__).resolve().parents[2] / "shared" / "assets" / "usd-wg"
+
+
+def elephant_mesh():
+    from pxr import Usd, UsdGeom
+
+    path = ASSETS / "SoC-ElephantWithMonochord.usdc"
+    if not path.is_file():
+        pytest.skip(f"{path} not available")
+    stage = Usd.Stage.Open(str(path))  # keep the stage alive while its prims are read
+    mesh = UsdGeom.Mesh(stage.GetPrimAtPath("/SoC_ElephantWithMonochord/Object/Elefant/Elefant1"))
+    return (np.array(mesh.GetPointsAttr().Get(), dtype=np.float64), np.array(mesh.GetFaceVertexCountsAttr().Get()),
+            np.array(mesh.GetFaceVertexIndicesAttr().Get()))
+
+
+def test_stability_probe_freezes_the_vertices_that_make_a_real_mesh_blow_up():
+    # The elephant's concave boundary fans extrapolate (|w| sums near 11): the pure StretchMesh
+    # iteration grows from round-off at rest by 1e100 in 300 sweeps.  The bind-time probe freezes them.
+    points, counts, indices = elephant_mesh()
+    noise = np.random.default_rng(5).normal(size=points.shape) * 1e-6 * meshes.diagonal(points)
+    growth = {}
+    for probe in (False, True):
+        d = pw.Deformer(points, counts, indices, config=pw.SolverConfig(
+            solver="jacobi", iterations=300, attract_weight=0.0, check_interval=0, stability_probe=probe, precision="float64"))
+        growth[probe] = np.abs(d.solve(points + noise) - points).max() / np.abs(noise).max()
+        if probe:
+            reasons = d.frozen_reasons()
+    assert growth[False] > 1e6
+    assert growth[True] < 1e3
+    assert reasons["unstable under the pyramid iteration (bind-time stability probe)"] < 0.2 * len(points)
+
+
+def test_real_mesh_converges_with_default_attraction():
+    points, counts, indices = elephant_mesh()
+    pose = points * np.array([1.0, 1.15, 0.9]) + 0.01 * np.sin(40.0 * points[:, [1, 2, 0]])
+    d = pw.Deformer(points, counts, indices, config=pw.SolverConfig(iterations=200))
+    out = d.solve(pose)
+    assert d.stats.rollbacks == 0 and np.isfinite(out).all()
+    assert iterations_to(d.stats, 1e-3) is not None
