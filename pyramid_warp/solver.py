@@ -35,8 +35,11 @@ STABILITY_ROUNDS = 24
 RESIDUAL_FLOOR = {"float32": 1e-6, "float64": 1e-14}
 #: Upper bound for rho: omega_inf <= 1.94 (solvers.md §1.8: err low, clamp near 0.9995).
 RHO_MAX = 0.9995
-#: Threads of the strided reductions (partials summed by one thread afterwards).
-NUM_PARTIALS = 256
+#: Threads of the two strided reduction levels (the last level is summed by one thread): enough
+#: threads to fill a GPU on the first level, few enough partials for one thread on the second.
+REDUCTION_THREADS = (8192, 128)
+#: Threads of the once-per-solve input bounding box (finished by one thread).
+BOUNDS_THREADS = 1024
 
 
 @dataclass
@@ -130,9 +133,13 @@ class PyramidSolver:
             self._inertia_w = wp.zeros(n, dtype=scalar)
             self._edge_w = wp.zeros(max(len(model.topology.ring_neighbors), 1), dtype=scalar)
             self._measures = wp.zeros((n, K.NUM_MEASURES), dtype=wp.float64)
-            self._partials = wp.zeros((min(NUM_PARTIALS, max(n, 1)), K.NUM_MEASURES), dtype=wp.float64)
-            self._bounds_lo = wp.zeros(self._partials.shape[0], dtype=wp.vec3d)
-            self._bounds_hi = wp.zeros(self._partials.shape[0], dtype=wp.vec3d)
+            first = min(REDUCTION_THREADS[0], max(n, 1))
+            self._partial_levels = [wp.zeros((first, K.NUM_MEASURES), dtype=wp.float64),
+                                    wp.zeros((min(REDUCTION_THREADS[1], first), K.NUM_MEASURES), dtype=wp.float64)]
+            self._partials = self._partial_levels[-1]
+            bounds = min(BOUNDS_THREADS, max(n, 1))
+            self._bounds_lo = wp.zeros(bounds, dtype=wp.vec3d)
+            self._bounds_hi = wp.zeros(bounds, dtype=wp.vec3d)
             self._control = wp.zeros(1, dtype=K.SolverControl)
             self._residuals = wp.zeros(max(config.iterations, 1), dtype=wp.float64)
             self._energies = wp.zeros(max(config.iterations, 1), dtype=wp.float64)
@@ -328,6 +335,13 @@ class PyramidSolver:
             self._launch_iteration(k, k in checks, cfg.divergence_ratio, cfg.tolerance,
                                    self.target, self.inertia_target, self._residuals, self._energies, contacts)
 
+    def _launch_reduction(self) -> None:
+        """Sum the per-vertex measures down to ``self._partials`` (deterministic, two levels)."""
+        source = self._measures
+        for level in self._partial_levels:
+            wp.launch(K.reduce_measures, dim=level.shape[0], device=self.device, inputs=[source, level])
+            source = level
+
     def _launch_iteration(self, k: int, check: bool, divergence_ratio: float, tolerance: float,
                           target: wp.array, inertia_target: wp.array, residuals: wp.array, energies: wp.array,
                           contacts=None) -> None:
@@ -339,7 +353,7 @@ class PyramidSolver:
         if cfg.volume_weight > 0.0:
             wp.launch(K.volume_measures, dim=n, device=self.device,
                       inputs=[model.ring_offsets, model.ring_neighbors, x_curr, self._control, k, self._measures])
-            wp.launch(K.reduce_measures, dim=self._partials.shape[0], device=self.device, inputs=[self._measures, self._partials])
+            self._launch_reduction()
             wp.launch(K.finalize_volume, dim=1, device=self.device, inputs=[k, self._partials, self._control])
         wp.launch(
             K.pyramid_iteration, dim=n, device=self.device,
@@ -357,7 +371,7 @@ class PyramidSolver:
             contacts.resolve_iterate(x_curr, x_next)
         if not check:
             return
-        wp.launch(K.reduce_measures, dim=self._partials.shape[0], device=self.device, inputs=[self._measures, self._partials])
+        self._launch_reduction()
         wp.launch(
             K.finalize_check, dim=1, device=self.device,
             inputs=[k, self._partials, self._num_free, float(tolerance), float(divergence_ratio),

@@ -6,39 +6,35 @@ import warp as wp
 
 import meshes
 import pyramid_warp as pw
+from cross_device import CASES, SOLVER_CONFIGS, cpu_result, solver_case_input
 
 pytestmark = pytest.mark.cuda
 
 
-def solve_on(device, mesh, pose, **config):
-    points, counts, indices = mesh
-    d = pw.Deformer(points, counts, indices, device=device, config=pw.SolverConfig(**config))
-    return d.solve(pose), d
-
-
-@pytest.mark.parametrize("config", [
-    dict(iterations=60, solver="chebyshev", rho=0.95, height_mode="scale_safe"),
-    dict(iterations=60, solver="jacobi", height_mode="absolute", stiffness=0.3),
-    dict(iterations=40, solver="chebyshev", rho=0.95, edge_strain_weight=2.0),
-    dict(iterations=40, volume_weight=1.0, rho=0.95),
-    dict(iterations=30, dynamics=True, time_step=1.0 / 24.0, rho=0.95),
-], ids=["chebyshev-scale-safe", "jacobi-absolute-stiffness", "edge-strain", "volume", "dynamics"])
-def test_cpu_and_cuda_agree(config):
-    mesh = meshes.quad_sphere(8)
-    pose = mesh[0] * np.array([1.2, 0.9, 1.0]) + np.random.default_rng(0).normal(scale=0.02, size=mesh[0].shape)
-    cpu, _ = solve_on("cpu", mesh, pose, **config)
-    gpu, d = solve_on("cuda:0", mesh, pose, **config)
-    assert np.abs(cpu - gpu).max() <= 1e-5 * meshes.diagonal(pose)
+@pytest.mark.parametrize("name", SOLVER_CONFIGS)
+def test_cpu_and_cuda_agree(name):
+    cpu = cpu_result(f"solver/{name}")
+    gpu = CASES[f"solver/{name}"]("cuda:0")
+    diagonal = meshes.diagonal(solver_case_input()[1])
+    for key in ("first", "second"):
+        assert np.abs(cpu[key] - gpu[key]).max() <= 1e-5 * diagonal, key
+    assert int(cpu["iterations"]) == int(gpu["iterations"])
 
 
 def test_graph_replay_matches_eager_launches():
-    mesh = meshes.icosphere(4)
-    pose = mesh[0] * 1.1 + np.random.default_rng(1).normal(scale=0.01, size=mesh[0].shape)
-    graph, d = solve_on("cuda:0", mesh, pose, iterations=80, cuda_graph=True, tolerance=1e-7)
-    again = d.solve(pose)  # replays the captured graph
-    eager, eager_deformer = solve_on("cuda:0", mesh, pose, iterations=80, cuda_graph=False, tolerance=1e-7)
-    np.testing.assert_array_equal(graph, again)
-    np.testing.assert_array_equal(graph, eager)
+    points, counts, indices = meshes.icosphere(4)
+    pose = points * 1.1 + np.random.default_rng(1).normal(scale=0.01, size=points.shape)
+
+    def solve(graph):
+        d = pw.Deformer(points, counts, indices, device="cuda:0",
+                        config=pw.SolverConfig(iterations=80, cuda_graph=graph, tolerance=1e-7))
+        return d.solve(pose), d
+
+    captured, d = solve(True)
+    replayed = d.solve(pose)
+    eager, eager_deformer = solve(False)
+    np.testing.assert_array_equal(captured, replayed)
+    np.testing.assert_array_equal(captured, eager)
     assert d.stats.iterations == eager_deformer.stats.iterations
 
 

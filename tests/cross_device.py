@@ -1,0 +1,93 @@
+"""CPU results for the CPU-vs-CUDA agreement tests.
+
+The GPU machine's Warp build has no CPU compiler, so a CUDA test cannot always run its CPU twin in
+the same process.  Each case here is a function ``device -> dict of arrays``; a test calls
+:func:`cpu_result`, which runs the case on the CPU when Warp can compile for it, and otherwise reads
+the arrays recorded on a CPU machine by
+
+    python tests/cross_device.py cpu_results.npz
+
+from the file named by ``PYRAMID_WARP_CPU_RESULTS`` (the test skips when neither is possible).
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+from pathlib import Path
+
+import numpy as np
+import warp as wp
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import meshes  # noqa: E402
+
+import pyramid_warp as pw  # noqa: E402
+
+CASES = {}
+
+SOLVER_CONFIGS = {
+    "chebyshev-scale-safe": dict(iterations=60, solver="chebyshev", rho=0.95, height_mode="scale_safe"),
+    "jacobi-absolute-stiffness": dict(iterations=60, solver="jacobi", height_mode="absolute", stiffness=0.3),
+    "edge-strain": dict(iterations=40, solver="chebyshev", rho=0.95, edge_strain_weight=2.0),
+    "volume": dict(iterations=40, volume_weight=1.0, rho=0.95),
+    "dynamics": dict(iterations=30, dynamics=True, time_step=1.0 / 24.0, rho=0.95),
+}
+
+
+def solver_case_input():
+    mesh = meshes.quad_sphere(8)
+    pose = mesh[0] * np.array([1.2, 0.9, 1.0]) + np.random.default_rng(0).normal(scale=0.02, size=mesh[0].shape)
+    return mesh, pose
+
+
+def _solver_case(config):
+    def run(device):
+        (points, counts, indices), pose = solver_case_input()
+        d = pw.Deformer(points, counts, indices, device=device, config=pw.SolverConfig(**config))
+        first = d.solve(pose)
+        second = d.solve(pose * 1.01)  # a second frame: dynamics carries state, graphs replay
+        return {"first": first, "second": second, "iterations": np.array(d.stats.iterations)}
+
+    return run
+
+
+for _name, _config in SOLVER_CONFIGS.items():
+    CASES[f"solver/{_name}"] = _solver_case(_config)
+
+
+def cpu_jit_available() -> bool:
+    from warp._src import context
+
+    wp.init()
+    return context.runtime.llvm is not None
+
+
+def cpu_result(name: str) -> dict:
+    """The CPU arrays of case ``name``: computed here if possible, else recorded (see module doc)."""
+    import pytest
+
+    if cpu_jit_available():
+        return CASES[name]("cpu")
+    path = os.environ.get("PYRAMID_WARP_CPU_RESULTS")
+    if not path:
+        pytest.skip("Warp has no CPU compiler here and PYRAMID_WARP_CPU_RESULTS names no recorded CPU results")
+    with np.load(path) as data:
+        keys = [k for k in data.files if k.startswith(name + ":")]
+        if not keys:
+            pytest.skip(f"{path} has no recorded results for {name}")
+        return {k.split(":", 1)[1]: data[k] for k in keys}
+
+
+def main(path: str) -> None:
+    wp.config.quiet = True
+    arrays = {}
+    for name, run in CASES.items():
+        for key, value in run("cpu").items():
+            arrays[f"{name}:{key}"] = np.asarray(value)
+    np.savez(path, **arrays)
+    print(f"wrote {len(CASES)} cases to {path}")
+
+
+if __name__ == "__main__":
+    main(sys.argv[1])
