@@ -51,6 +51,7 @@ class SolverControl:
     rollbacks: wp.int32
     action: wp.int32  # what apply_checkpoint does after the current check
     diagonal: wp.float64  # bounding-box diagonal of the input (residual normalisation)
+    num_free: wp.float64  # vertices that are neither locked nor fully stiff (residual normalisation)
     volume_lambda: wp.float64  # multiplier of the volume projection at the current iterate
     rest_volume: wp.float64
 
@@ -283,7 +284,6 @@ def reduce_measures(measures: wp.array2d(dtype=wp.float64), partials: wp.array2d
 def finalize_check(
     iteration: int,
     partials: wp.array2d(dtype=wp.float64),
-    num_free: float,
     tolerance: float,
     divergence_ratio: float,
     residual_floor: float,
@@ -302,7 +302,7 @@ def finalize_check(
         residual2 += partials[p, MEASURE_RESIDUAL]
         energy += partials[p, MEASURE_ENERGY]
     ctl.action = ACTION_NONE
-    residual = wp.sqrt(residual2 / wp.max(wp.float64(num_free), wp.float64(1.0))) / ctl.diagonal
+    residual = wp.sqrt(residual2 / wp.max(ctl.num_free, wp.float64(1.0))) / ctl.diagonal
     residual_history[iteration] = residual
     energy_history[iteration] = energy
     finite = wp.isfinite(residual) and wp.isfinite(energy)

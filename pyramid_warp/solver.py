@@ -150,7 +150,6 @@ class PyramidSolver:
         self._num_free = 0.0
         self._rho_cache: dict[tuple, float] = {}
         self._graphs: dict[tuple, object] = {}
-        self.last_rho = 0.0
 
     # ------------------------------------------------------------------ precompute
     def set_weights(self, weights: ConstraintWeights) -> None:
@@ -188,7 +187,6 @@ class PyramidSolver:
         rho = 0.0
         if cfg.solver == "chebyshev" and cfg.iterations > cfg.chebyshev_delay:
             rho = cfg.rho if cfg.rho > 0.0 else self.estimate_rho()
-        self.last_rho = rho
         self._start_iteration(self.target, self.start, rho, cfg.gamma, cfg.iterations, cfg.solver == "chebyshev")
         if cfg.iterations > 0:
             self._launch_loop(cfg.iterations, contacts)
@@ -301,6 +299,7 @@ class PyramidSolver:
         control.rollbacks = 0
         control.action = K.ACTION_NONE
         control.diagonal = 1.0
+        control.num_free = self._num_free
         control.volume_lambda = 0.0
         control.rest_volume = model.rest_volume
         self._control.assign(wp.array([control], dtype=K.SolverControl, device="cpu"))
@@ -374,7 +373,7 @@ class PyramidSolver:
         self._launch_reduction()
         wp.launch(
             K.finalize_check, dim=1, device=self.device,
-            inputs=[k, self._partials, self._num_free, float(tolerance), float(divergence_ratio),
+            inputs=[k, self._partials, float(tolerance), float(divergence_ratio),
                     RESIDUAL_FLOOR[model.precision], self._control, residuals, energies],
         )
         wp.launch(K.apply_checkpoint, dim=n, device=self.device, inputs=[self._control, x_curr, x_next, self._checkpoint])
