@@ -39,6 +39,40 @@ MAX_ABS_WEIGHT_SUM = 1e2
 
 
 @dataclass(frozen=True)
+class RingGeometry:
+    """Per-slot and per-vertex ring quantities of a pose, relative to each vertex (exact for the
+    cyclic sums, and far-from-origin scenes at scale 1e5 keep their digits).
+
+    Attributes:
+        owner: (E,) the vertex of each ring slot.
+        rel: (E, 3) neighbour minus vertex.
+        area_vector: (N, 3) the cyclic sum of ``u_j x u_{j+1}`` (zero below valence 3).
+        centroid: (N, 3) ring centroid (relative to the vertex).
+    """
+
+    owner: np.ndarray
+    rel: np.ndarray
+    area_vector: np.ndarray
+    centroid: np.ndarray
+
+
+def ring_geometry(topology: Topology, points) -> RingGeometry:
+    """Ring vectors, area vectors and centroids of every vertex of ``points`` (float64)."""
+    x = np.asarray(points, dtype=np.float64)
+    n_pts = topology.num_points
+    offsets = topology.ring_offsets.astype(np.int64)
+    valence = np.diff(offsets)
+    owner = np.repeat(np.arange(n_pts), valence)
+    local = np.arange(owner.size) - offsets[owner]
+    next_slot = offsets[owner] + (local + 1) % np.maximum(valence[owner], 1)
+    rel = x[topology.ring_neighbors.astype(np.int64)] - x[owner]
+    area = _segment_sum3(_cross(rel, rel[next_slot]), owner, n_pts)
+    area[valence < 3] = 0.0
+    centroid = _segment_sum3(rel, owner, n_pts) / np.maximum(valence, 1)[:, None]
+    return RingGeometry(owner=owner, rel=rel, area_vector=area, centroid=centroid)
+
+
+@dataclass(frozen=True)
 class PyramidCoordinates:
     """Per-vertex pyramid coordinates, aligned with ``Topology.ring_neighbors``.
 
@@ -81,27 +115,20 @@ def compute_pyramid_coordinates(topology: Topology, rest_points, tolerance: floa
     rest = np.asarray(rest_points, dtype=np.float64)
     n_pts = topology.num_points
     offsets = topology.ring_offsets.astype(np.int64)
-    ring = topology.ring_neighbors.astype(np.int64)
     valence = np.diff(offsets)
-    owner = np.repeat(np.arange(n_pts), valence)
-    local = np.arange(ring.size) - offsets[owner]
-    next_slot = offsets[owner] + (local + 1) % np.maximum(valence[owner], 1)
 
     degeneracy = np.zeros(n_pts, dtype=np.int32)
     degeneracy[valence < 3] |= 1
-    degeneracy[topology.non_manifold] = 32
+    degeneracy[topology.non_manifold] = 32  # not "valence below 3": its ring was dropped on purpose
     safe_valence = np.maximum(valence, 1)
 
-    # Work relative to the vertex itself: exact for the cyclic sums, and it keeps far-from-origin
-    # scenes (scale 1e5) from cancelling digits.
-    rel = rest[ring] - rest[owner]
+    geometry = ring_geometry(topology, rest)
+    owner, rel, centroid, area_vector = geometry.owner, geometry.rel, geometry.centroid, geometry.area_vector
     edge_length = _segment_sum(np.linalg.norm(rel, axis=1), owner, n_pts) / safe_valence
-    centroid = np.stack([_segment_sum(rel[:, d], owner, n_pts) for d in range(3)], axis=1) / safe_valence[:, None]
-    cross = np.cross(rel, rel[next_slot])
-    area_vector = np.stack([_segment_sum(cross[:, d], owner, n_pts) for d in range(3)], axis=1)
     area_norm = np.linalg.norm(area_vector, axis=1)
     scale2 = np.maximum(edge_length, np.finfo(np.float64).tiny) ** 2
-    degeneracy[(area_norm <= tolerance * scale2 * safe_valence) | ~(edge_length > 0)] |= 2
+    collinear = (area_norm <= tolerance * scale2 * safe_valence) | ~(edge_length > 0)
+    degeneracy[collinear & (valence >= 3)] |= 2
     normal = area_vector / np.where(area_norm > 0, area_norm, 1.0)[:, None]
 
     # Heights above the plane through the centroid, and projections onto it.
@@ -138,22 +165,13 @@ def reconstruct(topology: Topology, coords: PyramidCoordinates, points, height_m
     bind uses to check itself; the Warp kernel computes the same thing per thread."""
     x = np.asarray(points, dtype=np.float64)
     n_pts = topology.num_points
-    offsets = topology.ring_offsets.astype(np.int64)
-    ring = topology.ring_neighbors.astype(np.int64)
-    valence = np.diff(offsets)
-    owner = np.repeat(np.arange(n_pts), valence)
-    local = np.arange(ring.size) - offsets[owner]
-    next_slot = offsets[owner] + (local + 1) % np.maximum(valence[owner], 1)
-    safe_valence = np.maximum(valence, 1)[:, None]
-
-    rel = x[ring] - x[owner]
-    area_vector = np.stack([_segment_sum(c, owner, n_pts) for c in np.cross(rel, rel[next_slot]).T], axis=1)
-    norm = np.linalg.norm(area_vector, axis=1)
-    normal = area_vector / np.where(norm > 0, norm, 1.0)[:, None]
-    centroid = np.stack([_segment_sum(rel[:, d], owner, n_pts) for d in range(3)], axis=1) / safe_valence
+    geometry = ring_geometry(topology, x)
+    owner, rel, centroid = geometry.owner, geometry.rel, geometry.centroid
+    norm = np.linalg.norm(geometry.area_vector, axis=1)
+    normal = geometry.area_vector / np.where(norm > 0, norm, 1.0)[:, None]
     h_u = np.einsum("ij,ij->i", rel - centroid[owner], normal[owner])
     p_u = rel - h_u[:, None] * normal[owner]
-    y = np.stack([_segment_sum(coords.weights * p_u[:, d], owner, n_pts) for d in range(3)], axis=1)
+    y = _segment_sum3(coords.weights[:, None] * p_u, owner, n_pts)
     if height_mode == "absolute":
         h = coords.heights
     else:
@@ -173,7 +191,7 @@ def _mean_value_weights(offset, radius, normal, owner, offsets, valence, toleran
     n_pts = valence.size
     first = offsets[:-1][owner]
     e1 = offset[first] / np.where(radius[first] > 0, radius[first], 1.0)[:, None]
-    e2 = np.cross(normal[owner], e1)
+    e2 = _cross(normal[owner], e1)
     angle = np.arctan2(np.einsum("ij,ij->i", offset, e2), np.einsum("ij,ij->i", offset, e1))
     angle = np.mod(angle, 2.0 * np.pi)
     angle[np.arange(owner.size) == first] = 0.0
@@ -220,6 +238,19 @@ def _zero_frozen(coords: PyramidCoordinates, owner: np.ndarray) -> PyramidCoordi
 
 def _segment_sum(values, owner, n):
     return np.bincount(owner, weights=values, minlength=n)
+
+
+def _segment_sum3(vectors, owner, n):
+    return np.stack([_segment_sum(vectors[:, d], owner, n) for d in range(3)], axis=1)
+
+
+def _cross(a, b):
+    """Row-wise cross product (np.cross is several times slower on (E, 3) arrays)."""
+    out = np.empty_like(a)
+    out[:, 0] = a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1]
+    out[:, 1] = a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2]
+    out[:, 2] = a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]
+    return out
 
 
 def _magnitude(points):

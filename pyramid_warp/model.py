@@ -8,7 +8,7 @@ from dataclasses import dataclass
 import numpy as np
 import warp as wp
 
-from .bind import PyramidCoordinates, compute_pyramid_coordinates
+from .bind import PyramidCoordinates, compute_pyramid_coordinates, ring_geometry
 from .topology import Topology, build_topology
 
 SCALAR_TYPES = {"float32": (wp.float32, wp.vec3f, np.float32), "float64": (wp.float64, wp.vec3d, np.float64)}
@@ -106,15 +106,5 @@ def build_model(rest_points, face_vertex_counts, face_vertex_indices, *, precisi
 def ring_fan_volume(topology: Topology, points) -> float:
     """Volume estimate (1/18) sum_i x_i . sum_j u_j x u_{j+1}: the enclosed volume on a closed
     triangle mesh, and on any mesh the quantity whose gradient the solver's volume term follows."""
-    x = np.asarray(points, dtype=np.float64)
-    offsets = topology.ring_offsets.astype(np.int64)
-    valence = np.diff(offsets)
-    owner = np.repeat(np.arange(topology.num_points), valence)
-    local = np.arange(owner.size) - offsets[owner]
-    next_slot = offsets[owner] + (local + 1) % np.maximum(valence[owner], 1)
-    ring = topology.ring_neighbors.astype(np.int64)
-    rel = x[ring] - x[owner]
-    cross = np.cross(rel, rel[next_slot])
-    area = np.stack([np.bincount(owner, weights=cross[:, d], minlength=topology.num_points) for d in range(3)], 1)
-    area[valence < 3] = 0.0
-    return float(np.einsum("ij,ij->", x, area) / 18.0)
+    geometry = ring_geometry(topology, points)
+    return float(np.einsum("ij,ij->", np.asarray(points, dtype=np.float64), geometry.area_vector) / 18.0)

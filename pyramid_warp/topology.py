@@ -82,8 +82,9 @@ def build_topology(num_points: int, face_vertex_counts, face_vertex_indices, non
     ring_offsets, ring_neighbors, is_boundary, bad = _order_rings(
         num_points, vertex, next_vertex, prev_vertex, bad_edge_vertices, raise_error=non_manifold == "error")
 
-    edge_pairs = np.sort(np.stack([vertex, next_vertex], axis=1), axis=1)
-    edges = np.unique(edge_pairs, axis=0).astype(np.int32)
+    low, high = np.minimum(vertex, next_vertex), np.maximum(vertex, next_vertex)
+    edge_keys = np.unique(low * np.int64(max(num_points, 1)) + high)
+    edges = np.stack([edge_keys // max(num_points, 1), edge_keys % max(num_points, 1)], axis=1).astype(np.int32)
 
     return Topology(
         num_points=num_points,
