@@ -33,6 +33,7 @@ FLAG_PINCHED = wp.constant(4)
 REPORT_PASS1 = wp.constant(0)
 REPORT_PASS2 = wp.constant(1)
 REPORT_PINCHED = wp.constant(2)
+REPORT_QUERIES = wp.constant(3)
 
 
 @wp.struct
@@ -56,6 +57,10 @@ class MeshColliders:
     swept_upper: wp.array(dtype=wp.vec3)
     lower: wp.array(dtype=wp.vec3)  # bounds at the current pose, inflated by the thickness
     upper: wp.array(dtype=wp.vec3)
+    # Largest concavity (how far a face's neighbour rises above its plane) at each pose s = j / slots,
+    # j = 0..slots, row per collider; +inf for meshes that are not one closed component.
+    concavity: wp.array(dtype=float)
+    slots: int
 
 
 @wp.struct
@@ -200,6 +205,7 @@ def mesh_contact(
     thickness: float,
     motion: float,
     deep_reach: float,
+    face_reach: float,
     displacement_scale: float,
     x: wp.vec3,
     p: wp.vec3,
@@ -207,32 +213,34 @@ def mesh_contact(
     """Resolve the step x -> p against a mesh collider that moves by at most ``motion`` over the step.
 
     Returns (resolved end, unit contact normal on the vertex's side, friction anchor, 1 if in
-    contact else 0).  The anchor is where the contact began, carried with the surface: the start of
-    a step that ends inside the thickness layer, or where a crossing step entered the layer."""
+    contact else 0, BVH queries made, face).  The anchor is where the contact began, carried with
+    the surface: the start of a step that ends inside the thickness layer, or where a crossing step
+    entered the layer.  ``face`` is the contact face, else the face nearest to p within
+    ``face_reach`` (-1 if none): a cache for ``convex_face_contact``."""
     zero = wp.vec3(0.0)
+    queries = int(0)
     # Nothing farther than this from x can be reached during the step.
     reach = wp.length(p - x) + motion + thickness * 1.001
     start = x
     if motion > 0.0:
         # Carry x with the surface point nearest to it at the start of the step (the previous BVH).
         near = wp.mesh_query_point_no_sign(mesh_prev, x, reach)
+        queries += 1
         if not near.result:
-            return p, zero, x, 0
+            return p, zero, x, 0, queries, -1
         start = x + wp.mesh_eval_velocity(mesh_prev, near.face, near.u, near.v) * displacement_scale
-    if closed != 0:
-        reach = wp.max(reach, deep_reach)
-    query = wp.mesh_query_point_sign_normal(mesh, p, reach)
-    if not query.result:
-        return p, zero, start, 0
 
-    # Crossing test in the collider's frame.  A segment ending exactly on a face is not reported at
-    # t = 1, hence the slack of half a thickness past the end.  The end goes onto the hit face's
-    # plane (its contact point is the foot of p there) plus the thickness: frictionless, the move
-    # keeps its tangential part; friction is applied on top.
+    # Crossing test in the collider's frame, first: a crossing needs no closest point.  A segment
+    # ending exactly on a face is not reported at t = 1, hence the slack of half a thickness past
+    # the end.  The end goes onto the hit face's plane (its contact point is the foot of p there)
+    # plus the thickness: frictionless, the move keeps its tangential part; friction is applied on
+    # top.  Every point of the slackened segment lies within ``reach`` of p, so a crossing is found
+    # exactly when the closest-point query below would find a face.
     seg = p - start
     seg_length = wp.length(seg)
     if seg_length > 0.0:
         ray = wp.mesh_query_ray(mesh, start, seg, 1.0 + 0.5 * thickness / seg_length)
+        queries += 1
         if ray.result:
             front = wp.dot(seg, ray.normal) < 0.0
             # A closed collider is left through a back face: that step needs no crossing fix.
@@ -241,14 +249,24 @@ def mesh_contact(
                 if not front:
                     n = -n
                 hit = start + ray.t * seg
-                return p + (thickness - wp.dot(p - hit, n)) * n, n, entry_point(start, seg, ray.t, n, thickness), 1
+                q = p + (thickness - wp.dot(p - hit, n)) * n
+                return q, n, entry_point(start, seg, ray.t, n, thickness), 1, queries, ray.face
 
+    if closed != 0:
+        reach = wp.max(reach, deep_reach)
+    # A wider query costs about the same and finds a face to cache; contacts still need ``reach``.
+    query = wp.mesh_query_point_sign_normal(mesh, p, wp.max(reach, face_reach))
+    queries += 1
+    if not query.result:
+        return p, zero, start, 0, queries, -1
     closest = wp.mesh_eval_position(mesh, query.face, query.u, query.v)
     offset = p - closest
     dist = wp.length(offset)
+    if dist >= reach:
+        return p, zero, start, 0, queries, query.face
     inside = closed != 0 and query.sign < 0.0
     if not inside and dist >= thickness:
-        return p, zero, start, 0
+        return p, zero, start, 0, queries, query.face
     if dist > 1.0e-6 * thickness:
         n = offset / dist
         if inside:
@@ -258,7 +276,97 @@ def mesh_contact(
         n = wp.mesh_eval_face_normal(mesh, query.face)
         if closed == 0 and query.sign < 0.0:
             n = -n
-    return closest + thickness * n, n, start, 1
+    return closest + thickness * n, n, start, 1, queries, query.face
+
+
+@wp.func
+def face_plane(mesh: wp.uint64, face: int):
+    """(first corner, unit normal, corners b and c, 1 if the face is not degenerate) of a mesh face
+    at the mesh's current points."""
+    m = wp.mesh_get(mesh)
+    a = m.points[m.indices[3 * face]]
+    b = m.points[m.indices[3 * face + 1]]
+    c = m.points[m.indices[3 * face + 2]]
+    normal = wp.cross(b - a, c - a)
+    length = wp.length(normal)
+    scale = wp.length_sq(b - a) + wp.length_sq(c - a) + wp.length_sq(c - b)
+    if length <= 1.0e-6 * scale:
+        return a, wp.vec3(0.0), b, c, 0
+    return a, normal / length, b, c, 1
+
+
+@wp.func
+def barycentric_inside(a: wp.vec3, b: wp.vec3, c: wp.vec3, z: wp.vec3):
+    """(u, v, 1 if z, a point of the plane of a, b, c, lies in the triangle): z = u a + v b + (1-u-v) c."""
+    v0 = b - a
+    v1 = c - a
+    v2 = z - a
+    d00 = wp.dot(v0, v0)
+    d01 = wp.dot(v0, v1)
+    d11 = wp.dot(v1, v1)
+    d20 = wp.dot(v2, v0)
+    d21 = wp.dot(v2, v1)
+    denom = d00 * d11 - d01 * d01
+    wb = (d11 * d20 - d01 * d21) / denom
+    wc = (d00 * d21 - d01 * d20) / denom
+    wa = 1.0 - wb - wc
+    return wa, wb, int(wa >= 0.0 and wb >= 0.0 and wc >= 0.0)
+
+
+@wp.func
+def convex_face_contact(
+    mesh: wp.uint64,
+    mesh_prev: wp.uint64,
+    face: int,
+    thickness: float,
+    motion: float,
+    displacement_scale: float,
+    x: wp.vec3,
+    p: wp.vec3,
+):
+    """``mesh_contact`` for a convex collider from one cached face, without BVH queries.
+
+    A convex collider lies behind the plane of each of its faces.  So a step that stays in front of
+    the face's plane by the thickness touches nothing, and a step whose foot (proximity) or plane
+    crossing (crossing) lies on the face has that face as its contact: the result is the one the
+    queries would give.  Returns (decided, resolved end, normal, anchor, hit); decided = 0 when the
+    face proves nothing (the caller then queries the BVH)."""
+    zero = wp.vec3(0.0)
+    start = x
+    if motion > 0.0:
+        reach = wp.length(p - x) + motion + thickness * 1.001
+        a0, n0, b0, c0, ok0 = face_plane(mesh_prev, face)
+        h0 = wp.dot(x - a0, n0)
+        if ok0 == 0 or h0 < 0.0:
+            return 0, p, zero, x, 0
+        if h0 >= reach:
+            return 1, p, zero, x, 0  # the collider is out of reach at the step's start
+        u0, v0, in0 = barycentric_inside(a0, b0, c0, x - h0 * n0)
+        if in0 == 0:
+            return 0, p, zero, x, 0
+        start = x + wp.mesh_eval_velocity(mesh_prev, face, u0, v0) * displacement_scale
+    a, n, b, c, ok = face_plane(mesh, face)
+    hs = wp.dot(start - a, n)
+    if ok == 0 or hs < 0.0:
+        return 0, p, zero, start, 0
+    hp = wp.dot(p - a, n)
+    if hp >= thickness:
+        return 1, p, zero, start, 0
+    seg = p - start
+    seg_length = wp.length(seg)
+    approach = -wp.dot(seg, n)
+    if seg_length > 0.0 and approach > 0.0:
+        t_hit = hs / approach
+        if t_hit <= 1.0 + 0.5 * thickness / seg_length:
+            # The slackened segment reaches the plane: a crossing, onto the face's plane.
+            u, v, inside = barycentric_inside(a, b, c, start + t_hit * seg)
+            if inside == 0:
+                return 0, p, zero, start, 0
+            return 1, p + (thickness - hp) * n, n, entry_point(start, seg, t_hit, n, thickness), 1
+    u, v, inside = barycentric_inside(a, b, c, p - hp * n)
+    if inside == 0:
+        return 0, p, zero, start, 0
+    return 1, p + (thickness - hp) * n, n, start, 1
 
 
 @wp.func
@@ -337,6 +445,26 @@ def collider_in_range(meshes: MeshColliders, capsules: CapsuleColliders, c: int,
 
 
 @wp.func
+def mesh_convex(meshes: MeshColliders, c: int, slot: int):
+    """1 if mesh collider c is convex (up to 1e-4 of its thickness) at the pose s = slot / slots."""
+    return int(meshes.concavity[c * (meshes.slots + 1) + slot] <= 1.0e-4 * meshes.thickness[c])
+
+
+@wp.func
+def colliders_in_range(meshes: MeshColliders, capsules: CapsuleColliders, x: wp.vec3, p: wp.vec3, swept: int):
+    """(how many colliders the box of x and p overlaps, the last of them)."""
+    lo = wp.min(x, p)
+    hi = wp.max(x, p)
+    in_range = int(0)
+    last = int(-1)
+    for c in range(meshes.count + capsules.count):
+        if collider_in_range(meshes, capsules, c, lo, hi, swept):
+            in_range += 1
+            last = c
+    return in_range, last
+
+
+@wp.func
 def collider_contact(
     meshes: MeshColliders,
     capsules: CapsuleColliders,
@@ -346,18 +474,22 @@ def collider_contact(
     s: float,
     displacement_scale: float,
     deep: int,
+    want_face: int,
 ):
     """Contact of the step x -> p with collider c at frame parameter s: (resolved end, normal,
-    friction anchor, hit, thickness, mu_static, mu_kinetic)."""
+    friction anchor, hit, thickness, mu_static, mu_kinetic, BVH queries, mesh face or -1)."""
     if c < meshes.count:
         deep_reach = float(0.0)
         if deep != 0:
             deep_reach = meshes.depth_reach[c]
-        q, n, anchor, hit = mesh_contact(
+        face_reach = float(0.0)
+        if want_face != 0:
+            face_reach = meshes.depth_reach[c]
+        q, n, anchor, hit, queries, face = mesh_contact(
             meshes.ids[c], meshes.prev_ids[c], meshes.closed[c], meshes.thickness[c],
-            meshes.motion[c] * displacement_scale, deep_reach, displacement_scale, x, p,
+            meshes.motion[c] * displacement_scale, deep_reach, face_reach, displacement_scale, x, p,
         )
-        return q, n, anchor, hit, meshes.thickness[c], meshes.friction_static[c], meshes.friction_kinetic[c]
+        return q, n, anchor, hit, meshes.thickness[c], meshes.friction_static[c], meshes.friction_kinetic[c], queries, face
     k = c - meshes.count
     a = capsules.a0[k] * (1.0 - s) + capsules.a1[k] * s
     b = capsules.b0[k] * (1.0 - s) + capsules.b1[k] * s
@@ -365,7 +497,7 @@ def collider_contact(
     da = (capsules.a1[k] - capsules.a0[k]) * displacement_scale
     db = (capsules.b1[k] - capsules.b0[k]) * displacement_scale
     q, n, anchor, hit = capsule_contact(a, b, r, da, db, capsules.thickness[k], x, p)
-    return q, n, anchor, hit, capsules.thickness[k], capsules.friction_static[k], capsules.friction_kinetic[k]
+    return q, n, anchor, hit, capsules.thickness[k], capsules.friction_static[k], capsules.friction_kinetic[k], 0, -1
 
 
 @wp.func
@@ -379,14 +511,52 @@ def resolve_step(
     deep: int,
     friction: int,
     swept: int,
+    slot: int,
+    cached_collider: int,
+    cached_face: int,
 ):
-    """Resolve the step x -> p against every collider in range.
+    """Resolve the step x -> p against every collider in range; the colliders end the step at the
+    pose s = slot / slots.
 
     Sequential rounds project onto one collider after the other until none moves the point by more
     than its tolerance.  A point still moved after MAX_ROUNDS is pinched: averaged projections then
-    put it where the colliders' pushes balance.  Returns (point, resolved, pinched, remaining
-    penetration past the thickness)."""
+    put it where the colliders' pushes balance.  When the only collider in range is a convex mesh,
+    the vertex's cached face usually decides the step without any BVH query, and one projection
+    needs no confirming round.  Returns (point, resolved, pinched, remaining penetration past the
+    thickness, BVH queries, cached collider, cached face)."""
     count = meshes.count + capsules.count
+    in_range, only = colliders_in_range(meshes, capsules, x, p, swept)
+    convex = int(0)
+    if in_range == 1 and only < meshes.count:
+        convex = mesh_convex(meshes, only, slot)
+    queries = int(0)
+    face_collider = cached_collider
+    face = cached_face
+
+    motion = float(0.0)
+    convex_start = convex
+    if convex != 0:
+        motion = meshes.motion[only] * displacement_scale
+        if motion > 0.0:
+            convex_start = mesh_convex(meshes, only, slot - 1)
+    if convex_start != 0 and cached_collider == only and cached_face >= 0:
+        decided, q, n, anchor, hit = convex_face_contact(
+            meshes.ids[only], meshes.prev_ids[only], cached_face, meshes.thickness[only], motion,
+            displacement_scale, x, p,
+        )
+        if decided != 0:
+            if hit == 0:
+                return p, 0, 0, float(0.0), 0, face_collider, face
+            if friction != 0:
+                q = apply_friction(q, p, anchor, n, meshes.friction_static[only], meshes.friction_kinetic[only])
+            # (unless the push brings another collider into range: then the rounds below)
+            still, last = colliders_in_range(meshes, capsules, x, q, swept)
+            if still == 1:
+                correction = wp.length(q - p)
+                if correction > step_tolerance(meshes.thickness[only], q):
+                    return q, 1, 0, float(0.0), 0, face_collider, face
+                return q, 0, 0, correction, 0, face_collider, face
+
     resolved = int(0)
     moved = int(0)
     last_hits = int(0)
@@ -395,12 +565,22 @@ def resolve_step(
         moved = int(0)
         last_hits = int(0)
         remaining = float(0.0)
+        confirmed = int(0)
         for c in range(count):
             if collider_in_range(meshes, capsules, c, wp.min(x, p), wp.max(x, p), swept):
-                q, n, anchor, hit, thickness, mu_s, mu_k = collider_contact(
-                    meshes, capsules, c, x, p, s, displacement_scale, deep
+                q, n, anchor, hit, thickness, mu_s, mu_k, nq, f = collider_contact(
+                    meshes, capsules, c, x, p, s, displacement_scale, deep, convex
                 )
+                queries += nq
+                if convex != 0 and f >= 0:
+                    face_collider = c
+                    face = f
                 if hit != 0:
+                    # A convex collider lies behind the contact plane (through q - thickness n):
+                    # from a start in front of it, the projected point (friction keeps it on the
+                    # offset plane) is clear of the collider, so it needs no confirming round.
+                    if convex != 0 and r == 0 and wp.dot(anchor - q, n) + thickness >= -step_tolerance(thickness, q):
+                        confirmed = int(1)
                     if friction != 0 and r == 0:
                         q = apply_friction(q, p, anchor, n, mu_s, mu_k)
                     correction = wp.length(q - p)
@@ -412,6 +592,12 @@ def resolve_step(
         if moved == 0:
             break
         resolved = int(1)
+        if confirmed != 0:
+            still, last = colliders_in_range(meshes, capsules, x, p, swept)
+            if still == 1:
+                moved = int(0)
+                remaining = float(0.0)
+                break
 
     pinched = moved
     if pinched != 0:
@@ -423,16 +609,17 @@ def resolve_step(
             largest = float(0.0)
             for c in range(count):
                 if collider_in_range(meshes, capsules, c, wp.min(x, p), wp.max(x, p), swept):
-                    q, n, anchor, hit, thickness, mu_s, mu_k = collider_contact(
-                        meshes, capsules, c, x, p, s, displacement_scale, deep
+                    q, n, anchor, hit, thickness, mu_s, mu_k, nq, f = collider_contact(
+                        meshes, capsules, c, x, p, s, displacement_scale, deep, 0
                     )
+                    queries += nq
                     if hit != 0:
                         total += q - p
                         largest = wp.max(largest, wp.length(q - p))
             remaining = largest
             if k < SOFT_ITERATIONS:
                 p = p + total * share
-    return p, resolved, pinched, remaining
+    return p, resolved, pinched, remaining, queries, face_collider, face
 
 
 # ------------------------------------------------------------------------------------------------
@@ -495,6 +682,7 @@ def pass1_substep(
     weight: wp.array(dtype=float),
     step_fraction: float,
     s: float,
+    slot: int,
     displacement_scale: float,
     deep: int,
     meshes: MeshColliders,
@@ -502,9 +690,12 @@ def pass1_substep(
     positions: wp.array(dtype=wp.vec3),
     flags: wp.array(dtype=wp.int32),
     penetration: wp.array(dtype=float),
+    cache_collider: wp.array(dtype=wp.int32),
+    cache_face: wp.array(dtype=wp.int32),
+    queries: wp.array(dtype=wp.int32),
 ):
     """One pass-1 substep for a listed vertex: step ``step_fraction`` of the way from its current
-    position to its target, against the colliders at frame parameter s, with friction."""
+    position to its target, against the colliders at frame parameter s = slot / slots, with friction."""
     tid = wp.tid()
     if tid >= candidate_count[0]:
         return
@@ -515,9 +706,14 @@ def pass1_substep(
     if w <= 0.0:
         positions[i] = y
         return
-    p, resolved, pinched, remaining = resolve_step(meshes, capsules, x, y, s, displacement_scale, deep, 1, 1)
+    p, resolved, pinched, remaining, nq, collider, face = resolve_step(
+        meshes, capsules, x, y, s, displacement_scale, deep, 1, 1, slot, cache_collider[i], cache_face[i]
+    )
     positions[i] = y + w * (p - y)
     penetration[i] = w * remaining
+    cache_collider[i] = collider
+    cache_face[i] = face
+    queries[i] = queries[i] + nq
     if resolved != 0:
         flags[i] = flags[i] | FLAG_PASS1
     if pinched != 0:
@@ -533,6 +729,9 @@ def pass2_resolve(
     capsules: CapsuleColliders,
     flags: wp.array(dtype=wp.int32),
     penetration: wp.array(dtype=float),
+    cache_collider: wp.array(dtype=wp.int32),
+    cache_face: wp.array(dtype=wp.int32),
+    queries: wp.array(dtype=wp.int32),
 ):
     """Pass 2: the move of one solver iteration, x_prev -> x_next, against the colliders at the
     current frame; x_next is resolved hard, in place.  Vertices that touch nothing are not written."""
@@ -545,8 +744,14 @@ def pass2_resolve(
     u = x_prev[i]
     p0 = wp.vec3(float(v[0]), float(v[1]), float(v[2]))
     x = wp.vec3(float(u[0]), float(u[1]), float(u[2]))
-    p, resolved, pinched, remaining = resolve_step(meshes, capsules, x, p0, 1.0, 0.0, 0, 0, 0)
+    p, resolved, pinched, remaining, nq, collider, face = resolve_step(
+        meshes, capsules, x, p0, 1.0, 0.0, 0, 0, 0, meshes.slots, cache_collider[i], cache_face[i]
+    )
     penetration[i] = w * remaining
+    if nq > 0:
+        cache_collider[i] = collider
+        cache_face[i] = face
+        queries[i] = queries[i] + nq
     if wp.length_sq(p - p0) > 0.0:
         x_next[i] = type(v)(p0 + w * (p - p0))
     if resolved != 0:
@@ -556,13 +761,43 @@ def pass2_resolve(
 
 
 @wp.kernel
+def mesh_concavity(
+    points_prev: wp.array(dtype=wp.vec3),
+    points_curr: wp.array(dtype=wp.vec3),
+    edge_quads: wp.array(dtype=wp.vec4i),
+    slots: int,
+    row: int,
+    concavity: wp.array(dtype=float),
+):
+    """Per edge of a closed mesh (face a, b, c and the far corner d of its neighbour): how far d
+    rises above the plane of a, b, c, at every pose s = j / slots (points interpolated exactly as
+    ``interpolate_points`` does); the maximum per pose goes to concavity[row * (slots + 1) + j].
+    A closed, connected mesh with no edge rising is convex."""
+    e = wp.tid()
+    quad = edge_quads[e]
+    for j in range(slots + 1):
+        s = float(j) / float(slots)
+        a = points_prev[quad[0]] * (1.0 - s) + points_curr[quad[0]] * s
+        b = points_prev[quad[1]] * (1.0 - s) + points_curr[quad[1]] * s
+        c = points_prev[quad[2]] * (1.0 - s) + points_curr[quad[2]] * s
+        d = points_prev[quad[3]] * (1.0 - s) + points_curr[quad[3]] * s
+        normal = wp.cross(b - a, c - a)
+        length = wp.length(normal)
+        rise = float(1.0e30)
+        if length > 0.0:
+            rise = wp.dot(d - a, normal) / length
+        wp.atomic_max(concavity, row * (slots + 1) + j, rise)
+
+
+@wp.kernel
 def summarize(
     flags: wp.array(dtype=wp.int32),
     penetration: wp.array(dtype=float),
+    queries: wp.array(dtype=wp.int32),
     counts: wp.array(dtype=wp.int32),
     deepest: wp.array(dtype=float),
 ):
-    """Frame report: counts of flagged vertices and the deepest remaining penetration."""
+    """Frame report: counts of flagged vertices, BVH queries and the deepest remaining penetration."""
     i = wp.tid()
     f = flags[i]
     if (f & FLAG_PASS1) != 0:
@@ -571,6 +806,8 @@ def summarize(
         wp.atomic_add(counts, REPORT_PASS2, 1)
     if (f & FLAG_PINCHED) != 0:
         wp.atomic_add(counts, REPORT_PINCHED, 1)
+    if queries[i] > 0:
+        wp.atomic_add(counts, REPORT_QUERIES, queries[i])
     if penetration[i] > 0.0:
         wp.atomic_max(deepest, 0, penetration[i])
 

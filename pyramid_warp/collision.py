@@ -26,6 +26,9 @@ from .kernels import collision as kc
 
 logger = logging.getLogger(__name__)
 
+#: Concavity of a mesh that is never treated as convex (open, or several pieces).
+CONCAVITY_UNKNOWN = 1.0e30
+
 #: Relative default thickness: this fraction of the collider's bounding-box diagonal.
 DEFAULT_THICKNESS_FRACTION = 0.01
 
@@ -124,6 +127,7 @@ class MeshCollider:
             bad = int(np.flatnonzero((tris < 0).any(axis=1) | (tris >= self.num_points).any(axis=1))[0])
             raise ValueError(f"collider {name}: triangle {bad} indexes a point outside 0..{self.num_points - 1}")
         self.closed, self.triangles = orient_closed_mesh(tris.astype(np.int64), reference)
+        self.convexity_edges = convexity_edges(self.triangles.astype(np.int64), self.num_points) if self.closed else None
         if not self.closed:
             logger.info("collider %s is open (not a closed, consistently wound surface): no inside", name)
         self.reference_points = reference
@@ -193,31 +197,32 @@ class SphereCollider(CapsuleCollider):
 Collider = Union[MeshCollider, CapsuleCollider]
 
 
-def orient_closed_mesh(triangles: np.ndarray, points: np.ndarray) -> tuple[bool, np.ndarray]:
-    """(closed, triangles): a mesh is closed when every directed edge appears once and its reverse
-    once (watertight, manifold, consistently wound).  Closed components of negative signed volume
-    are flipped so that face normals point outward.  Open meshes come back unchanged."""
-    t = len(triangles)
-    m = int(points.shape[0])
+def _reverse_edges(triangles: np.ndarray, m: int):
+    """For a closed mesh (every directed edge once, its reverse once): for each directed edge
+    3 t + k (from corner k of triangle t to the next), the index of its reverse; else None."""
     directed = triangles[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)
     key = directed[:, 0] * m + directed[:, 1]
     reverse = directed[:, 1] * m + directed[:, 0]
     order = np.argsort(key, kind="stable")
     sorted_keys = key[order]
     if np.any(sorted_keys[1:] == sorted_keys[:-1]):
-        return False, triangles.astype(np.int32)
+        return None
     slot = np.minimum(np.searchsorted(sorted_keys, reverse), len(key) - 1)
     if not np.array_equal(sorted_keys[slot], reverse):
-        return False, triangles.astype(np.int32)
+        return None
+    return order[slot]
 
-    # Connected components over shared edges (vectorised union-find with pointer jumping).
-    tri_a = np.arange(3 * t) // 3
-    tri_b = order[slot] // 3
-    parent = np.arange(t)
+
+def _components(num_triangles: int, reverse: np.ndarray) -> np.ndarray:
+    """Connected component (smallest triangle index) of each triangle over shared edges
+    (vectorised union-find with pointer jumping)."""
+    tri_a = np.arange(3 * num_triangles) // 3
+    tri_b = reverse // 3
+    parent = np.arange(num_triangles)
     while True:
         pa, pb = parent[tri_a], parent[tri_b]
         if np.array_equal(pa, pb):
-            break
+            return parent
         low = np.minimum(pa, pb)
         np.minimum.at(parent, pa, low)
         np.minimum.at(parent, pb, low)
@@ -226,6 +231,17 @@ def orient_closed_mesh(triangles: np.ndarray, points: np.ndarray) -> tuple[bool,
             if np.array_equal(jumped, parent):
                 break
             parent = jumped
+
+
+def orient_closed_mesh(triangles: np.ndarray, points: np.ndarray) -> tuple[bool, np.ndarray]:
+    """(closed, triangles): a mesh is closed when every directed edge appears once and its reverse
+    once (watertight, manifold, consistently wound).  Closed components of negative signed volume
+    are flipped so that face normals point outward.  Open meshes come back unchanged."""
+    reverse = _reverse_edges(triangles, int(points.shape[0]))
+    if reverse is None:
+        return False, triangles.astype(np.int32)
+    t = len(triangles)
+    parent = _components(t, reverse)
     v0, v1, v2 = (points[triangles[:, k]] for k in range(3))
     volume = np.einsum("ij,ij->i", v0, np.cross(v1, v2))
     component_volume = np.bincount(parent, weights=volume, minlength=t)
@@ -233,6 +249,23 @@ def orient_closed_mesh(triangles: np.ndarray, points: np.ndarray) -> tuple[bool,
     flip = component_volume[parent] < 0.0
     oriented[flip] = oriented[flip][:, ::-1]
     return True, oriented.astype(np.int32)
+
+
+def convexity_edges(triangles: np.ndarray, num_points: int) -> np.ndarray | None:
+    """For a closed mesh of one piece: (E, 4) int32 rows (a, b, c, d), one per edge: triangle a, b, c
+    and the corner d of the neighbour across its edge a-b.  The mesh is convex exactly when no d
+    rises above the plane of its a, b, c (``kernels.collision.mesh_concavity`` tests that per pose).
+    None for any other mesh (open, or several pieces), which is never treated as convex."""
+    reverse = _reverse_edges(triangles, num_points)
+    if reverse is None or np.any(_components(len(triangles), reverse) != 0):
+        return None
+    edge = np.arange(3 * len(triangles))
+    own = edge < reverse  # each undirected edge once
+    t, k = edge[own] // 3, edge[own] % 3
+    a, b, c = triangles[t, k], triangles[t, (k + 1) % 3], triangles[t, (k + 2) % 3]
+    rt, rk = reverse[own] // 3, reverse[own] % 3
+    d = triangles[rt, (rk + 2) % 3]
+    return np.stack([a, b, c, d], axis=1).astype(np.int32)
 
 
 # ------------------------------------------------------------------------------------------------
@@ -448,6 +481,11 @@ class CollisionModel:
         self.displacement = [wp.zeros(c.num_points, dtype=wp.vec3, device=self.device) for c in self.meshes]
         self.bvh = [self._build(k) for k in range(len(self.meshes))]
         self.bvh_start: list[wp.Mesh | None] = [None] * len(self.meshes)
+        # Edges to test for convexity per pose; None for meshes that cannot be convex.
+        self.convexity_edges = [
+            None if c.convexity_edges is None else wp.array(c.convexity_edges, dtype=wp.vec4i, device=self.device)
+            for c in self.meshes
+        ]
 
     def _build(self, k: int) -> wp.Mesh:
         points = _vec3_array(self.meshes[k].reference_points, self.device)
@@ -472,7 +510,7 @@ class CollisionState:
     """Per-frame data: collider poses at the previous and current time, their bounds and motion,
     and per-vertex results (resolved positions, flags, remaining penetration)."""
 
-    def __init__(self, model: CollisionModel, num_skin_points: int):
+    def __init__(self, model: CollisionModel, num_skin_points: int, substeps: int):
         d = model.device
         nm, nc = len(model.meshes), len(model.capsules)
         self.mesh_prev = [wp.zeros(c.num_points, dtype=wp.vec3, device=d) for c in model.meshes]
@@ -483,6 +521,8 @@ class CollisionState:
         self.mesh_motion = wp.zeros(nm, dtype=float, device=d)
         self.mesh_depth_reach = wp.zeros(nm, dtype=float, device=d)
         self.mesh_bounds = [wp.zeros(nm, dtype=wp.vec3, device=d) for _ in range(4)]  # swept lo/hi, lo/hi
+        # Largest concavity per mesh and pose s = j / substeps (see kernels.collision.mesh_concavity).
+        self.mesh_concavity = wp.full(max(nm, 1) * (substeps + 1), CONCAVITY_UNKNOWN, dtype=float, device=d)
         self.capsule_pose = [wp.zeros(nc, dtype=t, device=d) for t in (wp.vec3, wp.vec3, float) * 2]
         self.capsule_bounds = [wp.zeros(nc, dtype=wp.vec3, device=d) for _ in range(4)]
 
@@ -495,7 +535,13 @@ class CollisionState:
         self.penetration = wp.zeros(n, dtype=float, device=d)
         self.candidates = wp.zeros(n, dtype=wp.int32, device=d)
         self.candidate_count = wp.zeros(1, dtype=wp.int32, device=d)
-        self.report_counts = wp.zeros(3, dtype=wp.int32, device=d)
+        self.queries = wp.zeros(n, dtype=wp.int32, device=d)  # BVH queries per vertex this frame
+        # Per vertex: the mesh collider and face of its last contact or nearest face (-1: none), which
+        # lets a convex collider decide most steps without a BVH query.  Topology is fixed, so it
+        # stays meaningful across frames; every use re-checks it against the current pose.
+        self.cache_collider = wp.full(n, -1, dtype=wp.int32, device=d)
+        self.cache_face = wp.full(n, -1, dtype=wp.int32, device=d)
+        self.report_counts = wp.zeros(4, dtype=wp.int32, device=d)
         self.report_deepest = wp.zeros(1, dtype=float, device=d)
 
 
@@ -534,7 +580,7 @@ class CollisionPipeline:
         self.device = self.model.device
         # Loaded now, so that the first resolve_iterate never compiles or loads inside a graph capture.
         wp.load_module(kc, device=self.device)
-        self.state = CollisionState(self.model, self.num_skin_points)
+        self.state = CollisionState(self.model, self.num_skin_points, self.substeps)
         self._mesh_views, self._capsules = self._collider_structs()
         self._bvh_pose: dict[int, float] = {}  # id(wp.Mesh) -> frame parameter its points hold
         self._poses: dict[int, tuple] = {}  # collider index -> (time, pose), reused when time_prev repeats
@@ -561,6 +607,8 @@ class CollisionPipeline:
             meshes.motion = state.mesh_motion
             meshes.depth_reach = state.mesh_depth_reach
             meshes.swept_lower, meshes.swept_upper, meshes.lower, meshes.upper = state.mesh_bounds
+            meshes.concavity = state.mesh_concavity
+            meshes.slots = self.substeps
             views.append(meshes)
 
         capsules = kc.CapsuleColliders()
@@ -618,6 +666,7 @@ class CollisionPipeline:
         self._bvh_pose.clear()
         for k in range(nm):
             self._pose_bvh(model.bvh[k], k, 1.0)
+        self._measure_convexity()
         if nm:
             state.mesh_other_ids.assign(np.array(other_ids, dtype=np.uint64))
             state.mesh_motion.assign(motion.astype(np.float32))
@@ -646,9 +695,24 @@ class CollisionPipeline:
 
         state.flags.zero_()
         state.penetration.zero_()
+        state.queries.zero_()
         state.candidate_count.zero_()
         self._time = time
         self._frame_started = True
+
+    def _measure_convexity(self) -> None:
+        """Concavity of every closed one-piece mesh at each substep pose of this frame, on the device."""
+        state, model = self.state, self.model
+        slots = self.substeps + 1
+        rows = np.full((max(len(model.meshes), 1), slots), CONCAVITY_UNKNOWN, np.float32)
+        for k, edges in enumerate(model.convexity_edges):
+            if edges is not None:
+                rows[k] = -CONCAVITY_UNKNOWN
+        state.mesh_concavity.assign(rows.reshape(-1))
+        for k, edges in enumerate(model.convexity_edges):
+            if edges is not None:
+                wp.launch(kc.mesh_concavity, dim=len(edges), inputs=[state.mesh_prev[k], state.mesh_curr[k], edges, self.substeps, k],
+                          outputs=[state.mesh_concavity], device=self.device)
 
     def _skin_points(self, points, staging: wp.array, what: str) -> wp.array:
         """``points`` as a vec3f array on the device: used directly when it already is one, else
@@ -733,10 +797,11 @@ class CollisionPipeline:
                 dim=n,
                 inputs=[
                     state.candidates, state.candidate_count, target, state.weight,
-                    1.0 / (substeps - k + 1), s, displacement_scale, int(not has_previous),
-                    self._mesh_views[view], self._capsules,
+                    1.0 / (substeps - k + 1), s, k if has_previous else self.substeps, displacement_scale,
+                    int(not has_previous), self._mesh_views[view], self._capsules,
                 ],
-                outputs=[state.positions, state.flags, state.penetration],
+                outputs=[state.positions, state.flags, state.penetration, state.cache_collider, state.cache_face,
+                         state.queries],
                 device=dev,
             )
         return state.positions
@@ -755,7 +820,7 @@ class CollisionPipeline:
             kc.pass2_resolve,
             dim=self.num_skin_points,
             inputs=[x_prev, x_next, state.weight, self._mesh_views[0], self._capsules],
-            outputs=[state.flags, state.penetration],
+            outputs=[state.flags, state.penetration, state.cache_collider, state.cache_face, state.queries],
             device=self.device,
         )
 
@@ -765,14 +830,15 @@ class CollisionPipeline:
         pass1_resolved / pass2_resolved: vertices moved by pass 1 / by pass 2; pinched: vertices no
         sequential resolution could free (placed softly); max_penetration: deepest remaining intrusion
         into a collider's thickness after the last collision pass; candidates: vertices the pass-1
-        broad phase sent to the narrow phase."""
+        broad phase sent to the narrow phase; queries: BVH queries of both passes (a vertex whose
+        cached face decides its step against a convex collider makes none)."""
         state = self.state
         state.report_counts.zero_()
         state.report_deepest.zero_()
         wp.launch(
             kc.summarize,
             dim=self.num_skin_points,
-            inputs=[state.flags, state.penetration],
+            inputs=[state.flags, state.penetration, state.queries],
             outputs=[state.report_counts, state.report_deepest],
             device=self.device,
         )
@@ -783,6 +849,7 @@ class CollisionPipeline:
             "pinched": int(counts[kc.REPORT_PINCHED]),
             "max_penetration": float(state.report_deepest.numpy()[0]),
             "candidates": int(state.candidate_count.numpy()[0]),
+            "queries": int(counts[kc.REPORT_QUERIES]),
         }
         if report["pinched"]:
             logger.warning(
