@@ -3,8 +3,8 @@
 A 317 x 317 quad sheet (100,489 vertices) is pushed by a UV sphere of about 100k triangles that
 descends into it; both collision passes run with the Deformer (pass 2 after each of its iterations).
 Prints the device and, per frame (median over the measured frames): begin_frame (pose evaluation,
-upload, BVH refits), pass 1, pass 2 (the solve with contacts minus the same solve without), the
-solver alone, and the collision share of the frame.
+upload, BVH refits, convexity), pass 1, pass 2 (the solve with contacts minus the same solve without), the
+solver alone, the collision share of the frame and the BVH queries of both passes.
 
     python benchmarks/bench_collision.py [--device cuda:0] [--frames 6] [--iterations 20] [--substeps 4]
 """
@@ -85,10 +85,11 @@ def main() -> None:
             pass2_ms = max(solve_ms - plain_ms, 0.0)
             collision_ms = begin_ms + pass1_ms + pass2_ms
             rows.append((begin_ms, pass1_ms, pass2_ms, plain_ms, collision_ms, collision_ms / (collision_ms + plain_ms),
-                         report["candidates"], report["pass1_resolved"], report["pass2_resolved"]))
+                         report["candidates"], report["pass1_resolved"], report["pass2_resolved"], report["queries"]))
             print(f"frame {f}: begin {begin_ms:8.2f} ms  pass1 {pass1_ms:8.2f} ms  pass2 {pass2_ms:8.2f} ms  "
                   f"solver {plain_ms:8.2f} ms  share {100 * rows[-1][5]:5.1f} %  "
-                  f"candidates {report['candidates']}  resolved {report['pass1_resolved']}/{report['pass2_resolved']}")
+                  f"candidates {report['candidates']}  resolved {report['pass1_resolved']}/{report['pass2_resolved']}  "
+                  f"BVH queries {report['queries']}")
     median = [statistics.median(col) for col in zip(*rows)]
     print(f"median per frame: begin_frame {median[0]:.2f} ms, pass 1 {median[1]:.2f} ms, pass 2 {median[2]:.2f} ms, "
           f"solver alone {median[3]:.2f} ms; collisions {median[4]:.2f} ms = {100 * median[5]:.1f} % of the frame; "

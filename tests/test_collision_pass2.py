@@ -156,3 +156,71 @@ def test_bvhs_are_built_only_for_mesh_colliders_and_a_second_one_only_when_they_
         pipeline.begin_frame(None if f == 0 else f - 1, f)
         previous = pipeline.resolve_input(previous, sheet).numpy()
     assert built == [len(vertices)] * 3  # one more, for the moving collider's substep starts
+
+
+def test_convexity_is_measured_per_pose_and_only_for_closed_one_piece_meshes():
+    vertices, faces = box([-0.5, -0.5, -0.5], [0.5, 0.5, 0.5])
+    dented = vertices.copy()
+    corner = int(np.argmax(dented.sum(axis=1)))  # (0.5, 0.5, 0.5)
+    # the corner sinks into the box over the frame: convex at s = 0, concave from s = 1/2 on
+    sink = lambda t: dented - np.where(np.arange(len(dented))[:, None] == corner, 0.4 * t, 0.0)  # noqa: E731
+    two_v = np.concatenate([vertices, vertices + 3.0])
+    two_f = np.concatenate([faces, faces + len(vertices)])
+    colliders = [
+        MeshCollider(faces, vertices, thickness=THICKNESS),
+        MeshCollider(faces, sink, thickness=THICKNESS),
+        MeshCollider(two_f, two_v, thickness=THICKNESS),  # closed, two pieces: not convex
+        open_plate(),
+    ]
+    assert colliders[2].closed and colliders[2].convexity_edges is None and colliders[3].convexity_edges is None
+    assert colliders[0].convexity_edges.shape == (18, 4)  # every edge of 12 triangles once
+    pipeline = CollisionPipeline(colliders, 4, substeps=2)
+    pipeline.begin_frame(0.0, 1.0)
+    concavity = pipeline.state.mesh_concavity.numpy().reshape(4, 3)  # rows: colliders, columns: s = 0, 1/2, 1
+    assert np.all(np.abs(concavity[0]) < 1e-6)
+    assert abs(concavity[1, 0]) < 1e-6 and concavity[1, 1] > 0.05 and concavity[1, 2] > 0.1
+    assert np.all(concavity[2:] == collision_kernels_unknown())
+
+
+def collision_kernels_unknown():
+    from pyramid_warp.collision import CONCAVITY_UNKNOWN
+
+    return np.float32(CONCAVITY_UNKNOWN)
+
+
+def sheet_under_static_sphere(convex, frames=3):
+    """A 25 x 25 sheet pressed by a still icosphere, through the Deformer; the same input every
+    frame, so after the first frame nothing moves near the collider."""
+    sheet, counts, indices = grid_sheet(25, 2.0)
+    vertices, faces = icosphere(0.4, 3)
+    center = np.array([0.02, -0.03, 0.25])
+    collider = MeshCollider(faces, vertices + center, thickness=0.02)
+    if not convex:
+        object.__setattr__(collider, "convexity_edges", None)  # take the BVH-query path everywhere
+    deformer = pw.Deformer(sheet, counts, indices, config=pw.SolverConfig(iterations=20))
+    pipeline = CollisionPipeline([collider], len(sheet))
+    previous, outputs, reports = None, [], []
+    for f in range(frames):
+        pipeline.begin_frame(None if f == 0 else f - 1, f)
+        out = deformer.solve(pipeline.resolve_input(previous, sheet), contacts=pipeline)
+        previous = out
+        outputs.append(out)
+        reports.append(pipeline.frame_report())
+    return vertices + center, faces, outputs, reports
+
+
+def test_cached_faces_of_a_convex_collider_skip_queries_with_the_queried_result():
+    vertices, faces, cached, cached_reports = sheet_under_static_sphere(convex=True)
+    _, _, queried, queried_reports = sheet_under_static_sphere(convex=False)
+    for f in range(3):
+        # the cached face gives the same contacts the BVH queries give
+        np.testing.assert_allclose(cached[f], queried[f], atol=1e-5)
+        assert abs(cached_reports[f]["pass2_resolved"] - queried_reports[f]["pass2_resolved"]) <= 2
+        assert convex_depth(cached[f], vertices, faces).max() < -0.02 * (1.0 - 1e-3), f"frame {f}"
+        assert cached_reports[f]["max_penetration"] < 1e-3 * 0.02
+    assert cached_reports[0]["pass2_resolved"] > 20
+    # Queries: the first frame finds the faces; once nothing moves near the collider, almost
+    # every vertex step is decided by its cached face.
+    assert queried_reports[2]["queries"] > 5000
+    assert cached_reports[0]["queries"] < 0.5 * queried_reports[0]["queries"]
+    assert cached_reports[2]["queries"] < 0.05 * queried_reports[2]["queries"]
