@@ -172,9 +172,10 @@ def pyramid_iteration(
             normal = area_vec / area
             mean_height = wp.dot(normal, weighted - weight_sum * centroid)
             y = weighted - mean_height * normal
-            height = heights[i]
-            if scale_safe != 0:
-                height = mean_height
+            height = mean_height
+            if scale_safe == 0:
+                height = heights[i]
+            else:
                 for s in range(begin, end):
                     u = x_curr[ring_neighbors[s]] - x
                     p = u - wp.dot(u - centroid, normal) * normal
@@ -231,9 +232,12 @@ def pyramid_iteration(
 
     # Chebyshev: x_{k+1} = omega (gamma (x_hat - x_k) + x_k - x_{k-1}) + x_{k-1}; omega = 1 is the
     # plain (under-relaxed) sweep.
-    omega = type(zero)(omega_schedule[iteration])
-    xp = x_prev[i]
-    x_next[i] = omega * (type(zero)(ctl.gamma) * (x_hat - x) + x - xp) + xp
+    omega = omega_schedule[iteration]
+    relaxed = x + type(zero)(ctl.gamma) * (x_hat - x)
+    if omega != wp.float64(1.0):  # x_{k-1} is only read once acceleration is on
+        xp = x_prev[i]
+        relaxed = type(zero)(omega) * (relaxed - xp) + xp
+    x_next[i] = relaxed
 
     if measure != 0:
         free = wp.float64(0.0)

@@ -48,7 +48,7 @@ class Deformer:
             self.model.coords.degeneracy[self.solver.find_unstable_vertices()] |= UNSTABLE_BIT
         up = np.asarray(up_axis, dtype=np.float64)
         self.up_axis = up / np.linalg.norm(up)
-        self.stats = SolveStats(frozen_vertices=self.model.coords.frozen_ids())
+        self.stats = SolveStats(frozen_vertices=self.model.coords.frozen_ids(), frozen_reasons=self.frozen_reasons())
         self._previous: wp.array | None = None
         self._velocity: wp.array | None = None
 

@@ -75,6 +75,7 @@ class SolveStats:
         residual_iterations: the iteration index of each entry of ``residual_history``.
         energy_history: projective energy at each check.
         frozen_vertices: vertex ids frozen at bind (degenerate rings); they follow the input.
+        frozen_reasons: how many vertices are frozen for each reason.
         rollbacks: divergence rollbacks of the safeguard.
         rho: the Chebyshev rho used (after the automatic estimate, before rollbacks lowered it).
         converged: the tolerance was reached.
@@ -86,6 +87,7 @@ class SolveStats:
     residual_iterations: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
     energy_history: np.ndarray = field(default_factory=lambda: np.zeros(0))
     frozen_vertices: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+    frozen_reasons: dict = field(default_factory=dict)
     rollbacks: int = 0
     rho: float = 0.0
     converged: bool = False
@@ -202,6 +204,7 @@ class PyramidSolver:
             residual_iterations=checks,
             energy_history=self._energies.numpy()[checks] if checks.size else np.zeros(0),
             frozen_vertices=self.model.coords.frozen_ids(),
+            frozen_reasons=self.model.coords.frozen_reasons(),
             rollbacks=int(control["rollbacks"]),
             rho=rho,
             converged=bool(cfg.tolerance > 0.0 and residuals.size and residuals[-1] <= cfg.tolerance),

@@ -202,6 +202,8 @@ def test_degenerate_vertices_follow_the_input_and_are_reported():
     out = d.solve(pose)
     frozen = d.stats.frozen_vertices
     assert {0, 5, 30, 35} <= set(frozen.tolist()) and len(frozen) > 4
+    assert d.stats.frozen_reasons["valence below 3 (no ring normal: isolated vertex, or a boundary corner of valence 2)"] == 4
+    assert sum(d.stats.frozen_reasons.values()) >= len(frozen)
     assert np.isfinite(out).all()
     np.testing.assert_allclose(out[frozen], pose[frozen], atol=1e-6)
 
