@@ -246,7 +246,7 @@ def test_committed_scenes_match_their_generator(scene_dir):
 
 
 def test_every_usd_name_is_documented():
-    text = (Path(__file__).resolve().parents[1] / "docs" / "cli.md").read_text()
+    text = (Path(__file__).resolve().parents[1] / "README.md").read_text()
     for name in SolverConfig.field_names():
         assert f"`pyramid:{name}`" in text, name
     for name in usd_io.WEIGHT_PRIMVARS:
