@@ -42,13 +42,17 @@ class SolverConfig:
 
     Pyramid coordinates
         height_mode: ``"absolute"`` (signed height, StretchMesh's default; rigid invariant) or
-            ``"scale_safe"`` (per-edge slopes; invariant under similarity transforms).
+            ``"scale_safe"`` (per-edge slopes; invariant under similarity transforms, for rigs that
+            scale; its slopes amplify tangential error, and on real characters a few steep vertices
+            can keep the iteration from settling).
         pyramid_weight: weight of the pyramid-coordinate constraint.
         degenerate_tolerance: relative tolerance (to the local edge length) under which a vertex's
             ring counts as degenerate at bind time; such vertices are frozen to follow the input.
         stability_probe: at bind, run the pure pyramid iteration from the rest pose plus a tiny
             perturbation and freeze the vertices where it grows (extrapolating concave fans, steep
             spikes): the StretchMesh iteration is not a contraction on every real mesh.
+        weld_tolerance: vertices closer than this fraction of the rest bounding-box diagonal are
+            welded for the solve (split UV/normal seams); 0 welds nothing.
         non_manifold: ``"error"`` rejects non-manifold meshes naming the vertices and edges;
             ``"freeze"`` lets the vertices at non-manifold edges and bow-tie vertices follow the
             input (reported with the frozen vertices).
@@ -86,9 +90,10 @@ class SolverConfig:
     check_interval: int = 8
     divergence_ratio: float = 1.5
 
-    height_mode: str = "scale_safe"
+    height_mode: str = "absolute"
     pyramid_weight: float = 1.0
     degenerate_tolerance: float = 1e-6
+    weld_tolerance: float = 1e-7
     non_manifold: str = "error"
     stability_probe: bool = True
 
@@ -134,6 +139,7 @@ class SolverConfig:
         need(self.height_mode in HEIGHT_MODES, "height_mode", f"must be one of {HEIGHT_MODES}")
         need(self.pyramid_weight >= 0.0, "pyramid_weight", "must be >= 0")
         need(0.0 < self.degenerate_tolerance < 1.0, "degenerate_tolerance", "must be in (0, 1)")
+        need(0.0 <= self.weld_tolerance < 1e-2, "weld_tolerance", "must be in [0, 0.01)")
         need(self.non_manifold in NON_MANIFOLD_POLICIES, "non_manifold", f"must be one of {NON_MANIFOLD_POLICIES}")
         need(self.attract_weight >= 0.0, "attract_weight", "must be >= 0")
         need(0.0 <= self.stiffness <= 1.0, "stiffness", "must be in [0, 1]")

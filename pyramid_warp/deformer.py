@@ -9,6 +9,7 @@ from .config import SolverConfig
 from .kernels import pyramid as K
 from .bind import DEGENERACY_REASONS
 from .model import Model, build_model
+from .topology import Welding, weld_vertices
 from .solver import ConstraintWeights, PyramidSolver, SolveStats
 
 __all__ = ["Deformer", "SolveStats"]
@@ -32,6 +33,11 @@ class Deformer:
 
     With ``config.dynamics`` successive :meth:`solve` calls are successive frames: the deformer keeps
     positions and velocities (:meth:`reset` forgets them).
+
+    Coincident rest vertices (split seams of glTF-style exports) are welded for the solve
+    (``config.weld_tolerance``); inputs, maps and outputs keep the original vertex order.  The solver
+    itself works on the ``num_solver_points`` welded vertices, and :meth:`solve` also accepts input
+    in that order (what collision pass 1 produces), returning output in the order it was given.
     """
 
     def __init__(self, rest_points, face_vertex_counts, face_vertex_indices, config: SolverConfig | None = None,
@@ -39,7 +45,12 @@ class Deformer:
         self.config = config if config is not None else SolverConfig()
         self.config.validate()
         self.device = str(wp.get_device(device))
-        self.model: Model = build_model(rest_points, face_vertex_counts, face_vertex_indices,
+        rest = np.asarray(rest_points, dtype=np.float64)
+        diagonal = float(np.linalg.norm(np.ptp(rest, axis=0))) if rest.ndim == 2 and len(rest) else 0.0
+        self.welding: Welding = weld_vertices(rest, face_vertex_counts, face_vertex_indices,
+                                              self.config.weld_tolerance * diagonal)
+        self.model: Model = build_model(self.welding.collapse(rest) if rest.ndim == 2 else rest,
+                                        self.welding.face_vertex_counts, self.welding.face_vertex_indices,
                                         precision=self.config.precision,
                                         degenerate_tolerance=self.config.degenerate_tolerance,
                                         non_manifold=self.config.non_manifold, device=self.device)
@@ -48,17 +59,37 @@ class Deformer:
             self.model.coords.degeneracy[self.solver.find_unstable_vertices()] |= UNSTABLE_BIT
         up = np.asarray(up_axis, dtype=np.float64)
         self.up_axis = up / np.linalg.norm(up)
-        self.stats = SolveStats(frozen_vertices=self.model.coords.frozen_ids(), frozen_reasons=self.frozen_reasons())
+        self.stats = SolveStats(frozen_vertices=self.frozen_vertices(), frozen_reasons=self.frozen_reasons())
         self._previous: wp.array | None = None
         self._velocity: wp.array | None = None
 
     @property
     def num_points(self) -> int:
+        """Vertices of the mesh as given."""
+        return int(self.welding.representative.size)
+
+    @property
+    def num_solver_points(self) -> int:
+        """Vertices the solver works on (after welding coincident ones)."""
         return self.model.num_points
 
+    def to_solver(self, values) -> np.ndarray:
+        """Per-vertex values of the mesh as given -> the solver's welded vertices (means)."""
+        return self.welding.collapse(values)
+
+    def from_solver(self, values) -> np.ndarray:
+        """Per-welded-vertex values -> every vertex of the mesh as given."""
+        return self.welding.expand(values)
+
+    def frozen_vertices(self) -> np.ndarray:
+        """Ids (of the mesh as given) of the vertices that follow the input."""
+        return np.flatnonzero(self.model.coords.frozen[self.welding.representative])
+
     def frozen_reasons(self) -> dict[str, int]:
-        """How many vertices are frozen (follow the input) for each reason."""
-        return self.model.coords.frozen_reasons()
+        """How many vertices (of the mesh as given) are frozen for each reason."""
+        degeneracy = self.model.coords.degeneracy[self.welding.representative]
+        return {text: int(np.count_nonzero(degeneracy & bit)) for bit, text in DEGENERACY_REASONS.items()
+                if np.any(degeneracy & bit)}
 
     def reset(self) -> None:
         """Forget the dynamics history (the next solve starts at rest velocity from its input)."""
@@ -67,23 +98,23 @@ class Deformer:
 
     def constraint_weights(self, attract=None, stiffness=None, edge_strain=None, mass=None, pinned=None,
                            time_step: float | None = None) -> ConstraintWeights:
-        """Combine the config weights with optional painted per-vertex maps (each (N,), finite, >= 0;
-        stiffness in [0, 1]) into the per-vertex weights of the energy."""
-        cfg, n = self.config, self.num_points
+        """Combine the config weights with optional painted per-vertex maps (each (N,) in either vertex
+        order, finite, >= 0; stiffness in [0, 1]) into the per-vertex weights of the energy."""
+        cfg, n = self.config, self.num_solver_points
         frozen = self.model.coords.frozen
         locked = frozen.copy()
         if pinned is not None:
-            locked |= _vertex_map(pinned, n, "pinned", dtype=bool)
+            locked |= self._solver_map(pinned, "pinned", dtype=bool)
         pyramid = np.where(frozen, 0.0, cfg.pyramid_weight)
-        attract_map = cfg.attract_weight * _vertex_map(attract, n, "attract")
-        stiffness_map = cfg.stiffness * np.ones(n) if stiffness is None else _vertex_map(stiffness, n, "stiffness", upper=1.0)
+        attract_map = cfg.attract_weight * self._solver_map(attract, "attract")
+        stiffness_map = cfg.stiffness * np.ones(n) if stiffness is None else self._solver_map(stiffness, "stiffness", upper=1.0)
         inertia = None
         if cfg.dynamics:
             h = self._time_step(time_step)
-            inertia = cfg.mass * _vertex_map(mass, n, "mass") / (h * h)
+            inertia = cfg.mass * self._solver_map(mass, "mass") / (h * h)
         edge = None
         if cfg.edge_strain_weight > 0.0:
-            painted = _vertex_map(edge_strain, n, "edge_strain")
+            painted = self._solver_map(edge_strain, "edge_strain")
             owner = self.model.ring_owner
             edge = cfg.edge_strain_weight * 0.5 * (painted[owner] + painted[self.model.topology.ring_neighbors])
             if not np.any(edge > 0.0):
@@ -96,7 +127,8 @@ class Deformer:
         """Deform one input pose.
 
         Args:
-            input_points: (N, 3) numpy array or ``wp.array`` of vec3 on this device, world space.
+            input_points: (N, 3) numpy array or ``wp.array`` of vec3 on this device, world space; in
+                the mesh's vertex order, or in the solver's welded order (``num_solver_points``).
             attract, stiffness, edge_strain, mass: optional painted (N,) maps multiplying the config
                 weights (stiffness is used as is, in [0, 1]).
             pinned: optional (N,) bool, vertices that stay exactly at the input.
@@ -104,11 +136,11 @@ class Deformer:
                 launched after every iteration.
             time_step: seconds since the previous solve, for dynamics (default ``config.time_step``).
 
-        Returns the deformed points, numpy (N, 3) float64 in the input's vertex order; ``self.stats``
+        Returns the deformed points, numpy float64 in the input's vertex order; ``self.stats``
         describes the solve.  Raises ``ValueError`` naming the vertex for non-finite input.
         """
         solver, model = self.solver, self.model
-        self._upload_input(input_points)
+        welded_input = self._upload_input(input_points)
         solver.set_weights(self.constraint_weights(attract, stiffness, edge_strain, mass, pinned, time_step))
         if self.config.dynamics:
             h = self._time_step(time_step)
@@ -121,31 +153,54 @@ class Deformer:
             wp.copy(solver.start, solver.inertia_target)
         else:
             wp.copy(solver.start, solver.target)
-        result, self.stats = solver.solve(contacts)
+        result, stats = solver.solve(contacts)
+        stats.frozen_vertices = self.frozen_vertices()
+        stats.frozen_reasons = self.frozen_reasons()
+        self.stats = stats
         if self.config.dynamics:
             retain = (1.0 - self.config.damping) ** h if self.config.damping < 1.0 else 0.0
             wp.launch(K.update_velocity, dim=model.num_points, device=self.device,
                       inputs=[result, self._previous, float(h), float(retain), self._velocity])
-        return result.numpy().astype(np.float64)
+        out = result.numpy().astype(np.float64)
+        return out if welded_input else self.from_solver(out)
 
-    def _upload_input(self, input_points) -> None:
+    def _upload_input(self, input_points) -> bool:
+        """Copy the input to the solver's target; True when it came in the solver's welded order."""
         target = self.solver.target
-        if isinstance(input_points, wp.array) and input_points.dtype == target.dtype and str(input_points.device) == self.device:
-            if input_points.shape[0] != self.num_points:
-                raise ValueError(f"input has {input_points.shape[0]} points, the bound mesh has {self.num_points}")
+        count = input_points.shape[0] if hasattr(input_points, "shape") else len(input_points)
+        welded = count == self.num_solver_points
+        if (isinstance(input_points, wp.array) and welded and input_points.dtype == target.dtype
+                and str(input_points.device) == self.device):
             wp.copy(target, input_points)
             host = None
         else:
             host = input_points.numpy() if isinstance(input_points, wp.array) else input_points
             host = np.asarray(host, dtype=np.float64)
-            if host.shape != (self.num_points, 3):
+            if host.shape not in ((self.num_points, 3), (self.num_solver_points, 3)):
                 raise ValueError(f"input points have shape {host.shape}, expected ({self.num_points}, 3)")
-            target.assign(host.astype(self.model.numpy_dtype))
-        check = host if host is not None else target.numpy()
+            bad = np.flatnonzero(~np.isfinite(host).all(axis=1))
+            if bad.size:
+                raise ValueError(f"input point of vertex {int(bad[0])} is not finite: {host[bad[0]].tolist()} "
+                                 f"({bad.size} such vertices)")
+            target.assign((host if welded else self.to_solver(host)).astype(self.model.numpy_dtype))
+            return welded
+        check = target.numpy()
         bad = np.flatnonzero(~np.isfinite(check).all(axis=1))
         if bad.size:
-            raise ValueError(f"input point of vertex {int(bad[0])} is not finite: {np.asarray(check[bad[0]]).tolist()} "
+            raise ValueError(f"input point of (welded) vertex {int(bad[0])} is not finite: {check[bad[0]].tolist()} "
                              f"({bad.size} such vertices)")
+        return welded
+
+    def _solver_map(self, values, name: str, dtype=float, upper: float | None = None) -> np.ndarray:
+        """A painted map in either vertex order, validated and taken to the welded vertices."""
+        if values is None:
+            return _vertex_map(None, self.num_solver_points, name, dtype)
+        arr = np.asarray(values.numpy() if isinstance(values, wp.array) else values)
+        if arr.shape == (self.num_solver_points,):
+            return _vertex_map(arr, self.num_solver_points, name, dtype, upper)
+        checked = _vertex_map(arr, self.num_points, name, dtype, upper)
+        welded = self.to_solver(checked.astype(np.float64))
+        return welded > 0.0 if dtype is bool else welded
 
     def _time_step(self, time_step: float | None) -> float:
         h = self.config.time_step if time_step is None else float(time_step)

@@ -146,11 +146,13 @@ class SkinJob:
         # Imported here so that a stage without colliders never needs the collision module.
         from .collision import CollisionPipeline
 
-        self.collisions = CollisionPipeline.from_stage(stage, collider_paths, num_skin_points=self.skin.num_points,
+        # Collisions act on the solver's (welded) vertices, like the solve they feed.
+        self.collisions = CollisionPipeline.from_stage(stage, collider_paths,
+                                                       num_skin_points=self.deformer.num_solver_points,
                                                        device=device, substeps=substeps)
         if "collision_weight" in self.weights:
-            self.collision_weight = wp.array(self.weights["collision_weight"].astype(np.float32), dtype=wp.float32,
-                                              device=device)
+            welded_weight = self.deformer.to_solver(self.weights["collision_weight"])
+            self.collision_weight = wp.array(welded_weight.astype(np.float32), dtype=wp.float32, device=device)
 
     def solve(self, t: float, target: wp.array) -> tuple[np.ndarray, dict]:
         """Deform frame ``t`` from its world-space input ``target``; returns (world points, stats)."""
@@ -158,7 +160,10 @@ class SkinJob:
         solve_input = target
         if self.collisions is not None:
             self.collisions.begin_frame(self.previous_time, t)
-            solve_input = self.collisions.resolve_input(self.previous_output, target,
+            welded_target = target
+            if not self.deformer.welding.is_identity:
+                welded_target = wp.array(self.deformer.to_solver(target.numpy()), dtype=wp.vec3, device=target.device)
+            solve_input = self.collisions.resolve_input(self.previous_output, welded_target,
                                                         collision_weight=self.collision_weight)
             contacts = self.collisions
         try:
@@ -180,6 +185,7 @@ class SkinJob:
             row["collisions"] = {k: (float(v) if k == "max_penetration" else int(v))
                                  for k, v in self.collisions.frame_report().items()}
             self.previous_output = wp.array(out, dtype=wp.vec3, device=target.device)
+            out = self.deformer.from_solver(out)
         self.previous_time = t
         return out, row
 

@@ -51,6 +51,77 @@ class Topology:
 NON_MANIFOLD_POLICIES = ("error", "freeze")
 
 
+@dataclass(frozen=True)
+class Welding:
+    """Coincident rest vertices merged into one, the way interchange formats (glTF, game exports)
+    split a surface along UV and normal seams.  Without it every seam is an open boundary and its
+    vertices lose the neighbours across it.
+
+    Attributes:
+        representative: (N,) the welded vertex of every original vertex.
+        counts: (W,) how many original vertices each welded vertex stands for.
+        face_vertex_counts, face_vertex_indices: the polygons on welded vertices; faces that collapse
+            (a repeated vertex after welding) are dropped.
+    """
+
+    representative: np.ndarray
+    counts: np.ndarray
+    face_vertex_counts: np.ndarray
+    face_vertex_indices: np.ndarray
+
+    @property
+    def num_points(self) -> int:
+        return int(self.counts.size)
+
+    @property
+    def is_identity(self) -> bool:
+        return self.counts.size == self.representative.size
+
+    def collapse(self, values: np.ndarray) -> np.ndarray:
+        """Per-original-vertex values (N, ...) to per-welded-vertex means (W, ...)."""
+        values = np.asarray(values, dtype=np.float64)
+        flat = values.reshape(len(values), -1)
+        sums = np.stack([np.bincount(self.representative, weights=flat[:, c], minlength=self.num_points)
+                         for c in range(flat.shape[1])], axis=1)
+        return (sums / self.counts[:, None]).reshape((self.num_points,) + values.shape[1:])
+
+    def expand(self, values: np.ndarray) -> np.ndarray:
+        """Per-welded-vertex values back to every original vertex."""
+        return np.asarray(values)[self.representative]
+
+
+def weld_vertices(points, face_vertex_counts, face_vertex_indices, tolerance: float) -> Welding:
+    """Merge vertices closer than ``tolerance`` (absolute; 0 merges nothing) on a grid of that size.
+
+    Split seams carry bit-identical positions, so any tolerance well below the edge length finds
+    them; the grid may leave a pair straddling a cell boundary unmerged, never merges farther points
+    than about ``tolerance``."""
+    points = np.asarray(points, dtype=np.float64)
+    counts = np.asarray(face_vertex_counts, dtype=np.int64).ravel()
+    indices = np.asarray(face_vertex_indices, dtype=np.int64).ravel()
+    n = len(points)
+    if tolerance <= 0.0 or n == 0:
+        return Welding(np.arange(n), np.ones(n, dtype=np.int64), counts, indices)
+    cells = np.floor(points / tolerance).astype(np.int64)
+    _, first, representative = np.unique(cells, axis=0, return_index=True, return_inverse=True)
+    # Keep welded vertices in order of their first original vertex (stable, readable ids).
+    order = np.argsort(first, kind="stable")
+    rank = np.empty_like(order)
+    rank[order] = np.arange(order.size)
+    representative = rank[representative.ravel()]
+    welded_indices = representative[indices]
+    # Drop faces that collapse (two corners on one welded vertex).
+    face_of_corner = np.repeat(np.arange(len(counts)), counts)
+    key = face_of_corner * np.int64(order.size) + welded_indices
+    sorted_key = np.sort(key)
+    collapsed_faces = np.unique(face_of_corner[np.isin(key, sorted_key[1:][sorted_key[1:] == sorted_key[:-1]])])
+    keep_face = np.ones(len(counts), dtype=bool)
+    keep_face[collapsed_faces] = False
+    keep_corner = keep_face[face_of_corner]
+    return Welding(representative=representative, counts=np.bincount(representative, minlength=order.size),
+                   face_vertex_counts=counts[keep_face], face_vertex_indices=welded_indices[keep_corner])
+
+
 def build_topology(num_points: int, face_vertex_counts, face_vertex_indices, non_manifold: str = "error") -> Topology:
     """Validate a polygon mesh and build its ordered one-rings.
 

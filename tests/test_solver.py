@@ -196,8 +196,8 @@ def test_automatic_rho_is_below_one_and_cached():
 def test_degenerate_vertices_follow_the_input_and_are_reported():
     points, counts, indices = meshes.bumpy_grid(6, quads=True)
     points = points.copy()
-    points[8] = points[7]  # coincident neighbours of vertex 13 and others
-    d = pw.Deformer(points, counts, indices, config=pw.SolverConfig(iterations=50))
+    points[8] = points[7]  # coincident neighbours of vertex 13 and others (not welded here)
+    d = pw.Deformer(points, counts, indices, config=pw.SolverConfig(iterations=50, weld_tolerance=0.0))
     pose = points * 1.1 + np.random.default_rng(0).normal(scale=0.01, size=points.shape)
     out = d.solve(pose)
     frozen = d.stats.frozen_vertices
@@ -206,6 +206,30 @@ def test_degenerate_vertices_follow_the_input_and_are_reported():
     assert sum(d.stats.frozen_reasons.values()) >= len(frozen)
     assert np.isfinite(out).all()
     np.testing.assert_allclose(out[frozen], pose[frozen], atol=1e-6)
+
+
+def test_split_seams_are_welded_for_the_solve():
+    # A sphere exported with its vertices split along a seam (as glTF does for UVs): without welding
+    # the seam is an open boundary; welded, the solve equals the solve on the unsplit mesh.
+    points, counts, indices = meshes.icosphere(2)
+    tris = indices.reshape(-1, 3)
+    seam_faces = points[tris].mean(axis=1)[:, 0] > 0.0
+    copies = np.unique(tris[seam_faces])
+    remap = np.arange(len(points))
+    remap[copies] = len(points) + np.arange(copies.size)
+    split_tris = np.where(seam_faces[:, None], remap[tris], tris)
+    split_points = np.concatenate([points, points[copies]])
+    pose = split_points * np.array([1.2, 0.9, 1.0])
+    welded = pw.Deformer(split_points, counts, split_tris.ravel(), config=pw.SolverConfig(iterations=40))
+    split = pw.Deformer(split_points, counts, split_tris.ravel(), config=pw.SolverConfig(iterations=40, weld_tolerance=0.0))
+    whole = pw.Deformer(points, counts, indices, config=pw.SolverConfig(iterations=40))
+    assert welded.num_points == len(split_points) and welded.num_solver_points == len(points)
+    assert split.model.topology.is_boundary.any()  # the unwelded seam is open
+    out = welded.solve(pose, attract=np.ones(len(split_points)))
+    reference = whole.solve(pose[: len(points)])
+    np.testing.assert_allclose(out[: len(points)], reference, atol=1e-6)
+    np.testing.assert_array_equal(out[len(points):], out[copies])  # the copies move together
+    assert welded.solve(pose[: len(points)]).shape == (len(points), 3)  # welded order in, welded order out
 
 
 @pytest.mark.parametrize("weights", [dict(attract_weight=0.0, pyramid_weight=0.0), dict(attract_weight=0.0),
