@@ -56,6 +56,34 @@ for _name, _config in SOLVER_CONFIGS.items():
     CASES[f"solver/{_name}"] = _solver_case(_config)
 
 
+def collision_case(device):
+    """Both collision passes through the Deformer: a sheet pushed by a descending icosphere and
+    swept by a capsule that crosses it fast, with friction on the capsule (6 frames)."""
+    from collision_scenes import grid_sheet, icosphere
+    from pyramid_warp.collision import CapsuleCollider, CollisionPipeline, MeshCollider
+
+    sheet, counts, indices = grid_sheet(25, 2.0)
+    vertices, faces = icosphere(0.4, 3)
+    colliders = [
+        MeshCollider(faces, lambda t: vertices + [0.3, 0.0, 0.55 - 0.1 * t], thickness=0.02),
+        CapsuleCollider(lambda t: [[-0.6, -1.2 + 0.5 * t, -0.3 + 0.05 * t], [-0.6, -1.2 + 0.5 * t, 0.3 + 0.05 * t]],
+                        0.15, thickness=0.01, friction_static=0.3, friction_kinetic=0.2),
+    ]
+    deformer = pw.Deformer(sheet, counts, indices, config=pw.SolverConfig(iterations=20), device=device)
+    pipeline = CollisionPipeline(colliders, deformer.num_solver_points, device=device)
+    previous, outputs, resolved = None, [], []
+    for f in range(6):
+        pipeline.begin_frame(None if f == 0 else f - 1, f)
+        out = deformer.solve(pipeline.resolve_input(previous, sheet), contacts=pipeline)
+        previous = out
+        outputs.append(out)
+        resolved.append(pipeline.frame_report()["pass1_resolved"])
+    return {"sheet": sheet, "outputs": np.stack(outputs), "pass1_resolved": np.array(resolved)}
+
+
+CASES["collision/sheet-sphere-capsule"] = collision_case
+
+
 def cpu_jit_available() -> bool:
     from warp._src import context
 
