@@ -4,7 +4,7 @@ Pass 1 (``CollisionPipeline.resolve_input``) runs before the solve: every skin v
 resolved position of the previous frame to this frame's input in ``substeps`` steps, against the
 colliders interpolated between their previous and current pose, with friction.  Pass 2
 (``CollisionPipeline.resolve_iterate``) runs inside the solve after every iteration and resolves the
-move of that iteration hard, against the colliders at the current frame.  See docs/collisions.md.
+move of that iteration hard, against the colliders at the current frame.  See README.md, "Collisions".
 
 Data layout (Newton-like): collider objects describe geometry and settings; ``CollisionModel`` holds
 the static device data (triangles, BVHs, settings); ``CollisionState`` holds the per-frame data
