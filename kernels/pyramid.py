@@ -284,6 +284,15 @@ def reduce_measures(measures: wp.array2d(dtype=wp.float64), partials: wp.array2d
         partials[p, c] = acc
 
 
+@wp.func
+def column_sum(partials: wp.array2d(dtype=wp.float64), column: int):
+    """Sum of one column of the last reduction level, in a fixed order (one thread)."""
+    total = wp.float64(0.0)
+    for p in range(partials.shape[0]):
+        total += partials[p, column]
+    return total
+
+
 @wp.kernel
 def finalize_check(
     iteration: int,
@@ -300,11 +309,8 @@ def finalize_check(
     ctl = control[0]
     if iteration > ctl.stop_iteration:
         return
-    residual2 = wp.float64(0.0)
-    energy = wp.float64(0.0)
-    for p in range(partials.shape[0]):
-        residual2 += partials[p, MEASURE_RESIDUAL]
-        energy += partials[p, MEASURE_ENERGY]
+    residual2 = column_sum(partials, MEASURE_RESIDUAL)
+    energy = column_sum(partials, MEASURE_ENERGY)
     ctl.action = ACTION_NONE
     residual = wp.sqrt(residual2 / wp.max(ctl.num_free, wp.float64(1.0))) / ctl.diagonal
     residual_history[iteration] = residual
@@ -368,11 +374,8 @@ def finalize_volume(iteration: int, partials: wp.array2d(dtype=wp.float64), cont
     ctl = control[0]
     if iteration > ctl.stop_iteration:
         return
-    volume3 = wp.float64(0.0)
-    grad2 = wp.float64(0.0)
-    for p in range(partials.shape[0]):
-        volume3 += partials[p, MEASURE_VOLUME]
-        grad2 += partials[p, MEASURE_GRAD2]
+    volume3 = column_sum(partials, MEASURE_VOLUME)
+    grad2 = column_sum(partials, MEASURE_GRAD2)
     ctl.volume_lambda = wp.float64(0.0)
     if grad2 > wp.float64(0.0):
         ctl.volume_lambda = (ctl.rest_volume - volume3 / wp.float64(3.0)) / grad2
