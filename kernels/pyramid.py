@@ -269,13 +269,18 @@ def chebyshev_schedule(
 
 
 @wp.kernel
-def reduce_measures(measures: wp.array2d(dtype=wp.float64), partials: wp.array2d(dtype=wp.float64)):
-    """Strided partial sums: thread p adds rows p, p + P, p + 2P, ...  (P = len(partials)); the
-    fixed order keeps the sums deterministic."""
+def reduce_measures(
+    measures: wp.array2d(dtype=wp.float64),
+    first_column: int,
+    num_columns: int,
+    partials: wp.array2d(dtype=wp.float64),
+):
+    """Strided partial sums of columns [first_column, first_column + num_columns): thread p adds
+    rows p, p + P, p + 2P, ...  (P = len(partials)); the fixed order keeps the sums deterministic."""
     p = wp.tid()
     num_partials = partials.shape[0]
     n = measures.shape[0]
-    for c in range(NUM_MEASURES):
+    for c in range(first_column, first_column + num_columns):
         acc = wp.float64(0.0)
         row = p
         while row < n:
@@ -401,7 +406,7 @@ def apply_checkpoint(
 
 @wp.kernel
 def bounds_partials(points: wp.array(dtype=Any), lower: wp.array(dtype=wp.vec3d), upper: wp.array(dtype=wp.vec3d)):
-    """Strided per-thread bounding boxes of ``points`` (finished by ``finalize_bounds``)."""
+    """Strided per-thread bounding boxes of ``points`` (merged by ``merge_bounds``)."""
     p = wp.tid()
     num_partials = lower.shape[0]
     big = wp.float64(1.0e300)
@@ -417,6 +422,23 @@ def bounds_partials(points: wp.array(dtype=Any), lower: wp.array(dtype=wp.vec3d)
         row += num_partials
     lower[p] = lo
     upper[p] = hi
+
+
+@wp.kernel
+def merge_bounds(lower: wp.array(dtype=wp.vec3d), upper: wp.array(dtype=wp.vec3d),
+                 merged_lower: wp.array(dtype=wp.vec3d), merged_upper: wp.array(dtype=wp.vec3d)):
+    """Second level of the bounding box: strided merge of the partial boxes."""
+    p = wp.tid()
+    num_partials = merged_lower.shape[0]
+    lo = lower[p]
+    hi = upper[p]
+    row = p + num_partials
+    while row < lower.shape[0]:
+        lo = wp.min(lo, lower[row])
+        hi = wp.max(hi, upper[row])
+        row += num_partials
+    merged_lower[p] = lo
+    merged_upper[p] = hi
 
 
 @wp.kernel

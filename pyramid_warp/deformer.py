@@ -59,9 +59,17 @@ class Deformer:
             self.model.coords.degeneracy[self.solver.find_unstable_vertices()] |= UNSTABLE_BIT
         up = np.asarray(up_axis, dtype=np.float64)
         self.up_axis = up / np.linalg.norm(up)
-        self.stats = SolveStats(frozen_vertices=self.frozen_vertices(), frozen_reasons=self.frozen_reasons())
+        # What is frozen is settled at bind: keep the per-original-vertex report instead of
+        # recomputing it every frame.
+        degeneracy = self.model.coords.degeneracy[self.welding.representative]
+        self._frozen_ids = np.flatnonzero(degeneracy)
+        self._frozen_reasons = {text: int(np.count_nonzero(degeneracy & bit)) for bit, text in DEGENERACY_REASONS.items()
+                                if np.any(degeneracy & bit)}
+        self.stats = SolveStats(frozen_vertices=self._frozen_ids, frozen_reasons=self._frozen_reasons)
         self._previous: wp.array | None = None
         self._velocity: wp.array | None = None
+        self._weights_key: tuple | None = None
+        self._weights: ConstraintWeights | None = None
 
     @property
     def num_points(self) -> int:
@@ -75,21 +83,19 @@ class Deformer:
 
     def to_solver(self, values) -> np.ndarray:
         """Per-vertex values of the mesh as given -> the solver's welded vertices (means)."""
-        return self.welding.collapse(values)
+        return np.asarray(values, dtype=np.float64) if self.welding.is_identity else self.welding.collapse(values)
 
     def from_solver(self, values) -> np.ndarray:
         """Per-welded-vertex values -> every vertex of the mesh as given."""
-        return self.welding.expand(values)
+        return np.asarray(values) if self.welding.is_identity else self.welding.expand(values)
 
     def frozen_vertices(self) -> np.ndarray:
         """Ids (of the mesh as given) of the vertices that follow the input."""
-        return np.flatnonzero(self.model.coords.frozen[self.welding.representative])
+        return self._frozen_ids
 
     def frozen_reasons(self) -> dict[str, int]:
         """How many vertices (of the mesh as given) are frozen for each reason."""
-        degeneracy = self.model.coords.degeneracy[self.welding.representative]
-        return {text: int(np.count_nonzero(degeneracy & bit)) for bit, text in DEGENERACY_REASONS.items()
-                if np.any(degeneracy & bit)}
+        return dict(self._frozen_reasons)
 
     def reset(self) -> None:
         """Forget the dynamics history (the next solve starts at rest velocity from its input)."""
@@ -141,7 +147,7 @@ class Deformer:
         """
         solver, model = self.solver, self.model
         welded_input = self._upload_input(input_points)
-        solver.set_weights(self.constraint_weights(attract, stiffness, edge_strain, mass, pinned, time_step))
+        solver.set_weights(self._cached_weights(attract, stiffness, edge_strain, mass, pinned, time_step))
         if self.config.dynamics:
             h = self._time_step(time_step)
             if self._previous is None:
@@ -154,8 +160,8 @@ class Deformer:
         else:
             wp.copy(solver.start, solver.target)
         result, stats = solver.solve(contacts)
-        stats.frozen_vertices = self.frozen_vertices()
-        stats.frozen_reasons = self.frozen_reasons()
+        stats.frozen_vertices = self._frozen_ids
+        stats.frozen_reasons = dict(self._frozen_reasons)
         self.stats = stats
         if self.config.dynamics:
             retain = (1.0 - self.config.damping) ** h if self.config.damping < 1.0 else 0.0
@@ -163,6 +169,21 @@ class Deformer:
                       inputs=[result, self._previous, float(h), float(retain), self._velocity])
         out = result.numpy().astype(np.float64)
         return out if welded_input else self.from_solver(out)
+
+    def _cached_weights(self, attract, stiffness, edge_strain, mass, pinned, time_step) -> ConstraintWeights:
+        """``constraint_weights`` of these maps, reused while the maps and the time step are the same
+        (a pipeline passes the same painted maps every frame; comparing them costs a memcmp)."""
+        maps = tuple(None if m is None else np.asarray(m.numpy() if isinstance(m, wp.array) else m)
+                     for m in (attract, stiffness, edge_strain, mass, pinned))
+        key = (time_step,) + maps
+        cached = self._weights_key
+        if cached is not None and cached[0] == key[0] and all(
+                (a is None and b is None) or (a is not None and b is not None and a.shape == b.shape and np.array_equal(a, b))
+                for a, b in zip(cached[1:], key[1:])):
+            return self._weights
+        self._weights = self.constraint_weights(attract, stiffness, edge_strain, mass, pinned, time_step)
+        self._weights_key = (time_step,) + tuple(None if m is None else m.copy() for m in maps)
+        return self._weights
 
     def _upload_input(self, input_points) -> bool:
         """Copy the input to the solver's target; True when it came in the solver's welded order."""

@@ -37,9 +37,7 @@ RESIDUAL_FLOOR = {"float32": 1e-6, "float64": 1e-14}
 RHO_MAX = 0.9995
 #: Threads of the two strided reduction levels (the last level is summed by one thread): enough
 #: threads to fill a GPU on the first level, few enough partials for one thread on the second.
-REDUCTION_THREADS = (8192, 128)
-#: Threads of the once-per-solve input bounding box (finished by one thread).
-BOUNDS_THREADS = 1024
+REDUCTION_THREADS = (32768, 256)
 
 
 @dataclass
@@ -139,9 +137,9 @@ class PyramidSolver:
             self._partial_levels = [wp.zeros((first, K.NUM_MEASURES), dtype=wp.float64),
                                     wp.zeros((min(REDUCTION_THREADS[1], first), K.NUM_MEASURES), dtype=wp.float64)]
             self._partials = self._partial_levels[-1]
-            bounds = min(BOUNDS_THREADS, max(n, 1))
-            self._bounds_lo = wp.zeros(bounds, dtype=wp.vec3d)
-            self._bounds_hi = wp.zeros(bounds, dtype=wp.vec3d)
+            second = self._partial_levels[1].shape[0]
+            self._bounds = [(wp.zeros(first, dtype=wp.vec3d), wp.zeros(first, dtype=wp.vec3d)),
+                            (wp.zeros(second, dtype=wp.vec3d), wp.zeros(second, dtype=wp.vec3d))]
             self._control = wp.zeros(1, dtype=K.SolverControl)
             self._residuals = wp.zeros(max(config.iterations, 1), dtype=wp.float64)
             self._energies = wp.zeros(max(config.iterations, 1), dtype=wp.float64)
@@ -155,8 +153,8 @@ class PyramidSolver:
 
     # ------------------------------------------------------------------ precompute
     def set_weights(self, weights: ConstraintWeights) -> None:
-        """Upload per-vertex constraint weights (no-op when unchanged)."""
-        if self._weights is not None and self._weights.signature() == weights.signature():
+        """Upload per-vertex constraint weights (no-op for the weights already uploaded)."""
+        if weights is self._weights:
             return
         dtype = self.model.numpy_dtype
         self._pyramid_w.assign(weights.pyramid.astype(dtype))
@@ -168,6 +166,7 @@ class PyramidSolver:
         if weights.edge is not None:
             self._edge_w.assign(weights.edge.astype(dtype))
         self._weights = weights
+        self._weights_signature = weights.signature()
         self._num_free = float(np.count_nonzero((weights.stiffness < 1.0) & (weights.locked == 0)))
 
     @property
@@ -217,7 +216,7 @@ class PyramidSolver:
         the rest pose plus a random perturbation (its fixed point is the rest pose): a power
         iteration whose update norm decays by rho per step.  The decay is read over the second half
         of the run, cut off where round-off would flatten it; cached per weight set."""
-        key = self._weights.signature()
+        key = self._weights_signature
         if key in self._rho_cache:
             return self._rho_cache[key]
         model = self.model
@@ -306,9 +305,10 @@ class PyramidSolver:
         control.volume_lambda = 0.0
         control.rest_volume = model.rest_volume
         self._control.assign(wp.array([control], dtype=K.SolverControl, device="cpu"))
-        wp.launch(K.bounds_partials, dim=self._bounds_lo.shape[0], device=self.device,
-                  inputs=[target, self._bounds_lo, self._bounds_hi])
-        wp.launch(K.finalize_bounds, dim=1, device=self.device, inputs=[self._bounds_lo, self._bounds_hi, self._control])
+        (lo1, hi1), (lo2, hi2) = self._bounds
+        wp.launch(K.bounds_partials, dim=lo1.shape[0], device=self.device, inputs=[target, lo1, hi1])
+        wp.launch(K.merge_bounds, dim=lo2.shape[0], device=self.device, inputs=[lo1, hi1, lo2, hi2])
+        wp.launch(K.finalize_bounds, dim=1, device=self.device, inputs=[lo2, hi2, self._control])
         self._chebyshev = chebyshev
         self._launch_schedule(force=True)
 
@@ -337,11 +337,12 @@ class PyramidSolver:
             self._launch_iteration(k, k in checks, cfg.divergence_ratio, cfg.tolerance,
                                    self.target, self.inertia_target, self._residuals, self._energies, contacts)
 
-    def _launch_reduction(self) -> None:
-        """Sum the per-vertex measures down to ``self._partials`` (deterministic, two levels)."""
+    def _launch_reduction(self, first_column: int, num_columns: int) -> None:
+        """Sum columns of the per-vertex measures down to ``self._partials`` (deterministic, two levels)."""
         source = self._measures
         for level in self._partial_levels:
-            wp.launch(K.reduce_measures, dim=level.shape[0], device=self.device, inputs=[source, level])
+            wp.launch(K.reduce_measures, dim=level.shape[0], device=self.device,
+                      inputs=[source, first_column, num_columns, level])
             source = level
 
     def _launch_iteration(self, k: int, check: bool, divergence_ratio: float, tolerance: float,
@@ -355,7 +356,7 @@ class PyramidSolver:
         if cfg.volume_weight > 0.0:
             wp.launch(K.volume_measures, dim=n, device=self.device,
                       inputs=[model.ring_offsets, model.ring_neighbors, x_curr, self._control, k, self._measures])
-            self._launch_reduction()
+            self._launch_reduction(K.MEASURE_VOLUME, 2)
             wp.launch(K.finalize_volume, dim=1, device=self.device, inputs=[k, self._partials, self._control])
         wp.launch(
             K.pyramid_iteration, dim=n, device=self.device,
@@ -373,7 +374,7 @@ class PyramidSolver:
             contacts.resolve_iterate(x_curr, x_next)
         if not check:
             return
-        self._launch_reduction()
+        self._launch_reduction(K.MEASURE_RESIDUAL, 2)
         wp.launch(
             K.finalize_check, dim=1, device=self.device,
             inputs=[k, self._partials, float(tolerance), float(divergence_ratio),
