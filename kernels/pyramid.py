@@ -52,6 +52,7 @@ class SolverControl:
     action: wp.int32  # what apply_checkpoint does after the current check
     diagonal: wp.float64  # bounding-box diagonal of the input (residual normalisation)
     num_free: wp.float64  # vertices that are neither locked nor fully stiff (residual normalisation)
+    input_finite: wp.int32  # 0 when the input holds a NaN or an infinity (found by the bounds pass)
     volume_lambda: wp.float64  # multiplier of the volume projection at the current iterate
     rest_volume: wp.float64
 
@@ -453,6 +454,9 @@ def finalize_bounds(lower: wp.array(dtype=wp.vec3d), upper: wp.array(dtype=wp.ve
             hi[c] = wp.max(hi[c], upper[p][c])
     ctl = control[0]
     diagonal = wp.length(hi - lo)
+    ctl.input_finite = 1
+    if not wp.isfinite(diagonal):
+        ctl.input_finite = 0
     if not wp.isfinite(diagonal) or diagonal <= wp.float64(1.0e-300):
         diagonal = wp.float64(1.0)
     ctl.diagonal = diagonal

@@ -204,12 +204,7 @@ class Deformer:
                 raise ValueError(f"input point of vertex {int(bad[0])} is not finite: {host[bad[0]].tolist()} "
                                  f"({bad.size} such vertices)")
             target.assign((host if welded else self.to_solver(host)).astype(self.model.numpy_dtype))
-            return welded
-        check = target.numpy()
-        bad = np.flatnonzero(~np.isfinite(check).all(axis=1))
-        if bad.size:
-            raise ValueError(f"input point of (welded) vertex {int(bad[0])} is not finite: {check[bad[0]].tolist()} "
-                             f"({bad.size} such vertices)")
+        # A device array stays on the device: the solver's bounds pass flags non-finite input.
         return welded
 
     def _solver_map(self, values, name: str, dtype=float, upper: float | None = None) -> np.ndarray:

@@ -192,6 +192,11 @@ class PyramidSolver:
         if cfg.iterations > 0:
             self._launch_loop(cfg.iterations, contacts)
         control = self._control.numpy()[0]
+        if not control["input_finite"]:
+            host = self.target.numpy()
+            bad = np.flatnonzero(~np.isfinite(host).all(axis=1))
+            raise ValueError(f"input point of vertex {int(bad[0])} is not finite: {host[bad[0]].tolist()} "
+                             f"({bad.size} such vertices)")
         run = min(int(control["stop_iteration"]) + 1, cfg.iterations)
         result = self._x[run % 3]
         checks = self._check_iterations(cfg.iterations)
@@ -302,6 +307,7 @@ class PyramidSolver:
         control.action = K.ACTION_NONE
         control.diagonal = 1.0
         control.num_free = self._num_free
+        control.input_finite = 1
         control.volume_lambda = 0.0
         control.rest_volume = model.rest_volume
         self._control.assign(wp.array([control], dtype=K.SolverControl, device="cpu"))

@@ -402,3 +402,16 @@ def test_real_mesh_converges_with_default_attraction():
     out = d.solve(pose)
     assert d.stats.rollbacks == 0 and np.isfinite(out).all()
     assert iterations_to(d.stats, 1e-3) is not None
+
+
+def test_non_finite_device_input_names_the_vertex_and_keeps_dynamics_state():
+    import warp as wp
+
+    mesh = meshes.icosphere(1)
+    d = deformer(mesh, dynamics=True, time_step=0.04, iterations=5)
+    d.solve(mesh[0])
+    pose = mesh[0].copy()
+    pose[9, 2] = np.inf
+    with pytest.raises(ValueError, match="vertex 9"):
+        d.solve(wp.array(pose.astype(np.float32), dtype=wp.vec3f))
+    assert np.isfinite(d.solve(mesh[0])).all()  # the failed frame left no NaN behind
