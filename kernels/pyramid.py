@@ -134,6 +134,13 @@ def pyramid_iteration(
     k = end - begin
     is_locked = locked[i] != wp.uint8(0)
     w_pyr = pyramid_weight[i]
+    # Per-vertex loads issued before the ring's dependent gathers, so that they overlap.
+    w_att = attract_weight[i]
+    s_i = stiffness[i]
+    omega = omega_schedule[iteration]
+    xp = x
+    if omega != wp.float64(1.0):  # x_{k-1} is only read once acceleration is on
+        xp = x_prev[i]
 
     if is_locked:
         x_next[i] = t
@@ -191,7 +198,6 @@ def pyramid_iteration(
         numerator += w_pyr * z
         denominator += w_pyr
         energy += w_pyr * wp.length_sq(x - z)
-    w_att = attract_weight[i]
     numerator += w_att * t
     denominator += w_att
     energy += w_att * wp.length_sq(x - t)
@@ -228,17 +234,12 @@ def pyramid_iteration(
     if denominator > zero:
         x_hat = numerator / denominator
     step = x_hat - x
-    s_i = stiffness[i]
     x_hat = x + (one - s_i) * step
 
     # Chebyshev: x_{k+1} = omega (gamma (x_hat - x_k) + x_k - x_{k-1}) + x_{k-1}; omega = 1 is the
     # plain (under-relaxed) sweep.
-    omega = omega_schedule[iteration]
     relaxed = x + type(zero)(ctl.gamma) * (x_hat - x)
-    if omega != wp.float64(1.0):  # x_{k-1} is only read once acceleration is on
-        xp = x_prev[i]
-        relaxed = type(zero)(omega) * (relaxed - xp) + xp
-    x_next[i] = relaxed
+    x_next[i] = type(zero)(omega) * (relaxed - xp) + xp
 
     if measure != 0:
         free = wp.float64(0.0)
