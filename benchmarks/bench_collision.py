@@ -4,9 +4,13 @@ A 317 x 317 quad sheet (100,489 vertices) is pushed by a UV sphere of about 100k
 descends into it; both collision passes run with the Deformer (pass 2 after each of its iterations).
 Prints the device and, per frame (median over the measured frames): begin_frame (pose evaluation,
 upload, BVH refits, convexity), pass 1, pass 2 (the solve with contacts minus the same solve without), the
-solver alone, the collision share of the frame and the BVH queries of both passes.
+solver alone, the collision share of the frame and the BVH queries of both passes, and pass 2 alone
+(``iterations`` resolve_iterate calls on the frame's output, outside the solver).
 
     python benchmarks/bench_collision.py [--device cuda:0] [--frames 6] [--iterations 20] [--substeps 4]
+
+Host overhead: ``--grid 32`` (1,024 vertices) against the same collider makes the per-vertex work
+small, so what remains of begin_frame and pass 1 is mostly per-collider and per-launch cost.
 """
 
 from __future__ import annotations
@@ -80,19 +84,23 @@ def main() -> None:
         out, solve_ms = clock(lambda: with_contacts.solve(resolved, contacts=pipeline))
         _, plain_ms = clock(lambda: without.solve(frozen_input))
         report = pipeline.frame_report()
+        out_wp = wp.array(out, dtype=wp.vec3, device=device)
+        scratch = wp.clone(out_wp)
+        _, pass2_alone_ms = clock(lambda: [pipeline.resolve_iterate(out_wp, scratch) for _ in range(args.iterations)])
         previous = out
         if f >= 2:
             pass2_ms = max(solve_ms - plain_ms, 0.0)
             collision_ms = begin_ms + pass1_ms + pass2_ms
             rows.append((begin_ms, pass1_ms, pass2_ms, plain_ms, collision_ms, collision_ms / (collision_ms + plain_ms),
-                         report["candidates"], report["pass1_resolved"], report["pass2_resolved"], report["queries"]))
+                         report["candidates"], report["pass1_resolved"], report["pass2_resolved"], report["queries"],
+                         pass2_alone_ms))
             print(f"frame {f}: begin {begin_ms:8.2f} ms  pass1 {pass1_ms:8.2f} ms  pass2 {pass2_ms:8.2f} ms  "
-                  f"solver {plain_ms:8.2f} ms  share {100 * rows[-1][5]:5.1f} %  "
+                  f"solver {plain_ms:8.2f} ms  pass2 alone {pass2_alone_ms:8.2f} ms  share {100 * rows[-1][5]:5.1f} %  "
                   f"candidates {report['candidates']}  resolved {report['pass1_resolved']}/{report['pass2_resolved']}  "
                   f"BVH queries {report['queries']}")
     median = [statistics.median(col) for col in zip(*rows)]
     print(f"median per frame: begin_frame {median[0]:.2f} ms, pass 1 {median[1]:.2f} ms, pass 2 {median[2]:.2f} ms, "
-          f"solver alone {median[3]:.2f} ms; collisions {median[4]:.2f} ms = {100 * median[5]:.1f} % of the frame; "
+          f"solver alone {median[3]:.2f} ms, pass 2 alone {median[10]:.2f} ms; collisions {median[4]:.2f} ms = {100 * median[5]:.1f} % of the frame; "
           f"both passes / solver iterations = {(median[1] + median[2]) / median[3]:.2f}")
 
 

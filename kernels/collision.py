@@ -637,6 +637,134 @@ def interpolate_points(
 
 
 @wp.kernel
+def mesh_frame_reset(
+    row: int,
+    slots: int,
+    concavity_init: float,
+    motion: wp.array(dtype=float),
+    swept_lower: wp.array(dtype=wp.vec3),
+    swept_upper: wp.array(dtype=wp.vec3),
+    lower: wp.array(dtype=wp.vec3),
+    upper: wp.array(dtype=wp.vec3),
+    concavity: wp.array(dtype=float),
+):
+    """Empty reductions of mesh collider ``row`` before ``mesh_frame_motion`` and ``mesh_concavity``."""
+    big = 1.0e30
+    motion[row] = 0.0
+    swept_lower[row] = wp.vec3(big)
+    swept_upper[row] = wp.vec3(-big)
+    lower[row] = wp.vec3(big)
+    upper[row] = wp.vec3(-big)
+    for j in range(slots + 1):
+        concavity[row * (slots + 1) + j] = concavity_init
+
+
+@wp.kernel
+def mesh_frame_motion(
+    points_prev: wp.array(dtype=wp.vec3),
+    points_curr: wp.array(dtype=wp.vec3),
+    row: int,
+    displacement: wp.array(dtype=wp.vec3),
+    motion: wp.array(dtype=float),
+    swept_lower: wp.array(dtype=wp.vec3),
+    swept_upper: wp.array(dtype=wp.vec3),
+    lower: wp.array(dtype=wp.vec3),
+    upper: wp.array(dtype=wp.vec3),
+):
+    """Per collider point: its displacement over the frame, and the reductions of mesh collider ``row``
+    (largest squared displacement, bounds over both poses and at the current pose; unpadded)."""
+    i = wp.tid()
+    p0 = points_prev[i]
+    p1 = points_curr[i]
+    step = p1 - p0
+    displacement[i] = step
+    wp.atomic_max(motion, row, wp.length_sq(step))
+    wp.atomic_min(swept_lower, row, wp.min(p0, p1))
+    wp.atomic_max(swept_upper, row, wp.max(p0, p1))
+    wp.atomic_min(lower, row, p1)
+    wp.atomic_max(upper, row, p1)
+
+
+@wp.kernel
+def mesh_frame_bounds(
+    row: int,
+    thickness: wp.array(dtype=float),
+    motion: wp.array(dtype=float),
+    depth_reach: wp.array(dtype=float),
+    swept_lower: wp.array(dtype=wp.vec3),
+    swept_upper: wp.array(dtype=wp.vec3),
+    lower: wp.array(dtype=wp.vec3),
+    upper: wp.array(dtype=wp.vec3),
+):
+    """Finish the reductions of ``mesh_frame_motion``: motion as a length, bounds padded by the
+    thickness, and the deep-inside reach (current diagonal plus twice the thickness)."""
+    pad = wp.vec3(thickness[row])
+    motion[row] = wp.sqrt(motion[row])
+    depth_reach[row] = wp.length(upper[row] - lower[row]) + 2.0 * thickness[row]
+    swept_lower[row] = swept_lower[row] - pad
+    swept_upper[row] = swept_upper[row] + pad
+    lower[row] = lower[row] - pad
+    upper[row] = upper[row] + pad
+
+
+@wp.kernel
+def capsule_frame(
+    packed: wp.array(dtype=float),
+    thickness: wp.array(dtype=float),
+    a0: wp.array(dtype=wp.vec3),
+    b0: wp.array(dtype=wp.vec3),
+    r0: wp.array(dtype=float),
+    a1: wp.array(dtype=wp.vec3),
+    b1: wp.array(dtype=wp.vec3),
+    r1: wp.array(dtype=float),
+    swept_lower: wp.array(dtype=wp.vec3),
+    swept_upper: wp.array(dtype=wp.vec3),
+    lower: wp.array(dtype=wp.vec3),
+    upper: wp.array(dtype=wp.vec3),
+):
+    """Capsule k's poses from one upload (rows of 7 floats a, b, r: the previous pose of every
+    capsule, then the current ones) and its bounds padded by the thickness."""
+    k = wp.tid()
+    n = a0.shape[0]
+    o = 7 * k
+    c = 7 * (n + k)
+    pa0 = wp.vec3(packed[o], packed[o + 1], packed[o + 2])
+    pb0 = wp.vec3(packed[o + 3], packed[o + 4], packed[o + 5])
+    pa1 = wp.vec3(packed[c], packed[c + 1], packed[c + 2])
+    pb1 = wp.vec3(packed[c + 3], packed[c + 4], packed[c + 5])
+    a0[k] = pa0
+    b0[k] = pb0
+    r0[k] = packed[o + 6]
+    a1[k] = pa1
+    b1[k] = pb1
+    r1[k] = packed[c + 6]
+    pad0 = wp.vec3(packed[o + 6] + thickness[k])
+    pad1 = wp.vec3(packed[c + 6] + thickness[k])
+    lo1 = wp.min(pa1, pb1) - pad1
+    hi1 = wp.max(pa1, pb1) + pad1
+    swept_lower[k] = wp.min(wp.min(pa0, pb0) - pad0, lo1)
+    swept_upper[k] = wp.max(wp.max(pa0, pb0) + pad0, hi1)
+    lower[k] = lo1
+    upper[k] = hi1
+
+
+@wp.kernel
+def begin_frame_reset(
+    flags: wp.array(dtype=wp.int32),
+    penetration: wp.array(dtype=float),
+    queries: wp.array(dtype=wp.int32),
+    candidate_count: wp.array(dtype=wp.int32),
+):
+    """Clear the per-vertex results of the previous frame (one launch instead of four clears)."""
+    i = wp.tid()
+    flags[i] = 0
+    penetration[i] = 0.0
+    queries[i] = 0
+    if i == 0:
+        candidate_count[0] = 0
+
+
+@wp.kernel
 def to_vec3f(src: wp.array(dtype=Any), dst: wp.array(dtype=wp.vec3)):
     i = wp.tid()
     v = src[i]

@@ -81,6 +81,9 @@ def _source(value) -> Callable:
 
 
 def _finite(array: np.ndarray, name: str, what: str, time) -> np.ndarray:
+    # A finite float64 sum proves every entry finite in one pass without a temporary array.
+    if math.isfinite(float(array.sum(dtype=np.float64))):
+        return array
     bad = ~np.isfinite(array).all(axis=1)
     if bad.any():
         raise ValueError(f"collider {name}: {what} at time {time}: entry {int(np.flatnonzero(bad)[0])} is not finite")
@@ -461,6 +464,57 @@ def _float_array(values, device) -> wp.array:
     return wp.array(np.asarray(values, np.float32).reshape(-1), dtype=float, device=device)
 
 
+class _Upload:
+    """A device array written from the host without a per-frame allocation: fill ``host``, then
+    ``send()``.  On the CPU ``host`` is the array's own memory; on a GPU it is a preallocated
+    pageable buffer, whose copy returns only once the buffer has been read (safe to refill)."""
+
+    def __init__(self, target: wp.array):
+        self.target = target
+        if target.device.is_cpu:
+            self.host = target.numpy()
+            self._staging = None
+        else:
+            self.host = np.zeros(target.numpy().shape, dtype=target.numpy().dtype)
+            self._staging = wp.array(self.host, dtype=target.dtype, device="cpu", copy=False)
+
+    def send(self) -> None:
+        if self._staging is not None:
+            wp.copy(self.target, self._staging)
+
+
+class _MeshPoses:
+    """Two device pose buffers of one mesh collider, each tagged with its time and a content version
+    (equal versions: equal points).  The current pose of one frame is the previous pose of the next,
+    so a sequential animation evaluates and uploads one pose per frame."""
+
+    def __init__(self, num_points: int, device):
+        self.buffers = [_Upload(wp.zeros(num_points, dtype=wp.vec3, device=device)) for _ in range(2)]
+        self.times = [None, None]
+        self.versions = [-1, -1]
+        self.last = 1
+
+    def load(self, collider: "MeshCollider", time, keep, new_version: Callable[[], int]) -> int:
+        """Index of the buffer holding the pose at ``time``, evaluating and uploading it into the
+        buffer other than ``keep`` (or than the last one written) when no buffer holds it."""
+        for j in (0, 1):
+            if self.times[j] is not None and self.times[j] == time:
+                return j
+        j = 1 - (self.last if keep is None else keep)
+        other = self.buffers[1 - j].host
+        host = self.buffers[j].host
+        np.copyto(host, collider.points_at(time), casting="same_kind")
+        self.buffers[j].send()
+        self.times[j] = time
+        same = self.times[1 - j] is not None and np.array_equal(host, other)
+        self.versions[j] = self.versions[1 - j] if same else new_version()
+        self.last = j
+        return j
+
+    def device(self, j: int) -> wp.array:
+        return self.buffers[j].target
+
+
 class CollisionModel:
     """Static collider data on the device: triangle BVHs (``wp.Mesh``) and settings.
 
@@ -513,11 +567,14 @@ class CollisionState:
     def __init__(self, model: CollisionModel, num_skin_points: int, substeps: int):
         d = model.device
         nm, nc = len(model.meshes), len(model.capsules)
-        self.mesh_prev = [wp.zeros(c.num_points, dtype=wp.vec3, device=d) for c in model.meshes]
-        self.mesh_curr = [wp.zeros(c.num_points, dtype=wp.vec3, device=d) for c in model.meshes]
+        self.mesh_poses = [_MeshPoses(c.num_points, d) for c in model.meshes]
+        # This frame's previous and current pose buffers of each mesh collider (two of mesh_poses).
+        self.mesh_prev = [p.device(0) for p in self.mesh_poses]
+        self.mesh_curr = list(self.mesh_prev)
         self.mesh_moving = [False] * nm
         self.mesh_ids = wp.array([m.id for m in model.bvh], dtype=wp.uint64, device=d)
         self.mesh_other_ids = wp.array([m.id for m in model.bvh], dtype=wp.uint64, device=d)  # start BVH when moving
+        self.mesh_other_ids_upload = _Upload(self.mesh_other_ids)
         self.mesh_motion = wp.zeros(nm, dtype=float, device=d)
         self.mesh_depth_reach = wp.zeros(nm, dtype=float, device=d)
         self.mesh_bounds = [wp.zeros(nm, dtype=wp.vec3, device=d) for _ in range(4)]  # swept lo/hi, lo/hi
@@ -525,12 +582,16 @@ class CollisionState:
         self.mesh_concavity = wp.full(max(nm, 1) * (substeps + 1), CONCAVITY_UNKNOWN, dtype=float, device=d)
         self.capsule_pose = [wp.zeros(nc, dtype=t, device=d) for t in (wp.vec3, wp.vec3, float) * 2]
         self.capsule_bounds = [wp.zeros(nc, dtype=wp.vec3, device=d) for _ in range(4)]
+        # a, b, r of every capsule at the previous time, then at the current time (one upload per frame)
+        self.capsule_upload = _Upload(wp.zeros(14 * nc, dtype=float, device=d)) if nc else None
 
         n = num_skin_points
         self.positions = wp.zeros(n, dtype=wp.vec3, device=d)
         self.previous = wp.zeros(n, dtype=wp.vec3, device=d)
         self.target = wp.zeros(n, dtype=wp.vec3, device=d)
+        self.previous_upload, self.target_upload = _Upload(self.previous), _Upload(self.target)
         self.weight = wp.full(n, 1.0, dtype=float, device=d)
+        self.weight_upload = _Upload(self.weight)
         self.flags = wp.zeros(n, dtype=wp.int32, device=d)
         self.penetration = wp.zeros(n, dtype=float, device=d)
         self.candidates = wp.zeros(n, dtype=wp.int32, device=d)
@@ -582,8 +643,14 @@ class CollisionPipeline:
         wp.load_module(kc, device=self.device)
         self.state = CollisionState(self.model, self.num_skin_points, self.substeps)
         self._mesh_views, self._capsules = self._collider_structs()
-        self._bvh_pose: dict[int, float] = {}  # id(wp.Mesh) -> frame parameter its points hold
-        self._poses: dict[int, tuple] = {}  # collider index -> (time, pose), reused when time_prev repeats
+        self._bvh_pose: dict[int, tuple] = {}  # id(wp.Mesh) -> pose tag of the points it holds
+        self._versions = iter(range(1 << 62))  # pose content versions (see _MeshPoses)
+        # Per mesh collider: (previous, current) pose versions its frame data was computed for.
+        self._mesh_frame_key: list[tuple | None] = [None] * len(self.model.meshes)
+        self._other_ids = [m.id for m in self.model.bvh]  # what state.mesh_other_ids holds
+        self._poses: dict[int, tuple] = {}  # capsule index -> (time, pose), reused when time_prev repeats
+        self._weight_is_one = True  # state.weight holds 1 everywhere
+        self._pass2_launches: dict = {}  # vec3 dtype -> recorded pass2_resolve launch
         self._time = None
         self._frame_started = False
 
@@ -618,105 +685,111 @@ class CollisionPipeline:
         capsules.swept_lower, capsules.swept_upper, capsules.lower, capsules.upper = state.capsule_bounds
         return views, capsules
 
+    def _pose_tag(self, k: int, s: float) -> tuple:
+        """What mesh collider k interpolated at s this frame is, by content: one pose version at
+        s = 0 or 1 (or when the collider is still), else both versions and s."""
+        previous, current = self._mesh_frame_key[k]
+        if previous == current or s == 1.0:
+            return (current,)
+        if s == 0.0:
+            return (previous,)
+        return previous, current, s
+
     def _pose_bvh(self, mesh: wp.Mesh, k: int, s: float) -> None:
         """Refit ``mesh`` to mesh collider k interpolated at frame parameter s (skipped if it is there)."""
-        if self._bvh_pose.get(id(mesh)) == s:
+        tag = self._pose_tag(k, s)
+        if self._bvh_pose.get(id(mesh)) == tag:
             return
         state = self.state
         wp.launch(kc.interpolate_points, dim=len(mesh.points), inputs=[state.mesh_prev[k], state.mesh_curr[k], s],
                   outputs=[mesh.points], device=self.device)
         mesh.refit()
-        self._bvh_pose[id(mesh)] = s
+        self._bvh_pose[id(mesh)] = tag
+
+    def _pose_for_pass2(self) -> None:
+        """Every main BVH at the current pose (a no-op after pass 1, which ends there)."""
+        for k, bvh in enumerate(self.model.bvh):
+            self._pose_bvh(bvh, k, 1.0)
 
     # -- per frame --------------------------------------------------------------------------------
 
-    def _pose(self, index: int, collider, time):
+    def _capsule_pose(self, index: int, collider, time):
         cached = self._poses.get(index)
         if cached is not None and cached[0] == time:
             return cached[1]
-        return collider.points_at(time) if isinstance(collider, MeshCollider) else collider.pose(time)
+        return collider.pose(time)
 
     def begin_frame(self, time_prev, time) -> None:
         """Evaluate every collider at ``time_prev`` (None on the first frame) and ``time``, upload the
-        poses and refit the mesh BVHs to the current pose.  Call outside any graph capture."""
-        state, model = self.state, self.model
-        colliders = model.meshes + model.capsules
-        curr = [self._pose(k, c, time) for k, c in enumerate(colliders)]
-        prev = curr if time_prev is None else [self._pose(k, c, time_prev) for k, c in enumerate(colliders)]
-        self._poses = {k: (time, pose) for k, pose in enumerate(curr)}
-
-        nm = len(model.meshes)
-        motion, reach = np.zeros(nm), np.zeros(nm)
-        bounds = np.zeros((4, nm, 3))
-        other_ids = [m.id for m in model.bvh]
+        poses and compute their bounds and motion on the device.  A sequential animation evaluates
+        and uploads one pose per collider and frame; a collider whose pose did not change costs no
+        device work.  Call outside any graph capture."""
+        state, model, dev = self.state, self.model, self.device
+        new_version = lambda: next(self._versions)  # noqa: E731
+        other_ids = list(self._other_ids)
         for k, collider in enumerate(model.meshes):
-            p0, p1 = prev[k], curr[k]
-            step = p1 - p0
-            state.mesh_moving[k] = bool(np.any(step))
-            if state.mesh_moving[k]:
+            poses = state.mesh_poses[k]
+            current = poses.load(collider, time, None, new_version)
+            previous = current if time_prev is None else poses.load(collider, time_prev, current, new_version)
+            state.mesh_prev[k], state.mesh_curr[k] = poses.device(previous), poses.device(current)
+            key = (poses.versions[previous], poses.versions[current])
+            moving = key[0] != key[1]
+            state.mesh_moving[k] = moving
+            if moving:
                 other_ids[k] = model.start_bvh(k).id
-            motion[k] = float(np.sqrt((step * step).sum(axis=1).max()))
-            pad = collider.settings.thickness
-            lo0, hi0, lo1, hi1 = p0.min(0), p0.max(0), p1.min(0), p1.max(0)
-            bounds[:, k] = [np.minimum(lo0, lo1) - pad, np.maximum(hi0, hi1) + pad, lo1 - pad, hi1 + pad]
-            reach[k] = float(np.linalg.norm(hi1 - lo1)) + 2.0 * pad
-            state.mesh_prev[k].assign(p0.astype(np.float32))
-            state.mesh_curr[k].assign(p1.astype(np.float32))
-            model.displacement[k].assign(step.astype(np.float32))
-        self._bvh_pose.clear()
-        for k in range(nm):
-            self._pose_bvh(model.bvh[k], k, 1.0)
-        self._measure_convexity()
-        if nm:
-            state.mesh_other_ids.assign(np.array(other_ids, dtype=np.uint64))
-            state.mesh_motion.assign(motion.astype(np.float32))
-            state.mesh_depth_reach.assign(reach.astype(np.float32))
-            for array, values in zip(state.mesh_bounds, bounds):
-                array.assign(values.astype(np.float32))
+            if key != self._mesh_frame_key[k]:
+                self._mesh_frame_key[k] = key
+                self._measure_mesh(k)
+            if not (moving and time_prev is not None):
+                # Pass 1 of a moving collider poses its BVHs itself and ends at the current pose.
+                self._pose_bvh(model.bvh[k], k, 1.0)
+        if other_ids != self._other_ids:
+            state.mesh_other_ids_upload.host[:] = other_ids
+            state.mesh_other_ids_upload.send()
+            self._other_ids = other_ids
 
         nc = len(model.capsules)
         if nc:
-            poses = np.zeros((2, nc, 7))  # a, b, r at the previous and current time
-            cap_bounds = np.zeros((4, nc, 3))
-            for k, collider in enumerate(model.capsules):
-                for j, (a, b, r) in enumerate((prev[nm + k], curr[nm + k])):
-                    poses[j, k] = [*a, *b, r]
-                pad = collider.settings.thickness
-                lo = [np.minimum(poses[j, k, :3], poses[j, k, 3:6]) - poses[j, k, 6] - pad for j in (0, 1)]
-                hi = [np.maximum(poses[j, k, :3], poses[j, k, 3:6]) + poses[j, k, 6] + pad for j in (0, 1)]
-                cap_bounds[:, k] = [np.minimum(lo[0], lo[1]), np.maximum(hi[0], hi[1]), lo[1], hi[1]]
-            a0, b0, r0, a1, b1, r1 = state.capsule_pose
-            for j, (a, b, r) in enumerate(((a0, b0, r0), (a1, b1, r1))):
-                a.assign(poses[j, :, :3].astype(np.float32))
-                b.assign(poses[j, :, 3:6].astype(np.float32))
-                r.assign(poses[j, :, 6].astype(np.float32))
-            for array, values in zip(state.capsule_bounds, cap_bounds):
-                array.assign(values.astype(np.float32))
+            curr = [self._capsule_pose(k, c, time) for k, c in enumerate(model.capsules)]
+            prev = curr if time_prev is None else [self._capsule_pose(k, c, time_prev) for k, c in enumerate(model.capsules)]
+            self._poses = {k: (time, pose) for k, pose in enumerate(curr)}
+            rows = state.capsule_upload.host.reshape(2, nc, 7)
+            for j, poses in enumerate((prev, curr)):
+                for k, (a, b, r) in enumerate(poses):
+                    rows[j, k, :3], rows[j, k, 3:6], rows[j, k, 6] = a, b, r
+            state.capsule_upload.send()
+            wp.launch(kc.capsule_frame, dim=nc, inputs=[state.capsule_upload.target, self._capsules.thickness],
+                      outputs=[*state.capsule_pose, *state.capsule_bounds], device=dev)
 
-        state.flags.zero_()
-        state.penetration.zero_()
-        state.queries.zero_()
-        state.candidate_count.zero_()
+        wp.launch(kc.begin_frame_reset, dim=self.num_skin_points, inputs=[],
+                  outputs=[state.flags, state.penetration, state.queries, state.candidate_count], device=dev)
         self._time = time
         self._frame_started = True
 
-    def _measure_convexity(self) -> None:
-        """Concavity of every closed one-piece mesh at each substep pose of this frame, on the device."""
-        state, model = self.state, self.model
-        slots = self.substeps + 1
-        rows = np.full((max(len(model.meshes), 1), slots), CONCAVITY_UNKNOWN, np.float32)
-        for k, edges in enumerate(model.convexity_edges):
-            if edges is not None:
-                rows[k] = -CONCAVITY_UNKNOWN
-        state.mesh_concavity.assign(rows.reshape(-1))
-        for k, edges in enumerate(model.convexity_edges):
-            if edges is not None:
-                wp.launch(kc.mesh_concavity, dim=len(edges), inputs=[state.mesh_prev[k], state.mesh_curr[k], edges, self.substeps, k],
-                          outputs=[state.mesh_concavity], device=self.device)
+    def _measure_mesh(self, k: int) -> None:
+        """Frame data of mesh collider k on the device: the points' displacement, the largest one
+        (motion), bounds over the frame and at the current pose, and, for a closed one-piece mesh,
+        its concavity at each substep pose."""
+        state, model, dev = self.state, self.model, self.device
+        edges = model.convexity_edges[k]
+        init = CONCAVITY_UNKNOWN if edges is None else -CONCAVITY_UNKNOWN
+        lower, upper = state.mesh_bounds[2], state.mesh_bounds[3]
+        swept_lower, swept_upper = state.mesh_bounds[0], state.mesh_bounds[1]
+        wp.launch(kc.mesh_frame_reset, dim=1, inputs=[k, self.substeps, init],
+                  outputs=[state.mesh_motion, swept_lower, swept_upper, lower, upper, state.mesh_concavity], device=dev)
+        prev, curr = state.mesh_prev[k], state.mesh_curr[k]
+        wp.launch(kc.mesh_frame_motion, dim=len(curr), inputs=[prev, curr, k],
+                  outputs=[model.displacement[k], state.mesh_motion, swept_lower, swept_upper, lower, upper], device=dev)
+        wp.launch(kc.mesh_frame_bounds, dim=1, inputs=[k, self._mesh_views[0].thickness],
+                  outputs=[state.mesh_motion, state.mesh_depth_reach, swept_lower, swept_upper, lower, upper], device=dev)
+        if edges is not None:
+            wp.launch(kc.mesh_concavity, dim=len(edges), inputs=[prev, curr, edges, self.substeps, k],
+                      outputs=[state.mesh_concavity], device=dev)
 
-    def _skin_points(self, points, staging: wp.array, what: str) -> wp.array:
+    def _skin_points(self, points, upload: _Upload, what: str) -> wp.array:
         """``points`` as a vec3f array on the device: used directly when it already is one, else
-        converted into ``staging``."""
+        converted into ``upload``'s array."""
+        staging = upload.target
         n = self.num_skin_points
         if isinstance(points, wp.array):
             if points.shape != (n,) or points.dtype not in (wp.vec3f, wp.vec3d):
@@ -730,17 +803,23 @@ class CollisionPipeline:
         array = np.asarray(points, dtype=np.float64)
         if array.shape != (n, 3):
             raise ValueError(f"{what}: expected shape ({n}, 3), got {array.shape}")
-        bad = ~np.isfinite(array).all(axis=1)
-        if bad.any():
-            raise ValueError(f"{what}: vertex {int(np.flatnonzero(bad)[0])} is not finite")
-        staging.assign(array.astype(np.float32))
+        if not math.isfinite(float(array.sum())):
+            bad = ~np.isfinite(array).all(axis=1)
+            if bad.any():
+                raise ValueError(f"{what}: vertex {int(np.flatnonzero(bad)[0])} is not finite")
+        np.copyto(upload.host, array, casting="same_kind")
+        upload.send()
         return staging
 
     def _set_weight(self, collision_weight) -> None:
         n = self.num_skin_points
         if collision_weight is None:
-            self.state.weight.fill_(1.0)
-        elif isinstance(collision_weight, wp.array):
+            if not self._weight_is_one:
+                self.state.weight.fill_(1.0)
+                self._weight_is_one = True
+            return
+        self._weight_is_one = False
+        if isinstance(collision_weight, wp.array):
             if collision_weight.shape != (n,) or collision_weight.dtype != wp.float32:
                 raise ValueError(
                     f"collision weight: expected a float32 wp.array of {n} values, got shape "
@@ -755,7 +834,8 @@ class CollisionPipeline:
             if bad.any():
                 k = int(np.flatnonzero(bad)[0])
                 raise ValueError(f"collision weight of vertex {k} is {w[k]!r}; must be in [0, 1]")
-            self.state.weight.assign(w.astype(np.float32))
+            np.copyto(self.state.weight_upload.host, w, casting="same_kind")
+            self.state.weight_upload.send()
 
     def resolve_input(self, previous, target, collision_weight=None) -> wp.array:
         """Pass 1: move every vertex from ``previous`` (this skin's resolved output of the previous
@@ -768,9 +848,9 @@ class CollisionPipeline:
         if not self._frame_started:
             raise RuntimeError("CollisionPipeline.resolve_input: call begin_frame(time_prev, time) first")
         state, n, dev = self.state, self.num_skin_points, self.device
-        target = self._skin_points(target, state.target, "collision target points")
+        target = self._skin_points(target, state.target_upload, "collision target points")
         has_previous = previous is not None
-        previous = self._skin_points(previous, state.previous, "collision previous points") if has_previous else target
+        previous = self._skin_points(previous, state.previous_upload, "collision previous points") if has_previous else target
         self._set_weight(collision_weight)
 
         state.candidate_count.zero_()
@@ -784,6 +864,8 @@ class CollisionPipeline:
         substeps = self.substeps if has_previous else 1
         displacement_scale = 1.0 / substeps if has_previous else 0.0
         moving = [k for k, m in enumerate(state.mesh_moving) if m] if has_previous else []
+        if not has_previous:
+            self._pose_for_pass2()
         for k in range(1, substeps + 1):
             s = k / substeps if has_previous else 1.0
             # Alternate the two BVHs of a moving mesh so that the step ends on the main one at s = 1.
@@ -809,20 +891,30 @@ class CollisionPipeline:
     def resolve_iterate(self, x_prev: wp.array, x_next: wp.array) -> None:
         """Pass 2: resolve the move ``x_prev -> x_next`` of one solver iteration hard, in place on
         ``x_next`` (vec3f or vec3d arrays of the skin on the pipeline's device).  Only launches a
-        kernel: no host synchronisation, no allocation, so it can sit inside a captured graph."""
+        kernel (a launch recorded once per dtype): no host synchronisation, no allocation, so it can
+        sit inside a captured graph."""
         if x_prev.dtype != x_next.dtype or x_prev.shape != (self.num_skin_points,) or x_next.shape != x_prev.shape:
             raise ValueError(
                 f"resolve_iterate: expected two arrays of {self.num_skin_points} vec3 of one dtype, "
                 f"got {x_prev.shape} {x_prev.dtype} and {x_next.shape} {x_next.dtype}"
             )
-        state = self.state
-        wp.launch(
-            kc.pass2_resolve,
-            dim=self.num_skin_points,
-            inputs=[x_prev, x_next, state.weight, self._mesh_views[0], self._capsules],
-            outputs=[state.flags, state.penetration, state.cache_collider, state.cache_face, state.queries],
-            device=self.device,
-        )
+        self._pose_for_pass2()  # no-op unless pass 1 was skipped on a frame the colliders moved
+        launch = self._pass2_launches.get(x_prev.dtype)
+        if launch is None:
+            state = self.state
+            kernel = wp.overload(kc.pass2_resolve, {"x_prev": wp.array(dtype=x_prev.dtype), "x_next": wp.array(dtype=x_prev.dtype)})
+            launch = wp.launch(
+                kernel,
+                dim=self.num_skin_points,
+                inputs=[x_prev, x_next, state.weight, self._mesh_views[0], self._capsules],
+                outputs=[state.flags, state.penetration, state.cache_collider, state.cache_face, state.queries],
+                device=self.device,
+                record_cmd=True,
+            )
+            self._pass2_launches[x_prev.dtype] = launch
+        launch.set_param_at_index(0, x_prev)
+        launch.set_param_at_index(1, x_next)
+        launch.launch()
 
     def frame_report(self) -> dict:
         """This frame's collision statistics (reads the device counters back):

@@ -69,8 +69,9 @@ def test_pass2_only_launches_one_kernel_and_never_reads_back(monkeypatch):
     x_prev = wp.array([c[0] for c in PLATE_CASES], dtype=wp.vec3)
     x_next = wp.array([c[1] for c in PLATE_CASES], dtype=wp.vec3)
     launched = []
-    real_launch = wp.launch
-    monkeypatch.setattr(wp, "launch", lambda kernel, *a, **k: (launched.append(kernel.key), real_launch(kernel, *a, **k)))
+    real_launch, real_relaunch = wp.launch, wp.Launch.launch
+    monkeypatch.setattr(wp, "launch", lambda kernel, *a, **k: (launched.append(kernel.key), real_launch(kernel, *a, **k))[1])
+    monkeypatch.setattr(wp.Launch, "launch", lambda self, *a, **k: (launched.append(self.kernel.key), real_relaunch(self, *a, **k))[1])
 
     def no_sync(self, *args, **kwargs):
         raise AssertionError("host read-back inside resolve_iterate")
@@ -80,7 +81,9 @@ def test_pass2_only_launches_one_kernel_and_never_reads_back(monkeypatch):
     monkeypatch.setattr(wp, "zeros", no_sync)
     monkeypatch.setattr(wp, "empty", no_sync)
     pipeline.resolve_iterate(x_prev, x_next)
-    assert launched == ["pass2_resolve"]
+    pipeline.resolve_iterate(x_prev, x_next)
+    # the first call records the launch (wp.launch with record_cmd), every call launches it
+    assert launched == ["pass2_resolve"] * 3
 
 
 def sheet_and_sphere_frames(precision):
