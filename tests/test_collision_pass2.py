@@ -227,3 +227,48 @@ def test_cached_faces_of_a_convex_collider_skip_queries_with_the_queried_result(
     assert queried_reports[2]["queries"] > 5000
     assert cached_reports[0]["queries"] < 0.5 * queried_reports[0]["queries"]
     assert cached_reports[2]["queries"] < 0.05 * queried_reports[2]["queries"]
+
+
+def test_frames_read_nothing_back_and_allocate_nothing_after_the_first(monkeypatch):
+    """begin_frame + pass 1 + 20 pass-2 calls: no device read-back, no synchronisation and no array
+    allocation once the first frame has run, and the same launches every frame; only frame_report
+    reads back (its three counters)."""
+    sheet, _, _ = grid_sheet(9, 1.0)
+    vertices, faces = icosphere(0.3, 2)
+    colliders = [
+        MeshCollider(faces, lambda t: vertices + [0.0, 0.0, 0.4 - 0.1 * t], thickness=0.01),
+        MeshCollider(faces, vertices + [2.0, 0.0, 0.0], thickness=0.01),  # still: no per-frame work
+        CapsuleCollider(lambda t: [[-0.5, 0.3, 0.2 - 0.1 * t], [0.5, 0.3, 0.2 - 0.1 * t]], 0.1),
+    ]
+    pipeline = CollisionPipeline(colliders, len(sheet))
+    events = []
+    real = {name: getattr(wp, name) for name in ("launch", "synchronize", "synchronize_device", "zeros", "empty", "full", "clone")}
+    for name, fn in real.items():
+        monkeypatch.setattr(wp, name, lambda *a, _n=name, _f=fn, **k: (events.append(_n), _f(*a, **k))[1])
+    real_relaunch, real_numpy, real_init = wp.Launch.launch, wp.array.numpy, wp.array.__init__
+    monkeypatch.setattr(wp.Launch, "launch", lambda self, *a, **k: (events.append("launch"), real_relaunch(self, *a, **k))[1])
+    monkeypatch.setattr(wp.array, "numpy", lambda self, *a, **k: (events.append("numpy"), real_numpy(self, *a, **k))[1])
+    monkeypatch.setattr(wp.array, "__init__", lambda self, *a, **k: (events.append("array"), real_init(self, *a, **k))[1])
+
+    x = wp.zeros(len(sheet), dtype=wp.vec3)
+    previous, per_frame, reports = None, [], []
+    for f in range(4):
+        events.clear()
+        pipeline.begin_frame(None if f == 0 else f - 1, f)
+        resolved = pipeline.resolve_input(previous, sheet)
+        for _ in range(20):
+            pipeline.resolve_iterate(x, resolved)
+        per_frame.append(list(events))
+        events.clear()
+        reports.append(pipeline.frame_report())
+        assert events.count("numpy") == 3  # the report: its counts, deepest penetration, candidate count
+        previous = resolved
+    assert "array" in per_frame[1]  # the first move builds the moving mesh's second BVH
+    for f in (2, 3):
+        assert not {"numpy", "synchronize", "synchronize_device", "array", "zeros", "empty", "full", "clone"} & set(per_frame[f])
+    assert per_frame[3] == per_frame[2]  # the same launches each frame
+    # per moving frame: 3 mesh measurements + concavity, 1 capsule pose, 1 reset, broad phase, 4 substeps with
+    # 4 BVH poses of the moving mesh (the main BVH still holds the start pose, where the last frame
+    # ended), 20 pass-2 launches; nothing for the still mesh
+    assert per_frame[2].count("launch") == 4 + 1 + 1 + 1 + 4 + 4 + 20
+    assert reports[-1]["pass1_resolved"] > 0
