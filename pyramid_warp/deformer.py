@@ -5,12 +5,12 @@ from __future__ import annotations
 import numpy as np
 import warp as wp
 
+from .bind import DEGENERACY_REASONS
 from .config import SolverConfig
 from .kernels import pyramid as K
-from .bind import DEGENERACY_REASONS
 from .model import Model, build_model
-from .topology import Welding, weld_vertices
 from .solver import ConstraintWeights, PyramidSolver, SolveStats
+from .topology import Welding, weld_vertices
 
 __all__ = ["Deformer", "SolveStats"]
 

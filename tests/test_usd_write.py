@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from pxr import Sdf, Usd, UsdGeom, UsdSkel
+from pxr import Sdf, Usd, UsdGeom
 
 from pyramid_warp import pipeline, scenes, usd_io
 from usd_test_helpers import composed_world_points, diagonal, skinned_prim_paths, validation_errors, write_sheet_stage
