@@ -102,8 +102,13 @@ class PyramidCoordinates:
 
     def frozen_reasons(self) -> dict[str, int]:
         """How many vertices are frozen for each reason of :data:`DEGENERACY_REASONS`."""
-        return {text: int(np.count_nonzero(self.degeneracy & bit)) for bit, text in DEGENERACY_REASONS.items()
-                if np.any(self.degeneracy & bit)}
+        return count_reasons(self.degeneracy)
+
+
+def count_reasons(degeneracy: np.ndarray) -> dict[str, int]:
+    """Vertices per reason of :data:`DEGENERACY_REASONS` in a degeneracy bit mask (reasons with none left out)."""
+    return {text: int(np.count_nonzero(degeneracy & bit)) for bit, text in DEGENERACY_REASONS.items()
+            if np.any(degeneracy & bit)}
 
 
 def compute_pyramid_coordinates(topology: Topology, rest_points, tolerance: float = 1e-6) -> PyramidCoordinates:

@@ -5,10 +5,10 @@ from __future__ import annotations
 import numpy as np
 import warp as wp
 
-from .bind import DEGENERACY_REASONS
+from .bind import DEGENERACY_REASONS, count_reasons
 from .config import SolverConfig
 from .kernels import pyramid as K
-from .model import Model, build_model
+from .model import Model, build_model, check_rest_points
 from .solver import ConstraintWeights, PyramidSolver, SolveStats
 from .topology import Welding, weld_vertices
 
@@ -45,11 +45,11 @@ class Deformer:
         self.config = config if config is not None else SolverConfig()
         self.config.validate()
         self.device = str(wp.get_device(device))
-        rest = np.asarray(rest_points, dtype=np.float64)
-        diagonal = float(np.linalg.norm(np.ptp(rest, axis=0))) if rest.ndim == 2 and len(rest) else 0.0
+        rest = check_rest_points(rest_points)
+        diagonal = float(np.linalg.norm(np.ptp(rest, axis=0))) if len(rest) else 0.0
         self.welding: Welding = weld_vertices(rest, face_vertex_counts, face_vertex_indices,
                                               self.config.weld_tolerance * diagonal)
-        self.model: Model = build_model(self.welding.collapse(rest) if rest.ndim == 2 else rest,
+        self.model: Model = build_model(self.welding.collapse(rest),
                                         self.welding.face_vertex_counts, self.welding.face_vertex_indices,
                                         precision=self.config.precision,
                                         degenerate_tolerance=self.config.degenerate_tolerance,
@@ -63,8 +63,7 @@ class Deformer:
         # recomputing it every frame.
         degeneracy = self.model.coords.degeneracy[self.welding.representative]
         self._frozen_ids = np.flatnonzero(degeneracy)
-        self._frozen_reasons = {text: int(np.count_nonzero(degeneracy & bit)) for bit, text in DEGENERACY_REASONS.items()
-                                if np.any(degeneracy & bit)}
+        self._frozen_reasons = count_reasons(degeneracy)
         self.stats = SolveStats(frozen_vertices=self._frozen_ids, frozen_reasons=self._frozen_reasons)
         self._previous: wp.array | None = None
         self._velocity: wp.array | None = None

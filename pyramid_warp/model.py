@@ -68,12 +68,7 @@ def build_model(rest_points, face_vertex_counts, face_vertex_indices, *, precisi
     Raises ``ValueError`` for invalid topology (naming faces, edges or vertices) and for rest points
     that are not finite (naming the first vertex).
     """
-    rest = np.asarray(rest_points, dtype=np.float64)
-    if rest.ndim != 2 or rest.shape[1] != 3:
-        raise ValueError(f"rest points must have shape (N, 3), got {rest.shape}")
-    bad = np.flatnonzero(~np.isfinite(rest).all(axis=1))
-    if bad.size:
-        raise ValueError(f"rest point of vertex {int(bad[0])} is not finite: {rest[bad[0]].tolist()} ({bad.size} such vertices)")
+    rest = check_rest_points(rest_points)
     topology = build_topology(len(rest), face_vertex_counts, face_vertex_indices, non_manifold)
     coords = compute_pyramid_coordinates(topology, rest, degenerate_tolerance)
 
@@ -101,6 +96,17 @@ def build_model(rest_points, face_vertex_counts, face_vertex_indices, *, precisi
             edge_rest_length_device=wp.array(edge_rest.astype(np_dtype), dtype=scalar),
             rest_points_device=wp.array(rest.astype(np_dtype), dtype=vec3),
         )
+
+
+def check_rest_points(rest_points) -> np.ndarray:
+    """The rest points as float64 (N, 3); ``ValueError`` naming the first non-finite vertex."""
+    rest = np.asarray(rest_points, dtype=np.float64)
+    if rest.ndim != 2 or rest.shape[1] != 3:
+        raise ValueError(f"rest points must have shape (N, 3), got {rest.shape}")
+    bad = np.flatnonzero(~np.isfinite(rest).all(axis=1))
+    if bad.size:
+        raise ValueError(f"rest point of vertex {int(bad[0])} is not finite: {rest[bad[0]].tolist()} ({bad.size} such vertices)")
+    return rest
 
 
 def ring_fan_volume(topology: Topology, points) -> float:

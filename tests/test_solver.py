@@ -415,3 +415,11 @@ def test_non_finite_device_input_names_the_vertex_and_keeps_dynamics_state():
     with pytest.raises(ValueError, match="vertex 9"):
         d.solve(wp.array(pose.astype(np.float32), dtype=wp.vec3f))
     assert np.isfinite(d.solve(mesh[0])).all()  # the failed frame left no NaN behind
+
+
+def test_non_finite_rest_points_name_the_vertex_before_welding():
+    points, counts, indices = meshes.icosphere(1)
+    points = points.copy()
+    points[30, 0] = np.nan
+    with pytest.raises(ValueError, match="rest point of vertex 30"):
+        pw.Deformer(points, counts, indices)
