@@ -33,6 +33,8 @@ STABILITY_GROWTH = 4.0
 STABILITY_ROUNDS = 24
 #: Relative residual below which growth is round-off noise, not divergence.
 RESIDUAL_FLOOR = {"float32": 1e-6, "float64": 1e-14}
+#: Accelerated re-runs of the probe; each failed one doubles 1 - rho (after the last, plain sweeps).
+RHO_VERIFY_ATTEMPTS = 3
 #: Upper bound for rho: omega_inf <= 1.94 (solvers.md §1.8: err low, clamp near 0.9995).
 RHO_MAX = 0.9995
 #: Threads of the two strided reduction levels (the last level is summed by one thread): enough
@@ -227,7 +229,9 @@ class PyramidSolver:
         """Spectral radius of the plain iteration for the current weights, measured by running it on
         the rest pose plus a random perturbation (its fixed point is the rest pose): a power
         iteration whose update norm decays by rho per step.  The decay is read over the second half
-        of the run, cut off where round-off would flatten it; cached per weight set."""
+        of the run, cut off where round-off would flatten it, then checked by an accelerated run from
+        the same start (doubling 1 - rho while Chebyshev ends worse than plain sweeps); cached per
+        weight set."""
         key = self._weights_signature
         if key in self._rho_cache:
             return self._rho_cache[key]
@@ -241,8 +245,25 @@ class PyramidSolver:
         self._start_iteration(rest, probe_start, 0.0, 1.0, RHO_PROBE_ITERATIONS, False)
         for k in range(RHO_PROBE_ITERATIONS):
             self._launch_iteration(k, True, 1e30, 0.0, rest, rest, self._residuals_probe, self._energies_probe)
-        rho = decay_rate(self._residuals_probe.numpy(), floor=PROBE_FLOOR[model.precision])
-        rho = float(np.clip(rho - self.config.rho_margin, 0.0, RHO_MAX))
+        plain = self._residuals_probe.numpy().copy()
+        floor = PROBE_FLOOR[model.precision]
+        rho = float(np.clip(decay_rate(plain, floor=floor) - self.config.rho_margin, 0.0, RHO_MAX))
+        # Verify: accelerated from the same start, the probe must end no worse than plain iterations
+        # (a non-normal sweep, common on real meshes, can make Chebyshev ring); else double 1 - rho.
+        good_enough = max(plain[-1], floor * plain[0]) * 1.5
+        for _ in range(RHO_VERIFY_ATTEMPTS):
+            if rho <= 0.0:
+                break
+            self._start_iteration(rest, probe_start, rho, 1.0, RHO_PROBE_ITERATIONS, True)
+            for k in range(RHO_PROBE_ITERATIONS):
+                self._launch_iteration(k, True, 1e30, 0.0, rest, rest, self._residuals_probe, self._energies_probe)
+            accelerated = self._residuals_probe.numpy()
+            if np.all(np.isfinite(accelerated)) and accelerated[-1] <= good_enough:
+                break
+            rho = 1.0 - 2.0 * (1.0 - rho)
+            rho = rho if rho >= 0.5 else 0.0
+        else:
+            rho = 0.0  # no accelerated probe ended as well as the plain one
         self._rho_cache[key] = rho
         return rho
 

@@ -423,3 +423,27 @@ def test_non_finite_rest_points_name_the_vertex_before_welding():
     points[30, 0] = np.nan
     with pytest.raises(ValueError, match="rest point of vertex 30"):
         pw.Deformer(points, counts, indices)
+
+
+def test_verified_rho_keeps_chebyshev_ahead_on_a_real_character():
+    # CesiumMan's sweep is non-normal: the raw decay estimate (0.90) makes Chebyshev grow at rest.
+    # The verified estimate must solve a skinned pose with no rollback and beat plain Jacobi.
+    from pyramid_warp import usd_io
+
+    path = ASSETS / "CesiumMan.usdz"
+    if not path.is_file():
+        pytest.skip(f"{path} not available")
+    stage = usd_io.open_stage(path)
+    mesh_path = "/CesiumMan/Geom/Z_UP/Armature/Skeleton_torso_joint_1_3/Cesium_Man_2"
+    skin = usd_io.load_skins(stage, usd_io.select_skin_prims(stage, [mesh_path]), "cpu", 1.0)[0]
+    rest, _ = skin.rest_points(None, 1.0)
+    pose = skin.world_points(22.0).numpy()
+    final = {}
+    for solver in ("jacobi", "chebyshev"):
+        d = pw.Deformer(rest, skin.face_vertex_counts, skin.face_vertex_indices,
+                        config=pw.SolverConfig(iterations=40, solver=solver))
+        d.solve(pose)
+        assert d.stats.rollbacks == 0
+        final[solver] = d.stats.final_residual
+    assert 0.5 < d.stats.rho < 0.9
+    assert final["chebyshev"] < 0.5 * final["jacobi"], final
