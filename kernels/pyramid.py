@@ -12,12 +12,13 @@ Iteration k (``pyramid_iteration``) fuses three steps per vertex i:
 2. global step: the weighted mean of the projections (a direct assignment when only per-vertex
    constraints are active, one matrix-free Jacobi sweep once edge strain couples vertices), damped by
    the StretchMesh stiffness;
-3. Chebyshev semi-iterative mixing with x_{k-1} (Wang 2015), omega from the closed form of the
-   recurrence so that no per-iteration host work is needed.
+3. Chebyshev semi-iterative mixing with x_{k-1} (Wang 2015), omega read from a device-side schedule
+   (``chebyshev_schedule``: the closed form of the recurrence, rewritten only after a rollback).
 
 Convergence checks, divergence rollback and the tolerance stop all run on the device
 (``reduce_measures`` -> ``finalize_check`` -> ``apply_checkpoint``), so the host never synchronises
-inside the loop and the whole loop can be captured in a CUDA graph.
+inside the loop and the whole loop can be captured in a CUDA graph.  The deterministic reductions
+(``reduce_measures``, ``merge_bounds``) are strided: a fixed summation order on every device.
 """
 
 from typing import Any
