@@ -237,14 +237,9 @@ class PyramidSolver:
             return self._rho_cache[key]
         model = self.model
         rng = np.random.default_rng(12345)
-        lengths = model.coords.edge_length[model.coords.edge_length > 0]
-        scale = float(np.mean(lengths)) if lengths.size else 1.0
-        noise = rng.standard_normal((model.num_points, 3)) * PROBE_AMPLITUDE * scale
+        noise = rng.standard_normal((model.num_points, 3)) * PROBE_AMPLITUDE * self._mean_edge_length()
         probe_start = wp.array((model.rest_points + noise).astype(model.numpy_dtype), dtype=model.vec3, device=self.device)
-        rest = model.rest_points_device
-        self._start_iteration(rest, probe_start, 0.0, 1.0, RHO_PROBE_ITERATIONS, False)
-        for k in range(RHO_PROBE_ITERATIONS):
-            self._launch_iteration(k, True, 1e30, 0.0, rest, rest, self._residuals_probe, self._energies_probe)
+        self._run_probe(probe_start, 0.0, RHO_PROBE_ITERATIONS, check=True)
         plain = self._residuals_probe.numpy().copy()
         floor = PROBE_FLOOR[model.precision]
         rho = float(np.clip(decay_rate(plain, floor=floor) - self.config.rho_margin, 0.0, RHO_MAX))
@@ -254,9 +249,7 @@ class PyramidSolver:
         for _ in range(RHO_VERIFY_ATTEMPTS):
             if rho <= 0.0:
                 break
-            self._start_iteration(rest, probe_start, rho, 1.0, RHO_PROBE_ITERATIONS, True)
-            for k in range(RHO_PROBE_ITERATIONS):
-                self._launch_iteration(k, True, 1e30, 0.0, rest, rest, self._residuals_probe, self._energies_probe)
+            self._run_probe(probe_start, rho, RHO_PROBE_ITERATIONS, check=True)
             accelerated = self._residuals_probe.numpy()
             if np.all(np.isfinite(accelerated)) and accelerated[-1] <= good_enough:
                 break
@@ -278,27 +271,22 @@ class PyramidSolver:
         boolean mask of vertices to freeze."""
         model = self.model
         n = model.num_points
-        lengths = model.coords.edge_length[model.coords.edge_length > 0]
-        if n == 0 or lengths.size == 0:
+        if n == 0 or not np.any(model.coords.edge_length > 0):
             return np.zeros(n, dtype=bool)
-        amplitude = STABILITY_AMPLITUDE * float(np.mean(lengths))
+        amplitude = STABILITY_AMPLITUDE * self._mean_edge_length()
         rng = np.random.default_rng(2024)
         frozen = model.coords.frozen
         unstable = np.zeros(n, dtype=bool)
-        rest = model.rest_points_device
-        start = wp.empty_like(rest)
+        start = wp.empty_like(model.rest_points_device)
         saved = self._weights
         for _ in range(STABILITY_ROUNDS):
             locked = frozen | unstable
-            self._weights = None
             self.set_weights(ConstraintWeights(pyramid=np.where(locked, 0.0, 1.0), attract=np.zeros(n), stiffness=np.zeros(n),
                                                locked=locked, inertia=None, edge=None))
             noise = rng.uniform(-amplitude, amplitude, size=(n, 3))
             noise[locked] = 0.0
             start.assign((model.rest_points + noise).astype(model.numpy_dtype))
-            self._start_iteration(rest, start, 0.0, 1.0, STABILITY_ITERATIONS, False)
-            for k in range(STABILITY_ITERATIONS):
-                self._launch_iteration(k, False, 1e30, 0.0, rest, rest, self._residuals_probe, self._energies_probe)
+            self._run_probe(start, 0.0, STABILITY_ITERATIONS, check=False)
             deviation = np.linalg.norm(self._x[STABILITY_ITERATIONS % 3].numpy().astype(np.float64) - model.rest_points, axis=1)
             worst = float(np.nanmax(deviation)) if np.any(np.isfinite(deviation)) else np.inf
             growing = ~np.isfinite(deviation) | (deviation > 0.25 * worst)
@@ -311,6 +299,19 @@ class PyramidSolver:
         return unstable
 
     # ------------------------------------------------------------------ launches
+    def _mean_edge_length(self) -> float:
+        lengths = self.model.coords.edge_length[self.model.coords.edge_length > 0]
+        return float(np.mean(lengths)) if lengths.size else 1.0
+
+    def _run_probe(self, start: wp.array, rho: float, iterations: int, check: bool) -> None:
+        """Iterate toward the rest pose from ``start`` with the current weights, no safeguard, into
+        the probe histories (checked every iteration when ``check``); the result is in
+        ``self._x[iterations % 3]``."""
+        rest = self.model.rest_points_device
+        self._start_iteration(rest, start, rho, 1.0, iterations, rho > 0.0)
+        for k in range(iterations):
+            self._launch_iteration(k, check, 1e30, 0.0, rest, rest, self._residuals_probe, self._energies_probe)
+
     def _check_iterations(self, iterations: int) -> np.ndarray:
         interval = self.config.check_interval
         if interval <= 0 or iterations <= 0:
