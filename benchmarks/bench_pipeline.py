@@ -25,8 +25,9 @@ import numpy as np  # noqa: E402
 import warp as wp  # noqa: E402
 from pxr import Sdf, Usd, UsdGeom, Vt  # noqa: E402
 
-from pyramid_warp import pipeline, scenes  # noqa: E402
-from pyramid_warp.usd_io import ROLE_ATTR, SKIN_ROLE  # noqa: E402
+from pyramid_warp import scenes  # noqa: E402
+from pyramid_warp.app.frame_loop import DeformOptions, deform
+from pyramid_warp.usd.schema import ROLE_ATTR, SKIN_ROLE
 
 SEGMENTS = 200
 
@@ -79,9 +80,9 @@ def run(args) -> dict:
     build_s = time.perf_counter() - t0
     settings = {} if args.iterations is None else {"iterations": args.iterations}
     # Warm-up: compile and load every kernel on this device, outside the timing.
-    pipeline.deform(pipeline.DeformOptions(input=source, output=folder / "warmup.usdc", frames="1:2",
+    deform(DeformOptions(input=source, output=folder / "warmup.usdc", frames="1:2",
                                            device=args.device, settings=settings))
-    report = pipeline.deform(pipeline.DeformOptions(input=source, output=folder / "bench_out.usdc", device=args.device,
+    report = deform(DeformOptions(input=source, output=folder / "bench_out.usdc", device=args.device,
                                                     settings=settings))
     s = report["summary"]
     frames = s["frames"]

@@ -16,9 +16,9 @@ import time
 
 import numpy as np
 import warp as wp
+from pyramid_warp.kernels import smoothing
 
 import pyramid_warp as pw
-from pyramid_warp.kernels import smoothing
 
 
 def torus_grid(num_vertices: int):

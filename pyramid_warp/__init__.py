@@ -18,9 +18,9 @@ _checkout_root = _Path(__file__).resolve().parent.parent
 if not (_Path(__file__).parent / "kernels").is_dir() and (_checkout_root / "kernels" / "__init__.py").is_file():
     __path__.append(str(_checkout_root))  # noqa: F821 - __path__ is defined for packages
 
-from .config import SolverConfig  # noqa: E402
+from .core.topology import Topology, build_topology  # noqa: E402
 from .deformer import Deformer, SolveStats  # noqa: E402
-from .topology import Topology, build_topology  # noqa: E402
+from .settings import SolverConfig  # noqa: E402
 
 __all__ = ["Deformer", "SolveStats", "SolverConfig", "Topology", "build_topology"]
 __version__ = "0.1.0"

@@ -11,7 +11,7 @@ import json
 import sys
 from pathlib import Path
 
-from .config import SOLVERS
+from .settings import SOLVERS
 
 EXIT_OK, EXIT_FAILURE, EXIT_BAD_INPUT = 0, 1, 2
 
@@ -86,9 +86,11 @@ def _cli_settings(args) -> dict:
 
 
 def _run_deform(args) -> int:
-    from . import pipeline
+    from .app.frame_loop import DeformOptions, deform
+    from .app.progress import Progress
+    from .app.report import report_summary_lines
 
-    options = pipeline.DeformOptions(
+    options = DeformOptions(
         input=args.input, output=args.output, meshes=tuple(args.mesh), colliders=tuple(args.collider),
         frames=args.frames, device=args.device, settings=_cli_settings(args), config_file=args.config,
         report=args.report, rest_frame=args.rest_frame, save_every=args.save_every,
@@ -96,30 +98,33 @@ def _run_deform(args) -> int:
     )
     if args.save_every < 1 or args.substeps < 1:
         raise ValueError("--save-every and --substeps must be >= 1")
-    report = pipeline.deform(options, progress=pipeline.Progress(quiet=args.quiet, alf=args.alf_progress))
-    for line in pipeline.report_summary_lines(report):
+    report = deform(options, progress=Progress(quiet=args.quiet, alf=args.alf_progress))
+    for line in report_summary_lines(report):
         print(line)
     return EXIT_OK
 
 
 def _run_inspect(args) -> int:
-    from . import pipeline
+    from .app.inspect import format_inspect, inspect
 
-    info = pipeline.inspect(args.input, meshes=tuple(args.mesh), colliders=tuple(args.collider), frames=args.frames)
-    print(json.dumps(info, indent=2) if args.json else pipeline.format_inspect(info))
+    info = inspect(args.input, meshes=tuple(args.mesh), colliders=tuple(args.collider), frames=args.frames)
+    print(json.dumps(info, indent=2) if args.json else format_inspect(info))
     return EXIT_OK
 
 
 def _run_demo(args) -> int:
-    from . import pipeline, scenes
+    from . import scenes
+    from .app.frame_loop import DeformOptions, deform
+    from .app.progress import Progress
+    from .app.report import report_summary_lines
 
     folder = args.output_dir
     folder.mkdir(parents=True, exist_ok=True)
     scene = scenes.write_arm_scene(folder / "arm.usda")
-    options = pipeline.DeformOptions(input=scene, output=folder / "arm_deformed.usdc", device=args.device,
-                                     report=folder / "arm_report.json")
-    report = pipeline.deform(options, progress=pipeline.Progress(quiet=args.quiet))
-    for line in pipeline.report_summary_lines(report):
+    options = DeformOptions(input=scene, output=folder / "arm_deformed.usdc", device=args.device,
+                            report=folder / "arm_report.json")
+    report = deform(options, progress=Progress(quiet=args.quiet))
+    for line in report_summary_lines(report):
         print(line)
     print(f"scene: {scene}")
     print(f"report: {options.report}")

@@ -5,12 +5,12 @@ from __future__ import annotations
 import numpy as np
 import warp as wp
 
-from .bind import DEGENERACY_REASONS, count_reasons
-from .config import SolverConfig
+from .core.bind import DEGENERACY_REASONS, count_reasons
+from .core.model import Model, build_model, check_rest_points
+from .core.topology import Welding, weld_vertices
 from .kernels import pyramid as K
-from .model import Model, build_model, check_rest_points
-from .solver import ConstraintWeights, PyramidSolver, SolveStats
-from .topology import Welding, weld_vertices
+from .settings import SolverConfig
+from .solver.pyramid import ConstraintWeights, PyramidSolver, SolveStats
 
 __all__ = ["Deformer", "SolveStats"]
 

@@ -17,7 +17,8 @@ from pathlib import Path
 import numpy as np
 from pxr import Gf, Sdf, Usd, UsdGeom, UsdSkel, Vt
 
-from .usd_io import COLLIDER_ROLE, ROLE_ATTR, SKIN_ROLE, write_file_atomically
+from .usd.schema import COLLIDER_ROLE, ROLE_ATTR, SKIN_ROLE
+from .usd.writer import write_file_atomically
 
 TIME_CODES_PER_SECOND = 24.0
 METERS_PER_UNIT = 0.01

@@ -60,6 +60,7 @@ def collision_case(device):
     """Both collision passes through the Deformer: a sheet pushed by a descending icosphere and
     swept by a capsule that crosses it fast, with friction on the capsule (6 frames)."""
     from collision_scenes import grid_sheet, icosphere
+
     from pyramid_warp.collision import CapsuleCollider, CollisionPipeline, MeshCollider
 
     sheet, counts, indices = grid_sheet(25, 2.0)

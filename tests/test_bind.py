@@ -1,13 +1,13 @@
 """Bind-time pyramid coordinates against the independent per-vertex reference, and the degenerate
 vertex policy."""
 
+import meshes
 import numpy as np
 import pytest
-
-import meshes
 import reference
-from pyramid_warp.bind import compute_pyramid_coordinates, reconstruct
-from pyramid_warp.topology import build_topology
+
+from pyramid_warp.core.bind import compute_pyramid_coordinates, reconstruct
+from pyramid_warp.core.topology import build_topology
 
 
 @pytest.mark.parametrize("mesh", [meshes.icosphere(1), meshes.quad_sphere(3), meshes.mixed_cone(14)])

@@ -12,9 +12,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 from pxr import Sdf, Usd, UsdGeom
-
-from pyramid_warp import pipeline, scenes
-from pyramid_warp.cli import main
 from usd_test_helpers import (
     asset,
     composed_world_points,
@@ -24,6 +21,11 @@ from usd_test_helpers import (
     validation_errors,
     write_sheet_stage,
 )
+
+from pyramid_warp import scenes
+from pyramid_warp.app.frame_loop import DeformOptions, deform
+from pyramid_warp.app.progress import Progress
+from pyramid_warp.cli import main
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -112,7 +114,7 @@ def test_report_contents(scene_dir, tmp_path):
 
 
 def test_collider_counts_reach_the_report(scene_dir, tmp_path):
-    report = pipeline.deform(pipeline.DeformOptions(input=scene_dir / "belly.usda", output=tmp_path / "b.usdc",
+    report = deform(DeformOptions(input=scene_dir / "belly.usda", output=tmp_path / "b.usdc",
                                                     frames="18:24", device="cpu"))
     counts = [row["meshes"]["/Belly/Skin"]["collisions"] for row in report["per_frame"]]
     assert len(counts) == 7 and counts[-1]["pass1_resolved"] > 0
@@ -123,7 +125,7 @@ def test_collider_counts_reach_the_report(scene_dir, tmp_path):
 @pytest.mark.parametrize("scene, skin, ball", [("belly.usda", "/Belly/Skin", "/Belly/Pusher"),
                                                ("fast_collider.usda", "/Fast/Tube", "/Fast/Ball")])
 def test_no_output_vertex_ends_inside_a_sphere_collider(scene_dir, tmp_path, scene, skin, ball):
-    report = pipeline.deform(pipeline.DeformOptions(input=scene_dir / scene, output=tmp_path / "c.usdc", device="cpu"))
+    report = deform(DeformOptions(input=scene_dir / scene, output=tmp_path / "c.usdc", device="cpu"))
     source, preview = Usd.Stage.Open(str(scene_dir / scene)), Usd.Stage.Open(report["preview"])
     sphere = UsdGeom.Sphere(source.GetPrimAtPath(ball))
     entered = 0
@@ -137,7 +139,7 @@ def test_no_output_vertex_ends_inside_a_sphere_collider(scene_dir, tmp_path, sce
 
 
 def test_no_output_vertex_ends_inside_a_mesh_collider(scene_dir, tmp_path):
-    report = pipeline.deform(pipeline.DeformOptions(input=scene_dir / "belly_mesh_collider.usda",
+    report = deform(DeformOptions(input=scene_dir / "belly_mesh_collider.usda",
                                                     output=tmp_path / "m.usdc", device="cpu"))
     source, preview = Usd.Stage.Open(str(scene_dir / "belly_mesh_collider.usda")), Usd.Stage.Open(report["preview"])
     pusher = UsdGeom.Mesh(source.GetPrimAtPath("/Belly/Pusher"))
@@ -162,20 +164,21 @@ def _convex_depth(points: np.ndarray, corners: np.ndarray) -> np.ndarray:
 
 
 def test_without_colliders_the_collision_module_is_never_needed(scene_dir, tmp_path, monkeypatch):
-    monkeypatch.setitem(sys.modules, "pyramid_warp.collision", None)  # any import of it now fails
-    report = pipeline.deform(pipeline.DeformOptions(input=scene_dir / "rigid.usda", output=tmp_path / "r.usdc",
+    for module in ("pyramid_warp.collision", "pyramid_warp.collision.pipeline", "pyramid_warp.collision.colliders"):
+        monkeypatch.setitem(sys.modules, module, None)  # any import of it now fails
+    report = deform(DeformOptions(input=scene_dir / "rigid.usda", output=tmp_path / "r.usdc",
                                                     frames="1:3", device="cpu"))
     assert report["frames"]["solved_count"] == 3
     with pytest.raises(ImportError):
-        pipeline.deform(pipeline.DeformOptions(input=scene_dir / "belly.usda", output=tmp_path / "b.usdc",
+        deform(DeformOptions(input=scene_dir / "belly.usda", output=tmp_path / "b.usdc",
                                                frames="1:2", device="cpu"))
     assert sorted(p.name for p in tmp_path.iterdir()) == ["r.preview.usda", "r.usdc"]
 
 
 def test_dynamics_lags_behind_the_static_solve(scene_dir, tmp_path):
-    static = pipeline.deform(pipeline.DeformOptions(input=scene_dir / "arm.usda", output=tmp_path / "s.usdc",
+    static = deform(DeformOptions(input=scene_dir / "arm.usda", output=tmp_path / "s.usdc",
                                                     device="cpu", frames="1:12"))
-    dynamic = pipeline.deform(pipeline.DeformOptions(input=scene_dir / "arm.usda", output=tmp_path / "d.usdc",
+    dynamic = deform(DeformOptions(input=scene_dir / "arm.usda", output=tmp_path / "d.usdc",
                                                      device="cpu", frames="1:12", settings={"dynamics": True}))
     assert dynamic["meshes"][0]["settings"]["dynamics"] is True
     a = composed_world_points(Usd.Stage.Open(static["preview"]), "/Arm/Body", 12)
@@ -188,7 +191,7 @@ def test_two_skins_in_one_stage(tmp_path):
     layer = Sdf.Layer.FindOrOpen(str(path))
     assert Sdf.CopySpec(layer, "/World/Sheet", layer, "/World/Other")
     layer.Save()
-    report = pipeline.deform(pipeline.DeformOptions(input=path, output=tmp_path / "two_out.usdc", device="cpu",
+    report = deform(DeformOptions(input=path, output=tmp_path / "two_out.usdc", device="cpu",
                                                     settings={"iterations": 3}))
     assert [m["path"] for m in report["meshes"]] == ["/World/Sheet", "/World/Other"]  # stage order
     assert all(sorted(row["meshes"]) == ["/World/Other", "/World/Sheet"] for row in report["per_frame"])
@@ -199,15 +202,15 @@ def test_two_skins_in_one_stage(tmp_path):
 
 def test_progress_lines_and_alf_progress(scene_dir, tmp_path):
     lines, alf = io.StringIO(), io.StringIO()
-    progress = pipeline.Progress(stream=lines, alf=True, alf_stream=alf, bar=False)
-    pipeline.deform(pipeline.DeformOptions(input=scene_dir / "rigid.usda", output=tmp_path / "r.usdc", frames="1:4",
+    progress = Progress(stream=lines, alf=True, alf_stream=alf, bar=False)
+    deform(DeformOptions(input=scene_dir / "rigid.usda", output=tmp_path / "r.usdc", frames="1:4",
                                            device="cpu"), progress=progress)
     rows = lines.getvalue().splitlines()
     assert len(rows) == 4 and rows[0].startswith("frame 1 (1/4)  iterations ") and " ms  ETA " in rows[0]
     assert alf.getvalue().splitlines() == ["ALF_PROGRESS 25%", "ALF_PROGRESS 50%", "ALF_PROGRESS 75%",
                                            "ALF_PROGRESS 100%"]
     terminal = io.StringIO()
-    bar = pipeline.Progress(stream=terminal, bar=True)
+    bar = Progress(stream=terminal, bar=True)
     bar.start(2)
     bar.frame(1.0, 20, 1e-3, 5.0)
     bar.frame(2.0, 20, 1e-3, 5.0)

@@ -2,7 +2,6 @@
 
 import numpy as np
 import pytest
-
 from cross_device import CASES, cpu_result
 
 NAME = "collision/sheet-sphere-capsule"

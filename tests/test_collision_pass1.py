@@ -5,9 +5,22 @@ import logging
 
 import numpy as np
 import pytest
+from collision_scenes import (
+    box,
+    capsule_depth,
+    convex_depth,
+    grid_sheet,
+    icosphere,
+    inscribed_radius,
+    tube,
+)
 
-from collision_scenes import box, capsule_depth, convex_depth, grid_sheet, icosphere, inscribed_radius, tube
-from pyramid_warp.collision import CapsuleCollider, CollisionPipeline, MeshCollider, SphereCollider
+from pyramid_warp.collision import (
+    CapsuleCollider,
+    CollisionPipeline,
+    MeshCollider,
+    SphereCollider,
+)
 
 
 def run_frames(pipeline, target_at, frames, weight=None):

@@ -4,11 +4,16 @@
 import numpy as np
 import pytest
 import warp as wp
+from collision_scenes import box, convex_depth, grid_sheet, icosphere
+from pyramid_warp.kernels import collision as collision_kernels
 
 import pyramid_warp as pw
-from collision_scenes import box, convex_depth, grid_sheet, icosphere
-from pyramid_warp.collision import CapsuleCollider, CollisionPipeline, MeshCollider, SphereCollider
-from pyramid_warp.kernels import collision as collision_kernels
+from pyramid_warp.collision import (
+    CapsuleCollider,
+    CollisionPipeline,
+    MeshCollider,
+    SphereCollider,
+)
 
 THICKNESS = 0.01
 

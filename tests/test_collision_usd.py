@@ -3,16 +3,16 @@ attributes, and clear errors naming the prim."""
 
 import numpy as np
 import pytest
+from collision_scenes import box
 from pxr import Gf, Sdf, Usd, UsdGeom, Vt
 
-from collision_scenes import box
 from pyramid_warp.collision import (
-    CollisionPipeline,
     DEFAULT_THICKNESS_FRACTION,
+    CollisionPipeline,
     MeshCollider,
-    read_colliders,
-    triangulate,
 )
+from pyramid_warp.collision.colliders import triangulate
+from pyramid_warp.usd.colliders import read_colliders
 
 
 def make_stage():
@@ -84,7 +84,7 @@ def test_reads_spheres_capsules_cubes_and_animated_meshes_in_world_space():
 def test_pipeline_from_stage_pushes_a_point_out_of_the_moving_ball():
     stage = make_stage()
     points = np.array([[0.6, 0.1, 0.0], [0.0, 5.2, 0.3], [3.0, 3.0, 3.0]])
-    pipeline = CollisionPipeline.from_stage(stage, ["/World/Ball", "/World/Block"], num_skin_points=3)
+    pipeline = CollisionPipeline(read_colliders(stage, ["/World/Ball", "/World/Block"]), num_skin_points=3)
     pipeline.begin_frame(None, 2.0)
     out = pipeline.resolve_input(None, points).numpy()
     assert np.linalg.norm(out[0] - [0.6, 0.0, 0.0]) == pytest.approx(0.52, abs=1e-6)
@@ -111,7 +111,7 @@ def test_topology_change_between_frames_is_an_error_naming_prim_and_time():
     indices = np.array(body.GetFaceVertexIndicesAttr().Get())
     body.GetFaceVertexIndicesAttr().Set(Vt.IntArray(indices.tolist()), 0.0)
     body.GetFaceVertexIndicesAttr().Set(Vt.IntArray(np.roll(indices, 3).tolist()), 2.0)
-    pipeline = CollisionPipeline.from_stage(stage, ["/World/Body"], num_skin_points=4)
+    pipeline = CollisionPipeline(read_colliders(stage, ["/World/Body"]), num_skin_points=4)
     pipeline.begin_frame(None, 0.0)
     with pytest.raises(ValueError, match="/World/Body: topology at time 2.0 differs"):
         pipeline.begin_frame(0.0, 2.0)

@@ -1,12 +1,12 @@
 """CPU and CUDA give the same answer (run on the GPU machine; skipped where no CUDA device exists)."""
 
+import meshes
 import numpy as np
 import pytest
 import warp as wp
-
-import meshes
-import pyramid_warp as pw
 from cross_device import CASES, SOLVER_CONFIGS, cpu_result, solver_case_input
+
+import pyramid_warp as pw
 
 pytestmark = pytest.mark.cuda
 

@@ -3,12 +3,15 @@ implementation, the safeguard and the extremes."""
 
 from pathlib import Path
 
+import meshes
 import numpy as np
 import pytest
-
-import meshes
 import reference
+
 import pyramid_warp as pw
+from pyramid_warp.core.model import ring_fan_volume
+from pyramid_warp.usd.reader import load_skins
+from pyramid_warp.usd.stage import open_stage, select_skin_prims
 
 MESHES = {
     "closed-tri": lambda: meshes.icosphere(3),
@@ -320,12 +323,12 @@ def test_edge_strain_limits_stretch():
 
 def test_volume_preservation_restores_volume():
     mesh = meshes.icosphere(3)
-    rest_volume = pw.model.ring_fan_volume(pw.build_topology(len(mesh[0]), mesh[1], mesh[2]), mesh[0])
+    rest_volume = ring_fan_volume(pw.build_topology(len(mesh[0]), mesh[1], mesh[2]), mesh[0])
     squashed = mesh[0] * np.array([1.0, 1.0, 0.5])
     topo = pw.build_topology(len(mesh[0]), mesh[1], mesh[2])
 
     def volume(points):
-        return pw.model.ring_fan_volume(topo, points)
+        return ring_fan_volume(topo, points)
 
     plain = deformer(mesh, iterations=300, attract_weight=1.0).solve(squashed)
     kept = deformer(mesh, iterations=300, attract_weight=1.0, volume_weight=5.0).solve(squashed)
@@ -428,14 +431,14 @@ def test_non_finite_rest_points_name_the_vertex_before_welding():
 def test_verified_rho_keeps_chebyshev_ahead_on_a_real_character():
     # CesiumMan's sweep is non-normal: the raw decay estimate (0.90) makes Chebyshev grow at rest.
     # The verified estimate must solve a skinned pose with no rollback and beat plain Jacobi.
-    from pyramid_warp import usd_io
+
 
     path = ASSETS / "CesiumMan.usdz"
     if not path.is_file():
         pytest.skip(f"{path} not available")
-    stage = usd_io.open_stage(path)
+    stage = open_stage(path)
     mesh_path = "/CesiumMan/Geom/Z_UP/Armature/Skeleton_torso_joint_1_3/Cesium_Man_2"
-    skin = usd_io.load_skins(stage, usd_io.select_skin_prims(stage, [mesh_path]), "cpu", 1.0)[0]
+    skin = load_skins(stage, select_skin_prims(stage, [mesh_path]), "cpu", 1.0)[0]
     rest, _ = skin.rest_points(None, 1.0)
     pose = skin.world_points(22.0).numpy()
     final = {}

@@ -1,9 +1,9 @@
 """One-rings from half-edges, and the errors for invalid meshes."""
 
+import meshes
 import numpy as np
 import pytest
 
-import meshes
 import pyramid_warp as pw
 
 

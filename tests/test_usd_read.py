@@ -7,10 +7,39 @@ from pathlib import Path
 import numpy as np
 import pytest
 from pxr import Gf, Sdf, UsdGeom, UsdSkel, Vt
+from usd_test_helpers import (
+    asset,
+    composed_world_points,
+    diagonal,
+    skinned_prim_paths,
+    write_sheet_stage,
+)
 
-from pyramid_warp import SolverConfig, scenes, usd_io
-from pyramid_warp.pipeline import load_config_file, skin_config
-from usd_test_helpers import asset, composed_world_points, diagonal, skinned_prim_paths, write_sheet_stage
+from pyramid_warp import SolverConfig, scenes
+from pyramid_warp.errors import InputError
+from pyramid_warp.settings import load_config_file, skin_config
+from pyramid_warp.usd.reader import (
+    SkinSource,
+    find_skel_bindings,
+    load_skins,
+    world_to_local,
+)
+from pyramid_warp.usd.schema import (
+    REST_POINTS_ATTR,
+    ROLE_ATTR,
+    WEIGHT_PRIMVARS,
+    read_painted_weights,
+    read_prim_settings,
+)
+from pyramid_warp.usd.stage import (
+    make_frame_grid,
+    open_stage,
+    output_times,
+    read_stage_metrics,
+    select_collider_prims,
+    select_skin_prims,
+    snap_time,
+)
 
 
 @pytest.fixture(scope="module")
@@ -21,7 +50,7 @@ def scene_dir(tmp_path_factory):
 
 
 def test_stage_metrics_come_from_the_root_layer(scene_dir, tmp_path):
-    metrics = usd_io.read_stage_metrics(usd_io.open_stage(scene_dir / "arm.usda"))
+    metrics = read_stage_metrics(open_stage(scene_dir / "arm.usda"))
     assert (metrics.up_axis, metrics.meters_per_unit, metrics.time_codes_per_second) == ("Y", 0.01, 24.0)
     assert (metrics.start, metrics.end, metrics.has_authored_range) == (1.0, 24.0, True)
     assert metrics.warnings == ()
@@ -29,20 +58,20 @@ def test_stage_metrics_come_from_the_root_layer(scene_dir, tmp_path):
     wrapper = Sdf.Layer.CreateNew(str(tmp_path / "wrapper.usda"))
     wrapper.subLayerPaths.append(str(scene_dir / "arm.usda"))
     wrapper.Save()
-    fallback = usd_io.read_stage_metrics(usd_io.open_stage(tmp_path / "wrapper.usda"))
+    fallback = read_stage_metrics(open_stage(tmp_path / "wrapper.usda"))
     assert fallback.meters_per_unit == 0.01 and fallback.has_authored_range is False
     assert len(fallback.warnings) == 2
 
 
 def test_frame_grid_expands_frame_specs_inclusively():
-    assert usd_io.make_frame_grid(None, 1, 48).times.tolist() == list(map(float, range(1, 49)))
-    half = usd_io.make_frame_grid("1:48x0.5", 1, 48)
+    assert make_frame_grid(None, 1, 48).times.tolist() == list(map(float, range(1, 49)))
+    half = make_frame_grid("1:48x0.5", 1, 48)
     assert len(half) == 95 and half.stride == 0.5 and half.times[1] == 1.5
-    assert usd_io.make_frame_grid("12", 1, 48).times.tolist() == [12.0]
+    assert make_frame_grid("12", 1, 48).times.tolist() == [12.0]
     # Float accumulation (1 + 3 * 0.3) is snapped to a clean time.
-    assert usd_io.make_frame_grid("1:2x0.3", 1, 48).times[-1] == 1.9
+    assert make_frame_grid("1:2x0.3", 1, 48).times[-1] == 1.9
     # Exporter noise on the stage end (Elephant: 3023.99999999994) still admits the last frame.
-    assert usd_io.make_frame_grid(None, 0, usd_io.snap_time(3023.99999999994)).times[-1] == 3024.0
+    assert make_frame_grid(None, 0, snap_time(3023.99999999994)).times[-1] == 3024.0
 
 
 @pytest.mark.parametrize("spec, message", [
@@ -52,13 +81,13 @@ def test_frame_grid_expands_frame_specs_inclusively():
     ("10:1x-3", "stride must be positive"),
 ])
 def test_frame_grid_rejects_bad_specs(spec, message):
-    with pytest.raises(usd_io.InputError, match=message):
-        usd_io.make_frame_grid(spec, 1, 48)
+    with pytest.raises(InputError, match=message):
+        make_frame_grid(spec, 1, 48)
 
 
 def test_output_times_copy_the_input_outside_a_partial_range():
-    grid = usd_io.make_frame_grid("3:4x0.5", 1, 6)
-    times, solved = usd_io.output_times(grid, 1, 6)
+    grid = make_frame_grid("3:4x0.5", 1, 6)
+    times, solved = output_times(grid, 1, 6)
     assert times.tolist() == [1, 2, 3, 3.5, 4, 5, 6]
     assert solved.tolist() == [False, False, True, True, True, False, False]
 
@@ -70,11 +99,11 @@ def test_output_times_copy_the_input_outside_a_partial_range():
     ("SoC-ElephantWithMonochord.usdc", [1, 600.5, 1500]),  # joint mapper, 60 time codes/s, cm
 ])
 def test_skinning_agrees_with_usdskel(name, frames):
-    stage = usd_io.open_stage(asset(name))
-    bindings = usd_io.find_skel_bindings(stage)
+    stage = open_stage(asset(name))
+    bindings = find_skel_bindings(stage)
     assert sorted(str(p) for p in bindings) == skinned_prim_paths(stage)
     for path, binding in bindings.items():
-        skin = usd_io.SkinSource(stage.GetPrimAtPath(path), binding, "cpu", frames[0])
+        skin = SkinSource(stage.GetPrimAtPath(path), binding, "cpu", frames[0])
         assert skin.kind == "skel"
         for t in frames:
             reference = composed_world_points(stage, str(path), t)
@@ -83,8 +112,8 @@ def test_skinning_agrees_with_usdskel(name, frames):
 
 
 def test_generated_arm_is_skinned_like_usdskel(scene_dir):
-    stage = usd_io.open_stage(scene_dir / "arm.usda")
-    (skin,) = usd_io.load_skins(stage, usd_io.select_skin_prims(stage), "cpu", 1)
+    stage = open_stage(scene_dir / "arm.usda")
+    (skin,) = load_skins(stage, select_skin_prims(stage), "cpu", 1)
     for t in (1, 12.5, 24):
         reference = composed_world_points(stage, "/Arm/Body", t)
         assert np.abs(skin.world_points(t).numpy() - reference).max() <= 1e-5 * diagonal(reference)
@@ -95,56 +124,56 @@ def test_generated_arm_is_skinned_like_usdskel(scene_dir):
 def test_time_sampled_points_go_to_world_space_through_parents(tmp_path):
     matrix = np.array(Gf.Matrix4d().SetRotate(Gf.Rotation(Gf.Vec3d(0, 0, 1), 30.0)).SetTranslateOnly(Gf.Vec3d(5, -2, 1)))
     path = write_sheet_stage(tmp_path / "sheet.usda", parent_matrix=matrix)
-    stage = usd_io.open_stage(path)
-    (skin,) = usd_io.load_skins(stage, usd_io.select_skin_prims(stage), "cpu", 1)
+    stage = open_stage(path)
+    (skin,) = load_skins(stage, select_skin_prims(stage), "cpu", 1)
     assert skin.kind == "points"
     local = np.asarray(UsdGeom.Mesh(stage.GetPrimAtPath("/World/Sheet")).GetPointsAttr().Get(3), np.float64)
     expected = local @ matrix[:3, :3] + matrix[3, :3]
     assert np.abs(skin.world_points(3).numpy() - expected).max() < 1e-5
-    round_trip = usd_io.world_to_local(expected, skin.local_to_world(3))
+    round_trip = world_to_local(expected, skin.local_to_world(3))
     assert np.abs(round_trip - local).max() < 1e-5
 
 
 def test_static_points_under_an_animated_parent_are_an_xform_input(tmp_path):
-    stage = usd_io.open_stage(write_sheet_stage(tmp_path / "s.usda", animate=False))
+    stage = open_stage(write_sheet_stage(tmp_path / "s.usda", animate=False))
     stage.SetEditTarget(stage.GetSessionLayer())
     op = UsdGeom.Xformable(stage.GetPrimAtPath("/World")).AddTranslateOp()
     op.Set(Gf.Vec3d(0, 0, 0), 1)
     op.Set(Gf.Vec3d(3, 0, 0), 4)
-    (skin,) = usd_io.load_skins(stage, usd_io.select_skin_prims(stage), "cpu", 1)
+    (skin,) = load_skins(stage, select_skin_prims(stage), "cpu", 1)
     assert skin.kind == "xform"
     assert np.allclose(skin.world_points(4).numpy() - skin.world_points(1).numpy(), [3.0, 0.0, 0.0])
 
 
 def test_selection_by_role_by_path_and_errors(scene_dir):
-    stage = usd_io.open_stage(scene_dir / "belly.usda")
-    assert [str(p.GetPath()) for p in usd_io.select_skin_prims(stage)] == ["/Belly/Skin"]
-    assert [str(p.GetPath()) for p in usd_io.select_collider_prims(stage)] == ["/Belly/Pusher"]
-    assert [str(p.GetPath()) for p in usd_io.select_skin_prims(stage, ["/Belly/Skin"])] == ["/Belly/Skin"]
-    with pytest.raises(usd_io.InputError, match="--mesh /Belly/Nope: no prim at that path"):
-        usd_io.select_skin_prims(stage, ["/Belly/Nope"])
-    with pytest.raises(usd_io.InputError, match="prim /Belly/Pusher is a Sphere, not a Mesh"):
-        usd_io.select_skin_prims(stage, ["/Belly/Pusher"])
-    with pytest.raises(usd_io.InputError, match="not an absolute prim path"):
-        usd_io.select_skin_prims(stage, ["Belly/Skin"])
-    unlabelled = usd_io.open_stage(write_sheet_stage(scene_dir / "unlabelled.usda", role=False))
-    with pytest.raises(usd_io.InputError, match=r"no mesh selected.*\n  /World/Sheet"):
-        usd_io.select_skin_prims(unlabelled)
+    stage = open_stage(scene_dir / "belly.usda")
+    assert [str(p.GetPath()) for p in select_skin_prims(stage)] == ["/Belly/Skin"]
+    assert [str(p.GetPath()) for p in select_collider_prims(stage)] == ["/Belly/Pusher"]
+    assert [str(p.GetPath()) for p in select_skin_prims(stage, ["/Belly/Skin"])] == ["/Belly/Skin"]
+    with pytest.raises(InputError, match="--mesh /Belly/Nope: no prim at that path"):
+        select_skin_prims(stage, ["/Belly/Nope"])
+    with pytest.raises(InputError, match="prim /Belly/Pusher is a Sphere, not a Mesh"):
+        select_skin_prims(stage, ["/Belly/Pusher"])
+    with pytest.raises(InputError, match="not an absolute prim path"):
+        select_skin_prims(stage, ["Belly/Skin"])
+    unlabelled = open_stage(write_sheet_stage(scene_dir / "unlabelled.usda", role=False))
+    with pytest.raises(InputError, match=r"no mesh selected.*\n  /World/Sheet"):
+        select_skin_prims(unlabelled)
 
 
 def test_meshes_inside_instances_are_refused(tmp_path):
-    stage = usd_io.open_stage(write_sheet_stage(tmp_path / "s.usda"))
+    stage = open_stage(write_sheet_stage(tmp_path / "s.usda"))
     stage.SetEditTarget(stage.GetSessionLayer())
     instance = stage.DefinePrim("/Copy")
     instance.GetReferences().AddInternalReference("/World")
     instance.SetInstanceable(True)
     assert stage.GetPrimAtPath("/Copy/Sheet").IsInstanceProxy()
-    with pytest.raises(usd_io.InputError, match="prim /Copy/Sheet is inside an instance"):
-        usd_io.select_skin_prims(stage, ["/Copy/Sheet"])
+    with pytest.raises(InputError, match="prim /Copy/Sheet is inside an instance"):
+        select_skin_prims(stage, ["/Copy/Sheet"])
 
 
 def test_painted_weights_vertex_constant_and_errors(tmp_path):
-    stage = usd_io.open_stage(write_sheet_stage(tmp_path / "s.usda", weight_values=np.linspace(0, 1, 25)))
+    stage = open_stage(write_sheet_stage(tmp_path / "s.usda", weight_values=np.linspace(0, 1, 25)))
     prim = stage.GetPrimAtPath("/World/Sheet")
     primvars = UsdGeom.PrimvarsAPI(prim)
     primvars.CreatePrimvar("pyramid:mass", Sdf.ValueTypeNames.Float, UsdGeom.Tokens.constant).Set(2.5)
@@ -152,31 +181,31 @@ def test_painted_weights_vertex_constant_and_errors(tmp_path):
     pinned[[0, 4]] = 1
     primvars.CreatePrimvar("pyramid:pinned", Sdf.ValueTypeNames.IntArray, UsdGeom.Tokens.vertex).Set(
         Vt.IntArray.FromNumpy(pinned))
-    weights = usd_io.read_painted_weights(prim, 25, 1)
+    weights = read_painted_weights(prim, 25, 1)
     assert sorted(weights) == ["attract", "mass", "pinned"]
     assert np.allclose(weights["attract"], np.linspace(0, 1, 25))
     assert weights["mass"].tolist() == [2.5] * 25
     assert weights["pinned"].dtype == bool and np.flatnonzero(weights["pinned"]).tolist() == [0, 4]
 
     primvars.GetPrimvar("pyramid:attract").Set(Vt.FloatArray([1.0] * 24))
-    with pytest.raises(usd_io.InputError, match=r"prim /World/Sheet: primvars:pyramid:attract has 24 values but the mesh has 25"):
-        usd_io.read_painted_weights(prim, 25, 1)
+    with pytest.raises(InputError, match=r"prim /World/Sheet: primvars:pyramid:attract has 24 values but the mesh has 25"):
+        read_painted_weights(prim, 25, 1)
     primvars.GetPrimvar("pyramid:attract").Set(Vt.FloatArray([1.0] * 12 + [-0.5] + [1.0] * 12))
-    with pytest.raises(usd_io.InputError, match="vertex 12 has -0.5"):
-        usd_io.read_painted_weights(prim, 25, 1)
+    with pytest.raises(InputError, match="vertex 12 has -0.5"):
+        read_painted_weights(prim, 25, 1)
     primvars.GetPrimvar("pyramid:attract").SetInterpolation(UsdGeom.Tokens.faceVarying)
-    with pytest.raises(usd_io.InputError, match="faceVarying interpolation"):
-        usd_io.read_painted_weights(prim, 25, 1)
+    with pytest.raises(InputError, match="faceVarying interpolation"):
+        read_painted_weights(prim, 25, 1)
 
 
 def test_settings_precedence(tmp_path):
-    stage = usd_io.open_stage(write_sheet_stage(tmp_path / "s.usda"))
+    stage = open_stage(write_sheet_stage(tmp_path / "s.usda"))
     prim = stage.GetPrimAtPath("/World/Sheet")
     prim.CreateAttribute("pyramid:iterations", Sdf.ValueTypeNames.Int, custom=True).Set(7)
     prim.CreateAttribute("pyramid:solver", Sdf.ValueTypeNames.Token, custom=True).Set("jacobi")
     prim.CreateAttribute("pyramid:attract_weight", Sdf.ValueTypeNames.Double, custom=True).Set(0.3)
     prim.CreateAttribute("pyramid:tolerance", Sdf.ValueTypeNames.Float, custom=True).Set(1e-4)
-    settings = usd_io.read_prim_settings(prim)
+    settings = read_prim_settings(prim)
     assert settings == {"iterations": 7, "solver": "jacobi", "attract_weight": 0.3, "tolerance": pytest.approx(1e-4)}
     toml = tmp_path / "c.toml"
     toml.write_text('iterations = 9\nattract_weight = 0.4\n[mesh."/World/Sheet"]\nattract_weight = 0.5\n'
@@ -188,18 +217,18 @@ def test_settings_precedence(tmp_path):
 
     prim.CreateAttribute("pyramid:iterationz", Sdf.ValueTypeNames.Int, custom=True).Set(3)
     with pytest.raises(ValueError, match=r"prim /World/Sheet: unknown solver setting 'iterationz'"):
-        skin_config(usd_io.read_prim_settings(prim), {}, {}, {}, "/World/Sheet", None)
+        skin_config(read_prim_settings(prim), {}, {}, {}, "/World/Sheet", None)
     toml.write_text("solver = 'newton'\n")
     with pytest.raises(ValueError, match="SolverConfig.solver = 'newton'"):
         skin_config({}, load_config_file(toml)[0], {}, {}, "/World/Sheet", toml)
     toml.write_text("solver = \n")
-    with pytest.raises(usd_io.InputError, match="not valid TOML"):
+    with pytest.raises(InputError, match="not valid TOML"):
         load_config_file(toml)
 
 
 def test_rest_pose_sources(scene_dir):
-    stage = usd_io.open_stage(scene_dir / "arm.usda")
-    (skin,) = usd_io.load_skins(stage, usd_io.select_skin_prims(stage), "cpu", 1)
+    stage = open_stage(scene_dir / "arm.usda")
+    (skin,) = load_skins(stage, select_skin_prims(stage), "cpu", 1)
     # UsdSkel bind pose: the unskinned points (geomBindTransform is identity, the skeleton sits at
     # the origin), i.e. the straight tube, while frame 1 is already slightly bent.
     rest, source = skin.rest_points(None, 1.0)
@@ -210,10 +239,10 @@ def test_rest_pose_sources(scene_dir):
     assert source.startswith("frame 12") and np.abs(at_frame - composed_world_points(stage, "/Arm/Body", 12)).max() < 1e-4
 
     stage.SetEditTarget(stage.GetSessionLayer())  # keep the shared scene file's layer clean
-    skin.prim.CreateAttribute(usd_io.REST_POINTS_ATTR, Sdf.ValueTypeNames.Point3fArray, custom=True).Set(
+    skin.prim.CreateAttribute(REST_POINTS_ATTR, Sdf.ValueTypeNames.Point3fArray, custom=True).Set(
         Vt.Vec3fArray.FromNumpy((2.0 * straight).astype(np.float32)))
     authored, source = skin.rest_points(None, 1.0)
-    assert source == usd_io.REST_POINTS_ATTR and np.abs(authored - 2.0 * straight).max() < 1e-5
+    assert source == REST_POINTS_ATTR and np.abs(authored - 2.0 * straight).max() < 1e-5
     # Explicit --rest-frame beats the attribute.
     assert skin.rest_points(12, 1.0)[1].startswith("frame 12")
 
@@ -224,19 +253,19 @@ def test_rest_pose_sources(scene_dir):
     ({"animate": False}, r"prim /World/Sheet: its points have no time samples, it is not skinned"),
 ])
 def test_bad_skins_name_prim_and_frame(tmp_path, fault, message):
-    stage = usd_io.open_stage(write_sheet_stage(tmp_path / "bad.usda", **fault))
-    with pytest.raises(usd_io.InputError, match=message):
-        (skin,) = usd_io.load_skins(stage, usd_io.select_skin_prims(stage), "cpu", 1)
+    stage = open_stage(write_sheet_stage(tmp_path / "bad.usda", **fault))
+    with pytest.raises(InputError, match=message):
+        (skin,) = load_skins(stage, select_skin_prims(stage), "cpu", 1)
         for t in range(1, 5):
             skin.world_points(t)
 
 
 def test_skel_bindings_respect_a_blocked_skeleton(scene_dir):
-    stage = usd_io.open_stage(scene_dir / "arm.usda")
-    assert list(usd_io.find_skel_bindings(stage)) == [Sdf.Path("/Arm/Body")]
+    stage = open_stage(scene_dir / "arm.usda")
+    assert list(find_skel_bindings(stage)) == [Sdf.Path("/Arm/Body")]
     stage.SetEditTarget(stage.GetSessionLayer())  # keep the shared scene file's layer clean
     UsdSkel.BindingAPI(stage.GetPrimAtPath("/Arm/Body")).GetSkeletonRel().SetTargets([])
-    assert usd_io.find_skel_bindings(stage) == {}
+    assert find_skel_bindings(stage) == {}
 
 
 def test_committed_scenes_match_their_generator(scene_dir):
@@ -249,6 +278,6 @@ def test_every_usd_name_is_documented():
     text = (Path(__file__).resolve().parents[1] / "README.md").read_text()
     for name in SolverConfig.field_names():
         assert f"`pyramid:{name}`" in text, name
-    for name in usd_io.WEIGHT_PRIMVARS:
+    for name in WEIGHT_PRIMVARS:
         assert f"`primvars:pyramid:{name}`" in text, name
-    assert f"`{usd_io.ROLE_ATTR}`" in text and "`pyramid:restPoints`" in text
+    assert f"`{ROLE_ATTR}`" in text and "`pyramid:restPoints`" in text

@@ -5,9 +5,19 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from pxr import Sdf, Usd, UsdGeom
+from usd_test_helpers import (
+    composed_world_points,
+    diagonal,
+    skinned_prim_paths,
+    validation_errors,
+    write_sheet_stage,
+)
 
-from pyramid_warp import pipeline, scenes, usd_io
-from usd_test_helpers import composed_world_points, diagonal, skinned_prim_paths, validation_errors, write_sheet_stage
+from pyramid_warp import scenes
+from pyramid_warp.app.frame_loop import DeformOptions, deform
+from pyramid_warp.usd.reader import load_skins
+from pyramid_warp.usd.stage import open_stage, read_stage_metrics, select_skin_prims
+from pyramid_warp.usd.writer import DeltaLayerWriter, MeshOutput
 
 
 @pytest.fixture(scope="module")
@@ -15,7 +25,7 @@ def arm_run(tmp_path_factory):
     """The arm scene deformed with the default settings over a partial range, frames 5 to 12."""
     folder = tmp_path_factory.mktemp("arm")
     scene = scenes.write_arm_scene(folder / "arm.usda")
-    report = pipeline.deform(pipeline.DeformOptions(input=scene, output=folder / "arm_out.usdc", frames="5:12",
+    report = deform(DeformOptions(input=scene, output=folder / "arm_out.usdc", frames="5:12",
                                                     device="cpu", save_every=3))
     return scene, report
 
@@ -90,11 +100,11 @@ def test_stale_normals_are_blocked(tmp_path):
     mesh = UsdGeom.Mesh(stage.GetPrimAtPath("/World/Sheet"))
     mesh.CreateNormalsAttr().Set([(0.0, 1.0, 0.0)] * 25, 1.0)
     stage.GetRootLayer().Save()
-    source = usd_io.open_stage(path)
-    (skin,) = usd_io.load_skins(source, usd_io.select_skin_prims(source), "cpu", 1)
-    output = usd_io.MeshOutput.for_skin(skin)
+    source = open_stage(path)
+    (skin,) = load_skins(source, select_skin_prims(source), "cpu", 1)
+    output = MeshOutput.for_skin(skin)
     assert output.stale_attributes == ("normals",) and not output.skinned
-    writer = usd_io.DeltaLayerWriter(tmp_path / "out.usdc", path, source, usd_io.read_stage_metrics(source), [output])
+    writer = DeltaLayerWriter(tmp_path / "out.usdc", path, source, read_stage_metrics(source), [output])
     with writer:
         for t in (1.0, 2.0):
             writer.write(skin.path, t, skin.input_local_points(t))
@@ -107,12 +117,12 @@ def test_stale_normals_are_blocked(tmp_path):
 
 def test_writer_is_atomic_and_abort_leaves_nothing(tmp_path):
     path = write_sheet_stage(tmp_path / "sheet.usda", frames=6)
-    source = usd_io.open_stage(path)
-    (skin,) = usd_io.load_skins(source, usd_io.select_skin_prims(source), "cpu", 1)
+    source = open_stage(path)
+    (skin,) = load_skins(source, select_skin_prims(source), "cpu", 1)
     target = tmp_path / "out.usdc"
     with pytest.raises(RuntimeError, match="stop"):
-        with usd_io.DeltaLayerWriter(target, path, source, usd_io.read_stage_metrics(source),
-                                     [usd_io.MeshOutput.for_skin(skin)], save_every=2) as writer:
+        with DeltaLayerWriter(target, path, source, read_stage_metrics(source),
+                                     [MeshOutput.for_skin(skin)], save_every=2) as writer:
             for t in (1.0, 2.0, 3.0):
                 writer.write(skin.path, t, skin.input_local_points(t))
                 writer.end_frame(t)

@@ -14,9 +14,9 @@ from dataclasses import dataclass, field
 import numpy as np
 import warp as wp
 
-from .config import SolverConfig
-from .kernels import pyramid as K
-from .model import Model
+from ..core.model import Model
+from ..kernels import pyramid as K
+from ..settings import SolverConfig
 
 #: Plain iterations of the automatic rho probe (a power iteration on the linearised sweep).
 RHO_PROBE_ITERATIONS = 96

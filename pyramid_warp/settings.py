@@ -5,6 +5,9 @@ from __future__ import annotations
 import dataclasses
 import math
 from dataclasses import dataclass, fields
+from pathlib import Path
+
+from .errors import InputError
 
 SOLVERS = ("jacobi", "chebyshev")
 HEIGHT_MODES = ("absolute", "scale_safe")
@@ -202,3 +205,44 @@ def _coerce(f: dataclasses.Field, value, source: str):
     except (TypeError, ValueError):
         raise ValueError(f"{source}: solver setting {f.name!r} expects {kind.__name__}, got {value!r}") from None
 
+
+OUTPUT_SUFFIXES = (".usd", ".usdc", ".usda")
+SOLVE_WEIGHTS = ("attract", "stiffness", "edge_strain", "mass", "pinned")
+UP_VECTORS = {"Y": (0.0, 1.0, 0.0), "Z": (0.0, 0.0, 1.0)}
+
+
+def load_config_file(path: Path | None) -> tuple[dict, dict]:
+    """A TOML file of SolverConfig fields, with optional ``[mesh."/prim/path"]`` tables.
+
+    Returns (settings for every mesh, prim path -> settings for that mesh)."""
+    if path is None:
+        return {}, {}
+    try:
+        import tomllib
+    except ModuleNotFoundError:  # Python < 3.11
+        import tomli as tomllib
+    path = Path(path)
+    try:
+        with open(path, "rb") as stream:
+            table = tomllib.load(stream)
+    except FileNotFoundError:
+        raise InputError(f"--config {path}: file not found") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise InputError(f"--config {path}: not valid TOML: {exc}") from None
+    per_mesh = table.pop("mesh", {})
+    if not isinstance(per_mesh, dict) or not all(isinstance(v, dict) for v in per_mesh.values()):
+        raise InputError(f'--config {path}: "mesh" must hold tables like [mesh."/Char/Body"]')
+    return table, per_mesh
+
+
+def skin_config(prim_settings: dict, file_settings: dict, mesh_settings: dict, cli_settings: dict,
+                prim_path: str, config_path: Path | None) -> SolverConfig:
+    """Defaults < ``pyramid:*`` attributes on the prim < the TOML file < its mesh table < flags."""
+    config = SolverConfig.from_mapping(prim_settings, source=f"prim {prim_path}")
+    if file_settings:
+        config = config.updated(file_settings, source=f"--config {config_path}")
+    if mesh_settings:
+        config = config.updated(mesh_settings, source=f'--config {config_path} [mesh."{prim_path}"]')
+    if cli_settings:
+        config = config.updated(cli_settings, source="command line")
+    return config

@@ -1,467 +1,26 @@
-"""Two-pass collision handling against animated kinematic colliders.
-
-Pass 1 (``CollisionPipeline.resolve_input``) runs before the solve: every skin vertex walks from its
-resolved position of the previous frame to this frame's input in ``substeps`` steps, against the
-colliders interpolated between their previous and current pose, with friction.  Pass 2
-(``CollisionPipeline.resolve_iterate``) runs inside the solve after every iteration and resolves the
-move of that iteration hard, against the colliders at the current frame.  See README.md, "Collisions".
-
-Data layout (Newton-like): collider objects describe geometry and settings; ``CollisionModel`` holds
-the static device data (triangles, BVHs, settings); ``CollisionState`` holds the per-frame data
-(poses at the previous and current time, bounds, per-vertex results).  Kernels live in
-``pyramid_warp.kernels.collision``.
-"""
+"""The two collision passes on the device: the collider model and per-frame state, pass 1 on the
+input (substepped, swept, with friction) and pass 2 after every solver iteration."""
 
 from __future__ import annotations
 
 import logging
 import math
-from dataclasses import dataclass
-from typing import Callable, Sequence, Union
+from typing import Callable, Sequence
 
 import numpy as np
 import warp as wp
 
-from .kernels import collision as kc
+from ..kernels import collision as kc
+from .colliders import (
+    CONCAVITY_UNKNOWN,
+    CapsuleCollider,
+    Collider,
+    MeshCollider,
+    float_array,
+    vec3_array,
+)
 
 logger = logging.getLogger(__name__)
-
-#: Concavity of a mesh that is never treated as convex (open, or several pieces).
-CONCAVITY_UNKNOWN = 1.0e30
-
-#: Relative default thickness: this fraction of the collider's bounding-box diagonal.
-DEFAULT_THICKNESS_FRACTION = 0.01
-
-PointsSource = Union[np.ndarray, Sequence, Callable[[float], np.ndarray]]
-
-
-# ------------------------------------------------------------------------------------------------
-# Collider descriptions (host side, numpy)
-# ------------------------------------------------------------------------------------------------
-
-
-@dataclass(frozen=True)
-class ColliderSettings:
-    """Contact settings of one collider.
-
-    thickness: contact offset in scene units; resolved vertices stay at least this far from the
-        surface (outside a closed collider, on their own side of an open one).
-    friction_static: mu_s; a vertex pressed into the collider sticks to its surface while its
-        tangential move relative to the surface is below mu_s times the penetration depth.
-    friction_kinetic: mu_k; otherwise the tangential move is shortened by mu_k times the depth.
-    """
-
-    thickness: float
-    friction_static: float = 0.0
-    friction_kinetic: float = 0.0
-
-    def validated(self, name: str) -> "ColliderSettings":
-        for field, value, ok, what in (
-            ("thickness", self.thickness, self.thickness > 0.0, "must be > 0"),
-            ("friction_static", self.friction_static, self.friction_static >= 0.0, "must be >= 0"),
-            ("friction_kinetic", self.friction_kinetic, self.friction_kinetic >= 0.0, "must be >= 0"),
-        ):
-            if not (math.isfinite(value) and ok):
-                raise ValueError(f"collider {name}: {field} = {value!r} {what} and finite")
-        return self
-
-
-def _settings(name: str, thickness, friction_static, friction_kinetic, diagonal: float) -> ColliderSettings:
-    if thickness is None:
-        thickness = DEFAULT_THICKNESS_FRACTION * diagonal
-    return ColliderSettings(float(thickness), float(friction_static), float(friction_kinetic)).validated(name)
-
-
-def _source(value) -> Callable:
-    """A time -> value callable; a constant for static data."""
-    if callable(value):
-        return value
-    constant = np.array(value, dtype=np.float64)
-    return lambda time: constant
-
-
-def _finite(array: np.ndarray, name: str, what: str, time) -> np.ndarray:
-    # A finite float64 sum proves every entry finite in one pass without a temporary array.
-    if math.isfinite(float(array.sum(dtype=np.float64))):
-        return array
-    bad = ~np.isfinite(array).all(axis=1)
-    if bad.any():
-        raise ValueError(f"collider {name}: {what} at time {time}: entry {int(np.flatnonzero(bad)[0])} is not finite")
-    return array
-
-
-def _bbox_diagonal(points: np.ndarray) -> float:
-    return float(np.linalg.norm(points.max(axis=0) - points.min(axis=0)))
-
-
-class MeshCollider:
-    """A triangle-mesh collider, closed or open.
-
-    triangles: (T, 3) vertex indices.
-    points: (M, 3) world-space points (a static collider) or a callable ``time -> (M, 3)``.
-    thickness: contact offset; default ``0.01 x`` the bounding-box diagonal at ``reference_time``.
-    friction_static, friction_kinetic: Coulomb coefficients (default 0: frictionless sliding).
-
-    A mesh whose every edge is shared by exactly two triangles traversing it in opposite directions
-    is *closed*: its components are oriented outward and vertices are kept outside.  Any other mesh
-    is *open*: a vertex is kept on the side it comes from.
-    """
-
-    def __init__(
-        self,
-        triangles,
-        points: PointsSource,
-        *,
-        thickness: float | None = None,
-        friction_static: float = 0.0,
-        friction_kinetic: float = 0.0,
-        name: str = "mesh",
-        reference_time: float = 0.0,
-    ):
-        self.name = name
-        tris = np.asarray(triangles)
-        if tris.ndim != 2 or tris.shape[1] != 3 or len(tris) == 0 or not np.issubdtype(tris.dtype, np.integer):
-            raise ValueError(f"collider {name}: triangles must be a non-empty (T, 3) integer array, got {tris.shape}")
-        self._points = _source(points)
-        self.num_points = -1
-        reference = self.points_at(reference_time)
-        self.num_points = len(reference)
-        if tris.min() < 0 or tris.max() >= self.num_points:
-            bad = int(np.flatnonzero((tris < 0).any(axis=1) | (tris >= self.num_points).any(axis=1))[0])
-            raise ValueError(f"collider {name}: triangle {bad} indexes a point outside 0..{self.num_points - 1}")
-        self.closed, self.triangles = orient_closed_mesh(tris.astype(np.int64), reference)
-        self.convexity_edges = convexity_edges(self.triangles.astype(np.int64), self.num_points) if self.closed else None
-        if not self.closed:
-            logger.info("collider %s is open (not a closed, consistently wound surface): no inside", name)
-        self.reference_points = reference
-        self.settings = _settings(name, thickness, friction_static, friction_kinetic, _bbox_diagonal(reference))
-
-    def points_at(self, time) -> np.ndarray:
-        """World-space points at ``time`` as (M, 3) float64."""
-        pts = np.asarray(self._points(time), dtype=np.float64)
-        if pts.ndim != 2 or pts.shape[1] != 3 or (self.num_points >= 0 and len(pts) != self.num_points):
-            raise ValueError(
-                f"collider {self.name}: points at time {time} have shape {pts.shape}, "
-                f"expected ({self.num_points if self.num_points >= 0 else 'M'}, 3)"
-            )
-        return _finite(pts, self.name, "points", time)
-
-
-class CapsuleCollider:
-    """An analytic capsule: the points within ``radius`` of the segment between two end points.
-
-    end_points: (2, 3) world-space end points or a callable ``time -> (2, 3)``.
-    radius: a float or a callable ``time -> float``.
-    thickness, friction_static, friction_kinetic: as for :class:`MeshCollider`.
-    """
-
-    def __init__(
-        self,
-        end_points: PointsSource,
-        radius,
-        *,
-        thickness: float | None = None,
-        friction_static: float = 0.0,
-        friction_kinetic: float = 0.0,
-        name: str = "capsule",
-        reference_time: float = 0.0,
-    ):
-        self.name = name
-        self._end_points = _source(end_points)
-        self._radius = _source(radius)
-        a, b, r = self.pose(reference_time)
-        extent = np.abs(b - a) + 2.0 * r
-        self.settings = _settings(name, thickness, friction_static, friction_kinetic, float(np.linalg.norm(extent)))
-
-    def pose(self, time) -> tuple[np.ndarray, np.ndarray, float]:
-        """End points a, b and radius at ``time``."""
-        ends = np.asarray(self._end_points(time), dtype=np.float64)
-        if ends.shape != (2, 3):
-            raise ValueError(f"collider {self.name}: end points at time {time} have shape {ends.shape}, expected (2, 3)")
-        _finite(ends, self.name, "end points", time)
-        r = float(np.asarray(self._radius(time)))
-        if not (math.isfinite(r) and r > 0.0):
-            raise ValueError(f"collider {self.name}: radius at time {time} is {r!r}, must be > 0 and finite")
-        return ends[0], ends[1], r
-
-
-class SphereCollider(CapsuleCollider):
-    """An analytic sphere (a capsule whose end points coincide).
-
-    center: (3,) world-space center or a callable ``time -> (3,)``; radius: float or callable.
-    """
-
-    def __init__(self, center: PointsSource, radius, **kwargs):
-        kwargs.setdefault("name", "sphere")
-        center_at = _source(center)
-        super().__init__(lambda time: np.stack([center_at(time)] * 2), radius, **kwargs)
-
-
-Collider = Union[MeshCollider, CapsuleCollider]
-
-
-def _reverse_edges(triangles: np.ndarray, m: int):
-    """For a closed mesh (every directed edge once, its reverse once): for each directed edge
-    3 t + k (from corner k of triangle t to the next), the index of its reverse; else None."""
-    directed = triangles[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)
-    key = directed[:, 0] * m + directed[:, 1]
-    reverse = directed[:, 1] * m + directed[:, 0]
-    order = np.argsort(key, kind="stable")
-    sorted_keys = key[order]
-    if np.any(sorted_keys[1:] == sorted_keys[:-1]):
-        return None
-    slot = np.minimum(np.searchsorted(sorted_keys, reverse), len(key) - 1)
-    if not np.array_equal(sorted_keys[slot], reverse):
-        return None
-    return order[slot]
-
-
-def _components(num_triangles: int, reverse: np.ndarray) -> np.ndarray:
-    """Connected component (smallest triangle index) of each triangle over shared edges
-    (vectorised union-find with pointer jumping)."""
-    tri_a = np.arange(3 * num_triangles) // 3
-    tri_b = reverse // 3
-    parent = np.arange(num_triangles)
-    while True:
-        pa, pb = parent[tri_a], parent[tri_b]
-        if np.array_equal(pa, pb):
-            return parent
-        low = np.minimum(pa, pb)
-        np.minimum.at(parent, pa, low)
-        np.minimum.at(parent, pb, low)
-        while True:
-            jumped = parent[parent]
-            if np.array_equal(jumped, parent):
-                break
-            parent = jumped
-
-
-def orient_closed_mesh(triangles: np.ndarray, points: np.ndarray) -> tuple[bool, np.ndarray]:
-    """(closed, triangles): a mesh is closed when every directed edge appears once and its reverse
-    once (watertight, manifold, consistently wound).  Closed components of negative signed volume
-    are flipped so that face normals point outward.  Open meshes come back unchanged."""
-    reverse = _reverse_edges(triangles, int(points.shape[0]))
-    if reverse is None:
-        return False, triangles.astype(np.int32)
-    t = len(triangles)
-    parent = _components(t, reverse)
-    v0, v1, v2 = (points[triangles[:, k]] for k in range(3))
-    volume = np.einsum("ij,ij->i", v0, np.cross(v1, v2))
-    component_volume = np.bincount(parent, weights=volume, minlength=t)
-    oriented = triangles.copy()
-    flip = component_volume[parent] < 0.0
-    oriented[flip] = oriented[flip][:, ::-1]
-    return True, oriented.astype(np.int32)
-
-
-def convexity_edges(triangles: np.ndarray, num_points: int) -> np.ndarray | None:
-    """For a closed mesh of one piece: (E, 4) int32 rows (a, b, c, d), one per edge: triangle a, b, c
-    and the corner d of the neighbour across its edge a-b.  The mesh is convex exactly when no d
-    rises above the plane of its a, b, c (``kernels.collision.mesh_concavity`` tests that per pose).
-    None for any other mesh (open, or several pieces), which is never treated as convex."""
-    reverse = _reverse_edges(triangles, num_points)
-    if reverse is None or np.any(_components(len(triangles), reverse) != 0):
-        return None
-    edge = np.arange(3 * len(triangles))
-    own = edge < reverse  # each undirected edge once
-    t, k = edge[own] // 3, edge[own] % 3
-    a, b, c = triangles[t, k], triangles[t, (k + 1) % 3], triangles[t, (k + 2) % 3]
-    rt, rk = reverse[own] // 3, reverse[own] % 3
-    d = triangles[rt, (rk + 2) % 3]
-    return np.stack([a, b, c, d], axis=1).astype(np.int32)
-
-
-# ------------------------------------------------------------------------------------------------
-# USD
-# ------------------------------------------------------------------------------------------------
-
-#: Custom attributes read on a collider prim, with the settings field they set.
-USD_SETTING_ATTRIBUTES = {
-    "pyramid:thickness": "thickness",
-    "pyramid:frictionStatic": "friction_static",
-    "pyramid:frictionKinetic": "friction_kinetic",
-}
-
-
-def triangulate(counts, indices, holes=(), left_handed: bool = False) -> np.ndarray:
-    """Fan triangulation of a polygon mesh, without hole faces; winding flipped for leftHanded."""
-    counts = np.asarray(counts, np.int64)
-    indices = np.asarray(indices, np.int64)
-    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
-    keep = counts >= 3
-    if len(holes):
-        keep[np.asarray(holes, np.int64)] = False
-    per_face = np.where(keep, counts - 2, 0)
-    face = np.repeat(np.arange(len(counts)), per_face)
-    k = np.arange(per_face.sum()) - np.repeat(np.cumsum(per_face) - per_face, per_face)
-    s = starts[face]
-    tri = np.stack([indices[s], indices[s + k + 1], indices[s + k + 2]], 1)
-    return tri[:, ::-1] if left_handed else tri
-
-
-def _usd_settings(prim, reference_time) -> dict:
-    values = {}
-    for attr_name, field in USD_SETTING_ATTRIBUTES.items():
-        attr = prim.GetAttribute(attr_name)
-        if attr and attr.HasAuthoredValue():
-            value = attr.Get(reference_time)
-            try:
-                values[field] = float(value)
-            except (TypeError, ValueError):
-                raise ValueError(f"collider {prim.GetPath()}: {attr_name} = {value!r} is not a number") from None
-    return values
-
-
-def _world_matrix(xformable, time) -> np.ndarray:
-    return np.array(xformable.ComputeLocalToWorldTransform(time), dtype=np.float64)
-
-
-def _uniform_scale(matrix: np.ndarray, path, time) -> float:
-    """The scale of a similarity transform; analytic shapes cannot follow shear or non-uniform scale."""
-    linear = matrix[:3, :3]
-    gram = linear @ linear.T
-    scale2 = float(np.trace(gram)) / 3.0
-    if not np.allclose(gram, scale2 * np.eye(3), rtol=0.0, atol=1e-5 * scale2):
-        raise ValueError(
-            f"collider {path}: transform at time {time} has shear or non-uniform scale; "
-            "Sphere and Capsule colliders need a uniform scale (use a Mesh collider instead)"
-        )
-    return math.sqrt(scale2)
-
-
-def _usd_mesh_collider(prim, reference_time, settings: dict) -> MeshCollider:
-    from pxr import UsdGeom, Vt
-
-    path = str(prim.GetPath())
-    mesh = UsdGeom.Mesh(prim)
-    counts_attr, indices_attr = mesh.GetFaceVertexCountsAttr(), mesh.GetFaceVertexIndicesAttr()
-    points_attr = mesh.GetPointsAttr()
-    counts_vt = counts_attr.Get(reference_time) or Vt.IntArray()
-    indices_vt = indices_attr.Get(reference_time) or Vt.IntArray()
-    counts, indices = np.asarray(counts_vt, np.int64), np.asarray(indices_vt, np.int64)
-    reference_points = points_attr.Get(reference_time)
-    if reference_points is None or len(reference_points) == 0:
-        raise ValueError(f"collider {path}: mesh has no points at time {reference_time}")
-    ok, reason = UsdGeom.Mesh.ValidateTopology(indices_vt, counts_vt, len(reference_points))
-    if not ok:
-        raise ValueError(f"collider {path}: invalid mesh topology: {reason}")
-    holes = mesh.GetHoleIndicesAttr().Get(reference_time) or []
-    left_handed = mesh.GetOrientationAttr().Get() == UsdGeom.Tokens.leftHanded
-    triangles = triangulate(counts, indices, holes, left_handed)
-    if len(triangles) == 0:
-        raise ValueError(f"collider {path}: mesh has no faces with 3 or more vertices")
-    topology_varies = counts_attr.ValueMightBeTimeVarying() or indices_attr.ValueMightBeTimeVarying()
-    xformable = UsdGeom.Xformable(prim)
-
-    def points_at(time):
-        if topology_varies and not (
-            np.array_equal(np.asarray(counts_attr.Get(time) or [], np.int64), counts)
-            and np.array_equal(np.asarray(indices_attr.Get(time) or [], np.int64), indices)
-        ):
-            raise ValueError(
-                f"collider {path}: topology at time {time} differs from time {reference_time} "
-                "(faceVertexCounts/faceVertexIndices); collider topology must be fixed"
-            )
-        local = points_attr.Get(time)
-        if local is None or len(local) != len(reference_points):
-            raise ValueError(
-                f"collider {path}: point count at time {time} is {0 if local is None else len(local)}, "
-                f"expected {len(reference_points)}; collider topology must be fixed"
-            )
-        matrix = _world_matrix(xformable, time)
-        return np.asarray(local, np.float64) @ matrix[:3, :3] + matrix[3, :3]
-
-    return MeshCollider(triangles, points_at, name=path, reference_time=reference_time, **settings)
-
-
-def _usd_cube_collider(prim, reference_time, settings: dict) -> MeshCollider:
-    from pxr import UsdGeom
-
-    path = str(prim.GetPath())
-    cube = UsdGeom.Cube(prim)
-    corners = np.array([[x, y, z] for x in (-0.5, 0.5) for y in (-0.5, 0.5) for z in (-0.5, 0.5)])
-    quads = [(0, 1, 3, 2), (4, 6, 7, 5), (0, 4, 5, 1), (2, 3, 7, 6), (0, 2, 6, 4), (1, 5, 7, 3)]
-    triangles = triangulate([4] * 6, np.ravel(quads))
-    xformable = UsdGeom.Xformable(prim)
-
-    def points_at(time):
-        matrix = _world_matrix(xformable, time)
-        return (corners * float(cube.GetSizeAttr().Get(time))) @ matrix[:3, :3] + matrix[3, :3]
-
-    return MeshCollider(triangles, points_at, name=path, reference_time=reference_time, **settings)
-
-
-def _usd_round_collider(prim, reference_time, settings: dict) -> CapsuleCollider:
-    from pxr import UsdGeom
-
-    path = str(prim.GetPath())
-    xformable = UsdGeom.Xformable(prim)
-    if prim.IsA(UsdGeom.Sphere):
-        shape = UsdGeom.Sphere(prim)
-
-        def local_ends(time):
-            return np.zeros((2, 3))
-
-    else:
-        shape = UsdGeom.Capsule(prim)
-        axis = "XYZ".index(str(shape.GetAxisAttr().Get()))
-
-        def local_ends(time):
-            ends = np.zeros((2, 3))
-            half = 0.5 * float(shape.GetHeightAttr().Get(time))
-            ends[0, axis], ends[1, axis] = -half, half
-            return ends
-
-    def end_points(time):
-        matrix = _world_matrix(xformable, time)
-        return local_ends(time) @ matrix[:3, :3] + matrix[3, :3]
-
-    def radius(time):
-        return float(shape.GetRadiusAttr().Get(time)) * _uniform_scale(_world_matrix(xformable, time), path, time)
-
-    return CapsuleCollider(end_points, radius, name=path, reference_time=reference_time, **settings)
-
-
-def read_colliders(stage, collider_paths, reference_time=None) -> list:
-    """Collider objects for the given prims: UsdGeom.Mesh, Cube, Sphere and Capsule, world space.
-
-    ``reference_time`` (default: the stage's start time code) is where topology and the default
-    thickness are taken.  Raises ValueError naming the prim for a missing or unsupported prim."""
-    from pxr import Usd, UsdGeom
-
-    if reference_time is None:
-        reference_time = stage.GetStartTimeCode() if stage.HasAuthoredTimeCodeRange() else Usd.TimeCode.EarliestTime()
-    colliders = []
-    for path in collider_paths:
-        prim = stage.GetPrimAtPath(str(path))
-        if not prim or not prim.IsValid():
-            raise ValueError(f"collider {path}: no such prim on the stage")
-        settings = _usd_settings(prim, reference_time)
-        if prim.IsA(UsdGeom.Mesh):
-            colliders.append(_usd_mesh_collider(prim, reference_time, settings))
-        elif prim.IsA(UsdGeom.Cube):
-            colliders.append(_usd_cube_collider(prim, reference_time, settings))
-        elif prim.GetTypeName() in ("Sphere", "Capsule"):
-            colliders.append(_usd_round_collider(prim, reference_time, settings))
-        else:
-            raise ValueError(
-                f"collider {path}: prim type {prim.GetTypeName() or '(none)'!r} is not supported; "
-                "use a Mesh, Cube, Sphere or Capsule"
-            )
-    return colliders
-
-
-# ------------------------------------------------------------------------------------------------
-# Device data
-# ------------------------------------------------------------------------------------------------
-
-
-def _vec3_array(values, device) -> wp.array:
-    return wp.array(np.asarray(values, np.float32).reshape(-1, 3), dtype=wp.vec3, device=device)
-
-
-def _float_array(values, device) -> wp.array:
-    return wp.array(np.asarray(values, np.float32).reshape(-1), dtype=float, device=device)
 
 
 class _Upload:
@@ -542,7 +101,7 @@ class CollisionModel:
         ]
 
     def _build(self, k: int) -> wp.Mesh:
-        points = _vec3_array(self.meshes[k].reference_points, self.device)
+        points = vec3_array(self.meshes[k].reference_points, self.device)
         return wp.Mesh(points=points, indices=self._indices[k], velocities=self.displacement[k])
 
     def start_bvh(self, k: int) -> wp.Mesh:
@@ -554,9 +113,9 @@ class CollisionModel:
     def settings_arrays(self, colliders) -> tuple[wp.array, wp.array, wp.array]:
         s = [c.settings for c in colliders]
         return (
-            _float_array([x.thickness for x in s], self.device),
-            _float_array([x.friction_static for x in s], self.device),
-            _float_array([x.friction_kinetic for x in s], self.device),
+            float_array([x.thickness for x in s], self.device),
+            float_array([x.friction_static for x in s], self.device),
+            float_array([x.friction_kinetic for x in s], self.device),
         )
 
 
@@ -606,11 +165,6 @@ class CollisionState:
         self.report_deepest = wp.zeros(1, dtype=float, device=d)
 
 
-# ------------------------------------------------------------------------------------------------
-# Pipeline
-# ------------------------------------------------------------------------------------------------
-
-
 class CollisionPipeline:
     """Two-pass collision handling of one skin against a set of colliders.
 
@@ -653,11 +207,6 @@ class CollisionPipeline:
         self._pass2_launches: dict = {}  # vec3 dtype -> recorded pass2_resolve launch
         self._time = None
         self._frame_started = False
-
-    @classmethod
-    def from_stage(cls, stage, collider_paths, num_skin_points: int, device="cpu", substeps: int = 4, reference_time=None):
-        """A pipeline for the collider prims of a Usd.Stage (see :func:`read_colliders`)."""
-        return cls(read_colliders(stage, collider_paths, reference_time), num_skin_points, device, substeps)
 
     def _collider_structs(self):
         """Kernel views of the colliders.  Pass-1 substeps alternate two BVHs per moving mesh, so

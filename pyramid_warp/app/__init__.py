@@ -1,0 +1,1 @@
+"""The command's jobs: the frame loop, progress, the report and ``inspect``."""

@@ -1,0 +1,218 @@
+"""The ``deform`` job: read -> [collisions, pass 1] -> Deformer.solve -> write, walking every output
+time once, in increasing order."""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import warp as wp
+
+from ..errors import InputError
+from ..settings import OUTPUT_SUFFIXES, load_config_file, skin_config
+from ..usd.reader import (
+    SkinSource,
+    load_skins,
+    world_to_local,
+)
+from ..usd.schema import read_painted_weights, read_prim_settings
+from ..usd.stage import (
+    StageMetrics,
+    make_frame_grid,
+    open_stage,
+    output_times,
+    read_stage_metrics,
+    select_collider_prims,
+    select_skin_prims,
+)
+from ..usd.writer import DeltaLayerWriter, write_file_atomically
+from .job import SkinJob
+from .progress import Progress
+from .report import mesh_row, stage_row
+
+
+@dataclass
+class DeformOptions:
+    """Everything ``deform`` needs; the CLI fills it from its flags."""
+
+    input: Path
+    output: Path
+    meshes: tuple[str, ...] = ()
+    colliders: tuple[str, ...] = ()
+    frames: str | None = None
+    device: str | None = None  # None: the first CUDA device if there is one, else the CPU
+    settings: dict = field(default_factory=dict)  # command-line SolverConfig overrides
+    config_file: Path | None = None
+    report: Path | None = None
+    rest_frame: float | None = None
+    save_every: int = 25
+    collision_substeps: int = 4
+
+
+def resolve_device(name: str | None) -> str:
+    """``None``/``"auto"`` -> ``cuda:0`` when Warp sees a GPU, else ``cpu``; otherwise validated."""
+    if name is None or name == "auto":
+        return "cuda:0" if wp.get_cuda_device_count() > 0 else "cpu"
+    try:
+        return str(wp.get_device(name))
+    except (RuntimeError, ValueError):
+        available = ", ".join(str(d) for d in wp.get_devices())
+        raise InputError(f"--device {name!r}: no such device (available: {available})") from None
+
+
+def _check_output_paths(options: DeformOptions) -> None:
+    output = Path(options.output)
+    if output.suffix not in OUTPUT_SUFFIXES:
+        raise InputError(f"-o {output}: the output must end in {', '.join(OUTPUT_SUFFIXES)} (.usdc recommended)")
+    if not output.parent.resolve().is_dir():
+        raise InputError(f"-o {output}: folder {output.parent} does not exist")
+    if output.resolve() == Path(options.input).resolve():
+        raise InputError(f"-o {output}: the output would overwrite the input")
+    if options.report is not None and not Path(options.report).parent.resolve().is_dir():
+        raise InputError(f"--report {options.report}: folder {Path(options.report).parent} does not exist")
+
+
+def frame_range(metrics: StageMetrics, skins: list[SkinSource]) -> tuple[float, float, list[str]]:
+    """The stage's range, or (when none is authored) the span of the skins' own time samples."""
+    if metrics.has_authored_range:
+        return metrics.start, metrics.end, []
+    spans = [s for s in (skin.time_sample_range() for skin in skins) if s is not None]
+    if not spans:
+        return metrics.start, metrics.end, []
+    start, end = min(s[0] for s in spans), max(s[1] for s in spans)
+    return start, end, [f"the input authors no start/end time codes; using the skins' samples, {start:g} to {end:g}"]
+
+
+def deform(options: DeformOptions, progress: Progress | None = None) -> dict:
+    """Deform the selected skins of ``options.input`` and write the delta layer, its preview stage and
+    (``options.report``) a JSON report.  Returns the report.  Raises InputError for bad input, with
+    nothing written."""
+    t_begin = time.perf_counter()
+    _check_output_paths(options)
+    device = resolve_device(options.device)
+    stage = open_stage(options.input)
+    metrics = read_stage_metrics(stage)
+    skin_prims = select_skin_prims(stage, options.meshes)
+    collider_prims = select_collider_prims(stage, options.colliders)
+    overlap = {p.GetPath() for p in skin_prims} & {p.GetPath() for p in collider_prims}
+    if overlap:
+        raise InputError(f"prim {sorted(overlap)[0]} is selected both as a skin and as a collider")
+    skins = load_skins(stage, skin_prims, device, reference_time=metrics.start)
+    start, end, range_warnings = frame_range(metrics, skins)
+    grid = make_frame_grid(options.frames, start, end)
+    file_settings, mesh_tables = load_config_file(options.config_file)
+    unknown = set(mesh_tables) - {str(s.path) for s in skins}
+    if unknown:
+        raise InputError(f'--config {options.config_file}: [mesh."{sorted(unknown)[0]}"] is not a deformed mesh')
+
+    warnings = list(metrics.warnings) + range_warnings
+    jobs = []
+    for skin in skins:
+        config = skin_config(read_prim_settings(skin.prim), file_settings, mesh_tables.get(str(skin.path), {}),
+                             options.settings, str(skin.path), options.config_file)
+        weights = read_painted_weights(skin.prim, skin.num_points, grid.times[0])
+        rest, rest_source = skin.rest_points(options.rest_frame, grid.times[0])
+        time_step = config.time_step if config.time_step > 0.0 else grid.stride / metrics.time_codes_per_second
+        job = SkinJob(skin, config, rest, rest_source, weights, device, time_step, metrics.up_axis)
+        if collider_prims:
+            job.attach_colliders(stage, [str(p.GetPath()) for p in collider_prims], device, options.collision_substeps)
+        jobs.append(job)
+        warnings.extend(skin.warnings)
+
+    times, solved = output_times(grid, start, end)
+    progress = progress or Progress(quiet=True)
+    progress.start(len(grid))
+    read_s = solve_s = write_s = 0.0
+    frame_rows = []
+    worst = {"displacement": 0.0, "time": None, "mesh": None}
+    warning_frames = []
+    writer = DeltaLayerWriter(options.output, options.input, stage, metrics, [job.output for job in jobs],
+                              save_every=options.save_every)
+    with writer:
+        for t, is_solved in zip(times, solved):
+            t = float(t)
+            if not is_solved:
+                t0 = time.perf_counter()
+                locals_ = [job.skin.input_local_points(t) for job in jobs]
+                t1 = time.perf_counter()
+                for job, local in zip(jobs, locals_):
+                    writer.write(job.skin.path, t, local)
+                writer.end_frame(t)
+                read_s += t1 - t0
+                write_s += time.perf_counter() - t1
+                continue
+            row = {"time": t, "seconds": t / metrics.time_codes_per_second, "meshes": {}}
+            frame_warnings = []
+            for job in jobs:
+                t0 = time.perf_counter()
+                target = job.skin.world_points(t)
+                wp.synchronize_device(target.device)  # honest read/solve split on asynchronous devices
+                t1 = time.perf_counter()
+                out, stats = job.solve(t, target)
+                t2 = time.perf_counter()
+                displacement = float(np.linalg.norm(out - target.numpy(), axis=1).max())
+                writer.write(job.skin.path, t, world_to_local(out, job.skin.local_to_world(t)))
+                t3 = time.perf_counter()
+                read_s += t1 - t0
+                solve_s += t2 - t1
+                write_s += t3 - t2
+                stats["max_displacement"] = displacement
+                row["meshes"][str(job.skin.path)] = stats
+                if displacement > worst["displacement"]:
+                    worst = {"displacement": displacement, "time": t, "mesh": str(job.skin.path)}
+                frame_warnings.extend(job.frame_warnings(stats))
+            t4 = time.perf_counter()
+            writer.end_frame(t)
+            write_s += time.perf_counter() - t4
+            mesh_rows = list(row["meshes"].values())
+            row["iterations"] = max(r["iterations"] for r in mesh_rows)
+            row["residual"] = max(r["residual"] for r in mesh_rows)
+            row["solve_ms"] = sum(r["solve_ms"] for r in mesh_rows)
+            if frame_warnings:
+                row["warnings"] = frame_warnings
+                warning_frames.append(t)
+            frame_rows.append(row)
+            progress.frame(t, row["iterations"], row["residual"], row["solve_ms"])
+        t5 = time.perf_counter()
+        output_path, preview_path = writer.commit()
+        write_s += time.perf_counter() - t5
+
+    report = {
+        "tool": "pyramid-warp",
+        "input": str(Path(options.input).resolve()),
+        "output": str(output_path),
+        "preview": str(preview_path),
+        "device": device,
+        "stage": stage_row(metrics),
+        "frames": {
+            "spec": grid.spec,
+            "stride": grid.stride,
+            "solved": [float(grid.times[0]), float(grid.times[-1])],
+            "solved_count": len(grid),
+            "written": [float(times[0]), float(times[-1])],
+            "written_count": len(times),
+        },
+        "meshes": [mesh_row(job, [str(p.GetPath()) for p in collider_prims]) for job in jobs],
+        "per_frame": frame_rows,
+        "summary": {
+            "frames": len(grid),
+            "device": device,
+            "total_s": time.perf_counter() - t_begin,
+            "read_s": read_s,
+            "solve_s": solve_s,
+            "write_s": write_s,
+            "output_bytes": output_path.stat().st_size,
+            "preview_bytes": preview_path.stat().st_size,
+            "max_displacement": worst["displacement"],
+            "max_displacement_frame": worst["time"],
+            "max_displacement_mesh": worst["mesh"],
+            "frames_with_warnings": warning_frames,
+            "warnings": warnings,
+        },
+    }
+    if options.report is not None:
+        write_file_atomically(Path(options.report), (json.dumps(report, indent=2) + "\n").encode())
+    return report

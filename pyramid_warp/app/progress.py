@@ -1,0 +1,56 @@
+"""Progress on the terminal: a bar on a TTY, one line per frame otherwise, and ALF_PROGRESS for farm
+queues."""
+
+from __future__ import annotations
+
+import sys
+import time
+
+
+class Progress:
+    """A bar on a terminal, else one flushed line per solved frame; optional ``ALF_PROGRESS NN%``
+    lines on stdout for render-farm queues (Tractor, Deadline)."""
+
+    def __init__(self, stream=None, quiet: bool = False, alf: bool = False, bar: bool | None = None,
+                 alf_stream=None):
+        self.total = 1
+        self.stream = stream if stream is not None else sys.stderr
+        self.alf_stream = alf_stream if alf_stream is not None else sys.stdout
+        self.quiet = quiet
+        self.alf = alf
+        self.bar = self.stream.isatty() if bar is None else bar
+        self._start = time.perf_counter()
+        self._last_percent = -1
+        self.done = 0
+
+    def start(self, total: int) -> None:
+        """Begin counting ``total`` solved frames."""
+        self.total = max(int(total), 1)
+        self.done = 0
+        self._start = time.perf_counter()
+
+    def frame(self, t: float, iterations: int, residual: float, ms: float) -> None:
+        self.done += 1
+        elapsed = time.perf_counter() - self._start
+        eta = elapsed / self.done * (self.total - self.done)
+        text = (f"frame {t:g} ({self.done}/{self.total})  iterations {iterations}  residual {residual:.3g}  "
+                f"{ms:.1f} ms  ETA {_clock(eta)}")
+        if not self.quiet:
+            if self.bar:
+                width = 24
+                filled = int(width * self.done / self.total)
+                end = "\n" if self.done == self.total else ""
+                self.stream.write(f"\r[{'#' * filled}{'-' * (width - filled)}] {text}\x1b[K{end}")
+            else:
+                self.stream.write(text + "\n")
+            self.stream.flush()
+        percent = int(100 * self.done / self.total)
+        if self.alf and percent != self._last_percent:
+            self.alf_stream.write(f"ALF_PROGRESS {percent}%\n")
+            self.alf_stream.flush()
+            self._last_percent = percent
+
+
+def _clock(seconds: float) -> str:
+    seconds = int(round(seconds))
+    return f"{seconds // 3600}:{seconds // 60 % 60:02d}:{seconds % 60:02d}"

@@ -1,0 +1,1 @@
+"""Static bind data: one-ring topology and welding, pyramid coordinates, the device ``Model``."""

@@ -1,0 +1,1 @@
+"""The projective pyramid solver: device buffers, the fused iteration kernel launches, checks."""

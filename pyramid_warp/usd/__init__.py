@@ -1,0 +1,1 @@
+"""USD in and out: stage and frames, skin readers, collider readers, the delta-layer writer."""

@@ -1,0 +1,173 @@
+"""Reading collider prims (Mesh, Cube, Sphere, Capsule) and their ``pyramid:*`` settings from a
+Usd.Stage into collider descriptions."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from ..collision.colliders import (
+    CapsuleCollider,
+    MeshCollider,
+    triangulate,
+)
+
+#: Custom attributes read on a collider prim, with the settings field they set.
+USD_SETTING_ATTRIBUTES = {
+    "pyramid:thickness": "thickness",
+    "pyramid:frictionStatic": "friction_static",
+    "pyramid:frictionKinetic": "friction_kinetic",
+}
+
+
+def _usd_settings(prim, reference_time) -> dict:
+    values = {}
+    for attr_name, field in USD_SETTING_ATTRIBUTES.items():
+        attr = prim.GetAttribute(attr_name)
+        if attr and attr.HasAuthoredValue():
+            value = attr.Get(reference_time)
+            try:
+                values[field] = float(value)
+            except (TypeError, ValueError):
+                raise ValueError(f"collider {prim.GetPath()}: {attr_name} = {value!r} is not a number") from None
+    return values
+
+
+def _world_matrix(xformable, time) -> np.ndarray:
+    return np.array(xformable.ComputeLocalToWorldTransform(time), dtype=np.float64)
+
+
+def _uniform_scale(matrix: np.ndarray, path, time) -> float:
+    """The scale of a similarity transform; analytic shapes cannot follow shear or non-uniform scale."""
+    linear = matrix[:3, :3]
+    gram = linear @ linear.T
+    scale2 = float(np.trace(gram)) / 3.0
+    if not np.allclose(gram, scale2 * np.eye(3), rtol=0.0, atol=1e-5 * scale2):
+        raise ValueError(
+            f"collider {path}: transform at time {time} has shear or non-uniform scale; "
+            "Sphere and Capsule colliders need a uniform scale (use a Mesh collider instead)"
+        )
+    return math.sqrt(scale2)
+
+
+def _usd_mesh_collider(prim, reference_time, settings: dict) -> MeshCollider:
+    from pxr import UsdGeom, Vt
+
+    path = str(prim.GetPath())
+    mesh = UsdGeom.Mesh(prim)
+    counts_attr, indices_attr = mesh.GetFaceVertexCountsAttr(), mesh.GetFaceVertexIndicesAttr()
+    points_attr = mesh.GetPointsAttr()
+    counts_vt = counts_attr.Get(reference_time) or Vt.IntArray()
+    indices_vt = indices_attr.Get(reference_time) or Vt.IntArray()
+    counts, indices = np.asarray(counts_vt, np.int64), np.asarray(indices_vt, np.int64)
+    reference_points = points_attr.Get(reference_time)
+    if reference_points is None or len(reference_points) == 0:
+        raise ValueError(f"collider {path}: mesh has no points at time {reference_time}")
+    ok, reason = UsdGeom.Mesh.ValidateTopology(indices_vt, counts_vt, len(reference_points))
+    if not ok:
+        raise ValueError(f"collider {path}: invalid mesh topology: {reason}")
+    holes = mesh.GetHoleIndicesAttr().Get(reference_time) or []
+    left_handed = mesh.GetOrientationAttr().Get() == UsdGeom.Tokens.leftHanded
+    triangles = triangulate(counts, indices, holes, left_handed)
+    if len(triangles) == 0:
+        raise ValueError(f"collider {path}: mesh has no faces with 3 or more vertices")
+    topology_varies = counts_attr.ValueMightBeTimeVarying() or indices_attr.ValueMightBeTimeVarying()
+    xformable = UsdGeom.Xformable(prim)
+
+    def points_at(time):
+        if topology_varies and not (
+            np.array_equal(np.asarray(counts_attr.Get(time) or [], np.int64), counts)
+            and np.array_equal(np.asarray(indices_attr.Get(time) or [], np.int64), indices)
+        ):
+            raise ValueError(
+                f"collider {path}: topology at time {time} differs from time {reference_time} "
+                "(faceVertexCounts/faceVertexIndices); collider topology must be fixed"
+            )
+        local = points_attr.Get(time)
+        if local is None or len(local) != len(reference_points):
+            raise ValueError(
+                f"collider {path}: point count at time {time} is {0 if local is None else len(local)}, "
+                f"expected {len(reference_points)}; collider topology must be fixed"
+            )
+        matrix = _world_matrix(xformable, time)
+        return np.asarray(local, np.float64) @ matrix[:3, :3] + matrix[3, :3]
+
+    return MeshCollider(triangles, points_at, name=path, reference_time=reference_time, **settings)
+
+
+def _usd_cube_collider(prim, reference_time, settings: dict) -> MeshCollider:
+    from pxr import UsdGeom
+
+    path = str(prim.GetPath())
+    cube = UsdGeom.Cube(prim)
+    corners = np.array([[x, y, z] for x in (-0.5, 0.5) for y in (-0.5, 0.5) for z in (-0.5, 0.5)])
+    quads = [(0, 1, 3, 2), (4, 6, 7, 5), (0, 4, 5, 1), (2, 3, 7, 6), (0, 2, 6, 4), (1, 5, 7, 3)]
+    triangles = triangulate([4] * 6, np.ravel(quads))
+    xformable = UsdGeom.Xformable(prim)
+
+    def points_at(time):
+        matrix = _world_matrix(xformable, time)
+        return (corners * float(cube.GetSizeAttr().Get(time))) @ matrix[:3, :3] + matrix[3, :3]
+
+    return MeshCollider(triangles, points_at, name=path, reference_time=reference_time, **settings)
+
+
+def _usd_round_collider(prim, reference_time, settings: dict) -> CapsuleCollider:
+    from pxr import UsdGeom
+
+    path = str(prim.GetPath())
+    xformable = UsdGeom.Xformable(prim)
+    if prim.IsA(UsdGeom.Sphere):
+        shape = UsdGeom.Sphere(prim)
+
+        def local_ends(time):
+            return np.zeros((2, 3))
+
+    else:
+        shape = UsdGeom.Capsule(prim)
+        axis = "XYZ".index(str(shape.GetAxisAttr().Get()))
+
+        def local_ends(time):
+            ends = np.zeros((2, 3))
+            half = 0.5 * float(shape.GetHeightAttr().Get(time))
+            ends[0, axis], ends[1, axis] = -half, half
+            return ends
+
+    def end_points(time):
+        matrix = _world_matrix(xformable, time)
+        return local_ends(time) @ matrix[:3, :3] + matrix[3, :3]
+
+    def radius(time):
+        return float(shape.GetRadiusAttr().Get(time)) * _uniform_scale(_world_matrix(xformable, time), path, time)
+
+    return CapsuleCollider(end_points, radius, name=path, reference_time=reference_time, **settings)
+
+
+def read_colliders(stage, collider_paths, reference_time=None) -> list:
+    """Collider objects for the given prims: UsdGeom.Mesh, Cube, Sphere and Capsule, world space.
+
+    ``reference_time`` (default: the stage's start time code) is where topology and the default
+    thickness are taken.  Raises ValueError naming the prim for a missing or unsupported prim."""
+    from pxr import Usd, UsdGeom
+
+    if reference_time is None:
+        reference_time = stage.GetStartTimeCode() if stage.HasAuthoredTimeCodeRange() else Usd.TimeCode.EarliestTime()
+    colliders = []
+    for path in collider_paths:
+        prim = stage.GetPrimAtPath(str(path))
+        if not prim or not prim.IsValid():
+            raise ValueError(f"collider {path}: no such prim on the stage")
+        settings = _usd_settings(prim, reference_time)
+        if prim.IsA(UsdGeom.Mesh):
+            colliders.append(_usd_mesh_collider(prim, reference_time, settings))
+        elif prim.IsA(UsdGeom.Cube):
+            colliders.append(_usd_cube_collider(prim, reference_time, settings))
+        elif prim.GetTypeName() in ("Sphere", "Capsule"):
+            colliders.append(_usd_round_collider(prim, reference_time, settings))
+        else:
+            raise ValueError(
+                f"collider {path}: prim type {prim.GetTypeName() or '(none)'!r} is not supported; "
+                "use a Mesh, Cube, Sphere or Capsule"
+            )
+    return colliders

@@ -1,0 +1,199 @@
+"""Opening a stage, its metrics and frame grid, and selecting which meshes deform and which prims
+collide."""
+
+from __future__ import annotations
+
+import math
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from pxr import Sdf, Tf, Usd, UsdGeom, UsdUtils
+
+from ..errors import InputError
+from .schema import COLLIDER_ROLE, ROLE_ATTR, SKIN_ROLE
+
+# Times closer than this (in time codes) are the same frame: exporters write 1.0000000521 for 1.
+TIME_EPSILON = 1e-6
+
+
+def open_stage(path: str | os.PathLike) -> Usd.Stage:
+    """Open ``path`` read-only in spirit: nothing here ever edits or saves its layers."""
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"input file not found: {path}")
+    try:
+        stage = Usd.Stage.Open(str(path))
+    except Tf.ErrorException as exc:
+        raise InputError(f"cannot open {path} as a USD stage: {tf_message(exc)}") from None
+    if stage is None:
+        raise InputError(f"cannot open {path} as a USD stage")
+    return stage
+
+
+@dataclass(frozen=True)
+class StageMetrics:
+    """Stage-level metadata, as the input's root layer supplies it (USD falls back otherwise)."""
+
+    up_axis: str
+    meters_per_unit: float
+    time_codes_per_second: float
+    start: float
+    end: float
+    has_authored_range: bool
+    warnings: tuple[str, ...] = ()
+
+
+def read_stage_metrics(stage: Usd.Stage) -> StageMetrics:
+    warnings = []
+    if not UsdGeom.StageHasAuthoredMetersPerUnit(stage):
+        warnings.append("the input does not author metersPerUnit (USD falls back to 0.01)")
+    if not stage.GetRootLayer().pseudoRoot.HasInfo("upAxis"):
+        warnings.append("the input does not author upAxis (USD falls back to Y)")
+    return StageMetrics(
+        up_axis=str(UsdGeom.GetStageUpAxis(stage)),
+        meters_per_unit=float(UsdGeom.GetStageMetersPerUnit(stage)),
+        time_codes_per_second=float(stage.GetTimeCodesPerSecond()),
+        start=snap_time(stage.GetStartTimeCode()),
+        end=snap_time(stage.GetEndTimeCode()),
+        has_authored_range=bool(stage.HasAuthoredTimeCodeRange()),
+        warnings=tuple(warnings),
+    )
+
+
+def snap_time(t: float) -> float:
+    """Round float noise away: times within TIME_EPSILON of a multiple of 1e-6 frames snap to it."""
+    return float(round(float(t) * 1e6) / 1e6)
+
+
+@dataclass(frozen=True)
+class FrameGrid:
+    """The times to solve, increasing, plus the spacing that sets the dynamics time step."""
+
+    times: np.ndarray
+    stride: float
+    spec: str
+
+    def __len__(self) -> int:
+        return len(self.times)
+
+
+def make_frame_grid(spec: str | None, start: float, end: float) -> FrameGrid:
+    """Expand a USD FrameSpec (``1001:1100``, ``1:48x0.5``, ``12``; inclusive) over [start, end].
+
+    Without ``spec`` the grid is every frame from ``start`` to ``end``.  Raises InputError for a
+    spec USD cannot parse, a backward stride, or times outside the stage's range."""
+    if spec is None or str(spec).strip() == "":
+        spec = f"{format_time(start)}:{format_time(end)}"
+    spec = str(spec).strip()
+    try:
+        time_range = UsdUtils.TimeCodeRange.CreateFromFrameSpec(spec)
+    except Tf.ErrorException:
+        time_range = None
+    if time_range is None or not time_range.IsValid():
+        raise InputError(f"--frames {spec!r}: not a frame spec (examples: 1001:1100, 1:48x0.5, 12)")
+    if time_range.stride <= 0.0:
+        raise InputError(f"--frames {spec!r}: the stride must be positive (frames are solved forward in time)")
+    times = np.array(sorted({snap_time(tc.GetValue()) for tc in time_range}), dtype=np.float64)
+    if len(times) == 0:
+        raise InputError(f"--frames {spec!r}: selects no frame")
+    if times[0] < start - TIME_EPSILON or times[-1] > end + TIME_EPSILON:
+        raise InputError(
+            f"--frames {spec!r} ({format_time(times[0])} to {format_time(times[-1])}) is outside the stage's "
+            f"frame range {format_time(start)} to {format_time(end)}"
+        )
+    return FrameGrid(times=times, stride=float(time_range.stride), spec=spec)
+
+
+def stage_frames(start: float, end: float) -> np.ndarray:
+    """The stage's whole frames from start to end (and start/end themselves when fractional)."""
+    frames = set(float(f) for f in range(math.ceil(start - TIME_EPSILON), math.floor(end + TIME_EPSILON) + 1))
+    frames.update((snap_time(start), snap_time(end)))
+    return np.array(sorted(frames), dtype=np.float64)
+
+
+def output_times(grid: FrameGrid, start: float, end: float) -> tuple[np.ndarray, np.ndarray]:
+    """All times the delta layer writes, increasing, and a mask of those that are solved.
+
+    The strongest layer with any time sample for an attribute supplies all of them (usd.md §2.1), so
+    a partial solved range would hide the input's animation elsewhere: stage frames outside the
+    solved range get the input's own points."""
+    frames = stage_frames(start, end)
+    outside = frames[(frames < grid.times[0] - TIME_EPSILON) | (frames > grid.times[-1] + TIME_EPSILON)]
+    times = np.concatenate([outside, grid.times])
+    solved = np.concatenate([np.zeros(len(outside), bool), np.ones(len(grid.times), bool)])
+    order = np.argsort(times, kind="stable")
+    return times[order], solved[order]
+
+
+def format_time(t: float) -> str:
+    return f"{t:g}"
+
+
+def mesh_paths(stage: Usd.Stage) -> list[str]:
+    """Every Mesh prim of the stage (the candidates listed when nothing is selected)."""
+    return [str(p.GetPath()) for p in stage.Traverse() if p.IsA(UsdGeom.Mesh)]
+
+
+def prims_with_role(stage: Usd.Stage, role: str) -> list[Usd.Prim]:
+    found = []
+    for prim in stage.Traverse():
+        attr = prim.GetAttribute(ROLE_ATTR)
+        if attr and attr.HasValue() and str(attr.Get()) == role:
+            found.append(prim)
+    return found
+
+
+def select_skin_prims(stage: Usd.Stage, paths=()) -> list[Usd.Prim]:
+    """The meshes to deform: ``paths`` (``--mesh``), else prims with ``pyramid:role = "skin"``."""
+    if paths:
+        prims = [_prim_at(stage, p, "--mesh") for p in paths]
+    else:
+        prims = prims_with_role(stage, SKIN_ROLE)
+    for prim in prims:
+        if not prim.IsA(UsdGeom.Mesh):
+            raise InputError(f"prim {prim.GetPath()} is a {prim.GetTypeName() or 'typeless prim'}, not a Mesh; only meshes deform")
+        if prim.IsInstanceProxy():
+            raise InputError(f"prim {prim.GetPath()} is inside an instance, where overrides do not apply; "
+                             "make its instance editable (instanceable = false)")
+    if not prims:
+        candidates = mesh_paths(stage)
+        listing = "\n  ".join(candidates) if candidates else "(the stage has no Mesh prim)"
+        raise InputError(
+            f"no mesh selected: pass --mesh PRIM or author {ROLE_ATTR} = \"{SKIN_ROLE}\" on a mesh; "
+            f"meshes in the stage:\n  {listing}"
+        )
+    _reject_duplicates(prims, "--mesh")
+    return prims
+
+
+def select_collider_prims(stage: Usd.Stage, paths=()) -> list[Usd.Prim]:
+    """The colliders: ``paths`` (``--collider``), else prims with ``pyramid:role = "collider"``.
+    Their type is checked by the collision pipeline (Mesh, Sphere and Capsule are supported)."""
+    prims = [_prim_at(stage, p, "--collider") for p in paths] if paths else prims_with_role(stage, COLLIDER_ROLE)
+    _reject_duplicates(prims, "--collider")
+    return prims
+
+
+def _prim_at(stage: Usd.Stage, path: str, flag: str) -> Usd.Prim:
+    if not Sdf.Path.IsValidPathString(path) or not Sdf.Path(path).IsAbsolutePath():
+        raise InputError(f"{flag} {path!r}: not an absolute prim path (like /Char/Body)")
+    prim = stage.GetPrimAtPath(path)
+    if not prim or not prim.IsValid():
+        raise InputError(f"{flag} {path}: no prim at that path in the input stage")
+    return prim
+
+
+def _reject_duplicates(prims, flag: str) -> None:
+    seen = set()
+    for prim in prims:
+        if prim.GetPath() in seen:
+            raise InputError(f"{flag} {prim.GetPath()}: selected twice")
+        seen.add(prim.GetPath())
+
+
+def tf_message(exc: Exception) -> str:
+    """The readable part of a USD (Tf) error: the text after its source location."""
+    text = str(exc).strip()
+    return text.rsplit(" : ", 1)[-1].strip("'") if " : " in text else text

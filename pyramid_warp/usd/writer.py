@@ -1,0 +1,225 @@
+"""Writing: a usdc layer holding only ``over`` specs for the deformed meshes (points in each mesh's
+local space, extent, recomputed velocities, stale normals blocked, ``skel:skeleton`` blocked on
+skinned inputs), the input's stage metadata, and a small preview stage that sublayers it over the
+input.  Files are written under temporary names and renamed, so a failed run leaves nothing behind."""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from pxr import Sdf, Usd, UsdGeom, UsdSkel, UsdUtils, Vt
+
+from .reader import SkinSource
+from .stage import StageMetrics
+
+
+@dataclass
+class MeshOutput:
+    """What the delta layer overrides on one mesh."""
+
+    path: Sdf.Path
+    skinned: bool
+    stale_attributes: tuple[str, ...] = ()  # authored attributes that no longer match (blocked)
+
+    @classmethod
+    def for_skin(cls, skin: SkinSource) -> "MeshOutput":
+        stale = []
+        for name in ("normals", "primvars:normals", "accelerations"):
+            attr = skin.prim.GetAttribute(name)
+            if attr and attr.HasAuthoredValue():
+                stale.append(name)
+        return cls(path=skin.path, skinned=skin.skinned, stale_attributes=tuple(stale))
+
+
+_STALE_TYPES = {"normals": Sdf.ValueTypeNames.Normal3fArray, "primvars:normals": Sdf.ValueTypeNames.Normal3fArray,
+                "accelerations": Sdf.ValueTypeNames.Vector3fArray}
+
+
+class DeltaLayerWriter:
+    """Writes the deformed points of every frame into a new usdc layer of ``over`` specs.
+
+    Per frame and mesh: points (mesh-local, float32), extent, and velocities in units per second
+    (central differences over the written times; each frame's velocity is written once the next
+    frame is known).  The layer is saved every ``save_every`` frames so that memory stays bounded,
+    under a temporary name; :meth:`commit` renames it into place and writes the preview stage, and
+    :meth:`abort` removes everything.
+    """
+
+    def __init__(self, output_path, input_path, input_stage: Usd.Stage, metrics: StageMetrics,
+                 meshes: list[MeshOutput], save_every: int = 25):
+        self.output_path = Path(output_path).resolve()
+        self.input_path = Path(input_path).resolve()
+        self.preview_path = preview_path_for(self.output_path)
+        self._metrics = metrics
+        self._save_every = max(1, int(save_every))
+        self._tmp_path = _temp_sibling(self.output_path)
+        self._layer = Sdf.Layer.CreateNew(str(self._tmp_path))
+        if self._layer is None:
+            raise OSError(f"cannot create {self._tmp_path}")
+        self._copy_metadata(input_stage.GetRootLayer(), self._layer, default_prim=meshes[0].path)
+        self._attrs = {}
+        self._history: dict[Sdf.Path, list[tuple[float, np.ndarray]]] = {}
+        for mesh in meshes:
+            self._attrs[mesh.path] = self._author_mesh(mesh)
+            self._history[mesh.path] = []
+        self._frames_since_save = 0
+        self.times: list[float] = []
+
+    def _copy_metadata(self, source: Sdf.Layer, target: Sdf.Layer, default_prim: Sdf.Path) -> None:
+        UsdUtils.CopyLayerMetadata(source, target)
+        # Author the effective values even where the input relied on fallbacks, so the output's
+        # root layer is complete (validators flag missing metrics).
+        target.pseudoRoot.SetInfo("upAxis", self._metrics.up_axis)
+        target.pseudoRoot.SetInfo("metersPerUnit", self._metrics.meters_per_unit)
+        target.timeCodesPerSecond = self._metrics.time_codes_per_second
+        if not target.defaultPrim:
+            target.defaultPrim = default_prim.GetPrefixes()[0].name
+
+    def _author_mesh(self, mesh: MeshOutput) -> dict[str, Sdf.AttributeSpec]:
+        spec = Sdf.CreatePrimInLayer(self._layer, mesh.path)
+        attrs = {
+            "points": Sdf.AttributeSpec(spec, "points", Sdf.ValueTypeNames.Point3fArray),
+            "extent": Sdf.AttributeSpec(spec, "extent", Sdf.ValueTypeNames.Float3Array),
+            "velocities": Sdf.AttributeSpec(spec, "velocities", Sdf.ValueTypeNames.Vector3fArray),
+        }
+        for name in mesh.stale_attributes:
+            Sdf.AttributeSpec(spec, name, _STALE_TYPES[name]).default = Sdf.ValueBlock()
+        if mesh.skinned:
+            # An explicit empty target list also overrides a binding inherited from an ancestor.
+            relationship = Sdf.RelationshipSpec(spec, UsdSkel.Tokens.skelSkeleton, custom=False)
+            relationship.targetPathList.ClearEditsAndMakeExplicit()
+        return attrs
+
+    def write(self, path: Sdf.Path, t: float, local_points: np.ndarray) -> None:
+        """Author ``local_points`` (N,3, mesh-local) for mesh ``path`` at time ``t``; times must
+        increase per mesh."""
+        points = np.ascontiguousarray(local_points, dtype=np.float32)
+        attrs = self._attrs[path]
+        vt_points = Vt.Vec3fArray.FromNumpy(points)
+        self._layer.SetTimeSample(attrs["points"].path, t, vt_points)
+        self._layer.SetTimeSample(attrs["extent"].path, t, UsdGeom.PointBased.ComputeExtent(vt_points))
+        history = self._history[path]
+        if history and t <= history[-1][0]:
+            raise ValueError(f"{path}: time {t} written after {history[-1][0]}")
+        history.append((t, points))
+        if len(history) >= 2:
+            self._write_velocity(path, history[-2], history[-3] if len(history) >= 3 else history[-2], history[-1])
+        if len(history) > 2:
+            history.pop(0)
+
+    def end_frame(self, t: float) -> None:
+        """Call after every mesh of frame ``t`` is written; saves periodically."""
+        self.times.append(float(t))
+        self._frames_since_save += 1
+        if self._frames_since_save >= self._save_every:
+            self._layer.Save()
+            self._frames_since_save = 0
+
+    def _write_velocity(self, path, current, before, after) -> None:
+        dt = after[0] - before[0]
+        velocity = (after[1].astype(np.float64) - before[1]) * (self._metrics.time_codes_per_second / dt)
+        self._layer.SetTimeSample(self._attrs[path]["velocities"].path, current[0],
+                                  Vt.Vec3fArray.FromNumpy(velocity.astype(np.float32)))
+
+    def commit(self) -> tuple[Path, Path]:
+        """Finish velocities and metadata, save, rename into place, write the preview stage."""
+        for path, history in self._history.items():
+            if len(history) == 1:  # a single frame does not move
+                self._layer.SetTimeSample(self._attrs[path]["velocities"].path, history[0][0],
+                                          Vt.Vec3fArray.FromNumpy(np.zeros_like(history[0][1])))
+            elif history:
+                self._write_velocity(path, history[-1], history[-2], history[-1])
+        if self.times:
+            self._layer.startTimeCode, self._layer.endTimeCode = self.times[0], self.times[-1]
+        self._layer.Save()
+        preview = self._build_preview()
+        self._layer = None
+        os.replace(self._tmp_path, self.output_path)
+        _reload_if_open(self.output_path)
+        preview_tmp = _temp_sibling(self.preview_path)
+        try:
+            preview.Export(str(preview_tmp))
+            os.replace(preview_tmp, self.preview_path)
+        except BaseException:
+            _remove(preview_tmp)
+            raise
+        _reload_if_open(self.preview_path)
+        return self.output_path, self.preview_path
+
+    def _build_preview(self) -> Sdf.Layer:
+        preview = Sdf.Layer.CreateAnonymous("preview.usda")
+        UsdUtils.CopyLayerMetadata(self._layer, preview)
+        folder = self.preview_path.parent
+        preview.subLayerPaths.append(_relative_asset_path(self.output_path, folder))
+        preview.subLayerPaths.append(_relative_asset_path(self.input_path, folder))
+        return preview
+
+    def abort(self) -> None:
+        """Drop the layer and remove the temporary file (the output path is never touched)."""
+        self._layer = None
+        _remove(self._tmp_path)
+
+    def __enter__(self) -> "DeltaLayerWriter":
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        if exc_type is not None:
+            self.abort()
+
+
+def preview_path_for(output_path: Path) -> Path:
+    """``shot_deform.usdc`` -> ``shot_deform.preview.usda`` beside it."""
+    return output_path.with_name(output_path.stem + ".preview.usda")
+
+
+def _temp_sibling(path: Path) -> Path:
+    """A unique hidden name in the same folder (so the final rename is atomic), same extension
+    (USD picks the file format from it)."""
+    handle, name = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=f".partial{path.suffix}", dir=path.parent)
+    os.close(handle)
+    os.unlink(name)  # Sdf.Layer.CreateNew refuses an existing file
+    return Path(name)
+
+
+def _relative_asset_path(target: Path, folder: Path) -> str:
+    try:
+        return Path(os.path.relpath(target, folder)).as_posix()
+    except ValueError:  # another drive on Windows
+        return target.as_posix()
+
+
+def _reload_if_open(path: Path) -> None:
+    layer = Sdf.Layer.Find(str(path))
+    if layer is not None:
+        layer.Reload(force=True)
+
+
+def _remove(path: Path) -> None:
+    try:
+        os.unlink(path)
+    except FileNotFoundError:
+        pass
+
+
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
+def write_file_atomically(path: Path, data: bytes) -> None:
+    """Write ``data`` to ``path`` through a temporary sibling and a rename."""
+    path = Path(path)
+    handle, name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".partial", dir=path.parent)
+    try:
+        with os.fdopen(handle, "wb") as stream:
+            stream.write(data)
+        os.chmod(name, 0o666 & ~_umask())  # mkstemp makes files private; give the usual permissions
+        os.replace(name, path)
+    except BaseException:
+        _remove(Path(name))
+        raise
