@@ -42,8 +42,8 @@ def _build_parser() -> argparse.ArgumentParser:
     deform.add_argument("--report", type=Path, metavar="FILE.json", help="write a JSON report")
     deform.add_argument("--save-every", type=int, default=25, metavar="N",
                         help="save the layer every N frames to bound memory (default 25)")
-    deform.add_argument("--substeps", type=int, default=4, metavar="N",
-                        help="collision substeps per frame in pass 1 (default 4)")
+    deform.add_argument("--substeps", "--collision-substeps", type=int, dest="collision_substeps", metavar="N",
+                        help="collision substeps per frame in pass 1 (the collision_substeps setting; default 4)")
     deform.add_argument("--quiet", action="store_true", help="no progress output")
     deform.add_argument("--alf-progress", action="store_true", help="print ALF_PROGRESS NN%% lines on stdout")
 
@@ -82,6 +82,8 @@ def _cli_settings(args) -> dict:
         settings["solver"] = args.solver
     if args.dynamics:
         settings["dynamics"] = True
+    if args.collision_substeps is not None:
+        settings["collision_substeps"] = args.collision_substeps
     return settings
 
 
@@ -94,10 +96,9 @@ def _run_deform(args) -> int:
         input=args.input, output=args.output, meshes=tuple(args.mesh), colliders=tuple(args.collider),
         frames=args.frames, device=args.device, settings=_cli_settings(args), config_file=args.config,
         report=args.report, rest_frame=args.rest_frame, save_every=args.save_every,
-        collision_substeps=args.substeps,
     )
-    if args.save_every < 1 or args.substeps < 1:
-        raise ValueError("--save-every and --substeps must be >= 1")
+    if args.save_every < 1:
+        raise ValueError(f"--save-every {args.save_every}: must be >= 1")
     report = deform(options, progress=Progress(quiet=args.quiet, alf=args.alf_progress))
     for line in report_summary_lines(report):
         print(line)

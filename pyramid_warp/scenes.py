@@ -137,7 +137,7 @@ def write_arm_scene(path, frames: int = 24, rings: int = 13, segments: int = 12,
     bending the elbow about Z by ``bend_degrees`` over the frames) and /Arm/Body, the skin
     (``pyramid:role = "skin"``), weighted to the shoulder and elbow with a smooth blend at the
     elbow.  A painted ``primvars:pyramid:attract`` map is lower at the elbow, where the skin may
-    slide, than along the bones.  The skin asks for scale-safe heights (``pyramid:height_mode``):
+    slide, than along the bones.  The skin asks for scale-safe heights (``pyramid:heightMode``):
     a coarse tube bending this far settles better with them (README, "Solver settings")."""
     stage = _new_stage(frames, "Arm", root_schema=UsdSkel.Root)
 
@@ -176,7 +176,7 @@ def write_arm_scene(path, frames: int = 24, rings: int = 13, segments: int = 12,
     binding.CreateGeomBindTransformAttr(Gf.Matrix4d(1.0))
     near_elbow = np.exp(-(((points[:, 0] - half) / (0.2 * length)) ** 2))
     _painted(body, "attract", Vt.FloatArray.FromNumpy((1.0 - 0.8 * near_elbow).astype(np.float32)))
-    body.GetPrim().CreateAttribute("pyramid:height_mode", Sdf.ValueTypeNames.String, custom=True).Set("scale_safe")
+    body.GetPrim().CreateAttribute("pyramid:heightMode", Sdf.ValueTypeNames.String, custom=True).Set("scale_safe")
     return _save(stage, path)
 
 

@@ -15,10 +15,12 @@ PRECISIONS = ("float32", "float64")
 NON_MANIFOLD_POLICIES = ("error", "freeze")
 
 
-@dataclass
+@dataclass(frozen=True)
 class SolverConfig:
-    """All solver settings.  Every field can also be set from USD (``pyramid:<field>`` on the skin
-    prim), a TOML file or the command line; see README.md "Solver settings".
+    """All settings of one skin, immutable once built (a solver sized from them cannot be changed
+    under it; derive a new one with :meth:`replace`).  Every field can also be set from USD
+    (``pyramid:<camelCaseField>`` on the skin prim), a TOML file or the command line; see README.md
+    "Solver settings".
 
     Iteration control
         iterations: maximum local/global iterations per solve (0 returns the input unchanged).
@@ -76,6 +78,10 @@ class SolverConfig:
         damping: fraction of the velocity removed per second, in [0, 1].
         gravity: acceleration in scene units per second squared, along -up.
 
+    Collisions
+        collision_substeps: steps of pass 1 per frame (the collider is interpolated between its two
+            poses at each step).
+
     Numerics and device
         precision: ``"float32"`` or ``"float64"`` (the same kernels, reference runs).
         cuda_graph: capture the iteration loop in a CUDA graph on CUDA devices.
@@ -112,6 +118,8 @@ class SolverConfig:
     time_step: float = 0.0
     damping: float = 0.0
     gravity: float = 0.0
+
+    collision_substeps: int = 4
 
     precision: str = "float32"
     cuda_graph: bool = True
@@ -153,6 +161,8 @@ class SolverConfig:
         need(self.mass > 0.0, "mass", "must be > 0")
         need(self.time_step >= 0.0, "time_step", "must be >= 0 (0 = from the stage frame rate)")
         need(0.0 <= self.damping <= 1.0, "damping", "must be in [0, 1]")
+        need(int(self.collision_substeps) == self.collision_substeps and self.collision_substeps >= 1,
+             "collision_substeps", "must be an integer >= 1")
         need(self.precision in PRECISIONS, "precision", f"must be one of {PRECISIONS}")
 
     def replace(self, **changes) -> "SolverConfig":

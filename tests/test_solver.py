@@ -450,3 +450,17 @@ def test_verified_rho_keeps_chebyshev_ahead_on_a_real_character():
         final[solver] = d.stats.final_residual
     assert 0.5 < d.stats.rho < 0.9
     assert final["chebyshev"] < 0.5 * final["jacobi"], final
+
+
+def test_settings_cannot_change_under_a_bound_solver():
+    # Buffers (residual history, checkpoints) are sized from the settings at bind: a later change
+    # used to index past them. Settings are now frozen; a new value means a new Deformer.
+    import dataclasses
+
+    points, counts, indices = meshes.icosphere(1)
+    d = pw.Deformer(points, counts, indices, config=pw.SolverConfig(iterations=8))
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        d.config.iterations = 100
+    assert d.config.replace(iterations=100).iterations == 100 and d.config.iterations == 8
+    out = d.solve(points * 1.1)
+    assert np.isfinite(out).all() and d.stats.iterations <= 8

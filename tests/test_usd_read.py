@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import numpy as np
@@ -18,6 +19,7 @@ from usd_test_helpers import (
 from pyramid_warp import SolverConfig, scenes
 from pyramid_warp.errors import InputError
 from pyramid_warp.settings import load_config_file, skin_config
+from pyramid_warp.usd import schema
 from pyramid_warp.usd.reader import (
     SkinSource,
     find_skel_bindings,
@@ -26,8 +28,6 @@ from pyramid_warp.usd.reader import (
 )
 from pyramid_warp.usd.schema import (
     REST_POINTS_ATTR,
-    ROLE_ATTR,
-    WEIGHT_PRIMVARS,
     read_painted_weights,
     read_prim_settings,
 )
@@ -203,7 +203,7 @@ def test_settings_precedence(tmp_path):
     prim = stage.GetPrimAtPath("/World/Sheet")
     prim.CreateAttribute("pyramid:iterations", Sdf.ValueTypeNames.Int, custom=True).Set(7)
     prim.CreateAttribute("pyramid:solver", Sdf.ValueTypeNames.Token, custom=True).Set("jacobi")
-    prim.CreateAttribute("pyramid:attract_weight", Sdf.ValueTypeNames.Double, custom=True).Set(0.3)
+    prim.CreateAttribute("pyramid:attractWeight", Sdf.ValueTypeNames.Double, custom=True).Set(0.3)
     prim.CreateAttribute("pyramid:tolerance", Sdf.ValueTypeNames.Float, custom=True).Set(1e-4)
     settings = read_prim_settings(prim)
     assert settings == {"iterations": 7, "solver": "jacobi", "attract_weight": 0.3, "tolerance": pytest.approx(1e-4)}
@@ -216,7 +216,7 @@ def test_settings_precedence(tmp_path):
     assert config.tolerance == pytest.approx(1e-4)
 
     prim.CreateAttribute("pyramid:iterationz", Sdf.ValueTypeNames.Int, custom=True).Set(3)
-    with pytest.raises(ValueError, match=r"prim /World/Sheet: unknown solver setting 'iterationz'"):
+    with pytest.raises(ValueError, match=r"prim /World/Sheet: pyramid:iterationz is not a pyramid_warp setting"):
         skin_config(read_prim_settings(prim), {}, {}, {}, "/World/Sheet", None)
     toml.write_text("solver = 'newton'\n")
     with pytest.raises(ValueError, match="SolverConfig.solver = 'newton'"):
@@ -274,10 +274,43 @@ def test_committed_scenes_match_their_generator(scene_dir):
         assert (committed / name).read_bytes() == (scene_dir / name).read_bytes(), name
 
 
-def test_every_usd_name_is_documented():
+def test_readme_lists_the_schema_table_and_the_reader_accepts_every_name(tmp_path):
     text = (Path(__file__).resolve().parents[1] / "README.md").read_text()
-    for name in SolverConfig.field_names():
-        assert f"`pyramid:{name}`" in text, name
-    for name in WEIGHT_PRIMVARS:
-        assert f"`primvars:pyramid:{name}`" in text, name
-    assert f"`{ROLE_ATTR}`" in text and "`pyramid:restPoints`" in text
+    block = text.split("<!-- schema-table:begin -->\n", 1)[1].split("<!-- schema-table:end -->", 1)[0]
+    assert block == schema.markdown_table()
+    assert [n.python for n in schema.SETTING_ATTRIBUTES] == list(SolverConfig.field_names())
+    # Every setting name in the table is read back from a prim under its USD spelling.
+    stage = open_stage(write_sheet_stage(tmp_path / "s.usda"))
+    prim = stage.GetPrimAtPath("/World/Sheet")
+    defaults = SolverConfig()
+    for name in schema.SETTING_ATTRIBUTES:
+        value = getattr(defaults, name.python)
+        value_type = {bool: Sdf.ValueTypeNames.Bool, int: Sdf.ValueTypeNames.Int, float: Sdf.ValueTypeNames.Double,
+                      str: Sdf.ValueTypeNames.String}[type(value)]
+        prim.CreateAttribute(name.usd, value_type, custom=True).Set(value)
+    assert read_prim_settings(prim) == dataclasses.asdict(defaults)
+    prim.CreateAttribute("pyramid:attract_weight", Sdf.ValueTypeNames.Double, custom=True).Set(0.2)
+    with pytest.raises(InputError, match="pyramid:attract_weight is not a pyramid_warp setting; did you mean "
+                                         "pyramid:attractWeight"):
+        read_prim_settings(prim)
+
+
+def test_collision_substeps_reach_the_pipeline_from_every_interface(tmp_path):
+    from pyramid_warp.app.job import SkinJob
+
+    stage = open_stage(write_sheet_stage(tmp_path / "s.usda"))
+    prim = stage.GetPrimAtPath("/World/Sheet")
+    prim.CreateAttribute("pyramid:collisionSubsteps", Sdf.ValueTypeNames.Int, custom=True).Set(3)
+    ball = UsdGeom.Sphere.Define(stage, "/World/Ball")
+    ball.CreateRadiusAttr(0.2)
+    toml = tmp_path / "c.toml"
+    skin = load_skins(stage, select_skin_prims(stage, ["/World/Sheet"]), "cpu", 1.0)[0]
+    rest, source = skin.rest_points(None, 1.0)
+    for file_text, cli, expected in (("", {}, 3), ("collision_substeps = 5\n", {}, 5),
+                                     ("collision_substeps = 5\n", {"collision_substeps": "7"}, 7)):
+        toml.write_text(file_text)
+        file_settings, _ = load_config_file(toml)
+        config = skin_config(read_prim_settings(prim), file_settings, {}, cli, "/World/Sheet", toml)
+        job = SkinJob(skin, config, rest, source, {}, "cpu", 1.0 / 24.0)
+        job.attach_colliders(stage, ["/World/Ball"], "cpu")
+        assert job.collisions.substeps == expected

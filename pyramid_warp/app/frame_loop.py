@@ -49,7 +49,6 @@ class DeformOptions:
     report: Path | None = None
     rest_frame: float | None = None
     save_every: int = 25
-    collision_substeps: int = 4
 
 
 def resolve_device(name: str | None) -> str:
@@ -118,7 +117,7 @@ def deform(options: DeformOptions, progress: Progress | None = None) -> dict:
         time_step = config.time_step if config.time_step > 0.0 else grid.stride / metrics.time_codes_per_second
         job = SkinJob(skin, config, rest, rest_source, weights, device, time_step, metrics.up_axis)
         if collider_prims:
-            job.attach_colliders(stage, [str(p.GetPath()) for p in collider_prims], device, options.collision_substeps)
+            job.attach_colliders(stage, [str(p.GetPath()) for p in collider_prims], device)
         jobs.append(job)
         warnings.extend(skin.warnings)
 

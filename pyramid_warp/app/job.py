@@ -37,7 +37,7 @@ class SkinJob:
             raise InputError(f"prim {skin.path}: {exc}") from None
         self._solve_weights = {k: weights[k] for k in SOLVE_WEIGHTS if k in weights}
 
-    def attach_colliders(self, stage: Usd.Stage, collider_paths: list[str], device: str, substeps: int) -> None:
+    def attach_colliders(self, stage: Usd.Stage, collider_paths: list[str], device: str) -> None:
         # Imported here so that a stage without colliders never needs the collision module.
         from ..collision.pipeline import CollisionPipeline
         from ..usd.colliders import read_colliders
@@ -45,7 +45,7 @@ class SkinJob:
         # Collisions act on the solver's (welded) vertices, like the solve they feed.
         self.collisions = CollisionPipeline(read_colliders(stage, collider_paths),
                                             num_skin_points=self.deformer.num_solver_points,
-                                            device=device, substeps=substeps)
+                                            device=device, substeps=self.config.collision_substeps)
         if "collision_weight" in self.weights:
             welded_weight = self.deformer.to_solver(self.weights["collision_weight"])
             self.collision_weight = wp.array(welded_weight.astype(np.float32), dtype=wp.float32, device=device)

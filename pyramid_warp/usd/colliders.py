@@ -12,18 +12,13 @@ from ..collision.colliders import (
     MeshCollider,
     triangulate,
 )
-
-#: Custom attributes read on a collider prim, with the settings field they set.
-USD_SETTING_ATTRIBUTES = {
-    "pyramid:thickness": "thickness",
-    "pyramid:frictionStatic": "friction_static",
-    "pyramid:frictionKinetic": "friction_kinetic",
-}
+from .schema import COLLIDER_ATTRIBUTES
 
 
 def _usd_settings(prim, reference_time) -> dict:
     values = {}
-    for attr_name, field in USD_SETTING_ATTRIBUTES.items():
+    for name in COLLIDER_ATTRIBUTES:
+        attr_name, field = name.usd, name.python
         attr = prim.GetAttribute(attr_name)
         if attr and attr.HasAuthoredValue():
             value = attr.Get(reference_time)

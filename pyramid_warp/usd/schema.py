@@ -1,32 +1,135 @@
-"""The USD names pyramid_warp reads and writes (roles, rest points, settings, painted primvars) and
-their readers on a prim."""
+"""The schema: every ``pyramid:*`` name pyramid_warp reads on a prim, in one table, and the readers
+that use it (settings and painted maps on a skin prim).
+
+One naming convention: USD's own camelCase for names on prims (``pyramid:attractWeight``,
+``primvars:pyramid:edgeStrain``), snake_case for the same thing in Python and TOML
+(``attract_weight``, ``edge_strain``).  The README's table of USD names is rendered from here
+(:func:`markdown_table`) and a test keeps the two equal."""
 
 from __future__ import annotations
 
 import math
+import re
+from dataclasses import dataclass, fields
 
 import numpy as np
 from pxr import Usd, UsdGeom
 
 from ..errors import InputError
+from ..settings import SolverConfig
 
+SETTING_PREFIX = "pyramid:"
 ROLE_ATTR = "pyramid:role"
 SKIN_ROLE = "skin"
 COLLIDER_ROLE = "collider"
 REST_POINTS_ATTR = "pyramid:restPoints"
-SETTING_PREFIX = "pyramid:"
-# pyramid:* attributes on a skin prim that are not SolverConfig fields.
-NON_SETTING_ATTRS = (ROLE_ATTR, REST_POINTS_ATTR)
-# Painted per-vertex maps: primvar name (under primvars:pyramid:) -> keyword of the consumer
-# (Deformer.solve for all but collisionWeight, which goes to CollisionPipeline.resolve_input).
-WEIGHT_PRIMVARS = {
-    "attract": "attract",
-    "stiffness": "stiffness",
-    "edgeStrain": "edge_strain",
-    "mass": "mass",
-    "pinned": "pinned",
-    "collisionWeight": "collision_weight",
-}
+
+
+@dataclass(frozen=True)
+class UsdName:
+    """One name read on a prim: its USD spelling, the Python/TOML name of what it sets, the USD value
+    types accepted, which prims carry it and what it means."""
+
+    usd: str
+    python: str
+    value_type: str
+    prim: str
+    meaning: str
+
+
+@dataclass(frozen=True)
+class PaintedMap:
+    """A painted per-vertex map ``primvars:pyramid:<name>``: its consumer's keyword and its range."""
+
+    name: str
+    keyword: str
+    value_type: str
+    lower: float
+    upper: float
+    lower_inclusive: bool
+    meaning: str
+
+    @property
+    def usd(self) -> str:
+        return f"primvars:pyramid:{self.name}"
+
+    def rule(self) -> str:
+        if self.upper < math.inf:
+            return f"in [{self.lower:g}, {self.upper:g}]"
+        return f"{'>=' if self.lower_inclusive else '>'} {self.lower:g}"
+
+    def bad(self, values: np.ndarray) -> np.ndarray:
+        """Mask of the values this map does not accept (non-finite or out of range)."""
+        below = values < self.lower if self.lower_inclusive else values <= self.lower
+        return ~np.isfinite(values) | below | (values > self.upper)
+
+
+def camel_case(snake: str) -> str:
+    """``attract_weight`` -> ``attractWeight``: the USD spelling of a Python/TOML name."""
+    head, *rest = snake.split("_")
+    return head + "".join(word[:1].upper() + word[1:] for word in rest)
+
+
+def snake_case(camel: str) -> str:
+    """``attractWeight`` -> ``attract_weight``."""
+    return re.sub(r"(?<!^)([A-Z])", lambda m: "_" + m.group(1).lower(), camel)
+
+
+_USD_TYPES = {"int": "int", "float": "double or float", "str": "string or token", "bool": "bool"}
+
+#: ``pyramid:*`` names on a skin prim that are not settings.
+SKIN_ATTRIBUTES = (
+    UsdName(ROLE_ATTR, "role", "string or token", "skin, collider",
+            f'"{SKIN_ROLE}" deforms the mesh, "{COLLIDER_ROLE}" collides with the skins'),
+    UsdName(REST_POINTS_ATTR, "rest_points", "point3f[]", "skin",
+            "bind pose in the mesh's local space (else the skeleton's bind pose or --rest-frame)"),
+)
+
+#: Every SolverConfig field as ``pyramid:<camelCase>`` on the skin prim (meanings: "Solver settings").
+SETTING_ATTRIBUTES = tuple(
+    UsdName(SETTING_PREFIX + camel_case(f.name), f.name, _USD_TYPES[type(f.default).__name__], "skin",
+            f"the `{f.name}` setting")
+    for f in fields(SolverConfig)
+)
+
+#: Per-collider settings on a collider prim.
+COLLIDER_ATTRIBUTES = (
+    UsdName("pyramid:thickness", "thickness", "double or float", "collider",
+            "skin keeps this distance from the surface (default 1% of the collider's diagonal)"),
+    UsdName("pyramid:frictionStatic", "friction_static", "double or float", "collider",
+            "static friction coefficient (default 0)"),
+    UsdName("pyramid:frictionKinetic", "friction_kinetic", "double or float", "collider",
+            "kinetic friction coefficient (default 0)"),
+)
+
+#: Painted per-vertex maps (Deformer.solve keywords, but collision_weight: CollisionPipeline.resolve_input).
+PAINTED_MAPS = (
+    PaintedMap("attract", "attract", "float[]", 0.0, math.inf, True,
+               "times `attract_weight`: pull toward the animated input"),
+    PaintedMap("stiffness", "stiffness", "float[]", 0.0, 1.0, True,
+               "per-vertex stiffness, used as given (1 freezes the vertex at its input)"),
+    PaintedMap("edgeStrain", "edge_strain", "float[]", 0.0, math.inf, True, "times `edge_strain_weight`"),
+    PaintedMap("mass", "mass", "float[]", 0.0, math.inf, False, "times `mass` (dynamics)"),
+    PaintedMap("pinned", "pinned", "int[] or bool[]", 0.0, 1.0, True,
+               "pinned vertices stay exactly at the input"),
+    PaintedMap("collisionWeight", "collision_weight", "float[]", 0.0, 1.0, True,
+               "0 ignores collisions for that vertex"),
+)
+
+
+def markdown_table() -> str:
+    """The README's table of every USD name read on a prim, rendered from this schema."""
+    rows = ["| USD name | Python / TOML | type | on | meaning |", "| --- | --- | --- | --- | --- |"]
+    for n in (*SKIN_ATTRIBUTES, *SETTING_ATTRIBUTES, *COLLIDER_ATTRIBUTES):
+        rows.append(f"| `{n.usd}` | `{n.python}` | {n.value_type} | {n.prim} | {n.meaning} |")
+    for m in PAINTED_MAPS:
+        rows.append(f"| `{m.usd}` | `{m.keyword}` | {m.value_type} (vertex or constant) | skin | "
+                    f"{m.rule()}; {m.meaning} |")
+    return "\n".join(rows) + "\n"
+
+
+_SETTING_BY_USD = {n.usd: n.python for n in SETTING_ATTRIBUTES}
+_NON_SETTINGS = {n.usd for n in SKIN_ATTRIBUTES}
 
 
 def read_painted_weights(prim: Usd.Prim, num_points: int, t: float) -> dict[str, np.ndarray]:
@@ -36,7 +139,8 @@ def read_painted_weights(prim: Usd.Prim, num_points: int, t: float) -> dict[str,
     Values must be finite and >= 0 (stiffness <= 1, mass > 0); ``pinned`` is read as bool."""
     primvars = UsdGeom.PrimvarsAPI(prim)
     weights = {}
-    for name, keyword in WEIGHT_PRIMVARS.items():
+    for painted in PAINTED_MAPS:
+        name = painted.name
         primvar = primvars.GetPrimvar(f"pyramid:{name}")
         if not primvar or not primvar.HasValue():
             continue
@@ -54,34 +158,31 @@ def read_painted_weights(prim: Usd.Prim, num_points: int, t: float) -> dict[str,
             values = np.full(num_points, values[0])
         elif len(values) != num_points:
             raise InputError(f"{what} has {len(values)} values but the mesh has {num_points} points")
-        _check_weight_range(values, name, what)
-        weights[keyword] = values.astype(bool) if name == "pinned" else values
+        bad = painted.bad(values)
+        if bad.any():
+            i = int(np.flatnonzero(bad)[0])
+            raise InputError(f"{what}: vertex {i} has {values[i]:g}; values must be finite and {painted.rule()}")
+        weights[painted.keyword] = values.astype(bool) if name == "pinned" else values
     return weights
 
 
-def _check_weight_range(values: np.ndarray, name: str, what: str) -> None:
-    lower, upper, allow_lower = 0.0, math.inf, True
-    if name in ("stiffness", "collisionWeight"):
-        upper = 1.0
-    if name == "mass":
-        allow_lower = False
-    bad = ~np.isfinite(values) | (values < lower) | (values > upper) | (~allow_lower & (values == lower))
-    if bad.any():
-        i = int(np.flatnonzero(bad)[0])
-        rule = {"stiffness": "in [0, 1]", "collisionWeight": "in [0, 1]", "mass": "> 0"}.get(name, ">= 0")
-        raise InputError(f"{what}: vertex {i} has {values[i]:g}; values must be finite and {rule}")
-
-
 def read_prim_settings(prim: Usd.Prim) -> dict[str, object]:
-    """``pyramid:<SolverConfig field>`` custom attributes of ``prim`` as field name -> value
-    (validated later by ``SolverConfig.from_mapping``, which names the prim)."""
+    """``pyramid:<setting>`` custom attributes of ``prim`` as setting name -> value (validated later by
+    ``SolverConfig.from_mapping``, which names the prim).  A ``pyramid:`` name that is no setting
+    stops with an error naming the prim: a misspelt setting must not pass silently."""
     settings = {}
     for attr in prim.GetAttributes():
         name = attr.GetName()
-        if not name.startswith(SETTING_PREFIX) or name in NON_SETTING_ATTRS or not attr.HasValue():
+        if not name.startswith(SETTING_PREFIX) or name in _NON_SETTINGS or not attr.HasValue():
             continue
+        field = _SETTING_BY_USD.get(name)
+        if field is None:
+            suffix = name[len(SETTING_PREFIX):]
+            hint = SETTING_PREFIX + camel_case(suffix)
+            known = f"did you mean {hint}?" if hint in _SETTING_BY_USD else "see the README's table of USD names"
+            raise InputError(f"prim {prim.GetPath()}: {name} is not a pyramid_warp setting; {known}")
         value = attr.Get()
         if value is None:  # time samples only: settings are not animated; take the first sample
             value = attr.Get(attr.GetTimeSamples()[0])
-        settings[name[len(SETTING_PREFIX):]] = value.item() if isinstance(value, np.generic) else value
+        settings[field] = value.item() if isinstance(value, np.generic) else value
     return settings
