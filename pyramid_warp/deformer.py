@@ -6,8 +6,9 @@ import numpy as np
 import warp as wp
 
 from .core.bind import DEGENERACY_REASONS, count_reasons
-from .core.model import Model, build_model, check_rest_points
+from .core.model import Model, build_model
 from .core.topology import Welding, weld_vertices
+from .core.validation import bbox_diagonal, check_finite_points, check_map
 from .kernels import pyramid as K
 from .settings import SolverConfig
 from .solver.pyramid import ConstraintWeights, PyramidSolver, SolveStats
@@ -45,8 +46,8 @@ class Deformer:
         self.config = config if config is not None else SolverConfig()
         self.config.validate()
         self.device = str(wp.get_device(device))
-        rest = check_rest_points(rest_points)
-        diagonal = float(np.linalg.norm(np.ptp(rest, axis=0))) if len(rest) else 0.0
+        rest = check_finite_points(rest_points, "rest points")
+        diagonal = bbox_diagonal(rest)
         self.welding: Welding = weld_vertices(rest, face_vertex_counts, face_vertex_indices,
                                               self.config.weld_tolerance * diagonal)
         self.model: Model = build_model(self.welding.collapse(rest),
@@ -109,10 +110,10 @@ class Deformer:
         frozen = self.model.coords.frozen
         locked = frozen.copy()
         if pinned is not None:
-            locked |= self._solver_map(pinned, "pinned", dtype=bool)
+            locked |= self._solver_map(pinned, "pinned") > 0.0
         pyramid = np.where(frozen, 0.0, cfg.pyramid_weight)
         attract_map = cfg.attract_weight * self._solver_map(attract, "attract")
-        stiffness_map = cfg.stiffness * np.ones(n) if stiffness is None else self._solver_map(stiffness, "stiffness", upper=1.0)
+        stiffness_map = cfg.stiffness * np.ones(n) if stiffness is None else self._solver_map(stiffness, "stiffness")
         inertia = None
         if cfg.dynamics:
             h = self._time_step(time_step)
@@ -198,24 +199,20 @@ class Deformer:
             host = np.asarray(host, dtype=np.float64)
             if host.shape not in ((self.num_points, 3), (self.num_solver_points, 3)):
                 raise ValueError(f"input points have shape {host.shape}, expected ({self.num_points}, 3)")
-            bad = np.flatnonzero(~np.isfinite(host).all(axis=1))
-            if bad.size:
-                raise ValueError(f"input point of vertex {int(bad[0])} is not finite: {host[bad[0]].tolist()} "
-                                 f"({bad.size} such vertices)")
+            check_finite_points(host, "input points")
             target.assign((host if welded else self.to_solver(host)).astype(self.model.numpy_dtype))
         # A device array stays on the device: the solver's bounds pass flags non-finite input.
         return welded
 
-    def _solver_map(self, values, name: str, dtype=float, upper: float | None = None) -> np.ndarray:
-        """A painted map in either vertex order, validated and taken to the welded vertices."""
+    def _solver_map(self, values, keyword: str) -> np.ndarray:
+        """A painted map in either vertex order, validated and taken to the welded vertices (ones
+        when absent)."""
         if values is None:
-            return _vertex_map(None, self.num_solver_points, name, dtype)
-        arr = np.asarray(values.numpy() if isinstance(values, wp.array) else values)
+            return np.ones(self.num_solver_points)
+        arr = np.asarray(values.numpy() if isinstance(values, wp.array) else values, dtype=np.float64)
         if arr.shape == (self.num_solver_points,):
-            return _vertex_map(arr, self.num_solver_points, name, dtype, upper)
-        checked = _vertex_map(arr, self.num_points, name, dtype, upper)
-        welded = self.to_solver(checked.astype(np.float64))
-        return welded > 0.0 if dtype is bool else welded
+            return check_map(arr, keyword, self.num_solver_points, f"painted map {keyword!r}")
+        return self.to_solver(check_map(arr, keyword, self.num_points, f"painted map {keyword!r}"))
 
     def _time_step(self, time_step: float | None) -> float:
         h = self.config.time_step if time_step is None else float(time_step)
@@ -223,19 +220,3 @@ class Deformer:
             raise ValueError(f"dynamics needs a positive time step, got {h!r} (set SolverConfig.time_step or pass time_step)")
         return h
 
-
-def _vertex_map(values, n: int, name: str, dtype=float, upper: float | None = None) -> np.ndarray:
-    """A painted per-vertex map: ones when absent, else validated (N,) values."""
-    if values is None:
-        return np.ones(n, dtype=dtype) if dtype is not bool else np.zeros(n, dtype=bool)
-    arr = np.asarray(values.numpy() if isinstance(values, wp.array) else values)
-    if arr.shape != (n,):
-        raise ValueError(f"weight map {name!r} has shape {arr.shape}, expected ({n},)")
-    if dtype is bool:
-        return arr.astype(bool)
-    arr = arr.astype(np.float64)
-    bad = np.flatnonzero(~np.isfinite(arr) | (arr < 0.0) | ((arr > upper) if upper is not None else False))
-    if bad.size:
-        bound = f"[0, {upper}]" if upper is not None else ">= 0"
-        raise ValueError(f"weight map {name!r} at vertex {int(bad[0])} is {arr[bad[0]]!r}; values must be finite and {bound}")
-    return arr

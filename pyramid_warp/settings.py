@@ -7,12 +7,12 @@ import math
 from dataclasses import dataclass, fields
 from pathlib import Path
 
+from .core.topology import NON_MANIFOLD_POLICIES
 from .errors import InputError
 
 SOLVERS = ("jacobi", "chebyshev")
 HEIGHT_MODES = ("absolute", "scale_safe")
 PRECISIONS = ("float32", "float64")
-NON_MANIFOLD_POLICIES = ("error", "freeze")
 
 
 @dataclass(frozen=True)

@@ -250,7 +250,7 @@ def _bad_cases(tmp):
         "topology change": ([str(write_sheet_stage(tmp / "topo.usda", topology_change_at=3))],
                             "prim /World/Sheet: faceVertexIndices changes at frame 3"),
         "nan points": ([str(write_sheet_stage(tmp / "nan.usda", nan_at=3))],
-                       "prim /World/Sheet, frame 3: point 7 is not finite (nan, nan, nan)"),
+                       "prim /World/Sheet, frame 3: vertex 7 is not finite (nan, nan, nan)"),
         "nothing animates": ([str(write_sheet_stage(tmp / "static.usda", animate=False))],
                              "prim /World/Sheet: its points have no time samples, it is not skinned"),
         "frames outside": ([str(sheet), "--frames", "3:9"], "outside the stage's frame range 1 to 4"),

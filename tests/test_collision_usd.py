@@ -11,7 +11,7 @@ from pyramid_warp.collision import (
     CollisionPipeline,
     MeshCollider,
 )
-from pyramid_warp.collision.colliders import triangulate
+from pyramid_warp.core.topology import triangulate
 from pyramid_warp.usd.colliders import read_colliders
 
 

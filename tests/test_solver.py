@@ -289,7 +289,7 @@ def test_bad_inputs_name_the_vertex():
         d.solve(pose)
     with pytest.raises(ValueError, match=r"expected \(42, 3\)"):
         d.solve(pose[:10])
-    with pytest.raises(ValueError, match="'attract' at vertex 3"):
+    with pytest.raises(ValueError, match="painted map 'attract': vertex 3 has -1"):
         d.solve(mesh[0], attract=np.where(np.arange(42) == 3, -1.0, 1.0))
     with pytest.raises(ValueError, match="SolverConfig.rho"):
         pw.SolverConfig(rho=1.5)
@@ -424,7 +424,7 @@ def test_non_finite_rest_points_name_the_vertex_before_welding():
     points, counts, indices = meshes.icosphere(1)
     points = points.copy()
     points[30, 0] = np.nan
-    with pytest.raises(ValueError, match="rest point of vertex 30"):
+    with pytest.raises(ValueError, match="rest points: vertex 30 is not finite"):
         pw.Deformer(points, counts, indices)
 
 

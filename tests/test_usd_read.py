@@ -248,7 +248,7 @@ def test_rest_pose_sources(scene_dir):
 
 
 @pytest.mark.parametrize("fault, message", [
-    ({"nan_at": 3}, r"prim /World/Sheet, frame 3: point 7 is not finite"),
+    ({"nan_at": 3}, r"prim /World/Sheet, frame 3: vertex 7 is not finite"),
     ({"topology_change_at": 3}, r"prim /World/Sheet: faceVertexIndices changes at frame 3"),
     ({"animate": False}, r"prim /World/Sheet: its points have no time samples, it is not skinned"),
 ])

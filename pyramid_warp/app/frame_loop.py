@@ -168,7 +168,8 @@ def deform(options: DeformOptions, progress: Progress | None = None) -> dict:
             write_s += time.perf_counter() - t4
             mesh_rows = list(row["meshes"].values())
             row["iterations"] = max(r["iterations"] for r in mesh_rows)
-            row["residual"] = max(r["residual"] for r in mesh_rows)
+            measured = [r["residual"] for r in mesh_rows if r["residual"] is not None]
+            row["residual"] = max(measured) if measured else None
             row["solve_ms"] = sum(r["solve_ms"] for r in mesh_rows)
             if frame_warnings:
                 row["warnings"] = frame_warnings

@@ -68,10 +68,10 @@ class SkinJob:
         except ValueError as exc:
             raise InputError(f"prim {self.skin.path}, frame {t:g}: {exc}") from None
         stats = self.deformer.stats
-        history = np.asarray(stats.residual_history)
         row = {
             "iterations": int(stats.iterations),
-            "residual": float(history[-1]) if history.size else 0.0,
+            # None (null in JSON) where nothing was measured: no iteration ran or checks are off.
+            "residual": stats.final_residual if np.isfinite(stats.final_residual) else None,
             "solve_ms": float(stats.solve_ms),
             "converged": bool(stats.converged),
             "rollbacks": int(stats.rollbacks),

@@ -29,11 +29,11 @@ class Progress:
         self.done = 0
         self._start = time.perf_counter()
 
-    def frame(self, t: float, iterations: int, residual: float, ms: float) -> None:
+    def frame(self, t: float, iterations: int, residual: float | None, ms: float) -> None:
         self.done += 1
         elapsed = time.perf_counter() - self._start
         eta = elapsed / self.done * (self.total - self.done)
-        text = (f"frame {t:g} ({self.done}/{self.total})  iterations {iterations}  residual {residual:.3g}  "
+        text = (f"frame {t:g} ({self.done}/{self.total})  iterations {iterations}  residual {'-' if residual is None else format(residual, '.3g')}  "
                 f"{ms:.1f} ms  ETA {_clock(eta)}")
         if not self.quiet:
             if self.bar:

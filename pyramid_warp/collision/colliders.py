@@ -11,6 +11,8 @@ from typing import Callable, Sequence, Union
 import numpy as np
 import warp as wp
 
+from ..core.validation import bbox_diagonal, check_finite_points
+
 logger = logging.getLogger(__name__)
 #: Concavity of a mesh that is never treated as convex (open, or several pieces).
 CONCAVITY_UNKNOWN = 1.0e30
@@ -59,18 +61,10 @@ def _source(value) -> Callable:
     return lambda time: constant
 
 
-def _finite(array: np.ndarray, name: str, what: str, time) -> np.ndarray:
-    # A finite float64 sum proves every entry finite in one pass without a temporary array.
-    if math.isfinite(float(array.sum(dtype=np.float64))):
-        return array
-    bad = ~np.isfinite(array).all(axis=1)
-    if bad.any():
-        raise ValueError(f"collider {name}: {what} at time {time}: entry {int(np.flatnonzero(bad)[0])} is not finite")
-    return array
 
 
-def _bbox_diagonal(points: np.ndarray) -> float:
-    return float(np.linalg.norm(points.max(axis=0) - points.min(axis=0)))
+
+
 
 
 class MeshCollider:
@@ -113,7 +107,7 @@ class MeshCollider:
         if not self.closed:
             logger.info("collider %s is open (not a closed, consistently wound surface): no inside", name)
         self.reference_points = reference
-        self.settings = _settings(name, thickness, friction_static, friction_kinetic, _bbox_diagonal(reference))
+        self.settings = _settings(name, thickness, friction_static, friction_kinetic, bbox_diagonal(reference))
 
     def points_at(self, time) -> np.ndarray:
         """World-space points at ``time`` as (M, 3) float64."""
@@ -123,7 +117,7 @@ class MeshCollider:
                 f"collider {self.name}: points at time {time} have shape {pts.shape}, "
                 f"expected ({self.num_points if self.num_points >= 0 else 'M'}, 3)"
             )
-        return _finite(pts, self.name, "points", time)
+        return check_finite_points(pts, f"collider {self.name}: points at time {time}")
 
 
 class CapsuleCollider:
@@ -157,7 +151,7 @@ class CapsuleCollider:
         ends = np.asarray(self._end_points(time), dtype=np.float64)
         if ends.shape != (2, 3):
             raise ValueError(f"collider {self.name}: end points at time {time} have shape {ends.shape}, expected (2, 3)")
-        _finite(ends, self.name, "end points", time)
+        check_finite_points(ends, f"collider {self.name}: end points at time {time}")
         r = float(np.asarray(self._radius(time)))
         if not (math.isfinite(r) and r > 0.0):
             raise ValueError(f"collider {self.name}: radius at time {time} is {r!r}, must be > 0 and finite")
@@ -248,22 +242,6 @@ def convexity_edges(triangles: np.ndarray, num_points: int) -> np.ndarray | None
     rt, rk = reverse[own] // 3, reverse[own] % 3
     d = triangles[rt, (rk + 2) % 3]
     return np.stack([a, b, c, d], axis=1).astype(np.int32)
-
-
-def triangulate(counts, indices, holes=(), left_handed: bool = False) -> np.ndarray:
-    """Fan triangulation of a polygon mesh, without hole faces; winding flipped for leftHanded."""
-    counts = np.asarray(counts, np.int64)
-    indices = np.asarray(indices, np.int64)
-    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
-    keep = counts >= 3
-    if len(holes):
-        keep[np.asarray(holes, np.int64)] = False
-    per_face = np.where(keep, counts - 2, 0)
-    face = np.repeat(np.arange(len(counts)), per_face)
-    k = np.arange(per_face.sum()) - np.repeat(np.cumsum(per_face) - per_face, per_face)
-    s = starts[face]
-    tri = np.stack([indices[s], indices[s + k + 1], indices[s + k + 2]], 1)
-    return tri[:, ::-1] if left_handed else tri
 
 
 def vec3_array(values, device) -> wp.array:

@@ -4,12 +4,12 @@ input (substepped, swept, with friction) and pass 2 after every solver iteration
 from __future__ import annotations
 
 import logging
-import math
 from typing import Callable, Sequence
 
 import numpy as np
 import warp as wp
 
+from ..core.validation import check_finite_points, check_map
 from ..kernels import collision as kc
 from .colliders import (
     CONCAVITY_UNKNOWN,
@@ -352,10 +352,7 @@ class CollisionPipeline:
         array = np.asarray(points, dtype=np.float64)
         if array.shape != (n, 3):
             raise ValueError(f"{what}: expected shape ({n}, 3), got {array.shape}")
-        if not math.isfinite(float(array.sum())):
-            bad = ~np.isfinite(array).all(axis=1)
-            if bad.any():
-                raise ValueError(f"{what}: vertex {int(np.flatnonzero(bad)[0])} is not finite")
+        check_finite_points(array, what)
         np.copyto(upload.host, array, casting="same_kind")
         upload.send()
         return staging
@@ -376,13 +373,8 @@ class CollisionPipeline:
                 )
             wp.copy(self.state.weight, collision_weight)
         else:
-            w = np.asarray(collision_weight, dtype=np.float64).reshape(-1)
-            if w.shape != (n,):
-                raise ValueError(f"collision weight: expected {n} values, got {w.shape[0]}")
-            bad = ~(np.isfinite(w) & (w >= 0.0) & (w <= 1.0))
-            if bad.any():
-                k = int(np.flatnonzero(bad)[0])
-                raise ValueError(f"collision weight of vertex {k} is {w[k]!r}; must be in [0, 1]")
+            w = check_map(np.asarray(collision_weight, dtype=np.float64).reshape(-1), "collision_weight", n,
+                          "collision weight")
             np.copyto(self.state.weight_upload.host, w, casting="same_kind")
             self.state.weight_upload.send()
 

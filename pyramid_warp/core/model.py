@@ -10,6 +10,7 @@ import warp as wp
 
 from .bind import PyramidCoordinates, compute_pyramid_coordinates, ring_geometry
 from .topology import Topology, build_topology
+from .validation import check_finite_points
 
 SCALAR_TYPES = {"float32": (wp.float32, wp.vec3f, np.float32), "float64": (wp.float64, wp.vec3d, np.float64)}
 
@@ -68,7 +69,7 @@ def build_model(rest_points, face_vertex_counts, face_vertex_indices, *, precisi
     Raises ``ValueError`` for invalid topology (naming faces, edges or vertices) and for rest points
     that are not finite (naming the first vertex).
     """
-    rest = check_rest_points(rest_points)
+    rest = check_finite_points(rest_points, "rest points")
     topology = build_topology(len(rest), face_vertex_counts, face_vertex_indices, non_manifold)
     coords = compute_pyramid_coordinates(topology, rest, degenerate_tolerance)
 
@@ -96,17 +97,6 @@ def build_model(rest_points, face_vertex_counts, face_vertex_indices, *, precisi
             edge_rest_length_device=wp.array(edge_rest.astype(np_dtype), dtype=scalar),
             rest_points_device=wp.array(rest.astype(np_dtype), dtype=vec3),
         )
-
-
-def check_rest_points(rest_points) -> np.ndarray:
-    """The rest points as float64 (N, 3); ``ValueError`` naming the first non-finite vertex."""
-    rest = np.asarray(rest_points, dtype=np.float64)
-    if rest.ndim != 2 or rest.shape[1] != 3:
-        raise ValueError(f"rest points must have shape (N, 3), got {rest.shape}")
-    bad = np.flatnonzero(~np.isfinite(rest).all(axis=1))
-    if bad.size:
-        raise ValueError(f"rest point of vertex {int(bad[0])} is not finite: {rest[bad[0]].tolist()} ({bad.size} such vertices)")
-    return rest
 
 
 def ring_fan_volume(topology: Topology, points) -> float:

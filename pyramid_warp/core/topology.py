@@ -170,17 +170,21 @@ def build_topology(num_points: int, face_vertex_counts, face_vertex_indices, non
     )
 
 
-def triangulate(face_vertex_counts, face_vertex_indices) -> np.ndarray:
-    """Fan triangulation of polygons, keeping their winding: (T, 3) int32."""
+def triangulate(face_vertex_counts, face_vertex_indices, holes=(), left_handed: bool = False) -> np.ndarray:
+    """Fan triangulation of polygons: (T, 3) int32, keeping their winding (flipped for USD's
+    ``leftHanded`` orientation); faces with fewer than 3 corners and ``holes`` give no triangle."""
     counts = np.asarray(face_vertex_counts, dtype=np.int64)
     indices = np.asarray(face_vertex_indices, dtype=np.int64)
     starts = np.concatenate(([0], np.cumsum(counts)[:-1]))
-    per_face = np.maximum(counts - 2, 0)
+    keep = counts >= 3
+    if len(holes):
+        keep[np.asarray(holes, dtype=np.int64)] = False
+    per_face = np.where(keep, counts - 2, 0)
     face = np.repeat(np.arange(len(counts)), per_face)
     k = np.arange(per_face.sum()) - np.repeat(np.cumsum(per_face) - per_face, per_face)
     first = starts[face]
-    tris = np.stack([indices[first], indices[first + k + 1], indices[first + k + 2]], axis=1)
-    return tris.astype(np.int32)
+    tris = np.stack([indices[first], indices[first + k + 1], indices[first + k + 2]], axis=1).astype(np.int32)
+    return tris[:, ::-1].copy() if left_handed else tris
 
 
 def _validate_faces(num_points: int, counts: np.ndarray, indices: np.ndarray) -> None:

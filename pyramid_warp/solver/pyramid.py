@@ -15,6 +15,7 @@ import numpy as np
 import warp as wp
 
 from ..core.model import Model
+from ..core.validation import report_non_finite
 from ..kernels import pyramid as K
 from ..settings import SolverConfig
 
@@ -95,6 +96,7 @@ class SolveStats:
 
     @property
     def final_residual(self) -> float:
+        """The last measured residual; NaN where none was measured (no iteration ran, checks off)."""
         return float(self.residual_history[-1]) if self.residual_history.size else float("nan")
 
 
@@ -196,10 +198,7 @@ class PyramidSolver:
             self._launch_loop(cfg.iterations, contacts)
         control = self._control.numpy()[0]
         if not control["input_finite"]:
-            host = self.target.numpy()
-            bad = np.flatnonzero(~np.isfinite(host).all(axis=1))
-            raise ValueError(f"input point of vertex {int(bad[0])} is not finite: {host[bad[0]].tolist()} "
-                             f"({bad.size} such vertices)")
+            report_non_finite(self.target.numpy(), "input points")
         run = min(int(control["stop_iteration"]) + 1, cfg.iterations)
         result = self._x[run % 3]
         checks = self._check_iterations(cfg.iterations)

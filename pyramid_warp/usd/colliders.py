@@ -10,8 +10,8 @@ import numpy as np
 from ..collision.colliders import (
     CapsuleCollider,
     MeshCollider,
-    triangulate,
 )
+from ..core.topology import triangulate
 from .schema import COLLIDER_ATTRIBUTES
 
 

@@ -11,6 +11,7 @@ import numpy as np
 import warp as wp
 from pxr import Gf, Sdf, Usd, UsdGeom, UsdSkel, Vt
 
+from ..core.validation import report_non_finite
 from ..errors import InputError
 from ..kernels import skinning
 from .schema import REST_POINTS_ATTR
@@ -55,12 +56,7 @@ def world_to_local(world_points: np.ndarray, local_to_world_matrix: np.ndarray) 
     return apply_row_transform(world_points, inverse).astype(np.float32)
 
 
-def _finite_or_raise(points: np.ndarray, what: str) -> None:
-    bad = ~np.isfinite(points).reshape(len(points), -1).all(axis=1)
-    if bad.any():
-        i = int(np.flatnonzero(bad)[0])
-        raise InputError(f"{what}: point {i} is not finite ({', '.join(f'{v:g}' for v in np.ravel(points[i]))})"
-                         f"{f' (and {int(bad.sum()) - 1} more)' if bad.sum() > 1 else ''}")
+
 
 
 class SkinSource:
@@ -165,7 +161,7 @@ class SkinSource:
                 f"prim {self.path}, frame {format_time(t)}: {len(points)} points instead of {self.num_points}; the "
                 "topology must stay the same over the whole animation"
             )
-        _finite_or_raise(points, f"prim {self.path}, frame {format_time(t)}")
+        report_non_finite(points, f"prim {self.path}, frame {format_time(t)}")
         return points
 
     # --- rest pose ----------------------------------------------------------------------------
@@ -186,7 +182,7 @@ class SkinSource:
                 raise InputError(f"prim {self.path}: {REST_POINTS_ATTR} has {0 if local is None else len(local)} points, "
                                  f"the mesh has {self.num_points}")
             local = np.asarray(local, np.float64)
-            _finite_or_raise(local, f"prim {self.path}: {REST_POINTS_ATTR}")
+            report_non_finite(local, f"prim {self.path}: {REST_POINTS_ATTR}")
             return self._place_like_input(local, first_time), REST_POINTS_ATTR
         if self.kind == "skel":
             local = self.authored_points(first_time)

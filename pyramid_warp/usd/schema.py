@@ -8,13 +8,13 @@ One naming convention: USD's own camelCase for names on prims (``pyramid:attract
 
 from __future__ import annotations
 
-import math
 import re
 from dataclasses import dataclass, fields
 
 import numpy as np
 from pxr import Usd, UsdGeom
 
+from ..core.validation import MAP_RANGES, check_map
 from ..errors import InputError
 from ..settings import SolverConfig
 
@@ -39,29 +39,17 @@ class UsdName:
 
 @dataclass(frozen=True)
 class PaintedMap:
-    """A painted per-vertex map ``primvars:pyramid:<name>``: its consumer's keyword and its range."""
+    """A painted per-vertex map ``primvars:pyramid:<name>`` and its consumer's keyword (its range of
+    values is ``MAP_RANGES[keyword]``, shared with the Python API)."""
 
     name: str
     keyword: str
     value_type: str
-    lower: float
-    upper: float
-    lower_inclusive: bool
     meaning: str
 
     @property
     def usd(self) -> str:
         return f"primvars:pyramid:{self.name}"
-
-    def rule(self) -> str:
-        if self.upper < math.inf:
-            return f"in [{self.lower:g}, {self.upper:g}]"
-        return f"{'>=' if self.lower_inclusive else '>'} {self.lower:g}"
-
-    def bad(self, values: np.ndarray) -> np.ndarray:
-        """Mask of the values this map does not accept (non-finite or out of range)."""
-        below = values < self.lower if self.lower_inclusive else values <= self.lower
-        return ~np.isfinite(values) | below | (values > self.upper)
 
 
 def camel_case(snake: str) -> str:
@@ -104,16 +92,12 @@ COLLIDER_ATTRIBUTES = (
 
 #: Painted per-vertex maps (Deformer.solve keywords, but collision_weight: CollisionPipeline.resolve_input).
 PAINTED_MAPS = (
-    PaintedMap("attract", "attract", "float[]", 0.0, math.inf, True,
-               "times `attract_weight`: pull toward the animated input"),
-    PaintedMap("stiffness", "stiffness", "float[]", 0.0, 1.0, True,
-               "per-vertex stiffness, used as given (1 freezes the vertex at its input)"),
-    PaintedMap("edgeStrain", "edge_strain", "float[]", 0.0, math.inf, True, "times `edge_strain_weight`"),
-    PaintedMap("mass", "mass", "float[]", 0.0, math.inf, False, "times `mass` (dynamics)"),
-    PaintedMap("pinned", "pinned", "int[] or bool[]", 0.0, 1.0, True,
-               "pinned vertices stay exactly at the input"),
-    PaintedMap("collisionWeight", "collision_weight", "float[]", 0.0, 1.0, True,
-               "0 ignores collisions for that vertex"),
+    PaintedMap("attract", "attract", "float[]", "times `attract_weight`: pull toward the animated input"),
+    PaintedMap("stiffness", "stiffness", "float[]", "per-vertex stiffness, used as given (1 freezes the vertex at its input)"),
+    PaintedMap("edgeStrain", "edge_strain", "float[]", "times `edge_strain_weight`"),
+    PaintedMap("mass", "mass", "float[]", "times `mass` (dynamics)"),
+    PaintedMap("pinned", "pinned", "int[] or bool[]", "pinned vertices stay exactly at the input"),
+    PaintedMap("collisionWeight", "collision_weight", "float[]", "0 ignores collisions for that vertex"),
 )
 
 
@@ -124,7 +108,7 @@ def markdown_table() -> str:
         rows.append(f"| `{n.usd}` | `{n.python}` | {n.value_type} | {n.prim} | {n.meaning} |")
     for m in PAINTED_MAPS:
         rows.append(f"| `{m.usd}` | `{m.keyword}` | {m.value_type} (vertex or constant) | skin | "
-                    f"{m.rule()}; {m.meaning} |")
+                    f"{MAP_RANGES[m.keyword].rule()}; {m.meaning} |")
     return "\n".join(rows) + "\n"
 
 
@@ -156,12 +140,7 @@ def read_painted_weights(prim: Usd.Prim, num_points: int, t: float) -> dict[str,
             if len(values) != 1:
                 raise InputError(f"{what} is constant but has {len(values)} values; expected 1")
             values = np.full(num_points, values[0])
-        elif len(values) != num_points:
-            raise InputError(f"{what} has {len(values)} values but the mesh has {num_points} points")
-        bad = painted.bad(values)
-        if bad.any():
-            i = int(np.flatnonzero(bad)[0])
-            raise InputError(f"{what}: vertex {i} has {values[i]:g}; values must be finite and {painted.rule()}")
+        values = check_map(values, painted.keyword, num_points, what)
         weights[painted.keyword] = values.astype(bool) if name == "pinned" else values
     return weights
 
