@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import warp as wp
 
-from .core.bind import DEGENERACY_REASONS, count_reasons
+from .core.bind import FreezeReason, count_reasons
 from .core.model import Model, build_model
 from .core.topology import Welding, weld_vertices
 from .core.validation import bbox_diagonal, check_finite_points, check_map
@@ -14,9 +14,6 @@ from .settings import SolverConfig
 from .solver.pyramid import ConstraintWeights, PyramidSolver, SolveStats
 
 __all__ = ["Deformer", "SolveStats"]
-
-UNSTABLE_BIT = next(bit for bit, text in DEGENERACY_REASONS.items() if text.startswith("unstable"))
-
 
 class Deformer:
     """A pyramid-coordinate soft-tissue deformer bound to one rest mesh.
@@ -50,14 +47,16 @@ class Deformer:
         diagonal = bbox_diagonal(rest)
         self.welding: Welding = weld_vertices(rest, face_vertex_counts, face_vertex_indices,
                                               self.config.weld_tolerance * diagonal)
-        self.model: Model = build_model(self.welding.collapse(rest),
-                                        self.welding.face_vertex_counts, self.welding.face_vertex_indices,
-                                        precision=self.config.precision,
-                                        degenerate_tolerance=self.config.degenerate_tolerance,
-                                        non_manifold=self.config.non_manifold, device=self.device)
-        self.solver = PyramidSolver(self.model, self.config)
+        model = build_model(self.welding.collapse(rest), self.welding.face_vertex_counts,
+                            self.welding.face_vertex_indices, precision=self.config.precision,
+                            degenerate_tolerance=self.config.degenerate_tolerance,
+                            non_manifold=self.config.non_manifold, device=self.device)
         if self.config.stability_probe:
-            self.model.coords.degeneracy[self.solver.find_unstable_vertices()] |= UNSTABLE_BIT
+            # A bind step: the probe runs the pure iteration on a solver of its own.
+            unstable = PyramidSolver(model, self.config).find_unstable_vertices()
+            model = model.with_frozen(unstable, FreezeReason.UNSTABLE)
+        self.model: Model = model
+        self.solver = PyramidSolver(model, self.config)
         up = np.asarray(up_axis, dtype=np.float64)
         self.up_axis = up / np.linalg.norm(up)
         # What is frozen is settled at bind: keep the per-original-vertex report instead of

@@ -11,26 +11,45 @@ For every vertex v with ordered one-ring u_0..u_{k-1} the rest pose gives:
   slopes ``sigma_j = (b - h_j) / r_j`` (``scale_safe`` mode, similarity invariant).
 
 Degenerate vertices are detected here, with tolerances relative to the local edge length, and frozen:
-they follow the input (see :data:`DEGENERACY_REASONS`).  Every frozen vertex is reported.
+they follow the input (see :class:`FreezeReason`).  Every frozen vertex is reported.
 """
 
 from __future__ import annotations
 
+import enum
 from dataclasses import dataclass
 
 import numpy as np
 
 from .topology import Topology
 
-#: Why a vertex was frozen at bind time (bit flags in :attr:`PyramidCoordinates.degeneracy`).
-DEGENERACY_REASONS = {
-    1: "valence below 3 (no ring normal: isolated vertex, or a boundary corner of valence 2)",
-    2: "collinear ring or zero-area fan (ring normal undefined)",
-    4: "coincident neighbours in the projection plane (zero projected distance)",
-    8: "ill-conditioned mean-value weights (sum of |w| above the float32-safe bound)",
-    16: "rest pose not reproduced by its own coordinates",
-    32: "non-manifold vertex (frozen by the non_manifold = 'freeze' policy)",
-    64: "unstable under the pyramid iteration (bind-time stability probe)",
+
+class FreezeReason(enum.IntFlag):
+    """Why a vertex was frozen at bind time (bits of :attr:`PyramidCoordinates.degeneracy`); a
+    frozen vertex follows the input."""
+
+    LOW_VALENCE = 1
+    COLLINEAR_RING = 2
+    COINCIDENT_NEIGHBOURS = 4
+    ILL_CONDITIONED = 8
+    NOT_REPRODUCED = 16
+    NON_MANIFOLD = 32
+    UNSTABLE = 64
+
+    @property
+    def description(self) -> str:
+        """The words the report uses for this reason."""
+        return _FREEZE_DESCRIPTIONS[self]
+
+
+_FREEZE_DESCRIPTIONS = {
+    FreezeReason.LOW_VALENCE: "valence below 3 (no ring normal: isolated vertex, or a boundary corner of valence 2)",
+    FreezeReason.COLLINEAR_RING: "collinear ring or zero-area fan (ring normal undefined)",
+    FreezeReason.COINCIDENT_NEIGHBOURS: "coincident neighbours in the projection plane (zero projected distance)",
+    FreezeReason.ILL_CONDITIONED: "ill-conditioned mean-value weights (sum of |w| above the float32-safe bound)",
+    FreezeReason.NOT_REPRODUCED: "rest pose not reproduced by its own coordinates",
+    FreezeReason.NON_MANIFOLD: "non-manifold vertex (frozen by the non_manifold = 'freeze' policy)",
+    FreezeReason.UNSTABLE: "unstable under the pyramid iteration (bind-time stability probe)",
 }
 
 #: A weight vector whose absolute sum exceeds this amplifies float32 round-off beyond the 1e-6 rest
@@ -80,7 +99,7 @@ class PyramidCoordinates:
         weights: (E,) mean-value weights of each ring slot (zero for frozen vertices).
         slopes: (E,) scale-safe per-edge slopes ``sigma`` (zero for frozen vertices).
         heights: (N,) signed height above the ring plane (absolute mode).
-        degeneracy: (N,) bit mask of :data:`DEGENERACY_REASONS`; non-zero means frozen.
+        degeneracy: (N,) bit mask of :class:`FreezeReason`; non-zero means frozen.
         straight_wedge: (N,) bool, a wedge of the projected ring is within tolerance of pi and the
             vertex uses the exact limit weights (a 1-D blend of the two neighbours bounding it).
         edge_length: (N,) mean rest length of the vertex's ring edges (the local length scale).
@@ -101,14 +120,15 @@ class PyramidCoordinates:
         return np.flatnonzero(self.degeneracy)
 
     def frozen_reasons(self) -> dict[str, int]:
-        """How many vertices are frozen for each reason of :data:`DEGENERACY_REASONS`."""
+        """How many vertices are frozen for each :class:`FreezeReason` (by its description)."""
         return count_reasons(self.degeneracy)
 
 
 def count_reasons(degeneracy: np.ndarray) -> dict[str, int]:
-    """Vertices per reason of :data:`DEGENERACY_REASONS` in a degeneracy bit mask (reasons with none left out)."""
-    return {text: int(np.count_nonzero(degeneracy & bit)) for bit, text in DEGENERACY_REASONS.items()
-            if np.any(degeneracy & bit)}
+    """Vertices per :class:`FreezeReason` (by description) in a degeneracy bit mask (reasons with none
+    left out)."""
+    return {reason.description: int(np.count_nonzero(degeneracy & reason)) for reason in FreezeReason
+            if np.any(degeneracy & reason)}
 
 
 def compute_pyramid_coordinates(topology: Topology, rest_points, tolerance: float = 1e-6) -> PyramidCoordinates:
@@ -123,8 +143,9 @@ def compute_pyramid_coordinates(topology: Topology, rest_points, tolerance: floa
     valence = np.diff(offsets)
 
     degeneracy = np.zeros(n_pts, dtype=np.int32)
-    degeneracy[valence < 3] |= 1
-    degeneracy[topology.non_manifold] = 32  # not "valence below 3": its ring was dropped on purpose
+    degeneracy[valence < 3] |= FreezeReason.LOW_VALENCE
+    # Not "valence below 3": its ring was dropped on purpose.
+    degeneracy[topology.non_manifold] = FreezeReason.NON_MANIFOLD
     safe_valence = np.maximum(valence, 1)
 
     geometry = ring_geometry(topology, rest)
@@ -133,7 +154,7 @@ def compute_pyramid_coordinates(topology: Topology, rest_points, tolerance: floa
     area_norm = np.linalg.norm(area_vector, axis=1)
     scale2 = np.maximum(edge_length, np.finfo(np.float64).tiny) ** 2
     collinear = (area_norm <= tolerance * scale2 * safe_valence) | ~(edge_length > 0)
-    degeneracy[collinear & (valence >= 3)] |= 2
+    degeneracy[collinear & (valence >= 3)] |= FreezeReason.COLLINEAR_RING
     normal = area_vector / np.where(area_norm > 0, area_norm, 1.0)[:, None]
 
     # Heights above the plane through the centroid, and projections onto it.
@@ -143,14 +164,14 @@ def compute_pyramid_coordinates(topology: Topology, rest_points, tolerance: floa
     proj_u = rel - height_u[:, None] * normal[owner]
     offset = proj_u - proj_v[owner]
     radius = np.linalg.norm(offset, axis=1)
-    degeneracy[np.bincount(owner[radius <= tolerance * edge_length[owner]], minlength=n_pts) > 0] |= 4
+    degeneracy[np.bincount(owner[radius <= tolerance * edge_length[owner]], minlength=n_pts) > 0] |= FreezeReason.COINCIDENT_NEIGHBOURS
 
     weights, straight = _mean_value_weights(offset, radius, normal, owner, offsets, valence, tolerance)
     slopes = (height_v[owner] - height_u) / np.where(radius > 0, radius, 1.0)
 
     abs_sum = _segment_sum(np.abs(weights), owner, n_pts)
     finite = np.bincount(owner[~(np.isfinite(weights) & np.isfinite(slopes))], minlength=n_pts) == 0
-    degeneracy[(abs_sum > MAX_ABS_WEIGHT_SUM) | ~finite] |= 8
+    degeneracy[(abs_sum > MAX_ABS_WEIGHT_SUM) | ~finite] |= FreezeReason.ILL_CONDITIONED
 
     coords = PyramidCoordinates(
         weights=weights, slopes=slopes, heights=height_v, degeneracy=degeneracy,
@@ -160,7 +181,7 @@ def compute_pyramid_coordinates(topology: Topology, rest_points, tolerance: floa
         np.linalg.norm(reconstruct(topology, coords, rest, "absolute") - rest, axis=1),
         np.linalg.norm(reconstruct(topology, coords, rest, "scale_safe") - rest, axis=1),
     )
-    degeneracy[(degeneracy == 0) & ~(error <= 1e3 * np.finfo(np.float64).eps * (1.0 + _magnitude(rest)) + tolerance * 1e-2 * edge_length)] |= 16
+    degeneracy[(degeneracy == 0) & ~(error <= 1e3 * np.finfo(np.float64).eps * (1.0 + _magnitude(rest)) + tolerance * 1e-2 * edge_length)] |= FreezeReason.NOT_REPRODUCED
     return _zero_frozen(coords, owner)
 
 

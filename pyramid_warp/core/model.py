@@ -3,21 +3,28 @@ device, plus the host-side float64 copies that the bind computed them from."""
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
 import warp as wp
 
-from .bind import PyramidCoordinates, compute_pyramid_coordinates, ring_geometry
+from .bind import (
+    FreezeReason,
+    PyramidCoordinates,
+    compute_pyramid_coordinates,
+    ring_geometry,
+)
 from .topology import Topology, build_topology
 from .validation import check_finite_points
 
 SCALAR_TYPES = {"float32": (wp.float32, wp.vec3f, np.float32), "float64": (wp.float64, wp.vec3d, np.float64)}
 
 
-@dataclass
+@dataclass(frozen=True)
 class Model:
-    """Everything about a mesh that does not change while it deforms.
+    """Everything about a mesh that does not change while it deforms (immutable: a bind step that
+    freezes more vertices returns a new Model, see :meth:`with_frozen`).
 
     Host side (float64): ``topology``, ``coords``, ``rest_points``, ``rest_diagonal``,
     ``rest_volume`` (the ring-fan volume estimator the solver uses, so that rest is its fixed point),
@@ -55,6 +62,12 @@ class Model:
     @property
     def numpy_dtype(self):
         return SCALAR_TYPES[self.precision][2]
+
+    def with_frozen(self, vertices: np.ndarray, reason: FreezeReason) -> "Model":
+        """This model with ``vertices`` (a bool mask) also frozen for ``reason``."""
+        degeneracy = self.coords.degeneracy.copy()
+        degeneracy[np.asarray(vertices, dtype=bool)] |= reason
+        return dataclasses.replace(self, coords=dataclasses.replace(self.coords, degeneracy=degeneracy))
 
     @property
     def ring_owner(self) -> np.ndarray:

@@ -75,8 +75,9 @@ class SolveStats:
             vertices, divided by the input's bounding-box diagonal).
         residual_iterations: the iteration index of each entry of ``residual_history``.
         energy_history: projective energy at each check.
-        frozen_vertices: vertex ids frozen at bind (degenerate rings); they follow the input.
-        frozen_reasons: how many vertices are frozen for each reason.
+        frozen_vertices: vertex ids (of the mesh as given) frozen at bind; they follow the input.
+            Filled by :class:`~pyramid_warp.Deformer`, which knows the welding.
+        frozen_reasons: how many of them are frozen for each reason.
         rollbacks: divergence rollbacks of the safeguard.
         rho: the Chebyshev rho used (after the automatic estimate, before rollbacks lowered it).
         converged: the tolerance was reached.
@@ -152,7 +153,6 @@ class PyramidSolver:
             self._energies_probe = wp.zeros(RHO_PROBE_ITERATIONS, dtype=wp.float64)
         self._weights: ConstraintWeights | None = None
         self._num_free = 0.0
-        self._frozen: tuple[np.ndarray, dict] | None = None
         self._rho_cache: dict[tuple, float] = {}
         self._graphs: dict[tuple, object] = {}
 
@@ -209,20 +209,12 @@ class PyramidSolver:
             residual_history=residuals,
             residual_iterations=checks,
             energy_history=self._energies.numpy()[checks] if checks.size else np.zeros(0),
-            frozen_vertices=self._frozen_report()[0],
-            frozen_reasons=dict(self._frozen_report()[1]),
             rollbacks=int(control["rollbacks"]),
             rho=rho,
             converged=bool(cfg.tolerance > 0.0 and residuals.size and residuals[-1] <= cfg.tolerance),
             solve_ms=(time.perf_counter() - began) * 1e3,
         )
         return result, stats
-
-    def _frozen_report(self) -> tuple[np.ndarray, dict]:
-        """Frozen ids and counts per reason (settled once the bind and its stability probe ran)."""
-        if self._frozen is None:
-            self._frozen = (self.model.coords.frozen_ids(), self.model.coords.frozen_reasons())
-        return self._frozen
 
     def estimate_rho(self) -> float:
         """Spectral radius of the plain iteration for the current weights, measured by running it on
