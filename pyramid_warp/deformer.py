@@ -34,8 +34,9 @@ class Deformer:
 
     Coincident rest vertices (split seams of glTF-style exports) are welded for the solve
     (``config.weld_tolerance``); inputs, maps and outputs keep the original vertex order.  The solver
-    itself works on the ``num_solver_points`` welded vertices, and :meth:`solve` also accepts input
-    in that order (what collision pass 1 produces), returning output in the order it was given.
+    itself works on the ``num_solver_points`` welded vertices; ``solve(..., welded=True)`` takes and
+    returns points in that order (what collision pass 1 produces), painted maps staying in the
+    mesh's order.
     """
 
     def __init__(self, rest_points, face_vertex_counts, face_vertex_indices, config: SolverConfig | None = None,
@@ -128,14 +129,15 @@ class Deformer:
                                  inertia=inertia, edge=edge)
 
     def solve(self, input_points, *, attract=None, stiffness=None, edge_strain=None, mass=None, pinned=None,
-              contacts=None, time_step: float | None = None) -> np.ndarray:
+              contacts=None, time_step: float | None = None, welded: bool = False) -> np.ndarray:
         """Deform one input pose.
 
         Args:
-            input_points: (N, 3) numpy array or ``wp.array`` of vec3 on this device, world space; in
-                the mesh's vertex order, or in the solver's welded order (``num_solver_points``).
-            attract, stiffness, edge_strain, mass: optional painted (N,) maps multiplying the config
-                weights (stiffness is used as is, in [0, 1]).
+            input_points: (N, 3) numpy array or ``wp.array`` of vec3 on this device, world space, in
+                the mesh's vertex order; with ``welded``, (``num_solver_points``, 3) in the solver's
+                welded order, and the result comes back in that order too.
+            attract, stiffness, edge_strain, mass: optional painted (N,) maps in the mesh's order,
+                multiplying the config weights (stiffness is used as is, in [0, 1]).
             pinned: optional (N,) bool, vertices that stay exactly at the input.
             contacts: optional collision pass 2, an object with ``resolve_iterate(x_prev, x_next)``
                 launched after every iteration.
@@ -145,7 +147,7 @@ class Deformer:
         describes the solve.  Raises ``ValueError`` naming the vertex for non-finite input.
         """
         solver, model = self.solver, self.model
-        welded_input = self._upload_input(input_points)
+        self._upload_input(input_points, welded)
         solver.set_weights(self._cached_weights(attract, stiffness, edge_strain, mass, pinned, time_step))
         if self.config.dynamics:
             h = self._time_step(time_step)
@@ -167,7 +169,7 @@ class Deformer:
             wp.launch(K.update_velocity, dim=model.num_points, device=self.device,
                       inputs=[result, self._previous, float(h), float(retain), self._velocity])
         out = result.numpy().astype(np.float64)
-        return out if welded_input else self.from_solver(out)
+        return out if welded else self.from_solver(out)
 
     def _cached_weights(self, attract, stiffness, edge_strain, mass, pinned, time_step) -> ConstraintWeights:
         """``constraint_weights`` of these maps, reused while the maps and the time step are the same
@@ -184,33 +186,31 @@ class Deformer:
         self._weights_key = (time_step,) + tuple(None if m is None else m.copy() for m in maps)
         return self._weights
 
-    def _upload_input(self, input_points) -> bool:
-        """Copy the input to the solver's target; True when it came in the solver's welded order."""
+    def _upload_input(self, input_points, welded: bool) -> None:
+        """Copy the input (in the solver's welded order when ``welded``) to the solver's target."""
         target = self.solver.target
-        count = input_points.shape[0] if hasattr(input_points, "shape") else len(input_points)
-        welded = count == self.num_solver_points
-        if (isinstance(input_points, wp.array) and welded and input_points.dtype == target.dtype
+        expected = (self.num_solver_points if welded else self.num_points, 3)
+        if (isinstance(input_points, wp.array) and (welded or self.welding.is_identity)
+                and input_points.shape == expected[:1] and input_points.dtype == target.dtype
                 and str(input_points.device) == self.device):
             wp.copy(target, input_points)
             host = None
         else:
             host = input_points.numpy() if isinstance(input_points, wp.array) else input_points
             host = np.asarray(host, dtype=np.float64)
-            if host.shape not in ((self.num_points, 3), (self.num_solver_points, 3)):
-                raise ValueError(f"input points have shape {host.shape}, expected ({self.num_points}, 3)")
+            if host.shape != expected:
+                raise ValueError(f"input points have shape {host.shape}, expected {expected}"
+                                 f"{' (the welded order)' if welded else ''}")
             check_finite_points(host, "input points")
             target.assign((host if welded else self.to_solver(host)).astype(self.model.numpy_dtype))
         # A device array stays on the device: the solver's bounds pass flags non-finite input.
-        return welded
 
     def _solver_map(self, values, keyword: str) -> np.ndarray:
-        """A painted map in either vertex order, validated and taken to the welded vertices (ones
+        """A painted map in the mesh's vertex order, validated and taken to the welded vertices (ones
         when absent)."""
         if values is None:
             return np.ones(self.num_solver_points)
         arr = np.asarray(values.numpy() if isinstance(values, wp.array) else values, dtype=np.float64)
-        if arr.shape == (self.num_solver_points,):
-            return check_map(arr, keyword, self.num_solver_points, f"painted map {keyword!r}")
         return self.to_solver(check_map(arr, keyword, self.num_points, f"painted map {keyword!r}"))
 
     def _time_step(self, time_step: float | None) -> float:

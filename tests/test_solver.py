@@ -232,7 +232,9 @@ def test_split_seams_are_welded_for_the_solve():
     reference = whole.solve(pose[: len(points)])
     np.testing.assert_allclose(out[: len(points)], reference, atol=1e-6)
     np.testing.assert_array_equal(out[len(points):], out[copies])  # the copies move together
-    assert welded.solve(pose[: len(points)]).shape == (len(points), 3)  # welded order in, welded order out
+    assert welded.solve(pose[: len(points)], welded=True).shape == (len(points), 3)  # welded in, welded out
+    with pytest.raises(ValueError, match=r"expected \(%d, 3\)" % len(split_points)):
+        welded.solve(pose[: len(points)])  # no guessing the order from the length
 
 
 @pytest.mark.parametrize("weights", [dict(attract_weight=0.0, pyramid_weight=0.0), dict(attract_weight=0.0),

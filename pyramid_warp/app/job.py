@@ -64,7 +64,7 @@ class SkinJob:
             contacts = self.collisions
         try:
             out = self.deformer.solve(solve_input, contacts=contacts, time_step=self.time_step,
-                                      **self._solve_weights)
+                                      welded=self.collisions is not None, **self._solve_weights)
         except ValueError as exc:
             raise InputError(f"prim {self.skin.path}, frame {t:g}: {exc}") from None
         stats = self.deformer.stats
