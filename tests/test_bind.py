@@ -6,7 +6,12 @@ import numpy as np
 import pytest
 import reference
 
-from pyramid_warp.core.bind import compute_pyramid_coordinates, reconstruct
+from pyramid_warp.core.bind import (
+    FreezeReason,
+    compute_pyramid_coordinates,
+    reconstruct,
+    ring_geometry,
+)
 from pyramid_warp.core.topology import build_topology
 
 
@@ -42,18 +47,26 @@ def test_degenerate_vertices_are_frozen_with_their_reason():
     topo = build_topology(len(points), counts, indices)
     coords = compute_pyramid_coordinates(topo, points)
     assert sorted(coords.frozen_ids().tolist()) == [0, 4, 20, 24]
-    assert all(coords.degeneracy[v] & 1 for v in (0, 4, 20, 24))
+    assert all(coords.degeneracy[v] & FreezeReason.LOW_VALENCE for v in (0, 4, 20, 24))
 
     collinear = points.copy()
     collinear[[1, 5, 7, 11], :] = collinear[6] + np.array([[0, 0, 0.1], [0, 0, 0.2], [0, 0, -0.1], [0, 0, -0.2]])  # ring of 6 on a line
     coords = compute_pyramid_coordinates(build_topology(len(points), counts, indices), collinear)
-    assert coords.degeneracy[6] & 2
+    assert coords.degeneracy[6] & FreezeReason.COLLINEAR_RING
 
+    # Neighbours folded onto each other collapse the ring: its normal goes first.
+    folded = points.copy()
+    folded[7] = folded[5]
+    folded[11] = folded[1]
+    coords = compute_pyramid_coordinates(build_topology(len(points), counts, indices), folded)
+    assert coords.degeneracy[6] == FreezeReason.COLLINEAR_RING
+    # Vertex 6 straight above neighbour 1 along its (neighbours-only) ring normal: both project to
+    # one point of the plane, so the mean-value weight of that neighbour is undefined.
+    normal = ring_geometry(topo, points).area_vector[6]
     coincident = points.copy()
-    coincident[7] = coincident[5]  # two neighbours of vertex 6 at one place
-    coincident[11] = coincident[1]
-    coords = compute_pyramid_coordinates(build_topology(len(points), counts, indices), coincident)
-    assert coords.frozen[6]
+    coincident[6] = points[1] + 0.2 * normal / np.linalg.norm(normal)
+    coords = compute_pyramid_coordinates(topo, coincident)
+    assert coords.degeneracy[6] == FreezeReason.COINCIDENT_NEIGHBOURS
     for c in (coords.weights, coords.slopes, coords.heights):
         assert np.isfinite(c).all()
 
@@ -65,7 +78,7 @@ def test_ill_conditioned_weights_are_frozen():
     points = points + np.random.default_rng(3).normal(scale=0.02, size=points.shape)
     coords = compute_pyramid_coordinates(build_topology(len(points), counts, indices), points)
     assert coords.frozen_ids().tolist() == [8, 9]
-    assert all(coords.degeneracy[v] == 8 for v in (8, 9))
+    assert all(coords.degeneracy[v] == FreezeReason.ILL_CONDITIONED for v in (8, 9))
 
 
 def test_straight_wedge_uses_the_exact_limit_weights():

@@ -90,7 +90,9 @@ def test_rigid_motion_is_followed(scene_dir, tmp_path):
         assert np.abs(got - expected).max() <= 1e-4 * diagonal(expected), t
     report = json.loads(report_path.read_text())
     assert report["meshes"][0]["rest_pose"] == "frame 4 (--rest-frame)"
-    assert [row["iterations"] for row in report["per_frame"]] and all(r["iterations"] <= 60 for r in report["per_frame"])
+    # Rigid motion is the solver's fixed point: every frame settles to round-off, with no rollback.
+    rows = [row["meshes"]["/Rigid/Body"] for row in report["per_frame"]]
+    assert len(rows) == 8 and all(r["residual"] <= 1e-6 and r["rollbacks"] == 0 for r in rows), rows
 
 
 def test_report_contents(scene_dir, tmp_path):
@@ -108,7 +110,13 @@ def test_report_contents(scene_dir, tmp_path):
     assert summary["output_bytes"] == out.stat().st_size
     assert summary["max_displacement"] == pytest.approx(
         max(r["meshes"]["/Arm/Body"]["max_displacement"] for r in report["per_frame"]))
-    assert summary["max_displacement"] > 0.0
+    # The reported displacement is what a viewer sees between the input and the preview.
+    source, preview = Usd.Stage.Open(str(scene_dir / "arm.usda")), Usd.Stage.Open(str(out.with_name("arm.preview.usda")))
+    for row in report["per_frame"]:
+        seen = np.linalg.norm(composed_world_points(preview, "/Arm/Body", row["time"])
+                              - composed_world_points(source, "/Arm/Body", row["time"]), axis=1).max()
+        assert row["meshes"]["/Arm/Body"]["max_displacement"] == pytest.approx(seen, rel=1e-3, abs=1e-5), row["time"]
+    assert summary["max_displacement"] > 1e-3 * diagonal(composed_world_points(source, "/Arm/Body", 1.0))
     assert report["meshes"][0]["settings"]["solver"] == "jacobi"
     assert report["frames"]["written"] == [1.0, 24.0] and report["frames"]["written_count"] == 9 + 19
 

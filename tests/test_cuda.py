@@ -3,7 +3,6 @@
 import meshes
 import numpy as np
 import pytest
-import warp as wp
 from cross_device import CASES, SOLVER_CONFIGS, cpu_result, solver_case_input
 
 import pyramid_warp as pw
@@ -47,5 +46,6 @@ def test_rest_reproduction_and_rollback_on_cuda():
     guarded = pw.Deformer(rest, mesh[1], mesh[2], device="cuda:0", config=pw.SolverConfig(
         iterations=300, rho=0.99999, chebyshev_delay=0, attract_weight=0.01))
     out = guarded.solve(noisy)
+    assert guarded.solver.target.device.is_cuda and guarded.model.mvc_weights.device.is_cuda
     assert guarded.stats.rollbacks >= 1 and np.isfinite(out).all()
-    assert wp.get_device("cuda:0").is_cuda
+    assert np.abs(out - rest).max() < 0.05 * meshes.diagonal(rest)  # the safeguard kept it near rest

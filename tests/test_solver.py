@@ -10,6 +10,7 @@ import reference
 
 import pyramid_warp as pw
 from pyramid_warp.core.model import ring_fan_volume
+from pyramid_warp.solver.pyramid import decay_rate
 from pyramid_warp.usd.reader import load_skins
 from pyramid_warp.usd.stage import open_stage, select_skin_prims
 
@@ -123,15 +124,28 @@ def iterations_to(stats, fraction):
     return int(stats.residual_iterations[hit[0]]) if hit.size else None
 
 
+def reference_residual(d, x, target, attract):
+    """The solver's residual recomputed independently: RMS over the free vertices of one reference
+    (float64 numpy) Jacobi step from ``x``, divided by the target's bounding-box diagonal."""
+    c = d.config
+    step = reference.one_iteration(d.model.topology, d.model.coords, np.asarray(x, np.float64), target,
+                                   attract / c.pyramid_weight, c.height_mode)
+    free = ~d.model.coords.frozen
+    return float(np.sqrt(np.mean(np.sum((step - x)[free] ** 2, axis=1)))) / meshes.diagonal(target)
+
+
 @pytest.mark.parametrize("solver", ["jacobi", "chebyshev"])
 def test_residual_falls_with_attraction(solver):
     mesh = meshes.icosphere(3)
     rng = np.random.default_rng(1)
     noisy = mesh[0] + rng.normal(scale=0.05, size=mesh[0].shape)
-    d = deformer(mesh, iterations=600, solver=solver, attract_weight=0.02, tolerance=0.0)
+    d = deformer(mesh, iterations=600, solver=solver, attract_weight=0.02, tolerance=0.0, precision="float64")
     out = d.solve(noisy)
     assert iterations_to(d.stats, 1e-5) is not None
     assert np.isfinite(out).all() and d.stats.rollbacks == 0
+    # Not trusting the solver's own measure: the reference step from the result is 1e-5 of its start.
+    start = reference_residual(d, noisy, noisy, 0.02)
+    assert start > 1e-3 and reference_residual(d, out, noisy, 0.02) <= 1e-5 * start
 
 
 def test_residual_falls_with_pinned_vertices_only():
@@ -184,13 +198,22 @@ def test_overestimated_rho_is_caught_by_the_safeguard():
     assert np.isfinite(out).all() and np.abs(out - rest).max() < 0.05 * meshes.diagonal(rest)
 
 
-def test_automatic_rho_is_below_one_and_cached():
-    d = deformer(meshes.icosphere(3), iterations=30, attract_weight=0.01)
+def test_automatic_rho_errs_low_of_the_measured_decay_and_is_cached(monkeypatch):
+    mesh = meshes.icosphere(3)
+    d = deformer(mesh, iterations=30, attract_weight=0.01)
     d.solve(d.model.rest_points)
     first = d.stats.rho
-    assert 0.5 < first < 1.0
-    d.solve(d.model.rest_points)
-    assert d.stats.rho == first
+    # The plain iteration's decay, measured independently on a noisy pose in float64.
+    plain = deformer(mesh, iterations=600, solver="jacobi", attract_weight=0.01, check_interval=1, precision="float64")
+    plain.solve(mesh[0] + np.random.default_rng(1).normal(scale=0.05, size=mesh[0].shape))
+    measured = decay_rate(plain.stats.residual_history, 1e-10)
+    assert 0.9 < measured < 1.0
+    # Erring high makes Chebyshev ring; erring low only slows it: low, but within two doublings of 1 - rho.
+    assert first < measured and 1.0 - first <= 4.0 * (1.0 - measured), (first, measured)
+    probes = []
+    monkeypatch.setattr(d.solver, "_run_probe", lambda *a, **k: probes.append(a))
+    d.solve(d.model.rest_points * 1.01)
+    assert d.stats.rho == first and probes == []  # the same weights reuse the estimate: no probe run
 
 
 # ----------------------------------------------------------------------------- extremes
@@ -240,14 +263,21 @@ def test_split_seams_are_welded_for_the_solve():
 @pytest.mark.parametrize("weights", [dict(attract_weight=0.0, pyramid_weight=0.0), dict(attract_weight=0.0),
                                      dict(attract_weight=1e8), dict(pyramid_weight=1e8, attract_weight=1e-8),
                                      dict(edge_strain_weight=1e8), dict(stiffness=1.0)])
-def test_extreme_weights_stay_finite(weights):
+def test_extreme_weights_reach_the_reference_fixed_point(weights):
     mesh = meshes.icosphere(2)
     pose = mesh[0] * np.array([1.5, 1.0, 0.7])
-    d = deformer(mesh, iterations=200, **weights)
+    d = deformer(mesh, iterations=2000, precision="float64", **weights)
     out = d.solve(pose)
     assert np.isfinite(out).all()
-    if weights.get("attract_weight", 0.0) >= 1e8 or weights.get("stiffness") == 1.0 or weights.get("pyramid_weight") == 0.0:
-        assert np.abs(out - pose).max() <= 1e-5 * meshes.diagonal(pose)
+    c = d.config
+    if c.pyramid_weight == 0.0 or c.attract_weight >= 1e8 or c.stiffness == 1.0:
+        assert np.abs(out - pose).max() <= 1e-5 * meshes.diagonal(pose)  # the input wins outright
+    if c.pyramid_weight > 0.0:
+        # The result is a fixed point of the independent float64 step with the same weight ratios.
+        step = reference.one_iteration(d.model.topology, d.model.coords, out, pose, c.attract_weight / c.pyramid_weight,
+                                       c.height_mode, stiffness=c.stiffness, edge_weight=c.edge_strain_weight / c.pyramid_weight,
+                                       edge_rest=d.model.edge_rest_length, strain=(c.edge_strain_min, c.edge_strain_max))
+        assert np.abs(step - out).max() <= 1e-9 * meshes.diagonal(pose)
 
 
 def test_ten_thousand_iterations_stay_finite_and_converged():
