@@ -28,15 +28,8 @@ import warp as wp
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import pyramid_warp as pw  # noqa: E402
+from pyramid_warp import scenes  # noqa: E402
 from pyramid_warp.collision import CollisionPipeline, MeshCollider  # noqa: E402
-
-
-def sheet(n: int, size: float):
-    g = np.linspace(-0.5 * size, 0.5 * size, n)
-    x, y = np.meshgrid(g, g)
-    points = np.stack([x.ravel(), y.ravel(), np.zeros(n * n)], axis=1)
-    a = (np.arange(n - 1)[:, None] * n + np.arange(n - 1)[None, :]).ravel()
-    return points, np.full(len(a), 4), np.stack([a, a + 1, a + n + 1, a + n], axis=1).ravel()
 
 
 def main() -> None:
@@ -52,7 +45,7 @@ def main() -> None:
     wp.config.quiet = True
     wp.init()
     device = args.device or ("cuda:0" if wp.is_cuda_available() else "cpu")
-    points, counts, indices = sheet(args.grid, 2.0)
+    points, counts, indices = scenes.grid_sheet(args.grid - 1, 2.0, plane="xy")
     ball = trimesh.creation.uv_sphere(radius=0.5, count=[args.sphere, args.sphere])
     vertices, faces = np.asarray(ball.vertices), np.asarray(ball.faces)
     frames = args.frames + 2

@@ -51,15 +51,21 @@ def tube_mesh(rings: int, segments: int, length: float, radius: float, capped: b
     return points, np.concatenate(counts).astype(np.int32), np.concatenate(indices).astype(np.int32)
 
 
-def grid_sheet(resolution: int, size: float):
-    """A square sheet in the XZ plane centred on the origin, normal +Y: (resolution+1)^2 points."""
-    u = np.linspace(-0.5 * size, 0.5 * size, resolution + 1)
-    gx, gz = np.meshgrid(u, u, indexing="ij")
-    points = np.stack([gx, np.zeros_like(gx), gz], axis=-1).reshape(-1, 3)
+#: Sheet planes: (axis along consecutive vertex ids, axis along rows); the normal is their cross product.
+_SHEET_AXES = {"xz": (2, 0), "xy": (0, 1)}
+
+
+def grid_sheet(resolution: int, size: float, plane: str = "xz"):
+    """A square quad sheet centred on the origin, (resolution+1)^2 points: in the XZ plane with
+    normal +Y, or (``plane="xy"``) in the XY plane with normal +Z."""
+    fast, slow = _SHEET_AXES[plane]
     n = resolution + 1
+    u = np.linspace(-0.5 * size, 0.5 * size, n)
+    points = np.zeros((n * n, 3))
+    points[:, slow], points[:, fast] = np.repeat(u, n), np.tile(u, n)
     i, j = np.meshgrid(np.arange(resolution), np.arange(resolution), indexing="ij")
     a = (i * n + j).ravel()
-    quads = np.stack([a, a + 1, a + n + 1, a + n], axis=1)  # (x, z) order winds towards +Y
+    quads = np.stack([a, a + 1, a + n + 1, a + n], axis=1)  # (fast, slow) order winds towards the normal
     return points, np.full(len(quads), 4, np.int32), quads.ravel().astype(np.int32)
 
 

@@ -4,28 +4,18 @@ tests/test_collision_*.py files."""
 import numpy as np
 import trimesh
 
+from pyramid_warp import scenes
+
 
 def grid_sheet(n=21, size=2.0):
     """An n x n quad grid in the plane z = 0, centred on the origin: (points, counts, indices)."""
-    g = np.linspace(-0.5 * size, 0.5 * size, n)
-    x, y = np.meshgrid(g, g)
-    points = np.stack([x.ravel(), y.ravel(), np.zeros(n * n)], axis=1)
-    a = (np.arange(n - 1)[:, None] * n + np.arange(n - 1)[None, :]).ravel()
-    indices = np.stack([a, a + 1, a + n + 1, a + n], axis=1).ravel()
-    return points, np.full(len(a), 4), indices
+    return scenes.grid_sheet(n - 1, size, plane="xy")
 
 
 def tube(rings=16, segments=24, radius=1.0, length=3.0):
     """An open cylinder of quads along x, centred on the origin: (points, counts, indices)."""
-    xs = np.linspace(-0.5 * length, 0.5 * length, rings)
-    phi = np.linspace(0.0, 2.0 * np.pi, segments, endpoint=False)
-    points = np.array([[x, radius * np.cos(p), radius * np.sin(p)] for x in xs for p in phi])
-    indices = []
-    for i in range(rings - 1):
-        for j in range(segments):
-            a, b = i * segments + j, i * segments + (j + 1) % segments
-            indices += [a, b, b + segments, a + segments]
-    return points, np.full(len(indices) // 4, 4), np.array(indices)
+    points, counts, indices = scenes.tube_mesh(rings, segments, length, radius, capped=False)
+    return points - [0.5 * length, 0.0, 0.0], counts, indices
 
 
 def icosphere(radius=0.5, subdivisions=2):

@@ -3,6 +3,8 @@
 import numpy as np
 import trimesh
 
+from pyramid_warp import scenes
+
 
 def icosphere(subdivisions=2, radius=1.0):
     m = trimesh.creation.icosphere(subdivisions, radius=radius)
@@ -92,17 +94,7 @@ def mixed_cone(segments=20, height=1.0):
 
 def tube(rings=40, segments=32, length=4.0, radius=0.5):
     """Open quad cylinder along x (two boundary loops)."""
-    ang = np.linspace(0.0, 2.0 * np.pi, segments, endpoint=False)
-    xs = np.linspace(0.0, length, rings)
-    points = np.array([[x, radius * np.cos(a), radius * np.sin(a)] for x in xs for a in ang])
-    counts, indices = [], []
-    for r in range(rings - 1):
-        for s in range(segments):
-            a = r * segments + s
-            b = r * segments + (s + 1) % segments
-            counts.append(4)
-            indices += [a, b, b + segments, a + segments]
-    return points, np.array(counts), np.array(indices)
+    return scenes.tube_mesh(rings, segments, length, radius, capped=False)
 
 
 def diagonal(points):
