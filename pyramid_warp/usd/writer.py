@@ -97,7 +97,8 @@ class DeltaLayerWriter:
     def write(self, path: Sdf.Path, t: float, local_points: np.ndarray) -> None:
         """Author ``local_points`` (N,3, mesh-local) for mesh ``path`` at time ``t``; times must
         increase per mesh."""
-        points = np.ascontiguousarray(local_points, dtype=np.float32)
+        # A copy: the velocity history must not alias the caller's (reused) buffer.
+        points = np.array(local_points, dtype=np.float32)
         attrs = self._attrs[path]
         vt_points = Vt.Vec3fArray.FromNumpy(points)
         self._layer.SetTimeSample(attrs["points"].path, t, vt_points)
