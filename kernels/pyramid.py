@@ -466,6 +466,27 @@ def finalize_bounds(lower: wp.array(dtype=wp.vec3d), upper: wp.array(dtype=wp.ve
 
 
 @wp.kernel
+def select_result(
+    control: wp.array(dtype=SolverControl),
+    iterations: int,
+    x0: wp.array(dtype=Any),
+    x1: wp.array(dtype=Any),
+    x2: wp.array(dtype=Any),
+    result: wp.array(dtype=Any),
+):
+    """result = the iterate the loop ended on, x_run with run = min(stop_iteration + 1, iterations),
+    chosen on the device so the host never reads the control block to find it."""
+    i = wp.tid()
+    k = wp.min(control[0].stop_iteration + 1, iterations) % 3
+    if k == 0:
+        result[i] = x0[i]
+    elif k == 1:
+        result[i] = x1[i]
+    else:
+        result[i] = x2[i]
+
+
+@wp.kernel
 def initial_iterate(
     locked: wp.array(dtype=wp.uint8),
     target: wp.array(dtype=Any),
@@ -542,6 +563,8 @@ def _instantiate() -> None:
         wp.overload(volume_measures, {"x_curr": wp.array(dtype=vec)})
         wp.overload(apply_checkpoint, {"x_curr": wp.array(dtype=vec), "x_next": wp.array(dtype=vec), "checkpoint": wp.array(dtype=vec)})
         wp.overload(bounds_partials, {"points": wp.array(dtype=vec)})
+        wp.overload(select_result, {"x0": wp.array(dtype=vec), "x1": wp.array(dtype=vec), "x2": wp.array(dtype=vec),
+                                    "result": wp.array(dtype=vec)})
         wp.overload(
             initial_iterate,
             {"target": wp.array(dtype=vec), "start": wp.array(dtype=vec), "x_prev": wp.array(dtype=vec),

@@ -131,6 +131,7 @@ class PyramidSolver:
             self.target = wp.zeros(n, dtype=vec3)
             self.start = wp.zeros(n, dtype=vec3)
             self.inertia_target = wp.zeros(n, dtype=vec3)
+            self.result = wp.zeros(n, dtype=vec3)
             self._pyramid_w = wp.zeros(n, dtype=scalar)
             self._attract_w = wp.zeros(n, dtype=scalar)
             self._stiffness = wp.zeros(n, dtype=scalar)
@@ -151,6 +152,17 @@ class PyramidSolver:
             self._residuals_probe = wp.zeros(RHO_PROBE_ITERATIONS, dtype=wp.float64)
             self._omega = wp.ones(max(config.iterations, RHO_PROBE_ITERATIONS, 1), dtype=wp.float64)
             self._energies_probe = wp.zeros(RHO_PROBE_ITERATIONS, dtype=wp.float64)
+        # Host mirrors of what the stats read: the arrays themselves on the CPU, pinned copies
+        # filled by asynchronous device-to-host copies at the end of a launch on CUDA.
+        if self.device.is_cuda:
+            self._control_host, self._residuals_host, self._energies_host = (
+                wp.empty(a.shape, dtype=a.dtype, device="cpu", pinned=True)
+                for a in (self._control, self._residuals, self._energies))
+            self._mirrors = [(self._control_host, self._control), (self._residuals_host, self._residuals),
+                             (self._energies_host, self._energies)]
+        else:
+            self._control_host, self._residuals_host, self._energies_host = self._control, self._residuals, self._energies
+            self._mirrors = []
         self._weights: ConstraintWeights | None = None
         self._num_free = 0.0
         self._rho_cache: dict[tuple, float] = {}
@@ -185,36 +197,51 @@ class PyramidSolver:
     # ------------------------------------------------------------------ solve
     def solve(self, contacts=None) -> tuple[wp.array, SolveStats]:
         """Run the iteration from ``self.start`` toward the constraints of ``self.target`` (and
-        ``self.inertia_target``), both filled by the caller.  Returns the device buffer holding the
-        result (valid until the next solve) and the stats."""
+        ``self.inertia_target``), both filled by the caller.  Returns ``self.result`` (the device
+        buffer holding the result, valid until the next solve) and the stats."""
+        self.launch(contacts)
+        return self.result, self.collect_stats()
+
+    def launch(self, contacts=None) -> None:
+        """Enqueue the whole solve on the device without waiting for it: the loop, the choice of the
+        result into ``self.result`` and the copies of the control block and the check histories to
+        host mirrors (pinned on CUDA).  :meth:`collect_stats` reads them once the device is done."""
         assert self._weights is not None, "set_weights() first"
         cfg = self.config
-        began = time.perf_counter()
-        rho = 0.0
+        self._began = time.perf_counter()
+        self._rho = 0.0
         if cfg.solver == "chebyshev" and cfg.iterations > cfg.chebyshev_delay:
-            rho = cfg.rho if cfg.rho > 0.0 else self.estimate_rho()
-        self._start_iteration(self.target, self.start, rho, cfg.gamma, cfg.iterations, cfg.solver == "chebyshev")
+            self._rho = cfg.rho if cfg.rho > 0.0 else self.estimate_rho()
+        self._start_iteration(self.target, self.start, self._rho, cfg.gamma, cfg.iterations, cfg.solver == "chebyshev")
         if cfg.iterations > 0:
             self._launch_loop(cfg.iterations, contacts)
-        control = self._control.numpy()[0]
+        wp.launch(K.select_result, dim=self.model.num_points, device=self.device,
+                  inputs=[self._control, cfg.iterations, *self._x, self.result])
+        for host, device in self._mirrors:
+            wp.copy(host, device)
+
+    def collect_stats(self) -> SolveStats:
+        """The stats of the last :meth:`launch`, from the host mirrors (waits for the device only if
+        the caller has not already).  Raises ``ValueError`` naming the vertex for non-finite input."""
+        cfg = self.config
+        wp.synchronize_device(self.device)
+        control = self._control_host.numpy()[0]
         if not control["input_finite"]:
             report_non_finite(self.target.numpy(), "input points")
         run = min(int(control["stop_iteration"]) + 1, cfg.iterations)
-        result = self._x[run % 3]
         checks = self._check_iterations(cfg.iterations)
         checks = checks[checks < run]
-        residuals = self._residuals.numpy()[checks] if checks.size else np.zeros(0)
-        stats = SolveStats(
+        residuals = self._residuals_host.numpy()[checks] if checks.size else np.zeros(0)
+        return SolveStats(
             iterations=run,
             residual_history=residuals,
             residual_iterations=checks,
-            energy_history=self._energies.numpy()[checks] if checks.size else np.zeros(0),
+            energy_history=self._energies_host.numpy()[checks] if checks.size else np.zeros(0),
             rollbacks=int(control["rollbacks"]),
-            rho=rho,
+            rho=self._rho,
             converged=bool(cfg.tolerance > 0.0 and residuals.size and residuals[-1] <= cfg.tolerance),
-            solve_ms=(time.perf_counter() - began) * 1e3,
+            solve_ms=(time.perf_counter() - self._began) * 1e3,
         )
-        return result, stats
 
     def estimate_rho(self) -> float:
         """Spectral radius of the plain iteration for the current weights, measured by running it on
