@@ -44,6 +44,9 @@ def _build_parser() -> argparse.ArgumentParser:
                         help="save the layer every N frames to bound memory (default 25)")
     deform.add_argument("--substeps", "--collision-substeps", type=int, dest="collision_substeps", metavar="N",
                         help="collision substeps per frame in pass 1 (the collision_substeps setting; default 4)")
+    deform.add_argument("--input-samples", action="store_true",
+                        help="with --frames, also solve the input's own sample times inside the range (sub-frames); "
+                        "without --frames they always are")
     deform.add_argument("--quiet", action="store_true", help="no progress output")
     deform.add_argument("--alf-progress", action="store_true", help="print ALF_PROGRESS NN%% lines on stdout")
 
@@ -96,6 +99,7 @@ def _run_deform(args) -> int:
         input=args.input, output=args.output, meshes=tuple(args.mesh), colliders=tuple(args.collider),
         frames=args.frames, device=args.device, settings=_cli_settings(args), config_file=args.config,
         report=args.report, rest_frame=args.rest_frame, save_every=args.save_every,
+        input_samples=True if args.input_samples else None,
     )
     if args.save_every < 1:
         raise ValueError(f"--save-every {args.save_every}: must be >= 1")

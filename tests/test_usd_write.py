@@ -103,7 +103,7 @@ def test_stale_normals_are_blocked(tmp_path):
     source = open_stage(path)
     (skin,) = load_skins(source, select_skin_prims(source), "cpu", 1)
     output = MeshOutput.for_skin(skin)
-    assert output.stale_attributes == ("normals",) and not output.skinned
+    assert [name for name, _ in output.stale_attributes] == ["normals"] and not output.skinned
     writer = DeltaLayerWriter(tmp_path / "out.usdc", path, source, read_stage_metrics(source), [output])
     with writer:
         for t in (1.0, 2.0):

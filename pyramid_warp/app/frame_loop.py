@@ -13,11 +13,7 @@ import warp as wp
 
 from ..errors import InputError
 from ..settings import OUTPUT_SUFFIXES, load_config_file, skin_config
-from ..usd.reader import (
-    SkinSource,
-    load_skins,
-    world_to_local,
-)
+from ..usd.reader import SkinSource, load_skins
 from ..usd.schema import read_painted_weights, read_prim_settings
 from ..usd.stage import (
     StageMetrics,
@@ -49,6 +45,9 @@ class DeformOptions:
     report: Path | None = None
     rest_frame: float | None = None
     save_every: int = 25
+    # Also solve the input's own sample times inside the solved range (sub-frame samples); None: only
+    # when ``frames`` is not given (an explicit grid, such as 1:48x2, is solved as given).
+    input_samples: bool | None = None
 
 
 def resolve_device(name: str | None) -> str:
@@ -75,7 +74,8 @@ def _check_output_paths(options: DeformOptions) -> None:
 
 
 def frame_range(metrics: StageMetrics, skins: list[SkinSource]) -> tuple[float, float, list[str]]:
-    """The stage's range, or (when none is authored) the span of the skins' own time samples."""
+    """The stage's range, or (when none is authored) the span of the authored samples of what moves
+    the skins (points, skeleton animation, transforms of the mesh and its ancestors)."""
     if metrics.has_authored_range:
         return metrics.start, metrics.end, []
     spans = [s for s in (skin.time_sample_range() for skin in skins) if s is not None]
@@ -108,22 +108,29 @@ def deform(options: DeformOptions, progress: Progress | None = None) -> dict:
         raise InputError(f'--config {options.config_file}: [mesh."{sorted(unknown)[0]}"] is not a deformed mesh')
 
     warnings = list(metrics.warnings) + range_warnings
+    input_samples = sorted({float(t) for skin in skins for t in skin.input_sample_times()})
+    solve_samples = options.frames is None if options.input_samples is None else options.input_samples
+    times, solved = output_times(grid, start, end, input_samples, solve_samples)
+    first_time = float(times[solved][0])
     jobs = []
     for skin in skins:
         config = skin_config(read_prim_settings(skin.prim), file_settings, mesh_tables.get(str(skin.path), {}),
                              options.settings, str(skin.path), options.config_file)
-        weights = read_painted_weights(skin.prim, skin.num_points, grid.times[0])
-        rest, rest_source = skin.rest_points(options.rest_frame, grid.times[0])
+        weights = read_painted_weights(skin.prim, skin.num_points, first_time)
+        # Collisions and dynamics carry state between frames: they stay in the first frame's frame.
+        first_frame = skin.solve_frame(first_time)
+        fixed_frame = first_frame if (collider_prims or config.dynamics) else None
+        rest, rest_source = skin.rest_points(options.rest_frame, first_time, first_frame)
         time_step = config.time_step if config.time_step > 0.0 else grid.stride / metrics.time_codes_per_second
-        job = SkinJob(skin, config, rest, rest_source, weights, device, time_step, metrics.up_axis)
+        job = SkinJob(skin, config, rest, rest_source, weights, device, time_step, metrics.up_axis,
+                      fixed_frame=fixed_frame, time_codes_per_second=metrics.time_codes_per_second)
         if collider_prims:
             job.attach_colliders(stage, [str(p.GetPath()) for p in collider_prims], device)
         jobs.append(job)
         warnings.extend(skin.warnings)
 
-    times, solved = output_times(grid, start, end)
     progress = progress or Progress(quiet=True)
-    progress.start(len(grid))
+    progress.start(int(solved.sum()))
     read_s = solve_s = write_s = 0.0
     frame_rows = []
     worst = {"displacement": 0.0, "time": None, "mesh": None}
@@ -147,13 +154,14 @@ def deform(options: DeformOptions, progress: Progress | None = None) -> dict:
             frame_warnings = []
             for job in jobs:
                 t0 = time.perf_counter()
-                target = job.skin.world_points(t)
+                frame = job.frame_at(t)
+                target = job.skin.world_points(t, frame)
                 wp.synchronize_device(target.device)  # honest read/solve split on asynchronous devices
                 t1 = time.perf_counter()
                 out, stats = job.solve(t, target)
                 t2 = time.perf_counter()
                 displacement = float(np.linalg.norm(out - target.numpy(), axis=1).max())
-                writer.write(job.skin.path, t, world_to_local(out, job.skin.local_to_world(t)))
+                writer.write(job.skin.path, t, job.skin.to_local(out, t, frame))
                 t3 = time.perf_counter()
                 read_s += t1 - t0
                 solve_s += t2 - t1
@@ -190,15 +198,15 @@ def deform(options: DeformOptions, progress: Progress | None = None) -> dict:
         "frames": {
             "spec": grid.spec,
             "stride": grid.stride,
-            "solved": [float(grid.times[0]), float(grid.times[-1])],
-            "solved_count": len(grid),
+            "solved": [float(times[solved][0]), float(times[solved][-1])],
+            "solved_count": int(solved.sum()),
             "written": [float(times[0]), float(times[-1])],
             "written_count": len(times),
         },
         "meshes": [mesh_row(job, [str(p.GetPath()) for p in collider_prims]) for job in jobs],
         "per_frame": frame_rows,
         "summary": {
-            "frames": len(grid),
+            "frames": int(solved.sum()),
             "device": device,
             "total_s": time.perf_counter() - t_begin,
             "read_s": read_s,

@@ -4,8 +4,6 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from pxr import UsdGeom
-
 from ..usd.reader import SkinSource, load_skins
 from ..usd.schema import (
     REST_POINTS_ATTR,
@@ -16,6 +14,7 @@ from ..usd.stage import (
     make_frame_grid,
     mesh_paths,
     open_stage,
+    output_times,
     read_stage_metrics,
     select_collider_prims,
     select_skin_prims,
@@ -35,8 +34,12 @@ def inspect(input_path, meshes=(), colliders=(), frames: str | None = None) -> d
     skins = load_skins(stage, skin_prims, "cpu", reference_time=metrics.start)
     start, end, range_warnings = frame_range(metrics, skins)
     grid = make_frame_grid(frames, start, end)
+    input_samples = sorted({float(t) for skin in skins for t in skin.input_sample_times()})
+    times, solved = output_times(grid, start, end, input_samples, solve_input_samples=frames is None)
+    solved_times = times[solved]
     skin_rows = []
     for skin in skins:
+        skin.check_point_counts()
         skin_rows.append({
             "path": str(skin.path),
             "input": skin.kind,
@@ -47,17 +50,17 @@ def inspect(input_path, meshes=(), colliders=(), frames: str | None = None) -> d
             "rest_pose": _rest_source_name(skin),
             "warnings": skin.warnings,
         })
-    collider_rows = [{
-        "path": str(p.GetPath()),
-        "type": p.GetTypeName(),
-        "animated": bool(UsdGeom.Xformable(p).TransformMightBeTimeVarying()
-                         or (p.IsA(UsdGeom.Mesh) and UsdGeom.Mesh(p).GetPointsAttr().ValueMightBeTimeVarying())),
-    } for p in collider_prims]
+    collider_rows = []
+    if collider_prims:
+        from ..usd.colliders import collider_motion  # a stage without colliders never loads collision/
+
+        collider_rows = [{"path": str(p.GetPath()), "type": p.GetTypeName(), **motion}
+                         for p, motion in zip(collider_prims, collider_motion(stage, collider_prims))]
     return {
         "input": str(Path(input_path).resolve()),
         "stage": stage_row(metrics),
-        "frames": {"spec": grid.spec, "first": float(grid.times[0]), "last": float(grid.times[-1]),
-                   "count": len(grid), "stride": grid.stride},
+        "frames": {"spec": grid.spec, "first": float(solved_times[0]), "last": float(solved_times[-1]),
+                   "count": len(solved_times), "stride": grid.stride, "written": len(times)},
         "skins": skin_rows,
         "colliders": collider_rows,
         "meshes_in_stage": mesh_paths(stage),
@@ -98,6 +101,7 @@ def format_inspect(info: dict) -> str:
         lines.extend(f"    warning: {w}" for w in skin["warnings"])
     lines.append(f"colliders ({len(info['colliders'])}):")
     for c in info["colliders"]:
-        lines.append(f"  {c['path']}: {c['type']}{', animated' if c['animated'] else ', static'}")
+        skinned = ", skinned (UsdSkel)" if c["skinned"] else ""
+        lines.append(f"  {c['path']}: {c['type']}{skinned}{', animated' if c['animated'] else ', static'}")
     lines.extend(f"warning: {w}" for w in info["warnings"])
     return "\n".join(lines)

@@ -1,7 +1,10 @@
-"""One ``SkinJob`` per deformed mesh: its Deformer, painted maps and (only when colliders are
-selected) its CollisionPipeline."""
+"""One ``SkinJob`` per deformed mesh: its Deformer, painted maps, (only when colliders are selected)
+its CollisionPipeline, the frame it is solved in, and the fallback for a solve the safeguard rolled
+back."""
 
 from __future__ import annotations
+
+import dataclasses
 
 import numpy as np
 import warp as wp
@@ -9,15 +12,33 @@ from pxr import Usd
 
 from ..errors import InputError
 from ..settings import SOLVE_WEIGHTS, UP_VECTORS, SolverConfig
-from ..usd.reader import SkinSource
+from ..usd.reader import SkinSource, SolveFrame
 from ..usd.writer import MeshOutput
+
+#: A frame the safeguard rolled back is solved again with plain sweeps and this many times the
+#: configured iterations (plain sweeps converge more slowly than Chebyshev's, but they do not ring).
+FALLBACK_ITERATION_FACTOR = 3
 
 
 class SkinJob:
-    """A skin being deformed: its Deformer, painted maps, collisions and per-frame statistics."""
+    """A skin being deformed: its Deformer, painted maps, collisions and per-frame statistics.
+
+    Solve frame: each frame is solved in ``skin.solve_frame(t)`` (world space translated to the
+    mesh), so the precision never depends on the distance from the origin.  A job that carries
+    state from one frame to the next (collisions, dynamics) keeps the first frame's, ``fixed_frame``,
+    so that its history stays in one space.
+
+    Rollback fallback: when the safeguard rolled a solve back, the frame may have stopped at an
+    early checkpoint (the input itself, at worst) while its neighbours converged: a pop in the
+    animation.  Such a frame is solved again with plain Jacobi sweeps and more iterations; if that
+    rolls back too (or dynamics make a second solve of the frame impossible), the frame keeps the
+    previous frame's displacement from the input, which is continuous in time.  The report and the
+    summary say which was done.
+    """
 
     def __init__(self, skin: SkinSource, config: SolverConfig, rest: np.ndarray, rest_source: str,
-                 weights: dict, device: str, time_step: float, up_axis: str = "Y"):
+                 weights: dict, device: str, time_step: float, up_axis: str = "Y",
+                 fixed_frame: SolveFrame | None = None, time_codes_per_second: float | None = None):
         import pyramid_warp as pw
 
         self.skin = skin
@@ -25,11 +46,18 @@ class SkinJob:
         self.rest_source = rest_source
         self.weights = weights
         self.time_step = time_step
+        self.fixed_frame = fixed_frame
+        self._time_codes_per_second = time_codes_per_second
         self.output = MeshOutput.for_skin(skin)
         self.collisions = None
         self.collision_weight = None
         self.previous_output = None
         self.previous_time = None
+        self._previous_displacement = None
+        self._rest = rest
+        self._device = device
+        self._up_axis = up_axis
+        self._safe_deformer = None
         try:
             self.deformer = pw.Deformer(rest, skin.face_vertex_counts, skin.face_vertex_indices, config=config,
                                         device=device, up_axis=UP_VECTORS[up_axis])
@@ -37,37 +65,50 @@ class SkinJob:
             raise InputError(f"prim {skin.path}: {exc}") from None
         self._solve_weights = {k: weights[k] for k in SOLVE_WEIGHTS if k in weights}
 
+    def frame_at(self, t: float) -> SolveFrame:
+        """The frame frame ``t`` is solved in."""
+        return self.fixed_frame if self.fixed_frame is not None else self.skin.solve_frame(t)
+
     def attach_colliders(self, stage: Usd.Stage, collider_paths: list[str], device: str) -> None:
         # Imported here so that a stage without colliders never needs the collision module.
         from ..collision.pipeline import CollisionPipeline
         from ..usd.colliders import read_colliders
 
+        if self.fixed_frame is None:
+            raise ValueError("a job with colliders is solved in a fixed frame (pass fixed_frame)")
         # Collisions act on the solver's (welded) vertices, like the solve they feed.
-        self.collisions = CollisionPipeline(read_colliders(stage, collider_paths),
-                                            num_skin_points=self.deformer.num_solver_points,
+        colliders = read_colliders(stage, collider_paths, device=device, frame=self.fixed_frame)
+        self.collisions = CollisionPipeline(colliders, num_skin_points=self.deformer.num_solver_points,
                                             device=device, substeps=self.config.collision_substeps)
         if "collision_weight" in self.weights:
             welded_weight = self.deformer.to_solver(self.weights["collision_weight"])
             self.collision_weight = wp.array(welded_weight.astype(np.float32), dtype=wp.float32, device=device)
 
+    def _time_step_at(self, t: float) -> float:
+        """Seconds since the previous solved frame (the grid's stride on the first one): sub-frame
+        samples make the steps uneven."""
+        if self.config.time_step > 0.0 or self.previous_time is None or not self._time_codes_per_second:
+            return self.time_step
+        return (t - self.previous_time) / self._time_codes_per_second
+
     def solve(self, t: float, target: wp.array) -> tuple[np.ndarray, dict]:
-        """Deform frame ``t`` from its world-space input ``target``; returns (world points, stats)."""
+        """Deform frame ``t`` from its input ``target`` (in ``frame_at(t)``); returns (points in the
+        same frame, stats)."""
         contacts = None
-        solve_input = target
+        solve_input = raw_input = target
+        time_step = self._time_step_at(t)
         if self.collisions is not None:
             self.collisions.begin_frame(self.previous_time, t)
-            welded_target = target
             if not self.deformer.welding.is_identity:
-                welded_target = wp.array(self.deformer.to_solver(target.numpy()), dtype=wp.vec3, device=target.device)
-            solve_input = self.collisions.resolve_input(self.previous_output, welded_target,
+                raw_input = wp.array(self.deformer.to_solver(target.numpy()), dtype=wp.vec3, device=target.device)
+            solve_input = self.collisions.resolve_input(self.previous_output, raw_input,
                                                         collision_weight=self.collision_weight)
             contacts = self.collisions
-        try:
-            out = self.deformer.solve(solve_input, contacts=contacts, time_step=self.time_step,
-                                      welded=self.collisions is not None, **self._solve_weights)
-        except ValueError as exc:
-            raise InputError(f"prim {self.skin.path}, frame {t:g}: {exc}") from None
+        out = self._run(self.deformer, t, solve_input, contacts, time_step)
         stats = self.deformer.stats
+        fallback = None
+        if stats.rollbacks:
+            out, fallback = self._fall_back(t, solve_input, raw_input, contacts, time_step, out)
         row = {
             "iterations": int(stats.iterations),
             # None (null in JSON) where nothing was measured: no iteration ran or checks are off.
@@ -77,6 +118,9 @@ class SkinJob:
             "rollbacks": int(stats.rollbacks),
             "frozen_vertices": int(np.asarray(stats.frozen_vertices).size),
         }
+        if fallback:
+            row["fallback"] = fallback
+        self._previous_displacement = out - raw_input.numpy()
         if self.collisions is not None:
             row["collisions"] = {k: (float(v) if k == "max_penetration" else int(v))
                                  for k, v in self.collisions.frame_report().items()}
@@ -85,10 +129,40 @@ class SkinJob:
         self.previous_time = t
         return out, row
 
+    def _run(self, deformer, t: float, solve_input, contacts, time_step: float) -> np.ndarray:
+        try:
+            return deformer.solve(solve_input, contacts=contacts, time_step=time_step,
+                                  welded=self.collisions is not None, **self._solve_weights)
+        except ValueError as exc:
+            raise InputError(f"prim {self.skin.path}, frame {t:g}: {exc}") from None
+
+    def _fall_back(self, t, solve_input, raw_input, contacts, time_step, rolled_back) -> tuple[np.ndarray, str]:
+        """A result continuous in time for a frame the safeguard rolled back, and what was done."""
+        if not self.config.dynamics:  # a dynamic frame cannot be solved twice (the state has moved on)
+            safe = self._safe()
+            out = self._run(safe, t, solve_input, contacts, time_step)
+            if not safe.stats.rollbacks:
+                return out, f"re-solved with plain Jacobi sweeps ({safe.config.iterations} iterations)"
+        if self._previous_displacement is not None:
+            return raw_input.numpy() + self._previous_displacement, "kept the previous frame's displacement"
+        return rolled_back, "kept the rolled-back result (no earlier frame to continue from)"
+
+    def _safe(self):
+        """The fallback deformer: the same mesh and settings, plain sweeps, more iterations."""
+        if self._safe_deformer is None:
+            import pyramid_warp as pw
+
+            config = dataclasses.replace(self.config, solver="jacobi",
+                                         iterations=max(1, self.config.iterations) * FALLBACK_ITERATION_FACTOR)
+            self._safe_deformer = pw.Deformer(self._rest, self.skin.face_vertex_counts, self.skin.face_vertex_indices,
+                                              config=config, device=self._device, up_axis=UP_VECTORS[self._up_axis])
+        return self._safe_deformer
+
     def frame_warnings(self, row: dict) -> list[str]:
         warnings = []
         if row["rollbacks"]:
-            warnings.append(f"{self.skin.path}: the safeguard rolled back {row['rollbacks']} time(s)")
+            text = f"{self.skin.path}: the safeguard rolled back {row['rollbacks']} time(s)"
+            warnings.append(f"{text}; {row['fallback']}" if row.get("fallback") else text)
         if self.config.tolerance > 0.0 and not row["converged"]:
             warnings.append(f"{self.skin.path}: not converged after {row['iterations']} iterations")
         pinched = row.get("collisions", {}).get("pinched", 0)

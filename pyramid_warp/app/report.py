@@ -42,6 +42,19 @@ def report_summary_lines(report: dict) -> list[str]:
         f"preview: {report['preview']}",
         f"largest displacement from the input: {s['max_displacement']:.4g}"
         + (f" ({s['max_displacement_mesh']}, frame {s['max_displacement_frame']:g})" if s["max_displacement_mesh"] else ""),
-    ] + [f"warning: {w}" for w in s["warnings"]] + (
+    ] + [f"warning: {w}" for w in s["warnings"]] + _frame_warning_lines(report["per_frame"]) + (
         [f"frames with warnings: {', '.join(f'{t:g}' for t in s['frames_with_warnings'])}"]
         if s["frames_with_warnings"] else [])
+
+
+#: Per-frame warnings printed in the summary before the rest is only counted.
+MAX_FRAME_WARNING_LINES = 20
+
+
+def _frame_warning_lines(rows: list[dict]) -> list[str]:
+    """What went wrong on which frame (a rollback and its fallback, pinched vertices, ...)."""
+    lines = [f"warning: frame {row['time']:g}: {w}" for row in rows for w in row.get("warnings", ())]
+    if len(lines) > MAX_FRAME_WARNING_LINES:
+        more = len(lines) - MAX_FRAME_WARNING_LINES
+        lines = lines[:MAX_FRAME_WARNING_LINES] + [f"warning: ... and {more} more (see the report's per_frame rows)"]
+    return lines

@@ -1,5 +1,11 @@
 """Reading collider prims (Mesh, Cube, Sphere, Capsule) and their ``pyramid:*`` settings from a
-Usd.Stage into collider descriptions."""
+Usd.Stage into collider descriptions.
+
+A UsdSkel-skinned mesh collider (a hand, a jaw) is skinned per frame through the same Warp linear
+blend skinning as a skin (:class:`~pyramid_warp.usd.reader.SkinSource`), through its skeleton's
+transform, so collisions see it as the stage composes and skins it.  Every collider is read in the
+skin's solve frame (:class:`~pyramid_warp.usd.reader.SolveFrame`, world space by default), so that a
+shot far from the origin collides with the precision it has at the origin."""
 
 from __future__ import annotations
 
@@ -12,6 +18,7 @@ from ..collision.colliders import (
     MeshCollider,
 )
 from ..core.topology import triangulate
+from .reader import SkinSource, SolveFrame, find_skel_bindings, skeleton_sample_times, xform_chain_sample_times
 from .schema import COLLIDER_ATTRIBUTES
 
 
@@ -29,8 +36,9 @@ def _usd_settings(prim, reference_time) -> dict:
     return values
 
 
-def _world_matrix(xformable, time) -> np.ndarray:
-    return np.array(xformable.ComputeLocalToWorldTransform(time), dtype=np.float64)
+def _world_matrix(xformable, time, frame: SolveFrame) -> np.ndarray:
+    """Local-to-``frame`` (world translated to the solve frame), float64."""
+    return frame.into(np.array(xformable.ComputeLocalToWorldTransform(time), dtype=np.float64))
 
 
 def _uniform_scale(matrix: np.ndarray, path, time) -> float:
@@ -46,7 +54,8 @@ def _uniform_scale(matrix: np.ndarray, path, time) -> float:
     return math.sqrt(scale2)
 
 
-def _usd_mesh_collider(prim, reference_time, settings: dict) -> MeshCollider:
+def _usd_mesh_collider(prim, reference_time, settings: dict, frame: SolveFrame, skel_binding=None,
+                       device="cpu") -> MeshCollider:
     from pxr import UsdGeom, Vt
 
     path = str(prim.GetPath())
@@ -69,6 +78,10 @@ def _usd_mesh_collider(prim, reference_time, settings: dict) -> MeshCollider:
         raise ValueError(f"collider {path}: mesh has no faces with 3 or more vertices")
     topology_varies = counts_attr.ValueMightBeTimeVarying() or indices_attr.ValueMightBeTimeVarying()
     xformable = UsdGeom.Xformable(prim)
+    skinned = None
+    if skel_binding is not None:
+        # Topology, point counts and finite values are checked per frame by the skin reader.
+        skinned = SkinSource(prim, skel_binding, device, float(reference_time))
 
     def points_at(time):
         if topology_varies and not (
@@ -79,19 +92,21 @@ def _usd_mesh_collider(prim, reference_time, settings: dict) -> MeshCollider:
                 f"collider {path}: topology at time {time} differs from time {reference_time} "
                 "(faceVertexCounts/faceVertexIndices); collider topology must be fixed"
             )
+        if skinned is not None:
+            return skinned.world_points(float(time), frame).numpy().astype(np.float64)
         local = points_attr.Get(time)
         if local is None or len(local) != len(reference_points):
             raise ValueError(
                 f"collider {path}: point count at time {time} is {0 if local is None else len(local)}, "
                 f"expected {len(reference_points)}; collider topology must be fixed"
             )
-        matrix = _world_matrix(xformable, time)
+        matrix = _world_matrix(xformable, time, frame)
         return np.asarray(local, np.float64) @ matrix[:3, :3] + matrix[3, :3]
 
     return MeshCollider(triangles, points_at, name=path, reference_time=reference_time, **settings)
 
 
-def _usd_cube_collider(prim, reference_time, settings: dict) -> MeshCollider:
+def _usd_cube_collider(prim, reference_time, settings: dict, frame: SolveFrame) -> MeshCollider:
     from pxr import UsdGeom
 
     path = str(prim.GetPath())
@@ -102,13 +117,13 @@ def _usd_cube_collider(prim, reference_time, settings: dict) -> MeshCollider:
     xformable = UsdGeom.Xformable(prim)
 
     def points_at(time):
-        matrix = _world_matrix(xformable, time)
+        matrix = _world_matrix(xformable, time, frame)
         return (corners * float(cube.GetSizeAttr().Get(time))) @ matrix[:3, :3] + matrix[3, :3]
 
     return MeshCollider(triangles, points_at, name=path, reference_time=reference_time, **settings)
 
 
-def _usd_round_collider(prim, reference_time, settings: dict) -> CapsuleCollider:
+def _usd_round_collider(prim, reference_time, settings: dict, frame: SolveFrame) -> CapsuleCollider:
     from pxr import UsdGeom
 
     path = str(prim.GetPath())
@@ -130,17 +145,18 @@ def _usd_round_collider(prim, reference_time, settings: dict) -> CapsuleCollider
             return ends
 
     def end_points(time):
-        matrix = _world_matrix(xformable, time)
+        matrix = _world_matrix(xformable, time, frame)
         return local_ends(time) @ matrix[:3, :3] + matrix[3, :3]
 
     def radius(time):
-        return float(shape.GetRadiusAttr().Get(time)) * _uniform_scale(_world_matrix(xformable, time), path, time)
+        return float(shape.GetRadiusAttr().Get(time)) * _uniform_scale(_world_matrix(xformable, time, frame), path, time)
 
     return CapsuleCollider(end_points, radius, name=path, reference_time=reference_time, **settings)
 
 
-def read_colliders(stage, collider_paths, reference_time=None) -> list:
-    """Collider objects for the given prims: UsdGeom.Mesh, Cube, Sphere and Capsule, world space.
+def read_colliders(stage, collider_paths, reference_time=None, device="cpu", frame: SolveFrame | None = None) -> list:
+    """Collider objects for the given prims: UsdGeom.Mesh (UsdSkel-skinned ones skinned on
+    ``device``), Cube, Sphere and Capsule, in ``frame`` (world space when None).
 
     ``reference_time`` (default: the stage's start time code) is where topology and the default
     thickness are taken.  Raises ValueError naming the prim for a missing or unsupported prim."""
@@ -148,21 +164,44 @@ def read_colliders(stage, collider_paths, reference_time=None) -> list:
 
     if reference_time is None:
         reference_time = stage.GetStartTimeCode() if stage.HasAuthoredTimeCodeRange() else Usd.TimeCode.EarliestTime()
-    colliders = []
+    frame = frame or SolveFrame.world()
+    prims = []
     for path in collider_paths:
         prim = stage.GetPrimAtPath(str(path))
         if not prim or not prim.IsValid():
             raise ValueError(f"collider {path}: no such prim on the stage")
+        prims.append(prim)
+    bindings = find_skel_bindings(stage) if any(p.IsA(UsdGeom.Mesh) for p in prims) else {}
+    colliders = []
+    for prim in prims:
+        path = prim.GetPath()
         settings = _usd_settings(prim, reference_time)
         if prim.IsA(UsdGeom.Mesh):
-            colliders.append(_usd_mesh_collider(prim, reference_time, settings))
+            colliders.append(_usd_mesh_collider(prim, reference_time, settings, frame, bindings.get(path), device))
         elif prim.IsA(UsdGeom.Cube):
-            colliders.append(_usd_cube_collider(prim, reference_time, settings))
+            colliders.append(_usd_cube_collider(prim, reference_time, settings, frame))
         elif prim.GetTypeName() in ("Sphere", "Capsule"):
-            colliders.append(_usd_round_collider(prim, reference_time, settings))
+            colliders.append(_usd_round_collider(prim, reference_time, settings, frame))
         else:
             raise ValueError(
                 f"collider {path}: prim type {prim.GetTypeName() or '(none)'!r} is not supported; "
                 "use a Mesh, Cube, Sphere or Capsule"
             )
     return colliders
+
+
+def collider_motion(stage, prims) -> list[dict]:
+    """Per collider prim: whether UsdSkel skins it and whether it moves (for ``inspect``)."""
+    from pxr import UsdGeom
+
+    bindings = find_skel_bindings(stage) if prims else {}
+    rows = []
+    for prim in prims:
+        binding = bindings.get(prim.GetPath())
+        moving = bool(xform_chain_sample_times(prim))
+        if prim.IsA(UsdGeom.Mesh):
+            moving = moving or UsdGeom.Mesh(prim).GetPointsAttr().ValueMightBeTimeVarying()
+        if binding is not None:
+            moving = moving or bool(skeleton_sample_times(binding.skeleton_query))
+        rows.append({"skinned": binding is not None, "animated": moving})
+    return rows

@@ -1,5 +1,10 @@
-"""Each skin's points per frame, in world space: time-sampled points or UsdSkel linear blend skinning
-run in a Warp kernel, and its rest (bind) pose.
+"""Each skin's points per frame: time-sampled points or UsdSkel linear blend skinning run in a Warp
+kernel, its rest (bind) pose, and the authored sample times of what moves it.
+
+Points are handed to the solver in a *solve frame*: world space translated to a point near the mesh
+(:class:`SolveFrame`).  The translation is folded into the float64 matrices before they become float32,
+so a character 1e5 units from the origin is solved with the precision it has at the origin, and a
+mesh carried rigidly by its parent gives the solver bit-identical input every frame.
 
 Matrices read from USD are row-vector (``p' = [p, 1] M``, translation in row 3), kept in float64."""
 
@@ -15,7 +20,7 @@ from ..core.validation import report_non_finite
 from ..errors import InputError
 from ..kernels import skinning
 from .schema import REST_POINTS_ATTR
-from .stage import format_time
+from .stage import format_time, snap_time
 
 
 @dataclass
@@ -56,7 +61,36 @@ def world_to_local(world_points: np.ndarray, local_to_world_matrix: np.ndarray) 
     return apply_row_transform(world_points, inverse).astype(np.float32)
 
 
+@dataclass(frozen=True)
+class SolveFrame:
+    """World space translated by ``anchor + offset`` (float64): solve = world - anchor - offset.
 
+    ``anchor`` is a translation read from USD as it is (the mesh's or the skeleton's), ``offset`` a
+    small vector to the middle of the mesh.  Kept apart, their difference to a transform's own
+    translation is exact, so a mesh carried by its parent gets the same matrix every frame."""
+
+    anchor: np.ndarray
+    offset: np.ndarray
+
+    @classmethod
+    def world(cls) -> "SolveFrame":
+        return cls(np.zeros(3), np.zeros(3))
+
+    def shift(self, translation: np.ndarray) -> np.ndarray:
+        """A transform's translation in this frame."""
+        return (np.asarray(translation, np.float64) - self.anchor) - self.offset
+
+    def into(self, matrix: np.ndarray) -> np.ndarray:
+        """A row-vector local-to-world matrix made local-to-solve."""
+        out = np.array(matrix, dtype=np.float64)
+        out[3, :3] = self.shift(out[3, :3])
+        return out
+
+    def from_world(self, points: np.ndarray) -> np.ndarray:
+        return (np.asarray(points, np.float64) - self.anchor) - self.offset
+
+    def to_world(self, points: np.ndarray) -> np.ndarray:
+        return np.asarray(points, np.float64) + self.offset + self.anchor
 
 
 class SkinSource:
@@ -89,10 +123,15 @@ class SkinSource:
         elif _world_transform_might_vary(prim):
             self.kind = "xform"
         else:
+            samples = self.mesh.GetPointsAttr().GetNumTimeSamples()
+            held = (f"its points have {'one time sample' if samples == 1 else f'{samples} time samples'} (held: "
+                    "the same at every frame)" if samples else "its points have no time samples")
             raise InputError(
-                f"prim {self.path}: its points have no time samples, it is not skinned (UsdSkel) and its "
-                "transform is not animated; there is no animation to deform"
+                f"prim {self.path}: {held}, it is not skinned (UsdSkel) and its transform is not animated; "
+                "there is no animation to deform"
             )
+        reference = np.asarray(points, np.float64)
+        self._local_centre = 0.5 * (reference.min(axis=0) + reference.max(axis=0))
 
     # --- topology -----------------------------------------------------------------------------
 
@@ -129,22 +168,37 @@ class SkinSource:
         blocks skinning, so the mesh's transform applies there even for skinned inputs)."""
         return local_to_world(self.prim, t)
 
-    def world_points(self, t: float) -> wp.array:
-        """World-space input points at ``t`` as a new ``wp.array(dtype=wp.vec3)`` on the device."""
+    def solve_frame(self, t: float) -> SolveFrame:
+        """The frame this skin's input at ``t`` is best solved in: anchored at the mesh's own
+        translation (the skeleton's, when skinned), offset to the middle of its points."""
         if self.kind == "skel":
-            return self._skin.skin(t)
+            return self._skin.solve_frame(t)
+        matrix = self.local_to_world(t)
+        return SolveFrame(matrix[3, :3].copy(), self._local_centre @ matrix[:3, :3])
+
+    def world_points(self, t: float, frame: SolveFrame | None = None) -> wp.array:
+        """Input points at ``t`` as a new ``wp.array(dtype=wp.vec3)`` on the device, in ``frame``
+        (world space when None)."""
+        frame = frame or SolveFrame.world()
+        if self.kind == "skel":
+            return self._skin.skin(t, frame)
         local = self.authored_points(t)
         out = wp.empty(self.num_points, dtype=wp.vec3, device=self.device)
         wp.launch(skinning.transform_points, dim=self.num_points,
                   inputs=[wp.array(local, dtype=wp.vec3, device=self.device),
-                          wp.mat44(self.local_to_world(t).T.astype(np.float32))],
+                          wp.mat44(frame.into(self.local_to_world(t)).T.astype(np.float32))],
                   outputs=[out], device=self.device)
         return out
+
+    def to_local(self, points: np.ndarray, t: float, frame: SolveFrame) -> np.ndarray:
+        """Points in ``frame`` -> the mesh's local space at ``t`` (float32, what the output writes)."""
+        return world_to_local(points, frame.into(self.local_to_world(t)))
 
     def input_local_points(self, t: float) -> np.ndarray:
         """The input's points at ``t`` in the mesh's local space (what the output shows unsolved)."""
         if self.kind == "skel":
-            return world_to_local(self._skin.skin(t).numpy(), self.local_to_world(t))
+            frame = self.solve_frame(t)
+            return self.to_local(self.world_points(t, frame).numpy(), t, frame)
         return self.authored_points(t)
 
     def authored_points(self, t: float) -> np.ndarray:
@@ -166,15 +220,18 @@ class SkinSource:
 
     # --- rest pose ----------------------------------------------------------------------------
 
-    def rest_points(self, rest_frame: float | None, first_time: float) -> tuple[np.ndarray, str]:
-        """World-space rest (bind) points and where they came from.
+    def rest_points(self, rest_frame: float | None, first_time: float,
+                    frame: SolveFrame | None = None) -> tuple[np.ndarray, str]:
+        """Rest (bind) points in ``frame`` (world space when None) and where they came from.
 
         Order: ``rest_frame`` (the input at that frame) if given; else the ``pyramid:restPoints``
         attribute (mesh-local, placed like the input at ``first_time``); else the UsdSkel bind pose
         (unskinned points through geomBindTransform and the skeleton's transform at ``first_time``);
         else the input at ``first_time``."""
+        frame = frame or SolveFrame.world()
         if rest_frame is not None:
-            return self.world_points(rest_frame).numpy().astype(np.float64), f"frame {format_time(rest_frame)} (--rest-frame)"
+            return (self.world_points(rest_frame, frame).numpy().astype(np.float64),
+                    f"frame {format_time(rest_frame)} (--rest-frame)")
         attr = self.prim.GetAttribute(REST_POINTS_ATTR)
         if attr and attr.HasValue():
             local = attr.Get(Usd.TimeCode(first_time))
@@ -183,16 +240,18 @@ class SkinSource:
                                  f"the mesh has {self.num_points}")
             local = np.asarray(local, np.float64)
             report_non_finite(local, f"prim {self.path}: {REST_POINTS_ATTR}")
-            return self._place_like_input(local, first_time), REST_POINTS_ATTR
+            return self._place_like_input(local, first_time, frame), REST_POINTS_ATTR
         if self.kind == "skel":
             local = self.authored_points(first_time)
-            return self._place_like_input(local, first_time), "UsdSkel bind pose"
-        return self.world_points(first_time).numpy().astype(np.float64), f"first frame ({format_time(first_time)})"
+            return self._place_like_input(local, first_time, frame), "UsdSkel bind pose"
+        return (self.world_points(first_time, frame).numpy().astype(np.float64),
+                f"first frame ({format_time(first_time)})")
 
-    def _place_like_input(self, local: np.ndarray, t: float) -> np.ndarray:
+    def _place_like_input(self, local: np.ndarray, t: float, frame: SolveFrame) -> np.ndarray:
         if self.kind == "skel":
-            return apply_row_transform(apply_row_transform(local, self._skin.geom_bind(t)), self._skin.skeleton_to_world(t))
-        return apply_row_transform(local, self.local_to_world(t))
+            return apply_row_transform(apply_row_transform(local, self._skin.geom_bind(t)),
+                                       frame.into(self._skin.skeleton_to_world(t)))
+        return apply_row_transform(local, frame.into(self.local_to_world(t)))
 
     # --- facts for inspect and the writer -----------------------------------------------------
 
@@ -200,15 +259,52 @@ class SkinSource:
     def skinned(self) -> bool:
         return self.kind == "skel"
 
-    def time_sample_range(self) -> tuple[float, float] | None:
-        """First and last authored sample of what animates this skin (for stages without a range)."""
+    def input_sample_times(self) -> np.ndarray:
+        """Authored sample times (snapped, increasing) of what moves this skin's input: its points,
+        and its skeleton's animation and placement (skinned) or the transforms above it."""
+        times = set(self.mesh.GetPointsAttr().GetTimeSamples())
         if self.kind == "skel":
-            times = self._skin.animation_times()
-        elif self.kind == "points":
-            times = self.mesh.GetPointsAttr().GetTimeSamples()
+            times.update(self._skin.sample_times())
         else:
-            times = UsdGeom.Xformable(self.prim).GetTimeSamples()
-        return (float(min(times)), float(max(times))) if times else None
+            times.update(xform_chain_sample_times(self.prim))
+        return np.array(sorted({snap_time(t) for t in times}), dtype=np.float64)
+
+    def time_sample_range(self) -> tuple[float, float] | None:
+        """First and last authored sample of what moves this skin (for stages without a range)."""
+        times = self.input_sample_times()
+        return (float(times[0]), float(times[-1])) if len(times) else None
+
+    def check_point_counts(self) -> None:
+        """Raise InputError naming the first time sample whose point count differs (``inspect``
+        reads every sample; ``deform`` finds it at that frame)."""
+        attr = self.mesh.GetPointsAttr()
+        for t in attr.GetTimeSamples():
+            value = attr.Get(t)
+            if value is None or len(value) != self.num_points:
+                self._checked_points(value, t)
+
+
+def xform_chain_sample_times(prim: Usd.Prim) -> set[float]:
+    """Authored sample times of the transform ops of ``prim`` and of its ancestors up to the first
+    ``!resetXformStack!`` (what its local-to-world depends on)."""
+    times: set[float] = set()
+    while prim and not prim.IsPseudoRoot():
+        xformable = UsdGeom.Xformable(prim)
+        if xformable:
+            times.update(xformable.GetTimeSamples())
+            if xformable.GetResetXformStack():
+                break
+        prim = prim.GetParent()
+    return times
+
+
+def skeleton_sample_times(skeleton_query: UsdSkel.SkeletonQuery) -> set[float]:
+    """Authored sample times of a skeleton's animation and of the transforms placing it."""
+    times = xform_chain_sample_times(skeleton_query.GetSkeleton().GetPrim())
+    anim = skeleton_query.GetAnimQuery()
+    if anim:
+        times.update(anim.GetJointTransformTimeSamples())
+    return times
 
 
 def _world_transform_might_vary(prim: Usd.Prim) -> bool:
@@ -255,6 +351,8 @@ class _LinearBlendSkinner:
         weights = np.asarray(weights, np.float32).reshape(skin.num_points, per_point)
         self._joint_indices = wp.array(indices, dtype=wp.int32, device=device)
         self._joint_weights = wp.array(weights, dtype=wp.float32, device=device)
+        used = np.unique(indices[weights != 0.0])
+        self._influencing = used if used.size else np.arange(1)
         self._rest_time_varying = skin.points_query.ValueMightBeTimeVarying()
         self._rest = None if self._rest_time_varying else self._upload_rest(t)
 
@@ -268,9 +366,25 @@ class _LinearBlendSkinner:
     def skeleton_to_world(self, t: float) -> np.ndarray:
         return local_to_world(self._skeleton_prim, t)
 
-    def animation_times(self) -> list[float]:
-        anim = self._skel_query.GetAnimQuery()
-        return list(anim.GetJointTransformTimeSamples()) if anim else []
+    def sample_times(self) -> set[float]:
+        return skeleton_sample_times(self._skel_query)
+
+    def _joint_matrices(self, t: float) -> np.ndarray:
+        """Per joint: geomBind x skinning transform, in skeleton space (float64, skel:joints order)."""
+        transforms = self._skinning_transforms(t)
+        if self._mapper is not None:
+            transforms = self._mapper.RemapTransforms(transforms, self._identity_targets)
+        return self.geom_bind(t) @ np.array(transforms, dtype=np.float64).reshape(-1, 4, 4)
+
+    def solve_frame(self, t: float) -> SolveFrame:
+        """Anchored at the skeleton's translation, offset to the mean of the influencing joints."""
+        skel_to_world = self.skeleton_to_world(t)
+        if self._linear:
+            joints = self._joint_matrices(t)[self._influencing]
+            offset = joints[:, 3, :3].mean(axis=0) @ skel_to_world[:3, :3]
+        else:
+            offset = np.zeros(3)
+        return SolveFrame(skel_to_world[3, :3].copy(), offset)
 
     def _skinning_transforms(self, t: float):
         transforms = self._skel_query.ComputeSkinningTransforms(Usd.TimeCode(t))
@@ -278,21 +392,18 @@ class _LinearBlendSkinner:
             raise InputError(f"skeleton {self._skeleton_prim.GetPath()}, frame {format_time(t)}: cannot compute skinning transforms")
         return transforms
 
-    def skin(self, t: float) -> wp.array:
+    def skin(self, t: float, frame: SolveFrame) -> wp.array:
+        """Skinned points at ``t`` in ``frame``."""
         source = self._skin_source
-        transforms = self._skinning_transforms(t)
-        skel_to_world = self.skeleton_to_world(t)
+        skel_to_solve = frame.into(self.skeleton_to_world(t))
         if not self._linear:
             points = source.authored_points(t)
             vt_points = Vt.Vec3fArray.FromNumpy(points)
-            if not self._query.ComputeSkinnedPoints(transforms, vt_points, Usd.TimeCode(t)):
+            if not self._query.ComputeSkinnedPoints(self._skinning_transforms(t), vt_points, Usd.TimeCode(t)):
                 raise InputError(f"prim {source.path}, frame {format_time(t)}: UsdSkel could not skin the points")
-            world = apply_row_transform(np.asarray(vt_points), skel_to_world)
-            return wp.array(world.astype(np.float32), dtype=wp.vec3, device=source.device)
-        if self._mapper is not None:
-            transforms = self._mapper.RemapTransforms(transforms, self._identity_targets)
-        joints = np.array(transforms, dtype=np.float64).reshape(-1, 4, 4)
-        chained = self.geom_bind(t) @ joints @ skel_to_world
+            solve = apply_row_transform(np.asarray(vt_points), skel_to_solve)
+            return wp.array(solve.astype(np.float32), dtype=wp.vec3, device=source.device)
+        chained = self._joint_matrices(t) @ skel_to_solve
         if not np.isfinite(chained).all():
             raise InputError(f"prim {source.path}, frame {format_time(t)}: the skinning transforms are not finite")
         matrices = wp.array(np.ascontiguousarray(chained.transpose(0, 2, 1)).astype(np.float32), dtype=wp.mat44,

@@ -12,10 +12,14 @@ import numpy as np
 from pxr import Sdf, Tf, Usd, UsdGeom, UsdUtils
 
 from ..errors import InputError
+from .composition import editability_problem, meshes_inside_instances, prims_inside_instances, prototype_problem
 from .schema import COLLIDER_ROLE, ROLE_ATTR, SKIN_ROLE
 
 # Times closer than this (in time codes) are the same frame: exporters write 1.0000000521 for 1.
 TIME_EPSILON = 1e-6
+# An authored sample this close to a grid time (or to another sample) is that time, not a sub-frame:
+# exporters accumulate drift (SoC-ElephantWithMonochord's frame 3021 is sampled at 3021.000158).
+SAMPLE_TOLERANCE = 1e-3
 
 
 def open_stage(path: str | os.PathLike) -> Usd.Stage:
@@ -113,18 +117,37 @@ def stage_frames(start: float, end: float) -> np.ndarray:
     return np.array(sorted(frames), dtype=np.float64)
 
 
-def output_times(grid: FrameGrid, start: float, end: float) -> tuple[np.ndarray, np.ndarray]:
+def output_times(grid: FrameGrid, start: float, end: float, input_samples=(),
+                 solve_input_samples: bool = True) -> tuple[np.ndarray, np.ndarray]:
     """All times the delta layer writes, increasing, and a mask of those that are solved.
 
-    The strongest layer with any time sample for an attribute supplies all of them (usd.md §2.1), so
-    a partial solved range would hide the input's animation elsewhere: stage frames outside the
-    solved range get the input's own points."""
+    Solved: the grid, plus (``solve_input_samples``) the input's authored sample times inside the
+    grid's span (sub-frame samples for motion blur).  The strongest layer with any time sample for an
+    attribute supplies all of them (usd.md §2.1), so everywhere else the input's own points are
+    written: at the stage's whole frames and at the input's sample times outside the solved span
+    (those outside the stage range too), so that nothing the input shows there is hidden."""
+    samples = np.asarray(input_samples, np.float64)
+    first, last = grid.times[0] - SAMPLE_TOLERANCE, grid.times[-1] + SAMPLE_TOLERANCE
+    inside = (samples >= first) & (samples <= last)
+    solved = _merge(grid.times, samples[inside]) if solve_input_samples else grid.times
     frames = stage_frames(start, end)
-    outside = frames[(frames < grid.times[0] - TIME_EPSILON) | (frames > grid.times[-1] + TIME_EPSILON)]
-    times = np.concatenate([outside, grid.times])
-    solved = np.concatenate([np.zeros(len(outside), bool), np.ones(len(grid.times), bool)])
+    kept = _merge(frames[(frames < first) | (frames > last)], samples[~inside])
+    times = np.concatenate([kept, solved])
+    mask = np.concatenate([np.zeros(len(kept), bool), np.ones(len(solved), bool)])
     order = np.argsort(times, kind="stable")
-    return times[order], solved[order]
+    return times[order], mask[order]
+
+
+def _merge(times: np.ndarray, samples: np.ndarray) -> np.ndarray:
+    """``times`` plus those ``samples`` farther than SAMPLE_TOLERANCE from every time already kept
+    (``times`` win: a drifting sample of a whole frame is that frame), increasing."""
+    kept = sorted(float(t) for t in times)
+    for sample in np.sort(np.asarray(samples, np.float64)):
+        index = np.searchsorted(kept, sample)
+        neighbours = kept[max(index - 1, 0):index + 1]
+        if all(abs(sample - t) > SAMPLE_TOLERANCE for t in neighbours):
+            kept.insert(int(index), float(sample))
+    return np.array(kept, dtype=np.float64)
 
 
 def format_time(t: float) -> str:
@@ -136,17 +159,19 @@ def mesh_paths(stage: Usd.Stage) -> list[str]:
     return [str(p.GetPath()) for p in stage.Traverse() if p.IsA(UsdGeom.Mesh)]
 
 
+def _has_role(prim: Usd.Prim, role: str) -> bool:
+    attr = prim.GetAttribute(ROLE_ATTR)
+    return bool(attr and attr.HasValue() and str(attr.Get()) == role)
+
+
 def prims_with_role(stage: Usd.Stage, role: str) -> list[Usd.Prim]:
-    found = []
-    for prim in stage.Traverse():
-        attr = prim.GetAttribute(ROLE_ATTR)
-        if attr and attr.HasValue() and str(attr.Get()) == role:
-            found.append(prim)
-    return found
+    return [prim for prim in stage.Traverse() if _has_role(prim, role)]
 
 
 def select_skin_prims(stage: Usd.Stage, paths=()) -> list[Usd.Prim]:
-    """The meshes to deform: ``paths`` (``--mesh``), else prims with ``pyramid:role = "skin"``."""
+    """The meshes to deform: ``paths`` (``--mesh``), else prims with ``pyramid:role = "skin"``.
+
+    Meshes inside instances (instance proxies, prototypes) are refused: no layer can override them."""
     if paths:
         prims = [_prim_at(stage, p, "--mesh") for p in paths]
     else:
@@ -154,24 +179,43 @@ def select_skin_prims(stage: Usd.Stage, paths=()) -> list[Usd.Prim]:
     for prim in prims:
         if not prim.IsA(UsdGeom.Mesh):
             raise InputError(f"prim {prim.GetPath()} is a {prim.GetTypeName() or 'typeless prim'}, not a Mesh; only meshes deform")
-        if prim.IsInstanceProxy():
-            raise InputError(f"prim {prim.GetPath()} is inside an instance, where overrides do not apply; "
-                             "make its instance editable (instanceable = false)")
+        problem = editability_problem(prim)
+        if problem:
+            raise InputError(problem)
     if not prims:
-        candidates = mesh_paths(stage)
-        listing = "\n  ".join(candidates) if candidates else "(the stage has no Mesh prim)"
-        raise InputError(
-            f"no mesh selected: pass --mesh PRIM or author {ROLE_ATTR} = \"{SKIN_ROLE}\" on a mesh; "
-            f"meshes in the stage:\n  {listing}"
-        )
+        raise InputError(_nothing_selected(stage))
     _reject_duplicates(prims, "--mesh")
     return prims
 
 
+def _nothing_selected(stage: Usd.Stage) -> str:
+    """The error for a stage where nothing is selected: its meshes, and those inside instances
+    (the plain traversal does not enter instances)."""
+    candidates = mesh_paths(stage)
+    instanced = meshes_inside_instances(stage)
+    roles = [str(p.GetPath()) for p in prims_inside_instances(stage, lambda p: _has_role(p, SKIN_ROLE))]
+    lines = candidates + [f"{path} (inside an instance)" for path in instanced]
+    listing = "\n  ".join(lines) if lines else "(the stage has no Mesh prim)"
+    message = (f"no mesh selected: pass --mesh PRIM or author {ROLE_ATTR} = \"{SKIN_ROLE}\" on a mesh; "
+               f"meshes in the stage:\n  {listing}")
+    if instanced:
+        message += ("\nmeshes inside instances cannot be overridden: make their instance editable "
+                    "(instanceable = false)")
+    if roles:
+        message += f"; {ROLE_ATTR} = \"{SKIN_ROLE}\" is authored inside instances on {', '.join(roles)}"
+    return message
+
+
 def select_collider_prims(stage: Usd.Stage, paths=()) -> list[Usd.Prim]:
     """The colliders: ``paths`` (``--collider``), else prims with ``pyramid:role = "collider"``.
-    Their type is checked by the collision pipeline (Mesh, Sphere and Capsule are supported)."""
+    Their type is checked by the collision pipeline (Mesh, Sphere and Capsule are supported).
+    A collider is only read, so one inside an instance is fine; a prototype path is not (it has
+    no place in the scene)."""
     prims = [_prim_at(stage, p, "--collider") for p in paths] if paths else prims_with_role(stage, COLLIDER_ROLE)
+    for prim in prims:
+        if prim.IsInPrototype() or prim.IsPrototype():
+            raise InputError(f"--collider: {prototype_problem(prim)}, which has no place in the scene; "
+                             "select the collider by its path in an instance")
     _reject_duplicates(prims, "--collider")
     return prims
 

@@ -13,30 +13,49 @@ from pathlib import Path
 import numpy as np
 from pxr import Sdf, Usd, UsdGeom, UsdSkel, UsdUtils, Vt
 
+from ..errors import InputError
+from .composition import delta_spec_path, spec_path_of_ancestor
 from .reader import SkinSource
 from .stage import StageMetrics
 
 
+#: Authored attributes that no longer match deformed points; blocked with the input's own type.
+STALE_ATTRIBUTES = ("normals", "primvars:normals", "accelerations")
+
+
 @dataclass
 class MeshOutput:
-    """What the delta layer overrides on one mesh."""
+    """What the delta layer overrides on one mesh, and where (``spec_path``: the composed path with
+    the variant selections its opinions live in, see :func:`delta_spec_path`)."""
 
     path: Sdf.Path
     skinned: bool
-    stale_attributes: tuple[str, ...] = ()  # authored attributes that no longer match (blocked)
+    spec_path: Sdf.Path | None = None
+    stale_attributes: tuple[tuple[str, Sdf.ValueTypeName], ...] = ()  # (name, the input's type), blocked
+    stale_extents_hints: tuple[Sdf.Path, ...] = ()  # spec paths of ancestors whose extentsHint is blocked
+
+    def __post_init__(self) -> None:
+        if self.spec_path is None:
+            self.spec_path = self.path
 
     @classmethod
     def for_skin(cls, skin: SkinSource) -> "MeshOutput":
         stale = []
-        for name in ("normals", "primvars:normals", "accelerations"):
+        for name in STALE_ATTRIBUTES:
             attr = skin.prim.GetAttribute(name)
             if attr and attr.HasAuthoredValue():
-                stale.append(name)
-        return cls(path=skin.path, skinned=skin.skinned, stale_attributes=tuple(stale))
-
-
-_STALE_TYPES = {"normals": Sdf.ValueTypeNames.Normal3fArray, "primvars:normals": Sdf.ValueTypeNames.Normal3fArray,
-                "accelerations": Sdf.ValueTypeNames.Vector3fArray}
+                stale.append((name, attr.GetTypeName()))
+        spec_path = delta_spec_path(skin.prim)
+        # A model's extentsHint bounds its geometry as the input has it; deformed points may leave it.
+        hints = []
+        ancestor = skin.prim.GetParent()
+        while ancestor and not ancestor.IsPseudoRoot():
+            hint = UsdGeom.ModelAPI(ancestor).GetExtentsHintAttr()
+            if hint and hint.HasAuthoredValue():
+                hints.append(spec_path_of_ancestor(spec_path, ancestor.GetPath()))
+            ancestor = ancestor.GetParent()
+        return cls(path=skin.path, skinned=skin.skinned, spec_path=spec_path, stale_attributes=tuple(stale),
+                   stale_extents_hints=tuple(hints))
 
 
 class DeltaLayerWriter:
@@ -51,8 +70,10 @@ class DeltaLayerWriter:
 
     def __init__(self, output_path, input_path, input_stage: Usd.Stage, metrics: StageMetrics,
                  meshes: list[MeshOutput], save_every: int = 25):
-        self.output_path = Path(output_path).resolve()
-        self.input_path = Path(input_path).resolve()
+        # Absolute but not resolved: through a symlinked folder, USD anchors the preview's sublayer
+        # paths at the folder as given, so the relative paths are computed from it too.
+        self.output_path = Path(os.path.abspath(output_path))
+        self.input_path = Path(os.path.abspath(input_path))
         self.preview_path = preview_path_for(self.output_path)
         self._metrics = metrics
         self._save_every = max(1, int(save_every))
@@ -60,17 +81,21 @@ class DeltaLayerWriter:
         self._layer = Sdf.Layer.CreateNew(str(self._tmp_path))
         if self._layer is None:
             raise OSError(f"cannot create {self._tmp_path}")
+        self._input_identifier = input_stage.GetRootLayer().identifier
         self._copy_metadata(input_stage.GetRootLayer(), self._layer, default_prim=meshes[0].path)
         self._attrs = {}
         self._history: dict[Sdf.Path, list[tuple[float, np.ndarray]]] = {}
         for mesh in meshes:
             self._attrs[mesh.path] = self._author_mesh(mesh)
             self._history[mesh.path] = []
+        self._meshes = list(meshes)
         self._frames_since_save = 0
         self.times: list[float] = []
 
     def _copy_metadata(self, source: Sdf.Layer, target: Sdf.Layer, default_prim: Sdf.Path) -> None:
-        UsdUtils.CopyLayerMetadata(source, target)
+        # Not the input's sublayers (CopyLayerMetadata copies them unless told): the preview would list
+        # them above the delta, and the input's opinions would hide the deformation.
+        UsdUtils.CopyLayerMetadata(source, target, skipSublayers=True)
         # Author the effective values even where the input relied on fallbacks, so the output's
         # root layer is complete (validators flag missing metrics).
         target.pseudoRoot.SetInfo("upAxis", self._metrics.up_axis)
@@ -80,19 +105,46 @@ class DeltaLayerWriter:
             target.defaultPrim = default_prim.GetPrefixes()[0].name
 
     def _author_mesh(self, mesh: MeshOutput) -> dict[str, Sdf.AttributeSpec]:
-        spec = Sdf.CreatePrimInLayer(self._layer, mesh.path)
+        spec = Sdf.CreatePrimInLayer(self._layer, mesh.spec_path)
         attrs = {
             "points": Sdf.AttributeSpec(spec, "points", Sdf.ValueTypeNames.Point3fArray),
             "extent": Sdf.AttributeSpec(spec, "extent", Sdf.ValueTypeNames.Float3Array),
             "velocities": Sdf.AttributeSpec(spec, "velocities", Sdf.ValueTypeNames.Vector3fArray),
         }
-        for name in mesh.stale_attributes:
-            Sdf.AttributeSpec(spec, name, _STALE_TYPES[name]).default = Sdf.ValueBlock()
+        for name, type_name in mesh.stale_attributes:
+            Sdf.AttributeSpec(spec, name, type_name).default = Sdf.ValueBlock()
+        for path in mesh.stale_extents_hints:
+            model = Sdf.CreatePrimInLayer(self._layer, path)
+            if UsdGeom.Tokens.extentsHint not in model.attributes:
+                hint = Sdf.AttributeSpec(model, UsdGeom.Tokens.extentsHint, Sdf.ValueTypeNames.Float3Array)
+                hint.default = Sdf.ValueBlock()
         if mesh.skinned:
             # An explicit empty target list also overrides a binding inherited from an ancestor.
             relationship = Sdf.RelationshipSpec(spec, UsdSkel.Tokens.skelSkeleton, custom=False)
             relationship.targetPathList.ClearEditsAndMakeExplicit()
         return attrs
+
+    def _check_overrides_win(self, t: float) -> None:
+        """The delta's points must be what the preview composes.  An input opinion stronger than the
+        delta (a local opinion above the variant that defines the mesh, say) would silently win."""
+        probe = Sdf.Layer.CreateAnonymous("override_probe.usda")
+        probe.subLayerPaths.append(self._layer.identifier)
+        probe.subLayerPaths.append(self._input_identifier)
+        # Composed as the preview composes it, masked to the deformed meshes (cheap on a big shot).
+        stage = Usd.Stage.OpenMasked(probe, Usd.StagePopulationMask([mesh.path for mesh in self._meshes]))
+        for mesh in self._meshes:
+            attr = stage.GetPrimAtPath(mesh.path).GetAttribute("points")
+            stack = attr.GetPropertyStack(Usd.TimeCode(t)) if attr else []
+            valued = [spec for spec in stack if spec.HasDefaultValue() or spec.layer.GetNumTimeSamplesForPath(spec.path)]
+            if valued and valued[0].layer == self._layer:
+                continue
+            stronger = valued[0] if valued else None
+            where = f" in {stronger.layer.identifier} at {stronger.path}" if stronger else ""
+            raise InputError(
+                f"prim {mesh.path}: the input has an opinion on points{where} that is stronger than the delta "
+                f"layer's over at {mesh.spec_path}, so the deformation would not show; move that opinion into "
+                "the variant or reference that defines the mesh"
+            )
 
     def write(self, path: Sdf.Path, t: float, local_points: np.ndarray) -> None:
         """Author ``local_points`` (N,3, mesh-local) for mesh ``path`` at time ``t``; times must
@@ -115,6 +167,8 @@ class DeltaLayerWriter:
     def end_frame(self, t: float) -> None:
         """Call after every mesh of frame ``t`` is written; saves periodically."""
         self.times.append(float(t))
+        if len(self.times) == 1:
+            self._check_overrides_win(float(t))
         self._frames_since_save += 1
         if self._frames_since_save >= self._save_every:
             self._layer.Save()
@@ -153,7 +207,7 @@ class DeltaLayerWriter:
 
     def _build_preview(self) -> Sdf.Layer:
         preview = Sdf.Layer.CreateAnonymous("preview.usda")
-        UsdUtils.CopyLayerMetadata(self._layer, preview)
+        UsdUtils.CopyLayerMetadata(self._layer, preview, skipSublayers=True)
         folder = self.preview_path.parent
         preview.subLayerPaths.append(_relative_asset_path(self.output_path, folder))
         preview.subLayerPaths.append(_relative_asset_path(self.input_path, folder))

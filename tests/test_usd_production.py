@@ -1,0 +1,418 @@
+"""USD as productions write it (issue 12): skinned colliders, instance prototypes, variants,
+sub-frame samples, far from the origin, a continuous rollback fallback, and the smaller cases
+(ancestor-only animation, extentsHint, float3[] normals, symlinked output folders, point counts
+changing over time, held points).  Every stage is built in pxr; references come from USD itself."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from pxr import Gf, Sdf, Usd, UsdGeom, UsdSkel, UsdUtils, Vt
+
+import usd_production_scenes as scenes12
+from pyramid_warp import scenes
+from pyramid_warp.app.frame_loop import DeformOptions, deform
+from pyramid_warp.app.inspect import format_inspect, inspect
+from pyramid_warp.app.report import report_summary_lines
+from pyramid_warp.cli import main
+from pyramid_warp.collision import DEFAULT_THICKNESS_FRACTION
+from pyramid_warp.errors import InputError
+from pyramid_warp.usd.colliders import read_colliders
+from pyramid_warp.usd.stage import (
+    make_frame_grid,
+    open_stage,
+    output_times,
+    select_collider_prims,
+    select_skin_prims,
+)
+from usd_test_helpers import composed_world_points, diagonal, validation_errors, write_sheet_stage
+
+
+def run(scene, out, **kwargs):
+    return deform(DeformOptions(input=scene, output=out, device="cpu", **kwargs))
+
+
+def assert_outputs_validate(report):
+    assert validation_errors(Usd.Stage.Open(report["output"])) == []
+    assert validation_errors(Usd.Stage.Open(report["preview"])) == []
+
+
+def local_points(stage, path, t):
+    return np.asarray(UsdGeom.Mesh(stage.GetPrimAtPath(path)).GetPointsAttr().Get(t), np.float64)
+
+
+def assert_float32_round_off(written, expected, ulps=2):
+    """Equal up to ``ulps`` units in the last place of float32 at the points' magnitude."""
+    tolerance = ulps * float(np.spacing(np.float32(np.abs(expected).max())))
+    assert np.abs(np.asarray(written) - np.asarray(expected)).max() <= tolerance
+
+
+# ------------------------------------------------------------------------------------------------
+# 1. Skinned colliders
+
+
+def test_skinned_collider_is_read_skinned_through_the_skeleton_transform(tmp_path):
+    stage = Usd.Stage.Open(str(scenes12.write_skinned_collider_scene(tmp_path / "hand.usda")))
+    (hand,) = read_colliders(stage, ["/World/Rig/Hand"], reference_time=1.0)
+    for t in (1.0, 3.5, 6.0):
+        expected = composed_world_points(stage, "/World/Rig/Hand", t)  # UsdSkel's own skinning
+        assert np.abs(hand.points_at(t) - expected).max() <= 1e-6
+    assert hand.points_at(6.0)[:, 1].min() == pytest.approx(-0.7, abs=1e-6)  # not the bind pose (4.5)
+    info = inspect(stage.GetRootLayer().realPath)
+    (row,) = info["colliders"]
+    assert row["skinned"] and row["animated"]
+    assert "skinned (UsdSkel), animated" in format_inspect(info)
+
+
+def _box_signed_distance(points, corners):
+    """Exact signed distance to the axis-aligned box spanned by ``corners`` (negative inside)."""
+    lower, upper = corners.min(axis=0), corners.max(axis=0)
+    outside = np.linalg.norm(np.maximum(np.maximum(lower - points, points - upper), 0.0), axis=1)
+    inside = np.minimum(points - lower, upper - points).min(axis=1)
+    return np.where(inside > 0.0, -inside, outside)
+
+
+def test_skinned_collider_pushes_the_skin_and_the_report_agrees(tmp_path):
+    scene = scenes12.write_skinned_collider_scene(tmp_path / "hand.usda")
+    report = run(scene, tmp_path / "out.usdc")
+    source, preview = Usd.Stage.Open(str(scene)), Usd.Stage.Open(report["preview"])
+    thickness = DEFAULT_THICKNESS_FRACTION * diagonal(composed_world_points(source, "/World/Rig/Hand", 1.0))
+    deepest_input = 0.0
+    for row in report["per_frame"]:
+        t = row["time"]
+        hand = composed_world_points(source, "/World/Rig/Hand", t)  # UsdSkel's skinning: a moved box
+        assert np.allclose(np.sort(np.unique(hand[:, 0])), [-0.5, 0.5])
+        skin_in = composed_world_points(source, "/World/Sheet", t)
+        skin_out = composed_world_points(preview, "/World/Sheet", t)
+        deepest_input = max(deepest_input, float(-_box_signed_distance(skin_in, hand).min()))
+        distance = _box_signed_distance(skin_out, hand)
+        assert distance.min() >= 0.0, t  # no vertex inside the skinned hand
+        measured = max(0.0, float((thickness - distance).max()))  # intrusion into the contact offset
+        reported = row["meshes"]["/World/Sheet"]["collisions"]["max_penetration"]
+        assert reported == pytest.approx(measured, abs=1e-5 * diagonal(skin_in)), t
+    assert deepest_input > 0.25  # the input skin really goes deep into the hand
+    assert sum(r["meshes"]["/World/Sheet"]["collisions"]["pass1_resolved"] for r in report["per_frame"]) > 0
+    assert_outputs_validate(report)
+
+
+# ------------------------------------------------------------------------------------------------
+# 2. Instances and prototypes
+
+
+def test_prototype_paths_are_refused_and_role_search_sees_into_instances(tmp_path):
+    scene = scenes12.write_instanced_scene(tmp_path / "instanced.usda")
+    stage = open_stage(scene)
+    prototype = str(stage.GetPrototypes()[0].GetPath())
+    with pytest.raises(InputError, match=rf"prim {prototype}/Sheet is inside the instance prototype {prototype}"):
+        select_skin_prims(stage, [f"{prototype}/Sheet"])
+    with pytest.raises(InputError, match="instance prototype"):
+        select_collider_prims(stage, [f"{prototype}/Sheet"])
+    with pytest.raises(InputError) as error:
+        select_skin_prims(stage)
+    message = str(error.value)
+    assert "the stage has no Mesh prim" not in message
+    assert "/World/A/Sheet" in message and "/World/B/Sheet" in message and "instanceable = false" in message
+    out = tmp_path / "out.usdc"
+    assert main(["deform", str(scene), "-o", str(out), "--mesh", f"{prototype}/Sheet", "--quiet", "--device", "cpu"]) == 2
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["instanced.usda"]
+
+
+# ------------------------------------------------------------------------------------------------
+# 3. Variants
+
+
+def test_overs_live_inside_the_selected_variant_and_switching_shows_the_other_variant(tmp_path):
+    scene = scenes12.write_variant_scene(tmp_path / "lod.usda")
+    report = run(scene, tmp_path / "out.usdc")
+    delta = Sdf.Layer.FindOrOpen(report["output"])
+    assert delta.GetPrimAtPath("/Char{lod=high}Body") is not None
+    assert delta.GetPrimAtPath("/Char/Body") is None  # nothing outside the variant
+    assert not any("look" in str(p) for p in delta.GetPrimAtPath("/Char").variantSets.keys())
+    source = Usd.Stage.Open(str(scene))
+    preview = Usd.Stage.Open(report["preview"])
+    high_in = composed_world_points(source, "/Char/Body", 3)
+    high_out = composed_world_points(preview, "/Char/Body", 3)
+    assert high_out.shape == (110, 3) and np.abs(high_out - high_in).max() > 1e-4  # deformed
+    assert_outputs_validate(report)
+    # An unrelated variant set may switch without losing the deformation.
+    preview.GetPrimAtPath("/Char").GetVariantSet("look").SetVariantSelection("fancy")
+    assert np.array_equal(composed_world_points(preview, "/Char/Body", 3), high_out)
+    # Switching lod on the preview shows the low mesh as the input has it.
+    for stage in (source, preview):
+        stage.GetPrimAtPath("/Char").GetVariantSet("lod").SetVariantSelection("low")
+    for t in (1, 2.5, 4):
+        low_out = composed_world_points(preview, "/Char/Body", t)
+        assert low_out.shape == (42, 3)
+        assert np.array_equal(low_out, composed_world_points(source, "/Char/Body", t))
+    assert validation_errors(preview) == []
+
+
+def test_an_input_opinion_stronger_than_the_variant_is_refused(tmp_path):
+    scene = scenes12.write_variant_scene(tmp_path / "lod.usda")
+    stage = Usd.Stage.Open(str(scene))
+    # A local opinion on the body's points outside the variant beats anything inside a variant.
+    points = stage.GetPrimAtPath("/Char/Body").GetAttribute("points")
+    for t, value in [(t, points.Get(t)) for t in (1, 4)]:
+        points.Set(value, t)
+    stage.Save()
+    with pytest.raises(InputError, match=r"/Char/Body.*stronger"):
+        run(scene, tmp_path / "out.usdc")
+    assert not (tmp_path / "out.usdc").exists()
+
+
+# ------------------------------------------------------------------------------------------------
+# 4. Sub-frames
+
+
+def test_quarter_frame_samples_are_solved_by_default(tmp_path):
+    scene = scenes12.write_subframe_scene(tmp_path / "blur.usda")
+    report = run(scene, tmp_path / "out.usdc", settings={"iterations": 0})
+    quarters = [1 + 0.25 * k for k in range(29)]
+    assert [row["time"] for row in report["per_frame"]] == quarters
+    delta = Sdf.Layer.FindOrOpen(report["output"])
+    assert list(delta.ListTimeSamplesForPath("/World/Sheet.points")) == quarters
+    source, preview = Usd.Stage.Open(str(scene)), Usd.Stage.Open(report["preview"])
+    for t in (4.75, 5.25, 7.5):
+        assert_float32_round_off(local_points(preview, "/World/Sheet", t), local_points(source, "/World/Sheet", t))
+    assert_outputs_validate(report)
+
+
+def test_input_samples_are_kept_outside_a_sub_frame_range(tmp_path):
+    scene = scenes12.write_subframe_scene(tmp_path / "blur.usda")
+    report = run(scene, tmp_path / "out.usdc", frames="4:6x0.5")
+    assert [row["time"] for row in report["per_frame"]] == [4, 4.5, 5, 5.5, 6]  # the grid as given
+    source, preview = Usd.Stage.Open(str(scene)), Usd.Stage.Open(report["preview"])
+    delta = Sdf.Layer.FindOrOpen(report["output"])
+    kept = [1 + 0.25 * k for k in range(12)] + [6.25 + 0.25 * k for k in range(8)]
+    assert list(delta.ListTimeSamplesForPath("/World/Sheet.points")) == sorted(kept + [4, 4.5, 5, 5.5, 6])
+    for t in (1.25, 2.5, 3.75, 6.25, 7.75, 8.0):  # not solved: the input's own samples
+        assert np.array_equal(local_points(preview, "/World/Sheet", t), local_points(source, "/World/Sheet", t)), t
+    assert np.abs(local_points(preview, "/World/Sheet", 5.0) - local_points(source, "/World/Sheet", 5.0)).max() > 1e-4
+    assert_outputs_validate(report)
+    # Asked for, the input's samples inside the range are solved too.
+    with_samples = run(scene, tmp_path / "samples.usdc", frames="4:6x0.5", input_samples=True)
+    assert [row["time"] for row in with_samples["per_frame"]] == [4 + 0.25 * k for k in range(9)]
+
+
+def test_drifting_sample_times_are_whole_frames_and_real_sub_frames_are_not():
+    grid = make_frame_grid(None, 0, 3024)
+    drifting = [f * (1.0 + 5.2e-8) for f in range(1, 3024)]  # SoC-ElephantWithMonochord's sample times
+    times, solved = output_times(grid, 0, 3024, drifting)
+    assert times.tolist() == list(map(float, range(3025))) and solved.all()
+    times, solved = output_times(make_frame_grid(None, 1, 3), 1, 3, [1.0, 1.25, 2.0, 2.0004, 2.75, 3.0, 3.5])
+    assert times.tolist() == [1, 1.25, 2, 2.75, 3, 3.5] and solved.tolist() == [True] * 5 + [False]
+
+
+def test_skeleton_animation_sub_frames_are_solved(tmp_path):
+    scene = scenes.write_arm_scene(tmp_path / "arm.usda", frames=6, rings=7, segments=8)
+    wrapper = Sdf.Layer.CreateNew(str(tmp_path / "blur.usda"))
+    UsdUtils.CopyLayerMetadata(Sdf.Layer.FindOrOpen(str(scene)), wrapper, skipSublayers=True)
+    wrapper.subLayerPaths.append("arm.usda")
+    stage = Usd.Stage.Open(wrapper)
+    rotations = UsdSkel.Animation(stage.GetPrimAtPath("/Arm/Skeleton/Anim")).GetRotationsAttr()
+    samples = {t: rotations.Get(t) for t in rotations.GetTimeSamples()}
+    twist = Gf.Quatf(Gf.Rotation(Gf.Vec3d(0, 0, 1), 70.0).GetQuat())
+    samples[4.75] = Vt.QuatfArray([samples[4.0][0], twist, samples[4.0][2]])  # a sub-frame pose
+    for t, value in samples.items():
+        rotations.Set(value, t)
+    wrapper.Save()
+    report = run(wrapper.realPath, tmp_path / "out.usdc", settings={"iterations": 0})
+    assert 4.75 in [row["time"] for row in report["per_frame"]]
+    # The input's root layer has sublayers of its own: they stay below the delta.
+    assert list(Sdf.Layer.FindOrOpen(report["preview"]).subLayerPaths) == ["out.usdc", "blur.usda"]
+    assert list(Sdf.Layer.FindOrOpen(report["output"]).subLayerPaths) == []
+    preview = Usd.Stage.Open(report["preview"])
+    expected = composed_world_points(Usd.Stage.Open(wrapper.realPath), "/Arm/Body", 4.75)
+    assert np.abs(composed_world_points(preview, "/Arm/Body", 4.75) - expected).max() <= 1e-5 * diagonal(expected)
+
+
+# ------------------------------------------------------------------------------------------------
+# 5. Far from the origin
+
+
+def test_time_sampled_points_far_from_the_origin_round_trip_exactly(tmp_path):
+    scene = scenes12.write_far_sheet_scene(tmp_path / "far.usda", origin=(1.0e5, 300.0, -45000.0))
+    report = run(scene, tmp_path / "out.usdc", settings={"iterations": 0})
+    source, preview = Usd.Stage.Open(str(scene)), Usd.Stage.Open(report["preview"])
+    for t in range(1, 6):
+        assert_float32_round_off(local_points(preview, "/World/Far/Sheet", t), local_points(source, "/World/Far/Sheet", t))
+        world = composed_world_points(source, "/World/Far/Sheet", t)  # float64 through the far parent
+        # ... and as a viewer composes it: off by the round-off of the small local points, not of 1e5
+        local_scale = np.abs(local_points(source, "/World/Far/Sheet", t)).max()
+        assert np.abs(composed_world_points(preview, "/World/Far/Sheet", t) - world).max() <= 2 * np.spacing(np.float32(local_scale))
+    assert_outputs_validate(report)
+
+
+def test_skinned_character_far_from_the_origin_is_exact_to_float32(tmp_path):
+    arm = scenes.write_arm_scene(tmp_path / "arm.usda", frames=4, rings=7, segments=8)
+    scene = scenes12.move_far(arm, origin=(1.0e5, 300.0, -1.0e5))
+    report = run(scene, tmp_path / "out.usdc", settings={"iterations": 0})
+    source, preview = Usd.Stage.Open(str(scene)), Usd.Stage.Open(report["preview"])
+    for t in range(1, 5):
+        world = composed_world_points(source, "/Arm/Body", t)  # UsdSkel, then the transforms in float64
+        mesh_to_world = np.array(UsdGeom.Xformable(source.GetPrimAtPath("/Arm/Body")).ComputeLocalToWorldTransform(t))
+        expected_local = (world - mesh_to_world[3, :3]) @ np.linalg.inv(mesh_to_world[:3, :3])
+        written = local_points(preview, "/Arm/Body", t)
+        # float32 round-off of the written (mesh-local) points, not of coordinates at 1e5
+        assert np.abs(written - expected_local).max() <= 2e-6 * diagonal(expected_local), t
+    assert_outputs_validate(report)
+
+
+def test_a_static_mesh_under_a_translating_parent_stays_rigid_far_away(tmp_path):
+    scene = scenes12.write_far_sheet_scene(tmp_path / "ride.usda", origin=(1.0e5, 300.0, -45000.0),
+                                           travel=(731.25, 0.5, -912.125), animate_points=False)
+    report = run(scene, tmp_path / "out.usdc")
+    delta = Sdf.Layer.FindOrOpen(report["output"])
+    frames = [np.asarray(delta.QueryTimeSample("/World/Far/Sheet.points", float(t))) for t in range(1, 6)]
+    velocities = [np.asarray(delta.QueryTimeSample("/World/Far/Sheet.velocities", float(t))) for t in range(1, 6)]
+    assert all(np.array_equal(frames[0], f) for f in frames[1:])  # no jitter at all
+    assert all(not v.any() for v in velocities)  # exactly zero
+
+
+# ------------------------------------------------------------------------------------------------
+# 6. A rollback frame does not pop
+
+
+def _frame_jumps(stage_in, stage_out, path, times):
+    jumps_in, jumps_out = [], []
+    for a, b in zip(times[:-1], times[1:]):
+        jumps_in.append(np.linalg.norm(composed_world_points(stage_in, path, b) - composed_world_points(stage_in, path, a), axis=1).max())
+        jumps_out.append(np.linalg.norm(composed_world_points(stage_out, path, b) - composed_world_points(stage_out, path, a), axis=1).max())
+    return np.array(jumps_in), np.array(jumps_out)
+
+
+def test_a_frame_whose_solve_gave_up_is_re_solved_continuously(tmp_path, monkeypatch):
+    """The safeguard stopping at its checkpoint (the input) on frame 12, as in the issue: that frame
+    is re-solved with a safer setting, so the animation does not jump there."""
+    import pyramid_warp as pw
+
+    scene = scenes.write_arm_scene(tmp_path / "arm.usda", rings=9, segments=8)
+    real_solve = pw.Deformer.solve
+    calls = []
+
+    def gives_up_on_the_fourth_solve(self, input_points, **kwargs):
+        calls.append(self)
+        out = real_solve(self, input_points, **kwargs)
+        if len(calls) == 4:  # frame 12: stopped at the start, as after the last allowed rollback
+            self.stats.rollbacks = 10
+            host = input_points.numpy() if hasattr(input_points, "numpy") else input_points
+            return np.asarray(host, np.float64)
+        return out
+
+    monkeypatch.setattr(pw.Deformer, "solve", gives_up_on_the_fourth_solve)
+    report = run(scene, tmp_path / "out.usdc", frames="9:14", settings={"iterations": 30})
+    row = report["per_frame"][3]
+    assert row["time"] == 12.0 and row["meshes"]["/Arm/Body"]["fallback"].startswith("re-solved")
+    assert any("rolled back" in w and "re-solved" in w for w in row["warnings"])
+    lines = report_summary_lines(report)
+    assert any("frame 12" in line and "rolled back 10 time(s); re-solved" in line for line in lines)
+    source, preview = Usd.Stage.Open(str(scene)), Usd.Stage.Open(report["preview"])
+    jumps_in, jumps_out = _frame_jumps(source, preview, "/Arm/Body", list(range(9, 15)))
+    assert np.all(jumps_out <= 1.25 * jumps_in), (jumps_in, jumps_out)
+    # The failure it replaces would have jumped by the deformation itself, beyond the input's motion.
+    deformation = np.linalg.norm(composed_world_points(preview, "/Arm/Body", 11) - composed_world_points(source, "/Arm/Body", 11), axis=1).max()
+    assert deformation > 1.25 * jumps_in[2]
+
+
+def test_rollbacks_from_a_bad_setting_fall_back_without_a_jump(tmp_path):
+    scene = scenes.write_arm_scene(tmp_path / "arm.usda", rings=9, segments=8)
+    report = run(scene, tmp_path / "out.usdc", frames="9:14",
+                 settings={"rho": 0.9999, "rho_margin": 0.0, "iterations": 30})
+    rolled = [row for row in report["per_frame"] if row["meshes"]["/Arm/Body"]["rollbacks"]]
+    assert rolled and all(row["meshes"]["/Arm/Body"].get("fallback") for row in rolled)
+    source, preview = Usd.Stage.Open(str(scene)), Usd.Stage.Open(report["preview"])
+    jumps_in, jumps_out = _frame_jumps(source, preview, "/Arm/Body", list(range(9, 15)))
+    assert np.all(jumps_out <= 1.25 * jumps_in), (jumps_in, jumps_out)
+    assert_outputs_validate(report)
+
+
+# ------------------------------------------------------------------------------------------------
+# 7. Smaller cases
+
+
+def test_only_an_ancestor_animated_without_a_range_solves_its_samples(tmp_path):
+    stage = Usd.Stage.Open(str(scenes12.write_far_sheet_scene(tmp_path / "s.usda", origin=(0, 0, 0),
+                                                               travel=(1.0, 0.0, 0.0), animate_points=False)))
+    stage.GetRootLayer().ClearStartTimeCode()
+    stage.GetRootLayer().ClearEndTimeCode()
+    stage.Save()
+    report = run(stage.GetRootLayer().realPath, tmp_path / "out.usdc")
+    assert [row["time"] for row in report["per_frame"]] == [1, 2, 3, 4, 5]
+    assert any("no start/end" in w and "1 to 5" in w for w in report["summary"]["warnings"])
+
+
+def _sheet_with(tmp_path, edit):
+    path = write_sheet_stage(tmp_path / "sheet.usda")
+    stage = Usd.Stage.Open(str(path))
+    edit(stage)
+    stage.Save()
+    return path
+
+
+def test_stale_extents_hint_on_the_model_root_is_blocked(tmp_path):
+    def author_hint(stage):
+        world = stage.GetPrimAtPath("/World")
+        Usd.ModelAPI(world).SetKind("component")
+        UsdGeom.ModelAPI.Apply(world)
+        UsdGeom.ModelAPI(world).SetExtentsHint(Vt.Vec3fArray([(0, 0, 0), (4, 0, 4)]))
+
+    path = _sheet_with(tmp_path, author_hint)
+    report = run(path, tmp_path / "out.usdc")
+    preview = Usd.Stage.Open(report["preview"])
+    assert not UsdGeom.ModelAPI(preview.GetPrimAtPath("/World")).GetExtentsHintAttr().HasValue()
+    assert_outputs_validate(report)
+
+
+def test_float3_normals_primvar_is_blocked_with_its_own_type(tmp_path):
+    def author_normals(stage):
+        primvar = UsdGeom.PrimvarsAPI(stage.GetPrimAtPath("/World/Sheet")).CreatePrimvar(
+            "normals", Sdf.ValueTypeNames.Float3Array, UsdGeom.Tokens.vertex)
+        primvar.Set(Vt.Vec3fArray([(0, 1, 0)] * 25))
+
+    report = run(_sheet_with(tmp_path, author_normals), tmp_path / "out.usdc")
+    delta = Sdf.Layer.FindOrOpen(report["output"])
+    spec = delta.GetAttributeAtPath("/World/Sheet.primvars:normals")
+    assert spec.typeName == Sdf.ValueTypeNames.Float3Array and spec.HasDefaultValue()
+    preview = Usd.Stage.Open(report["preview"])
+    normals = preview.GetPrimAtPath("/World/Sheet").GetAttribute("primvars:normals")
+    assert normals.GetResolveInfo().ValueIsBlocked() and not normals.HasValue()
+    assert_outputs_validate(report)
+
+
+def test_symlinked_output_folder_gets_sublayer_paths_from_the_folder_as_given(tmp_path):
+    shots = tmp_path / "shots"
+    storage = tmp_path / "storage" / "cache"
+    shots.mkdir()
+    storage.mkdir(parents=True)
+    scene = write_sheet_stage(shots / "sheet.usda")
+    (shots / "cache").symlink_to(storage, target_is_directory=True)
+    report = run(scene, shots / "cache" / "out.usdc")
+    preview_path = shots / "cache" / "out.preview.usda"
+    assert list(Sdf.Layer.FindOrOpen(str(preview_path)).subLayerPaths) == ["out.usdc", "../sheet.usda"]
+    preview = Usd.Stage.Open(str(preview_path))
+    assert preview.GetPrimAtPath("/World/Sheet").IsA(UsdGeom.Mesh)  # the input composes
+    assert report["preview"] == str(preview_path)
+
+
+def test_inspect_notices_a_point_count_changing_at_frame_5(tmp_path):
+    def grow(stage):
+        points = UsdGeom.Mesh(stage.GetPrimAtPath("/World/Sheet")).GetPointsAttr()
+        value = np.asarray(points.Get(4), np.float32)
+        points.Set(Vt.Vec3fArray.FromNumpy(np.concatenate([value, value[:3]])), 5)
+
+    path = _sheet_with(tmp_path, grow)
+    with pytest.raises(InputError, match=r"prim /World/Sheet, frame 5: 28 points instead of 25"):
+        inspect(path)
+
+
+def test_held_points_are_not_reported_as_having_no_time_samples(tmp_path):
+    def hold(stage):
+        points = UsdGeom.Mesh(stage.GetPrimAtPath("/World/Sheet")).GetPointsAttr()
+        value = points.Get(1)
+        points.Clear()
+        points.Set(value, 1)
+
+    with pytest.raises(InputError) as error:
+        inspect(_sheet_with(tmp_path, hold))
+    assert "no time samples" not in str(error.value)
+    assert "one time sample (held" in str(error.value)
