@@ -74,8 +74,8 @@ class SkinJob:
         from ..collision.pipeline import CollisionPipeline
         from ..usd.colliders import read_colliders
 
-        if self.fixed_frame is None:
-            raise ValueError("a job with colliders is solved in a fixed frame (pass fixed_frame)")
+        if self.fixed_frame is None:  # collisions carry state between frames: one frame for all
+            self.fixed_frame = SolveFrame.world()
         # Collisions act on the solver's (welded) vertices, like the solve they feed.
         colliders = read_colliders(stage, collider_paths, device=device, frame=self.fixed_frame)
         self.collisions = CollisionPipeline(colliders, num_skin_points=self.deformer.num_solver_points,
