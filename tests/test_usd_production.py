@@ -28,8 +28,11 @@ from pyramid_warp.usd.stage import (
 from usd_test_helpers import composed_world_points, diagonal, validation_errors, write_sheet_stage
 
 
-def run(scene, out, **kwargs):
-    return deform(DeformOptions(input=scene, output=out, device="cpu", **kwargs))
+def run(scene, out, device="cpu", **kwargs):
+    return deform(DeformOptions(input=scene, output=out, device=device, **kwargs))
+
+
+ON_EVERY_DEVICE = pytest.mark.parametrize("device", ["cpu", pytest.param("cuda:0", marks=pytest.mark.cuda)])
 
 
 def assert_outputs_validate(report):
@@ -72,9 +75,10 @@ def _box_signed_distance(points, corners):
     return np.where(inside > 0.0, -inside, outside)
 
 
-def test_skinned_collider_pushes_the_skin_and_the_report_agrees(tmp_path):
+@ON_EVERY_DEVICE
+def test_skinned_collider_pushes_the_skin_and_the_report_agrees(tmp_path, device):
     scene = scenes12.write_skinned_collider_scene(tmp_path / "hand.usda")
-    report = run(scene, tmp_path / "out.usdc")
+    report = run(scene, tmp_path / "out.usdc", device)
     source, preview = Usd.Stage.Open(str(scene)), Usd.Stage.Open(report["preview"])
     thickness = DEFAULT_THICKNESS_FRACTION * diagonal(composed_world_points(source, "/World/Rig/Hand", 1.0))
     deepest_input = 0.0
@@ -243,10 +247,11 @@ def test_time_sampled_points_far_from_the_origin_round_trip_exactly(tmp_path):
     assert_outputs_validate(report)
 
 
-def test_skinned_character_far_from_the_origin_is_exact_to_float32(tmp_path):
+@ON_EVERY_DEVICE
+def test_skinned_character_far_from_the_origin_is_exact_to_float32(tmp_path, device):
     arm = scenes.write_arm_scene(tmp_path / "arm.usda", frames=4, rings=7, segments=8)
     scene = scenes12.move_far(arm, origin=(1.0e5, 300.0, -1.0e5))
-    report = run(scene, tmp_path / "out.usdc", settings={"iterations": 0})
+    report = run(scene, tmp_path / "out.usdc", device, settings={"iterations": 0})
     source, preview = Usd.Stage.Open(str(scene)), Usd.Stage.Open(report["preview"])
     for t in range(1, 5):
         world = composed_world_points(source, "/Arm/Body", t)  # UsdSkel, then the transforms in float64
@@ -258,10 +263,11 @@ def test_skinned_character_far_from_the_origin_is_exact_to_float32(tmp_path):
     assert_outputs_validate(report)
 
 
-def test_a_static_mesh_under_a_translating_parent_stays_rigid_far_away(tmp_path):
+@ON_EVERY_DEVICE
+def test_a_static_mesh_under_a_translating_parent_stays_rigid_far_away(tmp_path, device):
     scene = scenes12.write_far_sheet_scene(tmp_path / "ride.usda", origin=(1.0e5, 300.0, -45000.0),
                                            travel=(731.25, 0.5, -912.125), animate_points=False)
-    report = run(scene, tmp_path / "out.usdc")
+    report = run(scene, tmp_path / "out.usdc", device)
     delta = Sdf.Layer.FindOrOpen(report["output"])
     frames = [np.asarray(delta.QueryTimeSample("/World/Far/Sheet.points", float(t))) for t in range(1, 6)]
     velocities = [np.asarray(delta.QueryTimeSample("/World/Far/Sheet.velocities", float(t))) for t in range(1, 6)]
@@ -314,9 +320,10 @@ def test_a_frame_whose_solve_gave_up_is_re_solved_continuously(tmp_path, monkeyp
     assert deformation > 1.25 * jumps_in[2]
 
 
-def test_rollbacks_from_a_bad_setting_fall_back_without_a_jump(tmp_path):
+@ON_EVERY_DEVICE
+def test_rollbacks_from_a_bad_setting_fall_back_without_a_jump(tmp_path, device):
     scene = scenes.write_arm_scene(tmp_path / "arm.usda", rings=9, segments=8)
-    report = run(scene, tmp_path / "out.usdc", frames="9:14",
+    report = run(scene, tmp_path / "out.usdc", device, frames="9:14",
                  settings={"rho": 0.9999, "rho_margin": 0.0, "iterations": 30})
     rolled = [row for row in report["per_frame"] if row["meshes"]["/Arm/Body"]["rollbacks"]]
     assert rolled and all(row["meshes"]["/Arm/Body"].get("fallback") for row in rolled)
