@@ -86,12 +86,6 @@ class SolveFrame:
         out[3, :3] = self.shift(out[3, :3])
         return out
 
-    def from_world(self, points: np.ndarray) -> np.ndarray:
-        return (np.asarray(points, np.float64) - self.anchor) - self.offset
-
-    def to_world(self, points: np.ndarray) -> np.ndarray:
-        return np.asarray(points, np.float64) + self.offset + self.anchor
-
 
 class SkinSource:
     """One deformable mesh of the input stage: fixed topology, and its world-space points per frame.
@@ -353,6 +347,7 @@ class _LinearBlendSkinner:
         self._joint_weights = wp.array(weights, dtype=wp.float32, device=device)
         used = np.unique(indices[weights != 0.0])
         self._influencing = used if used.size else np.arange(1)
+        self._joints_at: tuple[float, np.ndarray] | None = None
         self._rest_time_varying = skin.points_query.ValueMightBeTimeVarying()
         self._rest = None if self._rest_time_varying else self._upload_rest(t)
 
@@ -370,11 +365,16 @@ class _LinearBlendSkinner:
         return skeleton_sample_times(self._skel_query)
 
     def _joint_matrices(self, t: float) -> np.ndarray:
-        """Per joint: geomBind x skinning transform, in skeleton space (float64, skel:joints order)."""
+        """Per joint: geomBind x skinning transform, in skeleton space (float64, skel:joints order);
+        the last time's are kept (the solve frame and the skinning of a frame both need them)."""
+        if self._joints_at is not None and self._joints_at[0] == t:
+            return self._joints_at[1]
         transforms = self._skinning_transforms(t)
         if self._mapper is not None:
             transforms = self._mapper.RemapTransforms(transforms, self._identity_targets)
-        return self.geom_bind(t) @ np.array(transforms, dtype=np.float64).reshape(-1, 4, 4)
+        joints = self.geom_bind(t) @ np.array(transforms, dtype=np.float64).reshape(-1, 4, 4)
+        self._joints_at = (t, joints)
+        return joints
 
     def solve_frame(self, t: float) -> SolveFrame:
         """Anchored at the skeleton's translation, offset to the mean of the influencing joints."""
