@@ -18,13 +18,17 @@ from pyramid_warp.cli import main
 from pyramid_warp.collision import DEFAULT_THICKNESS_FRACTION
 from pyramid_warp.errors import InputError
 from pyramid_warp.usd.colliders import read_colliders
+from pyramid_warp.usd.composition import delta_spec_path
+from pyramid_warp.usd.reader import load_skins
 from pyramid_warp.usd.stage import (
     make_frame_grid,
     open_stage,
     output_times,
+    read_stage_metrics,
     select_collider_prims,
     select_skin_prims,
 )
+from pyramid_warp.usd.writer import DeltaLayerWriter, MeshOutput
 from usd_test_helpers import composed_world_points, diagonal, validation_errors, write_sheet_stage
 
 
@@ -151,17 +155,53 @@ def test_overs_live_inside_the_selected_variant_and_switching_shows_the_other_va
     assert validation_errors(preview) == []
 
 
-def test_an_input_opinion_stronger_than_the_variant_is_refused(tmp_path):
+def test_overs_follow_the_variant_the_points_come_from(tmp_path):
+    """A local opinion on the points outside the variant is what the input shows for every lod:
+    the delta overrides it there (and stays out of the variant), like the input does."""
     scene = scenes12.write_variant_scene(tmp_path / "lod.usda")
     stage = Usd.Stage.Open(str(scene))
-    # A local opinion on the body's points outside the variant beats anything inside a variant.
     points = stage.GetPrimAtPath("/Char/Body").GetAttribute("points")
     for t, value in [(t, points.Get(t)) for t in (1, 4)]:
         points.Set(value, t)
     stage.Save()
-    with pytest.raises(InputError, match=r"/Char/Body.*stronger"):
-        run(scene, tmp_path / "out.usdc")
-    assert not (tmp_path / "out.usdc").exists()
+    source = open_stage(scene)
+    assert str(delta_spec_path(select_skin_prims(source)[0])) == "/Char/Body"
+    report = run(scene, tmp_path / "out.usdc")
+    assert Sdf.Layer.FindOrOpen(report["output"]).GetPrimAtPath("/Char/Body") is not None
+
+
+def test_a_referenced_asset_selects_its_variant_in_the_shot(tmp_path):
+    asset = scenes12.write_variant_scene(tmp_path / "lod.usda")
+    shot = Usd.Stage.CreateNew(str(tmp_path / "shot.usda"))
+    for key, value in (("startTimeCode", 1.0), ("endTimeCode", 4.0), ("upAxis", "Y"), ("metersPerUnit", 0.01)):
+        shot.GetRootLayer().pseudoRoot.SetInfo(key, value)
+    hero = shot.DefinePrim("/Shot/Hero")
+    hero.GetReferences().AddReference("lod.usda")
+    hero.GetVariantSets().GetVariantSet("lod").SetVariantSelection("low")
+    shot.Save()
+    report = run(tmp_path / "shot.usda", tmp_path / "out.usdc", meshes=("/Shot/Hero/Body",))
+    delta = Sdf.Layer.FindOrOpen(report["output"])
+    assert delta.GetPrimAtPath("/Shot/Hero{lod=low}Body") is not None
+    preview = Usd.Stage.Open(report["preview"])
+    assert composed_world_points(preview, "/Shot/Hero/Body", 2).shape == (42, 3)
+    preview.GetPrimAtPath("/Shot/Hero").GetVariantSet("lod").SetVariantSelection("high")
+    source = Usd.Stage.Open(str(asset))
+    assert np.array_equal(composed_world_points(preview, "/Shot/Hero/Body", 2), composed_world_points(source, "/Char/Body", 2))
+    assert_outputs_validate(report)
+
+
+def test_the_writer_refuses_overs_that_would_not_show(tmp_path):
+    scene = scenes12.write_variant_scene(tmp_path / "lod.usda")
+    source = open_stage(scene)
+    (skin,) = load_skins(source, select_skin_prims(source), "cpu", 1.0)
+    # An over inside the variant that is not selected: the input's points would win.
+    output = MeshOutput(path=skin.path, skinned=False, spec_path=Sdf.Path("/Char{lod=low}Body"))
+    target = tmp_path / "out.usdc"
+    with pytest.raises(InputError, match=r"prim /Char/Body: the input has an opinion on points in .*lod\.usda"):
+        with DeltaLayerWriter(target, scene, source, read_stage_metrics(source), [output]) as writer:
+            writer.write(skin.path, 1.0, skin.input_local_points(1.0))
+            writer.end_frame(1.0)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["lod.usda"]
 
 
 # ------------------------------------------------------------------------------------------------

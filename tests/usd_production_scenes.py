@@ -127,7 +127,7 @@ LOD_SIZES = {"high": (11, 10), "low": (7, 6)}  # 110 and 42 points
 def write_variant_scene(path) -> Path:
     """``/Char`` with a ``lod`` variant set: ``high`` (110 points) and ``low`` (42 points), each
     defining ``/Char/Body`` with its own animated points; ``high`` is selected.  A ``look`` variant
-    set that does not touch the body is selected too (the delta must not depend on it)."""
+    set gives the body a colour (the delta must not depend on it)."""
     stage = new_stage(1, 4)
     char = UsdGeom.Xform.Define(stage, "/Char").GetPrim()
     stage.SetDefaultPrim(char)
@@ -146,6 +146,9 @@ def write_variant_scene(path) -> Path:
         look.SetVariantSelection(name)
         with look.GetVariantEditContext():
             stage.DefinePrim("/Char/Looks").CreateAttribute("flavour", Sdf.ValueTypeNames.String).Set(name)
+            colour = (0.8, 0.7, 0.6) if name == "plain" else (0.9, 0.1, 0.5)
+            body = stage.OverridePrim("/Char/Body")
+            body.CreateAttribute("primvars:displayColor", Sdf.ValueTypeNames.Color3fArray).Set(Vt.Vec3fArray([colour]))
     look.SetVariantSelection("plain")
     return export(stage, path)
 

@@ -6,7 +6,7 @@
 * A prim defined inside a selected variant (``lod = "high"``) must be overridden inside the same
   variant: an ``over`` outside it applies to whichever variant is selected later, and puts the
   deformed points of one variant on the mesh of another.  :func:`delta_spec_path` gives the path with
-  the variant selections that contribute to the prim (``/Char{lod=high}Body``), which
+  the variant selections the prim's points come from (``/Char{lod=high}Body``), which
   ``Sdf.CreatePrimInLayer`` turns into the nested ``variantSet`` specs.
 """
 
@@ -49,22 +49,40 @@ def prims_inside_instances(stage: Usd.Stage, predicate) -> list[Usd.Prim]:
 
 
 def contributing_variant_selections(prim: Usd.Prim) -> dict[Sdf.Path, list[tuple[str, str]]]:
-    """Variant selections whose variant holds opinions on ``prim`` (or on a prim it is composed
-    from): owner prim path (root namespace) -> [(variant set, selection), ...], outermost first."""
+    """The variant selections that the prim's ``points`` come from: owner prim path (root
+    namespace) -> [(variant set, selection), ...], outermost first.
+
+    The chain of variant arcs above the node that holds the strongest ``points`` opinion; variants
+    that only add other opinions (a ``look`` variant setting a colour) are not in it, so switching
+    them keeps the deformation.  A mesh without points falls back to every variant with opinions
+    on the prim."""
     selections: dict[Sdf.Path, list[tuple[str, str]]] = {}
+
+    def record(node) -> None:
+        owner, pair = _variant_owner(node.path)
+        if owner is None:
+            return
+        root_owner = node.mapToRoot.MapSourceToTarget(owner.StripAllVariantSelections())
+        if root_owner and not root_owner.isEmpty:
+            pairs = selections.setdefault(root_owner, [])
+            if pair not in pairs:
+                pairs.insert(0, pair)  # recorded innermost first
+
+    points = prim.GetAttribute(UsdGeom.Tokens.points)
+    node = points.GetResolveInfo().GetNode() if points and points.HasAuthoredValue() else None
+    if node:
+        while node:
+            if node.arcType == Pcp.ArcTypeVariant:
+                record(node)
+            node = node.parent
+        return selections
 
     def visit(node) -> bool:
         contributes = bool(node.hasSpecs)
         for child in node.children:
             contributes = visit(child) or contributes
         if contributes and node.arcType == Pcp.ArcTypeVariant:
-            owner, pair = _variant_owner(node.path)
-            if owner is not None:
-                root_owner = node.mapToRoot.MapSourceToTarget(owner.StripAllVariantSelections())
-                if root_owner and not root_owner.isEmpty:
-                    pairs = selections.setdefault(root_owner, [])
-                    if pair not in pairs:
-                        pairs.insert(0, pair)  # visited innermost first
+            record(node)
         return contributes
 
     visit(prim.GetPrimIndex().rootNode)
