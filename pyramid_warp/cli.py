@@ -8,12 +8,45 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
+import tempfile
 from pathlib import Path
 
-from .settings import SOLVERS
+from .app.interrupt import RunInterrupted, signals_end_run
+from .settings import MAX_ITERATIONS, SOLVERS
 
 EXIT_OK, EXIT_FAILURE, EXIT_BAD_INPUT = 0, 1, 2
+# Flags whose value may start with "-" (a negative frame); argparse would take it for a flag.
+NEGATIVE_VALUE_FLAGS = ("--frames", "--rest-frame")
+
+
+def _count(flag: str, low: int, high: int):
+    """An argparse type: an integer in [low, high], or a message naming the flag's range."""
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+        if not low <= value <= high:
+            raise argparse.ArgumentTypeError(f"{value} is out of range: {flag} takes {low} to {high}")
+        return value
+    parse.__name__ = "integer"
+    return parse
+
+
+def _version() -> str:
+    from importlib.metadata import PackageNotFoundError, version
+
+    from pxr import Usd
+
+    from . import __version__
+
+    try:
+        warp_version = version("warp-lang")
+    except PackageNotFoundError:
+        warp_version = "not installed"
+    return f"pyramid-warp {__version__} (Warp {warp_version}, USD {'.'.join(map(str, Usd.GetVersion()))})"
 
 
 def _build_parser() -> argparse.ArgumentParser:
@@ -21,6 +54,7 @@ def _build_parser() -> argparse.ArgumentParser:
         prog="pyramid-warp",
         description="Pyramid-coordinate soft-tissue deformer for animated USD stages (NVIDIA Warp).",
     )
+    parser.add_argument("--version", action="version", version=_version())
     commands = parser.add_subparsers(dest="command", required=True, metavar="{deform,inspect,demo}")
 
     deform = commands.add_parser("deform", help="deform the skins of a stage and write a USD delta layer",
@@ -31,18 +65,25 @@ def _build_parser() -> argparse.ArgumentParser:
                         help="the delta layer to write (.usdc recommended)")
     _add_selection(deform)
     deform.add_argument("--device", default=None, help="cpu, cuda or cuda:N (default: cuda:0 if present, else cpu)")
-    deform.add_argument("--iterations", type=int, help="solver iterations per frame (SolverConfig.iterations)")
+    deform.add_argument("--iterations", type=_count("--iterations", 0, MAX_ITERATIONS),
+                        help="solver iterations per frame (SolverConfig.iterations)")
     deform.add_argument("--solver", choices=SOLVERS, help="jacobi or chebyshev (SolverConfig.solver)")
     deform.add_argument("--dynamics", action="store_true", help="add inertia: successive frames are time steps")
     deform.add_argument("--config", type=Path, metavar="FILE.toml", help="a TOML table of SolverConfig fields, "
                         'optionally with [mesh."/prim/path"] tables')
     deform.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
                         help="any SolverConfig field, e.g. --set attract_weight=0.5 (repeatable)")
-    deform.add_argument("--rest-frame", type=float, metavar="F", help="use the input at frame F as the rest pose")
+    deform.add_argument("--rest-frame", type=float, metavar="F",
+                        help="use the input at frame F (inside the stage's range) as the rest pose")
     deform.add_argument("--report", type=Path, metavar="FILE.json", help="write a JSON report")
-    deform.add_argument("--save-every", type=int, default=25, metavar="N",
+    preview = deform.add_mutually_exclusive_group()
+    preview.add_argument("--preview", type=Path, metavar="FILE.usda",
+                         help="the preview stage to write (default: OUTPUT's .preview.usda beside it)")
+    preview.add_argument("--no-preview", action="store_true", help="write no preview stage")
+    deform.add_argument("--save-every", type=_count("--save-every", 1, 1_000_000), default=25, metavar="N",
                         help="save the layer every N frames to bound memory (default 25)")
-    deform.add_argument("--substeps", "--collision-substeps", type=int, dest="collision_substeps", metavar="N",
+    deform.add_argument("--substeps", "--collision-substeps", type=_count("--substeps", 1, 1024),
+                        dest="collision_substeps", metavar="N",
                         help="collision substeps per frame in pass 1 (the collision_substeps setting; default 4)")
     deform.add_argument("--input-samples", action="store_true",
                         help="with --frames, also solve the input's own sample times inside the range (sub-frames); "
@@ -51,7 +92,7 @@ def _build_parser() -> argparse.ArgumentParser:
     deform.add_argument("--alf-progress", action="store_true", help="print ALF_PROGRESS NN%% lines on stdout")
 
     inspect = commands.add_parser("inspect", help="show what deform would do, without solving")
-    inspect.add_argument("input", type=Path, metavar="INPUT")
+    inspect.add_argument("input", type=Path, metavar="INPUT", help="the USD stage to look at (usd, usda, usdc, usdz)")
     _add_selection(inspect)
     inspect.add_argument("--json", action="store_true", help="print JSON instead of text")
 
@@ -68,8 +109,8 @@ def _add_selection(parser: argparse.ArgumentParser) -> None:
                         help='a mesh to deform (repeatable; default: prims with pyramid:role = "skin")')
     parser.add_argument("--collider", action="append", default=[], metavar="PRIM",
                         help='a collider (repeatable; default: prims with pyramid:role = "collider")')
-    parser.add_argument("--frames", metavar="SPEC", help="USD FrameSpec, inclusive: 1001:1100, 1:48x0.5, 12 "
-                        "(default: the stage's start to end)")
+    parser.add_argument("--frames", metavar="SPEC", help="USD FrameSpec, inclusive: 1001:1100, 1:48x0.5, 12, "
+                        "-5:2 (default: the stage's start to end)")
 
 
 def _cli_settings(args) -> dict:
@@ -98,12 +139,14 @@ def _run_deform(args) -> int:
     options = DeformOptions(
         input=args.input, output=args.output, meshes=tuple(args.mesh), colliders=tuple(args.collider),
         frames=args.frames, device=args.device, settings=_cli_settings(args), config_file=args.config,
-        report=args.report, rest_frame=args.rest_frame, save_every=args.save_every,
-        input_samples=True if args.input_samples else None,
+        report=args.report, preview=args.preview, write_preview=not args.no_preview, rest_frame=args.rest_frame,
+        save_every=args.save_every, input_samples=True if args.input_samples else None,
     )
-    if args.save_every < 1:
-        raise ValueError(f"--save-every {args.save_every}: must be >= 1")
-    report = deform(options, progress=Progress(quiet=args.quiet, alf=args.alf_progress))
+    progress = Progress(quiet=args.quiet, alf=args.alf_progress)
+    try:
+        report = deform(options, progress=progress)
+    finally:
+        progress.end_line()
     for line in report_summary_lines(report):
         print(line)
     return EXIT_OK
@@ -128,7 +171,11 @@ def _run_demo(args) -> int:
     scene = scenes.write_arm_scene(folder / "arm.usda")
     options = DeformOptions(input=scene, output=folder / "arm_deformed.usdc", device=args.device,
                             report=folder / "arm_report.json")
-    report = deform(options, progress=Progress(quiet=args.quiet))
+    progress = Progress(quiet=args.quiet)
+    try:
+        report = deform(options, progress=progress)
+    finally:
+        progress.end_line()
     for line in report_summary_lines(report):
         print(line)
     print(f"scene: {scene}")
@@ -137,18 +184,58 @@ def _run_demo(args) -> int:
     return EXIT_OK
 
 
-def main(argv=None) -> int:
-    """Entry point of the ``pyramid-warp`` console script; returns the exit code."""
-    args = _build_parser().parse_args(argv)
+def _join_negative_values(argv: list[str]) -> list[str]:
+    """``--frames -5:2`` -> ``--frames=-5:2``: a value that starts like a negative number is a value."""
+    joined, i = [], 0
+    while i < len(argv):
+        value = argv[i + 1] if i + 1 < len(argv) else ""
+        if argv[i] in NEGATIVE_VALUE_FLAGS and value[:1] == "-" and (value[1:2].isdigit() or value[1:2] == "."):
+            joined.append(f"{argv[i]}={value}")
+            i += 2
+        else:
+            joined.append(argv[i])
+            i += 1
+    return joined
+
+
+def _init_warp() -> None:
+    """Start Warp without its noise: the start-up banner would mix into stdout (inspect --json), and
+    on a machine without a CUDA driver the native library prints a driver warning on every command.
+    Native messages are captured; any that is not about the missing driver is passed on."""
     import warp as wp
 
-    wp.config.log_level = wp.LOG_WARNING  # Warp's start-up banner would mix into stdout (inspect --json)
+    wp.config.log_level = wp.LOG_WARNING
+    sys.stderr.flush()
+    saved = os.dup(2)
+    with tempfile.TemporaryFile() as captured:
+        os.dup2(captured.fileno(), 2)
+        try:
+            wp.init()
+        finally:
+            os.dup2(saved, 2)
+            os.close(saved)
+        captured.seek(0)
+        text = captured.read().decode(errors="replace")
+    for line in text.splitlines():
+        if line.strip() and "CUDA driver" not in line:
+            print(line, file=sys.stderr)
+
+
+def main(argv=None) -> int:
+    """Entry point of the ``pyramid-warp`` console script; returns the exit code."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    args = _build_parser().parse_args(_join_negative_values(argv))
+    _init_warp()
     run = {"deform": _run_deform, "inspect": _run_inspect, "demo": _run_demo}[args.command]
     try:
-        return run(args)
+        with signals_end_run():
+            return run(args)
+    except RunInterrupted as exc:
+        done = "the outputs were already complete" if exc.outputs_complete else "nothing was written"
+        return _fail(f"{exc} ({done})", exc.exit_code)
     except ValueError as exc:  # InputError and SolverConfig's validation: bad input
         return _fail(str(exc), EXIT_BAD_INPUT)
-    except KeyboardInterrupt:
+    except KeyboardInterrupt:  # Ctrl-C outside the run's signal handling
         return _fail("interrupted (nothing was written)", 130)
     except OSError as exc:
         return _fail(f"{exc.strerror or exc}: {exc.filename}" if exc.filename else str(exc), EXIT_FAILURE)

@@ -18,7 +18,7 @@ import numpy as np
 from pxr import Gf, Sdf, Usd, UsdGeom, UsdSkel, Vt
 
 from .usd.schema import COLLIDER_ROLE, ROLE_ATTR, SKIN_ROLE
-from .usd.writer import write_file_atomically
+from .app.outputs import write_file_atomically
 
 TIME_CODES_PER_SECOND = 24.0
 METERS_PER_UNIT = 0.01

@@ -11,6 +11,8 @@ from .core.topology import NON_MANIFOLD_POLICIES
 from .errors import InputError
 
 SOLVERS = ("jacobi", "chebyshev")
+# Far beyond any useful count (defaults are tens), and small enough for the per-iteration history.
+MAX_ITERATIONS = 100_000
 HEIGHT_MODES = ("absolute", "scale_safe")
 PRECISIONS = ("float32", "float64")
 
@@ -138,7 +140,8 @@ class SolverConfig:
             value = getattr(self, f.name)
             if isinstance(value, float):
                 need(math.isfinite(value), f.name, "must be finite")
-        need(int(self.iterations) == self.iterations and self.iterations >= 0, "iterations", "must be an integer >= 0")
+        need(int(self.iterations) == self.iterations and 0 <= self.iterations <= MAX_ITERATIONS, "iterations",
+             f"must be an integer from 0 to {MAX_ITERATIONS}")
         need(self.tolerance >= 0.0, "tolerance", "must be >= 0")
         need(self.solver in SOLVERS, "solver", f"must be one of {SOLVERS}")
         need(0.0 <= self.rho < 1.0, "rho", "must be in [0, 1) (0 = estimate automatically)")

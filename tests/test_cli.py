@@ -265,7 +265,7 @@ def _bad_cases(tmp):
         "bad frame spec": ([str(sheet), "--frames", "one:two"], "--frames 'one:two': not a frame spec"),
         "bad device": ([str(sheet), "--device", "tpu:3"], "--device 'tpu:3': no such device"),
         "unknown setting": ([str(sheet), "--set", "stifness=0.5"], "command line: unknown solver setting 'stifness'"),
-        "bad setting value": ([str(sheet), "--iterations", "-3"], "SolverConfig.iterations = -3"),
+        "bad setting value": ([str(sheet), "--set", "iterations=-3"], "SolverConfig.iterations = -3"),
         "weight length": ([str(write_sheet_stage(tmp / "w.usda", weight_values=[1.0] * 24))],
                           "prim /World/Sheet: primvars:pyramid:attract has 24 values but the mesh has 25"),
     }
@@ -302,9 +302,9 @@ def test_output_must_not_replace_the_input(tmp_path, capsys):
     sheet = write_sheet_stage(tmp_path / "sheet.usda")
     before = file_hash(sheet)
     assert main(["deform", str(sheet), "-o", str(sheet)]) == 2
-    assert "the output would overwrite the input" in capsys.readouterr().err
+    assert "is the input" in capsys.readouterr().err
     assert main(["deform", str(sheet), "-o", str(tmp_path / "out.abc")]) == 2
-    assert "the output must end in .usd, .usdc, .usda" in capsys.readouterr().err
+    assert "must end in .usd, .usdc, .usda" in capsys.readouterr().err
     assert file_hash(sheet) == before and sorted(p.name for p in tmp_path.iterdir()) == ["sheet.usda"]
 
 

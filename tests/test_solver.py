@@ -1,12 +1,11 @@
 """The solver's numerical contract: rest reproduction, invariances, convergence, the reference
 implementation, the safeguard and the extremes."""
 
-from pathlib import Path
-
 import meshes
 import numpy as np
 import pytest
 import reference
+from usd_test_helpers import asset
 
 import pyramid_warp as pw
 from pyramid_warp.core.model import ring_fan_volume
@@ -398,15 +397,10 @@ def test_dynamics_overshoot_and_settle():
 
 # ----------------------------------------------------------------------------- real characters
 
-ASSETS = Path(__file__).resolve().parents[2] / "shared" / "assets" / "usd-wg"
-
-
 def elephant_mesh():
     from pxr import Usd, UsdGeom
 
-    path = ASSETS / "SoC-ElephantWithMonochord.usdc"
-    if not path.is_file():
-        pytest.skip(f"{path} not available")
+    path = asset("SoC-ElephantWithMonochord.usdc")
     stage = Usd.Stage.Open(str(path))  # keep the stage alive while its prims are read
     mesh = UsdGeom.Mesh(stage.GetPrimAtPath("/SoC_ElephantWithMonochord/Object/Elefant/Elefant1"))
     return (np.array(mesh.GetPointsAttr().Get(), dtype=np.float64), np.array(mesh.GetFaceVertexCountsAttr().Get()),
@@ -465,9 +459,7 @@ def test_verified_rho_keeps_chebyshev_ahead_on_a_real_character():
     # The verified estimate must solve a skinned pose with no rollback and beat plain Jacobi.
 
 
-    path = ASSETS / "CesiumMan.usdz"
-    if not path.is_file():
-        pytest.skip(f"{path} not available")
+    path = asset("CesiumMan.usdz")
     stage = open_stage(path)
     mesh_path = "/CesiumMan/Geom/Z_UP/Armature/Skeleton_torso_joint_1_3/Cesium_Man_2"
     skin = load_skins(stage, select_skin_prims(stage, [mesh_path]), "cpu", 1.0)[0]

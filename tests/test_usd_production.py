@@ -13,6 +13,7 @@ import usd_production_scenes as scenes12
 from pyramid_warp import scenes
 from pyramid_warp.app.frame_loop import DeformOptions, deform
 from pyramid_warp.app.inspect import format_inspect, inspect
+from pyramid_warp.app.outputs import OutputPlan
 from pyramid_warp.app.report import report_summary_lines
 from pyramid_warp.cli import main
 from pyramid_warp.collision import DEFAULT_THICKNESS_FRACTION
@@ -197,8 +198,10 @@ def test_the_writer_refuses_overs_that_would_not_show(tmp_path):
     # An over inside the variant that is not selected: the input's points would win.
     output = MeshOutput(path=skin.path, skinned=False, spec_path=Sdf.Path("/Char{lod=low}Body"))
     target = tmp_path / "out.usdc"
+    plan = OutputPlan()
+    plan.add("-o", target)
     with pytest.raises(InputError, match=r"prim /Char/Body: the input has an opinion on points in .*lod\.usda"):
-        with DeltaLayerWriter(target, scene, source, read_stage_metrics(source), [output]) as writer:
+        with plan, DeltaLayerWriter(target, scene, source, read_stage_metrics(source), [output], plan) as writer:
             writer.write(skin.path, 1.0, skin.input_local_points(1.0))
             writer.end_frame(1.0)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["lod.usda"]

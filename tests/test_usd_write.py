@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from pxr import Sdf, Usd, UsdGeom
+from pyramid_warp.app.outputs import OutputPlan
 from usd_test_helpers import (
     composed_world_points,
     diagonal,
@@ -104,12 +105,16 @@ def test_stale_normals_are_blocked(tmp_path):
     (skin,) = load_skins(source, select_skin_prims(source), "cpu", 1)
     output = MeshOutput.for_skin(skin)
     assert [name for name, _ in output.stale_attributes] == ["normals"] and not output.skinned
-    writer = DeltaLayerWriter(tmp_path / "out.usdc", path, source, read_stage_metrics(source), [output])
-    with writer:
+    plan = OutputPlan()
+    out_path, preview_path = plan.add("-o", tmp_path / "out.usdc"), plan.add("--preview", tmp_path / "out.preview.usda")
+    writer = DeltaLayerWriter(out_path, path, source, read_stage_metrics(source), [output], plan,
+                              preview_path=preview_path)
+    with plan, writer:
         for t in (1.0, 2.0):
             writer.write(skin.path, t, skin.input_local_points(t))
             writer.end_frame(t)
-        out_path, preview_path = writer.commit()
+        writer.finish()
+        plan.commit()
     composed = Usd.Stage.Open(str(preview_path))
     normals = UsdGeom.Mesh(composed.GetPrimAtPath("/World/Sheet")).GetNormalsAttr()
     assert normals.Get(1.0) is None and not normals.HasValue()
@@ -120,9 +125,11 @@ def test_writer_is_atomic_and_abort_leaves_nothing(tmp_path):
     source = open_stage(path)
     (skin,) = load_skins(source, select_skin_prims(source), "cpu", 1)
     target = tmp_path / "out.usdc"
+    plan = OutputPlan()
+    plan.add("-o", target)
     with pytest.raises(RuntimeError, match="stop"):
-        with DeltaLayerWriter(target, path, source, read_stage_metrics(source),
-                                     [MeshOutput.for_skin(skin)], save_every=2) as writer:
+        with plan, DeltaLayerWriter(target, path, source, read_stage_metrics(source),
+                                    [MeshOutput.for_skin(skin)], plan, save_every=2) as writer:
             for t in (1.0, 2.0, 3.0):
                 writer.write(skin.path, t, skin.input_local_points(t))
                 writer.end_frame(t)

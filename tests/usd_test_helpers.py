@@ -4,19 +4,24 @@ validators, file hashes.  Nothing here uses pyramid_warp's reading code."""
 from __future__ import annotations
 
 import hashlib
+import os
 from pathlib import Path
 
 import numpy as np
 import pytest
 from pxr import Usd, UsdGeom, UsdSkel, UsdValidation
 
-ASSETS = Path(__file__).resolve().parents[2] / "shared/assets/usd-wg"
+# The usd-wg characters: $PYRAMID_WARP_ASSETS, else ../shared/assets/usd-wg beside the checkout.
+ASSETS_ENV = "PYRAMID_WARP_ASSETS"
+ASSETS = Path(os.environ.get(ASSETS_ENV) or Path(__file__).resolve().parents[2] / "shared/assets/usd-wg")
 
 
 def asset(name: str) -> Path:
+    """The real character ``name``, or a skip that says where it was looked for."""
     path = ASSETS / name
     if not path.is_file():
-        pytest.skip(f"test asset {path} is not available")
+        how = f"${ASSETS_ENV}" if os.environ.get(ASSETS_ENV) else f"the default; set ${ASSETS_ENV} to the usd-wg folder"
+        pytest.skip(f"test asset {name} not found at {path} ({how})")
     return path
 
 

@@ -16,6 +16,7 @@ from ..settings import OUTPUT_SUFFIXES, load_config_file, skin_config
 from ..usd.reader import SkinSource, load_skins
 from ..usd.schema import read_painted_weights, read_prim_settings
 from ..usd.stage import (
+    TIME_EPSILON,
     StageMetrics,
     make_frame_grid,
     open_stage,
@@ -24,8 +25,9 @@ from ..usd.stage import (
     select_collider_prims,
     select_skin_prims,
 )
-from ..usd.writer import DeltaLayerWriter, write_file_atomically
+from ..usd.writer import DeltaLayerWriter, preview_path_for
 from .job import SkinJob
+from .outputs import OutputPlan, input_files
 from .progress import Progress
 from .report import mesh_row, stage_row
 
@@ -43,6 +45,8 @@ class DeformOptions:
     settings: dict = field(default_factory=dict)  # command-line SolverConfig overrides
     config_file: Path | None = None
     report: Path | None = None
+    preview: Path | None = None  # None: OUTPUT's .preview.usda beside it
+    write_preview: bool = True
     rest_frame: float | None = None
     save_every: int = 25
     # Also solve the input's own sample times inside the solved range (sub-frame samples); None: only
@@ -54,6 +58,8 @@ def resolve_device(name: str | None) -> str:
     """``None``/``"auto"`` -> ``cuda:0`` when Warp sees a GPU, else ``cpu``; otherwise validated."""
     if name is None or name == "auto":
         return "cuda:0" if wp.get_cuda_device_count() > 0 else "cpu"
+    if name.startswith("cuda") and wp.get_cuda_device_count() == 0:  # asking Warp would print driver errors
+        raise InputError(f"--device {name!r}: this machine has no CUDA device (or no CUDA driver); use --device cpu")
     try:
         return str(wp.get_device(name))
     except (RuntimeError, ValueError):
@@ -61,16 +67,17 @@ def resolve_device(name: str | None) -> str:
         raise InputError(f"--device {name!r}: no such device (available: {available})") from None
 
 
-def _check_output_paths(options: DeformOptions) -> None:
-    output = Path(options.output)
-    if output.suffix not in OUTPUT_SUFFIXES:
-        raise InputError(f"-o {output}: the output must end in {', '.join(OUTPUT_SUFFIXES)} (.usdc recommended)")
-    if not output.parent.resolve().is_dir():
-        raise InputError(f"-o {output}: folder {output.parent} does not exist")
-    if output.resolve() == Path(options.input).resolve():
-        raise InputError(f"-o {output}: the output would overwrite the input")
-    if options.report is not None and not Path(options.report).parent.resolve().is_dir():
-        raise InputError(f"--report {options.report}: folder {Path(options.report).parent} does not exist")
+def plan_outputs(options: DeformOptions) -> tuple[OutputPlan, Path, Path | None, Path | None]:
+    """Every file the run will write, registered and checked before anything is read: returns the
+    plan and the output, preview and report paths.  A feature that writes more files (saved solver
+    states, say) registers them here with ``plan.add(flag, path)``."""
+    plan = OutputPlan()
+    output = plan.add("-o", options.output, suffixes=OUTPUT_SUFFIXES)
+    preview = None
+    if options.write_preview:
+        preview = plan.add("--preview", options.preview or preview_path_for(Path(options.output)), suffixes=(".usda",))
+    report = None if options.report is None else plan.add("--report", options.report)
+    return plan, output, preview, report
 
 
 def frame_range(metrics: StageMetrics, skins: list[SkinSource]) -> tuple[float, float, list[str]]:
@@ -88,9 +95,17 @@ def frame_range(metrics: StageMetrics, skins: list[SkinSource]) -> tuple[float, 
 def deform(options: DeformOptions, progress: Progress | None = None) -> dict:
     """Deform the selected skins of ``options.input`` and write the delta layer, its preview stage and
     (``options.report``) a JSON report.  Returns the report.  Raises InputError for bad input, with
-    nothing written."""
+    nothing written; every output path is checked before the input is read, and all outputs appear
+    together at the end or not at all."""
     t_begin = time.perf_counter()
-    _check_output_paths(options)
+    plan, output_path, preview_path, report_path = plan_outputs(options)
+    with plan:
+        plan.check_inputs(options.input, input_files(options.input))
+        return _deform(options, progress, plan, output_path, preview_path, report_path, t_begin)
+
+
+def _deform(options: DeformOptions, progress: Progress | None, plan: OutputPlan, output_path: Path,
+            preview_path: Path | None, report_path: Path | None, t_begin: float) -> dict:
     device = resolve_device(options.device)
     stage = open_stage(options.input)
     metrics = read_stage_metrics(stage)
@@ -102,6 +117,8 @@ def deform(options: DeformOptions, progress: Progress | None = None) -> dict:
     skins = load_skins(stage, skin_prims, device, reference_time=metrics.start)
     start, end, range_warnings = frame_range(metrics, skins)
     grid = make_frame_grid(options.frames, start, end)
+    if options.rest_frame is not None and not start - TIME_EPSILON <= options.rest_frame <= end + TIME_EPSILON:
+        raise InputError(f"--rest-frame {options.rest_frame:g} is outside the stage's frame range {start:g} to {end:g}")
     file_settings, mesh_tables = load_config_file(options.config_file)
     unknown = set(mesh_tables) - {str(s.path) for s in skins}
     if unknown:
@@ -135,8 +152,8 @@ def deform(options: DeformOptions, progress: Progress | None = None) -> dict:
     frame_rows = []
     worst = {"displacement": 0.0, "time": None, "mesh": None}
     warning_frames = []
-    writer = DeltaLayerWriter(options.output, options.input, stage, metrics, [job.output for job in jobs],
-                              save_every=options.save_every)
+    writer = DeltaLayerWriter(output_path, options.input, stage, metrics, [job.output for job in jobs], plan,
+                              preview_path=preview_path, save_every=options.save_every)
     with writer:
         for t, is_solved in zip(times, solved):
             t = float(t)
@@ -185,14 +202,14 @@ def deform(options: DeformOptions, progress: Progress | None = None) -> dict:
             frame_rows.append(row)
             progress.frame(t, row["iterations"], row["residual"], row["solve_ms"])
         t5 = time.perf_counter()
-        output_path, preview_path = writer.commit()
+        writer.finish()
         write_s += time.perf_counter() - t5
 
     report = {
         "tool": "pyramid-warp",
         "input": str(Path(options.input).resolve()),
         "output": str(output_path),
-        "preview": str(preview_path),
+        "preview": None if preview_path is None else str(preview_path),
         "device": device,
         "stage": stage_row(metrics),
         "frames": {
@@ -212,8 +229,8 @@ def deform(options: DeformOptions, progress: Progress | None = None) -> dict:
             "read_s": read_s,
             "solve_s": solve_s,
             "write_s": write_s,
-            "output_bytes": output_path.stat().st_size,
-            "preview_bytes": preview_path.stat().st_size,
+            "output_bytes": plan.size(output_path),
+            "preview_bytes": 0 if preview_path is None else plan.size(preview_path),
             "max_displacement": worst["displacement"],
             "max_displacement_frame": worst["time"],
             "max_displacement_mesh": worst["mesh"],
@@ -221,6 +238,7 @@ def deform(options: DeformOptions, progress: Progress | None = None) -> dict:
             "warnings": warnings,
         },
     }
-    if options.report is not None:
-        write_file_atomically(Path(options.report), (json.dumps(report, indent=2) + "\n").encode())
+    if report_path is not None:  # the last file: a failure here still leaves no output behind
+        plan.write_bytes(report_path, (json.dumps(report, indent=2) + "\n").encode())
+    plan.commit()
     return report

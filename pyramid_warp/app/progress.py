@@ -21,7 +21,15 @@ class Progress:
         self.bar = self.stream.isatty() if bar is None else bar
         self._start = time.perf_counter()
         self._last_percent = -1
+        self._line_open = False
         self.done = 0
+
+    def end_line(self) -> None:
+        """End a bar left mid-line, so that a message printed next starts on its own line."""
+        if self._line_open:
+            self.stream.write("\n")
+            self.stream.flush()
+            self._line_open = False
 
     def start(self, total: int) -> None:
         """Begin counting ``total`` solved frames."""
@@ -41,6 +49,7 @@ class Progress:
                 filled = int(width * self.done / self.total)
                 end = "\n" if self.done == self.total else ""
                 self.stream.write(f"\r[{'#' * filled}{'-' * (width - filled)}] {text}\x1b[K{end}")
+                self._line_open = not end
             else:
                 self.stream.write(text + "\n")
             self.stream.flush()

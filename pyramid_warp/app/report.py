@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import re
 
 from ..usd.stage import StageMetrics
 from .job import SkinJob
@@ -39,22 +40,24 @@ def report_summary_lines(report: dict) -> list[str]:
         f"solved {f['solved_count']} frame(s) {f['solved'][0]:g} to {f['solved'][1]:g} on {s['device']} "
         f"in {s['total_s']:.2f} s (read {s['read_s']:.2f} s, solve {s['solve_s']:.2f} s, write {s['write_s']:.2f} s)",
         f"wrote {report['output']} ({s['output_bytes'] / 1e6:.2f} MB, frames {f['written'][0]:g} to {f['written'][1]:g})",
-        f"preview: {report['preview']}",
+    ] + ([f"preview: {report['preview']}"] if report["preview"] else []) + [
         f"largest displacement from the input: {s['max_displacement']:.4g}"
         + (f" ({s['max_displacement_mesh']}, frame {s['max_displacement_frame']:g})" if s["max_displacement_mesh"] else ""),
-    ] + [f"warning: {w}" for w in s["warnings"]] + _frame_warning_lines(report["per_frame"]) + (
-        [f"frames with warnings: {', '.join(f'{t:g}' for t in s['frames_with_warnings'])}"]
-        if s["frames_with_warnings"] else [])
+    ] + [f"warning: {w}" for w in s["warnings"]] + frame_warning_lines(report["per_frame"])
 
 
-#: Per-frame warnings printed in the summary before the rest is only counted.
-MAX_FRAME_WARNING_LINES = 20
-
-
-def _frame_warning_lines(rows: list[dict]) -> list[str]:
-    """What went wrong on which frame (a rollback and its fallback, pinched vertices, ...)."""
-    lines = [f"warning: frame {row['time']:g}: {w}" for row in rows for w in row.get("warnings", ())]
-    if len(lines) > MAX_FRAME_WARNING_LINES:
-        more = len(lines) - MAX_FRAME_WARNING_LINES
-        lines = lines[:MAX_FRAME_WARNING_LINES] + [f"warning: ... and {more} more (see the report's per_frame rows)"]
+def frame_warning_lines(frame_rows: list[dict]) -> list[str]:
+    """One line per kind of frame warning, with the frames it occurred on (the figures in a warning
+    vary per frame; the first is shown and the report has them all)."""
+    kinds: dict[str, tuple[str, list[float]]] = {}
+    for row in frame_rows:
+        for warning in row.get("warnings", ()):
+            _, frames = kinds.setdefault(re.sub(r"\d+", "#", warning), (warning, []))
+            if not frames or frames[-1] != row["time"]:
+                frames.append(row["time"])
+    lines = []
+    for first, frames in kinds.values():
+        shown = ", ".join(f"{t:g}" for t in frames[:12]) + (f" and {len(frames) - 12} more" if len(frames) > 12 else "")
+        lines.append(f"warning: frame{'s' if len(frames) > 1 else ''} {shown}: {first}"
+                     + (" (first of them; each frame's figures are in the report)" if len(frames) > 1 else ""))
     return lines

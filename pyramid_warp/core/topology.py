@@ -100,6 +100,7 @@ def weld_vertices(points, face_vertex_counts, face_vertex_indices, tolerance: fl
     counts = np.asarray(face_vertex_counts, dtype=np.int64).ravel()
     indices = np.asarray(face_vertex_indices, dtype=np.int64).ravel()
     n = len(points)
+    _validate_faces(n, counts, indices)  # name bad faces in the mesh as given, before any merge
     if tolerance <= 0.0 or n == 0:
         return Welding(np.arange(n), np.ones(n, dtype=np.int64), counts, indices)
     cells = np.floor(points / tolerance).astype(np.int64)
@@ -194,7 +195,12 @@ def _validate_faces(num_points: int, counts: np.ndarray, indices: np.ndarray) ->
     if small.size:
         raise ValueError(f"faces {small[:10].tolist()} have fewer than 3 vertices")
     if counts.sum() != indices.size:
-        raise ValueError(f"face_vertex_counts sum to {int(counts.sum())} but there are {indices.size} face_vertex_indices")
+        ends = np.cumsum(counts)
+        short = np.flatnonzero(ends > indices.size)
+        culprit = (f"faces {short[:10].tolist()} run past the last index" if short.size else
+                   f"the last {indices.size - int(ends[-1])} indices belong to no face")
+        raise ValueError(f"face_vertex_counts sum to {int(counts.sum())} but there are {indices.size} "
+                         f"face_vertex_indices: {culprit}")
     bad = np.flatnonzero((indices < 0) | (indices >= num_points))
     if bad.size:
         raise ValueError(f"face_vertex_indices at positions {bad[:10].tolist()} are outside [0, {num_points})")

@@ -88,7 +88,10 @@ def make_frame_grid(spec: str | None, start: float, end: float) -> FrameGrid:
 
     Without ``spec`` the grid is every frame from ``start`` to ``end``.  Raises InputError for a
     spec USD cannot parse, a backward stride, or times outside the stage's range."""
-    if spec is None or str(spec).strip() == "":
+    if spec is not None and str(spec).strip() == "":
+        raise InputError("--frames '': empty; give a frame spec (1001:1100, 1:48x0.5, 12) or leave --frames out "
+                         "for the stage's whole range")
+    if spec is None:
         spec = f"{format_time(start)}:{format_time(end)}"
     spec = str(spec).strip()
     try:

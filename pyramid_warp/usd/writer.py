@@ -1,12 +1,12 @@
 """Writing: a usdc layer holding only ``over`` specs for the deformed meshes (points in each mesh's
 local space, extent, recomputed velocities, stale normals blocked, ``skel:skeleton`` blocked on
-skinned inputs), the input's stage metadata, and a small preview stage that sublayers it over the
-input.  Files are written under temporary names and renamed, so a failed run leaves nothing behind."""
+skinned inputs) and the stage metadata it needs (never the input's own subLayers), and a small
+preview stage ``[delta, input]``.  Both go to temporary siblings that the run's OutputPlan renames
+into place, so a failed run leaves nothing behind."""
 
 from __future__ import annotations
 
 import os
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -64,21 +64,23 @@ class DeltaLayerWriter:
     Per frame and mesh: points (mesh-local, float32), extent, and velocities in units per second
     (central differences over the written times; each frame's velocity is written once the next
     frame is known).  The layer is saved every ``save_every`` frames so that memory stays bounded,
-    under a temporary name; :meth:`commit` renames it into place and writes the preview stage, and
-    :meth:`abort` removes everything.
+    to a temporary sibling reserved by the run's :class:`~pyramid_warp.app.outputs.OutputPlan`;
+    :meth:`finish` completes it and writes the preview stage, and the plan renames both into place.
     """
 
     def __init__(self, output_path, input_path, input_stage: Usd.Stage, metrics: StageMetrics,
-                 meshes: list[MeshOutput], save_every: int = 25):
+                 meshes: list[MeshOutput], plan, preview_path=None, save_every: int = 25):
         # Absolute but not resolved: through a symlinked folder, USD anchors the preview's sublayer
         # paths at the folder as given, so the relative paths are computed from it too.
         self.output_path = Path(os.path.abspath(output_path))
         self.input_path = Path(os.path.abspath(input_path))
-        self.preview_path = preview_path_for(self.output_path)
+        self.preview_path = None if preview_path is None else Path(os.path.abspath(preview_path))
+        self._plan = plan
         self._metrics = metrics
         self._save_every = max(1, int(save_every))
-        self._tmp_path = _temp_sibling(self.output_path)
-        self._layer = Sdf.Layer.CreateNew(str(self._tmp_path))
+        self._tmp_path = plan.temporary(self.output_path)
+        # Layer.New, not CreateNew: the plan has reserved the temporary file (O_EXCL).
+        self._layer = Sdf.Layer.New(Sdf.FileFormat.FindByExtension(self.output_path.suffix[1:]), str(self._tmp_path))
         if self._layer is None:
             raise OSError(f"cannot create {self._tmp_path}")
         self._input_identifier = input_stage.GetRootLayer().identifier
@@ -180,8 +182,9 @@ class DeltaLayerWriter:
         self._layer.SetTimeSample(self._attrs[path]["velocities"].path, current[0],
                                   Vt.Vec3fArray.FromNumpy(velocity.astype(np.float32)))
 
-    def commit(self) -> tuple[Path, Path]:
-        """Finish velocities and metadata, save, rename into place, write the preview stage."""
+    def finish(self) -> None:
+        """Finish velocities and metadata and save the layer, and the preview stage when one is
+        planned, to their temporary siblings; the run's OutputPlan renames them."""
         for path, history in self._history.items():
             if len(history) == 1:  # a single frame does not move
                 self._layer.SetTimeSample(self._attrs[path]["velocities"].path, history[0][0],
@@ -191,21 +194,12 @@ class DeltaLayerWriter:
         if self.times:
             self._layer.startTimeCode, self._layer.endTimeCode = self.times[0], self.times[-1]
         self._layer.Save()
-        preview = self._build_preview()
+        if self.preview_path is not None:
+            self._build_preview().Export(str(self._plan.temporary(self.preview_path)))
         self._layer = None
-        os.replace(self._tmp_path, self.output_path)
-        _reload_if_open(self.output_path)
-        preview_tmp = _temp_sibling(self.preview_path)
-        try:
-            preview.Export(str(preview_tmp))
-            os.replace(preview_tmp, self.preview_path)
-        except BaseException:
-            _remove(preview_tmp)
-            raise
-        _reload_if_open(self.preview_path)
-        return self.output_path, self.preview_path
 
     def _build_preview(self) -> Sdf.Layer:
+        """``[delta, input]``, both relative to the preview's own folder."""
         preview = Sdf.Layer.CreateAnonymous("preview.usda")
         UsdUtils.CopyLayerMetadata(self._layer, preview, skipSublayers=True)
         folder = self.preview_path.parent
@@ -214,9 +208,8 @@ class DeltaLayerWriter:
         return preview
 
     def abort(self) -> None:
-        """Drop the layer and remove the temporary file (the output path is never touched)."""
+        """Drop the layer (the run's OutputPlan removes the temporary files)."""
         self._layer = None
-        _remove(self._tmp_path)
 
     def __enter__(self) -> "DeltaLayerWriter":
         return self
@@ -231,50 +224,8 @@ def preview_path_for(output_path: Path) -> Path:
     return output_path.with_name(output_path.stem + ".preview.usda")
 
 
-def _temp_sibling(path: Path) -> Path:
-    """A unique hidden name in the same folder (so the final rename is atomic), same extension
-    (USD picks the file format from it)."""
-    handle, name = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=f".partial{path.suffix}", dir=path.parent)
-    os.close(handle)
-    os.unlink(name)  # Sdf.Layer.CreateNew refuses an existing file
-    return Path(name)
-
-
 def _relative_asset_path(target: Path, folder: Path) -> str:
     try:
         return Path(os.path.relpath(target, folder)).as_posix()
     except ValueError:  # another drive on Windows
         return target.as_posix()
-
-
-def _reload_if_open(path: Path) -> None:
-    layer = Sdf.Layer.Find(str(path))
-    if layer is not None:
-        layer.Reload(force=True)
-
-
-def _remove(path: Path) -> None:
-    try:
-        os.unlink(path)
-    except FileNotFoundError:
-        pass
-
-
-def _umask() -> int:
-    mask = os.umask(0)
-    os.umask(mask)
-    return mask
-
-
-def write_file_atomically(path: Path, data: bytes) -> None:
-    """Write ``data`` to ``path`` through a temporary sibling and a rename."""
-    path = Path(path)
-    handle, name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".partial", dir=path.parent)
-    try:
-        with os.fdopen(handle, "wb") as stream:
-            stream.write(data)
-        os.chmod(name, 0o666 & ~_umask())  # mkstemp makes files private; give the usual permissions
-        os.replace(name, path)
-    except BaseException:
-        _remove(Path(name))
-        raise

@@ -1,0 +1,230 @@
+"""Every file a run writes: planned and checked before anything is read or solved, written under
+temporary siblings, and renamed into place together at the end, or removed.
+
+A run builds one :class:`OutputPlan`.  Each output (``-o``, ``--preview``, ``--report``, and whatever a
+feature adds, such as saved solver states) is registered with :meth:`OutputPlan.add`, which checks at
+once that its folder exists, is a folder and is writable.  :meth:`OutputPlan.check_inputs` then
+refuses any output that is the input or a local file of the input's layer stack (sublayers,
+references, payloads, value clips) or an asset it uses.  Paths are compared resolved (symlinks
+followed) *and* by inode (hard links), never as strings.
+
+Temporary siblings are created with ``O_EXCL`` in the output's own folder (so the final rename is
+atomic and can never replace an existing file by accident); :meth:`OutputPlan.commit` renames them
+all with the run's signals deferred, and :meth:`OutputPlan.discard` removes whatever was written.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+
+from .interrupt import RunInterrupted, signals_deferred
+from ..errors import InputError
+
+__all__ = ["OutputPlan", "PlannedOutput", "input_files", "write_file_atomically"]
+
+
+@dataclass(frozen=True)
+class PlannedOutput:
+    """One file the run will write.  ``path`` is absolute but not symlink-resolved, so relative asset
+    paths authored into it resolve from the folder as the user named it."""
+
+    flag: str
+    given: Path
+    path: Path
+
+    def describe(self) -> str:
+        return f"{self.flag} {self.given}"
+
+
+class OutputPlan:
+    """The files one run writes, checked up front, written atomically and together."""
+
+    def __init__(self):
+        self._outputs: list[PlannedOutput] = []
+        self._pending: dict[Path, Path] = {}  # final path -> temporary sibling written so far
+
+    @property
+    def outputs(self) -> tuple[PlannedOutput, ...]:
+        return tuple(self._outputs)
+
+    def add(self, flag: str, path, suffixes: tuple[str, ...] | None = None) -> Path:
+        """Register an output named on the command line by ``flag``; returns its absolute path.
+
+        Raises InputError (naming ``flag`` and the path as given) when the path has the wrong
+        extension, is a folder, lies in a folder that does not exist, is a file or cannot be
+        written, or is the same file as an output registered before."""
+        given = Path(path)
+        absolute = Path(os.path.abspath(given))
+        what = f"{flag} {given}"
+        if suffixes and absolute.suffix not in suffixes:
+            raise InputError(f"{what}: the file must end in {', '.join(suffixes)}")
+        if absolute.is_dir():
+            raise InputError(f"{what} is a folder; name a file")
+        _check_folder(absolute.parent, what)
+        planned = PlannedOutput(flag, given, absolute)
+        for other in self._outputs:
+            if _same_file(absolute, other.path):
+                raise InputError(f"{what} and {other.describe()} are the same file; give them different paths")
+        self._outputs.append(planned)
+        return absolute
+
+    def check_inputs(self, input_path, files: dict[Path, str]) -> None:
+        """Refuse any output that is one of ``files`` (path -> what it is to the input, e.g.
+        ``"the input"``, ``"a layer of the input's layer stack"``), as found by :func:`input_files`."""
+        for planned in self._outputs:
+            for file, role in files.items():
+                if _same_file(planned.path, file):
+                    if role == "the input":
+                        raise InputError(f"{planned.describe()} is the input {input_path}; it would be overwritten")
+                    raise InputError(f"{planned.describe()} would overwrite {file}, {role} of {input_path}")
+
+    # --- writing ------------------------------------------------------------------------------
+
+    def temporary(self, path: Path) -> Path:
+        """A new, unique, hidden sibling of the registered output ``path`` (created empty with
+        ``O_EXCL``, same extension so USD picks the format from it).  It is renamed onto ``path`` by
+        :meth:`commit` and removed by :meth:`discard`."""
+        path = Path(path)
+        if not any(p.path == path for p in self._outputs):
+            raise ValueError(f"{path} is not a planned output")
+        previous = self._pending.pop(path, None)
+        if previous is not None:
+            _remove(previous)
+        handle, name = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=f".partial{path.suffix}", dir=path.parent)
+        os.close(handle)
+        os.chmod(name, 0o666 & ~_umask())  # mkstemp makes files private; give the usual permissions
+        self._pending[path] = Path(name)
+        return Path(name)
+
+    def write_bytes(self, path: Path, data: bytes) -> Path:
+        """Write ``data`` to a temporary sibling of ``path`` (committed with the others)."""
+        temp = self.temporary(path)
+        temp.write_bytes(data)
+        return temp
+
+    def size(self, path: Path) -> int:
+        """Bytes written so far to the temporary sibling of ``path``."""
+        return self._pending[Path(path)].stat().st_size
+
+    def commit(self) -> None:
+        """Rename every written temporary onto its output.  Signals are deferred meanwhile, so a
+        run is never stopped with some outputs renamed and others not.  Layers of these paths that
+        this process already has open are reloaded."""
+        from pxr import Sdf
+
+        try:
+            with signals_deferred():
+                for final, temp in list(self._pending.items()):
+                    os.replace(temp, final)
+                    del self._pending[final]
+        except RunInterrupted as exc:  # delivered once the renames were done
+            exc.outputs_complete = not self._pending
+            raise
+        for planned in self._outputs:
+            layer = Sdf.Layer.Find(str(planned.path))
+            if layer is not None:
+                layer.Reload(force=True)
+
+    def __enter__(self) -> "OutputPlan":
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        self.discard()  # after a commit there is nothing left to discard
+
+    def discard(self) -> None:
+        """Remove every temporary written so far; the outputs themselves were never touched."""
+        for temp in self._pending.values():
+            _remove(temp)
+        self._pending.clear()
+
+
+def input_files(input_path) -> dict[Path, str]:
+    """Every local file the input stage is made of or uses -> what it is to the input.
+
+    The root layer, its sublayers, references, payloads and value clips (``UsdUtils``'
+    dependency walk, recursively), and the assets they reference (textures and the like).  Files
+    inside a ``.usdz`` are represented by the package itself."""
+    from pxr import UsdUtils
+
+    input_path = Path(input_path)
+    files = {Path(os.path.abspath(input_path)): "the input"}
+    try:
+        layers, assets, _unresolved = UsdUtils.ComputeAllDependencies(str(input_path))
+    except Exception:  # noqa: BLE001 - an unreadable stack is reported when the stage is opened
+        return files
+    for layer in layers:
+        if layer.anonymous or not layer.realPath:
+            continue
+        files.setdefault(_package_file(layer.realPath), "a layer of the input's layer stack")
+    for asset in assets:
+        files.setdefault(_package_file(asset), "an asset the input uses")
+    return files
+
+
+def _package_file(path: str) -> Path:
+    from pxr import Ar
+
+    if Ar.IsPackageRelativePath(path):  # /shot/char.usdz[model.usdc]: the package is the file
+        path = Ar.SplitPackageRelativePathOuter(path)[0]
+    return Path(os.path.abspath(path))
+
+
+def _check_folder(folder: Path, what: str) -> None:
+    """The folder must exist, be a folder and accept new files (probed by creating one)."""
+    if not folder.exists():
+        blocker = next((p for p in folder.parents if p.exists()), None)
+        if blocker is not None and not blocker.is_dir():
+            raise InputError(f"{what}: {blocker} is a file, not a folder")
+        if folder.is_symlink():
+            raise InputError(f"{what}: folder {folder} is a broken symbolic link")
+        raise InputError(f"{what}: folder {folder} does not exist")
+    if not folder.is_dir():
+        raise InputError(f"{what}: {folder} is a file, not a folder")
+    try:
+        handle, probe = tempfile.mkstemp(prefix=".pyramid-warp-probe.", dir=folder)
+    except OSError as exc:
+        raise InputError(f"{what}: cannot write in folder {folder} ({exc.strerror or exc})") from None
+    os.close(handle)
+    os.unlink(probe)
+
+
+def _same_file(a: Path, b: Path) -> bool:
+    """Same resolved path, or (both existing) the same inode: symlinks and hard links included."""
+    if os.path.realpath(a) == os.path.realpath(b):
+        return True
+    try:
+        sa, sb = os.stat(a), os.stat(b)
+    except OSError:
+        return False
+    return (sa.st_dev, sa.st_ino) == (sb.st_dev, sb.st_ino)
+
+
+def write_file_atomically(path, data: bytes) -> None:
+    """Write ``data`` to ``path`` through a temporary sibling and a rename (a single file outside
+    a run, such as the example scenes)."""
+    path = Path(path)
+    handle, name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".partial", dir=path.parent)
+    try:
+        with os.fdopen(handle, "wb") as stream:
+            stream.write(data)
+        os.chmod(name, 0o666 & ~_umask())
+        os.replace(name, path)
+    except BaseException:
+        _remove(Path(name))
+        raise
+
+
+def _remove(path: Path) -> None:
+    try:
+        os.unlink(path)
+    except FileNotFoundError:
+        pass
+
+
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask

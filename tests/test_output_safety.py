@@ -1,0 +1,411 @@
+"""The input is never written and a run leaves all of its outputs or none (issue 8, items 1-4).
+
+Every case hashes the input's files before and after and lists the folders after: nothing stray."""
+
+from __future__ import annotations
+
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from pxr import Sdf, Usd
+
+from pyramid_warp import scenes
+from pyramid_warp.app import outputs
+from pyramid_warp.cli import main
+from usd_test_helpers import composed_world_points, file_hash, write_sheet_stage
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _snapshot(*folders) -> dict:
+    """Every file under ``folders`` -> its hash (links listed by name, not followed)."""
+    found = {}
+    for folder in folders:
+        for path in sorted(Path(folder).rglob("*")):
+            if path.is_symlink():
+                found[str(path)] = "-> " + os.readlink(path)
+            elif path.is_file():
+                found[str(path)] = file_hash(path)
+    return found
+
+
+def _layered_shot(folder: Path) -> Path:
+    """shot.usda = subLayers [layers/anim.usda] + a reference to props/prop.usda + a value clip
+    clips/clip.usda; the animated sheet lives in the sublayer."""
+    (folder / "layers").mkdir(parents=True)
+    (folder / "props").mkdir()
+    (folder / "clips").mkdir()
+    write_sheet_stage(folder / "layers" / "anim.usda")
+    prop = Sdf.Layer.CreateNew(str(folder / "props" / "prop.usda"))
+    Sdf.CreatePrimInLayer(prop, "/Prop").specifier = Sdf.SpecifierDef
+    prop.defaultPrim = "Prop"
+    prop.Save()
+    clip = Sdf.Layer.CreateNew(str(folder / "clips" / "clip.usda"))
+    Sdf.CreatePrimInLayer(clip, "/C").specifier = Sdf.SpecifierDef
+    clip.Save()
+    shot = folder / "shot.usda"
+    shot.write_text("""#usda 1.0
+(
+    subLayers = [@./layers/anim.usda@]
+    startTimeCode = 1
+    endTimeCode = 4
+)
+def "Prop" (references = @./props/prop.usda@) {}
+def "Clipped" (
+    clips = {
+        dictionary default = {
+            asset[] assetPaths = [@./clips/clip.usda@]
+            string primPath = "/C"
+            double2[] active = [(1, 0)]
+        }
+    }
+) {}
+""")
+    return shot
+
+
+def _sublayers(path) -> list[str]:
+    layer = Sdf.Layer.OpenAsAnonymous(str(path))
+    return list(layer.subLayerPaths)
+
+
+def _refused(capsys, argv, *needles):
+    code = main(argv + ["--quiet", "--device", "cpu"])
+    err = capsys.readouterr().err
+    assert code == 2, err
+    assert err.startswith("pyramid-warp: error: ") and "Traceback" not in err
+    for needle in needles:
+        assert needle in err, err
+    return err
+
+
+# ------------------------------------------------------------------------------------------------
+# 1. no output may be the input, a file of its layer stack, or another output
+
+
+def test_a_derived_preview_name_never_lands_on_the_input(tmp_path, capsys, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    write_sheet_stage(tmp_path / "shot.usda")
+    shutil.copy(tmp_path / "shot.usda", tmp_path / "take.preview.usda")
+    before = _snapshot(tmp_path)
+    # The issue's repro: the preview derived from -o take.usdc is take.preview.usda, the input.
+    _refused(capsys, ["deform", "take.preview.usda", "-o", "take.usdc"],
+             "--preview take.preview.usda is the input take.preview.usda")
+    assert _snapshot(tmp_path) == before
+
+
+@pytest.mark.parametrize("flag", ["-o", "--report", "--preview"])
+def test_no_output_flag_may_name_the_input(tmp_path, capsys, monkeypatch, flag):
+    monkeypatch.chdir(tmp_path)
+    write_sheet_stage(tmp_path / "shot.usda")
+    before = _snapshot(tmp_path)
+    argv = {"-o": ["-o", "./shot.usda"],
+            "--report": ["-o", "out.usdc", "--report", "shot.usda"],
+            "--preview": ["-o", "out.usdc", "--preview", "../" + tmp_path.name + "/shot.usda"]}[flag]
+    _refused(capsys, ["deform", "shot.usda", *argv], f"{flag} {Path(argv[-1])} is the input shot.usda")
+    assert _snapshot(tmp_path) == before
+
+
+@pytest.mark.parametrize("target, role", [
+    ("layers/anim.usda", "a layer of the input's layer stack"),   # sublayer
+    ("props/prop.usda", "a layer of the input's layer stack"),    # reference
+    ("clips/clip.usda", "a layer of the input's layer stack"),    # value clip
+])
+@pytest.mark.parametrize("flag", ["-o", "--report"])
+def test_no_output_may_overwrite_a_file_of_the_layer_stack(tmp_path, capsys, target, role, flag):
+    shot = _layered_shot(tmp_path)
+    before = _snapshot(tmp_path)
+    argv = ["-o", str(tmp_path / target)] if flag == "-o" else ["-o", str(tmp_path / "o.usdc"), "--report",
+                                                                str(tmp_path / target)]
+    _refused(capsys, ["deform", str(shot), *argv], f"{flag} {tmp_path / target} would overwrite",
+             role, str(shot))
+    assert _snapshot(tmp_path) == before
+
+
+def test_links_to_the_input_are_the_input(tmp_path, capsys):
+    """Compared by resolved path and inode, not by string: a symlink, a hard link and a symlinked
+    folder all reach the input."""
+    shot = write_sheet_stage(tmp_path / "shot.usda")
+    os.link(shot, tmp_path / "hard.usda")
+    os.symlink(shot, tmp_path / "soft.usda")
+    os.symlink(tmp_path, tmp_path.parent / f"{tmp_path.name}-alias")
+    alias = tmp_path.parent / f"{tmp_path.name}-alias"
+    before = _snapshot(tmp_path)
+    for output in (tmp_path / "hard.usda", tmp_path / "soft.usda", alias / "shot.usda"):
+        _refused(capsys, ["deform", str(shot), "-o", str(output)], f"-o {output} is the input {shot}")
+    # ... and the other way round: the input through a link, the output the real file
+    _refused(capsys, ["deform", str(tmp_path / "hard.usda"), "-o", str(shot)], f"-o {shot} is the input")
+    assert _snapshot(tmp_path) == before
+    alias.unlink()
+
+
+def test_two_outputs_may_not_be_one_file(tmp_path, capsys):
+    shot = write_sheet_stage(tmp_path / "shot.usda")
+    before = _snapshot(tmp_path)
+    out = tmp_path / "out.usdc"
+    _refused(capsys, ["deform", str(shot), "-o", str(out), "--report", str(out)],
+             f"--report {out} and -o {out} are the same file")
+    _refused(capsys, ["deform", str(shot), "-o", str(out), "--preview", str(tmp_path / "p.usda"),
+                      "--report", str(tmp_path / "p.usda")], "--report", "and --preview", "are the same file")
+    assert _snapshot(tmp_path) == before
+
+
+def test_the_check_comes_before_the_input_is_read(tmp_path, capsys, monkeypatch):
+    shot = write_sheet_stage(tmp_path / "shot.usda")
+    from pyramid_warp.app import frame_loop
+
+    def never(*args, **kwargs):
+        raise AssertionError("the stage was opened before the outputs were checked")
+
+    monkeypatch.setattr(frame_loop, "open_stage", never)
+    _refused(capsys, ["deform", str(shot), "-o", str(shot)], "is the input")
+
+
+def test_another_feature_registers_its_outputs_in_the_same_plan(tmp_path):
+    """The plan is the one place where an output is added (saved solver states, say)."""
+    shot = write_sheet_stage(tmp_path / "shot.usda")
+    plan = outputs.OutputPlan()
+    plan.add("-o", tmp_path / "out.usdc")
+    state = plan.add("--save-state", tmp_path / "out.state.npz")
+    with pytest.raises(ValueError, match="--save-state .* is the input"):
+        bad = outputs.OutputPlan()
+        bad.add("--save-state", shot)
+        bad.check_inputs(shot, outputs.input_files(shot))
+    with pytest.raises(ValueError, match="--report .* and --save-state .* are the same file"):
+        plan.add("--report", state)
+    with plan:
+        plan.write_bytes(state, b"state")
+        assert not state.exists()
+        plan.commit()
+    assert state.read_bytes() == b"state"
+
+
+# ------------------------------------------------------------------------------------------------
+# 2. the delta holds only overs; the preview is [delta, input] and resolves from wherever it is
+
+
+@pytest.mark.parametrize("where", ["deeper", "sibling"])
+@pytest.mark.parametrize("how", ["sublayered", "referenced"])
+def test_layered_inputs_compose_through_the_preview(tmp_path, how, where):
+    inputs = tmp_path / "shot"
+    inputs.mkdir()
+    if how == "sublayered":
+        shot = _layered_shot(inputs)
+    else:
+        (inputs / "assets").mkdir()
+        write_sheet_stage(inputs / "assets" / "sheet.usda")
+        shot = inputs / "shot.usda"
+        shot.write_text('#usda 1.0\n(\n    startTimeCode = 1\n    endTimeCode = 4\n    defaultPrim = "World"\n)\n'
+                        'def Xform "World" (references = @./assets/sheet.usda@</World>) {}\n')
+    before = _snapshot(inputs)
+    out_dir = inputs / "out" / "deep" / "er" if where == "deeper" else tmp_path / "elsewhere"
+    out_dir.mkdir(parents=True)
+    out = out_dir / "take.usdc"
+    assert main(["deform", str(shot), "-o", str(out), "--mesh", "/World/Sheet", "--quiet", "--device", "cpu"]) == 0
+    after = {k: v for k, v in _snapshot(inputs).items() if not k.startswith(str(out_dir))}
+    assert after == before
+    assert sorted(p.name for p in out_dir.iterdir()) == ["take.preview.usda", "take.usdc"]
+
+    delta = Sdf.Layer.OpenAsAnonymous(str(out))
+    assert list(delta.subLayerPaths) == []  # never the input's composition
+    assert all(spec.specifier == Sdf.SpecifierOver for spec in delta.rootPrims)
+    preview = out.with_name("take.preview.usda")
+    paths = _sublayers(preview)
+    assert paths == ["take.usdc", os.path.relpath(shot, out_dir)]  # [delta, input], relative to the preview
+
+    # The preview shows the delta's points, not the input's: its strongest opinion is the delta's.
+    composed = Usd.Stage.Open(str(preview))
+    points = composed.GetPrimAtPath("/World/Sheet").GetAttribute("points")
+    assert Path(points.GetPropertyStack(3.0)[0].layer.realPath) == out
+    authored = np.array(delta.GetAttributeAtPath("/World/Sheet.points").GetInfo("timeSamples")[3.0])
+    assert np.array_equal(np.array(points.Get(3.0)), authored)
+    # The referenced/sublayered input still composes under it (its other prims are there).
+    if how == "sublayered":
+        assert composed.GetPrimAtPath("/Prop").IsValid()
+
+
+def test_preview_paths_follow_the_folder_as_named_not_its_realpath(tmp_path):
+    """A symlinked output folder (a shot tree linked into a work area): the preview's relative paths
+    are computed from the folder as the user named it, so they resolve when opened through it."""
+    work = tmp_path / "work"
+    real = tmp_path / "storage" / "renders"
+    work.mkdir()
+    real.mkdir(parents=True)
+    os.symlink(real, work / "renders")
+    shot = write_sheet_stage(work / "shot.usda")
+    out = work / "renders" / "take.usdc"
+    assert main(["deform", str(shot), "-o", str(out), "--quiet", "--device", "cpu"]) == 0
+    preview = work / "renders" / "take.preview.usda"
+    assert _sublayers(preview) == ["take.usdc", "../shot.usda"]
+    assert Usd.Stage.Open(str(preview)).GetPrimAtPath("/World/Sheet").IsValid()
+
+
+def test_explicit_preview_path_and_no_preview(tmp_path):
+    (tmp_path / "in").mkdir()
+    (tmp_path / "views").mkdir()
+    shot = write_sheet_stage(tmp_path / "in" / "shot.usda")
+    out = tmp_path / "out.usdc"
+    assert main(["deform", str(shot), "-o", str(out), "--preview", str(tmp_path / "views" / "look.usda"),
+                 "--quiet", "--device", "cpu"]) == 0
+    assert _sublayers(tmp_path / "views" / "look.usda") == ["../out.usdc",
+                                                                                              "../in/shot.usda"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["in", "out.usdc", "views"]
+    out.unlink()
+    assert main(["deform", str(shot), "-o", str(out), "--no-preview", "--quiet", "--device", "cpu"]) == 0
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["in", "out.usdc", "views"]
+
+
+# ------------------------------------------------------------------------------------------------
+# 3. signals end a run with nothing partial left
+
+
+@pytest.mark.parametrize("name", ["SIGTERM", "SIGHUP", "SIGINT"])
+def test_a_signal_mid_shot_leaves_nothing(tmp_path, name):
+    signum = getattr(signal, name)
+    shot = scenes.write_arm_scene(tmp_path / "arm.usda", frames=400)
+    before = _snapshot(tmp_path)
+    out_dir = tmp_path / "out"
+    out_dir.mkdir()
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    process = subprocess.Popen(
+        [sys.executable, "-m", "pyramid_warp", "deform", str(shot), "-o", str(out_dir / "arm.usdc"),
+         "--report", str(out_dir / "arm.json"), "--device", "cpu", "--save-every", "1"],
+        cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    # Wait for solved frames and a saved partial layer: the run is mid-shot.
+    deadline = time.monotonic() + 120
+    lines = []
+    while time.monotonic() < deadline:
+        line = process.stderr.readline()
+        lines.append(line)
+        if line.startswith("frame ") and "(5/400)" in line:
+            break
+        assert line or process.poll() is None, "".join(lines)
+    assert any(p.name.endswith(".partial.usdc") for p in out_dir.iterdir())
+    process.send_signal(signum)
+    stdout, rest = process.communicate(timeout=60)
+    err = "".join(lines) + rest
+    assert process.returncode == 128 + signum, err
+    last = err.rstrip("\n").splitlines()[-1]
+    assert last == f"pyramid-warp: error: stopped by {name} (nothing was written)", err
+    assert list(out_dir.iterdir()) == []
+    assert _snapshot(tmp_path) == before
+
+
+def test_signal_handling_ends_the_bar_line_first(tmp_path, capsys, monkeypatch):
+    """On a terminal the bar has no newline; the error must start a line of its own."""
+    from pyramid_warp.app.progress import Progress
+
+    shot = write_sheet_stage(tmp_path / "shot.usda", frames=6)
+    frame = Progress.frame
+
+    def frame_then_signal(self, t, *args):
+        frame(self, t, *args)
+        if t == 3:
+            os.kill(os.getpid(), signal.SIGTERM)
+
+    monkeypatch.setattr(Progress, "frame", frame_then_signal)
+    monkeypatch.setattr(sys.stderr, "isatty", lambda: True, raising=False)
+    code = main(["deform", str(shot), "-o", str(tmp_path / "out.usdc"), "--device", "cpu"])
+    err = capsys.readouterr().err
+    assert code == 128 + signal.SIGTERM
+    assert "\x1b[K\npyramid-warp: error: stopped by SIGTERM (nothing was written)\n" in err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["shot.usda"]
+    assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL  # handlers restored after the run
+
+
+# ------------------------------------------------------------------------------------------------
+# 4. what can be known up front fails up front; a failing run leaves none of its outputs
+
+
+@pytest.mark.parametrize("case", ["report folder missing", "report folder is a file", "report is a folder",
+                                  "output through a file", "preview folder missing"])
+def test_unwritable_paths_fail_before_the_first_frame(tmp_path, capsys, monkeypatch, case):
+    monkeypatch.chdir(tmp_path)
+    write_sheet_stage(tmp_path / "shot.usda")
+    (tmp_path / "good.usda").write_text("#usda 1.0\n")
+    (tmp_path / "reports").mkdir()
+    argv, needle = {
+        "report folder missing": (["-o", "o.usdc", "--report", "nope/r.json"], "--report nope/r.json: folder"),
+        "report folder is a file": (["-o", "o.usdc", "--report", "good.usda/r.json"],
+                                    "--report good.usda/r.json: " + str(tmp_path / "good.usda") + " is a file"),
+        "report is a folder": (["-o", "o.usdc", "--report", "reports"], "--report reports is a folder"),
+        "output through a file": (["-o", "good.usda/a.usdc"], "is a file, not a folder"),
+        "preview folder missing": (["-o", "o.usdc", "--preview", "views/p.usda"], "--preview views/p.usda: folder"),
+    }[case]
+    before = _snapshot(tmp_path)
+    from pyramid_warp.app import frame_loop
+
+    monkeypatch.setattr(frame_loop, "SkinJob", None)  # nothing may be bound or solved
+    _refused(capsys, ["deform", "shot.usda", *argv], needle)
+    assert _snapshot(tmp_path) == before
+
+
+def test_a_folder_that_refuses_new_files_is_found_up_front(tmp_path, capsys, monkeypatch):
+    shot = write_sheet_stage(tmp_path / "shot.usda")
+    locked = tmp_path / "locked"
+    locked.mkdir()
+    real_mkstemp = outputs.tempfile.mkstemp
+
+    def mkstemp(*args, dir=None, **kwargs):
+        if dir is not None and Path(dir) == locked:
+            raise PermissionError(13, "Permission denied")
+        return real_mkstemp(*args, dir=dir, **kwargs)
+
+    monkeypatch.setattr(outputs.tempfile, "mkstemp", mkstemp)
+    before = _snapshot(tmp_path)
+    _refused(capsys, ["deform", str(shot), "-o", str(tmp_path / "o.usdc"), "--report", str(locked / "r.json")],
+             f"--report {locked / 'r.json'}: cannot write in folder {locked} (Permission denied)")
+    assert _snapshot(tmp_path) == before
+
+
+@pytest.mark.skipif(os.name != "posix" or os.geteuid() == 0, reason="root writes into read-only folders")
+def test_a_read_only_folder_is_found_up_front(tmp_path, capsys):
+    shot = write_sheet_stage(tmp_path / "shot.usda")
+    locked = tmp_path / "locked"
+    locked.mkdir()
+    locked.chmod(0o555)
+    try:
+        _refused(capsys, ["deform", str(shot), "-o", str(tmp_path / "o.usdc"), "--report", str(locked / "r.json")],
+                 "cannot write in folder")
+    finally:
+        locked.chmod(0o755)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["locked", "shot.usda"]
+
+
+def test_a_failure_while_writing_the_report_leaves_no_output(tmp_path, capsys, monkeypatch):
+    """The report is the last file written: when it fails, the layer and preview go too."""
+    shot = write_sheet_stage(tmp_path / "shot.usda")
+    out_dir = tmp_path / "out"
+    out_dir.mkdir()
+    write_bytes = outputs.OutputPlan.write_bytes
+
+    def full_disk(self, path, data):
+        temp = write_bytes(self, path, data[:10])
+        raise OSError(28, "No space left on device", str(temp))
+
+    monkeypatch.setattr(outputs.OutputPlan, "write_bytes", full_disk)
+    code = main(["deform", str(shot), "-o", str(out_dir / "o.usdc"), "--report", str(out_dir / "r.json"),
+                 "--quiet", "--device", "cpu"])
+    assert code == 1 and "No space left on device" in capsys.readouterr().err
+    assert list(out_dir.iterdir()) == []
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["out", "shot.usda"]
+
+
+def test_a_bad_frame_mid_shot_leaves_no_output(tmp_path, capsys):
+    (tmp_path / "in").mkdir()
+    shot = write_sheet_stage(tmp_path / "in" / "shot.usda", nan_at=3)
+    before = _snapshot(tmp_path)
+    out_dir = tmp_path / "out"
+    out_dir.mkdir()
+    code = main(["deform", str(shot), "-o", str(out_dir / "o.usdc"), "--report", str(out_dir / "r.json"),
+                 "--save-every", "1", "--quiet", "--device", "cpu"])
+    assert code == 2 and "frame 3: point 7 is not finite" in capsys.readouterr().err
+    assert list(out_dir.iterdir()) == []
+    assert _snapshot(tmp_path) == before
