@@ -7,7 +7,7 @@ import warp as wp
 
 from .core.bind import FreezeReason, count_reasons
 from .core.model import Model, build_model
-from .core.topology import Welding, weld_vertices
+from .core.topology import Welding, build_topology, weld_vertices
 from .core.validation import bbox_diagonal, check_finite_points, check_map
 from .kernels import pyramid as K
 from .settings import SolverConfig
@@ -48,10 +48,11 @@ class Deformer:
         diagonal = bbox_diagonal(rest)
         self.welding: Welding = weld_vertices(rest, face_vertex_counts, face_vertex_indices,
                                               self.config.weld_tolerance * diagonal)
-        model = build_model(self.welding.collapse(rest), self.welding.face_vertex_counts,
-                            self.welding.face_vertex_indices, precision=self.config.precision,
-                            degenerate_tolerance=self.config.degenerate_tolerance,
-                            non_manifold=self.config.non_manifold, device=self.device)
+        model = self._bind(rest, face_vertex_counts, face_vertex_indices)
+        if self.welding.degenerate.any():  # coincident corners of one face are left unwelded, and frozen
+            degenerate = np.zeros(model.num_points, dtype=bool)
+            degenerate[self.welding.representative[self.welding.degenerate]] = True
+            model = model.with_frozen(degenerate, FreezeReason.COINCIDENT_CORNERS)
         if self.config.stability_probe:
             # A bind step: the probe runs the pure iteration on a solver of its own.
             unstable = PyramidSolver(model, self.config).find_unstable_vertices()
@@ -70,6 +71,21 @@ class Deformer:
         self._velocity: wp.array | None = None
         self._weights_key: tuple | None = None
         self._weights: ConstraintWeights | None = None
+
+    def _bind(self, rest: np.ndarray, face_vertex_counts, face_vertex_indices) -> Model:
+        try:
+            return build_model(self.welding.collapse(rest), self.welding.face_vertex_counts,
+                               self.welding.face_vertex_indices, precision=self.config.precision,
+                               degenerate_tolerance=self.config.degenerate_tolerance,
+                               non_manifold=self.config.non_manifold, device=self.device)
+        except ValueError as exc:
+            if self.welding.is_identity:
+                raise
+            # Name the mesh as given when it is at fault; otherwise the fault is the welding's.
+            build_topology(len(rest), face_vertex_counts, face_vertex_indices, self.config.non_manifold)
+            raise ValueError(f"after welding coincident vertices (weld_tolerance = {self.config.weld_tolerance:g}), "
+                             f"in welded vertex ids: {exc}; the mesh as given is valid, so lower weld_tolerance "
+                             "or set it to 0") from None
 
     @property
     def num_points(self) -> int:

@@ -23,7 +23,7 @@ from ..usd.stage import (
     output_times,
     read_stage_metrics,
     select_collider_prims,
-    select_skin_prims,
+    select_skins,
 )
 from ..usd.writer import DeltaLayerWriter, preview_path_for
 from .job import SkinJob
@@ -109,7 +109,10 @@ def _deform(options: DeformOptions, progress: Progress | None, plan: OutputPlan,
     device = resolve_device(options.device)
     stage = open_stage(options.input)
     metrics = read_stage_metrics(stage)
-    skin_prims = select_skin_prims(stage, options.meshes)
+    selection = select_skins(stage, options.meshes)
+    skin_prims = list(selection.prims)
+    progress = progress or Progress(quiet=True)
+    progress.note(selection.describe())
     collider_prims = select_collider_prims(stage, options.colliders)
     overlap = {p.GetPath() for p in skin_prims} & {p.GetPath() for p in collider_prims}
     if overlap:
@@ -146,7 +149,6 @@ def _deform(options: DeformOptions, progress: Progress | None, plan: OutputPlan,
         jobs.append(job)
         warnings.extend(skin.warnings)
 
-    progress = progress or Progress(quiet=True)
     progress.start(int(solved.sum()))
     read_s = solve_s = write_s = 0.0
     frame_rows = []
@@ -211,6 +213,7 @@ def _deform(options: DeformOptions, progress: Progress | None, plan: OutputPlan,
         "output": str(output_path),
         "preview": None if preview_path is None else str(preview_path),
         "device": device,
+        "selection": {"how": selection.how, "kinds": selection.kinds, "summary": selection.describe()},
         "stage": stage_row(metrics),
         "frames": {
             "spec": grid.spec,

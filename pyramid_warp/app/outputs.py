@@ -151,10 +151,15 @@ def input_files(input_path) -> dict[Path, str]:
 
     input_path = Path(input_path)
     files = {Path(os.path.abspath(input_path)): "the input"}
+    # Unresolvable assets (a texture that is not there) are not ours to report: the delegate keeps
+    # USD's warnings about them off the screen.
+    quiet = UsdUtils.CoalescingDiagnosticDelegate()
     try:
         layers, assets, _unresolved = UsdUtils.ComputeAllDependencies(str(input_path))
     except Exception:  # noqa: BLE001 - an unreadable stack is reported when the stage is opened
         return files
+    finally:
+        del quiet
     for layer in layers:
         if layer.anonymous or not layer.realPath:
             continue

@@ -31,6 +31,13 @@ class Progress:
             self.stream.flush()
             self._line_open = False
 
+    def note(self, text: str) -> None:
+        """A line of information before the frames start (unless quiet)."""
+        if not self.quiet:
+            self.end_line()
+            self.stream.write(text + "\n")
+            self.stream.flush()
+
     def start(self, total: int) -> None:
         """Begin counting ``total`` solved frames."""
         self.total = max(int(total), 1)

@@ -36,7 +36,9 @@ def report_summary_lines(report: dict) -> list[str]:
     """The end-of-run summary printed by the CLI."""
     s = report["summary"]
     f = report["frames"]
-    return [
+    selection = report["selection"]
+    chosen = [selection["summary"]] if selection["how"] == "automatic" else []  # say what was taken
+    return chosen + [
         f"solved {f['solved_count']} frame(s) {f['solved'][0]:g} to {f['solved'][1]:g} on {s['device']} "
         f"in {s['total_s']:.2f} s (read {s['read_s']:.2f} s, solve {s['solve_s']:.2f} s, write {s['write_s']:.2f} s)",
         f"wrote {report['output']} ({s['output_bytes'] / 1e6:.2f} MB, frames {f['written'][0]:g} to {f['written'][1]:g})",

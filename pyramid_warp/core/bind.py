@@ -35,6 +35,7 @@ class FreezeReason(enum.IntFlag):
     NOT_REPRODUCED = 16
     NON_MANIFOLD = 32
     UNSTABLE = 64
+    COINCIDENT_CORNERS = 128
 
     @property
     def description(self) -> str:
@@ -50,6 +51,7 @@ _FREEZE_DESCRIPTIONS = {
     FreezeReason.NOT_REPRODUCED: "rest pose not reproduced by its own coordinates",
     FreezeReason.NON_MANIFOLD: "non-manifold vertex (frozen by the non_manifold = 'freeze' policy)",
     FreezeReason.UNSTABLE: "unstable under the pyramid iteration (bind-time stability probe)",
+    FreezeReason.COINCIDENT_CORNERS: "coincident with a vertex of one of its faces (collapsed edge or sliver; not welded)",
 }
 
 #: A weight vector whose absolute sum exceeds this amplifies float32 round-off beyond the 1e-6 rest

@@ -57,17 +57,25 @@ class Welding:
     split a surface along UV and normal seams.  Without it every seam is an open boundary and its
     vertices lose the neighbours across it.
 
+    Only merges that keep the mesh as it was are made: never two vertices of one face (that would
+    collapse the face), never a merge that makes an edge or a vertex non-manifold.
+
     Attributes:
         representative: (N,) the welded vertex of every original vertex.
         counts: (W,) how many original vertices each welded vertex stands for.
-        face_vertex_counts, face_vertex_indices: the polygons on welded vertices; faces that collapse
-            (a repeated vertex after welding) are dropped.
+        face_vertex_counts, face_vertex_indices: the polygons on welded vertices (no face collapses).
+        degenerate: (N,) bool, vertices left unwelded because they coincide with a vertex they share
+            a face with (a collapsed edge or a sliver); the solver freezes them.
+        kept_apart: coincident vertices left unwelded because merging them would make the mesh
+            non-manifold (two surfaces touching at a point); they stay open boundaries.
     """
 
     representative: np.ndarray
     counts: np.ndarray
     face_vertex_counts: np.ndarray
     face_vertex_indices: np.ndarray
+    degenerate: np.ndarray
+    kept_apart: int = 0
 
     @property
     def num_points(self) -> int:
@@ -91,36 +99,66 @@ class Welding:
 
 
 def weld_vertices(points, face_vertex_counts, face_vertex_indices, tolerance: float) -> Welding:
-    """Merge vertices closer than ``tolerance`` (absolute; 0 merges nothing) on a grid of that size.
+    """Merge seam duplicates: vertices closer than ``tolerance`` (absolute; 0 merges nothing), found
+    on a grid of that size, whose merge keeps the mesh manifold.
 
     Split seams carry bit-identical positions, so any tolerance well below the edge length finds
     them; the grid may leave a pair straddling a cell boundary unmerged, never merges farther points
-    than about ``tolerance``."""
+    than about ``tolerance``.  A group of coincident vertices is left unwelded when two of them
+    share a face (they are marked :attr:`Welding.degenerate`) or when merging it would make an edge
+    or a vertex non-manifold that was not (counted in :attr:`Welding.kept_apart`)."""
     points = np.asarray(points, dtype=np.float64)
     counts = np.asarray(face_vertex_counts, dtype=np.int64).ravel()
     indices = np.asarray(face_vertex_indices, dtype=np.int64).ravel()
     n = len(points)
     _validate_faces(n, counts, indices)  # name bad faces in the mesh as given, before any merge
+    none = np.zeros(n, dtype=bool)
     if tolerance <= 0.0 or n == 0:
-        return Welding(np.arange(n), np.ones(n, dtype=np.int64), counts, indices)
-    cells = np.floor(points / tolerance).astype(np.int64)
-    _, first, representative = np.unique(cells, axis=0, return_index=True, return_inverse=True)
-    # Keep welded vertices in order of their first original vertex (stable, readable ids).
-    order = np.argsort(first, kind="stable")
-    rank = np.empty_like(order)
-    rank[order] = np.arange(order.size)
-    representative = rank[representative.ravel()]
-    welded_indices = representative[indices]
-    # Drop faces that collapse (two corners on one welded vertex).
+        return Welding(np.arange(n), np.ones(n, dtype=np.int64), counts, indices, none)
+    _, group = np.unique(np.floor(points / tolerance).astype(np.int64), axis=0, return_inverse=True)
+    group = group.ravel()
+    size = np.bincount(group)
+    merge = size > 1
+    if not merge.any():
+        return Welding(np.arange(n), np.ones(n, dtype=np.int64), counts, indices, none)
+
+    # Two vertices of one face in a group: a collapsed edge or a sliver, not a seam.
     face_of_corner = np.repeat(np.arange(len(counts)), counts)
-    key = face_of_corner * np.int64(order.size) + welded_indices
-    sorted_key = np.sort(key)
-    collapsed_faces = np.unique(face_of_corner[np.isin(key, sorted_key[1:][sorted_key[1:] == sorted_key[:-1]])])
-    keep_face = np.ones(len(counts), dtype=bool)
-    keep_face[collapsed_faces] = False
-    keep_corner = keep_face[face_of_corner]
-    return Welding(representative=representative, counts=np.bincount(representative, minlength=order.size),
-                   face_vertex_counts=counts[keep_face], face_vertex_indices=welded_indices[keep_corner])
+    key = face_of_corner * np.int64(group.max() + 1) + group[indices]
+    order = np.argsort(key, kind="stable")
+    repeated = np.flatnonzero(key[order][1:] == key[order][:-1])
+    degenerate = none.copy()
+    degenerate[indices[order[np.concatenate([repeated, repeated + 1])]]] = True
+    merge[group[degenerate]] = False
+
+    # Merges that make the mesh non-manifold (where the mesh as given was not) are undone, until none is.
+    given_bad = build_topology(n, counts, indices, "freeze").non_manifold
+    kept_apart = 0
+    while True:
+        representative = _weld_map(group, merge)
+        welded = representative[indices]
+        num_welded = int(representative.max()) + 1
+        bad = build_topology(num_welded, counts, welded, "freeze").non_manifold
+        bad &= np.bincount(representative, weights=given_bad, minlength=num_welded) == 0
+        culprits = np.unique(group[bad[representative] & merge[group]])
+        if culprits.size == 0:
+            break
+        merge[culprits] = False
+        kept_apart += int(size[culprits].sum())
+    return Welding(representative=representative, counts=np.bincount(representative, minlength=num_welded),
+                   face_vertex_counts=counts, face_vertex_indices=welded, degenerate=degenerate,
+                   kept_apart=kept_apart)
+
+
+def _weld_map(group: np.ndarray, merge: np.ndarray) -> np.ndarray:
+    """Welded id of every vertex: one per merged group, one per other vertex, numbered in order of
+    their first original vertex (stable, readable ids)."""
+    n = group.size
+    key = np.where(merge[group], group, group.size + np.arange(n))
+    _, first, inverse = np.unique(key, return_index=True, return_inverse=True)
+    rank = np.empty(first.size, dtype=np.int64)
+    rank[np.argsort(first, kind="stable")] = np.arange(first.size)
+    return rank[inverse.ravel()]
 
 
 def build_topology(num_points: int, face_vertex_counts, face_vertex_indices, non_manifold: str = "error") -> Topology:

@@ -171,14 +171,38 @@ def prims_with_role(stage: Usd.Stage, role: str) -> list[Usd.Prim]:
     return [prim for prim in stage.Traverse() if _has_role(prim, role)]
 
 
-def select_skin_prims(stage: Usd.Stage, paths=()) -> list[Usd.Prim]:
-    """The meshes to deform: ``paths`` (``--mesh``), else prims with ``pyramid:role = "skin"``.
+@dataclass(frozen=True)
+class SkinSelection:
+    """The meshes ``deform`` takes and why: ``how`` is ``"--mesh"``, ``"pyramid:role"`` or
+    ``"automatic"`` (no flag and no role: the stage's deforming meshes), ``kinds`` maps each
+    automatically chosen prim path to what makes it deform."""
+
+    prims: tuple[Usd.Prim, ...]
+    how: str
+    kinds: dict
+
+    def describe(self) -> str:
+        """One line saying which meshes were taken, for the screen and the report."""
+        if self.how != "automatic":
+            return f"deforming {', '.join(str(p.GetPath()) for p in self.prims)} (selected by {self.how})"
+        listed = ", ".join(f"{p.GetPath()} ({self.kinds[str(p.GetPath())]})" for p in self.prims)
+        return f"deforming {listed}: chosen automatically (no --mesh and no {ROLE_ATTR} = \"{SKIN_ROLE}\" in the stage)"
+
+
+def select_skins(stage: Usd.Stage, paths=()) -> SkinSelection:
+    """The meshes to deform: ``paths`` (``--mesh``), else prims with ``pyramid:role = "skin"``, else
+    every deforming mesh of the stage (UsdSkel-bound, or with time-sampled points) that carries no
+    other role.  A mesh that only moves rigidly (animated transform) is never taken automatically.
 
     Meshes inside instances (instance proxies, prototypes) are refused: no layer can override them."""
+    kinds = {}
     if paths:
-        prims = [_prim_at(stage, p, "--mesh") for p in paths]
+        prims, how = [_prim_at(stage, p, "--mesh") for p in paths], "--mesh"
     else:
-        prims = prims_with_role(stage, SKIN_ROLE)
+        prims, how = prims_with_role(stage, SKIN_ROLE), ROLE_ATTR
+        if not prims:
+            kinds = {str(p.GetPath()): kind for p, kind in deforming_meshes(stage) if not _has_any_role(p)}
+            prims, how = [stage.GetPrimAtPath(path) for path in kinds], "automatic"
     for prim in prims:
         if not prim.IsA(UsdGeom.Mesh):
             raise InputError(f"prim {prim.GetPath()} is a {prim.GetTypeName() or 'typeless prim'}, not a Mesh; only meshes deform")
@@ -188,7 +212,33 @@ def select_skin_prims(stage: Usd.Stage, paths=()) -> list[Usd.Prim]:
     if not prims:
         raise InputError(_nothing_selected(stage))
     _reject_duplicates(prims, "--mesh")
-    return prims
+    return SkinSelection(prims=tuple(prims), how=how, kinds=kinds)
+
+
+def select_skin_prims(stage: Usd.Stage, paths=()) -> list[Usd.Prim]:
+    """The prims of :func:`select_skins`."""
+    return list(select_skins(stage, paths).prims)
+
+
+def deforming_meshes(stage: Usd.Stage) -> list[tuple[Usd.Prim, str]]:
+    """Every mesh whose shape changes over time, with why: ``"UsdSkel-bound"`` or ``"animated points"``."""
+    from .reader import find_skel_bindings  # reader builds on this module
+
+    skinned = find_skel_bindings(stage)
+    found = []
+    for prim in stage.Traverse():
+        if not prim.IsA(UsdGeom.Mesh) or prim.IsInstanceProxy():
+            continue
+        if prim.GetPath() in skinned:
+            found.append((prim, "UsdSkel-bound"))
+        elif UsdGeom.Mesh(prim).GetPointsAttr().ValueMightBeTimeVarying():
+            found.append((prim, "animated points"))
+    return found
+
+
+def _has_any_role(prim: Usd.Prim) -> bool:
+    attr = prim.GetAttribute(ROLE_ATTR)
+    return bool(attr and attr.HasValue())
 
 
 def _nothing_selected(stage: Usd.Stage) -> str:
@@ -199,8 +249,8 @@ def _nothing_selected(stage: Usd.Stage) -> str:
     roles = [str(p.GetPath()) for p in prims_inside_instances(stage, lambda p: _has_role(p, SKIN_ROLE))]
     lines = candidates + [f"{path} (inside an instance)" for path in instanced]
     listing = "\n  ".join(lines) if lines else "(the stage has no Mesh prim)"
-    message = (f"no mesh selected: pass --mesh PRIM or author {ROLE_ATTR} = \"{SKIN_ROLE}\" on a mesh; "
-               f"meshes in the stage:\n  {listing}")
+    message = (f"no mesh selected: the stage has no UsdSkel-bound mesh and no mesh with animated points; pass "
+               f"--mesh PRIM or author {ROLE_ATTR} = \"{SKIN_ROLE}\" on a mesh; meshes in the stage:\n  {listing}")
     if instanced:
         message += ("\nmeshes inside instances cannot be overridden: make their instance editable "
                     "(instanceable = false)")
