@@ -91,7 +91,9 @@ def _build_parser() -> argparse.ArgumentParser:
     deform.add_argument("--quiet", action="store_true", help="no progress output")
     deform.add_argument("--alf-progress", action="store_true", help="print ALF_PROGRESS NN%% lines on stdout")
 
-    inspect = commands.add_parser("inspect", help="show what deform would do, without solving")
+    inspect = commands.add_parser("inspect", help="show what deform would do, without solving",
+                                  description="List every mesh of INPUT with what deform would do with it and "
+                                              "why. Exits 2 when deform would refuse the stage.")
     inspect.add_argument("input", type=Path, metavar="INPUT", help="the USD stage to look at (usd, usda, usdc, usdz)")
     _add_selection(inspect)
     inspect.add_argument("--json", action="store_true", help="print JSON instead of text")
@@ -157,7 +159,7 @@ def _run_inspect(args) -> int:
 
     info = inspect(args.input, meshes=tuple(args.mesh), colliders=tuple(args.collider), frames=args.frames)
     print(json.dumps(info, indent=2) if args.json else format_inspect(info))
-    return EXIT_OK
+    return EXIT_OK if info["deform_would"] == "run" else EXIT_BAD_INPUT  # a pre-flight check for scripts
 
 
 def _run_demo(args) -> int:

@@ -157,8 +157,10 @@ def test_selection_by_role_by_path_and_errors(scene_dir):
     with pytest.raises(InputError, match="not an absolute prim path"):
         select_skin_prims(stage, ["Belly/Skin"])
     unlabelled = open_stage(write_sheet_stage(scene_dir / "unlabelled.usda", role=False))
+    assert [str(p.GetPath()) for p in select_skin_prims(unlabelled)] == ["/World/Sheet"]  # it deforms: chosen
+    static = open_stage(write_sheet_stage(scene_dir / "static.usda", role=False, animate=False))
     with pytest.raises(InputError, match=r"no mesh selected.*\n  /World/Sheet"):
-        select_skin_prims(unlabelled)
+        select_skin_prims(static)
 
 
 def test_meshes_inside_instances_are_refused(tmp_path):

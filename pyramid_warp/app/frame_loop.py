@@ -112,7 +112,8 @@ def _deform(options: DeformOptions, progress: Progress | None, plan: OutputPlan,
     selection = select_skins(stage, options.meshes)
     skin_prims = list(selection.prims)
     progress = progress or Progress(quiet=True)
-    progress.note(selection.describe())
+    if selection.how == "automatic":  # say which meshes were taken before the first frame
+        progress.note(selection.describe())
     collider_prims = select_collider_prims(stage, options.colliders)
     overlap = {p.GetPath() for p in skin_prims} & {p.GetPath() for p in collider_prims}
     if overlap:

@@ -114,7 +114,7 @@ class SkinSource:
             self._skin = _LinearBlendSkinner(self, skel_binding, reference_time)
         elif self.points_query.ValueMightBeTimeVarying():
             self.kind = "points"
-        elif _world_transform_might_vary(prim):
+        elif world_transform_might_vary(prim):
             self.kind = "xform"
         else:
             samples = self.mesh.GetPointsAttr().GetNumTimeSamples()
@@ -301,7 +301,7 @@ def skeleton_sample_times(skeleton_query: UsdSkel.SkeletonQuery) -> set[float]:
     return times
 
 
-def _world_transform_might_vary(prim: Usd.Prim) -> bool:
+def world_transform_might_vary(prim: Usd.Prim) -> bool:
     """Whether the prim's local-to-world may change over time (its own ops or an ancestor's)."""
     while prim and not prim.IsPseudoRoot():
         xformable = UsdGeom.Xformable(prim)
