@@ -132,7 +132,17 @@ class OutputPlan:
         return self
 
     def __exit__(self, exc_type, exc, tb) -> None:
+        temporaries = {str(temp): final for final, temp in self._pending.items()}
         self.discard()  # after a commit there is nothing left to discard
+        if exc is None or isinstance(exc, (ValueError, RunInterrupted)):
+            return
+        # A failure while writing names the user's path, not the hidden temporary.
+        for temp, final in temporaries.items():
+            planned = next(p for p in self._outputs if p.path == final)
+            if isinstance(exc, OSError) and exc.filename == temp:
+                raise OSError(exc.errno, exc.strerror, str(planned.given)) from None
+            if temp in str(exc):
+                raise RuntimeError(f"cannot write {planned.describe()}: {str(exc).replace(temp, str(planned.given))}") from None
 
     def discard(self) -> None:
         """Remove every temporary written so far; the outputs themselves were never touched."""
