@@ -408,6 +408,6 @@ def test_a_bad_frame_mid_shot_leaves_no_output(tmp_path, capsys):
     out_dir.mkdir()
     code = main(["deform", str(shot), "-o", str(out_dir / "o.usdc"), "--report", str(out_dir / "r.json"),
                  "--save-every", "1", "--quiet", "--device", "cpu"])
-    assert code == 2 and "frame 3: point 7 is not finite" in capsys.readouterr().err
+    assert code == 2 and "frame 3: vertex 7 is not finite" in capsys.readouterr().err
     assert list(out_dir.iterdir()) == []
     assert _snapshot(tmp_path) == before

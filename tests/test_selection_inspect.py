@@ -117,7 +117,7 @@ def test_inspect_lists_every_mesh_with_what_deform_would_do(tmp_path, capsys):
     assert rows["/World/Door"]["kind"] == "animated transform" and "moves rigidly" in rows["/World/Door"]["why"]
     assert rows["/World/Wall"]["deform_would"] == "collide" and rows["/World/Wall"]["role"] == "collider"
     assert rows["/World/Broken"]["deform_would"] == "refuse"
-    assert "prim /World/Broken, frame 2: point 2 is not finite" in rows["/World/Broken"]["why"]
+    assert "prim /World/Broken, frame 2: vertex 2 is not finite" in rows["/World/Broken"]["why"]
     assert rows["/World/Fin"]["deform_would"] == "refuse" and "non-manifold" in rows["/World/Fin"]["why"]
     assert info["deform_would"] == "stop: prims /World/Broken, /World/Fin would be refused (pass --mesh to deform the others)"
     assert [c["path"] for c in info["colliders"]] == ["/World/Wall"]
