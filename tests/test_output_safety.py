@@ -97,7 +97,8 @@ def test_a_derived_preview_name_never_lands_on_the_input(tmp_path, capsys, monke
     before = _snapshot(tmp_path)
     # The repro: the preview derived from -o take.usdc is take.preview.usda, the input.
     _refused(capsys, ["deform", "take.preview.usda", "-o", "take.usdc"],
-             "--preview take.preview.usda is the input take.preview.usda")
+             "the preview take.preview.usda is the input take.preview.usda; it would be overwritten (named after "
+             "-o; choose it with --preview PATH or skip it with --no-preview)")
     assert _snapshot(tmp_path) == before
 
 
@@ -269,7 +270,8 @@ def test_explicit_preview_path_and_no_preview(tmp_path):
 @pytest.mark.parametrize("name", ["SIGTERM", "SIGHUP", "SIGINT"])
 def test_a_signal_mid_shot_leaves_nothing(tmp_path, name):
     signum = getattr(signal, name)
-    shot = scenes.write_arm_scene(tmp_path / "arm.usda", frames=400)
+    frames = 3000  # far more than solve before the signal lands, even on a fast machine
+    shot = scenes.write_arm_scene(tmp_path / "arm.usda", frames=frames)
     before = _snapshot(tmp_path)
     out_dir = tmp_path / "out"
     out_dir.mkdir()
@@ -284,7 +286,7 @@ def test_a_signal_mid_shot_leaves_nothing(tmp_path, name):
     while time.monotonic() < deadline:
         line = process.stderr.readline()
         lines.append(line)
-        if line.startswith("frame ") and "(5/400)" in line:
+        if line.startswith("frame ") and f"(5/{frames})" in line:
             break
         assert line or process.poll() is None, "".join(lines)
     assert any(p.name.endswith(".partial.usdc") for p in out_dir.iterdir())

@@ -74,8 +74,11 @@ def plan_outputs(options: DeformOptions) -> tuple[OutputPlan, Path, Path | None,
     plan = OutputPlan()
     output = plan.add("-o", options.output, suffixes=OUTPUT_SUFFIXES)
     preview = None
-    if options.write_preview:
-        preview = plan.add("--preview", options.preview or preview_path_for(Path(options.output)), suffixes=(".usda",))
+    if options.write_preview and options.preview is not None:
+        preview = plan.add("--preview", options.preview, suffixes=OUTPUT_SUFFIXES)
+    elif options.write_preview:
+        preview = plan.add("the preview", preview_path_for(Path(options.output)), suffixes=OUTPUT_SUFFIXES,
+                           hint=" (named after -o; choose it with --preview PATH or skip it with --no-preview)")
     report = None if options.report is None else plan.add("--report", options.report)
     return plan, output, preview, report
 

@@ -34,6 +34,7 @@ class PlannedOutput:
     flag: str
     given: Path
     path: Path
+    hint: str = ""  # added to every message about this output (how to choose another path)
 
     def describe(self) -> str:
         return f"{self.flag} {self.given}"
@@ -50,24 +51,29 @@ class OutputPlan:
     def outputs(self) -> tuple[PlannedOutput, ...]:
         return tuple(self._outputs)
 
-    def add(self, flag: str, path, suffixes: tuple[str, ...] | None = None) -> Path:
-        """Register an output named on the command line by ``flag``; returns its absolute path.
+    def add(self, flag: str, path, suffixes: tuple[str, ...] | None = None, hint: str = "") -> Path:
+        """Register an output named on the command line by ``flag`` (or, for a derived path, by
+        words such as ``"the preview"`` with a ``hint`` on how to choose it); returns its absolute
+        path.
 
         Raises InputError (naming ``flag`` and the path as given) when the path has the wrong
         extension, is a folder, lies in a folder that does not exist, is a file or cannot be
         written, or is the same file as an output registered before."""
         given = Path(path)
         absolute = Path(os.path.abspath(given))
-        what = f"{flag} {given}"
-        if suffixes and absolute.suffix not in suffixes:
-            raise InputError(f"{what}: the file must end in {', '.join(suffixes)}")
-        if absolute.is_dir():
-            raise InputError(f"{what} is a folder; name a file")
-        _check_folder(absolute.parent, what)
-        planned = PlannedOutput(flag, given, absolute)
-        for other in self._outputs:
-            if _same_file(absolute, other.path):
-                raise InputError(f"{what} and {other.describe()} are the same file; give them different paths")
+        planned = PlannedOutput(flag, given, absolute, hint)
+        what = planned.describe()
+        try:
+            if suffixes and absolute.suffix not in suffixes:
+                raise InputError(f"{what}: the file must end in {', '.join(suffixes)}")
+            if absolute.is_dir():
+                raise InputError(f"{what} is a folder; name a file")
+            _check_folder(absolute.parent, what)
+            for other in self._outputs:
+                if _same_file(absolute, other.path):
+                    raise InputError(f"{what} and {other.describe()} are the same file; give them different paths")
+        except InputError as exc:
+            raise InputError(f"{exc}{hint}") from None
         self._outputs.append(planned)
         return absolute
 
@@ -78,8 +84,9 @@ class OutputPlan:
             for file, role in files.items():
                 if _same_file(planned.path, file):
                     if role == "the input":
-                        raise InputError(f"{planned.describe()} is the input {input_path}; it would be overwritten")
-                    raise InputError(f"{planned.describe()} would overwrite {file}, {role} of {input_path}")
+                        raise InputError(f"{planned.describe()} is the input {input_path}; it would be overwritten"
+                                         f"{planned.hint}")
+                    raise InputError(f"{planned.describe()} would overwrite {file}, {role} of {input_path}{planned.hint}")
 
     # --- writing ------------------------------------------------------------------------------
 
