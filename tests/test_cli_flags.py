@@ -68,12 +68,14 @@ def test_each_count_flag_names_itself(sheet, capsys, flag):
 
 def test_negative_frames_need_no_equals_sign(tmp_path, capsys):
     path = write_sheet_stage(tmp_path / "sheet.usda", frames=4)
+    before = file_hash(path)
     assert main(["deform", str(path), "-o", str(tmp_path / "out.usdc"), "--frames", "-5:2", "--quiet"]) == 2
     assert "--frames '-5:2' (-5 to 2) is outside the stage's frame range 1 to 4" in capsys.readouterr().err
     assert main(["deform", str(path), "-o", str(tmp_path / "out.usdc"), "--rest-frame", "-1", "--quiet"]) == 2
     assert "--rest-frame -1 is outside" in capsys.readouterr().err
     assert "-5:2" in subprocess.run([sys.executable, "-m", "pyramid_warp", "deform", "--help"], cwd=ROOT,
                                     capture_output=True, text=True).stdout
+    assert file_hash(path) == before and sorted(p.name for p in tmp_path.iterdir()) == ["sheet.usda"]
 
 
 def test_empty_frame_spec_is_refused_not_read_as_everything(sheet, capsys):
