@@ -37,11 +37,18 @@ def _snapshot(*folders) -> dict:
 
 
 def _layered_shot(folder: Path) -> Path:
-    """shot.usda = subLayers [layers/anim.usda] + a reference to props/prop.usda + a value clip
-    clips/clip.usda; the animated sheet lives in the sublayer."""
+    """shot.usda = subLayers [layers/anim.usda] + a reference to props/prop.usda + a payload
+    props/heavy.usda + a value clip clips/clip.usda + a texture tex/skin.png; the animated sheet
+    lives in the sublayer."""
     (folder / "layers").mkdir(parents=True)
     (folder / "props").mkdir()
     (folder / "clips").mkdir()
+    (folder / "tex").mkdir()
+    (folder / "tex" / "skin.png").write_bytes(b"\x89PNG not really")
+    heavy = Sdf.Layer.CreateNew(str(folder / "props" / "heavy.usda"))
+    Sdf.CreatePrimInLayer(heavy, "/Heavy").specifier = Sdf.SpecifierDef
+    heavy.defaultPrim = "Heavy"
+    heavy.Save()
     write_sheet_stage(folder / "layers" / "anim.usda")
     prop = Sdf.Layer.CreateNew(str(folder / "props" / "prop.usda"))
     Sdf.CreatePrimInLayer(prop, "/Prop").specifier = Sdf.SpecifierDef
@@ -58,6 +65,11 @@ def _layered_shot(folder: Path) -> Path:
     endTimeCode = 4
 )
 def "Prop" (references = @./props/prop.usda@) {}
+def "Heavy" (payload = @./props/heavy.usda@) {}
+def Shader "Skin"
+{
+    asset inputs:file = @./tex/skin.png@
+}
 def "Clipped" (
     clips = {
         dictionary default = {
@@ -114,12 +126,18 @@ def test_no_output_flag_may_name_the_input(tmp_path, capsys, monkeypatch, flag):
     assert _snapshot(tmp_path) == before
 
 
-@pytest.mark.parametrize("target, role", [
-    ("layers/anim.usda", "a layer of the input's layer stack"),   # sublayer
-    ("props/prop.usda", "a layer of the input's layer stack"),    # reference
-    ("clips/clip.usda", "a layer of the input's layer stack"),    # value clip
-])
-@pytest.mark.parametrize("flag", ["-o", "--report"])
+STACK_FILES = [
+    ("layers/anim.usda", "a layer of the layer stack of"),   # sublayer
+    ("props/prop.usda", "a layer of the layer stack of"),    # reference
+    ("props/heavy.usda", "a layer of the layer stack of"),   # payload
+    ("clips/clip.usda", "a layer of the layer stack of"),    # value clip
+    ("tex/skin.png", "an asset used by"),                    # texture
+]
+
+
+@pytest.mark.parametrize("flag, target, role", [(flag, target, role) for flag in ("-o", "--report")
+                                                for target, role in STACK_FILES
+                                                if flag == "--report" or target.endswith(".usda")])
 def test_no_output_may_overwrite_a_file_of_the_layer_stack(tmp_path, capsys, target, role, flag):
     shot = _layered_shot(tmp_path)
     before = _snapshot(tmp_path)
@@ -127,6 +145,16 @@ def test_no_output_may_overwrite_a_file_of_the_layer_stack(tmp_path, capsys, tar
                                                                 str(tmp_path / target)]
     _refused(capsys, ["deform", str(shot), *argv], f"{flag} {tmp_path / target} would overwrite",
              role, str(shot))
+    assert _snapshot(tmp_path) == before
+
+
+def test_no_output_may_overwrite_the_config_file(tmp_path, capsys):
+    shot = write_sheet_stage(tmp_path / "shot.usda")
+    config = tmp_path / "shot.toml"
+    config.write_text("iterations = 5\n")
+    before = _snapshot(tmp_path)
+    _refused(capsys, ["deform", str(shot), "-o", str(tmp_path / "o.usdc"), "--config", str(config), "--report",
+                      str(config)], f"--report {config} is the --config file {config}")
     assert _snapshot(tmp_path) == before
 
 
@@ -178,7 +206,7 @@ def test_another_feature_registers_its_outputs_in_the_same_plan(tmp_path):
     with pytest.raises(ValueError, match="--save-state .* is the input"):
         bad = outputs.OutputPlan()
         bad.add("--save-state", shot)
-        bad.check_inputs(shot, outputs.input_files(shot))
+        bad.check_inputs(outputs.input_files(shot))
     with pytest.raises(ValueError, match="--report .* and --save-state .* are the same file"):
         plan.add("--report", state)
     with plan:

@@ -4,6 +4,7 @@ time once, in increasing order."""
 from __future__ import annotations
 
 import json
+import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -103,7 +104,10 @@ def deform(options: DeformOptions, progress: Progress | None = None) -> dict:
     t_begin = time.perf_counter()
     plan, output_path, preview_path, report_path = plan_outputs(options)
     with plan:
-        plan.check_inputs(options.input, input_files(options.input))
+        read = input_files(options.input)
+        if options.config_file is not None:
+            read[Path(os.path.abspath(options.config_file))] = f"the --config file {options.config_file}"
+        plan.check_inputs(read)
         return _deform(options, progress, plan, output_path, preview_path, report_path, t_begin)
 
 

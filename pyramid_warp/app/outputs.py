@@ -77,16 +77,16 @@ class OutputPlan:
         self._outputs.append(planned)
         return absolute
 
-    def check_inputs(self, input_path, files: dict[Path, str]) -> None:
-        """Refuse any output that is one of ``files`` (path -> what it is to the input, e.g.
-        ``"the input"``, ``"a layer of the input's layer stack"``), as found by :func:`input_files`."""
+    def check_inputs(self, files: dict[Path, str]) -> None:
+        """Refuse any output that is one of ``files``, the files the run reads (path -> what it is,
+        e.g. ``"the input shot.usda"``, ``"a layer of the layer stack of shot.usda"``; see
+        :func:`input_files`)."""
         for planned in self._outputs:
             for file, role in files.items():
                 if _same_file(planned.path, file):
-                    if role == "the input":
-                        raise InputError(f"{planned.describe()} is the input {input_path}; it would be overwritten"
-                                         f"{planned.hint}")
-                    raise InputError(f"{planned.describe()} would overwrite {file}, {role} of {input_path}{planned.hint}")
+                    if role.startswith("the "):
+                        raise InputError(f"{planned.describe()} is {role}; it would be overwritten{planned.hint}")
+                    raise InputError(f"{planned.describe()} would overwrite {file}, {role}{planned.hint}")
 
     # --- writing ------------------------------------------------------------------------------
 
@@ -167,7 +167,7 @@ def input_files(input_path) -> dict[Path, str]:
     from pxr import UsdUtils
 
     input_path = Path(input_path)
-    files = {Path(os.path.abspath(input_path)): "the input"}
+    files = {Path(os.path.abspath(input_path)): f"the input {input_path}"}
     # Unresolvable assets (a texture that is not there) are not ours to report: the delegate keeps
     # USD's warnings about them off the screen.
     quiet = UsdUtils.CoalescingDiagnosticDelegate()
@@ -180,9 +180,9 @@ def input_files(input_path) -> dict[Path, str]:
     for layer in layers:
         if layer.anonymous or not layer.realPath:
             continue
-        files.setdefault(_package_file(layer.realPath), "a layer of the input's layer stack")
+        files.setdefault(_package_file(layer.realPath), f"a layer of the layer stack of {input_path}")
     for asset in assets:
-        files.setdefault(_package_file(asset), "an asset the input uses")
+        files.setdefault(_package_file(asset), f"an asset used by {input_path}")
     return files
 
 
