@@ -19,7 +19,7 @@ from pxr import Sdf, Usd
 from pyramid_warp import scenes
 from pyramid_warp.app import outputs
 from pyramid_warp.cli import main
-from usd_test_helpers import composed_world_points, file_hash, write_sheet_stage
+from usd_test_helpers import file_hash, write_sheet_stage
 
 ROOT = Path(__file__).resolve().parents[1]
 
