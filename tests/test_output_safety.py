@@ -295,8 +295,9 @@ def test_explicit_preview_path_and_no_preview(tmp_path):
 # 3. signals end a run with nothing partial left
 
 
+@pytest.mark.parametrize("device", ["cpu", pytest.param("cuda:0", marks=pytest.mark.cuda)])
 @pytest.mark.parametrize("name", ["SIGTERM", "SIGHUP", "SIGINT"])
-def test_a_signal_mid_shot_leaves_nothing(tmp_path, name):
+def test_a_signal_mid_shot_leaves_nothing(tmp_path, name, device):
     signum = getattr(signal, name)
     frames = 3000  # far more than solve before the signal lands, even on a fast machine
     shot = scenes.write_arm_scene(tmp_path / "arm.usda", frames=frames)
@@ -306,7 +307,7 @@ def test_a_signal_mid_shot_leaves_nothing(tmp_path, name):
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
     process = subprocess.Popen(
         [sys.executable, "-m", "pyramid_warp", "deform", str(shot), "-o", str(out_dir / "arm.usdc"),
-         "--report", str(out_dir / "arm.json"), "--device", "cpu", "--save-every", "1"],
+         "--report", str(out_dir / "arm.json"), "--device", device, "--save-every", "1"],
         cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     # Wait for solved frames and a saved partial layer: the run is mid-shot.
     deadline = time.monotonic() + 120
