@@ -450,9 +450,10 @@ def test_inspect_notices_a_point_count_changing_at_frame_5(tmp_path):
         value = np.asarray(points.Get(4), np.float32)
         points.Set(Vt.Vec3fArray.FromNumpy(np.concatenate([value, value[:3]])), 5)
 
-    path = _sheet_with(tmp_path, grow)
-    with pytest.raises(InputError, match=r"prim /World/Sheet, frame 5: 28 points instead of 25"):
-        inspect(path)
+    info = inspect(_sheet_with(tmp_path, grow))  # inspect describes what deform would refuse
+    (row,) = [m for m in info["meshes"] if m["path"] == "/World/Sheet"]
+    assert row["deform_would"] == "refuse" and "prim /World/Sheet, frame 5: 28 points instead of 25" in row["why"]
+    assert info["deform_would"].startswith("stop: prim /World/Sheet would be refused")
 
 
 def test_held_points_are_not_reported_as_having_no_time_samples(tmp_path):
@@ -462,7 +463,7 @@ def test_held_points_are_not_reported_as_having_no_time_samples(tmp_path):
         points.Clear()
         points.Set(value, 1)
 
-    with pytest.raises(InputError) as error:
-        inspect(_sheet_with(tmp_path, hold))
-    assert "no time samples" not in str(error.value)
-    assert "one time sample (held" in str(error.value)
+    (row,) = [m for m in inspect(_sheet_with(tmp_path, hold))["meshes"] if m["path"] == "/World/Sheet"]
+    assert row["deform_would"] == "refuse"
+    assert "no time samples" not in row["why"]
+    assert "one time sample (held" in row["why"]
