@@ -99,7 +99,7 @@ def pyramid_iteration(
     mvc_weights: wp.array(dtype=Any),
     slopes: wp.array(dtype=Any),
     heights: wp.array(dtype=Any),
-    scale_safe: int,
+    scale_safe: wp.array(dtype=wp.uint8),
     pyramid_weight: wp.array(dtype=Any),
     attract_weight: wp.array(dtype=Any),
     stiffness: wp.array(dtype=Any),
@@ -138,6 +138,7 @@ def pyramid_iteration(
     # Per-vertex loads issued before the ring's dependent gathers, so that they overlap.
     w_att = attract_weight[i]
     s_i = stiffness[i]
+    safe_i = scale_safe[i]
     omega = omega_schedule[iteration]
     xp = x
     if omega != wp.float64(1.0):  # x_{k-1} is only read once acceleration is on
@@ -182,7 +183,7 @@ def pyramid_iteration(
             mean_height = wp.dot(normal, weighted - weight_sum * centroid)
             y = weighted - mean_height * normal
             height = mean_height
-            if scale_safe == 0:
+            if safe_i == wp.uint8(0):
                 height = heights[i]
             else:
                 for s in range(begin, end):

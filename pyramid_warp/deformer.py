@@ -11,6 +11,7 @@ from .core.topology import Welding, build_topology, weld_vertices
 from .core.validation import bbox_diagonal, check_finite_points, check_map
 from .kernels import pyramid as K
 from .settings import SolverConfig
+from .solver.height_probe import absolute_heights_fail
 from .solver.pyramid import ConstraintWeights, PyramidSolver, SolveStats
 
 __all__ = ["Deformer", "SolveStats"]
@@ -59,6 +60,10 @@ class Deformer:
             model = model.with_frozen(unstable, FreezeReason.UNSTABLE)
         self.model: Model = model
         self.solver = PyramidSolver(model, self.config)
+        self._previous: wp.array | None = None
+        self._velocity: wp.array | None = None
+        self._weights_key: tuple | None = None
+        self._weights: ConstraintWeights | None = None
         up = np.asarray(up_axis, dtype=np.float64)
         self.up_axis = up / np.linalg.norm(up)
         # What is frozen is settled at bind: keep the per-original-vertex report instead of
@@ -67,10 +72,14 @@ class Deformer:
         self._frozen_ids = np.flatnonzero(degeneracy)
         self._frozen_reasons = count_reasons(degeneracy)
         self.stats = SolveStats(frozen_vertices=self._frozen_ids, frozen_reasons=self._frozen_reasons)
-        self._previous: wp.array | None = None
-        self._velocity: wp.array | None = None
-        self._weights_key: tuple | None = None
-        self._weights: ConstraintWeights | None = None
+        #: The height mode this mesh solves with ("auto" decides it at bind) and, for "auto", the
+        #: bend probe's figures that decided it.
+        self.height_mode = self.config.height_mode
+        self.height_probe: dict = {}
+        if self.config.height_mode == "auto" and self.model.num_points:
+            fails, self.height_probe = absolute_heights_fail(self.solver, self.constraint_weights())
+            self.height_mode = "scale_safe" if fails else "absolute"
+            self.solver.set_scale_safe(np.full(self.num_solver_points, fails))
 
     def _bind(self, rest: np.ndarray, face_vertex_counts, face_vertex_indices) -> Model:
         try:

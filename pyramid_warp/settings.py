@@ -13,7 +13,7 @@ from .errors import InputError
 SOLVERS = ("jacobi", "chebyshev")
 # Far beyond any useful count (defaults are tens), and small enough for the per-iteration history.
 MAX_ITERATIONS = 100_000
-HEIGHT_MODES = ("absolute", "scale_safe")
+HEIGHT_MODES = ("auto", "absolute", "scale_safe")
 PRECISIONS = ("float32", "float64")
 
 
@@ -48,10 +48,11 @@ class SolverConfig:
             unaccelerated).
 
     Pyramid coordinates
-        height_mode: ``"absolute"`` (signed height, StretchMesh's default; rigid invariant) or
-            ``"scale_safe"`` (per-edge slopes; invariant under similarity transforms, for rigs that
-            scale; its slopes amplify tangential error, and on real characters a few steep vertices
-            can keep the iteration from settling).
+        height_mode: ``"auto"`` (default: absolute heights unless a bind-time bend probe shows
+            they collapse the mesh, then scale-safe; see ``height_probe.py``), ``"absolute"``
+            (signed height, StretchMesh's default; rigid invariant; collapses coarse tubes such as
+            RiggedSimple's arm once they bend) or ``"scale_safe"`` (per-edge slopes; invariant under
+            similarity transforms, for rigs that scale; stretches fine meshes more).
         pyramid_weight: weight of the pyramid-coordinate constraint.
         degenerate_tolerance: relative tolerance (to the local edge length) under which a vertex's
             ring counts as degenerate at bind time; such vertices are frozen to follow the input.
@@ -72,6 +73,10 @@ class SolverConfig:
             step a Jacobi sweep of the coupled system.
         edge_strain_min, edge_strain_max: allowed stretch range, as fractions of the rest length.
         volume_weight: weight of global volume preservation (closed meshes), 0 = off.
+
+    The defaults (also the ``"production"`` preset) were chosen on the four usd-wg characters
+    (benchmarks/RESULTS.md): edge strain 4 and volume 1 halve LBS's strain where it strains the skin
+    and keep the volume within 1% of rest, for about 15% more time per frame than without them.
 
     Dynamics
         dynamics: add inertia (Projective Dynamics implicit Euler) to the energy.
@@ -101,7 +106,7 @@ class SolverConfig:
     check_interval: int = 8
     divergence_ratio: float = 1.5
 
-    height_mode: str = "absolute"
+    height_mode: str = "auto"
     pyramid_weight: float = 1.0
     degenerate_tolerance: float = 1e-6
     weld_tolerance: float = 1e-7
@@ -110,10 +115,10 @@ class SolverConfig:
 
     attract_weight: float = 0.1
     stiffness: float = 0.0
-    edge_strain_weight: float = 0.0
+    edge_strain_weight: float = 4.0
     edge_strain_min: float = 0.9
     edge_strain_max: float = 1.1
-    volume_weight: float = 0.0
+    volume_weight: float = 1.0
 
     dynamics: bool = False
     mass: float = 1.0
@@ -168,6 +173,13 @@ class SolverConfig:
              "collision_substeps", "must be an integer >= 1")
         need(self.precision in PRECISIONS, "precision", f"must be one of {PRECISIONS}")
 
+    @classmethod
+    def preset(cls, name: str, **changes) -> "SolverConfig":
+        """The settings of preset ``name`` (see :data:`PRESETS`), with ``changes`` applied."""
+        if name not in PRESETS:
+            raise ValueError(f"unknown preset {name!r}; presets: {', '.join(PRESETS)}")
+        return cls(**{**PRESETS[name], **changes})
+
     def replace(self, **changes) -> "SolverConfig":
         """A copy with ``changes`` applied (validated)."""
         return dataclasses.replace(self, **changes)
@@ -193,6 +205,15 @@ class SolverConfig:
         merged = dataclasses.asdict(self)
         merged.update(values)
         return SolverConfig.from_mapping(merged, source)
+
+
+#: Named settings.  ``production`` is the defaults (measured to beat LBS on the usd-wg characters);
+#: ``preview`` drops the coupled edge-strain and volume terms and halves the iterations for fast
+#: looks at a shot (strain and volume as without them: benchmarks/RESULTS.md).
+PRESETS = {
+    "production": {},
+    "preview": {"iterations": 10, "edge_strain_weight": 0.0, "volume_weight": 0.0},
+}
 
 
 def _coerce(f: dataclasses.Field, value, source: str):

@@ -44,7 +44,7 @@ def solver_case_input():
 def _solver_case(config):
     def run(device):
         (points, counts, indices), pose = solver_case_input()
-        d = pw.Deformer(points, counts, indices, device=device, config=pw.SolverConfig(**config))
+        d = pw.Deformer(points, counts, indices, device=device, config=meshes.pyramid_config(**config))
         first = d.solve(pose)
         second = d.solve(pose * 1.01)  # a second frame: dynamics carries state, graphs replay
         return {"first": first, "second": second, "iterations": np.array(d.stats.iterations)}
@@ -70,7 +70,7 @@ def collision_case(device):
         CapsuleCollider(lambda t: [[-0.6, -1.2 + 0.5 * t, -0.3 + 0.05 * t], [-0.6, -1.2 + 0.5 * t, 0.3 + 0.05 * t]],
                         0.15, thickness=0.01, friction_static=0.3, friction_kinetic=0.2),
     ]
-    deformer = pw.Deformer(sheet, counts, indices, config=pw.SolverConfig(iterations=20), device=device)
+    deformer = pw.Deformer(sheet, counts, indices, config=meshes.pyramid_config(iterations=20), device=device)
     pipeline = CollisionPipeline(colliders, deformer.num_solver_points, device=device)
     previous, outputs, resolved = None, [], []
     for f in range(6):

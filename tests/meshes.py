@@ -105,3 +105,14 @@ def diagonal(points):
 def random_rotation(rng):
     q, _ = np.linalg.qr(rng.standard_normal((3, 3)))
     return q * np.sign(np.linalg.det(q))
+
+
+def pyramid_config(**settings):
+    """Solver settings for the tests of the pyramid iteration's mechanics: the pyramid, attraction
+    and stiffness terms only (the float64 reference has no edge-strain or volume term) and the
+    absolute heights the tests name unless they ask otherwise; the production defaults (edge strain
+    and volume on, the "auto" height mode) are tested on the characters in test_quality.py."""
+    import pyramid_warp as pw
+
+    base = {"edge_strain_weight": 0.0, "volume_weight": 0.0, "height_mode": "absolute"}
+    return pw.SolverConfig(**{**base, **settings})

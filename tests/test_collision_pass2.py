@@ -7,6 +7,7 @@ import warp as wp
 from collision_scenes import box, convex_depth, grid_sheet, icosphere
 from pyramid_warp.kernels import collision as collision_kernels
 
+import meshes
 import pyramid_warp as pw
 from pyramid_warp.collision import (
     CapsuleCollider,
@@ -97,7 +98,7 @@ def sheet_and_sphere_frames(precision):
     vertices, faces = icosphere(0.4, 3)
     centers = {f: np.array([0.02, -0.03, 0.55 - 0.1 * f]) for f in range(6)}
     collider = MeshCollider(faces, lambda t: vertices + centers[int(t)], thickness=0.02)
-    deformer = pw.Deformer(sheet, counts, indices, config=pw.SolverConfig(iterations=20, precision=precision))
+    deformer = pw.Deformer(sheet, counts, indices, config=meshes.pyramid_config(iterations=20, precision=precision))
     pipeline = CollisionPipeline([collider], len(sheet))
     previous, outputs, reports = None, [], []
     for f in range(6):
@@ -128,7 +129,7 @@ def test_deformer_with_both_passes_wraps_the_sheet_around_the_collider(precision
 
 def test_without_colliders_the_deformer_launches_no_collision_kernel(monkeypatch):
     sheet, counts, indices = grid_sheet(6, 1.0)
-    deformer = pw.Deformer(sheet, counts, indices, config=pw.SolverConfig(iterations=5))
+    deformer = pw.Deformer(sheet, counts, indices, config=meshes.pyramid_config(iterations=5))
     modules = []
     real_launch = wp.launch
     monkeypatch.setattr(wp, "launch", lambda kernel, *a, **k: (modules.append(kernel.module.name), real_launch(kernel, *a, **k)))
@@ -205,7 +206,7 @@ def sheet_under_static_sphere(convex, frames=3):
     collider = MeshCollider(faces, vertices + center, thickness=0.02)
     if not convex:
         object.__setattr__(collider, "convexity_edges", None)  # take the BVH-query path everywhere
-    deformer = pw.Deformer(sheet, counts, indices, config=pw.SolverConfig(iterations=20))
+    deformer = pw.Deformer(sheet, counts, indices, config=meshes.pyramid_config(iterations=20))
     pipeline = CollisionPipeline([collider], len(sheet))
     previous, outputs, reports = None, [], []
     for f in range(frames):

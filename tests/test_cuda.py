@@ -26,7 +26,7 @@ def test_graph_replay_matches_eager_launches():
 
     def solve(graph):
         d = pw.Deformer(points, counts, indices, device="cuda:0",
-                        config=pw.SolverConfig(iterations=80, cuda_graph=graph, tolerance=1e-7))
+                        config=meshes.pyramid_config(iterations=80, cuda_graph=graph, tolerance=1e-7))
         return d.solve(pose), d
 
     captured, d = solve(True)
@@ -40,10 +40,10 @@ def test_graph_replay_matches_eager_launches():
 def test_rest_reproduction_and_rollback_on_cuda():
     mesh = meshes.icosphere(3)
     rest = mesh[0] + np.random.default_rng(1).normal(scale=0.02, size=mesh[0].shape)
-    d = pw.Deformer(rest, mesh[1], mesh[2], device="cuda:0", config=pw.SolverConfig(iterations=40))
+    d = pw.Deformer(rest, mesh[1], mesh[2], device="cuda:0", config=meshes.pyramid_config(iterations=40))
     assert np.abs(d.solve(rest) - rest).max() <= 1e-6 * meshes.diagonal(rest)
     noisy = rest + np.random.default_rng(2).normal(scale=0.05, size=rest.shape)
-    guarded = pw.Deformer(rest, mesh[1], mesh[2], device="cuda:0", config=pw.SolverConfig(
+    guarded = pw.Deformer(rest, mesh[1], mesh[2], device="cuda:0", config=meshes.pyramid_config(
         iterations=300, rho=0.99999, chebyshev_delay=0, attract_weight=0.01))
     out = guarded.solve(noisy)
     assert guarded.solver.target.device.is_cuda and guarded.model.mvc_weights.device.is_cuda

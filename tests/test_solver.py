@@ -25,7 +25,7 @@ MODES = ["absolute", "scale_safe"]
 
 def deformer(mesh, **config):
     points, counts, indices = mesh
-    return pw.Deformer(points, counts, indices, config=pw.SolverConfig(**config))
+    return pw.Deformer(points, counts, indices, config=meshes.pyramid_config(**config))
 
 
 @pytest.mark.parametrize("name", MESHES)
@@ -96,7 +96,7 @@ def test_one_iteration_matches_the_float64_reference(mode, extra, precision, rto
     rng = np.random.default_rng(5)
     rest = points + rng.normal(scale=0.01, size=points.shape)
     pose = rest * np.array([1.3, 0.8, 1.0]) + rng.normal(scale=0.02, size=points.shape)
-    d = pw.Deformer(rest, counts, indices, config=pw.SolverConfig(
+    d = pw.Deformer(rest, counts, indices, config=meshes.pyramid_config(
         iterations=1, solver="jacobi", height_mode=mode, attract_weight=0.25, precision=precision, check_interval=0, **extra))
     out = d.solve(pose)
     expected = reference.one_iteration(
@@ -153,7 +153,7 @@ def test_residual_falls_with_pinned_vertices_only():
     noisy = points + rng.normal(scale=0.02, size=points.shape)
     pinned = (points[:, 0] < 0.25) | (points[:, 0] > 1.75)
     noisy[pinned] = points[pinned]
-    d = pw.Deformer(points, counts, indices, config=pw.SolverConfig(iterations=3000, attract_weight=0.0, precision="float64"))
+    d = pw.Deformer(points, counts, indices, config=meshes.pyramid_config(iterations=3000, attract_weight=0.0, precision="float64"))
     out = d.solve(noisy, pinned=pinned)
     assert iterations_to(d.stats, 1e-5) is not None
     np.testing.assert_array_equal(out[pinned], noisy[pinned])
@@ -189,9 +189,9 @@ def test_overestimated_rho_is_caught_by_the_safeguard():
     rest = points + np.random.default_rng(1).normal(scale=0.02, size=points.shape)
     noisy = rest + np.random.default_rng(2).normal(scale=0.05, size=points.shape)
     settings = dict(iterations=300, rho=0.99999, chebyshev_delay=0, attract_weight=0.01)
-    unguarded = pw.Deformer(rest, counts, indices, config=pw.SolverConfig(check_interval=0, **settings)).solve(noisy)
+    unguarded = pw.Deformer(rest, counts, indices, config=meshes.pyramid_config(check_interval=0, **settings)).solve(noisy)
     assert not np.isfinite(unguarded).all() or np.abs(unguarded - rest).max() > 10.0 * meshes.diagonal(rest)
-    guarded = pw.Deformer(rest, counts, indices, config=pw.SolverConfig(check_interval=8, **settings))
+    guarded = pw.Deformer(rest, counts, indices, config=meshes.pyramid_config(check_interval=8, **settings))
     out = guarded.solve(noisy)
     assert guarded.stats.rollbacks >= 1
     assert np.isfinite(out).all() and np.abs(out - rest).max() < 0.05 * meshes.diagonal(rest)
@@ -222,7 +222,7 @@ def test_degenerate_vertices_follow_the_input_and_are_reported():
     points, counts, indices = meshes.bumpy_grid(6, quads=True)
     points = points.copy()
     points[8] = points[7]  # coincident neighbours of vertex 13 and others (not welded here)
-    d = pw.Deformer(points, counts, indices, config=pw.SolverConfig(iterations=50, weld_tolerance=0.0))
+    d = pw.Deformer(points, counts, indices, config=meshes.pyramid_config(iterations=50, weld_tolerance=0.0))
     pose = points * 1.1 + np.random.default_rng(0).normal(scale=0.01, size=points.shape)
     out = d.solve(pose)
     frozen = d.stats.frozen_vertices
@@ -245,9 +245,9 @@ def test_split_seams_are_welded_for_the_solve():
     split_tris = np.where(seam_faces[:, None], remap[tris], tris)
     split_points = np.concatenate([points, points[copies]])
     pose = split_points * np.array([1.2, 0.9, 1.0])
-    welded = pw.Deformer(split_points, counts, split_tris.ravel(), config=pw.SolverConfig(iterations=40))
-    split = pw.Deformer(split_points, counts, split_tris.ravel(), config=pw.SolverConfig(iterations=40, weld_tolerance=0.0))
-    whole = pw.Deformer(points, counts, indices, config=pw.SolverConfig(iterations=40))
+    welded = pw.Deformer(split_points, counts, split_tris.ravel(), config=meshes.pyramid_config(iterations=40))
+    split = pw.Deformer(split_points, counts, split_tris.ravel(), config=meshes.pyramid_config(iterations=40, weld_tolerance=0.0))
+    whole = pw.Deformer(points, counts, indices, config=meshes.pyramid_config(iterations=40))
     assert welded.num_points == len(split_points) and welded.num_solver_points == len(points)
     assert split.model.topology.is_boundary.any()  # the unwelded seam is open
     out = welded.solve(pose, attract=np.ones(len(split_points)))
@@ -306,7 +306,7 @@ def test_degenerate_triangles_in_the_rest_mesh_stay_finite():
     points = points.copy()
     tri = indices.reshape(-1, 3)[0]
     points[tri[2]] = 0.5 * (points[tri[0]] + points[tri[1]])  # a zero-area triangle
-    d = pw.Deformer(points, counts, indices, config=pw.SolverConfig(iterations=100))
+    d = pw.Deformer(points, counts, indices, config=meshes.pyramid_config(iterations=100))
     out = d.solve(points * 1.2)
     assert np.isfinite(out).all()
 
@@ -323,7 +323,7 @@ def test_bad_inputs_name_the_vertex():
     with pytest.raises(ValueError, match="painted map 'attract': vertex 3 has -1"):
         d.solve(mesh[0], attract=np.where(np.arange(42) == 3, -1.0, 1.0))
     with pytest.raises(ValueError, match="SolverConfig.rho"):
-        pw.SolverConfig(rho=1.5)
+        meshes.pyramid_config(rho=1.5)
 
 
 # ----------------------------------------------------------------------------- art direction and dynamics
@@ -346,8 +346,8 @@ def test_edge_strain_limits_stretch():
         r2 = np.linalg.norm(points[indices[3::4]] - points[indices[0::4]], axis=1)
         return max((e / r).max(), (e2 / r2).max())
 
-    loose = pw.Deformer(points, counts, indices, config=pw.SolverConfig(iterations=200, attract_weight=1.0)).solve(stretched)
-    tight = pw.Deformer(points, counts, indices, config=pw.SolverConfig(
+    loose = pw.Deformer(points, counts, indices, config=meshes.pyramid_config(iterations=200, attract_weight=1.0)).solve(stretched)
+    tight = pw.Deformer(points, counts, indices, config=meshes.pyramid_config(
         iterations=200, attract_weight=1.0, edge_strain_weight=20.0, edge_strain_max=1.1)).solve(stretched)
     assert max_strain(tight) < max_strain(loose) - 0.1
 
@@ -414,7 +414,7 @@ def test_stability_probe_freezes_the_vertices_that_make_a_real_mesh_blow_up():
     noise = np.random.default_rng(5).normal(size=points.shape) * 1e-6 * meshes.diagonal(points)
     growth = {}
     for probe in (False, True):
-        d = pw.Deformer(points, counts, indices, config=pw.SolverConfig(
+        d = pw.Deformer(points, counts, indices, config=meshes.pyramid_config(
             solver="jacobi", iterations=300, attract_weight=0.0, check_interval=0, stability_probe=probe, precision="float64"))
         growth[probe] = np.abs(d.solve(points + noise) - points).max() / np.abs(noise).max()
         if probe:
@@ -427,7 +427,7 @@ def test_stability_probe_freezes_the_vertices_that_make_a_real_mesh_blow_up():
 def test_real_mesh_converges_with_default_attraction():
     points, counts, indices = elephant_mesh()
     pose = points * np.array([1.0, 1.15, 0.9]) + 0.01 * np.sin(40.0 * points[:, [1, 2, 0]])
-    d = pw.Deformer(points, counts, indices, config=pw.SolverConfig(iterations=200))
+    d = pw.Deformer(points, counts, indices, config=meshes.pyramid_config(iterations=200))
     out = d.solve(pose)
     assert d.stats.rollbacks == 0 and np.isfinite(out).all()
     assert iterations_to(d.stats, 1e-3) is not None
@@ -468,7 +468,7 @@ def test_verified_rho_keeps_chebyshev_ahead_on_a_real_character():
     final = {}
     for solver in ("jacobi", "chebyshev"):
         d = pw.Deformer(rest, skin.face_vertex_counts, skin.face_vertex_indices,
-                        config=pw.SolverConfig(iterations=40, solver=solver))
+                        config=meshes.pyramid_config(iterations=40, solver=solver))
         d.solve(pose)
         assert d.stats.rollbacks == 0
         final[solver] = d.stats.final_residual

@@ -82,7 +82,7 @@ def test_frozen_non_manifold_vertices_follow_the_input():
     second = indices + len(points)
     target = np.argmin(other[:, 0]) + len(points)
     second[second == target] = shared
-    config = pw.SolverConfig(non_manifold="freeze", iterations=30)
+    config = meshes.pyramid_config(non_manifold="freeze", iterations=30)
     d = pw.Deformer(joined_points, np.concatenate([counts, counts]), np.concatenate([indices, second]), config=config)
     assert shared in d.stats.frozen_vertices
     pose = joined_points * 1.05

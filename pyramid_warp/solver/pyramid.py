@@ -136,6 +136,7 @@ class PyramidSolver:
             self._attract_w = wp.zeros(n, dtype=scalar)
             self._stiffness = wp.zeros(n, dtype=scalar)
             self._locked = wp.zeros(n, dtype=wp.uint8)
+            self._scale_safe = wp.zeros(n, dtype=wp.uint8)
             self._inertia_w = wp.zeros(n, dtype=scalar)
             self._edge_w = wp.zeros(max(len(model.topology.ring_neighbors), 1), dtype=scalar)
             self._measures = wp.zeros((n, K.NUM_MEASURES), dtype=wp.float64)
@@ -167,6 +168,8 @@ class PyramidSolver:
         self._num_free = 0.0
         self._rho_cache: dict[tuple, float] = {}
         self._graphs: dict[tuple, object] = {}
+        self.scale_safe = np.zeros(n, dtype=bool)
+        self.set_scale_safe(np.full(n, config.height_mode == "scale_safe"))
 
     # ------------------------------------------------------------------ precompute
     def set_weights(self, weights: ConstraintWeights) -> None:
@@ -185,6 +188,13 @@ class PyramidSolver:
         self._weights = weights
         self._weights_signature = weights.signature()
         self._num_free = float(np.count_nonzero((weights.stiffness < 1.0) & (weights.locked == 0)))
+
+    def set_scale_safe(self, mask: np.ndarray) -> None:
+        """Which vertices rebuild their height from scale-safe slopes (the rest use the absolute
+        height); the automatic rho is re-estimated for a new set."""
+        self.scale_safe = np.asarray(mask, dtype=bool).copy()
+        self._scale_safe.assign(self.scale_safe.astype(np.uint8))
+        self._scale_safe_key = hash(self.scale_safe.tobytes())
 
     @property
     def uses_edges(self) -> bool:
@@ -250,7 +260,7 @@ class PyramidSolver:
         of the run, cut off where round-off would flatten it, then checked by an accelerated run from
         the same start (doubling 1 - rho while Chebyshev ends worse than plain sweeps); cached per
         weight set."""
-        key = self._weights_signature
+        key = (self._weights_signature, self._scale_safe_key)
         if key in self._rho_cache:
             return self._rho_cache[key]
         model = self.model
@@ -415,7 +425,7 @@ class PyramidSolver:
             K.pyramid_iteration, dim=n, device=self.device,
             inputs=[
                 k, model.ring_offsets, model.ring_neighbors, model.mvc_weights, model.slopes, model.heights,
-                int(cfg.height_mode == "scale_safe"),
+                self._scale_safe,
                 self._pyramid_w, self._attract_w, self._stiffness, self._locked, target,
                 int(self.uses_inertia), self._inertia_w, inertia_target,
                 int(self.uses_edges), self._edge_w, model.edge_rest_length_device,

@@ -1,0 +1,84 @@
+"""``height_mode = "auto"``: choose a mesh's height mode at bind from a synthetic bend.
+
+Absolute heights (StretchMesh's default) keep skin best on the usd-wg characters whose rings are
+fine and round (CesiumMan, the Elephant, RiggedFigure: strain halved, little shrinkage), but on a
+coarse tube (RiggedSimple, 8 segments around) the absolute iteration has no consistent solution once
+the tube bends: the skin collapses (strain 0.83 against the input's 0.017) and the residual cycles
+at 1e-2.  Scale-safe heights settle there but stretch RiggedFigure twice as much as absolute ones.
+The difference shows before any animation is read: bend the rest mesh like a joint (its longest
+axis, a smoothstep blend over a fifth of it, as linear blend skinning blends a hinge) and solve it
+with absolute heights.  Where the result is more strained than the bend itself, or does not settle,
+the mesh takes scale-safe heights.  Measured on the probe (input / absolute / scale-safe strain
+RMS, 0.8 rad): CesiumMan 0.084 / 0.046 / 0.074, Elephant 0.15 / 0.11 / 0.14, RiggedFigure
+0.13 / 0.067 / 0.10, RiggedSimple 0.024 / 0.93 / 0.031.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+#: Bend angle (radians) and the fraction of the longest axis the hinge blends over.
+PROBE_ANGLE = 0.8
+PROBE_BLEND = 0.2
+#: Absolute heights fail the probe when they leave the skin this many times more strained than
+#: the probe pose itself (measured 0.55 to 0.8 on the characters that keep them, 38 on the tube).
+MAX_STRAIN_RATIO = 2.0
+#: ... or when the probe solve does not settle to this residual.
+SETTLE_RESIDUAL = 1e-3
+
+
+def bend_pose(rest: np.ndarray, angle: float = PROBE_ANGLE, blend: float = PROBE_BLEND) -> np.ndarray:
+    """The rest mesh bent by ``angle`` about its middle: the half beyond the middle of its longest
+    axis turns about the axis of least extent, blended in like a skinned hinge."""
+    rest = np.asarray(rest, dtype=np.float64)
+    lo, hi = rest.min(axis=0), rest.max(axis=0)
+    extent = hi - lo
+    along = int(np.argmax(extent))
+    others = [a for a in range(3) if a != along]
+    toward = max(others, key=lambda a: extent[a])  # the bend moves points toward the wider side
+    centre = 0.5 * (lo + hi)
+    s = (rest[:, along] - centre[along]) / max(extent[along], np.finfo(np.float64).tiny)
+    w = np.clip(s / blend + 0.5, 0.0, 1.0)
+    w = w * w * (3.0 - 2.0 * w)
+    rotation = np.eye(3)
+    c, sn = np.cos(angle), np.sin(angle)
+    rotation[along, along], rotation[along, toward] = c, -sn
+    rotation[toward, along], rotation[toward, toward] = sn, c
+    turned = (rest - centre) @ rotation.T + centre
+    return (1.0 - w)[:, None] * rest + w[:, None] * turned
+
+
+def ring_strain_rms(model, points: np.ndarray) -> float:
+    """RMS of ``|len / len_rest - 1|`` over the ring slots of the model's free vertices."""
+    owner = model.ring_owner
+    neighbors = model.topology.ring_neighbors.astype(np.int64)
+    keep = (model.edge_rest_length > 0) & ~model.coords.frozen[owner]
+    length = np.linalg.norm(points[neighbors[keep]] - points[owner[keep]], axis=1)
+    strain = length / model.edge_rest_length[keep] - 1.0
+    return float(np.sqrt(np.mean(strain * strain))) if strain.size else 0.0
+
+
+def absolute_heights_fail(solver, weights) -> tuple[bool, dict]:
+    """Solve the bend probe quasi-statically with absolute heights and ``weights`` (the config's,
+    no painted maps); True when the mesh should take scale-safe heights, with the probe's figures."""
+    import warp as wp
+
+    model = solver.model
+    pose = bend_pose(model.rest_points)
+    solver.set_scale_safe(np.zeros(model.num_points, dtype=bool))
+    solver.set_weights(dataclasses.replace(weights, inertia=None))
+    solver.target.assign(pose.astype(model.numpy_dtype))
+    wp.copy(solver.start, solver.target)
+    result, stats = solver.solve()
+    out = result.numpy().astype(np.float64)
+    probe = {
+        "input_strain": ring_strain_rms(model, pose),
+        "absolute_strain": ring_strain_rms(model, out),
+        "residual": float(stats.final_residual) if stats.residual_history.size else 0.0,
+        "rollbacks": int(stats.rollbacks),
+    }
+    unsettled = probe["rollbacks"] > 0 or not (probe["residual"] <= SETTLE_RESIDUAL)
+    fails = unsettled or probe["absolute_strain"] > MAX_STRAIN_RATIO * max(probe["input_strain"], 1e-12)
+    return bool(fails), probe
