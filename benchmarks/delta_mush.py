@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from pyramid_warp.topology import build_topology, triangulate, weld_vertices
+from pyramid_warp.core.topology import build_topology, triangulate, weld_vertices
 
 
 class DeltaMush:
