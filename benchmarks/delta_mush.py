@@ -2,9 +2,11 @@
 compares against: NumPy, float64, on the welded mesh.
 
 Bind: smooth the rest mesh ``iterations`` times (uniform one-ring Laplacian, step ``step``) and store
-each vertex's delta (rest minus smoothed rest) in a frame of the smoothed rest mesh (its area-
-weighted vertex normal, and the tangent toward its first ring neighbour).  Deform: smooth the input
-the same way, rebuild the frames on it and add the stored deltas back.  Smoothing commutes with
+each vertex's delta (rest minus smoothed rest) in frames of the smoothed rest mesh: its area-weighted
+vertex normal with the tangent toward each ring neighbour, one frame per neighbour (the averaged
+form common in production implementations; a single-neighbour frame swings on coarse meshes).
+Deform: smooth the input the same way, rebuild the frames on it and add the mean of the deltas
+carried by each frame.  Smoothing commutes with
 rigid motion and the frames turn with it, so rest and rigid motions are reproduced exactly.
 """
 
@@ -31,12 +33,10 @@ class DeltaMush:
         self.owner = np.repeat(np.arange(topology.num_points), topology.valence)
         self.neighbors = topology.ring_neighbors.astype(np.int64)
         self.valence = np.maximum(topology.valence, 1).astype(np.float64)
-        self.first_neighbor = np.where(topology.valence > 0, self.neighbors[np.minimum(topology.ring_offsets[:-1],
-                                                                                        len(self.neighbors) - 1)], -1)
         self.triangles = triangulate(self.welding.face_vertex_counts, self.welding.face_vertex_indices).reshape(-1, 3)
         smoothed = self.smooth(rest)
         frames = self.frames(smoothed)
-        self.deltas = np.einsum("nij,nj->ni", frames, rest - smoothed)  # frame coordinates (rows = axes)
+        self.deltas = np.einsum("sij,sj->si", frames, (rest - smoothed)[self.owner])  # per ring slot, frame coordinates
 
     def smooth(self, points: np.ndarray) -> np.ndarray:
         """``iterations`` sweeps of x <- x + step (mean of ring - x)."""
@@ -49,14 +49,16 @@ class DeltaMush:
         return x
 
     def frames(self, points: np.ndarray) -> np.ndarray:
-        """(N, 3, 3) orthonormal frames, rows (tangent, bitangent, normal)."""
+        """(E, 3, 3) orthonormal frames per ring slot, rows (tangent toward the neighbour, bitangent,
+        the vertex normal)."""
         a, b, c = (points[self.triangles[:, k]] for k in range(3))
         face = np.cross(b - a, c - a)
         normal = np.zeros_like(points)
         for k in range(3):
             np.add.at(normal, self.triangles[:, k], face)
         normal /= np.maximum(np.linalg.norm(normal, axis=1, keepdims=True), 1e-300)
-        toward = points[np.maximum(self.first_neighbor, 0)] - points
+        normal = normal[self.owner]
+        toward = points[self.neighbors] - points[self.owner]
         tangent = toward - np.einsum("ij,ij->i", toward, normal)[:, None] * normal
         tangent /= np.maximum(np.linalg.norm(tangent, axis=1, keepdims=True), 1e-300)
         return np.stack([tangent, np.cross(normal, tangent), normal], axis=1)
@@ -64,5 +66,7 @@ class DeltaMush:
     def deform(self, points) -> np.ndarray:
         x = self.welding.collapse(np.asarray(points, dtype=np.float64))
         smoothed = self.smooth(x)
-        out = smoothed + np.einsum("nij,ni->nj", self.frames(smoothed), self.deltas)
+        carried = np.einsum("sij,si->sj", self.frames(smoothed), self.deltas)
+        mean = np.stack([np.bincount(self.owner, weights=carried[:, c], minlength=len(x)) for c in range(3)], 1)
+        out = smoothed + mean / self.valence[:, None]
         return self.welding.expand(out)

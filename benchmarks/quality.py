@@ -1,0 +1,220 @@
+"""Skin quality on the usd-wg characters: linear blend skinning (the input), pyramid_warp's presets
+and height modes, and Delta Mush, frame by frame, with the figures of ``pyramid_warp.quality``.
+
+    python benchmarks/quality.py                       # every character, writes benchmarks/results/
+    python benchmarks/quality.py --characters CesiumMan --dm-iterations 5 10 20
+
+Writes ``rows.json`` / ``rows.csv`` (one row per mesh, method and frame), ``summary.json`` (worst frame
+of every figure), one picture per character (its worst LBS frame, every method side by side, faces
+coloured by strain) and ``RESULTS.md`` (the table and the pictures).  Needs matplotlib
+(``pip install ".[bench]"``).  Quasi-static solves are independent per frame, so the Elephant's
+3023 frames are sampled every 30th (``characters.FRAME_STRIDE``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import platform
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import warp as wp
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import characters  # noqa: E402
+import pyramid_warp as pw  # noqa: E402
+from delta_mush import DeltaMush  # noqa: E402
+from pyramid_warp.quality import QUALITY_FIELDS, bind_quality, fold_mask, frame_quality, summarize_frames  # noqa: E402
+
+HERE = Path(__file__).resolve().parent
+
+#: pyramid_warp settings compared (label -> SolverConfig.preset arguments).
+METHODS = {
+    "production": ("production", {}),
+    "production, absolute": ("production", {"height_mode": "absolute"}),
+    "production, scale_safe": ("production", {"height_mode": "scale_safe"}),
+    "production, volume off": ("production", {"volume_weight": 0.0}),
+    "preview": ("preview", {}),
+}
+#: Methods drawn in the pictures, in panel order.
+PICTURED = ("LBS", "production", "preview", "Delta Mush k=10")
+
+
+def run_mesh(mesh, device: str, dm_iterations) -> tuple[list[dict], dict]:
+    """Rows for every method and frame of one mesh, and the poses of its worst LBS frame."""
+    q = bind_quality(mesh.rest, mesh.counts, mesh.indices)
+    input_folds = [fold_mask(q, q.welding.collapse(f)) for f in mesh.frames]
+    rows, outputs = [], {}
+
+    def add(method, frame_index, points, extra):
+        row = {"character": mesh.character, "mesh": mesh.path, "method": method, "time": float(mesh.times[frame_index])}
+        if method == "LBS":
+            row.update(frame_quality(q, points))
+        else:
+            row.update(frame_quality(q, points, mesh.frames[frame_index], input_folds[frame_index]))
+        row.update(extra)
+        rows.append(row)
+
+    for i, frame in enumerate(mesh.frames):
+        add("LBS", i, frame, {})
+    lbs_strain = [r["strain_rms"] for r in rows]
+    worst = int(np.argmax(lbs_strain))
+    outputs["LBS"] = mesh.frames[worst]
+
+    for label, (preset, changes) in METHODS.items():
+        bind_began = time.perf_counter()
+        deformer = pw.Deformer(mesh.rest, mesh.counts, mesh.indices, config=pw.SolverConfig.preset(preset, **changes),
+                               device=device)
+        bind_s = time.perf_counter() - bind_began
+        for i, frame in enumerate(mesh.frames):
+            out = deformer.solve(frame)
+            s = deformer.stats
+            add(label, i, out, {"residual": s.final_residual, "rollbacks": s.rollbacks, "iterations": s.iterations,
+                                "solve_ms": s.solve_ms, "bind_s": bind_s, "height_mode": deformer.height_mode})
+            if i == worst:
+                outputs[label] = out
+    for k in dm_iterations:
+        label = f"Delta Mush k={k}"
+        mush = DeltaMush(mesh.rest, mesh.counts, mesh.indices, iterations=k)
+        for i, frame in enumerate(mesh.frames):
+            began = time.perf_counter()
+            out = mush.deform(frame)
+            add(label, i, out, {"solve_ms": (time.perf_counter() - began) * 1e3})
+            if i == worst:
+                outputs[label] = out
+    return rows, {"quality": q, "frame": worst, "time": float(mesh.times[worst]), "poses": outputs, "rest": mesh.rest}
+
+
+def summarize(rows: list[dict]) -> list[dict]:
+    """Worst frame of each figure per mesh and method, with residual and timing figures."""
+    out = []
+    keys = sorted({(r["character"], r["mesh"], r["method"]) for r in rows}, key=lambda k: (k[0], k[1]))
+    order = ["LBS", *METHODS, *sorted({r["method"] for r in rows if r["method"].startswith("Delta")},
+                                       key=lambda m: int(m.split("=")[1]))]
+    keys.sort(key=lambda k: (k[0], k[1], order.index(k[2])))
+    for character, mesh, method in keys:
+        group = [r for r in rows if (r["character"], r["mesh"], r["method"]) == (character, mesh, method)]
+        entry = {"character": character, "mesh": mesh, "method": method, "frames": len(group)}
+        entry.update(summarize_frames(group))
+        for name in list(entry):
+            if name.endswith("_frame"):
+                entry[name] = group[entry[name]]["time"]
+        if "residual" in group[0]:
+            residual = np.array([r["residual"] for r in group])
+            entry.update({"residual_median": float(np.median(residual)), "residual_max": float(residual.max()),
+                          "rollbacks": int(sum(r["rollbacks"] for r in group)),
+                          "unsettled_frames": int(np.count_nonzero((residual > 1e-3) | np.array([r["rollbacks"] > 0 for r in group]))),
+                          "height_mode": group[0]["height_mode"]})
+        if "solve_ms" in group[0]:
+            entry["ms_per_frame"] = float(np.median([r["solve_ms"] for r in group]))
+        out.append(entry)
+    return out
+
+
+def markdown_table(summary: list[dict]) -> str:
+    head = ("| mesh | method | strain RMS | strain p99 | dihedral RMS (deg) | volume | new folds (folds) | flipped | "
+            "distance max | residual median / max | rollbacks | ms/frame |")
+    lines = [head, "|" + "|".join(["---"] * (head.count("|") - 1)) + "|"]
+    for e in summary:
+        label = e["mesh"].rsplit("/", 1)[-1]
+        vol = "closed: n/a" if e.get("volume_change") is None else f"{100 * e['volume_change']:+.2f}%"
+        folds = f"{e['folds']}" if "new_folds" not in e else f"{e['new_folds']} ({e['folds']})"
+        res = "" if "residual_median" not in e else f"{e['residual_median']:.1e} / {e['residual_max']:.1e}"
+        method = e["method"] + (f" [{e['height_mode']}]" if e.get("height_mode") and e["method"] == "production" else "")
+        lines.append(
+            f"| {e['character']}:{label} | {method} | {e['strain_rms']:.4f} | {e['strain_p99']:.3f} | "
+            f"{e['dihedral_rms_deg']:.2f} | {vol} | {folds} | {e.get('flipped_faces', '')} | "
+            f"{e['distance_max']:.4f} | {res} | {e.get('rollbacks', '')} | {e.get('ms_per_frame', 0):.1f} |"
+            if "distance_max" in e else
+            f"| {e['character']}:{label} | {method} | {e['strain_rms']:.4f} | {e['strain_p99']:.3f} | "
+            f"{e['dihedral_rms_deg']:.2f} | {vol} | ({e['folds']}) | | | | | |")
+    return "\n".join(lines)
+
+
+def draw(path: Path, info: dict, character: str) -> None:
+    from quality_pictures import draw_panels
+
+    poses = {label: info["poses"][label] for label in PICTURED if label in info["poses"]}
+    draw_panels(path, info["quality"], poses, f"{character}, frame {info['time']:g} (the worst LBS strain)",
+                view=VIEWS.get(character, (12.0, -70.0)))
+
+
+#: Camera (elevation, azimuth) per character, with the stage's up axis (Y) drawn up.
+VIEWS = {"CesiumMan": (10.0, -80.0), "Elephant": (15.0, -40.0), "RiggedFigure": (10.0, -80.0), "RiggedSimple": (25.0, -60.0)}
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--characters", nargs="*", default=list(characters.CHARACTERS))
+    parser.add_argument("--dm-iterations", nargs="*", type=int, default=[5, 10, 20])
+    parser.add_argument("--device", default="cpu")
+    parser.add_argument("--out", type=Path, default=HERE / "results")
+    parser.add_argument("--cache", type=Path, default=HERE / ".cache")
+    parser.add_argument("--results-md", type=Path, default=HERE / "RESULTS.md")
+    args = parser.parse_args(argv)
+    wp.config.quiet = True
+    args.out.mkdir(parents=True, exist_ok=True)
+    device = str(wp.get_device(args.device))
+
+    rows, pictures = [], {}
+    for character in args.characters:
+        for mesh in characters.load_character(character, cache=args.cache):
+            began = time.perf_counter()
+            mesh_rows, info = run_mesh(mesh, device, args.dm_iterations)
+            rows.extend(mesh_rows)
+            pictures.setdefault(character, info)  # the character's first (main) skin
+            print(f"{mesh.label}: {len(mesh.frames)} frames, {time.perf_counter() - began:.1f} s", flush=True)
+
+    (args.out / "rows.json").write_text(json.dumps(rows, indent=0))
+    fields = ["character", "mesh", "method", "time", *QUALITY_FIELDS, "residual", "rollbacks", "iterations",
+              "solve_ms", "bind_s", "height_mode"]
+    with open(args.out / "rows.csv", "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=fields, extrasaction="ignore")
+        writer.writeheader()
+        writer.writerows(rows)
+    summary = summarize(rows)
+    machine = {"device": device, "cpu": platform.processor() or platform.machine(), "python": platform.python_version(),
+               "warp": wp.config.version}
+    (args.out / "summary.json").write_text(json.dumps({"machine": machine, "summary": summary}, indent=1))
+    images = []
+    for character, info in pictures.items():
+        png = args.out / f"quality_{character}.png"
+        draw(png, info, character)
+        images.append((character, png))
+    write_results(args.results_md, summary, images, machine)
+    print(markdown_table(summary))
+    return 0
+
+
+def write_results(path: Path, summary: list[dict], images, machine: dict) -> None:
+    rel = lambda p: Path(p).resolve().relative_to(path.resolve().parent).as_posix()  # noqa: E731
+    text = [
+        "# Skin quality against LBS and Delta Mush",
+        "",
+        "Written by `python benchmarks/quality.py` (device: "
+        f"{machine['device']}; timings are medians per frame on a shared 2-core CPU, for orientation only).",
+        "Every figure is the worst frame of the shot (largest magnitude), on the welded mesh.  Strain is",
+        "`|len/len_rest - 1|` over the edges; dihedral RMS is the change of the bend angle at interior edges;",
+        "volume is the signed change against rest (closed meshes); new folds are faces inside out relative to",
+        "a rotation fitted to their neighbourhood that LBS did not have (the LBS rows give LBS's own folds in",
+        "brackets); flipped faces point against the input's; distance is to the input, in bounding-box",
+        "diagonals.  Residual and rollbacks: the solver's final residual per frame, and safeguard rollbacks.",
+        "Delta Mush: `benchmarks/delta_mush.py` (uniform weights, step 0.5, k smoothing sweeps).",
+        "The Elephant is sampled every 30th of its 3023 frames; the others are solved on every frame.",
+        "",
+        markdown_table(summary),
+        "",
+    ]
+    for character, png in images:
+        text += [f"![{character}]({rel(png)})", ""]
+    path.write_text("\n".join(text))
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
