@@ -152,6 +152,8 @@ def _deform(options: DeformOptions, progress: Progress | None, plan: OutputPlan,
         time_step = config.time_step if config.time_step > 0.0 else grid.stride / metrics.time_codes_per_second
         job = SkinJob(skin, config, rest, rest_source, weights, device, time_step, metrics.up_axis,
                       fixed_frame=fixed_frame, time_codes_per_second=metrics.time_codes_per_second)
+        if options.report is not None:
+            job.measure_quality()
         if collider_prims:
             job.attach_colliders(stage, [str(p.GetPath()) for p in collider_prims], device)
         jobs.append(job)
@@ -247,6 +249,8 @@ def _deform(options: DeformOptions, progress: Progress | None, plan: OutputPlan,
             "max_displacement_mesh": worst["mesh"],
             "frames_with_warnings": warning_frames,
             "warnings": warnings,
+            "unsettled": [r for r in (job.settle_report() for job in jobs) if r is not None],
+            "quality": {str(job.skin.path): job.quality_summary() for job in jobs if job.quality_rows},
         },
     }
     if report_path is not None:  # the last file: a failure here still leaves no output behind

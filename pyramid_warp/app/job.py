@@ -11,6 +11,8 @@ import warp as wp
 from pxr import Usd
 
 from ..errors import InputError
+from ..quality import bind_quality, frame_quality, summarize_frames
+from ..solver.height_probe import MAX_STRAIN_RATIO, ring_strain_rms, strain_sample
 from ..settings import SOLVE_WEIGHTS, UP_VECTORS, SolverConfig
 from ..usd.reader import SkinSource, SolveFrame
 from ..usd.writer import MeshOutput
@@ -18,6 +20,11 @@ from ..usd.writer import MeshOutput
 #: A frame the safeguard rolled back is solved again with plain sweeps and this many times the
 #: configured iterations (plain sweeps converge more slowly than Chebyshev's, but they do not ring).
 FALLBACK_ITERATION_FACTOR = 3
+#: A frame whose final residual is above this, or that rolled back, did not settle.
+SETTLE_RESIDUAL = 1e-3
+#: ... nor did one whose skin came out more than ``MAX_STRAIN_RATIO`` times as strained as its
+#: input, and strained by more than this (edge strain RMS): a collapse the residual cannot see.
+COLLAPSE_STRAIN = 0.05
 
 
 class SkinJob:
@@ -64,6 +71,17 @@ class SkinJob:
         except ValueError as exc:
             raise InputError(f"prim {skin.path}: {exc}") from None
         self._solve_weights = {k: weights[k] for k in SOLVE_WEIGHTS if k in weights}
+        self.quality = None
+        self._strain_slots = strain_sample(self.deformer.model)
+        self.quality_rows: list[dict] = []
+        self.unsettled_frames: list[float] = []
+
+    def measure_quality(self) -> None:
+        """Record the skin-quality figures of every solved frame (``pyramid_warp.quality``) in its
+        report row; bound here, from the rest pose the deformer uses."""
+        self.quality = bind_quality(self.deformer.from_solver(self.deformer.model.rest_points),
+                                    self.skin.face_vertex_counts, self.skin.face_vertex_indices,
+                                    self.config.weld_tolerance)
 
     def frame_at(self, t: float) -> SolveFrame:
         """The frame frame ``t`` is solved in."""
@@ -126,8 +144,21 @@ class SkinJob:
                                  for k, v in self.collisions.frame_report().items()}
             self.previous_output = wp.array(out, dtype=wp.vec3, device=target.device)
             out = self.deformer.from_solver(out)
+        self._measure(t, out, target.numpy(), row)
         self.previous_time = t
         return out, row
+
+    def _measure(self, t: float, out: np.ndarray, target: np.ndarray, row: dict) -> None:
+        """The collapse check (edge strain of the output against the input's) and, with a report,
+        the quality figures of the frame."""
+        if self.quality is not None:
+            row["quality"] = frame_quality(self.quality, out, target)
+            self.quality_rows.append({**row["quality"], "time": t})
+        model = self.deformer.model
+        row["strain_rms"] = ring_strain_rms(model, self.deformer.to_solver(out), self._strain_slots)
+        row["input_strain_rms"] = ring_strain_rms(model, self.deformer.to_solver(target), self._strain_slots)
+        if not self._settled(row):
+            self.unsettled_frames.append(t)
 
     def _run(self, deformer, t: float, solve_input, contacts, time_step: float) -> np.ndarray:
         try:
@@ -158,11 +189,45 @@ class SkinJob:
                                               config=config, device=self._device, up_axis=UP_VECTORS[self._up_axis])
         return self._safe_deformer
 
+    @staticmethod
+    def _collapsed(row: dict) -> bool:
+        return row["strain_rms"] > max(MAX_STRAIN_RATIO * row["input_strain_rms"], COLLAPSE_STRAIN)
+
+    def _settled(self, row: dict) -> bool:
+        # No residual (no iteration ran, or checks are off) is no evidence of not settling.
+        residual_ok = row["residual"] is None or row["residual"] <= SETTLE_RESIDUAL
+        return row["rollbacks"] == 0 and residual_ok and not self._collapsed(row)
+
+    def setting_to_try(self) -> str:
+        """What to change when a frame does not settle: scale-safe heights where the mesh runs on
+        absolute ones (they collapse coarse tubes), else more iterations."""
+        if self.deformer.height_mode == "absolute":
+            return "--set height_mode=scale_safe"
+        return f"--iterations {2 * self.config.iterations}"
+
+    def settle_report(self) -> dict | None:
+        """The frames that did not settle and the setting to try, or None when all settled."""
+        if not self.unsettled_frames:
+            return None
+        return {"mesh": str(self.skin.path), "frames": list(self.unsettled_frames), "try": self.setting_to_try(),
+                "height_mode": self.deformer.height_mode}
+
+    def quality_summary(self) -> dict | None:
+        """The worst value of each quality figure and its frame (``<name>_frame``), when measured."""
+        if not self.quality_rows:
+            return None
+        summary = summarize_frames(self.quality_rows)
+        return {k: (self.quality_rows[v]["time"] if k.endswith("_frame") else v) for k, v in summary.items()}
+
     def frame_warnings(self, row: dict) -> list[str]:
         warnings = []
         if row["rollbacks"]:
             text = f"{self.skin.path}: the safeguard rolled back {row['rollbacks']} time(s)"
             warnings.append(f"{text}; {row['fallback']}" if row.get("fallback") else text)
+        if not self._settled(row):
+            why = (f"edge strain {row['strain_rms']:.2g} against the input's {row['input_strain_rms']:.2g}"
+                   if self._collapsed(row) else f"final residual {row['residual'] or 0.0:.2g}, {row['rollbacks']} rollback(s)")
+            warnings.append(f"{self.skin.path}: did not settle ({why}); try {self.setting_to_try()}")
         if self.config.tolerance > 0.0 and not row["converged"]:
             warnings.append(f"{self.skin.path}: not converged after {row['iterations']} iterations")
         pinched = row.get("collisions", {}).get("pinched", 0)

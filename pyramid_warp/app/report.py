@@ -29,7 +29,20 @@ def mesh_row(job: SkinJob, colliders: list[str]) -> dict:
         "painted": sorted(job.weights),
         "colliders": colliders,
         "settings": dataclasses.asdict(job.config),
+        "height_mode": job.deformer.height_mode,
+        "height_probe": job.deformer.height_probe,
     }
+
+
+def frame_ranges(times: list[float]) -> str:
+    """``1, 4-9, 12``: runs of consecutive frames (step 1) written as ranges."""
+    runs: list[list[float]] = []
+    for t in times:
+        if runs and abs(t - runs[-1][-1] - 1.0) < 1e-9:
+            runs[-1].append(t)
+        else:
+            runs.append([t])
+    return ", ".join(f"{r[0]:g}" if len(r) == 1 else f"{r[0]:g}-{r[-1]:g}" for r in runs)
 
 
 def report_summary_lines(report: dict) -> list[str]:
@@ -45,7 +58,11 @@ def report_summary_lines(report: dict) -> list[str]:
     ] + ([f"preview: {report['preview']}"] if report["preview"] else []) + [
         f"largest displacement from the input: {s['max_displacement']:.4g}"
         + (f" ({s['max_displacement_mesh']}, frame {s['max_displacement_frame']:g})" if s["max_displacement_mesh"] else ""),
-    ] + [f"warning: {w}" for w in s["warnings"]] + frame_warning_lines(report["per_frame"])
+    ] + [f"{mesh}: worst strain RMS {q['strain_rms']:.3g} (frame {q['strain_rms_frame']}), "
+         f"p99 {q['strain_p99']:.3g}" + (f", volume {100 * q['volume_change']:+.2f}%" if q.get("volume_change") is not None else "")
+         + f", new folds {q.get('new_folds', 0)}" for mesh, q in s.get("quality", {}).items()
+    ] + [f"warning: {u['mesh']} did not settle on frame(s) {frame_ranges(u['frames'])}; try {u['try']}"
+         for u in s.get("unsettled", [])] + [f"warning: {w}" for w in s["warnings"]] + frame_warning_lines(report["per_frame"])
 
 
 def frame_warning_lines(frame_rows: list[dict]) -> list[str]:
