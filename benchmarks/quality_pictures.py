@@ -37,10 +37,9 @@ def draw_panels(path, model: QualityModel, poses: dict, title: str, view=(15.0, 
     """One panel per entry of ``poses`` (label -> points), same camera and bounds."""
     labels = list(poses)
     welded = {k: _welded(model, v) for k, v in poses.items()}
-    allpts = np.concatenate(list(welded.values()))
-    lo, hi = allpts.min(0), allpts.max(0)
-    centre, half = (lo + hi) / 2, (hi - lo).max() / 2
-    fig = plt.figure(figsize=(3.2 * len(labels), 3.8), dpi=110)
+    # One scale for every panel (the largest pose), each panel centred on its own pose.
+    half = max(np.ptp(p, axis=0).max() for p in welded.values()) / 2
+    fig = plt.figure(figsize=(2.9 * len(labels), 4.6), dpi=110)
     cmap = plt.get_cmap("inferno_r")
     # Show the stage's up axis as the plot's z.
     order = [a for a in (0, 1, 2) if a != up]
@@ -51,14 +50,15 @@ def draw_panels(path, model: QualityModel, poses: dict, title: str, view=(15.0, 
         colours = cmap(np.clip(face_strain(model, welded[label]) / STRAIN_RANGE, 0.0, 1.0))
         poly = Poly3DCollection(pts[model.triangles], facecolors=colours, edgecolors=(0, 0, 0, 0.15), linewidths=0.2)
         ax.add_collection3d(poly)
-        c = centre[axes_order]
+        c = ((welded[label].min(0) + welded[label].max(0)) / 2)[axes_order]
         ax.set_xlim(c[0] - half, c[0] + half)
         ax.set_ylim(c[1] - half, c[1] + half)
         ax.set_zlim(c[2] - half, c[2] + half)
-        ax.set_box_aspect((1, 1, 1))
+        ax.set_box_aspect((1, 1, 1), zoom=1.35)
         ax.view_init(elev=view[0], azim=view[1])
         ax.set_axis_off()
         ax.set_title(label, fontsize=9)
+    fig.subplots_adjust(left=0.0, right=0.9, bottom=0.0, top=0.92, wspace=0.0)
     fig.suptitle(title, fontsize=10)
     mappable = plt.cm.ScalarMappable(cmap=cmap, norm=plt.Normalize(0.0, STRAIN_RANGE))
     fig.colorbar(mappable, ax=fig.axes, shrink=0.6, label="edge strain |l/l0 - 1|", pad=0.01)

@@ -99,25 +99,34 @@ def bind_quality(rest_points, face_vertex_counts, face_vertex_indices, weld_tole
     hinge_edges = sorted_edges[first]
     hinge_faces = np.stack([sorted_tris[first], sorted_tris[first + 1]], axis=1)
 
-    # Neighbourhood of a triangle: every vertex of every triangle that shares a vertex with it.
-    vertex_tris = [[] for _ in range(len(rest))]
-    for f, tri in enumerate(triangles):
-        for v in tri:
-            vertex_tris[v].append(f)
-    patch_face, patch_vertex = [], []
-    for f, tri in enumerate(triangles):
-        around = {int(u) for v in tri for g in vertex_tris[v] for u in triangles[g]}
-        patch_face.extend([f] * len(around))
-        patch_vertex.extend(sorted(around))
-
+    patch_face, patch_vertex = triangle_neighbourhoods(triangles, len(rest))
     model = QualityModel(
         welding=welding, rest=rest, triangles=triangles, edges=edges, rest_length=rest_length,
         hinge_edges=hinge_edges, hinge_faces=hinge_faces, rest_dihedral=np.zeros(0), closed=closed,
-        rest_volume=0.0, diagonal=diagonal, patch_face=np.asarray(patch_face, dtype=np.int64),
-        patch_vertex=np.asarray(patch_vertex, dtype=np.int64), rest_normals=rest_normals)
+        rest_volume=0.0, diagonal=diagonal, patch_face=patch_face, patch_vertex=patch_vertex,
+        rest_normals=rest_normals)
     model.rest_dihedral = _dihedral(model, rest, rest_normals)
     model.rest_volume = signed_volume(rest, triangles)
     return model
+
+
+def triangle_neighbourhoods(triangles: np.ndarray, num_points: int) -> tuple[np.ndarray, np.ndarray]:
+    """(triangle, vertex) pairs, sorted and unique: the corners of every triangle and their one-ring
+    neighbours (the patch a fold is judged against)."""
+    t = len(triangles)
+    edges = np.concatenate([triangles[:, [0, 1]], triangles[:, [1, 2]], triangles[:, [2, 0]]])
+    edges = np.concatenate([edges, edges[:, ::-1], np.repeat(np.arange(num_points), 2).reshape(-1, 2)])
+    key = np.unique(edges[:, 0].astype(np.int64) * num_points + edges[:, 1])  # v -> itself and its ring
+    source, target = key // num_points, key % num_points
+    start = np.searchsorted(source, np.arange(num_points + 1))
+    corner = triangles.ravel()
+    count = np.diff(start)[corner]
+    f = np.repeat(np.repeat(np.arange(t), 3), count)
+    local = np.arange(f.size) - np.repeat(np.cumsum(count) - count, count)
+    u = target[np.repeat(start[corner], count) + local]
+    pairs = np.sort(f.astype(np.int64) * num_points + u)
+    pairs = pairs[np.concatenate([[True], pairs[1:] != pairs[:-1]])]
+    return pairs // num_points, pairs % num_points
 
 
 def signed_volume(points: np.ndarray, triangles: np.ndarray) -> float:
@@ -132,13 +141,17 @@ def fold_mask(model: QualityModel, points: np.ndarray) -> np.ndarray:
     normals = _unit_normals(points, model.triangles)
     t = len(model.triangles)
     f, v = model.patch_face, model.patch_vertex
-    size = np.bincount(f, minlength=t).astype(np.float64)[:, None]
-    rest_centre = np.stack([np.bincount(f, weights=model.rest[v, c], minlength=t) for c in range(3)], 1) / size
-    centre = np.stack([np.bincount(f, weights=points[v, c], minlength=t) for c in range(3)], 1) / size
-    p = model.rest[v] - rest_centre[f]
-    q = points[v] - centre[f]
-    cov = np.zeros((t, 3, 3))
-    np.add.at(cov, f, p[:, :, None] * q[:, None, :])
+    # cov_f = sum_u r_u x_u^T - n c_r c_x^T over the patch, with the per-vertex outer products
+    # summed by bincount (no per-pair 3x3 arrays).
+    size = np.bincount(f, minlength=t).astype(np.float64)
+    r, x = model.rest, points
+    patch_sum = lambda values: np.bincount(f, weights=values[v], minlength=t)  # noqa: E731
+    rest_centre = np.stack([patch_sum(r[:, c]) for c in range(3)], 1) / size[:, None]
+    centre = np.stack([patch_sum(x[:, c]) for c in range(3)], 1) / size[:, None]
+    cov = np.empty((t, 3, 3))
+    for i in range(3):
+        for j in range(3):
+            cov[:, i, j] = patch_sum(r[:, i] * x[:, j]) - size * rest_centre[:, i] * centre[:, j]
     u, _, vt = np.linalg.svd(cov)
     d = np.sign(np.linalg.det(np.einsum("tij,tjk->tik", u, vt)))
     d[d == 0] = 1.0

@@ -72,7 +72,8 @@ class SolverConfig:
         edge_strain_weight: edge-strain constraint (ShapeOp EdgeStrain) weight; > 0 makes the global
             step a Jacobi sweep of the coupled system.
         edge_strain_min, edge_strain_max: allowed stretch range, as fractions of the rest length.
-        volume_weight: weight of global volume preservation (closed meshes), 0 = off.
+        volume_weight: weight of global volume preservation, 0 = off; applied to closed meshes
+            only (a mesh with an open boundary encloses no volume).
 
     The defaults (also the ``"production"`` preset) were chosen on the four usd-wg characters
     (benchmarks/RESULTS.md): edge strain 4 and volume 1 halve LBS's strain where it strains the skin

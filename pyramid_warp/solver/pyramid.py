@@ -169,6 +169,9 @@ class PyramidSolver:
         self._rho_cache: dict[tuple, float] = {}
         self._graphs: dict[tuple, object] = {}
         self.scale_safe = np.zeros(n, dtype=bool)
+        # Volume preservation needs an enclosed volume: on an open mesh the ring-fan estimator
+        # measures nothing physical, so the term stays off there.
+        self.volume_weight = config.volume_weight if n and not model.topology.is_boundary.any() else 0.0
         self.set_scale_safe(np.full(n, config.height_mode == "scale_safe"))
 
     # ------------------------------------------------------------------ precompute
@@ -416,7 +419,7 @@ class PyramidSolver:
         model, cfg = self.model, self.config
         n = model.num_points
         x_prev, x_curr, x_next = self._x[(k - 1) % 3], self._x[k % 3], self._x[(k + 1) % 3]
-        if cfg.volume_weight > 0.0:
+        if self.volume_weight > 0.0:
             wp.launch(K.volume_measures, dim=n, device=self.device,
                       inputs=[model.ring_offsets, model.ring_neighbors, x_curr, self._control, k, self._measures])
             self._launch_reduction(K.MEASURE_VOLUME, 2)
@@ -429,7 +432,7 @@ class PyramidSolver:
                 self._pyramid_w, self._attract_w, self._stiffness, self._locked, target,
                 int(self.uses_inertia), self._inertia_w, inertia_target,
                 int(self.uses_edges), self._edge_w, model.edge_rest_length_device,
-                wp.float64(cfg.edge_strain_min), wp.float64(cfg.edge_strain_max), wp.float64(cfg.volume_weight),
+                wp.float64(cfg.edge_strain_min), wp.float64(cfg.edge_strain_max), wp.float64(self.volume_weight),
                 self._omega, x_prev, x_curr, x_next, self._control, int(check), self._measures,
             ],
         )
