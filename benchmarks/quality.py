@@ -123,7 +123,7 @@ def markdown_table(summary: list[dict]) -> str:
     lines = [head, "|" + "|".join(["---"] * (head.count("|") - 1)) + "|"]
     for e in summary:
         label = e["mesh"].rsplit("/", 1)[-1]
-        vol = "closed: n/a" if e.get("volume_change") is None else f"{100 * e['volume_change']:+.2f}%"
+        vol = "open mesh" if e.get("volume_change") is None else f"{100 * e['volume_change']:+.2f}%"
         folds = f"{e['folds']}" if "new_folds" not in e else f"{e['new_folds']} ({e['folds']})"
         res = "" if "residual_median" not in e else f"{e['residual_median']:.1e} / {e['residual_max']:.1e}"
         method = e["method"] + (f" [{e['height_mode']}]" if e.get("height_mode") and e["method"] == "production" else "")
@@ -134,6 +134,31 @@ def markdown_table(summary: list[dict]) -> str:
             if "distance_max" in e else
             f"| {e['character']}:{label} | {method} | {e['strain_rms']:.4f} | {e['strain_p99']:.3f} | "
             f"{e['dihedral_rms_deg']:.2f} | {vol} | ({e['folds']}) | | | | | |")
+    return "\n".join(lines)
+
+
+def targets_table(summary: list[dict]) -> str:
+    """The production defaults against issue 11's targets, per mesh: strain halved where LBS strains
+    the skin (RMS > 0.05) or within 10% of LBS elsewhere, volume within 1% of rest or closer than
+    LBS, no metric more than 10% below LBS, every frame settled."""
+    by = {(e["mesh"], e["method"]): e for e in summary}
+    head = "| mesh | strain RMS / LBS (target) | p99 / LBS | dihedral / LBS | volume (LBS) | new folds | unsettled frames | height mode |"
+    lines = [head, "|" + "|".join(["---"] * (head.count("|") - 1)) + "|"]
+    for (mesh, method), e in by.items():
+        if method != "production":
+            continue
+        lbs = by[(mesh, "LBS")]
+        # A part LBS moves rigidly (strain at float32 round-off, below 1e-4) has no ratio to speak
+        # of: give the figures.
+        ratio = lambda a, b: f"{a:.1e} (LBS {b:.1e})" if b < 1e-4 else f"{a / b:.2f}"  # noqa: E731
+        target = "<= 0.5" if lbs["strain_rms"] > 0.05 else "<= 1.1"
+        if lbs["strain_rms"] < 1e-4:
+            ratio = lambda a, b: f"{a:.1e} (LBS {b:.1e})"  # noqa: E731
+            target = "rigid in LBS"
+        vol = "open mesh" if e.get("volume_change") is None else f"{100 * e['volume_change']:+.2f}% ({100 * lbs['volume_change']:+.2f}%)"
+        lines.append(f"| {e['character']}:{mesh.rsplit('/', 1)[-1]} | {ratio(e['strain_rms'], lbs['strain_rms'])} ({target}) | "
+                     f"{ratio(e['strain_p99'], lbs['strain_p99'])} | {ratio(e['dihedral_rms_deg'], lbs['dihedral_rms_deg'])} | "
+                     f"{vol} | {e['new_folds']} | {e['unsettled_frames']} of {e['frames']} | {e['height_mode']} |")
     return "\n".join(lines)
 
 
@@ -157,7 +182,17 @@ def main(argv=None) -> int:
     parser.add_argument("--out", type=Path, default=HERE / "results")
     parser.add_argument("--cache", type=Path, default=HERE / ".cache")
     parser.add_argument("--results-md", type=Path, default=HERE / "RESULTS.md")
+    parser.add_argument("--tables-only", action="store_true",
+                        help="rewrite summary.json and RESULTS.md from the rows.json of an earlier run (pictures kept)")
     args = parser.parse_args(argv)
+    if args.tables_only:
+        rows = json.loads((args.out / "rows.json").read_text())
+        machine = json.loads((args.out / "summary.json").read_text())["machine"]
+        summary = summarize(rows)
+        (args.out / "summary.json").write_text(json.dumps({"machine": machine, "summary": summary}, indent=1))
+        images = [(c, args.out / f"quality_{c}.png") for c in dict.fromkeys(r["character"] for r in rows)]
+        write_results(args.results_md, summary, images, machine)
+        return 0
     wp.config.quiet = True
     args.out.mkdir(parents=True, exist_ok=True)
     device = str(wp.get_device(args.device))
@@ -208,7 +243,15 @@ def write_results(path: Path, summary: list[dict], images, machine: dict) -> Non
         "Delta Mush: `benchmarks/delta_mush.py` (uniform weights, step 0.5, k smoothing sweeps).",
         "The Elephant is sampled every 30th of its 3023 frames; the others are solved on every frame.",
         "",
+        "## The defaults against the targets",
+        "",
+        targets_table(summary),
+        "",
+        "## Every method",
+        "",
         markdown_table(summary),
+        "",
+        "## Worst LBS frame of each character",
         "",
     ]
     for character, png in images:
