@@ -2,9 +2,9 @@
 
 Absolute heights (StretchMesh's default) keep skin best on the usd-wg characters whose rings are
 fine and round (CesiumMan, the Elephant, RiggedFigure: strain halved, little shrinkage), but on a
-coarse tube (RiggedSimple, 8 segments around) the absolute iteration has no consistent solution once
-the tube bends: the skin collapses (strain 0.83 against the input's 0.017) and the residual cycles
-at 1e-2.  Scale-safe heights settle there but stretch RiggedFigure twice as much as absolute ones.
+coarse tube of long thin triangles (RiggedSimple: 96 welded vertices in three rings along a 9-unit
+arm, 2 units across) the absolute iteration has no consistent solution once the tube bends: the skin
+collapses (strain 0.83 against the input's 0.017) and the residual cycles at 1e-2.  Scale-safe heights settle there but stretch RiggedFigure twice as much as absolute ones.
 The difference shows before any animation is read: bend the rest mesh like a joint (its longest
 axis, a smoothstep blend over a fifth of it, as linear blend skinning blends a hinge) and solve it
 with absolute heights.  Where the result is more strained than the bend itself, or does not settle,
