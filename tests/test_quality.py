@@ -166,3 +166,36 @@ def test_defaults_beat_lbs_and_settle_on_the_characters(name):
         assert ours["dihedral_rms_deg"] <= 1.1 * lbs["dihedral_rms_deg"]
     # The coarse tube takes scale-safe heights at bind; the others keep absolute ones.
     assert deformer.height_mode == ("scale_safe" if name == "RiggedSimple" else "absolute")
+
+
+# ------------------------------------------------------------------------------------------------
+# height_mode = "auto"
+
+
+def hinge_bend(points, angle):
+    """The tube's far half turned by ``angle`` about z at x = 4.5, blended over x in [3.6, 5.4]."""
+    w = np.clip((points[:, 0] - 3.6) / 1.8, 0.0, 1.0)
+    w = w * w * (3.0 - 2.0 * w)
+    turned = (points - [4.5, 0.0, 0.0]) @ rotation([0, 0, 1], angle).T + [4.5, 0.0, 0.0]
+    return (1.0 - w)[:, None] * points + w[:, None] * turned
+
+
+def test_auto_height_mode_takes_scale_safe_heights_where_absolute_ones_collapse_a_coarse_tube():
+    from pyramid_warp import scenes
+
+    coarse = scenes.tube_mesh(3, 32, 9.0, 1.0)  # RiggedSimple-like: three rings of long thin quads
+    fine = scenes.tube_mesh(24, 24, 9.0, 1.0)
+    auto = {name: pw.Deformer(*mesh) for name, mesh in (("coarse", coarse), ("fine", fine))}
+    assert auto["coarse"].height_mode == "scale_safe" and auto["fine"].height_mode == "absolute"
+    assert auto["coarse"].height_probe["absolute_strain"] > 2.0 * auto["coarse"].height_probe["input_strain"]
+    # What the probe foresaw, on a kink it did not see (1 rad at the middle ring): absolute heights
+    # collapse the coarse tube (3.7x its input's strain), the automatic choice does not (1.6x).
+    points = coarse[0]
+    q = bind_quality(*coarse)
+    pose = hinge_bend(points, 1.0)
+    absolute = pw.Deformer(*coarse, config=pw.SolverConfig(height_mode="absolute"))
+    strain = {name: frame_quality(q, d.solve(pose))["strain_rms"] for name, d in (("absolute", absolute), ("auto", auto["coarse"]))}
+    lbs = frame_quality(q, pose)["strain_rms"]
+    assert strain["absolute"] > 3.0 * lbs and strain["auto"] < 0.5 * strain["absolute"], (strain, lbs)
+    rest, counts, indices = meshes.icosphere(3)
+    assert pw.Deformer(rest, counts, indices).height_mode == "absolute"
