@@ -14,7 +14,7 @@ import tempfile
 from pathlib import Path
 
 from .app.interrupt import RunInterrupted, signals_end_run
-from .settings import MAX_ITERATIONS, SOLVERS
+from .settings import MAX_ITERATIONS, PRESETS, SOLVERS
 
 EXIT_OK, EXIT_FAILURE, EXIT_BAD_INPUT = 0, 1, 2
 # Flags whose value may start with "-" (a negative frame); argparse would take it for a flag.
@@ -71,6 +71,8 @@ def _build_parser() -> argparse.ArgumentParser:
     deform.add_argument("--dynamics", action="store_true", help="add inertia: successive frames are time steps")
     deform.add_argument("--config", type=Path, metavar="FILE.toml", help="a TOML table of SolverConfig fields, "
                         'optionally with [mesh."/prim/path"] tables')
+    deform.add_argument("--preset", default="production", choices=tuple(PRESETS),
+                        help="settings to start from (default production, the defaults; preview: fast looks)")
     deform.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
                         help="any SolverConfig field, e.g. --set attract_weight=0.5 (repeatable)")
     deform.add_argument("--rest-frame", type=float, metavar="F",
@@ -142,7 +144,7 @@ def _run_deform(args) -> int:
         input=args.input, output=args.output, meshes=tuple(args.mesh), colliders=tuple(args.collider),
         frames=args.frames, device=args.device, settings=_cli_settings(args), config_file=args.config,
         report=args.report, preview=args.preview, write_preview=not args.no_preview, rest_frame=args.rest_frame,
-        save_every=args.save_every, input_samples=True if args.input_samples else None,
+        save_every=args.save_every, input_samples=True if args.input_samples else None, preset=args.preset,
     )
     progress = Progress(quiet=args.quiet, alf=args.alf_progress)
     try:

@@ -271,9 +271,12 @@ def load_config_file(path: Path | None) -> tuple[dict, dict]:
 
 
 def skin_config(prim_settings: dict, file_settings: dict, mesh_settings: dict, cli_settings: dict,
-                prim_path: str, config_path: Path | None) -> SolverConfig:
-    """Defaults < ``pyramid:*`` attributes on the prim < the TOML file < its mesh table < flags."""
-    config = SolverConfig.from_mapping(prim_settings, source=f"prim {prim_path}")
+                prim_path: str, config_path: Path | None, preset: str = "production") -> SolverConfig:
+    """The preset (the defaults for ``production``) < ``pyramid:*`` attributes on the prim < the TOML
+    file < its mesh table < flags."""
+    if preset not in PRESETS:
+        raise InputError(f"--preset {preset!r}: unknown; presets: {', '.join(PRESETS)}")
+    config = SolverConfig.from_mapping({**PRESETS[preset], **prim_settings}, source=f"prim {prim_path}")
     if file_settings:
         config = config.updated(file_settings, source=f"--config {config_path}")
     if mesh_settings:

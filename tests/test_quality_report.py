@@ -39,3 +39,11 @@ def test_a_collapsing_setting_is_reported_with_its_frames_and_what_to_try(tmp_pa
     assert {8.0, 15.0, 22.0, 29.0, 36.0, 43.0} <= set(unsettled[0]["frames"])
     text = screen.out + screen.err
     assert f"warning: {ARM} did not settle on frame(s)" in text and "try --set height_mode=scale_safe" in text
+
+
+def test_preset_is_the_base_the_other_settings_override(tmp_path, capsys):
+    code, report, _ = run(tmp_path, capsys, "--preset", "preview", "--set", "iterations=12")
+    assert code == 0
+    settings = report["meshes"][0]["settings"]
+    assert settings["volume_weight"] == 0.0 and settings["edge_strain_weight"] == 0.0  # from the preset
+    assert settings["iterations"] == 12  # the flag wins

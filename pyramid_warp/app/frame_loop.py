@@ -44,6 +44,7 @@ class DeformOptions:
     frames: str | None = None
     device: str | None = None  # None: the first CUDA device if there is one, else the CPU
     settings: dict = field(default_factory=dict)  # command-line SolverConfig overrides
+    preset: str = "production"  # the settings everything else overrides (settings.PRESETS)
     config_file: Path | None = None
     report: Path | None = None
     preview: Path | None = None  # None: OUTPUT's .preview.usda beside it
@@ -143,7 +144,7 @@ def _deform(options: DeformOptions, progress: Progress | None, plan: OutputPlan,
     jobs = []
     for skin in skins:
         config = skin_config(read_prim_settings(skin.prim), file_settings, mesh_tables.get(str(skin.path), {}),
-                             options.settings, str(skin.path), options.config_file)
+                             options.settings, str(skin.path), options.config_file, options.preset)
         weights = read_painted_weights(skin.prim, skin.num_points, first_time)
         # Collisions and dynamics carry state between frames: they stay in the first frame's frame.
         first_frame = skin.solve_frame(first_time)
