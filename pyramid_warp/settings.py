@@ -77,7 +77,8 @@ class SolverConfig:
 
     The defaults (also the ``"production"`` preset) were chosen on the four usd-wg characters
     (benchmarks/RESULTS.md): edge strain 4 and volume 1 halve LBS's strain where it strains the skin
-    and keep the volume within 1% of rest, for about 15% more time per frame than without them.
+    and keep the volume within 1% of rest; on a 2-core CPU a frame costs about twice what the pyramid
+    and attraction terms alone cost (benchmarks/bench_defaults.py).
 
     Dynamics
         dynamics: add inertia (Projective Dynamics implicit Euler) to the energy.

@@ -11,6 +11,12 @@ with absolute heights.  Where the result is more strained than the bend itself, 
 the mesh takes scale-safe heights.  Measured on the probe (input / absolute / scale-safe strain
 RMS, 0.8 rad): CesiumMan 0.084 / 0.046 / 0.074, Elephant 0.15 / 0.11 / 0.14, RiggedFigure
 0.13 / 0.067 / 0.10, RiggedSimple 0.024 / 0.93 / 0.031.
+
+The choice is per mesh.  A per-vertex fallback was measured and rejected: switching the vertices that
+kept moving after a solve to scale-safe heights (and re-solving) cascaded on RiggedSimple to 93 of its
+96 vertices over a few frames, and the frames solved with mixed heights collapsed (strain 0.17,
+volume -33%), worse than either mode alone.  The solver still takes a per-vertex mask
+(``PyramidSolver.set_scale_safe``), which is how the choice reaches the kernel.
 """
 
 from __future__ import annotations
