@@ -21,8 +21,10 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+import warp as wp
 
 from .core.topology import Welding, triangulate, weld_vertices
+from .kernels import quality as quality_kernels
 
 __all__ = ["QualityModel", "bind_quality", "frame_quality", "summarize_frames", "QUALITY_FIELDS"]
 
@@ -49,6 +51,7 @@ class QualityModel:
     patch_face: np.ndarray  # (P,) triangle of each (triangle, neighbourhood vertex) pair
     patch_vertex: np.ndarray  # (P,) the neighbourhood vertex
     rest_normals: np.ndarray  # (T, 3) unit
+    _device_arrays: tuple | None = None  # the fold test's inputs as Warp arrays, made on first use
 
     @property
     def num_points(self) -> int:
@@ -137,28 +140,26 @@ def signed_volume(points: np.ndarray, triangles: np.ndarray) -> float:
 
 def fold_mask(model: QualityModel, points: np.ndarray) -> np.ndarray:
     """Triangles turned inside out relative to the rotation that best maps their rest neighbourhood
-    onto the deformed one (Kabsch fit, reflections excluded)."""
-    normals = _unit_normals(points, model.triangles)
+    onto the deformed one (Kabsch fit, reflections excluded); one Warp thread per triangle on the
+    CPU (a batched NumPy SVD costs 20x more)."""
     t = len(model.triangles)
-    f, v = model.patch_face, model.patch_vertex
-    # cov_f = sum_u r_u x_u^T - n c_r c_x^T over the patch, with the per-vertex outer products
-    # summed by bincount (no per-pair 3x3 arrays).
-    size = np.bincount(f, minlength=t).astype(np.float64)
-    r, x = model.rest, points
-    patch_sum = lambda values: np.bincount(f, weights=values[v], minlength=t)  # noqa: E731
-    rest_centre = np.stack([patch_sum(r[:, c]) for c in range(3)], 1) / size[:, None]
-    centre = np.stack([patch_sum(x[:, c]) for c in range(3)], 1) / size[:, None]
-    cov = np.empty((t, 3, 3))
-    for i in range(3):
-        for j in range(3):
-            cov[:, i, j] = patch_sum(r[:, i] * x[:, j]) - size * rest_centre[:, i] * centre[:, j]
-    u, _, vt = np.linalg.svd(cov)
-    d = np.sign(np.linalg.det(np.einsum("tij,tjk->tik", u, vt)))
-    d[d == 0] = 1.0
-    u[:, :, 2] *= d[:, None]
-    rotation = np.einsum("tij,tjk->tik", u, vt).transpose(0, 2, 1)  # maps rest -> deformed
-    fitted = np.einsum("tij,tj->ti", rotation, model.rest_normals)
-    return np.einsum("ij,ij->i", fitted, normals) < 0.0
+    if t == 0:
+        return np.zeros(0, dtype=bool)
+    device = "cpu"
+    if model._device_arrays is None:
+        offsets = np.concatenate([[0], np.cumsum(np.bincount(model.patch_face, minlength=t))]).astype(np.int32)
+        model._device_arrays = (
+            wp.array(offsets, dtype=wp.int32, device=device),
+            wp.array(model.patch_vertex.astype(np.int32), dtype=wp.int32, device=device),
+            wp.array(model.triangles.astype(np.int32), dtype=wp.vec3i, device=device),
+            wp.array(model.rest, dtype=wp.vec3d, device=device),
+            wp.array(model.rest_normals, dtype=wp.vec3d, device=device),
+        )
+    folded = wp.empty(t, dtype=wp.uint8, device=device)
+    wp.launch(quality_kernels.fold_test, dim=t, device=device,
+              inputs=[*model._device_arrays, wp.array(np.asarray(points, np.float64), dtype=wp.vec3d, device=device)],
+              outputs=[folded])
+    return folded.numpy().astype(bool)
 
 
 def frame_quality(model: QualityModel, points, input_points=None, input_folds: np.ndarray | None = None) -> dict:
