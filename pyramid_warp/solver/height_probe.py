@@ -56,14 +56,26 @@ def bend_pose(rest: np.ndarray, angle: float = PROBE_ANGLE, blend: float = PROBE
     return (1.0 - w)[:, None] * rest + w[:, None] * turned
 
 
-def ring_strain_rms(model, points: np.ndarray) -> float:
-    """RMS of ``|len / len_rest - 1|`` over the ring slots of the model's free vertices."""
+def ring_strain_rms(model, points: np.ndarray, slots: np.ndarray | None = None) -> float:
+    """RMS of ``|len / len_rest - 1|`` over the ring slots of the model's free vertices (or over the
+    given subset ``slots`` of them, see :func:`strain_sample`)."""
     owner = model.ring_owner
     neighbors = model.topology.ring_neighbors.astype(np.int64)
-    keep = (model.edge_rest_length > 0) & ~model.coords.frozen[owner]
-    length = np.linalg.norm(points[neighbors[keep]] - points[owner[keep]], axis=1)
-    strain = length / model.edge_rest_length[keep] - 1.0
+    if slots is None:
+        slots = np.flatnonzero((model.edge_rest_length > 0) & ~model.coords.frozen[owner])
+    length = np.linalg.norm(points[neighbors[slots]] - points[owner[slots]], axis=1)
+    strain = length / model.edge_rest_length[slots] - 1.0
     return float(np.sqrt(np.mean(strain * strain))) if strain.size else 0.0
+
+
+def strain_sample(model, size: int = 16384) -> np.ndarray:
+    """A fixed random subset of at most ``size`` free ring slots: enough to tell a collapsed skin
+    (strain several times its input's) from a settled one at any mesh size, for a per-frame cost
+    that does not grow with the mesh."""
+    slots = np.flatnonzero((model.edge_rest_length > 0) & ~model.coords.frozen[model.ring_owner])
+    if slots.size <= size:
+        return slots
+    return np.sort(np.random.default_rng(7).choice(slots, size=size, replace=False))
 
 
 def absolute_heights_fail(solver, weights) -> tuple[bool, dict]:
