@@ -206,7 +206,7 @@ def main(argv=None) -> int:
             pictures.setdefault(character, info)  # the character's first (main) skin
             print(f"{mesh.label}: {len(mesh.frames)} frames, {time.perf_counter() - began:.1f} s", flush=True)
 
-    (args.out / "rows.json").write_text(json.dumps(rows, indent=0))
+    (args.out / "rows.json").write_text(json.dumps(rows, separators=(",", ":")))
     fields = ["character", "mesh", "method", "time", *QUALITY_FIELDS, "residual", "rollbacks", "iterations",
               "solve_ms", "bind_s", "height_mode"]
     with open(args.out / "rows.csv", "w", newline="") as f:
