@@ -61,8 +61,10 @@ def bench_size(num_vertices: int, device, iterations: int, repeats: int) -> list
     bind_began = time.perf_counter()
     deformers = {
         mode: pw.Deformer(points, counts, indices, device=str(device),
+                          # the pyramid sweep alone (the per-vertex direct assignment), as before edge
+                          # strain and volume became defaults; bench_defaults.py times those terms
                           config=pw.SolverConfig(iterations=iterations, solver="chebyshev", rho=0.99, height_mode=mode,
-                                                 check_interval=0))
+                                                 check_interval=0, edge_strain_weight=0.0, volume_weight=0.0))
         for mode in ("absolute", "scale_safe")
     }
     bind_s = (time.perf_counter() - bind_began) / 2
