@@ -144,6 +144,7 @@ def targets_table(summary: list[dict]) -> str:
     by = {(e["mesh"], e["method"]): e for e in summary}
     head = "| mesh | strain RMS / LBS (target) | p99 / LBS | dihedral / LBS | volume (LBS) | new folds | unsettled frames | height mode |"
     lines = [head, "|" + "|".join(["---"] * (head.count("|") - 1)) + "|"]
+    misses = []
     for (mesh, method), e in by.items():
         if method != "production":
             continue
@@ -159,6 +160,12 @@ def targets_table(summary: list[dict]) -> str:
         lines.append(f"| {e['character']}:{mesh.rsplit('/', 1)[-1]} | {ratio(e['strain_rms'], lbs['strain_rms'])} ({target}) | "
                      f"{ratio(e['strain_p99'], lbs['strain_p99'])} | {ratio(e['dihedral_rms_deg'], lbs['dihedral_rms_deg'])} | "
                      f"{vol} | {e['new_folds']} | {e['unsettled_frames']} of {e['frames']} | {e['height_mode']} |")
+        if lbs["strain_rms"] >= 1e-4:
+            worse = [n for n in ("strain_rms", "strain_p99", "dihedral_rms_deg") if e[n] > 1.1 * lbs[n]]
+            if e.get("volume_change") is not None and abs(e["volume_change"]) > max(0.01, abs(lbs["volume_change"])):
+                worse.append("volume_change")
+            misses += [f"{e['character']}:{mesh.rsplit('/', 1)[-1]} {n} ({e[n]:.3g} against LBS's {lbs[n]:.3g})" for n in worse]
+    lines += ["", "More than 10% below LBS: " + ("; ".join(misses) if misses else "nothing") + "."]
     return "\n".join(lines)
 
 
