@@ -505,39 +505,6 @@ def initial_iterate(
     checkpoint[i] = x
 
 
-@wp.kernel
-def inertial_prediction(
-    position: wp.array(dtype=Any),
-    velocity: wp.array(dtype=Any),
-    time_step: float,
-    gravity: wp.vec3d,
-    prediction: wp.array(dtype=Any),
-):
-    """Projective Dynamics' s = x_n + h v_n + h^2 g."""
-    i = wp.tid()
-    x = position[i]
-    zero = x[0] - x[0]
-    h = type(zero)(time_step)
-    g = type(x)(type(zero)(gravity[0]), type(zero)(gravity[1]), type(zero)(gravity[2]))
-    prediction[i] = x + h * velocity[i] + (h * h) * g
-
-
-@wp.kernel
-def update_velocity(
-    position_new: wp.array(dtype=Any),
-    position_old: wp.array(dtype=Any),
-    time_step: float,
-    retain: float,
-    velocity: wp.array(dtype=Any),
-):
-    """v = retain * (x_{n+1} - x_n) / h, with ``retain`` the damping over one step."""
-    i = wp.tid()
-    x = position_new[i]
-    zero = x[0] - x[0]
-    velocity[i] = (x - position_old[i]) * (type(zero)(retain) / type(zero)(time_step))
-    position_old[i] = x
-
-
 def _instantiate() -> None:
     """Float32 and float64 overloads of every generic kernel, compiled as one module."""
     for scalar, vec in ((wp.float32, wp.vec3f), (wp.float64, wp.vec3d)):
@@ -570,8 +537,6 @@ def _instantiate() -> None:
             {"target": wp.array(dtype=vec), "start": wp.array(dtype=vec), "x_prev": wp.array(dtype=vec),
              "x_curr": wp.array(dtype=vec), "checkpoint": wp.array(dtype=vec)},
         )
-        wp.overload(inertial_prediction, {"position": wp.array(dtype=vec), "velocity": wp.array(dtype=vec), "prediction": wp.array(dtype=vec)})
-        wp.overload(update_velocity, {"position_new": wp.array(dtype=vec), "position_old": wp.array(dtype=vec), "velocity": wp.array(dtype=vec)})
 
 
 _instantiate()

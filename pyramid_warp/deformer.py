@@ -9,8 +9,8 @@ from .core.bind import FreezeReason, count_reasons
 from .core.model import Model, build_model
 from .core.topology import Welding, build_topology, weld_vertices
 from .core.validation import bbox_diagonal, check_finite_points, check_map
-from .kernels import pyramid as K
 from .settings import SolverConfig
+from .solver.dynamics import DynamicsState, DynamicsStepper, build_dynamics_model, vertex_areas
 from .solver.pyramid import ConstraintWeights, PyramidSolver, SolveStats
 
 __all__ = ["Deformer", "SolveStats"]
@@ -30,7 +30,8 @@ class Deformer:
     ones unless ``config.non_manifold == "freeze"``.
 
     With ``config.dynamics`` successive :meth:`solve` calls are successive frames: the deformer keeps
-    positions and velocities (:meth:`reset` forgets them).
+    positions and velocities in ``dynamic_state`` (:meth:`reset` forgets them); see
+    :mod:`pyramid_warp.solver.dynamics`.
 
     Coincident rest vertices (split seams of glTF-style exports) are welded for the solve
     (``config.weld_tolerance``); inputs, maps and outputs keep the original vertex order.  The solver
@@ -67,8 +68,10 @@ class Deformer:
         self._frozen_ids = np.flatnonzero(degeneracy)
         self._frozen_reasons = count_reasons(degeneracy)
         self.stats = SolveStats(frozen_vertices=self._frozen_ids, frozen_reasons=self._frozen_reasons)
-        self._previous: wp.array | None = None
-        self._velocity: wp.array | None = None
+        self.dynamic_state = DynamicsState(self.model.num_points, self.model.vec3, self.device) if self.config.dynamics else None
+        self.dynamics_model = None
+        self.substep_stats: list[SolveStats] = []
+        self._stepper: DynamicsStepper | None = None
         self._weights_key: tuple | None = None
         self._weights: ConstraintWeights | None = None
 
@@ -115,13 +118,17 @@ class Deformer:
 
     def reset(self) -> None:
         """Forget the dynamics history (the next solve starts at rest velocity from its input)."""
-        self._previous = None
-        self._velocity = None
+        if self.dynamic_state is not None:
+            self.dynamic_state.started = False
+            self.dynamic_state.time = None
 
     def constraint_weights(self, attract=None, stiffness=None, edge_strain=None, mass=None, pinned=None,
-                           time_step: float | None = None) -> ConstraintWeights:
+                           time_step: float | None = None, follow=None, frequency=None, damping=None,
+                           density=None) -> ConstraintWeights:
         """Combine the config weights with optional painted per-vertex maps (each (N,) in either vertex
-        order, finite, >= 0; stiffness in [0, 1]) into the per-vertex weights of the energy."""
+        order, finite, >= 0; stiffness and follow in [0, 1]) into the per-vertex weights of the energy.
+        With dynamics the attraction and inertia follow from the jiggle (``dynamics_model``); the
+        quasi-static ``attract`` weight and map are not used."""
         cfg, n = self.config, self.num_solver_points
         frozen = self.model.coords.frozen
         locked = frozen.copy()
@@ -132,8 +139,14 @@ class Deformer:
         stiffness_map = cfg.stiffness * np.ones(n) if stiffness is None else self._solver_map(stiffness, "stiffness")
         inertia = None
         if cfg.dynamics:
-            h = self._time_step(time_step)
-            inertia = cfg.mass * self._solver_map(mass, "mass") / (h * h)
+            maps = {name: None if values is None else self._solver_map(values, name)
+                    for name, values in (("mass", mass), ("density", density), ("frequency", frequency),
+                                         ("damping", damping), ("follow", follow))}
+            areas = vertex_areas(self.model.rest_points, self.welding.face_vertex_counts, self.welding.face_vertex_indices)
+            self.dynamics_model = build_dynamics_model(cfg, areas, self._time_step(time_step), **maps)
+            attract_map = self.dynamics_model.attraction
+            inertia = self.dynamics_model.inertia_weight + self.dynamics_model.damping_weight
+            locked |= self.dynamics_model.locked
         edge = None
         if cfg.edge_strain_weight > 0.0:
             painted = self._solver_map(edge_strain, "edge_strain")
@@ -145,7 +158,8 @@ class Deformer:
                                  inertia=inertia, edge=edge)
 
     def solve(self, input_points, *, attract=None, stiffness=None, edge_strain=None, mass=None, pinned=None,
-              contacts=None, time_step: float | None = None, welded: bool = False) -> np.ndarray:
+              contacts=None, time_step: float | None = None, welded: bool = False, follow=None, frequency=None,
+              damping=None, density=None) -> np.ndarray:
         """Deform one input pose.
 
         Args:
@@ -154,6 +168,8 @@ class Deformer:
                 welded order, and the result comes back in that order too.
             attract, stiffness, edge_strain, mass: optional painted (N,) maps in the mesh's order,
                 multiplying the config weights (stiffness is used as is, in [0, 1]).
+            follow, frequency, damping, density: dynamics maps in the mesh's order (follow in [0, 1]
+                used as is; the others multiply jiggle_frequency, jiggle_damping and density).
             pinned: optional (N,) bool, vertices that stay exactly at the input.
             contacts: optional collision pass 2, an object with ``resolve_iterate(x_prev, x_next)``
                 launched after every iteration.
@@ -164,41 +180,35 @@ class Deformer:
         """
         solver, model = self.solver, self.model
         self._upload_input(input_points, welded)
-        solver.set_weights(self._cached_weights(attract, stiffness, edge_strain, mass, pinned, time_step))
+        solver.set_weights(self._cached_weights(attract, stiffness, edge_strain, mass, pinned, time_step,
+                                                follow, frequency, damping, density))
         if self.config.dynamics:
-            h = self._time_step(time_step)
-            if self._previous is None:
-                self._previous = wp.clone(solver.target)
-                self._velocity = wp.zeros_like(solver.target)
-            gravity = wp.vec3d(*(-self.config.gravity * self.up_axis))
-            wp.launch(K.inertial_prediction, dim=model.num_points, device=self.device,
-                      inputs=[self._previous, self._velocity, float(h), gravity, solver.inertia_target])
-            wp.copy(solver.start, solver.inertia_target)
+            if self._stepper is None or self._stepper.model is not self.dynamics_model:
+                self._stepper = DynamicsStepper(solver, self.dynamics_model, -self.config.gravity * self.up_axis)
+            result, self.substep_stats = self._stepper.step_frame(self.dynamic_state, contacts)
+            stats = self.substep_stats[-1]
         else:
             wp.copy(solver.start, solver.target)
-        result, stats = solver.solve(contacts)
+            result, stats = solver.solve(contacts)
+            self.substep_stats = [stats]
         stats.frozen_vertices = self._frozen_ids
         stats.frozen_reasons = dict(self._frozen_reasons)
         self.stats = stats
-        if self.config.dynamics:
-            retain = (1.0 - self.config.damping) ** h if self.config.damping < 1.0 else 0.0
-            wp.launch(K.update_velocity, dim=model.num_points, device=self.device,
-                      inputs=[result, self._previous, float(h), float(retain), self._velocity])
         out = result.numpy().astype(np.float64)
         return out if welded else self.from_solver(out)
 
-    def _cached_weights(self, attract, stiffness, edge_strain, mass, pinned, time_step) -> ConstraintWeights:
+    def _cached_weights(self, attract, stiffness, edge_strain, mass, pinned, time_step, *dynamics_maps) -> ConstraintWeights:
         """``constraint_weights`` of these maps, reused while the maps and the time step are the same
         (a pipeline passes the same painted maps every frame; comparing them costs a memcmp)."""
         maps = tuple(None if m is None else np.asarray(m.numpy() if isinstance(m, wp.array) else m)
-                     for m in (attract, stiffness, edge_strain, mass, pinned))
+                     for m in (attract, stiffness, edge_strain, mass, pinned) + dynamics_maps)
         key = (time_step,) + maps
         cached = self._weights_key
         if cached is not None and cached[0] == key[0] and all(
                 (a is None and b is None) or (a is not None and b is not None and a.shape == b.shape and np.array_equal(a, b))
                 for a, b in zip(cached[1:], key[1:])):
             return self._weights
-        self._weights = self.constraint_weights(attract, stiffness, edge_strain, mass, pinned, time_step)
+        self._weights = self.constraint_weights(attract, stiffness, edge_strain, mass, pinned, time_step, *dynamics_maps)
         self._weights_key = (time_step,) + tuple(None if m is None else m.copy() for m in maps)
         return self._weights
 

@@ -73,12 +73,24 @@ class SolverConfig:
         edge_strain_min, edge_strain_max: allowed stretch range, as fractions of the rest length.
         volume_weight: weight of global volume preservation (closed meshes), 0 = off.
 
-    Dynamics
-        dynamics: add inertia (Projective Dynamics implicit Euler) to the energy.
-        mass: per-vertex mass (times the painted mass map).
-        time_step: seconds per solve; 0 takes it from the stage frame rate.
-        damping: fraction of the velocity removed per second, in [0, 1].
+    Dynamics (jiggle about the animated input; see README.md "Dynamics")
+        dynamics: successive frames are backward-Euler time steps (Projective Dynamics) with the
+            pyramid constraint as the shape term.
+        jiggle_frequency: Hz of the jiggle about the input (times the painted jiggleFrequency
+            map); the attraction is m (2 pi f)^2.
+        jiggle_damping: damping ratio zeta of the jiggle (times the painted jiggleDamping map);
+            0 rings, 1 is critical, above 1 creeps back.  The damping is 2 zeta m (2 pi f).
+        follow: where no follow map is painted: 1 follows the animation exactly, 0 jiggles
+            freely, values between blend the output.
+        mass: per-vertex mass (times the painted mass map), relative to pyramid_weight: the shape
+            term's own frequency is sqrt(pyramid_weight / mass) / (2 pi).
+        density: > 0 makes masses lumped: mass x density x painted density map x vertex area.
+        substeps: solves per frame (the input is interpolated linearly between frames).
+        preroll_frames: steps on the first frame's pose before it is written, settling the skin.
+        time_step: seconds per frame; 0 takes it from the stage (stride / timeCodesPerSecond).
         gravity: acceleration in scene units per second squared, along -up.
+        lag_warning: warn when the output is further than this share of the input's bounding-box
+            diagonal from the input.
 
     Collisions
         collision_substeps: steps of pass 1 per frame (the collider is interpolated between its two
@@ -116,10 +128,16 @@ class SolverConfig:
     volume_weight: float = 0.0
 
     dynamics: bool = False
-    mass: float = 1.0
+    jiggle_frequency: float = 3.0
+    jiggle_damping: float = 0.5
+    follow: float = 0.0
+    mass: float = 1e-3
+    density: float = 0.0
+    substeps: int = 1
+    preroll_frames: int = 12
     time_step: float = 0.0
-    damping: float = 0.0
     gravity: float = 0.0
+    lag_warning: float = 0.05
 
     collision_substeps: int = 4
 
@@ -163,9 +181,16 @@ class SolverConfig:
         need(self.volume_weight >= 0.0, "volume_weight", "must be >= 0")
         need(self.mass > 0.0, "mass", "must be > 0")
         need(self.time_step >= 0.0, "time_step", "must be >= 0 (0 = from the stage frame rate)")
-        need(0.0 <= self.damping <= 1.0, "damping", "must be in [0, 1]")
         need(int(self.collision_substeps) == self.collision_substeps and self.collision_substeps >= 1,
              "collision_substeps", "must be an integer >= 1")
+        need(self.jiggle_frequency > 0.0, "jiggle_frequency", "must be > 0 (Hz)")
+        need(self.jiggle_damping >= 0.0, "jiggle_damping", "must be >= 0 (a damping ratio)")
+        need(0.0 <= self.follow <= 1.0, "follow", "must be in [0, 1]")
+        need(self.density >= 0.0, "density", "must be >= 0 (0 = uniform masses)")
+        need(int(self.substeps) == self.substeps and self.substeps >= 1, "substeps", "must be an integer >= 1")
+        need(int(self.preroll_frames) == self.preroll_frames and self.preroll_frames >= 0, "preroll_frames",
+             "must be an integer >= 0")
+        need(self.lag_warning > 0.0, "lag_warning", "must be > 0")
         need(self.precision in PRECISIONS, "precision", f"must be one of {PRECISIONS}")
 
     def replace(self, **changes) -> "SolverConfig":

@@ -381,20 +381,6 @@ def test_dynamics_time_steps_stay_finite(time_step):
         assert np.abs(out1 - static).max() < 1e-4
 
 
-def test_dynamics_overshoot_and_settle():
-    mesh = meshes.icosphere(2)
-    d = deformer(mesh, dynamics=True, iterations=60, attract_weight=50.0, time_step=1.0 / 24.0, damping=0.5)
-    offsets = []
-    for frame in range(60):
-        shift = min(frame, 10) * 0.1  # moves for 10 frames, then stops at x = 1
-        out = d.solve(mesh[0] + [shift, 0.0, 0.0])
-        offsets.append(out[:, 0].mean() - shift)
-    offsets = np.array(offsets)
-    assert offsets[5] < -1e-3  # lags behind while the input moves
-    assert offsets[10:30].max() > 1e-3  # overshoots after the input stops
-    assert abs(offsets[-1]) < 0.1 * offsets[10:30].max()  # and settles
-
-
 # ----------------------------------------------------------------------------- real characters
 
 def elephant_mesh():

@@ -70,6 +70,10 @@ MAP_RANGES = {
     "mass": MapRange(lower_inclusive=False),
     "pinned": MapRange(upper=1.0),
     "collision_weight": MapRange(upper=1.0),
+    "follow": MapRange(upper=1.0),
+    "frequency": MapRange(),
+    "damping": MapRange(),
+    "density": MapRange(lower_inclusive=False),
 }
 
 

@@ -98,6 +98,11 @@ PAINTED_MAPS = (
     PaintedMap("mass", "mass", "float[]", "times `mass` (dynamics)"),
     PaintedMap("pinned", "pinned", "int[] or bool[]", "pinned vertices stay exactly at the input"),
     PaintedMap("collisionWeight", "collision_weight", "float[]", "0 ignores collisions for that vertex"),
+    PaintedMap("follow", "follow", "float[]",
+               "dynamics: 1 follows the animation exactly, 0 jiggles freely, between blends (replaces `follow`)"),
+    PaintedMap("jiggleFrequency", "frequency", "float[]", "times `jiggle_frequency` (dynamics)"),
+    PaintedMap("jiggleDamping", "damping", "float[]", "times `jiggle_damping` (dynamics)"),
+    PaintedMap("density", "density", "float[]", "times `density` (dynamics, lumped masses when `density` > 0)"),
 )
 
 
