@@ -68,7 +68,11 @@ def _build_parser() -> argparse.ArgumentParser:
     deform.add_argument("--iterations", type=_count("--iterations", 0, MAX_ITERATIONS),
                         help="solver iterations per frame (SolverConfig.iterations)")
     deform.add_argument("--solver", choices=SOLVERS, help="jacobi or chebyshev (SolverConfig.solver)")
-    deform.add_argument("--dynamics", action="store_true", help="add inertia: successive frames are time steps")
+    deform.add_argument("--dynamics", action="store_true", help="jiggle about the animation: successive frames are time steps")
+    deform.add_argument("--state-every", type=int, default=25, metavar="N",
+                        help="dynamics: save the shot's state beside the output every N solved frames (0 = never; default 25)")
+    deform.add_argument("--resume", action="store_true",
+                        help="dynamics: continue from the state saved beside the output (identical to an uninterrupted run)")
     deform.add_argument("--config", type=Path, metavar="FILE.toml", help="a TOML table of SolverConfig fields, "
                         'optionally with [mesh."/prim/path"] tables')
     deform.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
@@ -143,7 +147,10 @@ def _run_deform(args) -> int:
         frames=args.frames, device=args.device, settings=_cli_settings(args), config_file=args.config,
         report=args.report, preview=args.preview, write_preview=not args.no_preview, rest_frame=args.rest_frame,
         save_every=args.save_every, input_samples=True if args.input_samples else None,
+        state_every=args.state_every, resume=args.resume,
     )
+    if args.state_every < 0:
+        raise ValueError(f"--state-every {args.state_every}: must be >= 0")
     progress = Progress(quiet=args.quiet, alf=args.alf_progress)
     try:
         report = deform(options, progress=progress)

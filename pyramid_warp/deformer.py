@@ -71,7 +71,7 @@ class Deformer:
         self.dynamic_state = DynamicsState(self.model.num_points, self.model.vec3, self.device) if self.config.dynamics else None
         self.dynamics_model = None
         self.substep_stats: list[SolveStats] = []
-        self._stepper: DynamicsStepper | None = None
+        self.dynamics_stepper: DynamicsStepper | None = None
         self._weights_key: tuple | None = None
         self._weights: ConstraintWeights | None = None
 
@@ -183,9 +183,9 @@ class Deformer:
         solver.set_weights(self._cached_weights(attract, stiffness, edge_strain, mass, pinned, time_step,
                                                 follow, frequency, damping, density))
         if self.config.dynamics:
-            if self._stepper is None or self._stepper.model is not self.dynamics_model:
-                self._stepper = DynamicsStepper(solver, self.dynamics_model, -self.config.gravity * self.up_axis)
-            result, self.substep_stats = self._stepper.step_frame(self.dynamic_state, contacts)
+            if self.dynamics_stepper is None or self.dynamics_stepper.model is not self.dynamics_model:
+                self.dynamics_stepper = DynamicsStepper(solver, self.dynamics_model, -self.config.gravity * self.up_axis)
+            result, self.substep_stats = self.dynamics_stepper.step_frame(self.dynamic_state, contacts)
             stats = self.substep_stats[-1]
         else:
             wp.copy(solver.start, solver.target)

@@ -245,7 +245,7 @@ def _coerce(f: dataclasses.Field, value, source: str):
 
 
 OUTPUT_SUFFIXES = (".usd", ".usdc", ".usda")
-SOLVE_WEIGHTS = ("attract", "stiffness", "edge_strain", "mass", "pinned")
+SOLVE_WEIGHTS = ("attract", "stiffness", "edge_strain", "mass", "pinned", "follow", "frequency", "damping", "density")
 UP_VECTORS = {"Y": (0.0, 1.0, 0.0), "Z": (0.0, 0.0, 1.0)}
 
 

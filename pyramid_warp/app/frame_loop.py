@@ -27,10 +27,11 @@ from ..usd.stage import (
     select_skins,
 )
 from ..usd.writer import DeltaLayerWriter, preview_path_for
+from . import shot_state
 from .job import SkinJob
 from .outputs import OutputPlan, input_files
 from .progress import Progress
-from .report import mesh_row, stage_row
+from .report import dynamics_summary, mesh_row, stage_row
 
 
 @dataclass
@@ -53,6 +54,8 @@ class DeformOptions:
     # Also solve the input's own sample times inside the solved range (sub-frame samples); None: only
     # when ``frames`` is not given (an explicit grid, such as 1:48x2, is solved as given).
     input_samples: bool | None = None
+    state_every: int = 25  # dynamics: save the shot's state every N solved frames (and at the last); 0 = never
+    resume: bool = False  # dynamics: continue from the state saved beside the output
 
 
 def resolve_device(name: str | None) -> str:
@@ -157,16 +160,31 @@ def _deform(options: DeformOptions, progress: Progress | None, plan: OutputPlan,
         jobs.append(job)
         warnings.extend(skin.warnings)
 
-    progress.start(int(solved.sum()))
+    solved_times = times[solved]
+    dynamic = any(job.config.dynamics for job in jobs)
+    state_files = shot_state.state_paths(options.output)
+    if options.resume and not dynamic:
+        raise InputError("--resume continues a dynamic shot; no deformed mesh has dynamics on (--dynamics)")
+    resume_time = _prepare_dynamics(plan, options, jobs, solved_times, grid.spec, state_files, device) if dynamic else None
+    progress = progress or Progress(quiet=True)
+    progress.start(len(solved_times) if resume_time is None else int(np.sum(solved_times > resume_time + 1e-9)))
     read_s = solve_s = write_s = 0.0
     frame_rows = []
     worst = {"displacement": 0.0, "time": None, "mesh": None}
     warning_frames = []
     writer = DeltaLayerWriter(output_path, options.input, stage, metrics, [job.output for job in jobs], plan,
                               preview_path=preview_path, save_every=options.save_every)
+    solved_since_state = 0
     with writer:
+        if resume_time is not None:
+            for t, points in shot_state.saved_frames(state_files, [job.skin.path for job in jobs], resume_time):
+                for path, local in points.items():
+                    writer.write(path, t, local)
+                writer.end_frame(t)
         for t, is_solved in zip(times, solved):
             t = float(t)
+            if resume_time is not None and t <= resume_time + 1e-9:
+                continue  # restored from the saved frames
             if not is_solved:
                 t0 = time.perf_counter()
                 locals_ = [job.skin.input_local_points(t) for job in jobs]
@@ -211,6 +229,11 @@ def _deform(options: DeformOptions, progress: Progress | None, plan: OutputPlan,
                 warning_frames.append(t)
             frame_rows.append(row)
             progress.frame(t, row["iterations"], row["residual"], row["solve_ms"])
+            solved_since_state += 1
+            if dynamic and options.state_every > 0 and (solved_since_state >= options.state_every or t == solved_times[-1]):
+                shot_state.save_state(state_files, t, {str(job.skin.path): job.state_record(options.input, device)
+                                                       for job in jobs if job.config.dynamics}, writer)
+                solved_since_state = 0
         t5 = time.perf_counter()
         writer.finish()
         write_s += time.perf_counter() - t5
@@ -249,7 +272,40 @@ def _deform(options: DeformOptions, progress: Progress | None, plan: OutputPlan,
             "warnings": warnings,
         },
     }
+    if dynamic:
+        report["summary"]["dynamics"] = dynamics_summary(jobs, frame_rows)
+        report["frames"]["resumed_after"] = resume_time
+        report["state"] = str(state_files.state) if options.state_every > 0 else None
     if report_path is not None:  # the last file: a failure here still leaves no output behind
         plan.write_bytes(report_path, (json.dumps(report, indent=2) + "\n").encode())
     plan.commit()
     return report
+
+
+def _prepare_dynamics(plan: OutputPlan, options: DeformOptions, jobs: list[SkinJob], solved_times: np.ndarray,
+                      spec: str, state_files, device: str) -> float | None:
+    """Refuse frame ranges a dynamic shot cannot step through, register the state files with the
+    run's plan and, with ``--resume``, restore every dynamic skin; returns the time of the restored
+    state (None: none)."""
+    gaps = np.flatnonzero(np.diff(solved_times) > 1.0 + 1e-6)
+    if gaps.size:
+        a, b = solved_times[gaps[0]], solved_times[gaps[0] + 1]
+        raise InputError(f"--frames {spec!r}: dynamics steps through every frame, but the solved frames skip from "
+                         f"{a:g} to {b:g} (use the substeps setting for finer steps, or a stride <= 1)")
+    read = input_files(options.input)
+    if options.config_file is not None:
+        read[Path(os.path.abspath(options.config_file))] = f"the --config file {options.config_file}"
+    shot_state.register_state_paths(plan, state_files, read)
+    if not options.resume:
+        return None
+    saved_time, records = shot_state.load_state(state_files)
+    if not np.any(np.abs(solved_times - saved_time) < 1e-6):
+        raise InputError(f"--resume: the saved state is at frame {saved_time:g}, which --frames {spec!r} "
+                         f"({solved_times[0]:g} to {solved_times[-1]:g}) does not step through")
+    for job in jobs:
+        if job.config.dynamics:
+            record = records.get(str(job.skin.path))
+            if record is None:
+                raise InputError(f"--resume: {state_files.state} holds no state for prim {job.skin.path}")
+            job.restore(record, options.input, device)
+    return saved_time

@@ -5,6 +5,7 @@ back."""
 from __future__ import annotations
 
 import dataclasses
+import json
 
 import numpy as np
 import warp as wp
@@ -12,8 +13,10 @@ from pxr import Usd
 
 from ..errors import InputError
 from ..settings import SOLVE_WEIGHTS, UP_VECTORS, SolverConfig
+from ..solver.dynamics import energy_grew, frame_measures
 from ..usd.reader import SkinSource, SolveFrame
 from ..usd.writer import MeshOutput
+from . import shot_state
 
 #: A frame the safeguard rolled back is solved again with plain sweeps and this many times the
 #: configured iterations (plain sweeps converge more slowly than Chebyshev's, but they do not ring).
@@ -54,6 +57,10 @@ class SkinJob:
         self.previous_output = None
         self.previous_time = None
         self._previous_displacement = None
+        # Dynamics: the previous frame's input (solver order), its measures and the shot's peak energy.
+        self.previous_input = None
+        self.previous_measures = None
+        self.peak_energy = 0.0
         self._rest = rest
         self._device = device
         self._up_axis = up_axis
@@ -104,15 +111,20 @@ class SkinJob:
             solve_input = self.collisions.resolve_input(self.previous_output, raw_input,
                                                         collision_weight=self.collision_weight)
             contacts = self.collisions
+        if self.config.dynamics and self.previous_time is None:
+            for _ in range(self.config.preroll_frames):  # settle on the first pose, unwritten
+                self._run(self.deformer, t, solve_input, contacts, time_step)
         out = self._run(self.deformer, t, solve_input, contacts, time_step)
         stats = self.deformer.stats
+        residuals = [r for r in (s.final_residual for s in self.deformer.substep_stats) if np.isfinite(r)]
         fallback = None
         if stats.rollbacks:
             out, fallback = self._fall_back(t, solve_input, raw_input, contacts, time_step, out)
         row = {
             "iterations": int(stats.iterations),
-            # None (null in JSON) where nothing was measured: no iteration ran or checks are off.
-            "residual": stats.final_residual if np.isfinite(stats.final_residual) else None,
+            # The largest over the substeps; None (null in JSON) where nothing was measured: no
+            # iteration ran or checks are off.
+            "residual": float(max(residuals)) if residuals else None,
             "solve_ms": float(stats.solve_ms),
             "converged": bool(stats.converged),
             "rollbacks": int(stats.rollbacks),
@@ -120,6 +132,8 @@ class SkinJob:
         }
         if fallback:
             row["fallback"] = fallback
+        if self.config.dynamics:
+            row["dynamics"] = self._dynamics_row()
         self._previous_displacement = out - raw_input.numpy()
         if self.collisions is not None:
             row["collisions"] = {k: (float(v) if k == "max_penetration" else int(v))
@@ -158,8 +172,57 @@ class SkinJob:
                                               config=config, device=self._device, up_axis=UP_VECTORS[self._up_axis])
         return self._safe_deformer
 
+    def _dynamics_row(self) -> dict:
+        """The dynamic step's truth for the report: lag, energies, the substeps' largest residual."""
+        deformer = self.deformer
+        measures = frame_measures(deformer.dynamics_model, deformer.dynamic_state, deformer.dynamics_stepper,
+                                  self.previous_input)
+        measures["energy_grew"] = energy_grew(self.previous_measures, measures, self.peak_energy)
+        measures["substeps"] = len(deformer.substep_stats)
+        self.peak_energy = max(self.peak_energy, measures["jiggle_energy"])
+        self.previous_measures = {k: measures[k] for k in ("jiggle_energy", "input_motion")}
+        self.previous_input = deformer.dynamics_stepper.frame_input.numpy().copy()
+        return measures
+
+    def state_record(self, input_path, device: str) -> dict:
+        """Everything this skin needs to resume after the frame just solved (see shot_state)."""
+        record = self.deformer.dynamic_state.to_arrays()
+        record["fingerprint"] = np.array(self.fingerprint(input_path, device))
+        record["previous_time"] = np.array(self.previous_time)
+        record["previous_input"] = self.previous_input
+        record["previous_displacement"] = self._previous_displacement
+        if self.previous_output is not None:
+            record["previous_output"] = self.previous_output.numpy().copy()
+        record["measures"] = np.array(json.dumps({"previous": self.previous_measures, "peak_energy": self.peak_energy}))
+        return record
+
+    def restore(self, record: dict, input_path, device: str) -> None:
+        """Continue from a :meth:`state_record` (refused when the run differs from the saved one)."""
+        if str(record["fingerprint"]) != self.fingerprint(input_path, device):
+            raise InputError(f"--resume: prim {self.skin.path}: the saved state was made with other settings, "
+                             "input, frame rate or device; rerun without --resume")
+        self.deformer.dynamic_state.from_arrays(record)
+        self.previous_time = float(record["previous_time"])
+        self.previous_input = np.asarray(record["previous_input"])
+        self._previous_displacement = np.asarray(record["previous_displacement"])
+        if "previous_output" in record:
+            self.previous_output = wp.array(record["previous_output"], dtype=wp.vec3, device=self.deformer.device)
+        measures = json.loads(str(record["measures"]))
+        self.previous_measures, self.peak_energy = measures["previous"], measures["peak_energy"]
+
+    def fingerprint(self, input_path, device: str) -> str:
+        return shot_state.run_fingerprint(self.config, num_points=self.skin.num_points, time_step=self.time_step,
+                                          input_path=input_path, device=device)
+
     def frame_warnings(self, row: dict) -> list[str]:
         warnings = []
+        dynamics = row.get("dynamics")
+        if dynamics and dynamics["lag_share"] > self.config.lag_warning:
+            warnings.append(f"{self.skin.path}: the skin lags {dynamics['lag_share']:.2%} of the diagonal behind the "
+                            f"input (lag_warning {self.config.lag_warning:.2%})")
+        if dynamics and dynamics["energy_grew"]:
+            warnings.append(f"{self.skin.path}: the jiggle energy grew to {dynamics['jiggle_energy']:.4g} while the "
+                            "input stood still (the dynamic step is not converging: more iterations or substeps)")
         if row["rollbacks"]:
             text = f"{self.skin.path}: the safeguard rolled back {row['rollbacks']} time(s)"
             warnings.append(f"{text}; {row['fallback']}" if row.get("fallback") else text)

@@ -45,7 +45,7 @@ def report_summary_lines(report: dict) -> list[str]:
     ] + ([f"preview: {report['preview']}"] if report["preview"] else []) + [
         f"largest displacement from the input: {s['max_displacement']:.4g}"
         + (f" ({s['max_displacement_mesh']}, frame {s['max_displacement_frame']:g})" if s["max_displacement_mesh"] else ""),
-    ] + [f"warning: {w}" for w in s["warnings"]] + frame_warning_lines(report["per_frame"])
+    ] + _dynamics_lines(s.get("dynamics", {})) + [f"warning: {w}" for w in s["warnings"]] + frame_warning_lines(report["per_frame"])
 
 
 def frame_warning_lines(frame_rows: list[dict]) -> list[str]:
@@ -62,4 +62,43 @@ def frame_warning_lines(frame_rows: list[dict]) -> list[str]:
         shown = ", ".join(f"{t:g}" for t in frames[:12]) + (f" and {len(frames) - 12} more" if len(frames) > 12 else "")
         lines.append(f"warning: frame{'s' if len(frames) > 1 else ''} {shown}: {first}"
                      + (" (first of them; each frame's figures are in the report)" if len(frames) > 1 else ""))
+    return lines
+
+
+def dynamics_summary(jobs: list[SkinJob], frame_rows: list[dict]) -> dict:
+    """Per dynamic skin: the largest lag (and its frame), the frames over ``lag_warning`` and those
+    whose jiggle energy grew while the input stood still."""
+    summary = {}
+    for job in jobs:
+        if not job.config.dynamics:
+            continue
+        path = str(job.skin.path)
+        rows = [(row["time"], row["meshes"][path]["dynamics"]) for row in frame_rows if path in row["meshes"]]
+        worst = max(rows, key=lambda r: r[1]["lag_share"], default=(None, {"lag_share": 0.0, "lag": 0.0}))
+        summary[path] = {
+            "max_lag": worst[1]["lag"],
+            "max_lag_share": worst[1]["lag_share"],
+            "max_lag_frame": worst[0],
+            "lag_warning": job.config.lag_warning,
+            "frames_over_lag_warning": [t for t, d in rows if d["lag_share"] > job.config.lag_warning],
+            "frames_energy_grew": [t for t, d in rows if d["energy_grew"]],
+            "max_jiggle_energy": max((d["jiggle_energy"] for _, d in rows), default=0.0),
+        }
+    return summary
+
+
+def _dynamics_lines(summary: dict) -> list[str]:
+    lines = []
+    for path, d in summary.items():
+        at = f" at frame {d['max_lag_frame']:g}" if d["max_lag_frame"] is not None else ""
+        lines.append(f"dynamics {path}: largest lag behind the input {d['max_lag']:.4g} "
+                     f"({d['max_lag_share']:.2%} of the diagonal){at}")
+        if d["frames_over_lag_warning"]:
+            frames = d["frames_over_lag_warning"]
+            lines.append(f"warning: {path} lags more than lag_warning = {d['lag_warning']:.2%} of the diagonal on "
+                         f"{len(frames)} frame(s), {frames[0]:g} to {frames[-1]:g}")
+        if d["frames_energy_grew"]:
+            frames = d["frames_energy_grew"]
+            lines.append(f"warning: {path}: the jiggle energy grew while the input stood still on {len(frames)} "
+                         f"frame(s) from {frames[0]:g} (raise iterations or substeps)")
     return lines

@@ -136,8 +136,8 @@ class DynamicsState:
 
     def to_arrays(self) -> dict[str, np.ndarray]:
         """Exact copies (the solver's precision) for a state file."""
-        return {"position": self.position.numpy(), "velocity": self.velocity.numpy(),
-                "input_previous": self.input_previous.numpy(), "time": np.array(np.nan if self.time is None else self.time)}
+        return {"position": self.position.numpy().copy(), "velocity": self.velocity.numpy().copy(),
+                "input_previous": self.input_previous.numpy().copy(), "time": np.array(np.nan if self.time is None else self.time)}
 
     def from_arrays(self, arrays: dict[str, np.ndarray]) -> None:
         for name in ("position", "velocity", "input_previous"):
@@ -201,18 +201,20 @@ class DynamicsStepper:
         return self.output, stats
 
 
-def frame_measures(model: DynamicsModel, state: DynamicsState, frame_input: np.ndarray, previous_input: np.ndarray | None,
-                   output: np.ndarray, diagonal: float) -> dict:
-    """What the report says about a dynamic frame (host, float64).
+def frame_measures(model: DynamicsModel, state: DynamicsState, stepper: DynamicsStepper,
+                   previous_input: np.ndarray | None) -> dict:
+    """What the report says about the frame ``stepper`` just stepped (host, float64; solver order).
 
-    lag: largest distance of the output from the input; kinetic_energy: 1/2 sum m |v|^2;
-    jiggle_energy: the oscillator energy about the input, 1/2 sum m |v - v_input|^2 + k |x - t|^2
-    (0 on an output that follows its input); input_motion: largest input displacement over the frame,
-    as a share of the diagonal."""
+    lag: largest distance of the output from the input (and as a share of the input's bounding-box
+    diagonal); kinetic_energy: 1/2 sum m |v|^2; jiggle_energy: the oscillator energy about the
+    input, 1/2 sum m |v - v_input|^2 + k |x - t|^2; input_motion: largest input displacement over the
+    frame, as a share of the diagonal."""
     x = state.position.numpy().astype(np.float64)
     v = state.velocity.numpy().astype(np.float64)
-    t = np.asarray(frame_input, dtype=np.float64)
-    moving = np.zeros(len(t)) if previous_input is None else (t - previous_input) / model.time_step
+    t = stepper.frame_input.numpy().astype(np.float64)
+    output = stepper.output.numpy()
+    diagonal = float(np.linalg.norm(np.ptp(t, axis=0))) if len(t) else 0.0
+    moving = np.zeros_like(t) if previous_input is None else (t - previous_input) / model.time_step
     relative = v - moving
     kinetic = 0.5 * float(np.sum(model.mass * np.einsum("ij,ij->i", v, v)))
     jiggle = 0.5 * float(np.sum(model.mass * np.einsum("ij,ij->i", relative, relative)

@@ -176,6 +176,12 @@ class DeltaLayerWriter:
             self._layer.Save()
             self._frames_since_save = 0
 
+    def export_frames(self, path: Path) -> None:
+        """Write a copy of the frames authored so far to ``path`` (a resumable shot's record; the
+        caller makes it atomic)."""
+        if not self._layer.Export(str(path)):
+            raise OSError(f"cannot write {path}")
+
     def _write_velocity(self, path, current, before, after) -> None:
         dt = after[0] - before[0]
         velocity = (after[1].astype(np.float64) - before[1]) * (self._metrics.time_codes_per_second / dt)
