@@ -24,7 +24,7 @@ import warp as wp
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from pxr import Usd, UsdGeom  # noqa: E402
 
-from pyramid_warp import pipeline  # noqa: E402
+from pyramid_warp.app.frame_loop import DeformOptions, deform  # noqa: E402
 
 ASSET = Path(__file__).resolve().parents[2] / "shared/assets/usd-wg/CesiumMan.usdz"
 MESH = "/CesiumMan/Geom/Z_UP/Armature/Skeleton_torso_joint_1_3/Cesium_Man_2"
@@ -42,9 +42,9 @@ def points_by_frame(report: dict) -> dict[float, np.ndarray]:
 
 
 def run(asset: Path, folder: Path, name: str, frames: str, device: str, settings: dict) -> dict:
-    options = pipeline.DeformOptions(input=asset, output=folder / f"{name}.usdc", meshes=(MESH,), frames=frames,
+    options = DeformOptions(input=asset, output=folder / f"{name}.usdc", meshes=(MESH,), frames=frames,
                                      device=device, settings={"non_manifold": "freeze", **settings}, state_every=0)
-    return pipeline.deform(options)
+    return deform(options)
 
 
 def main() -> None:

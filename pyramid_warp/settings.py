@@ -128,7 +128,7 @@ class SolverConfig:
     volume_weight: float = 0.0
 
     dynamics: bool = False
-    jiggle_frequency: float = 3.0
+    jiggle_frequency: float = 4.0
     jiggle_damping: float = 0.5
     follow: float = 0.0
     mass: float = 1e-3
