@@ -180,7 +180,7 @@ class SkinJob:
         measures["energy_grew"] = energy_grew(self.previous_measures, measures, self.peak_energy)
         measures["substeps"] = len(deformer.substep_stats)
         self.peak_energy = max(self.peak_energy, measures["jiggle_energy"])
-        self.previous_measures = {k: measures[k] for k in ("jiggle_energy", "input_motion")}
+        self.previous_measures = {k: measures[k] for k in ("jiggle_energy", "input_motion", "noise_energy")}
         self.previous_input = deformer.dynamics_stepper.frame_input.numpy().copy()
         return measures
 

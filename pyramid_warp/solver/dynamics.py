@@ -37,22 +37,20 @@ ENERGY_GROWTH = 1e-3
 
 
 def vertex_areas(rest_points: np.ndarray, face_vertex_counts, face_vertex_indices) -> np.ndarray:
-    """Lumped (barycentric) vertex areas: a third of every fan triangle's area to each corner."""
+    """Lumped vertex areas: every polygon's area (its fan triangles') shared equally by its corners."""
     points = np.asarray(rest_points, dtype=np.float64)
     counts = np.asarray(face_vertex_counts, dtype=np.int64)
     indices = np.asarray(face_vertex_indices, dtype=np.int64)
     areas = np.zeros(len(points))
-    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    starts = np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(np.int64)
     for valence in np.unique(counts):
         if valence < 3:
             continue
         corners = indices[starts[counts == valence, None] + np.arange(valence)]
-        for j in range(1, valence - 1):
-            tri = corners[:, [0, j, j + 1]]
-            a, b, c = points[tri[:, 0]], points[tri[:, 1]], points[tri[:, 2]]
-            area = 0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1)
-            for corner in range(3):
-                np.add.at(areas, tri[:, corner], area / 3.0)
+        a = points[corners[:, 0]]
+        polygon = sum(0.5 * np.linalg.norm(np.cross(points[corners[:, j]] - a, points[corners[:, j + 1]] - a), axis=1)
+                      for j in range(1, valence - 1))
+        np.add.at(areas, corners.ravel(), np.repeat(polygon / valence, valence))
     return areas
 
 
@@ -170,6 +168,7 @@ class DynamicsStepper:
             self.output = wp.zeros(n, dtype=vec3)
         self.gravity = wp.vec3d(*gravity)
         self.uses_follow = bool(np.any(model.follow > 0.0))
+        self.last_stats = None  # SolveStats of the last substep
 
     def step_frame(self, state: DynamicsState, contacts=None) -> tuple[wp.array, list]:
         """One frame from ``solver.target`` (this frame's input, already uploaded); returns the output
@@ -191,6 +190,7 @@ class DynamicsStepper:
                               solver.inertia_target, solver.start])
             result, substep_stats = solver.solve(contacts)
             stats.append(substep_stats)
+            self.last_stats = substep_stats
             wp.launch(KD.advance_state, dim=n, device=self.device,
                       inputs=[result, solver.target, float(h), state.position, state.velocity, state.input_previous])
         if not self.uses_follow:
@@ -206,9 +206,11 @@ def frame_measures(model: DynamicsModel, state: DynamicsState, stepper: Dynamics
     """What the report says about the frame ``stepper`` just stepped (host, float64; solver order).
 
     lag: largest distance of the output from the input (and as a share of the input's bounding-box
-    diagonal); kinetic_energy: 1/2 sum m |v|^2; jiggle_energy: the oscillator energy about the
-    input, 1/2 sum m |v - v_input|^2 + k |x - t|^2; input_motion: largest input displacement over the
-    frame, as a share of the diagonal."""
+    diagonal); kinetic_energy: 1/2 sum m |v|^2; jiggle_energy: the energy of the motion about the
+    input, 1/2 sum m |v - v_input|^2 + k |x - t|^2 plus the shape term's energy (from the last
+    substep's final energy check, when the safeguard checks); input_motion: largest input
+    displacement over the frame, as a share of the diagonal; noise_energy: the jiggle energy of a
+    REST_MOTION wobble, under which a change is round-off."""
     x = state.position.numpy().astype(np.float64)
     v = state.velocity.numpy().astype(np.float64)
     t = stepper.frame_input.numpy().astype(np.float64)
@@ -217,13 +219,29 @@ def frame_measures(model: DynamicsModel, state: DynamicsState, stepper: Dynamics
     moving = np.zeros_like(t) if previous_input is None else (t - previous_input) / model.time_step
     relative = v - moving
     kinetic = 0.5 * float(np.sum(model.mass * np.einsum("ij,ij->i", v, v)))
-    jiggle = 0.5 * float(np.sum(model.mass * np.einsum("ij,ij->i", relative, relative)
-                                + model.attraction * np.einsum("ij,ij->i", x - t, x - t)))
+    attraction = 0.5 * model.attraction * np.einsum("ij,ij->i", x - t, x - t)
+    jiggle = 0.5 * float(np.sum(model.mass * np.einsum("ij,ij->i", relative, relative))) + float(np.sum(attraction))
+    jiggle += _shape_energy(stepper, x, attraction)
     lag = float(np.linalg.norm(np.asarray(output, dtype=np.float64) - t, axis=1).max()) if len(t) else 0.0
     motion = 0.0 if previous_input is None else float(np.linalg.norm(t - previous_input, axis=1).max())
     scale = diagonal if diagonal > 0.0 else 1.0
+    # The energy of every vertex off by the rest threshold: what float32 noise alone can add.
+    wobble = REST_MOTION * scale
+    noise = 0.5 * float(np.sum(model.attraction * wobble ** 2 + model.mass * (wobble / model.time_step) ** 2))
     return {"lag": lag, "lag_share": lag / scale, "kinetic_energy": kinetic, "jiggle_energy": jiggle,
-            "input_motion": motion / scale}
+            "input_motion": motion / scale, "noise_energy": noise}
+
+
+def _shape_energy(stepper: DynamicsStepper, x: np.ndarray, attraction: np.ndarray) -> float:
+    """The shape terms' part of the last substep's projective energy: the energy check's total less
+    its attraction and inertia/damping parts (free vertices; locked ones add nothing)."""
+    stats, weights = stepper.last_stats, stepper.solver.weights
+    if stats is None or weights is None or not stats.energy_history.size:
+        return 0.0
+    free = ~weights.locked.astype(bool)
+    s = stepper.solver.inertia_target.numpy().astype(np.float64)
+    inertia = 0.5 * weights.inertia * np.einsum("ij,ij->i", x - s, x - s)
+    return max(float(stats.energy_history[-1]) - float(np.sum((attraction + inertia)[free])), 0.0)
 
 
 def energy_grew(previous: dict | None, current: dict, peak_energy: float) -> bool:
@@ -233,5 +251,5 @@ def energy_grew(previous: dict | None, current: dict, peak_energy: float) -> boo
         return previous is not None
     if current["input_motion"] > REST_MOTION or previous["input_motion"] > REST_MOTION:
         return False
-    floor = max(ENERGY_GROWTH * previous["jiggle_energy"], 1e-9 * peak_energy)
+    floor = max(ENERGY_GROWTH * previous["jiggle_energy"], 1e-9 * peak_energy, current["noise_energy"])
     return current["jiggle_energy"] > previous["jiggle_energy"] + floor

@@ -187,6 +187,11 @@ class PyramidSolver:
         self._num_free = float(np.count_nonzero((weights.stiffness < 1.0) & (weights.locked == 0)))
 
     @property
+    def weights(self) -> ConstraintWeights | None:
+        """The weights uploaded last (None before :meth:`set_weights`)."""
+        return self._weights
+
+    @property
     def uses_edges(self) -> bool:
         return self._weights is not None and self._weights.edge is not None
 
