@@ -1,0 +1,254 @@
+"""Dynamic shots through ``deform``: CesiumMan with the defaults, a collider hitting a jiggling
+belly, resuming from saved state bit for bit, the prim switches and painted follow map, refused
+frame ranges and state files, and the on-screen warnings."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from pxr import Sdf, Usd, UsdGeom, Vt
+from usd_test_helpers import asset, composed_world_points, diagonal, write_sheet_stage
+
+from pyramid_warp import scenes
+from pyramid_warp.app import shot_state
+from pyramid_warp.app.frame_loop import DeformOptions, deform
+from pyramid_warp.app.job import SkinJob
+from pyramid_warp.cli import main
+from pyramid_warp.errors import InputError
+
+CESIUM_MESH = "/CesiumMan/Geom/Z_UP/Armature/Skeleton_torso_joint_1_3/Cesium_Man_2"
+
+
+@pytest.fixture(scope="module")
+def scene_dir(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("scenes")
+    scenes.write_all(folder)
+    return folder
+
+
+def layer_samples(path) -> dict:
+    """Every time sample of every attribute of the layer at ``path``: (attribute, time) -> bytes."""
+    layer = Sdf.Layer.OpenAsAnonymous(str(path))
+    samples = {}
+
+    def visit(spec_path):
+        if spec_path.IsPropertyPath():
+            for t in layer.ListTimeSamplesForPath(spec_path):
+                samples[(str(spec_path), t)] = np.asarray(layer.QueryTimeSample(spec_path, t)).tobytes()
+
+    layer.Traverse(Sdf.Path.absoluteRootPath, visit)
+    return samples
+
+
+# ----------------------------------------------------------------------------- real character
+
+
+def test_cesium_man_with_dynamics_and_defaults_is_alive_but_never_trails(tmp_path):
+    source = asset("CesiumMan.usdz")
+    report = deform(DeformOptions(input=source, output=tmp_path / "cm.usdc", meshes=(CESIUM_MESH,), device="cpu",
+                                  settings={"dynamics": True, "non_manifold": "freeze"}))
+    skinned, preview = Usd.Stage.Open(str(source)), Usd.Stage.Open(report["preview"])
+    deviations = []
+    for t in range(1, 49, 3):
+        expected = composed_world_points(skinned, CESIUM_MESH, t)  # UsdSkel's own skinning
+        out = composed_world_points(preview, CESIUM_MESH, t)
+        deviations.append(np.linalg.norm(out - expected, axis=1).max() / diagonal(expected))
+    assert max(deviations) > 1e-4  # visibly alive
+    assert max(deviations) < 0.03  # never more than a few percent
+    summary = report["summary"]["dynamics"][CESIUM_MESH]
+    assert summary["max_lag_share"] < 0.03 and not summary["frames_energy_grew"]
+    # The report's lag is the deviation measured here (its frames include the ones sampled).
+    assert summary["max_lag_share"] >= max(deviations) * (1.0 - 1e-3)
+    assert all(row["residual"] < 1e-4 for row in report["per_frame"])
+
+
+# ----------------------------------------------------------------------------- collisions
+
+
+def test_a_collider_hitting_a_jiggling_belly_never_enters_it(scene_dir, tmp_path):
+    scene = scene_dir / "belly.usda"
+    settings = {"dynamics": True, "jiggle_frequency": 3.0, "jiggle_damping": 0.2}
+    report = deform(DeformOptions(input=scene, output=tmp_path / "b.usdc", device="cpu", settings=settings))
+    static = deform(DeformOptions(input=scene, output=tmp_path / "s.usdc", device="cpu"))
+    stage, preview, still = (Usd.Stage.Open(str(p)) for p in (scene, report["preview"], static["preview"]))
+    pusher = stage.GetPrimAtPath("/Belly/Pusher")
+    radius = UsdGeom.Sphere(pusher).GetRadiusAttr().Get()
+    thickness = pusher.GetAttribute("pyramid:thickness").Get()
+    jiggle, touched = 0.0, 0
+    for t in range(1, 25):
+        centre = np.array(UsdGeom.Xformable(pusher).ComputeLocalToWorldTransform(t).ExtractTranslation())
+        out = composed_world_points(preview, "/Belly/Skin", t)
+        distance = np.linalg.norm(out - centre, axis=1)
+        assert distance.min() >= radius + thickness * 0.99, t  # outside the sphere and its thickness
+        touched += int(np.sum(distance < radius + 2.0 * thickness))
+        jiggle = max(jiggle, np.abs(out - composed_world_points(still, "/Belly/Skin", t)).max())
+    assert touched > 0  # the collider did press on the skin
+    assert jiggle > 1e-3 * diagonal(out)  # and the skin moved dynamically, not quasi-statically
+    rows = [row["meshes"]["/Belly/Skin"] for row in report["per_frame"]]
+    assert sum(r["collisions"]["pass1_resolved"] + r["collisions"]["pass2_resolved"] for r in rows) > 0
+    assert max(r["collisions"]["max_penetration"] for r in rows) <= 1e-6
+
+
+# ----------------------------------------------------------------------------- resume
+
+
+class Interrupted(Exception):
+    pass
+
+
+def interrupted_run(monkeypatch, options: DeformOptions, at: float) -> None:
+    """Run ``options`` until frame ``at`` raises (a killed farm job); nothing but the state is left."""
+    original = SkinJob.solve
+
+    def solve(self, t, target):
+        if t >= at:
+            raise Interrupted(t)
+        return original(self, t, target)
+
+    monkeypatch.setattr(SkinJob, "solve", solve)
+    with pytest.raises(Interrupted):
+        deform(options)
+    monkeypatch.setattr(SkinJob, "solve", original)
+
+
+def resume_matches_uninterrupted(monkeypatch, tmp_path, scene, device: str, settings: dict, at: float):
+    whole = deform(DeformOptions(input=scene, output=tmp_path / "whole.usdc", device=device, settings=settings,
+                                 state_every=5))
+    options = DeformOptions(input=scene, output=tmp_path / "resumed.usdc", device=device, settings=settings,
+                            state_every=5)
+    interrupted_run(monkeypatch, options, at)
+    assert not (tmp_path / "resumed.usdc").exists()  # the interrupted run wrote no output
+    paths = shot_state.state_paths(options.output)
+    saved_time, _ = shot_state.load_state(paths)
+    assert saved_time == 5.0 * math.floor((at - 1) / 5.0)
+    resumed = deform(DeformOptions(input=scene, output=tmp_path / "resumed.usdc", device=device, settings=settings,
+                                   state_every=5, resume=True))
+    assert resumed["frames"]["resumed_after"] == saved_time
+    a, b = layer_samples(whole["output"]), layer_samples(resumed["output"])
+    assert a.keys() == b.keys()
+    differing = [key for key in a if a[key] != b[key]]
+    assert not differing, differing[:5]
+    # The report of the resumed frames is the uninterrupted run's.
+    tail = [row for row in whole["per_frame"] if row["time"] > saved_time]
+    for x, y in zip(tail, resumed["per_frame"]):
+        mx, my = next(iter(x["meshes"].values())), next(iter(y["meshes"].values()))
+        assert mx["dynamics"] == my["dynamics"] and mx["residual"] == my["residual"]
+
+
+def test_resume_reproduces_the_uninterrupted_run_exactly_on_the_cpu(scene_dir, tmp_path, monkeypatch):
+    resume_matches_uninterrupted(monkeypatch, tmp_path, scene_dir / "arm.usda", "cpu",
+                                 {"dynamics": True, "substeps": 2}, at=17.0)
+
+
+def test_resume_with_collisions_reproduces_the_uninterrupted_run_exactly_on_the_cpu(scene_dir, tmp_path, monkeypatch):
+    resume_matches_uninterrupted(monkeypatch, tmp_path, scene_dir / "belly.usda", "cpu", {"dynamics": True}, at=13.0)
+
+
+@pytest.mark.cuda
+def test_resume_reproduces_the_uninterrupted_run_exactly_on_cuda(scene_dir, tmp_path, monkeypatch):
+    for name, scene, settings, at in (("arm", "arm.usda", {"dynamics": True, "substeps": 2}, 17.0),
+                                      ("belly", "belly.usda", {"dynamics": True}, 13.0)):
+        folder = tmp_path / name
+        folder.mkdir()
+        resume_matches_uninterrupted(monkeypatch, folder, scene_dir / scene, "cuda:0", settings, at=at)
+
+
+def test_a_finished_shot_extends_with_resume(scene_dir, tmp_path):
+    settings = {"dynamics": True}
+    scene = scene_dir / "arm.usda"
+    whole = deform(DeformOptions(input=scene, output=tmp_path / "whole.usdc", device="cpu", settings=settings))
+    deform(DeformOptions(input=scene, output=tmp_path / "part.usdc", device="cpu", settings=settings, frames="1:10"))
+    extended = deform(DeformOptions(input=scene, output=tmp_path / "part.usdc", device="cpu", settings=settings,
+                                    resume=True))
+    assert layer_samples(whole["output"]) == layer_samples(extended["output"])
+
+
+def test_resume_refuses_what_it_cannot_continue(scene_dir, tmp_path):
+    scene = scene_dir / "arm.usda"
+    output = tmp_path / "a.usdc"
+    with pytest.raises(InputError, match="no saved state"):
+        deform(DeformOptions(input=scene, output=output, device="cpu", settings={"dynamics": True}, resume=True))
+    deform(DeformOptions(input=scene, output=output, device="cpu", settings={"dynamics": True}, frames="1:10"))
+    with pytest.raises(InputError, match="other settings"):
+        deform(DeformOptions(input=scene, output=output, device="cpu", resume=True,
+                             settings={"dynamics": True, "jiggle_frequency": 2.0}))
+    with pytest.raises(InputError, match="saved state is at frame 10"):
+        deform(DeformOptions(input=scene, output=output, device="cpu", settings={"dynamics": True}, resume=True,
+                             frames="12:20"))
+    with pytest.raises(InputError, match="no deformed mesh has dynamics"):
+        deform(DeformOptions(input=scene, output=output, device="cpu", resume=True))
+
+
+# ----------------------------------------------------------------------------- frames and files
+
+
+def test_dynamics_refuses_frame_ranges_that_skip_or_run_backwards(scene_dir, tmp_path):
+    scene = scene_dir / "arm.usda"
+    with pytest.raises(InputError, match="stride of 2 skips frames"):
+        deform(DeformOptions(input=scene, output=tmp_path / "a.usdc", device="cpu", frames="1:24x2",
+                             settings={"dynamics": True}))
+    with pytest.raises(InputError, match="stride must be positive"):
+        deform(DeformOptions(input=scene, output=tmp_path / "a.usdc", device="cpu", frames="24:1x-1",
+                             settings={"dynamics": True}))
+    # Finer than a frame is fine: half-frame steps.
+    report = deform(DeformOptions(input=scene, output=tmp_path / "a.usdc", device="cpu", frames="1:4x0.5",
+                                  settings={"dynamics": True}, state_every=0))
+    assert report["frames"]["solved_count"] == 7 and not (tmp_path / "a.pyramid-state.npz").exists()
+
+
+def test_state_files_sit_beside_the_output_and_never_overwrite_the_input(scene_dir, tmp_path):
+    paths = shot_state.state_paths(tmp_path / "shot.usdc")
+    assert paths.state == (tmp_path / "shot.pyramid-state.npz").resolve()
+    assert paths.frames == (tmp_path / "shot.pyramid-state.usdc").resolve()
+    victim = tmp_path / "shot.pyramid-state.usdc"
+    assert Sdf.Layer.FindOrOpen(str(scene_dir / "arm.usda")).Export(str(victim))
+    before = victim.read_bytes()
+    with pytest.raises(InputError, match="would overwrite the input"):
+        deform(DeformOptions(input=victim, output=tmp_path / "shot.usdc", device="cpu", settings={"dynamics": True}))
+    assert victim.read_bytes() == before and not (tmp_path / "shot.usdc").exists()
+
+
+# ----------------------------------------------------------------------------- prim switches and maps
+
+
+def test_the_prim_turns_dynamics_on_and_a_painted_follow_map_holds_the_animation(tmp_path):
+    path = write_sheet_stage(tmp_path / "sheet.usda", frames=8)
+    layer = Sdf.Layer.FindOrOpen(str(path))
+    stage = Usd.Stage.Open(layer)
+    prim = stage.GetPrimAtPath("/World/Sheet")
+    prim.CreateAttribute("pyramid:dynamics", Sdf.ValueTypeNames.Bool, custom=True).Set(True)
+    follow = np.zeros(25, np.float32)
+    follow[:10] = 1.0
+    UsdGeom.PrimvarsAPI(prim).CreatePrimvar("pyramid:follow", Sdf.ValueTypeNames.FloatArray,
+                                            UsdGeom.Tokens.vertex).Set(Vt.FloatArray.FromNumpy(follow))
+    layer.Save()
+    report = deform(DeformOptions(input=path, output=tmp_path / "o.usdc", device="cpu",
+                                  settings={"jiggle_frequency": 1.0}))
+    assert report["meshes"][0]["settings"]["dynamics"] is True and "follow" in report["meshes"][0]["painted"]
+    source, preview = Usd.Stage.Open(str(path)), Usd.Stage.Open(report["preview"])
+    lagged = 0.0
+    for t in range(1, 9):
+        expected = composed_world_points(source, "/World/Sheet", t)
+        out = composed_world_points(preview, "/World/Sheet", t)
+        assert np.abs(out[:10] - expected[:10]).max() <= 1e-6 * diagonal(expected)
+        lagged = max(lagged, np.abs(out[10:] - expected[10:]).max())
+    assert lagged > 1e-3 * diagonal(expected)
+    follow[3] = 1.5
+    UsdGeom.PrimvarsAPI(prim).GetPrimvar("pyramid:follow").Set(Vt.FloatArray.FromNumpy(follow))
+    layer.Save()
+    with pytest.raises(InputError, match=r"primvars:pyramid:follow: vertex 3 has 1.5; values must be finite and in \[0, 1\]"):
+        deform(DeformOptions(input=path, output=tmp_path / "o2.usdc", device="cpu"))
+
+
+def test_the_summary_on_screen_warns_when_the_lag_passes_its_share(scene_dir, tmp_path, capsys):
+    out = tmp_path / "w.usdc"
+    assert main(["deform", str(scene_dir / "arm.usda"), "-o", str(out), "--dynamics", "--set", "lag_warning=0.01",
+                 "--quiet", "--device", "cpu"]) == 0
+    printed = capsys.readouterr().out
+    assert "dynamics /Arm/Body: largest lag behind the input" in printed
+    assert "warning: /Arm/Body lags more than lag_warning = 1.00% of the diagonal" in printed
+    assert main(["deform", str(scene_dir / "arm.usda"), "-o", str(out), "--dynamics", "--quiet", "--device", "cpu"]) == 0
+    assert "lags more than" not in capsys.readouterr().out
+
