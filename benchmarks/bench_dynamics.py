@@ -1,0 +1,81 @@
+"""Per-frame cost of dynamics against the quasi-static solve on the same scene and device.
+
+    python benchmarks/bench_dynamics.py --device cpu --sizes 2000 20000
+    python benchmarks/bench_dynamics.py --device cuda:0 --sizes 10000 100000 1000000 --json $OUT/dyn.json
+
+The scene is a torus (valence 6) whose input sways and breathes; each row is the median wall time of
+one ``Deformer.solve`` (one frame, the result copied to the host) over ``--frames`` frames after a
+warm-up, for the quasi-static solve and for dynamics with 1 and ``--substeps`` substeps (every
+substep is a full solve of ``--iterations`` iterations, so dynamics costs about substeps x the
+quasi-static solve plus its per-step prediction and state kernels).  Both use the same iteration
+count and solver; the dynamic one also pays the per-frame state update.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import warp as wp
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+import pyramid_warp as pw  # noqa: E402
+from bench_solver import torus_grid  # noqa: E402
+
+
+def poses(points: np.ndarray, frames: int):
+    for f in range(frames):
+        s = 0.1 * np.sin(0.4 * f)
+        yield points * [1.0 + s, 1.0, 1.0 - 0.5 * s] + [0.3 * np.sin(0.25 * f), 0.0, 0.0]
+
+
+def time_frames(deformer: pw.Deformer, points: np.ndarray, frames: int, warmup: int) -> float:
+    samples = []
+    for k, pose in enumerate(poses(points, warmup + frames)):
+        began = time.perf_counter()
+        deformer.solve(pose)
+        if k >= warmup:
+            samples.append(time.perf_counter() - began)
+    return float(np.median(samples))
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--device", default="cpu")
+    parser.add_argument("--sizes", type=int, nargs="+", default=[2000, 20000])
+    parser.add_argument("--iterations", type=int, default=20)
+    parser.add_argument("--substeps", type=int, default=4)
+    parser.add_argument("--frames", type=int, default=12)
+    parser.add_argument("--warmup", type=int, default=3)
+    parser.add_argument("--json", type=Path)
+    args = parser.parse_args()
+    wp.config.quiet = True
+    device = wp.get_device(args.device)
+    where = device.name if device.is_cuda else f"{platform.processor() or platform.machine()} CPU"
+    rows = []
+    print(f"device {args.device} ({where}), {args.iterations} iterations, median ms per frame")
+    print(f"{'vertices':>9} {'quasi-static':>12} {'dynamics':>9} {f'x{args.substeps} substeps':>12} {'ratio':>6}")
+    for size in args.sizes:
+        points, counts, indices = torus_grid(size)
+        row = {"vertices": len(points), "device": args.device, "card": where, "iterations": args.iterations}
+        for name, settings in (("quasi_static", {}), ("dynamics", {"dynamics": True, "time_step": 1.0 / 24.0}),
+                               ("dynamics_substeps", {"dynamics": True, "time_step": 1.0 / 24.0,
+                                                      "substeps": args.substeps})):
+            config = pw.SolverConfig(iterations=args.iterations, **settings)
+            d = pw.Deformer(points, counts, indices, config=config, device=args.device)
+            row[f"{name}_ms"] = 1e3 * time_frames(d, points, args.frames, args.warmup)
+        row["substeps"] = args.substeps
+        rows.append(row)
+        print(f"{row['vertices']:9d} {row['quasi_static_ms']:12.2f} {row['dynamics_ms']:9.2f} "
+              f"{row['dynamics_substeps_ms']:12.2f} {row['dynamics_ms'] / row['quasi_static_ms']:6.2f}", flush=True)
+    if args.json:
+        args.json.write_text(json.dumps(rows, indent=2) + "\n")
+
+
+if __name__ == "__main__":
+    main()
