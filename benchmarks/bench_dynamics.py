@@ -5,7 +5,8 @@
 
 The scene is a torus (valence 6) whose input sways and breathes; each row is the median wall time of
 one ``Deformer.solve`` (one frame, the result copied to the host) over ``--frames`` frames after a
-warm-up, for the quasi-static solve and for dynamics with 1 and ``--substeps`` substeps (every
+warm-up (the three deformers' frames interleaved), for the quasi-static solve and for dynamics with
+1 and ``--substeps`` substeps (every
 substep is a full solve of ``--iterations`` iterations, so dynamics costs about substeps x the
 quasi-static solve plus its per-step prediction and state kernels).  Both use the same iteration
 count and solver; the dynamic one also pays the per-frame state update.
@@ -34,14 +35,17 @@ def poses(points: np.ndarray, frames: int):
         yield points * [1.0 + s, 1.0, 1.0 - 0.5 * s] + [0.3 * np.sin(0.25 * f), 0.0, 0.0]
 
 
-def time_frames(deformer: pw.Deformer, points: np.ndarray, frames: int, warmup: int) -> float:
-    samples = []
+def time_frames(deformers: dict, points: np.ndarray, frames: int, warmup: int) -> dict[str, float]:
+    """Median seconds per frame of each deformer, their frames interleaved so that a busy machine
+    slows them alike."""
+    samples = {name: [] for name in deformers}
     for k, pose in enumerate(poses(points, warmup + frames)):
-        began = time.perf_counter()
-        deformer.solve(pose)
-        if k >= warmup:
-            samples.append(time.perf_counter() - began)
-    return float(np.median(samples))
+        for name, deformer in deformers.items():
+            began = time.perf_counter()
+            deformer.solve(pose)
+            if k >= warmup:
+                samples[name].append(time.perf_counter() - began)
+    return {name: float(np.median(values)) for name, values in samples.items()}
 
 
 def main() -> None:
@@ -63,12 +67,13 @@ def main() -> None:
     for size in args.sizes:
         points, counts, indices = torus_grid(size)
         row = {"vertices": len(points), "device": args.device, "card": where, "iterations": args.iterations}
-        for name, settings in (("quasi_static", {}), ("dynamics", {"dynamics": True, "time_step": 1.0 / 24.0}),
-                               ("dynamics_substeps", {"dynamics": True, "time_step": 1.0 / 24.0,
-                                                      "substeps": args.substeps})):
-            config = pw.SolverConfig(iterations=args.iterations, **settings)
-            d = pw.Deformer(points, counts, indices, config=config, device=args.device)
-            row[f"{name}_ms"] = 1e3 * time_frames(d, points, args.frames, args.warmup)
+        variants = {"quasi_static": {}, "dynamics": {"dynamics": True, "time_step": 1.0 / 24.0},
+                    "dynamics_substeps": {"dynamics": True, "time_step": 1.0 / 24.0, "substeps": args.substeps}}
+        deformers = {name: pw.Deformer(points, counts, indices, device=args.device,
+                                       config=pw.SolverConfig(iterations=args.iterations, **settings))
+                     for name, settings in variants.items()}
+        for name, seconds in time_frames(deformers, points, args.frames, args.warmup).items():
+            row[f"{name}_ms"] = 1e3 * seconds
         row["substeps"] = args.substeps
         rows.append(row)
         print(f"{row['vertices']:9d} {row['quasi_static_ms']:12.2f} {row['dynamics_ms']:9.2f} "
