@@ -26,10 +26,13 @@ def interpolate_input(
     fraction: float,
     out: wp.array(dtype=Any),
 ):
-    """The input of a substep: previous + fraction (current - previous)."""
+    """The input of a substep: previous + fraction (current - previous), exactly current at 1."""
     i = wp.tid()
     a = previous[i]
-    out[i] = a + type(a[0])(fraction) * (current[i] - a)
+    if fraction >= 1.0:
+        out[i] = current[i]
+    else:
+        out[i] = a + type(a[0])(fraction) * (current[i] - a)
 
 
 @wp.kernel
@@ -92,7 +95,11 @@ def blend_follow(
     in between (the state itself keeps its own motion)."""
     i = wp.tid()
     x = dynamic[i]
-    out[i] = x + follow[i] * (animated[i] - x)
+    f = follow[i]
+    if f >= type(f)(1.0):
+        out[i] = animated[i]
+    else:
+        out[i] = x + f * (animated[i] - x)
 
 
 def _instantiate() -> None:

@@ -120,7 +120,6 @@ class Deformer:
         """Forget the dynamics history (the next solve starts at rest velocity from its input)."""
         if self.dynamic_state is not None:
             self.dynamic_state.started = False
-            self.dynamic_state.time = None
 
     def constraint_weights(self, attract=None, stiffness=None, edge_strain=None, mass=None, pinned=None,
                            time_step: float | None = None, follow=None, frequency=None, damping=None,

@@ -114,8 +114,8 @@ def build_dynamics_model(config: SolverConfig, areas: np.ndarray, time_step: flo
 
 
 class DynamicsState:
-    """Positions, velocities and the previous input of one mesh on its device, plus the time of the
-    last step: everything a shot needs to continue (see :meth:`to_arrays`)."""
+    """Positions, velocities and the previous input of one mesh on its device: everything its
+    dynamics needs to continue (see :meth:`to_arrays`)."""
 
     def __init__(self, num_points: int, vec3, device):
         with wp.ScopedDevice(device):
@@ -123,7 +123,6 @@ class DynamicsState:
             self.velocity = wp.zeros(num_points, dtype=vec3)
             self.input_previous = wp.zeros(num_points, dtype=vec3)
         self.started = False
-        self.time: float | None = None
 
     def start(self, first_input: wp.array) -> None:
         """At rest on the first pose."""
@@ -135,7 +134,7 @@ class DynamicsState:
     def to_arrays(self) -> dict[str, np.ndarray]:
         """Exact copies (the solver's precision) for a state file."""
         return {"position": self.position.numpy().copy(), "velocity": self.velocity.numpy().copy(),
-                "input_previous": self.input_previous.numpy().copy(), "time": np.array(np.nan if self.time is None else self.time)}
+                "input_previous": self.input_previous.numpy().copy()}
 
     def from_arrays(self, arrays: dict[str, np.ndarray]) -> None:
         for name in ("position", "velocity", "input_previous"):
@@ -144,8 +143,6 @@ class DynamicsState:
             if value.shape != (target.shape[0], 3):
                 raise ValueError(f"state {name} has shape {value.shape}, expected ({target.shape[0]}, 3)")
             target.assign(value.astype(target.numpy().dtype, copy=False))
-        time = float(arrays["time"])
-        self.time = None if math.isnan(time) else time
         self.started = True
 
 
@@ -182,8 +179,7 @@ class DynamicsStepper:
         stats = []
         for j in range(1, model.substeps + 1):
             wp.launch(KD.interpolate_input, dim=n, device=self.device,
-                      inputs=[state.input_previous, self.frame_input, j / model.substeps if j < model.substeps else 1.0,
-                              solver.target])
+                      inputs=[state.input_previous, self.frame_input, j / model.substeps, solver.target])
             wp.launch(KD.step_targets, dim=n, device=self.device,
                       inputs=[state.position, state.velocity, state.input_previous, solver.target,
                               self.inertia_weight, self.damping_weight, float(h), self.gravity,
