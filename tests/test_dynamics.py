@@ -4,6 +4,7 @@ energy-growth test of the report."""
 
 from __future__ import annotations
 
+import itertools
 import math
 
 import numpy as np
@@ -197,10 +198,13 @@ def stability_poses(points):
     return moved, 0.2 * 6 + diagonal(points) * math.sin(math.radians(30.0))
 
 
-@pytest.mark.parametrize("h", [1.0 / 1000.0, 1.0 / 12.0])
-@pytest.mark.parametrize("frequency", [0.1, 100.0])
-@pytest.mark.parametrize("zeta", [0.0, 2.0])
-@pytest.mark.parametrize("mass", [1e-6, 1e6])
+# Every corner of the matrix (h 1/1000..1/12 s, f 0.1..100 Hz, zeta 0..2, mass 1e-6..1e6), the
+# defaults, and the middle of every axis.
+STABILITY_MATRIX = list(itertools.product([1.0 / 1000.0, 1.0 / 12.0], [0.1, 100.0], [0.0, 2.0], [1e-6, 1e6])) + [
+    (1.0 / 24.0, 4.0, 0.5, 1e-3), (1.0 / 100.0, 3.0, 1.0, 1.0), (1.0 / 24.0, 30.0, 0.0, 1e3), (1.0 / 12.0, 1.0, 0.2, 1e-4)]
+
+
+@pytest.mark.parametrize("h, frequency, zeta, mass", STABILITY_MATRIX)
 def test_stability_matrix_stays_finite_with_bounded_energy(h, frequency, zeta, mass):
     mesh = meshes.icosphere(1)
     poses, travel = stability_poses(mesh[0])
