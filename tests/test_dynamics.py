@@ -267,3 +267,16 @@ def test_dynamics_model_weights_follow_from_frequency_and_damping_ratio():
         pw.SolverConfig(jiggle_frequency=0.0)
     with pytest.raises(ValueError, match="substeps"):
         pw.SolverConfig(substeps=0)
+
+
+def test_a_bad_first_frame_leaves_no_state_behind():
+    import warp as wp
+
+    mesh = meshes.icosphere(1)
+    d = dynamic(mesh, time_step=1.0 / 24.0, substeps=2)
+    bad = mesh[0].copy()
+    bad[5, 1] = np.inf
+    with pytest.raises(ValueError, match="vertex 5"):
+        d.solve(wp.array(bad.astype(np.float32), dtype=wp.vec3f))  # found on the device, mid-step
+    out = d.solve(mesh[0])
+    assert np.abs(out - mesh[0]).max() < 1e-6  # started afresh from the good pose

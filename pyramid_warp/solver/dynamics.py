@@ -173,8 +173,26 @@ class DynamicsStepper:
         solver, model = self.solver, self.model
         n = solver.model.num_points
         wp.copy(self.frame_input, solver.target)
-        if not state.started:
+        fresh = not state.started
+        if fresh:
             state.start(self.frame_input)
+        try:
+            stats = self._substeps(state, contacts)
+        except ValueError:
+            # Bad input is found by the first substep's solve, before the state advanced; a state
+            # started from that input must not survive it.
+            state.started = state.started and not fresh
+            raise
+        if not self.uses_follow:
+            wp.copy(self.output, state.position)
+        else:
+            wp.launch(KD.blend_follow, dim=n, device=self.device,
+                      inputs=[state.position, self.frame_input, self.follow, self.output])
+        return self.output, stats
+
+    def _substeps(self, state: DynamicsState, contacts) -> list:
+        solver, model = self.solver, self.model
+        n = solver.model.num_points
         h = model.step
         stats = []
         for j in range(1, model.substeps + 1):
@@ -189,12 +207,7 @@ class DynamicsStepper:
             self.last_stats = substep_stats
             wp.launch(KD.advance_state, dim=n, device=self.device,
                       inputs=[result, solver.target, float(h), state.position, state.velocity, state.input_previous])
-        if not self.uses_follow:
-            wp.copy(self.output, state.position)
-        else:
-            wp.launch(KD.blend_follow, dim=n, device=self.device,
-                      inputs=[state.position, self.frame_input, self.follow, self.output])
-        return self.output, stats
+        return stats
 
 
 def frame_measures(model: DynamicsModel, state: DynamicsState, stepper: DynamicsStepper,
