@@ -149,7 +149,9 @@ class DynamicsState:
 class DynamicsStepper:
     """Steps a :class:`DynamicsState` through one frame: per substep the input is interpolated, the
     inertia/damping target predicted, the pyramid iteration solved (collision pass 2 inside it) and
-    the state advanced; the output blends in the follow map.  All device work, no host reads."""
+    the state advanced; the output blends in the follow map.  Device work throughout; each
+    substep's solve waits once for its stats (which also catch non-finite input before the state
+    advances)."""
 
     def __init__(self, solver, model: DynamicsModel, gravity):
         self.solver = solver
@@ -181,7 +183,8 @@ class DynamicsStepper:
         except ValueError:
             # Bad input is found by the first substep's solve, before the state advanced; a state
             # started from that input must not survive it.
-            state.started = state.started and not fresh
+            if fresh:
+                state.started = False
             raise
         if not self.uses_follow:
             wp.copy(self.output, state.position)
