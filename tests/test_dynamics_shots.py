@@ -186,7 +186,7 @@ def test_resume_refuses_what_it_cannot_continue(scene_dir, tmp_path):
 
 def test_dynamics_refuses_frame_ranges_that_skip_or_run_backwards(scene_dir, tmp_path):
     scene = scene_dir / "arm.usda"
-    with pytest.raises(InputError, match="stride of 2 skips frames"):
+    with pytest.raises(InputError, match="solved frames skip from 1 to 3"):
         deform(DeformOptions(input=scene, output=tmp_path / "a.usdc", device="cpu", frames="1:24x2",
                              settings={"dynamics": True}))
     with pytest.raises(InputError, match="stride must be positive"):
