@@ -205,9 +205,12 @@ def test_state_files_sit_beside_the_output_and_never_overwrite_the_input(scene_d
     victim = tmp_path / "shot.pyramid-state.usdc"
     assert Sdf.Layer.FindOrOpen(str(scene_dir / "arm.usda")).Export(str(victim))
     before = victim.read_bytes()
-    with pytest.raises(InputError, match="would overwrite the input"):
+    with pytest.raises(InputError, match="the dynamics state .* is the input .*; it would be overwritten"):
         deform(DeformOptions(input=victim, output=tmp_path / "shot.usdc", device="cpu", settings={"dynamics": True}))
     assert victim.read_bytes() == before and not (tmp_path / "shot.usdc").exists()
+    with pytest.raises(InputError, match="the dynamics state .* and --report .* are the same file"):
+        deform(DeformOptions(input=scene_dir / "arm.usda", output=tmp_path / "shot.usdc", device="cpu",
+                             settings={"dynamics": True}, report=tmp_path / "shot.pyramid-state.npz"))
 
 
 # ----------------------------------------------------------------------------- prim switches and maps
