@@ -15,6 +15,7 @@ from pyramid_warp import scenes
 from pyramid_warp.app import shot_state
 from pyramid_warp.app.frame_loop import DeformOptions, deform
 from pyramid_warp.app.job import SkinJob
+from pyramid_warp.app.report import report_summary_lines
 from pyramid_warp.cli import main
 from pyramid_warp.errors import InputError
 
@@ -126,6 +127,7 @@ def resume_matches_uninterrupted(monkeypatch, tmp_path, scene, device: str, sett
     resumed = deform(DeformOptions(input=scene, output=tmp_path / "resumed.usdc", device=device, settings=settings,
                                    state_every=5, resume=True))
     assert resumed["frames"]["resumed_after"] == saved_time
+    assert f"resumed: frames up to {saved_time:g} come from the saved state" in "\n".join(report_summary_lines(resumed))
     a, b = layer_samples(whole["output"]), layer_samples(resumed["output"])
     assert a.keys() == b.keys()
     differing = [key for key in a if a[key] != b[key]]

@@ -45,7 +45,10 @@ def report_summary_lines(report: dict) -> list[str]:
     ] + ([f"preview: {report['preview']}"] if report["preview"] else []) + [
         f"largest displacement from the input: {s['max_displacement']:.4g}"
         + (f" ({s['max_displacement_mesh']}, frame {s['max_displacement_frame']:g})" if s["max_displacement_mesh"] else ""),
-    ] + _dynamics_lines(s.get("dynamics", {})) + [f"warning: {w}" for w in s["warnings"]] + frame_warning_lines(report["per_frame"])
+    ] + _dynamics_lines(s.get("dynamics", {})) + (
+        [f"resumed: frames up to {f['resumed_after']:g} come from the saved state, the rest were solved"]
+        if f.get("resumed_after") is not None else []
+    ) + [f"warning: {w}" for w in s["warnings"]] + frame_warning_lines(report["per_frame"])
 
 
 def frame_warning_lines(frame_rows: list[dict]) -> list[str]:
