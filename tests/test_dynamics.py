@@ -135,6 +135,17 @@ def test_stop_and_settle_lags_jiggles_at_the_damping_ratio_and_keeps_the_painted
     assert abs(offsets[-1]) < 0.05 * abs(offsets[9:]).max()
 
 
+def test_with_the_defaults_the_blob_has_settled_50_frames_after_the_stop():
+    # The seed's failure: half the diagonal off its input 50 frames after the stop.
+    mesh = meshes.icosphere(1)
+    points = mesh[0]
+    follow = (points[:, 1] < points[:, 1].min() + np.ptp(points[:, 1]) / 3.0).astype(float)
+    poses = stop_and_settle(points, 8 + 50)
+    outputs, measures = run(dynamic(mesh, time_step=1.0 / 24.0), poses, follow=follow)
+    assert max(m["lag_share"] for m in measures[1:9]) > 1e-3  # it did lag while moving
+    assert measures[-1]["lag_share"] < 1e-4
+
+
 def test_a_free_blob_decays_at_exactly_the_damping_ratio_as_substeps_shrink():
     mesh = meshes.icosphere(1)
     frequency, zeta, h = 1.5, 0.2, 1.0 / 24.0
