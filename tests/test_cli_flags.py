@@ -13,11 +13,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 import warp as wp
+from usd_test_helpers import ASSETS_ENV, asset, file_hash, write_sheet_stage
 
 import pyramid_warp as pw
 from pyramid_warp.app.report import frame_warning_lines
 from pyramid_warp.cli import main
-from usd_test_helpers import ASSETS_ENV, asset, file_hash, write_sheet_stage
 
 ROOT = Path(__file__).resolve().parents[1]
 

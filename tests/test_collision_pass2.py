@@ -1,13 +1,13 @@
 """Pass 2 (inside the solve): the iterate segment test standalone, through pw.Deformer, and the
 "no colliders, no collision work" rule."""
 
+import meshes
 import numpy as np
 import pytest
 import warp as wp
 from collision_scenes import box, convex_depth, grid_sheet, icosphere
 from pyramid_warp.kernels import collision as collision_kernels
 
-import meshes
 import pyramid_warp as pw
 from pyramid_warp.collision import (
     CapsuleCollider,

@@ -15,11 +15,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 from pxr import Sdf, Usd
+from usd_test_helpers import file_hash, write_sheet_stage
 
 from pyramid_warp import scenes
 from pyramid_warp.app import outputs
 from pyramid_warp.cli import main
-from usd_test_helpers import file_hash, write_sheet_stage
 
 ROOT = Path(__file__).resolve().parents[1]
 

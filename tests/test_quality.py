@@ -4,10 +4,10 @@ exactness, and the four usd-wg characters at the default settings against linear
 import sys
 from pathlib import Path
 
+import meshes
 import numpy as np
 import pytest
 
-import meshes
 import pyramid_warp as pw
 from pyramid_warp.quality import bind_quality, frame_quality, summarize_frames
 

@@ -3,8 +3,9 @@ so on screen and in the report, with the mesh, the frames and the setting to try
 
 import json
 
-from pyramid_warp.cli import main
 from usd_test_helpers import asset
+
+from pyramid_warp.cli import main
 
 ARM = "/RiggedSimple/Geom/Z_UP/Armature/Bone_3/Cylinder_2"
 

@@ -10,11 +10,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 from pxr import Gf, Sdf, Usd, UsdGeom, Vt
+from usd_test_helpers import asset, file_hash, write_sheet_stage
 
 from pyramid_warp import scenes
 from pyramid_warp.cli import main
 from pyramid_warp.usd.stage import open_stage, select_skins
-from usd_test_helpers import asset, file_hash, write_sheet_stage
 
 CHARACTERS = {
     "CesiumMan.usdz": "/CesiumMan/Geom/Z_UP/Armature/Skeleton_torso_joint_1_3/Cesium_Man_2",

@@ -7,9 +7,15 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from pxr import Gf, Sdf, Usd, UsdGeom, UsdSkel, UsdUtils, Vt
-
 import usd_production_scenes as scenes12
+from pxr import Gf, Sdf, Usd, UsdGeom, UsdSkel, UsdUtils, Vt
+from usd_test_helpers import (
+    composed_world_points,
+    diagonal,
+    validation_errors,
+    write_sheet_stage,
+)
+
 from pyramid_warp import scenes
 from pyramid_warp.app.frame_loop import DeformOptions, deform
 from pyramid_warp.app.inspect import format_inspect, inspect
@@ -30,7 +36,6 @@ from pyramid_warp.usd.stage import (
     select_skin_prims,
 )
 from pyramid_warp.usd.writer import DeltaLayerWriter, MeshOutput
-from usd_test_helpers import composed_world_points, diagonal, validation_errors, write_sheet_stage
 
 
 def run(scene, out, device="cpu", **kwargs):

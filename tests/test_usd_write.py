@@ -5,7 +5,6 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from pxr import Sdf, Usd, UsdGeom
-from pyramid_warp.app.outputs import OutputPlan
 from usd_test_helpers import (
     composed_world_points,
     diagonal,
@@ -16,6 +15,7 @@ from usd_test_helpers import (
 
 from pyramid_warp import scenes
 from pyramid_warp.app.frame_loop import DeformOptions, deform
+from pyramid_warp.app.outputs import OutputPlan
 from pyramid_warp.usd.reader import load_skins
 from pyramid_warp.usd.stage import open_stage, read_stage_metrics, select_skin_prims
 from pyramid_warp.usd.writer import DeltaLayerWriter, MeshOutput

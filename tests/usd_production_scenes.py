@@ -7,9 +7,8 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
-from pxr import Gf, Sdf, Usd, UsdGeom, UsdSkel, Vt
-
 from collision_scenes import box
+from pxr import Gf, Sdf, Usd, UsdGeom, UsdSkel, Vt
 
 
 def new_stage(start: float, end: float) -> Usd.Stage:

@@ -88,7 +88,9 @@ def inspect(input_path, meshes=(), colliders=(), frames: str | None = None) -> d
     collider_paths = {str(p.GetPath()) for p in collider_prims}
     collider_rows = []
     if collider_prims:
-        from ..usd.colliders import collider_motion  # a stage without colliders never loads collision/
+        from ..usd.colliders import (
+            collider_motion,  # a stage without colliders never loads collision/
+        )
 
         collider_rows = [{"path": str(p.GetPath()), "type": p.GetTypeName(), **motion}
                          for p, motion in zip(collider_prims, collider_motion(stage, collider_prims))]

@@ -20,8 +20,8 @@ import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
-from .interrupt import RunInterrupted, signals_deferred
 from ..errors import InputError
+from .interrupt import RunInterrupted, signals_deferred
 
 __all__ = ["OutputPlan", "PlannedOutput", "input_files", "write_file_atomically"]
 

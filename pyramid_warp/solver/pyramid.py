@@ -200,6 +200,11 @@ class PyramidSolver:
         self._scale_safe_key = hash(self.scale_safe.tobytes())
 
     @property
+    def weights(self) -> ConstraintWeights | None:
+        """The weights uploaded last (None before :meth:`set_weights`)."""
+        return self._weights
+
+    @property
     def uses_edges(self) -> bool:
         return self._weights is not None and self._weights.edge is not None
 

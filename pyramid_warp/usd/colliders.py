@@ -18,7 +18,13 @@ from ..collision.colliders import (
     MeshCollider,
 )
 from ..core.topology import triangulate
-from .reader import SkinSource, SolveFrame, find_skel_bindings, skeleton_sample_times, xform_chain_sample_times
+from .reader import (
+    SkinSource,
+    SolveFrame,
+    find_skel_bindings,
+    skeleton_sample_times,
+    xform_chain_sample_times,
+)
 from .schema import COLLIDER_ATTRIBUTES
 
 

@@ -12,7 +12,12 @@ import numpy as np
 from pxr import Sdf, Tf, Usd, UsdGeom, UsdUtils
 
 from ..errors import InputError
-from .composition import editability_problem, meshes_inside_instances, prims_inside_instances, prototype_problem
+from .composition import (
+    editability_problem,
+    meshes_inside_instances,
+    prims_inside_instances,
+    prototype_problem,
+)
 from .schema import COLLIDER_ROLE, ROLE_ATTR, SKIN_ROLE
 
 # Times closer than this (in time codes) are the same frame: exporters write 1.0000000521 for 1.

@@ -18,7 +18,6 @@ from .composition import delta_spec_path, spec_path_of_ancestor
 from .reader import SkinSource
 from .stage import StageMetrics
 
-
 #: Authored attributes that no longer match deformed points; blocked with the input's own type.
 STALE_ATTRIBUTES = ("normals", "primvars:normals", "accelerations")
 
@@ -175,6 +174,12 @@ class DeltaLayerWriter:
         if self._frames_since_save >= self._save_every:
             self._layer.Save()
             self._frames_since_save = 0
+
+    def export_frames(self, path: Path) -> None:
+        """Write a copy of the frames authored so far to ``path`` (a resumable shot's record; the
+        caller makes it atomic)."""
+        if not self._layer.Export(str(path)):
+            raise OSError(f"cannot write {path}")
 
     def _write_velocity(self, path, current, before, after) -> None:
         dt = after[0] - before[0]
