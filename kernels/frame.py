@@ -1,20 +1,36 @@
-"""Per-frame data movement on the device, so a frame crosses to the host only once.
+"""Per-frame data movement on the device, so that a solved frame crosses to the host once.
 
 * ``weld_collapse``: the mesh's points onto the solver's welded vertices (the mean of each group of
   coincident seam copies, gathered through a CSR list: deterministic, no atomics).
-* ``solved_to_output``: the solver's result back to every vertex of the mesh (the seam copies get
-  their welded vertex), taken to the mesh's local space by an affine matrix in float64 and written
-  as the float32 ``point3f[]`` USD stores, together with each vertex's displacement from its input.
-* ``max_reduce``: the largest displacement (strided partial maxima merged by an atomic max).
+* ``expand_welded``: the solver's welded vertices back to every vertex of the mesh.
+* ``carry_displacement``: the previous frame's displacement on this frame's input (the rollback
+  fallback that stays continuous in time).
+* ``output_points``: the solver's result for every mesh vertex, taken to the mesh's local space by an
+  affine matrix in float64 and written as the float32 ``point3f[]`` that USD stores.
+* ``record_partials`` / ``record_finish``: the frame's figures for the report in one small record:
+  the largest displacement from the input, and the edge-strain RMS of the output and of the input
+  over a fixed sample of ring slots (the collapse check).  Two strided levels in a fixed order, so
+  the figures are the same on every device and run.
 
-Matrices are float64 in Warp's column-vector convention (``p' = M p``); the orchestration uploads
-the transpose of USD's row-vector matrices.  The solver's float type is generic (float32 or float64);
+Matrices are float64 in Warp's column-vector convention (``p' = M p``); the orchestration uploads the
+transpose of USD's row-vector matrices.  The solver's float type is generic (float32 or float64); the
 overloads are instantiated at the bottom of the module, before any launch.
 """
 
 from typing import Any
 
 import warp as wp
+
+#: Columns of a frame record.
+RECORD_DISPLACEMENT = wp.constant(0)  # largest |output - input| over the mesh's vertices
+RECORD_STRAIN = wp.constant(1)  # RMS of |len / len_rest - 1| of the output over the sampled slots
+RECORD_INPUT_STRAIN = wp.constant(2)  # the same for the input
+RECORD_SIZE = wp.constant(3)
+
+
+@wp.func
+def as_vec3d(p: Any):
+    return wp.vec3d(wp.float64(p[0]), wp.float64(p[1]), wp.float64(p[2]))
 
 
 @wp.kernel
@@ -29,51 +45,110 @@ def weld_collapse(
     begin, end = group_offsets[w], group_offsets[w + 1]
     acc = wp.vec3d(0.0, 0.0, 0.0)
     for k in range(begin, end):
-        p = points[group_members[k]]
-        acc = acc + wp.vec3d(wp.float64(p[0]), wp.float64(p[1]), wp.float64(p[2]))
+        acc = acc + as_vec3d(points[group_members[k]])
     acc = acc / wp.float64(end - begin)
-    welded[w] = type(welded[w])(type(welded[w][0])(acc[0]), type(welded[w][0])(acc[1]), type(welded[w][0])(acc[2]))
+    zero = welded[w][0] - welded[w][0]
+    welded[w] = type(welded[w])(type(zero)(acc[0]), type(zero)(acc[1]), type(zero)(acc[2]))
 
 
 @wp.kernel
-def solved_to_output(
-    solved: wp.array(dtype=Any),
-    target: wp.array(dtype=Any),
+def expand_welded(welded: wp.array(dtype=Any), representative: wp.array(dtype=wp.int32), points: wp.array(dtype=Any)):
+    """points_i = welded[representative_i]."""
+    i = wp.tid()
+    points[i] = welded[representative[i]]
+
+
+@wp.kernel
+def carry_displacement(
+    welded_input: wp.array(dtype=Any),
+    previous_result: wp.array(dtype=Any),
+    previous_input: wp.array(dtype=Any),
+    result: wp.array(dtype=Any),
+):
+    """result = input + (previous result - previous input): the previous frame's displacement carried
+    onto this frame's input (the fallback that stays continuous in time)."""
+    i = wp.tid()
+    result[i] = welded_input[i] + (previous_result[i] - previous_input[i])
+
+
+@wp.kernel
+def output_points(
+    result: wp.array(dtype=Any),
     representative: wp.array(dtype=wp.int32),
     to_local: wp.mat44d,
     local: wp.array(dtype=wp.vec3f),
-    displacement: wp.array(dtype=wp.float64),
 ):
-    """local_i = to_local * solved[rep_i] (float64, stored float32); displacement_i = |solved[rep_i]
-    - target_i| in the solve's own space (``target`` in the mesh's vertex order)."""
+    """local_i = to_local * result[representative_i], computed in float64, stored float32."""
     i = wp.tid()
-    p = solved[representative[i]]
-    q = target[i]
-    p64 = wp.vec3d(wp.float64(p[0]), wp.float64(p[1]), wp.float64(p[2]))
-    q64 = wp.vec3d(wp.float64(q[0]), wp.float64(q[1]), wp.float64(q[2]))
-    out = wp.transform_point(to_local, p64)
-    local[i] = wp.vec3f(wp.float32(out[0]), wp.float32(out[1]), wp.float32(out[2]))
-    displacement[i] = wp.length(p64 - q64)
+    q = wp.transform_point(to_local, as_vec3d(result[representative[i]]))
+    local[i] = wp.vec3f(wp.float32(q[0]), wp.float32(q[1]), wp.float32(q[2]))
+
+
+@wp.func
+def slot_strain2(points: wp.array(dtype=Any), a: int, b: int, rest: wp.float64):
+    s = wp.length(as_vec3d(points[b]) - as_vec3d(points[a])) / rest - wp.float64(1.0)
+    return s * s
 
 
 @wp.kernel
-def max_reduce(values: wp.array(dtype=wp.float64), threads: int, out: wp.array(dtype=wp.float64), slot: int):
-    """out[slot] = max(out[slot], max(values)): thread t takes values t, t + threads, ... and merges
-    its partial with an atomic max (order-free, so the result is the same on every device and run)."""
+def record_partials(
+    result: wp.array(dtype=Any),
+    welded_input: wp.array(dtype=Any),
+    target: wp.array(dtype=Any),
+    representative: wp.array(dtype=wp.int32),
+    sample_owner: wp.array(dtype=wp.int32),
+    sample_neighbor: wp.array(dtype=wp.int32),
+    sample_rest: wp.array(dtype=wp.float64),
+    partials: wp.array2d(dtype=wp.float64),
+):
+    """Thread t: the largest displacement over mesh vertices t, t + T, ... (``target`` in the mesh's
+    order) and the strain sums of the output and of the welded input over sample slots t, t + T, ..."""
     t = wp.tid()
-    best = wp.float64(0.0)
+    threads = partials.shape[0]
+    largest = wp.float64(0.0)
     i = t
-    while i < values.shape[0]:
-        best = wp.max(best, values[i])
+    while i < target.shape[0]:
+        largest = wp.max(largest, wp.length(as_vec3d(result[representative[i]]) - as_vec3d(target[i])))
         i += threads
-    wp.atomic_max(out, slot, best)
+    out_sum = wp.float64(0.0)
+    in_sum = wp.float64(0.0)
+    s = t
+    while s < sample_owner.shape[0]:
+        out_sum += slot_strain2(result, sample_owner[s], sample_neighbor[s], sample_rest[s])
+        in_sum += slot_strain2(welded_input, sample_owner[s], sample_neighbor[s], sample_rest[s])
+        s += threads
+    partials[t, RECORD_DISPLACEMENT] = largest
+    partials[t, RECORD_STRAIN] = out_sum
+    partials[t, RECORD_INPUT_STRAIN] = in_sum
+
+
+@wp.kernel
+def record_finish(partials: wp.array2d(dtype=wp.float64), num_samples: int, record: wp.array(dtype=wp.float64)):
+    """Single thread: merge the partials in order into the frame record."""
+    largest = wp.float64(0.0)
+    out_sum = wp.float64(0.0)
+    in_sum = wp.float64(0.0)
+    for t in range(partials.shape[0]):
+        largest = wp.max(largest, partials[t, RECORD_DISPLACEMENT])
+        out_sum += partials[t, RECORD_STRAIN]
+        in_sum += partials[t, RECORD_INPUT_STRAIN]
+    count = wp.float64(wp.max(num_samples, 1))
+    record[RECORD_DISPLACEMENT] = largest
+    record[RECORD_STRAIN] = wp.sqrt(out_sum / count)
+    record[RECORD_INPUT_STRAIN] = wp.sqrt(in_sum / count)
 
 
 def _instantiate() -> None:
     for vec in (wp.vec3f, wp.vec3d):
-        wp.overload(weld_collapse, {"points": wp.array(dtype=vec), "welded": wp.array(dtype=vec)})
+        wp.overload(weld_collapse, {"points": wp.array(dtype=wp.vec3f), "welded": wp.array(dtype=vec)})
+        wp.overload(weld_collapse, {"points": wp.array(dtype=wp.vec3d), "welded": wp.array(dtype=vec)})
+        wp.overload(expand_welded, {"welded": wp.array(dtype=vec), "points": wp.array(dtype=vec)})
+        wp.overload(output_points, {"result": wp.array(dtype=vec)})
+        wp.overload(carry_displacement, {"welded_input": wp.array(dtype=vec), "previous_result": wp.array(dtype=vec),
+                                         "previous_input": wp.array(dtype=vec), "result": wp.array(dtype=vec)})
         for target in (wp.vec3f, wp.vec3d):
-            wp.overload(solved_to_output, {"solved": wp.array(dtype=vec), "target": wp.array(dtype=target)})
+            wp.overload(record_partials, {"result": wp.array(dtype=vec), "welded_input": wp.array(dtype=vec),
+                                          "target": wp.array(dtype=target)})
 
 
 _instantiate()

@@ -423,6 +423,8 @@ def bounds_partials(points: wp.array(dtype=Any), lower: wp.array(dtype=wp.vec3d)
             v = wp.float64(q[c])
             lo[c] = wp.min(lo[c], v)
             hi[c] = wp.max(hi[c], v)
+            if not wp.isfinite(v):  # min/max drop a NaN: make the box infinite so the input is flagged
+                hi[c] = big * big
         row += num_partials
     lower[p] = lo
     upper[p] = hi

@@ -9,6 +9,7 @@ from .core.bind import FreezeReason, count_reasons
 from .core.model import Model, build_model
 from .core.topology import Welding, build_topology, weld_vertices
 from .core.validation import bbox_diagonal, check_finite_points, check_map
+from .kernels import frame as KF
 from .settings import SolverConfig
 from .solver.dynamics import (
     DynamicsState,
@@ -79,7 +80,18 @@ class Deformer:
         degeneracy = self.model.coords.degeneracy[self.welding.representative]
         self._frozen_ids = np.flatnonzero(degeneracy)
         self._frozen_reasons = count_reasons(degeneracy)
-        self.stats = SolveStats(frozen_vertices=self._frozen_ids, frozen_reasons=self._frozen_reasons)
+        self._stats = SolveStats(frozen_vertices=self._frozen_ids, frozen_reasons=self._frozen_reasons)
+        self._stats_pending = False
+        # The welding on the device: the representative of every mesh vertex, and each welded
+        # vertex's mesh vertices as a CSR list (identity lists for a mesh with no seams).
+        order = np.argsort(self.welding.representative, kind="stable")
+        offsets = np.concatenate([[0], np.cumsum(self.welding.counts)])
+        with wp.ScopedDevice(self.device):
+            self.representative_device = wp.array(self.welding.representative.astype(np.int32), dtype=wp.int32)
+            self._weld_offsets = wp.array(offsets.astype(np.int32), dtype=wp.int32)
+            self._weld_members = wp.array(order.astype(np.int32), dtype=wp.int32)
+            # One group per welded vertex: converts an input already in the solver's order.
+            self._solver_order = wp.array(np.arange(self.num_solver_points + 1, dtype=np.int32), dtype=wp.int32)
         #: The height mode this mesh solves with ("auto" decides it at bind) and, for "auto", the
         #: bend probe's figures that decided it.
         self.height_mode = self.config.height_mode
@@ -122,6 +134,13 @@ class Deformer:
     def from_solver(self, values) -> np.ndarray:
         """Per-welded-vertex values -> every vertex of the mesh as given."""
         return np.asarray(values) if self.welding.is_identity else self.welding.expand(values)
+
+    def weld_on_device(self, points: wp.array, welded: wp.array) -> wp.array:
+        """Mesh-order device points -> the solver's welded vertices (seam copies averaged), on the
+        device; returns ``welded``."""
+        wp.launch(KF.weld_collapse, dim=self.num_solver_points, device=self.device,
+                  inputs=[points, self._weld_offsets, self._weld_members, welded])
+        return welded
 
     def frozen_vertices(self) -> np.ndarray:
         """Ids (of the mesh as given) of the vertices that follow the input."""
@@ -171,9 +190,25 @@ class Deformer:
         return ConstraintWeights(pyramid=pyramid, attract=attract_map, stiffness=stiffness_map, locked=locked,
                                  inertia=inertia, edge=edge)
 
+    @property
+    def stats(self) -> SolveStats:
+        """What the last solve did.  After :meth:`launch` (or ``solve(..., out=...)``) reading it waits
+        for the device; it raises ``ValueError`` naming the vertex when the input was not finite."""
+        if self._stats_pending:
+            self._stats_pending = False
+            stats = self.solver.collect_stats()
+            self.substep_stats = [stats]
+            self._stats = self._with_frozen_report(stats)
+        return self._stats
+
+    def _with_frozen_report(self, stats: SolveStats) -> SolveStats:
+        stats.frozen_vertices = self._frozen_ids
+        stats.frozen_reasons = dict(self._frozen_reasons)
+        return stats
+
     def solve(self, input_points, *, attract=None, stiffness=None, edge_strain=None, mass=None, pinned=None,
               contacts=None, time_step: float | None = None, welded: bool = False, follow=None, frequency=None,
-              damping=None, density=None) -> np.ndarray:
+              damping=None, density=None, out: wp.array | None = None):
         """Deform one input pose.
 
         Args:
@@ -188,10 +223,35 @@ class Deformer:
             contacts: optional collision pass 2, an object with ``resolve_iterate(x_prev, x_next)``
                 launched after every iteration.
             time_step: seconds since the previous solve, for dynamics (default ``config.time_step``).
+            out: optional ``wp.array`` of vec3 on this device, in the input's vertex order and the
+                solver's float type: the result is written there on the device and ``out`` is
+                returned without waiting (the frame stays on the device; see :meth:`launch`).
 
-        Returns the deformed points, numpy float64 in the input's vertex order; ``self.stats``
-        describes the solve.  Raises ``ValueError`` naming the vertex for non-finite input.
+        Returns the deformed points, numpy float64 in the input's vertex order (or ``out``);
+        ``self.stats`` describes the solve.  Raises ``ValueError`` naming the vertex for non-finite
+        input (with ``out``, when ``stats`` is read).
         """
+        result = self.launch(input_points, attract=attract, stiffness=stiffness, edge_strain=edge_strain, mass=mass,
+                             pinned=pinned, contacts=contacts, time_step=time_step, welded=welded, follow=follow,
+                             frequency=frequency, damping=damping, density=density)
+        if out is not None:
+            if welded:
+                wp.copy(out, result)
+            else:
+                wp.launch(KF.expand_welded, dim=self.num_points, device=self.device,
+                          inputs=[result, self.representative_device, out])
+            return out
+        self.stats  # noqa: B018 - waits for the device; raises for non-finite input
+        host = result.numpy().astype(np.float64)
+        return host if welded else self.from_solver(host)
+
+    def launch(self, input_points, *, attract=None, stiffness=None, edge_strain=None, mass=None, pinned=None,
+               contacts=None, time_step: float | None = None, welded: bool = False, follow=None, frequency=None,
+               damping=None, density=None) -> wp.array:
+        """Enqueue the solve of one pose (arguments as :meth:`solve`) and return the device buffer of
+        the result in the solver's welded order, valid until the next solve, without waiting for the
+        device: a device input stays there (welded on the device), and ``stats`` waits when read.
+        Dynamics waits on each substep's stats (its state update depends on them)."""
         solver = self.solver
         self._upload_input(input_points, welded)
         solver.set_weights(self._cached_weights(attract, stiffness, edge_strain, mass, pinned, time_step,
@@ -200,16 +260,12 @@ class Deformer:
             if self.dynamics_stepper is None or self.dynamics_stepper.model is not self.dynamics_model:
                 self.dynamics_stepper = DynamicsStepper(solver, self.dynamics_model, -self.config.gravity * self.up_axis)
             result, self.substep_stats = self.dynamics_stepper.step_frame(self.dynamic_state, contacts)
-            stats = self.substep_stats[-1]
-        else:
-            wp.copy(solver.start, solver.target)
-            result, stats = solver.solve(contacts)
-            self.substep_stats = [stats]
-        stats.frozen_vertices = self._frozen_ids
-        stats.frozen_reasons = dict(self._frozen_reasons)
-        self.stats = stats
-        out = result.numpy().astype(np.float64)
-        return out if welded else self.from_solver(out)
+            self._stats = self._with_frozen_report(self.substep_stats[-1])
+            return result
+        wp.copy(solver.start, solver.target)
+        solver.launch(contacts)
+        self._stats_pending = True
+        return solver.result
 
     def _cached_weights(self, attract, stiffness, edge_strain, mass, pinned, time_step, *dynamics_maps) -> ConstraintWeights:
         """``constraint_weights`` of these maps, reused while the maps and the time step are the same
@@ -230,11 +286,15 @@ class Deformer:
         """Copy the input (in the solver's welded order when ``welded``) to the solver's target."""
         target = self.solver.target
         expected = (self.num_solver_points if welded else self.num_points, 3)
-        if (isinstance(input_points, wp.array) and (welded or self.welding.is_identity)
-                and input_points.shape == expected[:1] and input_points.dtype == target.dtype
-                and str(input_points.device) == self.device):
-            wp.copy(target, input_points)
-            host = None
+        if (isinstance(input_points, wp.array) and input_points.shape == expected[:1]
+                and input_points.dtype in (wp.vec3f, wp.vec3d) and str(input_points.device) == self.device):
+            if input_points.dtype == target.dtype and (welded or self.welding.is_identity):
+                wp.copy(target, input_points)
+            elif welded:  # the solver's order in another float type
+                wp.launch(KF.weld_collapse, dim=self.num_solver_points, device=self.device,
+                          inputs=[input_points, self._solver_order, self._solver_order[:-1], target])
+            else:
+                self.weld_on_device(input_points, target)
         else:
             host = input_points.numpy() if isinstance(input_points, wp.array) else input_points
             host = np.asarray(host, dtype=np.float64)

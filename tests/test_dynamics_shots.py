@@ -101,17 +101,17 @@ class Interrupted(Exception):
 
 def interrupted_run(monkeypatch, options: DeformOptions, at: float) -> None:
     """Run ``options`` until frame ``at`` raises (a killed farm job); nothing but the state is left."""
-    original = SkinJob.solve
+    original = SkinJob.launch
 
-    def solve(self, t, target):
+    def launch(self, t, target, host_points):
         if t >= at:
             raise Interrupted(t)
-        return original(self, t, target)
+        return original(self, t, target, host_points)
 
-    monkeypatch.setattr(SkinJob, "solve", solve)
+    monkeypatch.setattr(SkinJob, "launch", launch)
     with pytest.raises(Interrupted):
         deform(options)
-    monkeypatch.setattr(SkinJob, "solve", original)
+    monkeypatch.setattr(SkinJob, "launch", original)
 
 
 def resume_matches_uninterrupted(monkeypatch, tmp_path, scene, device: str, settings: dict, at: float):

@@ -8,6 +8,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import usd_production_scenes as scenes12
+import warp as wp
 from pxr import Gf, Sdf, Usd, UsdGeom, UsdSkel, UsdUtils, Vt
 from usd_test_helpers import (
     composed_world_points,
@@ -341,19 +342,18 @@ def test_a_frame_whose_solve_gave_up_is_re_solved_continuously(tmp_path, monkeyp
     import pyramid_warp as pw
 
     scene = scenes.write_arm_scene(tmp_path / "arm.usda", rings=9, segments=8)
-    real_solve = pw.Deformer.solve
+    real_launch = pw.Deformer.launch
     calls = []
 
     def gives_up_on_the_fourth_solve(self, input_points, **kwargs):
         calls.append(self)
-        out = real_solve(self, input_points, **kwargs)
+        result = real_launch(self, input_points, **kwargs)
         if len(calls) == 4:  # frame 12: stopped at the start, as after the last allowed rollback
             self.stats.rollbacks = 10
-            host = input_points.numpy() if hasattr(input_points, "numpy") else input_points
-            return np.asarray(host, np.float64)
-        return out
+            wp.copy(result, self.solver.target)
+        return result
 
-    monkeypatch.setattr(pw.Deformer, "solve", gives_up_on_the_fourth_solve)
+    monkeypatch.setattr(pw.Deformer, "launch", gives_up_on_the_fourth_solve)
     # The pyramid and attraction terms alone (no edge strain or volume), whose deformation of this
     # arm is large enough for the jump the fallback prevents to stand out from the input's motion.
     report = run(scene, tmp_path / "out.usdc", frames="9:14",

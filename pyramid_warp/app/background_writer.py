@@ -60,6 +60,15 @@ class BackgroundWriter:
         """Queue the end of frame ``t`` (after every mesh of it)."""
         self._put(("end_frame", t))
 
+    def flush(self) -> None:
+        """Wait until everything queued so far is authored (re-raises the worker's error)."""
+        done = threading.Event()
+        self._put(("flush", done))
+        while not done.wait(0.1):
+            if not self._thread.is_alive():
+                break
+        self._raise_if_failed()
+
     def close(self) -> None:
         """Wait until everything queued is authored and stop the worker; re-raises its error."""
         if self._thread.is_alive():
@@ -115,8 +124,10 @@ class BackgroundWriter:
                     _, path, t, points = item
                     host = points.numpy() if isinstance(points, wp.array) else np.asarray(points)
                     self.writer.write(path, t, host)
-                else:
+                elif item[0] == "end_frame":
                     self.writer.end_frame(item[1])
+                else:
+                    item[1].set()
             except BaseException as exc:  # noqa: BLE001 - handed to the frame loop, never lost
                 self._error = exc
                 return

@@ -28,6 +28,7 @@ from ..usd.stage import (
 )
 from ..usd.writer import DeltaLayerWriter, preview_path_for
 from . import shot_state
+from .background_writer import BackgroundWriter
 from .job import SkinJob
 from .outputs import OutputPlan, input_files
 from .progress import Progress
@@ -178,12 +179,14 @@ def _deform(options: DeformOptions, progress: Progress | None, plan: OutputPlan,
     writer = DeltaLayerWriter(output_path, options.input, stage, metrics, [job.output for job in jobs], plan,
                               preview_path=preview_path, save_every=options.save_every)
     solved_since_state = 0
-    with writer:
+    # USD authoring runs on a worker thread, overlapped with the next frame's device work.
+    authoring = BackgroundWriter(writer, {job.skin.path: job.skin.num_points for job in jobs}, device)
+    with writer, authoring:
         if resume_time is not None:
             for t, points in shot_state.saved_frames(state_files, [job.skin.path for job in jobs], resume_time):
                 for path, local in points.items():
-                    writer.write(path, t, local)
-                writer.end_frame(t)
+                    authoring.write(path, t, local)
+                authoring.end_frame(t)
         for t, is_solved in zip(times, solved):
             t = float(t)
             if resume_time is not None and t <= resume_time + 1e-9:
@@ -193,34 +196,36 @@ def _deform(options: DeformOptions, progress: Progress | None, plan: OutputPlan,
                 locals_ = [job.skin.input_local_points(t) for job in jobs]
                 t1 = time.perf_counter()
                 for job, local in zip(jobs, locals_):
-                    writer.write(job.skin.path, t, local)
-                writer.end_frame(t)
+                    authoring.write(job.skin.path, t, local)
+                authoring.end_frame(t)
                 read_s += t1 - t0
                 write_s += time.perf_counter() - t1
                 continue
             row = {"time": t, "seconds": t / metrics.time_codes_per_second, "meshes": {}}
             frame_warnings = []
+            # Every mesh's frame is enqueued on the device before the first wait: one wait a frame.
+            buffers = []
             for job in jobs:
                 t0 = time.perf_counter()
-                frame = job.frame_at(t)
-                target = job.skin.world_points(t, frame)
-                wp.synchronize_device(target.device)  # honest read/solve split on asynchronous devices
+                target = job.skin.world_points(t, job.frame_at(t))
                 t1 = time.perf_counter()
-                out, stats = job.solve(t, target)
-                t2 = time.perf_counter()
-                displacement = float(np.linalg.norm(out - target.numpy(), axis=1).max())
-                writer.write(job.skin.path, t, job.skin.to_local(out, t, frame))
-                t3 = time.perf_counter()
+                buffers.append(authoring.buffer(job.skin.path))
+                job.launch(t, target, buffers[-1])
                 read_s += t1 - t0
-                solve_s += t2 - t1
-                write_s += t3 - t2
-                stats["max_displacement"] = displacement
+                solve_s += time.perf_counter() - t1
+            for job, points in zip(jobs, buffers):
+                t2 = time.perf_counter()
+                stats = job.finish()
+                t3 = time.perf_counter()
+                authoring.write(job.skin.path, t, points)
+                solve_s += t3 - t2
+                write_s += time.perf_counter() - t3
                 row["meshes"][str(job.skin.path)] = stats
-                if displacement > worst["displacement"]:
-                    worst = {"displacement": displacement, "time": t, "mesh": str(job.skin.path)}
+                if stats["max_displacement"] > worst["displacement"]:
+                    worst = {"displacement": stats["max_displacement"], "time": t, "mesh": str(job.skin.path)}
                 frame_warnings.extend(job.frame_warnings(stats))
             t4 = time.perf_counter()
-            writer.end_frame(t)
+            authoring.end_frame(t)
             write_s += time.perf_counter() - t4
             mesh_rows = list(row["meshes"].values())
             row["iterations"] = max(r["iterations"] for r in mesh_rows)
@@ -234,10 +239,12 @@ def _deform(options: DeformOptions, progress: Progress | None, plan: OutputPlan,
             progress.frame(t, row["iterations"], row["residual"], row["solve_ms"])
             solved_since_state += 1
             if dynamic and options.state_every > 0 and (solved_since_state >= options.state_every or t == solved_times[-1]):
+                authoring.flush()  # the state file exports the frames authored so far
                 shot_state.save_state(state_files, t, {str(job.skin.path): job.state_record(options.input, device)
                                                        for job in jobs if job.config.dynamics}, writer)
                 solved_since_state = 0
         t5 = time.perf_counter()
+        authoring.close()
         writer.finish()
         write_s += time.perf_counter() - t5
 

@@ -12,10 +12,11 @@ import warp as wp
 from pxr import Usd
 
 from ..errors import InputError
+from ..kernels import frame as KF
 from ..quality import bind_quality, frame_quality, summarize_frames
 from ..settings import SOLVE_WEIGHTS, UP_VECTORS, SolverConfig
 from ..solver.dynamics import energy_grew, frame_measures
-from ..solver.height_probe import MAX_STRAIN_RATIO, ring_strain_rms, strain_sample
+from ..solver.height_probe import MAX_STRAIN_RATIO, strain_sample
 from ..usd.reader import SkinSource, SolveFrame
 from ..usd.writer import MeshOutput
 from . import shot_state
@@ -61,9 +62,8 @@ class SkinJob:
         self.output = MeshOutput.for_skin(skin)
         self.collisions = None
         self.collision_weight = None
-        self.previous_output = None
+        self.previous_output = None  # collisions: the previous frame's result, pass 1's history
         self.previous_time = None
-        self._previous_displacement = None
         # Dynamics: the previous frame's input (solver order), its measures and the shot's peak energy.
         self.previous_input = None
         self.previous_measures = None
@@ -78,10 +78,30 @@ class SkinJob:
         except ValueError as exc:
             raise InputError(f"prim {skin.path}: {exc}") from None
         self._solve_weights = {k: weights[k] for k in SOLVE_WEIGHTS if k in weights}
+        self._allocate_frame_buffers(device)
         self.quality = None
-        self._strain_slots = strain_sample(self.deformer.model)
         self.quality_rows: list[dict] = []
         self.unsettled_frames: list[float] = []
+
+    def _allocate_frame_buffers(self, device: str) -> None:
+        """Device buffers a frame reuses: the previous frame's result and input (the fallback), the
+        output points, the collapse check's strain sample, the frame record and its host mirror."""
+        model, vec3 = self.deformer.model, self.deformer.model.vec3
+        slots = strain_sample(model)
+        owner = model.ring_owner[slots]
+        neighbor = model.topology.ring_neighbors[slots]
+        with wp.ScopedDevice(device):
+            self._previous_result = wp.zeros(model.num_points, dtype=vec3)
+            self._previous_raw = wp.zeros(model.num_points, dtype=vec3)
+            self._raw_input = wp.zeros(model.num_points, dtype=vec3)
+            self._local_points = wp.zeros(self.skin.num_points, dtype=wp.vec3f)
+            self._strain_sample = (wp.array(owner.astype(np.int32), dtype=wp.int32),
+                                   wp.array(neighbor.astype(np.int32), dtype=wp.int32),
+                                   wp.array(model.edge_rest_length[slots], dtype=wp.float64))
+            self._record_partials = wp.zeros((min(256, max(self.skin.num_points, 1)), KF.RECORD_SIZE), dtype=wp.float64)
+            self._record_device = wp.zeros(KF.RECORD_SIZE, dtype=wp.float64)
+        self._record_host = wp.zeros(KF.RECORD_SIZE, dtype=wp.float64, device="cpu",
+                                     pinned=wp.get_device(device).is_cuda)
 
     def measure_quality(self) -> None:
         """Record the skin-quality figures of every solved frame (``pyramid_warp.quality``) in its
@@ -105,6 +125,7 @@ class SkinJob:
         colliders = read_colliders(stage, collider_paths, device=device, frame=self.fixed_frame)
         self.collisions = CollisionPipeline(colliders, num_skin_points=self.deformer.num_solver_points,
                                             device=device, substeps=self.config.collision_substeps)
+        self.previous_output = wp.zeros(self.deformer.num_solver_points, dtype=self.deformer.model.vec3, device=device)
         if "collision_weight" in self.weights:
             welded_weight = self.deformer.to_solver(self.weights["collision_weight"])
             self.collision_weight = wp.array(welded_weight.astype(np.float32), dtype=wp.float32, device=device)
@@ -116,28 +137,49 @@ class SkinJob:
             return self.time_step
         return (t - self.previous_time) / self._time_codes_per_second
 
-    def solve(self, t: float, target: wp.array) -> tuple[np.ndarray, dict]:
-        """Deform frame ``t`` from its input ``target`` (in ``frame_at(t)``); returns (points in the
-        same frame, stats)."""
+    def launch(self, t: float, target: wp.array, host_points: wp.array) -> None:
+        """Enqueue frame ``t`` without waiting: collision pass 1, the solve (pass 2 inside), the output
+        points in the mesh's local space copied into ``host_points`` (a host buffer, pinned on CUDA)
+        and the frame record.  ``target`` is the input on the device, in the mesh's vertex order and
+        in ``frame_at(t)``.  :meth:`finish` waits for the device and builds the report row."""
+        self._frame = (t, target, host_points)
         contacts = None
-        solve_input = raw_input = target
+        welded = self.collisions is not None
         time_step = self._time_step_at(t)
-        if self.collisions is not None:
+        solve_input = raw_input = target
+        if welded:
             self.collisions.begin_frame(self.previous_time, t)
-            if not self.deformer.welding.is_identity:
-                raw_input = wp.array(self.deformer.to_solver(target.numpy()), dtype=wp.vec3, device=target.device)
-            solve_input = self.collisions.resolve_input(self.previous_output, raw_input,
+            raw_input = self._raw_input
+            self.deformer.weld_on_device(target, raw_input)
+            history = self.previous_output if self.previous_time is not None else None
+            solve_input = self.collisions.resolve_input(history, raw_input,
                                                         collision_weight=self.collision_weight)
             contacts = self.collisions
+        self._solve_args = (solve_input, raw_input, contacts, time_step)
         if self.config.dynamics and self.previous_time is None:
             for _ in range(self.config.preroll_frames):  # settle on the first pose, unwritten
-                self._run(self.deformer, t, solve_input, contacts, time_step)
-        out = self._run(self.deformer, t, solve_input, contacts, time_step)
-        stats = self.deformer.stats
+                self._launch_solve(self.deformer, t, solve_input, contacts, time_step)
+        result = self._launch_solve(self.deformer, t, solve_input, contacts, time_step)
+        self._enqueue_output(result)
+
+    def finish(self) -> dict:
+        """Wait for the frame :meth:`launch` enqueued; the fallback for a rolled-back solve; the report
+        row (the host points are then ready to write)."""
+        t, target, host_points = self._frame
+        solve_input, raw_input, contacts, time_step = self._solve_args
+        try:
+            stats = self.deformer.stats
+        except ValueError as exc:
+            raise InputError(f"prim {self.skin.path}, frame {t:g}: {exc}") from None
         residuals = [r for r in (s.final_residual for s in self.deformer.substep_stats) if np.isfinite(r)]
+        result = self.deformer.solver.result
         fallback = None
         if stats.rollbacks:
-            out, fallback = self._fall_back(t, solve_input, raw_input, contacts, time_step, out)
+            result, fallback = self._fall_back(t, solve_input, raw_input, contacts, time_step, result)
+            self._enqueue_output(result)
+        record = self._record_host.numpy()  # the launch's (or the fallback's) copies are done by now
+        if fallback:
+            wp.synchronize_device(self.deformer.device)
         row = {
             "iterations": int(stats.iterations),
             # The largest over the substeps; None (null in JSON) where nothing was measured: no
@@ -147,49 +189,70 @@ class SkinJob:
             "converged": bool(stats.converged),
             "rollbacks": int(stats.rollbacks),
             "frozen_vertices": int(np.asarray(stats.frozen_vertices).size),
+            "max_displacement": float(record[KF.RECORD_DISPLACEMENT]),
+            "strain_rms": float(record[KF.RECORD_STRAIN]),
+            "input_strain_rms": float(record[KF.RECORD_INPUT_STRAIN]),
         }
         if fallback:
             row["fallback"] = fallback
         if self.config.dynamics:
             row["dynamics"] = self._dynamics_row()
-        self._previous_displacement = out - raw_input.numpy()
         if self.collisions is not None:
             row["collisions"] = {k: (float(v) if k == "max_penetration" else int(v))
                                  for k, v in self.collisions.frame_report().items()}
-            self.previous_output = wp.array(out, dtype=wp.vec3, device=target.device)
-            out = self.deformer.from_solver(out)
-        self._measure(t, out, target.numpy(), row)
-        self.previous_time = t
-        return out, row
-
-    def _measure(self, t: float, out: np.ndarray, target: np.ndarray, row: dict) -> None:
-        """The collapse check (edge strain of the output against the input's) and, with a report,
-        the quality figures of the frame."""
-        if self.quality is not None:
-            row["quality"] = frame_quality(self.quality, out, target)
+        if self.quality is not None:  # the report's quality figures read the frame back
+            out = self.deformer.from_solver(result.numpy().astype(np.float64))
+            row["quality"] = frame_quality(self.quality, out, target.numpy())
             self.quality_rows.append({**row["quality"], "time": t})
-        model = self.deformer.model
-        row["strain_rms"] = ring_strain_rms(model, self.deformer.to_solver(out), self._strain_slots)
-        row["input_strain_rms"] = ring_strain_rms(model, self.deformer.to_solver(target), self._strain_slots)
         if not self._settled(row):
             self.unsettled_frames.append(t)
+        self.previous_time = t
+        return row
 
-    def _run(self, deformer, t: float, solve_input, contacts, time_step: float) -> np.ndarray:
+    def _enqueue_output(self, result: wp.array) -> None:
+        """The frame's device work after the solve: history for the next frame, the mesh-local output
+        points and their copy to the host buffer, the frame record and its copy."""
+        t, target, host_points = self._frame
+        deformer, device = self.deformer, self.deformer.device
+        raw_input = self._solve_args[1]
+        welded_input = raw_input if self.collisions is not None else deformer.solver.target
+        wp.copy(self._previous_result, result)
+        wp.copy(self._previous_raw, welded_input)
+        if self.collisions is not None:
+            wp.copy(self.previous_output, result)
+        to_local = np.linalg.inv(self.frame_at(t).into(self.skin.local_to_world(t)))
+        wp.launch(KF.output_points, dim=self.skin.num_points, device=device,
+                  inputs=[result, deformer.representative_device, wp.mat44d(to_local.T), self._local_points])
+        wp.copy(host_points, self._local_points)
+        owner, neighbor, rest = self._strain_sample
+        wp.launch(KF.record_partials, dim=self._record_partials.shape[0], device=device,
+                  inputs=[result, welded_input, target, deformer.representative_device, owner, neighbor, rest,
+                          self._record_partials])
+        wp.launch(KF.record_finish, dim=1, device=device,
+                  inputs=[self._record_partials, owner.shape[0], self._record_device])
+        wp.copy(self._record_host, self._record_device)
+
+    def _launch_solve(self, deformer, t: float, solve_input, contacts, time_step: float) -> wp.array:
         try:
-            return deformer.solve(solve_input, contacts=contacts, time_step=time_step,
-                                  welded=self.collisions is not None, **self._solve_weights)
+            return deformer.launch(solve_input, contacts=contacts, time_step=time_step,
+                                   welded=self.collisions is not None, **self._solve_weights)
         except ValueError as exc:
             raise InputError(f"prim {self.skin.path}, frame {t:g}: {exc}") from None
 
-    def _fall_back(self, t, solve_input, raw_input, contacts, time_step, rolled_back) -> tuple[np.ndarray, str]:
-        """A result continuous in time for a frame the safeguard rolled back, and what was done."""
+    def _fall_back(self, t, solve_input, raw_input, contacts, time_step, rolled_back) -> tuple[wp.array, str]:
+        """A result continuous in time for a frame the safeguard rolled back, and what was done (the
+        history buffers still hold the previous frame)."""
         if not self.config.dynamics:  # a dynamic frame cannot be solved twice (the state has moved on)
             safe = self._safe()
-            out = self._run(safe, t, solve_input, contacts, time_step)
+            out = self._launch_solve(safe, t, solve_input, contacts, time_step)
             if not safe.stats.rollbacks:
                 return out, f"re-solved with plain Jacobi sweeps ({safe.config.iterations} iterations)"
-        if self._previous_displacement is not None:
-            return raw_input.numpy() + self._previous_displacement, "kept the previous frame's displacement"
+        if self.previous_time is not None:
+            welded_input = raw_input if self.collisions is not None else self.deformer.solver.target
+            carried = wp.empty_like(rolled_back)
+            wp.launch(KF.carry_displacement, dim=carried.shape[0], device=self.deformer.device,
+                      inputs=[welded_input, self._previous_result, self._previous_raw, carried])
+            return carried, "kept the previous frame's displacement"
         return rolled_back, "kept the rolled-back result (no earlier frame to continue from)"
 
     def _safe(self):
@@ -251,7 +314,7 @@ class SkinJob:
         record["fingerprint"] = np.array(self.fingerprint(input_path, device))
         record["previous_time"] = np.array(self.previous_time)
         record["previous_input"] = self.previous_input
-        record["previous_displacement"] = self._previous_displacement
+        record["previous_displacement"] = self._previous_result.numpy() - self._previous_raw.numpy()
         if self.previous_output is not None:
             record["previous_output"] = self.previous_output.numpy().copy()
         record["measures"] = np.array(json.dumps({"previous": self.previous_measures, "peak_energy": self.peak_energy}))
@@ -265,9 +328,11 @@ class SkinJob:
         self.deformer.dynamic_state.from_arrays(record)
         self.previous_time = float(record["previous_time"])
         self.previous_input = np.asarray(record["previous_input"])
-        self._previous_displacement = np.asarray(record["previous_displacement"])
+        # The fallback adds previous_result - previous_raw to a frame's input: keep the displacement.
+        self._previous_result.assign(np.asarray(record["previous_displacement"]))
+        self._previous_raw.zero_()
         if "previous_output" in record:
-            self.previous_output = wp.array(record["previous_output"], dtype=wp.vec3, device=self.deformer.device)
+            self.previous_output.assign(np.asarray(record["previous_output"]))
         measures = json.loads(str(record["measures"]))
         self.previous_measures, self.peak_energy = measures["previous"], measures["peak_energy"]
 
