@@ -79,6 +79,8 @@ def run(args) -> dict:
     source = build_input(args.input, folder, args.points, args.frames)
     build_s = time.perf_counter() - t0
     settings = {} if args.iterations is None else {"iterations": args.iterations}
+    if args.pyramid_only:  # the constraint set of the benchmarks before edge strain and volume were defaults
+        settings.update(edge_strain_weight=0.0, volume_weight=0.0, height_mode="absolute")
     # Warm-up: compile and load every kernel on this device, outside the timing.
     deform(DeformOptions(input=source, output=folder / "warmup.usdc", frames="1:2",
                                            device=args.device, settings=settings))
@@ -121,6 +123,8 @@ def main(argv=None) -> int:
     parser.add_argument("--device", default=None, help="default: cuda:0 if present, else cpu")
     parser.add_argument("--input", choices=("skel", "points"), default="skel")
     parser.add_argument("--iterations", type=int, default=None, help="default: SolverConfig's")
+    parser.add_argument("--pyramid-only", action="store_true",
+                        help="pyramid and attraction terms only, absolute heights (comparable with older runs)")
     parser.add_argument("--folder", help="where to write the input and output (default: a temporary folder)")
     parser.add_argument("--keep", action="store_true", help="keep the files")
     args = parser.parse_args(argv)

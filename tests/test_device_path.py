@@ -49,3 +49,61 @@ def test_non_finite_device_input_is_named_when_the_stats_are_read():
         with pytest.raises(ValueError, match="input points: vertex"):
             d.stats
     assert np.isfinite(d.solve(points)).all()  # and the next frame is fine
+
+
+def test_a_solved_frame_copies_one_array_of_points_to_the_host(tmp_path, monkeypatch):
+    """After the first frames (weights uploaded, rho estimated) the main thread reads nothing back but
+    the frame's output points into a writer buffer and the small records (the frame record and the
+    solver's control block and histories): no array is read back through ``numpy()``."""
+    import threading
+
+    from pyramid_warp import scenes
+    from pyramid_warp.app import background_writer, job as job_module
+    from pyramid_warp.app.frame_loop import DeformOptions, deform
+
+    scene = scenes.write_arm_scene(tmp_path / "arm.usda", frames=8)
+    jobs, buffers, copies, reads, now = [], set(), [], [], {"t": 0.0}
+    real_init, real_launch, real_buffer = job_module.SkinJob.__init__, job_module.SkinJob.launch, background_writer.BackgroundWriter.buffer
+    real_copy, real_numpy = wp.copy, wp.array.numpy
+
+    def init(self, *args, **kwargs):
+        real_init(self, *args, **kwargs)
+        jobs.append(self)
+
+    def launch(self, t, target, host_points):
+        now["t"] = t
+        return real_launch(self, t, target, host_points)
+
+    def buffer(self, path):
+        array = real_buffer(self, path)
+        buffers.add(id(array))
+        return array
+
+    def watched(t):
+        return threading.current_thread() is threading.main_thread() and now["t"] >= 3.0
+
+    def copy(dest, src, *args, **kwargs):
+        if watched(now["t"]):
+            copies.append((id(dest), dest.shape[0]))
+        return real_copy(dest, src, *args, **kwargs)
+
+    def numpy(self):
+        if watched(now["t"]):
+            reads.append(id(self))
+        return real_numpy(self)
+
+    monkeypatch.setattr(job_module.SkinJob, "__init__", init)
+    monkeypatch.setattr(job_module.SkinJob, "launch", launch)
+    monkeypatch.setattr(background_writer.BackgroundWriter, "buffer", buffer)
+    monkeypatch.setattr(wp, "copy", copy)
+    monkeypatch.setattr(wp.array, "numpy", numpy)
+    deform(DeformOptions(input=scene, output=tmp_path / "out.usdc", device="cpu"))
+    (job,) = jobs
+    solver = job.deformer.solver
+    records = {id(job._record_host)}
+    mirrors = {id(solver._control_host), id(solver._residuals_host), id(solver._energies_host)}
+    frames = 6  # frames 3 to 8
+    to_buffers = [n for dest, n in copies if dest in buffers]
+    assert to_buffers == [job.skin.num_points] * frames
+    assert [dest for dest, _ in copies if dest in records] == [id(job._record_host)] * frames
+    assert set(reads) <= records | mirrors, "a solved frame read a device array back"
