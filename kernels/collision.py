@@ -61,18 +61,32 @@ class MeshColliders:
     # j = 0..slots, row per collider; +inf for meshes that are not one closed component.
     concavity: wp.array(dtype=float)
     slots: int
+    # 1: moved by a similarity transform; ``ids`` then hold the BVH of its local points, never refit,
+    # and a step is tested in the collider's own frame at the step's two times (pose 0 -> pose 1
+    # interpolated: positions and scales linearly, rotations by slerp).  0: moved by its points.
+    rigid: wp.array(dtype=wp.int32)
+    position0: wp.array(dtype=wp.vec3)
+    rotation0: wp.array(dtype=wp.quat)
+    scale0: wp.array(dtype=float)
+    position1: wp.array(dtype=wp.vec3)
+    rotation1: wp.array(dtype=wp.quat)
+    scale1: wp.array(dtype=float)
 
 
 @wp.struct
 class CapsuleColliders:
-    """Analytic capsules (a sphere is a capsule with a == b) at the previous (0) and current (1) pose."""
+    """Analytic capsules (a sphere is a capsule of half length 0) at the previous (0) and current (1)
+    pose, each as a frame (center, rotation taking +z to its axis) and a shape in it (half length
+    along z, radius).  Steps are tested in the capsule's frame."""
 
     count: int
-    a0: wp.array(dtype=wp.vec3)
-    b0: wp.array(dtype=wp.vec3)
+    center0: wp.array(dtype=wp.vec3)
+    rotation0: wp.array(dtype=wp.quat)
+    half0: wp.array(dtype=float)
     r0: wp.array(dtype=float)
-    a1: wp.array(dtype=wp.vec3)
-    b1: wp.array(dtype=wp.vec3)
+    center1: wp.array(dtype=wp.vec3)
+    rotation1: wp.array(dtype=wp.quat)
+    half1: wp.array(dtype=float)
     r1: wp.array(dtype=float)
     thickness: wp.array(dtype=float)
     friction_static: wp.array(dtype=float)
@@ -81,6 +95,109 @@ class CapsuleColliders:
     swept_upper: wp.array(dtype=wp.vec3)
     lower: wp.array(dtype=wp.vec3)
     upper: wp.array(dtype=wp.vec3)
+
+
+@wp.struct
+class Pose:
+    """A similarity transform: world = position + scale * rotate(rotation, local)."""
+
+    position: wp.vec3
+    rotation: wp.quat
+    scale: float
+
+
+@wp.struct
+class Contact:
+    """One vertex step against one collider (the narrow phase's result).
+
+    point: resolved end; normal: unit contact normal on the vertex's side; anchor: where the contact
+    began, carried with the surface (for friction); hit: 1 if in contact; queries: BVH queries made;
+    face: contact face, else the nearest face within reach (-1: none; meshes only).  The vertex's
+    history with this collider, to be stored when ``record`` is 1: side (closed: 1 outside; open:
+    +1/-1 the side of the sheet, 0 unknown), face, and normal (the capsule-frame direction it was on)."""
+
+    point: wp.vec3
+    normal: wp.vec3
+    anchor: wp.vec3
+    hit: int
+    queries: int
+    face: int
+    record: int
+    side: int
+    history_normal: wp.vec3
+
+
+@wp.func
+def no_contact(x: wp.vec3, p: wp.vec3, queries: int, face: int):
+    c = Contact()
+    c.point = p
+    c.normal = wp.vec3(0.0)
+    c.anchor = x
+    c.hit = 0
+    c.queries = queries
+    c.face = face
+    c.record = 0
+    c.side = 0
+    c.history_normal = wp.vec3(0.0)
+    return c
+
+
+@wp.func
+def contact_at(q: wp.vec3, n: wp.vec3, anchor: wp.vec3, queries: int, face: int, side: int):
+    c = no_contact(anchor, q, queries, face)
+    c.normal = n
+    c.hit = 1
+    c.record = 1
+    c.side = side
+    c.history_normal = n
+    return c
+
+
+@wp.func
+def pose_between(position0: wp.vec3, rotation0: wp.quat, scale0: float, position1: wp.vec3, rotation1: wp.quat,
+                 scale1: float, s: float):
+    """The pose at frame parameter s (s = 0 and 1 give the end poses exactly)."""
+    pose = Pose()
+    pose.position = position0 * (1.0 - s) + position1 * s
+    pose.rotation = wp.quat_slerp(rotation0, rotation1, s)
+    pose.scale = scale0 * (1.0 - s) + scale1 * s
+    if s == 0.0:
+        pose.rotation = rotation0
+    if s == 1.0:
+        pose.rotation = rotation1
+        pose.position = position1
+        pose.scale = scale1
+    return pose
+
+
+@wp.func
+def to_local(pose: Pose, x: wp.vec3):
+    return wp.quat_rotate_inv(pose.rotation, x - pose.position) / pose.scale
+
+
+@wp.func
+def to_world(pose: Pose, x: wp.vec3):
+    return pose.position + wp.quat_rotate(pose.rotation, x) * pose.scale
+
+
+@wp.func
+def contact_to_world(c: Contact, pose: Pose):
+    """A contact found in a collider's frame, in world space at that frame's pose."""
+    w = c
+    w.point = to_world(pose, c.point)
+    w.anchor = to_world(pose, c.anchor)
+    w.normal = wp.quat_rotate(pose.rotation, c.normal)
+    return w
+
+
+@wp.func
+def rotation_between(u: wp.vec3, v: wp.vec3):
+    """The shortest rotation taking unit vector u to unit vector v."""
+    d = wp.dot(u, v)
+    if d < -0.999999:
+        return wp.quat_from_axis_angle(any_perpendicular(u), wp.pi)
+    axis = wp.cross(u, v)
+    return wp.normalize(wp.quat(axis[0], axis[1], axis[2], 1.0 + d))
 
 
 # ------------------------------------------------------------------------------------------------
@@ -198,6 +315,21 @@ def closest_on_segment(a: wp.vec3, b: wp.vec3, p: wp.vec3):
 
 
 @wp.func
+def history_face_push(mesh: wp.uint64, face: int, thickness: float, p: wp.vec3):
+    """p taken out along the history face: onto the plane of ``face`` (outward normal) plus the
+    thickness.  Returns (1 if p's foot lies on the face, the point, the normal)."""
+    a, n, b, c, ok = face_plane(mesh, face)
+    h = wp.dot(p - a, n)
+    if ok == 0:
+        return 0, p, n
+    u, v, inside = barycentric_inside(a, b, c, p - h * n)
+    slack = -1.0e-3
+    if u < slack or v < slack or 1.0 - u - v < slack:
+        return 0, p, n
+    return 1, p + (thickness - h) * n, n
+
+
+@wp.func
 def mesh_contact(
     mesh: wp.uint64,
     mesh_prev: wp.uint64,
@@ -209,15 +341,21 @@ def mesh_contact(
     displacement_scale: float,
     x: wp.vec3,
     p: wp.vec3,
+    history_side: int,
+    history_face: int,
 ):
-    """Resolve the step x -> p against a mesh collider that moves by at most ``motion`` over the step.
+    """Resolve the step x -> p against a mesh collider that moves by at most ``motion`` over the step
+    (0 in the collider's own frame, where a rigid collider is still).
 
-    Returns (resolved end, unit contact normal on the vertex's side, friction anchor, 1 if in
-    contact else 0, BVH queries made, face).  The anchor is where the contact began, carried with
-    the surface: the start of a step that ends inside the thickness layer, or where a crossing step
-    entered the layer.  ``face`` is the contact face, else the face nearest to p within
-    ``face_reach`` (-1 if none): a cache for ``convex_face_contact``."""
-    zero = wp.vec3(0.0)
+    The anchor of the returned Contact is where the contact began, carried with the surface: the
+    start of a step that ends inside the thickness layer, or where a crossing step entered the
+    layer.  ``face`` is the contact face, else the face nearest to p within ``face_reach`` (-1 if
+    none): a cache for ``convex_face_contact``.
+
+    History (the side and face the vertex was last on): a closed collider's vertex known to be
+    outside that is found inside, at the start of its step or at its end, is taken out through its
+    history face rather than through the nearest one (which, past the middle of the collider, is on
+    the far side); an open collider's vertex is kept on its history side of the sheet."""
     queries = int(0)
     # Nothing farther than this from x can be reached during the step.
     reach = wp.length(p - x) + motion + thickness * 1.001
@@ -227,15 +365,16 @@ def mesh_contact(
         near = wp.mesh_query_point_no_sign(mesh_prev, x, reach)
         queries += 1
         if not near.result:
-            return p, zero, x, 0, queries, -1
+            return no_contact(x, p, queries, -1)
         start = x + wp.mesh_eval_velocity(mesh_prev, near.face, near.u, near.v) * displacement_scale
+    known_outside = closed != 0 and history_side > 0 and history_face >= 0
 
-    # Crossing test in the collider's frame, first: a crossing needs no closest point.  A segment
-    # ending exactly on a face is not reported at t = 1, hence the slack of half a thickness past
-    # the end.  The end goes onto the hit face's plane (its contact point is the foot of p there)
-    # plus the thickness: frictionless, the move keeps its tangential part; friction is applied on
-    # top.  Every point of the slackened segment lies within ``reach`` of p, so a crossing is found
-    # exactly when the closest-point query below would find a face.
+    # Crossing test, first: a crossing needs no closest point.  A segment ending exactly on a face
+    # is not reported at t = 1, hence the slack of half a thickness past the end.  The end goes onto
+    # the hit face's plane (its contact point is the foot of p there) plus the thickness:
+    # frictionless, the move keeps its tangential part; friction is applied on top.  Every point of
+    # the slackened segment lies within ``reach`` of p, so a crossing is found exactly when the
+    # closest-point query below would find a face.
     seg = p - start
     seg_length = wp.length(seg)
     if seg_length > 0.0:
@@ -243,14 +382,23 @@ def mesh_contact(
         queries += 1
         if ray.result:
             front = wp.dot(seg, ray.normal) < 0.0
-            # A closed collider is left through a back face: that step needs no crossing fix.
             if front or closed == 0:
                 n = ray.normal
+                side = int(1)
                 if not front:
                     n = -n
+                    side = -1
                 hit = start + ray.t * seg
                 q = p + (thickness - wp.dot(p - hit, n)) * n
-                return q, n, entry_point(start, seg, ray.t, n, thickness), 1, queries, ray.face
+                return contact_at(q, n, entry_point(start, seg, ray.t, n, thickness), queries, ray.face, side)
+            # A closed collider's back face first: the step starts inside (on the surface, up to
+            # rounding).  Known to be outside and moving inward through its history face: it is
+            # stopped there.  (Otherwise it is leaving, or deep inside with no history.)
+            if known_outside:
+                on_face, start_out, n = history_face_push(mesh, history_face, thickness, start)
+                if on_face != 0 and wp.dot(seg, n) < 0.0:
+                    # p onto the face's offset plane (which passes through start_out)
+                    return contact_at(p + wp.dot(start_out - p, n) * n, n, start, queries, history_face, 1)
 
     if closed != 0:
         reach = wp.max(reach, deep_reach)
@@ -258,25 +406,40 @@ def mesh_contact(
     query = wp.mesh_query_point_sign_normal(mesh, p, wp.max(reach, face_reach))
     queries += 1
     if not query.result:
-        return p, zero, start, 0, queries, -1
+        return no_contact(start, p, queries, -1)
     closest = wp.mesh_eval_position(mesh, query.face, query.u, query.v)
     offset = p - closest
     dist = wp.length(offset)
-    if dist >= reach:
-        return p, zero, start, 0, queries, query.face
     inside = closed != 0 and query.sign < 0.0
-    if not inside and dist >= thickness:
-        return p, zero, start, 0, queries, query.face
+    sign = int(1)
+    if closed == 0 and query.sign < 0.0:
+        sign = -1
+    if inside and known_outside:
+        on_face, q, n = history_face_push(mesh, history_face, thickness, p)
+        if on_face != 0:
+            return contact_at(q, n, start, queries, history_face, 1)
+    if dist >= reach or (not inside and dist >= thickness):
+        c = no_contact(start, p, queries, query.face)
+        if dist < reach and not inside:
+            # Near and outside (or on one side of a sheet): what the history keeps.
+            c.record = 1
+            c.side = sign
+        return c
+    # An open collider's vertex on the other side than its history (a crossing too close to see
+    # within the thickness) goes back to its side.
+    flip = closed == 0 and history_side != 0 and sign != history_side
     if dist > 1.0e-6 * thickness:
         n = offset / dist
-        if inside:
+        if inside or flip:
             n = -n
     else:
         # On the surface: the face normal, to the pseudo-normal side (always outward when closed).
         n = wp.mesh_eval_face_normal(mesh, query.face)
-        if closed == 0 and query.sign < 0.0:
+        if closed == 0 and (query.sign < 0.0) != flip:
             n = -n
-    return closest + thickness * n, n, start, 1, queries, query.face
+    if flip:
+        sign = history_side
+    return contact_at(closest + thickness * n, n, start, queries, query.face, sign)
 
 
 @wp.func
@@ -370,18 +533,21 @@ def convex_face_contact(
 
 
 @wp.func
-def capsule_contact(
-    a: wp.vec3, b: wp.vec3, radius: float, da: wp.vec3, db: wp.vec3, thickness: float, x: wp.vec3, p: wp.vec3
-):
-    """Resolve the step x -> p against a capsule whose end points moved by da, db over the step
-    (to a, b).  Same returns and rules as ``mesh_contact``: the crossing test is against the capsule
-    itself, the proximity test against its offset surface (radius + thickness)."""
-    zero = wp.vec3(0.0)
+def capsule_contact(half: float, radius: float, thickness: float, x: wp.vec3, p: wp.vec3, history_side: int,
+                    history_normal: wp.vec3):
+    """Resolve the step x -> p in the frame of a capsule still along z, from (0, 0, -half) to
+    (0, 0, half): the step is the vertex's move relative to the capsule, so this is exact for the
+    capsule's interpolated rigid motion however fast it is.  Same rules as ``mesh_contact``: the
+    crossing test is against the capsule itself, the proximity test against its offset surface
+    (radius + thickness).  A vertex known to be outside (history) that starts inside (the capsule
+    grew onto it) leaves along the direction it was last on, not toward the nearest surface."""
+    a = wp.vec3(0.0, 0.0, -half)
+    b = wp.vec3(0.0, 0.0, half)
     offset_radius = radius + thickness
-    t0 = closest_on_segment(a - da, b - db, x)
-    start = x + da * (1.0 - t0) + db * t0
+    start = x
 
-    if wp.length(start - (a + closest_on_segment(a, b, start) * (b - a))) > radius:
+    start_axis = a + closest_on_segment(a, b, start) * (b - a)
+    if wp.length(start - start_axis) > radius:
         hit_t = capsule_entry(start, p - start, a, b, radius)
         if hit_t >= 0.0:
             hit = start + hit_t * (p - start)
@@ -392,13 +558,26 @@ def capsule_contact(
             else:
                 n = any_perpendicular(b - a)
             # As for meshes: onto the hit's tangent plane, offset by the thickness.
-            return p + (thickness - wp.dot(p - hit, n)) * n, n, entry_point(start, p - start, hit_t, n, thickness), 1
+            q = p + (thickness - wp.dot(p - hit, n)) * n
+            return contact_at(q, n, entry_point(start, p - start, hit_t, n, thickness), 0, -1, 1)
 
     axis_point = a + closest_on_segment(a, b, p) * (b - a)
     offset = p - axis_point
     dist = wp.length(offset)
     if dist >= offset_radius:
-        return p, zero, start, 0
+        c = no_contact(start, p, 0, -1)
+        c.record = 1
+        c.side = 1
+        c.history_normal = offset / dist
+        return c
+    if history_side > 0 and wp.length(start - start_axis) <= radius:
+        # Out along the history direction: where the ray from p along it leaves the offset capsule.
+        far = p + history_normal * (wp.length(p) + half + offset_radius + 1.0)
+        t = capsule_entry(far, p - far, a, b, offset_radius)
+        if t >= 0.0:
+            q = far + t * (p - far)
+            n = wp.normalize(q - (a + closest_on_segment(a, b, q) * (b - a)))
+            return contact_at(q, n, start, 0, -1, 1)
     if dist > 1.0e-6 * offset_radius:
         n = offset / dist
     else:
@@ -409,7 +588,7 @@ def capsule_contact(
             n = wp.normalize(back)
         else:
             n = any_perpendicular(b - a)
-    return axis_point + offset_radius * n, n, start, 1
+    return contact_at(axis_point + offset_radius * n, n, start, 0, -1, 1)
 
 
 @wp.func
@@ -465,6 +644,35 @@ def colliders_in_range(meshes: MeshColliders, capsules: CapsuleColliders, x: wp.
 
 
 @wp.func
+def mesh_pose(meshes: MeshColliders, c: int, s: float):
+    """Frame of mesh collider c at frame parameter s: its transform if rigid, else the identity
+    (a collider moved by its points is tested in world space)."""
+    if meshes.rigid[c] == 0:
+        identity = Pose()
+        identity.position = wp.vec3(0.0)
+        identity.rotation = wp.quat_identity()
+        identity.scale = 1.0
+        return identity
+    return pose_between(meshes.position0[c], meshes.rotation0[c], meshes.scale0[c], meshes.position1[c],
+                        meshes.rotation1[c], meshes.scale1[c], s)
+
+
+@wp.func
+def capsule_pose(capsules: CapsuleColliders, k: int, s: float):
+    return pose_between(capsules.center0[k], capsules.rotation0[k], 1.0, capsules.center1[k], capsules.rotation1[k],
+                        1.0, s)
+
+
+@wp.func
+def collider_settings(meshes: MeshColliders, capsules: CapsuleColliders, c: int):
+    """(thickness, mu_static, mu_kinetic) of collider c."""
+    if c < meshes.count:
+        return wp.vec3(meshes.thickness[c], meshes.friction_static[c], meshes.friction_kinetic[c])
+    k = c - meshes.count
+    return wp.vec3(capsules.thickness[k], capsules.friction_static[k], capsules.friction_kinetic[k])
+
+
+@wp.func
 def collider_contact(
     meshes: MeshColliders,
     capsules: CapsuleColliders,
@@ -475,29 +683,38 @@ def collider_contact(
     displacement_scale: float,
     deep: int,
     want_face: int,
+    history_side: int,
+    history_face: int,
+    history_normal: wp.vec3,
 ):
-    """Contact of the step x -> p with collider c at frame parameter s: (resolved end, normal,
-    friction anchor, hit, thickness, mu_static, mu_kinetic, BVH queries, mesh face or -1)."""
+    """Contact (world space) of the step x -> p with collider c, which ends the step at frame
+    parameter s and starts it at s - displacement_scale.  x is taken into the collider's frame at
+    the start's pose and p at the end's, so the narrow phase sees the relative motion only."""
+    start_s = s - displacement_scale
     if c < meshes.count:
+        pose_start = mesh_pose(meshes, c, start_s)
+        pose_end = mesh_pose(meshes, c, s)
+        inv_scale = 1.0 / pose_end.scale
         deep_reach = float(0.0)
         if deep != 0:
-            deep_reach = meshes.depth_reach[c]
+            deep_reach = meshes.depth_reach[c] * inv_scale
         face_reach = float(0.0)
         if want_face != 0:
-            face_reach = meshes.depth_reach[c]
-        q, n, anchor, hit, queries, face = mesh_contact(
-            meshes.ids[c], meshes.prev_ids[c], meshes.closed[c], meshes.thickness[c],
-            meshes.motion[c] * displacement_scale, deep_reach, face_reach, displacement_scale, x, p,
+            face_reach = meshes.depth_reach[c] * inv_scale
+        local = mesh_contact(
+            meshes.ids[c], meshes.prev_ids[c], meshes.closed[c], meshes.thickness[c] * inv_scale,
+            meshes.motion[c] * displacement_scale, deep_reach, face_reach, displacement_scale,
+            to_local(pose_start, x), to_local(pose_end, p), history_side, history_face,
         )
-        return q, n, anchor, hit, meshes.thickness[c], meshes.friction_static[c], meshes.friction_kinetic[c], queries, face
+        return contact_to_world(local, pose_end)
     k = c - meshes.count
-    a = capsules.a0[k] * (1.0 - s) + capsules.a1[k] * s
-    b = capsules.b0[k] * (1.0 - s) + capsules.b1[k] * s
+    pose_start = capsule_pose(capsules, k, start_s)
+    pose_end = capsule_pose(capsules, k, s)
+    half = capsules.half0[k] * (1.0 - s) + capsules.half1[k] * s
     r = capsules.r0[k] * (1.0 - s) + capsules.r1[k] * s
-    da = (capsules.a1[k] - capsules.a0[k]) * displacement_scale
-    db = (capsules.b1[k] - capsules.b0[k]) * displacement_scale
-    q, n, anchor, hit = capsule_contact(a, b, r, da, db, capsules.thickness[k], x, p)
-    return q, n, anchor, hit, capsules.thickness[k], capsules.friction_static[k], capsules.friction_kinetic[k], 0, -1
+    local = capsule_contact(half, r, capsules.thickness[k], to_local(pose_start, x), to_local(pose_end, p),
+                            history_side, history_normal)
+    return contact_to_world(local, pose_end)
 
 
 @wp.func
@@ -514,9 +731,14 @@ def resolve_step(
     slot: int,
     cached_collider: int,
     cached_face: int,
+    history: int,
+    history_side: wp.array(dtype=wp.int32),
+    history_face: wp.array(dtype=wp.int32),
+    history_normal: wp.array(dtype=wp.vec3),
 ):
     """Resolve the step x -> p against every collider in range; the colliders end the step at the
-    pose s = slot / slots.
+    pose s = slot / slots.  ``history`` is this vertex's first row of the per-(vertex, collider)
+    history arrays, read by the narrow phase and updated with what it finds.
 
     Sequential rounds project onto one collider after the other until none moves the point by more
     than its tolerance.  A point still moved after MAX_ROUNDS is pinched: averaged projections then
@@ -540,18 +762,25 @@ def resolve_step(
         if motion > 0.0:
             convex_start = mesh_convex(meshes, only, slot - 1)
     if convex_start != 0 and cached_collider == only and cached_face >= 0:
+        pose_start = mesh_pose(meshes, only, s - displacement_scale)
+        pose_end = mesh_pose(meshes, only, s)
         decided, q, n, anchor, hit = convex_face_contact(
-            meshes.ids[only], meshes.prev_ids[only], cached_face, meshes.thickness[only], motion,
-            displacement_scale, x, p,
+            meshes.ids[only], meshes.prev_ids[only], cached_face, meshes.thickness[only] / pose_end.scale, motion,
+            displacement_scale, to_local(pose_start, x), to_local(pose_end, p),
         )
         if decided != 0:
             if hit == 0:
                 return p, 0, 0, float(0.0), 0, face_collider, face
+            q = to_world(pose_end, q)
+            n = wp.quat_rotate(pose_end.rotation, n)
+            anchor = to_world(pose_end, anchor)
             if friction != 0:
                 q = apply_friction(q, p, anchor, n, meshes.friction_static[only], meshes.friction_kinetic[only])
             # (unless the push brings another collider into range: then the rounds below)
             still, last = colliders_in_range(meshes, capsules, x, q, swept)
             if still == 1:
+                history_side[history + only] = 1
+                history_face[history + only] = cached_face
                 correction = wp.length(q - p)
                 if correction > step_tolerance(meshes.thickness[only], q):
                     return q, 1, 0, float(0.0), 0, face_collider, face
@@ -568,21 +797,29 @@ def resolve_step(
         confirmed = int(0)
         for c in range(count):
             if collider_in_range(meshes, capsules, c, wp.min(x, p), wp.max(x, p), swept):
-                q, n, anchor, hit, thickness, mu_s, mu_k, nq, f = collider_contact(
-                    meshes, capsules, c, x, p, s, displacement_scale, deep, convex
-                )
-                queries += nq
-                if convex != 0 and f >= 0:
+                h = history + c
+                ct = collider_contact(meshes, capsules, c, x, p, s, displacement_scale, deep, convex,
+                                      history_side[h], history_face[h], history_normal[h])
+                queries += ct.queries
+                if ct.record != 0:
+                    history_side[h] = ct.side
+                    history_normal[h] = ct.history_normal
+                    if ct.face >= 0:
+                        history_face[h] = ct.face
+                if convex != 0 and ct.face >= 0:
                     face_collider = c
-                    face = f
-                if hit != 0:
+                    face = ct.face
+                if ct.hit != 0:
+                    settings = collider_settings(meshes, capsules, c)
+                    thickness = settings[0]
+                    q = ct.point
                     # A convex collider lies behind the contact plane (through q - thickness n):
                     # from a start in front of it, the projected point (friction keeps it on the
                     # offset plane) is clear of the collider, so it needs no confirming round.
-                    if convex != 0 and r == 0 and wp.dot(anchor - q, n) + thickness >= -step_tolerance(thickness, q):
+                    if convex != 0 and r == 0 and wp.dot(ct.anchor - q, ct.normal) + thickness >= -step_tolerance(thickness, q):
                         confirmed = int(1)
                     if friction != 0 and r == 0:
-                        q = apply_friction(q, p, anchor, n, mu_s, mu_k)
+                        q = apply_friction(q, p, ct.anchor, ct.normal, settings[1], settings[2])
                     correction = wp.length(q - p)
                     last_hits += 1
                     remaining = wp.max(remaining, correction)
@@ -609,13 +846,13 @@ def resolve_step(
             largest = float(0.0)
             for c in range(count):
                 if collider_in_range(meshes, capsules, c, wp.min(x, p), wp.max(x, p), swept):
-                    q, n, anchor, hit, thickness, mu_s, mu_k, nq, f = collider_contact(
-                        meshes, capsules, c, x, p, s, displacement_scale, deep, 0
-                    )
-                    queries += nq
-                    if hit != 0:
-                        total += q - p
-                        largest = wp.max(largest, wp.length(q - p))
+                    h = history + c
+                    ct = collider_contact(meshes, capsules, c, x, p, s, displacement_scale, deep, 0,
+                                          history_side[h], history_face[h], history_normal[h])
+                    queries += ct.queries
+                    if ct.hit != 0:
+                        total += ct.point - p
+                        largest = wp.max(largest, wp.length(ct.point - p))
             remaining = largest
             if k < SOFT_ITERATIONS:
                 p = p + total * share
@@ -711,41 +948,140 @@ def mesh_frame_bounds(
 def capsule_frame(
     packed: wp.array(dtype=float),
     thickness: wp.array(dtype=float),
-    a0: wp.array(dtype=wp.vec3),
-    b0: wp.array(dtype=wp.vec3),
+    center0: wp.array(dtype=wp.vec3),
+    rotation0: wp.array(dtype=wp.quat),
+    half0: wp.array(dtype=float),
     r0: wp.array(dtype=float),
-    a1: wp.array(dtype=wp.vec3),
-    b1: wp.array(dtype=wp.vec3),
+    center1: wp.array(dtype=wp.vec3),
+    rotation1: wp.array(dtype=wp.quat),
+    half1: wp.array(dtype=float),
     r1: wp.array(dtype=float),
     swept_lower: wp.array(dtype=wp.vec3),
     swept_upper: wp.array(dtype=wp.vec3),
     lower: wp.array(dtype=wp.vec3),
     upper: wp.array(dtype=wp.vec3),
 ):
-    """Capsule k's poses from one upload (rows of 7 floats a, b, r: the previous pose of every
-    capsule, then the current ones) and its bounds padded by the thickness."""
+    """Capsule k's frames from one upload (rows of 7 floats a, b, r: the previous pose of every
+    capsule, then the current ones) and its bounds padded by the thickness.  The current frame's
+    rotation is the previous one followed by the shortest turn of the axis, so interpolating the
+    two turns the axis the short way; a turn about the axis itself changes nothing."""
     k = wp.tid()
-    n = a0.shape[0]
+    n = center0.shape[0]
     o = 7 * k
     c = 7 * (n + k)
     pa0 = wp.vec3(packed[o], packed[o + 1], packed[o + 2])
     pb0 = wp.vec3(packed[o + 3], packed[o + 4], packed[o + 5])
     pa1 = wp.vec3(packed[c], packed[c + 1], packed[c + 2])
     pb1 = wp.vec3(packed[c + 3], packed[c + 4], packed[c + 5])
-    a0[k] = pa0
-    b0[k] = pb0
+    z = wp.vec3(0.0, 0.0, 1.0)
+    length0 = wp.length(pb0 - pa0)
+    length1 = wp.length(pb1 - pa1)
+    q0 = wp.quat_identity()
+    if length0 > 0.0:
+        q0 = rotation_between(z, (pb0 - pa0) / length0)
+    q1 = q0
+    if length1 > 0.0:
+        if length0 > 0.0:
+            q1 = wp.normalize(rotation_between((pb0 - pa0) / length0, (pb1 - pa1) / length1) * q0)
+        else:
+            q1 = rotation_between(z, (pb1 - pa1) / length1)
+    center0[k] = 0.5 * (pa0 + pb0)
+    center1[k] = 0.5 * (pa1 + pb1)
+    rotation0[k] = q0
+    rotation1[k] = q1
+    half0[k] = 0.5 * length0
+    half1[k] = 0.5 * length1
     r0[k] = packed[o + 6]
-    a1[k] = pa1
-    b1[k] = pb1
     r1[k] = packed[c + 6]
-    pad0 = wp.vec3(packed[o + 6] + thickness[k])
+    # Over the frame the capsule stays within its largest extent of its center's straight path.
+    reach = wp.vec3(0.5 * wp.max(length0, length1) + wp.max(packed[o + 6], packed[c + 6]) + thickness[k])
+    swept_lower[k] = wp.min(center0[k], center1[k]) - reach
+    swept_upper[k] = wp.max(center0[k], center1[k]) + reach
     pad1 = wp.vec3(packed[c + 6] + thickness[k])
-    lo1 = wp.min(pa1, pb1) - pad1
-    hi1 = wp.max(pa1, pb1) + pad1
-    swept_lower[k] = wp.min(wp.min(pa0, pb0) - pad0, lo1)
-    swept_upper[k] = wp.max(wp.max(pa0, pb0) + pad0, hi1)
-    lower[k] = lo1
-    upper[k] = hi1
+    lower[k] = wp.min(pa1, pb1) - pad1
+    upper[k] = wp.max(pa1, pb1) + pad1
+
+
+@wp.kernel
+def rigid_mesh_frame(
+    packed: wp.array(dtype=float),
+    rigid: wp.array(dtype=wp.int32),
+    local_lower: wp.array(dtype=wp.vec3),
+    local_upper: wp.array(dtype=wp.vec3),
+    thickness: wp.array(dtype=float),
+    position0: wp.array(dtype=wp.vec3),
+    rotation0: wp.array(dtype=wp.quat),
+    scale0: wp.array(dtype=float),
+    position1: wp.array(dtype=wp.vec3),
+    rotation1: wp.array(dtype=wp.quat),
+    scale1: wp.array(dtype=float),
+    motion: wp.array(dtype=float),
+    depth_reach: wp.array(dtype=float),
+    swept_lower: wp.array(dtype=wp.vec3),
+    swept_upper: wp.array(dtype=wp.vec3),
+    lower: wp.array(dtype=wp.vec3),
+    upper: wp.array(dtype=wp.vec3),
+):
+    """Frame data of rigid mesh collider k from one upload (rows of 8 floats: position, rotation
+    quaternion x y z w, scale; the previous pose of every mesh collider, then the current ones):
+    its two poses (the current rotation on the short side of the previous one), no point motion in
+    its own frame, and bounds padded by the thickness (over the frame: its bounding sphere along
+    the straight path of its origin, which holds whatever the rotation)."""
+    k = wp.tid()
+    if rigid[k] == 0:
+        return
+    n = rigid.shape[0]
+    o = 8 * k
+    c = 8 * (n + k)
+    q0 = wp.normalize(wp.quat(packed[o + 3], packed[o + 4], packed[o + 5], packed[o + 6]))
+    q1 = wp.normalize(wp.quat(packed[c + 3], packed[c + 4], packed[c + 5], packed[c + 6]))
+    if wp.dot(q0, q1) < 0.0:
+        q1 = -q1
+    p0 = wp.vec3(packed[o], packed[o + 1], packed[o + 2])
+    p1 = wp.vec3(packed[c], packed[c + 1], packed[c + 2])
+    s0 = packed[o + 7]
+    s1 = packed[c + 7]
+    position0[k] = p0
+    rotation0[k] = q0
+    scale0[k] = s0
+    position1[k] = p1
+    rotation1[k] = q1
+    scale1[k] = s1
+    motion[k] = 0.0
+    lo = local_lower[k]
+    hi = local_upper[k]
+    pad = thickness[k]
+    depth_reach[k] = wp.length(hi - lo) * s1 + 2.0 * pad
+    radius = wp.vec3(wp.max(s0, s1) * (wp.length(0.5 * (lo + hi)) + 0.5 * wp.length(hi - lo)) + pad)
+    swept_lower[k] = wp.min(p0, p1) - radius
+    swept_upper[k] = wp.max(p0, p1) + radius
+    box_lo = wp.vec3(1.0e30)
+    box_hi = wp.vec3(-1.0e30)
+    pose = Pose()
+    pose.position = p1
+    pose.rotation = q1
+    pose.scale = s1
+    for j in range(8):
+        corner = wp.vec3(lo[0], lo[1], lo[2])
+        if (j & 1) != 0:
+            corner[0] = hi[0]
+        if (j & 2) != 0:
+            corner[1] = hi[1]
+        if (j & 4) != 0:
+            corner[2] = hi[2]
+        w = to_world(pose, corner)
+        box_lo = wp.min(box_lo, w)
+        box_hi = wp.max(box_hi, w)
+    lower[k] = box_lo - wp.vec3(pad)
+    upper[k] = box_hi + wp.vec3(pad)
+
+
+@wp.kernel
+def history_reset(side: wp.array(dtype=wp.int32), face: wp.array(dtype=wp.int32)):
+    """Forget every vertex's collider history (a first frame: nothing is known yet)."""
+    i = wp.tid()
+    side[i] = 0
+    face[i] = -1
 
 
 @wp.kernel
@@ -821,6 +1157,9 @@ def pass1_substep(
     cache_collider: wp.array(dtype=wp.int32),
     cache_face: wp.array(dtype=wp.int32),
     queries: wp.array(dtype=wp.int32),
+    history_side: wp.array(dtype=wp.int32),
+    history_face: wp.array(dtype=wp.int32),
+    history_normal: wp.array(dtype=wp.vec3),
 ):
     """One pass-1 substep for a listed vertex: step ``step_fraction`` of the way from its current
     position to its target, against the colliders at frame parameter s = slot / slots, with friction."""
@@ -835,7 +1174,8 @@ def pass1_substep(
         positions[i] = y
         return
     p, resolved, pinched, remaining, nq, collider, face = resolve_step(
-        meshes, capsules, x, y, s, displacement_scale, deep, 1, 1, slot, cache_collider[i], cache_face[i]
+        meshes, capsules, x, y, s, displacement_scale, deep, 1, 1, slot, cache_collider[i], cache_face[i],
+        i * (meshes.count + capsules.count), history_side, history_face, history_normal,
     )
     positions[i] = y + w * (p - y)
     penetration[i] = w * remaining
@@ -860,6 +1200,9 @@ def pass2_resolve(
     cache_collider: wp.array(dtype=wp.int32),
     cache_face: wp.array(dtype=wp.int32),
     queries: wp.array(dtype=wp.int32),
+    history_side: wp.array(dtype=wp.int32),
+    history_face: wp.array(dtype=wp.int32),
+    history_normal: wp.array(dtype=wp.vec3),
 ):
     """Pass 2: the move of one solver iteration, x_prev -> x_next, against the colliders at the
     current frame; x_next is resolved hard, in place.  Vertices that touch nothing are not written."""
@@ -873,7 +1216,8 @@ def pass2_resolve(
     p0 = wp.vec3(float(v[0]), float(v[1]), float(v[2]))
     x = wp.vec3(float(u[0]), float(u[1]), float(u[2]))
     p, resolved, pinched, remaining, nq, collider, face = resolve_step(
-        meshes, capsules, x, p0, 1.0, 0.0, 0, 0, 0, meshes.slots, cache_collider[i], cache_face[i]
+        meshes, capsules, x, p0, 1.0, 0.0, 0, 0, 0, meshes.slots, cache_collider[i], cache_face[i],
+        i * (meshes.count + capsules.count), history_side, history_face, history_normal,
     )
     penetration[i] = w * remaining
     if nq > 0:

@@ -71,7 +71,13 @@ class MeshCollider:
     """A triangle-mesh collider, closed or open.
 
     triangles: (T, 3) vertex indices.
-    points: (M, 3) world-space points (a static collider) or a callable ``time -> (M, 3)``.
+    points: (M, 3) world-space points (a static collider) or a callable ``time -> (M, 3)``; with a
+        ``transform``, points in the collider's own frame.
+    transform: None, or a 4x4 matrix or callable ``time -> 4x4`` in USD's row-vector convention
+        (world = [local, 1] @ matrix) taking the points to world space.  With static points and a
+        transform that is a similarity at every time (rotation, translation, uniform scale), the
+        collider is *rigid*: its BVH is built once in its own frame and never refitted, and every
+        vertex step is tested in that frame, exactly for the interpolated motion however fast.
     thickness: contact offset; default ``0.01 x`` the bounding-box diagonal at ``reference_time``.
     friction_static, friction_kinetic: Coulomb coefficients (default 0: frictionless sliding).
 
@@ -90,12 +96,23 @@ class MeshCollider:
         friction_kinetic: float = 0.0,
         name: str = "mesh",
         reference_time: float = 0.0,
+        transform=None,
     ):
         self.name = name
         tris = np.asarray(triangles)
         if tris.ndim != 2 or tris.shape[1] != 3 or len(tris) == 0 or not np.issubdtype(tris.dtype, np.integer):
             raise ValueError(f"collider {name}: triangles must be a non-empty (T, 3) integer array, got {tris.shape}")
-        self._points = _source(points)
+        self.rigid = transform is not None and not callable(points)
+        self._transform = None if transform is None else _source(transform)
+        self.local_points = None
+        if self.rigid:
+            self.local_points = _finite(np.asarray(points, dtype=np.float64), name, "points", reference_time)
+            self._points = self._rigid_points
+        elif transform is not None:
+            local_at = _source(points)
+            self._points = lambda time: _apply_row_matrix(np.asarray(local_at(time), np.float64), self.matrix_at(time))
+        else:
+            self._points = _source(points)
         self.num_points = -1
         reference = self.points_at(reference_time)
         self.num_points = len(reference)
@@ -118,6 +135,72 @@ class MeshCollider:
                 f"expected ({self.num_points if self.num_points >= 0 else 'M'}, 3)"
             )
         return check_finite_points(pts, f"collider {self.name}: points at time {time}")
+
+    def matrix_at(self, time) -> np.ndarray:
+        """The transform at ``time`` (4x4, row-vector convention)."""
+        m = np.asarray(self._transform(time), dtype=np.float64)
+        if m.shape != (4, 4):
+            raise ValueError(f"collider {self.name}: transform at time {time} has shape {m.shape}, expected (4, 4)")
+        return _finite(m, self.name, "transform", time)
+
+    def pose_at(self, time) -> tuple[np.ndarray, np.ndarray, float]:
+        """A rigid collider's pose at ``time``: (position, rotation quaternion x y z w, scale)."""
+        return similarity_pose(self.matrix_at(time), self.name, time)
+
+    def _rigid_points(self, time) -> np.ndarray:
+        position, quaternion, scale = self.pose_at(time)
+        return scale * (self.local_points @ quaternion_matrix(quaternion).T) + position
+
+
+def _apply_row_matrix(points: np.ndarray, matrix: np.ndarray) -> np.ndarray:
+    return points @ matrix[:3, :3] + matrix[3, :3]
+
+
+def quaternion_matrix(q) -> np.ndarray:
+    """The rotation matrix (column-vector convention) of the unit quaternion (x, y, z, w)."""
+    x, y, z, w = q
+    return np.array([
+        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+    ])
+
+
+def is_similarity(linear: np.ndarray) -> bool:
+    """Whether a 3x3 linear map is a rotation times a positive uniform scale."""
+    det = float(np.linalg.det(linear))
+    if not det > 0.0:
+        return False
+    scale2 = det ** (2.0 / 3.0)
+    return bool(np.allclose(linear.T @ linear, scale2 * np.eye(3), rtol=0.0, atol=1e-5 * scale2))
+
+
+def similarity_pose(matrix: np.ndarray, name: str, time) -> tuple[np.ndarray, np.ndarray, float]:
+    """(position, unit quaternion x y z w, scale) of a 4x4 row-vector similarity transform."""
+    linear = matrix[:3, :3].T  # column-vector convention
+    if not is_similarity(linear):
+        raise ValueError(
+            f"collider {name}: transform at time {time} is not a rotation with uniform scale (shear, "
+            "non-uniform scale or a mirror); a rigid collider needs one (give it animated points instead)"
+        )
+    scale = float(np.linalg.det(linear)) ** (1.0 / 3.0)
+    r = linear / scale
+    # Shepperd's method: the largest of the four squared components first, for accuracy.
+    trace = np.trace(r)
+    candidates = [trace, r[0, 0], r[1, 1], r[2, 2]]
+    k = int(np.argmax(candidates))
+    if k == 0:
+        w = 0.5 * math.sqrt(1.0 + trace)
+        q = [(r[2, 1] - r[1, 2]) / (4 * w), (r[0, 2] - r[2, 0]) / (4 * w), (r[1, 0] - r[0, 1]) / (4 * w), w]
+    else:
+        i, j, m = k - 1, k % 3, (k + 1) % 3
+        v = 0.5 * math.sqrt(max(1.0 + r[i, i] - r[j, j] - r[m, m], 0.0))
+        q = [0.0, 0.0, 0.0, (r[m, j] - r[j, m]) / (4 * v)]
+        q[i] = v
+        q[j] = (r[j, i] + r[i, j]) / (4 * v)
+        q[m] = (r[m, i] + r[i, m]) / (4 * v)
+    q = np.asarray(q) / np.linalg.norm(q)
+    return matrix[3, :3].copy(), q, scale
 
 
 class CapsuleCollider:

@@ -77,9 +77,10 @@ class _MeshPoses:
 class CollisionModel:
     """Static collider data on the device: triangle BVHs (``wp.Mesh``) and settings.
 
-    Each mesh collider has a BVH built once at its reference pose; per frame only its points are
-    rewritten and the BVH refitted (the tree topology never changes).  A collider that moves gets a
-    second BVH on its first move, holding the pose at the start of each pass-1 substep."""
+    A rigid mesh collider (moved by its transform) has one BVH of its local points, built once and
+    never refitted.  Any other mesh collider has a BVH built once at its reference pose; per frame
+    only its points are rewritten and the BVH refitted (the tree topology never changes), and one
+    that moves gets a second BVH on its first move, for the pose at the start of each pass-1 substep."""
 
     def __init__(self, colliders: Sequence[Collider], device):
         self.device = wp.get_device(device)
@@ -94,6 +95,10 @@ class CollisionModel:
         self.displacement = [wp.zeros(c.num_points, dtype=wp.vec3, device=self.device) for c in self.meshes]
         self.bvh = [self._build(k) for k in range(len(self.meshes))]
         self.bvh_start: list[wp.Mesh | None] = [None] * len(self.meshes)
+        self.rigid = [c.rigid for c in self.meshes]
+        local = [c.local_points if c.rigid else c.reference_points for c in self.meshes]
+        self.local_lower = vec3_array([p.min(axis=0) for p in local], self.device)
+        self.local_upper = vec3_array([p.max(axis=0) for p in local], self.device)
         # Edges to test for convexity per pose; None for meshes that cannot be convex.
         self.convexity_edges = [
             None if c.convexity_edges is None else wp.array(c.convexity_edges, dtype=wp.vec4i, device=self.device)
@@ -101,7 +106,8 @@ class CollisionModel:
         ]
 
     def _build(self, k: int) -> wp.Mesh:
-        points = vec3_array(self.meshes[k].reference_points, self.device)
+        collider = self.meshes[k]
+        points = vec3_array(collider.local_points if collider.rigid else collider.reference_points, self.device)
         return wp.Mesh(points=points, indices=self._indices[k], velocities=self.displacement[k])
 
     def start_bvh(self, k: int) -> wp.Mesh:
@@ -139,10 +145,17 @@ class CollisionState:
         self.mesh_bounds = [wp.zeros(nm, dtype=wp.vec3, device=d) for _ in range(4)]  # swept lo/hi, lo/hi
         # Largest concavity per mesh and pose s = j / substeps (see kernels.collision.mesh_concavity).
         self.mesh_concavity = wp.full(max(nm, 1) * (substeps + 1), CONCAVITY_UNKNOWN, dtype=float, device=d)
-        self.capsule_pose = [wp.zeros(nc, dtype=t, device=d) for t in (wp.vec3, wp.vec3, float) * 2]
+        # center, rotation, half length and radius at the previous time, then at the current time
+        self.capsule_pose = [wp.zeros(nc, dtype=t, device=d) for t in (wp.vec3, wp.quat, float, float) * 2]
         self.capsule_bounds = [wp.zeros(nc, dtype=wp.vec3, device=d) for _ in range(4)]
         # a, b, r of every capsule at the previous time, then at the current time (one upload per frame)
         self.capsule_upload = _Upload(wp.zeros(14 * nc, dtype=float, device=d)) if nc else None
+        # Rigid mesh colliders: position, rotation, scale at the previous time, then at the current
+        # time (rows of 8 floats per mesh collider, one upload per frame; rows of the others unused).
+        self.rigid_pose = [wp.zeros(nm, dtype=t, device=d) for t in (wp.vec3, wp.quat, float) * 2]
+        for scale in (self.rigid_pose[2], self.rigid_pose[5]):
+            scale.fill_(1.0)
+        self.rigid_upload = _Upload(wp.zeros(16 * nm, dtype=float, device=d)) if any(model.rigid) else None
 
         n = num_skin_points
         self.positions = wp.zeros(n, dtype=wp.vec3, device=d)
@@ -161,6 +174,13 @@ class CollisionState:
         # stays meaningful across frames; every use re-checks it against the current pose.
         self.cache_collider = wp.full(n, -1, dtype=wp.int32, device=d)
         self.cache_face = wp.full(n, -1, dtype=wp.int32, device=d)
+        # Per vertex and collider (row i * colliders + c): the side it was last on (closed: 1 =
+        # outside, open: +1/-1 the side of the sheet, 0 unknown), the face it was last near, and for
+        # capsules the direction it was on in the capsule's frame.  Kept across frames.
+        rows = n * (nm + nc)
+        self.history_side = wp.zeros(rows, dtype=wp.int32, device=d)
+        self.history_face = wp.full(rows, -1, dtype=wp.int32, device=d)
+        self.history_normal = wp.zeros(rows, dtype=wp.vec3, device=d)
         self.report_counts = wp.zeros(4, dtype=wp.int32, device=d)
         self.report_deepest = wp.zeros(1, dtype=float, device=d)
 
@@ -203,6 +223,8 @@ class CollisionPipeline:
         self._mesh_frame_key: list[tuple | None] = [None] * len(self.model.meshes)
         self._other_ids = [m.id for m in self.model.bvh]  # what state.mesh_other_ids holds
         self._poses: dict[int, tuple] = {}  # capsule index -> (time, pose), reused when time_prev repeats
+        self._rigid_poses: dict[int, tuple] = {}  # rigid mesh index -> (time, pose row), likewise
+        self._measure_rigid_convexity()
         self._weight_is_one = True  # state.weight holds 1 everywhere
         self._pass2_launches: dict = {}  # vec3 dtype -> recorded pass2_resolve launch
         self._time = None
@@ -214,6 +236,7 @@ class CollisionPipeline:
         on the second ones."""
         model, state = self.model, self.state
         views = []
+        rigid = wp.array([int(r) for r in model.rigid], dtype=wp.int32, device=self.device)
         for ids, prev_ids in ((state.mesh_ids, state.mesh_other_ids), (state.mesh_other_ids, state.mesh_ids)):
             meshes = kc.MeshColliders()
             meshes.count = len(model.meshes)
@@ -225,11 +248,15 @@ class CollisionPipeline:
             meshes.swept_lower, meshes.swept_upper, meshes.lower, meshes.upper = state.mesh_bounds
             meshes.concavity = state.mesh_concavity
             meshes.slots = self.substeps
+            meshes.rigid = rigid
+            (meshes.position0, meshes.rotation0, meshes.scale0,
+             meshes.position1, meshes.rotation1, meshes.scale1) = state.rigid_pose
             views.append(meshes)
 
         capsules = kc.CapsuleColliders()
         capsules.count = len(model.capsules)
-        capsules.a0, capsules.b0, capsules.r0, capsules.a1, capsules.b1, capsules.r1 = state.capsule_pose
+        (capsules.center0, capsules.rotation0, capsules.half0, capsules.r0,
+         capsules.center1, capsules.rotation1, capsules.half1, capsules.r1) = state.capsule_pose
         capsules.thickness, capsules.friction_static, capsules.friction_kinetic = model.settings_arrays(model.capsules)
         capsules.swept_lower, capsules.swept_upper, capsules.lower, capsules.upper = state.capsule_bounds
         return views, capsules
@@ -255,11 +282,6 @@ class CollisionPipeline:
         mesh.refit()
         self._bvh_pose[id(mesh)] = tag
 
-    def _pose_for_pass2(self) -> None:
-        """Every main BVH at the current pose (a no-op after pass 1, which ends there)."""
-        for k, bvh in enumerate(self.model.bvh):
-            self._pose_bvh(bvh, k, 1.0)
-
     # -- per frame --------------------------------------------------------------------------------
 
     def _capsule_pose(self, index: int, collider, time):
@@ -276,7 +298,11 @@ class CollisionPipeline:
         state, model, dev = self.state, self.model, self.device
         new_version = lambda: next(self._versions)  # noqa: E731
         other_ids = list(self._other_ids)
+        if state.rigid_upload is not None:
+            self._upload_rigid_poses(time_prev, time)
         for k, collider in enumerate(model.meshes):
+            if collider.rigid:
+                continue
             poses = state.mesh_poses[k]
             current = poses.load(collider, time, None, new_version)
             previous = current if time_prev is None else poses.load(collider, time_prev, current, new_version)
@@ -289,9 +315,10 @@ class CollisionPipeline:
             if key != self._mesh_frame_key[k]:
                 self._mesh_frame_key[k] = key
                 self._measure_mesh(k)
-            if not (moving and time_prev is not None):
-                # Pass 1 of a moving collider poses its BVHs itself and ends at the current pose.
-                self._pose_bvh(model.bvh[k], k, 1.0)
+            # The main BVH holds the current pose before any pass: pass 2 may run without pass 1,
+            # and its launch (inside a captured graph) must find nothing to pose.  Pass 1 alternates
+            # it with the second BVH and ends with it at the current pose again.
+            self._pose_bvh(model.bvh[k], k, 1.0)
         if other_ids != self._other_ids:
             state.mesh_other_ids_upload.host[:] = other_ids
             state.mesh_other_ids_upload.send()
@@ -314,6 +341,45 @@ class CollisionPipeline:
                   outputs=[state.flags, state.penetration, state.queries, state.candidate_count], device=dev)
         self._time = time
         self._frame_started = True
+
+    def _upload_rigid_poses(self, time_prev, time) -> None:
+        """Both poses of every rigid mesh collider in one upload; bounds on the device."""
+        state, model = self.state, self.model
+        rows = state.rigid_upload.host.reshape(2, len(model.meshes), 8)
+        for k, collider in enumerate(model.meshes):
+            if not collider.rigid:
+                continue
+            for j, t in enumerate((time if time_prev is None else time_prev, time)):
+                position, quaternion, scale = self._rigid_pose(k, collider, t)
+                rows[j, k, :3], rows[j, k, 3:7], rows[j, k, 7] = position, quaternion, scale
+        self._rigid_poses = {k: (time, tuple(rows[1, k])) for k, c in enumerate(model.meshes) if c.rigid}
+        state.rigid_upload.send()
+        views = self._mesh_views[0]
+        wp.launch(kc.rigid_mesh_frame, dim=len(model.meshes),
+                  inputs=[state.rigid_upload.target, views.rigid, model.local_lower, model.local_upper, views.thickness],
+                  outputs=[*state.rigid_pose, state.mesh_motion, state.mesh_depth_reach, *state.mesh_bounds],
+                  device=self.device)
+
+    def _rigid_pose(self, k: int, collider, time):
+        cached = self._rigid_poses.get(k)
+        if cached is not None and cached[0] == time:
+            row = np.asarray(cached[1])
+            return row[:3], row[3:7], row[7]
+        return collider.pose_at(time)
+
+    def _measure_rigid_convexity(self) -> None:
+        """A rigid mesh collider's convexity does not change: measured once, in its own frame, for
+        every pose slot."""
+        state, model = self.state, self.model
+        for k, collider in enumerate(model.meshes):
+            edges = model.convexity_edges[k]
+            if not collider.rigid or edges is None:
+                continue
+            local = model.bvh[k].points
+            wp.launch(kc.mesh_frame_reset, dim=1, inputs=[k, self.substeps, -CONCAVITY_UNKNOWN],
+                      outputs=[state.mesh_motion, *state.mesh_bounds, state.mesh_concavity], device=self.device)
+            wp.launch(kc.mesh_concavity, dim=len(edges), inputs=[local, local, edges, self.substeps, k],
+                      outputs=[state.mesh_concavity], device=self.device)
 
     def _measure_mesh(self, k: int) -> None:
         """Frame data of mesh collider k on the device: the points' displacement, the largest one
@@ -402,11 +468,12 @@ class CollisionPipeline:
             outputs=[state.positions, state.candidates, state.candidate_count],
             device=dev,
         )
+        if not has_previous:
+            wp.launch(kc.history_reset, dim=len(state.history_side), inputs=[],
+                      outputs=[state.history_side, state.history_face], device=dev)
         substeps = self.substeps if has_previous else 1
         displacement_scale = 1.0 / substeps if has_previous else 0.0
         moving = [k for k, m in enumerate(state.mesh_moving) if m] if has_previous else []
-        if not has_previous:
-            self._pose_for_pass2()
         for k in range(1, substeps + 1):
             s = k / substeps if has_previous else 1.0
             # Alternate the two BVHs of a moving mesh so that the step ends on the main one at s = 1.
@@ -424,7 +491,7 @@ class CollisionPipeline:
                     int(not has_previous), self._mesh_views[view], self._capsules,
                 ],
                 outputs=[state.positions, state.flags, state.penetration, state.cache_collider, state.cache_face,
-                         state.queries],
+                         state.queries, state.history_side, state.history_face, state.history_normal],
                 device=dev,
             )
         return state.positions
@@ -439,7 +506,6 @@ class CollisionPipeline:
                 f"resolve_iterate: expected two arrays of {self.num_skin_points} vec3 of one dtype, "
                 f"got {x_prev.shape} {x_prev.dtype} and {x_next.shape} {x_next.dtype}"
             )
-        self._pose_for_pass2()  # no-op unless pass 1 was skipped on a frame the colliders moved
         launch = self._pass2_launches.get(x_prev.dtype)
         if launch is None:
             state = self.state
@@ -448,7 +514,8 @@ class CollisionPipeline:
                 kernel,
                 dim=self.num_skin_points,
                 inputs=[x_prev, x_next, state.weight, self._mesh_views[0], self._capsules],
-                outputs=[state.flags, state.penetration, state.cache_collider, state.cache_face, state.queries],
+                outputs=[state.flags, state.penetration, state.cache_collider, state.cache_face, state.queries,
+                         state.history_side, state.history_face, state.history_normal],
                 device=self.device,
                 record_cmd=True,
             )
