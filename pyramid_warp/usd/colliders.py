@@ -16,6 +16,7 @@ import numpy as np
 from ..collision.colliders import (
     CapsuleCollider,
     MeshCollider,
+    is_similarity,
 )
 from ..core.topology import triangulate
 from .reader import (
@@ -60,6 +61,37 @@ def _uniform_scale(matrix: np.ndarray, path, time) -> float:
     return math.sqrt(scale2)
 
 
+def _rigid_collider(prim, triangles, local_points, reference_time, settings: dict,
+                    frame: SolveFrame) -> MeshCollider | None:
+    """A rigid MeshCollider for fixed local points, or None when the prim's transform (into the
+    solve frame) is not a similarity of its reference transform at some frame of the stage (then it
+    moves by its points).  The reference transform's linear part (which may scale non-uniformly) is
+    baked into the points."""
+    from pxr import UsdGeom
+
+    stage = prim.GetStage()
+    xformable = UsdGeom.Xformable(prim)
+    linear = _world_matrix(xformable, reference_time, frame)[:3, :3]
+    if abs(np.linalg.det(linear)) <= 1e-300:
+        return None
+    to_reference = np.linalg.inv(linear)
+    if stage.HasAuthoredTimeCodeRange():
+        frames = np.arange(math.floor(stage.GetStartTimeCode()), math.ceil(stage.GetEndTimeCode()) + 1.0)
+    else:
+        frames = np.array([reference_time])
+    for time in frames:
+        if not is_similarity((to_reference @ _world_matrix(xformable, float(time), frame)[:3, :3]).T):
+            return None
+
+    def transform(time):
+        matrix = _world_matrix(xformable, time, frame).copy()
+        matrix[:3, :3] = to_reference @ matrix[:3, :3]
+        return matrix
+
+    return MeshCollider(triangles, np.asarray(local_points, np.float64) @ linear, transform=transform,
+                        name=str(prim.GetPath()), reference_time=reference_time, **settings)
+
+
 def _usd_mesh_collider(prim, reference_time, settings: dict, frame: SolveFrame, skel_binding=None,
                        device="cpu") -> MeshCollider:
     from pxr import UsdGeom, Vt
@@ -83,6 +115,11 @@ def _usd_mesh_collider(prim, reference_time, settings: dict, frame: SolveFrame, 
     if len(triangles) == 0:
         raise ValueError(f"collider {path}: mesh has no faces with 3 or more vertices")
     topology_varies = counts_attr.ValueMightBeTimeVarying() or indices_attr.ValueMightBeTimeVarying()
+    if skel_binding is None and not (topology_varies or points_attr.ValueMightBeTimeVarying()):
+        rigid = _rigid_collider(prim, triangles, np.asarray(reference_points, np.float64), reference_time, settings,
+                                frame)
+        if rigid is not None:
+            return rigid
     xformable = UsdGeom.Xformable(prim)
     skinned = None
     if skel_binding is not None:
@@ -120,6 +157,12 @@ def _usd_cube_collider(prim, reference_time, settings: dict, frame: SolveFrame) 
     corners = np.array([[x, y, z] for x in (-0.5, 0.5) for y in (-0.5, 0.5) for z in (-0.5, 0.5)])
     quads = [(0, 1, 3, 2), (4, 6, 7, 5), (0, 4, 5, 1), (2, 3, 7, 6), (0, 2, 6, 4), (1, 5, 7, 3)]
     triangles = triangulate([4] * 6, np.ravel(quads))
+    size_attr = cube.GetSizeAttr()
+    if not size_attr.ValueMightBeTimeVarying():
+        rigid = _rigid_collider(prim, triangles, corners * float(size_attr.Get(reference_time)), reference_time,
+                                settings, frame)
+        if rigid is not None:
+            return rigid
     xformable = UsdGeom.Xformable(prim)
 
     def points_at(time):
