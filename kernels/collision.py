@@ -25,6 +25,12 @@ MAX_ROUNDS = wp.constant(8)
 #: Averaged-projection iterations that place a pinched vertex between the colliders that squeeze it.
 SOFT_ITERATIONS = wp.constant(8)
 
+#: A step starting within this many thicknesses of the surface is already in contact: its friction
+#: anchor is its start.  (Static friction leaves a vertex on the contact's tangent plane, which over
+#: a curved surface lies a little outside the thickness layer; without the slack the next step
+#: would approach anew and the vertex would creep over the surface by a fraction of each step.)
+ANCHOR_SLACK = wp.constant(1.5)
+
 FLAG_PASS1 = wp.constant(1)
 FLAG_PASS2 = wp.constant(2)
 FLAG_PINCHED = wp.constant(4)
@@ -291,12 +297,27 @@ def capsule_entry(o: wp.vec3, seg: wp.vec3, a: wp.vec3, b: wp.vec3, radius: floa
 @wp.func
 def entry_point(start: wp.vec3, seg: wp.vec3, t_hit: float, n: wp.vec3, thickness: float):
     """Where the segment start + t seg, hitting a surface with normal n at t_hit, entered the
-    thickness layer in front of it (start itself when it began inside the layer)."""
+    thickness layer in front of it (start itself when it began within ANCHOR_SLACK of it)."""
     approach = -wp.dot(seg, n)
     t = t_hit
     if approach > 0.0:
-        t = wp.max(t_hit - thickness / approach, 0.0)
+        t = t_hit - thickness / approach
+        if t_hit * approach <= ANCHOR_SLACK * thickness:
+            t = 0.0
+        t = wp.max(t, 0.0)
     return start + t * seg
+
+
+@wp.func
+def layer_entry(start: wp.vec3, seg: wp.vec3, surface: wp.vec3, n: wp.vec3, thickness: float):
+    """Where the step start + t seg, ending inside the thickness layer over the surface point
+    ``surface`` (normal n), crossed into it (start itself when it began within ANCHOR_SLACK of the
+    surface): the friction anchor, so that it does not depend on how the motion is cut into steps."""
+    above = wp.dot(start - surface, n) - thickness
+    approach = -wp.dot(seg, n)
+    if above <= (ANCHOR_SLACK - 1.0) * thickness or approach <= 0.0:
+        return start
+    return start + wp.min(above / approach, 1.0) * seg
 
 
 @wp.func
@@ -439,7 +460,7 @@ def mesh_contact(
             n = -n
     if flip:
         sign = history_side
-    return contact_at(closest + thickness * n, n, start, queries, query.face, sign)
+    return contact_at(closest + thickness * n, n, layer_entry(start, seg, closest, n, thickness), queries, query.face, sign)
 
 
 @wp.func
@@ -588,7 +609,8 @@ def capsule_contact(half: float, radius: float, thickness: float, x: wp.vec3, p:
             n = wp.normalize(back)
         else:
             n = any_perpendicular(b - a)
-    return contact_at(axis_point + offset_radius * n, n, start, 0, -1, 1)
+    return contact_at(axis_point + offset_radius * n, n, layer_entry(start, p - start, axis_point + radius * n, n, thickness),
+                      0, -1, 1)
 
 
 @wp.func

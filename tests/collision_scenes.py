@@ -53,3 +53,44 @@ def capsule_depth(points, a, b, radius):
     ab = b - a
     t = np.clip(((points - a) @ ab) / max(ab @ ab, 1e-300), 0.0, 1.0)
     return radius - np.linalg.norm(points - (a + t[:, None] * ab), axis=1)
+
+
+def closed_body(radius=1.5, subdivisions=2):
+    """A closed skin (an icosphere): (points, counts, indices)."""
+    vertices, faces = icosphere(radius, subdivisions)
+    return vertices, np.full(len(faces), 3), faces.ravel()
+
+
+def translation(offset):
+    """A 4x4 row-vector (USD) transform moving by ``offset``."""
+    m = np.eye(4)
+    m[3, :3] = offset
+    return m
+
+
+def rotation_z_matrix(angle, offset=(0.0, 0.0, 0.0)):
+    """A 4x4 row-vector (USD) transform rotating about z by ``angle``, then moving by ``offset``."""
+    c, s = np.cos(angle), np.sin(angle)
+    m = np.eye(4)
+    m[:3, :3] = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]).T
+    m[3, :3] = offset
+    return m
+
+
+def first_entry(points, direction, depth, length, steps=1000, margin=1e-6):
+    """Where each point's line ``point - s * direction`` (s in [0, length]) first enters the shape
+    with signed ``depth`` (positive inside) by more than ``margin``, found by sampling and
+    bisection, or NaN where it never does (or starts inside)."""
+    s = np.linspace(0.0, length, steps)
+    samples = points[:, None, :] - s[None, :, None] * direction[None, None, :]
+    inside = (depth(samples.reshape(-1, 3)) > margin).reshape(len(points), steps)
+    first = np.argmax(inside, axis=1)
+    found = inside.any(axis=1) & (first > 0)
+    lo, hi = s[np.maximum(first - 1, 0)], s[first]
+    for _ in range(40):
+        mid = 0.5 * (lo + hi)
+        into = depth(points - mid[:, None] * direction[None, :]) > margin
+        lo, hi = np.where(into, lo, mid), np.where(into, mid, hi)
+    entry = points - hi[:, None] * direction[None, :]
+    entry[~found] = np.nan
+    return entry

@@ -310,8 +310,9 @@ class CollisionPipeline:
             key = (poses.versions[previous], poses.versions[current])
             moving = key[0] != key[1]
             state.mesh_moving[k] = moving
-            if moving:
-                other_ids[k] = model.start_bvh(k).id
+            # The second BVH only while moving: a still collider's substeps all query the main one
+            # (the second still holds a pose of the last frame it moved in).
+            other_ids[k] = model.start_bvh(k).id if moving else model.bvh[k].id
             if key != self._mesh_frame_key[k]:
                 self._mesh_frame_key[k] = key
                 self._measure_mesh(k)
