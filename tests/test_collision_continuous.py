@@ -87,8 +87,9 @@ def test_collider_crossing_within_a_frame_keeps_every_met_vertex_ahead(kind, ski
     results, reports = run(CollisionPipeline([collider], len(skin), substeps=substeps), skin, FRAMES)
 
     # In the collider's frame each vertex moves along -d; where that line first enters the
-    # collider is where it is met (NaN: never met).
-    entry = first_entry(skin - center(0), d, lambda p: depth(p + center(1), 1), TRAVEL)
+    # collider is where it is met (NaN: never met, or only grazed: its path passes less than a
+    # thickness deep, where a vertex may legitimately slide off the collider's side).
+    entry = first_entry(skin - center(0), d, lambda p: depth(p + center(1), 1), TRAVEL, margin=THICKNESS)
     met = ~np.isnan(entry[:, 0])
     lateral = lambda v: v - np.outer(v @ d, d)  # noqa: E731
     # (the point where the path enters the thickness layer lies off the entry point by up to
