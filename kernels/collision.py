@@ -22,6 +22,8 @@ import warp as wp
 #: Sequential resolution rounds over all colliders per vertex and step (concave corners and several
 #: colliders need more than one); a vertex still being moved after the last round is pinched.
 MAX_ROUNDS = wp.constant(8)
+#: Conservative-advancement iterations of the additive CCD per vertex-triangle pair.
+CCD_ITERATIONS = wp.constant(32)
 #: Averaged-projection iterations that place a pinched vertex between the colliders that squeeze it.
 SOFT_ITERATIONS = wp.constant(8)
 
@@ -336,6 +338,163 @@ def closest_on_segment(a: wp.vec3, b: wp.vec3, p: wp.vec3):
 
 
 @wp.func
+def closest_on_triangle(p: wp.vec3, a: wp.vec3, b: wp.vec3, c: wp.vec3):
+    """Barycentric weights (wa, wb, wc) of the point of triangle a, b, c closest to p (Ericson,
+    Real-Time Collision Detection, 5.1.5); degenerate triangles give a point of an edge."""
+    ab = b - a
+    ac = c - a
+    ap = p - a
+    d1 = wp.dot(ab, ap)
+    d2 = wp.dot(ac, ap)
+    if d1 <= 0.0 and d2 <= 0.0:
+        return wp.vec3(1.0, 0.0, 0.0)
+    bp = p - b
+    d3 = wp.dot(ab, bp)
+    d4 = wp.dot(ac, bp)
+    if d3 >= 0.0 and d4 <= d3:
+        return wp.vec3(0.0, 1.0, 0.0)
+    vc = d1 * d4 - d3 * d2
+    if vc <= 0.0 and d1 >= 0.0 and d3 <= 0.0:
+        t = d1 / (d1 - d3)
+        return wp.vec3(1.0 - t, t, 0.0)
+    cp = p - c
+    d5 = wp.dot(ab, cp)
+    d6 = wp.dot(ac, cp)
+    if d6 >= 0.0 and d5 <= d6:
+        return wp.vec3(0.0, 0.0, 1.0)
+    vb = d5 * d2 - d1 * d6
+    if vb <= 0.0 and d2 >= 0.0 and d6 <= 0.0:
+        t = d2 / (d2 - d6)
+        return wp.vec3(1.0 - t, 0.0, t)
+    va = d3 * d6 - d5 * d4
+    if va <= 0.0 and (d4 - d3) >= 0.0 and (d5 - d6) >= 0.0:
+        t = (d4 - d3) / ((d4 - d3) + (d5 - d6))
+        return wp.vec3(0.0, 1.0 - t, t)
+    denom = va + vb + vc
+    if denom <= 0.0:
+        return wp.vec3(1.0, 0.0, 0.0)
+    v = vb / denom
+    w = vc / denom
+    return wp.vec3(1.0 - v - w, v, w)
+
+
+@wp.func
+def triangle_distance(p: wp.vec3, a: wp.vec3, b: wp.vec3, c: wp.vec3):
+    w = closest_on_triangle(p, a, b, c)
+    return wp.length(p - (w[0] * a + w[1] * b + w[2] * c))
+
+
+@wp.func
+def additive_ccd(
+    p0: wp.vec3, a0: wp.vec3, b0: wp.vec3, c0: wp.vec3, dp: wp.vec3, da: wp.vec3, db: wp.vec3, dc: wp.vec3,
+    thickness: float,
+):
+    """Earliest time in [0, 1] at which the point p0 + t dp comes within ``thickness`` of the
+    triangle a0 + t da, b0 + t db, c0 + t dc, or -1 (additive CCD, Li, Kaufman and Jiang 2021,
+    Algorithm 1: conservative advancement by a lower bound of the time to close the gap, which
+    stops with a small part of the gap left, so the reported time never passes the contact)."""
+    mean = 0.25 * (dp + da + db + dc)
+    dp = dp - mean
+    da = da - mean
+    db = db - mean
+    dc = dc - mean
+    reach = wp.length(dp) + wp.max(wp.length(da), wp.max(wp.length(db), wp.length(dc)))
+    d = triangle_distance(p0, a0, b0, c0)
+    if d <= thickness:
+        return 0.0
+    if reach <= 0.0:
+        return -1.0
+    # (the paper leaves 10 % of the initial gap, enough for a step-size bound; a contact point needs
+    # the time to within a small fraction of the thickness, which costs a few more iterations)
+    gap_left = wp.min(0.1 * (d * d - thickness * thickness) / (d + thickness), 0.05 * thickness)
+    t = float(0.0)
+    step = 0.9 * (d * d - thickness * thickness) / ((d + thickness) * reach)
+    for k in range(CCD_ITERATIONS):
+        u = t + step
+        d = triangle_distance(p0 + u * dp, a0 + u * da, b0 + u * db, c0 + u * dc)
+        if t > 0.0 and (d * d - thickness * thickness) / (d + thickness) < gap_left:
+            return t
+        t = u
+        if t > 1.0:
+            return -1.0
+        step = 0.9 * (d * d - thickness * thickness) / ((d + thickness) * reach)
+    return t  # (not converged: contact assumed here, which is conservative)
+
+
+@wp.func
+def face_points(mesh: wp.uint64, face: int):
+    m = wp.mesh_get(mesh)
+    return m.points[m.indices[3 * face]], m.points[m.indices[3 * face + 1]], m.points[m.indices[3 * face + 2]]
+
+
+@wp.func
+def moving_mesh_crossing(mesh: wp.uint64, mesh_prev: wp.uint64, closed: int, thickness: float, motion: float,
+                         x: wp.vec3, p: wp.vec3, history_side: int):
+    """Continuous collision of the vertex step x -> p with the triangles of a mesh moving linearly
+    from ``mesh_prev`` (the step's start pose) to ``mesh`` (its end pose), by at most ``motion``.
+
+    Broad phase: the faces whose end-pose bounds meet the step's box grown by the motion and the
+    thickness (a face that comes within the thickness of the vertex during the step does).  Narrow
+    phase: additive CCD per face.  The earliest contact that needs a correction wins: the end goes
+    onto that face's offset plane at the end pose, on the side the vertex touched it from, and the
+    anchor is the touched point carried to the end pose.  An open collider's vertex with a history
+    keeps its side of the sheet (near a sheet's border the touched side is ill-defined).  Returns a
+    Contact (hit 0: none)."""
+    lo = wp.min(x, p) - wp.vec3(motion + thickness)
+    hi = wp.max(x, p) + wp.vec3(motion + thickness)
+    query = wp.mesh_query_aabb(mesh, lo, hi)
+    face = int(0)
+    best = no_contact(x, p, 1, -1)
+    best_t = float(2.0)
+    best_closing = float(0.0)
+    while wp.mesh_query_aabb_next(query, face):
+        a1, b1, c1 = face_points(mesh, face)
+        a0, b0, c0 = face_points(mesh_prev, face)
+        t = additive_ccd(x, a0, b0, c0, p - x, a1 - a0, b1 - b0, c1 - c0, thickness)
+        if t < 0.0 or t > best_t:
+            continue
+        at = x + t * (p - x)
+        ta = a0 + t * (a1 - a0)
+        tb = b0 + t * (b1 - b0)
+        tc = c0 + t * (c1 - c0)
+        w = closest_on_triangle(at, ta, tb, tc)
+        normal_t = wp.cross(tb - ta, tc - ta)
+        normal = wp.cross(b1 - a1, c1 - a1)
+        if wp.length(normal) <= 0.0 or wp.length(normal_t) <= 0.0:
+            continue
+        normal = wp.normalize(normal)
+        side = int(1)
+        if wp.dot(at - (w[0] * ta + w[1] * tb + w[2] * tc), normal_t) < 0.0:
+            side = -1
+        if closed == 0 and history_side != 0:
+            side = history_side
+        if side < 0:
+            normal = -normal
+        if closed != 0 and side < 0:
+            continue  # the back of a closed collider's face: leaving it
+        # Of faces touched at the same time (already touching at the start, or at a shared edge),
+        # the one the vertex closes on fastest: the face it is pushed by, not one it slides along.
+        relative = (p - x) - (w[0] * (a1 - a0) + w[1] * (b1 - b0) + w[2] * (c1 - c0))
+        closing = -wp.dot(relative, normal)
+        if t == best_t and closing <= best_closing:
+            continue
+        # At the end pose: behind the face's plane (through it) or within the thickness of the face
+        # itself: onto its offset plane (frictionless, the move keeps its tangential part), which
+        # also clears the face itself; else it was touched in passing and is clear.
+        height = wp.dot(p - a1, normal)
+        if height >= 0.0 and triangle_distance(p, a1, b1, c1) >= thickness:
+            continue
+        q = p + (thickness - height) * normal
+        n = normal
+        # (the touched point, carried with the face to the end pose, in front of it)
+        anchor = w[0] * a1 + w[1] * b1 + w[2] * c1 + thickness * normal
+        best = contact_at(q, n, anchor, 1, face, side)
+        best_t = t
+        best_closing = closing
+    return best
+
+
+@wp.func
 def history_face_push(mesh: wp.uint64, face: int, thickness: float, p: wp.vec3):
     """p taken out along the history face: onto the plane of ``face`` (outward normal) plus the
     thickness.  Returns (1 if p's foot lies on the face, the point, the normal)."""
@@ -359,7 +518,6 @@ def mesh_contact(
     motion: float,
     deep_reach: float,
     face_reach: float,
-    displacement_scale: float,
     x: wp.vec3,
     p: wp.vec3,
     history_side: int,
@@ -381,14 +539,13 @@ def mesh_contact(
     # Nothing farther than this from x can be reached during the step.
     reach = wp.length(p - x) + motion + thickness * 1.001
     start = x
-    if motion > 0.0:
-        # Carry x with the surface point nearest to it at the start of the step (the previous BVH).
-        near = wp.mesh_query_point_no_sign(mesh_prev, x, reach)
-        queries += 1
-        if not near.result:
-            return no_contact(x, p, queries, -1)
-        start = x + wp.mesh_eval_velocity(mesh_prev, near.face, near.u, near.v) * displacement_scale
     known_outside = closed != 0 and history_side > 0 and history_face >= 0
+    if motion > 0.0:
+        # Moving points: vertex-triangle continuous collision against the moving faces.
+        moving = moving_mesh_crossing(mesh, mesh_prev, closed, thickness, motion, x, p, history_side)
+        queries += 1
+        if moving.hit != 0:
+            return moving
 
     # Crossing test, first: a crossing needs no closest point.  A segment ending exactly on a face
     # is not reported at t = 1, hence the slack of half a thickness past the end.  The end goes onto
@@ -398,7 +555,7 @@ def mesh_contact(
     # closest-point query below would find a face.
     seg = p - start
     seg_length = wp.length(seg)
-    if seg_length > 0.0:
+    if seg_length > 0.0 and motion <= 0.0:
         ray = wp.mesh_query_ray(mesh, start, seg, 1.0 + 0.5 * thickness / seg_length)
         queries += 1
         if ray.result:
@@ -498,17 +655,9 @@ def barycentric_inside(a: wp.vec3, b: wp.vec3, c: wp.vec3, z: wp.vec3):
 
 
 @wp.func
-def convex_face_contact(
-    mesh: wp.uint64,
-    mesh_prev: wp.uint64,
-    face: int,
-    thickness: float,
-    motion: float,
-    displacement_scale: float,
-    x: wp.vec3,
-    p: wp.vec3,
-):
-    """``mesh_contact`` for a convex collider from one cached face, without BVH queries.
+def convex_face_contact(mesh: wp.uint64, face: int, thickness: float, x: wp.vec3, p: wp.vec3):
+    """``mesh_contact`` for a convex collider still during the step (in its own frame, or not
+    moving), from one cached face, without BVH queries.
 
     A convex collider lies behind the plane of each of its faces.  So a step that stays in front of
     the face's plane by the thickness touches nothing, and a step whose foot (proximity) or plane
@@ -517,18 +666,6 @@ def convex_face_contact(
     face proves nothing (the caller then queries the BVH)."""
     zero = wp.vec3(0.0)
     start = x
-    if motion > 0.0:
-        reach = wp.length(p - x) + motion + thickness * 1.001
-        a0, n0, b0, c0, ok0 = face_plane(mesh_prev, face)
-        h0 = wp.dot(x - a0, n0)
-        if ok0 == 0 or h0 < 0.0:
-            return 0, p, zero, x, 0
-        if h0 >= reach:
-            return 1, p, zero, x, 0  # the collider is out of reach at the step's start
-        u0, v0, in0 = barycentric_inside(a0, b0, c0, x - h0 * n0)
-        if in0 == 0:
-            return 0, p, zero, x, 0
-        start = x + wp.mesh_eval_velocity(mesh_prev, face, u0, v0) * displacement_scale
     a, n, b, c, ok = face_plane(mesh, face)
     hs = wp.dot(start - a, n)
     if ok == 0 or hs < 0.0:
@@ -550,7 +687,7 @@ def convex_face_contact(
     u, v, inside = barycentric_inside(a, b, c, p - hp * n)
     if inside == 0:
         return 0, p, zero, start, 0
-    return 1, p + (thickness - hp) * n, n, start, 1
+    return 1, p + (thickness - hp) * n, n, layer_entry(start, seg, p - hp * n, n, thickness), 1
 
 
 @wp.func
@@ -725,7 +862,7 @@ def collider_contact(
             face_reach = meshes.depth_reach[c] * inv_scale
         local = mesh_contact(
             meshes.ids[c], meshes.prev_ids[c], meshes.closed[c], meshes.thickness[c] * inv_scale,
-            meshes.motion[c] * displacement_scale, deep_reach, face_reach, displacement_scale,
+            meshes.motion[c] * displacement_scale, deep_reach, face_reach,
             to_local(pose_start, x), to_local(pose_end, p), history_side, history_face,
         )
         return contact_to_world(local, pose_end)
@@ -782,13 +919,15 @@ def resolve_step(
     if convex != 0:
         motion = meshes.motion[only] * displacement_scale
         if motion > 0.0:
-            convex_start = mesh_convex(meshes, only, slot - 1)
+            # One face's plane at both ends of a step proves nothing about a collider that moves
+            # by its points during it: the continuous test decides.
+            convex_start = 0
     if convex_start != 0 and cached_collider == only and cached_face >= 0:
         pose_start = mesh_pose(meshes, only, s - displacement_scale)
         pose_end = mesh_pose(meshes, only, s)
         decided, q, n, anchor, hit = convex_face_contact(
-            meshes.ids[only], meshes.prev_ids[only], cached_face, meshes.thickness[only] / pose_end.scale, motion,
-            displacement_scale, to_local(pose_start, x), to_local(pose_end, p),
+            meshes.ids[only], cached_face, meshes.thickness[only] / pose_end.scale,
+            to_local(pose_start, x), to_local(pose_end, p),
         )
         if decided != 0:
             if hit == 0:
