@@ -5,11 +5,19 @@ to a candidate list through one atomic counter), so the per-vertex results do no
 order in which threads run.
 
 The narrow phase works on one *step* of a vertex: it starts at ``x`` (against the collider's pose
-at the start of the step) and wants to end at ``p`` (against the pose at its end).  Carrying x with
-the displacement of the surface point nearest to it turns the collider's motion into relative
-motion, so one segment test against the end pose catches a collider that sweeps over a still vertex
-as well as a vertex that moves through a still collider.  Pass 2 is the same code with a still
-collider.
+at the start of the step) and wants to end at ``p`` (against the pose at its end), and is
+continuous either way:
+
+- a collider moved by a transform (every capsule and sphere; a rigid mesh) is still in its own
+  frame: x is taken there at the start's pose and p at the end's, and the segment between them is
+  tested against the local shape or BVH, which is exact for the interpolated rigid motion however
+  fast it is (a rigid mesh's BVH is built once and never refitted);
+- a mesh moved by its points is tested vertex against moving triangle (additive CCD with the
+  thickness), with a broad phase over the step's box grown by the points' motion.
+
+Pass 2 is the same code with still colliders.  Each vertex keeps a history per collider (the side
+and face it was last on), so that a step found starting inside, or ending inside, leaves through
+where it came from rather than through the nearest face.
 
 A collider's *thickness* is the contact offset: a resolved vertex ends at least that far outside a
 closed collider, or on the side it came from of an open one.
@@ -49,8 +57,7 @@ class MeshColliders:
     """Triangle-mesh colliders, one entry per collider (device arrays, updated in place per frame).
 
     ``ids`` are the meshes at the end of the current step; ``prev_ids`` the meshes at its start
-    (a second BVH for colliders that move this frame, the same one for the others).  Both carry the
-    points' displacement over the frame as their velocities."""
+    (a second BVH for colliders whose points move this frame, the same one for the others)."""
 
     count: int
     ids: wp.array(dtype=wp.uint64)
@@ -1062,20 +1069,18 @@ def mesh_frame_motion(
     points_prev: wp.array(dtype=wp.vec3),
     points_curr: wp.array(dtype=wp.vec3),
     row: int,
-    displacement: wp.array(dtype=wp.vec3),
     motion: wp.array(dtype=float),
     swept_lower: wp.array(dtype=wp.vec3),
     swept_upper: wp.array(dtype=wp.vec3),
     lower: wp.array(dtype=wp.vec3),
     upper: wp.array(dtype=wp.vec3),
 ):
-    """Per collider point: its displacement over the frame, and the reductions of mesh collider ``row``
-    (largest squared displacement, bounds over both poses and at the current pose; unpadded)."""
+    """Per collider point: the reductions of mesh collider ``row`` (largest squared displacement over
+    the frame, bounds over both poses and at the current pose; unpadded)."""
     i = wp.tid()
     p0 = points_prev[i]
     p1 = points_curr[i]
     step = p1 - p0
-    displacement[i] = step
     wp.atomic_max(motion, row, wp.length_sq(step))
     wp.atomic_min(swept_lower, row, wp.min(p0, p1))
     wp.atomic_max(swept_upper, row, wp.max(p0, p1))

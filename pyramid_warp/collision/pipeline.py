@@ -90,9 +90,6 @@ class CollisionModel:
         if unknown:
             raise TypeError(f"unsupported collider object {unknown[0]!r}; use MeshCollider, SphereCollider or CapsuleCollider")
         self._indices = [wp.array(c.triangles.reshape(-1), dtype=wp.int32, device=self.device) for c in self.meshes]
-        # Points' displacement over the frame, shared by a collider's BVHs (a Mesh built without
-        # velocities cannot get them later).
-        self.displacement = [wp.zeros(c.num_points, dtype=wp.vec3, device=self.device) for c in self.meshes]
         self.bvh = [self._build(k) for k in range(len(self.meshes))]
         self.bvh_start: list[wp.Mesh | None] = [None] * len(self.meshes)
         self.rigid = [c.rigid for c in self.meshes]
@@ -108,7 +105,7 @@ class CollisionModel:
     def _build(self, k: int) -> wp.Mesh:
         collider = self.meshes[k]
         points = vec3_array(collider.local_points if collider.rigid else collider.reference_points, self.device)
-        return wp.Mesh(points=points, indices=self._indices[k], velocities=self.displacement[k])
+        return wp.Mesh(points=points, indices=self._indices[k])
 
     def start_bvh(self, k: int) -> wp.Mesh:
         """The second BVH of mesh collider k, built on first use."""
@@ -383,8 +380,7 @@ class CollisionPipeline:
                       outputs=[state.mesh_concavity], device=self.device)
 
     def _measure_mesh(self, k: int) -> None:
-        """Frame data of mesh collider k on the device: the points' displacement, the largest one
-        (motion), bounds over the frame and at the current pose, and, for a closed one-piece mesh,
+        """Frame data of mesh collider k on the device: the points' largest displacement (motion), bounds over the frame and at the current pose, and, for a closed one-piece mesh,
         its concavity at each substep pose."""
         state, model, dev = self.state, self.model, self.device
         edges = model.convexity_edges[k]
@@ -395,7 +391,7 @@ class CollisionPipeline:
                   outputs=[state.mesh_motion, swept_lower, swept_upper, lower, upper, state.mesh_concavity], device=dev)
         prev, curr = state.mesh_prev[k], state.mesh_curr[k]
         wp.launch(kc.mesh_frame_motion, dim=len(curr), inputs=[prev, curr, k],
-                  outputs=[model.displacement[k], state.mesh_motion, swept_lower, swept_upper, lower, upper], device=dev)
+                  outputs=[state.mesh_motion, swept_lower, swept_upper, lower, upper], device=dev)
         wp.launch(kc.mesh_frame_bounds, dim=1, inputs=[k, self._mesh_views[0].thickness],
                   outputs=[state.mesh_motion, state.mesh_depth_reach, swept_lower, swept_upper, lower, upper], device=dev)
         if edges is not None:
