@@ -2,12 +2,17 @@
 
 A 317 x 317 quad sheet (100,489 vertices) is pushed by a UV sphere of about 100k triangles that
 descends into it; both collision passes run with the Deformer (pass 2 after each of its iterations).
+The sphere is given either as a rigid collider moved by its transform (``--collider transform``:
+its BVH is built once in its own frame and every step is tested there) or as a collider moved by
+its points (``--collider points``: points uploaded and BVHs refitted per substep, vertex-triangle
+continuous collision); the default runs both, one after the other, in one process.
 Prints the device and, per frame (median over the measured frames): begin_frame (pose evaluation,
 upload, BVH refits, convexity), pass 1, pass 2 (the solve with contacts minus the same solve without), the
 solver alone, the collision share of the frame and the BVH queries of both passes, and pass 2 alone
 (``iterations`` resolve_iterate calls on the frame's output, outside the solver).
 
     python benchmarks/bench_collision.py [--device cuda:0] [--frames 6] [--iterations 20] [--substeps 4]
+                                         [--collider both|transform|points]
 
 Host overhead: ``--grid 32`` (1,024 vertices) against the same collider makes the per-vertex work
 small, so what remains of begin_frame and pass 1 is mostly per-collider and per-launch cost.
@@ -40,6 +45,8 @@ def main() -> None:
     parser.add_argument("--substeps", type=int, default=4)
     parser.add_argument("--grid", type=int, default=317, help="sheet resolution (317 -> 100,489 vertices)")
     parser.add_argument("--sphere", type=int, default=158, help="UV sphere count (158 -> 98,592 triangles)")
+    parser.add_argument("--collider", choices=["both", "transform", "points"], default="both",
+                        help="how the sphere moves: by its transform (rigid), by its points, or both runs")
     args = parser.parse_args()
 
     wp.config.quiet = True
@@ -51,11 +58,30 @@ def main() -> None:
     frames = args.frames + 2
     # descends 0.06 per frame, from touching the sheet to 0.06 * frames deep
     center = lambda t: np.array([0.013, -0.021, 0.5 - 0.06 * t])  # noqa: E731
-    collider = MeshCollider(faces, lambda t: vertices + center(t), thickness=0.005, name="/Bench/Ball")
     print(f"device: {wp.get_device(device)} ({wp.get_device(device).name})")
     print(f"skin: {len(points)} vertices; collider: {len(faces)} triangles; "
           f"{args.iterations} iterations, {args.substeps} substeps")
+    kinds = ["transform", "points"] if args.collider == "both" else [args.collider]
+    medians = {}
+    for kind in kinds:
+        if kind == "transform":
+            def transform(t):
+                m = np.eye(4)
+                m[3, :3] = center(t)
+                return m
+            collider = MeshCollider(faces, vertices, transform=transform, thickness=0.005, name="/Bench/Ball")
+        else:
+            collider = MeshCollider(faces, lambda t: vertices + center(t), thickness=0.005, name="/Bench/Ball")
+        print(f"collider moved by its {kind}:")
+        medians[kind] = run(args, device, points, counts, indices, collider, frames)
+    if len(medians) == 2:
+        t, p = medians["transform"], medians["points"]
+        print(f"transform / points: begin_frame {t[0] / p[0]:.2f}, pass 1 {t[1] / p[1]:.2f}, pass 2 {t[2] / p[2]:.2f}, "
+              f"pass 1 + pass 2 {(t[1] + t[2]) / (p[1] + p[2]):.2f}")
 
+
+def run(args, device, points, counts, indices, collider, frames) -> list:
+    """Runs the frames against one collider; prints per frame and the medians, returns the medians."""
     config = pw.SolverConfig(iterations=args.iterations)
     with_contacts = pw.Deformer(points, counts, indices, config=config, device=device)
     without = pw.Deformer(points, counts, indices, config=config, device=device)
@@ -95,6 +121,7 @@ def main() -> None:
     print(f"median per frame: begin_frame {median[0]:.2f} ms, pass 1 {median[1]:.2f} ms, pass 2 {median[2]:.2f} ms, "
           f"solver alone {median[3]:.2f} ms, pass 2 alone {median[10]:.2f} ms; collisions {median[4]:.2f} ms = {100 * median[5]:.1f} % of the frame; "
           f"both passes / solver iterations = {(median[1] + median[2]) / median[3]:.2f}")
+    return median
 
 
 if __name__ == "__main__":

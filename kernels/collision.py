@@ -76,33 +76,13 @@ class MeshColliders:
     # j = 0..slots, row per collider; +inf for meshes that are not one closed component.
     concavity: wp.array(dtype=float)
     slots: int
-    # 1: moved by a similarity transform; ``ids`` then hold the BVH of its local points, never refit,
-    # and a step is tested in the collider's own frame at the step's two times (pose 0 -> pose 1
-    # interpolated: positions and scales linearly, rotations by slerp).  0: moved by its points.
-    rigid: wp.array(dtype=wp.int32)
-    position0: wp.array(dtype=wp.vec3)
-    rotation0: wp.array(dtype=wp.quat)
-    scale0: wp.array(dtype=float)
-    position1: wp.array(dtype=wp.vec3)
-    rotation1: wp.array(dtype=wp.quat)
-    scale1: wp.array(dtype=float)
 
 
 @wp.struct
 class CapsuleColliders:
-    """Analytic capsules (a sphere is a capsule of half length 0) at the previous (0) and current (1)
-    pose, each as a frame (center, rotation taking +z to its axis) and a shape in it (half length
-    along z, radius).  Steps are tested in the capsule's frame."""
+    """Analytic capsules (a sphere is a capsule of half length 0); their poses are in ColliderFrames."""
 
     count: int
-    center0: wp.array(dtype=wp.vec3)
-    rotation0: wp.array(dtype=wp.quat)
-    half0: wp.array(dtype=float)
-    r0: wp.array(dtype=float)
-    center1: wp.array(dtype=wp.vec3)
-    rotation1: wp.array(dtype=wp.quat)
-    half1: wp.array(dtype=float)
-    r1: wp.array(dtype=float)
     thickness: wp.array(dtype=float)
     friction_static: wp.array(dtype=float)
     friction_kinetic: wp.array(dtype=float)
@@ -110,6 +90,33 @@ class CapsuleColliders:
     swept_upper: wp.array(dtype=wp.vec3)
     lower: wp.array(dtype=wp.vec3)
     upper: wp.array(dtype=wp.vec3)
+
+
+@wp.struct
+class ColliderFrames:
+    """Where each collider's frame is at the previous (0) and current (1) pose (kept apart from the
+    collider structs, which the broad phase passes around often).
+
+    Mesh collider c: ``mesh_rigid`` 1 if moved by a similarity transform (its BVH then holds its
+    local points, never refitted, and a step is tested in its frame at the step's two times:
+    positions and scales interpolated linearly, rotations by slerp); 0 if moved by its points (an
+    identity frame).  Capsule k: center, rotation taking +z to its axis, half length along z, radius."""
+
+    mesh_rigid: wp.array(dtype=wp.int32)
+    mesh_position0: wp.array(dtype=wp.vec3)
+    mesh_rotation0: wp.array(dtype=wp.quat)
+    mesh_scale0: wp.array(dtype=float)
+    mesh_position1: wp.array(dtype=wp.vec3)
+    mesh_rotation1: wp.array(dtype=wp.quat)
+    mesh_scale1: wp.array(dtype=float)
+    capsule_center0: wp.array(dtype=wp.vec3)
+    capsule_rotation0: wp.array(dtype=wp.quat)
+    capsule_half0: wp.array(dtype=float)
+    capsule_radius0: wp.array(dtype=float)
+    capsule_center1: wp.array(dtype=wp.vec3)
+    capsule_rotation1: wp.array(dtype=wp.quat)
+    capsule_half1: wp.array(dtype=float)
+    capsule_radius1: wp.array(dtype=float)
 
 
 @wp.struct
@@ -810,23 +817,23 @@ def colliders_in_range(meshes: MeshColliders, capsules: CapsuleColliders, x: wp.
 
 
 @wp.func
-def mesh_pose(meshes: MeshColliders, c: int, s: float):
+def mesh_pose(frames: ColliderFrames, c: int, s: float):
     """Frame of mesh collider c at frame parameter s: its transform if rigid, else the identity
     (a collider moved by its points is tested in world space)."""
-    if meshes.rigid[c] == 0:
+    if frames.mesh_rigid[c] == 0:
         identity = Pose()
         identity.position = wp.vec3(0.0)
         identity.rotation = wp.quat_identity()
         identity.scale = 1.0
         return identity
-    return pose_between(meshes.position0[c], meshes.rotation0[c], meshes.scale0[c], meshes.position1[c],
-                        meshes.rotation1[c], meshes.scale1[c], s)
+    return pose_between(frames.mesh_position0[c], frames.mesh_rotation0[c], frames.mesh_scale0[c],
+                        frames.mesh_position1[c], frames.mesh_rotation1[c], frames.mesh_scale1[c], s)
 
 
 @wp.func
-def capsule_pose(capsules: CapsuleColliders, k: int, s: float):
-    return pose_between(capsules.center0[k], capsules.rotation0[k], 1.0, capsules.center1[k], capsules.rotation1[k],
-                        1.0, s)
+def capsule_pose(frames: ColliderFrames, k: int, s: float):
+    return pose_between(frames.capsule_center0[k], frames.capsule_rotation0[k], 1.0, frames.capsule_center1[k],
+                        frames.capsule_rotation1[k], 1.0, s)
 
 
 @wp.func
@@ -842,6 +849,7 @@ def collider_settings(meshes: MeshColliders, capsules: CapsuleColliders, c: int)
 def collider_contact(
     meshes: MeshColliders,
     capsules: CapsuleColliders,
+    frames: ColliderFrames,
     c: int,
     x: wp.vec3,
     p: wp.vec3,
@@ -858,8 +866,8 @@ def collider_contact(
     the start's pose and p at the end's, so the narrow phase sees the relative motion only."""
     start_s = s - displacement_scale
     if c < meshes.count:
-        pose_start = mesh_pose(meshes, c, start_s)
-        pose_end = mesh_pose(meshes, c, s)
+        pose_start = mesh_pose(frames, c, start_s)
+        pose_end = mesh_pose(frames, c, s)
         inv_scale = 1.0 / pose_end.scale
         deep_reach = float(0.0)
         if deep != 0:
@@ -874,10 +882,10 @@ def collider_contact(
         )
         return contact_to_world(local, pose_end)
     k = c - meshes.count
-    pose_start = capsule_pose(capsules, k, start_s)
-    pose_end = capsule_pose(capsules, k, s)
-    half = capsules.half0[k] * (1.0 - s) + capsules.half1[k] * s
-    r = capsules.r0[k] * (1.0 - s) + capsules.r1[k] * s
+    pose_start = capsule_pose(frames, k, start_s)
+    pose_end = capsule_pose(frames, k, s)
+    half = frames.capsule_half0[k] * (1.0 - s) + frames.capsule_half1[k] * s
+    r = frames.capsule_radius0[k] * (1.0 - s) + frames.capsule_radius1[k] * s
     local = capsule_contact(half, r, capsules.thickness[k], to_local(pose_start, x), to_local(pose_end, p),
                             history_side, history_normal)
     return contact_to_world(local, pose_end)
@@ -887,6 +895,7 @@ def collider_contact(
 def resolve_step(
     meshes: MeshColliders,
     capsules: CapsuleColliders,
+    frames: ColliderFrames,
     x: wp.vec3,
     p: wp.vec3,
     s: float,
@@ -930,8 +939,8 @@ def resolve_step(
             # by its points during it: the continuous test decides.
             convex_start = 0
     if convex_start != 0 and cached_collider == only and cached_face >= 0:
-        pose_start = mesh_pose(meshes, only, s - displacement_scale)
-        pose_end = mesh_pose(meshes, only, s)
+        pose_start = mesh_pose(frames, only, s - displacement_scale)
+        pose_end = mesh_pose(frames, only, s)
         decided, q, n, anchor, hit = convex_face_contact(
             meshes.ids[only], cached_face, meshes.thickness[only] / pose_end.scale,
             to_local(pose_start, x), to_local(pose_end, p),
@@ -966,7 +975,7 @@ def resolve_step(
         for c in range(count):
             if collider_in_range(meshes, capsules, c, wp.min(x, p), wp.max(x, p), swept):
                 h = history + c
-                ct = collider_contact(meshes, capsules, c, x, p, s, displacement_scale, deep, convex,
+                ct = collider_contact(meshes, capsules, frames, c, x, p, s, displacement_scale, deep, convex,
                                       history_side[h], history_face[h], history_normal[h])
                 queries += ct.queries
                 if ct.record != 0:
@@ -1015,7 +1024,7 @@ def resolve_step(
             for c in range(count):
                 if collider_in_range(meshes, capsules, c, wp.min(x, p), wp.max(x, p), swept):
                     h = history + c
-                    ct = collider_contact(meshes, capsules, c, x, p, s, displacement_scale, deep, 0,
+                    ct = collider_contact(meshes, capsules, frames, c, x, p, s, displacement_scale, deep, 0,
                                           history_side[h], history_face[h], history_normal[h])
                     queries += ct.queries
                     if ct.hit != 0:
@@ -1317,6 +1326,7 @@ def pass1_substep(
     deep: int,
     meshes: MeshColliders,
     capsules: CapsuleColliders,
+    frames: ColliderFrames,
     positions: wp.array(dtype=wp.vec3),
     flags: wp.array(dtype=wp.int32),
     penetration: wp.array(dtype=float),
@@ -1340,7 +1350,7 @@ def pass1_substep(
         positions[i] = y
         return
     p, resolved, pinched, remaining, nq, collider, face = resolve_step(
-        meshes, capsules, x, y, s, displacement_scale, deep, 1, 1, slot, cache_collider[i], cache_face[i],
+        meshes, capsules, frames, x, y, s, displacement_scale, deep, 1, 1, slot, cache_collider[i], cache_face[i],
         i * (meshes.count + capsules.count), history_side, history_face, history_normal,
     )
     positions[i] = y + w * (p - y)
@@ -1361,6 +1371,7 @@ def pass2_resolve(
     weight: wp.array(dtype=float),
     meshes: MeshColliders,
     capsules: CapsuleColliders,
+    frames: ColliderFrames,
     flags: wp.array(dtype=wp.int32),
     penetration: wp.array(dtype=float),
     cache_collider: wp.array(dtype=wp.int32),
@@ -1382,7 +1393,7 @@ def pass2_resolve(
     p0 = wp.vec3(float(v[0]), float(v[1]), float(v[2]))
     x = wp.vec3(float(u[0]), float(u[1]), float(u[2]))
     p, resolved, pinched, remaining, nq, collider, face = resolve_step(
-        meshes, capsules, x, p0, 1.0, 0.0, 0, 0, 0, meshes.slots, cache_collider[i], cache_face[i],
+        meshes, capsules, frames, x, p0, 1.0, 0.0, 0, 0, 0, meshes.slots, cache_collider[i], cache_face[i],
         i * (meshes.count + capsules.count), history_side, history_face, history_normal,
     )
     penetration[i] = w * remaining

@@ -213,7 +213,7 @@ class CollisionPipeline:
         # Loaded now, so that the first resolve_iterate never compiles or loads inside a graph capture.
         wp.load_module(kc, device=self.device)
         self.state = CollisionState(self.model, self.num_skin_points, self.substeps)
-        self._mesh_views, self._capsules = self._collider_structs()
+        self._mesh_views, self._capsules, self._frames = self._collider_structs()
         self._bvh_pose: dict[int, tuple] = {}  # id(wp.Mesh) -> pose tag of the points it holds
         self._versions = iter(range(1 << 62))  # pose content versions (see _MeshPoses)
         # Per mesh collider: (previous, current) pose versions its frame data was computed for.
@@ -245,18 +245,19 @@ class CollisionPipeline:
             meshes.swept_lower, meshes.swept_upper, meshes.lower, meshes.upper = state.mesh_bounds
             meshes.concavity = state.mesh_concavity
             meshes.slots = self.substeps
-            meshes.rigid = rigid
-            (meshes.position0, meshes.rotation0, meshes.scale0,
-             meshes.position1, meshes.rotation1, meshes.scale1) = state.rigid_pose
             views.append(meshes)
 
         capsules = kc.CapsuleColliders()
         capsules.count = len(model.capsules)
-        (capsules.center0, capsules.rotation0, capsules.half0, capsules.r0,
-         capsules.center1, capsules.rotation1, capsules.half1, capsules.r1) = state.capsule_pose
+        frames = kc.ColliderFrames()
+        frames.mesh_rigid = rigid
+        (frames.mesh_position0, frames.mesh_rotation0, frames.mesh_scale0,
+         frames.mesh_position1, frames.mesh_rotation1, frames.mesh_scale1) = state.rigid_pose
+        (frames.capsule_center0, frames.capsule_rotation0, frames.capsule_half0, frames.capsule_radius0,
+         frames.capsule_center1, frames.capsule_rotation1, frames.capsule_half1, frames.capsule_radius1) = state.capsule_pose
         capsules.thickness, capsules.friction_static, capsules.friction_kinetic = model.settings_arrays(model.capsules)
         capsules.swept_lower, capsules.swept_upper, capsules.lower, capsules.upper = state.capsule_bounds
-        return views, capsules
+        return views, capsules, frames
 
     def _pose_tag(self, k: int, s: float) -> tuple:
         """What mesh collider k interpolated at s this frame is, by content: one pose version at
@@ -354,7 +355,8 @@ class CollisionPipeline:
         state.rigid_upload.send()
         views = self._mesh_views[0]
         wp.launch(kc.rigid_mesh_frame, dim=len(model.meshes),
-                  inputs=[state.rigid_upload.target, views.rigid, model.local_lower, model.local_upper, views.thickness],
+                  inputs=[state.rigid_upload.target, self._frames.mesh_rigid, model.local_lower, model.local_upper,
+                          views.thickness],
                   outputs=[*state.rigid_pose, state.mesh_motion, state.mesh_depth_reach, *state.mesh_bounds],
                   device=self.device)
 
@@ -485,7 +487,7 @@ class CollisionPipeline:
                 inputs=[
                     state.candidates, state.candidate_count, target, state.weight,
                     1.0 / (substeps - k + 1), s, k if has_previous else self.substeps, displacement_scale,
-                    int(not has_previous), self._mesh_views[view], self._capsules,
+                    int(not has_previous), self._mesh_views[view], self._capsules, self._frames,
                 ],
                 outputs=[state.positions, state.flags, state.penetration, state.cache_collider, state.cache_face,
                          state.queries, state.history_side, state.history_face, state.history_normal],
@@ -510,7 +512,7 @@ class CollisionPipeline:
             launch = wp.launch(
                 kernel,
                 dim=self.num_skin_points,
-                inputs=[x_prev, x_next, state.weight, self._mesh_views[0], self._capsules],
+                inputs=[x_prev, x_next, state.weight, self._mesh_views[0], self._capsules, self._frames],
                 outputs=[state.flags, state.penetration, state.cache_collider, state.cache_face, state.queries,
                          state.history_side, state.history_face, state.history_normal],
                 device=self.device,
