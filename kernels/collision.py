@@ -97,26 +97,30 @@ class ColliderFrames:
     """Where each collider's frame is at the previous (0) and current (1) pose (kept apart from the
     collider structs, which the broad phase passes around often).
 
+    Few arrays on purpose: a CPU kernel copies its arguments per thread.
     Mesh collider c: ``mesh_rigid`` 1 if moved by a similarity transform (its BVH then holds its
     local points, never refitted, and a step is tested in its frame at the step's two times:
     positions and scales interpolated linearly, rotations by slerp); 0 if moved by its points (an
     identity frame).  Capsule k: center, rotation taking +z to its axis, half length along z, radius."""
 
     mesh_rigid: wp.array(dtype=wp.int32)
-    mesh_position0: wp.array(dtype=wp.vec3)
-    mesh_rotation0: wp.array(dtype=wp.quat)
-    mesh_scale0: wp.array(dtype=float)
-    mesh_position1: wp.array(dtype=wp.vec3)
-    mesh_rotation1: wp.array(dtype=wp.quat)
-    mesh_scale1: wp.array(dtype=float)
-    capsule_center0: wp.array(dtype=wp.vec3)
-    capsule_rotation0: wp.array(dtype=wp.quat)
-    capsule_half0: wp.array(dtype=float)
-    capsule_radius0: wp.array(dtype=float)
-    capsule_center1: wp.array(dtype=wp.vec3)
-    capsule_rotation1: wp.array(dtype=wp.quat)
-    capsule_half1: wp.array(dtype=float)
-    capsule_radius1: wp.array(dtype=float)
+    mesh_frame0: wp.array(dtype=wp.transform)
+    mesh_frame1: wp.array(dtype=wp.transform)
+    mesh_scale: wp.array(dtype=wp.vec2)  # (previous, current)
+    capsule_frame0: wp.array(dtype=wp.transform)
+    capsule_frame1: wp.array(dtype=wp.transform)
+    capsule_shape: wp.array(dtype=wp.vec4)  # (half length, radius) previous, then current
+
+
+@wp.struct
+class History:
+    """What a vertex last knew of one collider: the side it was on (closed: 1 = outside; open: +1/-1
+    the side of the sheet; 0 unknown), the face it was last near (-1: none) and, for a capsule, the
+    direction it was on in the capsule's frame."""
+
+    side: wp.int32
+    face: wp.int32
+    normal: wp.vec3
 
 
 @wp.struct
@@ -826,14 +830,19 @@ def mesh_pose(frames: ColliderFrames, c: int, s: float):
         identity.rotation = wp.quat_identity()
         identity.scale = 1.0
         return identity
-    return pose_between(frames.mesh_position0[c], frames.mesh_rotation0[c], frames.mesh_scale0[c],
-                        frames.mesh_position1[c], frames.mesh_rotation1[c], frames.mesh_scale1[c], s)
+    f0 = frames.mesh_frame0[c]
+    f1 = frames.mesh_frame1[c]
+    scale = frames.mesh_scale[c]
+    return pose_between(wp.transform_get_translation(f0), wp.transform_get_rotation(f0), scale[0],
+                        wp.transform_get_translation(f1), wp.transform_get_rotation(f1), scale[1], s)
 
 
 @wp.func
 def capsule_pose(frames: ColliderFrames, k: int, s: float):
-    return pose_between(frames.capsule_center0[k], frames.capsule_rotation0[k], 1.0, frames.capsule_center1[k],
-                        frames.capsule_rotation1[k], 1.0, s)
+    f0 = frames.capsule_frame0[k]
+    f1 = frames.capsule_frame1[k]
+    return pose_between(wp.transform_get_translation(f0), wp.transform_get_rotation(f0), 1.0,
+                        wp.transform_get_translation(f1), wp.transform_get_rotation(f1), 1.0, s)
 
 
 @wp.func
@@ -884,8 +893,9 @@ def collider_contact(
     k = c - meshes.count
     pose_start = capsule_pose(frames, k, start_s)
     pose_end = capsule_pose(frames, k, s)
-    half = frames.capsule_half0[k] * (1.0 - s) + frames.capsule_half1[k] * s
-    r = frames.capsule_radius0[k] * (1.0 - s) + frames.capsule_radius1[k] * s
+    shape = frames.capsule_shape[k]
+    half = shape[0] * (1.0 - s) + shape[2] * s
+    r = shape[1] * (1.0 - s) + shape[3] * s
     local = capsule_contact(half, r, capsules.thickness[k], to_local(pose_start, x), to_local(pose_end, p),
                             history_side, history_normal)
     return contact_to_world(local, pose_end)
@@ -906,14 +916,12 @@ def resolve_step(
     slot: int,
     cached_collider: int,
     cached_face: int,
-    history: int,
-    history_side: wp.array(dtype=wp.int32),
-    history_face: wp.array(dtype=wp.int32),
-    history_normal: wp.array(dtype=wp.vec3),
+    history_row: int,
+    history: wp.array(dtype=History),
 ):
     """Resolve the step x -> p against every collider in range; the colliders end the step at the
-    pose s = slot / slots.  ``history`` is this vertex's first row of the per-(vertex, collider)
-    history arrays, read by the narrow phase and updated with what it finds.
+    pose s = slot / slots.  ``history_row`` is this vertex's first row of the per-(vertex,
+    collider) ``history``, read by the narrow phase and updated with what it finds.
 
     Sequential rounds project onto one collider after the other until none moves the point by more
     than its tolerance.  A point still moved after MAX_ROUNDS is pinched: averaged projections then
@@ -956,8 +964,10 @@ def resolve_step(
             # (unless the push brings another collider into range: then the rounds below)
             still, last = colliders_in_range(meshes, capsules, x, q, swept)
             if still == 1:
-                history_side[history + only] = 1
-                history_face[history + only] = cached_face
+                known = history[history_row + only]
+                known.side = 1
+                known.face = cached_face
+                history[history_row + only] = known
                 correction = wp.length(q - p)
                 if correction > step_tolerance(meshes.thickness[only], q):
                     return q, 1, 0, float(0.0), 0, face_collider, face
@@ -974,15 +984,16 @@ def resolve_step(
         confirmed = int(0)
         for c in range(count):
             if collider_in_range(meshes, capsules, c, wp.min(x, p), wp.max(x, p), swept):
-                h = history + c
+                known = history[history_row + c]
                 ct = collider_contact(meshes, capsules, frames, c, x, p, s, displacement_scale, deep, convex,
-                                      history_side[h], history_face[h], history_normal[h])
+                                      known.side, known.face, known.normal)
                 queries += ct.queries
                 if ct.record != 0:
-                    history_side[h] = ct.side
-                    history_normal[h] = ct.history_normal
+                    known.side = ct.side
+                    known.normal = ct.history_normal
                     if ct.face >= 0:
-                        history_face[h] = ct.face
+                        known.face = ct.face
+                    history[history_row + c] = known
                 if convex != 0 and ct.face >= 0:
                     face_collider = c
                     face = ct.face
@@ -1023,9 +1034,9 @@ def resolve_step(
             largest = float(0.0)
             for c in range(count):
                 if collider_in_range(meshes, capsules, c, wp.min(x, p), wp.max(x, p), swept):
-                    h = history + c
+                    known = history[history_row + c]
                     ct = collider_contact(meshes, capsules, frames, c, x, p, s, displacement_scale, deep, 0,
-                                          history_side[h], history_face[h], history_normal[h])
+                                          known.side, known.face, known.normal)
                     queries += ct.queries
                     if ct.hit != 0:
                         total += ct.point - p
@@ -1123,14 +1134,9 @@ def mesh_frame_bounds(
 def capsule_frame(
     packed: wp.array(dtype=float),
     thickness: wp.array(dtype=float),
-    center0: wp.array(dtype=wp.vec3),
-    rotation0: wp.array(dtype=wp.quat),
-    half0: wp.array(dtype=float),
-    r0: wp.array(dtype=float),
-    center1: wp.array(dtype=wp.vec3),
-    rotation1: wp.array(dtype=wp.quat),
-    half1: wp.array(dtype=float),
-    r1: wp.array(dtype=float),
+    frame0: wp.array(dtype=wp.transform),
+    frame1: wp.array(dtype=wp.transform),
+    shape: wp.array(dtype=wp.vec4),
     swept_lower: wp.array(dtype=wp.vec3),
     swept_upper: wp.array(dtype=wp.vec3),
     lower: wp.array(dtype=wp.vec3),
@@ -1141,7 +1147,7 @@ def capsule_frame(
     rotation is the previous one followed by the shortest turn of the axis, so interpolating the
     two turns the axis the short way; a turn about the axis itself changes nothing."""
     k = wp.tid()
-    n = center0.shape[0]
+    n = shape.shape[0]
     o = 7 * k
     c = 7 * (n + k)
     pa0 = wp.vec3(packed[o], packed[o + 1], packed[o + 2])
@@ -1160,18 +1166,15 @@ def capsule_frame(
             q1 = wp.normalize(rotation_between((pb0 - pa0) / length0, (pb1 - pa1) / length1) * q0)
         else:
             q1 = rotation_between(z, (pb1 - pa1) / length1)
-    center0[k] = 0.5 * (pa0 + pb0)
-    center1[k] = 0.5 * (pa1 + pb1)
-    rotation0[k] = q0
-    rotation1[k] = q1
-    half0[k] = 0.5 * length0
-    half1[k] = 0.5 * length1
-    r0[k] = packed[o + 6]
-    r1[k] = packed[c + 6]
+    center0 = 0.5 * (pa0 + pb0)
+    center1 = 0.5 * (pa1 + pb1)
+    frame0[k] = wp.transform(center0, q0)
+    frame1[k] = wp.transform(center1, q1)
+    shape[k] = wp.vec4(0.5 * length0, packed[o + 6], 0.5 * length1, packed[c + 6])
     # Over the frame the capsule stays within its largest extent of its center's straight path.
     reach = wp.vec3(0.5 * wp.max(length0, length1) + wp.max(packed[o + 6], packed[c + 6]) + thickness[k])
-    swept_lower[k] = wp.min(center0[k], center1[k]) - reach
-    swept_upper[k] = wp.max(center0[k], center1[k]) + reach
+    swept_lower[k] = wp.min(center0, center1) - reach
+    swept_upper[k] = wp.max(center0, center1) + reach
     pad1 = wp.vec3(packed[c + 6] + thickness[k])
     lower[k] = wp.min(pa1, pb1) - pad1
     upper[k] = wp.max(pa1, pb1) + pad1
@@ -1184,12 +1187,9 @@ def rigid_mesh_frame(
     local_lower: wp.array(dtype=wp.vec3),
     local_upper: wp.array(dtype=wp.vec3),
     thickness: wp.array(dtype=float),
-    position0: wp.array(dtype=wp.vec3),
-    rotation0: wp.array(dtype=wp.quat),
-    scale0: wp.array(dtype=float),
-    position1: wp.array(dtype=wp.vec3),
-    rotation1: wp.array(dtype=wp.quat),
-    scale1: wp.array(dtype=float),
+    frame0: wp.array(dtype=wp.transform),
+    frame1: wp.array(dtype=wp.transform),
+    scale: wp.array(dtype=wp.vec2),
     motion: wp.array(dtype=float),
     depth_reach: wp.array(dtype=float),
     swept_lower: wp.array(dtype=wp.vec3),
@@ -1216,12 +1216,9 @@ def rigid_mesh_frame(
     p1 = wp.vec3(packed[c], packed[c + 1], packed[c + 2])
     s0 = packed[o + 7]
     s1 = packed[c + 7]
-    position0[k] = p0
-    rotation0[k] = q0
-    scale0[k] = s0
-    position1[k] = p1
-    rotation1[k] = q1
-    scale1[k] = s1
+    frame0[k] = wp.transform(p0, q0)
+    frame1[k] = wp.transform(p1, q1)
+    scale[k] = wp.vec2(s0, s1)
     motion[k] = 0.0
     lo = local_lower[k]
     hi = local_upper[k]
@@ -1252,11 +1249,14 @@ def rigid_mesh_frame(
 
 
 @wp.kernel
-def history_reset(side: wp.array(dtype=wp.int32), face: wp.array(dtype=wp.int32)):
+def history_reset(history: wp.array(dtype=History)):
     """Forget every vertex's collider history (a first frame: nothing is known yet)."""
     i = wp.tid()
-    side[i] = 0
-    face[i] = -1
+    unknown = History()
+    unknown.side = 0
+    unknown.face = -1
+    unknown.normal = wp.vec3(0.0)
+    history[i] = unknown
 
 
 @wp.kernel
@@ -1333,9 +1333,7 @@ def pass1_substep(
     cache_collider: wp.array(dtype=wp.int32),
     cache_face: wp.array(dtype=wp.int32),
     queries: wp.array(dtype=wp.int32),
-    history_side: wp.array(dtype=wp.int32),
-    history_face: wp.array(dtype=wp.int32),
-    history_normal: wp.array(dtype=wp.vec3),
+    history: wp.array(dtype=History),
 ):
     """One pass-1 substep for a listed vertex: step ``step_fraction`` of the way from its current
     position to its target, against the colliders at frame parameter s = slot / slots, with friction."""
@@ -1346,12 +1344,14 @@ def pass1_substep(
     x = positions[i]
     y = x + (target[i] - x) * step_fraction
     w = weight[i]
-    if w <= 0.0:
+    in_range, only = colliders_in_range(meshes, capsules, x, y, 1)
+    if w <= 0.0 or in_range == 0:
         positions[i] = y
+        penetration[i] = 0.0
         return
     p, resolved, pinched, remaining, nq, collider, face = resolve_step(
         meshes, capsules, frames, x, y, s, displacement_scale, deep, 1, 1, slot, cache_collider[i], cache_face[i],
-        i * (meshes.count + capsules.count), history_side, history_face, history_normal,
+        i * (meshes.count + capsules.count), history,
     )
     positions[i] = y + w * (p - y)
     penetration[i] = w * remaining
@@ -1377,9 +1377,7 @@ def pass2_resolve(
     cache_collider: wp.array(dtype=wp.int32),
     cache_face: wp.array(dtype=wp.int32),
     queries: wp.array(dtype=wp.int32),
-    history_side: wp.array(dtype=wp.int32),
-    history_face: wp.array(dtype=wp.int32),
-    history_normal: wp.array(dtype=wp.vec3),
+    history: wp.array(dtype=History),
 ):
     """Pass 2: the move of one solver iteration, x_prev -> x_next, against the colliders at the
     current frame; x_next is resolved hard, in place.  Vertices that touch nothing are not written."""
@@ -1392,9 +1390,14 @@ def pass2_resolve(
     u = x_prev[i]
     p0 = wp.vec3(float(v[0]), float(v[1]), float(v[2]))
     x = wp.vec3(float(u[0]), float(u[1]), float(u[2]))
+    in_range, only = colliders_in_range(meshes, capsules, x, p0, 0)
+    if in_range == 0:
+        # (decided here: resolve_step's set-up costs a thread more than this test)
+        penetration[i] = 0.0
+        return
     p, resolved, pinched, remaining, nq, collider, face = resolve_step(
         meshes, capsules, frames, x, p0, 1.0, 0.0, 0, 0, 0, meshes.slots, cache_collider[i], cache_face[i],
-        i * (meshes.count + capsules.count), history_side, history_face, history_normal,
+        i * (meshes.count + capsules.count), history,
     )
     penetration[i] = w * remaining
     if nq > 0:

@@ -142,16 +142,15 @@ class CollisionState:
         self.mesh_bounds = [wp.zeros(nm, dtype=wp.vec3, device=d) for _ in range(4)]  # swept lo/hi, lo/hi
         # Largest concavity per mesh and pose s = j / substeps (see kernels.collision.mesh_concavity).
         self.mesh_concavity = wp.full(max(nm, 1) * (substeps + 1), CONCAVITY_UNKNOWN, dtype=float, device=d)
-        # center, rotation, half length and radius at the previous time, then at the current time
-        self.capsule_pose = [wp.zeros(nc, dtype=t, device=d) for t in (wp.vec3, wp.quat, float, float) * 2]
+        # frame (center, rotation) at the previous and the current time; half length and radius at both
+        self.capsule_pose = [wp.zeros(nc, dtype=t, device=d) for t in (wp.transform, wp.transform, wp.vec4)]
         self.capsule_bounds = [wp.zeros(nc, dtype=wp.vec3, device=d) for _ in range(4)]
         # a, b, r of every capsule at the previous time, then at the current time (one upload per frame)
         self.capsule_upload = _Upload(wp.zeros(14 * nc, dtype=float, device=d)) if nc else None
         # Rigid mesh colliders: position, rotation, scale at the previous time, then at the current
         # time (rows of 8 floats per mesh collider, one upload per frame; rows of the others unused).
-        self.rigid_pose = [wp.zeros(nm, dtype=t, device=d) for t in (wp.vec3, wp.quat, float) * 2]
-        for scale in (self.rigid_pose[2], self.rigid_pose[5]):
-            scale.fill_(1.0)
+        self.rigid_pose = [wp.zeros(nm, dtype=t, device=d) for t in (wp.transform, wp.transform, wp.vec2)]
+        self.rigid_pose[2].fill_(wp.vec2(1.0, 1.0))
         self.rigid_upload = _Upload(wp.zeros(16 * nm, dtype=float, device=d)) if any(model.rigid) else None
 
         n = num_skin_points
@@ -171,13 +170,9 @@ class CollisionState:
         # stays meaningful across frames; every use re-checks it against the current pose.
         self.cache_collider = wp.full(n, -1, dtype=wp.int32, device=d)
         self.cache_face = wp.full(n, -1, dtype=wp.int32, device=d)
-        # Per vertex and collider (row i * colliders + c): the side it was last on (closed: 1 =
-        # outside, open: +1/-1 the side of the sheet, 0 unknown), the face it was last near, and for
-        # capsules the direction it was on in the capsule's frame.  Kept across frames.
-        rows = n * (nm + nc)
-        self.history_side = wp.zeros(rows, dtype=wp.int32, device=d)
-        self.history_face = wp.full(rows, -1, dtype=wp.int32, device=d)
-        self.history_normal = wp.zeros(rows, dtype=wp.vec3, device=d)
+        # Per vertex and collider (row i * colliders + c): what the vertex last knew of the collider
+        # (kernels.collision.History), kept across frames; reset on a first frame.
+        self.history = wp.zeros(n * (nm + nc), dtype=kc.History, device=d)
         self.report_counts = wp.zeros(4, dtype=wp.int32, device=d)
         self.report_deepest = wp.zeros(1, dtype=float, device=d)
 
@@ -251,10 +246,8 @@ class CollisionPipeline:
         capsules.count = len(model.capsules)
         frames = kc.ColliderFrames()
         frames.mesh_rigid = rigid
-        (frames.mesh_position0, frames.mesh_rotation0, frames.mesh_scale0,
-         frames.mesh_position1, frames.mesh_rotation1, frames.mesh_scale1) = state.rigid_pose
-        (frames.capsule_center0, frames.capsule_rotation0, frames.capsule_half0, frames.capsule_radius0,
-         frames.capsule_center1, frames.capsule_rotation1, frames.capsule_half1, frames.capsule_radius1) = state.capsule_pose
+        frames.mesh_frame0, frames.mesh_frame1, frames.mesh_scale = state.rigid_pose
+        frames.capsule_frame0, frames.capsule_frame1, frames.capsule_shape = state.capsule_pose
         capsules.thickness, capsules.friction_static, capsules.friction_kinetic = model.settings_arrays(model.capsules)
         capsules.swept_lower, capsules.swept_upper, capsules.lower, capsules.upper = state.capsule_bounds
         return views, capsules, frames
@@ -468,8 +461,7 @@ class CollisionPipeline:
             device=dev,
         )
         if not has_previous:
-            wp.launch(kc.history_reset, dim=len(state.history_side), inputs=[],
-                      outputs=[state.history_side, state.history_face], device=dev)
+            wp.launch(kc.history_reset, dim=len(state.history), inputs=[], outputs=[state.history], device=dev)
         substeps = self.substeps if has_previous else 1
         displacement_scale = 1.0 / substeps if has_previous else 0.0
         moving = [k for k, m in enumerate(state.mesh_moving) if m] if has_previous else []
@@ -490,7 +482,7 @@ class CollisionPipeline:
                     int(not has_previous), self._mesh_views[view], self._capsules, self._frames,
                 ],
                 outputs=[state.positions, state.flags, state.penetration, state.cache_collider, state.cache_face,
-                         state.queries, state.history_side, state.history_face, state.history_normal],
+                         state.queries, state.history],
                 device=dev,
             )
         return state.positions
@@ -514,7 +506,7 @@ class CollisionPipeline:
                 dim=self.num_skin_points,
                 inputs=[x_prev, x_next, state.weight, self._mesh_views[0], self._capsules, self._frames],
                 outputs=[state.flags, state.penetration, state.cache_collider, state.cache_face, state.queries,
-                         state.history_side, state.history_face, state.history_normal],
+                         state.history],
                 device=self.device,
                 record_cmd=True,
             )
