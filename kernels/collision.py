@@ -429,12 +429,12 @@ def additive_ccd(
     step = 0.9 * (d * d - thickness * thickness) / ((d + thickness) * reach)
     for k in range(CCD_ITERATIONS):
         u = t + step
+        if u > 1.0:
+            return -1.0  # (the step is a lower bound of the time to contact: none within the step)
         d = triangle_distance(p0 + u * dp, a0 + u * da, b0 + u * db, c0 + u * dc)
         if t > 0.0 and (d * d - thickness * thickness) / (d + thickness) < gap_left:
             return t
         t = u
-        if t > 1.0:
-            return -1.0
         step = 0.9 * (d * d - thickness * thickness) / ((d + thickness) * reach)
     return t  # (not converged: contact assumed here, which is conservative)
 
