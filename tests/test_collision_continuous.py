@@ -111,10 +111,10 @@ def test_collider_crossing_within_a_frame_keeps_every_met_vertex_ahead(kind, ski
     assert all(r["pinched"] == 0 for r in reports)
 
 
-@pytest.mark.parametrize("kind", ["cube", "mesh_transform", "mesh_points"])
+@pytest.mark.parametrize("kind", COLLIDERS)
 def test_substeps_agree_within_the_thickness_on_every_frame(kind):
-    # Frictionless: the face of a cube meeting the sheet flat-on pushes it exactly, and the
-    # icosphere's facets are flat where they meet; 1, 4, 16 and 64 substeps give one answer.
+    # Frictionless, the face of a cube meeting the sheet flat-on pushes it exactly; with sticky
+    # friction the other colliders carry what they meet: 1, 4, 16 and 64 substeps give one answer.
     skin = skin_points("sheet")
     d, center = center_path("sheet", 1)
     runs = []
@@ -197,11 +197,14 @@ def test_vertex_found_inside_leaves_through_the_face_it_came_from():
     # output, within rounding of the surface) and this frame's input lies beyond the box's bottom
     # or inside it: the step must be stopped at the top, not left through the bottom (the nearest
     # face of the far point) or let through.
+    # (a second, far piece makes the mesh non-convex, so no cached face decides the step)
     vertices, faces = box([-0.5, -0.5, -0.5], [0.5, 0.5, 0.5])
+    far_v, far_f = box([5.0, 5.0, 5.0], [5.5, 5.5, 5.5])
+    vertices, faces = np.concatenate([vertices, far_v]), np.concatenate([faces, far_f + len(vertices)])
     for transform in (None, translation([0.0, 0.0, 0.0])):
         for below in (-0.9, -0.45):
             collider = MeshCollider(faces, vertices, thickness=THICKNESS, transform=transform)
-            pipeline = CollisionPipeline([collider], 1, substeps=4)
+            pipeline = CollisionPipeline([collider], 1, substeps=1)  # (one step: its end is near the bottom)
             pipeline.begin_frame(None, 0)
             pipeline.resolve_input(None, np.array([[0.1, 0.0, 0.5 + 2.0 * THICKNESS]]))
             pipeline.begin_frame(0, 1)
