@@ -87,6 +87,46 @@ def collision_case(device):
 CASES["collision/sheet-sphere-capsule"] = collision_case
 
 
+def continuous_collision_case(device):
+    """Continuous pass 1 and pass 2 through the Deformer (its loop replayed from a graph on CUDA):
+    a rigid icosphere crossing the sheet in one frame while turning 90 degrees a frame, a cube moved
+    by its points crossing the other way, and a capsule; frame 3 skips pass 1 while all of them
+    move (the solve starts from the last output), so pass 2 must see the new poses."""
+    from collision_scenes import box, grid_sheet, icosphere, rotation_z_matrix
+
+    from pyramid_warp.collision import CapsuleCollider, CollisionPipeline, MeshCollider
+
+    sheet, counts, indices = grid_sheet(21, 2.0)
+    ball_v, ball_f = icosphere(0.3, 2)
+    cube_v, cube_f = box([-0.25] * 3, [0.25] * 3)
+    ball_at = lambda t: [-0.4, -0.3, -1.5 if t < 1 else 0.3 + 0.02 * t]  # noqa: E731
+    cube_at = lambda t: [0.45, 0.3, 1.5 if t < 1 else -0.28 - 0.02 * t]  # noqa: E731
+
+    def ball_transform(t):
+        m = rotation_z_matrix(0.5 * np.pi * t)
+        m[3, :3] = ball_at(t)
+        return m
+
+    colliders = [
+        MeshCollider(ball_f, ball_v, transform=ball_transform, thickness=0.02, friction_static=5.0, friction_kinetic=5.0),
+        MeshCollider(cube_f, lambda t: cube_v + cube_at(t), thickness=0.02),
+        CapsuleCollider(lambda t: [[-0.6 + 0.05 * t, 0.6, -0.3], [-0.6 + 0.05 * t, 0.6, 0.3]], 0.12, thickness=0.01),
+    ]
+    deformer = pw.Deformer(sheet, counts, indices, config=pw.SolverConfig(iterations=20), device=device)
+    pipeline = CollisionPipeline(colliders, deformer.num_solver_points, device=device)
+    previous, outputs = None, []
+    for f in range(6):
+        pipeline.begin_frame(None if f == 0 else f - 1, f)
+        solve_input = previous if f == 3 else pipeline.resolve_input(previous, sheet)
+        previous = deformer.solve(solve_input, contacts=pipeline)
+        outputs.append(previous)
+        pipeline.frame_report()
+    return {"sheet": sheet, "outputs": np.stack(outputs)}
+
+
+CASES["collision/continuous-crossing"] = continuous_collision_case
+
+
 def cpu_jit_available() -> bool:
     from warp._src import context
 

@@ -247,3 +247,18 @@ def test_pass2_replayed_from_a_graph_sees_colliders_moved_on_a_frame_without_pas
 @pytest.mark.cuda
 def test_pass2_replayed_from_a_cuda_graph_sees_colliders_moved_on_a_frame_without_pass1():
     _stale_replay("cuda:0")
+
+
+def test_the_cross_device_case_leaves_no_vertex_inside_also_on_its_frame_without_pass1():
+    # (the CPU side of test_collision_cuda's continuous case, checked here on its own)
+    from cross_device import continuous_collision_case
+
+    outputs = continuous_collision_case("cpu")["outputs"]
+    ball_v, ball_f = icosphere(0.3, 2)
+    cube_v, cube_f = box([-0.25] * 3, [0.25] * 3)
+    for f, out in enumerate(outputs):
+        out = out.astype(np.float64)
+        ball = (ball_v @ rotation_z_matrix(0.5 * np.pi * f)[:3, :3]) + [-0.4, -0.3, -1.5 if f < 1 else 0.3 + 0.02 * f]
+        cube = cube_v + [0.45, 0.3, 1.5 if f < 1 else -0.28 - 0.02 * f]
+        assert convex_depth(out, ball, ball_f).max() < 0.0, f"frame {f}"
+        assert convex_depth(out, cube, cube_f).max() < 0.0, f"frame {f}"

@@ -17,3 +17,14 @@ def test_collisions_agree_between_cpu_and_cuda():
         assert np.abs(a - b).max() <= 1e-4 * diagonal, f"frame {f}"
     assert np.abs(cpu["pass1_resolved"] - cuda["pass1_resolved"]).max() <= 2
     assert cpu["pass1_resolved"][-1] > 10
+
+
+@pytest.mark.cuda
+def test_continuous_collisions_agree_between_cpu_and_cuda_with_a_frame_without_pass1():
+    name = "collision/continuous-crossing"
+    cpu = cpu_result(name)
+    cuda = CASES[name]("cuda:0")
+    sheet = cpu["sheet"]
+    diagonal = float(np.linalg.norm(sheet.max(0) - sheet.min(0)))
+    for f, (a, b) in enumerate(zip(cpu["outputs"], cuda["outputs"])):
+        assert np.abs(a - b).max() <= 1e-4 * diagonal, f"frame {f}"
