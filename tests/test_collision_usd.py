@@ -3,7 +3,7 @@ attributes, and clear errors naming the prim."""
 
 import numpy as np
 import pytest
-from collision_scenes import box
+from collision_scenes import box, convex_depth
 from pxr import Gf, Sdf, Usd, UsdGeom, Vt
 
 from pyramid_warp.collision import (
@@ -140,3 +140,46 @@ def test_closed_meshes_are_oriented_outward_and_open_ones_left_alone():
     assert not MeshCollider(faces[1:], vertices).closed  # a face missing: open
     with pytest.raises(ValueError, match="triangle 0 indexes a point outside"):
         MeshCollider(np.array([[0, 1, 99]]), vertices)
+
+
+def test_cubes_and_fixed_point_meshes_moved_by_their_transform_are_rigid():
+    stage = Usd.Stage.CreateInMemory()
+    stage.SetStartTimeCode(0)
+    stage.SetEndTimeCode(3)
+    # a box stretched once (non-uniform scale, constant) and then spun and moved: rigid, with the
+    # stretch baked into its points
+    stretched = UsdGeom.Cube.Define(stage, "/Stretched")
+    stretched.CreateSizeAttr(1.0)
+    translate, rotate = stretched.AddTranslateOp(), stretched.AddRotateZOp()
+    stretched.AddScaleOp().Set(Gf.Vec3f(3.0, 1.0, 0.5))
+    for f in range(4):
+        translate.Set(Gf.Vec3d(0.5 * f, 0.0, 1.0), f)
+        rotate.Set(90.0 * f, f)
+    # a box whose stretch is animated: moved by its points
+    breathing = UsdGeom.Cube.Define(stage, "/Breathing")
+    scale = breathing.AddScaleOp()
+    for f in range(4):
+        scale.Set(Gf.Vec3f(1.0 + 0.2 * f, 1.0, 1.0), f)
+    # a mesh with animated points: moved by its points, whatever its transform
+    vertices, faces = box([-0.5, -0.5, -0.5], [0.5, 0.5, 0.5])
+    soft = UsdGeom.Mesh.Define(stage, "/Soft")
+    soft.CreateFaceVertexCountsAttr(Vt.IntArray([3] * len(faces)))
+    soft.CreateFaceVertexIndicesAttr(Vt.IntArray(faces.ravel().tolist()))
+    for f in range(4):
+        soft.CreatePointsAttr().Set(Vt.Vec3fArray.FromNumpy((vertices * (1.0 + 0.1 * f)).astype(np.float32)), f)
+
+    stretched_c, breathing_c, soft_c = read_colliders(stage, ["/Stretched", "/Breathing", "/Soft"])
+    assert stretched_c.rigid and not breathing_c.rigid and not soft_c.rigid
+    corners = np.array([[x, y, z] for x in (-0.5, 0.5) for y in (-0.5, 0.5) for z in (-0.5, 0.5)])
+    for f in (0.0, 1.0, 2.5):
+        world = np.array(UsdGeom.Xformable(stage.GetPrimAtPath("/Stretched")).ComputeLocalToWorldTransform(f))
+        expected = corners @ world[:3, :3] + world[3, :3]
+        np.testing.assert_allclose(stretched_c.points_at(f), expected, atol=1e-9)
+    # and it collides where USD puts it: a point inside the spun box at frame 1 is pushed out
+    pipeline = CollisionPipeline([stretched_c], 1)
+    pipeline.begin_frame(None, 1.0)
+    inside = np.array([[0.5, 1.2, 1.0]])  # along the box's long axis, now along y
+    assert convex_depth(inside, stretched_c.points_at(1.0), stretched_c.triangles)[0] > 0.2
+    out = pipeline.resolve_input(None, inside).numpy().astype(np.float64)
+    depth = convex_depth(out, stretched_c.points_at(1.0), stretched_c.triangles)[0]
+    assert depth == pytest.approx(-stretched_c.settings.thickness, abs=1e-5)
