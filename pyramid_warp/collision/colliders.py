@@ -106,7 +106,7 @@ class MeshCollider:
         self._transform = None if transform is None else _source(transform)
         self.local_points = None
         if self.rigid:
-            self.local_points = _finite(np.asarray(points, dtype=np.float64), name, "points", reference_time)
+            self.local_points = check_finite_points(points, f"collider {name}: local points")
             self._points = self._rigid_points
         elif transform is not None:
             local_at = _source(points)
@@ -139,9 +139,9 @@ class MeshCollider:
     def matrix_at(self, time) -> np.ndarray:
         """The transform at ``time`` (4x4, row-vector convention)."""
         m = np.asarray(self._transform(time), dtype=np.float64)
-        if m.shape != (4, 4):
-            raise ValueError(f"collider {self.name}: transform at time {time} has shape {m.shape}, expected (4, 4)")
-        return _finite(m, self.name, "transform", time)
+        if m.shape != (4, 4) or not np.isfinite(m).all():
+            raise ValueError(f"collider {self.name}: transform at time {time} must be a finite 4x4 matrix, got {m!r}")
+        return m
 
     def pose_at(self, time) -> tuple[np.ndarray, np.ndarray, float]:
         """A rigid collider's pose at ``time``: (position, rotation quaternion x y z w, scale)."""
