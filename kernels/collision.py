@@ -72,6 +72,10 @@ class MeshColliders:
     swept_upper: wp.array(dtype=wp.vec3)
     lower: wp.array(dtype=wp.vec3)  # bounds at the current pose, inflated by the thickness
     upper: wp.array(dtype=wp.vec3)
+    # (xyz, 1) when every point moves by the same xyz over the frame (up to 1e-3 of the thickness):
+    # the collider translates, and a step's start carried by it sees the relative motion exactly;
+    # (0, 0, 0, 0) otherwise.
+    translation: wp.array(dtype=wp.vec4)
     # Largest concavity (how far a face's neighbour rises above its plane) at each pose s = j / slots,
     # j = 0..slots, row per collider; +inf for meshes that are not one closed component.
     concavity: wp.array(dtype=float)
@@ -540,9 +544,12 @@ def mesh_contact(
     p: wp.vec3,
     history_side: int,
     history_face: int,
+    shift: wp.vec4,
 ):
     """Resolve the step x -> p against a mesh collider that moves by at most ``motion`` over the step
-    (0 in the collider's own frame, where a rigid collider is still).
+    (0 in the collider's own frame, where a rigid collider is still).  ``shift``: (xyz, 1) when the
+    collider only translates, by xyz over the step: the step's start is then carried by it, which
+    makes the relative motion exact without the vertex-triangle test.
 
     The anchor of the returned Contact is where the contact began, carried with the surface: the
     start of a step that ends inside the thickness layer, or where a crossing step entered the
@@ -558,7 +565,11 @@ def mesh_contact(
     reach = wp.length(p - x) + motion + thickness * 1.001
     start = x
     known_outside = closed != 0 and history_side > 0 and history_face >= 0
-    if motion > 0.0:
+    still = motion <= 0.0
+    if motion > 0.0 and shift[3] > 0.0:
+        start = x + wp.vec3(shift[0], shift[1], shift[2])
+        still = True
+    if not still:
         # Moving points: vertex-triangle continuous collision against the moving faces.
         moving = moving_mesh_crossing(mesh, mesh_prev, closed, thickness, motion, x, p, history_side)
         queries += 1
@@ -573,7 +584,7 @@ def mesh_contact(
     # closest-point query below would find a face.
     seg = p - start
     seg_length = wp.length(seg)
-    if seg_length > 0.0 and motion <= 0.0:
+    if seg_length > 0.0 and still:
         ray = wp.mesh_query_ray(mesh, start, seg, 1.0 + 0.5 * thickness / seg_length)
         queries += 1
         if ray.result:
@@ -884,10 +895,12 @@ def collider_contact(
         face_reach = float(0.0)
         if want_face != 0:
             face_reach = meshes.depth_reach[c] * inv_scale
+        shift = meshes.translation[c] * displacement_scale
+        shift[3] = meshes.translation[c][3]
         local = mesh_contact(
             meshes.ids[c], meshes.prev_ids[c], meshes.closed[c], meshes.thickness[c] * inv_scale,
             meshes.motion[c] * displacement_scale, deep_reach, face_reach,
-            to_local(pose_start, x), to_local(pose_end, p), history_side, history_face,
+            to_local(pose_start, x), to_local(pose_end, p), history_side, history_face, shift,
         )
         return contact_to_world(local, pose_end)
     k = c - meshes.count
@@ -942,16 +955,21 @@ def resolve_step(
     convex_start = convex
     if convex != 0:
         motion = meshes.motion[only] * displacement_scale
-        if motion > 0.0:
+        if motion > 0.0 and meshes.translation[only][3] <= 0.0:
             # One face's plane at both ends of a step proves nothing about a collider that moves
-            # by its points during it: the continuous test decides.
+            # by its points during it: the continuous test decides.  (A translating one is still
+            # relative to a start carried with it.)
             convex_start = 0
     if convex_start != 0 and cached_collider == only and cached_face >= 0:
         pose_start = mesh_pose(frames, only, s - displacement_scale)
         pose_end = mesh_pose(frames, only, s)
+        carried = wp.vec3(0.0)
+        if motion > 0.0:
+            translation = meshes.translation[only]
+            carried = wp.vec3(translation[0], translation[1], translation[2]) * displacement_scale
         decided, q, n, anchor, hit = convex_face_contact(
             meshes.ids[only], cached_face, meshes.thickness[only] / pose_end.scale,
-            to_local(pose_start, x), to_local(pose_end, p),
+            to_local(pose_start, x) + carried, to_local(pose_end, p),
         )
         if decided != 0:
             if hit == 0:
@@ -1071,11 +1089,15 @@ def mesh_frame_reset(
     swept_upper: wp.array(dtype=wp.vec3),
     lower: wp.array(dtype=wp.vec3),
     upper: wp.array(dtype=wp.vec3),
+    step_lower: wp.array(dtype=wp.vec3),
+    step_upper: wp.array(dtype=wp.vec3),
     concavity: wp.array(dtype=float),
 ):
     """Empty reductions of mesh collider ``row`` before ``mesh_frame_motion`` and ``mesh_concavity``."""
     big = 1.0e30
     motion[row] = 0.0
+    step_lower[row] = wp.vec3(big)
+    step_upper[row] = wp.vec3(-big)
     swept_lower[row] = wp.vec3(big)
     swept_upper[row] = wp.vec3(-big)
     lower[row] = wp.vec3(big)
@@ -1094,14 +1116,19 @@ def mesh_frame_motion(
     swept_upper: wp.array(dtype=wp.vec3),
     lower: wp.array(dtype=wp.vec3),
     upper: wp.array(dtype=wp.vec3),
+    step_lower: wp.array(dtype=wp.vec3),
+    step_upper: wp.array(dtype=wp.vec3),
 ):
     """Per collider point: the reductions of mesh collider ``row`` (largest squared displacement over
-    the frame, bounds over both poses and at the current pose; unpadded)."""
+    the frame and the displacements' bounds, bounds over both poses and at the current pose;
+    unpadded)."""
     i = wp.tid()
     p0 = points_prev[i]
     p1 = points_curr[i]
     step = p1 - p0
     wp.atomic_max(motion, row, wp.length_sq(step))
+    wp.atomic_min(step_lower, row, step)
+    wp.atomic_max(step_upper, row, step)
     wp.atomic_min(swept_lower, row, wp.min(p0, p1))
     wp.atomic_max(swept_upper, row, wp.max(p0, p1))
     wp.atomic_min(lower, row, p1)
@@ -1118,10 +1145,19 @@ def mesh_frame_bounds(
     swept_upper: wp.array(dtype=wp.vec3),
     lower: wp.array(dtype=wp.vec3),
     upper: wp.array(dtype=wp.vec3),
+    step_lower: wp.array(dtype=wp.vec3),
+    step_upper: wp.array(dtype=wp.vec3),
+    translation: wp.array(dtype=wp.vec4),
 ):
     """Finish the reductions of ``mesh_frame_motion``: motion as a length, bounds padded by the
-    thickness, and the deep-inside reach (current diagonal plus twice the thickness)."""
+    thickness, the deep-inside reach (current diagonal plus twice the thickness), and whether the
+    points all moved by one translation."""
     pad = wp.vec3(thickness[row])
+    spread = step_upper[row] - step_lower[row]
+    shift = 0.5 * (step_lower[row] + step_upper[row])
+    translation[row] = wp.vec4(0.0)
+    if wp.max(spread[0], wp.max(spread[1], spread[2])) <= 1.0e-3 * thickness[row]:
+        translation[row] = wp.vec4(shift[0], shift[1], shift[2], 1.0)
     motion[row] = wp.sqrt(motion[row])
     depth_reach[row] = wp.length(upper[row] - lower[row]) + 2.0 * thickness[row]
     swept_lower[row] = swept_lower[row] - pad

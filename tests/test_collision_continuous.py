@@ -55,8 +55,10 @@ def make_collider(kind, center, friction):
     else:
         vertices, faces = icosphere(RADIUS, 2)
     depth = lambda p, f: convex_depth(p, vertices + center(f), faces)  # noqa: E731
-    if kind == "mesh_points":
+    if kind == "mesh_points":  # translating points: a start carried with them is exact
         return MeshCollider(faces, lambda t: vertices + center(int(t)), **settings), depth
+    if kind == "mesh_deforming":  # points that also grow by 3 % in frame 1: vertex-triangle CCD
+        return MeshCollider(faces, lambda t: vertices * (0.97 if t < 1 else 1.0) + center(int(t)), **settings), depth
     collider = MeshCollider(faces, vertices, transform=lambda t: translation(center(int(t))), **settings)
     assert collider.rigid
     return collider, depth
@@ -72,7 +74,7 @@ def run(pipeline, skin, frames):
     return results, reports
 
 
-COLLIDERS = ["sphere", "capsule", "cube", "mesh_transform", "mesh_points"]
+COLLIDERS = ["sphere", "capsule", "cube", "mesh_transform", "mesh_points", "mesh_deforming"]
 
 
 @pytest.mark.parametrize("substeps", [1, 4, 16, 64])

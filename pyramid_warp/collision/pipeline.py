@@ -140,6 +140,8 @@ class CollisionState:
         self.mesh_motion = wp.zeros(nm, dtype=float, device=d)
         self.mesh_depth_reach = wp.zeros(nm, dtype=float, device=d)
         self.mesh_bounds = [wp.zeros(nm, dtype=wp.vec3, device=d) for _ in range(4)]  # swept lo/hi, lo/hi
+        self.mesh_step_bounds = [wp.zeros(nm, dtype=wp.vec3, device=d) for _ in range(2)]  # point displacements
+        self.mesh_translation = wp.zeros(nm, dtype=wp.vec4, device=d)
         # Largest concavity per mesh and pose s = j / substeps (see kernels.collision.mesh_concavity).
         self.mesh_concavity = wp.full(max(nm, 1) * (substeps + 1), CONCAVITY_UNKNOWN, dtype=float, device=d)
         # frame (center, rotation) at the previous and the current time; half length and radius at both
@@ -239,6 +241,7 @@ class CollisionPipeline:
             meshes.depth_reach = state.mesh_depth_reach
             meshes.swept_lower, meshes.swept_upper, meshes.lower, meshes.upper = state.mesh_bounds
             meshes.concavity = state.mesh_concavity
+            meshes.translation = state.mesh_translation
             meshes.slots = self.substeps
             views.append(meshes)
 
@@ -370,25 +373,30 @@ class CollisionPipeline:
                 continue
             local = model.bvh[k].points
             wp.launch(kc.mesh_frame_reset, dim=1, inputs=[k, self.substeps, -CONCAVITY_UNKNOWN],
-                      outputs=[state.mesh_motion, *state.mesh_bounds, state.mesh_concavity], device=self.device)
+                      outputs=[state.mesh_motion, *state.mesh_bounds, *state.mesh_step_bounds, state.mesh_concavity],
+                      device=self.device)
             wp.launch(kc.mesh_concavity, dim=len(edges), inputs=[local, local, edges, self.substeps, k],
                       outputs=[state.mesh_concavity], device=self.device)
 
     def _measure_mesh(self, k: int) -> None:
-        """Frame data of mesh collider k on the device: the points' largest displacement (motion), bounds over the frame and at the current pose, and, for a closed one-piece mesh,
-        its concavity at each substep pose."""
+        """Frame data of mesh collider k on the device: the points' largest displacement (motion),
+        whether they all moved by one translation, bounds over the frame and at the current pose,
+        and, for a closed one-piece mesh, its concavity at each substep pose."""
         state, model, dev = self.state, self.model, self.device
         edges = model.convexity_edges[k]
         init = CONCAVITY_UNKNOWN if edges is None else -CONCAVITY_UNKNOWN
         lower, upper = state.mesh_bounds[2], state.mesh_bounds[3]
         swept_lower, swept_upper = state.mesh_bounds[0], state.mesh_bounds[1]
+        steps = state.mesh_step_bounds
         wp.launch(kc.mesh_frame_reset, dim=1, inputs=[k, self.substeps, init],
-                  outputs=[state.mesh_motion, swept_lower, swept_upper, lower, upper, state.mesh_concavity], device=dev)
+                  outputs=[state.mesh_motion, swept_lower, swept_upper, lower, upper, *steps, state.mesh_concavity],
+                  device=dev)
         prev, curr = state.mesh_prev[k], state.mesh_curr[k]
         wp.launch(kc.mesh_frame_motion, dim=len(curr), inputs=[prev, curr, k],
-                  outputs=[state.mesh_motion, swept_lower, swept_upper, lower, upper], device=dev)
+                  outputs=[state.mesh_motion, swept_lower, swept_upper, lower, upper, *steps], device=dev)
         wp.launch(kc.mesh_frame_bounds, dim=1, inputs=[k, self._mesh_views[0].thickness],
-                  outputs=[state.mesh_motion, state.mesh_depth_reach, swept_lower, swept_upper, lower, upper], device=dev)
+                  outputs=[state.mesh_motion, state.mesh_depth_reach, swept_lower, swept_upper, lower, upper, *steps,
+                           state.mesh_translation], device=dev)
         if edges is not None:
             wp.launch(kc.mesh_concavity, dim=len(edges), inputs=[prev, curr, edges, self.substeps, k],
                       outputs=[state.mesh_concavity], device=dev)
