@@ -2,17 +2,19 @@
 
 A 317 x 317 quad sheet (100,489 vertices) is pushed by a UV sphere of about 100k triangles that
 descends into it; both collision passes run with the Deformer (pass 2 after each of its iterations).
-The sphere is given either as a rigid collider moved by its transform (``--collider transform``:
-its BVH is built once in its own frame and every step is tested there) or as a collider moved by
-its points (``--collider points``: points uploaded and BVHs refitted per substep, vertex-triangle
-continuous collision); the default runs both, one after the other, in one process.
+The sphere is given as a rigid collider moved by its transform (``--collider transform``: its BVH
+is built once in its own frame and every step is tested there), as one moved by its points
+(``points``: uploaded and BVHs refitted per substep; they only translate, which is detected, so a
+step's start is carried with them), or as one whose points also breathe by 1 % a frame
+(``deforming``: vertex-triangle continuous collision, additive CCD).  The default, ``all``, runs the
+three one after the other in one process.
 Prints the device and, per frame (median over the measured frames): begin_frame (pose evaluation,
 upload, BVH refits, convexity), pass 1, pass 2 (the solve with contacts minus the same solve without), the
 solver alone, the collision share of the frame and the BVH queries of both passes, and pass 2 alone
 (``iterations`` resolve_iterate calls on the frame's output, outside the solver).
 
     python benchmarks/bench_collision.py [--device cuda:0] [--frames 6] [--iterations 20] [--substeps 4]
-                                         [--collider both|transform|points]
+                                         [--collider all|transform|points|deforming]
 
 Host overhead: ``--grid 32`` (1,024 vertices) against the same collider makes the per-vertex work
 small, so what remains of begin_frame and pass 1 is mostly per-collider and per-launch cost.
@@ -45,8 +47,9 @@ def main() -> None:
     parser.add_argument("--substeps", type=int, default=4)
     parser.add_argument("--grid", type=int, default=317, help="sheet resolution (317 -> 100,489 vertices)")
     parser.add_argument("--sphere", type=int, default=158, help="UV sphere count (158 -> 98,592 triangles)")
-    parser.add_argument("--collider", choices=["both", "transform", "points"], default="both",
-                        help="how the sphere moves: by its transform (rigid), by its points, or both runs")
+    parser.add_argument("--collider", choices=["all", "transform", "points", "deforming"], default="all",
+                        help="how the sphere moves: by its transform (rigid), by its points (translating), by "
+                             "breathing points, or all three runs")
     args = parser.parse_args()
 
     wp.config.quiet = True
@@ -61,7 +64,7 @@ def main() -> None:
     print(f"device: {wp.get_device(device)} ({wp.get_device(device).name})")
     print(f"skin: {len(points)} vertices; collider: {len(faces)} triangles; "
           f"{args.iterations} iterations, {args.substeps} substeps")
-    kinds = ["transform", "points"] if args.collider == "both" else [args.collider]
+    kinds = ["transform", "points", "deforming"] if args.collider == "all" else [args.collider]
     medians = {}
     for kind in kinds:
         if kind == "transform":
@@ -70,14 +73,16 @@ def main() -> None:
                 m[3, :3] = center(t)
                 return m
             collider = MeshCollider(faces, vertices, transform=transform, thickness=0.005, name="/Bench/Ball")
-        else:
+        elif kind == "points":
             collider = MeshCollider(faces, lambda t: vertices + center(t), thickness=0.005, name="/Bench/Ball")
+        else:
+            collider = MeshCollider(faces, lambda t: vertices * (1.0 + 0.01 * (t % 2)) + center(t), thickness=0.005,
+                                    name="/Bench/Ball")
         print(f"collider moved by its {kind}:")
         medians[kind] = run(args, device, points, counts, indices, collider, frames)
-    if len(medians) == 2:
-        t, p = medians["transform"], medians["points"]
-        print(f"transform / points: begin_frame {t[0] / p[0]:.2f}, pass 1 {t[1] / p[1]:.2f}, pass 2 {t[2] / p[2]:.2f}, "
-              f"pass 1 + pass 2 {(t[1] + t[2]) / (p[1] + p[2]):.2f}")
+    for kind, m in medians.items():
+        print(f"{kind:>10}: begin_frame {m[0]:.2f} ms, pass 1 {m[1]:.2f} ms, pass 2 {m[2]:.2f} ms, "
+              f"pass 1 + pass 2 {m[1] + m[2]:.2f} ms")
 
 
 def run(args, device, points, counts, indices, collider, frames) -> list:

@@ -188,15 +188,17 @@ def pose_between(position0: wp.vec3, rotation0: wp.quat, scale0: float, position
                  scale1: float, s: float):
     """The pose at frame parameter s (s = 0 and 1 give the end poses exactly)."""
     pose = Pose()
-    pose.position = position0 * (1.0 - s) + position1 * s
-    pose.rotation = wp.quat_slerp(rotation0, rotation1, s)
-    pose.scale = scale0 * (1.0 - s) + scale1 * s
+    pose.position = position1
+    pose.rotation = rotation1
+    pose.scale = scale1
     if s == 0.0:
+        pose.position = position0
         pose.rotation = rotation0
-    if s == 1.0:
-        pose.rotation = rotation1
-        pose.position = position1
-        pose.scale = scale1
+        pose.scale = scale0
+    elif s != 1.0:
+        pose.position = position0 * (1.0 - s) + position1 * s
+        pose.rotation = wp.quat_slerp(rotation0, rotation1, s)
+        pose.scale = scale0 * (1.0 - s) + scale1 * s
     return pose
 
 
@@ -1222,6 +1224,7 @@ def rigid_mesh_frame(
     rigid: wp.array(dtype=wp.int32),
     local_lower: wp.array(dtype=wp.vec3),
     local_upper: wp.array(dtype=wp.vec3),
+    local_radius: wp.array(dtype=float),
     thickness: wp.array(dtype=float),
     frame0: wp.array(dtype=wp.transform),
     frame1: wp.array(dtype=wp.transform),
@@ -1236,8 +1239,9 @@ def rigid_mesh_frame(
     """Frame data of rigid mesh collider k from one upload (rows of 8 floats: position, rotation
     quaternion x y z w, scale; the previous pose of every mesh collider, then the current ones):
     its two poses (the current rotation on the short side of the previous one), no point motion in
-    its own frame, and bounds padded by the thickness (over the frame: its bounding sphere along
-    the straight path of its origin, which holds whatever the rotation)."""
+    its own frame, and bounds padded by the thickness (over the frame: its bounding sphere about
+    its origin, ``local_radius``, along the straight path of the origin, which holds whatever the
+    rotation)."""
     k = wp.tid()
     if rigid[k] == 0:
         return
@@ -1260,7 +1264,7 @@ def rigid_mesh_frame(
     hi = local_upper[k]
     pad = thickness[k]
     depth_reach[k] = wp.length(hi - lo) * s1 + 2.0 * pad
-    radius = wp.vec3(wp.max(s0, s1) * (wp.length(0.5 * (lo + hi)) + 0.5 * wp.length(hi - lo)) + pad)
+    radius = wp.vec3(wp.max(s0, s1) * local_radius[k] + pad)
     swept_lower[k] = wp.min(p0, p1) - radius
     swept_upper[k] = wp.max(p0, p1) + radius
     box_lo = wp.vec3(1.0e30)

@@ -96,6 +96,7 @@ class CollisionModel:
         local = [c.local_points if c.rigid else c.reference_points for c in self.meshes]
         self.local_lower = vec3_array([p.min(axis=0) for p in local], self.device)
         self.local_upper = vec3_array([p.max(axis=0) for p in local], self.device)
+        self.local_radius = float_array([np.linalg.norm(p, axis=1).max() for p in local], self.device)
         # Edges to test for convexity per pose; None for meshes that cannot be convex.
         self.convexity_edges = [
             None if c.convexity_edges is None else wp.array(c.convexity_edges, dtype=wp.vec4i, device=self.device)
@@ -352,7 +353,7 @@ class CollisionPipeline:
         views = self._mesh_views[0]
         wp.launch(kc.rigid_mesh_frame, dim=len(model.meshes),
                   inputs=[state.rigid_upload.target, self._frames.mesh_rigid, model.local_lower, model.local_upper,
-                          views.thickness],
+                          model.local_radius, views.thickness],
                   outputs=[*state.rigid_pose, state.mesh_motion, state.mesh_depth_reach, *state.mesh_bounds],
                   device=self.device)
 
