@@ -2,12 +2,19 @@
 
 A 317 x 317 quad sheet (100,489 vertices) is pushed by a UV sphere of about 100k triangles that
 descends into it; both collision passes run with the Deformer (pass 2 after each of its iterations).
+The sphere is given as a rigid collider moved by its transform (``--collider transform``: its BVH
+is built once in its own frame and every step is tested there), as one moved by its points
+(``points``: uploaded and BVHs refitted per substep; they only translate, which is detected, so a
+step's start is carried with them), or as one whose points also breathe by 1 % a frame
+(``deforming``: vertex-triangle continuous collision, additive CCD).  The default, ``all``, runs the
+three one after the other in one process.
 Prints the device and, per frame (median over the measured frames): begin_frame (pose evaluation,
 upload, BVH refits, convexity), pass 1, pass 2 (the solve with contacts minus the same solve without), the
 solver alone, the collision share of the frame and the BVH queries of both passes, and pass 2 alone
 (``iterations`` resolve_iterate calls on the frame's output, outside the solver).
 
     python benchmarks/bench_collision.py [--device cuda:0] [--frames 6] [--iterations 20] [--substeps 4]
+                                         [--collider all|transform|points|deforming]
 
 Host overhead: ``--grid 32`` (1,024 vertices) against the same collider makes the per-vertex work
 small, so what remains of begin_frame and pass 1 is mostly per-collider and per-launch cost.
@@ -40,6 +47,9 @@ def main() -> None:
     parser.add_argument("--substeps", type=int, default=4)
     parser.add_argument("--grid", type=int, default=317, help="sheet resolution (317 -> 100,489 vertices)")
     parser.add_argument("--sphere", type=int, default=158, help="UV sphere count (158 -> 98,592 triangles)")
+    parser.add_argument("--collider", choices=["all", "transform", "points", "deforming"], default="all",
+                        help="how the sphere moves: by its transform (rigid), by its points (translating), by "
+                             "breathing points, or all three runs")
     args = parser.parse_args()
 
     wp.config.quiet = True
@@ -51,11 +61,32 @@ def main() -> None:
     frames = args.frames + 2
     # descends 0.06 per frame, from touching the sheet to 0.06 * frames deep
     center = lambda t: np.array([0.013, -0.021, 0.5 - 0.06 * t])  # noqa: E731
-    collider = MeshCollider(faces, lambda t: vertices + center(t), thickness=0.005, name="/Bench/Ball")
     print(f"device: {wp.get_device(device)} ({wp.get_device(device).name})")
     print(f"skin: {len(points)} vertices; collider: {len(faces)} triangles; "
           f"{args.iterations} iterations, {args.substeps} substeps")
+    kinds = ["transform", "points", "deforming"] if args.collider == "all" else [args.collider]
+    medians = {}
+    for kind in kinds:
+        if kind == "transform":
+            def transform(t):
+                m = np.eye(4)
+                m[3, :3] = center(t)
+                return m
+            collider = MeshCollider(faces, vertices, transform=transform, thickness=0.005, name="/Bench/Ball")
+        elif kind == "points":
+            collider = MeshCollider(faces, lambda t: vertices + center(t), thickness=0.005, name="/Bench/Ball")
+        else:
+            collider = MeshCollider(faces, lambda t: vertices * (1.0 + 0.01 * (t % 2)) + center(t), thickness=0.005,
+                                    name="/Bench/Ball")
+        print(f"collider moved by its {kind}:")
+        medians[kind] = run(args, device, points, counts, indices, collider, frames)
+    for kind, m in medians.items():
+        print(f"{kind:>10}: begin_frame {m[0]:.2f} ms, pass 1 {m[1]:.2f} ms, pass 2 {m[2]:.2f} ms, "
+              f"pass 1 + pass 2 {m[1] + m[2]:.2f} ms")
 
+
+def run(args, device, points, counts, indices, collider, frames) -> list:
+    """Runs the frames against one collider; prints per frame and the medians, returns the medians."""
     config = pw.SolverConfig(iterations=args.iterations)
     with_contacts = pw.Deformer(points, counts, indices, config=config, device=device)
     without = pw.Deformer(points, counts, indices, config=config, device=device)
@@ -95,6 +126,7 @@ def main() -> None:
     print(f"median per frame: begin_frame {median[0]:.2f} ms, pass 1 {median[1]:.2f} ms, pass 2 {median[2]:.2f} ms, "
           f"solver alone {median[3]:.2f} ms, pass 2 alone {median[10]:.2f} ms; collisions {median[4]:.2f} ms = {100 * median[5]:.1f} % of the frame; "
           f"both passes / solver iterations = {(median[1] + median[2]) / median[3]:.2f}")
+    return median
 
 
 if __name__ == "__main__":

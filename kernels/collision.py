@@ -5,11 +5,19 @@ to a candidate list through one atomic counter), so the per-vertex results do no
 order in which threads run.
 
 The narrow phase works on one *step* of a vertex: it starts at ``x`` (against the collider's pose
-at the start of the step) and wants to end at ``p`` (against the pose at its end).  Carrying x with
-the displacement of the surface point nearest to it turns the collider's motion into relative
-motion, so one segment test against the end pose catches a collider that sweeps over a still vertex
-as well as a vertex that moves through a still collider.  Pass 2 is the same code with a still
-collider.
+at the start of the step) and wants to end at ``p`` (against the pose at its end), and is
+continuous either way:
+
+- a collider moved by a transform (every capsule and sphere; a rigid mesh) is still in its own
+  frame: x is taken there at the start's pose and p at the end's, and the segment between them is
+  tested against the local shape or BVH, which is exact for the interpolated rigid motion however
+  fast it is (a rigid mesh's BVH is built once and never refitted);
+- a mesh moved by its points is tested vertex against moving triangle (additive CCD with the
+  thickness), with a broad phase over the step's box grown by the points' motion.
+
+Pass 2 is the same code with still colliders.  Each vertex keeps a history per collider (the side
+and face it was last on), so that a step found starting inside, or ending inside, leaves through
+where it came from rather than through the nearest face.
 
 A collider's *thickness* is the contact offset: a resolved vertex ends at least that far outside a
 closed collider, or on the side it came from of an open one.
@@ -22,8 +30,16 @@ import warp as wp
 #: Sequential resolution rounds over all colliders per vertex and step (concave corners and several
 #: colliders need more than one); a vertex still being moved after the last round is pinched.
 MAX_ROUNDS = wp.constant(8)
+#: Conservative-advancement iterations of the additive CCD per vertex-triangle pair.
+CCD_ITERATIONS = wp.constant(32)
 #: Averaged-projection iterations that place a pinched vertex between the colliders that squeeze it.
 SOFT_ITERATIONS = wp.constant(8)
+
+#: A step starting within this many thicknesses of the surface is already in contact: its friction
+#: anchor is its start.  (Static friction leaves a vertex on the contact's tangent plane, which over
+#: a curved surface lies a little outside the thickness layer; without the slack the next step
+#: would approach anew and the vertex would creep over the surface by a fraction of each step.)
+ANCHOR_SLACK = wp.constant(1.5)
 
 FLAG_PASS1 = wp.constant(1)
 FLAG_PASS2 = wp.constant(2)
@@ -41,8 +57,7 @@ class MeshColliders:
     """Triangle-mesh colliders, one entry per collider (device arrays, updated in place per frame).
 
     ``ids`` are the meshes at the end of the current step; ``prev_ids`` the meshes at its start
-    (a second BVH for colliders that move this frame, the same one for the others).  Both carry the
-    points' displacement over the frame as their velocities."""
+    (a second BVH for colliders whose points move this frame, the same one for the others)."""
 
     count: int
     ids: wp.array(dtype=wp.uint64)
@@ -57,6 +72,10 @@ class MeshColliders:
     swept_upper: wp.array(dtype=wp.vec3)
     lower: wp.array(dtype=wp.vec3)  # bounds at the current pose, inflated by the thickness
     upper: wp.array(dtype=wp.vec3)
+    # (xyz, 1) when every point moves by the same xyz over the frame (up to 1e-3 of the thickness):
+    # the collider translates, and a step's start carried by it sees the relative motion exactly;
+    # (0, 0, 0, 0) otherwise.
+    translation: wp.array(dtype=wp.vec4)
     # Largest concavity (how far a face's neighbour rises above its plane) at each pose s = j / slots,
     # j = 0..slots, row per collider; +inf for meshes that are not one closed component.
     concavity: wp.array(dtype=float)
@@ -65,15 +84,9 @@ class MeshColliders:
 
 @wp.struct
 class CapsuleColliders:
-    """Analytic capsules (a sphere is a capsule with a == b) at the previous (0) and current (1) pose."""
+    """Analytic capsules (a sphere is a capsule of half length 0); their poses are in ColliderFrames."""
 
     count: int
-    a0: wp.array(dtype=wp.vec3)
-    b0: wp.array(dtype=wp.vec3)
-    r0: wp.array(dtype=float)
-    a1: wp.array(dtype=wp.vec3)
-    b1: wp.array(dtype=wp.vec3)
-    r1: wp.array(dtype=float)
     thickness: wp.array(dtype=float)
     friction_static: wp.array(dtype=float)
     friction_kinetic: wp.array(dtype=float)
@@ -81,6 +94,142 @@ class CapsuleColliders:
     swept_upper: wp.array(dtype=wp.vec3)
     lower: wp.array(dtype=wp.vec3)
     upper: wp.array(dtype=wp.vec3)
+
+
+@wp.struct
+class ColliderFrames:
+    """Where each collider's frame is at the previous (0) and current (1) pose (kept apart from the
+    collider structs, which the broad phase passes around often).
+
+    Few arrays on purpose: a CPU kernel copies its arguments per thread.
+    Mesh collider c: ``mesh_rigid`` 1 if moved by a similarity transform (its BVH then holds its
+    local points, never refitted, and a step is tested in its frame at the step's two times:
+    positions and scales interpolated linearly, rotations by slerp); 0 if moved by its points (an
+    identity frame).  Capsule k: center, rotation taking +z to its axis, half length along z, radius."""
+
+    mesh_rigid: wp.array(dtype=wp.int32)
+    mesh_frame0: wp.array(dtype=wp.transform)
+    mesh_frame1: wp.array(dtype=wp.transform)
+    mesh_scale: wp.array(dtype=wp.vec2)  # (previous, current)
+    capsule_frame0: wp.array(dtype=wp.transform)
+    capsule_frame1: wp.array(dtype=wp.transform)
+    capsule_shape: wp.array(dtype=wp.vec4)  # (half length, radius) previous, then current
+
+
+@wp.struct
+class History:
+    """What a vertex last knew of one collider: the side it was on (closed: 1 = outside; open: +1/-1
+    the side of the sheet; 0 unknown), the face it was last near (-1: none) and, for a capsule, the
+    direction it was on in the capsule's frame."""
+
+    side: wp.int32
+    face: wp.int32
+    normal: wp.vec3
+
+
+@wp.struct
+class Pose:
+    """A similarity transform: world = position + scale * rotate(rotation, local)."""
+
+    position: wp.vec3
+    rotation: wp.quat
+    scale: float
+
+
+@wp.struct
+class Contact:
+    """One vertex step against one collider (the narrow phase's result).
+
+    point: resolved end; normal: unit contact normal on the vertex's side; anchor: where the contact
+    began, carried with the surface (for friction); hit: 1 if in contact; queries: BVH queries made;
+    face: contact face, else the nearest face within reach (-1: none; meshes only).  The vertex's
+    history with this collider, to be stored when ``record`` is 1: side (closed: 1 outside; open:
+    +1/-1 the side of the sheet, 0 unknown), face, and normal (the capsule-frame direction it was on)."""
+
+    point: wp.vec3
+    normal: wp.vec3
+    anchor: wp.vec3
+    hit: int
+    queries: int
+    face: int
+    record: int
+    side: int
+    history_normal: wp.vec3
+
+
+@wp.func
+def no_contact(x: wp.vec3, p: wp.vec3, queries: int, face: int):
+    c = Contact()
+    c.point = p
+    c.normal = wp.vec3(0.0)
+    c.anchor = x
+    c.hit = 0
+    c.queries = queries
+    c.face = face
+    c.record = 0
+    c.side = 0
+    c.history_normal = wp.vec3(0.0)
+    return c
+
+
+@wp.func
+def contact_at(q: wp.vec3, n: wp.vec3, anchor: wp.vec3, queries: int, face: int, side: int):
+    c = no_contact(anchor, q, queries, face)
+    c.normal = n
+    c.hit = 1
+    c.record = 1
+    c.side = side
+    c.history_normal = n
+    return c
+
+
+@wp.func
+def pose_between(position0: wp.vec3, rotation0: wp.quat, scale0: float, position1: wp.vec3, rotation1: wp.quat,
+                 scale1: float, s: float):
+    """The pose at frame parameter s (s = 0 and 1 give the end poses exactly)."""
+    pose = Pose()
+    pose.position = position1
+    pose.rotation = rotation1
+    pose.scale = scale1
+    if s == 0.0:
+        pose.position = position0
+        pose.rotation = rotation0
+        pose.scale = scale0
+    elif s != 1.0:
+        pose.position = position0 * (1.0 - s) + position1 * s
+        pose.rotation = wp.quat_slerp(rotation0, rotation1, s)
+        pose.scale = scale0 * (1.0 - s) + scale1 * s
+    return pose
+
+
+@wp.func
+def to_local(pose: Pose, x: wp.vec3):
+    return wp.quat_rotate_inv(pose.rotation, x - pose.position) / pose.scale
+
+
+@wp.func
+def to_world(pose: Pose, x: wp.vec3):
+    return pose.position + wp.quat_rotate(pose.rotation, x) * pose.scale
+
+
+@wp.func
+def contact_to_world(c: Contact, pose: Pose):
+    """A contact found in a collider's frame, in world space at that frame's pose."""
+    w = c
+    w.point = to_world(pose, c.point)
+    w.anchor = to_world(pose, c.anchor)
+    w.normal = wp.quat_rotate(pose.rotation, c.normal)
+    return w
+
+
+@wp.func
+def rotation_between(u: wp.vec3, v: wp.vec3):
+    """The shortest rotation taking unit vector u to unit vector v."""
+    d = wp.dot(u, v)
+    if d < -0.999999:
+        return wp.quat_from_axis_angle(any_perpendicular(u), wp.pi)
+    axis = wp.cross(u, v)
+    return wp.normalize(wp.quat(axis[0], axis[1], axis[2], 1.0 + d))
 
 
 # ------------------------------------------------------------------------------------------------
@@ -174,12 +323,27 @@ def capsule_entry(o: wp.vec3, seg: wp.vec3, a: wp.vec3, b: wp.vec3, radius: floa
 @wp.func
 def entry_point(start: wp.vec3, seg: wp.vec3, t_hit: float, n: wp.vec3, thickness: float):
     """Where the segment start + t seg, hitting a surface with normal n at t_hit, entered the
-    thickness layer in front of it (start itself when it began inside the layer)."""
+    thickness layer in front of it (start itself when it began within ANCHOR_SLACK of it)."""
     approach = -wp.dot(seg, n)
     t = t_hit
     if approach > 0.0:
-        t = wp.max(t_hit - thickness / approach, 0.0)
+        t = t_hit - thickness / approach
+        if t_hit * approach <= ANCHOR_SLACK * thickness:
+            t = 0.0
+        t = wp.max(t, 0.0)
     return start + t * seg
+
+
+@wp.func
+def layer_entry(start: wp.vec3, seg: wp.vec3, surface: wp.vec3, n: wp.vec3, thickness: float):
+    """Where the step start + t seg, ending inside the thickness layer over the surface point
+    ``surface`` (normal n), crossed into it (start itself when it began within ANCHOR_SLACK of the
+    surface): the friction anchor, so that it does not depend on how the motion is cut into steps."""
+    above = wp.dot(start - surface, n) - thickness
+    approach = -wp.dot(seg, n)
+    if above <= (ANCHOR_SLACK - 1.0) * thickness or approach <= 0.0:
+        return start
+    return start + wp.min(above / approach, 1.0) * seg
 
 
 @wp.func
@@ -198,6 +362,178 @@ def closest_on_segment(a: wp.vec3, b: wp.vec3, p: wp.vec3):
 
 
 @wp.func
+def closest_on_triangle(p: wp.vec3, a: wp.vec3, b: wp.vec3, c: wp.vec3):
+    """Barycentric weights (wa, wb, wc) of the point of triangle a, b, c closest to p (Ericson,
+    Real-Time Collision Detection, 5.1.5); degenerate triangles give a point of an edge."""
+    ab = b - a
+    ac = c - a
+    ap = p - a
+    d1 = wp.dot(ab, ap)
+    d2 = wp.dot(ac, ap)
+    if d1 <= 0.0 and d2 <= 0.0:
+        return wp.vec3(1.0, 0.0, 0.0)
+    bp = p - b
+    d3 = wp.dot(ab, bp)
+    d4 = wp.dot(ac, bp)
+    if d3 >= 0.0 and d4 <= d3:
+        return wp.vec3(0.0, 1.0, 0.0)
+    vc = d1 * d4 - d3 * d2
+    if vc <= 0.0 and d1 >= 0.0 and d3 <= 0.0:
+        t = d1 / (d1 - d3)
+        return wp.vec3(1.0 - t, t, 0.0)
+    cp = p - c
+    d5 = wp.dot(ab, cp)
+    d6 = wp.dot(ac, cp)
+    if d6 >= 0.0 and d5 <= d6:
+        return wp.vec3(0.0, 0.0, 1.0)
+    vb = d5 * d2 - d1 * d6
+    if vb <= 0.0 and d2 >= 0.0 and d6 <= 0.0:
+        t = d2 / (d2 - d6)
+        return wp.vec3(1.0 - t, 0.0, t)
+    va = d3 * d6 - d5 * d4
+    if va <= 0.0 and (d4 - d3) >= 0.0 and (d5 - d6) >= 0.0:
+        t = (d4 - d3) / ((d4 - d3) + (d5 - d6))
+        return wp.vec3(0.0, 1.0 - t, t)
+    denom = va + vb + vc
+    if denom <= 0.0:
+        return wp.vec3(1.0, 0.0, 0.0)
+    v = vb / denom
+    w = vc / denom
+    return wp.vec3(1.0 - v - w, v, w)
+
+
+@wp.func
+def triangle_distance(p: wp.vec3, a: wp.vec3, b: wp.vec3, c: wp.vec3):
+    w = closest_on_triangle(p, a, b, c)
+    return wp.length(p - (w[0] * a + w[1] * b + w[2] * c))
+
+
+@wp.func
+def additive_ccd(
+    p0: wp.vec3, a0: wp.vec3, b0: wp.vec3, c0: wp.vec3, dp: wp.vec3, da: wp.vec3, db: wp.vec3, dc: wp.vec3,
+    thickness: float,
+):
+    """Earliest time in [0, 1] at which the point p0 + t dp comes within ``thickness`` of the
+    triangle a0 + t da, b0 + t db, c0 + t dc, or -1 (additive CCD, Li, Kaufman and Jiang 2021,
+    Algorithm 1: conservative advancement by a lower bound of the time to close the gap, which
+    stops with a small part of the gap left, so the reported time never passes the contact)."""
+    mean = 0.25 * (dp + da + db + dc)
+    dp = dp - mean
+    da = da - mean
+    db = db - mean
+    dc = dc - mean
+    reach = wp.length(dp) + wp.max(wp.length(da), wp.max(wp.length(db), wp.length(dc)))
+    d = triangle_distance(p0, a0, b0, c0)
+    if d <= thickness:
+        return 0.0
+    if reach <= 0.0:
+        return -1.0
+    # (the paper leaves 10 % of the initial gap, enough for a step-size bound; a contact point needs
+    # the time to within a small fraction of the thickness, which costs a few more iterations)
+    gap_left = wp.min(0.1 * (d * d - thickness * thickness) / (d + thickness), 0.05 * thickness)
+    t = float(0.0)
+    step = 0.9 * (d * d - thickness * thickness) / ((d + thickness) * reach)
+    for k in range(CCD_ITERATIONS):
+        u = t + step
+        if u > 1.0:
+            return -1.0  # (the step is a lower bound of the time to contact: none within the step)
+        d = triangle_distance(p0 + u * dp, a0 + u * da, b0 + u * db, c0 + u * dc)
+        if t > 0.0 and (d * d - thickness * thickness) / (d + thickness) < gap_left:
+            return t
+        t = u
+        step = 0.9 * (d * d - thickness * thickness) / ((d + thickness) * reach)
+    return t  # (not converged: contact assumed here, which is conservative)
+
+
+@wp.func
+def face_points(mesh: wp.uint64, face: int):
+    m = wp.mesh_get(mesh)
+    return m.points[m.indices[3 * face]], m.points[m.indices[3 * face + 1]], m.points[m.indices[3 * face + 2]]
+
+
+@wp.func
+def moving_mesh_crossing(mesh: wp.uint64, mesh_prev: wp.uint64, closed: int, thickness: float, motion: float,
+                         x: wp.vec3, p: wp.vec3, history_side: int):
+    """Continuous collision of the vertex step x -> p with the triangles of a mesh moving linearly
+    from ``mesh_prev`` (the step's start pose) to ``mesh`` (its end pose), by at most ``motion``.
+
+    Broad phase: the faces whose end-pose bounds meet the step's box grown by the motion and the
+    thickness (a face that comes within the thickness of the vertex during the step does).  Narrow
+    phase: additive CCD per face.  The earliest contact that needs a correction wins: the end goes
+    onto that face's offset plane at the end pose, on the side the vertex touched it from, and the
+    anchor is the touched point carried to the end pose.  An open collider's vertex with a history
+    keeps its side of the sheet (near a sheet's border the touched side is ill-defined).  Returns a
+    Contact (hit 0: none)."""
+    lo = wp.min(x, p) - wp.vec3(motion + thickness)
+    hi = wp.max(x, p) + wp.vec3(motion + thickness)
+    query = wp.mesh_query_aabb(mesh, lo, hi)
+    face = int(0)
+    best = no_contact(x, p, 1, -1)
+    best_t = float(2.0)
+    best_closing = float(0.0)
+    while wp.mesh_query_aabb_next(query, face):
+        a1, b1, c1 = face_points(mesh, face)
+        a0, b0, c0 = face_points(mesh_prev, face)
+        t = additive_ccd(x, a0, b0, c0, p - x, a1 - a0, b1 - b0, c1 - c0, thickness)
+        if t < 0.0 or t > best_t:
+            continue
+        at = x + t * (p - x)
+        ta = a0 + t * (a1 - a0)
+        tb = b0 + t * (b1 - b0)
+        tc = c0 + t * (c1 - c0)
+        w = closest_on_triangle(at, ta, tb, tc)
+        normal_t = wp.cross(tb - ta, tc - ta)
+        normal = wp.cross(b1 - a1, c1 - a1)
+        if wp.length(normal) <= 0.0 or wp.length(normal_t) <= 0.0:
+            continue
+        normal = wp.normalize(normal)
+        side = int(1)
+        if wp.dot(at - (w[0] * ta + w[1] * tb + w[2] * tc), normal_t) < 0.0:
+            side = -1
+        if closed == 0 and history_side != 0:
+            side = history_side
+        if side < 0:
+            normal = -normal
+        if closed != 0 and side < 0:
+            continue  # the back of a closed collider's face: leaving it
+        # Of faces touched at the same time (already touching at the start, or at a shared edge),
+        # the one the vertex closes on fastest: the face it is pushed by, not one it slides along.
+        relative = (p - x) - (w[0] * (a1 - a0) + w[1] * (b1 - b0) + w[2] * (c1 - c0))
+        closing = -wp.dot(relative, normal)
+        if t == best_t and closing <= best_closing:
+            continue
+        # At the end pose: behind the face's plane (through it) or within the thickness of the face
+        # itself: onto its offset plane (frictionless, the move keeps its tangential part), which
+        # also clears the face itself; else it was touched in passing and is clear.
+        height = wp.dot(p - a1, normal)
+        if height >= 0.0 and triangle_distance(p, a1, b1, c1) >= thickness:
+            continue
+        q = p + (thickness - height) * normal
+        n = normal
+        # (the touched point, carried with the face to the end pose, in front of it)
+        anchor = w[0] * a1 + w[1] * b1 + w[2] * c1 + thickness * normal
+        best = contact_at(q, n, anchor, 1, face, side)
+        best_t = t
+        best_closing = closing
+    return best
+
+
+@wp.func
+def history_face_push(mesh: wp.uint64, face: int, thickness: float, p: wp.vec3):
+    """p taken out along the history face: onto the plane of ``face`` (outward normal) plus the
+    thickness.  Returns (1 if p's foot lies on the face, the point, the normal)."""
+    a, n, b, c, ok = face_plane(mesh, face)
+    h = wp.dot(p - a, n)
+    if ok == 0:
+        return 0, p, n
+    u, v, inside = barycentric_inside(a, b, c, p - h * n)
+    slack = -1.0e-3
+    if u < slack or v < slack or 1.0 - u - v < slack:
+        return 0, p, n
+    return 1, p + (thickness - h) * n, n
+
+
+@wp.func
 def mesh_contact(
     mesh: wp.uint64,
     mesh_prev: wp.uint64,
@@ -206,51 +542,72 @@ def mesh_contact(
     motion: float,
     deep_reach: float,
     face_reach: float,
-    displacement_scale: float,
     x: wp.vec3,
     p: wp.vec3,
+    history_side: int,
+    history_face: int,
+    shift: wp.vec4,
 ):
-    """Resolve the step x -> p against a mesh collider that moves by at most ``motion`` over the step.
+    """Resolve the step x -> p against a mesh collider that moves by at most ``motion`` over the step
+    (0 in the collider's own frame, where a rigid collider is still).  ``shift``: (xyz, 1) when the
+    collider only translates, by xyz over the step: the step's start is then carried by it, which
+    makes the relative motion exact without the vertex-triangle test.
 
-    Returns (resolved end, unit contact normal on the vertex's side, friction anchor, 1 if in
-    contact else 0, BVH queries made, face).  The anchor is where the contact began, carried with
-    the surface: the start of a step that ends inside the thickness layer, or where a crossing step
-    entered the layer.  ``face`` is the contact face, else the face nearest to p within
-    ``face_reach`` (-1 if none): a cache for ``convex_face_contact``."""
-    zero = wp.vec3(0.0)
+    The anchor of the returned Contact is where the contact began, carried with the surface: the
+    start of a step that ends inside the thickness layer, or where a crossing step entered the
+    layer.  ``face`` is the contact face, else the face nearest to p within ``face_reach`` (-1 if
+    none): a cache for ``convex_face_contact``.
+
+    History (the side and face the vertex was last on): a closed collider's vertex known to be
+    outside that is found inside, at the start of its step or at its end, is taken out through its
+    history face rather than through the nearest one (which, past the middle of the collider, is on
+    the far side); an open collider's vertex is kept on its history side of the sheet."""
     queries = int(0)
     # Nothing farther than this from x can be reached during the step.
     reach = wp.length(p - x) + motion + thickness * 1.001
     start = x
-    if motion > 0.0:
-        # Carry x with the surface point nearest to it at the start of the step (the previous BVH).
-        near = wp.mesh_query_point_no_sign(mesh_prev, x, reach)
+    known_outside = closed != 0 and history_side > 0 and history_face >= 0
+    still = motion <= 0.0
+    if motion > 0.0 and shift[3] > 0.0:
+        start = x + wp.vec3(shift[0], shift[1], shift[2])
+        still = True
+    if not still:
+        # Moving points: vertex-triangle continuous collision against the moving faces.
+        moving = moving_mesh_crossing(mesh, mesh_prev, closed, thickness, motion, x, p, history_side)
         queries += 1
-        if not near.result:
-            return p, zero, x, 0, queries, -1
-        start = x + wp.mesh_eval_velocity(mesh_prev, near.face, near.u, near.v) * displacement_scale
+        if moving.hit != 0:
+            return moving
 
-    # Crossing test in the collider's frame, first: a crossing needs no closest point.  A segment
-    # ending exactly on a face is not reported at t = 1, hence the slack of half a thickness past
-    # the end.  The end goes onto the hit face's plane (its contact point is the foot of p there)
-    # plus the thickness: frictionless, the move keeps its tangential part; friction is applied on
-    # top.  Every point of the slackened segment lies within ``reach`` of p, so a crossing is found
-    # exactly when the closest-point query below would find a face.
+    # Crossing test, first: a crossing needs no closest point.  A segment ending exactly on a face
+    # is not reported at t = 1, hence the slack of half a thickness past the end.  The end goes onto
+    # the hit face's plane (its contact point is the foot of p there) plus the thickness:
+    # frictionless, the move keeps its tangential part; friction is applied on top.  Every point of
+    # the slackened segment lies within ``reach`` of p, so a crossing is found exactly when the
+    # closest-point query below would find a face.
     seg = p - start
     seg_length = wp.length(seg)
-    if seg_length > 0.0:
+    if seg_length > 0.0 and still:
         ray = wp.mesh_query_ray(mesh, start, seg, 1.0 + 0.5 * thickness / seg_length)
         queries += 1
         if ray.result:
             front = wp.dot(seg, ray.normal) < 0.0
-            # A closed collider is left through a back face: that step needs no crossing fix.
             if front or closed == 0:
                 n = ray.normal
+                side = int(1)
                 if not front:
                     n = -n
+                    side = -1
                 hit = start + ray.t * seg
                 q = p + (thickness - wp.dot(p - hit, n)) * n
-                return q, n, entry_point(start, seg, ray.t, n, thickness), 1, queries, ray.face
+                return contact_at(q, n, entry_point(start, seg, ray.t, n, thickness), queries, ray.face, side)
+            # A closed collider's back face first: the step starts inside (on the surface, up to
+            # rounding).  Known to be outside and moving inward through its history face: it is
+            # stopped there.  (Otherwise it is leaving, or deep inside with no history.)
+            if known_outside:
+                on_face, start_out, n = history_face_push(mesh, history_face, thickness, start)
+                if on_face != 0 and wp.dot(seg, n) < 0.0:
+                    # p onto the face's offset plane (which passes through start_out)
+                    return contact_at(p + wp.dot(start_out - p, n) * n, n, start, queries, history_face, 1)
 
     if closed != 0:
         reach = wp.max(reach, deep_reach)
@@ -258,25 +615,40 @@ def mesh_contact(
     query = wp.mesh_query_point_sign_normal(mesh, p, wp.max(reach, face_reach))
     queries += 1
     if not query.result:
-        return p, zero, start, 0, queries, -1
+        return no_contact(start, p, queries, -1)
     closest = wp.mesh_eval_position(mesh, query.face, query.u, query.v)
     offset = p - closest
     dist = wp.length(offset)
-    if dist >= reach:
-        return p, zero, start, 0, queries, query.face
     inside = closed != 0 and query.sign < 0.0
-    if not inside and dist >= thickness:
-        return p, zero, start, 0, queries, query.face
+    sign = int(1)
+    if closed == 0 and query.sign < 0.0:
+        sign = -1
+    if inside and known_outside:
+        on_face, q, n = history_face_push(mesh, history_face, thickness, p)
+        if on_face != 0:
+            return contact_at(q, n, start, queries, history_face, 1)
+    if dist >= reach or (not inside and dist >= thickness):
+        c = no_contact(start, p, queries, query.face)
+        if dist < reach and not inside:
+            # Near and outside (or on one side of a sheet): what the history keeps.
+            c.record = 1
+            c.side = sign
+        return c
+    # An open collider's vertex on the other side than its history (a crossing too close to see
+    # within the thickness) goes back to its side.
+    flip = closed == 0 and history_side != 0 and sign != history_side
     if dist > 1.0e-6 * thickness:
         n = offset / dist
-        if inside:
+        if inside or flip:
             n = -n
     else:
         # On the surface: the face normal, to the pseudo-normal side (always outward when closed).
         n = wp.mesh_eval_face_normal(mesh, query.face)
-        if closed == 0 and query.sign < 0.0:
+        if closed == 0 and (query.sign < 0.0) != flip:
             n = -n
-    return closest + thickness * n, n, start, 1, queries, query.face
+    if flip:
+        sign = history_side
+    return contact_at(closest + thickness * n, n, layer_entry(start, seg, closest, n, thickness), queries, query.face, sign)
 
 
 @wp.func
@@ -314,17 +686,9 @@ def barycentric_inside(a: wp.vec3, b: wp.vec3, c: wp.vec3, z: wp.vec3):
 
 
 @wp.func
-def convex_face_contact(
-    mesh: wp.uint64,
-    mesh_prev: wp.uint64,
-    face: int,
-    thickness: float,
-    motion: float,
-    displacement_scale: float,
-    x: wp.vec3,
-    p: wp.vec3,
-):
-    """``mesh_contact`` for a convex collider from one cached face, without BVH queries.
+def convex_face_contact(mesh: wp.uint64, face: int, thickness: float, x: wp.vec3, p: wp.vec3):
+    """``mesh_contact`` for a convex collider still during the step (in its own frame, or not
+    moving), from one cached face, without BVH queries.
 
     A convex collider lies behind the plane of each of its faces.  So a step that stays in front of
     the face's plane by the thickness touches nothing, and a step whose foot (proximity) or plane
@@ -333,18 +697,6 @@ def convex_face_contact(
     face proves nothing (the caller then queries the BVH)."""
     zero = wp.vec3(0.0)
     start = x
-    if motion > 0.0:
-        reach = wp.length(p - x) + motion + thickness * 1.001
-        a0, n0, b0, c0, ok0 = face_plane(mesh_prev, face)
-        h0 = wp.dot(x - a0, n0)
-        if ok0 == 0 or h0 < 0.0:
-            return 0, p, zero, x, 0
-        if h0 >= reach:
-            return 1, p, zero, x, 0  # the collider is out of reach at the step's start
-        u0, v0, in0 = barycentric_inside(a0, b0, c0, x - h0 * n0)
-        if in0 == 0:
-            return 0, p, zero, x, 0
-        start = x + wp.mesh_eval_velocity(mesh_prev, face, u0, v0) * displacement_scale
     a, n, b, c, ok = face_plane(mesh, face)
     hs = wp.dot(start - a, n)
     if ok == 0 or hs < 0.0:
@@ -366,22 +718,25 @@ def convex_face_contact(
     u, v, inside = barycentric_inside(a, b, c, p - hp * n)
     if inside == 0:
         return 0, p, zero, start, 0
-    return 1, p + (thickness - hp) * n, n, start, 1
+    return 1, p + (thickness - hp) * n, n, layer_entry(start, seg, p - hp * n, n, thickness), 1
 
 
 @wp.func
-def capsule_contact(
-    a: wp.vec3, b: wp.vec3, radius: float, da: wp.vec3, db: wp.vec3, thickness: float, x: wp.vec3, p: wp.vec3
-):
-    """Resolve the step x -> p against a capsule whose end points moved by da, db over the step
-    (to a, b).  Same returns and rules as ``mesh_contact``: the crossing test is against the capsule
-    itself, the proximity test against its offset surface (radius + thickness)."""
-    zero = wp.vec3(0.0)
+def capsule_contact(half: float, radius: float, thickness: float, x: wp.vec3, p: wp.vec3, history_side: int,
+                    history_normal: wp.vec3):
+    """Resolve the step x -> p in the frame of a capsule still along z, from (0, 0, -half) to
+    (0, 0, half): the step is the vertex's move relative to the capsule, so this is exact for the
+    capsule's interpolated rigid motion however fast it is.  Same rules as ``mesh_contact``: the
+    crossing test is against the capsule itself, the proximity test against its offset surface
+    (radius + thickness).  A vertex known to be outside (history) that starts inside (the capsule
+    grew onto it) leaves along the direction it was last on, not toward the nearest surface."""
+    a = wp.vec3(0.0, 0.0, -half)
+    b = wp.vec3(0.0, 0.0, half)
     offset_radius = radius + thickness
-    t0 = closest_on_segment(a - da, b - db, x)
-    start = x + da * (1.0 - t0) + db * t0
+    start = x
 
-    if wp.length(start - (a + closest_on_segment(a, b, start) * (b - a))) > radius:
+    start_axis = a + closest_on_segment(a, b, start) * (b - a)
+    if wp.length(start - start_axis) > radius:
         hit_t = capsule_entry(start, p - start, a, b, radius)
         if hit_t >= 0.0:
             hit = start + hit_t * (p - start)
@@ -392,13 +747,26 @@ def capsule_contact(
             else:
                 n = any_perpendicular(b - a)
             # As for meshes: onto the hit's tangent plane, offset by the thickness.
-            return p + (thickness - wp.dot(p - hit, n)) * n, n, entry_point(start, p - start, hit_t, n, thickness), 1
+            q = p + (thickness - wp.dot(p - hit, n)) * n
+            return contact_at(q, n, entry_point(start, p - start, hit_t, n, thickness), 0, -1, 1)
 
     axis_point = a + closest_on_segment(a, b, p) * (b - a)
     offset = p - axis_point
     dist = wp.length(offset)
     if dist >= offset_radius:
-        return p, zero, start, 0
+        c = no_contact(start, p, 0, -1)
+        c.record = 1
+        c.side = 1
+        c.history_normal = offset / dist
+        return c
+    if history_side > 0 and wp.length(start - start_axis) <= radius:
+        # Out along the history direction: where the ray from p along it leaves the offset capsule.
+        far = p + history_normal * (wp.length(p) + half + offset_radius + 1.0)
+        t = capsule_entry(far, p - far, a, b, offset_radius)
+        if t >= 0.0:
+            q = far + t * (p - far)
+            n = wp.normalize(q - (a + closest_on_segment(a, b, q) * (b - a)))
+            return contact_at(q, n, start, 0, -1, 1)
     if dist > 1.0e-6 * offset_radius:
         n = offset / dist
     else:
@@ -409,7 +777,8 @@ def capsule_contact(
             n = wp.normalize(back)
         else:
             n = any_perpendicular(b - a)
-    return axis_point + offset_radius * n, n, start, 1
+    return contact_at(axis_point + offset_radius * n, n, layer_entry(start, p - start, axis_point + radius * n, n, thickness),
+                      0, -1, 1)
 
 
 @wp.func
@@ -465,9 +834,44 @@ def colliders_in_range(meshes: MeshColliders, capsules: CapsuleColliders, x: wp.
 
 
 @wp.func
+def mesh_pose(frames: ColliderFrames, c: int, s: float):
+    """Frame of mesh collider c at frame parameter s: its transform if rigid, else the identity
+    (a collider moved by its points is tested in world space)."""
+    if frames.mesh_rigid[c] == 0:
+        identity = Pose()
+        identity.position = wp.vec3(0.0)
+        identity.rotation = wp.quat_identity()
+        identity.scale = 1.0
+        return identity
+    f0 = frames.mesh_frame0[c]
+    f1 = frames.mesh_frame1[c]
+    scale = frames.mesh_scale[c]
+    return pose_between(wp.transform_get_translation(f0), wp.transform_get_rotation(f0), scale[0],
+                        wp.transform_get_translation(f1), wp.transform_get_rotation(f1), scale[1], s)
+
+
+@wp.func
+def capsule_pose(frames: ColliderFrames, k: int, s: float):
+    f0 = frames.capsule_frame0[k]
+    f1 = frames.capsule_frame1[k]
+    return pose_between(wp.transform_get_translation(f0), wp.transform_get_rotation(f0), 1.0,
+                        wp.transform_get_translation(f1), wp.transform_get_rotation(f1), 1.0, s)
+
+
+@wp.func
+def collider_settings(meshes: MeshColliders, capsules: CapsuleColliders, c: int):
+    """(thickness, mu_static, mu_kinetic) of collider c."""
+    if c < meshes.count:
+        return wp.vec3(meshes.thickness[c], meshes.friction_static[c], meshes.friction_kinetic[c])
+    k = c - meshes.count
+    return wp.vec3(capsules.thickness[k], capsules.friction_static[k], capsules.friction_kinetic[k])
+
+
+@wp.func
 def collider_contact(
     meshes: MeshColliders,
     capsules: CapsuleColliders,
+    frames: ColliderFrames,
     c: int,
     x: wp.vec3,
     p: wp.vec3,
@@ -475,35 +879,48 @@ def collider_contact(
     displacement_scale: float,
     deep: int,
     want_face: int,
+    history_side: int,
+    history_face: int,
+    history_normal: wp.vec3,
 ):
-    """Contact of the step x -> p with collider c at frame parameter s: (resolved end, normal,
-    friction anchor, hit, thickness, mu_static, mu_kinetic, BVH queries, mesh face or -1)."""
+    """Contact (world space) of the step x -> p with collider c, which ends the step at frame
+    parameter s and starts it at s - displacement_scale.  x is taken into the collider's frame at
+    the start's pose and p at the end's, so the narrow phase sees the relative motion only."""
+    start_s = s - displacement_scale
     if c < meshes.count:
+        pose_start = mesh_pose(frames, c, start_s)
+        pose_end = mesh_pose(frames, c, s)
+        inv_scale = 1.0 / pose_end.scale
         deep_reach = float(0.0)
         if deep != 0:
-            deep_reach = meshes.depth_reach[c]
+            deep_reach = meshes.depth_reach[c] * inv_scale
         face_reach = float(0.0)
         if want_face != 0:
-            face_reach = meshes.depth_reach[c]
-        q, n, anchor, hit, queries, face = mesh_contact(
-            meshes.ids[c], meshes.prev_ids[c], meshes.closed[c], meshes.thickness[c],
-            meshes.motion[c] * displacement_scale, deep_reach, face_reach, displacement_scale, x, p,
+            face_reach = meshes.depth_reach[c] * inv_scale
+        shift = meshes.translation[c] * displacement_scale
+        shift[3] = meshes.translation[c][3]
+        local = mesh_contact(
+            meshes.ids[c], meshes.prev_ids[c], meshes.closed[c], meshes.thickness[c] * inv_scale,
+            meshes.motion[c] * displacement_scale, deep_reach, face_reach,
+            to_local(pose_start, x), to_local(pose_end, p), history_side, history_face, shift,
         )
-        return q, n, anchor, hit, meshes.thickness[c], meshes.friction_static[c], meshes.friction_kinetic[c], queries, face
+        return contact_to_world(local, pose_end)
     k = c - meshes.count
-    a = capsules.a0[k] * (1.0 - s) + capsules.a1[k] * s
-    b = capsules.b0[k] * (1.0 - s) + capsules.b1[k] * s
-    r = capsules.r0[k] * (1.0 - s) + capsules.r1[k] * s
-    da = (capsules.a1[k] - capsules.a0[k]) * displacement_scale
-    db = (capsules.b1[k] - capsules.b0[k]) * displacement_scale
-    q, n, anchor, hit = capsule_contact(a, b, r, da, db, capsules.thickness[k], x, p)
-    return q, n, anchor, hit, capsules.thickness[k], capsules.friction_static[k], capsules.friction_kinetic[k], 0, -1
+    pose_start = capsule_pose(frames, k, start_s)
+    pose_end = capsule_pose(frames, k, s)
+    shape = frames.capsule_shape[k]
+    half = shape[0] * (1.0 - s) + shape[2] * s
+    r = shape[1] * (1.0 - s) + shape[3] * s
+    local = capsule_contact(half, r, capsules.thickness[k], to_local(pose_start, x), to_local(pose_end, p),
+                            history_side, history_normal)
+    return contact_to_world(local, pose_end)
 
 
 @wp.func
 def resolve_step(
     meshes: MeshColliders,
     capsules: CapsuleColliders,
+    frames: ColliderFrames,
     x: wp.vec3,
     p: wp.vec3,
     s: float,
@@ -514,9 +931,12 @@ def resolve_step(
     slot: int,
     cached_collider: int,
     cached_face: int,
+    history_row: int,
+    history: wp.array(dtype=History),
 ):
     """Resolve the step x -> p against every collider in range; the colliders end the step at the
-    pose s = slot / slots.
+    pose s = slot / slots.  ``history_row`` is this vertex's first row of the per-(vertex,
+    collider) ``history``, read by the narrow phase and updated with what it finds.
 
     Sequential rounds project onto one collider after the other until none moves the point by more
     than its tolerance.  A point still moved after MAX_ROUNDS is pinched: averaged projections then
@@ -537,21 +957,37 @@ def resolve_step(
     convex_start = convex
     if convex != 0:
         motion = meshes.motion[only] * displacement_scale
-        if motion > 0.0:
-            convex_start = mesh_convex(meshes, only, slot - 1)
+        if motion > 0.0 and meshes.translation[only][3] <= 0.0:
+            # One face's plane at both ends of a step proves nothing about a collider that moves
+            # by its points during it: the continuous test decides.  (A translating one is still
+            # relative to a start carried with it.)
+            convex_start = 0
     if convex_start != 0 and cached_collider == only and cached_face >= 0:
+        pose_start = mesh_pose(frames, only, s - displacement_scale)
+        pose_end = mesh_pose(frames, only, s)
+        carried = wp.vec3(0.0)
+        if motion > 0.0:
+            translation = meshes.translation[only]
+            carried = wp.vec3(translation[0], translation[1], translation[2]) * displacement_scale
         decided, q, n, anchor, hit = convex_face_contact(
-            meshes.ids[only], meshes.prev_ids[only], cached_face, meshes.thickness[only], motion,
-            displacement_scale, x, p,
+            meshes.ids[only], cached_face, meshes.thickness[only] / pose_end.scale,
+            to_local(pose_start, x) + carried, to_local(pose_end, p),
         )
         if decided != 0:
             if hit == 0:
                 return p, 0, 0, float(0.0), 0, face_collider, face
+            q = to_world(pose_end, q)
+            n = wp.quat_rotate(pose_end.rotation, n)
+            anchor = to_world(pose_end, anchor)
             if friction != 0:
                 q = apply_friction(q, p, anchor, n, meshes.friction_static[only], meshes.friction_kinetic[only])
             # (unless the push brings another collider into range: then the rounds below)
             still, last = colliders_in_range(meshes, capsules, x, q, swept)
             if still == 1:
+                known = history[history_row + only]
+                known.side = 1
+                known.face = cached_face
+                history[history_row + only] = known
                 correction = wp.length(q - p)
                 if correction > step_tolerance(meshes.thickness[only], q):
                     return q, 1, 0, float(0.0), 0, face_collider, face
@@ -568,21 +1004,30 @@ def resolve_step(
         confirmed = int(0)
         for c in range(count):
             if collider_in_range(meshes, capsules, c, wp.min(x, p), wp.max(x, p), swept):
-                q, n, anchor, hit, thickness, mu_s, mu_k, nq, f = collider_contact(
-                    meshes, capsules, c, x, p, s, displacement_scale, deep, convex
-                )
-                queries += nq
-                if convex != 0 and f >= 0:
+                known = history[history_row + c]
+                ct = collider_contact(meshes, capsules, frames, c, x, p, s, displacement_scale, deep, convex,
+                                      known.side, known.face, known.normal)
+                queries += ct.queries
+                if ct.record != 0:
+                    known.side = ct.side
+                    known.normal = ct.history_normal
+                    if ct.face >= 0:
+                        known.face = ct.face
+                    history[history_row + c] = known
+                if convex != 0 and ct.face >= 0:
                     face_collider = c
-                    face = f
-                if hit != 0:
+                    face = ct.face
+                if ct.hit != 0:
+                    settings = collider_settings(meshes, capsules, c)
+                    thickness = settings[0]
+                    q = ct.point
                     # A convex collider lies behind the contact plane (through q - thickness n):
                     # from a start in front of it, the projected point (friction keeps it on the
                     # offset plane) is clear of the collider, so it needs no confirming round.
-                    if convex != 0 and r == 0 and wp.dot(anchor - q, n) + thickness >= -step_tolerance(thickness, q):
+                    if convex != 0 and r == 0 and wp.dot(ct.anchor - q, ct.normal) + thickness >= -step_tolerance(thickness, q):
                         confirmed = int(1)
                     if friction != 0 and r == 0:
-                        q = apply_friction(q, p, anchor, n, mu_s, mu_k)
+                        q = apply_friction(q, p, ct.anchor, ct.normal, settings[1], settings[2])
                     correction = wp.length(q - p)
                     last_hits += 1
                     remaining = wp.max(remaining, correction)
@@ -609,13 +1054,13 @@ def resolve_step(
             largest = float(0.0)
             for c in range(count):
                 if collider_in_range(meshes, capsules, c, wp.min(x, p), wp.max(x, p), swept):
-                    q, n, anchor, hit, thickness, mu_s, mu_k, nq, f = collider_contact(
-                        meshes, capsules, c, x, p, s, displacement_scale, deep, 0
-                    )
-                    queries += nq
-                    if hit != 0:
-                        total += q - p
-                        largest = wp.max(largest, wp.length(q - p))
+                    known = history[history_row + c]
+                    ct = collider_contact(meshes, capsules, frames, c, x, p, s, displacement_scale, deep, 0,
+                                          known.side, known.face, known.normal)
+                    queries += ct.queries
+                    if ct.hit != 0:
+                        total += ct.point - p
+                        largest = wp.max(largest, wp.length(ct.point - p))
             remaining = largest
             if k < SOFT_ITERATIONS:
                 p = p + total * share
@@ -646,11 +1091,15 @@ def mesh_frame_reset(
     swept_upper: wp.array(dtype=wp.vec3),
     lower: wp.array(dtype=wp.vec3),
     upper: wp.array(dtype=wp.vec3),
+    step_lower: wp.array(dtype=wp.vec3),
+    step_upper: wp.array(dtype=wp.vec3),
     concavity: wp.array(dtype=float),
 ):
     """Empty reductions of mesh collider ``row`` before ``mesh_frame_motion`` and ``mesh_concavity``."""
     big = 1.0e30
     motion[row] = 0.0
+    step_lower[row] = wp.vec3(big)
+    step_upper[row] = wp.vec3(-big)
     swept_lower[row] = wp.vec3(big)
     swept_upper[row] = wp.vec3(-big)
     lower[row] = wp.vec3(big)
@@ -664,21 +1113,24 @@ def mesh_frame_motion(
     points_prev: wp.array(dtype=wp.vec3),
     points_curr: wp.array(dtype=wp.vec3),
     row: int,
-    displacement: wp.array(dtype=wp.vec3),
     motion: wp.array(dtype=float),
     swept_lower: wp.array(dtype=wp.vec3),
     swept_upper: wp.array(dtype=wp.vec3),
     lower: wp.array(dtype=wp.vec3),
     upper: wp.array(dtype=wp.vec3),
+    step_lower: wp.array(dtype=wp.vec3),
+    step_upper: wp.array(dtype=wp.vec3),
 ):
-    """Per collider point: its displacement over the frame, and the reductions of mesh collider ``row``
-    (largest squared displacement, bounds over both poses and at the current pose; unpadded)."""
+    """Per collider point: the reductions of mesh collider ``row`` (largest squared displacement over
+    the frame and the displacements' bounds, bounds over both poses and at the current pose;
+    unpadded)."""
     i = wp.tid()
     p0 = points_prev[i]
     p1 = points_curr[i]
     step = p1 - p0
-    displacement[i] = step
     wp.atomic_max(motion, row, wp.length_sq(step))
+    wp.atomic_min(step_lower, row, step)
+    wp.atomic_max(step_upper, row, step)
     wp.atomic_min(swept_lower, row, wp.min(p0, p1))
     wp.atomic_max(swept_upper, row, wp.max(p0, p1))
     wp.atomic_min(lower, row, p1)
@@ -695,10 +1147,19 @@ def mesh_frame_bounds(
     swept_upper: wp.array(dtype=wp.vec3),
     lower: wp.array(dtype=wp.vec3),
     upper: wp.array(dtype=wp.vec3),
+    step_lower: wp.array(dtype=wp.vec3),
+    step_upper: wp.array(dtype=wp.vec3),
+    translation: wp.array(dtype=wp.vec4),
 ):
     """Finish the reductions of ``mesh_frame_motion``: motion as a length, bounds padded by the
-    thickness, and the deep-inside reach (current diagonal plus twice the thickness)."""
+    thickness, the deep-inside reach (current diagonal plus twice the thickness), and whether the
+    points all moved by one translation."""
     pad = wp.vec3(thickness[row])
+    spread = step_upper[row] - step_lower[row]
+    shift = 0.5 * (step_lower[row] + step_upper[row])
+    translation[row] = wp.vec4(0.0)
+    if wp.max(spread[0], wp.max(spread[1], spread[2])) <= 1.0e-3 * thickness[row]:
+        translation[row] = wp.vec4(shift[0], shift[1], shift[2], 1.0)
     motion[row] = wp.sqrt(motion[row])
     depth_reach[row] = wp.length(upper[row] - lower[row]) + 2.0 * thickness[row]
     swept_lower[row] = swept_lower[row] - pad
@@ -711,41 +1172,131 @@ def mesh_frame_bounds(
 def capsule_frame(
     packed: wp.array(dtype=float),
     thickness: wp.array(dtype=float),
-    a0: wp.array(dtype=wp.vec3),
-    b0: wp.array(dtype=wp.vec3),
-    r0: wp.array(dtype=float),
-    a1: wp.array(dtype=wp.vec3),
-    b1: wp.array(dtype=wp.vec3),
-    r1: wp.array(dtype=float),
+    frame0: wp.array(dtype=wp.transform),
+    frame1: wp.array(dtype=wp.transform),
+    shape: wp.array(dtype=wp.vec4),
     swept_lower: wp.array(dtype=wp.vec3),
     swept_upper: wp.array(dtype=wp.vec3),
     lower: wp.array(dtype=wp.vec3),
     upper: wp.array(dtype=wp.vec3),
 ):
-    """Capsule k's poses from one upload (rows of 7 floats a, b, r: the previous pose of every
-    capsule, then the current ones) and its bounds padded by the thickness."""
+    """Capsule k's frames from one upload (rows of 7 floats a, b, r: the previous pose of every
+    capsule, then the current ones) and its bounds padded by the thickness.  The current frame's
+    rotation is the previous one followed by the shortest turn of the axis, so interpolating the
+    two turns the axis the short way; a turn about the axis itself changes nothing."""
     k = wp.tid()
-    n = a0.shape[0]
+    n = shape.shape[0]
     o = 7 * k
     c = 7 * (n + k)
     pa0 = wp.vec3(packed[o], packed[o + 1], packed[o + 2])
     pb0 = wp.vec3(packed[o + 3], packed[o + 4], packed[o + 5])
     pa1 = wp.vec3(packed[c], packed[c + 1], packed[c + 2])
     pb1 = wp.vec3(packed[c + 3], packed[c + 4], packed[c + 5])
-    a0[k] = pa0
-    b0[k] = pb0
-    r0[k] = packed[o + 6]
-    a1[k] = pa1
-    b1[k] = pb1
-    r1[k] = packed[c + 6]
-    pad0 = wp.vec3(packed[o + 6] + thickness[k])
+    z = wp.vec3(0.0, 0.0, 1.0)
+    length0 = wp.length(pb0 - pa0)
+    length1 = wp.length(pb1 - pa1)
+    q0 = wp.quat_identity()
+    if length0 > 0.0:
+        q0 = rotation_between(z, (pb0 - pa0) / length0)
+    q1 = q0
+    if length1 > 0.0:
+        if length0 > 0.0:
+            q1 = wp.normalize(rotation_between((pb0 - pa0) / length0, (pb1 - pa1) / length1) * q0)
+        else:
+            q1 = rotation_between(z, (pb1 - pa1) / length1)
+    center0 = 0.5 * (pa0 + pb0)
+    center1 = 0.5 * (pa1 + pb1)
+    frame0[k] = wp.transform(center0, q0)
+    frame1[k] = wp.transform(center1, q1)
+    shape[k] = wp.vec4(0.5 * length0, packed[o + 6], 0.5 * length1, packed[c + 6])
+    # Over the frame the capsule stays within its largest extent of its center's straight path.
+    reach = wp.vec3(0.5 * wp.max(length0, length1) + wp.max(packed[o + 6], packed[c + 6]) + thickness[k])
+    swept_lower[k] = wp.min(center0, center1) - reach
+    swept_upper[k] = wp.max(center0, center1) + reach
     pad1 = wp.vec3(packed[c + 6] + thickness[k])
-    lo1 = wp.min(pa1, pb1) - pad1
-    hi1 = wp.max(pa1, pb1) + pad1
-    swept_lower[k] = wp.min(wp.min(pa0, pb0) - pad0, lo1)
-    swept_upper[k] = wp.max(wp.max(pa0, pb0) + pad0, hi1)
-    lower[k] = lo1
-    upper[k] = hi1
+    lower[k] = wp.min(pa1, pb1) - pad1
+    upper[k] = wp.max(pa1, pb1) + pad1
+
+
+@wp.kernel
+def rigid_mesh_frame(
+    packed: wp.array(dtype=float),
+    rigid: wp.array(dtype=wp.int32),
+    local_lower: wp.array(dtype=wp.vec3),
+    local_upper: wp.array(dtype=wp.vec3),
+    local_radius: wp.array(dtype=float),
+    thickness: wp.array(dtype=float),
+    frame0: wp.array(dtype=wp.transform),
+    frame1: wp.array(dtype=wp.transform),
+    scale: wp.array(dtype=wp.vec2),
+    motion: wp.array(dtype=float),
+    depth_reach: wp.array(dtype=float),
+    swept_lower: wp.array(dtype=wp.vec3),
+    swept_upper: wp.array(dtype=wp.vec3),
+    lower: wp.array(dtype=wp.vec3),
+    upper: wp.array(dtype=wp.vec3),
+):
+    """Frame data of rigid mesh collider k from one upload (rows of 8 floats: position, rotation
+    quaternion x y z w, scale; the previous pose of every mesh collider, then the current ones):
+    its two poses (the current rotation on the short side of the previous one), no point motion in
+    its own frame, and bounds padded by the thickness (over the frame: its bounding sphere about
+    its origin, ``local_radius``, along the straight path of the origin, which holds whatever the
+    rotation)."""
+    k = wp.tid()
+    if rigid[k] == 0:
+        return
+    n = rigid.shape[0]
+    o = 8 * k
+    c = 8 * (n + k)
+    q0 = wp.normalize(wp.quat(packed[o + 3], packed[o + 4], packed[o + 5], packed[o + 6]))
+    q1 = wp.normalize(wp.quat(packed[c + 3], packed[c + 4], packed[c + 5], packed[c + 6]))
+    if wp.dot(q0, q1) < 0.0:
+        q1 = -q1
+    p0 = wp.vec3(packed[o], packed[o + 1], packed[o + 2])
+    p1 = wp.vec3(packed[c], packed[c + 1], packed[c + 2])
+    s0 = packed[o + 7]
+    s1 = packed[c + 7]
+    frame0[k] = wp.transform(p0, q0)
+    frame1[k] = wp.transform(p1, q1)
+    scale[k] = wp.vec2(s0, s1)
+    motion[k] = 0.0
+    lo = local_lower[k]
+    hi = local_upper[k]
+    pad = thickness[k]
+    depth_reach[k] = wp.length(hi - lo) * s1 + 2.0 * pad
+    radius = wp.vec3(wp.max(s0, s1) * local_radius[k] + pad)
+    swept_lower[k] = wp.min(p0, p1) - radius
+    swept_upper[k] = wp.max(p0, p1) + radius
+    box_lo = wp.vec3(1.0e30)
+    box_hi = wp.vec3(-1.0e30)
+    pose = Pose()
+    pose.position = p1
+    pose.rotation = q1
+    pose.scale = s1
+    for j in range(8):
+        corner = wp.vec3(lo[0], lo[1], lo[2])
+        if (j & 1) != 0:
+            corner[0] = hi[0]
+        if (j & 2) != 0:
+            corner[1] = hi[1]
+        if (j & 4) != 0:
+            corner[2] = hi[2]
+        w = to_world(pose, corner)
+        box_lo = wp.min(box_lo, w)
+        box_hi = wp.max(box_hi, w)
+    lower[k] = box_lo - wp.vec3(pad)
+    upper[k] = box_hi + wp.vec3(pad)
+
+
+@wp.kernel
+def history_reset(history: wp.array(dtype=History)):
+    """Forget every vertex's collider history (a first frame: nothing is known yet)."""
+    i = wp.tid()
+    unknown = History()
+    unknown.side = 0
+    unknown.face = -1
+    unknown.normal = wp.vec3(0.0)
+    history[i] = unknown
 
 
 @wp.kernel
@@ -815,12 +1366,14 @@ def pass1_substep(
     deep: int,
     meshes: MeshColliders,
     capsules: CapsuleColliders,
+    frames: ColliderFrames,
     positions: wp.array(dtype=wp.vec3),
     flags: wp.array(dtype=wp.int32),
     penetration: wp.array(dtype=float),
     cache_collider: wp.array(dtype=wp.int32),
     cache_face: wp.array(dtype=wp.int32),
     queries: wp.array(dtype=wp.int32),
+    history: wp.array(dtype=History),
 ):
     """One pass-1 substep for a listed vertex: step ``step_fraction`` of the way from its current
     position to its target, against the colliders at frame parameter s = slot / slots, with friction."""
@@ -831,11 +1384,14 @@ def pass1_substep(
     x = positions[i]
     y = x + (target[i] - x) * step_fraction
     w = weight[i]
-    if w <= 0.0:
+    in_range, only = colliders_in_range(meshes, capsules, x, y, 1)
+    if w <= 0.0 or in_range == 0:
         positions[i] = y
+        penetration[i] = 0.0
         return
     p, resolved, pinched, remaining, nq, collider, face = resolve_step(
-        meshes, capsules, x, y, s, displacement_scale, deep, 1, 1, slot, cache_collider[i], cache_face[i]
+        meshes, capsules, frames, x, y, s, displacement_scale, deep, 1, 1, slot, cache_collider[i], cache_face[i],
+        i * (meshes.count + capsules.count), history,
     )
     positions[i] = y + w * (p - y)
     penetration[i] = w * remaining
@@ -855,11 +1411,13 @@ def pass2_resolve(
     weight: wp.array(dtype=float),
     meshes: MeshColliders,
     capsules: CapsuleColliders,
+    frames: ColliderFrames,
     flags: wp.array(dtype=wp.int32),
     penetration: wp.array(dtype=float),
     cache_collider: wp.array(dtype=wp.int32),
     cache_face: wp.array(dtype=wp.int32),
     queries: wp.array(dtype=wp.int32),
+    history: wp.array(dtype=History),
 ):
     """Pass 2: the move of one solver iteration, x_prev -> x_next, against the colliders at the
     current frame; x_next is resolved hard, in place.  Vertices that touch nothing are not written."""
@@ -872,8 +1430,14 @@ def pass2_resolve(
     u = x_prev[i]
     p0 = wp.vec3(float(v[0]), float(v[1]), float(v[2]))
     x = wp.vec3(float(u[0]), float(u[1]), float(u[2]))
+    in_range, only = colliders_in_range(meshes, capsules, x, p0, 0)
+    if in_range == 0:
+        # (decided here: resolve_step's set-up costs a thread more than this test)
+        penetration[i] = 0.0
+        return
     p, resolved, pinched, remaining, nq, collider, face = resolve_step(
-        meshes, capsules, x, p0, 1.0, 0.0, 0, 0, 0, meshes.slots, cache_collider[i], cache_face[i]
+        meshes, capsules, frames, x, p0, 1.0, 0.0, 0, 0, 0, meshes.slots, cache_collider[i], cache_face[i],
+        i * (meshes.count + capsules.count), history,
     )
     penetration[i] = w * remaining
     if nq > 0:

@@ -58,7 +58,8 @@ def test_a_solved_frame_copies_one_array_of_points_to_the_host(tmp_path, monkeyp
     import threading
 
     from pyramid_warp import scenes
-    from pyramid_warp.app import background_writer, job as job_module
+    from pyramid_warp.app import background_writer
+    from pyramid_warp.app import job as job_module
     from pyramid_warp.app.frame_loop import DeformOptions, deform
 
     scene = scenes.write_arm_scene(tmp_path / "arm.usda", frames=8)

@@ -77,9 +77,10 @@ class _MeshPoses:
 class CollisionModel:
     """Static collider data on the device: triangle BVHs (``wp.Mesh``) and settings.
 
-    Each mesh collider has a BVH built once at its reference pose; per frame only its points are
-    rewritten and the BVH refitted (the tree topology never changes).  A collider that moves gets a
-    second BVH on its first move, holding the pose at the start of each pass-1 substep."""
+    A rigid mesh collider (moved by its transform) has one BVH of its local points, built once and
+    never refitted.  Any other mesh collider has a BVH built once at its reference pose; per frame
+    only its points are rewritten and the BVH refitted (the tree topology never changes), and one
+    that moves gets a second BVH on its first move, for the pose at the start of each pass-1 substep."""
 
     def __init__(self, colliders: Sequence[Collider], device):
         self.device = wp.get_device(device)
@@ -89,11 +90,13 @@ class CollisionModel:
         if unknown:
             raise TypeError(f"unsupported collider object {unknown[0]!r}; use MeshCollider, SphereCollider or CapsuleCollider")
         self._indices = [wp.array(c.triangles.reshape(-1), dtype=wp.int32, device=self.device) for c in self.meshes]
-        # Points' displacement over the frame, shared by a collider's BVHs (a Mesh built without
-        # velocities cannot get them later).
-        self.displacement = [wp.zeros(c.num_points, dtype=wp.vec3, device=self.device) for c in self.meshes]
         self.bvh = [self._build(k) for k in range(len(self.meshes))]
         self.bvh_start: list[wp.Mesh | None] = [None] * len(self.meshes)
+        self.rigid = [c.rigid for c in self.meshes]
+        local = [c.local_points if c.rigid else c.reference_points for c in self.meshes]
+        self.local_lower = vec3_array([p.min(axis=0) for p in local], self.device)
+        self.local_upper = vec3_array([p.max(axis=0) for p in local], self.device)
+        self.local_radius = float_array([np.linalg.norm(p, axis=1).max() for p in local], self.device)
         # Edges to test for convexity per pose; None for meshes that cannot be convex.
         self.convexity_edges = [
             None if c.convexity_edges is None else wp.array(c.convexity_edges, dtype=wp.vec4i, device=self.device)
@@ -101,8 +104,9 @@ class CollisionModel:
         ]
 
     def _build(self, k: int) -> wp.Mesh:
-        points = vec3_array(self.meshes[k].reference_points, self.device)
-        return wp.Mesh(points=points, indices=self._indices[k], velocities=self.displacement[k])
+        collider = self.meshes[k]
+        points = vec3_array(collider.local_points if collider.rigid else collider.reference_points, self.device)
+        return wp.Mesh(points=points, indices=self._indices[k])
 
     def start_bvh(self, k: int) -> wp.Mesh:
         """The second BVH of mesh collider k, built on first use."""
@@ -137,12 +141,20 @@ class CollisionState:
         self.mesh_motion = wp.zeros(nm, dtype=float, device=d)
         self.mesh_depth_reach = wp.zeros(nm, dtype=float, device=d)
         self.mesh_bounds = [wp.zeros(nm, dtype=wp.vec3, device=d) for _ in range(4)]  # swept lo/hi, lo/hi
+        self.mesh_step_bounds = [wp.zeros(nm, dtype=wp.vec3, device=d) for _ in range(2)]  # point displacements
+        self.mesh_translation = wp.zeros(nm, dtype=wp.vec4, device=d)
         # Largest concavity per mesh and pose s = j / substeps (see kernels.collision.mesh_concavity).
         self.mesh_concavity = wp.full(max(nm, 1) * (substeps + 1), CONCAVITY_UNKNOWN, dtype=float, device=d)
-        self.capsule_pose = [wp.zeros(nc, dtype=t, device=d) for t in (wp.vec3, wp.vec3, float) * 2]
+        # frame (center, rotation) at the previous and the current time; half length and radius at both
+        self.capsule_pose = [wp.zeros(nc, dtype=t, device=d) for t in (wp.transform, wp.transform, wp.vec4)]
         self.capsule_bounds = [wp.zeros(nc, dtype=wp.vec3, device=d) for _ in range(4)]
         # a, b, r of every capsule at the previous time, then at the current time (one upload per frame)
         self.capsule_upload = _Upload(wp.zeros(14 * nc, dtype=float, device=d)) if nc else None
+        # Rigid mesh colliders: position, rotation, scale at the previous time, then at the current
+        # time (rows of 8 floats per mesh collider, one upload per frame; rows of the others unused).
+        self.rigid_pose = [wp.zeros(nm, dtype=t, device=d) for t in (wp.transform, wp.transform, wp.vec2)]
+        self.rigid_pose[2].fill_(wp.vec2(1.0, 1.0))
+        self.rigid_upload = _Upload(wp.zeros(16 * nm, dtype=float, device=d)) if any(model.rigid) else None
 
         n = num_skin_points
         self.positions = wp.zeros(n, dtype=wp.vec3, device=d)
@@ -161,6 +173,9 @@ class CollisionState:
         # stays meaningful across frames; every use re-checks it against the current pose.
         self.cache_collider = wp.full(n, -1, dtype=wp.int32, device=d)
         self.cache_face = wp.full(n, -1, dtype=wp.int32, device=d)
+        # Per vertex and collider (row i * colliders + c): what the vertex last knew of the collider
+        # (kernels.collision.History), kept across frames; reset on a first frame.
+        self.history = wp.zeros(n * (nm + nc), dtype=kc.History, device=d)
         self.report_counts = wp.zeros(4, dtype=wp.int32, device=d)
         self.report_deepest = wp.zeros(1, dtype=float, device=d)
 
@@ -196,13 +211,15 @@ class CollisionPipeline:
         # Loaded now, so that the first resolve_iterate never compiles or loads inside a graph capture.
         wp.load_module(kc, device=self.device)
         self.state = CollisionState(self.model, self.num_skin_points, self.substeps)
-        self._mesh_views, self._capsules = self._collider_structs()
+        self._mesh_views, self._capsules, self._frames = self._collider_structs()
         self._bvh_pose: dict[int, tuple] = {}  # id(wp.Mesh) -> pose tag of the points it holds
         self._versions = iter(range(1 << 62))  # pose content versions (see _MeshPoses)
         # Per mesh collider: (previous, current) pose versions its frame data was computed for.
         self._mesh_frame_key: list[tuple | None] = [None] * len(self.model.meshes)
         self._other_ids = [m.id for m in self.model.bvh]  # what state.mesh_other_ids holds
         self._poses: dict[int, tuple] = {}  # capsule index -> (time, pose), reused when time_prev repeats
+        self._rigid_poses: dict[int, tuple] = {}  # rigid mesh index -> (time, pose row), likewise
+        self._measure_rigid_convexity()
         self._weight_is_one = True  # state.weight holds 1 everywhere
         self._pass2_launches: dict = {}  # vec3 dtype -> recorded pass2_resolve launch
         self._time = None
@@ -214,6 +231,7 @@ class CollisionPipeline:
         on the second ones."""
         model, state = self.model, self.state
         views = []
+        rigid = wp.array([int(r) for r in model.rigid], dtype=wp.int32, device=self.device)
         for ids, prev_ids in ((state.mesh_ids, state.mesh_other_ids), (state.mesh_other_ids, state.mesh_ids)):
             meshes = kc.MeshColliders()
             meshes.count = len(model.meshes)
@@ -224,15 +242,19 @@ class CollisionPipeline:
             meshes.depth_reach = state.mesh_depth_reach
             meshes.swept_lower, meshes.swept_upper, meshes.lower, meshes.upper = state.mesh_bounds
             meshes.concavity = state.mesh_concavity
+            meshes.translation = state.mesh_translation
             meshes.slots = self.substeps
             views.append(meshes)
 
         capsules = kc.CapsuleColliders()
         capsules.count = len(model.capsules)
-        capsules.a0, capsules.b0, capsules.r0, capsules.a1, capsules.b1, capsules.r1 = state.capsule_pose
+        frames = kc.ColliderFrames()
+        frames.mesh_rigid = rigid
+        frames.mesh_frame0, frames.mesh_frame1, frames.mesh_scale = state.rigid_pose
+        frames.capsule_frame0, frames.capsule_frame1, frames.capsule_shape = state.capsule_pose
         capsules.thickness, capsules.friction_static, capsules.friction_kinetic = model.settings_arrays(model.capsules)
         capsules.swept_lower, capsules.swept_upper, capsules.lower, capsules.upper = state.capsule_bounds
-        return views, capsules
+        return views, capsules, frames
 
     def _pose_tag(self, k: int, s: float) -> tuple:
         """What mesh collider k interpolated at s this frame is, by content: one pose version at
@@ -255,11 +277,6 @@ class CollisionPipeline:
         mesh.refit()
         self._bvh_pose[id(mesh)] = tag
 
-    def _pose_for_pass2(self) -> None:
-        """Every main BVH at the current pose (a no-op after pass 1, which ends there)."""
-        for k, bvh in enumerate(self.model.bvh):
-            self._pose_bvh(bvh, k, 1.0)
-
     # -- per frame --------------------------------------------------------------------------------
 
     def _capsule_pose(self, index: int, collider, time):
@@ -276,7 +293,11 @@ class CollisionPipeline:
         state, model, dev = self.state, self.model, self.device
         new_version = lambda: next(self._versions)  # noqa: E731
         other_ids = list(self._other_ids)
+        if state.rigid_upload is not None:
+            self._upload_rigid_poses(time_prev, time)
         for k, collider in enumerate(model.meshes):
+            if collider.rigid:
+                continue
             poses = state.mesh_poses[k]
             current = poses.load(collider, time, None, new_version)
             previous = current if time_prev is None else poses.load(collider, time_prev, current, new_version)
@@ -284,14 +305,16 @@ class CollisionPipeline:
             key = (poses.versions[previous], poses.versions[current])
             moving = key[0] != key[1]
             state.mesh_moving[k] = moving
-            if moving:
-                other_ids[k] = model.start_bvh(k).id
+            # The second BVH only while moving: a still collider's substeps all query the main one
+            # (the second still holds a pose of the last frame it moved in).
+            other_ids[k] = model.start_bvh(k).id if moving else model.bvh[k].id
             if key != self._mesh_frame_key[k]:
                 self._mesh_frame_key[k] = key
                 self._measure_mesh(k)
-            if not (moving and time_prev is not None):
-                # Pass 1 of a moving collider poses its BVHs itself and ends at the current pose.
-                self._pose_bvh(model.bvh[k], k, 1.0)
+            # The main BVH holds the current pose before any pass: pass 2 may run without pass 1,
+            # and its launch (inside a captured graph) must find nothing to pose.  Pass 1 alternates
+            # it with the second BVH and ends with it at the current pose again.
+            self._pose_bvh(model.bvh[k], k, 1.0)
         if other_ids != self._other_ids:
             state.mesh_other_ids_upload.host[:] = other_ids
             state.mesh_other_ids_upload.send()
@@ -315,22 +338,66 @@ class CollisionPipeline:
         self._time = time
         self._frame_started = True
 
+    def _upload_rigid_poses(self, time_prev, time) -> None:
+        """Both poses of every rigid mesh collider in one upload; bounds on the device."""
+        state, model = self.state, self.model
+        rows = state.rigid_upload.host.reshape(2, len(model.meshes), 8)
+        for k, collider in enumerate(model.meshes):
+            if not collider.rigid:
+                continue
+            for j, t in enumerate((time if time_prev is None else time_prev, time)):
+                position, quaternion, scale = self._rigid_pose(k, collider, t)
+                rows[j, k, :3], rows[j, k, 3:7], rows[j, k, 7] = position, quaternion, scale
+        self._rigid_poses = {k: (time, tuple(rows[1, k])) for k, c in enumerate(model.meshes) if c.rigid}
+        state.rigid_upload.send()
+        views = self._mesh_views[0]
+        wp.launch(kc.rigid_mesh_frame, dim=len(model.meshes),
+                  inputs=[state.rigid_upload.target, self._frames.mesh_rigid, model.local_lower, model.local_upper,
+                          model.local_radius, views.thickness],
+                  outputs=[*state.rigid_pose, state.mesh_motion, state.mesh_depth_reach, *state.mesh_bounds],
+                  device=self.device)
+
+    def _rigid_pose(self, k: int, collider, time):
+        cached = self._rigid_poses.get(k)
+        if cached is not None and cached[0] == time:
+            row = np.asarray(cached[1])
+            return row[:3], row[3:7], row[7]
+        return collider.pose_at(time)
+
+    def _measure_rigid_convexity(self) -> None:
+        """A rigid mesh collider's convexity does not change: measured once, in its own frame, for
+        every pose slot."""
+        state, model = self.state, self.model
+        for k, collider in enumerate(model.meshes):
+            edges = model.convexity_edges[k]
+            if not collider.rigid or edges is None:
+                continue
+            local = model.bvh[k].points
+            wp.launch(kc.mesh_frame_reset, dim=1, inputs=[k, self.substeps, -CONCAVITY_UNKNOWN],
+                      outputs=[state.mesh_motion, *state.mesh_bounds, *state.mesh_step_bounds, state.mesh_concavity],
+                      device=self.device)
+            wp.launch(kc.mesh_concavity, dim=len(edges), inputs=[local, local, edges, self.substeps, k],
+                      outputs=[state.mesh_concavity], device=self.device)
+
     def _measure_mesh(self, k: int) -> None:
-        """Frame data of mesh collider k on the device: the points' displacement, the largest one
-        (motion), bounds over the frame and at the current pose, and, for a closed one-piece mesh,
-        its concavity at each substep pose."""
+        """Frame data of mesh collider k on the device: the points' largest displacement (motion),
+        whether they all moved by one translation, bounds over the frame and at the current pose,
+        and, for a closed one-piece mesh, its concavity at each substep pose."""
         state, model, dev = self.state, self.model, self.device
         edges = model.convexity_edges[k]
         init = CONCAVITY_UNKNOWN if edges is None else -CONCAVITY_UNKNOWN
         lower, upper = state.mesh_bounds[2], state.mesh_bounds[3]
         swept_lower, swept_upper = state.mesh_bounds[0], state.mesh_bounds[1]
+        steps = state.mesh_step_bounds
         wp.launch(kc.mesh_frame_reset, dim=1, inputs=[k, self.substeps, init],
-                  outputs=[state.mesh_motion, swept_lower, swept_upper, lower, upper, state.mesh_concavity], device=dev)
+                  outputs=[state.mesh_motion, swept_lower, swept_upper, lower, upper, *steps, state.mesh_concavity],
+                  device=dev)
         prev, curr = state.mesh_prev[k], state.mesh_curr[k]
         wp.launch(kc.mesh_frame_motion, dim=len(curr), inputs=[prev, curr, k],
-                  outputs=[model.displacement[k], state.mesh_motion, swept_lower, swept_upper, lower, upper], device=dev)
+                  outputs=[state.mesh_motion, swept_lower, swept_upper, lower, upper, *steps], device=dev)
         wp.launch(kc.mesh_frame_bounds, dim=1, inputs=[k, self._mesh_views[0].thickness],
-                  outputs=[state.mesh_motion, state.mesh_depth_reach, swept_lower, swept_upper, lower, upper], device=dev)
+                  outputs=[state.mesh_motion, state.mesh_depth_reach, swept_lower, swept_upper, lower, upper, *steps,
+                           state.mesh_translation], device=dev)
         if edges is not None:
             wp.launch(kc.mesh_concavity, dim=len(edges), inputs=[prev, curr, edges, self.substeps, k],
                       outputs=[state.mesh_concavity], device=dev)
@@ -402,11 +469,11 @@ class CollisionPipeline:
             outputs=[state.positions, state.candidates, state.candidate_count],
             device=dev,
         )
+        if not has_previous:
+            wp.launch(kc.history_reset, dim=len(state.history), inputs=[], outputs=[state.history], device=dev)
         substeps = self.substeps if has_previous else 1
         displacement_scale = 1.0 / substeps if has_previous else 0.0
         moving = [k for k, m in enumerate(state.mesh_moving) if m] if has_previous else []
-        if not has_previous:
-            self._pose_for_pass2()
         for k in range(1, substeps + 1):
             s = k / substeps if has_previous else 1.0
             # Alternate the two BVHs of a moving mesh so that the step ends on the main one at s = 1.
@@ -421,10 +488,10 @@ class CollisionPipeline:
                 inputs=[
                     state.candidates, state.candidate_count, target, state.weight,
                     1.0 / (substeps - k + 1), s, k if has_previous else self.substeps, displacement_scale,
-                    int(not has_previous), self._mesh_views[view], self._capsules,
+                    int(not has_previous), self._mesh_views[view], self._capsules, self._frames,
                 ],
                 outputs=[state.positions, state.flags, state.penetration, state.cache_collider, state.cache_face,
-                         state.queries],
+                         state.queries, state.history],
                 device=dev,
             )
         return state.positions
@@ -439,7 +506,6 @@ class CollisionPipeline:
                 f"resolve_iterate: expected two arrays of {self.num_skin_points} vec3 of one dtype, "
                 f"got {x_prev.shape} {x_prev.dtype} and {x_next.shape} {x_next.dtype}"
             )
-        self._pose_for_pass2()  # no-op unless pass 1 was skipped on a frame the colliders moved
         launch = self._pass2_launches.get(x_prev.dtype)
         if launch is None:
             state = self.state
@@ -447,8 +513,9 @@ class CollisionPipeline:
             launch = wp.launch(
                 kernel,
                 dim=self.num_skin_points,
-                inputs=[x_prev, x_next, state.weight, self._mesh_views[0], self._capsules],
-                outputs=[state.flags, state.penetration, state.cache_collider, state.cache_face, state.queries],
+                inputs=[x_prev, x_next, state.weight, self._mesh_views[0], self._capsules, self._frames],
+                outputs=[state.flags, state.penetration, state.cache_collider, state.cache_face, state.queries,
+                         state.history],
                 device=self.device,
                 record_cmd=True,
             )
