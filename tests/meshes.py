@@ -116,3 +116,16 @@ def pyramid_config(**settings):
 
     base = {"edge_strain_weight": 0.0, "volume_weight": 0.0, "height_mode": "absolute"}
     return pw.SolverConfig(**{**base, **settings})
+
+
+def split_icosphere(subdivisions=2):
+    """An icosphere with its vertices split along a seam, as glTF exports do for UVs:
+    (points, counts, indices, whole points, copies), the copies of ``copies`` appended at the end."""
+    points, counts, indices = icosphere(subdivisions)
+    tris = indices.reshape(-1, 3)
+    seam_faces = points[tris].mean(axis=1)[:, 0] > 0.0
+    copies = np.unique(tris[seam_faces])
+    remap = np.arange(len(points))
+    remap[copies] = len(points) + np.arange(copies.size)
+    split = np.where(seam_faces[:, None], remap[tris], tris).ravel()
+    return np.concatenate([points, points[copies]]), counts, split, points, copies

@@ -11,14 +11,8 @@ import pyramid_warp as pw
 
 
 def split_sphere():
-    """An icosphere with a seam split (as glTF exports do), so welding is not the identity."""
-    points, counts, indices = meshes.icosphere(2)
-    tris = indices.reshape(-1, 3)
-    seam = points[tris].mean(axis=1)[:, 0] > 0.0
-    copies = np.unique(tris[seam])
-    remap = np.arange(len(points))
-    remap[copies] = len(points) + np.arange(copies.size)
-    return np.concatenate([points, points[copies]]), counts, np.where(seam[:, None], remap[tris], tris).ravel()
+    """A sphere with a split seam, so welding is not the identity."""
+    return meshes.split_icosphere(2)[:3]
 
 
 @pytest.mark.parametrize("precision", ["float32", "float64"])

@@ -236,17 +236,11 @@ def test_degenerate_vertices_follow_the_input_and_are_reported():
 def test_split_seams_are_welded_for_the_solve():
     # A sphere exported with its vertices split along a seam (as glTF does for UVs): without welding
     # the seam is an open boundary; welded, the solve equals the solve on the unsplit mesh.
-    points, counts, indices = meshes.icosphere(2)
-    tris = indices.reshape(-1, 3)
-    seam_faces = points[tris].mean(axis=1)[:, 0] > 0.0
-    copies = np.unique(tris[seam_faces])
-    remap = np.arange(len(points))
-    remap[copies] = len(points) + np.arange(copies.size)
-    split_tris = np.where(seam_faces[:, None], remap[tris], tris)
-    split_points = np.concatenate([points, points[copies]])
+    split_points, counts, split_indices, points, copies = meshes.split_icosphere(2)
+    indices = meshes.icosphere(2)[2]
     pose = split_points * np.array([1.2, 0.9, 1.0])
-    welded = pw.Deformer(split_points, counts, split_tris.ravel(), config=meshes.pyramid_config(iterations=40))
-    split = pw.Deformer(split_points, counts, split_tris.ravel(), config=meshes.pyramid_config(iterations=40, weld_tolerance=0.0))
+    welded = pw.Deformer(split_points, counts, split_indices, config=meshes.pyramid_config(iterations=40))
+    split = pw.Deformer(split_points, counts, split_indices, config=meshes.pyramid_config(iterations=40, weld_tolerance=0.0))
     whole = pw.Deformer(points, counts, indices, config=meshes.pyramid_config(iterations=40))
     assert welded.num_points == len(split_points) and welded.num_solver_points == len(points)
     assert split.model.topology.is_boundary.any()  # the unwelded seam is open
