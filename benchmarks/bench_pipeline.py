@@ -104,6 +104,7 @@ def run(args) -> dict:
         "read_ms_per_frame": 1e3 * s["read_s"] / frames,
         "solve_ms_per_frame": 1e3 * s["solve_s"] / frames,
         "write_ms_per_frame": 1e3 * s["write_s"] / frames,
+        "authoring_ms_per_frame": 1e3 * s.get("authoring_s", s["write_s"]) / frames,
         "io_over_solve": (s["read_s"] + s["write_s"]) / max(s["solve_s"], 1e-12),
         "output_mb": s["output_bytes"] / 1e6,
         "input_build_s": build_s,
@@ -135,7 +136,8 @@ def main(argv=None) -> int:
     print(f"  {r['fps']:.1f} frames/s end to end ({r['total_s']:.2f} s, setup {r['setup_s']:.2f} s); "
           f"frame loop {r['fps_frame_loop']:.1f} frames/s")
     print(f"  per frame: read {r['read_ms_per_frame']:.2f} ms, solve {r['solve_ms_per_frame']:.2f} ms, "
-          f"write {r['write_ms_per_frame']:.2f} ms; (read + write) / solve = {r['io_over_solve']:.2f}")
+          f"write {r['write_ms_per_frame']:.2f} ms (USD authoring {r['authoring_ms_per_frame']:.2f} ms on the "
+          f"writer thread); (read + write) / solve = {r['io_over_solve']:.2f}")
     print(f"  output {r['output_mb']:.1f} MB")
     print(json.dumps(r))
     return 0

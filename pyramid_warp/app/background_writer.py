@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import queue
 import threading
+import time
 
 import numpy as np
 import warp as wp
@@ -41,6 +42,7 @@ class BackgroundWriter:
         self._next = {path: 0 for path in meshes}
         self._queue: queue.Queue = queue.Queue(maxsize=self.depth)
         self._error: BaseException | None = None
+        self.busy_s = 0.0  # seconds the worker spent authoring (overlapped with the frame loop)
         self._thread = threading.Thread(target=self._run, name="pyramid-warp-writer", daemon=True)
         self._thread.start()
 
@@ -119,6 +121,7 @@ class BackgroundWriter:
             item = self._queue.get()
             if item is _STOP:
                 return
+            began = time.perf_counter()
             try:
                 if item[0] == "write":
                     _, path, t, points = item
@@ -131,3 +134,5 @@ class BackgroundWriter:
             except BaseException as exc:  # noqa: BLE001 - handed to the frame loop, never lost
                 self._error = exc
                 return
+            finally:
+                self.busy_s += time.perf_counter() - began

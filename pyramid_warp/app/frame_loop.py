@@ -272,7 +272,8 @@ def _deform(options: DeformOptions, progress: Progress | None, plan: OutputPlan,
             "total_s": time.perf_counter() - t_begin,
             "read_s": read_s,
             "solve_s": solve_s,
-            "write_s": write_s,
+            "write_s": write_s,  # the frame loop's share: handing frames over, and the last ones at the end
+            "authoring_s": authoring.busy_s,  # the writer thread's USD authoring, overlapped with the loop
             "output_bytes": plan.size(output_path),
             "preview_bytes": 0 if preview_path is None else plan.size(preview_path),
             "max_displacement": worst["displacement"],
