@@ -193,9 +193,6 @@ class CollisionPipeline:
     Build one only when the scene has colliders (an empty collider list is an error).
     """
 
-    #: Name of the per-vertex collision weight primvar on the skin (0 ignores collisions).
-    collision_weight_primvar = "primvars:pyramid:collisionWeight"
-
     def __init__(self, colliders: Sequence[Collider], num_skin_points: int, device="cpu", substeps: int = 4):
         colliders = list(colliders)
         if not colliders:

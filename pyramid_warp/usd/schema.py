@@ -8,7 +8,6 @@ One naming convention: USD's own camelCase for names on prims (``pyramid:attract
 
 from __future__ import annotations
 
-import re
 from dataclasses import dataclass, fields
 
 import numpy as np
@@ -56,11 +55,6 @@ def camel_case(snake: str) -> str:
     """``attract_weight`` -> ``attractWeight``: the USD spelling of a Python/TOML name."""
     head, *rest = snake.split("_")
     return head + "".join(word[:1].upper() + word[1:] for word in rest)
-
-
-def snake_case(camel: str) -> str:
-    """``attractWeight`` -> ``attract_weight``."""
-    return re.sub(r"(?<!^)([A-Z])", lambda m: "_" + m.group(1).lower(), camel)
 
 
 _USD_TYPES = {"int": "int", "float": "double or float", "str": "string or token", "bool": "bool"}
