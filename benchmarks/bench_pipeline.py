@@ -1,13 +1,18 @@
 """End-to-end throughput of ``pyramid-warp deform``: frames per second, split into read, solve, write.
 
     python benchmarks/bench_pipeline.py [--points 100000] [--frames 100] [--device cuda:0]
-                                        [--input skel|points] [--iterations N] [--folder DIR]
+                                        [--input skel|points] [--iterations N] [--pyramid-only]
+                                        [--folder DIR]
+
+Before/after on one card in one call (the issue-7 comparison): ``git archive 4ba828b pyramid_warp
+kernels benchmarks | tar -x -C base`` beside the checkout, then run this script from ``base`` and from
+the checkout with ``--pyramid-only`` (the constraint set the older commit solved), same arguments.
 
 Builds a tube of about ``--points`` points bending over ``--frames`` frames, either skinned with
 UsdSkel (read = skinning on the device) or as time-sampled points in a usdc file (read = USD reads),
 runs a short warm-up (kernel compilation), then the timed deform, and prints the device, frames per
-second and the read/solve/write split.  The target on a GPU: the solver is not the bottleneck
-(read + write >= solve).
+second and the read/solve/write split (write: the frame loop's own share; USD authoring runs on the
+writer thread, overlapped, and is printed beside it).
 """
 
 from __future__ import annotations
