@@ -371,6 +371,34 @@ def test_a_frame_whose_solve_gave_up_is_re_solved_continuously(tmp_path, monkeyp
     assert deformation > 1.25 * jumps_in[2]
 
 
+def test_a_frame_whose_re_solve_also_gives_up_carries_the_previous_displacement(tmp_path, monkeypatch):
+    """Frame 12 rolls back, and so does its plain-sweep re-solve: the frame is its input plus frame
+    11's displacement (what the history buffers held before frame 12 was launched)."""
+    import pyramid_warp as pw
+
+    scene = scenes.write_arm_scene(tmp_path / "arm.usda", rings=9, segments=8)
+    real_launch = pw.Deformer.launch
+    calls = []
+
+    def gives_up_on_frame_12(self, input_points, **kwargs):
+        calls.append(self)
+        result = real_launch(self, input_points, **kwargs)
+        if len(calls) in (4, 5):  # frame 12 and its re-solve: stopped at the start
+            self.stats.rollbacks = 10
+            wp.copy(result, self.solver.target)
+        return result
+
+    monkeypatch.setattr(pw.Deformer, "launch", gives_up_on_frame_12)
+    report = run(scene, tmp_path / "out.usdc", frames="9:14", settings={"iterations": 30})
+    assert report["per_frame"][3]["meshes"]["/Arm/Body"]["fallback"] == "kept the previous frame's displacement"
+    source, preview = Usd.Stage.Open(str(scene)), Usd.Stage.Open(report["preview"])
+    previous = composed_world_points(preview, "/Arm/Body", 11) - composed_world_points(source, "/Arm/Body", 11)
+    carried = composed_world_points(source, "/Arm/Body", 12) + previous
+    got = composed_world_points(preview, "/Arm/Body", 12)
+    assert np.abs(previous).max() > 1e-3  # frame 11 really was displaced
+    assert np.abs(got - carried).max() <= 1e-4 * diagonal(carried)
+
+
 @ON_EVERY_DEVICE
 def test_rollbacks_from_a_bad_setting_fall_back_without_a_jump(tmp_path, device):
     scene = scenes.write_arm_scene(tmp_path / "arm.usda", rings=9, segments=8)

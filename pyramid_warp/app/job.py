@@ -159,8 +159,8 @@ class SkinJob:
         if self.config.dynamics and self.previous_time is None:
             for _ in range(self.config.preroll_frames):  # settle on the first pose, unwritten
                 self._launch_solve(self.deformer, t, solve_input, contacts, time_step)
-        result = self._launch_solve(self.deformer, t, solve_input, contacts, time_step)
-        self._enqueue_output(result)
+        self._result = self._launch_solve(self.deformer, t, solve_input, contacts, time_step)
+        self._enqueue_output(self._result)
 
     def finish(self) -> dict:
         """Wait for the frame :meth:`launch` enqueued; the fallback for a rolled-back solve; the report
@@ -172,14 +172,14 @@ class SkinJob:
         except ValueError as exc:
             raise InputError(f"prim {self.skin.path}, frame {t:g}: {exc}") from None
         residuals = [r for r in (s.final_residual for s in self.deformer.substep_stats) if np.isfinite(r)]
-        result = self.deformer.solver.result
+        result = self._result
         fallback = None
         if stats.rollbacks:
             result, fallback = self._fall_back(t, solve_input, raw_input, contacts, time_step, result)
             self._enqueue_output(result)
-        record = self._record_host.numpy()  # the launch's (or the fallback's) copies are done by now
-        if fallback:
-            wp.synchronize_device(self.deformer.device)
+            wp.synchronize_device(self.deformer.device)  # the fallback's output and record copies
+        self._keep_history(result)
+        record = self._record_host.numpy()  # copied by now: reading the stats waited for the device
         row = {
             "iterations": int(stats.iterations),
             # The largest over the substeps; None (null in JSON) where nothing was measured: no
@@ -214,12 +214,7 @@ class SkinJob:
         points and their copy to the host buffer, the frame record and its copy."""
         t, target, host_points = self._frame
         deformer, device = self.deformer, self.deformer.device
-        raw_input = self._solve_args[1]
-        welded_input = raw_input if self.collisions is not None else deformer.solver.target
-        wp.copy(self._previous_result, result)
-        wp.copy(self._previous_raw, welded_input)
-        if self.collisions is not None:
-            wp.copy(self.previous_output, result)
+        welded_input = self._welded_input()
         to_local = np.linalg.inv(self.frame_at(t).into(self.skin.local_to_world(t)))
         wp.launch(KF.output_points, dim=self.skin.num_points, device=device,
                   inputs=[result, deformer.representative_device, wp.mat44d(to_local.T), self._local_points])
@@ -231,6 +226,18 @@ class SkinJob:
         wp.launch(KF.record_finish, dim=1, device=device,
                   inputs=[self._record_partials, owner.shape[0], self._record_device])
         wp.copy(self._record_host, self._record_device)
+
+    def _welded_input(self) -> wp.array:
+        """This frame's input in the solver's order, before pass 1 (the collapse check's reference)."""
+        return self._solve_args[1] if self.collisions is not None else self.deformer.solver.target
+
+    def _keep_history(self, result: wp.array) -> None:
+        """The frame's final result (and input) for the next frame: pass 1's history and the
+        fallback's displacement.  Device copies, enqueued once the frame's result is decided."""
+        wp.copy(self._previous_result, result)
+        wp.copy(self._previous_raw, self._welded_input())
+        if self.collisions is not None:
+            wp.copy(self.previous_output, result)
 
     def _launch_solve(self, deformer, t: float, solve_input, contacts, time_step: float) -> wp.array:
         try:
@@ -248,10 +255,9 @@ class SkinJob:
             if not safe.stats.rollbacks:
                 return out, f"re-solved with plain Jacobi sweeps ({safe.config.iterations} iterations)"
         if self.previous_time is not None:
-            welded_input = raw_input if self.collisions is not None else self.deformer.solver.target
             carried = wp.empty_like(rolled_back)
             wp.launch(KF.carry_displacement, dim=carried.shape[0], device=self.deformer.device,
-                      inputs=[welded_input, self._previous_result, self._previous_raw, carried])
+                      inputs=[self._welded_input(), self._previous_result, self._previous_raw, carried])
             return carried, "kept the previous frame's displacement"
         return rolled_back, "kept the rolled-back result (no earlier frame to continue from)"
 
