@@ -8,7 +8,12 @@ import warp as wp
 from .core.bind import FreezeReason, count_reasons
 from .core.model import Model, build_model
 from .core.topology import Welding, build_topology, weld_vertices
-from .core.validation import bbox_diagonal, check_finite_points, check_map
+from .core.validation import (
+    bbox_diagonal,
+    check_finite_points,
+    check_map,
+    report_non_finite,
+)
 from .kernels import frame as KF
 from .settings import SolverConfig
 from .solver.dynamics import (
@@ -82,6 +87,7 @@ class Deformer:
         self._frozen_reasons = count_reasons(degeneracy)
         self._stats = SolveStats(frozen_vertices=self._frozen_ids, frozen_reasons=self._frozen_reasons)
         self._stats_pending = False
+        self._device_input: wp.array | None = None
         # The welding on the device: the representative of every mesh vertex, and each welded
         # vertex's mesh vertices as a CSR list (identity lists for a mesh with no seams).
         order = np.argsort(self.welding.representative, kind="stable")
@@ -196,7 +202,12 @@ class Deformer:
         for the device; it raises ``ValueError`` naming the vertex when the input was not finite."""
         if self._stats_pending:
             self._stats_pending = False
-            stats = self.solver.collect_stats()
+            try:
+                stats = self.solver.collect_stats()
+            except ValueError:
+                if self._device_input is not None:  # name the vertex as the caller numbers it
+                    report_non_finite(self._device_input.numpy(), "input points")
+                raise
             self.substep_stats = [stats]
             self._stats = self._with_frozen_report(stats)
         return self._stats
@@ -286,6 +297,7 @@ class Deformer:
         """Copy the input (in the solver's welded order when ``welded``) to the solver's target."""
         target = self.solver.target
         expected = (self.num_solver_points if welded else self.num_points, 3)
+        self._device_input = None
         if (isinstance(input_points, wp.array) and input_points.shape == expected[:1]
                 and input_points.dtype in (wp.vec3f, wp.vec3d) and str(input_points.device) == self.device):
             if input_points.dtype == target.dtype and (welded or self.welding.is_identity):
@@ -295,6 +307,7 @@ class Deformer:
                           inputs=[input_points, self._solver_order, self._solver_order[:-1], target])
             else:
                 self.weld_on_device(input_points, target)
+                self._device_input = input_points  # welded on the device: kept to name a bad vertex
         else:
             host = input_points.numpy() if isinstance(input_points, wp.array) else input_points
             host = np.asarray(host, dtype=np.float64)

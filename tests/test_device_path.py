@@ -35,12 +35,14 @@ def test_device_output_equals_the_host_path(precision):
 def test_non_finite_device_input_is_named_when_the_stats_are_read():
     points, counts, indices = split_sphere()
     d = pw.Deformer(points, counts, indices, config=pw.SolverConfig(iterations=5))
+    last = len(points) - 1  # a seam copy: its welded vertex has a smaller id
+    assert d.welding.representative[last] < last
     for bad in (np.nan, np.inf):
         pose = points.copy()
-        pose[11, 1] = bad
+        pose[last, 1] = bad
         out = wp.zeros(len(points), dtype=wp.vec3f)
         d.solve(wp.array(pose.astype(np.float32), dtype=wp.vec3f), out=out)
-        with pytest.raises(ValueError, match="input points: vertex"):
+        with pytest.raises(ValueError, match=f"input points: vertex {last} is not finite"):
             d.stats
     assert np.isfinite(d.solve(points)).all()  # and the next frame is fine
 
