@@ -67,9 +67,9 @@ def test_a_solved_frame_copies_one_array_of_points_to_the_host(tmp_path, monkeyp
         real_init(self, *args, **kwargs)
         jobs.append(self)
 
-    def launch(self, t, target, host_points):
+    def launch(self, t, frame, target, host_points):
         now["t"] = t
-        return real_launch(self, t, target, host_points)
+        return real_launch(self, t, frame, target, host_points)
 
     def buffer(self, path):
         array = real_buffer(self, path)

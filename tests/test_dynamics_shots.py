@@ -103,10 +103,10 @@ def interrupted_run(monkeypatch, options: DeformOptions, at: float) -> None:
     """Run ``options`` until frame ``at`` raises (a killed farm job); nothing but the state is left."""
     original = SkinJob.launch
 
-    def launch(self, t, target, host_points):
+    def launch(self, t, frame, target, host_points):
         if t >= at:
             raise Interrupted(t)
-        return original(self, t, target, host_points)
+        return original(self, t, frame, target, host_points)
 
     monkeypatch.setattr(SkinJob, "launch", launch)
     with pytest.raises(Interrupted):

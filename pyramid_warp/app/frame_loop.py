@@ -207,10 +207,11 @@ def _deform(options: DeformOptions, progress: Progress | None, plan: OutputPlan,
             buffers = []
             for job in jobs:
                 t0 = time.perf_counter()
-                target = job.skin.world_points(t, job.frame_at(t))
+                frame = job.frame_at(t)
+                target = job.skin.world_points(t, frame)
                 t1 = time.perf_counter()
                 buffers.append(authoring.buffer(job.skin.path))
-                job.launch(t, target, buffers[-1])
+                job.launch(t, frame, target, buffers[-1])
                 read_s += t1 - t0
                 solve_s += time.perf_counter() - t1
             for job, points in zip(jobs, buffers):

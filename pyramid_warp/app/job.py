@@ -137,12 +137,13 @@ class SkinJob:
             return self.time_step
         return (t - self.previous_time) / self._time_codes_per_second
 
-    def launch(self, t: float, target: wp.array, host_points: wp.array) -> None:
+    def launch(self, t: float, frame: SolveFrame, target: wp.array, host_points: wp.array) -> None:
         """Enqueue frame ``t`` without waiting: collision pass 1, the solve (pass 2 inside), the output
         points in the mesh's local space copied into ``host_points`` (a host buffer, pinned on CUDA)
         and the frame record.  ``target`` is the input on the device, in the mesh's vertex order and
-        in ``frame_at(t)``.  :meth:`finish` waits for the device and builds the report row."""
-        self._frame = (t, target, host_points)
+        in ``frame`` (``frame_at(t)``, which the output is taken back from).  :meth:`finish` waits for
+        the device and builds the report row."""
+        self._frame = (t, frame, target, host_points)
         contacts = None
         welded = self.collisions is not None
         time_step = self._time_step_at(t)
@@ -165,7 +166,7 @@ class SkinJob:
     def finish(self) -> dict:
         """Wait for the frame :meth:`launch` enqueued; the fallback for a rolled-back solve; the report
         row (the host points are then ready to write)."""
-        t, target, host_points = self._frame
+        t, _, target, _ = self._frame
         solve_input, raw_input, contacts, time_step = self._solve_args
         try:
             stats = self.deformer.stats
@@ -212,10 +213,10 @@ class SkinJob:
     def _enqueue_output(self, result: wp.array) -> None:
         """The frame's device work after the solve: history for the next frame, the mesh-local output
         points and their copy to the host buffer, the frame record and its copy."""
-        t, target, host_points = self._frame
+        t, frame, target, host_points = self._frame
         deformer, device = self.deformer, self.deformer.device
         welded_input = self._welded_input()
-        to_local = np.linalg.inv(self.frame_at(t).into(self.skin.local_to_world(t)))
+        to_local = np.linalg.inv(frame.into(self.skin.local_to_world(t)))
         wp.launch(KF.output_points, dim=self.skin.num_points, device=device,
                   inputs=[result, deformer.representative_device, wp.mat44d(to_local.T), self._local_points])
         wp.copy(host_points, self._local_points)
