@@ -84,8 +84,8 @@ class SkinJob:
         self.unsettled_frames: list[float] = []
 
     def _allocate_frame_buffers(self, device: str) -> None:
-        """Device buffers a frame reuses: the previous frame's result and input (the fallback), the
-        output points, the collapse check's strain sample, the frame record and its host mirror."""
+        """Device buffers a frame reuses (pass 1's are made with the colliders): the previous frame's
+        result and input (the fallback), the output points, the collapse check's strain sample, the frame record and its host mirror."""
         model, vec3 = self.deformer.model, self.deformer.model.vec3
         slots = strain_sample(model)
         owner = model.ring_owner[slots]
@@ -93,7 +93,6 @@ class SkinJob:
         with wp.ScopedDevice(device):
             self._previous_result = wp.zeros(model.num_points, dtype=vec3)
             self._previous_raw = wp.zeros(model.num_points, dtype=vec3)
-            self._raw_input = wp.zeros(model.num_points, dtype=vec3)
             self._local_points = wp.zeros(self.skin.num_points, dtype=wp.vec3f)
             self._strain_sample = (wp.array(owner.astype(np.int32), dtype=wp.int32),
                                    wp.array(neighbor.astype(np.int32), dtype=wp.int32),
@@ -126,6 +125,7 @@ class SkinJob:
         self.collisions = CollisionPipeline(colliders, num_skin_points=self.deformer.num_solver_points,
                                             device=device, substeps=self.config.collision_substeps)
         self.previous_output = wp.zeros(self.deformer.num_solver_points, dtype=self.deformer.model.vec3, device=device)
+        self._raw_input = wp.zeros(self.deformer.num_solver_points, dtype=self.deformer.model.vec3, device=device)
         if "collision_weight" in self.weights:
             welded_weight = self.deformer.to_solver(self.weights["collision_weight"])
             self.collision_weight = wp.array(welded_weight.astype(np.float32), dtype=wp.float32, device=device)
