@@ -87,8 +87,8 @@ def bench_size(num_vertices: int, device, iterations: int, repeats: int) -> list
             def pyramid(n, solver=solver, checks=checks):
                 residuals, energies = solver._residuals, solver._energies
                 for k in range(n):
-                    solver._launch_iteration(k, checks > 0 and k % checks == 0, 1.5, 0.0, solver.target,
-                                             solver.inertia_target, residuals, energies)
+                    solver._launch_iteration(k, checks > 0 and k % checks == 0, 1.5, 0.0, solver._terms,
+                                             solver._inertia, residuals, energies)
 
             solver._start_iteration(solver.target, solver.start, 0.99, 1.0, 10 * iterations, True)
             pyr_s = time_per_iteration(pyramid, device, iterations, repeats)

@@ -7,13 +7,18 @@ instantiated at the bottom of the module, before any launch.
 
 Iteration k (``pyramid_iteration``) fuses three steps per vertex i:
 
-1. local step: the pyramid projection z_i of Algorithm 1 from the ring of x_k, plus the projections
-   of the other constraints (closeness to the input, inertia, edge strain, volume);
+1. local step: every constraint's projection, one ``@wp.func`` each (ShapeOp's projection and
+   weight): ``pyramid_projection`` (Algorithm 1 from the ring of x_k), closeness to the input and to
+   the inertial prediction (``add_projection``), ``add_edge_strain``, ``volume_projection``;
 2. global step: the weighted mean of the projections (a direct assignment when only per-vertex
    constraints are active, one matrix-free Jacobi sweep once edge strain couples vertices), damped by
    the StretchMesh stiffness;
 3. Chebyshev semi-iterative mixing with x_{k-1} (Wang 2015), omega read from a device-side schedule
    (``chebyshev_schedule``: the closed form of the recurrence, rewritten only after a rollback).
+
+The sweep reads its inputs as ``wp.struct`` bundles (``BUNDLES``, one set per float type): the
+static ring data (``PyramidCoordinates``), the per-solve painted weights, pins and input
+(``VertexTerms``) and the optional coupled terms (``InertiaTerm``, ``EdgeStrainTerm``).
 
 Convergence checks, divergence rollback and the tolerance stop all run on the device
 (``reduce_measures`` -> ``finalize_check`` -> ``apply_checkpoint``), so the host never synchronises
@@ -41,7 +46,7 @@ MAX_ROLLBACKS = wp.constant(10)
 
 
 @wp.struct
-class SolverControl:
+class LoopControl:
     """Device-resident iteration state (one element), written only by ``finalize_check``."""
 
     rho: wp.float64  # current Chebyshev spectral-radius estimate (lowered after a rollback)
@@ -73,6 +78,56 @@ def chebyshev_omega(accelerated_step: int, rho: wp.float64):
     return wp.float64(2.0) * ratio / rho
 
 
+def _bundle_types(scalar, vec):
+    """The ``wp.struct`` bundles the sweep reads, for one float type (structs are not generic)."""
+
+    class PyramidCoordinates:
+        """Bind-time ring data of every vertex (static for a shot)."""
+
+        ring_offsets: wp.array(dtype=wp.int32)  # CSR offsets of the ordered one-rings
+        ring_neighbors: wp.array(dtype=wp.int32)
+        mvc_weights: wp.array(dtype=scalar)  # per ring slot: mean-value weight of the projection
+        slopes: wp.array(dtype=scalar)  # per ring slot: scale-safe height slope
+        heights: wp.array(dtype=scalar)  # per vertex: absolute height over the ring's plane
+        scale_safe: wp.array(dtype=wp.uint8)  # per vertex: rebuild the height from the slopes
+
+    class VertexTerms:
+        """Per-vertex constraints of one solve: painted weights, pins and the animated input."""
+
+        pyramid_weight: wp.array(dtype=scalar)
+        attract_weight: wp.array(dtype=scalar)
+        stiffness: wp.array(dtype=scalar)  # StretchMesh damping of each update, in [0, 1]
+        locked: wp.array(dtype=wp.uint8)  # pinned or frozen at bind: takes the target exactly
+        target: wp.array(dtype=vec)  # the animated input (the attraction's projection)
+
+    class InertiaTerm:
+        """Closeness to the inertial prediction (dynamics: mass / h^2)."""
+
+        enabled: int
+        weight: wp.array(dtype=scalar)
+        target: wp.array(dtype=vec)
+
+    class EdgeStrainTerm:
+        """ShapeOp edge strain: every ring edge's length clamped to [min, max] x its rest length."""
+
+        enabled: int
+        weight: wp.array(dtype=scalar)  # per ring slot
+        rest_length: wp.array(dtype=scalar)  # per ring slot
+        strain_min: wp.float64
+        strain_max: wp.float64
+
+    types = []
+    for cls in (PyramidCoordinates, VertexTerms, InertiaTerm, EdgeStrainTerm):
+        cls.__name__ = cls.__qualname__ = f"{cls.__name__}_{scalar.__name__}"
+        types.append(wp.struct(cls))
+    return types
+
+
+#: The bundles per float type: ``BUNDLES[wp.float32] = (PyramidCoordinates, VertexTerms,
+#: InertiaTerm, EdgeStrainTerm)``.
+BUNDLES = {scalar: _bundle_types(scalar, vec) for scalar, vec in ((wp.float32, wp.vec3f), (wp.float64, wp.vec3d))}
+
+
 @wp.func
 def ring_area_and_centroid(x_curr: wp.array(dtype=Any), ring_neighbors: wp.array(dtype=wp.int32), begin: int, end: int, x: Any):
     """Cyclic cross-product sum of the ring (twice its vector area, six times the volume gradient)
@@ -91,83 +146,33 @@ def ring_area_and_centroid(x_curr: wp.array(dtype=Any), ring_neighbors: wp.array
     return area_vec, centroid
 
 
-@wp.kernel
-def pyramid_iteration(
-    iteration: int,
-    ring_offsets: wp.array(dtype=wp.int32),
-    ring_neighbors: wp.array(dtype=wp.int32),
-    mvc_weights: wp.array(dtype=Any),
-    slopes: wp.array(dtype=Any),
-    heights: wp.array(dtype=Any),
-    scale_safe: wp.array(dtype=wp.uint8),
-    pyramid_weight: wp.array(dtype=Any),
-    attract_weight: wp.array(dtype=Any),
-    stiffness: wp.array(dtype=Any),
-    locked: wp.array(dtype=wp.uint8),
-    target: wp.array(dtype=Any),
-    use_inertia: int,
-    inertia_weight: wp.array(dtype=Any),
-    inertia_target: wp.array(dtype=Any),
-    use_edges: int,
-    edge_weight: wp.array(dtype=Any),
-    edge_rest_length: wp.array(dtype=Any),
-    strain_min: wp.float64,
-    strain_max: wp.float64,
-    volume_weight: wp.float64,
-    omega_schedule: wp.array(dtype=wp.float64),
-    x_prev: wp.array(dtype=Any),
-    x_curr: wp.array(dtype=Any),
-    x_next: wp.array(dtype=Any),
-    control: wp.array(dtype=SolverControl),
-    measure: int,
-    measures: wp.array2d(dtype=wp.float64),
-):
-    i = wp.tid()
-    ctl = control[0]
-    if iteration > ctl.stop_iteration:
-        return
-    t = target[i]
-    x = x_curr[i]
+@wp.func
+def pyramid_projection(coords: Any, x_curr: wp.array(dtype=Any), i: int, x: Any, w_pyr: Any, volume_on: int):
+    """The pyramid projection z_i of Algorithm 1 from the ring of the current iterate, in one pass
+    over the ring for absolute heights and two for scale-safe ones.  Returns (z, valid, area_vec):
+    valid = 0 where the ring has no normal (fewer than three neighbours, or collapsed at run time:
+    the vertex keeps its place); area_vec is the ring's cyclic cross-product sum, which the volume
+    term reuses (computed also when w_pyr = 0 while ``volume_on``).
+
+    With U = sum_s w_s u_s and W = sum_s w_s, the mean-value position of the projected ring is
+    y = U - (n . (U - W c)) n, since every projection removes the neighbour's height n . (u_s - c)
+    along n.  Positions are relative to x so that far-off scenes keep their digits."""
     zero = x[0] - x[0]
-    one = zero + type(zero)(1.0)
-    begin = ring_offsets[i]
-    end = ring_offsets[i + 1]
+    begin = coords.ring_offsets[i]
+    end = coords.ring_offsets[i + 1]
     k = end - begin
-    is_locked = locked[i] != wp.uint8(0)
-    w_pyr = pyramid_weight[i]
-    # Per-vertex loads issued before the ring's dependent gathers, so that they overlap.
-    w_att = attract_weight[i]
-    s_i = stiffness[i]
-    safe_i = scale_safe[i]
-    omega = omega_schedule[iteration]
-    xp = x
-    if omega != wp.float64(1.0):  # x_{k-1} is only read once acceleration is on
-        xp = x_prev[i]
-
-    if is_locked:
-        x_next[i] = t
-        if measure != 0:
-            measures[i, MEASURE_RESIDUAL] = wp.float64(0.0)
-            measures[i, MEASURE_ENERGY] = wp.float64(0.0)
-        return
-
-    # Local step, the pyramid projection (Algorithm 1), in one pass over the ring for absolute heights
-    # and two for scale-safe ones.  With U = sum_s w_s u_s and W = sum_s w_s, the mean-value position
-    # of the projected ring is y = U - (n . (U - W c)) n, since every projection removes the
-    # neighbour's height n . (u_s - c) along n.  Positions are relative to x so that far-off scenes
-    # keep their digits.
     z = x
     area_vec = x - x
-    has_pyramid = 0
-    if k >= 3 and (w_pyr > zero or volume_weight > wp.float64(0.0)):
+    valid = 0
+    if k >= 3 and (w_pyr > zero or volume_on != 0):
         centroid = x - x
         weighted = x - x
         weight_sum = zero
         sum_sq = zero
-        last = x_curr[ring_neighbors[end - 1]] - x
+        last = x_curr[coords.ring_neighbors[end - 1]] - x
         for s in range(begin, end):
-            u = x_curr[ring_neighbors[s]] - x
-            w = mvc_weights[s]
+            u = x_curr[coords.ring_neighbors[s]] - x
+            w = coords.mvc_weights[s]
             centroid += u
             sum_sq += wp.dot(u, u)
             area_vec += wp.cross(last, u)
@@ -177,59 +182,123 @@ def pyramid_iteration(
         centroid = centroid / type(zero)(k)
         spread = sum_sq - type(zero)(k) * wp.dot(centroid, centroid)
         area = wp.length(area_vec)
-        # A ring that collapsed at run time has no normal: keep the vertex where it is.
         if w_pyr > zero and area > type(zero)(1.0e-6) * spread and area > zero:
             normal = area_vec / area
             mean_height = wp.dot(normal, weighted - weight_sum * centroid)
             y = weighted - mean_height * normal
             height = mean_height
-            if safe_i == wp.uint8(0):
-                height = heights[i]
+            if coords.scale_safe[i] == wp.uint8(0):
+                height = coords.heights[i]
             else:
                 for s in range(begin, end):
-                    u = x_curr[ring_neighbors[s]] - x
+                    u = x_curr[coords.ring_neighbors[s]] - x
                     p = u - wp.dot(u - centroid, normal) * normal
-                    height += mvc_weights[s] * slopes[s] * wp.length(y - p)
+                    height += coords.mvc_weights[s] * coords.slopes[s] * wp.length(y - p)
             z = x + y + height * normal
-            has_pyramid = 1
+            valid = 1
+    return z, valid, area_vec
 
+
+@wp.func
+def add_projection(numerator: Any, denominator: Any, energy: Any, p: Any, w: Any, x: Any):
+    """One per-vertex constraint (projection p, weight w) joins the weighted mean of the global
+    step and the projective energy w |x - p|^2 (halved by the caller)."""
+    return numerator + w * p, denominator + w, energy + w * wp.length_sq(x - p)
+
+
+@wp.func
+def add_edge_strain(edges: Any, coords: Any, x_curr: wp.array(dtype=Any), i: int, x: Any,
+                    numerator: Any, denominator: Any, energy: Any):
+    """The ring's edge-strain constraints: each edge vector clamped to [min, max] x its rest length,
+    seen from the neighbour's current position (a Jacobi sweep of the coupled system).  Every edge is
+    shared by its two vertices, so each carries half of its energy."""
+    zero = x[0] - x[0]
+    for s in range(coords.ring_offsets[i], coords.ring_offsets[i + 1]):
+        w_e = edges.weight[s]
+        if w_e > zero:
+            u = x_curr[coords.ring_neighbors[s]]
+            e = x - u
+            length = wp.length(e)
+            rest = edges.rest_length[s]
+            allowed = wp.clamp(length, rest * type(zero)(edges.strain_min), rest * type(zero)(edges.strain_max))
+            projected = x - x
+            if length > zero:
+                projected = e * (allowed / length)
+            numerator += w_e * (u + projected)
+            denominator += w_e
+            energy += type(zero)(0.5) * w_e * wp.length_sq(e - projected)
+    return numerator, denominator, energy
+
+
+@wp.func
+def volume_projection(x: Any, area_vec: Any, volume_lambda: wp.float64):
+    """The linearised volume projection x + lambda grad_i V, with grad_i V = area_vec / 6 (lambda
+    from ``finalize_volume`` at this iterate)."""
+    grad = area_vec * type(x[0])(1.0 / 6.0)
+    return x + type(x[0])(volume_lambda) * grad
+
+
+@wp.kernel
+def pyramid_iteration(
+    iteration: int,
+    first: int,
+    coords: Any,
+    terms: Any,
+    inertia: Any,
+    edges: Any,
+    volume_weight: wp.float64,
+    omega_schedule: wp.array(dtype=wp.float64),
+    x_prev: wp.array(dtype=Any),
+    x_curr: wp.array(dtype=Any),
+    x_next: wp.array(dtype=Any),
+    control: wp.array(dtype=LoopControl),
+    measure: int,
+    measures: wp.array2d(dtype=wp.float64),
+):
+    """Iteration k for vertex ``first + tid``: the local step (every constraint's projection), the
+    global step (their weighted mean, damped by the stiffness) and the Chebyshev mixing.  ``first``
+    lets a CPU launch be split into contiguous ranges run side by side."""
+    i = wp.tid() + first
+    ctl = control[0]
+    if iteration > ctl.stop_iteration:
+        return
+    t = terms.target[i]
+    x = x_curr[i]
+    zero = x[0] - x[0]
+    one = zero + type(zero)(1.0)
+    # Per-vertex loads issued before the ring's dependent gathers, so that they overlap.
+    w_pyr = terms.pyramid_weight[i]
+    w_att = terms.attract_weight[i]
+    s_i = terms.stiffness[i]
+    omega = omega_schedule[iteration]
+    xp = x
+    if omega != wp.float64(1.0):  # x_{k-1} is only read once acceleration is on
+        xp = x_prev[i]
+
+    if terms.locked[i] != wp.uint8(0):
+        x_next[i] = t
+        if measure != 0:
+            measures[i, MEASURE_RESIDUAL] = wp.float64(0.0)
+            measures[i, MEASURE_ENERGY] = wp.float64(0.0)
+        return
+
+    # Local step: the projections; global step: their weighted mean (a direct assignment while only
+    # per-vertex constraints are on, one Jacobi sweep once edge strain couples vertices).
+    volume_on = int(volume_weight > wp.float64(0.0))
+    z, has_pyramid, area_vec = pyramid_projection(coords, x_curr, i, x, w_pyr, volume_on)
     numerator = x - x
     denominator = zero
     energy = zero
     if has_pyramid != 0:
-        numerator += w_pyr * z
-        denominator += w_pyr
-        energy += w_pyr * wp.length_sq(x - z)
-    numerator += w_att * t
-    denominator += w_att
-    energy += w_att * wp.length_sq(x - t)
-    if use_inertia != 0:
-        w_in = inertia_weight[i]
-        s_in = inertia_target[i]
-        numerator += w_in * s_in
-        denominator += w_in
-        energy += w_in * wp.length_sq(x - s_in)
-    if use_edges != 0:
-        # ShapeOp EdgeStrain: the edge vector clamped to [min, max] x rest length; a Jacobi sweep of
-        # the coupled system uses the neighbour's current position.
-        for s in range(begin, end):
-            w_e = edge_weight[s]
-            if w_e > zero:
-                u = x_curr[ring_neighbors[s]]
-                e = x - u
-                length = wp.length(e)
-                rest = edge_rest_length[s]
-                allowed = wp.clamp(length, rest * type(zero)(strain_min), rest * type(zero)(strain_max))
-                projected = x - x
-                if length > zero:
-                    projected = e * (allowed / length)
-                numerator += w_e * (u + projected)
-                denominator += w_e
-                energy += type(zero)(0.5) * w_e * wp.length_sq(e - projected)
-    if volume_weight > wp.float64(0.0) and k >= 3:
+        numerator, denominator, energy = add_projection(numerator, denominator, energy, z, w_pyr, x)
+    numerator, denominator, energy = add_projection(numerator, denominator, energy, t, w_att, x)
+    if inertia.enabled != 0:
+        numerator, denominator, energy = add_projection(numerator, denominator, energy, inertia.target[i], inertia.weight[i], x)
+    if edges.enabled != 0:
+        numerator, denominator, energy = add_edge_strain(edges, coords, x_curr, i, x, numerator, denominator, energy)
+    if volume_on != 0 and coords.ring_offsets[i + 1] - coords.ring_offsets[i] >= 3:
         w_vol = type(zero)(volume_weight)
-        grad = area_vec * type(zero)(1.0 / 6.0)
-        numerator += w_vol * (x + type(zero)(ctl.volume_lambda) * grad)
+        numerator += w_vol * volume_projection(x, area_vec, ctl.volume_lambda)
         denominator += w_vol
 
     x_hat = x
@@ -253,7 +322,7 @@ def pyramid_iteration(
 
 @wp.kernel
 def chebyshev_schedule(
-    control: wp.array(dtype=SolverControl),
+    control: wp.array(dtype=LoopControl),
     chebyshev: int,
     delay: int,
     force: int,
@@ -309,7 +378,7 @@ def finalize_check(
     tolerance: float,
     divergence_ratio: float,
     residual_floor: float,
-    control: wp.array(dtype=SolverControl),
+    control: wp.array(dtype=LoopControl),
     residual_history: wp.array(dtype=wp.float64),
     energy_history: wp.array(dtype=wp.float64),
 ):
@@ -360,7 +429,7 @@ def volume_measures(
     ring_offsets: wp.array(dtype=wp.int32),
     ring_neighbors: wp.array(dtype=wp.int32),
     x_curr: wp.array(dtype=Any),
-    control: wp.array(dtype=SolverControl),
+    control: wp.array(dtype=LoopControl),
     iteration: int,
     measures: wp.array2d(dtype=wp.float64),
 ):
@@ -377,7 +446,7 @@ def volume_measures(
 
 
 @wp.kernel
-def finalize_volume(iteration: int, partials: wp.array2d(dtype=wp.float64), control: wp.array(dtype=SolverControl)):
+def finalize_volume(iteration: int, partials: wp.array2d(dtype=wp.float64), control: wp.array(dtype=LoopControl)):
     """Single thread: the multiplier of the linearised volume projection, x_i -> x_i + lambda g_i
     with lambda = (V_rest - V) / sum |g|^2, for this iteration's sweep."""
     ctl = control[0]
@@ -393,7 +462,7 @@ def finalize_volume(iteration: int, partials: wp.array2d(dtype=wp.float64), cont
 
 @wp.kernel
 def apply_checkpoint(
-    control: wp.array(dtype=SolverControl),
+    control: wp.array(dtype=LoopControl),
     x_curr: wp.array(dtype=Any),
     x_next: wp.array(dtype=Any),
     checkpoint: wp.array(dtype=Any),
@@ -448,7 +517,7 @@ def merge_bounds(lower: wp.array(dtype=wp.vec3d), upper: wp.array(dtype=wp.vec3d
 
 
 @wp.kernel
-def finalize_bounds(lower: wp.array(dtype=wp.vec3d), upper: wp.array(dtype=wp.vec3d), control: wp.array(dtype=SolverControl)):
+def finalize_bounds(lower: wp.array(dtype=wp.vec3d), upper: wp.array(dtype=wp.vec3d), control: wp.array(dtype=LoopControl)):
     """Single thread: store the input's bounding-box diagonal (at least a tiny positive value)."""
     big = wp.float64(1.0e300)
     lo = wp.vec3d(big, big, big)
@@ -470,7 +539,7 @@ def finalize_bounds(lower: wp.array(dtype=wp.vec3d), upper: wp.array(dtype=wp.ve
 
 @wp.kernel
 def select_result(
-    control: wp.array(dtype=SolverControl),
+    control: wp.array(dtype=LoopControl),
     iterations: int,
     x0: wp.array(dtype=Any),
     x1: wp.array(dtype=Any),
@@ -511,25 +580,10 @@ def initial_iterate(
 def _instantiate() -> None:
     """Float32 and float64 overloads of every generic kernel, compiled as one module."""
     for scalar, vec in ((wp.float32, wp.vec3f), (wp.float64, wp.vec3d)):
-        wp.overload(
-            pyramid_iteration,
-            {
-                "mvc_weights": wp.array(dtype=scalar),
-                "slopes": wp.array(dtype=scalar),
-                "heights": wp.array(dtype=scalar),
-                "pyramid_weight": wp.array(dtype=scalar),
-                "attract_weight": wp.array(dtype=scalar),
-                "stiffness": wp.array(dtype=scalar),
-                "target": wp.array(dtype=vec),
-                "inertia_weight": wp.array(dtype=scalar),
-                "inertia_target": wp.array(dtype=vec),
-                "edge_weight": wp.array(dtype=scalar),
-                "edge_rest_length": wp.array(dtype=scalar),
-                "x_prev": wp.array(dtype=vec),
-                "x_curr": wp.array(dtype=vec),
-                "x_next": wp.array(dtype=vec),
-            },
-        )
+        coords, terms, inertia, edges = BUNDLES[scalar]
+        wp.overload(pyramid_iteration, {"coords": coords, "terms": terms, "inertia": inertia, "edges": edges,
+                                        "x_prev": wp.array(dtype=vec), "x_curr": wp.array(dtype=vec),
+                                        "x_next": wp.array(dtype=vec)})
         wp.overload(volume_measures, {"x_curr": wp.array(dtype=vec)})
         wp.overload(apply_checkpoint, {"x_curr": wp.array(dtype=vec), "x_next": wp.array(dtype=vec), "checkpoint": wp.array(dtype=vec)})
         wp.overload(bounds_partials, {"points": wp.array(dtype=vec)})

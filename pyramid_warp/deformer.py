@@ -23,7 +23,7 @@ from .solver.dynamics import (
     vertex_areas,
 )
 from .solver.height_probe import absolute_heights_fail
-from .solver.pyramid import ConstraintWeights, PyramidSolver, SolveStats
+from .solver.pyramid import ConstraintWeights, PyramidSolver, SolverControl, SolverState, SolveStats
 
 __all__ = ["Deformer", "SolveStats"]
 
@@ -273,8 +273,9 @@ class Deformer:
             result, self.substep_stats = self.dynamics_stepper.step_frame(self.dynamic_state, contacts)
             self._stats = self._with_frozen_report(self.substep_stats[-1])
             return result
-        wp.copy(solver.start, solver.target)
-        solver.launch(contacts)
+        # Quasi-static: the solve starts from its input.
+        solver.step(SolverState(solver.target), SolverState(solver.result),
+                    SolverControl(solver.target, solver.weights), contacts)
         self._stats_pending = True
         return solver.result
 

@@ -18,6 +18,7 @@ from ..core.model import Model
 from ..core.validation import report_non_finite
 from ..kernels import pyramid as K
 from ..settings import SolverConfig
+from .launch import launch_vertices
 
 #: Plain iterations of the automatic rho probe (a power iteration on the linearised sweep).
 RHO_PROBE_ITERATIONS = 96
@@ -101,6 +102,25 @@ class SolveStats:
         return float(self.residual_history[-1]) if self.residual_history.size else float("nan")
 
 
+@dataclass
+class SolverState:
+    """Time-varying data of one solve, on the solver's device: the points it starts from
+    (``state_in``) or ends in (``state_out``), in the solver's vertex order and precision."""
+
+    points: wp.array
+
+
+@dataclass
+class SolverControl:
+    """What drives one solve from outside: the animated input the attraction pulls toward, the
+    per-vertex weights and pins, and (dynamics) the inertial prediction those weights' ``inertia``
+    pulls toward.  Arrays on the solver's device, in its vertex order and precision."""
+
+    target: wp.array
+    weights: ConstraintWeights
+    inertia_target: wp.array | None = None
+
+
 def decay_rate(residuals: np.ndarray, floor: float) -> float:
     """Geometric-mean decay per step of a residual sequence, over the second half of its part that
     stays above ``floor`` times the first value (0 when it decays too fast to measure)."""
@@ -147,7 +167,7 @@ class PyramidSolver:
             second = self._partial_levels[1].shape[0]
             self._bounds = [(wp.zeros(first, dtype=wp.vec3d), wp.zeros(first, dtype=wp.vec3d)),
                             (wp.zeros(second, dtype=wp.vec3d), wp.zeros(second, dtype=wp.vec3d))]
-            self._control = wp.zeros(1, dtype=K.SolverControl)
+            self._control = wp.zeros(1, dtype=K.LoopControl)
             self._residuals = wp.zeros(max(config.iterations, 1), dtype=wp.float64)
             self._energies = wp.zeros(max(config.iterations, 1), dtype=wp.float64)
             self._residuals_probe = wp.zeros(RHO_PROBE_ITERATIONS, dtype=wp.float64)
@@ -164,8 +184,12 @@ class PyramidSolver:
         else:
             self._control_host, self._residuals_host, self._energies_host = self._control, self._residuals, self._energies
             self._mirrors = []
+        self._coords, self._terms, self._inertia, self._edges = self._bundles(self.target, self.inertia_target)
+        # The probes iterate toward the rest pose: the same bundles with the rest pose as the input.
+        _, self._probe_terms, self._probe_inertia, _ = self._bundles(model.rest_points_device, model.rest_points_device)
         self._weights: ConstraintWeights | None = None
         self._num_free = 0.0
+        self._step_target = self.target  # the input of the last step (named on a non-finite error)
         self._rho_cache: dict[tuple, float] = {}
         self._graphs: dict[tuple, object] = {}
         self.scale_safe = np.zeros(n, dtype=bool)
@@ -175,6 +199,25 @@ class PyramidSolver:
         self.set_scale_safe(np.full(n, config.height_mode == "scale_safe"))
 
     # ------------------------------------------------------------------ precompute
+    def _bundles(self, target: wp.array, inertia_target: wp.array) -> tuple:
+        """The sweep's struct bundles over this solver's buffers, toward ``target`` (and
+        ``inertia_target``); the ``enabled`` flags follow :meth:`set_weights`."""
+        model, cfg = self.model, self.config
+        coords_type, terms_type, inertia_type, edges_type = K.BUNDLES[model.scalar]
+        coords = coords_type()
+        coords.ring_offsets, coords.ring_neighbors = model.ring_offsets, model.ring_neighbors
+        coords.mvc_weights, coords.slopes, coords.heights = model.mvc_weights, model.slopes, model.heights
+        coords.scale_safe = self._scale_safe
+        terms = terms_type()
+        terms.pyramid_weight, terms.attract_weight, terms.stiffness = self._pyramid_w, self._attract_w, self._stiffness
+        terms.locked, terms.target = self._locked, target
+        inertia = inertia_type()
+        inertia.enabled, inertia.weight, inertia.target = 0, self._inertia_w, inertia_target
+        edges = edges_type()
+        edges.enabled, edges.weight, edges.rest_length = 0, self._edge_w, model.edge_rest_length_device
+        edges.strain_min, edges.strain_max = cfg.edge_strain_min, cfg.edge_strain_max
+        return coords, terms, inertia, edges
+
     def set_weights(self, weights: ConstraintWeights) -> None:
         """Upload per-vertex constraint weights (no-op for the weights already uploaded)."""
         if weights is self._weights:
@@ -189,6 +232,8 @@ class PyramidSolver:
         if weights.edge is not None:
             self._edge_w.assign(weights.edge.astype(dtype))
         self._weights = weights
+        self._inertia.enabled = self._probe_inertia.enabled = int(weights.inertia is not None)
+        self._edges.enabled = int(weights.edge is not None)
         self._weights_signature = weights.signature()
         self._num_free = float(np.count_nonzero((weights.stiffness < 1.0) & (weights.locked == 0)))
 
@@ -213,30 +258,45 @@ class PyramidSolver:
         return self._weights is not None and self._weights.inertia is not None
 
     # ------------------------------------------------------------------ solve
-    def solve(self, contacts=None) -> tuple[wp.array, SolveStats]:
-        """Run the iteration from ``self.start`` toward the constraints of ``self.target`` (and
-        ``self.inertia_target``), both filled by the caller.  Returns ``self.result`` (the device
-        buffer holding the result, valid until the next solve) and the stats."""
-        self.launch(contacts)
-        return self.result, self.collect_stats()
-
-    def launch(self, contacts=None) -> None:
-        """Enqueue the whole solve on the device without waiting for it: the loop, the choice of the
-        result into ``self.result`` and the copies of the control block and the check histories to
-        host mirrors (pinned on CUDA).  :meth:`collect_stats` reads them once the device is done."""
-        assert self._weights is not None, "set_weights() first"
+    def step(self, state_in: SolverState, state_out: SolverState, control: SolverControl, contacts=None) -> None:
+        """Enqueue one solve on the device without waiting for it: from ``state_in.points`` toward
+        the constraints of ``control``, collision pass 2 after every iteration when ``contacts`` is
+        given, the result into ``state_out.points``, and the copies of the control block and the
+        check histories to host mirrors (pinned on CUDA).  :meth:`collect_stats` reads them once
+        the device is done.  ``state_out`` may be ``state_in``."""
+        self.set_weights(control.weights)
+        inertia_target = control.inertia_target
+        if self.uses_inertia and inertia_target is None:
+            raise ValueError("weights with inertia need control.inertia_target (the inertial prediction)")
+        self._terms.target = control.target
+        self._inertia.target = self.inertia_target if inertia_target is None else inertia_target
+        self._step_target = control.target
         cfg = self.config
         self._began = time.perf_counter()
         self._rho = 0.0
         if cfg.solver == "chebyshev" and cfg.iterations > cfg.chebyshev_delay:
             self._rho = cfg.rho if cfg.rho > 0.0 else self.estimate_rho()
-        self._start_iteration(self.target, self.start, self._rho, cfg.gamma, cfg.iterations, cfg.solver == "chebyshev")
+        self._start_iteration(control.target, state_in.points, self._rho, cfg.gamma, cfg.iterations, cfg.solver == "chebyshev")
         if cfg.iterations > 0:
             self._launch_loop(cfg.iterations, contacts)
         wp.launch(K.select_result, dim=self.model.num_points, device=self.device,
-                  inputs=[self._control, cfg.iterations, *self._x, self.result])
+                  inputs=[self._control, cfg.iterations, *self._x, state_out.points])
         for host, device in self._mirrors:
             wp.copy(host, device)
+
+    def solve(self, contacts=None) -> tuple[wp.array, SolveStats]:
+        """:meth:`launch`, then wait for its stats.  Returns ``self.result`` (valid until the next
+        solve) and the stats."""
+        self.launch(contacts)
+        return self.result, self.collect_stats()
+
+    def launch(self, contacts=None) -> None:
+        """:meth:`step` over the solver's own buffers: from ``self.start`` toward ``self.target``
+        (and ``self.inertia_target``), filled by the caller, with the weights of :meth:`set_weights`,
+        into ``self.result``."""
+        assert self._weights is not None, "set_weights() first"
+        self.step(SolverState(self.start), SolverState(self.result),
+                  SolverControl(self.target, self._weights, self.inertia_target), contacts)
 
     def collect_stats(self) -> SolveStats:
         """The stats of the last :meth:`launch`, from the host mirrors (waits for the device only if
@@ -245,7 +305,7 @@ class PyramidSolver:
         wp.synchronize_device(self.device)
         control = self._control_host.numpy()[0]
         if not control["input_finite"]:
-            report_non_finite(self.target.numpy(), "input points")
+            report_non_finite(self._step_target.numpy(), "input points")
         run = min(int(control["stop_iteration"]) + 1, cfg.iterations)
         checks = self._check_iterations(cfg.iterations)
         checks = checks[checks < run]
@@ -346,7 +406,8 @@ class PyramidSolver:
         rest = self.model.rest_points_device
         self._start_iteration(rest, start, rho, 1.0, iterations, rho > 0.0)
         for k in range(iterations):
-            self._launch_iteration(k, check, 1e30, 0.0, rest, rest, self._residuals_probe, self._energies_probe)
+            self._launch_iteration(k, check, 1e30, 0.0, self._probe_terms, self._probe_inertia,
+                                   self._residuals_probe, self._energies_probe)
 
     def _check_iterations(self, iterations: int) -> np.ndarray:
         interval = self.config.check_interval
@@ -362,7 +423,7 @@ class PyramidSolver:
         n = model.num_points
         wp.launch(K.initial_iterate, dim=n, device=self.device,
                   inputs=[self._locked, target, start, self._x[2], self._x[0], self._checkpoint])
-        control = K.SolverControl()
+        control = K.LoopControl()
         control.rho = rho
         control.gamma = gamma
         control.checkpoint_residual = -1.0
@@ -375,7 +436,7 @@ class PyramidSolver:
         control.input_finite = 1
         control.volume_lambda = 0.0
         control.rest_volume = model.rest_volume
-        self._control.assign(wp.array([control], dtype=K.SolverControl, device="cpu"))
+        self._control.assign(wp.array([control], dtype=K.LoopControl, device="cpu"))
         (lo1, hi1), (lo2, hi2) = self._bounds
         wp.launch(K.bounds_partials, dim=lo1.shape[0], device=self.device, inputs=[target, lo1, hi1])
         wp.launch(K.merge_bounds, dim=lo2.shape[0], device=self.device, inputs=[lo1, hi1, lo2, hi2])
@@ -392,7 +453,9 @@ class PyramidSolver:
         if not use_graph:
             self._record_loop(iterations, contacts)
             return
-        key = (iterations, id(contacts), self.uses_edges, self.uses_inertia)
+        # A graph holds the bundles' array addresses as captured: one per input/prediction pair.
+        key = (iterations, id(contacts), self.uses_edges, self.uses_inertia, self._terms.target.ptr,
+               self._inertia.target.ptr)
         graph = self._graphs.get(key)
         if graph is None:
             with wp.ScopedCapture(device=self.device) as capture:
@@ -406,7 +469,7 @@ class PyramidSolver:
         cfg = self.config
         for k in range(iterations):
             self._launch_iteration(k, k in checks, cfg.divergence_ratio, cfg.tolerance,
-                                   self.target, self.inertia_target, self._residuals, self._energies, contacts)
+                                   self._terms, self._inertia, self._residuals, self._energies, contacts)
 
     def _launch_reduction(self, first_column: int, num_columns: int) -> None:
         """Sum columns of the per-vertex measures down to ``self._partials`` (deterministic, two levels)."""
@@ -417,11 +480,11 @@ class PyramidSolver:
             source = level
 
     def _launch_iteration(self, k: int, check: bool, divergence_ratio: float, tolerance: float,
-                          target: wp.array, inertia_target: wp.array, residuals: wp.array, energies: wp.array,
-                          contacts=None) -> None:
-        """Launch iteration k: the fused sweep, collision pass 2, and on measuring iterations the
-        device-side reduction, check and checkpoint."""
-        model, cfg = self.model, self.config
+                          terms, inertia, residuals: wp.array, energies: wp.array, contacts=None) -> None:
+        """Launch iteration k: the fused sweep (over ``terms`` and ``inertia``, the bundles of the
+        solve or of a probe), collision pass 2, and on measuring iterations the device-side
+        reduction, check and checkpoint."""
+        model = self.model
         n = model.num_points
         x_prev, x_curr, x_next = self._x[(k - 1) % 3], self._x[k % 3], self._x[(k + 1) % 3]
         if self.volume_weight > 0.0:
@@ -429,18 +492,9 @@ class PyramidSolver:
                       inputs=[model.ring_offsets, model.ring_neighbors, x_curr, self._control, k, self._measures])
             self._launch_reduction(K.MEASURE_VOLUME, 2)
             wp.launch(K.finalize_volume, dim=1, device=self.device, inputs=[k, self._partials, self._control])
-        wp.launch(
-            K.pyramid_iteration, dim=n, device=self.device,
-            inputs=[
-                k, model.ring_offsets, model.ring_neighbors, model.mvc_weights, model.slopes, model.heights,
-                self._scale_safe,
-                self._pyramid_w, self._attract_w, self._stiffness, self._locked, target,
-                int(self.uses_inertia), self._inertia_w, inertia_target,
-                int(self.uses_edges), self._edge_w, model.edge_rest_length_device,
-                wp.float64(cfg.edge_strain_min), wp.float64(cfg.edge_strain_max), wp.float64(self.volume_weight),
-                self._omega, x_prev, x_curr, x_next, self._control, int(check), self._measures,
-            ],
-        )
+        launch_vertices(K.pyramid_iteration, n, [k],
+                        [self._coords, terms, inertia, self._edges, wp.float64(self.volume_weight), self._omega,
+                         x_prev, x_curr, x_next, self._control, int(check), self._measures], self.device)
         if contacts is not None:
             contacts.resolve_iterate(x_curr, x_next)
         if not check:

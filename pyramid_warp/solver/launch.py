@@ -1,0 +1,76 @@
+"""Per-vertex kernel launches that use every CPU core.
+
+Warp runs a CPU launch serially on the calling thread, and the call into the compiled kernel
+releases the GIL; so a launch over n vertices split into contiguous ranges, one per thread, runs the
+ranges side by side.  Kernels launched this way take the range's first vertex (``first``) and
+compute ``i = wp.tid() + first``; every thread writes only its own vertices, so the result is
+identical whatever the split.  CUDA launches are never split.
+
+The thread count is the cores this process may run on, or ``PYRAMID_WARP_CPU_THREADS``.
+"""
+
+from __future__ import annotations
+
+import os
+from concurrent.futures import ThreadPoolExecutor
+
+import warp as wp
+
+#: Ranges smaller than this are not worth a thread (the hand-off costs tens of microseconds).
+MIN_VERTICES_PER_THREAD = 16384
+
+
+def cpu_threads() -> int:
+    """Threads a CPU launch is split over: ``PYRAMID_WARP_CPU_THREADS`` or the usable cores."""
+    configured = os.environ.get("PYRAMID_WARP_CPU_THREADS", "").strip()
+    if configured:
+        try:
+            count = int(configured)
+        except ValueError:
+            raise ValueError(f"PYRAMID_WARP_CPU_THREADS must be a whole number of threads, got {configured!r}") from None
+        if count < 1:
+            raise ValueError(f"PYRAMID_WARP_CPU_THREADS must be at least 1, got {count}")
+        return count
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+
+
+_pool: ThreadPoolExecutor | None = None
+_pool_workers = 0
+_loaded: set = set()
+
+
+def _thread_pool(workers: int) -> ThreadPoolExecutor:
+    global _pool, _pool_workers
+    if _pool is None or _pool_workers < workers:
+        _pool = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="pyramid-warp-cpu")
+        _pool_workers = workers
+    return _pool
+
+
+def split_ranges(n: int, threads: int, min_per_thread: int = MIN_VERTICES_PER_THREAD) -> list[tuple[int, int]]:
+    """Contiguous (first, count) ranges covering [0, n): at most ``threads``, each at least
+    ``min_per_thread`` long (one range when n is small)."""
+    parts = max(1, min(threads, n // max(min_per_thread, 1)))
+    bounds = [n * p // parts for p in range(parts + 1)]
+    return [(bounds[p], bounds[p + 1] - bounds[p]) for p in range(parts)]
+
+
+def launch_vertices(kernel, n: int, inputs_before: list, inputs_after: list, device) -> None:
+    """Launch ``kernel(*inputs_before, first, *inputs_after)`` over vertices [0, n): one launch on
+    CUDA (and while recording a graph), contiguous ranges on CPU threads otherwise."""
+    device = wp.get_device(device)
+    ranges = [(0, n)] if device.is_cuda else split_ranges(n, cpu_threads(), MIN_VERTICES_PER_THREAD)
+    key = (kernel, device.alias)
+    if len(ranges) == 1 or key not in _loaded:
+        # The first launch of a kernel on a device loads its module: never from two threads at once.
+        for first, count in ranges:
+            wp.launch(kernel, dim=count, inputs=[*inputs_before, first, *inputs_after], device=device)
+        _loaded.add(key)
+        return
+    pool = _thread_pool(len(ranges) - 1)
+    futures = [pool.submit(wp.launch, kernel, dim=count, inputs=[*inputs_before, first, *inputs_after], device=device)
+               for first, count in ranges[1:]]
+    first, count = ranges[0]
+    wp.launch(kernel, dim=count, inputs=[*inputs_before, first, *inputs_after], device=device)
+    for future in futures:
+        future.result()

@@ -1,0 +1,85 @@
+"""``PyramidSolver.step(state_in, state_out, control, contacts)``: state in, state out, nothing
+hidden.  The solve reads its input and start from the caller's arrays, writes only ``state_out``,
+and equals the Deformer's own solve."""
+
+import meshes
+import numpy as np
+import pytest
+import warp as wp
+
+import pyramid_warp as pw
+from pyramid_warp.solver.pyramid import PyramidSolver, SolverControl, SolverState
+
+
+def bent_tube():
+    points, counts, indices = meshes.tube(rings=16, segments=12)
+    pose = points.copy()
+    pose[:, 0] += 0.4 * pose[:, 1] ** 2
+    return points, counts, indices, pose
+
+
+def device_points(values, model):
+    return wp.array(values.astype(model.numpy_dtype), dtype=model.vec3, device=model.device)
+
+
+def test_step_from_the_callers_arrays_equals_the_deformers_solve():
+    points, counts, indices, pose = bent_tube()
+    config = meshes.pyramid_config(iterations=25, edge_strain_weight=2.0)
+    d = pw.Deformer(points, counts, indices, config=config)
+    expected = d.solve(pose)
+    solver = PyramidSolver(d.model, d.config)
+    target = device_points(d.to_solver(pose), d.model)
+    state_in, state_out = SolverState(device_points(d.to_solver(pose), d.model)), SolverState(wp.zeros_like(target))
+    solver.step(state_in, state_out, SolverControl(target, d.solver.weights))
+    stats = solver.collect_stats()
+    np.testing.assert_array_equal(d.from_solver(state_out.points.numpy().astype(np.float64)), expected)
+    assert stats.iterations == 25
+    np.testing.assert_array_equal(state_in.points.numpy(), d.to_solver(pose).astype(np.float32))  # read only
+    assert np.abs(solver.result.numpy()).max() == 0.0  # the solver's own output buffer is untouched
+
+
+def test_step_starts_from_state_in_not_from_the_input():
+    points, counts, indices, pose = bent_tube()
+    d = pw.Deformer(points, counts, indices, config=meshes.pyramid_config(iterations=1, solver="jacobi"))
+    d.solve(pose)
+    solver = PyramidSolver(d.model, d.config)
+    target = device_points(pose, d.model)
+    out_a, out_b = wp.zeros_like(target), wp.zeros_like(target)
+    solver.step(SolverState(target), SolverState(out_a), SolverControl(target, d.solver.weights))
+    solver.collect_stats()
+    solver.step(SolverState(out_a), SolverState(out_b), SolverControl(target, d.solver.weights))
+    solver.collect_stats()
+    two = pw.Deformer(points, counts, indices, config=meshes.pyramid_config(iterations=2, solver="jacobi")).solve(pose)
+    np.testing.assert_allclose(out_b.numpy(), two, atol=1e-6)  # one iteration twice = two iterations
+    assert not np.allclose(out_a.numpy(), out_b.numpy())
+
+
+def test_state_out_may_be_state_in_and_a_new_input_array_is_read():
+    points, counts, indices, pose = bent_tube()
+    d = pw.Deformer(points, counts, indices, config=meshes.pyramid_config(iterations=10))
+    d.solve(pose)
+    solver = PyramidSolver(d.model, d.config)
+    results = []
+    for scale in (1.0, 1.5):  # a fresh input array each step: its values, not a stale copy, drive it
+        target = device_points(pose * scale, d.model)
+        state = SolverState(device_points(pose * scale, d.model))
+        solver.step(state, state, SolverControl(target, d.solver.weights))
+        solver.collect_stats()
+        results.append(state.points.numpy().astype(np.float64))
+    reference = [pw.Deformer(points, counts, indices, config=meshes.pyramid_config(iterations=10)).solve(pose * s)
+                 for s in (1.0, 1.5)]
+    for got, want in zip(results, reference):
+        np.testing.assert_allclose(got, want, atol=1e-6)
+
+
+def test_inertia_weights_need_an_inertial_prediction():
+    points, counts, indices, pose = bent_tube()
+    d = pw.Deformer(points, counts, indices, config=meshes.pyramid_config(iterations=5))
+    d.solve(pose)
+    weights = d.solver.weights
+    with_inertia = type(weights)(pyramid=weights.pyramid, attract=weights.attract, stiffness=weights.stiffness,
+                                 locked=weights.locked, inertia=np.full(len(weights.pyramid), 10.0), edge=None)
+    solver = PyramidSolver(d.model, d.config)
+    target = device_points(pose, d.model)
+    with pytest.raises(ValueError, match="inertia_target"):
+        solver.step(SolverState(target), SolverState(wp.zeros_like(target)), SolverControl(target, with_inertia))
