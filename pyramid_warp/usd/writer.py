@@ -183,9 +183,11 @@ class DeltaLayerWriter:
 
     def _write_velocity(self, path, current, before, after) -> None:
         dt = after[0] - before[0]
-        velocity = (after[1].astype(np.float64) - before[1]) * (self._metrics.time_codes_per_second / dt)
-        self._layer.SetTimeSample(self._attrs[path]["velocities"].path, current[0],
-                                  Vt.Vec3fArray.FromNumpy(velocity.astype(np.float32)))
+        # float32 throughout (what is authored): the difference of two nearby float32 points is
+        # exact, and this runs on the writer thread for every frame of the shot.
+        velocity = np.subtract(after[1], before[1])
+        velocity *= np.float32(self._metrics.time_codes_per_second / dt)
+        self._layer.SetTimeSample(self._attrs[path]["velocities"].path, current[0], Vt.Vec3fArray.FromNumpy(velocity))
 
     def finish(self) -> None:
         """Finish velocities and metadata and save the layer, and the preview stage when one is
