@@ -83,3 +83,25 @@ def test_inertia_weights_need_an_inertial_prediction():
     target = device_points(pose, d.model)
     with pytest.raises(ValueError, match="inertia_target"):
         solver.step(SolverState(target), SolverState(wp.zeros_like(target)), SolverControl(target, with_inertia))
+
+
+@pytest.mark.cuda
+def test_a_captured_graph_follows_the_input_array_of_each_step_on_cuda():
+    # The loop's graph holds the addresses of the bundles' arrays: stepping toward another input
+    # array must capture (or pick) the graph for that array, never replay the first one's.
+    points, counts, indices, pose = bent_tube()
+    config = meshes.pyramid_config(iterations=12, cuda_graph=True)
+    d = pw.Deformer(points, counts, indices, config=config, device="cuda:0")
+    d.solve(pose)
+    solver = PyramidSolver(d.model, d.config)
+    poses = [pose, pose * 1.3, pose]
+    targets = [device_points(p, d.model) for p in poses]
+    outputs = []
+    for target in targets:
+        state = SolverState(wp.clone(target))
+        solver.step(state, state, SolverControl(target, d.solver.weights))
+        solver.collect_stats()
+        outputs.append(state.points.numpy().astype(np.float64))
+    eager = pw.Deformer(points, counts, indices, config=config.replace(cuda_graph=False), device="cuda:0")
+    for got, p in zip(outputs, poses):
+        np.testing.assert_allclose(got, eager.solve(p), atol=1e-6)
