@@ -7,6 +7,8 @@
   fallback that stays continuous in time).
 * ``output_points``: the solver's result for every mesh vertex, taken to the mesh's local space by an
   affine matrix in float64 and written as the float32 ``point3f[]`` that USD stores.
+* ``extent_partials`` / ``extent_finish``: the extent (min and max corners) of the float32 local
+  points, written after them in the same buffer so that points and extent cross in one copy.
 * ``record_partials`` / ``record_finish``: the frame's figures for the report in one small record:
   the largest displacement from the input, and the edge-strain RMS of the output and of the input
   over a fixed sample of ring slots (the collapse check).  Two strided levels in a fixed order, so
@@ -82,6 +84,37 @@ def output_points(
     i = wp.tid()
     q = wp.transform_point(to_local, as_vec3d(result[representative[i]]))
     local[i] = wp.vec3f(wp.float32(q[0]), wp.float32(q[1]), wp.float32(q[2]))
+
+
+@wp.kernel
+def extent_partials(local: wp.array(dtype=wp.vec3f), count: int, lower: wp.array(dtype=wp.vec3f),
+                    upper: wp.array(dtype=wp.vec3f)):
+    """Thread t: the box of points t, t + T, ... of ``local[:count]`` (T = len(lower))."""
+    t = wp.tid()
+    big = wp.float32(3.0e38)
+    lo = wp.vec3f(big, big, big)
+    hi = wp.vec3f(-big, -big, -big)
+    i = t
+    while i < count:
+        lo = wp.min(lo, local[i])
+        hi = wp.max(hi, local[i])
+        i += lower.shape[0]
+    lower[t] = lo
+    upper[t] = hi
+
+
+@wp.kernel
+def extent_finish(lower: wp.array(dtype=wp.vec3f), upper: wp.array(dtype=wp.vec3f), local: wp.array(dtype=wp.vec3f),
+                  count: int):
+    """Single thread: merge the partial boxes into ``local[count]`` (min) and ``local[count + 1]``
+    (max), USD's extent of the points (min and max are exact, so it equals ComputeExtent's)."""
+    lo = lower[0]
+    hi = upper[0]
+    for t in range(1, lower.shape[0]):
+        lo = wp.min(lo, lower[t])
+        hi = wp.max(hi, upper[t])
+    local[count] = lo
+    local[count + 1] = hi
 
 
 @wp.func

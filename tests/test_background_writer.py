@@ -14,12 +14,12 @@ class RecordingWriter:
         self.calls, self.fail_at, self.delay = [], fail_at, delay
         self.thread = None
 
-    def write(self, path, t, points):
+    def write(self, path, t, points, extent=None):
         self.thread = threading.current_thread()
         time.sleep(self.delay)
         if t == self.fail_at:
             raise OSError(f"disk full at {t}")
-        self.calls.append(("write", path, t, np.array(points)))
+        self.calls.append(("write", path, t, np.array(points), None if extent is None else np.array(extent)))
 
     def end_frame(self, t):
         self.calls.append(("end", t))
@@ -33,7 +33,8 @@ def test_frames_are_authored_in_order_on_another_thread_from_reused_buffers():
             for path, n in (("/A", 5), ("/B", 3)):
                 buffer = writer.buffer(path)
                 seen.add(id(buffer))
-                buffer.numpy()[:] = t + np.arange(n)[:, None]
+                buffer.points()[:] = t + np.arange(n)[:, None]
+                buffer.extent()[:] = [[t, t, t], [t + n - 1] * 3]
                 writer.write(path, float(t), buffer)
             writer.end_frame(float(t))
     assert inner.thread is not threading.current_thread()
@@ -45,6 +46,7 @@ def test_frames_are_authored_in_order_on_another_thread_from_reused_buffers():
     for call in inner.calls:
         if call[0] == "write":  # what was authored is what that frame filled in, not a later frame's
             assert np.array_equal(call[3], call[2] + np.arange(len(call[3]))[:, None].repeat(3, axis=1))
+            assert np.array_equal(call[4], [[call[2]] * 3, [call[2] + len(call[3]) - 1] * 3])  # and its extent
 
 
 def test_the_queue_is_bounded():

@@ -49,7 +49,7 @@ def test_non_finite_device_input_is_named_when_the_stats_are_read():
 
 def test_a_solved_frame_copies_one_array_of_points_to_the_host(tmp_path, monkeypatch):
     """After the first frames (weights uploaded, rho estimated) the main thread reads nothing back but
-    the frame's output points into a writer buffer and the small records (the frame record and the
+    the frame's output points and their extent into a writer buffer and the small records (the frame record and the
     solver's control block and histories): no array is read back through ``numpy()``."""
     import threading
 
@@ -72,9 +72,9 @@ def test_a_solved_frame_copies_one_array_of_points_to_the_host(tmp_path, monkeyp
         return real_launch(self, t, frame, target, host_points)
 
     def buffer(self, path):
-        array = real_buffer(self, path)
-        buffers.add(id(array))
-        return array
+        frame = real_buffer(self, path)
+        buffers.add(id(frame.packed))
+        return frame
 
     def watched(t):
         return threading.current_thread() is threading.main_thread() and now["t"] >= 3.0
@@ -101,6 +101,6 @@ def test_a_solved_frame_copies_one_array_of_points_to_the_host(tmp_path, monkeyp
     mirrors = {id(solver._control_host), id(solver._residuals_host), id(solver._energies_host)}
     frames = 6  # frames 3 to 8
     to_buffers = [n for dest, n in copies if dest in buffers]
-    assert to_buffers == [job.skin.num_points] * frames
+    assert to_buffers == [job.skin.num_points + 2] * frames  # the points and their extent, in one copy
     assert [dest for dest, _ in copies if dest in records] == [id(job._record_host)] * frames
     assert set(reads) <= records | mirrors, "a solved frame read a device array back"

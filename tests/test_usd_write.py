@@ -43,10 +43,12 @@ def test_delta_layer_holds_only_overs_with_points_extent_velocities(arm_run):
     assert list(body.relationships["skel:skeleton"].targetPathList.explicitItems) == []
     times = layer.ListTimeSamplesForPath("/Arm/Body.points")
     assert list(times) == list(map(float, range(1, 25)))  # whole stage range, solved or copied
-    # Extent bounds the written points at every frame.
-    points = np.asarray(layer.QueryTimeSample("/Arm/Body.points", 9.0))
-    extent = np.asarray(layer.QueryTimeSample("/Arm/Body.extent", 9.0))
-    assert np.allclose(extent, [points.min(0), points.max(0)])
+    # The extent (reduced on the device for solved frames) is exactly USD's extent of the written
+    # points at every frame.
+    for t in times:
+        points = layer.QueryTimeSample("/Arm/Body.points", t)
+        extent = np.asarray(layer.QueryTimeSample("/Arm/Body.extent", t))
+        assert np.array_equal(extent, np.asarray(UsdGeom.PointBased.ComputeExtent(points))), t
 
 
 def test_velocities_are_central_differences_per_second(arm_run):

@@ -16,6 +16,7 @@ from __future__ import annotations
 import queue
 import threading
 import time
+from dataclasses import dataclass
 
 import numpy as np
 import warp as wp
@@ -23,8 +24,24 @@ import warp as wp
 _STOP = object()
 
 
+@dataclass(frozen=True)
+class HostFrame:
+    """One mesh's solved frame as the device hands it over, in one copy: ``packed`` holds the
+    mesh-local float32 points followed by the extent's min and max corners (``num_points + 2``
+    vec3f on the host, pinned on CUDA)."""
+
+    packed: wp.array
+    num_points: int
+
+    def points(self) -> np.ndarray:
+        return self.packed.numpy()[: self.num_points]
+
+    def extent(self) -> np.ndarray:
+        return self.packed.numpy()[self.num_points:]
+
+
 class BackgroundWriter:
-    """Runs ``writer.write(path, t, points)`` and ``writer.end_frame(t)`` on a worker thread.
+    """Runs ``writer.write(path, t, points[, extent=])`` and ``writer.end_frame(t)`` on a worker thread.
 
     ``depth`` frames may wait in the queue.  :meth:`buffer` gives the host array to fill for a mesh
     (one of ``depth + 2`` per mesh, reused round-robin: at most ``depth`` queued, one being authored,
@@ -36,7 +53,8 @@ class BackgroundWriter:
         self.depth = max(1, int(depth))
         pinned = wp.get_device(device).is_cuda
         self._rings = {
-            path: [wp.empty(count, dtype=wp.vec3f, device="cpu", pinned=pinned) for _ in range(self.depth + 2)]
+            path: [HostFrame(wp.empty(count + 2, dtype=wp.vec3f, device="cpu", pinned=pinned), count)
+                   for _ in range(self.depth + 2)]
             for path, count in meshes.items()
         }
         self._next = {path: 0 for path in meshes}
@@ -46,16 +64,16 @@ class BackgroundWriter:
         self._thread = threading.Thread(target=self._run, name="pyramid-warp-writer", daemon=True)
         self._thread.start()
 
-    def buffer(self, path) -> wp.array:
-        """The next host buffer (``wp.array`` of vec3f on the CPU) to fill for mesh ``path``."""
+    def buffer(self, path) -> HostFrame:
+        """The next host buffer to fill for mesh ``path`` (its points, then their extent)."""
         ring = self._rings[path]
         array = ring[self._next[path]]
         self._next[path] = (self._next[path] + 1) % len(ring)
         return array
 
     def write(self, path, t: float, points) -> None:
-        """Queue ``points`` (a buffer from :meth:`buffer`, or any (N, 3) array the caller will not
-        change again) for mesh ``path`` at time ``t``."""
+        """Queue ``points`` (a :class:`HostFrame` from :meth:`buffer`, or any (N, 3) array the
+        caller will not change again) for mesh ``path`` at time ``t``."""
         self._put(("write", path, t, points))
 
     def end_frame(self, t: float) -> None:
@@ -125,8 +143,10 @@ class BackgroundWriter:
             try:
                 if item[0] == "write":
                     _, path, t, points = item
-                    host = points.numpy() if isinstance(points, wp.array) else np.asarray(points)
-                    self.writer.write(path, t, host)
+                    if isinstance(points, HostFrame):
+                        self.writer.write(path, t, points.points(), extent=points.extent())
+                    else:
+                        self.writer.write(path, t, np.asarray(points))
                 elif item[0] == "end_frame":
                     self.writer.end_frame(item[1])
                 else:

@@ -20,6 +20,7 @@ from ..solver.height_probe import MAX_STRAIN_RATIO, strain_sample
 from ..usd.reader import SkinSource, SolveFrame
 from ..usd.writer import MeshOutput
 from . import shot_state
+from .background_writer import HostFrame
 
 #: A frame the safeguard rolled back is solved again with plain sweeps and this many times the
 #: configured iterations (plain sweeps converge more slowly than Chebyshev's, but they do not ring).
@@ -93,7 +94,9 @@ class SkinJob:
         with wp.ScopedDevice(device):
             self._previous_result = wp.zeros(model.num_points, dtype=vec3)
             self._previous_raw = wp.zeros(model.num_points, dtype=vec3)
-            self._local_points = wp.zeros(self.skin.num_points, dtype=wp.vec3f)
+            self._local_points = wp.zeros(self.skin.num_points + 2, dtype=wp.vec3f)  # the points, then their extent
+            extent_threads = min(256, max(self.skin.num_points, 1))
+            self._extent_partials = (wp.zeros(extent_threads, dtype=wp.vec3f), wp.zeros(extent_threads, dtype=wp.vec3f))
             self._strain_sample = (wp.array(owner.astype(np.int32), dtype=wp.int32),
                                    wp.array(neighbor.astype(np.int32), dtype=wp.int32),
                                    wp.array(model.edge_rest_length[slots], dtype=wp.float64))
@@ -137,9 +140,10 @@ class SkinJob:
             return self.time_step
         return (t - self.previous_time) / self._time_codes_per_second
 
-    def launch(self, t: float, frame: SolveFrame, target: wp.array, host_points: wp.array) -> None:
+    def launch(self, t: float, frame: SolveFrame, target: wp.array, host_points: HostFrame) -> None:
         """Enqueue frame ``t`` without waiting: collision pass 1, the solve (pass 2 inside), the output
-        points in the mesh's local space copied into ``host_points`` (a host buffer, pinned on CUDA)
+        points in the mesh's local space and their extent copied into ``host_points`` (a
+        :class:`~pyramid_warp.app.background_writer.HostFrame`, pinned on CUDA)
         and the frame record.  ``target`` is the input on the device, in the mesh's vertex order and
         in ``frame`` (``frame_at(t)``, which the output is taken back from).  :meth:`finish` waits for
         the device and builds the report row."""
@@ -217,9 +221,13 @@ class SkinJob:
         deformer, device = self.deformer, self.deformer.device
         welded_input = self._welded_input()
         to_local = np.linalg.inv(frame.into(self.skin.local_to_world(t)))
-        wp.launch(KF.output_points, dim=self.skin.num_points, device=device,
+        n = self.skin.num_points
+        wp.launch(KF.output_points, dim=n, device=device,
                   inputs=[result, deformer.representative_device, wp.mat44d(to_local.T), self._local_points])
-        wp.copy(host_points, self._local_points)
+        lower, upper = self._extent_partials
+        wp.launch(KF.extent_partials, dim=lower.shape[0], device=device, inputs=[self._local_points, n, lower, upper])
+        wp.launch(KF.extent_finish, dim=1, device=device, inputs=[lower, upper, self._local_points, n])
+        wp.copy(host_points.packed, self._local_points)
         owner, neighbor, rest = self._strain_sample
         wp.launch(KF.record_partials, dim=self._record_partials.shape[0], device=device,
                   inputs=[result, welded_input, target, deformer.representative_device, owner, neighbor, rest,

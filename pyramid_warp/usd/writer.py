@@ -147,15 +147,18 @@ class DeltaLayerWriter:
                 "the variant or reference that defines the mesh"
             )
 
-    def write(self, path: Sdf.Path, t: float, local_points: np.ndarray) -> None:
-        """Author ``local_points`` (N,3, mesh-local) for mesh ``path`` at time ``t``; times must
-        increase per mesh."""
+    def write(self, path: Sdf.Path, t: float, local_points: np.ndarray, extent: np.ndarray | None = None) -> None:
+        """Author ``local_points`` (N,3, mesh-local) for mesh ``path`` at time ``t`` with their
+        ``extent`` ((2, 3) min and max corners, computed here when not given); times must increase
+        per mesh."""
         # A copy: the velocity history must not alias the caller's (reused) buffer.
         points = np.array(local_points, dtype=np.float32)
         attrs = self._attrs[path]
         vt_points = Vt.Vec3fArray.FromNumpy(points)
         self._layer.SetTimeSample(attrs["points"].path, t, vt_points)
-        self._layer.SetTimeSample(attrs["extent"].path, t, UsdGeom.PointBased.ComputeExtent(vt_points))
+        vt_extent = (UsdGeom.PointBased.ComputeExtent(vt_points) if extent is None
+                     else Vt.Vec3fArray.FromNumpy(np.asarray(extent, dtype=np.float32)))
+        self._layer.SetTimeSample(attrs["extent"].path, t, vt_extent)
         history = self._history[path]
         if history and t <= history[-1][0]:
             raise ValueError(f"{path}: time {t} written after {history[-1][0]}")
