@@ -1316,6 +1316,13 @@ def begin_frame_reset(
 
 
 @wp.kernel
+def set_pass2_pose(s: float, slot: int, pose: wp.array(dtype=float)):
+    """Pass 2's collider pose: frame parameter s and its pose slot (read by ``pass2_resolve``)."""
+    pose[0] = s
+    pose[1] = float(slot)
+
+
+@wp.kernel
 def to_vec3f(src: wp.array(dtype=Any), dst: wp.array(dtype=wp.vec3)):
     i = wp.tid()
     v = src[i]
@@ -1412,6 +1419,7 @@ def pass2_resolve(
     meshes: MeshColliders,
     capsules: CapsuleColliders,
     frames: ColliderFrames,
+    pose: wp.array(dtype=float),
     flags: wp.array(dtype=wp.int32),
     penetration: wp.array(dtype=float),
     cache_collider: wp.array(dtype=wp.int32),
@@ -1419,8 +1427,11 @@ def pass2_resolve(
     queries: wp.array(dtype=wp.int32),
     history: wp.array(dtype=History),
 ):
-    """Pass 2: the move of one solver iteration, x_prev -> x_next, against the colliders at the
-    current frame; x_next is resolved hard, in place.  Vertices that touch nothing are not written."""
+    """Pass 2: the move of one solver iteration, x_prev -> x_next, against the colliders at frame
+    parameter s = pose[0], pose slot pose[1] (the current frame, s = 1, but for a dynamics
+    substep); x_next is resolved hard, in place.  Vertices that touch nothing are not written.  The
+    pose is read from the device so that a captured loop serves every substep; inside the frame the
+    colliders are found through their bounds over the whole frame."""
     i = wp.tid()
     w = weight[i]
     if w <= 0.0:
@@ -1430,13 +1441,17 @@ def pass2_resolve(
     u = x_prev[i]
     p0 = wp.vec3(float(v[0]), float(v[1]), float(v[2]))
     x = wp.vec3(float(u[0]), float(u[1]), float(u[2]))
-    in_range, only = colliders_in_range(meshes, capsules, x, p0, 0)
+    s = pose[0]
+    swept = int(0)
+    if s < 1.0:
+        swept = 1
+    in_range, only = colliders_in_range(meshes, capsules, x, p0, swept)
     if in_range == 0:
         # (decided here: resolve_step's set-up costs a thread more than this test)
         penetration[i] = 0.0
         return
     p, resolved, pinched, remaining, nq, collider, face = resolve_step(
-        meshes, capsules, frames, x, p0, 1.0, 0.0, 0, 0, 0, meshes.slots, cache_collider[i], cache_face[i],
+        meshes, capsules, frames, x, p0, s, 0.0, 0, 0, swept, int(pose[1]), cache_collider[i], cache_face[i],
         i * (meshes.count + capsules.count), history,
     )
     penetration[i] = w * remaining

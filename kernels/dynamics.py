@@ -12,11 +12,40 @@ is the minimum of the projective energy
 The first two are one per-vertex quadratic with weight m/h^2 + c/h and target their weighted mean
 (``step_targets``), which the pyramid iteration's "inertia" slot takes; the attraction k is its
 closeness slot.  One thread per vertex, no atomics: deterministic on every device.
+
+``take_points`` converts collision pass 1's float32 points; ``settle_state`` sets the state to a frame result decided outside the step (the rollback fallback);
+``measure_partials`` / ``measure_finish`` reduce the report's figures of a frame (energies, lag,
+input motion, the input's bounds) into one small record, in two strided levels of a fixed order.
 """
 
 from typing import Any
 
 import warp as wp
+
+#: Columns of the partial sums / maxima of ``measure_partials``.
+PARTIAL_KINETIC = wp.constant(0)  # 1/2 m |v|^2
+PARTIAL_RELATIVE = wp.constant(1)  # 1/2 m |v - v_input|^2 (v_input: the frame's mean input velocity)
+PARTIAL_ATTRACTION = wp.constant(2)  # 1/2 k |x - t|^2
+PARTIAL_INERTIA = wp.constant(3)  # 1/2 (m/h^2 + c/h) |x - s|^2 over free vertices (the last substep's s)
+PARTIAL_LAG = wp.constant(4)  # max |output - t|
+PARTIAL_MOTION = wp.constant(5)  # max |t - t_previous_frame|
+PARTIAL_LOWER = wp.constant(6)  # 3 columns: the input's bounds
+PARTIAL_UPPER = wp.constant(9)
+NUM_PARTIALS = wp.constant(12)
+#: Columns of the measure record.
+MEASURE_KINETIC = wp.constant(0)
+MEASURE_RELATIVE = wp.constant(1)
+MEASURE_ATTRACTION = wp.constant(2)
+MEASURE_INERTIA = wp.constant(3)
+MEASURE_LAG = wp.constant(4)
+MEASURE_MOTION = wp.constant(5)
+MEASURE_DIAGONAL = wp.constant(6)  # of the input's bounding box
+MEASURE_SIZE = wp.constant(7)
+
+
+@wp.func
+def as_vec3d(p: Any):
+    return wp.vec3d(wp.float64(p[0]), wp.float64(p[1]), wp.float64(p[2]))
 
 
 @wp.kernel
@@ -33,6 +62,15 @@ def interpolate_input(
         out[i] = current[i]
     else:
         out[i] = a + type(a[0])(fraction) * (current[i] - a)
+
+
+@wp.kernel
+def take_points(src: wp.array(dtype=wp.vec3f), out: wp.array(dtype=Any)):
+    """out = src in out's float type (collision pass 1 works in float32)."""
+    i = wp.tid()
+    p = src[i]
+    zero = out[i][0] - out[i][0]
+    out[i] = type(out[i])(type(zero)(p[0]), type(zero)(p[1]), type(zero)(p[2]))
 
 
 @wp.kernel
@@ -102,6 +140,117 @@ def blend_follow(
         out[i] = x + f * (animated[i] - x)
 
 
+@wp.kernel
+def settle_state(
+    result: wp.array(dtype=Any),
+    frame_start: wp.array(dtype=Any),
+    frame_input: wp.array(dtype=Any),
+    frame_time: float,
+    position: wp.array(dtype=Any),
+    velocity: wp.array(dtype=Any),
+    input_previous: wp.array(dtype=Any),
+):
+    """The state at a frame result decided outside the step: x = result, v = (x - x_frame_start) /
+    frame time (the frame's mean velocity; one substep's v where there is one), the frame's input
+    as the previous input."""
+    i = wp.tid()
+    x = result[i]
+    zero = x[0] - x[0]
+    velocity[i] = (x - frame_start[i]) / type(zero)(frame_time)
+    position[i] = x
+    input_previous[i] = frame_input[i]
+
+
+@wp.kernel
+def measure_partials(
+    position: wp.array(dtype=Any),
+    velocity: wp.array(dtype=Any),
+    frame_input: wp.array(dtype=Any),
+    input_start: wp.array(dtype=Any),
+    target: wp.array(dtype=Any),
+    output: wp.array(dtype=Any),
+    inertia_target: wp.array(dtype=Any),
+    mass: wp.array(dtype=wp.float64),
+    attraction: wp.array(dtype=wp.float64),
+    inertia_weight: wp.array(dtype=wp.float64),
+    free: wp.array(dtype=wp.uint8),
+    frame_time: wp.float64,
+    partials: wp.array2d(dtype=wp.float64),
+):
+    """Thread t: the sums and maxima of ``PARTIAL_*`` over vertices t, t + T, ... (float64): the input
+    velocity from ``input_start`` to ``frame_input`` (the animation), the lag and attraction about
+    ``target`` (the input after collision pass 1)."""
+    t = wp.tid()
+    threads = partials.shape[0]
+    half = wp.float64(0.5)
+    kinetic = wp.float64(0.0)
+    relative = wp.float64(0.0)
+    attract = wp.float64(0.0)
+    inertia = wp.float64(0.0)
+    lag = wp.float64(0.0)
+    motion = wp.float64(0.0)
+    big = wp.float64(1.0e300)
+    lower = wp.vec3d(big, big, big)
+    upper = -lower
+    i = t
+    while i < position.shape[0]:
+        x = as_vec3d(position[i])
+        v = as_vec3d(velocity[i])
+        target_i = as_vec3d(target[i])
+        moved = as_vec3d(frame_input[i]) - as_vec3d(input_start[i])
+        m = mass[i]
+        kinetic += half * m * wp.dot(v, v)
+        r = v - moved / frame_time
+        relative += half * m * wp.dot(r, r)
+        attract += half * attraction[i] * wp.length_sq(x - target_i)
+        if free[i] != wp.uint8(0):
+            inertia += half * inertia_weight[i] * wp.length_sq(x - as_vec3d(inertia_target[i]))
+        lag = wp.max(lag, wp.length(as_vec3d(output[i]) - target_i))
+        motion = wp.max(motion, wp.length(moved))
+        lower = wp.min(lower, target_i)
+        upper = wp.max(upper, target_i)
+        i += threads
+    partials[t, PARTIAL_KINETIC] = kinetic
+    partials[t, PARTIAL_RELATIVE] = relative
+    partials[t, PARTIAL_ATTRACTION] = attract
+    partials[t, PARTIAL_INERTIA] = inertia
+    partials[t, PARTIAL_LAG] = lag
+    partials[t, PARTIAL_MOTION] = motion
+    for k in range(3):
+        partials[t, PARTIAL_LOWER + k] = lower[k]
+        partials[t, PARTIAL_UPPER + k] = upper[k]
+
+
+@wp.kernel
+def measure_finish(partials: wp.array2d(dtype=wp.float64), record: wp.array(dtype=wp.float64)):
+    """Single thread: merge the partials in order into the measure record."""
+    kinetic = wp.float64(0.0)
+    relative = wp.float64(0.0)
+    attract = wp.float64(0.0)
+    inertia = wp.float64(0.0)
+    lag = wp.float64(0.0)
+    motion = wp.float64(0.0)
+    big = wp.float64(1.0e300)
+    lower = wp.vec3d(big, big, big)
+    upper = -lower
+    for t in range(partials.shape[0]):
+        kinetic += partials[t, PARTIAL_KINETIC]
+        relative += partials[t, PARTIAL_RELATIVE]
+        attract += partials[t, PARTIAL_ATTRACTION]
+        inertia += partials[t, PARTIAL_INERTIA]
+        lag = wp.max(lag, partials[t, PARTIAL_LAG])
+        motion = wp.max(motion, partials[t, PARTIAL_MOTION])
+        lower = wp.min(lower, wp.vec3d(partials[t, PARTIAL_LOWER], partials[t, PARTIAL_LOWER + 1], partials[t, PARTIAL_LOWER + 2]))
+        upper = wp.max(upper, wp.vec3d(partials[t, PARTIAL_UPPER], partials[t, PARTIAL_UPPER + 1], partials[t, PARTIAL_UPPER + 2]))
+    record[MEASURE_KINETIC] = kinetic
+    record[MEASURE_RELATIVE] = relative
+    record[MEASURE_ATTRACTION] = attract
+    record[MEASURE_INERTIA] = inertia
+    record[MEASURE_LAG] = lag
+    record[MEASURE_MOTION] = motion
+    record[MEASURE_DIAGONAL] = wp.length(upper - lower)
+
+
 def _instantiate() -> None:
     """Float32 and float64 overloads of every kernel, compiled as one module."""
     for scalar, vec in ((wp.float32, wp.vec3f), (wp.float64, wp.vec3d)):
@@ -114,6 +263,12 @@ def _instantiate() -> None:
         wp.overload(advance_state, {"result": points, "input_next": points, "position": points,
                                     "velocity": points, "input_previous": points})
         wp.overload(blend_follow, {"dynamic": points, "animated": points, "follow": values, "out": points})
+        wp.overload(settle_state, {"result": points, "frame_start": points, "frame_input": points, "position": points,
+                                   "velocity": points, "input_previous": points})
+        wp.overload(measure_partials, {"position": points, "velocity": points, "frame_input": points,
+                                       "input_start": points, "target": points, "output": points,
+                                       "inertia_target": points})
+        wp.overload(take_points, {"out": points})
 
 
 _instantiate()

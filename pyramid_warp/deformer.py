@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import warp as wp
 
@@ -26,6 +28,17 @@ from .solver.height_probe import absolute_heights_fail
 from .solver.pyramid import ConstraintWeights, PyramidSolver, SolverControl, SolverState, SolveStats
 
 __all__ = ["Deformer", "SolveStats"]
+
+
+def frame_stats(substeps: list[SolveStats]) -> SolveStats:
+    """One frame's stats from its solves (several with dynamics substeps): the last solve's
+    iterations, histories, rho and wall time (a dynamic frame's last substep carries the frame's:
+    see ``DynamicsStepper.collect_stats``), every solve's rollbacks, converged only if every one did."""
+    if len(substeps) == 1:
+        return substeps[0]
+    last = substeps[-1]
+    return dataclasses.replace(last, rollbacks=sum(s.rollbacks for s in substeps),
+                               converged=all(s.converged for s in substeps))
 
 class Deformer:
     """A pyramid-coordinate soft-tissue deformer bound to one rest mesh.
@@ -198,18 +211,23 @@ class Deformer:
 
     @property
     def stats(self) -> SolveStats:
-        """What the last solve did.  After :meth:`launch` (or ``solve(..., out=...)``) reading it waits
-        for the device; it raises ``ValueError`` naming the vertex when the input was not finite."""
+        """What the last solve did (with dynamics, the last frame: see :func:`frame_stats`; each
+        substep's in ``substep_stats``).  After :meth:`launch` (or ``solve(..., out=...)``) reading
+        it waits for the device; it raises ``ValueError`` naming the vertex when the input was not
+        finite."""
         if self._stats_pending:
             self._stats_pending = False
             try:
-                stats = self.solver.collect_stats()
+                if self.config.dynamics:
+                    substeps = self.dynamics_stepper.collect_stats(self.dynamic_state)
+                else:
+                    substeps = [self.solver.collect_stats()]
             except ValueError:
                 if self._device_input is not None:  # name the vertex as the caller numbers it
                     report_non_finite(self._device_input.numpy(), "input points")
                 raise
-            self.substep_stats = [stats]
-            self._stats = self._with_frozen_report(stats)
+            self.substep_stats = substeps
+            self._stats = self._with_frozen_report(frame_stats(substeps))
         return self._stats
 
     def _with_frozen_report(self, stats: SolveStats) -> SolveStats:
@@ -262,7 +280,7 @@ class Deformer:
         """Enqueue the solve of one pose (arguments as :meth:`solve`) and return the device buffer of
         the result in the solver's welded order, valid until the next solve, without waiting for the
         device: a device input stays there (welded on the device), and ``stats`` waits when read.
-        Dynamics waits on each substep's stats (its state update depends on them)."""
+        A dynamic frame enqueues all of its substeps the same way."""
         solver = self.solver
         self._upload_input(input_points, welded)
         solver.set_weights(self._cached_weights(attract, stiffness, edge_strain, mass, pinned, time_step,
@@ -270,8 +288,8 @@ class Deformer:
         if self.config.dynamics:
             if self.dynamics_stepper is None or self.dynamics_stepper.model is not self.dynamics_model:
                 self.dynamics_stepper = DynamicsStepper(solver, self.dynamics_model, -self.config.gravity * self.up_axis)
-            result, self.substep_stats = self.dynamics_stepper.step_frame(self.dynamic_state, contacts)
-            self._stats = self._with_frozen_report(self.substep_stats[-1])
+            result = self.dynamics_stepper.launch_frame(self.dynamic_state, contacts)
+            self._stats_pending = True
             return result
         # Quasi-static: the solve starts from its input.
         solver.step(SolverState(solver.target), SolverState(solver.result),

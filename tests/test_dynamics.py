@@ -15,7 +15,6 @@ import pyramid_warp as pw
 from pyramid_warp.solver.dynamics import (
     DynamicsModel,
     energy_grew,
-    frame_measures,
     vertex_areas,
 )
 
@@ -33,11 +32,10 @@ def dynamic(mesh, **settings):
 
 def run(d, poses, **maps):
     """Step ``d`` through ``poses``; per frame the output and the report's measures."""
-    outputs, measures, previous = [], [], None
+    outputs, measures = [], []
     for pose in poses:
         outputs.append(d.solve(pose, **maps))
-        measures.append(frame_measures(d.dynamics_model, d.dynamic_state, d.dynamics_stepper, previous))
-        previous = d.dynamics_stepper.frame_input.numpy().copy()
+        measures.append(d.dynamics_stepper.frame_measures())
     return np.array(outputs), measures
 
 

@@ -15,7 +15,7 @@ from ..errors import InputError
 from ..kernels import frame as KF
 from ..quality import bind_quality, frame_quality, summarize_frames
 from ..settings import SOLVE_WEIGHTS, UP_VECTORS, SolverConfig
-from ..solver.dynamics import energy_grew, frame_measures
+from ..solver.dynamics import energy_grew
 from ..solver.height_probe import MAX_STRAIN_RATIO, strain_sample
 from ..usd.reader import SkinSource, SolveFrame
 from ..usd.writer import MeshOutput
@@ -42,10 +42,11 @@ class SkinJob:
 
     Rollback fallback: when the safeguard rolled a solve back, the frame may have stopped at an
     early checkpoint (the input itself, at worst) while its neighbours converged: a pop in the
-    animation.  Such a frame is solved again with plain Jacobi sweeps and more iterations; if that
-    rolls back too (or dynamics make a second solve of the frame impossible), the frame keeps the
-    previous frame's displacement from the input, which is continuous in time.  The report and the
-    summary say which was done.
+    animation.  Such a frame is solved again with plain Jacobi sweeps and more iterations (with
+    dynamics, stepped again from the state the frame started from); if that rolls back too, the
+    frame keeps the previous frame's displacement from the input, which is continuous in time (with
+    dynamics, the state is set to that result).  Either way the dynamics state, the history and the
+    report follow the frame's decided result.  The report and the summary say which was done.
     """
 
     def __init__(self, skin: SkinSource, config: SolverConfig, rest: np.ndarray, rest_source: str,
@@ -65,8 +66,7 @@ class SkinJob:
         self.collision_weight = None
         self.previous_output = None  # collisions: the previous frame's result, pass 1's history
         self.previous_time = None
-        # Dynamics: the previous frame's input (solver order), its measures and the shot's peak energy.
-        self.previous_input = None
+        # Dynamics: the previous frame's measures and the shot's peak energy.
         self.previous_measures = None
         self.peak_energy = 0.0
         self._rest = rest
@@ -125,8 +125,10 @@ class SkinJob:
             self.fixed_frame = SolveFrame.world()
         # Collisions act on the solver's (welded) vertices, like the solve they feed.
         colliders = read_colliders(stage, collider_paths, device=device, frame=self.fixed_frame)
+        # With dynamics, pass 1 runs per dynamics substep: collision_substeps steps in each.
+        steps = self.config.collision_substeps * (self.config.substeps if self.config.dynamics else 1)
         self.collisions = CollisionPipeline(colliders, num_skin_points=self.deformer.num_solver_points,
-                                            device=device, substeps=self.config.collision_substeps)
+                                            device=device, substeps=steps)
         self.previous_output = wp.zeros(self.deformer.num_solver_points, dtype=self.deformer.model.vec3, device=device)
         self._raw_input = wp.zeros(self.deformer.num_solver_points, dtype=self.deformer.model.vec3, device=device)
         if "collision_weight" in self.weights:
@@ -156,9 +158,13 @@ class SkinJob:
             self.collisions.begin_frame(self.previous_time, t)
             raw_input = self._raw_input
             self.deformer.weld_on_device(target, raw_input)
-            history = self.previous_output if self.previous_time is not None else None
-            solve_input = self.collisions.resolve_input(history, raw_input,
-                                                        collision_weight=self.collision_weight)
+            if self.config.dynamics:  # pass 1 runs in the dynamics substeps, from the skin's state
+                self.collisions.set_weight(self.collision_weight)
+                solve_input = raw_input
+            else:
+                history = self.previous_output if self.previous_time is not None else None
+                solve_input = self.collisions.resolve_input(history, raw_input,
+                                                            collision_weight=self.collision_weight)
             contacts = self.collisions
         self._solve_args = (solve_input, raw_input, contacts, time_step)
         if self.config.dynamics and self.previous_time is None:
@@ -179,6 +185,7 @@ class SkinJob:
         residuals = [r for r in (s.final_residual for s in self.deformer.substep_stats) if np.isfinite(r)]
         result = self._result
         fallback = None
+        self._decided_by = self.deformer
         if stats.rollbacks:
             result, fallback = self._fall_back(t, solve_input, raw_input, contacts, time_step, result)
             self._enqueue_output(result)
@@ -257,18 +264,29 @@ class SkinJob:
 
     def _fall_back(self, t, solve_input, raw_input, contacts, time_step, rolled_back) -> tuple[wp.array, str]:
         """A result continuous in time for a frame the safeguard rolled back, and what was done (the
-        history buffers still hold the previous frame)."""
-        if not self.config.dynamics:  # a dynamic frame cannot be solved twice (the state has moved on)
-            safe = self._safe()
-            out = self._launch_solve(safe, t, solve_input, contacts, time_step)
-            if not safe.stats.rollbacks:
-                return out, f"re-solved with plain Jacobi sweeps ({safe.config.iterations} iterations)"
-        if self.previous_time is not None:
-            carried = wp.empty_like(rolled_back)
-            wp.launch(KF.carry_displacement, dim=carried.shape[0], device=self.deformer.device,
-                      inputs=[self._welded_input(), self._previous_result, self._previous_raw, carried])
-            return carried, "kept the previous frame's displacement"
-        return rolled_back, "kept the rolled-back result (no earlier frame to continue from)"
+        history buffers still hold the previous frame).  ``self._decided_by`` becomes the deformer
+        whose dynamics stepper holds the frame's outcome."""
+        dynamics = self.config.dynamics
+        stepper = self.deformer.dynamics_stepper
+        safe = self._safe()
+        if dynamics:  # the safe deformer steps the shared state again from the frame's start
+            stepper.restart_frame(self.deformer.dynamic_state)
+        out = self._launch_solve(safe, t, solve_input, contacts, time_step)
+        if not safe.stats.rollbacks:
+            self._decided_by = safe
+            return out, f"re-solved with plain Jacobi sweeps ({safe.config.iterations} iterations)"
+        if self.previous_time is None:
+            if dynamics:  # the state is the re-solve's
+                self._decided_by = safe
+                return out, "kept the re-solve's rolled-back result (no earlier frame to continue from)"
+            return rolled_back, "kept the rolled-back result (no earlier frame to continue from)"
+        carried = wp.empty_like(rolled_back)
+        wp.launch(KF.carry_displacement, dim=carried.shape[0], device=self.deformer.device,
+                  inputs=[self._welded_input(), self._previous_result, self._previous_raw, carried])
+        if dynamics:
+            stepper.restart_frame(self.deformer.dynamic_state)
+            stepper.settle(self.deformer.dynamic_state, carried)
+        return carried, "kept the previous frame's displacement"
 
     def _safe(self):
         """The fallback deformer: the same mesh and settings, plain sweeps, more iterations."""
@@ -279,6 +297,8 @@ class SkinJob:
                                          iterations=max(1, self.config.iterations) * FALLBACK_ITERATION_FACTOR)
             self._safe_deformer = pw.Deformer(self._rest, self.skin.face_vertex_counts, self.skin.face_vertex_indices,
                                               config=config, device=self._device, up_axis=UP_VECTORS[self._up_axis])
+            # One dynamics state for the shot, whichever deformer steps a frame.
+            self._safe_deformer.dynamic_state = self.deformer.dynamic_state
         return self._safe_deformer
 
     @staticmethod
@@ -312,15 +332,14 @@ class SkinJob:
         return {k: (self.quality_rows[v]["time"] if k.endswith("_frame") else v) for k, v in summary.items()}
 
     def _dynamics_row(self) -> dict:
-        """The dynamic step's truth for the report: lag, energies, the substeps' largest residual."""
-        deformer = self.deformer
-        measures = frame_measures(deformer.dynamics_model, deformer.dynamic_state, deformer.dynamics_stepper,
-                                  self.previous_input)
+        """The dynamic step's truth for the report: lag, energies (of the deformer that decided the
+        frame), the number of substeps."""
+        deformer = self._decided_by
+        measures = deformer.dynamics_stepper.frame_measures()
         measures["energy_grew"] = energy_grew(self.previous_measures, measures, self.peak_energy)
         measures["substeps"] = len(deformer.substep_stats)
         self.peak_energy = max(self.peak_energy, measures["jiggle_energy"])
         self.previous_measures = {k: measures[k] for k in ("jiggle_energy", "input_motion", "noise_energy")}
-        self.previous_input = deformer.dynamics_stepper.frame_input.numpy().copy()
         return measures
 
     def state_record(self, input_path, device: str) -> dict:
@@ -328,7 +347,6 @@ class SkinJob:
         record = self.deformer.dynamic_state.to_arrays()
         record["fingerprint"] = np.array(self.fingerprint(input_path, device))
         record["previous_time"] = np.array(self.previous_time)
-        record["previous_input"] = self.previous_input
         record["previous_displacement"] = self._previous_result.numpy() - self._previous_raw.numpy()
         if self.previous_output is not None:
             record["previous_output"] = self.previous_output.numpy().copy()
@@ -342,7 +360,6 @@ class SkinJob:
                              "input, frame rate or device; rerun without --resume")
         self.deformer.dynamic_state.from_arrays(record)
         self.previous_time = float(record["previous_time"])
-        self.previous_input = np.asarray(record["previous_input"])
         # The fallback adds previous_result - previous_raw to a frame's input: keep the displacement.
         self._previous_result.assign(np.asarray(record["previous_displacement"]))
         self._previous_raw.zero_()

@@ -176,6 +176,8 @@ class CollisionState:
         # Per vertex and collider (row i * colliders + c): what the vertex last knew of the collider
         # (kernels.collision.History), kept across frames; reset on a first frame.
         self.history = wp.zeros(n * (nm + nc), dtype=kc.History, device=d)
+        # Pass 2's collider pose (frame parameter, pose slot): the frame's end but in a dynamics substep.
+        self.pass2_pose = wp.array([1.0, float(substeps)], dtype=float, device=d)
         self.report_counts = wp.zeros(4, dtype=wp.int32, device=d)
         self.report_deepest = wp.zeros(1, dtype=float, device=d)
 
@@ -189,6 +191,11 @@ class CollisionPipeline:
         resolved = cp.resolve_input(previous, target)    # pass 1 (wp.array vec3, owned by cp)
         out = deformer.solve(resolved, contacts=cp)      # pass 2 inside the solve
         cp.frame_report()
+
+    A dynamic solve steps the frame in substeps, each against the colliders at its own time: after
+    ``begin_frame`` and ``set_weight``, substep j of S calls ``resolve_window(previous, target, j,
+    S)`` (pass 1 over the substep's share of the pass-1 steps) and its solve's pass 2 meets the
+    colliders at the substep's end.
 
     Build one only when the scene has colliders (an empty collider list is an error).
     """
@@ -332,6 +339,7 @@ class CollisionPipeline:
 
         wp.launch(kc.begin_frame_reset, dim=self.num_skin_points, inputs=[],
                   outputs=[state.flags, state.penetration, state.queries, state.candidate_count], device=dev)
+        wp.launch(kc.set_pass2_pose, dim=1, inputs=[1.0, self.substeps], outputs=[state.pass2_pose], device=dev)
         self._time = time
         self._frame_started = True
 
@@ -421,7 +429,8 @@ class CollisionPipeline:
         upload.send()
         return staging
 
-    def _set_weight(self, collision_weight) -> None:
+    def set_weight(self, collision_weight) -> None:
+        """Scale every vertex's corrections by ``collision_weight`` ((N,) in [0, 1]; None = 1)."""
         n = self.num_skin_points
         if collision_weight is None:
             if not self._weight_is_one:
@@ -452,12 +461,38 @@ class CollisionPipeline:
         collisions).  Returns a wp.array of vec3 owned by the pipeline (overwritten next frame)."""
         if not self._frame_started:
             raise RuntimeError("CollisionPipeline.resolve_input: call begin_frame(time_prev, time) first")
-        state, n, dev = self.state, self.num_skin_points, self.device
+        state = self.state
         target = self._skin_points(target, state.target_upload, "collision target points")
         has_previous = previous is not None
         previous = self._skin_points(previous, state.previous_upload, "collision previous points") if has_previous else target
-        self._set_weight(collision_weight)
+        self.set_weight(collision_weight)
+        return self._pass1(previous, target, has_previous, 1, self.substeps)
 
+    def resolve_window(self, previous, target, window: int, windows: int) -> wp.array:
+        """Pass 1 over window ``window`` (1 to ``windows``) of the frame: the pass-1 steps from
+        (window - 1) / windows to window / windows of the frame, with the colliders interpolated at
+        their times, from ``previous`` (the skin at the window's start; None on a first frame) to
+        ``target`` (the input at the window's end), with the weight of the last ``set_weight``.  Pass
+        2 then meets the colliders at the window's end.  ``substeps`` must be a multiple of
+        ``windows``.  Returns the resolved points (owned by the pipeline)."""
+        if not self._frame_started:
+            raise RuntimeError("CollisionPipeline.resolve_window: call begin_frame(time_prev, time) first")
+        if windows < 1 or self.substeps % windows or not 1 <= window <= windows:
+            raise ValueError(f"resolve_window: window {window} of {windows} does not divide the "
+                             f"{self.substeps} pass-1 steps of a frame")
+        state = self.state
+        target = self._skin_points(target, state.target_upload, "collision target points")
+        has_previous = previous is not None
+        previous = self._skin_points(previous, state.previous_upload, "collision previous points") if has_previous else target
+        steps = self.substeps // windows
+        resolved = self._pass1(previous, target, has_previous, (window - 1) * steps + 1, window * steps)
+        wp.launch(kc.set_pass2_pose, dim=1, inputs=[window * steps / self.substeps, window * steps],
+                  outputs=[state.pass2_pose], device=self.device)
+        return resolved
+
+    def _pass1(self, previous: wp.array, target: wp.array, has_previous: bool, first: int, last: int) -> wp.array:
+        """Pass-1 steps ``first`` to ``last`` (of ``substeps``) from ``previous`` to ``target``."""
+        state, n, dev = self.state, self.num_skin_points, self.device
         state.candidate_count.zero_()
         wp.launch(
             kc.broad_phase,
@@ -468,13 +503,14 @@ class CollisionPipeline:
         )
         if not has_previous:
             wp.launch(kc.history_reset, dim=len(state.history), inputs=[], outputs=[state.history], device=dev)
-        substeps = self.substeps if has_previous else 1
+        substeps = self.substeps
         displacement_scale = 1.0 / substeps if has_previous else 0.0
         moving = [k for k, m in enumerate(state.mesh_moving) if m] if has_previous else []
-        for k in range(1, substeps + 1):
-            s = k / substeps if has_previous else 1.0
-            # Alternate the two BVHs of a moving mesh so that the step ends on the main one at s = 1.
-            view = (substeps - k) % 2
+        # Without a history: one deep step at the end of the steps.
+        for k in range(first if has_previous else last, last + 1):
+            s = k / substeps
+            # Alternate the two BVHs of a moving mesh so that the last step ends on the main one.
+            view = (last - k) % 2
             for m in moving:
                 end_bvh, start_bvh = (self.model.bvh[m], self.model.bvh_start[m])[:: 1 - 2 * view]
                 self._pose_bvh(start_bvh, m, (k - 1) / substeps)
@@ -484,7 +520,7 @@ class CollisionPipeline:
                 dim=n,
                 inputs=[
                     state.candidates, state.candidate_count, target, state.weight,
-                    1.0 / (substeps - k + 1), s, k if has_previous else self.substeps, displacement_scale,
+                    1.0 / (last - k + 1), s, k, displacement_scale,
                     int(not has_previous), self._mesh_views[view], self._capsules, self._frames,
                 ],
                 outputs=[state.positions, state.flags, state.penetration, state.cache_collider, state.cache_face,
@@ -510,7 +546,8 @@ class CollisionPipeline:
             launch = wp.launch(
                 kernel,
                 dim=self.num_skin_points,
-                inputs=[x_prev, x_next, state.weight, self._mesh_views[0], self._capsules, self._frames],
+                inputs=[x_prev, x_next, state.weight, self._mesh_views[0], self._capsules, self._frames,
+                        state.pass2_pose],
                 outputs=[state.flags, state.penetration, state.cache_collider, state.cache_face, state.queries,
                          state.history],
                 device=self.device,

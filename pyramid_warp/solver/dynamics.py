@@ -20,7 +20,9 @@ changes every step (and what a shot's state file holds).
 
 from __future__ import annotations
 
+import itertools
 import math
+import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -131,6 +133,12 @@ class DynamicsState:
         self.velocity.zero_()
         self.started = True
 
+    def assign(self, other: "DynamicsState") -> None:
+        """Take ``other``'s state (device copies, enqueued)."""
+        for name in ("position", "velocity", "input_previous"):
+            wp.copy(getattr(self, name), getattr(other, name))
+        self.started = other.started
+
     def to_arrays(self) -> dict[str, np.ndarray]:
         """Exact copies (the solver's precision) for a state file."""
         return {"position": self.position.numpy().copy(), "velocity": self.velocity.numpy().copy(),
@@ -146,12 +154,64 @@ class DynamicsState:
         self.started = True
 
 
+class _SubstepRecords:
+    """Each substep's control block and check histories, copied on the device as the solver writes
+    them (the next substep's solve overwrites the solver's own), brought to the host once per frame
+    (pinned buffers on CUDA) and read through the solver's own ``collect_stats``."""
+
+    def __init__(self, solver, substeps: int):
+        self.solver = solver
+        sources = self._sources()
+        with wp.ScopedDevice(solver.device):
+            self.device_slots = [[wp.empty_like(a) for a in sources] for _ in range(substeps)]
+        if solver.device.is_cuda:
+            self.host_slots = [[wp.empty(a.shape, dtype=a.dtype, device="cpu", pinned=True) for a in slot]
+                               for slot in self.device_slots]
+        else:
+            self.host_slots = self.device_slots
+
+    def _sources(self) -> tuple:
+        s = self.solver
+        return s._control, s._residuals, s._energies
+
+    def _mirrors(self) -> tuple:
+        s = self.solver
+        return s._control_host, s._residuals_host, s._energies_host
+
+    def keep(self, substep: int) -> None:
+        """Enqueue the copy of the solve just launched (substep index from 0)."""
+        for slot, source in zip(self.device_slots[substep], self._sources()):
+            wp.copy(slot, source)
+
+    def send(self) -> None:
+        """Enqueue the copies to the host buffers (none on the CPU)."""
+        if self.host_slots is not self.device_slots:
+            for host, device in zip(itertools.chain(*self.host_slots), itertools.chain(*self.device_slots)):
+                wp.copy(host, device)
+
+    def stats(self) -> list:
+        """Every substep's SolveStats (waits for the device)."""
+        wp.synchronize_device(self.solver.device)
+        stats = []
+        for slot in self.host_slots:
+            for mirror, saved in zip(self._mirrors(), slot):
+                mirror.numpy()[...] = saved.numpy()
+            stats.append(self.solver.collect_stats())
+        return stats
+
+
 class DynamicsStepper:
     """Steps a :class:`DynamicsState` through one frame: per substep the input is interpolated, the
-    inertia/damping target predicted, the pyramid iteration solved (collision pass 2 inside it) and
-    the state advanced; the output blends in the follow map.  Device work throughout; each
-    substep's solve waits once for its stats (which also catch non-finite input before the state
-    advances)."""
+    inertia/damping target predicted, the pyramid iteration solved and the state advanced; with
+    colliders, every substep meets them at its own time (collision pass 1 over the substep's window
+    of the frame into the attraction target, the momentum prediction resolved as a move of the
+    skin, pass 2 inside the solve); the output blends in the follow map; the report's figures are reduced into
+    a small record.  :meth:`launch_frame` only enqueues device work (no host sync between the
+    substeps); :meth:`collect_stats` waits once and reads the substeps' stats.
+
+    The state at the frame's start is kept (device copies): a frame whose input turns out not finite
+    leaves the state as it was, and a frame the safeguard rolled back can be stepped again
+    (:meth:`restart_frame`) or set to a result decided elsewhere (:meth:`settle`)."""
 
     def __init__(self, solver, model: DynamicsModel, gravity):
         self.solver = solver
@@ -159,101 +219,151 @@ class DynamicsStepper:
         self.device = solver.device
         dtype, scalar, vec3 = solver.model.numpy_dtype, solver.model.scalar, solver.model.vec3
         n = solver.model.num_points
+        weights = solver.weights  # the dynamic weights of ``model``, uploaded by the deformer
         with wp.ScopedDevice(self.device):
             self.inertia_weight = wp.array(model.inertia_weight.astype(dtype), dtype=scalar)
             self.damping_weight = wp.array(model.damping_weight.astype(dtype), dtype=scalar)
             self.follow = wp.array(model.follow.astype(dtype), dtype=scalar)
-            self.frame_input = wp.zeros(n, dtype=vec3)
+            self.frame_input = wp.zeros(n, dtype=vec3)  # the frame's input, before collisions
+            self.substep_input = wp.zeros(n, dtype=vec3)  # the input interpolated at a substep's end
             self.output = wp.zeros(n, dtype=vec3)
+            # The report's figures: per-vertex parameters in float64, the partials and the record.
+            self._mass = wp.array(model.mass, dtype=wp.float64)
+            self._attraction = wp.array(model.attraction, dtype=wp.float64)
+            self._combined_inertia = wp.array(np.asarray(weights.inertia, dtype=np.float64), dtype=wp.float64)
+            self._free = wp.array((~weights.locked.astype(bool)).astype(np.uint8), dtype=wp.uint8)
+            self._measure_partials = wp.zeros((min(256, max(n, 1)), KD.NUM_PARTIALS), dtype=wp.float64)
+            self._measure_device = wp.zeros(KD.MEASURE_SIZE, dtype=wp.float64)
+        self._measure_host = wp.zeros(KD.MEASURE_SIZE, dtype=wp.float64, device="cpu", pinned=self.device.is_cuda)
+        # The energy of every vertex off by the rest threshold, per squared diagonal (frame_measures).
+        self._noise_per_scale2 = 0.5 * REST_MOTION ** 2 * float(np.sum(model.attraction + model.mass / model.time_step ** 2))
+        self.frame_start = DynamicsState(n, vec3, self.device)
+        self._records = _SubstepRecords(solver, model.substeps)
         self.gravity = wp.vec3d(*gravity)
         self.uses_follow = bool(np.any(model.follow > 0.0))
         self.last_stats = None  # SolveStats of the last substep
+        self._fresh = False  # a frame since the last collect_stats started the state
+        self._began = 0.0
 
-    def step_frame(self, state: DynamicsState, contacts=None) -> tuple[wp.array, list]:
-        """One frame from ``solver.target`` (this frame's input, already uploaded); returns the output
-        buffer (valid until the next frame) and the SolveStats of every substep."""
+    def launch_frame(self, state: DynamicsState, contacts=None) -> wp.array:
+        """Enqueue one frame from ``solver.target`` (this frame's input, already uploaded; before
+        collision pass 1 when ``contacts`` has ``resolve_window``, a CollisionPipeline whose frame
+        has begun); returns the output buffer (valid until the next frame).  Nothing waits for the
+        device."""
         solver = self.solver
         n = solver.model.num_points
+        self._began = time.perf_counter()
+        pass1 = getattr(contacts, "resolve_window", None)
         wp.copy(self.frame_input, solver.target)
-        fresh = not state.started
-        if fresh:
+        if not state.started:
             state.start(self.frame_input)
-        try:
-            stats = self._substeps(state, contacts)
-        except ValueError:
-            # Bad input is found by the first substep's solve, before the state advanced; a state
-            # started from that input must not survive it.
-            if fresh:
-                state.started = False
-            raise
+            if pass1 is not None:  # at rest on the first pose pushed out of the colliders
+                pushed = pass1(None, self.frame_input, self.model.substeps, self.model.substeps)
+                wp.launch(KD.take_points, dim=n, device=self.device, inputs=[pushed, state.position])
+            self._fresh = True
+        self.frame_start.assign(state)
+        self._launch_substeps(state, contacts, pass1)
+        # The output: the state, or blended toward the (last substep's, collision-resolved) input.
         if not self.uses_follow:
             wp.copy(self.output, state.position)
         else:
             wp.launch(KD.blend_follow, dim=n, device=self.device,
-                      inputs=[state.position, self.frame_input, self.follow, self.output])
-        return self.output, stats
+                      inputs=[state.position, solver.target, self.follow, self.output])
+        self._launch_measures(state)
+        self._records.send()
+        return self.output
 
-    def _substeps(self, state: DynamicsState, contacts) -> list:
+    def collect_stats(self, state: DynamicsState) -> list:
+        """The SolveStats of every substep of the frame launched last (waits for the device; the last
+        one's ``solve_ms`` is the frame's, from its launch).  Bad input raises ``ValueError`` (naming the vertex) and leaves ``state`` as it was before the
+        frame (not started, if the frame started it)."""
+        fresh, self._fresh = self._fresh, False
+        try:
+            stats = self._records.stats()
+        except ValueError:
+            if fresh:
+                state.started = False
+            else:
+                state.assign(self.frame_start)
+            raise
+        stats[-1].solve_ms = (time.perf_counter() - self._began) * 1e3
+        self.last_stats = stats[-1]
+        return stats
+
+    def restart_frame(self, state: DynamicsState) -> None:
+        """Put ``state`` back where the frame launched last started (to step it again)."""
+        state.assign(self.frame_start)
+
+    def settle(self, state: DynamicsState, result: wp.array) -> None:
+        """Make ``result`` (solver order) the frame's outcome: the state's position (its velocity from
+        the frame's start, see ``kernels.dynamics.settle_state``) and the output; the report's figures
+        are measured again, without a shape energy (no solve of this result measured one)."""
+        n = self.solver.model.num_points
+        wp.launch(KD.settle_state, dim=n, device=self.device,
+                  inputs=[result, self.frame_start.position, self.frame_input, float(self.model.time_step),
+                          state.position, state.velocity, state.input_previous])
+        wp.copy(self.output, result)
+        self._launch_measures(state)
+        self.last_stats = None
+
+    def _launch_substeps(self, state: DynamicsState, contacts, pass1) -> None:
         solver, model = self.solver, self.model
         n = solver.model.num_points
         h = model.step
-        stats = []
         for j in range(1, model.substeps + 1):
             wp.launch(KD.interpolate_input, dim=n, device=self.device,
-                      inputs=[state.input_previous, self.frame_input, j / model.substeps, solver.target])
+                      inputs=[state.input_previous, self.frame_input, j / model.substeps, self.substep_input])
+            if pass1 is not None:  # the attraction target: the input swept from the skin at the substep's start
+                resolved = pass1(state.position, self.substep_input, j, model.substeps)
+                wp.launch(KD.take_points, dim=n, device=self.device, inputs=[resolved, solver.target])
+            else:
+                wp.copy(solver.target, self.substep_input)
             wp.launch(KD.step_targets, dim=n, device=self.device,
-                      inputs=[state.position, state.velocity, state.input_previous, solver.target,
+                      inputs=[state.position, state.velocity, state.input_previous, self.substep_input,
                               self.inertia_weight, self.damping_weight, float(h), self.gravity,
                               solver.inertia_target, solver.start])
-            result, substep_stats = solver.solve(contacts)
-            stats.append(substep_stats)
-            self.last_stats = substep_stats
+            if contacts is not None:  # the momentum prediction is a move of the skin: start outside
+                contacts.resolve_iterate(state.position, solver.start)
+            solver.launch(contacts)
+            self._records.keep(j - 1)
             wp.launch(KD.advance_state, dim=n, device=self.device,
-                      inputs=[result, solver.target, float(h), state.position, state.velocity, state.input_previous])
-        return stats
+                      inputs=[solver.result, self.substep_input, float(h), state.position, state.velocity,
+                              state.input_previous])
 
+    def _launch_measures(self, state: DynamicsState) -> None:
+        wp.launch(KD.measure_partials, dim=self._measure_partials.shape[0], device=self.device,
+                  inputs=[state.position, state.velocity, self.frame_input, self.frame_start.input_previous,
+                          self.solver.target, self.output, self.solver.inertia_target, self._mass, self._attraction,
+                          self._combined_inertia, self._free, wp.float64(self.model.time_step),
+                          self._measure_partials])
+        wp.launch(KD.measure_finish, dim=1, device=self.device, inputs=[self._measure_partials, self._measure_device])
+        wp.copy(self._measure_host, self._measure_device)
 
-def frame_measures(model: DynamicsModel, state: DynamicsState, stepper: DynamicsStepper,
-                   previous_input: np.ndarray | None) -> dict:
-    """What the report says about the frame ``stepper`` just stepped (host, float64; solver order).
+    def frame_measures(self) -> dict:
+        """What the report says about the frame stepped last (read from the measure record, once the
+        device is done; the shape energy from the last substep's energy check).
 
-    lag: largest distance of the output from the input (and as a share of the input's bounding-box
-    diagonal); kinetic_energy: 1/2 sum m |v|^2; jiggle_energy: the energy of the motion about the
-    input, 1/2 sum m |v - v_input|^2 + k |x - t|^2 plus the shape term's energy (from the last
-    substep's final energy check, when the safeguard checks); input_motion: largest input
-    displacement over the frame, as a share of the diagonal; noise_energy: the jiggle energy of a
-    REST_MOTION wobble, under which a change is round-off."""
-    x = state.position.numpy().astype(np.float64)
-    v = state.velocity.numpy().astype(np.float64)
-    t = stepper.frame_input.numpy().astype(np.float64)
-    output = stepper.output.numpy()
-    diagonal = float(np.linalg.norm(np.ptp(t, axis=0))) if len(t) else 0.0
-    moving = np.zeros_like(t) if previous_input is None else (t - previous_input) / model.time_step
-    relative = v - moving
-    kinetic = 0.5 * float(np.sum(model.mass * np.einsum("ij,ij->i", v, v)))
-    attraction = 0.5 * model.attraction * np.einsum("ij,ij->i", x - t, x - t)
-    jiggle = 0.5 * float(np.sum(model.mass * np.einsum("ij,ij->i", relative, relative))) + float(np.sum(attraction))
-    jiggle += _shape_energy(stepper, x, attraction)
-    lag = float(np.linalg.norm(np.asarray(output, dtype=np.float64) - t, axis=1).max()) if len(t) else 0.0
-    motion = 0.0 if previous_input is None else float(np.linalg.norm(t - previous_input, axis=1).max())
-    scale = diagonal if diagonal > 0.0 else 1.0
-    # The energy of every vertex off by the rest threshold: what float32 noise alone can add.
-    wobble = REST_MOTION * scale
-    noise = 0.5 * float(np.sum(model.attraction * wobble ** 2 + model.mass * (wobble / model.time_step) ** 2))
-    return {"lag": lag, "lag_share": lag / scale, "kinetic_energy": kinetic, "jiggle_energy": jiggle,
-            "input_motion": motion / scale, "noise_energy": noise}
-
-
-def _shape_energy(stepper: DynamicsStepper, x: np.ndarray, attraction: np.ndarray) -> float:
-    """The shape terms' part of the last substep's projective energy: the energy check's total less
-    its attraction and inertia/damping parts (free vertices; locked ones add nothing)."""
-    stats, weights = stepper.last_stats, stepper.solver.weights
-    if stats is None or weights is None or not stats.energy_history.size:
-        return 0.0
-    free = ~weights.locked.astype(bool)
-    s = stepper.solver.inertia_target.numpy().astype(np.float64)
-    inertia = 0.5 * weights.inertia * np.einsum("ij,ij->i", x - s, x - s)
-    return max(float(stats.energy_history[-1]) - float(np.sum((attraction + inertia)[free])), 0.0)
+        lag: largest distance of the output from the input (and as a share of the input's bounding-box
+        diagonal); kinetic_energy: 1/2 sum m |v|^2; jiggle_energy: the energy of the motion about the
+        input, 1/2 sum m |v - v_input|^2 + k |x - t|^2 plus the shape term's energy (from the last
+        substep's final energy check, when the safeguard checks); input_motion: largest input
+        displacement over the frame, as a share of the diagonal; noise_energy: the jiggle energy of a
+        REST_MOTION wobble, under which a change is round-off."""
+        wp.synchronize_device(self.device)
+        record = self._measure_host.numpy()
+        diagonal = float(record[KD.MEASURE_DIAGONAL])
+        scale = diagonal if 0.0 < diagonal < math.inf else 1.0
+        attraction = float(record[KD.MEASURE_ATTRACTION])
+        jiggle = float(record[KD.MEASURE_RELATIVE]) + attraction
+        stats = self.last_stats
+        if stats is not None and self.solver.weights is not None and stats.energy_history.size:
+            # The check's total less its attraction and inertia/damping parts (locked vertices sit on
+            # the input: no attraction energy).
+            jiggle += max(float(stats.energy_history[-1]) - attraction - float(record[KD.MEASURE_INERTIA]), 0.0)
+        lag = float(record[KD.MEASURE_LAG])
+        return {"lag": lag, "lag_share": lag / scale, "kinetic_energy": float(record[KD.MEASURE_KINETIC]),
+                "jiggle_energy": jiggle, "input_motion": float(record[KD.MEASURE_MOTION]) / scale,
+                "noise_energy": self._noise_per_scale2 * scale ** 2}
 
 
 def energy_grew(previous: dict | None, current: dict, peak_energy: float) -> bool:
