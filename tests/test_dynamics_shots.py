@@ -8,7 +8,7 @@ import math
 
 import numpy as np
 import pytest
-from pxr import Sdf, Usd, UsdGeom, Vt
+from pxr import Gf, Sdf, Usd, UsdGeom, Vt
 from usd_test_helpers import asset, composed_world_points, diagonal, write_sheet_stage
 
 from pyramid_warp import scenes
@@ -90,6 +90,133 @@ def test_a_collider_hitting_a_jiggling_belly_never_enters_it(scene_dir, tmp_path
     rows = [row["meshes"]["/Belly/Skin"] for row in report["per_frame"]]
     assert sum(r["collisions"]["pass1_resolved"] + r["collisions"]["pass2_resolved"] for r in rows) > 0
     assert max(r["collisions"]["max_penetration"] for r in rows) <= 1e-6
+
+
+def sweeping_belly(folder) -> tuple:
+    """(path, stage) of the belly scene with its sphere sweeping across the jiggling sheet at 3 units a frame (its
+    radius: a fast collider), 0.2 above the sheet's base, pressing into the bulge."""
+    scene = scenes.write_belly_scene(folder / "sweep.usda", frames=12)
+    stage = Usd.Stage.Open(str(scene))
+    pusher = stage.GetPrimAtPath("/Belly/Pusher")
+    (translate,) = UsdGeom.Xformable(pusher).GetOrderedXformOps()
+    translate.GetAttr().Clear()
+    for f in range(1, 13):
+        translate.Set(Gf.Vec3d(-12.0 + 3.0 * (f - 1), 3.2, 0.0), f)
+    stage.GetRootLayer().Save()
+    return scene, stage
+
+
+def test_a_fast_collider_meets_every_dynamics_substep_at_its_own_time(tmp_path):
+    """Every substep meets the sphere where it is at the substep's time: no substep count lets it in,
+    and the frames converge, as substeps grow, to a run solved at eight steps a frame (the collider
+    and the input sampled there), which a per-frame collision pass would not (its substeps all meet
+    the frame's end pose: the skin is struck ahead of time, harder with more substeps)."""
+    scene, stage = sweeping_belly(tmp_path)
+    pusher = stage.GetPrimAtPath("/Belly/Pusher")
+    radius = UsdGeom.Sphere(pusher).GetRadiusAttr().Get()
+    thickness = pusher.GetAttribute("pyramid:thickness").Get()
+    settings = {"dynamics": True, "jiggle_frequency": 3.0, "jiggle_damping": 0.2, "preroll_frames": 0}
+
+    def run(name, frames=None, **more):
+        report = deform(DeformOptions(input=scene, output=tmp_path / f"{name}.usdc", device="cpu", frames=frames,
+                                      settings={**settings, **more}))
+        preview = Usd.Stage.Open(report["preview"])
+        rows = [row["meshes"]["/Belly/Skin"] for row in report["per_frame"]]
+        return {t: composed_world_points(preview, "/Belly/Skin", t) for t in range(1, 13)}, rows
+
+    fine, _ = run("fine", frames="1:12x0.125")
+    errors = []
+    for substeps in (1, 2, 4, 8):
+        out, rows = run(f"s{substeps}", substeps=substeps)
+        for t, points in out.items():
+            centre = np.array(UsdGeom.Xformable(pusher).ComputeLocalToWorldTransform(t).ExtractTranslation())
+            assert np.linalg.norm(points - centre, axis=1).min() >= radius + 0.99 * thickness, (substeps, t)
+        assert sum(r["collisions"]["pass1_resolved"] + r["collisions"]["pass2_resolved"] for r in rows) > 0
+        assert not any(r["rollbacks"] for r in rows)
+        errors.append(max(np.abs(out[t] - fine[t]).max() for t in out))
+    assert errors[0] > 1e-2 * diagonal(fine[1])  # the substeps matter here
+    assert all(b < a for a, b in zip(errors, errors[1:])), errors
+    assert errors[-1] < 0.1 * errors[0], errors
+
+
+# ----------------------------------------------------------------------------- rolled-back frames
+
+
+def saved_state(output) -> dict:
+    """The dynamics state saved beside ``output`` at the end of its run (its one mesh's)."""
+    _, skins = shot_state.load_state(shot_state.state_paths(output))
+    (record,) = skins.values()
+    return record
+
+
+def test_a_rolled_back_dynamic_frame_is_stepped_again_from_its_start_like_a_safe_run(scene_dir, tmp_path):
+    """A hostile rho makes the safeguard roll back every frame (from frame 3: the first pose is not the
+    rest pose, so the first frame moves too); each is stepped again from the state it started from
+    with plain sweeps, so the shot, its state and its report are exactly those of a run solved with
+    those sweeps throughout."""
+    scene = scene_dir / "arm.usda"
+    base = {"dynamics": True, "substeps": 2, "preroll_frames": 0}
+    hostile = deform(DeformOptions(input=scene, output=tmp_path / "h.usdc", device="cpu", frames="3:14",
+                                   settings={**base, "rho": 0.9999}))
+    iterations = 3 * hostile["meshes"][0]["settings"]["iterations"]
+    safe = deform(DeformOptions(input=scene, output=tmp_path / "s.usdc", device="cpu", frames="3:14",
+                                settings={**base, "solver": "jacobi", "iterations": iterations}))
+    rows = [row["meshes"]["/Arm/Body"] for row in hostile["per_frame"]]
+    assert all(r["rollbacks"] > 0 and r["fallback"].startswith("re-solved") for r in rows)
+    assert layer_samples(hostile["output"]) == layer_samples(safe["output"])
+    a, b = saved_state(hostile["output"]), saved_state(safe["output"])
+    for name in ("position", "velocity", "input_previous"):
+        assert np.array_equal(a[name], b[name]), name
+    for x, y in zip(rows, (row["meshes"]["/Arm/Body"] for row in safe["per_frame"])):
+        assert x["dynamics"] == y["dynamics"]
+
+
+def test_a_frame_that_keeps_the_previous_displacement_sets_the_state_to_it(scene_dir, tmp_path, monkeypatch):
+    """When the plain re-solve rolls back too (here: forced, by giving the fallback the same hostile
+    settings), the frame carries the previous frame's displacement, and the state follows that
+    result: x = the output, v = (x - x_frame_start) / h, the frame's input as the previous input."""
+    import pyramid_warp as pw
+    from pyramid_warp.settings import UP_VECTORS
+
+    def hostile_safe(self):
+        if self._safe_deformer is None:
+            self._safe_deformer = pw.Deformer(self._rest, self.skin.face_vertex_counts, self.skin.face_vertex_indices,
+                                              config=self.config, device=self._device, up_axis=UP_VECTORS[self._up_axis])
+            self._safe_deformer.dynamic_state = self.deformer.dynamic_state
+        return self._safe_deformer
+
+    frames, starts = [], []
+    original_launch, original_finish = SkinJob.launch, SkinJob.finish
+
+    def launch(self, t, frame, target, host_points):
+        started = self.deformer.dynamic_state.started
+        starts.append(self.deformer.dynamic_state.position.numpy().astype(np.float64) if started else None)
+        return original_launch(self, t, frame, target, host_points)
+
+    def finish(self):
+        row = original_finish(self)
+        state, stepper = self.deformer.dynamic_state, self.deformer.dynamics_stepper
+        frames.append({"row": row, "start": starts[-1],
+                       "position": state.position.numpy().astype(np.float64),
+                       "velocity": state.velocity.numpy().astype(np.float64),
+                       "input_previous": state.input_previous.numpy(), "input": stepper.frame_input.numpy(),
+                       "output": self.deformer.from_solver(self._previous_result.numpy().astype(np.float64)),
+                       "h": stepper.model.time_step})
+        return row
+
+    monkeypatch.setattr(SkinJob, "_safe", hostile_safe)
+    monkeypatch.setattr(SkinJob, "launch", launch)
+    monkeypatch.setattr(SkinJob, "finish", finish)
+    deform(DeformOptions(input=scene_dir / "arm.usda", output=tmp_path / "c.usdc", device="cpu", frames="3:10",
+                         settings={"dynamics": True, "rho": 0.9999, "preroll_frames": 0}))
+    carried = [f for f in frames if f["row"].get("fallback") == "kept the previous frame's displacement"]
+    assert len(carried) >= len(frames) // 2
+    for f in frames[1:]:  # one substep: v = (x - x_frame_start) / h whichever result was decided
+        scale = np.abs(f["position"]).max()
+        assert np.abs(f["output"] - f["position"]).max() <= 1e-6 * scale  # (welded order: no seams here)
+        expected = (f["position"] - f["start"]) / f["h"]
+        assert np.abs(f["velocity"] - expected).max() <= 1e-5 * max(np.abs(expected).max(), 1.0)
+        assert np.array_equal(f["input_previous"], f["input"])
 
 
 # ----------------------------------------------------------------------------- resume
