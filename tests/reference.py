@@ -91,3 +91,24 @@ def one_iteration(topology, coords, x, target, attract, height_mode, stiffness=0
         x_hat = num / den
         out[v] = x[v] + (1.0 - stiffness) * (x_hat - x[v])
     return out
+
+
+def dynamics_measures(mass, attraction, inertia_weight, locked, position, velocity, frame_input, input_start,
+                      output, inertia_target, frame_time):
+    """The report's dynamics figures of one frame in float64 on the host, from the state and the
+    per-vertex parameters (what ``DynamicsStepper.frame_measures`` reduces on the device, without
+    the shape energy): kinetic, relative-kinetic and attraction energies, the free vertices'
+    inertia/damping energy, the largest lag and input motion, the input's bounding-box diagonal."""
+    x, v, t, t0 = (np.asarray(a, dtype=np.float64) for a in (position, velocity, frame_input, input_start))
+    relative = v - (t - t0) / frame_time
+    free = ~np.asarray(locked, dtype=bool)
+    s = np.asarray(inertia_target, dtype=np.float64)
+    return {
+        "kinetic": 0.5 * float(np.sum(mass * np.einsum("ij,ij->i", v, v))),
+        "relative": 0.5 * float(np.sum(mass * np.einsum("ij,ij->i", relative, relative))),
+        "attraction": 0.5 * float(np.sum(attraction * np.einsum("ij,ij->i", x - t, x - t))),
+        "inertia": 0.5 * float(np.sum((inertia_weight * np.einsum("ij,ij->i", x - s, x - s))[free])),
+        "lag": float(np.linalg.norm(np.asarray(output, dtype=np.float64) - t, axis=1).max()),
+        "motion": float(np.linalg.norm(t - t0, axis=1).max()),
+        "diagonal": float(np.linalg.norm(np.ptp(t, axis=0))),
+    }

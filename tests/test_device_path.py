@@ -104,3 +104,76 @@ def test_a_solved_frame_copies_one_array_of_points_to_the_host(tmp_path, monkeyp
     assert to_buffers == [job.skin.num_points + 2] * frames  # the points and their extent, in one copy
     assert [dest for dest, _ in copies if dest in records] == [id(job._record_host)] * frames
     assert set(reads) <= records | mirrors, "a solved frame read a device array back"
+
+
+def test_a_dynamic_frame_enqueues_its_substeps_without_waiting(tmp_path, monkeypatch):
+    """A dynamic frame with substeps (and a collider) is enqueued without any wait or read-back: its
+    substeps, pass 1 in each, the state update and the report's figures; the frame's wait then reads
+    back the output points into a writer buffer and small records only (the frame record, the
+    substeps' control blocks and histories, the dynamics figures, the collision counters)."""
+    import threading
+
+    from pyramid_warp import scenes
+    from pyramid_warp.app import background_writer
+    from pyramid_warp.app import job as job_module
+    from pyramid_warp.app.frame_loop import DeformOptions, deform
+
+    scene = scenes.write_belly_scene(tmp_path / "belly.usda", frames=8)
+    jobs, buffers, copies, reads, waits, phase = [], set(), [], [], [], {"t": 0.0, "launching": False}
+    real_init, real_launch, real_buffer = job_module.SkinJob.__init__, job_module.SkinJob.launch, background_writer.BackgroundWriter.buffer
+    real_copy, real_numpy, real_sync = wp.copy, wp.array.numpy, wp.synchronize_device
+
+    def init(self, *args, **kwargs):
+        real_init(self, *args, **kwargs)
+        jobs.append(self)
+
+    def launch(self, t, frame, target, host_points):
+        phase.update(t=t, launching=True)
+        try:
+            return real_launch(self, t, frame, target, host_points)
+        finally:
+            phase["launching"] = False
+
+    def buffer(self, path):
+        array = real_buffer(self, path)
+        buffers.add(id(array))
+        return array
+
+    def watched():
+        return threading.current_thread() is threading.main_thread() and phase["t"] >= 3.0
+
+    def copy(dest, src, *args, **kwargs):
+        if watched():
+            copies.append((id(dest), dest.shape[0]))
+        return real_copy(dest, src, *args, **kwargs)
+
+    def numpy(self):
+        if watched():
+            reads.append((id(self), phase["launching"]))
+        return real_numpy(self)
+
+    def synchronize_device(*args, **kwargs):
+        if watched():
+            waits.append(phase["launching"])
+        return real_sync(*args, **kwargs)
+
+    monkeypatch.setattr(job_module.SkinJob, "__init__", init)
+    monkeypatch.setattr(job_module.SkinJob, "launch", launch)
+    monkeypatch.setattr(background_writer.BackgroundWriter, "buffer", buffer)
+    monkeypatch.setattr(wp, "copy", copy)
+    monkeypatch.setattr(wp.array, "numpy", numpy)
+    monkeypatch.setattr(wp, "synchronize_device", synchronize_device)
+    report = deform(DeformOptions(input=scene, output=tmp_path / "out.usdc", device="cpu", state_every=0,
+                                  settings={"dynamics": True, "substeps": 3}))  # (a state file reads the state)
+    (job,) = jobs
+    rows = [row["meshes"]["/Belly/Skin"] for row in report["per_frame"]]
+    assert all(r["dynamics"]["substeps"] == 3 and not r["rollbacks"] for r in rows)
+    assert sum(r["collisions"]["pass1_resolved"] + r["collisions"]["pass2_resolved"] for r in rows[2:]) > 0
+    solver, stepper, state = job.deformer.solver, job.deformer.dynamics_stepper, job.collisions.state
+    small = {id(job._record_host), id(solver._control_host), id(solver._residuals_host), id(solver._energies_host),
+             id(stepper._measure_host), id(state.report_counts), id(state.report_deepest), id(state.candidate_count)}
+    small |= {id(a) for slot in stepper._records.host_slots for a in slot}
+    frames = 6  # frames 3 to 8
+    assert [n for dest, n in copies if dest in buffers] == [job.skin.num_points] * frames
+    assert not any(launching for _, launching in reads) and not any(waits), "a frame waited while enqueued"
+    assert {array for array, _ in reads} <= small, "a dynamic frame read a device array back"

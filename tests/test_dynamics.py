@@ -104,6 +104,39 @@ def test_input_at_rest_for_1000_frames_neither_drifts_nor_gains_energy():
     assert not any(energy_grew(a, b, energies.max()) for a, b in zip(measures, measures[1:]))
 
 
+def test_the_report_figures_reduced_on_the_device_match_a_float64_host_reference():
+    """Per frame, the device-reduced dynamics figures equal the float64 host reference (the state
+    read back) to round-off, with a painted follow map, masses and two substeps."""
+    import reference
+
+    from pyramid_warp.kernels import dynamics as KD
+
+    mesh = meshes.icosphere(2)
+    points = mesh[0]
+    n = len(points)
+    rng = np.random.default_rng(3)
+    follow = np.where(points[:, 1] < -0.5, 1.0, 0.3 * rng.random(n))
+    mass = 0.5 + rng.random(n)
+    d = dynamic(mesh, time_step=1.0 / 24.0, substeps=2, iterations=12)
+    for f, pose in enumerate(stop_and_settle(points, 6, moving=4)):
+        d.solve(pose * [1.0 + 0.05 * f, 1.0, 1.0], follow=follow, mass=mass)
+        stepper, state, weights = d.dynamics_stepper, d.dynamic_state, d.solver.weights
+        expected = reference.dynamics_measures(
+            d.dynamics_model.mass, d.dynamics_model.attraction, weights.inertia, weights.locked,
+            state.position.numpy(), state.velocity.numpy(), stepper.frame_input.numpy(),
+            stepper.frame_start.input_previous.numpy(), stepper.output.numpy(), d.solver.inertia_target.numpy(),
+            d.dynamics_model.time_step)
+        record = stepper._measure_host.numpy()
+        for name in expected:
+            got = float(record[getattr(KD, f"MEASURE_{name.upper()}")])
+            assert got == pytest.approx(expected[name], rel=1e-12, abs=1e-300), (f, name)
+        measures = stepper.frame_measures()
+        assert measures["lag_share"] == pytest.approx(expected["lag"] / expected["diagonal"], rel=1e-12)
+        assert measures["input_motion"] == pytest.approx(expected["motion"] / expected["diagonal"], rel=1e-12)
+        assert measures["kinetic_energy"] == pytest.approx(expected["kinetic"], rel=1e-12)
+    assert measures["lag"] > 1e-3 and measures["kinetic_energy"] > 0.0
+
+
 # ----------------------------------------------------------------------------- stop and settle
 
 
