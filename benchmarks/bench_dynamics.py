@@ -4,12 +4,13 @@
     python benchmarks/bench_dynamics.py --device cuda:0 --sizes 10000 100000 1000000 --json $OUT/dyn.json
 
 The scene is a torus (valence 6) whose input sways and breathes; each row is the median wall time of
-one ``Deformer.solve`` (one frame, the result copied to the host) over ``--frames`` frames after a
-warm-up (the three deformers' frames interleaved), for the quasi-static solve and for dynamics with
-1 and ``--substeps`` substeps (every
-substep is a full solve of ``--iterations`` iterations, so dynamics costs about substeps x the
-quasi-static solve plus its per-step prediction and state kernels).  Both use the same iteration
-count and solver; the dynamic one also pays the per-frame state update.
+one frame on the device path of the frame loop (the pose already on the device, ``Deformer.solve(...,
+out=...)`` enqueues the frame and reading ``stats`` waits for it: the frame's kernels and its one
+wait) over ``--frames`` frames after a warm-up (the three deformers' frames interleaved), for the
+quasi-static solve and for dynamics with 1 and ``--substeps`` substeps (every substep is a full solve
+of ``--iterations`` iterations, enqueued back to back, so dynamics costs about substeps x the
+quasi-static solve plus its per-step prediction, state and report kernels).  All use the same
+iteration count and solver (the production defaults otherwise).
 """
 
 from __future__ import annotations
@@ -35,14 +36,17 @@ def poses(points: np.ndarray, frames: int):
         yield points * [1.0 + s, 1.0, 1.0 - 0.5 * s] + [0.3 * np.sin(0.25 * f), 0.0, 0.0]
 
 
-def time_frames(deformers: dict, points: np.ndarray, frames: int, warmup: int) -> dict[str, float]:
-    """Median seconds per frame of each deformer, their frames interleaved so that a busy machine
-    slows them alike."""
+def time_frames(deformers: dict, points: np.ndarray, frames: int, warmup: int, device: str) -> dict[str, float]:
+    """Median seconds per frame of each deformer (the pose on the device, the result left there, one
+    wait), their frames interleaved so that a busy machine slows them alike."""
+    inputs = [wp.array(pose.astype(np.float32), dtype=wp.vec3f, device=device) for pose in poses(points, warmup + frames)]
+    outputs = {name: wp.zeros(len(points), dtype=d.model.vec3, device=device) for name, d in deformers.items()}
     samples = {name: [] for name in deformers}
-    for k, pose in enumerate(poses(points, warmup + frames)):
+    for k, pose in enumerate(inputs):
         for name, deformer in deformers.items():
             began = time.perf_counter()
-            deformer.solve(pose)
+            deformer.solve(pose, out=outputs[name])
+            deformer.stats  # noqa: B018 - waits for the frame
             if k >= warmup:
                 samples[name].append(time.perf_counter() - began)
     return {name: float(np.median(values)) for name, values in samples.items()}
@@ -72,7 +76,7 @@ def main() -> None:
         deformers = {name: pw.Deformer(points, counts, indices, device=args.device,
                                        config=pw.SolverConfig(iterations=args.iterations, **settings))
                      for name, settings in variants.items()}
-        for name, seconds in time_frames(deformers, points, args.frames, args.warmup).items():
+        for name, seconds in time_frames(deformers, points, args.frames, args.warmup, args.device).items():
             row[f"{name}_ms"] = 1e3 * seconds
         row["substeps"] = args.substeps
         rows.append(row)

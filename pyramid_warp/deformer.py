@@ -250,7 +250,9 @@ class Deformer:
                 used as is; the others multiply jiggle_frequency, jiggle_damping and density).
             pinned: optional (N,) bool, vertices that stay exactly at the input.
             contacts: optional collision pass 2, an object with ``resolve_iterate(x_prev, x_next)``
-                launched after every iteration.
+                launched after every iteration.  With dynamics, one that also has
+                ``resolve_window`` (a ``CollisionPipeline``) runs pass 1 in every substep: pass the
+                input before pass 1.
             time_step: seconds since the previous solve, for dynamics (default ``config.time_step``).
             out: optional ``wp.array`` of vec3 on this device, in the input's vertex order and the
                 solver's float type: the result is written there on the device and ``out`` is

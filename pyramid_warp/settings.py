@@ -100,8 +100,8 @@ class SolverConfig:
             diagonal from the input.
 
     Collisions
-        collision_substeps: steps of pass 1 per frame (the collider is interpolated between its two
-            poses at each step).
+        collision_substeps: steps of pass 1 per frame, per dynamics substep with dynamics (the
+            collider is interpolated between its two poses at each step).
 
     Numerics and device
         precision: ``"float32"`` or ``"float64"`` (the same kernels, reference runs).
