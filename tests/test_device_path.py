@@ -106,7 +106,8 @@ def test_a_solved_frame_copies_one_array_of_points_to_the_host(tmp_path, monkeyp
     assert set(reads) <= records | mirrors, "a solved frame read a device array back"
 
 
-def test_a_dynamic_frame_enqueues_its_substeps_without_waiting(tmp_path, monkeypatch):
+@pytest.mark.parametrize("device", ["cpu", pytest.param("cuda:0", marks=pytest.mark.cuda)])
+def test_a_dynamic_frame_enqueues_its_substeps_without_waiting(tmp_path, monkeypatch, device):
     """A dynamic frame with substeps (and a collider) is enqueued without any wait or read-back: its
     substeps, pass 1 in each, the state update and the report's figures; the frame's wait then reads
     back the output points into a writer buffer and small records only (the frame record, the
@@ -163,7 +164,7 @@ def test_a_dynamic_frame_enqueues_its_substeps_without_waiting(tmp_path, monkeyp
     monkeypatch.setattr(wp, "copy", copy)
     monkeypatch.setattr(wp.array, "numpy", numpy)
     monkeypatch.setattr(wp, "synchronize_device", synchronize_device)
-    report = deform(DeformOptions(input=scene, output=tmp_path / "out.usdc", device="cpu", state_every=0,
+    report = deform(DeformOptions(input=scene, output=tmp_path / "out.usdc", device=device, state_every=0,
                                   settings={"dynamics": True, "substeps": 3}))  # (a state file reads the state)
     (job,) = jobs
     rows = [row["meshes"]["/Belly/Skin"] for row in report["per_frame"]]

@@ -272,13 +272,16 @@ def test_resume_reproduces_the_uninterrupted_run_exactly_on_the_cpu(scene_dir, t
 
 
 def test_resume_with_collisions_reproduces_the_uninterrupted_run_exactly_on_the_cpu(scene_dir, tmp_path, monkeypatch):
-    resume_matches_uninterrupted(monkeypatch, tmp_path, scene_dir / "belly.usda", "cpu", {"dynamics": True}, at=13.0)
+    resume_matches_uninterrupted(monkeypatch, tmp_path, scene_dir / "belly.usda", "cpu", {"dynamics": True, "substeps": 2},
+                                 at=13.0)
 
 
 @pytest.mark.cuda
 def test_resume_reproduces_the_uninterrupted_run_exactly_on_cuda(scene_dir, tmp_path, monkeypatch):
+    """The CPU cases above on cuda:0 (CUDA graphs replayed, pinned mirrors, substeps enqueued back to
+    back): bit for bit.  Skipped where no CUDA device is present (conftest's ``cuda`` marker)."""
     for name, scene, settings, at in (("arm", "arm.usda", {"dynamics": True, "substeps": 2}, 17.0),
-                                      ("belly", "belly.usda", {"dynamics": True}, 13.0)):
+                                      ("belly", "belly.usda", {"dynamics": True, "substeps": 2}, 13.0)):
         folder = tmp_path / name
         folder.mkdir()
         resume_matches_uninterrupted(monkeypatch, folder, scene_dir / scene, "cuda:0", settings, at=at)
