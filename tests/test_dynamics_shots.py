@@ -387,3 +387,30 @@ def test_the_summary_on_screen_warns_when_the_lag_passes_its_share(scene_dir, tm
     assert main(["deform", str(scene_dir / "arm.usda"), "-o", str(out), "--dynamics", "--quiet", "--device", "cpu"]) == 0
     assert "lags more than" not in capsys.readouterr().out
 
+
+
+@pytest.mark.parametrize("dynamics", [False, True])
+def test_a_frame_that_keeps_the_previous_displacement_stays_out_of_the_colliders(tmp_path, monkeypatch, dynamics):
+    """Every solve reported as rolled back (so every frame after the first carries the previous
+    displacement) while a sphere sweeps its radius every frame across the belly: the carried
+    displacement, taken where the sphere was, would put the skin inside it; the carried result is
+    resolved against the colliders like an iteration."""
+    import dataclasses
+
+    import pyramid_warp as pw
+
+    real_stats = pw.Deformer.stats.fget
+    monkeypatch.setattr(pw.Deformer, "stats", property(lambda self: dataclasses.replace(real_stats(self), rollbacks=1)))
+    scene, stage = sweeping_belly(tmp_path)
+    pusher = stage.GetPrimAtPath("/Belly/Pusher")
+    radius = UsdGeom.Sphere(pusher).GetRadiusAttr().Get()
+    thickness = pusher.GetAttribute("pyramid:thickness").Get()
+    report = deform(DeformOptions(input=scene, output=tmp_path / "c.usdc", device="cpu",
+                                  settings={"dynamics": dynamics, "preroll_frames": 0}))
+    rows = [row["meshes"]["/Belly/Skin"] for row in report["per_frame"]]
+    assert all(r["fallback"] == "kept the previous frame's displacement" for r in rows[1:])
+    preview = Usd.Stage.Open(report["preview"])
+    for t in range(1, 13):
+        centre = np.array(UsdGeom.Xformable(pusher).ComputeLocalToWorldTransform(t).ExtractTranslation())
+        distance = np.linalg.norm(composed_world_points(preview, "/Belly/Skin", t) - centre, axis=1)
+        assert distance.min() >= radius + 0.99 * thickness, t

@@ -44,8 +44,8 @@ class SkinJob:
     early checkpoint (the input itself, at worst) while its neighbours converged: a pop in the
     animation.  Such a frame is solved again with plain Jacobi sweeps and more iterations (with
     dynamics, stepped again from the state the frame started from); if that rolls back too, the
-    frame keeps the previous frame's displacement from the input, which is continuous in time (with
-    dynamics, the state is set to that result).  Either way the dynamics state, the history and the
+    frame keeps the previous frame's displacement from the input, which is continuous in time (kept
+    out of the colliders as pass 2 keeps an iteration; with dynamics, the state is set to that result).  Either way the dynamics state, the history and the
     report follow the frame's decided result.  The report and the summary say which was done.
     """
 
@@ -283,6 +283,8 @@ class SkinJob:
         carried = wp.empty_like(rolled_back)
         wp.launch(KF.carry_displacement, dim=carried.shape[0], device=self.deformer.device,
                   inputs=[self._welded_input(), self._previous_result, self._previous_raw, carried])
+        if contacts is not None:  # the move from the previous result, resolved like an iteration's
+            contacts.resolve_iterate(self.previous_output, carried)
         if dynamics:
             stepper.restart_frame(self.deformer.dynamic_state)
             stepper.settle(self.deformer.dynamic_state, carried)
