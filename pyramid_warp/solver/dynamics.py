@@ -155,32 +155,23 @@ class DynamicsState:
 
 
 class _SubstepRecords:
-    """Each substep's control block and check histories, copied on the device as the solver writes
-    them (the next substep's solve overwrites the solver's own), brought to the host once per frame
-    (pinned buffers on CUDA) and read through the solver's own ``collect_stats``."""
+    """Each substep's solver records (``PyramidSolver.records``), copied on the device as the solver
+    writes them (the next substep's solve overwrites them), brought to the host once per frame
+    (pinned buffers on CUDA) and read through the solver's ``collect_stats``."""
 
     def __init__(self, solver, substeps: int):
         self.solver = solver
-        sources = self._sources()
         with wp.ScopedDevice(solver.device):
-            self.device_slots = [[wp.empty_like(a) for a in sources] for _ in range(substeps)]
+            self.device_slots = [[wp.empty_like(a) for a in solver.records] for _ in range(substeps)]
         if solver.device.is_cuda:
             self.host_slots = [[wp.empty(a.shape, dtype=a.dtype, device="cpu", pinned=True) for a in slot]
                                for slot in self.device_slots]
         else:
             self.host_slots = self.device_slots
 
-    def _sources(self) -> tuple:
-        s = self.solver
-        return s._control, s._residuals, s._energies
-
-    def _mirrors(self) -> tuple:
-        s = self.solver
-        return s._control_host, s._residuals_host, s._energies_host
-
     def keep(self, substep: int) -> None:
-        """Enqueue the copy of the solve just launched (substep index from 0)."""
-        for slot, source in zip(self.device_slots[substep], self._sources()):
+        """Enqueue the copy of the records of the solve just launched (substep index from 0)."""
+        for slot, source in zip(self.device_slots[substep], self.solver.records):
             wp.copy(slot, source)
 
     def send(self) -> None:
@@ -191,13 +182,7 @@ class _SubstepRecords:
 
     def stats(self) -> list:
         """Every substep's SolveStats (waits for the device)."""
-        wp.synchronize_device(self.solver.device)
-        stats = []
-        for slot in self.host_slots:
-            for mirror, saved in zip(self._mirrors(), slot):
-                mirror.numpy()[...] = saved.numpy()
-            stats.append(self.solver.collect_stats())
-        return stats
+        return [self.solver.collect_stats(tuple(slot)) for slot in self.host_slots]
 
 
 class DynamicsStepper:

@@ -298,23 +298,33 @@ class PyramidSolver:
         self.step(SolverState(self.start), SolverState(self.result),
                   SolverControl(self.target, self._weights, self.inertia_target), contacts)
 
-    def collect_stats(self) -> SolveStats:
-        """The stats of the last :meth:`launch`, from the host mirrors (waits for the device only if
-        the caller has not already).  Raises ``ValueError`` naming the vertex for non-finite input."""
+    @property
+    def records(self) -> tuple[wp.array, wp.array, wp.array]:
+        """The device arrays a step's stats are read from (the control block, the residual and energy
+        histories), rewritten by every step: a caller that enqueues several steps before reading
+        copies them per step and passes the host copies to :meth:`collect_stats`."""
+        return self._control, self._residuals, self._energies
+
+    def collect_stats(self, records: tuple | None = None) -> SolveStats:
+        """The stats of the last :meth:`launch`, from the host mirrors (or from host copies of
+        another step's ``records``; waits for the device only if the caller has not already).
+        Raises ``ValueError`` naming the vertex for non-finite input (of the last step's target)."""
         cfg = self.config
         wp.synchronize_device(self.device)
-        control = self._control_host.numpy()[0]
+        control_host, residuals_host, energies_host = records or (self._control_host, self._residuals_host,
+                                                                   self._energies_host)
+        control = control_host.numpy()[0]
         if not control["input_finite"]:
             report_non_finite(self._step_target.numpy(), "input points")
         run = min(int(control["stop_iteration"]) + 1, cfg.iterations)
         checks = self._check_iterations(cfg.iterations)
         checks = checks[checks < run]
-        residuals = self._residuals_host.numpy()[checks] if checks.size else np.zeros(0)
+        residuals = residuals_host.numpy()[checks] if checks.size else np.zeros(0)
         return SolveStats(
             iterations=run,
             residual_history=residuals,
             residual_iterations=checks,
-            energy_history=self._energies_host.numpy()[checks] if checks.size else np.zeros(0),
+            energy_history=energies_host.numpy()[checks] if checks.size else np.zeros(0),
             rollbacks=int(control["rollbacks"]),
             rho=self._rho,
             converged=bool(cfg.tolerance > 0.0 and residuals.size and residuals[-1] <= cfg.tolerance),
