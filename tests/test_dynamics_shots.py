@@ -92,29 +92,56 @@ def test_a_collider_hitting_a_jiggling_belly_never_enters_it(scene_dir, tmp_path
     assert max(r["collisions"]["max_penetration"] for r in rows) <= 1e-6
 
 
-def sweeping_belly(folder) -> tuple:
-    """(path, stage) of the belly scene with its sphere sweeping across the jiggling sheet at 3 units a frame (its
-    radius: a fast collider), 0.2 above the sheet's base, pressing into the bulge."""
-    scene = scenes.write_belly_scene(folder / "sweep.usda", frames=12)
+def sweeping_belly(folder, collider: str = "sphere") -> tuple:
+    """(path, stage) of the belly scene with its pusher sweeping across the jiggling sheet at 3 units
+    a frame (its radius: a fast collider), 0.2 above the sheet's base, pressing into the bulge: a
+    ``"sphere"`` moved by its transform, or a ``"mesh"`` (icosphere) whose time-sampled points move
+    and breathe (a deforming collider)."""
+    scene = scenes.write_belly_scene(folder / f"sweep_{collider}.usda", frames=12, collider=collider)
     stage = Usd.Stage.Open(str(scene))
     pusher = stage.GetPrimAtPath("/Belly/Pusher")
     (translate,) = UsdGeom.Xformable(pusher).GetOrderedXformOps()
     translate.GetAttr().Clear()
-    for f in range(1, 13):
-        translate.Set(Gf.Vec3d(-12.0 + 3.0 * (f - 1), 3.2, 0.0), f)
+    centre = [np.array([-12.0 + 3.0 * (f - 1), 3.2, 0.0]) for f in range(1, 13)]
+    if collider == "sphere":
+        for f, c in enumerate(centre, start=1):
+            translate.Set(Gf.Vec3d(*c), f)
+    else:
+        translate.Set(Gf.Vec3d(0.0, 0.0, 0.0))
+        points = UsdGeom.Mesh(pusher).GetPointsAttr()
+        rest = np.array(points.Get(), dtype=np.float64)
+        for f, c in enumerate(centre, start=1):
+            points.Set(Vt.Vec3fArray.FromNumpy((rest * (1.0 + 0.05 * math.sin(f)) + c).astype(np.float32)), f)
     stage.GetRootLayer().Save()
     return scene, stage
 
 
-def test_a_fast_collider_meets_every_dynamics_substep_at_its_own_time(tmp_path):
-    """Every substep meets the sphere where it is at the substep's time: no substep count lets it in,
-    and the frames converge, as substeps grow, to a run solved at eight steps a frame (the collider
-    and the input sampled there), which a per-frame collision pass would not (its substeps all meet
-    the frame's end pose: the skin is struck ahead of time, harder with more substeps)."""
-    scene, stage = sweeping_belly(tmp_path)
+@pytest.mark.parametrize("collider, converged", [("sphere", 0.1), ("mesh", 0.3)])
+def test_a_fast_collider_meets_every_dynamics_substep_at_its_own_time(tmp_path, collider, converged):
+    """Every substep meets the collider where it is at the substep's time: no substep count lets it
+    in, and the frames converge, as substeps grow, to a run solved at eight steps a frame (the
+    collider and the input sampled there), which a per-frame collision pass would not (its substeps
+    all meet the frame's end pose: the skin is struck ahead of time, harder with more substeps).  The
+    faceted, deforming mesh converges more slowly (largest differences 0.60, 0.41, 0.24, 0.14 against
+    the sphere's 0.67, 0.37, 0.20, 0.029); with the momentum prediction resolved by pass 2 alone (a
+    static test at the substep's pose), the mesh left the skin up to 0.25 inside it."""
+    scene, stage = sweeping_belly(tmp_path, collider)
     pusher = stage.GetPrimAtPath("/Belly/Pusher")
-    radius = UsdGeom.Sphere(pusher).GetRadiusAttr().Get()
     thickness = pusher.GetAttribute("pyramid:thickness").Get()
+
+    def outside(points, t) -> bool:
+        """Outside the sphere and its thickness; outside the (convex) icosphere's face planes."""
+        if collider == "sphere":
+            centre = np.array(UsdGeom.Xformable(pusher).ComputeLocalToWorldTransform(t).ExtractTranslation())
+            radius = UsdGeom.Sphere(pusher).GetRadiusAttr().Get()
+            return np.linalg.norm(points - centre, axis=1).min() >= radius + 0.99 * thickness
+        mesh = UsdGeom.Mesh(pusher)
+        corners = np.array(mesh.GetPointsAttr().Get(t))[np.array(mesh.GetFaceVertexIndicesAttr().Get()).reshape(-1, 3)]
+        normals = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
+        normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+        normals *= np.sign(np.einsum("fk,fk->f", normals, corners[:, 0] - corners.reshape(-1, 3).mean(axis=0)))[:, None]
+        depth = (np.einsum("fk,fk->f", normals, corners[:, 0])[None, :] - points @ normals.T).min(axis=1)
+        return depth.max() <= 1e-4
     settings = {"dynamics": True, "jiggle_frequency": 3.0, "jiggle_damping": 0.2, "preroll_frames": 0}
 
     def run(name, frames=None, **more):
@@ -129,14 +156,13 @@ def test_a_fast_collider_meets_every_dynamics_substep_at_its_own_time(tmp_path):
     for substeps in (1, 2, 4, 8):
         out, rows = run(f"s{substeps}", substeps=substeps)
         for t, points in out.items():
-            centre = np.array(UsdGeom.Xformable(pusher).ComputeLocalToWorldTransform(t).ExtractTranslation())
-            assert np.linalg.norm(points - centre, axis=1).min() >= radius + 0.99 * thickness, (substeps, t)
+            assert outside(points, t), (substeps, t)
         assert sum(r["collisions"]["pass1_resolved"] + r["collisions"]["pass2_resolved"] for r in rows) > 0
         assert not any(r["rollbacks"] for r in rows)
         errors.append(max(np.abs(out[t] - fine[t]).max() for t in out))
     assert errors[0] > 1e-2 * diagonal(fine[1])  # the substeps matter here
     assert all(b < a for a, b in zip(errors, errors[1:])), errors
-    assert errors[-1] < 0.1 * errors[0], errors
+    assert errors[-1] < converged * errors[0], errors
 
 
 # ----------------------------------------------------------------------------- rolled-back frames

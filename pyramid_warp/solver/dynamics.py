@@ -189,9 +189,9 @@ class DynamicsStepper:
     """Steps a :class:`DynamicsState` through one frame: per substep the input is interpolated, the
     inertia/damping target predicted, the pyramid iteration solved and the state advanced; with
     colliders, every substep meets them at its own time (collision pass 1 over the substep's window
-    of the frame into the attraction target, the momentum prediction resolved as a move of the
-    skin, pass 2 inside the solve); the output blends in the follow map; the report's figures are reduced into
-    a small record.  :meth:`launch_frame` only enqueues device work (no host sync between the
+    of the frame, from the skin to the momentum prediction, the iteration's start, and to the input,
+    the attraction target; pass 2 inside the solve); the output blends in the follow map; the
+    report's figures are reduced into a small record.  :meth:`launch_frame` only enqueues device work (no host sync between the
     substeps); :meth:`collect_stats` waits once and reads the substeps' stats.
 
     The state at the frame's start is kept (device copies): a frame whose input turns out not finite
@@ -260,8 +260,9 @@ class DynamicsStepper:
 
     def collect_stats(self, state: DynamicsState) -> list:
         """The SolveStats of every substep of the frame launched last (waits for the device; the last
-        one's ``solve_ms`` is the frame's, from its launch).  Bad input raises ``ValueError`` (naming the vertex) and leaves ``state`` as it was before the
-        frame (not started, if the frame started it)."""
+        one's ``solve_ms`` is the frame's, from its launch).  Bad input raises ``ValueError`` (naming
+        the vertex) and leaves ``state`` as it was before the frame (not started, if the frame
+        started it)."""
         fresh, self._fresh = self._fresh, False
         try:
             stats = self._records.stats()
@@ -298,17 +299,20 @@ class DynamicsStepper:
         for j in range(1, model.substeps + 1):
             wp.launch(KD.interpolate_input, dim=n, device=self.device,
                       inputs=[state.input_previous, self.frame_input, j / model.substeps, self.substep_input])
-            if pass1 is not None:  # the attraction target: the input swept from the skin at the substep's start
-                resolved = pass1(state.position, self.substep_input, j, model.substeps)
-                wp.launch(KD.take_points, dim=n, device=self.device, inputs=[resolved, solver.target])
-            else:
-                wp.copy(solver.target, self.substep_input)
             wp.launch(KD.step_targets, dim=n, device=self.device,
                       inputs=[state.position, state.velocity, state.input_previous, self.substep_input,
                               self.inertia_weight, self.damping_weight, float(h), self.gravity,
                               solver.inertia_target, solver.start])
-            if contacts is not None:  # the momentum prediction is a move of the skin: start outside
-                contacts.resolve_iterate(state.position, solver.start)
+            if pass1 is not None:
+                # Swept from the skin at the substep's start against the colliders moving through the
+                # substep: the momentum prediction (the iteration starts outside them, where the skin
+                # can get by inertia) and then the input (the attraction target).
+                swept = pass1(state.position, solver.start, j, model.substeps)
+                wp.launch(KD.take_points, dim=n, device=self.device, inputs=[swept, solver.start])
+                swept = pass1(state.position, self.substep_input, j, model.substeps)
+                wp.launch(KD.take_points, dim=n, device=self.device, inputs=[swept, solver.target])
+            else:
+                wp.copy(solver.target, self.substep_input)
             solver.launch(contacts)
             self._records.keep(j - 1)
             wp.launch(KD.advance_state, dim=n, device=self.device,
