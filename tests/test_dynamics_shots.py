@@ -440,3 +440,26 @@ def test_a_frame_that_keeps_the_previous_displacement_stays_out_of_the_colliders
         centre = np.array(UsdGeom.Xformable(pusher).ComputeLocalToWorldTransform(t).ExtractTranslation())
         distance = np.linalg.norm(composed_world_points(preview, "/Belly/Skin", t) - centre, axis=1)
         assert distance.min() >= radius + 0.99 * thickness, t
+
+
+def test_a_converged_frame_the_jiggle_stretches_is_named_so_not_unsettled(tmp_path):
+    """The Elephant's monochord vibrator shakes faster than a 4 Hz jiggle follows: its converged frames
+    stretch it (edge strain 6 % on a rigid input).  The warning says so and what stiffens it, and the
+    frames are not reported as unsettled (more iterations would not change them); at 8 Hz it holds."""
+    vibrator = "/SoC_ElephantWithMonochord/Object/Elefant_Monochord_Play/Monochord_Vibrator"
+
+    def run(**settings):
+        report = deform(DeformOptions(input=asset("SoC-ElephantWithMonochord.usdc"), output=tmp_path / "v.usdc",
+                                      meshes=(vibrator,), frames="1:18", device="cpu",
+                                      settings={"dynamics": True, "substeps": 2, **settings}))
+        return report, [w for row in report["per_frame"] for w in row.get("warnings", [])]
+
+    report, warnings = run()
+    rows = [row["meshes"][vibrator] for row in report["per_frame"]]
+    stretched = [r for r in rows if r["strain_rms"] > 0.05]
+    assert stretched and all(r["residual"] <= 1e-3 and not r["rollbacks"] for r in stretched)
+    assert len(warnings) == len(stretched)
+    assert all("the jiggle stretches the skin" in w and "jiggle_frequency" in w for w in warnings)
+    assert not report["summary"]["unsettled"]
+    _, stiffer = run(jiggle_frequency=8.0)
+    assert not stiffer

@@ -307,10 +307,19 @@ class SkinJob:
     def _collapsed(row: dict) -> bool:
         return row["strain_rms"] > max(MAX_STRAIN_RATIO * row["input_strain_rms"], COLLAPSE_STRAIN)
 
-    def _settled(self, row: dict) -> bool:
+    @staticmethod
+    def _converged(row: dict) -> bool:
         # No residual (no iteration ran, or checks are off) is no evidence of not settling.
         residual_ok = row["residual"] is None or row["residual"] <= SETTLE_RESIDUAL
-        return row["rollbacks"] == 0 and residual_ok and not self._collapsed(row)
+        return row["rollbacks"] == 0 and residual_ok
+
+    def _stretched_by_jiggle(self, row: dict) -> bool:
+        """A dynamic frame that converged with its skin strained: the jiggle itself stretches it (the
+        inertia outweighs the shape term), which more iterations cannot change."""
+        return bool(self.config.dynamics) and self._converged(row) and self._collapsed(row)
+
+    def _settled(self, row: dict) -> bool:
+        return self._converged(row) and not self._collapsed(row) or self._stretched_by_jiggle(row)
 
     def setting_to_try(self) -> str:
         """What to change when a frame does not settle: scale-safe heights where the mesh runs on
@@ -386,6 +395,10 @@ class SkinJob:
         if row["rollbacks"]:
             text = f"{self.skin.path}: the safeguard rolled back {row['rollbacks']} time(s)"
             warnings.append(f"{text}; {row['fallback']}" if row.get("fallback") else text)
+        if self._stretched_by_jiggle(row):
+            warnings.append(f"{self.skin.path}: the jiggle stretches the skin (edge strain {row['strain_rms']:.2g} against "
+                            f"the input's {row['input_strain_rms']:.2g}); stiffen it: a higher jiggle_frequency, "
+                            "jiggleFrequency or follow painted up")
         if not self._settled(row):
             why = (f"edge strain {row['strain_rms']:.2g} against the input's {row['input_strain_rms']:.2g}"
                    if self._collapsed(row) else f"final residual {row['residual'] or 0.0:.2g}, {row['rollbacks']} rollback(s)")
