@@ -110,7 +110,7 @@ def test_a_solved_frame_copies_one_array_of_points_to_the_host(tmp_path, monkeyp
 def test_a_dynamic_frame_enqueues_its_substeps_without_waiting(tmp_path, monkeypatch, device):
     """A dynamic frame with substeps (and a collider) is enqueued without any wait or read-back: its
     substeps, pass 1 in each, the state update and the report's figures; the frame's wait then reads
-    back the output points into a writer buffer and small records only (the frame record, the
+    back the output points (and their extent) into a writer buffer and small records only (the frame record, the
     substeps' control blocks and histories, the dynamics figures, the collision counters)."""
     import threading
 
@@ -136,9 +136,9 @@ def test_a_dynamic_frame_enqueues_its_substeps_without_waiting(tmp_path, monkeyp
             phase["launching"] = False
 
     def buffer(self, path):
-        array = real_buffer(self, path)
-        buffers.add(id(array))
-        return array
+        frame = real_buffer(self, path)
+        buffers.add(id(frame.packed))
+        return frame
 
     def watched():
         return threading.current_thread() is threading.main_thread() and phase["t"] >= 3.0
@@ -175,6 +175,6 @@ def test_a_dynamic_frame_enqueues_its_substeps_without_waiting(tmp_path, monkeyp
              id(stepper._measure_host), id(state.report_counts), id(state.report_deepest), id(state.candidate_count)}
     small |= {id(a) for slot in stepper._records.host_slots for a in slot}
     frames = 6  # frames 3 to 8
-    assert [n for dest, n in copies if dest in buffers] == [job.skin.num_points] * frames
+    assert [n for dest, n in copies if dest in buffers] == [job.skin.num_points + 2] * frames  # points and extent
     assert not any(launching for _, launching in reads) and not any(waits), "a frame waited while enqueued"
     assert {array for array, _ in reads} <= small, "a dynamic frame read a device array back"
