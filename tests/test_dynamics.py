@@ -108,7 +108,6 @@ def test_the_report_figures_reduced_on_the_device_match_a_float64_host_reference
     """Per frame, the device-reduced dynamics figures equal the float64 host reference (the state
     read back) to round-off, with a painted follow map, masses and two substeps."""
     import reference
-
     from pyramid_warp.kernels import dynamics as KD
 
     mesh = meshes.icosphere(2)

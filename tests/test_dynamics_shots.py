@@ -1,9 +1,11 @@
 """Dynamic shots through ``deform``: CesiumMan with the defaults, a collider hitting a jiggling
-belly, resuming from saved state bit for bit, the prim switches and painted follow map, refused
-frame ranges and state files, and the on-screen warnings."""
+belly (and a fast one met by every substep at its time), rolled-back frames (stepped again from
+their start, or carried with the state following), resuming from saved state bit for bit, the prim
+switches and painted follow map, refused frame ranges and state files, and the on-screen warnings."""
 
 from __future__ import annotations
 
+import itertools
 import math
 
 import numpy as np
@@ -161,7 +163,7 @@ def test_a_fast_collider_meets_every_dynamics_substep_at_its_own_time(tmp_path, 
         assert not any(r["rollbacks"] for r in rows)
         errors.append(max(np.abs(out[t] - fine[t]).max() for t in out))
     assert errors[0] > 1e-2 * diagonal(fine[1])  # the substeps matter here
-    assert all(b < a for a, b in zip(errors, errors[1:])), errors
+    assert all(b < a for a, b in itertools.pairwise(errors)), errors
     assert errors[-1] < converged * errors[0], errors
 
 

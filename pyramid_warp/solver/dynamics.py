@@ -133,7 +133,7 @@ class DynamicsState:
         self.velocity.zero_()
         self.started = True
 
-    def assign(self, other: "DynamicsState") -> None:
+    def assign(self, other: DynamicsState) -> None:
         """Take ``other``'s state (device copies, enqueued)."""
         for name in ("position", "velocity", "input_previous"):
             wp.copy(getattr(self, name), getattr(other, name))
