@@ -1,5 +1,6 @@
 """Per-frame cost of the default constraint set on the usd-wg characters: the defaults against the
-same settings without the volume term, without edge strain, and without both, solved side by side
+same settings without the bending term, without the volume term, without edge strain, and with the
+pyramid and attraction terms only, solved side by side
 (interleaved frame by frame, so that load on a shared machine hits every variant alike).
 
     python benchmarks/bench_defaults.py --device cuda:0 --characters CesiumMan Elephant
@@ -25,9 +26,10 @@ import pyramid_warp as pw  # noqa: E402
 
 VARIANTS = {
     "defaults": {},
+    "bending off": {"bending_weight": 0.0},
     "volume off": {"volume_weight": 0.0},
     "edge strain off": {"edge_strain_weight": 0.0},
-    "both off": {"volume_weight": 0.0, "edge_strain_weight": 0.0},
+    "pyramid only": {"volume_weight": 0.0, "edge_strain_weight": 0.0, "bending_weight": 0.0},
 }
 
 

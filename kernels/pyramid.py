@@ -9,16 +9,18 @@ Iteration k (``pyramid_iteration``) fuses three steps per vertex i:
 
 1. local step: every constraint's projection, one ``@wp.func`` each (ShapeOp's projection and
    weight): ``pyramid_projection`` (Algorithm 1 from the ring of x_k), closeness to the input and to
-   the inertial prediction (``add_projection``), ``add_edge_strain``, ``volume_projection``;
+   the inertial prediction (``add_projection``), ``add_edge_strain``, ``add_bending`` (the hinges'
+   bend angles, ``bending.py``), ``volume_projection``;
 2. global step: the weighted mean of the projections (a direct assignment when only per-vertex
-   constraints are active, one matrix-free Jacobi sweep once edge strain couples vertices), damped by
+   constraints are active, one matrix-free Jacobi sweep once edge strain or bending couples vertices), damped by
    the StretchMesh stiffness;
 3. Chebyshev semi-iterative mixing with x_{k-1} (Wang 2015), omega read from a device-side schedule
    (``chebyshev_schedule``: the closed form of the recurrence, rewritten only after a rollback).
 
 The sweep reads its inputs as ``wp.struct`` bundles (``BUNDLES``, one set per float type): the
 static ring data (``PyramidCoordinates``), the per-solve painted weights, pins and input
-(``VertexTerms``) and the optional coupled terms (``InertiaTerm``, ``EdgeStrainTerm``).
+(``VertexTerms``) and the optional coupled terms (``InertiaTerm``, ``EdgeStrainTerm``, and
+``BendingTerm`` from ``bending.py``).
 
 Convergence checks, divergence rollback and the tolerance stop all run on the device
 (``reduce_measures`` -> ``finalize_check`` -> ``apply_checkpoint``), so the host never synchronises
@@ -29,6 +31,8 @@ inside the loop and the whole loop can be captured in a CUDA graph.  The determi
 from typing import Any
 
 import warp as wp
+
+from .bending import BENDING_BUNDLES, add_bending
 
 #: Columns of the per-vertex measure array filled on measuring iterations.
 MEASURE_RESIDUAL = wp.constant(0)  # |x_hat - x|^2 of the un-accelerated update (free vertices only)
@@ -246,6 +250,7 @@ def pyramid_iteration(
     terms: Any,
     inertia: Any,
     edges: Any,
+    bending: Any,
     volume_weight: wp.float64,
     omega_schedule: wp.array(dtype=wp.float64),
     x_prev: wp.array(dtype=Any),
@@ -296,6 +301,8 @@ def pyramid_iteration(
         numerator, denominator, energy = add_projection(numerator, denominator, energy, inertia.target[i], inertia.weight[i], x)
     if edges.enabled != 0:
         numerator, denominator, energy = add_edge_strain(edges, coords, x_curr, i, x, numerator, denominator, energy)
+    if bending.enabled != 0:
+        numerator, denominator, energy = add_bending(bending, i, x, numerator, denominator, energy)
     if volume_on != 0 and coords.ring_offsets[i + 1] - coords.ring_offsets[i] >= 3:
         w_vol = type(zero)(volume_weight)
         numerator += w_vol * volume_projection(x, area_vec, ctl.volume_lambda)
@@ -582,6 +589,7 @@ def _instantiate() -> None:
     for scalar, vec in ((wp.float32, wp.vec3f), (wp.float64, wp.vec3d)):
         coords, terms, inertia, edges = BUNDLES[scalar]
         wp.overload(pyramid_iteration, {"coords": coords, "terms": terms, "inertia": inertia, "edges": edges,
+                                        "bending": BENDING_BUNDLES[scalar],
                                         "x_prev": wp.array(dtype=vec), "x_curr": wp.array(dtype=vec),
                                         "x_next": wp.array(dtype=vec)})
         wp.overload(volume_measures, {"x_curr": wp.array(dtype=vec)})

@@ -207,7 +207,7 @@ class Deformer:
             if not np.any(edge > 0.0):
                 edge = None  # nothing couples vertices: keep the direct assignment
         return ConstraintWeights(pyramid=pyramid, attract=attract_map, stiffness=stiffness_map, locked=locked,
-                                 inertia=inertia, edge=edge)
+                                 inertia=inertia, edge=edge, bending=self.solver.bending_weights())
 
     @property
     def stats(self) -> SolveStats:

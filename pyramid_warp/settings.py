@@ -72,13 +72,19 @@ class SolverConfig:
         edge_strain_weight: edge-strain constraint (ShapeOp EdgeStrain) weight; > 0 makes the global
             step a Jacobi sweep of the coupled system.
         edge_strain_min, edge_strain_max: allowed stretch range, as fractions of the rest length.
+        bending_weight: bending constraint weight, 0 = off: the bend angle of every interior edge
+            is kept between its rest angle and the input's (the skin bends as far as its input at
+            a joint, never further); per hinge it is scaled by how fast the hinge's angle turns
+            relative to the mesh's median hinge (at most 30x), so thin strips keep their shape.
         volume_weight: weight of global volume preservation, 0 = off; applied to closed meshes
             only (a mesh with an open boundary encloses no volume).
 
     The defaults (also the ``"production"`` preset) were chosen on the four usd-wg characters
-    (benchmarks/RESULTS.md): edge strain 4 and volume 1 halve LBS's strain where it strains the skin
-    and keep the volume within 1% of rest; on a 2-core CPU a frame costs about twice what the pyramid
-    and attraction terms alone cost (benchmarks/bench_defaults.py).
+    (benchmarks/RESULTS.md): edge strain 4 within 0.95-1.05 halves LBS's strain where it strains the
+    skin, bending 0.7 keeps the bend angles no further from rest than LBS's (without it the edge
+    and pyramid terms crease RiggedFigure's thin shoulder strips to twice LBS's change), volume 1
+    keeps the volume within 1% of rest; the cost per frame against the pyramid and attraction terms
+    alone is in README.md "Skin quality" (benchmarks/bench_defaults.py).
 
     Dynamics (jiggle about the animated input; see README.md "Dynamics")
         dynamics: successive frames are backward-Euler time steps (Projective Dynamics) with the
@@ -130,8 +136,9 @@ class SolverConfig:
     attract_weight: float = 0.1
     stiffness: float = 0.0
     edge_strain_weight: float = 4.0
-    edge_strain_min: float = 0.9
-    edge_strain_max: float = 1.1
+    edge_strain_min: float = 0.95
+    edge_strain_max: float = 1.05
+    bending_weight: float = 0.7
     volume_weight: float = 1.0
 
     dynamics: bool = False
@@ -185,6 +192,7 @@ class SolverConfig:
         need(self.edge_strain_weight >= 0.0, "edge_strain_weight", "must be >= 0")
         need(0.0 < self.edge_strain_min <= 1.0 <= self.edge_strain_max, "edge_strain_min",
              "need 0 < edge_strain_min <= 1 <= edge_strain_max")
+        need(self.bending_weight >= 0.0, "bending_weight", "must be >= 0")
         need(self.volume_weight >= 0.0, "volume_weight", "must be >= 0")
         need(self.mass > 0.0, "mass", "must be > 0")
         need(self.time_step >= 0.0, "time_step", "must be >= 0 (0 = from the stage frame rate)")
@@ -235,11 +243,11 @@ class SolverConfig:
 
 
 #: Named settings.  ``production`` is the defaults (measured to beat LBS on the usd-wg characters);
-#: ``preview`` drops the coupled edge-strain and volume terms and halves the iterations for fast
-#: looks at a shot (strain and volume as without them: benchmarks/RESULTS.md).
+#: ``preview`` drops the coupled edge-strain, bending and volume terms and halves the iterations
+#: for fast looks at a shot (strain and volume as without them: benchmarks/RESULTS.md).
 PRESETS = {
     "production": {},
-    "preview": {"iterations": 10, "edge_strain_weight": 0.0, "volume_weight": 0.0},
+    "preview": {"iterations": 10, "edge_strain_weight": 0.0, "bending_weight": 0.0, "volume_weight": 0.0},
 }
 
 

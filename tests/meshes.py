@@ -109,12 +109,13 @@ def random_rotation(rng):
 
 def pyramid_config(**settings):
     """Solver settings for the tests of the pyramid iteration's mechanics: the pyramid, attraction
-    and stiffness terms only (the float64 reference has no edge-strain or volume term) and the
-    absolute heights the tests name unless they ask otherwise; the production defaults (edge strain
-    and volume on, the "auto" height mode) are tested on the characters in test_quality.py."""
+    and stiffness terms only (the float64 reference has no edge-strain, bending or volume term) and
+    the absolute heights the tests name unless they ask otherwise; the production defaults (edge
+    strain, bending and volume on, the "auto" height mode) are tested on the characters in
+    test_quality.py, the bending term in test_bending.py."""
     import pyramid_warp as pw
 
-    base = {"edge_strain_weight": 0.0, "volume_weight": 0.0, "height_mode": "absolute"}
+    base = {"edge_strain_weight": 0.0, "bending_weight": 0.0, "volume_weight": 0.0, "height_mode": "absolute"}
     return pw.SolverConfig(**{**base, **settings})
 
 

@@ -14,8 +14,10 @@ from dataclasses import dataclass, field
 import numpy as np
 import warp as wp
 
+from ..core.hinges import build_hinges
 from ..core.model import Model
 from ..core.validation import report_non_finite
+from ..kernels import bending as KB
 from ..kernels import pyramid as K
 from ..settings import SolverConfig
 from .launch import launch_vertices
@@ -42,6 +44,11 @@ RHO_MAX = 0.9995
 #: Threads of the two strided reduction levels (the last level is summed by one thread): enough
 #: threads to fill a GPU on the first level, few enough partials for one thread on the second.
 REDUCTION_THREADS = (32768, 256)
+#: A hinge's bending weight is ``bending_weight`` times its angle sensitivity relative to the mesh's
+#: median hinge (thin triangles turn fast, so their angle needs a stronger pull for the same
+#: displacement), at most this many times: enough for the sliver strips of box proxies
+#: (RiggedFigure's shoulders), bounded so that a near-degenerate hinge cannot stiffen the sweep.
+BENDING_SENSITIVITY_CAP = 30.0
 
 
 @dataclass
@@ -50,7 +57,8 @@ class ConstraintWeights:
 
     Each constraint of the energy ``sum_c w_c/2 |x - p_c|^2`` is a projection (computed by the kernel)
     plus the weight stored here: pyramid (per vertex), attraction to the input, inertia (mass/h^2),
-    edge strain (per ring slot), and the StretchMesh stiffness damping.  ``locked`` vertices (pinned
+    edge strain (per ring slot), bending (per hinge, :attr:`PyramidSolver.hinges`), and the
+    StretchMesh stiffness damping.  ``locked`` vertices (pinned
     or frozen at bind) take the input position exactly.
     """
 
@@ -60,9 +68,10 @@ class ConstraintWeights:
     locked: np.ndarray
     inertia: np.ndarray | None
     edge: np.ndarray | None
+    bending: np.ndarray | None = None
 
     def signature(self) -> tuple:
-        arrays = (self.pyramid, self.attract, self.stiffness, self.locked, self.inertia, self.edge)
+        arrays = (self.pyramid, self.attract, self.stiffness, self.locked, self.inertia, self.edge, self.bending)
         return tuple(None if a is None else hash(a.tobytes()) for a in arrays)
 
 
@@ -184,6 +193,9 @@ class PyramidSolver:
         else:
             self._control_host, self._residuals_host, self._energies_host = self._control, self._residuals, self._energies
             self._mirrors = []
+        #: The mesh's hinges for the bending term (None when ``bending_weight`` is 0).
+        self.hinges = build_hinges(model.topology.triangles, model.rest_points) if config.bending_weight > 0.0 else None
+        self._bending = self._bending_bundle()
         self._coords, self._terms, self._inertia, self._edges = self._bundles(self.target, self.inertia_target)
         # The probes iterate toward the rest pose: the same bundles with the rest pose as the input.
         _, self._probe_terms, self._probe_inertia, _ = self._bundles(model.rest_points_device, model.rest_points_device)
@@ -218,6 +230,32 @@ class PyramidSolver:
         edges.strain_min, edges.strain_max = cfg.edge_strain_min, cfg.edge_strain_max
         return coords, terms, inertia, edges
 
+    def _bending_bundle(self):
+        """The bending term's bundle over the hinges (one-slot placeholders without them)."""
+        model, hinges = self.model, self.hinges
+        n, dtype = model.num_points, model.numpy_dtype
+        count = hinges.count if hinges is not None else 0
+        bundle = KB.BENDING_BUNDLES[model.scalar]()
+        with wp.ScopedDevice(self.device):
+            bundle.enabled = 0
+            bundle.offsets = wp.array(hinges.offsets if hinges is not None else np.zeros(n + 1, np.int32), dtype=wp.int32)
+            bundle.hinge = wp.array(hinges.hinge if count else np.zeros(1, np.int32), dtype=wp.int32)
+            bundle.role = wp.array(hinges.role if count else np.zeros(1, np.int32), dtype=wp.int32)
+            bundle.vertices = wp.array(hinges.vertices if count else np.zeros((1, 4), np.int32), dtype=wp.vec4i)
+            rest_angle = hinges.rest_angle if count else np.zeros(1)
+            bundle.rest_angle = wp.array(rest_angle.astype(dtype), dtype=model.scalar)
+            bundle.weight, bundle.band_low, bundle.band_high = (wp.zeros(len(rest_angle), dtype=model.scalar) for _ in range(3))
+            bundle.moves = wp.zeros(4 * len(rest_angle), dtype=model.vec3)
+        return bundle
+
+    def bending_weights(self) -> np.ndarray | None:
+        """Per-hinge weights of the bending term from the config (None when it is off or the mesh
+        has no interior edge): ``bending_weight`` times each hinge's angle sensitivity, capped at
+        ``BENDING_SENSITIVITY_CAP``."""
+        if self.hinges is None or not self.hinges.count:
+            return None
+        return self.config.bending_weight * np.minimum(self.hinges.sensitivity, BENDING_SENSITIVITY_CAP)
+
     def set_weights(self, weights: ConstraintWeights) -> None:
         """Upload per-vertex constraint weights (no-op for the weights already uploaded)."""
         if weights is self._weights:
@@ -231,9 +269,14 @@ class PyramidSolver:
             self._inertia_w.assign(weights.inertia.astype(dtype))
         if weights.edge is not None:
             self._edge_w.assign(weights.edge.astype(dtype))
+        if weights.bending is not None:
+            if self.hinges is None or len(weights.bending) != self.hinges.count:
+                raise ValueError("bending weights need one value per hinge (PyramidSolver.bending_weights)")
+            self._bending.weight.assign(weights.bending.astype(dtype))
         self._weights = weights
         self._inertia.enabled = self._probe_inertia.enabled = int(weights.inertia is not None)
         self._edges.enabled = int(weights.edge is not None)
+        self._bending.enabled = int(weights.bending is not None)
         self._weights_signature = weights.signature()
         self._num_free = float(np.count_nonzero((weights.stiffness < 1.0) & (weights.locked == 0)))
 
@@ -256,6 +299,10 @@ class PyramidSolver:
     @property
     def uses_inertia(self) -> bool:
         return self._weights is not None and self._weights.inertia is not None
+
+    @property
+    def uses_bending(self) -> bool:
+        return self._weights is not None and self._weights.bending is not None
 
     # ------------------------------------------------------------------ solve
     def step(self, state_in: SolverState, state_out: SolverState, control: SolverControl, contacts=None) -> None:
@@ -428,11 +475,14 @@ class PyramidSolver:
 
     def _start_iteration(self, target: wp.array, start: wp.array, rho: float, gamma: float, iterations: int,
                          chebyshev: bool) -> None:
-        """Initial iterate, input bounds, the control block and the omega schedule (before the loop)."""
+        """Initial iterate, input bounds, the bending band of this input, the control block and the
+        omega schedule (before the loop)."""
         model = self.model
         n = model.num_points
         wp.launch(K.initial_iterate, dim=n, device=self.device,
                   inputs=[self._locked, target, start, self._x[2], self._x[0], self._checkpoint])
+        if self.uses_bending:
+            wp.launch(KB.bending_band, dim=self.hinges.count, device=self.device, inputs=[self._bending, target])
         control = K.LoopControl()
         control.rho = rho
         control.gamma = gamma
@@ -464,7 +514,7 @@ class PyramidSolver:
             self._record_loop(iterations, contacts)
             return
         # A graph holds the bundles' array addresses as captured: one per input/prediction pair.
-        key = (iterations, id(contacts), self.uses_edges, self.uses_inertia, self._terms.target.ptr,
+        key = (iterations, id(contacts), self.uses_edges, self.uses_inertia, self.uses_bending, self._terms.target.ptr,
                self._inertia.target.ptr)
         graph = self._graphs.get(key)
         if graph is None:
@@ -502,8 +552,10 @@ class PyramidSolver:
                       inputs=[model.ring_offsets, model.ring_neighbors, x_curr, self._control, k, self._measures])
             self._launch_reduction(K.MEASURE_VOLUME, 2)
             wp.launch(K.finalize_volume, dim=1, device=self.device, inputs=[k, self._partials, self._control])
+        if self.uses_bending:
+            launch_vertices(KB.hinge_projections, self.hinges.count, [], [self._bending, x_curr], self.device)
         launch_vertices(K.pyramid_iteration, n, [k],
-                        [self._coords, terms, inertia, self._edges, wp.float64(self.volume_weight), self._omega,
+                        [self._coords, terms, inertia, self._edges, self._bending, wp.float64(self.volume_weight), self._omega,
                          x_prev, x_curr, x_next, self._control, int(check), self._measures], self.device)
         if contacts is not None:
             contacts.resolve_iterate(x_curr, x_next)

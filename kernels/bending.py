@@ -1,0 +1,153 @@
+"""The bending constraint: the bend angle of every interior edge (hinge) kept between its rest angle
+and the input's.
+
+A hinge is an edge (a, b) with its two triangles (a, b, c) and (b, a, d).  Its projection moves the
+four corners the least distance that brings the bend angle into the allowed band (one Gauss-Newton
+step along the angle's gradient, Bridson et al. 2003): corner m moves by g_m (goal - theta) / sum |g|^2.
+``hinge_projections`` computes every hinge once per iteration (one thread per hinge, writing its
+four corners' moves); in the sweep each vertex gathers the moves of the hinges it belongs to (an
+edge end or a wing, ``add_bending``), so the global step stays a weighted mean of projections, as
+for every other constraint, and nothing is accumulated by atomics.
+
+The band is [rest + min(d, 0), rest + max(d, 0)] with d the input's change of the angle
+(``bending_band``, once per solve): the skin may bend as far as its input bends at a joint, and no
+further, nor the other way.  Angles are unwrapped about the rest angle, so a crease is never
+mistaken for its mirror image.
+"""
+
+from typing import Any
+
+import warp as wp
+
+
+def _bundle_type(scalar, vec):
+    class BendingTerm:
+        """Hinges of the mesh and, per vertex, the hinges it belongs to (CSR over ``offsets``)."""
+
+        enabled: int
+        offsets: wp.array(dtype=wp.int32)  # per vertex: its slots in ``hinge`` / ``role``
+        hinge: wp.array(dtype=wp.int32)  # per slot: the hinge
+        role: wp.array(dtype=wp.int32)  # per slot: which corner of the hinge the vertex is (0..3)
+        vertices: wp.array(dtype=wp.vec4i)  # per hinge: edge a, b; wings c, d
+        weight: wp.array(dtype=scalar)  # per hinge: the setting times the hinge's angle sensitivity
+        rest_angle: wp.array(dtype=scalar)
+        band_low: wp.array(dtype=scalar)  # per hinge: allowed change below the rest angle (<= 0)
+        band_high: wp.array(dtype=scalar)  # per hinge: allowed change above it (>= 0)
+        moves: wp.array(dtype=vec)  # per hinge corner (4 h + corner): its projection's move
+
+    BendingTerm.__name__ = BendingTerm.__qualname__ = f"BendingTerm_{scalar.__name__}"
+    return wp.struct(BendingTerm)
+
+
+#: The bending bundle per float type.
+BENDING_BUNDLES = {scalar: _bundle_type(scalar, vec) for scalar, vec in ((wp.float32, wp.vec3f), (wp.float64, wp.vec3d))}
+
+
+@wp.func
+def wrap_angle(angle: Any):
+    """The angle moved into [-pi, pi]."""
+    pi = type(angle)(3.14159265358979323846)
+    if angle > pi:
+        angle = angle - type(angle)(2.0) * pi
+    elif angle < -pi:
+        angle = angle + type(angle)(2.0) * pi
+    return angle
+
+
+@wp.func
+def hinge_angle(pa: Any, pb: Any, pc: Any, pd: Any):
+    """Signed bend angle of the hinge (a, b) between triangles (a, b, c) and (b, a, d): 0 when flat,
+    positive when the wings fold toward the normals' side.  Returns (angle, valid); a hinge with a
+    collapsed edge or triangle has none."""
+    zero = pa[0] - pa[0]
+    edge = pb - pa
+    n1 = wp.cross(edge, pc - pa)
+    n2 = wp.cross(pd - pa, edge)
+    length = wp.length(edge)
+    l1 = wp.length(n1)
+    l2 = wp.length(n2)
+    if length <= zero or l1 <= zero or l2 <= zero:
+        return zero, 0
+    m1 = n1 / l1
+    m2 = n2 / l2
+    return wp.atan2(wp.dot(wp.cross(m2, m1), edge / length), wp.dot(m1, m2)), 1
+
+
+@wp.kernel
+def hinge_projections(first: int, bending: Any, x_curr: wp.array(dtype=Any)):
+    """Per hinge ``first + tid``: the move of each corner that brings the bend angle into its band
+    (zero where it is inside, or where the hinge has collapsed)."""
+    h = wp.tid() + first
+    corners = bending.vertices[h]
+    origin = x_curr[corners[0]]
+    zero = origin[0] - origin[0]
+    # Relative to corner a, so that far-off scenes keep their digits.
+    pb = x_curr[corners[1]] - origin
+    pc = x_curr[corners[2]] - origin
+    pd = x_curr[corners[3]] - origin
+    ma = origin - origin
+    mb = ma
+    mc = ma
+    md = ma
+    length = wp.length(pb)
+    n1 = wp.cross(pb, pc)
+    n2 = wp.cross(pd, pb)
+    q1 = wp.length_sq(n1)
+    q2 = wp.length_sq(n2)
+    if bending.weight[h] > zero and length > zero and q1 > zero and q2 > zero:
+        m1 = n1 / wp.sqrt(q1)
+        m2 = n2 / wp.sqrt(q2)
+        unit = pb / length
+        theta = wp.atan2(wp.dot(wp.cross(m2, m1), unit), wp.dot(m1, m2))
+        bent = wrap_angle(theta - bending.rest_angle[h])
+        goal = wp.clamp(bent, bending.band_low[h], bending.band_high[h])
+        if goal != bent:
+            # d theta / d corner (Bridson et al. 2003; the four sum to zero).
+            gc = n1 * (length / q1)
+            gd = n2 * (length / q2)
+            ga = n1 * (wp.dot(pc - pb, unit) / q1) + n2 * (wp.dot(pd - pb, unit) / q2)
+            gb = -(n1 * (wp.dot(pc, unit) / q1) + n2 * (wp.dot(pd, unit) / q2))
+            step = (goal - bent) / (wp.length_sq(ga) + wp.length_sq(gb) + wp.length_sq(gc) + wp.length_sq(gd))
+            ma = ga * step
+            mb = gb * step
+            mc = gc * step
+            md = gd * step
+    bending.moves[4 * h] = ma
+    bending.moves[4 * h + 1] = mb
+    bending.moves[4 * h + 2] = mc
+    bending.moves[4 * h + 3] = md
+
+
+@wp.func
+def add_bending(bending: Any, i: int, x: Any, numerator: Any, denominator: Any, energy: Any):
+    """The projections of the hinges vertex i belongs to (``hinge_projections`` of this iterate)
+    join the weighted mean of the global step, each with its hinge's weight, and the projective
+    energy (each corner carries its own share)."""
+    zero = x[0] - x[0]
+    for slot in range(bending.offsets[i], bending.offsets[i + 1]):
+        h = bending.hinge[slot]
+        w = bending.weight[h]
+        if w > zero:
+            move = bending.moves[4 * h + bending.role[slot]]
+            numerator += w * (x + move)
+            denominator += w
+            energy += w * wp.length_sq(move)
+    return numerator, denominator, energy
+
+
+@wp.kernel
+def bending_band(bending: Any, target: wp.array(dtype=Any)):
+    """Per hinge: the band its angle may take in this solve, between the rest angle and the input's."""
+    h = wp.tid()
+    corners = bending.vertices[h]
+    theta, valid = hinge_angle(target[corners[0]], target[corners[1]], target[corners[2]], target[corners[3]])
+    change = theta - theta
+    if valid != 0:
+        change = wrap_angle(theta - bending.rest_angle[h])
+    bending.band_low[h] = wp.min(change, type(change)(0.0))
+    bending.band_high[h] = wp.max(change, type(change)(0.0))
+
+
+for _scalar, _vec in ((wp.float32, wp.vec3f), (wp.float64, wp.vec3d)):
+    wp.overload(bending_band, {"bending": BENDING_BUNDLES[_scalar], "target": wp.array(dtype=_vec)})
+    wp.overload(hinge_projections, {"bending": BENDING_BUNDLES[_scalar], "x_curr": wp.array(dtype=_vec)})
