@@ -112,3 +112,54 @@ def dynamics_measures(mass, attraction, inertia_weight, locked, position, veloci
         "motion": float(np.linalg.norm(t - t0, axis=1).max()),
         "diagonal": float(np.linalg.norm(np.ptp(t, axis=0))),
     }
+
+
+def hinge_angle(a, b, c, d):
+    """Bend angle of hinge (a, b) between triangles (a, b, c) and (b, a, d), 0 when flat."""
+    e = b - a
+    n1 = np.cross(e, c - a)
+    n2 = np.cross(d - a, e)
+    n1 /= np.linalg.norm(n1)
+    n2 /= np.linalg.norm(n2)
+    return math.atan2(np.cross(n2, n1) @ (e / np.linalg.norm(e)), n1 @ n2)
+
+
+def _wrap(angle):
+    return (angle + math.pi) % (2.0 * math.pi) - math.pi
+
+
+def hinge_moves(x, target, hinge_vertices, rest_angle, step=1e-6):
+    """Per hinge, the four corners' moves of the bending projection: the least displacement (to
+    first order) that brings the angle into [rest + min(d, 0), rest + max(d, 0)], d the target's
+    change; the angle's gradient by central differences."""
+    moves = np.zeros((len(hinge_vertices), 4, 3))
+    for h, corners in enumerate(hinge_vertices):
+        p = x[corners].copy()
+        change = _wrap(hinge_angle(*p) - rest_angle[h])
+        d = _wrap(hinge_angle(*target[corners]) - rest_angle[h])
+        goal = min(max(change, min(d, 0.0)), max(d, 0.0))
+        if goal == change:
+            continue
+        scale = step * np.linalg.norm(p[1] - p[0])
+        grad = np.zeros((4, 3))
+        for m in range(4):
+            for k in range(3):
+                up, down = p.copy(), p.copy()
+                up[m, k] += scale
+                down[m, k] -= scale
+                grad[m, k] = _wrap(hinge_angle(*up) - hinge_angle(*down)) / (2.0 * scale)
+        moves[h] = grad * (goal - change) / np.sum(grad * grad)
+    return moves
+
+
+def one_bending_iteration(x, target, attract, hinge_vertices, rest_angle, hinge_weight):
+    """One Jacobi step of the attraction and bending terms alone: each vertex the weighted mean of
+    its input and of its hinges' projections."""
+    moves = hinge_moves(x, target, hinge_vertices, rest_angle)
+    num = attract * target
+    den = np.full(len(x), attract)
+    for h, corners in enumerate(hinge_vertices):
+        for m, v in enumerate(corners):
+            num[v] += hinge_weight[h] * (x[v] + moves[h, m])
+            den[v] += hinge_weight[h]
+    return num / den[:, None]

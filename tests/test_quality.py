@@ -121,8 +121,9 @@ def test_delta_mush_smooths_a_stretched_patch_more_with_more_iterations():
 # The characters at the default settings
 
 #: New folds the defaults may add on a character (faces inside out relative to their
-#: neighbourhood's rotation that LBS did not have), worst frame; measured 12, 5, 0, 0.
-ALLOWED_NEW_FOLDS = {"CesiumMan": 15, "Elephant": 8, "RiggedFigure": 0, "RiggedSimple": 2}
+#: neighbourhood's rotation that LBS did not have), worst frame; measured 9, 3, 0, 0 (12, 5, 0, 0
+#: before the bending term).
+ALLOWED_NEW_FOLDS = {"CesiumMan": 12, "Elephant": 5, "RiggedFigure": 0, "RiggedSimple": 1}
 #: LBS strain RMS above which the defaults must halve it (else stay within 10% of it).
 STRAINED = 0.05
 
@@ -158,12 +159,9 @@ def test_defaults_beat_lbs_and_settle_on_the_characters(name):
     assert abs(ours["volume_change"]) <= max(0.01, abs(lbs["volume_change"]))
     assert ours["new_folds"] <= ALLOWED_NEW_FOLDS[name]
     assert ours["folds"] <= lbs["folds"] + ALLOWED_NEW_FOLDS[name]
-    if name == "RiggedFigure":
-        # The one figure below LBS: a 130-vertex box proxy whose 90-degree shoulder creases bend
-        # more (RMS 15.1 against LBS's 7.2 degrees; below the 90th percentile both are ~7 degrees).
-        assert ours["dihedral_rms_deg"] <= 16.0
-    else:
-        assert ours["dihedral_rms_deg"] <= 1.1 * lbs["dihedral_rms_deg"]
+    # Bend angles no further from rest than LBS's (RiggedFigure's thin shoulder strips creased to
+    # 2.1x LBS's change before the bending term; measured 0.91, 0.98, 0.87, 0.97 x LBS now).
+    assert ours["dihedral_rms_deg"] <= 1.1 * lbs["dihedral_rms_deg"]
     # The coarse tube takes scale-safe heights at bind; the others keep absolute ones.
     assert deformer.height_mode == ("scale_safe" if name == "RiggedSimple" else "absolute")
 

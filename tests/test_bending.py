@@ -1,0 +1,144 @@
+"""The bending constraint: hinge data, its projection against an independent float64 reference,
+rest and rigid motion kept, the band between rest and the input."""
+
+import numpy as np
+import pytest
+import warp as wp
+
+import meshes
+import pyramid_warp as pw
+import reference
+from pyramid_warp.core.hinges import build_hinges, hinge_angle_gradients, hinge_angles
+from pyramid_warp.quality import bind_quality, frame_quality
+from pyramid_warp.solver.pyramid import SolverControl, SolverState
+
+
+def rotation(axis, angle):
+    axis = np.asarray(axis, float) / np.linalg.norm(axis)
+    k = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
+    return np.eye(3) + np.sin(angle) * k + (1 - np.cos(angle)) * k @ k
+
+
+def test_hinges_of_a_closed_mesh():
+    points, counts, indices = meshes.icosphere(2)
+    topology = pw.Deformer(points, counts, indices).model.topology
+    hinges = build_hinges(topology.triangles, points)
+    assert hinges.count == len(topology.edges)  # every edge of a closed mesh is a hinge
+    # Every vertex is an edge end of valence hinges and a wing of valence more.
+    np.testing.assert_array_equal(np.diff(hinges.offsets), 2 * topology.valence)
+    slots = np.repeat(np.arange(len(points)), np.diff(hinges.offsets))
+    np.testing.assert_array_equal(hinges.vertices[hinges.hinge, hinges.role], slots)
+    # Convex: every hinge bends the same way, by the same small angle on a regular sphere.
+    assert np.all(hinges.rest_angle > 0.05) or np.all(hinges.rest_angle < -0.05)
+    np.testing.assert_allclose(np.median(hinges.sensitivity), 1.0)
+
+
+def test_open_boundary_edges_are_not_hinges():
+    points, counts, indices = meshes.bumpy_grid(5)
+    topology = pw.Deformer(points, counts, indices).model.topology
+    hinges = build_hinges(topology.triangles, points)
+    tri = topology.triangles.reshape(-1, 3)
+    uses = np.unique(np.sort(np.stack([tri, np.roll(tri, -1, axis=1)], axis=2).reshape(-1, 2), axis=1),
+                     axis=0, return_counts=True)[1]
+    assert hinges.count == np.count_nonzero(uses == 2) == len(topology.edges) - 16  # 4 x 4 boundary edges
+
+
+def test_hinge_angles_and_gradients_against_float64_references():
+    rng = np.random.default_rng(4)
+    points, counts, indices = meshes.icosphere(1)
+    topology = pw.Deformer(points, counts, indices).model.topology
+    hinges = build_hinges(topology.triangles, points)
+    pose = points + rng.normal(scale=0.05, size=points.shape)
+    angles = hinge_angles(pose, hinges.vertices)
+    expected = [reference.hinge_angle(*pose[c]) for c in hinges.vertices]
+    np.testing.assert_allclose(angles, expected, atol=1e-12)
+    gradients = hinge_angle_gradients(pose, hinges.vertices)
+    for h in range(0, hinges.count, 7):
+        corners = pose[hinges.vertices[h]]
+        for m in range(4):
+            for k in range(3):
+                up, down = corners.copy(), corners.copy()
+                up[m, k] += 1e-6
+                down[m, k] -= 1e-6
+                fd = (reference.hinge_angle(*up) - reference.hinge_angle(*down)) / 2e-6
+                assert abs(gradients[h, m, k] - fd) <= 1e-6 * max(1.0, abs(fd))
+    # The angle the quality figures measure at the same hinges (their sign depends on the order
+    # they list a hinge's faces in).
+    q = bind_quality(pose, counts, indices)
+    ours = {tuple(sorted(c[:2])): a for c, a in zip(hinges.vertices.tolist(), angles)}
+    from pyramid_warp.quality import _dihedral, _unit_normals
+    theirs = _dihedral(q, q.rest, _unit_normals(q.rest, q.triangles))
+    for edge, angle in zip(q.hinge_edges.tolist(), theirs):
+        assert abs(abs(ours[tuple(sorted(edge))]) - abs(angle)) <= 1e-12
+
+
+def bending_deformer(points, counts, indices, **settings):
+    config = meshes.pyramid_config(**{"pyramid_weight": 0.0, "attract_weight": 0.25, "bending_weight": 1.0,
+                                      "iterations": 1, "solver": "jacobi", "check_interval": 0,
+                                      "precision": "float64", "stability_probe": False, **settings})
+    return pw.Deformer(points, counts, indices, config=config)
+
+
+def step_from(d, start, target):
+    """One solve from ``start`` (not the input) toward ``target``, through the solver's step()."""
+    as_array = lambda p: wp.array(np.asarray(p, np.float64), dtype=wp.vec3d, device=d.device)  # noqa: E731
+    out = as_array(start)
+    d.solver.step(SolverState(as_array(start)), SolverState(out), SolverControl(as_array(target), d.constraint_weights()))
+    d.solver.collect_stats()
+    return out.numpy()
+
+
+def test_one_iteration_matches_the_float64_reference():
+    points, counts, indices = meshes.icosphere(2)
+    rng = np.random.default_rng(8)
+    d = bending_deformer(points, counts, indices)
+    hinges = d.solver.hinges
+    target = points @ rotation([0, 0, 1], 0.2).T + rng.normal(scale=0.01, size=points.shape)
+    start = target + rng.normal(scale=0.03, size=points.shape)
+    out = step_from(d, start, target)
+    weights = d.solver.bending_weights()
+    expected = reference.one_bending_iteration(start, target, 0.25, hinges.vertices, hinges.rest_angle, weights)
+    assert np.abs(expected - start).max() > 1e-3  # the hinges really move the pose
+    assert np.abs(out - expected).max() <= 1e-7 * meshes.diagonal(points)
+
+
+def octahedron(pull):
+    """A regular octahedron with its top vertex pulled up by ``pull`` (its four hinges sharpen)."""
+    points = np.array([[0, 0, 1], [1, 0, 0], [0, 1, 0], [-1, 0, 0], [0, -1, 0], [0, 0, -1]], float)
+    points[0, 2] += pull
+    faces = [[0, 1, 2], [0, 2, 3], [0, 3, 4], [0, 4, 1], [5, 2, 1], [5, 3, 2], [5, 4, 3], [5, 1, 4]]
+    return points, np.full(8, 3), np.array(faces).ravel()
+
+
+def test_the_angles_are_brought_into_the_band_between_rest_and_input():
+    rest, counts, indices = octahedron(0.0)
+    d = bending_deformer(rest, counts, indices, attract_weight=0.0, iterations=2000)
+    assert not d.frozen_vertices().size
+    hinges = d.solver.hinges
+
+    def change(points):
+        return hinge_angles(points, hinges.vertices) - hinges.rest_angle
+
+    target = octahedron(0.3)[0]
+    band = change(target)
+    assert np.abs(band).max() > 0.1
+    # Pulled further than the input: back to the input's angles (every hinge at its band's end).
+    out = step_from(d, octahedron(0.8)[0], target)
+    np.testing.assert_allclose(change(out), band, atol=1e-7)
+    # Pulled less than the input: every angle between rest and the input's, nothing moves.
+    start = octahedron(0.15)[0]
+    np.testing.assert_allclose(step_from(d, start, target), start, atol=1e-15)
+    # Pushed in, the other way than the input: back to rest's angles.
+    np.testing.assert_allclose(change(step_from(d, octahedron(-0.3)[0], target)), 0.0, atol=1e-7)
+
+
+# float64: the volume term's own fixed point is 3e-9 off rest (with or without bending).
+@pytest.mark.parametrize("precision, tolerance", [("float64", 1e-8), ("float32", 2e-6)])
+def test_rest_and_rigid_motion_are_kept_with_bending(precision, tolerance):
+    points, counts, indices = meshes.icosphere(3)
+    d = pw.Deformer(points, counts, indices, config=pw.SolverConfig(precision=precision))
+    assert d.solver.uses_bending
+    diagonal = meshes.diagonal(points)
+    assert np.abs(d.solve(points) - points).max() <= tolerance * diagonal
+    moved = points @ rotation([0.3, -1, 0.5], 2.1).T + [10.0, 3.0, -7.0]
+    assert np.abs(d.solve(moved) - moved).max() <= 10 * tolerance * diagonal
