@@ -40,6 +40,7 @@ METHODS = {
     "production, absolute": ("production", {"height_mode": "absolute"}),
     "production, scale_safe": ("production", {"height_mode": "scale_safe"}),
     "production, volume off": ("production", {"volume_weight": 0.0}),
+    "production, bending off": ("production", {"bending_weight": 0.0}),
     "preview": ("preview", {}),
 }
 #: Methods drawn in the pictures, in panel order.
@@ -251,8 +252,9 @@ def write_results(path: Path, summary: list[dict], images, machine: dict) -> Non
         "The Elephant is sampled every 30th of its 3023 frames; the others are solved on every frame.",
         "",
         "Methods: `production` is the defaults (`height_mode = \"auto\"`, the mesh's choice in brackets);",
-        "`production, absolute` / `scale_safe` force a height mode; `production, volume off` drops the volume",
-        "term; `preview` is the preview preset.  Why the defaults are what they are: README, \"Skin quality\".",
+        "`production, absolute` / `scale_safe` force a height mode; `production, volume off` /",
+        "`bending off` drop the volume / bending term; `preview` is the preview preset.",
+        "Why the defaults are what they are: README, \"Skin quality\".",
         "Delta Mush degrades on the two coarse meshes (RiggedSimple: three rings of long thin triangles;",
         "RiggedFigure: a 130-vertex box proxy): smoothing collapses them toward their bones, so the frames",
         "the deltas ride on turn with little to hold them.  On the two finer characters it lowers LBS's",
