@@ -5,9 +5,9 @@ A hinge is an edge (a, b) with its two triangles (a, b, c) and (b, a, d).  Its p
 four corners the least distance that brings the bend angle into the allowed band (one Gauss-Newton
 step along the angle's gradient, Bridson et al. 2003): corner m moves by g_m (goal - theta) / sum |g|^2.
 ``hinge_projections`` computes every hinge once per iteration (one thread per hinge, writing its
-four corners' moves); in the sweep each vertex gathers the moves of the hinges it belongs to (an
-edge end or a wing, ``add_bending``), so the global step stays a weighted mean of projections, as
-for every other constraint, and nothing is accumulated by atomics.
+four corners' moves into their vertices' slots); in the sweep each vertex reads its slots in a row
+(an edge end or a wing of each, ``add_bending``), so the global step stays a weighted mean of
+projections, as for every other constraint, and nothing is accumulated by atomics.
 
 The band is [rest + min(d, 0), rest + max(d, 0)] with d the input's change of the angle
 (``bending_band``, once per solve): the skin may bend as far as its input bends at a joint, and no
@@ -25,15 +25,15 @@ def _bundle_type(scalar, vec):
         """Hinges of the mesh and, per vertex, the hinges it belongs to (CSR over ``offsets``)."""
 
         enabled: int
-        offsets: wp.array(dtype=wp.int32)  # per vertex: its slots in ``hinge`` / ``role``
-        hinge: wp.array(dtype=wp.int32)  # per slot: the hinge
-        role: wp.array(dtype=wp.int32)  # per slot: which corner of the hinge the vertex is (0..3)
+        offsets: wp.array(dtype=wp.int32)  # per vertex: its slots (one per hinge it is a corner of)
+        corner_slot: wp.array(dtype=wp.int32)  # per hinge corner (4 h + corner): its vertex's slot
         vertices: wp.array(dtype=wp.vec4i)  # per hinge: edge a, b; wings c, d
         weight: wp.array(dtype=scalar)  # per hinge: the setting times the hinge's angle sensitivity
+        slot_weight: wp.array(dtype=scalar)  # per slot: its hinge's weight
         rest_angle: wp.array(dtype=scalar)
         band_low: wp.array(dtype=scalar)  # per hinge: allowed change below the rest angle (<= 0)
         band_high: wp.array(dtype=scalar)  # per hinge: allowed change above it (>= 0)
-        moves: wp.array(dtype=vec)  # per hinge corner (4 h + corner): its projection's move
+        moves: wp.array(dtype=vec)  # per slot: the move of the slot's hinge projection for its vertex
 
     BendingTerm.__name__ = BendingTerm.__qualname__ = f"BendingTerm_{scalar.__name__}"
     return wp.struct(BendingTerm)
@@ -112,10 +112,10 @@ def hinge_projections(first: int, bending: Any, x_curr: wp.array(dtype=Any)):
             mb = gb * step
             mc = gc * step
             md = gd * step
-    bending.moves[4 * h] = ma
-    bending.moves[4 * h + 1] = mb
-    bending.moves[4 * h + 2] = mc
-    bending.moves[4 * h + 3] = md
+    bending.moves[bending.corner_slot[4 * h]] = ma
+    bending.moves[bending.corner_slot[4 * h + 1]] = mb
+    bending.moves[bending.corner_slot[4 * h + 2]] = mc
+    bending.moves[bending.corner_slot[4 * h + 3]] = md
 
 
 @wp.func
@@ -125,10 +125,9 @@ def add_bending(bending: Any, i: int, x: Any, numerator: Any, denominator: Any, 
     energy (each corner carries its own share)."""
     zero = x[0] - x[0]
     for slot in range(bending.offsets[i], bending.offsets[i + 1]):
-        h = bending.hinge[slot]
-        w = bending.weight[h]
+        w = bending.slot_weight[slot]
         if w > zero:
-            move = bending.moves[4 * h + bending.role[slot]]
+            move = bending.moves[slot]
             numerator += w * (x + move)
             denominator += w
             energy += w * wp.length_sq(move)

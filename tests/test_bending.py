@@ -28,6 +28,7 @@ def test_hinges_of_a_closed_mesh():
     np.testing.assert_array_equal(np.diff(hinges.offsets), 2 * topology.valence)
     slots = np.repeat(np.arange(len(points)), np.diff(hinges.offsets))
     np.testing.assert_array_equal(hinges.vertices[hinges.hinge, hinges.role], slots)
+    np.testing.assert_array_equal(hinges.corner_slot[4 * hinges.hinge + hinges.role], np.arange(len(slots)))
     # Convex: every hinge bends the same way, by the same small angle on a regular sphere.
     assert np.all(hinges.rest_angle > 0.05) or np.all(hinges.rest_angle < -0.05)
     np.testing.assert_allclose(np.median(hinges.sensitivity), 1.0)

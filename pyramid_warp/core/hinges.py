@@ -20,6 +20,7 @@ class Hinges:
             typical hinge of the same mesh.
         offsets, hinge, role: per vertex (CSR over ``offsets``), the hinges it belongs to and which
             of the four corners it is there.
+        corner_slot: (4 H,) the slot of corner m of hinge h at 4 h + m (the inverse of hinge, role).
     """
 
     vertices: np.ndarray
@@ -28,6 +29,7 @@ class Hinges:
     offsets: np.ndarray
     hinge: np.ndarray
     role: np.ndarray
+    corner_slot: np.ndarray
 
     @property
     def count(self) -> int:
@@ -62,9 +64,11 @@ def build_hinges(triangles: np.ndarray, rest_points: np.ndarray) -> Hinges:
     flat = vertices.ravel()
     slots = np.argsort(flat, kind="stable")
     offsets = np.concatenate([[0], np.cumsum(np.bincount(flat, minlength=n))])
+    corner_slot = np.empty(flat.size, dtype=np.int32)
+    corner_slot[slots] = np.arange(flat.size)
     return Hinges(vertices=vertices.astype(np.int32), rest_angle=angle, sensitivity=sensitivity,
                   offsets=offsets.astype(np.int32), hinge=(slots // 4).astype(np.int32),
-                  role=(slots % 4).astype(np.int32))
+                  role=(slots % 4).astype(np.int32), corner_slot=corner_slot)
 
 
 def hinge_angles(points, vertices: np.ndarray) -> np.ndarray:

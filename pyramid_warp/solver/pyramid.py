@@ -239,12 +239,12 @@ class PyramidSolver:
         with wp.ScopedDevice(self.device):
             bundle.enabled = 0
             bundle.offsets = wp.array(hinges.offsets if hinges is not None else np.zeros(n + 1, np.int32), dtype=wp.int32)
-            bundle.hinge = wp.array(hinges.hinge if count else np.zeros(1, np.int32), dtype=wp.int32)
-            bundle.role = wp.array(hinges.role if count else np.zeros(1, np.int32), dtype=wp.int32)
+            bundle.corner_slot = wp.array(hinges.corner_slot if count else np.zeros(4, np.int32), dtype=wp.int32)
             bundle.vertices = wp.array(hinges.vertices if count else np.zeros((1, 4), np.int32), dtype=wp.vec4i)
             rest_angle = hinges.rest_angle if count else np.zeros(1)
             bundle.rest_angle = wp.array(rest_angle.astype(dtype), dtype=model.scalar)
             bundle.weight, bundle.band_low, bundle.band_high = (wp.zeros(len(rest_angle), dtype=model.scalar) for _ in range(3))
+            bundle.slot_weight = wp.zeros(4 * len(rest_angle), dtype=model.scalar)
             bundle.moves = wp.zeros(4 * len(rest_angle), dtype=model.vec3)
         return bundle
 
@@ -273,6 +273,7 @@ class PyramidSolver:
             if self.hinges is None or len(weights.bending) != self.hinges.count:
                 raise ValueError("bending weights need one value per hinge (PyramidSolver.bending_weights)")
             self._bending.weight.assign(weights.bending.astype(dtype))
+            self._bending.slot_weight.assign(weights.bending[self.hinges.hinge].astype(dtype))
         self._weights = weights
         self._inertia.enabled = self._probe_inertia.enabled = int(weights.inertia is not None)
         self._edges.enabled = int(weights.edge is not None)
