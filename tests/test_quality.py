@@ -150,7 +150,7 @@ def test_defaults_beat_lbs_and_settle_on_the_characters(name):
     # Settles on every frame, no rollback.
     assert residuals.max() <= 1e-3 and rollbacks.sum() == 0
     if name == "CesiumMan":
-        assert np.median(residuals) <= 1.5e-5  # measured 9.0e-6 (4.6e-6 without edge strain and volume)
+        assert np.median(residuals) <= 1.5e-5  # measured 1.1e-5 (4.6e-6 with the pyramid and attraction only)
     # Strain: halved where LBS strains the skin, within 10% of it elsewhere.
     limit = 0.5 if lbs["strain_rms"] > STRAINED else 1.1
     assert ours["strain_rms"] <= limit * lbs["strain_rms"]
