@@ -73,11 +73,11 @@ def test_hinge_angles_and_gradients_against_float64_references():
         assert abs(abs(ours[tuple(sorted(edge))]) - abs(angle)) <= 1e-12
 
 
-def bending_deformer(points, counts, indices, **settings):
+def bending_deformer(points, counts, indices, device="cpu", **settings):
     config = meshes.pyramid_config(**{"pyramid_weight": 0.0, "attract_weight": 0.25, "bending_weight": 1.0,
                                       "iterations": 1, "solver": "jacobi", "check_interval": 0,
                                       "precision": "float64", "stability_probe": False, **settings})
-    return pw.Deformer(points, counts, indices, config=config)
+    return pw.Deformer(points, counts, indices, config=config, device=device)
 
 
 def step_from(d, start, target):
@@ -89,10 +89,11 @@ def step_from(d, start, target):
     return out.numpy()
 
 
-def test_one_iteration_matches_the_float64_reference():
+@pytest.mark.parametrize("device", ["cpu", pytest.param("cuda:0", marks=pytest.mark.cuda)])
+def test_one_iteration_matches_the_float64_reference(device):
     points, counts, indices = meshes.icosphere(2)
     rng = np.random.default_rng(8)
-    d = bending_deformer(points, counts, indices)
+    d = bending_deformer(points, counts, indices, device=device)
     hinges = d.solver.hinges
     target = points @ rotation([0, 0, 1], 0.2).T + rng.normal(scale=0.01, size=points.shape)
     start = target + rng.normal(scale=0.03, size=points.shape)
@@ -143,3 +144,16 @@ def test_rest_and_rigid_motion_are_kept_with_bending(precision, tolerance):
     assert np.abs(d.solve(points) - points).max() <= tolerance * diagonal
     moved = points @ rotation([0.3, -1, 0.5], 2.1).T + [10.0, 3.0, -7.0]
     assert np.abs(d.solve(moved) - moved).max() <= 10 * tolerance * diagonal
+
+
+@pytest.mark.cuda
+def test_the_defaults_agree_between_the_cpu_and_a_replayed_cuda_graph():
+    points, counts, indices = meshes.icosphere(3)
+    upper = np.clip(points[:, 2] * 2.0, 0.0, 1.0)[:, None]  # the upper half turned, blended
+    pose = (1.0 - upper) * points + upper * (points @ rotation([1, 0, 0], 0.6).T)
+    config = pw.SolverConfig(precision="float64", rho=0.9)
+    expected = pw.Deformer(points, counts, indices, config=config).solve(pose)
+    gpu = pw.Deformer(points, counts, indices, config=config, device="cuda:0")
+    assert gpu.solver.uses_bending
+    for _ in range(2):  # captured, then replayed
+        np.testing.assert_allclose(gpu.solve(pose), expected, atol=1e-9 * meshes.diagonal(points))

@@ -354,10 +354,10 @@ def test_a_frame_whose_solve_gave_up_is_re_solved_continuously(tmp_path, monkeyp
         return result
 
     monkeypatch.setattr(pw.Deformer, "launch", gives_up_on_the_fourth_solve)
-    # The pyramid and attraction terms alone (no edge strain or volume), whose deformation of this
-    # arm is large enough for the jump the fallback prevents to stand out from the input's motion.
+    # The pyramid and attraction terms alone (no edge strain, bending or volume), whose deformation of
+    # this arm is large enough for the jump the fallback prevents to stand out from the input's motion.
     report = run(scene, tmp_path / "out.usdc", frames="9:14",
-                 settings={"iterations": 30, "edge_strain_weight": 0.0, "volume_weight": 0.0})
+                 settings={"iterations": 30, "edge_strain_weight": 0.0, "bending_weight": 0.0, "volume_weight": 0.0})
     row = report["per_frame"][3]
     assert row["time"] == 12.0 and row["meshes"]["/Arm/Body"]["fallback"].startswith("re-solved")
     assert any("rolled back" in w and "re-solved" in w for w in row["warnings"])
@@ -405,7 +405,7 @@ def test_rollbacks_from_a_bad_setting_fall_back_without_a_jump(tmp_path, device)
     report = run(scene, tmp_path / "out.usdc", device, frames="9:14",
                  settings={"rho": 0.9999, "rho_margin": 0.0, "iterations": 30,
                            # the pyramid and attraction terms alone, which that rho makes ring
-                           "edge_strain_weight": 0.0, "volume_weight": 0.0})
+                           "edge_strain_weight": 0.0, "bending_weight": 0.0, "volume_weight": 0.0})
     rolled = [row for row in report["per_frame"] if row["meshes"]["/Arm/Body"]["rollbacks"]]
     assert rolled and all(row["meshes"]["/Arm/Body"].get("fallback") for row in rolled)
     source, preview = Usd.Stage.Open(str(scene)), Usd.Stage.Open(report["preview"])
