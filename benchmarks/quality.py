@@ -43,8 +43,9 @@ METHODS = {
     "production, bending off": ("production", {"bending_weight": 0.0}),
     "preview": ("preview", {}),
 }
-#: Methods drawn in the pictures, in panel order.
+#: Methods drawn in the pictures, in panel order: by strain, and by the change of the bend angles.
 PICTURED = ("LBS", "production", "preview", "Delta Mush k=10")
+PICTURED_DIHEDRAL = ("LBS", "production", "production, bending off")
 
 
 def run_mesh(mesh, device: str, dm_iterations) -> tuple[list[dict], dict]:
@@ -170,12 +171,13 @@ def targets_table(summary: list[dict]) -> str:
     return "\n".join(lines)
 
 
-def draw(path: Path, info: dict, character: str) -> None:
+def draw(path: Path, info: dict, character: str, colouring: str = "strain") -> None:
     from quality_pictures import draw_panels
 
-    poses = {label: info["poses"][label] for label in PICTURED if label in info["poses"]}
+    pictured = PICTURED if colouring == "strain" else PICTURED_DIHEDRAL
+    poses = {label: info["poses"][label] for label in pictured if label in info["poses"]}
     draw_panels(path, info["quality"], poses, f"{character}, frame {info['time']:g} (the worst LBS strain)",
-                view=VIEWS.get(character, (12.0, -70.0)))
+                view=VIEWS.get(character, (12.0, -70.0)), colouring=colouring)
 
 
 #: Camera (elevation, azimuth) per character, with the stage's up axis (Y) drawn up.
@@ -198,7 +200,8 @@ def main(argv=None) -> int:
         machine = json.loads((args.out / "summary.json").read_text())["machine"]
         summary = summarize(rows)
         (args.out / "summary.json").write_text(json.dumps({"machine": machine, "summary": summary}, indent=1))
-        images = [(c, args.out / f"quality_{c}.png") for c in dict.fromkeys(r["character"] for r in rows)]
+        images = [image for c in dict.fromkeys(r["character"] for r in rows)
+                  for image in ((c, args.out / f"quality_{c}.png"), (f"{c}, bend-angle change", args.out / f"dihedral_{c}.png"))]
         write_results(args.results_md, summary, images, machine)
         return 0
     wp.config.quiet = True
@@ -230,6 +233,9 @@ def main(argv=None) -> int:
         png = args.out / f"quality_{character}.png"
         draw(png, info, character)
         images.append((character, png))
+        png = args.out / f"dihedral_{character}.png"
+        draw(png, info, character, colouring="dihedral")
+        images.append((f"{character}, bend-angle change", png))
     write_results(args.results_md, summary, images, machine)
     print(markdown_table(summary))
     return 0
@@ -269,6 +275,10 @@ def write_results(path: Path, summary: list[dict], images, machine: dict) -> Non
         markdown_table(summary),
         "",
         "## Worst LBS frame of each character",
+        "",
+        "Faces coloured by edge strain (LBS, the defaults, the preview preset, Delta Mush), then by the",
+        "largest change of the bend angle at their edges (LBS, the defaults, the defaults with bending off:",
+        "RiggedFigure's shoulders show what the bending term is for).",
         "",
     ]
     for character, png in images:
