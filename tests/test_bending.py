@@ -1,15 +1,15 @@
 """The bending constraint: hinge data, its projection against an independent float64 reference,
 rest and rigid motion kept, the band between rest and the input."""
 
+import meshes
 import numpy as np
 import pytest
+import reference
 import warp as wp
 
-import meshes
 import pyramid_warp as pw
-import reference
 from pyramid_warp.core.hinges import build_hinges, hinge_angle_gradients, hinge_angles
-from pyramid_warp.quality import bind_quality, frame_quality
+from pyramid_warp.quality import bind_quality
 from pyramid_warp.solver.pyramid import SolverControl, SolverState
 
 
@@ -82,7 +82,7 @@ def bending_deformer(points, counts, indices, device="cpu", **settings):
 
 def step_from(d, start, target):
     """One solve from ``start`` (not the input) toward ``target``, through the solver's step()."""
-    as_array = lambda p: wp.array(np.asarray(p, np.float64), dtype=wp.vec3d, device=d.device)  # noqa: E731
+    as_array = lambda p: wp.array(np.asarray(p, np.float64), dtype=wp.vec3d, device=d.device)
     out = as_array(start)
     d.solver.step(SolverState(as_array(start)), SolverState(out), SolverControl(as_array(target), d.constraint_weights()))
     d.solver.collect_stats()

@@ -92,7 +92,7 @@ def _angles_and_gradients(points: np.ndarray, vertices: np.ndarray):
     unit = edge / length[:, None]
     m1, m2 = n1 / np.sqrt(q1)[:, None], n2 / np.sqrt(q2)[:, None]
     angle = np.arctan2(np.einsum("ij,ij->i", np.cross(m2, m1), unit), np.einsum("ij,ij->i", m1, m2))
-    along = lambda p, q: np.einsum("ij,ij->i", p - q, unit)[:, None]  # noqa: E731
+    along = lambda p, q: np.einsum("ij,ij->i", p - q, unit)[:, None]
     gc = n1 * (length / q1)[:, None]
     gd = n2 * (length / q2)[:, None]
     ga = n1 * along(c, b) / q1[:, None] + n2 * along(d, b) / q2[:, None]
