@@ -108,11 +108,16 @@ def test_fast_collider_crossing_a_tube_does_not_tunnel(kind, substeps):
 
 @pytest.mark.parametrize("kind", ["mesh", "capsule"])
 def test_fast_frictionless_collider_crossing_a_tube(kind):
-    # Without friction the wall vertices are deflected around the collider; none ends inside
-    # (checked in tube_run at every frame) and both walls are hit.
+    # Without friction too, the wall vertices in its path are captured (their inputs lie behind the
+    # collider), so they ride on its front on every later frame instead of being deflected round
+    # it; none ends inside (checked in tube_run at every frame) and both walls are hit.
     skin, radius, results, reports, depths = tube_run(kind, 4, friction=0.0)
-    assert reports[1]["pass1_resolved"] >= 5 and reports[3]["pass1_resolved"] >= 5
-    assert reports[2]["pass1_resolved"] == 0
+    wall = skin[:, 1] < -0.9
+    in_path = wall & (np.linalg.norm((skin - TUBE_PATH[1])[:, [0, 2]], axis=1) < 0.9 * radius)
+    assert in_path.sum() == 5
+    for f in (1, 2, 3):
+        assert np.all(results[f][in_path, 1] - TUBE_PATH[f][1] > 0.1), f"frame {f}"
+        assert reports[f]["pass1_resolved"] >= 5
 
 
 def rotation_z(angle):

@@ -178,6 +178,13 @@ class CollisionState:
         self.history = wp.zeros(n * (nm + nc), dtype=kc.History, device=d)
         # Pass 2's collider pose (frame parameter, pose slot): the frame's end but in a dynamics substep.
         self.pass2_pose = wp.array([1.0, float(substeps)], dtype=float, device=d)
+        # Per vertex and collider, same rows: 1 while the collider captures the vertex (lies across
+        # the path to its target; kernels.collision.contact_tangential), 0 not, -1 undecided.
+        # Decided by each pass 1 (undecided at its start), read by the passes 2 after it.
+        self.captured = wp.full(n * (nm + nc), -1, dtype=wp.int32, device=d)
+        # Same rows: the direction a captured vertex is held along, in the collider's frame (zero:
+        # none), kept across frames; reset with the history.
+        self.capture_direction = wp.zeros(n * (nm + nc), dtype=wp.vec3, device=d)
         self.report_counts = wp.zeros(4, dtype=wp.int32, device=d)
         self.report_deepest = wp.zeros(1, dtype=float, device=d)
 
@@ -494,6 +501,7 @@ class CollisionPipeline:
         """Pass-1 steps ``first`` to ``last`` (of ``substeps``) from ``previous`` to ``target``."""
         state, n, dev = self.state, self.num_skin_points, self.device
         state.candidate_count.zero_()
+        state.captured.fill_(-1)
         wp.launch(
             kc.broad_phase,
             dim=n,
@@ -503,6 +511,7 @@ class CollisionPipeline:
         )
         if not has_previous:
             wp.launch(kc.history_reset, dim=len(state.history), inputs=[], outputs=[state.history], device=dev)
+            state.capture_direction.zero_()
         substeps = self.substeps
         displacement_scale = 1.0 / substeps if has_previous else 0.0
         moving = [k for k, m in enumerate(state.mesh_moving) if m] if has_previous else []
@@ -521,10 +530,10 @@ class CollisionPipeline:
                 inputs=[
                     state.candidates, state.candidate_count, target, state.weight,
                     1.0 / (last - k + 1), s, k, displacement_scale,
-                    int(not has_previous), self._mesh_views[view], self._capsules, self._frames,
+                    int(not has_previous), last / substeps, self._mesh_views[view], self._capsules, self._frames,
                 ],
                 outputs=[state.positions, state.flags, state.penetration, state.cache_collider, state.cache_face,
-                         state.queries, state.history],
+                         state.queries, state.history, state.captured, state.capture_direction],
                 device=dev,
             )
         return state.positions
@@ -549,7 +558,7 @@ class CollisionPipeline:
                 inputs=[x_prev, x_next, state.weight, self._mesh_views[0], self._capsules, self._frames,
                         state.pass2_pose],
                 outputs=[state.flags, state.penetration, state.cache_collider, state.cache_face, state.queries,
-                         state.history],
+                         state.history, state.captured, state.capture_direction],
                 device=self.device,
                 record_cmd=True,
             )
