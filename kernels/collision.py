@@ -954,9 +954,9 @@ def captures(meshes: MeshColliders, capsules: CapsuleColliders, frames: Collider
     vertex to where its input wants it.  Tested at the pose s_end where b is the target (the
     frame's end, or a dynamics substep's), so that the decision does not depend on how the frame
     is cut into substeps (a fast collider crossing the input within a
-    frame captures from its first contact).  A collider whose points deform is tested at the
-    contact's pose (the end pose is in no BVH mid-frame); one whose points translate is exact (b
-    is taken back by the rest of the translation)."""
+    frame captures from its first contact).  A collider whose points deform is decided only at a
+    step ending at s_end (its BVH holds no other pose; earlier steps slide); one whose points
+    translate is exact (b is taken back by the rest of the translation)."""
     none = wp.vec3(0.0)
     if c < meshes.count:
         if meshes.closed[c] == 0:
@@ -1033,6 +1033,17 @@ def captures(meshes: MeshColliders, capsules: CapsuleColliders, frames: Collider
 
 
 @wp.func
+def posed_at(meshes: MeshColliders, frames: ColliderFrames, c: int, s: float, s_other: float):
+    """1 if collider c's pose at s_other is known during a step ending at s: a capsule or a rigid
+    mesh (its transform), a mesh whose points translate (by the frame's translation) or stand
+    still, or any mesh when s_other is s.  A mesh whose points deform is in a BVH only at the
+    step's pose."""
+    if c >= meshes.count or frames.mesh_rigid[c] != 0 or s == s_other:
+        return 1
+    return int(meshes.motion[c] <= 0.0 or meshes.translation[c][3] > 0.0)
+
+
+@wp.func
 def keep_ahead(meshes: MeshColliders, capsules: CapsuleColliders, frames: ColliderFrames, c: int, x: wp.vec3,
                p: wp.vec3, s: float, pushed: wp.vec3):
     """The end p of a step from x, kept at least a thickness ahead of the *horizon* of collider c
@@ -1042,7 +1053,10 @@ def keep_ahead(meshes: MeshColliders, capsules: CapsuleColliders, frames: Collid
     walking it round the collider's side; the horizon does, wherever it is.  The step is cut short
     rather than its end moved across it (which could take the end into or through the collider),
     and a step that starts behind the horizon (the vertex went round an end of the collider) is
-    left alone."""
+    left alone.  (A mesh whose points deform has its horizon at the frame's end pose only: only
+    steps ending there are kept.)"""
+    if posed_at(meshes, frames, c, s, 1.0) == 0:
+        return p
     if c < meshes.count:
         pose = mesh_pose(frames, c, s)
         pose_end = mesh_pose(frames, c, 1.0)
@@ -1106,7 +1120,7 @@ def contact_tangential(
     across frames.  Returns (point, BVH queries made)."""
     held = captured[row]
     queries = int(0)
-    if capture_s >= 0.0 and held < 0:
+    if capture_s >= 0.0 and held < 0 and posed_at(meshes, frames, c, s, capture_s) != 0:
         held, direction = captures(meshes, capsules, frames, c, anchor, target, s, capture_s, capture_direction[row])
         captured[row] = held
         capture_direction[row] = direction
@@ -1165,6 +1179,7 @@ def resolve_step(
         row = history_row + c
         held = captured[row]
         if (capture_s >= 0.0 and held < 0 and wp.length_sq(capture_direction[row]) > 0.0
+                and posed_at(meshes, frames, c, s, capture_s) != 0
                 and collider_in_range(meshes, capsules, c, wp.min(x, p), wp.max(x, p), swept)):
             held, direction = captures(meshes, capsules, frames, c, x, target, s, capture_s, capture_direction[row])
             captured[row] = held
