@@ -13,7 +13,7 @@ continuous either way:
   tested against the local shape or BVH, which is exact for the interpolated rigid motion however
   fast it is (a rigid mesh's BVH is built once and never refitted);
 - a mesh moved by its points is tested vertex against moving triangle (additive CCD with the
-  thickness), with a broad phase over the step's box grown by the points' motion.
+  thickness), with a broad phase over the faces' boxes swept over the frame and over the step.
 
 Pass 2 is the same code with still colliders.  Each vertex keeps a history per collider (the side
 and face it was last on), so that a step found starting inside, or ending inside, leaves through
@@ -57,11 +57,14 @@ class MeshColliders:
     """Triangle-mesh colliders, one entry per collider (device arrays, updated in place per frame).
 
     ``ids`` are the meshes at the end of the current step; ``prev_ids`` the meshes at its start
-    (a second BVH for colliders whose points move this frame, the same one for the others)."""
+    (a second BVH for colliders whose points move this frame, the same one for the others);
+    ``swept_ids`` BVHs over the faces' boxes swept over the frame (colliders whose points move this
+    frame; 0 for the others), the broad phase of their continuous test."""
 
     count: int
     ids: wp.array(dtype=wp.uint64)
     prev_ids: wp.array(dtype=wp.uint64)
+    swept_ids: wp.array(dtype=wp.uint64)
     closed: wp.array(dtype=wp.int32)  # 1: watertight, outward-oriented, so "inside" is defined
     thickness: wp.array(dtype=float)
     friction_static: wp.array(dtype=float)
@@ -409,39 +412,64 @@ def triangle_distance(p: wp.vec3, a: wp.vec3, b: wp.vec3, c: wp.vec3):
 
 
 @wp.func
-def additive_ccd(
-    p0: wp.vec3, a0: wp.vec3, b0: wp.vec3, c0: wp.vec3, dp: wp.vec3, da: wp.vec3, db: wp.vec3, dc: wp.vec3,
-    thickness: float,
-):
-    """Earliest time in [0, 1] at which the point p0 + t dp comes within ``thickness`` of the
-    triangle a0 + t da, b0 + t db, c0 + t dc, or -1 (additive CCD, Li, Kaufman and Jiang 2021,
-    Algorithm 1: conservative advancement by a lower bound of the time to close the gap, which
-    stops with a small part of the gap left, so the reported time never passes the contact)."""
+def ccd_reach(dp: wp.vec3, da: wp.vec3, db: wp.vec3, dc: wp.vec3):
+    """How much the distance between a point and a triangle can change over a step, for the
+    point's displacement dp and the corners' da, db, dc (Li et al. 2021: the displacements less
+    their mean, which leaves the relative motion as it is)."""
     mean = 0.25 * (dp + da + db + dc)
-    dp = dp - mean
-    da = da - mean
-    db = db - mean
-    dc = dc - mean
-    reach = wp.length(dp) + wp.max(wp.length(da), wp.max(wp.length(db), wp.length(dc)))
-    d = triangle_distance(p0, a0, b0, c0)
-    if d <= thickness:
+    return wp.length(dp - mean) + wp.max(wp.length(da - mean), wp.max(wp.length(db - mean), wp.length(dc - mean)))
+
+
+@wp.func
+def ccd_first_time(d: float, thickness: float, reach: float, tolerance: float):
+    """The first iterate of ``additive_ccd`` from the start distance d, before which it reports no
+    contact: 0 for a start within the thickness (up to ``tolerance``), above 1 for none in the step."""
+    if d <= thickness + tolerance:
         return 0.0
     if reach <= 0.0:
-        return -1.0
+        return 2.0
+    return 0.9 * (d * d - thickness * thickness) / ((d + thickness) * reach)
+
+
+@wp.func
+def additive_ccd(
+    p0: wp.vec3, a0: wp.vec3, b0: wp.vec3, c0: wp.vec3, dp: wp.vec3, da: wp.vec3, db: wp.vec3, dc: wp.vec3,
+    thickness: float, t_max: float,
+):
+    """Earliest time in [0, t_max] at which the point p0 + t dp comes within ``thickness`` of the
+    triangle a0 + t da, b0 + t db, c0 + t dc, or -1 (additive CCD, Li, Kaufman and Jiang 2021,
+    Algorithm 1: conservative advancement by a lower bound of the time to close the gap, which
+    stops with a small part of the gap left, so the reported time never passes the contact).
+    A start within ``step_tolerance`` of the thickness is a contact at 0 (a vertex left on the
+    offset surface by the previous step, which the advancement would approach in ever smaller steps).
+
+    ``t_max`` <= 1 only cuts the search short: the iterates are those of t_max = 1, and the search
+    stops as soon as the time it would report is known to lie past t_max (a pair that cannot beat
+    an earlier contact costs little)."""
+    reach = ccd_reach(dp, da, db, dc)
+    d = triangle_distance(p0, a0, b0, c0)
+    step = ccd_first_time(d, thickness, reach, step_tolerance(thickness, p0))
+    if step == 0.0:
+        return 0.0
     # (the paper leaves 10 % of the initial gap, enough for a step-size bound; a contact point needs
     # the time to within a small fraction of the thickness, which costs a few more iterations)
     gap_left = wp.min(0.1 * (d * d - thickness * thickness) / (d + thickness), 0.05 * thickness)
     t = float(0.0)
-    step = 0.9 * (d * d - thickness * thickness) / ((d + thickness) * reach)
     for k in range(CCD_ITERATIONS):
         u = t + step
         if u > 1.0:
             return -1.0  # (the step is a lower bound of the time to contact: none within the step)
+        # What this search reports from here on is at least t, or u while t is still 0 (a contact
+        # is reported at an iterate after the first).
+        if t > t_max or (t == 0.0 and u > t_max):
+            return -1.0
         d = triangle_distance(p0 + u * dp, a0 + u * da, b0 + u * db, c0 + u * dc)
         if t > 0.0 and (d * d - thickness * thickness) / (d + thickness) < gap_left:
             return t
         t = u
         step = 0.9 * (d * d - thickness * thickness) / ((d + thickness) * reach)
+    if t > t_max:
+        return -1.0
     return t  # (not converged: contact assumed here, which is conservative)
 
 
@@ -452,69 +480,124 @@ def face_points(mesh: wp.uint64, face: int):
 
 
 @wp.func
-def moving_mesh_crossing(mesh: wp.uint64, mesh_prev: wp.uint64, closed: int, thickness: float, motion: float,
+def moving_face_first_time(mesh: wp.uint64, mesh_prev: wp.uint64, face: int, thickness: float, x: wp.vec3,
+                           p: wp.vec3, step_lo: wp.vec3, step_hi: wp.vec3):
+    """The earliest time at which ``additive_ccd`` could report a contact of the step x -> p with
+    one face moving from its ``mesh_prev`` to its ``mesh`` pose (``ccd_first_time``; above 1: none in
+    the step).  ``step_lo``/``step_hi``: the step's box grown by the thickness; a face whose box swept
+    over the step misses it cannot come within the thickness (the point and the face stay inside
+    their boxes), so it costs no distance."""
+    a1, b1, c1 = face_points(mesh, face)
+    a0, b0, c0 = face_points(mesh_prev, face)
+    if not boxes_overlap(step_lo, step_hi, wp.min(wp.min(wp.min(a0, b0), c0), wp.min(wp.min(a1, b1), c1)),
+                         wp.max(wp.max(wp.max(a0, b0), c0), wp.max(wp.max(a1, b1), c1))):
+        return 2.0
+    return ccd_first_time(triangle_distance(x, a0, b0, c0), thickness, ccd_reach(p - x, a1 - a0, b1 - b0, c1 - c0),
+                          step_tolerance(thickness, x))
+
+
+@wp.func
+def moving_face_contact(mesh: wp.uint64, mesh_prev: wp.uint64, face: int, closed: int, thickness: float,
+                        x: wp.vec3, p: wp.vec3, history_side: int, t_max: float):
+    """The step x -> p against one face moving from its ``mesh_prev`` to its ``mesh`` pose: (time of
+    the contact, closing speed, Contact), the time -1 when the face is not touched by t_max or is
+    touched without needing a correction (see ``moving_mesh_crossing``)."""
+    none = no_contact(x, p, 0, -1)
+    a1, b1, c1 = face_points(mesh, face)
+    a0, b0, c0 = face_points(mesh_prev, face)
+    t = additive_ccd(x, a0, b0, c0, p - x, a1 - a0, b1 - b0, c1 - c0, thickness, t_max)
+    if t < 0.0:
+        return -1.0, 0.0, none
+    at = x + t * (p - x)
+    ta = a0 + t * (a1 - a0)
+    tb = b0 + t * (b1 - b0)
+    tc = c0 + t * (c1 - c0)
+    w = closest_on_triangle(at, ta, tb, tc)
+    normal_t = wp.cross(tb - ta, tc - ta)
+    normal = wp.cross(b1 - a1, c1 - a1)
+    if wp.length(normal) <= 0.0 or wp.length(normal_t) <= 0.0:
+        return -1.0, 0.0, none
+    normal = wp.normalize(normal)
+    side = int(1)
+    if wp.dot(at - (w[0] * ta + w[1] * tb + w[2] * tc), normal_t) < 0.0:
+        side = -1
+    if closed == 0 and history_side != 0:
+        side = history_side
+    if side < 0:
+        normal = -normal
+    if closed != 0 and side < 0:
+        return -1.0, 0.0, none  # the back of a closed collider's face: leaving it
+    relative = (p - x) - (w[0] * (a1 - a0) + w[1] * (b1 - b0) + w[2] * (c1 - c0))
+    closing = -wp.dot(relative, normal)
+    # At the end pose: behind the face's plane (through it) or within the thickness of the face
+    # itself: onto its offset plane (frictionless, the move keeps its tangential part), which
+    # also clears the face itself; else it was touched in passing and is clear.
+    height = wp.dot(p - a1, normal)
+    if height >= 0.0 and triangle_distance(p, a1, b1, c1) >= thickness:
+        return -1.0, 0.0, none
+    q = p + (thickness - height) * normal
+    # (the touched point, carried with the face to the end pose, in front of it)
+    anchor = w[0] * a1 + w[1] * b1 + w[2] * c1 + thickness * normal
+    return t, closing, contact_at(q, normal, anchor, 1, face, side)
+
+
+@wp.func
+def moving_mesh_crossing(mesh: wp.uint64, mesh_prev: wp.uint64, swept: wp.uint64, closed: int, thickness: float,
                          x: wp.vec3, p: wp.vec3, history_side: int):
     """Continuous collision of the vertex step x -> p with the triangles of a mesh moving linearly
-    from ``mesh_prev`` (the step's start pose) to ``mesh`` (its end pose), by at most ``motion``.
+    from ``mesh_prev`` (the step's start pose) to ``mesh`` (its end pose) within the frame.
 
-    Broad phase: the faces whose end-pose bounds meet the step's box grown by the motion and the
-    thickness (a face that comes within the thickness of the vertex during the step does).  Narrow
-    phase: additive CCD per face.  The earliest contact that needs a correction wins: the end goes
-    onto that face's offset plane at the end pose, on the side the vertex touched it from, and the
-    anchor is the touched point carried to the end pose.  An open collider's vertex with a history
-    keeps its side of the sheet (near a sheet's border the touched side is ill-defined).  Returns a
-    Contact (hit 0: none)."""
-    lo = wp.min(x, p) - wp.vec3(motion + thickness)
-    hi = wp.max(x, p) + wp.vec3(motion + thickness)
-    query = wp.mesh_query_aabb(mesh, lo, hi)
+    The earliest contact that needs a correction wins (of faces touched at the same time, already
+    touching at the start or at a shared edge, the one the vertex closes on fastest: the face it is
+    pushed by, not one it slides along): the end goes onto that face's offset plane at the end
+    pose, on the side the vertex touched it from, and the anchor is the touched point carried to
+    the end pose.  An open collider's vertex with a history keeps its side of the sheet (near a
+    sheet's border the touched side is ill-defined).  Returns a Contact (hit 0: none).
+
+    Broad phase: the step's box grown by the thickness against the faces' boxes swept over the
+    frame (``swept``, a BVH), then against each of those faces' boxes swept over the step (a face
+    that comes within the thickness of the vertex during the step passes both); per face passing,
+    the earliest time its CCD could report (one distance).  Narrow phase: additive CCD on the face
+    of the earliest such time, then, only where another face's time does not lie past that
+    contact (a tie, or no contact), on the others, each searched only up to the best contact so
+    far.  Usually one face runs the CCD and the others cost a distance each."""
+    step_lo = wp.min(x, p) - wp.vec3(thickness)
+    step_hi = wp.max(x, p) + wp.vec3(thickness)
+    first_face = int(-1)
+    first = float(2.0)
+    second = float(2.0)  # the earliest time of the faces other than first_face
+    query = wp.bvh_query_aabb(swept, step_lo, step_hi)
     face = int(0)
+    while wp.bvh_query_next(query, face):
+        u = moving_face_first_time(mesh, mesh_prev, face, thickness, x, p, step_lo, step_hi)
+        if u < first:
+            second = first
+            first = u
+            first_face = face
+        elif u < second:
+            second = u
     best = no_contact(x, p, 1, -1)
     best_t = float(2.0)
     best_closing = float(0.0)
-    while wp.mesh_query_aabb_next(query, face):
-        a1, b1, c1 = face_points(mesh, face)
-        a0, b0, c0 = face_points(mesh_prev, face)
-        t = additive_ccd(x, a0, b0, c0, p - x, a1 - a0, b1 - b0, c1 - c0, thickness)
-        if t < 0.0 or t > best_t:
-            continue
-        at = x + t * (p - x)
-        ta = a0 + t * (a1 - a0)
-        tb = b0 + t * (b1 - b0)
-        tc = c0 + t * (c1 - c0)
-        w = closest_on_triangle(at, ta, tb, tc)
-        normal_t = wp.cross(tb - ta, tc - ta)
-        normal = wp.cross(b1 - a1, c1 - a1)
-        if wp.length(normal) <= 0.0 or wp.length(normal_t) <= 0.0:
-            continue
-        normal = wp.normalize(normal)
-        side = int(1)
-        if wp.dot(at - (w[0] * ta + w[1] * tb + w[2] * tc), normal_t) < 0.0:
-            side = -1
-        if closed == 0 and history_side != 0:
-            side = history_side
-        if side < 0:
-            normal = -normal
-        if closed != 0 and side < 0:
-            continue  # the back of a closed collider's face: leaving it
-        # Of faces touched at the same time (already touching at the start, or at a shared edge),
-        # the one the vertex closes on fastest: the face it is pushed by, not one it slides along.
-        relative = (p - x) - (w[0] * (a1 - a0) + w[1] * (b1 - b0) + w[2] * (c1 - c0))
-        closing = -wp.dot(relative, normal)
-        if t == best_t and closing <= best_closing:
-            continue
-        # At the end pose: behind the face's plane (through it) or within the thickness of the face
-        # itself: onto its offset plane (frictionless, the move keeps its tangential part), which
-        # also clears the face itself; else it was touched in passing and is clear.
-        height = wp.dot(p - a1, normal)
-        if height >= 0.0 and triangle_distance(p, a1, b1, c1) >= thickness:
-            continue
-        q = p + (thickness - height) * normal
-        n = normal
-        # (the touched point, carried with the face to the end pose, in front of it)
-        anchor = w[0] * a1 + w[1] * b1 + w[2] * c1 + thickness * normal
-        best = contact_at(q, n, anchor, 1, face, side)
-        best_t = t
-        best_closing = closing
+    if first <= 1.0:
+        t, closing, c = moving_face_contact(mesh, mesh_prev, first_face, closed, thickness, x, p, history_side, 1.0)
+        if t >= 0.0:
+            best = c
+            best_t = t
+            best_closing = closing
+    if second <= wp.min(best_t, 1.0):
+        query = wp.bvh_query_aabb(swept, step_lo, step_hi)
+        while wp.bvh_query_next(query, face):
+            t_max = wp.min(best_t, 1.0)
+            if face == first_face or moving_face_first_time(mesh, mesh_prev, face, thickness, x, p, step_lo,
+                                                            step_hi) > t_max:
+                continue
+            t, closing, c = moving_face_contact(mesh, mesh_prev, face, closed, thickness, x, p, history_side, t_max)
+            if t < 0.0 or t > best_t or (t == best_t and closing <= best_closing):
+                continue
+            best = c
+            best_t = t
+            best_closing = closing
     return best
 
 
@@ -537,6 +620,7 @@ def history_face_push(mesh: wp.uint64, face: int, thickness: float, p: wp.vec3):
 def mesh_contact(
     mesh: wp.uint64,
     mesh_prev: wp.uint64,
+    swept: wp.uint64,
     closed: int,
     thickness: float,
     motion: float,
@@ -573,7 +657,7 @@ def mesh_contact(
         still = True
     if not still:
         # Moving points: vertex-triangle continuous collision against the moving faces.
-        moving = moving_mesh_crossing(mesh, mesh_prev, closed, thickness, motion, x, p, history_side)
+        moving = moving_mesh_crossing(mesh, mesh_prev, swept, closed, thickness, x, p, history_side)
         queries += 1
         if moving.hit != 0:
             return moving
@@ -612,6 +696,8 @@ def mesh_contact(
     if closed != 0:
         reach = wp.max(reach, deep_reach)
     # A wider query costs about the same and finds a face to cache; contacts still need ``reach``.
+    if not still:
+        face_reach = 0.0
     query = wp.mesh_query_point_sign_normal(mesh, p, wp.max(reach, face_reach))
     queries += 1
     if not query.result:
@@ -907,7 +993,7 @@ def collider_contact(
         shift = meshes.translation[c] * displacement_scale
         shift[3] = meshes.translation[c][3]
         local = mesh_contact(
-            meshes.ids[c], meshes.prev_ids[c], meshes.closed[c], meshes.thickness[c] * inv_scale,
+            meshes.ids[c], meshes.prev_ids[c], meshes.swept_ids[c], meshes.closed[c], meshes.thickness[c] * inv_scale,
             meshes.motion[c] * displacement_scale, deep_reach, face_reach,
             to_local(pose_start, x), to_local(pose_end, p), history_side, history_face, shift,
         )
@@ -1324,6 +1410,27 @@ def interpolate_points(
     """Collider points at frame parameter s (s = 1 gives points_curr exactly)."""
     i = wp.tid()
     out[i] = points_prev[i] * (1.0 - s) + points_curr[i] * s
+
+
+@wp.kernel
+def face_swept_bounds(
+    points_prev: wp.array(dtype=wp.vec3),
+    points_curr: wp.array(dtype=wp.vec3),
+    indices: wp.array(dtype=wp.int32),
+    lower: wp.array(dtype=wp.vec3),
+    upper: wp.array(dtype=wp.vec3),
+):
+    """Per face of a mesh collider moved by its points: its box over the frame (both poses' corners;
+    the points move linearly in between)."""
+    f = wp.tid()
+    a0 = points_prev[indices[3 * f]]
+    b0 = points_prev[indices[3 * f + 1]]
+    c0 = points_prev[indices[3 * f + 2]]
+    a1 = points_curr[indices[3 * f]]
+    b1 = points_curr[indices[3 * f + 1]]
+    c1 = points_curr[indices[3 * f + 2]]
+    lower[f] = wp.min(wp.min(wp.min(a0, b0), c0), wp.min(wp.min(a1, b1), c1))
+    upper[f] = wp.max(wp.max(wp.max(a0, b0), c0), wp.max(wp.max(a1, b1), c1))
 
 
 @wp.kernel

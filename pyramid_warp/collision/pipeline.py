@@ -92,6 +92,9 @@ class CollisionModel:
         self._indices = [wp.array(c.triangles.reshape(-1), dtype=wp.int32, device=self.device) for c in self.meshes]
         self.bvh = [self._build(k) for k in range(len(self.meshes))]
         self.bvh_start: list[wp.Mesh | None] = [None] * len(self.meshes)
+        # Per mesh collider moved by its points, from its first move: a BVH over its faces' boxes
+        # swept over the frame and those boxes (lower, upper), the broad phase of its continuous test.
+        self.swept: list[tuple | None] = [None] * len(self.meshes)
         self.rigid = [c.rigid for c in self.meshes]
         local = [c.local_points if c.rigid else c.reference_points for c in self.meshes]
         self.local_lower = vec3_array([p.min(axis=0) for p in local], self.device)
@@ -113,6 +116,22 @@ class CollisionModel:
         if self.bvh_start[k] is None:
             self.bvh_start[k] = self._build(k)
         return self.bvh_start[k]
+
+    def sweep(self, k: int, points_prev: wp.array, points_curr: wp.array) -> wp.Bvh:
+        """The swept-face BVH of mesh collider k over the frame from ``points_prev`` to
+        ``points_curr``: its boxes recomputed and the tree refitted (built on first use)."""
+        if self.swept[k] is None:
+            n = len(self.meshes[k].triangles)
+            boxes = (wp.zeros(n, dtype=wp.vec3, device=self.device), wp.zeros(n, dtype=wp.vec3, device=self.device))
+            wp.launch(kc.face_swept_bounds, dim=n, inputs=[points_prev, points_curr, self._indices[k]], outputs=boxes,
+                      device=self.device)
+            self.swept[k] = (wp.Bvh(*boxes), *boxes)
+            return self.swept[k][0]
+        bvh, lower, upper = self.swept[k]
+        wp.launch(kc.face_swept_bounds, dim=len(lower), inputs=[points_prev, points_curr, self._indices[k]],
+                  outputs=[lower, upper], device=self.device)
+        bvh.refit()
+        return bvh
 
     def settings_arrays(self, colliders) -> tuple[wp.array, wp.array, wp.array]:
         s = [c.settings for c in colliders]
@@ -138,6 +157,8 @@ class CollisionState:
         self.mesh_ids = wp.array([m.id for m in model.bvh], dtype=wp.uint64, device=d)
         self.mesh_other_ids = wp.array([m.id for m in model.bvh], dtype=wp.uint64, device=d)  # start BVH when moving
         self.mesh_other_ids_upload = _Upload(self.mesh_other_ids)
+        self.mesh_swept_ids = wp.zeros(nm, dtype=wp.uint64, device=d)  # swept-face BVH when moving, else 0
+        self.mesh_swept_ids_upload = _Upload(self.mesh_swept_ids)
         self.mesh_motion = wp.zeros(nm, dtype=float, device=d)
         self.mesh_depth_reach = wp.zeros(nm, dtype=float, device=d)
         self.mesh_bounds = [wp.zeros(nm, dtype=wp.vec3, device=d) for _ in range(4)]  # swept lo/hi, lo/hi
@@ -228,6 +249,7 @@ class CollisionPipeline:
         # Per mesh collider: (previous, current) pose versions its frame data was computed for.
         self._mesh_frame_key: list[tuple | None] = [None] * len(self.model.meshes)
         self._other_ids = [m.id for m in self.model.bvh]  # what state.mesh_other_ids holds
+        self._swept_ids = [0] * len(self.model.meshes)  # what state.mesh_swept_ids holds
         self._poses: dict[int, tuple] = {}  # capsule index -> (time, pose), reused when time_prev repeats
         self._rigid_poses: dict[int, tuple] = {}  # rigid mesh index -> (time, pose row), likewise
         self._measure_rigid_convexity()
@@ -247,6 +269,7 @@ class CollisionPipeline:
             meshes = kc.MeshColliders()
             meshes.count = len(model.meshes)
             meshes.ids, meshes.prev_ids = ids, prev_ids
+            meshes.swept_ids = state.mesh_swept_ids
             meshes.closed = wp.array([int(c.closed) for c in model.meshes], dtype=wp.int32, device=self.device)
             meshes.thickness, meshes.friction_static, meshes.friction_kinetic = model.settings_arrays(model.meshes)
             meshes.motion = state.mesh_motion
@@ -304,6 +327,7 @@ class CollisionPipeline:
         state, model, dev = self.state, self.model, self.device
         new_version = lambda: next(self._versions)  # noqa: E731
         other_ids = list(self._other_ids)
+        swept_ids = [0] * len(model.meshes)
         if state.rigid_upload is not None:
             self._upload_rigid_poses(time_prev, time)
         for k, collider in enumerate(model.meshes):
@@ -322,6 +346,10 @@ class CollisionPipeline:
             if key != self._mesh_frame_key[k]:
                 self._mesh_frame_key[k] = key
                 self._measure_mesh(k)
+                if moving:
+                    model.sweep(k, state.mesh_prev[k], state.mesh_curr[k])
+            if moving:
+                swept_ids[k] = model.swept[k][0].id
             # The main BVH holds the current pose before any pass: pass 2 may run without pass 1,
             # and its launch (inside a captured graph) must find nothing to pose.  Pass 1 alternates
             # it with the second BVH and ends with it at the current pose again.
@@ -330,6 +358,10 @@ class CollisionPipeline:
             state.mesh_other_ids_upload.host[:] = other_ids
             state.mesh_other_ids_upload.send()
             self._other_ids = other_ids
+        if swept_ids != self._swept_ids:
+            state.mesh_swept_ids_upload.host[:] = swept_ids
+            state.mesh_swept_ids_upload.send()
+            self._swept_ids = swept_ids
 
         nc = len(model.capsules)
         if nc:
