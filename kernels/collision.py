@@ -30,8 +30,9 @@ import warp as wp
 #: Sequential resolution rounds over all colliders per vertex and step (concave corners and several
 #: colliders need more than one); a vertex still being moved after the last round is pinched.
 MAX_ROUNDS = wp.constant(8)
-#: Conservative-advancement iterations of the additive CCD per vertex-triangle pair.
-CCD_ITERATIONS = wp.constant(32)
+#: Conservative-advancement iterations of the additive CCD per vertex-triangle pair (a pair passing
+#: close by a fast-moving face needs a few dozen; one left undecided counts as a contact).
+CCD_ITERATIONS = wp.constant(64)
 #: Averaged-projection iterations that place a pinched vertex between the colliders that squeeze it.
 SOFT_ITERATIONS = wp.constant(8)
 
@@ -443,9 +444,10 @@ def additive_ccd(
     A start within ``step_tolerance`` of the thickness is a contact at 0 (a vertex left on the
     offset surface by the previous step, which the advancement would approach in ever smaller steps).
 
-    ``t_max`` <= 1 only cuts the search short: the iterates are those of t_max = 1, and the search
-    stops as soon as the time it would report is known to lie past t_max (a pair that cannot beat
-    an earlier contact costs little)."""
+    The distance at the end bounds the search from the other side: no contact after
+    1 - (d(1) - thickness) / reach.  ``t_max`` <= 1 only cuts the search short: the iterates are
+    those of t_max = 1, and the search stops as soon as the time it would report is known to lie
+    past t_max (a pair that cannot beat an earlier contact costs little)."""
     reach = ccd_reach(dp, da, db, dc)
     d = triangle_distance(p0, a0, b0, c0)
     step = ccd_first_time(d, thickness, reach, step_tolerance(thickness, p0))
@@ -455,14 +457,21 @@ def additive_ccd(
     # the time to within a small fraction of the thickness, which costs a few more iterations)
     gap_left = wp.min(0.1 * (d * d - thickness * thickness) / (d + thickness), 0.05 * thickness)
     t = float(0.0)
+    last = float(1.0)  # no contact after this
     for k in range(CCD_ITERATIONS):
         u = t + step
-        if u > 1.0:
+        if u > last:
             return -1.0  # (the step is a lower bound of the time to contact: none within the step)
         # What this search reports from here on is at least t, or u while t is still 0 (a contact
         # is reported at an iterate after the first).
         if t > t_max or (t == 0.0 and u > t_max):
             return -1.0
+        if k == 0:
+            end = triangle_distance(p0 + dp, a0 + da, b0 + db, c0 + dc)
+            if end > thickness:
+                last = 1.0 - (end - thickness) / reach
+                if u > last:
+                    return -1.0
         d = triangle_distance(p0 + u * dp, a0 + u * da, b0 + u * db, c0 + u * dc)
         if t > 0.0 and (d * d - thickness * thickness) / (d + thickness) < gap_left:
             return t
