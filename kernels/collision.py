@@ -13,7 +13,7 @@ continuous either way:
   tested against the local shape or BVH, which is exact for the interpolated rigid motion however
   fast it is (a rigid mesh's BVH is built once and never refitted);
 - a mesh moved by its points is tested vertex against moving triangle (additive CCD with the
-  thickness), with a broad phase over the faces' boxes swept over the frame and over the step.
+  thickness), with a broad phase over the faces' boxes swept over the step.
 
 Pass 2 is the same code with still colliders.  Each vertex keeps a history per collider (the side
 and face it was last on), so that a step found starting inside, or ending inside, leaves through
@@ -59,8 +59,8 @@ class MeshColliders:
 
     ``ids`` are the meshes at the end of the current step; ``prev_ids`` the meshes at its start
     (a second BVH for colliders whose points move this frame, the same one for the others);
-    ``swept_ids`` BVHs over the faces' boxes swept over the frame (colliders whose points move this
-    frame; 0 for the others), the broad phase of their continuous test."""
+    ``swept_ids`` BVHs over the faces' boxes swept over the current step (colliders whose points
+    move this frame; 0 for the others), the broad phase of their continuous test."""
 
     count: int
     ids: wp.array(dtype=wp.uint64)
@@ -490,17 +490,12 @@ def face_points(mesh: wp.uint64, face: int):
 
 @wp.func
 def moving_face_first_time(mesh: wp.uint64, mesh_prev: wp.uint64, face: int, thickness: float, x: wp.vec3,
-                           p: wp.vec3, step_lo: wp.vec3, step_hi: wp.vec3):
+                           p: wp.vec3):
     """The earliest time at which ``additive_ccd`` could report a contact of the step x -> p with
     one face moving from its ``mesh_prev`` to its ``mesh`` pose (``ccd_first_time``; above 1: none in
-    the step).  ``step_lo``/``step_hi``: the step's box grown by the thickness; a face whose box swept
-    over the step misses it cannot come within the thickness (the point and the face stay inside
-    their boxes), so it costs no distance."""
+    the step): one distance."""
     a1, b1, c1 = face_points(mesh, face)
     a0, b0, c0 = face_points(mesh_prev, face)
-    if not boxes_overlap(step_lo, step_hi, wp.min(wp.min(wp.min(a0, b0), c0), wp.min(wp.min(a1, b1), c1)),
-                         wp.max(wp.max(wp.max(a0, b0), c0), wp.max(wp.max(a1, b1), c1))):
-        return 2.0
     return ccd_first_time(triangle_distance(x, a0, b0, c0), thickness, ccd_reach(p - x, a1 - a0, b1 - b0, c1 - c0),
                           step_tolerance(thickness, x))
 
@@ -554,7 +549,7 @@ def moving_face_contact(mesh: wp.uint64, mesh_prev: wp.uint64, face: int, closed
 def moving_mesh_crossing(mesh: wp.uint64, mesh_prev: wp.uint64, swept: wp.uint64, closed: int, thickness: float,
                          x: wp.vec3, p: wp.vec3, history_side: int):
     """Continuous collision of the vertex step x -> p with the triangles of a mesh moving linearly
-    from ``mesh_prev`` (the step's start pose) to ``mesh`` (its end pose) within the frame.
+    from ``mesh_prev`` (the step's start pose) to ``mesh`` (its end pose).
 
     The earliest contact that needs a correction wins (of faces touched at the same time, already
     touching at the start or at a shared edge, the one the vertex closes on fastest: the face it is
@@ -564,9 +559,9 @@ def moving_mesh_crossing(mesh: wp.uint64, mesh_prev: wp.uint64, swept: wp.uint64
     sheet's border the touched side is ill-defined).  Returns a Contact (hit 0: none).
 
     Broad phase: the step's box grown by the thickness against the faces' boxes swept over the
-    frame (``swept``, a BVH), then against each of those faces' boxes swept over the step (a face
-    that comes within the thickness of the vertex during the step passes both); per face passing,
-    the earliest time its CCD could report (one distance).  Narrow phase: additive CCD on the face
+    step (``swept``, a BVH; a face that comes within the thickness of the vertex during the step
+    overlaps it, as the point and the face stay inside their boxes); per face found, the earliest
+    time its CCD could report (one distance).  Narrow phase: additive CCD on the face
     of the earliest such time, then, only where another face's time does not lie past that
     contact (a tie, or no contact), on the others, each searched only up to the best contact so
     far.  Usually one face runs the CCD and the others cost a distance each."""
@@ -578,7 +573,7 @@ def moving_mesh_crossing(mesh: wp.uint64, mesh_prev: wp.uint64, swept: wp.uint64
     query = wp.bvh_query_aabb(swept, step_lo, step_hi)
     face = int(0)
     while wp.bvh_query_next(query, face):
-        u = moving_face_first_time(mesh, mesh_prev, face, thickness, x, p, step_lo, step_hi)
+        u = moving_face_first_time(mesh, mesh_prev, face, thickness, x, p)
         if u < first:
             second = first
             first = u
@@ -598,8 +593,7 @@ def moving_mesh_crossing(mesh: wp.uint64, mesh_prev: wp.uint64, swept: wp.uint64
         query = wp.bvh_query_aabb(swept, step_lo, step_hi)
         while wp.bvh_query_next(query, face):
             t_max = wp.min(best_t, 1.0)
-            if face == first_face or moving_face_first_time(mesh, mesh_prev, face, thickness, x, p, step_lo,
-                                                            step_hi) > t_max:
+            if face == first_face or moving_face_first_time(mesh, mesh_prev, face, thickness, x, p) > t_max:
                 continue
             t, closing, c = moving_face_contact(mesh, mesh_prev, face, closed, thickness, x, p, history_side, t_max)
             if t < 0.0 or t > best_t or (t == best_t and closing <= best_closing):
@@ -1429,7 +1423,7 @@ def face_swept_bounds(
     lower: wp.array(dtype=wp.vec3),
     upper: wp.array(dtype=wp.vec3),
 ):
-    """Per face of a mesh collider moved by its points: its box over the frame (both poses' corners;
+    """Per face of a mesh collider moved by its points: its box over a step (both poses' corners;
     the points move linearly in between)."""
     f = wp.tid()
     a0 = points_prev[indices[3 * f]]

@@ -109,13 +109,15 @@ def reference(x, p, corners0, corners1, thickness, closed, samples=256):
 def warp_crossing(collider, points0, points1, s0, s1, x, p):
     """moving_mesh_crossing for steps x -> p against ``collider`` moving linearly from points0 to
     points1 over the frame, the step running from frame parameter s0 to s1 (the swept-face BVH
-    over the whole frame, as the pipeline builds it).  Returns (hit, face) per step."""
+    built over the frame, then refitted to the step, as the pipeline does).  Returns (hit, face)
+    per step and the step's start and end points."""
     model = CollisionModel([collider], "cpu")
     f32 = lambda a: wp.array(np.asarray(a, np.float32), dtype=wp.vec3)  # noqa: E731
-    swept = model.sweep(0, f32(points0), f32(points1))
+    swept = model.swept_bvh(0, f32(points0), f32(points1))
     indices = wp.array(collider.triangles.reshape(-1), dtype=wp.int32)
     pose = lambda s: (points0.astype(np.float32) * np.float32(1.0 - s) + points1.astype(np.float32) * np.float32(s))  # noqa: E731
     start, end = wp.Mesh(points=f32(pose(s0)), indices=indices), wp.Mesh(points=f32(pose(s1)), indices=indices)
+    model.sweep(0, start.points, end.points)
     hit = wp.zeros(len(x), dtype=wp.int32)
     face = wp.zeros(len(x), dtype=wp.int32)
     wp.launch(_crossing, dim=len(x), inputs=[end.id, start.id, swept.id, int(collider.closed), THICKNESS, f32(x), f32(p)],

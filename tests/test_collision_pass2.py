@@ -273,9 +273,10 @@ def test_frames_read_nothing_back_and_allocate_nothing_after_the_first(monkeypat
     for f in (2, 3):
         assert not {"numpy", "synchronize", "synchronize_device", "array", "zeros", "empty", "full", "clone"} & set(per_frame[f])
     assert per_frame[3] == per_frame[2]  # the same launches each frame
-    # per moving frame: 3 mesh measurements + concavity + its faces' swept boxes, 1 capsule pose, 1 reset,
-    # pass 2's pose, broad phase, 4 substeps, 6 BVH poses of the moving mesh (the main BVH at the current
-    # pose in begin_frame, because pass 2 must find it there even without pass 1; then both BVHs for the
-    # first substep's start and end and one per later substep), 20 pass-2 launches; nothing for the still mesh
-    assert per_frame[2].count("launch") == 5 + 1 + 1 + 1 + 1 + 4 + 6 + 20
+    # per moving frame: 3 mesh measurements + concavity, 1 capsule pose, 1 reset, pass 2's pose, broad phase,
+    # 4 substeps, 6 BVH poses of the moving mesh (the main BVH at the current pose in begin_frame, because
+    # pass 2 must find it there even without pass 1; then both BVHs for the first substep's start and end
+    # and one per later substep), its faces' boxes swept over each substep, 20 pass-2 launches; nothing
+    # for the still mesh
+    assert per_frame[2].count("launch") == 4 + 1 + 1 + 1 + 1 + 4 + 6 + 4 + 20
     assert reports[-1]["pass1_resolved"] > 0

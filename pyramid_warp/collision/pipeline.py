@@ -93,7 +93,8 @@ class CollisionModel:
         self.bvh = [self._build(k) for k in range(len(self.meshes))]
         self.bvh_start: list[wp.Mesh | None] = [None] * len(self.meshes)
         # Per mesh collider moved by its points, from its first move: a BVH over its faces' boxes
-        # swept over the frame and those boxes (lower, upper), the broad phase of its continuous test.
+        # swept over a pass-1 substep and those boxes (lower, upper), the broad phase of its
+        # continuous test (built over the frame of its first move; refitted per substep).
         self.swept: list[tuple | None] = [None] * len(self.meshes)
         self.rigid = [c.rigid for c in self.meshes]
         local = [c.local_points if c.rigid else c.reference_points for c in self.meshes]
@@ -117,21 +118,24 @@ class CollisionModel:
             self.bvh_start[k] = self._build(k)
         return self.bvh_start[k]
 
-    def sweep(self, k: int, points_prev: wp.array, points_curr: wp.array) -> wp.Bvh:
-        """The swept-face BVH of mesh collider k over the frame from ``points_prev`` to
-        ``points_curr``: its boxes recomputed and the tree refitted (built on first use)."""
+    def swept_bvh(self, k: int, points_prev: wp.array, points_curr: wp.array) -> wp.Bvh:
+        """The swept-face BVH of mesh collider k, built on first use over the move from
+        ``points_prev`` to ``points_curr``."""
         if self.swept[k] is None:
             n = len(self.meshes[k].triangles)
             boxes = (wp.zeros(n, dtype=wp.vec3, device=self.device), wp.zeros(n, dtype=wp.vec3, device=self.device))
             wp.launch(kc.face_swept_bounds, dim=n, inputs=[points_prev, points_curr, self._indices[k]], outputs=boxes,
                       device=self.device)
             self.swept[k] = (wp.Bvh(*boxes), *boxes)
-            return self.swept[k][0]
+        return self.swept[k][0]
+
+    def sweep(self, k: int, points_start: wp.array, points_end: wp.array) -> None:
+        """Refit the swept-face BVH of mesh collider k to the step from ``points_start`` to
+        ``points_end``."""
         bvh, lower, upper = self.swept[k]
-        wp.launch(kc.face_swept_bounds, dim=len(lower), inputs=[points_prev, points_curr, self._indices[k]],
+        wp.launch(kc.face_swept_bounds, dim=len(lower), inputs=[points_start, points_end, self._indices[k]],
                   outputs=[lower, upper], device=self.device)
         bvh.refit()
-        return bvh
 
     def settings_arrays(self, colliders) -> tuple[wp.array, wp.array, wp.array]:
         s = [c.settings for c in colliders]
@@ -346,10 +350,8 @@ class CollisionPipeline:
             if key != self._mesh_frame_key[k]:
                 self._mesh_frame_key[k] = key
                 self._measure_mesh(k)
-                if moving:
-                    model.sweep(k, state.mesh_prev[k], state.mesh_curr[k])
             if moving:
-                swept_ids[k] = model.swept[k][0].id
+                swept_ids[k] = model.swept_bvh(k, state.mesh_prev[k], state.mesh_curr[k]).id
             # The main BVH holds the current pose before any pass: pass 2 may run without pass 1,
             # and its launch (inside a captured graph) must find nothing to pose.  Pass 1 alternates
             # it with the second BVH and ends with it at the current pose again.
@@ -556,6 +558,7 @@ class CollisionPipeline:
                 end_bvh, start_bvh = (self.model.bvh[m], self.model.bvh_start[m])[:: 1 - 2 * view]
                 self._pose_bvh(start_bvh, m, (k - 1) / substeps)
                 self._pose_bvh(end_bvh, m, s)
+                self.model.sweep(m, start_bvh.points, end_bvh.points)
             wp.launch(
                 kc.pass1_substep,
                 dim=n,
