@@ -9,10 +9,10 @@ import numpy as np
 import pytest
 import warp as wp
 from collision_scenes import box, convex_depth, grid_sheet, icosphere, rotation_z_matrix
+from pyramid_warp.kernels import collision as kc
 
 from pyramid_warp.collision import CollisionPipeline, MeshCollider
 from pyramid_warp.collision.pipeline import CollisionModel
-from pyramid_warp.kernels import collision as kc
 
 THICKNESS = 0.02
 
@@ -112,10 +112,10 @@ def warp_crossing(collider, points0, points1, s0, s1, x, p):
     built over the frame, then refitted to the step, as the pipeline does).  Returns (hit, face)
     per step and the step's start and end points."""
     model = CollisionModel([collider], "cpu")
-    f32 = lambda a: wp.array(np.asarray(a, np.float32), dtype=wp.vec3)  # noqa: E731
+    f32 = lambda a: wp.array(np.asarray(a, np.float32), dtype=wp.vec3)
     swept = model.swept_bvh(0, f32(points0), f32(points1))
     indices = wp.array(collider.triangles.reshape(-1), dtype=wp.int32)
-    pose = lambda s: (points0.astype(np.float32) * np.float32(1.0 - s) + points1.astype(np.float32) * np.float32(s))  # noqa: E731
+    pose = lambda s: (points0.astype(np.float32) * np.float32(1.0 - s) + points1.astype(np.float32) * np.float32(s))
     start, end = wp.Mesh(points=f32(pose(s0)), indices=indices), wp.Mesh(points=f32(pose(s1)), indices=indices)
     model.sweep(0, start.points, end.points)
     hit = wp.zeros(len(x), dtype=wp.int32)
@@ -235,7 +235,7 @@ def test_a_sphere_inflating_through_a_sheet_within_a_frame_leaves_no_vertex_insi
     skin = grid_sheet(25, 3.0)[0]
     vertices, faces = icosphere(1.0, 2)
     center = np.array([0.0, 0.0, -0.4])
-    radius = lambda f: 0.1 if f < 1 else 1.0  # noqa: E731
+    radius = lambda f: 0.1 if f < 1 else 1.0
     collider = MeshCollider(faces, lambda t: vertices * radius(t) + center, thickness=THICKNESS)
     results = _run(CollisionPipeline([collider], len(skin), substeps=substeps), skin, 4)
     met = np.linalg.norm(skin - center, axis=1) < 1.0
@@ -254,7 +254,7 @@ def test_a_paddle_rotating_by_its_points_never_lets_a_vertex_through(substeps):
     skin = grid_sheet(17, 2.4)[0]
     half = np.array([1.0, 0.12, 0.3])
     vertices, faces = box(-half, half)
-    pose = lambda f: vertices @ rotation_z_matrix(np.pi / 2 * f)[:3, :3] * (1.0 + 0.02 * (f % 2))  # noqa: E731
+    pose = lambda f: vertices @ rotation_z_matrix(np.pi / 2 * f)[:3, :3] * (1.0 + 0.02 * (f % 2))
     collider = MeshCollider(faces, lambda t: pose(int(t)), thickness=THICKNESS, friction_static=10.0,
                             friction_kinetic=10.0)
     results = _run(CollisionPipeline([collider], len(skin), substeps=substeps), skin, 4)
