@@ -84,8 +84,8 @@ def run(args) -> dict:
     source = build_input(args.input, folder, args.points, args.frames)
     build_s = time.perf_counter() - t0
     settings = {} if args.iterations is None else {"iterations": args.iterations}
-    if args.pyramid_only:  # the constraint set of the benchmarks before edge strain and volume were defaults
-        settings.update(edge_strain_weight=0.0, volume_weight=0.0, height_mode="absolute")
+    if args.pyramid_only:  # the constraint set of the benchmarks before edge strain, volume and bending were defaults
+        settings.update(edge_strain_weight=0.0, volume_weight=0.0, bending_weight=0.0, height_mode="absolute")
     # Warm-up: compile and load every kernel on this device, outside the timing.
     deform(DeformOptions(input=source, output=folder / "warmup.usdc", frames="1:2",
                                            device=args.device, settings=settings))
