@@ -399,6 +399,20 @@ def test_a_frame_whose_re_solve_also_gives_up_carries_the_previous_displacement(
     assert np.abs(got - carried).max() <= 1e-4 * diagonal(carried)
 
 
+def test_a_fine_bend_at_the_defaults_is_re_solved_not_carried(tmp_path):
+    """On a finely tessellated elbow (20k points) the default edge strain makes the sweep's residual
+    rise a few fold between checks as edges leave their band: Chebyshev rolls back, and the plain
+    re-solve, read with the default ratio, rolled back too, so the frame kept the previous frame's
+    displacement instead of being solved.  The re-solve reads plain sweeps' growth as what it is."""
+    scene = scenes.write_arm_scene(tmp_path / "fine_arm.usda", frames=10, rings=200, segments=100)
+    report = deform(DeformOptions(input=scene, output=tmp_path / "out.usdc", device="cpu"))
+    rows = [row["meshes"]["/Arm/Body"] for row in report["per_frame"]]
+    rolled = [r for r in rows if r["rollbacks"]]
+    assert rolled, "the scene no longer makes the safeguard roll back: it tests nothing"
+    assert all(r["fallback"].startswith("re-solved with plain Jacobi") for r in rolled), [r["fallback"] for r in rolled]
+    assert max(r["residual"] for r in rows) < 1e-4
+
+
 @ON_EVERY_DEVICE
 def test_rollbacks_from_a_bad_setting_fall_back_without_a_jump(tmp_path, device):
     scene = scenes.write_arm_scene(tmp_path / "arm.usda", rings=9, segments=8)
