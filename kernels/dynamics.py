@@ -13,7 +13,8 @@ The first two are one per-vertex quadratic with weight m/h^2 + c/h and target th
 (``step_targets``), which the pyramid iteration's "inertia" slot takes; the attraction k is its
 closeness slot.  One thread per vertex, no atomics: deterministic on every device.
 
-``take_points`` converts collision pass 1's float32 points; ``settle_state`` sets the state to a frame result decided outside the step (the rollback fallback);
+``take_points`` converts collision pass 1's float32 points; ``advance_state`` also sets the state to a
+frame result decided outside the step (the rollback fallback);
 ``measure_partials`` / ``measure_finish`` reduce the report's figures of a frame (energies, lag,
 input motion, the input's bounds) into one small record, in two strided levels of a fixed order.
 """
@@ -107,17 +108,21 @@ def step_targets(
 @wp.kernel
 def advance_state(
     result: wp.array(dtype=Any),
+    start: wp.array(dtype=Any),
     input_next: wp.array(dtype=Any),
     time_step: float,
     position: wp.array(dtype=Any),
     velocity: wp.array(dtype=Any),
     input_previous: wp.array(dtype=Any),
 ):
-    """x_{n+1}, v_{n+1} = (x_{n+1} - x_n)/h, and this step's input becomes the previous one."""
+    """The state at a result: x = result, v = (x - start) / time_step, and ``input_next`` becomes the
+    previous input.  A step passes its own position as ``start`` (each thread reads it before
+    writing it); a frame result decided outside the step (the rollback fallback) passes the frame's
+    start and the frame time (the frame's mean velocity)."""
     i = wp.tid()
     x = result[i]
     zero = x[0] - x[0]
-    velocity[i] = (x - position[i]) / type(zero)(time_step)
+    velocity[i] = (x - start[i]) / type(zero)(time_step)
     position[i] = x
     input_previous[i] = input_next[i]
 
@@ -138,27 +143,6 @@ def blend_follow(
         out[i] = animated[i]
     else:
         out[i] = x + f * (animated[i] - x)
-
-
-@wp.kernel
-def settle_state(
-    result: wp.array(dtype=Any),
-    frame_start: wp.array(dtype=Any),
-    frame_input: wp.array(dtype=Any),
-    frame_time: float,
-    position: wp.array(dtype=Any),
-    velocity: wp.array(dtype=Any),
-    input_previous: wp.array(dtype=Any),
-):
-    """The state at a frame result decided outside the step: x = result, v = (x - x_frame_start) /
-    frame time (the frame's mean velocity; one substep's v where there is one), the frame's input
-    as the previous input."""
-    i = wp.tid()
-    x = result[i]
-    zero = x[0] - x[0]
-    velocity[i] = (x - frame_start[i]) / type(zero)(frame_time)
-    position[i] = x
-    input_previous[i] = frame_input[i]
 
 
 @wp.kernel
@@ -260,11 +244,9 @@ def _instantiate() -> None:
         wp.overload(step_targets, {"position": points, "velocity": points, "input_previous": points,
                                    "input_next": points, "inertia_weight": values, "damping_weight": values,
                                    "combined_target": points, "start": points})
-        wp.overload(advance_state, {"result": points, "input_next": points, "position": points,
+        wp.overload(advance_state, {"result": points, "start": points, "input_next": points, "position": points,
                                     "velocity": points, "input_previous": points})
         wp.overload(blend_follow, {"dynamic": points, "animated": points, "follow": values, "out": points})
-        wp.overload(settle_state, {"result": points, "frame_start": points, "frame_input": points, "position": points,
-                                   "velocity": points, "input_previous": points})
         wp.overload(measure_partials, {"position": points, "velocity": points, "frame_input": points,
                                        "input_start": points, "target": points, "output": points,
                                        "inertia_target": points})

@@ -282,10 +282,10 @@ class DynamicsStepper:
 
     def settle(self, state: DynamicsState, result: wp.array) -> None:
         """Make ``result`` (solver order) the frame's outcome: the state's position (its velocity from
-        the frame's start, see ``kernels.dynamics.settle_state``) and the output; the report's figures
+        the frame's start, see ``kernels.dynamics.advance_state``) and the output; the report's figures
         are measured again, without a shape energy (no solve of this result measured one)."""
         n = self.solver.model.num_points
-        wp.launch(KD.settle_state, dim=n, device=self.device,
+        wp.launch(KD.advance_state, dim=n, device=self.device,
                   inputs=[result, self.frame_start.position, self.frame_input, float(self.model.time_step),
                           state.position, state.velocity, state.input_previous])
         wp.copy(self.output, result)
@@ -316,8 +316,8 @@ class DynamicsStepper:
             solver.launch(contacts)
             self._records.keep(j - 1)
             wp.launch(KD.advance_state, dim=n, device=self.device,
-                      inputs=[solver.result, self.substep_input, float(h), state.position, state.velocity,
-                              state.input_previous])
+                      inputs=[solver.result, state.position, self.substep_input, float(h), state.position,
+                              state.velocity, state.input_previous])
 
     def _launch_measures(self, state: DynamicsState) -> None:
         wp.launch(KD.measure_partials, dim=self._measure_partials.shape[0], device=self.device,
