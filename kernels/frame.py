@@ -7,8 +7,9 @@
   fallback that stays continuous in time).
 * ``output_points``: the solver's result for every mesh vertex, taken to the mesh's local space by an
   affine matrix in float64 and written as the float32 ``point3f[]`` that USD stores.
-* ``extent_partials`` / ``extent_finish``: the extent (min and max corners) of the float32 local
-  points, written after them in the same buffer so that points and extent cross in one copy.
+* ``extent_finish``: the extent (min and max corners) of the float32 local points from the partial
+  boxes of ``kernels.pyramid.bounds_partials``, written after them in the same buffer so that points
+  and extent cross in one copy.
 * ``record_partials`` / ``record_finish``: the frame's figures for the report in one small record:
   the largest displacement from the input, and the edge-strain RMS of the output and of the input
   over a fixed sample of ring slots (the collapse check).  Two strided levels in a fixed order, so
@@ -87,34 +88,18 @@ def output_points(
 
 
 @wp.kernel
-def extent_partials(local: wp.array(dtype=wp.vec3f), count: int, lower: wp.array(dtype=wp.vec3f),
-                    upper: wp.array(dtype=wp.vec3f)):
-    """Thread t: the box of points t, t + T, ... of ``local[:count]`` (T = len(lower))."""
-    t = wp.tid()
-    big = wp.float32(3.0e38)
-    lo = wp.vec3f(big, big, big)
-    hi = wp.vec3f(-big, -big, -big)
-    i = t
-    while i < count:
-        lo = wp.min(lo, local[i])
-        hi = wp.max(hi, local[i])
-        i += lower.shape[0]
-    lower[t] = lo
-    upper[t] = hi
-
-
-@wp.kernel
-def extent_finish(lower: wp.array(dtype=wp.vec3f), upper: wp.array(dtype=wp.vec3f), local: wp.array(dtype=wp.vec3f),
+def extent_finish(lower: wp.array(dtype=wp.vec3d), upper: wp.array(dtype=wp.vec3d), local: wp.array(dtype=wp.vec3f),
                   count: int):
-    """Single thread: merge the partial boxes into ``local[count]`` (min) and ``local[count + 1]``
-    (max), USD's extent of the points (min and max are exact, so it equals ComputeExtent's)."""
+    """Single thread: merge the partial boxes of ``local[:count]`` (``kernels.pyramid.bounds_partials``)
+    into ``local[count]`` (min) and ``local[count + 1]`` (max), USD's extent of the points (min and
+    max of float32 values are exact through float64, so it equals ComputeExtent's)."""
     lo = lower[0]
     hi = upper[0]
     for t in range(1, lower.shape[0]):
         lo = wp.min(lo, lower[t])
         hi = wp.max(hi, upper[t])
-    local[count] = lo
-    local[count + 1] = hi
+    local[count] = wp.vec3f(wp.float32(lo[0]), wp.float32(lo[1]), wp.float32(lo[2]))
+    local[count + 1] = wp.vec3f(wp.float32(hi[0]), wp.float32(hi[1]), wp.float32(hi[2]))
 
 
 @wp.func

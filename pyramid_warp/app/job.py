@@ -13,6 +13,7 @@ from pxr import Usd
 
 from ..errors import InputError
 from ..kernels import frame as KF
+from ..kernels import pyramid as KP
 from ..quality import bind_quality, frame_quality, summarize_frames
 from ..settings import SOLVE_WEIGHTS, UP_VECTORS, SolverConfig
 from ..solver.dynamics import energy_grew
@@ -101,8 +102,9 @@ class SkinJob:
             self._previous_result = wp.zeros(model.num_points, dtype=vec3)
             self._previous_raw = wp.zeros(model.num_points, dtype=vec3)
             self._local_points = wp.zeros(self.skin.num_points + 2, dtype=wp.vec3f)  # the points, then their extent
+            self._local_points_only = self._local_points[: self.skin.num_points]
             extent_threads = min(256, max(self.skin.num_points, 1))
-            self._extent_partials = (wp.zeros(extent_threads, dtype=wp.vec3f), wp.zeros(extent_threads, dtype=wp.vec3f))
+            self._extent_partials = (wp.zeros(extent_threads, dtype=wp.vec3d), wp.zeros(extent_threads, dtype=wp.vec3d))
             self._strain_sample = (wp.array(owner.astype(np.int32), dtype=wp.int32),
                                    wp.array(neighbor.astype(np.int32), dtype=wp.int32),
                                    wp.array(model.edge_rest_length[slots], dtype=wp.float64))
@@ -238,7 +240,7 @@ class SkinJob:
         wp.launch(KF.output_points, dim=n, device=device,
                   inputs=[result, deformer.representative_device, wp.mat44d(to_local.T), self._local_points])
         lower, upper = self._extent_partials
-        wp.launch(KF.extent_partials, dim=lower.shape[0], device=device, inputs=[self._local_points, n, lower, upper])
+        wp.launch(KP.bounds_partials, dim=lower.shape[0], device=device, inputs=[self._local_points_only, lower, upper])
         wp.launch(KF.extent_finish, dim=1, device=device, inputs=[lower, upper, self._local_points, n])
         wp.copy(host_points.packed, self._local_points)
         owner, neighbor, rest = self._strain_sample
