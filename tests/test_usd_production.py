@@ -411,6 +411,11 @@ def test_a_fine_bend_at_the_defaults_is_re_solved_not_carried(tmp_path):
     assert rolled, "the scene no longer makes the safeguard roll back: it tests nothing"
     assert all(r["fallback"].startswith("re-solved with plain Jacobi") for r in rolled), [r["fallback"] for r in rolled]
     assert max(r["residual"] for r in rows) < 1e-4
+    # The row is the kept re-solve's (its iterations, no rollback of its own), and a frame re-solved
+    # cleanly has settled: no "did not settle; try --iterations 40" for it (the hint a user saw).
+    assert all(r["iterations"] == 60 and r["kept_rollbacks"] == 0 for r in rolled), rolled
+    assert report["summary"]["unsettled"] == []
+    assert not any("did not settle" in w for row in report["per_frame"] for w in row.get("warnings", []))
 
 
 @ON_EVERY_DEVICE

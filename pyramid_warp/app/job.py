@@ -190,7 +190,6 @@ class SkinJob:
             stats = self.deformer.stats
         except ValueError as exc:
             raise InputError(f"prim {self.skin.path}, frame {t:g}: {exc}") from None
-        residuals = [r for r in (s.final_residual for s in self.deformer.substep_stats) if np.isfinite(r)]
         result = self._result
         fallback = None
         self._decided_by = self.deformer
@@ -199,15 +198,21 @@ class SkinJob:
             self._enqueue_output(result)
             wp.synchronize_device(self.deformer.device)  # the fallback's output and record copies
         self._keep_history(result)
+        # The row describes the result that was kept: a kept re-solve's iterations, residual and
+        # rollbacks (a frame re-solved cleanly has settled), beside the first solve's rollbacks.
+        decided = self._decided_by
+        kept = stats if decided is self.deformer else decided.stats
+        residuals = [r for r in (s.final_residual for s in decided.substep_stats) if np.isfinite(r)]
         record = self._record_host.numpy()  # copied by now: reading the stats waited for the device
         row = {
-            "iterations": int(stats.iterations),
+            "iterations": int(kept.iterations),
             # The largest over the substeps; None (null in JSON) where nothing was measured: no
             # iteration ran or checks are off.
             "residual": float(max(residuals)) if residuals else None,
-            "solve_ms": float(stats.solve_ms),
-            "converged": bool(stats.converged),
+            "solve_ms": float(stats.solve_ms + (kept.solve_ms if kept is not stats else 0.0)),
+            "converged": bool(kept.converged),
             "rollbacks": int(stats.rollbacks),
+            "kept_rollbacks": int(kept.rollbacks),
             "frozen_vertices": int(np.asarray(stats.frozen_vertices).size),
             "max_displacement": float(record[KF.RECORD_DISPLACEMENT]),
             "strain_rms": float(record[KF.RECORD_STRAIN]),
@@ -320,7 +325,7 @@ class SkinJob:
     def _converged(row: dict) -> bool:
         # No residual (no iteration ran, or checks are off) is no evidence of not settling.
         residual_ok = row["residual"] is None or row["residual"] <= SETTLE_RESIDUAL
-        return row["rollbacks"] == 0 and residual_ok
+        return row["kept_rollbacks"] == 0 and residual_ok
 
     def _stretched_by_jiggle(self, row: dict) -> bool:
         """A dynamic frame that converged with its skin strained: the jiggle itself stretches it (the
@@ -410,7 +415,7 @@ class SkinJob:
                             "jiggleFrequency or follow painted up")
         if not self._settled(row):
             why = (f"edge strain {row['strain_rms']:.2g} against the input's {row['input_strain_rms']:.2g}"
-                   if self._collapsed(row) else f"final residual {row['residual'] or 0.0:.2g}, {row['rollbacks']} rollback(s)")
+                   if self._collapsed(row) else f"final residual {row['residual'] or 0.0:.2g}, {row['kept_rollbacks']} rollback(s)")
             warnings.append(f"{self.skin.path}: did not settle ({why}); try {self.setting_to_try()}")
         if self.config.tolerance > 0.0 and not row["converged"]:
             warnings.append(f"{self.skin.path}: not converged after {row['iterations']} iterations")
