@@ -127,6 +127,45 @@ def continuous_collision_case(device):
 CASES["collision/continuous-crossing"] = continuous_collision_case
 
 
+def capture_case(kind: str):
+    """Frictionless capture through the solve (test_collision_capture): a collider crossing the
+    sheet in frame 1, then holding still; pass 2 replayed from the solver's graph on CUDA."""
+
+    def run(device):
+        from test_collision_capture import HOLD, center_path, make_collider, skin_mesh, solve_frames
+
+        from pyramid_warp.collision import CollisionPipeline
+
+        skin, counts, indices = skin_mesh("sheet")
+        _, center = center_path("sheet", 1)
+        collider, _ = make_collider(kind, center, friction=0.0)
+        pipeline = CollisionPipeline([collider], len(skin), device=device, substeps=4)
+        outputs = solve_frames(pipeline, pw.Deformer(skin, counts, indices, device=device), skin, 2 + HOLD)
+        return {"outputs": np.stack(outputs)}
+
+    return run
+
+
+for _kind in ("sphere", "mesh_points"):
+    CASES[f"collision/capture-{_kind}"] = capture_case(_kind)
+
+
+def bending_defaults_case(device):
+    """The default constraint set with bending, float64, on an icosphere whose upper half turned
+    (test_bending); solved twice so that CUDA replays its captured graph."""
+    from test_bending import rotation
+
+    points, counts, indices = meshes.icosphere(3)
+    upper = np.clip(points[:, 2] * 2.0, 0.0, 1.0)[:, None]  # the upper half turned, blended
+    pose = (1.0 - upper) * points + upper * (points @ rotation([1, 0, 0], 0.6).T)
+    d = pw.Deformer(points, counts, indices, config=pw.SolverConfig(precision="float64", rho=0.9), device=device)
+    assert d.solver.uses_bending
+    return {"points": points, "first": d.solve(pose), "second": d.solve(pose)}
+
+
+CASES["bending/defaults-turned-icosphere"] = bending_defaults_case
+
+
 def cpu_jit_available() -> bool:
     from warp._src import context
 

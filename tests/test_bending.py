@@ -148,12 +148,12 @@ def test_rest_and_rigid_motion_are_kept_with_bending(precision, tolerance):
 
 @pytest.mark.cuda
 def test_the_defaults_agree_between_the_cpu_and_a_replayed_cuda_graph():
-    points, counts, indices = meshes.icosphere(3)
-    upper = np.clip(points[:, 2] * 2.0, 0.0, 1.0)[:, None]  # the upper half turned, blended
-    pose = (1.0 - upper) * points + upper * (points @ rotation([1, 0, 0], 0.6).T)
-    config = pw.SolverConfig(precision="float64", rho=0.9)
-    expected = pw.Deformer(points, counts, indices, config=config).solve(pose)
-    gpu = pw.Deformer(points, counts, indices, config=config, device="cuda:0")
-    assert gpu.solver.uses_bending
-    for _ in range(2):  # captured, then replayed
-        np.testing.assert_allclose(gpu.solve(pose), expected, atol=1e-9 * meshes.diagonal(points))
+    # The CPU run comes from cross_device (recorded on a CPU machine where Warp has no CPU compiler).
+    from cross_device import CASES, cpu_result
+
+    name = "bending/defaults-turned-icosphere"
+    cpu, gpu = cpu_result(name), CASES[name]("cuda:0")
+    tolerance = 1e-9 * meshes.diagonal(cpu["points"])
+    np.testing.assert_allclose(cpu["second"], cpu["first"], atol=tolerance)
+    for key in ("first", "second"):  # captured, then replayed
+        np.testing.assert_allclose(gpu[key], cpu["first"], atol=tolerance)

@@ -178,15 +178,17 @@ def test_a_tube_sliding_along_a_capsule_inside_it_is_not_dragged(through_solver)
 def test_capture_on_cuda_matches_the_cpu_through_the_solve(kind):
     # Pass 1's capture decision, the hold and the horizon in a pass 2 replayed from the solver's
     # CUDA graph: the CUDA run keeps every met vertex ahead and agrees with the CPU run.
-    skin, counts, indices = skin_mesh("sheet")
+    # The CPU run comes from cross_device (recorded on a CPU machine where Warp has no CPU compiler).
+    from cross_device import CASES, cpu_result
+
+    skin, _, _ = skin_mesh("sheet")
     d, center = center_path("sheet", 1)
-    collider, depth = make_collider(kind, center, friction=0.0)
+    _, depth = make_collider(kind, center, friction=0.0)
     met, _ = met_vertices(skin, d, center, depth)
-    runs = {}
-    for device in ("cpu", "cuda:0"):
-        pipeline = CollisionPipeline([collider], len(skin), device=device, substeps=4)
-        runs[device] = solve_frames(pipeline, pw.Deformer(skin, counts, indices, device=device), skin, 2 + HOLD)
-    for f, (a, b) in enumerate(zip(runs["cpu"], runs["cuda:0"])):
+    name = f"collision/capture-{kind}"
+    cpu, cuda = cpu_result(name)["outputs"], CASES[name]("cuda:0")["outputs"]
+    assert len(cpu) == len(cuda) == 2 + HOLD
+    for f, (a, b) in enumerate(zip(cpu, cuda)):
         assert np.abs(a - b).max() <= 0.5 * THICKNESS, f"frame {f}"
         if f > 0:
             assert ((b - center(f))[met] @ d).min() > 0.0, f"frame {f}"
