@@ -11,6 +11,7 @@ import warp as wp
 
 from ..core.validation import check_finite_points, check_map
 from ..kernels import collision as kc
+from ..kernels import collision_types
 from .colliders import (
     CONCAVITY_UNKNOWN,
     CapsuleCollider,
@@ -199,8 +200,8 @@ class CollisionState:
         self.cache_collider = wp.full(n, -1, dtype=wp.int32, device=d)
         self.cache_face = wp.full(n, -1, dtype=wp.int32, device=d)
         # Per vertex and collider (row i * colliders + c): what the vertex last knew of the collider
-        # (kernels.collision.History), kept across frames; reset on a first frame.
-        self.history = wp.zeros(n * (nm + nc), dtype=kc.History, device=d)
+        # (kernels.collision_types.History), kept across frames; reset on a first frame.
+        self.history = wp.zeros(n * (nm + nc), dtype=collision_types.History, device=d)
         # Pass 2's collider pose (frame parameter, pose slot): the frame's end but in a dynamics substep.
         self.pass2_pose = wp.array([1.0, float(substeps)], dtype=float, device=d)
         # Per vertex and collider, same rows: 1 while the collider captures the vertex (lies across
@@ -270,7 +271,7 @@ class CollisionPipeline:
         views = []
         rigid = wp.array([int(r) for r in model.rigid], dtype=wp.int32, device=self.device)
         for ids, prev_ids in ((state.mesh_ids, state.mesh_other_ids), (state.mesh_other_ids, state.mesh_ids)):
-            meshes = kc.MeshColliders()
+            meshes = collision_types.MeshColliders()
             meshes.count = len(model.meshes)
             meshes.ids, meshes.prev_ids = ids, prev_ids
             meshes.swept_ids = state.mesh_swept_ids
@@ -284,9 +285,9 @@ class CollisionPipeline:
             meshes.slots = self.substeps
             views.append(meshes)
 
-        capsules = kc.CapsuleColliders()
+        capsules = collision_types.CapsuleColliders()
         capsules.count = len(model.capsules)
-        frames = kc.ColliderFrames()
+        frames = collision_types.ColliderFrames()
         frames.mesh_rigid = rigid
         frames.mesh_frame0, frames.mesh_frame1, frames.mesh_scale = state.rigid_pose
         frames.capsule_frame0, frames.capsule_frame1, frames.capsule_shape = state.capsule_pose
