@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import warp as wp
 from collision_scenes import box, convex_depth, grid_sheet, icosphere, rotation_z_matrix
-from pyramid_warp.kernels import collision as kc
+from pyramid_warp.kernels import ccd
 
 from pyramid_warp.collision import CollisionPipeline, MeshCollider
 from pyramid_warp.collision.pipeline import CollisionModel
@@ -30,7 +30,7 @@ def _crossing(
     face: wp.array(dtype=wp.int32),
 ):
     i = wp.tid()
-    c = kc.moving_mesh_crossing(mesh, mesh_prev, swept, closed, thickness, x[i], p[i], 0)
+    c = ccd.moving_mesh_crossing(mesh, mesh_prev, swept, closed, thickness, x[i], p[i], 0)
     hit[i] = c.hit
     face[i] = c.face
 
