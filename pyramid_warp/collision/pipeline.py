@@ -205,7 +205,7 @@ class CollisionState:
         # Pass 2's collider pose (frame parameter, pose slot): the frame's end but in a dynamics substep.
         self.pass2_pose = wp.array([1.0, float(substeps)], dtype=float, device=d)
         # Per vertex and collider, same rows: 1 while the collider captures the vertex (lies across
-        # the path to its target; kernels.collision.contact_tangential), 0 not, -1 undecided.
+        # the path to its target; kernels.friction.contact_tangential), 0 not, -1 undecided.
         # Decided by each pass 1 (undecided at its start), read by the passes 2 after it.
         self.captured = wp.full(n * (nm + nc), -1, dtype=wp.int32, device=d)
         # Same rows: the direction a captured vertex is held along, in the collider's frame (zero:
