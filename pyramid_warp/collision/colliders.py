@@ -313,7 +313,7 @@ def orient_closed_mesh(triangles: np.ndarray, points: np.ndarray) -> tuple[bool,
 def convexity_edges(triangles: np.ndarray, num_points: int) -> np.ndarray | None:
     """For a closed mesh of one piece: (E, 4) int32 rows (a, b, c, d), one per edge: triangle a, b, c
     and the corner d of the neighbour across its edge a-b.  The mesh is convex exactly when no d
-    rises above the plane of its a, b, c (``kernels.collision.mesh_concavity`` tests that per pose).
+    rises above the plane of its a, b, c (``kernels.collision_frame.mesh_concavity`` tests that per pose).
     None for any other mesh (open, or several pieces), which is never treated as convex."""
     reverse = _reverse_edges(triangles, num_points)
     if reverse is None or np.any(_components(len(triangles), reverse) != 0):

@@ -11,7 +11,8 @@ import warp as wp
 
 from ..core.validation import check_finite_points, check_map
 from ..kernels import collision as kc
-from ..kernels import collision_types
+from ..kernels import collision_frame
+from ..kernels.collision_types import CapsuleColliders, ColliderFrames, History, MeshColliders
 from .colliders import (
     CONCAVITY_UNKNOWN,
     CapsuleCollider,
@@ -125,8 +126,8 @@ class CollisionModel:
         if self.swept[k] is None:
             n = len(self.meshes[k].triangles)
             boxes = (wp.zeros(n, dtype=wp.vec3, device=self.device), wp.zeros(n, dtype=wp.vec3, device=self.device))
-            wp.launch(kc.face_swept_bounds, dim=n, inputs=[points_prev, points_curr, self._indices[k]], outputs=boxes,
-                      device=self.device)
+            wp.launch(collision_frame.face_swept_bounds, dim=n, inputs=[points_prev, points_curr, self._indices[k]],
+                      outputs=boxes, device=self.device)
             self.swept[k] = (wp.Bvh(*boxes), *boxes)
         return self.swept[k][0]
 
@@ -134,8 +135,8 @@ class CollisionModel:
         """Refit the swept-face BVH of mesh collider k to the step from ``points_start`` to
         ``points_end``."""
         bvh, lower, upper = self.swept[k]
-        wp.launch(kc.face_swept_bounds, dim=len(lower), inputs=[points_start, points_end, self._indices[k]],
-                  outputs=[lower, upper], device=self.device)
+        wp.launch(collision_frame.face_swept_bounds, dim=len(lower),
+                  inputs=[points_start, points_end, self._indices[k]], outputs=[lower, upper], device=self.device)
         bvh.refit()
 
     def settings_arrays(self, colliders) -> tuple[wp.array, wp.array, wp.array]:
@@ -169,7 +170,7 @@ class CollisionState:
         self.mesh_bounds = [wp.zeros(nm, dtype=wp.vec3, device=d) for _ in range(4)]  # swept lo/hi, lo/hi
         self.mesh_step_bounds = [wp.zeros(nm, dtype=wp.vec3, device=d) for _ in range(2)]  # point displacements
         self.mesh_translation = wp.zeros(nm, dtype=wp.vec4, device=d)
-        # Largest concavity per mesh and pose s = j / substeps (see kernels.collision.mesh_concavity).
+        # Largest concavity per mesh and pose s = j / substeps (see kernels.collision_frame.mesh_concavity).
         self.mesh_concavity = wp.full(max(nm, 1) * (substeps + 1), CONCAVITY_UNKNOWN, dtype=float, device=d)
         # frame (center, rotation) at the previous and the current time; half length and radius at both
         self.capsule_pose = [wp.zeros(nc, dtype=t, device=d) for t in (wp.transform, wp.transform, wp.vec4)]
@@ -201,7 +202,7 @@ class CollisionState:
         self.cache_face = wp.full(n, -1, dtype=wp.int32, device=d)
         # Per vertex and collider (row i * colliders + c): what the vertex last knew of the collider
         # (kernels.collision_types.History), kept across frames; reset on a first frame.
-        self.history = wp.zeros(n * (nm + nc), dtype=collision_types.History, device=d)
+        self.history = wp.zeros(n * (nm + nc), dtype=History, device=d)
         # Pass 2's collider pose (frame parameter, pose slot): the frame's end but in a dynamics substep.
         self.pass2_pose = wp.array([1.0, float(substeps)], dtype=float, device=d)
         # Per vertex and collider, same rows: 1 while the collider captures the vertex (lies across
@@ -271,7 +272,7 @@ class CollisionPipeline:
         views = []
         rigid = wp.array([int(r) for r in model.rigid], dtype=wp.int32, device=self.device)
         for ids, prev_ids in ((state.mesh_ids, state.mesh_other_ids), (state.mesh_other_ids, state.mesh_ids)):
-            meshes = collision_types.MeshColliders()
+            meshes = MeshColliders()
             meshes.count = len(model.meshes)
             meshes.ids, meshes.prev_ids = ids, prev_ids
             meshes.swept_ids = state.mesh_swept_ids
@@ -285,9 +286,9 @@ class CollisionPipeline:
             meshes.slots = self.substeps
             views.append(meshes)
 
-        capsules = collision_types.CapsuleColliders()
+        capsules = CapsuleColliders()
         capsules.count = len(model.capsules)
-        frames = collision_types.ColliderFrames()
+        frames = ColliderFrames()
         frames.mesh_rigid = rigid
         frames.mesh_frame0, frames.mesh_frame1, frames.mesh_scale = state.rigid_pose
         frames.capsule_frame0, frames.capsule_frame1, frames.capsule_shape = state.capsule_pose
@@ -311,8 +312,8 @@ class CollisionPipeline:
         if self._bvh_pose.get(id(mesh)) == tag:
             return
         state = self.state
-        wp.launch(kc.interpolate_points, dim=len(mesh.points), inputs=[state.mesh_prev[k], state.mesh_curr[k], s],
-                  outputs=[mesh.points], device=self.device)
+        wp.launch(collision_frame.interpolate_points, dim=len(mesh.points),
+                  inputs=[state.mesh_prev[k], state.mesh_curr[k], s], outputs=[mesh.points], device=self.device)
         mesh.refit()
         self._bvh_pose[id(mesh)] = tag
 
@@ -376,10 +377,11 @@ class CollisionPipeline:
                 for k, (a, b, r) in enumerate(poses):
                     rows[j, k, :3], rows[j, k, 3:6], rows[j, k, 6] = a, b, r
             state.capsule_upload.send()
-            wp.launch(kc.capsule_frame, dim=nc, inputs=[state.capsule_upload.target, self._capsules.thickness],
+            wp.launch(collision_frame.capsule_frame, dim=nc,
+                      inputs=[state.capsule_upload.target, self._capsules.thickness],
                       outputs=[*state.capsule_pose, *state.capsule_bounds], device=dev)
 
-        wp.launch(kc.begin_frame_reset, dim=self.num_skin_points, inputs=[],
+        wp.launch(collision_frame.begin_frame_reset, dim=self.num_skin_points, inputs=[],
                   outputs=[state.flags, state.penetration, state.queries, state.candidate_count], device=dev)
         wp.launch(kc.set_pass2_pose, dim=1, inputs=[1.0, self.substeps], outputs=[state.pass2_pose], device=dev)
         self._time = time
@@ -398,7 +400,7 @@ class CollisionPipeline:
         self._rigid_poses = {k: (time, tuple(rows[1, k])) for k, c in enumerate(model.meshes) if c.rigid}
         state.rigid_upload.send()
         views = self._mesh_views[0]
-        wp.launch(kc.rigid_mesh_frame, dim=len(model.meshes),
+        wp.launch(collision_frame.rigid_mesh_frame, dim=len(model.meshes),
                   inputs=[state.rigid_upload.target, self._frames.mesh_rigid, model.local_lower, model.local_upper,
                           model.local_radius, views.thickness],
                   outputs=[*state.rigid_pose, state.mesh_motion, state.mesh_depth_reach, *state.mesh_bounds],
@@ -420,10 +422,10 @@ class CollisionPipeline:
             if not collider.rigid or edges is None:
                 continue
             local = model.bvh[k].points
-            wp.launch(kc.mesh_frame_reset, dim=1, inputs=[k, self.substeps, -CONCAVITY_UNKNOWN],
+            wp.launch(collision_frame.mesh_frame_reset, dim=1, inputs=[k, self.substeps, -CONCAVITY_UNKNOWN],
                       outputs=[state.mesh_motion, *state.mesh_bounds, *state.mesh_step_bounds, state.mesh_concavity],
                       device=self.device)
-            wp.launch(kc.mesh_concavity, dim=len(edges), inputs=[local, local, edges, self.substeps, k],
+            wp.launch(collision_frame.mesh_concavity, dim=len(edges), inputs=[local, local, edges, self.substeps, k],
                       outputs=[state.mesh_concavity], device=self.device)
 
     def _measure_mesh(self, k: int) -> None:
@@ -436,17 +438,17 @@ class CollisionPipeline:
         lower, upper = state.mesh_bounds[2], state.mesh_bounds[3]
         swept_lower, swept_upper = state.mesh_bounds[0], state.mesh_bounds[1]
         steps = state.mesh_step_bounds
-        wp.launch(kc.mesh_frame_reset, dim=1, inputs=[k, self.substeps, init],
+        wp.launch(collision_frame.mesh_frame_reset, dim=1, inputs=[k, self.substeps, init],
                   outputs=[state.mesh_motion, swept_lower, swept_upper, lower, upper, *steps, state.mesh_concavity],
                   device=dev)
         prev, curr = state.mesh_prev[k], state.mesh_curr[k]
-        wp.launch(kc.mesh_frame_motion, dim=len(curr), inputs=[prev, curr, k],
+        wp.launch(collision_frame.mesh_frame_motion, dim=len(curr), inputs=[prev, curr, k],
                   outputs=[state.mesh_motion, swept_lower, swept_upper, lower, upper, *steps], device=dev)
-        wp.launch(kc.mesh_frame_bounds, dim=1, inputs=[k, self._mesh_views[0].thickness],
+        wp.launch(collision_frame.mesh_frame_bounds, dim=1, inputs=[k, self._mesh_views[0].thickness],
                   outputs=[state.mesh_motion, state.mesh_depth_reach, swept_lower, swept_upper, lower, upper, *steps,
                            state.mesh_translation], device=dev)
         if edges is not None:
-            wp.launch(kc.mesh_concavity, dim=len(edges), inputs=[prev, curr, edges, self.substeps, k],
+            wp.launch(collision_frame.mesh_concavity, dim=len(edges), inputs=[prev, curr, edges, self.substeps, k],
                       outputs=[state.mesh_concavity], device=dev)
 
     def _skin_points(self, points, upload: _Upload, what: str) -> wp.array:
@@ -545,7 +547,8 @@ class CollisionPipeline:
             device=dev,
         )
         if not has_previous:
-            wp.launch(kc.history_reset, dim=len(state.history), inputs=[], outputs=[state.history], device=dev)
+            wp.launch(collision_frame.history_reset, dim=len(state.history), inputs=[], outputs=[state.history],
+                      device=dev)
             state.capture_direction.zero_()
         substeps = self.substeps
         displacement_scale = 1.0 / substeps if has_previous else 0.0

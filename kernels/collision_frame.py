@@ -1,0 +1,305 @@
+"""Per-frame set-up of the colliders on the device, before either collision pass runs.
+
+Once per frame (or per pass-1 step, for a BVH posed between the frame's two poses), from the
+colliders' two poses: a deforming mesh's points at a frame parameter and its faces' swept boxes
+(the CCD broad phase), each mesh's motion, translation, bounds and concavity per pose slot, the
+capsules' and rigid meshes' frames and bounds; and the resets of the per-vertex records.  These
+kernels fill the tables of ``collision_types`` that the passes (``collision``) read.
+"""
+
+import warp as wp
+
+from .collision_types import History, Pose, rotation_between, to_world
+
+
+@wp.kernel
+def interpolate_points(
+    points_prev: wp.array(dtype=wp.vec3), points_curr: wp.array(dtype=wp.vec3), s: float, out: wp.array(dtype=wp.vec3)
+):
+    """Collider points at frame parameter s (s = 1 gives points_curr exactly)."""
+    i = wp.tid()
+    out[i] = points_prev[i] * (1.0 - s) + points_curr[i] * s
+
+
+@wp.kernel
+def face_swept_bounds(
+    points_prev: wp.array(dtype=wp.vec3),
+    points_curr: wp.array(dtype=wp.vec3),
+    indices: wp.array(dtype=wp.int32),
+    lower: wp.array(dtype=wp.vec3),
+    upper: wp.array(dtype=wp.vec3),
+):
+    """Per face of a mesh collider moved by its points: its box over a step (both poses' corners;
+    the points move linearly in between)."""
+    f = wp.tid()
+    a0 = points_prev[indices[3 * f]]
+    b0 = points_prev[indices[3 * f + 1]]
+    c0 = points_prev[indices[3 * f + 2]]
+    a1 = points_curr[indices[3 * f]]
+    b1 = points_curr[indices[3 * f + 1]]
+    c1 = points_curr[indices[3 * f + 2]]
+    lower[f] = wp.min(wp.min(wp.min(a0, b0), c0), wp.min(wp.min(a1, b1), c1))
+    upper[f] = wp.max(wp.max(wp.max(a0, b0), c0), wp.max(wp.max(a1, b1), c1))
+
+
+@wp.kernel
+def mesh_frame_reset(
+    row: int,
+    slots: int,
+    concavity_init: float,
+    motion: wp.array(dtype=float),
+    swept_lower: wp.array(dtype=wp.vec3),
+    swept_upper: wp.array(dtype=wp.vec3),
+    lower: wp.array(dtype=wp.vec3),
+    upper: wp.array(dtype=wp.vec3),
+    step_lower: wp.array(dtype=wp.vec3),
+    step_upper: wp.array(dtype=wp.vec3),
+    concavity: wp.array(dtype=float),
+):
+    """Empty reductions of mesh collider ``row`` before ``mesh_frame_motion`` and ``mesh_concavity``."""
+    big = 1.0e30
+    motion[row] = 0.0
+    step_lower[row] = wp.vec3(big)
+    step_upper[row] = wp.vec3(-big)
+    swept_lower[row] = wp.vec3(big)
+    swept_upper[row] = wp.vec3(-big)
+    lower[row] = wp.vec3(big)
+    upper[row] = wp.vec3(-big)
+    for j in range(slots + 1):
+        concavity[row * (slots + 1) + j] = concavity_init
+
+
+@wp.kernel
+def mesh_frame_motion(
+    points_prev: wp.array(dtype=wp.vec3),
+    points_curr: wp.array(dtype=wp.vec3),
+    row: int,
+    motion: wp.array(dtype=float),
+    swept_lower: wp.array(dtype=wp.vec3),
+    swept_upper: wp.array(dtype=wp.vec3),
+    lower: wp.array(dtype=wp.vec3),
+    upper: wp.array(dtype=wp.vec3),
+    step_lower: wp.array(dtype=wp.vec3),
+    step_upper: wp.array(dtype=wp.vec3),
+):
+    """Per collider point: the reductions of mesh collider ``row`` (largest squared displacement over
+    the frame and the displacements' bounds, bounds over both poses and at the current pose;
+    unpadded)."""
+    i = wp.tid()
+    p0 = points_prev[i]
+    p1 = points_curr[i]
+    step = p1 - p0
+    wp.atomic_max(motion, row, wp.length_sq(step))
+    wp.atomic_min(step_lower, row, step)
+    wp.atomic_max(step_upper, row, step)
+    wp.atomic_min(swept_lower, row, wp.min(p0, p1))
+    wp.atomic_max(swept_upper, row, wp.max(p0, p1))
+    wp.atomic_min(lower, row, p1)
+    wp.atomic_max(upper, row, p1)
+
+
+@wp.kernel
+def mesh_frame_bounds(
+    row: int,
+    thickness: wp.array(dtype=float),
+    motion: wp.array(dtype=float),
+    depth_reach: wp.array(dtype=float),
+    swept_lower: wp.array(dtype=wp.vec3),
+    swept_upper: wp.array(dtype=wp.vec3),
+    lower: wp.array(dtype=wp.vec3),
+    upper: wp.array(dtype=wp.vec3),
+    step_lower: wp.array(dtype=wp.vec3),
+    step_upper: wp.array(dtype=wp.vec3),
+    translation: wp.array(dtype=wp.vec4),
+):
+    """Finish the reductions of ``mesh_frame_motion``: motion as a length, bounds padded by the
+    thickness, the deep-inside reach (current diagonal plus twice the thickness), and whether the
+    points all moved by one translation."""
+    pad = wp.vec3(thickness[row])
+    spread = step_upper[row] - step_lower[row]
+    shift = 0.5 * (step_lower[row] + step_upper[row])
+    translation[row] = wp.vec4(0.0)
+    if wp.max(spread[0], wp.max(spread[1], spread[2])) <= 1.0e-3 * thickness[row]:
+        translation[row] = wp.vec4(shift[0], shift[1], shift[2], 1.0)
+    motion[row] = wp.sqrt(motion[row])
+    depth_reach[row] = wp.length(upper[row] - lower[row]) + 2.0 * thickness[row]
+    swept_lower[row] = swept_lower[row] - pad
+    swept_upper[row] = swept_upper[row] + pad
+    lower[row] = lower[row] - pad
+    upper[row] = upper[row] + pad
+
+
+@wp.kernel
+def mesh_concavity(
+    points_prev: wp.array(dtype=wp.vec3),
+    points_curr: wp.array(dtype=wp.vec3),
+    edge_quads: wp.array(dtype=wp.vec4i),
+    slots: int,
+    row: int,
+    concavity: wp.array(dtype=float),
+):
+    """Per edge of a closed mesh (face a, b, c and the far corner d of its neighbour): how far d
+    rises above the plane of a, b, c, at every pose s = j / slots (points interpolated exactly as
+    ``interpolate_points`` does); the maximum per pose goes to concavity[row * (slots + 1) + j].
+    A closed, connected mesh with no edge rising is convex."""
+    e = wp.tid()
+    quad = edge_quads[e]
+    for j in range(slots + 1):
+        s = float(j) / float(slots)
+        a = points_prev[quad[0]] * (1.0 - s) + points_curr[quad[0]] * s
+        b = points_prev[quad[1]] * (1.0 - s) + points_curr[quad[1]] * s
+        c = points_prev[quad[2]] * (1.0 - s) + points_curr[quad[2]] * s
+        d = points_prev[quad[3]] * (1.0 - s) + points_curr[quad[3]] * s
+        normal = wp.cross(b - a, c - a)
+        length = wp.length(normal)
+        rise = float(1.0e30)
+        if length > 0.0:
+            rise = wp.dot(d - a, normal) / length
+        wp.atomic_max(concavity, row * (slots + 1) + j, rise)
+
+
+@wp.kernel
+def capsule_frame(
+    packed: wp.array(dtype=float),
+    thickness: wp.array(dtype=float),
+    frame0: wp.array(dtype=wp.transform),
+    frame1: wp.array(dtype=wp.transform),
+    shape: wp.array(dtype=wp.vec4),
+    swept_lower: wp.array(dtype=wp.vec3),
+    swept_upper: wp.array(dtype=wp.vec3),
+    lower: wp.array(dtype=wp.vec3),
+    upper: wp.array(dtype=wp.vec3),
+):
+    """Capsule k's frames from one upload (rows of 7 floats a, b, r: the previous pose of every
+    capsule, then the current ones) and its bounds padded by the thickness.  The current frame's
+    rotation is the previous one followed by the shortest turn of the axis, so interpolating the
+    two turns the axis the short way; a turn about the axis itself changes nothing."""
+    k = wp.tid()
+    n = shape.shape[0]
+    o = 7 * k
+    c = 7 * (n + k)
+    pa0 = wp.vec3(packed[o], packed[o + 1], packed[o + 2])
+    pb0 = wp.vec3(packed[o + 3], packed[o + 4], packed[o + 5])
+    pa1 = wp.vec3(packed[c], packed[c + 1], packed[c + 2])
+    pb1 = wp.vec3(packed[c + 3], packed[c + 4], packed[c + 5])
+    z = wp.vec3(0.0, 0.0, 1.0)
+    length0 = wp.length(pb0 - pa0)
+    length1 = wp.length(pb1 - pa1)
+    q0 = wp.quat_identity()
+    if length0 > 0.0:
+        q0 = rotation_between(z, (pb0 - pa0) / length0)
+    q1 = q0
+    if length1 > 0.0:
+        if length0 > 0.0:
+            q1 = wp.normalize(rotation_between((pb0 - pa0) / length0, (pb1 - pa1) / length1) * q0)
+        else:
+            q1 = rotation_between(z, (pb1 - pa1) / length1)
+    center0 = 0.5 * (pa0 + pb0)
+    center1 = 0.5 * (pa1 + pb1)
+    frame0[k] = wp.transform(center0, q0)
+    frame1[k] = wp.transform(center1, q1)
+    shape[k] = wp.vec4(0.5 * length0, packed[o + 6], 0.5 * length1, packed[c + 6])
+    # Over the frame the capsule stays within its largest extent of its center's straight path.
+    reach = wp.vec3(0.5 * wp.max(length0, length1) + wp.max(packed[o + 6], packed[c + 6]) + thickness[k])
+    swept_lower[k] = wp.min(center0, center1) - reach
+    swept_upper[k] = wp.max(center0, center1) + reach
+    pad1 = wp.vec3(packed[c + 6] + thickness[k])
+    lower[k] = wp.min(pa1, pb1) - pad1
+    upper[k] = wp.max(pa1, pb1) + pad1
+
+
+@wp.kernel
+def rigid_mesh_frame(
+    packed: wp.array(dtype=float),
+    rigid: wp.array(dtype=wp.int32),
+    local_lower: wp.array(dtype=wp.vec3),
+    local_upper: wp.array(dtype=wp.vec3),
+    local_radius: wp.array(dtype=float),
+    thickness: wp.array(dtype=float),
+    frame0: wp.array(dtype=wp.transform),
+    frame1: wp.array(dtype=wp.transform),
+    scale: wp.array(dtype=wp.vec2),
+    motion: wp.array(dtype=float),
+    depth_reach: wp.array(dtype=float),
+    swept_lower: wp.array(dtype=wp.vec3),
+    swept_upper: wp.array(dtype=wp.vec3),
+    lower: wp.array(dtype=wp.vec3),
+    upper: wp.array(dtype=wp.vec3),
+):
+    """Frame data of rigid mesh collider k from one upload (rows of 8 floats: position, rotation
+    quaternion x y z w, scale; the previous pose of every mesh collider, then the current ones):
+    its two poses (the current rotation on the short side of the previous one), no point motion in
+    its own frame, and bounds padded by the thickness (over the frame: its bounding sphere about
+    its origin, ``local_radius``, along the straight path of the origin, which holds whatever the
+    rotation)."""
+    k = wp.tid()
+    if rigid[k] == 0:
+        return
+    n = rigid.shape[0]
+    o = 8 * k
+    c = 8 * (n + k)
+    q0 = wp.normalize(wp.quat(packed[o + 3], packed[o + 4], packed[o + 5], packed[o + 6]))
+    q1 = wp.normalize(wp.quat(packed[c + 3], packed[c + 4], packed[c + 5], packed[c + 6]))
+    if wp.dot(q0, q1) < 0.0:
+        q1 = -q1
+    p0 = wp.vec3(packed[o], packed[o + 1], packed[o + 2])
+    p1 = wp.vec3(packed[c], packed[c + 1], packed[c + 2])
+    s0 = packed[o + 7]
+    s1 = packed[c + 7]
+    frame0[k] = wp.transform(p0, q0)
+    frame1[k] = wp.transform(p1, q1)
+    scale[k] = wp.vec2(s0, s1)
+    motion[k] = 0.0
+    lo = local_lower[k]
+    hi = local_upper[k]
+    pad = thickness[k]
+    depth_reach[k] = wp.length(hi - lo) * s1 + 2.0 * pad
+    radius = wp.vec3(wp.max(s0, s1) * local_radius[k] + pad)
+    swept_lower[k] = wp.min(p0, p1) - radius
+    swept_upper[k] = wp.max(p0, p1) + radius
+    box_lo = wp.vec3(1.0e30)
+    box_hi = wp.vec3(-1.0e30)
+    pose = Pose()
+    pose.position = p1
+    pose.rotation = q1
+    pose.scale = s1
+    for j in range(8):
+        corner = wp.vec3(lo[0], lo[1], lo[2])
+        if (j & 1) != 0:
+            corner[0] = hi[0]
+        if (j & 2) != 0:
+            corner[1] = hi[1]
+        if (j & 4) != 0:
+            corner[2] = hi[2]
+        w = to_world(pose, corner)
+        box_lo = wp.min(box_lo, w)
+        box_hi = wp.max(box_hi, w)
+    lower[k] = box_lo - wp.vec3(pad)
+    upper[k] = box_hi + wp.vec3(pad)
+
+
+@wp.kernel
+def history_reset(history: wp.array(dtype=History)):
+    """Forget every vertex's collider history (a first frame: nothing is known yet)."""
+    i = wp.tid()
+    unknown = History()
+    unknown.side = 0
+    unknown.face = -1
+    unknown.normal = wp.vec3(0.0)
+    history[i] = unknown
+
+
+@wp.kernel
+def begin_frame_reset(
+    flags: wp.array(dtype=wp.int32),
+    penetration: wp.array(dtype=float),
+    queries: wp.array(dtype=wp.int32),
+    candidate_count: wp.array(dtype=wp.int32),
+):
+    """Clear the per-vertex results of the previous frame (one launch instead of four clears)."""
+    i = wp.tid()
+    flags[i] = 0
+    penetration[i] = 0.0
+    queries[i] = 0
+    if i == 0:
+        candidate_count[0] = 0
