@@ -1,26 +1,19 @@
-"""Collision kernels: a skin vertex against kinematic mesh, sphere and capsule colliders.
+"""Collision passes: a skin vertex's step against every collider in range, and the kernels of
+pass 1 (the input, substepped, with friction) and pass 2 (every solver iteration's move).
 
 One thread per skin vertex; every kernel writes only its own vertex (the broad phase also appends
 to a candidate list through one atomic counter), so the per-vertex results do not depend on the
-order in which threads run.
+order in which threads run.  Pass 2 is the same code as pass 1 with still colliders.
 
-The narrow phase works on one *step* of a vertex: it starts at ``x`` (against the collider's pose
-at the start of the step) and wants to end at ``p`` (against the pose at its end), and is
-continuous either way:
+``resolve_step`` is the dispatch: it finds the colliders in range of a step, takes the step into
+each one's frame for the narrow phase, applies the contact's tangential rule and repeats over the
+colliders until none moves the point.  The pieces it puts together live apart:
 
-- a collider moved by a transform (every capsule and sphere; a rigid mesh) is still in its own
-  frame: x is taken there at the start's pose and p at the end's, and the segment between them is
-  tested against the local shape or BVH, which is exact for the interpolated rigid motion however
-  fast it is (a rigid mesh's BVH is built once and never refitted);
-- a mesh moved by its points is tested vertex against moving triangle (additive CCD with the
-  thickness), with a broad phase over the faces' boxes swept over the step.
-
-Pass 2 is the same code with still colliders.  Each vertex keeps a history per collider (the side
-and face it was last on), so that a step found starting inside, or ending inside, leaves through
-where it came from rather than through the nearest face.
-
-A collider's *thickness* is the contact offset: a resolved vertex ends at least that far outside a
-closed collider, or on the side it came from of an open one.
+- ``collision_types``: the collider tables, history and contact structs, poses;
+- ``narrow_phase``: one step against one collider in its own frame (``ccd`` for a mesh moved by
+  its points);
+- ``friction``: friction and capture, what a contact does along the surface;
+- ``collision_frame``: the per-frame set-up of the tables (poses, bounds, motion, concavity).
 """
 
 from typing import Any
@@ -61,7 +54,7 @@ REPORT_QUERIES = wp.constant(3)
 
 
 # ------------------------------------------------------------------------------------------------
-# Geometry helpers
+# Broad phase and dispatch: one vertex step against every collider in range
 # ------------------------------------------------------------------------------------------------
 
 
@@ -75,11 +68,6 @@ def boxes_overlap(lo_a: wp.vec3, hi_a: wp.vec3, lo_b: wp.vec3, hi_b: wp.vec3):
         and lo_a[2] <= hi_b[2]
         and lo_b[2] <= hi_a[2]
     )
-
-
-# ------------------------------------------------------------------------------------------------
-# Narrow phase: one vertex step against one collider
-# ------------------------------------------------------------------------------------------------
 
 
 @wp.func
@@ -343,7 +331,7 @@ def resolve_step(
 
 
 # ------------------------------------------------------------------------------------------------
-# Kernels
+# Kernels of the passes
 # ------------------------------------------------------------------------------------------------
 
 
