@@ -17,6 +17,7 @@ from .core.validation import (
     report_non_finite,
 )
 from .kernels import frame as KF
+from .launch import launch
 from .settings import SolverConfig
 from .solver.dynamics import (
     DynamicsState,
@@ -157,7 +158,7 @@ class Deformer:
     def weld_on_device(self, points: wp.array, welded: wp.array) -> wp.array:
         """Mesh-order device points -> the solver's welded vertices (seam copies averaged), on the
         device; returns ``welded``."""
-        wp.launch(KF.weld_collapse, dim=self.num_solver_points, device=self.device,
+        launch(KF.weld_collapse, dim=self.num_solver_points, device=self.device,
                   inputs=[points, self._weld_offsets, self._weld_members, welded])
         return welded
 
@@ -269,7 +270,7 @@ class Deformer:
             if welded:
                 wp.copy(out, result)
             else:
-                wp.launch(KF.expand_welded, dim=self.num_points, device=self.device,
+                launch(KF.expand_welded, dim=self.num_points, device=self.device,
                           inputs=[result, self.representative_device, out])
             return out
         self.stats  # noqa: B018 - waits for the device; raises for non-finite input
@@ -324,7 +325,7 @@ class Deformer:
             if input_points.dtype == target.dtype and (welded or self.welding.is_identity):
                 wp.copy(target, input_points)
             elif welded:  # the solver's order in another float type
-                wp.launch(KF.weld_collapse, dim=self.num_solver_points, device=self.device,
+                launch(KF.weld_collapse, dim=self.num_solver_points, device=self.device,
                           inputs=[input_points, self._solver_order, self._solver_order[:-1], target])
             else:
                 self.weld_on_device(input_points, target)

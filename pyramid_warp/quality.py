@@ -25,6 +25,7 @@ import warp as wp
 
 from .core.topology import Welding, triangulate, weld_vertices
 from .kernels import quality as quality_kernels
+from .launch import launch
 
 __all__ = ["QualityModel", "bind_quality", "frame_quality", "summarize_frames", "QUALITY_FIELDS"]
 
@@ -156,7 +157,7 @@ def fold_mask(model: QualityModel, points: np.ndarray) -> np.ndarray:
             wp.array(model.rest_normals, dtype=wp.vec3d, device=device),
         )
     folded = wp.empty(t, dtype=wp.uint8, device=device)
-    wp.launch(quality_kernels.fold_test, dim=t, device=device,
+    launch(quality_kernels.fold_test, dim=t, device=device,
               inputs=[*model._device_arrays, wp.array(np.asarray(points, np.float64), dtype=wp.vec3d, device=device)],
               outputs=[folded])
     return folded.numpy().astype(bool)

@@ -1,12 +1,15 @@
-"""CPU launches split over threads: the ranges cover every vertex once and the result is identical,
-bit for bit, to one launch, for every constraint the sweep composes."""
+"""Launches: CPU launches split over threads cover every vertex once and give the result of one
+launch, bit for bit, for every constraint the sweep composes; generic kernels are launched through
+their concrete overload, so no frame after the first pays Warp's per-launch overload inference."""
 
 import meshes
 import numpy as np
 import pytest
 
+import warp as wp
+
 import pyramid_warp as pw
-from pyramid_warp.solver import launch
+from pyramid_warp import launch
 
 
 @pytest.mark.parametrize("n, threads, minimum", [(0, 4, 10), (5, 4, 10), (100, 4, 10), (101, 3, 10), (1000, 7, 1)])
@@ -47,3 +50,44 @@ def test_a_solve_split_over_threads_equals_one_launch_bit_for_bit(monkeypatch, s
     assert len(launch.split_ranges(len(points), 3, 50)) == 3
     np.testing.assert_array_equal(results[1], results[3])
     assert not np.allclose(results[1], pose)  # the solve moved the input: the comparison means something
+
+
+def test_a_generic_kernel_launches_the_overload_warp_would_infer():
+    from pyramid_warp.kernels import frame as KF
+
+    representative = wp.array([0, 1, 1], dtype=wp.int32)
+    chosen = {}
+    for vec in (wp.vec3f, wp.vec3d):
+        welded = wp.array([[1, 2, 3], [4, 5, 6]], dtype=vec)
+        points = wp.zeros(3, dtype=vec)
+        args = [welded, representative, points]
+        kernel = launch.concrete_kernel(KF.expand_welded, args)
+        assert not kernel.is_generic
+        assert kernel is KF.expand_welded.get_overload(KF.expand_welded.infer_argument_types(args))
+        launch.launch(KF.expand_welded, dim=3, inputs=args)
+        np.testing.assert_array_equal(points.numpy(), [[1, 2, 3], [4, 5, 6], [4, 5, 6]])
+        chosen[vec] = kernel
+    assert chosen[wp.vec3f] is not chosen[wp.vec3d]
+
+
+def test_no_frame_after_the_first_infers_a_kernel_overload(tmp_path, monkeypatch):
+    """Warp infers a generic kernel's overload at every launch it is not handed one (about 0.1 ms of
+    Python each): a shot's frames, with collisions and dynamics substeps, must not pay it."""
+    from warp._src.context import Kernel
+
+    from pyramid_warp import scenes
+    from pyramid_warp.app.frame_loop import DeformOptions, deform
+
+    scene = scenes.write_belly_scene(tmp_path / "belly.usda", frames=8)
+    real = Kernel.infer_argument_types
+    calls = []
+    monkeypatch.setattr(Kernel, "infer_argument_types", lambda self, args: calls.append(self.key) or real(self, args))
+    counts = {}
+    for frames in ("1:2", "1:8"):
+        monkeypatch.setattr(launch, "_overloads", {})  # as in a fresh process
+        calls.clear()
+        deform(DeformOptions(input=scene, output=tmp_path / f"out{frames[-1]}.usdc", frames=frames, device="cpu",
+                             settings={"dynamics": True, "substeps": 2}))
+        counts[frames] = list(calls)
+    assert counts["1:2"], "the run inferred no overload at all: the check counts nothing"
+    assert sorted(counts["1:8"]) == sorted(counts["1:2"]), set(counts["1:8"]) - set(counts["1:2"])

@@ -14,6 +14,7 @@ from pxr import Usd
 from ..errors import InputError
 from ..kernels import frame as KF
 from ..kernels import pyramid as KP
+from ..launch import launch
 from ..quality import bind_quality, frame_quality, summarize_frames
 from ..settings import SOLVE_WEIGHTS, UP_VECTORS, SolverConfig
 from ..solver.dynamics import energy_grew
@@ -242,17 +243,17 @@ class SkinJob:
         welded_input = self._welded_input()
         to_local = np.linalg.inv(frame.into(self.skin.local_to_world(t)))
         n = self.skin.num_points
-        wp.launch(KF.output_points, dim=n, device=device,
+        launch(KF.output_points, dim=n, device=device,
                   inputs=[result, deformer.representative_device, wp.mat44d(to_local.T), self._local_points])
         lower, upper = self._extent_partials
-        wp.launch(KP.bounds_partials, dim=lower.shape[0], device=device, inputs=[self._local_points_only, lower, upper])
-        wp.launch(KF.extent_finish, dim=1, device=device, inputs=[lower, upper, self._local_points, n])
+        launch(KP.bounds_partials, dim=lower.shape[0], device=device, inputs=[self._local_points_only, lower, upper])
+        launch(KF.extent_finish, dim=1, device=device, inputs=[lower, upper, self._local_points, n])
         wp.copy(host_points.packed, self._local_points)
         owner, neighbor, rest = self._strain_sample
-        wp.launch(KF.record_partials, dim=self._record_partials.shape[0], device=device,
+        launch(KF.record_partials, dim=self._record_partials.shape[0], device=device,
                   inputs=[result, welded_input, target, deformer.representative_device, owner, neighbor, rest,
                           self._record_partials])
-        wp.launch(KF.record_finish, dim=1, device=device,
+        launch(KF.record_finish, dim=1, device=device,
                   inputs=[self._record_partials, owner.shape[0], self._record_device])
         wp.copy(self._record_host, self._record_device)
 
@@ -294,7 +295,7 @@ class SkinJob:
                 return out, "kept the re-solve's rolled-back result (no earlier frame to continue from)"
             return rolled_back, "kept the rolled-back result (no earlier frame to continue from)"
         carried = wp.empty_like(rolled_back)
-        wp.launch(KF.carry_displacement, dim=carried.shape[0], device=self.deformer.device,
+        launch(KF.carry_displacement, dim=carried.shape[0], device=self.deformer.device,
                   inputs=[self._welded_input(), self._previous_result, self._previous_raw, carried])
         if contacts is not None:  # the move from the previous result, resolved like an iteration's
             contacts.resolve_iterate(self.previous_output, carried)

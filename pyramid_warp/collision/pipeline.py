@@ -13,6 +13,7 @@ from ..core.validation import check_finite_points, check_map
 from ..kernels import collision as kc
 from ..kernels import collision_frame
 from ..kernels.collision_types import CapsuleColliders, ColliderFrames, History, MeshColliders
+from ..launch import launch
 from .colliders import (
     CONCAVITY_UNKNOWN,
     CapsuleCollider,
@@ -126,7 +127,7 @@ class CollisionModel:
         if self.swept[k] is None:
             n = len(self.meshes[k].triangles)
             boxes = (wp.zeros(n, dtype=wp.vec3, device=self.device), wp.zeros(n, dtype=wp.vec3, device=self.device))
-            wp.launch(collision_frame.face_swept_bounds, dim=n, inputs=[points_prev, points_curr, self._indices[k]],
+            launch(collision_frame.face_swept_bounds, dim=n, inputs=[points_prev, points_curr, self._indices[k]],
                       outputs=boxes, device=self.device)
             self.swept[k] = (wp.Bvh(*boxes), *boxes)
         return self.swept[k][0]
@@ -135,7 +136,7 @@ class CollisionModel:
         """Refit the swept-face BVH of mesh collider k to the step from ``points_start`` to
         ``points_end``."""
         bvh, lower, upper = self.swept[k]
-        wp.launch(collision_frame.face_swept_bounds, dim=len(lower),
+        launch(collision_frame.face_swept_bounds, dim=len(lower),
                   inputs=[points_start, points_end, self._indices[k]], outputs=[lower, upper], device=self.device)
         bvh.refit()
 
@@ -312,7 +313,7 @@ class CollisionPipeline:
         if self._bvh_pose.get(id(mesh)) == tag:
             return
         state = self.state
-        wp.launch(collision_frame.interpolate_points, dim=len(mesh.points),
+        launch(collision_frame.interpolate_points, dim=len(mesh.points),
                   inputs=[state.mesh_prev[k], state.mesh_curr[k], s], outputs=[mesh.points], device=self.device)
         mesh.refit()
         self._bvh_pose[id(mesh)] = tag
@@ -377,13 +378,13 @@ class CollisionPipeline:
                 for k, (a, b, r) in enumerate(poses):
                     rows[j, k, :3], rows[j, k, 3:6], rows[j, k, 6] = a, b, r
             state.capsule_upload.send()
-            wp.launch(collision_frame.capsule_frame, dim=nc,
+            launch(collision_frame.capsule_frame, dim=nc,
                       inputs=[state.capsule_upload.target, self._capsules.thickness],
                       outputs=[*state.capsule_pose, *state.capsule_bounds], device=dev)
 
-        wp.launch(collision_frame.begin_frame_reset, dim=self.num_skin_points, inputs=[],
+        launch(collision_frame.begin_frame_reset, dim=self.num_skin_points, inputs=[],
                   outputs=[state.flags, state.penetration, state.queries, state.candidate_count], device=dev)
-        wp.launch(kc.set_pass2_pose, dim=1, inputs=[1.0, self.substeps], outputs=[state.pass2_pose], device=dev)
+        launch(kc.set_pass2_pose, dim=1, inputs=[1.0, self.substeps], outputs=[state.pass2_pose], device=dev)
         self._time = time
         self._frame_started = True
 
@@ -400,7 +401,7 @@ class CollisionPipeline:
         self._rigid_poses = {k: (time, tuple(rows[1, k])) for k, c in enumerate(model.meshes) if c.rigid}
         state.rigid_upload.send()
         views = self._mesh_views[0]
-        wp.launch(collision_frame.rigid_mesh_frame, dim=len(model.meshes),
+        launch(collision_frame.rigid_mesh_frame, dim=len(model.meshes),
                   inputs=[state.rigid_upload.target, self._frames.mesh_rigid, model.local_lower, model.local_upper,
                           model.local_radius, views.thickness],
                   outputs=[*state.rigid_pose, state.mesh_motion, state.mesh_depth_reach, *state.mesh_bounds],
@@ -422,10 +423,10 @@ class CollisionPipeline:
             if not collider.rigid or edges is None:
                 continue
             local = model.bvh[k].points
-            wp.launch(collision_frame.mesh_frame_reset, dim=1, inputs=[k, self.substeps, -CONCAVITY_UNKNOWN],
+            launch(collision_frame.mesh_frame_reset, dim=1, inputs=[k, self.substeps, -CONCAVITY_UNKNOWN],
                       outputs=[state.mesh_motion, *state.mesh_bounds, *state.mesh_step_bounds, state.mesh_concavity],
                       device=self.device)
-            wp.launch(collision_frame.mesh_concavity, dim=len(edges), inputs=[local, local, edges, self.substeps, k],
+            launch(collision_frame.mesh_concavity, dim=len(edges), inputs=[local, local, edges, self.substeps, k],
                       outputs=[state.mesh_concavity], device=self.device)
 
     def _measure_mesh(self, k: int) -> None:
@@ -438,17 +439,17 @@ class CollisionPipeline:
         lower, upper = state.mesh_bounds[2], state.mesh_bounds[3]
         swept_lower, swept_upper = state.mesh_bounds[0], state.mesh_bounds[1]
         steps = state.mesh_step_bounds
-        wp.launch(collision_frame.mesh_frame_reset, dim=1, inputs=[k, self.substeps, init],
+        launch(collision_frame.mesh_frame_reset, dim=1, inputs=[k, self.substeps, init],
                   outputs=[state.mesh_motion, swept_lower, swept_upper, lower, upper, *steps, state.mesh_concavity],
                   device=dev)
         prev, curr = state.mesh_prev[k], state.mesh_curr[k]
-        wp.launch(collision_frame.mesh_frame_motion, dim=len(curr), inputs=[prev, curr, k],
+        launch(collision_frame.mesh_frame_motion, dim=len(curr), inputs=[prev, curr, k],
                   outputs=[state.mesh_motion, swept_lower, swept_upper, lower, upper, *steps], device=dev)
-        wp.launch(collision_frame.mesh_frame_bounds, dim=1, inputs=[k, self._mesh_views[0].thickness],
+        launch(collision_frame.mesh_frame_bounds, dim=1, inputs=[k, self._mesh_views[0].thickness],
                   outputs=[state.mesh_motion, state.mesh_depth_reach, swept_lower, swept_upper, lower, upper, *steps,
                            state.mesh_translation], device=dev)
         if edges is not None:
-            wp.launch(collision_frame.mesh_concavity, dim=len(edges), inputs=[prev, curr, edges, self.substeps, k],
+            launch(collision_frame.mesh_concavity, dim=len(edges), inputs=[prev, curr, edges, self.substeps, k],
                       outputs=[state.mesh_concavity], device=dev)
 
     def _skin_points(self, points, upload: _Upload, what: str) -> wp.array:
@@ -463,7 +464,7 @@ class CollisionPipeline:
                 return points
             if points.device != self.device:
                 points = points.to(self.device)
-            wp.launch(kc.to_vec3f, dim=n, inputs=[points, staging], device=self.device)
+            launch(kc.to_vec3f, dim=n, inputs=[points, staging], device=self.device)
             return staging
         array = np.asarray(points, dtype=np.float64)
         if array.shape != (n, 3):
@@ -530,7 +531,7 @@ class CollisionPipeline:
         previous = self._skin_points(previous, state.previous_upload, "collision previous points") if has_previous else target
         steps = self.substeps // windows
         resolved = self._pass1(previous, target, has_previous, (window - 1) * steps + 1, window * steps)
-        wp.launch(kc.set_pass2_pose, dim=1, inputs=[window * steps / self.substeps, window * steps],
+        launch(kc.set_pass2_pose, dim=1, inputs=[window * steps / self.substeps, window * steps],
                   outputs=[state.pass2_pose], device=self.device)
         return resolved
 
@@ -539,7 +540,7 @@ class CollisionPipeline:
         state, n, dev = self.state, self.num_skin_points, self.device
         state.candidate_count.zero_()
         state.captured.fill_(-1)
-        wp.launch(
+        launch(
             kc.broad_phase,
             dim=n,
             inputs=[previous, target, int(has_previous), self._mesh_views[0], self._capsules],
@@ -547,7 +548,7 @@ class CollisionPipeline:
             device=dev,
         )
         if not has_previous:
-            wp.launch(collision_frame.history_reset, dim=len(state.history), inputs=[], outputs=[state.history],
+            launch(collision_frame.history_reset, dim=len(state.history), inputs=[], outputs=[state.history],
                       device=dev)
             state.capture_direction.zero_()
         substeps = self.substeps
@@ -563,7 +564,7 @@ class CollisionPipeline:
                 self._pose_bvh(start_bvh, m, (k - 1) / substeps)
                 self._pose_bvh(end_bvh, m, s)
                 self.model.sweep(m, start_bvh.points, end_bvh.points)
-            wp.launch(
+            launch(
                 kc.pass1_substep,
                 dim=n,
                 inputs=[
@@ -587,11 +588,11 @@ class CollisionPipeline:
                 f"resolve_iterate: expected two arrays of {self.num_skin_points} vec3 of one dtype, "
                 f"got {x_prev.shape} {x_prev.dtype} and {x_next.shape} {x_next.dtype}"
             )
-        launch = self._pass2_launches.get(x_prev.dtype)
-        if launch is None:
+        recorded = self._pass2_launches.get(x_prev.dtype)
+        if recorded is None:
             state = self.state
             kernel = wp.overload(kc.pass2_resolve, {"x_prev": wp.array(dtype=x_prev.dtype), "x_next": wp.array(dtype=x_prev.dtype)})
-            launch = wp.launch(
+            recorded = wp.launch(
                 kernel,
                 dim=self.num_skin_points,
                 inputs=[x_prev, x_next, state.weight, self._mesh_views[0], self._capsules, self._frames,
@@ -601,10 +602,10 @@ class CollisionPipeline:
                 device=self.device,
                 record_cmd=True,
             )
-            self._pass2_launches[x_prev.dtype] = launch
-        launch.set_param_at_index(0, x_prev)
-        launch.set_param_at_index(1, x_next)
-        launch.launch()
+            self._pass2_launches[x_prev.dtype] = recorded
+        recorded.set_param_at_index(0, x_prev)
+        recorded.set_param_at_index(1, x_next)
+        recorded.launch()
 
     def frame_report(self) -> dict:
         """This frame's collision statistics (reads the device counters back):
@@ -617,7 +618,7 @@ class CollisionPipeline:
         state = self.state
         state.report_counts.zero_()
         state.report_deepest.zero_()
-        wp.launch(
+        launch(
             kc.summarize,
             dim=self.num_skin_points,
             inputs=[state.flags, state.penetration, state.queries],

@@ -29,6 +29,7 @@ import numpy as np
 import warp as wp
 
 from ..kernels import dynamics as KD
+from ..launch import launch
 from ..settings import SolverConfig
 
 #: Input displacement over a frame, as a share of the diagonal, under which the input counts as at
@@ -244,7 +245,7 @@ class DynamicsStepper:
             state.start(self.frame_input)
             if pass1 is not None:  # at rest on the first pose pushed out of the colliders
                 pushed = pass1(None, self.frame_input, self.model.substeps, self.model.substeps)
-                wp.launch(KD.take_points, dim=n, device=self.device, inputs=[pushed, state.position])
+                launch(KD.take_points, dim=n, device=self.device, inputs=[pushed, state.position])
             self._fresh = True
         self.frame_start.assign(state)
         self._launch_substeps(state, contacts, pass1)
@@ -252,7 +253,7 @@ class DynamicsStepper:
         if not self.uses_follow:
             wp.copy(self.output, state.position)
         else:
-            wp.launch(KD.blend_follow, dim=n, device=self.device,
+            launch(KD.blend_follow, dim=n, device=self.device,
                       inputs=[state.position, solver.target, self.follow, self.output])
         self._launch_measures(state)
         self._records.send()
@@ -285,7 +286,7 @@ class DynamicsStepper:
         the frame's start, see ``kernels.dynamics.advance_state``) and the output; the report's figures
         are measured again, without a shape energy (no solve of this result measured one)."""
         n = self.solver.model.num_points
-        wp.launch(KD.advance_state, dim=n, device=self.device,
+        launch(KD.advance_state, dim=n, device=self.device,
                   inputs=[result, self.frame_start.position, self.frame_input, float(self.model.time_step),
                           state.position, state.velocity, state.input_previous])
         wp.copy(self.output, result)
@@ -297,9 +298,9 @@ class DynamicsStepper:
         n = solver.model.num_points
         h = model.step
         for j in range(1, model.substeps + 1):
-            wp.launch(KD.interpolate_input, dim=n, device=self.device,
+            launch(KD.interpolate_input, dim=n, device=self.device,
                       inputs=[state.input_previous, self.frame_input, j / model.substeps, self.substep_input])
-            wp.launch(KD.step_targets, dim=n, device=self.device,
+            launch(KD.step_targets, dim=n, device=self.device,
                       inputs=[state.position, state.velocity, state.input_previous, self.substep_input,
                               self.inertia_weight, self.damping_weight, float(h), self.gravity,
                               solver.inertia_target, solver.start])
@@ -308,24 +309,24 @@ class DynamicsStepper:
                 # substep: the momentum prediction (the iteration starts outside them, where the skin
                 # can get by inertia) and then the input (the attraction target).
                 swept = pass1(state.position, solver.start, j, model.substeps)
-                wp.launch(KD.take_points, dim=n, device=self.device, inputs=[swept, solver.start])
+                launch(KD.take_points, dim=n, device=self.device, inputs=[swept, solver.start])
                 swept = pass1(state.position, self.substep_input, j, model.substeps)
-                wp.launch(KD.take_points, dim=n, device=self.device, inputs=[swept, solver.target])
+                launch(KD.take_points, dim=n, device=self.device, inputs=[swept, solver.target])
             else:
                 wp.copy(solver.target, self.substep_input)
             solver.launch(contacts)
             self._records.keep(j - 1)
-            wp.launch(KD.advance_state, dim=n, device=self.device,
+            launch(KD.advance_state, dim=n, device=self.device,
                       inputs=[solver.result, state.position, self.substep_input, float(h), state.position,
                               state.velocity, state.input_previous])
 
     def _launch_measures(self, state: DynamicsState) -> None:
-        wp.launch(KD.measure_partials, dim=self._measure_partials.shape[0], device=self.device,
+        launch(KD.measure_partials, dim=self._measure_partials.shape[0], device=self.device,
                   inputs=[state.position, state.velocity, self.frame_input, self.frame_start.input_previous,
                           self.solver.target, self.output, self.solver.inertia_target, self._mass, self._attraction,
                           self._combined_inertia, self._free, wp.float64(self.model.time_step),
                           self._measure_partials])
-        wp.launch(KD.measure_finish, dim=1, device=self.device, inputs=[self._measure_partials, self._measure_device])
+        launch(KD.measure_finish, dim=1, device=self.device, inputs=[self._measure_partials, self._measure_device])
         wp.copy(self._measure_host, self._measure_device)
 
     def frame_measures(self) -> dict:

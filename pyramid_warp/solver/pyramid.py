@@ -19,8 +19,8 @@ from ..core.model import Model
 from ..core.validation import report_non_finite
 from ..kernels import bending as KB
 from ..kernels import pyramid as K
+from ..launch import launch, launch_vertices
 from ..settings import SolverConfig
-from .launch import launch_vertices
 
 #: Plain iterations of the automatic rho probe (a power iteration on the linearised sweep).
 RHO_PROBE_ITERATIONS = 96
@@ -327,7 +327,7 @@ class PyramidSolver:
         self._start_iteration(control.target, state_in.points, self._rho, cfg.gamma, cfg.iterations, cfg.solver == "chebyshev")
         if cfg.iterations > 0:
             self._launch_loop(cfg.iterations, contacts)
-        wp.launch(K.select_result, dim=self.model.num_points, device=self.device,
+        launch(K.select_result, dim=self.model.num_points, device=self.device,
                   inputs=[self._control, cfg.iterations, *self._x, state_out.points])
         for host, device in self._mirrors:
             wp.copy(host, device)
@@ -480,10 +480,10 @@ class PyramidSolver:
         omega schedule (before the loop)."""
         model = self.model
         n = model.num_points
-        wp.launch(K.initial_iterate, dim=n, device=self.device,
+        launch(K.initial_iterate, dim=n, device=self.device,
                   inputs=[self._locked, target, start, self._x[2], self._x[0], self._checkpoint])
         if self.uses_bending:
-            wp.launch(KB.bending_band, dim=self.hinges.count, device=self.device, inputs=[self._bending, target])
+            launch(KB.bending_band, dim=self.hinges.count, device=self.device, inputs=[self._bending, target])
         control = K.LoopControl()
         control.rho = rho
         control.gamma = gamma
@@ -499,14 +499,14 @@ class PyramidSolver:
         control.rest_volume = model.rest_volume
         self._control.assign(wp.array([control], dtype=K.LoopControl, device="cpu"))
         (lo1, hi1), (lo2, hi2) = self._bounds
-        wp.launch(K.bounds_partials, dim=lo1.shape[0], device=self.device, inputs=[target, lo1, hi1])
-        wp.launch(K.merge_bounds, dim=lo2.shape[0], device=self.device, inputs=[lo1, hi1, lo2, hi2])
-        wp.launch(K.finalize_bounds, dim=1, device=self.device, inputs=[lo2, hi2, self._control])
+        launch(K.bounds_partials, dim=lo1.shape[0], device=self.device, inputs=[target, lo1, hi1])
+        launch(K.merge_bounds, dim=lo2.shape[0], device=self.device, inputs=[lo1, hi1, lo2, hi2])
+        launch(K.finalize_bounds, dim=1, device=self.device, inputs=[lo2, hi2, self._control])
         self._chebyshev = chebyshev
         self._launch_schedule(force=True)
 
     def _launch_schedule(self, force: bool) -> None:
-        wp.launch(K.chebyshev_schedule, dim=self._omega.shape[0], device=self.device,
+        launch(K.chebyshev_schedule, dim=self._omega.shape[0], device=self.device,
                   inputs=[self._control, int(self._chebyshev), int(self.config.chebyshev_delay), int(force), self._omega])
 
     def _launch_loop(self, iterations: int, contacts) -> None:
@@ -536,7 +536,7 @@ class PyramidSolver:
         """Sum columns of the per-vertex measures down to ``self._partials`` (deterministic, two levels)."""
         source = self._measures
         for level in self._partial_levels:
-            wp.launch(K.reduce_measures, dim=level.shape[0], device=self.device,
+            launch(K.reduce_measures, dim=level.shape[0], device=self.device,
                       inputs=[source, first_column, num_columns, level])
             source = level
 
@@ -549,10 +549,10 @@ class PyramidSolver:
         n = model.num_points
         x_prev, x_curr, x_next = self._x[(k - 1) % 3], self._x[k % 3], self._x[(k + 1) % 3]
         if self.volume_weight > 0.0:
-            wp.launch(K.volume_measures, dim=n, device=self.device,
+            launch(K.volume_measures, dim=n, device=self.device,
                       inputs=[model.ring_offsets, model.ring_neighbors, x_curr, self._control, k, self._measures])
             self._launch_reduction(K.MEASURE_VOLUME, 2)
-            wp.launch(K.finalize_volume, dim=1, device=self.device, inputs=[k, self._partials, self._control])
+            launch(K.finalize_volume, dim=1, device=self.device, inputs=[k, self._partials, self._control])
         if self.uses_bending:
             launch_vertices(KB.hinge_projections, self.hinges.count, [], [self._bending, x_curr], self.device)
         launch_vertices(K.pyramid_iteration, n, [k],
@@ -563,10 +563,10 @@ class PyramidSolver:
         if not check:
             return
         self._launch_reduction(K.MEASURE_RESIDUAL, 2)
-        wp.launch(
+        launch(
             K.finalize_check, dim=1, device=self.device,
             inputs=[k, self._partials, float(tolerance), float(divergence_ratio),
                     RESIDUAL_FLOOR[model.precision], self._control, residuals, energies],
         )
-        wp.launch(K.apply_checkpoint, dim=n, device=self.device, inputs=[self._control, x_curr, x_next, self._checkpoint])
+        launch(K.apply_checkpoint, dim=n, device=self.device, inputs=[self._control, x_curr, x_next, self._checkpoint])
         self._launch_schedule(force=False)

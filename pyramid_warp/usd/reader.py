@@ -19,6 +19,7 @@ from pxr import Gf, Sdf, Usd, UsdGeom, UsdSkel, Vt
 from ..core.validation import report_non_finite
 from ..errors import InputError
 from ..kernels import skinning
+from ..launch import launch
 from .schema import REST_POINTS_ATTR
 from .stage import format_time, snap_time
 
@@ -178,7 +179,7 @@ class SkinSource:
             return self._skin.skin(t, frame)
         local = self.authored_points(t)
         out = wp.empty(self.num_points, dtype=wp.vec3, device=self.device)
-        wp.launch(skinning.transform_points, dim=self.num_points,
+        launch(skinning.transform_points, dim=self.num_points,
                   inputs=[wp.array(local, dtype=wp.vec3, device=self.device),
                           wp.mat44(frame.into(self.local_to_world(t)).T.astype(np.float32))],
                   outputs=[out], device=self.device)
@@ -410,7 +411,7 @@ class _LinearBlendSkinner:
                             device=source.device)
         rest = self._upload_rest(t) if self._rest_time_varying else self._rest
         out = wp.empty(source.num_points, dtype=wp.vec3, device=source.device)
-        wp.launch(skinning.skin_points_lbs, dim=source.num_points,
+        launch(skinning.skin_points_lbs, dim=source.num_points,
                   inputs=[rest, self._joint_indices, self._joint_weights, matrices], outputs=[out],
                   device=source.device)
         return out

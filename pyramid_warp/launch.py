@@ -1,4 +1,5 @@
-"""Per-vertex kernel launches that use every CPU core.
+"""Kernel launches: the concrete overload of a generic kernel, and per-vertex launches that use
+every CPU core.
 
 Warp runs a CPU launch serially on the calling thread, and the call into the compiled kernel
 releases the GIL; so a launch over n vertices split into contiguous ranges, one per thread, runs the
@@ -7,6 +8,12 @@ compute ``i = wp.tid() + first``; every thread writes only its own vertices, so 
 identical whatever the split.  CUDA launches are never split.
 
 The thread count is the cores this process may run on, or ``PYRAMID_WARP_CPU_THREADS``.
+
+Every launch of the package goes through :func:`launch`, which hands Warp the concrete overload of
+a generic kernel: Warp otherwise infers it from the arguments at every launch, about 0.1 ms of
+Python each, more than a small kernel runs and, on CUDA, most of a frame's host time outside the
+captured loop.  The overloads exist from import (each kernels module instantiates its own); the
+lookup is cached per kernel and argument types.
 """
 
 from __future__ import annotations
@@ -32,6 +39,33 @@ def cpu_threads() -> int:
             raise ValueError(f"PYRAMID_WARP_CPU_THREADS must be at least 1, got {count}")
         return count
     return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+
+
+_overloads: dict = {}
+
+
+def _argument_key(value):
+    # What Warp's overload inference reads of an argument: its array dtype and shape rank, else its type.
+    dtype = getattr(value, "dtype", None)
+    return (type(value), dtype, getattr(value, "ndim", None)) if dtype is not None else type(value)
+
+
+def concrete_kernel(kernel, args):
+    """``kernel``, or for a generic one its overload for the types of ``args`` (all of the
+    launch's arguments, in order)."""
+    if not kernel.is_generic:
+        return kernel
+    key = (kernel, *(_argument_key(a) for a in args))
+    overload = _overloads.get(key)
+    if overload is None:
+        overload = kernel.get_overload(kernel.infer_argument_types(args)) or kernel
+        _overloads[key] = overload
+    return overload
+
+
+def launch(kernel, dim, inputs=(), outputs=(), device=None) -> None:
+    """``wp.launch`` of ``kernel``'s concrete overload (see the module's note)."""
+    wp.launch(concrete_kernel(kernel, [*inputs, *outputs]), dim=dim, inputs=inputs, outputs=outputs, device=device)
 
 
 _pool: ThreadPoolExecutor | None = None
@@ -60,6 +94,7 @@ def launch_vertices(kernel, n: int, inputs_before: list, inputs_after: list, dev
     CUDA (and while recording a graph), contiguous ranges on CPU threads otherwise."""
     device = wp.get_device(device)
     ranges = [(0, n)] if device.is_cuda else split_ranges(n, cpu_threads(), MIN_VERTICES_PER_THREAD)
+    kernel = concrete_kernel(kernel, [*inputs_before, 0, *inputs_after])
     key = (kernel, device.alias)
     if len(ranges) == 1 or key not in _loaded:
         # The first launch of a kernel on a device loads its module: never from two threads at once.
