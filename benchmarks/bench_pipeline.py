@@ -114,12 +114,30 @@ def run(args) -> dict:
         "output_mb": s["output_bytes"] / 1e6,
         "input_build_s": build_s,
     }
+    if wp.get_device(s["device"]).is_cuda:
+        try:
+            result.update(device_timing(source, folder, args.device, settings, result["solve_ms_per_frame"]))
+        except Exception as exc:  # noqa: BLE001 - the figures above stand without it
+            result["device_timing_error"] = f"{type(exc).__name__}: {exc}"
     if not args.keep:
         for path in folder.iterdir():
             path.unlink()
         if not args.folder:
             folder.rmdir()
     return result
+
+
+def device_timing(source: Path, folder: Path, device, settings: dict, solve_ms_per_frame: float) -> dict:
+    """CUDA only: the same deform again under Warp's activity timing (events around every kernel,
+    graph launch and copy, so its own frame rate is not reported): the device's busy time a frame,
+    and the solve's host overhead beyond it (the untimed run's solve time minus the device time)."""
+    wp.timing_begin(cuda_filter=wp.TIMING_KERNEL | wp.TIMING_GRAPH | wp.TIMING_MEMCPY | wp.TIMING_MEMSET)
+    report = deform(DeformOptions(input=source, output=folder / "timed_out.usdc", device=device, settings=settings))
+    activities = wp.timing_end()
+    frames = report["summary"]["frames"]
+    device_ms = sum(a.elapsed for a in activities) / frames  # TimingResult.elapsed is in milliseconds
+    return {"device_ms_per_frame": device_ms, "solve_host_overhead_ms_per_frame": solve_ms_per_frame - device_ms,
+            "device_activities_per_frame": len(activities) / frames}
 
 
 def main(argv=None) -> int:
@@ -144,6 +162,9 @@ def main(argv=None) -> int:
           f"write {r['write_ms_per_frame']:.2f} ms (USD authoring {r['authoring_ms_per_frame']:.2f} ms on the "
           f"writer thread); (read + write) / solve = {r['io_over_solve']:.2f}")
     print(f"  output {r['output_mb']:.1f} MB")
+    if "device_ms_per_frame" in r:
+        print(f"  device busy {r['device_ms_per_frame']:.3f} ms a frame ({r['device_activities_per_frame']:.0f} activities); "
+              f"solve host overhead beyond it {r['solve_host_overhead_ms_per_frame']:.3f} ms")
     print(json.dumps(r))
     return 0
 
