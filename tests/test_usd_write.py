@@ -140,3 +140,26 @@ def test_writer_is_atomic_and_abort_leaves_nothing(tmp_path):
             assert not target.exists()
             raise RuntimeError("stop")
     assert sorted(p.name for p in tmp_path.iterdir()) == ["sheet.usda"]
+
+
+@pytest.mark.parametrize("values", [
+    np.random.default_rng(1).normal(scale=1e3, size=(1000, 3)),  # float64: converted
+    np.random.default_rng(2).normal(size=(50, 6)).astype(np.float32)[:, ::2],  # a strided view
+    np.zeros((0, 3), dtype=np.float32),
+    np.array([[np.nan, np.inf, -0.0]], dtype=np.float32),
+])
+def test_vec3f_arrays_hold_what_from_numpy_holds_and_own_it(values):
+    """The writer's one-copy Vt array equals FromNumpy's bit for bit and owns its storage: changing
+    the source afterwards, or filling another array, leaves it as it was."""
+    from pxr import Vt
+
+    from pyramid_warp.usd.writer import vec3f_array
+
+    source = np.array(values)
+    expected = np.asarray(Vt.Vec3fArray.FromNumpy(np.ascontiguousarray(source, dtype=np.float32)))
+    array = vec3f_array(source)
+    assert isinstance(array, Vt.Vec3fArray) and len(array) == len(source)
+    np.testing.assert_array_equal(np.asarray(array).view(np.uint32), expected.view(np.uint32))
+    source += 1.0
+    vec3f_array(source)
+    np.testing.assert_array_equal(np.asarray(array).view(np.uint32), expected.view(np.uint32))

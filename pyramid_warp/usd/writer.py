@@ -6,6 +6,7 @@ into place, so a failed run leaves nothing behind."""
 
 from __future__ import annotations
 
+import ctypes
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -20,6 +21,33 @@ from .stage import StageMetrics
 
 #: Authored attributes that no longer match deformed points; blocked with the input's own type.
 STALE_ATTRIBUTES = ("normals", "primvars:normals", "accelerations")
+
+
+def _storage_is_shared_with_numpy() -> bool:
+    probe = Vt.Vec3fArray(1)
+    source = np.array([[1.0, 2.0, 3.0]], dtype=np.float32)
+    ctypes.memmove(np.asarray(probe).ctypes.data, source.ctypes.data, source.nbytes)
+    return tuple(probe[0]) == (1.0, 2.0, 3.0)
+
+
+#: Whether numpy's view of a VtArray is its storage (it is in usd-core; checked once, not assumed).
+_VT_VIEW_IS_STORAGE = _storage_is_shared_with_numpy()
+
+
+def vec3f_array(values: np.ndarray) -> Vt.Vec3fArray:
+    """A new ``Vt.Vec3fArray`` holding ``values`` ((N, 3) float32).
+
+    ``FromNumpy`` converts element by element: 1 ms per 100k points, 10x a copy, holding the GIL the
+    frame loop needs while it runs on the writer thread.  A VtArray exports its storage read-only
+    because copies of it share that storage until written; a new one shares it with nothing yet, so
+    filling it with one memcpy before handing it out is safe."""
+    values = np.ascontiguousarray(values, dtype=np.float32)
+    if not _VT_VIEW_IS_STORAGE or values.ndim != 2 or values.shape[1] != 3:
+        return Vt.Vec3fArray.FromNumpy(values)
+    array = Vt.Vec3fArray(len(values))
+    if len(values):
+        ctypes.memmove(np.asarray(array).ctypes.data, values.ctypes.data, values.nbytes)
+    return array
 
 
 @dataclass
@@ -151,10 +179,11 @@ class DeltaLayerWriter:
         """Author ``local_points`` (N,3, mesh-local) for mesh ``path`` at time ``t`` with their
         ``extent`` ((2, 3) min and max corners, computed here when not given); times must increase
         per mesh."""
-        # A copy: the velocity history must not alias the caller's (reused) buffer.
-        points = np.array(local_points, dtype=np.float32)
         attrs = self._attrs[path]
-        vt_points = Vt.Vec3fArray.FromNumpy(points)
+        vt_points = vec3f_array(local_points)
+        # The velocity history reads the authored copy (never written again), not the caller's
+        # reused buffer.
+        points = np.asarray(vt_points)
         self._layer.SetTimeSample(attrs["points"].path, t, vt_points)
         vt_extent = (UsdGeom.PointBased.ComputeExtent(vt_points) if extent is None
                      else Vt.Vec3fArray.FromNumpy(np.asarray(extent, dtype=np.float32)))
@@ -190,7 +219,7 @@ class DeltaLayerWriter:
         # exact, and this runs on the writer thread for every frame of the shot.
         velocity = np.subtract(after[1], before[1])
         velocity *= np.float32(self._metrics.time_codes_per_second / dt)
-        self._layer.SetTimeSample(self._attrs[path]["velocities"].path, current[0], Vt.Vec3fArray.FromNumpy(velocity))
+        self._layer.SetTimeSample(self._attrs[path]["velocities"].path, current[0], vec3f_array(velocity))
 
     def finish(self) -> None:
         """Finish velocities and metadata and save the layer, and the preview stage when one is
