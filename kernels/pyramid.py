@@ -45,6 +45,8 @@ ACTION_NONE = wp.constant(0)
 ACTION_ROLLBACK = wp.constant(1)
 ACTION_SAVE = wp.constant(2)
 
+#: The least divergence ratio of unaccelerated sweeps (see ``finalize_check``).
+PLAIN_DIVERGENCE_RATIO = wp.constant(10.0)
 #: After this many rollbacks in one solve the solver stops at the last good checkpoint.
 MAX_ROLLBACKS = wp.constant(10)
 
@@ -407,7 +409,14 @@ def finalize_check(
     # the way to the fixed point, while the residual of a convergent sweep shrinks.  The
     # checkpoint is the lowest-residual iterate seen, so slow growth cannot ratchet it upward.
     # Fluctuations below the round-off floor of the precision are not divergence.
-    grew = residual > wp.float64(divergence_ratio) * ctl.checkpoint_residual and residual > wp.float64(residual_floor)
+    # Plain sweeps of a bound mesh are stable (the bind's stability probe froze the vertices whose
+    # sweep grows), but with edge strain their residual is not monotone: constraints switching on
+    # as edges leave their band lift it a few fold between checks.  Unaccelerated, only a tenfold
+    # rise is divergence.
+    ratio = wp.float64(divergence_ratio)
+    if ctl.rho <= wp.float64(0.0):
+        ratio = wp.max(ratio, wp.float64(PLAIN_DIVERGENCE_RATIO))
+    grew = residual > ratio * ctl.checkpoint_residual and residual > wp.float64(residual_floor)
     if not finite or (ctl.checkpoint_residual >= wp.float64(0.0) and grew):
         # Diverging: go back to the checkpoint and restart Chebyshev more cautiously: a ten times
         # wider gap 1 - rho (erring low is safe), or, once unaccelerated, a shorter step.

@@ -45,7 +45,8 @@ class SolverConfig:
         divergence_ratio: a residual above ``divergence_ratio`` times the checkpoint's (the lowest
             seen), or a non-finite residual or energy, rolls the iterate back to the checkpoint,
             restarts Chebyshev and widens 1 - rho tenfold (or shortens the step once
-            unaccelerated).
+            unaccelerated).  Unaccelerated sweeps use at least 10 (stable on a bound mesh, their
+            residual rises a few fold as edge-strain constraints switch on).
 
     Pyramid coordinates
         height_mode: ``"auto"`` (default: absolute heights unless a bind-time bend probe shows

@@ -418,6 +418,19 @@ def test_a_fine_bend_at_the_defaults_is_re_solved_not_carried(tmp_path):
     assert not any("did not settle" in w for row in report["per_frame"] for w in row.get("warnings", []))
 
 
+def test_plain_sweeps_on_a_fine_bend_are_not_rolled_back(tmp_path):
+    """A user's own plain sweeps (``solver = "jacobi"``) on the fine elbow: their residual rises a
+    few fold as edges leave their band, which the 1.5 ratio read as divergence on every frame of the
+    bend; unaccelerated sweeps are stable, so only a tenfold rise rolls them back."""
+    scene = scenes.write_arm_scene(tmp_path / "fine_arm.usda", frames=10, rings=200, segments=100)
+    report = deform(DeformOptions(input=scene, output=tmp_path / "out.usdc", device="cpu", frames="6:10",
+                                  settings={"solver": "jacobi", "iterations": 60}))
+    rows = [row["meshes"]["/Arm/Body"] for row in report["per_frame"]]
+    assert [r["rollbacks"] for r in rows] == [0] * len(rows)
+    assert max(r["residual"] for r in rows) < 1e-4
+    assert report["summary"]["unsettled"] == []
+
+
 @ON_EVERY_DEVICE
 def test_rollbacks_from_a_bad_setting_fall_back_without_a_jump(tmp_path, device):
     scene = scenes.write_arm_scene(tmp_path / "arm.usda", rings=9, segments=8)

@@ -27,12 +27,6 @@ from .background_writer import HostFrame
 #: A frame the safeguard rolled back is solved again with plain sweeps and this many times the
 #: configured iterations (plain sweeps converge more slowly than Chebyshev's, but they do not ring).
 FALLBACK_ITERATION_FACTOR = 3
-#: The re-solve's divergence ratio.  Plain sweeps of a bound mesh are stable (the bind's stability
-#: probe froze the vertices whose sweep grows), but with edge strain their residual is not monotone:
-#: on a finely tessellated bend the constraints that switch on as edges leave their band lift it a
-#: few fold between checks (a 45k-vertex arm: 3-10x), which the default ratio read as divergence, so
-#: the re-solve was thrown away too and the frame kept the previous displacement.
-FALLBACK_DIVERGENCE_RATIO = 10.0
 #: A frame whose final residual is above this, or that rolled back, did not settle.
 SETTLE_RESIDUAL = 1e-3
 #: ... nor did one whose skin came out more than ``MAX_STRAIN_RATIO`` times as strained as its
@@ -309,9 +303,9 @@ class SkinJob:
         if self._safe_deformer is None:
             import pyramid_warp as pw
 
+            # Plain sweeps read only a tenfold rise as divergence (kernels.pyramid.finalize_check).
             config = dataclasses.replace(self.config, solver="jacobi",
-                                         iterations=max(1, self.config.iterations) * FALLBACK_ITERATION_FACTOR,
-                                         divergence_ratio=max(self.config.divergence_ratio, FALLBACK_DIVERGENCE_RATIO))
+                                         iterations=max(1, self.config.iterations) * FALLBACK_ITERATION_FACTOR)
             self._safe_deformer = pw.Deformer(self._rest, self.skin.face_vertex_counts, self.skin.face_vertex_indices,
                                               config=config, device=self._device, up_axis=UP_VECTORS[self._up_axis])
             # One dynamics state for the shot, whichever deformer steps a frame.
