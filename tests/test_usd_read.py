@@ -22,6 +22,7 @@ from pyramid_warp.settings import load_config_file, skin_config
 from pyramid_warp.usd import schema
 from pyramid_warp.usd.reader import (
     SkinSource,
+    SolveFrame,
     find_skel_bindings,
     load_skins,
     world_to_local,
@@ -316,3 +317,23 @@ def test_collision_substeps_reach_the_pipeline_from_every_interface(tmp_path):
         job = SkinJob(skin, config, rest, source, {}, "cpu", 1.0 / 24.0)
         job.attach_colliders(stage, ["/World/Ball"], "cpu")
         assert job.collisions.substeps == expected
+
+
+def test_dual_quaternion_skinning_is_usdskels_own(tmp_path):
+    """A mesh asking for dual-quaternion skinning is skinned by UsdSkel in place, into an array the
+    reader fills with one copy: its world points are UsdSkel's, frame by frame, and the animation
+    really moved them (the linear kernel would differ at the bent elbow)."""
+    from pxr import Usd
+
+    path = scenes.write_arm_scene(tmp_path / "arm.usda", frames=8)
+    stage = Usd.Stage.Open(str(path))
+    UsdSkel.BindingAPI(stage.GetPrimAtPath("/Arm/Body")).CreateSkinningMethodAttr().Set(UsdSkel.Tokens.dualQuaternion)
+    stage.Save()
+    stage = Usd.Stage.Open(str(path))
+    (skin,) = load_skins(stage, [stage.GetPrimAtPath("/Arm/Body")], "cpu", reference_time=1.0)
+    rest = composed_world_points(stage, "/Arm/Body", 1.0)
+    for t in (1.0, 4.0, 8.0):
+        expected = composed_world_points(stage, "/Arm/Body", t)
+        got = skin.world_points(t, SolveFrame.world()).numpy()
+        np.testing.assert_allclose(got, expected, atol=1e-5 * diagonal(expected))
+    assert np.abs(expected - rest).max() > 0.1 * diagonal(rest)

@@ -153,7 +153,7 @@ def test_vec3f_arrays_hold_what_from_numpy_holds_and_own_it(values):
     the source afterwards, or filling another array, leaves it as it was."""
     from pxr import Vt
 
-    from pyramid_warp.usd.writer import vec3f_array
+    from pyramid_warp.usd.vt import vec3f_array
 
     source = np.array(values)
     expected = np.asarray(Vt.Vec3fArray.FromNumpy(np.ascontiguousarray(source, dtype=np.float32)))

@@ -21,6 +21,7 @@ from ..errors import InputError
 from ..kernels import skinning
 from ..launch import launch
 from .schema import REST_POINTS_ATTR
+from .vt import vec3f_array
 from .stage import format_time, snap_time
 
 
@@ -399,7 +400,7 @@ class _LinearBlendSkinner:
         skel_to_solve = frame.into(self.skeleton_to_world(t))
         if not self._linear:
             points = source.authored_points(t)
-            vt_points = Vt.Vec3fArray.FromNumpy(points)
+            vt_points = vec3f_array(points)  # skinned in place: a new array of its own
             if not self._query.ComputeSkinnedPoints(self._skinning_transforms(t), vt_points, Usd.TimeCode(t)):
                 raise InputError(f"prim {source.path}, frame {format_time(t)}: UsdSkel could not skin the points")
             solve = apply_row_transform(np.asarray(vt_points), skel_to_solve)
