@@ -199,20 +199,52 @@ def test_a_rolled_back_dynamic_frame_is_stepped_again_from_its_start_like_a_safe
         assert x["dynamics"] == y["dynamics"]
 
 
+def hostile_safe(self):
+    """A fallback deformer with the job's own (hostile) settings: its re-solve rolls back too."""
+    import pyramid_warp as pw
+    from pyramid_warp.settings import UP_VECTORS
+
+    if self._safe_deformer is None:
+        self._safe_deformer = pw.Deformer(self._rest, self.skin.face_vertex_counts, self.skin.face_vertex_indices,
+                                          config=self.config, device=self._device, up_axis=UP_VECTORS[self._up_axis])
+        self._safe_deformer.dynamic_state = self.deformer.dynamic_state
+    return self._safe_deformer
+
+
+def test_rolled_back_preroll_steps_are_stepped_again_and_reported(scene_dir, tmp_path, monkeypatch):
+    """Preroll steps are checked like frames: with a hostile rho the first rolls back and is stepped
+    again with plain sweeps, the first frame's row accounts for the preroll, and the shot ends where a
+    safe run's does; when the re-solve rolls back too, the first frame is reported as not settled
+    (the shot starts from a rolled-back state)."""
+    scene = scene_dir / "arm.usda"
+    base = {"dynamics": True, "substeps": 2, "preroll_frames": 4}
+    hostile = deform(DeformOptions(input=scene, output=tmp_path / "h.usdc", device="cpu", frames="3:5",
+                                   settings={**base, "rho": 0.9999}))
+    iterations = 3 * hostile["meshes"][0]["settings"]["iterations"]
+    safe = deform(DeformOptions(input=scene, output=tmp_path / "s.usdc", device="cpu", frames="3:5",
+                                settings={**base, "solver": "jacobi", "iterations": iterations}))
+    first = hostile["per_frame"][0]["meshes"]["/Arm/Body"]
+    assert first["preroll"]["steps"] == 4 and first["preroll"]["rolled_back"] >= 1
+    assert first["preroll"]["unsettled"] == 0 and first["rollbacks"] == 0
+    assert safe["per_frame"][0]["meshes"]["/Arm/Body"]["preroll"] == {"steps": 4, "rolled_back": 0, "unsettled": 0}
+    assert all("preroll" not in row["meshes"]["/Arm/Body"] for row in hostile["per_frame"][1:])
+    assert hostile["summary"]["unsettled"] == []
+    a, b = saved_state(hostile["output"]), saved_state(safe["output"])
+    scale = np.abs(b["position"]).max()
+    assert np.abs(a["position"] - b["position"]).max() <= 1e-4 * scale
+
+    monkeypatch.setattr(SkinJob, "_safe", hostile_safe)
+    stuck = deform(DeformOptions(input=scene, output=tmp_path / "u.usdc", device="cpu", frames="3:3",
+                                 settings={**base, "rho": 0.9999}))
+    row = stuck["per_frame"][0]["meshes"]["/Arm/Body"]
+    assert row["preroll"]["unsettled"] >= 1 and row["rollbacks"] == 0
+    assert [u["frames"] for u in stuck["summary"]["unsettled"]] == [[3.0]]
+
+
 def test_a_frame_that_keeps_the_previous_displacement_sets_the_state_to_it(scene_dir, tmp_path, monkeypatch):
     """When the plain re-solve rolls back too (here: forced, by giving the fallback the same hostile
     settings), the frame carries the previous frame's displacement, and the state follows that
     result: x = the output, v = (x - x_frame_start) / h, the frame's input as the previous input."""
-    import pyramid_warp as pw
-    from pyramid_warp.settings import UP_VECTORS
-
-    def hostile_safe(self):
-        if self._safe_deformer is None:
-            self._safe_deformer = pw.Deformer(self._rest, self.skin.face_vertex_counts, self.skin.face_vertex_indices,
-                                              config=self.config, device=self._device, up_axis=UP_VECTORS[self._up_axis])
-            self._safe_deformer.dynamic_state = self.deformer.dynamic_state
-        return self._safe_deformer
-
     frames, starts = [], []
     original_launch, original_finish = SkinJob.launch, SkinJob.finish
 

@@ -170,9 +170,9 @@ class SkinJob:
                                                             collision_weight=self.collision_weight)
             contacts = self.collisions
         self._solve_args = (solve_input, raw_input, contacts, time_step)
-        if self.config.dynamics and self.previous_time is None:
-            for _ in range(self.config.preroll_frames):  # settle on the first pose, unwritten
-                self._launch_solve(self.deformer, t, solve_input, contacts, time_step)
+        self._preroll = None
+        if self.config.dynamics and self.previous_time is None and self.config.preroll_frames:
+            self._preroll = self._run_preroll(t, solve_input, raw_input, contacts, time_step)
         self._result = self._launch_solve(self.deformer, t, solve_input, contacts, time_step)
         self._enqueue_output(self._result)
 
@@ -181,10 +181,7 @@ class SkinJob:
         row (the host points are then ready to write)."""
         t, _, target, _ = self._frame
         solve_input, raw_input, contacts, time_step = self._solve_args
-        try:
-            stats = self.deformer.stats
-        except ValueError as exc:
-            raise InputError(f"prim {self.skin.path}, frame {t:g}: {exc}") from None
+        stats = self._stats_of(self.deformer, t)
         result = self._result
         fallback = None
         self._decided_by = self.deformer
@@ -215,6 +212,8 @@ class SkinJob:
         }
         if fallback:
             row["fallback"] = fallback
+        if self._preroll is not None:
+            row["preroll"] = self._preroll
         if self.config.dynamics:
             row["dynamics"] = self._dynamics_row()
         if self.collisions is not None:
@@ -262,6 +261,28 @@ class SkinJob:
         wp.copy(self._previous_raw, self._welded_input())
         if self.collisions is not None:
             wp.copy(self.previous_output, result)
+
+    def _run_preroll(self, t: float, solve_input, raw_input, contacts, time_step: float) -> dict:
+        """Step the first pose ``preroll_frames`` times, unwritten, so that the shot starts settled.
+        Each step is checked like a frame (one wait a step, once a shot): a step the safeguard rolled
+        back is stepped again by the fallback, so the shot never starts from a rolled-back state.
+        Returns the report's account: the steps, how many rolled back and how many of those the
+        re-solve did not settle."""
+        rolled_back = unsettled = 0
+        for _ in range(self.config.preroll_frames):
+            result = self._launch_solve(self.deformer, t, solve_input, contacts, time_step)
+            if self._stats_of(self.deformer, t).rollbacks:
+                rolled_back += 1
+                self._fall_back(t, solve_input, raw_input, contacts, time_step, result)
+                unsettled += bool(self._decided_by.stats.rollbacks)
+        return {"steps": int(self.config.preroll_frames), "rolled_back": rolled_back, "unsettled": unsettled}
+
+    def _stats_of(self, deformer, t: float):
+        """``deformer``'s last solve's stats (waits for the device); bad input named by frame."""
+        try:
+            return deformer.stats
+        except ValueError as exc:
+            raise InputError(f"prim {self.skin.path}, frame {t:g}: {exc}") from None
 
     def _launch_solve(self, deformer, t: float, solve_input, contacts, time_step: float) -> wp.array:
         try:
@@ -328,6 +349,8 @@ class SkinJob:
         return bool(self.config.dynamics) and self._converged(row) and self._collapsed(row)
 
     def _settled(self, row: dict) -> bool:
+        if row.get("preroll", {}).get("unsettled"):  # the shot starts from a rolled-back state
+            return False
         return self._converged(row) and not self._collapsed(row) or self._stretched_by_jiggle(row)
 
     def setting_to_try(self) -> str:
