@@ -1,9 +1,11 @@
 """USD as productions write it (issue 12): skinned colliders, instance prototypes, variants,
-sub-frame samples, far from the origin, a continuous rollback fallback, and the smaller cases
-(ancestor-only animation, extentsHint, float3[] normals, symlinked output folders, point counts
+sub-frame samples, far from the origin, a continuous rollback fallback (with colliders too), and
+the smaller cases (ancestor-only animation, extentsHint, float3[] normals, symlinked output folders, point counts
 changing over time, held points).  Every stage is built in pxr; references come from USD itself."""
 
 from __future__ import annotations
+
+import dataclasses
 
 import numpy as np
 import pytest
@@ -25,6 +27,7 @@ from pyramid_warp.app.report import report_summary_lines
 from pyramid_warp.cli import main
 from pyramid_warp.collision import DEFAULT_THICKNESS_FRACTION
 from pyramid_warp.errors import InputError
+from pyramid_warp.settings import SolverConfig
 from pyramid_warp.usd.colliders import read_colliders
 from pyramid_warp.usd.composition import delta_spec_path
 from pyramid_warp.usd.reader import load_skins
@@ -444,6 +447,44 @@ def test_rollbacks_from_a_bad_setting_fall_back_without_a_jump(tmp_path, device)
     jumps_in, jumps_out = _frame_jumps(source, preview, "/Arm/Body", list(range(9, 15)))
     assert np.all(jumps_out <= 1.25 * jumps_in), (jumps_in, jumps_out)
     assert_outputs_validate(report)
+
+
+@pytest.mark.parametrize("dynamics", [False, True], ids=["quasi-static", "dynamics"])
+@pytest.mark.parametrize("write_scene", [scenes.write_belly_scene, scenes.write_fast_collider_scene],
+                         ids=["belly", "fast-ball"])
+def test_a_rolled_back_frame_with_colliders_is_re_solved_as_a_safe_run_solves_it(tmp_path, monkeypatch, dynamics,
+                                                                                  write_scene):
+    """The fallback's re-solve must not see what the rolled-back attempt's passes 2 wrote into the
+    collision history (the side, face and capture of every vertex near a collider): with every
+    first solve taken as rolled back, the belly shot pushed by its ball is, bit for bit, the shot a
+    run of plain sweeps writes (and its report's collision figures are that run's); so is the tube
+    that a ball drops into from 12 radii in one frame."""
+    from pyramid_warp.app.job import SkinJob
+
+    original = SkinJob._stats_of
+
+    def always_rolled_back(self, deformer, t):
+        stats = original(self, deformer, t)
+        if deformer is self.deformer:
+            stats = dataclasses.replace(stats, rollbacks=max(stats.rollbacks, 1))
+        return stats
+
+    scene = write_scene(tmp_path / "scene.usda", frames=8)
+    base = {"dynamics": True, "preroll_frames": 2} if dynamics else {}
+    iterations = 3 * SolverConfig().iterations
+    safe = deform(DeformOptions(input=scene, output=tmp_path / "s.usdc", device="cpu",
+                                settings={**base, "solver": "jacobi", "iterations": iterations}))
+    monkeypatch.setattr(SkinJob, "_stats_of", always_rolled_back)
+    hostile = deform(DeformOptions(input=scene, output=tmp_path / "h.usdc", device="cpu", settings=base))
+    mesh = hostile["meshes"][0]["path"]
+    rows = [row["meshes"][mesh] for row in hostile["per_frame"]]
+    assert all(r["fallback"].startswith("re-solved") for r in rows)
+    assert sum(r["collisions"]["pass2_resolved"] for r in rows) > 0
+    stages = [Usd.Stage.Open(r["preview"]) for r in (hostile, safe)]
+    ours, theirs = (stage.GetPrimAtPath(mesh).GetAttribute("points") for stage in stages)
+    for t in range(1, 9):
+        assert np.array_equal(np.asarray(ours.Get(t)), np.asarray(theirs.Get(t))), t
+    assert [r["collisions"] for r in rows] == [row["meshes"][mesh]["collisions"] for row in safe["per_frame"]]
 
 
 # ------------------------------------------------------------------------------------------------
