@@ -12,7 +12,7 @@ from collision_scenes import box, convex_depth, grid_sheet, icosphere, rotation_
 from pyramid_warp.kernels import ccd
 
 from pyramid_warp.collision import CollisionPipeline, MeshCollider
-from pyramid_warp.collision.pipeline import CollisionModel
+from pyramid_warp.collision.model import CollisionModel
 
 THICKNESS = 0.02
 
