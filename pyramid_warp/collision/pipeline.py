@@ -4,7 +4,7 @@ input (substepped, swept, with friction) and pass 2 after every solver iteration
 from __future__ import annotations
 
 import logging
-from typing import Callable, Sequence
+from typing import Sequence
 
 import numpy as np
 import warp as wp
@@ -12,131 +12,13 @@ import warp as wp
 from ..core.validation import check_finite_points, check_map
 from ..kernels import collision as kc
 from ..kernels import collision_frame
-from ..kernels.collision_types import CapsuleColliders, ColliderFrames, History, MeshColliders
+from ..kernels.collision_types import CapsuleColliders, ColliderFrames, MeshColliders
 from ..launch import launch
-from .colliders import CONCAVITY_UNKNOWN, Collider, MeshCollider
+from .colliders import CONCAVITY_UNKNOWN, Collider
 from .model import CollisionModel
+from .state import CollisionState, Upload
 
 logger = logging.getLogger(__name__)
-
-
-class _Upload:
-    """A device array written from the host without a per-frame allocation: fill ``host``, then
-    ``send()``.  On the CPU ``host`` is the array's own memory; on a GPU it is a preallocated
-    pageable buffer, whose copy returns only once the buffer has been read (safe to refill)."""
-
-    def __init__(self, target: wp.array):
-        self.target = target
-        if target.device.is_cpu:
-            self.host = target.numpy()
-            self._staging = None
-        else:
-            self.host = np.zeros(target.numpy().shape, dtype=target.numpy().dtype)
-            self._staging = wp.array(self.host, dtype=target.dtype, device="cpu", copy=False)
-
-    def send(self) -> None:
-        if self._staging is not None:
-            wp.copy(self.target, self._staging)
-
-
-class _MeshPoses:
-    """Two device pose buffers of one mesh collider, each tagged with its time and a content version
-    (equal versions: equal points).  The current pose of one frame is the previous pose of the next,
-    so a sequential animation evaluates and uploads one pose per frame."""
-
-    def __init__(self, num_points: int, device):
-        self.buffers = [_Upload(wp.zeros(num_points, dtype=wp.vec3, device=device)) for _ in range(2)]
-        self.times = [None, None]
-        self.versions = [-1, -1]
-        self.last = 1
-
-    def load(self, collider: "MeshCollider", time, keep, new_version: Callable[[], int]) -> int:
-        """Index of the buffer holding the pose at ``time``, evaluating and uploading it into the
-        buffer other than ``keep`` (or than the last one written) when no buffer holds it."""
-        for j in (0, 1):
-            if self.times[j] is not None and self.times[j] == time:
-                return j
-        j = 1 - (self.last if keep is None else keep)
-        other = self.buffers[1 - j].host
-        host = self.buffers[j].host
-        np.copyto(host, collider.points_at(time), casting="same_kind")
-        self.buffers[j].send()
-        self.times[j] = time
-        same = self.times[1 - j] is not None and np.array_equal(host, other)
-        self.versions[j] = self.versions[1 - j] if same else new_version()
-        self.last = j
-        return j
-
-    def device(self, j: int) -> wp.array:
-        return self.buffers[j].target
-
-
-class CollisionState:
-    """Per-frame data: collider poses at the previous and current time, their bounds and motion,
-    and per-vertex results (resolved positions, flags, remaining penetration)."""
-
-    def __init__(self, model: CollisionModel, num_skin_points: int, substeps: int):
-        d = model.device
-        nm, nc = len(model.meshes), len(model.capsules)
-        self.mesh_poses = [_MeshPoses(c.num_points, d) for c in model.meshes]
-        # This frame's previous and current pose buffers of each mesh collider (two of mesh_poses).
-        self.mesh_prev = [p.device(0) for p in self.mesh_poses]
-        self.mesh_curr = list(self.mesh_prev)
-        self.mesh_moving = [False] * nm
-        self.mesh_ids = wp.array([m.id for m in model.bvh], dtype=wp.uint64, device=d)
-        self.mesh_other_ids = wp.array([m.id for m in model.bvh], dtype=wp.uint64, device=d)  # start BVH when moving
-        self.mesh_other_ids_upload = _Upload(self.mesh_other_ids)
-        self.mesh_swept_ids = wp.zeros(nm, dtype=wp.uint64, device=d)  # swept-face BVH when moving, else 0
-        self.mesh_swept_ids_upload = _Upload(self.mesh_swept_ids)
-        self.mesh_motion = wp.zeros(nm, dtype=float, device=d)
-        self.mesh_depth_reach = wp.zeros(nm, dtype=float, device=d)
-        self.mesh_bounds = [wp.zeros(nm, dtype=wp.vec3, device=d) for _ in range(4)]  # swept lo/hi, lo/hi
-        self.mesh_step_bounds = [wp.zeros(nm, dtype=wp.vec3, device=d) for _ in range(2)]  # point displacements
-        self.mesh_translation = wp.zeros(nm, dtype=wp.vec4, device=d)
-        # Largest concavity per mesh and pose s = j / substeps (see kernels.collision_frame.mesh_concavity).
-        self.mesh_concavity = wp.full(max(nm, 1) * (substeps + 1), CONCAVITY_UNKNOWN, dtype=float, device=d)
-        # frame (center, rotation) at the previous and the current time; half length and radius at both
-        self.capsule_pose = [wp.zeros(nc, dtype=t, device=d) for t in (wp.transform, wp.transform, wp.vec4)]
-        self.capsule_bounds = [wp.zeros(nc, dtype=wp.vec3, device=d) for _ in range(4)]
-        # a, b, r of every capsule at the previous time, then at the current time (one upload per frame)
-        self.capsule_upload = _Upload(wp.zeros(14 * nc, dtype=float, device=d)) if nc else None
-        # Rigid mesh colliders: position, rotation, scale at the previous time, then at the current
-        # time (rows of 8 floats per mesh collider, one upload per frame; rows of the others unused).
-        self.rigid_pose = [wp.zeros(nm, dtype=t, device=d) for t in (wp.transform, wp.transform, wp.vec2)]
-        self.rigid_pose[2].fill_(wp.vec2(1.0, 1.0))
-        self.rigid_upload = _Upload(wp.zeros(16 * nm, dtype=float, device=d)) if any(model.rigid) else None
-
-        n = num_skin_points
-        self.positions = wp.zeros(n, dtype=wp.vec3, device=d)
-        self.previous = wp.zeros(n, dtype=wp.vec3, device=d)
-        self.target = wp.zeros(n, dtype=wp.vec3, device=d)
-        self.previous_upload, self.target_upload = _Upload(self.previous), _Upload(self.target)
-        self.weight = wp.full(n, 1.0, dtype=float, device=d)
-        self.weight_upload = _Upload(self.weight)
-        self.flags = wp.zeros(n, dtype=wp.int32, device=d)
-        self.penetration = wp.zeros(n, dtype=float, device=d)
-        self.candidates = wp.zeros(n, dtype=wp.int32, device=d)
-        self.candidate_count = wp.zeros(1, dtype=wp.int32, device=d)
-        self.queries = wp.zeros(n, dtype=wp.int32, device=d)  # BVH queries per vertex this frame
-        # Per vertex: the mesh collider and face of its last contact or nearest face (-1: none), which
-        # lets a convex collider decide most steps without a BVH query.  Topology is fixed, so it
-        # stays meaningful across frames; every use re-checks it against the current pose.
-        self.cache_collider = wp.full(n, -1, dtype=wp.int32, device=d)
-        self.cache_face = wp.full(n, -1, dtype=wp.int32, device=d)
-        # Per vertex and collider (row i * colliders + c): what the vertex last knew of the collider
-        # (kernels.collision_types.History), kept across frames; reset on a first frame.
-        self.history = wp.zeros(n * (nm + nc), dtype=History, device=d)
-        # Pass 2's collider pose (frame parameter, pose slot): the frame's end but in a dynamics substep.
-        self.pass2_pose = wp.array([1.0, float(substeps)], dtype=float, device=d)
-        # Per vertex and collider, same rows: 1 while the collider captures the vertex (lies across
-        # the path to its target; kernels.friction.contact_tangential), 0 not, -1 undecided.
-        # Decided by each pass 1 (undecided at its start), read by the passes 2 after it.
-        self.captured = wp.full(n * (nm + nc), -1, dtype=wp.int32, device=d)
-        # Same rows: the direction a captured vertex is held along, in the collider's frame (zero:
-        # none), kept across frames; reset with the history.
-        self.capture_direction = wp.zeros(n * (nm + nc), dtype=wp.vec3, device=d)
-        self.report_counts = wp.zeros(4, dtype=wp.int32, device=d)
-        self.report_deepest = wp.zeros(1, dtype=float, device=d)
 
 
 class CollisionPipeline:
@@ -374,7 +256,7 @@ class CollisionPipeline:
             launch(collision_frame.mesh_concavity, dim=len(edges), inputs=[prev, curr, edges, self.substeps, k],
                       outputs=[state.mesh_concavity], device=dev)
 
-    def _skin_points(self, points, upload: _Upload, what: str) -> wp.array:
+    def _skin_points(self, points, upload: Upload, what: str) -> wp.array:
         """``points`` as a vec3f array on the device: used directly when it already is one, else
         converted into ``upload``'s array."""
         staging = upload.target
