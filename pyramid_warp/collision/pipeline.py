@@ -14,8 +14,9 @@ from ..kernels import collision as kc
 from ..kernels import collision_frame
 from ..kernels.collision_types import CapsuleColliders, ColliderFrames, MeshColliders
 from ..launch import launch
-from .colliders import CONCAVITY_UNKNOWN, Collider
+from .colliders import Collider
 from .model import CollisionModel
+from .poses import ColliderPoses
 from .state import CollisionState, Upload
 
 logger = logging.getLogger(__name__)
@@ -55,15 +56,7 @@ class CollisionPipeline:
         wp.load_module(kc, device=self.device)
         self.state = CollisionState(self.model, self.num_skin_points, self.substeps)
         self._mesh_views, self._capsules, self._frames = self._collider_structs()
-        self._bvh_pose: dict[int, tuple] = {}  # id(wp.Mesh) -> pose tag of the points it holds
-        self._versions = iter(range(1 << 62))  # pose content versions (see _MeshPoses)
-        # Per mesh collider: (previous, current) pose versions its frame data was computed for.
-        self._mesh_frame_key: list[tuple | None] = [None] * len(self.model.meshes)
-        self._other_ids = [m.id for m in self.model.bvh]  # what state.mesh_other_ids holds
-        self._swept_ids = [0] * len(self.model.meshes)  # what state.mesh_swept_ids holds
-        self._poses: dict[int, tuple] = {}  # capsule index -> (time, pose), reused when time_prev repeats
-        self._rigid_poses: dict[int, tuple] = {}  # rigid mesh index -> (time, pose row), likewise
-        self._measure_rigid_convexity()
+        self.poses = ColliderPoses(self.model, self.state, self.substeps, self._mesh_views, self._capsules, self._frames)
         self._weight_is_one = True  # state.weight holds 1 everywhere
         self._pass2_launches: dict = {}  # vec3 dtype -> recorded pass2_resolve launch
         self._time = None
@@ -101,160 +94,17 @@ class CollisionPipeline:
         capsules.swept_lower, capsules.swept_upper, capsules.lower, capsules.upper = state.capsule_bounds
         return views, capsules, frames
 
-    def _pose_tag(self, k: int, s: float) -> tuple:
-        """What mesh collider k interpolated at s this frame is, by content: one pose version at
-        s = 0 or 1 (or when the collider is still), else both versions and s."""
-        previous, current = self._mesh_frame_key[k]
-        if previous == current or s == 1.0:
-            return (current,)
-        if s == 0.0:
-            return (previous,)
-        return previous, current, s
-
-    def _pose_bvh(self, mesh: wp.Mesh, k: int, s: float) -> None:
-        """Refit ``mesh`` to mesh collider k interpolated at frame parameter s (skipped if it is there)."""
-        tag = self._pose_tag(k, s)
-        if self._bvh_pose.get(id(mesh)) == tag:
-            return
-        state = self.state
-        launch(collision_frame.interpolate_points, dim=len(mesh.points),
-                  inputs=[state.mesh_prev[k], state.mesh_curr[k], s], outputs=[mesh.points], device=self.device)
-        mesh.refit()
-        self._bvh_pose[id(mesh)] = tag
-
-    # -- per frame --------------------------------------------------------------------------------
-
-    def _capsule_pose(self, index: int, collider, time):
-        cached = self._poses.get(index)
-        if cached is not None and cached[0] == time:
-            return cached[1]
-        return collider.pose(time)
-
     def begin_frame(self, time_prev, time) -> None:
-        """Evaluate every collider at ``time_prev`` (None on the first frame) and ``time``, upload the
-        poses and compute their bounds and motion on the device.  A sequential animation evaluates
-        and uploads one pose per collider and frame; a collider whose pose did not change costs no
-        device work.  Call outside any graph capture."""
-        state, model, dev = self.state, self.model, self.device
-        new_version = lambda: next(self._versions)  # noqa: E731
-        other_ids = list(self._other_ids)
-        swept_ids = [0] * len(model.meshes)
-        if state.rigid_upload is not None:
-            self._upload_rigid_poses(time_prev, time)
-        for k, collider in enumerate(model.meshes):
-            if collider.rigid:
-                continue
-            poses = state.mesh_poses[k]
-            current = poses.load(collider, time, None, new_version)
-            previous = current if time_prev is None else poses.load(collider, time_prev, current, new_version)
-            state.mesh_prev[k], state.mesh_curr[k] = poses.device(previous), poses.device(current)
-            key = (poses.versions[previous], poses.versions[current])
-            moving = key[0] != key[1]
-            state.mesh_moving[k] = moving
-            # The second BVH only while moving: a still collider's substeps all query the main one
-            # (the second still holds a pose of the last frame it moved in).
-            other_ids[k] = model.start_bvh(k).id if moving else model.bvh[k].id
-            if key != self._mesh_frame_key[k]:
-                self._mesh_frame_key[k] = key
-                self._measure_mesh(k)
-            if moving:
-                swept_ids[k] = model.swept_bvh(k, state.mesh_prev[k], state.mesh_curr[k]).id
-            # The main BVH holds the current pose before any pass: pass 2 may run without pass 1,
-            # and its launch (inside a captured graph) must find nothing to pose.  Pass 1 alternates
-            # it with the second BVH and ends with it at the current pose again.
-            self._pose_bvh(model.bvh[k], k, 1.0)
-        if other_ids != self._other_ids:
-            state.mesh_other_ids_upload.host[:] = other_ids
-            state.mesh_other_ids_upload.send()
-            self._other_ids = other_ids
-        if swept_ids != self._swept_ids:
-            state.mesh_swept_ids_upload.host[:] = swept_ids
-            state.mesh_swept_ids_upload.send()
-            self._swept_ids = swept_ids
-
-        nc = len(model.capsules)
-        if nc:
-            curr = [self._capsule_pose(k, c, time) for k, c in enumerate(model.capsules)]
-            prev = curr if time_prev is None else [self._capsule_pose(k, c, time_prev) for k, c in enumerate(model.capsules)]
-            self._poses = {k: (time, pose) for k, pose in enumerate(curr)}
-            rows = state.capsule_upload.host.reshape(2, nc, 7)
-            for j, poses in enumerate((prev, curr)):
-                for k, (a, b, r) in enumerate(poses):
-                    rows[j, k, :3], rows[j, k, 3:6], rows[j, k, 6] = a, b, r
-            state.capsule_upload.send()
-            launch(collision_frame.capsule_frame, dim=nc,
-                      inputs=[state.capsule_upload.target, self._capsules.thickness],
-                      outputs=[*state.capsule_pose, *state.capsule_bounds], device=dev)
-
+        """Start a frame: pose the colliders at ``time_prev`` (None on the first frame) and ``time``
+        (:meth:`ColliderPoses.begin_frame`) and clear the per-vertex records of the frame's passes.
+        Call outside any graph capture."""
+        state, dev = self.state, self.device
+        self.poses.begin_frame(time_prev, time)
         launch(collision_frame.begin_frame_reset, dim=self.num_skin_points, inputs=[],
                   outputs=[state.flags, state.penetration, state.queries, state.candidate_count], device=dev)
         launch(kc.set_pass2_pose, dim=1, inputs=[1.0, self.substeps], outputs=[state.pass2_pose], device=dev)
         self._time = time
         self._frame_started = True
-
-    def _upload_rigid_poses(self, time_prev, time) -> None:
-        """Both poses of every rigid mesh collider in one upload; bounds on the device."""
-        state, model = self.state, self.model
-        rows = state.rigid_upload.host.reshape(2, len(model.meshes), 8)
-        for k, collider in enumerate(model.meshes):
-            if not collider.rigid:
-                continue
-            for j, t in enumerate((time if time_prev is None else time_prev, time)):
-                position, quaternion, scale = self._rigid_pose(k, collider, t)
-                rows[j, k, :3], rows[j, k, 3:7], rows[j, k, 7] = position, quaternion, scale
-        self._rigid_poses = {k: (time, tuple(rows[1, k])) for k, c in enumerate(model.meshes) if c.rigid}
-        state.rigid_upload.send()
-        views = self._mesh_views[0]
-        launch(collision_frame.rigid_mesh_frame, dim=len(model.meshes),
-                  inputs=[state.rigid_upload.target, self._frames.mesh_rigid, model.local_lower, model.local_upper,
-                          model.local_radius, views.thickness],
-                  outputs=[*state.rigid_pose, state.mesh_motion, state.mesh_depth_reach, *state.mesh_bounds],
-                  device=self.device)
-
-    def _rigid_pose(self, k: int, collider, time):
-        cached = self._rigid_poses.get(k)
-        if cached is not None and cached[0] == time:
-            row = np.asarray(cached[1])
-            return row[:3], row[3:7], row[7]
-        return collider.pose_at(time)
-
-    def _measure_rigid_convexity(self) -> None:
-        """A rigid mesh collider's convexity does not change: measured once, in its own frame, for
-        every pose slot."""
-        state, model = self.state, self.model
-        for k, collider in enumerate(model.meshes):
-            edges = model.convexity_edges[k]
-            if not collider.rigid or edges is None:
-                continue
-            local = model.bvh[k].points
-            launch(collision_frame.mesh_frame_reset, dim=1, inputs=[k, self.substeps, -CONCAVITY_UNKNOWN],
-                      outputs=[state.mesh_motion, *state.mesh_bounds, *state.mesh_step_bounds, state.mesh_concavity],
-                      device=self.device)
-            launch(collision_frame.mesh_concavity, dim=len(edges), inputs=[local, local, edges, self.substeps, k],
-                      outputs=[state.mesh_concavity], device=self.device)
-
-    def _measure_mesh(self, k: int) -> None:
-        """Frame data of mesh collider k on the device: the points' largest displacement (motion),
-        whether they all moved by one translation, bounds over the frame and at the current pose,
-        and, for a closed one-piece mesh, its concavity at each substep pose."""
-        state, model, dev = self.state, self.model, self.device
-        edges = model.convexity_edges[k]
-        init = CONCAVITY_UNKNOWN if edges is None else -CONCAVITY_UNKNOWN
-        lower, upper = state.mesh_bounds[2], state.mesh_bounds[3]
-        swept_lower, swept_upper = state.mesh_bounds[0], state.mesh_bounds[1]
-        steps = state.mesh_step_bounds
-        launch(collision_frame.mesh_frame_reset, dim=1, inputs=[k, self.substeps, init],
-                  outputs=[state.mesh_motion, swept_lower, swept_upper, lower, upper, *steps, state.mesh_concavity],
-                  device=dev)
-        prev, curr = state.mesh_prev[k], state.mesh_curr[k]
-        launch(collision_frame.mesh_frame_motion, dim=len(curr), inputs=[prev, curr, k],
-                  outputs=[state.mesh_motion, swept_lower, swept_upper, lower, upper, *steps], device=dev)
-        launch(collision_frame.mesh_frame_bounds, dim=1, inputs=[k, self._mesh_views[0].thickness],
-                  outputs=[state.mesh_motion, state.mesh_depth_reach, swept_lower, swept_upper, lower, upper, *steps,
-                           state.mesh_translation], device=dev)
-        if edges is not None:
-            launch(collision_frame.mesh_concavity, dim=len(edges), inputs=[prev, curr, edges, self.substeps, k],
-                      outputs=[state.mesh_concavity], device=dev)
 
     def _skin_points(self, points, upload: Upload, what: str) -> wp.array:
         """``points`` as a vec3f array on the device: used directly when it already is one, else
@@ -365,8 +215,8 @@ class CollisionPipeline:
             view = (last - k) % 2
             for m in moving:
                 end_bvh, start_bvh = (self.model.bvh[m], self.model.bvh_start[m])[:: 1 - 2 * view]
-                self._pose_bvh(start_bvh, m, (k - 1) / substeps)
-                self._pose_bvh(end_bvh, m, s)
+                self.poses.pose_bvh(start_bvh, m, (k - 1) / substeps)
+                self.poses.pose_bvh(end_bvh, m, s)
                 self.model.sweep(m, start_bvh.points, end_bvh.points)
             launch(
                 kc.pass1_substep,
