@@ -172,7 +172,8 @@ def _convex_depth(points: np.ndarray, corners: np.ndarray) -> np.ndarray:
 
 
 def test_without_colliders_the_collision_module_is_never_needed(scene_dir, tmp_path, monkeypatch):
-    for module in ("pyramid_warp.collision", "pyramid_warp.collision.pipeline", "pyramid_warp.collision.colliders"):
+    for module in ("pyramid_warp.collision", "pyramid_warp.collision.pipeline", "pyramid_warp.collision.colliders",
+                   "pyramid_warp.collision.model", "pyramid_warp.collision.state", "pyramid_warp.collision.poses"):
         monkeypatch.setitem(sys.modules, module, None)  # any import of it now fails
     report = deform(DeformOptions(input=scene_dir / "rigid.usda", output=tmp_path / "r.usdc",
                                                     frames="1:3", device="cpu"))

@@ -1,4 +1,6 @@
-"""Collisions against animated kinematic colliders: collider descriptions and the two-pass pipeline.
+"""Collisions against animated kinematic colliders: the collider descriptions (``colliders``), the
+static device model (``model``), the per-frame state (``state``), posing the colliders for a frame
+(``poses``) and the two-pass pipeline (``pipeline``).
 
 Built only when a scene has colliders (a stage without any never imports this package)."""
 

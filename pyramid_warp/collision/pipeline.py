@@ -1,5 +1,10 @@
-"""The two collision passes on the device: the collider model and per-frame state, pass 1 on the
-input (substepped, swept, with friction) and pass 2 after every solver iteration."""
+"""The collision pipeline: what the frame loop and the solve call, per frame and per iteration.
+
+``CollisionPipeline`` assembles the static ``model``, the per-frame ``state``, the kernel views of
+both and the collider ``poses``.  Per frame it poses the colliders and clears the per-vertex
+records, runs pass 1 on the input (substepped, swept, with friction) and, from inside the solver's
+loop, pass 2 after every iteration: one recorded launch, no host work, so it can sit in a captured
+graph.  Then it reads the frame's report back."""
 
 from __future__ import annotations
 
