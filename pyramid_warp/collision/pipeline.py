@@ -133,6 +133,15 @@ class CollisionPipeline:
         upload.send()
         return staging
 
+    def _pass1_points(self, previous, target) -> tuple[wp.array, wp.array, bool]:
+        """Pass 1's start and end points on the device, and whether it has a start: with ``previous``
+        None (a first frame) it starts at ``target``."""
+        state = self.state
+        target = self._skin_points(target, state.target_upload, "collision target points")
+        has_previous = previous is not None
+        previous = self._skin_points(previous, state.previous_upload, "collision previous points") if has_previous else target
+        return previous, target, has_previous
+
     def set_weight(self, collision_weight) -> None:
         """Scale every vertex's corrections by ``collision_weight`` ((N,) in [0, 1]; None = 1)."""
         n = self.num_skin_points
@@ -165,10 +174,7 @@ class CollisionPipeline:
         collisions).  Returns a wp.array of vec3 owned by the pipeline (overwritten next frame)."""
         if not self._frame_started:
             raise RuntimeError("CollisionPipeline.resolve_input: call begin_frame(time_prev, time) first")
-        state = self.state
-        target = self._skin_points(target, state.target_upload, "collision target points")
-        has_previous = previous is not None
-        previous = self._skin_points(previous, state.previous_upload, "collision previous points") if has_previous else target
+        previous, target, has_previous = self._pass1_points(previous, target)
         self.set_weight(collision_weight)
         return self._pass1(previous, target, has_previous, 1, self.substeps)
 
@@ -184,10 +190,8 @@ class CollisionPipeline:
         if windows < 1 or self.substeps % windows or not 1 <= window <= windows:
             raise ValueError(f"resolve_window: window {window} of {windows} does not divide the "
                              f"{self.substeps} pass-1 steps of a frame")
+        previous, target, has_previous = self._pass1_points(previous, target)
         state = self.state
-        target = self._skin_points(target, state.target_upload, "collision target points")
-        has_previous = previous is not None
-        previous = self._skin_points(previous, state.previous_upload, "collision previous points") if has_previous else target
         steps = self.substeps // windows
         resolved = self._pass1(previous, target, has_previous, (window - 1) * steps + 1, window * steps)
         launch(kc.set_pass2_pose, dim=1, inputs=[window * steps / self.substeps, window * steps],
