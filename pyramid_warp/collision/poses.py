@@ -17,7 +17,16 @@ from ..kernels import collision_frame
 from ..launch import launch
 from .colliders import CONCAVITY_UNKNOWN
 from .model import CollisionModel
-from .state import CollisionState
+from .state import CollisionState, Upload
+
+
+def _send_ids(upload: Upload, ids: list[int], held: list[int]) -> list[int]:
+    """Upload a table of BVH ids unless the device array already holds them (``held``); returns
+    what it holds now."""
+    if ids != held:
+        upload.host[:] = ids
+        upload.send()
+    return ids
 
 
 class ColliderPoses:
@@ -98,14 +107,8 @@ class ColliderPoses:
             # and its launch (inside a captured graph) must find nothing to pose.  Pass 1 alternates
             # it with the second BVH and ends with it at the current pose again.
             self.pose_bvh(model.bvh[k], k, 1.0)
-        if other_ids != self._other_ids:
-            state.mesh_other_ids_upload.host[:] = other_ids
-            state.mesh_other_ids_upload.send()
-            self._other_ids = other_ids
-        if swept_ids != self._swept_ids:
-            state.mesh_swept_ids_upload.host[:] = swept_ids
-            state.mesh_swept_ids_upload.send()
-            self._swept_ids = swept_ids
+        self._other_ids = _send_ids(state.mesh_other_ids_upload, other_ids, self._other_ids)
+        self._swept_ids = _send_ids(state.mesh_swept_ids_upload, swept_ids, self._swept_ids)
 
         nc = len(model.capsules)
         if nc:
