@@ -159,7 +159,7 @@ class Deformer:
         """Mesh-order device points -> the solver's welded vertices (seam copies averaged), on the
         device; returns ``welded``."""
         launch(KF.weld_collapse, dim=self.num_solver_points, device=self.device,
-                  inputs=[points, self._weld_offsets, self._weld_members, welded])
+               inputs=[points, self._weld_offsets, self._weld_members, welded])
         return welded
 
     def frozen_vertices(self) -> np.ndarray:
@@ -271,7 +271,7 @@ class Deformer:
                 wp.copy(out, result)
             else:
                 launch(KF.expand_welded, dim=self.num_points, device=self.device,
-                          inputs=[result, self.representative_device, out])
+                       inputs=[result, self.representative_device, out])
             return out
         self.stats  # noqa: B018 - waits for the device; raises for non-finite input
         host = result.numpy().astype(np.float64)
@@ -326,7 +326,7 @@ class Deformer:
                 wp.copy(target, input_points)
             elif welded:  # the solver's order in another float type
                 launch(KF.weld_collapse, dim=self.num_solver_points, device=self.device,
-                          inputs=[input_points, self._solver_order, self._solver_order[:-1], target])
+                       inputs=[input_points, self._solver_order, self._solver_order[:-1], target])
             else:
                 self.weld_on_device(input_points, target)
                 self._device_input = input_points  # welded on the device: kept to name a bad vertex

@@ -158,8 +158,8 @@ def fold_mask(model: QualityModel, points: np.ndarray) -> np.ndarray:
         )
     folded = wp.empty(t, dtype=wp.uint8, device=device)
     launch(quality_kernels.fold_test, dim=t, device=device,
-              inputs=[*model._device_arrays, wp.array(np.asarray(points, np.float64), dtype=wp.vec3d, device=device)],
-              outputs=[folded])
+           inputs=[*model._device_arrays, wp.array(np.asarray(points, np.float64), dtype=wp.vec3d, device=device)],
+           outputs=[folded])
     return folded.numpy().astype(bool)
 
 

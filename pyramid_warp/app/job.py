@@ -237,17 +237,17 @@ class SkinJob:
         to_local = np.linalg.inv(frame.into(self.skin.local_to_world(t)))
         n = self.skin.num_points
         launch(KF.output_points, dim=n, device=device,
-                  inputs=[result, deformer.representative_device, wp.mat44d(to_local.T), self._local_points])
+               inputs=[result, deformer.representative_device, wp.mat44d(to_local.T), self._local_points])
         lower, upper = self._extent_partials
         launch(KP.bounds_partials, dim=lower.shape[0], device=device, inputs=[self._local_points_only, lower, upper])
         launch(KF.extent_finish, dim=1, device=device, inputs=[lower, upper, self._local_points, n])
         wp.copy(host_points.packed, self._local_points)
         owner, neighbor, rest = self._strain_sample
         launch(KF.record_partials, dim=self._record_partials.shape[0], device=device,
-                  inputs=[result, welded_input, target, deformer.representative_device, owner, neighbor, rest,
-                          self._record_partials])
+               inputs=[result, welded_input, target, deformer.representative_device, owner, neighbor, rest,
+                       self._record_partials])
         launch(KF.record_finish, dim=1, device=device,
-                  inputs=[self._record_partials, owner.shape[0], self._record_device])
+               inputs=[self._record_partials, owner.shape[0], self._record_device])
         wp.copy(self._record_host, self._record_device)
 
     def _welded_input(self) -> wp.array:
@@ -311,7 +311,7 @@ class SkinJob:
             return rolled_back, "kept the rolled-back result (no earlier frame to continue from)"
         carried = wp.empty_like(rolled_back)
         launch(KF.carry_displacement, dim=carried.shape[0], device=self.deformer.device,
-                  inputs=[self._welded_input(), self._previous_result, self._previous_raw, carried])
+               inputs=[self._welded_input(), self._previous_result, self._previous_raw, carried])
         if contacts is not None:  # the move from the previous result, resolved like an iteration's
             contacts.resolve_iterate(self.previous_output, carried)
         if dynamics:

@@ -68,7 +68,7 @@ class CollisionModel:
             n = len(self.meshes[k].triangles)
             boxes = (wp.zeros(n, dtype=wp.vec3, device=self.device), wp.zeros(n, dtype=wp.vec3, device=self.device))
             launch(collision_frame.face_swept_bounds, dim=n, inputs=[points_prev, points_curr, self._indices[k]],
-                      outputs=boxes, device=self.device)
+                   outputs=boxes, device=self.device)
             self.swept[k] = (wp.Bvh(*boxes), *boxes)
         return self.swept[k][0]
 
@@ -77,7 +77,7 @@ class CollisionModel:
         ``points_end``."""
         bvh, lower, upper = self.swept[k]
         launch(collision_frame.face_swept_bounds, dim=len(lower),
-                  inputs=[points_start, points_end, self._indices[k]], outputs=[lower, upper], device=self.device)
+               inputs=[points_start, points_end, self._indices[k]], outputs=[lower, upper], device=self.device)
         bvh.refit()
 
     def settings_arrays(self, colliders) -> tuple[wp.array, wp.array, wp.array]:

@@ -106,7 +106,7 @@ class CollisionPipeline:
         state, dev = self.state, self.device
         self.poses.begin_frame(time_prev, time)
         launch(collision_frame.begin_frame_reset, dim=self.num_skin_points, inputs=[],
-                  outputs=[state.flags, state.penetration, state.queries, state.candidate_count], device=dev)
+               outputs=[state.flags, state.penetration, state.queries, state.candidate_count], device=dev)
         launch(kc.set_pass2_pose, dim=1, inputs=[1.0, self.substeps], outputs=[state.pass2_pose], device=dev)
         self._time = time
         self._frame_started = True
@@ -195,7 +195,7 @@ class CollisionPipeline:
         steps = self.substeps // windows
         resolved = self._pass1(previous, target, has_previous, (window - 1) * steps + 1, window * steps)
         launch(kc.set_pass2_pose, dim=1, inputs=[window * steps / self.substeps, window * steps],
-                  outputs=[state.pass2_pose], device=self.device)
+               outputs=[state.pass2_pose], device=self.device)
         return resolved
 
     def _pass1(self, previous: wp.array, target: wp.array, has_previous: bool, first: int, last: int) -> wp.array:
@@ -212,7 +212,7 @@ class CollisionPipeline:
         )
         if not has_previous:
             launch(collision_frame.history_reset, dim=len(state.history), inputs=[], outputs=[state.history],
-                      device=dev)
+                   device=dev)
             state.capture_direction.zero_()
         substeps = self.substeps
         displacement_scale = 1.0 / substeps if has_previous else 0.0

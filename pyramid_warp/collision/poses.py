@@ -64,7 +64,7 @@ class ColliderPoses:
             return
         state = self.state
         launch(collision_frame.interpolate_points, dim=len(mesh.points),
-                  inputs=[state.mesh_prev[k], state.mesh_curr[k], s], outputs=[mesh.points], device=self.device)
+               inputs=[state.mesh_prev[k], state.mesh_curr[k], s], outputs=[mesh.points], device=self.device)
         mesh.refit()
         self._bvh_pose[id(mesh)] = tag
 
@@ -121,8 +121,8 @@ class ColliderPoses:
                     rows[j, k, :3], rows[j, k, 3:6], rows[j, k, 6] = a, b, r
             state.capsule_upload.send()
             launch(collision_frame.capsule_frame, dim=nc,
-                      inputs=[state.capsule_upload.target, self._capsules.thickness],
-                      outputs=[*state.capsule_pose, *state.capsule_bounds], device=dev)
+                   inputs=[state.capsule_upload.target, self._capsules.thickness],
+                   outputs=[*state.capsule_pose, *state.capsule_bounds], device=dev)
 
     def _upload_rigid_poses(self, time_prev, time) -> None:
         """Both poses of every rigid mesh collider in one upload; bounds on the device."""
@@ -138,10 +138,10 @@ class ColliderPoses:
         state.rigid_upload.send()
         views = self._mesh_views[0]
         launch(collision_frame.rigid_mesh_frame, dim=len(model.meshes),
-                  inputs=[state.rigid_upload.target, self._frames.mesh_rigid, model.local_lower, model.local_upper,
-                          model.local_radius, views.thickness],
-                  outputs=[*state.rigid_pose, state.mesh_motion, state.mesh_depth_reach, *state.mesh_bounds],
-                  device=self.device)
+               inputs=[state.rigid_upload.target, self._frames.mesh_rigid, model.local_lower, model.local_upper,
+                       model.local_radius, views.thickness],
+               outputs=[*state.rigid_pose, state.mesh_motion, state.mesh_depth_reach, *state.mesh_bounds],
+               device=self.device)
 
     def _rigid_pose(self, k: int, collider, time):
         cached = self._rigid_poses.get(k)
@@ -160,10 +160,10 @@ class ColliderPoses:
                 continue
             local = model.bvh[k].points
             launch(collision_frame.mesh_frame_reset, dim=1, inputs=[k, self.substeps, -CONCAVITY_UNKNOWN],
-                      outputs=[state.mesh_motion, *state.mesh_bounds, *state.mesh_step_bounds, state.mesh_concavity],
-                      device=self.device)
+                   outputs=[state.mesh_motion, *state.mesh_bounds, *state.mesh_step_bounds, state.mesh_concavity],
+                   device=self.device)
             launch(collision_frame.mesh_concavity, dim=len(edges), inputs=[local, local, edges, self.substeps, k],
-                      outputs=[state.mesh_concavity], device=self.device)
+                   outputs=[state.mesh_concavity], device=self.device)
 
     def _measure_mesh(self, k: int) -> None:
         """Frame data of mesh collider k on the device: the points' largest displacement (motion),
@@ -176,14 +176,14 @@ class ColliderPoses:
         swept_lower, swept_upper = state.mesh_bounds[0], state.mesh_bounds[1]
         steps = state.mesh_step_bounds
         launch(collision_frame.mesh_frame_reset, dim=1, inputs=[k, self.substeps, init],
-                  outputs=[state.mesh_motion, swept_lower, swept_upper, lower, upper, *steps, state.mesh_concavity],
-                  device=dev)
+               outputs=[state.mesh_motion, swept_lower, swept_upper, lower, upper, *steps, state.mesh_concavity],
+               device=dev)
         prev, curr = state.mesh_prev[k], state.mesh_curr[k]
         launch(collision_frame.mesh_frame_motion, dim=len(curr), inputs=[prev, curr, k],
-                  outputs=[state.mesh_motion, swept_lower, swept_upper, lower, upper, *steps], device=dev)
+               outputs=[state.mesh_motion, swept_lower, swept_upper, lower, upper, *steps], device=dev)
         launch(collision_frame.mesh_frame_bounds, dim=1, inputs=[k, self._mesh_views[0].thickness],
-                  outputs=[state.mesh_motion, state.mesh_depth_reach, swept_lower, swept_upper, lower, upper, *steps,
-                           state.mesh_translation], device=dev)
+               outputs=[state.mesh_motion, state.mesh_depth_reach, swept_lower, swept_upper, lower, upper, *steps,
+                        state.mesh_translation], device=dev)
         if edges is not None:
             launch(collision_frame.mesh_concavity, dim=len(edges), inputs=[prev, curr, edges, self.substeps, k],
-                      outputs=[state.mesh_concavity], device=dev)
+                   outputs=[state.mesh_concavity], device=dev)

@@ -254,7 +254,7 @@ class DynamicsStepper:
             wp.copy(self.output, state.position)
         else:
             launch(KD.blend_follow, dim=n, device=self.device,
-                      inputs=[state.position, solver.target, self.follow, self.output])
+                   inputs=[state.position, solver.target, self.follow, self.output])
         self._launch_measures(state)
         self._records.send()
         return self.output
@@ -287,8 +287,8 @@ class DynamicsStepper:
         are measured again, without a shape energy (no solve of this result measured one)."""
         n = self.solver.model.num_points
         launch(KD.advance_state, dim=n, device=self.device,
-                  inputs=[result, self.frame_start.position, self.frame_input, float(self.model.time_step),
-                          state.position, state.velocity, state.input_previous])
+               inputs=[result, self.frame_start.position, self.frame_input, float(self.model.time_step),
+                       state.position, state.velocity, state.input_previous])
         wp.copy(self.output, result)
         self._launch_measures(state)
         self.last_stats = None
@@ -299,11 +299,11 @@ class DynamicsStepper:
         h = model.step
         for j in range(1, model.substeps + 1):
             launch(KD.interpolate_input, dim=n, device=self.device,
-                      inputs=[state.input_previous, self.frame_input, j / model.substeps, self.substep_input])
+                   inputs=[state.input_previous, self.frame_input, j / model.substeps, self.substep_input])
             launch(KD.step_targets, dim=n, device=self.device,
-                      inputs=[state.position, state.velocity, state.input_previous, self.substep_input,
-                              self.inertia_weight, self.damping_weight, float(h), self.gravity,
-                              solver.inertia_target, solver.start])
+                   inputs=[state.position, state.velocity, state.input_previous, self.substep_input,
+                           self.inertia_weight, self.damping_weight, float(h), self.gravity,
+                           solver.inertia_target, solver.start])
             if pass1 is not None:
                 # Swept from the skin at the substep's start against the colliders moving through the
                 # substep: the momentum prediction (the iteration starts outside them, where the skin
@@ -317,15 +317,15 @@ class DynamicsStepper:
             solver.launch(contacts)
             self._records.keep(j - 1)
             launch(KD.advance_state, dim=n, device=self.device,
-                      inputs=[solver.result, state.position, self.substep_input, float(h), state.position,
-                              state.velocity, state.input_previous])
+                   inputs=[solver.result, state.position, self.substep_input, float(h), state.position,
+                           state.velocity, state.input_previous])
 
     def _launch_measures(self, state: DynamicsState) -> None:
         launch(KD.measure_partials, dim=self._measure_partials.shape[0], device=self.device,
-                  inputs=[state.position, state.velocity, self.frame_input, self.frame_start.input_previous,
-                          self.solver.target, self.output, self.solver.inertia_target, self._mass, self._attraction,
-                          self._combined_inertia, self._free, wp.float64(self.model.time_step),
-                          self._measure_partials])
+               inputs=[state.position, state.velocity, self.frame_input, self.frame_start.input_previous,
+                       self.solver.target, self.output, self.solver.inertia_target, self._mass, self._attraction,
+                       self._combined_inertia, self._free, wp.float64(self.model.time_step),
+                       self._measure_partials])
         launch(KD.measure_finish, dim=1, device=self.device, inputs=[self._measure_partials, self._measure_device])
         wp.copy(self._measure_host, self._measure_device)
 

@@ -181,9 +181,9 @@ class SkinSource:
         local = self.authored_points(t)
         out = wp.empty(self.num_points, dtype=wp.vec3, device=self.device)
         launch(skinning.transform_points, dim=self.num_points,
-                  inputs=[wp.array(local, dtype=wp.vec3, device=self.device),
-                          wp.mat44(frame.into(self.local_to_world(t)).T.astype(np.float32))],
-                  outputs=[out], device=self.device)
+               inputs=[wp.array(local, dtype=wp.vec3, device=self.device),
+                       wp.mat44(frame.into(self.local_to_world(t)).T.astype(np.float32))],
+               outputs=[out], device=self.device)
         return out
 
     def to_local(self, points: np.ndarray, t: float, frame: SolveFrame) -> np.ndarray:
@@ -413,8 +413,8 @@ class _LinearBlendSkinner:
         rest = self._upload_rest(t) if self._rest_time_varying else self._rest
         out = wp.empty(source.num_points, dtype=wp.vec3, device=source.device)
         launch(skinning.skin_points_lbs, dim=source.num_points,
-                  inputs=[rest, self._joint_indices, self._joint_weights, matrices], outputs=[out],
-                  device=source.device)
+               inputs=[rest, self._joint_indices, self._joint_weights, matrices], outputs=[out],
+               device=source.device)
         return out
 
 
