@@ -12,7 +12,7 @@ from collision_scenes import box, convex_depth, grid_sheet, icosphere, rotation_
 from pyramid_warp.kernels import ccd
 
 from pyramid_warp.collision import CollisionPipeline, MeshCollider
-from pyramid_warp.collision.model import CollisionModel
+from pyramid_warp.collision.poses import SweptFaces
 
 THICKNESS = 0.02
 
@@ -111,16 +111,15 @@ def warp_crossing(collider, points0, points1, s0, s1, x, p):
     points1 over the frame, the step running from frame parameter s0 to s1 (the swept-face BVH
     built over the frame, then refitted to the step, as the pipeline does).  Returns (hit, face)
     per step and the step's start and end points."""
-    model = CollisionModel([collider], "cpu")
     f32 = lambda a: wp.array(np.asarray(a, np.float32), dtype=wp.vec3)
-    swept = model.swept_bvh(0, f32(points0), f32(points1))
     indices = wp.array(collider.triangles.reshape(-1), dtype=wp.int32)
+    swept = SweptFaces(indices, f32(points0), f32(points1))
     pose = lambda s: (points0.astype(np.float32) * np.float32(1.0 - s) + points1.astype(np.float32) * np.float32(s))
     start, end = wp.Mesh(points=f32(pose(s0)), indices=indices), wp.Mesh(points=f32(pose(s1)), indices=indices)
-    model.sweep(0, start.points, end.points)
+    swept.refit(start.points, end.points)
     hit = wp.zeros(len(x), dtype=wp.int32)
     face = wp.zeros(len(x), dtype=wp.int32)
-    wp.launch(_crossing, dim=len(x), inputs=[end.id, start.id, swept.id, int(collider.closed), THICKNESS, f32(x), f32(p)],
+    wp.launch(_crossing, dim=len(x), inputs=[end.id, start.id, swept.bvh.id, int(collider.closed), THICKNESS, f32(x), f32(p)],
               outputs=[hit, face])
     return hit.numpy(), face.numpy(), pose(s0).astype(np.float64), pose(s1).astype(np.float64)
 

@@ -1,5 +1,6 @@
 """Collisions against animated kinematic colliders: the collider descriptions (``colliders``), the
-static device model (``model``), the per-frame state (``state``), posing the colliders for a frame
+static device model (``model``: frozen once built; no frame writes it), the per-frame state
+(``state``: poses, the BVHs refitted to them, per-vertex records), posing the colliders for a frame
 (``poses``) and the two-pass pipeline (``pipeline``).
 
 Built only when a scene has colliders (a stage without any never imports this package)."""

@@ -1,7 +1,7 @@
 """The collision pipeline: what the frame loop and the solve call, per frame and per iteration.
 
-``CollisionPipeline`` assembles the static ``model``, the per-frame ``state``, the kernel views of
-both and the collider ``poses``.  Per frame it poses the colliders and clears the per-vertex
+``CollisionPipeline`` assembles the static ``model`` (frozen), the per-frame ``state`` (which holds
+every BVH that is refitted), the kernel views of both and the collider ``poses``.  Per frame it poses the colliders and clears the per-vertex
 records, runs pass 1 on the input (substepped, swept, with friction) and, from inside the solver's
 loop, pass 2 after every iteration: one recorded launch, no host work, so it can sit in a captured
 graph.  Then it reads the frame's report back."""
@@ -20,7 +20,7 @@ from ..kernels import collision_frame
 from ..kernels.collision_types import CapsuleColliders, ColliderFrames, MeshColliders
 from ..launch import launch
 from .colliders import Collider
-from .model import CollisionModel
+from .model import build_collision_model
 from .poses import ColliderPoses
 from .state import CollisionState, Upload
 
@@ -55,7 +55,7 @@ class CollisionPipeline:
             raise ValueError(f"num_skin_points = {num_skin_points!r}: must be an integer >= 1")
         self.substeps = int(substeps)
         self.num_skin_points = int(num_skin_points)
-        self.model = CollisionModel(colliders, device)
+        self.model = build_collision_model(colliders, device)
         self.device = self.model.device
         # Loaded now, so that the first resolve_iterate never compiles or loads inside a graph capture.
         wp.load_module(kc, device=self.device)
@@ -73,14 +73,14 @@ class CollisionPipeline:
         on the second ones."""
         model, state = self.model, self.state
         views = []
-        rigid = wp.array([int(r) for r in model.rigid], dtype=wp.int32, device=self.device)
         for ids, prev_ids in ((state.mesh_ids, state.mesh_other_ids), (state.mesh_other_ids, state.mesh_ids)):
             meshes = MeshColliders()
             meshes.count = len(model.meshes)
             meshes.ids, meshes.prev_ids = ids, prev_ids
             meshes.swept_ids = state.mesh_swept_ids
-            meshes.closed = wp.array([int(c.closed) for c in model.meshes], dtype=wp.int32, device=self.device)
-            meshes.thickness, meshes.friction_static, meshes.friction_kinetic = model.settings_arrays(model.meshes)
+            meshes.closed = model.mesh_closed
+            meshes.thickness, meshes.friction_static = model.mesh_thickness, model.mesh_friction_static
+            meshes.friction_kinetic = model.mesh_friction_kinetic
             meshes.motion = state.mesh_motion
             meshes.depth_reach = state.mesh_depth_reach
             meshes.swept_lower, meshes.swept_upper, meshes.lower, meshes.upper = state.mesh_bounds
@@ -92,10 +92,11 @@ class CollisionPipeline:
         capsules = CapsuleColliders()
         capsules.count = len(model.capsules)
         frames = ColliderFrames()
-        frames.mesh_rigid = rigid
+        frames.mesh_rigid = model.mesh_rigid
         frames.mesh_frame0, frames.mesh_frame1, frames.mesh_scale = state.rigid_pose
         frames.capsule_frame0, frames.capsule_frame1, frames.capsule_shape = state.capsule_pose
-        capsules.thickness, capsules.friction_static, capsules.friction_kinetic = model.settings_arrays(model.capsules)
+        capsules.thickness, capsules.friction_static = model.capsule_thickness, model.capsule_friction_static
+        capsules.friction_kinetic = model.capsule_friction_kinetic
         capsules.swept_lower, capsules.swept_upper, capsules.lower, capsules.upper = state.capsule_bounds
         return views, capsules, frames
 
@@ -223,10 +224,7 @@ class CollisionPipeline:
             # Alternate the two BVHs of a moving mesh so that the last step ends on the main one.
             view = (last - k) % 2
             for m in moving:
-                end_bvh, start_bvh = (self.model.bvh[m], self.model.bvh_start[m])[:: 1 - 2 * view]
-                self.poses.pose_bvh(start_bvh, m, (k - 1) / substeps)
-                self.poses.pose_bvh(end_bvh, m, s)
-                self.model.sweep(m, start_bvh.points, end_bvh.points)
+                self.poses.pose_step(m, k, view)
             launch(
                 kc.pass1_substep,
                 dim=n,

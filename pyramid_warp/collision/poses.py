@@ -2,11 +2,12 @@
 
 Evaluates every collider at the frame's two times, uploads the poses and launches the set-up
 kernels of ``kernels.collision_frame`` (motion, bounds, concavity; capsule and rigid-mesh frames);
-between the two poses it refits a mesh collider's BVH to the pose at a frame parameter, for pass 1's
-steps.  What it keeps on the host (which pose each buffer and each BVH holds, by content version;
-the last poses of capsules and rigid meshes) is what lets a sequential animation evaluate and
-upload one pose per collider and frame, and a still collider cost no device work.  It runs outside
-any graph capture: the passes only read what it leaves in ``state.CollisionState``."""
+between the two poses it refits a mesh collider's BVHs (in ``state.CollisionState``) to the poses of
+pass 1's steps, building the second and the swept-face BVH on the collider's first move.  What it
+keeps on the host (which pose each buffer and each BVH holds, by content version; the last poses of
+capsules and rigid meshes) is what lets a sequential animation evaluate and upload one pose per
+collider and frame, and a still collider cost no device work.  It runs outside any graph capture:
+the passes only read what it leaves in the state, and it never writes the model."""
 
 from __future__ import annotations
 
@@ -29,6 +30,30 @@ def _send_ids(upload: Upload, ids: list[int], held: list[int]) -> list[int]:
     return ids
 
 
+class SweptFaces:
+    """A BVH over the faces of one mesh collider moved by its points, each face's box swept over a
+    move (the broad phase of its continuous test), and those boxes (``lower``, ``upper``).  Built
+    over the move of the collider's first moving frame; refitted to each pass-1 step."""
+
+    def __init__(self, indices: wp.array, points_start: wp.array, points_end: wp.array):
+        n = len(indices) // 3
+        self._indices = indices
+        self.lower = wp.zeros(n, dtype=wp.vec3, device=indices.device)
+        self.upper = wp.zeros(n, dtype=wp.vec3, device=indices.device)
+        self._fit(points_start, points_end)
+        self.bvh = wp.Bvh(self.lower, self.upper)
+
+    def _fit(self, points_start: wp.array, points_end: wp.array) -> None:
+        launch(collision_frame.face_swept_bounds, dim=len(self.lower),
+               inputs=[points_start, points_end, self._indices], outputs=[self.lower, self.upper],
+               device=self._indices.device)
+
+    def refit(self, points_start: wp.array, points_end: wp.array) -> None:
+        """Refit to the move from ``points_start`` to ``points_end``."""
+        self._fit(points_start, points_end)
+        self.bvh.refit()
+
+
 class ColliderPoses:
     """The colliders' poses of the frame being solved, on the device, and the host's record of what
     each pose buffer and BVH holds.  ``mesh_views``, ``capsules`` and ``frames`` are the kernel
@@ -41,7 +66,7 @@ class ColliderPoses:
         self._versions = iter(range(1 << 62))  # pose content versions (see _MeshPoses)
         # Per mesh collider: (previous, current) pose versions its frame data was computed for.
         self._mesh_frame_key: list[tuple | None] = [None] * len(self.model.meshes)
-        self._other_ids = [m.id for m in self.model.bvh]  # what state.mesh_other_ids holds
+        self._other_ids = list(state.mesh_main_ids)  # what state.mesh_other_ids holds
         self._swept_ids = [0] * len(self.model.meshes)  # what state.mesh_swept_ids holds
         self._poses: dict[int, tuple] = {}  # capsule index -> (time, pose), reused when time_prev repeats
         self._rigid_poses: dict[int, tuple] = {}  # rigid mesh index -> (time, pose row), likewise
@@ -57,7 +82,7 @@ class ColliderPoses:
             return (previous,)
         return previous, current, s
 
-    def pose_bvh(self, mesh: wp.Mesh, k: int, s: float) -> None:
+    def _pose_bvh(self, mesh: wp.Mesh, k: int, s: float) -> None:
         """Refit ``mesh`` to mesh collider k interpolated at frame parameter s (skipped if it is there)."""
         tag = self._pose_tag(k, s)
         if self._bvh_pose.get(id(mesh)) == tag:
@@ -67,6 +92,31 @@ class ColliderPoses:
                inputs=[state.mesh_prev[k], state.mesh_curr[k], s], outputs=[mesh.points], device=self.device)
         mesh.refit()
         self._bvh_pose[id(mesh)] = tag
+
+    def _start_bvh(self, k: int) -> wp.Mesh:
+        """The second BVH of mesh collider k, built at its reference pose on first use."""
+        state, model = self.state, self.model
+        if state.mesh_bvh_start[k] is None:
+            state.mesh_bvh_start[k] = wp.Mesh(points=wp.clone(model.rest_points[k]), indices=model.indices[k])
+        return state.mesh_bvh_start[k]
+
+    def _swept(self, k: int) -> SweptFaces:
+        """The swept-face BVH of mesh collider k, built on first use over this frame's move."""
+        state = self.state
+        if state.mesh_swept[k] is None:
+            state.mesh_swept[k] = SweptFaces(self.model.indices[k], state.mesh_prev[k], state.mesh_curr[k])
+        return state.mesh_swept[k]
+
+    def pose_step(self, k: int, step: int, view: int) -> None:
+        """Pose moving mesh collider k for pass-1 step ``step`` (1 to ``substeps``): the BVH that
+        mesh view ``view`` queries at the step's end (the main one for view 0, the second for 1) to
+        the pose at the step's end, the other to the pose at its start, and the swept-face BVH to the
+        step."""
+        state = self.state
+        end_bvh, start_bvh = (state.mesh_bvh[k], state.mesh_bvh_start[k])[:: 1 - 2 * view]
+        self._pose_bvh(start_bvh, k, (step - 1) / self.substeps)
+        self._pose_bvh(end_bvh, k, step / self.substeps)
+        state.mesh_swept[k].refit(start_bvh.points, end_bvh.points)
 
     def _capsule_pose(self, index: int, collider, time):
         cached = self._poses.get(index)
@@ -97,16 +147,16 @@ class ColliderPoses:
             state.mesh_moving[k] = moving
             # The second BVH only while moving: a still collider's substeps all query the main one
             # (the second still holds a pose of the last frame it moved in).
-            other_ids[k] = model.start_bvh(k).id if moving else model.bvh[k].id
+            other_ids[k] = self._start_bvh(k).id if moving else state.mesh_bvh[k].id
             if key != self._mesh_frame_key[k]:
                 self._mesh_frame_key[k] = key
                 self._measure_mesh(k)
             if moving:
-                swept_ids[k] = model.swept_bvh(k, state.mesh_prev[k], state.mesh_curr[k]).id
+                swept_ids[k] = self._swept(k).bvh.id
             # The main BVH holds the current pose before any pass: pass 2 may run without pass 1,
             # and its launch (inside a captured graph) must find nothing to pose.  Pass 1 alternates
             # it with the second BVH and ends with it at the current pose again.
-            self.pose_bvh(model.bvh[k], k, 1.0)
+            self._pose_bvh(state.mesh_bvh[k], k, 1.0)
         self._other_ids = _send_ids(state.mesh_other_ids_upload, other_ids, self._other_ids)
         self._swept_ids = _send_ids(state.mesh_swept_ids_upload, swept_ids, self._swept_ids)
 
@@ -158,7 +208,7 @@ class ColliderPoses:
             edges = model.convexity_edges[k]
             if not collider.rigid or edges is None:
                 continue
-            local = model.bvh[k].points
+            local = model.rest_points[k]
             launch(collision_frame.mesh_frame_reset, dim=1, inputs=[k, self.substeps, -CONCAVITY_UNKNOWN],
                    outputs=[state.mesh_motion, *state.mesh_bounds, *state.mesh_step_bounds, state.mesh_concavity],
                    device=self.device)

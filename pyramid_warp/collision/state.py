@@ -1,14 +1,16 @@
 """The per-frame collision data on the device: what changes from one frame to the next.
 
-Each mesh collider's two pose buffers and the BVH ids the kernels read; every collider's poses at
-the frame's two times, their bounds, motion and concavity; and the per-vertex records of both
-passes (resolved positions, flags, penetration, the contact cache, and the history and capture kept
-across frames).  Sized once from the ``model.CollisionModel``; the host buffers beside the device
-arrays fill them without a per-frame allocation."""
+Each mesh collider's two pose buffers; the BVHs of the mesh colliders moved by their points
+(refitted to every pose; the second and swept-face BVHs from a collider's first move) and the BVH
+ids the kernels read; every collider's poses at the frame's two times, their bounds, motion and
+concavity; and the per-vertex records of both passes (resolved positions, flags, penetration, the
+contact cache, and the history and capture kept across frames).  Sized once from the static
+``model.CollisionModel``, which nothing here writes; the host buffers beside the device arrays fill
+them without a per-frame allocation."""
 
 from __future__ import annotations
 
-from typing import Callable
+from typing import TYPE_CHECKING, Callable
 
 import numpy as np
 import warp as wp
@@ -16,6 +18,9 @@ import warp as wp
 from ..kernels.collision_types import History
 from .colliders import CONCAVITY_UNKNOWN, MeshCollider
 from .model import CollisionModel
+
+if TYPE_CHECKING:
+    from .poses import SweptFaces
 
 
 class Upload:
@@ -70,8 +75,9 @@ class _MeshPoses:
 
 
 class CollisionState:
-    """Per-frame data: collider poses at the previous and current time, their bounds and motion,
-    and per-vertex results (resolved positions, flags, remaining penetration)."""
+    """Per-frame data: collider poses at the previous and current time, the BVHs posed to them,
+    their bounds and motion, and per-vertex results (resolved positions, flags, remaining
+    penetration)."""
 
     def __init__(self, model: CollisionModel, num_skin_points: int, substeps: int):
         d = model.device
@@ -81,8 +87,21 @@ class CollisionState:
         self.mesh_prev = [p.device(0) for p in self.mesh_poses]
         self.mesh_curr = list(self.mesh_prev)
         self.mesh_moving = [False] * nm
-        self.mesh_ids = wp.array([m.id for m in model.bvh], dtype=wp.uint64, device=d)
-        self.mesh_other_ids = wp.array([m.id for m in model.bvh], dtype=wp.uint64, device=d)  # start BVH when moving
+        # Per mesh collider moved by its points (None for a rigid one, whose BVH is the model's): its
+        # BVH, built here at the reference pose and refitted to the collider's pose per frame and per
+        # pass-1 step (the tree topology never changes); from its first move, a second BVH for the
+        # pose at the start of each pass-1 step and the swept-face BVH of its continuous test
+        # (poses.SweptFaces), both built by ColliderPoses on that move.
+        self.mesh_bvh: list[wp.Mesh | None] = [
+            None if rigid else wp.Mesh(points=wp.clone(points), indices=indices)
+            for rigid, points, indices in zip(model.rigid, model.rest_points, model.indices)
+        ]
+        self.mesh_bvh_start: list[wp.Mesh | None] = [None] * nm
+        self.mesh_swept: list[SweptFaces | None] = [None] * nm
+        # The id of the BVH each mesh collider is queried in at a frame's end (the model's if rigid).
+        self.mesh_main_ids = [(m if m is not None else r).id for m, r in zip(self.mesh_bvh, model.rigid_bvh)]
+        self.mesh_ids = wp.array(self.mesh_main_ids, dtype=wp.uint64, device=d)
+        self.mesh_other_ids = wp.array(self.mesh_main_ids, dtype=wp.uint64, device=d)  # start BVH when moving
         self.mesh_other_ids_upload = Upload(self.mesh_other_ids)
         self.mesh_swept_ids = wp.zeros(nm, dtype=wp.uint64, device=d)  # swept-face BVH when moving, else 0
         self.mesh_swept_ids_upload = Upload(self.mesh_swept_ids)
