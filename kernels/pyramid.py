@@ -47,6 +47,9 @@ ACTION_SAVE = wp.constant(2)
 
 #: The least divergence ratio of unaccelerated sweeps (see ``finalize_check``).
 PLAIN_DIVERGENCE_RATIO = wp.constant(10.0)
+#: Iterations without a check improving on the checkpoint after which an accelerated solve has
+#: stalled or is diverging (``finalize_check``'s ``stall_iterations`` in a solve; the probes pass 0).
+STALL_ITERATIONS = 64
 #: After this many rollbacks in one solve the solver stops at the last good checkpoint.
 MAX_ROLLBACKS = wp.constant(10)
 
@@ -58,6 +61,7 @@ class LoopControl:
     rho: wp.float64  # current Chebyshev spectral-radius estimate (lowered after a rollback)
     gamma: wp.float64  # current under-relaxation
     checkpoint_residual: wp.float64  # residual of the checkpoint (the lowest seen so far)
+    checkpoint_iteration: wp.int32  # the check that saved it (or the rollback that restarted from it)
     restart_iteration: wp.int32  # Chebyshev counts its delay from here
     stop_iteration: wp.int32  # iterations after this index are skipped (tolerance reached)
     rollbacks: wp.int32
@@ -386,13 +390,14 @@ def finalize_check(
     partials: wp.array2d(dtype=wp.float64),
     tolerance: float,
     divergence_ratio: float,
+    stall_iterations: int,
     residual_floor: float,
     control: wp.array(dtype=LoopControl),
     residual_history: wp.array(dtype=wp.float64),
     energy_history: wp.array(dtype=wp.float64),
 ):
     """Single thread: turn the partial sums of iteration ``iteration`` into its residual and energy
-    and decide rollback / checkpoint / stop."""
+    and decide rollback / checkpoint / stop (``stall_iterations`` 0: no stall test)."""
     ctl = control[0]
     if iteration > ctl.stop_iteration:
         return
@@ -407,23 +412,36 @@ def finalize_check(
     # energy's preconditioned gradient), not the energy itself: the pyramid projection depends on
     # the neighbours, so the iteration is not a descent on the energy and the energy may rise on
     # the way to the fixed point, while the residual of a convergent sweep shrinks.  The
-    # checkpoint is the lowest-residual iterate seen, so slow growth cannot ratchet it upward.
-    # Fluctuations below the round-off floor of the precision are not divergence.
-    # Plain sweeps of a bound mesh are stable (the bind's stability probe froze the vertices whose
-    # sweep grows), but with edge strain their residual is not monotone: constraints switching on
-    # as edges leave their band lift it a few fold between checks.  Unaccelerated, only a tenfold
-    # rise is divergence.
+    # checkpoint is the lowest-residual iterate seen, so slow growth cannot ratchet it upward, and
+    # a late rollback loses nothing.
+    # A single check cannot tell divergence from a transient: with edge strain, constraints
+    # switching on as edges leave their band lift the residual several fold for a few iterations
+    # (up to 7.4x the checkpoint's on a 100k-point elbow), and it then decays.  So a check rolls
+    # back at once only on a rise no such transient reaches (``divergence_ratio``, 10 by default).
+    # Short of that, an accelerated solve is read on the envelope of its residual: diverging,
+    # stalled or ringing without converging when no check has improved on the checkpoint for
+    # ``stall_iterations`` (STALL_ITERATIONS; a transient is back below it within about 30).  Plain sweeps of a bound
+    # mesh are stable (the bind's stability probe froze the vertices whose sweep grows) and may
+    # take a hundred iterations to come back below the checkpoint after such a rise: they are read
+    # on the rise alone, at least tenfold.  Fluctuations below the round-off floor of the
+    # precision are not divergence.
     ratio = wp.float64(divergence_ratio)
-    if ctl.rho <= wp.float64(0.0):
+    accelerated = ctl.rho > wp.float64(0.0)
+    if not accelerated:
         ratio = wp.max(ratio, wp.float64(PLAIN_DIVERGENCE_RATIO))
-    grew = residual > ratio * ctl.checkpoint_residual and residual > wp.float64(residual_floor)
-    if not finite or (ctl.checkpoint_residual >= wp.float64(0.0) and grew):
+    above_floor = residual > wp.float64(residual_floor)
+    jumped = residual > ratio * ctl.checkpoint_residual
+    stalled = (accelerated and stall_iterations > 0 and residual > ctl.checkpoint_residual
+               and iteration - ctl.checkpoint_iteration >= stall_iterations)
+    if not finite or (ctl.checkpoint_residual >= wp.float64(0.0) and above_floor and (jumped or stalled)):
         # Diverging: go back to the checkpoint and restart Chebyshev more cautiously: a ten times
-        # wider gap 1 - rho (erring low is safe), or, once unaccelerated, a shorter step.
+        # wider gap 1 - rho (erring low is safe), or, once unaccelerated, a shorter step.  The
+        # restarted solve has ``stall_iterations`` from here to improve on the checkpoint.
         ctl.action = ACTION_ROLLBACK
         ctl.rollbacks = ctl.rollbacks + 1
         ctl.restart_iteration = iteration + 1
-        if ctl.rho > wp.float64(0.0):
+        ctl.checkpoint_iteration = iteration
+        if accelerated:
             ctl.rho = wp.float64(1.0) - wp.float64(10.0) * (wp.float64(1.0) - ctl.rho)
             if ctl.rho < wp.float64(0.5):
                 ctl.rho = wp.float64(0.0)
@@ -435,6 +453,7 @@ def finalize_check(
         if ctl.checkpoint_residual < wp.float64(0.0) or residual <= ctl.checkpoint_residual:
             ctl.action = ACTION_SAVE
             ctl.checkpoint_residual = residual
+            ctl.checkpoint_iteration = iteration
         if residual <= wp.float64(tolerance):
             ctl.stop_iteration = iteration
     control[0] = ctl

@@ -45,8 +45,11 @@ class SolverConfig:
         divergence_ratio: a residual above ``divergence_ratio`` times the checkpoint's (the lowest
             seen), or a non-finite residual or energy, rolls the iterate back to the checkpoint,
             restarts Chebyshev and widens 1 - rho tenfold (or shortens the step once
-            unaccelerated).  Unaccelerated sweeps use at least 10 (stable on a bound mesh, their
-            residual rises a few fold as edge-strain constraints switch on).
+            unaccelerated).  Short of such a rise, Chebyshev is read on the residual's envelope:
+            it is also rolled back when no check has improved on the checkpoint for 64 iterations
+            (diverging, or stalled).  Unaccelerated sweeps use at least 10 and only the rise.  With
+            edge strain a residual rises a few fold for some iterations as constraints switch on,
+            then decays: that is not divergence, so the ratio must stay above such rises.
 
     Pyramid coordinates
         height_mode: ``"auto"`` (default: absolute heights unless a bind-time bend probe shows
@@ -125,7 +128,7 @@ class SolverConfig:
     gamma: float = 1.0
 
     check_interval: int = 8
-    divergence_ratio: float = 1.5
+    divergence_ratio: float = 10.0
 
     height_mode: str = "auto"
     pyramid_weight: float = 1.0

@@ -178,14 +178,15 @@ def saved_state(output) -> dict:
 
 
 def test_a_rolled_back_dynamic_frame_is_stepped_again_from_its_start_like_a_safe_run(scene_dir, tmp_path):
-    """A hostile rho makes the safeguard roll back every frame (from frame 3: the first pose is not the
-    rest pose, so the first frame moves too); each is stepped again from the state it started from
-    with plain sweeps, so the shot, its state and its report are exactly those of a run solved with
-    those sweeps throughout."""
+    """A hostile rho, read by a safeguard that takes any rise for divergence, rolls back every frame
+    (from frame 3: the first pose is not the rest pose, so the first frame moves too; that rho makes
+    Chebyshev ring on this arm, which the default ratio lets converge); each is stepped again from
+    the state it started from with plain sweeps (which read only a tenfold rise), so the shot, its
+    state and its report are exactly those of a run solved with those sweeps throughout."""
     scene = scene_dir / "arm.usda"
     base = {"dynamics": True, "substeps": 2, "preroll_frames": 0}
     hostile = deform(DeformOptions(input=scene, output=tmp_path / "h.usdc", device="cpu", frames="3:14",
-                                   settings={**base, "rho": 0.9999}))
+                                   settings={**base, "rho": 0.9999, "divergence_ratio": 1.0}))
     iterations = 3 * hostile["meshes"][0]["settings"]["iterations"]
     safe = deform(DeformOptions(input=scene, output=tmp_path / "s.usdc", device="cpu", frames="3:14",
                                 settings={**base, "solver": "jacobi", "iterations": iterations}))

@@ -402,23 +402,20 @@ def test_a_frame_whose_re_solve_also_gives_up_carries_the_previous_displacement(
     assert np.abs(got - carried).max() <= 1e-4 * diagonal(carried)
 
 
-def test_a_fine_bend_at_the_defaults_is_re_solved_not_carried(tmp_path):
+def test_a_fine_bend_at_the_defaults_is_solved_without_a_rollback(tmp_path):
     """On a finely tessellated elbow (20k points) the default edge strain makes the sweep's residual
-    rise a few fold between checks as edges leave their band: Chebyshev rolls back, and the plain
-    re-solve, read with the default ratio, rolled back too, so the frame kept the previous frame's
-    displacement instead of being solved.  The re-solve reads plain sweeps' growth as what it is."""
+    rise a few fold for some iterations as edges leave their band, then decay: the former ratio
+    (1.5) rolled frames 5 and 6 back and re-solved them with plain sweeps at three times the cost.
+    The safeguard reads that transient as what it is: no frame rolls back, and every one settles
+    (the solve itself is compared with a long plain-sweep reference in test_safeguard.py)."""
     scene = scenes.write_arm_scene(tmp_path / "fine_arm.usda", frames=10, rings=200, segments=100)
     report = deform(DeformOptions(input=scene, output=tmp_path / "out.usdc", device="cpu"))
     rows = [row["meshes"]["/Arm/Body"] for row in report["per_frame"]]
-    rolled = [r for r in rows if r["rollbacks"]]
-    assert rolled, "the scene no longer makes the safeguard roll back: it tests nothing"
-    assert all(r["fallback"].startswith("re-solved with plain Jacobi") for r in rolled), [r["fallback"] for r in rolled]
-    assert max(r["residual"] for r in rows) < 1e-4
-    # The row is the kept re-solve's (its iterations, no rollback of its own), and a frame re-solved
-    # cleanly has settled: no "did not settle; try --iterations 40" for it (the hint a user saw).
-    assert all(r["iterations"] == 60 and r["kept_rollbacks"] == 0 for r in rolled), rolled
+    assert [r["rollbacks"] for r in rows] == [0] * 10
+    assert not any(r.get("fallback") for r in rows)
+    assert all(r["iterations"] == 20 for r in rows) and max(r["residual"] for r in rows) < 1e-4
     assert report["summary"]["unsettled"] == []
-    assert not any("did not settle" in w for row in report["per_frame"] for w in row.get("warnings", []))
+    assert not any(row.get("warnings") for row in report["per_frame"])
 
 
 def test_plain_sweeps_on_a_fine_bend_are_not_rolled_back(tmp_path):
@@ -437,9 +434,11 @@ def test_plain_sweeps_on_a_fine_bend_are_not_rolled_back(tmp_path):
 @ON_EVERY_DEVICE
 def test_rollbacks_from_a_bad_setting_fall_back_without_a_jump(tmp_path, device):
     scene = scenes.write_arm_scene(tmp_path / "arm.usda", rings=9, segments=8)
+    # The pyramid and attraction terms alone, which that rho makes ring and then diverge: past 40
+    # iterations the swings grow 8% an iteration (the 30 iterations of a shorter solve end before
+    # the divergence can be told from a transient, 2.2x above the checkpoint).
     report = run(scene, tmp_path / "out.usdc", device, frames="9:14",
-                 settings={"rho": 0.9999, "rho_margin": 0.0, "iterations": 30,
-                           # the pyramid and attraction terms alone, which that rho makes ring
+                 settings={"rho": 0.9999, "rho_margin": 0.0, "iterations": 80,
                            "edge_strain_weight": 0.0, "bending_weight": 0.0, "volume_weight": 0.0})
     rolled = [row for row in report["per_frame"] if row["meshes"]["/Arm/Body"]["rollbacks"]]
     assert rolled and all(row["meshes"]["/Arm/Body"].get("fallback") for row in rolled)

@@ -464,7 +464,7 @@ class PyramidSolver:
         rest = self.model.rest_points_device
         self._start_iteration(rest, start, rho, 1.0, iterations, rho > 0.0)
         for k in range(iterations):
-            self._launch_iteration(k, check, 1e30, 0.0, self._probe_terms, self._probe_inertia,
+            self._launch_iteration(k, check, 1e30, 0, 0.0, self._probe_terms, self._probe_inertia,
                                    self._residuals_probe, self._energies_probe)
 
     def _check_iterations(self, iterations: int) -> np.ndarray:
@@ -488,6 +488,7 @@ class PyramidSolver:
         control.rho = rho
         control.gamma = gamma
         control.checkpoint_residual = -1.0
+        control.checkpoint_iteration = 0
         control.restart_iteration = 0
         control.stop_iteration = iterations
         control.rollbacks = 0
@@ -529,7 +530,7 @@ class PyramidSolver:
         checks = set(self._check_iterations(iterations).tolist())
         cfg = self.config
         for k in range(iterations):
-            self._launch_iteration(k, k in checks, cfg.divergence_ratio, cfg.tolerance,
+            self._launch_iteration(k, k in checks, cfg.divergence_ratio, K.STALL_ITERATIONS, cfg.tolerance,
                                    self._terms, self._inertia, self._residuals, self._energies, contacts)
 
     def _launch_reduction(self, first_column: int, num_columns: int) -> None:
@@ -540,11 +541,12 @@ class PyramidSolver:
                       inputs=[source, first_column, num_columns, level])
             source = level
 
-    def _launch_iteration(self, k: int, check: bool, divergence_ratio: float, tolerance: float,
+    def _launch_iteration(self, k: int, check: bool, divergence_ratio: float, stall_iterations: int, tolerance: float,
                           terms, inertia, residuals: wp.array, energies: wp.array, contacts=None) -> None:
         """Launch iteration k: the fused sweep (over ``terms`` and ``inertia``, the bundles of the
         solve or of a probe), collision pass 2, and on measuring iterations the device-side
-        reduction, check and checkpoint."""
+        reduction, check and checkpoint (the safeguard's tests: ``kernels.pyramid.finalize_check``;
+        a probe passes a ratio of 1e30 and no stall test)."""
         model = self.model
         n = model.num_points
         x_prev, x_curr, x_next = self._x[(k - 1) % 3], self._x[k % 3], self._x[(k + 1) % 3]
@@ -565,7 +567,7 @@ class PyramidSolver:
         self._launch_reduction(K.MEASURE_RESIDUAL, 2)
         launch(
             K.finalize_check, dim=1, device=self.device,
-            inputs=[k, self._partials, float(tolerance), float(divergence_ratio),
+            inputs=[k, self._partials, float(tolerance), float(divergence_ratio), int(stall_iterations),
                     RESIDUAL_FLOOR[model.precision], self._control, residuals, energies],
         )
         launch(K.apply_checkpoint, dim=n, device=self.device, inputs=[self._control, x_curr, x_next, self._checkpoint])
