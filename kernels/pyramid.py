@@ -418,13 +418,13 @@ def finalize_check(
     # switching on as edges leave their band lift the residual several fold for a few iterations
     # (up to 7.4x the checkpoint's on a 100k-point elbow), and it then decays.  So a check rolls
     # back at once only on a rise no such transient reaches (``divergence_ratio``, 10 by default).
-    # Short of that, an accelerated solve is read on the envelope of its residual: diverging,
-    # stalled or ringing without converging when no check has improved on the checkpoint for
-    # ``stall_iterations`` (STALL_ITERATIONS; a transient is back below it within about 30).  Plain sweeps of a bound
-    # mesh are stable (the bind's stability probe froze the vertices whose sweep grows) and may
-    # take a hundred iterations to come back below the checkpoint after such a rise: they are read
-    # on the rise alone, at least tenfold.  Fluctuations below the round-off floor of the
-    # precision are not divergence.
+    # Short of that, an accelerated solve is read on the envelope of its residual: diverging
+    # (swinging or not), stalled or ringing without converging when no check has improved on the
+    # checkpoint for ``stall_iterations`` (STALL_ITERATIONS; the 100k elbow's transient is back
+    # below it within 33).  Plain sweeps of a bound mesh are stable (the bind's stability probe
+    # froze the vertices whose sweep grows) and may take a hundred iterations to come back below
+    # the checkpoint after such a rise: they are read on the rise alone, at least tenfold.
+    # Fluctuations below the round-off floor of the precision are not divergence.
     ratio = wp.float64(divergence_ratio)
     accelerated = ctl.rho > wp.float64(0.0)
     if not accelerated:

@@ -244,7 +244,8 @@ def test_rolled_back_preroll_steps_are_stepped_again_and_reported(scene_dir, tmp
 
 def test_a_frame_that_keeps_the_previous_displacement_sets_the_state_to_it(scene_dir, tmp_path, monkeypatch):
     """When the plain re-solve rolls back too (here: forced, by giving the fallback the same hostile
-    settings), the frame carries the previous frame's displacement, and the state follows that
+    settings: a rho that makes Chebyshev ring, read by a safeguard that takes any rise for
+    divergence), the frame carries the previous frame's displacement, and the state follows that
     result: x = the output, v = (x - x_frame_start) / h, the frame's input as the previous input."""
     frames, starts = [], []
     original_launch, original_finish = SkinJob.launch, SkinJob.finish
@@ -269,7 +270,7 @@ def test_a_frame_that_keeps_the_previous_displacement_sets_the_state_to_it(scene
     monkeypatch.setattr(SkinJob, "launch", launch)
     monkeypatch.setattr(SkinJob, "finish", finish)
     deform(DeformOptions(input=scene_dir / "arm.usda", output=tmp_path / "c.usdc", device="cpu", frames="3:10",
-                         settings={"dynamics": True, "rho": 0.9999, "preroll_frames": 0}))
+                         settings={"dynamics": True, "rho": 0.9999, "divergence_ratio": 1.0, "preroll_frames": 0}))
     carried = [f for f in frames if f["row"].get("fallback") == "kept the previous frame's displacement"]
     assert len(carried) >= len(frames) // 2
     for f in frames[1:]:  # one substep: v = (x - x_frame_start) / h whichever result was decided

@@ -8,11 +8,10 @@ import meshes
 import numpy as np
 import pytest
 import warp as wp
-from usd_test_helpers import asset  # noqa: F401  (the helpers set up the test paths)
+from pyramid_warp.kernels import pyramid as K
 
 import pyramid_warp as pw
 from pyramid_warp import scenes
-from pyramid_warp.kernels import pyramid as K
 from pyramid_warp.usd.reader import load_skins
 from pyramid_warp.usd.stage import open_stage, select_skin_prims
 
@@ -77,7 +76,7 @@ def test_an_oscillating_exponential_divergence_is_caught(growth, period, interva
 def test_a_stall_above_the_checkpoint_is_caught_and_a_fast_jump_at_once():
     # Chebyshev with rho a little too high can settle into ringing above its start (measured on an
     # icosphere: 1.3x the input's residual for 300 iterations, the result twice as far off).
-    stalled = lambda k: 1e-3 * (0.8 if k == 0 else 1.0 + 0.3 * abs(math.sin(0.3 * k)))  # noqa: E731
+    stalled = lambda k: 1e-3 * (0.8 if k == 0 else 1.0 + 0.3 * abs(math.sin(0.3 * k)))
     assert first_rollback(stalled, 300) == K.STALL_ITERATIONS
     assert first_rollback(lambda k: 1e-4 * 1.5 ** k, 300) == 8  # 25.6x by the second check
     assert first_rollback(lambda k: 1e-4 if k < 16 else math.nan, 300) == 16
@@ -86,17 +85,18 @@ def test_a_stall_above_the_checkpoint_is_caught_and_a_fast_jump_at_once():
 def test_plain_sweeps_are_read_on_the_rise_alone_and_noise_is_not_divergence():
     # Unaccelerated sweeps of a bound mesh are stable: a long plateau is no stall, only a tenfold
     # rise is divergence; nothing under the round-off floor counts.
-    plateau = lambda k: 1e-5 * (1.0 if k < 10 else 5.0)  # noqa: E731
+    plateau = lambda k: 1e-5 * (1.0 if k < 10 else 5.0)
     assert first_rollback(plateau, 300, rho=0.0) is None
     assert first_rollback(lambda k: 1e-5 * (1.0 if k < 10 else 11.0), 300, rho=0.0) == 16
-    noise = lambda k: FLOOR * (0.5 if k == 0 else 0.9)  # noqa: E731
+    noise = lambda k: FLOOR * (0.5 if k == 0 else 0.9)
     assert first_rollback(noise, 300) is None
 
 
-def fine_elbow(rings=200, segments=100, frames=10, t=5.0):
-    """A finely tessellated elbow (20k points) at the frame where edge strain switching on lifted
-    the residual past the former ratio (1.5) twofold, bound at the production defaults; returns the
-    deformer, solved once at the defaults, and the pose."""
+def solved_arm(rings=200, segments=100, frames=10, t=5.0, **settings):
+    """The arm scene's skin at frame ``t``, bound with ``settings`` (scale-safe heights, as the scene
+    asks) and solved once with its painted attraction; returns the deformer and the pose.  By
+    default a finely tessellated elbow (20k points) at the production defaults, at the frame where
+    edge strain switching on lifted the residual past the former ratio (1.5) twofold."""
     import tempfile
     from pathlib import Path
 
@@ -109,7 +109,8 @@ def fine_elbow(rings=200, segments=100, frames=10, t=5.0):
     rest, _ = skin.rest_points(None, 1.0)
     pose = skin.world_points(t).numpy()
     attract = read_painted_weights(stage.GetPrimAtPath("/Arm/Body"), len(rest), t)["attract"]
-    d = pw.Deformer(rest, skin.face_vertex_counts, skin.face_vertex_indices, config=pw.SolverConfig(height_mode="scale_safe"))
+    config = pw.SolverConfig(**{"height_mode": "scale_safe", **settings})
+    d = pw.Deformer(rest, skin.face_vertex_counts, skin.face_vertex_indices, config=config)
     d.solve(pose, attract=attract)
     return d, pose
 
@@ -132,7 +133,7 @@ def solve_again(d, **settings):
 
 
 def test_a_fine_elbow_s_transient_is_not_rolled_back_and_the_solve_settles():
-    d, pose = fine_elbow()
+    d, pose = solved_arm()
     assert d.stats.rollbacks == 0
     diagonal = meshes.diagonal(pose)
     reference, plain = solve_again(d, solver="jacobi", iterations=600)
@@ -155,3 +156,19 @@ def test_a_fine_elbow_s_transient_is_not_rolled_back_and_the_solve_settles():
     assert off(long) < 0.35 * off(start), (off(long), off(start))
     short = d.solver.result.numpy().astype(np.float64)
     assert off(short) < 0.95 * off(rolled_back), (off(short), off(rolled_back))
+
+
+def test_an_oscillating_divergence_on_a_mesh_is_rolled_back_and_the_solve_recovers():
+    # The demo arm, pyramid and attraction only, with rho = 0.9999: Chebyshev swings with a period of
+    # about 8 iterations, then the swings grow 8% an iteration (checked every 2 iterations here).
+    d, pose = solved_arm(rings=9, segments=8, frames=24, t=10.0, rho=0.9999, rho_margin=0.0, iterations=200,
+                         check_interval=2, edge_strain_weight=0.0, bending_weight=0.0, volume_weight=0.0)
+    diagonal = meshes.diagonal(pose)
+    reference, _ = solve_again(d, solver="jacobi", iterations=600)
+    unguarded, _ = solve_again(d, check_interval=0)
+    assert np.abs(unguarded - reference).max() > 0.5 * diagonal  # it does diverge
+    early = d.stats.residual_history[d.stats.residual_iterations < 40]  # before any rollback
+    peaks = (early[1:-1] > early[:-2]) & (early[1:-1] > early[2:])
+    assert d.stats.rollbacks >= 1 and np.count_nonzero(peaks) >= 3  # it swung before it was caught
+    out = d.solver.result.numpy().astype(np.float64)
+    assert np.isfinite(out).all() and np.abs(out - reference).max() < 1e-3 * diagonal
