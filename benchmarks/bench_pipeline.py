@@ -112,6 +112,8 @@ def run(args) -> dict:
         "authoring_ms_per_frame": 1e3 * s.get("authoring_s", s["write_s"]) / frames,
         "io_over_solve": (s["read_s"] + s["write_s"]) / max(s["solve_s"], 1e-12),
         "output_mb": s["output_bytes"] / 1e6,
+        # Frames the safeguard rolled back (each re-solved with plain sweeps at three times the cost).
+        "frames_rolled_back": sum(1 for row in report["per_frame"] if any(m["rollbacks"] for m in row["meshes"].values())),
         "input_build_s": build_s,
     }
     if wp.get_device(s["device"]).is_cuda:
@@ -161,7 +163,7 @@ def main(argv=None) -> int:
     print(f"  per frame: read {r['read_ms_per_frame']:.2f} ms, solve {r['solve_ms_per_frame']:.2f} ms, "
           f"write {r['write_ms_per_frame']:.2f} ms (USD authoring {r['authoring_ms_per_frame']:.2f} ms on the "
           f"writer thread); (read + write) / solve = {r['io_over_solve']:.2f}")
-    print(f"  output {r['output_mb']:.1f} MB")
+    print(f"  output {r['output_mb']:.1f} MB; {r['frames_rolled_back']} frame(s) rolled back by the safeguard")
     if "device_ms_per_frame" in r:
         print(f"  device busy {r['device_ms_per_frame']:.3f} ms a frame ({r['device_activities_per_frame']:.0f} activities); "
               f"solve host overhead beyond it {r['solve_host_overhead_ms_per_frame']:.3f} ms")
