@@ -220,7 +220,7 @@ def test_rolled_back_preroll_steps_are_stepped_again_and_reported(scene_dir, tmp
     scene = scene_dir / "arm.usda"
     base = {"dynamics": True, "substeps": 2, "preroll_frames": 4}
     hostile = deform(DeformOptions(input=scene, output=tmp_path / "h.usdc", device="cpu", frames="3:5",
-                                   settings={**base, "rho": 0.9999}))
+                                   settings={**base, "rho": 0.9999, "divergence_ratio": 1.0}))
     iterations = 3 * hostile["meshes"][0]["settings"]["iterations"]
     safe = deform(DeformOptions(input=scene, output=tmp_path / "s.usdc", device="cpu", frames="3:5",
                                 settings={**base, "solver": "jacobi", "iterations": iterations}))
@@ -236,7 +236,7 @@ def test_rolled_back_preroll_steps_are_stepped_again_and_reported(scene_dir, tmp
 
     monkeypatch.setattr(SkinJob, "_safe", hostile_safe)
     stuck = deform(DeformOptions(input=scene, output=tmp_path / "u.usdc", device="cpu", frames="3:3",
-                                 settings={**base, "rho": 0.9999}))
+                                 settings={**base, "rho": 0.9999, "divergence_ratio": 1.0}))
     row = stuck["per_frame"][0]["meshes"]["/Arm/Body"]
     assert row["preroll"]["unsettled"] >= 1 and row["rollbacks"] == 0
     assert [u["frames"] for u in stuck["summary"]["unsettled"]] == [[3.0]]
