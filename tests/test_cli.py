@@ -103,7 +103,7 @@ def test_report_contents(scene_dir, tmp_path):
     assert [row["time"] for row in report["per_frame"]] == [2, 2.5, 3, 3.5, 4, 4.5, 5, 5.5, 6]
     row = report["per_frame"][4]
     assert row["seconds"] == pytest.approx(4 / 24) and row["iterations"] == 5
-    assert set(row["meshes"]["/Arm/Body"]) >= {"iterations", "residual", "solve_ms", "max_displacement"}
+    assert set(row["meshes"]["/Arm/Body"]) >= {"iterations", "residual", "remaining_estimate", "solve_ms", "max_displacement"}
     assert "collisions" not in row["meshes"]["/Arm/Body"]
     summary = report["summary"]
     assert summary["frames"] == 9 and summary["device"] == "cpu"

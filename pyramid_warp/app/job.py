@@ -195,12 +195,15 @@ class SkinJob:
         decided = self._decided_by
         kept = stats if decided is self.deformer else decided.stats
         residuals = [r for r in (s.final_residual for s in decided.substep_stats) if np.isfinite(r)]
+        remaining = [r for r in (s.remaining_estimate for s in decided.substep_stats) if np.isfinite(r)]
         record = self._record_host.numpy()  # copied by now: reading the stats waited for the device
         row = {
             "iterations": int(kept.iterations),
             # The largest over the substeps; None (null in JSON) where nothing was measured: no
             # iteration ran or checks are off.
             "residual": float(max(residuals)) if residuals else None,
+            # The distance to the converged result the residual stands for (README "Frame report").
+            "remaining_estimate": float(max(remaining)) if remaining else None,
             "solve_ms": float(stats.solve_ms + (kept.solve_ms if kept is not stats else 0.0)),
             "converged": bool(kept.converged),
             "rollbacks": int(stats.rollbacks),

@@ -92,6 +92,9 @@ class SolveStats:
         rho: the Chebyshev rho used (after the automatic estimate, before rollbacks lowered it).
         converged: the tolerance was reached.
         solve_ms: wall time of the solve, including the result's copy to the host.
+        remaining_estimate: estimated RMS distance of the result from the fixed point the
+            iteration converges to, divided by the input's bounding-box diagonal: the last residual
+            over :func:`restoring_share`; NaN where nothing was measured or nothing is free.
     """
 
     iterations: int = 0
@@ -104,6 +107,7 @@ class SolveStats:
     rho: float = 0.0
     converged: bool = False
     solve_ms: float = 0.0
+    remaining_estimate: float = float("nan")
 
     @property
     def final_residual(self) -> float:
@@ -142,6 +146,23 @@ def decay_rate(residuals: np.ndarray, floor: float) -> float:
     if end - start < 2:
         return 0.0
     return float((r[end] / r[start]) ** (1.0 / (end - start)))
+
+
+def restoring_share(weights: ConstraintWeights, sweep_weight: np.ndarray) -> float:
+    """How fast the sweep pulls a rigid translation of the result back: RMS over the free vertices of
+    the share of each vertex's weight that pulls toward a fixed point (attraction, inertia).
+
+    Every shape term (pyramid, edge strain, bending, volume) moves with a translation, so the
+    un-accelerated update of a result translated by c is c times that share at each vertex: the
+    residual r of such an error is ``restoring_share * |c|``.  The slowest modes of the sweep are
+    of this kind (the skin sliding against its weak attraction), and once they dominate, the
+    distance to the fixed point is r / restoring_share, whichever solver ran.  ``sweep_weight`` is
+    each vertex's sum of weights, the global step's denominator."""
+    free = (weights.stiffness < 1.0) & (weights.locked == 0) & (sweep_weight > 0.0)
+    if not free.any():
+        return 0.0
+    pull = weights.attract + (weights.inertia if weights.inertia is not None else 0.0)
+    return float(np.sqrt(np.mean((pull[free] / sweep_weight[free]) ** 2)))
 
 
 class PyramidSolver:
@@ -201,6 +222,7 @@ class PyramidSolver:
         _, self._probe_terms, self._probe_inertia, _ = self._bundles(model.rest_points_device, model.rest_points_device)
         self._weights: ConstraintWeights | None = None
         self._num_free = 0.0
+        self._restoring_share = 0.0
         self._step_target = self.target  # the input of the last step (named on a non-finite error)
         self._rho_cache: dict[tuple, float] = {}
         self._graphs: dict[tuple, object] = {}
@@ -280,6 +302,24 @@ class PyramidSolver:
         self._bending.enabled = int(weights.bending is not None)
         self._weights_signature = weights.signature()
         self._num_free = float(np.count_nonzero((weights.stiffness < 1.0) & (weights.locked == 0)))
+        self._restoring_share = restoring_share(weights, self._sweep_weight(weights))
+
+    def _sweep_weight(self, weights: ConstraintWeights) -> np.ndarray:
+        """Each vertex's sum of constraint weights, the global step's denominator (as
+        ``kernels.pyramid.pyramid_iteration`` adds them up)."""
+        model = self.model
+        n = model.num_points
+        total = weights.pyramid + weights.attract
+        if weights.inertia is not None:
+            total = total + weights.inertia
+        if weights.edge is not None:
+            total = total + np.bincount(model.ring_owner, weights=weights.edge, minlength=n)
+        if weights.bending is not None:
+            slots = np.repeat(np.arange(n), np.diff(self.hinges.offsets))
+            total = total + np.bincount(slots, weights=weights.bending[self.hinges.hinge], minlength=n)
+        if self.volume_weight > 0.0:
+            total = total + self.volume_weight * (np.diff(model.topology.ring_offsets) >= 3)
+        return total
 
     def set_scale_safe(self, mask: np.ndarray) -> None:
         """Which vertices rebuild their height from scale-safe slopes (the rest use the absolute
@@ -377,6 +417,8 @@ class PyramidSolver:
             rho=self._rho,
             converged=bool(cfg.tolerance > 0.0 and residuals.size and residuals[-1] <= cfg.tolerance),
             solve_ms=(time.perf_counter() - self._began) * 1e3,
+            remaining_estimate=residuals[-1] / self._restoring_share if residuals.size and self._restoring_share > 0.0
+            else float("nan"),
         )
 
     def estimate_rho(self) -> float:
