@@ -219,7 +219,7 @@ def shot_study(case: Case, device, iterations, eval_frames, tolerance: float) ->
     return out
 
 
-def markdown(results: dict, iterations=(10, 20, 40, 80, 160, 320)) -> str:
+def markdown(results: dict, iterations=(20, 80, 320)) -> str:
     """README's table: per mesh and iteration count, the remaining share of the converged move for
     each solver, what the report says (residual, the estimate over the true distance), the skin
     figures and the time, Chebyshev (the default solver) unless named."""
