@@ -94,7 +94,8 @@ class SolveStats:
         solve_ms: wall time of the solve, including the result's copy to the host.
         remaining_estimate: estimated RMS distance of the result from the fixed point the
             iteration converges to, divided by the input's bounding-box diagonal: the last residual
-            over :func:`restoring_share`; NaN where nothing was measured or nothing is free.
+            over :func:`restoring_share`; NaN where nothing was measured, or nothing free is pulled
+            toward a fixed point (no attraction: then pins alone hold the skin).
     """
 
     iterations: int = 0
