@@ -4,7 +4,8 @@ the skin-quality figures and the time per frame, side by side in one process on 
 
     python benchmarks/bench_convergence.py                        # the four arm sizes, frame 24
     python benchmarks/bench_convergence.py --sizes 158 1190 --characters CesiumMan
-    python benchmarks/bench_convergence.py --shot 4762 --shot-frames 6 12 18 24   # warm start study
+    python benchmarks/bench_convergence.py --sizes --shot 1192 --shot-frames 6 12 18 24   # warm start study
+    python benchmarks/bench_convergence.py --sizes --shot 19882 --reference-iterations 8000
 
 The input is the demo arm (``scenes.write_arm_scene``, the elbow bending 110 degrees) at its most
 bent frame, solved as ``deform`` solves it (painted attraction map, scale-safe heights, the
@@ -101,13 +102,14 @@ def solve_from(deformer: pw.Deformer, case: Case, points: np.ndarray, start: np.
     return result, stats, (time.perf_counter() - began) * 1e3
 
 
-def converge(case: Case, points: np.ndarray, tolerance: float, device, start=None):
+def converge(case: Case, points: np.ndarray, tolerance: float, device, start=None,
+             max_iterations: int = REFERENCE_ITERATIONS):
     """float64 Chebyshev from ``start`` (the input when None) until the residual is at most
     ``tolerance``, in chunks of ``REFERENCE_CHUNK`` iterations each restarted from the last (the loop
     launches every configured iteration, so one long solve would cost its full length)."""
     deformer = case.deformer(device, precision="float64", iterations=REFERENCE_CHUNK, tolerance=tolerance)
     iterations = 0
-    for _ in range(REFERENCE_ITERATIONS // REFERENCE_CHUNK):
+    for _ in range(max(max_iterations // REFERENCE_CHUNK, 1)):
         start, stats, _ = solve_from(deformer, case, points, start)
         iterations += stats.iterations
         if stats.converged:
@@ -115,11 +117,12 @@ def converge(case: Case, points: np.ndarray, tolerance: float, device, start=Non
     return start, iterations, stats.final_residual
 
 
-def reference(case: Case, points: np.ndarray, tolerance: float, device) -> tuple[np.ndarray, dict]:
+def reference(case: Case, points: np.ndarray, tolerance: float, device,
+              max_iterations: int = REFERENCE_ITERATIONS) -> tuple[np.ndarray, dict]:
     """The converged float64 solve of ``points`` and how settled it is."""
     began = time.perf_counter()
-    ref, iterations, residual = converge(case, points, tolerance, device)
-    ref2, iterations2, residual2 = converge(case, points, 0.1 * tolerance, device, start=ref)
+    ref, iterations, residual = converge(case, points, tolerance, device, None, max_iterations)
+    ref2, iterations2, residual2 = converge(case, points, 0.1 * tolerance, device, ref, max_iterations)
     diagonal = bbox_diagonal(points)
     info = {"iterations": iterations, "residual": residual, "continued_iterations": iterations2,
             "continued_residual": residual2, "continuation_change_rms": rms_share(ref2, ref, diagonal),
@@ -151,10 +154,11 @@ def max_share(a, b, diagonal) -> float:
     return float(np.max(np.linalg.norm(a - b, axis=1)) / diagonal)
 
 
-def bench_case(case: Case, frame_index: int, device, iterations, repeats: int, tolerance: float) -> dict:
+def bench_case(case: Case, frame_index: int, device, iterations, repeats: int, tolerance: float,
+               max_iterations: int = REFERENCE_ITERATIONS) -> dict:
     points = case.frames[frame_index]
     diagonal = bbox_diagonal(points)
-    ref, ref_info = reference(case, points, tolerance, device)
+    ref, ref_info = reference(case, points, tolerance, device, max_iterations)
     move_rms, move_max = rms_share(ref, points, diagonal), max_share(ref, points, diagonal)
     q = bind_quality(case.rest, case.counts, case.indices)
     input_folds = fold_mask(q, q.welding.collapse(points))
@@ -196,9 +200,10 @@ def bench_case(case: Case, frame_index: int, device, iterations, repeats: int, t
             "rows": rows}
 
 
-def shot_study(case: Case, device, iterations, eval_frames, tolerance: float) -> dict:
+def shot_study(case: Case, device, iterations, eval_frames, tolerance: float,
+               max_iterations: int = REFERENCE_ITERATIONS) -> dict:
     """Cold against warm start over the whole shot, at the frames with references."""
-    refs = {f: reference(case, case.frames[f - 1], tolerance, device)[0] for f in eval_frames}
+    refs = {f: reference(case, case.frames[f - 1], tolerance, device, max_iterations)[0] for f in eval_frames}
     out = {"mesh": case.label, "points": len(case.rest), "frames": f"1:{len(case.frames)}", "per_iterations": []}
     for n in iterations:
         deformer = case.deformer(device, iterations=n)
@@ -256,6 +261,8 @@ def main() -> None:
     parser.add_argument("--shot-frames", type=int, nargs="+", default=[6, 12, 18, 24])
     parser.add_argument("--output", type=Path, default=HERE / "results" / "convergence.json")
     parser.add_argument("--table", action="store_true", help="print README's table from --output and stop")
+    parser.add_argument("--reference-iterations", type=int, default=REFERENCE_ITERATIONS,
+                        help="most iterations of a reference and of its continuation each")
     args = parser.parse_args()
     if args.table:
         print(markdown(json.loads(args.output.read_text())))
@@ -272,7 +279,8 @@ def main() -> None:
         for case in cases + [character_case(c) for c in args.characters]:
             frame = args.frame - 1 if case.label.startswith("arm") else len(case.frames) // 2
             began = time.perf_counter()
-            entry = bench_case(case, frame, str(device), args.iterations, args.repeats, args.reference_tolerance)
+            entry = bench_case(case, frame, str(device), args.iterations, args.repeats, args.reference_tolerance,
+                               args.reference_iterations)
             results["cases"][case.label] = entry
             print(f"{case.label}: reference {entry['reference']}, {time.perf_counter() - began:.0f} s", flush=True)
             for row in entry["rows"]:
@@ -284,7 +292,8 @@ def main() -> None:
             args.output.write_text(json.dumps(results, indent=1))
         for n in args.shot:
             case = next(c for c in cases if len(c.rest) == n) if n in args.sizes else arm_case(n, Path(folder))
-            study = shot_study(case, str(device), args.shot_iterations, args.shot_frames, args.reference_tolerance)
+            study = shot_study(case, str(device), args.shot_iterations, args.shot_frames, args.reference_tolerance,
+                               args.reference_iterations)
             results["shots"][case.label] = study
             for block in study["per_iterations"]:
                 for row in block["frames"]:
