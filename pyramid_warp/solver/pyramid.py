@@ -369,7 +369,7 @@ class PyramidSolver:
         if cfg.iterations > 0:
             self._launch_loop(cfg.iterations, contacts)
         launch(K.select_result, dim=self.model.num_points, device=self.device,
-                  inputs=[self._control, cfg.iterations, *self._x, state_out.points])
+               inputs=[self._control, cfg.iterations, *self._x, state_out.points])
         for host, device in self._mirrors:
             wp.copy(host, device)
 
@@ -524,7 +524,7 @@ class PyramidSolver:
         model = self.model
         n = model.num_points
         launch(K.initial_iterate, dim=n, device=self.device,
-                  inputs=[self._locked, target, start, self._x[2], self._x[0], self._checkpoint])
+               inputs=[self._locked, target, start, self._x[2], self._x[0], self._checkpoint])
         if self.uses_bending:
             launch(KB.bending_band, dim=self.hinges.count, device=self.device, inputs=[self._bending, target])
         control = K.LoopControl()
@@ -551,7 +551,7 @@ class PyramidSolver:
 
     def _launch_schedule(self, force: bool) -> None:
         launch(K.chebyshev_schedule, dim=self._omega.shape[0], device=self.device,
-                  inputs=[self._control, int(self._chebyshev), int(self.config.chebyshev_delay), int(force), self._omega])
+               inputs=[self._control, int(self._chebyshev), int(self.config.chebyshev_delay), int(force), self._omega])
 
     def _launch_loop(self, iterations: int, contacts) -> None:
         use_graph = self.device.is_cuda and self.config.cuda_graph
@@ -581,7 +581,7 @@ class PyramidSolver:
         source = self._measures
         for level in self._partial_levels:
             launch(K.reduce_measures, dim=level.shape[0], device=self.device,
-                      inputs=[source, first_column, num_columns, level])
+                   inputs=[source, first_column, num_columns, level])
             source = level
 
     def _launch_iteration(self, k: int, check: bool, divergence_ratio: float, stall_iterations: int, tolerance: float,
@@ -595,7 +595,7 @@ class PyramidSolver:
         x_prev, x_curr, x_next = self._x[(k - 1) % 3], self._x[k % 3], self._x[(k + 1) % 3]
         if self.volume_weight > 0.0:
             launch(K.volume_measures, dim=n, device=self.device,
-                      inputs=[model.ring_offsets, model.ring_neighbors, x_curr, self._control, k, self._measures])
+                   inputs=[model.ring_offsets, model.ring_neighbors, x_curr, self._control, k, self._measures])
             self._launch_reduction(K.MEASURE_VOLUME, 2)
             launch(K.finalize_volume, dim=1, device=self.device, inputs=[k, self._partials, self._control])
         if self.uses_bending:
