@@ -50,11 +50,15 @@ def _max_error_over_frames(source_path, preview_path, mesh: str, frames) -> floa
 
 @pytest.mark.parametrize("scene, mesh", [("arm.usda", "/Arm/Body"), ("rigid.usda", "/Rigid/Body")])
 def test_zero_iterations_reproduce_the_input(scene_dir, tmp_path, scene, mesh):
-    out = tmp_path / "out.usdc"
-    assert main(["deform", str(scene_dir / scene), "-o", str(out), "--iterations", "0", "--quiet", "--device", "cpu"]) == 0
+    out, report_path = tmp_path / "out.usdc", tmp_path / "report.json"
+    assert main(["deform", str(scene_dir / scene), "-o", str(out), "--iterations", "0", "--quiet", "--device", "cpu",
+                 "--report", str(report_path)]) == 0
     preview = out.with_name("out.preview.usda")
     frames = Usd.Stage.Open(str(preview)).GetStartTimeCode(), Usd.Stage.Open(str(preview)).GetEndTimeCode()
     assert _max_error_over_frames(scene_dir / scene, preview, mesh, np.arange(frames[0], frames[1] + 1)) <= 1e-5
+    # Nothing was measured: null in the report (README, "Progress and report"), not a made-up 0.
+    rows = [row["meshes"][mesh] for row in json.loads(report_path.read_text())["per_frame"]]
+    assert rows and all(r["residual"] is None and r["remaining_estimate"] is None for r in rows)
 
 
 @pytest.mark.parametrize("name, frames", [("CesiumMan.usdz", range(1, 49)), ("RiggedSimple.usdz", range(1, 51))])
