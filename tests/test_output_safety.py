@@ -19,6 +19,7 @@ from usd_test_helpers import file_hash, write_sheet_stage
 
 from pyramid_warp import scenes
 from pyramid_warp.app import outputs
+from pyramid_warp.app.interrupt import RunInterrupted
 from pyramid_warp.cli import main
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -349,6 +350,43 @@ def test_signal_handling_ends_the_bar_line_first(tmp_path, capsys, monkeypatch):
     assert "\x1b[K\npyramid-warp: error: stopped by SIGTERM (nothing was written)\n" in err
     assert sorted(p.name for p in tmp_path.iterdir()) == ["shot.usda"]
     assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL  # handlers restored after the run
+
+
+@pytest.mark.parametrize("last_frame", [False, True], ids=["mid-shot", "last frame"])
+def test_a_signal_whose_raise_python_drops_still_ends_the_run(tmp_path, capsys, monkeypatch, last_frame):
+    """A signal handled inside a ``__del__`` (a Warp array freed mid-frame, as CI once caught with
+    SIGHUP) has its exception printed and dropped by Python; the run must still stop with the
+    signal's exit code and write nothing, on a later frame or, after the last one, before the
+    outputs are committed."""
+    from pyramid_warp.app.progress import Progress
+
+    frames = 6
+    shot = write_sheet_stage(tmp_path / "shot.usda", frames=frames)
+    frame = Progress.frame
+
+    class SignalsWhenFreed:
+        def __del__(self):
+            os.kill(os.getpid(), signal.SIGHUP)
+            time.sleep(0.5)  # the handler runs here, inside __del__, and its raise is dropped
+
+    def frame_then_signal(self, t, *args):
+        frame(self, t, *args)
+        if t == (frames if last_frame else 3):
+            holder = SignalsWhenFreed()
+            del holder
+
+    dropped = []
+    monkeypatch.setattr(Progress, "frame", frame_then_signal)
+    monkeypatch.setattr(sys, "unraisablehook", lambda unraisable: dropped.append(unraisable.exc_type))
+    code = main(["deform", str(shot), "-o", str(tmp_path / "out.usdc"), "--device", "cpu",
+                 "--report", str(tmp_path / "out.json")])
+    err = capsys.readouterr().err
+    assert dropped == [RunInterrupted]  # Python did drop the handler's raise
+    assert code == 128 + signal.SIGHUP, err
+    assert err.rstrip("\n").splitlines()[-1] == "pyramid-warp: error: stopped by SIGHUP (nothing was written)"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["shot.usda"]
+    if not last_frame:  # stopped at the next frame, not after the whole shot
+        assert "frame 4 " not in err and "frame 5 " not in err
 
 
 # ------------------------------------------------------------------------------------------------

@@ -29,6 +29,7 @@ from ..usd.stage import (
 from ..usd.writer import DeltaLayerWriter, preview_path_for
 from . import shot_state
 from .background_writer import BackgroundWriter
+from .interrupt import raise_if_interrupted
 from .job import SkinJob
 from .outputs import OutputPlan, input_files
 from .progress import Progress
@@ -188,6 +189,7 @@ def _deform(options: DeformOptions, progress: Progress | None, plan: OutputPlan,
                     authoring.write(path, t, local)
                 authoring.end_frame(t)
         for t, is_solved in zip(times, solved):
+            raise_if_interrupted()
             t = float(t)
             if resume_time is not None and t <= resume_time + 1e-9:
                 continue  # restored from the saved frames

@@ -21,7 +21,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from ..errors import InputError
-from .interrupt import RunInterrupted, signals_deferred
+from .interrupt import RunInterrupted, raise_if_interrupted, signals_deferred
 
 __all__ = ["OutputPlan", "PlannedOutput", "input_files", "write_file_atomically"]
 
@@ -122,11 +122,13 @@ class OutputPlan:
         this process already has open are reloaded."""
         from pxr import Sdf
 
+        raise_if_interrupted()  # a signal whose raise was dropped must not let the outputs land
         try:
             with signals_deferred():
                 for final, temp in list(self._pending.items()):
                     os.replace(temp, final)
                     del self._pending[final]
+            raise_if_interrupted()
         except RunInterrupted as exc:  # delivered once the renames were done
             exc.outputs_complete = not self._pending
             raise
