@@ -37,7 +37,7 @@ from .bending import BENDING_BUNDLES, add_bending
 #: Columns of the per-vertex measure array filled on measuring iterations.
 MEASURE_RESIDUAL = wp.constant(0)  # |x_hat - x|^2 of the un-accelerated update (free vertices only)
 MEASURE_ENERGY = wp.constant(1)  # the vertex's share of the projective energy sum_c w_c/2 |x - p_c|^2
-MEASURE_VOLUME = wp.constant(2)  # x_i . grad_i V, whose sum is 3 V (the ring-fan volume estimator)
+MEASURE_VOLUME = wp.constant(2)  # x_i . grad_i V, whose sum is 3 V (the enclosed volume)
 MEASURE_GRAD2 = wp.constant(3)  # |grad_i V|^2
 NUM_MEASURES = wp.constant(4)
 
@@ -100,6 +100,8 @@ def _bundle_types(scalar, vec):
         slopes: wp.array(dtype=scalar)  # per ring slot: scale-safe height slope
         heights: wp.array(dtype=scalar)  # per vertex: absolute height over the ring's plane
         scale_safe: wp.array(dtype=wp.uint8)  # per vertex: rebuild the height from the slopes
+        fan_offsets: wp.array(dtype=wp.int32)  # CSR offsets of each vertex's incident triangles
+        fan_corners: wp.array(dtype=wp.int32)  # per incident triangle: its next and previous corner
 
     class VertexTerms:
         """Per-vertex constraints of one solve: painted weights, pins and the animated input."""
@@ -139,30 +141,11 @@ BUNDLES = {scalar: _bundle_types(scalar, vec) for scalar, vec in ((wp.float32, w
 
 
 @wp.func
-def ring_area_and_centroid(x_curr: wp.array(dtype=Any), ring_neighbors: wp.array(dtype=wp.int32), begin: int, end: int, x: Any):
-    """Cyclic cross-product sum of the ring (twice its vector area, six times the volume gradient)
-    and the ring centroid, both relative to x so that far-off scenes keep their digits."""
-    area_vec = x - x
-    centroid = x - x
-    k = end - begin
-    if k >= 3:
-        last = x_curr[ring_neighbors[end - 1]] - x
-        for s in range(begin, end):
-            u = x_curr[ring_neighbors[s]] - x
-            centroid += u
-            area_vec += wp.cross(last, u)
-            last = u
-        centroid = centroid / type(x[0])(k)
-    return area_vec, centroid
-
-
-@wp.func
-def pyramid_projection(coords: Any, x_curr: wp.array(dtype=Any), i: int, x: Any, w_pyr: Any, volume_on: int):
+def pyramid_projection(coords: Any, x_curr: wp.array(dtype=Any), i: int, x: Any, w_pyr: Any):
     """The pyramid projection z_i of Algorithm 1 from the ring of the current iterate, in one pass
-    over the ring for absolute heights and two for scale-safe ones.  Returns (z, valid, area_vec):
-    valid = 0 where the ring has no normal (fewer than three neighbours, or collapsed at run time:
-    the vertex keeps its place); area_vec is the ring's cyclic cross-product sum, which the volume
-    term reuses (computed also when w_pyr = 0 while ``volume_on``).
+    over the ring for absolute heights and two for scale-safe ones.  Returns (z, valid): valid = 0
+    where the ring has no normal (fewer than three neighbours, or collapsed at run time: the vertex
+    keeps its place).
 
     With U = sum_s w_s u_s and W = sum_s w_s, the mean-value position of the projected ring is
     y = U - (n . (U - W c)) n, since every projection removes the neighbour's height n . (u_s - c)
@@ -174,7 +157,7 @@ def pyramid_projection(coords: Any, x_curr: wp.array(dtype=Any), i: int, x: Any,
     z = x
     area_vec = x - x
     valid = 0
-    if k >= 3 and (w_pyr > zero or volume_on != 0):
+    if k >= 3 and w_pyr > zero:
         centroid = x - x
         weighted = x - x
         weight_sum = zero
@@ -192,7 +175,7 @@ def pyramid_projection(coords: Any, x_curr: wp.array(dtype=Any), i: int, x: Any,
         centroid = centroid / type(zero)(k)
         spread = sum_sq - type(zero)(k) * wp.dot(centroid, centroid)
         area = wp.length(area_vec)
-        if w_pyr > zero and area > type(zero)(1.0e-6) * spread and area > zero:
+        if area > type(zero)(1.0e-6) * spread and area > zero:
             normal = area_vec / area
             mean_height = wp.dot(normal, weighted - weight_sum * centroid)
             y = weighted - mean_height * normal
@@ -206,7 +189,7 @@ def pyramid_projection(coords: Any, x_curr: wp.array(dtype=Any), i: int, x: Any,
                     height += coords.mvc_weights[s] * coords.slopes[s] * wp.length(y - p)
             z = x + y + height * normal
             valid = 1
-    return z, valid, area_vec
+    return z, valid
 
 
 @wp.func
@@ -241,10 +224,22 @@ def add_edge_strain(edges: Any, coords: Any, x_curr: wp.array(dtype=Any), i: int
 
 
 @wp.func
-def volume_projection(x: Any, area_vec: Any, volume_lambda: wp.float64):
-    """The linearised volume projection x + lambda grad_i V, with grad_i V = area_vec / 6 (lambda
-    from ``finalize_volume`` at this iterate)."""
-    grad = area_vec * type(x[0])(1.0 / 6.0)
+def volume_gradient(fan_offsets: wp.array(dtype=wp.int32), fan_corners: wp.array(dtype=wp.int32),
+                    x_curr: wp.array(dtype=Any), i: int, x: Any):
+    """grad_i V of the enclosed volume V = (1/6) sum over triangles of x_a . (x_b x x_c): a sixth of
+    the cross products over the vertex's incident triangles of the triangulated mesh (relative to x,
+    which a closed fan does not change).  Over the triangles, not the ring: a quad vertex's ring
+    holds only its four edge neighbours, whose fan is not the surface."""
+    grad = x - x
+    for s in range(fan_offsets[i], fan_offsets[i + 1]):
+        grad += wp.cross(x_curr[fan_corners[2 * s]] - x, x_curr[fan_corners[2 * s + 1]] - x)
+    return grad * type(x[0])(1.0 / 6.0)
+
+
+@wp.func
+def volume_projection(x: Any, grad: Any, volume_lambda: wp.float64):
+    """The linearised volume projection x + lambda grad_i V (lambda from ``finalize_volume`` at this
+    iterate)."""
     return x + type(x[0])(volume_lambda) * grad
 
 
@@ -295,8 +290,7 @@ def pyramid_iteration(
 
     # Local step: the projections; global step: their weighted mean (a direct assignment while only
     # per-vertex constraints are on, one Jacobi sweep once edge strain couples vertices).
-    volume_on = int(volume_weight > wp.float64(0.0))
-    z, has_pyramid, area_vec = pyramid_projection(coords, x_curr, i, x, w_pyr, volume_on)
+    z, has_pyramid = pyramid_projection(coords, x_curr, i, x, w_pyr)
     numerator = x - x
     denominator = zero
     energy = zero
@@ -309,9 +303,10 @@ def pyramid_iteration(
         numerator, denominator, energy = add_edge_strain(edges, coords, x_curr, i, x, numerator, denominator, energy)
     if bending.enabled != 0:
         numerator, denominator, energy = add_bending(bending, i, x, numerator, denominator, energy)
-    if volume_on != 0 and coords.ring_offsets[i + 1] - coords.ring_offsets[i] >= 3:
+    if volume_weight > wp.float64(0.0) and coords.fan_offsets[i + 1] > coords.fan_offsets[i]:
         w_vol = type(zero)(volume_weight)
-        numerator += w_vol * volume_projection(x, area_vec, ctl.volume_lambda)
+        grad = volume_gradient(coords.fan_offsets, coords.fan_corners, x_curr, i, x)
+        numerator += w_vol * volume_projection(x, grad, ctl.volume_lambda)
         denominator += w_vol
 
     x_hat = x
@@ -461,21 +456,20 @@ def finalize_check(
 
 @wp.kernel
 def volume_measures(
-    ring_offsets: wp.array(dtype=wp.int32),
-    ring_neighbors: wp.array(dtype=wp.int32),
+    fan_offsets: wp.array(dtype=wp.int32),
+    fan_corners: wp.array(dtype=wp.int32),
     x_curr: wp.array(dtype=Any),
     control: wp.array(dtype=LoopControl),
     iteration: int,
     measures: wp.array2d(dtype=wp.float64),
 ):
-    """Per-vertex terms of the ring-fan volume V = sum_i x_i . g_i / 3 and of sum_i |g_i|^2, with
-    g_i = (ring area vector) / 6 the volume gradient, at the current iterate."""
+    """Per-vertex terms of the enclosed volume V = sum_i x_i . g_i / 3 and of sum_i |g_i|^2, with
+    g_i its gradient (``volume_gradient``), at the current iterate."""
     i = wp.tid()
     if iteration > control[0].stop_iteration:
         return
     x = x_curr[i]
-    area_vec, centroid = ring_area_and_centroid(x_curr, ring_neighbors, ring_offsets[i], ring_offsets[i + 1], x)
-    grad = area_vec * type(x[0])(1.0 / 6.0)
+    grad = volume_gradient(fan_offsets, fan_corners, x_curr, i, x)
     measures[i, MEASURE_VOLUME] = wp.float64(wp.dot(x, grad))
     measures[i, MEASURE_GRAD2] = wp.float64(wp.length_sq(grad))
 

@@ -8,7 +8,7 @@ import reference
 from usd_test_helpers import asset
 
 import pyramid_warp as pw
-from pyramid_warp.core.model import ring_fan_volume
+from pyramid_warp.core.model import enclosed_volume
 from pyramid_warp.solver.pyramid import decay_rate
 from pyramid_warp.usd.reader import load_skins
 from pyramid_warp.usd.stage import open_stage, select_skin_prims
@@ -348,17 +348,38 @@ def test_edge_strain_limits_stretch():
 
 def test_volume_preservation_restores_volume():
     mesh = meshes.icosphere(3)
-    rest_volume = ring_fan_volume(pw.build_topology(len(mesh[0]), mesh[1], mesh[2]), mesh[0])
+    rest_volume = enclosed_volume(pw.build_topology(len(mesh[0]), mesh[1], mesh[2]), mesh[0])
     squashed = mesh[0] * np.array([1.0, 1.0, 0.5])
     topo = pw.build_topology(len(mesh[0]), mesh[1], mesh[2])
 
     def volume(points):
-        return ring_fan_volume(topo, points)
+        return enclosed_volume(topo, points)
 
     plain = deformer(mesh, iterations=300, attract_weight=1.0).solve(squashed)
     kept = deformer(mesh, iterations=300, attract_weight=1.0, volume_weight=5.0).solve(squashed)
     assert abs(volume(kept) - rest_volume) < 0.5 * abs(volume(plain) - rest_volume)
     assert np.isfinite(kept).all()
+
+
+def test_the_volume_term_keeps_the_enclosed_volume_of_a_quad_mesh():
+    """A quad vertex's ring holds only its four edge neighbours, so a ring-fan volume is not the
+    enclosed one (it read 22% low on the demo arm, and the term held that instead).  The volume is
+    the triangulated surface's: on a capped 12-sided quad tube it is the prism's, (n/2) r^2 sin(2 pi
+    / n) L, exactly; squashed to 0.6 of its height, a strong term brings that volume back."""
+    from pyramid_warp.scenes import tube_mesh
+
+    segments, radius, length = 12, 2.0, 10.0
+    mesh = tube_mesh(9, segments, length, radius)
+    assert set(np.unique(mesh[1])) == {3, 4}
+    prism = 0.5 * segments * radius ** 2 * np.sin(2.0 * np.pi / segments) * length
+    topology = pw.build_topology(len(mesh[0]), mesh[1], mesh[2])
+    assert enclosed_volume(topology, mesh[0]) == pytest.approx(prism, rel=1e-12)
+    squashed = mesh[0] * np.array([1.0, 1.0, 0.6])
+    kept = deformer(mesh, iterations=400, attract_weight=1.0, volume_weight=100.0).solve(squashed)
+    plain = deformer(mesh, iterations=400, attract_weight=1.0).solve(squashed)
+    assert np.isfinite(kept).all()
+    assert enclosed_volume(topology, plain) / prism - 1.0 < -0.3  # the attraction alone keeps the squash
+    assert abs(enclosed_volume(topology, kept) / prism - 1.0) < 0.01  # the ring-fan term left -2.4%
 
 
 @pytest.mark.parametrize("time_step", [1e-6, 1.0 / 24.0, 1e6])

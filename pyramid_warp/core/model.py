@@ -13,7 +13,6 @@ from .bind import (
     FreezeReason,
     PyramidCoordinates,
     compute_pyramid_coordinates,
-    ring_geometry,
 )
 from .topology import Topology, build_topology
 from .validation import check_finite_points
@@ -27,7 +26,7 @@ class Model:
     freezes more vertices returns a new Model, see :meth:`with_frozen`).
 
     Host side (float64): ``topology``, ``coords``, ``rest_points``, ``rest_diagonal``,
-    ``rest_volume`` (the ring-fan volume estimator the solver uses, so that rest is its fixed point),
+    ``rest_volume`` (the enclosed volume of the triangulated rest mesh, the volume term's target),
     ``edge_rest_length`` (per ring slot).  Device side: the same data in the solver's precision.
     """
 
@@ -41,6 +40,8 @@ class Model:
     precision: str
     ring_offsets: wp.array
     ring_neighbors: wp.array
+    fan_offsets: wp.array
+    fan_corners: wp.array
     mvc_weights: wp.array
     slopes: wp.array
     heights: wp.array
@@ -98,12 +99,14 @@ def build_model(rest_points, face_vertex_counts, face_vertex_indices, *, precisi
             coords=coords,
             rest_points=rest,
             rest_diagonal=diagonal,
-            rest_volume=ring_fan_volume(topology, rest),
+            rest_volume=enclosed_volume(topology, rest),
             edge_rest_length=edge_rest,
             device=str(wp.get_device(device)),
             precision=precision,
             ring_offsets=wp.array(topology.ring_offsets, dtype=wp.int32),
             ring_neighbors=wp.array(topology.ring_neighbors, dtype=wp.int32),
+            fan_offsets=wp.array(topology.fan_offsets, dtype=wp.int32),
+            fan_corners=wp.array(topology.fan_corners.ravel(), dtype=wp.int32),
             mvc_weights=wp.array(coords.weights.astype(np_dtype), dtype=scalar),
             slopes=wp.array(coords.slopes.astype(np_dtype), dtype=scalar),
             heights=wp.array(coords.heights.astype(np_dtype), dtype=scalar),
@@ -112,8 +115,9 @@ def build_model(rest_points, face_vertex_counts, face_vertex_indices, *, precisi
         )
 
 
-def ring_fan_volume(topology: Topology, points) -> float:
-    """Volume estimate (1/18) sum_i x_i . sum_j u_j x u_{j+1}: the enclosed volume on a closed
-    triangle mesh, and on any mesh the quantity whose gradient the solver's volume term follows."""
-    geometry = ring_geometry(topology, points)
-    return float(np.einsum("ij,ij->", np.asarray(points, dtype=np.float64), geometry.area_vector) / 18.0)
+def enclosed_volume(topology: Topology, points) -> float:
+    """(1/6) sum over the triangulated faces of x_a . (x_b x x_c): the enclosed volume of a closed
+    mesh (float64), the quantity whose gradient the solver's volume term follows."""
+    x = np.asarray(points, dtype=np.float64)
+    tri = np.asarray(topology.triangles, dtype=np.int64).reshape(-1, 3)
+    return float(np.einsum("ij,ij->", x[tri[:, 0]], np.cross(x[tri[:, 1]], x[tri[:, 2]])) / 6.0)

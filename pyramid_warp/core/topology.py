@@ -23,6 +23,9 @@ class Topology:
         num_points: vertex count.
         face_vertex_counts, face_vertex_indices: the polygons, as in USD.
         triangles: (T, 3) int32 fan triangulation of the polygons (same winding).
+        fan_offsets: (N+1,) int32 CSR offsets into ``fan_corners``: each vertex's incident triangles.
+        fan_corners: (3T, 2) int32 per incident triangle of a vertex, its next and previous corner
+            in winding order (the fan the enclosed volume's gradient at the vertex is summed over).
         ring_offsets: (N+1,) int32 CSR offsets into ``ring_neighbors``.
         ring_neighbors: (E,) int32 edge neighbours of each vertex in counter-clockwise order (seen from
             the side the face winding points to).  A boundary vertex's ring is its open fan, from one
@@ -37,6 +40,8 @@ class Topology:
     face_vertex_counts: np.ndarray
     face_vertex_indices: np.ndarray
     triangles: np.ndarray
+    fan_offsets: np.ndarray
+    fan_corners: np.ndarray
     ring_offsets: np.ndarray
     ring_neighbors: np.ndarray
     is_boundary: np.ndarray
@@ -196,17 +201,34 @@ def build_topology(num_points: int, face_vertex_counts, face_vertex_indices, non
     edge_keys = np.unique(low * np.int64(max(num_points, 1)) + high)
     edges = np.stack([edge_keys // max(num_points, 1), edge_keys % max(num_points, 1)], axis=1).astype(np.int32)
 
+    triangles = triangulate(counts, indices)
+    fan_offsets, fan_corners = triangle_fans(num_points, triangles)
     return Topology(
         num_points=num_points,
         face_vertex_counts=counts.astype(np.int32),
         face_vertex_indices=indices.astype(np.int32),
-        triangles=triangulate(counts, indices),
+        triangles=triangles,
+        fan_offsets=fan_offsets,
+        fan_corners=fan_corners,
         ring_offsets=ring_offsets,
         ring_neighbors=ring_neighbors,
         is_boundary=is_boundary,
         edges=edges,
         non_manifold=bad,
     )
+
+
+def triangle_fans(num_points: int, triangles) -> tuple[np.ndarray, np.ndarray]:
+    """Each vertex's incident triangles as (next, previous) corner pairs in winding order, in CSR
+    form (offsets (N+1,), pairs (3T, 2)): triangle (a, b, c) gives a the pair (b, c), b (c, a) and
+    c (a, b), in triangle order."""
+    tri = np.asarray(triangles, dtype=np.int64).reshape(-1, 3)
+    corner = tri.ravel()
+    pairs = np.stack([np.roll(tri, -1, axis=1).ravel(), np.roll(tri, 1, axis=1).ravel()], axis=1)
+    order = np.argsort(corner, kind="stable")
+    offsets = np.zeros(num_points + 1, dtype=np.int32)
+    offsets[1:] = np.cumsum(np.bincount(corner, minlength=num_points))
+    return offsets, pairs[order].astype(np.int32)
 
 
 def triangulate(face_vertex_counts, face_vertex_indices, holes=(), left_handed: bool = False) -> np.ndarray:

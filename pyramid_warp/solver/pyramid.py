@@ -228,7 +228,7 @@ class PyramidSolver:
         self._rho_cache: dict[tuple, float] = {}
         self._graphs: dict[tuple, object] = {}
         self.scale_safe = np.zeros(n, dtype=bool)
-        # Volume preservation needs an enclosed volume: on an open mesh the ring-fan estimator
+        # Volume preservation needs an enclosed volume: on an open mesh the triangle-fan volume
         # measures nothing physical, so the term stays off there.
         self.volume_weight = config.volume_weight if n and not model.topology.is_boundary.any() else 0.0
         self.set_scale_safe(np.full(n, config.height_mode == "scale_safe"))
@@ -243,6 +243,7 @@ class PyramidSolver:
         coords.ring_offsets, coords.ring_neighbors = model.ring_offsets, model.ring_neighbors
         coords.mvc_weights, coords.slopes, coords.heights = model.mvc_weights, model.slopes, model.heights
         coords.scale_safe = self._scale_safe
+        coords.fan_offsets, coords.fan_corners = model.fan_offsets, model.fan_corners
         terms = terms_type()
         terms.pyramid_weight, terms.attract_weight, terms.stiffness = self._pyramid_w, self._attract_w, self._stiffness
         terms.locked, terms.target = self._locked, target
@@ -595,7 +596,7 @@ class PyramidSolver:
         x_prev, x_curr, x_next = self._x[(k - 1) % 3], self._x[k % 3], self._x[(k + 1) % 3]
         if self.volume_weight > 0.0:
             launch(K.volume_measures, dim=n, device=self.device,
-                   inputs=[model.ring_offsets, model.ring_neighbors, x_curr, self._control, k, self._measures])
+                   inputs=[model.fan_offsets, model.fan_corners, x_curr, self._control, k, self._measures])
             self._launch_reduction(K.MEASURE_VOLUME, 2)
             launch(K.finalize_volume, dim=1, device=self.device, inputs=[k, self._partials, self._control])
         if self.uses_bending:
