@@ -320,7 +320,7 @@ class PyramidSolver:
             slots = np.repeat(np.arange(n), np.diff(self.hinges.offsets))
             total = total + np.bincount(slots, weights=weights.bending[self.hinges.hinge], minlength=n)
         if self.volume_weight > 0.0:
-            total = total + self.volume_weight * (np.diff(model.topology.ring_offsets) >= 3)
+            total = total + self.volume_weight * (np.diff(model.topology.fan_offsets) > 0)
         return total
 
     def set_scale_safe(self, mask: np.ndarray) -> None:
