@@ -16,7 +16,7 @@ from usd_test_helpers import asset, composed_world_points, diagonal, write_sheet
 from pyramid_warp import scenes
 from pyramid_warp.app import shot_state
 from pyramid_warp.app.frame_loop import DeformOptions, deform
-from pyramid_warp.app.job import SkinJob
+from pyramid_warp.app.job import FALLBACK_ITERATION_FACTOR, SkinJob
 from pyramid_warp.app.report import report_summary_lines
 from pyramid_warp.cli import main
 from pyramid_warp.errors import InputError
@@ -177,6 +177,22 @@ def saved_state(output) -> dict:
     return record
 
 
+#: A rho that makes Chebyshev ring on the arm, read by a safeguard that takes any rise for divergence:
+#: every solve it starts rolls back.
+HOSTILE = {"rho": 0.9999, "divergence_ratio": 1.0}
+
+
+def hostile_and_safe_runs(scene, tmp_path, base: dict, frames: str) -> tuple[dict, dict]:
+    """The reports of ``scene`` solved with ``base`` and the HOSTILE settings, and with the plain
+    sweeps (and iterations) the fallback re-solves with."""
+    hostile = deform(DeformOptions(input=scene, output=tmp_path / "h.usdc", device="cpu", frames=frames,
+                                   settings={**base, **HOSTILE}))
+    iterations = FALLBACK_ITERATION_FACTOR * hostile["meshes"][0]["settings"]["iterations"]
+    safe = deform(DeformOptions(input=scene, output=tmp_path / "s.usdc", device="cpu", frames=frames,
+                                settings={**base, "solver": "jacobi", "iterations": iterations}))
+    return hostile, safe
+
+
 def test_a_rolled_back_dynamic_frame_is_stepped_again_from_its_start_like_a_safe_run(scene_dir, tmp_path):
     """A hostile rho, read by a safeguard that takes any rise for divergence, rolls back every frame
     (from frame 3: the first pose is not the rest pose, so the first frame moves too; that rho makes
@@ -184,12 +200,7 @@ def test_a_rolled_back_dynamic_frame_is_stepped_again_from_its_start_like_a_safe
     the state it started from with plain sweeps (which read only a tenfold rise), so the shot, its
     state and its report are exactly those of a run solved with those sweeps throughout."""
     scene = scene_dir / "arm.usda"
-    base = {"dynamics": True, "substeps": 2, "preroll_frames": 0}
-    hostile = deform(DeformOptions(input=scene, output=tmp_path / "h.usdc", device="cpu", frames="3:14",
-                                   settings={**base, "rho": 0.9999, "divergence_ratio": 1.0}))
-    iterations = 3 * hostile["meshes"][0]["settings"]["iterations"]
-    safe = deform(DeformOptions(input=scene, output=tmp_path / "s.usdc", device="cpu", frames="3:14",
-                                settings={**base, "solver": "jacobi", "iterations": iterations}))
+    hostile, safe = hostile_and_safe_runs(scene, tmp_path, {"dynamics": True, "substeps": 2, "preroll_frames": 0}, "3:14")
     rows = [row["meshes"]["/Arm/Body"] for row in hostile["per_frame"]]
     assert all(r["rollbacks"] > 0 and r["fallback"].startswith("re-solved") for r in rows)
     assert layer_samples(hostile["output"]) == layer_samples(safe["output"])
@@ -219,11 +230,7 @@ def test_rolled_back_preroll_steps_are_stepped_again_and_reported(scene_dir, tmp
     (the shot starts from a rolled-back state)."""
     scene = scene_dir / "arm.usda"
     base = {"dynamics": True, "substeps": 2, "preroll_frames": 4}
-    hostile = deform(DeformOptions(input=scene, output=tmp_path / "h.usdc", device="cpu", frames="3:5",
-                                   settings={**base, "rho": 0.9999, "divergence_ratio": 1.0}))
-    iterations = 3 * hostile["meshes"][0]["settings"]["iterations"]
-    safe = deform(DeformOptions(input=scene, output=tmp_path / "s.usdc", device="cpu", frames="3:5",
-                                settings={**base, "solver": "jacobi", "iterations": iterations}))
+    hostile, safe = hostile_and_safe_runs(scene, tmp_path, base, "3:5")
     first = hostile["per_frame"][0]["meshes"]["/Arm/Body"]
     assert first["preroll"]["steps"] == 4 and first["preroll"]["rolled_back"] >= 1
     assert first["preroll"]["unsettled"] == 0 and first["rollbacks"] == 0
@@ -236,7 +243,7 @@ def test_rolled_back_preroll_steps_are_stepped_again_and_reported(scene_dir, tmp
 
     monkeypatch.setattr(SkinJob, "_safe", hostile_safe)
     stuck = deform(DeformOptions(input=scene, output=tmp_path / "u.usdc", device="cpu", frames="3:3",
-                                 settings={**base, "rho": 0.9999, "divergence_ratio": 1.0}))
+                                 settings={**base, **HOSTILE}))
     row = stuck["per_frame"][0]["meshes"]["/Arm/Body"]
     assert row["preroll"]["unsettled"] >= 1 and row["rollbacks"] == 0
     assert [u["frames"] for u in stuck["summary"]["unsettled"]] == [[3.0]]
@@ -270,7 +277,7 @@ def test_a_frame_that_keeps_the_previous_displacement_sets_the_state_to_it(scene
     monkeypatch.setattr(SkinJob, "launch", launch)
     monkeypatch.setattr(SkinJob, "finish", finish)
     deform(DeformOptions(input=scene_dir / "arm.usda", output=tmp_path / "c.usdc", device="cpu", frames="3:10",
-                         settings={"dynamics": True, "rho": 0.9999, "divergence_ratio": 1.0, "preroll_frames": 0}))
+                         settings={"dynamics": True, "preroll_frames": 0, **HOSTILE}))
     carried = [f for f in frames if f["row"].get("fallback") == "kept the previous frame's displacement"]
     assert len(carried) >= len(frames) // 2
     for f in frames[1:]:  # one substep: v = (x - x_frame_start) / h whichever result was decided

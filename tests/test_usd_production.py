@@ -458,7 +458,7 @@ def test_a_rolled_back_frame_with_colliders_is_re_solved_as_a_safe_run_solves_it
     first solve taken as rolled back, the belly shot pushed by its ball is, bit for bit, the shot a
     run of plain sweeps writes (and its report's collision figures are that run's); so is the tube
     that a ball drops into from 12 radii in one frame."""
-    from pyramid_warp.app.job import SkinJob
+    from pyramid_warp.app.job import FALLBACK_ITERATION_FACTOR, SkinJob
 
     original = SkinJob._stats_of
 
@@ -470,7 +470,7 @@ def test_a_rolled_back_frame_with_colliders_is_re_solved_as_a_safe_run_solves_it
 
     scene = write_scene(tmp_path / "scene.usda", frames=8)
     base = {"dynamics": True, "preroll_frames": 2} if dynamics else {}
-    iterations = 3 * SolverConfig().iterations
+    iterations = FALLBACK_ITERATION_FACTOR * SolverConfig().iterations
     safe = deform(DeformOptions(input=scene, output=tmp_path / "s.usdc", device="cpu",
                                 settings={**base, "solver": "jacobi", "iterations": iterations}))
     monkeypatch.setattr(SkinJob, "_stats_of", always_rolled_back)
