@@ -22,6 +22,7 @@ from .vt import vec3f_array
 #: Authored attributes that no longer match deformed points; blocked with the input's own type.
 STALE_ATTRIBUTES = ("normals", "primvars:normals", "accelerations")
 
+
 @dataclass
 class MeshOutput:
     """What the delta layer overrides on one mesh, and where (``spec_path``: the composed path with
