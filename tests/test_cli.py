@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import io
 import json
-import os
 import subprocess
 import sys
 from pathlib import Path
@@ -14,6 +13,7 @@ import pytest
 from pxr import Sdf, Usd, UsdGeom
 from usd_test_helpers import (
     asset,
+    checkout_env,
     composed_world_points,
     diagonal,
     file_hash,
@@ -26,8 +26,6 @@ from pyramid_warp import scenes
 from pyramid_warp.app.frame_loop import DeformOptions, deform
 from pyramid_warp.app.progress import Progress
 from pyramid_warp.cli import main
-
-ROOT = Path(__file__).resolve().parents[1]
 
 
 @pytest.fixture(scope="module")
@@ -314,7 +312,7 @@ def test_output_must_not_replace_the_input(tmp_path, capsys):
 
 
 def test_python_dash_m_runs_the_command(scene_dir, tmp_path):
-    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")]))
+    env = checkout_env()
     ok = subprocess.run([sys.executable, "-m", "pyramid_warp", "inspect", str(scene_dir / "rigid.usda"), "--json"],
                         capture_output=True, text=True, env=env, cwd=tmp_path, timeout=300)
     assert ok.returncode == 0, ok.stderr

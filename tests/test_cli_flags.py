@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import warp as wp
-from usd_test_helpers import ASSETS_ENV, asset, file_hash, write_sheet_stage
+from usd_test_helpers import ASSETS_ENV, asset, checkout_env, file_hash, write_sheet_stage
 
 import pyramid_warp as pw
 from pyramid_warp.app.report import frame_warning_lines
@@ -92,7 +92,7 @@ def test_output_path_through_a_file_says_so(sheet, capsys):
 
 
 def _cpu_only_env():
-    return {**os.environ, "PYTHONPATH": str(ROOT), "CUDA_VISIBLE_DEVICES": ""}
+    return checkout_env(CUDA_VISIBLE_DEVICES="")
 
 
 @pytest.mark.skipif(wp.get_cuda_device_count() > 0, reason="needs a machine without a CUDA device")

@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from pxr import Sdf, Usd
-from usd_test_helpers import file_hash, write_sheet_stage
+from usd_test_helpers import checkout_env, file_hash, write_sheet_stage
 
 from pyramid_warp import scenes
 from pyramid_warp.app import outputs
@@ -305,7 +305,7 @@ def test_a_signal_mid_shot_leaves_nothing(tmp_path, name, device):
     before = _snapshot(tmp_path)
     out_dir = tmp_path / "out"
     out_dir.mkdir()
-    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    env = checkout_env()
     process = subprocess.Popen(
         [sys.executable, "-m", "pyramid_warp", "deform", str(shot), "-o", str(out_dir / "arm.usdc"),
          "--report", str(out_dir / "arm.json"), "--device", device, "--save-every", "1"],

@@ -9,11 +9,18 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from pxr import Usd, UsdGeom, UsdSkel, UsdValidation
+from pxr import Sdf, Usd, UsdGeom, UsdSkel, UsdValidation
 
 # The usd-wg characters: $PYRAMID_WARP_ASSETS, else ../shared/assets/usd-wg beside the checkout.
 ASSETS_ENV = "PYRAMID_WARP_ASSETS"
 ASSETS = Path(os.environ.get(ASSETS_ENV) or Path(__file__).resolve().parents[2] / "shared/assets/usd-wg")
+
+
+def checkout_env(**extra: str) -> dict:
+    """The environment for running ``python -m pyramid_warp`` from this checkout in a subprocess: the
+    checkout first on ``PYTHONPATH``, keeping what was there (the GPU machine's Warp lives there)."""
+    paths = [str(Path(__file__).resolve().parents[1]), os.environ.get("PYTHONPATH", "")]
+    return {**os.environ, "PYTHONPATH": os.pathsep.join(p for p in paths if p), **extra}
 
 
 def asset(name: str) -> Path:
@@ -123,3 +130,17 @@ def write_sheet_stage(path, frames: int = 4, *, animate: bool = True, nan_at: fl
     path = Path(path)
     stage.GetRootLayer().Export(str(path))
     return path
+
+
+def layer_samples(path) -> dict:
+    """Every time sample of every attribute of the layer at ``path``: (attribute, time) -> bytes."""
+    layer = Sdf.Layer.OpenAsAnonymous(str(path))
+    samples = {}
+
+    def visit(spec_path):
+        if spec_path.IsPropertyPath():
+            for t in layer.ListTimeSamplesForPath(spec_path):
+                samples[(str(spec_path), t)] = np.asarray(layer.QueryTimeSample(spec_path, t)).tobytes()
+
+    layer.Traverse(Sdf.Path.absoluteRootPath, visit)
+    return samples
