@@ -34,7 +34,8 @@ class SolverConfig:
     Chebyshev
         rho: spectral-radius estimate of the plain iteration, in (0, 1); 0 estimates it automatically
             by a probe run (power iteration on the linearised sweep) the first time a weight set is
-            solved.
+            solved, then lowered onto a ladder of values (1 - rho in steps of 2**(1/4)), so that
+            CPU and CUDA, whose round-off differs, pick the same rho.
         rho_margin: subtracted from an automatic estimate (erring low is safe, erring high rings).
         chebyshev_delay: iterations S run unaccelerated before the omega recurrence starts.
         gamma: under-relaxation of the sweep inside the Chebyshev update (1 = none).

@@ -99,8 +99,10 @@ def continuous_collision_case(device):
     sheet, counts, indices = grid_sheet(21, 2.0)
     ball_v, ball_f = icosphere(0.3, 2)
     cube_v, cube_f = box([-0.25] * 3, [0.25] * 3)
-    ball_at = lambda t: [-0.4, -0.3, -1.5 if t < 1 else 0.3 + 0.02 * t]  # noqa: E731
-    cube_at = lambda t: [0.45, 0.3, 1.5 if t < 1 else -0.28 - 0.02 * t]  # noqa: E731
+    # Off the sheet's 0.1 grid: a vertex on the capsule's axis or in the plane of a cube face is a
+    # tie (either side is right), and rounding would decide it differently on the CPU and on CUDA.
+    ball_at = lambda t: [-0.387, -0.287, -1.5 if t < 1 else 0.3 + 0.02 * t]  # noqa: E731
+    cube_at = lambda t: [0.437, 0.313, 1.5 if t < 1 else -0.28 - 0.02 * t]  # noqa: E731
 
     def ball_transform(t):
         m = rotation_z_matrix(0.5 * np.pi * t)
@@ -110,7 +112,8 @@ def continuous_collision_case(device):
     colliders = [
         MeshCollider(ball_f, ball_v, transform=ball_transform, thickness=0.02, friction_static=5.0, friction_kinetic=5.0),
         MeshCollider(cube_f, lambda t: cube_v + cube_at(t), thickness=0.02),
-        CapsuleCollider(lambda t: [[-0.6 + 0.05 * t, 0.6, -0.3], [-0.6 + 0.05 * t, 0.6, 0.3]], 0.12, thickness=0.01),
+        CapsuleCollider(lambda t: [[-0.613 + 0.05 * t, 0.587, -0.3], [-0.613 + 0.05 * t, 0.587, 0.3]], 0.12,
+                        thickness=0.01),
     ]
     deformer = pw.Deformer(sheet, counts, indices, config=pw.SolverConfig(iterations=20), device=device)
     pipeline = CollisionPipeline(colliders, deformer.num_solver_points, device=device)
@@ -121,7 +124,7 @@ def continuous_collision_case(device):
         previous = deformer.solve(solve_input, contacts=pipeline)
         outputs.append(previous)
         pipeline.frame_report()
-    return {"sheet": sheet, "outputs": np.stack(outputs)}
+    return {"sheet": sheet, "outputs": np.stack(outputs), "rho": np.array(deformer.stats.rho)}
 
 
 CASES["collision/continuous-crossing"] = continuous_collision_case

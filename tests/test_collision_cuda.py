@@ -24,6 +24,8 @@ def test_continuous_collisions_agree_between_cpu_and_cuda_with_a_frame_without_p
     name = "collision/continuous-crossing"
     cpu = cpu_result(name)
     cuda = CASES[name]("cuda:0")
+    # The automatic rho, probed on each device: round-off must not move it off its rung.
+    assert float(cuda["rho"]) == float(cpu["rho"])
     sheet = cpu["sheet"]
     diagonal = float(np.linalg.norm(sheet.max(0) - sheet.min(0)))
     for f, (a, b) in enumerate(zip(cpu["outputs"], cuda["outputs"])):

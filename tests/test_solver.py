@@ -9,7 +9,7 @@ from usd_test_helpers import asset
 
 import pyramid_warp as pw
 from pyramid_warp.core.model import enclosed_volume
-from pyramid_warp.solver.pyramid import decay_rate
+from pyramid_warp.solver.pyramid import RHO_LADDER_STEPS, RHO_MAX, decay_rate, rho_on_ladder
 from pyramid_warp.usd.reader import load_skins
 from pyramid_warp.usd.stage import open_stage, select_skin_prims
 
@@ -213,6 +213,29 @@ def test_automatic_rho_errs_low_of_the_measured_decay_and_is_cached(monkeypatch)
     monkeypatch.setattr(d.solver, "_run_probe", lambda *a, **k: probes.append(a))
     d.solve(d.model.rest_points * 1.01)
     assert d.stats.rho == first and probes == []  # the same weights reuse the estimate: no probe run
+    assert rho_on_ladder(first) == first
+
+
+def rung(rho):
+    return RHO_LADDER_STEPS * np.log2(1.0 - rho)
+
+
+def test_the_automatic_rho_lands_on_a_rung_below_the_estimate():
+    # Rungs stay put (also after the verification's doubling of 1 - rho); other values go down by
+    # less than one rung; 0 (plain sweeps) and the clamp stay valid.
+    for k in range(1, 44):
+        on = 1.0 - 2.0 ** (-k / RHO_LADDER_STEPS)
+        assert rho_on_ladder(on) == pytest.approx(on, abs=1e-15)
+        if k > RHO_LADDER_STEPS:
+            assert rho_on_ladder(1.0 - 2.0 * (1.0 - on)) == pytest.approx(1.0 - 2.0 * (1.0 - on), abs=1e-15)
+    estimates = np.random.default_rng(3).uniform(0.5, RHO_MAX, 2000)
+    laddered = np.array([rho_on_ladder(r) for r in estimates])
+    assert np.all(laddered <= estimates) and np.all(rung(laddered) - rung(estimates) < 1.0)
+    np.testing.assert_allclose(rung(laddered), np.round(rung(laddered)), atol=1e-9)
+    assert rho_on_ladder(0.0) == 0.0 and 0.999 < rho_on_ladder(RHO_MAX) < RHO_MAX
+    # Estimates as close as CPU and CUDA read them (1e-5) share their rung unless one sits at its edge.
+    same = [rho_on_ladder(r) == rho_on_ladder(r + 1e-5) for r in estimates]
+    assert np.mean(same) > 0.99
 
 
 # ----------------------------------------------------------------------------- extremes

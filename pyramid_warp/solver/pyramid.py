@@ -41,6 +41,8 @@ RESIDUAL_FLOOR = {"float32": 1e-6, "float64": 1e-14}
 RHO_VERIFY_ATTEMPTS = 3
 #: Upper bound for rho: omega_inf <= 1.94 (solvers.md §1.8: err low, clamp near 0.9995).
 RHO_MAX = 0.9995
+#: Rungs per doubling of the gap 1 - rho on which an automatic estimate lands (see ``rho_on_ladder``).
+RHO_LADDER_STEPS = 4
 #: Threads of the two strided reduction levels (the last level is summed by one thread): enough
 #: threads to fill a GPU on the first level, few enough partials for one thread on the second.
 REDUCTION_THREADS = (32768, 256)
@@ -147,6 +149,20 @@ def decay_rate(residuals: np.ndarray, floor: float) -> float:
     if end - start < 2:
         return 0.0
     return float((r[end] / r[start]) ** (1.0 / (end - start)))
+
+
+def rho_on_ladder(rho: float) -> float:
+    """``rho`` lowered to the nearest rung ``1 - 2**(-k / RHO_LADDER_STEPS)`` at or below it (0 stays 0).
+
+    The probe's sweep switches edge-strain bands on and off, so its decay follows round-off: rest
+    poses nudged by 1e-7 read rates up to 1e-3 apart, CPU and CUDA round differently, and a
+    20-iteration Chebyshev result moves with rho (1e-2 of the diagonal for that 1e-3).  Rungs 19%
+    apart in the gap let estimates that close land on the same rho, so devices agree unless an
+    estimate sits at a rung's edge.  Rounding down errs low, the safe side; doubling the gap stays on the ladder."""
+    if rho <= 0.0:
+        return 0.0
+    rung = np.ceil(RHO_LADDER_STEPS * np.log2(1.0 - rho) - 1e-9)
+    return float(1.0 - 2.0 ** (rung / RHO_LADDER_STEPS))
 
 
 def restoring_share(weights: ConstraintWeights, sweep_weight: np.ndarray) -> float:
@@ -427,7 +443,8 @@ class PyramidSolver:
         """Spectral radius of the plain iteration for the current weights, measured by running it on
         the rest pose plus a random perturbation (its fixed point is the rest pose): a power
         iteration whose update norm decays by rho per step.  The decay is read over the second half
-        of the run, cut off where round-off would flatten it, then checked by an accelerated run from
+        of the run, cut off where round-off would flatten it, lowered onto the rungs of
+        :func:`rho_on_ladder` (so that round-off cannot move it), then checked by an accelerated run from
         the same start (doubling 1 - rho while Chebyshev ends worse than plain sweeps); cached per
         weight set."""
         key = (self._weights_signature, self._scale_safe_key)
@@ -440,7 +457,7 @@ class PyramidSolver:
         self._run_probe(probe_start, 0.0, RHO_PROBE_ITERATIONS, check=True)
         plain = self._residuals_probe.numpy().copy()
         floor = PROBE_FLOOR[model.precision]
-        rho = float(np.clip(decay_rate(plain, floor=floor) - self.config.rho_margin, 0.0, RHO_MAX))
+        rho = rho_on_ladder(float(np.clip(decay_rate(plain, floor=floor) - self.config.rho_margin, 0.0, RHO_MAX)))
         # Verify: accelerated from the same start, the probe must end no worse than plain iterations
         # (a non-normal sweep, common on real meshes, can make Chebyshev ring); else double 1 - rho.
         good_enough = max(plain[-1], floor * plain[0]) * 1.5
