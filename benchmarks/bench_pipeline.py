@@ -87,10 +87,10 @@ def run(args) -> dict:
     if args.pyramid_only:  # the constraint set of the benchmarks before edge strain, volume and bending were defaults
         settings.update(edge_strain_weight=0.0, volume_weight=0.0, bending_weight=0.0, height_mode="absolute")
     # Warm-up: compile and load every kernel on this device, outside the timing.
-    deform(DeformOptions(input=source, output=folder / "warmup.usdc", frames="1:2",
-                                           device=args.device, settings=settings))
+    deform(DeformOptions(input=source, output=folder / "warmup.usdc", frames="1:2", device=args.device,
+                         settings=settings))
     report = deform(DeformOptions(input=source, output=folder / "bench_out.usdc", device=args.device,
-                                                    settings=settings))
+                                  settings=settings, authoring=args.authoring))
     s = report["summary"]
     frames = s["frames"]
     points = report["meshes"][0]["points"]
@@ -110,6 +110,7 @@ def run(args) -> dict:
         "solve_ms_per_frame": 1e3 * s["solve_s"] / frames,
         "write_ms_per_frame": 1e3 * s["write_s"] / frames,
         "authoring_ms_per_frame": 1e3 * s.get("authoring_s", s["write_s"]) / frames,
+        "authoring": s.get("authoring", "none"),
         "io_over_solve": (s["read_s"] + s["write_s"]) / max(s["solve_s"], 1e-12),
         "output_mb": s["output_bytes"] / 1e6,
         # Frames the safeguard rolled back (each re-solved with plain sweeps at three times the cost).
@@ -118,7 +119,8 @@ def run(args) -> dict:
     }
     if wp.get_device(s["device"]).is_cuda:
         try:
-            result.update(device_timing(source, folder, args.device, settings, result["solve_ms_per_frame"]))
+            result.update(device_timing(source, folder, args.device, settings, args.authoring,
+                                        result["solve_ms_per_frame"]))
         except Exception as exc:  # noqa: BLE001 - the figures above stand without it
             result["device_timing_error"] = f"{type(exc).__name__}: {exc}"
     if not args.keep:
@@ -129,12 +131,13 @@ def run(args) -> dict:
     return result
 
 
-def device_timing(source: Path, folder: Path, device, settings: dict, solve_ms_per_frame: float) -> dict:
+def device_timing(source: Path, folder: Path, device, settings: dict, authoring: str, solve_ms_per_frame: float) -> dict:
     """CUDA only: the same deform again under Warp's activity timing (events around every kernel,
     graph launch and copy, so its own frame rate is not reported): the device's busy time a frame,
     and the solve's host overhead beyond it (the untimed run's solve time minus the device time)."""
     wp.timing_begin(cuda_filter=wp.TIMING_KERNEL | wp.TIMING_GRAPH | wp.TIMING_MEMCPY | wp.TIMING_MEMSET)
-    report = deform(DeformOptions(input=source, output=folder / "timed_out.usdc", device=device, settings=settings))
+    report = deform(DeformOptions(input=source, output=folder / "timed_out.usdc", device=device, settings=settings,
+                                  authoring=authoring))
     activities = wp.timing_end()
     frames = report["summary"]["frames"]
     device_ms = sum(a.elapsed for a in activities) / frames  # TimingResult.elapsed is in milliseconds
@@ -151,6 +154,8 @@ def main(argv=None) -> int:
     parser.add_argument("--iterations", type=int, default=None, help="default: SolverConfig's")
     parser.add_argument("--pyramid-only", action="store_true",
                         help="pyramid and attraction terms only, absolute heights (comparable with older runs)")
+    parser.add_argument("--authoring", choices=("auto", "inline", "thread"), default="auto",
+                        help="where USD authoring runs (DeformOptions.authoring; auto: inline on CUDA)")
     parser.add_argument("--folder", help="where to write the input and output (default: a temporary folder)")
     parser.add_argument("--keep", action="store_true", help="keep the files")
     args = parser.parse_args(argv)
@@ -161,8 +166,8 @@ def main(argv=None) -> int:
     print(f"  {r['fps']:.1f} frames/s end to end ({r['total_s']:.2f} s, setup {r['setup_s']:.2f} s); "
           f"frame loop {r['fps_frame_loop']:.1f} frames/s")
     print(f"  per frame: read {r['read_ms_per_frame']:.2f} ms, solve {r['solve_ms_per_frame']:.2f} ms, "
-          f"write {r['write_ms_per_frame']:.2f} ms (USD authoring {r['authoring_ms_per_frame']:.2f} ms on the "
-          f"writer thread); (read + write) / solve = {r['io_over_solve']:.2f}")
+          f"write {r['write_ms_per_frame']:.2f} ms (USD authoring {r['authoring_ms_per_frame']:.2f} ms, "
+          f"{r['authoring']}); (read + write) / solve = {r['io_over_solve']:.2f}")
     print(f"  output {r['output_mb']:.1f} MB; {r['frames_rolled_back']} frame(s) rolled back by the safeguard")
     if "device_ms_per_frame" in r:
         print(f"  device busy {r['device_ms_per_frame']:.3f} ms a frame ({r['device_activities_per_frame']:.0f} activities); "

@@ -1,4 +1,6 @@
-"""The background writer authors every frame in order, keeps memory bounded, and never loses an error."""
+"""Both writers author every frame in order from reused buffers, keep memory bounded and never lose
+an error; the inline writer authors a frame while the device solves the next one, and the two
+write the same shot."""
 
 import threading
 import time
@@ -6,7 +8,12 @@ import time
 import numpy as np
 import pytest
 
-from pyramid_warp.app.background_writer import BackgroundWriter
+from usd_test_helpers import layer_samples
+
+from pyramid_warp import scenes
+from pyramid_warp.app import job as job_module
+from pyramid_warp.app.background_writer import BackgroundWriter, InlineWriter, frame_writer
+from pyramid_warp.app.frame_loop import DeformOptions, deform
 
 
 class RecordingWriter:
@@ -84,3 +91,128 @@ def test_a_worker_error_surfaces_in_the_frame_loop():
         writer.close()
     assert [c[2] for c in inner.calls] == [0.0, 1.0, 2.0]
     writer.abort()  # idempotent after the failure
+
+
+def fill_and_hand_over(writer, frames: int, meshes=(("/A", 5), ("/B", 3)), after_frame=None):
+    """Hand ``frames`` frames over the way the frame loop does; returns the ids of the buffers used."""
+    seen = set()
+    for t in range(frames):
+        for path, n in meshes:
+            buffer = writer.buffer(path)
+            seen.add(id(buffer))
+            buffer.points()[:] = t + np.arange(n)[:, None]
+            buffer.extent()[:] = [[t, t, t], [t + n - 1] * 3]
+            writer.write(path, float(t), buffer)
+        writer.end_frame(float(t))
+        if after_frame is not None:
+            after_frame(t)
+    return seen
+
+
+def assert_authored_as_filled(calls, frames: int):
+    expected = []
+    for t in range(frames):
+        expected += [("write", "/A", float(t)), ("write", "/B", float(t)), ("end", float(t))]
+    assert [c[:3] for c in calls] == expected
+    for call in calls:
+        if call[0] == "write":
+            assert np.array_equal(call[3], call[2] + np.arange(len(call[3]))[:, None].repeat(3, axis=1))
+            assert np.array_equal(call[4], [[call[2]] * 3, [call[2] + len(call[3]) - 1] * 3])
+
+
+def test_the_inline_writer_authors_on_the_callers_thread_only_when_asked():
+    inner = RecordingWriter()
+    authored_before = []
+    with InlineWriter(inner, {"/A": 5, "/B": 3}, "cpu", depth=2) as writer:
+        def after_frame(t):
+            authored_before.append(len(inner.calls))
+            if t % 3 == 2:
+                writer.author_pending()  # the frame loop: once the next frame is enqueued
+        seen = fill_and_hand_over(writer, 12, after_frame=after_frame)
+    assert inner.thread is threading.current_thread()
+    assert authored_before[:2] == [0, 0]  # nothing authored until asked (or the ring would lap)
+    assert len(seen) == 2 * (2 + 2)
+    assert_authored_as_filled(inner.calls, 12)
+
+
+def test_the_inline_writer_never_laps_a_waiting_frame():
+    # Never asked: it authors on its own before a buffer still waiting comes back into use.
+    inner = RecordingWriter()
+    writer = InlineWriter(inner, {"/A": 5, "/B": 3}, "cpu", depth=2)
+    fill_and_hand_over(writer, 30)
+    writer.close()
+    assert_authored_as_filled(inner.calls, 30)
+
+
+def test_the_inline_writer_raises_where_it_fails_and_abort_drops_the_rest():
+    inner = RecordingWriter(fail_at=1.0)
+    writer = InlineWriter(inner, {"/A": 2}, "cpu", depth=2)
+    for t in range(2):
+        writer.write("/A", float(t), np.zeros((2, 3), np.float32))
+        writer.end_frame(float(t))
+    with pytest.raises(OSError, match="disk full at 1"):
+        writer.author_pending()
+    writer.write("/A", 2.0, np.zeros((2, 3), np.float32))
+    writer.abort()
+    writer.close()
+    assert [c[:3] for c in inner.calls] == [("write", "/A", 0.0), ("end", 0.0)]
+
+
+def test_the_writer_is_chosen_by_device():
+    inner = RecordingWriter()
+    chosen = frame_writer(inner, {"/A": 2}, "cpu")
+    assert isinstance(chosen, BackgroundWriter) and chosen.mode == "thread"
+    chosen.close()
+    assert isinstance(frame_writer(inner, {"/A": 2}, "cpu", "inline"), InlineWriter)
+    with pytest.raises(ValueError, match="authoring must be"):
+        frame_writer(inner, {"/A": 2}, "cpu", "process")
+
+
+@pytest.fixture(scope="module")
+def scene_dir(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("scenes")
+    scenes.write_all(folder)
+    return folder
+
+
+@pytest.mark.parametrize("scene, options", [
+    ("arm.usda", dict(frames="5:12")),  # frames outside the solved range are written unsolved
+    ("belly.usda", dict(settings={"dynamics": True}, state_every=3)),  # collisions; state saves flush
+])
+def test_inline_and_thread_authoring_write_the_same_shot(scene_dir, tmp_path, scene, options):
+    reports = {}
+    for mode in ("inline", "thread"):
+        (tmp_path / mode).mkdir()
+        reports[mode] = deform(DeformOptions(input=scene_dir / scene, output=tmp_path / mode / "out.usdc", device="cpu",
+                                             authoring=mode, **options))
+    assert [reports[m]["summary"]["authoring"] for m in ("inline", "thread")] == ["inline", "thread"]
+    inline, thread = (layer_samples(reports[m]["output"]) for m in ("inline", "thread"))
+    assert inline.keys() == thread.keys() and len(inline) > 0
+    assert [k for k in inline if inline[k] != thread[k]] == []
+    assert untimed(reports["inline"]["per_frame"]) == untimed(reports["thread"]["per_frame"])
+
+
+def untimed(value):
+    """``value`` (a report's rows) without its wall-clock figures."""
+    if isinstance(value, dict):
+        return {k: untimed(v) for k, v in value.items() if not k.endswith("_ms")}
+    if isinstance(value, list):
+        return [untimed(v) for v in value]
+    return value
+
+
+def test_inline_authoring_runs_while_the_device_solves_the_next_frame(scene_dir, tmp_path, monkeypatch):
+    events = []
+    launch, finish = job_module.SkinJob.launch, job_module.SkinJob.finish
+    monkeypatch.setattr(job_module.SkinJob, "launch",
+                        lambda self, t, *a: (events.append(("launch", t)), launch(self, t, *a))[1])
+    monkeypatch.setattr(job_module.SkinJob, "finish", lambda self: (events.append(("finish", self._frame[0])), finish(self))[1])
+    from pyramid_warp.usd import writer as writer_module
+    write = writer_module.DeltaLayerWriter.write
+    monkeypatch.setattr(writer_module.DeltaLayerWriter, "write",
+                        lambda self, path, t, *a, **k: (events.append(("author", t)), write(self, path, t, *a, **k))[1])
+    deform(DeformOptions(input=scene_dir / "arm.usda", output=tmp_path / "out.usdc", device="cpu", frames="1:6",
+                         authoring="inline"))
+    for t in range(2, 7):  # frame t - 1 is authored after frame t is enqueued and before waiting for it
+        order = [events.index(e) for e in (("launch", t), ("author", t - 1), ("finish", t))]
+        assert order == sorted(order), (t, events)

@@ -11,7 +11,7 @@ import math
 import numpy as np
 import pytest
 from pxr import Gf, Sdf, Usd, UsdGeom, Vt
-from usd_test_helpers import asset, composed_world_points, diagonal, write_sheet_stage
+from usd_test_helpers import asset, composed_world_points, diagonal, layer_samples, write_sheet_stage
 
 from pyramid_warp import scenes
 from pyramid_warp.app import shot_state
@@ -29,20 +29,6 @@ def scene_dir(tmp_path_factory):
     folder = tmp_path_factory.mktemp("scenes")
     scenes.write_all(folder)
     return folder
-
-
-def layer_samples(path) -> dict:
-    """Every time sample of every attribute of the layer at ``path``: (attribute, time) -> bytes."""
-    layer = Sdf.Layer.OpenAsAnonymous(str(path))
-    samples = {}
-
-    def visit(spec_path):
-        if spec_path.IsPropertyPath():
-            for t in layer.ListTimeSamplesForPath(spec_path):
-                samples[(str(spec_path), t)] = np.asarray(layer.QueryTimeSample(spec_path, t)).tobytes()
-
-    layer.Traverse(Sdf.Path.absoluteRootPath, visit)
-    return samples
 
 
 # ----------------------------------------------------------------------------- real character

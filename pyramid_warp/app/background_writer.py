@@ -1,14 +1,24 @@
-"""USD authoring on a thread of its own, overlapped with the next frame's device work.
+"""USD authoring overlapped with the device work of the next frame, in one of two places.
 
-The frame loop hands each frame's points over and goes on launching the next frame; a worker thread
-authors them (``write`` / ``end_frame`` of the wrapped writer, in the order given).  The queue is
-bounded, so a slow writer holds the frame loop back instead of letting memory grow on a long shot,
-and the points are handed over in a small ring of reused host buffers (pinned on CUDA devices, so
-the one device-to-host copy per frame runs at full speed): a buffer comes back into use only after
-the worker has authored it.
+The frame loop hands each frame's points over in a small ring of reused host buffers (pinned on
+CUDA devices, so the one device-to-host copy per frame runs at full speed) and goes on launching the
+next frame; a buffer comes back into use only after its frame is authored.  Where the authoring runs
+depends on where the device work runs:
 
-An error on the worker stops it; the frame loop sees it at its next call (or at :meth:`close`),
-raised from there with the worker's traceback chained, so a failed write never passes silently.
+* On the CPU device, on a thread of its own (:class:`BackgroundWriter`).  Warp's CPU kernels run
+  inside their launch with the GIL released, so the thread's USD calls run beside them.  Its queue
+  is bounded, so a slow writer holds the frame loop back instead of letting memory grow on a long
+  shot.
+* On CUDA, on the frame loop's own thread (:class:`InlineWriter`), once the next frame's device work
+  is enqueued and before waiting for it.  There a frame is some forty short calls, each releasing
+  the GIL and taking it back, and the USD calls of a thread hold it for a millisecond at a time (a
+  new 100k-point array is that long in page faults alone), so the loop waited out nearly all of a
+  thread's authoring: on an H200 the solve spent 2.8 ms a frame beyond the device's work beside
+  2.98 ms of authoring (100k points, bench_pipeline.py).
+
+An error while authoring never passes silently: the thread's surfaces at the frame loop's next call
+(or at ``close``), raised from there with the worker's traceback chained; the inline writer's is
+raised where it happens.
 """
 
 from __future__ import annotations
@@ -40,15 +50,16 @@ class HostFrame:
         return self.packed.numpy()[self.num_points:]
 
 
-class BackgroundWriter:
-    """Runs ``writer.write(path, t, points[, extent=])`` and ``writer.end_frame(t)`` on a worker thread.
+class _FrameHandoff:
+    """What both writers share: the ring of host buffers and the authoring of one handed-over item
+    (``writer.write(path, t, points[, extent=])`` or ``writer.end_frame(t)``).
 
-    ``depth`` frames may wait in the queue.  :meth:`buffer` gives the host array to fill for a mesh
-    (one of ``depth + 2`` per mesh, reused round-robin: at most ``depth`` queued, one being authored,
-    one being filled).  Call :meth:`close` before finishing the wrapped writer.
+    :meth:`buffer` gives the host array to fill for a mesh, one of ``depth + 2`` per mesh reused
+    round-robin: at most ``depth`` waiting, one being authored, one being filled.  Call ``close``
+    before finishing the wrapped writer.
     """
 
-    def __init__(self, writer, meshes: dict, device: str, depth: int = 2):
+    def __init__(self, writer, meshes: dict, device: str, depth: int):
         self.writer = writer
         self.depth = max(1, int(depth))
         pinned = wp.get_device(device).is_cuda
@@ -58,11 +69,7 @@ class BackgroundWriter:
             for path, count in meshes.items()
         }
         self._next = {path: 0 for path in meshes}
-        self._queue: queue.Queue = queue.Queue(maxsize=self.depth)
-        self._error: BaseException | None = None
-        self.busy_s = 0.0  # seconds the worker spent authoring (overlapped with the frame loop)
-        self._thread = threading.Thread(target=self._run, name="pyramid-warp-writer", daemon=True)
-        self._thread.start()
+        self.busy_s = 0.0  # seconds spent authoring (overlapped with the frame loop or its device)
 
     def buffer(self, path) -> HostFrame:
         """The next host buffer to fill for mesh ``path`` (its points, then their extent)."""
@@ -72,13 +79,90 @@ class BackgroundWriter:
         return array
 
     def write(self, path, t: float, points) -> None:
-        """Queue ``points`` (a :class:`HostFrame` from :meth:`buffer`, or any (N, 3) array the
-        caller will not change again) for mesh ``path`` at time ``t``."""
+        """Hand ``points`` (a :class:`HostFrame` from :meth:`buffer`, or any (N, 3) array the
+        caller will not change again) over for mesh ``path`` at time ``t``."""
         self._put(("write", path, t, points))
 
     def end_frame(self, t: float) -> None:
-        """Queue the end of frame ``t`` (after every mesh of it)."""
+        """Hand the end of frame ``t`` over (after every mesh of it)."""
         self._put(("end_frame", t))
+
+    def author_pending(self) -> None:
+        """Author what was handed over, where this writer does it then (see the subclasses)."""
+
+    def _author(self, item) -> None:
+        began = time.perf_counter()
+        try:
+            if item[0] == "write":
+                _, path, t, points = item
+                if isinstance(points, HostFrame):
+                    self.writer.write(path, t, points.points(), extent=points.extent())
+                else:
+                    self.writer.write(path, t, np.asarray(points))
+            elif item[0] == "end_frame":
+                self.writer.end_frame(item[1])
+            else:
+                item[1].set()
+        finally:
+            self.busy_s += time.perf_counter() - began
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        if exc_type is None:
+            self.close()
+        else:
+            self.abort()
+
+
+class InlineWriter(_FrameHandoff):
+    """Authors on the caller's thread, at :meth:`author_pending` (the frame loop calls it once the
+    next frame's device work is enqueued), :meth:`flush` and :meth:`close`; what waits there is at
+    most a frame or two, in the order handed over."""
+
+    mode = "inline"
+
+    def __init__(self, writer, meshes: dict, device: str, depth: int = 2):
+        super().__init__(writer, meshes, device, depth)
+        self._pending: list = []
+        self._pending_frames = 0
+
+    def _put(self, item) -> None:
+        self._pending.append(item)
+        if item[0] == "end_frame":
+            self._pending_frames += 1
+            if self._pending_frames > self.depth:  # the ring must not lap a frame still waiting
+                self.author_pending()
+
+    def author_pending(self) -> None:
+        pending, self._pending, self._pending_frames = self._pending, [], 0
+        for item in pending:
+            self._author(item)
+
+    def flush(self) -> None:
+        """Author everything handed over so far."""
+        self.author_pending()
+
+    def close(self) -> None:
+        self.author_pending()
+
+    def abort(self) -> None:
+        """Drop what was not authored yet (the run is failing anyway)."""
+        self._pending, self._pending_frames = [], 0
+
+
+class BackgroundWriter(_FrameHandoff):
+    """Authors on a worker thread, in the order handed over; ``depth`` frames may wait in its queue."""
+
+    mode = "thread"
+
+    def __init__(self, writer, meshes: dict, device: str, depth: int = 2):
+        super().__init__(writer, meshes, device, depth)
+        self._queue: queue.Queue = queue.Queue(maxsize=self.depth)
+        self._error: BaseException | None = None
+        self._thread = threading.Thread(target=self._run, name="pyramid-warp-writer", daemon=True)
+        self._thread.start()
 
     def flush(self) -> None:
         """Wait until everything queued so far is authored (re-raises the worker's error)."""
@@ -107,15 +191,6 @@ class BackgroundWriter:
             self._queue.put(_STOP)
             self._thread.join()
 
-    def __enter__(self) -> "BackgroundWriter":
-        return self
-
-    def __exit__(self, exc_type, exc, tb) -> None:
-        if exc_type is None:
-            self.close()
-        else:
-            self.abort()
-
     def _put(self, item, check: bool = True) -> None:
         if check:
             self._raise_if_failed()
@@ -139,20 +214,20 @@ class BackgroundWriter:
             item = self._queue.get()
             if item is _STOP:
                 return
-            began = time.perf_counter()
             try:
-                if item[0] == "write":
-                    _, path, t, points = item
-                    if isinstance(points, HostFrame):
-                        self.writer.write(path, t, points.points(), extent=points.extent())
-                    else:
-                        self.writer.write(path, t, np.asarray(points))
-                elif item[0] == "end_frame":
-                    self.writer.end_frame(item[1])
-                else:
-                    item[1].set()
+                self._author(item)
             except BaseException as exc:  # noqa: BLE001 - handed to the frame loop, never lost
                 self._error = exc
                 return
-            finally:
-                self.busy_s += time.perf_counter() - began
+
+
+def frame_writer(writer, meshes: dict, device: str, authoring: str = "auto") -> _FrameHandoff:
+    """The writer for a run on ``device``: ``authoring`` "thread" (:class:`BackgroundWriter`),
+    "inline" (:class:`InlineWriter`) or "auto", inline on CUDA and a thread on the CPU (module doc)."""
+    if authoring == "auto":
+        authoring = "inline" if wp.get_device(device).is_cuda else "thread"
+    if authoring == "inline":
+        return InlineWriter(writer, meshes, device)
+    if authoring == "thread":
+        return BackgroundWriter(writer, meshes, device)
+    raise ValueError(f"authoring must be 'auto', 'inline' or 'thread', got {authoring!r}")

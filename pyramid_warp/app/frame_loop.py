@@ -28,7 +28,7 @@ from ..usd.stage import (
 )
 from ..usd.writer import DeltaLayerWriter, preview_path_for
 from . import shot_state
-from .background_writer import BackgroundWriter
+from .background_writer import frame_writer
 from .interrupt import raise_if_interrupted
 from .job import SkinJob
 from .outputs import OutputPlan, input_files
@@ -59,6 +59,9 @@ class DeformOptions:
     input_samples: bool | None = None
     state_every: int = 25  # dynamics: save the shot's state every N solved frames (and at the last); 0 = never
     resume: bool = False  # dynamics: continue from the state saved beside the output
+    # Where USD authoring runs: "auto" (inline on CUDA, a thread on the CPU), "inline" or "thread"
+    # (background_writer's module doc says why; the choice never changes what is written).
+    authoring: str = "auto"
 
 
 def resolve_device(name: str | None) -> str:
@@ -180,8 +183,8 @@ def _deform(options: DeformOptions, progress: Progress | None, plan: OutputPlan,
     writer = DeltaLayerWriter(output_path, options.input, stage, metrics, [job.output for job in jobs], plan,
                               preview_path=preview_path, save_every=options.save_every)
     solved_since_state = 0
-    # USD authoring runs on a worker thread, overlapped with the next frame's device work.
-    authoring = BackgroundWriter(writer, {job.skin.path: job.skin.num_points for job in jobs}, device)
+    # USD authoring overlaps the next frame's device work (on a thread, or here once it is enqueued).
+    authoring = frame_writer(writer, {job.skin.path: job.skin.num_points for job in jobs}, device, options.authoring)
     with writer, authoring:
         if resume_time is not None:
             for t, points in shot_state.saved_frames(state_files, [job.skin.path for job in jobs], resume_time):
@@ -216,6 +219,9 @@ def _deform(options: DeformOptions, progress: Progress | None, plan: OutputPlan,
                 job.launch(t, frame, target, buffers[-1])
                 read_s += t1 - t0
                 solve_s += time.perf_counter() - t1
+            t2 = time.perf_counter()
+            authoring.author_pending()  # the frames before this one, while the device solves it
+            write_s += time.perf_counter() - t2
             for job, points in zip(jobs, buffers):
                 t2 = time.perf_counter()
                 stats = job.finish()
@@ -276,7 +282,8 @@ def _deform(options: DeformOptions, progress: Progress | None, plan: OutputPlan,
             "read_s": read_s,
             "solve_s": solve_s,
             "write_s": write_s,  # the frame loop's share: handing frames over, and the last ones at the end
-            "authoring_s": authoring.busy_s,  # the writer thread's USD authoring, overlapped with the loop
+            "authoring_s": authoring.busy_s,  # USD authoring, overlapped with the loop or its device work
+            "authoring": authoring.mode,  # where it ran: "inline" or "thread"
             "output_bytes": plan.size(output_path),
             "preview_bytes": 0 if preview_path is None else plan.size(preview_path),
             "max_displacement": worst["displacement"],
