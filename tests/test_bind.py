@@ -94,3 +94,26 @@ def test_straight_wedge_uses_the_exact_limit_weights():
     assert w[1] == pytest.approx(0.5) and w[3] == pytest.approx(0.5)
     assert sum(abs(w[q]) for q in ring if q not in (1, 3)) < 1e-12
     assert np.abs(reconstruct(topo, coords, points, "scale_safe") - points).max() < 1e-14
+
+
+@pytest.mark.parametrize("scale", [1e-4, 1.0, 1e5])
+def test_a_straight_border_nudged_by_round_off_binds_every_vertex(scale):
+    # A flat quad sheet whose points carry float32 round-off (1e-7 of an edge, in the plane): a
+    # border vertex sits a hair off the line of its two border neighbours, within the straight-
+    # wedge tolerance.  The limit puts it on that line; it must not be frozen for the limit's own
+    # error (it was: 31 of the 80 border vertices of a 21 x 21 sheet, and the rho probe with them).
+    points, counts, indices = meshes.bumpy_grid(21, quads=True)
+    points[:, 2] = 0.0
+    edge = np.linalg.norm(points[1] - points[0])
+    rng = np.random.default_rng(1)
+    for nudge in (1e-7, 1e-6):
+        noisy = (points + nudge * edge * rng.standard_normal(points.shape) * [1, 1, 0]) * scale
+        topo = build_topology(len(noisy), counts, indices)
+        coords = compute_pyramid_coordinates(topo, noisy)
+        assert not np.any(coords.degeneracy & FreezeReason.NOT_REPRODUCED), nudge
+        valence = np.diff(topo.ring_offsets)
+        assert np.count_nonzero(coords.degeneracy) == np.count_nonzero(valence < 3) == 4  # the corners
+        # The border moves onto its lines by the nudge's order (its three points' noise, a few
+        # sigma at most over the border): float32 round-off of the rest pose, nothing more.
+        moved = np.linalg.norm(reconstruct(topo, coords, noisy, "scale_safe") - noisy, axis=1)
+        assert moved.max() <= 8.0 * nudge * edge * scale

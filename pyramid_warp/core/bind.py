@@ -183,7 +183,13 @@ def compute_pyramid_coordinates(topology: Topology, rest_points, tolerance: floa
         np.linalg.norm(reconstruct(topology, coords, rest, "absolute") - rest, axis=1),
         np.linalg.norm(reconstruct(topology, coords, rest, "scale_safe") - rest, axis=1),
     )
-    degeneracy[(degeneracy == 0) & ~(error <= 1e3 * np.finfo(np.float64).eps * (1.0 + _magnitude(rest)) + tolerance * 1e-2 * edge_length)] |= FreezeReason.NOT_REPRODUCED
+    budget = 1e3 * np.finfo(np.float64).eps * (1.0 + _magnitude(rest)) + tolerance * 1e-2 * edge_length
+    # The straight-wedge limit puts the vertex on the line of the two neighbours bounding that
+    # wedge, which is straight only within ``tolerance``: the vertex may sit off that line by about
+    # tolerance x its ring's size.  A straight border nudged by float32 round-off (1e-7 of an edge)
+    # does that; freezing it for the limit's own error froze a random third of such a border.
+    budget = np.where(straight, budget + tolerance * edge_length, budget)
+    degeneracy[(degeneracy == 0) & ~(error <= budget)] |= FreezeReason.NOT_REPRODUCED
     return _zero_frozen(coords, owner)
 
 
