@@ -52,6 +52,7 @@ class QualityModel:
     patch_face: np.ndarray  # (P,) triangle of each (triangle, neighbourhood vertex) pair
     patch_vertex: np.ndarray  # (P,) the neighbourhood vertex
     rest_normals: np.ndarray  # (T, 3) unit
+    device: str = "cpu"  # where the fold test runs (a CUDA run's own device: it may have no CPU compiler)
     _device_arrays: tuple | None = None  # the fold test's inputs as Warp arrays, made on first use
 
     @property
@@ -59,9 +60,11 @@ class QualityModel:
         return int(self.welding.representative.size)
 
 
-def bind_quality(rest_points, face_vertex_counts, face_vertex_indices, weld_tolerance: float = 1e-7) -> QualityModel:
+def bind_quality(rest_points, face_vertex_counts, face_vertex_indices, weld_tolerance: float = 1e-7,
+                 device: str = "cpu") -> QualityModel:
     """Precompute the quality figures' rest quantities; ``weld_tolerance`` is a fraction of the
-    rest bounding-box diagonal (the solver's ``SolverConfig.weld_tolerance``)."""
+    rest bounding-box diagonal (the solver's ``SolverConfig.weld_tolerance``); the fold test runs
+    on ``device``."""
     rest_points = np.asarray(rest_points, dtype=np.float64)
     diagonal = float(np.linalg.norm(np.ptp(rest_points, axis=0))) if len(rest_points) else 0.0
     welding = weld_vertices(rest_points, face_vertex_counts, face_vertex_indices, weld_tolerance * diagonal)
@@ -108,7 +111,7 @@ def bind_quality(rest_points, face_vertex_counts, face_vertex_indices, weld_tole
         welding=welding, rest=rest, triangles=triangles, edges=edges, rest_length=rest_length,
         hinge_edges=hinge_edges, hinge_faces=hinge_faces, rest_dihedral=np.zeros(0), closed=closed,
         rest_volume=0.0, diagonal=diagonal, patch_face=patch_face, patch_vertex=patch_vertex,
-        rest_normals=rest_normals)
+        rest_normals=rest_normals, device=str(device))
     model.rest_dihedral = _dihedral(model, rest, rest_normals)
     model.rest_volume = signed_volume(rest, triangles)
     return model
@@ -142,11 +145,11 @@ def signed_volume(points: np.ndarray, triangles: np.ndarray) -> float:
 def fold_mask(model: QualityModel, points: np.ndarray) -> np.ndarray:
     """Triangles turned inside out relative to the rotation that best maps their rest neighbourhood
     onto the deformed one (Kabsch fit, reflections excluded); one Warp thread per triangle on the
-    CPU (a batched NumPy SVD costs 20x more)."""
+    model's device (a batched NumPy SVD costs 20x more)."""
     t = len(model.triangles)
     if t == 0:
         return np.zeros(0, dtype=bool)
-    device = "cpu"
+    device = model.device
     if model._device_arrays is None:
         offsets = np.concatenate([[0], np.cumsum(np.bincount(model.patch_face, minlength=t))]).astype(np.int32)
         model._device_arrays = (

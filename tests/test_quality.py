@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 import pyramid_warp as pw
-from pyramid_warp.quality import bind_quality, frame_quality, summarize_frames
+from pyramid_warp.quality import bind_quality, fold_mask, frame_quality, summarize_frames
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
 import characters  # noqa: E402
@@ -69,6 +69,20 @@ def test_rigid_motion_changes_nothing_and_a_slid_vertex_folds():
     folded = frame_quality(q, folded_pose, input_points=rest)
     assert folded["folds"] == folded["new_folds"] == folded["flipped_faces"] == 2
     assert frame_quality(q, folded_pose, input_points=folded_pose)["new_folds"] == 0
+
+
+@pytest.mark.cuda
+def test_the_fold_test_runs_on_cuda():
+    # A CUDA run's --report measures folds on its own device (the GPU machine may have no CPU compiler).
+    rest, counts, indices = meshes.icosphere(3)
+    q = bind_quality(rest, counts, indices, device="cuda:0")
+    ring = sorted({int(v) for tri in q.triangles if 0 in tri for v in tri} - {0})
+    folded_pose = rest.copy()
+    folded_pose[0] = rest[0] + 1.5 * (rest[ring[0]] - rest[0])
+    folds = fold_mask(q, folded_pose)
+    sharing = [f for f, tri in enumerate(q.triangles) if 0 in tri and ring[0] in tri]
+    assert sorted(np.flatnonzero(folds).tolist()) == sorted(sharing) and len(sharing) == 2
+    assert not fold_mask(q, rest @ rotation([1, 2, 3], 0.9).T).any()
 
 
 def test_bent_tube_has_the_closed_form_strain():

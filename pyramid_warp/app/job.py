@@ -113,7 +113,7 @@ class SkinJob:
         report row; bound here, from the rest pose the deformer uses."""
         self.quality = bind_quality(self.deformer.from_solver(self.deformer.model.rest_points),
                                     self.skin.face_vertex_counts, self.skin.face_vertex_indices,
-                                    self.config.weld_tolerance)
+                                    self.config.weld_tolerance, device=self.deformer.device)
 
     def frame_at(self, t: float) -> SolveFrame:
         """The frame frame ``t`` is solved in."""
