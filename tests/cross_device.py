@@ -87,44 +87,82 @@ def collision_case(device):
 CASES["collision/sheet-sphere-capsule"] = collision_case
 
 
-def continuous_collision_case(device):
-    """Continuous pass 1 and pass 2 through the Deformer (its loop replayed from a graph on CUDA):
-    a rigid icosphere crossing the sheet in one frame while turning 90 degrees a frame, a cube moved
-    by its points crossing the other way, and a capsule; frame 3 skips pass 1 while all of them
-    move (the solve starts from the last output), so pass 2 must see the new poses."""
+# The crossing scene's colliders at time t (frame f is solved at t = f).
+CROSSING_BALL_RADIUS, CROSSING_CUBE_HALF, CROSSING_CAPSULE_RADIUS = 0.3, 0.25, 0.12
+
+
+def crossing_ball_at(t):
+    # Off the sheet's 0.1 grid: a vertex on the capsule's axis or in the plane of a cube face is a
+    # tie (either side is right), and rounding would decide it differently on the CPU and on CUDA.
+    return np.array([-0.387, -0.287, -1.5 if t < 1 else 0.3 + 0.02 * t])
+
+
+def crossing_cube_at(t):
+    return np.array([0.437, 0.313, 1.5 if t < 1 else -0.28 - 0.02 * t])
+
+
+def crossing_capsule_at(t):
+    return np.array([[-0.613 + 0.05 * t, 0.587, -0.3], [-0.613 + 0.05 * t, 0.587, 0.3]])
+
+
+def crossing_depth(points, t):
+    """How deep each point is inside any of the crossing scene's colliders at time ``t`` (positive
+    inside; the ball's icosphere and the cube by their face planes, the capsule exactly)."""
+    from collision_scenes import box, capsule_depth, convex_depth, icosphere, rotation_z_matrix
+
+    ball_v, ball_f = icosphere(CROSSING_BALL_RADIUS, 2)
+    turn = rotation_z_matrix(0.5 * np.pi * t)[:3, :3]
+    cube_v, cube_f = box([-CROSSING_CUBE_HALF] * 3, [CROSSING_CUBE_HALF] * 3)
+    a, b = crossing_capsule_at(t)
+    return np.max([convex_depth(points, ball_v @ turn + crossing_ball_at(t), ball_f),
+                   convex_depth(points, cube_v + crossing_cube_at(t), cube_f),
+                   capsule_depth(points, a, b, CROSSING_CAPSULE_RADIUS)], axis=0)
+
+
+def crossing_outputs(device, nudge: float = 0.0, seed: int = 0):
+    """The six solved frames of the crossing scene (``nudge``: the input moved by that share of
+    the diagonal, randomly from ``seed``, as round-off would), and the automatic rho."""
     from collision_scenes import box, grid_sheet, icosphere, rotation_z_matrix
 
     from pyramid_warp.collision import CapsuleCollider, CollisionPipeline, MeshCollider
 
     sheet, counts, indices = grid_sheet(21, 2.0)
-    ball_v, ball_f = icosphere(0.3, 2)
-    cube_v, cube_f = box([-0.25] * 3, [0.25] * 3)
-    # Off the sheet's 0.1 grid: a vertex on the capsule's axis or in the plane of a cube face is a
-    # tie (either side is right), and rounding would decide it differently on the CPU and on CUDA.
-    ball_at = lambda t: [-0.387, -0.287, -1.5 if t < 1 else 0.3 + 0.02 * t]  # noqa: E731
-    cube_at = lambda t: [0.437, 0.313, 1.5 if t < 1 else -0.28 - 0.02 * t]  # noqa: E731
+    ball_v, ball_f = icosphere(CROSSING_BALL_RADIUS, 2)
+    cube_v, cube_f = box([-CROSSING_CUBE_HALF] * 3, [CROSSING_CUBE_HALF] * 3)
 
     def ball_transform(t):
         m = rotation_z_matrix(0.5 * np.pi * t)
-        m[3, :3] = ball_at(t)
+        m[3, :3] = crossing_ball_at(t)
         return m
 
     colliders = [
         MeshCollider(ball_f, ball_v, transform=ball_transform, thickness=0.02, friction_static=5.0, friction_kinetic=5.0),
-        MeshCollider(cube_f, lambda t: cube_v + cube_at(t), thickness=0.02),
-        CapsuleCollider(lambda t: [[-0.613 + 0.05 * t, 0.587, -0.3], [-0.613 + 0.05 * t, 0.587, 0.3]], 0.12,
-                        thickness=0.01),
+        MeshCollider(cube_f, lambda t: cube_v + crossing_cube_at(t), thickness=0.02),
+        CapsuleCollider(crossing_capsule_at, CROSSING_CAPSULE_RADIUS, thickness=0.01),
     ]
+    pose = sheet + nudge * meshes.diagonal(sheet) * np.random.default_rng(seed).standard_normal(sheet.shape) * [1, 1, 0]
     deformer = pw.Deformer(sheet, counts, indices, config=pw.SolverConfig(iterations=20), device=device)
     pipeline = CollisionPipeline(colliders, deformer.num_solver_points, device=device)
     previous, outputs = None, []
     for f in range(6):
         pipeline.begin_frame(None if f == 0 else f - 1, f)
-        solve_input = previous if f == 3 else pipeline.resolve_input(previous, sheet)
+        solve_input = previous if f == 3 else pipeline.resolve_input(previous, pose)
         previous = deformer.solve(solve_input, contacts=pipeline)
         outputs.append(previous)
         pipeline.frame_report()
-    return {"sheet": sheet, "outputs": np.stack(outputs), "rho": np.array(deformer.stats.rho)}
+    return sheet, np.stack(outputs), deformer.stats.rho
+
+
+def continuous_collision_case(device):
+    """Continuous pass 1 and pass 2 through the Deformer (its loop replayed from a graph on CUDA):
+    a rigid icosphere crossing the sheet in one frame while turning 90 degrees a frame, a cube moved
+    by its points crossing the other way, and a capsule; frame 3 skips pass 1 while all of them
+    move (the solve starts from the last output), so pass 2 must see the new poses.  Also the same
+    shot with the input nudged by 1e-7 of the diagonal, four times: how far round-off alone moves
+    it (where a vertex is caught by the crossing ball is decided on a knife edge)."""
+    sheet, outputs, rho = crossing_outputs(device)
+    nudged = np.stack([crossing_outputs(device, 1e-7, seed)[1] for seed in range(1, 5)])
+    return {"sheet": sheet, "outputs": outputs, "rho": np.array(rho), "nudged": nudged}
 
 
 CASES["collision/continuous-crossing"] = continuous_collision_case

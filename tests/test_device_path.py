@@ -60,7 +60,7 @@ def test_a_solved_frame_copies_one_array_of_points_to_the_host(tmp_path, monkeyp
 
     scene = scenes.write_arm_scene(tmp_path / "arm.usda", frames=8)
     jobs, buffers, copies, reads, now = [], set(), [], [], {"t": 0.0}
-    real_init, real_launch, real_buffer = job_module.SkinJob.__init__, job_module.SkinJob.launch, background_writer.BackgroundWriter.buffer
+    real_init, real_launch, real_buffer = job_module.SkinJob.__init__, job_module.SkinJob.launch, background_writer._FrameHandoff.buffer
     real_copy, real_numpy = wp.copy, wp.array.numpy
 
     def init(self, *args, **kwargs):
@@ -91,7 +91,7 @@ def test_a_solved_frame_copies_one_array_of_points_to_the_host(tmp_path, monkeyp
 
     monkeypatch.setattr(job_module.SkinJob, "__init__", init)
     monkeypatch.setattr(job_module.SkinJob, "launch", launch)
-    monkeypatch.setattr(background_writer.BackgroundWriter, "buffer", buffer)
+    monkeypatch.setattr(background_writer._FrameHandoff, "buffer", buffer)
     monkeypatch.setattr(wp, "copy", copy)
     monkeypatch.setattr(wp.array, "numpy", numpy)
     deform(DeformOptions(input=scene, output=tmp_path / "out.usdc", device="cpu"))
@@ -121,7 +121,7 @@ def test_a_dynamic_frame_enqueues_its_substeps_without_waiting(tmp_path, monkeyp
 
     scene = scenes.write_belly_scene(tmp_path / "belly.usda", frames=8)
     jobs, buffers, copies, reads, waits, phase = [], set(), [], [], [], {"t": 0.0, "launching": False}
-    real_init, real_launch, real_buffer = job_module.SkinJob.__init__, job_module.SkinJob.launch, background_writer.BackgroundWriter.buffer
+    real_init, real_launch, real_buffer = job_module.SkinJob.__init__, job_module.SkinJob.launch, background_writer._FrameHandoff.buffer
     real_copy, real_numpy, real_sync = wp.copy, wp.array.numpy, wp.synchronize_device
 
     def init(self, *args, **kwargs):
@@ -160,7 +160,7 @@ def test_a_dynamic_frame_enqueues_its_substeps_without_waiting(tmp_path, monkeyp
 
     monkeypatch.setattr(job_module.SkinJob, "__init__", init)
     monkeypatch.setattr(job_module.SkinJob, "launch", launch)
-    monkeypatch.setattr(background_writer.BackgroundWriter, "buffer", buffer)
+    monkeypatch.setattr(background_writer._FrameHandoff, "buffer", buffer)
     monkeypatch.setattr(wp, "copy", copy)
     monkeypatch.setattr(wp.array, "numpy", numpy)
     monkeypatch.setattr(wp, "synchronize_device", synchronize_device)
@@ -177,4 +177,5 @@ def test_a_dynamic_frame_enqueues_its_substeps_without_waiting(tmp_path, monkeyp
     frames = 6  # frames 3 to 8
     assert [n for dest, n in copies if dest in buffers] == [job.skin.num_points + 2] * frames  # points and extent
     assert not any(launching for _, launching in reads) and not any(waits), "a frame waited while enqueued"
-    assert {array for array, _ in reads} <= small, "a dynamic frame read a device array back"
+    # The writer's host buffers are read where it authors them (on this thread, inline, on CUDA).
+    assert {array for array, _ in reads} <= small | buffers, "a dynamic frame read a device array back"
