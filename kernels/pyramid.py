@@ -380,6 +380,34 @@ def column_sum(partials: wp.array2d(dtype=wp.float64), column: int):
 
 
 @wp.kernel
+def start_loop_control(
+    control: wp.array(dtype=LoopControl),
+    rho: wp.float64,
+    gamma: wp.float64,
+    stop_iteration: int,
+    num_free: wp.float64,
+    rest_volume: wp.float64,
+):
+    """Single thread: the control block at the start of a solve (a kernel rather than a copy from
+    the host, so that a solve captured in a CUDA graph replays it)."""
+    ctl = LoopControl()
+    ctl.rho = rho
+    ctl.gamma = gamma
+    ctl.checkpoint_residual = wp.float64(-1.0)
+    ctl.checkpoint_iteration = 0
+    ctl.restart_iteration = 0
+    ctl.stop_iteration = stop_iteration
+    ctl.rollbacks = 0
+    ctl.action = ACTION_NONE
+    ctl.diagonal = wp.float64(1.0)
+    ctl.num_free = num_free
+    ctl.input_finite = 1
+    ctl.volume_lambda = wp.float64(0.0)
+    ctl.rest_volume = rest_volume
+    control[0] = ctl
+
+
+@wp.kernel
 def finalize_check(
     iteration: int,
     partials: wp.array2d(dtype=wp.float64),

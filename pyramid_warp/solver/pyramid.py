@@ -382,11 +382,7 @@ class PyramidSolver:
         self._rho = 0.0
         if cfg.solver == "chebyshev" and cfg.iterations > cfg.chebyshev_delay:
             self._rho = cfg.rho if cfg.rho > 0.0 else self.estimate_rho()
-        self._start_iteration(control.target, state_in.points, self._rho, cfg.gamma, cfg.iterations, cfg.solver == "chebyshev")
-        if cfg.iterations > 0:
-            self._launch_loop(cfg.iterations, contacts)
-        launch(K.select_result, dim=self.model.num_points, device=self.device,
-               inputs=[self._control, cfg.iterations, *self._x, state_out.points])
+        self._launch_solve(control.target, state_in.points, state_out.points, contacts)
         for host, device in self._mirrors:
             wp.copy(host, device)
 
@@ -545,21 +541,9 @@ class PyramidSolver:
                inputs=[self._locked, target, start, self._x[2], self._x[0], self._checkpoint])
         if self.uses_bending:
             launch(KB.bending_band, dim=self.hinges.count, device=self.device, inputs=[self._bending, target])
-        control = K.LoopControl()
-        control.rho = rho
-        control.gamma = gamma
-        control.checkpoint_residual = -1.0
-        control.checkpoint_iteration = 0
-        control.restart_iteration = 0
-        control.stop_iteration = iterations
-        control.rollbacks = 0
-        control.action = K.ACTION_NONE
-        control.diagonal = 1.0
-        control.num_free = self._num_free
-        control.input_finite = 1
-        control.volume_lambda = 0.0
-        control.rest_volume = model.rest_volume
-        self._control.assign(wp.array([control], dtype=K.LoopControl, device="cpu"))
+        launch(K.start_loop_control, dim=1, device=self.device,
+               inputs=[self._control, float(rho), float(gamma), int(iterations), float(self._num_free),
+                       float(model.rest_volume)])
         (lo1, hi1), (lo2, hi2) = self._bounds
         launch(K.bounds_partials, dim=lo1.shape[0], device=self.device, inputs=[target, lo1, hi1])
         launch(K.merge_bounds, dim=lo2.shape[0], device=self.device, inputs=[lo1, hi1, lo2, hi2])
@@ -571,28 +555,33 @@ class PyramidSolver:
         launch(K.chebyshev_schedule, dim=self._omega.shape[0], device=self.device,
                inputs=[self._control, int(self._chebyshev), int(self.config.chebyshev_delay), int(force), self._omega])
 
-    def _launch_loop(self, iterations: int, contacts) -> None:
-        use_graph = self.device.is_cuda and self.config.cuda_graph
-        if not use_graph:
-            self._record_loop(iterations, contacts)
+    def _launch_solve(self, target: wp.array, start: wp.array, out: wp.array, contacts) -> None:
+        """The solve from ``start`` toward ``target`` into ``out``: its start (initial iterate, bounds,
+        control block, schedule), the iterations and the result.  On CUDA it is one graph per set of
+        buffers and settings, captured on first use: a frame replays it with a single launch (the
+        arrays' addresses and the launch values are what the graph holds, so they are its key)."""
+        if not (self.device.is_cuda and self.config.cuda_graph):
+            self._record_solve(target, start, out, contacts)
             return
-        # A graph holds the bundles' array addresses as captured: one per input/prediction pair.
-        key = (iterations, id(contacts), self.uses_edges, self.uses_inertia, self.uses_bending, self._terms.target.ptr,
-               self._inertia.target.ptr)
+        key = (id(contacts), self.uses_edges, self.uses_inertia, self.uses_bending, target.ptr, start.ptr, out.ptr,
+               self._inertia.target.ptr, self._rho, self._num_free)
         graph = self._graphs.get(key)
         if graph is None:
             with wp.ScopedCapture(device=self.device) as capture:
-                self._record_loop(iterations, contacts)
+                self._record_solve(target, start, out, contacts)
             graph = capture.graph
             self._graphs[key] = graph
         wp.capture_launch(graph)
 
-    def _record_loop(self, iterations: int, contacts) -> None:
-        checks = set(self._check_iterations(iterations).tolist())
+    def _record_solve(self, target: wp.array, start: wp.array, out: wp.array, contacts) -> None:
         cfg = self.config
-        for k in range(iterations):
+        self._start_iteration(target, start, self._rho, cfg.gamma, cfg.iterations, cfg.solver == "chebyshev")
+        checks = set(self._check_iterations(cfg.iterations).tolist())
+        for k in range(cfg.iterations):
             self._launch_iteration(k, k in checks, cfg.divergence_ratio, K.STALL_ITERATIONS, cfg.tolerance,
                                    self._terms, self._inertia, self._residuals, self._energies, contacts)
+        launch(K.select_result, dim=self.model.num_points, device=self.device,
+               inputs=[self._control, cfg.iterations, *self._x, out])
 
     def _launch_reduction(self, first_column: int, num_columns: int) -> None:
         """Sum columns of the per-vertex measures down to ``self._partials`` (deterministic, two levels)."""
