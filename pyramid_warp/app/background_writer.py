@@ -14,7 +14,8 @@ depends on where the device work runs:
   the GIL and taking it back, and the USD calls of a thread hold it for a millisecond at a time (a
   new 100k-point array is that long in page faults alone), so the loop waited out nearly all of a
   thread's authoring: on an H200 the solve spent 2.8 ms a frame beyond the device's work beside
-  2.98 ms of authoring (100k points, bench_pipeline.py).
+  2.98 ms of authoring (100k points, bench_pipeline.py).  Inline, an H100 runs that frame loop at
+  193-195 frames/s against 183 with the thread (240 frames, the two alternated twice).
 
 An error while authoring never passes silently: the thread's surfaces at the frame loop's next call
 (or at ``close``), raised from there with the worker's traceback chained; the inline writer's is
