@@ -9,6 +9,7 @@ import shutil
 import signal
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -387,6 +388,43 @@ def test_a_signal_whose_raise_python_drops_still_ends_the_run(tmp_path, capsys, 
     assert sorted(p.name for p in tmp_path.iterdir()) == ["shot.usda"]
     if not last_frame:  # stopped at the next frame, not after the whole shot
         assert "frame 4 " not in err and "frame 5 " not in err
+
+
+@pytest.mark.parametrize("failure", ["SIGTERM", "disk full"])
+def test_a_failure_inside_inline_authoring_leaves_nothing(tmp_path, capsys, monkeypatch, failure):
+    """CUDA runs author on the frame loop's own thread (background_writer.InlineWriter): a signal or
+    an error raised there, mid-shot, stops the run like one raised anywhere else.  Forced here on
+    the CPU, where the thread writer is the default."""
+    from pyramid_warp.app import background_writer, frame_loop
+    from pyramid_warp.usd import writer as writer_module
+
+    shot = write_sheet_stage(tmp_path / "shot.usda", frames=6)
+    monkeypatch.setattr(frame_loop, "frame_writer",
+                        lambda writer, meshes, device, authoring: background_writer.InlineWriter(writer, meshes, device))
+    write = writer_module.DeltaLayerWriter.write
+    authored = []
+
+    def write_then_fail(self, path, t, *args, **kwargs):
+        assert threading.current_thread() is threading.main_thread()
+        write(self, path, t, *args, **kwargs)
+        authored.append(t)
+        if t == 3:
+            if failure == "SIGTERM":
+                os.kill(os.getpid(), signal.SIGTERM)
+            else:
+                raise OSError(28, "No space left on device", str(tmp_path / "out.usdc"))
+
+    monkeypatch.setattr(writer_module.DeltaLayerWriter, "write", write_then_fail)
+    code = main(["deform", str(shot), "-o", str(tmp_path / "out.usdc"), "--device", "cpu", "--save-every", "1",
+                 "--report", str(tmp_path / "out.json")])
+    err = capsys.readouterr().err
+    if failure == "SIGTERM":
+        assert code == 128 + signal.SIGTERM, err
+        assert err.rstrip("\n").splitlines()[-1] == "pyramid-warp: error: stopped by SIGTERM (nothing was written)"
+    else:
+        assert code == 1 and "No space left on device" in err, err
+    assert authored == [1.0, 2.0, 3.0]  # stopped mid-shot, where it failed
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["shot.usda"]
 
 
 # ------------------------------------------------------------------------------------------------
