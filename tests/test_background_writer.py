@@ -14,6 +14,7 @@ from pyramid_warp import scenes
 from pyramid_warp.app import job as job_module
 from pyramid_warp.app.background_writer import BackgroundWriter, InlineWriter, frame_writer
 from pyramid_warp.app.frame_loop import DeformOptions, deform
+from pyramid_warp.app.report import report_summary_lines
 
 
 class RecordingWriter:
@@ -186,6 +187,8 @@ def test_inline_and_thread_authoring_write_the_same_shot(scene_dir, tmp_path, sc
         reports[mode] = deform(DeformOptions(input=scene_dir / scene, output=tmp_path / mode / "out.usdc", device="cpu",
                                              authoring=mode, **options))
     assert [reports[m]["summary"]["authoring"] for m in ("inline", "thread")] == ["inline", "thread"]
+    said = {m: "\n".join(report_summary_lines(reports[m])) for m in reports}  # and the summary says where
+    assert "between launching a frame and waiting for it" in said["inline"] and "on the writer thread" in said["thread"]
     inline, thread = (layer_samples(reports[m]["output"]) for m in ("inline", "thread"))
     assert inline.keys() == thread.keys() and len(inline) > 0
     assert [k for k in inline if inline[k] != thread[k]] == []
