@@ -33,28 +33,41 @@ class RecordingWriter:
         self.calls.append(("end", t))
 
 
+def fill_and_hand_over(writer, frames: int, meshes=(("/A", 5), ("/B", 3)), after_frame=None):
+    """Hand ``frames`` frames over the way the frame loop does; returns the ids of the buffers used."""
+    seen = set()
+    for t in range(frames):
+        for path, n in meshes:
+            buffer = writer.buffer(path)
+            seen.add(id(buffer))
+            buffer.points()[:] = t + np.arange(n)[:, None]
+            buffer.extent()[:] = [[t, t, t], [t + n - 1] * 3]
+            writer.write(path, float(t), buffer)
+        writer.end_frame(float(t))
+        if after_frame is not None:
+            after_frame(t)
+    return seen
+
+
+def assert_authored_as_filled(calls, frames: int):
+    expected = []
+    for t in range(frames):
+        expected += [("write", "/A", float(t)), ("write", "/B", float(t)), ("end", float(t))]
+    assert [c[:3] for c in calls] == expected
+    for call in calls:
+        if call[0] == "write":
+            assert np.array_equal(call[3], call[2] + np.arange(len(call[3]))[:, None].repeat(3, axis=1))
+            assert np.array_equal(call[4], [[call[2]] * 3, [call[2] + len(call[3]) - 1] * 3])
+
+
 def test_frames_are_authored_in_order_on_another_thread_from_reused_buffers():
     inner = RecordingWriter(delay=0.002)
     with BackgroundWriter(inner, {"/A": 5, "/B": 3}, "cpu", depth=2) as writer:
-        seen = set()
-        for t in range(12):
-            for path, n in (("/A", 5), ("/B", 3)):
-                buffer = writer.buffer(path)
-                seen.add(id(buffer))
-                buffer.points()[:] = t + np.arange(n)[:, None]
-                buffer.extent()[:] = [[t, t, t], [t + n - 1] * 3]
-                writer.write(path, float(t), buffer)
-            writer.end_frame(float(t))
+        seen = fill_and_hand_over(writer, 12)
     assert inner.thread is not threading.current_thread()
     assert len(seen) == 2 * (2 + 2)  # depth + 2 buffers per mesh, reused
-    expected = []
-    for t in range(12):
-        expected += [("write", "/A", float(t)), ("write", "/B", float(t)), ("end", float(t))]
-    assert [c[:3] for c in inner.calls] == expected
-    for call in inner.calls:
-        if call[0] == "write":  # what was authored is what that frame filled in, not a later frame's
-            assert np.array_equal(call[3], call[2] + np.arange(len(call[3]))[:, None].repeat(3, axis=1))
-            assert np.array_equal(call[4], [[call[2]] * 3, [call[2] + len(call[3]) - 1] * 3])  # and its extent
+    # What was authored is what that frame filled in, not a later frame's, and its extent.
+    assert_authored_as_filled(inner.calls, 12)
 
 
 def test_the_queue_is_bounded():
@@ -92,33 +105,6 @@ def test_a_worker_error_surfaces_in_the_frame_loop():
         writer.close()
     assert [c[2] for c in inner.calls] == [0.0, 1.0, 2.0]
     writer.abort()  # idempotent after the failure
-
-
-def fill_and_hand_over(writer, frames: int, meshes=(("/A", 5), ("/B", 3)), after_frame=None):
-    """Hand ``frames`` frames over the way the frame loop does; returns the ids of the buffers used."""
-    seen = set()
-    for t in range(frames):
-        for path, n in meshes:
-            buffer = writer.buffer(path)
-            seen.add(id(buffer))
-            buffer.points()[:] = t + np.arange(n)[:, None]
-            buffer.extent()[:] = [[t, t, t], [t + n - 1] * 3]
-            writer.write(path, float(t), buffer)
-        writer.end_frame(float(t))
-        if after_frame is not None:
-            after_frame(t)
-    return seen
-
-
-def assert_authored_as_filled(calls, frames: int):
-    expected = []
-    for t in range(frames):
-        expected += [("write", "/A", float(t)), ("write", "/B", float(t)), ("end", float(t))]
-    assert [c[:3] for c in calls] == expected
-    for call in calls:
-        if call[0] == "write":
-            assert np.array_equal(call[3], call[2] + np.arange(len(call[3]))[:, None].repeat(3, axis=1))
-            assert np.array_equal(call[4], [[call[2]] * 3, [call[2] + len(call[3]) - 1] * 3])
 
 
 def test_the_inline_writer_authors_on_the_callers_thread_only_when_asked():
