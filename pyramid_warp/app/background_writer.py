@@ -100,10 +100,8 @@ class _FrameHandoff:
                     self.writer.write(path, t, points.points(), extent=points.extent())
                 else:
                     self.writer.write(path, t, np.asarray(points))
-            elif item[0] == "end_frame":
-                self.writer.end_frame(item[1])
             else:
-                item[1].set()
+                self.writer.end_frame(item[1])
         finally:
             self.busy_s += time.perf_counter() - began
 
@@ -215,6 +213,9 @@ class BackgroundWriter(_FrameHandoff):
             item = self._queue.get()
             if item is _STOP:
                 return
+            if item[0] == "flush":  # everything queued before it is authored
+                item[1].set()
+                continue
             try:
                 self._author(item)
             except BaseException as exc:  # noqa: BLE001 - handed to the frame loop, never lost

@@ -59,7 +59,7 @@ def report_summary_lines(report: dict) -> list[str]:
     return chosen + [
         f"solved {f['solved_count']} frame(s) {f['solved'][0]:g} to {f['solved'][1]:g} on {s['device']} "
         f"in {s['total_s']:.2f} s (read {s['read_s']:.2f} s, solve {s['solve_s']:.2f} s, write {s['write_s']:.2f} s; "
-        f"USD authoring {s['authoring_s']:.2f} s {AUTHORING_PLACES.get(s.get('authoring'), 'overlapped')})",
+        f"USD authoring {s['authoring_s']:.2f} s {AUTHORING_PLACES[s['authoring']]})",
         f"wrote {report['output']} ({s['output_bytes'] / 1e6:.2f} MB, frames {f['written'][0]:g} to {f['written'][1]:g})",
     ] + ([f"preview: {report['preview']}"] if report["preview"] else []) + [
         f"largest displacement from the input: {s['max_displacement']:.4g}"

@@ -158,7 +158,8 @@ def rho_on_ladder(rho: float) -> float:
     poses nudged by 1e-7 read rates up to 1e-3 apart, CPU and CUDA round differently, and a
     20-iteration Chebyshev result moves with rho (1e-2 of the diagonal for that 1e-3).  Rungs 19%
     apart in the gap let estimates that close land on the same rho, so devices agree unless an
-    estimate sits at a rung's edge.  Rounding down errs low, the safe side; doubling the gap stays on the ladder."""
+    estimate sits at a rung's edge.  Rounding down errs low, the safe side; doubling the gap (the
+    verification's step) stays on the ladder."""
     if rho <= 0.0:
         return 0.0
     rung = np.ceil(RHO_LADDER_STEPS * np.log2(1.0 - rho) - 1e-9)
