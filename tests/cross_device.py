@@ -87,14 +87,26 @@ def collision_case(device):
 CASES["collision/sheet-sphere-capsule"] = collision_case
 
 
-# The crossing scene's colliders at time t (frame f is solved at t = f).
+# The crossing scene's colliders at time t (frame f is solved at t = f), off the sheet's 0.1 grid:
+# a vertex on the capsule's axis or in the plane of a cube face is a tie (either side is right), and
+# rounding would decide it differently on the CPU and on CUDA.
 CROSSING_BALL_RADIUS, CROSSING_CUBE_HALF, CROSSING_CAPSULE_RADIUS = 0.3, 0.25, 0.12
 
 
-def crossing_ball_at(t):
-    # Off the sheet's 0.1 grid: a vertex on the capsule's axis or in the plane of a cube face is a
-    # tie (either side is right), and rounding would decide it differently on the CPU and on CUDA.
-    return np.array([-0.387, -0.287, -1.5 if t < 1 else 0.3 + 0.02 * t])
+def crossing_shapes():
+    """The ball's icosphere and the cube, each as (vertices, faces) about its centre."""
+    from collision_scenes import box, icosphere
+
+    return icosphere(CROSSING_BALL_RADIUS, 2), box([-CROSSING_CUBE_HALF] * 3, [CROSSING_CUBE_HALF] * 3)
+
+
+def crossing_ball_transform(t):
+    """The ball turns 90 degrees a frame and crosses the sheet upward between frames 0 and 1."""
+    from collision_scenes import rotation_z_matrix
+
+    m = rotation_z_matrix(0.5 * np.pi * t)
+    m[3, :3] = [-0.387, -0.287, -1.5 if t < 1 else 0.3 + 0.02 * t]
+    return m
 
 
 def crossing_cube_at(t):
@@ -108,13 +120,12 @@ def crossing_capsule_at(t):
 def crossing_depth(points, t):
     """How deep each point is inside any of the crossing scene's colliders at time ``t`` (positive
     inside; the ball's icosphere and the cube by their face planes, the capsule exactly)."""
-    from collision_scenes import box, capsule_depth, convex_depth, icosphere, rotation_z_matrix
+    from collision_scenes import capsule_depth, convex_depth
 
-    ball_v, ball_f = icosphere(CROSSING_BALL_RADIUS, 2)
-    turn = rotation_z_matrix(0.5 * np.pi * t)[:3, :3]
-    cube_v, cube_f = box([-CROSSING_CUBE_HALF] * 3, [CROSSING_CUBE_HALF] * 3)
+    (ball_v, ball_f), (cube_v, cube_f) = crossing_shapes()
+    ball = crossing_ball_transform(t)
     a, b = crossing_capsule_at(t)
-    return np.max([convex_depth(points, ball_v @ turn + crossing_ball_at(t), ball_f),
+    return np.max([convex_depth(points, ball_v @ ball[:3, :3] + ball[3, :3], ball_f),
                    convex_depth(points, cube_v + crossing_cube_at(t), cube_f),
                    capsule_depth(points, a, b, CROSSING_CAPSULE_RADIUS)], axis=0)
 
@@ -122,21 +133,15 @@ def crossing_depth(points, t):
 def crossing_outputs(device, nudge: float = 0.0, seed: int = 0):
     """The six solved frames of the crossing scene (``nudge``: the input moved by that share of
     the diagonal, randomly from ``seed``, as round-off would), and the automatic rho."""
-    from collision_scenes import box, grid_sheet, icosphere, rotation_z_matrix
+    from collision_scenes import grid_sheet
 
     from pyramid_warp.collision import CapsuleCollider, CollisionPipeline, MeshCollider
 
     sheet, counts, indices = grid_sheet(21, 2.0)
-    ball_v, ball_f = icosphere(CROSSING_BALL_RADIUS, 2)
-    cube_v, cube_f = box([-CROSSING_CUBE_HALF] * 3, [CROSSING_CUBE_HALF] * 3)
-
-    def ball_transform(t):
-        m = rotation_z_matrix(0.5 * np.pi * t)
-        m[3, :3] = crossing_ball_at(t)
-        return m
-
+    (ball_v, ball_f), (cube_v, cube_f) = crossing_shapes()
     colliders = [
-        MeshCollider(ball_f, ball_v, transform=ball_transform, thickness=0.02, friction_static=5.0, friction_kinetic=5.0),
+        MeshCollider(ball_f, ball_v, transform=crossing_ball_transform, thickness=0.02, friction_static=5.0,
+                     friction_kinetic=5.0),
         MeshCollider(cube_f, lambda t: cube_v + crossing_cube_at(t), thickness=0.02),
         CapsuleCollider(crossing_capsule_at, CROSSING_CAPSULE_RADIUS, thickness=0.01),
     ]
