@@ -18,9 +18,23 @@ _checkout_root = _Path(__file__).resolve().parent.parent
 if not (_Path(__file__).parent / "kernels").is_dir() and (_checkout_root / "kernels" / "__init__.py").is_file():
     __path__.append(str(_checkout_root))  # noqa: F821 - __path__ is defined for packages
 
-from .core.topology import Topology, build_topology  # noqa: E402
-from .deformer import Deformer, SolveStats  # noqa: E402
-from .settings import SolverConfig  # noqa: E402
+# The public names load on first use (PEP 562), so that a part that needs no Warp, such as the
+# USD writer process, starts without importing it.
+_PUBLIC = {"Deformer": ".deformer", "SolveStats": ".deformer", "SolverConfig": ".settings",
+           "Topology": ".core.topology", "build_topology": ".core.topology"}
+__all__ = sorted(_PUBLIC)
 
-__all__ = ["Deformer", "SolveStats", "SolverConfig", "Topology", "build_topology"]
+
+def __getattr__(name: str):
+    if name not in _PUBLIC:
+        raise AttributeError(f"module 'pyramid_warp' has no attribute {name!r}")
+    import importlib
+
+    value = getattr(importlib.import_module(_PUBLIC[name], __name__), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(_PUBLIC))
 __version__ = "0.1.0"

@@ -210,7 +210,7 @@ def test_the_writer_refuses_overs_that_would_not_show(tmp_path):
     plan = OutputPlan()
     plan.add("-o", target)
     with pytest.raises(InputError, match=r"prim /Char/Body: the input has an opinion on points in .*lod\.usda"):
-        with plan, DeltaLayerWriter(target, scene, source, read_stage_metrics(source), [output], plan) as writer:
+        with plan, DeltaLayerWriter(target, scene, source.GetRootLayer(), read_stage_metrics(source), [output], plan) as writer:
             writer.write(skin.path, 1.0, skin.input_local_points(1.0))
             writer.end_frame(1.0)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["lod.usda"]

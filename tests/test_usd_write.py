@@ -109,7 +109,7 @@ def test_stale_normals_are_blocked(tmp_path):
     assert [name for name, _ in output.stale_attributes] == ["normals"] and not output.skinned
     plan = OutputPlan()
     out_path, preview_path = plan.add("-o", tmp_path / "out.usdc"), plan.add("--preview", tmp_path / "out.preview.usda")
-    writer = DeltaLayerWriter(out_path, path, source, read_stage_metrics(source), [output], plan,
+    writer = DeltaLayerWriter(out_path, path, source.GetRootLayer(), read_stage_metrics(source), [output], plan,
                               preview_path=preview_path)
     with plan, writer:
         for t in (1.0, 2.0):
@@ -130,7 +130,7 @@ def test_writer_is_atomic_and_abort_leaves_nothing(tmp_path):
     plan = OutputPlan()
     plan.add("-o", target)
     with pytest.raises(RuntimeError, match="stop"):
-        with plan, DeltaLayerWriter(target, path, source, read_stage_metrics(source),
+        with plan, DeltaLayerWriter(target, path, source.GetRootLayer(), read_stage_metrics(source),
                                     [MeshOutput.for_skin(skin)], plan, save_every=2) as writer:
             for t in (1.0, 2.0, 3.0):
                 writer.write(skin.path, t, skin.input_local_points(t))

@@ -180,7 +180,7 @@ def _deform(options: DeformOptions, progress: Progress | None, plan: OutputPlan,
     frame_rows = []
     worst = {"displacement": 0.0, "time": None, "mesh": None}
     warning_frames = []
-    writer = DeltaLayerWriter(output_path, options.input, stage, metrics, [job.output for job in jobs], plan,
+    writer = DeltaLayerWriter(output_path, options.input, stage.GetRootLayer(), metrics, [job.output for job in jobs], plan,
                               preview_path=preview_path, save_every=options.save_every)
     solved_since_state = 0
     # USD authoring overlaps the next frame's device work (on a thread, or here once it is enqueued).

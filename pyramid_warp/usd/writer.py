@@ -9,15 +9,18 @@ from __future__ import annotations
 import os
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 from pxr import Sdf, Usd, UsdGeom, UsdSkel, UsdUtils, Vt
 
 from ..errors import InputError
 from .composition import delta_spec_path, spec_path_of_ancestor
-from .reader import SkinSource
 from .stage import StageMetrics
 from .vt import vec3f_array
+
+if TYPE_CHECKING:  # the writer process imports this module without Warp
+    from .reader import SkinSource
 
 #: Authored attributes that no longer match deformed points; blocked with the input's own type.
 STALE_ATTRIBUTES = ("normals", "primvars:normals", "accelerations")
@@ -57,6 +60,21 @@ class MeshOutput:
         return cls(path=skin.path, skinned=skin.skinned, spec_path=spec_path, stale_attributes=tuple(stale),
                    stale_extents_hints=tuple(hints))
 
+    def to_plain(self) -> dict:
+        """This description in strings and bools (what another process is sent; USD's path and type
+        objects do not pickle)."""
+        return {"path": str(self.path), "skinned": self.skinned, "spec_path": str(self.spec_path),
+                "stale_attributes": [(name, str(type_name)) for name, type_name in self.stale_attributes],
+                "stale_extents_hints": [str(path) for path in self.stale_extents_hints]}
+
+    @classmethod
+    def from_plain(cls, plain: dict) -> "MeshOutput":
+        """The inverse of :meth:`to_plain`."""
+        return cls(path=Sdf.Path(plain["path"]), skinned=plain["skinned"], spec_path=Sdf.Path(plain["spec_path"]),
+                   stale_attributes=tuple((name, Sdf.ValueTypeNames.Find(type_name))
+                                          for name, type_name in plain["stale_attributes"]),
+                   stale_extents_hints=tuple(Sdf.Path(path) for path in plain["stale_extents_hints"]))
+
 
 class DeltaLayerWriter:
     """Writes the deformed points of every frame into a new usdc layer of ``over`` specs.
@@ -68,7 +86,7 @@ class DeltaLayerWriter:
     :meth:`finish` completes it and writes the preview stage, and the plan renames both into place.
     """
 
-    def __init__(self, output_path, input_path, input_stage: Usd.Stage, metrics: StageMetrics,
+    def __init__(self, output_path, input_path, input_layer: Sdf.Layer, metrics: StageMetrics,
                  meshes: list[MeshOutput], plan, preview_path=None, save_every: int = 25):
         # Absolute but not resolved: through a symlinked folder, USD anchors the preview's sublayer
         # paths at the folder as given, so the relative paths are computed from it too.
@@ -83,8 +101,8 @@ class DeltaLayerWriter:
         self._layer = Sdf.Layer.New(Sdf.FileFormat.FindByExtension(self.output_path.suffix[1:]), str(self._tmp_path))
         if self._layer is None:
             raise OSError(f"cannot create {self._tmp_path}")
-        self._input_identifier = input_stage.GetRootLayer().identifier
-        self._copy_metadata(input_stage.GetRootLayer(), self._layer, default_prim=meshes[0].path)
+        self._input_identifier = input_layer.identifier
+        self._copy_metadata(input_layer, self._layer, default_prim=meshes[0].path)
         self._attrs = {}
         self._history: dict[Sdf.Path, list[tuple[float, np.ndarray]]] = {}
         for mesh in meshes:
