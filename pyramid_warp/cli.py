@@ -14,7 +14,7 @@ import tempfile
 from pathlib import Path
 
 from .app.interrupt import RunInterrupted, signals_end_run
-from .settings import MAX_ITERATIONS, PRESETS, SOLVERS
+from .settings import AUTHORING_MODES, MAX_ITERATIONS, PRESETS, SOLVERS
 
 EXIT_OK, EXIT_FAILURE, EXIT_BAD_INPUT = 0, 1, 2
 # Flags whose value may start with "-" (a negative frame); argparse would take it for a flag.
@@ -94,6 +94,9 @@ def _build_parser() -> argparse.ArgumentParser:
     deform.add_argument("--input-samples", action="store_true",
                         help="with --frames, also solve the input's own sample times inside the range (sub-frames); "
                         "without --frames they always are")
+    deform.add_argument("--authoring", choices=AUTHORING_MODES, default="auto",
+                        help="where USD authoring runs, overlapped with the solve (default auto: inline on CUDA, "
+                        "a thread on the CPU; process: a writer process of its own)")
     deform.add_argument("--quiet", action="store_true", help="no progress output")
     deform.add_argument("--alf-progress", action="store_true", help="print ALF_PROGRESS NN%% lines on stdout")
 
@@ -149,7 +152,7 @@ def _run_deform(args) -> int:
         frames=args.frames, device=args.device, settings=_cli_settings(args), config_file=args.config,
         report=args.report, preview=args.preview, write_preview=not args.no_preview, rest_frame=args.rest_frame,
         save_every=args.save_every, input_samples=True if args.input_samples else None, preset=args.preset,
-        state_every=args.state_every, resume=args.resume,
+        state_every=args.state_every, resume=args.resume, authoring=args.authoring,
     )
     if args.state_every < 0:
         raise ValueError(f"--state-every {args.state_every}: must be >= 0")

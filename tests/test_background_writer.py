@@ -12,7 +12,7 @@ from usd_test_helpers import layer_samples
 
 from pyramid_warp import scenes
 from pyramid_warp.app import job as job_module
-from pyramid_warp.app.background_writer import BackgroundWriter, InlineWriter, frame_writer
+from pyramid_warp.app.background_writer import BackgroundWriter, InlineWriter, ProcessHandoff, frame_writer
 from pyramid_warp.app.frame_loop import DeformOptions, deform
 from pyramid_warp.app.report import report_summary_lines
 
@@ -151,8 +151,9 @@ def test_the_writer_is_chosen_by_device():
     assert isinstance(chosen, BackgroundWriter) and chosen.mode == "thread"
     chosen.close()
     assert isinstance(frame_writer(inner, {"/A": 2}, "cpu", "inline"), InlineWriter)
-    with pytest.raises(ValueError, match="authoring must be"):
-        frame_writer(inner, {"/A": 2}, "cpu", "process")
+    assert isinstance(frame_writer(inner, {"/A": 2}, "cpu", "process"), ProcessHandoff)
+    with pytest.raises(ValueError, match="authoring must be one of auto, inline, thread, process, got 'fork'"):
+        frame_writer(inner, {"/A": 2}, "cpu", "fork")
 
 
 @pytest.fixture(scope="module")
@@ -166,19 +167,27 @@ def scene_dir(tmp_path_factory):
     ("arm.usda", dict(frames="5:12")),  # frames outside the solved range are written unsolved
     ("belly.usda", dict(settings={"dynamics": True}, state_every=3)),  # collisions; state saves flush
 ])
-def test_inline_and_thread_authoring_write_the_same_shot(scene_dir, tmp_path, scene, options):
+def test_every_authoring_mode_writes_the_same_shot(scene_dir, tmp_path, scene, options):
+    modes = ("inline", "thread", "process")
     reports = {}
-    for mode in ("inline", "thread"):
+    for mode in modes:
         (tmp_path / mode).mkdir()
         reports[mode] = deform(DeformOptions(input=scene_dir / scene, output=tmp_path / mode / "out.usdc", device="cpu",
                                              authoring=mode, **options))
-    assert [reports[m]["summary"]["authoring"] for m in ("inline", "thread")] == ["inline", "thread"]
+    assert [reports[m]["summary"]["authoring"] for m in modes] == list(modes)
     said = {m: "\n".join(report_summary_lines(reports[m])) for m in reports}  # and the summary says where
     assert "between launching a frame and waiting for it" in said["inline"] and "on the writer thread" in said["thread"]
-    inline, thread = (layer_samples(reports[m]["output"]) for m in ("inline", "thread"))
-    assert inline.keys() == thread.keys() and len(inline) > 0
-    assert [k for k in inline if inline[k] != thread[k]] == []
-    assert untimed(reports["inline"]["per_frame"]) == untimed(reports["thread"]["per_frame"])
+    assert "in the writer process" in said["process"]
+    inline = layer_samples(reports["inline"]["output"])
+    assert len(inline) > 0
+    for mode in ("thread", "process"):
+        other = layer_samples(reports[mode]["output"])
+        assert inline.keys() == other.keys()
+        assert [k for k in inline if inline[k] != other[k]] == [], mode
+        assert untimed(reports["inline"]["per_frame"]) == untimed(reports[mode]["per_frame"])
+    if options.get("state_every"):  # the saved state's frames, exported by the process, are the same too
+        states = [layer_samples(tmp_path / m / "out.pyramid-state.usdc") for m in ("inline", "process")]
+        assert states[0] == states[1] and len(states[0]) > 0
 
 
 def untimed(value):

@@ -296,18 +296,20 @@ def interrupted_run(monkeypatch, options: DeformOptions, at: float) -> None:
     monkeypatch.setattr(SkinJob, "launch", original)
 
 
-def resume_matches_uninterrupted(monkeypatch, tmp_path, scene, device: str, settings: dict, at: float):
+def resume_matches_uninterrupted(monkeypatch, tmp_path, scene, device: str, settings: dict, at: float,
+                                 authoring: str = "auto"):
+    """``authoring`` applies to the interrupted and the resumed runs."""
     whole = deform(DeformOptions(input=scene, output=tmp_path / "whole.usdc", device=device, settings=settings,
                                  state_every=5))
     options = DeformOptions(input=scene, output=tmp_path / "resumed.usdc", device=device, settings=settings,
-                            state_every=5)
+                            state_every=5, authoring=authoring)
     interrupted_run(monkeypatch, options, at)
     assert not (tmp_path / "resumed.usdc").exists()  # the interrupted run wrote no output
     paths = shot_state.state_paths(options.output)
     saved_time, _ = shot_state.load_state(paths)
     assert saved_time == 5.0 * math.floor((at - 1) / 5.0)
     resumed = deform(DeformOptions(input=scene, output=tmp_path / "resumed.usdc", device=device, settings=settings,
-                                   state_every=5, resume=True))
+                                   state_every=5, resume=True, authoring=authoring))
     assert resumed["frames"]["resumed_after"] == saved_time
     assert f"resumed: frames up to {saved_time:g} come from the saved state" in "\n".join(report_summary_lines(resumed))
     a, b = layer_samples(whole["output"]), layer_samples(resumed["output"])
@@ -324,6 +326,12 @@ def resume_matches_uninterrupted(monkeypatch, tmp_path, scene, device: str, sett
 def test_resume_reproduces_the_uninterrupted_run_exactly_on_the_cpu(scene_dir, tmp_path, monkeypatch):
     resume_matches_uninterrupted(monkeypatch, tmp_path, scene_dir / "arm.usda", "cpu",
                                  {"dynamics": True, "substeps": 2}, at=17.0)
+
+
+def test_a_shot_saved_and_resumed_through_a_writer_process_reproduces_the_uninterrupted_run(scene_dir, tmp_path,
+                                                                                          monkeypatch):
+    resume_matches_uninterrupted(monkeypatch, tmp_path, scene_dir / "arm.usda", "cpu", {"dynamics": True}, at=12.0,
+                                 authoring="process")
 
 
 def test_resume_with_collisions_reproduces_the_uninterrupted_run_exactly_on_the_cpu(scene_dir, tmp_path, monkeypatch):

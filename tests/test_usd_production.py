@@ -24,6 +24,7 @@ from pyramid_warp.app.frame_loop import DeformOptions, deform
 from pyramid_warp.app.inspect import format_inspect, inspect
 from pyramid_warp.app.outputs import OutputPlan
 from pyramid_warp.app.report import report_summary_lines
+from pyramid_warp.app.writer_process import WriterProcess
 from pyramid_warp.cli import main
 from pyramid_warp.collision import DEFAULT_THICKNESS_FRACTION
 from pyramid_warp.errors import InputError
@@ -200,7 +201,8 @@ def test_a_referenced_asset_selects_its_variant_in_the_shot(tmp_path):
     assert_outputs_validate(report)
 
 
-def test_the_writer_refuses_overs_that_would_not_show(tmp_path):
+@pytest.mark.parametrize("where", ["here", "in a writer process"])
+def test_the_writer_refuses_overs_that_would_not_show(tmp_path, where):
     scene = scenes12.write_variant_scene(tmp_path / "lod.usda")
     source = open_stage(scene)
     (skin,) = load_skins(source, select_skin_prims(source), "cpu", 1.0)
@@ -209,10 +211,13 @@ def test_the_writer_refuses_overs_that_would_not_show(tmp_path):
     target = tmp_path / "out.usdc"
     plan = OutputPlan()
     plan.add("-o", target)
+    delta = (target, scene, source.GetRootLayer(), read_stage_metrics(source), [output])
     with pytest.raises(InputError, match=r"prim /Char/Body: the input has an opinion on points in .*lod\.usda"):
-        with plan, DeltaLayerWriter(target, scene, source.GetRootLayer(), read_stage_metrics(source), [output], plan) as writer:
+        with plan, (DeltaLayerWriter(*delta, plan) if where == "here"
+                    else WriterProcess().open(*delta, {skin.path: skin.num_points}, plan)) as writer:
             writer.write(skin.path, 1.0, skin.input_local_points(1.0))
             writer.end_frame(1.0)
+            writer.finish()  # the process's error arrives at its next call
     assert sorted(p.name for p in tmp_path.iterdir()) == ["lod.usda"]
 
 

@@ -17,6 +17,11 @@ depends on where the device work runs:
   2.98 ms of authoring (100k points, bench_pipeline.py).  Inline, an H100 runs that frame loop at
   193-195 frames/s against 183 with the thread (240 frames, the two alternated twice).
 
+* In a process of its own (:class:`ProcessHandoff` with a
+  :class:`~pyramid_warp.app.writer_process.WriterProcess`), on request: then the frame loop's thread
+  only copies each frame into memory it shares with that process, and the authoring shares neither
+  its thread nor its GIL.
+
 An error while authoring never passes silently: the thread's surfaces at the frame loop's next call
 (or at ``close``), raised from there with the worker's traceback chained; the inline writer's is
 raised where it happens.
@@ -24,6 +29,7 @@ raised where it happens.
 
 from __future__ import annotations
 
+import os
 import queue
 import threading
 import time
@@ -31,6 +37,8 @@ from dataclasses import dataclass
 
 import numpy as np
 import warp as wp
+
+from ..settings import AUTHORING_MODES
 
 _STOP = object()
 
@@ -60,7 +68,7 @@ class _FrameHandoff:
     before finishing the wrapped writer.
     """
 
-    def __init__(self, writer, meshes: dict, device: str, depth: int):
+    def __init__(self, writer, meshes: dict, device: str, depth: int = 2):
         self.writer = writer
         self.depth = max(1, int(depth))
         pinned = wp.get_device(device).is_cuda
@@ -70,7 +78,12 @@ class _FrameHandoff:
             for path, count in meshes.items()
         }
         self._next = {path: 0 for path in meshes}
-        self.busy_s = 0.0  # seconds spent authoring (overlapped with the frame loop or its device)
+        self._busy_s = 0.0
+
+    @property
+    def busy_s(self) -> float:
+        """Seconds spent in USD authoring so far (overlapped with the frame loop or its device)."""
+        return self._busy_s
 
     def buffer(self, path) -> HostFrame:
         """The next host buffer to fill for mesh ``path`` (its points, then their extent)."""
@@ -103,7 +116,7 @@ class _FrameHandoff:
             else:
                 self.writer.end_frame(item[1])
         finally:
-            self.busy_s += time.perf_counter() - began
+            self._busy_s += time.perf_counter() - began
 
     def __enter__(self):
         return self
@@ -223,13 +236,46 @@ class BackgroundWriter(_FrameHandoff):
                 return
 
 
-def frame_writer(writer, meshes: dict, device: str, authoring: str = "auto") -> _FrameHandoff:
-    """The writer for a run on ``device``: ``authoring`` "thread" (:class:`BackgroundWriter`),
-    "inline" (:class:`InlineWriter`) or "auto", inline on CUDA and a thread on the CPU (module doc)."""
+class ProcessHandoff(_FrameHandoff):
+    """Hands each item to a :class:`~pyramid_warp.app.writer_process.WriterProcess` as it comes (a
+    copy into memory shared with the process, and a few bytes); the authoring runs there, and
+    :attr:`busy_s` is that process's time in it."""
+
+    mode = "process"
+
+    def _put(self, item) -> None:
+        self._author(item)
+
+    @property
+    def busy_s(self) -> float:
+        return self.writer.busy_s
+
+    def flush(self) -> None:
+        """Wait until everything handed over is authored (re-raises the process's error)."""
+        self.writer.flush()
+
+    def close(self) -> None:
+        self.writer.flush()
+
+    def abort(self) -> None:
+        """Nothing waits here; the process itself is stopped by its own ``abort``."""
+
+
+def authoring_mode(authoring: str, device: str) -> str:
+    """Where USD authoring runs for ``authoring`` (one of :data:`AUTHORING_MODES`) on ``device``:
+    "auto" is inline on CUDA and a thread on the CPU (module doc)."""
+    if authoring not in AUTHORING_MODES:
+        raise ValueError(f"authoring must be one of {', '.join(AUTHORING_MODES)}, got {authoring!r}")
+    if authoring == "process" and os.name != "posix":
+        raise ValueError("authoring 'process' needs a POSIX system (it passes file descriptors to the child)")
     if authoring == "auto":
-        authoring = "inline" if wp.get_device(device).is_cuda else "thread"
-    if authoring == "inline":
-        return InlineWriter(writer, meshes, device)
-    if authoring == "thread":
-        return BackgroundWriter(writer, meshes, device)
-    raise ValueError(f"authoring must be 'auto', 'inline' or 'thread', got {authoring!r}")
+        return "inline" if wp.get_device(device).is_cuda else "thread"
+    return authoring
+
+
+def frame_writer(writer, meshes: dict, device: str, authoring: str = "auto") -> _FrameHandoff:
+    """The hand-over for a run on ``device`` (see :func:`authoring_mode`); for "process", ``writer``
+    is the :class:`~pyramid_warp.app.writer_process.WriterProcess` that authors."""
+    mode = authoring_mode(authoring, device)
+    handoff = {"inline": InlineWriter, "thread": BackgroundWriter, "process": ProcessHandoff}[mode]
+    return handoff(writer, meshes, device)

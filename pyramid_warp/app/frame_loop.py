@@ -3,6 +3,7 @@ time once, in increasing order."""
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import time
@@ -28,12 +29,13 @@ from ..usd.stage import (
 )
 from ..usd.writer import DeltaLayerWriter, preview_path_for
 from . import shot_state
-from .background_writer import frame_writer
+from .background_writer import authoring_mode, frame_writer
 from .interrupt import raise_if_interrupted
 from .job import SkinJob
 from .outputs import OutputPlan, input_files
 from .progress import Progress
 from .report import dynamics_summary, mesh_row, stage_row
+from .writer_process import WriterProcess
 
 
 @dataclass
@@ -59,8 +61,8 @@ class DeformOptions:
     input_samples: bool | None = None
     state_every: int = 25  # dynamics: save the shot's state every N solved frames (and at the last); 0 = never
     resume: bool = False  # dynamics: continue from the state saved beside the output
-    # Where USD authoring runs: "auto" (inline on CUDA, a thread on the CPU), "inline" or "thread"
-    # (background_writer's module doc says why; the choice never changes what is written).
+    # Where USD authoring runs: "auto" (inline on CUDA, a thread on the CPU), "inline", "thread" or
+    # "process" (background_writer's module doc says why; the choice never changes what is written).
     authoring: str = "auto"
 
 
@@ -117,12 +119,17 @@ def deform(options: DeformOptions, progress: Progress | None = None) -> dict:
         if options.config_file is not None:
             read[Path(os.path.abspath(options.config_file))] = f"the --config file {options.config_file}"
         plan.check_inputs(read)
-        return _deform(options, progress, plan, output_path, preview_path, report_path, t_begin)
+        device = resolve_device(options.device)
+        mode = authoring_mode(options.authoring, device)
+        # A writer process starts now, so that its imports overlap reading and binding.
+        with WriterProcess() if mode == "process" else contextlib.nullcontext() as process:
+            return _deform(options, progress, plan, output_path, preview_path, report_path, t_begin, device,
+                           mode, process)
 
 
 def _deform(options: DeformOptions, progress: Progress | None, plan: OutputPlan, output_path: Path,
-            preview_path: Path | None, report_path: Path | None, t_begin: float) -> dict:
-    device = resolve_device(options.device)
+            preview_path: Path | None, report_path: Path | None, t_begin: float, device: str, mode: str,
+            process: WriterProcess | None) -> dict:
     stage = open_stage(options.input)
     metrics = read_stage_metrics(stage)
     selection = select_skins(stage, options.meshes)
@@ -180,11 +187,16 @@ def _deform(options: DeformOptions, progress: Progress | None, plan: OutputPlan,
     frame_rows = []
     worst = {"displacement": 0.0, "time": None, "mesh": None}
     warning_frames = []
-    writer = DeltaLayerWriter(output_path, options.input, stage.GetRootLayer(), metrics, [job.output for job in jobs], plan,
-                              preview_path=preview_path, save_every=options.save_every)
+    # USD authoring overlaps the next frame's device work: on a thread, here once the next frame is
+    # enqueued, or in a process of its own.
+    num_points = {job.skin.path: job.skin.num_points for job in jobs}
+    delta = (output_path, options.input, stage.GetRootLayer(), metrics, [job.output for job in jobs])
+    if process is not None:
+        writer = process.open(*delta, num_points, plan, preview_path=preview_path, save_every=options.save_every)
+    else:
+        writer = DeltaLayerWriter(*delta, plan, preview_path=preview_path, save_every=options.save_every)
     solved_since_state = 0
-    # USD authoring overlaps the next frame's device work (on a thread, or here once it is enqueued).
-    authoring = frame_writer(writer, {job.skin.path: job.skin.num_points for job in jobs}, device, options.authoring)
+    authoring = frame_writer(writer, num_points, device, mode)
     with writer, authoring:
         if resume_time is not None:
             for t, points in shot_state.saved_frames(state_files, [job.skin.path for job in jobs], resume_time):
@@ -283,7 +295,7 @@ def _deform(options: DeformOptions, progress: Progress | None, plan: OutputPlan,
             "solve_s": solve_s,
             "write_s": write_s,  # the frame loop's share: handing frames over, and the last ones at the end
             "authoring_s": authoring.busy_s,  # USD authoring, overlapped with the loop or its device work
-            "authoring": authoring.mode,  # where it ran: "inline" or "thread"
+            "authoring": authoring.mode,  # where it ran: "inline", "thread" or "process"
             "output_bytes": plan.size(output_path),
             "preview_bytes": 0 if preview_path is None else plan.size(preview_path),
             "max_displacement": worst["displacement"],

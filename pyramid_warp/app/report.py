@@ -47,7 +47,8 @@ def frame_ranges(times: list[float]) -> str:
 
 #: Where the summary says USD authoring ran (``summary["authoring"]``; background_writer says why).
 AUTHORING_PLACES = {"thread": "on the writer thread, overlapped",
-                    "inline": "between launching a frame and waiting for it, overlapped"}
+                    "inline": "between launching a frame and waiting for it, overlapped",
+                    "process": "in the writer process, overlapped"}
 
 
 def report_summary_lines(report: dict) -> list[str]:

@@ -1,0 +1,332 @@
+"""USD authoring in a process of its own, sharing neither the frame loop's thread nor its GIL.
+
+Once the solve is one captured CUDA graph, what is left of a frame on the frame loop's thread is
+USD authoring (2.9-4.1 ms for 100k points on an H100's host: new Vt arrays, most of it page faults
+on fresh memory, the velocities and the layer's periodic saves).  A writer thread cannot take it
+off that thread's budget, because its USD calls hold the GIL a millisecond at a time
+(background_writer's module doc).  Here a child process owns the :class:`DeltaLayerWriter`; the
+frame loop copies each mesh's frame into a ring of slots in memory both processes map, and sends a
+few bytes saying where it lies.
+
+Messages are pickled tuples over a socket pair, answered in order::
+
+    frame loop -> child: ("write", path, t, slot, has_extent), ("end_frame", t), ("export", path),
+                         ("finish",), ("abort",)
+    child -> frame loop: ("authored", frames, busy_s) after each end_frame, ("exported",),
+                         ("finished", busy_s), ("error", category, message, traceback)
+
+The child runs in a session of its own, so a terminal's Ctrl-C or hang-up reaches only the frame
+loop, which decides what happens to the run; it writes only to the temporary files the run's
+OutputPlan reserved for it, and it exits when the frame loop's end of the socket closes, so a run
+that dies never leaves it behind.  POSIX only (it passes file descriptors to the child).
+"""
+
+from __future__ import annotations
+
+import mmap
+import os
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+import traceback
+from multiprocessing.connection import Connection
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import InputError
+from ..usd.writer import DeltaLayerWriter, MeshOutput
+
+_VEC3F_BYTES = 12
+#: The most memory the ring of handed-over frames takes by default (it keeps at least two frames).
+RING_BYTES = 256 << 20
+
+
+class WriterProcessError(RuntimeError):
+    """The writer process failed or exited; the child's traceback, when it sent one, is the cause."""
+
+
+class _ChildTraceback(Exception):
+    def __init__(self, text: str):
+        super().__init__(text)
+
+    def __str__(self) -> str:
+        return "\n\n" + self.args[0]
+
+
+def _frame_views(memory, num_points: dict[str, int], slots: int) -> dict[str, np.ndarray]:
+    """Each mesh's ring in the shared memory: (slots, num_points + 2, 3) float32, its points followed
+    by their extent's min and max corners.  Both processes lay it out with this function."""
+    views, offset = {}, 0
+    for path, count in num_points.items():
+        views[path] = np.ndarray((slots, count + 2, 3), dtype=np.float32, buffer=memory, offset=offset)
+        offset += slots * (count + 2) * _VEC3F_BYTES
+    return views
+
+
+def _memory_bytes(num_points: dict[str, int], slots: int) -> int:
+    return max(1, sum(slots * (count + 2) * _VEC3F_BYTES for count in num_points.values()))
+
+
+class WriterProcess:
+    """A :class:`DeltaLayerWriter` running in a child process, with its interface: ``write``,
+    ``end_frame``, ``export_frames``, ``finish`` and ``abort``.
+
+    Constructing it starts the child, which imports USD while the run reads and binds; :meth:`open`
+    then gives it the layer to write.  ``write`` copies the frame into the shared ring and returns;
+    the caller may reuse its array at once.  Up to ``depth`` frames may be handed over ahead of the
+    child's authoring before ``write`` waits for it, so a slow child holds the frame loop back
+    instead of letting memory grow.  An error in the child surfaces at the next call (InputError
+    and OSError as themselves, with the child's message); ``busy_s`` is the child's time in USD
+    authoring so far.  Leaving its ``with`` block without :meth:`finish` aborts it.
+    """
+
+    def __init__(self):
+        self._frames_sent = 0
+        self._frames_authored = 0
+        self.busy_s = 0.0
+        self._views = {}
+        self._memory = None
+        self._finished = False
+        # Sized in open(); the descriptor is the child's from the start, a resize reaches it too.
+        self._memory_file = _anonymous_file()
+        ours, theirs = socket.socketpair()
+        try:
+            self._process = subprocess.Popen(
+                [sys.executable, "-m", "pyramid_warp.app.writer_process", str(theirs.fileno()),
+                 str(self._memory_file.fileno())],
+                pass_fds=(theirs.fileno(), self._memory_file.fileno()), start_new_session=True,
+                stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, env=_child_environment())
+        finally:
+            theirs.close()
+        self._connection = Connection(ours.detach())
+
+    def open(self, output_path, input_path, input_layer, metrics, meshes: list[MeshOutput], num_points: dict,
+             plan, preview_path=None, save_every: int = 25, depth: int | None = None) -> "WriterProcess":
+        """Have the child start the layer, as ``DeltaLayerWriter(output_path, input_path,
+        input_layer, metrics, meshes, plan, preview_path, save_every)`` would; ``num_points`` gives
+        each mesh's point count.  ``depth``: how many frames the loop may run ahead; by default
+        ``save_every`` (the child's saves come in bursts of that many frames, 30-40 ms for 25
+        frames of 100k points, and the loop keeps going meanwhile), within
+        :data:`RING_BYTES`.  Returns this writer."""
+        output_path = Path(os.path.abspath(output_path))
+        preview_path = None if preview_path is None else Path(os.path.abspath(preview_path))
+        # The child writes to the files the run's plan reserved here: the plan removes them on failure.
+        temporaries = {str(output_path): str(plan.temporary(output_path))}
+        if preview_path is not None:
+            temporaries[str(preview_path)] = str(plan.temporary(preview_path))
+        num_points = {str(path): int(count) for path, count in num_points.items()}
+        if depth is None:
+            frame_bytes = _memory_bytes(num_points, 1)
+            depth = min(int(save_every), RING_BYTES // frame_bytes - 1)
+        self._slots = max(1, int(depth)) + 1
+        size = _memory_bytes(num_points, self._slots)
+        os.ftruncate(self._memory_file.fileno(), size)
+        self._memory = mmap.mmap(self._memory_file.fileno(), size)
+        self._views = _frame_views(self._memory, num_points, self._slots)
+        self._send(("init", {
+            "output": str(output_path), "input": str(Path(os.path.abspath(input_path))),
+            "input_layer": input_layer.identifier, "metrics": metrics,
+            "meshes": [mesh.to_plain() for mesh in meshes], "num_points": num_points,
+            "slots": self._slots, "memory_bytes": size, "temporaries": temporaries,
+            "preview": None if preview_path is None else str(preview_path), "save_every": int(save_every),
+        }))
+        return self
+
+    def write(self, path, t: float, local_points: np.ndarray, extent: np.ndarray | None = None) -> None:
+        """Hand mesh ``path``'s ``local_points`` (N, 3) at time ``t`` over, with their ``extent``
+        ((2, 3); the child computes it when not given)."""
+        self._receive(until=None)
+        key = str(path)
+        view = self._views[key]
+        count = view.shape[1] - 2
+        if np.shape(local_points) != (count, 3):
+            raise ValueError(f"{path}: {np.shape(local_points)} points handed over, the mesh has ({count}, 3)")
+        # The slot held frame (sent - slots); it is free once the child has authored that frame.
+        while self._frames_authored < self._frames_sent - self._slots + 1:
+            self._receive(until="authored")
+        slot = view[self._frames_sent % self._slots]
+        slot[:count] = local_points
+        if extent is not None:
+            slot[count:] = extent
+        self._send(("write", key, float(t), self._frames_sent % self._slots, extent is not None))
+
+    def end_frame(self, t: float) -> None:
+        """Call after every mesh of frame ``t`` is handed over."""
+        self._send(("end_frame", float(t)))
+        self._frames_sent += 1
+
+    def flush(self) -> None:
+        """Wait until every frame handed over is authored."""
+        while self._frames_authored < self._frames_sent:
+            self._receive(until="authored")
+
+    def export_frames(self, path: Path) -> None:
+        """Have the child write a copy of the frames authored so far to ``path``."""
+        self._send(("export", str(path)))
+        self._receive(until="exported")
+
+    def finish(self) -> None:
+        """Have the child finish and save the layer and the preview to their temporaries, and wait
+        for it to exit."""
+        self._send(("finish",))
+        self._receive(until="finished")
+        self._process.wait()
+        self._finished = True
+        self._close()
+
+    def abort(self) -> None:
+        """Stop the child without saving (the run's OutputPlan removes the temporary files once
+        this returns: the child has exited by then)."""
+        if self._process.poll() is None:
+            try:
+                self._connection.send(("abort",))
+            except OSError:
+                pass
+            try:
+                self._process.wait(timeout=30)
+            except subprocess.TimeoutExpired:
+                self._process.kill()
+                self._process.wait()
+        self._close()
+
+    def _close(self) -> None:
+        self._connection.close()
+        self._views = {}
+        if self._memory is not None:
+            self._memory.close()
+        self._memory_file.close()
+
+    def _send(self, message) -> None:
+        try:
+            self._connection.send(message)
+        except OSError:  # the child is gone; say why if it said
+            self._receive(until="error")
+
+    def _receive(self, until: str | None) -> None:
+        """Read the child's answers: all that are waiting (``until`` None), or up to one of kind
+        ``until``.  Raises the child's error, or WriterProcessError when it exited without one."""
+        while until is not None or self._connection.poll():
+            try:
+                message = self._connection.recv()
+            except (EOFError, OSError):
+                code = self._process.wait()
+                raise WriterProcessError(f"the USD writer process exited (code {code}) before the run ended; "
+                                         "its output above says why") from None
+            kind = message[0]
+            if kind == "authored":
+                self._frames_authored, self.busy_s = message[1], message[2]
+            elif kind == "finished":
+                self.busy_s = message[1]
+            elif kind == "error":
+                raise _rebuild_error(*message[1:])
+            if kind == until:
+                return
+
+    def __enter__(self) -> "WriterProcess":
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        if not self._finished:
+            self.abort()
+
+
+def _anonymous_file():
+    """A file with no name, in memory where the system allows (shared with the child by descriptor)."""
+    if hasattr(os, "memfd_create"):
+        return os.fdopen(os.memfd_create("pyramid-warp-frames", 0), "r+b", buffering=0)
+    return tempfile.TemporaryFile()
+
+
+def _child_environment() -> dict:
+    """This environment, with the folder this package was imported from first on the child's path
+    (a checkout run without installing, as the tests and the GPU machine run it)."""
+    environment = dict(os.environ)
+    root = str(Path(__file__).resolve().parents[2])
+    environment["PYTHONPATH"] = os.pathsep.join([root] + [p for p in [environment.get("PYTHONPATH")] if p])
+    return environment
+
+
+def _rebuild_error(category: str, message: str, child_traceback: str) -> BaseException:
+    error = {"input": InputError, "os": OSError}.get(category, WriterProcessError)(message)
+    error.__cause__ = _ChildTraceback(child_traceback)
+    return error
+
+
+class _ReservedTemporaries:
+    """The run's OutputPlan as the child's writer sees it: the temporary files reserved for it."""
+
+    def __init__(self, paths: dict[str, str]):
+        self._paths = {Path(output): Path(temporary) for output, temporary in paths.items()}
+
+    def temporary(self, path) -> Path:
+        return self._paths[Path(path)]
+
+
+def serve(connection: Connection, memory_fd: int) -> None:
+    """The child's side: author what the frame loop hands over until it says finish or abort, or
+    goes away.  Any error is sent back, once, and ends the child."""
+    from pxr import Sdf
+
+    busy_s, frames = 0.0, 0
+    try:
+        kind, *init = connection.recv()
+        if kind != "init":  # aborted before the run began writing
+            return
+        init = init[0]
+        memory = mmap.mmap(memory_fd, init["memory_bytes"])
+        views = _frame_views(memory, init["num_points"], init["slots"])
+        input_layer = Sdf.Layer.FindOrOpen(init["input_layer"])
+        if input_layer is None:
+            raise InputError(f"the USD writer process cannot open the input {init['input_layer']}")
+        writer = DeltaLayerWriter(init["output"], init["input"], input_layer, init["metrics"],
+                                  [MeshOutput.from_plain(mesh) for mesh in init["meshes"]],
+                                  _ReservedTemporaries(init["temporaries"]), preview_path=init["preview"],
+                                  save_every=init["save_every"])
+        while True:
+            message = connection.recv()
+            kind = message[0]
+            began = time.perf_counter()
+            if kind == "write":
+                _, path, t, slot, has_extent = message
+                frame = views[path][slot]
+                writer.write(Sdf.Path(path), t, frame[:-2], extent=frame[-2:] if has_extent else None)
+                busy_s += time.perf_counter() - began
+            elif kind == "end_frame":
+                writer.end_frame(message[1])
+                frames += 1
+                busy_s += time.perf_counter() - began
+                connection.send(("authored", frames, busy_s))
+            elif kind == "export":
+                writer.export_frames(Path(message[1]))
+                connection.send(("exported",))
+            elif kind == "finish":
+                writer.finish()
+                busy_s += time.perf_counter() - began
+                connection.send(("finished", busy_s))
+                return
+            else:  # abort
+                writer.abort()
+                return
+    except EOFError:  # the frame loop is gone: nothing to save, nobody to tell
+        return
+    except BaseException as exc:  # noqa: BLE001 - sent to the frame loop, never lost
+        category = "input" if isinstance(exc, InputError) else "os" if isinstance(exc, OSError) else "other"
+        message = str(exc) if category != "other" else f"{type(exc).__name__}: {exc}"
+        try:
+            connection.send(("error", category, message, traceback.format_exc()))
+        except OSError:
+            pass
+
+
+def main(argv: list[str]) -> int:
+    connection = Connection(int(argv[0]))
+    serve(connection, int(argv[1]))
+    connection.close()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))

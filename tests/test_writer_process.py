@@ -1,0 +1,182 @@
+"""USD authoring in a writer process: the parent never authors, a stopped child holds the frame
+loop back after its ring fills, and a child that dies, or a parent that dies, loses nothing silently
+and leaves no process behind."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from pxr import Sdf
+from usd_test_helpers import checkout_env, layer_samples
+
+from pyramid_warp import scenes
+from pyramid_warp.app import writer_process
+from pyramid_warp.app.frame_loop import DeformOptions, deform
+from pyramid_warp.app.outputs import OutputPlan
+from pyramid_warp.app.progress import Progress
+from pyramid_warp.cli import main
+from pyramid_warp.usd.stage import open_stage, read_stage_metrics
+from pyramid_warp.usd.writer import DeltaLayerWriter, MeshOutput
+
+pytestmark = pytest.mark.skipif(os.name != "posix", reason="the writer process needs POSIX")
+
+MESH = Sdf.Path("/Arm/Body")
+
+
+@pytest.fixture
+def arm(tmp_path):
+    return scenes.write_arm_scene(tmp_path / "arm.usda", frames=12)
+
+
+def start_writer(arm: Path, output: Path, count: int, depth: int = 2):
+    """A WriterProcess for ``count`` points of the arm's skin, with its plan."""
+    stage = open_stage(arm)
+    plan = OutputPlan()
+    plan.add("-o", output)
+    writer = writer_process.WriterProcess().open(output, arm, stage.GetRootLayer(), read_stage_metrics(stage),
+                                                 [MeshOutput(path=MESH, skinned=True)], {MESH: count}, plan,
+                                                 save_every=1, depth=depth)
+    return writer, plan
+
+
+def frame_points(t: int, count: int) -> np.ndarray:
+    return (np.arange(count * 3, dtype=np.float32).reshape(count, 3) + t) * np.float32(0.01)
+
+
+def state_of(pid: int) -> str | None:
+    """The process's state letter from /proc (None: gone; "Z": exited, not yet reaped)."""
+    try:
+        text = Path(f"/proc/{pid}/stat").read_text()
+    except FileNotFoundError:
+        return None
+    return text.rsplit(")", 1)[1].split()[0]
+
+
+def test_the_shot_is_authored_in_the_child_only(arm, tmp_path, monkeypatch):
+    authored_here = []
+    write = DeltaLayerWriter.write
+    monkeypatch.setattr(DeltaLayerWriter, "write", lambda self, *a, **k: (authored_here.append(a[1]), write(self, *a, **k)))
+    report = deform(DeformOptions(input=arm, output=tmp_path / "out.usdc", device="cpu", authoring="process"))
+    assert report["summary"]["authoring"] == "process" and report["summary"]["authoring_s"] > 0.0
+    assert authored_here == []
+    samples = layer_samples(report["output"])
+    assert sorted(t for (attr, t) in samples if attr == f"{MESH}.points") == [float(t) for t in range(1, 13)]
+
+
+def test_a_stopped_child_holds_the_frame_loop_back_after_its_ring(arm, tmp_path):
+    count, depth = 50, 2
+    writer, plan = start_writer(arm, tmp_path / "out.usdc", count, depth)
+    handed = []
+
+    def hand_over():
+        for t in range(1, 9):
+            writer.write(MESH, float(t), frame_points(t, count))
+            writer.end_frame(float(t))
+            handed.append(t)
+
+    with plan:
+        writer.flush()  # started, so that the stop below lands on a child that is serving
+        os.kill(writer._process.pid, signal.SIGSTOP)
+        try:
+            producer = threading.Thread(target=hand_over)
+            producer.start()
+            time.sleep(1.0)
+            # depth + 1 slots: the frames in them are handed over, the next one waits for a slot.
+            assert handed == [1, 2, 3]
+        finally:
+            os.kill(writer._process.pid, signal.SIGCONT)
+        producer.join(timeout=60)
+        assert handed == list(range(1, 9))
+        writer.finish()
+        plan.commit()
+    samples = layer_samples(tmp_path / "out.usdc")
+    for t in range(1, 9):  # each frame as handed over, not a later frame that reused its slot
+        assert samples[(f"{MESH}.points", float(t))] == frame_points(t, count).tobytes()
+
+
+def test_a_child_that_dies_mid_shot_fails_the_run_with_nothing_written(arm, tmp_path, capsys, monkeypatch):
+    started = []
+    init = writer_process.WriterProcess.__init__
+
+    def record(self, *args, **kwargs):
+        init(self, *args, **kwargs)
+        started.append(self)
+
+    monkeypatch.setattr(writer_process.WriterProcess, "__init__", record)
+    frame = Progress.frame
+
+    def frame_then_kill(self, t, *args):
+        frame(self, t, *args)
+        if t == 3:
+            os.kill(started[0]._process.pid, signal.SIGKILL)
+
+    monkeypatch.setattr(Progress, "frame", frame_then_kill)
+    out = tmp_path / "out"
+    out.mkdir()
+    code = main(["deform", str(arm), "-o", str(out / "arm.usdc"), "--device", "cpu", "--authoring", "process",
+                 "--report", str(out / "arm.json")])
+    err = capsys.readouterr().err
+    assert code == 1, err
+    assert "the USD writer process exited (code -9) before the run ended" in err
+    assert "frame 12 " not in err  # it stopped when the child was found gone, not at the end
+    assert list(out.iterdir()) == []
+    assert state_of(started[0]._process.pid) is None  # reaped
+
+
+def test_a_parent_that_dies_takes_its_writer_process_with_it(arm, tmp_path):
+    script = textwrap.dedent(f"""
+        import os, signal, sys
+        sys.path.insert(0, {str(Path(__file__).parent)!r})
+        from test_writer_process import MESH, frame_points, start_writer
+        from pathlib import Path
+        writer, plan = start_writer(Path({str(arm)!r}), Path({str(tmp_path / "out.usdc")!r}), 20)
+        writer.write(MESH, 1.0, frame_points(1, 20))
+        writer.end_frame(1.0)
+        writer.flush()
+        print(writer._process.pid, flush=True)
+        os.kill(os.getpid(), signal.SIGKILL)
+    """)
+    parent = subprocess.run([sys.executable, "-c", script], env=checkout_env(), capture_output=True, text=True,
+                            timeout=120)
+    assert parent.returncode == -signal.SIGKILL, parent.stderr
+    child = int(parent.stdout.split()[0])
+    deadline = time.monotonic() + 30
+    while state_of(child) not in (None, "Z") and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert state_of(child) in (None, "Z")
+
+
+def test_a_signal_mid_shot_stops_the_writer_process_and_leaves_nothing(tmp_path):
+    shot = scenes.write_arm_scene(tmp_path / "arm.usda", frames=3000)
+    out = tmp_path / "out"
+    out.mkdir()
+    process = subprocess.Popen(
+        [sys.executable, "-m", "pyramid_warp", "deform", str(shot), "-o", str(out / "arm.usdc"), "--device", "cpu",
+         "--save-every", "1", "--authoring", "process"],
+        env=checkout_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    lines = []
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline:
+        line = process.stderr.readline()
+        lines.append(line)
+        if line.startswith("frame ") and "(5/3000)" in line:
+            break
+        assert line or process.poll() is None, "".join(lines)
+    children = [int(pid) for pid in Path(f"/proc/{process.pid}/task/{process.pid}/children").read_text().split()]
+    assert len(children) == 1
+    process.send_signal(signal.SIGTERM)
+    _, rest = process.communicate(timeout=60)
+    err = "".join(lines) + rest
+    assert process.returncode == 128 + signal.SIGTERM, err
+    assert err.rstrip("\n").splitlines()[-1] == "pyramid-warp: error: stopped by SIGTERM (nothing was written)"
+    assert list(out.iterdir()) == []
+    assert state_of(children[0]) is None  # the run waited for it
