@@ -31,7 +31,8 @@ import warp as wp  # noqa: E402
 from pxr import Sdf, Usd, UsdGeom, Vt  # noqa: E402
 
 from pyramid_warp import scenes  # noqa: E402
-from pyramid_warp.app.frame_loop import DeformOptions, deform
+from pyramid_warp.app.frame_loop import DeformOptions, deform  # noqa: E402
+from pyramid_warp.settings import AUTHORING_MODES  # noqa: E402
 from pyramid_warp.usd.schema import ROLE_ATTR, SKIN_ROLE
 
 SEGMENTS = 200
@@ -154,7 +155,7 @@ def main(argv=None) -> int:
     parser.add_argument("--iterations", type=int, default=None, help="default: SolverConfig's")
     parser.add_argument("--pyramid-only", action="store_true",
                         help="pyramid and attraction terms only, absolute heights (comparable with older runs)")
-    parser.add_argument("--authoring", choices=("auto", "inline", "thread"), default="auto",
+    parser.add_argument("--authoring", choices=AUTHORING_MODES, default="auto",
                         help="where USD authoring runs (DeformOptions.authoring; auto: inline on CUDA)")
     parser.add_argument("--folder", help="where to write the input and output (default: a temporary folder)")
     parser.add_argument("--keep", action="store_true", help="keep the files")
