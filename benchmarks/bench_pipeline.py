@@ -2,7 +2,7 @@
 
     python benchmarks/bench_pipeline.py [--points 100000] [--frames 100] [--device cuda:0]
                                         [--input skel|points] [--iterations N] [--pyramid-only]
-                                        [--folder DIR]
+                                        [--authoring inline,process] [--repeats 2] [--folder DIR]
 
 Before/after on one card in one call (the issue-7 comparison): ``git archive 4ba828b pyramid_warp
 kernels benchmarks | tar -x -C base`` beside the checkout, then run this script from ``base`` and from
@@ -78,7 +78,9 @@ def build_input(kind: str, folder: Path, points: int, frames: int) -> Path:
     return write_points_input(folder / "bench_points.usdc", points, frames)
 
 
-def run(args) -> dict:
+def run(args) -> list[dict]:
+    """Build the input once, warm up, then one timed deform per mode of ``args.authoring`` (a comma
+    list), all of them ``args.repeats`` times, alternated in this one process."""
     folder = Path(args.folder) if args.folder else Path(tempfile.mkdtemp(prefix="pyramid_warp_bench_"))
     folder.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
@@ -90,8 +92,23 @@ def run(args) -> dict:
     # Warm-up: compile and load every kernel on this device, outside the timing.
     deform(DeformOptions(input=source, output=folder / "warmup.usdc", frames="1:2", device=args.device,
                          settings=settings))
+    results = []
+    for _ in range(args.repeats):
+        for authoring in args.authoring.split(","):
+            result = measure(source, folder, args, settings, authoring)
+            result["input_build_s"] = build_s
+            results.append(result)
+    if not args.keep:
+        for path in folder.iterdir():
+            path.unlink()
+        if not args.folder:
+            folder.rmdir()
+    return results
+
+
+def measure(source: Path, folder: Path, args, settings: dict, authoring: str) -> dict:
     report = deform(DeformOptions(input=source, output=folder / "bench_out.usdc", device=args.device,
-                                  settings=settings, authoring=args.authoring))
+                                  settings=settings, authoring=authoring))
     s = report["summary"]
     frames = s["frames"]
     points = report["meshes"][0]["points"]
@@ -116,19 +133,13 @@ def run(args) -> dict:
         "output_mb": s["output_bytes"] / 1e6,
         # Frames the safeguard rolled back (each re-solved with plain sweeps at three times the cost).
         "frames_rolled_back": sum(1 for row in report["per_frame"] if any(m["rollbacks"] for m in row["meshes"].values())),
-        "input_build_s": build_s,
     }
-    if wp.get_device(s["device"]).is_cuda:
+    if wp.get_device(s["device"]).is_cuda and not args.no_device_timing:
         try:
-            result.update(device_timing(source, folder, args.device, settings, args.authoring,
+            result.update(device_timing(source, folder, args.device, settings, authoring,
                                         result["solve_ms_per_frame"]))
         except Exception as exc:  # noqa: BLE001 - the figures above stand without it
             result["device_timing_error"] = f"{type(exc).__name__}: {exc}"
-    if not args.keep:
-        for path in folder.iterdir():
-            path.unlink()
-        if not args.folder:
-            folder.rmdir()
     return result
 
 
@@ -155,26 +166,38 @@ def main(argv=None) -> int:
     parser.add_argument("--iterations", type=int, default=None, help="default: SolverConfig's")
     parser.add_argument("--pyramid-only", action="store_true",
                         help="pyramid and attraction terms only, absolute heights (comparable with older runs)")
-    parser.add_argument("--authoring", choices=AUTHORING_MODES, default="auto",
-                        help="where USD authoring runs (DeformOptions.authoring; auto: inline on CUDA)")
+    parser.add_argument("--authoring", type=_modes, default="auto", metavar="MODE[,MODE...]",
+                        help="where USD authoring runs (DeformOptions.authoring; auto: inline on CUDA); "
+                        "several modes are measured in turn")
+    parser.add_argument("--repeats", type=int, default=1, help="run the modes this many times, alternated")
+    parser.add_argument("--no-device-timing", action="store_true",
+                        help="CUDA: skip the second, activity-timed deform of each run")
     parser.add_argument("--folder", help="where to write the input and output (default: a temporary folder)")
     parser.add_argument("--keep", action="store_true", help="keep the files")
     args = parser.parse_args(argv)
     wp.config.log_level = wp.LOG_WARNING
-    r = run(args)
-    print(f"device {r['device']} ({r['device_name']}), {r['input']} input, {r['points']} points, "
-          f"{r['frames']} frames, {r['iterations']} iterations")
-    print(f"  {r['fps']:.1f} frames/s end to end ({r['total_s']:.2f} s, setup {r['setup_s']:.2f} s); "
-          f"frame loop {r['fps_frame_loop']:.1f} frames/s")
-    print(f"  per frame: read {r['read_ms_per_frame']:.2f} ms, solve {r['solve_ms_per_frame']:.2f} ms, "
-          f"write {r['write_ms_per_frame']:.2f} ms (USD authoring {r['authoring_ms_per_frame']:.2f} ms, "
-          f"{r['authoring']}); (read + write) / solve = {r['io_over_solve']:.2f}")
-    print(f"  output {r['output_mb']:.1f} MB; {r['frames_rolled_back']} frame(s) rolled back by the safeguard")
-    if "device_ms_per_frame" in r:
-        print(f"  device busy {r['device_ms_per_frame']:.3f} ms a frame ({r['device_activities_per_frame']:.0f} activities); "
-              f"solve host overhead beyond it {r['solve_host_overhead_ms_per_frame']:.3f} ms")
-    print(json.dumps(r))
+    results = run(args)
+    for r in results:
+        print(f"device {r['device']} ({r['device_name']}), {r['input']} input, {r['points']} points, "
+              f"{r['frames']} frames, {r['iterations']} iterations, authoring {r['authoring']}")
+        print(f"  {r['fps']:.1f} frames/s end to end ({r['total_s']:.2f} s, setup {r['setup_s']:.2f} s); "
+              f"frame loop {r['fps_frame_loop']:.1f} frames/s")
+        print(f"  per frame: read {r['read_ms_per_frame']:.2f} ms, solve {r['solve_ms_per_frame']:.2f} ms, "
+              f"write {r['write_ms_per_frame']:.2f} ms (USD authoring {r['authoring_ms_per_frame']:.2f} ms, "
+              f"{r['authoring']}); (read + write) / solve = {r['io_over_solve']:.2f}")
+        print(f"  output {r['output_mb']:.1f} MB; {r['frames_rolled_back']} frame(s) rolled back by the safeguard")
+        if "device_ms_per_frame" in r:
+            print(f"  device busy {r['device_ms_per_frame']:.3f} ms a frame ({r['device_activities_per_frame']:.0f} "
+                  f"activities); solve host overhead beyond it {r['solve_host_overhead_ms_per_frame']:.3f} ms")
+    print(json.dumps(results))
     return 0
+
+
+def _modes(text: str) -> str:
+    unknown = [mode for mode in text.split(",") if mode not in AUTHORING_MODES]
+    if unknown:
+        raise argparse.ArgumentTypeError(f"{unknown[0]!r} is not one of {', '.join(AUTHORING_MODES)}")
+    return text
 
 
 if __name__ == "__main__":
