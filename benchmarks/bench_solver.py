@@ -16,7 +16,7 @@ import time
 
 import numpy as np
 import warp as wp
-from pyramid_warp.kernels import pyramid as kernels_pyramid
+from pyramid_warp.kernels import loop_control
 from pyramid_warp.kernels import smoothing
 
 import pyramid_warp as pw
@@ -89,7 +89,7 @@ def bench_size(num_vertices: int, device, iterations: int, repeats: int) -> list
                 residuals, energies = solver._residuals, solver._energies
                 for k in range(n):
                     solver._launch_iteration(k, checks > 0 and k % checks == 0, solver.config.divergence_ratio,
-                                             kernels_pyramid.STALL_ITERATIONS, 0.0, solver._terms,
+                                             loop_control.STALL_ITERATIONS, 0.0, solver._terms,
                                              solver._inertia, residuals, energies)
 
             solver._start_iteration(solver.target, solver.start, 0.99, 1.0, 10 * iterations, True)

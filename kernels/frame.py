@@ -8,7 +8,7 @@
 * ``output_points``: the solver's result for every mesh vertex, taken to the mesh's local space by an
   affine matrix in float64 and written as the float32 ``point3f[]`` that USD stores.
 * ``extent_finish``: the extent (min and max corners) of the float32 local points from the partial
-  boxes of ``kernels.pyramid.bounds_partials``, written after them in the same buffer so that points
+  boxes of ``kernels.loop_control.bounds_partials``, written after them in the same buffer so that points
   and extent cross in one copy.
 * ``record_partials`` / ``record_finish``: the frame's figures for the report in one small record:
   the largest displacement from the input, and the edge-strain RMS of the output and of the input
@@ -90,7 +90,7 @@ def output_points(
 @wp.kernel
 def extent_finish(lower: wp.array(dtype=wp.vec3d), upper: wp.array(dtype=wp.vec3d), local: wp.array(dtype=wp.vec3f),
                   count: int):
-    """Single thread: merge the partial boxes of ``local[:count]`` (``kernels.pyramid.bounds_partials``)
+    """Single thread: merge the partial boxes of ``local[:count]`` (``kernels.loop_control.bounds_partials``)
     into ``local[count]`` (min) and ``local[count + 1]`` (max), USD's extent of the points (min and
     max of float32 values are exact through float64, so it equals ComputeExtent's)."""
     lo = lower[0]

@@ -1,4 +1,4 @@
-"""The pyramid-coordinate local/global iteration and its device-side control.
+"""The pyramid-coordinate local/global iteration: the sweep every solve iterates.
 
 One thread per vertex, gather only (no atomics): every kernel reads the current iterate and writes
 only its own vertex, so results are deterministic and identical between runs.  Kernels are generic
@@ -15,17 +15,16 @@ Iteration k (``pyramid_iteration``) fuses three steps per vertex i:
    constraints are active, one matrix-free Jacobi sweep once edge strain or bending couples vertices), damped by
    the StretchMesh stiffness;
 3. Chebyshev semi-iterative mixing with x_{k-1} (Wang 2015), omega read from a device-side schedule
-   (``chebyshev_schedule``: the closed form of the recurrence, rewritten only after a rollback).
+   (``loop_control.chebyshev_schedule``: the closed form of the recurrence, rewritten only after a
+   rollback).
 
 The sweep reads its inputs as ``wp.struct`` bundles (``BUNDLES``, one set per float type): the
 static ring data (``PyramidCoordinates``), the per-solve painted weights, pins and input
 (``VertexTerms``) and the optional coupled terms (``InertiaTerm``, ``EdgeStrainTerm``, and
 ``BendingTerm`` from ``bending.py``).
 
-Convergence checks, divergence rollback and the tolerance stop all run on the device
-(``reduce_measures`` -> ``finalize_check`` -> ``apply_checkpoint``), so the host never synchronises
-inside the loop and the whole loop can be captured in a CUDA graph.  The deterministic reductions
-(``reduce_measures``, ``merge_bounds``) are strided: a fixed summation order on every device.
+The loop state the sweep reads (``LoopControl``), the convergence checks, divergence rollback and
+the tolerance stop are ``loop_control.py``; the sweep fills the per-vertex measures they reduce.
 """
 
 from typing import Any
@@ -33,59 +32,7 @@ from typing import Any
 import warp as wp
 
 from .bending import BENDING_BUNDLES, add_bending
-
-#: Columns of the per-vertex measure array filled on measuring iterations.
-MEASURE_RESIDUAL = wp.constant(0)  # |x_hat - x|^2 of the un-accelerated update (free vertices only)
-MEASURE_ENERGY = wp.constant(1)  # the vertex's share of the projective energy sum_c w_c/2 |x - p_c|^2
-MEASURE_VOLUME = wp.constant(2)  # x_i . grad_i V, whose sum is 3 V (the enclosed volume)
-MEASURE_GRAD2 = wp.constant(3)  # |grad_i V|^2
-NUM_MEASURES = wp.constant(4)
-
-ACTION_NONE = wp.constant(0)
-ACTION_ROLLBACK = wp.constant(1)
-ACTION_SAVE = wp.constant(2)
-
-#: The least divergence ratio of unaccelerated sweeps (see ``finalize_check``).
-PLAIN_DIVERGENCE_RATIO = wp.constant(10.0)
-#: Iterations without a check improving on the checkpoint after which an accelerated solve has
-#: stalled or is diverging (``finalize_check``'s ``stall_iterations`` in a solve; the probes pass 0).
-STALL_ITERATIONS = 64
-#: After this many rollbacks in one solve the solver stops at the last good checkpoint.
-MAX_ROLLBACKS = wp.constant(10)
-
-
-@wp.struct
-class LoopControl:
-    """Device-resident iteration state (one element), written only by ``finalize_check``."""
-
-    rho: wp.float64  # current Chebyshev spectral-radius estimate (lowered after a rollback)
-    gamma: wp.float64  # current under-relaxation
-    checkpoint_residual: wp.float64  # residual of the checkpoint (the lowest seen so far)
-    checkpoint_iteration: wp.int32  # the check that saved it (or the rollback that restarted from it)
-    restart_iteration: wp.int32  # Chebyshev counts its delay from here
-    stop_iteration: wp.int32  # iterations after this index are skipped (tolerance reached)
-    rollbacks: wp.int32
-    action: wp.int32  # what apply_checkpoint does after the current check
-    diagonal: wp.float64  # bounding-box diagonal of the input (residual normalisation)
-    num_free: wp.float64  # vertices that are neither locked nor fully stiff (residual normalisation)
-    input_finite: wp.int32  # 0 when the input holds a NaN or an infinity (found by the bounds pass)
-    volume_lambda: wp.float64  # multiplier of the volume projection at the current iterate
-    rest_volume: wp.float64
-
-
-@wp.func
-def chebyshev_omega(accelerated_step: int, rho: wp.float64):
-    """omega_{m+1} = 2 T_m(1/rho) / (rho T_{m+1}(1/rho)) for m >= 1 (m = 1 gives 2/(2 - rho^2)),
-    written with decaying exponentials so it never overflows; 1 before acceleration starts."""
-    if accelerated_step < 1 or rho <= wp.float64(0.0):
-        return wp.float64(1.0)
-    inv = wp.float64(1.0) / rho
-    a = wp.log(inv + wp.sqrt(inv * inv - wp.float64(1.0)))  # acosh(1/rho)
-    m = wp.float64(accelerated_step)
-    ratio = wp.exp(-a) * (wp.float64(1.0) + wp.exp(wp.float64(-2.0) * m * a)) / (
-        wp.float64(1.0) + wp.exp(wp.float64(-2.0) * (m + wp.float64(1.0)) * a)
-    )
-    return wp.float64(2.0) * ratio / rho
+from .loop_control import MEASURE_ENERGY, MEASURE_GRAD2, MEASURE_RESIDUAL, MEASURE_VOLUME, LoopControl
 
 
 def _bundle_types(scalar, vec):
@@ -329,160 +276,6 @@ def pyramid_iteration(
 
 
 @wp.kernel
-def chebyshev_schedule(
-    control: wp.array(dtype=LoopControl),
-    chebyshev: int,
-    delay: int,
-    force: int,
-    omega_schedule: wp.array(dtype=wp.float64),
-):
-    """omega for every iteration index from the current restart point and rho, so the sweep reads
-    one value instead of evaluating the recurrence.  Rewritten only at the start (``force``) and
-    after a rollback changed rho and the restart point."""
-    j = wp.tid()
-    ctl = control[0]
-    if force == 0 and ctl.action != ACTION_ROLLBACK:
-        return
-    omega = wp.float64(1.0)
-    if chebyshev != 0 and j >= ctl.restart_iteration:
-        omega = chebyshev_omega(j - ctl.restart_iteration - delay + 1, ctl.rho)
-    omega_schedule[j] = omega
-
-
-@wp.kernel
-def reduce_measures(
-    measures: wp.array2d(dtype=wp.float64),
-    first_column: int,
-    num_columns: int,
-    partials: wp.array2d(dtype=wp.float64),
-):
-    """Strided partial sums of columns [first_column, first_column + num_columns): thread p adds
-    rows p, p + P, p + 2P, ...  (P = len(partials)); the fixed order keeps the sums deterministic."""
-    p = wp.tid()
-    num_partials = partials.shape[0]
-    n = measures.shape[0]
-    for c in range(first_column, first_column + num_columns):
-        acc = wp.float64(0.0)
-        row = p
-        while row < n:
-            acc += measures[row, c]
-            row += num_partials
-        partials[p, c] = acc
-
-
-@wp.func
-def column_sum(partials: wp.array2d(dtype=wp.float64), column: int):
-    """Sum of one column of the last reduction level, in a fixed order (one thread)."""
-    total = wp.float64(0.0)
-    for p in range(partials.shape[0]):
-        total += partials[p, column]
-    return total
-
-
-@wp.kernel
-def start_loop_control(
-    control: wp.array(dtype=LoopControl),
-    rho: wp.float64,
-    gamma: wp.float64,
-    stop_iteration: int,
-    num_free: wp.float64,
-    rest_volume: wp.float64,
-):
-    """Single thread: the control block at the start of a solve (a kernel rather than a copy from
-    the host, so that a solve captured in a CUDA graph replays it)."""
-    ctl = LoopControl()
-    ctl.rho = rho
-    ctl.gamma = gamma
-    ctl.checkpoint_residual = wp.float64(-1.0)
-    ctl.checkpoint_iteration = 0
-    ctl.restart_iteration = 0
-    ctl.stop_iteration = stop_iteration
-    ctl.rollbacks = 0
-    ctl.action = ACTION_NONE
-    ctl.diagonal = wp.float64(1.0)
-    ctl.num_free = num_free
-    ctl.input_finite = 1
-    ctl.volume_lambda = wp.float64(0.0)
-    ctl.rest_volume = rest_volume
-    control[0] = ctl
-
-
-@wp.kernel
-def finalize_check(
-    iteration: int,
-    partials: wp.array2d(dtype=wp.float64),
-    tolerance: float,
-    divergence_ratio: float,
-    stall_iterations: int,
-    residual_floor: float,
-    control: wp.array(dtype=LoopControl),
-    residual_history: wp.array(dtype=wp.float64),
-    energy_history: wp.array(dtype=wp.float64),
-):
-    """Single thread: turn the partial sums of iteration ``iteration`` into its residual and energy
-    and decide rollback / checkpoint / stop (``stall_iterations`` 0: no stall test)."""
-    ctl = control[0]
-    if iteration > ctl.stop_iteration:
-        return
-    residual2 = column_sum(partials, MEASURE_RESIDUAL)
-    energy = column_sum(partials, MEASURE_ENERGY)
-    ctl.action = ACTION_NONE
-    residual = wp.sqrt(residual2 / wp.max(ctl.num_free, wp.float64(1.0))) / ctl.diagonal
-    residual_history[iteration] = residual
-    energy_history[iteration] = energy
-    finite = wp.isfinite(residual) and wp.isfinite(energy)
-    # The merit is the residual (the update of the un-accelerated sweep, i.e. the projective
-    # energy's preconditioned gradient), not the energy itself: the pyramid projection depends on
-    # the neighbours, so the iteration is not a descent on the energy and the energy may rise on
-    # the way to the fixed point, while the residual of a convergent sweep shrinks.  The
-    # checkpoint is the lowest-residual iterate seen, so slow growth cannot ratchet it upward, and
-    # a late rollback loses nothing.
-    # A single check cannot tell divergence from a transient: with edge strain, constraints
-    # switching on as edges leave their band lift the residual several fold for a few iterations
-    # (up to 7.4x the checkpoint's on a 100k-point elbow), and it then decays.  So a check rolls
-    # back at once only on a rise no such transient reaches (``divergence_ratio``, 10 by default).
-    # Short of that, an accelerated solve is read on the envelope of its residual: diverging
-    # (swinging or not), stalled or ringing without converging when no check has improved on the
-    # checkpoint for ``stall_iterations`` (STALL_ITERATIONS; the 100k elbow's transient is back
-    # below it within 33).  Plain sweeps of a bound mesh are stable (the bind's stability probe
-    # froze the vertices whose sweep grows) and may take a hundred iterations to come back below
-    # the checkpoint after such a rise: they are read on the rise alone, at least tenfold.
-    # Fluctuations below the round-off floor of the precision are not divergence.
-    ratio = wp.float64(divergence_ratio)
-    accelerated = ctl.rho > wp.float64(0.0)
-    if not accelerated:
-        ratio = wp.max(ratio, wp.float64(PLAIN_DIVERGENCE_RATIO))
-    above_floor = residual > wp.float64(residual_floor)
-    jumped = residual > ratio * ctl.checkpoint_residual
-    stalled = (accelerated and stall_iterations > 0 and residual > ctl.checkpoint_residual
-               and iteration - ctl.checkpoint_iteration >= stall_iterations)
-    if not finite or (ctl.checkpoint_residual >= wp.float64(0.0) and above_floor and (jumped or stalled)):
-        # Diverging: go back to the checkpoint and restart Chebyshev more cautiously: a ten times
-        # wider gap 1 - rho (erring low is safe), or, once unaccelerated, a shorter step.  The
-        # restarted solve has ``stall_iterations`` from here to improve on the checkpoint.
-        ctl.action = ACTION_ROLLBACK
-        ctl.rollbacks = ctl.rollbacks + 1
-        ctl.restart_iteration = iteration + 1
-        ctl.checkpoint_iteration = iteration
-        if accelerated:
-            ctl.rho = wp.float64(1.0) - wp.float64(10.0) * (wp.float64(1.0) - ctl.rho)
-            if ctl.rho < wp.float64(0.5):
-                ctl.rho = wp.float64(0.0)
-        else:
-            ctl.gamma = ctl.gamma * wp.float64(0.7)
-        if ctl.rollbacks >= MAX_ROLLBACKS:
-            ctl.stop_iteration = iteration
-    else:
-        if ctl.checkpoint_residual < wp.float64(0.0) or residual <= ctl.checkpoint_residual:
-            ctl.action = ACTION_SAVE
-            ctl.checkpoint_residual = residual
-            ctl.checkpoint_iteration = iteration
-        if residual <= wp.float64(tolerance):
-            ctl.stop_iteration = iteration
-    control[0] = ctl
-
-
-@wp.kernel
 def volume_measures(
     fan_offsets: wp.array(dtype=wp.int32),
     fan_corners: wp.array(dtype=wp.int32),
@@ -500,119 +293,6 @@ def volume_measures(
     grad = volume_gradient(fan_offsets, fan_corners, x_curr, i, x)
     measures[i, MEASURE_VOLUME] = wp.float64(wp.dot(x, grad))
     measures[i, MEASURE_GRAD2] = wp.float64(wp.length_sq(grad))
-
-
-@wp.kernel
-def finalize_volume(iteration: int, partials: wp.array2d(dtype=wp.float64), control: wp.array(dtype=LoopControl)):
-    """Single thread: the multiplier of the linearised volume projection, x_i -> x_i + lambda g_i
-    with lambda = (V_rest - V) / sum |g|^2, for this iteration's sweep."""
-    ctl = control[0]
-    if iteration > ctl.stop_iteration:
-        return
-    volume3 = column_sum(partials, MEASURE_VOLUME)
-    grad2 = column_sum(partials, MEASURE_GRAD2)
-    ctl.volume_lambda = wp.float64(0.0)
-    if grad2 > wp.float64(0.0):
-        ctl.volume_lambda = (ctl.rest_volume - volume3 / wp.float64(3.0)) / grad2
-    control[0] = ctl
-
-
-@wp.kernel
-def apply_checkpoint(
-    control: wp.array(dtype=LoopControl),
-    x_curr: wp.array(dtype=Any),
-    x_next: wp.array(dtype=Any),
-    checkpoint: wp.array(dtype=Any),
-):
-    """After a check: save x_k as the checkpoint, or roll x_k and x_{k+1} back to it."""
-    i = wp.tid()
-    action = control[0].action
-    if action == ACTION_SAVE:
-        checkpoint[i] = x_curr[i]
-    elif action == ACTION_ROLLBACK:
-        x_curr[i] = checkpoint[i]
-        x_next[i] = checkpoint[i]
-
-
-@wp.kernel
-def bounds_partials(points: wp.array(dtype=Any), lower: wp.array(dtype=wp.vec3d), upper: wp.array(dtype=wp.vec3d)):
-    """Strided per-thread bounding boxes of ``points`` (merged by ``merge_bounds``)."""
-    p = wp.tid()
-    num_partials = lower.shape[0]
-    big = wp.float64(1.0e300)
-    lo = wp.vec3d(big, big, big)
-    hi = wp.vec3d(-big, -big, -big)
-    row = p
-    while row < points.shape[0]:
-        q = points[row]
-        for c in range(3):
-            v = wp.float64(q[c])
-            lo[c] = wp.min(lo[c], v)
-            hi[c] = wp.max(hi[c], v)
-            if not wp.isfinite(v):  # min/max drop a NaN: make the box infinite so the input is flagged
-                hi[c] = big * big
-        row += num_partials
-    lower[p] = lo
-    upper[p] = hi
-
-
-@wp.kernel
-def merge_bounds(lower: wp.array(dtype=wp.vec3d), upper: wp.array(dtype=wp.vec3d),
-                 merged_lower: wp.array(dtype=wp.vec3d), merged_upper: wp.array(dtype=wp.vec3d)):
-    """Second level of the bounding box: strided merge of the partial boxes."""
-    p = wp.tid()
-    num_partials = merged_lower.shape[0]
-    lo = lower[p]
-    hi = upper[p]
-    row = p + num_partials
-    while row < lower.shape[0]:
-        lo = wp.min(lo, lower[row])
-        hi = wp.max(hi, upper[row])
-        row += num_partials
-    merged_lower[p] = lo
-    merged_upper[p] = hi
-
-
-@wp.kernel
-def finalize_bounds(lower: wp.array(dtype=wp.vec3d), upper: wp.array(dtype=wp.vec3d), control: wp.array(dtype=LoopControl)):
-    """Single thread: store the input's bounding-box diagonal (at least a tiny positive value)."""
-    big = wp.float64(1.0e300)
-    lo = wp.vec3d(big, big, big)
-    hi = wp.vec3d(-big, -big, -big)
-    for p in range(lower.shape[0]):
-        for c in range(3):
-            lo[c] = wp.min(lo[c], lower[p][c])
-            hi[c] = wp.max(hi[c], upper[p][c])
-    ctl = control[0]
-    diagonal = wp.length(hi - lo)
-    ctl.input_finite = 1
-    if not wp.isfinite(diagonal):
-        ctl.input_finite = 0
-    if not wp.isfinite(diagonal) or diagonal <= wp.float64(1.0e-300):
-        diagonal = wp.float64(1.0)
-    ctl.diagonal = diagonal
-    control[0] = ctl
-
-
-@wp.kernel
-def select_result(
-    control: wp.array(dtype=LoopControl),
-    iterations: int,
-    x0: wp.array(dtype=Any),
-    x1: wp.array(dtype=Any),
-    x2: wp.array(dtype=Any),
-    result: wp.array(dtype=Any),
-):
-    """result = the iterate the loop ended on, x_run with run = min(stop_iteration + 1, iterations),
-    chosen on the device so the host never reads the control block to find it."""
-    i = wp.tid()
-    k = wp.min(control[0].stop_iteration + 1, iterations) % 3
-    if k == 0:
-        result[i] = x0[i]
-    elif k == 1:
-        result[i] = x1[i]
-    else:
-        result[i] = x2[i]
 
 
 @wp.kernel
@@ -643,10 +323,6 @@ def _instantiate() -> None:
                                         "x_prev": wp.array(dtype=vec), "x_curr": wp.array(dtype=vec),
                                         "x_next": wp.array(dtype=vec)})
         wp.overload(volume_measures, {"x_curr": wp.array(dtype=vec)})
-        wp.overload(apply_checkpoint, {"x_curr": wp.array(dtype=vec), "x_next": wp.array(dtype=vec), "checkpoint": wp.array(dtype=vec)})
-        wp.overload(bounds_partials, {"points": wp.array(dtype=vec)})
-        wp.overload(select_result, {"x0": wp.array(dtype=vec), "x1": wp.array(dtype=vec), "x2": wp.array(dtype=vec),
-                                    "result": wp.array(dtype=vec)})
         wp.overload(
             initial_iterate,
             {"target": wp.array(dtype=vec), "start": wp.array(dtype=vec), "x_prev": wp.array(dtype=vec),

@@ -1,4 +1,4 @@
-"""The safeguard's divergence test (``kernels.pyramid.finalize_check``), read on residual sequences
+"""The safeguard's divergence test (``kernels.loop_control.finalize_check``), read on residual sequences
 fed to the kernel itself, and on meshes: a transient rise is not divergence, a divergence is caught
 however its residual oscillates."""
 
@@ -8,7 +8,7 @@ import meshes
 import numpy as np
 import pytest
 import warp as wp
-from pyramid_warp.kernels import pyramid as K
+from pyramid_warp.kernels import loop_control as K
 
 import pyramid_warp as pw
 from pyramid_warp import scenes

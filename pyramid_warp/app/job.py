@@ -13,7 +13,7 @@ from pxr import Usd
 
 from ..errors import InputError
 from ..kernels import frame as KF
-from ..kernels import pyramid as KP
+from ..kernels import loop_control as KL
 from ..launch import launch
 from ..quality import bind_quality, frame_quality, summarize_frames
 from ..settings import SOLVE_WEIGHTS, UP_VECTORS, SolverConfig
@@ -242,7 +242,7 @@ class SkinJob:
         launch(KF.output_points, dim=n, device=device,
                inputs=[result, deformer.representative_device, wp.mat44d(to_local.T), self._local_points])
         lower, upper = self._extent_partials
-        launch(KP.bounds_partials, dim=lower.shape[0], device=device, inputs=[self._local_points_only, lower, upper])
+        launch(KL.bounds_partials, dim=lower.shape[0], device=device, inputs=[self._local_points_only, lower, upper])
         launch(KF.extent_finish, dim=1, device=device, inputs=[lower, upper, self._local_points, n])
         wp.copy(host_points.packed, self._local_points)
         owner, neighbor, rest = self._strain_sample
@@ -327,7 +327,7 @@ class SkinJob:
         if self._safe_deformer is None:
             import pyramid_warp as pw
 
-            # Plain sweeps read only a tenfold rise as divergence (kernels.pyramid.finalize_check).
+            # Plain sweeps read only a tenfold rise as divergence (kernels.loop_control.finalize_check).
             config = dataclasses.replace(self.config, solver="jacobi",
                                          iterations=max(1, self.config.iterations) * FALLBACK_ITERATION_FACTOR)
             self._safe_deformer = pw.Deformer(self._rest, self.skin.face_vertex_counts, self.skin.face_vertex_indices,

@@ -18,6 +18,7 @@ from ..core.hinges import build_hinges
 from ..core.model import Model
 from ..core.validation import report_non_finite
 from ..kernels import bending as KB
+from ..kernels import loop_control as KL
 from ..kernels import pyramid as K
 from ..launch import launch, launch_vertices
 from ..settings import SolverConfig
@@ -207,15 +208,15 @@ class PyramidSolver:
             self._scale_safe = wp.zeros(n, dtype=wp.uint8)
             self._inertia_w = wp.zeros(n, dtype=scalar)
             self._edge_w = wp.zeros(max(len(model.topology.ring_neighbors), 1), dtype=scalar)
-            self._measures = wp.zeros((n, K.NUM_MEASURES), dtype=wp.float64)
+            self._measures = wp.zeros((n, KL.NUM_MEASURES), dtype=wp.float64)
             first = min(REDUCTION_THREADS[0], max(n, 1))
-            self._partial_levels = [wp.zeros((first, K.NUM_MEASURES), dtype=wp.float64),
-                                    wp.zeros((min(REDUCTION_THREADS[1], first), K.NUM_MEASURES), dtype=wp.float64)]
+            self._partial_levels = [wp.zeros((first, KL.NUM_MEASURES), dtype=wp.float64),
+                                    wp.zeros((min(REDUCTION_THREADS[1], first), KL.NUM_MEASURES), dtype=wp.float64)]
             self._partials = self._partial_levels[-1]
             second = self._partial_levels[1].shape[0]
             self._bounds = [(wp.zeros(first, dtype=wp.vec3d), wp.zeros(first, dtype=wp.vec3d)),
                             (wp.zeros(second, dtype=wp.vec3d), wp.zeros(second, dtype=wp.vec3d))]
-            self._control = wp.zeros(1, dtype=K.LoopControl)
+            self._control = wp.zeros(1, dtype=KL.LoopControl)
             self._residuals = wp.zeros(max(config.iterations, 1), dtype=wp.float64)
             self._energies = wp.zeros(max(config.iterations, 1), dtype=wp.float64)
             self._residuals_probe = wp.zeros(RHO_PROBE_ITERATIONS, dtype=wp.float64)
@@ -542,18 +543,18 @@ class PyramidSolver:
                inputs=[self._locked, target, start, self._x[2], self._x[0], self._checkpoint])
         if self.uses_bending:
             launch(KB.bending_band, dim=self.hinges.count, device=self.device, inputs=[self._bending, target])
-        launch(K.start_loop_control, dim=1, device=self.device,
+        launch(KL.start_loop_control, dim=1, device=self.device,
                inputs=[self._control, float(rho), float(gamma), int(iterations), float(self._num_free),
                        float(model.rest_volume)])
         (lo1, hi1), (lo2, hi2) = self._bounds
-        launch(K.bounds_partials, dim=lo1.shape[0], device=self.device, inputs=[target, lo1, hi1])
-        launch(K.merge_bounds, dim=lo2.shape[0], device=self.device, inputs=[lo1, hi1, lo2, hi2])
-        launch(K.finalize_bounds, dim=1, device=self.device, inputs=[lo2, hi2, self._control])
+        launch(KL.bounds_partials, dim=lo1.shape[0], device=self.device, inputs=[target, lo1, hi1])
+        launch(KL.merge_bounds, dim=lo2.shape[0], device=self.device, inputs=[lo1, hi1, lo2, hi2])
+        launch(KL.finalize_bounds, dim=1, device=self.device, inputs=[lo2, hi2, self._control])
         self._chebyshev = chebyshev
         self._launch_schedule(force=True)
 
     def _launch_schedule(self, force: bool) -> None:
-        launch(K.chebyshev_schedule, dim=self._omega.shape[0], device=self.device,
+        launch(KL.chebyshev_schedule, dim=self._omega.shape[0], device=self.device,
                inputs=[self._control, int(self._chebyshev), int(self.config.chebyshev_delay), int(force), self._omega])
 
     def _launch_solve(self, target: wp.array, start: wp.array, out: wp.array, contacts) -> None:
@@ -579,16 +580,16 @@ class PyramidSolver:
         self._start_iteration(target, start, self._rho, cfg.gamma, cfg.iterations, cfg.solver == "chebyshev")
         checks = set(self._check_iterations(cfg.iterations).tolist())
         for k in range(cfg.iterations):
-            self._launch_iteration(k, k in checks, cfg.divergence_ratio, K.STALL_ITERATIONS, cfg.tolerance,
+            self._launch_iteration(k, k in checks, cfg.divergence_ratio, KL.STALL_ITERATIONS, cfg.tolerance,
                                    self._terms, self._inertia, self._residuals, self._energies, contacts)
-        launch(K.select_result, dim=self.model.num_points, device=self.device,
+        launch(KL.select_result, dim=self.model.num_points, device=self.device,
                inputs=[self._control, cfg.iterations, *self._x, out])
 
     def _launch_reduction(self, first_column: int, num_columns: int) -> None:
         """Sum columns of the per-vertex measures down to ``self._partials`` (deterministic, two levels)."""
         source = self._measures
         for level in self._partial_levels:
-            launch(K.reduce_measures, dim=level.shape[0], device=self.device,
+            launch(KL.reduce_measures, dim=level.shape[0], device=self.device,
                    inputs=[source, first_column, num_columns, level])
             source = level
 
@@ -596,7 +597,7 @@ class PyramidSolver:
                           terms, inertia, residuals: wp.array, energies: wp.array, contacts=None) -> None:
         """Launch iteration k: the fused sweep (over ``terms`` and ``inertia``, the bundles of the
         solve or of a probe), collision pass 2, and on measuring iterations the device-side
-        reduction, check and checkpoint (the safeguard's tests: ``kernels.pyramid.finalize_check``;
+        reduction, check and checkpoint (the safeguard's tests: ``kernels.loop_control.finalize_check``;
         a probe passes a ratio of 1e30 and no stall test)."""
         model = self.model
         n = model.num_points
@@ -604,8 +605,8 @@ class PyramidSolver:
         if self.volume_weight > 0.0:
             launch(K.volume_measures, dim=n, device=self.device,
                    inputs=[model.fan_offsets, model.fan_corners, x_curr, self._control, k, self._measures])
-            self._launch_reduction(K.MEASURE_VOLUME, 2)
-            launch(K.finalize_volume, dim=1, device=self.device, inputs=[k, self._partials, self._control])
+            self._launch_reduction(KL.MEASURE_VOLUME, 2)
+            launch(KL.finalize_volume, dim=1, device=self.device, inputs=[k, self._partials, self._control])
         if self.uses_bending:
             launch_vertices(KB.hinge_projections, self.hinges.count, [], [self._bending, x_curr], self.device)
         launch_vertices(K.pyramid_iteration, n, [k],
@@ -615,11 +616,11 @@ class PyramidSolver:
             contacts.resolve_iterate(x_curr, x_next)
         if not check:
             return
-        self._launch_reduction(K.MEASURE_RESIDUAL, 2)
+        self._launch_reduction(KL.MEASURE_RESIDUAL, 2)
         launch(
-            K.finalize_check, dim=1, device=self.device,
+            KL.finalize_check, dim=1, device=self.device,
             inputs=[k, self._partials, float(tolerance), float(divergence_ratio), int(stall_iterations),
                     RESIDUAL_FLOOR[model.precision], self._control, residuals, energies],
         )
-        launch(K.apply_checkpoint, dim=n, device=self.device, inputs=[self._control, x_curr, x_next, self._checkpoint])
+        launch(KL.apply_checkpoint, dim=n, device=self.device, inputs=[self._control, x_curr, x_next, self._checkpoint])
         self._launch_schedule(force=False)
