@@ -199,18 +199,23 @@ def untimed(value):
     return value
 
 
-def test_inline_authoring_runs_while_the_device_solves_the_next_frame(scene_dir, tmp_path, monkeypatch):
+@pytest.mark.parametrize("mode", ["inline", "process"])
+def test_inline_authoring_runs_while_the_device_solves_the_next_frame(scene_dir, tmp_path, monkeypatch, mode):
+    """Inline, the frame is authored there; handed to a writer process, its copy into the shared
+    memory is made there."""
     events = []
     launch, finish = job_module.SkinJob.launch, job_module.SkinJob.finish
     monkeypatch.setattr(job_module.SkinJob, "launch",
                         lambda self, t, *a: (events.append(("launch", t)), launch(self, t, *a))[1])
     monkeypatch.setattr(job_module.SkinJob, "finish", lambda self: (events.append(("finish", self._frame[0])), finish(self))[1])
-    from pyramid_warp.usd import writer as writer_module
-    write = writer_module.DeltaLayerWriter.write
-    monkeypatch.setattr(writer_module.DeltaLayerWriter, "write",
+    from pyramid_warp.app.writer_process import WriterProcess
+    from pyramid_warp.usd.writer import DeltaLayerWriter
+    writer_class = DeltaLayerWriter if mode == "inline" else WriterProcess
+    write = writer_class.write
+    monkeypatch.setattr(writer_class, "write",
                         lambda self, path, t, *a, **k: (events.append(("author", t)), write(self, path, t, *a, **k))[1])
     deform(DeformOptions(input=scene_dir / "arm.usda", output=tmp_path / "out.usdc", device="cpu", frames="1:6",
-                         authoring="inline"))
+                         authoring=mode))
     for t in range(2, 7):  # frame t - 1 is authored after frame t is enqueued and before waiting for it
         order = [events.index(e) for e in (("launch", t), ("author", t - 1), ("finish", t))]
         assert order == sorted(order), (t, events)

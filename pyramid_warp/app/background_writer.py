@@ -19,8 +19,8 @@ depends on where the device work runs:
 
 * In a process of its own (:class:`ProcessHandoff` with a
   :class:`~pyramid_warp.app.writer_process.WriterProcess`), on request: then the frame loop's thread
-  only copies each frame into memory it shares with that process, and the authoring shares neither
-  its thread nor its GIL.
+  only copies each frame into memory it shares with that process, where the inline writer would
+  author it, and the authoring shares neither its thread nor its GIL.
 
 An error while authoring never passes silently: the thread's surfaces at the frame loop's next call
 (or at ``close``), raised from there with the worker's traceback chained; the inline writer's is
@@ -236,15 +236,13 @@ class BackgroundWriter(_FrameHandoff):
                 return
 
 
-class ProcessHandoff(_FrameHandoff):
-    """Hands each item to a :class:`~pyramid_warp.app.writer_process.WriterProcess` as it comes (a
-    copy into memory shared with the process, and a few bytes); the authoring runs there, and
-    :attr:`busy_s` is that process's time in it."""
+class ProcessHandoff(InlineWriter):
+    """Hands each frame to a :class:`~pyramid_warp.app.writer_process.WriterProcess` when the
+    inline writer would author it (once the next frame's device work is enqueued, so the copy into
+    the memory shared with that process overlaps the device); the authoring runs in that process,
+    and :attr:`busy_s` is that process's time in it."""
 
     mode = "process"
-
-    def _put(self, item) -> None:
-        self._author(item)
 
     @property
     def busy_s(self) -> float:
@@ -252,13 +250,12 @@ class ProcessHandoff(_FrameHandoff):
 
     def flush(self) -> None:
         """Wait until everything handed over is authored (re-raises the process's error)."""
+        super().flush()
         self.writer.flush()
 
     def close(self) -> None:
+        super().close()
         self.writer.flush()
-
-    def abort(self) -> None:
-        """Nothing waits here; the process itself is stopped by its own ``abort``."""
 
 
 def authoring_mode(authoring: str, device: str) -> str:
