@@ -277,6 +277,7 @@ def pyramid_iteration(
 
 @wp.kernel
 def volume_measures(
+    first: int,
     fan_offsets: wp.array(dtype=wp.int32),
     fan_corners: wp.array(dtype=wp.int32),
     x_curr: wp.array(dtype=Any),
@@ -285,8 +286,8 @@ def volume_measures(
     measures: wp.array2d(dtype=wp.float64),
 ):
     """Per-vertex terms of the enclosed volume V = sum_i x_i . g_i / 3 and of sum_i |g_i|^2, with
-    g_i its gradient (``volume_gradient``), at the current iterate."""
-    i = wp.tid()
+    g_i its gradient (``volume_gradient``), at the current iterate, for vertex ``first + tid``."""
+    i = wp.tid() + first
     if iteration > control[0].stop_iteration:
         return
     x = x_curr[i]

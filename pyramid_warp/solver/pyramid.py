@@ -603,8 +603,8 @@ class PyramidSolver:
         n = model.num_points
         x_prev, x_curr, x_next = self._x[(k - 1) % 3], self._x[k % 3], self._x[(k + 1) % 3]
         if self.volume_weight > 0.0:
-            launch(K.volume_measures, dim=n, device=self.device,
-                   inputs=[model.fan_offsets, model.fan_corners, x_curr, self._control, k, self._measures])
+            launch_vertices(K.volume_measures, n, [],
+                            [model.fan_offsets, model.fan_corners, x_curr, self._control, k, self._measures], self.device)
             self._launch_reduction(KL.MEASURE_VOLUME, 2)
             launch(KL.finalize_volume, dim=1, device=self.device, inputs=[k, self._partials, self._control])
         if self.uses_bending:
