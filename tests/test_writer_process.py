@@ -180,3 +180,17 @@ def test_a_signal_mid_shot_stops_the_writer_process_and_leaves_nothing(tmp_path)
     assert err.rstrip("\n").splitlines()[-1] == "pyramid-warp: error: stopped by SIGTERM (nothing was written)"
     assert list(out.iterdir()) == []
     assert state_of(children[0]) is None  # the run waited for it
+
+
+def test_a_writer_process_that_cannot_start_fails_the_run_saying_what_it_ran(arm, tmp_path, capsys, monkeypatch):
+    """Where Python is embedded in another program, sys.executable is that program: the run must
+    say what it started, and how to choose the interpreter."""
+    monkeypatch.setenv(writer_process.PYTHON_ENV, "/bin/false")
+    out = tmp_path / "out"
+    out.mkdir()
+    code = main(["deform", str(arm), "-o", str(out / "arm.usdc"), "--device", "cpu", "--authoring", "process"])
+    err = capsys.readouterr().err
+    assert code == 1, err
+    assert "the USD writer process exited (code 1) before the run ended" in err
+    assert "/bin/false -m pyramid_warp.app.writer_process" in err and "PYRAMID_WARP_PYTHON" in err
+    assert list(out.iterdir()) == []

@@ -95,7 +95,7 @@ class WriterProcess:
         ours, theirs = socket.socketpair()
         try:
             self._process = subprocess.Popen(
-                [sys.executable, "-m", "pyramid_warp.app.writer_process", str(theirs.fileno()),
+                [python_executable(), "-m", "pyramid_warp.app.writer_process", str(theirs.fileno()),
                  str(self._memory_file.fileno())],
                 pass_fds=(theirs.fileno(), self._memory_file.fileno()), start_new_session=True,
                 stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, env=_child_environment())
@@ -213,8 +213,10 @@ class WriterProcess:
                 message = self._connection.recv()
             except (EOFError, OSError):
                 code = self._process.wait()
-                raise WriterProcessError(f"the USD writer process exited (code {code}) before the run ended; "
-                                         "its output above says why") from None
+                raise WriterProcessError(
+                    f"the USD writer process exited (code {code}) before the run ended; its output above says why "
+                    f"(it runs {python_executable()} -m pyramid_warp.app.writer_process; where this Python is "
+                    f"embedded in another program, set {PYTHON_ENV} to a Python interpreter)") from None
             kind = message[0]
             if kind == "authored":
                 self._frames_authored, self.busy_s = message[1], message[2]
@@ -231,6 +233,16 @@ class WriterProcess:
     def __exit__(self, exc_type, exc, tb) -> None:
         if not self._finished:
             self.abort()
+
+
+#: The Python interpreter that runs the writer process, when it is not this one's ``sys.executable``
+#: (which, where Python is embedded in another program, is that program).
+PYTHON_ENV = "PYRAMID_WARP_PYTHON"
+
+
+def python_executable() -> str:
+    """The interpreter the writer process runs on: ``$PYRAMID_WARP_PYTHON``, else this one's."""
+    return os.environ.get(PYTHON_ENV) or sys.executable
 
 
 def _anonymous_file():
