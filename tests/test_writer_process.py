@@ -192,5 +192,5 @@ def test_a_writer_process_that_cannot_start_fails_the_run_saying_what_it_ran(arm
     err = capsys.readouterr().err
     assert code == 1, err
     assert "the USD writer process exited (code 1) before the run ended" in err
-    assert "/bin/false -m pyramid_warp.app.writer_process" in err and "PYRAMID_WARP_PYTHON" in err
+    assert "it ran /bin/false -m pyramid_warp.app.writer_process" in err and "PYRAMID_WARP_PYTHON" in err
     assert list(out.iterdir()) == []

@@ -94,8 +94,9 @@ class WriterProcess:
         self._memory_file = _anonymous_file()
         ours, theirs = socket.socketpair()
         try:
+            self._executable = python_executable()
             self._process = subprocess.Popen(
-                [python_executable(), "-m", "pyramid_warp.app.writer_process", str(theirs.fileno()),
+                [self._executable, "-m", "pyramid_warp.app.writer_process", str(theirs.fileno()),
                  str(self._memory_file.fileno())],
                 pass_fds=(theirs.fileno(), self._memory_file.fileno()), start_new_session=True,
                 stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, env=_child_environment())
@@ -214,8 +215,8 @@ class WriterProcess:
             except (EOFError, OSError):
                 code = self._process.wait()
                 raise WriterProcessError(
-                    f"the USD writer process exited (code {code}) before the run ended; its output above says why "
-                    f"(it runs {python_executable()} -m pyramid_warp.app.writer_process; where this Python is "
+                    f"the USD writer process exited (code {code}) before the run ended; its output above, if any, "
+                    f"says why (it ran {self._executable} -m pyramid_warp.app.writer_process; where this Python is "
                     f"embedded in another program, set {PYTHON_ENV} to a Python interpreter)") from None
             kind = message[0]
             if kind == "authored":
