@@ -19,17 +19,31 @@ def _storage_is_shared_with_numpy() -> bool:
 _VT_VIEW_IS_STORAGE = _storage_is_shared_with_numpy()
 
 
+def new_vec3f_array(count: int) -> tuple[Vt.Vec3fArray, np.ndarray | None]:
+    """A new ``Vt.Vec3fArray`` of ``count`` points and a writable (count, 3) float32 view of its
+    storage to fill before handing the array out (None where numpy's view is not the storage).
+
+    A VtArray exports its storage read-only because copies of it share that storage until
+    written; a new one shares it with nothing yet, so writing it in place is safe."""
+    array = Vt.Vec3fArray(count)
+    if not _VT_VIEW_IS_STORAGE:
+        return array, None
+    if count == 0:
+        return array, np.zeros((0, 3), dtype=np.float32)
+    storage = ctypes.cast(np.asarray(array).ctypes.data, ctypes.POINTER(ctypes.c_float))
+    return array, np.ctypeslib.as_array(storage, shape=(count, 3))
+
+
 def vec3f_array(values: np.ndarray) -> Vt.Vec3fArray:
-    """A new ``Vt.Vec3fArray`` holding ``values`` ((N, 3) float32).
+    """A new ``Vt.Vec3fArray`` holding ``values`` ((N, 3) float32), in one copy.
 
     ``FromNumpy`` converts element by element: 1 ms per 100k points, 10x a copy, holding the GIL (the
-    frame loop's, while the writer thread authors a frame).  A VtArray exports its storage read-only
-    because copies of it share that storage until written; a new one shares it with nothing yet, so
-    filling it with one memcpy before handing it out is safe."""
+    frame loop's, while the writer thread authors a frame)."""
     values = np.ascontiguousarray(values, dtype=np.float32)
-    if not _VT_VIEW_IS_STORAGE or values.ndim != 2 or values.shape[1] != 3:
+    if values.ndim != 2 or values.shape[1] != 3:
         return Vt.Vec3fArray.FromNumpy(values)
-    array = Vt.Vec3fArray(len(values))
-    if len(values):
-        ctypes.memmove(np.asarray(array).ctypes.data, values.ctypes.data, values.nbytes)
+    array, storage = new_vec3f_array(len(values))
+    if storage is None:
+        return Vt.Vec3fArray.FromNumpy(values)
+    storage[:] = values
     return array

@@ -17,7 +17,7 @@ from pxr import Sdf, Usd, UsdGeom, UsdSkel, UsdUtils, Vt
 from ..errors import InputError
 from .composition import delta_spec_path, spec_path_of_ancestor
 from .stage import StageMetrics
-from .vt import vec3f_array
+from .vt import new_vec3f_array, vec3f_array
 
 if TYPE_CHECKING:  # the writer process imports this module without Warp
     from .reader import SkinSource
@@ -207,10 +207,13 @@ class DeltaLayerWriter:
     def _write_velocity(self, path, current, before, after) -> None:
         dt = after[0] - before[0]
         # float32 throughout (what is authored): the difference of two nearby float32 points is
-        # exact, and this runs on the writer thread for every frame of the shot.
-        velocity = np.subtract(after[1], before[1])
+        # exact.  Computed straight into the new array's storage: this runs for every frame.
+        array, storage = new_vec3f_array(len(after[1]))
+        velocity = np.subtract(after[1], before[1], out=storage)
         velocity *= np.float32(self._metrics.time_codes_per_second / dt)
-        self._layer.SetTimeSample(self._attrs[path]["velocities"].path, current[0], vec3f_array(velocity))
+        if storage is None:
+            array = vec3f_array(velocity)
+        self._layer.SetTimeSample(self._attrs[path]["velocities"].path, current[0], array)
 
     def finish(self) -> None:
         """Finish velocities and metadata and save the layer, and the preview stage when one is
