@@ -61,6 +61,20 @@ def state_of(pid: int) -> str | None:
     return text.rsplit(")", 1)[1].split()[0]
 
 
+def children_of(pid: int) -> list[int]:
+    """The live processes whose parent is ``pid`` (from every /proc/N/stat: the kernel's own
+    children list needs an option not every kernel is built with)."""
+    found = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except (FileNotFoundError, ProcessLookupError):
+            continue
+        if int(fields[1]) == pid and fields[0] != "Z":
+            found.append(int(stat.parent.name))
+    return found
+
+
 def test_the_shot_is_authored_in_the_child_only(arm, tmp_path, monkeypatch):
     authored_here = []
     write = DeltaLayerWriter.write
@@ -171,7 +185,7 @@ def test_a_signal_mid_shot_stops_the_writer_process_and_leaves_nothing(tmp_path)
         if line.startswith("frame ") and "(5/3000)" in line:
             break
         assert line or process.poll() is None, "".join(lines)
-    children = [int(pid) for pid in Path(f"/proc/{process.pid}/task/{process.pid}/children").read_text().split()]
+    children = children_of(process.pid)
     assert len(children) == 1
     process.send_signal(signal.SIGTERM)
     _, rest = process.communicate(timeout=60)
