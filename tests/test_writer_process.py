@@ -27,7 +27,8 @@ from pyramid_warp.cli import main
 from pyramid_warp.usd.stage import open_stage, read_stage_metrics
 from pyramid_warp.usd.writer import DeltaLayerWriter, MeshOutput
 
-pytestmark = pytest.mark.skipif(os.name != "posix", reason="the writer process needs POSIX")
+pytestmark = pytest.mark.skipif(not sys.platform.startswith("linux"),
+                                reason="these tests watch processes through Linux's /proc")
 
 MESH = Sdf.Path("/Arm/Body")
 
