@@ -20,11 +20,11 @@ from usd_test_helpers import (
 )
 
 from pyramid_warp import scenes
+from pyramid_warp.app import job as job_module
 from pyramid_warp.app.frame_loop import DeformOptions, deform
 from pyramid_warp.app.inspect import format_inspect, inspect
 from pyramid_warp.app.outputs import OutputPlan
 from pyramid_warp.app.report import report_summary_lines
-from pyramid_warp.app.writer_process import WriterProcess
 from pyramid_warp.cli import main
 from pyramid_warp.collision import DEFAULT_THICKNESS_FRACTION
 from pyramid_warp.errors import InputError
@@ -40,7 +40,7 @@ from pyramid_warp.usd.stage import (
     select_collider_prims,
     select_skin_prims,
 )
-from pyramid_warp.usd.writer import DeltaLayerWriter, MeshOutput
+from pyramid_warp.usd.writer import DeltaLayerWriter, MeshOutput, check_overrides_win
 
 
 def run(scene, out, device="cpu", **kwargs):
@@ -201,24 +201,38 @@ def test_a_referenced_asset_selects_its_variant_in_the_shot(tmp_path):
     assert_outputs_validate(report)
 
 
-@pytest.mark.parametrize("where", ["here", "in a writer process"])
-def test_the_writer_refuses_overs_that_would_not_show(tmp_path, where):
+def test_overs_that_would_not_show_are_refused(tmp_path):
     scene = scenes12.write_variant_scene(tmp_path / "lod.usda")
     source = open_stage(scene)
     (skin,) = load_skins(source, select_skin_prims(source), "cpu", 1.0)
+    check_overrides_win(source.GetRootLayer().identifier, [MeshOutput.for_skin(skin)], 1.0)  # as deform writes it
     # An over inside the variant that is not selected: the input's points would win.
     output = MeshOutput(path=skin.path, skinned=False, spec_path=Sdf.Path("/Char{lod=low}Body"))
-    target = tmp_path / "out.usdc"
-    plan = OutputPlan()
-    plan.add("-o", target)
-    delta = (target, scene, source.GetRootLayer(), read_stage_metrics(source), [output])
     with pytest.raises(InputError, match=r"prim /Char/Body: the input has an opinion on points in .*lod\.usda"):
-        with plan, (DeltaLayerWriter(*delta, plan) if where == "here"
-                    else WriterProcess().open(*delta, {skin.path: skin.num_points}, plan)) as writer:
-            writer.write(skin.path, 1.0, skin.input_local_points(1.0))
-            writer.end_frame(1.0)
-            writer.finish()  # the process's error arrives at its next call
+        check_overrides_win(source.GetRootLayer().identifier, [output], 1.0)
+
+
+@pytest.mark.parametrize("authoring", ["auto", "process"])
+def test_overs_that_would_not_show_stop_the_run_before_its_first_frame(tmp_path, authoring, monkeypatch):
+    """The check runs before anything is solved or written, wherever authoring runs, and inspect
+    makes it too.  (The delta's overs are put in the variant that is not selected, where the
+    input's points win.)"""
+    scene = scenes12.write_variant_scene(tmp_path / "lod.usda")
+    for_skin = MeshOutput.for_skin.__func__
+    monkeypatch.setattr(MeshOutput, "for_skin", classmethod(
+        lambda cls, skin: dataclasses.replace(for_skin(cls, skin), spec_path=Sdf.Path("/Char{lod=low}Body"))))
+    solved = []
+    monkeypatch.setattr(job_module.SkinJob, "launch", lambda self, t, *a: solved.append(t))
+    with pytest.raises(InputError, match=r"prim /Char/Body: the input has an opinion on points in .*lod\.usda at "
+                                         r"/Char\{lod=high\}Body\.points that is stronger than the delta layer's "
+                                         r"over at /Char\{lod=low\}Body"):
+        run(scene, tmp_path / "out.usdc", authoring=authoring)
+    assert solved == []
     assert sorted(p.name for p in tmp_path.iterdir()) == ["lod.usda"]
+    info = inspect(scene)
+    assert info["deform_would"].startswith("stop: prim /Char/Body would be refused")
+    (row,) = [m for m in info["meshes"] if m["path"] == "/Char/Body"]
+    assert row["deform_would"] == "refuse" and "stronger than the delta layer's over" in row["why"]
 
 
 # ------------------------------------------------------------------------------------------------

@@ -27,7 +27,7 @@ from ..usd.stage import (
     select_collider_prims,
     select_skins,
 )
-from ..usd.writer import DeltaLayerWriter, preview_path_for
+from ..usd.writer import DeltaLayerWriter, check_overrides_win, preview_path_for
 from . import shot_state
 from .background_writer import authoring_mode, frame_writer
 from .interrupt import raise_if_interrupted
@@ -189,8 +189,10 @@ def _deform(options: DeformOptions, progress: Progress | None, plan: OutputPlan,
     warning_frames = []
     # USD authoring overlaps the next frame's device work: on a thread, here once the next frame is
     # enqueued, or in a process of its own.
+    outputs = [job.output for job in jobs]
+    check_overrides_win(stage.GetRootLayer().identifier, outputs, float(times[0]))
     num_points = {job.skin.path: job.skin.num_points for job in jobs}
-    delta = (output_path, options.input, stage.GetRootLayer(), metrics, [job.output for job in jobs])
+    delta = (output_path, options.input, stage.GetRootLayer(), metrics, outputs)
     if process is not None:
         writer = process.open(*delta, num_points, plan, preview_path=preview_path, save_every=options.save_every)
     else:

@@ -31,6 +31,7 @@ from ..usd.stage import (
     select_collider_prims,
     select_skins,
 )
+from ..usd.writer import MeshOutput, check_overrides_win
 from .frame_loop import frame_range
 from .report import stage_row
 
@@ -154,7 +155,8 @@ def _mesh_row(prim, kind, selection, selected, colliders, refusals) -> dict:
 def _checked_skin(stage: Usd.Stage, prim: Usd.Prim, reference_time: float) -> SkinSource:
     """The checks deform makes on a mesh before its first frame, without binding it: readable
     topology and animation, valid settings, a finite rest pose, and a mesh the solver accepts (after
-    welding, with its non_manifold policy).  Raises ValueError naming the culprit."""
+    welding, with its non_manifold policy), and overs of the delta that would show.  Raises
+    ValueError naming the culprit."""
     (skin,) = load_skins(stage, [prim], "cpu", reference_time=reference_time)
     skin.check_point_counts()
     config = skin_config(read_prim_settings(prim), {}, {}, {}, str(skin.path), None)
@@ -167,6 +169,7 @@ def _checked_skin(stage: Usd.Stage, prim: Usd.Prim, reference_time: float) -> Sk
         build_topology(welding.num_points, welding.face_vertex_counts, welding.face_vertex_indices, config.non_manifold)
     except ValueError as exc:
         raise InputError(f"prim {skin.path}: {exc}") from None
+    check_overrides_win(stage.GetRootLayer().identifier, [MeshOutput.for_skin(skin)], reference_time)
     return skin
 
 

@@ -35,6 +35,7 @@ from multiprocessing.connection import Connection
 from pathlib import Path
 
 import numpy as np
+from pxr import Sdf, UsdUtils
 
 from ..errors import InputError
 from ..usd.writer import DeltaLayerWriter, MeshOutput
@@ -129,7 +130,7 @@ class WriterProcess:
         self._views = _frame_views(self._memory, num_points, self._slots)
         self._send(("init", {
             "output": str(output_path), "input": str(Path(os.path.abspath(input_path))),
-            "input_layer": input_layer.identifier, "metrics": metrics,
+            "input_metadata": _metadata_text(input_layer), "metrics": metrics,
             "meshes": [mesh.to_plain() for mesh in meshes], "num_points": num_points,
             "slots": self._slots, "memory_bytes": size, "temporaries": temporaries,
             "preview": None if preview_path is None else str(preview_path), "save_every": int(save_every),
@@ -262,6 +263,14 @@ def _child_environment() -> dict:
     return environment
 
 
+def _metadata_text(layer) -> str:
+    """``layer``'s metadata (not its sublayers) as usda text: all the child's writer reads of the
+    input, so the child never opens it."""
+    copy = Sdf.Layer.CreateAnonymous("input_metadata.usda")
+    UsdUtils.CopyLayerMetadata(layer, copy, skipSublayers=True)
+    return copy.ExportToString()
+
+
 def _rebuild_error(category: str, message: str, child_traceback: str) -> BaseException:
     error = {"input": InputError, "os": OSError}.get(category, WriterProcessError)(message)
     error.__cause__ = _ChildTraceback(child_traceback)
@@ -281,8 +290,6 @@ class _ReservedTemporaries:
 def serve(connection: Connection, memory_fd: int) -> None:
     """The child's side: author what the frame loop hands over until it says finish or abort, or
     goes away.  Any error is sent back, once, and ends the child."""
-    from pxr import Sdf
-
     busy_s, frames = 0.0, 0
     try:
         kind, *init = connection.recv()
@@ -291,10 +298,9 @@ def serve(connection: Connection, memory_fd: int) -> None:
         init = init[0]
         memory = mmap.mmap(memory_fd, init["memory_bytes"])
         views = _frame_views(memory, init["num_points"], init["slots"])
-        input_layer = Sdf.Layer.FindOrOpen(init["input_layer"])
-        if input_layer is None:
-            raise InputError(f"the USD writer process cannot open the input {init['input_layer']}")
-        writer = DeltaLayerWriter(init["output"], init["input"], input_layer, init["metrics"],
+        input_metadata = Sdf.Layer.CreateAnonymous("input_metadata.usda")
+        input_metadata.ImportFromString(init["input_metadata"])
+        writer = DeltaLayerWriter(init["output"], init["input"], input_metadata, init["metrics"],
                                   [MeshOutput.from_plain(mesh) for mesh in init["meshes"]],
                                   _ReservedTemporaries(init["temporaries"]), preview_path=init["preview"],
                                   save_every=init["save_every"])

@@ -76,6 +76,37 @@ class MeshOutput:
                    stale_extents_hints=tuple(Sdf.Path(path) for path in plain["stale_extents_hints"]))
 
 
+def check_overrides_win(input_identifier: str, meshes: list[MeshOutput], t: float) -> None:
+    """Refuse a stage on which the delta layer's points would not show: composed as the preview
+    composes it (the delta over the input), an input opinion stronger than the delta's over (a local
+    opinion above the variant that defines the mesh, say) would silently win.  Run before the first
+    frame, on a stand-in for the delta holding only its points overs; raises InputError naming the
+    prim and where the stronger opinion is."""
+    delta = Sdf.Layer.CreateAnonymous("delta_probe.usda")
+    for mesh in meshes:
+        points = Sdf.AttributeSpec(Sdf.CreatePrimInLayer(delta, mesh.spec_path), "points",
+                                   Sdf.ValueTypeNames.Point3fArray)
+        delta.SetTimeSample(points.path, t, Vt.Vec3fArray())
+    probe = Sdf.Layer.CreateAnonymous("override_probe.usda")
+    probe.subLayerPaths.append(delta.identifier)
+    probe.subLayerPaths.append(input_identifier)
+    # Masked to the deformed meshes: cheap on a big shot.
+    stage = Usd.Stage.OpenMasked(probe, Usd.StagePopulationMask([mesh.path for mesh in meshes]))
+    for mesh in meshes:
+        attr = stage.GetPrimAtPath(mesh.path).GetAttribute("points")
+        stack = attr.GetPropertyStack(Usd.TimeCode(t)) if attr else []
+        valued = [spec for spec in stack if spec.HasDefaultValue() or spec.layer.GetNumTimeSamplesForPath(spec.path)]
+        if valued and valued[0].layer == delta:
+            continue
+        stronger = valued[0] if valued else None
+        where = f" in {stronger.layer.identifier} at {stronger.path}" if stronger else ""
+        raise InputError(
+            f"prim {mesh.path}: the input has an opinion on points{where} that is stronger than the delta "
+            f"layer's over at {mesh.spec_path}, so the deformation would not show; move that opinion into "
+            "the variant or reference that defines the mesh"
+        )
+
+
 class DeltaLayerWriter:
     """Writes the deformed points of every frame into a new usdc layer of ``over`` specs.
 
@@ -84,6 +115,9 @@ class DeltaLayerWriter:
     frame is known).  The layer is saved every ``save_every`` frames so that memory stays bounded,
     to a temporary sibling reserved by the run's :class:`~pyramid_warp.app.outputs.OutputPlan`;
     :meth:`finish` completes it and writes the preview stage, and the plan renames both into place.
+    ``input_layer`` is the layer whose metadata the delta copies: the input's root layer, or a layer
+    holding a copy of its metadata.  Whether the overs will show is :func:`check_overrides_win`'s
+    to say, before the first frame.
     """
 
     def __init__(self, output_path, input_path, input_layer: Sdf.Layer, metrics: StageMetrics,
@@ -101,7 +135,6 @@ class DeltaLayerWriter:
         self._layer = Sdf.Layer.New(Sdf.FileFormat.FindByExtension(self.output_path.suffix[1:]), str(self._tmp_path))
         if self._layer is None:
             raise OSError(f"cannot create {self._tmp_path}")
-        self._input_identifier = input_layer.identifier
         self._copy_metadata(input_layer, self._layer, default_prim=meshes[0].path)
         self._attrs = {}
         self._history: dict[Sdf.Path, list[tuple[float, np.ndarray]]] = {}
@@ -144,28 +177,6 @@ class DeltaLayerWriter:
             relationship.targetPathList.ClearEditsAndMakeExplicit()
         return attrs
 
-    def _check_overrides_win(self, t: float) -> None:
-        """The delta's points must be what the preview composes.  An input opinion stronger than the
-        delta (a local opinion above the variant that defines the mesh, say) would silently win."""
-        probe = Sdf.Layer.CreateAnonymous("override_probe.usda")
-        probe.subLayerPaths.append(self._layer.identifier)
-        probe.subLayerPaths.append(self._input_identifier)
-        # Composed as the preview composes it, masked to the deformed meshes (cheap on a big shot).
-        stage = Usd.Stage.OpenMasked(probe, Usd.StagePopulationMask([mesh.path for mesh in self._meshes]))
-        for mesh in self._meshes:
-            attr = stage.GetPrimAtPath(mesh.path).GetAttribute("points")
-            stack = attr.GetPropertyStack(Usd.TimeCode(t)) if attr else []
-            valued = [spec for spec in stack if spec.HasDefaultValue() or spec.layer.GetNumTimeSamplesForPath(spec.path)]
-            if valued and valued[0].layer == self._layer:
-                continue
-            stronger = valued[0] if valued else None
-            where = f" in {stronger.layer.identifier} at {stronger.path}" if stronger else ""
-            raise InputError(
-                f"prim {mesh.path}: the input has an opinion on points{where} that is stronger than the delta "
-                f"layer's over at {mesh.spec_path}, so the deformation would not show; move that opinion into "
-                "the variant or reference that defines the mesh"
-            )
-
     def write(self, path: Sdf.Path, t: float, local_points: np.ndarray, extent: np.ndarray | None = None) -> None:
         """Author ``local_points`` (N,3, mesh-local) for mesh ``path`` at time ``t`` with their
         ``extent`` ((2, 3) min and max corners, computed here when not given); times must increase
@@ -191,8 +202,6 @@ class DeltaLayerWriter:
     def end_frame(self, t: float) -> None:
         """Call after every mesh of frame ``t`` is written; saves periodically."""
         self.times.append(float(t))
-        if len(self.times) == 1:
-            self._check_overrides_win(float(t))
         self._frames_since_save += 1
         if self._frames_since_save >= self._save_every:
             self._layer.Save()
