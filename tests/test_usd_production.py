@@ -214,20 +214,20 @@ def test_overs_that_would_not_show_are_refused(tmp_path):
 
 @pytest.mark.parametrize("authoring", ["auto", "process"])
 def test_overs_that_would_not_show_stop_the_run_before_its_first_frame(tmp_path, authoring, monkeypatch):
-    """The check runs before anything is solved or written, wherever authoring runs, and inspect
-    makes it too.  (The delta's overs are put in the variant that is not selected, where the
-    input's points win.)"""
+    """The check runs before anything is bound, solved or written, wherever authoring runs, and
+    inspect makes it too.  (The delta's overs are put in the variant that is not selected, where
+    the input's points win.)"""
     scene = scenes12.write_variant_scene(tmp_path / "lod.usda")
     for_skin = MeshOutput.for_skin.__func__
     monkeypatch.setattr(MeshOutput, "for_skin", classmethod(
         lambda cls, skin: dataclasses.replace(for_skin(cls, skin), spec_path=Sdf.Path("/Char{lod=low}Body"))))
-    solved = []
-    monkeypatch.setattr(job_module.SkinJob, "launch", lambda self, t, *a: solved.append(t))
+    bound = []
+    monkeypatch.setattr(job_module.SkinJob, "__init__", lambda self, skin, *a, **k: bound.append(skin.path))
     with pytest.raises(InputError, match=r"prim /Char/Body: the input has an opinion on points in .*lod\.usda at "
                                          r"/Char\{lod=high\}Body\.points that is stronger than the delta layer's "
                                          r"over at /Char\{lod=low\}Body"):
         run(scene, tmp_path / "out.usdc", authoring=authoring)
-    assert solved == []
+    assert bound == []
     assert sorted(p.name for p in tmp_path.iterdir()) == ["lod.usda"]
     info = inspect(scene)
     assert info["deform_would"].startswith("stop: prim /Char/Body would be refused")

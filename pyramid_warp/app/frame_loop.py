@@ -27,7 +27,7 @@ from ..usd.stage import (
     select_collider_prims,
     select_skins,
 )
-from ..usd.writer import DeltaLayerWriter, check_overrides_win, preview_path_for
+from ..usd.writer import DeltaLayerWriter, MeshOutput, check_overrides_win, preview_path_for
 from . import shot_state
 from .background_writer import authoring_mode, frame_writer
 from .interrupt import raise_if_interrupted
@@ -156,6 +156,9 @@ def _deform(options: DeformOptions, progress: Progress | None, plan: OutputPlan,
     solve_samples = options.frames is None if options.input_samples is None else options.input_samples
     times, solved = output_times(grid, start, end, input_samples, solve_samples)
     first_time = float(times[solved][0])
+    # Before binding: a delta whose overs would not show is refused without solving anything.
+    check_overrides_win(stage.GetRootLayer().identifier, [MeshOutput.for_skin(skin) for skin in skins],
+                        float(times[0]))
     jobs = []
     for skin in skins:
         config = skin_config(read_prim_settings(skin.prim), file_settings, mesh_tables.get(str(skin.path), {}),
@@ -190,7 +193,6 @@ def _deform(options: DeformOptions, progress: Progress | None, plan: OutputPlan,
     # USD authoring overlaps the next frame's device work: on a thread, here once the next frame is
     # enqueued, or in a process of its own.
     outputs = [job.output for job in jobs]
-    check_overrides_win(stage.GetRootLayer().identifier, outputs, float(times[0]))
     num_points = {job.skin.path: job.skin.num_points for job in jobs}
     delta = (output_path, options.input, stage.GetRootLayer(), metrics, outputs)
     if process is not None:
