@@ -92,29 +92,30 @@ def test_a_stopped_child_holds_the_frame_loop_back_after_its_ring(arm, tmp_path)
     writer, plan = start_writer(arm, tmp_path / "out.usdc", count, depth)
     handed = []
 
-    def hand_over():
-        for t in range(1, 9):
+    def hand_over(frames):
+        for t in frames:
             writer.write(MESH, float(t), frame_points(t, count))
             writer.end_frame(float(t))
             handed.append(t)
 
     with plan:
-        writer.flush()  # started, so that the stop below lands on a child that is serving
+        hand_over([1])
+        writer.flush()  # frame 1 authored: the stop below lands on a child that is serving
         os.kill(writer._process.pid, signal.SIGSTOP)
         try:
-            producer = threading.Thread(target=hand_over)
+            producer = threading.Thread(target=hand_over, args=(range(2, 10),))
             producer.start()
             time.sleep(1.0)
             # depth + 1 slots: the frames in them are handed over, the next one waits for a slot.
-            assert handed == [1, 2, 3]
+            assert handed == [1, 2, 3, 4]
         finally:
             os.kill(writer._process.pid, signal.SIGCONT)
         producer.join(timeout=60)
-        assert handed == list(range(1, 9))
+        assert handed == list(range(1, 10))
         writer.finish()
         plan.commit()
     samples = layer_samples(tmp_path / "out.usdc")
-    for t in range(1, 9):  # each frame as handed over, not a later frame that reused its slot
+    for t in range(1, 10):  # each frame as handed over, not a later frame that reused its slot
         assert samples[(f"{MESH}.points", float(t))] == frame_points(t, count).tobytes()
 
 
