@@ -1,8 +1,8 @@
 """USD authoring in a process of its own, sharing neither the frame loop's thread nor its GIL.
 
 Once the solve is one captured CUDA graph, what is left of a frame on the frame loop's thread is
-USD authoring (2.9-4.1 ms for 100k points on an H100's host: new Vt arrays, most of it page faults
-on fresh memory, the velocities and the layer's periodic saves).  A writer thread cannot take it
+USD authoring (2.9-4.1 ms for 100k points on an H100's host: new Vt arrays, the velocities and the
+layer's periodic saves, the largest part on this repo's CPU).  A writer thread cannot take it
 off that thread's budget, because its USD calls hold the GIL a millisecond at a time
 (background_writer's module doc).  Here a child process owns the :class:`DeltaLayerWriter`; the
 frame loop copies each mesh's frame into a ring of slots in memory both processes map, and sends a
@@ -10,14 +10,15 @@ few bytes saying where it lies.
 
 Messages are pickled tuples over a socket pair, answered in order::
 
-    frame loop -> child: ("write", path, t, slot, has_extent), ("end_frame", t), ("export", path),
-                         ("finish",), ("abort",)
+    frame loop -> child: ("init", {...}) once, then ("write", path, t, slot, has_extent),
+                         ("end_frame", t), ("export", path), ("finish",), ("abort",)
     child -> frame loop: ("authored", frames, busy_s) after each end_frame, ("exported",),
                          ("finished", busy_s), ("error", category, message, traceback)
 
 The child runs in a session of its own, so a terminal's Ctrl-C or hang-up reaches only the frame
-loop, which decides what happens to the run; it writes only to the temporary files the run's
-OutputPlan reserved for it, and it exits when the frame loop's end of the socket closes, so a run
+loop, which decides what happens to the run.  It never opens the input (``init`` carries the root
+layer's metadata as text), writes only to the temporary files the run's OutputPlan reserved for
+it, and exits when the frame loop's end of the socket closes, so a run
 that dies never leaves it behind.  POSIX only (it passes file descriptors to the child).
 """
 
