@@ -157,8 +157,8 @@ def _deform(options: DeformOptions, progress: Progress | None, plan: OutputPlan,
     times, solved = output_times(grid, start, end, input_samples, solve_samples)
     first_time = float(times[solved][0])
     # Before binding: a delta whose overs would not show is refused without solving anything.
-    check_overrides_win(stage.GetRootLayer().identifier, [MeshOutput.for_skin(skin) for skin in skins],
-                        float(times[0]))
+    outputs = [MeshOutput.for_skin(skin) for skin in skins]
+    check_overrides_win(stage.GetRootLayer().identifier, outputs, float(times[0]))
     jobs = []
     for skin in skins:
         config = skin_config(read_prim_settings(skin.prim), file_settings, mesh_tables.get(str(skin.path), {}),
@@ -192,7 +192,6 @@ def _deform(options: DeformOptions, progress: Progress | None, plan: OutputPlan,
     warning_frames = []
     # USD authoring overlaps the next frame's device work: on a thread, here once the next frame is
     # enqueued, or in a process of its own.
-    outputs = [job.output for job in jobs]
     num_points = {job.skin.path: job.skin.num_points for job in jobs}
     delta = (output_path, options.input, stage.GetRootLayer(), metrics, outputs)
     if process is not None:

@@ -20,7 +20,6 @@ from ..settings import SOLVE_WEIGHTS, UP_VECTORS, SolverConfig
 from ..solver.dynamics import energy_grew
 from ..solver.height_probe import MAX_STRAIN_RATIO, strain_sample
 from ..usd.reader import SkinSource, SolveFrame
-from ..usd.writer import MeshOutput
 from . import shot_state
 from .background_writer import HostFrame
 
@@ -63,7 +62,6 @@ class SkinJob:
         self.time_step = time_step
         self.fixed_frame = fixed_frame
         self._time_codes_per_second = time_codes_per_second
-        self.output = MeshOutput.for_skin(skin)
         self.collisions = None
         self.collision_weight = None
         self.previous_output = None  # collisions: the previous frame's result, pass 1's history
