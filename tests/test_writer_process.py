@@ -119,6 +119,19 @@ def test_a_stopped_child_holds_the_frame_loop_back_after_its_ring(arm, tmp_path)
         assert samples[(f"{MESH}.points", float(t))] == frame_points(t, count).tobytes()
 
 
+def test_an_error_in_the_child_comes_back_with_its_traceback(arm, tmp_path):
+    writer, plan = start_writer(arm, tmp_path / "out.usdc", 20)
+    (tmp_path / "taken.usdc").mkdir()  # a folder where the export would go: USD cannot write it
+    with plan, writer:
+        writer.write(MESH, 1.0, frame_points(1, 20))
+        writer.end_frame(1.0)
+        with pytest.raises(writer_process.WriterProcessError, match="ErrorException") as caught:
+            writer.export_frames(tmp_path / "taken.usdc")
+    assert "export_frames" in str(caught.value.__cause__)  # the child's own traceback
+    assert writer._process.wait(timeout=30) == 0  # it sent the error and ended
+    assert not [p.name for p in tmp_path.iterdir() if ".partial" in p.name]  # the plan removed the delta
+
+
 def test_a_child_that_dies_mid_shot_fails_the_run_with_nothing_written(arm, tmp_path, capsys, monkeypatch):
     started = []
     init = writer_process.WriterProcess.__init__

@@ -1,4 +1,4 @@
-"""USD authoring overlapped with the device work of the next frame, in one of two places.
+"""USD authoring overlapped with the device work of the next frame, in one of three places.
 
 The frame loop hands each frame's points over in a small ring of reused host buffers (pinned on
 CUDA devices, so the one device-to-host copy per frame runs at full speed) and goes on launching the
@@ -24,7 +24,7 @@ depends on where the device work runs:
 
 An error while authoring never passes silently: the thread's surfaces at the frame loop's next call
 (or at ``close``), raised from there with the worker's traceback chained; the inline writer's is
-raised where it happens.
+raised where it happens; the writer process's at the frame loop's next call to it.
 """
 
 from __future__ import annotations
@@ -60,7 +60,7 @@ class HostFrame:
 
 
 class _FrameHandoff:
-    """What both writers share: the ring of host buffers and the authoring of one handed-over item
+    """What the writers share: the ring of host buffers and the authoring of one handed-over item
     (``writer.write(path, t, points[, extent=])`` or ``writer.end_frame(t)``).
 
     :meth:`buffer` gives the host array to fill for a mesh, one of ``depth + 2`` per mesh reused

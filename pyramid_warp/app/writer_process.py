@@ -38,7 +38,6 @@ from pathlib import Path
 import numpy as np
 from pxr import Sdf, UsdUtils
 
-from ..errors import InputError
 from ..usd.writer import DeltaLayerWriter, MeshOutput
 
 _VEC3F_BYTES = 12
@@ -80,8 +79,8 @@ class WriterProcess:
     then gives it the layer to write.  ``write`` copies the frame into the shared ring and returns;
     the caller may reuse its array at once.  Up to ``depth`` frames may be handed over ahead of the
     child's authoring before ``write`` waits for it, so a slow child holds the frame loop back
-    instead of letting memory grow.  An error in the child surfaces at the next call (InputError
-    and OSError as themselves, with the child's message); ``busy_s`` is the child's time in USD
+    instead of letting memory grow.  An error in the child surfaces at the next call (an OSError as
+    itself, anything else as WriterProcessError, with the child's traceback as its cause); ``busy_s`` is the child's time in USD
     authoring so far.  Leaving its ``with`` block without :meth:`finish` aborts it.
     """
 
@@ -273,7 +272,7 @@ def _metadata_text(layer) -> str:
 
 
 def _rebuild_error(category: str, message: str, child_traceback: str) -> BaseException:
-    error = {"input": InputError, "os": OSError}.get(category, WriterProcessError)(message)
+    error = (OSError if category == "os" else WriterProcessError)(message)
     error.__cause__ = _ChildTraceback(child_traceback)
     return error
 
@@ -293,10 +292,10 @@ def serve(connection: Connection, memory_fd: int) -> None:
     goes away.  Any error is sent back, once, and ends the child."""
     busy_s, frames = 0.0, 0
     try:
-        kind, *init = connection.recv()
-        if kind != "init":  # aborted before the run began writing
+        message = connection.recv()
+        if message[0] != "init":  # aborted before the run began writing
             return
-        init = init[0]
+        init = message[1]
         memory = mmap.mmap(memory_fd, init["memory_bytes"])
         views = _frame_views(memory, init["num_points"], init["slots"])
         input_metadata = Sdf.Layer.CreateAnonymous("input_metadata.usda")
@@ -333,8 +332,8 @@ def serve(connection: Connection, memory_fd: int) -> None:
     except EOFError:  # the frame loop is gone: nothing to save, nobody to tell
         return
     except BaseException as exc:  # noqa: BLE001 - sent to the frame loop, never lost
-        category = "input" if isinstance(exc, InputError) else "os" if isinstance(exc, OSError) else "other"
-        message = str(exc) if category != "other" else f"{type(exc).__name__}: {exc}"
+        category = "os" if isinstance(exc, OSError) else "other"
+        message = str(exc) if category == "os" else f"{type(exc).__name__}: {exc}"
         try:
             connection.send(("error", category, message, traceback.format_exc()))
         except OSError:
