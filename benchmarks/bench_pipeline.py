@@ -167,7 +167,7 @@ def main(argv=None) -> int:
     parser.add_argument("--pyramid-only", action="store_true",
                         help="pyramid and attraction terms only, absolute heights (comparable with older runs)")
     parser.add_argument("--authoring", type=_modes, default="auto", metavar="MODE[,MODE...]",
-                        help="where USD authoring runs (DeformOptions.authoring; auto: inline on CUDA); "
+                        help="where USD authoring runs (DeformOptions.authoring; auto: a process on CUDA); "
                         "several modes are measured in turn")
     parser.add_argument("--repeats", type=int, default=1, help="run the modes this many times, alternated")
     parser.add_argument("--no-device-timing", action="store_true",

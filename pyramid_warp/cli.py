@@ -95,8 +95,8 @@ def _build_parser() -> argparse.ArgumentParser:
                         help="with --frames, also solve the input's own sample times inside the range (sub-frames); "
                         "without --frames they always are")
     deform.add_argument("--authoring", choices=AUTHORING_MODES, default="auto",
-                        help="where USD authoring runs, overlapped with the solve (default auto: inline on CUDA, "
-                        "a thread on the CPU; process: a writer process of its own)")
+                        help="where USD authoring runs, overlapped with the solve (default auto: a writer process "
+                        "of its own on CUDA, a thread on the CPU)")
     deform.add_argument("--quiet", action="store_true", help="no progress output")
     deform.add_argument("--alf-progress", action="store_true", help="print ALF_PROGRESS NN%% lines on stdout")
 

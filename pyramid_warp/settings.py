@@ -11,8 +11,8 @@ from .core.topology import NON_MANIFOLD_POLICIES
 from .errors import InputError
 
 SOLVERS = ("jacobi", "chebyshev")
-#: Where a deform run authors USD (DeformOptions.authoring, --authoring): "auto" (inline on CUDA, a
-#: thread on the CPU), or one of the three; app/background_writer.py says what each costs.
+#: Where a deform run authors USD (DeformOptions.authoring, --authoring): "auto" (a writer process on
+#: CUDA, a thread on the CPU), or one of the three; app/background_writer.py says what each costs.
 AUTHORING_MODES = ("auto", "inline", "thread", "process")
 # Far beyond any useful count (defaults are tens), and small enough for the per-iteration history.
 MAX_ITERATIONS = 100_000

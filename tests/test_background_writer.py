@@ -2,6 +2,7 @@
 an error; the inline writer authors a frame while the device solves the next one, and the two
 write the same shot."""
 
+import os
 import threading
 import time
 
@@ -11,8 +12,10 @@ import pytest
 from usd_test_helpers import layer_samples
 
 from pyramid_warp import scenes
+from pyramid_warp.app import frame_loop, writer_process
 from pyramid_warp.app import job as job_module
-from pyramid_warp.app.background_writer import BackgroundWriter, InlineWriter, ProcessHandoff, frame_writer
+from pyramid_warp.app.background_writer import (BackgroundWriter, InlineWriter, ProcessHandoff, authoring_mode,
+                                                frame_writer)
 from pyramid_warp.app.frame_loop import DeformOptions, deform
 from pyramid_warp.app.report import report_summary_lines
 
@@ -154,6 +157,46 @@ def test_the_writer_is_chosen_by_device():
     assert isinstance(frame_writer(inner, {"/A": 2}, "cpu", "process"), ProcessHandoff)
     with pytest.raises(ValueError, match="authoring must be one of auto, inline, thread, process, got 'fork'"):
         frame_writer(inner, {"/A": 2}, "cpu", "fork")
+
+
+@pytest.mark.cuda
+def test_auto_authors_in_a_writer_process_on_cuda():
+    assert authoring_mode("auto", "cuda:0") == "process"
+    assert authoring_mode("auto", "cpu") == "thread"
+
+
+def automatic_process(monkeypatch):
+    """Make "auto" choose the writer process, as it does on CUDA, for a run on the CPU device."""
+    chosen = frame_loop.authoring_mode
+    monkeypatch.setattr(frame_loop, "authoring_mode",
+                        lambda authoring, device: "process" if authoring == "auto" else chosen(authoring, device))
+
+
+@pytest.mark.skipif(os.name != "posix", reason="the writer process is POSIX only")
+@pytest.mark.parametrize("python", ["/bin/false", None])
+def test_auto_falls_back_to_inline_when_the_writer_process_cannot_start(scene_dir, tmp_path, monkeypatch, python):
+    """An automatic choice must not fail a run that inline authoring would finish (a DCC's embedded
+    Python, whose executable is the DCC): it authors inline and says why.  With a working
+    interpreter it keeps the process."""
+    automatic_process(monkeypatch)
+    if python is not None:
+        monkeypatch.setenv(writer_process.PYTHON_ENV, python)
+    reports = {}
+    for mode in ("auto", "inline"):
+        (tmp_path / mode).mkdir()
+        reports[mode] = deform(DeformOptions(input=scene_dir / "arm.usda", output=tmp_path / mode / "out.usdc",
+                                             device="cpu", frames="1:6", authoring=mode))
+    summary = reports["auto"]["summary"]
+    if python is None:
+        assert summary["authoring"] == "process"
+        assert not any("USD authoring runs inline" in w for w in summary["warnings"])
+    else:
+        assert summary["authoring"] == "inline"
+        said = [w for w in summary["warnings"] if w.startswith("USD authoring runs inline: ")]
+        assert len(said) == 1 and "exited (code 1)" in said[0] and "it ran /bin/false -m" in said[0], said
+        assert any(line == f"warning: {said[0]}" for line in report_summary_lines(reports["auto"]))
+    auto, inline = (layer_samples(reports[m]["output"]) for m in ("auto", "inline"))
+    assert len(auto) > 0 and auto == inline
 
 
 @pytest.fixture(scope="module")

@@ -211,6 +211,22 @@ def test_a_signal_mid_shot_stops_the_writer_process_and_leaves_nothing(tmp_path)
     assert state_of(children[0]) is None  # the run waited for it
 
 
+def test_a_child_that_never_says_it_is_ready_is_killed_after_the_timeout(tmp_path, monkeypatch):
+    """A program that is not a Python interpreter may never answer (a DCC's GUI, say): the wait ends
+    at its timeout, the child is killed and reaped, and the error says what was run."""
+    hangs = tmp_path / "hangs"
+    hangs.write_text("#!/bin/sh\nexec sleep 60\n")
+    hangs.chmod(0o755)
+    monkeypatch.setenv(writer_process.PYTHON_ENV, str(hangs))
+    writer = writer_process.WriterProcess()
+    began = time.monotonic()
+    with pytest.raises(writer_process.WriterProcessError, match="did not start within 0.5 s; it ran .*hangs -m"):
+        writer.wait_ready(timeout_s=0.5)
+    assert time.monotonic() - began < 10
+    assert writer._process.poll() == -signal.SIGKILL and state_of(writer._process.pid) is None
+    writer.abort()
+
+
 def test_a_writer_process_that_cannot_start_fails_the_run_saying_what_it_ran(arm, tmp_path, capsys, monkeypatch):
     """Where Python is embedded in another program, sys.executable is that program: the run must
     say what it started, and how to choose the interpreter."""

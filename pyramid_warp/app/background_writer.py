@@ -9,18 +9,18 @@ depends on where the device work runs:
   inside their launch with the GIL released, so the thread's USD calls run beside them.  Its queue
   is bounded, so a slow writer holds the frame loop back instead of letting memory grow on a long
   shot.
-* On CUDA, on the frame loop's own thread (:class:`InlineWriter`), once the next frame's device work
-  is enqueued and before waiting for it.  There a frame is some forty short calls, each releasing
-  the GIL and taking it back, and the USD calls of a thread hold it for a millisecond at a time (a
-  new 100k-point array is that long in page faults alone), so the loop waited out nearly all of a
-  thread's authoring: on an H200 the solve spent 2.8 ms a frame beyond the device's work beside
-  2.98 ms of authoring (100k points, bench_pipeline.py).  Inline, an H100 runs that frame loop at
-  193-195 frames/s against 183 with the thread (240 frames, the two alternated twice).
-
-* In a process of its own (:class:`ProcessHandoff` with a
-  :class:`~pyramid_warp.app.writer_process.WriterProcess`), on request: then the frame loop's thread
-  only copies each frame into memory it shares with that process, where the inline writer would
-  author it, and the authoring shares neither its thread nor its GIL.
+* On CUDA, in a process of its own (:class:`ProcessHandoff` with a
+  :class:`~pyramid_warp.app.writer_process.WriterProcess`): the frame loop's thread only copies each
+  frame into memory it shares with that process, once the next frame's device work is enqueued,
+  and the authoring shares neither its thread nor its GIL.  A thread does not do there: a frame is
+  some forty short Warp calls, each releasing the GIL and taking it back, and a thread's USD calls
+  hold it for a millisecond at a time (a new 100k-point array is that long in page faults alone),
+  so the loop waited out nearly all of the thread's authoring (on an H200 the solve spent 2.8 ms a
+  frame beyond the device's work beside 2.98 ms of authoring; 100k points, bench_pipeline.py).
+  On an H100 that frame loop runs at 272-292 frames/s with the process, 200-220 inline and 183
+  with the thread (240 frames).
+* Inline, on the frame loop's own thread (:class:`InlineWriter`), at the same point: on CUDA where
+  no writer process can start (auto then falls back to it, saying so), or on request.
 
 An error while authoring never passes silently: the thread's surfaces at the frame loop's next call
 (or at ``close``), raised from there with the worker's traceback chained; the inline writer's is
@@ -260,13 +260,16 @@ class ProcessHandoff(InlineWriter):
 
 def authoring_mode(authoring: str, device: str) -> str:
     """Where USD authoring runs for ``authoring`` (one of :data:`AUTHORING_MODES`) on ``device``:
-    "auto" is inline on CUDA and a thread on the CPU (module doc)."""
+    "auto" is a writer process on CUDA (inline off POSIX systems) and a thread on the CPU (module
+    doc); a run falls back to inline when an automatic writer process cannot start."""
     if authoring not in AUTHORING_MODES:
         raise ValueError(f"authoring must be one of {', '.join(AUTHORING_MODES)}, got {authoring!r}")
     if authoring == "process" and os.name != "posix":
         raise ValueError("authoring 'process' needs a POSIX system (it passes file descriptors to the child)")
     if authoring == "auto":
-        return "inline" if wp.get_device(device).is_cuda else "thread"
+        if not wp.get_device(device).is_cuda:
+            return "thread"
+        return "process" if os.name == "posix" else "inline"
     return authoring
 
 

@@ -35,7 +35,7 @@ from .job import SkinJob
 from .outputs import OutputPlan, input_files
 from .progress import Progress
 from .report import dynamics_summary, mesh_row, stage_row
-from .writer_process import WriterProcess
+from .writer_process import WriterProcess, WriterProcessError
 
 
 @dataclass
@@ -61,8 +61,8 @@ class DeformOptions:
     input_samples: bool | None = None
     state_every: int = 25  # dynamics: save the shot's state every N solved frames (and at the last); 0 = never
     resume: bool = False  # dynamics: continue from the state saved beside the output
-    # Where USD authoring runs: "auto" (inline on CUDA, a thread on the CPU), "inline", "thread" or
-    # "process" (background_writer's module doc says why; the choice never changes what is written).
+    # Where USD authoring runs: "auto" (a writer process on CUDA, a thread on the CPU), "inline",
+    # "thread" or "process" (background_writer's module doc says why; never changes what is written).
     authoring: str = "auto"
 
 
@@ -152,6 +152,12 @@ def _deform(options: DeformOptions, progress: Progress | None, plan: OutputPlan,
         raise InputError(f'--config {options.config_file}: [mesh."{sorted(unknown)[0]}"] is not a deformed mesh')
 
     warnings = list(metrics.warnings) + range_warnings
+    if process is not None and options.authoring == "auto":
+        try:  # an automatic choice must not fail the run (a DCC's embedded Python, say): fall back
+            process.wait_ready()
+        except WriterProcessError as error:
+            warnings.append(f"USD authoring runs inline: {error}")
+            process, mode = None, "inline"
     input_samples = sorted({float(t) for skin in skins for t in skin.input_sample_times()})
     solve_samples = options.frames is None if options.input_samples is None else options.input_samples
     times, solved = output_times(grid, start, end, input_samples, solve_samples)

@@ -12,8 +12,9 @@ Messages are pickled tuples over a socket pair, answered in order::
 
     frame loop -> child: ("init", {...}) once, then ("write", path, t, slot, has_extent),
                          ("end_frame", t), ("export", path), ("finish",), ("abort",)
-    child -> frame loop: ("authored", frames, busy_s) after each end_frame, ("exported",),
-                         ("finished", busy_s), ("error", category, message, traceback)
+    child -> frame loop: ("ready",) once its imports are done, ("authored", frames, busy_s) after
+                         each end_frame, ("exported",), ("finished", busy_s),
+                         ("error", category, message, traceback)
 
 The child runs in a session of its own, so a terminal's Ctrl-C or hang-up reaches only the frame
 loop, which decides what happens to the run.  It never opens the input (``init`` carries the root
@@ -43,6 +44,9 @@ from ..usd.writer import DeltaLayerWriter, MeshOutput
 _VEC3F_BYTES = 12
 #: The most memory the ring of handed-over frames takes by default (it keeps at least two frames).
 RING_BYTES = 256 << 20
+#: How long a child may take to import USD and say it is ready (it takes about 0.5 s; a program
+#: that is not a Python interpreter may never answer).
+STARTUP_TIMEOUT_S = 60.0
 
 
 class WriterProcessError(RuntimeError):
@@ -85,6 +89,7 @@ class WriterProcess:
     """
 
     def __init__(self):
+        self._ready = False
         self._frames_sent = 0
         self._frames_authored = 0
         self.busy_s = 0.0
@@ -105,6 +110,20 @@ class WriterProcess:
             theirs.close()
         self._connection = Connection(ours.detach())
 
+    def wait_ready(self, timeout_s: float = STARTUP_TIMEOUT_S) -> None:
+        """Wait until the child has imported what it needs (at once when it has).  Raises
+        WriterProcessError, saying what was run, when it exits first or is not ready within
+        ``timeout_s`` (it is then killed)."""
+        if self._ready:
+            return
+        if not self._connection.poll(timeout_s):
+            self._process.kill()
+            self._process.wait()
+            raise WriterProcessError(f"the USD writer process did not start within {timeout_s:g} s; "
+                                     f"{self._what_ran()}")
+        self._receive(until="ready")
+        self._ready = True
+
     def open(self, output_path, input_path, input_layer, metrics, meshes: list[MeshOutput], num_points: dict,
              plan, preview_path=None, save_every: int = 25, depth: int | None = None) -> "WriterProcess":
         """Have the child start the layer, as ``DeltaLayerWriter(output_path, input_path,
@@ -113,6 +132,7 @@ class WriterProcess:
         ``save_every`` (the child's saves come in bursts of that many frames, 30-40 ms for 25
         frames of 100k points, and the loop keeps going meanwhile), within
         :data:`RING_BYTES`.  Returns this writer."""
+        self.wait_ready()
         output_path = Path(os.path.abspath(output_path))
         preview_path = None if preview_path is None else Path(os.path.abspath(preview_path))
         # The child writes to the files the run's plan reserved here: the plan removes them on failure.
@@ -215,10 +235,8 @@ class WriterProcess:
                 message = self._connection.recv()
             except (EOFError, OSError):
                 code = self._process.wait()
-                raise WriterProcessError(
-                    f"the USD writer process exited (code {code}) before the run ended; its output above, if any, "
-                    f"says why (it ran {self._executable} -m pyramid_warp.app.writer_process; where this Python is "
-                    f"embedded in another program, set {PYTHON_ENV} to a Python interpreter)") from None
+                raise WriterProcessError(f"the USD writer process exited (code {code}) before the run ended; "
+                                         f"its output above, if any, says why; {self._what_ran()}") from None
             kind = message[0]
             if kind == "authored":
                 self._frames_authored, self.busy_s = message[1], message[2]
@@ -228,6 +246,10 @@ class WriterProcess:
                 raise _rebuild_error(*message[1:])
             if kind == until:
                 return
+
+    def _what_ran(self) -> str:
+        return (f"it ran {self._executable} -m pyramid_warp.app.writer_process (where this Python is embedded "
+                f"in another program, set {PYTHON_ENV} to a Python interpreter)")
 
     def __enter__(self) -> "WriterProcess":
         return self
@@ -292,6 +314,7 @@ def serve(connection: Connection, memory_fd: int) -> None:
     goes away.  Any error is sent back, once, and ends the child."""
     busy_s, frames = 0.0, 0
     try:
+        connection.send(("ready",))
         message = connection.recv()
         if message[0] != "init":  # aborted before the run began writing
             return
