@@ -236,6 +236,6 @@ def test_a_writer_process_that_cannot_start_fails_the_run_saying_what_it_ran(arm
     code = main(["deform", str(arm), "-o", str(out / "arm.usdc"), "--device", "cpu", "--authoring", "process"])
     err = capsys.readouterr().err
     assert code == 1, err
-    assert "the USD writer process exited (code 1) before the run ended" in err
+    assert "the USD writer process exited (code 1) before it was ready" in err
     assert "it ran /bin/false -m pyramid_warp.app.writer_process" in err and "PYRAMID_WARP_PYTHON" in err
     assert list(out.iterdir()) == []

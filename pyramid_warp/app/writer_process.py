@@ -235,7 +235,8 @@ class WriterProcess:
                 message = self._connection.recv()
             except (EOFError, OSError):
                 code = self._process.wait()
-                raise WriterProcessError(f"the USD writer process exited (code {code}) before the run ended; "
+                when = "the run ended" if self._ready else "it was ready"
+                raise WriterProcessError(f"the USD writer process exited (code {code}) before {when}; "
                                          f"its output above, if any, says why; {self._what_ran()}") from None
             kind = message[0]
             if kind == "authored":
