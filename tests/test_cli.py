@@ -233,7 +233,7 @@ def test_inspect_lists_what_would_be_deformed(scene_dir, capsys):
     assert main(["inspect", str(scene_dir / "belly.usda")]) == 0
     text = capsys.readouterr().out
     assert "/Belly/Skin: points input, 169 points, 144 faces" in text
-    assert "painted maps: pinned" in text and "/Belly/Pusher: Sphere, animated" in text
+    assert "painted maps: primvars:pyramid:pinned" in text and "/Belly/Pusher: Sphere, animated" in text
     assert "frames: 1:24 -> 24 frame(s)" in text
     assert main(["inspect", str(scene_dir / "arm.usda"), "--json", "--frames", "3:9x2"]) == 0
     info = json.loads(capsys.readouterr().out)

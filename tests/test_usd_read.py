@@ -298,6 +298,41 @@ def test_readme_lists_the_schema_table_and_the_reader_accepts_every_name(tmp_pat
         read_prim_settings(prim)
 
 
+def test_inspect_prints_every_schema_name_authored_on_a_skin(tmp_path, capsys):
+    """What inspect lists for a skin is the schema table: every setting and painted map authored on
+    the prim comes back, in the prim's spelling in the text and the Python/TOML names in --json."""
+    import json
+
+    from pyramid_warp.cli import main
+
+    path = write_sheet_stage(tmp_path / "s.usda")
+    stage = open_stage(path)
+    prim = stage.GetPrimAtPath("/World/Sheet")
+    defaults = SolverConfig()
+    for name in schema.SETTING_ATTRIBUTES:
+        value = getattr(defaults, name.python)
+        value_type = {bool: Sdf.ValueTypeNames.Bool, int: Sdf.ValueTypeNames.Int, float: Sdf.ValueTypeNames.Double,
+                      str: Sdf.ValueTypeNames.String}[type(value)]
+        prim.CreateAttribute(name.usd, value_type, custom=True).Set(value)
+    primvars = UsdGeom.PrimvarsAPI(prim)
+    for painted in schema.PAINTED_MAPS:
+        value_type = Sdf.ValueTypeNames.IntArray if painted.name == "pinned" else Sdf.ValueTypeNames.FloatArray
+        primvars.CreatePrimvar(f"pyramid:{painted.name}", value_type, UsdGeom.Tokens.constant).Set(
+            [0] if painted.name == "pinned" else [1.0])
+    stage.GetRootLayer().Save()
+    main(["inspect", str(path), "--json"])
+    skin = json.loads(capsys.readouterr().out)["skins"][0]
+    assert sorted(skin["settings"]) == sorted(n.python for n in schema.SETTING_ATTRIBUTES)
+    assert sorted(skin["painted"]) == sorted(m.keyword for m in schema.PAINTED_MAPS)
+    main(["inspect", str(path)])
+    lines = capsys.readouterr().out.splitlines()
+    settings_line = next(line for line in lines if line.startswith("    settings on the prim: "))
+    maps_line = next(line for line in lines if line.startswith("    painted maps: "))
+    assert sorted(item.split(" = ")[0] for item in settings_line.split(": ", 1)[1].split(", ")) == \
+        sorted(n.usd for n in schema.SETTING_ATTRIBUTES)
+    assert sorted(maps_line.split(": ", 1)[1].split(", ")) == sorted(m.usd for m in schema.PAINTED_MAPS)
+
+
 def test_collision_substeps_reach_the_pipeline_from_every_interface(tmp_path):
     from pyramid_warp.app.job import SkinJob
 

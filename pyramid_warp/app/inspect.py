@@ -19,6 +19,8 @@ from ..usd.reader import SkinSource, load_skins, world_transform_might_vary
 from ..usd.schema import (
     REST_POINTS_ATTR,
     ROLE_ATTR,
+    USD_NAME_OF_MAP,
+    USD_NAME_OF_SETTING,
     read_painted_weights,
     read_prim_settings,
 )
@@ -213,8 +215,9 @@ def format_inspect(info: dict) -> str:
     for skin in info["skins"]:
         lines.append(f"  {skin['path']}: {skin['input']} input, {skin['points']} points, {skin['faces']} faces, "
                      f"rest pose: {skin['rest_pose']}")
-        lines.append(f"    painted maps: {', '.join(skin['painted']) or 'none'}")
-        settings = ", ".join(f"{k} = {v}" for k, v in skin["settings"].items())
+        # The text names what is on the prim as it is spelt there; --json uses the Python/TOML names.
+        lines.append(f"    painted maps: {', '.join(USD_NAME_OF_MAP[k] for k in skin['painted']) or 'none'}")
+        settings = ", ".join(f"{USD_NAME_OF_SETTING[k]} = {v}" for k, v in skin["settings"].items())
         lines.append(f"    settings on the prim: {settings or 'none'}")
         lines.extend(f"    warning: {w}" for w in skin["warnings"])
     lines.append(f"colliders ({len(info['colliders'])}):")

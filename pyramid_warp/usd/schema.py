@@ -112,6 +112,9 @@ def markdown_table() -> str:
 
 
 _SETTING_BY_USD = {n.usd: n.python for n in SETTING_ATTRIBUTES}
+#: A setting's or painted map's Python/TOML name -> its USD spelling on the prim.
+USD_NAME_OF_SETTING = {n.python: n.usd for n in SETTING_ATTRIBUTES}
+USD_NAME_OF_MAP = {m.keyword: m.usd for m in PAINTED_MAPS}
 _NON_SETTINGS = {n.usd for n in SKIN_ATTRIBUTES}
 
 
