@@ -28,19 +28,15 @@ from pathlib import Path
 import numpy as np
 from pxr import Sdf, Usd, UsdGeom
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from characters import ASSETS, CHARACTERS  # noqa: E402
-
 CHECKOUT = Path(__file__).resolve().parents[1]
+# This checkout's package and the tests' helpers (the meshes deform chooses on a character).
+sys.path[:0] = [str(Path(__file__).resolve().parent), str(CHECKOUT), str(CHECKOUT / "tests")]
+from characters import ASSETS, CHARACTERS  # noqa: E402
+from usd_test_helpers import skinned_prim_paths  # noqa: E402
+
+from pyramid_warp.core.validation import bbox_diagonal  # noqa: E402
+
 ARM_MESH = "/Arm/Body"
-
-
-def skinned_meshes(stage: Usd.Stage) -> list[str]:
-    """The meshes bound to a skeleton: what deform would choose on a character."""
-    from pxr import UsdSkel
-
-    return sorted(str(p.GetPath()) for p in stage.Traverse()
-                  if p.IsA(UsdGeom.Mesh) and UsdSkel.BindingAPI(p).GetSkeletonRel().GetTargets())
 
 
 def deform(root: Path, source: Path, meshes: list[str], output: Path, settings: dict, precision: str) -> Path:
@@ -103,14 +99,14 @@ def main() -> None:
                 meshes = [ARM_MESH]
             else:
                 sources = dict.fromkeys((args.before, args.after), ASSETS / CHARACTERS[case])
-                meshes = skinned_meshes(Usd.Stage.Open(str(sources[args.after])))
+                meshes = skinned_prim_paths(Usd.Stage.Open(str(sources[args.after])))
             outputs = {tag: deform(root, sources[root], meshes, folder / f"{case}_{tag}.usdc", settings, precision)
                        for tag, root, precision in (("before", args.before, "float32"), ("after", args.after, "float32"),
                                                     ("before64", args.before, "float64"))}
             stage = Usd.Stage.Open(str(sources[args.after]))
             for mesh in meshes:
                 rest = np.asarray(UsdGeom.Mesh(stage.GetPrimAtPath(mesh)).GetPointsAttr().Get(), np.float64)
-                diagonal = float(np.linalg.norm(rest.max(axis=0) - rest.min(axis=0)))
+                diagonal = bbox_diagonal(rest)
                 worst, at, mean = difference(outputs["before"], outputs["after"], mesh, diagonal)
                 spread, _, spread_mean = difference(outputs["before"], outputs["before64"], mesh, diagonal)
                 print(f"{case + ':' + mesh.rsplit('/', 1)[-1]:52s} {len(rest):6d} {worst:14.2e} ({at:6g}) {mean:10.2e}"

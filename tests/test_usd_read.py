@@ -277,6 +277,16 @@ def test_committed_scenes_match_their_generator(scene_dir):
         assert (committed / name).read_bytes() == (scene_dir / name).read_bytes(), name
 
 
+def _author_every_setting(prim) -> None:
+    """Every setting of the schema table on ``prim`` under its USD spelling, at its default value."""
+    defaults = SolverConfig()
+    for name in schema.SETTING_ATTRIBUTES:
+        value = getattr(defaults, name.python)
+        value_type = {bool: Sdf.ValueTypeNames.Bool, int: Sdf.ValueTypeNames.Int, float: Sdf.ValueTypeNames.Double,
+                      str: Sdf.ValueTypeNames.String}[type(value)]
+        prim.CreateAttribute(name.usd, value_type, custom=True).Set(value)
+
+
 def test_readme_lists_the_schema_table_and_the_reader_accepts_every_name(tmp_path):
     text = (Path(__file__).resolve().parents[1] / "README.md").read_text()
     block = text.split("<!-- schema-table:begin -->\n", 1)[1].split("<!-- schema-table:end -->", 1)[0]
@@ -285,13 +295,8 @@ def test_readme_lists_the_schema_table_and_the_reader_accepts_every_name(tmp_pat
     # Every setting name in the table is read back from a prim under its USD spelling.
     stage = open_stage(write_sheet_stage(tmp_path / "s.usda"))
     prim = stage.GetPrimAtPath("/World/Sheet")
-    defaults = SolverConfig()
-    for name in schema.SETTING_ATTRIBUTES:
-        value = getattr(defaults, name.python)
-        value_type = {bool: Sdf.ValueTypeNames.Bool, int: Sdf.ValueTypeNames.Int, float: Sdf.ValueTypeNames.Double,
-                      str: Sdf.ValueTypeNames.String}[type(value)]
-        prim.CreateAttribute(name.usd, value_type, custom=True).Set(value)
-    assert read_prim_settings(prim) == dataclasses.asdict(defaults)
+    _author_every_setting(prim)
+    assert read_prim_settings(prim) == dataclasses.asdict(SolverConfig())
     prim.CreateAttribute("pyramid:attract_weight", Sdf.ValueTypeNames.Double, custom=True).Set(0.2)
     with pytest.raises(InputError, match="pyramid:attract_weight is not a pyramid_warp setting; did you mean "
                                          "pyramid:attractWeight"):
@@ -308,12 +313,7 @@ def test_inspect_prints_every_schema_name_authored_on_a_skin(tmp_path, capsys):
     path = write_sheet_stage(tmp_path / "s.usda")
     stage = open_stage(path)
     prim = stage.GetPrimAtPath("/World/Sheet")
-    defaults = SolverConfig()
-    for name in schema.SETTING_ATTRIBUTES:
-        value = getattr(defaults, name.python)
-        value_type = {bool: Sdf.ValueTypeNames.Bool, int: Sdf.ValueTypeNames.Int, float: Sdf.ValueTypeNames.Double,
-                      str: Sdf.ValueTypeNames.String}[type(value)]
-        prim.CreateAttribute(name.usd, value_type, custom=True).Set(value)
+    _author_every_setting(prim)
     primvars = UsdGeom.PrimvarsAPI(prim)
     for painted in schema.PAINTED_MAPS:
         value_type = Sdf.ValueTypeNames.IntArray if painted.name == "pinned" else Sdf.ValueTypeNames.FloatArray
