@@ -1,5 +1,5 @@
-"""Each skin's points per frame: time-sampled points or UsdSkel linear blend skinning run in a Warp
-kernel, its rest (bind) pose, and the authored sample times of what moves it.
+"""Each skin's points per frame: time-sampled points or UsdSkel (blend shapes, then linear blend
+skinning) run in Warp kernels, its rest (bind) pose, and the authored sample times of what moves it.
 
 Points are handed to the solver in a *solve frame*: world space translated to a point near the mesh
 (:class:`SolveFrame`).  The translation is folded into the float64 matrices before they become float32,
@@ -31,19 +31,22 @@ class SkelBinding:
     skinning_query: UsdSkel.SkinningQuery
 
 
-def find_skel_bindings(stage: Usd.Stage) -> dict[Sdf.Path, SkelBinding]:
-    """Skinned prim path -> its skeleton and skinning queries, for every SkelRoot of the stage."""
+def find_skel_bindings(stage: Usd.Stage, instance_proxies: bool = False) -> dict[Sdf.Path, SkelBinding]:
+    """Skinned prim path -> its skeleton and skinning queries, for every SkelRoot of the stage:
+    the meshes UsdSkel deforms, by joint influences, blend shapes or both.  With
+    ``instance_proxies``, those inside instances too (to list them: no layer can override them)."""
+    predicate = Usd.TraverseInstanceProxies(Usd.PrimDefaultPredicate) if instance_proxies else Usd.PrimDefaultPredicate
     cache = UsdSkel.Cache()
     bindings = {}
-    for prim in stage.Traverse():
+    for prim in stage.Traverse(predicate):
         if not prim.IsA(UsdSkel.Root):
             continue
         root = UsdSkel.Root(prim)
-        cache.Populate(root, Usd.PrimDefaultPredicate)
-        for binding in cache.ComputeSkelBindings(root, Usd.PrimDefaultPredicate):
+        cache.Populate(root, predicate)
+        for binding in cache.ComputeSkelBindings(root, predicate):
             skel_query = cache.GetSkelQuery(binding.GetSkeleton())
             for target in binding.GetSkinningTargets():
-                if target.HasJointInfluences():
+                if target.HasJointInfluences() or target.HasBlendShapes():
                     bindings[target.GetPrim().GetPath()] = SkelBinding(skel_query, target)
     return bindings
 
@@ -92,7 +95,8 @@ class SolveFrame:
 class SkinSource:
     """One deformable mesh of the input stage: fixed topology, and its world-space points per frame.
 
-    ``kind`` is ``"skel"`` (UsdSkel linear blend skinning, run in a Warp kernel on ``device``),
+    ``kind`` is ``"skel"`` (UsdSkel blend shapes and linear blend skinning, run in Warp kernels on
+    ``device``),
     ``"points"`` (time-sampled points) or ``"xform"`` (static points under an animated transform).
     A mesh where nothing animates is rejected.
     """
@@ -113,7 +117,7 @@ class SkinSource:
         self._skin = None
         if skel_binding is not None:
             self.kind = "skel"
-            self._skin = _LinearBlendSkinner(self, skel_binding, reference_time)
+            self._skin = _SkelSkinner(self, skel_binding, reference_time)
         elif self.points_query.ValueMightBeTimeVarying():
             self.kind = "points"
         elif world_transform_might_vary(prim):
@@ -152,6 +156,8 @@ class SkinSource:
                                                    self.num_points)
         if not ok:
             raise InputError(f"prim {self.path}: invalid topology: {reason}")
+        if self.mesh.GetOrientationAttr().Get(Usd.TimeCode(t)) == UsdGeom.Tokens.leftHanded:
+            indices = _reverse_winding(counts, indices)
         holes = self.mesh.GetHoleIndicesAttr().Get(Usd.TimeCode(t))
         if holes is not None and len(holes):
             counts, indices = _drop_faces(counts, indices, np.asarray(holes, np.int64))
@@ -167,7 +173,7 @@ class SkinSource:
     def solve_frame(self, t: float) -> SolveFrame:
         """The frame this skin's input at ``t`` is best solved in: anchored at the mesh's own
         translation (the skeleton's, when skinned), offset to the middle of its points."""
-        if self.kind == "skel":
+        if self._moves_with_skeleton:
             return self._skin.solve_frame(t)
         matrix = self.local_to_world(t)
         return SolveFrame(matrix[3, :3].copy(), self._local_centre @ matrix[:3, :3])
@@ -222,8 +228,9 @@ class SkinSource:
 
         Order: ``rest_frame`` (the input at that frame) if given; else the ``pyramid:restPoints``
         attribute (mesh-local, placed like the input at ``first_time``); else the UsdSkel bind pose
-        (unskinned points through geomBindTransform and the skeleton's transform at ``first_time``);
-        else the input at ``first_time``."""
+        (the points as UsdSkel skins them with the skeleton in its bind pose, without blend shapes,
+        through the skeleton's transform at ``first_time``; a mesh moved by blend shapes only: its
+        points through its own transform); else the input at ``first_time``."""
         frame = frame or SolveFrame.world()
         if rest_frame is not None:
             return (self.world_points(rest_frame, frame).numpy().astype(np.float64),
@@ -244,9 +251,8 @@ class SkinSource:
                 f"first frame ({format_time(first_time)})")
 
     def _place_like_input(self, local: np.ndarray, t: float, frame: SolveFrame) -> np.ndarray:
-        if self.kind == "skel":
-            return apply_row_transform(apply_row_transform(local, self._skin.geom_bind(t)),
-                                       frame.into(self._skin.skeleton_to_world(t)))
+        if self._moves_with_skeleton:
+            return apply_row_transform(self._skin.bind_pose(local, t), frame.into(self._skin.skeleton_to_world(t)))
         return apply_row_transform(local, frame.into(self.local_to_world(t)))
 
     # --- facts for inspect and the writer -----------------------------------------------------
@@ -254,6 +260,11 @@ class SkinSource:
     @property
     def skinned(self) -> bool:
         return self.kind == "skel"
+
+    @property
+    def _moves_with_skeleton(self) -> bool:
+        """Skinned by joints: its input lives in the skeleton's space (else in the mesh's own)."""
+        return self.kind == "skel" and self._skin.has_joints
 
     def input_sample_times(self) -> np.ndarray:
         """Authored sample times (snapped, increasing) of what moves this skin's input: its points,
@@ -315,15 +326,28 @@ def world_transform_might_vary(prim: Usd.Prim) -> bool:
     return False
 
 
+def _reverse_winding(counts: np.ndarray, indices: np.ndarray) -> np.ndarray:
+    """Each face's corners (i0, i_{n-1}, ..., i1): a ``leftHanded`` mesh as the right-handed faces
+    the solver reads.  The first corner stays first, so fan triangulation picks the same diagonals."""
+    starts = np.concatenate(([0], np.cumsum(counts)[:-1]))
+    face = np.repeat(np.arange(len(counts)), counts)
+    corner = np.arange(len(indices)) - starts[face]
+    return indices[np.where(corner == 0, starts[face], starts[face] + counts[face] - corner)]
+
+
 def _drop_faces(counts: np.ndarray, indices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     keep = np.ones(len(counts), bool)
     keep[faces[(faces >= 0) & (faces < len(counts))]] = False
     return counts[keep], indices[np.repeat(keep, counts)]
 
 
-class _LinearBlendSkinner:
-    """UsdSkel LBS on the device: static influences uploaded once, one matrix per joint per frame
-    (geomBind x skinning transform x skeleton-to-world, chained on the host in float64)."""
+class _SkelSkinner:
+    """UsdSkel on the device: the mesh's blend shapes added to its points, then linear blend
+    skinning.  Static influences and blend-shape offsets are uploaded once; per frame, one matrix per
+    joint (geomBind x skinning transform x skeleton-to-solve, chained on the host in float64) and one
+    weight per blend sub-shape.  Dual-quaternion skinning runs on the host (UsdSkel's own), after the
+    blend shapes.  A mesh with blend shapes and no joint influences stays in its own space, placed by
+    its own transform (as UsdSkel leaves it)."""
 
     def __init__(self, skin: SkinSource, binding: SkelBinding, t: float):
         self._skin_source = skin
@@ -331,31 +355,63 @@ class _LinearBlendSkinner:
         self._query = binding.skinning_query
         self._skeleton_prim = self._skel_query.GetSkeleton().GetPrim()
         path = skin.path
-        if self._query.HasBlendShapes():
-            skin.warnings.append(f"prim {path}: blend shapes are not applied (UsdSkel skinning only)")
+        #: Whether joints move the points (else only blend shapes do, in the mesh's own space).
+        self.has_joints = self._query.HasJointInfluences()
+        self._blend_shapes = _BlendShapes(skin, binding) if self._query.HasBlendShapes() else None
         self._linear = self._query.GetSkinningMethod() == UsdSkel.Tokens.classicLinear
-        if not self._linear:
+        if self.has_joints and not self._linear:
             skin.warnings.append(f"prim {path}: {self._query.GetSkinningMethod()} skinning runs on the CPU (UsdSkel)")
+        self._joints_at: tuple[float, np.ndarray] | None = None
+        self._rest_time_varying = skin.points_query.ValueMightBeTimeVarying()
+        self._rest = None if self._rest_time_varying else self._upload_rest(t)
+        if not self.has_joints:
+            return
         mapper = self._query.GetJointMapper()
         self._mapper = mapper if mapper is not None and not mapper.IsNull() else None
+        local_order = self._query.GetJointOrder()
+        num_joints = len(local_order) if local_order else len(self._skel_query.GetJointOrder())
         if self._mapper is not None:
-            self._identity_targets = Vt.Matrix4dArray([Gf.Matrix4d(1.0)] * len(self._query.GetJointOrder()))
+            self._identity_targets = Vt.Matrix4dArray([Gf.Matrix4d(1.0)] * num_joints)
         device = skin.device
         indices, weights = self._query.ComputeVaryingJointInfluences(skin.num_points, Usd.TimeCode(t))
         per_point = self._query.GetNumInfluencesPerComponent()
         indices = np.asarray(indices, np.int32).reshape(skin.num_points, per_point)
         weights = np.asarray(weights, np.float32).reshape(skin.num_points, per_point)
+        _check_joint_indices(path, indices, num_joints, "skel:joints" if local_order else
+                             f"skeleton {self._skeleton_prim.GetPath()}")
         self._joint_indices = wp.array(indices, dtype=wp.int32, device=device)
         self._joint_weights = wp.array(weights, dtype=wp.float32, device=device)
-        used = np.unique(indices[weights != 0.0])
-        self._influencing = used if used.size else np.arange(1)
-        self._joints_at: tuple[float, np.ndarray] | None = None
-        self._rest_time_varying = skin.points_query.ValueMightBeTimeVarying()
-        self._rest = None if self._rest_time_varying else self._upload_rest(t)
+        # The mean skinned point is linear in the joint matrices: per joint, the mean over the
+        # points of w * [p, 1] (through geomBind at skinning), so the solve frame can sit there.
+        rest = skin.authored_points(t).astype(np.float64)
+        influenced = weights != 0.0
+        point_of = np.broadcast_to(np.arange(skin.num_points)[:, None], indices.shape)[influenced]
+        moments = np.zeros((num_joints, 4))
+        np.add.at(moments, indices[influenced],
+                  weights[influenced, None] * np.hstack([rest[point_of], np.ones((len(point_of), 1))]))
+        self._joint_moments = moments / skin.num_points
+        typical_sum = float(self._joint_moments[:, 3].sum())  # the mean weight sum
+        self._typical_weight_sum = typical_sum if typical_sum > 1e-3 else 1.0
+        self._weight_sums = weights.astype(np.float64).sum(axis=1)
+        shares = 1.0 - self._weight_sums / self._typical_weight_sum
+        self._translation_shares = wp.array(shares.astype(np.float32), dtype=wp.float32, device=device)
 
     def _upload_rest(self, t: float) -> wp.array:
         points = self._skin_source.authored_points(t)
         return wp.array(points, dtype=wp.vec3, device=self._skin_source.device)
+
+    def bind_pose(self, local: np.ndarray, t: float) -> np.ndarray:
+        """Mesh-local points as UsdSkel poses them with the skeleton in its bind pose (every skinning
+        transform the identity), in skeleton space (float64): through geomBind, and for linear
+        skinning scaled by each point's weight sum, which UsdSkel does not renormalise."""
+        bound = apply_row_transform(local, self.geom_bind(t))
+        if self._linear:
+            return self._weight_sums[:, None] * bound
+        identity = Vt.Matrix4dArray([Gf.Matrix4d(1.0)] * len(self._skel_query.GetJointOrder()))
+        vt_points = vec3f_array(np.asarray(local, np.float32))
+        if not self._query.ComputeSkinnedPoints(identity, vt_points, Usd.TimeCode(t)):
+            raise InputError(f"prim {self._skin_source.path}: UsdSkel could not skin the bind pose")
+        return np.asarray(vt_points, np.float64)
 
     def geom_bind(self, t: float) -> np.ndarray:
         return np.array(self._query.GetGeomBindTransform(Usd.TimeCode(t)), dtype=np.float64)
@@ -364,11 +420,17 @@ class _LinearBlendSkinner:
         return local_to_world(self._skeleton_prim, t)
 
     def sample_times(self) -> set[float]:
-        return skeleton_sample_times(self._skel_query)
+        """What moves the points: the skeleton (its animation and placement) when joints do, else
+        the mesh's own transforms; the blend-shape weights when the mesh has blend shapes."""
+        times = (skeleton_sample_times(self._skel_query) if self.has_joints
+                 else xform_chain_sample_times(self._skin_source.prim))
+        if self._blend_shapes is not None:
+            times.update(self._blend_shapes.sample_times())
+        return times
 
     def _joint_matrices(self, t: float) -> np.ndarray:
-        """Per joint: geomBind x skinning transform, in skeleton space (float64, skel:joints order);
-        the last time's are kept (the solve frame and the skinning of a frame both need them)."""
+        """Per joint: geomBind x skinning transform, in skeleton space (float64, the mesh's joint
+        order); the last time's are kept (the solve frame and the skinning of a frame both need them)."""
         if self._joints_at is not None and self._joints_at[0] == t:
             return self._joints_at[1]
         transforms = self._skinning_transforms(t)
@@ -379,11 +441,13 @@ class _LinearBlendSkinner:
         return joints
 
     def solve_frame(self, t: float) -> SolveFrame:
-        """Anchored at the skeleton's translation, offset to the mean of the influencing joints."""
+        """Anchored at the skeleton's translation, offset to the mean of the skinned (unshaped)
+        points, which weights that do not sum to 1 pull away from the joints."""
         skel_to_world = self.skeleton_to_world(t)
         if self._linear:
-            joints = self._joint_matrices(t)[self._influencing]
-            offset = joints[:, 3, :3].mean(axis=0) @ skel_to_world[:3, :3]
+            moments, joints = self._joint_moments, self._joint_matrices(t)
+            mean = np.einsum("jc,jcd->d", moments, joints[:, :, :3])
+            offset = mean @ skel_to_world[:3, :3]
         else:
             offset = np.zeros(3)
         return SolveFrame(skel_to_world[3, :3].copy(), offset)
@@ -395,26 +459,132 @@ class _LinearBlendSkinner:
         return transforms
 
     def skin(self, t: float, frame: SolveFrame) -> wp.array:
-        """Skinned points at ``t`` in ``frame``."""
+        """Shaped and skinned points at ``t`` in ``frame``."""
         source = self._skin_source
+        points = self._upload_rest(t) if self._rest_time_varying else self._rest
+        if self._blend_shapes is not None:
+            points = self._blend_shapes.apply(points, t)
+        if not self.has_joints:
+            out = wp.empty(source.num_points, dtype=wp.vec3, device=source.device)
+            launch(skinning.transform_points, dim=source.num_points,
+                   inputs=[points, wp.mat44(frame.into(source.local_to_world(t)).T.astype(np.float32))],
+                   outputs=[out], device=source.device)
+            return out
         skel_to_solve = frame.into(self.skeleton_to_world(t))
         if not self._linear:
-            points = source.authored_points(t)
-            vt_points = vec3f_array(points)  # skinned in place: a new array of its own
+            vt_points = vec3f_array(points.numpy())  # skinned in place: a new array of its own
             if not self._query.ComputeSkinnedPoints(self._skinning_transforms(t), vt_points, Usd.TimeCode(t)):
                 raise InputError(f"prim {source.path}, frame {format_time(t)}: UsdSkel could not skin the points")
             solve = apply_row_transform(np.asarray(vt_points), skel_to_solve)
             return wp.array(solve.astype(np.float32), dtype=wp.vec3, device=source.device)
+        # The skeleton's translation is shared out over the joints by the typical weight sum (see
+        # the kernel): the weighted sum of the matrices then lands near the solve frame's origin.
+        skel_translation = skel_to_solve[3, :3].copy()
+        skel_to_solve[3, :3] = skel_translation / self._typical_weight_sum
         chained = self._joint_matrices(t) @ skel_to_solve
         if not np.isfinite(chained).all():
             raise InputError(f"prim {source.path}, frame {format_time(t)}: the skinning transforms are not finite")
         matrices = wp.array(np.ascontiguousarray(chained.transpose(0, 2, 1)).astype(np.float32), dtype=wp.mat44,
                             device=source.device)
-        rest = self._upload_rest(t) if self._rest_time_varying else self._rest
         out = wp.empty(source.num_points, dtype=wp.vec3, device=source.device)
         launch(skinning.skin_points_lbs, dim=source.num_points,
-               inputs=[rest, self._joint_indices, self._joint_weights, matrices], outputs=[out],
-               device=source.device)
+               inputs=[points, self._joint_indices, self._joint_weights, matrices, self._translation_shares,
+                       wp.vec3(skel_translation.astype(np.float32))],
+               outputs=[out], device=source.device)
+        return out
+
+
+def _check_joint_indices(path: Sdf.Path, indices: np.ndarray, num_joints: int, order: str) -> None:
+    """UsdSkel skins nothing of a mesh with a joint index outside its joint order (zero weights
+    included): refuse it, naming the first such point."""
+    bad = np.argwhere((indices < 0) | (indices >= num_joints))
+    if len(bad):
+        point, slot = bad[0]
+        raise InputError(
+            f"prim {path}: skel:jointIndices holds joint index {indices[point, slot]} (point {point}), outside the "
+            f"{num_joints} joints of its {order} (0 to {num_joints - 1}); UsdSkel would not skin this mesh"
+            + (f" ({len(bad)} such entries)" if len(bad) > 1 else ""))
+
+
+class _BlendShapes:
+    """A mesh's UsdSkel blend shapes on the device: every sub-shape's (point, offset) pairs (the
+    shapes and their inbetweens, sparse ones through their pointIndices) as one list per point,
+    built once; per frame, the weights of the skeleton's animation in the mesh's blend-shape order
+    and UsdSkel's inbetween interpolation give one weight per sub-shape (a small upload)."""
+
+    def __init__(self, skin: SkinSource, binding: SkelBinding):
+        self._device = skin.device
+        self._num_points = skin.num_points
+        self._query = UsdSkel.BlendShapeQuery(UsdSkel.BindingAPI(skin.prim))
+        anim = binding.skeleton_query.GetAnimQuery()
+        self._anim = anim if anim and anim.GetBlendShapeOrder() else None
+        self._mapper = binding.skinning_query.GetBlendShapeMapper()
+        num_shapes = self._query.GetNumBlendShapes()
+        point_indices = self._query.ComputeBlendShapePointIndices()
+        sub_offsets = self._query.ComputeSubShapePointOffsets()
+        points, sub_shapes, offsets = [], [], []
+        for sub in range(self._query.GetNumSubShapes()):
+            values = np.asarray(sub_offsets[sub], np.float32).reshape(-1, 3)
+            if len(values) == 0:  # the rest sub-shape between a shape's negative and positive ones
+                continue
+            shape = self._query.GetBlendShapeIndex(sub)
+            where = np.asarray(point_indices[shape], np.int64)
+            name = self._query.GetBlendShape(shape).GetPrim().GetPath()
+            if len(where) == 0:
+                if len(values) != self._num_points:
+                    raise InputError(f"blend shape {name}: {len(values)} offsets and no pointIndices for the "
+                                     f"{self._num_points} points of {skin.path}")
+                where = np.arange(self._num_points)
+            elif len(where) != len(values):
+                raise InputError(f"blend shape {name}: {len(values)} offsets for {len(where)} pointIndices")
+            elif where.min() < 0 or where.max() >= self._num_points:
+                bad = where[(where < 0) | (where >= self._num_points)][0]
+                raise InputError(f"blend shape {name}: point index {bad} is outside the {self._num_points} "
+                                 f"points of {skin.path}")
+            report_non_finite(values, f"blend shape {name}")
+            points.append(where)
+            sub_shapes.append(np.full(len(where), sub, np.int32))
+            offsets.append(values)
+        points = np.concatenate(points) if points else np.zeros(0, np.int64)
+        order = np.argsort(points, kind="stable")  # per point, in sub-shape order
+        starts = np.concatenate([[0], np.cumsum(np.bincount(points, minlength=self._num_points))]).astype(np.int32)
+        self._starts = wp.array(starts, dtype=wp.int32, device=self._device)
+        self._sub_shapes = wp.array(np.concatenate(sub_shapes)[order] if sub_shapes else np.zeros(0, np.int32),
+                                    dtype=wp.int32, device=self._device)
+        self._offsets = wp.array(np.concatenate(offsets)[order] if offsets else np.zeros((0, 3), np.float32),
+                                 dtype=wp.vec3, device=self._device)
+        self._num_shapes = num_shapes
+        self._anim_path = None if self._anim is None else self._anim.GetPrim().GetPath()
+
+    def sample_times(self) -> list[float]:
+        return list(self._anim.GetBlendShapeWeightTimeSamples()) if self._anim is not None else []
+
+    def sub_shape_weights(self, t: float) -> np.ndarray:
+        """One weight per sub-shape at ``t`` (float32), as UsdSkel interpolates between inbetweens."""
+        dense = np.zeros(self._query.GetNumSubShapes(), np.float32)
+        if self._anim is None:
+            return dense
+        weights = self._anim.ComputeBlendShapeWeights(Usd.TimeCode(t))
+        if weights is None:
+            return dense
+        if self._mapper is not None and not self._mapper.IsNull():
+            weights = self._mapper.Remap(weights)
+        if len(weights) != self._num_shapes:
+            return dense
+        values = np.asarray(weights, np.float32)
+        if not np.isfinite(values).all():
+            raise InputError(f"animation {self._anim_path}, frame {format_time(t)}: blendShapeWeights are not finite")
+        sub_weights, _, sub_indices = self._query.ComputeSubShapeWeights(weights)
+        np.add.at(dense, np.asarray(sub_indices, np.int64), np.asarray(sub_weights, np.float32))
+        return dense
+
+    def apply(self, points: wp.array, t: float) -> wp.array:
+        """``points`` (mesh-local) with the blend shapes at ``t`` added, as a new array."""
+        weights = wp.array(self.sub_shape_weights(t), dtype=wp.float32, device=self._device)
+        out = wp.empty(self._num_points, dtype=wp.vec3, device=self._device)
+        launch(skinning.add_blend_shape_offsets, dim=self._num_points,
+               inputs=[points, self._starts, self._sub_shapes, self._offsets, weights], outputs=[out],
+               device=self._device)
         return out
 
 
