@@ -152,6 +152,8 @@ def _deform(options: DeformOptions, progress: Progress | None, plan: OutputPlan,
         raise InputError(f'--config {options.config_file}: [mesh."{sorted(unknown)[0]}"] is not a deformed mesh')
 
     warnings = list(metrics.warnings) + range_warnings
+    if selection.instances_note():
+        warnings.append(selection.instances_note())
     if process is not None and options.authoring == "auto":
         try:  # an automatic choice must not fail the run (a DCC's embedded Python, say): fall back
             process.wait_ready()

@@ -109,14 +109,16 @@ def inspect(input_path, meshes=(), colliders=(), frames: str | None = None) -> d
         "meshes": mesh_rows,
         "skins": skin_rows,
         "colliders": collider_rows,
-        "warnings": list(metrics.warnings) + range_warnings,
+        "warnings": list(metrics.warnings) + range_warnings + ([selection.instances_note()]
+                                                               if selection and selection.instances_note() else []),
     }
 
 
 def _meshes_with_kinds(stage: Usd.Stage) -> list[tuple[Usd.Prim, str]]:
-    deforming = {prim.GetPath(): kind for prim, kind in deforming_meshes(stage)}
+    """Every mesh, those inside instances included, with its kind."""
+    deforming = {prim.GetPath(): kind for prim, kind in deforming_meshes(stage, instance_proxies=True)}
     found = []
-    for prim in stage.Traverse():
+    for prim in stage.Traverse(Usd.TraverseInstanceProxies()):
         if prim.IsA(UsdGeom.Mesh):
             kind = deforming.get(prim.GetPath())
             if kind is None:
@@ -142,7 +144,8 @@ def _mesh_row(prim, kind, selection, selected, colliders, refusals) -> dict:
     elif path in colliders:
         row["deform_would"], row["why"] = "collide", "a collider"
     elif prim.IsInstanceProxy():
-        row["deform_would"], row["why"] = "leave", "inside an instance (overrides do not apply there)"
+        row["deform_would"], row["why"] = "leave", ("inside an instance, where a layer cannot override it; make its "
+                                                    "instance editable (instanceable = false) to deform it")
     elif selection is not None and selection.how != "automatic" and kind in ("UsdSkel-bound", "animated points"):
         row["deform_would"], row["why"] = "leave", f"not selected ({selection.how} chose others)"
     elif kind == "animated transform":

@@ -185,6 +185,17 @@ class SkinSelection:
     prims: tuple[Usd.Prim, ...]
     how: str
     kinds: dict
+    #: Copies inside instances that the same choice would have taken (no layer can override them).
+    left_in_instances: tuple[str, ...] = ()
+
+    def instances_note(self) -> str | None:
+        """What was left inside instances and why, in one line (None when nothing was)."""
+        if not self.left_in_instances:
+            return None
+        count = len(self.left_in_instances)
+        listed = ", ".join(self.left_in_instances[:3]) + (", ..." if count > 3 else "")
+        return (f"left alone {count} mesh prim{'s' if count > 1 else ''} inside instances ({listed}): a layer cannot "
+                "override an instance's prims; make an instance editable (instanceable = false) to deform its copy")
 
     def describe(self) -> str:
         """One line saying which meshes were taken, for the screen and the report."""
@@ -199,14 +210,19 @@ def select_skins(stage: Usd.Stage, paths=()) -> SkinSelection:
     every deforming mesh of the stage (UsdSkel-bound, or with time-sampled points) that carries no
     other role.  A mesh that only moves rigidly (animated transform) is never taken automatically.
 
-    Meshes inside instances (instance proxies, prototypes) are refused: no layer can override them."""
+    Meshes inside instances (instance proxies, prototypes) are refused: no layer can override them.
+    Those that the role or the automatic choice would take are named in ``left_in_instances``."""
     kinds = {}
+    left = []
     if paths:
         prims, how = [_prim_at(stage, p, "--mesh") for p in paths], "--mesh"
     else:
         prims, how = prims_with_role(stage, SKIN_ROLE), ROLE_ATTR
+        left = [p for p in prims_inside_instances(stage, lambda p: _has_role(p, SKIN_ROLE))]
         if not prims:
-            kinds = {str(p.GetPath()): kind for p, kind in deforming_meshes(stage) if not _has_any_role(p)}
+            found = deforming_meshes(stage, instance_proxies=True)
+            kinds = {str(p.GetPath()): kind for p, kind in found if not _has_any_role(p) and not p.IsInstanceProxy()}
+            left = [p for p, _ in found if p.IsInstanceProxy() and not _has_any_role(p)]
             prims, how = [stage.GetPrimAtPath(path) for path in kinds], "automatic"
     for prim in prims:
         if not prim.IsA(UsdGeom.Mesh):
@@ -217,7 +233,8 @@ def select_skins(stage: Usd.Stage, paths=()) -> SkinSelection:
     if not prims:
         raise InputError(_nothing_selected(stage))
     _reject_duplicates(prims, "--mesh")
-    return SkinSelection(prims=tuple(prims), how=how, kinds=kinds)
+    return SkinSelection(prims=tuple(prims), how=how, kinds=kinds,
+                         left_in_instances=tuple(str(p.GetPath()) for p in left))
 
 
 def select_skin_prims(stage: Usd.Stage, paths=()) -> list[Usd.Prim]:
@@ -225,14 +242,15 @@ def select_skin_prims(stage: Usd.Stage, paths=()) -> list[Usd.Prim]:
     return list(select_skins(stage, paths).prims)
 
 
-def deforming_meshes(stage: Usd.Stage) -> list[tuple[Usd.Prim, str]]:
-    """Every mesh whose shape changes over time, with why: ``"UsdSkel-bound"`` or ``"animated points"``."""
+def deforming_meshes(stage: Usd.Stage, instance_proxies: bool = False) -> list[tuple[Usd.Prim, str]]:
+    """Every mesh whose shape changes over time, with why: ``"UsdSkel-bound"`` or ``"animated
+    points"``; with ``instance_proxies``, those inside instances too."""
     from .reader import find_skel_bindings  # reader builds on this module
 
-    skinned = find_skel_bindings(stage)
+    skinned = find_skel_bindings(stage, instance_proxies)
     found = []
-    for prim in stage.Traverse():
-        if not prim.IsA(UsdGeom.Mesh) or prim.IsInstanceProxy():
+    for prim in stage.Traverse(Usd.TraverseInstanceProxies() if instance_proxies else Usd.PrimDefaultPredicate):
+        if not prim.IsA(UsdGeom.Mesh) or (prim.IsInstanceProxy() and not instance_proxies):
             continue
         if prim.GetPath() in skinned:
             found.append((prim, "UsdSkel-bound"))
