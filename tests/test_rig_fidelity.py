@@ -109,6 +109,39 @@ def test_blend_shape_only_mesh_is_chosen_and_listed_as_skinned(tmp_path, capsys)
     assert rows["/World/Rig/Face"]["kind"] == "UsdSkel-bound" and rows["/World/Rig/Face"]["deform_would"] == "deform"
 
 
+def _retarget_smile(stage):
+    UsdSkel.BindingAPI(stage.GetPrimAtPath("/World/Rig/Body")).GetBlendShapeTargetsRel().SetTargets(
+        ["/World/Rig/Body/smile"])
+
+
+def _short_smile(stage):
+    shape = UsdSkel.BlendShape(stage.GetPrimAtPath("/World/Rig/Body/smile"))
+    shape.GetOffsetsAttr().Set(Vt.Vec3fArray(list(shape.GetOffsetsAttr().Get())[:-1]))
+
+
+def _smile_past_the_mesh(stage):
+    shape = UsdSkel.BlendShape(stage.GetPrimAtPath("/World/Rig/Body/smile"))
+    indices = list(shape.GetPointIndicesAttr().Get())
+    shape.GetPointIndicesAttr().Set(Vt.IntArray(indices[:-1] + [72]))
+
+
+@pytest.mark.parametrize("fault, message", [
+    (_retarget_smile, "prim /World/Rig/Body: skel:blendShapes names 2 shapes but skel:blendShapeTargets gives 1 "
+                      "BlendShape prim; UsdSkel applies none of them"),
+    (_short_smile, "blend shape /World/Rig/Body/smile: 23 offsets for 24 pointIndices"),
+    (_smile_past_the_mesh, "blend shape /World/Rig/Body/smile: point index 72 is outside the 72 points of /World/Rig/Body"),
+])
+def test_broken_blend_shapes_are_refused_naming_the_prim(tmp_path, capsys, fault, message):
+    scene = rig_scenes.write_blend_shape_rig(tmp_path / "rig.usda", frames=3)
+    stage = Usd.Stage.Open(str(scene))
+    fault(stage)
+    stage.GetRootLayer().Save()
+    assert main(["inspect", str(scene)]) == 2
+    assert message in capsys.readouterr().out
+    assert main(["deform", str(scene), "-o", str(tmp_path / "out.usdc"), "--device", "cpu"]) == 2
+    assert message in capsys.readouterr().err.strip().splitlines()[-1]
+
+
 # ------------------------------------------------------------------------------------------------
 # Out-of-range joint indices
 

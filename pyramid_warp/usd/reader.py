@@ -520,6 +520,11 @@ class _BlendShapes:
         self._anim = anim if anim and anim.GetBlendShapeOrder() else None
         self._mapper = binding.skinning_query.GetBlendShapeMapper()
         num_shapes = self._query.GetNumBlendShapes()
+        names = UsdSkel.BindingAPI(skin.prim).GetBlendShapesAttr().Get() or []
+        if num_shapes != len(names):
+            raise InputError(f"prim {skin.path}: skel:blendShapes names {len(names)} shapes but skel:blendShapeTargets "
+                             f"gives {num_shapes} BlendShape prim{'s' if num_shapes != 1 else ''}; UsdSkel applies none "
+                             "of them: give one BlendShape target per name, in the same order")
         point_indices = self._query.ComputeBlendShapePointIndices()
         sub_offsets = self._query.ComputeSubShapePointOffsets()
         points, sub_shapes, offsets = [], [], []
@@ -553,7 +558,6 @@ class _BlendShapes:
                                     dtype=wp.int32, device=self._device)
         self._offsets = wp.array(np.concatenate(offsets)[order] if offsets else np.zeros((0, 3), np.float32),
                                  dtype=wp.vec3, device=self._device)
-        self._num_shapes = num_shapes
         self._anim_path = None if self._anim is None else self._anim.GetPrim().GetPath()
 
     def sample_times(self) -> list[float]:
@@ -565,12 +569,9 @@ class _BlendShapes:
         if self._anim is None:
             return dense
         weights = self._anim.ComputeBlendShapeWeights(Usd.TimeCode(t))
-        if weights is None:
+        if weights is None:  # none authored: every shape at 0
             return dense
-        if self._mapper is not None and not self._mapper.IsNull():
-            weights = self._mapper.Remap(weights)
-        if len(weights) != self._num_shapes:
-            return dense
+        weights = self._mapper.Remap(weights)  # the animation's order -> the mesh's (0 where not animated)
         values = np.asarray(weights, np.float32)
         if not np.isfinite(values).all():
             raise InputError(f"animation {self._anim_path}, frame {format_time(t)}: blendShapeWeights are not finite")
