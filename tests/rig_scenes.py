@@ -102,7 +102,8 @@ def bind_mesh(mesh: UsdGeom.Mesh, skeleton, indices=None, weights=None, geom_bin
     if indices is not None:
         per_point = indices.shape[1]
         binding.CreateJointIndicesPrimvar(False, per_point).Set(Vt.IntArray.FromNumpy(indices.ravel().astype(np.int32)))
-        binding.CreateJointWeightsPrimvar(False, per_point).Set(Vt.FloatArray.FromNumpy(weights.ravel().astype(np.float32)))
+        weights = Vt.FloatArray.FromNumpy(weights.ravel().astype(np.float32))
+        binding.CreateJointWeightsPrimvar(False, per_point).Set(weights)
     if geom_bind is not None:
         binding.CreateGeomBindTransformAttr(geom_bind)
     if method is not None:
@@ -238,9 +239,9 @@ def write_instanced_rig(path, frames: int = 3) -> Path:
 def write_facial_rig(path, frames: int = 12) -> Path:
     """A head as a DCC exports a facial rig: ``/Head/Geo/Face`` (a 14 x 12 grid wrapped half round
     a cylinder) skinned to a head, a jaw, two brow joints and a cheek with 4 influences per point,
-    weights from an exporter that does not renormalise (sums 0.97 to 1.02), six blend shapes (two
-    with inbetweens, most sparse) driven by the skeleton's animation while the head walks 140
-    units and turns."""
+    weights from an exporter that does not renormalise (sums 0.97 in the blend zones to 1.02), six
+    sparse blend shapes (two with inbetweens) driven by the skeleton's animation in an order of its
+    own while the head walks 140 units and turns, frames 1001 to 1000 + ``frames``."""
     stage = Usd.Stage.CreateInMemory()
     UsdGeom.SetStageUpAxis(stage, UsdGeom.Tokens.y)
     UsdGeom.SetStageMetersPerUnit(stage, 0.01)
@@ -275,7 +276,7 @@ def write_facial_rig(path, frames: int = 12) -> Path:
         rotations.Set(Vt.QuatfArray([_quat((0, 1, 0), 50.0 * s), _quat((1, 0, 0), 18.0 * math.sin(3.0 * s)),
                                      _quat((0, 0, 1), 8.0 * s), _quat((0, 0, 1), -8.0 * s), Gf.Quatf(1.0)]), f)
         values = [0.5 + 0.5 * math.sin(4.0 * s + k) for k in range(len(shape_names))]
-        values[0] = 1.3 * s  # past the last inbetween
+        values[0] = 1.3 * s  # the jaw past 1 (UsdSkel extrapolates from its last two sub-shapes)
         shape_weights.Set(Vt.FloatArray(values[::-1]), f)
     UsdSkel.BindingAPI.Apply(skeleton.GetPrim()).CreateAnimationSourceRel().SetTargets([anim.GetPath()])
 
@@ -298,22 +299,30 @@ def write_facial_rig(path, frames: int = 12) -> Path:
     blend = 1.0 - weights.max(axis=1)
     blend = (blend - blend.min()) / (blend.max() - blend.min())
     weights = np.round(weights * (1.02 - 0.05 * blend)[:, None], 4)
-    rng = np.random.default_rng(7)
     bind_mesh(face, skeleton, nearest, weights, Gf.Matrix4d(1.0))
-    UsdSkel.BindingAPI.Apply(face.GetPrim()).CreateSkeletonRel().SetTargets([skeleton.GetPath()])
+    rng = np.random.default_rng(7)
+    # name: (the joint it sits at, a shift from it, its reach, its direction, an inbetween's weight)
+    shape_table = {
+        "jawOpen": ("head/jaw", (0, 0, 0), 12.0, (0, -1.5, 0.3), 0.6),
+        "smile_L": ("head/cheek", (3, 0, 0), 6.0, (0.6, 0.5, 0.2), None),
+        "smile_R": ("head/cheek", (-3, 0, 0), 6.0, (-0.6, 0.5, 0.2), None),
+        "browUp_L": ("head/brow_L", (0, 0, 0), 6.0, (0, 0.6, 0), None),
+        "browUp_R": ("head/brow_R", (0, 0, 0), 6.0, (0, 0.6, 0), None),
+        "blink": ("head/brow_L", (0, -2, 0), 6.0, (0, -0.4, 0.1), 0.4),
+    }
     targets = []
-    for k, name in enumerate(shape_names):
+    for name in shape_names:
+        joint, shift, reach, direction, inbetween_weight = shape_table[name]
         shape = UsdSkel.BlendShape.Define(stage, f"/Head/Geo/Face/{name}")
-        centre = centres[[1, 4, 4, 2, 3, 2][k]] + [(0, 0, 0), (3, 0, 0), (-3, 0, 0), (0, 0, 0), (0, 0, 0), (0, -2, 0)][k]
-        near = np.flatnonzero(np.linalg.norm(points - centre, axis=1) < (12.0 if k == 0 else 6.0)).astype(np.int32)
-        direction = np.array([(0, -1.5, 0.3), (0.6, 0.5, 0.2), (-0.6, 0.5, 0.2), (0, 0.6, 0), (0, 0.6, 0), (0, -0.4, 0.1)][k])
-        offsets = direction * rng.uniform(0.5, 1.0, (len(near), 1))
+        near = np.flatnonzero(np.linalg.norm(points - (world[joint] + shift), axis=1) < reach).astype(np.int32)
+        offsets = np.asarray(direction) * rng.uniform(0.5, 1.0, (len(near), 1))
         shape.CreateOffsetsAttr(Vt.Vec3fArray.FromNumpy(offsets.astype(np.float32)))
         shape.CreatePointIndicesAttr(Vt.IntArray.FromNumpy(near))
-        if k in (0, 5):
+        if inbetween_weight is not None:
             inbetween = shape.CreateInbetween("mid")
-            inbetween.SetWeight(0.6 if k == 0 else 0.4)
-            inbetween.SetOffsets(Vt.Vec3fArray.FromNumpy((offsets * 0.3 + rng.normal(0, 0.1, offsets.shape)).astype(np.float32)))
+            inbetween.SetWeight(inbetween_weight)
+            mid = offsets * 0.3 + rng.normal(0.0, 0.1, offsets.shape)
+            inbetween.SetOffsets(Vt.Vec3fArray.FromNumpy(mid.astype(np.float32)))
         targets.append(shape.GetPath())
     binding = UsdSkel.BindingAPI(face.GetPrim())
     binding.CreateBlendShapesAttr(shape_names)

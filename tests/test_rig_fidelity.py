@@ -129,7 +129,8 @@ def _smile_past_the_mesh(stage):
     (_retarget_smile, "prim /World/Rig/Body: skel:blendShapes names 2 shapes but skel:blendShapeTargets gives 1 "
                       "BlendShape prim; UsdSkel applies none of them"),
     (_short_smile, "blend shape /World/Rig/Body/smile: 23 offsets for 24 pointIndices"),
-    (_smile_past_the_mesh, "blend shape /World/Rig/Body/smile: point index 72 is outside the 72 points of /World/Rig/Body"),
+    (_smile_past_the_mesh, "blend shape /World/Rig/Body/smile: point index 72 is outside the 72 points of "
+                           "/World/Rig/Body"),
 ])
 def test_broken_blend_shapes_are_refused_naming_the_prim(tmp_path, capsys, fault, message):
     scene = rig_scenes.write_blend_shape_rig(tmp_path / "rig.usda", frames=3)

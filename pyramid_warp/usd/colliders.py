@@ -23,7 +23,7 @@ from .reader import (
     SkinSource,
     SolveFrame,
     find_skel_bindings,
-    skeleton_sample_times,
+    skel_binding_sample_times,
     xform_chain_sample_times,
 )
 from .schema import COLLIDER_ATTRIBUTES
@@ -251,6 +251,6 @@ def collider_motion(stage, prims) -> list[dict]:
         if prim.IsA(UsdGeom.Mesh):
             moving = moving or UsdGeom.Mesh(prim).GetPointsAttr().ValueMightBeTimeVarying()
         if binding is not None:
-            moving = moving or bool(skeleton_sample_times(binding.skeleton_query))
+            moving = moving or bool(skel_binding_sample_times(binding))
         rows.append({"skinned": binding is not None, "animated": moving})
     return rows

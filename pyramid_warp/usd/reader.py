@@ -268,7 +268,8 @@ class SkinSource:
 
     def input_sample_times(self) -> np.ndarray:
         """Authored sample times (snapped, increasing) of what moves this skin's input: its points,
-        and its skeleton's animation and placement (skinned) or the transforms above it."""
+        and what UsdSkel moves it by (skinned: see :func:`skel_binding_sample_times`) or the
+        transforms above it."""
         times = set(self.mesh.GetPointsAttr().GetTimeSamples())
         if self.kind == "skel":
             times.update(self._skin.sample_times())
@@ -314,6 +315,21 @@ def skeleton_sample_times(skeleton_query: UsdSkel.SkeletonQuery) -> set[float]:
     return times
 
 
+def skel_binding_sample_times(binding: SkelBinding) -> set[float]:
+    """Authored sample times of what moves a UsdSkel-bound mesh: its skeleton's animation and
+    placement when joints influence it, else its own transforms (a mesh moved by blend shapes only
+    stays under them); and its animation's blend-shape weights when it has blend shapes."""
+    query = binding.skinning_query
+    if query.HasJointInfluences():
+        times = skeleton_sample_times(binding.skeleton_query)
+    else:
+        times = xform_chain_sample_times(query.GetPrim())
+    anim = binding.skeleton_query.GetAnimQuery()
+    if query.HasBlendShapes() and anim:
+        times.update(anim.GetBlendShapeWeightTimeSamples())
+    return times
+
+
 def world_transform_might_vary(prim: Usd.Prim) -> bool:
     """Whether the prim's local-to-world may change over time (its own ops or an ancestor's)."""
     while prim and not prim.IsPseudoRoot():
@@ -351,6 +367,7 @@ class _SkelSkinner:
 
     def __init__(self, skin: SkinSource, binding: SkelBinding, t: float):
         self._skin_source = skin
+        self._binding = binding
         self._skel_query = binding.skeleton_query
         self._query = binding.skinning_query
         self._skeleton_prim = self._skel_query.GetSkeleton().GetPrim()
@@ -420,13 +437,7 @@ class _SkelSkinner:
         return local_to_world(self._skeleton_prim, t)
 
     def sample_times(self) -> set[float]:
-        """What moves the points: the skeleton (its animation and placement) when joints do, else
-        the mesh's own transforms; the blend-shape weights when the mesh has blend shapes."""
-        times = (skeleton_sample_times(self._skel_query) if self.has_joints
-                 else xform_chain_sample_times(self._skin_source.prim))
-        if self._blend_shapes is not None:
-            times.update(self._blend_shapes.sample_times())
-        return times
+        return skel_binding_sample_times(self._binding)
 
     def _joint_matrices(self, t: float) -> np.ndarray:
         """Per joint: geomBind x skinning transform, in skeleton space (float64, the mesh's joint
@@ -522,9 +533,10 @@ class _BlendShapes:
         num_shapes = self._query.GetNumBlendShapes()
         names = UsdSkel.BindingAPI(skin.prim).GetBlendShapesAttr().Get() or []
         if num_shapes != len(names):
+            prims = f"{num_shapes} BlendShape prim{'s' if num_shapes != 1 else ''}"
             raise InputError(f"prim {skin.path}: skel:blendShapes names {len(names)} shapes but skel:blendShapeTargets "
-                             f"gives {num_shapes} BlendShape prim{'s' if num_shapes != 1 else ''}; UsdSkel applies none "
-                             "of them: give one BlendShape target per name, in the same order")
+                             f"gives {prims}; UsdSkel applies none of them: give one BlendShape target per name, in "
+                             "the same order")
         point_indices = self._query.ComputeBlendShapePointIndices()
         sub_offsets = self._query.ComputeSubShapePointOffsets()
         points, sub_shapes, offsets = [], [], []
@@ -559,9 +571,6 @@ class _BlendShapes:
         self._offsets = wp.array(np.concatenate(offsets)[order] if offsets else np.zeros((0, 3), np.float32),
                                  dtype=wp.vec3, device=self._device)
         self._anim_path = None if self._anim is None else self._anim.GetPrim().GetPath()
-
-    def sample_times(self) -> list[float]:
-        return list(self._anim.GetBlendShapeWeightTimeSamples()) if self._anim is not None else []
 
     def sub_shape_weights(self, t: float) -> np.ndarray:
         """One weight per sub-shape at ``t`` (float32), as UsdSkel interpolates between inbetweens."""
