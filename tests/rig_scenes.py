@@ -218,9 +218,10 @@ def write_bad_joint_index_rig(path, bad_index: int, frames: int = 3) -> Path:
     return export(stage, path)
 
 
-def write_instanced_rig(path, frames: int = 3) -> Path:
-    """A skinned character ``/Asset`` (a class prim): ``/World/Hero`` references it editably and
-    ``/World/CrowdA`` and ``/World/CrowdB`` are instanceable copies of it."""
+def write_instanced_rig(path, frames: int = 3, role: bool = False) -> Path:
+    """A skinned character ``/Asset`` (a class prim): ``/World/Hero`` inherits it editably and
+    ``/World/CrowdA`` and ``/World/CrowdB`` are instanceable copies of it; with ``role`` its body
+    carries ``pyramid:role = "skin"``."""
     stage = new_stage(frames)
     stage.DefinePrim("/Asset")
     stage.GetRootLayer().GetPrimAtPath("/Asset").specifier = Sdf.SpecifierClass
@@ -229,6 +230,8 @@ def write_instanced_rig(path, frames: int = 3) -> Path:
     points, counts, indices = tube()
     mesh = define_mesh(stage, "/Asset/Rig/Body", points, counts, indices)
     bind_mesh(mesh, skeleton, *limb_weights(points, 1.0))
+    if role:
+        mesh.GetPrim().CreateAttribute("pyramid:role", Sdf.ValueTypeNames.String, custom=True).Set("skin")
     for name, instanceable in (("Hero", False), ("CrowdA", True), ("CrowdB", True)):
         prim = UsdGeom.Xform.Define(stage, f"/World/{name}").GetPrim()
         prim.GetInherits().AddInherit("/Asset")

@@ -192,6 +192,17 @@ def test_instanced_copies_are_listed_and_deform_says_it_left_them_alone(tmp_path
     assert "left alone 1 mesh prim inside instances (/World/CrowdB/Rig/Body)" in shown.out + shown.err
 
 
+def test_instanced_copies_of_a_skin_chosen_by_role_are_counted_too(tmp_path, capsys):
+    scene = rig_scenes.write_instanced_rig(tmp_path / "crowd.usda", role=True)
+    assert main(["deform", str(scene), "-o", str(tmp_path / "out.usdc"), "--iterations", "0", "--device", "cpu",
+                 "--report", str(tmp_path / "report.json")]) == 0
+    capsys.readouterr()
+    report = json.loads((tmp_path / "report.json").read_text())
+    assert [m["path"] for m in report["meshes"]] == ["/World/Hero/Rig/Body"]
+    assert any(w.startswith("left alone 2 mesh prims inside instances (/World/CrowdA/Rig/Body, /World/CrowdB/Rig/Body)")
+               for w in report["summary"]["warnings"])
+
+
 # ------------------------------------------------------------------------------------------------
 # orientation = "leftHanded"
 
