@@ -59,7 +59,8 @@ def load_character(character: str, assets: Path = ASSETS, cache: Path | None = N
 
 
 def _read(character: str, path: Path, stride: int) -> list[SkinnedMesh]:
-    from pyramid_warp.usd.reader import find_skel_bindings, load_skins
+    from pyramid_warp.usd.reader import load_skins
+    from pyramid_warp.usd.stage import find_skel_bindings
     from pyramid_warp.usd.stage import make_frame_grid, open_stage, read_stage_metrics
 
     stage = open_stage(path)

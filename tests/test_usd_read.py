@@ -23,7 +23,6 @@ from pyramid_warp.usd import schema
 from pyramid_warp.usd.reader import (
     SkinSource,
     SolveFrame,
-    find_skel_bindings,
     load_skins,
     world_to_local,
 )
@@ -33,6 +32,7 @@ from pyramid_warp.usd.schema import (
     read_prim_settings,
 )
 from pyramid_warp.usd.stage import (
+    find_skel_bindings,
     make_frame_grid,
     open_stage,
     output_times,

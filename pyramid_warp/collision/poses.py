@@ -18,7 +18,7 @@ from ..kernels import collision_frame
 from ..launch import launch
 from .colliders import CONCAVITY_UNKNOWN
 from .model import CollisionModel
-from .state import CollisionState, Upload
+from .state import CollisionState, SweptFaces, Upload
 
 
 def _send_ids(upload: Upload, ids: list[int], held: list[int]) -> list[int]:
@@ -28,30 +28,6 @@ def _send_ids(upload: Upload, ids: list[int], held: list[int]) -> list[int]:
         upload.host[:] = ids
         upload.send()
     return ids
-
-
-class SweptFaces:
-    """A BVH over the faces of one mesh collider moved by its points, each face's box swept over a
-    move (the broad phase of its continuous test), and those boxes (``lower``, ``upper``).  Built
-    over the move of the collider's first moving frame; refitted to each pass-1 step."""
-
-    def __init__(self, indices: wp.array, points_start: wp.array, points_end: wp.array):
-        n = len(indices) // 3
-        self._indices = indices
-        self.lower = wp.zeros(n, dtype=wp.vec3, device=indices.device)
-        self.upper = wp.zeros(n, dtype=wp.vec3, device=indices.device)
-        self._fit(points_start, points_end)
-        self.bvh = wp.Bvh(self.lower, self.upper)
-
-    def _fit(self, points_start: wp.array, points_end: wp.array) -> None:
-        launch(collision_frame.face_swept_bounds, dim=len(self.lower),
-               inputs=[points_start, points_end, self._indices], outputs=[self.lower, self.upper],
-               device=self._indices.device)
-
-    def refit(self, points_start: wp.array, points_end: wp.array) -> None:
-        """Refit to the move from ``points_start`` to ``points_end``."""
-        self._fit(points_start, points_end)
-        self.bvh.refit()
 
 
 class ColliderPoses:

@@ -10,17 +10,16 @@ them without a per-frame allocation."""
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Callable
+from typing import Callable
 
 import numpy as np
 import warp as wp
 
+from ..kernels import collision_frame
 from ..kernels.collision_types import History
+from ..launch import launch
 from .colliders import CONCAVITY_UNKNOWN, MeshCollider
 from .model import CollisionModel
-
-if TYPE_CHECKING:
-    from .poses import SweptFaces
 
 
 class Upload:
@@ -40,6 +39,30 @@ class Upload:
     def send(self) -> None:
         if self._staging is not None:
             wp.copy(self.target, self._staging)
+
+
+class SweptFaces:
+    """A BVH over the faces of one mesh collider moved by its points, each face's box swept over a
+    move (the broad phase of its continuous test), and those boxes (``lower``, ``upper``).  Built
+    over the move of the collider's first moving frame; refitted to each pass-1 step."""
+
+    def __init__(self, indices: wp.array, points_start: wp.array, points_end: wp.array):
+        n = len(indices) // 3
+        self._indices = indices
+        self.lower = wp.zeros(n, dtype=wp.vec3, device=indices.device)
+        self.upper = wp.zeros(n, dtype=wp.vec3, device=indices.device)
+        self._fit(points_start, points_end)
+        self.bvh = wp.Bvh(self.lower, self.upper)
+
+    def _fit(self, points_start: wp.array, points_end: wp.array) -> None:
+        launch(collision_frame.face_swept_bounds, dim=len(self.lower),
+               inputs=[points_start, points_end, self._indices], outputs=[self.lower, self.upper],
+               device=self._indices.device)
+
+    def refit(self, points_start: wp.array, points_end: wp.array) -> None:
+        """Refit to the move from ``points_start`` to ``points_end``."""
+        self._fit(points_start, points_end)
+        self.bvh.refit()
 
 
 class _MeshPoses:
@@ -91,7 +114,7 @@ class CollisionState:
         # BVH, built here at the reference pose and refitted to the collider's pose per frame and per
         # pass-1 step (the tree topology never changes); from its first move, a second BVH for the
         # pose at the start of each pass-1 step and the swept-face BVH of its continuous test
-        # (poses.SweptFaces), both built by ColliderPoses on that move.
+        # (SweptFaces), both built by ColliderPoses on that move.
         self.mesh_bvh: list[wp.Mesh | None] = [
             None if rigid else wp.Mesh(points=wp.clone(points), indices=indices)
             for rigid, points, indices in zip(model.rigid, model.rest_points, model.indices)

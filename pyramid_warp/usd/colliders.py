@@ -22,11 +22,11 @@ from ..core.topology import triangulate
 from .reader import (
     SkinSource,
     SolveFrame,
-    find_skel_bindings,
     skeleton_sample_times,
     xform_chain_sample_times,
 )
 from .schema import COLLIDER_ATTRIBUTES
+from .stage import find_skel_bindings
 
 
 def _usd_settings(prim, reference_time) -> dict:

@@ -22,30 +22,7 @@ from ..kernels import skinning
 from ..launch import launch
 from .schema import REST_POINTS_ATTR
 from .vt import vec3f_array
-from .stage import format_time, snap_time
-
-
-@dataclass
-class SkelBinding:
-    skeleton_query: UsdSkel.SkeletonQuery
-    skinning_query: UsdSkel.SkinningQuery
-
-
-def find_skel_bindings(stage: Usd.Stage) -> dict[Sdf.Path, SkelBinding]:
-    """Skinned prim path -> its skeleton and skinning queries, for every SkelRoot of the stage."""
-    cache = UsdSkel.Cache()
-    bindings = {}
-    for prim in stage.Traverse():
-        if not prim.IsA(UsdSkel.Root):
-            continue
-        root = UsdSkel.Root(prim)
-        cache.Populate(root, Usd.PrimDefaultPredicate)
-        for binding in cache.ComputeSkelBindings(root, Usd.PrimDefaultPredicate):
-            skel_query = cache.GetSkelQuery(binding.GetSkeleton())
-            for target in binding.GetSkinningTargets():
-                if target.HasJointInfluences():
-                    bindings[target.GetPrim().GetPath()] = SkelBinding(skel_query, target)
-    return bindings
+from .stage import SkelBinding, find_skel_bindings, format_time, snap_time
 
 
 def local_to_world(prim: Usd.Prim, t: float) -> np.ndarray:

@@ -9,7 +9,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from pxr import Sdf, Tf, Usd, UsdGeom, UsdUtils
+from pxr import Sdf, Tf, Usd, UsdGeom, UsdSkel, UsdUtils
 
 from ..errors import InputError
 from .composition import (
@@ -225,10 +225,33 @@ def select_skin_prims(stage: Usd.Stage, paths=()) -> list[Usd.Prim]:
     return list(select_skins(stage, paths).prims)
 
 
+@dataclass
+class SkelBinding:
+    """A skinned mesh's UsdSkel queries: its skeleton's and its own skinning query."""
+
+    skeleton_query: UsdSkel.SkeletonQuery
+    skinning_query: UsdSkel.SkinningQuery
+
+
+def find_skel_bindings(stage: Usd.Stage) -> dict[Sdf.Path, SkelBinding]:
+    """Skinned prim path -> its skeleton and skinning queries, for every SkelRoot of the stage."""
+    cache = UsdSkel.Cache()
+    bindings = {}
+    for prim in stage.Traverse():
+        if not prim.IsA(UsdSkel.Root):
+            continue
+        root = UsdSkel.Root(prim)
+        cache.Populate(root, Usd.PrimDefaultPredicate)
+        for binding in cache.ComputeSkelBindings(root, Usd.PrimDefaultPredicate):
+            skel_query = cache.GetSkelQuery(binding.GetSkeleton())
+            for target in binding.GetSkinningTargets():
+                if target.HasJointInfluences():
+                    bindings[target.GetPrim().GetPath()] = SkelBinding(skel_query, target)
+    return bindings
+
+
 def deforming_meshes(stage: Usd.Stage) -> list[tuple[Usd.Prim, str]]:
     """Every mesh whose shape changes over time, with why: ``"UsdSkel-bound"`` or ``"animated points"``."""
-    from .reader import find_skel_bindings  # reader builds on this module
-
     skinned = find_skel_bindings(stage)
     found = []
     for prim in stage.Traverse():
