@@ -97,12 +97,12 @@ def test_a_solved_frame_copies_one_array_of_points_to_the_host(tmp_path, monkeyp
     deform(DeformOptions(input=scene, output=tmp_path / "out.usdc", device="cpu"))
     (job,) = jobs
     solver = job.deformer.solver
-    records = {id(job._record_host)}
+    records = {id(job.output.record_host)}
     mirrors = {id(solver._control_host), id(solver._residuals_host), id(solver._energies_host)}
     frames = 6  # frames 3 to 8
     to_buffers = [n for dest, n in copies if dest in buffers]
     assert to_buffers == [job.skin.num_points + 2] * frames  # the points and their extent, in one copy
-    assert [dest for dest, _ in copies if dest in records] == [id(job._record_host)] * frames
+    assert [dest for dest, _ in copies if dest in records] == [id(job.output.record_host)] * frames
     assert set(reads) <= records | mirrors, "a solved frame read a device array back"
 
 
@@ -171,7 +171,7 @@ def test_a_dynamic_frame_enqueues_its_substeps_without_waiting(tmp_path, monkeyp
     assert all(r["dynamics"]["substeps"] == 3 and not r["rollbacks"] for r in rows)
     assert sum(r["collisions"]["pass1_resolved"] + r["collisions"]["pass2_resolved"] for r in rows[2:]) > 0
     solver, stepper, state = job.deformer.solver, job.deformer.dynamics_stepper, job.collisions.state
-    small = {id(job._record_host), id(solver._control_host), id(solver._residuals_host), id(solver._energies_host),
+    small = {id(job.output.record_host), id(solver._control_host), id(solver._residuals_host), id(solver._energies_host),
              id(stepper._measure_host), id(state.report_counts), id(state.report_deepest), id(state.candidate_count)}
     small |= {id(a) for slot in stepper._records.host_slots for a in slot}
     frames = 6  # frames 3 to 8

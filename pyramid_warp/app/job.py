@@ -11,14 +11,13 @@ import numpy as np
 import warp as wp
 from pxr import Usd
 
+from ..deformer import Deformer
 from ..errors import InputError
-from ..kernels import frame as KF
-from ..kernels import loop_control as KL
-from ..launch import launch
 from ..quality import bind_quality, frame_quality, summarize_frames
 from ..settings import SOLVE_WEIGHTS, UP_VECTORS, SolverConfig
 from ..solver.dynamics import energy_grew
-from ..solver.height_probe import MAX_STRAIN_RATIO, strain_sample
+from ..solver.height_probe import MAX_STRAIN_RATIO
+from ..solver.output import FrameOutput, carry_displacement
 from ..usd.reader import SkinSource, SolveFrame
 from . import shot_state
 from .background_writer import HostFrame
@@ -53,8 +52,6 @@ class SkinJob:
     def __init__(self, skin: SkinSource, config: SolverConfig, rest: np.ndarray, rest_source: str,
                  weights: dict, device: str, time_step: float, up_axis: str = "Y",
                  fixed_frame: SolveFrame | None = None, time_codes_per_second: float | None = None):
-        import pyramid_warp as pw
-
         self.skin = skin
         self.config = config
         self.rest_source = rest_source
@@ -74,8 +71,8 @@ class SkinJob:
         self._up_axis = up_axis
         self._safe_deformer = None
         try:
-            self.deformer = pw.Deformer(rest, skin.face_vertex_counts, skin.face_vertex_indices, config=config,
-                                        device=device, up_axis=UP_VECTORS[up_axis])
+            self.deformer = Deformer(rest, skin.face_vertex_counts, skin.face_vertex_indices, config=config,
+                                     device=device, up_axis=UP_VECTORS[up_axis])
         except ValueError as exc:
             raise InputError(f"prim {skin.path}: {exc}") from None
         self._solve_weights = {k: weights[k] for k in SOLVE_WEIGHTS if k in weights}
@@ -86,25 +83,12 @@ class SkinJob:
 
     def _allocate_frame_buffers(self, device: str) -> None:
         """Device buffers a frame reuses (pass 1's are made with the colliders): the previous frame's
-        result and input (the fallback), the output points, the collapse check's strain sample, the frame record and its host mirror."""
-        model, vec3 = self.deformer.model, self.deformer.model.vec3
-        slots = strain_sample(model)
-        owner = model.ring_owner[slots]
-        neighbor = model.topology.ring_neighbors[slots]
+        result and input (the fallback) and the output stage's (the points, the frame record)."""
+        model = self.deformer.model
         with wp.ScopedDevice(device):
-            self._previous_result = wp.zeros(model.num_points, dtype=vec3)
-            self._previous_raw = wp.zeros(model.num_points, dtype=vec3)
-            self._local_points = wp.zeros(self.skin.num_points + 2, dtype=wp.vec3f)  # the points, then their extent
-            self._local_points_only = self._local_points[: self.skin.num_points]
-            extent_threads = min(256, max(self.skin.num_points, 1))
-            self._extent_partials = (wp.zeros(extent_threads, dtype=wp.vec3d), wp.zeros(extent_threads, dtype=wp.vec3d))
-            self._strain_sample = (wp.array(owner.astype(np.int32), dtype=wp.int32),
-                                   wp.array(neighbor.astype(np.int32), dtype=wp.int32),
-                                   wp.array(model.edge_rest_length[slots], dtype=wp.float64))
-            self._record_partials = wp.zeros((min(256, max(self.skin.num_points, 1)), KF.RECORD_SIZE), dtype=wp.float64)
-            self._record_device = wp.zeros(KF.RECORD_SIZE, dtype=wp.float64)
-        self._record_host = wp.zeros(KF.RECORD_SIZE, dtype=wp.float64, device="cpu",
-                                     pinned=wp.get_device(device).is_cuda)
+            self._previous_result = wp.zeros(model.num_points, dtype=model.vec3)
+            self._previous_raw = wp.zeros(model.num_points, dtype=model.vec3)
+        self.output = FrameOutput(model, self.deformer.representative_device, self.skin.num_points, device)
 
     def measure_quality(self) -> None:
         """Record the skin-quality figures of every solved frame (``pyramid_warp.quality``) in its
@@ -194,7 +178,7 @@ class SkinJob:
         kept = stats if decided is self.deformer else decided.stats
         residuals = [r for r in (s.final_residual for s in decided.substep_stats) if np.isfinite(r)]
         remaining = [r for r in (s.remaining_estimate for s in decided.substep_stats) if np.isfinite(r)]
-        record = self._record_host.numpy()  # copied by now: reading the stats waited for the device
+        record = self.output.record()  # copied by now: reading the stats waited for the device
         row = {
             "iterations": int(kept.iterations),
             # The largest over the substeps; None (null in JSON) where nothing was measured: no
@@ -207,9 +191,7 @@ class SkinJob:
             "rollbacks": int(stats.rollbacks),
             "kept_rollbacks": int(kept.rollbacks),
             "frozen_vertices": int(np.asarray(stats.frozen_vertices).size),
-            "max_displacement": float(record[KF.RECORD_DISPLACEMENT]),
-            "strain_rms": float(record[KF.RECORD_STRAIN]),
-            "input_strain_rms": float(record[KF.RECORD_INPUT_STRAIN]),
+            **record,
         }
         if fallback:
             row["fallback"] = fallback
@@ -230,26 +212,11 @@ class SkinJob:
         return row
 
     def _enqueue_output(self, result: wp.array) -> None:
-        """The frame's device work after the solve: history for the next frame, the mesh-local output
-        points and their copy to the host buffer, the frame record and its copy."""
+        """The frame's device work after the solve: the mesh-local output points and their copy to the
+        host buffer, the frame record and its copy."""
         t, frame, target, host_points = self._frame
-        deformer, device = self.deformer, self.deformer.device
-        welded_input = self._welded_input()
         to_local = np.linalg.inv(frame.into(self.skin.local_to_world(t)))
-        n = self.skin.num_points
-        launch(KF.output_points, dim=n, device=device,
-               inputs=[result, deformer.representative_device, wp.mat44d(to_local.T), self._local_points])
-        lower, upper = self._extent_partials
-        launch(KL.bounds_partials, dim=lower.shape[0], device=device, inputs=[self._local_points_only, lower, upper])
-        launch(KF.extent_finish, dim=1, device=device, inputs=[lower, upper, self._local_points, n])
-        wp.copy(host_points.packed, self._local_points)
-        owner, neighbor, rest = self._strain_sample
-        launch(KF.record_partials, dim=self._record_partials.shape[0], device=device,
-               inputs=[result, welded_input, target, deformer.representative_device, owner, neighbor, rest,
-                       self._record_partials])
-        launch(KF.record_finish, dim=1, device=device,
-               inputs=[self._record_partials, owner.shape[0], self._record_device])
-        wp.copy(self._record_host, self._record_device)
+        self.output.enqueue(result, self._welded_input(), target, to_local, host_points.packed)
 
     def _welded_input(self) -> wp.array:
         """This frame's input in the solver's order, before pass 1 (the collapse check's reference)."""
@@ -311,8 +278,7 @@ class SkinJob:
                 return out, "kept the re-solve's rolled-back result (no earlier frame to continue from)"
             return rolled_back, "kept the rolled-back result (no earlier frame to continue from)"
         carried = wp.empty_like(rolled_back)
-        launch(KF.carry_displacement, dim=carried.shape[0], device=self.deformer.device,
-               inputs=[self._welded_input(), self._previous_result, self._previous_raw, carried])
+        carry_displacement(self._welded_input(), self._previous_result, self._previous_raw, carried)
         if contacts is not None:  # the move from the previous result, resolved like an iteration's
             contacts.resolve_iterate(self.previous_output, carried)
         if dynamics:
@@ -323,13 +289,11 @@ class SkinJob:
     def _safe(self):
         """The fallback deformer: the same mesh and settings, plain sweeps, more iterations."""
         if self._safe_deformer is None:
-            import pyramid_warp as pw
-
             # Plain sweeps read only a tenfold rise as divergence (kernels.loop_control.finalize_check).
             config = dataclasses.replace(self.config, solver="jacobi",
                                          iterations=max(1, self.config.iterations) * FALLBACK_ITERATION_FACTOR)
-            self._safe_deformer = pw.Deformer(self._rest, self.skin.face_vertex_counts, self.skin.face_vertex_indices,
-                                              config=config, device=self._device, up_axis=UP_VECTORS[self._up_axis])
+            self._safe_deformer = Deformer(self._rest, self.skin.face_vertex_counts, self.skin.face_vertex_indices,
+                                           config=config, device=self._device, up_axis=UP_VECTORS[self._up_axis])
             # One dynamics state for the shot, whichever deformer steps a frame.
             self._safe_deformer.dynamic_state = self.deformer.dynamic_state
         return self._safe_deformer

@@ -1,0 +1,79 @@
+"""A solved frame's device work after the solve, so that the frame crosses to the host once: the
+output points in the mesh's local space and their extent, copied into the writer's host buffer, and
+the frame record (largest displacement, edge-strain RMS of the output and of the input) copied into
+a small host mirror; and the rollback fallback's carried displacement.  The kernels are
+``kernels.frame``'s; the application layer calls these and launches none itself."""
+
+from __future__ import annotations
+
+import numpy as np
+import warp as wp
+
+from ..core.model import Model
+from ..kernels import frame as KF
+from ..kernels import loop_control as KL
+from ..launch import launch
+from .height_probe import strain_sample
+
+
+class FrameOutput:
+    """The buffers one skin's frames reuse after the solve, sized once from the bound ``model`` and
+    the mesh's ``num_points`` (the mesh's vertices, which ``representative`` maps to the solver's
+    welded ones)."""
+
+    def __init__(self, model: Model, representative: wp.array, num_points: int, device):
+        self.num_points = num_points
+        self._representative = representative
+        self._device = device
+        slots = strain_sample(model)
+        owner = model.ring_owner[slots]
+        neighbor = model.topology.ring_neighbors[slots]
+        threads = min(256, max(num_points, 1))
+        with wp.ScopedDevice(device):
+            self._local_points = wp.zeros(num_points + 2, dtype=wp.vec3f)  # the points, then their extent
+            self._local_points_only = self._local_points[:num_points]
+            self._extent_partials = (wp.zeros(threads, dtype=wp.vec3d), wp.zeros(threads, dtype=wp.vec3d))
+            self._strain_sample = (wp.array(owner.astype(np.int32), dtype=wp.int32),
+                                   wp.array(neighbor.astype(np.int32), dtype=wp.int32),
+                                   wp.array(model.edge_rest_length[slots], dtype=wp.float64))
+            self._record_partials = wp.zeros((threads, KF.RECORD_SIZE), dtype=wp.float64)
+            self._record_device = wp.zeros(KF.RECORD_SIZE, dtype=wp.float64)
+        #: The frame record's host mirror (pinned on CUDA), valid once the device has finished the frame.
+        self.record_host = wp.zeros(KF.RECORD_SIZE, dtype=wp.float64, device="cpu",
+                                    pinned=wp.get_device(device).is_cuda)
+
+    def enqueue(self, result: wp.array, welded_input: wp.array, target: wp.array, to_local: np.ndarray,
+                host_packed: wp.array) -> None:
+        """Enqueue, without waiting: ``result`` (welded, in the solve frame) taken to the mesh's local
+        space by the float64 affine ``to_local`` (row-vector 4x4, as USD's) with its extent after it, both
+        copied into ``host_packed``; and the record of ``result`` against ``target`` (the input in
+        the mesh's vertex order) and ``welded_input`` (the input in the solver's order)."""
+        device, n = self._device, self.num_points
+        launch(KF.output_points, dim=n, device=device,
+               inputs=[result, self._representative, wp.mat44d(to_local.T), self._local_points])
+        lower, upper = self._extent_partials
+        launch(KL.bounds_partials, dim=lower.shape[0], device=device, inputs=[self._local_points_only, lower, upper])
+        launch(KF.extent_finish, dim=1, device=device, inputs=[lower, upper, self._local_points, n])
+        wp.copy(host_packed, self._local_points)
+        owner, neighbor, rest = self._strain_sample
+        launch(KF.record_partials, dim=self._record_partials.shape[0], device=device,
+               inputs=[result, welded_input, target, self._representative, owner, neighbor, rest,
+                       self._record_partials])
+        launch(KF.record_finish, dim=1, device=device,
+               inputs=[self._record_partials, owner.shape[0], self._record_device])
+        wp.copy(self.record_host, self._record_device)
+
+    def record(self) -> dict[str, float]:
+        """The last enqueued frame's record (read once the device has finished it)."""
+        record = self.record_host.numpy()
+        return {"max_displacement": float(record[KF.RECORD_DISPLACEMENT]),
+                "strain_rms": float(record[KF.RECORD_STRAIN]),
+                "input_strain_rms": float(record[KF.RECORD_INPUT_STRAIN])}
+
+
+def carry_displacement(welded_input: wp.array, previous_result: wp.array, previous_input: wp.array,
+                       out: wp.array) -> None:
+    """Enqueue ``out = welded_input + (previous_result - previous_input)``: the previous frame's
+    displacement on this frame's input (the fallback that stays continuous in time)."""
+    launch(KF.carry_displacement, dim=out.shape[0], device=out.device,
+           inputs=[welded_input, previous_result, previous_input, out])
