@@ -3,14 +3,17 @@ every vertex it met ahead of it on every later frame, through pass 1 and the sol
 skin whose input lies on its own side of a collider still slides over it freely.  Checked against
 independent inside tests and exact answers computed here (numpy only)."""
 
+import functools
+
 import numpy as np
 import pytest
-from collision_scenes import capsule_depth, closed_body, first_entry, grid_sheet, tube
+from collision_scenes import capsule_depth, closed_body, grid_sheet, tube
 from test_collision_continuous import (
     RADIUS,
     THICKNESS,
     TRAVEL,
     center_path,
+    crossing_entry,
     make_collider,
     run,
 )
@@ -42,10 +45,18 @@ def solve_frames(pipeline, deformer, skin, frames):
     return results
 
 
-def met_vertices(skin, d, center, depth):
+@functools.lru_cache(maxsize=None)
+def bound_deformer(skin_kind):
+    """The skin's Deformer at the defaults, bound once per skin: a quasi-static solve keeps nothing
+    from one solve to the next but the Chebyshev rho measured for its weights, which every case
+    here shares, so a case solves as it would on a deformer of its own."""
+    return pw.Deformer(*skin_mesh(skin_kind))
+
+
+def met_vertices(kind, skin_kind, direction):
     """Vertices whose straight path in the collider's frame enters it more than a thickness deep
     (the others only graze it and may slide off its side), and where they enter it."""
-    entry = first_entry(skin - center(0), d, lambda p: depth(p + center(1), 1), TRAVEL, margin=THICKNESS)
+    entry = crossing_entry(kind, skin_kind, direction)
     return ~np.isnan(entry[:, 0]), entry
 
 
@@ -54,10 +65,10 @@ def met_vertices(skin, d, center, depth):
 @pytest.mark.parametrize("skin_kind", ["sheet", "tube", "body"])
 @pytest.mark.parametrize("kind", KINDS)
 def test_frictionless_collider_crossing_the_input_keeps_every_met_vertex_ahead(kind, skin_kind, direction, substeps):
-    skin, counts, indices = skin_mesh(skin_kind)
+    skin = skin_mesh(skin_kind)[0]
     d, center = center_path(skin_kind, direction)
     collider, depth = make_collider(kind, center, friction=0.0)
-    met, entry = met_vertices(skin, d, center, depth)
+    met, entry = met_vertices(kind, skin_kind, direction)
     assert met.sum() >= (1 if skin_kind == "body" else 3)
     frames = 2 + HOLD
 
@@ -79,9 +90,8 @@ def test_frictionless_collider_crossing_the_input_keeps_every_met_vertex_ahead(k
     # (Pass 2 puts a vertex a thickness from the nearest point of a faceted collider; near one of
     # its corners the distance to the nearest face plane, which ``depth`` measures, is a little
     # less: the layer is checked to 10 % of the thickness.)
-    deformer = pw.Deformer(skin, counts, indices)
     pipeline = CollisionPipeline([collider], len(skin), substeps=substeps)
-    for f, out in enumerate(solve_frames(pipeline, deformer, skin, frames)):
+    for f, out in enumerate(solve_frames(pipeline, bound_deformer(skin_kind), skin, frames)):
         assert np.isfinite(out).all()
         assert depth(out, f).max() < -0.9 * THICKNESS, f"frame {f}: a vertex is inside"
         if f > 0:
@@ -181,10 +191,8 @@ def test_capture_on_cuda_matches_the_cpu_through_the_solve(kind):
     # The CPU run comes from cross_device (recorded on a CPU machine where Warp has no CPU compiler).
     from cross_device import CASES, cpu_result
 
-    skin, _, _ = skin_mesh("sheet")
     d, center = center_path("sheet", 1)
-    _, depth = make_collider(kind, center, friction=0.0)
-    met, _ = met_vertices(skin, d, center, depth)
+    met, _ = met_vertices(kind, "sheet", 1)
     name = f"collision/capture-{kind}"
     cpu, cuda = cpu_result(name)["outputs"], CASES[name]("cuda:0")["outputs"]
     assert len(cpu) == len(cuda) == 2 + HOLD

@@ -2,6 +2,8 @@
 pass 2 replayed from a captured graph on a frame without pass 1.  Checked against independent
 inside tests and exact answers computed here (numpy only), never by the code under test."""
 
+import functools
+
 import numpy as np
 import pytest
 import warp as wp
@@ -69,6 +71,21 @@ def make_collider(kind, center, friction):
     return collider, depth
 
 
+@functools.lru_cache(maxsize=None)
+def crossing_entry(kind, skin_kind, direction):
+    """The reference of a collider crossing the skin in frame 1: where each vertex's straight path
+    in the collider's frame first enters it more than a thickness deep (NaN: never met, or only
+    grazed: its path passes less than a thickness deep, where a vertex may legitimately slide off
+    the collider's side).  It depends on neither friction nor substeps, so each case's reference is
+    computed once for every substep count (read-only)."""
+    skin = skin_points(skin_kind)
+    d, center = center_path(skin_kind, direction)
+    depth = make_collider(kind, center, friction=0.0)[1]
+    entry = first_entry(skin - center(0), d, lambda p: depth(p + center(1), 1), TRAVEL, margin=THICKNESS)
+    entry.flags.writeable = False
+    return entry
+
+
 def run(pipeline, skin, frames):
     previous, results, reports = None, [], []
     for f in range(frames):
@@ -94,9 +111,8 @@ def test_collider_crossing_within_a_frame_keeps_every_met_vertex_ahead(kind, ski
     results, reports = run(CollisionPipeline([collider], len(skin), substeps=substeps), skin, FRAMES)
 
     # In the collider's frame each vertex moves along -d; where that line first enters the
-    # collider is where it is met (NaN: never met, or only grazed: its path passes less than a
-    # thickness deep, where a vertex may legitimately slide off the collider's side).
-    entry = first_entry(skin - center(0), d, lambda p: depth(p + center(1), 1), TRAVEL, margin=THICKNESS)
+    # collider is where it is met.
+    entry = crossing_entry(kind, skin_kind, direction)
     met = ~np.isnan(entry[:, 0])
     lateral = lambda v: v - np.outer(v @ d, d)  # noqa: E731
     # (the point where the path enters the thickness layer lies off the entry point by up to
