@@ -1,6 +1,7 @@
 """The bending constraint: hinge data, its projection against an independent float64 reference,
 rest and rigid motion kept, the band between rest and the input."""
 
+from devices import ON_EVERY_DEVICE
 import meshes
 import numpy as np
 import pytest
@@ -89,7 +90,7 @@ def step_from(d, start, target):
     return out.numpy()
 
 
-@pytest.mark.parametrize("device", ["cpu", pytest.param("cuda:0", marks=pytest.mark.cuda)])
+@ON_EVERY_DEVICE
 def test_one_iteration_matches_the_float64_reference(device):
     points, counts, indices = meshes.icosphere(2)
     rng = np.random.default_rng(8)

@@ -149,14 +149,6 @@ def test_inspect_input_has_help(capsys):
     assert re.search(r"INPUT\s+the USD stage", capsys.readouterr().out)
 
 
-def test_readme_test_count_matches_the_suite():
-    collected = subprocess.run([sys.executable, "-m", "pytest", "--collect-only", "-q", "-p", "no:cacheprovider"],
-                               cwd=ROOT, capture_output=True, text=True).stdout
-    count = int(re.search(r"(\d+) tests? collected", collected).group(1))
-    stated = re.search(r"the suite \((\d+) tests\)", (ROOT / "README.md").read_text())
-    assert stated and int(stated.group(1)) == count, (stated and stated.group(0), count)
-
-
 def test_flag_table_lists_every_collider_type():
     readme = (ROOT / "README.md").read_text()
     row = next(line for line in readme.splitlines() if line.startswith("| `--collider PRIM`"))

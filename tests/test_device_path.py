@@ -2,6 +2,7 @@
 welding runs on the device, non-finite device input is still named, and a solved frame of the
 pipeline copies one array of points (plus one small record) to the host."""
 
+from devices import ON_EVERY_DEVICE
 import meshes
 import numpy as np
 import pytest
@@ -106,7 +107,7 @@ def test_a_solved_frame_copies_one_array_of_points_to_the_host(tmp_path, monkeyp
     assert set(reads) <= records | mirrors, "a solved frame read a device array back"
 
 
-@pytest.mark.parametrize("device", ["cpu", pytest.param("cuda:0", marks=pytest.mark.cuda)])
+@ON_EVERY_DEVICE
 def test_a_dynamic_frame_enqueues_its_substeps_without_waiting(tmp_path, monkeypatch, device):
     """A dynamic frame with substeps (and a collider) is enqueued without any wait or read-back: its
     substeps, pass 1 in each, the state update and the report's figures; the frame's wait then reads

@@ -13,6 +13,7 @@ import threading
 import time
 from pathlib import Path
 
+from devices import ON_EVERY_DEVICE
 import numpy as np
 import pytest
 from pxr import Sdf, Usd
@@ -297,7 +298,7 @@ def test_explicit_preview_path_and_no_preview(tmp_path):
 # 3. signals end a run with nothing partial left
 
 
-@pytest.mark.parametrize("device", ["cpu", pytest.param("cuda:0", marks=pytest.mark.cuda)])
+@ON_EVERY_DEVICE
 @pytest.mark.parametrize("name", ["SIGTERM", "SIGHUP", "SIGINT"])
 def test_a_signal_mid_shot_leaves_nothing(tmp_path, name, device):
     signum = getattr(signal, name)

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import dataclasses
 
+from devices import ON_EVERY_DEVICE
 import numpy as np
 import pytest
 import usd_production_scenes as scenes12
@@ -46,8 +47,6 @@ from pyramid_warp.usd.writer import DeltaLayerWriter, MeshOutput, check_override
 def run(scene, out, device="cpu", **kwargs):
     return deform(DeformOptions(input=scene, output=out, device=device, **kwargs))
 
-
-ON_EVERY_DEVICE = pytest.mark.parametrize("device", ["cpu", pytest.param("cuda:0", marks=pytest.mark.cuda)])
 
 
 def assert_outputs_validate(report):
