@@ -21,200 +21,231 @@ PRECISIONS = ("float32", "float64")
 
 
 @dataclass(frozen=True)
+class Allowed:
+    """The values a setting accepts: a closed or open interval (whole numbers only when
+    ``integer``), or one of ``choices``."""
+
+    lower: float = -math.inf
+    upper: float = math.inf
+    lower_open: bool = False
+    upper_open: bool = False
+    integer: bool = False
+    choices: tuple[str, ...] = ()
+
+    def accepts(self, value) -> bool:
+        if self.choices:
+            return value in self.choices
+        if isinstance(value, bool):
+            return True
+        if self.integer and int(value) != value:
+            return False
+        above = value > self.lower if self.lower_open else value >= self.lower
+        below = value < self.upper if self.upper_open else value <= self.upper
+        return above and below
+
+    def rule(self) -> str:
+        """What the setting accepts, as the error message and the settings reference say it."""
+        if self.choices:
+            return "one of " + ", ".join(f"'{c}'" for c in self.choices)
+        low, high = math.isfinite(self.lower), math.isfinite(self.upper)
+        if self.integer:
+            if low and high:
+                return f"an integer from {self.lower:g} to {self.upper:g}"
+            return f"an integer {'>' if self.lower_open else '>='} {self.lower:g}" if low else "an integer"
+        if low and high:
+            return (f"in {'(' if self.lower_open else '['}{self.lower:g}, {self.upper:g}"
+                    f"{')' if self.upper_open else ']'}")
+        if low:
+            return f"{'>' if self.lower_open else '>='} {self.lower:g}"
+        if high:
+            return f"{'<' if self.upper_open else '<='} {self.upper:g}"
+        return "finite"
+
+
+@dataclass(frozen=True)
+class SettingDoc:
+    """What one setting means, in which group the reference lists it, what it accepts and its unit."""
+
+    group: str
+    meaning: str
+    allowed: Allowed = Allowed()
+    unit: str = ""
+
+
+def _setting(default, group: str, meaning: str, allowed: Allowed = Allowed(), unit: str = ""):
+    return dataclasses.field(default=default, metadata={"doc": SettingDoc(group, meaning, allowed, unit)})
+
+
+_AT_LEAST_0 = Allowed(lower=0.0)
+_ABOVE_0 = Allowed(lower=0.0, lower_open=True)
+_SHARE = Allowed(lower=0.0, upper=1.0)
+_COUNT_FROM_0 = Allowed(lower=0, integer=True)
+_COUNT_FROM_1 = Allowed(lower=1, integer=True)
+_DIAGONAL = "share of the bounding-box diagonal"
+
+
+@dataclass(frozen=True)
 class SolverConfig:
     """All settings of one skin, immutable once built (a solver sized from them cannot be changed
     under it; derive a new one with :meth:`replace`).  Every field can also be set from USD
-    (``pyramid:<camelCaseField>`` on the skin prim), a TOML file or the command line; see README.md
-    "Solver settings".
+    (``pyramid:<camelCaseField>`` on the skin prim), a TOML file or the command line.  Each field's
+    meaning, unit and accepted values are stated once, in its metadata (:func:`setting_docs`);
+    the reference docs/settings.md is generated from them, and so is the list below."""
 
-    Iteration control
-        iterations: maximum local/global iterations per solve (0 returns the input unchanged).
-        tolerance: stop once the residual (RMS of the un-accelerated update, divided by the input's
-            bounding-box diagonal) falls to this value; 0 disables the test.
-        solver: ``"jacobi"`` (plain iterations) or ``"chebyshev"`` (Wang 2015 semi-iterative
-            acceleration on top of the same sweep).
+    iterations: int = _setting(
+        20, "Iteration control", "maximum local/global iterations per solve; 0 returns the input unchanged",
+        Allowed(lower=0, upper=MAX_ITERATIONS, integer=True))
+    tolerance: float = _setting(
+        0.0, "Iteration control",
+        "stop at a check once the residual is at or below this; 0 never stops early. The residual is the "
+        "RMS, over the free vertices, of the step the un-accelerated sweep would take, divided by the "
+        "input's bounding-box diagonal (dimensionless, scale invariant)", _AT_LEAST_0, _DIAGONAL)
+    solver: str = _setting(
+        "chebyshev", "Iteration control",
+        "`jacobi`: plain iterations; `chebyshev`: Wang 2015 semi-iterative acceleration of the same sweep",
+        Allowed(choices=SOLVERS))
 
-    Chebyshev
-        rho: spectral-radius estimate of the plain iteration, in (0, 1); 0 estimates it automatically
-            by a probe run (power iteration on the linearised sweep) the first time a weight set is
-            solved, then lowered onto a ladder of values (1 - rho in steps of 2**(1/4)), so that
-            CPU and CUDA, whose round-off differs, pick the same rho.
-        rho_margin: subtracted from an automatic estimate (erring low is safe, erring high rings).
-        chebyshev_delay: iterations S run unaccelerated before the omega recurrence starts.
-        gamma: under-relaxation of the sweep inside the Chebyshev update (1 = none).
+    rho: float = _setting(
+        0.0, "Chebyshev",
+        "spectral-radius estimate of the plain sweep; 0 measures it automatically, by a probe run the first "
+        "time a weight set is solved", Allowed(lower=0.0, upper=1.0, upper_open=True))
+    rho_margin: float = _setting(
+        0.002, "Chebyshev", "subtracted from the automatic estimate (erring low is safe, erring high rings)",
+        Allowed(lower=0.0, upper=1.0, upper_open=True))
+    chebyshev_delay: int = _setting(
+        5, "Chebyshev", "iterations run unaccelerated before the omega recurrence starts", _COUNT_FROM_0,
+        "iterations")
+    gamma: float = _setting(
+        1.0, "Chebyshev", "under-relaxation of the sweep inside the Chebyshev update (1 = none)",
+        Allowed(lower=0.0, upper=2.0, lower_open=True))
 
-    Safeguard (device-side, no host synchronisation)
-        check_interval: iterations between residual checks and checkpoints; 0 disables the
-            safeguard, the residual history and the tolerance test.
-        divergence_ratio: a residual above ``divergence_ratio`` times the checkpoint's (the lowest
-            seen), or a non-finite residual or energy, rolls the iterate back to the checkpoint,
-            restarts Chebyshev and widens 1 - rho tenfold (or shortens the step once
-            unaccelerated).  Short of such a rise, Chebyshev is read on the residual's envelope:
-            it is also rolled back when no check has improved on the checkpoint for 64 iterations
-            (diverging, or stalled).  Unaccelerated sweeps use at least 10 and only the rise.  With
-            edge strain a residual rises a few fold for some iterations as constraints switch on,
-            then decays: that is not divergence, so the ratio must stay above such rises.
+    check_interval: int = _setting(
+        8, "Safeguard",
+        "iterations between residual checks and checkpoints (also the first and last iteration); 0 disables "
+        "the safeguard, the residual history and the tolerance test", _COUNT_FROM_0, "iterations")
+    divergence_ratio: float = _setting(
+        10.0, "Safeguard",
+        "a residual above this multiple of the checkpoint's (the lowest seen), or a non-finite residual or "
+        "energy, rolls the iterate back to the checkpoint, restarts Chebyshev and widens 1 - rho tenfold (once "
+        "unaccelerated, shortens the step); Chebyshev is also rolled back when no check has improved on the "
+        "checkpoint for 64 iterations. Unaccelerated sweeps use at least 10", Allowed(lower=1.0))
 
-    Pyramid coordinates
-        height_mode: ``"auto"`` (default: absolute heights unless a bind-time bend probe shows
-            they collapse the mesh, then scale-safe; see ``height_probe.py``), ``"absolute"``
-            (signed height, StretchMesh's default; rigid invariant; collapses coarse tubes such as
-            RiggedSimple's arm once they bend) or ``"scale_safe"`` (per-edge slopes; invariant under
-            similarity transforms, for rigs that scale; stretches fine meshes more).
-        pyramid_weight: weight of the pyramid-coordinate constraint.
-        degenerate_tolerance: relative tolerance (to the local edge length) under which a vertex's
-            ring counts as degenerate at bind time; such vertices are frozen to follow the input.
-        stability_probe: at bind, run the pure pyramid iteration from the rest pose plus a tiny
-            perturbation and freeze the vertices where it grows (extrapolating concave fans, steep
-            spikes): the StretchMesh iteration is not a contraction on every real mesh.
-        weld_tolerance: vertices closer than this fraction of the rest bounding-box diagonal are
-            welded for the solve (split UV/normal seams); 0 welds nothing.
-        non_manifold: ``"error"`` rejects non-manifold meshes naming the vertices and edges;
-            ``"freeze"`` lets the vertices at non-manifold edges and bow-tie vertices follow the
-            input (reported with the frozen vertices).
+    height_mode: str = _setting(
+        "auto", "Pyramid coordinates",
+        "`absolute`: signed height above the ring plane (StretchMesh's; rigid invariant); `scale_safe`: "
+        "per-edge slopes (invariant under similarity transforms, for rigs that scale); `auto`: absolute "
+        "heights unless a bend probe at bind shows they collapse the mesh, then scale-safe",
+        Allowed(choices=HEIGHT_MODES))
+    pyramid_weight: float = _setting(1.0, "Pyramid coordinates", "weight of the pyramid-coordinate constraint",
+                                     _AT_LEAST_0)
+    degenerate_tolerance: float = _setting(
+        1e-6, "Pyramid coordinates",
+        "under this, relative to each vertex's mean ring edge length, a ring counts as degenerate at bind "
+        "and its vertex follows the input", Allowed(lower=0.0, upper=1.0, lower_open=True, upper_open=True))
+    weld_tolerance: float = _setting(
+        1e-7, "Pyramid coordinates",
+        "rest vertices closer than this are welded for the solve (the split UV/normal seams of exports); "
+        "inputs, maps and outputs keep the mesh's vertex order; 0 welds nothing",
+        Allowed(lower=0.0, upper=1e-2, upper_open=True), _DIAGONAL)
+    non_manifold: str = _setting(
+        "error", "Pyramid coordinates",
+        "`error`: reject a non-manifold mesh naming the vertices and edges; `freeze`: vertices at "
+        "non-manifold edges and bow-tie vertices follow the input", Allowed(choices=NON_MANIFOLD_POLICIES))
+    stability_probe: bool = _setting(
+        True, "Pyramid coordinates",
+        "at bind, run the pure pyramid iteration from the rest pose plus a tiny perturbation and freeze the "
+        "vertices where it grows (the iteration is not a contraction on every real mesh)")
 
-    Art-directable constraints (each a weight multiplied by an optional painted per-vertex map)
-        attract_weight: closeness to the animated input.
-        stiffness: StretchMesh stiffness, per-vertex damping toward the current position in [0, 1]
-            (1 freezes the vertex at its input).
-        edge_strain_weight: edge-strain constraint (ShapeOp EdgeStrain) weight; > 0 makes the global
-            step a Jacobi sweep of the coupled system.
-        edge_strain_min, edge_strain_max: allowed stretch range, as fractions of the rest length.
-        bending_weight: bending constraint weight, 0 = off: the bend angle of every interior edge
-            is kept between its rest angle and the input's (the skin bends as far as its input at
-            a joint, never further); per hinge it is scaled by how fast the hinge's angle turns
-            relative to the mesh's median hinge (at most 30x), so thin strips keep their shape.
-        volume_weight: weight of global volume preservation, 0 = off; applied to closed meshes
-            only (a mesh with an open boundary encloses no volume).
+    attract_weight: float = _setting(
+        0.1, "Constraints", "closeness to the animated input (times the painted `attract` map)", _AT_LEAST_0)
+    stiffness: float = _setting(
+        0.0, "Constraints",
+        "StretchMesh stiffness: per-vertex damping toward the current position; 1 freezes the vertex at its "
+        "input (a painted `stiffness` map replaces it)", _SHARE)
+    edge_strain_weight: float = _setting(
+        4.0, "Constraints",
+        "ShapeOp EdgeStrain weight (times the mean of the painted `edge_strain` map at the edge's ends); > 0 "
+        "makes the global step a Jacobi sweep of the coupled system", _AT_LEAST_0)
+    edge_strain_min: float = _setting(
+        0.95, "Constraints", "shortest edge the edge-strain term allows",
+        Allowed(lower=0.0, upper=1.0, lower_open=True), "fraction of the rest length")
+    edge_strain_max: float = _setting(
+        1.05, "Constraints", "longest edge the edge-strain term allows", Allowed(lower=1.0),
+        "fraction of the rest length")
+    bending_weight: float = _setting(
+        0.7, "Constraints",
+        "bending weight (0 = off): every interior edge's bend angle is kept between its rest angle and the "
+        "input's, so the skin bends as far as its input at a joint and creases no further; per hinge it is "
+        "scaled by how fast the hinge's angle turns against the mesh's median hinge (at most 30x)", _AT_LEAST_0)
+    volume_weight: float = _setting(
+        1.0, "Constraints",
+        "weight of global volume preservation, re-measured every iteration (closed meshes only; 0 = off)",
+        _AT_LEAST_0)
 
-    The defaults (also the ``"production"`` preset) were chosen on the four usd-wg characters
-    (benchmarks/RESULTS.md): edge strain 4 within 0.95-1.05 halves LBS's strain where it strains the
-    skin, bending 0.7 keeps the bend angles no further from rest than LBS's (without it the edge
-    and pyramid terms crease RiggedFigure's thin shoulder strips to twice LBS's change), volume 1
-    keeps the volume within 1% of rest; the cost per frame against the pyramid and attraction terms
-    alone is in README.md "Skin quality" (benchmarks/bench_defaults.py).
+    dynamics: bool = _setting(
+        False, "Dynamics",
+        "jiggle about the animated input: successive solves are backward-Euler time steps (Projective "
+        "Dynamics) with the pyramid constraint as the shape term")
+    jiggle_frequency: float = _setting(
+        4.0, "Dynamics",
+        "frequency of the jiggle about the input (times the painted `frequency` map); the attraction is "
+        "m (2 pi f)^2", _ABOVE_0, "Hz")
+    jiggle_damping: float = _setting(
+        0.5, "Dynamics",
+        "damping ratio zeta (times the painted `damping` map): 0 rings, 1 is critical, above 1 creeps back; "
+        "the damping is 2 zeta m (2 pi f) against the velocity relative to the input", _AT_LEAST_0)
+    follow: float = _setting(
+        0.0, "Dynamics",
+        "where no `follow` map is painted: 1 follows the animation exactly, 0 jiggles freely, between blends",
+        _SHARE)
+    mass: float = _setting(
+        1e-3, "Dynamics",
+        "per-vertex mass (times the painted `mass` map), relative to `pyramid_weight`: the shape term's own "
+        "frequency is sqrt(pyramid_weight / mass) / (2 pi)", _ABOVE_0)
+    density: float = _setting(
+        0.0, "Dynamics",
+        "> 0: lumped masses, mass x density x painted `density` map x vertex area; 0: uniform masses",
+        _AT_LEAST_0)
+    substeps: int = _setting(
+        1, "Dynamics", "dynamic solves per frame (the input is interpolated linearly between frames)",
+        _COUNT_FROM_1)
+    preroll_frames: int = _setting(
+        12, "Dynamics", "steps on the first frame's pose before it is written, settling the skin from rest",
+        _COUNT_FROM_0, "steps")
+    time_step: float = _setting(
+        0.0, "Dynamics", "seconds per frame; 0 takes it from the stage (stride / timeCodesPerSecond)",
+        _AT_LEAST_0, "s")
+    gravity: float = _setting(
+        0.0, "Dynamics", "acceleration along -up (off by default: the animation already carries the weight)",
+        unit="scene units / s^2")
+    lag_warning: float = _setting(
+        0.05, "Dynamics", "warn when the output is further than this from the input", _ABOVE_0, _DIAGONAL)
 
-    Dynamics (jiggle about the animated input; see README.md "Dynamics")
-        dynamics: successive frames are backward-Euler time steps (Projective Dynamics) with the
-            pyramid constraint as the shape term.
-        jiggle_frequency: Hz of the jiggle about the input (times the painted jiggleFrequency
-            map); the attraction is m (2 pi f)^2.
-        jiggle_damping: damping ratio zeta of the jiggle (times the painted jiggleDamping map);
-            0 rings, 1 is critical, above 1 creeps back.  The damping is 2 zeta m (2 pi f).
-        follow: where no follow map is painted: 1 follows the animation exactly, 0 jiggles
-            freely, values between blend the output.
-        mass: per-vertex mass (times the painted mass map), relative to pyramid_weight: the shape
-            term's own frequency is sqrt(pyramid_weight / mass) / (2 pi).
-        density: > 0 makes masses lumped: mass x density x painted density map x vertex area.
-        substeps: solves per frame (the input is interpolated linearly between frames).
-        preroll_frames: steps on the first frame's pose before it is written, settling the skin.
-        time_step: seconds per frame; 0 takes it from the stage (stride / timeCodesPerSecond).
-        gravity: acceleration in scene units per second squared, along -up.
-        lag_warning: warn when the output is further than this share of the input's bounding-box
-            diagonal from the input.
+    collision_substeps: int = _setting(
+        4, "Collisions",
+        "pass-1 steps per frame (per dynamics substep with dynamics); colliders are interpolated between "
+        "their two poses at each step", _COUNT_FROM_1)
 
-    Collisions
-        collision_substeps: steps of pass 1 per frame, per dynamics substep with dynamics (the
-            collider is interpolated between its two poses at each step).
-
-    Numerics and device
-        precision: ``"float32"`` or ``"float64"`` (the same kernels, reference runs).
-        cuda_graph: capture the iteration loop in a CUDA graph on CUDA devices.
-    """
-
-    iterations: int = 20
-    tolerance: float = 0.0
-    solver: str = "chebyshev"
-
-    rho: float = 0.0
-    rho_margin: float = 0.002
-    chebyshev_delay: int = 5
-    gamma: float = 1.0
-
-    check_interval: int = 8
-    divergence_ratio: float = 10.0
-
-    height_mode: str = "auto"
-    pyramid_weight: float = 1.0
-    degenerate_tolerance: float = 1e-6
-    weld_tolerance: float = 1e-7
-    non_manifold: str = "error"
-    stability_probe: bool = True
-
-    attract_weight: float = 0.1
-    stiffness: float = 0.0
-    edge_strain_weight: float = 4.0
-    edge_strain_min: float = 0.95
-    edge_strain_max: float = 1.05
-    bending_weight: float = 0.7
-    volume_weight: float = 1.0
-
-    dynamics: bool = False
-    jiggle_frequency: float = 4.0
-    jiggle_damping: float = 0.5
-    follow: float = 0.0
-    mass: float = 1e-3
-    density: float = 0.0
-    substeps: int = 1
-    preroll_frames: int = 12
-    time_step: float = 0.0
-    gravity: float = 0.0
-    lag_warning: float = 0.05
-
-    collision_substeps: int = 4
-
-    precision: str = "float32"
-    cuda_graph: bool = True
+    precision: str = _setting(
+        "float32", "Numerics and device", "the solver's float type (the same generic kernels; float64 for "
+        "reference runs)", Allowed(choices=PRECISIONS))
+    cuda_graph: bool = _setting(
+        True, "Numerics and device", "capture the iteration loop in a CUDA graph on CUDA devices (replayed "
+        "every frame)")
 
     def __post_init__(self) -> None:
         self.validate()
 
     def validate(self) -> None:
-        """Raise ``ValueError`` naming the first field whose value is out of range."""
-
-        def need(ok: bool, name: str, what: str) -> None:
-            if not ok:
-                raise ValueError(f"SolverConfig.{name} = {getattr(self, name)!r}: {what}")
-
+        """Raise ``ValueError`` naming the first field whose value is not finite or not one its
+        metadata accepts."""
         for f in fields(self):
             value = getattr(self, f.name)
-            if isinstance(value, float):
-                need(math.isfinite(value), f.name, "must be finite")
-        need(int(self.iterations) == self.iterations and 0 <= self.iterations <= MAX_ITERATIONS, "iterations",
-             f"must be an integer from 0 to {MAX_ITERATIONS}")
-        need(self.tolerance >= 0.0, "tolerance", "must be >= 0")
-        need(self.solver in SOLVERS, "solver", f"must be one of {SOLVERS}")
-        need(0.0 <= self.rho < 1.0, "rho", "must be in [0, 1) (0 = estimate automatically)")
-        need(0.0 <= self.rho_margin < 1.0, "rho_margin", "must be in [0, 1)")
-        need(self.chebyshev_delay >= 0, "chebyshev_delay", "must be >= 0")
-        need(0.0 < self.gamma <= 2.0, "gamma", "must be in (0, 2]")
-        need(self.check_interval >= 0, "check_interval", "must be >= 0")
-        need(self.divergence_ratio >= 1.0, "divergence_ratio", "must be >= 1")
-        need(self.height_mode in HEIGHT_MODES, "height_mode", f"must be one of {HEIGHT_MODES}")
-        need(self.pyramid_weight >= 0.0, "pyramid_weight", "must be >= 0")
-        need(0.0 < self.degenerate_tolerance < 1.0, "degenerate_tolerance", "must be in (0, 1)")
-        need(0.0 <= self.weld_tolerance < 1e-2, "weld_tolerance", "must be in [0, 0.01)")
-        need(self.non_manifold in NON_MANIFOLD_POLICIES, "non_manifold", f"must be one of {NON_MANIFOLD_POLICIES}")
-        need(self.attract_weight >= 0.0, "attract_weight", "must be >= 0")
-        need(0.0 <= self.stiffness <= 1.0, "stiffness", "must be in [0, 1]")
-        need(self.edge_strain_weight >= 0.0, "edge_strain_weight", "must be >= 0")
-        need(0.0 < self.edge_strain_min <= 1.0 <= self.edge_strain_max, "edge_strain_min",
-             "need 0 < edge_strain_min <= 1 <= edge_strain_max")
-        need(self.bending_weight >= 0.0, "bending_weight", "must be >= 0")
-        need(self.volume_weight >= 0.0, "volume_weight", "must be >= 0")
-        need(self.mass > 0.0, "mass", "must be > 0")
-        need(self.time_step >= 0.0, "time_step", "must be >= 0 (0 = from the stage frame rate)")
-        need(int(self.collision_substeps) == self.collision_substeps and self.collision_substeps >= 1,
-             "collision_substeps", "must be an integer >= 1")
-        need(self.jiggle_frequency > 0.0, "jiggle_frequency", "must be > 0 (Hz)")
-        need(self.jiggle_damping >= 0.0, "jiggle_damping", "must be >= 0 (a damping ratio)")
-        need(0.0 <= self.follow <= 1.0, "follow", "must be in [0, 1]")
-        need(self.density >= 0.0, "density", "must be >= 0 (0 = uniform masses)")
-        need(int(self.substeps) == self.substeps and self.substeps >= 1, "substeps", "must be an integer >= 1")
-        need(int(self.preroll_frames) == self.preroll_frames and self.preroll_frames >= 0, "preroll_frames",
-             "must be an integer >= 0")
-        need(self.lag_warning > 0.0, "lag_warning", "must be > 0")
-        need(self.precision in PRECISIONS, "precision", f"must be one of {PRECISIONS}")
+            if isinstance(value, float) and not math.isfinite(value):
+                raise ValueError(f"SolverConfig.{f.name} = {value!r}: must be finite")
+            allowed = f.metadata["doc"].allowed
+            if not allowed.accepts(value):
+                raise ValueError(f"SolverConfig.{f.name} = {value!r}: must be {allowed.rule()}")
 
     @classmethod
     def preset(cls, name: str, **changes) -> "SolverConfig":
@@ -230,6 +261,7 @@ class SolverConfig:
     @classmethod
     def field_names(cls) -> tuple[str, ...]:
         return tuple(f.name for f in fields(cls))
+
 
     @classmethod
     def from_mapping(cls, values: dict, source: str = "settings") -> "SolverConfig":
@@ -248,6 +280,26 @@ class SolverConfig:
         merged = dataclasses.asdict(self)
         merged.update(values)
         return SolverConfig.from_mapping(merged, source)
+
+
+def setting_docs() -> dict[str, tuple[object, SettingDoc]]:
+    """Every setting, in the class's order: name -> (default, what it means and accepts)."""
+    return {f.name: (f.default, f.metadata["doc"]) for f in fields(SolverConfig)}
+
+
+def _field_list() -> str:
+    lines, group = [], None
+    for name, (default, doc) in setting_docs().items():
+        if doc.group != group:
+            group = doc.group
+            lines.append(f"\n    {group}")
+        unit = f", {doc.unit}" if doc.unit else ""
+        lines.append(f"        {name} = {default!r} ({doc.allowed.rule()}{unit}): {doc.meaning}.")
+    return "\n".join(lines)
+
+
+if SolverConfig.__doc__:  # None under python -OO
+    SolverConfig.__doc__ += "\n" + _field_list() + "\n"
 
 
 #: Named settings.  ``production`` is the defaults (measured to beat LBS on the usd-wg characters);
