@@ -15,8 +15,10 @@ from __future__ import annotations
 
 import argparse
 import csv
+import datetime
 import json
 import platform
+import subprocess
 import sys
 import time
 from pathlib import Path
@@ -226,7 +228,7 @@ def main(argv=None) -> int:
         writer.writerows(rows)
     summary = summarize(rows)
     machine = {"device": device, "cpu": platform.processor() or platform.machine(), "python": platform.python_version(),
-               "warp": wp.config.version}
+               "warp": wp.config.version, **recorded_at()}
     (args.out / "summary.json").write_text(json.dumps({"machine": machine, "summary": summary}, indent=1))
     images = []
     for character, info in pictures.items():
@@ -241,13 +243,30 @@ def main(argv=None) -> int:
     return 0
 
 
+#: quality.py rewrites only this section of RESULTS.md; the other benchmarks' tables are kept.
+SECTION_BEGIN = "<!-- quality.py:begin -->"
+SECTION_END = "<!-- quality.py:end -->"
+
+
+def recorded_at() -> dict:
+    """The commit and the date the figures are taken at, for the table's header."""
+    try:
+        commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=HERE, capture_output=True,
+                                text=True, check=True).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        commit = "unknown"
+    return {"commit": commit, "date": datetime.date.today().isoformat()}
+
+
 def write_results(path: Path, summary: list[dict], images, machine: dict) -> None:
     rel = lambda p: Path(p).resolve().relative_to(path.resolve().parent).as_posix()  # noqa: E731
     text = [
-        "# Skin quality against LBS and Delta Mush",
+        SECTION_BEGIN,
+        "## Skin quality against LBS and Delta Mush",
         "",
-        "Written by `python benchmarks/quality.py` (device: "
-        f"{machine['device']}; timings are medians per frame on a shared 2-core CPU, for orientation only).",
+        f"Device {machine['device']} ({machine.get('cpu', '?')}, a shared 2-core machine: timings are medians per "
+        f"frame, for orientation only), commit {machine.get('commit', 'unknown')}, "
+        f"{machine.get('date', 'undated')}; written by `python benchmarks/quality.py`.",
         "Every figure is the worst frame of the shot (largest magnitude), on the welded mesh.  Strain is",
         "`|len/len_rest - 1|` over the edges; dihedral RMS is the change of the bend angle at interior edges;",
         "volume is the signed change against rest (closed meshes); new folds are faces inside out relative to",
@@ -260,21 +279,20 @@ def write_results(path: Path, summary: list[dict], images, machine: dict) -> Non
         "Methods: `production` is the defaults (`height_mode = \"auto\"`, the mesh's choice in brackets);",
         "`production, absolute` / `scale_safe` force a height mode; `production, volume off` /",
         "`bending off` drop the volume / bending term; `preview` is the preview preset.",
-        "Why the defaults are what they are: README, \"Skin quality\".",
+        "Why the defaults are what they are: docs/concepts.md, \"Why these defaults\".",
         "Delta Mush degrades on the two coarse meshes (RiggedSimple: three rings of long thin triangles;",
         "RiggedFigure: a 130-vertex box proxy): smoothing collapses them toward their bones, so the frames",
-        "the deltas ride on turn with little to hold them.  On the two finer characters it lowers LBS's",
-        "strain by a quarter (k=10), the defaults by a half to two thirds.",
+        "the deltas ride on turn with little to hold them.",
         "",
-        "## The defaults against the targets",
+        "### The defaults against the targets",
         "",
         targets_table(summary),
         "",
-        "## Every method",
+        "### Every method",
         "",
         markdown_table(summary),
         "",
-        "## Worst LBS frame of each character",
+        "### Worst LBS frame of each character",
         "",
         "Faces coloured by edge strain (LBS, the defaults, the preview preset, Delta Mush), then by the",
         "largest change of the bend angle at their edges (LBS, the defaults, the defaults with bending off:",
@@ -283,8 +301,12 @@ def write_results(path: Path, summary: list[dict], images, machine: dict) -> Non
     ]
     for character, png in images:
         text += [f"![{character}]({rel(png)})", ""]
-    path.write_text("\n".join(text))
-
+    section = "\n".join(text) + SECTION_END
+    old = path.read_text() if path.exists() else f"# Benchmark results\n\n{SECTION_BEGIN}{SECTION_END}\n"
+    if SECTION_BEGIN not in old:
+        old += f"\n{SECTION_BEGIN}{SECTION_END}\n"
+    head, rest = old.split(SECTION_BEGIN, 1)
+    path.write_text(head + section + rest.split(SECTION_END, 1)[1])
 
 if __name__ == "__main__":
     raise SystemExit(main())
