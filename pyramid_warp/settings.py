@@ -23,7 +23,7 @@ PRECISIONS = ("float32", "float64")
 @dataclass(frozen=True)
 class Allowed:
     """The values a setting accepts: a closed or open interval (whole numbers only when
-    ``integer``), or one of ``choices``."""
+    ``integer``), one of ``choices``, or true and false (``boolean``)."""
 
     lower: float = -math.inf
     upper: float = math.inf
@@ -31,12 +31,13 @@ class Allowed:
     upper_open: bool = False
     integer: bool = False
     choices: tuple[str, ...] = ()
+    boolean: bool = False
 
     def accepts(self, value) -> bool:
+        if self.boolean:
+            return value in (True, False)
         if self.choices:
             return value in self.choices
-        if isinstance(value, bool):
-            return True
         if self.integer and int(value) != value:
             return False
         above = value > self.lower if self.lower_open else value >= self.lower
@@ -45,6 +46,8 @@ class Allowed:
 
     def rule(self) -> str:
         """What the setting accepts, as the error message and the settings reference say it."""
+        if self.boolean:
+            return "true or false"
         if self.choices:
             return "one of " + ", ".join(f"'{c}'" for c in self.choices)
         low, high = math.isfinite(self.lower), math.isfinite(self.upper)
@@ -73,6 +76,8 @@ class SettingDoc:
 
 
 def _setting(default, group: str, meaning: str, allowed: Allowed = Allowed(), unit: str = ""):
+    if isinstance(default, bool):
+        allowed = Allowed(boolean=True)
     return dataclasses.field(default=default, metadata={"doc": SettingDoc(group, meaning, allowed, unit)})
 
 
