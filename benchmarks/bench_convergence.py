@@ -225,7 +225,7 @@ def shot_study(case: Case, device, iterations, eval_frames, tolerance: float,
 
 
 def markdown(results: dict, iterations=(20, 80, 320)) -> str:
-    """README's table: per mesh and iteration count, the remaining share of the converged move for
+    """The table in RESULTS.md: per mesh and iteration count, the remaining share of the converged move for
     each solver, what the report says (residual, the estimate over the true distance), the skin
     figures and the time, Chebyshev (the default solver) unless named."""
     header = ("| mesh | it | remaining: Chebyshev / Jacobi / slow rho | error RMS (diag) | residual | estimate / true |"
@@ -260,7 +260,7 @@ def main() -> None:
     parser.add_argument("--shot-iterations", type=int, nargs="+", default=[20, 80])
     parser.add_argument("--shot-frames", type=int, nargs="+", default=[6, 12, 18, 24])
     parser.add_argument("--output", type=Path, default=HERE / "results" / "convergence.json")
-    parser.add_argument("--table", action="store_true", help="print README's table from --output and stop")
+    parser.add_argument("--table", action="store_true", help="print RESULTS.md's table from --output and stop")
     parser.add_argument("--reference-iterations", type=int, default=REFERENCE_ITERATIONS,
                         help="most iterations of a reference and of its continuation each")
     args = parser.parse_args()

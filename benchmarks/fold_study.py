@@ -1,6 +1,7 @@
-"""Folds of the arm scene at a sharp bend: the README's "Known limit: fine meshes fold at a sharp bend".
+"""Folds of the arm scene at a sharp bend: RESULTS.md's "Folds at a sharp bend" (the known limit in
+docs/concepts.md).
 
-    python benchmarks/fold_study.py                                  # the README's cases, defaults
+    python benchmarks/fold_study.py                                  # RESULTS.md's cases, defaults
     python benchmarks/fold_study.py --sizes 96x120 --bends 55 --iterations 200 \
         --variant edge_strain_min=0.6 --variant edge_strain_weight=0
 

@@ -65,7 +65,7 @@ def _build_parser() -> argparse.ArgumentParser:
                         help="the delta layer to write (.usdc recommended)")
     _add_selection(deform)
     deform.add_argument("--device", default=None, help="cpu, cuda or cuda:N (default: cuda:0 if present, else cpu)")
-    deform.add_argument("--iterations", type=_count("--iterations", 0, MAX_ITERATIONS),
+    deform.add_argument("--iterations", type=_count("--iterations", 0, MAX_ITERATIONS), metavar="N",
                         help="solver iterations per frame (SolverConfig.iterations)")
     deform.add_argument("--solver", choices=SOLVERS, help="jacobi or chebyshev (SolverConfig.solver)")
     deform.add_argument("--dynamics", action="store_true", help="jiggle about the animation: successive frames are time steps")
@@ -119,7 +119,8 @@ def _add_selection(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--mesh", action="append", default=[], metavar="PRIM",
                         help='a mesh to deform (repeatable; default: prims with pyramid:role = "skin")')
     parser.add_argument("--collider", action="append", default=[], metavar="PRIM",
-                        help='a collider (repeatable; default: prims with pyramid:role = "collider")')
+                        help='a Mesh, Cube, Sphere or Capsule prim to keep the skins out of (repeatable; default: '
+                        'prims with pyramid:role = "collider")')
     parser.add_argument("--frames", metavar="SPEC", help="USD FrameSpec, inclusive: 1001:1100, 1:48x0.5, 12, "
                         "-5:2 (default: the stage's start to end)")
 

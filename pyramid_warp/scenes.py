@@ -144,7 +144,7 @@ def write_arm_scene(path, frames: int = 24, rings: int = 13, segments: int = 12,
     (``pyramid:role = "skin"``), weighted to the shoulder and elbow with a smooth blend at the
     elbow.  A painted ``primvars:pyramid:attract`` map is lower at the elbow, where the skin may
     slide, than along the bones.  The skin asks for scale-safe heights (``pyramid:heightMode``):
-    a coarse tube bending this far settles better with them (README, "Solver settings")."""
+    a coarse tube bending this far settles better with them (docs/concepts.md, "Pyramid coordinates")."""
     stage = _new_stage(frames, "Arm", root_schema=UsdSkel.Root)
 
     half = 0.5 * length

@@ -54,7 +54,7 @@ def test_zero_iterations_reproduce_the_input(scene_dir, tmp_path, scene, mesh):
     preview = out.with_name("out.preview.usda")
     frames = Usd.Stage.Open(str(preview)).GetStartTimeCode(), Usd.Stage.Open(str(preview)).GetEndTimeCode()
     assert _max_error_over_frames(scene_dir / scene, preview, mesh, np.arange(frames[0], frames[1] + 1)) <= 1e-5
-    # Nothing was measured: null in the report (README, "Progress and report"), not a made-up 0.
+    # Nothing was measured: null in the report (docs/pipeline.md, "Progress and report"), not a made-up 0.
     rows = [row["meshes"][mesh] for row in json.loads(report_path.read_text())["per_frame"]]
     assert rows and all(r["residual"] is None and r["remaining_estimate"] is None for r in rows)
 

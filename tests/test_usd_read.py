@@ -287,10 +287,8 @@ def _author_every_setting(prim) -> None:
         prim.CreateAttribute(name.usd, value_type, custom=True).Set(value)
 
 
-def test_readme_lists_the_schema_table_and_the_reader_accepts_every_name(tmp_path):
-    text = (Path(__file__).resolve().parents[1] / "README.md").read_text()
-    block = text.split("<!-- schema-table:begin -->\n", 1)[1].split("<!-- schema-table:end -->", 1)[0]
-    assert block == schema.markdown_table()
+def test_the_schema_table_names_every_setting_and_the_reader_accepts_every_name(tmp_path):
+    # (docs/usd_schema.md is generated from the same table: tests/test_docs.py)
     assert [n.python for n in schema.SETTING_ATTRIBUTES] == list(SolverConfig.field_names())
     # Every setting name in the table is read back from a prim under its USD spelling.
     stage = open_stage(write_sheet_stage(tmp_path / "s.usda"))

@@ -184,7 +184,7 @@ class SkinJob:
             # The largest over the substeps; None (null in JSON) where nothing was measured: no
             # iteration ran or checks are off.
             "residual": float(max(residuals)) if residuals else None,
-            # The distance to the converged result the residual stands for (README "Frame report").
+            # The distance to the converged result the residual stands for (docs/concepts.md, "Speed against accuracy").
             "remaining_estimate": float(max(remaining)) if remaining else None,
             "solve_ms": float(stats.solve_ms + (kept.solve_ms if kept is not stats else 0.0)),
             "converged": bool(kept.converged),

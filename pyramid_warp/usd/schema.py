@@ -3,7 +3,7 @@ that use it (settings and painted maps on a skin prim).
 
 One naming convention: USD's own camelCase for names on prims (``pyramid:attractWeight``,
 ``primvars:pyramid:edgeStrain``), snake_case for the same thing in Python and TOML
-(``attract_weight``, ``edge_strain``).  The README's table of USD names is rendered from here
+(``attract_weight``, ``edge_strain``).  docs/usd_schema.md's table of USD names is rendered from here
 (:func:`markdown_table`) and a test keeps the two equal."""
 
 from __future__ import annotations
@@ -101,7 +101,7 @@ PAINTED_MAPS = (
 
 
 def markdown_table() -> str:
-    """The README's table of every USD name read on a prim, rendered from this schema."""
+    """The table of every USD name read on a prim (docs/usd_schema.md), rendered from this schema."""
     rows = ["| USD name | Python / TOML | type | on | meaning |", "| --- | --- | --- | --- | --- |"]
     for n in (*SKIN_ATTRIBUTES, *SETTING_ATTRIBUTES, *COLLIDER_ATTRIBUTES):
         rows.append(f"| `{n.usd}` | `{n.python}` | {n.value_type} | {n.prim} | {n.meaning} |")
@@ -160,7 +160,7 @@ def read_prim_settings(prim: Usd.Prim) -> dict[str, object]:
         if field is None:
             suffix = name[len(SETTING_PREFIX):]
             hint = SETTING_PREFIX + camel_case(suffix)
-            known = f"did you mean {hint}?" if hint in _SETTING_BY_USD else "see the README's table of USD names"
+            known = f"did you mean {hint}?" if hint in _SETTING_BY_USD else "see the table of USD names in docs/usd_schema.md"
             raise InputError(f"prim {prim.GetPath()}: {name} is not a pyramid_warp setting; {known}")
         value = attr.Get()
         if value is None:  # time samples only: settings are not animated; take the first sample
