@@ -10,9 +10,9 @@ identical whatever the split.  CUDA launches are never split.
 The thread count is the cores this process may run on, or ``PYRAMID_WARP_CPU_THREADS``.
 
 Every launch of the package goes through :func:`launch`, which hands Warp the concrete overload of
-a generic kernel: Warp otherwise infers it from the arguments at every launch, about 0.1 ms of
-Python each, more than a small kernel runs and, on CUDA, most of a frame's host time outside the
-captured loop.  The overloads exist from import (each kernels module instantiates its own); the
+a generic kernel: Warp otherwise infers it from the arguments at every launch, in Python, which
+costs more than a small kernel runs and, on CUDA, most of a frame's host time outside the captured
+loop.  The overloads exist from import (each kernels module instantiates its own); the
 lookup is cached per kernel and argument types.
 """
 

@@ -15,10 +15,8 @@ depends on where the device work runs:
   and the authoring shares neither its thread nor its GIL.  A thread does not do there: a frame is
   some forty short Warp calls, each releasing the GIL and taking it back, and a thread's USD calls
   hold it for a millisecond at a time (a new 100k-point array is that long in page faults alone),
-  so the loop waited out nearly all of the thread's authoring (on an H200 the solve spent 2.8 ms a
-  frame beyond the device's work beside 2.98 ms of authoring; 100k points, bench_pipeline.py).
-  On an H100 that frame loop runs at 272-292 frames/s with the process, 200-220 inline and 183
-  with the thread (240 frames).
+  so the loop would wait out nearly all of the thread's authoring (the modes' figures:
+  benchmarks/RESULTS.md, "End to end").
 * Inline, on the frame loop's own thread (:class:`InlineWriter`), at the same point: on CUDA where
   no writer process can start (auto then falls back to it, saying so), or on request.
 

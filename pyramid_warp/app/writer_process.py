@@ -1,8 +1,8 @@
 """USD authoring in a process of its own, sharing neither the frame loop's thread nor its GIL.
 
 Once the solve is one captured CUDA graph, what is left of a frame on the frame loop's thread is
-USD authoring (2.9-4.1 ms for 100k points on an H100's host: new Vt arrays, the velocities and the
-layer's periodic saves, the largest part on this repo's CPU).  A writer thread cannot take it
+USD authoring (new Vt arrays, the velocities and the layer's periodic saves: milliseconds a frame
+for 100k points; benchmarks/RESULTS.md).  A writer thread cannot take it
 off that thread's budget, because its USD calls hold the GIL a millisecond at a time
 (background_writer's module doc).  Here a child process owns the :class:`DeltaLayerWriter`; the
 frame loop copies each mesh's frame into a ring of slots in memory both processes map, and sends a
@@ -129,8 +129,8 @@ class WriterProcess:
         """Have the child start the layer, as ``DeltaLayerWriter(output_path, input_path,
         input_layer, metrics, meshes, plan, preview_path, save_every)`` would; ``num_points`` gives
         each mesh's point count.  ``depth``: how many frames the loop may run ahead; by default
-        ``save_every`` (the child's saves come in bursts of that many frames, 30-40 ms for 25
-        frames of 100k points, and the loop keeps going meanwhile), within
+        ``save_every`` (the child's saves come in bursts of that many frames, and the loop keeps
+        going meanwhile), within
         :data:`RING_BYTES`.  Returns this writer."""
         self.wait_ready()
         output_path = Path(os.path.abspath(output_path))

@@ -8,15 +8,12 @@ collapses (strain 0.83 against the input's 0.017) and the residual cycles at 1e-
 The difference shows before any animation is read: bend the rest mesh like a joint (its longest
 axis, a smoothstep blend over a fifth of it, as linear blend skinning blends a hinge) and solve it
 with absolute heights.  Where the result is more strained than the bend itself, or does not settle,
-the mesh takes scale-safe heights.  Measured on the probe (input / absolute / scale-safe strain
-RMS, 0.8 rad): CesiumMan 0.084 / 0.046 / 0.074, Elephant 0.15 / 0.11 / 0.14, RiggedFigure
-0.13 / 0.067 / 0.10, RiggedSimple 0.024 / 0.93 / 0.031.
+the mesh takes scale-safe heights (the probe's figures on the usd-wg characters:
+benchmarks/RESULTS.md).
 
-The choice is per mesh.  A per-vertex fallback was measured and rejected: switching the vertices that
-kept moving after a solve to scale-safe heights (and re-solving) cascaded on RiggedSimple to 93 of its
-96 vertices over a few frames, and the frames solved with mixed heights collapsed (strain 0.17,
-volume -33%), worse than either mode alone.  The solver still takes a per-vertex mask
-(``PyramidSolver.set_scale_safe``), which is how the choice reaches the kernel.
+The choice is per mesh, not per vertex: frames solved with mixed heights collapse worse than either
+mode alone.  The solver still takes a per-vertex mask (``PyramidSolver.set_scale_safe``), which is
+how the choice reaches the kernel.
 """
 
 from __future__ import annotations
@@ -29,7 +26,7 @@ import numpy as np
 PROBE_ANGLE = 0.8
 PROBE_BLEND = 0.2
 #: Absolute heights fail the probe when they leave the skin this many times more strained than
-#: the probe pose itself (measured 0.55 to 0.8 on the characters that keep them, 38 on the tube).
+#: the probe pose itself (the characters that keep them stay below 1; a collapsing tube is far above).
 MAX_STRAIN_RATIO = 2.0
 #: ... or when the probe solve does not settle to this residual.
 SETTLE_RESIDUAL = 1e-3

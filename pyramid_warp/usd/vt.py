@@ -37,7 +37,7 @@ def new_vec3f_array(count: int) -> tuple[Vt.Vec3fArray, np.ndarray | None]:
 def vec3f_array(values: np.ndarray) -> Vt.Vec3fArray:
     """A new ``Vt.Vec3fArray`` holding ``values`` ((N, 3) float32), in one copy.
 
-    ``FromNumpy`` converts element by element: 1 ms per 100k points, 10x a copy, holding the GIL (the
+    ``FromNumpy`` converts element by element, many times slower than a copy, holding the GIL (the
     frame loop's, while the writer thread authors a frame)."""
     values = np.ascontiguousarray(values, dtype=np.float32)
     if values.ndim != 2 or values.shape[1] != 3:
