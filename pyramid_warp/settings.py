@@ -287,6 +287,13 @@ class SolverConfig:
         return SolverConfig.from_mapping(merged, source)
 
 
+# A field declared without _setting() would have no meaning, range or reference entry.
+_UNDOCUMENTED = [f.name for f in fields(SolverConfig) if "doc" not in f.metadata]
+if _UNDOCUMENTED:
+    raise TypeError(f"SolverConfig fields {', '.join(_UNDOCUMENTED)} must be declared with _setting(default, "
+                    "group, meaning, allowed, unit)")
+
+
 def setting_docs() -> dict[str, tuple[object, SettingDoc]]:
     """Every setting, in the class's order: name -> (default, what it means and accepts)."""
     return {f.name: (f.default, f.metadata["doc"]) for f in fields(SolverConfig)}
