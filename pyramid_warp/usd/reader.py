@@ -22,33 +22,7 @@ from ..kernels import skinning
 from ..launch import launch
 from .schema import REST_POINTS_ATTR
 from .vt import vec3f_array
-from .stage import format_time, snap_time
-
-
-@dataclass
-class SkelBinding:
-    skeleton_query: UsdSkel.SkeletonQuery
-    skinning_query: UsdSkel.SkinningQuery
-
-
-def find_skel_bindings(stage: Usd.Stage, instance_proxies: bool = False) -> dict[Sdf.Path, SkelBinding]:
-    """Skinned prim path -> its skeleton and skinning queries, for every SkelRoot of the stage:
-    the meshes UsdSkel deforms, by joint influences, blend shapes or both.  With
-    ``instance_proxies``, those inside instances too (to list them: no layer can override them)."""
-    predicate = Usd.TraverseInstanceProxies(Usd.PrimDefaultPredicate) if instance_proxies else Usd.PrimDefaultPredicate
-    cache = UsdSkel.Cache()
-    bindings = {}
-    for prim in stage.Traverse(predicate):
-        if not prim.IsA(UsdSkel.Root):
-            continue
-        root = UsdSkel.Root(prim)
-        cache.Populate(root, predicate)
-        for binding in cache.ComputeSkelBindings(root, predicate):
-            skel_query = cache.GetSkelQuery(binding.GetSkeleton())
-            for target in binding.GetSkinningTargets():
-                if target.HasJointInfluences() or target.HasBlendShapes():
-                    bindings[target.GetPrim().GetPath()] = SkelBinding(skel_query, target)
-    return bindings
+from .stage import SkelBinding, find_skel_bindings, format_time, snap_time
 
 
 def local_to_world(prim: Usd.Prim, t: float) -> np.ndarray:

@@ -9,7 +9,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from pxr import Sdf, Tf, Usd, UsdGeom, UsdUtils
+from pxr import Sdf, Tf, Usd, UsdGeom, UsdSkel, UsdUtils
 
 from ..errors import InputError
 from .composition import (
@@ -242,11 +242,37 @@ def select_skin_prims(stage: Usd.Stage, paths=()) -> list[Usd.Prim]:
     return list(select_skins(stage, paths).prims)
 
 
+@dataclass
+class SkelBinding:
+    """A skinned mesh's UsdSkel queries: its skeleton's and its own skinning query."""
+
+    skeleton_query: UsdSkel.SkeletonQuery
+    skinning_query: UsdSkel.SkinningQuery
+
+
+def find_skel_bindings(stage: Usd.Stage, instance_proxies: bool = False) -> dict[Sdf.Path, SkelBinding]:
+    """Skinned prim path -> its skeleton and skinning queries, for every SkelRoot of the stage:
+    the meshes UsdSkel deforms, by joint influences, blend shapes or both.  With
+    ``instance_proxies``, those inside instances too (to list them: no layer can override them)."""
+    predicate = Usd.TraverseInstanceProxies(Usd.PrimDefaultPredicate) if instance_proxies else Usd.PrimDefaultPredicate
+    cache = UsdSkel.Cache()
+    bindings = {}
+    for prim in stage.Traverse(predicate):
+        if not prim.IsA(UsdSkel.Root):
+            continue
+        root = UsdSkel.Root(prim)
+        cache.Populate(root, predicate)
+        for binding in cache.ComputeSkelBindings(root, predicate):
+            skel_query = cache.GetSkelQuery(binding.GetSkeleton())
+            for target in binding.GetSkinningTargets():
+                if target.HasJointInfluences() or target.HasBlendShapes():
+                    bindings[target.GetPrim().GetPath()] = SkelBinding(skel_query, target)
+    return bindings
+
+
 def deforming_meshes(stage: Usd.Stage, instance_proxies: bool = False) -> list[tuple[Usd.Prim, str]]:
     """Every mesh whose shape changes over time, with why: ``"UsdSkel-bound"`` or ``"animated
     points"``; with ``instance_proxies``, those inside instances too."""
-    from .reader import find_skel_bindings  # reader builds on this module
-
     skinned = find_skel_bindings(stage, instance_proxies)
     found = []
     for prim in stage.Traverse(Usd.TraverseInstanceProxies() if instance_proxies else Usd.PrimDefaultPredicate):
