@@ -97,7 +97,8 @@ def _build_parser() -> argparse.ArgumentParser:
     deform.add_argument("--authoring", choices=AUTHORING_MODES, default="auto",
                         help="where USD authoring runs, overlapped with the solve (default auto: a writer process "
                         "of its own on CUDA, a thread on the CPU)")
-    deform.add_argument("--quiet", action="store_true", help="no progress output")
+    deform.add_argument("--quiet", action="store_true",
+                        help="print errors only (no progress, results or warnings; --report keeps the figures and warnings)")
     deform.add_argument("--alf-progress", action="store_true", help="print ALF_PROGRESS NN%% lines on stdout")
 
     inspect = commands.add_parser("inspect", help="show what deform would do, without solving",
@@ -111,7 +112,7 @@ def _build_parser() -> argparse.ArgumentParser:
     demo.add_argument("-o", "--output-dir", type=Path, default=Path("demo_out"), metavar="DIR",
                       help="folder for the scene and the result (default ./demo_out)")
     demo.add_argument("--device", default=None, help="cpu, cuda or cuda:N")
-    demo.add_argument("--quiet", action="store_true", help="no progress output")
+    demo.add_argument("--quiet", action="store_true", help="print errors only")
     return parser
 
 
@@ -145,7 +146,6 @@ def _cli_settings(args) -> dict:
 def _run_deform(args) -> int:
     from .app.frame_loop import DeformOptions, deform
     from .app.progress import Progress
-    from .app.report import report_summary_lines
 
     options = DeformOptions(
         input=args.input, output=args.output, meshes=tuple(args.mesh), colliders=tuple(args.collider),
@@ -161,9 +161,22 @@ def _run_deform(args) -> int:
         report = deform(options, progress=progress)
     finally:
         progress.end_line()
+    _print_outcome(report, args.quiet)
+    return EXIT_OK
+
+
+def _print_outcome(report: dict, quiet: bool) -> None:
+    """The stream policy: results and paths on stdout, progress, warnings and notes on stderr;
+    ``--quiet`` prints neither (errors only)."""
+    from .app.report import report_summary_lines, report_warning_lines
+
+    if quiet:
+        return
     for line in report_summary_lines(report):
         print(line)
-    return EXIT_OK
+    sys.stdout.flush()
+    for line in report_warning_lines(report):
+        print(line, file=sys.stderr)
 
 
 def _run_inspect(args) -> int:
@@ -178,7 +191,6 @@ def _run_demo(args) -> int:
     from . import scenes
     from .app.frame_loop import DeformOptions, deform
     from .app.progress import Progress
-    from .app.report import report_summary_lines
 
     folder = args.output_dir
     folder.mkdir(parents=True, exist_ok=True)
@@ -190,10 +202,8 @@ def _run_demo(args) -> int:
         report = deform(options, progress=progress)
     finally:
         progress.end_line()
-    for line in report_summary_lines(report):
-        print(line)
+    _print_outcome(report, args.quiet)
     print(f"scene: {scene}")
-    print(f"report: {options.report}")
     print(f"view the result: usdview {report['preview']}")
     return EXIT_OK
 

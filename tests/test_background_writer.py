@@ -17,7 +17,7 @@ from pyramid_warp.app import job as job_module
 from pyramid_warp.app.background_writer import (BackgroundWriter, InlineWriter, ProcessHandoff, authoring_mode,
                                                 frame_writer)
 from pyramid_warp.app.frame_loop import DeformOptions, deform
-from pyramid_warp.app.report import report_summary_lines
+from pyramid_warp.app.report import report_summary_lines, report_warning_lines
 
 
 class RecordingWriter:
@@ -194,7 +194,7 @@ def test_auto_falls_back_to_inline_when_the_writer_process_cannot_start(scene_di
         assert summary["authoring"] == "inline"
         said = [w for w in summary["warnings"] if w.startswith("USD authoring runs inline: ")]
         assert len(said) == 1 and "exited (code 1)" in said[0] and "it ran /bin/false -m" in said[0], said
-        assert any(line == f"warning: {said[0]}" for line in report_summary_lines(reports["auto"]))
+        assert any(line == f"warning: {said[0]}" for line in report_warning_lines(reports["auto"]))
     auto, inline = (layer_samples(reports[m]["output"]) for m in ("auto", "inline"))
     assert len(auto) > 0 and auto == inline
 

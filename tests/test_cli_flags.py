@@ -130,7 +130,7 @@ def test_frame_warning_reasons_are_on_screen():
             {"time": 8.0, "warnings": ["/Body: the safeguard rolled back 2 time(s)", "/Body: not converged after 20 iterations"]},
             {"time": 9.0}]
     lines = frame_warning_lines(rows)
-    assert lines == ["warning: frames 7, 8: /Body: the safeguard rolled back 1 time(s) (first of them; each frame's "
+    assert lines == ["warning: 2 frames (7-8): /Body: the safeguard rolled back 1 to 2 time(s) (each frame's "
                      "figures are in the report)",
                      "warning: frame 8: /Body: not converged after 20 iterations"]
 

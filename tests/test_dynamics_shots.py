@@ -443,12 +443,12 @@ def test_the_prim_turns_dynamics_on_and_a_painted_follow_map_holds_the_animation
 def test_the_summary_on_screen_warns_when_the_lag_passes_its_share(scene_dir, tmp_path, capsys):
     out = tmp_path / "w.usdc"
     assert main(["deform", str(scene_dir / "arm.usda"), "-o", str(out), "--dynamics", "--set", "lag_warning=0.01",
-                 "--quiet", "--device", "cpu"]) == 0
-    printed = capsys.readouterr().out
-    assert "dynamics /Arm/Body: largest lag behind the input" in printed
-    assert "warning: /Arm/Body lags more than lag_warning = 1.00% of the diagonal" in printed
-    assert main(["deform", str(scene_dir / "arm.usda"), "-o", str(out), "--dynamics", "--quiet", "--device", "cpu"]) == 0
-    assert "lags more than" not in capsys.readouterr().out
+                 "--device", "cpu"]) == 0
+    printed = capsys.readouterr()
+    assert "dynamics /Arm/Body: largest lag behind the input" in printed.out  # a result: stdout
+    assert "warning: /Arm/Body lags more than lag_warning = 1.00% of the diagonal" in printed.err
+    assert main(["deform", str(scene_dir / "arm.usda"), "-o", str(out), "--dynamics", "--device", "cpu"]) == 0
+    assert "lags more than" not in capsys.readouterr().err
 
 
 

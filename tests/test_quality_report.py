@@ -13,7 +13,7 @@ ARM = "/RiggedSimple/Geom/Z_UP/Armature/Bone_3/Cylinder_2"
 def run(tmp_path, capsys, *extra):
     report = tmp_path / "r.json"
     code = main(["deform", str(asset("RiggedSimple.usdz")), "--mesh", ARM, "-o", str(tmp_path / "o.usdc"),
-                 "--frames", "1:50x7", "--report", str(report), "--device", "cpu", "--quiet", *extra])
+                 "--frames", "1:50x7", "--report", str(report), "--device", "cpu", *extra])
     return code, json.loads(report.read_text()), capsys.readouterr()
 
 

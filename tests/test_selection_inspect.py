@@ -76,8 +76,9 @@ def test_deforming_meshes_are_chosen_without_mesh_or_role(tmp_path, capsys):
     captured = capsys.readouterr()
     said = ("deforming /World/Sheet (animated points): chosen automatically (no --mesh and no pyramid:role = "
             '"skin" in the stage)')
-    assert said in captured.err.splitlines()[0]  # before the frames
-    assert captured.out.splitlines()[0] == said  # and in the summary
+    err = captured.err.splitlines()
+    assert said in err[:next(i for i, line in enumerate(err) if line.startswith("frame "))]  # before the frames
+    assert said not in captured.out  # once: a note on stderr, not again among the results
     report = json.loads(out.with_suffix(".json").read_text())
     assert report["selection"] == {"how": "automatic", "kinds": {"/World/Sheet": "animated points"}, "summary": said}
     assert [m["path"] for m in report["meshes"]] == ["/World/Sheet"]
@@ -160,9 +161,12 @@ def test_deform_on_the_characters_without_mesh(name, tmp_path, capsys):
     path = asset(name)
     before = file_hash(path)
     out = tmp_path / "o.usdc"
-    assert main(["deform", str(path), "-o", str(out), "--frames", "2:4", "--quiet", "--device", "cpu"]) == 0
-    lines = capsys.readouterr().out.splitlines()
-    assert lines[0].startswith(f"deforming {CHARACTERS[name]} (UsdSkel-bound): chosen automatically")
+    assert main(["deform", str(path), "-o", str(out), "--frames", "2:4", "--device", "cpu"]) == 0
+    printed = capsys.readouterr()
+    # Said once, on stderr before the frames (what is being done, not a result).
+    said = [line for line in printed.err.splitlines() if line.startswith(f"deforming {CHARACTERS[name]} ")]
+    assert len(said) == 1 and said[0].startswith(f"deforming {CHARACTERS[name]} (UsdSkel-bound): chosen automatically")
+    assert not [line for line in printed.out.splitlines() if line.startswith("deforming ")]
     composed = Usd.Stage.Open(str(tmp_path / "o.preview.usda"))
     points = np.array(UsdGeom.Mesh(composed.GetPrimAtPath(CHARACTERS[name])).GetPointsAttr().Get(3.0))
     assert np.isfinite(points).all()

@@ -32,9 +32,10 @@ from . import shot_state
 from .background_writer import authoring_mode, frame_writer
 from .interrupt import raise_if_interrupted
 from .job import SkinJob
+from .kernel_load import load_kernels
 from .outputs import OutputPlan, input_files
 from .progress import Progress
-from .report import dynamics_summary, mesh_row, stage_row
+from .report import REPORT_UNITS, dynamics_summary, mesh_row, stage_row
 from .writer_process import WriterProcess, WriterProcessError
 
 
@@ -152,6 +153,7 @@ def _deform(options: DeformOptions, progress: Progress | None, plan: OutputPlan,
         raise InputError(f'--config {options.config_file}: [mesh."{sorted(unknown)[0]}"] is not a deformed mesh')
 
     warnings = list(metrics.warnings) + range_warnings
+    compile_s = load_kernels(device, bool(collider_prims), note=progress.note)
     if process is not None and options.authoring == "auto":
         try:  # an automatic choice must not fail the run (a DCC's embedded Python, say): fall back
             process.wait_ready()
@@ -165,6 +167,7 @@ def _deform(options: DeformOptions, progress: Progress | None, plan: OutputPlan,
     # Before binding: a delta whose overs would not show is refused without solving anything.
     outputs = [MeshOutput.for_skin(skin) for skin in skins]
     check_overrides_win(stage.GetRootLayer().identifier, outputs, float(times[0]))
+    t_bind = time.perf_counter()
     jobs = []
     for skin in skins:
         config = skin_config(read_prim_settings(skin.prim), file_settings, mesh_tables.get(str(skin.path), {}),
@@ -183,6 +186,7 @@ def _deform(options: DeformOptions, progress: Progress | None, plan: OutputPlan,
             job.attach_colliders(stage, [str(p.GetPath()) for p in collider_prims], device)
         jobs.append(job)
         warnings.extend(skin.warnings)
+    bind_s = time.perf_counter() - t_bind
 
     solved_times = times[solved]
     dynamic = any(job.config.dynamics for job in jobs)
@@ -278,12 +282,17 @@ def _deform(options: DeformOptions, progress: Progress | None, plan: OutputPlan,
         writer.finish()
         write_s += time.perf_counter() - t5
 
+    total_s = time.perf_counter() - t_begin
+    setup_s = t_bind - t_begin - compile_s
     report = {
         "tool": "pyramid-warp",
         "input": str(Path(options.input).resolve()),
         "output": str(output_path),
         "preview": None if preview_path is None else str(preview_path),
+        "report": None if report_path is None else str(report_path),
         "device": device,
+        # What each figure is measured in (docs/troubleshooting.md, "The report").
+        "units": REPORT_UNITS,
         "selection": {"how": selection.how, "kinds": selection.kinds, "summary": selection.describe()},
         "stage": stage_row(metrics),
         "frames": {
@@ -299,10 +308,15 @@ def _deform(options: DeformOptions, progress: Progress | None, plan: OutputPlan,
         "summary": {
             "frames": int(solved.sum()),
             "device": device,
-            "total_s": time.perf_counter() - t_begin,
+            "total_s": total_s,
+            # Where the time went; the parts add up to total_s.
+            "setup_s": setup_s,  # checking the outputs, opening the stage, reading the skins and settings
+            "compile_s": compile_s,  # compiling (first run) or loading the kernels
+            "bind_s": bind_s,  # building each skin's solver (rest pose, coordinates, probes)
             "read_s": read_s,
             "solve_s": solve_s,
             "write_s": write_s,  # the frame loop's share: handing frames over, and the last ones at the end
+            "other_s": max(0.0, total_s - setup_s - compile_s - bind_s - read_s - solve_s - write_s),
             "authoring_s": authoring.busy_s,  # USD authoring, overlapped with the loop or its device work
             "authoring": authoring.mode,  # where it ran: "inline", "thread" or "process"
             "output_bytes": plan.size(output_path),
@@ -313,6 +327,7 @@ def _deform(options: DeformOptions, progress: Progress | None, plan: OutputPlan,
             "frames_with_warnings": warning_frames,
             "warnings": warnings,
             "unsettled": [r for r in (job.settle_report() for job in jobs) if r is not None],
+            "strained": [r for job in jobs for r in job.strain_report()],
             "quality": {str(job.skin.path): job.quality_summary() for job in jobs if job.quality_rows},
         },
     }

@@ -21,6 +21,7 @@ from ..usd.schema import (
     ROLE_ATTR,
     USD_NAME_OF_MAP,
     USD_NAME_OF_SETTING,
+    check_painted_map_names,
     read_painted_weights,
     read_prim_settings,
 )
@@ -162,6 +163,7 @@ def _checked_skin(stage: Usd.Stage, prim: Usd.Prim, reference_time: float) -> Sk
     (skin,) = load_skins(stage, [prim], "cpu", reference_time=reference_time)
     skin.check_point_counts()
     config = skin_config(read_prim_settings(prim), {}, {}, {}, str(skin.path), None)
+    check_painted_map_names(prim)
     rest, _ = skin.rest_points(None, reference_time)
     try:
         rest = check_finite_points(rest, "rest points")

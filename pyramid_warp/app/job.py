@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 
 import numpy as np
 import warp as wp
@@ -16,7 +17,7 @@ from ..kernels import frame as KF
 from ..kernels import loop_control as KL
 from ..launch import launch
 from ..quality import bind_quality, frame_quality, summarize_frames
-from ..settings import SOLVE_WEIGHTS, UP_VECTORS, SolverConfig
+from ..settings import MAX_ITERATIONS, SOLVE_WEIGHTS, UP_VECTORS, SolverConfig
 from ..solver.dynamics import energy_grew
 from ..solver.height_probe import MAX_STRAIN_RATIO, strain_sample
 from ..usd.reader import SkinSource, SolveFrame
@@ -28,6 +29,9 @@ from .background_writer import HostFrame
 FALLBACK_ITERATION_FACTOR = 3
 #: A frame whose final residual is above this, or that rolled back, did not settle.
 SETTLE_RESIDUAL = 1e-3
+#: The iteration count advised for a frame still converging aims at this share of SETTLE_RESIDUAL,
+#: so that following the advice once settles the frame.
+ADVICE_MARGIN = 0.5
 #: ... nor did one whose skin came out more than ``MAX_STRAIN_RATIO`` times as strained as its
 #: input, and strained by more than this (edge strain RMS): a collapse the residual cannot see.
 COLLAPSE_STRAIN = 0.05
@@ -82,7 +86,12 @@ class SkinJob:
         self._allocate_frame_buffers(device)
         self.quality = None
         self.quality_rows: list[dict] = []
-        self.unsettled_frames: list[float] = []
+        # (time, residual, edge strain, the input's edge strain) of the frames that did not settle,
+        # and of those that converged strained, by what holds the strain.
+        self.unsettled_frames: list[tuple] = []
+        self.strained_frames: dict[str, list[tuple]] = {"contact": [], "constraints": []}
+        self._iterations_needed = 0  # the most any still-converging frame needs (0: none measured)
+        self._not_converging = False  # a frame whose residual did not fall: more iterations do not help
 
     def _allocate_frame_buffers(self, device: str) -> None:
         """Device buffers a frame reuses (pass 1's are made with the colliders): the previous frame's
@@ -203,7 +212,8 @@ class SkinJob:
             # The distance to the converged result the residual stands for (README "Frame report").
             "remaining_estimate": float(max(remaining)) if remaining else None,
             "solve_ms": float(stats.solve_ms + (kept.solve_ms if kept is not stats else 0.0)),
-            "converged": bool(kept.converged),
+            # Every configured iteration ran: the tolerance (when set) was not reached first.
+            "iteration_cap_reached": not bool(kept.converged),
             "rollbacks": int(stats.rollbacks),
             "kept_rollbacks": int(kept.rollbacks),
             "frozen_vertices": int(np.asarray(stats.frozen_vertices).size),
@@ -224,8 +234,15 @@ class SkinJob:
             out = self.deformer.from_solver(result.numpy().astype(np.float64))
             row["quality"] = frame_quality(self.quality, out, target.numpy())
             self.quality_rows.append({**row["quality"], "time": t})
-        if not self._settled(row):
-            self.unsettled_frames.append(t)
+        verdict = self._verdict(row, stats, decided)
+        row["settled"] = verdict in (None, "contact", "constraints")
+        figures = (t, row["residual"], row["strain_rms"], row["input_strain_rms"])
+        if verdict in ("contact", "constraints"):
+            row["strain_held_by"] = verdict
+            self.strained_frames[verdict].append(figures)
+        elif verdict is not None:
+            row["unsettled"] = verdict
+            self.unsettled_frames.append(figures)
         self.previous_time = t
         return row
 
@@ -349,24 +366,77 @@ class SkinJob:
         inertia outweighs the shape term), which more iterations cannot change."""
         return bool(self.config.dynamics) and self._converged(row) and self._collapsed(row)
 
-    def _settled(self, row: dict) -> bool:
+    def _verdict(self, row: dict, stats, decided) -> str | None:
+        """Why frame ``row`` is not simply settled, or None when it is: ``"collapsed"`` (absolute
+        heights collapsed the skin: scale-safe heights help), ``"converging"`` (the residual is still
+        falling: more iterations help, and how many is measured), ``"not_converging"`` (rolled back
+        or a residual that stopped falling: more iterations do not help), or, for a solve that
+        converged with its skin strained, ``"contact"`` (colliders pushed vertices on the frame: the
+        dent) or ``"constraints"`` (pins, stiffness or conflicting weights hold the strain).  The
+        last two settled: their strain is the result, not a solve cut short."""
         if row.get("preroll", {}).get("unsettled"):  # the shot starts from a rolled-back state
-            return False
-        return self._converged(row) and not self._collapsed(row) or self._stretched_by_jiggle(row)
+            self._not_converging = True
+            return "not_converging"
+        converged, collapsed = self._converged(row), self._collapsed(row)
+        if converged and (not collapsed or self._stretched_by_jiggle(row)):
+            return None
+        if collapsed and self.deformer.height_mode == "absolute":
+            return "collapsed"
+        if not converged:
+            needed = None if stats.rollbacks or row["kept_rollbacks"] else self._iterations_to_settle(decided)
+            if needed is None:
+                self._not_converging = True
+                return "not_converging"
+            self._iterations_needed = max(self._iterations_needed, needed)
+            return "converging"
+        collisions = row.get("collisions", {})
+        return "contact" if collisions.get("pass1_resolved", 0) + collisions.get("pass2_resolved", 0) else "constraints"
 
-    def setting_to_try(self) -> str:
-        """What to change when a frame does not settle: scale-safe heights where the mesh runs on
-        absolute ones (they collapse coarse tubes), else more iterations."""
+    def _iterations_to_settle(self, deformer) -> int | None:
+        """Iterations that bring every substep's residual to ADVICE_MARGIN x SETTLE_RESIDUAL, from the
+        residuals measured; None when a residual stopped falling.  The larger of two extrapolations
+        is taken: geometric from the last two checks, and a residual falling only as 1 / iterations
+        (the slowest decay the solver shows before its rate sets in), so that the count suffices."""
+        target = ADVICE_MARGIN * SETTLE_RESIDUAL
+        needed = 0.0
+        for substep in deformer.substep_stats:
+            history, at = np.asarray(substep.residual_history), np.asarray(substep.residual_iterations)
+            if not history.size or not np.isfinite(history[-1]) or history[-1] <= target:
+                continue
+            ran = max(int(substep.iterations), 1)
+            estimate = ran * history[-1] / target
+            if history.size >= 2:
+                if not history[-1] < history[-2]:
+                    return None
+                rate = (history[-1] / history[-2]) ** (1.0 / max(int(at[-1] - at[-2]), 1))
+                estimate = max(estimate, ran + math.log(target / history[-1]) / math.log(rate))
+            needed = max(needed, estimate)
+        return int(math.ceil(needed))
+
+    def setting_to_try(self) -> str | None:
+        """What to change so that the unsettled frames settle, where something measured will:
+        scale-safe heights where absolute ones collapsed the skin, else the iteration count the
+        still-converging frames' residuals call for (rounded up to a multiple of 10).  None when no
+        setting is known to help (a residual that does not fall)."""
         if self.deformer.height_mode == "absolute":
             return "--set height_mode=scale_safe"
-        return f"--iterations {2 * self.config.iterations}"
+        if self._iterations_needed and self._iterations_needed <= MAX_ITERATIONS:
+            return f"--iterations {min(MAX_ITERATIONS, -(-self._iterations_needed // 10) * 10)}"
+        return None
 
     def settle_report(self) -> dict | None:
-        """The frames that did not settle and the setting to try, or None when all settled."""
+        """The frames that did not settle, their largest residual and strain, whether one's residual
+        stopped falling, and the setting to try (None: none known to help); None when all settled."""
         if not self.unsettled_frames:
             return None
-        return {"mesh": str(self.skin.path), "frames": list(self.unsettled_frames), "try": self.setting_to_try(),
-                "height_mode": self.deformer.height_mode}
+        return {"mesh": str(self.skin.path), **_frame_figures(self.unsettled_frames), "try": self.setting_to_try(),
+                "not_converging": self._not_converging, "height_mode": self.deformer.height_mode}
+
+    def strain_report(self) -> list[dict]:
+        """Frames whose solve converged with the skin strained beyond its input, by what holds the
+        strain: ``"contact"`` with the colliders (the dent) or the ``"constraints"``."""
+        return [{"mesh": str(self.skin.path), "held_by": cause, **_frame_figures(frames)}
+                for cause, frames in self.strained_frames.items() if frames]
 
     def quality_summary(self) -> dict | None:
         """The worst value of each quality figure and its frame (``<name>_frame``), when measured."""
@@ -432,13 +502,17 @@ class SkinJob:
             warnings.append(f"{self.skin.path}: the jiggle stretches the skin (edge strain {row['strain_rms']:.2g} against "
                             f"the input's {row['input_strain_rms']:.2g}); stiffen it: a higher jiggle_frequency, "
                             "jiggleFrequency or follow painted up")
-        if not self._settled(row):
-            why = (f"edge strain {row['strain_rms']:.2g} against the input's {row['input_strain_rms']:.2g}"
-                   if self._collapsed(row) else f"final residual {row['residual'] or 0.0:.2g}, {row['kept_rollbacks']} rollback(s)")
-            warnings.append(f"{self.skin.path}: did not settle ({why}); try {self.setting_to_try()}")
-        if self.config.tolerance > 0.0 and not row["converged"]:
+        if self.config.tolerance > 0.0 and row["iteration_cap_reached"]:
             warnings.append(f"{self.skin.path}: not converged after {row['iterations']} iterations")
         pinched = row.get("collisions", {}).get("pinched", 0)
         if pinched:
             warnings.append(f"{self.skin.path}: {pinched} pinched vertex(es) resolved softly")
         return warnings
+
+
+def _frame_figures(frames: list[tuple]) -> dict:
+    """The report's account of (time, residual, strain, input strain) rows: the frames and the worst figures."""
+    residuals = [r for _, r, _, _ in frames if r is not None]
+    worst = max(frames, key=lambda f: f[2])
+    return {"frames": [f[0] for f in frames], "residual_max": max(residuals) if residuals else None,
+            "strain_rms_max": worst[2], "input_strain_rms_at_max": worst[3]}

@@ -7,9 +7,15 @@ import sys
 import time
 
 
+#: The ETA is shown once this many frames after the first are timed: the first frame carries the
+#: one-off work (probes, first launches) and would make the estimate of a short run read minutes.
+ETA_AFTER_FRAMES = 2
+
+
 class Progress:
     """A bar on a terminal, else one flushed line per solved frame; optional ``ALF_PROGRESS NN%``
-    lines on stdout for render-farm queues (Tractor, Deadline)."""
+    lines on stdout for render-farm queues (Tractor, Deadline).  The ETA extrapolates the frames
+    after the first (``ETA -`` until ETA_AFTER_FRAMES of them are timed)."""
 
     def __init__(self, stream=None, quiet: bool = False, alf: bool = False, bar: bool | None = None,
                  alf_stream=None):
@@ -19,9 +25,9 @@ class Progress:
         self.quiet = quiet
         self.alf = alf
         self.bar = self.stream.isatty() if bar is None else bar
-        self._start = time.perf_counter()
         self._last_percent = -1
         self._line_open = False
+        self._first_done = None  # when the first frame ended
         self.done = 0
 
     def end_line(self) -> None:
@@ -42,14 +48,18 @@ class Progress:
         """Begin counting ``total`` solved frames."""
         self.total = max(int(total), 1)
         self.done = 0
-        self._start = time.perf_counter()
+        self._first_done = None
 
     def frame(self, t: float, iterations: int, residual: float | None, ms: float) -> None:
         self.done += 1
-        elapsed = time.perf_counter() - self._start
-        eta = elapsed / self.done * (self.total - self.done)
+        now = time.perf_counter()
+        if self._first_done is None:
+            self._first_done = now
+        eta = "-"
+        if self.done - 1 >= ETA_AFTER_FRAMES:
+            eta = _clock((now - self._first_done) / (self.done - 1) * (self.total - self.done))
         text = (f"frame {t:g} ({self.done}/{self.total})  iterations {iterations}  residual {'-' if residual is None else format(residual, '.3g')}  "
-                f"{ms:.1f} ms  ETA {_clock(eta)}")
+                f"{ms:.1f} ms  ETA {eta}")
         if not self.quiet:
             if self.bar:
                 width = 24

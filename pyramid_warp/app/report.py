@@ -9,6 +9,44 @@ from ..usd.stage import StageMetrics
 from .job import SkinJob
 
 
+SCENE_UNITS = "scene units (times the stage's metersPerUnit: metres)"
+SHARE_OF_DIAGONAL = "share of the input's bounding-box diagonal (1 = the whole diagonal)"
+SHARE_OF_REST_DIAGONAL = "share of the rest pose's bounding-box diagonal"
+EDGE_STRAIN = "edge strain: |length / rest length - 1|, dimensionless (0.01 = 1% stretch or squash)"
+
+#: The unit of every measured figure of the report, by key (a key means the same wherever it occurs:
+#: per frame, per mesh or in the summary), written into the report as its ``units`` table.
+REPORT_UNITS = {
+    "residual": f"{SHARE_OF_DIAGONAL}: RMS of the last un-accelerated update",
+    "remaining_estimate": f"{SHARE_OF_DIAGONAL}: estimated RMS distance from the converged result",
+    "residual_max": SHARE_OF_DIAGONAL,
+    "max_displacement": f"{SCENE_UNITS}: largest distance of an output vertex from its input",
+    "strain_rms": f"{EDGE_STRAIN}, RMS",
+    "input_strain_rms": f"{EDGE_STRAIN}, RMS, of the input",
+    "strain_rms_max": f"{EDGE_STRAIN}, RMS",
+    "input_strain_rms_at_max": f"{EDGE_STRAIN}, RMS, of the input",
+    "strain_p99": f"{EDGE_STRAIN}, 99th percentile",
+    "dihedral_rms_deg": "degrees: RMS change of the angle between neighbouring faces from the rest pose",
+    "volume_change": "fraction of the rest volume (-0.01 = 1% lost)",
+    "folds": "triangles (count) turned inside out against their rest neighbourhood",
+    "new_folds": "triangles (count) turned inside out in the output but not in the input",
+    "flipped_faces": "triangles (count) whose normal points against the input's",
+    "distance_rms": f"{SHARE_OF_REST_DIAGONAL}: RMS distance from the input",
+    "distance_max": f"{SHARE_OF_REST_DIAGONAL}: largest distance from the input",
+    "lag": f"{SCENE_UNITS}: distance behind the input",
+    "max_lag": SCENE_UNITS,
+    "lag_share": SHARE_OF_DIAGONAL,
+    "max_lag_share": SHARE_OF_DIAGONAL,
+    "max_penetration": f"{SCENE_UNITS}: deepest intrusion left inside a collider",
+    "solve_ms": "milliseconds of wall time",
+    "total_s": "seconds of wall time; setup_s + compile_s + bind_s + read_s + solve_s + write_s + other_s",
+    "output_bytes": "bytes",
+    "preview_bytes": "bytes",
+    "settled": "true: the solve converged (final residual <= 1e-3, no rollback kept, no collapse)",
+    "iteration_cap_reached": "true: every configured iteration ran (the tolerance, when set, was not reached first)",
+}
+
+
 def stage_row(metrics: StageMetrics) -> dict:
     return {
         "upAxis": metrics.up_axis,
@@ -34,17 +72,6 @@ def mesh_row(job: SkinJob, colliders: list[str]) -> dict:
     }
 
 
-def frame_ranges(times: list[float]) -> str:
-    """``1, 4-9, 12``: runs of consecutive frames (step 1) written as ranges."""
-    runs: list[list[float]] = []
-    for t in times:
-        if runs and abs(t - runs[-1][-1] - 1.0) < 1e-9:
-            runs[-1].append(t)
-        else:
-            runs.append([t])
-    return ", ".join(f"{r[0]:g}" if len(r) == 1 else f"{r[0]:g}-{r[-1]:g}" for r in runs)
-
-
 #: Where the summary says USD authoring ran (``summary["authoring"]``; background_writer says why).
 AUTHORING_PLACES = {"thread": "on the writer thread, overlapped",
                     "inline": "between launching a frame and waiting for it, overlapped",
@@ -52,43 +79,137 @@ AUTHORING_PLACES = {"thread": "on the writer thread, overlapped",
 
 
 def report_summary_lines(report: dict) -> list[str]:
-    """The end-of-run summary printed by the CLI."""
+    """The end-of-run results the CLI prints on stdout: what was solved and written, where, and the
+    figures (warnings and notes are :func:`report_warning_lines`, for stderr)."""
     s = report["summary"]
     f = report["frames"]
-    selection = report["selection"]
-    chosen = [selection["summary"]] if selection["how"] == "automatic" else []  # say what was taken
-    return chosen + [
+    return [
         f"solved {f['solved_count']} frame(s) {f['solved'][0]:g} to {f['solved'][1]:g} on {s['device']} "
-        f"in {s['total_s']:.2f} s (read {s['read_s']:.2f} s, solve {s['solve_s']:.2f} s, write {s['write_s']:.2f} s; "
+        f"in {s['total_s']:.2f} s ({timing_breakdown(s)}; "
         f"USD authoring {s['authoring_s']:.2f} s {AUTHORING_PLACES[s['authoring']]})",
         f"wrote {report['output']} ({s['output_bytes'] / 1e6:.2f} MB, frames {f['written'][0]:g} to {f['written'][1]:g})",
-    ] + ([f"preview: {report['preview']}"] if report["preview"] else []) + [
-        f"largest displacement from the input: {s['max_displacement']:.4g}"
+    ] + ([f"preview: {report['preview']}"] if report["preview"] else []) + (
+        [f"report: {report['report']}"] if report.get("report") else []) + [
+        f"largest displacement from the input: {s['max_displacement']:.4g} scene units"
         + (f" ({s['max_displacement_mesh']}, frame {s['max_displacement_frame']:g})" if s["max_displacement_mesh"] else ""),
     ] + [f"{mesh}: worst strain RMS {q['strain_rms']:.3g} (frame {q['strain_rms_frame']}), "
          f"p99 {q['strain_p99']:.3g}" + (f", volume {100 * q['volume_change']:+.2f}%" if q.get("volume_change") is not None else "")
          + f", new folds {q.get('new_folds', 0)}" for mesh, q in s.get("quality", {}).items()
-    ] + [f"warning: {u['mesh']} did not settle on frame(s) {frame_ranges(u['frames'])}; try {u['try']}"
-         for u in s.get("unsettled", [])] + _dynamics_lines(s.get("dynamics", {})) + (
+    ] + _dynamics_lines(s.get("dynamics", {})) + (
         [f"resumed: frames up to {f['resumed_after']:g} come from the saved state, the rest were solved"]
         if f.get("resumed_after") is not None else []
-    ) + [f"warning: {w}" for w in s["warnings"]] + frame_warning_lines(report["per_frame"])
+    )
 
 
-def frame_warning_lines(frame_rows: list[dict]) -> list[str]:
-    """One line per kind of frame warning, with the frames it occurred on (the figures in a warning
-    vary per frame; the first is shown and the report has them all)."""
-    kinds: dict[str, tuple[str, list[float]]] = {}
+#: The summary's time parts, in the order printed; with "other" they add up to ``total_s``.
+TIMING_PARTS = (("setup_s", "set-up"), ("bind_s", "bind"), ("compile_s", "kernels compile/load"),
+                ("read_s", "read"), ("solve_s", "solve"), ("write_s", "write"), ("other_s", "other"))
+
+
+def timing_breakdown(summary: dict) -> str:
+    """``set-up 0.40 s, bind 0.20 s, ...``: where the run's time went, the parts adding up to the total."""
+    return ", ".join(f"{label} {summary[key]:.2f} s" for key, label in TIMING_PARTS if key in summary)
+
+
+def report_warning_lines(report: dict) -> list[str]:
+    """The warnings and notes the CLI prints on stderr at the end of a run: frames that did not
+    settle (and the setting measured to help, where one is), frames strained by contact or
+    constraints, the run's warnings and the frames' (aggregated), each saying where the figures are."""
+    s = report["summary"]
+    figures = ("each frame's figures are in the report" if report.get("report")
+               else "--report FILE.json records each frame's figures")
+    lines = []
+    for u in s.get("unsettled", []):
+        frames = frame_ranges(u["frames"])
+        if u["try"] and u["try"].startswith("--set height_mode"):
+            lines.append(f"warning: {u['mesh']} did not settle on frame(s) {frames}: absolute heights collapse the skin "
+                         f"(edge strain up to {u['strain_rms_max']:.2g} against the input's "
+                         f"{u['input_strain_rms_at_max']:.2g}); try {u['try']}")
+            continue
+        residual = "" if u["residual_max"] is None else f" (final residual up to {u['residual_max']:.2g})"
+        if u["try"]:
+            stuck = ("; on some of them the residual stopped falling or the safeguard rolled back, which more "
+                     "iterations do not mend" if u["not_converging"] else "")
+            lines.append(f"warning: {u['mesh']} did not settle on frame(s) {frames}{residual}; try {u['try']} "
+                         f"(measured from how fast the residual falls){stuck}")
+        else:
+            lines.append(f"warning: {u['mesh']} did not settle on frame(s) {frames}{residual}: the residual stopped "
+                         "falling or the safeguard rolled back, so more iterations will not help; lower the "
+                         "conflicting weights or check the input on those frames (docs/troubleshooting.md)")
+    for held in s.get("strained", []):
+        strain = (f"edge strain up to {held['strain_rms_max']:.2g} against the input's "
+                  f"{held['input_strain_rms_at_max']:.2g}")
+        cause = ("contact with the colliders strains the skin (the dent)" if held["held_by"] == "contact"
+                 else "pins, stiffness or conflicting weights hold the skin strained")
+        lines.append(f"note: {held['mesh']}: {cause} on frame(s) {frame_ranges(held['frames'])} ({strain}); "
+                     "the solve converged there, this is its result")
+    lines += [f"warning: {w}" for w in aggregate_messages(s["warnings"])]
+    lines += _dynamics_warning_lines(s.get("dynamics", {}))
+    return lines + frame_warning_lines(report["per_frame"], figures)
+
+
+def frame_ranges(times: list[float]) -> str:
+    """``1, 4-9, 12``: runs of consecutive frames (step 1) written as ranges; more than 12 runs end
+    in ``and N more``."""
+    runs: list[list[float]] = []
+    for t in times:
+        if runs and abs(t - runs[-1][-1] - 1.0) < 1e-9:
+            runs[-1].append(t)
+        else:
+            runs.append([t])
+    shown = ", ".join(f"{r[0]:g}" if len(r) == 1 else f"{r[0]:g}-{r[-1]:g}" for r in runs[:12])
+    return shown + (f" and {len(runs) - 12} more" if len(runs) > 12 else "")
+
+
+# A number in a message (1, 0.051, 1.3e-07, -2), not a digit inside a name such as /Bone_3.
+_NUMBER = re.compile(r"(?<![\w./])[-+]?\d+(?:\.\d+)?(?:[eE][-+]?\d+)?")
+
+
+def _aggregate(messages: list[str]) -> dict[str, tuple[list[str], list[list[str]]]]:
+    """Messages grouped by their text with the numbers taken out: template -> (its parts between
+    the numbers, the numbers of each occurrence)."""
+    groups: dict[str, tuple[list[str], list[list[str]]]] = {}
+    for message in messages:
+        template = _NUMBER.sub("#", message)
+        parts, numbers = groups.setdefault(template, (_NUMBER.split(message), []))
+        numbers.append(_NUMBER.findall(message))
+    return groups
+
+
+def _join(parts: list[str], numbers: list[list[str]]) -> str:
+    """The message with each number slot written as its range over the occurrences (``0.051 to 0.057``)."""
+    text = parts[0]
+    for slot, part in enumerate(parts[1:]):
+        values = sorted({row[slot] for row in numbers}, key=float)
+        text += values[0] if len(values) == 1 else f"{values[0]} to {values[-1]}"
+        text += part
+    return text
+
+
+def aggregate_messages(messages: list[str]) -> list[str]:
+    """Messages that differ only in their numbers, as one line: the numbers as ranges, with the count."""
+    lines = []
+    for parts, numbers in _aggregate(messages).values():
+        lines.append(_join(parts, numbers) + (f" ({len(numbers)} times)" if len(numbers) > 1 else ""))
+    return lines
+
+
+def frame_warning_lines(frame_rows: list[dict], figures: str = "each frame's figures are in the report") -> list[str]:
+    """One line per kind of frame warning: messages that differ only in their numbers are one line,
+    the numbers shown as their range, with the count of frames and which (``figures`` says where
+    each frame's own figures are)."""
+    occurrences: dict[str, list[tuple[float, str]]] = {}
     for row in frame_rows:
         for warning in row.get("warnings", ()):
-            _, frames = kinds.setdefault(re.sub(r"\d+", "#", warning), (warning, []))
-            if not frames or frames[-1] != row["time"]:
-                frames.append(row["time"])
+            occurrences.setdefault(_NUMBER.sub("#", warning), []).append((row["time"], warning))
     lines = []
-    for first, frames in kinds.values():
-        shown = ", ".join(f"{t:g}" for t in frames[:12]) + (f" and {len(frames) - 12} more" if len(frames) > 12 else "")
-        lines.append(f"warning: frame{'s' if len(frames) > 1 else ''} {shown}: {first}"
-                     + (" (first of them; each frame's figures are in the report)" if len(frames) > 1 else ""))
+    for found in occurrences.values():
+        ((parts, numbers),) = _aggregate([w for _, w in found]).values()
+        frames = sorted({t for t, _ in found})
+        if len(frames) == 1:
+            lines.append(f"warning: frame {frames[0]:g}: {_join(parts, numbers)}")
+        else:
+            lines.append(f"warning: {len(frames)} frames ({frame_ranges(frames)}): {_join(parts, numbers)} ({figures})")
     return lines
 
 
@@ -115,11 +236,15 @@ def dynamics_summary(jobs: list[SkinJob], frame_rows: list[dict]) -> dict:
 
 
 def _dynamics_lines(summary: dict) -> list[str]:
+    return [f"dynamics {path}: largest lag behind the input {d['max_lag']:.4g} scene units "
+            f"({d['max_lag_share']:.2%} of the diagonal)"
+            + (f" at frame {d['max_lag_frame']:g}" if d["max_lag_frame"] is not None else "")
+            for path, d in summary.items()]
+
+
+def _dynamics_warning_lines(summary: dict) -> list[str]:
     lines = []
     for path, d in summary.items():
-        at = f" at frame {d['max_lag_frame']:g}" if d["max_lag_frame"] is not None else ""
-        lines.append(f"dynamics {path}: largest lag behind the input {d['max_lag']:.4g} "
-                     f"({d['max_lag_share']:.2%} of the diagonal){at}")
         if d["frames_over_lag_warning"]:
             frames = d["frames_over_lag_warning"]
             lines.append(f"warning: {path} lags more than lag_warning = {d['lag_warning']:.2%} of the diagonal on "
@@ -127,5 +252,5 @@ def _dynamics_lines(summary: dict) -> list[str]:
         if d["frames_energy_grew"]:
             frames = d["frames_energy_grew"]
             lines.append(f"warning: {path}: the jiggle energy grew while the input stood still on {len(frames)} "
-                         f"frame(s) from {frames[0]:g} (raise iterations or substeps)")
+                         f"frame(s) from {frames[0]:g} (raise iterations or dynamics_substeps)")
     return lines

@@ -8,6 +8,7 @@ One naming convention: USD's own camelCase for names on prims (``pyramid:attract
 
 from __future__ import annotations
 
+import difflib
 from dataclasses import dataclass, fields
 
 import numpy as np
@@ -118,11 +119,39 @@ USD_NAME_OF_MAP = {m.keyword: m.usd for m in PAINTED_MAPS}
 _NON_SETTINGS = {n.usd for n in SKIN_ATTRIBUTES}
 
 
+MAP_PREFIX = "primvars:pyramid:"
+
+
+def did_you_mean(name: str, known, prefix: str = "") -> str:
+    """``did you mean X?`` naming the closest of ``known`` to a misspelt ``name`` (compared after
+    their shared ``prefix``, by spelling and ignoring case and underscores), else ''."""
+    suffixes = {k[len(prefix):]: k for k in known if k.startswith(prefix)}
+    asked = name[len(prefix):] if name.startswith(prefix) else name
+    close = difflib.get_close_matches(asked, list(suffixes), n=1, cutoff=0.75)
+    if not close:
+        folded = asked.replace("_", "").lower()
+        close = [k for k in suffixes if k.replace("_", "").lower() == folded]
+    return f"did you mean {suffixes[close[0]]}?" if close else ""
+
+
+def check_painted_map_names(prim: Usd.Prim) -> None:
+    """A ``primvars:pyramid:`` name on ``prim`` that is no painted map stops with an error naming
+    the prim, as a misspelt setting does: a misspelt map must not be silently ignored."""
+    known = [m.usd for m in PAINTED_MAPS]
+    for primvar in UsdGeom.PrimvarsAPI(prim).GetPrimvars():
+        name = primvar.GetName()
+        if name.startswith(MAP_PREFIX) and name not in known:
+            hint = did_you_mean(name, known, MAP_PREFIX) or "the painted maps are " + ", ".join(known)
+            raise InputError(f"prim {prim.GetPath()}: {name} is not a pyramid_warp painted map; {hint}")
+
+
 def read_painted_weights(prim: Usd.Prim, num_points: int, t: float) -> dict[str, np.ndarray]:
     """Painted maps found on ``prim`` as ``primvars:pyramid:<name>``, keyed by the consumer's keyword.
 
     ``vertex`` and ``varying`` interpolation give one value per point; ``constant`` is broadcast.
-    Values must be finite and >= 0 (stiffness <= 1, mass > 0); ``pinned`` is read as bool."""
+    Values must be finite and >= 0 (stiffness <= 1, mass > 0); ``pinned`` is read as bool.  A
+    ``primvars:pyramid:`` name that is no painted map is an error (:func:`check_painted_map_names`)."""
+    check_painted_map_names(prim)
     primvars = UsdGeom.PrimvarsAPI(prim)
     weights = {}
     for painted in PAINTED_MAPS:
@@ -158,10 +187,10 @@ def read_prim_settings(prim: Usd.Prim) -> dict[str, object]:
             continue
         field = _SETTING_BY_USD.get(name)
         if field is None:
-            suffix = name[len(SETTING_PREFIX):]
-            hint = SETTING_PREFIX + camel_case(suffix)
-            known = f"did you mean {hint}?" if hint in _SETTING_BY_USD else "see the README's table of USD names"
-            raise InputError(f"prim {prim.GetPath()}: {name} is not a pyramid_warp setting; {known}")
+            camel = SETTING_PREFIX + camel_case(name[len(SETTING_PREFIX):])
+            hint = (f"did you mean {camel}?" if camel in _SETTING_BY_USD else did_you_mean(name, _SETTING_BY_USD, SETTING_PREFIX)
+                    or "see the README's table of USD names")
+            raise InputError(f"prim {prim.GetPath()}: {name} is not a pyramid_warp setting; {hint}")
         value = attr.Get()
         if value is None:  # time samples only: settings are not animated; take the first sample
             value = attr.Get(attr.GetTimeSamples()[0])

@@ -295,7 +295,23 @@ def _reject_duplicates(prims, flag: str) -> None:
         seen.add(prim.GetPath())
 
 
+#: pxr's closing words for an error whose cause it reported first (the parser's file:line:column).
+_CONSEQUENCES = ("Failed to open layer", "Failed to open stage", "Cannot open layer")
+
+
 def tf_message(exc: Exception) -> str:
-    """The readable part of a USD (Tf) error: the text after its source location."""
-    text = str(exc).strip()
-    return text.rsplit(" : ", 1)[-1].strip("'") if " : " in text else text
+    """The readable part of a USD (Tf) error: each reported error's text after pxr's source
+    location, the cause first (a parser's ``shot.usda:6:49: Expected }``); the closing
+    "Failed to open layer" is left out when a cause precedes it."""
+    entries = [str(arg) for arg in getattr(exc, "args", ())] or [str(exc)]
+    messages = []
+    for entry in entries:
+        for part in entry.split("\n\tError in ") if "\tError in " in entry else [entry]:
+            text = part.strip()
+            if text.startswith("Error in ") or " in file " in text.partition(" : ")[0]:
+                text = text.partition(" : ")[2] or text
+            text = text.strip().strip("'").strip()
+            if text and text not in messages:
+                messages.append(text)
+    causes = [m for m in messages if not m.startswith(_CONSEQUENCES)]
+    return "; ".join(causes or messages) or str(exc).strip()
