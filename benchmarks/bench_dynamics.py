@@ -72,7 +72,7 @@ def main() -> None:
         points, counts, indices = torus_grid(size)
         row = {"vertices": len(points), "device": args.device, "card": where, "iterations": args.iterations}
         variants = {"quasi_static": {}, "dynamics": {"dynamics": True, "time_step": 1.0 / 24.0},
-                    "dynamics_substeps": {"dynamics": True, "time_step": 1.0 / 24.0, "substeps": args.substeps}}
+                    "dynamics_substeps": {"dynamics": True, "time_step": 1.0 / 24.0, "dynamics_substeps": args.substeps}}
         deformers = {name: pw.Deformer(points, counts, indices, device=args.device,
                                        config=pw.SolverConfig(iterations=args.iterations, **settings))
                      for name, settings in variants.items()}

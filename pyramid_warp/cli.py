@@ -14,7 +14,7 @@ import tempfile
 from pathlib import Path
 
 from .app.interrupt import RunInterrupted, signals_end_run
-from .settings import AUTHORING_MODES, MAX_ITERATIONS, PRESETS, SOLVERS
+from .settings import AUTHORING_MODES, CLI_SOURCE, MAX_ITERATIONS, PRESETS, SOLVERS
 
 EXIT_OK, EXIT_FAILURE, EXIT_BAD_INPUT = 0, 1, 2
 # Flags whose value may start with "-" (a negative frame); argparse would take it for a flag.
@@ -33,6 +33,15 @@ def _count(flag: str, low: int, high: int):
         return value
     parse.__name__ = "integer"
     return parse
+
+
+class _Renamed(argparse.Action):
+    """``--substeps``, which meant collision steps here and dynamics steps in --set: a usage error
+    naming both settings, so that neither meaning is guessed."""
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        parser.error("--substeps was ambiguous and is gone: collision pass-1 steps are --collision-substeps N, "
+                     "dynamics solves per frame are --set dynamics_substeps=N")
 
 
 def _version() -> str:
@@ -78,7 +87,8 @@ def _build_parser() -> argparse.ArgumentParser:
     deform.add_argument("--preset", default="production", choices=tuple(PRESETS),
                         help="settings to start from (default production, the defaults; preview: fast looks)")
     deform.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
-                        help="any SolverConfig field, e.g. --set attract_weight=0.5 (repeatable)")
+                        help="any setting by its Python/TOML name, e.g. --set attract_weight=0.5 (repeatable; the USD "
+                             "spelling attractWeight is read too, with a hint)")
     deform.add_argument("--rest-frame", type=float, metavar="F",
                         help="use the input at frame F (inside the stage's range) as the rest pose")
     deform.add_argument("--report", type=Path, metavar="FILE.json", help="write a JSON report")
@@ -88,9 +98,10 @@ def _build_parser() -> argparse.ArgumentParser:
     preview.add_argument("--no-preview", action="store_true", help="write no preview stage")
     deform.add_argument("--save-every", type=_count("--save-every", 1, 1_000_000), default=25, metavar="N",
                         help="save the layer every N frames to bound memory (default 25)")
-    deform.add_argument("--substeps", "--collision-substeps", type=_count("--substeps", 1, 1024),
-                        dest="collision_substeps", metavar="N",
-                        help="collision substeps per frame in pass 1 (the collision_substeps setting; default 4)")
+    deform.add_argument("--collision-substeps", type=_count("--collision-substeps", 1, 1024), metavar="N",
+                        help="collision pass-1 steps per frame (the collision_substeps setting; default 4); "
+                             "dynamics steps are --set dynamics_substeps=N")
+    deform.add_argument("--substeps", action=_Renamed, nargs="?", help=argparse.SUPPRESS)
     deform.add_argument("--input-samples", action="store_true",
                         help="with --frames, also solve the input's own sample times inside the range (sub-frames); "
                         "without --frames they always are")
@@ -149,7 +160,8 @@ def _run_deform(args) -> int:
 
     options = DeformOptions(
         input=args.input, output=args.output, meshes=tuple(args.mesh), colliders=tuple(args.collider),
-        frames=args.frames, device=args.device, settings=_cli_settings(args), config_file=args.config,
+        frames=args.frames, device=args.device, settings=_cli_settings(args), settings_source=CLI_SOURCE,
+        config_file=args.config,
         report=args.report, preview=args.preview, write_preview=not args.no_preview, rest_frame=args.rest_frame,
         save_every=args.save_every, input_samples=True if args.input_samples else None, preset=args.preset,
         state_every=args.state_every, resume=args.resume, authoring=args.authoring,

@@ -176,7 +176,7 @@ class Deformer:
             self.dynamic_state.started = False
 
     def constraint_weights(self, attract=None, stiffness=None, edge_strain=None, mass=None, pinned=None,
-                           time_step: float | None = None, follow=None, frequency=None, damping=None,
+                           time_step: float | None = None, follow=None, jiggle_frequency=None, jiggle_damping=None,
                            density=None, quasi_static: bool = False) -> ConstraintWeights:
         """Combine the config weights with optional painted per-vertex maps (each (N,) in the mesh's
         vertex order, finite, >= 0; stiffness and follow in [0, 1]) into the per-vertex weights of the
@@ -193,8 +193,8 @@ class Deformer:
         inertia = None
         if cfg.dynamics and not quasi_static:
             maps = {name: None if values is None else self._solver_map(values, name)
-                    for name, values in (("mass", mass), ("density", density), ("frequency", frequency),
-                                         ("damping", damping), ("follow", follow))}
+                    for name, values in (("mass", mass), ("density", density), ("jiggle_frequency", jiggle_frequency),
+                                         ("jiggle_damping", jiggle_damping), ("follow", follow))}
             areas = vertex_areas(self.model.rest_points, self.welding.face_vertex_counts, self.welding.face_vertex_indices)
             self.dynamics_model = build_dynamics_model(cfg, areas, self._time_step(time_step), **maps)
             attract_map = self.dynamics_model.attraction
@@ -237,8 +237,8 @@ class Deformer:
         return stats
 
     def solve(self, input_points, *, attract=None, stiffness=None, edge_strain=None, mass=None, pinned=None,
-              contacts=None, time_step: float | None = None, welded: bool = False, follow=None, frequency=None,
-              damping=None, density=None, out: wp.array | None = None):
+              contacts=None, time_step: float | None = None, welded: bool = False, follow=None, jiggle_frequency=None,
+              jiggle_damping=None, density=None, out: wp.array | None = None):
         """Deform one input pose.
 
         Args:
@@ -247,7 +247,7 @@ class Deformer:
                 welded order, and the result comes back in that order too.
             attract, stiffness, edge_strain, mass: optional painted (N,) maps in the mesh's order,
                 multiplying the config weights (stiffness is used as is, in [0, 1]).
-            follow, frequency, damping, density: dynamics maps in the mesh's order (follow in [0, 1]
+            follow, jiggle_frequency, jiggle_damping, density: dynamics maps in the mesh's order (follow in [0, 1]
                 used as is; the others multiply jiggle_frequency, jiggle_damping and density).
             pinned: optional (N,) bool, vertices that stay exactly at the input.
             contacts: optional collision pass 2, an object with ``resolve_iterate(x_prev, x_next)``
@@ -265,7 +265,7 @@ class Deformer:
         """
         result = self.launch(input_points, attract=attract, stiffness=stiffness, edge_strain=edge_strain, mass=mass,
                              pinned=pinned, contacts=contacts, time_step=time_step, welded=welded, follow=follow,
-                             frequency=frequency, damping=damping, density=density)
+                             jiggle_frequency=jiggle_frequency, jiggle_damping=jiggle_damping, density=density)
         if out is not None:
             if welded:
                 wp.copy(out, result)
@@ -278,8 +278,8 @@ class Deformer:
         return host if welded else self.from_solver(host)
 
     def launch(self, input_points, *, attract=None, stiffness=None, edge_strain=None, mass=None, pinned=None,
-               contacts=None, time_step: float | None = None, welded: bool = False, follow=None, frequency=None,
-               damping=None, density=None) -> wp.array:
+               contacts=None, time_step: float | None = None, welded: bool = False, follow=None, jiggle_frequency=None,
+               jiggle_damping=None, density=None) -> wp.array:
         """Enqueue the solve of one pose (arguments as :meth:`solve`) and return the device buffer of
         the result in the solver's welded order, valid until the next solve, without waiting for the
         device: a device input stays there (welded on the device), and ``stats`` waits when read.
@@ -287,7 +287,7 @@ class Deformer:
         solver = self.solver
         self._upload_input(input_points, welded)
         solver.set_weights(self._cached_weights(attract, stiffness, edge_strain, mass, pinned, time_step,
-                                                follow, frequency, damping, density))
+                                                follow, jiggle_frequency, jiggle_damping, density))
         if self.config.dynamics:
             if self.dynamics_stepper is None or self.dynamics_stepper.model is not self.dynamics_model:
                 self.dynamics_stepper = DynamicsStepper(solver, self.dynamics_model, -self.config.gravity * self.up_axis)

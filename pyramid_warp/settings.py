@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import dataclasses
+import difflib
 import math
+import re
 from dataclasses import dataclass, fields
 from pathlib import Path
 
@@ -18,6 +20,36 @@ AUTHORING_MODES = ("auto", "inline", "thread", "process")
 MAX_ITERATIONS = 100_000
 HEIGHT_MODES = ("auto", "absolute", "scale_safe")
 PRECISIONS = ("float32", "float64")
+#: Settings that were renamed, old name -> new.  An old name stops with the new one: it is not kept
+#: as a second spelling (``substeps`` read as collision steps on the command line, dynamics steps in
+#: --set).
+RENAMED_SETTINGS = {"substeps": "dynamics_substeps"}
+#: The namespace of settings on a prim: ``pyramid:<camelCase name>``.
+USD_SETTING_PREFIX = "pyramid:"
+
+
+def camel_case(snake: str) -> str:
+    """``attract_weight`` -> ``attractWeight``: the USD spelling of a Python/TOML name."""
+    head, *rest = snake.split("_")
+    return head + "".join(word[:1].upper() + word[1:] for word in rest)
+
+
+def snake_case(camel: str) -> str:
+    """``attractWeight`` -> ``attract_weight``: the Python/TOML name of a USD spelling."""
+    return re.sub(r"(?<=[a-z0-9])(?=[A-Z])", "_", camel).lower()
+
+
+def usd_setting_name(name: str) -> str:
+    """``attract_weight`` -> ``pyramid:attractWeight``, the attribute on the skin prim."""
+    return USD_SETTING_PREFIX + camel_case(name)
+
+
+class SettingError(ValueError):
+    """A setting's value out of range: which field, its value and the rule (:meth:`SolverConfig.validate`)."""
+
+    def __init__(self, field: str, value, reason: str):
+        super().__init__(f"SolverConfig.{field} = {value!r}: {reason}")
+        self.field, self.value, self.reason = field, value, reason
 
 
 @dataclass(frozen=True)
@@ -106,7 +138,7 @@ class SolverConfig:
         mass: per-vertex mass (times the painted mass map), relative to pyramid_weight: the shape
             term's own frequency is sqrt(pyramid_weight / mass) / (2 pi).
         density: > 0 makes masses lumped: mass x density x painted density map x vertex area.
-        substeps: solves per frame (the input is interpolated linearly between frames).
+        dynamics_substeps: solves per frame (the input is interpolated linearly between frames).
         preroll_frames: steps on the first frame's pose before it is written, settling the skin.
         time_step: seconds per frame; 0 takes it from the stage (stride / timeCodesPerSecond).
         gravity: acceleration in scene units per second squared, along -up.
@@ -155,7 +187,7 @@ class SolverConfig:
     follow: float = 0.0
     mass: float = 1e-3
     density: float = 0.0
-    substeps: int = 1
+    dynamics_substeps: int = 1
     preroll_frames: int = 12
     time_step: float = 0.0
     gravity: float = 0.0
@@ -174,7 +206,7 @@ class SolverConfig:
 
         def need(ok: bool, name: str, what: str) -> None:
             if not ok:
-                raise ValueError(f"SolverConfig.{name} = {getattr(self, name)!r}: {what}")
+                raise SettingError(name, getattr(self, name), what)
 
         for f in fields(self):
             value = getattr(self, f.name)
@@ -210,7 +242,8 @@ class SolverConfig:
         need(self.jiggle_damping >= 0.0, "jiggle_damping", "must be >= 0 (a damping ratio)")
         need(0.0 <= self.follow <= 1.0, "follow", "must be in [0, 1]")
         need(self.density >= 0.0, "density", "must be >= 0 (0 = uniform masses)")
-        need(int(self.substeps) == self.substeps and self.substeps >= 1, "substeps", "must be an integer >= 1")
+        need(int(self.dynamics_substeps) == self.dynamics_substeps and self.dynamics_substeps >= 1, "dynamics_substeps",
+             "must be an integer >= 1")
         need(int(self.preroll_frames) == self.preroll_frames and self.preroll_frames >= 0, "preroll_frames",
              "must be an integer >= 0")
         need(self.lag_warning > 0.0, "lag_warning", "must be > 0")
@@ -232,22 +265,32 @@ class SolverConfig:
         return tuple(f.name for f in fields(cls))
 
     @classmethod
-    def from_mapping(cls, values: dict, source: str = "settings") -> "SolverConfig":
-        """Build from a name -> value mapping (TOML table, USD attributes), converting types and
-        rejecting unknown names with a message that names ``source``."""
+    def from_mapping(cls, values: dict, source: str = "settings", spell=None) -> "SolverConfig":
+        """Build from a name -> value mapping (TOML table, USD attributes, --set), converting types;
+        an unknown name or a value out of range raises InputError naming ``source`` and the setting
+        as ``spell(name)`` spells it there (the USD attribute for a prim; default the name)."""
         known = {f.name: f for f in fields(cls)}
         kwargs = {}
         for name, value in values.items():
             if name not in known:
-                raise ValueError(f"{source}: unknown solver setting {name!r}; known: {', '.join(known)}")
-            kwargs[name] = _coerce(known[name], value, source)
-        return cls(**kwargs)
+                raise InputError(f"{setting_origin(source, name, value, spell)}: unknown solver setting; "
+                                 f"{_unknown_hint(name, known)}")
+            kwargs[name] = _coerce(known[name], value, setting_origin(source, name, value, spell))
+        try:
+            return cls(**kwargs)
+        except SettingError as error:
+            raise InputError(f"{setting_origin(source, error.field, error.value, spell)}: {error.reason}") from None
 
-    def updated(self, values: dict, source: str = "settings") -> "SolverConfig":
+    def updated(self, values: dict, source: str = "settings", spell=None) -> "SolverConfig":
         """A copy with the name -> value mapping applied (same checks as :meth:`from_mapping`)."""
+        known = {f.name for f in fields(self)}
+        for name, value in values.items():
+            if name not in known:
+                raise InputError(f"{setting_origin(source, name, value, spell)}: unknown solver setting; "
+                                 f"{_unknown_hint(name, known)}")
         merged = dataclasses.asdict(self)
         merged.update(values)
-        return SolverConfig.from_mapping(merged, source)
+        return SolverConfig.from_mapping(merged, source, spell)
 
 
 #: Named settings.  ``production`` is the defaults (measured to beat LBS on the usd-wg characters);
@@ -257,6 +300,43 @@ PRESETS = {
     "production": {},
     "preview": {"iterations": 10, "edge_strain_weight": 0.0, "bending_weight": 0.0, "volume_weight": 0.0},
 }
+
+
+#: How the command line's settings are named in messages: ``--set NAME=VALUE``.
+CLI_SOURCE = "--set"
+
+
+def setting_origin(source: str, name: str, value, spell=None) -> str:
+    """Where a setting's value came from, as a message starts: ``--set solver=gauss``, ``prim /Body:
+    pyramid:solver = 'gauss'``, ``--config shot.toml: solver = 'gauss'`` (``spell`` gives the name
+    as written there)."""
+    if source == CLI_SOURCE:
+        return f"--set {name}={value}"
+    return f"{source}: {(spell or str)(name)} = {value!r}"
+
+
+def _unknown_hint(name: str, known) -> str:
+    """What to write instead of an unknown setting name: its new name, its closest match, or the list."""
+    if name in RENAMED_SETTINGS:
+        return f"it was renamed {RENAMED_SETTINGS[name]}"
+    close = difflib.get_close_matches(name, list(known), n=1, cutoff=0.75)
+    return f"did you mean {close[0]}?" if close else f"known: {', '.join(known)}"
+
+
+def canonical_setting_names(values: dict, source: str) -> tuple[dict, list[str]]:
+    """``values`` with USD spellings (``attractWeight``, ``pyramid:attractWeight``) read as the
+    setting they spell, and a hint for each one so read (other names are left for
+    :meth:`SolverConfig.from_mapping` to refuse)."""
+    known = {f.name for f in fields(SolverConfig)}
+    canonical, hints = {}, []
+    for name, value in values.items():
+        spelled = snake_case(name[len(USD_SETTING_PREFIX):] if name.startswith(USD_SETTING_PREFIX) else name)
+        if name not in known and spelled in known:
+            hints.append(f"{source} {name}: read as {spelled} ({name} is the USD spelling, for the skin prim's "
+                         f"{usd_setting_name(spelled)}; here the setting is {spelled})")
+            name = spelled
+        canonical[name] = value
+    return canonical, hints
 
 
 def _coerce(f: dataclasses.Field, value, source: str):
@@ -280,11 +360,15 @@ def _coerce(f: dataclasses.Field, value, source: str):
             return float(value)
         return str(value)
     except (TypeError, ValueError):
-        raise ValueError(f"{source}: solver setting {f.name!r} expects {kind.__name__}, got {value!r}") from None
+        raise InputError(f"{source}: expects {_KIND_NAMES.get(kind, kind.__name__)}") from None
+
+
+_KIND_NAMES = {bool: "true or false", int: "a whole number", float: "a number", str: "a word"}
 
 
 OUTPUT_SUFFIXES = (".usd", ".usdc", ".usda")
-SOLVE_WEIGHTS = ("attract", "stiffness", "edge_strain", "mass", "pinned", "follow", "frequency", "damping", "density")
+SOLVE_WEIGHTS = ("attract", "stiffness", "edge_strain", "mass", "pinned", "follow", "jiggle_frequency", "jiggle_damping",
+                 "density")
 UP_VECTORS = {"Y": (0.0, 1.0, 0.0), "Z": (0.0, 0.0, 1.0)}
 
 
@@ -313,16 +397,21 @@ def load_config_file(path: Path | None) -> tuple[dict, dict]:
 
 
 def skin_config(prim_settings: dict, file_settings: dict, mesh_settings: dict, cli_settings: dict,
-                prim_path: str, config_path: Path | None, preset: str = "production") -> SolverConfig:
+                prim_path: str, config_path: Path | None, preset: str = "production",
+                cli_source: str = "--set") -> SolverConfig:
     """The preset (the defaults for ``production``) < ``pyramid:*`` attributes on the prim < the TOML
-    file < its mesh table < flags."""
+    file < its mesh table < flags (or a Python caller's settings: ``cli_source`` names them).  A bad
+    name or value is an InputError naming where it came from: the prim's attribute, the file and
+    key, or the flag."""
     if preset not in PRESETS:
         raise InputError(f"--preset {preset!r}: unknown; presets: {', '.join(PRESETS)}")
-    config = SolverConfig.from_mapping({**PRESETS[preset], **prim_settings}, source=f"prim {prim_path}")
+    config = SolverConfig.from_mapping(PRESETS[preset], source=f"--preset {preset}")
+    if prim_settings:
+        config = config.updated(prim_settings, source=f"prim {prim_path}", spell=usd_setting_name)
     if file_settings:
         config = config.updated(file_settings, source=f"--config {config_path}")
     if mesh_settings:
         config = config.updated(mesh_settings, source=f'--config {config_path} [mesh."{prim_path}"]')
     if cli_settings:
-        config = config.updated(cli_settings, source="command line")
+        config = config.updated(cli_settings, source=cli_source)
     return config

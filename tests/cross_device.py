@@ -32,7 +32,7 @@ SOLVER_CONFIGS = {
     "edge-strain": dict(iterations=40, solver="chebyshev", rho=0.95, edge_strain_weight=2.0),
     "volume": dict(iterations=40, volume_weight=1.0, rho=0.95),
     "dynamics": dict(iterations=30, dynamics=True, time_step=1.0 / 24.0, rho=0.95),
-    "dynamics-substeps-follow": dict(iterations=30, dynamics=True, time_step=1.0 / 24.0, rho=0.95, substeps=3,
+    "dynamics-substeps-follow": dict(iterations=30, dynamics=True, time_step=1.0 / 24.0, rho=0.95, dynamics_substeps=3,
                                      follow=0.3, gravity=9.81),
 }
 

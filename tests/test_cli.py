@@ -267,8 +267,8 @@ def _bad_cases(tmp):
         "frames outside": ([str(sheet), "--frames", "3:9"], "outside the stage's frame range 1 to 4"),
         "bad frame spec": ([str(sheet), "--frames", "one:two"], "--frames 'one:two': not a frame spec"),
         "bad device": ([str(sheet), "--device", "tpu:3"], "--device 'tpu:3': no such device"),
-        "unknown setting": ([str(sheet), "--set", "stifness=0.5"], "command line: unknown solver setting 'stifness'"),
-        "bad setting value": ([str(sheet), "--set", "iterations=-3"], "SolverConfig.iterations = -3"),
+        "unknown setting": ([str(sheet), "--set", "stifness=0.5"], "--set stifness=0.5: unknown solver setting; did you mean stiffness?"),
+        "bad setting value": ([str(sheet), "--set", "iterations=-3"], "--set iterations=-3: must be an integer from 0 to 100000"),
         "weight length": ([str(write_sheet_stage(tmp / "w.usda", weight_values=[1.0] * 24))],
                           "prim /World/Sheet: primvars:pyramid:attract has 24 values but the mesh has 25"),
     }

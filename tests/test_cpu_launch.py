@@ -87,7 +87,7 @@ def test_no_frame_after_the_first_infers_a_kernel_overload(tmp_path, monkeypatch
         monkeypatch.setattr(launch, "_overloads", {})  # as in a fresh process
         calls.clear()
         deform(DeformOptions(input=scene, output=tmp_path / f"out{frames[-1]}.usdc", frames=frames, device="cpu",
-                             settings={"dynamics": True, "substeps": 2}))
+                             settings={"dynamics": True, "dynamics_substeps": 2}))
         counts[frames] = list(calls)
     assert counts["1:2"], "the run inferred no overload at all: the check counts nothing"
     assert sorted(counts["1:8"]) == sorted(counts["1:2"]), set(counts["1:8"]) - set(counts["1:2"])

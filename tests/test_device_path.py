@@ -165,7 +165,7 @@ def test_a_dynamic_frame_enqueues_its_substeps_without_waiting(tmp_path, monkeyp
     monkeypatch.setattr(wp.array, "numpy", numpy)
     monkeypatch.setattr(wp, "synchronize_device", synchronize_device)
     report = deform(DeformOptions(input=scene, output=tmp_path / "out.usdc", device=device, state_every=0,
-                                  settings={"dynamics": True, "substeps": 3}))  # (a state file reads the state)
+                                  settings={"dynamics": True, "dynamics_substeps": 3}))  # (a state file reads the state)
     (job,) = jobs
     rows = [row["meshes"]["/Belly/Skin"] for row in report["per_frame"]]
     assert all(r["dynamics"]["substeps"] == 3 and not r["rollbacks"] for r in rows)

@@ -116,7 +116,7 @@ def test_the_report_figures_reduced_on_the_device_match_a_float64_host_reference
     rng = np.random.default_rng(3)
     follow = np.where(points[:, 1] < -0.5, 1.0, 0.3 * rng.random(n))
     mass = 0.5 + rng.random(n)
-    d = dynamic(mesh, time_step=1.0 / 24.0, substeps=2, iterations=12)
+    d = dynamic(mesh, time_step=1.0 / 24.0, dynamics_substeps=2, iterations=12)
     for f, pose in enumerate(stop_and_settle(points, 6, moving=4)):
         d.solve(pose * [1.0 + 0.05 * f, 1.0, 1.0], follow=follow, mass=mass)
         stepper, state, weights = d.dynamics_stepper, d.dynamic_state, d.solver.weights
@@ -146,7 +146,7 @@ def test_stop_and_settle_lags_jiggles_at_the_damping_ratio_and_keeps_the_painted
     follow = (points[:, 1] < points[:, 1].min() + np.ptp(points[:, 1]) / 3.0).astype(float)  # bottom third
     free = follow == 0.0
     frequency, zeta, substeps, h = 2.0, 0.1, 4, 1.0 / 24.0
-    d = dynamic(mesh, time_step=h, substeps=substeps, jiggle_frequency=frequency, jiggle_damping=zeta)
+    d = dynamic(mesh, time_step=h, dynamics_substeps=substeps, jiggle_frequency=frequency, jiggle_damping=zeta)
     poses = stop_and_settle(points, 64)
     outputs, measures = run(d, poses, follow=follow)
 
@@ -190,7 +190,7 @@ def test_a_free_blob_decays_at_exactly_the_damping_ratio_as_substeps_shrink():
     decays = []
     for substeps in (2, 8):
         # The integrator alone: without the shape term one sweep solves each step exactly.
-        d = dynamic(mesh, time_step=h, substeps=substeps, jiggle_frequency=frequency, jiggle_damping=zeta,
+        d = dynamic(mesh, time_step=h, dynamics_substeps=substeps, jiggle_frequency=frequency, jiggle_damping=zeta,
                     iterations=1, solver="jacobi", pyramid_weight=0.0)
         outputs, _ = run(d, stop_and_settle(mesh[0], 72))
         offsets = (outputs - np.array(stop_and_settle(mesh[0], 72))).mean(axis=1)[:, 0]
@@ -274,7 +274,7 @@ def test_more_substeps_converge_toward_the_finest():
     poses = stop_and_settle(mesh[0], 12, moving=6, step=0.1)
 
     def result(substeps):
-        d = dynamic(mesh, time_step=1.0 / 24.0, substeps=substeps, jiggle_frequency=3.0, jiggle_damping=0.3,
+        d = dynamic(mesh, time_step=1.0 / 24.0, dynamics_substeps=substeps, jiggle_frequency=3.0, jiggle_damping=0.3,
                     iterations=30, precision="float64")
         return run(d, poses, follow=(mesh[0][:, 1] < -0.5).astype(float))[0]
 
@@ -306,7 +306,7 @@ def test_dynamics_model_weights_follow_from_frequency_and_damping_ratio():
     config = pw.SolverConfig(dynamics=True, jiggle_frequency=2.0, jiggle_damping=0.25, mass=0.5)
     from pyramid_warp.solver.dynamics import build_dynamics_model
 
-    model = build_dynamics_model(config, np.ones(3), 1.0 / 24.0, frequency=np.array([1.0, 2.0, 0.5]))
+    model = build_dynamics_model(config, np.ones(3), 1.0 / 24.0, jiggle_frequency=np.array([1.0, 2.0, 0.5]))
     omega = 2.0 * math.pi * 2.0 * np.array([1.0, 2.0, 0.5])
     np.testing.assert_allclose(model.attraction, 0.5 * omega ** 2)
     np.testing.assert_allclose(model.damping, 2.0 * 0.25 * 0.5 * omega)
@@ -314,14 +314,14 @@ def test_dynamics_model_weights_follow_from_frequency_and_damping_ratio():
     with pytest.raises(ValueError, match="jiggle_frequency"):
         pw.SolverConfig(jiggle_frequency=0.0)
     with pytest.raises(ValueError, match="substeps"):
-        pw.SolverConfig(substeps=0)
+        pw.SolverConfig(dynamics_substeps=0)
 
 
 def test_a_bad_first_frame_leaves_no_state_behind():
     import warp as wp
 
     mesh = meshes.icosphere(1)
-    d = dynamic(mesh, time_step=1.0 / 24.0, substeps=2)
+    d = dynamic(mesh, time_step=1.0 / 24.0, dynamics_substeps=2)
     bad = mesh[0].copy()
     bad[5, 1] = np.inf
     with pytest.raises(ValueError, match="vertex 5"):

@@ -142,7 +142,7 @@ def test_a_fast_collider_meets_every_dynamics_substep_at_its_own_time(tmp_path, 
     fine, _ = run("fine", frames="1:12x0.125")
     errors = []
     for substeps in (1, 2, 4, 8):
-        out, rows = run(f"s{substeps}", substeps=substeps)
+        out, rows = run(f"s{substeps}", dynamics_substeps=substeps)
         for t, points in out.items():
             assert outside(points, t), (substeps, t)
         assert sum(r["collisions"]["pass1_resolved"] + r["collisions"]["pass2_resolved"] for r in rows) > 0
@@ -186,7 +186,7 @@ def test_a_rolled_back_dynamic_frame_is_stepped_again_from_its_start_like_a_safe
     the state it started from with plain sweeps (which read only a tenfold rise), so the shot, its
     state and its report are exactly those of a run solved with those sweeps throughout."""
     scene = scene_dir / "arm.usda"
-    hostile, safe = hostile_and_safe_runs(scene, tmp_path, {"dynamics": True, "substeps": 2, "preroll_frames": 0}, "3:14")
+    hostile, safe = hostile_and_safe_runs(scene, tmp_path, {"dynamics": True, "dynamics_substeps": 2, "preroll_frames": 0}, "3:14")
     rows = [row["meshes"]["/Arm/Body"] for row in hostile["per_frame"]]
     assert all(r["rollbacks"] > 0 and r["fallback"].startswith("re-solved") for r in rows)
     assert layer_samples(hostile["output"]) == layer_samples(safe["output"])
@@ -215,7 +215,7 @@ def test_rolled_back_preroll_steps_are_stepped_again_and_reported(scene_dir, tmp
     safe run's does; when the re-solve rolls back too, the first frame is reported as not settled
     (the shot starts from a rolled-back state)."""
     scene = scene_dir / "arm.usda"
-    base = {"dynamics": True, "substeps": 2, "preroll_frames": 4}
+    base = {"dynamics": True, "dynamics_substeps": 2, "preroll_frames": 4}
     hostile, safe = hostile_and_safe_runs(scene, tmp_path, base, "3:5")
     first = hostile["per_frame"][0]["meshes"]["/Arm/Body"]
     assert first["preroll"]["steps"] == 4 and first["preroll"]["rolled_back"] >= 1
@@ -325,7 +325,7 @@ def resume_matches_uninterrupted(monkeypatch, tmp_path, scene, device: str, sett
 
 def test_resume_reproduces_the_uninterrupted_run_exactly_on_the_cpu(scene_dir, tmp_path, monkeypatch):
     resume_matches_uninterrupted(monkeypatch, tmp_path, scene_dir / "arm.usda", "cpu",
-                                 {"dynamics": True, "substeps": 2}, at=17.0)
+                                 {"dynamics": True, "dynamics_substeps": 2}, at=17.0)
 
 
 def test_a_shot_saved_and_resumed_through_a_writer_process_reproduces_the_uninterrupted_run(scene_dir, tmp_path,
@@ -335,7 +335,7 @@ def test_a_shot_saved_and_resumed_through_a_writer_process_reproduces_the_uninte
 
 
 def test_resume_with_collisions_reproduces_the_uninterrupted_run_exactly_on_the_cpu(scene_dir, tmp_path, monkeypatch):
-    resume_matches_uninterrupted(monkeypatch, tmp_path, scene_dir / "belly.usda", "cpu", {"dynamics": True, "substeps": 2},
+    resume_matches_uninterrupted(monkeypatch, tmp_path, scene_dir / "belly.usda", "cpu", {"dynamics": True, "dynamics_substeps": 2},
                                  at=13.0)
 
 
@@ -343,8 +343,8 @@ def test_resume_with_collisions_reproduces_the_uninterrupted_run_exactly_on_the_
 def test_resume_reproduces_the_uninterrupted_run_exactly_on_cuda(scene_dir, tmp_path, monkeypatch):
     """The CPU cases above on cuda:0 (CUDA graphs replayed, pinned mirrors, substeps enqueued back to
     back): bit for bit.  Skipped where no CUDA device is present (conftest's ``cuda`` marker)."""
-    for name, scene, settings, at in (("arm", "arm.usda", {"dynamics": True, "substeps": 2}, 17.0),
-                                      ("belly", "belly.usda", {"dynamics": True, "substeps": 2}, 13.0)):
+    for name, scene, settings, at in (("arm", "arm.usda", {"dynamics": True, "dynamics_substeps": 2}, 17.0),
+                                      ("belly", "belly.usda", {"dynamics": True, "dynamics_substeps": 2}, 13.0)):
         folder = tmp_path / name
         folder.mkdir()
         resume_matches_uninterrupted(monkeypatch, folder, scene_dir / scene, "cuda:0", settings, at=at)
@@ -488,7 +488,7 @@ def test_a_converged_frame_the_jiggle_stretches_is_named_so_not_unsettled(tmp_pa
     def run(**settings):
         report = deform(DeformOptions(input=asset("SoC-ElephantWithMonochord.usdc"), output=tmp_path / "v.usdc",
                                       meshes=(vibrator,), frames="1:18", device="cpu",
-                                      settings={"dynamics": True, "substeps": 2, **settings}))
+                                      settings={"dynamics": True, "dynamics_substeps": 2, **settings}))
         return report, [w for row in report["per_frame"] for w in row.get("warnings", [])]
 
     report, warnings = run()

@@ -260,3 +260,71 @@ def test_the_time_parts_add_up_and_the_report_names_its_units(tmp_path, capsys):
     assert "converged" not in row and row["settled"] is True and row["iteration_cap_reached"] is True
     measured = {k for k, v in row.items() if isinstance(v, float)} | set(row["quality"])
     assert measured - set(report["units"]) == set(), measured - set(report["units"])
+
+
+def test_one_name_per_setting_on_every_surface():
+    """USD's camelCase is the Python/TOML snake_case name spelled another way, for every setting and
+    every painted map, and the array API takes each map by that name."""
+    import inspect as python_inspect
+
+    import pyramid_warp as pw
+    from pyramid_warp.core.validation import MAP_RANGES
+    from pyramid_warp.settings import snake_case
+    from pyramid_warp.usd import schema
+
+    for name in pw.SolverConfig.field_names():
+        (usd,) = [n.usd for n in schema.SETTING_ATTRIBUTES if n.python == name]
+        assert usd.startswith("pyramid:") and snake_case(usd[len("pyramid:"):]) == name
+    solve = python_inspect.signature(pw.Deformer.solve).parameters
+    for painted in schema.PAINTED_MAPS:
+        assert snake_case(painted.name) == painted.keyword, painted
+        assert painted.keyword in MAP_RANGES
+        assert painted.keyword == "collision_weight" or painted.keyword in solve, painted.keyword
+    # Dynamics steps and collision steps are two settings with two names, neither of them "substeps".
+    assert {"dynamics_substeps", "collision_substeps"} <= set(pw.SolverConfig.field_names())
+    assert "substeps" not in pw.SolverConfig.field_names()
+
+
+def test_settings_errors_name_where_the_value_came_from(tmp_path, capsys):
+    sheet = write_sheet_stage(tmp_path / "sheet.usda")
+    out = str(tmp_path / "o.usdc")
+    code, _, err = _deform([str(sheet), "-o", out, "--set", "solver=gauss"], capsys)
+    assert code == 2 and err.startswith("pyramid-warp: error: --set solver=gauss: must be one of")
+    toml = tmp_path / "shot.toml"
+    toml.write_text('[mesh."/World/Sheet"]\nsolver = "gauss"\n')
+    code, _, err = _deform([str(sheet), "-o", out, "--config", str(toml)], capsys)
+    assert code == 2 and f'--config {toml} [mesh."/World/Sheet"]: solver = \'gauss\': must be one of' in err
+    stage = Usd.Stage.Open(str(sheet))
+    stage.GetPrimAtPath("/World/Sheet").CreateAttribute("pyramid:solver", Sdf.ValueTypeNames.String).Set("gauss")
+    stage.GetRootLayer().Save()
+    code, _, err = _deform([str(sheet), "-o", out], capsys)
+    assert code == 2 and "prim /World/Sheet: pyramid:solver = 'gauss': must be one of" in err
+    assert not (tmp_path / "o.usdc").exists()
+
+
+def test_the_usd_spelling_on_set_is_read_with_a_hint(tmp_path, capsys):
+    sheet = write_sheet_stage(tmp_path / "sheet.usda")
+    report = tmp_path / "r.json"
+    code, out, err = _deform([str(sheet), "-o", str(tmp_path / "o.usdc"), "--set", "attractWeight=0.7",
+                              "--report", str(report)], capsys)
+    assert code == 0
+    assert json.loads(report.read_text())["meshes"][0]["settings"]["attract_weight"] == 0.7
+    assert ("warning: --set attractWeight: read as attract_weight (attractWeight is the USD spelling, for the skin "
+            "prim's pyramid:attractWeight; here the setting is attract_weight)") in err.splitlines()
+
+
+def test_the_old_substeps_names_stop_and_say_which_is_which(tmp_path, capsys):
+    sheet = write_sheet_stage(tmp_path / "sheet.usda")
+    with pytest.raises(SystemExit) as usage:
+        main(["deform", str(sheet), "-o", str(tmp_path / "o.usdc"), "--substeps", "2"])
+    assert usage.value.code == 2
+    err = capsys.readouterr().err
+    assert "--collision-substeps N" in err and "--set dynamics_substeps=N" in err
+    code, _, err = _deform([str(sheet), "-o", str(tmp_path / "o.usdc"), "--set", "substeps=2"], capsys)
+    assert code == 2 and "--set substeps=2: unknown solver setting; it was renamed dynamics_substeps" in err
+    stage = Usd.Stage.Open(str(sheet))
+    stage.GetPrimAtPath("/World/Sheet").CreateAttribute("pyramid:substeps", Sdf.ValueTypeNames.Int).Set(2)
+    stage.GetRootLayer().Save()
+    code, _, err = _deform([str(sheet), "-o", str(tmp_path / "o.usdc")], capsys)
+    assert code == 2 and "pyramid:substeps is not a pyramid_warp setting; it was renamed pyramid:dynamicsSubsteps" in err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["sheet.usda"]

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import re
 from pathlib import Path
 
 import numpy as np
@@ -222,7 +223,7 @@ def test_settings_precedence(tmp_path):
     with pytest.raises(ValueError, match=r"prim /World/Sheet: pyramid:iterationz is not a pyramid_warp setting"):
         skin_config(read_prim_settings(prim), {}, {}, {}, "/World/Sheet", None)
     toml.write_text("solver = 'newton'\n")
-    with pytest.raises(ValueError, match="SolverConfig.solver = 'newton'"):
+    with pytest.raises(InputError, match=rf"--config {re.escape(str(toml))}: solver = 'newton': must be one of"):
         skin_config({}, load_config_file(toml)[0], {}, {}, "/World/Sheet", toml)
     toml.write_text("solver = \n")
     with pytest.raises(InputError, match="not valid TOML"):

@@ -14,7 +14,7 @@ import numpy as np
 import warp as wp
 
 from ..errors import InputError
-from ..settings import OUTPUT_SUFFIXES, load_config_file, skin_config
+from ..settings import OUTPUT_SUFFIXES, canonical_setting_names, load_config_file, skin_config
 from ..usd.reader import SkinSource, load_skins
 from ..usd.schema import read_painted_weights, read_prim_settings
 from ..usd.stage import (
@@ -49,7 +49,8 @@ class DeformOptions:
     colliders: tuple[str, ...] = ()
     frames: str | None = None
     device: str | None = None  # None: the first CUDA device if there is one, else the CPU
-    settings: dict = field(default_factory=dict)  # command-line SolverConfig overrides
+    settings: dict = field(default_factory=dict)  # SolverConfig overrides: --set and the flags, or a caller's
+    settings_source: str = "settings"  # how errors and hints name them: "--set" from the command line
     preset: str = "production"  # the settings everything else overrides (settings.PRESETS)
     config_file: Path | None = None
     report: Path | None = None
@@ -148,11 +149,18 @@ def _deform(options: DeformOptions, progress: Progress | None, plan: OutputPlan,
     if options.rest_frame is not None and not start - TIME_EPSILON <= options.rest_frame <= end + TIME_EPSILON:
         raise InputError(f"--rest-frame {options.rest_frame:g} is outside the stage's frame range {start:g} to {end:g}")
     file_settings, mesh_tables = load_config_file(options.config_file)
+    # USD spellings (attractWeight) are read as the setting they spell, each with a hint.
+    cli_settings, spelling_hints = canonical_setting_names(options.settings, options.settings_source)
+    file_settings, hints = canonical_setting_names(file_settings, f"--config {options.config_file}:")
+    spelling_hints += hints
+    for prim_path, table in list(mesh_tables.items()):
+        mesh_tables[prim_path], hints = canonical_setting_names(table, f'--config {options.config_file} [mesh."{prim_path}"]:')
+        spelling_hints += hints
     unknown = set(mesh_tables) - {str(s.path) for s in skins}
     if unknown:
         raise InputError(f'--config {options.config_file}: [mesh."{sorted(unknown)[0]}"] is not a deformed mesh')
 
-    warnings = list(metrics.warnings) + range_warnings
+    warnings = list(metrics.warnings) + range_warnings + spelling_hints
     compile_s = load_kernels(device, bool(collider_prims), note=progress.note)
     if process is not None and options.authoring == "auto":
         try:  # an automatic choice must not fail the run (a DCC's embedded Python, say): fall back
@@ -171,7 +179,8 @@ def _deform(options: DeformOptions, progress: Progress | None, plan: OutputPlan,
     jobs = []
     for skin in skins:
         config = skin_config(read_prim_settings(skin.prim), file_settings, mesh_tables.get(str(skin.path), {}),
-                             options.settings, str(skin.path), options.config_file, options.preset)
+                             cli_settings, str(skin.path), options.config_file, options.preset,
+                             cli_source=options.settings_source)
         weights = read_painted_weights(skin.prim, skin.num_points, first_time)
         # Collisions and dynamics carry state between frames: they stay in the first frame's frame.
         first_frame = skin.solve_frame(first_time)

@@ -136,7 +136,7 @@ class SkinJob:
         # Collisions act on the solver's (welded) vertices, like the solve they feed.
         colliders = read_colliders(stage, collider_paths, device=device, frame=self.fixed_frame)
         # With dynamics, pass 1 runs per dynamics substep: collision_substeps steps in each.
-        steps = self.config.collision_substeps * (self.config.substeps if self.config.dynamics else 1)
+        steps = self.config.collision_substeps * (self.config.dynamics_substeps if self.config.dynamics else 1)
         self.collisions = CollisionPipeline(colliders, num_skin_points=self.deformer.num_solver_points,
                                             device=device, substeps=steps)
         self.previous_output = wp.zeros(self.deformer.num_solver_points, dtype=self.deformer.model.vec3, device=device)
@@ -494,7 +494,7 @@ class SkinJob:
                             f"input (lag_warning {self.config.lag_warning:.2%})")
         if dynamics and dynamics["energy_grew"]:
             warnings.append(f"{self.skin.path}: the jiggle energy grew to {dynamics['jiggle_energy']:.4g} while the "
-                            "input stood still (the dynamic step is not converging: more iterations or substeps)")
+                            "input stood still (the dynamic step is not converging: more iterations or dynamics_substeps)")
         if row["rollbacks"]:
             text = f"{self.skin.path}: the safeguard rolled back {row['rollbacks']} time(s)"
             warnings.append(f"{text}; {row['fallback']}" if row.get("fallback") else text)

@@ -71,8 +71,8 @@ MAP_RANGES = {
     "pinned": MapRange(upper=1.0),
     "collision_weight": MapRange(upper=1.0),
     "follow": MapRange(upper=1.0),
-    "frequency": MapRange(),
-    "damping": MapRange(),
+    "jiggle_frequency": MapRange(),
+    "jiggle_damping": MapRange(),
     "density": MapRange(lower_inclusive=False),
 }
 

@@ -95,7 +95,7 @@ class DynamicsModel:
 
 
 def build_dynamics_model(config: SolverConfig, areas: np.ndarray, time_step: float, *, mass=None, density=None,
-                         frequency=None, damping=None, follow=None) -> DynamicsModel:
+                         jiggle_frequency=None, jiggle_damping=None, follow=None) -> DynamicsModel:
     """The per-vertex parameters from the settings and the optional painted maps (validated (N,)
     arrays in solver order; None = 1, or ``config.follow`` for ``follow``)."""
     n = len(areas)
@@ -107,13 +107,13 @@ def build_dynamics_model(config: SolverConfig, areas: np.ndarray, time_step: flo
         bad = int(np.flatnonzero(m <= 0.0)[0])
         raise ValueError(f"vertex {bad} has mass {m[bad]:g} (density x area x maps); masses must be > 0 "
                          "(a vertex with no area needs density = 0 or a mass map)")
-    omega = 2.0 * math.pi * config.jiggle_frequency * (ones if frequency is None else frequency)
-    zeta = config.jiggle_damping * (ones if damping is None else damping)
+    omega = 2.0 * math.pi * config.jiggle_frequency * (ones if jiggle_frequency is None else jiggle_frequency)
+    zeta = config.jiggle_damping * (ones if jiggle_damping is None else jiggle_damping)
     follow_map = np.full(n, config.follow) if follow is None else np.clip(follow, 0.0, 1.0)
     if not (time_step > 0.0 and math.isfinite(time_step)):
         raise ValueError(f"dynamics needs a positive time step, got {time_step!r} (set time_step or a stage frame rate)")
     return DynamicsModel(mass=m, attraction=m * omega ** 2, damping=2.0 * zeta * m * omega, follow=follow_map,
-                         time_step=float(time_step), substeps=int(config.substeps))
+                         time_step=float(time_step), substeps=int(config.dynamics_substeps))
 
 
 class DynamicsState:

@@ -16,9 +16,9 @@ from pxr import Usd, UsdGeom
 
 from ..core.validation import MAP_RANGES, check_map
 from ..errors import InputError
-from ..settings import SolverConfig
+from ..settings import RENAMED_SETTINGS, USD_SETTING_PREFIX, SolverConfig, snake_case, usd_setting_name
 
-SETTING_PREFIX = "pyramid:"
+SETTING_PREFIX = USD_SETTING_PREFIX
 ROLE_ATTR = "pyramid:role"
 SKIN_ROLE = "skin"
 COLLIDER_ROLE = "collider"
@@ -52,12 +52,6 @@ class PaintedMap:
         return f"primvars:pyramid:{self.name}"
 
 
-def camel_case(snake: str) -> str:
-    """``attract_weight`` -> ``attractWeight``: the USD spelling of a Python/TOML name."""
-    head, *rest = snake.split("_")
-    return head + "".join(word[:1].upper() + word[1:] for word in rest)
-
-
 _USD_TYPES = {"int": "int", "float": "double or float", "str": "string or token", "bool": "bool"}
 
 #: ``pyramid:*`` names on a skin prim that are not settings.
@@ -70,7 +64,7 @@ SKIN_ATTRIBUTES = (
 
 #: Every SolverConfig field as ``pyramid:<camelCase>`` on the skin prim (meanings: "Solver settings").
 SETTING_ATTRIBUTES = tuple(
-    UsdName(SETTING_PREFIX + camel_case(f.name), f.name, _USD_TYPES[type(f.default).__name__], "skin",
+    UsdName(usd_setting_name(f.name), f.name, _USD_TYPES[type(f.default).__name__], "skin",
             f"the `{f.name}` setting")
     for f in fields(SolverConfig)
 )
@@ -95,8 +89,8 @@ PAINTED_MAPS = (
     PaintedMap("collisionWeight", "collision_weight", "float[]", "0 ignores collisions for that vertex"),
     PaintedMap("follow", "follow", "float[]",
                "dynamics: 1 follows the animation exactly, 0 jiggles freely, between blends (replaces `follow`)"),
-    PaintedMap("jiggleFrequency", "frequency", "float[]", "times `jiggle_frequency` (dynamics)"),
-    PaintedMap("jiggleDamping", "damping", "float[]", "times `jiggle_damping` (dynamics)"),
+    PaintedMap("jiggleFrequency", "jiggle_frequency", "float[]", "times the `jiggle_frequency` setting (dynamics)"),
+    PaintedMap("jiggleDamping", "jiggle_damping", "float[]", "times the `jiggle_damping` setting (dynamics)"),
     PaintedMap("density", "density", "float[]", "times `density` (dynamics, lumped masses when `density` > 0)"),
 )
 
@@ -187,9 +181,13 @@ def read_prim_settings(prim: Usd.Prim) -> dict[str, object]:
             continue
         field = _SETTING_BY_USD.get(name)
         if field is None:
-            camel = SETTING_PREFIX + camel_case(name[len(SETTING_PREFIX):])
-            hint = (f"did you mean {camel}?" if camel in _SETTING_BY_USD else did_you_mean(name, _SETTING_BY_USD, SETTING_PREFIX)
-                    or "see the README's table of USD names")
+            spelled = snake_case(name[len(SETTING_PREFIX):])
+            camel = usd_setting_name(spelled)
+            if spelled in RENAMED_SETTINGS:
+                hint = f"it was renamed {usd_setting_name(RENAMED_SETTINGS[spelled])}"
+            else:
+                hint = (f"did you mean {camel}?" if camel in _SETTING_BY_USD
+                        else did_you_mean(name, _SETTING_BY_USD, SETTING_PREFIX) or "see the README's table of USD names")
             raise InputError(f"prim {prim.GetPath()}: {name} is not a pyramid_warp setting; {hint}")
         value = attr.Get()
         if value is None:  # time samples only: settings are not animated; take the first sample
