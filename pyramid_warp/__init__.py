@@ -1,8 +1,12 @@
 """pyramid_warp: a pyramid-coordinate soft-tissue deformer written in NVIDIA Warp.
 
-Public API::
+Public API (docs/python_api.md)::
 
     import pyramid_warp as pw
+    # A whole stage, as the pyramid-warp command does it: read, deform, write the delta layer.
+    report = pw.deform_stage("shot.usd", "shot_deformed.usdc", frames="1001:1100", iterations=40)
+    pw.inspect_stage("shot.usd")["deform_would"]      # "run" or "refuse", without solving
+    # One mesh, arrays in and out.
     d = pw.Deformer(rest_points, face_vertex_counts, face_vertex_indices,
                     config=pw.SolverConfig(iterations=20, solver="chebyshev"), device="cpu")
     out = d.solve(input_points)
@@ -21,7 +25,8 @@ if not (_Path(__file__).parent / "kernels").is_dir() and (_checkout_root / "kern
 # The public names load on first use (PEP 562), so that a part that needs no Warp, such as the
 # USD writer process, starts without importing it.
 _PUBLIC = {"Deformer": ".deformer", "SolveStats": ".deformer", "SolverConfig": ".settings",
-           "Topology": ".core.topology", "build_topology": ".core.topology"}
+           "Topology": ".core.topology", "build_topology": ".core.topology",
+           "deform_stage": ".api", "inspect_stage": ".api", "InputError": ".errors"}
 __all__ = sorted(_PUBLIC)
 
 

@@ -328,3 +328,27 @@ def test_the_old_substeps_names_stop_and_say_which_is_which(tmp_path, capsys):
     code, _, err = _deform([str(sheet), "-o", str(tmp_path / "o.usdc")], capsys)
     assert code == 2 and "pyramid:substeps is not a pyramid_warp setting; it was renamed pyramid:dynamicsSubsteps" in err
     assert sorted(p.name for p in tmp_path.iterdir()) == ["sheet.usda"]
+
+
+def test_deform_stage_is_what_the_command_does(arm_scene, tmp_path, capsys):
+    import pyramid_warp as pw
+    from usd_test_helpers import layer_samples
+
+    assert {"deform_stage", "inspect_stage", "InputError"} <= set(pw.__all__)
+    assert main(["deform", str(arm_scene), "-o", str(tmp_path / "cli.usdc"), "--frames", "1:8", "--iterations", "6",
+                 "--set", "attract_weight=0.3", "--no-preview", "--device", "cpu", "--quiet"]) == 0
+    report = pw.deform_stage(arm_scene, tmp_path / "api.usdc", frames="1:8", iterations=6, attract_weight=0.3,
+                             preview=False, device="cpu", report_path=tmp_path / "api.json")
+    cli, api = layer_samples(tmp_path / "cli.usdc"), layer_samples(tmp_path / "api.usdc")
+    assert len(api) > 0 and api == cli  # the same shot, sample for sample
+    assert json.loads((tmp_path / "api.json").read_text())["per_frame"] == json.loads(json.dumps(report["per_frame"]))
+    assert report["output"] == str(tmp_path / "api.usdc") and report["preview"] is None
+    assert report["meshes"][0]["settings"]["iterations"] == 6
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["api.json", "api.usdc", "cli.usdc"]
+    with pytest.raises(pw.InputError, match=r"^deform_stage: solver = 'gauss': must be one of"):
+        pw.deform_stage(arm_scene, tmp_path / "bad.usdc", solver="gauss", device="cpu")
+    with pytest.raises(pw.InputError, match=r"^deform_stage: iteration = 3: unknown solver setting; did you mean iterations\?"):
+        pw.deform_stage(arm_scene, tmp_path / "bad.usdc", iteration=3, device="cpu")
+    assert not (tmp_path / "bad.usdc").exists()
+    info = pw.inspect_stage(arm_scene)
+    assert info["deform_would"] == "run" and info["skins"][0]["path"] == "/Arm/Body"
