@@ -38,8 +38,10 @@ def test_a_collapsing_setting_is_reported_with_its_frames_and_what_to_try(tmp_pa
     assert len(unsettled) == 1 and unsettled[0]["mesh"] == ARM
     assert unsettled[0]["try"] == "--set height_mode=scale_safe"
     assert {8.0, 15.0, 22.0, 29.0, 36.0, 43.0} <= set(unsettled[0]["frames"])
-    text = screen.out + screen.err
-    assert f"warning: {ARM} did not settle on frame(s)" in text and "try --set height_mode=scale_safe" in text
+    assert f"warning: {ARM} did not settle on frame(s)" in screen.err and "try --set height_mode=scale_safe" in screen.err
+    # The advice is measured to help: followed once, every frame settles.
+    code, report, screen = run(tmp_path, capsys, "--set", "height_mode=absolute", *unsettled[0]["try"].split())
+    assert code == 0 and report["summary"]["unsettled"] == [] and "did not settle" not in screen.err
 
 
 def test_preset_is_the_base_the_other_settings_override(tmp_path, capsys):

@@ -92,6 +92,7 @@ class SkinJob:
         self.strained_frames: dict[str, list[tuple]] = {"contact": [], "constraints": []}
         self._iterations_needed = 0  # the most any still-converging frame needs (0: none measured)
         self._not_converging = False  # a frame whose residual did not fall: more iterations do not help
+        self._collapsed_absolute = False  # a frame absolute heights collapsed: scale-safe heights help
 
     def _allocate_frame_buffers(self, device: str) -> None:
         """Device buffers a frame reuses (pass 1's are made with the colliders): the previous frame's
@@ -367,22 +368,21 @@ class SkinJob:
         return bool(self.config.dynamics) and self._converged(row) and self._collapsed(row)
 
     def _verdict(self, row: dict, stats, decided) -> str | None:
-        """Why frame ``row`` is not simply settled, or None when it is: ``"collapsed"`` (absolute
-        heights collapsed the skin: scale-safe heights help), ``"converging"`` (the residual is still
-        falling: more iterations help, and how many is measured), ``"not_converging"`` (rolled back
-        or a residual that stopped falling: more iterations do not help), or, for a solve that
-        converged with its skin strained, ``"contact"`` (colliders pushed vertices on the frame: the
-        dent) or ``"constraints"`` (pins, stiffness or conflicting weights hold the strain).  The
-        last two settled: their strain is the result, not a solve cut short."""
+        """Why frame ``row`` is not simply settled, or None when it is.  A solve that has not
+        converged is ``"converging"`` (its residual still falls: more iterations help, and how many
+        is measured) or ``"not_converging"`` (rolled back, or a residual that stopped falling: more
+        iterations do not help).  One that converged with its skin strained is ``"contact"``
+        (colliders pushed vertices on the frame: the dent), ``"collapsed"`` (absolute heights
+        collapsed the skin: scale-safe heights help) or ``"constraints"`` (pins, stiffness or
+        conflicting weights hold the strain).  ``"contact"`` and ``"constraints"`` settled: their
+        strain is the result, not a solve cut short."""
         if row.get("preroll", {}).get("unsettled"):  # the shot starts from a rolled-back state
             self._not_converging = True
             return "not_converging"
         converged, collapsed = self._converged(row), self._collapsed(row)
         if converged and (not collapsed or self._stretched_by_jiggle(row)):
             return None
-        if collapsed and self.deformer.height_mode == "absolute":
-            return "collapsed"
-        if not converged:
+        if not converged:  # first settle the solve; its strain is judged once it has converged
             needed = None if stats.rollbacks or row["kept_rollbacks"] else self._iterations_to_settle(decided)
             if needed is None:
                 self._not_converging = True
@@ -390,7 +390,12 @@ class SkinJob:
             self._iterations_needed = max(self._iterations_needed, needed)
             return "converging"
         collisions = row.get("collisions", {})
-        return "contact" if collisions.get("pass1_resolved", 0) + collisions.get("pass2_resolved", 0) else "constraints"
+        if collisions.get("pass1_resolved", 0) + collisions.get("pass2_resolved", 0):
+            return "contact"
+        if self.deformer.height_mode == "absolute":
+            self._collapsed_absolute = True
+            return "collapsed"
+        return "constraints"
 
     def _iterations_to_settle(self, deformer) -> int | None:
         """Iterations that bring every substep's residual to ADVICE_MARGIN x SETTLE_RESIDUAL, from the
@@ -418,7 +423,7 @@ class SkinJob:
         scale-safe heights where absolute ones collapsed the skin, else the iteration count the
         still-converging frames' residuals call for (rounded up to a multiple of 10).  None when no
         setting is known to help (a residual that does not fall)."""
-        if self.deformer.height_mode == "absolute":
+        if self._collapsed_absolute:
             return "--set height_mode=scale_safe"
         if self._iterations_needed and self._iterations_needed <= MAX_ITERATIONS:
             return f"--iterations {min(MAX_ITERATIONS, -(-self._iterations_needed // 10) * 10)}"
