@@ -11,6 +11,7 @@ import json
 import os
 import sys
 import tempfile
+import time
 from pathlib import Path
 
 from .app.interrupt import RunInterrupted, signals_end_run
@@ -169,22 +170,23 @@ def _run_deform(args) -> int:
     if args.state_every < 0:
         raise ValueError(f"--state-every {args.state_every}: must be >= 0")
     progress = Progress(quiet=args.quiet, alf=args.alf_progress)
+    startup_s = time.perf_counter() - args.started
     try:
         report = deform(options, progress=progress)
     finally:
         progress.end_line()
-    _print_outcome(report, args.quiet)
+    _print_outcome(report, args.quiet, startup_s)
     return EXIT_OK
 
 
-def _print_outcome(report: dict, quiet: bool) -> None:
+def _print_outcome(report: dict, quiet: bool, startup_s: float | None = None) -> None:
     """The stream policy: results and paths on stdout, progress, warnings and notes on stderr;
     ``--quiet`` prints neither (errors only)."""
     from .app.report import report_summary_lines, report_warning_lines
 
     if quiet:
         return
-    for line in report_summary_lines(report):
+    for line in report_summary_lines(report, startup_s):
         print(line)
     sys.stdout.flush()
     for line in report_warning_lines(report):
@@ -210,11 +212,12 @@ def _run_demo(args) -> int:
     options = DeformOptions(input=scene, output=folder / "arm_deformed.usdc", device=args.device,
                             report=folder / "arm_report.json")
     progress = Progress(quiet=args.quiet)
+    startup_s = time.perf_counter() - args.started
     try:
         report = deform(options, progress=progress)
     finally:
         progress.end_line()
-    _print_outcome(report, args.quiet)
+    _print_outcome(report, args.quiet, startup_s)
     print(f"scene: {scene}")
     print(f"view the result: usdview {report['preview']}")
     return EXIT_OK
@@ -260,7 +263,9 @@ def _init_warp() -> None:
 def main(argv=None) -> int:
     """Entry point of the ``pyramid-warp`` console script; returns the exit code."""
     argv = list(sys.argv[1:] if argv is None else argv)
+    started = time.perf_counter()
     args = _build_parser().parse_args(_join_negative_values(argv))
+    args.started = started
     _init_warp()
     run = {"deform": _run_deform, "inspect": _run_inspect, "demo": _run_demo}[args.command]
     try:

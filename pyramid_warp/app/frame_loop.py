@@ -143,6 +143,8 @@ def _deform(options: DeformOptions, progress: Progress | None, plan: OutputPlan,
     overlap = {p.GetPath() for p in skin_prims} & {p.GetPath() for p in collider_prims}
     if overlap:
         raise InputError(f"prim {sorted(overlap)[0]} is selected both as a skin and as a collider")
+    # Every kernel the run uses (skinning the input included), compiled on a first run, before any launch.
+    compile_s = load_kernels(device, bool(collider_prims), note=progress.note)
     skins = load_skins(stage, skin_prims, device, reference_time=metrics.start)
     start, end, range_warnings = frame_range(metrics, skins)
     grid = make_frame_grid(options.frames, start, end)
@@ -161,7 +163,6 @@ def _deform(options: DeformOptions, progress: Progress | None, plan: OutputPlan,
         raise InputError(f'--config {options.config_file}: [mesh."{sorted(unknown)[0]}"] is not a deformed mesh')
 
     warnings = list(metrics.warnings) + range_warnings + spelling_hints
-    compile_s = load_kernels(device, bool(collider_prims), note=progress.note)
     if process is not None and options.authoring == "auto":
         try:  # an automatic choice must not fail the run (a DCC's embedded Python, say): fall back
             process.wait_ready()

@@ -78,15 +78,17 @@ AUTHORING_PLACES = {"thread": "on the writer thread, overlapped",
                     "process": "in the writer process, overlapped"}
 
 
-def report_summary_lines(report: dict) -> list[str]:
+def report_summary_lines(report: dict, startup_s: float | None = None) -> list[str]:
     """The end-of-run results the CLI prints on stdout: what was solved and written, where, and the
-    figures (warnings and notes are :func:`report_warning_lines`, for stderr)."""
+    figures (warnings and notes are :func:`report_warning_lines`, for stderr).  ``startup_s``: the
+    command's time before the run (imports, Warp's start), said beside the run's own."""
     s = report["summary"]
     f = report["frames"]
+    startup = "" if startup_s is None else f", after {startup_s:.2f} s of start-up (imports, Warp's start)"
     return [
         f"solved {f['solved_count']} frame(s) {f['solved'][0]:g} to {f['solved'][1]:g} on {s['device']} "
         f"in {s['total_s']:.2f} s ({timing_breakdown(s)}; "
-        f"USD authoring {s['authoring_s']:.2f} s {AUTHORING_PLACES[s['authoring']]})",
+        f"USD authoring {s['authoring_s']:.2f} s {AUTHORING_PLACES[s['authoring']]}){startup}",
         f"wrote {report['output']} ({s['output_bytes'] / 1e6:.2f} MB, frames {f['written'][0]:g} to {f['written'][1]:g})",
     ] + ([f"preview: {report['preview']}"] if report["preview"] else []) + (
         [f"report: {report['report']}"] if report.get("report") else []) + [
