@@ -230,12 +230,15 @@ def test_the_compile_note_comes_before_the_first_frame_and_the_cache_is_read_rig
     sheet = write_sheet_stage(tmp_path / "sheet.usda")
     deform(DeformOptions(input=sheet, output=tmp_path / "warm.usdc", device="cpu"))
     names = kernel_load.kernel_modules(with_collisions=False)
-    assert "pyramid_warp.kernels.pyramid" in names
-    assert kernel_load.uncached_modules(names) == []  # built by the run just made: Warp's cache names them
-    empty = tmp_path / "empty_cache"
-    empty.mkdir()
-    assert kernel_load.uncached_modules(names, str(empty)) == names
-    monkeypatch.setattr(kernel_load, "uncached_modules", lambda found, cache_dir=None: list(found))
+    assert {"pyramid_warp.kernels.pyramid", "pyramid_warp.kernels.skinning"} <= set(names)
+    assert kernel_load.uncached_modules(names, "cpu") == []  # built by the run just made: Warp's cache names them
+    cache = tmp_path / "cache"
+    cache.mkdir()
+    assert kernel_load.uncached_modules(names, "cpu", str(cache)) == names  # an empty cache: a first run
+    # A build of older code (another hash) is no build of this code.
+    (cache / "wp_pyramid_warp.kernels.pyramid_0000000").mkdir()
+    assert "pyramid_warp.kernels.pyramid" in kernel_load.uncached_modules(names, "cpu", str(cache))
+    monkeypatch.setattr(kernel_load, "uncached_modules", lambda found, device, cache_dir=None: list(found))
     stream = io.StringIO()
     deform(DeformOptions(input=sheet, output=tmp_path / "o.usdc", device="cpu"), progress=Progress(stream=stream, bar=False))
     lines = stream.getvalue().splitlines()

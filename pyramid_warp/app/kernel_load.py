@@ -24,23 +24,27 @@ def kernel_modules(with_collisions: bool) -> list[str]:
     return sorted(name for name in sys.modules if name.startswith(KERNEL_PACKAGE + "."))
 
 
-def uncached_modules(names: list[str], cache_dir: str | None = None) -> list[str]:
-    """Those of ``names`` that Warp's kernel cache holds no build of (the cache names a build
-    ``wp_<module>_<hash>``): on a first run, all of them."""
+def uncached_modules(names: list[str], device: str, cache_dir: str | None = None) -> list[str]:
+    """Those of ``names`` whose build for ``device`` Warp's kernel cache lacks: all of them on a
+    first run, the changed ones after an update.  Warp keeps a build in the folder named by the
+    module's identifier (its name and the hash of its code and options) for the block size it
+    loads with: 1 for a CPU launch, the module's own for CUDA."""
     cache_dir = wp.config.kernel_cache_dir if cache_dir is None else cache_dir
-    try:
-        entries = os.listdir(cache_dir)
-    except OSError:
-        return list(names)
-    built = {entry[3:].rpartition("_")[0] for entry in entries if entry.startswith("wp_")}
-    return [name for name in names if name not in built]
+    cpu = wp.get_device(device).is_cpu
+    missing = []
+    for name in names:
+        module = wp.get_module(name)
+        identifier = module.get_module_identifier(block_dim=1 if cpu else module.options["block_dim"])
+        if not os.path.isdir(os.path.join(cache_dir, identifier)):
+            missing.append(name)
+    return missing
 
 
 def load_kernels(device: str, with_collisions: bool, note=None) -> float:
     """Compile (first run) or load every kernel module the run uses on ``device``; calls
     ``note(text)`` first when some must be compiled.  Returns the seconds it took."""
     names = kernel_modules(with_collisions)
-    if note is not None and uncached_modules(names):
+    if note is not None and uncached_modules(names, device):
         note(COMPILE_NOTE.format(cache=wp.config.kernel_cache_dir))
     start = time.perf_counter()
     wp.force_load(device=device, modules=[wp.get_module(name) for name in names])
