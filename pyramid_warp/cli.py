@@ -110,7 +110,8 @@ def _build_parser() -> argparse.ArgumentParser:
                         help="where USD authoring runs, overlapped with the solve (default auto: a writer process "
                         "of its own on CUDA, a thread on the CPU)")
     deform.add_argument("--quiet", action="store_true",
-                        help="print errors only (no progress, results or warnings; --report keeps the figures and warnings)")
+                        help="print errors only (no progress, results or warnings; --report keeps the figures and "
+                             "warnings; --alf-progress lines are still printed)")
     deform.add_argument("--alf-progress", action="store_true", help="print ALF_PROGRESS NN%% lines on stdout")
 
     inspect = commands.add_parser("inspect", help="show what deform would do, without solving",

@@ -355,3 +355,25 @@ def test_deform_stage_is_what_the_command_does(arm_scene, tmp_path, capsys):
     assert not (tmp_path / "bad.usdc").exists()
     info = pw.inspect_stage(arm_scene)
     assert info["deform_would"] == "run" and info["skins"][0]["path"] == "/Arm/Body"
+
+
+def test_unsettled_lines_advise_only_what_is_measured_to_help():
+    base = {"mesh": "/Body", "frames": [3.0, 4.0, 5.0, 9.0], "residual_max": 2.5e-3, "strain_rms_max": 0.01,
+            "input_strain_rms_at_max": 0.01, "height_mode": "scale_safe"}
+    cases = [
+        ({"try": "--iterations 40", "iterations_needed": 33, "not_converging": False},
+         "warning: /Body did not settle on frame(s) 3-5, 9 (final residual up to 0.0025); try --iterations 40 "
+         "(measured from how fast the residual falls)"),
+        ({"try": None, "iterations_needed": None, "not_converging": True},
+         "warning: /Body did not settle on frame(s) 3-5, 9 (final residual up to 0.0025): the residual stopped "
+         "falling or the safeguard rolled back, so more iterations will not help; lower the conflicting weights or "
+         "check the input on those frames (docs/troubleshooting.md)"),
+        ({"try": None, "iterations_needed": 250_000, "not_converging": False},
+         "warning: /Body did not settle on frame(s) 3-5, 9 (final residual up to 0.0025): at the rate its residual "
+         "falls it needs about 250000 iterations, more than --iterations takes; loosen the tightest constraints "
+         "there (docs/troubleshooting.md)"),
+    ]
+    for fields, line in cases:
+        report = _report([])
+        report["summary"]["unsettled"] = [{**base, **fields}]
+        assert report_warning_lines(report) == [line]

@@ -425,8 +425,9 @@ class SkinJob:
         setting is known to help (a residual that does not fall)."""
         if self._collapsed_absolute:
             return "--set height_mode=scale_safe"
-        if self._iterations_needed and self._iterations_needed <= MAX_ITERATIONS:
-            return f"--iterations {min(MAX_ITERATIONS, -(-self._iterations_needed // 10) * 10)}"
+        advised = -(-self._iterations_needed // 10) * 10
+        if 0 < advised <= MAX_ITERATIONS:
+            return f"--iterations {advised}"
         return None
 
     def settle_report(self) -> dict | None:
@@ -435,7 +436,8 @@ class SkinJob:
         if not self.unsettled_frames:
             return None
         return {"mesh": str(self.skin.path), **_frame_figures(self.unsettled_frames), "try": self.setting_to_try(),
-                "not_converging": self._not_converging, "height_mode": self.deformer.height_mode}
+                "iterations_needed": self._iterations_needed or None, "not_converging": self._not_converging,
+                "height_mode": self.deformer.height_mode}
 
     def strain_report(self) -> list[dict]:
         """Frames whose solve converged with the skin strained beyond its input, by what holds the

@@ -134,6 +134,10 @@ def report_warning_lines(report: dict) -> list[str]:
                      "iterations do not mend" if u["not_converging"] else "")
             lines.append(f"warning: {u['mesh']} did not settle on frame(s) {frames}{residual}; try {u['try']} "
                          f"(measured from how fast the residual falls){stuck}")
+        elif u.get("iterations_needed") and not u["not_converging"]:
+            lines.append(f"warning: {u['mesh']} did not settle on frame(s) {frames}{residual}: at the rate its residual "
+                         f"falls it needs about {u['iterations_needed']} iterations, more than --iterations takes; "
+                         "loosen the tightest constraints there (docs/troubleshooting.md)")
         else:
             lines.append(f"warning: {u['mesh']} did not settle on frame(s) {frames}{residual}: the residual stopped "
                          "falling or the safeguard rolled back, so more iterations will not help; lower the "
