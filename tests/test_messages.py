@@ -261,8 +261,28 @@ def test_the_time_parts_add_up_and_the_report_names_its_units(tmp_path, capsys):
     assert "scene units" in report["units"]["max_displacement"] and "diagonal" in report["units"]["distance_max"]
     row = report["per_frame"][0]["meshes"]["/World/Sheet"]
     assert "converged" not in row and row["settled"] is True and row["iteration_cap_reached"] is True
-    measured = {k for k, v in row.items() if isinstance(v, float)} | set(row["quality"])
-    assert measured - set(report["units"]) == set(), measured - set(report["units"])
+    assert _figures_without_a_unit(report) == set()
+    dynamic = deform(DeformOptions(input=scenes.write_belly_scene(tmp_path / "belly.usda"), output=tmp_path / "d.usdc",
+                                   frames="1:3", device="cpu", settings={"dynamics": True}, report=tmp_path / "d.json"))
+    assert _figures_without_a_unit(dynamic) == set()  # the dynamics and collision figures too
+
+
+def _figures_without_a_unit(report: dict) -> set:
+    """The keys of the report's measured figures (floats, per frame and in the summary) that its units table misses."""
+    found = set()
+
+    def walk(node):
+        for key, value in node.items():
+            if isinstance(value, dict):
+                walk(value)
+            elif isinstance(value, float):
+                found.add(key)
+
+    for row in report["per_frame"]:
+        walk(row)
+    walk(report["summary"])
+    units = report["units"]
+    return {k for k in found if k not in units and not any(k.endswith(p[1:]) for p in units if p.startswith("*"))}
 
 
 def test_one_name_per_setting_on_every_surface():

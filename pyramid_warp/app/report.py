@@ -6,17 +6,22 @@ import dataclasses
 import re
 
 from ..usd.stage import StageMetrics
-from .job import SkinJob
-
+from .job import SETTLE_RESIDUAL, SkinJob
 
 SCENE_UNITS = "scene units (times the stage's metersPerUnit: metres)"
 SHARE_OF_DIAGONAL = "share of the input's bounding-box diagonal (1 = the whole diagonal)"
 SHARE_OF_REST_DIAGONAL = "share of the rest pose's bounding-box diagonal"
 EDGE_STRAIN = "edge strain: |length / rest length - 1|, dimensionless (0.01 = 1% stretch or squash)"
+ENERGY = "mass x (scene units / second)^2, masses as the mass setting and maps give them"
 
 #: The unit of every measured figure of the report, by key (a key means the same wherever it occurs:
-#: per frame, per mesh or in the summary), written into the report as its ``units`` table.
+#: per frame, per mesh or in the summary; ``*_s`` and ``*_frame`` stand for every key ending so),
+#: written into the report as its ``units`` table.
 REPORT_UNITS = {
+    "time": "time code (the stage's frame number)",
+    "seconds": "seconds: time / timeCodesPerSecond",
+    "*_frame": "time code of the frame on which the figure of the same name was largest",
+    "*_s": "seconds of wall time",
     "residual": f"{SHARE_OF_DIAGONAL}: RMS of the last un-accelerated update",
     "remaining_estimate": f"{SHARE_OF_DIAGONAL}: estimated RMS distance from the converged result",
     "residual_max": SHARE_OF_DIAGONAL,
@@ -37,12 +42,19 @@ REPORT_UNITS = {
     "max_lag": SCENE_UNITS,
     "lag_share": SHARE_OF_DIAGONAL,
     "max_lag_share": SHARE_OF_DIAGONAL,
+    "lag_warning": SHARE_OF_DIAGONAL,
+    "input_motion": f"{SHARE_OF_DIAGONAL}: largest input displacement over the frame",
+    "kinetic_energy": ENERGY,
+    "jiggle_energy": f"{ENERGY}: the energy of the motion about the input",
+    "max_jiggle_energy": ENERGY,
+    "noise_energy": f"{ENERGY}: what a round-off wobble carries",
     "max_penetration": f"{SCENE_UNITS}: deepest intrusion left inside a collider",
     "solve_ms": "milliseconds of wall time",
-    "total_s": "seconds of wall time; setup_s + compile_s + bind_s + read_s + solve_s + write_s + other_s",
+    "total_s": "seconds of wall time: setup_s + compile_s + bind_s + read_s + solve_s + write_s + other_s "
+               "(authoring_s overlaps them)",
     "output_bytes": "bytes",
     "preview_bytes": "bytes",
-    "settled": "true: the solve converged (final residual <= 1e-3, no rollback kept, no collapse)",
+    "settled": f"true: the solve converged (final residual <= {SETTLE_RESIDUAL:g}, no rollback kept, no collapse)",
     "iteration_cap_reached": "true: every configured iteration ran (the tolerance, when set, was not reached first)",
 }
 
