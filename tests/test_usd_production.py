@@ -24,7 +24,7 @@ from pyramid_warp.app import job as job_module
 from pyramid_warp.app.frame_loop import DeformOptions, deform
 from pyramid_warp.app.inspect import format_inspect, inspect
 from pyramid_warp.app.outputs import OutputPlan
-from pyramid_warp.app.report import report_summary_lines
+from pyramid_warp.app.report import report_warning_lines
 from pyramid_warp.cli import main
 from pyramid_warp.collision import DEFAULT_THICKNESS_FRACTION
 from pyramid_warp.errors import InputError
@@ -383,7 +383,7 @@ def test_a_frame_whose_solve_gave_up_is_re_solved_continuously(tmp_path, monkeyp
     row = report["per_frame"][3]
     assert row["time"] == 12.0 and row["meshes"]["/Arm/Body"]["fallback"].startswith("re-solved")
     assert any("rolled back" in w and "re-solved" in w for w in row["warnings"])
-    lines = report_summary_lines(report)
+    lines = report_warning_lines(report)
     assert any("frame 12" in line and "rolled back 10 time(s); re-solved" in line for line in lines)
     source, preview = Usd.Stage.Open(str(scene)), Usd.Stage.Open(report["preview"])
     jumps_in, jumps_out = _frame_jumps(source, preview, "/Arm/Body", list(range(9, 15)))
