@@ -11,10 +11,11 @@ import json
 import os
 import sys
 import tempfile
+import time
 from pathlib import Path
 
 from .app.interrupt import RunInterrupted, signals_end_run
-from .settings import AUTHORING_MODES, MAX_ITERATIONS, PRESETS, SOLVERS
+from .settings import AUTHORING_MODES, CLI_SOURCE, MAX_ITERATIONS, PRESETS, SOLVERS
 
 EXIT_OK, EXIT_FAILURE, EXIT_BAD_INPUT = 0, 1, 2
 # Flags whose value may start with "-" (a negative frame); argparse would take it for a flag.
@@ -33,6 +34,15 @@ def _count(flag: str, low: int, high: int):
         return value
     parse.__name__ = "integer"
     return parse
+
+
+class _Renamed(argparse.Action):
+    """``--substeps``, which meant collision steps here and dynamics steps in --set: a usage error
+    naming both settings, so that neither meaning is guessed."""
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        parser.error("--substeps was ambiguous and is gone: collision pass-1 steps are --collision-substeps N, "
+                     "dynamics solves per frame are --set dynamics_substeps=N")
 
 
 def _version() -> str:
@@ -78,7 +88,8 @@ def _build_parser() -> argparse.ArgumentParser:
     deform.add_argument("--preset", default="production", choices=tuple(PRESETS),
                         help="settings to start from (default production, the defaults; preview: fast looks)")
     deform.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
-                        help="any SolverConfig field, e.g. --set attract_weight=0.5 (repeatable)")
+                        help="any setting by its Python/TOML name, e.g. --set attract_weight=0.5 (repeatable; the USD "
+                             "spelling attractWeight is read too, with a hint)")
     deform.add_argument("--rest-frame", type=float, metavar="F",
                         help="use the input at frame F (inside the stage's range) as the rest pose")
     deform.add_argument("--report", type=Path, metavar="FILE.json", help="write a JSON report")
@@ -88,16 +99,19 @@ def _build_parser() -> argparse.ArgumentParser:
     preview.add_argument("--no-preview", action="store_true", help="write no preview stage")
     deform.add_argument("--save-every", type=_count("--save-every", 1, 1_000_000), default=25, metavar="N",
                         help="save the layer every N frames to bound memory (default 25)")
-    deform.add_argument("--substeps", "--collision-substeps", type=_count("--substeps", 1, 1024),
-                        dest="collision_substeps", metavar="N",
-                        help="collision substeps per frame in pass 1 (the collision_substeps setting; default 4)")
+    deform.add_argument("--collision-substeps", type=_count("--collision-substeps", 1, 1024), metavar="N",
+                        help="collision pass-1 steps per frame (the collision_substeps setting; default 4); "
+                             "dynamics steps are --set dynamics_substeps=N")
+    deform.add_argument("--substeps", action=_Renamed, nargs="?", help=argparse.SUPPRESS)
     deform.add_argument("--input-samples", action="store_true",
                         help="with --frames, also solve the input's own sample times inside the range (sub-frames); "
                         "without --frames they always are")
     deform.add_argument("--authoring", choices=AUTHORING_MODES, default="auto",
                         help="where USD authoring runs, overlapped with the solve (default auto: a writer process "
                         "of its own on CUDA, a thread on the CPU)")
-    deform.add_argument("--quiet", action="store_true", help="no progress output")
+    deform.add_argument("--quiet", action="store_true",
+                        help="print errors only (no progress, results or warnings; --report keeps the figures and "
+                             "warnings; --alf-progress lines are still printed)")
     deform.add_argument("--alf-progress", action="store_true", help="print ALF_PROGRESS NN%% lines on stdout")
 
     inspect = commands.add_parser("inspect", help="show what deform would do, without solving",
@@ -111,7 +125,7 @@ def _build_parser() -> argparse.ArgumentParser:
     demo.add_argument("-o", "--output-dir", type=Path, default=Path("demo_out"), metavar="DIR",
                       help="folder for the scene and the result (default ./demo_out)")
     demo.add_argument("--device", default=None, help="cpu, cuda or cuda:N")
-    demo.add_argument("--quiet", action="store_true", help="no progress output")
+    demo.add_argument("--quiet", action="store_true", help="print errors only")
     return parser
 
 
@@ -146,11 +160,11 @@ def _cli_settings(args) -> dict:
 def _run_deform(args) -> int:
     from .app.frame_loop import DeformOptions, deform
     from .app.progress import Progress
-    from .app.report import report_summary_lines
 
     options = DeformOptions(
         input=args.input, output=args.output, meshes=tuple(args.mesh), colliders=tuple(args.collider),
-        frames=args.frames, device=args.device, settings=_cli_settings(args), config_file=args.config,
+        frames=args.frames, device=args.device, settings=_cli_settings(args), settings_source=CLI_SOURCE,
+        config_file=args.config,
         report=args.report, preview=args.preview, write_preview=not args.no_preview, rest_frame=args.rest_frame,
         save_every=args.save_every, input_samples=True if args.input_samples else None, preset=args.preset,
         state_every=args.state_every, resume=args.resume, authoring=args.authoring,
@@ -158,13 +172,27 @@ def _run_deform(args) -> int:
     if args.state_every < 0:
         raise ValueError(f"--state-every {args.state_every}: must be >= 0")
     progress = Progress(quiet=args.quiet, alf=args.alf_progress)
+    startup_s = time.perf_counter() - args.started
     try:
         report = deform(options, progress=progress)
     finally:
         progress.end_line()
-    for line in report_summary_lines(report):
-        print(line)
+    _print_outcome(report, args.quiet, startup_s)
     return EXIT_OK
+
+
+def _print_outcome(report: dict, quiet: bool, startup_s: float | None = None) -> None:
+    """The stream policy: results and paths on stdout, progress, warnings and notes on stderr;
+    ``--quiet`` prints neither (errors only)."""
+    from .app.report import report_summary_lines, report_warning_lines
+
+    if quiet:
+        return
+    for line in report_summary_lines(report, startup_s):
+        print(line)
+    sys.stdout.flush()
+    for line in report_warning_lines(report):
+        print(line, file=sys.stderr)
 
 
 def _run_inspect(args) -> int:
@@ -179,7 +207,6 @@ def _run_demo(args) -> int:
     from . import scenes
     from .app.frame_loop import DeformOptions, deform
     from .app.progress import Progress
-    from .app.report import report_summary_lines
 
     folder = args.output_dir
     folder.mkdir(parents=True, exist_ok=True)
@@ -187,14 +214,13 @@ def _run_demo(args) -> int:
     options = DeformOptions(input=scene, output=folder / "arm_deformed.usdc", device=args.device,
                             report=folder / "arm_report.json")
     progress = Progress(quiet=args.quiet)
+    startup_s = time.perf_counter() - args.started
     try:
         report = deform(options, progress=progress)
     finally:
         progress.end_line()
-    for line in report_summary_lines(report):
-        print(line)
+    _print_outcome(report, args.quiet, startup_s)
     print(f"scene: {scene}")
-    print(f"report: {options.report}")
     print(f"view the result: usdview {report['preview']}")
     return EXIT_OK
 
@@ -239,7 +265,9 @@ def _init_warp() -> None:
 def main(argv=None) -> int:
     """Entry point of the ``pyramid-warp`` console script; returns the exit code."""
     argv = list(sys.argv[1:] if argv is None else argv)
+    started = time.perf_counter()
     args = _build_parser().parse_args(_join_negative_values(argv))
+    args.started = started
     _init_warp()
     run = {"deform": _run_deform, "inspect": _run_inspect, "demo": _run_demo}[args.command]
     try:

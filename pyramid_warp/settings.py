@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import dataclasses
+import difflib
 import math
+import re
 from dataclasses import dataclass, fields
 from pathlib import Path
 
@@ -18,6 +20,36 @@ AUTHORING_MODES = ("auto", "inline", "thread", "process")
 MAX_ITERATIONS = 100_000
 HEIGHT_MODES = ("auto", "absolute", "scale_safe")
 PRECISIONS = ("float32", "float64")
+#: Settings that were renamed, old name -> new.  An old name stops with the new one: it is not kept
+#: as a second spelling (``substeps`` read as collision steps on the command line, dynamics steps in
+#: --set).
+RENAMED_SETTINGS = {"substeps": "dynamics_substeps"}
+#: The namespace of settings on a prim: ``pyramid:<camelCase name>``.
+USD_SETTING_PREFIX = "pyramid:"
+
+
+def camel_case(snake: str) -> str:
+    """``attract_weight`` -> ``attractWeight``: the USD spelling of a Python/TOML name."""
+    head, *rest = snake.split("_")
+    return head + "".join(word[:1].upper() + word[1:] for word in rest)
+
+
+def snake_case(camel: str) -> str:
+    """``attractWeight`` -> ``attract_weight``: the Python/TOML name of a USD spelling."""
+    return re.sub(r"(?<=[a-z0-9])(?=[A-Z])", "_", camel).lower()
+
+
+def usd_setting_name(name: str) -> str:
+    """``attract_weight`` -> ``pyramid:attractWeight``, the attribute on the skin prim."""
+    return USD_SETTING_PREFIX + camel_case(name)
+
+
+class SettingError(ValueError):
+    """A setting's value out of range: which field, its value and the rule (:meth:`SolverConfig.validate`)."""
+
+    def __init__(self, field: str, value, reason: str):
+        super().__init__(f"SolverConfig.{field} = {value!r}: {reason}")
+        self.field, self.value, self.reason = field, value, reason
 
 
 @dataclass(frozen=True)
@@ -193,11 +225,11 @@ class SolverConfig:
         "Dynamics) with the pyramid constraint as the shape term")
     jiggle_frequency: float = _setting(
         4.0, "Dynamics",
-        "frequency of the jiggle about the input (times the painted `frequency` map); the attraction is "
+        "frequency of the jiggle about the input (times the painted `jiggle_frequency` map); the attraction is "
         "m (2 pi f)^2", _ABOVE_0, "Hz")
     jiggle_damping: float = _setting(
         0.5, "Dynamics",
-        "damping ratio zeta (times the painted `damping` map): 0 rings, 1 is critical, above 1 creeps back; "
+        "damping ratio zeta (times the painted `jiggle_damping` map): 0 rings, 1 is critical, above 1 creeps back; "
         "the damping is 2 zeta m (2 pi f) against the velocity relative to the input", _AT_LEAST_0)
     follow: float = _setting(
         0.0, "Dynamics",
@@ -211,7 +243,7 @@ class SolverConfig:
         0.0, "Dynamics",
         "> 0: lumped masses, mass x density x painted `density` map x vertex area; 0: uniform masses",
         _AT_LEAST_0)
-    substeps: int = _setting(
+    dynamics_substeps: int = _setting(
         1, "Dynamics", "dynamic solves per frame (the input is interpolated linearly between frames)",
         _COUNT_FROM_1)
     preroll_frames: int = _setting(
@@ -242,15 +274,15 @@ class SolverConfig:
         self.validate()
 
     def validate(self) -> None:
-        """Raise ``ValueError`` naming the first field whose value is not finite or not one its
+        """Raise :class:`SettingError` (a ``ValueError``) naming the first field whose value is not finite or not one its
         metadata accepts."""
         for f in fields(self):
             value = getattr(self, f.name)
             if isinstance(value, float) and not math.isfinite(value):
-                raise ValueError(f"SolverConfig.{f.name} = {value!r}: must be finite")
+                raise SettingError(f.name, value, "must be finite")
             allowed = f.metadata["doc"].allowed
             if not allowed.accepts(value):
-                raise ValueError(f"SolverConfig.{f.name} = {value!r}: must be {allowed.rule()}")
+                raise SettingError(f.name, value, f"must be {allowed.rule()}")
 
     @classmethod
     def preset(cls, name: str, **changes) -> "SolverConfig":
@@ -269,22 +301,32 @@ class SolverConfig:
 
 
     @classmethod
-    def from_mapping(cls, values: dict, source: str = "settings") -> "SolverConfig":
-        """Build from a name -> value mapping (TOML table, USD attributes), converting types and
-        rejecting unknown names with a message that names ``source``."""
+    def from_mapping(cls, values: dict, source: str = "settings", spell=None) -> "SolverConfig":
+        """Build from a name -> value mapping (TOML table, USD attributes, --set), converting types;
+        an unknown name or a value out of range raises InputError naming ``source`` and the setting
+        as ``spell(name)`` spells it there (the USD attribute for a prim; default the name)."""
         known = {f.name: f for f in fields(cls)}
         kwargs = {}
         for name, value in values.items():
             if name not in known:
-                raise ValueError(f"{source}: unknown solver setting {name!r}; known: {', '.join(known)}")
-            kwargs[name] = _coerce(known[name], value, source)
-        return cls(**kwargs)
+                raise InputError(f"{setting_origin(source, name, value, spell)}: unknown solver setting; "
+                                 f"{_unknown_hint(name, known)}")
+            kwargs[name] = _coerce(known[name], value, setting_origin(source, name, value, spell))
+        try:
+            return cls(**kwargs)
+        except SettingError as error:
+            raise InputError(f"{setting_origin(source, error.field, error.value, spell)}: {error.reason}") from None
 
-    def updated(self, values: dict, source: str = "settings") -> "SolverConfig":
+    def updated(self, values: dict, source: str = "settings", spell=None) -> "SolverConfig":
         """A copy with the name -> value mapping applied (same checks as :meth:`from_mapping`)."""
+        known = {f.name for f in fields(self)}
+        for name, value in values.items():
+            if name not in known:
+                raise InputError(f"{setting_origin(source, name, value, spell)}: unknown solver setting; "
+                                 f"{_unknown_hint(name, known)}")
         merged = dataclasses.asdict(self)
         merged.update(values)
-        return SolverConfig.from_mapping(merged, source)
+        return SolverConfig.from_mapping(merged, source, spell)
 
 
 # A field declared without _setting() would have no meaning, range or reference entry.
@@ -323,6 +365,43 @@ PRESETS = {
 }
 
 
+#: How the command line's settings are named in messages: ``--set NAME=VALUE``.
+CLI_SOURCE = "--set"
+
+
+def setting_origin(source: str, name: str, value, spell=None) -> str:
+    """Where a setting's value came from, as a message starts: ``--set solver=gauss``, ``prim /Body:
+    pyramid:solver = 'gauss'``, ``--config shot.toml: solver = 'gauss'`` (``spell`` gives the name
+    as written there)."""
+    if source == CLI_SOURCE:
+        return f"--set {name}={value}"
+    return f"{source}: {(spell or str)(name)} = {value!r}"
+
+
+def _unknown_hint(name: str, known) -> str:
+    """What to write instead of an unknown setting name: its new name, its closest match, or the list."""
+    if name in RENAMED_SETTINGS:
+        return f"it was renamed {RENAMED_SETTINGS[name]}"
+    close = difflib.get_close_matches(name, list(known), n=1, cutoff=0.75)
+    return f"did you mean {close[0]}?" if close else f"known: {', '.join(known)}"
+
+
+def canonical_setting_names(values: dict, source: str) -> tuple[dict, list[str]]:
+    """``values`` with USD spellings (``attractWeight``, ``pyramid:attractWeight``) read as the
+    setting they spell, and a hint for each one so read (other names are left for
+    :meth:`SolverConfig.from_mapping` to refuse)."""
+    known = {f.name for f in fields(SolverConfig)}
+    canonical, hints = {}, []
+    for name, value in values.items():
+        spelled = snake_case(name[len(USD_SETTING_PREFIX):] if name.startswith(USD_SETTING_PREFIX) else name)
+        if name not in known and spelled in known:
+            hints.append(f"{source} {name}: read as {spelled} ({name} is the USD spelling, for the skin prim's "
+                         f"{usd_setting_name(spelled)}; here the setting is {spelled})")
+            name = spelled
+        canonical[name] = value
+    return canonical, hints
+
+
 def _coerce(f: dataclasses.Field, value, source: str):
     kind = type(f.default)
     try:
@@ -344,11 +423,15 @@ def _coerce(f: dataclasses.Field, value, source: str):
             return float(value)
         return str(value)
     except (TypeError, ValueError):
-        raise ValueError(f"{source}: solver setting {f.name!r} expects {kind.__name__}, got {value!r}") from None
+        raise InputError(f"{source}: expects {_KIND_NAMES.get(kind, kind.__name__)}") from None
+
+
+_KIND_NAMES = {bool: "true or false", int: "a whole number", float: "a number", str: "a word"}
 
 
 OUTPUT_SUFFIXES = (".usd", ".usdc", ".usda")
-SOLVE_WEIGHTS = ("attract", "stiffness", "edge_strain", "mass", "pinned", "follow", "frequency", "damping", "density")
+SOLVE_WEIGHTS = ("attract", "stiffness", "edge_strain", "mass", "pinned", "follow", "jiggle_frequency", "jiggle_damping",
+                 "density")
 UP_VECTORS = {"Y": (0.0, 1.0, 0.0), "Z": (0.0, 0.0, 1.0)}
 
 
@@ -377,16 +460,21 @@ def load_config_file(path: Path | None) -> tuple[dict, dict]:
 
 
 def skin_config(prim_settings: dict, file_settings: dict, mesh_settings: dict, cli_settings: dict,
-                prim_path: str, config_path: Path | None, preset: str = "production") -> SolverConfig:
+                prim_path: str, config_path: Path | None, preset: str = "production",
+                cli_source: str = "--set") -> SolverConfig:
     """The preset (the defaults for ``production``) < ``pyramid:*`` attributes on the prim < the TOML
-    file < its mesh table < flags."""
+    file < its mesh table < flags (or a Python caller's settings: ``cli_source`` names them).  A bad
+    name or value is an InputError naming where it came from: the prim's attribute, the file and
+    key, or the flag."""
     if preset not in PRESETS:
         raise InputError(f"--preset {preset!r}: unknown; presets: {', '.join(PRESETS)}")
-    config = SolverConfig.from_mapping({**PRESETS[preset], **prim_settings}, source=f"prim {prim_path}")
+    config = SolverConfig.from_mapping(PRESETS[preset], source=f"--preset {preset}")
+    if prim_settings:
+        config = config.updated(prim_settings, source=f"prim {prim_path}", spell=usd_setting_name)
     if file_settings:
         config = config.updated(file_settings, source=f"--config {config_path}")
     if mesh_settings:
         config = config.updated(mesh_settings, source=f'--config {config_path} [mesh."{prim_path}"]')
     if cli_settings:
-        config = config.updated(cli_settings, source="command line")
+        config = config.updated(cli_settings, source=cli_source)
     return config

@@ -14,7 +14,7 @@ import numpy as np
 import warp as wp
 
 from ..errors import InputError
-from ..settings import OUTPUT_SUFFIXES, load_config_file, skin_config
+from ..settings import OUTPUT_SUFFIXES, canonical_setting_names, load_config_file, skin_config
 from ..usd.reader import SkinSource, load_skins
 from ..usd.schema import read_painted_weights, read_prim_settings
 from ..usd.stage import (
@@ -32,9 +32,10 @@ from . import shot_state
 from .background_writer import authoring_mode, frame_writer
 from .interrupt import raise_if_interrupted
 from .job import SkinJob
+from .kernel_load import load_kernels
 from .outputs import OutputPlan, input_files
 from .progress import Progress
-from .report import dynamics_summary, mesh_row, stage_row
+from .report import REPORT_UNITS, dynamics_summary, mesh_row, stage_row
 from .writer_process import WriterProcess, WriterProcessError
 
 
@@ -48,7 +49,8 @@ class DeformOptions:
     colliders: tuple[str, ...] = ()
     frames: str | None = None
     device: str | None = None  # None: the first CUDA device if there is one, else the CPU
-    settings: dict = field(default_factory=dict)  # command-line SolverConfig overrides
+    settings: dict = field(default_factory=dict)  # SolverConfig overrides: --set and the flags, or a caller's
+    settings_source: str = "settings"  # how errors and hints name them: "--set" from the command line
     preset: str = "production"  # the settings everything else overrides (settings.PRESETS)
     config_file: Path | None = None
     report: Path | None = None
@@ -141,17 +143,26 @@ def _deform(options: DeformOptions, progress: Progress | None, plan: OutputPlan,
     overlap = {p.GetPath() for p in skin_prims} & {p.GetPath() for p in collider_prims}
     if overlap:
         raise InputError(f"prim {sorted(overlap)[0]} is selected both as a skin and as a collider")
+    # Every kernel the run uses (skinning the input included), compiled on a first run, before any launch.
+    compile_s = load_kernels(device, bool(collider_prims), note=progress.note)
     skins = load_skins(stage, skin_prims, device, reference_time=metrics.start)
     start, end, range_warnings = frame_range(metrics, skins)
     grid = make_frame_grid(options.frames, start, end)
     if options.rest_frame is not None and not start - TIME_EPSILON <= options.rest_frame <= end + TIME_EPSILON:
         raise InputError(f"--rest-frame {options.rest_frame:g} is outside the stage's frame range {start:g} to {end:g}")
     file_settings, mesh_tables = load_config_file(options.config_file)
+    # USD spellings (attractWeight) are read as the setting they spell, each with a hint.
+    cli_settings, spelling_hints = canonical_setting_names(options.settings, options.settings_source)
+    file_settings, hints = canonical_setting_names(file_settings, f"--config {options.config_file}:")
+    spelling_hints += hints
+    for prim_path, table in list(mesh_tables.items()):
+        mesh_tables[prim_path], hints = canonical_setting_names(table, f'--config {options.config_file} [mesh."{prim_path}"]:')
+        spelling_hints += hints
     unknown = set(mesh_tables) - {str(s.path) for s in skins}
     if unknown:
         raise InputError(f'--config {options.config_file}: [mesh."{sorted(unknown)[0]}"] is not a deformed mesh')
 
-    warnings = list(metrics.warnings) + range_warnings
+    warnings = list(metrics.warnings) + range_warnings + spelling_hints
     if selection.instances_note():
         warnings.append(selection.instances_note())
     if process is not None and options.authoring == "auto":
@@ -167,10 +178,12 @@ def _deform(options: DeformOptions, progress: Progress | None, plan: OutputPlan,
     # Before binding: a delta whose overs would not show is refused without solving anything.
     outputs = [MeshOutput.for_skin(skin) for skin in skins]
     check_overrides_win(stage.GetRootLayer().identifier, outputs, float(times[0]))
+    t_bind = time.perf_counter()
     jobs = []
     for skin in skins:
         config = skin_config(read_prim_settings(skin.prim), file_settings, mesh_tables.get(str(skin.path), {}),
-                             options.settings, str(skin.path), options.config_file, options.preset)
+                             cli_settings, str(skin.path), options.config_file, options.preset,
+                             cli_source=options.settings_source)
         weights = read_painted_weights(skin.prim, skin.num_points, first_time)
         # Collisions and dynamics carry state between frames: they stay in the first frame's frame.
         first_frame = skin.solve_frame(first_time)
@@ -185,6 +198,7 @@ def _deform(options: DeformOptions, progress: Progress | None, plan: OutputPlan,
             job.attach_colliders(stage, [str(p.GetPath()) for p in collider_prims], device)
         jobs.append(job)
         warnings.extend(skin.warnings)
+    bind_s = time.perf_counter() - t_bind
 
     solved_times = times[solved]
     dynamic = any(job.config.dynamics for job in jobs)
@@ -280,12 +294,17 @@ def _deform(options: DeformOptions, progress: Progress | None, plan: OutputPlan,
         writer.finish()
         write_s += time.perf_counter() - t5
 
+    total_s = time.perf_counter() - t_begin
+    setup_s = t_bind - t_begin - compile_s
     report = {
         "tool": "pyramid-warp",
         "input": str(Path(options.input).resolve()),
         "output": str(output_path),
         "preview": None if preview_path is None else str(preview_path),
+        "report": None if report_path is None else str(report_path),
         "device": device,
+        # What each figure is measured in (docs/troubleshooting.md, "The report").
+        "units": REPORT_UNITS,
         "selection": {"how": selection.how, "kinds": selection.kinds, "summary": selection.describe()},
         "stage": stage_row(metrics),
         "frames": {
@@ -301,10 +320,15 @@ def _deform(options: DeformOptions, progress: Progress | None, plan: OutputPlan,
         "summary": {
             "frames": int(solved.sum()),
             "device": device,
-            "total_s": time.perf_counter() - t_begin,
+            "total_s": total_s,
+            # Where the time went; the parts add up to total_s.
+            "setup_s": setup_s,  # checking the outputs, opening the stage, reading the skins and settings
+            "compile_s": compile_s,  # compiling (first run) or loading the kernels
+            "bind_s": bind_s,  # building each skin's solver (rest pose, coordinates, probes)
             "read_s": read_s,
             "solve_s": solve_s,
             "write_s": write_s,  # the frame loop's share: handing frames over, and the last ones at the end
+            "other_s": max(0.0, total_s - setup_s - compile_s - bind_s - read_s - solve_s - write_s),
             "authoring_s": authoring.busy_s,  # USD authoring, overlapped with the loop or its device work
             "authoring": authoring.mode,  # where it ran: "inline", "thread" or "process"
             "output_bytes": plan.size(output_path),
@@ -315,6 +339,7 @@ def _deform(options: DeformOptions, progress: Progress | None, plan: OutputPlan,
             "frames_with_warnings": warning_frames,
             "warnings": warnings,
             "unsettled": [r for r in (job.settle_report() for job in jobs) if r is not None],
+            "strained": [r for job in jobs for r in job.strain_report()],
             "quality": {str(job.skin.path): job.quality_summary() for job in jobs if job.quality_rows},
         },
     }
