@@ -431,21 +431,33 @@ def test_a_failure_inside_inline_authoring_leaves_nothing(tmp_path, capsys, monk
 # 4. what can be known up front fails up front; a failing run leaves none of its outputs
 
 
-@pytest.mark.parametrize("case", ["report folder missing", "report folder is a file", "report is a folder",
-                                  "output through a file", "preview folder missing"])
+@pytest.mark.parametrize("case", ["report folder cannot be made", "report folder is a file", "report is a folder",
+                                  "output through a file", "preview folder cannot be made"])
 def test_unwritable_paths_fail_before_the_first_frame(tmp_path, capsys, monkeypatch, case):
     monkeypatch.chdir(tmp_path)
     write_sheet_stage(tmp_path / "shot.usda")
     (tmp_path / "good.usda").write_text("#usda 1.0\n")
     (tmp_path / "reports").mkdir()
     argv, needle = {
-        "report folder missing": (["-o", "o.usdc", "--report", "nope/r.json"], "--report nope/r.json: folder"),
+        "report folder cannot be made": (["-o", "o.usdc", "--report", "locked/nope/r.json"],
+                                         "--report locked/nope/r.json: cannot create folder "
+                                         + str(tmp_path / "locked" / "nope") + " (Permission denied)"),
         "report folder is a file": (["-o", "o.usdc", "--report", "good.usda/r.json"],
                                     "--report good.usda/r.json: " + str(tmp_path / "good.usda") + " is a file"),
         "report is a folder": (["-o", "o.usdc", "--report", "reports"], "--report reports is a folder"),
         "output through a file": (["-o", "good.usda/a.usdc"], "is a file, not a folder"),
-        "preview folder missing": (["-o", "o.usdc", "--preview", "views/p.usda"], "--preview views/p.usda: folder"),
+        "preview folder cannot be made": (["-o", "o.usdc", "--preview", "locked/views/p.usda"],
+                                          "--preview locked/views/p.usda: cannot create folder"),
     }[case]
+    (tmp_path / "locked").mkdir()
+    real_mkdir = Path.mkdir
+
+    def mkdir(self, *args, **kwargs):
+        if self.parent == tmp_path / "locked":
+            raise PermissionError(13, "Permission denied")
+        return real_mkdir(self, *args, **kwargs)
+
+    monkeypatch.setattr(Path, "mkdir", mkdir)
     before = _snapshot(tmp_path)
     from pyramid_warp.app import frame_loop
 

@@ -84,14 +84,18 @@ def plan_outputs(options: DeformOptions) -> tuple[OutputPlan, Path, Path | None,
     plan and the output, preview and report paths.  A feature that writes more files (saved solver
     states, say) registers them here with ``plan.add(flag, path)``."""
     plan = OutputPlan()
-    output = plan.add("-o", options.output, suffixes=OUTPUT_SUFFIXES)
-    preview = None
-    if options.write_preview and options.preview is not None:
-        preview = plan.add("--preview", options.preview, suffixes=OUTPUT_SUFFIXES)
-    elif options.write_preview:
-        preview = plan.add("the preview", preview_path_for(Path(options.output)), suffixes=OUTPUT_SUFFIXES,
-                           hint=" (named after -o; choose it with --preview PATH or skip it with --no-preview)")
-    report = None if options.report is None else plan.add("--report", options.report)
+    try:
+        output = plan.add("-o", options.output, suffixes=OUTPUT_SUFFIXES)
+        preview = None
+        if options.write_preview and options.preview is not None:
+            preview = plan.add("--preview", options.preview, suffixes=OUTPUT_SUFFIXES)
+        elif options.write_preview:
+            preview = plan.add("the preview", preview_path_for(Path(options.output)), suffixes=OUTPUT_SUFFIXES,
+                               hint=" (named after -o; choose it with --preview PATH or skip it with --no-preview)")
+        report = None if options.report is None else plan.add("--report", options.report)
+    except BaseException:
+        plan.discard()  # the folders made for the outputs registered before
+        raise
     return plan, output, preview, report
 
 
@@ -115,6 +119,8 @@ def deform(options: DeformOptions, progress: Progress | None = None) -> dict:
     t_begin = time.perf_counter()
     plan, output_path, preview_path, report_path = plan_outputs(options)
     with plan:
+        for folder in plan.created_folders:
+            (progress or Progress(quiet=True)).note(f"made folder {folder}")
         read = input_files(options.input)
         if options.config_file is not None:
             read[Path(os.path.abspath(options.config_file))] = f"the --config file {options.config_file}"

@@ -3,7 +3,9 @@ temporary siblings, and renamed into place together at the end, or removed.
 
 A run builds one :class:`OutputPlan`.  Each output (``-o``, ``--preview``, ``--report``, and whatever a
 feature adds, such as saved solver states) is registered with :meth:`OutputPlan.add`, which checks at
-once that its folder exists, is a folder and is writable.  :meth:`OutputPlan.check_inputs` then
+once that its folder is a folder and is writable, creating missing folders as a render or cache
+output node does (:attr:`OutputPlan.created_folders`; removed again, when still empty, by a run that
+writes nothing).  :meth:`OutputPlan.check_inputs` then
 refuses any output that is the input or a local file of the input's layer stack (sublayers,
 references, payloads, value clips) or an asset it uses.  Paths are compared resolved (symlinks
 followed) *and* by inode (hard links), never as strings.
@@ -46,6 +48,8 @@ class OutputPlan:
     def __init__(self):
         self._outputs: list[PlannedOutput] = []
         self._pending: dict[Path, Path] = {}  # final path -> temporary sibling written so far
+        self.created_folders: list[Path] = []  # folders add() made, outermost first
+        self._committed = False
 
     @property
     def outputs(self) -> tuple[PlannedOutput, ...]:
@@ -56,9 +60,10 @@ class OutputPlan:
         words such as ``"the preview"`` with a ``hint`` on how to choose it); returns its absolute
         path.
 
-        Raises InputError (naming ``flag`` and the path as given) when the path has the wrong
-        extension, is a folder, lies in a folder that does not exist, is a file or cannot be
-        written, or is the same file as an output registered before."""
+        Missing folders on the way are created (and listed in :attr:`created_folders`).  Raises
+        InputError (naming ``flag`` and the path as given) when the path has the wrong extension,
+        is a folder, lies under a file, in a folder that cannot be created or written, or is the
+        same file as an output registered before."""
         given = Path(path)
         absolute = Path(os.path.abspath(given))
         planned = PlannedOutput(flag, given, absolute, hint)
@@ -68,7 +73,7 @@ class OutputPlan:
                 raise InputError(f"{what}: the file must end in {', '.join(suffixes)}")
             if absolute.is_dir():
                 raise InputError(f"{what} is a folder; name a file")
-            _check_folder(absolute.parent, what)
+            self.created_folders.extend(_ensure_folder(absolute.parent, what))
             for other in self._outputs:
                 if _same_file(absolute, other.path):
                     raise InputError(f"{what} and {other.describe()} are the same file; give them different paths")
@@ -128,6 +133,7 @@ class OutputPlan:
                 for final, temp in list(self._pending.items()):
                     os.replace(temp, final)
                     del self._pending[final]
+                self._committed = True
             raise_if_interrupted()
         except RunInterrupted as exc:  # delivered once the renames were done
             exc.outputs_complete = not self._pending
@@ -154,10 +160,18 @@ class OutputPlan:
                 raise RuntimeError(f"cannot write {planned.describe()}: {str(exc).replace(temp, str(planned.given))}") from None
 
     def discard(self) -> None:
-        """Remove every temporary written so far; the outputs themselves were never touched."""
+        """Remove every temporary written so far, and (before a commit) the folders :meth:`add`
+        made that are still empty; the outputs themselves were never touched."""
         for temp in self._pending.values():
             _remove(temp)
         self._pending.clear()
+        if not self._committed:
+            for folder in reversed(self.created_folders):
+                try:
+                    folder.rmdir()
+                except OSError:  # something else was put there meanwhile: not ours to remove
+                    break
+            self.created_folders.clear()
 
 
 def input_files(input_path) -> dict[Path, str]:
@@ -196,23 +210,38 @@ def _package_file(path: str) -> Path:
     return Path(os.path.abspath(path))
 
 
-def _check_folder(folder: Path, what: str) -> None:
-    """The folder must exist, be a folder and accept new files (probed by creating one)."""
+def _ensure_folder(folder: Path, what: str) -> list[Path]:
+    """The folder must be a folder (made, with its missing parents, when it does not exist) and
+    accept new files (probed by creating one).  Returns the folders made, outermost first."""
+    created = []
     if not folder.exists():
         blocker = next((p for p in folder.parents if p.exists()), None)
         if blocker is not None and not blocker.is_dir():
             raise InputError(f"{what}: {blocker} is a file, not a folder")
         if folder.is_symlink():
             raise InputError(f"{what}: folder {folder} is a broken symbolic link")
-        raise InputError(f"{what}: folder {folder} does not exist")
+        missing = [folder] + [p for p in folder.parents if not p.exists()]
+        for made in reversed(missing):
+            try:
+                made.mkdir()
+            except FileExistsError:  # made meanwhile by another process: use it
+                continue
+            except OSError as exc:
+                for undo in reversed(created):
+                    undo.rmdir()
+                raise InputError(f"{what}: cannot create folder {made} ({exc.strerror or exc})") from None
+            created.append(made)
     if not folder.is_dir():
         raise InputError(f"{what}: {folder} is a file, not a folder")
     try:
         handle, probe = tempfile.mkstemp(prefix=".pyramid-warp-probe.", dir=folder)
     except OSError as exc:
+        for undo in reversed(created):
+            undo.rmdir()
         raise InputError(f"{what}: cannot write in folder {folder} ({exc.strerror or exc})") from None
     os.close(handle)
     os.unlink(probe)
+    return created
 
 
 def _same_file(a: Path, b: Path) -> bool:
