@@ -97,6 +97,7 @@ def _build_parser() -> argparse.ArgumentParser:
     deform.add_argument("--authoring", choices=AUTHORING_MODES, default="auto",
                         help="where USD authoring runs, overlapped with the solve (default auto: a writer process "
                         "of its own on CUDA, a thread on the CPU)")
+    _add_allow_stacked(deform)
     deform.add_argument("--quiet", action="store_true", help="no progress output")
     deform.add_argument("--alf-progress", action="store_true", help="print ALF_PROGRESS NN%% lines on stdout")
 
@@ -105,6 +106,7 @@ def _build_parser() -> argparse.ArgumentParser:
                                               "why. Exits 2 when deform would refuse the stage.")
     inspect.add_argument("input", type=Path, metavar="INPUT", help="the USD stage to look at (usd, usda, usdc, usdz)")
     _add_selection(inspect)
+    _add_allow_stacked(inspect)
     inspect.add_argument("--json", action="store_true", help="print JSON instead of text")
 
     demo = commands.add_parser("demo", help="write the example arm scene, deform it, and say where the result is")
@@ -122,6 +124,12 @@ def _add_selection(parser: argparse.ArgumentParser) -> None:
                         help='a collider (repeatable; default: prims with pyramid:role = "collider")')
     parser.add_argument("--frames", metavar="SPEC", help="USD FrameSpec, inclusive: 1001:1100, 1:48x0.5, 12, "
                         "-5:2 (default: the stage's start to end)")
+
+
+def _add_allow_stacked(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--allow-stacked", action="store_true",
+                        help="deform an input that already holds a pyramid-warp delta layer (a previous run's "
+                        "preview, or a stage that sublayers a delta): the deformations compound; refused without it")
 
 
 def _cli_settings(args) -> dict:
@@ -153,6 +161,7 @@ def _run_deform(args) -> int:
         report=args.report, preview=args.preview, write_preview=not args.no_preview, rest_frame=args.rest_frame,
         save_every=args.save_every, input_samples=True if args.input_samples else None, preset=args.preset,
         state_every=args.state_every, resume=args.resume, authoring=args.authoring,
+        allow_stacked=args.allow_stacked,
     )
     if args.state_every < 0:
         raise ValueError(f"--state-every {args.state_every}: must be >= 0")
@@ -169,7 +178,8 @@ def _run_deform(args) -> int:
 def _run_inspect(args) -> int:
     from .app.inspect import format_inspect, inspect
 
-    info = inspect(args.input, meshes=tuple(args.mesh), colliders=tuple(args.collider), frames=args.frames)
+    info = inspect(args.input, meshes=tuple(args.mesh), colliders=tuple(args.collider), frames=args.frames,
+                   allow_stacked=args.allow_stacked)
     print(json.dumps(info, indent=2) if args.json else format_inspect(info))
     return EXIT_OK if info["deform_would"] == "run" else EXIT_BAD_INPUT  # a pre-flight check for scripts
 

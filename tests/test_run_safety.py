@@ -61,3 +61,75 @@ def test_a_folder_that_cannot_be_made_is_refused_up_front(tmp_path, capsys, monk
     assert err == (f"pyramid-warp: error: -o {tmp_path / 'out' / 'deep' / 'shot.usdc'}: cannot create folder "
                    f"{tmp_path / 'out' / 'deep'} (Permission denied)\n")
     assert _tree(tmp_path) == ["shot.usda"]  # "out", made on the way, is gone again
+
+
+# ------------------------------------------------------------------------------------------------
+# provenance, and no silent compounding
+
+
+def test_the_delta_and_its_preview_say_what_wrote_them(tmp_path):
+    from pxr import Sdf
+
+    from pyramid_warp import __version__
+
+    shot = write_sheet_stage(tmp_path / "shot.usda")
+    assert main(["deform", str(shot), "-o", str(tmp_path / "take.usdc"), "--iterations", "7", "--quiet",
+                 "--device", "cpu"]) == 0
+    for name, role in (("take.usdc", "delta"), ("take.preview.usda", "preview")):
+        layer = Sdf.Layer.OpenAsAnonymous(str(tmp_path / name))
+        data = layer.customLayerData
+        assert data["creator"] == f"pyramid-warp {__version__}"
+        record = data["pyramidWarp"]
+        assert (record["tool"], record["version"], record["layer"]) == ("pyramid-warp", __version__, role)
+        assert record["input"] == str(shot.resolve()) and record["frames"] == "1:4" and record["device"] == "cpu"
+        assert record["settings"]["/World/Sheet"]["iterations"] == 7  # the resolved settings, per mesh
+        assert record["settings"]["/World/Sheet"]["solver"] == "chebyshev"
+        assert list(record["stacked_on"]) == []
+        assert str(shot.resolve()) in layer.documentation and "pyramid-warp" in layer.documentation
+
+
+def _stacked_deltas(tmp_path):
+    """A run over a previous run's preview: the compounding the issue met."""
+    shot = write_sheet_stage(tmp_path / "shot.usda")
+    assert main(["deform", str(shot), "-o", str(tmp_path / "take.usdc"), "--quiet", "--device", "cpu"]) == 0
+    return shot, tmp_path / "take.preview.usda"
+
+
+def test_a_run_over_a_previous_runs_preview_stops_and_names_the_delta(tmp_path, capsys):
+    shot, preview = _stacked_deltas(tmp_path)
+    capsys.readouterr()
+    code = main(["deform", str(preview), "-o", str(tmp_path / "again.usdc"), "--quiet", "--device", "cpu"])
+    err = capsys.readouterr().err
+    assert code == 2, err
+    assert err == (f"pyramid-warp: error: the input {preview} already holds a pyramid-warp delta, "
+                   f"{tmp_path / 'take.usdc'} (written by pyramid-warp 0.1.0 from {shot.resolve()}): deforming it "
+                   f"again would compound the deformation; deform {shot.resolve()} instead, or pass --allow-stacked "
+                   "to deform on top of it\n")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["shot.usda", "take.preview.usda", "take.usdc"]
+    # inspect says the same, and exits 2 as a pre-flight check
+    assert main(["inspect", str(preview)]) == 2
+    out = capsys.readouterr().out
+    assert f"pyramid-warp delta in the input: {tmp_path / 'take.usdc'}" in out
+    assert "deform would stop: the input" in out and "--allow-stacked" in out
+    assert main(["inspect", str(preview), "--allow-stacked"]) == 0
+
+
+def test_a_delta_sublayered_into_another_stage_is_found_too(tmp_path, capsys):
+    shot, _ = _stacked_deltas(tmp_path)
+    lighting = tmp_path / "lighting.usda"
+    lighting.write_text('#usda 1.0\n(\n    subLayers = [@./take.usdc@, @./shot.usda@]\n)\n')
+    code = main(["deform", str(lighting), "-o", str(tmp_path / "again.usdc"), "--quiet", "--device", "cpu"])
+    assert code == 2 and f"already holds a pyramid-warp delta, {tmp_path / 'take.usdc'}" in capsys.readouterr().err
+
+
+def test_allow_stacked_deforms_on_top_and_records_it(tmp_path, capsys):
+    from pxr import Sdf
+
+    _, preview = _stacked_deltas(tmp_path)
+    code = main(["deform", str(preview), "-o", str(tmp_path / "again.usdc"), "--allow-stacked", "--device", "cpu"])
+    captured = capsys.readouterr()
+    assert code == 0, captured.err
+    assert f"deformed on top of the pyramid-warp delta {tmp_path / 'take.usdc'}" in captured.out + captured.err
+    record = Sdf.Layer.OpenAsAnonymous(str(tmp_path / "again.usdc")).customLayerData["pyramidWarp"]
+    assert list(record["stacked_on"]) == [str(tmp_path / "take.usdc")]
+    assert record["input"] == str(preview.resolve())

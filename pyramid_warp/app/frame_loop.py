@@ -4,6 +4,7 @@ time once, in increasing order."""
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import json
 import os
 import time
@@ -13,6 +14,7 @@ from pathlib import Path
 import numpy as np
 import warp as wp
 
+from .. import __version__
 from ..errors import InputError
 from ..settings import OUTPUT_SUFFIXES, load_config_file, skin_config
 from ..usd.reader import SkinSource, load_skins
@@ -27,6 +29,7 @@ from ..usd.stage import (
     select_collider_prims,
     select_skins,
 )
+from ..usd.provenance import find_deltas, provenance_record, stacked_message
 from ..usd.writer import DeltaLayerWriter, MeshOutput, check_overrides_win, preview_path_for
 from . import shot_state
 from .background_writer import authoring_mode, frame_writer
@@ -64,6 +67,9 @@ class DeformOptions:
     # Where USD authoring runs: "auto" (a writer process on CUDA, a thread on the CPU), "inline",
     # "thread" or "process" (background_writer's module doc says why; never changes what is written).
     authoring: str = "auto"
+    # Deform an input that already holds a pyramid-warp delta (a previous run's preview, say): the
+    # deformation compounds, so it is refused unless asked for.
+    allow_stacked: bool = False
 
 
 def resolve_device(name: str | None) -> str:
@@ -138,9 +144,12 @@ def _deform(options: DeformOptions, progress: Progress | None, plan: OutputPlan,
             process: WriterProcess | None) -> dict:
     stage = open_stage(options.input)
     metrics = read_stage_metrics(stage)
+    progress = progress or Progress(quiet=True)
+    stacked_on = find_deltas(stage)
+    if stacked_on and not options.allow_stacked:
+        raise InputError(stacked_message(options.input, stacked_on))
     selection = select_skins(stage, options.meshes)
     skin_prims = list(selection.prims)
-    progress = progress or Progress(quiet=True)
     if selection.how == "automatic":  # say which meshes were taken before the first frame
         progress.note(selection.describe())
     collider_prims = select_collider_prims(stage, options.colliders)
@@ -158,6 +167,9 @@ def _deform(options: DeformOptions, progress: Progress | None, plan: OutputPlan,
         raise InputError(f'--config {options.config_file}: [mesh."{sorted(unknown)[0]}"] is not a deformed mesh')
 
     warnings = list(metrics.warnings) + range_warnings
+    if stacked_on:
+        warnings.append(f"deformed on top of the pyramid-warp delta {stacked_on[0].layer} (--allow-stacked): "
+                        "the deformations compound")
     if process is not None and options.authoring == "auto":
         try:  # an automatic choice must not fail the run (a DCC's embedded Python, say): fall back
             process.wait_ready()
@@ -206,10 +218,16 @@ def _deform(options: DeformOptions, progress: Progress | None, plan: OutputPlan,
     # enqueued, or in a process of its own.
     num_points = {job.skin.path: job.skin.num_points for job in jobs}
     delta = (output_path, options.input, stage.GetRootLayer(), metrics, outputs)
+    provenance = provenance_record(
+        version=__version__, input_path=str(Path(options.input).resolve()), frames=grid.spec, preset=options.preset,
+        device=device, settings={str(job.skin.path): dataclasses.asdict(job.config) for job in jobs},
+        colliders=[str(p.GetPath()) for p in collider_prims], stacked_on=[d.layer for d in stacked_on])
     if process is not None:
-        writer = process.open(*delta, num_points, plan, preview_path=preview_path, save_every=options.save_every)
+        writer = process.open(*delta, num_points, plan, preview_path=preview_path, save_every=options.save_every,
+                              provenance=provenance)
     else:
-        writer = DeltaLayerWriter(*delta, plan, preview_path=preview_path, save_every=options.save_every)
+        writer = DeltaLayerWriter(*delta, plan, preview_path=preview_path, save_every=options.save_every,
+                                  provenance=provenance)
     solved_since_state = 0
     authoring = frame_writer(writer, num_points, device, mode)
     with writer, authoring:

@@ -24,6 +24,7 @@ from ..usd.schema import (
     read_painted_weights,
     read_prim_settings,
 )
+from ..usd.provenance import find_deltas, stacked_message
 from ..usd.stage import (
     deforming_meshes,
     make_frame_grid,
@@ -38,13 +39,15 @@ from .frame_loop import frame_range
 from .report import stage_row
 
 
-def inspect(input_path, meshes=(), colliders=(), frames: str | None = None) -> dict:
+def inspect(input_path, meshes=(), colliders=(), frames: str | None = None, allow_stacked: bool = False) -> dict:
     """What ``deform`` would do, without solving: metrics, frame range, every mesh (kind, counts,
-    what deform would do and why), the skins it would deform (rest pose, painted maps, settings) and
-    the colliders.  A stage deform would refuse is described, not raised; flags that name missing
-    prims raise InputError like ``deform`` does."""
+    what deform would do and why), the skins it would deform (rest pose, painted maps, settings),
+    the colliders and the pyramid-warp deltas the input already holds (``allow_stacked``: as
+    ``deform --allow-stacked`` would take them).  A stage deform would refuse is described, not
+    raised; flags that name missing prims raise InputError like ``deform`` does."""
     stage = open_stage(input_path)
     metrics = read_stage_metrics(stage)
+    deltas = find_deltas(stage)
     collider_prims = select_collider_prims(stage, colliders)
     try:
         selection = select_skins(stage, meshes)
@@ -73,6 +76,8 @@ def inspect(input_path, meshes=(), colliders=(), frames: str | None = None) -> d
         except ValueError as exc:
             refusals[str(skin.path)] = str(exc)
             skins.remove(skin)
+    if deltas and not allow_stacked:  # deform stops here first
+        stopped = stacked_message(input_path, deltas)
     if refusals and stopped is None:
         refused = [str(p.GetPath()) for p in selection.prims if str(p.GetPath()) in refusals]
         stopped = (f"prim{'s' if len(refused) > 1 else ''} {', '.join(refused)} would be refused"
@@ -109,6 +114,7 @@ def inspect(input_path, meshes=(), colliders=(), frames: str | None = None) -> d
         "meshes": mesh_rows,
         "skins": skin_rows,
         "colliders": collider_rows,
+        "deltas": [{"layer": d.layer, "role": d.role, "version": d.version, "input": d.input} for d in deltas],
         "warnings": list(metrics.warnings) + range_warnings,
     }
 
@@ -224,6 +230,9 @@ def format_inspect(info: dict) -> str:
     for c in info["colliders"]:
         skinned = ", skinned (UsdSkel)" if c["skinned"] else ""
         lines.append(f"  {c['path']}: {c['type']}{skinned}{', animated' if c['animated'] else ', static'}")
+    for delta in info["deltas"]:
+        lines.append(f"pyramid-warp {delta['role']} in the input: {delta['layer']} (written by pyramid-warp "
+                     f"{delta['version']} from {delta['input']})")
     lines.append(f"deform would {info['deform_would']}")
     lines.extend(f"warning: {w}" for w in info["warnings"])
     return "\n".join(lines)

@@ -125,9 +125,10 @@ class WriterProcess:
         self._ready = True
 
     def open(self, output_path, input_path, input_layer, metrics, meshes: list[MeshOutput], num_points: dict,
-             plan, preview_path=None, save_every: int = 25, depth: int | None = None) -> "WriterProcess":
+             plan, preview_path=None, save_every: int = 25, provenance: dict | None = None,
+             depth: int | None = None) -> "WriterProcess":
         """Have the child start the layer, as ``DeltaLayerWriter(output_path, input_path,
-        input_layer, metrics, meshes, plan, preview_path, save_every)`` would; ``num_points`` gives
+        input_layer, metrics, meshes, plan, preview_path, save_every, provenance)`` would; ``num_points`` gives
         each mesh's point count.  ``depth``: how many frames the loop may run ahead; by default
         ``save_every`` (the child's saves come in bursts of that many frames, 30-40 ms for 25
         frames of 100k points, and the loop keeps going meanwhile), within
@@ -154,6 +155,7 @@ class WriterProcess:
             "meshes": [mesh.to_plain() for mesh in meshes], "num_points": num_points,
             "slots": self._slots, "memory_bytes": size, "temporaries": temporaries,
             "preview": None if preview_path is None else str(preview_path), "save_every": int(save_every),
+            "provenance": provenance,
         }))
         return self
 
@@ -327,7 +329,7 @@ def serve(connection: Connection, memory_fd: int) -> None:
         writer = DeltaLayerWriter(init["output"], init["input"], input_metadata, init["metrics"],
                                   [MeshOutput.from_plain(mesh) for mesh in init["meshes"]],
                                   _ReservedTemporaries(init["temporaries"]), preview_path=init["preview"],
-                                  save_every=init["save_every"])
+                                  save_every=init["save_every"], provenance=init["provenance"])
         while True:
             message = connection.recv()
             kind = message[0]

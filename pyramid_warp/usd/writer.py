@@ -16,6 +16,7 @@ from pxr import Sdf, Usd, UsdGeom, UsdSkel, UsdUtils, Vt
 
 from ..errors import InputError
 from .composition import delta_spec_path, spec_path_of_ancestor
+from .provenance import stamp_layer
 from .stage import StageMetrics
 from .vt import new_vec3f_array, vec3f_array
 
@@ -116,12 +117,14 @@ class DeltaLayerWriter:
     to a temporary sibling reserved by the run's :class:`~pyramid_warp.app.outputs.OutputPlan`;
     :meth:`finish` completes it and writes the preview stage, and the plan renames both into place.
     ``input_layer`` is the layer whose metadata the delta copies: the input's root layer, or a layer
-    holding a copy of its metadata.  Whether the overs will show is :func:`check_overrides_win`'s
+    holding a copy of its metadata.  ``provenance`` (``usd.provenance.provenance_record``) says what
+    wrote the layer, in its ``customLayerData`` and the preview's.  Whether the overs will show is :func:`check_overrides_win`'s
     to say, before the first frame.
     """
 
     def __init__(self, output_path, input_path, input_layer: Sdf.Layer, metrics: StageMetrics,
-                 meshes: list[MeshOutput], plan, preview_path=None, save_every: int = 25):
+                 meshes: list[MeshOutput], plan, preview_path=None, save_every: int = 25,
+                 provenance: dict | None = None):
         # Absolute but not resolved: through a symlinked folder, USD anchors the preview's sublayer
         # paths at the folder as given, so the relative paths are computed from it too.
         self.output_path = Path(os.path.abspath(output_path))
@@ -136,6 +139,9 @@ class DeltaLayerWriter:
         if self._layer is None:
             raise OSError(f"cannot create {self._tmp_path}")
         self._copy_metadata(input_layer, self._layer, default_prim=meshes[0].path)
+        self._provenance = provenance
+        if provenance is not None:
+            stamp_layer(self._layer, provenance, "delta")
         self._attrs = {}
         self._history: dict[Sdf.Path, list[tuple[float, np.ndarray]]] = {}
         for mesh in meshes:
@@ -244,6 +250,8 @@ class DeltaLayerWriter:
         """``[delta, input]``, both relative to the preview's own folder."""
         preview = Sdf.Layer.CreateAnonymous("preview.usda")
         UsdUtils.CopyLayerMetadata(self._layer, preview, skipSublayers=True)
+        if self._provenance is not None:
+            stamp_layer(preview, self._provenance, "preview")
         folder = self.preview_path.parent
         preview.subLayerPaths.append(_relative_asset_path(self.output_path, folder))
         preview.subLayerPaths.append(_relative_asset_path(self.input_path, folder))
