@@ -86,8 +86,9 @@ def _build_parser() -> argparse.ArgumentParser:
     preview.add_argument("--preview", type=Path, metavar="FILE.usda",
                          help="the preview stage to write (default: OUTPUT's .preview.usda beside it)")
     preview.add_argument("--no-preview", action="store_true", help="write no preview stage")
-    deform.add_argument("--save-every", type=_count("--save-every", 1, 1_000_000), default=25, metavar="N",
-                        help="save the layer every N frames to bound memory (default 25)")
+    deform.add_argument("--save-every", type=_count("--save-every", 1, 1_000_000), default=None, metavar="N",
+                        help="save the layer to its partial file every N frames to bound memory (default: every "
+                        "64 MB of frames; saving far more often makes a long shot's partial file grow)")
     deform.add_argument("--substeps", "--collision-substeps", type=_count("--substeps", 1, 1024),
                         dest="collision_substeps", metavar="N",
                         help="collision substeps per frame in pass 1 (the collision_substeps setting; default 4)")

@@ -133,3 +133,57 @@ def test_allow_stacked_deforms_on_top_and_records_it(tmp_path, capsys):
     record = Sdf.Layer.OpenAsAnonymous(str(tmp_path / "again.usdc")).customLayerData["pyramidWarp"]
     assert list(record["stacked_on"]) == [str(tmp_path / "take.usdc")]
     assert record["input"] == str(preview.resolve())
+
+
+# ------------------------------------------------------------------------------------------------
+# a long shot's delta is as small as one save would make it
+
+
+def test_a_long_shots_delta_is_within_ten_percent_of_a_single_save(tmp_path, capsys):
+    """Each save of a crate file rewrites every attribute's table of sample times, so a layer saved
+    every few frames grows with the square of the shot (twice a single save's size on the issue's
+    5,000 frames).  Saved every 5 frames here, the delta still comes out as one save writes it."""
+    from usd_test_helpers import layer_samples
+
+    shot = write_sheet_stage(tmp_path / "shot.usda", frames=200)
+    sizes = {}
+    for name, flags in (("once", ["--save-every", "1000"]), ("often", ["--save-every", "5"]), ("default", [])):
+        out = tmp_path / f"{name}.usdc"
+        assert main(["deform", str(shot), "-o", str(out), "--iterations", "0", "--no-preview", "--quiet",
+                     "--device", "cpu", *flags]) == 0, capsys.readouterr().err
+        sizes[name] = out.stat().st_size
+    assert sizes["often"] <= 1.1 * sizes["once"], sizes
+    assert sizes["default"] <= 1.1 * sizes["once"], sizes
+    assert layer_samples(tmp_path / "often.usdc") == layer_samples(tmp_path / "once.usdc")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["default.usdc", "often.usdc", "once.usdc", "shot.usda"]
+
+
+def test_by_default_the_layer_is_saved_by_bytes_held(tmp_path, monkeypatch):
+    """What bounds memory without --save-every: a save once SAVE_BYTES of samples are held."""
+    from usd_test_helpers import layer_samples
+
+    from pyramid_warp.app.outputs import OutputPlan
+    from pyramid_warp.usd import writer as writer_module
+    from pyramid_warp.usd.reader import load_skins
+    from pyramid_warp.usd.stage import open_stage, read_stage_metrics, select_skins
+
+    shot = write_sheet_stage(tmp_path / "shot.usda", frames=12)
+    stage = open_stage(shot)
+    (skin,) = load_skins(stage, list(select_skins(stage, ()).prims), "cpu", reference_time=1.0)
+    frame_bytes = 2 * 25 * 12 + 24
+    monkeypatch.setattr(writer_module, "SAVE_BYTES", 4 * frame_bytes)
+    saves = []
+    monkeypatch.setattr(writer_module.DeltaLayerWriter, "save",
+                        lambda self, save=writer_module.DeltaLayerWriter.save: (saves.append(self.times[-1]),
+                                                                                save(self)))
+    plan = OutputPlan()
+    out = plan.add("-o", tmp_path / "out.usdc")
+    with plan, writer_module.DeltaLayerWriter(out, shot, stage.GetRootLayer(), read_stage_metrics(stage),
+                                              [writer_module.MeshOutput.for_skin(skin)], plan) as writer:
+        for t in range(1, 13):
+            writer.write(skin.path, float(t), skin.input_local_points(float(t)))
+            writer.end_frame(float(t))
+        writer.finish()
+        plan.commit()
+    assert saves == [4.0, 8.0, 12.0]  # every 4 frames' bytes (the end writes the small layer afresh)
+    assert layer_samples(out)[("/World/Sheet.points", 12.0)] == skin.input_local_points(12.0).astype("f4").tobytes()

@@ -58,7 +58,7 @@ class DeformOptions:
     preview: Path | None = None  # None: OUTPUT's .preview.usda beside it
     write_preview: bool = True
     rest_frame: float | None = None
-    save_every: int = 25
+    save_every: int | None = None  # save the layer every N frames; None: every usd.writer.SAVE_BYTES of samples
     # Also solve the input's own sample times inside the solved range (sub-frame samples); None: only
     # when ``frames`` is not given (an explicit grid, such as 1:48x2, is solved as given).
     input_samples: bool | None = None

@@ -18,6 +18,8 @@ all with the run's signals deferred, and :meth:`OutputPlan.discard` removes what
 from __future__ import annotations
 
 import os
+import re
+import socket
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
@@ -25,7 +27,7 @@ from pathlib import Path
 from ..errors import InputError
 from .interrupt import RunInterrupted, raise_if_interrupted, signals_deferred
 
-__all__ = ["OutputPlan", "PlannedOutput", "input_files", "write_file_atomically"]
+__all__ = ["OutputPlan", "PlannedOutput", "input_files", "remove_dead_partials", "write_file_atomically"]
 
 
 @dataclass(frozen=True)
@@ -48,6 +50,7 @@ class OutputPlan:
     def __init__(self):
         self._outputs: list[PlannedOutput] = []
         self._pending: dict[Path, Path] = {}  # final path -> temporary sibling written so far
+        self._scratch: list[Path] = []  # working files beside an output, never renamed onto it
         self.created_folders: list[Path] = []  # folders add() made, outermost first
         self._committed = False
 
@@ -105,11 +108,18 @@ class OutputPlan:
         previous = self._pending.pop(path, None)
         if previous is not None:
             _remove(previous)
-        handle, name = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=f".partial{path.suffix}", dir=path.parent)
-        os.close(handle)
-        os.chmod(name, 0o666 & ~_umask())  # mkstemp makes files private; give the usual permissions
-        self._pending[path] = Path(name)
-        return Path(name)
+        self._pending[path] = _new_sibling(path)
+        return self._pending[path]
+
+    def scratch(self, path: Path) -> Path:
+        """A new hidden working file beside the registered output ``path`` (named and created like
+        :meth:`temporary`), removed by :meth:`commit` and :meth:`discard` and never renamed: a delta
+        layer's periodic saves go there, and the output is written fresh from it at the end."""
+        path = Path(path)
+        if not any(p.path == path for p in self._outputs):
+            raise ValueError(f"{path} is not a planned output")
+        self._scratch.append(_new_sibling(path))
+        return self._scratch[-1]
 
     def write_bytes(self, path: Path, data: bytes) -> Path:
         """Write ``data`` to a temporary sibling of ``path`` (committed with the others)."""
@@ -134,6 +144,7 @@ class OutputPlan:
                     os.replace(temp, final)
                     del self._pending[final]
                 self._committed = True
+            self._remove_scratch()
             raise_if_interrupted()
         except RunInterrupted as exc:  # delivered once the renames were done
             exc.outputs_complete = not self._pending
@@ -165,6 +176,7 @@ class OutputPlan:
         for temp in self._pending.values():
             _remove(temp)
         self._pending.clear()
+        self._remove_scratch()
         if not self._committed:
             for folder in reversed(self.created_folders):
                 try:
@@ -172,6 +184,22 @@ class OutputPlan:
                 except OSError:  # something else was put there meanwhile: not ours to remove
                     break
             self.created_folders.clear()
+
+
+    def _remove_scratch(self) -> None:
+        for path in self._scratch:
+            _remove(path)
+        self._scratch.clear()
+
+
+def _new_sibling(path: Path) -> Path:
+    """A new, empty, hidden file beside ``path`` with its extension (``O_EXCL``), named after it and
+    the process that owns it (see :func:`remove_dead_partials`), with the usual permissions."""
+    handle, name = tempfile.mkstemp(prefix=f".{path.stem}.{_owner_tag()}.", suffix=f".partial{path.suffix}",
+                                    dir=path.parent)
+    os.close(handle)
+    os.chmod(name, 0o666 & ~_umask())  # mkstemp makes files private
+    return Path(name)
 
 
 def input_files(input_path) -> dict[Path, str]:
@@ -259,15 +287,53 @@ def write_file_atomically(path, data: bytes) -> None:
     """Write ``data`` to ``path`` through a temporary sibling and a rename (a single file outside
     a run, such as the example scenes)."""
     path = Path(path)
-    handle, name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".partial", dir=path.parent)
+    temp = _new_sibling(path)
     try:
-        with os.fdopen(handle, "wb") as stream:
-            stream.write(data)
-        os.chmod(name, 0o666 & ~_umask())
-        os.replace(name, path)
+        temp.write_bytes(data)
+        os.replace(temp, path)
     except BaseException:
-        _remove(Path(name))
+        _remove(temp)
         raise
+
+
+def _owner_tag() -> str:
+    """``host-pid``: which process owns a partial file (the host, because an output folder may be
+    shared by machines whose process ids mean nothing here)."""
+    host = re.sub(r"[^A-Za-z0-9-]", "-", socket.gethostname()) or "host"
+    return f"{host}-{os.getpid()}"
+
+
+def remove_dead_partials(paths) -> list[Path]:
+    """Remove the partial files beside each of ``paths`` that a run on this host left when it died
+    (killed, or crashed by a signal): those whose owning process no longer exists.  A live run's,
+    another host's and any other file are never touched.  Returns the files removed."""
+    host = _owner_tag().rsplit("-", 1)[0]
+    removed = []
+    for path in paths:
+        path = Path(path)
+        pattern = re.compile(rf"\.{re.escape(path.stem)}\.{re.escape(host)}-(\d+)\.[^.]+\.partial{re.escape(path.suffix)}")
+        try:
+            names = os.listdir(path.parent)
+        except OSError:
+            continue
+        for name in names:
+            match = pattern.fullmatch(name)
+            if match and not _process_exists(int(match.group(1))):
+                _remove(path.parent / name)
+                removed.append(path.parent / name)
+    return removed
+
+
+def _process_exists(pid: int) -> bool:
+    if pid == os.getpid():
+        return True
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # another user's: alive
+        return True
+    return True
 
 
 def _remove(path: Path) -> None:

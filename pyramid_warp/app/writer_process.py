@@ -44,6 +44,8 @@ from ..usd.writer import DeltaLayerWriter, MeshOutput
 _VEC3F_BYTES = 12
 #: The most memory the ring of handed-over frames takes by default (it keeps at least two frames).
 RING_BYTES = 256 << 20
+#: How many frames the loop may run ahead of the child's authoring when the layer saves by bytes.
+DEFAULT_DEPTH = 25
 #: How long a child may take to import USD and say it is ready (it takes about 0.5 s; a program
 #: that is not a Python interpreter may never answer).
 STARTUP_TIMEOUT_S = 60.0
@@ -125,14 +127,14 @@ class WriterProcess:
         self._ready = True
 
     def open(self, output_path, input_path, input_layer, metrics, meshes: list[MeshOutput], num_points: dict,
-             plan, preview_path=None, save_every: int = 25, provenance: dict | None = None,
-             depth: int | None = None) -> "WriterProcess":
+             plan, preview_path=None, save_every: int | None = None, provenance: dict | None = None,
+             partial_path=None, keep_partial: bool = False, depth: int | None = None) -> "WriterProcess":
         """Have the child start the layer, as ``DeltaLayerWriter(output_path, input_path,
-        input_layer, metrics, meshes, plan, preview_path, save_every, provenance)`` would; ``num_points`` gives
-        each mesh's point count.  ``depth``: how many frames the loop may run ahead; by default
-        ``save_every`` (the child's saves come in bursts of that many frames, 30-40 ms for 25
-        frames of 100k points, and the loop keeps going meanwhile), within
-        :data:`RING_BYTES`.  Returns this writer."""
+        input_layer, metrics, meshes, plan, preview_path, save_every, provenance, partial_path,
+        keep_partial)`` would; ``num_points`` gives each mesh's point count.  ``depth``: how many
+        frames the loop may run ahead; by default ``save_every`` or :data:`DEFAULT_DEPTH` (the
+        child's saves come in bursts, 30-40 ms for 25 frames of 100k points, and the loop keeps
+        going meanwhile), within :data:`RING_BYTES`.  Returns this writer."""
         self.wait_ready()
         output_path = Path(os.path.abspath(output_path))
         preview_path = None if preview_path is None else Path(os.path.abspath(preview_path))
@@ -140,10 +142,11 @@ class WriterProcess:
         temporaries = {str(output_path): str(plan.temporary(output_path))}
         if preview_path is not None:
             temporaries[str(preview_path)] = str(plan.temporary(preview_path))
+        partial = plan.scratch(output_path) if partial_path is None else Path(partial_path)
         num_points = {str(path): int(count) for path, count in num_points.items()}
         if depth is None:
             frame_bytes = _memory_bytes(num_points, 1)
-            depth = min(int(save_every), RING_BYTES // frame_bytes - 1)
+            depth = min(int(save_every or DEFAULT_DEPTH), RING_BYTES // frame_bytes - 1)
         self._slots = max(1, int(depth)) + 1
         size = _memory_bytes(num_points, self._slots)
         os.ftruncate(self._memory_file.fileno(), size)
@@ -154,8 +157,8 @@ class WriterProcess:
             "input_metadata": _metadata_text(input_layer), "metrics": metrics,
             "meshes": [mesh.to_plain() for mesh in meshes], "num_points": num_points,
             "slots": self._slots, "memory_bytes": size, "temporaries": temporaries,
-            "preview": None if preview_path is None else str(preview_path), "save_every": int(save_every),
-            "provenance": provenance,
+            "preview": None if preview_path is None else str(preview_path), "save_every": save_every,
+            "provenance": provenance, "partial": str(partial), "keep_partial": bool(keep_partial),
         }))
         return self
 
@@ -329,7 +332,8 @@ def serve(connection: Connection, memory_fd: int) -> None:
         writer = DeltaLayerWriter(init["output"], init["input"], input_metadata, init["metrics"],
                                   [MeshOutput.from_plain(mesh) for mesh in init["meshes"]],
                                   _ReservedTemporaries(init["temporaries"]), preview_path=init["preview"],
-                                  save_every=init["save_every"], provenance=init["provenance"])
+                                  save_every=init["save_every"], provenance=init["provenance"],
+                                  partial_path=init["partial"], keep_partial=init["keep_partial"])
         while True:
             message = connection.recv()
             kind = message[0]

@@ -7,6 +7,7 @@ into place, so a failed run leaves nothing behind."""
 from __future__ import annotations
 
 import os
+import shutil
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -25,6 +26,16 @@ if TYPE_CHECKING:  # the writer process imports this module without Warp
 
 #: Authored attributes that no longer match deformed points; blocked with the input's own type.
 STALE_ATTRIBUTES = ("normals", "primvars:normals", "accelerations")
+#: Without ``save_every``, the layer is saved once this much sample data is held since the last
+#: save: what bounds memory.  Each save of a crate file also rewrites every attribute's table of
+#: sample times (16 bytes a sample so far), so saving by bytes rather than by frames keeps that
+#: growth a small share of the file on long shots of small meshes.
+SAVE_BYTES = 64 << 20
+#: At the end, a layer whose saves left more than this share of its file in superseded tables is
+#: written afresh (USD's export holds the whole layer in memory, so only up to COMPACT_BYTES of
+#: samples); otherwise the saved file itself becomes the output.
+COMPACT_WASTE = 0.05
+COMPACT_BYTES = 256 << 20
 
 
 @dataclass
@@ -113,9 +124,13 @@ class DeltaLayerWriter:
 
     Per frame and mesh: points (mesh-local, float32), extent, and velocities in units per second
     (central differences over the written times; each frame's velocity is written once the next
-    frame is known).  The layer is saved every ``save_every`` frames so that memory stays bounded,
-    to a temporary sibling reserved by the run's :class:`~pyramid_warp.app.outputs.OutputPlan`;
-    :meth:`finish` completes it and writes the preview stage, and the plan renames both into place.
+    frame is known).  The layer is saved every ``save_every`` frames (by default, every
+    :data:`SAVE_BYTES` of samples) so that memory stays bounded, to ``partial_path`` (by default a
+    working file the run's :class:`~pyramid_warp.app.outputs.OutputPlan` reserves beside the
+    output).  :meth:`finish` puts the layer into the plan's temporary sibling of the output: the
+    saved file itself (moved, or with ``keep_partial`` linked, so that a kept dynamics state still
+    reads it), or, where frequent saves left it much larger than one save would, written afresh
+    (see :data:`COMPACT_WASTE`); the preview stage beside it, and the plan renames both into place.
     ``input_layer`` is the layer whose metadata the delta copies: the input's root layer, or a layer
     holding a copy of its metadata.  ``provenance`` (``usd.provenance.provenance_record``) says what
     wrote the layer, in its ``customLayerData`` and the preview's.  Whether the overs will show is :func:`check_overrides_win`'s
@@ -123,8 +138,8 @@ class DeltaLayerWriter:
     """
 
     def __init__(self, output_path, input_path, input_layer: Sdf.Layer, metrics: StageMetrics,
-                 meshes: list[MeshOutput], plan, preview_path=None, save_every: int = 25,
-                 provenance: dict | None = None):
+                 meshes: list[MeshOutput], plan, preview_path=None, save_every: int | None = None,
+                 provenance: dict | None = None, partial_path=None, keep_partial: bool = False):
         # Absolute but not resolved: through a symlinked folder, USD anchors the preview's sublayer
         # paths at the folder as given, so the relative paths are computed from it too.
         self.output_path = Path(os.path.abspath(output_path))
@@ -132,12 +147,16 @@ class DeltaLayerWriter:
         self.preview_path = None if preview_path is None else Path(os.path.abspath(preview_path))
         self._plan = plan
         self._metrics = metrics
-        self._save_every = max(1, int(save_every))
-        self._tmp_path = plan.temporary(self.output_path)
-        # Layer.New, not CreateNew: the plan has reserved the temporary file (O_EXCL).
-        self._layer = Sdf.Layer.New(Sdf.FileFormat.FindByExtension(self.output_path.suffix[1:]), str(self._tmp_path))
+        self._save_every = None if save_every is None else max(1, int(save_every))
+        self._keep_partial = keep_partial
+        self._unsaved_bytes = 0  # sample data authored since the last save
+        self._data_bytes = 0  # sample data authored in all
+        self._saved_bytes = 0  # ... as of the last save
+        self.partial_path = Path(partial_path) if partial_path is not None else plan.scratch(self.output_path)
+        # Layer.New, not CreateNew: the file is reserved already (O_EXCL), or is a kept state's.
+        self._layer = Sdf.Layer.New(Sdf.FileFormat.FindByExtension(self.output_path.suffix[1:]), str(self.partial_path))
         if self._layer is None:
-            raise OSError(f"cannot create {self._tmp_path}")
+            raise OSError(f"cannot create {self.partial_path}")
         self._copy_metadata(input_layer, self._layer, default_prim=meshes[0].path)
         self._provenance = provenance
         if provenance is not None:
@@ -200,6 +219,9 @@ class DeltaLayerWriter:
         if history and t <= history[-1][0]:
             raise ValueError(f"{path}: time {t} written after {history[-1][0]}")
         history.append((t, points))
+        written = 2 * points.nbytes + 24  # points, their velocities (authored a frame later), extent
+        self._unsaved_bytes += written
+        self._data_bytes += written
         if len(history) >= 2:
             self._write_velocity(path, history[-2], history[-3] if len(history) >= 3 else history[-2], history[-1])
         if len(history) > 2:
@@ -209,9 +231,18 @@ class DeltaLayerWriter:
         """Call after every mesh of frame ``t`` is written; saves periodically."""
         self.times.append(float(t))
         self._frames_since_save += 1
-        if self._frames_since_save >= self._save_every:
-            self._layer.Save()
-            self._frames_since_save = 0
+        due = (self._unsaved_bytes >= SAVE_BYTES if self._save_every is None
+               else self._frames_since_save >= self._save_every)
+        if due:
+            self.save()
+
+    def save(self) -> None:
+        """Save the frames written so far to ``partial_path`` (where a kept dynamics state reads
+        them back, and what bounds memory)."""
+        if not self._layer.Save():
+            raise OSError(f"cannot save {self.partial_path}")
+        self._frames_since_save = self._unsaved_bytes = 0
+        self._saved_bytes = self._data_bytes
 
     def export_frames(self, path: Path) -> None:
         """Write a copy of the frames authored so far to ``path`` (a resumable shot's record; the
@@ -231,7 +262,7 @@ class DeltaLayerWriter:
         self._layer.SetTimeSample(self._attrs[path]["velocities"].path, current[0], array)
 
     def finish(self) -> None:
-        """Finish velocities and metadata and save the layer, and the preview stage when one is
+        """Finish velocities and metadata and write the layer, and the preview stage when one is
         planned, to their temporary siblings; the run's OutputPlan renames them."""
         for path, history in self._history.items():
             if len(history) == 1:  # a single frame does not move
@@ -241,10 +272,23 @@ class DeltaLayerWriter:
                 self._write_velocity(path, history[-1], history[-2], history[-1])
         if self.times:
             self._layer.startTimeCode, self._layer.endTimeCode = self.times[0], self.times[-1]
-        self._layer.Save()
+        output = self._plan.temporary(self.output_path)
+        if self._superseded_share() > COMPACT_WASTE and self._data_bytes <= COMPACT_BYTES:
+            if not self._layer.Export(str(output)):
+                raise OSError(f"cannot write {output}")
+        else:
+            self.save()
+            place_file(self.partial_path, output, keep=self._keep_partial)
         if self.preview_path is not None:
             self._build_preview().Export(str(self._plan.temporary(self.preview_path)))
         self._layer = None
+
+    def _superseded_share(self) -> float:
+        """The share of the partial file that its saves' superseded tables take (0 before a save)."""
+        if not self._saved_bytes:
+            return 0.0
+        size = os.stat(self.partial_path).st_size
+        return max(0.0, size - self._saved_bytes) / size
 
     def _build_preview(self) -> Sdf.Layer:
         """``[delta, input]``, both relative to the preview's own folder."""
@@ -267,6 +311,20 @@ class DeltaLayerWriter:
     def __exit__(self, exc_type, exc, tb) -> None:
         if exc_type is not None:
             self.abort()
+
+
+def place_file(source: Path, target: Path, keep: bool) -> None:
+    """Put ``source``'s content at ``target`` (replacing it): renamed, or (``keep``) hard-linked, or
+    copied where the filesystem has no hard links, so that ``source`` stays."""
+    if not keep:
+        os.replace(source, target)
+        return
+    link = target.with_name(target.name.replace(".partial", "-link.partial", 1))  # still a partial's name
+    try:
+        os.link(source, link)
+    except OSError:
+        shutil.copyfile(source, link)
+    os.replace(link, target)
 
 
 def preview_path_for(output_path: Path) -> Path:
