@@ -513,7 +513,7 @@ def test_a_failure_while_writing_the_report_leaves_no_output(tmp_path, capsys, m
     code = main(["deform", str(shot), "-o", str(out_dir / "o.usdc"), "--report", str(out_dir / "r.json"),
                  "--quiet", "--device", "cpu"])
     err = capsys.readouterr().err
-    assert code == 1 and f"No space left on device: {out_dir / 'r.json'}" in err
+    assert code == 1 and f"no space left on the filesystem of {out_dir} while writing --report {out_dir / 'r.json'}" in err
     assert ".partial" not in err  # the user's path, not the hidden temporary
     assert list(out_dir.iterdir()) == []
     assert sorted(p.name for p in tmp_path.iterdir()) == ["out", "shot.usda"]

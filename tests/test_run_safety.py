@@ -187,3 +187,109 @@ def test_by_default_the_layer_is_saved_by_bytes_held(tmp_path, monkeypatch):
         plan.commit()
     assert saves == [4.0, 8.0, 12.0]  # every 4 frames' bytes (the end writes the small layer afresh)
     assert layer_samples(out)[("/World/Sheet.points", 12.0)] == skin.input_local_points(12.0).astype("f4").tobytes()
+
+
+# ------------------------------------------------------------------------------------------------
+# a full disk: refused up front when it cannot fit, one line when it fills up anyway
+
+
+class _Usage:
+    def __init__(self, free):
+        self.total, self.used, self.free = 10 * free, 9 * free, free
+
+
+def test_outputs_that_cannot_fit_are_refused_before_solving(tmp_path, capsys, monkeypatch):
+    from pyramid_warp.app import frame_loop, outputs
+
+    shot = write_sheet_stage(tmp_path / "shot.usda", frames=200)
+    out_dir = tmp_path / "out"
+    out_dir.mkdir()
+    monkeypatch.setattr(outputs.shutil, "disk_usage", lambda folder: _Usage(50_000))
+    monkeypatch.setattr(frame_loop, "SkinJob", None)  # nothing may be bound or solved
+    code = main(["deform", str(shot), "-o", str(out_dir / "take.usdc"), "--no-preview", "--quiet", "--device", "cpu"])
+    err = capsys.readouterr().err
+    assert code == 2, err
+    # 200 frames of 25 points: 200 * (12 * 25 + 48) + 2048 bytes at least
+    assert err == (f"pyramid-warp: error: not enough space for -o {out_dir / 'take.usdc'}: at least 71.6 kB needed on "
+                   f"the filesystem of {out_dir}, 50.0 kB free; free some space or write elsewhere\n")
+    assert _tree(tmp_path) == ["out", "shot.usda"]
+
+
+def test_the_space_estimate_is_a_lower_bound_of_the_delta(tmp_path):
+    from pyramid_warp.usd.writer import estimated_delta_bytes
+
+    shot = write_sheet_stage(tmp_path / "shot.usda", frames=200)
+    assert main(["deform", str(shot), "-o", str(tmp_path / "take.usdc"), "--iterations", "0", "--no-preview",
+                 "--quiet", "--device", "cpu"]) == 0
+    size = (tmp_path / "take.usdc").stat().st_size
+    assert 0.8 * size <= estimated_delta_bytes([25], 200) <= size  # the sheet's steady rise repeats its velocities
+
+
+def _full_disk_line(capsys, code, out_dir, flag="-o", name="take.usdc"):
+    err = capsys.readouterr().err
+    assert code == 1, err
+    lines = err.splitlines()
+    assert len(lines) == 1, err  # one line, not USD's pile of errors
+    assert lines[0].startswith(f"pyramid-warp: error: no space left on the filesystem of {out_dir} while writing "
+                               f"{flag} {out_dir / name} (at least "), err
+    assert lines[0].endswith(" free when the run started); nothing was written: free some space or write "
+                             "elsewhere"), err
+
+
+def test_a_disk_that_fills_up_mid_run_ends_in_one_line(tmp_path, capsys, monkeypatch):
+    """USD's own failure, as it raises it (simulated: a small filesystem is below)."""
+    from pxr import Tf
+
+    from pyramid_warp.usd import writer as writer_module
+
+    shot = write_sheet_stage(tmp_path / "shot.usda", frames=8)
+    out_dir = tmp_path / "out"
+    out_dir.mkdir()
+
+    def full(self):
+        def raise_like_usd():
+            Tf.RaiseRuntimeError("Failed writing usdc data: Error occurred writing file: No space left on device")
+        writer_module.write_layer(raise_like_usd, self.partial_path)
+
+    monkeypatch.setattr(writer_module.DeltaLayerWriter, "save", full)
+    code = main(["deform", str(shot), "-o", str(out_dir / "take.usdc"), "--save-every", "2", "--quiet",
+                 "--device", "cpu"])
+    _full_disk_line(capsys, code, out_dir)
+    assert _tree(out_dir) == []
+
+
+@pytest.fixture
+def small_filesystem(tmp_path):
+    """A 64 kB tmpfs (root with mount rights only; skipped elsewhere)."""
+    import subprocess
+
+    folder = tmp_path / "small"
+    folder.mkdir()
+    mounted = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=64k", "tmpfs", str(folder)],
+                             capture_output=True).returncode == 0 if os.geteuid() == 0 else False
+    if not mounted:
+        pytest.skip("cannot mount a small tmpfs here (needs root and mount rights)")
+    try:
+        yield folder
+    finally:
+        subprocess.run(["umount", "--lazy", str(folder)], check=True)
+
+
+@pytest.mark.parametrize("authoring", ["thread", "process"])
+def test_a_real_full_disk_ends_in_one_line_with_nothing_left(tmp_path, capsys, monkeypatch, small_filesystem,
+                                                             authoring):
+    from pyramid_warp.app import outputs
+
+    shot = write_sheet_stage(tmp_path / "shot.usda", frames=200)  # a delta of about 80 kB
+    real_usage = outputs.shutil.disk_usage
+    checks = []
+
+    def usage(folder):  # the check before solving is told there is room; the disk then fills up
+        checks.append(folder)
+        return _Usage(10**9) if len(checks) == 1 else real_usage(folder)
+
+    monkeypatch.setattr(outputs.shutil, "disk_usage", usage)
+    code = main(["deform", str(shot), "-o", str(small_filesystem / "take.usdc"), "--save-every", "10",
+                 "--authoring", authoring, "--quiet", "--device", "cpu"])
+    _full_disk_line(capsys, code, small_filesystem)
+    assert _tree(small_filesystem) == []

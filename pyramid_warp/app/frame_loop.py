@@ -30,7 +30,7 @@ from ..usd.stage import (
     select_skins,
 )
 from ..usd.provenance import find_deltas, provenance_record, stacked_message
-from ..usd.writer import DeltaLayerWriter, MeshOutput, check_overrides_win, preview_path_for
+from ..usd.writer import DeltaLayerWriter, MeshOutput, check_overrides_win, estimated_delta_bytes, preview_path_for
 from . import shot_state
 from .background_writer import authoring_mode, frame_writer
 from .interrupt import raise_if_interrupted
@@ -183,6 +183,7 @@ def _deform(options: DeformOptions, progress: Progress | None, plan: OutputPlan,
     # Before binding: a delta whose overs would not show is refused without solving anything.
     outputs = [MeshOutput.for_skin(skin) for skin in skins]
     check_overrides_win(stage.GetRootLayer().identifier, outputs, float(times[0]))
+    plan.check_space(_output_estimates(skins, len(times), int(solved.sum()), output_path, preview_path, report_path))
     jobs = []
     for skin in skins:
         config = skin_config(read_prim_settings(skin.prim), file_settings, mesh_tables.get(str(skin.path), {}),
@@ -348,6 +349,22 @@ def _deform(options: DeformOptions, progress: Progress | None, plan: OutputPlan,
         plan.write_bytes(report_path, (json.dumps(report, indent=2) + "\n").encode())
     plan.commit()
     return report
+
+
+#: A lower bound of the report's bytes per solved frame and mesh, and of the preview's size.
+REPORT_FRAME_BYTES = 400
+PREVIEW_BYTES = 512
+
+
+def _output_estimates(skins: list[SkinSource], written: int, solved: int, output_path: Path,
+                      preview_path: Path | None, report_path: Path | None) -> dict[Path, int]:
+    """What each output will take at least, for the disk-space check before solving."""
+    estimates = {output_path: estimated_delta_bytes([skin.num_points for skin in skins], written)}
+    if preview_path is not None:
+        estimates[preview_path] = PREVIEW_BYTES
+    if report_path is not None:
+        estimates[report_path] = REPORT_FRAME_BYTES * solved * len(skins)
+    return estimates
 
 
 def _prepare_dynamics(plan: OutputPlan, options: DeformOptions, jobs: list[SkinJob], solved_times: np.ndarray,

@@ -17,8 +17,10 @@ all with the run's signals deferred, and :meth:`OutputPlan.discard` removes what
 
 from __future__ import annotations
 
+import errno
 import os
 import re
+import shutil
 import socket
 import tempfile
 from dataclasses import dataclass
@@ -27,7 +29,8 @@ from pathlib import Path
 from ..errors import InputError
 from .interrupt import RunInterrupted, raise_if_interrupted, signals_deferred
 
-__all__ = ["OutputPlan", "PlannedOutput", "input_files", "remove_dead_partials", "write_file_atomically"]
+__all__ = ["NoSpaceError", "OutputPlan", "PlannedOutput", "format_bytes", "input_files", "remove_dead_partials",
+           "write_file_atomically"]
 
 
 @dataclass(frozen=True)
@@ -50,7 +53,9 @@ class OutputPlan:
     def __init__(self):
         self._outputs: list[PlannedOutput] = []
         self._pending: dict[Path, Path] = {}  # final path -> temporary sibling written so far
-        self._scratch: list[Path] = []  # working files beside an output, never renamed onto it
+        self._scratch: dict[Path, Path] = {}  # working file beside an output -> that output
+        self._estimates: dict[Path, int] = {}  # output -> bytes it takes at least (check_space)
+        self._free_at_start: dict[int, int] = {}  # filesystem -> bytes free when check_space ran
         self.created_folders: list[Path] = []  # folders add() made, outermost first
         self._committed = False
 
@@ -118,8 +123,29 @@ class OutputPlan:
         path = Path(path)
         if not any(p.path == path for p in self._outputs):
             raise ValueError(f"{path} is not a planned output")
-        self._scratch.append(_new_sibling(path))
-        return self._scratch[-1]
+        scratch = _new_sibling(path)
+        self._scratch[scratch] = path
+        return scratch
+
+    def check_space(self, estimates: dict[Path, int]) -> None:
+        """Refuse, before anything is solved, outputs that cannot fit: ``estimates`` gives the bytes
+        registered output will take at least; they are summed per filesystem and
+        compared with its free space (``shutil.disk_usage``).  Raises InputError saying how much is
+        needed and free; the estimates also size the message of a disk that fills up anyway."""
+        self._estimates = {Path(path): int(size) for path, size in estimates.items()}
+        self._free_at_start.clear()
+        needed: dict[int, list] = {}
+        for path, size in self._estimates.items():
+            device = os.stat(path.parent).st_dev
+            needed.setdefault(device, [path.parent, 0, []])
+            needed[device][1] += size
+            needed[device][2].append(path)
+        for device, (folder, size, paths) in needed.items():
+            free = self._free_at_start[device] = shutil.disk_usage(folder).free
+            if size > free:
+                names = ", ".join(self._planned(p).describe() for p in paths)
+                raise InputError(f"not enough space for {names}: at least {format_bytes(size)} needed on the filesystem "
+                                 f"of {folder}, {format_bytes(free)} free; free some space or write elsewhere")
 
     def write_bytes(self, path: Path, data: bytes) -> Path:
         """Write ``data`` to a temporary sibling of ``path`` (committed with the others)."""
@@ -159,16 +185,37 @@ class OutputPlan:
 
     def __exit__(self, exc_type, exc, tb) -> None:
         temporaries = {str(temp): final for final, temp in self._pending.items()}
+        temporaries.update({str(scratch): final for scratch, final in self._scratch.items()})
         self.discard()  # after a commit there is nothing left to discard
-        if exc is None or isinstance(exc, (ValueError, RunInterrupted)):
+        if exc is None or isinstance(exc, (ValueError, RunInterrupted, NoSpaceError)):
             return
         # A failure while writing names the user's path, not the hidden temporary.
         for temp, final in temporaries.items():
-            planned = next(p for p in self._outputs if p.path == final)
+            planned = self._planned(final)
+            if isinstance(exc, OSError) and exc.errno == errno.ENOSPC and temp in f"{exc.filename} {exc}":
+                raise self._no_space(planned) from None
             if isinstance(exc, OSError) and exc.filename == temp:
                 raise OSError(exc.errno, exc.strerror, str(planned.given)) from None
             if temp in str(exc):
                 raise RuntimeError(f"cannot write {planned.describe()}: {str(exc).replace(temp, str(planned.given))}") from None
+
+    def _planned(self, path: Path) -> PlannedOutput:
+        return next(p for p in self._outputs if p.path == Path(path))
+
+    def _no_space(self, planned: PlannedOutput) -> "NoSpaceError":
+        """The one line for a filesystem that filled up while ``planned`` was written (the space
+        others took meanwhile, or more than :meth:`check_space` could foresee)."""
+        folder = planned.path.parent
+        device = os.stat(folder).st_dev
+        needed = sum(size for path, size in self._estimates.items() if os.stat(path.parent).st_dev == device)
+        figures = []
+        if needed:
+            figures.append(f"at least {format_bytes(needed)} needed")
+        if device in self._free_at_start:
+            figures.append(f"{format_bytes(self._free_at_start[device])} free when the run started")
+        said = f" ({', '.join(figures)})" if figures else ""
+        return NoSpaceError(f"no space left on the filesystem of {folder} while writing {planned.describe()}{said}; "
+                            "nothing was written: free some space or write elsewhere")
 
     def discard(self) -> None:
         """Remove every temporary written so far, and (before a commit) the folders :meth:`add`
@@ -190,6 +237,27 @@ class OutputPlan:
         for path in self._scratch:
             _remove(path)
         self._scratch.clear()
+
+
+class NoSpaceError(OSError):
+    """The output's filesystem filled up during the run: one line saying where, how much was
+    needed and is free."""
+
+    def __init__(self, message: str):
+        super().__init__(errno.ENOSPC, message)
+
+    def __str__(self) -> str:
+        return self.strerror
+
+
+def format_bytes(size: float) -> str:
+    """``3.1 MB``: decimal units, as ``df -H`` and file browsers show sizes."""
+    units = ("B", "kB", "MB", "GB", "TB")
+    scale = 0
+    while abs(size) >= 1000 and scale < len(units) - 1:
+        size /= 1000
+        scale += 1
+    return f"{size:.0f} B" if scale == 0 else f"{size:.1f} {units[scale]}"
 
 
 def _new_sibling(path: Path) -> Path:

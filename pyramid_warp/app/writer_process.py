@@ -299,8 +299,12 @@ def _metadata_text(layer) -> str:
     return copy.ExportToString()
 
 
-def _rebuild_error(category: str, message: str, child_traceback: str) -> BaseException:
-    error = (OSError if category == "os" else WriterProcessError)(message)
+def _rebuild_error(category: str, message, child_traceback: str) -> BaseException:
+    if category == "os":
+        number, text, filename = message
+        error = OSError(text) if number is None else OSError(number, text, filename)
+    else:
+        error = WriterProcessError(message)
     error.__cause__ = _ChildTraceback(child_traceback)
     return error
 
@@ -363,7 +367,8 @@ def serve(connection: Connection, memory_fd: int) -> None:
         return
     except BaseException as exc:  # noqa: BLE001 - sent to the frame loop, never lost
         category = "os" if isinstance(exc, OSError) else "other"
-        message = str(exc) if category == "os" else f"{type(exc).__name__}: {exc}"
+        # An OSError comes back as itself (errno and file kept: the run names the user's path).
+        message = (exc.errno, exc.strerror or str(exc), exc.filename) if category == "os" else f"{type(exc).__name__}: {exc}"
         try:
             connection.send(("error", category, message, traceback.format_exc()))
         except OSError:

@@ -6,14 +6,16 @@ into place, so a failed run leaves nothing behind."""
 
 from __future__ import annotations
 
+import errno
 import os
+import re
 import shutil
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
 
 import numpy as np
-from pxr import Sdf, Usd, UsdGeom, UsdSkel, UsdUtils, Vt
+from pxr import Sdf, Tf, Usd, UsdGeom, UsdSkel, UsdUtils, Vt
 
 from ..errors import InputError
 from .composition import delta_spec_path, spec_path_of_ancestor
@@ -239,8 +241,7 @@ class DeltaLayerWriter:
     def save(self) -> None:
         """Save the frames written so far to ``partial_path`` (where a kept dynamics state reads
         them back, and what bounds memory)."""
-        if not self._layer.Save():
-            raise OSError(f"cannot save {self.partial_path}")
+        write_layer(self._layer.Save, self.partial_path)
         self._frames_since_save = self._unsaved_bytes = 0
         self._saved_bytes = self._data_bytes
 
@@ -274,13 +275,14 @@ class DeltaLayerWriter:
             self._layer.startTimeCode, self._layer.endTimeCode = self.times[0], self.times[-1]
         output = self._plan.temporary(self.output_path)
         if self._superseded_share() > COMPACT_WASTE and self._data_bytes <= COMPACT_BYTES:
-            if not self._layer.Export(str(output)):
-                raise OSError(f"cannot write {output}")
+            write_layer(lambda: self._layer.Export(str(output)), output)
         else:
             self.save()
             place_file(self.partial_path, output, keep=self._keep_partial)
         if self.preview_path is not None:
-            self._build_preview().Export(str(self._plan.temporary(self.preview_path)))
+            preview = self._build_preview()
+            preview_temp = self._plan.temporary(self.preview_path)
+            write_layer(lambda: preview.Export(str(preview_temp)), preview_temp)
         self._layer = None
 
     def _superseded_share(self) -> float:
@@ -311,6 +313,30 @@ class DeltaLayerWriter:
     def __exit__(self, exc_type, exc, tb) -> None:
         if exc_type is not None:
             self.abort()
+
+
+def estimated_delta_bytes(num_points: list[int], frames: int) -> int:
+    """At least the size of the delta layer of ``frames`` frames of meshes of ``num_points`` points:
+    float32 points, extent and sample-time tables (velocities are left out: crate files store an
+    array repeated from frame to frame once, and a steady motion repeats them)."""
+    per_frame = sum(12 * count + 24 + 3 * 8 for count in num_points)
+    return frames * per_frame + 2048
+
+
+def write_layer(write, path) -> None:
+    """Run ``write`` (a layer's Save or Export to ``path``), turning USD's failure into one OSError
+    naming ``path``: ENOSPC for a full disk (USD reports each failed chunk, and may read the
+    truncated file back, as a pile of errors), else the first error USD gave."""
+    try:
+        written = write()
+    except Tf.ErrorException as exc:
+        text = str(exc)
+        if "No space left on device" in text:
+            raise OSError(errno.ENOSPC, "No space left on device", str(path)) from None
+        messages = re.findall(r"Error in .*? : '(.*)'", text)
+        raise OSError(errno.EIO, messages[0] if messages else text.strip(), str(path)) from None
+    if not written:
+        raise OSError(errno.EIO, "USD could not write the layer", str(path))
 
 
 def place_file(source: Path, target: Path, keep: bool) -> None:
