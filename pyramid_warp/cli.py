@@ -13,8 +13,12 @@ import sys
 import tempfile
 from pathlib import Path
 
+from .app.input_watch import read_usdc_without_mmap
 from .app.interrupt import RunInterrupted, signals_end_run
 from .settings import AUTHORING_MODES, MAX_ITERATIONS, PRESETS, SOLVERS
+
+# Before pxr is imported: an input rewritten under the run must be a read error, not a SIGBUS.
+read_usdc_without_mmap()
 
 EXIT_OK, EXIT_FAILURE, EXIT_BAD_INPUT = 0, 1, 2
 # Flags whose value may start with "-" (a negative frame); argparse would take it for a flag.

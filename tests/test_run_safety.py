@@ -293,3 +293,147 @@ def test_a_real_full_disk_ends_in_one_line_with_nothing_left(tmp_path, capsys, m
                  "--authoring", authoring, "--quiet", "--device", "cpu"])
     _full_disk_line(capsys, code, small_filesystem)
     assert _tree(small_filesystem) == []
+
+
+# ------------------------------------------------------------------------------------------------
+# an input rewritten while the run reads it; partial files of dead runs
+
+
+def _deform_process(shot, out, *flags):
+    import subprocess
+    import sys
+
+    from usd_test_helpers import checkout_env
+
+    return subprocess.Popen([sys.executable, "-m", "pyramid_warp", "deform", str(shot), "-o", str(out), "--device",
+                             "cpu", *flags], cwd=Path(__file__).resolve().parents[1], env=checkout_env(),
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def _wait_for_frame(process, frame: int) -> list[str]:
+    import time
+
+    lines, deadline = [], time.monotonic() + 120
+    while time.monotonic() < deadline:
+        line = process.stderr.readline()
+        lines.append(line)
+        if line.startswith(f"frame {frame} "):
+            return lines
+        assert line or process.poll() is None, "".join(lines)
+    raise AssertionError("".join(lines))
+
+
+def test_an_input_truncated_mid_run_is_an_error_naming_it(tmp_path):
+    """The issue's farm job rewriting a cache under the run: SIGBUS (exit 135) and a partial file
+    before, as the crate reader mapped the file; now one line naming the input, and nothing left."""
+    from pxr import Sdf
+
+    from pyramid_warp import scenes
+
+    scenes.write_arm_scene(tmp_path / "arm.usda", frames=600)
+    shot = tmp_path / "arm.usdc"
+    Sdf.Layer.FindOrOpen(str(tmp_path / "arm.usda")).Export(str(shot))
+    out_dir = tmp_path / "out"
+    out_dir.mkdir()
+    process = _deform_process(shot, out_dir / "arm.usdc", "--save-every", "1")
+    lines = _wait_for_frame(process, 5)
+    os.truncate(shot, shot.stat().st_size // 3)
+    _, rest = process.communicate(timeout=60)
+    err = "".join(lines) + rest
+    assert process.returncode == 2, err
+    assert err.splitlines()[-1].startswith(f"pyramid-warp: error: the input {shot} was rewritten ("), err
+    assert err.splitlines()[-1].endswith("while the run read it; nothing was written: rerun once it is complete")
+    assert _tree(out_dir) == []
+
+
+def test_a_read_that_fails_because_the_input_changed_says_so(tmp_path, capsys, monkeypatch):
+    """Between the check before a frame and its read: the read's failure is reported as the change."""
+    from pyramid_warp.app.job import SkinJob
+
+    shot = write_sheet_stage(tmp_path / "shot.usda", frames=6)
+    launch = SkinJob.launch
+
+    def launch_then_fail(self, t, *args):
+        if t == 3:
+            with open(shot, "a") as stream:  # rewritten (grown: a shrunk file would fault in this process)
+                stream.write("\n")
+            raise RuntimeError("Failed reading 8 bytes at offset 324272 - SdfReadOutOfBoundsError thrown")
+        return launch(self, t, *args)
+
+    monkeypatch.setattr(SkinJob, "launch", launch_then_fail)
+    code = main(["deform", str(shot), "-o", str(tmp_path / "out.usdc"), "--quiet", "--device", "cpu"])
+    err = capsys.readouterr().err
+    assert code == 2, err
+    assert err.startswith(f"pyramid-warp: error: the input {shot} was rewritten (")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["shot.usda"]
+
+
+def test_the_command_and_its_writer_process_read_usdc_without_mmap():
+    import subprocess
+    import sys
+
+    from usd_test_helpers import checkout_env
+
+    from pyramid_warp.app import writer_process
+
+    env = {k: v for k, v in checkout_env().items() if k != "USDC_USE_PREAD"}
+    code = "import pyramid_warp.cli, os, sys; import pxr; print(os.environ['USDC_USE_PREAD'], 'pxr' in sys.modules)"
+    shown = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True).stdout
+    assert shown.split() == ["1", "True"]
+    assert writer_process._child_environment()["USDC_USE_PREAD"] == "1"
+
+
+def _dead_pid() -> int:
+    import subprocess
+    import sys
+
+    child = subprocess.Popen([sys.executable, "-c", "pass"])
+    child.wait()
+    return child.pid
+
+
+def test_a_later_run_removes_only_dead_runs_partial_files(tmp_path, capsys):
+    import socket
+    import subprocess
+    import sys
+
+    from pyramid_warp.app.outputs import _owner_tag
+
+    shot = write_sheet_stage(tmp_path / "shot.usda")
+    host = _owner_tag().rsplit("-", 1)[0]
+    sleeper = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+    try:
+        dead = tmp_path / f".take.{host}-{_dead_pid()}.abc123.partial.usdc"
+        dead_preview = tmp_path / f".take.preview.{host}-{_dead_pid()}.x_y.partial.usda"
+        live = tmp_path / f".take.{host}-{sleeper.pid}.def456.partial.usdc"
+        elsewhere = tmp_path / f".take.{'other' if socket.gethostname() != 'other' else 'else'}-{_dead_pid()}.g.partial.usdc"
+        unrelated = tmp_path / f".other.{host}-{_dead_pid()}.h.partial.usdc"
+        for path in (dead, dead_preview, live, elsewhere, unrelated):
+            path.write_bytes(b"partial")
+        code = main(["deform", str(shot), "-o", str(tmp_path / "take.usdc"), "--device", "cpu"])
+        err = capsys.readouterr().err
+        assert code == 0, err
+        assert "removed 2 partial file(s) left by a run that ended without cleaning up: " in err
+        assert not dead.exists() and not dead_preview.exists()
+        assert live.exists() and elsewhere.exists() and unrelated.exists()
+    finally:
+        sleeper.kill()
+        sleeper.wait()
+
+
+def test_a_killed_runs_partial_file_is_removed_by_the_next_run(tmp_path):
+    import signal
+
+    from pyramid_warp import scenes
+
+    shot = scenes.write_arm_scene(tmp_path / "arm.usda", frames=600)
+    out_dir = tmp_path / "out"
+    out_dir.mkdir()
+    process = _deform_process(shot, out_dir / "arm.usdc", "--save-every", "1")
+    _wait_for_frame(process, 5)
+    process.send_signal(signal.SIGKILL)  # no cleanup can run
+    process.communicate(timeout=60)
+    assert [p.name for p in out_dir.iterdir() if ".partial." in p.name]
+    assert main(["deform", str(shot), "-o", str(out_dir / "arm.usdc"), "--frames", "1:2", "--quiet",
+                 "--device", "cpu"]) == 0
+    assert _tree(out_dir) == ["arm.preview.usda", "arm.usdc"]

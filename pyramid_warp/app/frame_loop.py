@@ -35,7 +35,8 @@ from . import shot_state
 from .background_writer import authoring_mode, frame_writer
 from .interrupt import raise_if_interrupted
 from .job import SkinJob
-from .outputs import OutputPlan, input_files
+from .input_watch import InputWatch
+from .outputs import OutputPlan, input_files, remove_dead_partials
 from .progress import Progress
 from .report import dynamics_summary, mesh_row, stage_row
 from .writer_process import WriterProcess, WriterProcessError
@@ -131,17 +132,24 @@ def deform(options: DeformOptions, progress: Progress | None = None) -> dict:
         if options.config_file is not None:
             read[Path(os.path.abspath(options.config_file))] = f"the --config file {options.config_file}"
         plan.check_inputs(read)
+        watch = InputWatch(read)
+        removed = remove_dead_partials([planned.path for planned in plan.outputs]
+                                       + list(shot_state.state_paths(options.output).all()))
+        if removed:
+            (progress or Progress(quiet=True)).note(
+                f"removed {len(removed)} partial file(s) left by a run that ended without cleaning up: "
+                + ", ".join(str(path) for path in removed))
         device = resolve_device(options.device)
         mode = authoring_mode(options.authoring, device)
         # A writer process starts now, so that its imports overlap reading and binding.
         with WriterProcess() if mode == "process" else contextlib.nullcontext() as process:
             return _deform(options, progress, plan, output_path, preview_path, report_path, t_begin, device,
-                           mode, process)
+                           mode, process, watch)
 
 
 def _deform(options: DeformOptions, progress: Progress | None, plan: OutputPlan, output_path: Path,
             preview_path: Path | None, report_path: Path | None, t_begin: float, device: str, mode: str,
-            process: WriterProcess | None) -> dict:
+            process: WriterProcess | None, watch: InputWatch) -> dict:
     stage = open_stage(options.input)
     metrics = read_stage_metrics(stage)
     progress = progress or Progress(quiet=True)
@@ -231,7 +239,7 @@ def _deform(options: DeformOptions, progress: Progress | None, plan: OutputPlan,
                                   provenance=provenance)
     solved_since_state = 0
     authoring = frame_writer(writer, num_points, device, mode)
-    with writer, authoring:
+    with writer, authoring, _input_read_failures(watch):
         if resume_time is not None:
             for t, points in shot_state.saved_frames(state_files, [job.skin.path for job in jobs], resume_time):
                 for path, local in points.items():
@@ -239,6 +247,7 @@ def _deform(options: DeformOptions, progress: Progress | None, plan: OutputPlan,
                 authoring.end_frame(t)
         for t, is_solved in zip(times, solved):
             raise_if_interrupted()
+            watch.check()
             t = float(t)
             if resume_time is not None and t <= resume_time + 1e-9:
                 continue  # restored from the saved frames
@@ -349,6 +358,17 @@ def _deform(options: DeformOptions, progress: Progress | None, plan: OutputPlan,
         plan.write_bytes(report_path, (json.dumps(report, indent=2) + "\n").encode())
     plan.commit()
     return report
+
+
+@contextlib.contextmanager
+def _input_read_failures(watch: InputWatch):
+    """A failure while the frames are read says so when an input file changed under the run (a
+    truncated usdc fails to read)."""
+    try:
+        yield
+    except Exception:
+        watch.check()
+        raise
 
 
 #: A lower bound of the report's bytes per solved frame and mesh, and of the preview's size.

@@ -40,6 +40,7 @@ import numpy as np
 from pxr import Sdf, UsdUtils
 
 from ..usd.writer import DeltaLayerWriter, MeshOutput
+from .input_watch import read_usdc_without_mmap
 
 _VEC3F_BYTES = 12
 #: The most memory the ring of handed-over frames takes by default (it keeps at least two frames).
@@ -284,8 +285,10 @@ def _anonymous_file():
 
 def _child_environment() -> dict:
     """This environment, with the folder this package was imported from first on the child's path
-    (a checkout run without installing, as the tests and the GPU machine run it)."""
+    (a checkout run without installing, as the tests and the GPU machine run it), and usdc files
+    read without mmap."""
     environment = dict(os.environ)
+    read_usdc_without_mmap(environment)  # the child reads back the partial layer it saves
     root = str(Path(__file__).resolve().parents[2])
     environment["PYTHONPATH"] = os.pathsep.join([root] + [p for p in [environment.get("PYTHONPATH")] if p])
     return environment
