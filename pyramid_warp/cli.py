@@ -260,21 +260,29 @@ def main(argv=None) -> int:
         with signals_end_run():
             return run(args)
     except RunInterrupted as exc:
-        done = "the outputs were already complete" if exc.outputs_complete else "nothing was written"
+        kept = getattr(exc, "kept_state", None)
+        if exc.outputs_complete:
+            done = "the outputs were already complete"
+        else:
+            done = f"no output was written; {kept}" if kept else "nothing was written"
         return _fail(f"{exc} ({done})", exc.exit_code)
     except ValueError as exc:  # InputError and SolverConfig's validation: bad input
-        return _fail(str(exc), EXIT_BAD_INPUT)
+        return _fail(str(exc), EXIT_BAD_INPUT, exc)
     except KeyboardInterrupt:  # Ctrl-C outside the run's signal handling
         return _fail("interrupted (nothing was written)", 130)
     except OSError as exc:
-        return _fail(f"{exc.strerror or exc}: {exc.filename}" if exc.filename else str(exc), EXIT_FAILURE)
+        return _fail(f"{exc.strerror or exc}: {exc.filename}" if exc.filename else str(exc), EXIT_FAILURE, exc)
     except Exception as exc:  # noqa: BLE001 - a runtime failure still gets one line and exit code 1
-        return _fail(f"{type(exc).__name__}: {exc}", EXIT_FAILURE)
+        return _fail(f"{type(exc).__name__}: {exc}", EXIT_FAILURE, exc)
 
 
-def _fail(message: str, code: int) -> int:
+def _fail(message: str, code: int, exc: BaseException | None = None) -> int:
+    """Print the error line, and what a stopped dynamic shot kept (``exc.kept_state``)."""
     sys.stdout.flush()
     print(f"pyramid-warp: error: {message}", file=sys.stderr)
+    kept = getattr(exc, "kept_state", None)
+    if kept:
+        print(f"pyramid-warp: {kept}", file=sys.stderr)
     return code
 
 

@@ -228,9 +228,10 @@ def test_every_authoring_mode_writes_the_same_shot(scene_dir, tmp_path, scene, o
         assert inline.keys() == other.keys()
         assert [k for k in inline if inline[k] != other[k]] == [], mode
         assert untimed(reports["inline"]["per_frame"]) == untimed(reports[mode]["per_frame"])
-    if options.get("state_every"):  # the saved state's frames, exported by the process, are the same too
-        states = [layer_samples(tmp_path / m / "out.pyramid-state.usdc") for m in ("inline", "process")]
-        assert states[0] == states[1] and len(states[0]) > 0
+    if options.get("state_every"):  # the saved state, saved through the process, is the same too
+        states = [np.load(tmp_path / m / "out.pyramid-state.npz") for m in ("inline", "process")]
+        assert states[0].files == states[1].files and len(states[0].files) > 3
+        assert all(np.array_equal(states[0][k], states[1][k]) for k in states[0].files)
 
 
 def untimed(value):

@@ -437,3 +437,86 @@ def test_a_killed_runs_partial_file_is_removed_by_the_next_run(tmp_path):
     assert main(["deform", str(shot), "-o", str(out_dir / "arm.usdc"), "--frames", "1:2", "--quiet",
                  "--device", "cpu"]) == 0
     assert _tree(out_dir) == ["arm.preview.usda", "arm.usdc"]
+
+
+# ------------------------------------------------------------------------------------------------
+# an interrupted dynamic shot says what it kept; the state is the state, not the shot
+
+
+def _interrupt_at(monkeypatch, frame: float, signum: int):
+    """Send the run a real ``signum`` once ``frame`` is solved."""
+    import signal  # noqa: F401 - the caller's signal numbers
+
+    from pyramid_warp.app.progress import Progress
+
+    original = Progress.frame
+
+    def frame_then_signal(self, t, *args):
+        original(self, t, *args)
+        if t == frame:
+            os.kill(os.getpid(), signum)
+
+    monkeypatch.setattr(Progress, "frame", frame_then_signal)
+
+
+def test_ctrl_c_in_a_dynamic_shot_says_what_it_kept_and_resume_continues(tmp_path, capsys, monkeypatch):
+    import signal
+
+    import numpy as np
+    from usd_test_helpers import layer_samples
+
+    shot = write_sheet_stage(tmp_path / "shot.usda", frames=12)
+    out_dir = tmp_path / "out"
+    out_dir.mkdir()
+    out = out_dir / "take.usdc"
+    argv = ["deform", str(shot), "-o", str(out), "--dynamics", "--state-every", "5", "--device", "cpu"]
+    _interrupt_at(monkeypatch, 7.0, signal.SIGINT)
+    code = main(argv)
+    err = capsys.readouterr().err
+    assert code == 128 + signal.SIGINT, err
+    state, frames = out_dir / "take.pyramid-state.npz", out_dir / "take.pyramid-state.usdc"
+    assert err.rstrip("\n").splitlines()[-1] == (
+        f"pyramid-warp: error: stopped by SIGINT (no output was written; kept the dynamics state at frame 5 in "
+        f"{state} and the frames up to it in {frames}: rerun the same command with --resume to continue from frame 5)")
+    assert _tree(out_dir) == ["take.pyramid-state.npz", "take.pyramid-state.usdc"]  # what the line says, no more
+    assert float(np.load(state)["time"]) == 5.0
+    assert {t for _, t in layer_samples(frames)} >= {1.0, 2.0, 3.0, 4.0, 5.0}
+    monkeypatch.undo()
+    assert main(argv + ["--resume", "--quiet"]) == 0, capsys.readouterr().err
+    assert main(["deform", str(shot), "-o", str(tmp_path / "whole.usdc"), "--dynamics", "--state-every", "5",
+                 "--quiet", "--device", "cpu"]) == 0
+    assert layer_samples(out) == layer_samples(tmp_path / "whole.usdc")  # as the uninterrupted run
+    assert _tree(out_dir) == ["take.preview.usda", "take.pyramid-state.npz", "take.usdc"]
+
+
+def test_ctrl_c_before_the_first_state_keeps_nothing_and_says_so(tmp_path, capsys, monkeypatch):
+    import signal
+
+    shot = write_sheet_stage(tmp_path / "shot.usda", frames=12)
+    _interrupt_at(monkeypatch, 3.0, signal.SIGINT)
+    code = main(["deform", str(shot), "-o", str(tmp_path / "take.usdc"), "--dynamics", "--state-every", "5",
+                 "--save-every", "1", "--device", "cpu"])
+    err = capsys.readouterr().err
+    assert code == 128 + signal.SIGINT, err
+    assert err.rstrip("\n").splitlines()[-1] == "pyramid-warp: error: stopped by SIGINT (nothing was written)"
+    assert _tree(tmp_path) == ["shot.usda"]
+
+
+def test_the_state_holds_the_dynamics_not_the_shot_with_the_usual_permissions(tmp_path, capsys):
+    """Its size does not grow with the shot, no copy of the frames is left beside the output, and
+    its permissions follow the umask as the output's do."""
+    import stat
+
+    shot = write_sheet_stage(tmp_path / "shot.usda", frames=30)
+    sizes = {}
+    for frames in ("1:10", "1:30"):
+        folder = tmp_path / frames.replace(":", "-")
+        assert main(["deform", str(shot), "-o", str(folder / "take.usdc"), "--dynamics", "--frames", frames,
+                     "--quiet", "--device", "cpu"]) == 0, capsys.readouterr().err
+        assert _tree(folder) == ["take.preview.usda", "take.pyramid-state.npz", "take.usdc"]
+        state = folder / "take.pyramid-state.npz"
+        sizes[frames] = state.stat().st_size
+        mask = os.umask(0)
+        os.umask(mask)
+        assert stat.S_IMODE(state.stat().st_mode) == 0o666 & ~mask == stat.S_IMODE((folder / "take.usdc").stat().st_mode)
+    assert sizes["1:10"] == sizes["1:30"]

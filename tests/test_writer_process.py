@@ -121,13 +121,14 @@ def test_a_stopped_child_holds_the_frame_loop_back_after_its_ring(arm, tmp_path)
 
 def test_an_error_in_the_child_comes_back_with_its_traceback(arm, tmp_path):
     writer, plan = start_writer(arm, tmp_path / "out.usdc", 20)
-    (tmp_path / "taken.usdc").mkdir()  # a folder where the export would go: USD cannot write it
     with plan, writer:
         writer.write(MESH, 1.0, frame_points(1, 20))
         writer.end_frame(1.0)
-        with pytest.raises(writer_process.WriterProcessError, match="ErrorException") as caught:
-            writer.export_frames(tmp_path / "taken.usdc")
-    assert "export_frames" in str(caught.value.__cause__)  # the child's own traceback
+        writer.write(MESH, 0.5, frame_points(1, 20))  # a time before the last: the child's writer refuses it
+        with pytest.raises(writer_process.WriterProcessError, match="ValueError: .* written after 1") as caught:
+            writer.end_frame(0.5)
+            writer.flush()
+    assert "in write" in str(caught.value.__cause__)  # the child's own traceback
     assert writer._process.wait(timeout=30) == 0  # it sent the error and ended
     assert not [p.name for p in tmp_path.iterdir() if ".partial" in p.name]  # the plan removed the delta
 

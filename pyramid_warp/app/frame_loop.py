@@ -125,31 +125,61 @@ def deform(options: DeformOptions, progress: Progress | None = None) -> dict:
     together at the end or not at all."""
     t_begin = time.perf_counter()
     plan, output_path, preview_path, report_path = plan_outputs(options)
-    with plan:
-        for folder in plan.created_folders:
-            (progress or Progress(quiet=True)).note(f"made folder {folder}")
-        read = input_files(options.input)
-        if options.config_file is not None:
-            read[Path(os.path.abspath(options.config_file))] = f"the --config file {options.config_file}"
-        plan.check_inputs(read)
-        watch = InputWatch(read)
-        removed = remove_dead_partials([planned.path for planned in plan.outputs]
-                                       + list(shot_state.state_paths(options.output).all()))
-        if removed:
-            (progress or Progress(quiet=True)).note(
-                f"removed {len(removed)} partial file(s) left by a run that ended without cleaning up: "
-                + ", ".join(str(path) for path in removed))
-        device = resolve_device(options.device)
-        mode = authoring_mode(options.authoring, device)
-        # A writer process starts now, so that its imports overlap reading and binding.
-        with WriterProcess() if mode == "process" else contextlib.nullcontext() as process:
-            return _deform(options, progress, plan, output_path, preview_path, report_path, t_begin, device,
-                           mode, process, watch)
+    kept = KeptState()
+    try:
+        with plan:
+            return _plan_and_run(options, progress, plan, output_path, preview_path, report_path, t_begin, kept)
+    except BaseException as exc:
+        kept.settle(exc)
+        raise
+
+
+class KeptState:
+    """The dynamics state a run leaves when it stops: its files and frame, filled in as the run
+    goes (``paths`` None: the run saves none)."""
+
+    def __init__(self):
+        self.paths: shot_state.StatePaths | None = None
+        self.time: float | None = None  # the frame of the last state saved (or resumed from)
+
+    def settle(self, exc: BaseException) -> None:
+        """After a failure: keep a saved state and say so on ``exc`` (``exc.kept_state``, the words
+        the command prints), or remove the partial frames of a run that saved none."""
+        if self.paths is None:
+            return
+        if self.time is None:
+            shot_state.discard_state(self.paths)
+        else:
+            exc.kept_state = shot_state.kept_message(self.paths, self.time)
+
+
+def _plan_and_run(options: DeformOptions, progress: Progress | None, plan: OutputPlan, output_path: Path,
+                  preview_path: Path | None, report_path: Path | None, t_begin: float, kept: KeptState) -> dict:
+    """deform's checks before the input is read, then the run (inside the plan)."""
+    for folder in plan.created_folders:
+        (progress or Progress(quiet=True)).note(f"made folder {folder}")
+    read = input_files(options.input)
+    if options.config_file is not None:
+        read[Path(os.path.abspath(options.config_file))] = f"the --config file {options.config_file}"
+    plan.check_inputs(read)
+    watch = InputWatch(read)
+    removed = remove_dead_partials([planned.path for planned in plan.outputs]
+                                   + list(shot_state.state_paths(options.output).all()))
+    if removed:
+        (progress or Progress(quiet=True)).note(
+            f"removed {len(removed)} partial file(s) left by a run that ended without cleaning up: "
+            + ", ".join(str(path) for path in removed))
+    device = resolve_device(options.device)
+    mode = authoring_mode(options.authoring, device)
+    # A writer process starts now, so that its imports overlap reading and binding.
+    with WriterProcess() if mode == "process" else contextlib.nullcontext() as process:
+        return _deform(options, progress, plan, output_path, preview_path, report_path, t_begin, device,
+                       mode, process, watch, kept)
 
 
 def _deform(options: DeformOptions, progress: Progress | None, plan: OutputPlan, output_path: Path,
             preview_path: Path | None, report_path: Path | None, t_begin: float, device: str, mode: str,
-            process: WriterProcess | None, watch: InputWatch) -> dict:
+            process: WriterProcess | None, watch: InputWatch, kept: KeptState) -> dict:
     stage = open_stage(options.input)
     metrics = read_stage_metrics(stage)
     progress = progress or Progress(quiet=True)
@@ -231,17 +261,28 @@ def _deform(options: DeformOptions, progress: Progress | None, plan: OutputPlan,
         version=__version__, input_path=str(Path(options.input).resolve()), frames=grid.spec, preset=options.preset,
         device=device, settings={str(job.skin.path): dataclasses.asdict(job.config) for job in jobs},
         colliders=[str(p.GetPath()) for p in collider_prims], stacked_on=[d.layer for d in stacked_on])
+    # A dynamic shot's partial layer is its saved state's frames (shot_state), kept when it stops.
+    keeps_state = dynamic and options.state_every > 0
+    restored = []
+    if resume_time is not None:
+        restored = shot_state.saved_frames(shot_state.frames_file(state_files, output_path),
+                                           [job.skin.path for job in jobs], resume_time)
+    elif keeps_state:
+        shot_state.discard_state(state_files)  # this run of the shot supersedes an earlier one's state
+    if keeps_state or resume_time is not None:
+        kept.paths, kept.time = state_files, resume_time
+    partial = {"partial_path": state_files.frames, "keep_partial": True} if keeps_state else {}
     if process is not None:
         writer = process.open(*delta, num_points, plan, preview_path=preview_path, save_every=options.save_every,
-                              provenance=provenance)
+                              provenance=provenance, **partial)
     else:
         writer = DeltaLayerWriter(*delta, plan, preview_path=preview_path, save_every=options.save_every,
-                                  provenance=provenance)
+                                  provenance=provenance, **partial)
     solved_since_state = 0
     authoring = frame_writer(writer, num_points, device, mode)
     with writer, authoring, _input_read_failures(watch):
         if resume_time is not None:
-            for t, points in shot_state.saved_frames(state_files, [job.skin.path for job in jobs], resume_time):
+            for t, points in restored:
                 for path, local in points.items():
                     authoring.write(path, t, local)
                 authoring.end_frame(t)
@@ -303,9 +344,10 @@ def _deform(options: DeformOptions, progress: Progress | None, plan: OutputPlan,
             progress.frame(t, row["iterations"], row["residual"], row["solve_ms"])
             solved_since_state += 1
             if dynamic and options.state_every > 0 and (solved_since_state >= options.state_every or t == solved_times[-1]):
-                authoring.flush()  # the state file exports the frames authored so far
+                authoring.flush()  # the state's frames are the ones authored so far
                 shot_state.save_state(state_files, t, {str(job.skin.path): job.state_record(options.input, device)
                                                        for job in jobs if job.config.dynamics}, writer)
+                kept.time = t
                 solved_since_state = 0
         t5 = time.perf_counter()
         authoring.close()
@@ -357,6 +399,9 @@ def _deform(options: DeformOptions, progress: Progress | None, plan: OutputPlan,
     if report_path is not None:  # the last file: a failure here still leaves no output behind
         plan.write_bytes(report_path, (json.dumps(report, indent=2) + "\n").encode())
     plan.commit()
+    if keeps_state:  # the output holds the state's frames now
+        state_files.frames.unlink(missing_ok=True)
+    kept.paths = None
     return report
 
 

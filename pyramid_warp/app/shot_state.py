@@ -1,12 +1,15 @@
 """A dynamic shot's saved state: what ``deform --resume`` needs to continue exactly where a run
 stopped.
 
-Every ``state_every`` solved frames the run writes, atomically and beside the output, the files
-named by :func:`state_paths`: the dynamics state of every skin (positions, velocities, previous
-input, collision history, in the solver's own precision) and the output frames written so far (a
-usdc layer).  Resuming restores the state, re-authors the saved frames through the writer (same
-points, same velocities) and solves the frames after the saved one: the result is the
-uninterrupted run's, bit for bit on the same device.
+Every ``state_every`` solved frames the run saves, beside the output, the files named by
+:func:`state_paths`: the frames written so far, in the delta layer's own partial file (the run's
+periodic saves go there; it is no copy of the shot), then, atomically, the dynamics state of every
+skin (positions, velocities, previous input, collision history, in the solver's own precision) and
+the run's fingerprint.  A run that stops (a signal, an error, a killed job) keeps both and says so;
+one that finishes puts the partial file in place as the output and keeps only the state, whose
+frames the output then holds.  Resuming restores the state, re-authors the saved frames through
+the writer (same points, same velocities) and solves the frames after the saved one: the result
+is the uninterrupted run's, bit for bit on the same device.
 """
 
 from __future__ import annotations
@@ -15,13 +18,11 @@ import dataclasses
 import hashlib
 import io
 import json
-import os
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from pxr import Sdf
+from pxr import Sdf, Tf
 
 from ..errors import InputError
 from .outputs import OutputPlan, write_file_atomically
@@ -34,7 +35,7 @@ class StatePaths:
     """The files of a shot's saved state (all beside the output)."""
 
     state: Path  # .npz: per skin the dynamics state, plus the run's fingerprint
-    frames: Path  # .usdc: the output frames written up to the saved state
+    frames: Path  # .usdc: the delta layer's partial file while the shot runs, kept when it stops
 
     def all(self) -> tuple[Path, Path]:
         return (self.state, self.frames)
@@ -50,8 +51,8 @@ def state_paths(output: Path) -> StatePaths:
 def register_state_paths(plan: OutputPlan, paths: StatePaths, read_files: dict) -> None:
     """Register the state files with the run's OutputPlan (a writable folder, no other output's
     path) and refuse any that is a file the run reads (``read_files``, see ``outputs.input_files``).
-    They are written during the run by :func:`save_state`, not by the plan's commit, so that a
-    killed run leaves them for ``--resume``."""
+    They are written during the run (the writer's saves and :func:`save_state`), not by the plan's
+    commit, so that a stopped run leaves them for ``--resume``."""
     hint = " (the dynamics state is named after -o; choose another -o)"
     for path in paths.all():
         plan.add("the dynamics state", path, hint=hint)
@@ -66,11 +67,11 @@ def run_fingerprint(config, *, num_points: int, time_step: float, input_path: Pa
 
 
 def save_state(paths: StatePaths, time: float, skins: dict[str, dict], writer) -> None:
-    """Write the frames so far, then the state (each atomically: a crash leaves the last pair
-    whole; the frames file is renamed first, so a state never points past the frames saved).
+    """Save the frames so far (the writer's partial file is ``paths.frames``), then the state,
+    atomically: a crash leaves the last state whole, never pointing past the frames saved.
 
     ``skins``: prim path -> {"fingerprint": str, arrays...}."""
-    _export_atomically(writer, paths.frames)
+    writer.save()
     arrays = {"version": np.array(STATE_VERSION), "time": np.array(float(time)),
               "skins": np.array(json.dumps(sorted(skins)))}
     for k, (path, record) in enumerate(sorted(skins.items())):
@@ -81,22 +82,29 @@ def save_state(paths: StatePaths, time: float, skins: dict[str, dict], writer) -
     write_file_atomically(paths.state, buffer.getvalue())
 
 
-def _export_atomically(writer, path: Path) -> None:
-    handle, name = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=f".partial{path.suffix}", dir=path.parent)
-    os.close(handle)
-    try:
-        writer.export_frames(Path(name))
-        os.replace(name, path)
-    except BaseException:
-        Path(name).unlink(missing_ok=True)
-        raise
+def discard_state(paths: StatePaths) -> None:
+    """Remove a saved state (a new run of the shot, without --resume, supersedes it)."""
+    for path in paths.all():
+        path.unlink(missing_ok=True)
+
+
+def frames_file(paths: StatePaths, output: Path) -> Path:
+    """Where the saved state's frames are: the kept partial file of a run that stopped, else the
+    output of the run that finished."""
+    return paths.frames if paths.frames.is_file() else Path(output)
+
+
+def kept_message(paths: StatePaths, time: float) -> str:
+    """What a stopped run kept, and how to go on from it."""
+    return (f"kept the dynamics state at frame {time:g} in {paths.state} and the frames up to it in "
+            f"{paths.frames}: rerun the same command with --resume to continue from frame {time:g}")
 
 
 def load_state(paths: StatePaths) -> tuple[float, dict[str, dict]]:
     """(time of the saved frame, prim path -> saved arrays); InputError naming the file when there
     is none or it is not a state of this version."""
-    if not paths.state.is_file() or not paths.frames.is_file():
-        raise InputError(f"--resume: no saved state at {paths.state} (and {paths.frames.name}); "
+    if not paths.state.is_file():
+        raise InputError(f"--resume: no saved state at {paths.state}; "
                          "run without --resume first (state is saved every --state-every frames)")
     try:
         with np.load(paths.state) as data:
@@ -114,21 +122,31 @@ def load_state(paths: StatePaths) -> tuple[float, dict[str, dict]]:
         raise InputError(f"--resume: {paths.state} is not a readable state file: {exc}") from None
 
 
-def saved_frames(paths: StatePaths, mesh_paths: list, until: float) -> list[tuple[float, dict]]:
-    """The output frames saved up to ``until``: [(time, {mesh path: local points})], increasing."""
-    layer = Sdf.Layer.FindOrOpen(str(paths.frames))
+def saved_frames(frames: Path, mesh_paths: list, until: float) -> list[tuple[float, dict]]:
+    """The output frames saved in ``frames`` (see :func:`frames_file`) up to ``until``: [(time,
+    {mesh path: local points})], increasing.  Read into memory and closed, so that the resumed run
+    can save its own layer to the same file."""
+    if not Path(frames).is_file():
+        raise InputError(f"--resume: the saved state's frames are gone (neither the stopped run's {frames.name} "
+                         "nor a finished output); rerun without --resume")
+    try:
+        layer = Sdf.Layer.OpenAsAnonymous(str(frames))
+    except Tf.ErrorException:
+        layer = None
     if layer is None:
-        raise InputError(f"--resume: cannot open {paths.frames}")
-    layer.Reload(force=True)
+        raise InputError(f"--resume: cannot open {frames}")
     per_time: dict[float, dict] = {}
     for mesh in mesh_paths:
         attr = Sdf.Path(str(mesh)).AppendProperty("points")
         for t in layer.ListTimeSamplesForPath(attr):
             if t <= until + 1e-9:
                 per_time.setdefault(float(t), {})[mesh] = np.asarray(layer.QueryTimeSample(attr, t), dtype=np.float32)
-    frames = sorted(per_time.items())
-    incomplete = [t for t, meshes in frames if len(meshes) != len(mesh_paths)]
+    saved = sorted(per_time.items())
+    if not saved or saved[-1][0] < until - 1e-9:
+        raise InputError(f"--resume: {frames} holds no frames up to the saved state's frame {until:g}; rerun "
+                         "without --resume")
+    incomplete = [t for t, meshes in saved if len(meshes) != len(mesh_paths)]
     if incomplete:
-        raise InputError(f"--resume: {paths.frames} lacks some meshes at time {incomplete[0]:g}")
-    return frames
+        raise InputError(f"--resume: {frames} lacks some meshes at time {incomplete[0]:g}")
+    return saved
 

@@ -11,9 +11,9 @@ few bytes saying where it lies.
 Messages are pickled tuples over a socket pair, answered in order::
 
     frame loop -> child: ("init", {...}) once, then ("write", path, t, slot, has_extent),
-                         ("end_frame", t), ("export", path), ("finish",), ("abort",)
+                         ("end_frame", t), ("save",), ("finish",), ("abort",)
     child -> frame loop: ("ready",) once its imports are done, ("authored", frames, busy_s) after
-                         each end_frame, ("exported",), ("finished", busy_s),
+                         each end_frame, ("saved",), ("finished", busy_s),
                          ("error", category, message, traceback)
 
 The child runs in a session of its own, so a terminal's Ctrl-C or hang-up reaches only the frame
@@ -80,7 +80,7 @@ def _memory_bytes(num_points: dict[str, int], slots: int) -> int:
 
 class WriterProcess:
     """A :class:`DeltaLayerWriter` running in a child process, with its interface: ``write``,
-    ``end_frame``, ``export_frames``, ``finish`` and ``abort``.
+    ``end_frame``, ``save``, ``finish`` and ``abort``.
 
     Constructing it starts the child, which imports USD while the run reads and binds; :meth:`open`
     then gives it the layer to write.  ``write`` copies the frame into the shared ring and returns;
@@ -191,10 +191,10 @@ class WriterProcess:
         while self._frames_authored < self._frames_sent:
             self._receive(until="authored")
 
-    def export_frames(self, path: Path) -> None:
-        """Have the child write a copy of the frames authored so far to ``path``."""
-        self._send(("export", str(path)))
-        self._receive(until="exported")
+    def save(self) -> None:
+        """Have the child save the frames authored so far to the layer's partial file."""
+        self._send(("save",))
+        self._receive(until="saved")
 
     def finish(self) -> None:
         """Have the child finish and save the layer and the preview to their temporaries, and wait
@@ -355,9 +355,10 @@ def serve(connection: Connection, memory_fd: int) -> None:
                 frames += 1
                 busy_s += time.perf_counter() - began
                 connection.send(("authored", frames, busy_s))
-            elif kind == "export":
-                writer.export_frames(Path(message[1]))
-                connection.send(("exported",))
+            elif kind == "save":
+                writer.save()
+                busy_s += time.perf_counter() - began
+                connection.send(("saved",))
             elif kind == "finish":
                 writer.finish()
                 busy_s += time.perf_counter() - began

@@ -245,12 +245,6 @@ class DeltaLayerWriter:
         self._frames_since_save = self._unsaved_bytes = 0
         self._saved_bytes = self._data_bytes
 
-    def export_frames(self, path: Path) -> None:
-        """Write a copy of the frames authored so far to ``path`` (a resumable shot's record; the
-        caller makes it atomic)."""
-        if not self._layer.Export(str(path)):
-            raise OSError(f"cannot write {path}")
-
     def _write_velocity(self, path, current, before, after) -> None:
         dt = after[0] - before[0]
         # float32 throughout (what is authored): the difference of two nearby float32 points is
