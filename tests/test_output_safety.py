@@ -422,7 +422,7 @@ def test_a_failure_inside_inline_authoring_leaves_nothing(tmp_path, capsys, monk
         assert code == 128 + signal.SIGTERM, err
         assert err.rstrip("\n").splitlines()[-1] == "pyramid-warp: error: stopped by SIGTERM (nothing was written)"
     else:
-        assert code == 1 and "No space left on device" in err, err
+        assert code == 1 and f"no space left on the filesystem of {tmp_path} while writing -o" in err, err
     assert authored == [1.0, 2.0, 3.0]  # stopped mid-shot, where it failed
     assert sorted(p.name for p in tmp_path.iterdir()) == ["shot.usda"]
 

@@ -118,8 +118,8 @@ class OutputPlan:
 
     def scratch(self, path: Path) -> Path:
         """A new hidden working file beside the registered output ``path`` (named and created like
-        :meth:`temporary`), removed by :meth:`commit` and :meth:`discard` and never renamed: a delta
-        layer's periodic saves go there, and the output is written fresh from it at the end."""
+        :meth:`temporary`), removed by :meth:`commit` and :meth:`discard` and never renamed by the
+        plan: a delta layer's periodic saves go there, and the writer makes the output from it."""
         path = Path(path)
         if not any(p.path == path for p in self._outputs):
             raise ValueError(f"{path} is not a planned output")
@@ -128,10 +128,10 @@ class OutputPlan:
         return scratch
 
     def check_space(self, estimates: dict[Path, int]) -> None:
-        """Refuse, before anything is solved, outputs that cannot fit: ``estimates`` gives the bytes
-        registered output will take at least; they are summed per filesystem and
-        compared with its free space (``shutil.disk_usage``).  Raises InputError saying how much is
-        needed and free; the estimates also size the message of a disk that fills up anyway."""
+        """Refuse, before anything is solved, outputs that cannot fit: ``estimates`` gives the least
+        bytes each registered output will take; they are summed per filesystem and compared with
+        its free space (``shutil.disk_usage``).  Raises InputError saying how much is needed and
+        free; the estimates also size the message of a disk that fills up anyway."""
         self._estimates = {Path(path): int(size) for path, size in estimates.items()}
         self._free_at_start.clear()
         needed: dict[int, list] = {}
@@ -186,6 +186,8 @@ class OutputPlan:
     def __exit__(self, exc_type, exc, tb) -> None:
         temporaries = {str(temp): final for final, temp in self._pending.items()}
         temporaries.update({str(scratch): final for scratch, final in self._scratch.items()})
+        # ... and files a feature writes in place during the run (a dynamics state).
+        temporaries.update({str(p.path): p.path for p in self._outputs})
         self.discard()  # after a commit there is nothing left to discard
         if exc is None or isinstance(exc, (ValueError, RunInterrupted, NoSpaceError)):
             return

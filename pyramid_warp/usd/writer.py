@@ -135,8 +135,8 @@ class DeltaLayerWriter:
     (see :data:`COMPACT_WASTE`); the preview stage beside it, and the plan renames both into place.
     ``input_layer`` is the layer whose metadata the delta copies: the input's root layer, or a layer
     holding a copy of its metadata.  ``provenance`` (``usd.provenance.provenance_record``) says what
-    wrote the layer, in its ``customLayerData`` and the preview's.  Whether the overs will show is :func:`check_overrides_win`'s
-    to say, before the first frame.
+    wrote the layer, in its ``customLayerData`` and the preview's.  Whether the overs will show is
+    :func:`check_overrides_win`'s to say, before the first frame.
     """
 
     def __init__(self, output_path, input_path, input_layer: Sdf.Layer, metrics: StageMetrics,
@@ -339,7 +339,8 @@ def place_file(source: Path, target: Path, keep: bool) -> None:
     if not keep:
         os.replace(source, target)
         return
-    link = target.with_name(target.name.replace(".partial", "-link.partial", 1))  # still a partial's name
+    head, partial, tail = target.name.rpartition(".partial")
+    link = target.with_name(f"{head}-link{partial}{tail}")  # still named as a partial file of this run
     try:
         os.link(source, link)
     except OSError:
