@@ -209,20 +209,21 @@ def test_outputs_that_cannot_fit_are_refused_before_solving(tmp_path, capsys, mo
     code = main(["deform", str(shot), "-o", str(out_dir / "take.usdc"), "--no-preview", "--quiet", "--device", "cpu"])
     err = capsys.readouterr().err
     assert code == 2, err
-    # 200 frames of 25 points: 200 * (12 * 25 + 48) + 2048 bytes at least
-    assert err == (f"pyramid-warp: error: not enough space for -o {out_dir / 'take.usdc'}: at least 71.6 kB needed on "
+    # 200 frames of 25 points: 200 * (2 * 12 * 25 + 72) + 2048 bytes
+    assert err == (f"pyramid-warp: error: not enough space for -o {out_dir / 'take.usdc'}: about 136.4 kB needed on "
                    f"the filesystem of {out_dir}, 50.0 kB free; free some space or write elsewhere\n")
     assert _tree(tmp_path) == ["out", "shot.usda"]
 
 
-def test_the_space_estimate_is_a_lower_bound_of_the_delta(tmp_path):
+def test_the_space_estimate_is_a_little_under_the_delta(tmp_path):
+    from pyramid_warp import scenes
     from pyramid_warp.usd.writer import estimated_delta_bytes
 
-    shot = write_sheet_stage(tmp_path / "shot.usda", frames=200)
+    shot = scenes.write_arm_scene(tmp_path / "arm.usda", frames=60)  # 156 points, a bending elbow
     assert main(["deform", str(shot), "-o", str(tmp_path / "take.usdc"), "--iterations", "0", "--no-preview",
                  "--quiet", "--device", "cpu"]) == 0
     size = (tmp_path / "take.usdc").stat().st_size
-    assert 0.8 * size <= estimated_delta_bytes([25], 200) <= size  # the sheet's steady rise repeats its velocities
+    assert 0.95 * size <= estimated_delta_bytes([156], 60) <= size
 
 
 def _full_disk_line(capsys, code, out_dir, flag="-o", name="take.usdc"):
@@ -231,7 +232,7 @@ def _full_disk_line(capsys, code, out_dir, flag="-o", name="take.usdc"):
     lines = err.splitlines()
     assert len(lines) == 1, err  # one line, not USD's pile of errors
     assert lines[0].startswith(f"pyramid-warp: error: no space left on the filesystem of {out_dir} while writing "
-                               f"{flag} {out_dir / name} (at least "), err
+                               f"{flag} {out_dir / name} (about "), err
     assert lines[0].endswith(" free when the run started); nothing was written: free some space or write "
                              "elsewhere"), err
 
@@ -280,7 +281,7 @@ def test_a_real_full_disk_ends_in_one_line_with_nothing_left(tmp_path, capsys, m
                                                              authoring):
     from pyramid_warp.app import outputs
 
-    shot = write_sheet_stage(tmp_path / "shot.usda", frames=200)  # a delta of about 80 kB
+    shot = write_sheet_stage(tmp_path / "shot.usda", frames=200)  # a delta of 80 kB
     real_usage = outputs.shutil.disk_usage
     checks = []
 

@@ -416,14 +416,14 @@ def _input_read_failures(watch: InputWatch):
         raise
 
 
-#: A lower bound of the report's bytes per solved frame and mesh, and of the preview's size.
+#: About the least the report takes per solved frame and mesh, and the preview.
 REPORT_FRAME_BYTES = 400
 PREVIEW_BYTES = 512
 
 
 def _output_estimates(skins: list[SkinSource], written: int, solved: int, output_path: Path,
                       preview_path: Path | None, report_path: Path | None) -> dict[Path, int]:
-    """What each output will take at least, for the disk-space check before solving."""
+    """What each output is expected to take, for the disk-space check before solving."""
     estimates = {output_path: estimated_delta_bytes([skin.num_points for skin in skins], written)}
     if preview_path is not None:
         estimates[preview_path] = PREVIEW_BYTES

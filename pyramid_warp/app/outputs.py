@@ -54,7 +54,7 @@ class OutputPlan:
         self._outputs: list[PlannedOutput] = []
         self._pending: dict[Path, Path] = {}  # final path -> temporary sibling written so far
         self._scratch: dict[Path, Path] = {}  # working file beside an output -> that output
-        self._estimates: dict[Path, int] = {}  # output -> bytes it takes at least (check_space)
+        self._estimates: dict[Path, int] = {}  # output -> bytes it is expected to take (check_space)
         self._free_at_start: dict[int, int] = {}  # filesystem -> bytes free when check_space ran
         self.created_folders: list[Path] = []  # folders add() made, outermost first
         self._committed = False
@@ -128,8 +128,8 @@ class OutputPlan:
         return scratch
 
     def check_space(self, estimates: dict[Path, int]) -> None:
-        """Refuse, before anything is solved, outputs that cannot fit: ``estimates`` gives the least
-        bytes each registered output will take; they are summed per filesystem and compared with
+        """Refuse, before anything is solved, outputs that cannot fit: ``estimates`` gives the bytes
+        each registered output is expected to take; they are summed per filesystem and compared with
         its free space (``shutil.disk_usage``).  Raises InputError saying how much is needed and
         free; the estimates also size the message of a disk that fills up anyway."""
         self._estimates = {Path(path): int(size) for path, size in estimates.items()}
@@ -144,7 +144,7 @@ class OutputPlan:
             free = self._free_at_start[device] = shutil.disk_usage(folder).free
             if size > free:
                 names = ", ".join(self._planned(p).describe() for p in paths)
-                raise InputError(f"not enough space for {names}: at least {format_bytes(size)} needed on the filesystem "
+                raise InputError(f"not enough space for {names}: about {format_bytes(size)} needed on the filesystem "
                                  f"of {folder}, {format_bytes(free)} free; free some space or write elsewhere")
 
     def write_bytes(self, path: Path, data: bytes) -> Path:
@@ -212,7 +212,7 @@ class OutputPlan:
         needed = sum(size for path, size in self._estimates.items() if os.stat(path.parent).st_dev == device)
         figures = []
         if needed:
-            figures.append(f"at least {format_bytes(needed)} needed")
+            figures.append(f"about {format_bytes(needed)} needed")
         if device in self._free_at_start:
             figures.append(f"{format_bytes(self._free_at_start[device])} free when the run started")
         said = f" ({', '.join(figures)})" if figures else ""

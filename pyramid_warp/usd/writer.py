@@ -310,10 +310,11 @@ class DeltaLayerWriter:
 
 
 def estimated_delta_bytes(num_points: list[int], frames: int) -> int:
-    """At least the size of the delta layer of ``frames`` frames of meshes of ``num_points`` points:
-    float32 points, extent and sample-time tables (velocities are left out: crate files store an
-    array repeated from frame to frame once, and a steady motion repeats them)."""
-    per_frame = sum(12 * count + 24 + 3 * 8 for count in num_points)
+    """About the size of the delta layer of ``frames`` frames of meshes of ``num_points`` points
+    (a little under it): float32 points and velocities, extent, sample-time tables.  Less where the
+    animation repeats itself (a held pose, a steady motion's velocities): a crate file stores a
+    repeated array once."""
+    per_frame = sum(2 * 12 * count + 24 + 3 * 16 for count in num_points)
     return frames * per_frame + 2048
 
 
