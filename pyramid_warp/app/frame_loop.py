@@ -125,7 +125,7 @@ def deform(options: DeformOptions, progress: Progress | None = None) -> dict:
     together at the end or not at all."""
     t_begin = time.perf_counter()
     plan, output_path, preview_path, report_path = plan_outputs(options)
-    kept = KeptState()
+    kept = KeptState(output_path)
     try:
         with plan:
             return _plan_and_run(options, progress, plan, output_path, preview_path, report_path, t_begin, kept)
@@ -138,7 +138,8 @@ class KeptState:
     """The dynamics state a run leaves when it stops: its files and frame, filled in as the run
     goes (``paths`` None: the run saves none)."""
 
-    def __init__(self):
+    def __init__(self, output: Path):
+        self.output = output
         self.paths: shot_state.StatePaths | None = None
         self.time: float | None = None  # the frame of the last state saved (or resumed from)
 
@@ -150,7 +151,7 @@ class KeptState:
         if self.time is None:
             shot_state.discard_state(self.paths)
         else:
-            exc.kept_state = shot_state.kept_message(self.paths, self.time)
+            exc.kept_state = shot_state.kept_message(self.paths, self.time, self.output)
 
 
 def _plan_and_run(options: DeformOptions, progress: Progress | None, plan: OutputPlan, output_path: Path,

@@ -94,10 +94,10 @@ def frames_file(paths: StatePaths, output: Path) -> Path:
     return paths.frames if paths.frames.is_file() else Path(output)
 
 
-def kept_message(paths: StatePaths, time: float) -> str:
-    """What a stopped run kept, and how to go on from it."""
+def kept_message(paths: StatePaths, time: float, output: Path) -> str:
+    """What a stopped run of the shot writing ``output`` kept, and how to go on from it."""
     return (f"kept the dynamics state at frame {time:g} in {paths.state} and the frames up to it in "
-            f"{paths.frames}: rerun the same command with --resume to continue from frame {time:g}")
+            f"{frames_file(paths, output)}: rerun the same command with --resume to continue from frame {time:g}")
 
 
 def load_state(paths: StatePaths) -> tuple[float, dict[str, dict]]:
