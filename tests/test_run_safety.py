@@ -407,7 +407,8 @@ def test_a_later_run_removes_only_dead_runs_partial_files(tmp_path, capsys):
         dead = tmp_path / f".take.{host}-{_dead_pid()}.abc123.partial.usdc"
         dead_preview = tmp_path / f".take.preview.{host}-{_dead_pid()}.x_y.partial.usda"
         live = tmp_path / f".take.{host}-{sleeper.pid}.def456.partial.usdc"
-        elsewhere = tmp_path / f".take.{'other' if socket.gethostname() != 'other' else 'else'}-{_dead_pid()}.g.partial.usdc"
+        other_host = "other" if socket.gethostname() != "other" else "else"
+        elsewhere = tmp_path / f".take.{other_host}-{_dead_pid()}.g.partial.usdc"
         unrelated = tmp_path / f".other.{host}-{_dead_pid()}.h.partial.usdc"
         for path in (dead, dead_preview, live, elsewhere, unrelated):
             path.write_bytes(b"partial")
@@ -446,8 +447,6 @@ def test_a_killed_runs_partial_file_is_removed_by_the_next_run(tmp_path):
 
 def _interrupt_at(monkeypatch, frame: float, signum: int):
     """Send the run a real ``signum`` once ``frame`` is solved."""
-    import signal  # noqa: F401 - the caller's signal numbers
-
     from pyramid_warp.app.progress import Progress
 
     original = Progress.frame
@@ -519,5 +518,6 @@ def test_the_state_holds_the_dynamics_not_the_shot_with_the_usual_permissions(tm
         sizes[frames] = state.stat().st_size
         mask = os.umask(0)
         os.umask(mask)
-        assert stat.S_IMODE(state.stat().st_mode) == 0o666 & ~mask == stat.S_IMODE((folder / "take.usdc").stat().st_mode)
+        output_mode = stat.S_IMODE((folder / "take.usdc").stat().st_mode)
+        assert stat.S_IMODE(state.stat().st_mode) == 0o666 & ~mask == output_mode
     assert sizes["1:10"] == sizes["1:30"]

@@ -381,7 +381,8 @@ def remove_dead_partials(paths) -> list[Path]:
     removed = []
     for path in paths:
         path = Path(path)
-        pattern = re.compile(rf"\.{re.escape(path.stem)}\.{re.escape(host)}-(\d+)\.[^.]+\.partial{re.escape(path.suffix)}")
+        pattern = re.compile(rf"\.{re.escape(path.stem)}\.{re.escape(host)}-(\d+)\.[^.]+"
+                             rf"\.partial{re.escape(path.suffix)}")
         try:
             names = os.listdir(path.parent)
         except OSError:

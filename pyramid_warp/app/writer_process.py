@@ -372,7 +372,8 @@ def serve(connection: Connection, memory_fd: int) -> None:
     except BaseException as exc:  # noqa: BLE001 - sent to the frame loop, never lost
         category = "os" if isinstance(exc, OSError) else "other"
         # An OSError comes back as itself (errno and file kept: the run names the user's path).
-        message = (exc.errno, exc.strerror or str(exc), exc.filename) if category == "os" else f"{type(exc).__name__}: {exc}"
+        message = ((exc.errno, exc.strerror or str(exc), exc.filename) if category == "os"
+                   else f"{type(exc).__name__}: {exc}")
         try:
             connection.send(("error", category, message, traceback.format_exc()))
         except OSError:
