@@ -18,6 +18,7 @@ all with the run's signals deferred, and :meth:`OutputPlan.discard` removes what
 from __future__ import annotations
 
 import errno
+import hashlib
 import os
 import re
 import shutil
@@ -367,17 +368,28 @@ def write_file_atomically(path, data: bytes) -> None:
 
 
 def _owner_tag() -> str:
-    """``host-pid``: which process owns a partial file (the host, because an output folder may be
-    shared by machines whose process ids mean nothing here)."""
+    """``host-space-pid``: which process owns a partial file.  The host and its process-id space
+    (the boot and the pid namespace: containers of one host may share a hostname, never a pid
+    namespace) because an output folder may be shared by processes whose ids mean nothing here."""
     host = re.sub(r"[^A-Za-z0-9-]", "-", socket.gethostname()) or "host"
-    return f"{host}-{os.getpid()}"
+    return f"{host}-{_process_space()}-{os.getpid()}"
+
+
+def _process_space() -> str:
+    """Eight hex digits naming this boot's pid namespace ("0" where the system does not say)."""
+    try:
+        boot = Path("/proc/sys/kernel/random/boot_id").read_text().strip()
+        namespace = os.stat("/proc/self/ns/pid").st_ino
+    except OSError:
+        return "0"
+    return hashlib.sha1(f"{boot}/{namespace}".encode()).hexdigest()[:8]
 
 
 def remove_dead_partials(paths) -> list[Path]:
     """Remove the partial files beside each of ``paths`` that a run on this host left when it died
     (killed, or crashed by a signal): those whose owning process no longer exists.  A live run's,
     another host's and any other file are never touched.  Returns the files removed."""
-    host = _owner_tag().rsplit("-", 1)[0]
+    host = _owner_tag().rsplit("-", 1)[0]  # this host and process-id space
     removed = []
     for path in paths:
         path = Path(path)
