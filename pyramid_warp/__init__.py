@@ -42,4 +42,4 @@ def __getattr__(name: str):
 
 def __dir__() -> list[str]:
     return sorted(set(globals()) | set(_PUBLIC))
-__version__ = "0.1.0"
+from .version import __version__  # noqa: E402,F401

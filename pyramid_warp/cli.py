@@ -14,8 +14,12 @@ import tempfile
 import time
 from pathlib import Path
 
+from .app.input_watch import read_usdc_without_mmap
 from .app.interrupt import RunInterrupted, signals_end_run
 from .settings import AUTHORING_MODES, CLI_SOURCE, MAX_ITERATIONS, PRESETS, SOLVERS
+
+# Before pxr is imported: an input rewritten under the run must be a read error, not a SIGBUS.
+read_usdc_without_mmap()
 
 EXIT_OK, EXIT_FAILURE, EXIT_BAD_INPUT = 0, 1, 2
 # Flags whose value may start with "-" (a negative frame); argparse would take it for a flag.
@@ -50,7 +54,7 @@ def _version() -> str:
 
     from pxr import Usd
 
-    from . import __version__
+    from .version import __version__
 
     try:
         warp_version = version("warp-lang")
@@ -97,8 +101,9 @@ def _build_parser() -> argparse.ArgumentParser:
     preview.add_argument("--preview", type=Path, metavar="FILE.usda",
                          help="the preview stage to write (default: OUTPUT's .preview.usda beside it)")
     preview.add_argument("--no-preview", action="store_true", help="write no preview stage")
-    deform.add_argument("--save-every", type=_count("--save-every", 1, 1_000_000), default=25, metavar="N",
-                        help="save the layer every N frames to bound memory (default 25)")
+    deform.add_argument("--save-every", type=_count("--save-every", 1, 1_000_000), default=None, metavar="N",
+                        help="save the layer to its partial file every N frames to bound memory (default: every "
+                        "64 MB of frames; saving far more often makes a long shot's partial file grow)")
     deform.add_argument("--collision-substeps", type=_count("--collision-substeps", 1, 1024), metavar="N",
                         help="collision pass-1 steps per frame (the collision_substeps setting; default 4); "
                              "dynamics steps are --set dynamics_substeps=N")
@@ -109,6 +114,7 @@ def _build_parser() -> argparse.ArgumentParser:
     deform.add_argument("--authoring", choices=AUTHORING_MODES, default="auto",
                         help="where USD authoring runs, overlapped with the solve (default auto: a writer process "
                         "of its own on CUDA, a thread on the CPU)")
+    _add_allow_stacked(deform)
     deform.add_argument("--quiet", action="store_true",
                         help="print errors only (no progress, results or warnings; --report keeps the figures and "
                              "warnings; --alf-progress lines are still printed)")
@@ -119,6 +125,7 @@ def _build_parser() -> argparse.ArgumentParser:
                                               "why. Exits 2 when deform would refuse the stage.")
     inspect.add_argument("input", type=Path, metavar="INPUT", help="the USD stage to look at (usd, usda, usdc, usdz)")
     _add_selection(inspect)
+    _add_allow_stacked(inspect)
     inspect.add_argument("--json", action="store_true", help="print JSON instead of text")
 
     demo = commands.add_parser("demo", help="write the example arm scene, deform it, and say where the result is")
@@ -137,6 +144,12 @@ def _add_selection(parser: argparse.ArgumentParser) -> None:
                         'prims with pyramid:role = "collider")')
     parser.add_argument("--frames", metavar="SPEC", help="USD FrameSpec, inclusive: 1001:1100, 1:48x0.5, 12, "
                         "-5:2 (default: the stage's start to end)")
+
+
+def _add_allow_stacked(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--allow-stacked", action="store_true",
+                        help="deform an input that already holds a pyramid-warp delta layer (a previous run's "
+                        "preview, or a stage that sublayers a delta): the deformations compound; refused without it")
 
 
 def _cli_settings(args) -> dict:
@@ -168,6 +181,7 @@ def _run_deform(args) -> int:
         report=args.report, preview=args.preview, write_preview=not args.no_preview, rest_frame=args.rest_frame,
         save_every=args.save_every, input_samples=True if args.input_samples else None, preset=args.preset,
         state_every=args.state_every, resume=args.resume, authoring=args.authoring,
+        allow_stacked=args.allow_stacked,
     )
     if args.state_every < 0:
         raise ValueError(f"--state-every {args.state_every}: must be >= 0")
@@ -198,7 +212,8 @@ def _print_outcome(report: dict, quiet: bool, startup_s: float | None = None) ->
 def _run_inspect(args) -> int:
     from .app.inspect import format_inspect, inspect
 
-    info = inspect(args.input, meshes=tuple(args.mesh), colliders=tuple(args.collider), frames=args.frames)
+    info = inspect(args.input, meshes=tuple(args.mesh), colliders=tuple(args.collider), frames=args.frames,
+                   allow_stacked=args.allow_stacked)
     print(json.dumps(info, indent=2) if args.json else format_inspect(info))
     return EXIT_OK if info["deform_would"] == "run" else EXIT_BAD_INPUT  # a pre-flight check for scripts
 
@@ -274,21 +289,29 @@ def main(argv=None) -> int:
         with signals_end_run():
             return run(args)
     except RunInterrupted as exc:
-        done = "the outputs were already complete" if exc.outputs_complete else "nothing was written"
+        kept = getattr(exc, "kept_state", None)
+        if exc.outputs_complete:
+            done = "the outputs were already complete"
+        else:
+            done = f"no output was written; {kept}" if kept else "nothing was written"
         return _fail(f"{exc} ({done})", exc.exit_code)
     except ValueError as exc:  # InputError and SolverConfig's validation: bad input
-        return _fail(str(exc), EXIT_BAD_INPUT)
+        return _fail(str(exc), EXIT_BAD_INPUT, exc)
     except KeyboardInterrupt:  # Ctrl-C outside the run's signal handling
         return _fail("interrupted (nothing was written)", 130)
     except OSError as exc:
-        return _fail(f"{exc.strerror or exc}: {exc.filename}" if exc.filename else str(exc), EXIT_FAILURE)
+        return _fail(f"{exc.strerror or exc}: {exc.filename}" if exc.filename else str(exc), EXIT_FAILURE, exc)
     except Exception as exc:  # noqa: BLE001 - a runtime failure still gets one line and exit code 1
-        return _fail(f"{type(exc).__name__}: {exc}", EXIT_FAILURE)
+        return _fail(f"{type(exc).__name__}: {exc}", EXIT_FAILURE, exc)
 
 
-def _fail(message: str, code: int) -> int:
+def _fail(message: str, code: int, exc: BaseException | None = None) -> int:
+    """Print the error line, and what a stopped dynamic shot kept (``exc.kept_state``)."""
     sys.stdout.flush()
     print(f"pyramid-warp: error: {message}", file=sys.stderr)
+    kept = getattr(exc, "kept_state", None)
+    if kept:
+        print(f"pyramid-warp: {kept}", file=sys.stderr)
     return code
 
 

@@ -4,6 +4,7 @@ time once, in increasing order."""
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import json
 import os
 import time
@@ -13,6 +14,7 @@ from pathlib import Path
 import numpy as np
 import warp as wp
 
+from ..version import __version__
 from ..errors import InputError
 from ..settings import OUTPUT_SUFFIXES, canonical_setting_names, load_config_file, skin_config
 from ..usd.reader import SkinSource, load_skins
@@ -27,13 +29,15 @@ from ..usd.stage import (
     select_collider_prims,
     select_skins,
 )
-from ..usd.writer import DeltaLayerWriter, MeshOutput, check_overrides_win, preview_path_for
+from ..usd.provenance import find_deltas, provenance_record, stacked_message
+from ..usd.writer import DeltaLayerWriter, MeshOutput, check_overrides_win, estimated_delta_bytes, preview_path_for
 from . import shot_state
 from .background_writer import authoring_mode, frame_writer
 from .interrupt import raise_if_interrupted
 from .job import SkinJob
+from .input_watch import InputWatch
 from .kernel_load import load_kernels
-from .outputs import OutputPlan, input_files
+from .outputs import OutputPlan, input_files, remove_dead_partials
 from .progress import Progress
 from .report import REPORT_UNITS, dynamics_summary, mesh_row, stage_row
 from .writer_process import WriterProcess, WriterProcessError
@@ -57,7 +61,7 @@ class DeformOptions:
     preview: Path | None = None  # None: OUTPUT's .preview.usda beside it
     write_preview: bool = True
     rest_frame: float | None = None
-    save_every: int = 25
+    save_every: int | None = None  # save the layer every N frames; None: every usd.writer.SAVE_BYTES of samples
     # Also solve the input's own sample times inside the solved range (sub-frame samples); None: only
     # when ``frames`` is not given (an explicit grid, such as 1:48x2, is solved as given).
     input_samples: bool | None = None
@@ -66,6 +70,9 @@ class DeformOptions:
     # Where USD authoring runs: "auto" (a writer process on CUDA, a thread on the CPU), "inline",
     # "thread" or "process" (background_writer's module doc says why; never changes what is written).
     authoring: str = "auto"
+    # Deform an input that already holds a pyramid-warp delta (a previous run's preview, say): the
+    # deformation compounds, so it is refused unless asked for.
+    allow_stacked: bool = False
 
 
 def resolve_device(name: str | None) -> str:
@@ -86,14 +93,18 @@ def plan_outputs(options: DeformOptions) -> tuple[OutputPlan, Path, Path | None,
     plan and the output, preview and report paths.  A feature that writes more files (saved solver
     states, say) registers them here with ``plan.add(flag, path)``."""
     plan = OutputPlan()
-    output = plan.add("-o", options.output, suffixes=OUTPUT_SUFFIXES)
-    preview = None
-    if options.write_preview and options.preview is not None:
-        preview = plan.add("--preview", options.preview, suffixes=OUTPUT_SUFFIXES)
-    elif options.write_preview:
-        preview = plan.add("the preview", preview_path_for(Path(options.output)), suffixes=OUTPUT_SUFFIXES,
-                           hint=" (named after -o; choose it with --preview PATH or skip it with --no-preview)")
-    report = None if options.report is None else plan.add("--report", options.report)
+    try:
+        output = plan.add("-o", options.output, suffixes=OUTPUT_SUFFIXES)
+        preview = None
+        if options.write_preview and options.preview is not None:
+            preview = plan.add("--preview", options.preview, suffixes=OUTPUT_SUFFIXES)
+        elif options.write_preview:
+            preview = plan.add("the preview", preview_path_for(Path(options.output)), suffixes=OUTPUT_SUFFIXES,
+                               hint=" (named after -o; choose it with --preview PATH or skip it with --no-preview)")
+        report = None if options.report is None else plan.add("--report", options.report)
+    except BaseException:
+        plan.discard()  # the folders made for the outputs registered before
+        raise
     return plan, output, preview, report
 
 
@@ -116,27 +127,70 @@ def deform(options: DeformOptions, progress: Progress | None = None) -> dict:
     together at the end or not at all."""
     t_begin = time.perf_counter()
     plan, output_path, preview_path, report_path = plan_outputs(options)
-    with plan:
-        read = input_files(options.input)
-        if options.config_file is not None:
-            read[Path(os.path.abspath(options.config_file))] = f"the --config file {options.config_file}"
-        plan.check_inputs(read)
-        device = resolve_device(options.device)
-        mode = authoring_mode(options.authoring, device)
-        # A writer process starts now, so that its imports overlap reading and binding.
-        with WriterProcess() if mode == "process" else contextlib.nullcontext() as process:
-            return _deform(options, progress, plan, output_path, preview_path, report_path, t_begin, device,
-                           mode, process)
+    kept = KeptState(output_path)
+    try:
+        with plan:
+            return _plan_and_run(options, progress, plan, output_path, preview_path, report_path, t_begin, kept)
+    except BaseException as exc:
+        kept.settle(exc)
+        raise
+
+
+class KeptState:
+    """The dynamics state a run leaves when it stops: its files and frame, filled in as the run
+    goes (``paths`` None: the run saves none)."""
+
+    def __init__(self, output: Path):
+        self.output = output
+        self.paths: shot_state.StatePaths | None = None
+        self.time: float | None = None  # the frame of the last state saved (or resumed from)
+
+    def settle(self, exc: BaseException) -> None:
+        """After a failure: keep a saved state and say so on ``exc`` (``exc.kept_state``, the words
+        the command prints), or remove the partial frames of a run that saved none."""
+        if self.paths is None:
+            return
+        if self.time is None:
+            shot_state.discard_state(self.paths)
+        else:
+            exc.kept_state = shot_state.kept_message(self.paths, self.time, self.output)
+
+
+def _plan_and_run(options: DeformOptions, progress: Progress | None, plan: OutputPlan, output_path: Path,
+                  preview_path: Path | None, report_path: Path | None, t_begin: float, kept: KeptState) -> dict:
+    """deform's checks before the input is read, then the run (inside the plan)."""
+    for folder in plan.created_folders:
+        (progress or Progress(quiet=True)).note(f"made folder {folder}")
+    read = input_files(options.input)
+    if options.config_file is not None:
+        read[Path(os.path.abspath(options.config_file))] = f"the --config file {options.config_file}"
+    plan.check_inputs(read)
+    watch = InputWatch(read)
+    removed = remove_dead_partials([planned.path for planned in plan.outputs]
+                                   + list(shot_state.state_paths(options.output).all()))
+    if removed:
+        (progress or Progress(quiet=True)).note(
+            f"removed {len(removed)} partial file(s) left by a run that ended without cleaning up: "
+            + ", ".join(str(path) for path in removed))
+    device = resolve_device(options.device)
+    mode = authoring_mode(options.authoring, device)
+    # A writer process starts now, so that its imports overlap reading and binding.
+    with WriterProcess() if mode == "process" else contextlib.nullcontext() as process:
+        return _deform(options, progress, plan, output_path, preview_path, report_path, t_begin, device,
+                       mode, process, watch, kept)
 
 
 def _deform(options: DeformOptions, progress: Progress | None, plan: OutputPlan, output_path: Path,
             preview_path: Path | None, report_path: Path | None, t_begin: float, device: str, mode: str,
-            process: WriterProcess | None) -> dict:
+            process: WriterProcess | None, watch: InputWatch, kept: KeptState) -> dict:
     stage = open_stage(options.input)
     metrics = read_stage_metrics(stage)
+    progress = progress or Progress(quiet=True)
+    stacked_on = find_deltas(stage)
+    if stacked_on and not options.allow_stacked:
+        raise InputError(stacked_message(options.input, stacked_on))
     selection = select_skins(stage, options.meshes)
     skin_prims = list(selection.prims)
-    progress = progress or Progress(quiet=True)
     if selection.how == "automatic":  # say which meshes were taken before the first frame
         progress.note(selection.describe())
     collider_prims = select_collider_prims(stage, options.colliders)
@@ -165,6 +219,9 @@ def _deform(options: DeformOptions, progress: Progress | None, plan: OutputPlan,
     warnings = list(metrics.warnings) + range_warnings + spelling_hints
     if selection.instances_note():
         warnings.append(selection.instances_note())
+    if stacked_on:
+        warnings.append(f"deformed on top of the pyramid-warp delta {stacked_on[0].layer} (--allow-stacked): "
+                        "the deformations compound")
     if process is not None and options.authoring == "auto":
         try:  # an automatic choice must not fail the run (a DCC's embedded Python, say): fall back
             process.wait_ready()
@@ -178,6 +235,7 @@ def _deform(options: DeformOptions, progress: Progress | None, plan: OutputPlan,
     # Before binding: a delta whose overs would not show is refused without solving anything.
     outputs = [MeshOutput.for_skin(skin) for skin in skins]
     check_overrides_win(stage.GetRootLayer().identifier, outputs, float(times[0]))
+    plan.check_space(_output_estimates(skins, len(times), int(solved.sum()), output_path, preview_path, report_path))
     t_bind = time.perf_counter()
     jobs = []
     for skin in skins:
@@ -216,20 +274,38 @@ def _deform(options: DeformOptions, progress: Progress | None, plan: OutputPlan,
     # enqueued, or in a process of its own.
     num_points = {job.skin.path: job.skin.num_points for job in jobs}
     delta = (output_path, options.input, stage.GetRootLayer(), metrics, outputs)
+    provenance = provenance_record(
+        version=__version__, input_path=str(Path(options.input).resolve()), frames=grid.spec, preset=options.preset,
+        device=device, settings={str(job.skin.path): dataclasses.asdict(job.config) for job in jobs},
+        colliders=[str(p.GetPath()) for p in collider_prims], stacked_on=[d.layer for d in stacked_on])
+    # A dynamic shot's partial layer is its saved state's frames (shot_state), kept when it stops.
+    keeps_state = dynamic and options.state_every > 0
+    restored = []
+    if resume_time is not None:
+        restored = shot_state.saved_frames(shot_state.frames_file(state_files, output_path),
+                                           [job.skin.path for job in jobs], resume_time)
+    elif keeps_state:
+        shot_state.discard_state(state_files)  # this run of the shot supersedes an earlier one's state
+    if keeps_state or resume_time is not None:
+        kept.paths, kept.time = state_files, resume_time
+    partial = {"partial_path": state_files.frames, "keep_partial": True} if keeps_state else {}
     if process is not None:
-        writer = process.open(*delta, num_points, plan, preview_path=preview_path, save_every=options.save_every)
+        writer = process.open(*delta, num_points, plan, preview_path=preview_path, save_every=options.save_every,
+                              provenance=provenance, **partial)
     else:
-        writer = DeltaLayerWriter(*delta, plan, preview_path=preview_path, save_every=options.save_every)
+        writer = DeltaLayerWriter(*delta, plan, preview_path=preview_path, save_every=options.save_every,
+                                  provenance=provenance, **partial)
     solved_since_state = 0
     authoring = frame_writer(writer, num_points, device, mode)
-    with writer, authoring:
+    with writer, authoring, _input_read_failures(watch):
         if resume_time is not None:
-            for t, points in shot_state.saved_frames(state_files, [job.skin.path for job in jobs], resume_time):
+            for t, points in restored:
                 for path, local in points.items():
                     authoring.write(path, t, local)
                 authoring.end_frame(t)
         for t, is_solved in zip(times, solved):
             raise_if_interrupted()
+            watch.check()
             t = float(t)
             if resume_time is not None and t <= resume_time + 1e-9:
                 continue  # restored from the saved frames
@@ -285,9 +361,10 @@ def _deform(options: DeformOptions, progress: Progress | None, plan: OutputPlan,
             progress.frame(t, row["iterations"], row["residual"], row["solve_ms"])
             solved_since_state += 1
             if dynamic and options.state_every > 0 and (solved_since_state >= options.state_every or t == solved_times[-1]):
-                authoring.flush()  # the state file exports the frames authored so far
+                authoring.flush()  # the state's frames are the ones authored so far
                 shot_state.save_state(state_files, t, {str(job.skin.path): job.state_record(options.input, device)
                                                        for job in jobs if job.config.dynamics}, writer)
+                kept.time = t
                 solved_since_state = 0
         t5 = time.perf_counter()
         authoring.close()
@@ -350,7 +427,37 @@ def _deform(options: DeformOptions, progress: Progress | None, plan: OutputPlan,
     if report_path is not None:  # the last file: a failure here still leaves no output behind
         plan.write_bytes(report_path, (json.dumps(report, indent=2) + "\n").encode())
     plan.commit()
+    if keeps_state:  # the output holds the state's frames now
+        state_files.frames.unlink(missing_ok=True)
+    kept.paths = None
     return report
+
+
+@contextlib.contextmanager
+def _input_read_failures(watch: InputWatch):
+    """A failure while the frames are read says so when an input file changed under the run (a
+    truncated usdc fails to read)."""
+    try:
+        yield
+    except Exception:
+        watch.check()
+        raise
+
+
+#: About the least the report takes per solved frame and mesh, and the preview.
+REPORT_FRAME_BYTES = 400
+PREVIEW_BYTES = 512
+
+
+def _output_estimates(skins: list[SkinSource], written: int, solved: int, output_path: Path,
+                      preview_path: Path | None, report_path: Path | None) -> dict[Path, int]:
+    """What each output is expected to take, for the disk-space check before solving."""
+    estimates = {output_path: estimated_delta_bytes([skin.num_points for skin in skins], written)}
+    if preview_path is not None:
+        estimates[preview_path] = PREVIEW_BYTES
+    if report_path is not None:
+        estimates[report_path] = REPORT_FRAME_BYTES * solved * len(skins)
+    return estimates
 
 
 def _prepare_dynamics(plan: OutputPlan, options: DeformOptions, jobs: list[SkinJob], solved_times: np.ndarray,
