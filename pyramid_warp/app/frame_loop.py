@@ -30,6 +30,7 @@ from ..usd.stage import (
 from ..usd.writer import DeltaLayerWriter, MeshOutput, check_overrides_win, preview_path_for
 from . import shot_state
 from .background_writer import authoring_mode, frame_writer
+from .chunks import ChunkRequest, ChunkRun, check_chunk_folder
 from .interrupt import raise_if_interrupted
 from .job import SkinJob
 from .outputs import OutputPlan, input_files
@@ -64,6 +65,9 @@ class DeformOptions:
     # Where USD authoring runs: "auto" (a writer process on CUDA, a thread on the CPU), "inline",
     # "thread" or "process" (background_writer's module doc says why; never changes what is written).
     authoring: str = "auto"
+    # ``--chunk``: write only ``frames``, part of a shot, as a chunk layer in the folder ``output``
+    # names (app/chunks.py).
+    chunk: ChunkRequest | None = None
 
 
 def resolve_device(name: str | None) -> str:
@@ -84,6 +88,9 @@ def plan_outputs(options: DeformOptions) -> tuple[OutputPlan, Path, Path | None,
     plan and the output, preview and report paths.  A feature that writes more files (saved solver
     states, say) registers them here with ``plan.add(flag, path)``."""
     plan = OutputPlan()
+    if options.chunk is not None:  # the chunk layer is named once the settings are known (ChunkRun.identify)
+        report = None if options.report is None else plan.add("--report", options.report)
+        return plan, check_chunk_folder(options.output), None, report
     output = plan.add("-o", options.output, suffixes=OUTPUT_SUFFIXES)
     preview = None
     if options.write_preview and options.preview is not None:
@@ -162,19 +169,35 @@ def _deform(options: DeformOptions, progress: Progress | None, plan: OutputPlan,
     solve_samples = options.frames is None if options.input_samples is None else options.input_samples
     times, solved = output_times(grid, start, end, input_samples, solve_samples)
     first_time = float(times[solved][0])
+    chunk = None
+    if options.chunk is not None:  # every chunk of a shot starts from the shot's first frame
+        if options.resume:
+            raise InputError("--resume continues a whole shot; a dynamics chunk continues from the previous chunk's "
+                             "state by itself (rerun the chunk without --resume)")
+        chunk = ChunkRun(options.chunk, output_path, options.input, grid, start, end, input_samples, options.input_samples)
+        first_time = chunk.reference_time
     # Before binding: a delta whose overs would not show is refused without solving anything.
     outputs = [MeshOutput.for_skin(skin) for skin in skins]
     check_overrides_win(stage.GetRootLayer().identifier, outputs, float(times[0]))
+    configs = {str(skin.path): skin_config(read_prim_settings(skin.prim), file_settings, mesh_tables.get(str(skin.path), {}),
+                                           options.settings, str(skin.path), options.config_file, options.preset)
+               for skin in skins}
+    if chunk is not None:
+        colliders = [str(p.GetPath()) for p in collider_prims]
+        if chunk.identify(plan, configs, colliders, options.rest_frame):
+            return chunk.skipped_report()
+        output_path = chunk.path
+        times, solved = chunk.loop_times()
     jobs = []
     for skin in skins:
-        config = skin_config(read_prim_settings(skin.prim), file_settings, mesh_tables.get(str(skin.path), {}),
-                             options.settings, str(skin.path), options.config_file, options.preset)
+        config = configs[str(skin.path)]
         weights = read_painted_weights(skin.prim, skin.num_points, first_time)
         # Collisions and dynamics carry state between frames: they stay in the first frame's frame.
         first_frame = skin.solve_frame(first_time)
         fixed_frame = first_frame if (collider_prims or config.dynamics) else None
         rest, rest_source = skin.rest_points(options.rest_frame, first_time, first_frame)
-        time_step = config.time_step if config.time_step > 0.0 else grid.stride / metrics.time_codes_per_second
+        stride = grid.stride if chunk is None else chunk.stride  # a chunk steps as its shot does
+        time_step = config.time_step if config.time_step > 0.0 else stride / metrics.time_codes_per_second
         job = SkinJob(skin, config, rest, rest_source, weights, device, time_step, metrics.up_axis,
                       fixed_frame=fixed_frame, time_codes_per_second=metrics.time_codes_per_second)
         if options.report is not None:
@@ -189,7 +212,13 @@ def _deform(options: DeformOptions, progress: Progress | None, plan: OutputPlan,
     state_files = shot_state.state_paths(options.output)
     if options.resume and not dynamic:
         raise InputError("--resume continues a dynamic shot; no deformed mesh has dynamics on (--dynamics)")
-    resume_time = _prepare_dynamics(plan, options, jobs, solved_times, grid.spec, state_files, device) if dynamic else None
+    if chunk is not None:
+        if dynamic:
+            _refuse_gaps(solved_times, grid.spec)
+        chunk.restore(jobs, device)
+        resume_time = None
+    else:
+        resume_time = _prepare_dynamics(plan, options, jobs, solved_times, grid.spec, state_files, device) if dynamic else None
     progress = progress or Progress(quiet=True)
     progress.start(len(solved_times) if resume_time is None else int(np.sum(solved_times > resume_time + 1e-9)))
     read_s = solve_s = write_s = 0.0
@@ -207,11 +236,12 @@ def _deform(options: DeformOptions, progress: Progress | None, plan: OutputPlan,
     solved_since_state = 0
     authoring = frame_writer(writer, num_points, device, mode)
     with writer, authoring:
-        if resume_time is not None:
-            for t, points in shot_state.saved_frames(state_files, [job.skin.path for job in jobs], resume_time):
-                for path, local in points.items():
-                    authoring.write(path, t, local)
-                authoring.end_frame(t)
+        restored = [] if resume_time is None else shot_state.saved_frames(state_files, [job.skin.path for job in jobs],
+                                                                          resume_time)
+        for t, points in chunk.restored_frames() if chunk is not None else restored:
+            for path, local in points.items():
+                authoring.write(path, t, local)
+            authoring.end_frame(t)
         for t, is_solved in zip(times, solved):
             raise_if_interrupted()
             t = float(t)
@@ -268,7 +298,9 @@ def _deform(options: DeformOptions, progress: Progress | None, plan: OutputPlan,
             frame_rows.append(row)
             progress.frame(t, row["iterations"], row["residual"], row["solve_ms"])
             solved_since_state += 1
-            if dynamic and options.state_every > 0 and (solved_since_state >= options.state_every or t == solved_times[-1]):
+            if chunk is not None:
+                chunk.frame_solved(t, jobs, device)
+            elif dynamic and options.state_every > 0 and (solved_since_state >= options.state_every or t == solved_times[-1]):
                 authoring.flush()  # the state file exports the frames authored so far
                 shot_state.save_state(state_files, t, {str(job.skin.path): job.state_record(options.input, device)
                                                        for job in jobs if job.config.dynamics}, writer)
@@ -276,6 +308,7 @@ def _deform(options: DeformOptions, progress: Progress | None, plan: OutputPlan,
         t5 = time.perf_counter()
         authoring.close()
         writer.finish()
+        chunk_description = None if chunk is None else chunk.finish(plan, outputs, device)
         write_s += time.perf_counter() - t5
 
     report = {
@@ -316,14 +349,30 @@ def _deform(options: DeformOptions, progress: Progress | None, plan: OutputPlan,
             "quality": {str(job.skin.path): job.quality_summary() for job in jobs if job.quality_rows},
         },
     }
+    if chunk is not None:
+        report["chunk"] = {**chunk_description, "status": "solved"}
+        report["frames"]["written"] = [chunk_description["times"][0], chunk_description["times"][-1]]
+        report["frames"]["written_count"] = len(chunk_description["times"])
     if dynamic:
         report["summary"]["dynamics"] = dynamics_summary(jobs, frame_rows)
         report["frames"]["resumed_after"] = resume_time
-        report["state"] = str(state_files.state) if options.state_every > 0 else None
+        if chunk is not None:
+            report["state"] = None if chunk.state_path is None else str(chunk.state_path)
+        else:
+            report["state"] = str(state_files.state) if options.state_every > 0 else None
     if report_path is not None:  # the last file: a failure here still leaves no output behind
         plan.write_bytes(report_path, (json.dumps(report, indent=2) + "\n").encode())
     plan.commit()
     return report
+
+
+def _refuse_gaps(solved_times: np.ndarray, spec: str) -> None:
+    """A dynamic shot steps through every frame: refuse solved frames that skip."""
+    gaps = np.flatnonzero(np.diff(solved_times) > 1.0 + 1e-6)
+    if gaps.size:
+        a, b = solved_times[gaps[0]], solved_times[gaps[0] + 1]
+        raise InputError(f"--frames {spec!r}: dynamics steps through every frame, but the solved frames skip from "
+                         f"{a:g} to {b:g} (use the substeps setting for finer steps, or a stride <= 1)")
 
 
 def _prepare_dynamics(plan: OutputPlan, options: DeformOptions, jobs: list[SkinJob], solved_times: np.ndarray,
@@ -331,11 +380,7 @@ def _prepare_dynamics(plan: OutputPlan, options: DeformOptions, jobs: list[SkinJ
     """Refuse frame ranges a dynamic shot cannot step through, register the state files with the
     run's plan and, with ``--resume``, restore every dynamic skin; returns the time of the restored
     state (None: none)."""
-    gaps = np.flatnonzero(np.diff(solved_times) > 1.0 + 1e-6)
-    if gaps.size:
-        a, b = solved_times[gaps[0]], solved_times[gaps[0] + 1]
-        raise InputError(f"--frames {spec!r}: dynamics steps through every frame, but the solved frames skip from "
-                         f"{a:g} to {b:g} (use the substeps setting for finer steps, or a stride <= 1)")
+    _refuse_gaps(solved_times, spec)
     read = input_files(options.input)
     if options.config_file is not None:
         read[Path(os.path.abspath(options.config_file))] = f"the --config file {options.config_file}"

@@ -116,6 +116,10 @@ class OutputPlan:
         """Bytes written so far to the temporary sibling of ``path``."""
         return self._pending[Path(path)].stat().st_size
 
+    def written(self, path: Path) -> Path:
+        """The temporary sibling written so far for the registered output ``path``."""
+        return self._pending[Path(path)]
+
     def commit(self) -> None:
         """Rename every written temporary onto its output.  Signals are deferred meanwhile, so a
         run is never stopped with some outputs renamed and others not.  Layers of these paths that

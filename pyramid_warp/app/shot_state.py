@@ -71,6 +71,11 @@ def save_state(paths: StatePaths, time: float, skins: dict[str, dict], writer) -
 
     ``skins``: prim path -> {"fingerprint": str, arrays...}."""
     _export_atomically(writer, paths.frames)
+    write_file_atomically(paths.state, state_file_bytes(time, skins))
+
+
+def state_file_bytes(time: float, skins: dict[str, dict]) -> bytes:
+    """The .npz of a saved state at ``time``: per skin (prim path -> {name: array}) its arrays."""
     arrays = {"version": np.array(STATE_VERSION), "time": np.array(float(time)),
               "skins": np.array(json.dumps(sorted(skins)))}
     for k, (path, record) in enumerate(sorted(skins.items())):
@@ -78,7 +83,7 @@ def save_state(paths: StatePaths, time: float, skins: dict[str, dict], writer) -
             arrays[f"{k}/{name}"] = np.asarray(value)
     buffer = io.BytesIO()
     np.savez(buffer, **arrays)
-    write_file_atomically(paths.state, buffer.getvalue())
+    return buffer.getvalue()
 
 
 def _export_atomically(writer, path: Path) -> None:
@@ -98,10 +103,16 @@ def load_state(paths: StatePaths) -> tuple[float, dict[str, dict]]:
     if not paths.state.is_file() or not paths.frames.is_file():
         raise InputError(f"--resume: no saved state at {paths.state} (and {paths.frames.name}); "
                          "run without --resume first (state is saved every --state-every frames)")
+    return read_state_file(paths.state, what="--resume")
+
+
+def read_state_file(path: Path, what: str) -> tuple[float, dict[str, dict]]:
+    """The inverse of :func:`state_file_bytes`; InputError starting with ``what`` when ``path`` is not
+    a readable state of this version."""
     try:
-        with np.load(paths.state) as data:
+        with np.load(path) as data:
             if int(data["version"]) != STATE_VERSION:
-                raise InputError(f"--resume: {paths.state} is state version {int(data['version'])}, "
+                raise InputError(f"{what}: {path} is state version {int(data['version'])}, "
                                  f"this pyramid-warp reads {STATE_VERSION}")
             names = json.loads(str(data["skins"]))
             skins = {name: {} for name in names}
@@ -111,7 +122,7 @@ def load_state(paths: StatePaths) -> tuple[float, dict[str, dict]]:
                     skins[names[int(index)]][field] = data[key]
             return float(data["time"]), skins
     except (OSError, ValueError, KeyError) as exc:
-        raise InputError(f"--resume: {paths.state} is not a readable state file: {exc}") from None
+        raise InputError(f"{what}: {path} is not a readable state file: {exc}") from None
 
 
 def saved_frames(paths: StatePaths, mesh_paths: list, until: float) -> list[tuple[float, dict]]:
