@@ -1,4 +1,4 @@
-"""The ``pyramid-warp`` command: deform, inspect, demo.
+"""The ``pyramid-warp`` command: deform, inspect, demo, stitch, farm.
 
 Exit codes: 0 success, 1 runtime failure, 2 bad input or usage.  Expected errors print one line,
 ``pyramid-warp: error: ...``, naming the file, prim, frame or vertex, and never a traceback.
@@ -18,7 +18,7 @@ from .settings import AUTHORING_MODES, MAX_ITERATIONS, PRESETS, SOLVERS
 
 EXIT_OK, EXIT_FAILURE, EXIT_BAD_INPUT = 0, 1, 2
 # Flags whose value may start with "-" (a negative frame); argparse would take it for a flag.
-NEGATIVE_VALUE_FLAGS = ("--frames", "--rest-frame")
+NEGATIVE_VALUE_FLAGS = ("--frames", "--rest-frame", "--shot-frames")
 
 
 def _count(flag: str, low: int, high: int):
@@ -55,7 +55,7 @@ def _build_parser() -> argparse.ArgumentParser:
         description="Pyramid-coordinate soft-tissue deformer for animated USD stages (NVIDIA Warp).",
     )
     parser.add_argument("--version", action="version", version=_version())
-    commands = parser.add_subparsers(dest="command", required=True, metavar="{deform,inspect,demo}")
+    commands = parser.add_subparsers(dest="command", required=True, metavar="{deform,inspect,demo,stitch,farm}")
 
     deform = commands.add_parser("deform", help="deform the skins of a stage and write a USD delta layer",
                                  description="Deform the skins of INPUT and write OUTPUT, a usdc layer of "
@@ -99,6 +99,7 @@ def _build_parser() -> argparse.ArgumentParser:
                         "of its own on CUDA, a thread on the CPU)")
     deform.add_argument("--quiet", action="store_true", help="no progress output")
     deform.add_argument("--alf-progress", action="store_true", help="print ALF_PROGRESS NN%% lines on stdout")
+    _add_chunk_options(deform)
 
     inspect = commands.add_parser("inspect", help="show what deform would do, without solving",
                                   description="List every mesh of INPUT with what deform would do with it and "
@@ -107,12 +108,43 @@ def _build_parser() -> argparse.ArgumentParser:
     _add_selection(inspect)
     inspect.add_argument("--json", action="store_true", help="print JSON instead of text")
 
+    _add_stitch_and_farm(commands, deform)
+
     demo = commands.add_parser("demo", help="write the example arm scene, deform it, and say where the result is")
     demo.add_argument("-o", "--output-dir", type=Path, default=Path("demo_out"), metavar="DIR",
                       help="folder for the scene and the result (default ./demo_out)")
     demo.add_argument("--device", default=None, help="cpu, cuda or cuda:N")
     demo.add_argument("--quiet", action="store_true", help="no progress output")
     return parser
+
+
+def _add_chunk_options(deform: argparse.ArgumentParser) -> None:
+    chunk = deform.add_argument_group("chunks (docs/farm.md)")
+    chunk.add_argument("--chunk", action="store_true",
+                       help="write only the --frames of the shot as a chunk layer in the folder -o names, named by "
+                       "input, settings and frames (join the chunks with pyramid-warp stitch)")
+    chunk.add_argument("--shot-frames", metavar="SPEC",
+                       help="with --chunk: the whole shot's frames, the same for all its chunks (default: the "
+                       "stage's start to end)")
+    chunk.add_argument("--skip-finished", action="store_true",
+                       help="with --chunk: keep a finished chunk of the same name instead of solving it again")
+
+
+def _add_stitch_and_farm(commands, deform: argparse.ArgumentParser) -> None:
+    stitch = commands.add_parser("stitch", help="join the chunks of a shot into one result with USD value clips",
+                                 description="Join the chunk layers of one shot (deform --chunk) into OUTPUT, a layer "
+                                             "of value clips, with its manifest and its .preview.usda beside it.")
+    stitch.add_argument("chunks", nargs="+", type=Path, metavar="CHUNK", help="the chunk layers, in any order")
+    stitch.add_argument("-o", "--output", type=Path, required=True, metavar="OUTPUT", help="the result layer to write")
+    preview = stitch.add_mutually_exclusive_group()
+    preview.add_argument("--preview", type=Path, metavar="FILE.usda",
+                         help="the preview stage to write (default: OUTPUT's .preview.usda beside it)")
+    preview.add_argument("--no-preview", action="store_true", help="write no preview stage")
+    stitch.add_argument("--report", type=Path, metavar="FILE.json", help="write a JSON report")
+
+    from .farm import add_farm_parser
+
+    add_farm_parser(commands, deform)
 
 
 def _add_selection(parser: argparse.ArgumentParser) -> None:
@@ -156,13 +188,34 @@ def _run_deform(args) -> int:
     )
     if args.state_every < 0:
         raise ValueError(f"--state-every {args.state_every}: must be >= 0")
+    if args.chunk:
+        from .app.chunks import ChunkRequest
+
+        options.chunk = ChunkRequest(shot_frames=args.shot_frames, skip_finished=args.skip_finished)
+    elif args.shot_frames is not None or args.skip_finished:
+        raise ValueError("--shot-frames and --skip-finished describe a chunk; add --chunk")
     progress = Progress(quiet=args.quiet, alf=args.alf_progress)
     try:
         report = deform(options, progress=progress)
     finally:
         progress.end_line()
+    if report.get("chunk", {}).get("status") == "skipped":
+        print(f"kept the finished chunk {report['output']} (--skip-finished)")
+        return EXIT_OK
     for line in report_summary_lines(report):
         print(line)
+    return EXIT_OK
+
+
+def _run_stitch(args) -> int:
+    from .app.stitch import stitch
+
+    report = stitch(args.chunks, args.output, preview=args.preview, write_preview=not args.no_preview,
+                    report=args.report)
+    print(f"stitched {len(report['chunks'])} chunk(s), frames {report['frames'][0]:g} to {report['frames'][1]:g} "
+          f"({report['mode']}), into {report['output']}")
+    if report["preview"]:
+        print(f"preview: {report['preview']}")
     return EXIT_OK
 
 
@@ -240,7 +293,10 @@ def main(argv=None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     args = _build_parser().parse_args(_join_negative_values(argv))
     _init_warp()
-    run = {"deform": _run_deform, "inspect": _run_inspect, "demo": _run_demo}[args.command]
+    from .farm import run_farm_command
+
+    run = {"deform": _run_deform, "inspect": _run_inspect, "demo": _run_demo, "stitch": _run_stitch,
+           "farm": run_farm_command}[args.command]
     try:
         with signals_end_run():
             return run(args)

@@ -52,6 +52,9 @@ class ChunkRequest:
 
     shot_frames: str | None = None  # the whole shot's FrameSpec; None: the stage's range
     skip_finished: bool = False  # a chunk layer of this name already on disk is kept, not solved again
+    # Stop once the chunk is named, before binding: the report's "chunk" says the shot's solved times
+    # and whether its chunks are chained (how a farm splits a shot).
+    plan_only: bool = False
 
 
 def check_chunk_folder(folder) -> Path:
@@ -138,10 +141,11 @@ class ChunkRun:
 
     # --- before binding -------------------------------------------------------------------------
 
-    def identify(self, plan: OutputPlan, configs: dict, colliders: list[str], rest_frame: float | None) -> bool:
+    def identify(self, plan: OutputPlan, configs: dict, colliders: list[str], rest_frame: float | None) -> dict | None:
         """Name the chunk from the resolved settings of every mesh (``configs``: prim path ->
-        SolverConfig) and register its files with ``plan``.  Returns True when a finished chunk of
-        this name is on disk and the request keeps it."""
+        SolverConfig) and register its files with ``plan``.  Returns the run's report when it ends
+        here: a finished chunk of this name is on disk and the request keeps it, or the request only
+        plans; else None."""
         self.chained = any(config.dynamics for config in configs.values())
         record = {"version": CHUNK_VERSION, "input": input_identity(self.input_path),
                   "settings": {path: dataclasses.asdict(config) for path, config in sorted(configs.items())},
@@ -155,8 +159,14 @@ class ChunkRun:
         if self.chained and self.next is not None:
             self.state_path = plan.add("the chunk's state", self.folder / state_file_name(
                 self.input_path, self.key, float(self.frames[-1])), hint=hint)
+        if self.request.plan_only:
+            return {"tool": "pyramid-warp", "input": str(self.input_path), "output": None, "preview": None,
+                    "chunk": {"status": "planned", "key": self.key, "mode": "chained" if self.chained else "independent",
+                              "shot": self.shot_spec, "shot_times": [float(t) for t in self.shot_times]}}
         finished = self.path.is_file() and (self.state_path is None or self.state_path.is_file())
-        return bool(self.request.skip_finished and finished and read_chunk_metadata(self.path) is not None)
+        if self.request.skip_finished and finished and read_chunk_metadata(self.path) is not None:
+            return self.skipped_report()
+        return None
 
     def loop_times(self) -> tuple[np.ndarray, np.ndarray]:
         """The times the frame loop walks (all solved): the chunk's frames, the shot frame after them
@@ -212,7 +222,7 @@ class ChunkRun:
         layer.TransferContent(written)
         del written
         keep = [float(t) for t in self.frames]
-        for spec_path in _time_sampled_paths(layer):
+        for spec_path in time_sampled_paths(layer):
             for t in layer.ListTimeSamplesForPath(spec_path):
                 if min(abs(t - k) for k in keep) > TIME_EPSILON:
                     layer.EraseTimeSample(spec_path, t)
@@ -249,7 +259,8 @@ class ChunkRun:
                 "chunk": {**description, "status": "skipped"}}
 
 
-def _time_sampled_paths(layer: Sdf.Layer) -> list[Sdf.Path]:
+def time_sampled_paths(layer: Sdf.Layer) -> list[Sdf.Path]:
+    """Every property of ``layer`` with time samples."""
     paths = []
     layer.Traverse(Sdf.Path.absoluteRootPath,
                    lambda path: paths.append(path) if path.IsPropertyPath() and layer.GetNumTimeSamplesForPath(path) else None)

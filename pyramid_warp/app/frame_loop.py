@@ -184,8 +184,9 @@ def _deform(options: DeformOptions, progress: Progress | None, plan: OutputPlan,
                for skin in skins}
     if chunk is not None:
         colliders = [str(p.GetPath()) for p in collider_prims]
-        if chunk.identify(plan, configs, colliders, options.rest_frame):
-            return chunk.skipped_report()
+        early = chunk.identify(plan, configs, colliders, options.rest_frame)
+        if early is not None:  # a finished chunk kept, or only planning
+            return early
         output_path = chunk.path
         times, solved = chunk.loop_times()
     jobs = []
