@@ -128,6 +128,9 @@ def _add_chunk_options(deform: argparse.ArgumentParser) -> None:
                        "stage's start to end)")
     chunk.add_argument("--skip-finished", action="store_true",
                        help="with --chunk: keep a finished chunk of the same name instead of solving it again")
+    chunk.add_argument("--overlap", type=_count("--overlap", 0, 1_000_000), default=0, metavar="N",
+                       help="with --chunk, dynamics or colliders: start N frames early from nothing instead of from "
+                       "the previous chunk's state (chunks run in parallel, no longer equal to one run; default 0)")
 
 
 def _add_stitch_and_farm(commands, deform: argparse.ArgumentParser) -> None:
@@ -191,9 +194,10 @@ def _run_deform(args) -> int:
     if args.chunk:
         from .app.chunks import ChunkRequest
 
-        options.chunk = ChunkRequest(shot_frames=args.shot_frames, skip_finished=args.skip_finished)
-    elif args.shot_frames is not None or args.skip_finished:
-        raise ValueError("--shot-frames and --skip-finished describe a chunk; add --chunk")
+        options.chunk = ChunkRequest(shot_frames=args.shot_frames, skip_finished=args.skip_finished,
+                                     overlap=args.overlap)
+    elif args.shot_frames is not None or args.skip_finished or args.overlap:
+        raise ValueError("--shot-frames, --skip-finished and --overlap describe a chunk; add --chunk")
     progress = Progress(quiet=args.quiet, alf=args.alf_progress)
     try:
         report = deform(options, progress=progress)

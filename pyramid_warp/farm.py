@@ -3,9 +3,9 @@ Ray tasks and stitched (docs/farm.md).
 
 Per shot, one task plans it (its solved frames, whether its chunks are chained), one task per chunk
 runs ``deform --chunk`` into ``OUTDIR/chunks/`` and one task stitches them into
-``OUTDIR/<input name>.usdc`` with its preview.  Quasi-static chunks run in parallel; the chunks of a
-dynamic shot are chained, each task taking the previous one's result as an argument, so Ray starts it
-once the state it continues from is saved.  A task whose worker dies is run again (``--retries``);
+``OUTDIR/<input name>.usdc`` with its preview.  Independent chunks (quasi-static, or ``--overlap``)
+run in parallel; the chunks of a shot with dynamics or colliders are chained, each task taking the
+previous one's result as an argument, so Ray starts it once the state it continues from is saved.  A task whose worker dies is run again (``--retries``);
 chunk files are written atomically under names fixed by input, settings and frames, so a retry or a
 rerun never doubles or loses a frame, and finished chunks are kept (``skip_finished``).  Application
 errors (bad input) are not retried: they end the shot and are reported.
@@ -47,6 +47,7 @@ class FarmSpec:
     address: str | None = None  # a Ray cluster to run on instead
     gpus_per_task: float = 0.0
     retries: int = 3  # runs of a task again after its worker died
+    overlap: int = 0  # stateful shots: chunks start this many frames early instead of chaining (chunks.py)
     report: Path | None = None  # None: OUTDIR/farm_report.json
     deform: dict = field(default_factory=dict)  # DeformOptions fields applied to every shot
 
@@ -68,6 +69,9 @@ def add_farm_parser(commands, deform: argparse.ArgumentParser) -> None:
                       help="GPUs Ray gives each chunk task; the task runs on the one it is given (default 0: CPU)")
     farm.add_argument("--retries", type=int, default=3, metavar="N",
                       help="run a task again up to N times when its worker dies (default 3)")
+    farm.add_argument("--overlap", type=int, default=0, metavar="N",
+                      help="dynamics or colliders: chunks start N frames early from nothing and run in parallel, "
+                      "instead of chained (no longer equal to one run: docs/farm.md; default 0)")
     farm.add_argument("--report", type=Path, metavar="FILE.json", help=f"the summary (default OUTDIR/{REPORT_NAME})")
     shared = farm.add_argument_group("deform options, applied to every shot")
     for action in deform._actions:  # noqa: SLF001 - argparse has no public way to share an option
@@ -81,7 +85,7 @@ def run_farm_command(args) -> int:
 
     spec = FarmSpec(inputs=list(args.inputs), output_dir=args.output_dir, chunk_frames=args.chunk_frames,
                     workers=args.workers, address=args.address, gpus_per_task=args.gpus_per_task,
-                    retries=args.retries, report=args.report, deform=_deform_fields(args, _cli_settings(args)))
+                    retries=args.retries, overlap=args.overlap, report=args.report, deform=_deform_fields(args, _cli_settings(args)))
     report = run_farm(spec, echo=None if args.quiet else print)
     for line in summary_lines(report):
         print(line)
@@ -139,8 +143,8 @@ def _check_spec(spec: FarmSpec) -> list[Path]:
         raise InputError(f"--chunk-frames {spec.chunk_frames}: must be at least 1")
     if spec.workers is not None and spec.workers < 1:
         raise InputError(f"--workers {spec.workers}: must be at least 1")
-    if spec.gpus_per_task < 0 or spec.retries < 0:
-        raise InputError("--gpus-per-task and --retries must be >= 0")
+    if spec.gpus_per_task < 0 or spec.retries < 0 or spec.overlap < 0:
+        raise InputError("--gpus-per-task, --retries and --overlap must be >= 0")
     shots = [Path(os.path.abspath(path)) for path in spec.inputs]
     names = {}
     for given, shot in zip(spec.inputs, shots):
@@ -228,14 +232,14 @@ def _quiet_warp() -> None:
     wp.config.log_level = wp.LOG_WARNING
 
 
-def _plan_task(options) -> dict:
+def _plan_task(options, overlap: int) -> dict:
     """The shot's solved times and whether its chunks chain (a chunk run that stops once named)."""
     from .app.chunks import ChunkRequest
     from .app.frame_loop import deform
 
     _quiet_warp()
     planning = replace(options, device="cpu", authoring="inline", report=None,
-                       chunk=ChunkRequest(shot_frames=options.frames, plan_only=True))
+                       chunk=ChunkRequest(shot_frames=options.frames, plan_only=True, overlap=overlap))
     return deform(planning)["chunk"]
 
 
@@ -287,7 +291,7 @@ def _run_shots(ray, spec: FarmSpec, shots: list[Path], board, echo, runner) -> l
 
     base = {name: value for name, value in spec.deform.items()}
     shot_options = {shot: DeformOptions(input=shot, output=chunks_dir, **base) for shot in shots}
-    plans = {shot: plan_remote.remote(options) for shot, options in shot_options.items()}
+    plans = {shot: plan_remote.remote(options, spec.overlap) for shot, options in shot_options.items()}
     results = {shot: {"input": str(shot), "status": "running"} for shot in shots}
     chunk_refs, stitch_refs, labels = {}, {}, {}
     for shot in shots:
@@ -304,7 +308,8 @@ def _run_shots(ray, spec: FarmSpec, shots: list[Path], board, echo, runner) -> l
         for span in spans:
             frames = f"{span[0]:g}" if len(span) == 1 else f"{span[0]:g}:{span[-1]:g}"
             options = replace(shot_options[shot], frames=frames,
-                              chunk=ChunkRequest(shot_frames=shot_options[shot].frames, skip_finished=True))
+                              chunk=ChunkRequest(shot_frames=shot_options[shot].frames, skip_finished=True,
+                                                 overlap=spec.overlap))
             job = {"shot": shot.stem, "label": frames, "options": options}
             ref = chunk_remote.remote(runner, job, board, spec.gpus_per_task, *previous)
             labels[ref] = (shot, frames)

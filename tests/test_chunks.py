@@ -163,3 +163,57 @@ def test_the_single_machine_commands_never_import_ray(shots, tmp_path):
     run = subprocess.run([sys.executable, "-c", code], env=checkout_env(), capture_output=True, text=True, timeout=120)
     assert run.returncode == 0, run.stderr
     assert run.stdout.strip().splitlines()[-1] == "False"
+
+
+def test_chunks_with_colliders_chain_the_collision_history_and_equal_the_single_run_bit_for_bit(tmp_path):
+    scene = scenes.write_belly_scene(tmp_path / "belly.usda", frames=12)
+    whole = deform(DeformOptions(input=scene, output=tmp_path / "whole.usdc", device="cpu", settings=SETTINGS))
+    chunks = []
+    for a, b in ((1, 4), (5, 8), (9, 12)):
+        report = deform(DeformOptions(input=scene, output=tmp_path, frames=f"{a}:{b}", device="cpu", settings=SETTINGS,
+                                      chunk=ChunkRequest()))
+        chunks.append(report["output"])
+        assert report["chunk"]["mode"] == "chained"  # pass 1 starts from the previous frame's result
+    layer = Sdf.Layer.FindOrOpen(str(whole["output"]))
+    for chunk in chunks:
+        mine = Sdf.Layer.FindOrOpen(chunk)
+        for path in time_sampled_paths(mine):
+            for t in mine.ListTimeSamplesForPath(path):
+                np.testing.assert_array_equal(np.asarray(mine.QueryTimeSample(path, t)),
+                                              np.asarray(layer.QueryTimeSample(path, t)), err_msg=f"{path} at {t}")
+
+
+def test_the_overlap_mode_solves_dynamics_chunks_independently_within_its_documented_error(shots, tmp_path):
+    scene, settings = shots["arm"], {**SETTINGS, "dynamics": True}
+    whole = deform(DeformOptions(input=scene, output=tmp_path / "whole.usdc", device="cpu", settings=settings))
+    folder = tmp_path / "chunks"
+    folder.mkdir()
+    # The last chunk first: nothing waits for another chunk's state.
+    for a, b in reversed(SPANS):
+        assert main(["deform", str(scene), "-o", str(folder), "--frames", f"{a}:{b}", "--chunk", "--overlap", "10",
+                     "--dynamics", "--iterations", "12", "--device", "cpu", "--quiet"]) == 0
+    assert not list(folder.glob("*.npz"))
+    chunks = sorted(folder.glob("*.usdc"))
+    assert {(read_chunk_metadata(c)["mode"], read_chunk_metadata(c)["overlap"]) for c in chunks} == {("overlap", 10)}
+    out = tmp_path / "shot.usdc"
+    assert main(["stitch", *map(str, chunks), "-o", str(out), "--report", str(tmp_path / "r.json")]) == 0
+    assert json.loads((tmp_path / "r.json").read_text())["mode"] == "overlap"
+    worst = _worst_against_whole_run(out.with_name("shot.preview.usda"), whole["preview"], range(1, 41))
+    assert 0.0 < worst <= 1e-3  # docs/farm.md: 2.3e-4 of the diagonal here (10 frames of overlap)
+
+
+def test_chunk_flags_refuse_what_they_cannot_do(shots, tmp_path, capsys):
+    scene = str(shots["arm"])
+    cases = [
+        (["deform", scene, "-o", str(tmp_path / "x.usdc"), "--shot-frames", "1:40"], "describe a chunk; add --chunk"),
+        (["deform", scene, "-o", str(tmp_path / "x.usdc"), "--chunk"], "with --chunk, -o names the folder"),
+        (["deform", scene, "-o", str(tmp_path), "--chunk", "--frames", "4:8", "--shot-frames", "1:40x2"],
+         "frame 4 is not a frame of the shot '1:40x2'"),
+        (["farm", scene, str(tmp_path / "missing.usda"), "-o", str(tmp_path / "f"), "--chunk-frames", "4"],
+         "INPUT .*missing.usda: no such file"),
+        (["farm", scene, scene, "-o", str(tmp_path / "f"), "--chunk-frames", "4"], "would both be written as arm.usdc"),
+    ]
+    for argv, message in cases:
+        assert main(argv + ["--device", "cpu", "--quiet"]) == 2, argv
+        assert re.search(message, capsys.readouterr().err)
+    assert not list(tmp_path.iterdir()) or [p.name for p in tmp_path.iterdir()] == ["f"]

@@ -10,9 +10,14 @@ the whole shot solved in one run would write it:
   just after its last one (unwritten), and takes the one just before its first from the solve
   (quasi-static) or from the previous chunk's saved state (dynamics), so that the velocities at its
   borders are the single run's.
-* Quasi-static chunks are independent.  A dynamics chunk is *chained*: it starts from the state the
-  previous chunk saved at its last frame (``<input>.<key>.state.f<frame>.npz`` beside the chunks),
-  the resumable dynamics state of app/shot_state.py, and saves its own for the next chunk.
+* Quasi-static chunks without colliders are independent.  A chunk that carries state from frame to
+  frame (dynamics, or the collisions' history) is *chained*: it starts from the state the previous
+  chunk saved at its last frame (``<input>.<key>.state.f<frame>.npz`` beside the chunks), the
+  resumable state of app/shot_state.py, and saves its own for the next chunk.
+* ``overlap`` (the preroll-overlap mode) trades that exactness for parallelism: a stateful chunk
+  starts ``overlap`` shot frames before its first, from nothing (the dynamics preroll included),
+  and drops them; its chunks are independent and differ from the single run by the measured error
+  of docs/farm.md.
 
 A chunk is named by its input, a key (a stable hash of the input files, the resolved settings of
 every mesh and the shot's frames) and its range: ``<input stem>.<key>.f<first>-<last>.usdc``.  The
@@ -41,8 +46,9 @@ from .outputs import OutputPlan, input_files
 CHUNK_DATA_KEY = "pyramidWarpChunk"
 CHUNK_VERSION = 1
 KEY_LENGTH = 12
-#: How a chunk's first frame was reached: from nothing (independent) or from the previous chunk's state.
-MODES = ("independent", "chained")
+#: How a chunk's first frame was reached: from nothing (independent, no state to carry), from the
+#: previous chunk's state (chained), or from ``overlap`` frames solved before it from nothing.
+MODES = ("independent", "chained", "overlap")
 
 
 @dataclass(frozen=True)
@@ -55,6 +61,9 @@ class ChunkRequest:
     # Stop once the chunk is named, before binding: the report's "chunk" says the shot's solved times
     # and whether its chunks are chained (how a farm splits a shot).
     plan_only: bool = False
+    # Stateful chunks: solve this many shot frames before the first from nothing instead of chaining
+    # (0: chain).
+    overlap: int = 0
 
 
 def check_chunk_folder(folder) -> Path:
@@ -125,7 +134,10 @@ class ChunkRun:
         self.previous = float(self.shot_times[index[0] - 1]) if index[0] > 0 else None
         self.next = float(self.shot_times[index[1] + 1]) if index[1] + 1 < len(self.shot_times) else None
         self.reference_time = float(self.shot_times[0])
+        if request.overlap < 0:
+            raise InputError(f"--overlap {request.overlap}: must be >= 0")
         self.chained = False
+        self.mode = "independent"
         self.key = None
         self.path = None
         self.state_path = None
@@ -146,7 +158,9 @@ class ChunkRun:
         SolverConfig) and register its files with ``plan``.  Returns the run's report when it ends
         here: a finished chunk of this name is on disk and the request keeps it, or the request only
         plans; else None."""
-        self.chained = any(config.dynamics for config in configs.values())
+        stateful = bool(colliders) or any(config.dynamics for config in configs.values())
+        self.chained = stateful and self.request.overlap == 0
+        self.mode = "chained" if self.chained else "overlap" if stateful else "independent"
         record = {"version": CHUNK_VERSION, "input": input_identity(self.input_path),
                   "settings": {path: dataclasses.asdict(config) for path, config in sorted(configs.items())},
                   "colliders": sorted(colliders), "rest_frame": rest_frame,
@@ -161,7 +175,7 @@ class ChunkRun:
                 self.input_path, self.key, float(self.frames[-1])), hint=hint)
         if self.request.plan_only:
             return {"tool": "pyramid-warp", "input": str(self.input_path), "output": None, "preview": None,
-                    "chunk": {"status": "planned", "key": self.key, "mode": "chained" if self.chained else "independent",
+                    "chunk": {"status": "planned", "key": self.key, "mode": self.mode,
                               "shot": self.shot_spec, "shot_times": [float(t) for t in self.shot_times]}}
         finished = self.path.is_file() and (self.state_path is None or self.state_path.is_file())
         if self.request.skip_finished and finished and read_chunk_metadata(self.path) is not None:
@@ -170,12 +184,15 @@ class ChunkRun:
 
     def loop_times(self) -> tuple[np.ndarray, np.ndarray]:
         """The times the frame loop walks (all solved): the chunk's frames, the shot frame after them
-        (for the last frame's velocity) and, quasi-static, the one before them (the first frame's)."""
+        (for the last frame's velocity) and, unless chained, the one before them (the first frame's),
+        or the ``overlap`` ones."""
         times = list(self.frames)
         if self.next is not None:
             times.append(self.next)
         if self.previous is not None and not self.chained:
-            times.insert(0, self.previous)
+            first = int(np.searchsorted(self.shot_times, self.frames[0] - TIME_EPSILON))
+            lead = max(1, self.request.overlap) if self.mode == "overlap" else 1
+            times[:0] = list(self.shot_times[max(0, first - lead):first])
         times = np.asarray(times, np.float64)
         return times, np.ones(len(times), bool)
 
@@ -193,7 +210,7 @@ class ChunkRun:
                              f"{self.previous:g} first (same input, settings and --shot-frames, -o {self.folder})")
         saved_time, records = shot_state.read_state_file(path, what=f"chunk {self.path.name}")
         for job in jobs:
-            if job.config.dynamics:
+            if _stateful(job):
                 job.restore(records[str(job.skin.path)], self.input_path, device)
         self._restored_points = {mesh: record["chunk_points"] for mesh, record in records.items()}
         self._restored_time = saved_time
@@ -209,7 +226,7 @@ class ChunkRun:
     def frame_solved(self, t: float, jobs, device: str) -> None:
         """After frame ``t``: at the chunk's last frame, keep every skin's state for the next chunk."""
         if self.state_path is not None and abs(t - self.frames[-1]) < TIME_EPSILON:
-            self._saved_records = {str(job.skin.path): job.state_record(self.input_path, device) if job.config.dynamics
+            self._saved_records = {str(job.skin.path): job.state_record(self.input_path, device) if _stateful(job)
                                    else {} for job in jobs}
 
     # --- after the frame loop -------------------------------------------------------------------
@@ -250,13 +267,18 @@ class ChunkRun:
                 "key": self.key, "settings": self._settings, "shot": self.shot_spec,
                 "shot_range": [float(self.shot_times[0]), float(self.shot_times[-1])],
                 "times": [float(t) for t in self.frames], "previous": self.previous, "next": self.next,
-                "mode": "chained" if self.chained else "independent", "device": device}
+                "mode": self.mode, "overlap": self.request.overlap if self.mode == "overlap" else 0, "device": device}
 
     def skipped_report(self) -> dict:
         """The report of a finished chunk kept by ``skip_finished``."""
         description = read_chunk_metadata(self.path)
         return {"tool": "pyramid-warp", "input": str(self.input_path), "output": str(self.path), "preview": None,
                 "chunk": {**description, "status": "skipped"}}
+
+
+def _stateful(job) -> bool:
+    """A skin whose frame depends on the one before: dynamics, or collisions' history."""
+    return bool(job.config.dynamics) or job.collisions is not None
 
 
 def time_sampled_paths(layer: Sdf.Layer) -> list[Sdf.Path]:

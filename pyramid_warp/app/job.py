@@ -387,8 +387,10 @@ class SkinJob:
         return measures
 
     def state_record(self, input_path, device: str) -> dict:
-        """Everything this skin needs to resume after the frame just solved (see shot_state)."""
-        record = self.deformer.dynamic_state.to_arrays()
+        """Everything this skin needs to resume after the frame just solved (see shot_state): the
+        dynamics state, and the history the next frame's collisions and fallback start from."""
+        state = self.deformer.dynamic_state
+        record = {} if state is None else state.to_arrays()
         record["fingerprint"] = np.array(self.fingerprint(input_path, device))
         record["previous_time"] = np.array(self.previous_time)
         record["previous_displacement"] = self._previous_result.numpy() - self._previous_raw.numpy()
@@ -402,7 +404,8 @@ class SkinJob:
         if str(record["fingerprint"]) != self.fingerprint(input_path, device):
             raise InputError(f"--resume: prim {self.skin.path}: the saved state was made with other settings, "
                              "input, frame rate or device; rerun without --resume")
-        self.deformer.dynamic_state.from_arrays(record)
+        if self.deformer.dynamic_state is not None:
+            self.deformer.dynamic_state.from_arrays(record)
         self.previous_time = float(record["previous_time"])
         # The fallback adds previous_result - previous_raw to a frame's input: keep the displacement.
         self._previous_result.assign(np.asarray(record["previous_displacement"]))

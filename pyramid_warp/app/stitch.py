@@ -93,16 +93,21 @@ def stitch(chunk_paths, output, preview=None, write_preview: bool = True, report
         summary = {
             "tool": "pyramid-warp", "input": str(input_path), "output": str(output_path),
             "manifest": str(manifest_path), "preview": None if preview_path is None else str(preview_path),
-            "key": chunks[0].meta["key"], "mode": chunks[0].meta["mode"],
+            "key": chunks[0].meta["key"], "mode": _modes(chunks),
             "frames": [chunks[0].first, chunks[-1].last],
             "frame_count": sum(len(chunk.meta["times"]) for chunk in chunks),
-            "chunks": [{"path": str(chunk.path), "clip": _relative(chunk.path, folder),
-                        "frames": [chunk.first, chunk.last]} for chunk in chunks],
+            "chunks": [{"path": str(chunk.path), "clip": _relative(chunk.path, folder), "frames": [chunk.first, chunk.last],
+                        "mode": chunk.meta["mode"], "overlap": chunk.meta.get("overlap", 0)} for chunk in chunks],
         }
         if report_path is not None:
             plan.write_bytes(report_path, (json.dumps(summary, indent=2) + "\n").encode())
         plan.commit()
     return summary
+
+
+def _modes(chunks: list[Chunk]) -> str:
+    """How the chunks were started: one mode, or (a shot re-solved in parts) their modes joined."""
+    return "+".join(sorted({chunk.meta["mode"] for chunk in chunks}))
 
 
 def _read_chunk(path) -> Chunk:
@@ -177,7 +182,7 @@ def _result_layer(chunks: list[Chunk], output_path: Path, manifest_path: Path) -
     result.startTimeCode, result.endTimeCode = chunks[0].first, chunks[-1].last
     data = {k: v for k, v in dict(result.customLayerData).items() if k != CHUNK_DATA_KEY}
     data[STITCH_DATA_KEY] = json.dumps({
-        "input": chunks[0].meta["input"], "key": chunks[0].meta["key"], "mode": chunks[0].meta["mode"],
+        "input": chunks[0].meta["input"], "key": chunks[0].meta["key"], "mode": _modes(chunks),
         "shot": chunks[0].meta["shot"], "chunks": [[_relative(c.path, folder), c.first, c.last] for c in chunks]})
     result.customLayerData = data
     # Authored on the specs (the clips API would compose the layer, and so open the clips, before it
