@@ -269,7 +269,9 @@ def _chunk_task(runner, job: dict, board, gpus_per_task: float, *after) -> dict:
             "device": report.get("device", options.device), "seconds": time.perf_counter() - t0, "warnings": warnings}
 
 
-def _stitch_task(chunk_paths: list[str], output: str) -> dict:
+def _stitch_task(chunk_paths: list[str], output: str, *chunks) -> dict:
+    """Stitch a shot once its chunk tasks (``chunks``: their results, passed only to wait for them)
+    are done."""
     from .app.stitch import stitch
 
     return stitch(chunk_paths, output)
@@ -279,7 +281,7 @@ def _stitch_task(chunk_paths: list[str], output: str) -> dict:
 
 
 def _run_shots(ray, spec: FarmSpec, shots: list[Path], board, echo, runner) -> list[dict]:
-    from .app.chunks import ChunkRequest
+    from .app.chunks import ChunkRequest, chunk_file_name
     from .app.frame_loop import DeformOptions
 
     chunks_dir = (spec.output_dir / CHUNKS_FOLDER).resolve()
@@ -289,8 +291,7 @@ def _run_shots(ray, spec: FarmSpec, shots: list[Path], board, echo, runner) -> l
     chunk_remote = ray.remote(_chunk_task).options(**task_options, **gpu_options)
     stitch_remote = ray.remote(_stitch_task).options(**task_options)
 
-    base = {name: value for name, value in spec.deform.items()}
-    shot_options = {shot: DeformOptions(input=shot, output=chunks_dir, **base) for shot in shots}
+    shot_options = {shot: DeformOptions(input=shot, output=chunks_dir, **spec.deform) for shot in shots}
     plans = {shot: plan_remote.remote(options, spec.overlap) for shot, options in shot_options.items()}
     results = {shot: {"input": str(shot), "status": "running"} for shot in shots}
     chunk_refs, stitch_refs, labels = {}, {}, {}
@@ -304,7 +305,7 @@ def _run_shots(ray, spec: FarmSpec, shots: list[Path], board, echo, runner) -> l
         spans = [times[i:i + spec.chunk_frames] for i in range(0, len(times), spec.chunk_frames)]
         results[shot].update({"mode": plan["mode"], "key": plan["key"], "shot": plan["shot"], "frames": len(times),
                               "chunks": []})
-        refs, previous = [], ()
+        refs, paths, previous = [], [], ()
         for span in spans:
             frames = f"{span[0]:g}" if len(span) == 1 else f"{span[0]:g}:{span[-1]:g}"
             options = replace(shot_options[shot], frames=frames,
@@ -314,10 +315,13 @@ def _run_shots(ray, spec: FarmSpec, shots: list[Path], board, echo, runner) -> l
             ref = chunk_remote.remote(runner, job, board, spec.gpus_per_task, *previous)
             labels[ref] = (shot, frames)
             refs.append(ref)
+            paths.append(str(chunks_dir / chunk_file_name(shot, plan["key"], span[0], span[-1])))
             if plan["mode"] == "chained":  # the next chunk continues from this one's state
                 previous = (ref,)
         chunk_refs[shot] = refs
-    _wait(ray, [ref for refs in chunk_refs.values() for ref in refs], board, results, echo)
+        # Submitted now, it starts as soon as the shot's own chunks are done.
+        stitch_refs[shot] = stitch_remote.remote(paths, str(spec.output_dir.resolve() / f"{shot.stem}.usdc"), *refs)
+    _wait(ray, [ref for refs in chunk_refs.values() for ref in refs], list(stitch_refs.values()), board, results, echo)
     for shot, refs in chunk_refs.items():
         done = []
         for ref in refs:
@@ -327,11 +331,9 @@ def _run_shots(ray, spec: FarmSpec, shots: list[Path], board, echo, runner) -> l
                 _fail(results[shot], exc, chunk=labels[ref][1])
                 break
         results[shot]["chunks"] = done
-        if results[shot]["status"] == "failed":
-            continue
-        output = spec.output_dir.resolve() / f"{shot.stem}.usdc"
-        stitch_refs[shot] = stitch_remote.remote([chunk["path"] for chunk in done], str(output))
     for shot, ref in stitch_refs.items():
+        if results[shot]["status"] == "failed":  # a chunk failed: its error, not the stitch's, is the shot's
+            continue
         try:
             stitched = ray.get(ref)
         except Exception as exc:  # noqa: BLE001
@@ -346,16 +348,18 @@ def _run_shots(ray, spec: FarmSpec, shots: list[Path], board, echo, runner) -> l
     return [results[shot] for shot in shots]
 
 
-def _wait(ray, refs: list, board, results: dict, echo) -> None:
-    """Wait for every chunk task, printing the frames solved across the workers as they change."""
+def _wait(ray, chunk_refs: list, stitch_refs: list, board, results: dict, echo) -> None:
+    """Wait for every task, printing the frames solved across the workers as they change."""
     total = sum(result.get("frames", 0) for result in results.values())
-    pending, last = list(refs), None
+    pending, last = list(chunk_refs) + list(stitch_refs), None
     while pending:
-        ready, pending = ray.wait(pending, num_returns=len(pending), timeout=1.0)
+        _, pending = ray.wait(pending, num_returns=len(pending), timeout=1.0)
         if echo is None:
             continue
         frames = sum(ray.get(board.snapshot.remote()).values())
-        line = f"farm: {min(frames, total)}/{total} frames solved, {len(refs) - len(pending)}/{len(refs)} chunks done"
+        chunks_done = len(chunk_refs) - len(set(pending) & set(chunk_refs))
+        line = (f"farm: {min(frames, total)}/{total} frames solved, {chunks_done}/{len(chunk_refs)} chunks done, "
+                f"{len(stitch_refs) - len(set(pending) & set(stitch_refs))}/{len(stitch_refs)} shots stitched")
         if line != last:
             echo(line)
             last = line
@@ -367,7 +371,7 @@ def _fail(result: dict, exc: Exception, chunk: str | None = None) -> None:
     result["error_kind"] = "input" if isinstance(cause, ValueError) else "runtime"
     where = f"chunk {chunk}: " if chunk else ""
     text = str(cause) if isinstance(cause, ValueError) else f"{type(cause).__name__}: {cause}"
-    result["error"] = where + text.strip().splitlines()[-1] if text.strip() else where + type(cause).__name__
+    result["error"] = where + " ".join(text.split())
 
 
 def _remove_partials(folder: Path, prefix: str) -> int:

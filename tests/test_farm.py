@@ -66,7 +66,7 @@ def _chunk_frames(folder: Path, stem: str) -> list[float]:
     return sorted(frames)
 
 
-def test_three_shots_at_once_equal_their_single_runs_and_a_rerun_keeps_finished_chunks(local_ray, shots, tmp_path):
+def test_three_shots_at_once_equal_their_single_runs_reruns_keep_finished_chunks_bad_shots_fail_alone(local_ray, shots, tmp_path):
     out = tmp_path / "farm"
     report = run_farm(FarmSpec(inputs=shots, output_dir=out, chunk_frames=10, deform={"device": "cpu", "settings": SETTINGS}))
     assert [shot["status"] for shot in report["shots"]] == ["done"] * 3
@@ -89,9 +89,17 @@ def test_three_shots_at_once_equal_their_single_runs_and_a_rerun_keeps_finished_
     assert rerun["frames_solved"] == 0
     removed = next(path for path in chunk_files if path.name.startswith("arm.") and ".f21-30." in path.name)
     removed.unlink()
-    third = run_farm(FarmSpec(inputs=shots[:1], output_dir=out, chunk_frames=10, deform={"device": "cpu", "settings": SETTINGS}))
-    assert [c["status"] for c in third["shots"][0]["chunks"]] == ["skipped", "skipped", "solved", "skipped"]
+    # With a shot that cannot run beside it: that one fails alone, with its message.
+    bad = tmp_path / "noskin.usda"
+    Usd.Stage.CreateNew(str(bad)).Save()
+    third = run_farm(FarmSpec(inputs=[shots[0], bad], output_dir=out, chunk_frames=10,
+                              deform={"device": "cpu", "settings": SETTINGS}))
+    arm, failed = third["shots"]
+    assert [c["status"] for c in arm["chunks"]] == ["skipped", "skipped", "solved", "skipped"]
     assert _worst(out / "arm.preview.usda", _single_run(shots[0], tmp_path, SETTINGS)) <= 1e-6
+    assert (failed["status"], failed["error_kind"]) == ("failed", "input")
+    assert failed["error"].startswith("no mesh selected: the stage has no UsdSkel-bound mesh"), failed["error"]
+    assert not (out / "noskin.usdc").exists()
 
 
 def test_a_dynamic_shot_in_chained_chunks_equals_the_single_run_though_a_worker_dies(local_ray, shots, tmp_path):
@@ -123,3 +131,4 @@ def test_a_dynamic_shot_in_chained_chunks_equals_the_single_run_though_a_worker_
     assert _chunk_frames(out / "chunks", "arm") == [float(t) for t in range(1, 41)]
     assert [read_chunk_metadata(Path(c["path"]))["mode"] for c in shot["chunks"]] == ["chained"] * 4
     assert _worst(out / "arm.preview.usda", _single_run(shots[0], tmp_path, settings)) <= 1e-6
+

@@ -20,9 +20,10 @@ the whole shot solved in one run would write it:
   of docs/farm.md.
 
 A chunk is named by its input, a key (a stable hash of the input files, the resolved settings of
-every mesh and the shot's frames) and its range: ``<input stem>.<key>.f<first>-<last>.usdc``.  The
-state file is renamed into place before the chunk layer, so a chunk layer on disk is a finished
-chunk (with its state); a rerun or a retry writes the same names, atomically.
+every mesh, the colliders, the rest frame, the shot's frames and the tool's version) and its range:
+``<input stem>.<key>.f<first>-<last>.usdc``.  The state file is renamed into place before the chunk
+layer, so a chunk layer on disk is a finished chunk (with its state); a rerun or a retry writes the
+same names, atomically.
 """
 
 from __future__ import annotations
@@ -139,6 +140,7 @@ class ChunkRun:
         self.chained = False
         self.mode = "independent"
         self.key = None
+        self._settings = None
         self.path = None
         self.state_path = None
         self._saved_records = None
@@ -161,7 +163,9 @@ class ChunkRun:
         stateful = bool(colliders) or any(config.dynamics for config in configs.values())
         self.chained = stateful and self.request.overlap == 0
         self.mode = "chained" if self.chained else "overlap" if stateful else "independent"
-        record = {"version": CHUNK_VERSION, "input": input_identity(self.input_path),
+        from .. import __version__
+
+        record = {"version": CHUNK_VERSION, "tool": __version__, "input": input_identity(self.input_path),
                   "settings": {path: dataclasses.asdict(config) for path, config in sorted(configs.items())},
                   "colliders": sorted(colliders), "rest_frame": rest_frame,
                   "shot_times": [float(t) for t in self.shot_times]}
