@@ -21,6 +21,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import os
 import platform
 import shutil
 import sys
@@ -113,12 +114,15 @@ def main() -> None:
         shutil.rmtree(root, ignore_errors=True)
     for row in rows.values():
         row["frames_per_s"] = frames / row["seconds"]
-    result = {"machine": platform.processor() or platform.machine(), "python": platform.python_version(),
+    # A shared machine's load changes every figure here: recorded beside them.
+    result = {"machine": platform.processor() or platform.machine(), "cpus": os.cpu_count(),
+              "load_average": os.getloadavg(), "python": platform.python_version(),
               "shots": args.shots, "frames_per_shot": args.frames, "chunk_frames": args.chunk_frames,
               "points": points, "settings": settings, "rows": rows,
               "chunking_overhead": rows["chunked"]["seconds"] / rows["single"]["seconds"] - 1.0}
     print(f"{args.shots} shots x {args.frames} frames, chunks of {args.chunk_frames}, {points} points, "
-          f"{'dynamics' if args.dynamics else 'quasi-static'}")
+          f"{'dynamics' if args.dynamics else 'quasi-static'}; load average {result['load_average'][0]:.1f} on "
+          f"{result['cpus']} CPUs")
     for name, row in rows.items():
         extra = f"  (Ray start {row['ray_start_s']:.1f} s, {row['worker_processes']} worker process(es))" if "ray_start_s" in row else ""
         print(f"{name:>10}: {row['seconds']:7.2f} s  {row['frames_per_s']:7.1f} frames/s{extra}")
