@@ -196,7 +196,6 @@ def _run_deform(args) -> int:
 
         if args.preview is not None:
             raise ValueError("--chunk writes a chunk layer only: no --preview (stitch writes the shot's)")
-
         options.chunk = ChunkRequest(shot_frames=args.shot_frames, skip_finished=args.skip_finished,
                                      overlap=args.overlap)
     elif args.shot_frames is not None or args.skip_finished or args.overlap:

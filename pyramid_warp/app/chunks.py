@@ -214,8 +214,15 @@ class ChunkRun:
                              f"{self.previous:g} first (same input, settings and --shot-frames, -o {self.folder})")
         saved_time, records = shot_state.read_state_file(path, what=f"chunk {self.path.name}")
         for job in jobs:
-            if _stateful(job):
-                job.restore(records[str(job.skin.path)], self.input_path, device)
+            if not _stateful(job):
+                continue
+            if str(job.skin.path) not in records or job.fingerprint(self.input_path, device) != str(
+                    records[str(job.skin.path)].get("fingerprint")):
+                # The key already covers input and settings: in practice another device saved it.
+                raise InputError(f"chunk {self.path.name}: {path} was saved for prim {job.skin.path} by a run on another "
+                                 f"device (or of another input or settings) than this one on {device}; solve the chunk "
+                                 f"that ends at frame {self.previous:g} again here")
+            job.restore(records[str(job.skin.path)], self.input_path, device)
         self._restored_points = {mesh: record["chunk_points"] for mesh, record in records.items()}
         self._restored_time = saved_time
 
