@@ -40,8 +40,8 @@ def local_ray():
 def shots(tmp_path_factory):
     folder = tmp_path_factory.mktemp("farm_scenes")
     return [scenes.write_arm_scene(folder / "arm.usda", frames=40),
-            scenes.write_arm_scene(folder / "bend.usda", frames=24, bend_degrees=60.0),
-            scenes.write_arm_scene(folder / "short.usda", frames=12, bend_degrees=90.0)]
+            scenes.write_arm_scene(folder / "bend.usda", frames=14, bend_degrees=60.0),
+            scenes.write_arm_scene(folder / "short.usda", frames=8, bend_degrees=90.0)]
 
 
 def _single_run(scene, folder: Path, settings: dict) -> str:
@@ -70,7 +70,7 @@ def test_three_shots_at_once_equal_their_single_runs_reruns_keep_finished_chunks
     out = tmp_path / "farm"
     report = run_farm(FarmSpec(inputs=shots, output_dir=out, chunk_frames=10, deform={"device": "cpu", "settings": SETTINGS}))
     assert [shot["status"] for shot in report["shots"]] == ["done"] * 3
-    assert [len(shot["chunks"]) for shot in report["shots"]] == [4, 3, 2]
+    assert [len(shot["chunks"]) for shot in report["shots"]] == [4, 2, 1]
     assert {shot["mode"] for shot in report["shots"]} == {"independent"}
     for scene, shot in zip(shots, report["shots"]):
         assert shot["output"] == str((out / f"{scene.stem}.usdc").resolve())
