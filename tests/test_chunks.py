@@ -217,3 +217,29 @@ def test_chunk_flags_refuse_what_they_cannot_do(shots, tmp_path, capsys):
         assert main(argv + ["--device", "cpu", "--quiet"]) == 2, argv
         assert re.search(message, capsys.readouterr().err)
     assert not list(tmp_path.iterdir()) or [p.name for p in tmp_path.iterdir()] == ["f"]
+
+
+def test_chunks_of_sub_frame_samples_and_of_a_mesh_inside_a_variant_stitch_to_the_single_run(tmp_path):
+    from usd_production_scenes import write_subframe_scene, write_variant_scene
+
+    for scene, mesh, spans in ((write_subframe_scene(tmp_path / "sub.usda"), "/World/Sheet", ("1:4", "4.25:8")),
+                               (write_variant_scene(tmp_path / "variant.usda"), "/Char/Body", ("1:2", "3:4"))):
+        whole = deform(DeformOptions(input=scene, output=tmp_path / f"{scene.stem}_whole.usdc", device="cpu"))
+        chunks = [deform(DeformOptions(input=scene, output=tmp_path, frames=spec, device="cpu",
+                                       chunk=ChunkRequest()))["output"] for spec in spans]
+        out = tmp_path / f"{scene.stem}_stitched.usdc"
+        assert main(["stitch", *chunks, "-o", str(out)]) == 0
+        stitched = Usd.Stage.Open(str(out.with_name(f"{scene.stem}_stitched.preview.usda")))
+        single = Usd.Stage.Open(whole["preview"])
+        times = Sdf.Layer.FindOrOpen(whole["output"]).ListTimeSamplesForPath(Sdf.Path(f"{mesh}.points"))
+        assert [t for c in chunks for t in Sdf.Layer.FindOrOpen(c).ListTimeSamplesForPath(Sdf.Path(f"{mesh}.points"))] == times
+        for t in times:
+            for attribute in ("points", "velocities"):
+                np.testing.assert_array_equal(np.asarray(stitched.GetAttributeAtPath(f"{mesh}.{attribute}").Get(t)),
+                                              np.asarray(single.GetAttributeAtPath(f"{mesh}.{attribute}").Get(t)))
+    # The clips stay inside the variant the mesh was deformed in: the other one shows its own input.
+    stitched.GetPrimAtPath("/Char").GetVariantSets().SetSelection("lod", "low")
+    source = Usd.Stage.Open(str(tmp_path / "variant.usda"))
+    source.GetPrimAtPath("/Char").GetVariantSets().SetSelection("lod", "low")
+    np.testing.assert_array_equal(np.asarray(stitched.GetAttributeAtPath("/Char/Body.points").Get(2)),
+                                  np.asarray(source.GetAttributeAtPath("/Char/Body.points").Get(2)))

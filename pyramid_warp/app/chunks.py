@@ -36,7 +36,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from pxr import Sdf
+from pxr import Sdf, UsdUtils
 
 from ..errors import InputError
 from ..usd.stage import TIME_EPSILON, make_frame_grid, output_times
@@ -129,7 +129,9 @@ class ChunkRun:
         self.shot_spec = shot_grid.spec
         self.stride = shot_grid.stride
         self.shot_times = times[solved]
-        first, last = float(grid.times[0]), float(grid.times[-1])
+        # The spec's own ends, not its grid's: 4:8 of a shot sampled every 0.25 frames ends at 8.
+        spec_range = UsdUtils.TimeCodeRange.CreateFromFrameSpec(grid.spec)
+        first, last = spec_range.startTimeCode.GetValue(), spec_range.endTimeCode.GetValue()
         index = [self._shot_index(t, grid.spec) for t in (first, last)]
         self.frames = self.shot_times[index[0]:index[1] + 1]
         self.previous = float(self.shot_times[index[0] - 1]) if index[0] > 0 else None
