@@ -281,7 +281,7 @@ def _stitch_task(chunk_paths: list[str], output: str, *chunks) -> dict:
 
 
 def _run_shots(ray, spec: FarmSpec, shots: list[Path], board, echo, runner) -> list[dict]:
-    from .app.chunks import ChunkRequest, chunk_file_name
+    from .app.chunks import ChunkRequest, chunk_file_name, frame_label
     from .app.frame_loop import DeformOptions
 
     chunks_dir = (spec.output_dir / CHUNKS_FOLDER).resolve()
@@ -307,7 +307,7 @@ def _run_shots(ray, spec: FarmSpec, shots: list[Path], board, echo, runner) -> l
                               "chunks": []})
         refs, paths, previous = [], [], ()
         for span in spans:
-            frames = f"{span[0]:g}" if len(span) == 1 else f"{span[0]:g}:{span[-1]:g}"
+            frames = frame_label(span[0]) if len(span) == 1 else f"{frame_label(span[0])}:{frame_label(span[-1])}"
             options = replace(shot_options[shot], frames=frames,
                               chunk=ChunkRequest(shot_frames=shot_options[shot].frames, skip_finished=True,
                                                  overlap=spec.overlap))

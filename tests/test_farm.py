@@ -3,6 +3,7 @@ shots at once, a worker killed mid-task, reruns that keep finished chunks."""
 
 from __future__ import annotations
 
+import json
 import logging
 import os
 import signal
@@ -17,6 +18,7 @@ from usd_test_helpers import composed_world_points, diagonal
 from pyramid_warp import scenes
 from pyramid_warp.app.chunks import read_chunk_metadata
 from pyramid_warp.app.frame_loop import DeformOptions, deform
+from pyramid_warp.cli import main
 from pyramid_warp.farm import FarmSpec, run_farm, solve_chunk
 
 ray = pytest.importorskip("ray")
@@ -66,7 +68,8 @@ def _chunk_frames(folder: Path, stem: str) -> list[float]:
     return sorted(frames)
 
 
-def test_three_shots_at_once_equal_their_single_runs_reruns_keep_finished_chunks_bad_shots_fail_alone(local_ray, shots, tmp_path):
+def test_three_shots_at_once_equal_their_single_runs_reruns_keep_finished_chunks_bad_shots_fail_alone(local_ray, shots, tmp_path,
+                                                                                                       capsys):
     out = tmp_path / "farm"
     report = run_farm(FarmSpec(inputs=shots, output_dir=out, chunk_frames=10, deform={"device": "cpu", "settings": SETTINGS}))
     assert [shot["status"] for shot in report["shots"]] == ["done"] * 3
@@ -83,7 +86,10 @@ def test_three_shots_at_once_equal_their_single_runs_reruns_keep_finished_chunks
 
     chunk_files = sorted((out / "chunks").glob("*.usdc"))
     stamps = {path: path.stat().st_mtime_ns for path in chunk_files}
-    rerun = run_farm(FarmSpec(inputs=shots, output_dir=out, chunk_frames=10, deform={"device": "cpu", "settings": SETTINGS}))
+    flags = ["-o", str(out), "--chunk-frames", "10", "--device", "cpu", "--iterations", "12", "--quiet"]
+    assert main(["farm", *map(str, shots), *flags]) == 0  # the command, on the Ray already running
+    assert "arm.usda: 40 frame(s) in 4 independent chunk(s) (0 solved, 4 finished before)" in capsys.readouterr().out
+    rerun = json.loads((out / "farm_report.json").read_text())
     assert {c["status"] for shot in rerun["shots"] for c in shot["chunks"]} == {"skipped"}
     assert {path: path.stat().st_mtime_ns for path in chunk_files} == stamps
     assert rerun["frames_solved"] == 0
@@ -92,9 +98,9 @@ def test_three_shots_at_once_equal_their_single_runs_reruns_keep_finished_chunks
     # With a shot that cannot run beside it: that one fails alone, with its message.
     bad = tmp_path / "noskin.usda"
     Usd.Stage.CreateNew(str(bad)).Save()
-    third = run_farm(FarmSpec(inputs=[shots[0], bad], output_dir=out, chunk_frames=10,
-                              deform={"device": "cpu", "settings": SETTINGS}))
-    arm, failed = third["shots"]
+    assert main(["farm", str(shots[0]), str(bad), *flags]) == 2
+    assert "error: noskin.usda: no mesh selected" in capsys.readouterr().out
+    arm, failed = json.loads((out / "farm_report.json").read_text())["shots"]
     assert [c["status"] for c in arm["chunks"]] == ["skipped", "skipped", "solved", "skipped"]
     assert _worst(out / "arm.preview.usda", _single_run(shots[0], tmp_path, SETTINGS)) <= 1e-6
     assert (failed["status"], failed["error_kind"]) == ("failed", "input")

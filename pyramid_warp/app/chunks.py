@@ -77,7 +77,8 @@ def check_chunk_folder(folder) -> Path:
 
 
 def frame_label(t: float) -> str:
-    return f"{t:g}"
+    """A time code exactly, in the fewest digits (``1001``, ``4.25``, ``100000.5``; ``:g`` would round)."""
+    return np.format_float_positional(float(t), trim="-")
 
 
 def chunk_file_name(input_path, key: str, first: float, last: float) -> str:
