@@ -210,6 +210,10 @@ def _run_deform(args) -> int:
         return EXIT_OK
     for line in report_summary_lines(report):
         print(line)
+    if "chunk" in report:
+        from .app.chunks import chunk_summary_line
+
+        print(chunk_summary_line(report["chunk"], report.get("state")))
     return EXIT_OK
 
 

@@ -55,13 +55,15 @@ def _worst_against_whole_run(preview, whole_preview, frames) -> float:
     return worst
 
 
-def test_a_chunk_holds_only_its_frames_named_by_input_settings_and_range(shots, tmp_path):
+def test_a_chunk_holds_only_its_frames_named_by_input_settings_and_range(shots, tmp_path, capsys):
     scene = shots["arm"]
     whole = deform(DeformOptions(input=scene, output=tmp_path / "whole.usdc", device="cpu", settings=SETTINGS))
     folder = tmp_path / "chunks"
     folder.mkdir()
     assert main(["deform", str(scene), "-o", str(folder), "--frames", "11:20", "--chunk", "--iterations", "12",
                  "--device", "cpu", "--quiet"]) == 0
+    assert ("chunk: frames 11 to 20 of shot 1:40, independent; frame(s) 10, 21 solved for the border velocities, "
+            "not written") in capsys.readouterr().out
     (chunk,) = folder.glob("*.usdc")
     meta = read_chunk_metadata(chunk)
     assert chunk.name == f"arm.{meta['key']}.f11-20.usdc"

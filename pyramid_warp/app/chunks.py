@@ -212,7 +212,7 @@ class ChunkRun:
             return
         path = self.folder / state_file_name(self.input_path, self.key, self.previous)
         if not path.is_file():
-            raise InputError(f"chunk {self.path.name}: a dynamics chunk starts from the state the previous chunk saved "
+            raise InputError(f"chunk {self.path.name}: a chained chunk (dynamics or colliders) starts from the state the previous chunk saved "
                              f"at frame {self.previous:g}, and {path} is not there; run the chunk that ends at frame "
                              f"{self.previous:g} first (same input, settings and --shot-frames, -o {self.folder})")
         saved_time, records = shot_state.read_state_file(path, what=f"chunk {self.path.name}")
@@ -293,6 +293,20 @@ class ChunkRun:
 def _stateful(job) -> bool:
     """A skin whose frame depends on the one before: dynamics, or collisions' history."""
     return bool(job.config.dynamics) or job.collisions is not None
+
+
+def chunk_summary_line(description: dict, state_path: str | None) -> str:
+    """What the end of a ``deform --chunk`` run says about the chunk."""
+    times = description["times"]
+    how = {"independent": "independent", "chained": "chained to the chunks beside it",
+           "overlap": f"started {description.get('overlap', 0)} frame(s) early from nothing (--overlap)"}[description["mode"]]
+    line = f"chunk: frames {times[0]:g} to {times[-1]:g} of shot {description['shot']}, {how}"
+    extra = [description["next"]] if description["next"] is not None else []
+    if description["mode"] != "chained" and description["previous"] is not None:
+        extra.insert(0, description["previous"])
+    if extra:
+        line += f"; frame(s) {', '.join(f'{t:g}' for t in extra)} solved for the border velocities, not written"
+    return line + (f"; the next chunk continues from {state_path}" if state_path else "")
 
 
 def time_sampled_paths(layer: Sdf.Layer) -> list[Sdf.Path]:
