@@ -118,6 +118,7 @@ def run_farm(spec: FarmSpec, echo=None, chunk_runner=None) -> dict:
         _start_ray(ray, spec)
         started = True
     try:
+        _check_resources(ray, spec)
         board = ProgressBoard.remote_class(ray).options(num_cpus=0).remote()
         results = _run_shots(ray, spec, shots, board, echo, chunk_runner or solve_chunk)
         resources = ray.cluster_resources()
@@ -176,6 +177,15 @@ def _start_ray(ray, spec: FarmSpec) -> None:
     # Embedded: this machine only, on loopback, no dashboard; workers log to Ray's session folder.
     ray.init(num_cpus=spec.workers or os.cpu_count(), include_dashboard=False, _node_ip_address="127.0.0.1",
              log_to_driver=False, logging_level=logging.WARNING)
+
+
+def _check_resources(ray, spec: FarmSpec) -> None:
+    """Refuse tasks the cluster could never schedule (Ray would leave them pending for ever)."""
+    gpus = ray.cluster_resources().get("GPU", 0.0)
+    if spec.gpus_per_task > gpus:
+        where = f"the Ray cluster at {spec.address}" if spec.address else "this machine"
+        raise InputError(f"--gpus-per-task {spec.gpus_per_task:g}: {where} has {gpus:g} GPU(s) for Ray; "
+                         "ask for fewer, or leave --gpus-per-task out to run on the CPU")
 
 
 # --- the tasks ----------------------------------------------------------------------------------

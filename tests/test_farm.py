@@ -138,3 +138,10 @@ def test_a_dynamic_shot_in_chained_chunks_equals_the_single_run_though_a_worker_
     assert [read_chunk_metadata(Path(c["path"]))["mode"] for c in shot["chunks"]] == ["chained"] * 4
     assert _worst(out / "arm.preview.usda", _single_run(shots[0], tmp_path, settings)) <= 1e-6
 
+
+
+def test_gpu_tasks_the_cluster_cannot_schedule_are_refused_at_once(local_ray, shots, tmp_path):
+    if ray.cluster_resources().get("GPU", 0.0) >= 1:
+        pytest.skip("this machine gives Ray a GPU")
+    with pytest.raises(ValueError, match=r"--gpus-per-task 1: this machine has 0 GPU\(s\) for Ray"):
+        run_farm(FarmSpec(inputs=shots[2:], output_dir=tmp_path / "farm", chunk_frames=10, gpus_per_task=1.0))
