@@ -23,6 +23,7 @@ import json
 import logging
 import os
 import socket
+import sys
 import time
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -86,13 +87,18 @@ def run_farm_command(args) -> int:
     spec = FarmSpec(inputs=list(args.inputs), output_dir=args.output_dir, chunk_frames=args.chunk_frames,
                     workers=args.workers, address=args.address, gpus_per_task=args.gpus_per_task,
                     retries=args.retries, overlap=args.overlap, report=args.report, deform=_deform_fields(args, _cli_settings(args)))
-    report = run_farm(spec, echo=None if args.quiet else print)
+    report = run_farm(spec, echo=None if args.quiet else _progress_line)
     for line in summary_lines(report):
         print(line)
     failed = [shot for shot in report["shots"] if shot["status"] == "failed"]
     if not failed:
         return EXIT_OK
     return EXIT_BAD_INPUT if all(shot["error_kind"] == "input" for shot in failed) else EXIT_FAILURE
+
+
+def _progress_line(line: str) -> None:
+    """Progress goes where deform's goes (stderr); stdout keeps the summary."""
+    print(line, file=sys.stderr, flush=True)
 
 
 def _deform_fields(args, settings: dict) -> dict:
