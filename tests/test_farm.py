@@ -75,9 +75,10 @@ def test_three_shots_at_once_equal_their_single_runs_reruns_keep_finished_chunks
     assert [shot["status"] for shot in report["shots"]] == ["done"] * 3
     assert [len(shot["chunks"]) for shot in report["shots"]] == [4, 2, 1]
     assert {shot["mode"] for shot in report["shots"]} == {"independent"}
+    single = {scene: _single_run(scene, tmp_path, SETTINGS) for scene in shots}
     for scene, shot in zip(shots, report["shots"]):
         assert shot["output"] == str((out / f"{scene.stem}.usdc").resolve())
-        assert _worst(out / f"{scene.stem}.preview.usda", _single_run(scene, tmp_path, SETTINGS)) <= 1e-6
+        assert _worst(out / f"{scene.stem}.preview.usda", single[scene]) <= 1e-6
         assert _chunk_frames(out / "chunks", scene.stem) == [float(t) for t in range(1, shot["frames"] + 1)]
     # Both workers took chunks; every chunk names its worker, time and warnings.
     assert len({(w["host"], w["pid"]) for w in report["workers"]}) == 2
@@ -102,7 +103,7 @@ def test_three_shots_at_once_equal_their_single_runs_reruns_keep_finished_chunks
     assert "error: noskin.usda: no mesh selected" in capsys.readouterr().out
     arm, failed = json.loads((out / "farm_report.json").read_text())["shots"]
     assert [c["status"] for c in arm["chunks"]] == ["skipped", "skipped", "solved", "skipped"]
-    assert _worst(out / "arm.preview.usda", _single_run(shots[0], tmp_path, SETTINGS)) <= 1e-6
+    assert _worst(out / "arm.preview.usda", single[shots[0]]) <= 1e-6
     assert (failed["status"], failed["error_kind"]) == ("failed", "input")
     assert failed["error"].startswith("no mesh selected: the stage has no UsdSkel-bound mesh"), failed["error"]
     assert not (out / "noskin.usdc").exists()
