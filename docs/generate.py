@@ -51,9 +51,7 @@ def _flag(action: argparse.Action) -> str:
 def _usage(prog: str, parser: argparse.ArgumentParser) -> str:
     exclusive = {id(a): group for group in parser._mutually_exclusive_groups for a in group._group_actions}
     words, seen_groups = [prog], set()
-    for action in parser._actions:
-        if isinstance(action, (argparse._HelpAction, argparse._VersionAction)):
-            continue
+    for action in _documented(parser):
         group = exclusive.get(id(action))
         if group is not None:
             if id(group) in seen_groups:
@@ -72,6 +70,13 @@ def _usage(prog: str, parser: argparse.ArgumentParser) -> str:
         else:
             line = f"{line} {word}" if line else word
     return "\n".join([*lines, line])
+
+
+def _documented(parser: argparse.ArgumentParser) -> list[argparse.Action]:
+    """The parser's actions a user is told about: not --help, --version or a hidden flag (one kept
+    only to say it was renamed)."""
+    return [a for a in parser._actions if a.help != argparse.SUPPRESS
+            and not isinstance(a, (argparse._HelpAction, argparse._VersionAction))]
 
 
 def _cell(text: str) -> str:
@@ -96,13 +101,19 @@ def command_synopsis() -> str:
     commands = _subcommands(parser)
     usage = [_usage(f"pyramid-warp {name}", sub) for name, (sub, _) in commands.items()]
     out = ["```", *usage, "pyramid-warp --version", "```", ""]
+    listed: dict[int, str] = {}  # a flag shared with an earlier command (farm borrows deform's) is listed once
     for name, (sub, what) in commands.items():
         out += [f"`{name}`: {what[:1].upper()}{what[1:]}", "", "| flag | meaning |", "| --- | --- |"]
-        for action in sub._actions:
-            if isinstance(action, argparse._HelpAction):
-                continue
+        shared: dict[str, list[str]] = {}
+        for action in _documented(sub):
             flags = f"{', '.join(action.option_strings)} {_value(action)}".strip() or action.metavar
+            if id(action) in listed:
+                shared.setdefault(listed[id(action)], []).append(f"`{_cell(max(action.option_strings, key=len))}`")
+                continue
+            listed[id(action)] = name
             out.append(f"| `{_cell(flags)}` | {_help(action)} |")
+        for owner, names in shared.items():
+            out.append(f"| {', '.join(names)} | as for `{owner}` |")
         out.append("")
     return "\n".join(out)
 

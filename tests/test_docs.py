@@ -94,7 +94,7 @@ def test_the_command_synopsis_lists_every_flag_of_every_command():
     synopsis = generate.command_synopsis()
     for name, (sub, _) in generate._subcommands(_build_parser()).items():
         assert f"pyramid-warp {name}" in synopsis
-        for action in sub._actions:
+        for action in generate._documented(sub):
             for flag in action.option_strings:
                 if flag not in ("-h", "--help"):
                     assert re.search(rf"`[^`]*{re.escape(flag)}\b", synopsis), (name, flag)
