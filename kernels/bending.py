@@ -12,7 +12,9 @@ projections, as for every other constraint, and nothing is accumulated by atomic
 The band is [rest + min(d, 0), rest + max(d, 0)] with d the input's change of the angle
 (``bending_band``, once per solve): the skin may bend as far as its input bends at a joint, and no
 further, nor the other way.  Angles are unwrapped about the rest angle, so a crease is never
-mistaken for its mirror image.
+mistaken for its mirror image.  The band and the projections measure the angle with the same
+function from the same corner, and the band is widened by the angle's round-off, so the rest pose
+or a rigid motion of it (every hinge at its input's angle) is left exactly where it is.
 """
 
 from typing import Any
@@ -55,22 +57,32 @@ def wrap_angle(angle: Any):
 
 
 @wp.func
-def hinge_angle(pa: Any, pb: Any, pc: Any, pd: Any):
-    """Signed bend angle of the hinge (a, b) between triangles (a, b, c) and (b, a, d): 0 when flat,
-    positive when the wings fold toward the normals' side.  Returns (angle, valid); a hinge with a
-    collapsed edge or triangle has none."""
-    zero = pa[0] - pa[0]
-    edge = pb - pa
-    n1 = wp.cross(edge, pc - pa)
-    n2 = wp.cross(pd - pa, edge)
-    length = wp.length(edge)
-    l1 = wp.length(n1)
-    l2 = wp.length(n2)
-    if length <= zero or l1 <= zero or l2 <= zero:
+def hinge_frame(x: wp.array(dtype=Any), corners: wp.vec4i):
+    """The hinge (a, b) between triangles (a, b, c) and (b, a, d) seen from corner a, so that
+    far-off scenes keep their digits: the edge b - a, the triangles' normals n1 = (b - a) x (c - a)
+    and n2 = (d - a) x (b - a), and the wings c - a, d - a."""
+    origin = x[corners[0]]
+    pb = x[corners[1]] - origin
+    pc = x[corners[2]] - origin
+    pd = x[corners[3]] - origin
+    return pb, pc, pd, wp.cross(pb, pc), wp.cross(pd, pb)
+
+
+@wp.func
+def hinge_angle(pb: Any, n1: Any, n2: Any):
+    """Signed bend angle of the hinge of :func:`hinge_frame`: 0 when flat, positive when the wings
+    fold toward the normals' side.  Returns (angle, valid); a hinge with a collapsed edge or
+    triangle has none.  The band and the projection both measure with it, so an input's angle is
+    the same number in both."""
+    zero = pb[0] - pb[0]
+    length = wp.length(pb)
+    q1 = wp.length_sq(n1)
+    q2 = wp.length_sq(n2)
+    if length <= zero or q1 <= zero or q2 <= zero:
         return zero, 0
-    m1 = n1 / l1
-    m2 = n2 / l2
-    return wp.atan2(wp.dot(wp.cross(m2, m1), edge / length), wp.dot(m1, m2)), 1
+    m1 = n1 / wp.sqrt(q1)
+    m2 = n2 / wp.sqrt(q2)
+    return wp.atan2(wp.dot(wp.cross(m2, m1), pb / length), wp.dot(m1, m2)), 1
 
 
 @wp.kernel
@@ -78,31 +90,22 @@ def hinge_projections(first: int, bending: Any, x_curr: wp.array(dtype=Any)):
     """Per hinge ``first + tid``: the move of each corner that brings the bend angle into its band
     (zero where it is inside, or where the hinge has collapsed)."""
     h = wp.tid() + first
-    corners = bending.vertices[h]
-    origin = x_curr[corners[0]]
-    zero = origin[0] - origin[0]
-    # Relative to corner a, so that far-off scenes keep their digits.
-    pb = x_curr[corners[1]] - origin
-    pc = x_curr[corners[2]] - origin
-    pd = x_curr[corners[3]] - origin
-    ma = origin - origin
+    pb, pc, pd, n1, n2 = hinge_frame(x_curr, bending.vertices[h])
+    zero = pb[0] - pb[0]
+    ma = pb - pb
     mb = ma
     mc = ma
     md = ma
-    length = wp.length(pb)
-    n1 = wp.cross(pb, pc)
-    n2 = wp.cross(pd, pb)
-    q1 = wp.length_sq(n1)
-    q2 = wp.length_sq(n2)
-    if bending.weight[h] > zero and length > zero and q1 > zero and q2 > zero:
-        m1 = n1 / wp.sqrt(q1)
-        m2 = n2 / wp.sqrt(q2)
-        unit = pb / length
-        theta = wp.atan2(wp.dot(wp.cross(m2, m1), unit), wp.dot(m1, m2))
+    theta, valid = hinge_angle(pb, n1, n2)
+    if bending.weight[h] > zero and valid != 0:
         bent = wrap_angle(theta - bending.rest_angle[h])
         goal = wp.clamp(bent, bending.band_low[h], bending.band_high[h])
         if goal != bent:
             # d theta / d corner (Bridson et al. 2003; the four sum to zero).
+            length = wp.length(pb)
+            unit = pb / length
+            q1 = wp.length_sq(n1)
+            q2 = wp.length_sq(n2)
             gc = n1 * (length / q1)
             gd = n2 * (length / q2)
             ga = n1 * (wp.dot(pc - pb, unit) / q1) + n2 * (wp.dot(pd - pb, unit) / q2)
@@ -122,29 +125,33 @@ def hinge_projections(first: int, bending: Any, x_curr: wp.array(dtype=Any)):
 def add_bending(bending: Any, i: int, x: Any, numerator: Any, denominator: Any, energy: Any):
     """The projections of the hinges vertex i belongs to (``hinge_projections`` of this iterate)
     join the weighted mean of the global step, each with its hinge's weight, and the projective
-    energy (each corner carries its own share)."""
+    energy (each corner carries its own share).  The numerator sums moves from x (see
+    ``pyramid_iteration``)."""
     zero = x[0] - x[0]
     for slot in range(bending.offsets[i], bending.offsets[i + 1]):
         w = bending.slot_weight[slot]
         if w > zero:
             move = bending.moves[slot]
-            numerator += w * (x + move)
+            numerator += w * move
             denominator += w
             energy += w * wp.length_sq(move)
     return numerator, denominator, energy
 
 
 @wp.kernel
-def bending_band(bending: Any, target: wp.array(dtype=Any)):
-    """Per hinge: the band its angle may take in this solve, between the rest angle and the input's."""
+def bending_band(bending: Any, target: wp.array(dtype=Any), dead_band: wp.float64):
+    """Per hinge: the band its angle may take in this solve, between the rest angle and the input's,
+    widened on both sides by ``dead_band`` (the round-off of an angle in the solve's float type): a
+    hinge the input satisfies moves nothing, whatever the rounding of its angle."""
     h = wp.tid()
-    corners = bending.vertices[h]
-    theta, valid = hinge_angle(target[corners[0]], target[corners[1]], target[corners[2]], target[corners[3]])
+    pb, pc, pd, n1, n2 = hinge_frame(target, bending.vertices[h])
+    theta, valid = hinge_angle(pb, n1, n2)
     change = theta - theta
     if valid != 0:
         change = wrap_angle(theta - bending.rest_angle[h])
-    bending.band_low[h] = wp.min(change, type(change)(0.0))
-    bending.band_high[h] = wp.max(change, type(change)(0.0))
+    slack = type(change)(dead_band)
+    bending.band_low[h] = wp.min(change, type(change)(0.0)) - slack
+    bending.band_high[h] = wp.max(change, type(change)(0.0)) + slack
 
 
 for _scalar, _vec in ((wp.float32, wp.vec3f), (wp.float64, wp.vec3d)):

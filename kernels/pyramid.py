@@ -10,7 +10,7 @@ Iteration k (``pyramid_iteration``) fuses three steps per vertex i:
 1. local step: every constraint's projection, one ``@wp.func`` each (ShapeOp's projection and
    weight): ``pyramid_projection`` (Algorithm 1 from the ring of x_k), closeness to the input and to
    the inertial prediction (``add_projection``), ``add_edge_strain``, ``add_bending`` (the hinges'
-   bend angles, ``bending.py``), ``volume_projection``;
+   bend angles, ``bending.py``), ``volume_move``;
 2. global step: the weighted mean of the projections (a direct assignment when only per-vertex
    constraints are active, one matrix-free Jacobi sweep once edge strain or bending couples vertices), damped by
    the StretchMesh stiffness;
@@ -49,6 +49,7 @@ def _bundle_types(scalar, vec):
         scale_safe: wp.array(dtype=wp.uint8)  # per vertex: rebuild the height from the slopes
         fan_offsets: wp.array(dtype=wp.int32)  # CSR offsets of each vertex's incident triangles
         fan_corners: wp.array(dtype=wp.int32)  # per incident triangle: its next and previous corner
+        fan_weights: wp.array(dtype=scalar)  # per incident triangle: its share (fans of a polygon)
 
     class VertexTerms:
         """Per-vertex constraints of one solve: painted weights, pins and the animated input."""
@@ -142,8 +143,10 @@ def pyramid_projection(coords: Any, x_curr: wp.array(dtype=Any), i: int, x: Any,
 @wp.func
 def add_projection(numerator: Any, denominator: Any, energy: Any, p: Any, w: Any, x: Any):
     """One per-vertex constraint (projection p, weight w) joins the weighted mean of the global
-    step and the projective energy w |x - p|^2 (halved by the caller)."""
-    return numerator + w * p, denominator + w, energy + w * wp.length_sq(x - p)
+    step (its move p - x: see ``pyramid_iteration``) and the projective energy w |x - p|^2 (halved
+    by the caller)."""
+    move = p - x
+    return numerator + w * move, denominator + w, energy + w * wp.length_sq(move)
 
 
 @wp.func
@@ -164,7 +167,7 @@ def add_edge_strain(edges: Any, coords: Any, x_curr: wp.array(dtype=Any), i: int
             projected = x - x
             if length > zero:
                 projected = e * (allowed / length)
-            numerator += w_e * (u + projected)
+            numerator += w_e * (projected - e)  # the move (u + projected) - x
             denominator += w_e
             energy += type(zero)(0.5) * w_e * wp.length_sq(e - projected)
     return numerator, denominator, energy
@@ -172,22 +175,23 @@ def add_edge_strain(edges: Any, coords: Any, x_curr: wp.array(dtype=Any), i: int
 
 @wp.func
 def volume_gradient(fan_offsets: wp.array(dtype=wp.int32), fan_corners: wp.array(dtype=wp.int32),
-                    x_curr: wp.array(dtype=Any), i: int, x: Any):
-    """grad_i V of the enclosed volume V = (1/6) sum over triangles of x_a . (x_b x x_c): a sixth of
-    the cross products over the vertex's incident triangles of the triangulated mesh (relative to x,
-    which a closed fan does not change).  Over the triangles, not the ring: a quad vertex's ring
+                    fan_weights: wp.array(dtype=Any), x_curr: wp.array(dtype=Any), i: int, x: Any):
+    """grad_i V of the enclosed volume V = (1/6) sum over the weighted triangles of the faces of
+    w x_a . (x_b x x_c): a sixth of the weighted cross products over the vertex's incident
+    triangles (relative to x, which a closed fan does not change; every fan of a polygon ends at
+    the same two edges of the vertex).  Over the triangles, not the ring: a quad vertex's ring
     holds only its four edge neighbours, whose fan is not the surface."""
     grad = x - x
     for s in range(fan_offsets[i], fan_offsets[i + 1]):
-        grad += wp.cross(x_curr[fan_corners[2 * s]] - x, x_curr[fan_corners[2 * s + 1]] - x)
+        grad += fan_weights[s] * wp.cross(x_curr[fan_corners[2 * s]] - x, x_curr[fan_corners[2 * s + 1]] - x)
     return grad * type(x[0])(1.0 / 6.0)
 
 
 @wp.func
-def volume_projection(x: Any, grad: Any, volume_lambda: wp.float64):
-    """The linearised volume projection x + lambda grad_i V (lambda from ``finalize_volume`` at this
-    iterate)."""
-    return x + type(x[0])(volume_lambda) * grad
+def volume_move(grad: Any, volume_lambda: wp.float64):
+    """The move lambda grad_i V of the linearised volume projection x + lambda grad_i V (lambda from
+    ``finalize_volume`` at this iterate)."""
+    return type(grad[0])(volume_lambda) * grad
 
 
 @wp.kernel
@@ -236,7 +240,9 @@ def pyramid_iteration(
         return
 
     # Local step: the projections; global step: their weighted mean (a direct assignment while only
-    # per-vertex constraints are on, one Jacobi sweep once edge strain couples vertices).
+    # per-vertex constraints are on, one Jacobi sweep once edge strain couples vertices), summed as
+    # moves from x: a projection that leaves x where it is adds exactly nothing, and no absolute
+    # position is rounded in the sums.
     z, has_pyramid = pyramid_projection(coords, x_curr, i, x, w_pyr)
     numerator = x - x
     denominator = zero
@@ -252,19 +258,18 @@ def pyramid_iteration(
         numerator, denominator, energy = add_bending(bending, i, x, numerator, denominator, energy)
     if volume_weight > wp.float64(0.0) and coords.fan_offsets[i + 1] > coords.fan_offsets[i]:
         w_vol = type(zero)(volume_weight)
-        grad = volume_gradient(coords.fan_offsets, coords.fan_corners, x_curr, i, x)
-        numerator += w_vol * volume_projection(x, grad, ctl.volume_lambda)
+        grad = volume_gradient(coords.fan_offsets, coords.fan_corners, coords.fan_weights, x_curr, i, x)
+        numerator += w_vol * volume_move(grad, ctl.volume_lambda)
         denominator += w_vol
 
-    x_hat = x
+    step = x - x
     if denominator > zero:
-        x_hat = numerator / denominator
-    step = x_hat - x
-    x_hat = x + (one - s_i) * step
+        step = numerator / denominator
+    damped = (one - s_i) * step  # x_hat - x_k, the StretchMesh-damped update
 
     # Chebyshev: x_{k+1} = omega (gamma (x_hat - x_k) + x_k - x_{k-1}) + x_{k-1}; omega = 1 is the
     # plain (under-relaxed) sweep.
-    relaxed = x + type(zero)(ctl.gamma) * (x_hat - x)
+    relaxed = x + type(zero)(ctl.gamma) * damped
     x_next[i] = type(zero)(omega) * (relaxed - xp) + xp
 
     if measure != 0:
@@ -280,19 +285,24 @@ def volume_measures(
     first: int,
     fan_offsets: wp.array(dtype=wp.int32),
     fan_corners: wp.array(dtype=wp.int32),
+    fan_weights: wp.array(dtype=Any),
+    origin_vertex: int,
     x_curr: wp.array(dtype=Any),
     control: wp.array(dtype=LoopControl),
     iteration: int,
     measures: wp.array2d(dtype=wp.float64),
 ):
-    """Per-vertex terms of the enclosed volume V = sum_i x_i . g_i / 3 and of sum_i |g_i|^2, with
-    g_i its gradient (``volume_gradient``), at the current iterate, for vertex ``first + tid``."""
+    """Per-vertex terms of the enclosed volume V = sum_i (x_i - o) . g_i / 3 and of sum_i |g_i|^2,
+    with g_i its gradient (``volume_gradient``), at the current iterate, for vertex ``first + tid``.
+    The gradients of a closed mesh sum to zero, so any point o gives V: the current position of
+    ``origin_vertex`` (one in the middle of the mesh) keeps the products small, with the digits a
+    mesh far from the origin would lose."""
     i = wp.tid() + first
     if iteration > control[0].stop_iteration:
         return
     x = x_curr[i]
-    grad = volume_gradient(fan_offsets, fan_corners, x_curr, i, x)
-    measures[i, MEASURE_VOLUME] = wp.float64(wp.dot(x, grad))
+    grad = volume_gradient(fan_offsets, fan_corners, fan_weights, x_curr, i, x)
+    measures[i, MEASURE_VOLUME] = wp.float64(wp.dot(x - x_curr[origin_vertex], grad))
     measures[i, MEASURE_GRAD2] = wp.float64(wp.length_sq(grad))
 
 
@@ -323,7 +333,7 @@ def _instantiate() -> None:
                                         "bending": BENDING_BUNDLES[scalar],
                                         "x_prev": wp.array(dtype=vec), "x_curr": wp.array(dtype=vec),
                                         "x_next": wp.array(dtype=vec)})
-        wp.overload(volume_measures, {"x_curr": wp.array(dtype=vec)})
+        wp.overload(volume_measures, {"fan_weights": wp.array(dtype=scalar), "x_curr": wp.array(dtype=vec)})
         wp.overload(
             initial_iterate,
             {"target": wp.array(dtype=vec), "start": wp.array(dtype=vec), "x_prev": wp.array(dtype=vec),

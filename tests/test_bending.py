@@ -22,7 +22,7 @@ def rotation(axis, angle):
 def test_hinges_of_a_closed_mesh():
     points, counts, indices = meshes.icosphere(2)
     topology = pw.Deformer(points, counts, indices).model.topology
-    hinges = build_hinges(topology.triangles, points)
+    hinges = build_hinges(topology.face_vertex_counts, topology.face_vertex_indices, points)
     assert hinges.count == len(topology.edges)  # every edge of a closed mesh is a hinge
     # Every vertex is an edge end of valence hinges and a wing of valence more.
     np.testing.assert_array_equal(np.diff(hinges.offsets), 2 * topology.valence)
@@ -37,7 +37,7 @@ def test_hinges_of_a_closed_mesh():
 def test_open_boundary_edges_are_not_hinges():
     points, counts, indices = meshes.bumpy_grid(5)
     topology = pw.Deformer(points, counts, indices).model.topology
-    hinges = build_hinges(topology.triangles, points)
+    hinges = build_hinges(topology.face_vertex_counts, topology.face_vertex_indices, points)
     tri = topology.triangles.reshape(-1, 3)
     uses = np.unique(np.sort(np.stack([tri, np.roll(tri, -1, axis=1)], axis=2).reshape(-1, 2), axis=1),
                      axis=0, return_counts=True)[1]
@@ -48,7 +48,7 @@ def test_hinge_angles_and_gradients_against_float64_references():
     rng = np.random.default_rng(4)
     points, counts, indices = meshes.icosphere(1)
     topology = pw.Deformer(points, counts, indices).model.topology
-    hinges = build_hinges(topology.triangles, points)
+    hinges = build_hinges(topology.face_vertex_counts, topology.face_vertex_indices, points)
     pose = points + rng.normal(scale=0.05, size=points.shape)
     angles = hinge_angles(pose, hinges.vertices)
     expected = [reference.hinge_angle(*pose[c]) for c in hinges.vertices]

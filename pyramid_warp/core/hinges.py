@@ -1,5 +1,15 @@
-"""Hinges of a mesh (interior edges with their two triangles) for the bending constraint, computed
-once at bind from the rest pose (float64)."""
+"""Hinges of a mesh (interior edges with a triangle on each side) for the bending constraint,
+computed once at bind from the rest pose (float64).
+
+A polygon's bend does not depend on where its corner list starts: every fan triangulation of a
+polygon is used alike.  Inside a polygon of n corners, the diagonals of the fan from each corner
+are hinges with a share of 1/n (a quad's two diagonals, half each).  Across an edge shared by two
+faces, each face's wing is the corner after the edge or the one before it (the ears at the edge,
+the same corner on a triangle), both alike: the hinge of the two "after" wings and the hinge of
+the two "before" wings, half each, one hinge of share 1 between two triangles.  Both choices
+follow the winding, never the first corner, so a rotated corner list gives the same hinges; a
+triangle mesh has exactly the hinges of its edges, as before polygons were handled.
+"""
 
 from __future__ import annotations
 
@@ -10,10 +20,13 @@ import numpy as np
 
 @dataclass(frozen=True)
 class Hinges:
-    """Every edge shared by exactly two consistently wound triangles of the triangulation.
+    """The hinges of a mesh, each an edge with two consistently wound triangles.
 
     Attributes:
-        vertices: (H, 4) int32: edge a, b, then the wings c (triangle a, b, c) and d (triangle b, a, d).
+        vertices: (H, 4) int32: edge a, b, then the wings c (triangle a, b, c) and d (triangle b, a, d),
+            with a < b.
+        share: (H,) the hinge's part of the bend it measures (1 for an edge between two triangles;
+            see the module docstring), a factor of its weight.
         rest_angle: (H,) signed bend angle at rest (:func:`hinge_angles`).
         sensitivity: (H,) |d angle / d corners|^2 at rest over its median on the mesh: how much a
             hinge's angle moves per unit of displacement (thin triangles turn fast), relative to a
@@ -24,6 +37,7 @@ class Hinges:
     """
 
     vertices: np.ndarray
+    share: np.ndarray
     rest_angle: np.ndarray
     sensitivity: np.ndarray
     offsets: np.ndarray
@@ -36,28 +50,30 @@ class Hinges:
         return len(self.vertices)
 
 
-def build_hinges(triangles: np.ndarray, rest_points: np.ndarray) -> Hinges:
-    """The hinges of a triangulation (``Topology.triangles``) at ``rest_points``.  Edges on an open
-    boundary, edges of more than two triangles, edges wound the same way by both triangles and
-    hinges with a collapsed rest triangle are left out."""
+def build_hinges(face_vertex_counts, face_vertex_indices, rest_points: np.ndarray) -> Hinges:
+    """The hinges of a polygon mesh (``Topology.face_vertex_counts`` / ``face_vertex_indices``) at
+    ``rest_points``.  Edges on an open boundary, edges of more than two faces, edges wound the same
+    way by both faces and hinges with a collapsed rest triangle are left out."""
     rest = np.asarray(rest_points, dtype=np.float64)
     n = len(rest)
-    tri = np.asarray(triangles, dtype=np.int64).reshape(-1, 3)
-    directed = np.stack([tri, np.roll(tri, -1, axis=1)], axis=2).reshape(-1, 2)
-    wing = np.roll(tri, -2, axis=1).reshape(-1)  # the corner opposite each directed edge
-    key = np.minimum(directed[:, 0], directed[:, 1]) * (n + 1) + np.maximum(directed[:, 0], directed[:, 1])
-    order = np.argsort(key, kind="stable")
-    sorted_key = key[order]
-    pair = np.flatnonzero(sorted_key[1:] == sorted_key[:-1])
-    # An edge used by three or more triangles has runs longer than two: not a hinge.
-    pair = pair[~np.isin(pair - 1, pair) & ~np.isin(pair + 1, pair)]
-    first, second = order[pair], order[pair + 1]
-    consistent = directed[first, 0] == directed[second, 1]
-    first, second = first[consistent], second[consistent]
-    vertices = np.stack([directed[first, 0], directed[first, 1], wing[first], wing[second]], axis=1)
+    counts = np.asarray(face_vertex_counts, dtype=np.int64).ravel()
+    indices = np.asarray(face_vertex_indices, dtype=np.int64).ravel()
+    starts = np.concatenate(([0], np.cumsum(counts)[:-1]))
+    face = np.repeat(np.arange(len(counts)), counts)
+    local = np.arange(len(indices)) - starts[face]
+    size = counts[face]
+
+    def corner(offset):
+        """The vertex ``offset`` corners along each corner's face."""
+        return indices[starts[face] + (local + offset) % size]
+
+    edge_hinges = _edge_hinges(n, corner(0), corner(1), corner(2), corner(-1))
+    inner_hinges = _diagonal_hinges(counts, indices, starts)
+    vertices, share = _merge(np.concatenate([edge_hinges[0], inner_hinges[0]]),
+                             np.concatenate([edge_hinges[1], inner_hinges[1]]))
 
     angle, gradients, valid = _angles_and_gradients(rest, vertices)
-    vertices, angle, gradients = vertices[valid], angle[valid], gradients[valid]
+    vertices, share, angle, gradients = vertices[valid], share[valid], angle[valid], gradients[valid]
     grad2 = np.einsum("hmk,hmk->h", gradients, gradients)
     sensitivity = grad2 / np.median(grad2) if grad2.size else grad2
 
@@ -66,9 +82,57 @@ def build_hinges(triangles: np.ndarray, rest_points: np.ndarray) -> Hinges:
     offsets = np.concatenate([[0], np.cumsum(np.bincount(flat, minlength=n))])
     corner_slot = np.empty(flat.size, dtype=np.int32)
     corner_slot[slots] = np.arange(flat.size)
-    return Hinges(vertices=vertices.astype(np.int32), rest_angle=angle, sensitivity=sensitivity,
+    return Hinges(vertices=vertices.astype(np.int32), share=share, rest_angle=angle, sensitivity=sensitivity,
                   offsets=offsets.astype(np.int32), hinge=(slots // 4).astype(np.int32),
                   role=(slots % 4).astype(np.int32), corner_slot=corner_slot)
+
+
+def _edge_hinges(n: int, start, end, after, before):
+    """Hinges across the edges shared by two faces wound against each other: per half-edge
+    (start -> end) its face's wings ``after`` (the corner after end) and ``before`` (the one before
+    start); the two faces' "after" wings make one hinge, their "before" wings another, half each."""
+    key = np.minimum(start, end) * (n + 1) + np.maximum(start, end)
+    order = np.argsort(key, kind="stable")
+    sorted_key = key[order]
+    pair = np.flatnonzero(sorted_key[1:] == sorted_key[:-1])
+    # An edge used by three or more faces has runs longer than two: not a hinge.
+    pair = pair[~np.isin(pair - 1, pair) & ~np.isin(pair + 1, pair)]
+    first, second = order[pair], order[pair + 1]
+    consistent = start[first] == end[second]
+    first, second = first[consistent], second[consistent]
+    a, b = start[first], end[first]
+    hinges = np.concatenate([np.stack([a, b, after[first], after[second]], axis=1),
+                             np.stack([a, b, before[first], before[second]], axis=1)])
+    return hinges, np.full(len(hinges), 0.5)
+
+
+def _diagonal_hinges(counts, indices, starts):
+    """Hinges inside polygons of four corners or more: for the fan from every corner k, each of its
+    diagonals (k, k + j) between the triangles (k, k + j - 1, k + j) and (k, k + j, k + j + 1), with
+    a share of 1 / n."""
+    per_face = np.where(counts >= 4, counts * (counts - 3), 0)
+    if not per_face.any():
+        return np.zeros((0, 4), dtype=np.int64), np.zeros(0)
+    face = np.repeat(np.arange(len(counts)), per_face)
+    m = np.arange(per_face.sum()) - np.repeat(np.cumsum(per_face) - per_face, per_face)
+    size = counts[face]
+    k, j = m // (size - 3), m % (size - 3) + 2
+
+    def at(offset):
+        return indices[starts[face] + (k + offset) % size]
+
+    hinges = np.stack([at(j), at(0), at(j - 1), at(j + 1)], axis=1)
+    return hinges, 1.0 / size
+
+
+def _merge(vertices: np.ndarray, share: np.ndarray):
+    """Each hinge written with a < b (its mirror (b, a, d, c) is the same hinge), and the copies of
+    one hinge merged into one, their shares summed (a quad's diagonal from either end, the one
+    hinge between two triangles)."""
+    mirror = vertices[:, 0] > vertices[:, 1]
+    vertices = np.where(mirror[:, None], vertices[:, [1, 0, 3, 2]], vertices)
+    unique, inverse = np.unique(vertices, axis=0, return_inverse=True)
+    return unique, np.bincount(inverse.ravel(), weights=share, minlength=len(unique))
 
 
 def hinge_angles(points, vertices: np.ndarray) -> np.ndarray:

@@ -42,6 +42,7 @@ class Model:
     ring_neighbors: wp.array
     fan_offsets: wp.array
     fan_corners: wp.array
+    fan_weights: wp.array
     mvc_weights: wp.array
     slopes: wp.array
     heights: wp.array
@@ -107,6 +108,7 @@ def build_model(rest_points, face_vertex_counts, face_vertex_indices, *, precisi
             ring_neighbors=wp.array(topology.ring_neighbors, dtype=wp.int32),
             fan_offsets=wp.array(topology.fan_offsets, dtype=wp.int32),
             fan_corners=wp.array(topology.fan_corners.ravel(), dtype=wp.int32),
+            fan_weights=wp.array(topology.fan_weights.astype(np_dtype), dtype=scalar),
             mvc_weights=wp.array(coords.weights.astype(np_dtype), dtype=scalar),
             slopes=wp.array(coords.slopes.astype(np_dtype), dtype=scalar),
             heights=wp.array(coords.heights.astype(np_dtype), dtype=scalar),
@@ -116,8 +118,12 @@ def build_model(rest_points, face_vertex_counts, face_vertex_indices, *, precisi
 
 
 def enclosed_volume(topology: Topology, points) -> float:
-    """(1/6) sum over the triangulated faces of x_a . (x_b x x_c): the enclosed volume of a closed
-    mesh (float64), the quantity whose gradient the solver's volume term follows."""
+    """(1/6) sum over the weighted triangles of the faces (``Topology.triangles``) of
+    x_a . (x_b x x_c): the enclosed volume of a closed mesh (float64), the quantity whose gradient
+    the solver's volume term follows.  Taken about the points' mean: the same volume, without the
+    digits a mesh far from the origin would lose."""
     x = np.asarray(points, dtype=np.float64)
+    x = x - x.mean(axis=0) if len(x) else x
     tri = np.asarray(topology.triangles, dtype=np.int64).reshape(-1, 3)
-    return float(np.einsum("ij,ij->", x[tri[:, 0]], np.cross(x[tri[:, 1]], x[tri[:, 2]])) / 6.0)
+    per_triangle = np.einsum("ij,ij->i", x[tri[:, 0]], np.cross(x[tri[:, 1]], x[tri[:, 2]]))
+    return float(per_triangle @ topology.triangle_weights / 6.0)

@@ -22,10 +22,14 @@ class Topology:
     Attributes:
         num_points: vertex count.
         face_vertex_counts, face_vertex_indices: the polygons, as in USD.
-        triangles: (T, 3) int32 fan triangulation of the polygons (same winding).
+        triangles: (T, 3) int32 every fan triangulation of each polygon, merged (same winding;
+            :func:`polygon_triangles`): what a polygon encloses does not depend on its first corner.
+        triangle_weights: (T,) each triangle's share (1 for a triangle face, 1/2 for each of a
+            quad's four).
         fan_offsets: (N+1,) int32 CSR offsets into ``fan_corners``: each vertex's incident triangles.
         fan_corners: (3T, 2) int32 per incident triangle of a vertex, its next and previous corner
             in winding order (the fan the enclosed volume's gradient at the vertex is summed over).
+        fan_weights: (3T,) the share of each of those triangles.
         ring_offsets: (N+1,) int32 CSR offsets into ``ring_neighbors``.
         ring_neighbors: (E,) int32 edge neighbours of each vertex in counter-clockwise order (seen from
             the side the face winding points to).  A boundary vertex's ring is its open fan, from one
@@ -40,8 +44,10 @@ class Topology:
     face_vertex_counts: np.ndarray
     face_vertex_indices: np.ndarray
     triangles: np.ndarray
+    triangle_weights: np.ndarray
     fan_offsets: np.ndarray
     fan_corners: np.ndarray
+    fan_weights: np.ndarray
     ring_offsets: np.ndarray
     ring_neighbors: np.ndarray
     is_boundary: np.ndarray
@@ -201,15 +207,17 @@ def build_topology(num_points: int, face_vertex_counts, face_vertex_indices, non
     edge_keys = np.unique(low * np.int64(max(num_points, 1)) + high)
     edges = np.stack([edge_keys // max(num_points, 1), edge_keys % max(num_points, 1)], axis=1).astype(np.int32)
 
-    triangles = triangulate(counts, indices)
-    fan_offsets, fan_corners = triangle_fans(num_points, triangles)
+    triangles, triangle_weights = polygon_triangles(counts, indices)
+    fan_offsets, fan_corners, fan_weights = triangle_fans(num_points, triangles, triangle_weights)
     return Topology(
         num_points=num_points,
         face_vertex_counts=counts.astype(np.int32),
         face_vertex_indices=indices.astype(np.int32),
         triangles=triangles,
+        triangle_weights=triangle_weights,
         fan_offsets=fan_offsets,
         fan_corners=fan_corners,
+        fan_weights=fan_weights,
         ring_offsets=ring_offsets,
         ring_neighbors=ring_neighbors,
         is_boundary=is_boundary,
@@ -218,17 +226,47 @@ def build_topology(num_points: int, face_vertex_counts, face_vertex_indices, non
     )
 
 
-def triangle_fans(num_points: int, triangles) -> tuple[np.ndarray, np.ndarray]:
+def triangle_fans(num_points: int, triangles, weights) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Each vertex's incident triangles as (next, previous) corner pairs in winding order, in CSR
-    form (offsets (N+1,), pairs (3T, 2)): triangle (a, b, c) gives a the pair (b, c), b (c, a) and
-    c (a, b), in triangle order."""
+    form (offsets (N+1,), pairs (3T, 2), and each triangle's weight (3T,)): triangle (a, b, c) gives
+    a the pair (b, c), b (c, a) and c (a, b), in triangle order."""
     tri = np.asarray(triangles, dtype=np.int64).reshape(-1, 3)
     corner = tri.ravel()
     pairs = np.stack([np.roll(tri, -1, axis=1).ravel(), np.roll(tri, 1, axis=1).ravel()], axis=1)
     order = np.argsort(corner, kind="stable")
     offsets = np.zeros(num_points + 1, dtype=np.int32)
     offsets[1:] = np.cumsum(np.bincount(corner, minlength=num_points))
-    return offsets, pairs[order].astype(np.int32)
+    return offsets, pairs[order].astype(np.int32), np.repeat(np.asarray(weights, np.float64), 3)[order]
+
+
+def polygon_triangles(face_vertex_counts, face_vertex_indices) -> tuple[np.ndarray, np.ndarray]:
+    """Every fan triangulation of each polygon, each with a share of 1/n: ((T, 3) int32 triangles in
+    the polygons' winding, (T,) weights), a triangle that two fans share merged into one.  Summed
+    with these weights, what depends on a triangulation (the enclosed volume and its gradient) is
+    the mean over the polygon's fans, the same whichever corner the polygon's list starts from (for
+    a quad: both diagonals, half each; a triangle face stays one triangle of weight 1)."""
+    counts = np.asarray(face_vertex_counts, dtype=np.int64)
+    indices = np.asarray(face_vertex_indices, dtype=np.int64)
+    starts = np.concatenate(([0], np.cumsum(counts)[:-1]))
+    # A triangle face is its own only fan; a polygon of n corners has n fans of n - 2 triangles.
+    per_face = np.where(counts == 3, 1, np.where(counts > 3, counts * (counts - 2), 0))
+    face = np.repeat(np.arange(len(counts)), per_face)
+    m = np.arange(per_face.sum()) - np.repeat(np.cumsum(per_face) - per_face, per_face)
+    size = counts[face]
+    apex, step = m // np.maximum(size - 2, 1), m % np.maximum(size - 2, 1) + 1
+
+    def at(offset):
+        return indices[starts[face] + (apex + offset) % size]
+
+    tris = np.stack([at(0), at(step), at(step + 1)], axis=1)
+    share = np.where(size == 3, 1.0, 1.0 / size)
+    # The same triangle from two fans (written from its smallest vertex) is merged.
+    lowest = np.argmin(tris, axis=1)
+    tris = tris[np.arange(len(tris))[:, None], (lowest[:, None] + np.arange(3)) % 3]
+    unique, first, inverse = np.unique(tris, axis=0, return_index=True, return_inverse=True)
+    weights = np.bincount(inverse.ravel(), weights=share, minlength=len(unique))
+    keep = np.argsort(first, kind="stable")  # in the order of the faces
+    return unique[keep].astype(np.int32), weights[keep]
 
 
 def triangulate(face_vertex_counts, face_vertex_indices, holes=(), left_handed: bool = False) -> np.ndarray:

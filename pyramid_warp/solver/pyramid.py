@@ -52,6 +52,9 @@ REDUCTION_THREADS = (32768, 256)
 #: displacement), at most this many times: enough for the sliver strips of box proxies
 #: (RiggedFigure's shoulders), bounded so that a near-degenerate hinge cannot stiffen the sweep.
 BENDING_SENSITIVITY_CAP = 30.0
+#: The bending band's dead band, in ulps of pi of the solve's float type: an angle is measured to a
+#: few ulps of its size, so a change that small is round-off, not a bend to undo.
+BENDING_DEAD_BAND_ULPS = 16.0
 
 
 @dataclass
@@ -234,7 +237,9 @@ class PyramidSolver:
             self._control_host, self._residuals_host, self._energies_host = self._control, self._residuals, self._energies
             self._mirrors = []
         #: The mesh's hinges for the bending term (None when ``bending_weight`` is 0).
-        self.hinges = build_hinges(model.topology.triangles, model.rest_points) if config.bending_weight > 0.0 else None
+        topology = model.topology
+        self.hinges = (build_hinges(topology.face_vertex_counts, topology.face_vertex_indices, model.rest_points)
+                       if config.bending_weight > 0.0 else None)
         self._bending = self._bending_bundle()
         self._coords, self._terms, self._inertia, self._edges = self._bundles(self.target, self.inertia_target)
         # The probes iterate toward the rest pose: the same bundles with the rest pose as the input.
@@ -249,6 +254,9 @@ class PyramidSolver:
         # Volume preservation needs an enclosed volume: on an open mesh the triangle-fan volume
         # measures nothing physical, so the term stays off there.
         self.volume_weight = config.volume_weight if n and not model.topology.is_boundary.any() else 0.0
+        # The enclosed volume is summed about this vertex's current position: the one nearest the
+        # rest pose's mean, in the middle of the mesh whatever its pose.
+        self._volume_origin = int(np.argmin(np.linalg.norm(model.rest_points - model.rest_points.mean(axis=0), axis=1))) if n else 0
         self.set_scale_safe(np.full(n, config.height_mode == "scale_safe"))
 
     # ------------------------------------------------------------------ precompute
@@ -261,7 +269,7 @@ class PyramidSolver:
         coords.ring_offsets, coords.ring_neighbors = model.ring_offsets, model.ring_neighbors
         coords.mvc_weights, coords.slopes, coords.heights = model.mvc_weights, model.slopes, model.heights
         coords.scale_safe = self._scale_safe
-        coords.fan_offsets, coords.fan_corners = model.fan_offsets, model.fan_corners
+        coords.fan_offsets, coords.fan_corners, coords.fan_weights = model.fan_offsets, model.fan_corners, model.fan_weights
         terms = terms_type()
         terms.pyramid_weight, terms.attract_weight, terms.stiffness = self._pyramid_w, self._attract_w, self._stiffness
         terms.locked, terms.target = self._locked, target
@@ -293,10 +301,11 @@ class PyramidSolver:
     def bending_weights(self) -> np.ndarray | None:
         """Per-hinge weights of the bending term from the config (None when it is off or the mesh
         has no interior edge): ``bending_weight`` times each hinge's angle sensitivity, capped at
-        ``BENDING_SENSITIVITY_CAP``."""
+        ``BENDING_SENSITIVITY_CAP``, times its share of the bend it measures (``Hinges.share``)."""
         if self.hinges is None or not self.hinges.count:
             return None
-        return self.config.bending_weight * np.minimum(self.hinges.sensitivity, BENDING_SENSITIVITY_CAP)
+        hinges = self.hinges
+        return self.config.bending_weight * np.minimum(hinges.sensitivity, BENDING_SENSITIVITY_CAP) * hinges.share
 
     def set_weights(self, weights: ConstraintWeights) -> None:
         """Upload per-vertex constraint weights (no-op for the weights already uploaded)."""
@@ -542,7 +551,8 @@ class PyramidSolver:
         launch(K.initial_iterate, dim=n, device=self.device,
                inputs=[self._locked, target, start, self._x[2], self._x[0], self._checkpoint])
         if self.uses_bending:
-            launch(KB.bending_band, dim=self.hinges.count, device=self.device, inputs=[self._bending, target])
+            dead_band = wp.float64(BENDING_DEAD_BAND_ULPS * np.pi * float(np.finfo(model.numpy_dtype).eps))
+            launch(KB.bending_band, dim=self.hinges.count, device=self.device, inputs=[self._bending, target, dead_band])
         launch(KL.start_loop_control, dim=1, device=self.device,
                inputs=[self._control, float(rho), float(gamma), int(iterations), float(self._num_free),
                        float(model.rest_volume)])
@@ -604,7 +614,8 @@ class PyramidSolver:
         x_prev, x_curr, x_next = self._x[(k - 1) % 3], self._x[k % 3], self._x[(k + 1) % 3]
         if self.volume_weight > 0.0:
             launch_vertices(K.volume_measures, n, [],
-                            [model.fan_offsets, model.fan_corners, x_curr, self._control, k, self._measures], self.device)
+                            [model.fan_offsets, model.fan_corners, model.fan_weights, self._volume_origin, x_curr,
+                             self._control, k, self._measures], self.device)
             self._launch_reduction(KL.MEASURE_VOLUME, 2)
             launch(KL.finalize_volume, dim=1, device=self.device, inputs=[k, self._partials, self._control])
         if self.uses_bending:
