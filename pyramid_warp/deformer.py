@@ -59,6 +59,15 @@ class Deformer:
     positions and velocities in ``dynamic_state`` (:meth:`reset` forgets them); see
     :mod:`pyramid_warp.solver.dynamics`.
 
+    Local origin: float32 keeps about seven digits of a position, so a mesh solved far from the
+    origin would round its small updates away.  The rest pose is bound about its mean
+    (:attr:`rest_origin`; ``model.rest_points`` are relative to it), and :meth:`solve` of a numpy
+    input returned to the host solves it about the input's own mean, in float64 on the way in and
+    out: a rigid motion of the rest and the input, however far, moves the result with it.  A
+    device input, ``out``, ``contacts`` (whose colliders live in the caller's frame) and dynamics
+    (whose state carries over between frames) are solved in the frame they are given in: hand them
+    positions near the mesh, as the command does with its solve frame.
+
     Coincident rest vertices (split seams of glTF-style exports) are welded for the solve
     (``config.weld_tolerance``); inputs, maps and outputs keep the original vertex order.  The solver
     itself works on the ``num_solver_points`` welded vertices; ``solve(..., welded=True)`` takes and
@@ -75,6 +84,8 @@ class Deformer:
         diagonal = bbox_diagonal(rest)
         self.welding: Welding = weld_vertices(rest, face_vertex_counts, face_vertex_indices,
                                               self.config.weld_tolerance * diagonal)
+        #: The point the rest pose is bound about (float64): ``model.rest_points`` + it is the rest pose.
+        self.rest_origin = rest.mean(axis=0) if len(rest) else np.zeros(3)
         model = self._bind(rest, face_vertex_counts, face_vertex_indices)
         if self.welding.degenerate.any():  # coincident corners of one face are left unwelded, and frozen
             degenerate = np.zeros(model.num_points, dtype=bool)
@@ -124,7 +135,7 @@ class Deformer:
 
     def _bind(self, rest: np.ndarray, face_vertex_counts, face_vertex_indices) -> Model:
         try:
-            return build_model(self.welding.collapse(rest), self.welding.face_vertex_counts,
+            return build_model(self.welding.collapse(rest) - self.rest_origin, self.welding.face_vertex_counts,
                                self.welding.face_vertex_indices, precision=self.config.precision,
                                degenerate_tolerance=self.config.degenerate_tolerance,
                                non_manifold=self.config.non_manifold, device=self.device)
@@ -261,8 +272,15 @@ class Deformer:
 
         Returns the deformed points, numpy float64 in the input's vertex order (or ``out``);
         ``self.stats`` describes the solve.  Raises ``ValueError`` naming the vertex for non-finite
-        input (with ``out``, when ``stats`` is read).
+        input (with ``out``, when ``stats`` is read).  A numpy input solved without ``out``,
+        ``contacts`` or dynamics is solved about its own mean (see the class docstring).
         """
+        origin = given = None
+        if out is None and contacts is None and not self.config.dynamics and not isinstance(input_points, wp.array):
+            given = np.asarray(input_points, dtype=np.float64)
+            if given.ndim == 2 and len(given) and np.isfinite(given).all():
+                origin = given.mean(axis=0)
+                input_points = given - origin
         result = self.launch(input_points, attract=attract, stiffness=stiffness, edge_strain=edge_strain, mass=mass,
                              pinned=pinned, contacts=contacts, time_step=time_step, welded=welded, follow=follow,
                              frequency=frequency, damping=damping, density=density)
@@ -275,6 +293,11 @@ class Deformer:
             return out
         self.stats  # noqa: B018 - waits for the device; raises for non-finite input
         host = result.numpy().astype(np.float64)
+        if origin is not None:
+            host += origin
+            locked = self.solver.weights.locked
+            if locked.any():  # pinned and frozen vertices take their input exactly, not rounded about the origin
+                host[locked] = (given if welded else self.to_solver(given))[locked]
         return host if welded else self.from_solver(host)
 
     def launch(self, input_points, *, attract=None, stiffness=None, edge_strain=None, mass=None, pinned=None,

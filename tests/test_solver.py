@@ -78,7 +78,9 @@ def test_zero_iterations_return_the_input_exactly():
     rng = np.random.default_rng(0)
     pose = mesh[0] + rng.normal(scale=0.05, size=mesh[0].shape)
     out = deformer(mesh, iterations=0).solve(pose)
-    np.testing.assert_array_equal(out, pose.astype(np.float32).astype(np.float64))
+    # Solved about the input's mean: the input comes back rounded to float32 there, in float64 around it.
+    origin = pose.mean(axis=0)
+    np.testing.assert_array_equal(out, (pose - origin).astype(np.float32).astype(np.float64) + origin)
 
 
 # ----------------------------------------------------------------------------- reference
