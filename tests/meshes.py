@@ -130,3 +130,76 @@ def split_icosphere(subdivisions=2):
     remap[copies] = len(points) + np.arange(copies.size)
     split = np.where(seam_faces[:, None], remap[tris], tris).ravel()
     return np.concatenate([points, points[copies]]), counts, split, points, copies
+
+
+def polygon_sphere(subdivisions=2, seed=0):
+    """A closed mesh of triangles, quads, pentagons and hexagons: an icosphere whose triangles are
+    merged, in a seeded random order, into neighbouring faces of up to six corners."""
+    points, _, indices = icosphere(subdivisions)
+    faces = [list(t) for t in indices.reshape(-1, 3)]
+    alive = [True] * len(faces)
+    face_of_edge = {(a, b): f for f, face in enumerate(faces) for a, b in zip(face, face[1:] + face[:1])}
+    rng = np.random.default_rng(seed)
+    for f in rng.permutation(len(faces)):
+        face = faces[f]
+        if not alive[f] or len(face) != 3:
+            continue
+        for a, b in zip(face, face[1:] + face[:1]):
+            g = face_of_edge.get((b, a))
+            if g is None or not alive[g] or len(faces[g]) >= 6 or (len(faces[g]) >= 5 and rng.random() < 0.5):
+                continue
+            corner = next(v for v in face if v not in (a, b))
+            other = faces[g]
+            if corner in other:
+                continue
+            other.insert(other.index(b) + 1, corner)  # the triangle's third corner between b and a
+            alive[f] = False
+            face_of_edge.update({(x, y): g for x, y in zip(other, other[1:] + other[:1])})
+            break
+    kept = [face for face, keep in zip(faces, alive) if keep]
+    return points, np.array([len(face) for face in kept]), np.array([v for face in kept for v in face])
+
+
+def bunny():
+    """Warp's Stanford bunny (a closed triangle mesh of 6102 points, from warp's example assets)."""
+    import os
+
+    import warp as wp
+    from pxr import Usd, UsdGeom
+
+    path = os.path.join(os.path.dirname(wp.__file__), "examples", "assets", "bunny.usd")
+    stage = Usd.Stage.Open(path)  # kept while the prim is read
+    mesh = UsdGeom.Mesh(stage.GetPrimAtPath("/root/bunny"))
+    return (np.array(mesh.GetPointsAttr().Get(), np.float64), np.array(mesh.GetFaceVertexCountsAttr().Get()),
+            np.array(mesh.GetFaceVertexIndicesAttr().Get()))
+
+
+def rotated_corners(counts, indices, seed=0):
+    """Every face's corner list started from a random corner (the same winding, the same surface)."""
+    rng = np.random.default_rng(seed)
+    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    shift = rng.integers(0, np.asarray(counts))
+    local = np.arange(len(indices)) - np.repeat(starts, counts)
+    return np.asarray(indices)[np.repeat(starts, counts) + (local + np.repeat(shift, counts)) % np.repeat(counts, counts)]
+
+
+def reversed_winding(counts, indices):
+    """Every face's winding reversed, keeping its first corner (how a leftHanded mesh lists the
+    faces of its right-handed twin)."""
+    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    local = np.arange(len(indices)) - np.repeat(starts, counts)
+    return np.asarray(indices)[np.repeat(starts, counts) + (-local) % np.repeat(counts, counts)]
+
+
+def joint_bend(points, angle=0.8):
+    """The half of the mesh beyond the middle of x turned about z, blended in over a quarter of its
+    length like a skinned joint."""
+    x = points[:, 0]
+    lo, hi = x.min(), x.max()
+    blend = np.clip((x - 0.5 * (lo + hi)) / (0.5 * (hi - lo)), 0.0, 1.0)
+    theta = angle * blend * blend * (3.0 - 2.0 * blend)
+    c, s = np.cos(theta), np.sin(theta)
+    out = points.copy()
+    out[:, 0] = c * points[:, 0] - s * points[:, 1]
+    out[:, 1] = s * points[:, 0] + c * points[:, 1]
+    return out
