@@ -9,6 +9,8 @@ from pxr import Gf, Usd, UsdGeom, Vt
 from usd_test_helpers import composed_world_points
 
 import pyramid_warp as pw
+from pyramid_warp import scenes
+from pyramid_warp.app.frame_loop import DeformOptions, deform
 from pyramid_warp.cli import main
 from pyramid_warp.core.hinges import build_hinges
 from pyramid_warp.core.model import enclosed_volume
@@ -134,6 +136,28 @@ def test_the_command_deforms_the_same_surface_the_same(tmp_path):
     assert off(out["given"], pose, points) > 1e-3
     assert off(out["rotated"], out["given"], points) <= 1e-6
     assert off((out["moved"] - translation) @ rotation, out["given"], points) <= 1e-5
+
+
+@pytest.mark.parametrize("scene, skin", [("belly.usda", "/Belly/Skin"), ("arm.usda", "/Arm/Body")])
+def test_the_example_scenes_deform_the_same_from_rotated_corner_lists(tmp_path, scene, skin):
+    # The belly is pressed by a sphere collider; the arm is skinned with UsdSkel.
+    source = scenes.SCENES[scene.split(".")[0]][0](tmp_path / scene)
+    stage = Usd.Stage.Open(str(source))
+    mesh = UsdGeom.Mesh(stage.GetPrimAtPath(skin))
+    counts, indices = np.array(mesh.GetFaceVertexCountsAttr().Get()), np.array(mesh.GetFaceVertexIndicesAttr().Get())
+    rotated = tmp_path / f"rotated_{scene}"
+    rotated_stage = Usd.Stage.CreateNew(str(rotated))
+    rotated_stage.GetRootLayer().subLayerPaths.append(str(source))
+    rotated_mesh = UsdGeom.Mesh(rotated_stage.OverridePrim(skin))
+    rotated_mesh.CreateFaceVertexIndicesAttr(Vt.IntArray.FromNumpy(meshes.rotated_corners(counts, indices, seed=3).astype(np.int32)))
+    rotated_stage.SetDefaultPrim(rotated_stage.GetPrimAtPath(stage.GetDefaultPrim().GetPath()))
+    rotated_stage.GetRootLayer().Save()
+    previews = [Usd.Stage.Open(deform(DeformOptions(input=path, output=tmp_path / f"{path.stem}.usdc", device="cpu"))["preview"])
+                for path in (source, rotated)]
+    frames = range(int(stage.GetStartTimeCode()), int(stage.GetEndTimeCode()) + 1)
+    given = [composed_world_points(previews[0], skin, t) for t in frames]
+    assert max(off(g, composed_world_points(stage, skin, t), g) for g, t in zip(given, frames)) > 1e-3
+    assert max(off(composed_world_points(previews[1], skin, t), g, g) for g, t in zip(given, frames)) <= 1e-6
 
 
 # ----------------------------------------------------------------------------- exactness
