@@ -28,13 +28,16 @@ def test_step_from_the_callers_arrays_equals_the_deformers_solve():
     d = pw.Deformer(points, counts, indices, config=config)
     expected = d.solve(pose)
     solver = PyramidSolver(d.model, d.config)
-    target = device_points(d.to_solver(pose), d.model)
-    state_in, state_out = SolverState(device_points(d.to_solver(pose), d.model)), SolverState(wp.zeros_like(target))
+    # Deformer.solve solves a host input about its mean: the same local arrays here.
+    origin = pose.mean(axis=0)
+    local = d.to_solver(pose - origin)
+    target = device_points(local, d.model)
+    state_in, state_out = SolverState(device_points(local, d.model)), SolverState(wp.zeros_like(target))
     solver.step(state_in, state_out, SolverControl(target, d.solver.weights))
     stats = solver.collect_stats()
-    np.testing.assert_array_equal(d.from_solver(state_out.points.numpy().astype(np.float64)), expected)
+    np.testing.assert_array_equal(d.from_solver(state_out.points.numpy().astype(np.float64) + origin), expected)
     assert stats.iterations == 25
-    np.testing.assert_array_equal(state_in.points.numpy(), d.to_solver(pose).astype(np.float32))  # read only
+    np.testing.assert_array_equal(state_in.points.numpy(), local.astype(np.float32))  # read only
     assert np.abs(solver.result.numpy()).max() == 0.0  # the solver's own output buffer is untouched
 
 
@@ -61,11 +64,12 @@ def test_state_out_may_be_state_in_and_a_new_input_array_is_read():
     solver = PyramidSolver(d.model, d.config)
     results = []
     for scale in (1.0, 1.5):  # a fresh input array each step: its values, not a stale copy, drive it
-        target = device_points(pose * scale, d.model)
-        state = SolverState(device_points(pose * scale, d.model))
+        origin = (pose * scale).mean(axis=0)  # where Deformer.solve solves it
+        target = device_points(pose * scale - origin, d.model)
+        state = SolverState(device_points(pose * scale - origin, d.model))
         solver.step(state, state, SolverControl(target, d.solver.weights))
         solver.collect_stats()
-        results.append(state.points.numpy().astype(np.float64))
+        results.append(state.points.numpy().astype(np.float64) + origin)
     reference = [pw.Deformer(points, counts, indices, config=meshes.pyramid_config(iterations=10)).solve(pose * s)
                  for s in (1.0, 1.5)]
     for got, want in zip(results, reference):

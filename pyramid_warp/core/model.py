@@ -25,7 +25,8 @@ class Model:
     """Everything about a mesh that does not change while it deforms (immutable: a bind step that
     freezes more vertices returns a new Model, see :meth:`with_frozen`).
 
-    Host side (float64): ``topology``, ``coords``, ``rest_points``, ``rest_diagonal``,
+    Host side (float64): ``topology``, ``coords``, ``rest_points`` (as bound: a
+    :class:`~pyramid_warp.Deformer` binds them about its ``rest_origin``), ``rest_diagonal``,
     ``rest_volume`` (the enclosed volume of the triangulated rest mesh, the volume term's target),
     ``edge_rest_length`` (per ring slot).  Device side: the same data in the solver's precision.
     """

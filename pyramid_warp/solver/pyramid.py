@@ -170,34 +170,6 @@ def rho_on_ladder(rho: float) -> float:
     return float(1.0 - 2.0 ** (rung / RHO_LADDER_STEPS))
 
 
-def vertex_frames(model: Model) -> np.ndarray:
-    """(N, 3, 3) an orthonormal frame of every vertex at rest, rows the directions to its two ring
-    neighbours of lowest vertex id (the second made orthogonal to the first) and their cross
-    product; world axes where the ring gives none.  Noise written in these frames turns with the
-    mesh and depends neither on a face's first corner nor on its winding, so the bind probes
-    measure a rotated, re-listed or mirrored-winding mesh as they measure it as given."""
-    rest = model.rest_points
-    n = model.num_points
-    frames = np.broadcast_to(np.eye(3), (n, 3, 3)).copy()
-    owner = model.ring_owner
-    neighbors = model.topology.ring_neighbors.astype(np.int64)
-    order = np.lexsort((neighbors, owner))
-    offsets = model.topology.ring_offsets
-    two = np.flatnonzero(np.diff(offsets) >= 2)
-    if not two.size:
-        return frames
-    first = rest[neighbors[order[offsets[two]]]] - rest[two]
-    second = rest[neighbors[order[offsets[two] + 1]]] - rest[two]
-    first_length = np.linalg.norm(first, axis=1)
-    t = first / np.where(first_length > 0, first_length, 1.0)[:, None]
-    b = second - np.einsum("ij,ij->i", second, t)[:, None] * t
-    b_length = np.linalg.norm(b, axis=1)
-    good = (first_length > 0) & (b_length > 1e-6 * np.linalg.norm(second, axis=1))
-    t, b = t[good], b[good] / b_length[good, None]
-    frames[two[good]] = np.stack([t, b, np.cross(t, b)], axis=1)
-    return frames
-
-
 def restoring_share(weights: ConstraintWeights, sweep_weight: np.ndarray) -> float:
     """How fast the sweep pulls a rigid translation of the result back: RMS over the free vertices of
     the share of each vertex's weight that pulls toward a fixed point (attraction, inertia).
@@ -277,7 +249,6 @@ class PyramidSolver:
         self._restoring_share = 0.0
         self._step_target = self.target  # the input of the last step (named on a non-finite error)
         self._rho_cache: dict[tuple, float] = {}
-        self._frames: np.ndarray | None = None
         self._graphs: dict[tuple, object] = {}
         self.scale_safe = np.zeros(n, dtype=bool)
         # Volume preservation needs an enclosed volume: on an open mesh the triangle-fan volume
@@ -488,7 +459,7 @@ class PyramidSolver:
             return self._rho_cache[key]
         model = self.model
         rng = np.random.default_rng(12345)
-        noise = self._turning_with_the_mesh(rng.standard_normal((model.num_points, 3))) * PROBE_AMPLITUDE * self._mean_edge_length()
+        noise = rng.standard_normal((model.num_points, 3)) * PROBE_AMPLITUDE * self._mean_edge_length()
         probe_start = wp.array((model.rest_points + noise).astype(model.numpy_dtype), dtype=model.vec3, device=self.device)
         self._run_probe(probe_start, 0.0, RHO_PROBE_ITERATIONS, check=True)
         plain = self._residuals_probe.numpy().copy()
@@ -534,7 +505,7 @@ class PyramidSolver:
             locked = frozen | unstable
             self.set_weights(ConstraintWeights(pyramid=np.where(locked, 0.0, 1.0), attract=np.zeros(n), stiffness=np.zeros(n),
                                                locked=locked, inertia=None, edge=None))
-            noise = self._turning_with_the_mesh(rng.uniform(-amplitude, amplitude, size=(n, 3)))
+            noise = rng.uniform(-amplitude, amplitude, size=(n, 3))
             noise[locked] = 0.0
             start.assign((model.rest_points + noise).astype(model.numpy_dtype))
             self._run_probe(start, 0.0, STABILITY_ITERATIONS, check=False)
@@ -550,12 +521,6 @@ class PyramidSolver:
         return unstable
 
     # ------------------------------------------------------------------ launches
-    def _turning_with_the_mesh(self, coefficients: np.ndarray) -> np.ndarray:
-        """Per-vertex probe noise written in the vertices' rest frames (:func:`vertex_frames`)."""
-        if self._frames is None:
-            self._frames = vertex_frames(self.model)
-        return np.einsum("ik,ikj->ij", coefficients, self._frames)
-
     def _mean_edge_length(self) -> float:
         lengths = self.model.coords.edge_length[self.model.coords.edge_length > 0]
         return float(np.mean(lengths)) if lengths.size else 1.0
