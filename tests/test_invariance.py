@@ -111,8 +111,9 @@ def test_a_rigid_motion_far_from_the_origin_moves_the_result_with_it(name, devic
     assert off((moved - translation) @ rotation, given, points) <= 1e-5
 
 
-def _write_stage(path, points, counts, indices, pose, parent_matrix=None):
-    """``/World/Skin`` at rest on frame 1 and in ``pose`` on frame 2 (time-sampled points)."""
+def _write_stage(path, points, counts, indices, pose, parent_matrix=None, orientation=None):
+    """``/World/Skin`` at rest on frame 1 and in ``pose`` on frame 2 (time-sampled points), with
+    ``orientation`` authored when given."""
     stage = Usd.Stage.CreateInMemory()
     UsdGeom.SetStageUpAxis(stage, UsdGeom.Tokens.y)
     stage.SetStartTimeCode(1)
@@ -125,6 +126,8 @@ def _write_stage(path, points, counts, indices, pose, parent_matrix=None):
     mesh.CreateFaceVertexCountsAttr(Vt.IntArray.FromNumpy(np.asarray(counts, np.int32)))
     mesh.CreateFaceVertexIndicesAttr(Vt.IntArray.FromNumpy(np.asarray(indices, np.int32)))
     mesh.CreateSubdivisionSchemeAttr(UsdGeom.Tokens.none)
+    if orientation is not None:
+        mesh.CreateOrientationAttr(orientation)
     for frame, p in ((1, points), (2, pose)):
         mesh.GetPointsAttr().Set(Vt.Vec3fArray.FromNumpy(np.asarray(p, np.float32)), frame)
     stage.GetRootLayer().Export(str(path))
@@ -141,7 +144,10 @@ def test_the_command_deforms_the_same_surface_the_same(tmp_path):
     stages = {"given": _write_stage(tmp_path / "given.usda", points, counts, indices, pose),
               "moved": _write_stage(tmp_path / "moved.usda", points, counts, indices, pose, parent_matrix=matrix),
               "rotated": _write_stage(tmp_path / "rotated.usda", points, counts,
-                                      meshes.rotated_corners(counts, indices, seed=4), pose)}
+                                      meshes.rotated_corners(counts, indices, seed=4), pose),
+              # The left-handed twin: the same surface, its faces listed with the winding reversed.
+              "left-handed": _write_stage(tmp_path / "left.usda", points, counts,
+                                          meshes.reversed_winding(counts, indices), pose, orientation=UsdGeom.Tokens.leftHanded)}
     out = {}
     for name, source in stages.items():
         target = tmp_path / f"{name}.usdc"
@@ -149,6 +155,7 @@ def test_the_command_deforms_the_same_surface_the_same(tmp_path):
         out[name] = composed_world_points(Usd.Stage.Open(str(tmp_path / f"{name}.preview.usda")), "/World/Skin", 2)
     assert off(out["given"], pose, points) > 1e-3
     assert off(out["rotated"], out["given"], points) <= 1e-6
+    assert off(out["left-handed"], out["given"], points) <= 1e-6
     assert off((out["moved"] - translation) @ rotation, out["given"], points) <= 1e-5
 
 
