@@ -16,7 +16,7 @@ from pyramid_warp.core.hinges import build_hinges
 from pyramid_warp.core.model import enclosed_volume
 
 DEVICES = ["cpu", pytest.param("cuda:0", marks=pytest.mark.cuda)]
-POLYGONS = {"quads": lambda: meshes.quad_sphere(6), "triangles": lambda: meshes.icosphere(3),
+POLYGONS = {"quads": lambda: meshes.quad_sphere(6), "triangles": lambda: meshes.icosphere(2),
             "ngons": lambda: meshes.polygon_sphere(2)}
 
 
