@@ -89,7 +89,7 @@ def solve_from(deformer: pw.Deformer, case: Case, points: np.ndarray, start: np.
     the result (mesh order, float64), its stats and the wall time in ms."""
     solver = deformer.solver
     solver.target.assign(deformer.to_solver(points).astype(deformer.model.numpy_dtype))
-    weights = deformer._cached_weights(case.attract, None, None, None, None, None, None, None, None, None)
+    weights = deformer._cached_weights(pw.PaintedMaps(attract=case.attract), None)
     began = time.perf_counter()
     if start is None:
         state_in = SolverState(solver.target)

@@ -1,7 +1,8 @@
 """Regenerate the parts of the documentation that the code states: the command synopsis in
 README.md (from the argparse parser), the settings reference in docs/settings.md (from the
-SolverConfig field metadata) and the table of USD names in docs/usd_schema.md (from the schema
-table in pyramid_warp/usd/schema.py).
+SolverConfig field metadata), and the tables of USD attributes and painted maps in
+docs/usd_schema.md (from the schema table in pyramid_warp/usd/schema.py and the maps' table in
+pyramid_warp/core/maps.py).
 
     python docs/generate.py           # rewrite the generated blocks in place
     python docs/generate.py --check   # exit 1 naming every file whose blocks are stale
@@ -140,6 +141,7 @@ BLOCKS = {
     "commands": ("README.md", command_synopsis),
     "settings": ("docs/settings.md", settings_reference),
     "schema": ("docs/usd_schema.md", schema.markdown_table),
+    "painted-maps": ("docs/usd_schema.md", schema.painted_maps_table),
 }
 
 

@@ -9,7 +9,7 @@ Public API (docs/python_api.md)::
     # One mesh, arrays in and out.
     d = pw.Deformer(rest_points, face_vertex_counts, face_vertex_indices,
                     config=pw.SolverConfig(iterations=20, solver="chebyshev"), device="cpu")
-    out = d.solve(input_points)
+    out = d.solve(input_points, maps=pw.PaintedMaps(attract=attract_map))
     d.stats
 """
 
@@ -25,7 +25,7 @@ if not (_Path(__file__).parent / "kernels").is_dir() and (_checkout_root / "kern
 # The public names load on first use (PEP 562), so that a part that needs no Warp, such as the
 # USD writer process, starts without importing it.
 _PUBLIC = {"Deformer": ".deformer", "SolveStats": ".deformer", "SolverConfig": ".settings",
-           "Topology": ".core.topology", "build_topology": ".core.topology",
+           "PaintedMaps": ".core.maps", "Topology": ".core.topology", "build_topology": ".core.topology",
            "deform_stage": ".api", "inspect_stage": ".api", "InputError": ".errors"}
 __all__ = sorted(_PUBLIC)
 

@@ -8,6 +8,7 @@ import numpy as np
 import warp as wp
 
 from .core.bind import FreezeReason, count_reasons
+from .core.maps import PaintedMaps
 from .core.model import Model, build_model
 from .core.topology import Welding, build_topology, weld_vertices
 from .core.validation import (
@@ -175,34 +176,32 @@ class Deformer:
         if self.dynamic_state is not None:
             self.dynamic_state.started = False
 
-    def constraint_weights(self, attract=None, stiffness=None, edge_strain=None, mass=None, pinned=None,
-                           time_step: float | None = None, follow=None, jiggle_frequency=None, jiggle_damping=None,
-                           density=None, quasi_static: bool = False) -> ConstraintWeights:
-        """Combine the config weights with optional painted per-vertex maps (each (N,) in the mesh's
-        vertex order, finite, >= 0; stiffness and follow in [0, 1]) into the per-vertex weights of the
-        energy.  With dynamics (unless ``quasi_static``) the attraction and inertia follow from the
-        jiggle (``dynamics_model``); the quasi-static ``attract`` weight and map are not used."""
+    def constraint_weights(self, maps: PaintedMaps | None = None, time_step: float | None = None,
+                           quasi_static: bool = False) -> ConstraintWeights:
+        """Combine the config weights with the painted per-vertex maps (:class:`PaintedMaps`, in the
+        mesh's vertex order; each is validated against its range) into the per-vertex weights of
+        the energy.  With dynamics (unless ``quasi_static``) the attraction and inertia follow from
+        the jiggle (``dynamics_model``); the quasi-static ``attract`` weight and map are not used."""
         cfg, n = self.config, self.num_solver_points
+        maps = self._solver_maps(maps)
+        ones = np.ones(n)
         frozen = self.model.coords.frozen
         locked = frozen.copy()
-        if pinned is not None:
-            locked |= self._solver_map(pinned, "pinned") > 0.0
+        if maps.pinned is not None:
+            locked |= maps.pinned > 0.0
         pyramid = np.where(frozen, 0.0, cfg.pyramid_weight)
-        attract_map = cfg.attract_weight * self._solver_map(attract, "attract")
-        stiffness_map = cfg.stiffness * np.ones(n) if stiffness is None else self._solver_map(stiffness, "stiffness")
+        attract_map = cfg.attract_weight * (ones if maps.attract is None else maps.attract)
+        stiffness_map = cfg.stiffness * ones if maps.stiffness is None else maps.stiffness
         inertia = None
         if cfg.dynamics and not quasi_static:
-            maps = {name: None if values is None else self._solver_map(values, name)
-                    for name, values in (("mass", mass), ("density", density), ("jiggle_frequency", jiggle_frequency),
-                                         ("jiggle_damping", jiggle_damping), ("follow", follow))}
             areas = vertex_areas(self.model.rest_points, self.welding.face_vertex_counts, self.welding.face_vertex_indices)
-            self.dynamics_model = build_dynamics_model(cfg, areas, self._time_step(time_step), **maps)
+            self.dynamics_model = build_dynamics_model(cfg, areas, self._time_step(time_step), maps)
             attract_map = self.dynamics_model.attraction
             inertia = self.dynamics_model.inertia_weight + self.dynamics_model.damping_weight
             locked |= self.dynamics_model.locked
         edge = None
         if cfg.edge_strain_weight > 0.0:
-            painted = self._solver_map(edge_strain, "edge_strain")
+            painted = ones if maps.edge_strain is None else maps.edge_strain
             owner = self.model.ring_owner
             edge = cfg.edge_strain_weight * 0.5 * (painted[owner] + painted[self.model.topology.ring_neighbors])
             if not np.any(edge > 0.0):
@@ -236,20 +235,18 @@ class Deformer:
         stats.frozen_reasons = dict(self._frozen_reasons)
         return stats
 
-    def solve(self, input_points, *, attract=None, stiffness=None, edge_strain=None, mass=None, pinned=None,
-              contacts=None, time_step: float | None = None, welded: bool = False, follow=None, jiggle_frequency=None,
-              jiggle_damping=None, density=None, out: wp.array | None = None):
+    def solve(self, input_points, *, maps: PaintedMaps | None = None, contacts=None, time_step: float | None = None,
+              welded: bool = False, out: wp.array | None = None):
         """Deform one input pose.
 
         Args:
             input_points: (N, 3) numpy array or ``wp.array`` of vec3 on this device, world space, in
                 the mesh's vertex order; with ``welded``, (``num_solver_points``, 3) in the solver's
                 welded order, and the result comes back in that order too.
-            attract, stiffness, edge_strain, mass: optional painted (N,) maps in the mesh's order,
-                multiplying the config weights (stiffness is used as is, in [0, 1]).
-            follow, jiggle_frequency, jiggle_damping, density: dynamics maps in the mesh's order (follow in [0, 1]
-                used as is; the others multiply jiggle_frequency, jiggle_damping and density).
-            pinned: optional (N,) bool, vertices that stay exactly at the input.
+            maps: optional painted maps (:class:`PaintedMaps`), each (N,) in the mesh's order, also
+                with ``welded``: ``attract``, ``edge_strain``, ``mass``, the jiggle maps and
+                ``density`` multiply the settings of their names; ``stiffness`` and ``follow`` are
+                used as given; ``pinned`` vertices stay exactly at the input.
             contacts: optional collision pass 2, an object with ``resolve_iterate(x_prev, x_next)``
                 launched after every iteration.  With dynamics, one that also has
                 ``resolve_window`` (a ``CollisionPipeline``) runs pass 1 in every substep: pass the
@@ -263,9 +260,7 @@ class Deformer:
         ``self.stats`` describes the solve.  Raises ``ValueError`` naming the vertex for non-finite
         input (with ``out``, when ``stats`` is read).
         """
-        result = self.launch(input_points, attract=attract, stiffness=stiffness, edge_strain=edge_strain, mass=mass,
-                             pinned=pinned, contacts=contacts, time_step=time_step, welded=welded, follow=follow,
-                             jiggle_frequency=jiggle_frequency, jiggle_damping=jiggle_damping, density=density)
+        result = self.launch(input_points, maps=maps, contacts=contacts, time_step=time_step, welded=welded)
         if out is not None:
             if welded:
                 wp.copy(out, result)
@@ -277,17 +272,15 @@ class Deformer:
         host = result.numpy().astype(np.float64)
         return host if welded else self.from_solver(host)
 
-    def launch(self, input_points, *, attract=None, stiffness=None, edge_strain=None, mass=None, pinned=None,
-               contacts=None, time_step: float | None = None, welded: bool = False, follow=None, jiggle_frequency=None,
-               jiggle_damping=None, density=None) -> wp.array:
+    def launch(self, input_points, *, maps: PaintedMaps | None = None, contacts=None, time_step: float | None = None,
+               welded: bool = False) -> wp.array:
         """Enqueue the solve of one pose (arguments as :meth:`solve`) and return the device buffer of
         the result in the solver's welded order, valid until the next solve, without waiting for the
         device: a device input stays there (welded on the device), and ``stats`` waits when read.
         A dynamic frame enqueues all of its substeps the same way."""
         solver = self.solver
         self._upload_input(input_points, welded)
-        solver.set_weights(self._cached_weights(attract, stiffness, edge_strain, mass, pinned, time_step,
-                                                follow, jiggle_frequency, jiggle_damping, density))
+        solver.set_weights(self._cached_weights(maps, time_step))
         if self.config.dynamics:
             if self.dynamics_stepper is None or self.dynamics_stepper.model is not self.dynamics_model:
                 self.dynamics_stepper = DynamicsStepper(solver, self.dynamics_model, -self.config.gravity * self.up_axis)
@@ -300,19 +293,19 @@ class Deformer:
         self._stats_pending = True
         return solver.result
 
-    def _cached_weights(self, attract, stiffness, edge_strain, mass, pinned, time_step, *dynamics_maps) -> ConstraintWeights:
+    def _cached_weights(self, maps: PaintedMaps | None, time_step: float | None) -> ConstraintWeights:
         """``constraint_weights`` of these maps, reused while the maps and the time step are the same
         (a pipeline passes the same painted maps every frame; comparing them costs a memcmp)."""
-        maps = tuple(None if m is None else np.asarray(m.numpy() if isinstance(m, wp.array) else m)
-                     for m in (attract, stiffness, edge_strain, mass, pinned) + dynamics_maps)
-        key = (time_step,) + maps
+        values = tuple(None if m is None else np.asarray(m.numpy() if isinstance(m, wp.array) else m)
+                       for _, m in _painted(maps).items())
+        key = (time_step,) + values
         cached = self._weights_key
         if cached is not None and cached[0] == key[0] and all(
                 (a is None and b is None) or (a is not None and b is not None and a.shape == b.shape and np.array_equal(a, b))
                 for a, b in zip(cached[1:], key[1:])):
             return self._weights
-        self._weights = self.constraint_weights(attract, stiffness, edge_strain, mass, pinned, time_step, *dynamics_maps)
-        self._weights_key = (time_step,) + tuple(None if m is None else m.copy() for m in maps)
+        self._weights = self.constraint_weights(maps, time_step)
+        self._weights_key = (time_step,) + tuple(None if m is None else m.copy() for m in values)
         return self._weights
 
     def _upload_input(self, input_points, welded: bool) -> None:
@@ -340,13 +333,15 @@ class Deformer:
             target.assign((host if welded else self.to_solver(host)).astype(self.model.numpy_dtype))
         # A device array stays on the device: the solver's bounds pass flags non-finite input.
 
-    def _solver_map(self, values, keyword: str) -> np.ndarray:
-        """A painted map in the mesh's vertex order, validated and taken to the welded vertices (ones
-        when absent)."""
-        if values is None:
-            return np.ones(self.num_solver_points)
-        arr = np.asarray(values.numpy() if isinstance(values, wp.array) else values, dtype=np.float64)
-        return self.to_solver(check_map(arr, keyword, self.num_points, f"painted map {keyword!r}"))
+    def _solver_maps(self, maps: PaintedMaps | None) -> PaintedMaps:
+        """The painted maps in the mesh's vertex order, validated and taken to the welded vertices
+        (float64; those not painted stay None)."""
+        welded = {}
+        for keyword, values in _painted(maps).items():
+            if values is not None:
+                arr = np.asarray(values.numpy() if isinstance(values, wp.array) else values, dtype=np.float64)
+                welded[keyword] = self.to_solver(check_map(arr, keyword, self.num_points, f"painted map {keyword!r}"))
+        return PaintedMaps(**welded)
 
     def _time_step(self, time_step: float | None) -> float:
         h = self.config.time_step if time_step is None else float(time_step)
@@ -354,3 +349,12 @@ class Deformer:
             raise ValueError(f"dynamics needs a positive time step, got {h!r} (set SolverConfig.time_step or pass time_step)")
         return h
 
+
+def _painted(maps: PaintedMaps | None) -> PaintedMaps:
+    """``maps`` (no maps for None), or ``TypeError`` for anything but a :class:`PaintedMaps`."""
+    if maps is None:
+        return PaintedMaps()
+    if not isinstance(maps, PaintedMaps):
+        raise TypeError(f"maps must be a PaintedMaps, e.g. maps=PaintedMaps(attract=values), "
+                        f"got {type(maps).__name__}")
+    return maps

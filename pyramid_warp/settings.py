@@ -430,8 +430,6 @@ _KIND_NAMES = {bool: "true or false", int: "a whole number", float: "a number", 
 
 
 OUTPUT_SUFFIXES = (".usd", ".usdc", ".usda")
-SOLVE_WEIGHTS = ("attract", "stiffness", "edge_strain", "mass", "pinned", "follow", "jiggle_frequency", "jiggle_damping",
-                 "density")
 UP_VECTORS = {"Y": (0.0, 1.0, 0.0), "Z": (0.0, 0.0, 1.0)}
 
 

@@ -30,11 +30,12 @@ def dynamic(mesh, **settings):
     return pw.Deformer(points, counts, indices, config=meshes.pyramid_config(dynamics=True, **settings))
 
 
-def run(d, poses, **maps):
-    """Step ``d`` through ``poses``; per frame the output and the report's measures."""
+def run(d, poses, maps=None):
+    """Step ``d`` through ``poses`` (with ``maps``, a PaintedMaps); per frame the output and the
+    report's measures."""
     outputs, measures = [], []
     for pose in poses:
-        outputs.append(d.solve(pose, **maps))
+        outputs.append(d.solve(pose, maps=maps))
         measures.append(d.dynamics_stepper.frame_measures())
     return np.array(outputs), measures
 
@@ -84,8 +85,8 @@ def test_follow_one_everywhere_equals_the_animation():
     poses = [points @ rotation_z(7.0 * f).T * [1.0 + 0.05 * f, 1.0, 1.0] + [0.3 * f, 0.0, 0.0] for f in range(24)]
     for follow in ({"follow": 1.0}, {}):
         d = dynamic(mesh, time_step=1.0 / 24.0, **follow)
-        maps = {} if follow else {"follow": np.ones(len(points))}
-        outputs, _ = run(d, poses, **maps)
+        maps = None if follow else pw.PaintedMaps(follow=np.ones(len(points)))
+        outputs, _ = run(d, poses, maps)
         error = max(np.abs(out - pose).max() / diagonal(pose) for out, pose in zip(outputs, poses))
         assert error < 1e-6
 
@@ -118,7 +119,7 @@ def test_the_report_figures_reduced_on_the_device_match_a_float64_host_reference
     mass = 0.5 + rng.random(n)
     d = dynamic(mesh, time_step=1.0 / 24.0, dynamics_substeps=2, iterations=12)
     for f, pose in enumerate(stop_and_settle(points, 6, moving=4)):
-        d.solve(pose * [1.0 + 0.05 * f, 1.0, 1.0], follow=follow, mass=mass)
+        d.solve(pose * [1.0 + 0.05 * f, 1.0, 1.0], maps=pw.PaintedMaps(follow=follow, mass=mass))
         stepper, state, weights = d.dynamics_stepper, d.dynamic_state, d.solver.weights
         expected = reference.dynamics_measures(
             d.dynamics_model.mass, d.dynamics_model.attraction, weights.inertia, weights.locked,
@@ -148,7 +149,7 @@ def test_stop_and_settle_lags_jiggles_at_the_damping_ratio_and_keeps_the_painted
     frequency, zeta, substeps, h = 2.0, 0.1, 4, 1.0 / 24.0
     d = dynamic(mesh, time_step=h, dynamics_substeps=substeps, jiggle_frequency=frequency, jiggle_damping=zeta)
     poses = stop_and_settle(points, 64)
-    outputs, measures = run(d, poses, follow=follow)
+    outputs, measures = run(d, poses, pw.PaintedMaps(follow=follow))
 
     # The painted follow region never leaves the animation.
     held = max(np.linalg.norm(out[~free] - pose[~free], axis=1).max() for out, pose in zip(outputs, poses))
@@ -178,7 +179,7 @@ def test_with_the_defaults_the_blob_has_settled_50_frames_after_the_stop():
     points = mesh[0]
     follow = (points[:, 1] < points[:, 1].min() + np.ptp(points[:, 1]) / 3.0).astype(float)
     poses = stop_and_settle(points, 8 + 50)
-    outputs, measures = run(dynamic(mesh, time_step=1.0 / 24.0), poses, follow=follow)
+    outputs, measures = run(dynamic(mesh, time_step=1.0 / 24.0), poses, pw.PaintedMaps(follow=follow))
     assert max(m["lag_share"] for m in measures[1:9]) > 1e-3  # it did lag while moving
     assert measures[-1]["lag_share"] < 1e-4
 
@@ -228,10 +229,10 @@ def test_lumped_masses_are_density_times_vertex_area():
     assert areas.sum() == pytest.approx(trimesh.Trimesh(points, indices.reshape(-1, 3)).area, rel=1e-12)
     d = dynamic((points, counts, indices), time_step=1.0 / 24.0, density=2.0, mass=1.0)
     density_map = np.where(points[:, 0] > 0.0, 3.0, 1.0)
-    d.solve(points, density=density_map)
+    d.solve(points, maps=pw.PaintedMaps(density=density_map))
     np.testing.assert_allclose(d.dynamics_model.mass, 2.0 * density_map * areas, rtol=1e-12)
     with pytest.raises(ValueError, match="density"):
-        d.constraint_weights(density=-np.ones(len(points)), time_step=1.0 / 24.0)
+        d.constraint_weights(pw.PaintedMaps(density=-np.ones(len(points))), time_step=1.0 / 24.0)
 
 
 # ----------------------------------------------------------------------------- stability and convergence
@@ -276,7 +277,7 @@ def test_more_substeps_converge_toward_the_finest():
     def result(substeps):
         d = dynamic(mesh, time_step=1.0 / 24.0, dynamics_substeps=substeps, jiggle_frequency=3.0, jiggle_damping=0.3,
                     iterations=30, precision="float64")
-        return run(d, poses, follow=(mesh[0][:, 1] < -0.5).astype(float))[0]
+        return run(d, poses, pw.PaintedMaps(follow=(mesh[0][:, 1] < -0.5).astype(float)))[0]
 
     finest = result(16)
     errors = [np.abs(result(s) - finest).max() for s in (1, 2, 4, 8)]
@@ -306,7 +307,7 @@ def test_dynamics_model_weights_follow_from_frequency_and_damping_ratio():
     config = pw.SolverConfig(dynamics=True, jiggle_frequency=2.0, jiggle_damping=0.25, mass=0.5)
     from pyramid_warp.solver.dynamics import build_dynamics_model
 
-    model = build_dynamics_model(config, np.ones(3), 1.0 / 24.0, jiggle_frequency=np.array([1.0, 2.0, 0.5]))
+    model = build_dynamics_model(config, np.ones(3), 1.0 / 24.0, pw.PaintedMaps(jiggle_frequency=np.array([1.0, 2.0, 0.5])))
     omega = 2.0 * math.pi * 2.0 * np.array([1.0, 2.0, 0.5])
     np.testing.assert_allclose(model.attraction, 0.5 * omega ** 2)
     np.testing.assert_allclose(model.damping, 2.0 * 0.25 * 0.5 * omega)

@@ -287,22 +287,21 @@ def _figures_without_a_unit(report: dict) -> set:
 
 def test_one_name_per_setting_on_every_surface():
     """USD's camelCase is the Python/TOML snake_case name spelled another way, for every setting and
-    every painted map, and the array API takes each map by that name."""
-    import inspect as python_inspect
+    every painted map, and the array API takes each of the solve's maps by that name."""
+    import dataclasses
 
     import pyramid_warp as pw
-    from pyramid_warp.core.validation import MAP_RANGES
     from pyramid_warp.settings import snake_case
     from pyramid_warp.usd import schema
 
     for name in pw.SolverConfig.field_names():
         (usd,) = [n.usd for n in schema.SETTING_ATTRIBUTES if n.python == name]
         assert usd.startswith("pyramid:") and snake_case(usd[len("pyramid:"):]) == name
-    solve = python_inspect.signature(pw.Deformer.solve).parameters
+    solve_maps = {f.name for f in dataclasses.fields(pw.PaintedMaps)}
     for painted in schema.PAINTED_MAPS:
         assert snake_case(painted.name) == painted.keyword, painted
-        assert painted.keyword in MAP_RANGES
-        assert painted.keyword == "collision_weight" or painted.keyword in solve, painted.keyword
+        assert painted.usd == f"primvars:pyramid:{painted.name}"
+        assert (painted.keyword in solve_maps) == painted.solve, painted.keyword
     # Dynamics steps and collision steps are two settings with two names, neither of them "substeps".
     assert {"dynamics_substeps", "collision_substeps"} <= set(pw.SolverConfig.field_names())
     assert "substeps" not in pw.SolverConfig.field_names()

@@ -46,12 +46,12 @@ def test_the_estimate_tracks_the_distance_to_the_converged_result():
     rest, counts, indices, bent, attract = elbow()
     reference = pw.Deformer(rest, counts, indices, config=pw.SolverConfig(
         precision="float64", iterations=6000, tolerance=1e-10, height_mode="scale_safe"))
-    converged = reference.solve(bent, attract=attract)
+    converged = reference.solve(bent, maps=pw.PaintedMaps(attract=attract))
     assert reference.stats.converged
     for solver, iterations in (("chebyshev", 20), ("chebyshev", 80), ("jacobi", 80)):
         d = pw.Deformer(rest, counts, indices, config=pw.SolverConfig(solver=solver, iterations=iterations,
                                                                       height_mode="scale_safe"))
-        out = d.solve(bent, attract=attract)
+        out = d.solve(bent, maps=pw.PaintedMaps(attract=attract))
         true = rms_share(out, converged, bent)
         estimate = d.stats.remaining_estimate
         # The residual alone understates the distance about 300 fold here.

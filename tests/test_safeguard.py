@@ -111,7 +111,7 @@ def solved_arm(rings=200, segments=100, frames=10, t=5.0, **settings):
     attract = read_painted_weights(stage.GetPrimAtPath("/Arm/Body"), len(rest), t)["attract"]
     config = pw.SolverConfig(**{"height_mode": "scale_safe", **settings})
     d = pw.Deformer(rest, skin.face_vertex_counts, skin.face_vertex_indices, config=config)
-    d.solve(pose, attract=attract)
+    d.solve(pose, maps=pw.PaintedMaps(attract=attract))
     return d, pose
 
 

@@ -154,7 +154,7 @@ def test_residual_falls_with_pinned_vertices_only():
     pinned = (points[:, 0] < 0.25) | (points[:, 0] > 1.75)
     noisy[pinned] = points[pinned]
     d = pw.Deformer(points, counts, indices, config=meshes.pyramid_config(iterations=3000, attract_weight=0.0, precision="float64"))
-    out = d.solve(noisy, pinned=pinned)
+    out = d.solve(noisy, maps=pw.PaintedMaps(pinned=pinned))
     assert iterations_to(d.stats, 1e-5) is not None
     np.testing.assert_array_equal(out[pinned], noisy[pinned])
     # Pinned at rest on both ends, the tube relaxes back to its rest shape.
@@ -267,7 +267,7 @@ def test_split_seams_are_welded_for_the_solve():
     whole = pw.Deformer(points, counts, indices, config=meshes.pyramid_config(iterations=40))
     assert welded.num_points == len(split_points) and welded.num_solver_points == len(points)
     assert split.model.topology.is_boundary.any()  # the unwelded seam is open
-    out = welded.solve(pose, attract=np.ones(len(split_points)))
+    out = welded.solve(pose, maps=pw.PaintedMaps(attract=np.ones(len(split_points))))
     reference = whole.solve(pose[: len(points)])
     np.testing.assert_allclose(out[: len(points)], reference, atol=1e-6)
     np.testing.assert_array_equal(out[len(points):], out[copies])  # the copies move together
@@ -338,7 +338,7 @@ def test_bad_inputs_name_the_vertex():
     with pytest.raises(ValueError, match=r"expected \(42, 3\)"):
         d.solve(pose[:10])
     with pytest.raises(ValueError, match="painted map 'attract': vertex 3 has -1"):
-        d.solve(mesh[0], attract=np.where(np.arange(42) == 3, -1.0, 1.0))
+        d.solve(mesh[0], maps=pw.PaintedMaps(attract=np.where(np.arange(42) == 3, -1.0, 1.0)))
     with pytest.raises(ValueError, match="SolverConfig.rho"):
         meshes.pyramid_config(rho=1.5)
 

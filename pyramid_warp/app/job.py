@@ -12,10 +12,11 @@ import numpy as np
 import warp as wp
 from pxr import Usd
 
+from ..core.maps import PaintedMaps
 from ..deformer import Deformer
 from ..errors import InputError
 from ..quality import bind_quality, frame_quality, summarize_frames
-from ..settings import MAX_ITERATIONS, SOLVE_WEIGHTS, UP_VECTORS, SolverConfig
+from ..settings import MAX_ITERATIONS, UP_VECTORS, SolverConfig
 from ..solver.dynamics import energy_grew
 from ..solver.height_probe import MAX_STRAIN_RATIO
 from ..solver.output import FrameOutput, carry_displacement
@@ -79,7 +80,7 @@ class SkinJob:
                                      device=device, up_axis=UP_VECTORS[up_axis])
         except ValueError as exc:
             raise InputError(f"prim {skin.path}: {exc}") from None
-        self._solve_weights = {k: weights[k] for k in SOLVE_WEIGHTS if k in weights}
+        self._solve_maps = PaintedMaps.of(weights)
         self._allocate_frame_buffers(device)
         self.quality = None
         self.quality_rows: list[dict] = []
@@ -272,8 +273,8 @@ class SkinJob:
 
     def _launch_solve(self, deformer, t: float, solve_input, contacts, time_step: float) -> wp.array:
         try:
-            return deformer.launch(solve_input, contacts=contacts, time_step=time_step,
-                                   welded=self.collisions is not None, **self._solve_weights)
+            return deformer.launch(solve_input, maps=self._solve_maps, contacts=contacts, time_step=time_step,
+                                   welded=self.collisions is not None)
         except ValueError as exc:
             raise InputError(f"prim {self.skin.path}, frame {t:g}: {exc}") from None
 

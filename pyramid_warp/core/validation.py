@@ -6,11 +6,11 @@ the first bad vertex and its value, and how many more there are, so a user finds
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 
 import numpy as np
 
 from ..errors import InputError
+from .maps import MAP_BY_KEYWORD
 
 
 def bbox_diagonal(points) -> float:
@@ -44,45 +44,13 @@ def report_non_finite(points, what: str) -> None:
                          f"{_more(bad.size)}")
 
 
-@dataclass(frozen=True)
-class MapRange:
-    """The values a painted per-vertex map accepts."""
-
-    lower: float = 0.0
-    upper: float = math.inf
-    lower_inclusive: bool = True
-
-    def rule(self) -> str:
-        if self.upper < math.inf:
-            return f"in [{self.lower:g}, {self.upper:g}]"
-        return f"{'>=' if self.lower_inclusive else '>'} {self.lower:g}"
-
-    def bad(self, values: np.ndarray) -> np.ndarray:
-        below = values < self.lower if self.lower_inclusive else values <= self.lower
-        return ~np.isfinite(values) | below | (values > self.upper)
-
-
-#: Every painted map, by its Python keyword (the USD names are in usd/schema.py).
-MAP_RANGES = {
-    "attract": MapRange(),
-    "stiffness": MapRange(upper=1.0),
-    "edge_strain": MapRange(),
-    "mass": MapRange(lower_inclusive=False),
-    "pinned": MapRange(upper=1.0),
-    "collision_weight": MapRange(upper=1.0),
-    "follow": MapRange(upper=1.0),
-    "jiggle_frequency": MapRange(),
-    "jiggle_damping": MapRange(),
-    "density": MapRange(lower_inclusive=False),
-}
-
-
 def check_map(values, keyword: str, num_points: int, what: str) -> np.ndarray:
-    """A painted map ``keyword`` as float64 (N,), or ``InputError`` naming the first bad vertex."""
+    """A painted map ``keyword`` as float64 (N,), or ``InputError`` naming the first bad vertex
+    (the values it accepts: its row of ``PAINTED_MAPS``)."""
     values = np.asarray(values, dtype=np.float64)
     if values.shape != (num_points,):
         raise InputError(f"{what} has {values.size} values but the mesh has {num_points} points")
-    valid = MAP_RANGES[keyword]
+    valid = MAP_BY_KEYWORD[keyword].valid
     bad = np.flatnonzero(valid.bad(values))
     if bad.size:
         i = int(bad[0])

@@ -28,6 +28,7 @@ from dataclasses import dataclass
 import numpy as np
 import warp as wp
 
+from ..core.maps import PaintedMaps
 from ..kernels import dynamics as KD
 from ..launch import launch
 from ..settings import SolverConfig
@@ -94,22 +95,23 @@ class DynamicsModel:
         return self.follow >= 1.0
 
 
-def build_dynamics_model(config: SolverConfig, areas: np.ndarray, time_step: float, *, mass=None, density=None,
-                         jiggle_frequency=None, jiggle_damping=None, follow=None) -> DynamicsModel:
-    """The per-vertex parameters from the settings and the optional painted maps (validated (N,)
-    arrays in solver order; None = 1, or ``config.follow`` for ``follow``)."""
+def build_dynamics_model(config: SolverConfig, areas: np.ndarray, time_step: float,
+                         maps: PaintedMaps = PaintedMaps()) -> DynamicsModel:
+    """The per-vertex parameters from the settings and the painted maps (``mass``, ``density``, the
+    jiggle maps and ``follow``: validated (N,) arrays in solver order; a map not painted is 1, or
+    ``config.follow`` for ``follow``)."""
     n = len(areas)
     ones = np.ones(n)
-    m = config.mass * (ones if mass is None else mass)
+    m = config.mass * (ones if maps.mass is None else maps.mass)
     if config.density > 0.0:
-        m = m * config.density * (ones if density is None else density) * areas
+        m = m * config.density * (ones if maps.density is None else maps.density) * areas
     if np.any(m <= 0.0):
         bad = int(np.flatnonzero(m <= 0.0)[0])
         raise ValueError(f"vertex {bad} has mass {m[bad]:g} (density x area x maps); masses must be > 0 "
                          "(a vertex with no area needs density = 0 or a mass map)")
-    omega = 2.0 * math.pi * config.jiggle_frequency * (ones if jiggle_frequency is None else jiggle_frequency)
-    zeta = config.jiggle_damping * (ones if jiggle_damping is None else jiggle_damping)
-    follow_map = np.full(n, config.follow) if follow is None else np.clip(follow, 0.0, 1.0)
+    omega = 2.0 * math.pi * config.jiggle_frequency * (ones if maps.jiggle_frequency is None else maps.jiggle_frequency)
+    zeta = config.jiggle_damping * (ones if maps.jiggle_damping is None else maps.jiggle_damping)
+    follow_map = np.full(n, config.follow) if maps.follow is None else np.clip(maps.follow, 0.0, 1.0)
     if not (time_step > 0.0 and math.isfinite(time_step)):
         raise ValueError(f"dynamics needs a positive time step, got {time_step!r} (set time_step or a stage frame rate)")
     return DynamicsModel(mass=m, attraction=m * omega ** 2, damping=2.0 * zeta * m * omega, follow=follow_map,

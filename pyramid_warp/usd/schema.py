@@ -1,10 +1,11 @@
-"""The schema: every ``pyramid:*`` name pyramid_warp reads on a prim, in one table, and the readers
-that use it (settings and painted maps on a skin prim).
+"""The schema: every ``pyramid:*`` attribute pyramid_warp reads on a prim, in one table, and the
+readers of a skin prim's settings and painted maps (the maps' own table: ``core/maps.py``).
 
 One naming convention: USD's own camelCase for names on prims (``pyramid:attractWeight``,
 ``primvars:pyramid:edgeStrain``), snake_case for the same thing in Python and TOML
-(``attract_weight``, ``edge_strain``).  docs/usd_schema.md's table of USD names is rendered from here
-(:func:`markdown_table`) and a test keeps the two equal."""
+(``attract_weight``, ``edge_strain``).  docs/usd_schema.md's tables of attributes and painted maps
+are rendered from here (:func:`markdown_table`, :func:`painted_maps_table`) and a test keeps them
+equal."""
 
 from __future__ import annotations
 
@@ -14,7 +15,8 @@ from dataclasses import dataclass, fields
 import numpy as np
 from pxr import Usd, UsdGeom
 
-from ..core.validation import MAP_RANGES, check_map
+from ..core.maps import MAP_PREFIX, PAINTED_MAPS
+from ..core.validation import check_map
 from ..errors import InputError
 from ..settings import RENAMED_SETTINGS, USD_SETTING_PREFIX, SolverConfig, snake_case, usd_setting_name
 
@@ -35,21 +37,6 @@ class UsdName:
     value_type: str
     prim: str
     meaning: str
-
-
-@dataclass(frozen=True)
-class PaintedMap:
-    """A painted per-vertex map ``primvars:pyramid:<name>`` and its consumer's keyword (its range of
-    values is ``MAP_RANGES[keyword]``, shared with the Python API)."""
-
-    name: str
-    keyword: str
-    value_type: str
-    meaning: str
-
-    @property
-    def usd(self) -> str:
-        return f"primvars:pyramid:{self.name}"
 
 
 _USD_TYPES = {"int": "int", "float": "double or float", "str": "string or token", "bool": "bool"}
@@ -79,30 +66,22 @@ COLLIDER_ATTRIBUTES = (
             "kinetic friction coefficient (default 0)"),
 )
 
-#: Painted per-vertex maps (Deformer.solve keywords, but collision_weight: CollisionPipeline.resolve_input).
-PAINTED_MAPS = (
-    PaintedMap("attract", "attract", "float[]", "times `attract_weight`: pull toward the animated input"),
-    PaintedMap("stiffness", "stiffness", "float[]", "per-vertex stiffness, used as given (1 freezes the vertex at its input)"),
-    PaintedMap("edgeStrain", "edge_strain", "float[]", "times `edge_strain_weight`"),
-    PaintedMap("mass", "mass", "float[]", "times `mass` (dynamics)"),
-    PaintedMap("pinned", "pinned", "int[] or bool[]", "pinned vertices stay exactly at the input"),
-    PaintedMap("collisionWeight", "collision_weight", "float[]", "0 ignores collisions for that vertex"),
-    PaintedMap("follow", "follow", "float[]",
-               "dynamics: 1 follows the animation exactly, 0 jiggles freely, between blends (replaces `follow`)"),
-    PaintedMap("jiggleFrequency", "jiggle_frequency", "float[]", "times the `jiggle_frequency` setting (dynamics)"),
-    PaintedMap("jiggleDamping", "jiggle_damping", "float[]", "times the `jiggle_damping` setting (dynamics)"),
-    PaintedMap("density", "density", "float[]", "times `density` (dynamics, lumped masses when `density` > 0)"),
-)
-
-
 def markdown_table() -> str:
-    """The table of every USD name read on a prim (docs/usd_schema.md), rendered from this schema."""
+    """The table of every attribute read on a prim (docs/usd_schema.md), rendered from this schema."""
     rows = ["| USD name | Python / TOML | type | on | meaning |", "| --- | --- | --- | --- | --- |"]
     for n in (*SKIN_ATTRIBUTES, *SETTING_ATTRIBUTES, *COLLIDER_ATTRIBUTES):
         rows.append(f"| `{n.usd}` | `{n.python}` | {n.value_type} | {n.prim} | {n.meaning} |")
+    return "\n".join(rows) + "\n"
+
+
+def painted_maps_table() -> str:
+    """The table of every painted map on a skin prim (docs/usd_schema.md), rendered from
+    ``PAINTED_MAPS``."""
+    rows = ["| USD primvar | Python | type | accepts | in `PaintedMaps` | meaning |",
+            "| --- | --- | --- | --- | --- | --- |"]
     for m in PAINTED_MAPS:
-        rows.append(f"| `{m.usd}` | `{m.keyword}` | {m.value_type} (vertex or constant) | skin | "
-                    f"{MAP_RANGES[m.keyword].rule()}; {m.meaning} |")
+        rows.append(f"| `{m.usd}` | `{m.keyword}` | {m.value_type} (vertex or constant) | {m.valid.rule()} | "
+                    f"{'yes' if m.solve else 'no'} | {m.meaning} |")
     return "\n".join(rows) + "\n"
 
 
@@ -111,9 +90,6 @@ _SETTING_BY_USD = {n.usd: n.python for n in SETTING_ATTRIBUTES}
 USD_NAME_OF_SETTING = {n.python: n.usd for n in SETTING_ATTRIBUTES}
 USD_NAME_OF_MAP = {m.keyword: m.usd for m in PAINTED_MAPS}
 _NON_SETTINGS = {n.usd for n in SKIN_ATTRIBUTES}
-
-
-MAP_PREFIX = "primvars:pyramid:"
 
 
 def did_you_mean(name: str, known, prefix: str = "") -> str:
@@ -143,17 +119,17 @@ def read_painted_weights(prim: Usd.Prim, num_points: int, t: float) -> dict[str,
     """Painted maps found on ``prim`` as ``primvars:pyramid:<name>``, keyed by the consumer's keyword.
 
     ``vertex`` and ``varying`` interpolation give one value per point; ``constant`` is broadcast.
-    Values must be finite and >= 0 (stiffness <= 1, mass > 0); ``pinned`` is read as bool.  A
-    ``primvars:pyramid:`` name that is no painted map is an error (:func:`check_painted_map_names`)."""
+    Values must be finite and in the map's range (its ``PAINTED_MAPS`` row); a mask (``pinned``) is
+    read as bool.  A ``primvars:pyramid:`` name that is no painted map is an error
+    (:func:`check_painted_map_names`)."""
     check_painted_map_names(prim)
     primvars = UsdGeom.PrimvarsAPI(prim)
     weights = {}
     for painted in PAINTED_MAPS:
-        name = painted.name
-        primvar = primvars.GetPrimvar(f"pyramid:{name}")
+        primvar = primvars.GetPrimvar(f"pyramid:{painted.name}")
         if not primvar or not primvar.HasValue():
             continue
-        what = f"prim {prim.GetPath()}: primvars:pyramid:{name}"
+        what = f"prim {prim.GetPath()}: {painted.usd}"
         interpolation = primvar.GetInterpolation()
         if interpolation not in (UsdGeom.Tokens.vertex, UsdGeom.Tokens.varying, UsdGeom.Tokens.constant):
             raise InputError(f"{what} has {interpolation} interpolation; use vertex (one value per point) or constant")
@@ -166,7 +142,7 @@ def read_painted_weights(prim: Usd.Prim, num_points: int, t: float) -> dict[str,
                 raise InputError(f"{what} is constant but has {len(values)} values; expected 1")
             values = np.full(num_points, values[0])
         values = check_map(values, painted.keyword, num_points, what)
-        weights[painted.keyword] = values.astype(bool) if name == "pinned" else values
+        weights[painted.keyword] = values.astype(bool) if painted.boolean else values
     return weights
 
 
