@@ -68,28 +68,36 @@ def pyramid_position(points, ring, v, weights, slopes, b, height_mode):
 
 
 def one_iteration(topology, coords, x, target, attract, height_mode, stiffness=0.0, edge_weight=0.0,
-                  edge_rest=None, strain=(0.9, 1.1)):
-    """One local/global step (Jacobi; no Chebyshev) from iterate x, weights as in the energy."""
+                  edge_rest=None, strain=(0.9, 1.1), locked=None):
+    """One local/global step (Jacobi; no Chebyshev) from iterate x, weights as in the energy:
+    ``attract`` and ``stiffness`` one per vertex or one for all, ``edge_weight`` one per ring entry
+    or one for all; ``locked`` vertices (and degenerate ones) take the target."""
+    n = topology.num_points
+    attract = np.broadcast_to(np.asarray(attract, dtype=np.float64), (n,))
+    stiffness = np.broadcast_to(np.asarray(stiffness, dtype=np.float64), (n,))
+    edge_weight = np.broadcast_to(np.asarray(edge_weight, dtype=np.float64), (len(topology.ring_neighbors),))
+    locked = np.zeros(n, dtype=bool) if locked is None else np.asarray(locked, dtype=bool)
     out = x.copy()
-    for v in range(topology.num_points):
+    for v in range(n):
         ring = ring_of(topology, v)
-        if coords.degeneracy[v]:
+        if coords.degeneracy[v] or locked[v]:
             out[v] = target[v]
             continue
         lo, hi = topology.ring_offsets[v], topology.ring_offsets[v + 1]
         z = pyramid_position(x, ring, v, coords.weights[lo:hi], coords.slopes[lo:hi], coords.heights[v], height_mode)
-        num = z + attract * target[v]
-        den = 1.0 + attract
-        if edge_weight > 0:
-            for j, q in enumerate(ring):
+        num = z + attract[v] * target[v]
+        den = 1.0 + attract[v]
+        for j, q in enumerate(ring):
+            w = edge_weight[lo + j]
+            if w > 0:
                 e = x[v] - x[q]
                 length = np.linalg.norm(e)
                 rest = edge_rest[lo + j]
                 allowed = min(max(length, strain[0] * rest), strain[1] * rest)
-                num += edge_weight * (x[q] + e * allowed / length)
-                den += edge_weight
+                num += w * (x[q] + e * allowed / length)
+                den += w
         x_hat = num / den
-        out[v] = x[v] + (1.0 - stiffness) * (x_hat - x[v])
+        out[v] = x[v] + (1.0 - stiffness[v]) * (x_hat - x[v])
     return out
 
 
