@@ -1,0 +1,269 @@
+"""Per-kernel device time of one solve, as a markdown table: for any constraint set, size and device.
+
+    python benchmarks/profile_solve.py --device cuda:0 --points 100000 --constraints defaults pyramid-only
+    python benchmarks/profile_solve.py --device cpu --points 100000 --set bending_weight=0 --iterations 20
+
+The mesh is the bending closed tube of ``bench_pipeline.py`` (``scenes.tube_mesh``, 200 segments a
+ring, capped so the volume term is on), solved toward its elbow bent by ``--bend`` degrees.  Each
+constraint set is bound once (bind time printed), warmed up (compilation, the rho probe, graph
+capture), then timed over ``--solves`` solves of one device-resident input:
+
+* on CUDA, the solve as the pipeline runs it (one CUDA graph) by wall clock and by Warp's activity
+  timing of the graph launch, and then every kernel, launched without the graph under
+  ``wp.timing_begin(cuda_filter=wp.TIMING_KERNEL)`` (events around each launch);
+* on the CPU, every launch of the package timed by the host clock (Warp runs CPU launches
+  synchronously; a launch split over CPU threads counts once, by its wall time).
+
+The table has one row per kernel: launches a solve, microseconds a launch and a solve, and the share of
+the solve's kernel time.  Kernels of ``kernels.loop_control`` (reductions, checks, the control block)
+are summed on a line of their own: the issue-21 target is at most 10% of a solve.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import sys
+import time
+from collections import defaultdict
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a source checkout
+
+import numpy as np  # noqa: E402
+import warp as wp  # noqa: E402
+
+import pyramid_warp as pw  # noqa: E402
+from pyramid_warp import scenes  # noqa: E402
+
+SEGMENTS = 200
+#: Named constraint sets; ``--set key=value`` changes any setting on top of each.
+CONSTRAINT_SETS = {
+    "defaults": {},
+    "pyramid-only": {"edge_strain_weight": 0.0, "volume_weight": 0.0, "bending_weight": 0.0},
+    "no-bending": {"bending_weight": 0.0},
+    "no-volume": {"volume_weight": 0.0},
+    "no-edge-strain": {"edge_strain_weight": 0.0},
+}
+#: The kernels the reduction target counts: loop control's reductions, checks and control block.
+LOOP_CONTROL_MODULE = "pyramid_warp.kernels.loop_control"
+
+
+def bent_tube(points: int, bend_degrees: float):
+    """The closed tube of about ``points`` points and its pose with the far half turned about Z."""
+    rings = max(points // SEGMENTS, 2)
+    rest, counts, indices = scenes.tube_mesh(rings, SEGMENTS, 30.0, 4.0)
+    share = np.clip((rest[:, 0] - 10.0) / 10.0, 0.0, 1.0)[:, None]  # 0 before the elbow, 1 after
+    pivot = np.array([15.0, 0.0, 0.0])
+    pose = (1.0 - share) * rest + share * ((rest - pivot) @ scenes.rotation_z(bend_degrees) + pivot)
+    return rest, counts, indices, pose
+
+
+def parse_settings(pairs: list[str]) -> dict:
+    """``key=value`` pairs -> SolverConfig keyword arguments (numbers, booleans or strings)."""
+    settings = {}
+    for pair in pairs:
+        key, sep, text = pair.partition("=")
+        if not sep:
+            raise SystemExit(f"--set needs key=value, got {pair!r}")
+        value: object = text
+        if text.lower() in ("true", "false"):
+            value = text.lower() == "true"
+        else:
+            for kind in (int, float):
+                try:
+                    value = kind(text)
+                    break
+                except ValueError:
+                    pass
+        settings[key] = value
+    return settings
+
+
+class HostLaunchTimer:
+    """Times every launch of the package on the CPU: rebinds ``launch`` and ``launch_vertices`` (of
+    ``pyramid_warp.launch``) in every imported ``pyramid_warp`` module for the ``with`` block."""
+
+    def __init__(self):
+        self.seconds: dict[tuple, float] = defaultdict(float)
+        self.calls: dict[tuple, int] = defaultdict(int)
+        self._patched: list = []
+
+    def _record(self, kernel, began: float) -> None:
+        key = (kernel.key, kernel.module.name)
+        self.seconds[key] += time.perf_counter() - began
+        self.calls[key] += 1
+
+    def __enter__(self):
+        import pyramid_warp.launch as launching
+
+        original_launch, original_vertices = launching.launch, launching.launch_vertices
+
+        def timed_launch(kernel, dim, inputs=(), outputs=(), device=None):
+            began = time.perf_counter()
+            original_launch(kernel, dim, inputs, outputs, device)
+            self._record(kernel, began)
+
+        def timed_vertices(kernel, n, inputs_before, inputs_after, device):
+            began = time.perf_counter()
+            original_vertices(kernel, n, inputs_before, inputs_after, device)
+            self._record(kernel, began)
+
+        for module in [m for name, m in sys.modules.items() if name.startswith("pyramid_warp") and m is not None]:
+            for name, original, timed in (("launch", original_launch, timed_launch),
+                                          ("launch_vertices", original_vertices, timed_vertices)):
+                if getattr(module, name, None) is original:
+                    setattr(module, name, timed)
+                    self._patched.append((module, name, original))
+        return self
+
+    def __exit__(self, *exc):
+        for module, name, original in self._patched:
+            setattr(module, name, original)
+
+
+def kernel_rows(seconds: dict, calls: dict, solves: int) -> list[dict]:
+    total = sum(seconds.values())
+    rows = []
+    for key in sorted(seconds, key=lambda k: -seconds[k]):
+        name, module = key
+        rows.append(dict(kernel=name, module=module, launches=calls[key] / solves,
+                         us_per_launch=seconds[key] / calls[key] * 1e6, us_per_solve=seconds[key] / solves * 1e6,
+                         share=seconds[key] / total if total else 0.0))
+    return rows
+
+
+def profile(points: int, constraints: str, settings: dict, device, solves: int, bend: float) -> dict:
+    rest, counts, indices, pose = bent_tube(points, bend)
+    config = pw.SolverConfig(**{**CONSTRAINT_SETS[constraints], **settings})
+    began = time.perf_counter()
+    deformer = pw.Deformer(rest, counts, indices, config=config, device=str(device))
+    bind_s = time.perf_counter() - began
+    pose_device = wp.array(pose.astype(deformer.model.numpy_dtype), dtype=deformer.model.vec3, device=device)
+    result = wp.empty(deformer.num_points, dtype=deformer.model.vec3, device=device)
+    for _ in range(3):  # compile, estimate rho, capture the graph
+        deformer.solve(pose_device, out=result)
+    stats = deformer.stats
+    wp.synchronize_device(device)
+    record = dict(constraints=constraints, settings=settings, vertices=deformer.num_solver_points,
+                  hinges=deformer.solver.hinges.count if deformer.solver.hinges is not None else 0,
+                  iterations=stats.iterations, rollbacks=stats.rollbacks, rho=stats.rho,
+                  final_residual=stats.final_residual, bind_s=bind_s)
+
+    began = time.perf_counter()
+    for _ in range(solves):
+        deformer.solve(pose_device, out=result)
+    wp.synchronize_device(device)
+    record["wall_ms_per_solve"] = (time.perf_counter() - began) / solves * 1e3
+
+    seconds: dict = defaultdict(float)
+    calls: dict = defaultdict(int)
+    if device.is_cuda:
+        wp.timing_begin(cuda_filter=wp.TIMING_GRAPH)
+        for _ in range(solves):
+            deformer.solve(pose_device, out=result)
+        graph = wp.timing_end()
+        record["graph_ms_per_solve"] = sum(a.elapsed for a in graph if a.filter == wp.TIMING_GRAPH) / solves
+        deformer.config.cuda_graph = False  # the solver reads its config at every launch
+        deformer.solve(pose_device, out=result)
+        wp.timing_begin(cuda_filter=wp.TIMING_KERNEL)
+        for _ in range(solves):
+            deformer.solve(pose_device, out=result)
+        activities = wp.timing_end()
+        deformer.config.cuda_graph = True
+        modules = _kernel_modules()
+        for a in activities:
+            name = _short_name(a.name.removeprefix("forward kernel "), modules)
+            key = (name, modules.get(name, ""))
+            seconds[key] += a.elapsed * 1e-3
+            calls[key] += 1
+    else:
+        with HostLaunchTimer() as timer:
+            for _ in range(solves):
+                deformer.solve(pose_device, out=result)
+            wp.synchronize_device(device)
+        seconds, calls = timer.seconds, timer.calls
+    rows = kernel_rows(seconds, calls, solves)
+    record["rows"] = rows
+    record["kernel_ms_per_solve"] = sum(r["us_per_solve"] for r in rows) * 1e-3
+    loop = [r for r in rows if r["module"] == LOOP_CONTROL_MODULE]
+    record["loop_control_ms_per_solve"] = sum(r["us_per_solve"] for r in loop) * 1e-3
+    record["loop_control_launches"] = sum(r["launches"] for r in loop)
+    return record
+
+
+def _kernel_modules() -> dict[str, str]:
+    """Kernel key -> module name of every kernel of the package's kernel modules."""
+    import pkgutil
+
+    import pyramid_warp.kernels as kernels
+
+    keys = {}
+    for info in pkgutil.iter_modules(kernels.__path__):
+        name = f"pyramid_warp.kernels.{info.name}"
+        module = wp.get_module(name)
+        for kernel in module.kernels.values() if isinstance(module.kernels, dict) else module.kernels:
+            keys[kernel.key] = name
+    return keys
+
+
+def _short_name(activity: str, modules: dict[str, str]) -> str:
+    """A CUDA activity's kernel name without Warp's hash and suffix."""
+    for key in sorted(modules, key=len, reverse=True):
+        if activity == key or activity.startswith(key + "_"):
+            return key
+    return activity
+
+
+def markdown(record: dict, device_name: str) -> str:
+    lines = [f"### {record['constraints']}{' ' + json.dumps(record['settings']) if record['settings'] else ''}: "
+             f"{record['vertices']} vertices, {record['hinges']} hinges, {device_name}",
+             "",
+             f"{record['iterations']} iterations (rho {record['rho']:.4f}, {record['rollbacks']} rollbacks, final residual "
+             f"{record['final_residual']:.2e}); bind {record['bind_s']:.2f} s; solve {record['wall_ms_per_solve']:.3f} ms "
+             "wall" + (f", {record['graph_ms_per_solve']:.3f} ms device (graph)" if "graph_ms_per_solve" in record else "")
+             + f"; kernels {record['kernel_ms_per_solve']:.3f} ms a solve"
+             + (" (without the graph)" if "graph_ms_per_solve" in record else ""),
+             "",
+             "| kernel | launches / solve | µs / launch | µs / solve | share |",
+             "|---|---:|---:|---:|---:|"]
+    for r in record["rows"]:
+        lines.append(f"| `{r['kernel']}` | {r['launches']:.0f} | {r['us_per_launch']:.1f} | {r['us_per_solve']:.1f} | "
+                     f"{100 * r['share']:.1f}% |")
+    share = record["loop_control_ms_per_solve"] / record["kernel_ms_per_solve"] if record["kernel_ms_per_solve"] else 0.0
+    lines.append(f"| **loop control** (`kernels.loop_control`) | {record['loop_control_launches']:.0f} | | "
+                 f"{1e3 * record['loop_control_ms_per_solve']:.1f} | {100 * share:.1f}% |")
+    return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--device", default="cpu")
+    parser.add_argument("--points", type=int, nargs="+", default=[100_000])
+    parser.add_argument("--constraints", nargs="+", default=["defaults", "pyramid-only"], choices=sorted(CONSTRAINT_SETS))
+    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="a SolverConfig setting (repeatable)")
+    parser.add_argument("--solves", type=int, default=10)
+    parser.add_argument("--bend", type=float, default=60.0, help="elbow angle of the pose, degrees")
+    parser.add_argument("--json", type=Path, help="also write the records here")
+    args = parser.parse_args(argv)
+    wp.config.quiet = True
+    wp.init()
+    device = wp.get_device(args.device)
+    device_name = device.name if device.is_cuda else (platform.processor() or "CPU")
+    settings = parse_settings(args.set)
+    print(f"device {device} ({device_name}), warp {wp.__version__}, {args.solves} solves a figure\n")
+    records = []
+    for points in args.points:
+        for constraints in args.constraints:
+            record = profile(points, constraints, settings, device, args.solves, args.bend)
+            record.update(device=str(device), device_name=device_name)
+            records.append(record)
+            print(markdown(record, device_name) + "\n", flush=True)
+    if args.json:
+        args.json.write_text(json.dumps(records, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
