@@ -82,8 +82,9 @@ def parse_settings(pairs: list[str]) -> dict:
 
 
 class HostLaunchTimer:
-    """Times every launch of the package on the CPU: rebinds ``launch`` and ``launch_vertices`` (of
-    ``pyramid_warp.launch``) in every imported ``pyramid_warp`` module for the ``with`` block."""
+    """Times every launch of the package on the CPU: rebinds ``launch``, ``launch_tiled`` and
+    ``launch_vertices`` (of ``pyramid_warp.launch``) in every imported ``pyramid_warp`` module for
+    the ``with`` block."""
 
     def __init__(self):
         self.seconds: dict[tuple, float] = defaultdict(float)
@@ -98,11 +99,16 @@ class HostLaunchTimer:
     def __enter__(self):
         import pyramid_warp.launch as launching
 
-        original_launch, original_vertices = launching.launch, launching.launch_vertices
+        original_launch, original_tiled, original_vertices = launching.launch, launching.launch_tiled, launching.launch_vertices
 
         def timed_launch(kernel, dim, inputs=(), outputs=(), device=None):
             began = time.perf_counter()
             original_launch(kernel, dim, inputs, outputs, device)
+            self._record(kernel, began)
+
+        def timed_tiled(kernel, blocks, block_dim, inputs, device):
+            began = time.perf_counter()
+            original_tiled(kernel, blocks, block_dim, inputs, device)
             self._record(kernel, began)
 
         def timed_vertices(kernel, n, inputs_before, inputs_after, device):
@@ -112,6 +118,7 @@ class HostLaunchTimer:
 
         for module in [m for name, m in sys.modules.items() if name.startswith("pyramid_warp") and m is not None]:
             for name, original, timed in (("launch", original_launch, timed_launch),
+                                          ("launch_tiled", original_tiled, timed_tiled),
                                           ("launch_vertices", original_vertices, timed_vertices)):
                 if getattr(module, name, None) is original:
                     setattr(module, name, timed)

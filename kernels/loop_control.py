@@ -5,11 +5,15 @@ bounding box, and the choice of the iterate a solve ends on.
 All of it runs on the device, so the host never synchronises inside the loop and the whole solve
 can be captured in a CUDA graph: ``start_loop_control`` sets the control block, the bounds pass
 (``bounds_partials`` -> ``merge_bounds`` -> ``finalize_bounds``) stores the residual's normalising
-diagonal, every checked iteration runs ``reduce_measures`` -> ``finalize_check`` ->
-``apply_checkpoint`` (with the volume term, ``finalize_volume`` sets its multiplier for the next
-sweep), and ``select_result`` copies out the iterate the loop stopped on.  The
-reductions are strided: a fixed summation order on every device.  The sweep itself, which fills
-the per-vertex measures these kernels reduce, is ``pyramid.py``.
+diagonal, every checked iteration runs ``block_sums`` -> ``finalize_check`` -> ``apply_checkpoint``
+(with the volume term, ``block_sums`` -> ``finalize_volume`` sets its multiplier for the next
+sweep), and ``select_result`` copies out the iterate the loop stopped on.
+
+A reduction is two launches: ``block_sums`` (tiled, one partial sum per block) and the finalising
+kernel, one block whose threads add the partials and then all take the same decision (lane 0
+writes it).  Each thread adds a fixed stride of rows and a block's threads are added by a tile
+reduction, so the sums are deterministic on a device for a given block size.  The sweep itself,
+which fills the per-vertex measures these kernels reduce, is ``pyramid.py``.
 """
 
 from typing import Any
@@ -22,6 +26,12 @@ MEASURE_ENERGY = wp.constant(1)  # the vertex's share of the projective energy s
 MEASURE_VOLUME = wp.constant(2)  # x_i . grad_i V, whose sum is 3 V (the enclosed volume)
 MEASURE_GRAD2 = wp.constant(3)  # |grad_i V|^2
 NUM_MEASURES = wp.constant(4)
+
+#: Threads a block of the tiled reduction kernels on CUDA (a CPU launch runs one thread a block).
+REDUCTION_BLOCK_DIM = 256
+#: The most partial sums ``block_sums`` writes (its blocks), few enough for one block to add them
+#: in a few strided steps.
+MAX_REDUCTION_BLOCKS = 1024
 
 ACTION_NONE = wp.constant(0)
 ACTION_ROLLBACK = wp.constant(1)
@@ -38,8 +48,9 @@ MAX_ROLLBACKS = wp.constant(10)
 
 @wp.struct
 class LoopControl:
-    """Device-resident iteration state (one element), written only by this module's single-thread
-    kernels (``start_loop_control``, ``finalize_bounds``, ``finalize_check``, ``finalize_volume``)."""
+    """Device-resident iteration state (one element), written only by this module's control
+    kernels (``start_loop_control``, ``finalize_bounds``, ``finalize_check``, ``finalize_volume``),
+    each by one thread."""
 
     rho: wp.float64  # current Chebyshev spectral-radius estimate (lowered after a rollback)
     gamma: wp.float64  # current under-relaxation
@@ -71,55 +82,56 @@ def chebyshev_omega(accelerated_step: int, rho: wp.float64):
     return wp.float64(2.0) * ratio / rho
 
 
-@wp.kernel
-def chebyshev_schedule(
-    control: wp.array(dtype=LoopControl),
-    chebyshev: int,
-    delay: int,
-    force: int,
-    omega_schedule: wp.array(dtype=wp.float64),
-):
-    """omega for every iteration index from the current restart point and rho, so the sweep reads
-    one value instead of evaluating the recurrence.  Rewritten only at the start (``force``) and
-    after a rollback changed rho and the restart point."""
-    j = wp.tid()
-    ctl = control[0]
-    if force == 0 and ctl.action != ACTION_ROLLBACK:
-        return
+@wp.func
+def scheduled_omega(j: int, ctl: LoopControl, chebyshev: int, delay: int):
+    """omega of iteration j from the control block's restart point and rho."""
     omega = wp.float64(1.0)
     if chebyshev != 0 and j >= ctl.restart_iteration:
         omega = chebyshev_omega(j - ctl.restart_iteration - delay + 1, ctl.rho)
-    omega_schedule[j] = omega
+    return omega
 
 
 @wp.kernel
-def reduce_measures(
-    measures: wp.array2d(dtype=wp.float64),
-    first_column: int,
-    num_columns: int,
-    partials: wp.array2d(dtype=wp.float64),
-):
-    """Strided partial sums of columns [first_column, first_column + num_columns): thread p adds
-    rows p, p + P, p + 2P, ...  (P = len(partials)); the fixed order keeps the sums deterministic."""
-    p = wp.tid()
-    num_partials = partials.shape[0]
-    n = measures.shape[0]
-    for c in range(first_column, first_column + num_columns):
-        acc = wp.float64(0.0)
-        row = p
-        while row < n:
-            acc += measures[row, c]
-            row += num_partials
-        partials[p, c] = acc
+def chebyshev_schedule(control: wp.array(dtype=LoopControl), chebyshev: int, delay: int,
+                       omega_schedule: wp.array(dtype=wp.float64)):
+    """omega for every iteration index at the start of a solve, so the sweep reads one value instead
+    of evaluating the recurrence (``finalize_check`` rewrites it after a rollback)."""
+    j = wp.tid()
+    omega_schedule[j] = scheduled_omega(j, control[0], chebyshev, delay)
+
+
+@wp.kernel
+def block_sums(measures: wp.array2d(dtype=wp.float64), first_column: int, partials: wp.array2d(dtype=wp.float64)):
+    """Tiled: each block's sums of columns ``first_column`` and ``first_column + 1`` into its row of
+    ``partials`` (one row a block).  Thread t of block b adds rows b D + t, (b + B) D + t, ...
+    (D threads a block, B blocks), and the block's threads are added by a tile reduction."""
+    block, lane = wp.tid()
+    threads = wp.block_dim()
+    stride = partials.shape[0] * threads
+    first = wp.float64(0.0)
+    second = wp.float64(0.0)
+    row = block * threads + lane
+    while row < measures.shape[0]:
+        first += measures[row, first_column]
+        second += measures[row, first_column + 1]
+        row += stride
+    first_sum = wp.tile_sum(wp.tile(first))
+    second_sum = wp.tile_sum(wp.tile(second))
+    if lane == 0:
+        partials[block, first_column] = first_sum[0]
+        partials[block, first_column + 1] = second_sum[0]
 
 
 @wp.func
-def column_sum(partials: wp.array2d(dtype=wp.float64), column: int):
-    """Sum of one column of the last reduction level, in a fixed order (one thread)."""
-    total = wp.float64(0.0)
-    for p in range(partials.shape[0]):
-        total += partials[p, column]
-    return total
+def block_total(partials: wp.array2d(dtype=wp.float64), column: int, lane: int):
+    """The sum of one column of ``partials`` over the launch's one block, the same value in every
+    thread (strided per thread, then a tile reduction: a fixed order)."""
+    acc = wp.float64(0.0)
+    row = lane
+    while row < partials.shape[0]:
+        acc += partials[row, column]
+        row += wp.block_dim()
+    return wp.tile_sum(wp.tile(acc))[0]
 
 
 @wp.kernel
@@ -161,18 +173,25 @@ def finalize_check(
     control: wp.array(dtype=LoopControl),
     residual_history: wp.array(dtype=wp.float64),
     energy_history: wp.array(dtype=wp.float64),
+    chebyshev: int,
+    delay: int,
+    omega_schedule: wp.array(dtype=wp.float64),
 ):
-    """Single thread: turn the partial sums of iteration ``iteration`` into its residual and energy
-    and decide rollback / checkpoint / stop (``stall_iterations`` 0: no stall test)."""
-    ctl = control[0]
+    """One block: add the partial sums of iteration ``iteration`` (``block_sums``) into its residual
+    and energy, decide rollback / checkpoint / stop (``stall_iterations`` 0: no stall test), and
+    after a rollback rewrite the omega schedule from the new restart point.  Every thread takes the
+    same decision; lane 0 writes the control block and the histories."""
+    _block, lane = wp.tid()
+    ctl = control[0]  # read before the reductions' barriers, so before lane 0 rewrites it
+    residual2 = block_total(partials, MEASURE_RESIDUAL, lane)
+    energy = block_total(partials, MEASURE_ENERGY, lane)
     if iteration > ctl.stop_iteration:
         return
-    residual2 = column_sum(partials, MEASURE_RESIDUAL)
-    energy = column_sum(partials, MEASURE_ENERGY)
     ctl.action = ACTION_NONE
     residual = wp.sqrt(residual2 / wp.max(ctl.num_free, wp.float64(1.0))) / ctl.diagonal
-    residual_history[iteration] = residual
-    energy_history[iteration] = energy
+    if lane == 0:
+        residual_history[iteration] = residual
+        energy_history[iteration] = energy
     finite = wp.isfinite(residual) and wp.isfinite(energy)
     # The merit is the residual (the update of the un-accelerated sweep, i.e. the projective
     # energy's preconditioned gradient), not the energy itself: the pyramid projection depends on
@@ -222,18 +241,25 @@ def finalize_check(
             ctl.checkpoint_iteration = iteration
         if residual <= wp.float64(tolerance):
             ctl.stop_iteration = iteration
-    control[0] = ctl
+    if lane == 0:
+        control[0] = ctl
+    if ctl.action == ACTION_ROLLBACK:
+        j = lane
+        while j < omega_schedule.shape[0]:
+            omega_schedule[j] = scheduled_omega(j, ctl, chebyshev, delay)
+            j += wp.block_dim()
 
 
 @wp.kernel
 def finalize_volume(iteration: int, partials: wp.array2d(dtype=wp.float64), control: wp.array(dtype=LoopControl)):
-    """Single thread: the multiplier of the linearised volume projection, x_i -> x_i + lambda g_i
-    with lambda = (V_rest - V) / sum |g|^2, for this iteration's sweep."""
-    ctl = control[0]
-    if iteration > ctl.stop_iteration:
+    """One block: the multiplier of the linearised volume projection, x_i -> x_i + lambda g_i
+    with lambda = (V_rest - V) / sum |g|^2, for this iteration's sweep (lane 0 writes it)."""
+    _block, lane = wp.tid()
+    ctl = control[0]  # read before the reductions' barriers, so before lane 0 rewrites it
+    volume3 = block_total(partials, MEASURE_VOLUME, lane)
+    grad2 = block_total(partials, MEASURE_GRAD2, lane)
+    if iteration > ctl.stop_iteration or lane != 0:
         return
-    volume3 = column_sum(partials, MEASURE_VOLUME)
-    grad2 = column_sum(partials, MEASURE_GRAD2)
     ctl.volume_lambda = wp.float64(0.0)
     if grad2 > wp.float64(0.0):
         ctl.volume_lambda = (ctl.rest_volume - volume3 / wp.float64(3.0)) / grad2

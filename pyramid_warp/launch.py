@@ -68,6 +68,12 @@ def launch(kernel, dim, inputs=(), outputs=(), device=None) -> None:
     wp.launch(concrete_kernel(kernel, [*inputs, *outputs]), dim=dim, inputs=inputs, outputs=outputs, device=device)
 
 
+def launch_tiled(kernel, blocks: int, block_dim: int, inputs, device) -> None:
+    """``wp.launch_tiled`` of ``kernel``'s concrete overload over ``blocks`` blocks of ``block_dim``
+    threads (a CPU launch runs one thread a block)."""
+    wp.launch_tiled(concrete_kernel(kernel, list(inputs)), dim=blocks, inputs=inputs, block_dim=block_dim, device=device)
+
+
 _pool: ThreadPoolExecutor | None = None
 _pool_workers = 0
 _loaded: set = set()

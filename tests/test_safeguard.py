@@ -33,11 +33,13 @@ def first_rollback(residual, iterations, interval=8, rho=0.95):
     partials = wp.zeros((1, K.NUM_MEASURES), dtype=wp.float64, device="cpu")
     history = wp.zeros(iterations, dtype=wp.float64, device="cpu")
     energies = wp.zeros(iterations, dtype=wp.float64, device="cpu")
+    omega = wp.ones(iterations, dtype=wp.float64, device="cpu")
     for k in sorted(set(range(0, iterations, interval)) | {iterations - 1}):
         r = residual(k)
         partials.assign(np.array([[r * r, r, 0.0, 0.0]]))
-        wp.launch(K.finalize_check, dim=1, device="cpu",
-                  inputs=[k, partials, 0.0, RATIO, K.STALL_ITERATIONS, FLOOR, control_array, history, energies])
+        wp.launch_tiled(K.finalize_check, dim=1, block_dim=1, device="cpu",
+                        inputs=[k, partials, 0.0, RATIO, K.STALL_ITERATIONS, FLOOR, control_array, history, energies,
+                                1, 2, omega])
         if control_array.numpy()[0]["action"] == K.ACTION_ROLLBACK:
             return k
     return None

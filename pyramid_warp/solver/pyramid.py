@@ -20,7 +20,7 @@ from ..core.validation import report_non_finite
 from ..kernels import bending as KB
 from ..kernels import loop_control as KL
 from ..kernels import pyramid as K
-from ..launch import launch, launch_vertices
+from ..launch import launch, launch_tiled, launch_vertices
 from ..settings import SolverConfig
 
 #: Plain iterations of the automatic rho probe (a power iteration on the linearised sweep).
@@ -44,9 +44,9 @@ RHO_VERIFY_ATTEMPTS = 3
 RHO_MAX = 0.9995
 #: Rungs per doubling of the gap 1 - rho on which an automatic estimate lands (see ``rho_on_ladder``).
 RHO_LADDER_STEPS = 4
-#: Threads of the two strided reduction levels (the last level is summed by one thread): enough
-#: threads to fill a GPU on the first level, few enough partials for one thread on the second.
-REDUCTION_THREADS = (32768, 256)
+#: Threads of the bounding box's two strided levels (the last level is merged by one thread, once a
+#: solve): enough threads to fill a GPU on the first level, few enough partials for one thread.
+BOUNDS_THREADS = (32768, 256)
 #: A hinge's bending weight is ``bending_weight`` times its angle sensitivity relative to the mesh's
 #: median hinge (thin triangles turn fast, so their angle needs a stronger pull for the same
 #: displacement), at most this many times: enough for the sliver strips of box proxies
@@ -209,11 +209,11 @@ class PyramidSolver:
             self._inertia_w = wp.zeros(n, dtype=scalar)
             self._edge_w = wp.zeros(max(len(model.topology.ring_neighbors), 1), dtype=scalar)
             self._measures = wp.zeros((n, KL.NUM_MEASURES), dtype=wp.float64)
-            first = min(REDUCTION_THREADS[0], max(n, 1))
-            self._partial_levels = [wp.zeros((first, KL.NUM_MEASURES), dtype=wp.float64),
-                                    wp.zeros((min(REDUCTION_THREADS[1], first), KL.NUM_MEASURES), dtype=wp.float64)]
-            self._partials = self._partial_levels[-1]
-            second = self._partial_levels[1].shape[0]
+            self._block_dim = KL.REDUCTION_BLOCK_DIM if self.device.is_cuda else 1
+            blocks = min(-(-max(n, 1) // self._block_dim), KL.MAX_REDUCTION_BLOCKS)
+            self._partials = wp.zeros((blocks, KL.NUM_MEASURES), dtype=wp.float64)
+            first = min(BOUNDS_THREADS[0], max(n, 1))
+            second = min(BOUNDS_THREADS[1], first)
             self._bounds = [(wp.zeros(first, dtype=wp.vec3d), wp.zeros(first, dtype=wp.vec3d)),
                             (wp.zeros(second, dtype=wp.vec3d), wp.zeros(second, dtype=wp.vec3d))]
             self._control = wp.zeros(1, dtype=KL.LoopControl)
@@ -551,11 +551,11 @@ class PyramidSolver:
         launch(KL.merge_bounds, dim=lo2.shape[0], device=self.device, inputs=[lo1, hi1, lo2, hi2])
         launch(KL.finalize_bounds, dim=1, device=self.device, inputs=[lo2, hi2, self._control])
         self._chebyshev = chebyshev
-        self._launch_schedule(force=True)
+        self._launch_schedule()
 
-    def _launch_schedule(self, force: bool) -> None:
+    def _launch_schedule(self) -> None:
         launch(KL.chebyshev_schedule, dim=self._omega.shape[0], device=self.device,
-               inputs=[self._control, int(self._chebyshev), int(self.config.chebyshev_delay), int(force), self._omega])
+               inputs=[self._control, int(self._chebyshev), int(self.config.chebyshev_delay), self._omega])
 
     def _launch_solve(self, target: wp.array, start: wp.array, out: wp.array, contacts) -> None:
         """The solve from ``start`` toward ``target`` into ``out``: its start (initial iterate, bounds,
@@ -585,13 +585,12 @@ class PyramidSolver:
         launch(KL.select_result, dim=self.model.num_points, device=self.device,
                inputs=[self._control, cfg.iterations, *self._x, out])
 
-    def _launch_reduction(self, first_column: int, num_columns: int) -> None:
-        """Sum columns of the per-vertex measures down to ``self._partials`` (deterministic, two levels)."""
-        source = self._measures
-        for level in self._partial_levels:
-            launch(KL.reduce_measures, dim=level.shape[0], device=self.device,
-                   inputs=[source, first_column, num_columns, level])
-            source = level
+    def _launch_reduction(self, first_column: int, finalize, inputs: list) -> None:
+        """Sum the measure columns ``first_column`` and ``first_column + 1`` into one partial a block
+        (``KL.block_sums``), then ``finalize(*inputs)`` adds the partials in one block and decides."""
+        launch_tiled(KL.block_sums, self._partials.shape[0], self._block_dim, [self._measures, first_column, self._partials],
+                     self.device)
+        launch_tiled(finalize, 1, self._block_dim, inputs, self.device)
 
     def _launch_iteration(self, k: int, check: bool, divergence_ratio: float, stall_iterations: int, tolerance: float,
                           terms, inertia, residuals: wp.array, energies: wp.array, contacts=None) -> None:
@@ -605,8 +604,7 @@ class PyramidSolver:
         if self.volume_weight > 0.0:
             launch_vertices(K.volume_measures, n, [],
                             [model.fan_offsets, model.fan_corners, x_curr, self._control, k, self._measures], self.device)
-            self._launch_reduction(KL.MEASURE_VOLUME, 2)
-            launch(KL.finalize_volume, dim=1, device=self.device, inputs=[k, self._partials, self._control])
+            self._launch_reduction(KL.MEASURE_VOLUME, KL.finalize_volume, [k, self._partials, self._control])
         if self.uses_bending:
             launch_vertices(KB.hinge_projections, self.hinges.count, [], [self._bending, x_curr], self.device)
         launch_vertices(K.pyramid_iteration, n, [k],
@@ -616,11 +614,8 @@ class PyramidSolver:
             contacts.resolve_iterate(x_curr, x_next)
         if not check:
             return
-        self._launch_reduction(KL.MEASURE_RESIDUAL, 2)
-        launch(
-            KL.finalize_check, dim=1, device=self.device,
-            inputs=[k, self._partials, float(tolerance), float(divergence_ratio), int(stall_iterations),
-                    RESIDUAL_FLOOR[model.precision], self._control, residuals, energies],
-        )
+        self._launch_reduction(KL.MEASURE_RESIDUAL, KL.finalize_check,
+                               [k, self._partials, float(tolerance), float(divergence_ratio), int(stall_iterations),
+                                RESIDUAL_FLOOR[model.precision], self._control, residuals, energies,
+                                int(self._chebyshev), int(self.config.chebyshev_delay), self._omega])
         launch(KL.apply_checkpoint, dim=n, device=self.device, inputs=[self._control, x_curr, x_next, self._checkpoint])
-        self._launch_schedule(force=False)
