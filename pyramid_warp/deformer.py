@@ -80,12 +80,15 @@ class Deformer:
             degenerate = np.zeros(model.num_points, dtype=bool)
             degenerate[self.welding.representative[self.welding.degenerate]] = True
             model = model.with_frozen(degenerate, FreezeReason.COINCIDENT_CORNERS)
+        hinges = None
         if self.config.stability_probe:
             # A bind step: the probe runs the pure iteration on a solver of its own.
-            unstable = PyramidSolver(model, self.config).find_unstable_vertices()
+            probe = PyramidSolver(model, self.config)
+            hinges = probe.hinges  # the same rest mesh: built once
+            unstable = probe.find_unstable_vertices()
             model = model.with_frozen(unstable, FreezeReason.UNSTABLE)
         self.model: Model = model
-        self.solver = PyramidSolver(model, self.config)
+        self.solver = PyramidSolver(model, self.config, hinges=hinges)
         self.dynamic_state = DynamicsState(self.model.num_points, self.model.vec3, self.device) if self.config.dynamics else None
         self.dynamics_model = None
         self.substep_stats: list[SolveStats] = []

@@ -180,8 +180,8 @@ def compute_pyramid_coordinates(topology: Topology, rest_points, tolerance: floa
         straight_wedge=straight & (degeneracy == 0), edge_length=edge_length,
     )
     error = np.maximum(
-        np.linalg.norm(reconstruct(topology, coords, rest, "absolute") - rest, axis=1),
-        np.linalg.norm(reconstruct(topology, coords, rest, "scale_safe") - rest, axis=1),
+        np.linalg.norm(reconstruct(topology, coords, rest, "absolute", geometry) - rest, axis=1),
+        np.linalg.norm(reconstruct(topology, coords, rest, "scale_safe", geometry) - rest, axis=1),
     )
     budget = 1e3 * np.finfo(np.float64).eps * (1.0 + _magnitude(rest)) + tolerance * 1e-2 * edge_length
     # The straight-wedge limit puts the vertex on the line of the two neighbours bounding that
@@ -193,13 +193,16 @@ def compute_pyramid_coordinates(topology: Topology, rest_points, tolerance: floa
     return _zero_frozen(coords, owner)
 
 
-def reconstruct(topology: Topology, coords: PyramidCoordinates, points, height_mode: str) -> np.ndarray:
+def reconstruct(topology: Topology, coords: PyramidCoordinates, points, height_mode: str,
+                geometry: RingGeometry | None = None) -> np.ndarray:
     """Algorithm 1 in float64 for every vertex: the pyramid-coordinate position of each vertex given
     its neighbours in ``points`` (frozen vertices return their own position).  The reference the
-    bind uses to check itself; the Warp kernel computes the same thing per thread."""
+    bind uses to check itself; the Warp kernel computes the same thing per thread.  ``geometry``:
+    ``ring_geometry(topology, points)`` when the caller has it."""
     x = np.asarray(points, dtype=np.float64)
     n_pts = topology.num_points
-    geometry = ring_geometry(topology, x)
+    if geometry is None:
+        geometry = ring_geometry(topology, x)
     owner, rel, centroid = geometry.owner, geometry.rel, geometry.centroid
     norm = np.linalg.norm(geometry.area_vector, axis=1)
     normal = geometry.area_vector / np.where(norm > 0, norm, 1.0)[:, None]
@@ -230,7 +233,7 @@ def _mean_value_weights(offset, radius, normal, owner, offsets, valence, toleran
     angle = np.mod(angle, 2.0 * np.pi)
     angle[np.arange(owner.size) == first] = 0.0
 
-    order = np.lexsort((angle, owner))  # polar order within each vertex's segment
+    order = _segment_order(angle, offsets, valence)  # polar order within each vertex's segment
     sorted_angle = angle[order]
     pos = np.arange(owner.size) - offsets[:-1][owner]  # owner is sorted, so segments line up
     prev = np.where(pos == 0, offsets[1:][owner] - 1, np.arange(owner.size) - 1)
@@ -259,6 +262,18 @@ def _mean_value_weights(offset, radius, normal, owner, offsets, valence, toleran
     weights = np.empty_like(sorted_w)
     weights[order] = sorted_w
     return weights, straight
+
+
+def _segment_order(values, offsets, valence):
+    """Slot indices sorting ``values`` within each vertex's contiguous ring segment, ties in slot
+    order (``np.lexsort((values, owner))``), by one row-wise sort per distinct valence."""
+    order = np.arange(values.size)
+    for v in np.flatnonzero(np.bincount(valence)):
+        if v < 2:
+            continue
+        slots = offsets[:-1][valence == v][:, None] + np.arange(v)
+        order[slots] = np.take_along_axis(slots, np.argsort(values[slots], axis=1, kind="stable"), axis=1)
+    return order
 
 
 def _zero_frozen(coords: PyramidCoordinates, owner: np.ndarray) -> PyramidCoordinates:

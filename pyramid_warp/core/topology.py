@@ -120,8 +120,7 @@ def weld_vertices(points, face_vertex_counts, face_vertex_indices, tolerance: fl
     none = np.zeros(n, dtype=bool)
     if tolerance <= 0.0 or n == 0:
         return Welding(np.arange(n), np.ones(n, dtype=np.int64), counts, indices, none)
-    _, group = np.unique(np.floor(points / tolerance).astype(np.int64), axis=0, return_inverse=True)
-    group = group.ravel()
+    group = _row_groups(np.floor(points / tolerance).astype(np.int64))
     size = np.bincount(group)
     merge = size > 1
     if not merge.any():
@@ -153,6 +152,35 @@ def weld_vertices(points, face_vertex_counts, face_vertex_indices, tolerance: fl
     return Welding(representative=representative, counts=np.bincount(representative, minlength=num_welded),
                    face_vertex_counts=counts, face_vertex_indices=welded, degenerate=degenerate,
                    kept_apart=kept_apart)
+
+
+def _row_groups(keys: np.ndarray) -> np.ndarray:
+    """The rank of each row of ``keys`` (N, K) among its distinct rows in lexicographic order (what
+    ``np.unique(keys, axis=0, return_inverse=True)`` returns, by one lexsort)."""
+    n = len(keys)
+    if n == 0:
+        return np.zeros(0, dtype=np.int64)
+    order = np.lexsort(keys.T[::-1])
+    ordered = keys[order]
+    starts = np.ones(n, dtype=np.int64)
+    starts[1:] = np.any(ordered[1:] != ordered[:-1], axis=1)
+    group = np.empty(n, dtype=np.int64)
+    group[order] = np.cumsum(starts) - 1
+    return group
+
+
+def _sorted_unique(values: np.ndarray) -> np.ndarray:
+    """``np.unique`` of an integer array by one sort (NumPy's hash-based unique is many times
+    slower on millions of keys)."""
+    ordered = np.sort(values)
+    keep = np.ones(ordered.size, dtype=bool)
+    keep[1:] = ordered[1:] != ordered[:-1]
+    return ordered[keep]
+
+
+def _has_repeats(values: np.ndarray) -> bool:
+    ordered = np.sort(values)
+    return bool(np.any(ordered[1:] == ordered[:-1]))
 
 
 def _weld_map(group: np.ndarray, merge: np.ndarray) -> np.ndarray:
@@ -198,7 +226,7 @@ def build_topology(num_points: int, face_vertex_counts, face_vertex_indices, non
         num_points, vertex, next_vertex, prev_vertex, bad_edge_vertices, raise_error=non_manifold == "error")
 
     low, high = np.minimum(vertex, next_vertex), np.maximum(vertex, next_vertex)
-    edge_keys = np.unique(low * np.int64(max(num_points, 1)) + high)
+    edge_keys = _sorted_unique(low * np.int64(max(num_points, 1)) + high)
     edges = np.stack([edge_keys // max(num_points, 1), edge_keys % max(num_points, 1)], axis=1).astype(np.int32)
 
     triangles = triangulate(counts, indices)
@@ -225,7 +253,7 @@ def triangle_fans(num_points: int, triangles) -> tuple[np.ndarray, np.ndarray]:
     tri = np.asarray(triangles, dtype=np.int64).reshape(-1, 3)
     corner = tri.ravel()
     pairs = np.stack([np.roll(tri, -1, axis=1).ravel(), np.roll(tri, 1, axis=1).ravel()], axis=1)
-    order = np.argsort(corner, kind="stable")
+    order = np.argsort(corner * np.int64(corner.size) + np.arange(corner.size))  # unique keys: the stable order
     offsets = np.zeros(num_points + 1, dtype=np.int32)
     offsets[1:] = np.cumsum(np.bincount(corner, minlength=num_points))
     return offsets, pairs[order].astype(np.int32)
@@ -266,10 +294,10 @@ def _validate_faces(num_points: int, counts: np.ndarray, indices: np.ndarray) ->
         raise ValueError(f"face_vertex_indices at positions {bad[:10].tolist()} are outside [0, {num_points})")
     # A repeated vertex inside one face shows up as a duplicate (face, vertex) pair.
     face_of_corner = np.repeat(np.arange(len(counts)), counts)
-    pairs = face_of_corner * np.int64(num_points) + indices
-    uniq, first, dup_count = np.unique(pairs, return_index=True, return_counts=True)
-    if np.any(dup_count > 1):
-        faces = np.unique(face_of_corner[first[dup_count > 1]])
+    pairs = np.sort(face_of_corner * np.int64(num_points) + indices)
+    repeated = pairs[1:][pairs[1:] == pairs[:-1]]
+    if repeated.size:
+        faces = np.unique(repeated // np.int64(num_points))
         raise ValueError(f"faces {faces[:10].tolist()} use the same vertex twice")
 
 
@@ -279,7 +307,8 @@ def _non_manifold_edges(vertex: np.ndarray, next_vertex: np.ndarray, face_of_cor
     faces, or two neighbouring faces wound in opposite directions.  Returns the vertices at such
     edges (or raises naming the first edge)."""
     key = vertex * (np.int64(vertex.max()) + 1) + next_vertex
-    order = np.argsort(key, kind="stable")
+    # Any order finds the duplicates and their vertices; the error names its first pair in corner order.
+    order = np.argsort(key, kind="stable" if raise_error and _has_repeats(key) else None)
     sorted_key = key[order]
     dup = np.flatnonzero(sorted_key[1:] == sorted_key[:-1])
     if dup.size and not raise_error:

@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import warp as wp
 
-from ..core.hinges import build_hinges
+from ..core.hinges import Hinges, build_hinges
 from ..core.model import Model
 from ..core.validation import report_non_finite
 from ..kernels import bending as KB
@@ -187,7 +187,9 @@ def restoring_share(weights: ConstraintWeights, sweep_weight: np.ndarray) -> flo
 class PyramidSolver:
     """Local/global pyramid-coordinate solver for one bound mesh on one device."""
 
-    def __init__(self, model: Model, config: SolverConfig):
+    def __init__(self, model: Model, config: SolverConfig, hinges: Hinges | None = None):
+        """``hinges``: the mesh's hinges when already built (by another solver of the same rest mesh,
+        e.g. the bind's stability probe); built here when the bending term needs them."""
         config.validate()
         self.model = model
         self.config = config
@@ -234,7 +236,11 @@ class PyramidSolver:
             self._control_host, self._residuals_host, self._energies_host = self._control, self._residuals, self._energies
             self._mirrors = []
         #: The mesh's hinges for the bending term (None when ``bending_weight`` is 0).
-        self.hinges = build_hinges(model.topology.triangles, model.rest_points) if config.bending_weight > 0.0 else None
+        if config.bending_weight <= 0.0:
+            hinges = None
+        elif hinges is None:
+            hinges = build_hinges(model.topology.triangles, model.rest_points)
+        self.hinges = hinges
         self._bending = self._bending_bundle()
         self._coords, self._terms, self._inertia, self._edges = self._bundles(self.target, self.inertia_target)
         # The probes iterate toward the rest pose: the same bundles with the rest pose as the input.
