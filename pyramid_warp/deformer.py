@@ -3,6 +3,9 @@
 from __future__ import annotations
 
 import dataclasses
+import time
+from collections.abc import Callable
+from contextlib import contextmanager
 
 import numpy as np
 import warp as wp
@@ -51,6 +54,9 @@ class Deformer:
         config: solver settings (:class:`SolverConfig`; its defaults when omitted).
         device: Warp device, ``"cpu"`` or ``"cuda:N"``.
         up_axis: unit vector of "up" for gravity in dynamics.
+        on_bind_step: optional callable given a line saying which bind step starts (welding, the
+            one-rings and pyramid coordinates, the stability probe, the solver, the height probe);
+            :attr:`bind_seconds` keeps each step's wall time.
 
     Raises ``ValueError`` naming faces, edges or vertices for invalid meshes, and for non-manifold
     ones unless ``config.non_manifold == "freeze"``.
@@ -67,15 +73,20 @@ class Deformer:
     """
 
     def __init__(self, rest_points, face_vertex_counts, face_vertex_indices, config: SolverConfig | None = None,
-                 device: str = "cpu", up_axis=(0.0, 1.0, 0.0)):
+                 device: str = "cpu", up_axis=(0.0, 1.0, 0.0), on_bind_step: Callable[[str], None] | None = None):
         self.config = config if config is not None else SolverConfig()
         self.config.validate()
         self.device = str(wp.get_device(device))
+        #: Wall seconds of each bind step, by the step's description.
+        self.bind_seconds: dict[str, float] = {}
+        step = self._bind_step_timer(on_bind_step)
         rest = check_finite_points(rest_points, "rest points")
         diagonal = bbox_diagonal(rest)
-        self.welding: Welding = weld_vertices(rest, face_vertex_counts, face_vertex_indices,
-                                              self.config.weld_tolerance * diagonal)
-        model = self._bind(rest, face_vertex_counts, face_vertex_indices)
+        with step(f"welding coincident vertices of {len(rest)} points"):
+            self.welding: Welding = weld_vertices(rest, face_vertex_counts, face_vertex_indices,
+                                                  self.config.weld_tolerance * diagonal)
+        with step(f"one-rings and pyramid coordinates of {self.welding.num_points} vertices"):
+            model = self._bind(rest, face_vertex_counts, face_vertex_indices)
         if self.welding.degenerate.any():  # coincident corners of one face are left unwelded, and frozen
             degenerate = np.zeros(model.num_points, dtype=bool)
             degenerate[self.welding.representative[self.welding.degenerate]] = True
@@ -83,12 +94,15 @@ class Deformer:
         hinges = None
         if self.config.stability_probe:
             # A bind step: the probe runs the pure iteration on a solver of its own.
-            probe = PyramidSolver(model, self.config)
+            with step("bending hinges and solver buffers" if self.config.bending_weight > 0.0 else "solver buffers"):
+                probe = PyramidSolver(model, self.config)
             hinges = probe.hinges  # the same rest mesh: built once
-            unstable = probe.find_unstable_vertices()
+            with step("stability probe (freezes vertices whose sweep grows)"):
+                unstable = probe.find_unstable_vertices()
             model = model.with_frozen(unstable, FreezeReason.UNSTABLE)
         self.model: Model = model
-        self.solver = PyramidSolver(model, self.config, hinges=hinges)
+        with step("solver buffers"):
+            self.solver = PyramidSolver(model, self.config, hinges=hinges)
         self.dynamic_state = DynamicsState(self.model.num_points, self.model.vec3, self.device) if self.config.dynamics else None
         self.dynamics_model = None
         self.substep_stats: list[SolveStats] = []
@@ -121,9 +135,25 @@ class Deformer:
         self.height_probe: dict = {}
         if self.config.height_mode == "auto" and self.model.num_points:
             # The probe is quasi-static whatever the run: the height mode is a property of the mesh.
-            fails, self.height_probe = absolute_heights_fail(self.solver, self.constraint_weights(quasi_static=True))
+            with step("height probe (chooses absolute or scale-safe heights)"):
+                fails, self.height_probe = absolute_heights_fail(self.solver, self.constraint_weights(quasi_static=True))
             self.height_mode = "scale_safe" if fails else "absolute"
             self.solver.set_scale_safe(np.full(self.num_solver_points, fails))
+
+    def _bind_step_timer(self, on_bind_step: Callable[[str], None] | None):
+        """A context manager per bind step: announces it and adds its wall time to ``bind_seconds``."""
+
+        @contextmanager
+        def step(description: str):
+            if on_bind_step is not None:
+                on_bind_step(description)
+            began = time.perf_counter()
+            try:
+                yield
+            finally:
+                self.bind_seconds[description] = self.bind_seconds.get(description, 0.0) + time.perf_counter() - began
+
+        return step
 
     def _bind(self, rest: np.ndarray, face_vertex_counts, face_vertex_indices) -> Model:
         try:

@@ -117,3 +117,38 @@ def test_a_straight_border_nudged_by_round_off_binds_every_vertex(scale):
         # sigma at most over the border): float32 round-off of the rest pose, nothing more.
         moved = np.linalg.norm(reconstruct(topo, coords, noisy, "scale_safe") - noisy, axis=1)
         assert moved.max() <= 8.0 * nudge * edge * scale
+
+
+def test_the_bind_announces_and_times_its_steps():
+    import pyramid_warp as pw
+
+    points, counts, indices = meshes.tube(rings=12, segments=12)
+    steps = []
+    d = pw.Deformer(points, counts, indices, config=pw.SolverConfig(height_mode="auto"), on_bind_step=steps.append)
+    assert steps == [f"welding coincident vertices of {len(points)} points",
+                     f"one-rings and pyramid coordinates of {len(points)} vertices",
+                     "bending hinges and solver buffers",
+                     "stability probe (freezes vertices whose sweep grows)",
+                     "solver buffers",
+                     "height probe (chooses absolute or scale-safe heights)"]
+    assert list(d.bind_seconds) == steps and all(s >= 0.0 for s in d.bind_seconds.values())
+
+
+def test_deform_says_what_the_set_up_is_doing(tmp_path, monkeypatch):
+    import io
+
+    from pyramid_warp import scenes
+    from pyramid_warp.app import frame_loop
+    from pyramid_warp.app.progress import Progress
+
+    source = scenes.write_arm_scene(tmp_path / "arm.usdc", frames=2, rings=8, segments=10)
+    monkeypatch.setattr(frame_loop, "BIND_STEP_LINES_POINTS", 0)  # announce the steps of this small mesh too
+    stream = io.StringIO()
+    frame_loop.deform(frame_loop.DeformOptions(input=source, output=tmp_path / "out.usdc", device="cpu"),
+                      Progress(stream=stream, bar=False))
+    lines = stream.getvalue().splitlines()
+    steps = [line for line in lines if line.startswith("binding /Arm/Body: ")]
+    assert steps[0].endswith("welding coincident vertices of 82 points") and any("stability probe" in s for s in steps)
+    bound = [line for line in lines if line.startswith("bound /Arm/Body (82 points) in ")]
+    assert len(bound) == 1 and lines.index(bound[0]) > lines.index(steps[-1])
+    assert lines.index(bound[0]) < next(i for i, line in enumerate(lines) if line.startswith("frame "))

@@ -107,6 +107,10 @@ def frame_range(metrics: StageMetrics, skins: list[SkinSource]) -> tuple[float, 
     return start, end, [f"the input authors no start/end time codes; using the skins' samples, {start:g} to {end:g}"]
 
 
+#: Meshes from this many points on announce every bind step (each takes seconds there).
+BIND_STEP_LINES_POINTS = 100_000
+
+
 def deform(options: DeformOptions, progress: Progress | None = None) -> dict:
     """Deform the selected skins of ``options.input`` and write the delta layer, its preview stage and
     (``options.report``) a JSON report.  Returns the report.  Raises InputError for bad input, with
@@ -176,7 +180,10 @@ def _deform(options: DeformOptions, progress: Progress | None, plan: OutputPlan,
         rest, rest_source = skin.rest_points(options.rest_frame, first_time, first_frame)
         time_step = config.time_step if config.time_step > 0.0 else grid.stride / metrics.time_codes_per_second
         job = SkinJob(skin, config, rest, rest_source, weights, device, time_step, metrics.up_axis,
-                      fixed_frame=fixed_frame, time_codes_per_second=metrics.time_codes_per_second)
+                      fixed_frame=fixed_frame, time_codes_per_second=metrics.time_codes_per_second,
+                      on_bind_step=(lambda step, path=skin.path: progress.note(f"binding {path}: {step}"))
+                      if skin.num_points >= BIND_STEP_LINES_POINTS else None)
+        progress.note(f"bound {skin.path} ({skin.num_points} points) in {sum(job.deformer.bind_seconds.values()):.2f} s")
         if options.report is not None:
             job.measure_quality()
         if collider_prims:

@@ -52,7 +52,9 @@ class SkinJob:
 
     def __init__(self, skin: SkinSource, config: SolverConfig, rest: np.ndarray, rest_source: str,
                  weights: dict, device: str, time_step: float, up_axis: str = "Y",
-                 fixed_frame: SolveFrame | None = None, time_codes_per_second: float | None = None):
+                 fixed_frame: SolveFrame | None = None, time_codes_per_second: float | None = None,
+                 on_bind_step=None):
+        """``on_bind_step``: passed to :class:`~pyramid_warp.Deformer` (a line per bind step)."""
         import pyramid_warp as pw
 
         self.skin = skin
@@ -75,7 +77,7 @@ class SkinJob:
         self._safe_deformer = None
         try:
             self.deformer = pw.Deformer(rest, skin.face_vertex_counts, skin.face_vertex_indices, config=config,
-                                        device=device, up_axis=UP_VECTORS[up_axis])
+                                        device=device, up_axis=UP_VECTORS[up_axis], on_bind_step=on_bind_step)
         except ValueError as exc:
             raise InputError(f"prim {skin.path}: {exc}") from None
         self._solve_weights = {k: weights[k] for k in SOLVE_WEIGHTS if k in weights}
