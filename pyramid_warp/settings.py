@@ -117,6 +117,11 @@ class SolverConfig:
         collision_substeps: steps of pass 1 per frame, per dynamics substep with dynamics (the
             collider is interpolated between its two poses at each step).
 
+    Output
+        write_velocities: author ``velocities`` (central differences of the written points) with
+            every frame; off, none are written and the input's own are blocked (motion blur then
+            reads the points' change between samples), a quarter less to author and store.
+
     Numerics and device
         precision: ``"float32"`` or ``"float64"`` (the same kernels, reference runs).
         cuda_graph: capture the iteration loop in a CUDA graph on CUDA devices.
@@ -162,6 +167,8 @@ class SolverConfig:
     lag_warning: float = 0.05
 
     collision_substeps: int = 4
+
+    write_velocities: bool = True
 
     precision: str = "float32"
     cuda_graph: bool = True

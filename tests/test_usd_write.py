@@ -163,3 +163,34 @@ def test_vec3f_arrays_hold_what_from_numpy_holds_and_own_it(values):
     source += 1.0
     vec3f_array(source)
     np.testing.assert_array_equal(np.asarray(array).view(np.uint32), expected.view(np.uint32))
+
+
+@pytest.mark.parametrize("authoring", ["inline", "process"])
+def test_velocities_off_writes_the_same_points_and_no_velocities(arm_run, tmp_path, authoring):
+    scene, report = arm_run
+    off = deform(DeformOptions(input=scene, output=tmp_path / "arm_off.usdc", frames="5:12", device="cpu",
+                               save_every=3, settings={"write_velocities": "false"}, authoring=authoring))
+    with_velocities, without = Sdf.Layer.FindOrOpen(report["output"]), Sdf.Layer.FindOrOpen(off["output"])
+    assert sorted(without.GetPrimAtPath("/Arm/Body").attributes.keys()) == ["extent", "points"]
+    times = with_velocities.ListTimeSamplesForPath("/Arm/Body.points")
+    assert list(without.ListTimeSamplesForPath("/Arm/Body.points")) == list(times)
+    for t in times:
+        assert np.array_equal(np.asarray(without.QueryTimeSample("/Arm/Body.points", t)),
+                              np.asarray(with_velocities.QueryTimeSample("/Arm/Body.points", t))), t
+
+
+def test_velocities_off_on_the_prim_blocks_the_inputs_own(tmp_path):
+    from pxr import Vt
+
+    path = write_sheet_stage(tmp_path / "sheet.usda")
+    stage = Usd.Stage.Open(str(path))
+    prim = stage.GetPrimAtPath("/World/Sheet")
+    UsdGeom.Mesh(prim).CreateVelocitiesAttr().Set(Vt.Vec3fArray.FromNumpy(np.ones((25, 3), np.float32)))
+    prim.CreateAttribute("pyramid:writeVelocities", Sdf.ValueTypeNames.Bool, custom=True).Set(False)
+    stage.Save()
+    report = deform(DeformOptions(input=path, output=tmp_path / "out.usdc", device="cpu"))
+    layer = Sdf.Layer.FindOrOpen(report["output"])
+    spec = layer.GetAttributeAtPath("/World/Sheet.velocities")
+    assert spec is not None and spec.default == Sdf.ValueBlock() and not layer.ListTimeSamplesForPath(spec.path)
+    preview = Usd.Stage.Open(report["preview"])
+    assert not preview.GetPrimAtPath("/World/Sheet").GetAttribute("velocities").HasValue()  # the input's velocities no longer describe the deformed points

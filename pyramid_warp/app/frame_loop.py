@@ -191,6 +191,8 @@ def _deform(options: DeformOptions, progress: Progress | None, plan: OutputPlan,
         jobs.append(job)
         warnings.extend(skin.warnings)
 
+    outputs = [output if job.config.write_velocities else output.without_velocities(job.skin)
+               for output, job in zip(outputs, jobs)]
     solved_times = times[solved]
     dynamic = any(job.config.dynamics for job in jobs)
     state_files = shot_state.state_paths(options.output)

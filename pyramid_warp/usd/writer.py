@@ -6,6 +6,7 @@ into place, so a failed run leaves nothing behind."""
 
 from __future__ import annotations
 
+import dataclasses
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -36,6 +37,7 @@ class MeshOutput:
     spec_path: Sdf.Path | None = None
     stale_attributes: tuple[tuple[str, Sdf.ValueTypeName], ...] = ()  # (name, the input's type), blocked
     stale_extents_hints: tuple[Sdf.Path, ...] = ()  # spec paths of ancestors whose extentsHint is blocked
+    velocities: bool = True  # author velocities (SolverConfig.write_velocities)
 
     def __post_init__(self) -> None:
         if self.spec_path is None:
@@ -60,12 +62,21 @@ class MeshOutput:
         return cls(path=skin.path, skinned=skin.skinned, spec_path=spec_path, stale_attributes=tuple(stale),
                    stale_extents_hints=tuple(hints))
 
+    def without_velocities(self, skin: SkinSource) -> "MeshOutput":
+        """This mesh authoring no velocities; the input's own, where authored, are blocked (they
+        describe the undeformed motion, and motion blur would read them)."""
+        stale = self.stale_attributes
+        attr = skin.prim.GetAttribute(UsdGeom.Tokens.velocities)
+        if attr and attr.HasAuthoredValue():
+            stale = (*stale, (UsdGeom.Tokens.velocities, attr.GetTypeName()))
+        return dataclasses.replace(self, velocities=False, stale_attributes=stale)
+
     def to_plain(self) -> dict:
         """This description in strings and bools (what another process is sent; USD's path and type
         objects do not pickle)."""
         return {"path": str(self.path), "skinned": self.skinned, "spec_path": str(self.spec_path),
                 "stale_attributes": [(name, str(type_name)) for name, type_name in self.stale_attributes],
-                "stale_extents_hints": [str(path) for path in self.stale_extents_hints]}
+                "stale_extents_hints": [str(path) for path in self.stale_extents_hints], "velocities": self.velocities}
 
     @classmethod
     def from_plain(cls, plain: dict) -> "MeshOutput":
@@ -73,7 +84,8 @@ class MeshOutput:
         return cls(path=Sdf.Path(plain["path"]), skinned=plain["skinned"], spec_path=Sdf.Path(plain["spec_path"]),
                    stale_attributes=tuple((name, Sdf.ValueTypeNames.Find(type_name))
                                           for name, type_name in plain["stale_attributes"]),
-                   stale_extents_hints=tuple(Sdf.Path(path) for path in plain["stale_extents_hints"]))
+                   stale_extents_hints=tuple(Sdf.Path(path) for path in plain["stale_extents_hints"]),
+                   velocities=plain["velocities"])
 
 
 def check_overrides_win(input_identifier: str, meshes: list[MeshOutput], t: float) -> None:
@@ -110,9 +122,9 @@ def check_overrides_win(input_identifier: str, meshes: list[MeshOutput], t: floa
 class DeltaLayerWriter:
     """Writes the deformed points of every frame into a new usdc layer of ``over`` specs.
 
-    Per frame and mesh: points (mesh-local, float32), extent, and velocities in units per second
-    (central differences over the written times; each frame's velocity is written once the next
-    frame is known).  The layer is saved every ``save_every`` frames so that memory stays bounded,
+    Per frame and mesh: points (mesh-local, float32), extent, and (unless the mesh's
+    ``MeshOutput.velocities`` is off) velocities in units per second (central differences over the
+    written times; each frame's velocity is written once the next frame is known).  The layer is saved every ``save_every`` frames so that memory stays bounded,
     to a temporary sibling reserved by the run's :class:`~pyramid_warp.app.outputs.OutputPlan`;
     :meth:`finish` completes it and writes the preview stage, and the plan renames both into place.
     ``input_layer`` is the layer whose metadata the delta copies: the input's root layer, or a layer
@@ -162,8 +174,9 @@ class DeltaLayerWriter:
         attrs = {
             "points": Sdf.AttributeSpec(spec, "points", Sdf.ValueTypeNames.Point3fArray),
             "extent": Sdf.AttributeSpec(spec, "extent", Sdf.ValueTypeNames.Float3Array),
-            "velocities": Sdf.AttributeSpec(spec, "velocities", Sdf.ValueTypeNames.Vector3fArray),
         }
+        if mesh.velocities:
+            attrs["velocities"] = Sdf.AttributeSpec(spec, "velocities", Sdf.ValueTypeNames.Vector3fArray)
         for name, type_name in mesh.stale_attributes:
             Sdf.AttributeSpec(spec, name, type_name).default = Sdf.ValueBlock()
         for path in mesh.stale_extents_hints:
@@ -193,6 +206,9 @@ class DeltaLayerWriter:
         history = self._history[path]
         if history and t <= history[-1][0]:
             raise ValueError(f"{path}: time {t} written after {history[-1][0]}")
+        if "velocities" not in attrs:
+            history[:] = [(t, None)]  # the order check's last time only
+            return
         history.append((t, points))
         if len(history) >= 2:
             self._write_velocity(path, history[-2], history[-3] if len(history) >= 3 else history[-2], history[-1])
@@ -228,6 +244,8 @@ class DeltaLayerWriter:
         """Finish velocities and metadata and save the layer, and the preview stage when one is
         planned, to their temporary siblings; the run's OutputPlan renames them."""
         for path, history in self._history.items():
+            if "velocities" not in self._attrs[path]:
+                continue
             if len(history) == 1:  # a single frame does not move
                 self._layer.SetTimeSample(self._attrs[path]["velocities"].path, history[0][0],
                                           Vt.Vec3fArray.FromNumpy(np.zeros_like(history[0][1])))
