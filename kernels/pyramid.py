@@ -15,8 +15,8 @@ Iteration k (``pyramid_iteration``) fuses three steps per vertex i:
    constraints are active, one matrix-free Jacobi sweep once edge strain or bending couples vertices), damped by
    the StretchMesh stiffness;
 3. Chebyshev semi-iterative mixing with x_{k-1} (Wang 2015), omega read from a device-side schedule
-   (``loop_control.chebyshev_schedule``: the closed form of the recurrence, rewritten only after a
-   rollback).
+   (the closed form of the recurrence: ``loop_control.chebyshev_schedule`` at the start of a solve,
+   rewritten by ``loop_control.finalize_check`` after a rollback).
 
 The sweep reads its inputs as ``wp.struct`` bundles (``BUNDLES``, one set per float type): the
 static ring data (``PyramidCoordinates``), the per-solve painted weights, pins and input
