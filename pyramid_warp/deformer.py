@@ -5,14 +5,16 @@ from __future__ import annotations
 import dataclasses
 import time
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
 
 import numpy as np
 import warp as wp
 
 from .core.bind import FreezeReason, count_reasons
+from .core.hinges import build_hinges
 from .core.model import Model, build_model
-from .core.topology import Welding, build_topology, weld_vertices
+from .core.topology import Welding, build_topology, triangulate, weld_vertices
 from .core.validation import (
     bbox_diagonal,
     check_finite_points,
@@ -85,20 +87,25 @@ class Deformer:
         with step(f"welding coincident vertices of {len(rest)} points"):
             self.welding: Welding = weld_vertices(rest, face_vertex_counts, face_vertex_indices,
                                                   self.config.weld_tolerance * diagonal)
-        with step(f"one-rings and pyramid coordinates of {self.welding.num_points} vertices"):
-            model = self._bind(rest, face_vertex_counts, face_vertex_indices)
+        welded_rest = self.welding.collapse(rest)
+        with ThreadPoolExecutor(max_workers=1) as pool:
+            # The hinges need only the triangles and the rest points: built beside the one-rings
+            # (NumPy releases the GIL in its array work).
+            hinges_built = (pool.submit(build_hinges, triangulate(self.welding.face_vertex_counts,
+                                                                  self.welding.face_vertex_indices), welded_rest)
+                            if self.config.bending_weight > 0.0 else None)
+            described = "one-rings and pyramid coordinates" + (", bending hinges" if hinges_built else "")
+            with step(f"{described} of {self.welding.num_points} vertices"):
+                model = self._bind(rest, welded_rest, face_vertex_counts, face_vertex_indices)
+                hinges = hinges_built.result() if hinges_built else None
         if self.welding.degenerate.any():  # coincident corners of one face are left unwelded, and frozen
             degenerate = np.zeros(model.num_points, dtype=bool)
             degenerate[self.welding.representative[self.welding.degenerate]] = True
             model = model.with_frozen(degenerate, FreezeReason.COINCIDENT_CORNERS)
-        hinges = None
         if self.config.stability_probe:
             # A bind step: the probe runs the pure iteration on a solver of its own.
-            with step("bending hinges and solver buffers" if self.config.bending_weight > 0.0 else "solver buffers"):
-                probe = PyramidSolver(model, self.config)
-            hinges = probe.hinges  # the same rest mesh: built once
             with step("stability probe (freezes vertices whose sweep grows)"):
-                unstable = probe.find_unstable_vertices()
+                unstable = PyramidSolver(model, self.config, hinges=hinges).find_unstable_vertices()
             model = model.with_frozen(unstable, FreezeReason.UNSTABLE)
         self.model: Model = model
         with step("solver buffers"):
@@ -155,9 +162,9 @@ class Deformer:
 
         return step
 
-    def _bind(self, rest: np.ndarray, face_vertex_counts, face_vertex_indices) -> Model:
+    def _bind(self, rest: np.ndarray, welded_rest: np.ndarray, face_vertex_counts, face_vertex_indices) -> Model:
         try:
-            return build_model(self.welding.collapse(rest), self.welding.face_vertex_counts,
+            return build_model(welded_rest, self.welding.face_vertex_counts,
                                self.welding.face_vertex_indices, precision=self.config.precision,
                                degenerate_tolerance=self.config.degenerate_tolerance,
                                non_manifold=self.config.non_manifold, device=self.device)

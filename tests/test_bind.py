@@ -126,8 +126,7 @@ def test_the_bind_announces_and_times_its_steps():
     steps = []
     d = pw.Deformer(points, counts, indices, config=pw.SolverConfig(height_mode="auto"), on_bind_step=steps.append)
     assert steps == [f"welding coincident vertices of {len(points)} points",
-                     f"one-rings and pyramid coordinates of {len(points)} vertices",
-                     "bending hinges and solver buffers",
+                     f"one-rings and pyramid coordinates, bending hinges of {len(points)} vertices",
                      "stability probe (freezes vertices whose sweep grows)",
                      "solver buffers",
                      "height probe (chooses absolute or scale-safe heights)"]
