@@ -5,6 +5,9 @@
 # CUDA tests of the loop control and the solver.  Results go to $OUT (card.txt, base.md, new.md,
 # base.json, new.json, tests.txt).
 #
+# The device tool copies the session's main checkout, not a helper's worktree: run this from the
+# checkout that holds the change, with .gpu/ (ignored) made there.
+#
 # Before it, on this machine: ../shared/tools/gpu-bundle (writes .gpu/a and .gpu/b, see
 # ../shared/tools/GPU.md); the older checkout with this profiler beside its benchmarks:
 #   git archive BASE_COMMIT pyramid_warp kernels benchmarks | tar -x -C .gpu/base

@@ -22,6 +22,7 @@ are summed on a line of their own: the issue-21 target is at most 10% of a solve
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import platform
 import sys
@@ -172,13 +173,14 @@ def profile(points: int, constraints: str, settings: dict, device, solves: int, 
             deformer.solve(pose_device, out=result)
         graph = wp.timing_end()
         record["graph_ms_per_solve"] = sum(a.elapsed for a in graph if a.filter == wp.TIMING_GRAPH) / solves
-        deformer.config.cuda_graph = False  # the solver reads its config at every launch
+        graphed = deformer.solver.config  # the solver reads its config at every launch
+        deformer.solver.config = dataclasses.replace(graphed, cuda_graph=False)
         deformer.solve(pose_device, out=result)
         wp.timing_begin(cuda_filter=wp.TIMING_KERNEL)
         for _ in range(solves):
             deformer.solve(pose_device, out=result)
         activities = wp.timing_end()
-        deformer.config.cuda_graph = True
+        deformer.solver.config = graphed
         modules = _kernel_modules()
         for a in activities:
             name = _short_name(a.name.removeprefix("forward kernel "), modules)
@@ -201,16 +203,10 @@ def profile(points: int, constraints: str, settings: dict, device, solves: int, 
 
 
 def _kernel_modules() -> dict[str, str]:
-    """Kernel key -> module name of every kernel of the package's kernel modules."""
-    import pkgutil
-
-    import pyramid_warp.kernels as kernels
-
+    """Kernel key -> module name of every kernel of the package's imported kernel modules."""
     keys = {}
-    for info in pkgutil.iter_modules(kernels.__path__):
-        name = f"pyramid_warp.kernels.{info.name}"
-        module = wp.get_module(name)
-        for kernel in module.kernels.values() if isinstance(module.kernels, dict) else module.kernels:
+    for name in [n for n in sys.modules if n.startswith("pyramid_warp.kernels.")]:
+        for kernel in wp.get_module(name).kernels.values():
             keys[kernel.key] = name
     return keys
 
