@@ -357,26 +357,35 @@ def _order_rings(num_points: int, vertex: np.ndarray, next_vertex: np.ndarray, p
 
     # Chain heads: corners without a predecessor start an open fan.  A closed fan (a cycle) is cut at
     # its smallest corner id, found by min-propagation with pointer jumping along the successors.
-    valence_bound = max(int(np.bincount(vertex, minlength=num_points).max()), 1)
-    rounds = int(np.ceil(np.log2(valence_bound + 1))) + 1
+    # A chain stays among one vertex's corners, so each corner needs only the rounds of its own
+    # vertex's valence: the later rounds of the few high-valence vertices run on their corners alone.
+    corner_valence = np.bincount(vertex, minlength=num_points)[vertex]
+    corner_rounds = np.ceil(np.log2(corner_valence + 1)).astype(np.int64) + 1
+    rounds = int(corner_rounds.max()) if num_corners else 0
     cycle_min = np.arange(num_corners)
     jump = np.where(has_succ, successor, np.arange(num_corners))
-    for _ in range(rounds):
-        cycle_min = np.minimum(cycle_min, cycle_min[jump])
-        jump = jump[jump]
-    on_open_chain = _reaches_end(successor, rounds)
+    active = np.arange(num_corners)
+    for r in range(rounds):
+        active = active[corner_rounds[active] > r]
+        target = jump[active]
+        cycle_min[active] = np.minimum(cycle_min[active], cycle_min[target])
+        jump[active] = jump[target]
+    on_open_chain = _reaches_end(successor, corner_rounds)
     head = (predecessor < 0) | ((~on_open_chain) & (cycle_min == np.arange(num_corners)))
     link = np.where(head, -1, predecessor)
 
-    # Rank of each corner along its chain, and the chain's head (pointer jumping over predecessors).
+    # Rank of each corner along its chain, and the chain's head (pointer jumping over predecessors;
+    # a corner whose pointer has reached the head is done).
     rank = np.where(link >= 0, 1, 0).astype(np.int64)
     chain_head = np.where(link >= 0, link, np.arange(num_corners))
     ptr = link.copy()
+    active = np.flatnonzero(ptr >= 0)
     for _ in range(rounds):
-        valid = ptr >= 0
-        rank = rank + np.where(valid, rank[np.where(valid, ptr, 0)], 0)
-        chain_head = np.where(valid, chain_head[np.where(valid, ptr, 0)], chain_head)
-        ptr = np.where(valid, ptr[np.where(valid, ptr, 0)], -1)
+        target = ptr[active]
+        rank[active] = rank[active] + rank[target]
+        chain_head[active] = chain_head[target]
+        ptr[active] = ptr[target]
+        active = active[ptr[active] >= 0]
 
     heads_per_vertex = np.bincount(vertex[head], minlength=num_points)
     bowtie = np.flatnonzero(heads_per_vertex > 1)
@@ -401,12 +410,16 @@ def _order_rings(num_points: int, vertex: np.ndarray, next_vertex: np.ndarray, p
     return ring_offsets, ring_neighbors, is_boundary, bad
 
 
-def _reaches_end(successor: np.ndarray, rounds: int) -> np.ndarray:
-    """True for corners whose successor chain ends (open fans); False on closed cycles."""
+def _reaches_end(successor: np.ndarray, corner_rounds: np.ndarray) -> np.ndarray:
+    """True for corners whose successor chain ends (open fans); False on closed cycles.  A corner
+    takes ``corner_rounds`` rounds of pointer jumping at most, fewer once its pointer reaches the end."""
     ptr = np.where(successor >= 0, successor, -1)
     ends = successor < 0
-    for _ in range(rounds):
-        valid = ptr >= 0
-        ends = ends | np.where(valid, ends[np.where(valid, ptr, 0)], False)
-        ptr = np.where(valid, ptr[np.where(valid, ptr, 0)], -1)
+    active = np.flatnonzero(ptr >= 0)
+    for r in range(int(corner_rounds.max()) if corner_rounds.size else 0):
+        active = active[corner_rounds[active] > r]
+        target = ptr[active]
+        ends[active] = ends[active] | ends[target]
+        ptr[active] = ptr[target]
+        active = active[ptr[active] >= 0]
     return ends
