@@ -211,8 +211,10 @@ class PyramidSolver:
             self._inertia_w = wp.zeros(n, dtype=scalar)
             self._edge_w = wp.zeros(max(len(model.topology.ring_neighbors), 1), dtype=scalar)
             self._measures = wp.zeros((n, KL.NUM_MEASURES), dtype=wp.float64)
+            # CUDA: enough blocks to fill the GPU, a few rows a thread.  CPU: one thread (a CPU block)
+            # adding the rows in order, which streams them from memory fastest.
             self._block_dim = KL.REDUCTION_BLOCK_DIM if self.device.is_cuda else 1
-            blocks = min(-(-max(n, 1) // self._block_dim), KL.MAX_REDUCTION_BLOCKS)
+            blocks = min(-(-max(n, 1) // self._block_dim), KL.MAX_REDUCTION_BLOCKS) if self.device.is_cuda else 1
             self._partials = wp.zeros((blocks, KL.NUM_MEASURES), dtype=wp.float64)
             first = min(BOUNDS_THREADS[0], max(n, 1))
             second = min(BOUNDS_THREADS[1], first)
