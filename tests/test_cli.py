@@ -54,7 +54,7 @@ def test_zero_iterations_reproduce_the_input(scene_dir, tmp_path, scene, mesh):
     preview = out.with_name("out.preview.usda")
     frames = Usd.Stage.Open(str(preview)).GetStartTimeCode(), Usd.Stage.Open(str(preview)).GetEndTimeCode()
     assert _max_error_over_frames(scene_dir / scene, preview, mesh, np.arange(frames[0], frames[1] + 1)) <= 1e-5
-    # Nothing was measured: null in the report (README, "Progress and report"), not a made-up 0.
+    # Nothing was measured: null in the report (docs/pipeline.md, "Progress and report"), not a made-up 0.
     rows = [row["meshes"][mesh] for row in json.loads(report_path.read_text())["per_frame"]]
     assert rows and all(r["residual"] is None and r["remaining_estimate"] is None for r in rows)
 
@@ -267,8 +267,8 @@ def _bad_cases(tmp):
         "frames outside": ([str(sheet), "--frames", "3:9"], "outside the stage's frame range 1 to 4"),
         "bad frame spec": ([str(sheet), "--frames", "one:two"], "--frames 'one:two': not a frame spec"),
         "bad device": ([str(sheet), "--device", "tpu:3"], "--device 'tpu:3': no such device"),
-        "unknown setting": ([str(sheet), "--set", "stifness=0.5"], "command line: unknown solver setting 'stifness'"),
-        "bad setting value": ([str(sheet), "--set", "iterations=-3"], "SolverConfig.iterations = -3"),
+        "unknown setting": ([str(sheet), "--set", "stifness=0.5"], "--set stifness=0.5: unknown solver setting; did you mean stiffness?"),
+        "bad setting value": ([str(sheet), "--set", "iterations=-3"], "--set iterations=-3: must be an integer from 0 to 100000"),
         "weight length": ([str(write_sheet_stage(tmp / "w.usda", weight_values=[1.0] * 24))],
                           "prim /World/Sheet: primvars:pyramid:attract has 24 values but the mesh has 25"),
     }

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import re
 from pathlib import Path
 
 import numpy as np
@@ -23,7 +24,6 @@ from pyramid_warp.usd import schema
 from pyramid_warp.usd.reader import (
     SkinSource,
     SolveFrame,
-    find_skel_bindings,
     load_skins,
     world_to_local,
 )
@@ -33,6 +33,7 @@ from pyramid_warp.usd.schema import (
     read_prim_settings,
 )
 from pyramid_warp.usd.stage import (
+    find_skel_bindings,
     make_frame_grid,
     open_stage,
     output_times,
@@ -222,7 +223,7 @@ def test_settings_precedence(tmp_path):
     with pytest.raises(ValueError, match=r"prim /World/Sheet: pyramid:iterationz is not a pyramid_warp setting"):
         skin_config(read_prim_settings(prim), {}, {}, {}, "/World/Sheet", None)
     toml.write_text("solver = 'newton'\n")
-    with pytest.raises(ValueError, match="SolverConfig.solver = 'newton'"):
+    with pytest.raises(InputError, match=rf"--config {re.escape(str(toml))}: solver = 'newton': must be one of"):
         skin_config({}, load_config_file(toml)[0], {}, {}, "/World/Sheet", toml)
     toml.write_text("solver = \n")
     with pytest.raises(InputError, match="not valid TOML"):
@@ -287,10 +288,8 @@ def _author_every_setting(prim) -> None:
         prim.CreateAttribute(name.usd, value_type, custom=True).Set(value)
 
 
-def test_readme_lists_the_schema_table_and_the_reader_accepts_every_name(tmp_path):
-    text = (Path(__file__).resolve().parents[1] / "README.md").read_text()
-    block = text.split("<!-- schema-table:begin -->\n", 1)[1].split("<!-- schema-table:end -->", 1)[0]
-    assert block == schema.markdown_table()
+def test_the_schema_table_names_every_setting_and_the_reader_accepts_every_name(tmp_path):
+    # (docs/usd_schema.md is generated from the same table: tests/test_docs.py)
     assert [n.python for n in schema.SETTING_ATTRIBUTES] == list(SolverConfig.field_names())
     # Every setting name in the table is read back from a prim under its USD spelling.
     stage = open_stage(write_sheet_stage(tmp_path / "s.usda"))

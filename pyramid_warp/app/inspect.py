@@ -21,9 +21,11 @@ from ..usd.schema import (
     ROLE_ATTR,
     USD_NAME_OF_MAP,
     USD_NAME_OF_SETTING,
+    check_painted_map_names,
     read_painted_weights,
     read_prim_settings,
 )
+from ..usd.provenance import find_deltas, stacked_message
 from ..usd.stage import (
     deforming_meshes,
     make_frame_grid,
@@ -38,13 +40,15 @@ from .frame_loop import frame_range
 from .report import stage_row
 
 
-def inspect(input_path, meshes=(), colliders=(), frames: str | None = None) -> dict:
+def inspect(input_path, meshes=(), colliders=(), frames: str | None = None, allow_stacked: bool = False) -> dict:
     """What ``deform`` would do, without solving: metrics, frame range, every mesh (kind, counts,
-    what deform would do and why), the skins it would deform (rest pose, painted maps, settings) and
-    the colliders.  A stage deform would refuse is described, not raised; flags that name missing
-    prims raise InputError like ``deform`` does."""
+    what deform would do and why), the skins it would deform (rest pose, painted maps, settings),
+    the colliders and the pyramid-warp deltas the input already holds (``allow_stacked``: as
+    ``deform --allow-stacked`` would take them).  A stage deform would refuse is described, not
+    raised; flags that name missing prims raise InputError like ``deform`` does."""
     stage = open_stage(input_path)
     metrics = read_stage_metrics(stage)
+    deltas = find_deltas(stage)
     collider_prims = select_collider_prims(stage, colliders)
     try:
         selection = select_skins(stage, meshes)
@@ -73,6 +77,8 @@ def inspect(input_path, meshes=(), colliders=(), frames: str | None = None) -> d
         except ValueError as exc:
             refusals[str(skin.path)] = str(exc)
             skins.remove(skin)
+    if deltas and not allow_stacked:  # deform stops here first
+        stopped = stacked_message(input_path, deltas)
     if refusals and stopped is None:
         refused = [str(p.GetPath()) for p in selection.prims if str(p.GetPath()) in refusals]
         stopped = (f"prim{'s' if len(refused) > 1 else ''} {', '.join(refused)} would be refused"
@@ -109,14 +115,17 @@ def inspect(input_path, meshes=(), colliders=(), frames: str | None = None) -> d
         "meshes": mesh_rows,
         "skins": skin_rows,
         "colliders": collider_rows,
-        "warnings": list(metrics.warnings) + range_warnings,
+        "deltas": [{"layer": d.layer, "role": d.role, "version": d.version, "input": d.input} for d in deltas],
+        "warnings": list(metrics.warnings) + range_warnings + ([selection.instances_note()]
+                                                               if selection and selection.instances_note() else []),
     }
 
 
 def _meshes_with_kinds(stage: Usd.Stage) -> list[tuple[Usd.Prim, str]]:
-    deforming = {prim.GetPath(): kind for prim, kind in deforming_meshes(stage)}
+    """Every mesh, those inside instances included, with its kind."""
+    deforming = {prim.GetPath(): kind for prim, kind in deforming_meshes(stage, instance_proxies=True)}
     found = []
-    for prim in stage.Traverse():
+    for prim in stage.Traverse(Usd.TraverseInstanceProxies()):
         if prim.IsA(UsdGeom.Mesh):
             kind = deforming.get(prim.GetPath())
             if kind is None:
@@ -142,7 +151,8 @@ def _mesh_row(prim, kind, selection, selected, colliders, refusals) -> dict:
     elif path in colliders:
         row["deform_would"], row["why"] = "collide", "a collider"
     elif prim.IsInstanceProxy():
-        row["deform_would"], row["why"] = "leave", "inside an instance (overrides do not apply there)"
+        row["deform_would"], row["why"] = "leave", ("inside an instance, where a layer cannot override it; make its "
+                                                    "instance editable (instanceable = false) to deform it")
     elif selection is not None and selection.how != "automatic" and kind in ("UsdSkel-bound", "animated points"):
         row["deform_would"], row["why"] = "leave", f"not selected ({selection.how} chose others)"
     elif kind == "animated transform":
@@ -162,6 +172,7 @@ def _checked_skin(stage: Usd.Stage, prim: Usd.Prim, reference_time: float) -> Sk
     (skin,) = load_skins(stage, [prim], "cpu", reference_time=reference_time)
     skin.check_point_counts()
     config = skin_config(read_prim_settings(prim), {}, {}, {}, str(skin.path), None)
+    check_painted_map_names(prim)
     rest, _ = skin.rest_points(None, reference_time)
     try:
         rest = check_finite_points(rest, "rest points")
@@ -224,6 +235,9 @@ def format_inspect(info: dict) -> str:
     for c in info["colliders"]:
         skinned = ", skinned (UsdSkel)" if c["skinned"] else ""
         lines.append(f"  {c['path']}: {c['type']}{skinned}{', animated' if c['animated'] else ', static'}")
+    for delta in info["deltas"]:
+        lines.append(f"pyramid-warp {delta['role']} in the input: {delta['layer']} (written by pyramid-warp "
+                     f"{delta['version']} from {delta['input']})")
     lines.append(f"deform would {info['deform_would']}")
     lines.extend(f"warning: {w}" for w in info["warnings"])
     return "\n".join(lines)

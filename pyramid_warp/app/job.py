@@ -6,19 +6,19 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 
 import numpy as np
 import warp as wp
 from pxr import Usd
 
+from ..deformer import Deformer
 from ..errors import InputError
-from ..kernels import frame as KF
-from ..kernels import loop_control as KL
-from ..launch import launch
 from ..quality import bind_quality, frame_quality, summarize_frames
-from ..settings import SOLVE_WEIGHTS, UP_VECTORS, SolverConfig
+from ..settings import MAX_ITERATIONS, SOLVE_WEIGHTS, UP_VECTORS, SolverConfig
 from ..solver.dynamics import energy_grew
-from ..solver.height_probe import MAX_STRAIN_RATIO, strain_sample
+from ..solver.height_probe import MAX_STRAIN_RATIO
+from ..solver.output import FrameOutput, carry_displacement
 from ..usd.reader import SkinSource, SolveFrame
 from . import shot_state
 from .background_writer import HostFrame
@@ -28,6 +28,9 @@ from .background_writer import HostFrame
 FALLBACK_ITERATION_FACTOR = 3
 #: A frame whose final residual is above this, or that rolled back, did not settle.
 SETTLE_RESIDUAL = 1e-3
+#: The iteration count advised for a frame still converging aims at this share of SETTLE_RESIDUAL,
+#: so that following the advice once settles the frame.
+ADVICE_MARGIN = 0.5
 #: ... nor did one whose skin came out more than ``MAX_STRAIN_RATIO`` times as strained as its
 #: input, and strained by more than this (edge strain RMS): a collapse the residual cannot see.
 COLLAPSE_STRAIN = 0.05
@@ -55,8 +58,6 @@ class SkinJob:
                  fixed_frame: SolveFrame | None = None, time_codes_per_second: float | None = None,
                  on_bind_step=None):
         """``on_bind_step``: passed to :class:`~pyramid_warp.Deformer` (a line per bind step)."""
-        import pyramid_warp as pw
-
         self.skin = skin
         self.config = config
         self.rest_source = rest_source
@@ -76,37 +77,30 @@ class SkinJob:
         self._up_axis = up_axis
         self._safe_deformer = None
         try:
-            self.deformer = pw.Deformer(rest, skin.face_vertex_counts, skin.face_vertex_indices, config=config,
-                                        device=device, up_axis=UP_VECTORS[up_axis], on_bind_step=on_bind_step)
+            self.deformer = Deformer(rest, skin.face_vertex_counts, skin.face_vertex_indices, config=config,
+                                     device=device, up_axis=UP_VECTORS[up_axis], on_bind_step=on_bind_step)
         except ValueError as exc:
             raise InputError(f"prim {skin.path}: {exc}") from None
         self._solve_weights = {k: weights[k] for k in SOLVE_WEIGHTS if k in weights}
         self._allocate_frame_buffers(device)
         self.quality = None
         self.quality_rows: list[dict] = []
-        self.unsettled_frames: list[float] = []
+        # (time, residual, edge strain, the input's edge strain) of the frames that did not settle,
+        # and of those that converged strained, by what holds the strain.
+        self.unsettled_frames: list[tuple] = []
+        self.strained_frames: dict[str, list[tuple]] = {"contact": [], "constraints": []}
+        self._iterations_needed = 0  # the most any still-converging frame needs (0: none measured)
+        self._not_converging = False  # a frame whose residual did not fall: more iterations do not help
+        self._collapsed_absolute = False  # a frame absolute heights collapsed: scale-safe heights help
 
     def _allocate_frame_buffers(self, device: str) -> None:
         """Device buffers a frame reuses (pass 1's are made with the colliders): the previous frame's
-        result and input (the fallback), the output points, the collapse check's strain sample, the frame record and its host mirror."""
-        model, vec3 = self.deformer.model, self.deformer.model.vec3
-        slots = strain_sample(model)
-        owner = model.ring_owner[slots]
-        neighbor = model.topology.ring_neighbors[slots]
+        result and input (the fallback) and the output stage's (the points, the frame record)."""
+        model = self.deformer.model
         with wp.ScopedDevice(device):
-            self._previous_result = wp.zeros(model.num_points, dtype=vec3)
-            self._previous_raw = wp.zeros(model.num_points, dtype=vec3)
-            self._local_points = wp.zeros(self.skin.num_points + 2, dtype=wp.vec3f)  # the points, then their extent
-            self._local_points_only = self._local_points[: self.skin.num_points]
-            extent_threads = min(256, max(self.skin.num_points, 1))
-            self._extent_partials = (wp.zeros(extent_threads, dtype=wp.vec3d), wp.zeros(extent_threads, dtype=wp.vec3d))
-            self._strain_sample = (wp.array(owner.astype(np.int32), dtype=wp.int32),
-                                   wp.array(neighbor.astype(np.int32), dtype=wp.int32),
-                                   wp.array(model.edge_rest_length[slots], dtype=wp.float64))
-            self._record_partials = wp.zeros((min(256, max(self.skin.num_points, 1)), KF.RECORD_SIZE), dtype=wp.float64)
-            self._record_device = wp.zeros(KF.RECORD_SIZE, dtype=wp.float64)
-        self._record_host = wp.zeros(KF.RECORD_SIZE, dtype=wp.float64, device="cpu",
-                                     pinned=wp.get_device(device).is_cuda)
+            self._previous_result = wp.zeros(model.num_points, dtype=model.vec3)
+            self._previous_raw = wp.zeros(model.num_points, dtype=model.vec3)
+        self.output = FrameOutput(model, self.deformer.representative_device, self.skin.num_points, device)
 
     def measure_quality(self) -> None:
         """Record the skin-quality figures of every solved frame (``pyramid_warp.quality``) in its
@@ -129,7 +123,7 @@ class SkinJob:
         # Collisions act on the solver's (welded) vertices, like the solve they feed.
         colliders = read_colliders(stage, collider_paths, device=device, frame=self.fixed_frame)
         # With dynamics, pass 1 runs per dynamics substep: collision_substeps steps in each.
-        steps = self.config.collision_substeps * (self.config.substeps if self.config.dynamics else 1)
+        steps = self.config.collision_substeps * (self.config.dynamics_substeps if self.config.dynamics else 1)
         self.collisions = CollisionPipeline(colliders, num_skin_points=self.deformer.num_solver_points,
                                             device=device, substeps=steps)
         self.previous_output = wp.zeros(self.deformer.num_solver_points, dtype=self.deformer.model.vec3, device=device)
@@ -196,22 +190,21 @@ class SkinJob:
         kept = stats if decided is self.deformer else decided.stats
         residuals = [r for r in (s.final_residual for s in decided.substep_stats) if np.isfinite(r)]
         remaining = [r for r in (s.remaining_estimate for s in decided.substep_stats) if np.isfinite(r)]
-        record = self._record_host.numpy()  # copied by now: reading the stats waited for the device
+        record = self.output.record()  # copied by now: reading the stats waited for the device
         row = {
             "iterations": int(kept.iterations),
             # The largest over the substeps; None (null in JSON) where nothing was measured: no
             # iteration ran or checks are off.
             "residual": float(max(residuals)) if residuals else None,
-            # The distance to the converged result the residual stands for (README "Frame report").
+            # The distance to the converged result the residual stands for (docs/concepts.md, "Speed against accuracy").
             "remaining_estimate": float(max(remaining)) if remaining else None,
             "solve_ms": float(stats.solve_ms + (kept.solve_ms if kept is not stats else 0.0)),
-            "converged": bool(kept.converged),
+            # Every configured iteration ran: the tolerance (when set) was not reached first.
+            "iteration_cap_reached": not bool(kept.converged),
             "rollbacks": int(stats.rollbacks),
             "kept_rollbacks": int(kept.rollbacks),
             "frozen_vertices": int(np.asarray(stats.frozen_vertices).size),
-            "max_displacement": float(record[KF.RECORD_DISPLACEMENT]),
-            "strain_rms": float(record[KF.RECORD_STRAIN]),
-            "input_strain_rms": float(record[KF.RECORD_INPUT_STRAIN]),
+            **record,
         }
         if fallback:
             row["fallback"] = fallback
@@ -226,32 +219,24 @@ class SkinJob:
             out = self.deformer.from_solver(result.numpy().astype(np.float64))
             row["quality"] = frame_quality(self.quality, out, target.numpy())
             self.quality_rows.append({**row["quality"], "time": t})
-        if not self._settled(row):
-            self.unsettled_frames.append(t)
+        verdict = self._verdict(row, stats, decided)
+        row["settled"] = verdict in (None, "contact", "constraints")
+        figures = (t, row["residual"], row["strain_rms"], row["input_strain_rms"])
+        if verdict in ("contact", "constraints"):
+            row["strain_held_by"] = verdict
+            self.strained_frames[verdict].append(figures)
+        elif verdict is not None:
+            row["unsettled"] = verdict
+            self.unsettled_frames.append(figures)
         self.previous_time = t
         return row
 
     def _enqueue_output(self, result: wp.array) -> None:
-        """The frame's device work after the solve: history for the next frame, the mesh-local output
-        points and their copy to the host buffer, the frame record and its copy."""
+        """The frame's device work after the solve: the mesh-local output points and their copy to the
+        host buffer, the frame record and its copy."""
         t, frame, target, host_points = self._frame
-        deformer, device = self.deformer, self.deformer.device
-        welded_input = self._welded_input()
         to_local = np.linalg.inv(frame.into(self.skin.local_to_world(t)))
-        n = self.skin.num_points
-        launch(KF.output_points, dim=n, device=device,
-               inputs=[result, deformer.representative_device, wp.mat44d(to_local.T), self._local_points])
-        lower, upper = self._extent_partials
-        launch(KL.bounds_partials, dim=lower.shape[0], device=device, inputs=[self._local_points_only, lower, upper])
-        launch(KF.extent_finish, dim=1, device=device, inputs=[lower, upper, self._local_points, n])
-        wp.copy(host_points.packed, self._local_points)
-        owner, neighbor, rest = self._strain_sample
-        launch(KF.record_partials, dim=self._record_partials.shape[0], device=device,
-               inputs=[result, welded_input, target, deformer.representative_device, owner, neighbor, rest,
-                       self._record_partials])
-        launch(KF.record_finish, dim=1, device=device,
-               inputs=[self._record_partials, owner.shape[0], self._record_device])
-        wp.copy(self._record_host, self._record_device)
+        self.output.enqueue(result, self._welded_input(), target, to_local, host_points.packed)
 
     def _welded_input(self) -> wp.array:
         """This frame's input in the solver's order, before pass 1 (the collapse check's reference)."""
@@ -313,8 +298,7 @@ class SkinJob:
                 return out, "kept the re-solve's rolled-back result (no earlier frame to continue from)"
             return rolled_back, "kept the rolled-back result (no earlier frame to continue from)"
         carried = wp.empty_like(rolled_back)
-        launch(KF.carry_displacement, dim=carried.shape[0], device=self.deformer.device,
-               inputs=[self._welded_input(), self._previous_result, self._previous_raw, carried])
+        carry_displacement(self._welded_input(), self._previous_result, self._previous_raw, carried)
         if contacts is not None:  # the move from the previous result, resolved like an iteration's
             contacts.resolve_iterate(self.previous_output, carried)
         if dynamics:
@@ -325,13 +309,11 @@ class SkinJob:
     def _safe(self):
         """The fallback deformer: the same mesh and settings, plain sweeps, more iterations."""
         if self._safe_deformer is None:
-            import pyramid_warp as pw
-
             # Plain sweeps read only a tenfold rise as divergence (kernels.loop_control.finalize_check).
             config = dataclasses.replace(self.config, solver="jacobi",
                                          iterations=max(1, self.config.iterations) * FALLBACK_ITERATION_FACTOR)
-            self._safe_deformer = pw.Deformer(self._rest, self.skin.face_vertex_counts, self.skin.face_vertex_indices,
-                                              config=config, device=self._device, up_axis=UP_VECTORS[self._up_axis])
+            self._safe_deformer = Deformer(self._rest, self.skin.face_vertex_counts, self.skin.face_vertex_indices,
+                                           config=config, device=self._device, up_axis=UP_VECTORS[self._up_axis])
             # One dynamics state for the shot, whichever deformer steps a frame.
             self._safe_deformer.dynamic_state = self.deformer.dynamic_state
         return self._safe_deformer
@@ -351,24 +333,83 @@ class SkinJob:
         inertia outweighs the shape term), which more iterations cannot change."""
         return bool(self.config.dynamics) and self._converged(row) and self._collapsed(row)
 
-    def _settled(self, row: dict) -> bool:
+    def _verdict(self, row: dict, stats, decided) -> str | None:
+        """Why frame ``row`` is not simply settled, or None when it is.  A solve that has not
+        converged is ``"converging"`` (its residual still falls: more iterations help, and how many
+        is measured) or ``"not_converging"`` (rolled back, or a residual that stopped falling: more
+        iterations do not help).  One that converged with its skin strained is ``"contact"``
+        (colliders pushed vertices on the frame: the dent), ``"collapsed"`` (absolute heights
+        collapsed the skin: scale-safe heights help) or ``"constraints"`` (pins, stiffness or
+        conflicting weights hold the strain).  ``"contact"`` and ``"constraints"`` settled: their
+        strain is the result, not a solve cut short."""
         if row.get("preroll", {}).get("unsettled"):  # the shot starts from a rolled-back state
-            return False
-        return self._converged(row) and not self._collapsed(row) or self._stretched_by_jiggle(row)
-
-    def setting_to_try(self) -> str:
-        """What to change when a frame does not settle: scale-safe heights where the mesh runs on
-        absolute ones (they collapse coarse tubes), else more iterations."""
+            self._not_converging = True
+            return "not_converging"
+        converged, collapsed = self._converged(row), self._collapsed(row)
+        if converged and (not collapsed or self._stretched_by_jiggle(row)):
+            return None
+        if not converged:  # first settle the solve; its strain is judged once it has converged
+            needed = None if stats.rollbacks or row["kept_rollbacks"] else self._iterations_to_settle(decided)
+            if needed is None:
+                self._not_converging = True
+                return "not_converging"
+            self._iterations_needed = max(self._iterations_needed, needed)
+            return "converging"
+        collisions = row.get("collisions", {})
+        if collisions.get("pass1_resolved", 0) + collisions.get("pass2_resolved", 0):
+            return "contact"
         if self.deformer.height_mode == "absolute":
+            self._collapsed_absolute = True
+            return "collapsed"
+        return "constraints"
+
+    def _iterations_to_settle(self, deformer) -> int | None:
+        """Iterations that bring every substep's residual to ADVICE_MARGIN x SETTLE_RESIDUAL, from the
+        residuals measured; None when a residual stopped falling.  The larger of two extrapolations
+        is taken: geometric from the last two checks, and a residual falling only as 1 / iterations
+        (the slowest decay the solver shows before its rate sets in), so that the count suffices."""
+        target = ADVICE_MARGIN * SETTLE_RESIDUAL
+        needed = 0.0
+        for substep in deformer.substep_stats:
+            history, at = np.asarray(substep.residual_history), np.asarray(substep.residual_iterations)
+            if not history.size or not np.isfinite(history[-1]) or history[-1] <= target:
+                continue
+            ran = max(int(substep.iterations), 1)
+            estimate = ran * history[-1] / target
+            if history.size >= 2:
+                if not history[-1] < history[-2]:
+                    return None
+                rate = (history[-1] / history[-2]) ** (1.0 / max(int(at[-1] - at[-2]), 1))
+                estimate = max(estimate, ran + math.log(target / history[-1]) / math.log(rate))
+            needed = max(needed, estimate)
+        return int(math.ceil(needed))
+
+    def setting_to_try(self) -> str | None:
+        """What to change so that the unsettled frames settle, where something measured will:
+        scale-safe heights where absolute ones collapsed the skin, else the iteration count the
+        still-converging frames' residuals call for (rounded up to a multiple of 10).  None when no
+        setting is known to help (a residual that does not fall)."""
+        if self._collapsed_absolute:
             return "--set height_mode=scale_safe"
-        return f"--iterations {2 * self.config.iterations}"
+        advised = -(-self._iterations_needed // 10) * 10
+        if 0 < advised <= MAX_ITERATIONS:
+            return f"--iterations {advised}"
+        return None
 
     def settle_report(self) -> dict | None:
-        """The frames that did not settle and the setting to try, or None when all settled."""
+        """The frames that did not settle, their largest residual and strain, whether one's residual
+        stopped falling, and the setting to try (None: none known to help); None when all settled."""
         if not self.unsettled_frames:
             return None
-        return {"mesh": str(self.skin.path), "frames": list(self.unsettled_frames), "try": self.setting_to_try(),
+        return {"mesh": str(self.skin.path), **_frame_figures(self.unsettled_frames), "try": self.setting_to_try(),
+                "iterations_needed": self._iterations_needed or None, "not_converging": self._not_converging,
                 "height_mode": self.deformer.height_mode}
+
+    def strain_report(self) -> list[dict]:
+        """Frames whose solve converged with the skin strained beyond its input, by what holds the
+        strain: ``"contact"`` with the colliders (the dent) or the ``"constraints"``."""
+        return [{"mesh": str(self.skin.path), "held_by": cause, **_frame_figures(frames)}
+                for cause, frames in self.strained_frames.items() if frames]
 
     def quality_summary(self) -> dict | None:
         """The worst value of each quality figure and its frame (``<name>_frame``), when measured."""
@@ -389,8 +430,10 @@ class SkinJob:
         return measures
 
     def state_record(self, input_path, device: str) -> dict:
-        """Everything this skin needs to resume after the frame just solved (see shot_state)."""
-        record = self.deformer.dynamic_state.to_arrays()
+        """Everything this skin needs to resume after the frame just solved (see shot_state): the
+        dynamics state, and the history the next frame's collisions and fallback start from."""
+        state = self.deformer.dynamic_state
+        record = {} if state is None else state.to_arrays()
         record["fingerprint"] = np.array(self.fingerprint(input_path, device))
         record["previous_time"] = np.array(self.previous_time)
         record["previous_displacement"] = self._previous_result.numpy() - self._previous_raw.numpy()
@@ -404,7 +447,8 @@ class SkinJob:
         if str(record["fingerprint"]) != self.fingerprint(input_path, device):
             raise InputError(f"--resume: prim {self.skin.path}: the saved state was made with other settings, "
                              "input, frame rate or device; rerun without --resume")
-        self.deformer.dynamic_state.from_arrays(record)
+        if self.deformer.dynamic_state is not None:
+            self.deformer.dynamic_state.from_arrays(record)
         self.previous_time = float(record["previous_time"])
         # The fallback adds previous_result - previous_raw to a frame's input: keep the displacement.
         self._previous_result.assign(np.asarray(record["previous_displacement"]))
@@ -426,7 +470,7 @@ class SkinJob:
                             f"input (lag_warning {self.config.lag_warning:.2%})")
         if dynamics and dynamics["energy_grew"]:
             warnings.append(f"{self.skin.path}: the jiggle energy grew to {dynamics['jiggle_energy']:.4g} while the "
-                            "input stood still (the dynamic step is not converging: more iterations or substeps)")
+                            "input stood still (the dynamic step is not converging: more iterations or dynamics_substeps)")
         if row["rollbacks"]:
             text = f"{self.skin.path}: the safeguard rolled back {row['rollbacks']} time(s)"
             warnings.append(f"{text}; {row['fallback']}" if row.get("fallback") else text)
@@ -434,13 +478,17 @@ class SkinJob:
             warnings.append(f"{self.skin.path}: the jiggle stretches the skin (edge strain {row['strain_rms']:.2g} against "
                             f"the input's {row['input_strain_rms']:.2g}); stiffen it: a higher jiggle_frequency, "
                             "jiggleFrequency or follow painted up")
-        if not self._settled(row):
-            why = (f"edge strain {row['strain_rms']:.2g} against the input's {row['input_strain_rms']:.2g}"
-                   if self._collapsed(row) else f"final residual {row['residual'] or 0.0:.2g}, {row['kept_rollbacks']} rollback(s)")
-            warnings.append(f"{self.skin.path}: did not settle ({why}); try {self.setting_to_try()}")
-        if self.config.tolerance > 0.0 and not row["converged"]:
+        if self.config.tolerance > 0.0 and row["iteration_cap_reached"]:
             warnings.append(f"{self.skin.path}: not converged after {row['iterations']} iterations")
         pinched = row.get("collisions", {}).get("pinched", 0)
         if pinched:
             warnings.append(f"{self.skin.path}: {pinched} pinched vertex(es) resolved softly")
         return warnings
+
+
+def _frame_figures(frames: list[tuple]) -> dict:
+    """The report's account of (time, residual, strain, input strain) rows: the frames and the worst figures."""
+    residuals = [r for _, r, _, _ in frames if r is not None]
+    worst = max(frames, key=lambda f: f[2])
+    return {"frames": [f[0] for f in frames], "residual_max": max(residuals) if residuals else None,
+            "strain_rms_max": worst[2], "input_strain_rms_at_max": worst[3]}

@@ -3,7 +3,9 @@ temporary siblings, and renamed into place together at the end, or removed.
 
 A run builds one :class:`OutputPlan`.  Each output (``-o``, ``--preview``, ``--report``, and whatever a
 feature adds, such as saved solver states) is registered with :meth:`OutputPlan.add`, which checks at
-once that its folder exists, is a folder and is writable.  :meth:`OutputPlan.check_inputs` then
+once that its folder is a folder and is writable, creating missing folders as a render or cache
+output node does (:attr:`OutputPlan.created_folders`; removed again, when still empty, by a run that
+writes nothing).  :meth:`OutputPlan.check_inputs` then
 refuses any output that is the input or a local file of the input's layer stack (sublayers,
 references, payloads, value clips) or an asset it uses.  Paths are compared resolved (symlinks
 followed) *and* by inode (hard links), never as strings.
@@ -15,7 +17,12 @@ all with the run's signals deferred, and :meth:`OutputPlan.discard` removes what
 
 from __future__ import annotations
 
+import errno
+import hashlib
 import os
+import re
+import shutil
+import socket
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
@@ -23,7 +30,8 @@ from pathlib import Path
 from ..errors import InputError
 from .interrupt import RunInterrupted, raise_if_interrupted, signals_deferred
 
-__all__ = ["OutputPlan", "PlannedOutput", "input_files", "write_file_atomically"]
+__all__ = ["NoSpaceError", "OutputPlan", "PlannedOutput", "format_bytes", "input_files", "remove_dead_partials",
+           "write_file_atomically"]
 
 
 @dataclass(frozen=True)
@@ -46,6 +54,11 @@ class OutputPlan:
     def __init__(self):
         self._outputs: list[PlannedOutput] = []
         self._pending: dict[Path, Path] = {}  # final path -> temporary sibling written so far
+        self._scratch: dict[Path, Path] = {}  # working file beside an output -> that output
+        self._estimates: dict[Path, int] = {}  # output -> bytes it is expected to take (check_space)
+        self._free_at_start: dict[int, int] = {}  # filesystem -> bytes free when check_space ran
+        self.created_folders: list[Path] = []  # folders add() made, outermost first
+        self._committed = False
 
     @property
     def outputs(self) -> tuple[PlannedOutput, ...]:
@@ -56,9 +69,10 @@ class OutputPlan:
         words such as ``"the preview"`` with a ``hint`` on how to choose it); returns its absolute
         path.
 
-        Raises InputError (naming ``flag`` and the path as given) when the path has the wrong
-        extension, is a folder, lies in a folder that does not exist, is a file or cannot be
-        written, or is the same file as an output registered before."""
+        Missing folders on the way are created (and listed in :attr:`created_folders`).  Raises
+        InputError (naming ``flag`` and the path as given) when the path has the wrong extension,
+        is a folder, lies under a file, in a folder that cannot be created or written, or is the
+        same file as an output registered before."""
         given = Path(path)
         absolute = Path(os.path.abspath(given))
         planned = PlannedOutput(flag, given, absolute, hint)
@@ -68,7 +82,7 @@ class OutputPlan:
                 raise InputError(f"{what}: the file must end in {', '.join(suffixes)}")
             if absolute.is_dir():
                 raise InputError(f"{what} is a folder; name a file")
-            _check_folder(absolute.parent, what)
+            self.created_folders.extend(_ensure_folder(absolute.parent, what))
             for other in self._outputs:
                 if _same_file(absolute, other.path):
                     raise InputError(f"{what} and {other.describe()} are the same file; give them different paths")
@@ -100,11 +114,39 @@ class OutputPlan:
         previous = self._pending.pop(path, None)
         if previous is not None:
             _remove(previous)
-        handle, name = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=f".partial{path.suffix}", dir=path.parent)
-        os.close(handle)
-        os.chmod(name, 0o666 & ~_umask())  # mkstemp makes files private; give the usual permissions
-        self._pending[path] = Path(name)
-        return Path(name)
+        self._pending[path] = _new_sibling(path)
+        return self._pending[path]
+
+    def scratch(self, path: Path) -> Path:
+        """A new hidden working file beside the registered output ``path`` (named and created like
+        :meth:`temporary`), removed by :meth:`commit` and :meth:`discard` and never renamed by the
+        plan: a delta layer's periodic saves go there, and the writer makes the output from it."""
+        path = Path(path)
+        if not any(p.path == path for p in self._outputs):
+            raise ValueError(f"{path} is not a planned output")
+        scratch = _new_sibling(path)
+        self._scratch[scratch] = path
+        return scratch
+
+    def check_space(self, estimates: dict[Path, int]) -> None:
+        """Refuse, before anything is solved, outputs that cannot fit: ``estimates`` gives the bytes
+        each registered output is expected to take; they are summed per filesystem and compared with
+        its free space (``shutil.disk_usage``).  Raises InputError saying how much is needed and
+        free; the estimates also size the message of a disk that fills up anyway."""
+        self._estimates = {Path(path): int(size) for path, size in estimates.items()}
+        self._free_at_start.clear()
+        needed: dict[int, list] = {}
+        for path, size in self._estimates.items():
+            device = os.stat(path.parent).st_dev
+            needed.setdefault(device, [path.parent, 0, []])
+            needed[device][1] += size
+            needed[device][2].append(path)
+        for device, (folder, size, paths) in needed.items():
+            free = self._free_at_start[device] = shutil.disk_usage(folder).free
+            if size > free:
+                names = ", ".join(self._planned(p).describe() for p in paths)
+                raise InputError(f"not enough space for {names}: about {format_bytes(size)} needed on the filesystem "
+                                 f"of {folder}, {format_bytes(free)} free; free some space or write elsewhere")
 
     def write_bytes(self, path: Path, data: bytes) -> Path:
         """Write ``data`` to a temporary sibling of ``path`` (committed with the others)."""
@@ -115,6 +157,10 @@ class OutputPlan:
     def size(self, path: Path) -> int:
         """Bytes written so far to the temporary sibling of ``path``."""
         return self._pending[Path(path)].stat().st_size
+
+    def written(self, path: Path) -> Path:
+        """The temporary sibling written so far for the registered output ``path``."""
+        return self._pending[Path(path)]
 
     def commit(self) -> None:
         """Rename every written temporary onto its output.  Signals are deferred meanwhile, so a
@@ -128,6 +174,8 @@ class OutputPlan:
                 for final, temp in list(self._pending.items()):
                     os.replace(temp, final)
                     del self._pending[final]
+                self._committed = True
+            self._remove_scratch()
             raise_if_interrupted()
         except RunInterrupted as exc:  # delivered once the renames were done
             exc.outputs_complete = not self._pending
@@ -142,22 +190,91 @@ class OutputPlan:
 
     def __exit__(self, exc_type, exc, tb) -> None:
         temporaries = {str(temp): final for final, temp in self._pending.items()}
+        temporaries.update({str(scratch): final for scratch, final in self._scratch.items()})
+        # ... and files a feature writes in place during the run (a dynamics state).
+        temporaries.update({str(p.path): p.path for p in self._outputs})
         self.discard()  # after a commit there is nothing left to discard
-        if exc is None or isinstance(exc, (ValueError, RunInterrupted)):
+        if exc is None or isinstance(exc, (ValueError, RunInterrupted, NoSpaceError)):
             return
         # A failure while writing names the user's path, not the hidden temporary.
         for temp, final in temporaries.items():
-            planned = next(p for p in self._outputs if p.path == final)
+            planned = self._planned(final)
+            if isinstance(exc, OSError) and exc.errno == errno.ENOSPC and temp in f"{exc.filename} {exc}":
+                raise self._no_space(planned) from None
             if isinstance(exc, OSError) and exc.filename == temp:
                 raise OSError(exc.errno, exc.strerror, str(planned.given)) from None
             if temp in str(exc):
                 raise RuntimeError(f"cannot write {planned.describe()}: {str(exc).replace(temp, str(planned.given))}") from None
 
+    def _planned(self, path: Path) -> PlannedOutput:
+        return next(p for p in self._outputs if p.path == Path(path))
+
+    def _no_space(self, planned: PlannedOutput) -> "NoSpaceError":
+        """The one line for a filesystem that filled up while ``planned`` was written (the space
+        others took meanwhile, or more than :meth:`check_space` could foresee)."""
+        folder = planned.path.parent
+        device = os.stat(folder).st_dev
+        needed = sum(size for path, size in self._estimates.items() if os.stat(path.parent).st_dev == device)
+        figures = []
+        if needed:
+            figures.append(f"about {format_bytes(needed)} needed")
+        if device in self._free_at_start:
+            figures.append(f"{format_bytes(self._free_at_start[device])} free when the run started")
+        said = f" ({', '.join(figures)})" if figures else ""
+        return NoSpaceError(f"no space left on the filesystem of {folder} while writing {planned.describe()}{said}; "
+                            "nothing was written: free some space or write elsewhere")
+
     def discard(self) -> None:
-        """Remove every temporary written so far; the outputs themselves were never touched."""
+        """Remove every temporary written so far, and (before a commit) the folders :meth:`add`
+        made that are still empty; the outputs themselves were never touched."""
         for temp in self._pending.values():
             _remove(temp)
         self._pending.clear()
+        self._remove_scratch()
+        if not self._committed:
+            for folder in reversed(self.created_folders):
+                try:
+                    folder.rmdir()
+                except OSError:  # something else was put there meanwhile: not ours to remove
+                    break
+            self.created_folders.clear()
+
+
+    def _remove_scratch(self) -> None:
+        for path in self._scratch:
+            _remove(path)
+        self._scratch.clear()
+
+
+class NoSpaceError(OSError):
+    """The output's filesystem filled up during the run: one line saying where, how much was
+    needed and is free."""
+
+    def __init__(self, message: str):
+        super().__init__(errno.ENOSPC, message)
+
+    def __str__(self) -> str:
+        return self.strerror
+
+
+def format_bytes(size: float) -> str:
+    """``3.1 MB``: decimal units, as ``df -H`` and file browsers show sizes."""
+    units = ("B", "kB", "MB", "GB", "TB")
+    scale = 0
+    while abs(size) >= 1000 and scale < len(units) - 1:
+        size /= 1000
+        scale += 1
+    return f"{size:.0f} B" if scale == 0 else f"{size:.1f} {units[scale]}"
+
+
+def _new_sibling(path: Path) -> Path:
+    """A new, empty, hidden file beside ``path`` with its extension (``O_EXCL``), named after it and
+    the process that owns it (see :func:`remove_dead_partials`), with the usual permissions."""
+    handle, name = tempfile.mkstemp(prefix=f".{path.stem}.{_owner_tag()}.", suffix=f".partial{path.suffix}",
+                                    dir=path.parent)
+    os.close(handle)
+    os.chmod(name, 0o666 & ~_umask())  # mkstemp makes files private
+    return Path(name)
 
 
 def input_files(input_path) -> dict[Path, str]:
@@ -196,23 +313,38 @@ def _package_file(path: str) -> Path:
     return Path(os.path.abspath(path))
 
 
-def _check_folder(folder: Path, what: str) -> None:
-    """The folder must exist, be a folder and accept new files (probed by creating one)."""
+def _ensure_folder(folder: Path, what: str) -> list[Path]:
+    """The folder must be a folder (made, with its missing parents, when it does not exist) and
+    accept new files (probed by creating one).  Returns the folders made, outermost first."""
+    created = []
     if not folder.exists():
         blocker = next((p for p in folder.parents if p.exists()), None)
         if blocker is not None and not blocker.is_dir():
             raise InputError(f"{what}: {blocker} is a file, not a folder")
         if folder.is_symlink():
             raise InputError(f"{what}: folder {folder} is a broken symbolic link")
-        raise InputError(f"{what}: folder {folder} does not exist")
+        missing = [folder] + [p for p in folder.parents if not p.exists()]
+        for made in reversed(missing):
+            try:
+                made.mkdir()
+            except FileExistsError:  # made meanwhile by another process: use it
+                continue
+            except OSError as exc:
+                for undo in reversed(created):
+                    undo.rmdir()
+                raise InputError(f"{what}: cannot create folder {made} ({exc.strerror or exc})") from None
+            created.append(made)
     if not folder.is_dir():
         raise InputError(f"{what}: {folder} is a file, not a folder")
     try:
         handle, probe = tempfile.mkstemp(prefix=".pyramid-warp-probe.", dir=folder)
     except OSError as exc:
+        for undo in reversed(created):
+            undo.rmdir()
         raise InputError(f"{what}: cannot write in folder {folder} ({exc.strerror or exc})") from None
     os.close(handle)
     os.unlink(probe)
+    return created
 
 
 def _same_file(a: Path, b: Path) -> bool:
@@ -230,15 +362,65 @@ def write_file_atomically(path, data: bytes) -> None:
     """Write ``data`` to ``path`` through a temporary sibling and a rename (a single file outside
     a run, such as the example scenes)."""
     path = Path(path)
-    handle, name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".partial", dir=path.parent)
+    temp = _new_sibling(path)
     try:
-        with os.fdopen(handle, "wb") as stream:
-            stream.write(data)
-        os.chmod(name, 0o666 & ~_umask())
-        os.replace(name, path)
+        temp.write_bytes(data)
+        os.replace(temp, path)
     except BaseException:
-        _remove(Path(name))
+        _remove(temp)
         raise
+
+
+def _owner_tag() -> str:
+    """``host-space-pid``: which process owns a partial file.  The host and its process-id space
+    (the boot and the pid namespace: containers of one host may share a hostname, never a pid
+    namespace) because an output folder may be shared by processes whose ids mean nothing here."""
+    host = re.sub(r"[^A-Za-z0-9-]", "-", socket.gethostname()) or "host"
+    return f"{host}-{_process_space()}-{os.getpid()}"
+
+
+def _process_space() -> str:
+    """Eight hex digits naming this boot's pid namespace ("0" where the system does not say)."""
+    try:
+        boot = Path("/proc/sys/kernel/random/boot_id").read_text().strip()
+        namespace = os.stat("/proc/self/ns/pid").st_ino
+    except OSError:
+        return "0"
+    return hashlib.sha1(f"{boot}/{namespace}".encode()).hexdigest()[:8]
+
+
+def remove_dead_partials(paths) -> list[Path]:
+    """Remove the partial files beside each of ``paths`` that a run on this host left when it died
+    (killed, or crashed by a signal): those whose owning process no longer exists.  A live run's,
+    another host's and any other file are never touched.  Returns the files removed."""
+    host = _owner_tag().rsplit("-", 1)[0]  # this host and process-id space
+    removed = []
+    for path in paths:
+        path = Path(path)
+        pattern = re.compile(rf"\.{re.escape(path.stem)}\.{re.escape(host)}-(\d+)\.[^.]+"
+                             rf"\.partial{re.escape(path.suffix)}")
+        try:
+            names = os.listdir(path.parent)
+        except OSError:
+            continue
+        for name in names:
+            match = pattern.fullmatch(name)
+            if match and not _process_exists(int(match.group(1))):
+                _remove(path.parent / name)
+                removed.append(path.parent / name)
+    return removed
+
+
+def _process_exists(pid: int) -> bool:
+    if pid == os.getpid():
+        return True
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # another user's: alive
+        return True
+    return True
 
 
 def _remove(path: Path) -> None:

@@ -1,8 +1,8 @@
 """USD authoring in a process of its own, sharing neither the frame loop's thread nor its GIL.
 
 Once the solve is one captured CUDA graph, what is left of a frame on the frame loop's thread is
-USD authoring (2.9-4.1 ms for 100k points on an H100's host: new Vt arrays, the velocities and the
-layer's periodic saves, the largest part on this repo's CPU).  A writer thread cannot take it
+USD authoring (new Vt arrays, the velocities and the layer's periodic saves: milliseconds a frame
+for 100k points; benchmarks/RESULTS.md).  A writer thread cannot take it
 off that thread's budget, because its USD calls hold the GIL a millisecond at a time
 (background_writer's module doc).  Here a child process owns the :class:`DeltaLayerWriter`; the
 frame loop copies each mesh's frame into a ring of slots in memory both processes map, and sends a
@@ -11,9 +11,9 @@ few bytes saying where it lies.
 Messages are pickled tuples over a socket pair, answered in order::
 
     frame loop -> child: ("init", {...}) once, then ("write", path, t, slot, has_extent),
-                         ("end_frame", t), ("export", path), ("finish",), ("abort",)
+                         ("end_frame", t), ("save",), ("finish",), ("abort",)
     child -> frame loop: ("ready",) once its imports are done, ("authored", frames, busy_s) after
-                         each end_frame, ("exported",), ("finished", busy_s),
+                         each end_frame, ("saved",), ("finished", busy_s),
                          ("error", category, message, traceback)
 
 The child runs in a session of its own, so a terminal's Ctrl-C or hang-up reaches only the frame
@@ -40,10 +40,13 @@ import numpy as np
 from pxr import Sdf, UsdUtils
 
 from ..usd.writer import DeltaLayerWriter, MeshOutput
+from .input_watch import read_usdc_without_mmap
 
 _VEC3F_BYTES = 12
 #: The most memory the ring of handed-over frames takes by default (it keeps at least two frames).
 RING_BYTES = 256 << 20
+#: How many frames the loop may run ahead of the child's authoring when the layer saves by bytes.
+DEFAULT_DEPTH = 25
 #: How long a child may take to import USD and say it is ready (it takes about 0.5 s; a program
 #: that is not a Python interpreter may never answer).
 STARTUP_TIMEOUT_S = 60.0
@@ -77,7 +80,7 @@ def _memory_bytes(num_points: dict[str, int], slots: int) -> int:
 
 class WriterProcess:
     """A :class:`DeltaLayerWriter` running in a child process, with its interface: ``write``,
-    ``end_frame``, ``export_frames``, ``finish`` and ``abort``.
+    ``end_frame``, ``save``, ``finish`` and ``abort``.
 
     Constructing it starts the child, which imports USD while the run reads and binds; :meth:`open`
     then gives it the layer to write.  ``write`` copies the frame into the shared ring and returns;
@@ -125,12 +128,13 @@ class WriterProcess:
         self._ready = True
 
     def open(self, output_path, input_path, input_layer, metrics, meshes: list[MeshOutput], num_points: dict,
-             plan, preview_path=None, save_every: int = 25, depth: int | None = None) -> "WriterProcess":
+             plan, preview_path=None, save_every: int | None = None, provenance: dict | None = None,
+             partial_path=None, keep_partial: bool = False, depth: int | None = None) -> "WriterProcess":
         """Have the child start the layer, as ``DeltaLayerWriter(output_path, input_path,
-        input_layer, metrics, meshes, plan, preview_path, save_every)`` would; ``num_points`` gives
-        each mesh's point count.  ``depth``: how many frames the loop may run ahead; by default
-        ``save_every`` (the child's saves come in bursts of that many frames, 30-40 ms for 25
-        frames of 100k points, and the loop keeps going meanwhile), within
+        input_layer, metrics, meshes, plan, preview_path, save_every, provenance, partial_path,
+        keep_partial)`` would; ``num_points`` gives each mesh's point count.  ``depth``: how many
+        frames the loop may run ahead; by default ``save_every`` or :data:`DEFAULT_DEPTH` (the
+        child's saves come in bursts, and the loop keeps going meanwhile), within
         :data:`RING_BYTES`.  Returns this writer."""
         self.wait_ready()
         output_path = Path(os.path.abspath(output_path))
@@ -139,10 +143,11 @@ class WriterProcess:
         temporaries = {str(output_path): str(plan.temporary(output_path))}
         if preview_path is not None:
             temporaries[str(preview_path)] = str(plan.temporary(preview_path))
+        partial = plan.scratch(output_path) if partial_path is None else Path(partial_path)
         num_points = {str(path): int(count) for path, count in num_points.items()}
         if depth is None:
             frame_bytes = _memory_bytes(num_points, 1)
-            depth = min(int(save_every), RING_BYTES // frame_bytes - 1)
+            depth = min(int(save_every or DEFAULT_DEPTH), RING_BYTES // frame_bytes - 1)
         self._slots = max(1, int(depth)) + 1
         size = _memory_bytes(num_points, self._slots)
         os.ftruncate(self._memory_file.fileno(), size)
@@ -153,7 +158,8 @@ class WriterProcess:
             "input_metadata": _metadata_text(input_layer), "metrics": metrics,
             "meshes": [mesh.to_plain() for mesh in meshes], "num_points": num_points,
             "slots": self._slots, "memory_bytes": size, "temporaries": temporaries,
-            "preview": None if preview_path is None else str(preview_path), "save_every": int(save_every),
+            "preview": None if preview_path is None else str(preview_path), "save_every": save_every,
+            "provenance": provenance, "partial": str(partial), "keep_partial": bool(keep_partial),
         }))
         return self
 
@@ -185,10 +191,10 @@ class WriterProcess:
         while self._frames_authored < self._frames_sent:
             self._receive(until="authored")
 
-    def export_frames(self, path: Path) -> None:
-        """Have the child write a copy of the frames authored so far to ``path``."""
-        self._send(("export", str(path)))
-        self._receive(until="exported")
+    def save(self) -> None:
+        """Have the child save the frames authored so far to the layer's partial file."""
+        self._send(("save",))
+        self._receive(until="saved")
 
     def finish(self) -> None:
         """Have the child finish and save the layer and the preview to their temporaries, and wait
@@ -279,8 +285,10 @@ def _anonymous_file():
 
 def _child_environment() -> dict:
     """This environment, with the folder this package was imported from first on the child's path
-    (a checkout run without installing, as the tests and the GPU machine run it)."""
+    (a checkout run without installing, as the tests and the GPU machine run it), and usdc files
+    read without mmap."""
     environment = dict(os.environ)
+    read_usdc_without_mmap(environment)  # the child reads back the partial layer it saves
     root = str(Path(__file__).resolve().parents[2])
     environment["PYTHONPATH"] = os.pathsep.join([root] + [p for p in [environment.get("PYTHONPATH")] if p])
     return environment
@@ -294,8 +302,12 @@ def _metadata_text(layer) -> str:
     return copy.ExportToString()
 
 
-def _rebuild_error(category: str, message: str, child_traceback: str) -> BaseException:
-    error = (OSError if category == "os" else WriterProcessError)(message)
+def _rebuild_error(category: str, message, child_traceback: str) -> BaseException:
+    if category == "os":
+        number, text, filename = message
+        error = OSError(text) if number is None else OSError(number, text, filename)
+    else:
+        error = WriterProcessError(message)
     error.__cause__ = _ChildTraceback(child_traceback)
     return error
 
@@ -327,7 +339,8 @@ def serve(connection: Connection, memory_fd: int) -> None:
         writer = DeltaLayerWriter(init["output"], init["input"], input_metadata, init["metrics"],
                                   [MeshOutput.from_plain(mesh) for mesh in init["meshes"]],
                                   _ReservedTemporaries(init["temporaries"]), preview_path=init["preview"],
-                                  save_every=init["save_every"])
+                                  save_every=init["save_every"], provenance=init["provenance"],
+                                  partial_path=init["partial"], keep_partial=init["keep_partial"])
         while True:
             message = connection.recv()
             kind = message[0]
@@ -342,9 +355,10 @@ def serve(connection: Connection, memory_fd: int) -> None:
                 frames += 1
                 busy_s += time.perf_counter() - began
                 connection.send(("authored", frames, busy_s))
-            elif kind == "export":
-                writer.export_frames(Path(message[1]))
-                connection.send(("exported",))
+            elif kind == "save":
+                writer.save()
+                busy_s += time.perf_counter() - began
+                connection.send(("saved",))
             elif kind == "finish":
                 writer.finish()
                 busy_s += time.perf_counter() - began
@@ -357,7 +371,9 @@ def serve(connection: Connection, memory_fd: int) -> None:
         return
     except BaseException as exc:  # noqa: BLE001 - sent to the frame loop, never lost
         category = "os" if isinstance(exc, OSError) else "other"
-        message = str(exc) if category == "os" else f"{type(exc).__name__}: {exc}"
+        # An OSError comes back as itself (errno and file kept: the run names the user's path).
+        message = ((exc.errno, exc.strerror or str(exc), exc.filename) if category == "os"
+                   else f"{type(exc).__name__}: {exc}")
         try:
             connection.send(("error", category, message, traceback.format_exc()))
         except OSError:

@@ -9,7 +9,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from pxr import Sdf, Tf, Usd, UsdGeom, UsdUtils
+from pxr import Sdf, Tf, Usd, UsdGeom, UsdSkel, UsdUtils
 
 from ..errors import InputError
 from .composition import (
@@ -185,6 +185,17 @@ class SkinSelection:
     prims: tuple[Usd.Prim, ...]
     how: str
     kinds: dict
+    #: Copies inside instances that the same choice would have taken (no layer can override them).
+    left_in_instances: tuple[str, ...] = ()
+
+    def instances_note(self) -> str | None:
+        """What was left inside instances and why, in one line (None when nothing was)."""
+        if not self.left_in_instances:
+            return None
+        count = len(self.left_in_instances)
+        listed = ", ".join(self.left_in_instances[:3]) + (", ..." if count > 3 else "")
+        return (f"left alone {count} mesh prim{'s' if count > 1 else ''} inside instances ({listed}): a layer cannot "
+                "override an instance's prims; make an instance editable (instanceable = false) to deform its copy")
 
     def describe(self) -> str:
         """One line saying which meshes were taken, for the screen and the report."""
@@ -199,14 +210,19 @@ def select_skins(stage: Usd.Stage, paths=()) -> SkinSelection:
     every deforming mesh of the stage (UsdSkel-bound, or with time-sampled points) that carries no
     other role.  A mesh that only moves rigidly (animated transform) is never taken automatically.
 
-    Meshes inside instances (instance proxies, prototypes) are refused: no layer can override them."""
+    Meshes inside instances (instance proxies, prototypes) are refused: no layer can override them.
+    Those that the role or the automatic choice would take are named in ``left_in_instances``."""
     kinds = {}
+    left = []
     if paths:
         prims, how = [_prim_at(stage, p, "--mesh") for p in paths], "--mesh"
     else:
         prims, how = prims_with_role(stage, SKIN_ROLE), ROLE_ATTR
+        left = [p for p in prims_inside_instances(stage, lambda p: _has_role(p, SKIN_ROLE))]
         if not prims:
-            kinds = {str(p.GetPath()): kind for p, kind in deforming_meshes(stage) if not _has_any_role(p)}
+            found = deforming_meshes(stage, instance_proxies=True)
+            kinds = {str(p.GetPath()): kind for p, kind in found if not _has_any_role(p) and not p.IsInstanceProxy()}
+            left = [p for p, _ in found if p.IsInstanceProxy() and not _has_any_role(p)]
             prims, how = [stage.GetPrimAtPath(path) for path in kinds], "automatic"
     for prim in prims:
         if not prim.IsA(UsdGeom.Mesh):
@@ -217,7 +233,8 @@ def select_skins(stage: Usd.Stage, paths=()) -> SkinSelection:
     if not prims:
         raise InputError(_nothing_selected(stage))
     _reject_duplicates(prims, "--mesh")
-    return SkinSelection(prims=tuple(prims), how=how, kinds=kinds)
+    return SkinSelection(prims=tuple(prims), how=how, kinds=kinds,
+                         left_in_instances=tuple(str(p.GetPath()) for p in left))
 
 
 def select_skin_prims(stage: Usd.Stage, paths=()) -> list[Usd.Prim]:
@@ -225,14 +242,41 @@ def select_skin_prims(stage: Usd.Stage, paths=()) -> list[Usd.Prim]:
     return list(select_skins(stage, paths).prims)
 
 
-def deforming_meshes(stage: Usd.Stage) -> list[tuple[Usd.Prim, str]]:
-    """Every mesh whose shape changes over time, with why: ``"UsdSkel-bound"`` or ``"animated points"``."""
-    from .reader import find_skel_bindings  # reader builds on this module
+@dataclass
+class SkelBinding:
+    """A skinned mesh's UsdSkel queries: its skeleton's and its own skinning query."""
 
-    skinned = find_skel_bindings(stage)
+    skeleton_query: UsdSkel.SkeletonQuery
+    skinning_query: UsdSkel.SkinningQuery
+
+
+def find_skel_bindings(stage: Usd.Stage, instance_proxies: bool = False) -> dict[Sdf.Path, SkelBinding]:
+    """Skinned prim path -> its skeleton and skinning queries, for every SkelRoot of the stage:
+    the meshes UsdSkel deforms, by joint influences, blend shapes or both.  With
+    ``instance_proxies``, those inside instances too (to list them: no layer can override them)."""
+    predicate = Usd.TraverseInstanceProxies(Usd.PrimDefaultPredicate) if instance_proxies else Usd.PrimDefaultPredicate
+    cache = UsdSkel.Cache()
+    bindings = {}
+    for prim in stage.Traverse(predicate):
+        if not prim.IsA(UsdSkel.Root):
+            continue
+        root = UsdSkel.Root(prim)
+        cache.Populate(root, predicate)
+        for binding in cache.ComputeSkelBindings(root, predicate):
+            skel_query = cache.GetSkelQuery(binding.GetSkeleton())
+            for target in binding.GetSkinningTargets():
+                if target.HasJointInfluences() or target.HasBlendShapes():
+                    bindings[target.GetPrim().GetPath()] = SkelBinding(skel_query, target)
+    return bindings
+
+
+def deforming_meshes(stage: Usd.Stage, instance_proxies: bool = False) -> list[tuple[Usd.Prim, str]]:
+    """Every mesh whose shape changes over time, with why: ``"UsdSkel-bound"`` or ``"animated
+    points"``; with ``instance_proxies``, those inside instances too."""
+    skinned = find_skel_bindings(stage, instance_proxies)
     found = []
-    for prim in stage.Traverse():
-        if not prim.IsA(UsdGeom.Mesh) or prim.IsInstanceProxy():
+    for prim in stage.Traverse(Usd.TraverseInstanceProxies() if instance_proxies else Usd.PrimDefaultPredicate):
+        if not prim.IsA(UsdGeom.Mesh) or (prim.IsInstanceProxy() and not instance_proxies):
             continue
         if prim.GetPath() in skinned:
             found.append((prim, "UsdSkel-bound"))
@@ -295,7 +339,23 @@ def _reject_duplicates(prims, flag: str) -> None:
         seen.add(prim.GetPath())
 
 
+#: pxr's closing words for an error whose cause it reported first (the parser's file:line:column).
+_CONSEQUENCES = ("Failed to open layer", "Failed to open stage", "Cannot open layer")
+
+
 def tf_message(exc: Exception) -> str:
-    """The readable part of a USD (Tf) error: the text after its source location."""
-    text = str(exc).strip()
-    return text.rsplit(" : ", 1)[-1].strip("'") if " : " in text else text
+    """The readable part of a USD (Tf) error: each reported error's text after pxr's source
+    location, the cause first (a parser's ``shot.usda:6:49: Expected }``); the closing
+    "Failed to open layer" is left out when a cause precedes it."""
+    entries = [str(arg) for arg in getattr(exc, "args", ())] or [str(exc)]
+    messages = []
+    for entry in entries:
+        for part in entry.split("\n\tError in ") if "\tError in " in entry else [entry]:
+            text = part.strip()
+            if text.startswith("Error in ") or " in file " in text.partition(" : ")[0]:
+                text = text.partition(" : ")[2] or text
+            text = text.strip().strip("'").strip()
+            if text and text not in messages:
+                messages.append(text)
+    causes = [m for m in messages if not m.startswith(_CONSEQUENCES)]
+    return "; ".join(causes or messages) or str(exc).strip()

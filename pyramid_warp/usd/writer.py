@@ -7,16 +7,20 @@ into place, so a failed run leaves nothing behind."""
 from __future__ import annotations
 
 import dataclasses
+import errno
 import os
+import re
+import shutil
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
 
 import numpy as np
-from pxr import Sdf, Usd, UsdGeom, UsdSkel, UsdUtils, Vt
+from pxr import Sdf, Tf, Usd, UsdGeom, UsdSkel, UsdUtils, Vt
 
 from ..errors import InputError
 from .composition import delta_spec_path, spec_path_of_ancestor
+from .provenance import stamp_layer
 from .stage import StageMetrics
 from .vt import new_vec3f_array, vec3f_array
 
@@ -25,6 +29,16 @@ if TYPE_CHECKING:  # the writer process imports this module without Warp
 
 #: Authored attributes that no longer match deformed points; blocked with the input's own type.
 STALE_ATTRIBUTES = ("normals", "primvars:normals", "accelerations")
+#: Without ``save_every``, the layer is saved once this much sample data is held since the last
+#: save: what bounds memory.  Each save of a crate file also rewrites every attribute's table of
+#: sample times (16 bytes a sample so far), so saving by bytes rather than by frames keeps that
+#: growth a small share of the file on long shots of small meshes.
+SAVE_BYTES = 64 << 20
+#: At the end, a layer whose saves left more than this share of its file in superseded tables is
+#: written afresh (USD's export holds the whole layer in memory, so only up to COMPACT_BYTES of
+#: samples); otherwise the saved file itself becomes the output.
+COMPACT_WASTE = 0.05
+COMPACT_BYTES = 256 << 20
 
 
 @dataclass
@@ -124,16 +138,23 @@ class DeltaLayerWriter:
 
     Per frame and mesh: points (mesh-local, float32), extent, and (unless the mesh's
     ``MeshOutput.velocities`` is off) velocities in units per second (central differences over the
-    written times; each frame's velocity is written once the next frame is known).  The layer is saved every ``save_every`` frames so that memory stays bounded,
-    to a temporary sibling reserved by the run's :class:`~pyramid_warp.app.outputs.OutputPlan`;
-    :meth:`finish` completes it and writes the preview stage, and the plan renames both into place.
+    written times; each frame's velocity is written once the next frame is known).  The layer is
+    saved every ``save_every`` frames (by default, every :data:`SAVE_BYTES` of samples) so that
+    memory stays bounded, to ``partial_path`` (by default a working file the run's
+    :class:`~pyramid_warp.app.outputs.OutputPlan` reserves beside the output).  :meth:`finish` puts
+    the layer into the plan's temporary sibling of the output: the saved file itself (moved, or with
+    ``keep_partial`` linked, so that a kept dynamics state still reads it), or, where frequent saves
+    left it much larger than one save would, written afresh (see :data:`COMPACT_WASTE`); the preview
+    stage beside it, and the plan renames both into place.
     ``input_layer`` is the layer whose metadata the delta copies: the input's root layer, or a layer
-    holding a copy of its metadata.  Whether the overs will show is :func:`check_overrides_win`'s
-    to say, before the first frame.
+    holding a copy of its metadata.  ``provenance`` (``usd.provenance.provenance_record``) says what
+    wrote the layer, in its ``customLayerData`` and the preview's.  Whether the overs will show is
+    :func:`check_overrides_win`'s to say, before the first frame.
     """
 
     def __init__(self, output_path, input_path, input_layer: Sdf.Layer, metrics: StageMetrics,
-                 meshes: list[MeshOutput], plan, preview_path=None, save_every: int = 25):
+                 meshes: list[MeshOutput], plan, preview_path=None, save_every: int | None = None,
+                 provenance: dict | None = None, partial_path=None, keep_partial: bool = False):
         # Absolute but not resolved: through a symlinked folder, USD anchors the preview's sublayer
         # paths at the folder as given, so the relative paths are computed from it too.
         self.output_path = Path(os.path.abspath(output_path))
@@ -141,13 +162,20 @@ class DeltaLayerWriter:
         self.preview_path = None if preview_path is None else Path(os.path.abspath(preview_path))
         self._plan = plan
         self._metrics = metrics
-        self._save_every = max(1, int(save_every))
-        self._tmp_path = plan.temporary(self.output_path)
-        # Layer.New, not CreateNew: the plan has reserved the temporary file (O_EXCL).
-        self._layer = Sdf.Layer.New(Sdf.FileFormat.FindByExtension(self.output_path.suffix[1:]), str(self._tmp_path))
+        self._save_every = None if save_every is None else max(1, int(save_every))
+        self._keep_partial = keep_partial
+        self._unsaved_bytes = 0  # sample data authored since the last save
+        self._data_bytes = 0  # sample data authored in all
+        self._saved_bytes = 0  # ... as of the last save
+        self.partial_path = Path(partial_path) if partial_path is not None else plan.scratch(self.output_path)
+        # Layer.New, not CreateNew: the file is reserved already (O_EXCL), or is a kept state's.
+        self._layer = Sdf.Layer.New(Sdf.FileFormat.FindByExtension(self.output_path.suffix[1:]), str(self.partial_path))
         if self._layer is None:
-            raise OSError(f"cannot create {self._tmp_path}")
+            raise OSError(f"cannot create {self.partial_path}")
         self._copy_metadata(input_layer, self._layer, default_prim=meshes[0].path)
+        self._provenance = provenance
+        if provenance is not None:
+            stamp_layer(self._layer, provenance, "delta")
         self._attrs = {}
         self._history: dict[Sdf.Path, list[tuple[float, np.ndarray]]] = {}
         for mesh in meshes:
@@ -206,7 +234,11 @@ class DeltaLayerWriter:
         history = self._history[path]
         if history and t <= history[-1][0]:
             raise ValueError(f"{path}: time {t} written after {history[-1][0]}")
-        if "velocities" not in attrs:
+        velocities = "velocities" in attrs
+        written = (2 if velocities else 1) * points.nbytes + 24  # points, velocities (a frame later), extent
+        self._unsaved_bytes += written
+        self._data_bytes += written
+        if not velocities:
             history[:] = [(t, None)]  # the order check's last time only
             return
         history.append((t, points))
@@ -219,15 +251,17 @@ class DeltaLayerWriter:
         """Call after every mesh of frame ``t`` is written; saves periodically."""
         self.times.append(float(t))
         self._frames_since_save += 1
-        if self._frames_since_save >= self._save_every:
-            self._layer.Save()
-            self._frames_since_save = 0
+        due = (self._unsaved_bytes >= SAVE_BYTES if self._save_every is None
+               else self._frames_since_save >= self._save_every)
+        if due:
+            self.save()
 
-    def export_frames(self, path: Path) -> None:
-        """Write a copy of the frames authored so far to ``path`` (a resumable shot's record; the
-        caller makes it atomic)."""
-        if not self._layer.Export(str(path)):
-            raise OSError(f"cannot write {path}")
+    def save(self) -> None:
+        """Save the frames written so far to ``partial_path`` (where a kept dynamics state reads
+        them back, and what bounds memory)."""
+        write_layer(self._layer.Save, self.partial_path)
+        self._frames_since_save = self._unsaved_bytes = 0
+        self._saved_bytes = self._data_bytes
 
     def _write_velocity(self, path, current, before, after) -> None:
         dt = after[0] - before[0]
@@ -241,7 +275,7 @@ class DeltaLayerWriter:
         self._layer.SetTimeSample(self._attrs[path]["velocities"].path, current[0], array)
 
     def finish(self) -> None:
-        """Finish velocities and metadata and save the layer, and the preview stage when one is
+        """Finish velocities and metadata and write the layer, and the preview stage when one is
         planned, to their temporary siblings; the run's OutputPlan renames them."""
         for path, history in self._history.items():
             if "velocities" not in self._attrs[path]:
@@ -253,15 +287,31 @@ class DeltaLayerWriter:
                 self._write_velocity(path, history[-1], history[-2], history[-1])
         if self.times:
             self._layer.startTimeCode, self._layer.endTimeCode = self.times[0], self.times[-1]
-        self._layer.Save()
+        output = self._plan.temporary(self.output_path)
+        if self._superseded_share() > COMPACT_WASTE and self._data_bytes <= COMPACT_BYTES:
+            write_layer(lambda: self._layer.Export(str(output)), output)
+        else:
+            self.save()
+            place_file(self.partial_path, output, keep=self._keep_partial)
         if self.preview_path is not None:
-            self._build_preview().Export(str(self._plan.temporary(self.preview_path)))
+            preview = self._build_preview()
+            preview_temp = self._plan.temporary(self.preview_path)
+            write_layer(lambda: preview.Export(str(preview_temp)), preview_temp)
         self._layer = None
+
+    def _superseded_share(self) -> float:
+        """The share of the partial file that its saves' superseded tables take (0 before a save)."""
+        if not self._saved_bytes:
+            return 0.0
+        size = os.stat(self.partial_path).st_size
+        return max(0.0, size - self._saved_bytes) / size
 
     def _build_preview(self) -> Sdf.Layer:
         """``[delta, input]``, both relative to the preview's own folder."""
         preview = Sdf.Layer.CreateAnonymous("preview.usda")
         UsdUtils.CopyLayerMetadata(self._layer, preview, skipSublayers=True)
+        if self._provenance is not None:
+            stamp_layer(preview, self._provenance, "preview")
         folder = self.preview_path.parent
         preview.subLayerPaths.append(_relative_asset_path(self.output_path, folder))
         preview.subLayerPaths.append(_relative_asset_path(self.input_path, folder))
@@ -277,6 +327,46 @@ class DeltaLayerWriter:
     def __exit__(self, exc_type, exc, tb) -> None:
         if exc_type is not None:
             self.abort()
+
+
+def estimated_delta_bytes(num_points: list[int], frames: int) -> int:
+    """About the size of the delta layer of ``frames`` frames of meshes of ``num_points`` points
+    (a little under it): float32 points and velocities, extent, sample-time tables.  Less where the
+    animation repeats itself (a held pose, a steady motion's velocities): a crate file stores a
+    repeated array once."""
+    per_frame = sum(2 * 12 * count + 24 + 3 * 16 for count in num_points)
+    return frames * per_frame + 2048
+
+
+def write_layer(write, path) -> None:
+    """Run ``write`` (a layer's Save or Export to ``path``), turning USD's failure into one OSError
+    naming ``path``: ENOSPC for a full disk (USD reports each failed chunk, and may read the
+    truncated file back, as a pile of errors), else the first error USD gave."""
+    try:
+        written = write()
+    except Tf.ErrorException as exc:
+        text = str(exc)
+        if "No space left on device" in text:
+            raise OSError(errno.ENOSPC, "No space left on device", str(path)) from None
+        messages = re.findall(r"Error in .*? : '(.*)'", text)
+        raise OSError(errno.EIO, messages[0] if messages else text.strip(), str(path)) from None
+    if not written:
+        raise OSError(errno.EIO, "USD could not write the layer", str(path))
+
+
+def place_file(source: Path, target: Path, keep: bool) -> None:
+    """Put ``source``'s content at ``target`` (replacing it): renamed, or (``keep``) hard-linked, or
+    copied where the filesystem has no hard links, so that ``source`` stays."""
+    if not keep:
+        os.replace(source, target)
+        return
+    head, partial, tail = target.name.rpartition(".partial")
+    link = target.with_name(f"{head}-link{partial}{tail}")  # still named as a partial file of this run
+    try:
+        os.link(source, link)
+    except OSError:
+        shutil.copyfile(source, link)
+    os.replace(link, target)
 
 
 def preview_path_for(output_path: Path) -> Path:
