@@ -100,7 +100,8 @@ class HostLaunchTimer:
     def __enter__(self):
         import pyramid_warp.launch as launching
 
-        original_launch, original_tiled, original_vertices = launching.launch, launching.launch_tiled, launching.launch_vertices
+        original_launch, original_tiled = launching.launch, launching.launch_tiled
+        original_vertices = launching.launch_vertices
 
         def timed_launch(kernel, dim, inputs=(), outputs=(), device=None):
             began = time.perf_counter()
@@ -223,9 +224,10 @@ def markdown(record: dict, device_name: str) -> str:
     lines = [f"### {record['constraints']}{' ' + json.dumps(record['settings']) if record['settings'] else ''}: "
              f"{record['vertices']} vertices, {record['hinges']} hinges, {device_name}",
              "",
-             f"{record['iterations']} iterations (rho {record['rho']:.4f}, {record['rollbacks']} rollbacks, final residual "
-             f"{record['final_residual']:.2e}); bind {record['bind_s']:.2f} s; solve {record['wall_ms_per_solve']:.3f} ms "
-             "wall" + (f", {record['graph_ms_per_solve']:.3f} ms device (graph)" if "graph_ms_per_solve" in record else "")
+             f"{record['iterations']} iterations (rho {record['rho']:.4f}, {record['rollbacks']} rollbacks, "
+             f"final residual {record['final_residual']:.2e}); bind {record['bind_s']:.2f} s; "
+             f"solve {record['wall_ms_per_solve']:.3f} ms wall"
+             + (f", {record['graph_ms_per_solve']:.3f} ms device (graph)" if "graph_ms_per_solve" in record else "")
              + f"; kernels {record['kernel_ms_per_solve']:.3f} ms a solve"
              + (" (without the graph)" if "graph_ms_per_solve" in record else ""),
              "",
@@ -234,7 +236,8 @@ def markdown(record: dict, device_name: str) -> str:
     for r in record["rows"]:
         lines.append(f"| `{r['kernel']}` | {r['launches']:.0f} | {r['us_per_launch']:.1f} | {r['us_per_solve']:.1f} | "
                      f"{100 * r['share']:.1f}% |")
-    share = record["loop_control_ms_per_solve"] / record["kernel_ms_per_solve"] if record["kernel_ms_per_solve"] else 0.0
+    kernels_ms = record["kernel_ms_per_solve"]
+    share = record["loop_control_ms_per_solve"] / kernels_ms if kernels_ms else 0.0
     lines.append(f"| **loop control** (`kernels.loop_control`) | {record['loop_control_launches']:.0f} | | "
                  f"{1e3 * record['loop_control_ms_per_solve']:.1f} | {100 * share:.1f}% |")
     return "\n".join(lines)
@@ -244,8 +247,10 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--points", type=int, nargs="+", default=[100_000])
-    parser.add_argument("--constraints", nargs="+", default=["defaults", "pyramid-only"], choices=sorted(CONSTRAINT_SETS))
-    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="a SolverConfig setting (repeatable)")
+    parser.add_argument("--constraints", nargs="+", default=["defaults", "pyramid-only"],
+                        choices=sorted(CONSTRAINT_SETS))
+    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                        help="a SolverConfig setting (repeatable)")
     parser.add_argument("--solves", type=int, default=10)
     parser.add_argument("--bend", type=float, default=60.0, help="elbow angle of the pose, degrees")
     parser.add_argument("--json", type=Path, help="also write the records here")
