@@ -194,3 +194,15 @@ def test_velocities_off_on_the_prim_blocks_the_inputs_own(tmp_path):
     assert spec is not None and spec.default == Sdf.ValueBlock() and not layer.ListTimeSamplesForPath(spec.path)
     preview = Usd.Stage.Open(report["preview"])
     assert not preview.GetPrimAtPath("/World/Sheet").GetAttribute("velocities").HasValue()  # the input's velocities no longer describe the deformed points
+
+
+def test_the_space_estimate_without_velocities_is_a_little_under_the_delta(tmp_path):
+    from pyramid_warp.cli import main
+    from pyramid_warp.usd.writer import estimated_delta_bytes
+
+    shot = scenes.write_arm_scene(tmp_path / "arm.usda", frames=60)  # 156 points, a bending elbow
+    assert main(["deform", str(shot), "-o", str(tmp_path / "take.usdc"), "--iterations", "0", "--no-preview",
+                 "--quiet", "--device", "cpu", "--set", "write_velocities=false"]) == 0
+    size = (tmp_path / "take.usdc").stat().st_size
+    assert 0.95 * size <= estimated_delta_bytes([156], 60, [False]) <= size
+    assert estimated_delta_bytes([156], 60, [False]) < 0.6 * estimated_delta_bytes([156], 60)

@@ -258,6 +258,8 @@ def _deform(options: DeformOptions, progress: Progress | None, plan: OutputPlan,
                                            cli_settings, str(skin.path), options.config_file, options.preset,
                                            cli_source=options.settings_source)
                for skin in skins}
+    outputs = [output if configs[str(skin.path)].write_velocities else output.without_velocities(skin)
+               for output, skin in zip(outputs, skins)]
     if chunk is not None:
         colliders = [str(p.GetPath()) for p in collider_prims]
         early = chunk.identify(plan, configs, colliders, options.rest_frame)
@@ -265,7 +267,8 @@ def _deform(options: DeformOptions, progress: Progress | None, plan: OutputPlan,
             return early
         output_path = chunk.path
         times, solved = chunk.loop_times()
-    plan.check_space(_output_estimates(skins, len(times), int(solved.sum()), output_path, preview_path, report_path))
+    plan.check_space(_output_estimates(skins, outputs, len(times), int(solved.sum()), output_path, preview_path,
+                                       report_path))
     t_bind = time.perf_counter()
     jobs = []
     for skin in skins:
@@ -293,8 +296,6 @@ def _deform(options: DeformOptions, progress: Progress | None, plan: OutputPlan,
         warnings.extend(skin.warnings)
     bind_s = time.perf_counter() - t_bind
 
-    outputs = [output if job.config.write_velocities else output.without_velocities(job.skin)
-               for output, job in zip(outputs, jobs)]
     solved_times = times[solved]
     dynamic = any(job.config.dynamics for job in jobs)
     state_files = shot_state.state_paths(options.output)
@@ -501,10 +502,11 @@ REPORT_FRAME_BYTES = 400
 PREVIEW_BYTES = 512
 
 
-def _output_estimates(skins: list[SkinSource], written: int, solved: int, output_path: Path,
-                      preview_path: Path | None, report_path: Path | None) -> dict[Path, int]:
+def _output_estimates(skins: list[SkinSource], outputs: list[MeshOutput], written: int, solved: int,
+                      output_path: Path, preview_path: Path | None, report_path: Path | None) -> dict[Path, int]:
     """What each output is expected to take, for the disk-space check before solving."""
-    estimates = {output_path: estimated_delta_bytes([skin.num_points for skin in skins], written)}
+    estimates = {output_path: estimated_delta_bytes([skin.num_points for skin in skins], written,
+                                                    [output.velocities for output in outputs])}
     if preview_path is not None:
         estimates[preview_path] = PREVIEW_BYTES
     if report_path is not None:

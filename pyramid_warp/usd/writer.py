@@ -329,12 +329,14 @@ class DeltaLayerWriter:
             self.abort()
 
 
-def estimated_delta_bytes(num_points: list[int], frames: int) -> int:
+def estimated_delta_bytes(num_points: list[int], frames: int, velocities: list[bool] | None = None) -> int:
     """About the size of the delta layer of ``frames`` frames of meshes of ``num_points`` points
-    (a little under it): float32 points and velocities, extent, sample-time tables.  Less where the
-    animation repeats itself (a held pose, a steady motion's velocities): a crate file stores a
-    repeated array once."""
-    per_frame = sum(2 * 12 * count + 24 + 3 * 16 for count in num_points)
+    (a little under it): float32 points and (per mesh, where ``velocities`` says so; every mesh when
+    not given) velocities, extent, sample-time tables.  Less where the animation repeats itself (a
+    held pose, a steady motion's velocities): a crate file stores a repeated array once."""
+    velocities = [True] * len(num_points) if velocities is None else velocities
+    per_frame = sum((2 if moving else 1) * 12 * count + 24 + (3 if moving else 2) * 16
+                    for count, moving in zip(num_points, velocities))
     return frames * per_frame + 2048
 
 
