@@ -3,11 +3,16 @@
 from __future__ import annotations
 
 import dataclasses
+import time
+from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
+from contextlib import contextmanager
 
 import numpy as np
 import warp as wp
 
 from .core.bind import FreezeReason, count_reasons
+from .core.hinges import build_hinges
 from .core.maps import PaintedMaps
 from .core.model import Model, build_model
 from .core.topology import Welding, build_topology, weld_vertices
@@ -52,6 +57,9 @@ class Deformer:
         config: solver settings (:class:`SolverConfig`; its defaults when omitted).
         device: Warp device, ``"cpu"`` or ``"cuda:N"``.
         up_axis: unit vector of "up" for gravity in dynamics.
+        on_bind_step: optional callable given a line saying which bind step starts (welding, the
+            one-rings and pyramid coordinates, the stability probe, the solver, the height probe);
+            :attr:`bind_seconds` keeps each step's wall time.
 
     Raises ``ValueError`` naming faces, edges or vertices for invalid meshes, and for non-manifold
     ones unless ``config.non_manifold == "freeze"``.
@@ -77,27 +85,43 @@ class Deformer:
     """
 
     def __init__(self, rest_points, face_vertex_counts, face_vertex_indices, config: SolverConfig | None = None,
-                 device: str = "cpu", up_axis=(0.0, 1.0, 0.0)):
+                 device: str = "cpu", up_axis=(0.0, 1.0, 0.0), on_bind_step: Callable[[str], None] | None = None):
         self.config = config if config is not None else SolverConfig()
         self.config.validate()
         self.device = str(wp.get_device(device))
+        #: Wall seconds of each bind step, by the step's description.
+        self.bind_seconds: dict[str, float] = {}
+        step = self._bind_step_timer(on_bind_step)
         rest = check_finite_points(rest_points, "rest points")
         diagonal = bbox_diagonal(rest)
-        self.welding: Welding = weld_vertices(rest, face_vertex_counts, face_vertex_indices,
-                                              self.config.weld_tolerance * diagonal)
         #: The point the rest pose is bound about (float64): ``model.rest_points`` + it is the rest pose.
         self.rest_origin = rest.mean(axis=0) if len(rest) else np.zeros(3)
-        model = self._bind(rest, face_vertex_counts, face_vertex_indices)
+        with step(f"welding coincident vertices of {len(rest)} points"):
+            self.welding: Welding = weld_vertices(rest, face_vertex_counts, face_vertex_indices,
+                                                  self.config.weld_tolerance * diagonal)
+        welded_rest = self.welding.collapse(rest) - self.rest_origin
+        with ThreadPoolExecutor(max_workers=1) as pool:
+            # The hinges need only the polygons and the rest points: built beside the one-rings
+            # (NumPy releases the GIL in its array work).
+            hinges_built = (pool.submit(build_hinges, self.welding.face_vertex_counts,
+                                        self.welding.face_vertex_indices, welded_rest)
+                            if self.config.bending_weight > 0.0 else None)
+            described = "one-rings and pyramid coordinates" + (", bending hinges" if hinges_built else "")
+            with step(f"{described} of {self.welding.num_points} vertices"):
+                model = self._bind(rest, welded_rest, face_vertex_counts, face_vertex_indices)
+                hinges = hinges_built.result() if hinges_built else None
         if self.welding.degenerate.any():  # coincident corners of one face are left unwelded, and frozen
             degenerate = np.zeros(model.num_points, dtype=bool)
             degenerate[self.welding.representative[self.welding.degenerate]] = True
             model = model.with_frozen(degenerate, FreezeReason.COINCIDENT_CORNERS)
         if self.config.stability_probe:
             # A bind step: the probe runs the pure iteration on a solver of its own.
-            unstable = PyramidSolver(model, self.config).find_unstable_vertices()
+            with step("stability probe (freezes vertices whose sweep grows)"):
+                unstable = PyramidSolver(model, self.config, hinges=hinges).find_unstable_vertices()
             model = model.with_frozen(unstable, FreezeReason.UNSTABLE)
         self.model: Model = model
-        self.solver = PyramidSolver(model, self.config)
+        with step("solver buffers"):
+            self.solver = PyramidSolver(model, self.config, hinges=hinges)
         self.dynamic_state = DynamicsState(self.model.num_points, self.model.vec3, self.device) if self.config.dynamics else None
         self.dynamics_model = None
         self.substep_stats: list[SolveStats] = []
@@ -130,13 +154,29 @@ class Deformer:
         self.height_probe: dict = {}
         if self.config.height_mode == "auto" and self.model.num_points:
             # The probe is quasi-static whatever the run: the height mode is a property of the mesh.
-            fails, self.height_probe = absolute_heights_fail(self.solver, self.constraint_weights(quasi_static=True))
+            with step("height probe (chooses absolute or scale-safe heights)"):
+                fails, self.height_probe = absolute_heights_fail(self.solver, self.constraint_weights(quasi_static=True))
             self.height_mode = "scale_safe" if fails else "absolute"
             self.solver.set_scale_safe(np.full(self.num_solver_points, fails))
 
-    def _bind(self, rest: np.ndarray, face_vertex_counts, face_vertex_indices) -> Model:
+    def _bind_step_timer(self, on_bind_step: Callable[[str], None] | None):
+        """A context manager per bind step: announces it and adds its wall time to ``bind_seconds``."""
+
+        @contextmanager
+        def step(description: str):
+            if on_bind_step is not None:
+                on_bind_step(description)
+            began = time.perf_counter()
+            try:
+                yield
+            finally:
+                self.bind_seconds[description] = self.bind_seconds.get(description, 0.0) + time.perf_counter() - began
+
+        return step
+
+    def _bind(self, rest: np.ndarray, welded_rest: np.ndarray, face_vertex_counts, face_vertex_indices) -> Model:
         try:
-            return build_model(self.welding.collapse(rest) - self.rest_origin, self.welding.face_vertex_counts,
+            return build_model(welded_rest, self.welding.face_vertex_counts,
                                self.welding.face_vertex_indices, precision=self.config.precision,
                                degenerate_tolerance=self.config.degenerate_tolerance,
                                non_manifold=self.config.non_manifold, device=self.device)

@@ -263,6 +263,12 @@ class SolverConfig:
         "pass-1 steps per frame (per dynamics substep with dynamics); colliders are interpolated between "
         "their two poses at each step", _COUNT_FROM_1)
 
+    write_velocities: bool = _setting(
+        True, "Output",
+        "author `velocities` (central differences of the written points) with every frame; off, none are "
+        "written and the input's own are blocked (motion blur then reads the change of the points between "
+        "samples): half the bytes to author and store")
+
     precision: str = _setting(
         "float32", "Numerics and device", "the solver's float type (the same generic kernels; float64 for "
         "reference runs)", Allowed(choices=PRECISIONS))

@@ -127,6 +127,11 @@ def frame_range(metrics: StageMetrics, skins: list[SkinSource]) -> tuple[float, 
     return start, end, [f"the input authors no start/end time codes; using the skins' samples, {start:g} to {end:g}"]
 
 
+#: Meshes from this many points on announce every bind step and the bind's time (each step takes
+#: seconds there; a smaller mesh binds in well under one).
+BIND_STEP_LINES_POINTS = 100_000
+
+
 def deform(options: DeformOptions, progress: Progress | None = None) -> dict:
     """Deform the selected skins of ``options.input`` and write the delta layer, its preview stage and
     (``options.report``) a JSON report.  Returns the report.  Raises InputError for bad input, with
@@ -253,6 +258,8 @@ def _deform(options: DeformOptions, progress: Progress | None, plan: OutputPlan,
                                            cli_settings, str(skin.path), options.config_file, options.preset,
                                            cli_source=options.settings_source)
                for skin in skins}
+    outputs = [output if configs[str(skin.path)].write_velocities else output.without_velocities(skin)
+               for output, skin in zip(outputs, skins)]
     if chunk is not None:
         colliders = [str(p.GetPath()) for p in collider_prims]
         early = chunk.identify(plan, configs, colliders, options.rest_frame)
@@ -260,7 +267,8 @@ def _deform(options: DeformOptions, progress: Progress | None, plan: OutputPlan,
             return early
         output_path = chunk.path
         times, solved = chunk.loop_times()
-    plan.check_space(_output_estimates(skins, len(times), int(solved.sum()), output_path, preview_path, report_path))
+    plan.check_space(_output_estimates(skins, outputs, len(times), int(solved.sum()), output_path, preview_path,
+                                       report_path))
     t_bind = time.perf_counter()
     jobs = []
     for skin in skins:
@@ -272,8 +280,14 @@ def _deform(options: DeformOptions, progress: Progress | None, plan: OutputPlan,
         rest, rest_source = skin.rest_points(options.rest_frame, first_time, first_frame)
         stride = grid.stride if chunk is None else chunk.stride  # a chunk steps as its shot does
         time_step = config.time_step if config.time_step > 0.0 else stride / metrics.time_codes_per_second
+        announce = skin.num_points >= BIND_STEP_LINES_POINTS
         job = SkinJob(skin, config, rest, rest_source, weights, device, time_step, metrics.up_axis,
-                      fixed_frame=fixed_frame, time_codes_per_second=metrics.time_codes_per_second)
+                      fixed_frame=fixed_frame, time_codes_per_second=metrics.time_codes_per_second,
+                      on_bind_step=(lambda step, path=skin.path: progress.note(f"binding {path}: {step}"))
+                      if announce else None)
+        if announce:
+            progress.note(f"bound {skin.path} ({skin.num_points} points) in "
+                          f"{sum(job.deformer.bind_seconds.values()):.2f} s")
         if options.report is not None:
             job.measure_quality()
         if collider_prims:
@@ -488,10 +502,11 @@ REPORT_FRAME_BYTES = 400
 PREVIEW_BYTES = 512
 
 
-def _output_estimates(skins: list[SkinSource], written: int, solved: int, output_path: Path,
-                      preview_path: Path | None, report_path: Path | None) -> dict[Path, int]:
+def _output_estimates(skins: list[SkinSource], outputs: list[MeshOutput], written: int, solved: int,
+                      output_path: Path, preview_path: Path | None, report_path: Path | None) -> dict[Path, int]:
     """What each output is expected to take, for the disk-space check before solving."""
-    estimates = {output_path: estimated_delta_bytes([skin.num_points for skin in skins], written)}
+    estimates = {output_path: estimated_delta_bytes([skin.num_points for skin in skins], written,
+                                                    [output.velocities for output in outputs])}
     if preview_path is not None:
         estimates[preview_path] = PREVIEW_BYTES
     if report_path is not None:

@@ -56,7 +56,9 @@ class SkinJob:
 
     def __init__(self, skin: SkinSource, config: SolverConfig, rest: np.ndarray, rest_source: str,
                  weights: dict, device: str, time_step: float, up_axis: str = "Y",
-                 fixed_frame: SolveFrame | None = None, time_codes_per_second: float | None = None):
+                 fixed_frame: SolveFrame | None = None, time_codes_per_second: float | None = None,
+                 on_bind_step=None):
+        """``on_bind_step``: passed to :class:`~pyramid_warp.Deformer` (a line per bind step)."""
         self.skin = skin
         self.config = config
         self.rest_source = rest_source
@@ -77,7 +79,7 @@ class SkinJob:
         self._safe_deformer = None
         try:
             self.deformer = Deformer(rest, skin.face_vertex_counts, skin.face_vertex_indices, config=config,
-                                     device=device, up_axis=UP_VECTORS[up_axis])
+                                     device=device, up_axis=UP_VECTORS[up_axis], on_bind_step=on_bind_step)
         except ValueError as exc:
             raise InputError(f"prim {skin.path}: {exc}") from None
         self._solve_maps = PaintedMaps.of(weights)

@@ -126,8 +126,7 @@ def weld_vertices(points, face_vertex_counts, face_vertex_indices, tolerance: fl
     none = np.zeros(n, dtype=bool)
     if tolerance <= 0.0 or n == 0:
         return Welding(np.arange(n), np.ones(n, dtype=np.int64), counts, indices, none)
-    _, group = np.unique(np.floor(points / tolerance).astype(np.int64), axis=0, return_inverse=True)
-    group = group.ravel()
+    group = _row_groups(np.floor(points / tolerance).astype(np.int64))
     size = np.bincount(group)
     merge = size > 1
     if not merge.any():
@@ -159,6 +158,35 @@ def weld_vertices(points, face_vertex_counts, face_vertex_indices, tolerance: fl
     return Welding(representative=representative, counts=np.bincount(representative, minlength=num_welded),
                    face_vertex_counts=counts, face_vertex_indices=welded, degenerate=degenerate,
                    kept_apart=kept_apart)
+
+
+def _row_groups(keys: np.ndarray) -> np.ndarray:
+    """The rank of each row of ``keys`` (N, K) among its distinct rows in lexicographic order (what
+    ``np.unique(keys, axis=0, return_inverse=True)`` returns, by one lexsort)."""
+    n = len(keys)
+    if n == 0:
+        return np.zeros(0, dtype=np.int64)
+    order = np.lexsort(keys.T[::-1])
+    ordered = keys[order]
+    starts = np.ones(n, dtype=np.int64)
+    starts[1:] = np.any(ordered[1:] != ordered[:-1], axis=1)
+    group = np.empty(n, dtype=np.int64)
+    group[order] = np.cumsum(starts) - 1
+    return group
+
+
+def _sorted_unique(values: np.ndarray) -> np.ndarray:
+    """``np.unique`` of an integer array by one sort (NumPy's hash-based unique is many times
+    slower on millions of keys)."""
+    ordered = np.sort(values)
+    keep = np.ones(ordered.size, dtype=bool)
+    keep[1:] = ordered[1:] != ordered[:-1]
+    return ordered[keep]
+
+
+def _has_repeats(values: np.ndarray) -> bool:
+    ordered = np.sort(values)
+    return bool(np.any(ordered[1:] == ordered[:-1]))
 
 
 def _weld_map(group: np.ndarray, merge: np.ndarray) -> np.ndarray:
@@ -204,7 +232,7 @@ def build_topology(num_points: int, face_vertex_counts, face_vertex_indices, non
         num_points, vertex, next_vertex, prev_vertex, bad_edge_vertices, raise_error=non_manifold == "error")
 
     low, high = np.minimum(vertex, next_vertex), np.maximum(vertex, next_vertex)
-    edge_keys = np.unique(low * np.int64(max(num_points, 1)) + high)
+    edge_keys = _sorted_unique(low * np.int64(max(num_points, 1)) + high)
     edges = np.stack([edge_keys // max(num_points, 1), edge_keys % max(num_points, 1)], axis=1).astype(np.int32)
 
     triangles, triangle_weights = polygon_triangles(counts, indices)
@@ -233,7 +261,7 @@ def triangle_fans(num_points: int, triangles, weights) -> tuple[np.ndarray, np.n
     tri = np.asarray(triangles, dtype=np.int64).reshape(-1, 3)
     corner = tri.ravel()
     pairs = np.stack([np.roll(tri, -1, axis=1).ravel(), np.roll(tri, 1, axis=1).ravel()], axis=1)
-    order = np.argsort(corner, kind="stable")
+    order = np.argsort(corner * np.int64(corner.size) + np.arange(corner.size))  # unique keys: the stable order
     offsets = np.zeros(num_points + 1, dtype=np.int32)
     offsets[1:] = np.cumsum(np.bincount(corner, minlength=num_points))
     return offsets, pairs[order].astype(np.int32), np.repeat(np.asarray(weights, np.float64), 3)[order]
@@ -304,10 +332,10 @@ def _validate_faces(num_points: int, counts: np.ndarray, indices: np.ndarray) ->
         raise ValueError(f"face_vertex_indices at positions {bad[:10].tolist()} are outside [0, {num_points})")
     # A repeated vertex inside one face shows up as a duplicate (face, vertex) pair.
     face_of_corner = np.repeat(np.arange(len(counts)), counts)
-    pairs = face_of_corner * np.int64(num_points) + indices
-    uniq, first, dup_count = np.unique(pairs, return_index=True, return_counts=True)
-    if np.any(dup_count > 1):
-        faces = np.unique(face_of_corner[first[dup_count > 1]])
+    pairs = np.sort(face_of_corner * np.int64(num_points) + indices)
+    repeated = pairs[1:][pairs[1:] == pairs[:-1]]
+    if repeated.size:
+        faces = np.unique(repeated // np.int64(num_points))
         raise ValueError(f"faces {faces[:10].tolist()} use the same vertex twice")
 
 
@@ -317,7 +345,8 @@ def _non_manifold_edges(vertex: np.ndarray, next_vertex: np.ndarray, face_of_cor
     faces, or two neighbouring faces wound in opposite directions.  Returns the vertices at such
     edges (or raises naming the first edge)."""
     key = vertex * (np.int64(vertex.max()) + 1) + next_vertex
-    order = np.argsort(key, kind="stable")
+    # Any order finds the duplicates and their vertices; the error names its first pair in corner order.
+    order = np.argsort(key, kind="stable" if raise_error and _has_repeats(key) else None)
     sorted_key = key[order]
     dup = np.flatnonzero(sorted_key[1:] == sorted_key[:-1])
     if dup.size and not raise_error:
@@ -366,26 +395,35 @@ def _order_rings(num_points: int, vertex: np.ndarray, next_vertex: np.ndarray, p
 
     # Chain heads: corners without a predecessor start an open fan.  A closed fan (a cycle) is cut at
     # its smallest corner id, found by min-propagation with pointer jumping along the successors.
-    valence_bound = max(int(np.bincount(vertex, minlength=num_points).max()), 1)
-    rounds = int(np.ceil(np.log2(valence_bound + 1))) + 1
+    # A chain stays among one vertex's corners, so each corner needs only the rounds of its own
+    # vertex's valence: the later rounds of the few high-valence vertices run on their corners alone.
+    corner_valence = np.bincount(vertex, minlength=num_points)[vertex]
+    corner_rounds = np.ceil(np.log2(corner_valence + 1)).astype(np.int64) + 1
+    rounds = int(corner_rounds.max()) if num_corners else 0
     cycle_min = np.arange(num_corners)
     jump = np.where(has_succ, successor, np.arange(num_corners))
-    for _ in range(rounds):
-        cycle_min = np.minimum(cycle_min, cycle_min[jump])
-        jump = jump[jump]
-    on_open_chain = _reaches_end(successor, rounds)
+    active = np.arange(num_corners)
+    for r in range(rounds):
+        active = active[corner_rounds[active] > r]
+        target = jump[active]
+        cycle_min[active] = np.minimum(cycle_min[active], cycle_min[target])
+        jump[active] = jump[target]
+    on_open_chain = _reaches_end(successor, corner_rounds)
     head = (predecessor < 0) | ((~on_open_chain) & (cycle_min == np.arange(num_corners)))
     link = np.where(head, -1, predecessor)
 
-    # Rank of each corner along its chain, and the chain's head (pointer jumping over predecessors).
+    # Rank of each corner along its chain, and the chain's head (pointer jumping over predecessors;
+    # a corner whose pointer has reached the head is done).
     rank = np.where(link >= 0, 1, 0).astype(np.int64)
     chain_head = np.where(link >= 0, link, np.arange(num_corners))
     ptr = link.copy()
+    active = np.flatnonzero(ptr >= 0)
     for _ in range(rounds):
-        valid = ptr >= 0
-        rank = rank + np.where(valid, rank[np.where(valid, ptr, 0)], 0)
-        chain_head = np.where(valid, chain_head[np.where(valid, ptr, 0)], chain_head)
-        ptr = np.where(valid, ptr[np.where(valid, ptr, 0)], -1)
+        target = ptr[active]
+        rank[active] = rank[active] + rank[target]
+        chain_head[active] = chain_head[target]
+        ptr[active] = ptr[target]
+        active = active[ptr[active] >= 0]
 
     heads_per_vertex = np.bincount(vertex[head], minlength=num_points)
     bowtie = np.flatnonzero(heads_per_vertex > 1)
@@ -410,12 +448,16 @@ def _order_rings(num_points: int, vertex: np.ndarray, next_vertex: np.ndarray, p
     return ring_offsets, ring_neighbors, is_boundary, bad
 
 
-def _reaches_end(successor: np.ndarray, rounds: int) -> np.ndarray:
-    """True for corners whose successor chain ends (open fans); False on closed cycles."""
+def _reaches_end(successor: np.ndarray, corner_rounds: np.ndarray) -> np.ndarray:
+    """True for corners whose successor chain ends (open fans); False on closed cycles.  A corner
+    takes ``corner_rounds`` rounds of pointer jumping at most, fewer once its pointer reaches the end."""
     ptr = np.where(successor >= 0, successor, -1)
     ends = successor < 0
-    for _ in range(rounds):
-        valid = ptr >= 0
-        ends = ends | np.where(valid, ends[np.where(valid, ptr, 0)], False)
-        ptr = np.where(valid, ptr[np.where(valid, ptr, 0)], -1)
+    active = np.flatnonzero(ptr >= 0)
+    for r in range(int(corner_rounds.max()) if corner_rounds.size else 0):
+        active = active[corner_rounds[active] > r]
+        target = ptr[active]
+        ends[active] = ends[active] | ends[target]
+        ptr[active] = ptr[target]
+        active = active[ptr[active] >= 0]
     return ends
