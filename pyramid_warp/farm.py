@@ -19,9 +19,11 @@ pyramid-warp installed and see the same paths.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import logging
 import os
+import signal
 import socket
 import sys
 import time
@@ -162,12 +164,27 @@ def _import_ray():
 
 
 def _start_ray(ray, spec: FarmSpec) -> None:
-    if spec.address:
-        ray.init(address=spec.address, log_to_driver=False, logging_level=logging.WARNING)
-        return
-    # Embedded: this machine only, on loopback, no dashboard; workers log to Ray's session folder.
-    ray.init(num_cpus=spec.workers or os.cpu_count(), include_dashboard=False, _node_ip_address="127.0.0.1",
-             log_to_driver=False, logging_level=logging.WARNING)
+    with keeping_signal_handlers():
+        if spec.address:
+            ray.init(address=spec.address, log_to_driver=False, logging_level=logging.WARNING)
+            return
+        # Embedded: this machine only, on loopback, no dashboard; workers log to Ray's session folder.
+        ray.init(num_cpus=spec.workers or os.cpu_count(), include_dashboard=False, _node_ip_address="127.0.0.1",
+                 log_to_driver=False, logging_level=logging.WARNING)
+
+
+@contextlib.contextmanager
+def keeping_signal_handlers():
+    """Keep this process's SIGINT and SIGTERM handlers across ``ray.init``, which installs its own
+    (and leaves them after ``ray.shutdown``): the run's handlers end it cleanly, removing partial
+    outputs, and a host application's handlers are its own."""
+    saved = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield
+    finally:
+        for sig, handler in saved.items():
+            if handler is not None:
+                signal.signal(sig, handler)
 
 
 def _check_resources(ray, spec: FarmSpec) -> None:

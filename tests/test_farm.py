@@ -19,7 +19,7 @@ from pyramid_warp import scenes
 from pyramid_warp.app.chunks import read_chunk_metadata
 from pyramid_warp.app.frame_loop import DeformOptions, deform
 from pyramid_warp.cli import main
-from pyramid_warp.farm import FarmSpec, run_farm, solve_chunk
+from pyramid_warp.farm import FarmSpec, _start_ray, keeping_signal_handlers, run_farm, solve_chunk
 
 ray = pytest.importorskip("ray")
 
@@ -30,8 +30,9 @@ SETTINGS = {"iterations": 12}
 @pytest.fixture(scope="module")
 def local_ray():
     """One local Ray for the module: 2 worker CPUs, loopback, no dashboard."""
-    ray.init(num_cpus=2, include_dashboard=False, _node_ip_address="127.0.0.1", log_to_driver=False,
-             logging_level=logging.WARNING)
+    with keeping_signal_handlers():  # the suite's later tests check the process's own handlers
+        ray.init(num_cpus=2, include_dashboard=False, _node_ip_address="127.0.0.1", log_to_driver=False,
+                 logging_level=logging.WARNING)
     # The fault-injecting runner below is defined here, where the workers cannot import it from.
     ray.cloudpickle.register_pickle_by_value(sys.modules[__name__])
     yield
@@ -146,3 +147,28 @@ def test_gpu_tasks_the_cluster_cannot_schedule_are_refused_at_once(local_ray, sh
         pytest.skip("this machine gives Ray a GPU")
     with pytest.raises(ValueError, match=r"--gpus-per-task 1: this machine has 0 GPU\(s\) for Ray"):
         run_farm(FarmSpec(inputs=shots[2:], output_dir=tmp_path / "farm", chunk_frames=10, gpus_per_task=1.0))
+
+
+def test_starting_ray_keeps_the_runs_signal_handlers(tmp_path):
+    """ray.init installs its own SIGINT/SIGTERM handlers and leaves them after ray.shutdown; the
+    farm's handlers (which end the run and remove its partial files) must survive it."""
+    import signal
+
+    class RayThatTakesSignals:
+        def init(self, **_):
+            signal.signal(signal.SIGTERM, lambda *_: None)
+            signal.signal(signal.SIGINT, lambda *_: None)
+
+    def ours(*_):
+        raise AssertionError("not called")
+
+    saved = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        signal.signal(signal.SIGTERM, ours)
+        signal.signal(signal.SIGINT, ours)
+        for address in (None, "127.0.0.1:6379"):
+            _start_ray(RayThatTakesSignals(), FarmSpec(inputs=[], output_dir=tmp_path, chunk_frames=4, address=address))
+            assert signal.getsignal(signal.SIGTERM) is ours and signal.getsignal(signal.SIGINT) is ours
+    finally:
+        for sig, handler in saved.items():
+            signal.signal(sig, handler)
