@@ -23,7 +23,7 @@ import warp as wp
 from .collision_types import (
     CapsuleColliders,
     ColliderFrames,
-    History,
+    CollisionRecords,
     MeshColliders,
     capsule_pose,
     collider_settings,
@@ -157,6 +157,8 @@ def resolve_step(
     meshes: MeshColliders,
     capsules: CapsuleColliders,
     frames: ColliderFrames,
+    records: CollisionRecords,
+    i: int,
     x: wp.vec3,
     p: wp.vec3,
     s: float,
@@ -165,20 +167,14 @@ def resolve_step(
     friction: int,
     swept: int,
     slot: int,
-    cached_collider: int,
-    cached_face: int,
-    history_row: int,
-    history: wp.array(dtype=History),
     target: wp.vec3,
     capture_s: float,
-    captured: wp.array(dtype=wp.int32),
-    capture_direction: wp.array(dtype=wp.vec3),
 ):
-    """Resolve the step x -> p against every collider in range; the colliders end the step at the
-    pose s = slot / slots.  ``history_row`` is this vertex's first row of the per-(vertex,
-    collider) ``history``, read by the narrow phase and updated with what it finds, and of
-    ``captured`` and ``capture_direction`` (see ``contact_tangential``; decided toward ``target``
-    at the pose ``capture_s`` when that is >= 0).
+    """Resolve the step x -> p of skin vertex i against every collider in range; the colliders end
+    the step at the pose s = slot / slots.  Reads the vertex's contact cache from ``records``; its
+    ``history`` rows are read by the narrow phase and updated with what it finds, its ``captured``
+    and ``capture_direction`` rows decided toward ``target`` at the pose ``capture_s`` when that is
+    >= 0 (see ``contact_tangential``).
 
     Sequential rounds project onto one collider after the other until none moves the point by more
     than its tolerance.  A point still moved after MAX_ROUNDS is pinched: averaged projections then
@@ -187,6 +183,9 @@ def resolve_step(
     needs no confirming round.  Returns (point, resolved, pinched, remaining penetration past the
     thickness, BVH queries, cached collider, cached face)."""
     count = meshes.count + capsules.count
+    history_row = i * count
+    cached_collider = records.cache_collider[i]
+    cached_face = records.cache_face[i]
     in_range, only = colliders_in_range(meshes, capsules, x, p, swept)
     queries = int(0)
     # Captured vertices first: one held by a collider on an earlier frame is decided again at its
@@ -195,17 +194,18 @@ def resolve_step(
     # in range or not.
     for c in range(count):
         row = history_row + c
-        held = captured[row]
-        if (capture_s >= 0.0 and held < 0 and wp.length_sq(capture_direction[row]) > 0.0
+        held = records.captured[row]
+        if (capture_s >= 0.0 and held < 0 and wp.length_sq(records.capture_direction[row]) > 0.0
                 and posed_at(meshes, frames, c, s, capture_s) != 0
                 and collider_in_range(meshes, capsules, c, wp.min(x, p), wp.max(x, p), swept)):
-            held, direction = captures(meshes, capsules, frames, c, x, target, s, capture_s, capture_direction[row])
-            captured[row] = held
-            capture_direction[row] = direction
+            held, direction = captures(meshes, capsules, frames, c, x, target, s, capture_s,
+                                       records.capture_direction[row])
+            records.captured[row] = held
+            records.capture_direction[row] = direction
             if c < meshes.count:
                 queries += 2
         if held > 0:
-            p = keep_ahead(meshes, capsules, frames, c, x, p, s, capture_direction[row])
+            p = keep_ahead(meshes, capsules, frames, c, x, p, s, records.capture_direction[row])
     convex = int(0)
     if in_range == 1 and only < meshes.count:
         convex = mesh_convex(meshes, only, slot)
@@ -239,15 +239,15 @@ def resolve_step(
             n = wp.quat_rotate(pose_end.rotation, n)
             anchor = to_world(pose_end, anchor)
             q, held_queries = contact_tangential(meshes, capsules, frames, only, q, p, anchor, n, s, friction, target,
-                                                 capture_s, history_row + only, captured, capture_direction)
+                                                 capture_s, records, history_row + only)
             queries += held_queries
             # (unless the push brings another collider into range: then the rounds below)
             still, last = colliders_in_range(meshes, capsules, x, q, swept)
             if still == 1:
-                known = history[history_row + only]
+                known = records.history[history_row + only]
                 known.side = 1
                 known.face = cached_face
-                history[history_row + only] = known
+                records.history[history_row + only] = known
                 correction = wp.length(q - p)
                 if correction > step_tolerance(meshes.thickness[only], q):
                     return q, 1, 0, float(0.0), queries, face_collider, face
@@ -264,7 +264,7 @@ def resolve_step(
         confirmed = int(0)
         for c in range(count):
             if collider_in_range(meshes, capsules, c, wp.min(x, p), wp.max(x, p), swept):
-                known = history[history_row + c]
+                known = records.history[history_row + c]
                 ct = collider_contact(meshes, capsules, frames, c, x, p, s, displacement_scale, deep, convex,
                                       known.side, known.face, known.normal)
                 queries += ct.queries
@@ -273,7 +273,7 @@ def resolve_step(
                     known.normal = ct.history_normal
                     if ct.face >= 0:
                         known.face = ct.face
-                    history[history_row + c] = known
+                    records.history[history_row + c] = known
                 if convex != 0 and ct.face >= 0:
                     face_collider = c
                     face = ct.face
@@ -288,8 +288,7 @@ def resolve_step(
                         confirmed = int(1)
                     if r == 0:
                         q, held_queries = contact_tangential(meshes, capsules, frames, c, q, p, ct.anchor, ct.normal, s,
-                                                             friction, target, capture_s, history_row + c, captured,
-                                                             capture_direction)
+                                                             friction, target, capture_s, records, history_row + c)
                         queries += held_queries
                     correction = wp.length(q - p)
                     last_hits += 1
@@ -317,7 +316,7 @@ def resolve_step(
             largest = float(0.0)
             for c in range(count):
                 if collider_in_range(meshes, capsules, c, wp.min(x, p), wp.max(x, p), swept):
-                    known = history[history_row + c]
+                    known = records.history[history_row + c]
                     ct = collider_contact(meshes, capsules, frames, c, x, p, s, displacement_scale, deep, 0,
                                           known.side, known.face, known.normal)
                     queries += ct.queries
@@ -396,14 +395,7 @@ def pass1_substep(
     capsules: CapsuleColliders,
     frames: ColliderFrames,
     positions: wp.array(dtype=wp.vec3),
-    flags: wp.array(dtype=wp.int32),
-    penetration: wp.array(dtype=float),
-    cache_collider: wp.array(dtype=wp.int32),
-    cache_face: wp.array(dtype=wp.int32),
-    queries: wp.array(dtype=wp.int32),
-    history: wp.array(dtype=History),
-    captured: wp.array(dtype=wp.int32),
-    capture_direction: wp.array(dtype=wp.vec3),
+    records: CollisionRecords,
 ):
     """One pass-1 substep for a listed vertex: step ``step_fraction`` of the way from its current
     position to its target, against the colliders at frame parameter s = slot / slots, with friction;
@@ -416,25 +408,24 @@ def pass1_substep(
     x = positions[i]
     y = x + (target[i] - x) * step_fraction
     w = weight[i]
+    count = meshes.count + capsules.count
     in_range, only = colliders_in_range(meshes, capsules, x, y, 1)
-    if w <= 0.0 or (in_range == 0 and held_by_any(captured, i * (meshes.count + capsules.count),
-                                                   meshes.count + capsules.count) == 0):
+    if w <= 0.0 or (in_range == 0 and held_by_any(records, i * count, count) == 0):
         positions[i] = y
-        penetration[i] = 0.0
+        records.penetration[i] = 0.0
         return
     p, resolved, pinched, remaining, nq, collider, face = resolve_step(
-        meshes, capsules, frames, x, y, s, displacement_scale, deep, 1, 1, slot, cache_collider[i], cache_face[i],
-        i * (meshes.count + capsules.count), history, target[i], s_end, captured, capture_direction,
+        meshes, capsules, frames, records, i, x, y, s, displacement_scale, deep, 1, 1, slot, target[i], s_end,
     )
     positions[i] = y + w * (p - y)
-    penetration[i] = w * remaining
-    cache_collider[i] = collider
-    cache_face[i] = face
-    queries[i] = queries[i] + nq
+    records.penetration[i] = w * remaining
+    records.cache_collider[i] = collider
+    records.cache_face[i] = face
+    records.queries[i] = records.queries[i] + nq
     if resolved != 0:
-        flags[i] = flags[i] | FLAG_PASS1
+        records.flags[i] = records.flags[i] | FLAG_PASS1
     if pinched != 0:
-        flags[i] = flags[i] | FLAG_PINCHED
+        records.flags[i] = records.flags[i] | FLAG_PINCHED
 
 
 @wp.kernel
@@ -446,14 +437,7 @@ def pass2_resolve(
     capsules: CapsuleColliders,
     frames: ColliderFrames,
     pose: wp.array(dtype=float),
-    flags: wp.array(dtype=wp.int32),
-    penetration: wp.array(dtype=float),
-    cache_collider: wp.array(dtype=wp.int32),
-    cache_face: wp.array(dtype=wp.int32),
-    queries: wp.array(dtype=wp.int32),
-    history: wp.array(dtype=History),
-    captured: wp.array(dtype=wp.int32),
-    capture_direction: wp.array(dtype=wp.vec3),
+    records: CollisionRecords,
 ):
     """Pass 2: the move of one solver iteration, x_prev -> x_next, against the colliders at frame
     parameter s = pose[0], pose slot pose[1] (the current frame, s = 1, but for a dynamics
@@ -465,7 +449,7 @@ def pass2_resolve(
     i = wp.tid()
     w = weight[i]
     if w <= 0.0:
-        penetration[i] = 0.0
+        records.penetration[i] = 0.0
         return
     v = x_next[i]
     u = x_prev[i]
@@ -475,49 +459,43 @@ def pass2_resolve(
     swept = int(0)
     if s < 1.0:
         swept = 1
+    count = meshes.count + capsules.count
     in_range, only = colliders_in_range(meshes, capsules, x, p0, swept)
-    if in_range == 0 and held_by_any(captured, i * (meshes.count + capsules.count), meshes.count + capsules.count) == 0:
+    if in_range == 0 and held_by_any(records, i * count, count) == 0:
         # (decided here: resolve_step's set-up costs a thread more than this test)
-        penetration[i] = 0.0
+        records.penetration[i] = 0.0
         return
     p, resolved, pinched, remaining, nq, collider, face = resolve_step(
-        meshes, capsules, frames, x, p0, s, 0.0, 0, 0, swept, int(pose[1]), cache_collider[i], cache_face[i],
-        i * (meshes.count + capsules.count), history, p0, -1.0, captured, capture_direction,
+        meshes, capsules, frames, records, i, x, p0, s, 0.0, 0, 0, swept, int(pose[1]), p0, -1.0,
     )
-    penetration[i] = w * remaining
+    records.penetration[i] = w * remaining
     if nq > 0:
-        cache_collider[i] = collider
-        cache_face[i] = face
-        queries[i] = queries[i] + nq
+        records.cache_collider[i] = collider
+        records.cache_face[i] = face
+        records.queries[i] = records.queries[i] + nq
     if wp.length_sq(p - p0) > 0.0:
         x_next[i] = type(v)(p0 + w * (p - p0))
     if resolved != 0:
-        flags[i] = flags[i] | FLAG_PASS2
+        records.flags[i] = records.flags[i] | FLAG_PASS2
     if pinched != 0:
-        flags[i] = flags[i] | FLAG_PINCHED
+        records.flags[i] = records.flags[i] | FLAG_PINCHED
 
 
 @wp.kernel
-def summarize(
-    flags: wp.array(dtype=wp.int32),
-    penetration: wp.array(dtype=float),
-    queries: wp.array(dtype=wp.int32),
-    counts: wp.array(dtype=wp.int32),
-    deepest: wp.array(dtype=float),
-):
+def summarize(records: CollisionRecords, counts: wp.array(dtype=wp.int32), deepest: wp.array(dtype=float)):
     """Frame report: counts of flagged vertices, BVH queries and the deepest remaining penetration."""
     i = wp.tid()
-    f = flags[i]
+    f = records.flags[i]
     if (f & FLAG_PASS1) != 0:
         wp.atomic_add(counts, REPORT_PASS1, 1)
     if (f & FLAG_PASS2) != 0:
         wp.atomic_add(counts, REPORT_PASS2, 1)
     if (f & FLAG_PINCHED) != 0:
         wp.atomic_add(counts, REPORT_PINCHED, 1)
-    if queries[i] > 0:
-        wp.atomic_add(counts, REPORT_QUERIES, queries[i])
-    if penetration[i] > 0.0:
-        wp.atomic_max(deepest, 0, penetration[i])
+    if records.queries[i] > 0:
+        wp.atomic_add(counts, REPORT_QUERIES, records.queries[i])
+    if records.penetration[i] > 0.0:
+        wp.atomic_max(deepest, 0, records.penetration[i])
 
 
 for _vec in (wp.vec3f, wp.vec3d):

@@ -9,7 +9,7 @@ kernels fill the tables of ``collision_types`` that the passes (``collision``) r
 
 import warp as wp
 
-from .collision_types import History, Pose, rotation_between, to_world
+from .collision_types import CollisionRecords, History, Pose, rotation_between, to_world
 
 
 @wp.kernel
@@ -290,16 +290,11 @@ def history_reset(history: wp.array(dtype=History)):
 
 
 @wp.kernel
-def begin_frame_reset(
-    flags: wp.array(dtype=wp.int32),
-    penetration: wp.array(dtype=float),
-    queries: wp.array(dtype=wp.int32),
-    candidate_count: wp.array(dtype=wp.int32),
-):
+def begin_frame_reset(records: CollisionRecords, candidate_count: wp.array(dtype=wp.int32)):
     """Clear the per-vertex results of the previous frame (one launch instead of four clears)."""
     i = wp.tid()
-    flags[i] = 0
-    penetration[i] = 0.0
-    queries[i] = 0
+    records.flags[i] = 0
+    records.penetration[i] = 0.0
+    records.queries[i] = 0
     if i == 0:
         candidate_count[0] = 0

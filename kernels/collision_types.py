@@ -1,5 +1,6 @@
-"""What every collision kernel shares: the collider tables, a vertex's history with a collider and
-the narrow phase's result (``wp.struct``), the poses a collider is read at, and a step's tolerance.
+"""What every collision kernel shares: the collider tables, a vertex's history with a collider, the
+per-vertex collision records and the narrow phase's result (``wp.struct``), the poses a collider is
+read at, and a step's tolerance.
 
 The tables are device arrays updated in place per frame, so a kernel receives the same struct
 every frame; the pose helpers are the one place where a collider's frame at a frame parameter s is
@@ -85,6 +86,33 @@ class History:
     side: wp.int32
     face: wp.int32
     normal: wp.vec3
+
+
+@wp.struct
+class CollisionRecords:
+    """What the collision passes record per skin vertex i (device arrays, sized once).
+
+    Per vertex: ``flags`` (FLAG_PASS1 | FLAG_PASS2 | FLAG_PINCHED of ``collision``, cleared per
+    frame), ``penetration`` (remaining penetration past the thickness after the last pass),
+    ``queries`` (BVH queries this frame), and the contact cache ``cache_collider`` /
+    ``cache_face``: the mesh collider and face of its last contact or nearest face (-1: none),
+    which lets a convex collider decide most steps without a BVH query (topology is fixed, so it
+    stays meaningful across frames; every use re-checks it against the current pose).
+
+    Per vertex and collider c, row i * colliders + c: ``history`` (what the vertex last knew of
+    the collider, kept across frames), ``captured`` (1 while the collider captures the vertex, 0
+    not, -1 undecided: decided by each pass 1, read by the passes 2 after it; see
+    ``friction.contact_tangential``) and ``capture_direction`` (the direction a captured vertex is
+    held along, in the collider's frame; zero: none; kept across frames)."""
+
+    flags: wp.array(dtype=wp.int32)
+    penetration: wp.array(dtype=float)
+    queries: wp.array(dtype=wp.int32)
+    cache_collider: wp.array(dtype=wp.int32)
+    cache_face: wp.array(dtype=wp.int32)
+    history: wp.array(dtype=History)
+    captured: wp.array(dtype=wp.int32)
+    capture_direction: wp.array(dtype=wp.vec3)
 
 
 @wp.struct

@@ -12,6 +12,7 @@ import warp as wp
 from .collision_types import (
     CapsuleColliders,
     ColliderFrames,
+    CollisionRecords,
     MeshColliders,
     capsule_pose,
     collider_settings,
@@ -206,10 +207,10 @@ def keep_ahead(meshes: MeshColliders, capsules: CapsuleColliders, frames: Collid
 
 
 @wp.func
-def held_by_any(captured: wp.array(dtype=wp.int32), row: int, count: int):
-    """1 if a collider captured the vertex whose first row of ``captured`` is ``row``."""
+def held_by_any(records: CollisionRecords, row: int, count: int):
+    """1 if one of the ``count`` colliders captured the vertex whose first record row is ``row``."""
     for c in range(count):
-        if captured[row + c] > 0:
+        if records.captured[row + c] > 0:
             return 1
     return 0
 
@@ -228,27 +229,27 @@ def contact_tangential(
     friction: int,
     target: wp.vec3,
     capture_s: float,
+    records: CollisionRecords,
     row: int,
-    captured: wp.array(dtype=wp.int32),
-    capture_direction: wp.array(dtype=wp.vec3),
 ):
     """The tangential rule of a contact with collider c (resolved point q on the contact's offset
     plane, wanted end p): a captured vertex is held at its anchor, any other one slides, with the
     collider's friction where ``friction`` is on.
 
-    ``captured[row]``: 1 captured, 0 not, -1 not decided yet this frame.  Pass 1 (``capture_s`` >= 0:
-    the pose where ``target`` is the target) decides it at the vertex's first contact with the
-    collider in the frame, and keeps it for the frame's later substeps (the decision is taken
-    against that end pose, so later substeps would only repeat it, at two ray queries each); pass 2
-    (``capture_s`` < 0) reads it.
-    ``capture_direction[row]``: the direction a captured vertex is held along (zero: none), kept
-    across frames.  Returns (point, BVH queries made)."""
-    held = captured[row]
+    ``records.captured[row]`` (the vertex's record row for collider c): 1 captured, 0 not, -1 not
+    decided yet this frame.  Pass 1 (``capture_s`` >= 0: the pose where ``target`` is the target)
+    decides it at the vertex's first contact with the collider in the frame, and keeps it for the
+    frame's later substeps (the decision is taken against that end pose, so later substeps would
+    only repeat it, at two ray queries each); pass 2 (``capture_s`` < 0) reads it.
+    ``records.capture_direction[row]``: the direction a captured vertex is held along (zero: none),
+    kept across frames.  Returns (point, BVH queries made)."""
+    held = records.captured[row]
     queries = int(0)
     if capture_s >= 0.0 and held < 0 and posed_at(meshes, frames, c, s, capture_s) != 0:
-        held, direction = captures(meshes, capsules, frames, c, anchor, target, s, capture_s, capture_direction[row])
-        captured[row] = held
-        capture_direction[row] = direction
+        held, direction = captures(meshes, capsules, frames, c, anchor, target, s, capture_s,
+                                   records.capture_direction[row])
+        records.captured[row] = held
+        records.capture_direction[row] = direction
         if c < meshes.count:
             queries = 2
     if held > 0:

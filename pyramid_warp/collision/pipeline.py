@@ -107,7 +107,7 @@ class CollisionPipeline:
         state, dev = self.state, self.device
         self.poses.begin_frame(time_prev, time)
         launch(collision_frame.begin_frame_reset, dim=self.num_skin_points, inputs=[],
-               outputs=[state.flags, state.penetration, state.queries, state.candidate_count], device=dev)
+               outputs=[state.records, state.candidate_count], device=dev)
         launch(kc.set_pass2_pose, dim=1, inputs=[1.0, self.substeps], outputs=[state.pass2_pose], device=dev)
         self._time = time
         self._frame_started = True
@@ -203,7 +203,7 @@ class CollisionPipeline:
         """Pass-1 steps ``first`` to ``last`` (of ``substeps``) from ``previous`` to ``target``."""
         state, n, dev = self.state, self.num_skin_points, self.device
         state.candidate_count.zero_()
-        state.captured.fill_(-1)
+        state.records.captured.fill_(-1)
         launch(
             kc.broad_phase,
             dim=n,
@@ -212,9 +212,9 @@ class CollisionPipeline:
             device=dev,
         )
         if not has_previous:
-            launch(collision_frame.history_reset, dim=len(state.history), inputs=[], outputs=[state.history],
-                   device=dev)
-            state.capture_direction.zero_()
+            launch(collision_frame.history_reset, dim=len(state.records.history), inputs=[],
+                   outputs=[state.records.history], device=dev)
+            state.records.capture_direction.zero_()
         substeps = self.substeps
         displacement_scale = 1.0 / substeps if has_previous else 0.0
         moving = [k for k, m in enumerate(state.mesh_moving) if m] if has_previous else []
@@ -233,8 +233,7 @@ class CollisionPipeline:
                     1.0 / (last - k + 1), s, k, displacement_scale,
                     int(not has_previous), last / substeps, self._mesh_views[view], self._capsules, self._frames,
                 ],
-                outputs=[state.positions, state.flags, state.penetration, state.cache_collider, state.cache_face,
-                         state.queries, state.history, state.captured, state.capture_direction],
+                outputs=[state.positions, state.records],
                 device=dev,
             )
         return state.positions
@@ -258,8 +257,7 @@ class CollisionPipeline:
                 dim=self.num_skin_points,
                 inputs=[x_prev, x_next, state.weight, self._mesh_views[0], self._capsules, self._frames,
                         state.pass2_pose],
-                outputs=[state.flags, state.penetration, state.cache_collider, state.cache_face, state.queries,
-                         state.history, state.captured, state.capture_direction],
+                outputs=[state.records],
                 device=self.device,
                 record_cmd=True,
             )
@@ -282,7 +280,7 @@ class CollisionPipeline:
         launch(
             kc.summarize,
             dim=self.num_skin_points,
-            inputs=[state.flags, state.penetration, state.queries],
+            inputs=[state.records],
             outputs=[state.report_counts, state.report_deepest],
             device=self.device,
         )

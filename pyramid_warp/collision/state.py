@@ -15,7 +15,7 @@ from typing import TYPE_CHECKING, Callable
 import numpy as np
 import warp as wp
 
-from ..kernels.collision_types import History
+from ..kernels.collision_types import CollisionRecords, History
 from .colliders import CONCAVITY_UNKNOWN, MeshCollider
 from .model import CollisionModel
 
@@ -130,27 +130,22 @@ class CollisionState:
         self.previous_upload, self.target_upload = Upload(self.previous), Upload(self.target)
         self.weight = wp.full(n, 1.0, dtype=float, device=d)
         self.weight_upload = Upload(self.weight)
-        self.flags = wp.zeros(n, dtype=wp.int32, device=d)
-        self.penetration = wp.zeros(n, dtype=float, device=d)
         self.candidates = wp.zeros(n, dtype=wp.int32, device=d)
         self.candidate_count = wp.zeros(1, dtype=wp.int32, device=d)
-        self.queries = wp.zeros(n, dtype=wp.int32, device=d)  # BVH queries per vertex this frame
-        # Per vertex: the mesh collider and face of its last contact or nearest face (-1: none), which
-        # lets a convex collider decide most steps without a BVH query.  Topology is fixed, so it
-        # stays meaningful across frames; every use re-checks it against the current pose.
-        self.cache_collider = wp.full(n, -1, dtype=wp.int32, device=d)
-        self.cache_face = wp.full(n, -1, dtype=wp.int32, device=d)
-        # Per vertex and collider (row i * colliders + c): what the vertex last knew of the collider
-        # (kernels.collision_types.History), kept across frames; reset on a first frame.
-        self.history = wp.zeros(n * (nm + nc), dtype=History, device=d)
+        # What both passes record per vertex (kernels.collision_types.CollisionRecords): the history
+        # and capture direction are kept across frames (reset on a first frame), ``captured`` is
+        # undecided at the start of each pass 1.
+        rows = n * (nm + nc)
+        self.records = CollisionRecords()
+        self.records.flags = wp.zeros(n, dtype=wp.int32, device=d)
+        self.records.penetration = wp.zeros(n, dtype=float, device=d)
+        self.records.queries = wp.zeros(n, dtype=wp.int32, device=d)
+        self.records.cache_collider = wp.full(n, -1, dtype=wp.int32, device=d)
+        self.records.cache_face = wp.full(n, -1, dtype=wp.int32, device=d)
+        self.records.history = wp.zeros(rows, dtype=History, device=d)
+        self.records.captured = wp.full(rows, -1, dtype=wp.int32, device=d)
+        self.records.capture_direction = wp.zeros(rows, dtype=wp.vec3, device=d)
         # Pass 2's collider pose (frame parameter, pose slot): the frame's end but in a dynamics substep.
         self.pass2_pose = wp.array([1.0, float(substeps)], dtype=float, device=d)
-        # Per vertex and collider, same rows: 1 while the collider captures the vertex (lies across
-        # the path to its target; kernels.friction.contact_tangential), 0 not, -1 undecided.
-        # Decided by each pass 1 (undecided at its start), read by the passes 2 after it.
-        self.captured = wp.full(n * (nm + nc), -1, dtype=wp.int32, device=d)
-        # Same rows: the direction a captured vertex is held along, in the collider's frame (zero:
-        # none), kept across frames; reset with the history.
-        self.capture_direction = wp.zeros(n * (nm + nc), dtype=wp.vec3, device=d)
         self.report_counts = wp.zeros(4, dtype=wp.int32, device=d)
         self.report_deepest = wp.zeros(1, dtype=float, device=d)
