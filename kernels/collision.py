@@ -24,6 +24,7 @@ from .collision_types import (
     CapsuleColliders,
     ColliderFrames,
     CollisionRecords,
+    History,
     MeshColliders,
     capsule_pose,
     collider_settings,
@@ -115,9 +116,7 @@ def collider_contact(
     displacement_scale: float,
     deep: int,
     want_face: int,
-    history_side: int,
-    history_face: int,
-    history_normal: wp.vec3,
+    history: History,
 ):
     """Contact (world space) of the step x -> p with collider c, which ends the step at frame
     parameter s and starts it at s - displacement_scale.  x is taken into the collider's frame at
@@ -138,7 +137,7 @@ def collider_contact(
         local = mesh_contact(
             meshes.ids[c], meshes.prev_ids[c], meshes.swept_ids[c], meshes.closed[c], meshes.thickness[c] * inv_scale,
             meshes.motion[c] * displacement_scale, deep_reach, face_reach,
-            to_local(pose_start, x), to_local(pose_end, p), history_side, history_face, shift,
+            to_local(pose_start, x), to_local(pose_end, p), history, shift,
         )
         return contact_to_world(local, pose_end)
     k = c - meshes.count
@@ -147,8 +146,7 @@ def collider_contact(
     shape = frames.capsule_shape[k]
     half = shape[0] * (1.0 - s) + shape[2] * s
     r = shape[1] * (1.0 - s) + shape[3] * s
-    local = capsule_contact(half, r, capsules.thickness[k], to_local(pose_start, x), to_local(pose_end, p),
-                            history_side, history_normal)
+    local = capsule_contact(half, r, capsules.thickness[k], to_local(pose_start, x), to_local(pose_end, p), history)
     return contact_to_world(local, pose_end)
 
 
@@ -265,8 +263,7 @@ def resolve_step(
         for c in range(count):
             if collider_in_range(meshes, capsules, c, wp.min(x, p), wp.max(x, p), swept):
                 known = records.history[history_row + c]
-                ct = collider_contact(meshes, capsules, frames, c, x, p, s, displacement_scale, deep, convex,
-                                      known.side, known.face, known.normal)
+                ct = collider_contact(meshes, capsules, frames, c, x, p, s, displacement_scale, deep, convex, known)
                 queries += ct.queries
                 if ct.record != 0:
                     known.side = ct.side
@@ -317,8 +314,7 @@ def resolve_step(
             for c in range(count):
                 if collider_in_range(meshes, capsules, c, wp.min(x, p), wp.max(x, p), swept):
                     known = records.history[history_row + c]
-                    ct = collider_contact(meshes, capsules, frames, c, x, p, s, displacement_scale, deep, 0,
-                                          known.side, known.face, known.normal)
+                    ct = collider_contact(meshes, capsules, frames, c, x, p, s, displacement_scale, deep, 0, known)
                     queries += ct.queries
                     if ct.hit != 0:
                         total += ct.point - p

@@ -9,7 +9,16 @@ kernels fill the tables of ``collision_types`` that the passes (``collision``) r
 
 import warp as wp
 
-from .collision_types import CollisionRecords, History, Pose, rotation_between, to_world
+from .collision_types import (
+    CapsuleColliders,
+    ColliderFrames,
+    CollisionRecords,
+    History,
+    MeshColliders,
+    Pose,
+    rotation_between,
+    to_world,
+)
 
 
 @wp.kernel
@@ -44,41 +53,32 @@ def face_swept_bounds(
 
 @wp.kernel
 def mesh_frame_reset(
+    meshes: MeshColliders,
     row: int,
-    slots: int,
     concavity_init: float,
-    motion: wp.array(dtype=float),
-    swept_lower: wp.array(dtype=wp.vec3),
-    swept_upper: wp.array(dtype=wp.vec3),
-    lower: wp.array(dtype=wp.vec3),
-    upper: wp.array(dtype=wp.vec3),
     step_lower: wp.array(dtype=wp.vec3),
     step_upper: wp.array(dtype=wp.vec3),
-    concavity: wp.array(dtype=float),
 ):
-    """Empty reductions of mesh collider ``row`` before ``mesh_frame_motion`` and ``mesh_concavity``."""
+    """Empty reductions of mesh collider ``row`` before ``mesh_frame_motion`` and ``mesh_concavity``
+    (``step_lower`` / ``step_upper``: the bounds of its points' displacements)."""
     big = 1.0e30
-    motion[row] = 0.0
+    meshes.motion[row] = 0.0
     step_lower[row] = wp.vec3(big)
     step_upper[row] = wp.vec3(-big)
-    swept_lower[row] = wp.vec3(big)
-    swept_upper[row] = wp.vec3(-big)
-    lower[row] = wp.vec3(big)
-    upper[row] = wp.vec3(-big)
-    for j in range(slots + 1):
-        concavity[row * (slots + 1) + j] = concavity_init
+    meshes.swept_lower[row] = wp.vec3(big)
+    meshes.swept_upper[row] = wp.vec3(-big)
+    meshes.lower[row] = wp.vec3(big)
+    meshes.upper[row] = wp.vec3(-big)
+    for j in range(meshes.slots + 1):
+        meshes.concavity[row * (meshes.slots + 1) + j] = concavity_init
 
 
 @wp.kernel
 def mesh_frame_motion(
     points_prev: wp.array(dtype=wp.vec3),
     points_curr: wp.array(dtype=wp.vec3),
+    meshes: MeshColliders,
     row: int,
-    motion: wp.array(dtype=float),
-    swept_lower: wp.array(dtype=wp.vec3),
-    swept_upper: wp.array(dtype=wp.vec3),
-    lower: wp.array(dtype=wp.vec3),
-    upper: wp.array(dtype=wp.vec3),
     step_lower: wp.array(dtype=wp.vec3),
     step_upper: wp.array(dtype=wp.vec3),
 ):
@@ -89,44 +89,38 @@ def mesh_frame_motion(
     p0 = points_prev[i]
     p1 = points_curr[i]
     step = p1 - p0
-    wp.atomic_max(motion, row, wp.length_sq(step))
+    wp.atomic_max(meshes.motion, row, wp.length_sq(step))
     wp.atomic_min(step_lower, row, step)
     wp.atomic_max(step_upper, row, step)
-    wp.atomic_min(swept_lower, row, wp.min(p0, p1))
-    wp.atomic_max(swept_upper, row, wp.max(p0, p1))
-    wp.atomic_min(lower, row, p1)
-    wp.atomic_max(upper, row, p1)
+    wp.atomic_min(meshes.swept_lower, row, wp.min(p0, p1))
+    wp.atomic_max(meshes.swept_upper, row, wp.max(p0, p1))
+    wp.atomic_min(meshes.lower, row, p1)
+    wp.atomic_max(meshes.upper, row, p1)
 
 
 @wp.kernel
 def mesh_frame_bounds(
+    meshes: MeshColliders,
     row: int,
-    thickness: wp.array(dtype=float),
-    motion: wp.array(dtype=float),
-    depth_reach: wp.array(dtype=float),
-    swept_lower: wp.array(dtype=wp.vec3),
-    swept_upper: wp.array(dtype=wp.vec3),
-    lower: wp.array(dtype=wp.vec3),
-    upper: wp.array(dtype=wp.vec3),
     step_lower: wp.array(dtype=wp.vec3),
     step_upper: wp.array(dtype=wp.vec3),
-    translation: wp.array(dtype=wp.vec4),
 ):
     """Finish the reductions of ``mesh_frame_motion``: motion as a length, bounds padded by the
     thickness, the deep-inside reach (current diagonal plus twice the thickness), and whether the
     points all moved by one translation."""
-    pad = wp.vec3(thickness[row])
+    thickness = meshes.thickness[row]
+    pad = wp.vec3(thickness)
     spread = step_upper[row] - step_lower[row]
     shift = 0.5 * (step_lower[row] + step_upper[row])
-    translation[row] = wp.vec4(0.0)
-    if wp.max(spread[0], wp.max(spread[1], spread[2])) <= 1.0e-3 * thickness[row]:
-        translation[row] = wp.vec4(shift[0], shift[1], shift[2], 1.0)
-    motion[row] = wp.sqrt(motion[row])
-    depth_reach[row] = wp.length(upper[row] - lower[row]) + 2.0 * thickness[row]
-    swept_lower[row] = swept_lower[row] - pad
-    swept_upper[row] = swept_upper[row] + pad
-    lower[row] = lower[row] - pad
-    upper[row] = upper[row] + pad
+    meshes.translation[row] = wp.vec4(0.0)
+    if wp.max(spread[0], wp.max(spread[1], spread[2])) <= 1.0e-3 * thickness:
+        meshes.translation[row] = wp.vec4(shift[0], shift[1], shift[2], 1.0)
+    meshes.motion[row] = wp.sqrt(meshes.motion[row])
+    meshes.depth_reach[row] = wp.length(meshes.upper[row] - meshes.lower[row]) + 2.0 * thickness
+    meshes.swept_lower[row] = meshes.swept_lower[row] - pad
+    meshes.swept_upper[row] = meshes.swept_upper[row] + pad
+    meshes.lower[row] = meshes.lower[row] - pad
+    meshes.upper[row] = meshes.upper[row] + pad
 
 
 @wp.kernel
@@ -134,16 +128,16 @@ def mesh_concavity(
     points_prev: wp.array(dtype=wp.vec3),
     points_curr: wp.array(dtype=wp.vec3),
     edge_quads: wp.array(dtype=wp.vec4i),
-    slots: int,
+    meshes: MeshColliders,
     row: int,
-    concavity: wp.array(dtype=float),
 ):
     """Per edge of a closed mesh (face a, b, c and the far corner d of its neighbour): how far d
     rises above the plane of a, b, c, at every pose s = j / slots (points interpolated exactly as
-    ``interpolate_points`` does); the maximum per pose goes to concavity[row * (slots + 1) + j].
-    A closed, connected mesh with no edge rising is convex."""
+    ``interpolate_points`` does); the maximum per pose goes to ``meshes.concavity[row * (slots + 1)
+    + j]``.  A closed, connected mesh with no edge rising is convex."""
     e = wp.tid()
     quad = edge_quads[e]
+    slots = meshes.slots
     for j in range(slots + 1):
         s = float(j) / float(slots)
         a = points_prev[quad[0]] * (1.0 - s) + points_curr[quad[0]] * s
@@ -155,27 +149,17 @@ def mesh_concavity(
         rise = float(1.0e30)
         if length > 0.0:
             rise = wp.dot(d - a, normal) / length
-        wp.atomic_max(concavity, row * (slots + 1) + j, rise)
+        wp.atomic_max(meshes.concavity, row * (slots + 1) + j, rise)
 
 
 @wp.kernel
-def capsule_frame(
-    packed: wp.array(dtype=float),
-    thickness: wp.array(dtype=float),
-    frame0: wp.array(dtype=wp.transform),
-    frame1: wp.array(dtype=wp.transform),
-    shape: wp.array(dtype=wp.vec4),
-    swept_lower: wp.array(dtype=wp.vec3),
-    swept_upper: wp.array(dtype=wp.vec3),
-    lower: wp.array(dtype=wp.vec3),
-    upper: wp.array(dtype=wp.vec3),
-):
+def capsule_frame(packed: wp.array(dtype=float), capsules: CapsuleColliders, frames: ColliderFrames):
     """Capsule k's frames from one upload (rows of 7 floats a, b, r: the previous pose of every
     capsule, then the current ones) and its bounds padded by the thickness.  The current frame's
     rotation is the previous one followed by the shortest turn of the axis, so interpolating the
     two turns the axis the short way; a turn about the axis itself changes nothing."""
     k = wp.tid()
-    n = shape.shape[0]
+    n = capsules.count
     o = 7 * k
     c = 7 * (n + k)
     pa0 = wp.vec3(packed[o], packed[o + 1], packed[o + 2])
@@ -196,35 +180,27 @@ def capsule_frame(
             q1 = rotation_between(z, (pb1 - pa1) / length1)
     center0 = 0.5 * (pa0 + pb0)
     center1 = 0.5 * (pa1 + pb1)
-    frame0[k] = wp.transform(center0, q0)
-    frame1[k] = wp.transform(center1, q1)
-    shape[k] = wp.vec4(0.5 * length0, packed[o + 6], 0.5 * length1, packed[c + 6])
+    frames.capsule_frame0[k] = wp.transform(center0, q0)
+    frames.capsule_frame1[k] = wp.transform(center1, q1)
+    frames.capsule_shape[k] = wp.vec4(0.5 * length0, packed[o + 6], 0.5 * length1, packed[c + 6])
     # Over the frame the capsule stays within its largest extent of its center's straight path.
-    reach = wp.vec3(0.5 * wp.max(length0, length1) + wp.max(packed[o + 6], packed[c + 6]) + thickness[k])
-    swept_lower[k] = wp.min(center0, center1) - reach
-    swept_upper[k] = wp.max(center0, center1) + reach
-    pad1 = wp.vec3(packed[c + 6] + thickness[k])
-    lower[k] = wp.min(pa1, pb1) - pad1
-    upper[k] = wp.max(pa1, pb1) + pad1
+    thickness = capsules.thickness[k]
+    reach = wp.vec3(0.5 * wp.max(length0, length1) + wp.max(packed[o + 6], packed[c + 6]) + thickness)
+    capsules.swept_lower[k] = wp.min(center0, center1) - reach
+    capsules.swept_upper[k] = wp.max(center0, center1) + reach
+    pad1 = wp.vec3(packed[c + 6] + thickness)
+    capsules.lower[k] = wp.min(pa1, pb1) - pad1
+    capsules.upper[k] = wp.max(pa1, pb1) + pad1
 
 
 @wp.kernel
 def rigid_mesh_frame(
     packed: wp.array(dtype=float),
-    rigid: wp.array(dtype=wp.int32),
     local_lower: wp.array(dtype=wp.vec3),
     local_upper: wp.array(dtype=wp.vec3),
     local_radius: wp.array(dtype=float),
-    thickness: wp.array(dtype=float),
-    frame0: wp.array(dtype=wp.transform),
-    frame1: wp.array(dtype=wp.transform),
-    scale: wp.array(dtype=wp.vec2),
-    motion: wp.array(dtype=float),
-    depth_reach: wp.array(dtype=float),
-    swept_lower: wp.array(dtype=wp.vec3),
-    swept_upper: wp.array(dtype=wp.vec3),
-    lower: wp.array(dtype=wp.vec3),
-    upper: wp.array(dtype=wp.vec3),
+    meshes: MeshColliders,
+    frames: ColliderFrames,
 ):
     """Frame data of rigid mesh collider k from one upload (rows of 8 floats: position, rotation
     quaternion x y z w, scale; the previous pose of every mesh collider, then the current ones):
@@ -233,9 +209,9 @@ def rigid_mesh_frame(
     its origin, ``local_radius``, along the straight path of the origin, which holds whatever the
     rotation)."""
     k = wp.tid()
-    if rigid[k] == 0:
+    if frames.mesh_rigid[k] == 0:
         return
-    n = rigid.shape[0]
+    n = meshes.count
     o = 8 * k
     c = 8 * (n + k)
     q0 = wp.normalize(wp.quat(packed[o + 3], packed[o + 4], packed[o + 5], packed[o + 6]))
@@ -246,17 +222,17 @@ def rigid_mesh_frame(
     p1 = wp.vec3(packed[c], packed[c + 1], packed[c + 2])
     s0 = packed[o + 7]
     s1 = packed[c + 7]
-    frame0[k] = wp.transform(p0, q0)
-    frame1[k] = wp.transform(p1, q1)
-    scale[k] = wp.vec2(s0, s1)
-    motion[k] = 0.0
+    frames.mesh_frame0[k] = wp.transform(p0, q0)
+    frames.mesh_frame1[k] = wp.transform(p1, q1)
+    frames.mesh_scale[k] = wp.vec2(s0, s1)
+    meshes.motion[k] = 0.0
     lo = local_lower[k]
     hi = local_upper[k]
-    pad = thickness[k]
-    depth_reach[k] = wp.length(hi - lo) * s1 + 2.0 * pad
+    pad = meshes.thickness[k]
+    meshes.depth_reach[k] = wp.length(hi - lo) * s1 + 2.0 * pad
     radius = wp.vec3(wp.max(s0, s1) * local_radius[k] + pad)
-    swept_lower[k] = wp.min(p0, p1) - radius
-    swept_upper[k] = wp.max(p0, p1) + radius
+    meshes.swept_lower[k] = wp.min(p0, p1) - radius
+    meshes.swept_upper[k] = wp.max(p0, p1) + radius
     box_lo = wp.vec3(1.0e30)
     box_hi = wp.vec3(-1.0e30)
     pose = Pose()
@@ -274,8 +250,8 @@ def rigid_mesh_frame(
         w = to_world(pose, corner)
         box_lo = wp.min(box_lo, w)
         box_hi = wp.max(box_hi, w)
-    lower[k] = box_lo - wp.vec3(pad)
-    upper[k] = box_hi + wp.vec3(pad)
+    meshes.lower[k] = box_lo - wp.vec3(pad)
+    meshes.upper[k] = box_hi + wp.vec3(pad)
 
 
 @wp.kernel

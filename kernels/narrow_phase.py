@@ -19,7 +19,7 @@ that far outside a closed collider, or on the side it came from of an open one. 
 import warp as wp
 
 from .ccd import moving_mesh_crossing
-from .collision_types import any_perpendicular, contact_at, no_contact
+from .collision_types import History, any_perpendicular, contact_at, no_contact
 
 #: A step starting within this many thicknesses of the surface is already in contact: its friction
 #: anchor is its start.  (Static friction leaves a vertex on the contact's tangent plane, which over
@@ -141,8 +141,7 @@ def mesh_contact(
     face_reach: float,
     x: wp.vec3,
     p: wp.vec3,
-    history_side: int,
-    history_face: int,
+    history: History,
     shift: wp.vec4,
 ):
     """Resolve the step x -> p against a mesh collider that moves by at most ``motion`` over the step
@@ -155,7 +154,7 @@ def mesh_contact(
     layer.  ``face`` is the contact face, else the face nearest to p within ``face_reach`` (-1 if
     none): a cache for ``convex_face_contact``.
 
-    History (the side and face the vertex was last on): a closed collider's vertex known to be
+    ``history`` (the side and face the vertex was last on): a closed collider's vertex known to be
     outside that is found inside, at the start of its step or at its end, is taken out through its
     history face rather than through the nearest one (which, past the middle of the collider, is on
     the far side); an open collider's vertex is kept on its history side of the sheet."""
@@ -163,14 +162,14 @@ def mesh_contact(
     # Nothing farther than this from x can be reached during the step.
     reach = wp.length(p - x) + motion + thickness * 1.001
     start = x
-    known_outside = closed != 0 and history_side > 0 and history_face >= 0
+    known_outside = closed != 0 and history.side > 0 and history.face >= 0
     still = motion <= 0.0
     if motion > 0.0 and shift[3] > 0.0:
         start = x + wp.vec3(shift[0], shift[1], shift[2])
         still = True
     if not still:
         # Moving points: vertex-triangle continuous collision against the moving faces.
-        moving = moving_mesh_crossing(mesh, mesh_prev, swept, closed, thickness, x, p, history_side)
+        moving = moving_mesh_crossing(mesh, mesh_prev, swept, closed, thickness, x, p, history.side)
         queries += 1
         if moving.hit != 0:
             return moving
@@ -201,10 +200,10 @@ def mesh_contact(
             # rounding).  Known to be outside and moving inward through its history face: it is
             # stopped there.  (Otherwise it is leaving, or deep inside with no history.)
             if known_outside:
-                on_face, start_out, n = history_face_push(mesh, history_face, thickness, start)
+                on_face, start_out, n = history_face_push(mesh, history.face, thickness, start)
                 if on_face != 0 and wp.dot(seg, n) < 0.0:
                     # p onto the face's offset plane (which passes through start_out)
-                    return contact_at(p + wp.dot(start_out - p, n) * n, n, start, queries, history_face, 1)
+                    return contact_at(p + wp.dot(start_out - p, n) * n, n, start, queries, history.face, 1)
 
     if closed != 0:
         reach = wp.max(reach, deep_reach)
@@ -223,9 +222,9 @@ def mesh_contact(
     if closed == 0 and query.sign < 0.0:
         sign = -1
     if inside and known_outside:
-        on_face, q, n = history_face_push(mesh, history_face, thickness, p)
+        on_face, q, n = history_face_push(mesh, history.face, thickness, p)
         if on_face != 0:
-            return contact_at(q, n, start, queries, history_face, 1)
+            return contact_at(q, n, start, queries, history.face, 1)
     if dist >= reach or (not inside and dist >= thickness):
         c = no_contact(start, p, queries, query.face)
         if dist < reach and not inside:
@@ -235,7 +234,7 @@ def mesh_contact(
         return c
     # An open collider's vertex on the other side than its history (a crossing too close to see
     # within the thickness) goes back to its side.
-    flip = closed == 0 and history_side != 0 and sign != history_side
+    flip = closed == 0 and history.side != 0 and sign != history.side
     if dist > 1.0e-6 * thickness:
         n = offset / dist
         if inside or flip:
@@ -246,7 +245,7 @@ def mesh_contact(
         if closed == 0 and (query.sign < 0.0) != flip:
             n = -n
     if flip:
-        sign = history_side
+        sign = history.side
     return contact_at(closest + thickness * n, n, layer_entry(start, seg, closest, n, thickness), queries, query.face, sign)
 
 
@@ -321,8 +320,7 @@ def convex_face_contact(mesh: wp.uint64, face: int, thickness: float, x: wp.vec3
 
 
 @wp.func
-def capsule_contact(half: float, radius: float, thickness: float, x: wp.vec3, p: wp.vec3, history_side: int,
-                    history_normal: wp.vec3):
+def capsule_contact(half: float, radius: float, thickness: float, x: wp.vec3, p: wp.vec3, history: History):
     """Resolve the step x -> p in the frame of a capsule still along z, from (0, 0, -half) to
     (0, 0, half): the step is the vertex's move relative to the capsule, so this is exact for the
     capsule's interpolated rigid motion however fast it is.  Same rules as ``mesh_contact``: the
@@ -358,9 +356,9 @@ def capsule_contact(half: float, radius: float, thickness: float, x: wp.vec3, p:
         c.side = 1
         c.history_normal = offset / dist
         return c
-    if history_side > 0 and wp.length(start - start_axis) <= radius:
+    if history.side > 0 and wp.length(start - start_axis) <= radius:
         # Out along the history direction: where the ray from p along it leaves the offset capsule.
-        far = p + history_normal * (wp.length(p) + half + offset_radius + 1.0)
+        far = p + history.normal * (wp.length(p) + half + offset_radius + 1.0)
         t = capsule_entry(far, p - far, a, b, offset_radius)
         if t >= 0.0:
             q = far + t * (p - far)

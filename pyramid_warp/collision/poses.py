@@ -170,9 +170,8 @@ class ColliderPoses:
                 for k, (a, b, r) in enumerate(poses):
                     rows[j, k, :3], rows[j, k, 3:6], rows[j, k, 6] = a, b, r
             state.capsule_upload.send()
-            launch(collision_frame.capsule_frame, dim=nc,
-                   inputs=[state.capsule_upload.target, self._capsules.thickness],
-                   outputs=[*state.capsule_pose, *state.capsule_bounds], device=dev)
+            launch(collision_frame.capsule_frame, dim=nc, inputs=[state.capsule_upload.target],
+                   outputs=[self._capsules, self._frames], device=dev)
 
     def _upload_rigid_poses(self, time_prev, time) -> None:
         """Both poses of every rigid mesh collider in one upload; bounds on the device."""
@@ -186,12 +185,9 @@ class ColliderPoses:
                 rows[j, k, :3], rows[j, k, 3:7], rows[j, k, 7] = position, quaternion, scale
         self._rigid_poses = {k: (time, tuple(rows[1, k])) for k, c in enumerate(model.meshes) if c.rigid}
         state.rigid_upload.send()
-        views = self._mesh_views[0]
         launch(collision_frame.rigid_mesh_frame, dim=len(model.meshes),
-               inputs=[state.rigid_upload.target, self._frames.mesh_rigid, model.local_lower, model.local_upper,
-                       model.local_radius, views.thickness],
-               outputs=[*state.rigid_pose, state.mesh_motion, state.mesh_depth_reach, *state.mesh_bounds],
-               device=self.device)
+               inputs=[state.rigid_upload.target, model.local_lower, model.local_upper, model.local_radius],
+               outputs=[self._mesh_views[0], self._frames], device=self.device)
 
     def _rigid_pose(self, k: int, collider, time):
         cached = self._rigid_poses.get(k)
@@ -209,11 +205,10 @@ class ColliderPoses:
             if not collider.rigid or edges is None:
                 continue
             local = model.rest_points[k]
-            launch(collision_frame.mesh_frame_reset, dim=1, inputs=[k, self.substeps, -CONCAVITY_UNKNOWN],
-                   outputs=[state.mesh_motion, *state.mesh_bounds, *state.mesh_step_bounds, state.mesh_concavity],
+            launch(collision_frame.mesh_frame_reset, dim=1, inputs=[self._mesh_views[0], k, -CONCAVITY_UNKNOWN],
+                   outputs=[*state.mesh_step_bounds], device=self.device)
+            launch(collision_frame.mesh_concavity, dim=len(edges), inputs=[local, local, edges, self._mesh_views[0], k],
                    device=self.device)
-            launch(collision_frame.mesh_concavity, dim=len(edges), inputs=[local, local, edges, self.substeps, k],
-                   outputs=[state.mesh_concavity], device=self.device)
 
     def _measure_mesh(self, k: int) -> None:
         """Frame data of mesh collider k on the device: the points' largest displacement (motion),
@@ -222,18 +217,11 @@ class ColliderPoses:
         state, model, dev = self.state, self.model, self.device
         edges = model.convexity_edges[k]
         init = CONCAVITY_UNKNOWN if edges is None else -CONCAVITY_UNKNOWN
-        lower, upper = state.mesh_bounds[2], state.mesh_bounds[3]
-        swept_lower, swept_upper = state.mesh_bounds[0], state.mesh_bounds[1]
-        steps = state.mesh_step_bounds
-        launch(collision_frame.mesh_frame_reset, dim=1, inputs=[k, self.substeps, init],
-               outputs=[state.mesh_motion, swept_lower, swept_upper, lower, upper, *steps, state.mesh_concavity],
-               device=dev)
+        meshes, steps = self._mesh_views[0], state.mesh_step_bounds
+        launch(collision_frame.mesh_frame_reset, dim=1, inputs=[meshes, k, init], outputs=[*steps], device=dev)
         prev, curr = state.mesh_prev[k], state.mesh_curr[k]
-        launch(collision_frame.mesh_frame_motion, dim=len(curr), inputs=[prev, curr, k],
-               outputs=[state.mesh_motion, swept_lower, swept_upper, lower, upper, *steps], device=dev)
-        launch(collision_frame.mesh_frame_bounds, dim=1, inputs=[k, self._mesh_views[0].thickness],
-               outputs=[state.mesh_motion, state.mesh_depth_reach, swept_lower, swept_upper, lower, upper, *steps,
-                        state.mesh_translation], device=dev)
+        launch(collision_frame.mesh_frame_motion, dim=len(curr), inputs=[prev, curr, meshes, k], outputs=[*steps],
+               device=dev)
+        launch(collision_frame.mesh_frame_bounds, dim=1, inputs=[meshes, k], outputs=[*steps], device=dev)
         if edges is not None:
-            launch(collision_frame.mesh_concavity, dim=len(edges), inputs=[prev, curr, edges, self.substeps, k],
-                   outputs=[state.mesh_concavity], device=dev)
+            launch(collision_frame.mesh_concavity, dim=len(edges), inputs=[prev, curr, edges, meshes, k], device=dev)
