@@ -2,7 +2,7 @@
 a transform): vertex against moving triangle by additive CCD with the thickness (Li, Kaufman and
 Jiang 2021), behind a broad phase over the faces' boxes swept over the step.
 
-A collider moved by a transform never needs this (its step is tested in its own frame, where it
+A collider moved by a transform never needs this (its step is tested in its local space, where it
 is still; ``narrow_phase``), nor does one whose points all translate (the step's start is carried
 with them); ``narrow_phase.mesh_contact`` calls ``moving_mesh_crossing`` for the rest.  The
 closest point on a triangle lives here as the distance the advancement steps by.

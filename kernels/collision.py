@@ -6,14 +6,15 @@ to a candidate list through one atomic counter), so the per-vertex results do no
 order in which threads run.  Pass 2 is the same code as pass 1 with still colliders.
 
 ``resolve_step`` is the dispatch: it finds the colliders in range of a step, takes the step into
-each one's frame for the narrow phase, applies the contact's tangential rule and repeats over the
+each one's local space for the narrow phase, applies the contact's tangential rule and repeats over the
 colliders until none moves the point.  The pieces it puts together live apart:
 
-- ``collision_types``: the collider tables, history and contact structs, poses;
-- ``narrow_phase``: one step against one collider in its own frame (``ccd`` for a mesh moved by
+- ``collision_types``: the collider tables, the per-vertex records, history and contact structs,
+  poses;
+- ``narrow_phase``: one step against one collider in its local space (``ccd`` for a mesh moved by
   its points);
 - ``friction``: friction and capture, what a contact does along the surface;
-- ``collision_frame``: the per-frame set-up of the tables (poses, bounds, motion, concavity).
+- ``collider_setup``: the per-frame set-up of the tables (transforms, bounds, motion, concavity).
 """
 
 from typing import Any
@@ -22,7 +23,7 @@ import warp as wp
 
 from .collision_types import (
     CapsuleColliders,
-    ColliderFrames,
+    ColliderTransforms,
     CollisionRecords,
     History,
     MeshColliders,
@@ -108,7 +109,7 @@ def colliders_in_range(meshes: MeshColliders, capsules: CapsuleColliders, x: wp.
 def collider_contact(
     meshes: MeshColliders,
     capsules: CapsuleColliders,
-    frames: ColliderFrames,
+    transforms: ColliderTransforms,
     c: int,
     x: wp.vec3,
     p: wp.vec3,
@@ -119,12 +120,12 @@ def collider_contact(
     history: History,
 ):
     """Contact (world space) of the step x -> p with collider c, which ends the step at frame
-    parameter s and starts it at s - displacement_scale.  x is taken into the collider's frame at
+    parameter s and starts it at s - displacement_scale.  x is taken into the collider's local space at
     the start's pose and p at the end's, so the narrow phase sees the relative motion only."""
     start_s = s - displacement_scale
     if c < meshes.count:
-        pose_start = mesh_pose(frames, c, start_s)
-        pose_end = mesh_pose(frames, c, s)
+        pose_start = mesh_pose(transforms, c, start_s)
+        pose_end = mesh_pose(transforms, c, s)
         inv_scale = 1.0 / pose_end.scale
         deep_reach = float(0.0)
         if deep != 0:
@@ -141,9 +142,9 @@ def collider_contact(
         )
         return contact_to_world(local, pose_end)
     k = c - meshes.count
-    pose_start = capsule_pose(frames, k, start_s)
-    pose_end = capsule_pose(frames, k, s)
-    shape = frames.capsule_shape[k]
+    pose_start = capsule_pose(transforms, k, start_s)
+    pose_end = capsule_pose(transforms, k, s)
+    shape = transforms.capsule_shape[k]
     half = shape[0] * (1.0 - s) + shape[2] * s
     r = shape[1] * (1.0 - s) + shape[3] * s
     local = capsule_contact(half, r, capsules.thickness[k], to_local(pose_start, x), to_local(pose_end, p), history)
@@ -154,7 +155,7 @@ def collider_contact(
 def resolve_step(
     meshes: MeshColliders,
     capsules: CapsuleColliders,
-    frames: ColliderFrames,
+    transforms: ColliderTransforms,
     records: CollisionRecords,
     i: int,
     x: wp.vec3,
@@ -181,7 +182,7 @@ def resolve_step(
     needs no confirming round.  Returns (point, resolved, pinched, remaining penetration past the
     thickness, BVH queries, cached collider, cached face)."""
     count = meshes.count + capsules.count
-    history_row = i * count
+    record_row = i * count
     cached_collider = records.cache_collider[i]
     cached_face = records.cache_face[i]
     in_range, only = colliders_in_range(meshes, capsules, x, p, swept)
@@ -191,19 +192,19 @@ def resolve_step(
     # lifted it off), and the step's end is kept ahead of the horizon of each collider holding it,
     # in range or not.
     for c in range(count):
-        row = history_row + c
+        row = record_row + c
         held = records.captured[row]
         if (capture_s >= 0.0 and held < 0 and wp.length_sq(records.capture_direction[row]) > 0.0
-                and posed_at(meshes, frames, c, s, capture_s) != 0
+                and posed_at(meshes, transforms, c, s, capture_s) != 0
                 and collider_in_range(meshes, capsules, c, wp.min(x, p), wp.max(x, p), swept)):
-            held, direction = captures(meshes, capsules, frames, c, x, target, s, capture_s,
+            held, direction = captures(meshes, capsules, transforms, c, x, target, s, capture_s,
                                        records.capture_direction[row])
             records.captured[row] = held
             records.capture_direction[row] = direction
             if c < meshes.count:
                 queries += 2
         if held > 0:
-            p = keep_ahead(meshes, capsules, frames, c, x, p, s, records.capture_direction[row])
+            p = keep_ahead(meshes, capsules, transforms, c, x, p, s, records.capture_direction[row])
     convex = int(0)
     if in_range == 1 and only < meshes.count:
         convex = mesh_convex(meshes, only, slot)
@@ -220,8 +221,8 @@ def resolve_step(
             # relative to a start carried with it.)
             convex_start = 0
     if convex_start != 0 and cached_collider == only and cached_face >= 0:
-        pose_start = mesh_pose(frames, only, s - displacement_scale)
-        pose_end = mesh_pose(frames, only, s)
+        pose_start = mesh_pose(transforms, only, s - displacement_scale)
+        pose_end = mesh_pose(transforms, only, s)
         carried = wp.vec3(0.0)
         if motion > 0.0:
             translation = meshes.translation[only]
@@ -236,16 +237,16 @@ def resolve_step(
             q = to_world(pose_end, q)
             n = wp.quat_rotate(pose_end.rotation, n)
             anchor = to_world(pose_end, anchor)
-            q, held_queries = contact_tangential(meshes, capsules, frames, only, q, p, anchor, n, s, friction, target,
-                                                 capture_s, records, history_row + only)
+            q, held_queries = contact_tangential(meshes, capsules, transforms, only, q, p, anchor, n, s, friction, target,
+                                                 capture_s, records, record_row + only)
             queries += held_queries
             # (unless the push brings another collider into range: then the rounds below)
             still, last = colliders_in_range(meshes, capsules, x, q, swept)
             if still == 1:
-                known = records.history[history_row + only]
+                known = records.history[record_row + only]
                 known.side = 1
                 known.face = cached_face
-                records.history[history_row + only] = known
+                records.history[record_row + only] = known
                 correction = wp.length(q - p)
                 if correction > step_tolerance(meshes.thickness[only], q):
                     return q, 1, 0, float(0.0), queries, face_collider, face
@@ -262,15 +263,15 @@ def resolve_step(
         confirmed = int(0)
         for c in range(count):
             if collider_in_range(meshes, capsules, c, wp.min(x, p), wp.max(x, p), swept):
-                known = records.history[history_row + c]
-                ct = collider_contact(meshes, capsules, frames, c, x, p, s, displacement_scale, deep, convex, known)
+                known = records.history[record_row + c]
+                ct = collider_contact(meshes, capsules, transforms, c, x, p, s, displacement_scale, deep, convex, known)
                 queries += ct.queries
                 if ct.record != 0:
                     known.side = ct.side
                     known.normal = ct.history_normal
                     if ct.face >= 0:
                         known.face = ct.face
-                    records.history[history_row + c] = known
+                    records.history[record_row + c] = known
                 if convex != 0 and ct.face >= 0:
                     face_collider = c
                     face = ct.face
@@ -284,8 +285,8 @@ def resolve_step(
                     if convex != 0 and r == 0 and wp.dot(ct.anchor - q, ct.normal) + thickness >= -step_tolerance(thickness, q):
                         confirmed = int(1)
                     if r == 0:
-                        q, held_queries = contact_tangential(meshes, capsules, frames, c, q, p, ct.anchor, ct.normal, s,
-                                                             friction, target, capture_s, records, history_row + c)
+                        q, held_queries = contact_tangential(meshes, capsules, transforms, c, q, p, ct.anchor, ct.normal, s,
+                                                             friction, target, capture_s, records, record_row + c)
                         queries += held_queries
                     correction = wp.length(q - p)
                     last_hits += 1
@@ -313,8 +314,8 @@ def resolve_step(
             largest = float(0.0)
             for c in range(count):
                 if collider_in_range(meshes, capsules, c, wp.min(x, p), wp.max(x, p), swept):
-                    known = records.history[history_row + c]
-                    ct = collider_contact(meshes, capsules, frames, c, x, p, s, displacement_scale, deep, 0, known)
+                    known = records.history[record_row + c]
+                    ct = collider_contact(meshes, capsules, transforms, c, x, p, s, displacement_scale, deep, 0, known)
                     queries += ct.queries
                     if ct.hit != 0:
                         total += ct.point - p
@@ -389,7 +390,7 @@ def pass1_substep(
     s_end: float,
     meshes: MeshColliders,
     capsules: CapsuleColliders,
-    frames: ColliderFrames,
+    transforms: ColliderTransforms,
     positions: wp.array(dtype=wp.vec3),
     records: CollisionRecords,
 ):
@@ -411,7 +412,7 @@ def pass1_substep(
         records.penetration[i] = 0.0
         return
     p, resolved, pinched, remaining, nq, collider, face = resolve_step(
-        meshes, capsules, frames, records, i, x, y, s, displacement_scale, deep, 1, 1, slot, target[i], s_end,
+        meshes, capsules, transforms, records, i, x, y, s, displacement_scale, deep, 1, 1, slot, target[i], s_end,
     )
     positions[i] = y + w * (p - y)
     records.penetration[i] = w * remaining
@@ -431,7 +432,7 @@ def pass2_resolve(
     weight: wp.array(dtype=float),
     meshes: MeshColliders,
     capsules: CapsuleColliders,
-    frames: ColliderFrames,
+    transforms: ColliderTransforms,
     pose: wp.array(dtype=float),
     records: CollisionRecords,
 ):
@@ -462,7 +463,7 @@ def pass2_resolve(
         records.penetration[i] = 0.0
         return
     p, resolved, pinched, remaining, nq, collider, face = resolve_step(
-        meshes, capsules, frames, records, i, x, p0, s, 0.0, 0, 0, swept, int(pose[1]), p0, -1.0,
+        meshes, capsules, transforms, records, i, x, p0, s, 0.0, 0, 0, swept, int(pose[1]), p0, -1.0,
     )
     records.penetration[i] = w * remaining
     if nq > 0:

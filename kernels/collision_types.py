@@ -45,7 +45,7 @@ class MeshColliders:
 
 @wp.struct
 class CapsuleColliders:
-    """Analytic capsules (a sphere is a capsule of half length 0); their poses are in ColliderFrames."""
+    """Analytic capsules (a sphere is a capsule of half length 0); their transforms are in ColliderTransforms."""
 
     count: int
     thickness: wp.array(dtype=float)
@@ -58,22 +58,22 @@ class CapsuleColliders:
 
 
 @wp.struct
-class ColliderFrames:
-    """Where each collider's frame is at the previous (0) and current (1) pose (kept apart from the
-    collider structs, which the broad phase passes around often).
+class ColliderTransforms:
+    """Each collider's transform (its local space in world space) at the previous (0) and current
+    (1) pose (kept apart from the collider structs, which the broad phase passes around often).
 
     Few arrays on purpose: a CPU kernel copies its arguments per thread.
     Mesh collider c: ``mesh_rigid`` 1 if moved by a similarity transform (its BVH then holds its
-    local points, never refitted, and a step is tested in its frame at the step's two times:
+    local points, never refitted, and a step is tested in its local space at the step's two times:
     positions and scales interpolated linearly, rotations by slerp); 0 if moved by its points (an
-    identity frame).  Capsule k: center, rotation taking +z to its axis, half length along z, radius."""
+    identity transform).  Capsule k: center, rotation taking +z to its axis, half length along z, radius."""
 
     mesh_rigid: wp.array(dtype=wp.int32)
-    mesh_frame0: wp.array(dtype=wp.transform)
-    mesh_frame1: wp.array(dtype=wp.transform)
+    mesh_transform0: wp.array(dtype=wp.transform)
+    mesh_transform1: wp.array(dtype=wp.transform)
     mesh_scale: wp.array(dtype=wp.vec2)  # (previous, current)
-    capsule_frame0: wp.array(dtype=wp.transform)
-    capsule_frame1: wp.array(dtype=wp.transform)
+    capsule_transform0: wp.array(dtype=wp.transform)
+    capsule_transform1: wp.array(dtype=wp.transform)
     capsule_shape: wp.array(dtype=wp.vec4)  # (half length, radius) previous, then current
 
 
@@ -81,7 +81,7 @@ class ColliderFrames:
 class History:
     """What a vertex last knew of one collider: the side it was on (closed: 1 = outside; open: +1/-1
     the side of the sheet; 0 unknown), the face it was last near (-1: none) and, for a capsule, the
-    direction it was on in the capsule's frame."""
+    direction it was on in the capsule's local space."""
 
     side: wp.int32
     face: wp.int32
@@ -103,7 +103,7 @@ class CollisionRecords:
     the collider, kept across frames), ``captured`` (1 while the collider captures the vertex, 0
     not, -1 undecided: decided by each pass 1, read by the passes 2 after it; see
     ``friction.contact_tangential``) and ``capture_direction`` (the direction a captured vertex is
-    held along, in the collider's frame; zero: none; kept across frames)."""
+    held along, in the collider's local space; zero: none; kept across frames)."""
 
     flags: wp.array(dtype=wp.int32)
     penetration: wp.array(dtype=float)
@@ -132,7 +132,7 @@ class Contact:
     began, carried with the surface (for friction); hit: 1 if in contact; queries: BVH queries made;
     face: contact face, else the nearest face within reach (-1: none; meshes only).  The vertex's
     history with this collider, to be stored when ``record`` is 1: side (closed: 1 outside; open:
-    +1/-1 the side of the sheet, 0 unknown), face, and normal (the capsule-frame direction it was on)."""
+    +1/-1 the side of the sheet, 0 unknown), face, and normal (the direction it was on, in the capsule's local space)."""
 
     point: wp.vec3
     normal: wp.vec3
@@ -211,26 +211,26 @@ def contact_to_world(c: Contact, pose: Pose):
 
 
 @wp.func
-def mesh_pose(frames: ColliderFrames, c: int, s: float):
-    """Frame of mesh collider c at frame parameter s: its transform if rigid, else the identity
+def mesh_pose(transforms: ColliderTransforms, c: int, s: float):
+    """Pose of mesh collider c at frame parameter s: its transform if rigid, else the identity
     (a collider moved by its points is tested in world space)."""
-    if frames.mesh_rigid[c] == 0:
+    if transforms.mesh_rigid[c] == 0:
         identity = Pose()
         identity.position = wp.vec3(0.0)
         identity.rotation = wp.quat_identity()
         identity.scale = 1.0
         return identity
-    f0 = frames.mesh_frame0[c]
-    f1 = frames.mesh_frame1[c]
-    scale = frames.mesh_scale[c]
+    f0 = transforms.mesh_transform0[c]
+    f1 = transforms.mesh_transform1[c]
+    scale = transforms.mesh_scale[c]
     return pose_between(wp.transform_get_translation(f0), wp.transform_get_rotation(f0), scale[0],
                         wp.transform_get_translation(f1), wp.transform_get_rotation(f1), scale[1], s)
 
 
 @wp.func
-def capsule_pose(frames: ColliderFrames, k: int, s: float):
-    f0 = frames.capsule_frame0[k]
-    f1 = frames.capsule_frame1[k]
+def capsule_pose(transforms: ColliderTransforms, k: int, s: float):
+    f0 = transforms.capsule_transform0[k]
+    f1 = transforms.capsule_transform1[k]
     return pose_between(wp.transform_get_translation(f0), wp.transform_get_rotation(f0), 1.0,
                         wp.transform_get_translation(f1), wp.transform_get_rotation(f1), 1.0, s)
 

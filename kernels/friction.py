@@ -11,7 +11,7 @@ import warp as wp
 
 from .collision_types import (
     CapsuleColliders,
-    ColliderFrames,
+    ColliderTransforms,
     CollisionRecords,
     MeshColliders,
     capsule_pose,
@@ -58,18 +58,18 @@ def shadow_chord_captures(t0: float, t1: float):
 
 
 @wp.func
-def captures(meshes: MeshColliders, capsules: CapsuleColliders, frames: ColliderFrames, c: int, a: wp.vec3,
+def captures(meshes: MeshColliders, capsules: CapsuleColliders, transforms: ColliderTransforms, c: int, a: wp.vec3,
              b: wp.vec3, s: float, s_end: float, pushed: wp.vec3):
     """Whether collider c *captures* a vertex in contact with it at ``a`` (world, at the pose s of
     the contact, within the thickness layer) whose target is ``b`` (world).  Returns (1 if
-    captured, the direction it is held along, in the collider's frame).
+    captured, the direction it is held along, in the collider's local space).
 
     The vertex is captured when the target lies in the collider's shadow along the direction the
     collider pushes it: the line through b along that direction passes more than a thickness deep
     through the collider, and b lies beyond it or inside it past the chord's middle (closed
     colliders only: an open one has no inside, and the history keeps a vertex on its side of the
     sheet, round whose edge it may go).  The direction is ``pushed``
-    for a vertex captured before (stored in the collider's frame, so it turns with the collider),
+    for a vertex captured before (stored in the collider's local space, so it turns with the collider),
     else the one from b to a.
 
     Frictionless, such a vertex would slide over the surface toward the face nearest to b, that is
@@ -87,8 +87,8 @@ def captures(meshes: MeshColliders, capsules: CapsuleColliders, frames: Collider
     if c < meshes.count:
         if meshes.closed[c] == 0:
             return 0, none  # (no inside: the history keeps the vertex on its side of the sheet)
-        pose = mesh_pose(frames, c, s)
-        pose_end = mesh_pose(frames, c, s_end)
+        pose = mesh_pose(transforms, c, s)
+        pose_end = mesh_pose(transforms, c, s_end)
         a_local = to_local(pose, a)
         b_local = to_local(pose_end, b)
         shift = meshes.translation[c]
@@ -131,9 +131,9 @@ def captures(meshes: MeshColliders, capsules: CapsuleColliders, frames: Collider
             return 0, none
         return 1, u
     k = c - meshes.count
-    pose = capsule_pose(frames, k, s)
-    pose_end = capsule_pose(frames, k, s_end)
-    shape = frames.capsule_shape[k]
+    pose = capsule_pose(transforms, k, s)
+    pose_end = capsule_pose(transforms, k, s_end)
+    shape = transforms.capsule_shape[k]
     half = shape[0] * (1.0 - s_end) + shape[2] * s_end
     radius = shape[1] * (1.0 - s_end) + shape[3] * s_end - capsules.thickness[k]  # (more than a thickness deep)
     a_local = to_local(pose, a)
@@ -159,21 +159,21 @@ def captures(meshes: MeshColliders, capsules: CapsuleColliders, frames: Collider
 
 
 @wp.func
-def posed_at(meshes: MeshColliders, frames: ColliderFrames, c: int, s: float, s_other: float):
+def posed_at(meshes: MeshColliders, transforms: ColliderTransforms, c: int, s: float, s_other: float):
     """1 if collider c's pose at s_other is known during a step ending at s: a capsule or a rigid
     mesh (its transform), a mesh whose points translate (by the frame's translation) or stand
     still, or any mesh when s_other is s.  A mesh whose points deform is in a BVH only at the
     step's pose."""
-    if c >= meshes.count or frames.mesh_rigid[c] != 0 or s == s_other:
+    if c >= meshes.count or transforms.mesh_rigid[c] != 0 or s == s_other:
         return 1
     return int(meshes.motion[c] <= 0.0 or meshes.translation[c][3] > 0.0)
 
 
 @wp.func
-def keep_ahead(meshes: MeshColliders, capsules: CapsuleColliders, frames: ColliderFrames, c: int, x: wp.vec3,
+def keep_ahead(meshes: MeshColliders, capsules: CapsuleColliders, transforms: ColliderTransforms, c: int, x: wp.vec3,
                p: wp.vec3, s: float, pushed: wp.vec3):
     """The end p of a step from x, kept at least a thickness ahead of the *horizon* of collider c
-    (at its pose s) for a vertex it captured along ``pushed`` (its frame): the plane through the
+    (at its pose s) for a vertex it captured along ``pushed`` (its local space): the plane through the
     collider's middle (a capsule's centre; the centre of a mesh's bounds) across that direction.
     Holding a captured vertex where it touches does not stop the solve from lifting it off and
     walking it round the collider's side; the horizon does, wherever it is.  The step is cut short
@@ -181,19 +181,19 @@ def keep_ahead(meshes: MeshColliders, capsules: CapsuleColliders, frames: Collid
     and a step that starts behind the horizon (the vertex went round an end of the collider) is
     left alone.  (A mesh whose points deform has its horizon at the frame's end pose only: only
     steps ending there are kept.)"""
-    if posed_at(meshes, frames, c, s, 1.0) == 0:
+    if posed_at(meshes, transforms, c, s, 1.0) == 0:
         return p
     if c < meshes.count:
-        pose = mesh_pose(frames, c, s)
-        pose_end = mesh_pose(frames, c, 1.0)
+        pose = mesh_pose(transforms, c, s)
+        pose_end = mesh_pose(transforms, c, 1.0)
         middle = to_world(pose, to_local(pose_end, 0.5 * (meshes.lower[c] + meshes.upper[c])))
         shift = meshes.translation[c]
-        if frames.mesh_rigid[c] == 0 and shift[3] > 0.0:
+        if transforms.mesh_rigid[c] == 0 and shift[3] > 0.0:
             middle = middle - wp.vec3(shift[0], shift[1], shift[2]) * (1.0 - s)
         u = wp.quat_rotate(pose.rotation, pushed)
         margin = meshes.thickness[c]
     else:
-        pose = capsule_pose(frames, c - meshes.count, s)
+        pose = capsule_pose(transforms, c - meshes.count, s)
         middle = pose.position
         u = wp.quat_rotate(pose.rotation, pushed)
         margin = capsules.thickness[c - meshes.count]
@@ -219,7 +219,7 @@ def held_by_any(records: CollisionRecords, row: int, count: int):
 def contact_tangential(
     meshes: MeshColliders,
     capsules: CapsuleColliders,
-    frames: ColliderFrames,
+    transforms: ColliderTransforms,
     c: int,
     q: wp.vec3,
     p: wp.vec3,
@@ -242,11 +242,11 @@ def contact_tangential(
     frame's later substeps (the decision is taken against that end pose, so later substeps would
     only repeat it, at two ray queries each); pass 2 (``capture_s`` < 0) reads it.
     ``records.capture_direction[row]``: the direction a captured vertex is held along (zero: none),
-    kept across frames.  Returns (point, BVH queries made)."""
+    kept across transforms.  Returns (point, BVH queries made)."""
     held = records.captured[row]
     queries = int(0)
-    if capture_s >= 0.0 and held < 0 and posed_at(meshes, frames, c, s, capture_s) != 0:
-        held, direction = captures(meshes, capsules, frames, c, anchor, target, s, capture_s,
+    if capture_s >= 0.0 and held < 0 and posed_at(meshes, transforms, c, s, capture_s) != 0:
+        held, direction = captures(meshes, capsules, transforms, c, anchor, target, s, capture_s,
                                    records.capture_direction[row])
         records.captured[row] = held
         records.capture_direction[row] = direction

@@ -1,10 +1,10 @@
-"""Narrow phase: one step of a skin vertex against one collider, in the collider's own frame.
+"""Narrow phase: one step of a skin vertex against one collider, in the collider's local space.
 
 The step starts at ``x`` (against the collider's pose at the start of the step) and wants to end
 at ``p`` (against the pose at its end), and is continuous either way:
 
-- a collider moved by a transform (every capsule and sphere; a rigid mesh) is still in its own
-  frame: x is taken there at the start's pose and p at the end's, and the segment between them is
+- a collider moved by a transform (every capsule and sphere; a rigid mesh) is still in its local
+  space: x is taken there at the start's pose and p at the end's, and the segment between them is
   tested against the local shape or BVH, which is exact for the interpolated rigid motion however
   fast it is (a rigid mesh's BVH is built once and never refitted);
 - a mesh moved by its points is tested vertex against moving triangle (``ccd``).
@@ -145,7 +145,7 @@ def mesh_contact(
     shift: wp.vec4,
 ):
     """Resolve the step x -> p against a mesh collider that moves by at most ``motion`` over the step
-    (0 in the collider's own frame, where a rigid collider is still).  ``shift``: (xyz, 1) when the
+    (0 in the collider's local space, where a rigid collider is still).  ``shift``: (xyz, 1) when the
     collider only translates, by xyz over the step: the step's start is then carried by it, which
     makes the relative motion exact without the vertex-triangle test.
 
@@ -285,7 +285,7 @@ def barycentric_inside(a: wp.vec3, b: wp.vec3, c: wp.vec3, z: wp.vec3):
 
 @wp.func
 def convex_face_contact(mesh: wp.uint64, face: int, thickness: float, x: wp.vec3, p: wp.vec3):
-    """``mesh_contact`` for a convex collider still during the step (in its own frame, or not
+    """``mesh_contact`` for a convex collider still during the step (in its local space, or not
     moving), from one cached face, without BVH queries.
 
     A convex collider lies behind the plane of each of its faces.  So a step that stays in front of

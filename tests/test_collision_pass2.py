@@ -7,7 +7,7 @@ import pytest
 import warp as wp
 from collision_scenes import box, convex_depth, grid_sheet, icosphere
 from pyramid_warp.kernels import collision as collision_kernels
-from pyramid_warp.kernels import collision_frame
+from pyramid_warp.kernels import collider_setup
 
 import pyramid_warp as pw
 from pyramid_warp.collision import (
@@ -135,7 +135,7 @@ def test_without_colliders_the_deformer_launches_no_collision_kernel(monkeypatch
     real_launch = wp.launch
     monkeypatch.setattr(wp, "launch", lambda kernel, *a, **k: (modules.append(kernel.module.name), real_launch(kernel, *a, **k)))
     deformer.solve(sheet + [0.0, 0.0, 0.1])
-    assert modules and not {collision_kernels.__name__, collision_frame.__name__} & set(modules)
+    assert modules and not {collision_kernels.__name__, collider_setup.__name__} & set(modules)
     with pytest.raises(ValueError, match="at least one collider"):
         CollisionPipeline([], len(sheet))
 

@@ -72,12 +72,12 @@ class MeshCollider:
 
     triangles: (T, 3) vertex indices.
     points: (M, 3) world-space points (a static collider) or a callable ``time -> (M, 3)``; with a
-        ``transform``, points in the collider's own frame.
+        ``transform``, points in the collider's local space.
     transform: None, or a 4x4 matrix or callable ``time -> 4x4`` in USD's row-vector convention
         (world = [local, 1] @ matrix) taking the points to world space.  With static points and a
         transform that is a similarity at every time (rotation, translation, uniform scale), the
-        collider is *rigid*: its BVH is built once in its own frame and never refitted, and every
-        vertex step is tested in that frame, exactly for the interpolated motion however fast.
+        collider is *rigid*: its BVH is built once in its local space and never refitted, and every
+        vertex step is tested in that space, exactly for the interpolated motion however fast.
     thickness: contact offset; default ``0.01 x`` the bounding-box diagonal at ``reference_time``.
     friction_static, friction_kinetic: Coulomb coefficients (default 0: frictionless sliding).
 
@@ -313,7 +313,7 @@ def orient_closed_mesh(triangles: np.ndarray, points: np.ndarray) -> tuple[bool,
 def convexity_edges(triangles: np.ndarray, num_points: int) -> np.ndarray | None:
     """For a closed mesh of one piece: (E, 4) int32 rows (a, b, c, d), one per edge: triangle a, b, c
     and the corner d of the neighbour across its edge a-b.  The mesh is convex exactly when no d
-    rises above the plane of its a, b, c (``kernels.collision_frame.mesh_concavity`` tests that per pose).
+    rises above the plane of its a, b, c (``kernels.collider_setup.mesh_concavity`` tests that per pose).
     None for any other mesh (open, or several pieces), which is never treated as convex."""
     reverse = _reverse_edges(triangles, num_points)
     if reverse is None or np.any(_components(len(triangles), reverse) != 0):

@@ -1,8 +1,8 @@
 """The collider model on the device: what is built once for a set of colliders and never changes.
 
-Per mesh collider its triangle indices, its points in its own frame (a rigid collider's local
+Per mesh collider its triangle indices, its points in its local space (a rigid collider's local
 points, any other's reference pose), their bounds, its convexity edges and, for a rigid collider,
-its BVH (built once in its own frame, never refitted); every collider's contact settings as device
+its BVH (built once in its local space, never refitted); every collider's contact settings as device
 arrays.  Frozen: no attribute is reassigned and no array rewritten after the build.  The BVHs of
 colliders moved by their points, refitted per frame, are per-frame data (``state.CollisionState``)."""
 
@@ -24,7 +24,7 @@ class CollisionModel:
     Per mesh collider (tuples, in ``meshes`` order): ``indices`` (its triangles, flat int32),
     ``rest_points`` (vec3: local points of a rigid collider, reference points of any other; the
     pose every BVH of it is built at), ``rigid_bvh`` (a rigid collider's ``wp.Mesh`` over its
-    ``rest_points``, queried in its own frame; None for the others) and ``convexity_edges`` (vec4i
+    ``rest_points``, queried in its local space; None for the others) and ``convexity_edges`` (vec4i
     edges to test per pose; None for a mesh that cannot be convex).  Arrays over the mesh colliders:
     ``local_lower`` / ``local_upper`` / ``local_radius`` (bounds of ``rest_points``), ``mesh_rigid``
     and ``mesh_closed`` (0/1) and the contact settings ``mesh_thickness``, ``mesh_friction_static``,

@@ -16,8 +16,8 @@ import warp as wp
 
 from ..core.validation import check_finite_points, check_map
 from ..kernels import collision as kc
-from ..kernels import collision_frame
-from ..kernels.collision_types import CapsuleColliders, ColliderFrames, MeshColliders
+from ..kernels import collider_setup
+from ..kernels.collision_types import CapsuleColliders, ColliderTransforms, MeshColliders
 from ..launch import launch
 from .colliders import Collider
 from .model import build_collision_model
@@ -60,8 +60,8 @@ class CollisionPipeline:
         # Loaded now, so that the first resolve_iterate never compiles or loads inside a graph capture.
         wp.load_module(kc, device=self.device)
         self.state = CollisionState(self.model, self.num_skin_points, self.substeps)
-        self._mesh_views, self._capsules, self._frames = self._collider_structs()
-        self.poses = ColliderPoses(self.model, self.state, self.substeps, self._mesh_views, self._capsules, self._frames)
+        self._mesh_views, self._capsules, self._transforms = self._collider_structs()
+        self.poses = ColliderPoses(self.model, self.state, self.substeps, self._mesh_views, self._capsules, self._transforms)
         self._weight_is_one = True  # state.weight holds 1 everywhere
         self._pass2_launches: dict = {}  # vec3 dtype -> recorded pass2_resolve launch
         self._time = None
@@ -91,14 +91,14 @@ class CollisionPipeline:
 
         capsules = CapsuleColliders()
         capsules.count = len(model.capsules)
-        frames = ColliderFrames()
-        frames.mesh_rigid = model.mesh_rigid
-        frames.mesh_frame0, frames.mesh_frame1, frames.mesh_scale = state.rigid_pose
-        frames.capsule_frame0, frames.capsule_frame1, frames.capsule_shape = state.capsule_pose
+        transforms = ColliderTransforms()
+        transforms.mesh_rigid = model.mesh_rigid
+        transforms.mesh_transform0, transforms.mesh_transform1, transforms.mesh_scale = state.rigid_pose
+        transforms.capsule_transform0, transforms.capsule_transform1, transforms.capsule_shape = state.capsule_pose
         capsules.thickness, capsules.friction_static = model.capsule_thickness, model.capsule_friction_static
         capsules.friction_kinetic = model.capsule_friction_kinetic
         capsules.swept_lower, capsules.swept_upper, capsules.lower, capsules.upper = state.capsule_bounds
-        return views, capsules, frames
+        return views, capsules, transforms
 
     def begin_frame(self, time_prev, time) -> None:
         """Start a frame: pose the colliders at ``time_prev`` (None on the first frame) and ``time``
@@ -106,7 +106,7 @@ class CollisionPipeline:
         Call outside any graph capture."""
         state, dev = self.state, self.device
         self.poses.begin_frame(time_prev, time)
-        launch(collision_frame.begin_frame_reset, dim=self.num_skin_points, inputs=[],
+        launch(collider_setup.begin_frame_reset, dim=self.num_skin_points, inputs=[],
                outputs=[state.records, state.candidate_count], device=dev)
         launch(kc.set_pass2_pose, dim=1, inputs=[1.0, self.substeps], outputs=[state.pass2_pose], device=dev)
         self._time = time
@@ -212,7 +212,7 @@ class CollisionPipeline:
             device=dev,
         )
         if not has_previous:
-            launch(collision_frame.history_reset, dim=len(state.records.history), inputs=[],
+            launch(collider_setup.history_reset, dim=len(state.records.history), inputs=[],
                    outputs=[state.records.history], device=dev)
             state.records.capture_direction.zero_()
         substeps = self.substeps
@@ -231,7 +231,7 @@ class CollisionPipeline:
                 inputs=[
                     state.candidates, state.candidate_count, target, state.weight,
                     1.0 / (last - k + 1), s, k, displacement_scale,
-                    int(not has_previous), last / substeps, self._mesh_views[view], self._capsules, self._frames,
+                    int(not has_previous), last / substeps, self._mesh_views[view], self._capsules, self._transforms,
                 ],
                 outputs=[state.positions, state.records],
                 device=dev,
@@ -255,7 +255,7 @@ class CollisionPipeline:
             recorded = wp.launch(
                 kernel,
                 dim=self.num_skin_points,
-                inputs=[x_prev, x_next, state.weight, self._mesh_views[0], self._capsules, self._frames,
+                inputs=[x_prev, x_next, state.weight, self._mesh_views[0], self._capsules, self._transforms,
                         state.pass2_pose],
                 outputs=[state.records],
                 device=self.device,

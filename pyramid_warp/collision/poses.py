@@ -1,7 +1,7 @@
 """Posing the colliders for a frame: the host side of the per-frame collider set-up.
 
 Evaluates every collider at the frame's two times, uploads the poses and launches the set-up
-kernels of ``kernels.collision_frame`` (motion, bounds, concavity; capsule and rigid-mesh frames);
+kernels of ``kernels.collider_setup`` (motion, bounds, concavity; capsule and rigid-mesh transforms);
 between the two poses it refits a mesh collider's BVHs (in ``state.CollisionState``) to the poses of
 pass 1's steps, building the second and the swept-face BVH on the collider's first move.  What it
 keeps on the host (which pose each buffer and each BVH holds, by content version; the last poses of
@@ -14,7 +14,7 @@ from __future__ import annotations
 import numpy as np
 import warp as wp
 
-from ..kernels import collision_frame
+from ..kernels import collider_setup
 from ..launch import launch
 from .colliders import CONCAVITY_UNKNOWN
 from .model import CollisionModel
@@ -44,7 +44,7 @@ class SweptFaces:
         self.bvh = wp.Bvh(self.lower, self.upper)
 
     def _fit(self, points_start: wp.array, points_end: wp.array) -> None:
-        launch(collision_frame.face_swept_bounds, dim=len(self.lower),
+        launch(collider_setup.face_swept_bounds, dim=len(self.lower),
                inputs=[points_start, points_end, self._indices], outputs=[self.lower, self.upper],
                device=self._indices.device)
 
@@ -56,12 +56,12 @@ class SweptFaces:
 
 class ColliderPoses:
     """The colliders' poses of the frame being solved, on the device, and the host's record of what
-    each pose buffer and BVH holds.  ``mesh_views``, ``capsules`` and ``frames`` are the kernel
-    views of the same model and state (their thickness and rigid flags feed the set-up kernels)."""
+    each pose buffer and BVH holds.  ``mesh_views``, ``capsules`` and ``transforms`` are the kernel
+    views of the same model and state, through which the set-up kernels fill the tables."""
 
-    def __init__(self, model: CollisionModel, state: CollisionState, substeps: int, mesh_views, capsules, frames):
+    def __init__(self, model: CollisionModel, state: CollisionState, substeps: int, mesh_views, capsules, transforms):
         self.model, self.state, self.device, self.substeps = model, state, model.device, substeps
-        self._mesh_views, self._capsules, self._frames = mesh_views, capsules, frames
+        self._mesh_views, self._capsules, self._transforms = mesh_views, capsules, transforms
         self._bvh_pose: dict[int, tuple] = {}  # id(wp.Mesh) -> pose tag of the points it holds
         self._versions = iter(range(1 << 62))  # pose content versions (see _MeshPoses)
         # Per mesh collider: (previous, current) pose versions its frame data was computed for.
@@ -88,7 +88,7 @@ class ColliderPoses:
         if self._bvh_pose.get(id(mesh)) == tag:
             return
         state = self.state
-        launch(collision_frame.interpolate_points, dim=len(mesh.points),
+        launch(collider_setup.interpolate_points, dim=len(mesh.points),
                inputs=[state.mesh_prev[k], state.mesh_curr[k], s], outputs=[mesh.points], device=self.device)
         mesh.refit()
         self._bvh_pose[id(mesh)] = tag
@@ -170,8 +170,8 @@ class ColliderPoses:
                 for k, (a, b, r) in enumerate(poses):
                     rows[j, k, :3], rows[j, k, 3:6], rows[j, k, 6] = a, b, r
             state.capsule_upload.send()
-            launch(collision_frame.capsule_frame, dim=nc, inputs=[state.capsule_upload.target],
-                   outputs=[self._capsules, self._frames], device=dev)
+            launch(collider_setup.capsule_transforms, dim=nc, inputs=[state.capsule_upload.target],
+                   outputs=[self._capsules, self._transforms], device=dev)
 
     def _upload_rigid_poses(self, time_prev, time) -> None:
         """Both poses of every rigid mesh collider in one upload; bounds on the device."""
@@ -185,9 +185,9 @@ class ColliderPoses:
                 rows[j, k, :3], rows[j, k, 3:7], rows[j, k, 7] = position, quaternion, scale
         self._rigid_poses = {k: (time, tuple(rows[1, k])) for k, c in enumerate(model.meshes) if c.rigid}
         state.rigid_upload.send()
-        launch(collision_frame.rigid_mesh_frame, dim=len(model.meshes),
+        launch(collider_setup.rigid_mesh_transforms, dim=len(model.meshes),
                inputs=[state.rigid_upload.target, model.local_lower, model.local_upper, model.local_radius],
-               outputs=[self._mesh_views[0], self._frames], device=self.device)
+               outputs=[self._mesh_views[0], self._transforms], device=self.device)
 
     def _rigid_pose(self, k: int, collider, time):
         cached = self._rigid_poses.get(k)
@@ -197,7 +197,7 @@ class ColliderPoses:
         return collider.pose_at(time)
 
     def _measure_rigid_convexity(self) -> None:
-        """A rigid mesh collider's convexity does not change: measured once, in its own frame, for
+        """A rigid mesh collider's convexity does not change: measured once, in its local space, for
         every pose slot."""
         state, model = self.state, self.model
         for k, collider in enumerate(model.meshes):
@@ -205,9 +205,9 @@ class ColliderPoses:
             if not collider.rigid or edges is None:
                 continue
             local = model.rest_points[k]
-            launch(collision_frame.mesh_frame_reset, dim=1, inputs=[self._mesh_views[0], k, -CONCAVITY_UNKNOWN],
+            launch(collider_setup.mesh_frame_reset, dim=1, inputs=[self._mesh_views[0], k, -CONCAVITY_UNKNOWN],
                    outputs=[*state.mesh_step_bounds], device=self.device)
-            launch(collision_frame.mesh_concavity, dim=len(edges), inputs=[local, local, edges, self._mesh_views[0], k],
+            launch(collider_setup.mesh_concavity, dim=len(edges), inputs=[local, local, edges, self._mesh_views[0], k],
                    device=self.device)
 
     def _measure_mesh(self, k: int) -> None:
@@ -218,10 +218,10 @@ class ColliderPoses:
         edges = model.convexity_edges[k]
         init = CONCAVITY_UNKNOWN if edges is None else -CONCAVITY_UNKNOWN
         meshes, steps = self._mesh_views[0], state.mesh_step_bounds
-        launch(collision_frame.mesh_frame_reset, dim=1, inputs=[meshes, k, init], outputs=[*steps], device=dev)
+        launch(collider_setup.mesh_frame_reset, dim=1, inputs=[meshes, k, init], outputs=[*steps], device=dev)
         prev, curr = state.mesh_prev[k], state.mesh_curr[k]
-        launch(collision_frame.mesh_frame_motion, dim=len(curr), inputs=[prev, curr, meshes, k], outputs=[*steps],
+        launch(collider_setup.mesh_frame_motion, dim=len(curr), inputs=[prev, curr, meshes, k], outputs=[*steps],
                device=dev)
-        launch(collision_frame.mesh_frame_bounds, dim=1, inputs=[meshes, k], outputs=[*steps], device=dev)
+        launch(collider_setup.mesh_frame_bounds, dim=1, inputs=[meshes, k], outputs=[*steps], device=dev)
         if edges is not None:
-            launch(collision_frame.mesh_concavity, dim=len(edges), inputs=[prev, curr, edges, meshes, k], device=dev)
+            launch(collider_setup.mesh_concavity, dim=len(edges), inputs=[prev, curr, edges, meshes, k], device=dev)

@@ -110,9 +110,9 @@ class CollisionState:
         self.mesh_bounds = [wp.zeros(nm, dtype=wp.vec3, device=d) for _ in range(4)]  # swept lo/hi, lo/hi
         self.mesh_step_bounds = [wp.zeros(nm, dtype=wp.vec3, device=d) for _ in range(2)]  # point displacements
         self.mesh_translation = wp.zeros(nm, dtype=wp.vec4, device=d)
-        # Largest concavity per mesh and pose s = j / substeps (see kernels.collision_frame.mesh_concavity).
+        # Largest concavity per mesh and pose s = j / substeps (see kernels.collider_setup.mesh_concavity).
         self.mesh_concavity = wp.full(max(nm, 1) * (substeps + 1), CONCAVITY_UNKNOWN, dtype=float, device=d)
-        # frame (center, rotation) at the previous and the current time; half length and radius at both
+        # transform (center, rotation) at the previous and the current time; half length and radius at both
         self.capsule_pose = [wp.zeros(nc, dtype=t, device=d) for t in (wp.transform, wp.transform, wp.vec4)]
         self.capsule_bounds = [wp.zeros(nc, dtype=wp.vec3, device=d) for _ in range(4)]
         # a, b, r of every capsule at the previous time, then at the current time (one upload per frame)

@@ -3,7 +3,7 @@
 Once per frame (or per pass-1 step, for a BVH posed between the frame's two poses), from the
 colliders' two poses: a deforming mesh's points at a frame parameter and its faces' swept boxes
 (the CCD broad phase), each mesh's motion, translation, bounds and concavity per pose slot, the
-capsules' and rigid meshes' frames and bounds; and the resets of the per-vertex records.  These
+capsules' and rigid meshes' transforms and bounds; and the resets of the per-vertex records.  These
 kernels fill the tables of ``collision_types`` that the passes (``collision``) read.
 """
 
@@ -11,7 +11,7 @@ import warp as wp
 
 from .collision_types import (
     CapsuleColliders,
-    ColliderFrames,
+    ColliderTransforms,
     CollisionRecords,
     History,
     MeshColliders,
@@ -54,23 +54,23 @@ def face_swept_bounds(
 @wp.kernel
 def mesh_frame_reset(
     meshes: MeshColliders,
-    row: int,
+    k: int,
     concavity_init: float,
     step_lower: wp.array(dtype=wp.vec3),
     step_upper: wp.array(dtype=wp.vec3),
 ):
-    """Empty reductions of mesh collider ``row`` before ``mesh_frame_motion`` and ``mesh_concavity``
+    """Empty reductions of mesh collider ``k`` before ``mesh_frame_motion`` and ``mesh_concavity``
     (``step_lower`` / ``step_upper``: the bounds of its points' displacements)."""
     big = 1.0e30
-    meshes.motion[row] = 0.0
-    step_lower[row] = wp.vec3(big)
-    step_upper[row] = wp.vec3(-big)
-    meshes.swept_lower[row] = wp.vec3(big)
-    meshes.swept_upper[row] = wp.vec3(-big)
-    meshes.lower[row] = wp.vec3(big)
-    meshes.upper[row] = wp.vec3(-big)
+    meshes.motion[k] = 0.0
+    step_lower[k] = wp.vec3(big)
+    step_upper[k] = wp.vec3(-big)
+    meshes.swept_lower[k] = wp.vec3(big)
+    meshes.swept_upper[k] = wp.vec3(-big)
+    meshes.lower[k] = wp.vec3(big)
+    meshes.upper[k] = wp.vec3(-big)
     for j in range(meshes.slots + 1):
-        meshes.concavity[row * (meshes.slots + 1) + j] = concavity_init
+        meshes.concavity[k * (meshes.slots + 1) + j] = concavity_init
 
 
 @wp.kernel
@@ -78,49 +78,49 @@ def mesh_frame_motion(
     points_prev: wp.array(dtype=wp.vec3),
     points_curr: wp.array(dtype=wp.vec3),
     meshes: MeshColliders,
-    row: int,
+    k: int,
     step_lower: wp.array(dtype=wp.vec3),
     step_upper: wp.array(dtype=wp.vec3),
 ):
-    """Per collider point: the reductions of mesh collider ``row`` (largest squared displacement over
+    """Per collider point: the reductions of mesh collider ``k`` (largest squared displacement over
     the frame and the displacements' bounds, bounds over both poses and at the current pose;
     unpadded)."""
     i = wp.tid()
     p0 = points_prev[i]
     p1 = points_curr[i]
     step = p1 - p0
-    wp.atomic_max(meshes.motion, row, wp.length_sq(step))
-    wp.atomic_min(step_lower, row, step)
-    wp.atomic_max(step_upper, row, step)
-    wp.atomic_min(meshes.swept_lower, row, wp.min(p0, p1))
-    wp.atomic_max(meshes.swept_upper, row, wp.max(p0, p1))
-    wp.atomic_min(meshes.lower, row, p1)
-    wp.atomic_max(meshes.upper, row, p1)
+    wp.atomic_max(meshes.motion, k, wp.length_sq(step))
+    wp.atomic_min(step_lower, k, step)
+    wp.atomic_max(step_upper, k, step)
+    wp.atomic_min(meshes.swept_lower, k, wp.min(p0, p1))
+    wp.atomic_max(meshes.swept_upper, k, wp.max(p0, p1))
+    wp.atomic_min(meshes.lower, k, p1)
+    wp.atomic_max(meshes.upper, k, p1)
 
 
 @wp.kernel
 def mesh_frame_bounds(
     meshes: MeshColliders,
-    row: int,
+    k: int,
     step_lower: wp.array(dtype=wp.vec3),
     step_upper: wp.array(dtype=wp.vec3),
 ):
     """Finish the reductions of ``mesh_frame_motion``: motion as a length, bounds padded by the
     thickness, the deep-inside reach (current diagonal plus twice the thickness), and whether the
     points all moved by one translation."""
-    thickness = meshes.thickness[row]
+    thickness = meshes.thickness[k]
     pad = wp.vec3(thickness)
-    spread = step_upper[row] - step_lower[row]
-    shift = 0.5 * (step_lower[row] + step_upper[row])
-    meshes.translation[row] = wp.vec4(0.0)
+    spread = step_upper[k] - step_lower[k]
+    shift = 0.5 * (step_lower[k] + step_upper[k])
+    meshes.translation[k] = wp.vec4(0.0)
     if wp.max(spread[0], wp.max(spread[1], spread[2])) <= 1.0e-3 * thickness:
-        meshes.translation[row] = wp.vec4(shift[0], shift[1], shift[2], 1.0)
-    meshes.motion[row] = wp.sqrt(meshes.motion[row])
-    meshes.depth_reach[row] = wp.length(meshes.upper[row] - meshes.lower[row]) + 2.0 * thickness
-    meshes.swept_lower[row] = meshes.swept_lower[row] - pad
-    meshes.swept_upper[row] = meshes.swept_upper[row] + pad
-    meshes.lower[row] = meshes.lower[row] - pad
-    meshes.upper[row] = meshes.upper[row] + pad
+        meshes.translation[k] = wp.vec4(shift[0], shift[1], shift[2], 1.0)
+    meshes.motion[k] = wp.sqrt(meshes.motion[k])
+    meshes.depth_reach[k] = wp.length(meshes.upper[k] - meshes.lower[k]) + 2.0 * thickness
+    meshes.swept_lower[k] = meshes.swept_lower[k] - pad
+    meshes.swept_upper[k] = meshes.swept_upper[k] + pad
+    meshes.lower[k] = meshes.lower[k] - pad
+    meshes.upper[k] = meshes.upper[k] + pad
 
 
 @wp.kernel
@@ -129,11 +129,11 @@ def mesh_concavity(
     points_curr: wp.array(dtype=wp.vec3),
     edge_quads: wp.array(dtype=wp.vec4i),
     meshes: MeshColliders,
-    row: int,
+    k: int,
 ):
     """Per edge of a closed mesh (face a, b, c and the far corner d of its neighbour): how far d
     rises above the plane of a, b, c, at every pose s = j / slots (points interpolated exactly as
-    ``interpolate_points`` does); the maximum per pose goes to ``meshes.concavity[row * (slots + 1)
+    ``interpolate_points`` does); the maximum per pose goes to ``meshes.concavity[k * (slots + 1)
     + j]``.  A closed, connected mesh with no edge rising is convex."""
     e = wp.tid()
     quad = edge_quads[e]
@@ -149,13 +149,13 @@ def mesh_concavity(
         rise = float(1.0e30)
         if length > 0.0:
             rise = wp.dot(d - a, normal) / length
-        wp.atomic_max(meshes.concavity, row * (slots + 1) + j, rise)
+        wp.atomic_max(meshes.concavity, k * (slots + 1) + j, rise)
 
 
 @wp.kernel
-def capsule_frame(packed: wp.array(dtype=float), capsules: CapsuleColliders, frames: ColliderFrames):
-    """Capsule k's frames from one upload (rows of 7 floats a, b, r: the previous pose of every
-    capsule, then the current ones) and its bounds padded by the thickness.  The current frame's
+def capsule_transforms(packed: wp.array(dtype=float), capsules: CapsuleColliders, transforms: ColliderTransforms):
+    """Capsule k's transforms from one upload (rows of 7 floats a, b, r: the previous pose of every
+    capsule, then the current ones) and its bounds padded by the thickness.  The current transform's
     rotation is the previous one followed by the shortest turn of the axis, so interpolating the
     two turns the axis the short way; a turn about the axis itself changes nothing."""
     k = wp.tid()
@@ -180,9 +180,9 @@ def capsule_frame(packed: wp.array(dtype=float), capsules: CapsuleColliders, fra
             q1 = rotation_between(z, (pb1 - pa1) / length1)
     center0 = 0.5 * (pa0 + pb0)
     center1 = 0.5 * (pa1 + pb1)
-    frames.capsule_frame0[k] = wp.transform(center0, q0)
-    frames.capsule_frame1[k] = wp.transform(center1, q1)
-    frames.capsule_shape[k] = wp.vec4(0.5 * length0, packed[o + 6], 0.5 * length1, packed[c + 6])
+    transforms.capsule_transform0[k] = wp.transform(center0, q0)
+    transforms.capsule_transform1[k] = wp.transform(center1, q1)
+    transforms.capsule_shape[k] = wp.vec4(0.5 * length0, packed[o + 6], 0.5 * length1, packed[c + 6])
     # Over the frame the capsule stays within its largest extent of its center's straight path.
     thickness = capsules.thickness[k]
     reach = wp.vec3(0.5 * wp.max(length0, length1) + wp.max(packed[o + 6], packed[c + 6]) + thickness)
@@ -194,13 +194,13 @@ def capsule_frame(packed: wp.array(dtype=float), capsules: CapsuleColliders, fra
 
 
 @wp.kernel
-def rigid_mesh_frame(
+def rigid_mesh_transforms(
     packed: wp.array(dtype=float),
     local_lower: wp.array(dtype=wp.vec3),
     local_upper: wp.array(dtype=wp.vec3),
     local_radius: wp.array(dtype=float),
     meshes: MeshColliders,
-    frames: ColliderFrames,
+    transforms: ColliderTransforms,
 ):
     """Frame data of rigid mesh collider k from one upload (rows of 8 floats: position, rotation
     quaternion x y z w, scale; the previous pose of every mesh collider, then the current ones):
@@ -209,7 +209,7 @@ def rigid_mesh_frame(
     its origin, ``local_radius``, along the straight path of the origin, which holds whatever the
     rotation)."""
     k = wp.tid()
-    if frames.mesh_rigid[k] == 0:
+    if transforms.mesh_rigid[k] == 0:
         return
     n = meshes.count
     o = 8 * k
@@ -222,9 +222,9 @@ def rigid_mesh_frame(
     p1 = wp.vec3(packed[c], packed[c + 1], packed[c + 2])
     s0 = packed[o + 7]
     s1 = packed[c + 7]
-    frames.mesh_frame0[k] = wp.transform(p0, q0)
-    frames.mesh_frame1[k] = wp.transform(p1, q1)
-    frames.mesh_scale[k] = wp.vec2(s0, s1)
+    transforms.mesh_transform0[k] = wp.transform(p0, q0)
+    transforms.mesh_transform1[k] = wp.transform(p1, q1)
+    transforms.mesh_scale[k] = wp.vec2(s0, s1)
     meshes.motion[k] = 0.0
     lo = local_lower[k]
     hi = local_upper[k]
