@@ -136,6 +136,7 @@ def additive_ccd(
 
 @wp.func
 def face_points(mesh: wp.uint64, face: int):
+    """The three corners of a mesh face at the mesh's current points."""
     m = wp.mesh_get(mesh)
     return m.points[m.indices[3 * face]], m.points[m.indices[3 * face + 1]], m.points[m.indices[3 * face + 2]]
 

@@ -28,6 +28,7 @@ from .collision_types import (
     History,
     MeshColliders,
     capsule_pose,
+    capsule_shape_at,
     collider_settings,
     contact_to_world,
     mesh_pose,
@@ -144,9 +145,7 @@ def collider_contact(
     k = c - meshes.count
     pose_start = capsule_pose(transforms, k, start_s)
     pose_end = capsule_pose(transforms, k, s)
-    shape = transforms.capsule_shape[k]
-    half = shape[0] * (1.0 - s) + shape[2] * s
-    r = shape[1] * (1.0 - s) + shape[3] * s
+    half, r = capsule_shape_at(transforms, k, s)
     local = capsule_contact(half, r, capsules.thickness[k], to_local(pose_start, x), to_local(pose_end, p), history)
     return contact_to_world(local, pose_end)
 

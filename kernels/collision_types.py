@@ -236,6 +236,13 @@ def capsule_pose(transforms: ColliderTransforms, k: int, s: float):
 
 
 @wp.func
+def capsule_shape_at(transforms: ColliderTransforms, k: int, s: float):
+    """(half length, radius) of capsule k at frame parameter s, interpolated linearly."""
+    shape = transforms.capsule_shape[k]
+    return shape[0] * (1.0 - s) + shape[2] * s, shape[1] * (1.0 - s) + shape[3] * s
+
+
+@wp.func
 def collider_settings(meshes: MeshColliders, capsules: CapsuleColliders, c: int):
     """(thickness, mu_static, mu_kinetic) of collider c."""
     if c < meshes.count:

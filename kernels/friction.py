@@ -15,6 +15,7 @@ from .collision_types import (
     CollisionRecords,
     MeshColliders,
     capsule_pose,
+    capsule_shape_at,
     collider_settings,
     mesh_pose,
     to_local,
@@ -133,9 +134,8 @@ def captures(meshes: MeshColliders, capsules: CapsuleColliders, transforms: Coll
     k = c - meshes.count
     pose = capsule_pose(transforms, k, s)
     pose_end = capsule_pose(transforms, k, s_end)
-    shape = transforms.capsule_shape[k]
-    half = shape[0] * (1.0 - s_end) + shape[2] * s_end
-    radius = shape[1] * (1.0 - s_end) + shape[3] * s_end - capsules.thickness[k]  # (more than a thickness deep)
+    half, radius = capsule_shape_at(transforms, k, s_end)
+    radius = radius - capsules.thickness[k]  # (more than a thickness deep)
     a_local = to_local(pose, a)
     b_local = to_local(pose_end, b)
     u = pushed

@@ -18,7 +18,7 @@ that far outside a closed collider, or on the side it came from of an open one. 
 
 import warp as wp
 
-from .ccd import moving_mesh_crossing
+from .ccd import face_points, moving_mesh_crossing
 from .collision_types import History, any_perpendicular, contact_at, no_contact
 
 #: A step starting within this many thicknesses of the surface is already in contact: its friction
@@ -253,10 +253,7 @@ def mesh_contact(
 def face_plane(mesh: wp.uint64, face: int):
     """(first corner, unit normal, corners b and c, 1 if the face is not degenerate) of a mesh face
     at the mesh's current points."""
-    m = wp.mesh_get(mesh)
-    a = m.points[m.indices[3 * face]]
-    b = m.points[m.indices[3 * face + 1]]
-    c = m.points[m.indices[3 * face + 2]]
+    a, b, c = face_points(mesh, face)
     normal = wp.cross(b - a, c - a)
     length = wp.length(normal)
     scale = wp.length_sq(b - a) + wp.length_sq(c - a) + wp.length_sq(c - b)
