@@ -160,12 +160,12 @@ def capsule_transforms(packed: wp.array(dtype=float), capsules: CapsuleColliders
     two turns the axis the short way; a turn about the axis itself changes nothing."""
     k = wp.tid()
     n = capsules.count
-    o = 7 * k
-    c = 7 * (n + k)
-    pa0 = wp.vec3(packed[o], packed[o + 1], packed[o + 2])
-    pb0 = wp.vec3(packed[o + 3], packed[o + 4], packed[o + 5])
-    pa1 = wp.vec3(packed[c], packed[c + 1], packed[c + 2])
-    pb1 = wp.vec3(packed[c + 3], packed[c + 4], packed[c + 5])
+    row0 = 7 * k
+    row1 = 7 * (n + k)
+    pa0 = wp.vec3(packed[row0], packed[row0 + 1], packed[row0 + 2])
+    pb0 = wp.vec3(packed[row0 + 3], packed[row0 + 4], packed[row0 + 5])
+    pa1 = wp.vec3(packed[row1], packed[row1 + 1], packed[row1 + 2])
+    pb1 = wp.vec3(packed[row1 + 3], packed[row1 + 4], packed[row1 + 5])
     z = wp.vec3(0.0, 0.0, 1.0)
     length0 = wp.length(pb0 - pa0)
     length1 = wp.length(pb1 - pa1)
@@ -182,13 +182,13 @@ def capsule_transforms(packed: wp.array(dtype=float), capsules: CapsuleColliders
     center1 = 0.5 * (pa1 + pb1)
     transforms.capsule_transform0[k] = wp.transform(center0, q0)
     transforms.capsule_transform1[k] = wp.transform(center1, q1)
-    transforms.capsule_shape[k] = wp.vec4(0.5 * length0, packed[o + 6], 0.5 * length1, packed[c + 6])
+    transforms.capsule_shape[k] = wp.vec4(0.5 * length0, packed[row0 + 6], 0.5 * length1, packed[row1 + 6])
     # Over the frame the capsule stays within its largest extent of its center's straight path.
     thickness = capsules.thickness[k]
-    reach = wp.vec3(0.5 * wp.max(length0, length1) + wp.max(packed[o + 6], packed[c + 6]) + thickness)
+    reach = wp.vec3(0.5 * wp.max(length0, length1) + wp.max(packed[row0 + 6], packed[row1 + 6]) + thickness)
     capsules.swept_lower[k] = wp.min(center0, center1) - reach
     capsules.swept_upper[k] = wp.max(center0, center1) + reach
-    pad1 = wp.vec3(packed[c + 6] + thickness)
+    pad1 = wp.vec3(packed[row1 + 6] + thickness)
     capsules.lower[k] = wp.min(pa1, pb1) - pad1
     capsules.upper[k] = wp.max(pa1, pb1) + pad1
 
@@ -202,35 +202,35 @@ def rigid_mesh_transforms(
     meshes: MeshColliders,
     transforms: ColliderTransforms,
 ):
-    """Frame data of rigid mesh collider k from one upload (rows of 8 floats: position, rotation
-    quaternion x y z w, scale; the previous pose of every mesh collider, then the current ones):
-    its two poses (the current rotation on the short side of the previous one), no point motion in
-    its own frame, and bounds padded by the thickness (over the frame: its bounding sphere about
-    its origin, ``local_radius``, along the straight path of the origin, which holds whatever the
-    rotation)."""
+    """Transforms and bounds of rigid mesh collider k from one upload (rows of 8 floats: position,
+    rotation quaternion x y z w, scale; the previous pose of every mesh collider, then the current
+    ones): its two poses (the current rotation on the short side of the previous one), no point
+    motion in its local space, and bounds padded by the thickness (over the frame: its bounding
+    sphere about its origin, ``local_radius``, along the straight path of the origin, which holds
+    whatever the rotation)."""
     k = wp.tid()
     if transforms.mesh_rigid[k] == 0:
         return
     n = meshes.count
-    o = 8 * k
-    c = 8 * (n + k)
-    q0 = wp.normalize(wp.quat(packed[o + 3], packed[o + 4], packed[o + 5], packed[o + 6]))
-    q1 = wp.normalize(wp.quat(packed[c + 3], packed[c + 4], packed[c + 5], packed[c + 6]))
+    row0 = 8 * k
+    row1 = 8 * (n + k)
+    q0 = wp.normalize(wp.quat(packed[row0 + 3], packed[row0 + 4], packed[row0 + 5], packed[row0 + 6]))
+    q1 = wp.normalize(wp.quat(packed[row1 + 3], packed[row1 + 4], packed[row1 + 5], packed[row1 + 6]))
     if wp.dot(q0, q1) < 0.0:
         q1 = -q1
-    p0 = wp.vec3(packed[o], packed[o + 1], packed[o + 2])
-    p1 = wp.vec3(packed[c], packed[c + 1], packed[c + 2])
-    s0 = packed[o + 7]
-    s1 = packed[c + 7]
+    p0 = wp.vec3(packed[row0], packed[row0 + 1], packed[row0 + 2])
+    p1 = wp.vec3(packed[row1], packed[row1 + 1], packed[row1 + 2])
+    scale0 = packed[row0 + 7]
+    scale1 = packed[row1 + 7]
     transforms.mesh_transform0[k] = wp.transform(p0, q0)
     transforms.mesh_transform1[k] = wp.transform(p1, q1)
-    transforms.mesh_scale[k] = wp.vec2(s0, s1)
+    transforms.mesh_scale[k] = wp.vec2(scale0, scale1)
     meshes.motion[k] = 0.0
     lo = local_lower[k]
     hi = local_upper[k]
     pad = meshes.thickness[k]
-    meshes.depth_reach[k] = wp.length(hi - lo) * s1 + 2.0 * pad
-    radius = wp.vec3(wp.max(s0, s1) * local_radius[k] + pad)
+    meshes.depth_reach[k] = wp.length(hi - lo) * scale1 + 2.0 * pad
+    radius = wp.vec3(wp.max(scale0, scale1) * local_radius[k] + pad)
     meshes.swept_lower[k] = wp.min(p0, p1) - radius
     meshes.swept_upper[k] = wp.max(p0, p1) + radius
     box_lo = wp.vec3(1.0e30)
@@ -238,7 +238,7 @@ def rigid_mesh_transforms(
     pose = Pose()
     pose.position = p1
     pose.rotation = q1
-    pose.scale = s1
+    pose.scale = scale1
     for j in range(8):
         corner = wp.vec3(lo[0], lo[1], lo[2])
         if (j & 1) != 0:

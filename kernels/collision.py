@@ -236,8 +236,8 @@ def resolve_step(
             q = to_world(pose_end, q)
             n = wp.quat_rotate(pose_end.rotation, n)
             anchor = to_world(pose_end, anchor)
-            q, held_queries = contact_tangential(meshes, capsules, transforms, only, q, p, anchor, n, s, friction, target,
-                                                 capture_s, records, record_row + only)
+            q, held_queries = contact_tangential(meshes, capsules, transforms, only, q, p, anchor, n, s, friction,
+                                                 target, capture_s, records, record_row + only)
             queries += held_queries
             # (unless the push brings another collider into range: then the rounds below)
             still, last = colliders_in_range(meshes, capsules, x, q, swept)
@@ -284,8 +284,9 @@ def resolve_step(
                     if convex != 0 and r == 0 and wp.dot(ct.anchor - q, ct.normal) + thickness >= -step_tolerance(thickness, q):
                         confirmed = int(1)
                     if r == 0:
-                        q, held_queries = contact_tangential(meshes, capsules, transforms, c, q, p, ct.anchor, ct.normal, s,
-                                                             friction, target, capture_s, records, record_row + c)
+                        q, held_queries = contact_tangential(meshes, capsules, transforms, c, q, p, ct.anchor,
+                                                             ct.normal, s, friction, target, capture_s, records,
+                                                             record_row + c)
                         queries += held_queries
                     correction = wp.length(q - p)
                     last_hits += 1

@@ -132,7 +132,8 @@ class Contact:
     began, carried with the surface (for friction); hit: 1 if in contact; queries: BVH queries made;
     face: contact face, else the nearest face within reach (-1: none; meshes only).  The vertex's
     history with this collider, to be stored when ``record`` is 1: side (closed: 1 outside; open:
-    +1/-1 the side of the sheet, 0 unknown), face, and normal (the direction it was on, in the capsule's local space)."""
+    +1/-1 the side of the sheet, 0 unknown), face, and normal (the direction it was on, in the
+    capsule's local space)."""
 
     point: wp.vec3
     normal: wp.vec3

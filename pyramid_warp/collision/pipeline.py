@@ -61,7 +61,8 @@ class CollisionPipeline:
         wp.load_module(kc, device=self.device)
         self.state = CollisionState(self.model, self.num_skin_points, self.substeps)
         self._mesh_views, self._capsules, self._transforms = self._collider_structs()
-        self.poses = ColliderPoses(self.model, self.state, self.substeps, self._mesh_views, self._capsules, self._transforms)
+        self.poses = ColliderPoses(self.model, self.state, self.substeps, self._mesh_views, self._capsules,
+                                   self._transforms)
         self._weight_is_one = True  # state.weight holds 1 everywhere
         self._pass2_launches: dict = {}  # vec3 dtype -> recorded pass2_resolve launch
         self._time = None
