@@ -255,14 +255,15 @@ def rigid_mesh_transforms(
 
 
 @wp.kernel
-def history_reset(history: wp.array(dtype=History)):
-    """Forget every vertex's collider history (a first frame: nothing is known yet)."""
+def history_reset(records: CollisionRecords):
+    """Forget every vertex's collider history (a first frame: nothing is known yet); one thread per
+    history row."""
     i = wp.tid()
     unknown = History()
     unknown.side = 0
     unknown.face = -1
     unknown.normal = wp.vec3(0.0)
-    history[i] = unknown
+    records.history[i] = unknown
 
 
 @wp.kernel

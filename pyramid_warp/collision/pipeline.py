@@ -213,8 +213,8 @@ class CollisionPipeline:
             device=dev,
         )
         if not has_previous:
-            launch(collider_setup.history_reset, dim=len(state.records.history), inputs=[],
-                   outputs=[state.records.history], device=dev)
+            launch(collider_setup.history_reset, dim=len(state.records.history), inputs=[], outputs=[state.records],
+                   device=dev)
             state.records.capture_direction.zero_()
         substeps = self.substeps
         displacement_scale = 1.0 / substeps if has_previous else 0.0
