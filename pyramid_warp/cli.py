@@ -1,4 +1,4 @@
-"""The ``pyramid-warp`` command: deform, inspect, demo.
+"""The ``pyramid-warp`` command: deform, inspect, demo, stitch, farm.
 
 Exit codes: 0 success, 1 runtime failure, 2 bad input or usage.  Expected errors print one line,
 ``pyramid-warp: error: ...``, naming the file, prim, frame or vertex, and never a traceback.
@@ -11,14 +11,19 @@ import json
 import os
 import sys
 import tempfile
+import time
 from pathlib import Path
 
+from .app.input_watch import read_usdc_without_mmap
 from .app.interrupt import RunInterrupted, signals_end_run
-from .settings import AUTHORING_MODES, MAX_ITERATIONS, PRESETS, SOLVERS
+from .settings import AUTHORING_MODES, CLI_SOURCE, MAX_ITERATIONS, PRESETS, SOLVERS
+
+# Before pxr is imported: an input rewritten under the run must be a read error, not a SIGBUS.
+read_usdc_without_mmap()
 
 EXIT_OK, EXIT_FAILURE, EXIT_BAD_INPUT = 0, 1, 2
 # Flags whose value may start with "-" (a negative frame); argparse would take it for a flag.
-NEGATIVE_VALUE_FLAGS = ("--frames", "--rest-frame")
+NEGATIVE_VALUE_FLAGS = ("--frames", "--rest-frame", "--shot-frames")
 
 
 def _count(flag: str, low: int, high: int):
@@ -35,12 +40,21 @@ def _count(flag: str, low: int, high: int):
     return parse
 
 
+class _Renamed(argparse.Action):
+    """``--substeps``, which meant collision steps here and dynamics steps in --set: a usage error
+    naming both settings, so that neither meaning is guessed."""
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        parser.error("--substeps was ambiguous and is gone: collision pass-1 steps are --collision-substeps N, "
+                     "dynamics solves per frame are --set dynamics_substeps=N")
+
+
 def _version() -> str:
     from importlib.metadata import PackageNotFoundError, version
 
     from pxr import Usd
 
-    from . import __version__
+    from .version import __version__
 
     try:
         warp_version = version("warp-lang")
@@ -55,7 +69,7 @@ def _build_parser() -> argparse.ArgumentParser:
         description="Pyramid-coordinate soft-tissue deformer for animated USD stages (NVIDIA Warp).",
     )
     parser.add_argument("--version", action="version", version=_version())
-    commands = parser.add_subparsers(dest="command", required=True, metavar="{deform,inspect,demo}")
+    commands = parser.add_subparsers(dest="command", required=True, metavar="{deform,inspect,demo,stitch,farm}")
 
     deform = commands.add_parser("deform", help="deform the skins of a stage and write a USD delta layer",
                                  description="Deform the skins of INPUT and write OUTPUT, a usdc layer of "
@@ -65,7 +79,7 @@ def _build_parser() -> argparse.ArgumentParser:
                         help="the delta layer to write (.usdc recommended)")
     _add_selection(deform)
     deform.add_argument("--device", default=None, help="cpu, cuda or cuda:N (default: cuda:0 if present, else cpu)")
-    deform.add_argument("--iterations", type=_count("--iterations", 0, MAX_ITERATIONS),
+    deform.add_argument("--iterations", type=_count("--iterations", 0, MAX_ITERATIONS), metavar="N",
                         help="solver iterations per frame (SolverConfig.iterations)")
     deform.add_argument("--solver", choices=SOLVERS, help="jacobi or chebyshev (SolverConfig.solver)")
     deform.add_argument("--dynamics", action="store_true", help="jiggle about the animation: successive frames are time steps")
@@ -78,7 +92,8 @@ def _build_parser() -> argparse.ArgumentParser:
     deform.add_argument("--preset", default="production", choices=tuple(PRESETS),
                         help="settings to start from (default production, the defaults; preview: fast looks)")
     deform.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
-                        help="any SolverConfig field, e.g. --set attract_weight=0.5 (repeatable)")
+                        help="any setting by its Python/TOML name, e.g. --set attract_weight=0.5 (repeatable; the USD "
+                             "spelling attractWeight is read too, with a hint)")
     deform.add_argument("--rest-frame", type=float, metavar="F",
                         help="use the input at frame F (inside the stage's range) as the rest pose")
     deform.add_argument("--report", type=Path, metavar="FILE.json", help="write a JSON report")
@@ -86,42 +101,90 @@ def _build_parser() -> argparse.ArgumentParser:
     preview.add_argument("--preview", type=Path, metavar="FILE.usda",
                          help="the preview stage to write (default: OUTPUT's .preview.usda beside it)")
     preview.add_argument("--no-preview", action="store_true", help="write no preview stage")
-    deform.add_argument("--save-every", type=_count("--save-every", 1, 1_000_000), default=25, metavar="N",
-                        help="save the layer every N frames to bound memory (default 25)")
-    deform.add_argument("--substeps", "--collision-substeps", type=_count("--substeps", 1, 1024),
-                        dest="collision_substeps", metavar="N",
-                        help="collision substeps per frame in pass 1 (the collision_substeps setting; default 4)")
+    deform.add_argument("--save-every", type=_count("--save-every", 1, 1_000_000), default=None, metavar="N",
+                        help="save the layer to its partial file every N frames to bound memory (default: every "
+                        "64 MB of frames; saving far more often makes a long shot's partial file grow)")
+    deform.add_argument("--collision-substeps", type=_count("--collision-substeps", 1, 1024), metavar="N",
+                        help="collision pass-1 steps per frame (the collision_substeps setting; default 4); "
+                             "dynamics steps are --set dynamics_substeps=N")
+    deform.add_argument("--substeps", action=_Renamed, nargs="?", help=argparse.SUPPRESS)
     deform.add_argument("--input-samples", action="store_true",
                         help="with --frames, also solve the input's own sample times inside the range (sub-frames); "
                         "without --frames they always are")
     deform.add_argument("--authoring", choices=AUTHORING_MODES, default="auto",
                         help="where USD authoring runs, overlapped with the solve (default auto: a writer process "
                         "of its own on CUDA, a thread on the CPU)")
-    deform.add_argument("--quiet", action="store_true", help="no progress output")
+    _add_allow_stacked(deform)
+    deform.add_argument("--quiet", action="store_true",
+                        help="print errors only (no progress, results or warnings; --report keeps the figures and "
+                             "warnings; --alf-progress lines are still printed)")
     deform.add_argument("--alf-progress", action="store_true", help="print ALF_PROGRESS NN%% lines on stdout")
+    _add_chunk_options(deform)
 
     inspect = commands.add_parser("inspect", help="show what deform would do, without solving",
                                   description="List every mesh of INPUT with what deform would do with it and "
                                               "why. Exits 2 when deform would refuse the stage.")
     inspect.add_argument("input", type=Path, metavar="INPUT", help="the USD stage to look at (usd, usda, usdc, usdz)")
     _add_selection(inspect)
+    _add_allow_stacked(inspect)
     inspect.add_argument("--json", action="store_true", help="print JSON instead of text")
+
+    _add_stitch_and_farm(commands, deform)
 
     demo = commands.add_parser("demo", help="write the example arm scene, deform it, and say where the result is")
     demo.add_argument("-o", "--output-dir", type=Path, default=Path("demo_out"), metavar="DIR",
                       help="folder for the scene and the result (default ./demo_out)")
     demo.add_argument("--device", default=None, help="cpu, cuda or cuda:N")
-    demo.add_argument("--quiet", action="store_true", help="no progress output")
+    demo.add_argument("--quiet", action="store_true", help="print errors only")
     return parser
+
+
+def _add_chunk_options(deform: argparse.ArgumentParser) -> None:
+    chunk = deform.add_argument_group("chunks (docs/farm.md)")
+    chunk.add_argument("--chunk", action="store_true",
+                       help="write only the --frames of the shot as a chunk layer in the folder -o names, named by "
+                       "input, settings and frames (join the chunks with pyramid-warp stitch)")
+    chunk.add_argument("--shot-frames", metavar="SPEC",
+                       help="with --chunk: the whole shot's frames, the same for all its chunks (default: the "
+                       "stage's start to end)")
+    chunk.add_argument("--skip-finished", action="store_true",
+                       help="with --chunk: keep a finished chunk of the same name instead of solving it again")
+    chunk.add_argument("--overlap", type=_count("--overlap", 0, 1_000_000), default=0, metavar="N",
+                       help="with --chunk, dynamics or colliders: start N frames early from nothing instead of from "
+                       "the previous chunk's state (chunks run in parallel, no longer equal to one run; default 0)")
+
+
+def _add_stitch_and_farm(commands, deform: argparse.ArgumentParser) -> None:
+    stitch = commands.add_parser("stitch", help="join the chunks of a shot into one result with USD value clips",
+                                 description="Join the chunk layers of one shot (deform --chunk) into OUTPUT, a layer "
+                                             "of value clips, with its manifest and its .preview.usda beside it.")
+    stitch.add_argument("chunks", nargs="+", type=Path, metavar="CHUNK", help="the chunk layers, in any order")
+    stitch.add_argument("-o", "--output", type=Path, required=True, metavar="OUTPUT", help="the result layer to write")
+    preview = stitch.add_mutually_exclusive_group()
+    preview.add_argument("--preview", type=Path, metavar="FILE.usda",
+                         help="the preview stage to write (default: OUTPUT's .preview.usda beside it)")
+    preview.add_argument("--no-preview", action="store_true", help="write no preview stage")
+    stitch.add_argument("--report", type=Path, metavar="FILE.json", help="write a JSON report")
+
+    from .farm import add_farm_parser
+
+    add_farm_parser(commands, deform)
 
 
 def _add_selection(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--mesh", action="append", default=[], metavar="PRIM",
                         help='a mesh to deform (repeatable; default: prims with pyramid:role = "skin")')
     parser.add_argument("--collider", action="append", default=[], metavar="PRIM",
-                        help='a collider (repeatable; default: prims with pyramid:role = "collider")')
+                        help='a Mesh, Cube, Sphere or Capsule prim to keep the skins out of (repeatable; default: '
+                        'prims with pyramid:role = "collider")')
     parser.add_argument("--frames", metavar="SPEC", help="USD FrameSpec, inclusive: 1001:1100, 1:48x0.5, 12, "
                         "-5:2 (default: the stage's start to end)")
+
+
+def _add_allow_stacked(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--allow-stacked", action="store_true",
+                        help="deform an input that already holds a pyramid-warp delta layer (a previous run's "
+                        "preview, or a stage that sublayers a delta): the deformations compound; refused without it")
 
 
 def _cli_settings(args) -> dict:
@@ -145,31 +208,93 @@ def _cli_settings(args) -> dict:
 def _run_deform(args) -> int:
     from .app.frame_loop import DeformOptions, deform
     from .app.progress import Progress
-    from .app.report import report_summary_lines
 
     options = DeformOptions(
         input=args.input, output=args.output, meshes=tuple(args.mesh), colliders=tuple(args.collider),
-        frames=args.frames, device=args.device, settings=_cli_settings(args), config_file=args.config,
+        frames=args.frames, device=args.device, settings=_cli_settings(args), settings_source=CLI_SOURCE,
+        config_file=args.config,
         report=args.report, preview=args.preview, write_preview=not args.no_preview, rest_frame=args.rest_frame,
         save_every=args.save_every, input_samples=True if args.input_samples else None, preset=args.preset,
         state_every=args.state_every, resume=args.resume, authoring=args.authoring,
+        allow_stacked=args.allow_stacked,
     )
     if args.state_every < 0:
         raise ValueError(f"--state-every {args.state_every}: must be >= 0")
+    if args.chunk:
+        from .app.chunks import ChunkRequest
+
+        if args.preview is not None:
+            raise ValueError("--chunk writes a chunk layer only: no --preview (stitch writes the shot's)")
+        options.chunk = ChunkRequest(shot_frames=args.shot_frames, skip_finished=args.skip_finished,
+                                     overlap=args.overlap)
+    elif args.shot_frames is not None or args.skip_finished or args.overlap:
+        raise ValueError("--shot-frames, --skip-finished and --overlap describe a chunk; add --chunk")
     progress = Progress(quiet=args.quiet, alf=args.alf_progress)
+    startup_s = time.perf_counter() - args.started
     try:
         report = deform(options, progress=progress)
     finally:
         progress.end_line()
-    for line in report_summary_lines(report):
-        print(line)
+    if report.get("chunk", {}).get("status") == "skipped":
+        if not args.quiet:
+            print(f"kept the finished chunk {report['output']} (--skip-finished)")
+        return EXIT_OK
+    _print_outcome(report, args.quiet, startup_s)
+    if "chunk" in report and not args.quiet:
+        from .app.chunks import chunk_summary_line
+
+        print(chunk_summary_line(report["chunk"], report.get("state")))
     return EXIT_OK
+
+
+def _run_farm(args) -> int:
+    """``pyramid-warp farm``: run, print the summary, exit 0, or 2 / 1 when a shot failed."""
+    from .farm import FarmSpec, deform_fields, progress_line, run_farm, summary_lines
+
+    spec = FarmSpec(inputs=list(args.inputs), output_dir=args.output_dir, chunk_frames=args.chunk_frames,
+                    workers=args.workers, address=args.address, gpus_per_task=args.gpus_per_task,
+                    retries=args.retries, overlap=args.overlap, report=args.report,
+                    deform=deform_fields(args, _cli_settings(args)))
+    report = run_farm(spec, echo=None if args.quiet else progress_line)
+    for line in summary_lines(report):
+        print(line)
+    failed = [shot for shot in report["shots"] if shot["status"] == "failed"]
+    if not failed:
+        return EXIT_OK
+    return EXIT_BAD_INPUT if all(shot["error_kind"] == "input" for shot in failed) else EXIT_FAILURE
+
+
+def _run_stitch(args) -> int:
+    from .app.stitch import stitch
+
+    report = stitch(args.chunks, args.output, preview=args.preview, write_preview=not args.no_preview,
+                    report=args.report)
+    print(f"stitched {len(report['chunks'])} chunk(s), frames {report['frames'][0]:g} to {report['frames'][1]:g} "
+          f"({report['mode']}), into {report['output']}")
+    if report["preview"]:
+        print(f"preview: {report['preview']}")
+    return EXIT_OK
+
+
+def _print_outcome(report: dict, quiet: bool, startup_s: float | None = None) -> None:
+    """The stream policy: results and paths on stdout, progress, warnings and notes on stderr;
+    ``--quiet`` prints neither (errors only)."""
+    from .app.report import report_summary_lines, report_warning_lines
+
+    if quiet:
+        return
+    for line in report_summary_lines(report, startup_s):
+        print(line)
+    sys.stdout.flush()
+    for line in report_warning_lines(report):
+        print(line, file=sys.stderr)
 
 
 def _run_inspect(args) -> int:
     from .app.inspect import format_inspect, inspect
 
-    info = inspect(args.input, meshes=tuple(args.mesh), colliders=tuple(args.collider), frames=args.frames)
+    info = inspect(args.input, meshes=tuple(args.mesh), colliders=tuple(args.collider), frames=args.frames,
+                   allow_stacked=args.allow_stacked)
     print(json.dumps(info, indent=2) if args.json else format_inspect(info))
     return EXIT_OK if info["deform_would"] == "run" else EXIT_BAD_INPUT  # a pre-flight check for scripts
 
@@ -178,7 +303,6 @@ def _run_demo(args) -> int:
     from . import scenes
     from .app.frame_loop import DeformOptions, deform
     from .app.progress import Progress
-    from .app.report import report_summary_lines
 
     folder = args.output_dir
     folder.mkdir(parents=True, exist_ok=True)
@@ -186,14 +310,13 @@ def _run_demo(args) -> int:
     options = DeformOptions(input=scene, output=folder / "arm_deformed.usdc", device=args.device,
                             report=folder / "arm_report.json")
     progress = Progress(quiet=args.quiet)
+    startup_s = time.perf_counter() - args.started
     try:
         report = deform(options, progress=progress)
     finally:
         progress.end_line()
-    for line in report_summary_lines(report):
-        print(line)
+    _print_outcome(report, args.quiet, startup_s)
     print(f"scene: {scene}")
-    print(f"report: {options.report}")
     print(f"view the result: usdview {report['preview']}")
     return EXIT_OK
 
@@ -238,28 +361,39 @@ def _init_warp() -> None:
 def main(argv=None) -> int:
     """Entry point of the ``pyramid-warp`` console script; returns the exit code."""
     argv = list(sys.argv[1:] if argv is None else argv)
+    started = time.perf_counter()
     args = _build_parser().parse_args(_join_negative_values(argv))
+    args.started = started
     _init_warp()
-    run = {"deform": _run_deform, "inspect": _run_inspect, "demo": _run_demo}[args.command]
+    run = {"deform": _run_deform, "inspect": _run_inspect, "demo": _run_demo, "stitch": _run_stitch,
+           "farm": _run_farm}[args.command]
     try:
         with signals_end_run():
             return run(args)
     except RunInterrupted as exc:
-        done = "the outputs were already complete" if exc.outputs_complete else "nothing was written"
+        kept = getattr(exc, "kept_state", None)
+        if exc.outputs_complete:
+            done = "the outputs were already complete"
+        else:
+            done = f"no output was written; {kept}" if kept else "nothing was written"
         return _fail(f"{exc} ({done})", exc.exit_code)
     except ValueError as exc:  # InputError and SolverConfig's validation: bad input
-        return _fail(str(exc), EXIT_BAD_INPUT)
+        return _fail(str(exc), EXIT_BAD_INPUT, exc)
     except KeyboardInterrupt:  # Ctrl-C outside the run's signal handling
         return _fail("interrupted (nothing was written)", 130)
     except OSError as exc:
-        return _fail(f"{exc.strerror or exc}: {exc.filename}" if exc.filename else str(exc), EXIT_FAILURE)
+        return _fail(f"{exc.strerror or exc}: {exc.filename}" if exc.filename else str(exc), EXIT_FAILURE, exc)
     except Exception as exc:  # noqa: BLE001 - a runtime failure still gets one line and exit code 1
-        return _fail(f"{type(exc).__name__}: {exc}", EXIT_FAILURE)
+        return _fail(f"{type(exc).__name__}: {exc}", EXIT_FAILURE, exc)
 
 
-def _fail(message: str, code: int) -> int:
+def _fail(message: str, code: int, exc: BaseException | None = None) -> int:
+    """Print the error line, and what a stopped dynamic shot kept (``exc.kept_state``)."""
     sys.stdout.flush()
     print(f"pyramid-warp: error: {message}", file=sys.stderr)
+    kept = getattr(exc, "kept_state", None)
+    if kept:
+        print(f"pyramid-warp: {kept}", file=sys.stderr)
     return code
 
 

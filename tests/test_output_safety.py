@@ -13,6 +13,7 @@ import threading
 import time
 from pathlib import Path
 
+from devices import ON_EVERY_DEVICE
 import numpy as np
 import pytest
 from pxr import Sdf, Usd
@@ -297,7 +298,7 @@ def test_explicit_preview_path_and_no_preview(tmp_path):
 # 3. signals end a run with nothing partial left
 
 
-@pytest.mark.parametrize("device", ["cpu", pytest.param("cuda:0", marks=pytest.mark.cuda)])
+@ON_EVERY_DEVICE
 @pytest.mark.parametrize("name", ["SIGTERM", "SIGHUP", "SIGINT"])
 def test_a_signal_mid_shot_leaves_nothing(tmp_path, name, device):
     signum = getattr(signal, name)
@@ -422,7 +423,7 @@ def test_a_failure_inside_inline_authoring_leaves_nothing(tmp_path, capsys, monk
         assert code == 128 + signal.SIGTERM, err
         assert err.rstrip("\n").splitlines()[-1] == "pyramid-warp: error: stopped by SIGTERM (nothing was written)"
     else:
-        assert code == 1 and "No space left on device" in err, err
+        assert code == 1 and f"no space left on the filesystem of {tmp_path} while writing -o" in err, err
     assert authored == [1.0, 2.0, 3.0]  # stopped mid-shot, where it failed
     assert sorted(p.name for p in tmp_path.iterdir()) == ["shot.usda"]
 
@@ -431,21 +432,33 @@ def test_a_failure_inside_inline_authoring_leaves_nothing(tmp_path, capsys, monk
 # 4. what can be known up front fails up front; a failing run leaves none of its outputs
 
 
-@pytest.mark.parametrize("case", ["report folder missing", "report folder is a file", "report is a folder",
-                                  "output through a file", "preview folder missing"])
+@pytest.mark.parametrize("case", ["report folder cannot be made", "report folder is a file", "report is a folder",
+                                  "output through a file", "preview folder cannot be made"])
 def test_unwritable_paths_fail_before_the_first_frame(tmp_path, capsys, monkeypatch, case):
     monkeypatch.chdir(tmp_path)
     write_sheet_stage(tmp_path / "shot.usda")
     (tmp_path / "good.usda").write_text("#usda 1.0\n")
     (tmp_path / "reports").mkdir()
     argv, needle = {
-        "report folder missing": (["-o", "o.usdc", "--report", "nope/r.json"], "--report nope/r.json: folder"),
+        "report folder cannot be made": (["-o", "o.usdc", "--report", "locked/nope/r.json"],
+                                         "--report locked/nope/r.json: cannot create folder "
+                                         + str(tmp_path / "locked" / "nope") + " (Permission denied)"),
         "report folder is a file": (["-o", "o.usdc", "--report", "good.usda/r.json"],
                                     "--report good.usda/r.json: " + str(tmp_path / "good.usda") + " is a file"),
         "report is a folder": (["-o", "o.usdc", "--report", "reports"], "--report reports is a folder"),
         "output through a file": (["-o", "good.usda/a.usdc"], "is a file, not a folder"),
-        "preview folder missing": (["-o", "o.usdc", "--preview", "views/p.usda"], "--preview views/p.usda: folder"),
+        "preview folder cannot be made": (["-o", "o.usdc", "--preview", "locked/views/p.usda"],
+                                          "--preview locked/views/p.usda: cannot create folder"),
     }[case]
+    (tmp_path / "locked").mkdir()
+    real_mkdir = Path.mkdir
+
+    def mkdir(self, *args, **kwargs):
+        if self.parent == tmp_path / "locked":
+            raise PermissionError(13, "Permission denied")
+        return real_mkdir(self, *args, **kwargs)
+
+    monkeypatch.setattr(Path, "mkdir", mkdir)
     before = _snapshot(tmp_path)
     from pyramid_warp.app import frame_loop
 
@@ -501,7 +514,7 @@ def test_a_failure_while_writing_the_report_leaves_no_output(tmp_path, capsys, m
     code = main(["deform", str(shot), "-o", str(out_dir / "o.usdc"), "--report", str(out_dir / "r.json"),
                  "--quiet", "--device", "cpu"])
     err = capsys.readouterr().err
-    assert code == 1 and f"No space left on device: {out_dir / 'r.json'}" in err
+    assert code == 1 and f"no space left on the filesystem of {out_dir} while writing --report {out_dir / 'r.json'}" in err
     assert ".partial" not in err  # the user's path, not the hidden temporary
     assert list(out_dir.iterdir()) == []
     assert sorted(p.name for p in tmp_path.iterdir()) == ["out", "shot.usda"]

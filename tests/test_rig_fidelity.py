@@ -188,7 +188,7 @@ def test_instanced_copies_are_listed_and_deform_says_it_left_them_alone(tmp_path
     stage.GetRootLayer().Save()
     assert main(["deform", str(scene), "-o", str(tmp_path / "again.usdc"), "--iterations", "0", "--device", "cpu"]) == 0
     shown = capsys.readouterr()
-    assert "/World/CrowdA/Rig/Body (UsdSkel-bound)" in shown.out
+    assert "/World/CrowdA/Rig/Body (UsdSkel-bound)" in shown.err
     assert "left alone 1 mesh prim inside instances (/World/CrowdB/Rig/Body)" in shown.out + shown.err
 
 

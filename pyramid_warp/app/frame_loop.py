@@ -4,6 +4,7 @@ time once, in increasing order."""
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import json
 import os
 import time
@@ -13,8 +14,9 @@ from pathlib import Path
 import numpy as np
 import warp as wp
 
+from ..version import __version__
 from ..errors import InputError
-from ..settings import OUTPUT_SUFFIXES, load_config_file, skin_config
+from ..settings import OUTPUT_SUFFIXES, canonical_setting_names, load_config_file, skin_config
 from ..usd.reader import SkinSource, load_skins
 from ..usd.schema import read_painted_weights, read_prim_settings
 from ..usd.stage import (
@@ -27,14 +29,18 @@ from ..usd.stage import (
     select_collider_prims,
     select_skins,
 )
-from ..usd.writer import DeltaLayerWriter, MeshOutput, check_overrides_win, preview_path_for
+from ..usd.provenance import find_deltas, provenance_record, stacked_message
+from ..usd.writer import DeltaLayerWriter, MeshOutput, check_overrides_win, estimated_delta_bytes, preview_path_for
 from . import shot_state
 from .background_writer import authoring_mode, frame_writer
+from .chunks import ChunkRequest, ChunkRun, check_chunk_folder
 from .interrupt import raise_if_interrupted
 from .job import SkinJob
-from .outputs import OutputPlan, input_files
+from .input_watch import InputWatch
+from .kernel_load import load_kernels
+from .outputs import OutputPlan, input_files, remove_dead_partials
 from .progress import Progress
-from .report import dynamics_summary, mesh_row, stage_row
+from .report import REPORT_UNITS, dynamics_summary, mesh_row, stage_row
 from .writer_process import WriterProcess, WriterProcessError
 
 
@@ -48,14 +54,15 @@ class DeformOptions:
     colliders: tuple[str, ...] = ()
     frames: str | None = None
     device: str | None = None  # None: the first CUDA device if there is one, else the CPU
-    settings: dict = field(default_factory=dict)  # command-line SolverConfig overrides
+    settings: dict = field(default_factory=dict)  # SolverConfig overrides: --set and the flags, or a caller's
+    settings_source: str = "settings"  # how errors and hints name them: "--set" from the command line
     preset: str = "production"  # the settings everything else overrides (settings.PRESETS)
     config_file: Path | None = None
     report: Path | None = None
     preview: Path | None = None  # None: OUTPUT's .preview.usda beside it
     write_preview: bool = True
     rest_frame: float | None = None
-    save_every: int = 25
+    save_every: int | None = None  # save the layer every N frames; None: every usd.writer.SAVE_BYTES of samples
     # Also solve the input's own sample times inside the solved range (sub-frame samples); None: only
     # when ``frames`` is not given (an explicit grid, such as 1:48x2, is solved as given).
     input_samples: bool | None = None
@@ -64,6 +71,12 @@ class DeformOptions:
     # Where USD authoring runs: "auto" (a writer process on CUDA, a thread on the CPU), "inline",
     # "thread" or "process" (background_writer's module doc says why; never changes what is written).
     authoring: str = "auto"
+    # Deform an input that already holds a pyramid-warp delta (a previous run's preview, say): the
+    # deformation compounds, so it is refused unless asked for.
+    allow_stacked: bool = False
+    # ``--chunk``: write only ``frames``, part of a shot, as a chunk layer in the folder ``output``
+    # names (app/chunks.py).
+    chunk: ChunkRequest | None = None
 
 
 def resolve_device(name: str | None) -> str:
@@ -84,14 +97,21 @@ def plan_outputs(options: DeformOptions) -> tuple[OutputPlan, Path, Path | None,
     plan and the output, preview and report paths.  A feature that writes more files (saved solver
     states, say) registers them here with ``plan.add(flag, path)``."""
     plan = OutputPlan()
-    output = plan.add("-o", options.output, suffixes=OUTPUT_SUFFIXES)
-    preview = None
-    if options.write_preview and options.preview is not None:
-        preview = plan.add("--preview", options.preview, suffixes=OUTPUT_SUFFIXES)
-    elif options.write_preview:
-        preview = plan.add("the preview", preview_path_for(Path(options.output)), suffixes=OUTPUT_SUFFIXES,
-                           hint=" (named after -o; choose it with --preview PATH or skip it with --no-preview)")
-    report = None if options.report is None else plan.add("--report", options.report)
+    try:
+        if options.chunk is not None:  # the chunk layer is named once the settings are known (ChunkRun.identify)
+            report = None if options.report is None else plan.add("--report", options.report)
+            return plan, check_chunk_folder(options.output), None, report
+        output = plan.add("-o", options.output, suffixes=OUTPUT_SUFFIXES)
+        preview = None
+        if options.write_preview and options.preview is not None:
+            preview = plan.add("--preview", options.preview, suffixes=OUTPUT_SUFFIXES)
+        elif options.write_preview:
+            preview = plan.add("the preview", preview_path_for(Path(options.output)), suffixes=OUTPUT_SUFFIXES,
+                               hint=" (named after -o; choose it with --preview PATH or skip it with --no-preview)")
+        report = None if options.report is None else plan.add("--report", options.report)
+    except BaseException:
+        plan.discard()  # the folders made for the outputs registered before
+        raise
     return plan, output, preview, report
 
 
@@ -114,46 +134,101 @@ def deform(options: DeformOptions, progress: Progress | None = None) -> dict:
     together at the end or not at all."""
     t_begin = time.perf_counter()
     plan, output_path, preview_path, report_path = plan_outputs(options)
-    with plan:
-        read = input_files(options.input)
-        if options.config_file is not None:
-            read[Path(os.path.abspath(options.config_file))] = f"the --config file {options.config_file}"
-        plan.check_inputs(read)
-        device = resolve_device(options.device)
-        mode = authoring_mode(options.authoring, device)
-        # A writer process starts now, so that its imports overlap reading and binding.
-        with WriterProcess() if mode == "process" else contextlib.nullcontext() as process:
-            return _deform(options, progress, plan, output_path, preview_path, report_path, t_begin, device,
-                           mode, process)
+    kept = KeptState(output_path)
+    try:
+        with plan:
+            return _plan_and_run(options, progress, plan, output_path, preview_path, report_path, t_begin, kept)
+    except BaseException as exc:
+        kept.settle(exc)
+        raise
+
+
+class KeptState:
+    """The dynamics state a run leaves when it stops: its files and frame, filled in as the run
+    goes (``paths`` None: the run saves none)."""
+
+    def __init__(self, output: Path):
+        self.output = output
+        self.paths: shot_state.StatePaths | None = None
+        self.time: float | None = None  # the frame of the last state saved (or resumed from)
+
+    def settle(self, exc: BaseException) -> None:
+        """After a failure: keep a saved state and say so on ``exc`` (``exc.kept_state``, the words
+        the command prints), or remove the partial frames of a run that saved none."""
+        if self.paths is None:
+            return
+        if self.time is None:
+            shot_state.discard_state(self.paths)
+        else:
+            exc.kept_state = shot_state.kept_message(self.paths, self.time, self.output)
+
+
+def _plan_and_run(options: DeformOptions, progress: Progress | None, plan: OutputPlan, output_path: Path,
+                  preview_path: Path | None, report_path: Path | None, t_begin: float, kept: KeptState) -> dict:
+    """deform's checks before the input is read, then the run (inside the plan)."""
+    for folder in plan.created_folders:
+        (progress or Progress(quiet=True)).note(f"made folder {folder}")
+    read = input_files(options.input)
+    if options.config_file is not None:
+        read[Path(os.path.abspath(options.config_file))] = f"the --config file {options.config_file}"
+    plan.check_inputs(read)
+    watch = InputWatch(read)
+    removed = remove_dead_partials([planned.path for planned in plan.outputs]
+                                   + list(shot_state.state_paths(options.output).all()))
+    if removed:
+        (progress or Progress(quiet=True)).note(
+            f"removed {len(removed)} partial file(s) left by a run that ended without cleaning up: "
+            + ", ".join(str(path) for path in removed))
+    device = resolve_device(options.device)
+    mode = authoring_mode(options.authoring, device)
+    # A writer process starts now, so that its imports overlap reading and binding.
+    with WriterProcess() if mode == "process" else contextlib.nullcontext() as process:
+        return _deform(options, progress, plan, output_path, preview_path, report_path, t_begin, device,
+                       mode, process, watch, kept)
 
 
 def _deform(options: DeformOptions, progress: Progress | None, plan: OutputPlan, output_path: Path,
             preview_path: Path | None, report_path: Path | None, t_begin: float, device: str, mode: str,
-            process: WriterProcess | None) -> dict:
+            process: WriterProcess | None, watch: InputWatch, kept: KeptState) -> dict:
     stage = open_stage(options.input)
     metrics = read_stage_metrics(stage)
+    progress = progress or Progress(quiet=True)
+    stacked_on = find_deltas(stage)
+    if stacked_on and not options.allow_stacked:
+        raise InputError(stacked_message(options.input, stacked_on))
     selection = select_skins(stage, options.meshes)
     skin_prims = list(selection.prims)
-    progress = progress or Progress(quiet=True)
     if selection.how == "automatic":  # say which meshes were taken before the first frame
         progress.note(selection.describe())
     collider_prims = select_collider_prims(stage, options.colliders)
     overlap = {p.GetPath() for p in skin_prims} & {p.GetPath() for p in collider_prims}
     if overlap:
         raise InputError(f"prim {sorted(overlap)[0]} is selected both as a skin and as a collider")
+    # Every kernel the run uses (skinning the input included), compiled on a first run, before any launch.
+    compile_s = load_kernels(device, bool(collider_prims), note=progress.note)
     skins = load_skins(stage, skin_prims, device, reference_time=metrics.start)
     start, end, range_warnings = frame_range(metrics, skins)
     grid = make_frame_grid(options.frames, start, end)
     if options.rest_frame is not None and not start - TIME_EPSILON <= options.rest_frame <= end + TIME_EPSILON:
         raise InputError(f"--rest-frame {options.rest_frame:g} is outside the stage's frame range {start:g} to {end:g}")
     file_settings, mesh_tables = load_config_file(options.config_file)
+    # USD spellings (attractWeight) are read as the setting they spell, each with a hint.
+    cli_settings, spelling_hints = canonical_setting_names(options.settings, options.settings_source)
+    file_settings, hints = canonical_setting_names(file_settings, f"--config {options.config_file}:")
+    spelling_hints += hints
+    for prim_path, table in list(mesh_tables.items()):
+        mesh_tables[prim_path], hints = canonical_setting_names(table, f'--config {options.config_file} [mesh."{prim_path}"]:')
+        spelling_hints += hints
     unknown = set(mesh_tables) - {str(s.path) for s in skins}
     if unknown:
         raise InputError(f'--config {options.config_file}: [mesh."{sorted(unknown)[0]}"] is not a deformed mesh')
 
-    warnings = list(metrics.warnings) + range_warnings
+    warnings = list(metrics.warnings) + range_warnings + spelling_hints
     if selection.instances_note():
         warnings.append(selection.instances_note())
+    if stacked_on:
+        warnings.append(f"deformed on top of the pyramid-warp delta {stacked_on[0].layer} (--allow-stacked): "
+                        "the deformations compound")
     if process is not None and options.authoring == "auto":
         try:  # an automatic choice must not fail the run (a DCC's embedded Python, say): fall back
             process.wait_ready()
@@ -164,19 +239,39 @@ def _deform(options: DeformOptions, progress: Progress | None, plan: OutputPlan,
     solve_samples = options.frames is None if options.input_samples is None else options.input_samples
     times, solved = output_times(grid, start, end, input_samples, solve_samples)
     first_time = float(times[solved][0])
+    chunk = None
+    if options.chunk is not None:  # every chunk of a shot starts from the shot's first frame
+        if options.resume:
+            raise InputError("--resume continues a whole shot; a dynamics chunk continues from the previous chunk's "
+                             "state by itself (rerun the chunk without --resume)")
+        chunk = ChunkRun(options.chunk, output_path, options.input, grid, start, end, input_samples, options.input_samples)
+        first_time = chunk.reference_time
     # Before binding: a delta whose overs would not show is refused without solving anything.
     outputs = [MeshOutput.for_skin(skin) for skin in skins]
     check_overrides_win(stage.GetRootLayer().identifier, outputs, float(times[0]))
+    configs = {str(skin.path): skin_config(read_prim_settings(skin.prim), file_settings, mesh_tables.get(str(skin.path), {}),
+                                           cli_settings, str(skin.path), options.config_file, options.preset,
+                                           cli_source=options.settings_source)
+               for skin in skins}
+    if chunk is not None:
+        colliders = [str(p.GetPath()) for p in collider_prims]
+        early = chunk.identify(plan, configs, colliders, options.rest_frame)
+        if early is not None:  # a finished chunk kept, or only planning
+            return early
+        output_path = chunk.path
+        times, solved = chunk.loop_times()
+    plan.check_space(_output_estimates(skins, len(times), int(solved.sum()), output_path, preview_path, report_path))
+    t_bind = time.perf_counter()
     jobs = []
     for skin in skins:
-        config = skin_config(read_prim_settings(skin.prim), file_settings, mesh_tables.get(str(skin.path), {}),
-                             options.settings, str(skin.path), options.config_file, options.preset)
+        config = configs[str(skin.path)]
         weights = read_painted_weights(skin.prim, skin.num_points, first_time)
         # Collisions and dynamics carry state between frames: they stay in the first frame's frame.
         first_frame = skin.solve_frame(first_time)
         fixed_frame = first_frame if (collider_prims or config.dynamics) else None
         rest, rest_source = skin.rest_points(options.rest_frame, first_time, first_frame)
-        time_step = config.time_step if config.time_step > 0.0 else grid.stride / metrics.time_codes_per_second
+        stride = grid.stride if chunk is None else chunk.stride  # a chunk steps as its shot does
+        time_step = config.time_step if config.time_step > 0.0 else stride / metrics.time_codes_per_second
         job = SkinJob(skin, config, rest, rest_source, weights, device, time_step, metrics.up_axis,
                       fixed_frame=fixed_frame, time_codes_per_second=metrics.time_codes_per_second)
         if options.report is not None:
@@ -185,13 +280,20 @@ def _deform(options: DeformOptions, progress: Progress | None, plan: OutputPlan,
             job.attach_colliders(stage, [str(p.GetPath()) for p in collider_prims], device)
         jobs.append(job)
         warnings.extend(skin.warnings)
+    bind_s = time.perf_counter() - t_bind
 
     solved_times = times[solved]
     dynamic = any(job.config.dynamics for job in jobs)
     state_files = shot_state.state_paths(options.output)
     if options.resume and not dynamic:
         raise InputError("--resume continues a dynamic shot; no deformed mesh has dynamics on (--dynamics)")
-    resume_time = _prepare_dynamics(plan, options, jobs, solved_times, grid.spec, state_files, device) if dynamic else None
+    if chunk is not None:
+        if dynamic:
+            _refuse_gaps(solved_times, grid.spec)
+        chunk.restore(jobs, device)
+        resume_time = None
+    else:
+        resume_time = _prepare_dynamics(plan, options, jobs, solved_times, grid.spec, state_files, device) if dynamic else None
     progress = progress or Progress(quiet=True)
     progress.start(len(solved_times) if resume_time is None else int(np.sum(solved_times > resume_time + 1e-9)))
     read_s = solve_s = write_s = 0.0
@@ -202,20 +304,37 @@ def _deform(options: DeformOptions, progress: Progress | None, plan: OutputPlan,
     # enqueued, or in a process of its own.
     num_points = {job.skin.path: job.skin.num_points for job in jobs}
     delta = (output_path, options.input, stage.GetRootLayer(), metrics, outputs)
+    provenance = provenance_record(
+        version=__version__, input_path=str(Path(options.input).resolve()), frames=grid.spec, preset=options.preset,
+        device=device, settings={str(job.skin.path): dataclasses.asdict(job.config) for job in jobs},
+        colliders=[str(p.GetPath()) for p in collider_prims], stacked_on=[d.layer for d in stacked_on])
+    # A dynamic shot's partial layer is its saved state's frames (shot_state), kept when it stops.
+    keeps_state = chunk is None and dynamic and options.state_every > 0
+    restored = []
+    if resume_time is not None:
+        restored = shot_state.saved_frames(shot_state.frames_file(state_files, output_path),
+                                           [job.skin.path for job in jobs], resume_time)
+    elif keeps_state:
+        shot_state.discard_state(state_files)  # this run of the shot supersedes an earlier one's state
+    if keeps_state or resume_time is not None:
+        kept.paths, kept.time = state_files, resume_time
+    partial = {"partial_path": state_files.frames, "keep_partial": True} if keeps_state else {}
     if process is not None:
-        writer = process.open(*delta, num_points, plan, preview_path=preview_path, save_every=options.save_every)
+        writer = process.open(*delta, num_points, plan, preview_path=preview_path, save_every=options.save_every,
+                              provenance=provenance, **partial)
     else:
-        writer = DeltaLayerWriter(*delta, plan, preview_path=preview_path, save_every=options.save_every)
+        writer = DeltaLayerWriter(*delta, plan, preview_path=preview_path, save_every=options.save_every,
+                                  provenance=provenance, **partial)
     solved_since_state = 0
     authoring = frame_writer(writer, num_points, device, mode)
-    with writer, authoring:
-        if resume_time is not None:
-            for t, points in shot_state.saved_frames(state_files, [job.skin.path for job in jobs], resume_time):
-                for path, local in points.items():
-                    authoring.write(path, t, local)
-                authoring.end_frame(t)
+    with writer, authoring, _input_read_failures(watch):
+        for t, points in chunk.restored_frames() if chunk is not None else restored:
+            for path, local in points.items():
+                authoring.write(path, t, local)
+            authoring.end_frame(t)
         for t, is_solved in zip(times, solved):
             raise_if_interrupted()
+            watch.check()
             t = float(t)
             if resume_time is not None and t <= resume_time + 1e-9:
                 continue  # restored from the saved frames
@@ -270,22 +389,31 @@ def _deform(options: DeformOptions, progress: Progress | None, plan: OutputPlan,
             frame_rows.append(row)
             progress.frame(t, row["iterations"], row["residual"], row["solve_ms"])
             solved_since_state += 1
-            if dynamic and options.state_every > 0 and (solved_since_state >= options.state_every or t == solved_times[-1]):
-                authoring.flush()  # the state file exports the frames authored so far
+            if chunk is not None:
+                chunk.frame_solved(t, jobs, device)
+            elif dynamic and options.state_every > 0 and (solved_since_state >= options.state_every or t == solved_times[-1]):
+                authoring.flush()  # the state's frames are the ones authored so far
                 shot_state.save_state(state_files, t, {str(job.skin.path): job.state_record(options.input, device)
                                                        for job in jobs if job.config.dynamics}, writer)
+                kept.time = t
                 solved_since_state = 0
         t5 = time.perf_counter()
         authoring.close()
         writer.finish()
+        chunk_description = None if chunk is None else chunk.finish(plan, outputs, device)
         write_s += time.perf_counter() - t5
 
+    total_s = time.perf_counter() - t_begin
+    setup_s = t_bind - t_begin - compile_s
     report = {
         "tool": "pyramid-warp",
         "input": str(Path(options.input).resolve()),
         "output": str(output_path),
         "preview": None if preview_path is None else str(preview_path),
+        "report": None if report_path is None else str(report_path),
         "device": device,
+        # What each figure is measured in (docs/troubleshooting.md, "The report").
+        "units": REPORT_UNITS,
         "selection": {"how": selection.how, "kinds": selection.kinds, "summary": selection.describe()},
         "stage": stage_row(metrics),
         "frames": {
@@ -301,10 +429,15 @@ def _deform(options: DeformOptions, progress: Progress | None, plan: OutputPlan,
         "summary": {
             "frames": int(solved.sum()),
             "device": device,
-            "total_s": time.perf_counter() - t_begin,
+            "total_s": total_s,
+            # Where the time went; the parts add up to total_s.
+            "setup_s": setup_s,  # checking the outputs, opening the stage, reading the skins and settings
+            "compile_s": compile_s,  # compiling (first run) or loading the kernels
+            "bind_s": bind_s,  # building each skin's solver (rest pose, coordinates, probes)
             "read_s": read_s,
             "solve_s": solve_s,
             "write_s": write_s,  # the frame loop's share: handing frames over, and the last ones at the end
+            "other_s": max(0.0, total_s - setup_s - compile_s - bind_s - read_s - solve_s - write_s),
             "authoring_s": authoring.busy_s,  # USD authoring, overlapped with the loop or its device work
             "authoring": authoring.mode,  # where it ran: "inline", "thread" or "process"
             "output_bytes": plan.size(output_path),
@@ -315,17 +448,64 @@ def _deform(options: DeformOptions, progress: Progress | None, plan: OutputPlan,
             "frames_with_warnings": warning_frames,
             "warnings": warnings,
             "unsettled": [r for r in (job.settle_report() for job in jobs) if r is not None],
+            "strained": [r for job in jobs for r in job.strain_report()],
             "quality": {str(job.skin.path): job.quality_summary() for job in jobs if job.quality_rows},
         },
     }
+    if chunk is not None:
+        report["chunk"] = {**chunk_description, "status": "solved"}
+        report["frames"]["written"] = [chunk_description["times"][0], chunk_description["times"][-1]]
+        report["frames"]["written_count"] = len(chunk_description["times"])
     if dynamic:
         report["summary"]["dynamics"] = dynamics_summary(jobs, frame_rows)
         report["frames"]["resumed_after"] = resume_time
-        report["state"] = str(state_files.state) if options.state_every > 0 else None
+        if chunk is not None:
+            report["state"] = None if chunk.state_path is None else str(chunk.state_path)
+        else:
+            report["state"] = str(state_files.state) if options.state_every > 0 else None
     if report_path is not None:  # the last file: a failure here still leaves no output behind
         plan.write_bytes(report_path, (json.dumps(report, indent=2) + "\n").encode())
     plan.commit()
+    if keeps_state:  # the output holds the state's frames now
+        state_files.frames.unlink(missing_ok=True)
+    kept.paths = None
     return report
+
+
+@contextlib.contextmanager
+def _input_read_failures(watch: InputWatch):
+    """A failure while the frames are read says so when an input file changed under the run (a
+    truncated usdc fails to read)."""
+    try:
+        yield
+    except Exception:
+        watch.check()
+        raise
+
+
+#: About the least the report takes per solved frame and mesh, and the preview.
+REPORT_FRAME_BYTES = 400
+PREVIEW_BYTES = 512
+
+
+def _output_estimates(skins: list[SkinSource], written: int, solved: int, output_path: Path,
+                      preview_path: Path | None, report_path: Path | None) -> dict[Path, int]:
+    """What each output is expected to take, for the disk-space check before solving."""
+    estimates = {output_path: estimated_delta_bytes([skin.num_points for skin in skins], written)}
+    if preview_path is not None:
+        estimates[preview_path] = PREVIEW_BYTES
+    if report_path is not None:
+        estimates[report_path] = REPORT_FRAME_BYTES * solved * len(skins)
+    return estimates
+
+
+def _refuse_gaps(solved_times: np.ndarray, spec: str) -> None:
+    """A dynamic shot steps through every frame: refuse solved frames that skip."""
+    gaps = np.flatnonzero(np.diff(solved_times) > 1.0 + 1e-6)
+    if gaps.size:
+        a, b = solved_times[gaps[0]], solved_times[gaps[0] + 1]
+        raise InputError(f"--frames {spec!r}: dynamics steps through every frame, but the solved frames skip from "
+                         f"{a:g} to {b:g} (use the substeps setting for finer steps, or a stride <= 1)")
 
 
 def _prepare_dynamics(plan: OutputPlan, options: DeformOptions, jobs: list[SkinJob], solved_times: np.ndarray,
@@ -333,11 +513,7 @@ def _prepare_dynamics(plan: OutputPlan, options: DeformOptions, jobs: list[SkinJ
     """Refuse frame ranges a dynamic shot cannot step through, register the state files with the
     run's plan and, with ``--resume``, restore every dynamic skin; returns the time of the restored
     state (None: none)."""
-    gaps = np.flatnonzero(np.diff(solved_times) > 1.0 + 1e-6)
-    if gaps.size:
-        a, b = solved_times[gaps[0]], solved_times[gaps[0] + 1]
-        raise InputError(f"--frames {spec!r}: dynamics steps through every frame, but the solved frames skip from "
-                         f"{a:g} to {b:g} (use the substeps setting for finer steps, or a stride <= 1)")
+    _refuse_gaps(solved_times, spec)
     read = input_files(options.input)
     if options.config_file is not None:
         read[Path(os.path.abspath(options.config_file))] = f"the --config file {options.config_file}"

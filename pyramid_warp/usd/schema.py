@@ -3,11 +3,12 @@ that use it (settings and painted maps on a skin prim).
 
 One naming convention: USD's own camelCase for names on prims (``pyramid:attractWeight``,
 ``primvars:pyramid:edgeStrain``), snake_case for the same thing in Python and TOML
-(``attract_weight``, ``edge_strain``).  The README's table of USD names is rendered from here
+(``attract_weight``, ``edge_strain``).  docs/usd_schema.md's table of USD names is rendered from here
 (:func:`markdown_table`) and a test keeps the two equal."""
 
 from __future__ import annotations
 
+import difflib
 from dataclasses import dataclass, fields
 
 import numpy as np
@@ -15,9 +16,9 @@ from pxr import Usd, UsdGeom
 
 from ..core.validation import MAP_RANGES, check_map
 from ..errors import InputError
-from ..settings import SolverConfig
+from ..settings import RENAMED_SETTINGS, USD_SETTING_PREFIX, SolverConfig, snake_case, usd_setting_name
 
-SETTING_PREFIX = "pyramid:"
+SETTING_PREFIX = USD_SETTING_PREFIX
 ROLE_ATTR = "pyramid:role"
 SKIN_ROLE = "skin"
 COLLIDER_ROLE = "collider"
@@ -51,12 +52,6 @@ class PaintedMap:
         return f"primvars:pyramid:{self.name}"
 
 
-def camel_case(snake: str) -> str:
-    """``attract_weight`` -> ``attractWeight``: the USD spelling of a Python/TOML name."""
-    head, *rest = snake.split("_")
-    return head + "".join(word[:1].upper() + word[1:] for word in rest)
-
-
 _USD_TYPES = {"int": "int", "float": "double or float", "str": "string or token", "bool": "bool"}
 
 #: ``pyramid:*`` names on a skin prim that are not settings.
@@ -69,7 +64,7 @@ SKIN_ATTRIBUTES = (
 
 #: Every SolverConfig field as ``pyramid:<camelCase>`` on the skin prim (meanings: "Solver settings").
 SETTING_ATTRIBUTES = tuple(
-    UsdName(SETTING_PREFIX + camel_case(f.name), f.name, _USD_TYPES[type(f.default).__name__], "skin",
+    UsdName(usd_setting_name(f.name), f.name, _USD_TYPES[type(f.default).__name__], "skin",
             f"the `{f.name}` setting")
     for f in fields(SolverConfig)
 )
@@ -94,14 +89,14 @@ PAINTED_MAPS = (
     PaintedMap("collisionWeight", "collision_weight", "float[]", "0 ignores collisions for that vertex"),
     PaintedMap("follow", "follow", "float[]",
                "dynamics: 1 follows the animation exactly, 0 jiggles freely, between blends (replaces `follow`)"),
-    PaintedMap("jiggleFrequency", "frequency", "float[]", "times `jiggle_frequency` (dynamics)"),
-    PaintedMap("jiggleDamping", "damping", "float[]", "times `jiggle_damping` (dynamics)"),
+    PaintedMap("jiggleFrequency", "jiggle_frequency", "float[]", "times the `jiggle_frequency` setting (dynamics)"),
+    PaintedMap("jiggleDamping", "jiggle_damping", "float[]", "times the `jiggle_damping` setting (dynamics)"),
     PaintedMap("density", "density", "float[]", "times `density` (dynamics, lumped masses when `density` > 0)"),
 )
 
 
 def markdown_table() -> str:
-    """The README's table of every USD name read on a prim, rendered from this schema."""
+    """The table of every USD name read on a prim (docs/usd_schema.md), rendered from this schema."""
     rows = ["| USD name | Python / TOML | type | on | meaning |", "| --- | --- | --- | --- | --- |"]
     for n in (*SKIN_ATTRIBUTES, *SETTING_ATTRIBUTES, *COLLIDER_ATTRIBUTES):
         rows.append(f"| `{n.usd}` | `{n.python}` | {n.value_type} | {n.prim} | {n.meaning} |")
@@ -118,11 +113,39 @@ USD_NAME_OF_MAP = {m.keyword: m.usd for m in PAINTED_MAPS}
 _NON_SETTINGS = {n.usd for n in SKIN_ATTRIBUTES}
 
 
+MAP_PREFIX = "primvars:pyramid:"
+
+
+def did_you_mean(name: str, known, prefix: str = "") -> str:
+    """``did you mean X?`` naming the closest of ``known`` to a misspelt ``name`` (compared after
+    their shared ``prefix``, by spelling and ignoring case and underscores), else ''."""
+    suffixes = {k[len(prefix):]: k for k in known if k.startswith(prefix)}
+    asked = name[len(prefix):] if name.startswith(prefix) else name
+    close = difflib.get_close_matches(asked, list(suffixes), n=1, cutoff=0.75)
+    if not close:
+        folded = asked.replace("_", "").lower()
+        close = [k for k in suffixes if k.replace("_", "").lower() == folded]
+    return f"did you mean {suffixes[close[0]]}?" if close else ""
+
+
+def check_painted_map_names(prim: Usd.Prim) -> None:
+    """A ``primvars:pyramid:`` name on ``prim`` that is no painted map stops with an error naming
+    the prim, as a misspelt setting does: a misspelt map must not be silently ignored."""
+    known = [m.usd for m in PAINTED_MAPS]
+    for primvar in UsdGeom.PrimvarsAPI(prim).GetPrimvars():
+        name = primvar.GetName()
+        if name.startswith(MAP_PREFIX) and name not in known:
+            hint = did_you_mean(name, known, MAP_PREFIX) or "the painted maps are " + ", ".join(known)
+            raise InputError(f"prim {prim.GetPath()}: {name} is not a pyramid_warp painted map; {hint}")
+
+
 def read_painted_weights(prim: Usd.Prim, num_points: int, t: float) -> dict[str, np.ndarray]:
     """Painted maps found on ``prim`` as ``primvars:pyramid:<name>``, keyed by the consumer's keyword.
 
     ``vertex`` and ``varying`` interpolation give one value per point; ``constant`` is broadcast.
-    Values must be finite and >= 0 (stiffness <= 1, mass > 0); ``pinned`` is read as bool."""
+    Values must be finite and >= 0 (stiffness <= 1, mass > 0); ``pinned`` is read as bool.  A
+    ``primvars:pyramid:`` name that is no painted map is an error (:func:`check_painted_map_names`)."""
+    check_painted_map_names(prim)
     primvars = UsdGeom.PrimvarsAPI(prim)
     weights = {}
     for painted in PAINTED_MAPS:
@@ -158,10 +181,14 @@ def read_prim_settings(prim: Usd.Prim) -> dict[str, object]:
             continue
         field = _SETTING_BY_USD.get(name)
         if field is None:
-            suffix = name[len(SETTING_PREFIX):]
-            hint = SETTING_PREFIX + camel_case(suffix)
-            known = f"did you mean {hint}?" if hint in _SETTING_BY_USD else "see the README's table of USD names"
-            raise InputError(f"prim {prim.GetPath()}: {name} is not a pyramid_warp setting; {known}")
+            spelled = snake_case(name[len(SETTING_PREFIX):])
+            camel = usd_setting_name(spelled)
+            if spelled in RENAMED_SETTINGS:
+                hint = f"it was renamed {usd_setting_name(RENAMED_SETTINGS[spelled])}"
+            else:
+                hint = (f"did you mean {camel}?" if camel in _SETTING_BY_USD
+                        else did_you_mean(name, _SETTING_BY_USD, SETTING_PREFIX) or "see the table of USD names in docs/usd_schema.md")
+            raise InputError(f"prim {prim.GetPath()}: {name} is not a pyramid_warp setting; {hint}")
         value = attr.Get()
         if value is None:  # time samples only: settings are not animated; take the first sample
             value = attr.Get(attr.GetTimeSamples()[0])
