@@ -2,7 +2,7 @@
 a transform): vertex against moving triangle by additive CCD with the thickness (Li, Kaufman and
 Jiang 2021), behind a broad phase over the faces' boxes swept over the step.
 
-A collider moved by a transform never needs this (its step is tested in its own frame, where it
+A collider moved by a transform never needs this (its step is tested in its local space, where it
 is still; ``narrow_phase``), nor does one whose points all translate (the step's start is carried
 with them); ``narrow_phase.mesh_contact`` calls ``moving_mesh_crossing`` for the rest.  The
 closest point on a triangle lives here as the distance the advancement steps by.
@@ -136,6 +136,7 @@ def additive_ccd(
 
 @wp.func
 def face_points(mesh: wp.uint64, face: int):
+    """The three corners of a mesh face at the mesh's current points."""
     m = wp.mesh_get(mesh)
     return m.points[m.indices[3 * face]], m.points[m.indices[3 * face + 1]], m.points[m.indices[3 * face + 2]]
 

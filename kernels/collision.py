@@ -6,14 +6,15 @@ to a candidate list through one atomic counter), so the per-vertex results do no
 order in which threads run.  Pass 2 is the same code as pass 1 with still colliders.
 
 ``resolve_step`` is the dispatch: it finds the colliders in range of a step, takes the step into
-each one's frame for the narrow phase, applies the contact's tangential rule and repeats over the
+each one's local space for the narrow phase, applies the contact's tangential rule and repeats over the
 colliders until none moves the point.  The pieces it puts together live apart:
 
-- ``collision_types``: the collider tables, history and contact structs, poses;
-- ``narrow_phase``: one step against one collider in its own frame (``ccd`` for a mesh moved by
+- ``collision_types``: the collider tables, the per-vertex records, history and contact structs,
+  poses;
+- ``narrow_phase``: one step against one collider in its local space (``ccd`` for a mesh moved by
   its points);
 - ``friction``: friction and capture, what a contact does along the surface;
-- ``collision_frame``: the per-frame set-up of the tables (poses, bounds, motion, concavity).
+- ``collider_setup``: the per-frame set-up of the tables (transforms, bounds, motion, concavity).
 """
 
 from typing import Any
@@ -22,10 +23,12 @@ import warp as wp
 
 from .collision_types import (
     CapsuleColliders,
-    ColliderFrames,
+    ColliderTransforms,
+    CollisionRecords,
     History,
     MeshColliders,
     capsule_pose,
+    capsule_shape_at,
     collider_settings,
     contact_to_world,
     mesh_pose,
@@ -107,7 +110,7 @@ def colliders_in_range(meshes: MeshColliders, capsules: CapsuleColliders, x: wp.
 def collider_contact(
     meshes: MeshColliders,
     capsules: CapsuleColliders,
-    frames: ColliderFrames,
+    transforms: ColliderTransforms,
     c: int,
     x: wp.vec3,
     p: wp.vec3,
@@ -115,17 +118,15 @@ def collider_contact(
     displacement_scale: float,
     deep: int,
     want_face: int,
-    history_side: int,
-    history_face: int,
-    history_normal: wp.vec3,
+    history: History,
 ):
     """Contact (world space) of the step x -> p with collider c, which ends the step at frame
-    parameter s and starts it at s - displacement_scale.  x is taken into the collider's frame at
+    parameter s and starts it at s - displacement_scale.  x is taken into the collider's local space at
     the start's pose and p at the end's, so the narrow phase sees the relative motion only."""
     start_s = s - displacement_scale
     if c < meshes.count:
-        pose_start = mesh_pose(frames, c, start_s)
-        pose_end = mesh_pose(frames, c, s)
+        pose_start = mesh_pose(transforms, c, start_s)
+        pose_end = mesh_pose(transforms, c, s)
         inv_scale = 1.0 / pose_end.scale
         deep_reach = float(0.0)
         if deep != 0:
@@ -138,17 +139,14 @@ def collider_contact(
         local = mesh_contact(
             meshes.ids[c], meshes.prev_ids[c], meshes.swept_ids[c], meshes.closed[c], meshes.thickness[c] * inv_scale,
             meshes.motion[c] * displacement_scale, deep_reach, face_reach,
-            to_local(pose_start, x), to_local(pose_end, p), history_side, history_face, shift,
+            to_local(pose_start, x), to_local(pose_end, p), history, shift,
         )
         return contact_to_world(local, pose_end)
     k = c - meshes.count
-    pose_start = capsule_pose(frames, k, start_s)
-    pose_end = capsule_pose(frames, k, s)
-    shape = frames.capsule_shape[k]
-    half = shape[0] * (1.0 - s) + shape[2] * s
-    r = shape[1] * (1.0 - s) + shape[3] * s
-    local = capsule_contact(half, r, capsules.thickness[k], to_local(pose_start, x), to_local(pose_end, p),
-                            history_side, history_normal)
+    pose_start = capsule_pose(transforms, k, start_s)
+    pose_end = capsule_pose(transforms, k, s)
+    half, r = capsule_shape_at(transforms, k, s)
+    local = capsule_contact(half, r, capsules.thickness[k], to_local(pose_start, x), to_local(pose_end, p), history)
     return contact_to_world(local, pose_end)
 
 
@@ -156,7 +154,9 @@ def collider_contact(
 def resolve_step(
     meshes: MeshColliders,
     capsules: CapsuleColliders,
-    frames: ColliderFrames,
+    transforms: ColliderTransforms,
+    records: CollisionRecords,
+    i: int,
     x: wp.vec3,
     p: wp.vec3,
     s: float,
@@ -165,20 +165,14 @@ def resolve_step(
     friction: int,
     swept: int,
     slot: int,
-    cached_collider: int,
-    cached_face: int,
-    history_row: int,
-    history: wp.array(dtype=History),
     target: wp.vec3,
     capture_s: float,
-    captured: wp.array(dtype=wp.int32),
-    capture_direction: wp.array(dtype=wp.vec3),
 ):
-    """Resolve the step x -> p against every collider in range; the colliders end the step at the
-    pose s = slot / slots.  ``history_row`` is this vertex's first row of the per-(vertex,
-    collider) ``history``, read by the narrow phase and updated with what it finds, and of
-    ``captured`` and ``capture_direction`` (see ``contact_tangential``; decided toward ``target``
-    at the pose ``capture_s`` when that is >= 0).
+    """Resolve the step x -> p of skin vertex i against every collider in range; the colliders end
+    the step at the pose s = slot / slots.  Reads the vertex's contact cache from ``records``; its
+    ``history`` rows are read by the narrow phase and updated with what it finds, its ``captured``
+    and ``capture_direction`` rows decided toward ``target`` at the pose ``capture_s`` when that is
+    >= 0 (see ``contact_tangential``).
 
     Sequential rounds project onto one collider after the other until none moves the point by more
     than its tolerance.  A point still moved after MAX_ROUNDS is pinched: averaged projections then
@@ -187,6 +181,9 @@ def resolve_step(
     needs no confirming round.  Returns (point, resolved, pinched, remaining penetration past the
     thickness, BVH queries, cached collider, cached face)."""
     count = meshes.count + capsules.count
+    record_row = i * count
+    cached_collider = records.cache_collider[i]
+    cached_face = records.cache_face[i]
     in_range, only = colliders_in_range(meshes, capsules, x, p, swept)
     queries = int(0)
     # Captured vertices first: one held by a collider on an earlier frame is decided again at its
@@ -194,18 +191,19 @@ def resolve_step(
     # lifted it off), and the step's end is kept ahead of the horizon of each collider holding it,
     # in range or not.
     for c in range(count):
-        row = history_row + c
-        held = captured[row]
-        if (capture_s >= 0.0 and held < 0 and wp.length_sq(capture_direction[row]) > 0.0
-                and posed_at(meshes, frames, c, s, capture_s) != 0
+        row = record_row + c
+        held = records.captured[row]
+        if (capture_s >= 0.0 and held < 0 and wp.length_sq(records.capture_direction[row]) > 0.0
+                and posed_at(meshes, transforms, c, s, capture_s) != 0
                 and collider_in_range(meshes, capsules, c, wp.min(x, p), wp.max(x, p), swept)):
-            held, direction = captures(meshes, capsules, frames, c, x, target, s, capture_s, capture_direction[row])
-            captured[row] = held
-            capture_direction[row] = direction
+            held, direction = captures(meshes, capsules, transforms, c, x, target, s, capture_s,
+                                       records.capture_direction[row])
+            records.captured[row] = held
+            records.capture_direction[row] = direction
             if c < meshes.count:
                 queries += 2
         if held > 0:
-            p = keep_ahead(meshes, capsules, frames, c, x, p, s, capture_direction[row])
+            p = keep_ahead(meshes, capsules, transforms, c, x, p, s, records.capture_direction[row])
     convex = int(0)
     if in_range == 1 and only < meshes.count:
         convex = mesh_convex(meshes, only, slot)
@@ -222,8 +220,8 @@ def resolve_step(
             # relative to a start carried with it.)
             convex_start = 0
     if convex_start != 0 and cached_collider == only and cached_face >= 0:
-        pose_start = mesh_pose(frames, only, s - displacement_scale)
-        pose_end = mesh_pose(frames, only, s)
+        pose_start = mesh_pose(transforms, only, s - displacement_scale)
+        pose_end = mesh_pose(transforms, only, s)
         carried = wp.vec3(0.0)
         if motion > 0.0:
             translation = meshes.translation[only]
@@ -238,16 +236,16 @@ def resolve_step(
             q = to_world(pose_end, q)
             n = wp.quat_rotate(pose_end.rotation, n)
             anchor = to_world(pose_end, anchor)
-            q, held_queries = contact_tangential(meshes, capsules, frames, only, q, p, anchor, n, s, friction, target,
-                                                 capture_s, history_row + only, captured, capture_direction)
+            q, held_queries = contact_tangential(meshes, capsules, transforms, only, q, p, anchor, n, s, friction,
+                                                 target, capture_s, records, record_row + only)
             queries += held_queries
             # (unless the push brings another collider into range: then the rounds below)
             still, last = colliders_in_range(meshes, capsules, x, q, swept)
             if still == 1:
-                known = history[history_row + only]
+                known = records.history[record_row + only]
                 known.side = 1
                 known.face = cached_face
-                history[history_row + only] = known
+                records.history[record_row + only] = known
                 correction = wp.length(q - p)
                 if correction > step_tolerance(meshes.thickness[only], q):
                     return q, 1, 0, float(0.0), queries, face_collider, face
@@ -264,16 +262,15 @@ def resolve_step(
         confirmed = int(0)
         for c in range(count):
             if collider_in_range(meshes, capsules, c, wp.min(x, p), wp.max(x, p), swept):
-                known = history[history_row + c]
-                ct = collider_contact(meshes, capsules, frames, c, x, p, s, displacement_scale, deep, convex,
-                                      known.side, known.face, known.normal)
+                known = records.history[record_row + c]
+                ct = collider_contact(meshes, capsules, transforms, c, x, p, s, displacement_scale, deep, convex, known)
                 queries += ct.queries
                 if ct.record != 0:
                     known.side = ct.side
                     known.normal = ct.history_normal
                     if ct.face >= 0:
                         known.face = ct.face
-                    history[history_row + c] = known
+                    records.history[record_row + c] = known
                 if convex != 0 and ct.face >= 0:
                     face_collider = c
                     face = ct.face
@@ -287,9 +284,9 @@ def resolve_step(
                     if convex != 0 and r == 0 and wp.dot(ct.anchor - q, ct.normal) + thickness >= -step_tolerance(thickness, q):
                         confirmed = int(1)
                     if r == 0:
-                        q, held_queries = contact_tangential(meshes, capsules, frames, c, q, p, ct.anchor, ct.normal, s,
-                                                             friction, target, capture_s, history_row + c, captured,
-                                                             capture_direction)
+                        q, held_queries = contact_tangential(meshes, capsules, transforms, c, q, p, ct.anchor,
+                                                             ct.normal, s, friction, target, capture_s, records,
+                                                             record_row + c)
                         queries += held_queries
                     correction = wp.length(q - p)
                     last_hits += 1
@@ -317,9 +314,8 @@ def resolve_step(
             largest = float(0.0)
             for c in range(count):
                 if collider_in_range(meshes, capsules, c, wp.min(x, p), wp.max(x, p), swept):
-                    known = history[history_row + c]
-                    ct = collider_contact(meshes, capsules, frames, c, x, p, s, displacement_scale, deep, 0,
-                                          known.side, known.face, known.normal)
+                    known = records.history[record_row + c]
+                    ct = collider_contact(meshes, capsules, transforms, c, x, p, s, displacement_scale, deep, 0, known)
                     queries += ct.queries
                     if ct.hit != 0:
                         total += ct.point - p
@@ -394,16 +390,9 @@ def pass1_substep(
     s_end: float,
     meshes: MeshColliders,
     capsules: CapsuleColliders,
-    frames: ColliderFrames,
+    transforms: ColliderTransforms,
     positions: wp.array(dtype=wp.vec3),
-    flags: wp.array(dtype=wp.int32),
-    penetration: wp.array(dtype=float),
-    cache_collider: wp.array(dtype=wp.int32),
-    cache_face: wp.array(dtype=wp.int32),
-    queries: wp.array(dtype=wp.int32),
-    history: wp.array(dtype=History),
-    captured: wp.array(dtype=wp.int32),
-    capture_direction: wp.array(dtype=wp.vec3),
+    records: CollisionRecords,
 ):
     """One pass-1 substep for a listed vertex: step ``step_fraction`` of the way from its current
     position to its target, against the colliders at frame parameter s = slot / slots, with friction;
@@ -416,25 +405,24 @@ def pass1_substep(
     x = positions[i]
     y = x + (target[i] - x) * step_fraction
     w = weight[i]
+    count = meshes.count + capsules.count
     in_range, only = colliders_in_range(meshes, capsules, x, y, 1)
-    if w <= 0.0 or (in_range == 0 and held_by_any(captured, i * (meshes.count + capsules.count),
-                                                   meshes.count + capsules.count) == 0):
+    if w <= 0.0 or (in_range == 0 and held_by_any(records, i * count, count) == 0):
         positions[i] = y
-        penetration[i] = 0.0
+        records.penetration[i] = 0.0
         return
     p, resolved, pinched, remaining, nq, collider, face = resolve_step(
-        meshes, capsules, frames, x, y, s, displacement_scale, deep, 1, 1, slot, cache_collider[i], cache_face[i],
-        i * (meshes.count + capsules.count), history, target[i], s_end, captured, capture_direction,
+        meshes, capsules, transforms, records, i, x, y, s, displacement_scale, deep, 1, 1, slot, target[i], s_end,
     )
     positions[i] = y + w * (p - y)
-    penetration[i] = w * remaining
-    cache_collider[i] = collider
-    cache_face[i] = face
-    queries[i] = queries[i] + nq
+    records.penetration[i] = w * remaining
+    records.cache_collider[i] = collider
+    records.cache_face[i] = face
+    records.queries[i] = records.queries[i] + nq
     if resolved != 0:
-        flags[i] = flags[i] | FLAG_PASS1
+        records.flags[i] = records.flags[i] | FLAG_PASS1
     if pinched != 0:
-        flags[i] = flags[i] | FLAG_PINCHED
+        records.flags[i] = records.flags[i] | FLAG_PINCHED
 
 
 @wp.kernel
@@ -444,16 +432,9 @@ def pass2_resolve(
     weight: wp.array(dtype=float),
     meshes: MeshColliders,
     capsules: CapsuleColliders,
-    frames: ColliderFrames,
+    transforms: ColliderTransforms,
     pose: wp.array(dtype=float),
-    flags: wp.array(dtype=wp.int32),
-    penetration: wp.array(dtype=float),
-    cache_collider: wp.array(dtype=wp.int32),
-    cache_face: wp.array(dtype=wp.int32),
-    queries: wp.array(dtype=wp.int32),
-    history: wp.array(dtype=History),
-    captured: wp.array(dtype=wp.int32),
-    capture_direction: wp.array(dtype=wp.vec3),
+    records: CollisionRecords,
 ):
     """Pass 2: the move of one solver iteration, x_prev -> x_next, against the colliders at frame
     parameter s = pose[0], pose slot pose[1] (the current frame, s = 1, but for a dynamics
@@ -465,7 +446,7 @@ def pass2_resolve(
     i = wp.tid()
     w = weight[i]
     if w <= 0.0:
-        penetration[i] = 0.0
+        records.penetration[i] = 0.0
         return
     v = x_next[i]
     u = x_prev[i]
@@ -475,49 +456,43 @@ def pass2_resolve(
     swept = int(0)
     if s < 1.0:
         swept = 1
+    count = meshes.count + capsules.count
     in_range, only = colliders_in_range(meshes, capsules, x, p0, swept)
-    if in_range == 0 and held_by_any(captured, i * (meshes.count + capsules.count), meshes.count + capsules.count) == 0:
+    if in_range == 0 and held_by_any(records, i * count, count) == 0:
         # (decided here: resolve_step's set-up costs a thread more than this test)
-        penetration[i] = 0.0
+        records.penetration[i] = 0.0
         return
     p, resolved, pinched, remaining, nq, collider, face = resolve_step(
-        meshes, capsules, frames, x, p0, s, 0.0, 0, 0, swept, int(pose[1]), cache_collider[i], cache_face[i],
-        i * (meshes.count + capsules.count), history, p0, -1.0, captured, capture_direction,
+        meshes, capsules, transforms, records, i, x, p0, s, 0.0, 0, 0, swept, int(pose[1]), p0, -1.0,
     )
-    penetration[i] = w * remaining
+    records.penetration[i] = w * remaining
     if nq > 0:
-        cache_collider[i] = collider
-        cache_face[i] = face
-        queries[i] = queries[i] + nq
+        records.cache_collider[i] = collider
+        records.cache_face[i] = face
+        records.queries[i] = records.queries[i] + nq
     if wp.length_sq(p - p0) > 0.0:
         x_next[i] = type(v)(p0 + w * (p - p0))
     if resolved != 0:
-        flags[i] = flags[i] | FLAG_PASS2
+        records.flags[i] = records.flags[i] | FLAG_PASS2
     if pinched != 0:
-        flags[i] = flags[i] | FLAG_PINCHED
+        records.flags[i] = records.flags[i] | FLAG_PINCHED
 
 
 @wp.kernel
-def summarize(
-    flags: wp.array(dtype=wp.int32),
-    penetration: wp.array(dtype=float),
-    queries: wp.array(dtype=wp.int32),
-    counts: wp.array(dtype=wp.int32),
-    deepest: wp.array(dtype=float),
-):
+def summarize(records: CollisionRecords, counts: wp.array(dtype=wp.int32), deepest: wp.array(dtype=float)):
     """Frame report: counts of flagged vertices, BVH queries and the deepest remaining penetration."""
     i = wp.tid()
-    f = flags[i]
+    f = records.flags[i]
     if (f & FLAG_PASS1) != 0:
         wp.atomic_add(counts, REPORT_PASS1, 1)
     if (f & FLAG_PASS2) != 0:
         wp.atomic_add(counts, REPORT_PASS2, 1)
     if (f & FLAG_PINCHED) != 0:
         wp.atomic_add(counts, REPORT_PINCHED, 1)
-    if queries[i] > 0:
-        wp.atomic_add(counts, REPORT_QUERIES, queries[i])
-    if penetration[i] > 0.0:
-        wp.atomic_max(deepest, 0, penetration[i])
+    if records.queries[i] > 0:
+        wp.atomic_add(counts, REPORT_QUERIES, records.queries[i])
+    if records.penetration[i] > 0.0:
+        wp.atomic_max(deepest, 0, records.penetration[i])
 
 
 for _vec in (wp.vec3f, wp.vec3d):
