@@ -31,6 +31,12 @@ class SolverConfig:
         iterations: maximum local/global iterations per solve (0 returns the input unchanged).
         tolerance: stop once the residual (RMS of the un-accelerated update, divided by the input's
             bounding-box diagonal) falls to this value; 0 disables the test.
+        accuracy: stop once the solver's own estimate of the result's RMS distance from the
+            converged solve (``SolveStats.remaining_estimate``), as a share of the input's
+            bounding-box diagonal, falls to this value, with ``iterations`` as the cap; 0 disables
+            it.  The residual understates that distance a hundredfold or more on soft skins (their
+            slow mode is the skin sliding against its attraction), so this, not ``tolerance``, is
+            the stop that says how close a frame is (docs/presets.md).
         solver: ``"jacobi"`` (plain iterations) or ``"chebyshev"`` (Wang 2015 semi-iterative
             acceleration on top of the same sweep).
 
@@ -124,6 +130,7 @@ class SolverConfig:
 
     iterations: int = 20
     tolerance: float = 0.0
+    accuracy: float = 0.0
     solver: str = "chebyshev"
 
     rho: float = 0.0
@@ -183,6 +190,7 @@ class SolverConfig:
         need(int(self.iterations) == self.iterations and 0 <= self.iterations <= MAX_ITERATIONS, "iterations",
              f"must be an integer from 0 to {MAX_ITERATIONS}")
         need(self.tolerance >= 0.0, "tolerance", "must be >= 0")
+        need(0.0 <= self.accuracy < 1.0, "accuracy", "must be in [0, 1) (a share of the diagonal; 0 = off)")
         need(self.solver in SOLVERS, "solver", f"must be one of {SOLVERS}")
         need(0.0 <= self.rho < 1.0, "rho", "must be in [0, 1) (0 = estimate automatically)")
         need(0.0 <= self.rho_margin < 1.0, "rho_margin", "must be in [0, 1)")
@@ -256,6 +264,7 @@ class SolverConfig:
 PRESETS = {
     "production": {},
     "preview": {"iterations": 10, "edge_strain_weight": 0.0, "bending_weight": 0.0, "volume_weight": 0.0},
+    "reference": {"precision": "float64", "accuracy": 1e-6, "iterations": 20_000},
 }
 
 
@@ -313,16 +322,44 @@ def load_config_file(path: Path | None) -> tuple[dict, dict]:
 
 
 def skin_config(prim_settings: dict, file_settings: dict, mesh_settings: dict, cli_settings: dict,
-                prim_path: str, config_path: Path | None, preset: str = "production") -> SolverConfig:
-    """The preset (the defaults for ``production``) < ``pyramid:*`` attributes on the prim < the TOML
-    file < its mesh table < flags."""
-    if preset not in PRESETS:
-        raise InputError(f"--preset {preset!r}: unknown; presets: {', '.join(PRESETS)}")
-    config = SolverConfig.from_mapping({**PRESETS[preset], **prim_settings}, source=f"prim {prim_path}")
+                prim_path: str, config_path: Path | None, preset: str | None = None) -> SolverConfig:
+    """The preset < ``pyramid:*`` attributes on the prim < the TOML file < its mesh table < flags
+    (:func:`skin_settings` without the preset's name)."""
+    return skin_settings(prim_settings, file_settings, mesh_settings, cli_settings, prim_path, config_path, preset)[0]
+
+
+def skin_settings(prim_settings: dict, file_settings: dict, mesh_settings: dict, cli_settings: dict,
+                  prim_path: str, config_path: Path | None, preset: str | None = None) -> tuple[SolverConfig, str]:
+    """One skin's settings and the name of the preset they start from.
+
+    The preset is the one named last of: the prim's ``pyramid:preset`` (``prim_settings["preset"]``),
+    the TOML file's ``preset``, its mesh table's ``preset``, ``--preset`` (``preset``); ``production``
+    (the defaults) when none is.  Over it, as for every setting: the prim's ``pyramid:*`` attributes
+    < the TOML file < its mesh table < flags."""
+    layers = [(dict(prim_settings), f"prim {prim_path} pyramid:preset"), (dict(file_settings), f"--config {config_path}"),
+              (dict(mesh_settings), f'--config {config_path} [mesh."{prim_path}"]')]
+    chosen, chosen_source = "production", None
+    for values, source in layers:
+        if "preset" in values:
+            chosen, chosen_source = values.pop("preset"), source
+    if preset is not None:
+        chosen, chosen_source = preset, "--preset"
+    if chosen not in PRESETS:
+        where = f"{chosen_source}: " if chosen_source else ""
+        raise InputError(f"{where}unknown preset {chosen!r}; presets: {', '.join(PRESETS)}")
+    (prim_settings, _), (file_settings, _), (mesh_settings, _) = layers
+    config = SolverConfig.from_mapping({**PRESETS[chosen], **prim_settings}, source=f"prim {prim_path}")
     if file_settings:
         config = config.updated(file_settings, source=f"--config {config_path}")
     if mesh_settings:
         config = config.updated(mesh_settings, source=f'--config {config_path} [mesh."{prim_path}"]')
     if cli_settings:
         config = config.updated(cli_settings, source="command line")
-    return config
+    return config, chosen
+
+
+def preset_overrides(config: SolverConfig, preset: str) -> dict:
+    """The settings of ``config`` that differ from preset ``preset``'s (what the report lists beside
+    the preset's name)."""
+    base = dataclasses.asdict(SolverConfig.preset(preset))
+    return {name: value for name, value in dataclasses.asdict(config).items() if base[name] != value}

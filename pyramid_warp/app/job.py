@@ -52,11 +52,13 @@ class SkinJob:
 
     def __init__(self, skin: SkinSource, config: SolverConfig, rest: np.ndarray, rest_source: str,
                  weights: dict, device: str, time_step: float, up_axis: str = "Y",
-                 fixed_frame: SolveFrame | None = None, time_codes_per_second: float | None = None):
+                 fixed_frame: SolveFrame | None = None, time_codes_per_second: float | None = None,
+                 preset: str = "production"):
         import pyramid_warp as pw
 
         self.skin = skin
         self.config = config
+        self.preset = preset  # the preset ``config`` starts from (settings.skin_settings)
         self.rest_source = rest_source
         self.weights = weights
         self.time_step = time_step
@@ -436,7 +438,12 @@ class SkinJob:
             why = (f"edge strain {row['strain_rms']:.2g} against the input's {row['input_strain_rms']:.2g}"
                    if self._collapsed(row) else f"final residual {row['residual'] or 0.0:.2g}, {row['kept_rollbacks']} rollback(s)")
             warnings.append(f"{self.skin.path}: did not settle ({why}); try {self.setting_to_try()}")
-        if self.config.tolerance > 0.0 and not row["converged"]:
+        if self.config.accuracy > 0.0 and not row["converged"]:
+            estimate = row["remaining_estimate"]
+            reached = "no estimate (nothing attracts the skin)" if estimate is None else f"estimate {estimate:.2g}"
+            warnings.append(f"{self.skin.path}: accuracy {self.config.accuracy:g} not reached in {row['iterations']} "
+                            f"iterations ({reached}); raise iterations, or accuracy to what the frame reached")
+        elif self.config.tolerance > 0.0 and not row["converged"]:
             warnings.append(f"{self.skin.path}: not converged after {row['iterations']} iterations")
         pinched = row.get("collisions", {}).get("pinched", 0)
         if pinched:

@@ -52,6 +52,11 @@ REDUCTION_THREADS = (32768, 256)
 #: displacement), at most this many times: enough for the sliver strips of box proxies
 #: (RiggedFigure's shoulders), bounded so that a near-degenerate hinge cannot stiffen the sweep.
 BENDING_SENSITIVITY_CAP = 30.0
+#: The accuracy target stops a solve once its remaining estimate is this many times below the target:
+#: the estimate assumes the error is a uniform slide, while the slowest error gathers where the
+#: attraction is weakest, so the estimate reads up to about 1.5x low on the painted elbow
+#: (benchmarks/RESULTS.md "Speed and accuracy" measures it on every mesh of the study).
+ACCURACY_MARGIN = 2.0
 
 
 @dataclass
@@ -83,7 +88,7 @@ class SolveStats:
     """What one solve did.
 
     Attributes:
-        iterations: iterations run (fewer than configured when the tolerance stopped it).
+        iterations: iterations run (fewer than configured when the tolerance or the accuracy target stopped it).
         residual_history: residual at each check (RMS of the un-accelerated update of the free
             vertices, divided by the input's bounding-box diagonal).
         residual_iterations: the iteration index of each entry of ``residual_history``.
@@ -93,7 +98,7 @@ class SolveStats:
         frozen_reasons: how many of them are frozen for each reason.
         rollbacks: divergence rollbacks of the safeguard.
         rho: the Chebyshev rho used (after the automatic estimate, before rollbacks lowered it).
-        converged: the tolerance was reached.
+        converged: the tolerance or the accuracy target was reached.
         solve_ms: wall time of the solve, including the result's copy to the host.
         remaining_estimate: estimated RMS distance of the result from the fixed point the
             iteration converges to, divided by the input's bounding-box diagonal: the last residual
@@ -242,6 +247,7 @@ class PyramidSolver:
         self._weights: ConstraintWeights | None = None
         self._num_free = 0.0
         self._restoring_share = 0.0
+        self._stop_residual = config.tolerance
         self._step_target = self.target  # the input of the last step (named on a non-finite error)
         self._rho_cache: dict[tuple, float] = {}
         self._graphs: dict[tuple, object] = {}
@@ -323,6 +329,16 @@ class PyramidSolver:
         self._weights_signature = weights.signature()
         self._num_free = float(np.count_nonzero((weights.stiffness < 1.0) & (weights.locked == 0)))
         self._restoring_share = restoring_share(weights, self._sweep_weight(weights))
+        self._stop_residual = self.stop_residual()
+
+    def stop_residual(self) -> float:
+        """The residual at which the loop stops for the uploaded weights: ``tolerance``, or the
+        residual whose remaining estimate (residual over :func:`restoring_share`) is ``accuracy``
+        over ``ACCURACY_MARGIN``, whichever is larger; 0 (run every iteration) when neither is set.
+        A host value fixed per weight set, so the device-side check tests the accuracy target with no
+        host synchronisation."""
+        cfg = self.config
+        return max(cfg.tolerance, cfg.accuracy * self._restoring_share / ACCURACY_MARGIN)
 
     def _sweep_weight(self, weights: ConstraintWeights) -> np.ndarray:
         """Each vertex's sum of constraint weights, the global step's denominator (as
@@ -431,7 +447,7 @@ class PyramidSolver:
             energy_history=energies_host.numpy()[checks] if checks.size else np.zeros(0),
             rollbacks=int(control["rollbacks"]),
             rho=self._rho,
-            converged=bool(cfg.tolerance > 0.0 and residuals.size and residuals[-1] <= cfg.tolerance),
+            converged=bool(self._stop_residual > 0.0 and residuals.size and residuals[-1] <= self._stop_residual),
             solve_ms=(time.perf_counter() - self._began) * 1e3,
             remaining_estimate=residuals[-1] / self._restoring_share if residuals.size and self._restoring_share > 0.0
             else float("nan"),
@@ -566,7 +582,7 @@ class PyramidSolver:
             self._record_solve(target, start, out, contacts)
             return
         key = (id(contacts), self.uses_edges, self.uses_inertia, self.uses_bending, target.ptr, start.ptr, out.ptr,
-               self._inertia.target.ptr, self._rho, self._num_free)
+               self._inertia.target.ptr, self._rho, self._num_free, self._stop_residual)
         graph = self._graphs.get(key)
         if graph is None:
             with wp.ScopedCapture(device=self.device) as capture:
@@ -580,7 +596,7 @@ class PyramidSolver:
         self._start_iteration(target, start, self._rho, cfg.gamma, cfg.iterations, cfg.solver == "chebyshev")
         checks = set(self._check_iterations(cfg.iterations).tolist())
         for k in range(cfg.iterations):
-            self._launch_iteration(k, k in checks, cfg.divergence_ratio, KL.STALL_ITERATIONS, cfg.tolerance,
+            self._launch_iteration(k, k in checks, cfg.divergence_ratio, KL.STALL_ITERATIONS, self._stop_residual,
                                    self._terms, self._inertia, self._residuals, self._energies, contacts)
         launch(KL.select_result, dim=self.model.num_points, device=self.device,
                inputs=[self._control, cfg.iterations, *self._x, out])
