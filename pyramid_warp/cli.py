@@ -35,6 +35,21 @@ def _count(flag: str, low: int, high: int):
     return parse
 
 
+def _share(flag: str):
+    """An argparse type: a share of the bounding-box diagonal in (0, 1), or a message naming the flag."""
+    def parse(text: str) -> float:
+        try:
+            value = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+        if not 0.0 < value < 1.0:
+            raise argparse.ArgumentTypeError(f"{value:g} is out of range: {flag} takes a share of the diagonal "
+                                             "between 0 and 1, e.g. 1e-4")
+        return value
+    parse.__name__ = "share"
+    return parse
+
+
 def _version() -> str:
     from importlib.metadata import PackageNotFoundError, version
 
@@ -75,8 +90,12 @@ def _build_parser() -> argparse.ArgumentParser:
                         help="dynamics: continue from the state saved beside the output (identical to an uninterrupted run)")
     deform.add_argument("--config", type=Path, metavar="FILE.toml", help="a TOML table of SolverConfig fields, "
                         'optionally with [mesh."/prim/path"] tables')
-    deform.add_argument("--preset", default="production", choices=tuple(PRESETS),
-                        help="settings to start from (default production, the defaults; preview: fast looks)")
+    deform.add_argument("--preset", choices=tuple(PRESETS),
+                        help="settings to start from, over any pyramid:preset or TOML preset (default production, "
+                        "the defaults; preview: fast looks; reference: converged float64; docs/presets.md)")
+    deform.add_argument("--accuracy", type=_share("--accuracy"), metavar="SHARE",
+                        help="stop each frame once the solver's estimate of its remaining error is below SHARE of "
+                        "the bounding-box diagonal, e.g. 1e-4 (the accuracy setting; --iterations caps it)")
     deform.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
                         help="any SolverConfig field, e.g. --set attract_weight=0.5 (repeatable)")
     deform.add_argument("--rest-frame", type=float, metavar="F",
@@ -135,6 +154,8 @@ def _cli_settings(args) -> dict:
         settings["iterations"] = args.iterations
     if args.solver is not None:
         settings["solver"] = args.solver
+    if args.accuracy is not None:
+        settings["accuracy"] = args.accuracy
     if args.dynamics:
         settings["dynamics"] = True
     if args.collision_substeps is not None:

@@ -14,7 +14,7 @@ import numpy as np
 import warp as wp
 
 from ..errors import InputError
-from ..settings import OUTPUT_SUFFIXES, load_config_file, skin_config
+from ..settings import OUTPUT_SUFFIXES, load_config_file, skin_settings
 from ..usd.reader import SkinSource, load_skins
 from ..usd.schema import read_painted_weights, read_prim_settings
 from ..usd.stage import (
@@ -49,7 +49,7 @@ class DeformOptions:
     frames: str | None = None
     device: str | None = None  # None: the first CUDA device if there is one, else the CPU
     settings: dict = field(default_factory=dict)  # command-line SolverConfig overrides
-    preset: str = "production"  # the settings everything else overrides (settings.PRESETS)
+    preset: str | None = None  # --preset: over any pyramid:preset or TOML preset (settings.skin_settings)
     config_file: Path | None = None
     report: Path | None = None
     preview: Path | None = None  # None: OUTPUT's .preview.usda beside it
@@ -169,8 +169,8 @@ def _deform(options: DeformOptions, progress: Progress | None, plan: OutputPlan,
     check_overrides_win(stage.GetRootLayer().identifier, outputs, float(times[0]))
     jobs = []
     for skin in skins:
-        config = skin_config(read_prim_settings(skin.prim), file_settings, mesh_tables.get(str(skin.path), {}),
-                             options.settings, str(skin.path), options.config_file, options.preset)
+        config, preset = skin_settings(read_prim_settings(skin.prim), file_settings, mesh_tables.get(str(skin.path), {}),
+                                       options.settings, str(skin.path), options.config_file, options.preset)
         weights = read_painted_weights(skin.prim, skin.num_points, first_time)
         # Collisions and dynamics carry state between frames: they stay in the first frame's frame.
         first_frame = skin.solve_frame(first_time)
@@ -178,7 +178,7 @@ def _deform(options: DeformOptions, progress: Progress | None, plan: OutputPlan,
         rest, rest_source = skin.rest_points(options.rest_frame, first_time, first_frame)
         time_step = config.time_step if config.time_step > 0.0 else grid.stride / metrics.time_codes_per_second
         job = SkinJob(skin, config, rest, rest_source, weights, device, time_step, metrics.up_axis,
-                      fixed_frame=fixed_frame, time_codes_per_second=metrics.time_codes_per_second)
+                      fixed_frame=fixed_frame, time_codes_per_second=metrics.time_codes_per_second, preset=preset)
         if options.report is not None:
             job.measure_quality()
         if collider_prims:

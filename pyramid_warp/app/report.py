@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import re
 
+from ..settings import preset_overrides
 from ..usd.stage import StageMetrics
 from .job import SkinJob
 
@@ -29,6 +30,9 @@ def mesh_row(job: SkinJob, colliders: list[str]) -> dict:
         "painted": sorted(job.weights),
         "colliders": colliders,
         "settings": dataclasses.asdict(job.config),
+        # Which preset ran and the settings that differ from it (docs/presets.md).
+        "preset": job.preset,
+        "overrides": preset_overrides(job.config, job.preset),
         "height_mode": job.deformer.height_mode,
         "height_probe": job.deformer.height_probe,
     }

@@ -22,6 +22,7 @@ ROLE_ATTR = "pyramid:role"
 SKIN_ROLE = "skin"
 COLLIDER_ROLE = "collider"
 REST_POINTS_ATTR = "pyramid:restPoints"
+PRESET_ATTR = "pyramid:preset"
 
 
 @dataclass(frozen=True)
@@ -65,6 +66,8 @@ SKIN_ATTRIBUTES = (
             f'"{SKIN_ROLE}" deforms the mesh, "{COLLIDER_ROLE}" collides with the skins'),
     UsdName(REST_POINTS_ATTR, "rest_points", "point3f[]", "skin",
             "bind pose in the mesh's local space (else the skeleton's bind pose or --rest-frame)"),
+    UsdName(PRESET_ATTR, "preset", "string or token", "skin",
+            "the settings preset the prim's settings start from (docs/presets.md); a TOML `preset` or --preset wins"),
 )
 
 #: Every SolverConfig field as ``pyramid:<camelCase>`` on the skin prim (meanings: "Solver settings").
@@ -148,10 +151,14 @@ def read_painted_weights(prim: Usd.Prim, num_points: int, t: float) -> dict[str,
 
 
 def read_prim_settings(prim: Usd.Prim) -> dict[str, object]:
-    """``pyramid:<setting>`` custom attributes of ``prim`` as setting name -> value (validated later by
+    """``pyramid:<setting>`` custom attributes of ``prim`` as setting name -> value, and its
+    ``pyramid:preset`` as ``"preset"`` (validated later by
     ``SolverConfig.from_mapping``, which names the prim).  A ``pyramid:`` name that is no setting
     stops with an error naming the prim: a misspelt setting must not pass silently."""
     settings = {}
+    preset = prim.GetAttribute(PRESET_ATTR)
+    if preset and preset.HasValue():
+        settings["preset"] = str(preset.Get())
     for attr in prim.GetAttributes():
         name = attr.GetName()
         if not name.startswith(SETTING_PREFIX) or name in _NON_SETTINGS or not attr.HasValue():
