@@ -595,9 +595,15 @@ class PyramidSolver:
         cfg = self.config
         self._start_iteration(target, start, self._rho, cfg.gamma, cfg.iterations, cfg.solver == "chebyshev")
         checks = set(self._check_iterations(cfg.iterations).tolist())
+        # CPU launches run at once and the control block is host memory: the loop ends at the check
+        # that stopped it (tolerance, accuracy, rollbacks) instead of launching the rest of the cap.
+        # On CUDA the remaining iterations are launched and return at once.
+        stops_on_host = not self.device.is_cuda
         for k in range(cfg.iterations):
             self._launch_iteration(k, k in checks, cfg.divergence_ratio, KL.STALL_ITERATIONS, self._stop_residual,
                                    self._terms, self._inertia, self._residuals, self._energies, contacts)
+            if stops_on_host and k in checks and self._control.numpy()[0]["stop_iteration"] <= k:
+                break
         launch(KL.select_result, dim=self.model.num_points, device=self.device,
                inputs=[self._control, cfg.iterations, *self._x, out])
 
