@@ -56,6 +56,7 @@ import characters  # noqa: E402
 from pyramid_warp import scenes  # noqa: E402
 from pyramid_warp.core.validation import bbox_diagonal  # noqa: E402
 from pyramid_warp.quality import bind_quality, fold_mask, frame_quality  # noqa: E402
+from pyramid_warp.settings import PRESETS, SolverConfig  # noqa: E402
 
 HERE = Path(__file__).resolve().parent
 #: Settings that change the solver's path but not the energy it minimises: configurations that
@@ -74,6 +75,11 @@ class Configuration:
     label: str
     settings: dict = field(default_factory=dict)
     iterations: tuple = (20,)
+
+    @property
+    def keeps_iterations(self) -> bool:
+        """A stopped configuration's cap and a preset's count are theirs, not the sweep's counts."""
+        return bool({"tolerance", "accuracy"} & set(self.settings)) or self.label.startswith("preset ")
 
     @property
     def energy_key(self) -> tuple:
@@ -100,6 +106,9 @@ SWEEP = (
     Configuration("accuracy 1e-4", {"accuracy": 1e-4}, (2000,)),
     Configuration("accuracy 1e-5", {"accuracy": 1e-5}, (4000,)),
     Configuration("jacobi, accuracy 1e-4", {"solver": "jacobi", "accuracy": 1e-4}, (8000,)),
+    *(Configuration(f"preset {name}", {k: v for k, v in settings.items() if k != "iterations"},
+                    (settings.get("iterations", SolverConfig.iterations),))
+      for name, settings in PRESETS.items()),
 )
 #: ``--tiny``: the CI configuration (seconds on one core).
 TINY_MESH = "tube:600"
@@ -116,15 +125,14 @@ TINY_REFERENCE_TOLERANCE = 1e-8
 
 def sweep_named(labels, iterations=None) -> tuple:
     """The configurations of :data:`SWEEP` with these labels (all when ``labels`` is empty), at
-    ``iterations`` instead of their own counts where given (those with a stop keep their cap)."""
+    ``iterations`` instead of their own counts where given (but see ``keeps_iterations``)."""
     known = {c.label: c for c in SWEEP}
     unknown = [label for label in labels if label not in known]
     if unknown:
         raise SystemExit(f"--configurations: unknown {unknown}; known: {list(known)}")
     chosen = [known[label] for label in labels] if labels else list(SWEEP)
     if iterations:
-        chosen = [c if {"tolerance", "accuracy"} & set(c.settings) else Configuration(c.label, c.settings, tuple(iterations))
-                  for c in chosen]
+        chosen = [c if c.keeps_iterations else Configuration(c.label, c.settings, tuple(iterations)) for c in chosen]
     return tuple(chosen)
 
 
@@ -277,6 +285,19 @@ def write_csv(path: Path, rows: list[dict]) -> None:
             writer.writerow({k: json.dumps(v) if isinstance(v, dict) else v for k, v in row.items()})
 
 
+def merged(previous: dict | None, entry: dict) -> dict:
+    """``entry`` with the rows and references of an earlier run on the same mesh and frame that it
+    does not redo (a sweep can be run in parts)."""
+    if not previous or previous.get("frame") != entry["frame"]:
+        return entry
+    done = {(r["configuration"], r["iterations_cap"]) for r in entry["rows"]}
+    kept = [r for r in previous["rows"] if (r["configuration"], r["iterations_cap"]) not in done]
+    energies = [r["energy"] for r in entry["references"]]
+    references = [r for r in previous["references"] if r["energy"] not in energies]
+    return {**entry, "rows": kept + entry["rows"], "references": references + entry["references"],
+            "seconds": previous.get("seconds", 0.0) + entry["seconds"]}
+
+
 def run(meshes, configurations, device: str = "cpu", repeats: int = 3, reference_tolerance: float = 1e-10,
         reference_iterations: int = 40_000, output: Path | None = None, log=print) -> dict:
     """The study on ``meshes`` (``--meshes`` names); written to ``output`` (JSON, and CSV beside it)
@@ -296,7 +317,7 @@ def run(meshes, configurations, device: str = "cpu", repeats: int = 3, reference
             entry = study_mesh(case, frame_index, configurations, device, repeats, reference_tolerance,
                                reference_iterations, log)
             entry["seconds"] = time.perf_counter() - began
-            results["meshes"][case.label] = entry
+            results["meshes"][case.label] = merged(results["meshes"].get(case.label), entry)
             if output is not None:
                 output.parent.mkdir(parents=True, exist_ok=True)
                 output.write_text(json.dumps(results, indent=1))
