@@ -33,6 +33,8 @@ from delta_mush import DeltaMush  # noqa: E402
 from pyramid_warp.quality import QUALITY_FIELDS, bind_quality, fold_mask, frame_quality, summarize_frames  # noqa: E402
 
 HERE = Path(__file__).resolve().parent
+#: The heading of RESULTS.md's section from the speed-accuracy study, kept when this rewrites the file.
+STUDY_SECTION = "\n## Speed and accuracy"
 
 #: pyramid_warp settings compared (label -> SolverConfig.preset arguments).
 METHODS = {
@@ -283,7 +285,10 @@ def write_results(path: Path, summary: list[dict], images, machine: dict) -> Non
     ]
     for character, png in images:
         text += [f"![{character}]({rel(png)})", ""]
-    path.write_text("\n".join(text))
+    # The speed-accuracy study (study.py) writes its own section below these: keep it.
+    previous = path.read_text() if path.is_file() else ""
+    kept = previous[previous.index(STUDY_SECTION):] if STUDY_SECTION in previous else ""
+    path.write_text("\n".join(text) + ("\n" + kept if kept else ""))
 
 
 if __name__ == "__main__":

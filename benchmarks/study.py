@@ -83,6 +83,7 @@ class Configuration:
 
     @property
     def energy_key(self) -> tuple:
+        """The settings that change the energy solved (the bind resolves an automatic height mode)."""
         return tuple(sorted((k, v) for k, v in self.settings.items() if k not in SOLVER_ONLY))
 
 
@@ -189,11 +190,17 @@ def study_mesh(case: convergence.Case, frame_index: int, configurations, device:
     diagonal = bbox_diagonal(points)
     quality_model = bind_quality(case.rest, case.counts, case.indices)
     input_folds = fold_mask(quality_model, quality_model.welding.collapse(points))
-    references = {}
+    variants, energies = {}, {}
     for configuration in configurations:
-        key = configuration.energy_key
-        if key in references:
-            continue
+        for n in configuration.iterations:
+            deformer = case.deformer(device, **{**configuration.settings, "iterations": n})
+            variants[(configuration.label, n)] = deformer
+            # The bind's automatic height mode depends on the iteration count (its probe solves with
+            # them): the reference solves the energy each row solved, its height mode as chosen.
+            energies[(configuration.label, n)] = tuple(sorted({**dict(configuration.energy_key),
+                                                               "height_mode": deformer.height_mode}.items()))
+    references = {}
+    for key in dict.fromkeys(energies.values()):
         began = time.perf_counter()
         energy = dict(key)
         ref, info = convergence.reference(with_energy(case, energy), points, reference_tolerance, device,
@@ -202,14 +209,9 @@ def study_mesh(case: convergence.Case, frame_index: int, configurations, device:
         info["move_rms"] = convergence.rms_share(ref, points, diagonal)
         info["move_max"] = convergence.max_share(ref, points, diagonal)
         references[key] = (ref, info)
-        log(f"  reference {energy or 'production'}: {info['iterations']} + {info['continued_iterations']} iterations, "
+        log(f"  reference {energy}: {info['iterations']} + {info['continued_iterations']} iterations, "
             f"residual {info['continued_residual']:.1e}, its change {info['continuation_change_rms']:.1e},"
             f" {time.perf_counter() - began:.0f} s")
-    variants = {}
-    for configuration in configurations:
-        for n in configuration.iterations:
-            deformer = case.deformer(device, **{**configuration.settings, "iterations": n})
-            variants[(configuration.label, n)] = deformer
     results = {key: convergence.solve_from(d, case, points, None) for key, d in variants.items()}  # warm-up
     times = {key: [] for key in variants}
     for _ in range(repeats):
@@ -220,7 +222,7 @@ def study_mesh(case: convergence.Case, frame_index: int, configurations, device:
     by_label = {c.label: c for c in configurations}
     for (label, n), (out, stats, _) in results.items():
         configuration = by_label[label]
-        ref, info = references[configuration.energy_key]
+        ref, info = references[energies[(label, n)]]
         error_rms = convergence.rms_share(out, ref, diagonal)
         ms = float(np.median(times[(label, n)]))
         quality = frame_quality(quality_model, out, points, input_folds)
@@ -228,7 +230,8 @@ def study_mesh(case: convergence.Case, frame_index: int, configurations, device:
         row = {
             "mesh": case.label, "points": int(len(case.rest)), "configuration": configuration.label,
             "settings": configuration.settings, "precision": configuration.settings.get("precision", "float32"),
-            "solver": configuration.settings.get("solver", "chebyshev"), "iterations_cap": n,
+            "solver": configuration.settings.get("solver", "chebyshev"), "height_mode": dict(energies[(label, n)])["height_mode"],
+            "iterations_cap": n,
             "iterations": int(stats.iterations), "converged": bool(stats.converged),
             "ms_per_frame": ms, "ms_per_iteration": ms / max(stats.iterations, 1),
             "error_rms": error_rms, "error_max": convergence.max_share(out, ref, diagonal),

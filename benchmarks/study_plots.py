@@ -183,6 +183,20 @@ def draw_all(studies: list[dict], folder: Path) -> list[Path]:
     return paths + ([terms] if terms else [])
 
 
+def estimate_line(rows: list[dict]) -> str:
+    """How often the solver's remaining estimate is below the measured error, and by how much."""
+    rated = [r for r in rows if r["estimate_over_error"] is not None]
+    low = [r for r in rated if r["estimate_over_error"] < 1.0]
+    if not low:
+        return f"The remaining estimate is at or above the measured error in all {len(rated)} rows."
+    worst = min(low, key=lambda r: r["estimate_over_error"])
+    return (f"The remaining estimate is below the measured error in {len(low)} of {len(rated)} rows; lowest "
+            f"{worst['estimate_over_error']:.2f} of it ({worst['configuration']}, {worst['iterations']} it, "
+            f"{worst['rollbacks']} rollback(s)); without rollbacks lowest "
+            + (f"{min(r['estimate_over_error'] for r in low if not r['rollbacks']):.2f}."
+               if any(not r["rollbacks"] for r in low) else "none."))
+
+
 def markdown(study: dict, iterations=(5, 20, 80, 320)) -> str:
     """RESULTS.md's tables of one study file: per mesh, every row at the usual counts and every
     stopped row (tolerance, accuracy), then the iterations to each target per solver."""
@@ -208,7 +222,8 @@ def markdown(study: dict, iterations=(5, 20, 80, 320)) -> str:
                          f" {r['ms_per_iteration']:.2f} | {r['error_rms']:.1e} | {r['error_max']:.1e} |"
                          f" {r['remaining_share']:.2f} | {ratio} | {r['strain_rms']:.4f} | {r['dihedral_rms_deg']:.2f} |"
                          f" {volume} | {r['rollbacks']} |")
-        lines += ["", "| solver | " + " | ".join(f"it to {t:g}" for t in TARGETS) + " |", "|" + " --- |" * (1 + len(TARGETS))]
+        lines += ["", estimate_line(mesh["rows"]), "",
+                  "| solver | " + " | ".join(f"it to {t:g}" for t in TARGETS) + " |", "|" + " --- |" * (1 + len(TARGETS))]
         for solver in SOLVERS:
             own = [r for r in mesh["rows"] if r["configuration"] == solver]
             if own:
