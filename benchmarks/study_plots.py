@@ -198,8 +198,8 @@ def estimate_line(rows: list[dict]) -> str:
 
 
 def markdown(study: dict, iterations=(5, 20, 80, 320)) -> str:
-    """RESULTS.md's tables of one study file: per mesh, every row at the usual counts and every
-    stopped row (tolerance, accuracy), then the iterations to each target per solver."""
+    """RESULTS.md's tables of one study file: per mesh, every row at the usual counts, every
+    stopped row (tolerance, accuracy) and every preset, then the iterations to each target per solver."""
     machine = study["machine"]
     lines = [f"{machine['device_name']} ({machine['device']}), Warp {machine['warp']}, commit {machine['commit']}, "
              f"{machine['date']}.", ""]
@@ -213,8 +213,8 @@ def markdown(study: dict, iterations=(5, 20, 80, 320)) -> str:
                   " estimate / error | strain RMS | dihedral RMS ° | volume | rollbacks |",
                   "|" + " --- |" * 12]
         for r in mesh["rows"]:
-            stopped = "accuracy" in r or r["settings"].get("tolerance")
-            if not stopped and r["iterations_cap"] not in iterations:
+            own_count = "accuracy" in r or r["settings"].get("tolerance") or r["configuration"].startswith("preset ")
+            if not own_count and r["iterations_cap"] not in iterations:
                 continue
             volume = f"{r['volume_change']:+.2%}" if r.get("volume_change") is not None else "-"
             ratio = f"{r['estimate_over_error']:.2f}" if r["estimate_over_error"] is not None else "-"
