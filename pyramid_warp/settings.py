@@ -260,7 +260,9 @@ class SolverConfig:
 
 #: Named settings.  ``production`` is the defaults (measured to beat LBS on the usd-wg characters);
 #: ``preview`` drops the coupled edge-strain, bending and volume terms and halves the iterations
-#: for fast looks at a shot (strain and volume as without them: benchmarks/RESULTS.md).
+#: for fast looks at a shot (strain and volume as without them: benchmarks/RESULTS.md);
+#: ``reference`` is a converged float64 result (float32 cannot resolve below its round-off).
+#: Each one's measured error and speed: docs/presets.md.
 PRESETS = {
     "production": {},
     "preview": {"iterations": 10, "edge_strain_weight": 0.0, "bending_weight": 0.0, "volume_weight": 0.0},
