@@ -13,7 +13,7 @@ KEYWORD_SOURCE = "deform_stage"
 
 def deform_stage(input_path: str | os.PathLike, output_path: str | os.PathLike, *,
                  meshes=(), colliders=(), frames: str | None = None, device: str | None = None,
-                 preset: str = "production", config_file: str | os.PathLike | None = None,
+                 preset: str | None = None, config_file: str | os.PathLike | None = None,
                  report_path: str | os.PathLike | None = None, preview: str | os.PathLike | bool | None = None,
                  rest_frame: float | None = None, save_every: int | None = None, input_samples: bool | None = None,
                  state_every: int = 25, resume: bool = False, authoring: str = "auto", allow_stacked: bool = False,
@@ -28,7 +28,8 @@ def deform_stage(input_path: str | os.PathLike, output_path: str | os.PathLike, 
             ``pyramid:role`` is ``"skin"`` / ``"collider"``, else the meshes that deform.
         frames: a USD FrameSpec (``"1001:1100"``, ``"1:48x0.5"``); default the stage's range.
         device: ``"cpu"``, ``"cuda"``, ``"cuda:N"``; default the first CUDA device, else the CPU.
-        preset, config_file: ``--preset`` and ``--config`` (a TOML file of settings).
+        preset, config_file: ``--preset`` (None: the prim's ``pyramid:preset`` or the TOML file's, else
+            ``production``) and ``--config`` (a TOML file of settings).
         report_path: also write the JSON report there (``--report``).
         preview: the preview stage's path; None: beside the output (``OUTPUT.preview.usda``);
             False: none.

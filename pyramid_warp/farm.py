@@ -34,7 +34,7 @@ from .errors import InputError
 
 #: deform's options that the farm applies to every shot (the others name one run's files).
 BORROWED_OPTIONS = ("mesh", "collider", "frames", "device", "iterations", "solver", "dynamics", "config", "preset",
-                    "set", "rest_frame", "collision_substeps", "input_samples", "save_every", "authoring", "quiet")
+                    "accuracy", "set", "rest_frame", "collision_substeps", "input_samples", "save_every", "authoring", "quiet")
 REPORT_NAME = "farm_report.json"
 CHUNKS_FOLDER = "chunks"
 

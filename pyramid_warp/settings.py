@@ -137,6 +137,13 @@ class SolverConfig:
         "stop at a check once the residual is at or below this; 0 never stops early. The residual is the "
         "RMS, over the free vertices, of the step the un-accelerated sweep would take, divided by the "
         "input's bounding-box diagonal (dimensionless, scale invariant)", _AT_LEAST_0, _DIAGONAL)
+    accuracy: float = _setting(
+        0.0, "Iteration control",
+        "stop at a check once the solver's own estimate of the result's RMS distance from the converged solve "
+        "(`SolveStats.remaining_estimate`) is at or below this, with `iterations` as the cap; 0 never stops "
+        "early. The residual understates that distance a hundredfold or more on soft skins (their slow mode is "
+        "the skin sliding against its attraction), so this, not `tolerance`, says how close a frame is "
+        "(docs/presets.md)", Allowed(lower=0.0, upper=1.0, upper_open=True), _DIAGONAL)
     solver: str = _setting(
         "chebyshev", "Iteration control",
         "`jacobi`: plain iterations; `chebyshev`: Wang 2015 semi-iterative acceleration of the same sweep",
@@ -364,10 +371,13 @@ if SolverConfig.__doc__:  # None under python -OO
 
 #: Named settings.  ``production`` is the defaults (measured to beat LBS on the usd-wg characters);
 #: ``preview`` drops the coupled edge-strain, bending and volume terms and halves the iterations
-#: for fast looks at a shot (strain and volume as without them: benchmarks/RESULTS.md).
+#: for fast looks at a shot (strain and volume as without them: benchmarks/RESULTS.md);
+#: ``reference`` is a converged float64 result (float32 cannot resolve below its round-off).
+#: Each one's measured error and speed: docs/presets.md.
 PRESETS = {
     "production": {},
     "preview": {"iterations": 10, "edge_strain_weight": 0.0, "bending_weight": 0.0, "volume_weight": 0.0},
+    "reference": {"precision": "float64", "accuracy": 1e-6, "iterations": 20_000},
 }
 
 
@@ -464,15 +474,38 @@ def load_config_file(path: Path | None) -> tuple[dict, dict]:
 
 
 def skin_config(prim_settings: dict, file_settings: dict, mesh_settings: dict, cli_settings: dict,
-                prim_path: str, config_path: Path | None, preset: str = "production",
+                prim_path: str, config_path: Path | None, preset: str | None = None,
                 cli_source: str = "--set") -> SolverConfig:
-    """The preset (the defaults for ``production``) < ``pyramid:*`` attributes on the prim < the TOML
-    file < its mesh table < flags (or a Python caller's settings: ``cli_source`` names them).  A bad
-    name or value is an InputError naming where it came from: the prim's attribute, the file and
-    key, or the flag."""
-    if preset not in PRESETS:
-        raise InputError(f"--preset {preset!r}: unknown; presets: {', '.join(PRESETS)}")
-    config = SolverConfig.from_mapping(PRESETS[preset], source=f"--preset {preset}")
+    """The preset < ``pyramid:*`` attributes on the prim < the TOML file < its mesh table < flags
+    (:func:`skin_settings` without the preset's name)."""
+    return skin_settings(prim_settings, file_settings, mesh_settings, cli_settings, prim_path, config_path, preset,
+                         cli_source)[0]
+
+
+def skin_settings(prim_settings: dict, file_settings: dict, mesh_settings: dict, cli_settings: dict,
+                  prim_path: str, config_path: Path | None, preset: str | None = None,
+                  cli_source: str = "--set") -> tuple[SolverConfig, str]:
+    """One skin's settings and the name of the preset they start from.
+
+    The preset is the one named last of: the prim's ``pyramid:preset`` (``prim_settings["preset"]``),
+    the TOML file's ``preset``, its mesh table's ``preset``, ``--preset`` (``preset``); ``production``
+    (the defaults) when none is.  Over it, as for every setting: the prim's ``pyramid:*`` attributes
+    < the TOML file < its mesh table < flags (or a Python caller's settings: ``cli_source`` names
+    them).  A bad name or value is an InputError naming where it came from: the prim's attribute,
+    the file and key, or the flag."""
+    layers = [(dict(prim_settings), f"prim {prim_path} pyramid:preset"), (dict(file_settings), f"--config {config_path}"),
+              (dict(mesh_settings), f'--config {config_path} [mesh."{prim_path}"]')]
+    chosen, chosen_source = "production", None
+    for values, source in layers:
+        if "preset" in values:
+            chosen, chosen_source = values.pop("preset"), source
+    if preset is not None:
+        chosen, chosen_source = preset, "--preset"
+    if chosen not in PRESETS:
+        where = f"{chosen_source}: " if chosen_source else ""
+        raise InputError(f"{where}unknown preset {chosen!r}; presets: {', '.join(PRESETS)}")
+    (prim_settings, _), (file_settings, _), (mesh_settings, _) = layers
+    config = SolverConfig.from_mapping(PRESETS[chosen], source=f"preset {chosen}")
     if prim_settings:
         config = config.updated(prim_settings, source=f"prim {prim_path}", spell=usd_setting_name)
     if file_settings:
@@ -481,4 +514,11 @@ def skin_config(prim_settings: dict, file_settings: dict, mesh_settings: dict, c
         config = config.updated(mesh_settings, source=f'--config {config_path} [mesh."{prim_path}"]')
     if cli_settings:
         config = config.updated(cli_settings, source=cli_source)
-    return config
+    return config, chosen
+
+
+def preset_overrides(config: SolverConfig, preset: str) -> dict:
+    """The settings of ``config`` that differ from preset ``preset``'s (what the report lists beside
+    the preset's name)."""
+    base = dataclasses.asdict(SolverConfig.preset(preset))
+    return {name: value for name, value in dataclasses.asdict(config).items() if base[name] != value}

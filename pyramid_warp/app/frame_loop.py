@@ -16,7 +16,7 @@ import warp as wp
 
 from ..version import __version__
 from ..errors import InputError
-from ..settings import OUTPUT_SUFFIXES, canonical_setting_names, load_config_file, skin_config
+from ..settings import OUTPUT_SUFFIXES, canonical_setting_names, load_config_file, skin_settings
 from ..usd.reader import SkinSource, load_skins
 from ..usd.schema import read_painted_weights, read_prim_settings
 from ..usd.stage import (
@@ -56,7 +56,7 @@ class DeformOptions:
     device: str | None = None  # None: the first CUDA device if there is one, else the CPU
     settings: dict = field(default_factory=dict)  # SolverConfig overrides: --set and the flags, or a caller's
     settings_source: str = "settings"  # how errors and hints name them: "--set" from the command line
-    preset: str = "production"  # the settings everything else overrides (settings.PRESETS)
+    preset: str | None = None  # --preset: over any pyramid:preset or TOML preset (settings.skin_settings)
     config_file: Path | None = None
     report: Path | None = None
     preview: Path | None = None  # None: OUTPUT's .preview.usda beside it
@@ -254,10 +254,11 @@ def _deform(options: DeformOptions, progress: Progress | None, plan: OutputPlan,
     # Before binding: a delta whose overs would not show is refused without solving anything.
     outputs = [MeshOutput.for_skin(skin) for skin in skins]
     check_overrides_win(stage.GetRootLayer().identifier, outputs, float(times[0]))
-    configs = {str(skin.path): skin_config(read_prim_settings(skin.prim), file_settings, mesh_tables.get(str(skin.path), {}),
-                                           cli_settings, str(skin.path), options.config_file, options.preset,
-                                           cli_source=options.settings_source)
-               for skin in skins}
+    resolved = {str(skin.path): skin_settings(read_prim_settings(skin.prim), file_settings,
+                                              mesh_tables.get(str(skin.path), {}), cli_settings, str(skin.path),
+                                              options.config_file, options.preset, cli_source=options.settings_source)
+                for skin in skins}
+    configs = {path: config for path, (config, _) in resolved.items()}
     outputs = [output if configs[str(skin.path)].write_velocities else output.without_velocities(skin)
                for output, skin in zip(outputs, skins)]
     if chunk is not None:
@@ -272,7 +273,7 @@ def _deform(options: DeformOptions, progress: Progress | None, plan: OutputPlan,
     t_bind = time.perf_counter()
     jobs = []
     for skin in skins:
-        config = configs[str(skin.path)]
+        config, preset = resolved[str(skin.path)]
         weights = read_painted_weights(skin.prim, skin.num_points, first_time)
         # Collisions and dynamics carry state between frames: they stay in the first frame's frame.
         first_frame = skin.solve_frame(first_time)
@@ -282,7 +283,7 @@ def _deform(options: DeformOptions, progress: Progress | None, plan: OutputPlan,
         time_step = config.time_step if config.time_step > 0.0 else stride / metrics.time_codes_per_second
         announce = skin.num_points >= BIND_STEP_LINES_POINTS
         job = SkinJob(skin, config, rest, rest_source, weights, device, time_step, metrics.up_axis,
-                      fixed_frame=fixed_frame, time_codes_per_second=metrics.time_codes_per_second,
+                      fixed_frame=fixed_frame, time_codes_per_second=metrics.time_codes_per_second, preset=preset,
                       on_bind_step=(lambda step, path=skin.path: progress.note(f"binding {path}: {step}"))
                       if announce else None)
         if announce:
@@ -319,7 +320,7 @@ def _deform(options: DeformOptions, progress: Progress | None, plan: OutputPlan,
     num_points = {job.skin.path: job.skin.num_points for job in jobs}
     delta = (output_path, options.input, stage.GetRootLayer(), metrics, outputs)
     provenance = provenance_record(
-        version=__version__, input_path=str(Path(options.input).resolve()), frames=grid.spec, preset=options.preset,
+        version=__version__, input_path=str(Path(options.input).resolve()), frames=grid.spec, preset=", ".join(sorted({job.preset for job in jobs})),
         device=device, settings={str(job.skin.path): dataclasses.asdict(job.config) for job in jobs},
         colliders=[str(p.GetPath()) for p in collider_prims], stacked_on=[d.layer for d in stacked_on])
     # A dynamic shot's partial layer is its saved state's frames (shot_state), kept when it stops.

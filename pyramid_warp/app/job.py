@@ -57,10 +57,12 @@ class SkinJob:
     def __init__(self, skin: SkinSource, config: SolverConfig, rest: np.ndarray, rest_source: str,
                  weights: dict, device: str, time_step: float, up_axis: str = "Y",
                  fixed_frame: SolveFrame | None = None, time_codes_per_second: float | None = None,
-                 on_bind_step=None):
-        """``on_bind_step``: passed to :class:`~pyramid_warp.Deformer` (a line per bind step)."""
+                 on_bind_step=None, preset: str = "production"):
+        """``on_bind_step``: passed to :class:`~pyramid_warp.Deformer` (a line per bind step);
+        ``preset``: the preset ``config`` starts from (reported beside its overrides)."""
         self.skin = skin
         self.config = config
+        self.preset = preset  # the preset ``config`` starts from (settings.skin_settings)
         self.rest_source = rest_source
         self.weights = weights
         self.time_step = time_step
@@ -479,7 +481,12 @@ class SkinJob:
             warnings.append(f"{self.skin.path}: the jiggle stretches the skin (edge strain {row['strain_rms']:.2g} against "
                             f"the input's {row['input_strain_rms']:.2g}); stiffen it: a higher jiggle_frequency, "
                             "jiggleFrequency or follow painted up")
-        if self.config.tolerance > 0.0 and row["iteration_cap_reached"]:
+        if self.config.accuracy > 0.0 and row["iteration_cap_reached"]:
+            estimate = row["remaining_estimate"]
+            reached = "no estimate (nothing attracts the skin)" if estimate is None else f"estimate {estimate:.2g}"
+            warnings.append(f"{self.skin.path}: accuracy {self.config.accuracy:g} not reached in {row['iterations']} "
+                            f"iterations ({reached}); raise iterations, or accuracy to what the frame reached")
+        elif self.config.tolerance > 0.0 and row["iteration_cap_reached"]:
             warnings.append(f"{self.skin.path}: not converged after {row['iterations']} iterations")
         pinched = row.get("collisions", {}).get("pinched", 0)
         if pinched:
