@@ -87,18 +87,16 @@ def character_case(name: str) -> Case:
 def solve_from(deformer: pw.Deformer, case: Case, points: np.ndarray, start: np.ndarray | None):
     """One quasi-static solve of ``points`` starting from ``start`` (the input when None); returns
     the result (mesh order, float64), its stats and the wall time in ms."""
-    solver = deformer.solver
-    solver.target.assign(deformer.to_solver(points).astype(deformer.model.numpy_dtype))
+    model = deformer.model
+    target = deformer.input_state.points
+    target.assign(deformer.to_solver(points).astype(model.numpy_dtype))
     weights = deformer._cached_weights(pw.PaintedMaps(attract=case.attract), None)
+    state_in = deformer.input_state if start is None else SolverState(
+        wp.array(deformer.to_solver(start).astype(model.numpy_dtype), dtype=model.vec3, device=deformer.device))
     began = time.perf_counter()
-    if start is None:
-        state_in = SolverState(solver.target)
-    else:
-        solver.start.assign(deformer.to_solver(start).astype(deformer.model.numpy_dtype))
-        state_in = SolverState(solver.start)
-    solver.step(state_in, SolverState(solver.result), SolverControl(solver.target, weights))
-    stats = solver.collect_stats()
-    result = deformer.from_solver(solver.result.numpy().astype(np.float64))
+    deformer.solver.step(state_in, deformer.result_state, SolverControl(target, weights))
+    stats = deformer.solver.collect_stats()
+    result = deformer.from_solver(deformer.result_state.points.numpy().astype(np.float64))
     return result, stats, (time.perf_counter() - began) * 1e3
 
 

@@ -92,7 +92,7 @@ def bench_size(num_vertices: int, device, iterations: int, repeats: int) -> list
                                              loop_control.STALL_ITERATIONS, 0.0, solver._terms,
                                              solver._inertia, residuals, energies)
 
-            solver._start_iteration(solver.target, solver.start, 0.99, 1.0, 10 * iterations, True)
+            solver._start_iteration(d.input_state.points, d.input_state.points, 0.99, 1.0, 10 * iterations, True)
             pyr_s = time_per_iteration(pyramid, device, iterations, repeats)
             rows.append(dict(vertices=len(points), height_mode=mode, check_every=checks or None,
                              pyramid_us=pyr_s * 1e6, smoothing_us=smooth_s * 1e6, ratio=pyr_s / smooth_s,

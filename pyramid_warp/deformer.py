@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import time
 from collections.abc import Callable
@@ -24,7 +25,7 @@ from .core.validation import (
 )
 from .kernels import frame as KF
 from .launch import launch
-from .settings import SolverConfig
+from .settings import LOOP_SETTINGS, SolverConfig
 from .solver.dynamics import (
     DynamicsState,
     DynamicsStepper,
@@ -120,24 +121,16 @@ class Deformer:
                 unstable = PyramidSolver(model, self.config, hinges=hinges).find_unstable_vertices()
             model = model.with_frozen(unstable, FreezeReason.UNSTABLE)
         self.model: Model = model
-        with step("solver buffers"):
-            self.solver = PyramidSolver(model, self.config, hinges=hinges)
-        self.dynamic_state = DynamicsState(self.model.num_points, self.model.vec3, self.device) if self.config.dynamics else None
-        self.dynamics_model = None
-        self.substep_stats: list[SolveStats] = []
-        self.dynamics_stepper: DynamicsStepper | None = None
-        self._weights_key: tuple | None = None
-        self._weights: ConstraintWeights | None = None
-        up = np.asarray(up_axis, dtype=np.float64)
-        self.up_axis = up / np.linalg.norm(up)
         # What is frozen is settled at bind: keep the per-original-vertex report instead of
         # recomputing it every frame.
         degeneracy = self.model.coords.degeneracy[self.welding.representative]
         self._frozen_ids = np.flatnonzero(degeneracy)
         self._frozen_reasons = count_reasons(degeneracy)
-        self._stats = SolveStats(frozen_vertices=self._frozen_ids, frozen_reasons=self._frozen_reasons)
-        self._stats_pending = False
-        self._device_input: wp.array | None = None
+        with step("solver buffers"):
+            self._attach_solver(PyramidSolver(model, self.config, hinges=hinges))
+        self.dynamic_state = DynamicsState(self.model.num_points, self.model.vec3, self.device) if self.config.dynamics else None
+        up = np.asarray(up_axis, dtype=np.float64)
+        self.up_axis = up / np.linalg.norm(up)
         # The welding on the device: the representative of every mesh vertex, and each welded
         # vertex's mesh vertices as a CSR list (identity lists for a mesh with no seams).
         order = np.argsort(self.welding.representative, kind="stable")
@@ -158,6 +151,43 @@ class Deformer:
                 fails, self.height_probe = absolute_heights_fail(self.solver, self.constraint_weights(quasi_static=True))
             self.height_mode = "scale_safe" if fails else "absolute"
             self.solver.set_scale_safe(np.full(self.num_solver_points, fails))
+
+    def _attach_solver(self, solver: PyramidSolver) -> None:
+        """Solve with ``solver``: its input and result states (this deformer's, in the solver's welded
+        order), and no weights, dynamics stepper or pending stats yet."""
+        self.solver = solver
+        with wp.ScopedDevice(self.device):
+            #: The solve's input in the solver's welded order (the attraction target and, quasi-static,
+            #: the start) and its result: this deformer's states, passed to ``PyramidSolver.step``.
+            self.input_state = SolverState(wp.zeros(self.model.num_points, dtype=self.model.vec3))
+            self.result_state = SolverState(wp.zeros(self.model.num_points, dtype=self.model.vec3))
+        self.dynamics_model = None
+        self.dynamics_stepper: DynamicsStepper | None = None
+        self.substep_stats: list[SolveStats] = []
+        self._weights_key: tuple | None = None
+        self._weights: ConstraintWeights | None = None
+        self._stats = SolveStats(frozen_vertices=self._frozen_ids, frozen_reasons=dict(self._frozen_reasons))
+        self._stats_pending = False
+        self._device_input: wp.array | None = None
+
+    def with_loop_settings(self, **settings) -> Deformer:
+        """A deformer on this one's bind that iterates with other loop settings (``solver``,
+        ``iterations``, ``rho``, ...: :data:`LOOP_SETTINGS`), e.g. plain sweeps for a frame the
+        safeguard rolled back: a second :class:`PyramidSolver` on the same welded model, hinges and
+        height mode, with states, weights and stats of its own and the same ``dynamic_state`` (one
+        shot's state, whichever deformer steps a frame).  No second bind.  ``ValueError`` for a
+        setting the bind depends on."""
+        bound = sorted(set(settings) - LOOP_SETTINGS)
+        if bound:
+            raise ValueError(f"with_loop_settings changes only the iteration loop's settings "
+                             f"({', '.join(sorted(LOOP_SETTINGS))}), not {', '.join(bound)}: bind a new Deformer")
+        config = self.config.replace(**settings)
+        twin = copy.copy(self)
+        twin.config = config
+        twin.bind_seconds = {}
+        twin._attach_solver(PyramidSolver(self.model, config, hinges=self.solver.hinges))
+        twin.solver.set_scale_safe(self.solver.scale_safe)
+        return twin
 
     def _bind_step_timer(self, on_bind_step: Callable[[str], None] | None):
         """A context manager per bind step: announces it and adds its wall time to ``bind_seconds``."""
@@ -341,20 +371,19 @@ class Deformer:
         the result in the solver's welded order, valid until the next solve, without waiting for the
         device: a device input stays there (welded on the device), and ``stats`` waits when read.
         A dynamic frame enqueues all of its substeps the same way."""
-        solver = self.solver
         self._upload_input(input_points, welded)
-        solver.set_weights(self._cached_weights(maps, time_step))
+        weights = self._cached_weights(maps, time_step)
         if self.config.dynamics:
             if self.dynamics_stepper is None or self.dynamics_stepper.model is not self.dynamics_model:
-                self.dynamics_stepper = DynamicsStepper(solver, self.dynamics_model, -self.config.gravity * self.up_axis)
-            result = self.dynamics_stepper.launch_frame(self.dynamic_state, contacts)
+                self.dynamics_stepper = DynamicsStepper(self.solver, self.dynamics_model, weights,
+                                                        -self.config.gravity * self.up_axis)
+            result = self.dynamics_stepper.launch_frame(self.dynamic_state, self.input_state.points, contacts)
             self._stats_pending = True
             return result
         # Quasi-static: the solve starts from its input.
-        solver.step(SolverState(solver.target), SolverState(solver.result),
-                    SolverControl(solver.target, solver.weights), contacts)
+        self.solver.step(self.input_state, self.result_state, SolverControl(self.input_state.points, weights), contacts)
         self._stats_pending = True
-        return solver.result
+        return self.result_state.points
 
     def _cached_weights(self, maps: PaintedMaps | None, time_step: float | None) -> ConstraintWeights:
         """``constraint_weights`` of these maps, reused while the maps and the time step are the same
@@ -372,8 +401,8 @@ class Deformer:
         return self._weights
 
     def _upload_input(self, input_points, welded: bool) -> None:
-        """Copy the input (in the solver's welded order when ``welded``) to the solver's target."""
-        target = self.solver.target
+        """Copy the input (in the solver's welded order when ``welded``) to :attr:`input_state`."""
+        target = self.input_state.points
         expected = (self.num_solver_points if welded else self.num_points, 3)
         self._device_input = None
         if (isinstance(input_points, wp.array) and input_points.shape == expected[:1]

@@ -354,6 +354,12 @@ def setting_docs() -> dict[str, tuple[object, SettingDoc]]:
     return {f.name: (f.default, f.metadata["doc"]) for f in fields(SolverConfig)}
 
 
+#: The settings of the iteration loop alone (their groups in the table above): a second solver on a
+#: bound mesh may take other values of these (``Deformer.with_loop_settings``); the others shape the bind.
+LOOP_SETTINGS = frozenset(name for name, (_, doc) in setting_docs().items()
+                          if doc.group in ("Iteration control", "Chebyshev", "Safeguard"))
+
+
 def _field_list() -> str:
     lines, group = [], None
     for name, (default, doc) in setting_docs().items():

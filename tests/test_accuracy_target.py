@@ -101,12 +101,15 @@ def test_chebyshev_reaches_1e4_of_the_diagonal_in_four_times_fewer_iterations_th
 
 def jacobi_continue(deformer, target, start, attract):
     """One more chunk of a Jacobi solve toward ``target`` from ``start``."""
+    import warp as wp
+
     from pyramid_warp.solver.pyramid import SolverControl, SolverState
 
-    solver = deformer.solver
-    solver.target.assign(deformer.to_solver(target).astype(deformer.model.numpy_dtype))
-    solver.start.assign(deformer.to_solver(start).astype(deformer.model.numpy_dtype))
+    model = deformer.model
+    deformer.input_state.points.assign(deformer.to_solver(target).astype(model.numpy_dtype))
+    state_in = SolverState(wp.array(deformer.to_solver(start).astype(model.numpy_dtype), dtype=model.vec3,
+                                    device=deformer.device))
     weights = deformer._cached_weights(pw.PaintedMaps(attract=attract), None)
-    solver.step(SolverState(solver.start), SolverState(solver.result), SolverControl(solver.target, weights))
-    solver.collect_stats()
-    return deformer.from_solver(solver.result.numpy().astype(np.float64))
+    deformer.solver.step(state_in, deformer.result_state, SolverControl(deformer.input_state.points, weights))
+    deformer.solver.collect_stats()
+    return deformer.from_solver(deformer.result_state.points.numpy().astype(np.float64))

@@ -46,6 +46,6 @@ def test_rest_reproduction_and_rollback_on_cuda():
     guarded = pw.Deformer(rest, mesh[1], mesh[2], device="cuda:0", config=meshes.pyramid_config(
         iterations=300, rho=0.99999, chebyshev_delay=0, attract_weight=0.01))
     out = guarded.solve(noisy)
-    assert guarded.solver.target.device.is_cuda and guarded.model.mvc_weights.device.is_cuda
+    assert guarded.input_state.points.device.is_cuda and guarded.model.mvc_weights.device.is_cuda
     assert guarded.stats.rollbacks >= 1 and np.isfinite(out).all()
     assert np.abs(out - rest).max() < 0.05 * meshes.diagonal(rest)  # the safeguard kept it near rest

@@ -124,7 +124,7 @@ def test_the_report_figures_reduced_on_the_device_match_a_float64_host_reference
         expected = reference.dynamics_measures(
             d.dynamics_model.mass, d.dynamics_model.attraction, weights.inertia, weights.locked,
             state.position.numpy(), state.velocity.numpy(), stepper.frame_input.numpy(),
-            stepper.frame_start.input_previous.numpy(), stepper.output.numpy(), d.solver.inertia_target.numpy(),
+            stepper.frame_start.input_previous.numpy(), stepper.output.numpy(), stepper.inertia_target.numpy(),
             d.dynamics_model.time_step)
         record = stepper._measure_host.numpy()
         for name in expected:

@@ -199,13 +199,8 @@ def test_a_rolled_back_dynamic_frame_is_stepped_again_from_its_start_like_a_safe
 
 def hostile_safe(self):
     """A fallback deformer with the job's own (hostile) settings: its re-solve rolls back too."""
-    import pyramid_warp as pw
-    from pyramid_warp.settings import UP_VECTORS
-
     if self._safe_deformer is None:
-        self._safe_deformer = pw.Deformer(self._rest, self.skin.face_vertex_counts, self.skin.face_vertex_indices,
-                                          config=self.config, device=self._device, up_axis=UP_VECTORS[self._up_axis])
-        self._safe_deformer.dynamic_state = self.deformer.dynamic_state
+        self._safe_deformer = self.deformer.with_loop_settings()
     return self._safe_deformer
 
 

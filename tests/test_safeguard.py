@@ -122,16 +122,14 @@ def solve_again(d, **settings):
     with other settings, in the solver's vertex order: (result, stats)."""
     import dataclasses
 
-    from pyramid_warp.solver.pyramid import PyramidSolver
+    from pyramid_warp.solver.pyramid import PyramidSolver, SolverControl, SolverState
 
     settings.setdefault("rho", d.stats.rho)  # the deformer's estimate (no second probe)
     solver = PyramidSolver(d.model, dataclasses.replace(d.config, **settings))
     solver.set_scale_safe(d.solver.scale_safe)
-    solver.set_weights(d.solver.weights)
-    solver.target.assign(d.solver.target)
-    solver.start.assign(d.solver.target)
-    result, stats = solver.solve()
-    return result.numpy().astype(np.float64), stats
+    result = SolverState(wp.clone(d.input_state.points))
+    solver.step(result, result, SolverControl(d.input_state.points, d.solver.weights))
+    return result.points.numpy().astype(np.float64), solver.collect_stats()
 
 
 def test_a_fine_elbow_s_transient_is_not_rolled_back_and_the_solve_settles():
@@ -139,7 +137,7 @@ def test_a_fine_elbow_s_transient_is_not_rolled_back_and_the_solve_settles():
     assert d.stats.rollbacks == 0
     diagonal = meshes.diagonal(pose)
     reference, plain = solve_again(d, solver="jacobi", iterations=600)
-    start = d.solver.target.numpy().astype(np.float64)
+    start = d.input_state.points.numpy().astype(np.float64)
 
     def off(x):
         return float(np.sqrt(np.mean(np.sum((x - reference) ** 2, axis=1)))) / diagonal
@@ -156,7 +154,7 @@ def test_a_fine_elbow_s_transient_is_not_rolled_back_and_the_solve_settles():
     # the input), and its 20 iterations end nearer there than the checkpoint the former ratio kept.
     assert stats.final_residual < min(1e-6, plain.final_residual)
     assert off(long) < 0.35 * off(start), (off(long), off(start))
-    short = d.solver.result.numpy().astype(np.float64)
+    short = d.result_state.points.numpy().astype(np.float64)
     assert off(short) < 0.95 * off(rolled_back), (off(short), off(rolled_back))
 
 
@@ -172,5 +170,5 @@ def test_an_oscillating_divergence_on_a_mesh_is_rolled_back_and_the_solve_recove
     early = d.stats.residual_history[d.stats.residual_iterations < 40]  # before any rollback
     peaks = (early[1:-1] > early[:-2]) & (early[1:-1] > early[2:])
     assert d.stats.rollbacks >= 1 and np.count_nonzero(peaks) >= 3  # it swung before it was caught
-    out = d.solver.result.numpy().astype(np.float64)
+    out = d.result_state.points.numpy().astype(np.float64)
     assert np.isfinite(out).all() and np.abs(out - reference).max() < 1e-3 * diagonal

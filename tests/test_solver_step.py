@@ -38,7 +38,8 @@ def test_step_from_the_callers_arrays_equals_the_deformers_solve():
     np.testing.assert_array_equal(d.from_solver(state_out.points.numpy().astype(np.float64) + origin), expected)
     assert stats.iterations == 25
     np.testing.assert_array_equal(state_in.points.numpy(), local.astype(np.float32))  # read only
-    assert np.abs(solver.result.numpy()).max() == 0.0  # the solver's own output buffer is untouched
+    # step is the one way in: no solver-owned input or output buffer to fill or read instead.
+    assert not [name for name in ("target", "start", "result", "inertia_target", "solve", "launch") if hasattr(solver, name)]
 
 
 def test_step_starts_from_state_in_not_from_the_input():
@@ -109,3 +110,56 @@ def test_a_captured_graph_follows_the_input_array_of_each_step_on_cuda():
     eager = pw.Deformer(points, counts, indices, config=config.replace(cuda_graph=False), device="cuda:0")
     for got, p in zip(outputs, poses):
         np.testing.assert_allclose(got, eager.solve(p), atol=1e-6)
+
+
+def test_step_refuses_arrays_of_another_size_precision_or_device():
+    # A captured graph reads and writes the solver's vertex count at the addresses it was captured
+    # with: an array the solver cannot take is refused by name before anything is enqueued.
+    points, counts, indices, pose = bent_tube()
+    d = pw.Deformer(points, counts, indices, config=meshes.pyramid_config(iterations=5))
+    d.solve(pose)
+    target = device_points(pose, d.model)
+    short = wp.zeros(len(pose) - 1, dtype=d.model.vec3)
+    with pytest.raises(ValueError, match=rf"state_out.points must be a wp.array of {len(pose)} vec3f on cpu"):
+        d.solver.step(SolverState(target), SolverState(short), SolverControl(target, d.solver.weights))
+    doubles = wp.array(pose, dtype=wp.vec3d)
+    with pytest.raises(ValueError, match="control.target .*got vec3d"):
+        d.solver.step(SolverState(target), SolverState(target), SolverControl(doubles, d.solver.weights))
+
+
+def test_loop_settings_on_the_same_bind_solve_as_a_new_bind_with_them():
+    # The rollback fallback's deformer: plain sweeps and more iterations on the bind already made
+    # (its model, hinges and height mode), with states of its own.
+    points, counts, indices, pose = bent_tube()
+    config = meshes.pyramid_config(iterations=10, edge_strain_weight=2.0, bending_weight=0.5, height_mode="auto")
+    d = pw.Deformer(points, counts, indices, config=config)
+    first = d.solve(pose)
+    kept = d.result_state.points.numpy().copy()
+    plain = d.with_loop_settings(solver="jacobi", iterations=30)
+    assert plain.model is d.model and plain.solver is not d.solver and plain.solver.hinges is d.solver.hinges
+    assert plain.config.solver == "jacobi" and plain.config.iterations == 30 and d.config.solver == "chebyshev"
+    fresh = pw.Deformer(points, counts, indices, config=config.replace(solver="jacobi", iterations=30,
+                                                                       height_mode=d.height_mode))
+    got = plain.solve(pose)
+    np.testing.assert_array_equal(got, fresh.solve(pose))
+    assert plain.stats.iterations == 30 and not np.array_equal(got, first)
+    np.testing.assert_array_equal(d.result_state.points.numpy(), kept)  # the first deformer's result stays
+    np.testing.assert_array_equal(d.solve(pose), first)
+    with pytest.raises(ValueError, match="not precision: bind a new Deformer"):
+        d.with_loop_settings(iterations=5, precision="float64")
+
+
+@pytest.mark.cuda
+def test_a_deformer_replays_one_graph_over_its_own_states_on_cuda():
+    # The deformer steps the solver with the same two states every frame: the first frame captures
+    # the loop's graph, later frames replay it over those arrays' new contents, and the fallback's
+    # solver on the same bind keeps graphs of its own.
+    points, counts, indices, pose = bent_tube()
+    config = meshes.pyramid_config(iterations=12, cuda_graph=True)
+    d = pw.Deformer(points, counts, indices, config=config, device="cuda:0")
+    eager = pw.Deformer(points, counts, indices, config=config.replace(cuda_graph=False), device="cuda:0")
+    plain = d.with_loop_settings(solver="jacobi", iterations=36)
+    for scale in (1.0, 1.3, 0.8):
+        np.testing.assert_allclose(d.solve(pose * scale), eager.solve(pose * scale), atol=1e-6)
+        plain.solve(pose * scale)
+        assert len(d.solver._graphs) == 1 and len(plain.solver._graphs) == 1

@@ -371,7 +371,7 @@ def test_a_frame_whose_solve_gave_up_is_re_solved_continuously(tmp_path, monkeyp
         result = real_launch(self, input_points, **kwargs)
         if len(calls) == 4:  # frame 12: stopped at the start, as after the last allowed rollback
             self.stats.rollbacks = 10
-            wp.copy(result, self.solver.target)
+            wp.copy(result, self.input_state.points)
         return result
 
     monkeypatch.setattr(pw.Deformer, "launch", gives_up_on_the_fourth_solve)
@@ -406,7 +406,7 @@ def test_a_frame_whose_re_solve_also_gives_up_carries_the_previous_displacement(
         result = real_launch(self, input_points, **kwargs)
         if len(calls) in (4, 5):  # frame 12 and its re-solve: stopped at the start
             self.stats.rollbacks = 10
-            wp.copy(result, self.solver.target)
+            wp.copy(result, self.input_state.points)
         return result
 
     monkeypatch.setattr(pw.Deformer, "launch", gives_up_on_frame_12)

@@ -4,7 +4,6 @@ back."""
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import math
 
@@ -75,9 +74,6 @@ class SkinJob:
         # Dynamics: the previous frame's measures and the shot's peak energy.
         self.previous_measures = None
         self.peak_energy = 0.0
-        self._rest = rest
-        self._device = device
-        self._up_axis = up_axis
         self._safe_deformer = None
         try:
             self.deformer = Deformer(rest, skin.face_vertex_counts, skin.face_vertex_indices, config=config,
@@ -243,7 +239,7 @@ class SkinJob:
 
     def _welded_input(self) -> wp.array:
         """This frame's input in the solver's order, before pass 1 (the collapse check's reference)."""
-        return self._solve_args[1] if self.collisions is not None else self.deformer.solver.target
+        return self._solve_args[1] if self.collisions is not None else self.deformer.input_state.points
 
     def _keep_history(self, result: wp.array) -> None:
         """The frame's final result (and input) for the next frame: pass 1's history and the
@@ -310,15 +306,12 @@ class SkinJob:
         return carried, "kept the previous frame's displacement"
 
     def _safe(self):
-        """The fallback deformer: the same mesh and settings, plain sweeps, more iterations."""
+        """The fallback deformer: the same bind and settings (and dynamics state), plain sweeps, more
+        iterations."""
         if self._safe_deformer is None:
             # Plain sweeps read only a tenfold rise as divergence (kernels.loop_control.finalize_check).
-            config = dataclasses.replace(self.config, solver="jacobi",
-                                         iterations=max(1, self.config.iterations) * FALLBACK_ITERATION_FACTOR)
-            self._safe_deformer = Deformer(self._rest, self.skin.face_vertex_counts, self.skin.face_vertex_indices,
-                                           config=config, device=self._device, up_axis=UP_VECTORS[self._up_axis])
-            # One dynamics state for the shot, whichever deformer steps a frame.
-            self._safe_deformer.dynamic_state = self.deformer.dynamic_state
+            self._safe_deformer = self.deformer.with_loop_settings(
+                solver="jacobi", iterations=max(1, self.config.iterations) * FALLBACK_ITERATION_FACTOR)
         return self._safe_deformer
 
     @staticmethod

@@ -32,6 +32,7 @@ from ..core.maps import PaintedMaps
 from ..kernels import dynamics as KD
 from ..launch import launch
 from ..settings import SolverConfig
+from .pyramid import SolverControl, SolverState
 
 #: Input displacement over a frame, as a share of the diagonal, under which the input counts as at
 #: rest (then a passive system can only lose energy, so a rise is the solver's fault).
@@ -201,19 +202,28 @@ class DynamicsStepper:
     leaves the state as it was, and a frame the safeguard rolled back can be stepped again
     (:meth:`restart_frame`) or set to a result decided elsewhere (:meth:`settle`)."""
 
-    def __init__(self, solver, model: DynamicsModel, gravity):
+    def __init__(self, solver, model: DynamicsModel, weights, gravity):
+        """``weights``: the :class:`~pyramid_warp.solver.pyramid.ConstraintWeights` of ``model`` (its
+        attraction, inertia and damping), which every substep's solve takes."""
         self.solver = solver
         self.model = model
+        self.weights = weights
         self.device = solver.device
         dtype, scalar, vec3 = solver.model.numpy_dtype, solver.model.scalar, solver.model.vec3
         n = solver.model.num_points
-        weights = solver.weights  # the dynamic weights of ``model``, uploaded by the deformer
         with wp.ScopedDevice(self.device):
             self.inertia_weight = wp.array(model.inertia_weight.astype(dtype), dtype=scalar)
             self.damping_weight = wp.array(model.damping_weight.astype(dtype), dtype=scalar)
             self.follow = wp.array(model.follow.astype(dtype), dtype=scalar)
             self.frame_input = wp.zeros(n, dtype=vec3)  # the frame's input, before collisions
             self.substep_input = wp.zeros(n, dtype=vec3)  # the input interpolated at a substep's end
+            # A substep's solve: where it starts (the momentum prediction, out of the colliders), what
+            # it attracts to (the substep's input, out of the colliders), the inertial prediction its
+            # inertia pulls toward, and its result.
+            self.start = SolverState(wp.zeros(n, dtype=vec3))
+            self.target = wp.zeros(n, dtype=vec3)
+            self.inertia_target = wp.zeros(n, dtype=vec3)
+            self.result = SolverState(wp.zeros(n, dtype=vec3))
             self.output = wp.zeros(n, dtype=vec3)
             # The report's figures: per-vertex parameters in float64, the partials and the record.
             self._mass = wp.array(model.mass, dtype=wp.float64)
@@ -233,16 +243,16 @@ class DynamicsStepper:
         self._fresh = False  # a frame since the last collect_stats started the state
         self._began = 0.0
 
-    def launch_frame(self, state: DynamicsState, contacts=None) -> wp.array:
-        """Enqueue one frame from ``solver.target`` (this frame's input, already uploaded; before
-        collision pass 1 when ``contacts`` has ``resolve_window``, a CollisionPipeline whose frame
-        has begun); returns the output buffer (valid until the next frame).  Nothing waits for the
-        device."""
+    def launch_frame(self, state: DynamicsState, frame_input: wp.array, contacts=None) -> wp.array:
+        """Enqueue one frame toward ``frame_input`` (this frame's input on the device, in the solver's
+        order; before collision pass 1 when ``contacts`` has ``resolve_window``, a CollisionPipeline
+        whose frame has begun); returns the output buffer (valid until the next frame).  Nothing
+        waits for the device."""
         solver = self.solver
         n = solver.model.num_points
         self._began = time.perf_counter()
         pass1 = getattr(contacts, "resolve_window", None)
-        wp.copy(self.frame_input, solver.target)
+        wp.copy(self.frame_input, frame_input)
         if not state.started:
             state.start(self.frame_input)
             if pass1 is not None:  # at rest on the first pose pushed out of the colliders
@@ -256,7 +266,7 @@ class DynamicsStepper:
             wp.copy(self.output, state.position)
         else:
             launch(KD.blend_follow, dim=n, device=self.device,
-                   inputs=[state.position, solver.target, self.follow, self.output])
+                   inputs=[state.position, self.target, self.follow, self.output])
         self._launch_measures(state)
         self._records.send()
         return self.output
@@ -299,33 +309,35 @@ class DynamicsStepper:
         solver, model = self.solver, self.model
         n = solver.model.num_points
         h = model.step
+        start, target = self.start.points, self.target
+        control = SolverControl(target, self.weights, self.inertia_target)
         for j in range(1, model.substeps + 1):
             launch(KD.interpolate_input, dim=n, device=self.device,
                    inputs=[state.input_previous, self.frame_input, j / model.substeps, self.substep_input])
             launch(KD.step_targets, dim=n, device=self.device,
                    inputs=[state.position, state.velocity, state.input_previous, self.substep_input,
                            self.inertia_weight, self.damping_weight, float(h), self.gravity,
-                           solver.inertia_target, solver.start])
+                           self.inertia_target, start])
             if pass1 is not None:
                 # Swept from the skin at the substep's start against the colliders moving through the
                 # substep: the momentum prediction (the iteration starts outside them, where the skin
                 # can get by inertia) and then the input (the attraction target).
-                swept = pass1(state.position, solver.start, j, model.substeps)
-                launch(KD.take_points, dim=n, device=self.device, inputs=[swept, solver.start])
+                swept = pass1(state.position, start, j, model.substeps)
+                launch(KD.take_points, dim=n, device=self.device, inputs=[swept, start])
                 swept = pass1(state.position, self.substep_input, j, model.substeps)
-                launch(KD.take_points, dim=n, device=self.device, inputs=[swept, solver.target])
+                launch(KD.take_points, dim=n, device=self.device, inputs=[swept, target])
             else:
-                wp.copy(solver.target, self.substep_input)
-            solver.launch(contacts)
+                wp.copy(target, self.substep_input)
+            solver.step(self.start, self.result, control, contacts)
             self._records.keep(j - 1)
             launch(KD.advance_state, dim=n, device=self.device,
-                   inputs=[solver.result, state.position, self.substep_input, float(h), state.position,
+                   inputs=[self.result.points, state.position, self.substep_input, float(h), state.position,
                            state.velocity, state.input_previous])
 
     def _launch_measures(self, state: DynamicsState) -> None:
         launch(KD.measure_partials, dim=self._measure_partials.shape[0], device=self.device,
                inputs=[state.position, state.velocity, self.frame_input, self.frame_start.input_previous,
-                       self.solver.target, self.output, self.solver.inertia_target, self._mass, self._attraction,
+                       self.target, self.output, self.inertia_target, self._mass, self._attraction,
                        self._combined_inertia, self._free, wp.float64(self.model.time_step),
                        self._measure_partials])
         launch(KD.measure_finish, dim=1, device=self.device, inputs=[self._measure_partials, self._measure_device])

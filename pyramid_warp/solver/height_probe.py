@@ -80,14 +80,16 @@ def absolute_heights_fail(solver, weights) -> tuple[bool, dict]:
     no painted maps); True when the mesh should take scale-safe heights, with the probe's figures."""
     import warp as wp
 
+    from .pyramid import SolverControl, SolverState
+
     model = solver.model
     pose = bend_pose(model.rest_points)
     solver.set_scale_safe(np.zeros(model.num_points, dtype=bool))
-    solver.set_weights(dataclasses.replace(weights, inertia=None))
-    solver.target.assign(pose.astype(model.numpy_dtype))
-    wp.copy(solver.start, solver.target)
-    result, stats = solver.solve()
-    out = result.numpy().astype(np.float64)
+    target = wp.array(pose.astype(model.numpy_dtype), dtype=model.vec3, device=solver.device)
+    result = SolverState(wp.clone(target))
+    solver.step(result, result, SolverControl(target, dataclasses.replace(weights, inertia=None)))
+    stats = solver.collect_stats()
+    out = result.points.numpy().astype(np.float64)
     probe = {
         "input_strain": ring_strain_rms(model, pose),
         "absolute_strain": ring_strain_rms(model, out),

@@ -1,9 +1,10 @@
-"""The projective constraint solver: owns the device buffers, composes the constraints and launches
-the iteration loop (captured in a CUDA graph on CUDA devices).
+"""The projective constraint solver: composes the constraints and launches the iteration loop
+(captured in a CUDA graph on CUDA devices) over its own scratch buffers.
 
-Precompute (``PyramidSolver.__init__``, ``set_weights``) is kept apart from the solve
-(``PyramidSolver.solve``): painted weights are turned into per-vertex device arrays once, and the
-loop itself only launches kernels.
+Precompute (``PyramidSolver.__init__``, ``set_weights``) is kept apart from the solve, whose one
+entry point is ``PyramidSolver.step(state_in, state_out, control, contacts)``: the caller owns the
+states and the control's arrays, painted weights are turned into per-vertex device arrays once per
+weight set, and the loop itself only launches kernels.
 """
 
 from __future__ import annotations
@@ -207,10 +208,6 @@ class PyramidSolver:
         with wp.ScopedDevice(self.device):
             self._x = [wp.zeros(n, dtype=vec3) for _ in range(3)]
             self._checkpoint = wp.zeros(n, dtype=vec3)
-            self.target = wp.zeros(n, dtype=vec3)
-            self.start = wp.zeros(n, dtype=vec3)
-            self.inertia_target = wp.zeros(n, dtype=vec3)
-            self.result = wp.zeros(n, dtype=vec3)
             self._pyramid_w = wp.zeros(n, dtype=scalar)
             self._attract_w = wp.zeros(n, dtype=scalar)
             self._stiffness = wp.zeros(n, dtype=scalar)
@@ -253,14 +250,17 @@ class PyramidSolver:
             hinges = build_hinges(topology.face_vertex_counts, topology.face_vertex_indices, model.rest_points)
         self.hinges = hinges
         self._bending = self._bending_bundle()
-        self._coords, self._terms, self._inertia, self._edges = self._bundles(self.target, self.inertia_target)
+        # The solve's bundles point at each step's control arrays; until the first step, and for the
+        # inertial prediction of weights without inertia (never read then), at the rest pose.
+        rest = model.rest_points_device
+        self._coords, self._terms, self._inertia, self._edges = self._bundles(rest, rest)
         # The probes iterate toward the rest pose: the same bundles with the rest pose as the input.
-        _, self._probe_terms, self._probe_inertia, _ = self._bundles(model.rest_points_device, model.rest_points_device)
+        _, self._probe_terms, self._probe_inertia, _ = self._bundles(rest, rest)
         self._weights: ConstraintWeights | None = None
         self._num_free = 0.0
         self._restoring_share = 0.0
         self._stop_residual = config.tolerance
-        self._step_target = self.target  # the input of the last step (named on a non-finite error)
+        self._step_target = rest  # the input of the last step (named on a non-finite error)
         self._rho_cache: dict[tuple, float] = {}
         self._graphs: dict[tuple, object] = {}
         self.scale_safe = np.zeros(n, dtype=bool)
@@ -399,17 +399,24 @@ class PyramidSolver:
 
     # ------------------------------------------------------------------ solve
     def step(self, state_in: SolverState, state_out: SolverState, control: SolverControl, contacts=None) -> None:
-        """Enqueue one solve on the device without waiting for it: from ``state_in.points`` toward
-        the constraints of ``control``, collision pass 2 after every iteration when ``contacts`` is
-        given, the result into ``state_out.points``, and the copies of the control block and the
-        check histories to host mirrors (pinned on CUDA).  :meth:`collect_stats` reads them once
-        the device is done.  ``state_out`` may be ``state_in``."""
-        self.set_weights(control.weights)
+        """Enqueue one solve on the device without waiting for it, the solver's one entry point: from
+        ``state_in.points`` toward the constraints of ``control``, collision pass 2 after every
+        iteration when ``contacts`` is given, the result into ``state_out.points``, and the copies of
+        the control block and the check histories to host mirrors (pinned on CUDA).
+        :meth:`collect_stats` reads them once the device is done.  The caller owns the states and the
+        control's arrays (keep them alive and unchanged until the device is done); ``state_out`` may
+        be ``state_in``.  Raises ``ValueError`` for an array that is not of the solver's vertex count,
+        precision and device, and for weights with inertia but no ``control.inertia_target``."""
         inertia_target = control.inertia_target
-        if self.uses_inertia and inertia_target is None:
+        if control.weights.inertia is not None and inertia_target is None:
             raise ValueError("weights with inertia need control.inertia_target (the inertial prediction)")
+        for name, points in (("state_in.points", state_in.points), ("state_out.points", state_out.points),
+                             ("control.target", control.target), ("control.inertia_target", inertia_target)):
+            if points is not None:
+                self._check_points(name, points)
+        self.set_weights(control.weights)
         self._terms.target = control.target
-        self._inertia.target = self.inertia_target if inertia_target is None else inertia_target
+        self._inertia.target = self.model.rest_points_device if inertia_target is None else inertia_target
         self._step_target = control.target
         cfg = self.config
         self._began = time.perf_counter()
@@ -420,19 +427,17 @@ class PyramidSolver:
         for host, device in self._mirrors:
             wp.copy(host, device)
 
-    def solve(self, contacts=None) -> tuple[wp.array, SolveStats]:
-        """:meth:`launch`, then wait for its stats.  Returns ``self.result`` (valid until the next
-        solve) and the stats."""
-        self.launch(contacts)
-        return self.result, self.collect_stats()
-
-    def launch(self, contacts=None) -> None:
-        """:meth:`step` over the solver's own buffers: from ``self.start`` toward ``self.target``
-        (and ``self.inertia_target``), filled by the caller, with the weights of :meth:`set_weights`,
-        into ``self.result``."""
-        assert self._weights is not None, "set_weights() first"
-        self.step(SolverState(self.start), SolverState(self.result),
-                  SolverControl(self.target, self._weights, self.inertia_target), contacts)
+    def _check_points(self, name: str, points: wp.array) -> None:
+        """``ValueError`` unless ``points`` is a vec3 array of the solver's vertex count, float type and
+        device (a captured graph holds the addresses of the arrays it was captured with, and reads
+        and writes as many vertices as the solver has)."""
+        model = self.model
+        if not (isinstance(points, wp.array) and points.dtype == model.vec3 and points.shape == (model.num_points,)
+                and points.device == self.device):
+            found = (f"{points.dtype.__name__} of shape {points.shape} on {points.device}" if isinstance(points, wp.array)
+                     else type(points).__name__)
+            raise ValueError(f"{name} must be a wp.array of {model.num_points} {model.vec3.__name__} on {self.device}, "
+                             f"got {found}")
 
     @property
     def records(self) -> tuple[wp.array, wp.array, wp.array]:
@@ -442,7 +447,7 @@ class PyramidSolver:
         return self._control, self._residuals, self._energies
 
     def collect_stats(self, records: tuple | None = None) -> SolveStats:
-        """The stats of the last :meth:`launch`, from the host mirrors (or from host copies of
+        """The stats of the last :meth:`step`, from the host mirrors (or from host copies of
         another step's ``records``; waits for the device only if the caller has not already).
         Raises ``ValueError`` naming the vertex for non-finite input (of the last step's target)."""
         cfg = self.config
