@@ -480,7 +480,7 @@ def test_a_frame_that_keeps_the_previous_displacement_stays_out_of_the_colliders
 
 
 def test_a_converged_frame_the_jiggle_stretches_is_named_so_not_unsettled(tmp_path):
-    """The Elephant's monochord vibrator shakes faster than a 4 Hz jiggle follows: its converged frames
+    """The Elephant's monochord vibrator shakes faster than a 3 Hz jiggle follows: its converged frames
     stretch it (edge strain 6 % on a rigid input).  The warning says so and what stiffens it, and the
     frames are not reported as unsettled (more iterations would not change them); at 8 Hz it holds."""
     vibrator = "/SoC_ElephantWithMonochord/Object/Elefant_Monochord_Play/Monochord_Vibrator"
@@ -491,7 +491,7 @@ def test_a_converged_frame_the_jiggle_stretches_is_named_so_not_unsettled(tmp_pa
                                       settings={"dynamics": True, "dynamics_substeps": 2, **settings}))
         return report, [w for row in report["per_frame"] for w in row.get("warnings", [])]
 
-    report, warnings = run()
+    report, warnings = run(jiggle_frequency=3.0)
     rows = [row["meshes"][vibrator] for row in report["per_frame"]]
     stretched = [r for r in rows if r["strain_rms"] > 0.05]
     assert stretched and all(r["residual"] <= 1e-3 and not r["rollbacks"] for r in stretched)

@@ -13,7 +13,9 @@ from pyramid_warp import scenes
 from pyramid_warp.app.frame_loop import DeformOptions, deform
 from pyramid_warp.cli import main
 from pyramid_warp.core.hinges import build_hinges
+from pyramid_warp.core.bind import FreezeReason
 from pyramid_warp.core.model import enclosed_volume
+from pyramid_warp.solver.pyramid import vertex_frames
 
 DEVICES = ["cpu", pytest.param("cuda:0", marks=pytest.mark.cuda)]
 POLYGONS = {"quads": lambda: meshes.quad_sphere(6), "triangles": lambda: meshes.icosphere(2),
@@ -98,17 +100,49 @@ def test_a_translation_far_from_the_origin_moves_the_result_with_it(name, device
 
 
 @pytest.mark.parametrize("device", DEVICES)
-@pytest.mark.parametrize("name", POLYGONS)
+@pytest.mark.parametrize("name", ["quads", "triangles", "ngons", "open-triangles"])
 def test_a_rigid_motion_far_from_the_origin_moves_the_result_with_it(name, device):
-    # The bind probes perturb the rest pose along the world axes, so on some meshes a turned rest
-    # pose freezes other vertices or lands on another rho rung (an open triangle grid does):
-    # docs/invariance.md, "Not yet invariant".
-    points, counts, indices = POLYGONS[name]()
+    # The open triangle grid is where world-axis probe noise froze other vertices once turned.
+    points, counts, indices = meshes.bumpy_grid(10) if name == "open-triangles" else POLYGONS[name]()
     pose = meshes.joint_bend(points)
     given = deformed(points, counts, indices, pose, device)
     rotation, translation = far_motion(points, seed=5)
     moved = deformed(points @ rotation.T + translation, counts, indices, pose @ rotation.T + translation, device)
     assert off((moved - translation) @ rotation, given, points) <= 1e-5
+
+
+@pytest.mark.parametrize("name", ["open-triangles", "ngons"])
+def test_the_bind_probes_decide_the_same_for_a_turned_and_moved_rest_pose(name):
+    # Both meshes have vertices the stability probe freezes; the decisions are the mesh's own.
+    points, counts, indices = meshes.bumpy_grid(10) if name == "open-triangles" else POLYGONS[name]()
+    given = pw.Deformer(points, counts, indices, device="cpu")
+    given.solve(points)
+    assert given.stats.frozen_reasons.get(FreezeReason.UNSTABLE.description, 0) > 0
+    for seed in (5, 11):
+        rotation, translation = far_motion(points, seed=seed)
+        moved_rest = points @ rotation.T + translation
+        moved = pw.Deformer(moved_rest, counts, indices, device="cpu")
+        moved.solve(moved_rest)
+        np.testing.assert_array_equal(moved.stats.frozen_vertices, given.stats.frozen_vertices)
+        assert moved.stats.rho == given.stats.rho > 0.0
+        assert moved.height_mode == given.height_mode
+
+
+def test_the_probes_vertex_frames_turn_with_the_rest_pose_whatever_the_listing():
+    points, counts, indices = meshes.polygon_sphere(2)
+    frames = vertex_frames_of(points, counts, indices)
+    np.testing.assert_allclose(np.einsum("nji,njk->nik", frames, frames), np.broadcast_to(np.eye(3), frames.shape), atol=1e-12)
+    np.testing.assert_allclose(np.linalg.det(frames), 1.0, atol=1e-12)
+    rotation, translation = far_motion(points, seed=3)
+    np.testing.assert_allclose(vertex_frames_of(points @ rotation.T + translation, counts, indices),
+                               np.einsum("ij,njk->nik", rotation, frames), atol=1e-9)
+    relisted = meshes.rotated_corners(counts, meshes.reversed_winding(counts, indices), seed=2)
+    np.testing.assert_allclose(vertex_frames_of(points, counts, relisted), frames, atol=1e-15)
+
+
+def vertex_frames_of(points, counts, indices):
+    topology = pw.build_topology(len(points), counts, indices)
+    return vertex_frames(points, topology.ring_offsets, topology.ring_neighbors)
 
 
 def _write_stage(path, points, counts, indices, pose, parent_matrix=None, orientation=None):
@@ -156,6 +190,23 @@ def test_the_command_deforms_the_same_surface_the_same(tmp_path):
     assert off(out["given"], pose, points) > 1e-3
     assert off(out["rotated"], out["given"], points) <= 1e-6
     assert off(out["left-handed"], out["given"], points) <= 1e-6
+    assert off((out["moved"] - translation) @ rotation, out["given"], points) <= 1e-5
+
+
+def test_the_command_follows_a_turned_and_moved_open_grid(tmp_path):
+    # The open triangle grid's probes freeze vertices: the parent transform must not change which.
+    points, counts, indices = meshes.bumpy_grid(10)
+    points = points.astype(np.float32).astype(np.float64)
+    pose = meshes.joint_bend(points).astype(np.float32).astype(np.float64)
+    rotation, translation = far_motion(points, seed=5)
+    matrix = np.eye(4)
+    matrix[:3, :3], matrix[3, :3] = rotation.T, translation
+    out = {}
+    for name, parent in (("given", None), ("moved", matrix)):
+        source = _write_stage(tmp_path / f"{name}.usda", points, counts, indices, pose, parent_matrix=parent)
+        assert main(["deform", str(source), "-o", str(tmp_path / f"{name}.usdc"), "--quiet", "--device", "cpu"]) == 0
+        out[name] = composed_world_points(Usd.Stage.Open(str(tmp_path / f"{name}.preview.usda")), "/World/Skin", 2)
+    assert off(out["given"], pose, points) > 1e-3
     assert off((out["moved"] - translation) @ rotation, out["given"], points) <= 1e-5
 
 

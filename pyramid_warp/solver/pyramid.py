@@ -25,6 +25,9 @@ from ..settings import SolverConfig
 
 #: Plain iterations of the automatic rho probe (a power iteration on the linearised sweep).
 RHO_PROBE_ITERATIONS = 96
+#: Seeds of the probes' perturbations (drawn in each vertex's rest frame: ``vertex_frames``).
+RHO_PROBE_SEED = 12345
+STABILITY_SEED = 2024
 #: Probe perturbation, in mean edge lengths (large enough to stay far above round-off).
 PROBE_AMPLITUDE = 0.1
 #: The probe's decay is read only while the update norm is above this fraction of its start.
@@ -35,6 +38,8 @@ PROBE_FLOOR = {"float32": 1e-4, "float64": 1e-10}
 STABILITY_ITERATIONS = 64
 STABILITY_AMPLITUDE = 1e-3
 STABILITY_GROWTH = 4.0
+#: ... or its growth over the second half of the run (a stable sweep's deviation does not grow).
+STABILITY_HALF_GROWTH = 1.25
 STABILITY_ROUNDS = 24
 #: Relative residual below which growth is round-off noise, not divergence.
 RESIDUAL_FLOOR = {"float32": 1e-6, "float64": 1e-14}
@@ -175,6 +180,52 @@ def rho_on_ladder(rho: float) -> float:
     return float(1.0 - 2.0 ** (rung / RHO_LADDER_STEPS))
 
 
+#: A vertex's second frame axis comes from its lowest-numbered ring neighbour whose edge makes at
+#: least this sine with the first axis (so that round-off cannot choose between neighbours).
+FRAME_MIN_SINE = 0.2
+
+
+def vertex_frames(rest: np.ndarray, ring_offsets: np.ndarray, ring_neighbors: np.ndarray) -> np.ndarray:
+    """(N, 3, 3) right-handed orthonormal frames, axes in the columns, that turn and move with the
+    rest pose: the first axis toward the vertex's lowest-numbered ring neighbour, the second
+    toward the next neighbour (in vertex numbers) off that line, orthogonalised.  Only vertex
+    numbers choose the neighbours, never the order of a face's corners or its winding.  A vertex
+    without two such neighbours keeps the world axes."""
+    rest = np.asarray(rest, dtype=np.float64)
+    n = len(rest)
+    frames = np.broadcast_to(np.eye(3), (n, 3, 3)).copy()
+    valence = np.diff(ring_offsets)
+    owner = np.repeat(np.arange(n), valence)
+    neighbor = np.asarray(ring_neighbors, dtype=np.int64)
+    if neighbor.size == 0:
+        return frames
+    order = np.lexsort((neighbor, owner))  # each vertex's neighbours by number
+    owner, neighbor = owner[order], neighbor[order]
+    edge = rest[neighbor] - rest[owner]
+    length = np.linalg.norm(edge, axis=1)
+    usable = length > 0.0
+    first = _first_slot(owner, usable, n)
+    has_first = first >= 0
+    e1 = np.zeros((n, 3))
+    e1[has_first] = edge[first[has_first]] / length[first[has_first], None]
+    along = np.einsum("ij,ij->i", edge, e1[owner])
+    off_line = edge - along[:, None] * e1[owner]
+    sine = np.linalg.norm(off_line, axis=1) / np.where(usable, length, 1.0)
+    second = _first_slot(owner, usable & (sine >= FRAME_MIN_SINE), n)
+    good = has_first & (second >= 0)
+    e2 = off_line[second[good]] / np.linalg.norm(off_line[second[good]], axis=1)[:, None]
+    frames[good] = np.stack([e1[good], e2, np.cross(e1[good], e2)], axis=2)
+    return frames
+
+
+def _first_slot(owner: np.ndarray, allowed: np.ndarray, n: int) -> np.ndarray:
+    """Per vertex, the first allowed slot of its (sorted) ring slots, -1 where none is."""
+    none = np.iinfo(np.int64).max
+    first = np.full(n, none)
+    np.minimum.at(first, owner[allowed], np.flatnonzero(allowed))
+    return np.where(first == none, -1, first)
+
+
 def restoring_share(weights: ConstraintWeights, sweep_weight: np.ndarray) -> float:
     """How fast the sweep pulls a rigid translation of the result back: RMS over the free vertices of
     the share of each vertex's weight that pulls toward a fixed point (attraction, inertia).
@@ -262,6 +313,7 @@ class PyramidSolver:
         self._stop_residual = config.tolerance
         self._step_target = self.target  # the input of the last step (named on a non-finite error)
         self._rho_cache: dict[tuple, float] = {}
+        self._vertex_frames: np.ndarray | None = None
         self._graphs: dict[tuple, object] = {}
         self.scale_safe = np.zeros(n, dtype=bool)
         # Volume preservation needs an enclosed volume: on an open mesh the triangle-fan volume
@@ -481,8 +533,8 @@ class PyramidSolver:
         if key in self._rho_cache:
             return self._rho_cache[key]
         model = self.model
-        rng = np.random.default_rng(12345)
-        noise = rng.standard_normal((model.num_points, 3)) * PROBE_AMPLITUDE * self._mean_edge_length()
+        rng = np.random.default_rng(RHO_PROBE_SEED)
+        noise = self._in_vertex_frames(rng.standard_normal((model.num_points, 3))) * PROBE_AMPLITUDE * self._mean_edge_length()
         probe_start = wp.array((model.rest_points + noise).astype(model.numpy_dtype), dtype=model.vec3, device=self.device)
         self._run_probe(probe_start, 0.0, RHO_PROBE_ITERATIONS, check=True)
         plain = self._residuals_probe.numpy().copy()
@@ -519,7 +571,7 @@ class PyramidSolver:
         if n == 0 or not np.any(model.coords.edge_length > 0):
             return np.zeros(n, dtype=bool)
         amplitude = STABILITY_AMPLITUDE * self._mean_edge_length()
-        rng = np.random.default_rng(2024)
+        rng = np.random.default_rng(STABILITY_SEED)
         frozen = model.coords.frozen
         unstable = np.zeros(n, dtype=bool)
         start = wp.empty_like(model.rest_points_device)
@@ -528,14 +580,20 @@ class PyramidSolver:
             locked = frozen | unstable
             self.set_weights(ConstraintWeights(pyramid=np.where(locked, 0.0, 1.0), attract=np.zeros(n), stiffness=np.zeros(n),
                                                locked=locked, inertia=None, edge=None))
-            noise = rng.uniform(-amplitude, amplitude, size=(n, 3))
+            noise = self._in_vertex_frames(rng.uniform(-amplitude, amplitude, size=(n, 3)))
             noise[locked] = 0.0
             start.assign((model.rest_points + noise).astype(model.numpy_dtype))
-            self._run_probe(start, 0.0, STABILITY_ITERATIONS, check=False)
-            deviation = np.linalg.norm(self._x[STABILITY_ITERATIONS % 3].numpy().astype(np.float64) - model.rest_points, axis=1)
-            worst = float(np.nanmax(deviation)) if np.any(np.isfinite(deviation)) else np.inf
+            # Two halves of plain sweeps (the second continues the first): growth is judged both
+            # against the perturbation and between the halves, which does not hang on the draw.
+            half = STABILITY_ITERATIONS // 2
+            self._run_probe(start, 0.0, half, check=False)
+            worst_midway = self._worst_deviation(self._x[half % 3])[1]
+            wp.copy(start, self._x[half % 3])
+            self._run_probe(start, 0.0, STABILITY_ITERATIONS - half, check=False)
+            deviation, worst = self._worst_deviation(self._x[(STABILITY_ITERATIONS - half) % 3])
             growing = ~np.isfinite(deviation) | (deviation > 0.25 * worst)
-            if np.isfinite(worst) and worst <= STABILITY_GROWTH * amplitude * np.sqrt(3.0):
+            if (np.isfinite(worst) and worst <= STABILITY_GROWTH * amplitude * np.sqrt(3.0)
+                    and worst <= STABILITY_HALF_GROWTH * worst_midway):
                 break
             unstable |= growing & ~locked
         self._weights = None
@@ -544,6 +602,19 @@ class PyramidSolver:
         return unstable
 
     # ------------------------------------------------------------------ launches
+    def _in_vertex_frames(self, draw: np.ndarray) -> np.ndarray:
+        """A probe's seeded per-vertex draw, component k along axis k of each vertex's rest frame
+        (:func:`vertex_frames`), so that the perturbation turns and moves with the rest pose."""
+        if self._vertex_frames is None:
+            self._vertex_frames = vertex_frames(self.model.rest_points, self.model.topology.ring_offsets,
+                                                self.model.topology.ring_neighbors)
+        return np.einsum("nij,nj->ni", self._vertex_frames, draw)
+
+    def _worst_deviation(self, points: wp.array) -> tuple[np.ndarray, float]:
+        """Each vertex's distance from the rest pose, and the largest (inf when none is finite)."""
+        deviation = np.linalg.norm(points.numpy().astype(np.float64) - self.model.rest_points, axis=1)
+        return deviation, float(np.nanmax(deviation)) if np.any(np.isfinite(deviation)) else np.inf
+
     def _mean_edge_length(self) -> float:
         lengths = self.model.coords.edge_length[self.model.coords.edge_length > 0]
         return float(np.mean(lengths)) if lengths.size else 1.0
