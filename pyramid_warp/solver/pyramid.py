@@ -683,10 +683,11 @@ class PyramidSolver:
         cfg = self.config
         self._start_iteration(target, start, self._rho, cfg.gamma, cfg.iterations, cfg.solver == "chebyshev")
         checks = set(self._check_iterations(cfg.iterations).tolist())
-        # CPU launches run at once and the control block is host memory: the loop ends at the check
-        # that stopped it (tolerance, accuracy, rollbacks) instead of launching the rest of the cap.
-        # On CUDA the remaining iterations are launched and return at once.
-        stops_on_host = not self.device.is_cuda
+        # CPU launches run at once and the control block is host memory: with a tolerance or an
+        # accuracy target the loop ends at the check that stopped it instead of launching the rest of
+        # the cap (which would return at once, as on CUDA).  Without one nothing stops early, and the
+        # loop reads nothing back.
+        stops_on_host = not self.device.is_cuda and self._stop_residual > 0.0
         for k in range(cfg.iterations):
             self._launch_iteration(k, k in checks, cfg.divergence_ratio, KL.STALL_ITERATIONS, self._stop_residual,
                                    self._terms, self._inertia, self._residuals, self._energies, contacts)
