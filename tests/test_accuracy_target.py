@@ -110,3 +110,21 @@ def jacobi_continue(deformer, target, start, attract):
     solver.step(SolverState(solver.start), SolverState(solver.result), SolverControl(solver.target, weights))
     solver.collect_stats()
     return deformer.from_solver(solver.result.numpy().astype(np.float64))
+
+
+def test_following_the_accuracy_advice_clears_the_warning(tmp_path):
+    """A frame that runs its whole cap short of --accuracy says so and advises more iterations;
+    following that once (a higher cap) stops every frame at the target, and the warning is gone."""
+    from pyramid_warp import scenes
+    from pyramid_warp.app.frame_loop import DeformOptions, deform
+
+    scene = scenes.write_arm_scene(tmp_path / "arm.usda")
+
+    def warnings(iterations: int) -> list[str]:
+        report = deform(DeformOptions(input=scene, output=tmp_path / f"o{iterations}.usdc", frames="20:24",
+                                      device="cpu", settings={"accuracy": 1e-4, "iterations": iterations}))
+        return [w for row in report["per_frame"] for w in row.get("warnings", []) if "accuracy" in w]
+
+    short = warnings(20)
+    assert short and "not confirmed in 20 iterations" in short[0] and "raise iterations" in short[0]
+    assert warnings(2000) == []

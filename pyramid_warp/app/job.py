@@ -20,6 +20,7 @@ from ..settings import MAX_ITERATIONS, UP_VECTORS, SolverConfig
 from ..solver.dynamics import energy_grew
 from ..solver.height_probe import MAX_STRAIN_RATIO
 from ..solver.output import FrameOutput, carry_displacement
+from ..solver.pyramid import ACCURACY_MARGIN
 from ..usd.reader import SkinSource, SolveFrame
 from . import shot_state
 from .background_writer import HostFrame
@@ -483,8 +484,10 @@ class SkinJob:
                             "jiggleFrequency or follow painted up")
         if self.config.accuracy > 0.0 and row["iteration_cap_reached"]:
             estimate = row["remaining_estimate"]
-            reached = "no estimate (nothing attracts the skin)" if estimate is None else f"estimate {estimate:.2g}"
-            warnings.append(f"{self.skin.path}: accuracy {self.config.accuracy:g} not reached in {row['iterations']} "
+            reached = ("no estimate (nothing attracts the skin)" if estimate is None else
+                       f"remaining estimate {estimate:.2g}; a frame stops below {self.config.accuracy / ACCURACY_MARGIN:g}, "
+                       f"{ACCURACY_MARGIN:g}x under the target, as the estimate can read low")
+            warnings.append(f"{self.skin.path}: accuracy {self.config.accuracy:g} not confirmed in {row['iterations']} "
                             f"iterations ({reached}); raise iterations, or accuracy to what the frame reached")
         elif self.config.tolerance > 0.0 and row["iteration_cap_reached"]:
             warnings.append(f"{self.skin.path}: not converged after {row['iterations']} iterations")
