@@ -135,8 +135,8 @@ class SolveStats:
 
 @dataclass
 class SolverState:
-    """Time-varying data of one solve, on the solver's device: the points it starts from
-    (``state_in``) or ends in (``state_out``), in the solver's vertex order and precision."""
+    """Time-varying data of one solve, owned by the caller, on the solver's device: the points it
+    starts from (``state_in``) or ends in (``state_out``), in the solver's vertex order and precision."""
 
     points: wp.array
 
@@ -457,8 +457,10 @@ class PyramidSolver:
         the control block and the check histories to host mirrors (pinned on CUDA).
         :meth:`collect_stats` reads them once the device is done.  The caller owns the states and the
         control's arrays (keep them alive and unchanged until the device is done); ``state_out`` may
-        be ``state_in``.  Raises ``ValueError`` for an array that is not of the solver's vertex count,
-        precision and device, and for weights with inertia but no ``control.inertia_target``."""
+        be ``state_in``.  On CUDA each new set of arrays captures a graph of its own: step with the
+        same arrays every frame.  Raises ``ValueError`` for an array that is not of the solver's
+        vertex count, precision and device, and for weights with inertia but no
+        ``control.inertia_target``."""
         inertia_target = control.inertia_target
         if control.weights.inertia is not None and inertia_target is None:
             raise ValueError("weights with inertia need control.inertia_target (the inertial prediction)")
