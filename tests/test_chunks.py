@@ -245,3 +245,16 @@ def test_chunks_of_sub_frame_samples_and_of_a_mesh_inside_a_variant_stitch_to_th
     source.GetPrimAtPath("/Char").GetVariantSets().SetSelection("lod", "low")
     np.testing.assert_array_equal(np.asarray(stitched.GetAttributeAtPath("/Char/Body.points").Get(2)),
                                   np.asarray(source.GetAttributeAtPath("/Char/Body.points").Get(2)))
+
+
+def test_a_chunk_run_makes_its_missing_folder_as_a_deform_run_does(shots, tmp_path, capsys):
+    scene = str(shots["arm"])
+    folder = tmp_path / "farm" / "chunks"
+    assert main(["deform", scene, "-o", str(folder), "--frames", "1:4", "--chunk", "--iterations", "2",
+                 "--device", "cpu"]) == 0
+    assert f"made folder {tmp_path / 'farm'}" in capsys.readouterr().err
+    assert len(list(folder.glob("arm.*.f1-4.usdc"))) == 1
+    # A refused chunk run leaves no folder behind.
+    assert main(["deform", scene, "-o", str(tmp_path / "other"), "--frames", "1:4", "--chunk", "--device", "cpu",
+                 "--set", "iterations=-1"]) == 2
+    assert not (tmp_path / "other").exists()

@@ -68,13 +68,13 @@ class ChunkRequest:
     overlap: int = 0
 
 
-def check_chunk_folder(folder) -> Path:
-    """``-o`` of a chunk run: an existing folder (the chunk's file name is derived, see module doc)."""
-    folder = Path(os.path.abspath(folder))
-    if not folder.is_dir():
-        raise InputError(f"-o {folder}: with --chunk, -o names the folder the chunk layer goes in, "
-                         "and it is not an existing folder")
-    return folder
+def check_chunk_folder(plan: OutputPlan, folder) -> Path:
+    """``-o`` of a chunk run: the folder the chunk layer goes in (made when missing, as an output
+    file's folder is; the chunk's file name is derived, see module doc)."""
+    if Path(folder).suffix in (".usd", ".usda", ".usdc"):
+        raise InputError(f"-o {folder}: with --chunk, -o names the folder the chunk layer goes in (its file "
+                         "name is made from the input, the settings and the frames), not a file")
+    return plan.add_folder("-o", folder)
 
 
 def frame_label(t: float) -> str:

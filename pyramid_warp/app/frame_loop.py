@@ -100,7 +100,7 @@ def plan_outputs(options: DeformOptions) -> tuple[OutputPlan, Path, Path | None,
     try:
         if options.chunk is not None:  # the chunk layer is named once the settings are known (ChunkRun.identify)
             report = None if options.report is None else plan.add("--report", options.report)
-            return plan, check_chunk_folder(options.output), None, report
+            return plan, check_chunk_folder(plan, options.output), None, report
         output = plan.add("-o", options.output, suffixes=OUTPUT_SUFFIXES)
         preview = None
         if options.write_preview and options.preview is not None:

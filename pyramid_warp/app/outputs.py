@@ -91,6 +91,18 @@ class OutputPlan:
         self._outputs.append(planned)
         return absolute
 
+    def add_folder(self, flag: str, path) -> Path:
+        """Register a folder outputs go in (``-o`` of a chunk run): made, with its missing parents,
+        when it does not exist (listed in :attr:`created_folders`, removed again by :meth:`discard`
+        while empty).  Raises InputError naming ``flag`` when it is a file or cannot be made or
+        written."""
+        absolute = Path(os.path.abspath(path))
+        what = f"{flag} {path}"
+        if absolute.exists() and not absolute.is_dir():
+            raise InputError(f"{what}: a file; name the folder the outputs go in")
+        self.created_folders.extend(_ensure_folder(absolute, what))
+        return absolute
+
     def check_inputs(self, files: dict[Path, str]) -> None:
         """Refuse any output that is one of ``files``, the files the run reads (path -> what it is,
         e.g. ``"the input shot.usda"``, ``"a layer of the layer stack of shot.usda"``; see
