@@ -106,3 +106,12 @@ def test_the_index_lists_every_page_and_the_readme_links_the_index():
         if page.name != "index.md":
             assert f"]({page.name})" in index, f"docs/index.md does not list {page.name}"
     assert "](docs/index.md)" in README.read_text()
+
+
+def test_every_relative_link_of_the_docs_resolves():
+    """A page moved or renamed must not leave a dead link in the README, docs/ or RESULTS.md."""
+    pages = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md")), ROOT / "benchmarks" / "RESULTS.md"]
+    dead = [(page.relative_to(ROOT), target) for page in pages
+            for target in re.findall(r"\]\(([^)#\s]+)(?:#[^)]*)?\)", page.read_text())
+            if not re.match(r"[a-z]+://", target) and not (page.parent / target).exists()]
+    assert dead == []
