@@ -168,6 +168,10 @@ def bunny():
     from pxr import Usd, UsdGeom
 
     path = os.path.join(os.path.dirname(wp.__file__), "examples", "assets", "bunny.usd")
+    if not os.path.isfile(path):  # a trimmed Warp install (the GPU machine's bundle) ships no examples
+        import pytest
+
+        pytest.skip(f"Warp's example bunny is not installed (looked at {path})")
     stage = Usd.Stage.Open(path)  # kept while the prim is read
     mesh = UsdGeom.Mesh(stage.GetPrimAtPath("/root/bunny"))
     return (np.array(mesh.GetPointsAttr().Get(), np.float64), np.array(mesh.GetFaceVertexCountsAttr().Get()),
