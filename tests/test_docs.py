@@ -36,11 +36,11 @@ def quick_start_commands(text: str) -> list[list[str]]:
 
 
 def test_the_readme_quick_start_runs_as_written_on_a_real_character(tmp_path, monkeypatch, capsys):
-    # RiggedSimple, flattened to the quick start's shot.usd (a skinned cylinder, 50 frames).
+    # RiggedSimple, flattened to the quick start's shot.usd (a skinned cylinder, 50 frames); out/ does not exist yet.
     Usd.Stage.Open(str(asset("RiggedSimple.usdz"))).Export(str(tmp_path / "shot.usd"))
     monkeypatch.chdir(tmp_path)
     commands = quick_start_commands(README.read_text())
-    assert [c[0] for c in commands] == ["pyramid-warp", "mkdir", "pyramid-warp", "usdview"], commands
+    assert [c[0] for c in commands] == ["pyramid-warp", "pyramid-warp", "usdview"], commands
     viewed = []
     for words in commands:
         if words[0] == "pyramid-warp":
