@@ -66,12 +66,12 @@ class Case:
         return pw.Deformer(self.rest, self.counts, self.indices, config=config, device=device)
 
 
-def arm_case(num_points: int, folder: Path) -> Case:
+def arm_case(num_points: int, folder: Path, device: str = "cpu") -> Case:
     from pxr import Usd, UsdGeom
 
     rings, segments = ARMS[num_points]
     path = scenes.write_arm_scene(folder / f"arm_{num_points}.usda", rings=rings, segments=segments)
-    mesh = characters._read("arm", path, 1)[0]
+    mesh = characters._read("arm", path, 1, str(device))[0]
     stage = Usd.Stage.Open(str(path))
     body = stage.GetPrimAtPath("/Arm/Body")
     attract = np.asarray(UsdGeom.PrimvarsAPI(body).GetPrimvar("pyramid:attract").Get(), dtype=np.float64)
@@ -79,8 +79,8 @@ def arm_case(num_points: int, folder: Path) -> Case:
                 {"height_mode": "scale_safe"})
 
 
-def character_case(name: str) -> Case:
-    mesh = characters.load_character(name, cache=HERE / ".cache")[0]
+def character_case(name: str, device: str = "cpu") -> Case:
+    mesh = characters.load_character(name, cache=HERE / ".cache", device=str(device))[0]
     return Case(name, mesh.rest, mesh.counts, mesh.indices, mesh.frames, None, {})
 
 
@@ -158,7 +158,7 @@ def bench_case(case: Case, frame_index: int, device, iterations, repeats: int, t
     diagonal = bbox_diagonal(points)
     ref, ref_info = reference(case, points, tolerance, device, max_iterations)
     move_rms, move_max = rms_share(ref, points, diagonal), max_share(ref, points, diagonal)
-    q = bind_quality(case.rest, case.counts, case.indices)
+    q = bind_quality(case.rest, case.counts, case.indices, device=str(device))
     input_folds = fold_mask(q, q.welding.collapse(points))
     variants = {(s, n): case.deformer(device, solver=s, iterations=n) for s in SOLVERS for n in iterations}
     # A candidate the solver does not use: Chebyshev with rho = 1 - restoring share, the eigenvalue

@@ -44,21 +44,21 @@ def asset_path(character: str, assets: Path = ASSETS) -> Path:
 
 
 def load_character(character: str, assets: Path = ASSETS, cache: Path | None = None,
-                   stride: int | None = None) -> list[SkinnedMesh]:
+                   stride: int | None = None, device: str = "cpu") -> list[SkinnedMesh]:
     """Every skinned mesh of ``character`` with its input on the frame grid (cached in ``cache``)."""
     stride = stride if stride is not None else FRAME_STRIDE.get(character, 1)
     if cache is not None:
         file = Path(cache) / f"{character}_s{stride}.npz"
         if file.is_file():
             return _from_npz(character, np.load(file, allow_pickle=False))
-    meshes = _read(character, asset_path(character, assets), stride)
+    meshes = _read(character, asset_path(character, assets), stride, device)
     if cache is not None:
         Path(cache).mkdir(parents=True, exist_ok=True)
         _to_npz(meshes, Path(cache) / f"{character}_s{stride}.npz")
     return meshes
 
 
-def _read(character: str, path: Path, stride: int) -> list[SkinnedMesh]:
+def _read(character: str, path: Path, stride: int, device: str = "cpu") -> list[SkinnedMesh]:
     from pyramid_warp.usd.reader import load_skins
     from pyramid_warp.usd.stage import find_skel_bindings
     from pyramid_warp.usd.stage import make_frame_grid, open_stage, read_stage_metrics
@@ -66,7 +66,7 @@ def _read(character: str, path: Path, stride: int) -> list[SkinnedMesh]:
     stage = open_stage(path)
     metrics = read_stage_metrics(stage)
     prims = [stage.GetPrimAtPath(p) for p in sorted(find_skel_bindings(stage))]
-    skins = load_skins(stage, prims, "cpu", reference_time=metrics.start)
+    skins = load_skins(stage, prims, device, reference_time=metrics.start)  # skinned where the study runs
     grid = make_frame_grid(f"{metrics.start:g}:{metrics.end:g}x{stride}" if stride > 1 else None, metrics.start, metrics.end)
     meshes = []
     for skin in skins:

@@ -156,23 +156,24 @@ def bent_tube(num_points: int, bend_degrees: float = 110.0) -> convergence.Case:
     return convergence.Case(f"tube {len(rest)}", rest, counts, indices, bent[None], attract, {})
 
 
-def arm(num_points: int, folder: Path) -> tuple[convergence.Case, int]:
+def arm(num_points: int, folder: Path, device: str = "cpu") -> tuple[convergence.Case, int]:
     """The demo arm of about ``num_points`` vertices at frame 24 (the most bent)."""
     rings = max(int(round(np.sqrt(num_points))), 4)
     segments = max(int(round((num_points - 2) / rings)), 6)
     convergence.ARMS.setdefault(rings * segments + 2, (rings, segments))
-    return convergence.arm_case(rings * segments + 2, folder), 23
+    return convergence.arm_case(rings * segments + 2, folder, device), 23
 
 
-def load_mesh(name: str, folder: Path) -> tuple[convergence.Case, int]:
-    """The case and the frame index the study solves, for a ``--meshes`` name."""
+def load_mesh(name: str, folder: Path, device: str = "cpu") -> tuple[convergence.Case, int]:
+    """The case and the frame index the study solves, for a ``--meshes`` name (skinned on ``device``:
+    the GPU machine's Warp has no CPU compiler)."""
     kind, _, size = name.partition(":")
     if kind == "tube":
         return bent_tube(int(size)), 0
     if kind == "arm":
-        return arm(int(size), folder)
+        return arm(int(size), folder, device)
     if name in characters.CHARACTERS:
-        case = convergence.character_case(name)
+        case = convergence.character_case(name, device)
         return case, len(case.frames) // 2
     raise SystemExit(f"--meshes {name!r}: expected tube:N, arm:N or one of {sorted(characters.CHARACTERS)}")
 
@@ -188,7 +189,7 @@ def study_mesh(case: convergence.Case, frame_index: int, configurations, device:
     """Every configuration's rows on one mesh, with the references they were measured against."""
     points = case.frames[frame_index]
     diagonal = bbox_diagonal(points)
-    quality_model = bind_quality(case.rest, case.counts, case.indices)
+    quality_model = bind_quality(case.rest, case.counts, case.indices, device=device)
     input_folds = fold_mask(quality_model, quality_model.welding.collapse(points))
     variants, energies = {}, {}
     for configuration in configurations:
@@ -315,7 +316,7 @@ def run(meshes, configurations, device: str = "cpu", repeats: int = 3, reference
     with tempfile.TemporaryDirectory() as folder:
         for name in meshes:
             began = time.perf_counter()
-            case, frame_index = load_mesh(name, Path(folder))
+            case, frame_index = load_mesh(name, Path(folder), device)
             log(f"{case.label} ({name}), frame {frame_index + 1}:")
             entry = study_mesh(case, frame_index, configurations, device, repeats, reference_tolerance,
                                reference_iterations, log)
