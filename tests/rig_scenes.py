@@ -12,21 +12,10 @@ from pathlib import Path
 
 import numpy as np
 from pxr import Gf, Sdf, Usd, UsdGeom, UsdSkel, Vt
+from usd_test_helpers import new_stage
 
 JOINTS = ["root", "root/elbow", "root/elbow/wrist"]
 LENGTH, RADIUS = 20.0, 2.5  # a limb of 20 units: its diagonal is about 21
-
-
-def new_stage(frames: int) -> Usd.Stage:
-    stage = Usd.Stage.CreateInMemory()
-    UsdGeom.SetStageUpAxis(stage, UsdGeom.Tokens.y)
-    UsdGeom.SetStageMetersPerUnit(stage, 0.01)
-    stage.SetTimeCodesPerSecond(24)
-    stage.SetStartTimeCode(1)
-    stage.SetEndTimeCode(frames)
-    world = UsdGeom.Xform.Define(stage, "/World")
-    stage.SetDefaultPrim(world.GetPrim())
-    return stage
 
 
 def tube(rings: int = 9, segments: int = 8, length: float = LENGTH, radius: float = RADIUS):

@@ -82,14 +82,9 @@ def file_hash(path) -> str:
     return hashlib.sha256(Path(path).read_bytes()).hexdigest()
 
 
-def write_sheet_stage(path, frames: int = 4, *, animate: bool = True, nan_at: float | None = None,
-                      topology_change_at: float | None = None, weight_values=None, parent_matrix=None,
-                      role: bool = True) -> Path:
-    """A 4 x 4 quad sheet ``/World/Sheet`` (25 points) with time-sampled points rising by 0.1 per
-    frame, and optional faults: a NaN point at ``nan_at``, different faceVertexIndices from
-    ``topology_change_at``, a ``primvars:pyramid:attract`` of ``weight_values``, no animation."""
-    from pxr import Gf, Sdf, Vt
-
+def new_stage(frames: int) -> Usd.Stage:
+    """An in-memory stage as exporters write them: Y up, centimetres, 24 fps, frames 1 to ``frames``,
+    its default prim the Xform ``/World``."""
     stage = Usd.Stage.CreateInMemory()
     UsdGeom.SetStageUpAxis(stage, UsdGeom.Tokens.y)
     UsdGeom.SetStageMetersPerUnit(stage, 0.01)
@@ -98,6 +93,19 @@ def write_sheet_stage(path, frames: int = 4, *, animate: bool = True, nan_at: fl
     stage.SetEndTimeCode(frames)
     world = UsdGeom.Xform.Define(stage, "/World")
     stage.SetDefaultPrim(world.GetPrim())
+    return stage
+
+
+def write_sheet_stage(path, frames: int = 4, *, animate: bool = True, nan_at: float | None = None,
+                      topology_change_at: float | None = None, weight_values=None, parent_matrix=None,
+                      role: bool = True) -> Path:
+    """A 4 x 4 quad sheet ``/World/Sheet`` (25 points) with time-sampled points rising by 0.1 per
+    frame, and optional faults: a NaN point at ``nan_at``, different faceVertexIndices from
+    ``topology_change_at``, a ``primvars:pyramid:attract`` of ``weight_values``, no animation."""
+    from pxr import Gf, Sdf, Vt
+
+    stage = new_stage(frames)
+    world = UsdGeom.Xform(stage.GetPrimAtPath("/World"))
     if parent_matrix is not None:
         world.AddTransformOp().Set(Gf.Matrix4d(*np.asarray(parent_matrix, float).ravel()))
     u = np.linspace(0.0, 4.0, 5)
