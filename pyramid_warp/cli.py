@@ -226,18 +226,24 @@ def _cli_settings(args) -> dict:
     return settings
 
 
+def _shared_deform_fields(args) -> dict:
+    """The DeformOptions fields of the flags ``deform`` and ``farm`` share (farm applies them to
+    every shot)."""
+    return {"meshes": tuple(args.mesh), "colliders": tuple(args.collider), "frames": args.frames,
+            "device": args.device, "settings": _cli_settings(args), "settings_source": CLI_SOURCE,
+            "config_file": args.config, "preset": args.preset, "rest_frame": args.rest_frame,
+            "save_every": args.save_every, "input_samples": True if args.input_samples else None,
+            "authoring": args.authoring}
+
+
 def _run_deform(args) -> int:
     from .app.frame_loop import DeformOptions, deform
     from .app.progress import Progress
 
     options = DeformOptions(
-        input=args.input, output=args.output, meshes=tuple(args.mesh), colliders=tuple(args.collider),
-        frames=args.frames, device=args.device, settings=_cli_settings(args), settings_source=CLI_SOURCE,
-        config_file=args.config,
-        report=args.report, preview=args.preview, write_preview=not args.no_preview, rest_frame=args.rest_frame,
-        save_every=args.save_every, input_samples=True if args.input_samples else None, preset=args.preset,
-        state_every=args.state_every, resume=args.resume, authoring=args.authoring,
-        allow_stacked=args.allow_stacked,
+        input=args.input, output=args.output, **_shared_deform_fields(args), report=args.report,
+        preview=args.preview, write_preview=not args.no_preview, state_every=args.state_every,
+        resume=args.resume, allow_stacked=args.allow_stacked,
     )
     if args.state_every < 0:
         raise ValueError(f"--state-every {args.state_every}: must be >= 0")
@@ -270,12 +276,12 @@ def _run_deform(args) -> int:
 
 def _run_farm(args) -> int:
     """``pyramid-warp farm``: run, print the summary, exit 0, or 2 / 1 when a shot failed."""
-    from .farm import FarmSpec, deform_fields, progress_line, run_farm, summary_lines
+    from .farm import FarmSpec, progress_line, run_farm, summary_lines
 
     spec = FarmSpec(inputs=list(args.inputs), output_dir=args.output_dir, chunk_frames=args.chunk_frames,
                     workers=args.workers, address=args.address, gpus_per_task=args.gpus_per_task,
                     retries=args.retries, overlap=args.overlap, report=args.report,
-                    deform=deform_fields(args, _cli_settings(args)))
+                    deform=_shared_deform_fields(args))
     report = run_farm(spec, echo=None if args.quiet else progress_line)
     for line in summary_lines(report):
         print(line)

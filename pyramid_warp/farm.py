@@ -87,14 +87,6 @@ def progress_line(line: str) -> None:
     print(line, file=sys.stderr, flush=True)
 
 
-def deform_fields(args, settings: dict) -> dict:
-    """The deform options of ``pyramid-warp farm`` applied to every shot (DeformOptions fields)."""
-    return {"meshes": tuple(args.mesh), "colliders": tuple(args.collider), "frames": args.frames,
-            "device": args.device, "settings": settings, "config_file": args.config, "preset": args.preset,
-            "rest_frame": args.rest_frame, "save_every": args.save_every,
-            "input_samples": True if args.input_samples else None, "authoring": args.authoring}
-
-
 def run_farm(spec: FarmSpec, echo=None, chunk_runner=None) -> dict:
     """Run every shot of ``spec`` on Ray; returns the summary report (also written, atomically, to
     ``spec.report`` or OUTDIR/farm_report.json).  ``echo`` prints progress lines (None: silent).
