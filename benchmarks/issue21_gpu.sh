@@ -22,13 +22,7 @@ set -uo pipefail
 OUT="${OUT:-/tmp/out}"
 BASE="${BASE:-.gpu/base}"
 POINTS="${POINTS:-100000 1000000}"
-mkdir -p "$OUT" /tmp/site /tmp/kc
-if [ ! -d /tmp/site/warp ]; then
-  cat /tmp/stage/a .gpu/b/warp.part2 | xz -d | tar -x -C /tmp/site
-  python3 -m pip install -q --no-index --no-deps --no-compile --target /tmp/site .gpu/b/*.whl
-fi
-tar -xJf .gpu/kcache.tar.xz -C /tmp/kc
-export WARP_CACHE_PATH=/tmp/kc/kcache
+source "$(dirname "$0")/gpu_setup.sh"
 nvidia-smi --query-gpu=name,driver_version --format=csv,noheader | tee "$OUT/card.txt"
 for side in base new; do
   root=$([ "$side" = base ] && echo "$BASE" || echo "$PWD")

@@ -14,13 +14,8 @@
 # PYRAMID_WARP_ASSETS may name a carried copy of the usd-wg characters; without one their tests skip.
 set -euo pipefail
 OUT="${OUT:-/tmp/out}"
-mkdir -p "$OUT" /tmp/site /tmp/kc
-if [ ! -d /tmp/site/warp ]; then
-  cat /tmp/stage/a .gpu/b/warp.part2 | xz -d | tar -x -C /tmp/site
-  python3 -m pip install -q --no-index --no-deps --no-compile --target /tmp/site .gpu/b/*.whl
-fi
-tar -xJf .gpu/kcache.tar.xz -C /tmp/kc
-export PYTHONPATH="/tmp/site:$PWD" WARP_CACHE_PATH=/tmp/kc/kcache PYRAMID_WARP_CPU_RESULTS="$PWD/.gpu/cpu.npz"
+source "$(dirname "$0")/gpu_setup.sh"
+export PYTHONPATH="/tmp/site:$PWD" PYRAMID_WARP_CPU_RESULTS="$PWD/.gpu/cpu.npz"
 nvidia-smi --query-gpu=name,driver_version --format=csv,noheader | tee "$OUT/card.txt"
 (python3 -m pytest -q -m cuda -p no:cacheprovider tests 2>&1 || true) | tail -15 | tee "$OUT/tests.txt"
 python3 benchmarks/bench_pipeline.py --device cuda:0 --points 100000 --frames 240 --iterations 20 \

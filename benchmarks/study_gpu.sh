@@ -13,13 +13,8 @@
 # most of the run).
 set -euo pipefail
 OUT="${OUT:-/tmp/out}"
-mkdir -p "$OUT" /tmp/site /tmp/kc
-if [ ! -d /tmp/site/warp ]; then
-  cat /tmp/stage/a .gpu/b/warp.part2 | xz -d | tar -x -C /tmp/site
-  python3 -m pip install -q --no-index --no-deps --no-compile --target /tmp/site .gpu/b/*.whl
-fi
-tar -xJf .gpu/kcache.tar.xz -C /tmp/kc
-export PYTHONPATH="/tmp/site:$PWD" WARP_CACHE_PATH=/tmp/kc/kcache
+source "$(dirname "$0")/gpu_setup.sh"
+export PYTHONPATH="/tmp/site:$PWD"
 nvidia-smi --query-gpu=name,driver_version --format=csv,noheader | tee "$OUT/card.txt"
 MESHES="${STUDY_MESHES:-tube:10000 tube:100000 arm:19882 tube:1000000}"
 if [ -n "${PYRAMID_WARP_ASSETS:-}" ]; then MESHES="$MESHES CesiumMan RiggedFigure RiggedSimple Elephant"; fi
