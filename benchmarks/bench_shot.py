@@ -1,7 +1,7 @@
 """The production shot of issue 24, end to end: frames per second with the time split, memory, and the output checked.
 
     python benchmarks/bench_shot.py [--points 100000] [--frames 1000] [--device cuda:0]
-                                    [--presets preview,production,reference] [--reference-frames 50]
+                                    [--presets preview,production,reference] [--reference-frames 20]
                                     [--split-frames 100] [--in-process] [--no-report] [--json FILE]
                                     [--folder DIR] [--keep]
 
@@ -62,6 +62,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a sourc
 
 import numpy as np  # noqa: E402
 import warp as wp  # noqa: E402
+
+wp.config.quiet = True  # before the kernels' import starts Warp
 from pxr import Gf, Sdf, Usd, UsdGeom, UsdValidation, Vt  # noqa: E402
 
 import pyramid_warp as pw  # noqa: E402
@@ -512,7 +514,7 @@ def main(argv=None) -> int:
     parser.add_argument("--device", default=None, help="default: cuda:0 if present, else cpu")
     parser.add_argument("--presets", type=_presets, default=["preview", "production", "reference"],
                         metavar="NAME[,NAME...]")
-    parser.add_argument("--reference-frames", type=int, default=50,
+    parser.add_argument("--reference-frames", type=int, default=20,
                         help="the reference preset solves only the shot's first N frames (it is slow)")
     parser.add_argument("--split-frames", type=int, default=100,
                         help="frames of the instrumented run that measures the kernel split (0: none)")
@@ -532,7 +534,6 @@ def main(argv=None) -> int:
     parser.add_argument("--answer", help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     wp.config.log_level = wp.LOG_WARNING
-    wp.config.quiet = True
     if args.measure_preset:
         row = measure_preset(Path(args.input), Path(args.folder), args.measure_preset, args.preset_frames,
                              args.device, args.split_frames, not args.no_report)
