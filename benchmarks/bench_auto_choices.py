@@ -40,7 +40,7 @@ from pathlib import Path
 import numpy as np
 import warp as wp
 
-wp.config.quiet = True  # before the kernels' import starts Warp
+wp.config.log_level = wp.LOG_WARNING  # set before the kernels' import starts Warp
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))

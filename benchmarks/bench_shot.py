@@ -63,7 +63,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a sourc
 import numpy as np  # noqa: E402
 import warp as wp  # noqa: E402
 
-wp.config.quiet = True  # before the kernels' import starts Warp
+wp.config.log_level = wp.LOG_WARNING  # set before the kernels' import starts Warp
 from pxr import Gf, Sdf, Usd, UsdGeom, UsdValidation, Vt  # noqa: E402
 
 import pyramid_warp as pw  # noqa: E402
@@ -533,7 +533,6 @@ def main(argv=None) -> int:
     parser.add_argument("--preset-frames", type=int, help=argparse.SUPPRESS)
     parser.add_argument("--answer", help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
-    wp.config.log_level = wp.LOG_WARNING
     if args.measure_preset:
         row = measure_preset(Path(args.input), Path(args.folder), args.measure_preset, args.preset_frames,
                              args.device, args.split_frames, not args.no_report)
