@@ -25,8 +25,8 @@ The choices, and how each is forced through public settings:
 Each variant is one :class:`pyramid_warp.Deformer` (the production defaults unless said) solving
 ``--frames`` frames spread over the character's animation, each frame's wall time from its input
 on the device to its result back on the host (collision pass 1 included where it runs), after a
-first solve that compiles and probes.  Prints a Markdown table of the median ms per frame; ``--json``
-writes every figure.
+first solve that compiles and probes.  Prints a Markdown table of the median ms per frame and each
+variant's bind time (where ``auto`` runs its height probe); ``--json`` writes every figure.
 """
 
 from __future__ import annotations
@@ -131,18 +131,21 @@ def measure(mesh: characters.SkinnedMesh, device: str, frames: int, repeats: int
         "height_mode": chosen, "other_height_mode": OTHER_HEIGHT_MODE[chosen], "open": open_mesh,
         "volume": "off (open mesh; cannot be forced on)" if open_mesh else "on (closed mesh)",
         "ms": {name: float(np.median(v.ms)) for name, v in variants.items()},
+        # The bind's wall time: "auto" pays for the height probe there, a forced mode does not.
+        "bind_s": {name: float(sum(v.deformer.bind_seconds.values())) for name, v in variants.items()},
     }
 
 
 def markdown_table(rows: list[dict]) -> str:
-    lines = ["| character (points) | automatic ms | height mode: chosen / other ms | far collider ms "
-             "| terms alone ms / coupled sweep forced ms | volume term |", "|---|---|---|---|---|---|"]
+    lines = ["| character (points) | automatic ms | height mode: chosen / other ms | bind s: auto / other mode "
+             "| far collider ms | terms alone ms / coupled sweep forced ms | volume term |", "|---|---|---|---|---|---|---|"]
     for r in rows:
         ms = r["ms"]
         base, alone = ms["automatic"], ms["terms alone"]
         lines.append(
             f"| {r['character']} ({r['points']}) | {base:.2f} | {r['height_mode']} / {r['other_height_mode']} "
             f"{ms['other height mode']:.2f} ({ms['other height mode'] / base:.2f}x) "
+            f"| {r['bind_s']['automatic']:.2f} / {r['bind_s']['other height mode']:.2f} "
             f"| {ms['far collider']:.2f} ({ms['far collider'] / base:.2f}x) "
             f"| {alone:.2f} / {ms['terms alone, coupled sweep']:.2f} ({ms['terms alone, coupled sweep'] / alone:.2f}x) "
             f"| {r['volume']} |")

@@ -23,8 +23,8 @@ Per preset:
 * frames/s of the frame loop including USD writing (read + solve + write of the run's timing summary,
   the writer's last frames and the layer's save included) and of the whole run (set-up included);
 * the run's own split per frame, wall time on the host: read (USD reads and the skinning launch),
-  solve (collision pass 1, the solve with pass 2 inside it, the wait for the device) and write (handing
-  frames to the writer, the final save);
+  solve (collision pass 1, the solve with pass 2 inside it, the wait for the device and, with the
+  report, the frame's skin-quality figures) and write (handing frames to the writer, the final save);
 * the kernel split per frame, from a second, instrumented run of the first ``--split-frames``
   frames: skin (UsdSkel kernels), solve (the solver's kernels), collide (collider set-up, both
   collision passes and the collider BVH refits), output (the frame's output points and record),
