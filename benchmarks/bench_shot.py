@@ -25,15 +25,17 @@ Per preset:
 * the run's own split per frame, wall time on the host: read (USD reads and the skinning launch),
   solve (collision pass 1, the solve with pass 2 inside it, the wait for the device and, with the
   report, the frame's skin-quality figures) and write (handing frames to the writer, the final save);
-* the kernel split per frame, from a second, instrumented run of the first ``--split-frames``
-  frames: skin (UsdSkel kernels), solve (the solver's kernels), collide (collider set-up, both
-  collision passes and the collider BVH refits), output (the frame's output points and record),
-  quality (the report's skin-quality figures), copies (CUDA only: copies and fills).  The run's host timings cannot give this split on CUDA (the device
-  runs behind the host, and pass 2 runs inside the solve's captured graph), so it is measured per
-  kernel: on CUDA with Warp's activity timing (``wp.timing_begin``) and ``cuda_graph`` off, so that
-  every kernel is an activity of its own; on the CPU, where a launch runs while the caller waits, by
-  timing every ``wp.launch`` and BVH refit in this process (launches split over CPU threads count
-  their wall time once).  The instrumented run is not the timed one;
+* the kernel split per frame, from a second, instrumented run of up to ``--split-frames`` frames
+  (fewer where they would pass ``SPLIT_ITERATIONS`` iterations): skin (UsdSkel kernels), solve (the
+  solver's kernels), collide (collider set-up, both collision passes and the collider BVH refits),
+  output (the frame's output points and record), quality (the report's skin-quality figures),
+  copies (CUDA only: copies and fills).  The run's host timings cannot give this split on CUDA (the
+  device runs behind the host, and pass 2 runs inside the solve's captured graph), so it is measured
+  per kernel: on CUDA with Warp's activity timing (``wp.timing_begin``) and ``cuda_graph`` off, so
+  that every kernel is an activity of its own; on the CPU, where a launch runs while the caller
+  waits, by timing every ``wp.launch`` and BVH refit in this process (launches split over CPU
+  threads count their wall time once).  It leaves out the bind and the first frame (the rho probe,
+  the graph capture), and the instrumented run is not the timed one;
 * set-up seconds (stage, kernels, bind), peak GPU memory (the Warp memory pool's high-water mark; n/a
   on the CPU) and peak host RSS of the deforming process and of its writer process;
 * the output checked: UsdValidation's validators on the delta layer and on the composed preview
@@ -94,6 +96,9 @@ KERNEL_PARTS = {
     "quality": ("quality",),
 }
 SPLIT_PARTS = (*KERNEL_PARTS, "copies", "other")
+#: The instrumented run solves at most this many iterations in all (every launch is an activity with
+#: its own events on CUDA): a reference frame's 20,000 iterations take one frame.
+SPLIT_ITERATIONS = 20_000
 
 
 def shot_size(points: int) -> tuple[int, int]:
@@ -266,9 +271,12 @@ def kernel_split(source: Path, folder: Path, preset: str, frames: int, device: s
     options = dict(frames=f"1:{frames + 1}", device=device, preset=preset, report_path=report, preview=False)
     if wp.get_device(device).is_cuda:
         cuda = wp.TIMING_KERNEL | wp.TIMING_KERNEL_BUILTIN | wp.TIMING_MEMCPY | wp.TIMING_MEMSET
-        pw.deform_stage(source, output, cuda_graph=False, progress=_AfterFirstFrame(lambda: wp.timing_begin(cuda)),
-                        **options)
-        split = cuda_split_milliseconds(wp.timing_end())
+        try:
+            pw.deform_stage(source, output, cuda_graph=False, progress=_AfterFirstFrame(lambda: wp.timing_begin(cuda)),
+                            **options)
+        finally:
+            activities = wp.timing_end()
+        split = cuda_split_milliseconds(activities)
         how = "CUDA activity timing, cuda_graph off"
     else:
         with CpuKernelClock() as clock:
@@ -416,8 +424,8 @@ def measure_preset(source: Path, folder: Path, preset: str, frames: int, device:
     }
     result.update(check_output(report))
     if split_frames > 0 and frames > 1:  # the split leaves out the first frame
-        result["kernel_split"] = kernel_split(source, folder, preset, min(split_frames, frames - 1), s["device"],
-                                              with_report)
+        split_frames = min(split_frames, frames - 1, max(1, SPLIT_ITERATIONS // max(result["iterations"], 1)))
+        result["kernel_split"] = kernel_split(source, folder, preset, split_frames, s["device"], with_report)
     return result
 
 
