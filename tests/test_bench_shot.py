@@ -53,3 +53,29 @@ def test_convex_depth_is_the_distance_behind_the_nearest_face():
     points = np.array([[0.0, 0.0, 0.0], [0.5, 1.9, 0.0], [1.5, 0.0, 0.0], [0.0, 0.0, -2.75]])
     depths = bench_shot.convex_depths(points, np.asarray(box.vertices), np.asarray(box.faces))
     np.testing.assert_allclose(depths, [1.0, 0.1, -0.5, 0.25], atol=1e-12)
+
+
+def test_the_cuda_split_sorts_warps_activity_names_by_kernel_module():
+    import warp as wp
+    from warp._src.utils import TimingResult
+
+    import pyramid_warp.kernels.collision as collision
+    import pyramid_warp.kernels.pyramid as pyramid
+    import pyramid_warp.kernels.skinning as skinning
+
+    wp.load_module(pyramid, device="cpu")  # hashes the modules: the names CUDA's activities carry
+    wp.load_module(collision, device="cpu")
+    wp.load_module(skinning, device="cpu")
+    def mangled(kernel):  # a generic kernel launches as one of its overloads
+        return (next(iter(kernel.overloads.values())) if kernel.is_generic else kernel).get_mangled_name()
+
+    names = {f"forward kernel {mangled(pyramid.pyramid_iteration)}": 1.0,
+             f"forward kernel {mangled(collision.pass2_resolve)}": 2.0,
+             f"forward kernel {mangled(skinning.skin_points_lbs)}": 4.0}
+    activities = [TimingResult(None, name, wp.TIMING_KERNEL, ms) for name, ms in names.items()]
+    activities += [TimingResult(None, "builtin kernel bvh_refit_kernel", wp.TIMING_KERNEL_BUILTIN, 8.0),
+                   TimingResult(None, "memcpy DtoH", wp.TIMING_MEMCPY, 16.0),
+                   TimingResult(None, "forward kernel someone_elses_kernel_0123abcd", wp.TIMING_KERNEL, 32.0)]
+    split = bench_shot.cuda_split_milliseconds(activities)
+    assert split == {"skin": 4.0, "solve": 1.0, "collide": 10.0, "output": 0.0, "quality": 0.0, "copies": 16.0,
+                     "other": 32.0}
