@@ -1,7 +1,7 @@
 """The production shot of issue 24, end to end: frames per second with the time split, memory, and the output checked.
 
     python benchmarks/bench_shot.py [--points 100000] [--frames 1000] [--device cuda:0]
-                                    [--presets preview,production,reference] [--reference-frames 20]
+                                    [--presets preview,production,reference] [--reference-frames 10]
                                     [--split-frames 100] [--in-process] [--no-report] [--json FILE]
                                     [--folder DIR] [--keep]
 
@@ -522,7 +522,7 @@ def main(argv=None) -> int:
     parser.add_argument("--device", default=None, help="default: cuda:0 if present, else cpu")
     parser.add_argument("--presets", type=_presets, default=["preview", "production", "reference"],
                         metavar="NAME[,NAME...]")
-    parser.add_argument("--reference-frames", type=int, default=20,
+    parser.add_argument("--reference-frames", type=int, default=10,
                         help="the reference preset solves only the shot's first N frames (it is slow)")
     parser.add_argument("--split-frames", type=int, default=100,
                         help="frames of the instrumented run that measures the kernel split (0: none)")

@@ -8,7 +8,9 @@
 # kcache).  Then two device calls back to back:
 #   1. carry [".gpu/a"]:  mkdir -p /tmp/stage && cp .gpu/a /tmp/stage/a
 #   2. carry [".gpu/b", ".gpu/kcache.tar.xz"]:  bash benchmarks/shot_gpu.sh
-# SHOT_ARGS adds or overrides bench_shot.py's flags (e.g. "--presets production --no-report").
+# SHOT_ARGS adds or overrides bench_shot.py's flags (e.g. "--presets production --no-report"); where
+# one call's 10 minutes do not hold the three presets (reference solves up to 20,000 float64
+# iterations a frame), run SHOT_ARGS="--presets preview,production", then SHOT_ARGS="--presets reference".
 set -euo pipefail
 OUT="${OUT:-/tmp/out}"
 source "$(dirname "$0")/gpu_setup.sh"
