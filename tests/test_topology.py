@@ -89,3 +89,47 @@ def test_frozen_non_manifold_vertices_follow_the_input():
     out = d.solve(pose)
     np.testing.assert_allclose(out[shared], pose[shared], atol=1e-6)
     assert np.isfinite(out).all()
+
+
+def _fan_triangles_reference(counts, indices):
+    """Every fan of every polygon by a loop: each triangle written from its smallest vertex, in the
+    order of first appearance, its weight the sum of 1/n over the fans holding it (1 for a triangle)."""
+    merged: dict[tuple, float] = {}
+    start = 0
+    for n in counts:
+        face = [int(v) for v in indices[start:start + n]]
+        start += n
+        fans = [[(face[0], face[1], face[2])]] if n == 3 else [
+            [(face[a], face[(a + s) % n], face[(a + s + 1) % n]) for s in range(1, n - 1)] for a in range(n)]
+        for fan in fans:
+            for tri in fan:
+                turn = tri.index(min(tri))
+                key = tri[turn:] + tri[:turn]
+                merged[key] = merged.get(key, 0.0) + (1.0 if n == 3 else 1.0 / n)
+    return np.array(list(merged), dtype=np.int32), np.array(list(merged.values()))
+
+
+@pytest.mark.parametrize("mesh", ["polygon_sphere", "mixed_cone", "tube", "duplicates"])
+def test_polygon_triangles_are_every_fan_merged_in_order_of_first_appearance(mesh):
+    from pyramid_warp.core.topology import polygon_triangles, triangle_fans
+
+    if mesh == "duplicates":  # a pentagon twice (one copy rotated), a hexagon, a quad over its triangle
+        counts = np.array([5, 5, 6, 3, 4])
+        indices = np.array([0, 1, 2, 3, 4, 2, 3, 4, 0, 1, 5, 6, 7, 8, 9, 10, 1, 3, 0, 0, 1, 3, 11])
+    else:
+        _, counts, indices = getattr(meshes, mesh)() if mesh != "tube" else meshes.tube(5, 7)
+    triangles, weights = polygon_triangles(counts, indices)
+    expected_triangles, expected_weights = _fan_triangles_reference(counts, indices)
+    np.testing.assert_array_equal(triangles, expected_triangles)
+    np.testing.assert_allclose(weights, expected_weights, rtol=1e-15)
+    # Each polygon's shares add up to its n - 2 triangles' worth.
+    assert np.isclose(weights.sum(), np.sum(np.asarray(counts) - 2))
+
+    # Each vertex's fan: (next, previous) of every triangle at it, in triangle order.
+    offsets, corners, fan_weights = triangle_fans(12, triangles, weights) if mesh == "duplicates" else \
+        triangle_fans(int(np.max(indices)) + 1, triangles, weights)
+    for v in range(len(offsets) - 1):
+        at = [(t, list(tri).index(v)) for t, tri in enumerate(triangles.tolist()) if v in tri]
+        expected = [(triangles[t][(r + 1) % 3], triangles[t][(r + 2) % 3]) for t, r in at]
+        assert corners[offsets[v]:offsets[v + 1]].tolist() == [list(p) for p in expected]
+        np.testing.assert_array_equal(fan_weights[offsets[v]:offsets[v + 1]], weights[[t for t, _ in at]])

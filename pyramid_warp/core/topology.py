@@ -258,13 +258,17 @@ def triangle_fans(num_points: int, triangles, weights) -> tuple[np.ndarray, np.n
     """Each vertex's incident triangles as (next, previous) corner pairs in winding order, in CSR
     form (offsets (N+1,), pairs (3T, 2), and each triangle's weight (3T,)): triangle (a, b, c) gives
     a the pair (b, c), b (c, a) and c (a, b), in triangle order."""
-    tri = np.asarray(triangles, dtype=np.int64).reshape(-1, 3)
+    tri = np.asarray(triangles, dtype=np.int32).reshape(-1, 3)
     corner = tri.ravel()
-    pairs = np.stack([np.roll(tri, -1, axis=1).ravel(), np.roll(tri, 1, axis=1).ravel()], axis=1)
-    order = np.argsort(corner * np.int64(corner.size) + np.arange(corner.size))  # unique keys: the stable order
+    order = np.argsort(corner, kind="stable")
+    triangle = order // 3
+    role = order - 3 * triangle
+    pairs = np.empty((corner.size, 2), dtype=np.int32)
+    pairs[:, 0] = tri[triangle, (role + 1) % 3]
+    pairs[:, 1] = tri[triangle, (role + 2) % 3]
     offsets = np.zeros(num_points + 1, dtype=np.int32)
     offsets[1:] = np.cumsum(np.bincount(corner, minlength=num_points))
-    return offsets, pairs[order].astype(np.int32), np.repeat(np.asarray(weights, np.float64), 3)[order]
+    return offsets, pairs, np.asarray(weights, np.float64)[triangle]
 
 
 def polygon_triangles(face_vertex_counts, face_vertex_indices) -> tuple[np.ndarray, np.ndarray]:
@@ -272,29 +276,82 @@ def polygon_triangles(face_vertex_counts, face_vertex_indices) -> tuple[np.ndarr
     the polygons' winding, (T,) weights), a triangle that two fans share merged into one.  Summed
     with these weights, what depends on a triangulation (the enclosed volume and its gradient) is
     the mean over the polygon's fans, the same whichever corner the polygon's list starts from (for
-    a quad: both diagonals, half each; a triangle face stays one triangle of weight 1)."""
+    a quad: both diagonals, half each; a triangle face stays one triangle of weight 1).
+
+    Triangles are listed in the order of their first appearance (face by face, fan by fan), each
+    written from its smallest vertex; the same triangle from two faces (duplicate faces) is merged
+    into its first."""
     counts = np.asarray(face_vertex_counts, dtype=np.int64)
     indices = np.asarray(face_vertex_indices, dtype=np.int64)
     starts = np.concatenate(([0], np.cumsum(counts)[:-1]))
-    # A triangle face is its own only fan; a polygon of n corners has n fans of n - 2 triangles.
-    per_face = np.where(counts == 3, 1, np.where(counts > 3, counts * (counts - 2), 0))
-    face = np.repeat(np.arange(len(counts)), per_face)
-    m = np.arange(per_face.sum()) - np.repeat(np.cumsum(per_face) - per_face, per_face)
-    size = counts[face]
-    apex, step = m // np.maximum(size - 2, 1), m % np.maximum(size - 2, 1) + 1
-
-    def at(offset):
-        return indices[starts[face] + (apex + offset) % size]
-
-    tris = np.stack([at(0), at(step), at(step + 1)], axis=1)
-    share = np.where(size == 3, 1.0, 1.0 / size)
-    # The same triangle from two fans (written from its smallest vertex) is merged.
+    # Which triangles a polygon's fans give, and how often, depends on its size only: one template
+    # per size, laid over all polygons of that size at once.
+    sizes = np.unique(counts[counts >= 3])
+    templates = {int(n): _fan_template(int(n)) for n in sizes}
+    per_face = np.zeros(len(counts), dtype=np.int64)
+    for n, (corners, _) in templates.items():
+        per_face[counts == n] = len(corners)
+    first_triangle = np.cumsum(per_face) - per_face
+    tris = np.empty((int(per_face.sum()), 3), dtype=np.int64)
+    weights = np.empty(len(tris))
+    for n, (corners, share) in templates.items():
+        faces = np.flatnonzero(counts == n)
+        rows = (first_triangle[faces][:, None] + np.arange(len(corners))).ravel()
+        tris[rows] = indices[(starts[faces][:, None, None] + corners).reshape(-1, 3)]
+        weights[rows] = np.tile(share, len(faces))
+    # Written from the smallest vertex (the winding kept), so that equal triangles have equal rows.
     lowest = np.argmin(tris, axis=1)
-    tris = tris[np.arange(len(tris))[:, None], (lowest[:, None] + np.arange(3)) % 3]
-    unique, first, inverse = np.unique(tris, axis=0, return_index=True, return_inverse=True)
-    weights = np.bincount(inverse.ravel(), weights=share, minlength=len(unique))
-    keep = np.argsort(first, kind="stable")  # in the order of the faces
-    return unique[keep].astype(np.int32), weights[keep]
+    tris = np.take_along_axis(tris, (lowest[:, None] + np.arange(3)) % 3, axis=1)
+    first, inverse = _first_rows(tris, int(indices.max()) + 1 if indices.size else 1)
+    if first.size < len(tris):
+        weights = np.bincount(inverse, weights=weights, minlength=first.size)
+        tris = tris[first]
+    return tris.astype(np.int32), weights
+
+
+def _fan_template(n: int) -> tuple[np.ndarray, np.ndarray]:
+    """The distinct triangles of all n fan triangulations of an n-gon, as corner positions in the
+    order they first appear (fan from corner 0, 1, ...; each fan in its winding), and their
+    weights: 1/n for each fan a triangle belongs to, added fan by fan (a triangle alone: weight 1)."""
+    if n == 3:
+        return np.array([[0, 1, 2]]), np.array([1.0])
+    corners: dict[tuple, list] = {}
+    for apex in range(n):
+        for step in range(1, n - 1):
+            triangle = (apex, (apex + step) % n, (apex + step + 1) % n)
+            turn = triangle.index(min(triangle))
+            key = triangle[turn:] + triangle[:turn]
+            corners.setdefault(key, [triangle, 0.0])[1] += 1.0 / n
+    listed = list(corners.values())
+    return np.array([t for t, _ in listed]), np.array([w for _, w in listed])
+
+
+def _first_rows(rows: np.ndarray, bound: int) -> tuple[np.ndarray, np.ndarray]:
+    """For (M, 3) non-negative int rows below ``bound``: the index of each distinct row's first
+    copy, in order, and the distinct row of every row (indices into the first array)."""
+    m = len(rows)
+    if bound ** 3 < 2 ** 62:
+        key = (rows[:, 0] * bound + rows[:, 1]) * bound + rows[:, 2]
+        if not _has_repeats(key):  # the usual mesh: no duplicate faces, nothing to merge
+            return np.arange(m), np.arange(m)
+        order = np.argsort(key, kind="stable")
+        ordered = key[order]
+        new = np.ones(m, dtype=bool)
+        new[1:] = ordered[1:] != ordered[:-1]
+    else:
+        order = np.lexsort(rows.T[::-1])
+        ordered = rows[order]
+        new = np.ones(m, dtype=bool)
+        new[1:] = np.any(ordered[1:] != ordered[:-1], axis=1)
+    if new.all():
+        return np.arange(m), np.arange(m)
+    group = np.empty(m, dtype=np.int64)
+    group[order] = np.cumsum(new) - 1
+    first_of_group = order[new]  # the stable sort puts each row's first copy first
+    rank = np.empty(first_of_group.size, dtype=np.int64)
+    by_position = np.argsort(first_of_group, kind="stable")
+    rank[by_position] = np.arange(first_of_group.size)
+    return first_of_group[by_position], rank[group]
 
 
 def triangulate(face_vertex_counts, face_vertex_indices, holes=(), left_handed: bool = False) -> np.ndarray:

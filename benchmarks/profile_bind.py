@@ -1,0 +1,172 @@
+"""Where a bind's time goes, step by step: wall and CPU seconds of each set-up step of a Deformer.
+
+    python benchmarks/profile_bind.py --device cuda:0 --points 100000 1000000 --constraints defaults pyramid-only
+    python benchmarks/profile_bind.py --device cpu --points 100000 --json bind.json
+
+The mesh is the bending closed tube of ``profile_solve.py`` (200 segments a ring, capped).  The
+steps run one after the other in the order ``Deformer.__init__`` runs them (there the hinges are
+built on a second thread beside the one-rings and pyramid coordinates), each timed by the wall
+clock and by ``time.process_time`` (the CPU time of every thread of the process: above the wall
+where NumPy or Warp's CPU launches use several cores).  The device steps (the probes) wait for the
+device before their clock stops.  Then the same mesh is bound once more by ``Deformer`` itself: its
+wall time and the steps it announces (``Deformer.bind_seconds``), the hinges overlapped.
+
+A first bind in the process (not timed) loads the kernels, so no step pays for compiling or
+loading a module.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import platform
+import sys
+import time
+from contextlib import contextmanager
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a source checkout
+
+import numpy as np  # noqa: E402
+import warp as wp  # noqa: E402
+
+import pyramid_warp as pw  # noqa: E402
+from benchmarks.profile_solve import CONSTRAINT_SETS, bent_tube, parse_settings  # noqa: E402
+from pyramid_warp.core import model as core_model  # noqa: E402
+from pyramid_warp.core.bind import FreezeReason, compute_pyramid_coordinates  # noqa: E402
+from pyramid_warp.core.hinges import build_hinges  # noqa: E402
+from pyramid_warp.core.topology import build_topology, weld_vertices  # noqa: E402
+from pyramid_warp.core.validation import bbox_diagonal  # noqa: E402
+from pyramid_warp.solver.height_probe import absolute_heights_fail  # noqa: E402
+from pyramid_warp.solver.pyramid import PyramidSolver  # noqa: E402
+
+
+class StepClock:
+    """Wall and CPU seconds of named steps, in the order they ran."""
+
+    def __init__(self, device):
+        self.device = device
+        self.rows: list[dict] = []
+
+    @contextmanager
+    def __call__(self, step: str, **details):
+        wall, cpu = time.perf_counter(), time.process_time()
+        row = dict(step=step, **details)
+        yield row
+        wp.synchronize_device(self.device)
+        row.update(wall_s=time.perf_counter() - wall, cpu_s=time.process_time() - cpu)
+        self.rows.append(row)
+
+
+def bind_steps(rest, counts, indices, config: pw.SolverConfig, device) -> list[dict]:
+    """Each step of a bind, serially (see the module docstring); returns the rows."""
+    clock = StepClock(device)
+    diagonal = bbox_diagonal(rest)
+    with clock("welding", points=len(rest)):
+        welding = weld_vertices(rest, counts, indices, config.weld_tolerance * diagonal)
+    welded = welding.collapse(rest) - rest.mean(axis=0)
+    n = welding.num_points
+    with clock("one-rings (build_topology)", vertices=n):
+        topology = build_topology(n, welding.face_vertex_counts, welding.face_vertex_indices, config.non_manifold)
+    with clock("pyramid coordinates", vertices=n) as row:
+        coords = compute_pyramid_coordinates(topology, welded, config.degenerate_tolerance)
+        row["frozen"] = int(np.count_nonzero(coords.degeneracy))
+    with clock("edge lengths and volume", slots=len(topology.ring_neighbors)):
+        owner = np.repeat(np.arange(n), topology.valence)
+        np.linalg.norm(welded[topology.ring_neighbors] - welded[owner], axis=1)
+        core_model.enclosed_volume(topology, welded)
+    with clock("build_model in all (the three above and the uploads)", vertices=n):
+        model = core_model.build_model(welded, welding.face_vertex_counts, welding.face_vertex_indices,
+                                       precision=config.precision, degenerate_tolerance=config.degenerate_tolerance,
+                                       non_manifold=config.non_manifold, device=str(device))
+    hinges = None
+    if config.bending_weight > 0.0:
+        with clock("bending hinges (core/hinges.py)", vertices=n) as row:
+            hinges = build_hinges(welding.face_vertex_counts, welding.face_vertex_indices, welded)
+            row["hinges"] = hinges.count
+    if config.stability_probe:
+        with clock("stability probe: its solver's buffers"):
+            probe_solver = PyramidSolver(model, config, hinges=hinges)
+        with clock("stability probe", vertices=n) as row:
+            unstable = probe_solver.find_unstable_vertices()
+            row["unstable"] = int(np.count_nonzero(unstable))
+        model = model.with_frozen(unstable, FreezeReason.UNSTABLE)
+    with clock("solver buffers"):
+        solver = PyramidSolver(model, config, hinges=hinges)
+    if config.height_mode == "auto":
+        # The Deformer's own weights (quasi-static), as its height probe takes them.
+        twin = pw.Deformer.__new__(pw.Deformer)
+        twin.config, twin.model, twin.welding, twin.solver = config, model, welding, solver
+        weights = twin.constraint_weights(quasi_static=True)
+        if config.solver == "chebyshev" and config.rho <= 0.0 and config.iterations > config.chebyshev_delay:
+            with clock("rho probe (the height probe's Chebyshev solve)") as row:
+                solver.set_scale_safe(np.zeros(n, dtype=bool))
+                solver.set_weights(dataclasses.replace(weights, inertia=None))
+                row["rho"] = solver.estimate_rho()
+        with clock("height probe (one solve of the bend)") as row:
+            fails, probe = absolute_heights_fail(solver, weights)
+            row["scale_safe"] = bool(fails)
+    return clock.rows
+
+
+def profile(points: int, constraints: str, settings: dict, device) -> dict:
+    rest, counts, indices, _ = bent_tube(points, 60.0)
+    config = pw.SolverConfig(**{**CONSTRAINT_SETS[constraints], **settings})
+    steps = bind_steps(rest, counts, indices, config, device)
+    wall, cpu = time.perf_counter(), time.process_time()
+    deformer = pw.Deformer(rest, counts, indices, config=config, device=str(device))
+    wp.synchronize_device(device)
+    return dict(constraints=constraints, settings=settings, vertices=deformer.num_solver_points, steps=steps,
+                deformer_wall_s=time.perf_counter() - wall, deformer_cpu_s=time.process_time() - cpu,
+                deformer_steps=dict(deformer.bind_seconds))
+
+
+def markdown(record: dict) -> str:
+    lines = [f"**{record['vertices']:,} vertices, {record['constraints']}**"
+             + (f" ({record['settings']})" if record["settings"] else ""), "",
+             "| step | wall s | CPU s | details |", "|---|---:|---:|---|"]
+    for row in record["steps"]:
+        details = ", ".join(f"{k} {v}" for k, v in row.items() if k not in ("step", "wall_s", "cpu_s"))
+        lines.append(f"| {row['step']} | {row['wall_s']:.3f} | {row['cpu_s']:.3f} | {details} |")
+    lines.append(f"| **Deformer(...)** (hinges overlapped) | **{record['deformer_wall_s']:.3f}** | "
+                 f"{record['deformer_cpu_s']:.3f} | |")
+    for step, seconds in record["deformer_steps"].items():
+        lines.append(f"| &nbsp;&nbsp;{step} | {seconds:.3f} | | |")
+    return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--device", default="cpu")
+    parser.add_argument("--points", type=int, nargs="+", default=[100_000])
+    parser.add_argument("--constraints", nargs="+", default=["defaults", "pyramid-only"],
+                        choices=sorted(CONSTRAINT_SETS))
+    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                        help="a SolverConfig setting (repeatable)")
+    parser.add_argument("--json", type=Path, help="also write the records here")
+    args = parser.parse_args(argv)
+    wp.config.quiet = True
+    wp.init()
+    device = wp.get_device(args.device)
+    device_name = device.name if device.is_cuda else (platform.processor() or "CPU")
+    settings = parse_settings(args.set)
+    print(f"device {device} ({device_name}), warp {wp.__version__}\n")
+    warm_rest, warm_counts, warm_indices, _ = bent_tube(2000, 60.0)
+    for constraints in args.constraints:  # load every kernel the binds use
+        pw.Deformer(warm_rest, warm_counts, warm_indices,
+                    config=pw.SolverConfig(**{**CONSTRAINT_SETS[constraints], **settings}), device=str(device))
+    records = []
+    for points in args.points:
+        for constraints in args.constraints:
+            record = profile(points, constraints, settings, device)
+            record.update(device=str(device), device_name=device_name)
+            records.append(record)
+            print(markdown(record) + "\n", flush=True)
+    if args.json:
+        args.json.write_text(json.dumps(records, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
