@@ -49,6 +49,9 @@ class Model:
     heights: wp.array
     edge_rest_length_device: wp.array
     rest_points_device: wp.array
+    #: Rest-pose quantities computed on first use (the probes' vertex frames), shared by the copies
+    #: :meth:`with_frozen` makes: they have the same rest pose and rings.
+    derived: dict = dataclasses.field(default_factory=dict, compare=False, repr=False)
 
     @property
     def num_points(self) -> int:

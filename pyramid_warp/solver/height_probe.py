@@ -59,17 +59,22 @@ def ring_strain_rms(model, points: np.ndarray, slots: np.ndarray | None = None) 
     owner = model.ring_owner
     neighbors = model.topology.ring_neighbors.astype(np.int64)
     if slots is None:
-        slots = np.flatnonzero((model.edge_rest_length > 0) & ~model.coords.frozen[owner])
+        slots = free_slots(model)
     length = np.linalg.norm(points[neighbors[slots]] - points[owner[slots]], axis=1)
     strain = length / model.edge_rest_length[slots] - 1.0
     return float(np.sqrt(np.mean(strain * strain))) if strain.size else 0.0
+
+
+def free_slots(model) -> np.ndarray:
+    """The ring slots of the model's free vertices that have a rest length (the strain's slots)."""
+    return np.flatnonzero((model.edge_rest_length > 0) & ~model.coords.frozen[model.ring_owner])
 
 
 def strain_sample(model, size: int = 16384) -> np.ndarray:
     """A fixed random subset of at most ``size`` free ring slots: enough to tell a collapsed skin
     (strain several times its input's) from a settled one at any mesh size, for a per-frame cost
     that does not grow with the mesh."""
-    slots = np.flatnonzero((model.edge_rest_length > 0) & ~model.coords.frozen[model.ring_owner])
+    slots = free_slots(model)
     if slots.size <= size:
         return slots
     return np.sort(np.random.default_rng(7).choice(slots, size=size, replace=False))
@@ -90,9 +95,10 @@ def absolute_heights_fail(solver, weights) -> tuple[bool, dict]:
     solver.step(result, result, SolverControl(target, dataclasses.replace(weights, inertia=None)))
     stats = solver.collect_stats()
     out = result.points.numpy().astype(np.float64)
+    slots = free_slots(model)
     probe = {
-        "input_strain": ring_strain_rms(model, pose),
-        "absolute_strain": ring_strain_rms(model, out),
+        "input_strain": ring_strain_rms(model, pose, slots),
+        "absolute_strain": ring_strain_rms(model, out, slots),
         "residual": float(stats.final_residual) if stats.residual_history.size else 0.0,
         "rollbacks": int(stats.rollbacks),
     }

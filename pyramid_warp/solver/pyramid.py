@@ -200,7 +200,7 @@ def vertex_frames(rest: np.ndarray, ring_offsets: np.ndarray, ring_neighbors: np
     neighbor = np.asarray(ring_neighbors, dtype=np.int64)
     if neighbor.size == 0:
         return frames
-    order = np.lexsort((neighbor, owner))  # each vertex's neighbours by number
+    order = np.argsort(owner * np.int64(n) + neighbor)  # each vertex's neighbours by number
     owner, neighbor = owner[order], neighbor[order]
     edge = rest[neighbor] - rest[owner]
     length = np.linalg.norm(edge, axis=1)
@@ -220,11 +220,14 @@ def vertex_frames(rest: np.ndarray, ring_offsets: np.ndarray, ring_neighbors: np
 
 
 def _first_slot(owner: np.ndarray, allowed: np.ndarray, n: int) -> np.ndarray:
-    """Per vertex, the first allowed slot of its (sorted) ring slots, -1 where none is."""
-    none = np.iinfo(np.int64).max
-    first = np.full(n, none)
-    np.minimum.at(first, owner[allowed], np.flatnonzero(allowed))
-    return np.where(first == none, -1, first)
+    """Per vertex, the first allowed slot of its ring slots (``owner`` sorted), -1 where none is."""
+    slots = np.flatnonzero(allowed)
+    owners = owner[slots]
+    leading = np.ones(slots.size, dtype=bool)
+    leading[1:] = owners[1:] != owners[:-1]
+    first = np.full(n, -1, dtype=np.int64)
+    first[owners[leading]] = slots[leading]
+    return first
 
 
 def restoring_share(weights: ConstraintWeights, sweep_weight: np.ndarray) -> float:
@@ -313,7 +316,6 @@ class PyramidSolver:
         self._stop_residual = config.tolerance
         self._step_target = rest  # the input of the last step (named on a non-finite error)
         self._rho_cache: dict[tuple, float] = {}
-        self._vertex_frames: np.ndarray | None = None
         self._graphs: dict[tuple, object] = {}
         self.scale_safe = np.zeros(n, dtype=bool)
         # Volume preservation needs an enclosed volume: on an open mesh the triangle-fan volume
@@ -612,10 +614,11 @@ class PyramidSolver:
     def _in_vertex_frames(self, draw: np.ndarray) -> np.ndarray:
         """A probe's seeded per-vertex draw, component k along axis k of each vertex's rest frame
         (:func:`vertex_frames`), so that the perturbation turns and moves with the rest pose."""
-        if self._vertex_frames is None:
-            self._vertex_frames = vertex_frames(self.model.rest_points, self.model.topology.ring_offsets,
-                                                self.model.topology.ring_neighbors)
-        return np.einsum("nij,nj->ni", self._vertex_frames, draw)
+        frames = self.model.derived.get("vertex_frames")
+        if frames is None:  # once per rest pose: the stability probe's solver and the deformer's share it
+            frames = self.model.derived["vertex_frames"] = vertex_frames(
+                self.model.rest_points, self.model.topology.ring_offsets, self.model.topology.ring_neighbors)
+        return np.einsum("nij,nj->ni", frames, draw)
 
     def _worst_deviation(self, points: wp.array) -> tuple[np.ndarray, float]:
         """Each vertex's distance from the rest pose, and the largest (inf when none is finite)."""
