@@ -58,9 +58,10 @@ class Deformer:
         config: solver settings (:class:`SolverConfig`; its defaults when omitted).
         device: Warp device, ``"cpu"`` or ``"cuda:N"``.
         up_axis: unit vector of "up" for gravity in dynamics.
-        on_bind_step: optional callable given a line saying which bind step starts (welding, the
-            one-rings and pyramid coordinates, the stability probe, the solver, the height probe);
-            :attr:`bind_seconds` keeps each step's wall time.
+        on_bind_step: optional callable given a line saying which bind step starts and how large
+            it is (welding, the one-rings, the pyramid coordinates, what is left of the bending
+            hinges, the stability probe, the solver, the rho probe, the height probe);
+            :attr:`bind_seconds` keeps each step's wall time (they add up to the bind's).
 
     Raises ``ValueError`` naming faces, edges or vertices for invalid meshes, and for non-manifold
     ones unless ``config.non_manifold == "freeze"``.
@@ -107,17 +108,19 @@ class Deformer:
             hinges_built = (pool.submit(build_hinges, self.welding.face_vertex_counts,
                                         self.welding.face_vertex_indices, welded_rest)
                             if self.config.bending_weight > 0.0 else None)
-            described = "one-rings and pyramid coordinates" + (", bending hinges" if hinges_built else "")
-            with step(f"{described} of {self.welding.num_points} vertices"):
-                model = self._bind(rest, welded_rest, face_vertex_counts, face_vertex_indices)
-                hinges = hinges_built.result() if hinges_built else None
+            model = self._bind(rest, welded_rest, face_vertex_counts, face_vertex_indices, step)
+            hinges = None
+            if hinges_built is not None:
+                with step(f"waiting for the bending hinges of {len(self.welding.face_vertex_counts)} faces "
+                          "(built on a second thread beside the one-rings)"):
+                    hinges = hinges_built.result()
         if self.welding.degenerate.any():  # coincident corners of one face are left unwelded, and frozen
             degenerate = np.zeros(model.num_points, dtype=bool)
             degenerate[self.welding.representative[self.welding.degenerate]] = True
             model = model.with_frozen(degenerate, FreezeReason.COINCIDENT_CORNERS)
         if self.config.stability_probe:
             # A bind step: the probe runs the pure iteration on a solver of its own.
-            with step("stability probe (freezes vertices whose sweep grows)"):
+            with step(f"stability probe of {model.num_points} vertices (freezes vertices whose sweep grows)"):
                 unstable = PyramidSolver(model, self.config, hinges=hinges).find_unstable_vertices()
             model = model.with_frozen(unstable, FreezeReason.UNSTABLE)
         self.model: Model = model
@@ -147,8 +150,8 @@ class Deformer:
         self.height_probe: dict = {}
         if self.config.height_mode == "auto" and self.model.num_points:
             # The probe is quasi-static whatever the run: the height mode is a property of the mesh.
-            with step("height probe (chooses absolute or scale-safe heights)"):
-                fails, self.height_probe = absolute_heights_fail(self.solver, self.constraint_weights(quasi_static=True))
+            fails, self.height_probe = absolute_heights_fail(self.solver, self.constraint_weights(quasi_static=True),
+                                                             step)
             self.height_mode = "scale_safe" if fails else "absolute"
             self.solver.set_scale_safe(np.full(self.num_solver_points, fails))
 
@@ -204,12 +207,12 @@ class Deformer:
 
         return step
 
-    def _bind(self, rest: np.ndarray, welded_rest: np.ndarray, face_vertex_counts, face_vertex_indices) -> Model:
+    def _bind(self, rest: np.ndarray, welded_rest: np.ndarray, face_vertex_counts, face_vertex_indices, step) -> Model:
         try:
             return build_model(welded_rest, self.welding.face_vertex_counts,
                                self.welding.face_vertex_indices, precision=self.config.precision,
                                degenerate_tolerance=self.config.degenerate_tolerance,
-                               non_manifold=self.config.non_manifold, device=self.device)
+                               non_manifold=self.config.non_manifold, device=self.device, step=step)
         except ValueError as exc:
             if self.welding.is_identity:
                 raise

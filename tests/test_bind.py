@@ -1,6 +1,8 @@
 """Bind-time pyramid coordinates against the independent per-vertex reference, and the degenerate
 vertex policy."""
 
+import time
+
 import meshes
 import numpy as np
 import pytest
@@ -125,12 +127,24 @@ def test_the_bind_announces_and_times_its_steps():
     points, counts, indices = meshes.tube(rings=12, segments=12)
     steps = []
     d = pw.Deformer(points, counts, indices, config=pw.SolverConfig(height_mode="auto"), on_bind_step=steps.append)
-    assert steps == [f"welding coincident vertices of {len(points)} points",
-                     f"one-rings and pyramid coordinates, bending hinges of {len(points)} vertices",
-                     "stability probe (freezes vertices whose sweep grows)",
+    n, faces = len(points), len(counts)
+    assert steps == [f"welding coincident vertices of {n} points",
+                     f"one-rings of {n} vertices",
+                     f"pyramid coordinates of {n} vertices on cpu",
+                     f"waiting for the bending hinges of {faces} faces (built on a second thread beside the one-rings)",
+                     f"stability probe of {n} vertices (freezes vertices whose sweep grows)",
                      "solver buffers",
-                     "height probe (chooses absolute or scale-safe heights)"]
+                     f"rho probe of {n} vertices (Chebyshev's spectral radius: 96 sweeps, then up to 3 accelerated checks)",
+                     f"height probe of {n} vertices (one solve of a bent rest pose: absolute or scale-safe heights)"]
     assert list(d.bind_seconds) == steps and all(s >= 0.0 for s in d.bind_seconds.values())
+    # The steps follow one another: their times add up to the bind's.
+    began = time.perf_counter()
+    d = pw.Deformer(points, counts, indices, config=pw.SolverConfig(height_mode="auto"))
+    assert sum(d.bind_seconds.values()) <= time.perf_counter() - began
+    # The rho probe, timed apart, is the one the solves use: the first solve measures no other.
+    rho = d.solver._rho_cache.copy()
+    d.solve(points)
+    assert d.solver._rho_cache == rho and d.stats.rho == next(iter(rho.values())) > 0.0
 
 
 def test_deform_says_what_the_set_up_is_doing(tmp_path, monkeypatch):
@@ -151,3 +165,59 @@ def test_deform_says_what_the_set_up_is_doing(tmp_path, monkeypatch):
     bound = [line for line in lines if line.startswith("bound /Arm/Body (82 points) in ")]
     assert len(bound) == 1 and lines.index(bound[0]) > lines.index(steps[-1])
     assert lines.index(bound[0]) < next(i for i, line in enumerate(lines) if line.startswith("frame "))
+
+
+def _kernel_cases():
+    """(points, counts, indices, tolerance) for the kernel against the NumPy bind: valence 3 (the cube
+    corners of a quad sphere) to 24 (a cone's apex), n-gons, open boundaries with straight borders, a
+    flat sheet, a rough concave sphere, degenerate rings of every geometric kind, and a mesh far
+    from the origin."""
+    grid = meshes.bumpy_grid(5, quads=True)
+    points = grid[0]
+    collinear = points.copy()
+    collinear[[1, 5, 7, 11], :] = collinear[6] + np.array([[0, 0, 0.1], [0, 0, 0.2], [0, 0, -0.1], [0, 0, -0.2]])
+    sliver = points.copy()
+    sliver[12] = 0.5 * (points[11] + points[13])  # zero-area triangles, a coincident projection
+    sliver[18] = sliver[17]
+    flat = meshes.bumpy_grid(8, quads=True)
+    flat[0][:, 1] = 0.0
+    rough = meshes.icosphere(2)
+    rough = (rough[0] + np.random.default_rng(1).normal(0.0, 0.3, rough[0].shape),) + rough[1:]
+    cube = meshes.quad_sphere(4)
+    # A border vertex between two long border edges, just off their line (a straight wedge at a
+    # coarse tolerance), with a fan of short edges: the limit misses it by more than its budget.
+    fan = np.linspace(0.0, np.pi, 8)[1:-1]
+    border = np.array([[0.0, 0.0, -0.012], [4.0, 0.0, 0.0], *[[0.1 * np.cos(a), 0.0, 0.1 * np.sin(a)] for a in fan],
+                       [-4.0, 0.0, 0.0]])
+    border_faces = np.array([[0, j, j + 1] for j in range(1, len(border) - 1)]).ravel()
+    cases = {
+        "quad sphere": cube, "cone": meshes.mixed_cone(24), "polygons": meshes.polygon_sphere(2),
+        "open grid": meshes.bumpy_grid(8, quads=False), "flat sheet": flat, "rough sphere": rough,
+        "collinear ring": (collinear, *grid[1:]), "sliver": (sliver, *grid[1:]),
+        "far away": (cube[0] * 1e-2 + 1e5, *cube[1:]),
+    }
+    cases = {name: (*mesh, 1e-6) for name, mesh in cases.items()}
+    cases["long border"] = (border, np.full(len(border) - 2, 3), border_faces, 1e-2)
+    return cases
+
+
+def test_the_bind_kernel_computes_what_the_numpy_bind_does():
+    from pyramid_warp.core.bind import host_pyramid_coordinates
+
+    reasons, straight = set(), 0
+    for name, (points, counts, indices, tolerance) in _kernel_cases().items():
+        topo = build_topology(len(points), counts, indices)
+        host = host_pyramid_coordinates(topo, points, tolerance)
+        kernel = compute_pyramid_coordinates(topo, points, tolerance)
+        np.testing.assert_array_equal(kernel.degeneracy, host.degeneracy, err_msg=name)
+        np.testing.assert_array_equal(kernel.straight_wedge, host.straight_wedge, err_msg=name)
+        for field in ("weights", "slopes", "heights", "edge_length"):
+            expected = getattr(host, field)
+            np.testing.assert_allclose(getattr(kernel, field), expected, rtol=0.0,
+                                       atol=1e-12 * max(np.abs(expected).max(), 1e-300), err_msg=f"{name}: {field}")
+        reasons |= {r for r in FreezeReason if np.any(host.degeneracy & r)}
+        straight += int(host.straight_wedge.sum())
+    # Every geometric reason, and the straight-wedge limit, came up.
+    assert reasons >= {FreezeReason.LOW_VALENCE, FreezeReason.COLLINEAR_RING, FreezeReason.COINCIDENT_NEIGHBOURS,
+                       FreezeReason.ILL_CONDITIONED, FreezeReason.NOT_REPRODUCED}, reasons
+    assert straight > 0

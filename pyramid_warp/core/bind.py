@@ -20,7 +20,10 @@ import enum
 from dataclasses import dataclass
 
 import numpy as np
+import warp as wp
 
+from ..kernels import bind as KBIND
+from ..launch import launch_vertices
 from .topology import Topology
 
 
@@ -28,12 +31,13 @@ class FreezeReason(enum.IntFlag):
     """Why a vertex was frozen at bind time (bits of :attr:`PyramidCoordinates.degeneracy`); a
     frozen vertex follows the input."""
 
-    LOW_VALENCE = 1
-    COLLINEAR_RING = 2
-    COINCIDENT_NEIGHBOURS = 4
-    ILL_CONDITIONED = 8
-    NOT_REPRODUCED = 16
-    NON_MANIFOLD = 32
+    # The bind kernel sets the geometric reasons.
+    LOW_VALENCE = KBIND.LOW_VALENCE
+    COLLINEAR_RING = KBIND.COLLINEAR_RING
+    COINCIDENT_NEIGHBOURS = KBIND.COINCIDENT_NEIGHBOURS
+    ILL_CONDITIONED = KBIND.ILL_CONDITIONED
+    NOT_REPRODUCED = KBIND.NOT_REPRODUCED
+    NON_MANIFOLD = KBIND.NON_MANIFOLD
     UNSTABLE = 64
     COINCIDENT_CORNERS = 128
 
@@ -56,7 +60,7 @@ _FREEZE_DESCRIPTIONS = {
 
 #: A weight vector whose absolute sum exceeds this amplifies float32 round-off beyond the 1e-6 rest
 #: reproduction budget (concave fans whose tangents nearly cancel).
-MAX_ABS_WEIGHT_SUM = 1e2
+MAX_ABS_WEIGHT_SUM = float(KBIND.MAX_ABS_WEIGHT_SUM)
 
 
 @dataclass(frozen=True)
@@ -133,12 +137,49 @@ def count_reasons(degeneracy: np.ndarray) -> dict[str, int]:
             if np.any(degeneracy & reason)}
 
 
-def compute_pyramid_coordinates(topology: Topology, rest_points, tolerance: float = 1e-6) -> PyramidCoordinates:
-    """Bind: pyramid coordinates of every vertex of ``rest_points`` (float64 throughout).
+def compute_pyramid_coordinates(topology: Topology, rest_points, tolerance: float = 1e-6,
+                                device: str = "cpu") -> PyramidCoordinates:
+    """Bind: pyramid coordinates of every vertex of ``rest_points`` (float64 throughout), one thread
+    a vertex on ``device`` (``kernels.bind.pyramid_coordinates``; :func:`host_pyramid_coordinates`
+    is the same computation in NumPy).
 
     ``tolerance`` is relative to each vertex's mean ring edge length: rings whose normal, projected
     distances or straight wedges fall within it are degenerate or handled by the limit policy.
     """
+    return pyramid_coordinates_on_device(topology, rest_points, tolerance, device)[0]
+
+
+def pyramid_coordinates_on_device(topology: Topology, rest_points, tolerance: float, device: str,
+                                  ring_offsets: wp.array | None = None,
+                                  ring_neighbors: wp.array | None = None) -> tuple[PyramidCoordinates, np.ndarray]:
+    """:func:`compute_pyramid_coordinates`, and the rest length of every ring slot (float64), from
+    the rings already on ``device`` when given (int32 ``ring_offsets`` and ``ring_neighbors``)."""
+    rest = np.asarray(rest_points, dtype=np.float64)
+    n_pts, n_slots = topology.num_points, len(topology.ring_neighbors)
+    with wp.ScopedDevice(device):
+        if ring_offsets is None:
+            ring_offsets = wp.array(topology.ring_offsets, dtype=wp.int32)
+            ring_neighbors = wp.array(topology.ring_neighbors, dtype=wp.int32)
+        slots = max(n_slots, 1)
+        weights, slopes, edge_rest = (wp.empty(slots, dtype=wp.float64) for _ in range(3))
+        sorted_angle, sorted_slot = wp.empty(slots, dtype=wp.float64), wp.empty(slots, dtype=wp.int32)
+        heights, edge_length = wp.empty(n_pts, dtype=wp.float64), wp.empty(n_pts, dtype=wp.float64)
+        degeneracy, straight = wp.empty(n_pts, dtype=wp.int32), wp.empty(n_pts, dtype=wp.uint8)
+        launch_vertices(KBIND.pyramid_coordinates, n_pts, [],
+                        [ring_offsets, ring_neighbors, wp.array(rest, dtype=wp.vec3d),
+                         wp.array(topology.non_manifold.astype(np.uint8), dtype=wp.uint8), float(tolerance),
+                         sorted_angle, sorted_slot, weights, slopes, heights, degeneracy, straight, edge_length,
+                         edge_rest], device)
+    coords = PyramidCoordinates(weights=weights.numpy()[:n_slots], slopes=slopes.numpy()[:n_slots],
+                                heights=heights.numpy(), degeneracy=degeneracy.numpy(),
+                                straight_wedge=straight.numpy().astype(bool), edge_length=edge_length.numpy())
+    return coords, edge_rest.numpy()[:n_slots]
+
+
+def host_pyramid_coordinates(topology: Topology, rest_points, tolerance: float = 1e-6) -> PyramidCoordinates:
+    """:func:`compute_pyramid_coordinates` in NumPy, all vertices at once: the float64 reference the
+    kernel is tested against, with :func:`reconstruct` (the same order of operations; the two agree
+    to round-off)."""
     rest = np.asarray(rest_points, dtype=np.float64)
     n_pts = topology.num_points
     offsets = topology.ring_offsets.astype(np.int64)

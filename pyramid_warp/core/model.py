@@ -4,6 +4,8 @@ device, plus the host-side float64 copies that the bind computed them from."""
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Callable
+from contextlib import AbstractContextManager, nullcontext
 from dataclasses import dataclass
 
 import numpy as np
@@ -12,7 +14,7 @@ import warp as wp
 from .bind import (
     FreezeReason,
     PyramidCoordinates,
-    compute_pyramid_coordinates,
+    pyramid_coordinates_on_device,
 )
 from .topology import Topology, build_topology
 from .validation import check_finite_points
@@ -82,23 +84,28 @@ class Model:
 
 
 def build_model(rest_points, face_vertex_counts, face_vertex_indices, *, precision: str = "float32",
-                degenerate_tolerance: float = 1e-6, non_manifold: str = "error", device: str = "cpu") -> Model:
-    """Bind: validate the mesh, order its rings, compute pyramid coordinates (float64) and upload them.
+                degenerate_tolerance: float = 1e-6, non_manifold: str = "error", device: str = "cpu",
+                step: Callable[[str], AbstractContextManager] | None = None) -> Model:
+    """Bind: validate the mesh, order its rings, compute pyramid coordinates (float64, on ``device``)
+    and upload them.  ``step``: called with a line naming each of the two long steps (the one-rings,
+    the pyramid coordinates with the rest lengths, the volume and the uploads), a context manager
+    around it (``Deformer`` times them).
 
     Raises ``ValueError`` for invalid topology (naming faces, edges or vertices) and for rest points
     that are not finite (naming the first vertex).
     """
+    step = step or (lambda description: nullcontext())
     rest = check_finite_points(rest_points, "rest points")
-    topology = build_topology(len(rest), face_vertex_counts, face_vertex_indices, non_manifold)
-    coords = compute_pyramid_coordinates(topology, rest, degenerate_tolerance)
-
-    owner = np.repeat(np.arange(topology.num_points), topology.valence)
-    neighbors = topology.ring_neighbors.astype(np.int64)
-    edge_rest = np.linalg.norm(rest[neighbors] - rest[owner], axis=1)
+    with step(f"one-rings of {len(rest)} vertices"):
+        topology = build_topology(len(rest), face_vertex_counts, face_vertex_indices, non_manifold)
     diagonal = float(np.linalg.norm(rest.max(axis=0) - rest.min(axis=0))) if len(rest) else 0.0
 
     scalar, vec3, np_dtype = SCALAR_TYPES[precision]
-    with wp.ScopedDevice(device):
+    with wp.ScopedDevice(device), step(f"pyramid coordinates of {len(rest)} vertices on {wp.get_device(device)}"):
+        ring_offsets = wp.array(topology.ring_offsets, dtype=wp.int32)
+        ring_neighbors = wp.array(topology.ring_neighbors, dtype=wp.int32)
+        coords, edge_rest = pyramid_coordinates_on_device(topology, rest, degenerate_tolerance, device,
+                                                          ring_offsets, ring_neighbors)
         return Model(
             topology=topology,
             coords=coords,
@@ -108,8 +115,8 @@ def build_model(rest_points, face_vertex_counts, face_vertex_indices, *, precisi
             edge_rest_length=edge_rest,
             device=str(wp.get_device(device)),
             precision=precision,
-            ring_offsets=wp.array(topology.ring_offsets, dtype=wp.int32),
-            ring_neighbors=wp.array(topology.ring_neighbors, dtype=wp.int32),
+            ring_offsets=ring_offsets,
+            ring_neighbors=ring_neighbors,
             fan_offsets=wp.array(topology.fan_offsets, dtype=wp.int32),
             fan_corners=wp.array(topology.fan_corners.ravel(), dtype=wp.int32),
             fan_weights=wp.array(topology.fan_weights.astype(np_dtype), dtype=scalar),

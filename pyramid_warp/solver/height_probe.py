@@ -18,6 +18,7 @@ how the choice reaches the kernel.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 
 import numpy as np
@@ -80,21 +81,37 @@ def strain_sample(model, size: int = 16384) -> np.ndarray:
     return np.sort(np.random.default_rng(7).choice(slots, size=size, replace=False))
 
 
-def absolute_heights_fail(solver, weights) -> tuple[bool, dict]:
+def absolute_heights_fail(solver, weights, step=None) -> tuple[bool, dict]:
     """Solve the bend probe quasi-statically with absolute heights and ``weights`` (the config's,
-    no painted maps); True when the mesh should take scale-safe heights, with the probe's figures."""
+    no painted maps); True when the mesh should take scale-safe heights, with the probe's figures.
+    ``step``: called with a line naming each part (the rho probe where the solve measures one, the
+    solve), a context manager around it (``Deformer`` times them)."""
     import warp as wp
 
-    from .pyramid import SolverControl, SolverState
+    from .pyramid import RHO_PROBE_ITERATIONS, RHO_VERIFY_ATTEMPTS, SolverControl, SolverState
 
+    step = step or (lambda description: contextlib.nullcontext())
     model = solver.model
-    pose = bend_pose(model.rest_points)
-    solver.set_scale_safe(np.zeros(model.num_points, dtype=bool))
-    target = wp.array(pose.astype(model.numpy_dtype), dtype=model.vec3, device=solver.device)
-    result = SolverState(wp.clone(target))
-    solver.step(result, result, SolverControl(target, dataclasses.replace(weights, inertia=None)))
-    stats = solver.collect_stats()
-    out = result.points.numpy().astype(np.float64)
+    n = model.num_points
+    weights = dataclasses.replace(weights, inertia=None)
+    solver.set_scale_safe(np.zeros(n, dtype=bool))
+    if solver.measures_rho:
+        # The solve's own rho probe, run first so that it is timed apart (the solve finds it cached).
+        with step(f"rho probe of {n} vertices (Chebyshev's spectral radius: {RHO_PROBE_ITERATIONS} sweeps, "
+                  f"then up to {RHO_VERIFY_ATTEMPTS} accelerated checks)"):
+            solver.set_weights(weights)
+            solver.estimate_rho()
+    with step(f"height probe of {n} vertices (one solve of a bent rest pose: absolute or scale-safe heights)"):
+        pose = bend_pose(model.rest_points)
+        target = wp.array(pose.astype(model.numpy_dtype), dtype=model.vec3, device=solver.device)
+        result = SolverState(wp.clone(target))
+        solver.step(result, result, SolverControl(target, weights))
+        stats = solver.collect_stats()
+        out = result.points.numpy().astype(np.float64)
+    return _heights_fail(model, pose, out, stats)
+
+
+def _heights_fail(model, pose: np.ndarray, out: np.ndarray, stats) -> tuple[bool, dict]:
     slots = free_slots(model)
     probe = {
         "input_strain": ring_strain_rms(model, pose, slots),

@@ -440,6 +440,12 @@ class PyramidSolver:
         return self._weights
 
     @property
+    def measures_rho(self) -> bool:
+        """Whether a step runs the automatic rho probe (:meth:`estimate_rho`) for new weights."""
+        cfg = self.config
+        return cfg.solver == "chebyshev" and cfg.iterations > cfg.chebyshev_delay and cfg.rho <= 0.0
+
+    @property
     def uses_edges(self) -> bool:
         return self._weights is not None and self._weights.edge is not None
 

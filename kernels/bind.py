@@ -1,0 +1,238 @@
+"""Bind-time pyramid coordinates, one thread a vertex, in float64 (``core.bind`` orchestrates).
+
+``pyramid_coordinates`` computes for vertex v, from its ordered one-ring in the rest pose, what
+``core.bind.host_pyramid_coordinates`` computes with NumPy for all vertices at once, in the same
+order of operations: the ring normal (cyclic sum of cross products), the heights above the plane
+through the ring centroid, the projections onto it, Floater's mean-value weights in polar order
+(the first neighbour at angle 0, ties kept in ring order; a wedge within the tolerance of pi takes
+the exact limit weights of its two bounding neighbours), the scale-safe slopes, the degeneracy bits
+(the values of ``core.bind.FreezeReason``, defined here) and the self-check that the rest pose is
+rebuilt by its own coordinates in both height modes.  A frozen vertex's weights, slopes and height
+are zero.
+
+The polar order is an insertion sort of the vertex's slots in two scratch arrays of one entry a ring
+slot: work quadratic in the valence, on one thread (a valence of a few hundred costs microseconds).
+The weights hold each slot's projected distance, and the slopes its raw weight, until they are
+computed.
+"""
+
+import warp as wp
+
+#: Bits of the degeneracy mask (``core.bind.FreezeReason`` takes its values from these).
+LOW_VALENCE = wp.constant(1)
+COLLINEAR_RING = wp.constant(2)
+COINCIDENT_NEIGHBOURS = wp.constant(4)
+ILL_CONDITIONED = wp.constant(8)
+NOT_REPRODUCED = wp.constant(16)
+NON_MANIFOLD = wp.constant(32)
+
+#: A weight vector whose absolute sum exceeds this amplifies float32 round-off beyond the 1e-6 rest
+#: reproduction budget (concave fans whose tangents nearly cancel).
+MAX_ABS_WEIGHT_SUM = wp.constant(wp.float64(1e2))
+#: The self-check's round-off allowance, in float64 epsilons of the vertex's largest coordinate.
+REPRODUCTION_EPSILONS = wp.constant(wp.float64(1e3 * 2.220446049250313e-16))
+#: ... and in tolerances of its mean edge length (the straight-wedge limit adds one more tolerance).
+REPRODUCTION_TOLERANCE = wp.constant(wp.float64(1e-2))
+TINY = wp.constant(wp.float64(2.2250738585072014e-308))
+TWO_PI = wp.constant(wp.float64(6.283185307179586))
+PI = wp.constant(wp.float64(3.141592653589793))
+
+
+@wp.func
+def safe_divisor(value: wp.float64):
+    if value > wp.float64(0.0):
+        return value
+    return wp.float64(1.0)
+
+
+@wp.kernel
+def pyramid_coordinates(
+    first: int,
+    ring_offsets: wp.array(dtype=wp.int32),
+    ring_neighbors: wp.array(dtype=wp.int32),
+    rest: wp.array(dtype=wp.vec3d),
+    non_manifold: wp.array(dtype=wp.uint8),
+    tolerance: wp.float64,
+    sorted_angle: wp.array(dtype=wp.float64),
+    sorted_slot: wp.array(dtype=wp.int32),
+    weights: wp.array(dtype=wp.float64),
+    slopes: wp.array(dtype=wp.float64),
+    heights: wp.array(dtype=wp.float64),
+    degeneracy: wp.array(dtype=wp.int32),
+    straight_wedge: wp.array(dtype=wp.uint8),
+    edge_length: wp.array(dtype=wp.float64),
+    edge_rest_length: wp.array(dtype=wp.float64),
+):
+    v = first + wp.tid()
+    begin = ring_offsets[v]
+    end = ring_offsets[v + 1]
+    k = end - begin
+    x = rest[v]
+    zero = wp.float64(0.0)
+
+    bits = int(0)
+    if k < 3:
+        bits = LOW_VALENCE
+    if non_manifold[v] != wp.uint8(0):
+        bits = NON_MANIFOLD  # its ring was dropped on purpose: not "valence below 3"
+    safe_valence = wp.float64(wp.max(k, 1))
+
+    # Ring sums, relative to the vertex (the cyclic sums are exact far from the origin).
+    length_sum = zero
+    area = wp.vec3d(zero, zero, zero)
+    centroid_sum = wp.vec3d(zero, zero, zero)
+    for s in range(begin, end):
+        rel = rest[ring_neighbors[s]] - x
+        following = s + 1
+        if following == end:
+            following = begin
+        area += wp.cross(rel, rest[ring_neighbors[following]] - x)
+        centroid_sum += rel
+        length = wp.length(rel)
+        edge_rest_length[s] = length
+        length_sum += length
+    if k < 3:
+        area = wp.vec3d(zero, zero, zero)
+    centroid = centroid_sum / safe_valence
+    mean_length = length_sum / safe_valence
+    edge_length[v] = mean_length
+    area_norm = wp.length(area)
+    scale = wp.max(mean_length, TINY)
+    scale2 = scale * scale
+    if (area_norm <= tolerance * scale2 * safe_valence or not (mean_length > zero)) and k >= 3:
+        bits = bits | COLLINEAR_RING
+    normal = area / safe_divisor(area_norm)
+    height = -wp.dot(centroid, normal)  # v sits at the origin of its own frame
+    proj_v = -height * normal
+
+    # Projected neighbours: their distances, and polar angles about the first one.
+    e1 = wp.vec3d(zero, zero, zero)
+    e2 = wp.vec3d(zero, zero, zero)
+    coincident = bool(False)
+    for s in range(begin, end):
+        rel = rest[ring_neighbors[s]] - x
+        height_u = wp.dot(rel - centroid, normal)
+        offset = (rel - height_u * normal) - proj_v
+        radius = wp.length(offset)
+        if radius <= tolerance * mean_length:
+            coincident = True
+        if s == begin:
+            e1 = offset / safe_divisor(radius)
+            e2 = wp.cross(normal, e1)
+        angle = wp.atan2(wp.dot(offset, e2), wp.dot(offset, e1))
+        if angle < zero:
+            angle += TWO_PI
+        if s == begin:
+            angle = zero
+        # Insertion into the polar order (stable: ties keep the ring order).
+        j = s
+        while j > begin and sorted_angle[j - 1] > angle:
+            sorted_angle[j] = sorted_angle[j - 1]
+            sorted_slot[j] = sorted_slot[j - 1]
+            j -= 1
+        sorted_angle[j] = angle
+        sorted_slot[j] = s
+        weights[s] = radius  # the slot's projected distance, until its weight replaces it
+    if coincident:
+        bits = bits | COINCIDENT_NEIGHBOURS
+
+    # Mean-value weights in polar order: w_i ~ (tan(a_i / 2) + tan(a_{i+1} / 2)) / r_i, a_i the wedge
+    # before sorted neighbour i; the raw weights wait in the slopes, which are computed after.
+    raw_sum = zero
+    straight = bool(False)
+    if k > 0:
+        last_angle = sorted_angle[end - 1]
+        first_tan = wp.tan(wp.float64(0.5) * (sorted_angle[begin] - last_angle + TWO_PI))
+        tan_before = first_tan
+        for i in range(begin, end):
+            wedge_before = sorted_angle[i] - last_angle
+            if i == begin:
+                wedge_before = wedge_before + TWO_PI
+            if wp.abs(wedge_before - PI) <= tolerance:
+                straight = True
+            last_angle = sorted_angle[i]
+            tan_after = first_tan
+            if i + 1 < end:
+                tan_after = wp.tan(wp.float64(0.5) * (sorted_angle[i + 1] - sorted_angle[i]))
+            raw = (tan_before + tan_after) / weights[sorted_slot[i]]
+            slopes[sorted_slot[i]] = raw
+            raw_sum += raw
+            tan_before = tan_after
+    if straight:
+        # The limit: a wedge of ~pi before neighbour b (after its neighbour a) makes the vertex the
+        # 1-D blend of a and b, every other weight zero; b's weight is written for every such wedge
+        # first, then a's (where such wedges chain, a's wins).
+        for s in range(begin, end):
+            slopes[s] = zero
+        for sweep in range(2):
+            last_angle = sorted_angle[end - 1]
+            for i in range(begin, end):
+                before = i - 1
+                if i == begin:
+                    before = end - 1
+                wedge_before = sorted_angle[i] - last_angle
+                if i == begin:
+                    wedge_before = wedge_before + TWO_PI
+                last_angle = sorted_angle[i]
+                if wp.abs(wedge_before - PI) <= tolerance:
+                    r_after = weights[sorted_slot[i]]
+                    r_before = weights[sorted_slot[before]]
+                    if sweep == 0:
+                        slopes[sorted_slot[i]] = r_before / (r_after + r_before)
+                    else:
+                        slopes[sorted_slot[before]] = r_after / (r_after + r_before)
+        for s in range(begin, end):
+            weights[s] = slopes[s]
+    else:
+        for s in range(begin, end):
+            weights[s] = slopes[s] / raw_sum
+
+    # Slopes, and the conditioning of the weights.
+    abs_sum = zero
+    finite = bool(True)
+    for s in range(begin, end):
+        rel = rest[ring_neighbors[s]] - x
+        height_u = wp.dot(rel - centroid, normal)
+        radius = wp.length((rel - height_u * normal) - proj_v)
+        slope = (height - height_u) / safe_divisor(radius)
+        slopes[s] = slope
+        abs_sum += wp.abs(weights[s])
+        if not (wp.isfinite(weights[s]) and wp.isfinite(slope)):
+            finite = False
+    if abs_sum > MAX_ABS_WEIGHT_SUM or not finite:
+        bits = bits | ILL_CONDITIONED
+
+    # Self-check: the rest pose rebuilt from these coordinates, absolute and scale-safe heights.
+    if bits == 0 and area_norm > zero:
+        y = wp.vec3d(zero, zero, zero)
+        for s in range(begin, end):
+            rel = rest[ring_neighbors[s]] - x
+            height_u = wp.dot(rel - centroid, normal)
+            y += weights[s] * (rel - height_u * normal)
+        scale_safe_height = zero
+        for s in range(begin, end):
+            rel = rest[ring_neighbors[s]] - x
+            height_u = wp.dot(rel - centroid, normal)
+            distance = wp.length(y - (rel - height_u * normal))
+            scale_safe_height += weights[s] * (distance * slopes[s] + height_u)
+        error = wp.max(wp.length((x + y) + height * normal - x), wp.length((x + y) + scale_safe_height * normal - x))
+        magnitude = wp.max(wp.max(wp.abs(x[0]), wp.abs(x[1])), wp.abs(x[2]))
+        budget = REPRODUCTION_EPSILONS * (wp.float64(1.0) + magnitude) + tolerance * REPRODUCTION_TOLERANCE * mean_length
+        # The straight-wedge limit puts the vertex on the line of its two bounding neighbours, which
+        # is straight only within the tolerance: it may sit off that line by about that much.
+        if straight:
+            budget = budget + tolerance * mean_length
+        if not (error <= budget):
+            bits = bits | NOT_REPRODUCED
+
+    degeneracy[v] = bits
+    straight_wedge[v] = wp.uint8(0)
+    if bits != 0:
+        for s in range(begin, end):
+            weights[s] = zero
+            slopes[s] = zero
+        heights[v] = zero
+    else:
+        heights[v] = height
+        if straight:
+            straight_wedge[v] = wp.uint8(1)
