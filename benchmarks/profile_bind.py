@@ -69,12 +69,10 @@ def bind_steps(rest, counts, indices, config: pw.SolverConfig, device) -> list[d
     n = welding.num_points
     with clock("one-rings (build_topology)", vertices=n):
         topology = build_topology(n, welding.face_vertex_counts, welding.face_vertex_indices, config.non_manifold)
-    with clock("pyramid coordinates", vertices=n) as row:
-        coords = compute_pyramid_coordinates(topology, welded, config.degenerate_tolerance)
+    with clock(f"pyramid coordinates (kernels/bind.py on {device})", vertices=n, slots=len(topology.ring_neighbors)) as row:
+        coords = compute_pyramid_coordinates(topology, welded, config.degenerate_tolerance, str(device))
         row["frozen"] = int(np.count_nonzero(coords.degeneracy))
-    with clock("edge lengths and volume", slots=len(topology.ring_neighbors)):
-        owner = np.repeat(np.arange(n), topology.valence)
-        np.linalg.norm(welded[topology.ring_neighbors] - welded[owner], axis=1)
+    with clock("enclosed volume", triangles=len(topology.triangles)):
         core_model.enclosed_volume(topology, welded)
     with clock("build_model in all (the three above and the uploads)", vertices=n):
         model = core_model.build_model(welded, welding.face_vertex_counts, welding.face_vertex_indices,

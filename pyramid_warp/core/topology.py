@@ -261,14 +261,10 @@ def triangle_fans(num_points: int, triangles, weights) -> tuple[np.ndarray, np.n
     tri = np.asarray(triangles, dtype=np.int32).reshape(-1, 3)
     corner = tri.ravel()
     order = np.argsort(corner, kind="stable")
-    triangle = order // 3
-    role = order - 3 * triangle
-    pairs = np.empty((corner.size, 2), dtype=np.int32)
-    pairs[:, 0] = tri[triangle, (role + 1) % 3]
-    pairs[:, 1] = tri[triangle, (role + 2) % 3]
+    pairs = np.stack([tri[:, [1, 2, 0]].ravel(), tri[:, [2, 0, 1]].ravel()], axis=1)[order]
     offsets = np.zeros(num_points + 1, dtype=np.int32)
     offsets[1:] = np.cumsum(np.bincount(corner, minlength=num_points))
-    return offsets, pairs, np.asarray(weights, np.float64)[triangle]
+    return offsets, pairs, np.repeat(np.asarray(weights, np.float64), 3)[order]
 
 
 def polygon_triangles(face_vertex_counts, face_vertex_indices) -> tuple[np.ndarray, np.ndarray]:
@@ -433,8 +429,8 @@ def _order_rings(num_points: int, vertex: np.ndarray, next_vertex: np.ndarray, p
     Corner c sits at ``vertex[c]`` between its outgoing neighbour ``next_vertex[c]`` and incoming
     neighbour ``prev_vertex[c]``.  Rotating counter-clockwise around the vertex goes from
     ``next_vertex[c]`` to ``prev_vertex[c]``, and the corner that continues the walk is the one at the
-    same vertex whose outgoing neighbour is ``prev_vertex[c]``.  Chains are ranked with pointer jumping,
-    so the work is O(E log valence) in numpy.
+    same vertex whose outgoing neighbour is ``prev_vertex[c]``.  All vertices walk at once, so the
+    work is O(E) in numpy, in as many rounds as the largest valence.
     """
     num_corners = vertex.size
     base = np.int64(num_points)
@@ -450,40 +446,39 @@ def _order_rings(num_points: int, vertex: np.ndarray, next_vertex: np.ndarray, p
     has_succ = successor >= 0
     predecessor[successor[has_succ]] = np.flatnonzero(has_succ)
 
-    # Chain heads: corners without a predecessor start an open fan.  A closed fan (a cycle) is cut at
-    # its smallest corner id, found by min-propagation with pointer jumping along the successors.
-    # A chain stays among one vertex's corners, so each corner needs only the rounds of its own
-    # vertex's valence: the later rounds of the few high-valence vertices run on their corners alone.
-    corner_valence = np.bincount(vertex, minlength=num_points)[vertex]
-    corner_rounds = np.ceil(np.log2(corner_valence + 1)).astype(np.int64) + 1
-    rounds = int(corner_rounds.max()) if num_corners else 0
-    cycle_min = np.arange(num_corners)
-    jump = np.where(has_succ, successor, np.arange(num_corners))
-    active = np.arange(num_corners)
-    for r in range(rounds):
-        active = active[corner_rounds[active] > r]
-        target = jump[active]
-        cycle_min[active] = np.minimum(cycle_min[active], cycle_min[target])
-        jump[active] = jump[target]
-    on_open_chain = _reaches_end(successor, corner_rounds)
-    head = (predecessor < 0) | ((~on_open_chain) & (cycle_min == np.arange(num_corners)))
-    link = np.where(head, -1, predecessor)
+    # Each vertex's chain starts at a corner without a predecessor (an open fan) or, where every
+    # corner has one (a closed fan), at its smallest corner id.  The walk goes one corner a round for
+    # every vertex at once, until the chain ends, closes or has visited all the vertex's corners.  A
+    # chain that misses some of its vertex's corners leaves them to another fan: a bow-tie vertex.
+    corners_at = np.bincount(vertex, minlength=num_points)
+    chained = np.flatnonzero(corners_at)
+    by_vertex = np.argsort(vertex, kind="stable")
+    start = by_vertex[(np.cumsum(corners_at) - corners_at)[chained]]  # the smallest corner of each vertex
+    open_heads = np.flatnonzero(predecessor < 0)
+    if open_heads.size:
+        open_heads = open_heads[np.argsort(vertex[open_heads], kind="stable")]
+        leading = np.ones(open_heads.size, dtype=bool)
+        leading[1:] = vertex[open_heads[1:]] != vertex[open_heads[:-1]]
+        first_open = np.full(num_points, -1, dtype=np.int64)
+        first_open[vertex[open_heads[leading]]] = open_heads[leading]
+        start = np.where(first_open[chained] >= 0, first_open[chained], start)
+    rank = np.zeros(num_corners, dtype=np.int64)
+    length = np.ones(chained.size, dtype=np.int64)
+    current = start.copy()
+    walking = np.arange(chained.size)
+    step = 1
+    while walking.size:
+        following = successor[current[walking]]
+        going = (following >= 0) & (following != start[walking]) & (length[walking] < corners_at[chained[walking]])
+        walking, following = walking[going], following[going]
+        rank[following] = step
+        current[walking] = following
+        length[walking] += 1
+        step += 1
+    head = np.zeros(num_corners, dtype=bool)
+    head[start] = True
 
-    # Rank of each corner along its chain, and the chain's head (pointer jumping over predecessors;
-    # a corner whose pointer has reached the head is done).
-    rank = np.where(link >= 0, 1, 0).astype(np.int64)
-    chain_head = np.where(link >= 0, link, np.arange(num_corners))
-    ptr = link.copy()
-    active = np.flatnonzero(ptr >= 0)
-    for _ in range(rounds):
-        target = ptr[active]
-        rank[active] = rank[active] + rank[target]
-        chain_head[active] = chain_head[target]
-        ptr[active] = ptr[target]
-        active = active[ptr[active] >= 0]
-
-    heads_per_vertex = np.bincount(vertex[head], minlength=num_points)
-    bowtie = np.flatnonzero(heads_per_vertex > 1)
+    bowtie = chained[length < corners_at[chained]]
     if bowtie.size and raise_error:
         raise ValueError(f"vertices {bowtie[:10].tolist()} are non-manifold: their faces form more than one fan; "
                          f"{bowtie.size} such vertices ({FREEZE_HINT})")
@@ -503,18 +498,3 @@ def _order_rings(num_points: int, vertex: np.ndarray, next_vertex: np.ndarray, p
     last = np.flatnonzero((successor < 0) & good)
     ring_neighbors[ring_offsets[vertex[last]] + rank[last] + 1] = prev_vertex[last]
     return ring_offsets, ring_neighbors, is_boundary, bad
-
-
-def _reaches_end(successor: np.ndarray, corner_rounds: np.ndarray) -> np.ndarray:
-    """True for corners whose successor chain ends (open fans); False on closed cycles.  A corner
-    takes ``corner_rounds`` rounds of pointer jumping at most, fewer once its pointer reaches the end."""
-    ptr = np.where(successor >= 0, successor, -1)
-    ends = successor < 0
-    active = np.flatnonzero(ptr >= 0)
-    for r in range(int(corner_rounds.max()) if corner_rounds.size else 0):
-        active = active[corner_rounds[active] > r]
-        target = ptr[active]
-        ends[active] = ends[active] | ends[target]
-        ptr[active] = ptr[target]
-        active = active[ptr[active] >= 0]
-    return ends
