@@ -2,6 +2,7 @@
 
     python benchmarks/profile_bind.py --device cuda:0 --points 100000 1000000 --constraints defaults pyramid-only
     python benchmarks/profile_bind.py --device cpu --points 100000 --json bind.json
+    python benchmarks/profile_bind.py --device cpu --points 1000000 --host-only
 
 The mesh is the bending closed tube of ``profile_solve.py`` (200 segments a ring, capped).  The
 steps run one after the other in the order ``Deformer.__init__`` runs them (there the hinges are
@@ -59,8 +60,9 @@ class StepClock:
         self.rows.append(row)
 
 
-def bind_steps(rest, counts, indices, config: pw.SolverConfig, device) -> list[dict]:
-    """Each step of a bind, serially (see the module docstring); returns the rows."""
+def bind_steps(rest, counts, indices, config: pw.SolverConfig, device, probes: bool = True) -> list[dict]:
+    """Each step of a bind, serially (see the module docstring), the probes only with ``probes``;
+    returns the rows."""
     clock = StepClock(device)
     diagonal = bbox_diagonal(rest)
     with clock("welding", points=len(rest)):
@@ -83,6 +85,8 @@ def bind_steps(rest, counts, indices, config: pw.SolverConfig, device) -> list[d
         with clock("bending hinges (core/hinges.py)", vertices=n) as row:
             hinges = build_hinges(welding.face_vertex_counts, welding.face_vertex_indices, welded)
             row["hinges"] = hinges.count
+    if not probes:
+        return clock.rows
     if config.stability_probe:
         with clock("stability probe: its solver's buffers"):
             probe_solver = PyramidSolver(model, config, hinges=hinges)
@@ -108,10 +112,12 @@ def bind_steps(rest, counts, indices, config: pw.SolverConfig, device) -> list[d
     return clock.rows
 
 
-def profile(points: int, constraints: str, settings: dict, device) -> dict:
+def profile(points: int, constraints: str, settings: dict, device, host_only: bool = False) -> dict:
     rest, counts, indices, _ = bent_tube(points, 60.0)
     config = pw.SolverConfig(**{**CONSTRAINT_SETS[constraints], **settings})
-    steps = bind_steps(rest, counts, indices, config, device)
+    steps = bind_steps(rest, counts, indices, config, device, probes=not host_only)
+    if host_only:
+        return dict(constraints=constraints, settings=settings, vertices=len(rest), steps=steps)
     wall, cpu = time.perf_counter(), time.process_time()
     deformer = pw.Deformer(rest, counts, indices, config=config, device=str(device))
     wp.synchronize_device(device)
@@ -127,6 +133,8 @@ def markdown(record: dict) -> str:
     for row in record["steps"]:
         details = ", ".join(f"{k} {v}" for k, v in row.items() if k not in ("step", "wall_s", "cpu_s"))
         lines.append(f"| {row['step']} | {row['wall_s']:.3f} | {row['cpu_s']:.3f} | {details} |")
+    if "deformer_wall_s" not in record:
+        return "\n".join(lines)
     lines.append(f"| **Deformer(...)** (hinges overlapped) | **{record['deformer_wall_s']:.3f}** | "
                  f"{record['deformer_cpu_s']:.3f} | |")
     for step, seconds in record["deformer_steps"].items():
@@ -142,6 +150,9 @@ def main(argv=None) -> int:
                         choices=sorted(CONSTRAINT_SETS))
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                         help="a SolverConfig setting (repeatable)")
+    parser.add_argument("--host-only", action="store_true",
+                        help="only the host steps (no probes, no Deformer): for the CPU at 1M, where the "
+                             "probes' sweeps take minutes")
     parser.add_argument("--json", type=Path, help="also write the records here")
     args = parser.parse_args(argv)
     wp.config.quiet = True
@@ -157,7 +168,7 @@ def main(argv=None) -> int:
     records = []
     for points in args.points:
         for constraints in args.constraints:
-            record = profile(points, constraints, settings, device)
+            record = profile(points, constraints, settings, device, args.host_only)
             record.update(device=str(device), device_name=device_name)
             records.append(record)
             print(markdown(record) + "\n", flush=True)

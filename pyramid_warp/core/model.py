@@ -15,6 +15,7 @@ from .bind import (
     FreezeReason,
     PyramidCoordinates,
     pyramid_coordinates_on_device,
+    row_cross,
 )
 from .topology import Topology, build_topology
 from .validation import check_finite_points
@@ -136,5 +137,5 @@ def enclosed_volume(topology: Topology, points) -> float:
     x = np.asarray(points, dtype=np.float64)
     x = x - x.mean(axis=0) if len(x) else x
     tri = np.asarray(topology.triangles, dtype=np.int64).reshape(-1, 3)
-    per_triangle = np.einsum("ij,ij->i", x[tri[:, 0]], np.cross(x[tri[:, 1]], x[tri[:, 2]]))
+    per_triangle = np.einsum("ij,ij->i", x[tri[:, 0]], row_cross(x[tri[:, 1]], x[tri[:, 2]]))
     return float(per_triangle @ topology.triangle_weights / 6.0)
