@@ -164,6 +164,9 @@ def test_deform_says_what_the_set_up_is_doing(tmp_path, monkeypatch):
     assert steps[0].endswith("welding coincident vertices of 82 points") and any("stability probe" in s for s in steps)
     bound = [line for line in lines if line.startswith("bound /Arm/Body (82 points) in ")]
     assert len(bound) == 1 and lines.index(bound[0]) > lines.index(steps[-1])
+    # The longest step is named with its time: one of those announced.
+    longest = bound[0].split("; longest step: ", 1)[1]
+    assert any(longest.startswith(step.split(": ", 1)[1] + " (") for step in steps) and longest.endswith(" s)")
     assert lines.index(bound[0]) < next(i for i, line in enumerate(lines) if line.startswith("frame "))
 
 

@@ -287,8 +287,10 @@ def _deform(options: DeformOptions, progress: Progress | None, plan: OutputPlan,
                       on_bind_step=(lambda step, path=skin.path: progress.note(f"binding {path}: {step}"))
                       if announce else None)
         if announce:
-            progress.note(f"bound {skin.path} ({skin.num_points} points) in "
-                          f"{sum(job.deformer.bind_seconds.values()):.2f} s")
+            seconds = job.deformer.bind_seconds
+            longest = max(seconds, key=seconds.get)
+            progress.note(f"bound {skin.path} ({skin.num_points} points) in {sum(seconds.values()):.2f} s; "
+                          f"longest step: {longest} ({seconds[longest]:.2f} s)")
         if options.report is not None:
             job.measure_quality()
         if collider_prims:
