@@ -236,3 +236,48 @@ def pyramid_coordinates(
         heights[v] = height
         if straight:
             straight_wedge[v] = wp.uint8(1)
+
+
+@wp.kernel
+def vertex_frames(
+    first: int,
+    ring_offsets: wp.array(dtype=wp.int32),
+    ring_neighbors: wp.array(dtype=wp.int32),
+    rest: wp.array(dtype=wp.vec3d),
+    min_sine: wp.float64,
+    frames: wp.array(dtype=wp.mat33d),
+):
+    """Vertex v's rest frame, axes in the columns (``solver.pyramid.vertex_frames``): the first
+    toward its lowest-numbered ring neighbour at a distance, the second toward the lowest-numbered
+    one whose edge makes at least ``min_sine`` with the first, orthogonalised; the world axes when
+    there is no such pair."""
+    v = first + wp.tid()
+    x = rest[v]
+    zero = wp.float64(0.0)
+    first_axis = wp.vec3d(zero, zero, zero)
+    lowest = int(-1)
+    for s in range(ring_offsets[v], ring_offsets[v + 1]):
+        neighbor = ring_neighbors[s]
+        edge = rest[neighbor] - x
+        length = wp.length(edge)
+        if length > zero and (lowest < 0 or neighbor < lowest):
+            lowest = neighbor
+            first_axis = edge / length
+    off_line = wp.vec3d(zero, zero, zero)
+    second = int(-1)
+    if lowest >= 0:
+        for s in range(ring_offsets[v], ring_offsets[v + 1]):
+            neighbor = ring_neighbors[s]
+            edge = rest[neighbor] - x
+            length = wp.length(edge)
+            if length > zero and (second < 0 or neighbor < second):
+                away = edge - wp.dot(edge, first_axis) * first_axis
+                if wp.length(away) / length >= min_sine:
+                    second = neighbor
+                    off_line = away
+    one = wp.float64(1.0)
+    frame = wp.mat33d(one, zero, zero, zero, one, zero, zero, zero, one)
+    if second >= 0:
+        second_axis = off_line / wp.length(off_line)
+        frame = wp.matrix_from_cols(first_axis, second_axis, wp.cross(first_axis, second_axis))
+    frames[v] = frame

@@ -19,6 +19,7 @@ from ..core.hinges import Hinges, build_hinges
 from ..core.model import Model
 from ..core.validation import report_non_finite
 from ..kernels import bending as KB
+from ..kernels import bind as KBIND
 from ..kernels import loop_control as KL
 from ..kernels import pyramid as K
 from ..launch import launch, launch_tiled, launch_vertices
@@ -186,48 +187,23 @@ def rho_on_ladder(rho: float) -> float:
 FRAME_MIN_SINE = 0.2
 
 
-def vertex_frames(rest: np.ndarray, ring_offsets: np.ndarray, ring_neighbors: np.ndarray) -> np.ndarray:
+def vertex_frames(rest: np.ndarray, ring_offsets: np.ndarray, ring_neighbors: np.ndarray,
+                  device: str = "cpu") -> np.ndarray:
     """(N, 3, 3) right-handed orthonormal frames, axes in the columns, that turn and move with the
     rest pose: the first axis toward the vertex's lowest-numbered ring neighbour, the second
     toward the next neighbour (in vertex numbers) off that line, orthogonalised.  Only vertex
     numbers choose the neighbours, never the order of a face's corners or its winding.  A vertex
-    without two such neighbours keeps the world axes."""
+    without two such neighbours keeps the world axes.  One thread a vertex on ``device``
+    (``kernels.bind.vertex_frames``, float64)."""
     rest = np.asarray(rest, dtype=np.float64)
     n = len(rest)
-    frames = np.broadcast_to(np.eye(3), (n, 3, 3)).copy()
-    valence = np.diff(ring_offsets)
-    owner = np.repeat(np.arange(n), valence)
-    neighbor = np.asarray(ring_neighbors, dtype=np.int64)
-    if neighbor.size == 0:
-        return frames
-    order = np.argsort(owner * np.int64(n) + neighbor)  # each vertex's neighbours by number
-    owner, neighbor = owner[order], neighbor[order]
-    edge = rest[neighbor] - rest[owner]
-    length = np.linalg.norm(edge, axis=1)
-    usable = length > 0.0
-    first = _first_slot(owner, usable, n)
-    has_first = first >= 0
-    e1 = np.zeros((n, 3))
-    e1[has_first] = edge[first[has_first]] / length[first[has_first], None]
-    along = np.einsum("ij,ij->i", edge, e1[owner])
-    off_line = edge - along[:, None] * e1[owner]
-    sine = np.linalg.norm(off_line, axis=1) / np.where(usable, length, 1.0)
-    second = _first_slot(owner, usable & (sine >= FRAME_MIN_SINE), n)
-    good = has_first & (second >= 0)
-    e2 = off_line[second[good]] / np.linalg.norm(off_line[second[good]], axis=1)[:, None]
-    frames[good] = np.stack([e1[good], e2, np.cross(e1[good], e2)], axis=2)
-    return frames
-
-
-def _first_slot(owner: np.ndarray, allowed: np.ndarray, n: int) -> np.ndarray:
-    """Per vertex, the first allowed slot of its ring slots (``owner`` sorted), -1 where none is."""
-    slots = np.flatnonzero(allowed)
-    owners = owner[slots]
-    leading = np.ones(slots.size, dtype=bool)
-    leading[1:] = owners[1:] != owners[:-1]
-    first = np.full(n, -1, dtype=np.int64)
-    first[owners[leading]] = slots[leading]
-    return first
+    with wp.ScopedDevice(device):
+        frames = wp.empty(n, dtype=wp.mat33d)
+        launch_vertices(KBIND.vertex_frames, n, [],
+                        [wp.array(np.asarray(ring_offsets, np.int32), dtype=wp.int32),
+                         wp.array(np.asarray(ring_neighbors, np.int32), dtype=wp.int32),
+                         wp.array(rest, dtype=wp.vec3d), wp.float64(FRAME_MIN_SINE), frames], device)
+        return frames.numpy().reshape(n, 3, 3)
 
 
 def restoring_share(weights: ConstraintWeights, sweep_weight: np.ndarray) -> float:
@@ -623,7 +599,8 @@ class PyramidSolver:
         frames = self.model.derived.get("vertex_frames")
         if frames is None:  # once per rest pose: the stability probe's solver and the deformer's share it
             frames = self.model.derived["vertex_frames"] = vertex_frames(
-                self.model.rest_points, self.model.topology.ring_offsets, self.model.topology.ring_neighbors)
+                self.model.rest_points, self.model.topology.ring_offsets, self.model.topology.ring_neighbors,
+                self.device)
         return np.einsum("nij,nj->ni", frames, draw)
 
     def _worst_deviation(self, points: wp.array) -> tuple[np.ndarray, float]:
