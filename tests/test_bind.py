@@ -224,3 +224,37 @@ def test_the_bind_kernel_computes_what_the_numpy_bind_does():
     assert reasons >= {FreezeReason.LOW_VALENCE, FreezeReason.COLLINEAR_RING, FreezeReason.COINCIDENT_NEIGHBOURS,
                        FreezeReason.ILL_CONDITIONED, FreezeReason.NOT_REPRODUCED}, reasons
     assert straight > 0
+
+
+def _frame_reference(points, topo, v, min_sine):
+    """Vertex v's probe frame by a loop over its neighbours in vertex-number order."""
+    ring = sorted(int(u) for u in topo.ring_neighbors[topo.ring_offsets[v]:topo.ring_offsets[v + 1]])
+    edges = [(u, points[u] - points[v]) for u in ring if np.linalg.norm(points[u] - points[v]) > 0.0]
+    if not edges:
+        return np.eye(3)
+    e1 = edges[0][1] / np.linalg.norm(edges[0][1])
+    for _, edge in edges:
+        away = edge - (edge @ e1) * e1
+        if np.linalg.norm(away) / np.linalg.norm(edge) >= min_sine:
+            e2 = away / np.linalg.norm(away)
+            return np.stack([e1, e2, np.cross(e1, e2)], axis=1)
+    return np.eye(3)
+
+
+def test_the_probe_frames_kernel_matches_a_loop_over_the_neighbours():
+    from pyramid_warp.solver.pyramid import FRAME_MIN_SINE, vertex_frames
+
+    grid = meshes.bumpy_grid(5, quads=True)
+    collapsed = grid[0].copy()
+    collapsed[7] = collapsed[6]  # a zero-length edge: the next neighbour gives the first axis
+    line = grid[0].copy()
+    line[[1, 5, 7, 11]] = line[6] + np.array([[0.1, 0, 0], [0.2, 0, 0], [-0.1, 0, 0], [-0.2, 0, 0]])
+    cases = [meshes.mixed_cone(24), meshes.polygon_sphere(1), (collapsed, *grid[1:]), (line, *grid[1:]),
+             (np.vstack([grid[0], [[5.0, 5.0, 5.0]]]), *grid[1:])]  # the last: an unused vertex
+    for points, counts, indices in cases:
+        topo = build_topology(len(points), counts, indices)
+        frames = vertex_frames(points, topo.ring_offsets, topo.ring_neighbors)
+        expected = np.stack([_frame_reference(points, topo, v, FRAME_MIN_SINE) for v in range(len(points))])
+        np.testing.assert_allclose(frames, expected, rtol=0.0, atol=1e-14)
+        np.testing.assert_allclose(np.einsum("nji,njk->nik", frames, frames), np.broadcast_to(np.eye(3), frames.shape),
+                                   atol=1e-14)
