@@ -281,3 +281,17 @@ def vertex_frames(
         second_axis = off_line / wp.length(off_line)
         frame = wp.matrix_from_cols(first_axis, second_axis, wp.cross(first_axis, second_axis))
     frames[v] = frame
+
+
+@wp.kernel
+def triangle_determinants(
+    first: int,
+    triangles: wp.array(dtype=wp.vec3i),
+    points: wp.array(dtype=wp.vec3d),
+    determinants: wp.array(dtype=wp.float64),
+):
+    """x_a . (x_b x x_c) of each triangle (a, b, c): six times the signed volume of its tetrahedron
+    with the origin (``core.model.enclosed_volume`` weighs and adds them on the host, in order)."""
+    t = first + wp.tid()
+    corners = triangles[t]
+    determinants[t] = wp.dot(points[corners[0]], wp.cross(points[corners[1]], points[corners[2]]))

@@ -91,7 +91,7 @@ def ring_geometry(topology: Topology, points) -> RingGeometry:
     local = np.arange(owner.size) - offsets[owner]
     next_slot = offsets[owner] + (local + 1) % np.maximum(valence[owner], 1)
     rel = x[topology.ring_neighbors.astype(np.int64)] - x[owner]
-    area = _segment_sum3(row_cross(rel, rel[next_slot]), owner, n_pts)
+    area = _segment_sum3(_cross(rel, rel[next_slot]), owner, n_pts)
     area[valence < 3] = 0.0
     centroid = _segment_sum3(rel, owner, n_pts) / np.maximum(valence, 1)[:, None]
     return RingGeometry(owner=owner, rel=rel, area_vector=area, centroid=centroid)
@@ -269,7 +269,7 @@ def _mean_value_weights(offset, radius, normal, owner, offsets, valence, toleran
     n_pts = valence.size
     first = offsets[:-1][owner]
     e1 = offset[first] / np.where(radius[first] > 0, radius[first], 1.0)[:, None]
-    e2 = row_cross(normal[owner], e1)
+    e2 = _cross(normal[owner], e1)
     angle = np.arctan2(np.einsum("ij,ij->i", offset, e2), np.einsum("ij,ij->i", offset, e1))
     angle = np.mod(angle, 2.0 * np.pi)
     angle[np.arange(owner.size) == first] = 0.0
@@ -334,8 +334,8 @@ def _segment_sum3(vectors, owner, n):
     return np.stack([_segment_sum(vectors[:, d], owner, n) for d in range(3)], axis=1)
 
 
-def row_cross(a, b):
-    """Row-wise cross product of (E, 3) arrays (``np.cross``'s arithmetic, several times faster)."""
+def _cross(a, b):
+    """Row-wise cross product (np.cross is several times slower on (E, 3) arrays)."""
     out = np.empty_like(a)
     out[:, 0] = a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1]
     out[:, 1] = a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2]

@@ -11,11 +11,12 @@ from dataclasses import dataclass
 import numpy as np
 import warp as wp
 
+from ..kernels import bind as KBIND
+from ..launch import launch_vertices
 from .bind import (
     FreezeReason,
     PyramidCoordinates,
     pyramid_coordinates_on_device,
-    row_cross,
 )
 from .topology import Topology, build_topology
 from .validation import check_finite_points
@@ -112,7 +113,7 @@ def build_model(rest_points, face_vertex_counts, face_vertex_indices, *, precisi
             coords=coords,
             rest_points=rest,
             rest_diagonal=diagonal,
-            rest_volume=enclosed_volume(topology, rest),
+            rest_volume=enclosed_volume(topology, rest, device),
             edge_rest_length=edge_rest,
             device=str(wp.get_device(device)),
             precision=precision,
@@ -129,13 +130,16 @@ def build_model(rest_points, face_vertex_counts, face_vertex_indices, *, precisi
         )
 
 
-def enclosed_volume(topology: Topology, points) -> float:
+def enclosed_volume(topology: Topology, points, device: str = "cpu") -> float:
     """(1/6) sum over the weighted triangles of the faces (``Topology.triangles``) of
     x_a . (x_b x x_c): the enclosed volume of a closed mesh (float64), the quantity whose gradient
     the solver's volume term follows.  Taken about the points' mean: the same volume, without the
-    digits a mesh far from the origin would lose."""
+    digits a mesh far from the origin would lose.  The determinants are computed on ``device``."""
     x = np.asarray(points, dtype=np.float64)
     x = x - x.mean(axis=0) if len(x) else x
-    tri = np.asarray(topology.triangles, dtype=np.int64).reshape(-1, 3)
-    per_triangle = np.einsum("ij,ij->i", x[tri[:, 0]], row_cross(x[tri[:, 1]], x[tri[:, 2]]))
-    return float(per_triangle @ topology.triangle_weights / 6.0)
+    triangles = np.ascontiguousarray(topology.triangles, dtype=np.int32).reshape(-1, 3)
+    with wp.ScopedDevice(device):
+        determinants = wp.empty(len(triangles), dtype=wp.float64)
+        launch_vertices(KBIND.triangle_determinants, len(triangles), [],
+                        [wp.array(triangles, dtype=wp.vec3i), wp.array(x, dtype=wp.vec3d), determinants], device)
+    return float(determinants.numpy() @ topology.triangle_weights / 6.0)
