@@ -142,13 +142,13 @@ def weld_vertices(points, face_vertex_counts, face_vertex_indices, tolerance: fl
     merge[group[degenerate]] = False
 
     # Merges that make the mesh non-manifold (where the mesh as given was not) are undone, until none is.
-    given_bad = build_topology(n, counts, indices, "freeze").non_manifold
+    given_bad = _rings(n, counts, indices, raise_error=False)[3]
     kept_apart = 0
     while True:
         representative = _weld_map(group, merge)
         welded = representative[indices]
         num_welded = int(representative.max()) + 1
-        bad = build_topology(num_welded, counts, welded, "freeze").non_manifold
+        bad = _rings(num_welded, counts, welded, raise_error=False)[3]
         bad &= np.bincount(representative, weights=given_bad, minlength=num_welded) == 0
         culprits = np.unique(group[bad[representative] & merge[group]])
         if culprits.size == 0:
@@ -218,23 +218,11 @@ def build_topology(num_points: int, face_vertex_counts, face_vertex_indices, non
     num_points = int(num_points)
     _validate_faces(num_points, counts, indices)
 
-    starts = np.concatenate(([0], np.cumsum(counts)[:-1]))
-    face_of_corner = np.repeat(np.arange(len(counts)), counts)
-    local = np.arange(len(indices)) - np.repeat(starts, counts)
-    nxt = starts[face_of_corner] + (local + 1) % counts[face_of_corner]
-    prv = starts[face_of_corner] + (local - 1) % counts[face_of_corner]
-    vertex = indices
-    next_vertex = indices[nxt]
-    prev_vertex = indices[prv]
-
-    bad_edge_vertices = _non_manifold_edges(vertex, next_vertex, face_of_corner, raise_error=non_manifold == "error")
-    ring_offsets, ring_neighbors, is_boundary, bad = _order_rings(
-        num_points, vertex, next_vertex, prev_vertex, bad_edge_vertices, raise_error=non_manifold == "error")
-
+    ring_offsets, ring_neighbors, is_boundary, bad, vertex, next_vertex = _rings(
+        num_points, counts, indices, raise_error=non_manifold == "error")
     low, high = np.minimum(vertex, next_vertex), np.maximum(vertex, next_vertex)
     edge_keys = _sorted_unique(low * np.int64(max(num_points, 1)) + high)
     edges = np.stack([edge_keys // max(num_points, 1), edge_keys % max(num_points, 1)], axis=1).astype(np.int32)
-
     triangles, triangle_weights = polygon_triangles(counts, indices)
     fan_offsets, fan_corners, fan_weights = triangle_fans(num_points, triangles, triangle_weights)
     return Topology(
@@ -252,6 +240,22 @@ def build_topology(num_points: int, face_vertex_counts, face_vertex_indices, non
         edges=edges,
         non_manifold=bad,
     )
+
+
+def _rings(num_points: int, counts: np.ndarray, indices: np.ndarray, raise_error: bool):
+    """The ordered one-rings of validated polygons (``_order_rings``), and each corner's vertex and
+    next vertex in its face."""
+    starts = np.concatenate(([0], np.cumsum(counts)[:-1]))
+    face_of_corner = np.repeat(np.arange(len(counts)), counts)
+    local = np.arange(len(indices)) - np.repeat(starts, counts)
+    nxt = starts[face_of_corner] + (local + 1) % counts[face_of_corner]
+    prv = starts[face_of_corner] + (local - 1) % counts[face_of_corner]
+    vertex = indices
+    next_vertex = indices[nxt]
+    prev_vertex = indices[prv]
+    bad_edge_vertices = _non_manifold_edges(vertex, next_vertex, face_of_corner, raise_error=raise_error)
+    return (*_order_rings(num_points, vertex, next_vertex, prev_vertex, bad_edge_vertices, raise_error),
+            vertex, next_vertex)
 
 
 def triangle_fans(num_points: int, triangles, weights) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
