@@ -57,12 +57,17 @@ def bend_pose(rest: np.ndarray, angle: float = PROBE_ANGLE, blend: float = PROBE
 def ring_strain_rms(model, points: np.ndarray, slots: np.ndarray | None = None) -> float:
     """RMS of ``|len / len_rest - 1|`` over the ring slots of the model's free vertices (or over the
     given subset ``slots`` of them, see :func:`strain_sample`)."""
-    owner = model.ring_owner
-    neighbors = model.topology.ring_neighbors.astype(np.int64)
-    if slots is None:
-        slots = free_slots(model)
-    length = np.linalg.norm(points[neighbors[slots]] - points[owner[slots]], axis=1)
-    strain = length / model.edge_rest_length[slots] - 1.0
+    return _strain_rms(points, *_slot_edges(model, free_slots(model) if slots is None else slots))
+
+
+def _slot_edges(model, slots: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The two ends and the rest length of each of ``slots``."""
+    return (model.ring_owner[slots], model.topology.ring_neighbors[slots].astype(np.int64),
+            model.edge_rest_length[slots])
+
+
+def _strain_rms(points: np.ndarray, owner: np.ndarray, neighbor: np.ndarray, rest_length: np.ndarray) -> float:
+    strain = np.linalg.norm(points[neighbor] - points[owner], axis=1) / rest_length - 1.0
     return float(np.sqrt(np.mean(strain * strain))) if strain.size else 0.0
 
 
@@ -112,10 +117,10 @@ def absolute_heights_fail(solver, weights, step=None) -> tuple[bool, dict]:
 
 
 def _heights_fail(model, pose: np.ndarray, out: np.ndarray, stats) -> tuple[bool, dict]:
-    slots = free_slots(model)
+    edges = _slot_edges(model, free_slots(model))
     probe = {
-        "input_strain": ring_strain_rms(model, pose, slots),
-        "absolute_strain": ring_strain_rms(model, out, slots),
+        "input_strain": _strain_rms(pose, *edges),
+        "absolute_strain": _strain_rms(out, *edges),
         "residual": float(stats.final_residual) if stats.residual_history.size else 0.0,
         "rollbacks": int(stats.rollbacks),
     }
