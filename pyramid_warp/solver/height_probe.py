@@ -54,12 +54,6 @@ def bend_pose(rest: np.ndarray, angle: float = PROBE_ANGLE, blend: float = PROBE
     return (1.0 - w)[:, None] * rest + w[:, None] * turned
 
 
-def ring_strain_rms(model, points: np.ndarray, slots: np.ndarray | None = None) -> float:
-    """RMS of ``|len / len_rest - 1|`` over the ring slots of the model's free vertices (or over the
-    given subset ``slots`` of them, see :func:`strain_sample`)."""
-    return _strain_rms(points, *_slot_edges(model, free_slots(model) if slots is None else slots))
-
-
 def _slot_edges(model, slots: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The two ends and the rest length of each of ``slots``."""
     return (model.ring_owner[slots], model.topology.ring_neighbors[slots].astype(np.int64),
@@ -67,6 +61,7 @@ def _slot_edges(model, slots: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.nd
 
 
 def _strain_rms(points: np.ndarray, owner: np.ndarray, neighbor: np.ndarray, rest_length: np.ndarray) -> float:
+    """RMS of ``|len / len_rest - 1|`` over the slots of those ends and rest lengths."""
     strain = np.linalg.norm(points[neighbor] - points[owner], axis=1) / rest_length - 1.0
     return float(np.sqrt(np.mean(strain * strain))) if strain.size else 0.0
 
