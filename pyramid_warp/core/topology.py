@@ -253,9 +253,11 @@ def _rings(num_points: int, counts: np.ndarray, indices: np.ndarray, raise_error
     vertex = indices
     next_vertex = indices[nxt]
     prev_vertex = indices[prv]
-    bad_edge_vertices = _non_manifold_edges(vertex, next_vertex, face_of_corner, raise_error=raise_error)
-    return (*_order_rings(num_points, vertex, next_vertex, prev_vertex, bad_edge_vertices, raise_error),
-            vertex, next_vertex)
+    out_key = vertex * np.int64(num_points) + next_vertex
+    order = np.argsort(out_key)
+    bad_edge_vertices = _non_manifold_edges(vertex, next_vertex, face_of_corner, out_key, order, raise_error)
+    return (*_order_rings(num_points, vertex, next_vertex, prev_vertex, out_key, order, bad_edge_vertices,
+                          raise_error), vertex, next_vertex)
 
 
 def triangle_fans(num_points: int, triangles, weights) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -397,19 +399,20 @@ def _validate_faces(num_points: int, counts: np.ndarray, indices: np.ndarray) ->
 
 
 def _non_manifold_edges(vertex: np.ndarray, next_vertex: np.ndarray, face_of_corner: np.ndarray,
-                        raise_error: bool) -> np.ndarray:
+                        key: np.ndarray, order: np.ndarray, raise_error: bool) -> np.ndarray:
     """Each directed half-edge may exist once; a second copy means an edge shared by more than two
     faces, or two neighbouring faces wound in opposite directions.  Returns the vertices at such
-    edges (or raises naming the first edge)."""
-    key = vertex * (np.int64(vertex.max()) + 1) + next_vertex
-    # Any order finds the duplicates and their vertices; the error names its first pair in corner order.
-    order = np.argsort(key, kind="stable" if raise_error and _has_repeats(key) else None)
+    edges (or raises naming the first edge).  ``key``: each corner's half-edge as one integer,
+    ``order`` sorting it."""
     sorted_key = key[order]
     dup = np.flatnonzero(sorted_key[1:] == sorted_key[:-1])
-    if dup.size and not raise_error:
+    if dup.size and not raise_error:  # any order finds the duplicates and their vertices
         corners = order[np.concatenate([dup, dup + 1])]
         return np.unique(np.concatenate([vertex[corners], next_vertex[corners]]))
     if dup.size:
+        # The error names the first pair in corner order.
+        order = np.argsort(key, kind="stable")
+        dup = np.flatnonzero(key[order][1:] == key[order][:-1])
         c0, c1 = order[dup[0]], order[dup[0] + 1]
         a, b = int(vertex[c0]), int(next_vertex[c0])
         undirected = np.sort(np.stack([vertex, next_vertex], 1), 1)
@@ -427,21 +430,19 @@ FREEZE_HINT = "set the non_manifold setting to 'freeze' to let such vertices fol
 
 
 def _order_rings(num_points: int, vertex: np.ndarray, next_vertex: np.ndarray, prev_vertex: np.ndarray,
-                 bad_edge_vertices: np.ndarray, raise_error: bool):
+                 out_key: np.ndarray, order: np.ndarray, bad_edge_vertices: np.ndarray, raise_error: bool):
     """Order each vertex's neighbours by walking its corners face to face.
 
     Corner c sits at ``vertex[c]`` between its outgoing neighbour ``next_vertex[c]`` and incoming
     neighbour ``prev_vertex[c]``.  Rotating counter-clockwise around the vertex goes from
     ``next_vertex[c]`` to ``prev_vertex[c]``, and the corner that continues the walk is the one at the
-    same vertex whose outgoing neighbour is ``prev_vertex[c]``.  All vertices walk at once, so the
-    work is O(E) in numpy, in as many rounds as the largest valence.
+    same vertex whose outgoing neighbour is ``prev_vertex[c]``; ``out_key`` (vertex and outgoing
+    neighbour as one integer) sorted by ``order`` finds it.  All vertices walk at once, so the work is
+    O(E) in numpy, in as many rounds as the largest valence.
     """
     num_corners = vertex.size
-    base = np.int64(num_points)
-    out_key = vertex * base + next_vertex
-    order = np.argsort(out_key)
     sorted_out = out_key[order]
-    want = vertex * base + prev_vertex
+    want = vertex * np.int64(num_points) + prev_vertex
     pos = np.searchsorted(sorted_out, want)
     pos_clipped = np.minimum(pos, num_corners - 1)
     found = sorted_out[pos_clipped] == want
