@@ -1,4 +1,9 @@
-"""Bind-time pyramid coordinates, one thread a vertex, in float64 (``core.bind`` orchestrates).
+"""The bind's per-vertex work in float64, one thread a vertex or a triangle (``core.bind``,
+``core.model`` and the solver's probes orchestrate):
+
+* ``pyramid_coordinates``: the pyramid coordinates of every vertex (below);
+* ``vertex_frames``: the rest frames the bind probes draw their noise in;
+* ``triangle_determinants``: the enclosed volume's per-triangle terms.
 
 ``pyramid_coordinates`` computes for vertex v, from its ordered one-ring in the rest pose, what
 ``core.bind.host_pyramid_coordinates`` computes with NumPy for all vertices at once, in the same

@@ -12,6 +12,10 @@ For every vertex v with ordered one-ring u_0..u_{k-1} the rest pose gives:
 
 Degenerate vertices are detected here, with tolerances relative to the local edge length, and frozen:
 they follow the input (see :class:`FreezeReason`).  Every frozen vertex is reported.
+
+The bind computes all of it one thread a vertex on its device (``kernels.bind.pyramid_coordinates``,
+:func:`compute_pyramid_coordinates`); :func:`host_pyramid_coordinates` is the same computation in
+NumPy, the reference the kernel is tested against.
 """
 
 from __future__ import annotations
@@ -224,7 +228,8 @@ def host_pyramid_coordinates(topology: Topology, rest_points, tolerance: float =
         np.linalg.norm(reconstruct(topology, coords, rest, "absolute", geometry) - rest, axis=1),
         np.linalg.norm(reconstruct(topology, coords, rest, "scale_safe", geometry) - rest, axis=1),
     )
-    budget = 1e3 * np.finfo(np.float64).eps * (1.0 + _magnitude(rest)) + tolerance * 1e-2 * edge_length
+    budget = (float(KBIND.REPRODUCTION_EPSILONS) * (1.0 + _magnitude(rest))
+              + tolerance * float(KBIND.REPRODUCTION_TOLERANCE) * edge_length)
     # The straight-wedge limit puts the vertex on the line of the two neighbours bounding that
     # wedge, which is straight only within ``tolerance``: the vertex may sit off that line by about
     # tolerance x its ring's size.  A straight border nudged by float32 round-off (1e-7 of an edge)
