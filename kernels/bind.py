@@ -16,7 +16,8 @@ rebuilt by its own coordinates in both height modes.  A frozen vertex's weights,
 are zero.
 
 The polar order is an insertion sort of the vertex's slots in two scratch arrays of one entry a ring
-slot: work quadratic in the valence, on one thread (a valence of a few hundred costs microseconds).
+slot, on one thread: the one-rings come ordered around their vertex, so the angles arrive sorted but
+for folds and the sort is about linear in the valence (quadratic only for a ring folded over itself).
 The weights hold each slot's projected distance, and the slopes its raw weight, until they are
 computed.
 """
