@@ -4,15 +4,19 @@ device, plus the host-side float64 copies that the bind computed them from."""
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Callable
+from contextlib import AbstractContextManager, nullcontext
 from dataclasses import dataclass
 
 import numpy as np
 import warp as wp
 
+from ..kernels import bind as KBIND
+from ..launch import launch_vertices
 from .bind import (
     FreezeReason,
     PyramidCoordinates,
-    compute_pyramid_coordinates,
+    pyramid_coordinates_on_device,
 )
 from .topology import Topology, build_topology
 from .validation import check_finite_points
@@ -49,6 +53,9 @@ class Model:
     heights: wp.array
     edge_rest_length_device: wp.array
     rest_points_device: wp.array
+    #: Rest-pose quantities computed on first use (the probes' vertex frames), shared by the copies
+    #: :meth:`with_frozen` makes: they have the same rest pose and rings.
+    derived: dict = dataclasses.field(default_factory=dict, compare=False, repr=False)
 
     @property
     def num_points(self) -> int:
@@ -79,34 +86,39 @@ class Model:
 
 
 def build_model(rest_points, face_vertex_counts, face_vertex_indices, *, precision: str = "float32",
-                degenerate_tolerance: float = 1e-6, non_manifold: str = "error", device: str = "cpu") -> Model:
-    """Bind: validate the mesh, order its rings, compute pyramid coordinates (float64) and upload them.
+                degenerate_tolerance: float = 1e-6, non_manifold: str = "error", device: str = "cpu",
+                step: Callable[[str], AbstractContextManager] | None = None) -> Model:
+    """Bind: validate the mesh, order its rings, compute pyramid coordinates (float64, on ``device``)
+    and upload them.  ``step``: called with a line naming each of the two long steps (the one-rings,
+    the pyramid coordinates with the rest lengths, the volume and the uploads), a context manager
+    around it (``Deformer`` times them).
 
     Raises ``ValueError`` for invalid topology (naming faces, edges or vertices) and for rest points
     that are not finite (naming the first vertex).
     """
+    step = step or (lambda description: nullcontext())
     rest = check_finite_points(rest_points, "rest points")
-    topology = build_topology(len(rest), face_vertex_counts, face_vertex_indices, non_manifold)
-    coords = compute_pyramid_coordinates(topology, rest, degenerate_tolerance)
-
-    owner = np.repeat(np.arange(topology.num_points), topology.valence)
-    neighbors = topology.ring_neighbors.astype(np.int64)
-    edge_rest = np.linalg.norm(rest[neighbors] - rest[owner], axis=1)
+    with step(f"one-rings of {len(rest)} vertices"):
+        topology = build_topology(len(rest), face_vertex_counts, face_vertex_indices, non_manifold)
     diagonal = float(np.linalg.norm(rest.max(axis=0) - rest.min(axis=0))) if len(rest) else 0.0
 
     scalar, vec3, np_dtype = SCALAR_TYPES[precision]
-    with wp.ScopedDevice(device):
+    with wp.ScopedDevice(device), step(f"pyramid coordinates of {len(rest)} vertices on {wp.get_device(device)}"):
+        ring_offsets = wp.array(topology.ring_offsets, dtype=wp.int32)
+        ring_neighbors = wp.array(topology.ring_neighbors, dtype=wp.int32)
+        coords, edge_rest = pyramid_coordinates_on_device(topology, rest, degenerate_tolerance, device,
+                                                          ring_offsets, ring_neighbors)
         return Model(
             topology=topology,
             coords=coords,
             rest_points=rest,
             rest_diagonal=diagonal,
-            rest_volume=enclosed_volume(topology, rest),
+            rest_volume=enclosed_volume(topology, rest, device),
             edge_rest_length=edge_rest,
             device=str(wp.get_device(device)),
             precision=precision,
-            ring_offsets=wp.array(topology.ring_offsets, dtype=wp.int32),
-            ring_neighbors=wp.array(topology.ring_neighbors, dtype=wp.int32),
+            ring_offsets=ring_offsets,
+            ring_neighbors=ring_neighbors,
             fan_offsets=wp.array(topology.fan_offsets, dtype=wp.int32),
             fan_corners=wp.array(topology.fan_corners.ravel(), dtype=wp.int32),
             fan_weights=wp.array(topology.fan_weights.astype(np_dtype), dtype=scalar),
@@ -118,13 +130,16 @@ def build_model(rest_points, face_vertex_counts, face_vertex_indices, *, precisi
         )
 
 
-def enclosed_volume(topology: Topology, points) -> float:
+def enclosed_volume(topology: Topology, points, device: str = "cpu") -> float:
     """(1/6) sum over the weighted triangles of the faces (``Topology.triangles``) of
     x_a . (x_b x x_c): the enclosed volume of a closed mesh (float64), the quantity whose gradient
     the solver's volume term follows.  Taken about the points' mean: the same volume, without the
-    digits a mesh far from the origin would lose."""
+    digits a mesh far from the origin would lose.  The determinants are computed on ``device``."""
     x = np.asarray(points, dtype=np.float64)
     x = x - x.mean(axis=0) if len(x) else x
-    tri = np.asarray(topology.triangles, dtype=np.int64).reshape(-1, 3)
-    per_triangle = np.einsum("ij,ij->i", x[tri[:, 0]], np.cross(x[tri[:, 1]], x[tri[:, 2]]))
-    return float(per_triangle @ topology.triangle_weights / 6.0)
+    triangles = np.ascontiguousarray(topology.triangles, dtype=np.int32).reshape(-1, 3)
+    with wp.ScopedDevice(device):
+        determinants = wp.empty(len(triangles), dtype=wp.float64)
+        launch_vertices(KBIND.triangle_determinants, len(triangles), [],
+                        [wp.array(triangles, dtype=wp.vec3i), wp.array(x, dtype=wp.vec3d), determinants], device)
+    return float(determinants.numpy() @ topology.triangle_weights / 6.0)

@@ -142,13 +142,13 @@ def weld_vertices(points, face_vertex_counts, face_vertex_indices, tolerance: fl
     merge[group[degenerate]] = False
 
     # Merges that make the mesh non-manifold (where the mesh as given was not) are undone, until none is.
-    given_bad = build_topology(n, counts, indices, "freeze").non_manifold
+    given_bad = _rings(n, counts, indices, raise_error=False)[3]
     kept_apart = 0
     while True:
         representative = _weld_map(group, merge)
         welded = representative[indices]
         num_welded = int(representative.max()) + 1
-        bad = build_topology(num_welded, counts, welded, "freeze").non_manifold
+        bad = _rings(num_welded, counts, welded, raise_error=False)[3]
         bad &= np.bincount(representative, weights=given_bad, minlength=num_welded) == 0
         culprits = np.unique(group[bad[representative] & merge[group]])
         if culprits.size == 0:
@@ -218,23 +218,11 @@ def build_topology(num_points: int, face_vertex_counts, face_vertex_indices, non
     num_points = int(num_points)
     _validate_faces(num_points, counts, indices)
 
-    starts = np.concatenate(([0], np.cumsum(counts)[:-1]))
-    face_of_corner = np.repeat(np.arange(len(counts)), counts)
-    local = np.arange(len(indices)) - np.repeat(starts, counts)
-    nxt = starts[face_of_corner] + (local + 1) % counts[face_of_corner]
-    prv = starts[face_of_corner] + (local - 1) % counts[face_of_corner]
-    vertex = indices
-    next_vertex = indices[nxt]
-    prev_vertex = indices[prv]
-
-    bad_edge_vertices = _non_manifold_edges(vertex, next_vertex, face_of_corner, raise_error=non_manifold == "error")
-    ring_offsets, ring_neighbors, is_boundary, bad = _order_rings(
-        num_points, vertex, next_vertex, prev_vertex, bad_edge_vertices, raise_error=non_manifold == "error")
-
+    ring_offsets, ring_neighbors, is_boundary, bad, vertex, next_vertex = _rings(
+        num_points, counts, indices, raise_error=non_manifold == "error")
     low, high = np.minimum(vertex, next_vertex), np.maximum(vertex, next_vertex)
     edge_keys = _sorted_unique(low * np.int64(max(num_points, 1)) + high)
     edges = np.stack([edge_keys // max(num_points, 1), edge_keys % max(num_points, 1)], axis=1).astype(np.int32)
-
     triangles, triangle_weights = polygon_triangles(counts, indices)
     fan_offsets, fan_corners, fan_weights = triangle_fans(num_points, triangles, triangle_weights)
     return Topology(
@@ -254,17 +242,35 @@ def build_topology(num_points: int, face_vertex_counts, face_vertex_indices, non
     )
 
 
+def _rings(num_points: int, counts: np.ndarray, indices: np.ndarray, raise_error: bool):
+    """The ordered one-rings of validated polygons (``_order_rings``), and each corner's vertex and
+    next vertex in its face."""
+    starts = np.concatenate(([0], np.cumsum(counts)[:-1]))
+    face_of_corner = np.repeat(np.arange(len(counts)), counts)
+    local = np.arange(len(indices)) - np.repeat(starts, counts)
+    nxt = starts[face_of_corner] + (local + 1) % counts[face_of_corner]
+    prv = starts[face_of_corner] + (local - 1) % counts[face_of_corner]
+    vertex = indices
+    next_vertex = indices[nxt]
+    prev_vertex = indices[prv]
+    out_key = vertex * np.int64(num_points) + next_vertex
+    order = np.argsort(out_key)
+    bad_edge_vertices = _non_manifold_edges(vertex, next_vertex, face_of_corner, out_key, order, raise_error)
+    return (*_order_rings(num_points, vertex, next_vertex, prev_vertex, out_key, order, bad_edge_vertices,
+                          raise_error), vertex, next_vertex)
+
+
 def triangle_fans(num_points: int, triangles, weights) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Each vertex's incident triangles as (next, previous) corner pairs in winding order, in CSR
     form (offsets (N+1,), pairs (3T, 2), and each triangle's weight (3T,)): triangle (a, b, c) gives
     a the pair (b, c), b (c, a) and c (a, b), in triangle order."""
-    tri = np.asarray(triangles, dtype=np.int64).reshape(-1, 3)
+    tri = np.asarray(triangles, dtype=np.int32).reshape(-1, 3)
     corner = tri.ravel()
-    pairs = np.stack([np.roll(tri, -1, axis=1).ravel(), np.roll(tri, 1, axis=1).ravel()], axis=1)
-    order = np.argsort(corner * np.int64(corner.size) + np.arange(corner.size))  # unique keys: the stable order
+    order = np.argsort(corner, kind="stable")
+    pairs = np.stack([tri[:, [1, 2, 0]].ravel(), tri[:, [2, 0, 1]].ravel()], axis=1)[order]
     offsets = np.zeros(num_points + 1, dtype=np.int32)
     offsets[1:] = np.cumsum(np.bincount(corner, minlength=num_points))
-    return offsets, pairs[order].astype(np.int32), np.repeat(np.asarray(weights, np.float64), 3)[order]
+    return offsets, pairs, np.repeat(np.asarray(weights, np.float64), 3)[order]
 
 
 def polygon_triangles(face_vertex_counts, face_vertex_indices) -> tuple[np.ndarray, np.ndarray]:
@@ -272,29 +278,82 @@ def polygon_triangles(face_vertex_counts, face_vertex_indices) -> tuple[np.ndarr
     the polygons' winding, (T,) weights), a triangle that two fans share merged into one.  Summed
     with these weights, what depends on a triangulation (the enclosed volume and its gradient) is
     the mean over the polygon's fans, the same whichever corner the polygon's list starts from (for
-    a quad: both diagonals, half each; a triangle face stays one triangle of weight 1)."""
+    a quad: both diagonals, half each; a triangle face stays one triangle of weight 1).
+
+    Triangles are listed in the order of their first appearance (face by face, fan by fan), each
+    written from its smallest vertex; the same triangle from two faces (duplicate faces) is merged
+    into its first."""
     counts = np.asarray(face_vertex_counts, dtype=np.int64)
     indices = np.asarray(face_vertex_indices, dtype=np.int64)
     starts = np.concatenate(([0], np.cumsum(counts)[:-1]))
-    # A triangle face is its own only fan; a polygon of n corners has n fans of n - 2 triangles.
-    per_face = np.where(counts == 3, 1, np.where(counts > 3, counts * (counts - 2), 0))
-    face = np.repeat(np.arange(len(counts)), per_face)
-    m = np.arange(per_face.sum()) - np.repeat(np.cumsum(per_face) - per_face, per_face)
-    size = counts[face]
-    apex, step = m // np.maximum(size - 2, 1), m % np.maximum(size - 2, 1) + 1
-
-    def at(offset):
-        return indices[starts[face] + (apex + offset) % size]
-
-    tris = np.stack([at(0), at(step), at(step + 1)], axis=1)
-    share = np.where(size == 3, 1.0, 1.0 / size)
-    # The same triangle from two fans (written from its smallest vertex) is merged.
+    # Which triangles a polygon's fans give, and how often, depends on its size only: one template
+    # per size, laid over all polygons of that size at once.
+    sizes = np.unique(counts[counts >= 3])
+    templates = {int(n): _fan_template(int(n)) for n in sizes}
+    per_face = np.zeros(len(counts), dtype=np.int64)
+    for n, (corners, _) in templates.items():
+        per_face[counts == n] = len(corners)
+    first_triangle = np.cumsum(per_face) - per_face
+    tris = np.empty((int(per_face.sum()), 3), dtype=np.int64)
+    weights = np.empty(len(tris))
+    for n, (corners, share) in templates.items():
+        faces = np.flatnonzero(counts == n)
+        rows = (first_triangle[faces][:, None] + np.arange(len(corners))).ravel()
+        tris[rows] = indices[(starts[faces][:, None, None] + corners).reshape(-1, 3)]
+        weights[rows] = np.tile(share, len(faces))
+    # Written from the smallest vertex (the winding kept), so that equal triangles have equal rows.
     lowest = np.argmin(tris, axis=1)
-    tris = tris[np.arange(len(tris))[:, None], (lowest[:, None] + np.arange(3)) % 3]
-    unique, first, inverse = np.unique(tris, axis=0, return_index=True, return_inverse=True)
-    weights = np.bincount(inverse.ravel(), weights=share, minlength=len(unique))
-    keep = np.argsort(first, kind="stable")  # in the order of the faces
-    return unique[keep].astype(np.int32), weights[keep]
+    tris = np.take_along_axis(tris, (lowest[:, None] + np.arange(3)) % 3, axis=1)
+    first, inverse = _first_rows(tris, int(indices.max()) + 1 if indices.size else 1)
+    if first.size < len(tris):
+        weights = np.bincount(inverse, weights=weights, minlength=first.size)
+        tris = tris[first]
+    return tris.astype(np.int32), weights
+
+
+def _fan_template(n: int) -> tuple[np.ndarray, np.ndarray]:
+    """The distinct triangles of all n fan triangulations of an n-gon, as corner positions in the
+    order they first appear (fan from corner 0, 1, ...; each fan in its winding), and their
+    weights: 1/n for each fan a triangle belongs to, added fan by fan (a triangle alone: weight 1)."""
+    if n == 3:
+        return np.array([[0, 1, 2]]), np.array([1.0])
+    corners: dict[tuple, list] = {}
+    for apex in range(n):
+        for step in range(1, n - 1):
+            triangle = (apex, (apex + step) % n, (apex + step + 1) % n)
+            turn = triangle.index(min(triangle))
+            key = triangle[turn:] + triangle[:turn]
+            corners.setdefault(key, [triangle, 0.0])[1] += 1.0 / n
+    listed = list(corners.values())
+    return np.array([t for t, _ in listed]), np.array([w for _, w in listed])
+
+
+def _first_rows(rows: np.ndarray, bound: int) -> tuple[np.ndarray, np.ndarray]:
+    """For (M, 3) non-negative int rows below ``bound``: the index of each distinct row's first
+    copy, in order, and the distinct row of every row (indices into the first array)."""
+    m = len(rows)
+    if bound ** 3 < 2 ** 62:
+        key = (rows[:, 0] * bound + rows[:, 1]) * bound + rows[:, 2]
+        if not _has_repeats(key):  # the usual mesh: no duplicate faces, nothing to merge
+            return np.arange(m), np.arange(m)
+        order = np.argsort(key, kind="stable")
+        ordered = key[order]
+        new = np.ones(m, dtype=bool)
+        new[1:] = ordered[1:] != ordered[:-1]
+    else:
+        order = np.lexsort(rows.T[::-1])
+        ordered = rows[order]
+        new = np.ones(m, dtype=bool)
+        new[1:] = np.any(ordered[1:] != ordered[:-1], axis=1)
+    if new.all():
+        return np.arange(m), np.arange(m)
+    group = np.empty(m, dtype=np.int64)
+    group[order] = np.cumsum(new) - 1
+    first_of_group = order[new]  # the stable sort puts each row's first copy first
+    rank = np.empty(first_of_group.size, dtype=np.int64)
+    by_position = np.argsort(first_of_group, kind="stable")
+    rank[by_position] = np.arange(first_of_group.size)
+    return first_of_group[by_position], rank[group]
 
 
 def triangulate(face_vertex_counts, face_vertex_indices, holes=(), left_handed: bool = False) -> np.ndarray:
@@ -340,19 +399,20 @@ def _validate_faces(num_points: int, counts: np.ndarray, indices: np.ndarray) ->
 
 
 def _non_manifold_edges(vertex: np.ndarray, next_vertex: np.ndarray, face_of_corner: np.ndarray,
-                        raise_error: bool) -> np.ndarray:
+                        key: np.ndarray, order: np.ndarray, raise_error: bool) -> np.ndarray:
     """Each directed half-edge may exist once; a second copy means an edge shared by more than two
     faces, or two neighbouring faces wound in opposite directions.  Returns the vertices at such
-    edges (or raises naming the first edge)."""
-    key = vertex * (np.int64(vertex.max()) + 1) + next_vertex
-    # Any order finds the duplicates and their vertices; the error names its first pair in corner order.
-    order = np.argsort(key, kind="stable" if raise_error and _has_repeats(key) else None)
+    edges (or raises naming the first edge).  ``key``: each corner's half-edge as one integer,
+    ``order`` sorting it."""
     sorted_key = key[order]
     dup = np.flatnonzero(sorted_key[1:] == sorted_key[:-1])
-    if dup.size and not raise_error:
+    if dup.size and not raise_error:  # any order finds the duplicates and their vertices
         corners = order[np.concatenate([dup, dup + 1])]
         return np.unique(np.concatenate([vertex[corners], next_vertex[corners]]))
     if dup.size:
+        # The error names the first pair in corner order.
+        order = np.argsort(key, kind="stable")
+        dup = np.flatnonzero(key[order][1:] == key[order][:-1])
         c0, c1 = order[dup[0]], order[dup[0] + 1]
         a, b = int(vertex[c0]), int(next_vertex[c0])
         undirected = np.sort(np.stack([vertex, next_vertex], 1), 1)
@@ -370,21 +430,19 @@ FREEZE_HINT = "set the non_manifold setting to 'freeze' to let such vertices fol
 
 
 def _order_rings(num_points: int, vertex: np.ndarray, next_vertex: np.ndarray, prev_vertex: np.ndarray,
-                 bad_edge_vertices: np.ndarray, raise_error: bool):
+                 out_key: np.ndarray, order: np.ndarray, bad_edge_vertices: np.ndarray, raise_error: bool):
     """Order each vertex's neighbours by walking its corners face to face.
 
     Corner c sits at ``vertex[c]`` between its outgoing neighbour ``next_vertex[c]`` and incoming
     neighbour ``prev_vertex[c]``.  Rotating counter-clockwise around the vertex goes from
     ``next_vertex[c]`` to ``prev_vertex[c]``, and the corner that continues the walk is the one at the
-    same vertex whose outgoing neighbour is ``prev_vertex[c]``.  Chains are ranked with pointer jumping,
-    so the work is O(E log valence) in numpy.
+    same vertex whose outgoing neighbour is ``prev_vertex[c]``; ``out_key`` (vertex and outgoing
+    neighbour as one integer) sorted by ``order`` finds it.  All vertices walk at once, so the work is
+    O(E) in numpy, in as many rounds as the largest valence.
     """
     num_corners = vertex.size
-    base = np.int64(num_points)
-    out_key = vertex * base + next_vertex
-    order = np.argsort(out_key)
     sorted_out = out_key[order]
-    want = vertex * base + prev_vertex
+    want = vertex * np.int64(num_points) + prev_vertex
     pos = np.searchsorted(sorted_out, want)
     pos_clipped = np.minimum(pos, num_corners - 1)
     found = sorted_out[pos_clipped] == want
@@ -393,40 +451,39 @@ def _order_rings(num_points: int, vertex: np.ndarray, next_vertex: np.ndarray, p
     has_succ = successor >= 0
     predecessor[successor[has_succ]] = np.flatnonzero(has_succ)
 
-    # Chain heads: corners without a predecessor start an open fan.  A closed fan (a cycle) is cut at
-    # its smallest corner id, found by min-propagation with pointer jumping along the successors.
-    # A chain stays among one vertex's corners, so each corner needs only the rounds of its own
-    # vertex's valence: the later rounds of the few high-valence vertices run on their corners alone.
-    corner_valence = np.bincount(vertex, minlength=num_points)[vertex]
-    corner_rounds = np.ceil(np.log2(corner_valence + 1)).astype(np.int64) + 1
-    rounds = int(corner_rounds.max()) if num_corners else 0
-    cycle_min = np.arange(num_corners)
-    jump = np.where(has_succ, successor, np.arange(num_corners))
-    active = np.arange(num_corners)
-    for r in range(rounds):
-        active = active[corner_rounds[active] > r]
-        target = jump[active]
-        cycle_min[active] = np.minimum(cycle_min[active], cycle_min[target])
-        jump[active] = jump[target]
-    on_open_chain = _reaches_end(successor, corner_rounds)
-    head = (predecessor < 0) | ((~on_open_chain) & (cycle_min == np.arange(num_corners)))
-    link = np.where(head, -1, predecessor)
+    # Each vertex's chain starts at a corner without a predecessor (an open fan) or, where every
+    # corner has one (a closed fan), at its smallest corner id.  The walk goes one corner a round for
+    # every vertex at once, until the chain ends, closes or has visited all the vertex's corners.  A
+    # chain that misses some of its vertex's corners leaves them to another fan: a bow-tie vertex.
+    corners_at = np.bincount(vertex, minlength=num_points)
+    chained = np.flatnonzero(corners_at)
+    by_vertex = np.argsort(vertex, kind="stable")
+    start = by_vertex[(np.cumsum(corners_at) - corners_at)[chained]]  # the smallest corner of each vertex
+    open_heads = np.flatnonzero(predecessor < 0)
+    if open_heads.size:
+        open_heads = open_heads[np.argsort(vertex[open_heads], kind="stable")]
+        leading = np.ones(open_heads.size, dtype=bool)
+        leading[1:] = vertex[open_heads[1:]] != vertex[open_heads[:-1]]
+        first_open = np.full(num_points, -1, dtype=np.int64)
+        first_open[vertex[open_heads[leading]]] = open_heads[leading]
+        start = np.where(first_open[chained] >= 0, first_open[chained], start)
+    rank = np.zeros(num_corners, dtype=np.int64)
+    length = np.ones(chained.size, dtype=np.int64)
+    current = start.copy()
+    walking = np.arange(chained.size)
+    step = 1
+    while walking.size:
+        following = successor[current[walking]]
+        going = (following >= 0) & (following != start[walking]) & (length[walking] < corners_at[chained[walking]])
+        walking, following = walking[going], following[going]
+        rank[following] = step
+        current[walking] = following
+        length[walking] += 1
+        step += 1
+    head = np.zeros(num_corners, dtype=bool)
+    head[start] = True
 
-    # Rank of each corner along its chain, and the chain's head (pointer jumping over predecessors;
-    # a corner whose pointer has reached the head is done).
-    rank = np.where(link >= 0, 1, 0).astype(np.int64)
-    chain_head = np.where(link >= 0, link, np.arange(num_corners))
-    ptr = link.copy()
-    active = np.flatnonzero(ptr >= 0)
-    for _ in range(rounds):
-        target = ptr[active]
-        rank[active] = rank[active] + rank[target]
-        chain_head[active] = chain_head[target]
-        ptr[active] = ptr[target]
-        active = active[ptr[active] >= 0]
-
-    heads_per_vertex = np.bincount(vertex[head], minlength=num_points)
-    bowtie = np.flatnonzero(heads_per_vertex > 1)
+    bowtie = chained[length < corners_at[chained]]
     if bowtie.size and raise_error:
         raise ValueError(f"vertices {bowtie[:10].tolist()} are non-manifold: their faces form more than one fan; "
                          f"{bowtie.size} such vertices ({FREEZE_HINT})")
@@ -446,18 +503,3 @@ def _order_rings(num_points: int, vertex: np.ndarray, next_vertex: np.ndarray, p
     last = np.flatnonzero((successor < 0) & good)
     ring_neighbors[ring_offsets[vertex[last]] + rank[last] + 1] = prev_vertex[last]
     return ring_offsets, ring_neighbors, is_boundary, bad
-
-
-def _reaches_end(successor: np.ndarray, corner_rounds: np.ndarray) -> np.ndarray:
-    """True for corners whose successor chain ends (open fans); False on closed cycles.  A corner
-    takes ``corner_rounds`` rounds of pointer jumping at most, fewer once its pointer reaches the end."""
-    ptr = np.where(successor >= 0, successor, -1)
-    ends = successor < 0
-    active = np.flatnonzero(ptr >= 0)
-    for r in range(int(corner_rounds.max()) if corner_rounds.size else 0):
-        active = active[corner_rounds[active] > r]
-        target = ptr[active]
-        ends[active] = ends[active] | ends[target]
-        ptr[active] = ptr[target]
-        active = active[ptr[active] >= 0]
-    return ends

@@ -18,6 +18,7 @@ how the choice reaches the kernel.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 
 import numpy as np
@@ -53,46 +54,68 @@ def bend_pose(rest: np.ndarray, angle: float = PROBE_ANGLE, blend: float = PROBE
     return (1.0 - w)[:, None] * rest + w[:, None] * turned
 
 
-def ring_strain_rms(model, points: np.ndarray, slots: np.ndarray | None = None) -> float:
-    """RMS of ``|len / len_rest - 1|`` over the ring slots of the model's free vertices (or over the
-    given subset ``slots`` of them, see :func:`strain_sample`)."""
-    owner = model.ring_owner
-    neighbors = model.topology.ring_neighbors.astype(np.int64)
-    if slots is None:
-        slots = np.flatnonzero((model.edge_rest_length > 0) & ~model.coords.frozen[owner])
-    length = np.linalg.norm(points[neighbors[slots]] - points[owner[slots]], axis=1)
-    strain = length / model.edge_rest_length[slots] - 1.0
+def _slot_edges(model, slots: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The two ends and the rest length of each of ``slots``."""
+    return (model.ring_owner[slots], model.topology.ring_neighbors[slots].astype(np.int64),
+            model.edge_rest_length[slots])
+
+
+def _strain_rms(points: np.ndarray, owner: np.ndarray, neighbor: np.ndarray, rest_length: np.ndarray) -> float:
+    """RMS of ``|len / len_rest - 1|`` over the slots of those ends and rest lengths."""
+    strain = np.linalg.norm(points[neighbor] - points[owner], axis=1) / rest_length - 1.0
     return float(np.sqrt(np.mean(strain * strain))) if strain.size else 0.0
+
+
+def free_slots(model) -> np.ndarray:
+    """The ring slots of the model's free vertices that have a rest length (the strain's slots)."""
+    return np.flatnonzero((model.edge_rest_length > 0) & ~model.coords.frozen[model.ring_owner])
 
 
 def strain_sample(model, size: int = 16384) -> np.ndarray:
     """A fixed random subset of at most ``size`` free ring slots: enough to tell a collapsed skin
     (strain several times its input's) from a settled one at any mesh size, for a per-frame cost
     that does not grow with the mesh."""
-    slots = np.flatnonzero((model.edge_rest_length > 0) & ~model.coords.frozen[model.ring_owner])
+    slots = free_slots(model)
     if slots.size <= size:
         return slots
     return np.sort(np.random.default_rng(7).choice(slots, size=size, replace=False))
 
 
-def absolute_heights_fail(solver, weights) -> tuple[bool, dict]:
+def absolute_heights_fail(solver, weights, step=None) -> tuple[bool, dict]:
     """Solve the bend probe quasi-statically with absolute heights and ``weights`` (the config's,
-    no painted maps); True when the mesh should take scale-safe heights, with the probe's figures."""
+    no painted maps); True when the mesh should take scale-safe heights, with the probe's figures.
+    ``step``: called with a line naming each part (the rho probe where the solve measures one, the
+    solve), a context manager around it (``Deformer`` times them)."""
     import warp as wp
 
-    from .pyramid import SolverControl, SolverState
+    from .pyramid import RHO_PROBE_ITERATIONS, RHO_VERIFY_ATTEMPTS, SolverControl, SolverState
 
+    step = step or (lambda description: contextlib.nullcontext())
     model = solver.model
-    pose = bend_pose(model.rest_points)
-    solver.set_scale_safe(np.zeros(model.num_points, dtype=bool))
-    target = wp.array(pose.astype(model.numpy_dtype), dtype=model.vec3, device=solver.device)
-    result = SolverState(wp.clone(target))
-    solver.step(result, result, SolverControl(target, dataclasses.replace(weights, inertia=None)))
-    stats = solver.collect_stats()
-    out = result.points.numpy().astype(np.float64)
+    n = model.num_points
+    weights = dataclasses.replace(weights, inertia=None)
+    solver.set_scale_safe(np.zeros(n, dtype=bool))
+    if solver.measures_rho:
+        # The solve's own rho probe, run first so that it is timed apart (the solve finds it cached).
+        with step(f"rho probe of {n} vertices (Chebyshev's spectral radius: {RHO_PROBE_ITERATIONS} sweeps, "
+                  f"then up to {RHO_VERIFY_ATTEMPTS} accelerated checks)"):
+            solver.set_weights(weights)
+            solver.estimate_rho()
+    with step(f"height probe of {n} vertices (one solve of a bent rest pose: absolute or scale-safe heights)"):
+        pose = bend_pose(model.rest_points)
+        target = wp.array(pose.astype(model.numpy_dtype), dtype=model.vec3, device=solver.device)
+        result = SolverState(wp.clone(target))
+        solver.step(result, result, SolverControl(target, weights))
+        stats = solver.collect_stats()
+        out = result.points.numpy().astype(np.float64)
+    return _heights_fail(model, pose, out, stats)
+
+
+def _heights_fail(model, pose: np.ndarray, out: np.ndarray, stats) -> tuple[bool, dict]:
+    edges = _slot_edges(model, free_slots(model))
     probe = {
-        "input_strain": ring_strain_rms(model, pose),
-        "absolute_strain": ring_strain_rms(model, out),
+        "input_strain": _strain_rms(pose, *edges),
+        "absolute_strain": _strain_rms(out, *edges),
         "residual": float(stats.final_residual) if stats.residual_history.size else 0.0,
         "rollbacks": int(stats.rollbacks),
     }
