@@ -6,7 +6,7 @@
 * ``triangle_determinants``: the enclosed volume's per-triangle terms.
 
 ``pyramid_coordinates`` computes for vertex v, from its ordered one-ring in the rest pose, what
-``core.bind.host_pyramid_coordinates`` computes with NumPy for all vertices at once, in the same
+``tests/bind_reference.py`` computes with NumPy for all vertices at once, in the same
 order of operations: the ring normal (cyclic sum of cross products), the heights above the plane
 through the ring centroid, the projections onto it, Floater's mean-value weights in polar order
 (the first neighbour at angle 0, ties kept in ring order; a wedge within the tolerance of pi takes

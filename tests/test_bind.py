@@ -8,12 +8,9 @@ import numpy as np
 import pytest
 import reference
 
-from pyramid_warp.core.bind import (
-    FreezeReason,
-    compute_pyramid_coordinates,
-    reconstruct,
-    ring_geometry,
-)
+from bind_reference import host_pyramid_coordinates, reconstruct, ring_geometry
+
+from pyramid_warp.core.bind import FreezeReason, compute_pyramid_coordinates
 from pyramid_warp.core.topology import build_topology
 
 
@@ -205,7 +202,6 @@ def _kernel_cases():
 
 
 def test_the_bind_kernel_computes_what_the_numpy_bind_does():
-    from pyramid_warp.core.bind import host_pyramid_coordinates
 
     reasons, straight = set(), 0
     for name, (points, counts, indices, tolerance) in _kernel_cases().items():

@@ -14,8 +14,8 @@ Degenerate vertices are detected here, with tolerances relative to the local edg
 they follow the input (see :class:`FreezeReason`).  Every frozen vertex is reported.
 
 The bind computes all of it one thread a vertex on its device (``kernels.bind.pyramid_coordinates``,
-:func:`compute_pyramid_coordinates`); :func:`host_pyramid_coordinates` is the same computation in
-NumPy, the reference the kernel is tested against.
+:func:`compute_pyramid_coordinates`); ``tests/bind_reference.py`` is the same computation in NumPy,
+the reference the kernel is tested against.
 """
 
 from __future__ import annotations
@@ -68,40 +68,6 @@ MAX_ABS_WEIGHT_SUM = float(KBIND.MAX_ABS_WEIGHT_SUM)
 
 
 @dataclass(frozen=True)
-class RingGeometry:
-    """Per-slot and per-vertex ring quantities of a pose, relative to each vertex (exact for the
-    cyclic sums, and far-from-origin scenes at scale 1e5 keep their digits).
-
-    Attributes:
-        owner: (E,) the vertex of each ring slot.
-        rel: (E, 3) neighbour minus vertex.
-        area_vector: (N, 3) the cyclic sum of ``u_j x u_{j+1}`` (zero below valence 3).
-        centroid: (N, 3) ring centroid (relative to the vertex).
-    """
-
-    owner: np.ndarray
-    rel: np.ndarray
-    area_vector: np.ndarray
-    centroid: np.ndarray
-
-
-def ring_geometry(topology: Topology, points) -> RingGeometry:
-    """Ring vectors, area vectors and centroids of every vertex of ``points`` (float64)."""
-    x = np.asarray(points, dtype=np.float64)
-    n_pts = topology.num_points
-    offsets = topology.ring_offsets.astype(np.int64)
-    valence = np.diff(offsets)
-    owner = np.repeat(np.arange(n_pts), valence)
-    local = np.arange(owner.size) - offsets[owner]
-    next_slot = offsets[owner] + (local + 1) % np.maximum(valence[owner], 1)
-    rel = x[topology.ring_neighbors.astype(np.int64)] - x[owner]
-    area = _segment_sum3(_cross(rel, rel[next_slot]), owner, n_pts)
-    area[valence < 3] = 0.0
-    centroid = _segment_sum3(rel, owner, n_pts) / np.maximum(valence, 1)[:, None]
-    return RingGeometry(owner=owner, rel=rel, area_vector=area, centroid=centroid)
-
-
-@dataclass(frozen=True)
 class PyramidCoordinates:
     """Per-vertex pyramid coordinates, aligned with ``Topology.ring_neighbors``.
 
@@ -144,8 +110,7 @@ def count_reasons(degeneracy: np.ndarray) -> dict[str, int]:
 def compute_pyramid_coordinates(topology: Topology, rest_points, tolerance: float = 1e-6,
                                 device: str = "cpu") -> PyramidCoordinates:
     """Bind: pyramid coordinates of every vertex of ``rest_points`` (float64 throughout), one thread
-    a vertex on ``device`` (``kernels.bind.pyramid_coordinates``; :func:`host_pyramid_coordinates`
-    is the same computation in NumPy).
+    a vertex on ``device`` (``kernels.bind.pyramid_coordinates``).
 
     ``tolerance`` is relative to each vertex's mean ring edge length: rings whose normal, projected
     distances or straight wedges fall within it are degenerate or handled by the limit policy.
@@ -178,175 +143,3 @@ def pyramid_coordinates_on_device(topology: Topology, rest_points, tolerance: fl
                                 heights=heights.numpy(), degeneracy=degeneracy.numpy(),
                                 straight_wedge=straight.numpy().astype(bool), edge_length=edge_length.numpy())
     return coords, edge_rest.numpy()[:n_slots]
-
-
-def host_pyramid_coordinates(topology: Topology, rest_points, tolerance: float = 1e-6) -> PyramidCoordinates:
-    """:func:`compute_pyramid_coordinates` in NumPy, all vertices at once: the float64 reference the
-    kernel is tested against, with :func:`reconstruct` (the same order of operations; the two agree
-    to round-off)."""
-    rest = np.asarray(rest_points, dtype=np.float64)
-    n_pts = topology.num_points
-    offsets = topology.ring_offsets.astype(np.int64)
-    valence = np.diff(offsets)
-
-    degeneracy = np.zeros(n_pts, dtype=np.int32)
-    degeneracy[valence < 3] |= FreezeReason.LOW_VALENCE
-    # Not "valence below 3": its ring was dropped on purpose.
-    degeneracy[topology.non_manifold] = FreezeReason.NON_MANIFOLD
-    safe_valence = np.maximum(valence, 1)
-
-    geometry = ring_geometry(topology, rest)
-    owner, rel, centroid, area_vector = geometry.owner, geometry.rel, geometry.centroid, geometry.area_vector
-    edge_length = _segment_sum(np.linalg.norm(rel, axis=1), owner, n_pts) / safe_valence
-    area_norm = np.linalg.norm(area_vector, axis=1)
-    scale2 = np.maximum(edge_length, np.finfo(np.float64).tiny) ** 2
-    collinear = (area_norm <= tolerance * scale2 * safe_valence) | ~(edge_length > 0)
-    degeneracy[collinear & (valence >= 3)] |= FreezeReason.COLLINEAR_RING
-    normal = area_vector / np.where(area_norm > 0, area_norm, 1.0)[:, None]
-
-    # Heights above the plane through the centroid, and projections onto it.
-    height_v = -np.einsum("ij,ij->i", centroid, normal)  # v sits at the origin of its own frame
-    height_u = np.einsum("ij,ij->i", rel - centroid[owner], normal[owner])
-    proj_v = -height_v[:, None] * normal  # = origin - b n
-    proj_u = rel - height_u[:, None] * normal[owner]
-    offset = proj_u - proj_v[owner]
-    radius = np.linalg.norm(offset, axis=1)
-    degeneracy[np.bincount(owner[radius <= tolerance * edge_length[owner]], minlength=n_pts) > 0] |= FreezeReason.COINCIDENT_NEIGHBOURS
-
-    weights, straight = _mean_value_weights(offset, radius, normal, owner, offsets, valence, tolerance)
-    slopes = (height_v[owner] - height_u) / np.where(radius > 0, radius, 1.0)
-
-    abs_sum = _segment_sum(np.abs(weights), owner, n_pts)
-    finite = np.bincount(owner[~(np.isfinite(weights) & np.isfinite(slopes))], minlength=n_pts) == 0
-    degeneracy[(abs_sum > MAX_ABS_WEIGHT_SUM) | ~finite] |= FreezeReason.ILL_CONDITIONED
-
-    coords = PyramidCoordinates(
-        weights=weights, slopes=slopes, heights=height_v, degeneracy=degeneracy,
-        straight_wedge=straight & (degeneracy == 0), edge_length=edge_length,
-    )
-    error = np.maximum(
-        np.linalg.norm(reconstruct(topology, coords, rest, "absolute", geometry) - rest, axis=1),
-        np.linalg.norm(reconstruct(topology, coords, rest, "scale_safe", geometry) - rest, axis=1),
-    )
-    budget = (float(KBIND.REPRODUCTION_EPSILONS) * (1.0 + _magnitude(rest))
-              + tolerance * float(KBIND.REPRODUCTION_TOLERANCE) * edge_length)
-    # The straight-wedge limit puts the vertex on the line of the two neighbours bounding that
-    # wedge, which is straight only within ``tolerance``: the vertex may sit off that line by about
-    # tolerance x its ring's size.  A straight border nudged by float32 round-off (1e-7 of an edge)
-    # does that; freezing it for the limit's own error froze a random third of such a border.
-    budget = np.where(straight, budget + tolerance * edge_length, budget)
-    degeneracy[(degeneracy == 0) & ~(error <= budget)] |= FreezeReason.NOT_REPRODUCED
-    return _zero_frozen(coords, owner)
-
-
-def reconstruct(topology: Topology, coords: PyramidCoordinates, points, height_mode: str,
-                geometry: RingGeometry | None = None) -> np.ndarray:
-    """Algorithm 1 in float64 for every vertex: the pyramid-coordinate position of each vertex given
-    its neighbours in ``points`` (frozen vertices return their own position).  The reference the
-    bind uses to check itself; the Warp kernel computes the same thing per thread.  ``geometry``:
-    ``ring_geometry(topology, points)`` when the caller has it."""
-    x = np.asarray(points, dtype=np.float64)
-    n_pts = topology.num_points
-    if geometry is None:
-        geometry = ring_geometry(topology, x)
-    owner, rel, centroid = geometry.owner, geometry.rel, geometry.centroid
-    norm = np.linalg.norm(geometry.area_vector, axis=1)
-    normal = geometry.area_vector / np.where(norm > 0, norm, 1.0)[:, None]
-    h_u = np.einsum("ij,ij->i", rel - centroid[owner], normal[owner])
-    p_u = rel - h_u[:, None] * normal[owner]
-    y = _segment_sum3(coords.weights[:, None] * p_u, owner, n_pts)
-    if height_mode == "absolute":
-        h = coords.heights
-    else:
-        dist = np.linalg.norm(y[owner] - p_u, axis=1)
-        h = _segment_sum(coords.weights * (dist * coords.slopes + h_u), owner, n_pts)
-    z = x + y + h[:, None] * normal
-    frozen = (coords.degeneracy != 0) | (norm <= 0)
-    z[frozen] = x[frozen]
-    return z
-
-
-def _mean_value_weights(offset, radius, normal, owner, offsets, valence, tolerance):
-    """Floater mean-value weights of the origin (the projected vertex) w.r.t. the projected ring,
-    in polar order with StretchMesh's tolerance (the first neighbour is exactly at angle 0), returned
-    per cyclic slot.  A wedge within ``tolerance`` of pi makes tan(alpha/2) blow up; there the
-    weights take their exact limit, the 1-D blend of the two neighbours bounding that wedge."""
-    n_pts = valence.size
-    first = offsets[:-1][owner]
-    e1 = offset[first] / np.where(radius[first] > 0, radius[first], 1.0)[:, None]
-    e2 = _cross(normal[owner], e1)
-    angle = np.arctan2(np.einsum("ij,ij->i", offset, e2), np.einsum("ij,ij->i", offset, e1))
-    angle = np.mod(angle, 2.0 * np.pi)
-    angle[np.arange(owner.size) == first] = 0.0
-
-    order = _segment_order(angle, offsets, valence)  # polar order within each vertex's segment
-    sorted_angle = angle[order]
-    pos = np.arange(owner.size) - offsets[:-1][owner]  # owner is sorted, so segments line up
-    prev = np.where(pos == 0, offsets[1:][owner] - 1, np.arange(owner.size) - 1)
-    wedge = sorted_angle - sorted_angle[prev]  # wedge before each sorted neighbour
-    wedge[pos == 0] += 2.0 * np.pi
-    nxt = np.where(pos == valence[owner] - 1, offsets[:-1][owner], np.arange(owner.size) + 1)
-    half_tan = np.tan(0.5 * wedge)
-    sorted_radius = radius[order]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        raw = (half_tan + half_tan[nxt]) / sorted_radius
-        sorted_w = raw / _segment_sum(raw, owner, n_pts)[owner]
-
-    # Straight-wedge limit: neighbours a (before) and b (after) bound a wedge of ~pi.
-    straight_slot = np.abs(wedge - np.pi) <= tolerance
-    straight = np.bincount(owner[straight_slot], minlength=n_pts) > 0
-    if straight.any():
-        limit = np.zeros_like(sorted_w)
-        after = np.flatnonzero(straight_slot)
-        before = prev[after]
-        total = sorted_radius[after] + sorted_radius[before]
-        limit[after] = sorted_radius[before] / total
-        limit[before] = sorted_radius[after] / total
-        in_straight = straight[owner]
-        sorted_w = np.where(in_straight, limit, sorted_w)
-
-    weights = np.empty_like(sorted_w)
-    weights[order] = sorted_w
-    return weights, straight
-
-
-def _segment_order(values, offsets, valence):
-    """Slot indices sorting ``values`` within each vertex's contiguous ring segment, ties in slot
-    order (``np.lexsort((values, owner))``), by one row-wise sort per distinct valence."""
-    order = np.arange(values.size)
-    for v in np.flatnonzero(np.bincount(valence)):
-        if v < 2:
-            continue
-        slots = offsets[:-1][valence == v][:, None] + np.arange(v)
-        order[slots] = np.take_along_axis(slots, np.argsort(values[slots], axis=1, kind="stable"), axis=1)
-    return order
-
-
-def _zero_frozen(coords: PyramidCoordinates, owner: np.ndarray) -> PyramidCoordinates:
-    frozen_slot = coords.degeneracy[owner] != 0
-    weights = np.where(frozen_slot, 0.0, coords.weights)
-    slopes = np.where(frozen_slot, 0.0, coords.slopes)
-    heights = np.where(coords.degeneracy != 0, 0.0, coords.heights)
-    return PyramidCoordinates(weights, slopes, heights, coords.degeneracy,
-                              coords.straight_wedge & (coords.degeneracy == 0), coords.edge_length)
-
-
-def _segment_sum(values, owner, n):
-    return np.bincount(owner, weights=values, minlength=n)
-
-
-def _segment_sum3(vectors, owner, n):
-    return np.stack([_segment_sum(vectors[:, d], owner, n) for d in range(3)], axis=1)
-
-
-def _cross(a, b):
-    """Row-wise cross product (np.cross is several times slower on (E, 3) arrays)."""
-    out = np.empty_like(a)
-    out[:, 0] = a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1]
-    out[:, 1] = a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2]
-    out[:, 2] = a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]
-    return out
-
-
-def _magnitude(points):
-    return np.abs(points).max(axis=1)
