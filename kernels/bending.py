@@ -1,13 +1,16 @@
 """The bending constraint: the bend angle of every interior edge (hinge) kept between its rest angle
 and the input's.
 
-A hinge is an edge (a, b) with its two triangles (a, b, c) and (b, a, d).  Its projection moves the
-four corners the least distance that brings the bend angle into the allowed band (one Gauss-Newton
-step along the angle's gradient, Bridson et al. 2003): corner m moves by g_m (goal - theta) / sum |g|^2.
-``hinge_projections`` computes every hinge once per iteration (one thread per hinge, writing its
-four corners' moves into their vertices' slots); in the sweep each vertex reads its slots in a row
-(an edge end or a wing of each, ``add_bending``), so the global step stays a weighted mean of
-projections, as for every other constraint, and nothing is accumulated by atomics.
+A hinge is an edge (a, b) with its two triangles (a, b, c) and (b, a, d), each wing the midpoint of
+two vertices (``core/hinges.py``: the far edge of a quad; one vertex given twice on a triangle).  Its
+projection moves the hinge's vertices the least distance that brings the bend angle into the allowed
+band (one Gauss-Newton step along the angle's gradient, Bridson et al. 2003): vertex m moves by
+g_m (goal - theta) / sum |g|^2, the gradient over the vertices, so that each of a wing's two
+vertices carries half the wing's.  ``hinge_projections`` computes every hinge once per iteration
+(one thread per hinge, writing its vertices' moves into their slots); in the sweep each vertex
+reads its slots in a row (an edge end or a wing corner of each, ``add_bending``), so the global
+step stays a weighted mean of projections, as for every other constraint, and nothing is
+accumulated by atomics.
 
 The band is [rest + min(d, 0), rest + max(d, 0)] with d the input's change of the angle
 (``bending_band``, once per solve): the skin may bend as far as its input bends at a joint, and no
@@ -21,6 +24,9 @@ from typing import Any
 
 import warp as wp
 
+#: A hinge's six corners: edge a, b, then the two vertices of wing c and of wing d.
+vec6i = wp.types.vector(length=6, dtype=wp.int32)
+
 
 def _bundle_type(scalar, vec):
     class BendingTerm:
@@ -28,8 +34,8 @@ def _bundle_type(scalar, vec):
 
         enabled: int
         offsets: wp.array(dtype=wp.int32)  # per vertex: its slots (one per hinge it is a corner of)
-        corner_slot: wp.array(dtype=wp.int32)  # per hinge corner (4 h + corner): its vertex's slot
-        vertices: wp.array(dtype=wp.vec4i)  # per hinge: edge a, b; wings c, d
+        corner_slot: wp.array(dtype=wp.int32)  # per hinge corner (6 h + corner): its vertex's slot, or -1
+        vertices: wp.array(dtype=vec6i)  # per hinge: edge a, b; wing c (c, c2); wing d (d, d2)
         weight: wp.array(dtype=scalar)  # per hinge: the setting times the hinge's angle sensitivity
         slot_weight: wp.array(dtype=scalar)  # per slot: its hinge's weight
         rest_angle: wp.array(dtype=scalar)
@@ -57,14 +63,16 @@ def wrap_angle(angle: Any):
 
 
 @wp.func
-def hinge_frame(x: wp.array(dtype=Any), corners: wp.vec4i):
+def hinge_frame(x: wp.array(dtype=Any), corners: vec6i):
     """The hinge (a, b) between triangles (a, b, c) and (b, a, d) seen from corner a, so that
     far-off scenes keep their digits: the edge b - a, the triangles' normals n1 = (b - a) x (c - a)
-    and n2 = (d - a) x (b - a), and the wings c - a, d - a."""
+    and n2 = (d - a) x (b - a), and the wings c - a, d - a (each the midpoint of its two vertices,
+    exactly the vertex where it is given twice)."""
     origin = x[corners[0]]
+    half = origin[0] - origin[0] + type(origin[0])(0.5)
     pb = x[corners[1]] - origin
-    pc = x[corners[2]] - origin
-    pd = x[corners[3]] - origin
+    pc = ((x[corners[2]] - origin) + (x[corners[3]] - origin)) * half
+    pd = ((x[corners[4]] - origin) + (x[corners[5]] - origin)) * half
     return pb, pc, pd, wp.cross(pb, pc), wp.cross(pd, pb)
 
 
@@ -85,23 +93,43 @@ def hinge_angle(pb: Any, n1: Any, n2: Any):
     return wp.atan2(wp.dot(wp.cross(m2, m1), pb / length), wp.dot(m1, m2)), 1
 
 
+@wp.func
+def wing_share(corners: vec6i, first: int, one: Any):
+    """The share of a wing's derivative each of its corners carries: all of it for a wing given as
+    one vertex twice, half for a midpoint of two."""
+    if corners[first + 1] == corners[first]:
+        return one
+    return one * type(one)(0.5)
+
+
+@wp.func
+def write_move(bending: Any, h: int, corner: int, move: Any):
+    slot = bending.corner_slot[6 * h + corner]
+    if slot >= 0:
+        bending.moves[slot] = move
+
+
 @wp.kernel
 def hinge_projections(first: int, bending: Any, x_curr: wp.array(dtype=Any)):
-    """Per hinge ``first + tid``: the move of each corner that brings the bend angle into its band
-    (zero where it is inside, or where the hinge has collapsed)."""
+    """Per hinge ``first + tid``: the move of each of its vertices that brings the bend angle into
+    its band (zero where it is inside, or where the hinge has collapsed)."""
     h = wp.tid() + first
-    pb, pc, pd, n1, n2 = hinge_frame(x_curr, bending.vertices[h])
+    corners = bending.vertices[h]
+    pb, pc, pd, n1, n2 = hinge_frame(x_curr, corners)
     zero = pb[0] - pb[0]
     ma = pb - pb
     mb = ma
     mc = ma
     md = ma
+    share_c = wing_share(corners, 2, zero + type(zero)(1.0))
+    share_d = wing_share(corners, 4, zero + type(zero)(1.0))
     theta, valid = hinge_angle(pb, n1, n2)
     if bending.weight[h] > zero and valid != 0:
         bent = wrap_angle(theta - bending.rest_angle[h])
         goal = wp.clamp(bent, bending.band_low[h], bending.band_high[h])
         if goal != bent:
-            # d theta / d corner (Bridson et al. 2003; the four sum to zero).
+            # d theta / d corner (Bridson et al. 2003; the four sum to zero), a wing's split
+            # between its vertices.
             length = wp.length(pb)
             unit = pb / length
             q1 = wp.length_sq(n1)
@@ -110,15 +138,18 @@ def hinge_projections(first: int, bending: Any, x_curr: wp.array(dtype=Any)):
             gd = n2 * (length / q2)
             ga = n1 * (wp.dot(pc - pb, unit) / q1) + n2 * (wp.dot(pd - pb, unit) / q2)
             gb = -(n1 * (wp.dot(pc, unit) / q1) + n2 * (wp.dot(pd, unit) / q2))
-            step = (goal - bent) / (wp.length_sq(ga) + wp.length_sq(gb) + wp.length_sq(gc) + wp.length_sq(gd))
+            norm = wp.length_sq(ga) + wp.length_sq(gb) + share_c * wp.length_sq(gc) + share_d * wp.length_sq(gd)
+            step = (goal - bent) / norm
             ma = ga * step
             mb = gb * step
-            mc = gc * step
-            md = gd * step
-    bending.moves[bending.corner_slot[4 * h]] = ma
-    bending.moves[bending.corner_slot[4 * h + 1]] = mb
-    bending.moves[bending.corner_slot[4 * h + 2]] = mc
-    bending.moves[bending.corner_slot[4 * h + 3]] = md
+            mc = gc * (share_c * step)
+            md = gd * (share_d * step)
+    write_move(bending, h, 0, ma)
+    write_move(bending, h, 1, mb)
+    write_move(bending, h, 2, mc)
+    write_move(bending, h, 3, mc)
+    write_move(bending, h, 4, md)
+    write_move(bending, h, 5, md)
 
 
 @wp.func

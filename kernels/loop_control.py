@@ -6,8 +6,8 @@ All of it runs on the device, so the host never synchronises inside the loop and
 can be captured in a CUDA graph: ``start_loop_control`` sets the control block, the bounds pass
 (``bounds_partials`` -> ``merge_bounds`` -> ``finalize_bounds``) stores the residual's normalising
 diagonal, every checked iteration runs ``block_sums`` -> ``finalize_check`` -> ``apply_checkpoint``
-(with the volume term, ``block_sums`` -> ``finalize_volume`` sets its multiplier for the next
-sweep), and ``select_result`` copies out the iterate the loop stopped on.
+(with the volume term, ``block_sums`` -> ``finalize_volume`` after every sweep sets its multiplier
+for the next one, from the volume that sweep measured ahead), and ``select_result`` copies out the iterate the loop stopped on.
 
 A reduction is two launches: ``block_sums`` (tiled, one partial sum per block) and the finalising
 kernel, one block whose threads add the partials and then all take the same decision (lane 0
@@ -23,7 +23,7 @@ import warp as wp
 #: Columns of the per-vertex measure array filled on measuring iterations.
 MEASURE_RESIDUAL = wp.constant(0)  # |x_hat - x|^2 of the un-accelerated update (free vertices only)
 MEASURE_ENERGY = wp.constant(1)  # the vertex's share of the projective energy sum_c w_c/2 |x - p_c|^2
-MEASURE_VOLUME = wp.constant(2)  # x_i . grad_i V, whose sum is 3 V (the enclosed volume)
+MEASURE_VOLUME = wp.constant(2)  # (x_i - o) . grad_i V, whose sum is 3 V (the enclosed volume; a sweep's, to first order ahead)
 MEASURE_GRAD2 = wp.constant(3)  # |grad_i V|^2
 NUM_MEASURES = wp.constant(4)
 
@@ -253,7 +253,7 @@ def finalize_check(
 @wp.kernel
 def finalize_volume(iteration: int, partials: wp.array2d(dtype=wp.float64), control: wp.array(dtype=LoopControl)):
     """One block: the multiplier of the linearised volume projection, x_i -> x_i + lambda g_i
-    with lambda = (V_rest - V) / sum |g|^2, for this iteration's sweep (lane 0 writes it)."""
+    with lambda = (V_rest - V) / sum |g|^2, for the sweep of ``iteration`` (lane 0 writes it)."""
     _block, lane = wp.tid()
     ctl = control[0]  # read before the reductions' barriers, so before lane 0 rewrites it
     volume3 = block_total(partials, MEASURE_VOLUME, lane)

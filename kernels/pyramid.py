@@ -24,7 +24,10 @@ static ring data (``PyramidCoordinates``), the per-solve painted weights, pins a
 ``BendingTerm`` from ``bending.py``).
 
 The loop state the sweep reads (``LoopControl``), the convergence checks, divergence rollback and
-the tolerance stop are ``loop_control.py``; the sweep fills the per-vertex measures they reduce.
+the tolerance stop are ``loop_control.py``; the sweep fills the per-vertex measures they reduce,
+the volume's among them: from the gradient it already has at x_k, the first-order volume of the
+iterate it writes (``volume_measures_ahead``), whose sum sets the next sweep's multiplier, so no
+separate pass over the mesh measures the volume inside the loop.
 """
 
 from typing import Any
@@ -188,6 +191,18 @@ def volume_gradient(fan_offsets: wp.array(dtype=wp.int32), fan_corners: wp.array
 
 
 @wp.func
+def volume_measures_ahead(measures: wp.array2d(dtype=wp.float64), i: int, x: Any, origin: Any, grad: Any,
+                          x_new: Any):
+    """Vertex i's terms of the enclosed volume of the next iterate to first order and of
+    sum |g|^2 (``volume_measures``' columns): V(x + d) = V(x) + sum_i g_i . d_i, with
+    3 V(x) = sum_i (x_i - o) . g_i, so each vertex adds (x_i - o) . g_i + 3 g_i . d_i.  At a fixed
+    point (d = 0) it is the volume itself, so converged results are those of the exact volume."""
+    ahead = wp.dot(x - origin, grad) + type(grad[0])(3.0) * wp.dot(grad, x_new - x)
+    measures[i, MEASURE_VOLUME] = wp.float64(ahead)
+    measures[i, MEASURE_GRAD2] = wp.float64(wp.length_sq(grad))
+
+
+@wp.func
 def volume_move(grad: Any, volume_lambda: wp.float64):
     """The move lambda grad_i V of the linearised volume projection x + lambda grad_i V (lambda from
     ``finalize_volume`` at this iterate)."""
@@ -204,6 +219,7 @@ def pyramid_iteration(
     edges: Any,
     bending: Any,
     volume_weight: wp.float64,
+    volume_origin: int,
     omega_schedule: wp.array(dtype=wp.float64),
     x_prev: wp.array(dtype=Any),
     x_curr: wp.array(dtype=Any),
@@ -214,7 +230,9 @@ def pyramid_iteration(
 ):
     """Iteration k for vertex ``first + tid``: the local step (every constraint's projection), the
     global step (their weighted mean, damped by the stiffness) and the Chebyshev mixing.  ``first``
-    lets a CPU launch be split into contiguous ranges run side by side."""
+    lets a CPU launch be split into contiguous ranges run side by side.  With the volume term, every
+    vertex (locked ones too) writes its share of the next iterate's volume, about the current
+    position of ``volume_origin`` (``volume_measures_ahead``)."""
     i = wp.tid() + first
     ctl = control[0]
     if iteration > ctl.stop_iteration:
@@ -232,8 +250,15 @@ def pyramid_iteration(
     if omega != wp.float64(1.0):  # x_{k-1} is only read once acceleration is on
         xp = x_prev[i]
 
+    has_volume = volume_weight > wp.float64(0.0)
+    grad = x - x
+    if has_volume:
+        grad = volume_gradient(coords.fan_offsets, coords.fan_corners, coords.fan_weights, x_curr, i, x)
+
     if terms.locked[i] != wp.uint8(0):
         x_next[i] = t
+        if has_volume:
+            volume_measures_ahead(measures, i, x, x_curr[volume_origin], grad, t)
         if measure != 0:
             measures[i, MEASURE_RESIDUAL] = wp.float64(0.0)
             measures[i, MEASURE_ENERGY] = wp.float64(0.0)
@@ -256,9 +281,8 @@ def pyramid_iteration(
         numerator, denominator, energy = add_edge_strain(edges, coords, x_curr, i, x, numerator, denominator, energy)
     if bending.enabled != 0:
         numerator, denominator, energy = add_bending(bending, i, x, numerator, denominator, energy)
-    if volume_weight > wp.float64(0.0) and coords.fan_offsets[i + 1] > coords.fan_offsets[i]:
+    if has_volume and coords.fan_offsets[i + 1] > coords.fan_offsets[i]:
         w_vol = type(zero)(volume_weight)
-        grad = volume_gradient(coords.fan_offsets, coords.fan_corners, coords.fan_weights, x_curr, i, x)
         numerator += w_vol * volume_move(grad, ctl.volume_lambda)
         denominator += w_vol
 
@@ -270,7 +294,10 @@ def pyramid_iteration(
     # Chebyshev: x_{k+1} = omega (gamma (x_hat - x_k) + x_k - x_{k-1}) + x_{k-1}; omega = 1 is the
     # plain (under-relaxed) sweep.
     relaxed = x + type(zero)(ctl.gamma) * damped
-    x_next[i] = type(zero)(omega) * (relaxed - xp) + xp
+    x_new = type(zero)(omega) * (relaxed - xp) + xp
+    x_next[i] = x_new
+    if has_volume:
+        volume_measures_ahead(measures, i, x, x_curr[volume_origin], grad, x_new)
 
     if measure != 0:
         free = wp.float64(0.0)

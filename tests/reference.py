@@ -136,38 +136,47 @@ def _wrap(angle):
     return (angle + math.pi) % (2.0 * math.pi) - math.pi
 
 
+def hinge_points(points, corners):
+    """A hinge's four points (``core/hinges.py``): edge a, b, then each wing as the midpoint of its
+    two listed vertices."""
+    p = np.asarray(points, dtype=np.float64)[corners]
+    return p[0], p[1], 0.5 * (p[2] + p[3]), 0.5 * (p[4] + p[5])
+
+
 def hinge_moves(x, target, hinge_vertices, rest_angle, step=1e-6):
-    """Per hinge, the four corners' moves of the bending projection: the least displacement (to
-    first order) that brings the angle into [rest + min(d, 0), rest + max(d, 0)], d the target's
-    change; the angle's gradient by central differences."""
-    moves = np.zeros((len(hinge_vertices), 4, 3))
+    """Per hinge, {vertex: move} of the bending projection: the least displacement of the hinge's
+    vertices (to first order) that brings the angle into [rest + min(d, 0), rest + max(d, 0)], d the
+    target's change; the angle's gradient by central differences over each vertex."""
+    moves = []
     for h, corners in enumerate(hinge_vertices):
-        p = x[corners].copy()
-        change = _wrap(hinge_angle(*p) - rest_angle[h])
-        d = _wrap(hinge_angle(*target[corners]) - rest_angle[h])
+        vertices = sorted(set(int(v) for v in corners))
+        change = _wrap(hinge_angle(*hinge_points(x, corners)) - rest_angle[h])
+        d = _wrap(hinge_angle(*hinge_points(target, corners)) - rest_angle[h])
         goal = min(max(change, min(d, 0.0)), max(d, 0.0))
         if goal == change:
+            moves.append({})
             continue
-        scale = step * np.linalg.norm(p[1] - p[0])
-        grad = np.zeros((4, 3))
-        for m in range(4):
+        scale = step * np.linalg.norm(x[corners[1]] - x[corners[0]])
+        grad = np.zeros((len(vertices), 3))
+        for m, v in enumerate(vertices):
             for k in range(3):
-                up, down = p.copy(), p.copy()
-                up[m, k] += scale
-                down[m, k] -= scale
-                grad[m, k] = _wrap(hinge_angle(*up) - hinge_angle(*down)) / (2.0 * scale)
-        moves[h] = grad * (goal - change) / np.sum(grad * grad)
+                up, down = x.copy(), x.copy()
+                up[v, k] += scale
+                down[v, k] -= scale
+                grad[m, k] = _wrap(hinge_angle(*hinge_points(up, corners)) - hinge_angle(*hinge_points(down, corners))) / (2.0 * scale)
+        moves.append(dict(zip(vertices, grad * (goal - change) / np.sum(grad * grad))))
     return moves
 
 
 def one_bending_iteration(x, target, attract, hinge_vertices, rest_angle, hinge_weight):
     """One Jacobi step of the attraction and bending terms alone: each vertex the weighted mean of
     its input and of its hinges' projections."""
+    x = np.asarray(x, dtype=np.float64)
     moves = hinge_moves(x, target, hinge_vertices, rest_angle)
     num = attract * target
     den = np.full(len(x), attract)
     for h, corners in enumerate(hinge_vertices):
-        for m, v in enumerate(corners):
-            num[v] += hinge_weight[h] * (x[v] + moves[h, m])
+        for v in set(int(v) for v in corners):
+            num[v] += hinge_weight[h] * (x[v] + moves[h].get(v, 0.0))
             den[v] += hinge_weight[h]
     return num / den[:, None]

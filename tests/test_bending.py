@@ -29,7 +29,10 @@ def test_hinges_of_a_closed_mesh():
     np.testing.assert_array_equal(np.diff(hinges.offsets), 2 * topology.valence)
     slots = np.repeat(np.arange(len(points)), np.diff(hinges.offsets))
     np.testing.assert_array_equal(hinges.vertices[hinges.hinge, hinges.role], slots)
-    np.testing.assert_array_equal(hinges.corner_slot[4 * hinges.hinge + hinges.role], np.arange(len(slots)))
+    np.testing.assert_array_equal(hinges.corner_slot[6 * hinges.hinge + hinges.role], np.arange(len(slots)))
+    # A triangle's wings are its own corners (each given twice, one slot).
+    np.testing.assert_array_equal(hinges.vertices[:, 2], hinges.vertices[:, 3])
+    np.testing.assert_array_equal(hinges.vertices[:, 4], hinges.vertices[:, 5])
     # Convex: every hinge bends the same way, by the same small angle on a regular sphere.
     assert np.all(hinges.rest_angle > 0.05) or np.all(hinges.rest_angle < -0.05)
     np.testing.assert_allclose(np.median(hinges.sensitivity), 1.0)
@@ -45,25 +48,46 @@ def test_open_boundary_edges_are_not_hinges():
     assert hinges.count == np.count_nonzero(uses == 2) == len(topology.edges) - 16  # 4 x 4 boundary edges
 
 
-def test_hinge_angles_and_gradients_against_float64_references():
+def test_hinges_of_a_quad_mesh_have_one_hinge_an_edge_with_the_far_edges_as_wings():
+    points, counts, indices = meshes.quad_sphere(4)
+    topology = pw.Deformer(points, counts, indices).model.topology
+    hinges = build_hinges(counts, indices, points)
+    edge_hinges = hinges.vertices[:, 2] != hinges.vertices[:, 3]
+    assert np.count_nonzero(edge_hinges) == len(topology.edges)
+    assert np.count_nonzero(~edge_hinges) == 2 * len(counts)  # both diagonals of every quad
+    faces = [set(f) for f in np.split(indices, np.cumsum(counts)[:-1])]
+    for a, b, c, c2, d, d2 in hinges.vertices[edge_hinges][::5].tolist():
+        # Each wing is the edge opposite (a, b) in one of its two quads.
+        assert {a, b, c, c2} in faces and {a, b, d, d2} in faces and not {c, c2} & {d, d2}
+    np.testing.assert_allclose(hinges.share[edge_hinges], 1.0)
+    np.testing.assert_allclose(hinges.share[~edge_hinges], 0.5)
+
+
+@pytest.mark.parametrize("mesh", ["triangles", "quads"])
+def test_hinge_angles_and_gradients_against_float64_references(mesh):
     rng = np.random.default_rng(4)
-    points, counts, indices = meshes.icosphere(1)
+    points, counts, indices = meshes.icosphere(1) if mesh == "triangles" else meshes.quad_sphere(3)
     topology = pw.Deformer(points, counts, indices).model.topology
     hinges = build_hinges(topology.face_vertex_counts, topology.face_vertex_indices, points)
     pose = points + rng.normal(scale=0.05, size=points.shape)
     angles = hinge_angles(pose, hinges.vertices)
-    expected = [reference.hinge_angle(*pose[c]) for c in hinges.vertices]
+    expected = [reference.hinge_angle(*reference.hinge_points(pose, c)) for c in hinges.vertices]
     np.testing.assert_allclose(angles, expected, atol=1e-12)
     gradients = hinge_angle_gradients(pose, hinges.vertices)
     for h in range(0, hinges.count, 7):
-        corners = pose[hinges.vertices[h]]
-        for m in range(4):
+        corners = hinges.vertices[h]
+        for v in set(corners.tolist()):
+            # The derivative with respect to the vertex, wherever it stands in the hinge.
+            derivative = gradients[h][corners == v].sum(axis=0)
             for k in range(3):
-                up, down = corners.copy(), corners.copy()
-                up[m, k] += 1e-6
-                down[m, k] -= 1e-6
-                fd = (reference.hinge_angle(*up) - reference.hinge_angle(*down)) / 2e-6
-                assert abs(gradients[h, m, k] - fd) <= 1e-6 * max(1.0, abs(fd))
+                up, down = pose.copy(), pose.copy()
+                up[v, k] += 1e-6
+                down[v, k] -= 1e-6
+                fd = (reference.hinge_angle(*reference.hinge_points(up, corners))
+                      - reference.hinge_angle(*reference.hinge_points(down, corners))) / 2e-6
+                assert abs(derivative[k] - fd) <= 1e-6 * max(1.0, abs(fd))
+    if mesh == "quads":
+        return
     # The angle the quality figures measure at the same hinges (their sign depends on the order
     # they list a hinge's faces in).
     q = bind_quality(pose, counts, indices)
@@ -91,8 +115,9 @@ def step_from(d, start, target):
 
 
 @ON_EVERY_DEVICE
-def test_one_iteration_matches_the_float64_reference(device):
-    points, counts, indices = meshes.icosphere(2)
+@pytest.mark.parametrize("mesh", ["triangles", "quads"])
+def test_one_iteration_matches_the_float64_reference(device, mesh):
+    points, counts, indices = meshes.icosphere(2) if mesh == "triangles" else meshes.quad_sphere(5)
     rng = np.random.default_rng(8)
     d = bending_deformer(points, counts, indices, device=device)
     hinges = d.solver.hinges

@@ -1,14 +1,18 @@
-"""Hinges of a mesh (interior edges with a triangle on each side) for the bending constraint,
+"""Hinges of a mesh (interior edges with a face on each side) for the bending constraint,
 computed once at bind from the rest pose (float64).
 
-A polygon's bend does not depend on where its corner list starts: every fan triangulation of a
-polygon is used alike.  Inside a polygon of n corners, the diagonals of the fan from each corner
-are hinges with a share of 1/n (a quad's two diagonals, half each).  Across an edge shared by two
-faces, each face's wing is the corner after the edge or the one before it (the ears at the edge,
-the same corner on a triangle), both alike: the hinge of the two "after" wings and the hinge of
-the two "before" wings, half each, one hinge of share 1 between two triangles.  Both choices
-follow the winding, never the first corner, so a rotated corner list gives the same hinges; a
-triangle mesh has exactly the hinges of its edges, as before polygons were handled.
+A polygon's bend does not depend on where its corner list starts.  Across an edge (a, b) shared by
+two faces, each face's wing is the midpoint of its corners next to the edge: the one after b and
+the one before a (the far edge of a quad, the same corner twice on a triangle).  Both follow the
+winding, never the first corner, and reversing the winding swaps them, so one hinge an edge
+measures the bend whatever the listing; a triangle mesh has exactly the hinges of its edges with
+its own corners as wings.  Inside a polygon of n corners, the diagonals of the fan from each corner
+are hinges with a share of 1/n (a quad's two diagonals, half each): they hold the polygon's own fold,
+which the edges' midpoint wings do not see.
+
+A wing's two corners share its move: the projection's Gauss-Newton step is the least displacement
+of the mesh's own vertices (``kernels/bending.py``), each wing corner taking half the wing's
+gradient.
 """
 
 from __future__ import annotations
@@ -17,23 +21,28 @@ from dataclasses import dataclass
 
 import numpy as np
 
+#: A hinge's corners: the edge a, b, then each wing as two corners (its midpoint is the wing).
+CORNERS = 6
+
 
 @dataclass(frozen=True)
 class Hinges:
-    """The hinges of a mesh, each an edge with two consistently wound triangles.
+    """The hinges of a mesh, each an edge with two consistently wound wings.
 
     Attributes:
-        vertices: (H, 4) int32: edge a, b, then the wings c (triangle a, b, c) and d (triangle b, a, d),
-            with a < b.
-        share: (H,) the hinge's part of the bend it measures (1 for an edge between two triangles;
-            see the module docstring), a factor of its weight.
+        vertices: (H, 6) int32: edge a, b (a < b), then wing c as (c, c2) of triangle (a, b, c) and
+            wing d as (d, d2) of triangle (b, a, d); a wing is the midpoint of its two corners, one
+            vertex given twice where the wing is a corner of its own (a triangle's, a diagonal's).
+        share: (H,) the hinge's part of the bend it measures (1 for an edge, 1/n for a diagonal of
+            an n-gon's fans; see the module docstring), a factor of its weight.
         rest_angle: (H,) signed bend angle at rest (:func:`hinge_angles`).
-        sensitivity: (H,) |d angle / d corners|^2 at rest over its median on the mesh: how much a
+        sensitivity: (H,) |d angle / d vertices|^2 at rest over its median on the mesh: how much a
             hinge's angle moves per unit of displacement (thin triangles turn fast), relative to a
             typical hinge of the same mesh.
         offsets, hinge, role: per vertex (CSR over ``offsets``), the hinges it belongs to and which
-            of the four corners it is there.
-        corner_slot: (4 H,) the slot of corner m of hinge h at 4 h + m (the inverse of hinge, role).
+            of the six corners it is there (a wing vertex given twice has one slot, at the first).
+        corner_slot: (6 H,) the slot of corner m of hinge h at 6 h + m, -1 for the repeat of a wing
+            vertex given twice (the inverse of hinge, role).
     """
 
     vertices: np.ndarray
@@ -77,20 +86,24 @@ def build_hinges(face_vertex_counts, face_vertex_indices, rest_points: np.ndarra
     grad2 = np.einsum("hmk,hmk->h", gradients, gradients)
     sensitivity = grad2 / np.median(grad2) if grad2.size else grad2
 
+    repeat = np.zeros(vertices.shape, dtype=bool)
+    repeat[:, 3] = vertices[:, 3] == vertices[:, 2]
+    repeat[:, 5] = vertices[:, 5] == vertices[:, 4]
     flat = vertices.ravel()
-    slots = np.argsort(flat, kind="stable")
-    offsets = np.concatenate([[0], np.cumsum(np.bincount(flat, minlength=n))])
-    corner_slot = np.empty(flat.size, dtype=np.int32)
-    corner_slot[slots] = np.arange(flat.size)
+    present = np.flatnonzero(~repeat.ravel())
+    slots = present[np.argsort(flat[present], kind="stable")]
+    offsets = np.concatenate([[0], np.cumsum(np.bincount(flat[present], minlength=n))])
+    corner_slot = np.full(flat.size, -1, dtype=np.int32)
+    corner_slot[slots] = np.arange(slots.size)
     return Hinges(vertices=vertices.astype(np.int32), share=share, rest_angle=angle, sensitivity=sensitivity,
-                  offsets=offsets.astype(np.int32), hinge=(slots // 4).astype(np.int32),
-                  role=(slots % 4).astype(np.int32), corner_slot=corner_slot)
+                  offsets=offsets.astype(np.int32), hinge=(slots // CORNERS).astype(np.int32),
+                  role=(slots % CORNERS).astype(np.int32), corner_slot=corner_slot)
 
 
 def _edge_hinges(n: int, start, end, after, before):
-    """Hinges across the edges shared by two faces wound against each other: per half-edge
-    (start -> end) its face's wings ``after`` (the corner after end) and ``before`` (the one before
-    start); the two faces' "after" wings make one hinge, their "before" wings another, half each."""
+    """One hinge across each edge shared by two faces wound against each other: per half-edge
+    (start -> end) its face's wing is the midpoint of ``after`` (the corner after end) and
+    ``before`` (the one before start), the pair written smaller vertex first."""
     key = np.minimum(start, end) * (n + 1) + np.maximum(start, end)
     order = np.argsort(key, kind="stable")
     sorted_key = key[order]
@@ -100,19 +113,21 @@ def _edge_hinges(n: int, start, end, after, before):
     first, second = order[pair], order[pair + 1]
     consistent = start[first] == end[second]
     first, second = first[consistent], second[consistent]
-    a, b = start[first], end[first]
-    hinges = np.concatenate([np.stack([a, b, after[first], after[second]], axis=1),
-                             np.stack([a, b, before[first], before[second]], axis=1)])
-    return hinges, np.full(len(hinges), 0.5)
+
+    def wing(corners):
+        return np.minimum(after[corners], before[corners]), np.maximum(after[corners], before[corners])
+
+    hinges = np.stack([start[first], end[first], *wing(first), *wing(second)], axis=1)
+    return hinges, np.ones(len(hinges))
 
 
 def _diagonal_hinges(counts, indices, starts):
     """Hinges inside polygons of four corners or more: for the fan from every corner k, each of its
     diagonals (k, k + j) between the triangles (k, k + j - 1, k + j) and (k, k + j, k + j + 1), with
-    a share of 1 / n."""
+    a share of 1 / n (wings of one corner each)."""
     per_face = np.where(counts >= 4, counts * (counts - 3), 0)
     if not per_face.any():
-        return np.zeros((0, 4), dtype=np.int64), np.zeros(0)
+        return np.zeros((0, CORNERS), dtype=np.int64), np.zeros(0)
     face = np.repeat(np.arange(len(counts)), per_face)
     m = np.arange(per_face.sum()) - np.repeat(np.cumsum(per_face) - per_face, per_face)
     size = counts[face]
@@ -121,16 +136,15 @@ def _diagonal_hinges(counts, indices, starts):
     def at(offset):
         return indices[starts[face] + (k + offset) % size]
 
-    hinges = np.stack([at(j), at(0), at(j - 1), at(j + 1)], axis=1)
+    hinges = np.stack([at(j), at(0), at(j - 1), at(j - 1), at(j + 1), at(j + 1)], axis=1)
     return hinges, 1.0 / size
 
 
 def _merge(vertices: np.ndarray, share: np.ndarray):
-    """Each hinge written with a < b (its mirror (b, a, d, c) is the same hinge), and the copies of
-    one hinge merged into one, their shares summed (a quad's diagonal from either end, the one
-    hinge between two triangles)."""
+    """Each hinge written with a < b (its mirror (b, a, d, d2, c, c2) is the same hinge), and the
+    copies of one hinge merged into one, their shares summed (a quad's diagonal from either end)."""
     mirror = vertices[:, 0] > vertices[:, 1]
-    vertices = np.where(mirror[:, None], vertices[:, [1, 0, 3, 2]], vertices)
+    vertices = np.where(mirror[:, None], vertices[:, [1, 0, 4, 5, 2, 3]], vertices)
     unique, inverse = np.unique(vertices, axis=0, return_inverse=True)
     return unique, np.bincount(inverse.ravel(), weights=share, minlength=len(unique))
 
@@ -141,12 +155,15 @@ def hinge_angles(points, vertices: np.ndarray) -> np.ndarray:
 
 
 def hinge_angle_gradients(points, vertices: np.ndarray) -> np.ndarray:
-    """(H, 4, 3) derivative of each hinge's angle with respect to its four corners."""
+    """(H, 6, 3) derivative of each hinge's angle with respect to the vertex at each of its six
+    corners (a wing vertex given twice has all of it at its first corner, zero at the repeat)."""
     return _angles_and_gradients(np.asarray(points, dtype=np.float64), np.asarray(vertices))[1]
 
 
 def _angles_and_gradients(points: np.ndarray, vertices: np.ndarray):
-    a, b, c, d = (points[vertices[:, m]] for m in range(4))
+    a, b = points[vertices[:, 0]], points[vertices[:, 1]]
+    c = 0.5 * (points[vertices[:, 2]] + points[vertices[:, 3]])
+    d = 0.5 * (points[vertices[:, 4]] + points[vertices[:, 5]])
     edge = b - a
     length = np.linalg.norm(edge, axis=1)
     n1, n2 = np.cross(edge, c - a), np.cross(d - a, edge)
@@ -157,8 +174,12 @@ def _angles_and_gradients(points: np.ndarray, vertices: np.ndarray):
     m1, m2 = n1 / np.sqrt(q1)[:, None], n2 / np.sqrt(q2)[:, None]
     angle = np.arctan2(np.einsum("ij,ij->i", np.cross(m2, m1), unit), np.einsum("ij,ij->i", m1, m2))
     along = lambda p, q: np.einsum("ij,ij->i", p - q, unit)[:, None]
-    gc = n1 * (length / q1)[:, None]
-    gd = n2 * (length / q2)[:, None]
+    gc = 0.5 * n1 * (length / q1)[:, None]  # per wing corner: half the wing's derivative
+    gd = 0.5 * n2 * (length / q2)[:, None]
     ga = n1 * along(c, b) / q1[:, None] + n2 * along(d, b) / q2[:, None]
     gb = -(n1 * along(c, a) / q1[:, None] + n2 * along(d, a) / q2[:, None])
-    return np.where(valid, angle, 0.0), np.stack([ga, gb, gc, gd], axis=1), valid
+    single_c = (vertices[:, 3] == vertices[:, 2])[:, None]
+    single_d = (vertices[:, 5] == vertices[:, 4])[:, None]
+    gradients = [ga, gb, np.where(single_c, 2.0 * gc, gc), np.where(single_c, 0.0, gc),
+                 np.where(single_d, 2.0 * gd, gd), np.where(single_d, 0.0, gd)]
+    return np.where(valid, angle, 0.0), np.stack(gradients, axis=1), valid

@@ -354,13 +354,16 @@ class PyramidSolver:
         with wp.ScopedDevice(self.device):
             bundle.enabled = 0
             bundle.offsets = wp.array(hinges.offsets if hinges is not None else np.zeros(n + 1, np.int32), dtype=wp.int32)
-            bundle.corner_slot = wp.array(hinges.corner_slot if count else np.zeros(4, np.int32), dtype=wp.int32)
-            bundle.vertices = wp.array(hinges.vertices if count else np.zeros((1, 4), np.int32), dtype=wp.vec4i)
+            bundle.corner_slot = wp.array(hinges.corner_slot if count else np.full(KB.vec6i._length_, -1, np.int32),
+                                          dtype=wp.int32)
+            bundle.vertices = wp.array(hinges.vertices if count else np.zeros((1, KB.vec6i._length_), np.int32),
+                                       dtype=KB.vec6i)
             rest_angle = hinges.rest_angle if count else np.zeros(1)
             bundle.rest_angle = wp.array(rest_angle.astype(dtype), dtype=model.scalar)
             bundle.weight, bundle.band_low, bundle.band_high = (wp.zeros(len(rest_angle), dtype=model.scalar) for _ in range(3))
-            bundle.slot_weight = wp.zeros(4 * len(rest_angle), dtype=model.scalar)
-            bundle.moves = wp.zeros(4 * len(rest_angle), dtype=model.vec3)
+            slots = max(len(hinges.hinge) if count else 0, 1)
+            bundle.slot_weight = wp.zeros(slots, dtype=model.scalar)
+            bundle.moves = wp.zeros(slots, dtype=model.vec3)
         return bundle
 
     def bending_weights(self) -> np.ndarray | None:
@@ -645,8 +648,8 @@ class PyramidSolver:
 
     def _start_iteration(self, target: wp.array, start: wp.array, rho: float, gamma: float, iterations: int,
                          chebyshev: bool) -> None:
-        """Initial iterate, input bounds, the bending band of this input, the control block and the
-        omega schedule (before the loop)."""
+        """Initial iterate, input bounds, the bending band of this input, the control block, the
+        volume multiplier of the first sweep and the omega schedule (before the loop)."""
         model = self.model
         n = model.num_points
         launch(K.initial_iterate, dim=n, device=self.device,
@@ -657,6 +660,11 @@ class PyramidSolver:
         launch(KL.start_loop_control, dim=1, device=self.device,
                inputs=[self._control, float(rho), float(gamma), int(iterations), float(self._num_free),
                        float(model.rest_volume)])
+        if self.volume_weight > 0.0:  # the first sweep's volume multiplier (each sweep measures the next's)
+            launch_vertices(K.volume_measures, n, [],
+                            [model.fan_offsets, model.fan_corners, model.fan_weights, self._volume_origin, self._x[0],
+                             self._control, 0, self._measures], self.device)
+            self._launch_reduction(KL.MEASURE_VOLUME, KL.finalize_volume, [0, self._partials, self._control])
         (lo1, hi1), (lo2, hi2) = self._bounds
         launch(KL.bounds_partials, dim=lo1.shape[0], device=self.device, inputs=[target, lo1, hi1])
         launch(KL.merge_bounds, dim=lo2.shape[0], device=self.device, inputs=[lo1, hi1, lo2, hi2])
@@ -719,18 +727,16 @@ class PyramidSolver:
         model = self.model
         n = model.num_points
         x_prev, x_curr, x_next = self._x[(k - 1) % 3], self._x[k % 3], self._x[(k + 1) % 3]
-        if self.volume_weight > 0.0:
-            launch_vertices(K.volume_measures, n, [],
-                            [model.fan_offsets, model.fan_corners, model.fan_weights, self._volume_origin, x_curr,
-                             self._control, k, self._measures], self.device)
-            self._launch_reduction(KL.MEASURE_VOLUME, KL.finalize_volume, [k, self._partials, self._control])
         if self.uses_bending:
             launch_vertices(KB.hinge_projections, self.hinges.count, [], [self._bending, x_curr], self.device)
         launch_vertices(K.pyramid_iteration, n, [k],
-                        [self._coords, terms, inertia, self._edges, self._bending, wp.float64(self.volume_weight), self._omega,
-                         x_prev, x_curr, x_next, self._control, int(check), self._measures], self.device)
+                        [self._coords, terms, inertia, self._edges, self._bending, wp.float64(self.volume_weight),
+                         self._volume_origin, self._omega, x_prev, x_curr, x_next, self._control, int(check),
+                         self._measures], self.device)
         if contacts is not None:
             contacts.resolve_iterate(x_curr, x_next)
+        if self.volume_weight > 0.0:  # the next sweep's multiplier, from the volume the sweep measured ahead
+            self._launch_reduction(KL.MEASURE_VOLUME, KL.finalize_volume, [k + 1, self._partials, self._control])
         if not check:
             return
         self._launch_reduction(KL.MEASURE_RESIDUAL, KL.finalize_check,
