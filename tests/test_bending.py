@@ -52,15 +52,16 @@ def test_hinges_of_a_quad_mesh_have_one_hinge_an_edge_with_the_far_edges_as_wing
     points, counts, indices = meshes.quad_sphere(4)
     topology = pw.Deformer(points, counts, indices).model.topology
     hinges = build_hinges(counts, indices, points)
-    edge_hinges = hinges.vertices[:, 2] != hinges.vertices[:, 3]
-    assert np.count_nonzero(edge_hinges) == len(topology.edges)
-    assert np.count_nonzero(~edge_hinges) == 2 * len(counts)  # both diagonals of every quad
-    faces = [set(f) for f in np.split(indices, np.cumsum(counts)[:-1])]
-    for a, b, c, c2, d, d2 in hinges.vertices[edge_hinges][::5].tolist():
-        # Each wing is the edge opposite (a, b) in one of its two quads.
-        assert {a, b, c, c2} in faces and {a, b, d, d2} in faces and not {c, c2} & {d, d2}
-    np.testing.assert_allclose(hinges.share[edge_hinges], 1.0)
-    np.testing.assert_allclose(hinges.share[~edge_hinges], 0.5)
+    assert hinges.count == len(topology.edges)
+    # Every vertex is an edge end of valence hinges and a wing corner of two hinges a face.
+    faces_of = np.bincount(indices, minlength=len(points))
+    np.testing.assert_array_equal(np.diff(hinges.offsets), topology.valence + 2 * faces_of)
+    faces = [list(f) for f in np.split(indices, np.cumsum(counts)[:-1])]
+    far_edge = {(f[k], f[(k + 1) % 4]): {f[(k + 2) % 4], f[(k + 3) % 4]} for f in faces for k in range(4)}
+    for a, b, c, c2, d, d2 in hinges.vertices.tolist():
+        # Wing c is the edge opposite (a, b) in the quad that runs a -> b, wing d in the other.
+        assert a < b and c < c2 and d < d2
+        assert far_edge[(a, b)] == {c, c2} and far_edge[(b, a)] == {d, d2}
 
 
 @pytest.mark.parametrize("mesh", ["triangles", "quads"])

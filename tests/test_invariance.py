@@ -47,11 +47,9 @@ def test_hinges_and_volume_triangles_do_not_depend_on_the_first_corner():
     rotated = meshes.rotated_corners(counts, indices, seed=3)
     as_given, turned = (build_hinges(counts, i, points) for i in (indices, rotated))
     np.testing.assert_array_equal(as_given.vertices, turned.vertices)
-    np.testing.assert_allclose(as_given.share, turned.share, rtol=1e-15)
-    # Every polygon's bend is measured once: its diagonals' shares and its edges' add up to one a
-    # diagonal of each fan and one an edge.
-    edges = len(pw.build_topology(len(points), counts, indices).edges)
-    np.testing.assert_allclose(as_given.share.sum(), edges + np.sum(counts - 3), rtol=1e-12)
+    np.testing.assert_array_equal(as_given.rest_angle, turned.rest_angle)
+    # Every edge's bend is measured once, by one hinge.
+    assert as_given.count == len(pw.build_topology(len(points), counts, indices).edges)
     # The volume is the mean of every fan's, the centroid fan's (an independent float64 reference).
     starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
     reference = 0.0

@@ -6,9 +6,8 @@ two faces, each face's wing is the midpoint of its corners next to the edge: the
 the one before a (the far edge of a quad, the same corner twice on a triangle).  Both follow the
 winding, never the first corner, and reversing the winding swaps them, so one hinge an edge
 measures the bend whatever the listing; a triangle mesh has exactly the hinges of its edges with
-its own corners as wings.  Inside a polygon of n corners, the diagonals of the fan from each corner
-are hinges with a share of 1/n (a quad's two diagonals, half each): they hold the polygon's own fold,
-which the edges' midpoint wings do not see.
+its own corners as wings.  A polygon's own fold (a quad's twist about a diagonal) is left to the
+pyramid coordinates, which hold each vertex's height over its ring.
 
 A wing's two corners share its move: the projection's Gauss-Newton step is the least displacement
 of the mesh's own vertices (``kernels/bending.py``), each wing corner taking half the wing's
@@ -32,9 +31,8 @@ class Hinges:
     Attributes:
         vertices: (H, 6) int32: edge a, b (a < b), then wing c as (c, c2) of triangle (a, b, c) and
             wing d as (d, d2) of triangle (b, a, d); a wing is the midpoint of its two corners, one
-            vertex given twice where the wing is a corner of its own (a triangle's, a diagonal's).
-        share: (H,) the hinge's part of the bend it measures (1 for an edge, 1/n for a diagonal of
-            an n-gon's fans; see the module docstring), a factor of its weight.
+            vertex given twice where the wing is a corner of its own (a triangle's), in an order
+            that does not depend on the listing.
         rest_angle: (H,) signed bend angle at rest (:func:`hinge_angles`).
         sensitivity: (H,) |d angle / d vertices|^2 at rest over its median on the mesh: how much a
             hinge's angle moves per unit of displacement (thin triangles turn fast), relative to a
@@ -46,7 +44,6 @@ class Hinges:
     """
 
     vertices: np.ndarray
-    share: np.ndarray
     rest_angle: np.ndarray
     sensitivity: np.ndarray
     offsets: np.ndarray
@@ -76,13 +73,9 @@ def build_hinges(face_vertex_counts, face_vertex_indices, rest_points: np.ndarra
         """The vertex ``offset`` corners along each corner's face."""
         return indices[starts[face] + (local + offset) % size]
 
-    edge_hinges = _edge_hinges(n, corner(0), corner(1), corner(2), corner(-1))
-    inner_hinges = _diagonal_hinges(counts, indices, starts)
-    vertices, share = _merge(np.concatenate([edge_hinges[0], inner_hinges[0]]),
-                             np.concatenate([edge_hinges[1], inner_hinges[1]]))
-
+    vertices = _edge_hinges(n, corner(0), corner(1), corner(2), corner(-1))
     angle, gradients, valid = _angles_and_gradients(rest, vertices)
-    vertices, share, angle, gradients = vertices[valid], share[valid], angle[valid], gradients[valid]
+    vertices, angle, gradients = vertices[valid], angle[valid], gradients[valid]
     grad2 = np.einsum("hmk,hmk->h", gradients, gradients)
     sensitivity = grad2 / np.median(grad2) if grad2.size else grad2
 
@@ -95,15 +88,16 @@ def build_hinges(face_vertex_counts, face_vertex_indices, rest_points: np.ndarra
     offsets = np.concatenate([[0], np.cumsum(np.bincount(flat[present], minlength=n))])
     corner_slot = np.full(flat.size, -1, dtype=np.int32)
     corner_slot[slots] = np.arange(slots.size)
-    return Hinges(vertices=vertices.astype(np.int32), share=share, rest_angle=angle, sensitivity=sensitivity,
+    return Hinges(vertices=vertices.astype(np.int32), rest_angle=angle, sensitivity=sensitivity,
                   offsets=offsets.astype(np.int32), hinge=(slots // CORNERS).astype(np.int32),
                   role=(slots % CORNERS).astype(np.int32), corner_slot=corner_slot)
 
 
-def _edge_hinges(n: int, start, end, after, before):
+def _edge_hinges(n: int, start, end, after, before) -> np.ndarray:
     """One hinge across each edge shared by two faces wound against each other: per half-edge
     (start -> end) its face's wing is the midpoint of ``after`` (the corner after end) and
-    ``before`` (the one before start), the pair written smaller vertex first."""
+    ``before`` (the one before start), the pair written smaller vertex first; each hinge written
+    with a < b, the hinges sorted (neither depends on the listing)."""
     key = np.minimum(start, end) * (n + 1) + np.maximum(start, end)
     order = np.argsort(key, kind="stable")
     sorted_key = key[order]
@@ -113,40 +107,15 @@ def _edge_hinges(n: int, start, end, after, before):
     first, second = order[pair], order[pair + 1]
     consistent = start[first] == end[second]
     first, second = first[consistent], second[consistent]
+    # The face whose half-edge runs a -> b (a < b) holds wing c, the other wing d.
+    swap = start[first] > end[first]
+    first, second = np.where(swap, second, first), np.where(swap, first, second)
 
     def wing(corners):
         return np.minimum(after[corners], before[corners]), np.maximum(after[corners], before[corners])
 
     hinges = np.stack([start[first], end[first], *wing(first), *wing(second)], axis=1)
-    return hinges, np.ones(len(hinges))
-
-
-def _diagonal_hinges(counts, indices, starts):
-    """Hinges inside polygons of four corners or more: for the fan from every corner k, each of its
-    diagonals (k, k + j) between the triangles (k, k + j - 1, k + j) and (k, k + j, k + j + 1), with
-    a share of 1 / n (wings of one corner each)."""
-    per_face = np.where(counts >= 4, counts * (counts - 3), 0)
-    if not per_face.any():
-        return np.zeros((0, CORNERS), dtype=np.int64), np.zeros(0)
-    face = np.repeat(np.arange(len(counts)), per_face)
-    m = np.arange(per_face.sum()) - np.repeat(np.cumsum(per_face) - per_face, per_face)
-    size = counts[face]
-    k, j = m // (size - 3), m % (size - 3) + 2
-
-    def at(offset):
-        return indices[starts[face] + (k + offset) % size]
-
-    hinges = np.stack([at(j), at(0), at(j - 1), at(j - 1), at(j + 1), at(j + 1)], axis=1)
-    return hinges, 1.0 / size
-
-
-def _merge(vertices: np.ndarray, share: np.ndarray):
-    """Each hinge written with a < b (its mirror (b, a, d, d2, c, c2) is the same hinge), and the
-    copies of one hinge merged into one, their shares summed (a quad's diagonal from either end)."""
-    mirror = vertices[:, 0] > vertices[:, 1]
-    vertices = np.where(mirror[:, None], vertices[:, [1, 0, 4, 5, 2, 3]], vertices)
-    unique, inverse = np.unique(vertices, axis=0, return_inverse=True)
-    return unique, np.bincount(inverse.ravel(), weights=share, minlength=len(unique))
+    return np.unique(hinges, axis=0).reshape(-1, CORNERS)
 
 
 def hinge_angles(points, vertices: np.ndarray) -> np.ndarray:

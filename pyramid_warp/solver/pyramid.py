@@ -369,11 +369,10 @@ class PyramidSolver:
     def bending_weights(self) -> np.ndarray | None:
         """Per-hinge weights of the bending term from the config (None when it is off or the mesh
         has no interior edge): ``bending_weight`` times each hinge's angle sensitivity, capped at
-        ``BENDING_SENSITIVITY_CAP``, times its share of the bend it measures (``Hinges.share``)."""
+        ``BENDING_SENSITIVITY_CAP``."""
         if self.hinges is None or not self.hinges.count:
             return None
-        hinges = self.hinges
-        return self.config.bending_weight * np.minimum(hinges.sensitivity, BENDING_SENSITIVITY_CAP) * hinges.share
+        return self.config.bending_weight * np.minimum(self.hinges.sensitivity, BENDING_SENSITIVITY_CAP)
 
     def set_weights(self, weights: ConstraintWeights) -> None:
         """Upload per-vertex constraint weights (no-op for the weights already uploaded)."""
