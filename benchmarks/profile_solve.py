@@ -17,6 +17,15 @@ capture), then timed over ``--solves`` solves of one device-resident input:
 The table has one row per kernel: launches a solve, microseconds a launch and a solve, and the share of
 the solve's kernel time.  Kernels of ``kernels.loop_control`` (reductions, checks, the control block)
 are summed on a line of their own: the issue-21 target is at most 10% of a solve.
+
+Below the table, the sweep beside its byte floor and the smoothing sweep (issue 21: the pyramid-only
+sweep at most 1.5x its floor and 2x the smoothing): the bytes one unchecked iteration's sweep must
+move (every array it reads or writes, once: per vertex, per ring slot, per hinge slot and per fan
+triangle of the terms that are on, x_k read once whatever its gathers) over the bandwidth of a vec3
+copy of as many vertices, and a one-ring Laplacian smoothing sweep (``kernels.smoothing``, as in
+``bench_solver.py``) over the same rings, both timed in the same run the way ``bench_solver.py``
+times them (a captured graph of launches on CUDA; on the CPU one thread, where the sweep's figure
+comes from launches split over the cores).
 """
 
 from __future__ import annotations
@@ -36,7 +45,9 @@ import numpy as np  # noqa: E402
 import warp as wp  # noqa: E402
 
 import pyramid_warp as pw  # noqa: E402
+from bench_solver import time_per_iteration  # noqa: E402
 from pyramid_warp import scenes  # noqa: E402
+from pyramid_warp.kernels import smoothing  # noqa: E402
 
 SEGMENTS = 200
 #: Named constraint sets; ``--set key=value`` changes any setting on top of each.
@@ -200,7 +211,58 @@ def profile(points: int, constraints: str, settings: dict, device, solves: int, 
     loop = [r for r in rows if r["module"] == LOOP_CONTROL_MODULE]
     record["loop_control_ms_per_solve"] = sum(r["us_per_solve"] for r in loop) * 1e-3
     record["loop_control_launches"] = sum(r["launches"] for r in loop)
+    sweep = [r for r in rows if r["kernel"] == "pyramid_iteration"]
+    if sweep:
+        record["floor"] = byte_floor(deformer, device, sweep[0]["us_per_launch"])
     return record
+
+
+def sweep_bytes(solver) -> int:
+    """Bytes one unchecked iteration's sweep (``pyramid_iteration``) must move for the solver's terms:
+    each array it reads or writes counted once (x_k once, however many rings gather it)."""
+    model = solver.model
+    n, slots = model.num_points, len(model.topology.ring_neighbors)
+    real, vec, index, flag = np.dtype(model.numpy_dtype).itemsize, 3 * np.dtype(model.numpy_dtype).itemsize, 4, 1
+    per_vertex = 3 * vec + 4 * real + 2 * flag + index  # x_k, x_k-1, x_k+1; weights, stiffness, height; flags; ring offset
+    per_slot = index + real + (real if solver.scale_safe.any() else 0)  # neighbour, mean-value weight, slope
+    total = n * per_vertex + slots * per_slot + n * vec  # + the input (attraction's projection)
+    if solver.uses_inertia:
+        total += n * (real + vec)
+    if solver.uses_edges:
+        total += slots * 2 * real
+    if solver.uses_bending:
+        total += n * index + len(solver.hinges.hinge) * (real + vec)  # slot offsets; slot weight and move
+    if solver.volume_weight > 0.0:
+        fans = len(model.topology.fan_weights)
+        total += n * (index + 2 * 8) + fans * (2 * index + real)  # fan offsets, two float64 measures; corners, weight
+    return int(total)
+
+
+def byte_floor(deformer, device, sweep_us: float, iterations: int = 50, repeats: int = 5) -> dict:
+    """The sweep's byte floor (``sweep_bytes`` over a vec3 copy's bandwidth) and a smoothing sweep's
+    time over the same rings, measured now, beside ``sweep_us`` (the profiled sweep)."""
+    model = deformer.model
+    n = model.num_points
+    source = wp.array(model.rest_points.astype(model.numpy_dtype), dtype=model.vec3, device=device)
+    target = wp.empty_like(source)
+
+    def copies(count):
+        for _ in range(count):
+            wp.copy(target, source)
+
+    def smooth(count):
+        for k in range(count):
+            x_in, x_out = (source, target) if k % 2 == 0 else (target, source)
+            wp.launch(smoothing.laplacian_sweep, dim=n, device=device,
+                      inputs=[model.ring_offsets, model.ring_neighbors, x_in, x_out])
+
+    copy_s = time_per_iteration(copies, device, iterations, repeats)
+    smoothing_s = time_per_iteration(smooth, device, iterations, repeats)
+    bandwidth = 2 * source.capacity / copy_s  # read and write
+    floor_s = sweep_bytes(deformer.solver) / bandwidth
+    return dict(sweep_bytes=sweep_bytes(deformer.solver), copy_us=copy_s * 1e6, copy_gb_s=bandwidth * 1e-9,
+                floor_us=floor_s * 1e6, sweep_us=sweep_us, sweep_over_floor=sweep_us * 1e-6 / floor_s,
+                smoothing_us=smoothing_s * 1e6, sweep_over_smoothing=sweep_us * 1e-6 / smoothing_s)
 
 
 def _kernel_modules() -> dict[str, str]:
@@ -240,6 +302,13 @@ def markdown(record: dict, device_name: str) -> str:
     share = record["loop_control_ms_per_solve"] / kernels_ms if kernels_ms else 0.0
     lines.append(f"| **loop control** (`kernels.loop_control`) | {record['loop_control_launches']:.0f} | | "
                  f"{1e3 * record['loop_control_ms_per_solve']:.1f} | {100 * share:.1f}% |")
+    floor = record.get("floor")
+    if floor:
+        lines += ["",
+                  f"Sweep `pyramid_iteration` {floor['sweep_us']:.1f} µs a launch; byte floor {floor['floor_us']:.1f} µs "
+                  f"({floor['sweep_bytes'] / 1e6:.2f} MB at {floor['copy_gb_s']:.1f} GB/s, a vec3 copy of the mesh "
+                  f"{floor['copy_us']:.1f} µs): **{floor['sweep_over_floor']:.2f}x the floor**; smoothing sweep "
+                  f"{floor['smoothing_us']:.1f} µs: **{floor['sweep_over_smoothing']:.2f}x smoothing**"]
     return "\n".join(lines)
 
 
