@@ -20,8 +20,8 @@ are summed on a line of their own: the issue-21 target is at most 10% of a solve
 
 Below the table, the sweep beside its byte floor and the smoothing sweep (issue 21: the pyramid-only
 sweep at most 1.5x its floor and 2x the smoothing): the bytes one unchecked iteration's sweep must
-move (every array it reads or writes, once: per vertex, per ring slot, per hinge slot and per fan
-triangle of the terms that are on, x_k read once whatever its gathers) over the bandwidth of a vec3
+move (every array it reads or writes, once: per vertex, per ring slot, per hinge slot and per volume
+wedge of the terms that are on, x_k read once whatever its gathers) over the bandwidth of a vec3
 copy of as many vertices, and a one-ring Laplacian smoothing sweep (``kernels.smoothing``, as in
 ``bench_solver.py``) over the same rings, both timed in the same run the way ``bench_solver.py``
 times them (a captured graph of launches on CUDA; on the CPU one thread, where the sweep's figure
@@ -233,8 +233,8 @@ def sweep_bytes(solver) -> int:
     if solver.uses_bending:
         total += n * index + len(solver.hinges.hinge) * (real + vec)  # slot offsets; slot weight and move
     if solver.volume_weight > 0.0:
-        fans = len(model.topology.fan_weights)
-        total += n * (index + 2 * 8) + fans * (2 * index + real)  # fan offsets, two float64 measures; corners, weight
+        wedges = model.volume_weights.shape[0]
+        total += n * (index + 2 * 8) + wedges * (4 * index + real)  # wedge offsets, two float64 measures; corners, weight
     return int(total)
 
 

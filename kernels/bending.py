@@ -7,10 +7,11 @@ projection moves the hinge's vertices the least distance that brings the bend an
 band (one Gauss-Newton step along the angle's gradient, Bridson et al. 2003): vertex m moves by
 g_m (goal - theta) / sum |g|^2, the gradient over the vertices, so that each of a wing's two
 vertices carries half the wing's.  ``hinge_projections`` computes every hinge once per iteration
-(one thread per hinge, writing its vertices' moves into their slots); in the sweep each vertex
-reads its slots in a row (an edge end or a wing corner of each, ``add_bending``), so the global
-step stays a weighted mean of projections, as for every other constraint, and nothing is
-accumulated by atomics.
+(one thread per hinge, writing its vertices' moves, times the hinge's weight, into their slots);
+in the sweep each vertex adds its slots in a row (an edge end or a wing corner of each,
+``add_bending``) and its hinges' total weight, fixed per weight set, so the global step stays a
+weighted mean of projections, as for every other constraint, and nothing is accumulated by
+atomics.
 
 The band is [rest + min(d, 0), rest + max(d, 0)] with d the input's change of the angle
 (``bending_band``, once per solve): the skin may bend as far as its input bends at a joint, and no
@@ -37,11 +38,12 @@ def _bundle_type(scalar, vec):
         corner_slot: wp.array(dtype=wp.int32)  # per hinge corner (6 h + corner): its vertex's slot, or -1
         vertices: wp.array(dtype=vec6i)  # per hinge: edge a, b; wing c (c, c2); wing d (d, d2)
         weight: wp.array(dtype=scalar)  # per hinge: the setting times the hinge's angle sensitivity
-        slot_weight: wp.array(dtype=scalar)  # per slot: its hinge's weight
+        slot_weight: wp.array(dtype=scalar)  # per slot: its hinge's weight (for the energy)
+        vertex_weight: wp.array(dtype=scalar)  # per vertex: the sum of its slots' weights
         rest_angle: wp.array(dtype=scalar)
         band_low: wp.array(dtype=scalar)  # per hinge: allowed change below the rest angle (<= 0)
         band_high: wp.array(dtype=scalar)  # per hinge: allowed change above it (>= 0)
-        moves: wp.array(dtype=vec)  # per slot: the move of the slot's hinge projection for its vertex
+        moves: wp.array(dtype=vec)  # per slot: its hinge's weight times the projection's move of its vertex
 
     BendingTerm.__name__ = BendingTerm.__qualname__ = f"BendingTerm_{scalar.__name__}"
     return wp.struct(BendingTerm)
@@ -81,16 +83,13 @@ def hinge_angle(pb: Any, n1: Any, n2: Any):
     """Signed bend angle of the hinge of :func:`hinge_frame`: 0 when flat, positive when the wings
     fold toward the normals' side.  Returns (angle, valid); a hinge with a collapsed edge or
     triangle has none.  The band and the projection both measure with it, so an input's angle is
-    the same number in both."""
+    the same number in both.  The angle between the unit normals about the unit edge, with both of
+    atan2's arguments multiplied by |n1| |n2| |b - a| (which does not change it): one square root instead of three."""
     zero = pb[0] - pb[0]
-    length = wp.length(pb)
-    q1 = wp.length_sq(n1)
-    q2 = wp.length_sq(n2)
-    if length <= zero or q1 <= zero or q2 <= zero:
+    length_sq = wp.length_sq(pb)
+    if length_sq <= zero or wp.length_sq(n1) <= zero or wp.length_sq(n2) <= zero:
         return zero, 0
-    m1 = n1 / wp.sqrt(q1)
-    m2 = n2 / wp.sqrt(q2)
-    return wp.atan2(wp.dot(wp.cross(m2, m1), pb / length), wp.dot(m1, m2)), 1
+    return wp.atan2(wp.dot(wp.cross(n2, n1), pb), wp.sqrt(length_sq) * wp.dot(n1, n2)), 1
 
 
 @wp.func
@@ -112,7 +111,7 @@ def write_move(bending: Any, h: int, corner: int, move: Any):
 @wp.kernel
 def hinge_projections(first: int, bending: Any, x_curr: wp.array(dtype=Any)):
     """Per hinge ``first + tid``: the move of each of its vertices that brings the bend angle into
-    its band (zero where it is inside, or where the hinge has collapsed)."""
+    its band (zero where it is inside, or where the hinge has collapsed), times the hinge's weight."""
     h = wp.tid() + first
     corners = bending.vertices[h]
     pb, pc, pd, n1, n2 = hinge_frame(x_curr, corners)
@@ -124,7 +123,8 @@ def hinge_projections(first: int, bending: Any, x_curr: wp.array(dtype=Any)):
     share_c = wing_share(corners, 2, zero + type(zero)(1.0))
     share_d = wing_share(corners, 4, zero + type(zero)(1.0))
     theta, valid = hinge_angle(pb, n1, n2)
-    if bending.weight[h] > zero and valid != 0:
+    weight = bending.weight[h]
+    if weight > zero and valid != 0:
         bent = wrap_angle(theta - bending.rest_angle[h])
         goal = wp.clamp(bent, bending.band_low[h], bending.band_high[h])
         if goal != bent:
@@ -139,7 +139,7 @@ def hinge_projections(first: int, bending: Any, x_curr: wp.array(dtype=Any)):
             ga = n1 * (wp.dot(pc - pb, unit) / q1) + n2 * (wp.dot(pd - pb, unit) / q2)
             gb = -(n1 * (wp.dot(pc, unit) / q1) + n2 * (wp.dot(pd, unit) / q2))
             norm = wp.length_sq(ga) + wp.length_sq(gb) + share_c * wp.length_sq(gc) + share_d * wp.length_sq(gd)
-            step = (goal - bent) / norm
+            step = weight * (goal - bent) / norm
             ma = ga * step
             mb = gb * step
             mc = gc * (share_c * step)
@@ -153,19 +153,22 @@ def hinge_projections(first: int, bending: Any, x_curr: wp.array(dtype=Any)):
 
 
 @wp.func
-def add_bending(bending: Any, i: int, x: Any, numerator: Any, denominator: Any, energy: Any):
+def add_bending(bending: Any, i: int, x: Any, numerator: Any, denominator: Any, energy: Any, measure: int):
     """The projections of the hinges vertex i belongs to (``hinge_projections`` of this iterate)
-    join the weighted mean of the global step, each with its hinge's weight, and the projective
-    energy (each corner carries its own share).  The numerator sums moves from x (see
-    ``pyramid_iteration``)."""
+    join the weighted mean of the global step, each with its hinge's weight, and on measuring
+    iterations the projective energy (each corner carries its own share, w |m|^2 = |w m|^2 / w).
+    The numerator sums moves from x (see ``pyramid_iteration``)."""
     zero = x[0] - x[0]
-    for slot in range(bending.offsets[i], bending.offsets[i + 1]):
-        w = bending.slot_weight[slot]
-        if w > zero:
-            move = bending.moves[slot]
-            numerator += w * move
-            denominator += w
-            energy += w * wp.length_sq(move)
+    begin = bending.offsets[i]
+    end = bending.offsets[i + 1]
+    for slot in range(begin, end):
+        numerator += bending.moves[slot]
+    denominator += bending.vertex_weight[i]
+    if measure != 0:
+        for slot in range(begin, end):
+            w = bending.slot_weight[slot]
+            if w > zero:
+                energy += wp.length_sq(bending.moves[slot]) / w
     return numerator, denominator, energy
 
 

@@ -50,9 +50,9 @@ def _bundle_types(scalar, vec):
         slopes: wp.array(dtype=scalar)  # per ring slot: scale-safe height slope
         heights: wp.array(dtype=scalar)  # per vertex: absolute height over the ring's plane
         scale_safe: wp.array(dtype=wp.uint8)  # per vertex: rebuild the height from the slopes
-        fan_offsets: wp.array(dtype=wp.int32)  # CSR offsets of each vertex's incident triangles
-        fan_corners: wp.array(dtype=wp.int32)  # per incident triangle: its next and previous corner
-        fan_weights: wp.array(dtype=scalar)  # per incident triangle: its share (fans of a polygon)
+        volume_offsets: wp.array(dtype=wp.int32)  # CSR offsets of each vertex's volume wedges
+        volume_corners: wp.array(dtype=wp.vec4i)  # per wedge: corners u, u2, v, v2 (-1: none)
+        volume_weights: wp.array(dtype=scalar)  # per wedge: its weight (``core.volume``)
 
     class VertexTerms:
         """Per-vertex constraints of one solve: painted weights, pins and the animated input."""
@@ -177,17 +177,27 @@ def add_edge_strain(edges: Any, coords: Any, x_curr: wp.array(dtype=Any), i: int
 
 
 @wp.func
-def volume_gradient(fan_offsets: wp.array(dtype=wp.int32), fan_corners: wp.array(dtype=wp.int32),
-                    fan_weights: wp.array(dtype=Any), x_curr: wp.array(dtype=Any), i: int, x: Any):
+def wedge_side(x_curr: wp.array(dtype=Any), first: int, second: int, x: Any):
+    """A wedge's side relative to x: the first corner's, plus the second's where there is one."""
+    side = x_curr[first] - x
+    if second >= 0:
+        side += x_curr[second] - x
+    return side
+
+
+@wp.func
+def volume_gradient(volume_offsets: wp.array(dtype=wp.int32), volume_corners: wp.array(dtype=wp.vec4i),
+                    volume_weights: wp.array(dtype=Any), x_curr: wp.array(dtype=Any), i: int, x: Any):
     """grad_i V of the enclosed volume V = (1/6) sum over the weighted triangles of the faces of
-    w x_a . (x_b x x_c): a sixth of the weighted cross products over the vertex's incident
-    triangles (relative to x, which a closed fan does not change; every fan of a polygon ends at
-    the same two edges of the vertex).  Over the triangles, not the ring: a quad vertex's ring
-    holds only its four edge neighbours, whose fan is not the surface."""
+    w x_a . (x_b x x_c), the mean over each polygon's fans: a sixth of the vertex's wedges
+    w (u + u2) x (v + v2) (``core.volume``: one a triangle or quad at the vertex), relative to x,
+    which a closed fan does not change.  Over the faces, not the ring: a quad vertex's ring holds
+    only its four edge neighbours, whose fan is not the surface."""
     grad = x - x
-    for s in range(fan_offsets[i], fan_offsets[i + 1]):
-        grad += fan_weights[s] * wp.cross(x_curr[fan_corners[2 * s]] - x, x_curr[fan_corners[2 * s + 1]] - x)
-    return grad * type(x[0])(1.0 / 6.0)
+    for s in range(volume_offsets[i], volume_offsets[i + 1]):
+        c = volume_corners[s]
+        grad += volume_weights[s] * wp.cross(wedge_side(x_curr, c[0], c[1], x), wedge_side(x_curr, c[2], c[3], x))
+    return grad / type(x[0])(6.0)  # not (1.0 / 6.0): Warp folds a literal quotient in float32
 
 
 @wp.func
@@ -253,7 +263,7 @@ def pyramid_iteration(
     has_volume = volume_weight > wp.float64(0.0)
     grad = x - x
     if has_volume:
-        grad = volume_gradient(coords.fan_offsets, coords.fan_corners, coords.fan_weights, x_curr, i, x)
+        grad = volume_gradient(coords.volume_offsets, coords.volume_corners, coords.volume_weights, x_curr, i, x)
 
     if terms.locked[i] != wp.uint8(0):
         x_next[i] = t
@@ -280,8 +290,8 @@ def pyramid_iteration(
     if edges.enabled != 0:
         numerator, denominator, energy = add_edge_strain(edges, coords, x_curr, i, x, numerator, denominator, energy)
     if bending.enabled != 0:
-        numerator, denominator, energy = add_bending(bending, i, x, numerator, denominator, energy)
-    if has_volume and coords.fan_offsets[i + 1] > coords.fan_offsets[i]:
+        numerator, denominator, energy = add_bending(bending, i, x, numerator, denominator, energy, measure)
+    if has_volume and coords.volume_offsets[i + 1] > coords.volume_offsets[i]:
         w_vol = type(zero)(volume_weight)
         numerator += w_vol * volume_move(grad, ctl.volume_lambda)
         denominator += w_vol
@@ -310,9 +320,9 @@ def pyramid_iteration(
 @wp.kernel
 def volume_measures(
     first: int,
-    fan_offsets: wp.array(dtype=wp.int32),
-    fan_corners: wp.array(dtype=wp.int32),
-    fan_weights: wp.array(dtype=Any),
+    volume_offsets: wp.array(dtype=wp.int32),
+    volume_corners: wp.array(dtype=wp.vec4i),
+    volume_weights: wp.array(dtype=Any),
     origin_vertex: int,
     x_curr: wp.array(dtype=Any),
     control: wp.array(dtype=LoopControl),
@@ -328,7 +338,7 @@ def volume_measures(
     if iteration > control[0].stop_iteration:
         return
     x = x_curr[i]
-    grad = volume_gradient(fan_offsets, fan_corners, fan_weights, x_curr, i, x)
+    grad = volume_gradient(volume_offsets, volume_corners, volume_weights, x_curr, i, x)
     measures[i, MEASURE_VOLUME] = wp.float64(wp.dot(x - x_curr[origin_vertex], grad))
     measures[i, MEASURE_GRAD2] = wp.float64(wp.length_sq(grad))
 
@@ -360,7 +370,7 @@ def _instantiate() -> None:
                                         "bending": BENDING_BUNDLES[scalar],
                                         "x_prev": wp.array(dtype=vec), "x_curr": wp.array(dtype=vec),
                                         "x_next": wp.array(dtype=vec)})
-        wp.overload(volume_measures, {"fan_weights": wp.array(dtype=scalar), "x_curr": wp.array(dtype=vec)})
+        wp.overload(volume_measures, {"volume_weights": wp.array(dtype=scalar), "x_curr": wp.array(dtype=vec)})
         wp.overload(
             initial_iterate,
             {"target": wp.array(dtype=vec), "start": wp.array(dtype=vec), "x_prev": wp.array(dtype=vec),

@@ -16,6 +16,7 @@ from .bind import (
 )
 from .topology import Topology, build_topology
 from .validation import check_finite_points
+from .volume import volume_wedges
 
 SCALAR_TYPES = {"float32": (wp.float32, wp.vec3f, np.float32), "float64": (wp.float64, wp.vec3d, np.float64)}
 
@@ -28,7 +29,8 @@ class Model:
     Host side (float64): ``topology``, ``coords``, ``rest_points`` (as bound: a
     :class:`~pyramid_warp.Deformer` binds them about its ``rest_origin``), ``rest_diagonal``,
     ``rest_volume`` (the enclosed volume of the triangulated rest mesh, the volume term's target),
-    ``edge_rest_length`` (per ring slot).  Device side: the same data in the solver's precision.
+    ``edge_rest_length`` (per ring slot).  Device side: the same data in the solver's precision, and
+    the volume gradient's wedges (``core.volume``).
     """
 
     topology: Topology
@@ -41,9 +43,9 @@ class Model:
     precision: str
     ring_offsets: wp.array
     ring_neighbors: wp.array
-    fan_offsets: wp.array
-    fan_corners: wp.array
-    fan_weights: wp.array
+    volume_offsets: wp.array
+    volume_corners: wp.array
+    volume_weights: wp.array
     mvc_weights: wp.array
     slopes: wp.array
     heights: wp.array
@@ -94,6 +96,7 @@ def build_model(rest_points, face_vertex_counts, face_vertex_indices, *, precisi
     edge_rest = np.linalg.norm(rest[neighbors] - rest[owner], axis=1)
     diagonal = float(np.linalg.norm(rest.max(axis=0) - rest.min(axis=0))) if len(rest) else 0.0
 
+    wedges = volume_wedges(topology.num_points, topology.face_vertex_counts, topology.face_vertex_indices)
     scalar, vec3, np_dtype = SCALAR_TYPES[precision]
     with wp.ScopedDevice(device):
         return Model(
@@ -107,9 +110,9 @@ def build_model(rest_points, face_vertex_counts, face_vertex_indices, *, precisi
             precision=precision,
             ring_offsets=wp.array(topology.ring_offsets, dtype=wp.int32),
             ring_neighbors=wp.array(topology.ring_neighbors, dtype=wp.int32),
-            fan_offsets=wp.array(topology.fan_offsets, dtype=wp.int32),
-            fan_corners=wp.array(topology.fan_corners.ravel(), dtype=wp.int32),
-            fan_weights=wp.array(topology.fan_weights.astype(np_dtype), dtype=scalar),
+            volume_offsets=wp.array(wedges.offsets, dtype=wp.int32),
+            volume_corners=wp.array(wedges.corners, dtype=wp.vec4i),
+            volume_weights=wp.array(wedges.weights.astype(np_dtype), dtype=scalar),
             mvc_weights=wp.array(coords.weights.astype(np_dtype), dtype=scalar),
             slopes=wp.array(coords.slopes.astype(np_dtype), dtype=scalar),
             heights=wp.array(coords.heights.astype(np_dtype), dtype=scalar),

@@ -334,7 +334,8 @@ class PyramidSolver:
         coords.ring_offsets, coords.ring_neighbors = model.ring_offsets, model.ring_neighbors
         coords.mvc_weights, coords.slopes, coords.heights = model.mvc_weights, model.slopes, model.heights
         coords.scale_safe = self._scale_safe
-        coords.fan_offsets, coords.fan_corners, coords.fan_weights = model.fan_offsets, model.fan_corners, model.fan_weights
+        coords.volume_offsets, coords.volume_corners, coords.volume_weights = (model.volume_offsets, model.volume_corners,
+                                                                               model.volume_weights)
         terms = terms_type()
         terms.pyramid_weight, terms.attract_weight, terms.stiffness = self._pyramid_w, self._attract_w, self._stiffness
         terms.locked, terms.target = self._locked, target
@@ -363,6 +364,7 @@ class PyramidSolver:
             bundle.weight, bundle.band_low, bundle.band_high = (wp.zeros(len(rest_angle), dtype=model.scalar) for _ in range(3))
             slots = max(len(hinges.hinge) if count else 0, 1)
             bundle.slot_weight = wp.zeros(slots, dtype=model.scalar)
+            bundle.vertex_weight = wp.zeros(n, dtype=model.scalar)
             bundle.moves = wp.zeros(slots, dtype=model.vec3)
         return bundle
 
@@ -391,7 +393,9 @@ class PyramidSolver:
             if self.hinges is None or len(weights.bending) != self.hinges.count:
                 raise ValueError("bending weights need one value per hinge (PyramidSolver.bending_weights)")
             self._bending.weight.assign(weights.bending.astype(dtype))
-            self._bending.slot_weight.assign(weights.bending[self.hinges.hinge].astype(dtype))
+            slot_weight = weights.bending[self.hinges.hinge]
+            self._bending.slot_weight.assign(slot_weight.astype(dtype))
+            self._bending.vertex_weight.assign(self._per_slot_vertex_sum(slot_weight).astype(dtype))
         self._weights = weights
         self._inertia.enabled = self._probe_inertia.enabled = int(weights.inertia is not None)
         self._edges.enabled = int(weights.edge is not None)
@@ -421,11 +425,15 @@ class PyramidSolver:
         if weights.edge is not None:
             total = total + np.bincount(model.ring_owner, weights=weights.edge, minlength=n)
         if weights.bending is not None:
-            slots = np.repeat(np.arange(n), np.diff(self.hinges.offsets))
-            total = total + np.bincount(slots, weights=weights.bending[self.hinges.hinge], minlength=n)
+            total = total + self._per_slot_vertex_sum(weights.bending[self.hinges.hinge])
         if self.volume_weight > 0.0:
-            total = total + self.volume_weight * (np.diff(model.topology.fan_offsets) > 0)
+            total = total + self.volume_weight * (np.bincount(model.topology.face_vertex_indices, minlength=n) > 0)
         return total
+
+    def _per_slot_vertex_sum(self, per_slot: np.ndarray) -> np.ndarray:
+        """Per vertex, the sum of a per-hinge-slot value over its slots (``Hinges.offsets``)."""
+        n = self.model.num_points
+        return np.bincount(np.repeat(np.arange(n), np.diff(self.hinges.offsets)), weights=per_slot, minlength=n)
 
     def set_scale_safe(self, mask: np.ndarray) -> None:
         """Which vertices rebuild their height from scale-safe slopes (the rest use the absolute
@@ -661,7 +669,7 @@ class PyramidSolver:
                        float(model.rest_volume)])
         if self.volume_weight > 0.0:  # the first sweep's volume multiplier (each sweep measures the next's)
             launch_vertices(K.volume_measures, n, [],
-                            [model.fan_offsets, model.fan_corners, model.fan_weights, self._volume_origin, self._x[0],
+                            [model.volume_offsets, model.volume_corners, model.volume_weights, self._volume_origin, self._x[0],
                              self._control, 0, self._measures], self.device)
             self._launch_reduction(KL.MEASURE_VOLUME, KL.finalize_volume, [0, self._partials, self._control])
         (lo1, hi1), (lo2, hi2) = self._bounds
