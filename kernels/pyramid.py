@@ -157,22 +157,26 @@ def add_edge_strain(edges: Any, coords: Any, x_curr: wp.array(dtype=Any), i: int
                     numerator: Any, denominator: Any, energy: Any):
     """The ring's edge-strain constraints: each edge vector clamped to [min, max] x its rest length,
     seen from the neighbour's current position (a Jacobi sweep of the coupled system).  Every edge is
-    shared by its two vertices, so each carries half of its energy."""
+    shared by its two vertices, so each carries half of its energy.  An edge inside its band
+    projects onto itself and adds only its weight: its length is compared squared, and measured
+    only when it is outside."""
     zero = x[0] - x[0]
     for s in range(coords.ring_offsets[i], coords.ring_offsets[i + 1]):
         w_e = edges.weight[s]
         if w_e > zero:
-            u = x_curr[coords.ring_neighbors[s]]
-            e = x - u
-            length = wp.length(e)
+            e = x - x_curr[coords.ring_neighbors[s]]
             rest = edges.rest_length[s]
-            allowed = wp.clamp(length, rest * type(zero)(edges.strain_min), rest * type(zero)(edges.strain_max))
-            projected = x - x
-            if length > zero:
-                projected = e * (allowed / length)
-            numerator += w_e * (projected - e)  # the move (u + projected) - x
+            shortest = rest * type(zero)(edges.strain_min)
+            longest = rest * type(zero)(edges.strain_max)
+            length_sq = wp.length_sq(e)
+            if length_sq < shortest * shortest or length_sq > longest * longest:
+                length = wp.sqrt(length_sq)
+                projected = x - x
+                if length > zero:
+                    projected = e * (wp.clamp(length, shortest, longest) / length)
+                numerator += w_e * (projected - e)  # the move (u + projected) - x
+                energy += type(zero)(0.5) * w_e * wp.length_sq(e - projected)
             denominator += w_e
-            energy += type(zero)(0.5) * w_e * wp.length_sq(e - projected)
     return numerator, denominator, energy
 
 
