@@ -231,7 +231,7 @@ def sweep_bytes(solver) -> int:
     if solver.uses_edges:
         total += slots * 2 * real
     if solver.uses_bending:
-        total += n * index + len(solver.hinges.hinge) * (real + vec)  # slot offsets; slot weight and move
+        total += n * (index + real) + len(solver.hinges.hinge) * vec  # slot offsets, weight sum; weighted moves
     if solver.volume_weight > 0.0:
         wedges = model.volume_weights.shape[0]
         total += n * (index + 2 * 8) + wedges * (4 * index + real)  # wedge offsets, two float64 measures; corners, weight
