@@ -27,7 +27,8 @@ The loop state the sweep reads (``LoopControl``), the convergence checks, diverg
 the tolerance stop are ``loop_control.py``; the sweep fills the per-vertex measures they reduce,
 the volume's among them: from the gradient it already has at x_k, the first-order volume of the
 iterate it writes (``volume_measures_ahead``), whose sum sets the next sweep's multiplier, so no
-separate pass over the mesh measures the volume inside the loop.
+separate pass over the mesh measures the volume inside the loop (except after a collision pass,
+which moves the iterate after the sweep: ``volume_measures`` then measures it as it is left).
 """
 
 from typing import Any

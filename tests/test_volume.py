@@ -91,3 +91,22 @@ def test_the_sweep_measures_the_volume_of_the_iterate_it_writes_to_second_order(
         changes.append(abs(written - enclosed_volume(topology, start)))
     assert errors[0] < 0.05 * changes[0] and errors[1] < 0.05 * changes[1]
     assert errors[1] < 0.03 * errors[0]
+
+
+def test_after_a_collision_pass_the_volume_is_measured_where_the_contacts_left_the_iterate():
+    # A sphere dented by a box: pass 2 moves the sweep's iterates back out of the box, so the volume
+    # the next multiplier comes from is the iterate's as the contacts left it, not the sweep's own.
+    from collision_scenes import box
+
+    from pyramid_warp.collision import CollisionPipeline, MeshCollider
+
+    points, counts, indices = meshes.icosphere(3)
+    vertices, faces = box([0.75, -2.0, -2.0], [3.0, 2.0, 2.0])
+    pipeline = CollisionPipeline([MeshCollider(faces, vertices, thickness=0.01)], len(points))
+    pipeline.begin_frame(None, 0.0)
+    d = pw.Deformer(points, counts, indices, config=pw.SolverConfig(iterations=20, check_interval=0))
+    d.solve(pipeline.resolve_input(None, points), contacts=pipeline)
+    assert pipeline.frame_report()["pass2_resolved"] > 0 and d.stats.rollbacks == 0
+    last = d.solver._x[d.stats.iterations % 3].numpy().astype(np.float64)
+    measured_volume = d.solver._measures.numpy()[:, KL.MEASURE_VOLUME].sum() / 3.0
+    assert measured_volume == pytest.approx(enclosed_volume(d.model.topology, last), rel=1e-6)

@@ -668,10 +668,7 @@ class PyramidSolver:
                inputs=[self._control, float(rho), float(gamma), int(iterations), float(self._num_free),
                        float(model.rest_volume)])
         if self.volume_weight > 0.0:  # the first sweep's volume multiplier (each sweep measures the next's)
-            launch_vertices(K.volume_measures, n, [],
-                            [model.volume_offsets, model.volume_corners, model.volume_weights, self._volume_origin, self._x[0],
-                             self._control, 0, self._measures], self.device)
-            self._launch_reduction(KL.MEASURE_VOLUME, KL.finalize_volume, [0, self._partials, self._control])
+            self._launch_volume_multiplier(0, self._x[0])
         (lo1, hi1), (lo2, hi2) = self._bounds
         launch(KL.bounds_partials, dim=lo1.shape[0], device=self.device, inputs=[target, lo1, hi1])
         launch(KL.merge_bounds, dim=lo2.shape[0], device=self.device, inputs=[lo1, hi1, lo2, hi2])
@@ -718,6 +715,16 @@ class PyramidSolver:
         launch(KL.select_result, dim=self.model.num_points, device=self.device,
                inputs=[self._control, cfg.iterations, *self._x, out])
 
+    def _launch_volume_multiplier(self, iteration: int, points: wp.array | None) -> None:
+        """The volume multiplier of the sweep of ``iteration``: from the volume of ``points``
+        (``volume_measures``), or without them from the volume the last sweep measured ahead."""
+        model = self.model
+        if points is not None:
+            launch_vertices(K.volume_measures, model.num_points, [],
+                            [model.volume_offsets, model.volume_corners, model.volume_weights, self._volume_origin, points,
+                             self._control, iteration, self._measures], self.device)
+        self._launch_reduction(KL.MEASURE_VOLUME, KL.finalize_volume, [iteration, self._partials, self._control])
+
     def _launch_reduction(self, first_column: int, finalize, inputs: list) -> None:
         """Sum the measure columns ``first_column`` and ``first_column + 1`` into one partial a block
         (``KL.block_sums``), then ``finalize(*inputs)`` adds the partials in one block and decides."""
@@ -742,8 +749,10 @@ class PyramidSolver:
                          self._measures], self.device)
         if contacts is not None:
             contacts.resolve_iterate(x_curr, x_next)
-        if self.volume_weight > 0.0:  # the next sweep's multiplier, from the volume the sweep measured ahead
-            self._launch_reduction(KL.MEASURE_VOLUME, KL.finalize_volume, [k + 1, self._partials, self._control])
+        if self.volume_weight > 0.0:
+            # The next sweep's multiplier, from the volume the sweep measured ahead; where the contacts
+            # moved the iterate since, from the iterate as they left it.
+            self._launch_volume_multiplier(k + 1, x_next if contacts is not None else None)
         if not check:
             return
         self._launch_reduction(KL.MEASURE_RESIDUAL, KL.finalize_check,
