@@ -24,7 +24,11 @@ static ring data (``PyramidCoordinates``), the per-solve painted weights, pins a
 ``BendingTerm`` from ``bending.py``).
 
 The loop state the sweep reads (``LoopControl``), the convergence checks, divergence rollback and
-the tolerance stop are ``loop_control.py``; the sweep fills the per-vertex measures they reduce.
+the tolerance stop are ``loop_control.py``; the sweep fills the per-vertex measures they reduce,
+the volume's among them: from the gradient it already has at x_k, the first-order volume of the
+iterate it writes (``volume_measures_ahead``), whose sum sets the next sweep's multiplier, so no
+separate pass over the mesh measures the volume inside the loop (except after a collision pass,
+which moves the iterate after the sweep: ``volume_measures`` then measures it as it is left).
 """
 
 from typing import Any
@@ -47,9 +51,9 @@ def _bundle_types(scalar, vec):
         slopes: wp.array(dtype=scalar)  # per ring slot: scale-safe height slope
         heights: wp.array(dtype=scalar)  # per vertex: absolute height over the ring's plane
         scale_safe: wp.array(dtype=wp.uint8)  # per vertex: rebuild the height from the slopes
-        fan_offsets: wp.array(dtype=wp.int32)  # CSR offsets of each vertex's incident triangles
-        fan_corners: wp.array(dtype=wp.int32)  # per incident triangle: its next and previous corner
-        fan_weights: wp.array(dtype=scalar)  # per incident triangle: its share (fans of a polygon)
+        volume_offsets: wp.array(dtype=wp.int32)  # CSR offsets of each vertex's volume wedges
+        volume_corners: wp.array(dtype=wp.vec4i)  # per wedge: corners u, u2, v, v2 (-1: none)
+        volume_weights: wp.array(dtype=scalar)  # per wedge: its weight (``core.volume``)
 
     class VertexTerms:
         """Per-vertex constraints of one solve: painted weights, pins and the animated input."""
@@ -154,37 +158,63 @@ def add_edge_strain(edges: Any, coords: Any, x_curr: wp.array(dtype=Any), i: int
                     numerator: Any, denominator: Any, energy: Any):
     """The ring's edge-strain constraints: each edge vector clamped to [min, max] x its rest length,
     seen from the neighbour's current position (a Jacobi sweep of the coupled system).  Every edge is
-    shared by its two vertices, so each carries half of its energy."""
+    shared by its two vertices, so each carries half of its energy.  An edge inside its band
+    projects onto itself and adds only its weight: its length is compared squared, and measured
+    only when it is outside."""
     zero = x[0] - x[0]
     for s in range(coords.ring_offsets[i], coords.ring_offsets[i + 1]):
         w_e = edges.weight[s]
         if w_e > zero:
-            u = x_curr[coords.ring_neighbors[s]]
-            e = x - u
-            length = wp.length(e)
+            e = x - x_curr[coords.ring_neighbors[s]]
             rest = edges.rest_length[s]
-            allowed = wp.clamp(length, rest * type(zero)(edges.strain_min), rest * type(zero)(edges.strain_max))
-            projected = x - x
-            if length > zero:
-                projected = e * (allowed / length)
-            numerator += w_e * (projected - e)  # the move (u + projected) - x
+            shortest = rest * type(zero)(edges.strain_min)
+            longest = rest * type(zero)(edges.strain_max)
+            length_sq = wp.length_sq(e)
+            if length_sq < shortest * shortest or length_sq > longest * longest:
+                length = wp.sqrt(length_sq)
+                projected = x - x
+                if length > zero:
+                    projected = e * (wp.clamp(length, shortest, longest) / length)
+                numerator += w_e * (projected - e)  # the move (u + projected) - x
+                energy += type(zero)(0.5) * w_e * wp.length_sq(e - projected)
             denominator += w_e
-            energy += type(zero)(0.5) * w_e * wp.length_sq(e - projected)
     return numerator, denominator, energy
 
 
 @wp.func
-def volume_gradient(fan_offsets: wp.array(dtype=wp.int32), fan_corners: wp.array(dtype=wp.int32),
-                    fan_weights: wp.array(dtype=Any), x_curr: wp.array(dtype=Any), i: int, x: Any):
+def wedge_side(x_curr: wp.array(dtype=Any), first: int, second: int, x: Any):
+    """A wedge's side relative to x: the first corner's, plus the second's where there is one."""
+    side = x_curr[first] - x
+    if second >= 0:
+        side += x_curr[second] - x
+    return side
+
+
+@wp.func
+def volume_gradient(volume_offsets: wp.array(dtype=wp.int32), volume_corners: wp.array(dtype=wp.vec4i),
+                    volume_weights: wp.array(dtype=Any), x_curr: wp.array(dtype=Any), i: int, x: Any):
     """grad_i V of the enclosed volume V = (1/6) sum over the weighted triangles of the faces of
-    w x_a . (x_b x x_c): a sixth of the weighted cross products over the vertex's incident
-    triangles (relative to x, which a closed fan does not change; every fan of a polygon ends at
-    the same two edges of the vertex).  Over the triangles, not the ring: a quad vertex's ring
-    holds only its four edge neighbours, whose fan is not the surface."""
+    w x_a . (x_b x x_c), the mean over each polygon's fans: a sixth of the vertex's wedges
+    w (u + u2) x (v + v2) (``core.volume``: one a triangle or quad at the vertex), relative to x,
+    which a closed fan does not change.  Over the faces, not the ring: a quad vertex's ring holds
+    only its four edge neighbours, whose fan is not the surface."""
     grad = x - x
-    for s in range(fan_offsets[i], fan_offsets[i + 1]):
-        grad += fan_weights[s] * wp.cross(x_curr[fan_corners[2 * s]] - x, x_curr[fan_corners[2 * s + 1]] - x)
-    return grad * type(x[0])(1.0 / 6.0)
+    for s in range(volume_offsets[i], volume_offsets[i + 1]):
+        c = volume_corners[s]
+        grad += volume_weights[s] * wp.cross(wedge_side(x_curr, c[0], c[1], x), wedge_side(x_curr, c[2], c[3], x))
+    return grad / type(x[0])(6.0)  # not (1.0 / 6.0): Warp folds a literal quotient in float32
+
+
+@wp.func
+def volume_measures_ahead(measures: wp.array2d(dtype=wp.float64), i: int, x: Any, origin: Any, grad: Any,
+                          x_new: Any):
+    """Vertex i's terms of the enclosed volume of the next iterate to first order and of
+    sum |g|^2 (``volume_measures``' columns): V(x + d) = V(x) + sum_i g_i . d_i, with
+    3 V(x) = sum_i (x_i - o) . g_i, so each vertex adds (x_i - o) . g_i + 3 g_i . d_i.  At a fixed
+    point (d = 0) it is the volume itself, so converged results are those of the exact volume."""
+    ahead = wp.dot(x - origin, grad) + type(grad[0])(3.0) * wp.dot(grad, x_new - x)
+    measures[i, MEASURE_VOLUME] = wp.float64(ahead)
+    measures[i, MEASURE_GRAD2] = wp.float64(wp.length_sq(grad))
 
 
 @wp.func
@@ -204,6 +234,7 @@ def pyramid_iteration(
     edges: Any,
     bending: Any,
     volume_weight: wp.float64,
+    volume_origin: int,
     omega_schedule: wp.array(dtype=wp.float64),
     x_prev: wp.array(dtype=Any),
     x_curr: wp.array(dtype=Any),
@@ -214,7 +245,9 @@ def pyramid_iteration(
 ):
     """Iteration k for vertex ``first + tid``: the local step (every constraint's projection), the
     global step (their weighted mean, damped by the stiffness) and the Chebyshev mixing.  ``first``
-    lets a CPU launch be split into contiguous ranges run side by side."""
+    lets a CPU launch be split into contiguous ranges run side by side.  With the volume term, every
+    vertex (locked ones too) writes its share of the next iterate's volume, about the current
+    position of ``volume_origin`` (``volume_measures_ahead``)."""
     i = wp.tid() + first
     ctl = control[0]
     if iteration > ctl.stop_iteration:
@@ -232,8 +265,15 @@ def pyramid_iteration(
     if omega != wp.float64(1.0):  # x_{k-1} is only read once acceleration is on
         xp = x_prev[i]
 
+    has_volume = volume_weight > wp.float64(0.0)
+    grad = x - x
+    if has_volume:
+        grad = volume_gradient(coords.volume_offsets, coords.volume_corners, coords.volume_weights, x_curr, i, x)
+
     if terms.locked[i] != wp.uint8(0):
         x_next[i] = t
+        if has_volume:
+            volume_measures_ahead(measures, i, x, x_curr[volume_origin], grad, t)
         if measure != 0:
             measures[i, MEASURE_RESIDUAL] = wp.float64(0.0)
             measures[i, MEASURE_ENERGY] = wp.float64(0.0)
@@ -255,10 +295,9 @@ def pyramid_iteration(
     if edges.enabled != 0:
         numerator, denominator, energy = add_edge_strain(edges, coords, x_curr, i, x, numerator, denominator, energy)
     if bending.enabled != 0:
-        numerator, denominator, energy = add_bending(bending, i, x, numerator, denominator, energy)
-    if volume_weight > wp.float64(0.0) and coords.fan_offsets[i + 1] > coords.fan_offsets[i]:
+        numerator, denominator, energy = add_bending(bending, i, x, numerator, denominator, energy, measure)
+    if has_volume and coords.volume_offsets[i + 1] > coords.volume_offsets[i]:
         w_vol = type(zero)(volume_weight)
-        grad = volume_gradient(coords.fan_offsets, coords.fan_corners, coords.fan_weights, x_curr, i, x)
         numerator += w_vol * volume_move(grad, ctl.volume_lambda)
         denominator += w_vol
 
@@ -270,7 +309,10 @@ def pyramid_iteration(
     # Chebyshev: x_{k+1} = omega (gamma (x_hat - x_k) + x_k - x_{k-1}) + x_{k-1}; omega = 1 is the
     # plain (under-relaxed) sweep.
     relaxed = x + type(zero)(ctl.gamma) * damped
-    x_next[i] = type(zero)(omega) * (relaxed - xp) + xp
+    x_new = type(zero)(omega) * (relaxed - xp) + xp
+    x_next[i] = x_new
+    if has_volume:
+        volume_measures_ahead(measures, i, x, x_curr[volume_origin], grad, x_new)
 
     if measure != 0:
         free = wp.float64(0.0)
@@ -283,9 +325,9 @@ def pyramid_iteration(
 @wp.kernel
 def volume_measures(
     first: int,
-    fan_offsets: wp.array(dtype=wp.int32),
-    fan_corners: wp.array(dtype=wp.int32),
-    fan_weights: wp.array(dtype=Any),
+    volume_offsets: wp.array(dtype=wp.int32),
+    volume_corners: wp.array(dtype=wp.vec4i),
+    volume_weights: wp.array(dtype=Any),
     origin_vertex: int,
     x_curr: wp.array(dtype=Any),
     control: wp.array(dtype=LoopControl),
@@ -301,7 +343,7 @@ def volume_measures(
     if iteration > control[0].stop_iteration:
         return
     x = x_curr[i]
-    grad = volume_gradient(fan_offsets, fan_corners, fan_weights, x_curr, i, x)
+    grad = volume_gradient(volume_offsets, volume_corners, volume_weights, x_curr, i, x)
     measures[i, MEASURE_VOLUME] = wp.float64(wp.dot(x - x_curr[origin_vertex], grad))
     measures[i, MEASURE_GRAD2] = wp.float64(wp.length_sq(grad))
 
@@ -333,7 +375,7 @@ def _instantiate() -> None:
                                         "bending": BENDING_BUNDLES[scalar],
                                         "x_prev": wp.array(dtype=vec), "x_curr": wp.array(dtype=vec),
                                         "x_next": wp.array(dtype=vec)})
-        wp.overload(volume_measures, {"fan_weights": wp.array(dtype=scalar), "x_curr": wp.array(dtype=vec)})
+        wp.overload(volume_measures, {"volume_weights": wp.array(dtype=scalar), "x_curr": wp.array(dtype=vec)})
         wp.overload(
             initial_iterate,
             {"target": wp.array(dtype=vec), "start": wp.array(dtype=vec), "x_prev": wp.array(dtype=vec),

@@ -20,6 +20,7 @@ from .bind import (
 )
 from .topology import Topology, build_topology
 from .validation import check_finite_points
+from .volume import volume_wedges
 
 SCALAR_TYPES = {"float32": (wp.float32, wp.vec3f, np.float32), "float64": (wp.float64, wp.vec3d, np.float64)}
 
@@ -32,7 +33,8 @@ class Model:
     Host side (float64): ``topology``, ``coords``, ``rest_points`` (as bound: a
     :class:`~pyramid_warp.Deformer` binds them about its ``rest_origin``), ``rest_diagonal``,
     ``rest_volume`` (the enclosed volume of the triangulated rest mesh, the volume term's target),
-    ``edge_rest_length`` (per ring slot).  Device side: the same data in the solver's precision.
+    ``edge_rest_length`` (per ring slot).  Device side: the same data in the solver's precision, and
+    the volume gradient's wedges (``core.volume``).
     """
 
     topology: Topology
@@ -45,9 +47,9 @@ class Model:
     precision: str
     ring_offsets: wp.array
     ring_neighbors: wp.array
-    fan_offsets: wp.array
-    fan_corners: wp.array
-    fan_weights: wp.array
+    volume_offsets: wp.array
+    volume_corners: wp.array
+    volume_weights: wp.array
     mvc_weights: wp.array
     slopes: wp.array
     heights: wp.array
@@ -102,6 +104,7 @@ def build_model(rest_points, face_vertex_counts, face_vertex_indices, *, precisi
         topology = build_topology(len(rest), face_vertex_counts, face_vertex_indices, non_manifold)
     diagonal = float(np.linalg.norm(rest.max(axis=0) - rest.min(axis=0))) if len(rest) else 0.0
 
+    wedges = volume_wedges(topology.num_points, topology.face_vertex_counts, topology.face_vertex_indices)
     scalar, vec3, np_dtype = SCALAR_TYPES[precision]
     with wp.ScopedDevice(device), step(f"pyramid coordinates of {len(rest)} vertices on {wp.get_device(device)}"):
         ring_offsets = wp.array(topology.ring_offsets, dtype=wp.int32)
@@ -119,9 +122,9 @@ def build_model(rest_points, face_vertex_counts, face_vertex_indices, *, precisi
             precision=precision,
             ring_offsets=ring_offsets,
             ring_neighbors=ring_neighbors,
-            fan_offsets=wp.array(topology.fan_offsets, dtype=wp.int32),
-            fan_corners=wp.array(topology.fan_corners.ravel(), dtype=wp.int32),
-            fan_weights=wp.array(topology.fan_weights.astype(np_dtype), dtype=scalar),
+            volume_offsets=wp.array(wedges.offsets, dtype=wp.int32),
+            volume_corners=wp.array(wedges.corners, dtype=wp.vec4i),
+            volume_weights=wp.array(wedges.weights.astype(np_dtype), dtype=scalar),
             mvc_weights=wp.array(coords.weights.astype(np_dtype), dtype=scalar),
             slopes=wp.array(coords.slopes.astype(np_dtype), dtype=scalar),
             heights=wp.array(coords.heights.astype(np_dtype), dtype=scalar),

@@ -26,10 +26,6 @@ class Topology:
             :func:`polygon_triangles`): what a polygon encloses does not depend on its first corner.
         triangle_weights: (T,) each triangle's share (1 for a triangle face, 1/2 for each of a
             quad's four).
-        fan_offsets: (N+1,) int32 CSR offsets into ``fan_corners``: each vertex's incident triangles.
-        fan_corners: (3T, 2) int32 per incident triangle of a vertex, its next and previous corner
-            in winding order (the fan the enclosed volume's gradient at the vertex is summed over).
-        fan_weights: (3T,) the share of each of those triangles.
         ring_offsets: (N+1,) int32 CSR offsets into ``ring_neighbors``.
         ring_neighbors: (E,) int32 edge neighbours of each vertex in counter-clockwise order (seen from
             the side the face winding points to).  A boundary vertex's ring is its open fan, from one
@@ -45,9 +41,6 @@ class Topology:
     face_vertex_indices: np.ndarray
     triangles: np.ndarray
     triangle_weights: np.ndarray
-    fan_offsets: np.ndarray
-    fan_corners: np.ndarray
-    fan_weights: np.ndarray
     ring_offsets: np.ndarray
     ring_neighbors: np.ndarray
     is_boundary: np.ndarray
@@ -224,16 +217,12 @@ def build_topology(num_points: int, face_vertex_counts, face_vertex_indices, non
     edge_keys = _sorted_unique(low * np.int64(max(num_points, 1)) + high)
     edges = np.stack([edge_keys // max(num_points, 1), edge_keys % max(num_points, 1)], axis=1).astype(np.int32)
     triangles, triangle_weights = polygon_triangles(counts, indices)
-    fan_offsets, fan_corners, fan_weights = triangle_fans(num_points, triangles, triangle_weights)
     return Topology(
         num_points=num_points,
         face_vertex_counts=counts.astype(np.int32),
         face_vertex_indices=indices.astype(np.int32),
         triangles=triangles,
         triangle_weights=triangle_weights,
-        fan_offsets=fan_offsets,
-        fan_corners=fan_corners,
-        fan_weights=fan_weights,
         ring_offsets=ring_offsets,
         ring_neighbors=ring_neighbors,
         is_boundary=is_boundary,

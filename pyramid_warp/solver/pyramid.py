@@ -312,7 +312,8 @@ class PyramidSolver:
         coords.ring_offsets, coords.ring_neighbors = model.ring_offsets, model.ring_neighbors
         coords.mvc_weights, coords.slopes, coords.heights = model.mvc_weights, model.slopes, model.heights
         coords.scale_safe = self._scale_safe
-        coords.fan_offsets, coords.fan_corners, coords.fan_weights = model.fan_offsets, model.fan_corners, model.fan_weights
+        coords.volume_offsets, coords.volume_corners, coords.volume_weights = (model.volume_offsets, model.volume_corners,
+                                                                               model.volume_weights)
         terms = terms_type()
         terms.pyramid_weight, terms.attract_weight, terms.stiffness = self._pyramid_w, self._attract_w, self._stiffness
         terms.locked, terms.target = self._locked, target
@@ -332,23 +333,26 @@ class PyramidSolver:
         with wp.ScopedDevice(self.device):
             bundle.enabled = 0
             bundle.offsets = wp.array(hinges.offsets if hinges is not None else np.zeros(n + 1, np.int32), dtype=wp.int32)
-            bundle.corner_slot = wp.array(hinges.corner_slot if count else np.zeros(4, np.int32), dtype=wp.int32)
-            bundle.vertices = wp.array(hinges.vertices if count else np.zeros((1, 4), np.int32), dtype=wp.vec4i)
+            bundle.corner_slot = wp.array(hinges.corner_slot if count else np.full(KB.vec6i._length_, -1, np.int32),
+                                          dtype=wp.int32)
+            bundle.vertices = wp.array(hinges.vertices if count else np.zeros((1, KB.vec6i._length_), np.int32),
+                                       dtype=KB.vec6i)
             rest_angle = hinges.rest_angle if count else np.zeros(1)
             bundle.rest_angle = wp.array(rest_angle.astype(dtype), dtype=model.scalar)
             bundle.weight, bundle.band_low, bundle.band_high = (wp.zeros(len(rest_angle), dtype=model.scalar) for _ in range(3))
-            bundle.slot_weight = wp.zeros(4 * len(rest_angle), dtype=model.scalar)
-            bundle.moves = wp.zeros(4 * len(rest_angle), dtype=model.vec3)
+            slots = max(len(hinges.hinge) if count else 0, 1)
+            bundle.slot_weight = wp.zeros(slots, dtype=model.scalar)
+            bundle.vertex_weight = wp.zeros(n, dtype=model.scalar)
+            bundle.moves = wp.zeros(slots, dtype=model.vec3)
         return bundle
 
     def bending_weights(self) -> np.ndarray | None:
         """Per-hinge weights of the bending term from the config (None when it is off or the mesh
         has no interior edge): ``bending_weight`` times each hinge's angle sensitivity, capped at
-        ``BENDING_SENSITIVITY_CAP``, times its share of the bend it measures (``Hinges.share``)."""
+        ``BENDING_SENSITIVITY_CAP``."""
         if self.hinges is None or not self.hinges.count:
             return None
-        hinges = self.hinges
-        return self.config.bending_weight * np.minimum(hinges.sensitivity, BENDING_SENSITIVITY_CAP) * hinges.share
+        return self.config.bending_weight * np.minimum(self.hinges.sensitivity, BENDING_SENSITIVITY_CAP)
 
     def set_weights(self, weights: ConstraintWeights) -> None:
         """Upload per-vertex constraint weights (no-op for the weights already uploaded)."""
@@ -367,7 +371,9 @@ class PyramidSolver:
             if self.hinges is None or len(weights.bending) != self.hinges.count:
                 raise ValueError("bending weights need one value per hinge (PyramidSolver.bending_weights)")
             self._bending.weight.assign(weights.bending.astype(dtype))
-            self._bending.slot_weight.assign(weights.bending[self.hinges.hinge].astype(dtype))
+            slot_weight = weights.bending[self.hinges.hinge]
+            self._bending.slot_weight.assign(slot_weight.astype(dtype))
+            self._bending.vertex_weight.assign(self._per_slot_vertex_sum(slot_weight).astype(dtype))
         self._weights = weights
         self._inertia.enabled = self._probe_inertia.enabled = int(weights.inertia is not None)
         self._edges.enabled = int(weights.edge is not None)
@@ -397,11 +403,15 @@ class PyramidSolver:
         if weights.edge is not None:
             total = total + np.bincount(model.ring_owner, weights=weights.edge, minlength=n)
         if weights.bending is not None:
-            slots = np.repeat(np.arange(n), np.diff(self.hinges.offsets))
-            total = total + np.bincount(slots, weights=weights.bending[self.hinges.hinge], minlength=n)
+            total = total + self._per_slot_vertex_sum(weights.bending[self.hinges.hinge])
         if self.volume_weight > 0.0:
-            total = total + self.volume_weight * (np.diff(model.topology.fan_offsets) > 0)
+            total = total + self.volume_weight * (np.bincount(model.topology.face_vertex_indices, minlength=n) > 0)
         return total
+
+    def _per_slot_vertex_sum(self, per_slot: np.ndarray) -> np.ndarray:
+        """Per vertex, the sum of a per-hinge-slot value over its slots (``Hinges.offsets``)."""
+        n = self.model.num_points
+        return np.bincount(np.repeat(np.arange(n), np.diff(self.hinges.offsets)), weights=per_slot, minlength=n)
 
     def set_scale_safe(self, mask: np.ndarray) -> None:
         """Which vertices rebuild their height from scale-safe slopes (the rest use the absolute
@@ -631,8 +641,8 @@ class PyramidSolver:
 
     def _start_iteration(self, target: wp.array, start: wp.array, rho: float, gamma: float, iterations: int,
                          chebyshev: bool) -> None:
-        """Initial iterate, input bounds, the bending band of this input, the control block and the
-        omega schedule (before the loop)."""
+        """Initial iterate, input bounds, the bending band of this input, the control block, the
+        volume multiplier of the first sweep and the omega schedule (before the loop)."""
         model = self.model
         n = model.num_points
         launch(K.initial_iterate, dim=n, device=self.device,
@@ -643,6 +653,8 @@ class PyramidSolver:
         launch(KL.start_loop_control, dim=1, device=self.device,
                inputs=[self._control, float(rho), float(gamma), int(iterations), float(self._num_free),
                        float(model.rest_volume)])
+        if self.volume_weight > 0.0:  # the first sweep's volume multiplier (each sweep measures the next's)
+            self._launch_volume_multiplier(0, self._x[0])
         (lo1, hi1), (lo2, hi2) = self._bounds
         launch(KL.bounds_partials, dim=lo1.shape[0], device=self.device, inputs=[target, lo1, hi1])
         launch(KL.merge_bounds, dim=lo2.shape[0], device=self.device, inputs=[lo1, hi1, lo2, hi2])
@@ -689,6 +701,16 @@ class PyramidSolver:
         launch(KL.select_result, dim=self.model.num_points, device=self.device,
                inputs=[self._control, cfg.iterations, *self._x, out])
 
+    def _launch_volume_multiplier(self, iteration: int, points: wp.array | None) -> None:
+        """The volume multiplier of the sweep of ``iteration``: from the volume of ``points``
+        (``volume_measures``), or without them from the volume the last sweep measured ahead."""
+        model = self.model
+        if points is not None:
+            launch_vertices(K.volume_measures, model.num_points, [],
+                            [model.volume_offsets, model.volume_corners, model.volume_weights, self._volume_origin, points,
+                             self._control, iteration, self._measures], self.device)
+        self._launch_reduction(KL.MEASURE_VOLUME, KL.finalize_volume, [iteration, self._partials, self._control])
+
     def _launch_reduction(self, first_column: int, finalize, inputs: list) -> None:
         """Sum the measure columns ``first_column`` and ``first_column + 1`` into one partial a block
         (``KL.block_sums``), then ``finalize(*inputs)`` adds the partials in one block and decides."""
@@ -705,18 +727,18 @@ class PyramidSolver:
         model = self.model
         n = model.num_points
         x_prev, x_curr, x_next = self._x[(k - 1) % 3], self._x[k % 3], self._x[(k + 1) % 3]
-        if self.volume_weight > 0.0:
-            launch_vertices(K.volume_measures, n, [],
-                            [model.fan_offsets, model.fan_corners, model.fan_weights, self._volume_origin, x_curr,
-                             self._control, k, self._measures], self.device)
-            self._launch_reduction(KL.MEASURE_VOLUME, KL.finalize_volume, [k, self._partials, self._control])
         if self.uses_bending:
             launch_vertices(KB.hinge_projections, self.hinges.count, [], [self._bending, x_curr], self.device)
         launch_vertices(K.pyramid_iteration, n, [k],
-                        [self._coords, terms, inertia, self._edges, self._bending, wp.float64(self.volume_weight), self._omega,
-                         x_prev, x_curr, x_next, self._control, int(check), self._measures], self.device)
+                        [self._coords, terms, inertia, self._edges, self._bending, wp.float64(self.volume_weight),
+                         self._volume_origin, self._omega, x_prev, x_curr, x_next, self._control, int(check),
+                         self._measures], self.device)
         if contacts is not None:
             contacts.resolve_iterate(x_curr, x_next)
+        if self.volume_weight > 0.0:
+            # The next sweep's multiplier, from the volume the sweep measured ahead; where the contacts
+            # moved the iterate since, from the iterate as they left it.
+            self._launch_volume_multiplier(k + 1, x_next if contacts is not None else None)
         if not check:
             return
         self._launch_reduction(KL.MEASURE_RESIDUAL, KL.finalize_check,
