@@ -64,6 +64,7 @@ class LoopControl:
     num_free: wp.float64  # vertices that are neither locked nor fully stiff (residual normalisation)
     input_finite: wp.int32  # 0 when the input holds a NaN or an infinity (found by the bounds pass)
     volume_lambda: wp.float64  # multiplier of the volume projection at the current iterate
+    volume_grad2: wp.float64  # sum |grad_i V|^2 at the current iterate (the multiplier's denominator)
     rest_volume: wp.float64
 
 
@@ -158,6 +159,7 @@ def start_loop_control(
     ctl.num_free = num_free
     ctl.input_finite = 1
     ctl.volume_lambda = wp.float64(0.0)
+    ctl.volume_grad2 = wp.float64(0.0)
     ctl.rest_volume = rest_volume
     control[0] = ctl
 
@@ -261,6 +263,7 @@ def finalize_volume(iteration: int, partials: wp.array2d(dtype=wp.float64), cont
     if iteration > ctl.stop_iteration or lane != 0:
         return
     ctl.volume_lambda = wp.float64(0.0)
+    ctl.volume_grad2 = grad2
     if grad2 > wp.float64(0.0):
         ctl.volume_lambda = (ctl.rest_volume - volume3 / wp.float64(3.0)) / grad2
     control[0] = ctl

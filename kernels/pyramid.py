@@ -211,10 +211,14 @@ def pyramid_iteration(
     control: wp.array(dtype=LoopControl),
     measure: int,
     measures: wp.array2d(dtype=wp.float64),
+    store_residual: int,
+    residuals: wp.array(dtype=wp.vec3d),
 ):
     """Iteration k for vertex ``first + tid``: the local step (every constraint's projection), the
     global step (their weighted mean, damped by the stiffness) and the Chebyshev mixing.  ``first``
-    lets a CPU launch be split into contiguous ranges run side by side."""
+    lets a CPU launch be split into contiguous ranges run side by side.  With ``store_residual``, the
+    sweep's residual sum_c w_c (p_c - x_i) (the global step's numerator, 0 for a locked or fully
+    stiff vertex) goes to ``residuals`` for the two-level correction (``coarse.py``)."""
     i = wp.tid() + first
     ctl = control[0]
     if iteration > ctl.stop_iteration:
@@ -237,6 +241,8 @@ def pyramid_iteration(
         if measure != 0:
             measures[i, MEASURE_RESIDUAL] = wp.float64(0.0)
             measures[i, MEASURE_ENERGY] = wp.float64(0.0)
+        if store_residual != 0:
+            residuals[i] = wp.vec3d(0.0, 0.0, 0.0)
         return
 
     # Local step: the projections; global step: their weighted mean (a direct assignment while only
@@ -271,6 +277,11 @@ def pyramid_iteration(
     # plain (under-relaxed) sweep.
     relaxed = x + type(zero)(ctl.gamma) * damped
     x_next[i] = type(zero)(omega) * (relaxed - xp) + xp
+    if store_residual != 0:
+        held = wp.vec3d(0.0, 0.0, 0.0)
+        if s_i < one:
+            held = wp.vec3d(numerator)
+        residuals[i] = held
 
     if measure != 0:
         free = wp.float64(0.0)

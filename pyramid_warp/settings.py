@@ -148,6 +148,14 @@ class SolverConfig:
         "chebyshev", "Iteration control",
         "`jacobi`: plain iterations; `chebyshev`: Wang 2015 semi-iterative acceleration of the same sweep",
         Allowed(choices=SOLVERS))
+    coarse_correction: bool = _setting(
+        True, "Iteration control",
+        "two-level correction: every `coarse_interval` iterations, solve for the smooth slide of regions of "
+        "the skin (about 8 vertices each, at most 1024 regions) that the sweep alone removes slowly, from a "
+        "coarse operator built once per weight set (docs/presets.md)")
+    coarse_interval: int = _setting(
+        4, "Iteration control", "iterations between two-level corrections (the first after this many)",
+        _COUNT_FROM_1, "iterations")
 
     rho: float = _setting(
         0.0, "Chebyshev",

@@ -23,6 +23,7 @@ from ..kernels import loop_control as KL
 from ..kernels import pyramid as K
 from ..launch import launch, launch_tiled, launch_vertices
 from ..settings import SolverConfig
+from .coarse import CoarseCorrection
 
 #: Plain iterations of the automatic rho probe (a power iteration on the linearised sweep).
 RHO_PROBE_ITERATIONS = 96
@@ -313,6 +314,9 @@ class PyramidSolver:
         self._stop_residual = config.tolerance
         self._step_target = rest  # the input of the last step (named on a non-finite error)
         self._rho_cache: dict[tuple, float] = {}
+        self._coarse_cache: dict[tuple, CoarseCorrection] = {}
+        self._coarse: CoarseCorrection | None = None
+        self._coarse_residuals = wp.zeros(1, dtype=wp.vec3d, device=self.device)  # unread without a correction
         self._vertex_frames: np.ndarray | None = None
         self._graphs: dict[tuple, object] = {}
         self.scale_safe = np.zeros(n, dtype=bool)
@@ -399,6 +403,16 @@ class PyramidSolver:
         self._restoring_share = restoring_share(weights, self._sweep_weight(weights))
         self._stop_residual = self.stop_residual()
 
+    def coarse_correction(self) -> CoarseCorrection:
+        """The two-level correction of the uploaded weights (``solver/coarse.py``), built on first use
+        and cached per weight set and height mode."""
+        key = (self._weights_signature, self._scale_safe_key)
+        if key not in self._coarse_cache:
+            weights = self._weights
+            free = (weights.stiffness < 1.0) & (weights.locked == 0) & (self._sweep_weight(weights) > 0.0)
+            self._coarse_cache[key] = CoarseCorrection(self, free)
+        return self._coarse_cache[key]
+
     def stop_residual(self) -> float:
         """The residual at which the loop stops for the uploaded weights: ``tolerance``, or the
         residual whose remaining estimate (residual over :func:`restoring_share`) is ``accuracy``
@@ -477,6 +491,8 @@ class PyramidSolver:
         self._rho = 0.0
         if cfg.solver == "chebyshev" and cfg.iterations > cfg.chebyshev_delay:
             self._rho = cfg.rho if cfg.rho > 0.0 else self.estimate_rho()
+        coarse = self.coarse_correction() if cfg.coarse_correction and cfg.iterations >= cfg.coarse_interval else None
+        self._coarse = coarse if coarse is not None and coarse.active else None
         self._launch_solve(control.target, state_in.points, state_out.points, contacts)
         for host, device in self._mirrors:
             wp.copy(host, device)
@@ -677,7 +693,7 @@ class PyramidSolver:
             self._record_solve(target, start, out, contacts)
             return
         key = (id(contacts), self.uses_edges, self.uses_inertia, self.uses_bending, target.ptr, start.ptr, out.ptr,
-               self._inertia.target.ptr, self._rho, self._num_free, self._stop_residual)
+               self._inertia.target.ptr, self._rho, self._num_free, self._stop_residual, id(self._coarse))
         graph = self._graphs.get(key)
         if graph is None:
             with wp.ScopedCapture(device=self.device) as capture:
@@ -696,8 +712,9 @@ class PyramidSolver:
         # loop reads nothing back.
         stops_on_host = not self.device.is_cuda and self._stop_residual > 0.0
         for k in range(cfg.iterations):
+            coarse = self._coarse if self._coarse is not None and (k + 1) % cfg.coarse_interval == 0 else None
             self._launch_iteration(k, k in checks, cfg.divergence_ratio, KL.STALL_ITERATIONS, self._stop_residual,
-                                   self._terms, self._inertia, self._residuals, self._energies, contacts)
+                                   self._terms, self._inertia, self._residuals, self._energies, contacts, coarse)
             if stops_on_host and k in checks and self._control.numpy()[0]["stop_iteration"] <= k:
                 break
         launch(KL.select_result, dim=self.model.num_points, device=self.device,
@@ -711,9 +728,10 @@ class PyramidSolver:
         launch_tiled(finalize, 1, self._block_dim, inputs, self.device)
 
     def _launch_iteration(self, k: int, check: bool, divergence_ratio: float, stall_iterations: int, tolerance: float,
-                          terms, inertia, residuals: wp.array, energies: wp.array, contacts=None) -> None:
+                          terms, inertia, residuals: wp.array, energies: wp.array, contacts=None, coarse=None) -> None:
         """Launch iteration k: the fused sweep (over ``terms`` and ``inertia``, the bundles of the
-        solve or of a probe), collision pass 2, and on measuring iterations the device-side
+        solve or of a probe), the two-level correction when ``coarse`` is given (before collision pass
+        2, which it must not undo), collision pass 2, and on measuring iterations the device-side
         reduction, check and checkpoint (the safeguard's tests: ``kernels.loop_control.finalize_check``;
         a probe passes a ratio of 1e30 and no stall test)."""
         model = self.model
@@ -728,7 +746,10 @@ class PyramidSolver:
             launch_vertices(KB.hinge_projections, self.hinges.count, [], [self._bending, x_curr], self.device)
         launch_vertices(K.pyramid_iteration, n, [k],
                         [self._coords, terms, inertia, self._edges, self._bending, wp.float64(self.volume_weight), self._omega,
-                         x_prev, x_curr, x_next, self._control, int(check), self._measures], self.device)
+                         x_prev, x_curr, x_next, self._control, int(check), self._measures, int(coarse is not None),
+                         self._coarse_residuals if coarse is None else coarse.residuals], self.device)
+        if coarse is not None:
+            coarse.launch(k, self._control, x_curr, x_next, self.device)
         if contacts is not None:
             contacts.resolve_iterate(x_curr, x_next)
         if not check:
