@@ -36,6 +36,7 @@ def coarse_restrict(
     iteration: int,
     control: wp.array(dtype=LoopControl),
     residuals: wp.array(dtype=wp.vec3d),
+    round_off: wp.array(dtype=wp.float64),
     member_offsets: wp.array(dtype=wp.int32),
     members: wp.array(dtype=wp.int32),
     member_weights: wp.array(dtype=wp.float64),
@@ -47,20 +48,28 @@ def coarse_restrict(
     restricted: wp.array(dtype=wp.vec3d),
     restricted_gradient: wp.array(dtype=wp.vec3d),
 ):
-    """Region ``tid``: the weighted sum of its members' residuals at x_k, and with ``volume`` of the
-    volume's gradients there."""
+    """Region ``tid``: the weighted sum of its members' residuals at x_k, shrunk by the sum of their
+    ``round_off`` (what the solve's float type leaves in a residual at its fixed point): the coarse
+    solve divides by the weak attraction, so it would turn round-off into a slide, and the rest pose
+    or a settled frame would drift.  With ``volume``, also the sum of the volume's gradients there."""
     a = wp.tid()
     if iteration > control[0].stop_iteration:
         return
     total = wp.vec3d(0.0, 0.0, 0.0)
     gradient = wp.vec3d(0.0, 0.0, 0.0)
+    floor = wp.float64(0.0)
     for s in range(member_offsets[a], member_offsets[a + 1]):
         i = members[s]
         total += member_weights[s] * residuals[i]
+        floor += member_weights[s] * round_off[i]
         if volume != 0:
             gradient += member_weights[s] * wp.vec3d(volume_gradient(fan_offsets, fan_corners, fan_weights, x_curr, i,
                                                                      x_curr[i]))
-    restricted[a] = total
+    size = wp.length(total)
+    kept = wp.float64(0.0)
+    if size > floor:
+        kept = (size - floor) / size
+    restricted[a] = kept * total
     restricted_gradient[a] = gradient
 
 

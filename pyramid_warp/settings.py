@@ -149,10 +149,11 @@ class SolverConfig:
         "`jacobi`: plain iterations; `chebyshev`: Wang 2015 semi-iterative acceleration of the same sweep",
         Allowed(choices=SOLVERS))
     coarse_correction: bool = _setting(
-        True, "Iteration control",
+        False, "Iteration control",
         "two-level correction: every `coarse_interval` iterations, solve for the smooth slide of regions of "
         "the skin (about 8 vertices each, at most 1024 regions) that the sweep alone removes slowly, from a "
-        "coarse operator built once per weight set (docs/presets.md)")
+        "coarse operator built once per weight set; 3-5x closer to the converged result at 20 iterations, but "
+        "it can settle on another fixed point of the sweep than plain iterations do (docs/presets.md)")
     coarse_interval: int = _setting(
         4, "Iteration control", "iterations between two-level corrections (the first after this many)",
         _COUNT_FROM_1, "iterations")

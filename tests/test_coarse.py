@@ -70,8 +70,10 @@ def test_the_coloured_operator_is_the_one_built_a_region_at_a_time():
     assert np.all(np.linalg.eigvalsh(coloured) > 0.0)
 
 
-#: The share of the converged move the production preset leaves on the elbow (measured 0.11 with the
-#: correction, 0.62 without), with a margin.
+#: The share of its converged move the production preset leaves on the elbow: with the correction to
+#: the fixed point the corrected iteration converges to (measured 0.11), without it to the plain
+#: iteration's (0.62), with a margin.  The sweep has more than one fixed point: the two are 0.25 of
+#: the move apart (measured), and the corrected 20 iterations 0.26 from the plain one.
 REMAINING_WITH = 0.13
 REMAINING_WITHOUT = 0.55
 
@@ -79,17 +81,16 @@ REMAINING_WITHOUT = 0.55
 def test_the_correction_removes_most_of_the_slow_slide_on_the_elbow():
     rest, counts, indices, bent, attract = elbow(110.0)
     maps = pw.PaintedMaps(attract=attract)
-    converged = pw.Deformer(rest, counts, indices, config=pw.SolverConfig.preset(
-        "production", precision="float64", iterations=8000, tolerance=1e-10, **SETTINGS))
-    reference = converged.solve(bent, maps=maps)
-    assert converged.stats.remaining_estimate < 1e-7
-    move = rms_share(reference, bent, bent)
     shares = {}
     for on in (True, False):
+        converged = pw.Deformer(rest, counts, indices, config=pw.SolverConfig.preset(
+            "production", precision="float64", iterations=8000, tolerance=1e-10, coarse_correction=on, **SETTINGS))
+        reference = converged.solve(bent, maps=maps)
+        assert converged.stats.remaining_estimate < 1e-7  # a fixed point of the sweep
         deformer, _, _ = bound_elbow(coarse_correction=on)
         out = deformer.solve(bent, maps=maps)
         assert deformer.stats.rollbacks == 0
-        shares[on] = rms_share(out, reference, bent) / move
+        shares[on] = rms_share(out, reference, bent) / rms_share(reference, bent, bent)
     assert shares[True] <= REMAINING_WITH and shares[False] >= REMAINING_WITHOUT
 
 

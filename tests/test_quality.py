@@ -140,10 +140,6 @@ def test_delta_mush_smooths_a_stretched_patch_more_with_more_iterations():
 ALLOWED_NEW_FOLDS = {"CesiumMan": 12, "Elephant": 5, "RiggedFigure": 0, "RiggedSimple": 1}
 #: LBS strain RMS above which the defaults must halve it (else stay within 10% of it).
 STRAINED = 0.05
-#: Where the converged solve itself strains more than 1.1x LBS: RiggedSimple's three rings of long
-#: thin quads converge to 1.115x LBS's strain RMS (measured 0.0195 against 0.0175), so a frame near
-#: its converged result cannot be held to 1.1x (20 iterations read 1.08x only while far from it).
-STRAIN_OVER_LBS = {"RiggedSimple": 1.2}
 
 
 def character_rows(name):
@@ -170,7 +166,7 @@ def test_defaults_beat_lbs_and_settle_on_the_characters(name):
     if name == "CesiumMan":
         assert np.median(residuals) <= 1.5e-5  # measured 1.1e-5 (4.6e-6 with the pyramid and attraction only)
     # Strain: halved where LBS strains the skin, within 10% of it elsewhere.
-    limit = 0.5 if lbs["strain_rms"] > STRAINED else STRAIN_OVER_LBS.get(name, 1.1)
+    limit = 0.5 if lbs["strain_rms"] > STRAINED else 1.1
     assert ours["strain_rms"] <= limit * lbs["strain_rms"]
     assert ours["strain_p99"] <= 1.1 * lbs["strain_p99"]
     # Volume within 1% of rest, or closer to rest than LBS.
@@ -205,14 +201,13 @@ def test_auto_height_mode_takes_scale_safe_heights_where_absolute_ones_collapse_
     assert auto["coarse"].height_mode == "scale_safe" and auto["fine"].height_mode == "absolute"
     assert auto["coarse"].height_probe["absolute_strain"] > 2.0 * auto["coarse"].height_probe["input_strain"]
     # What the probe foresaw, on a kink it did not see (1 rad at the middle ring): absolute heights
-    # collapse the coarse tube (3.1x its input's strain), the automatic choice does not (1.7x; the
-    # converged solves: 2.5x and 1.5x, which production at 20 iterations is now near).
+    # collapse the coarse tube (3.7x its input's strain), the automatic choice does not (1.6x).
     points = coarse[0]
     q = bind_quality(*coarse)
     pose = hinge_bend(points, 1.0)
     absolute = pw.Deformer(*coarse, config=pw.SolverConfig(height_mode="absolute"))
     strain = {name: frame_quality(q, d.solve(pose))["strain_rms"] for name, d in (("absolute", absolute), ("auto", auto["coarse"]))}
     lbs = frame_quality(q, pose)["strain_rms"]
-    assert strain["absolute"] > 2.5 * lbs and strain["auto"] < 0.6 * strain["absolute"], (strain, lbs)
+    assert strain["absolute"] > 3.0 * lbs and strain["auto"] < 0.5 * strain["absolute"], (strain, lbs)
     rest, counts, indices = meshes.icosphere(3)
     assert pw.Deformer(rest, counts, indices).height_mode == "absolute"

@@ -39,6 +39,9 @@ PERTURBATION = 0.05
 #: The coarse operator counts as singular (a region held by nothing: no attraction, pin or inertia in
 #: reach) below this share of its largest eigenvalue; the solve then runs without the correction.
 SINGULAR_SHARE = 1e-9
+#: A vertex's residual below this many ulps of its sum of weights times its ring's mean edge length
+#: is round-off (the sweep works in positions relative to the vertex).
+ROUND_OFF_ULPS = 16.0
 #: The directions the operator is probed along: the six axes of an icosahedron, a spherical 5-design,
 #: so the probes' mean reads the trace of each 3x3 block and the finite step's error is the same
 #: however the rest pose is turned (the three coordinate axes would make it turn with the pose).
@@ -185,8 +188,9 @@ class CoarseCorrection:
     """The coarse space and operator of one weight set on one solver, and the launches of its
     correction.  ``active`` is False where the coarse operator is singular (see ``SINGULAR_SHARE``)."""
 
-    def __init__(self, solver, free: np.ndarray):
-        """``free``: the vertices the solve moves, for the solver's uploaded weights."""
+    def __init__(self, solver, free: np.ndarray, sweep_weight: np.ndarray):
+        """``free``: the vertices the solve moves, for the solver's uploaded weights; ``sweep_weight``:
+        each vertex's sum of weights (the scale of its residual's round-off)."""
         model = solver.model
         topology = model.topology
         offsets, neighbors = topology.ring_offsets, topology.ring_neighbors
@@ -212,6 +216,8 @@ class CoarseCorrection:
         with wp.ScopedDevice(solver.device):
             #: Where the sweep of a correction's iteration stores its residual.
             self.residuals = wp.zeros(n, dtype=wp.vec3d)
+            ulp = float(np.finfo(model.numpy_dtype).eps)
+            self._round_off = wp.array(ROUND_OFF_ULPS * ulp * sweep_weight * model.coords.edge_length, dtype=wp.float64)
             self._member_offsets = wp.array(_offsets(columns, self.regions), dtype=wp.int32)
             self._members = wp.array(rows[by_region], dtype=wp.int32)
             self._member_weights = wp.array(values[by_region], dtype=wp.float64)
@@ -256,7 +262,7 @@ class CoarseCorrection:
         :attr:`residuals`): restrict it, solve, and move x_k and x_{k+1} by the prolonged moves."""
         model = self._model
         launch(KC.coarse_restrict, dim=self.regions, device=device,
-               inputs=[iteration, control, self.residuals, self._member_offsets, self._members,
+               inputs=[iteration, control, self.residuals, self._round_off, self._member_offsets, self._members,
                        self._member_weights, x_curr, int(self._volume_weight > 0.0), model.fan_offsets,
                        model.fan_corners, model.fan_weights, self._restricted, self._restricted_gradient])
         launch(KC.coarse_solve, dim=self.regions, device=device,

@@ -409,8 +409,9 @@ class PyramidSolver:
         key = (self._weights_signature, self._scale_safe_key)
         if key not in self._coarse_cache:
             weights = self._weights
-            free = (weights.stiffness < 1.0) & (weights.locked == 0) & (self._sweep_weight(weights) > 0.0)
-            self._coarse_cache[key] = CoarseCorrection(self, free)
+            sweep_weight = self._sweep_weight(weights)
+            free = (weights.stiffness < 1.0) & (weights.locked == 0) & (sweep_weight > 0.0)
+            self._coarse_cache[key] = CoarseCorrection(self, free, sweep_weight)
         return self._coarse_cache[key]
 
     def stop_residual(self) -> float:
