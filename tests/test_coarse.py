@@ -4,7 +4,6 @@ of the remaining move on the bending elbow against a float64 reference, and that
 rigid motion and a repeated solve are still reproduced with it on."""
 
 import numpy as np
-import pytest
 from test_remaining_estimate import elbow, rms_share
 
 import meshes

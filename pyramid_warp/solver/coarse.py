@@ -1,7 +1,7 @@
 """The two-level (coarse-region) correction of the solve: regions of the rest mesh, the smoothed
 prolongation P of their moves onto the vertices, and the coarse operator A_c = P^T J P, built once per
-weight set on the host; every ``coarse_interval`` iterations the loop launches the three kernels of
-``kernels.coarse`` (restrict, solve, prolong), all on the device.
+weight set on the host; every ``coarse_interval`` iterations the loop launches the kernels of
+``kernels.coarse`` (restrict, solve, the volume's share, prolong), all on the device.
 
 The sweep's slow error is the skin sliding where the attraction is weak: smooth fields, per region,
 that the shape terms barely resist.  Translating a region costs the sweep's residual only the
@@ -11,9 +11,9 @@ sweep (Jacobian compression: every region of one colour of the regions' conflict
 at once), with the edge-strain band closed so that every edge counts as a spring (a posed frame
 stretches edges out of their band; erring stiff under-corrects, erring soft overshoots), and without
 the global volume term: its coupling of every region is rank one, solved for in each correction
-(``kernels.coarse``).  A_c keeps one scalar per pair of
-regions (the mean of its 3x3 block's diagonal), so it turns with the pose: a 3x3 operator of the
-rest pose would be wrong once a limb rotates.
+(``kernels.coarse``).  A_c keeps one scalar per pair of regions (the mean of its 3x3 block's
+diagonal), so it turns with the pose: a 3x3 operator of the rest pose would be wrong once a limb
+rotates.
 """
 
 from __future__ import annotations
@@ -28,8 +28,9 @@ from ..kernels import coarse as KC
 from ..kernels import pyramid as K
 from ..launch import launch, launch_vertices
 
-#: Free vertices per region, and the bounds of the region count: large enough regions that the rest
-#: pose's coupling holds for a posed frame, few enough that the dense coarse solve stays cheap.
+#: Free vertices per region, and the bounds of the region count: smaller regions hold more of the
+#: slow slide (benchmarks/RESULTS.md, "Two-level correction"), and at most MAX_REGIONS keep the dense
+#: coarse solve cheap.
 REGION_SIZE = 8
 MIN_REGIONS = 8
 MAX_REGIONS = 1024
