@@ -137,10 +137,9 @@ def _wrap(angle):
 
 
 def hinge_points(points, corners):
-    """A hinge's four points (``core/hinges.py``): edge a, b, then each wing as the midpoint of its
-    two listed vertices."""
+    """A hinge's four points (``core/hinges.py``): edge a, b, then the wings c and d."""
     p = np.asarray(points, dtype=np.float64)[corners]
-    return p[0], p[1], 0.5 * (p[2] + p[3]), 0.5 * (p[4] + p[5])
+    return p[0], p[1], p[2], p[3]
 
 
 def hinge_moves(x, target, hinge_vertices, rest_angle, step=1e-6):

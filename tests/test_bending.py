@@ -29,10 +29,8 @@ def test_hinges_of_a_closed_mesh():
     np.testing.assert_array_equal(np.diff(hinges.offsets), 2 * topology.valence)
     slots = np.repeat(np.arange(len(points)), np.diff(hinges.offsets))
     np.testing.assert_array_equal(hinges.vertices[hinges.hinge, hinges.role], slots)
-    np.testing.assert_array_equal(hinges.corner_slot[6 * hinges.hinge + hinges.role], np.arange(len(slots)))
-    # A triangle's wings are its own corners (each given twice, one slot).
-    np.testing.assert_array_equal(hinges.vertices[:, 2], hinges.vertices[:, 3])
-    np.testing.assert_array_equal(hinges.vertices[:, 4], hinges.vertices[:, 5])
+    np.testing.assert_array_equal(hinges.corner_slot[4 * hinges.hinge + hinges.role], np.arange(len(slots)))
+    np.testing.assert_allclose(hinges.share, 1.0)  # one hinge of share 1 between two triangles
     # Convex: every hinge bends the same way, by the same small angle on a regular sphere.
     assert np.all(hinges.rest_angle > 0.05) or np.all(hinges.rest_angle < -0.05)
     np.testing.assert_allclose(np.median(hinges.sensitivity), 1.0)
@@ -48,20 +46,27 @@ def test_open_boundary_edges_are_not_hinges():
     assert hinges.count == np.count_nonzero(uses == 2) == len(topology.edges) - 16  # 4 x 4 boundary edges
 
 
-def test_hinges_of_a_quad_mesh_have_one_hinge_an_edge_with_the_far_edges_as_wings():
+def test_hinges_of_a_quad_mesh_are_both_corner_pairings_of_every_edge_and_both_diagonals_of_every_quad():
     points, counts, indices = meshes.quad_sphere(4)
     topology = pw.Deformer(points, counts, indices).model.topology
     hinges = build_hinges(counts, indices, points)
-    assert hinges.count == len(topology.edges)
-    # Every vertex is an edge end of valence hinges and a wing corner of two hinges a face.
-    faces_of = np.bincount(indices, minlength=len(points))
-    np.testing.assert_array_equal(np.diff(hinges.offsets), topology.valence + 2 * faces_of)
+    assert hinges.count == 2 * len(topology.edges) + 2 * len(counts)
+    np.testing.assert_allclose(hinges.share, 0.5)
     faces = [list(f) for f in np.split(indices, np.cumsum(counts)[:-1])]
-    far_edge = {(f[k], f[(k + 1) % 4]): {f[(k + 2) % 4], f[(k + 3) % 4]} for f in faces for k in range(4)}
-    for a, b, c, c2, d, d2 in hinges.vertices.tolist():
-        # Wing c is the edge opposite (a, b) in the quad that runs a -> b, wing d in the other.
-        assert a < b and c < c2 and d < d2
-        assert far_edge[(a, b)] == {c, c2} and far_edge[(b, a)] == {d, d2}
+    edge_wings = {}
+    for f in faces:
+        for k in range(4):
+            edge_wings[(f[k], f[(k + 1) % 4])] = (f[(k + 2) % 4], f[(k + 3) % 4])  # after the edge, before it
+    diagonals = {frozenset((f[k], f[(k + 2) % 4])) for f in faces for k in range(2)}
+    seen = set()
+    for a, b, c, d in hinges.vertices.tolist():
+        assert a < b
+        if frozenset((a, b)) in diagonals:
+            continue
+        ab, ba = edge_wings[(a, b)], edge_wings[(b, a)]  # (after, before) of the face a -> b, of b -> a
+        assert (c, d) in ((ab[0], ba[0]), (ab[1], ba[1]))  # the two "after" wings, the two "before" wings
+        seen.add((a, b, c, d))
+    assert len(seen) == 2 * len(topology.edges)
 
 
 @pytest.mark.parametrize("mesh", ["triangles", "quads"])

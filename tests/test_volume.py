@@ -74,8 +74,10 @@ def test_a_quad_is_one_wedge_a_corner_and_a_triangle_keeps_its_pair():
 def test_the_sweep_measures_the_volume_of_the_iterate_it_writes_to_second_order():
     # One sweep from a perturbed rest pose: the volume it sums for the next multiplier against the
     # volume of the iterate it wrote; a tenth of the step leaves about a hundredth of the error.
+    # Bending off: the test is of the volume's measure, the step that of the pyramid, attraction and
+    # volume terms alone.
     points, counts, indices = meshes.quad_sphere(5)
-    config = pw.SolverConfig(precision="float64", iterations=1, check_interval=0, solver="jacobi")
+    config = pw.SolverConfig(precision="float64", iterations=1, check_interval=0, solver="jacobi", bending_weight=0.0)
     d = pw.Deformer(points, counts, indices, config=config)
     rest, topology = d.model.rest_points, d.model.topology
     target = wp.array(rest, dtype=wp.vec3d)
