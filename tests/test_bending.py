@@ -189,3 +189,14 @@ def test_the_defaults_agree_between_the_cpu_and_a_replayed_cuda_graph():
     np.testing.assert_allclose(cpu["second"], cpu["first"], atol=tolerance)
     for key in ("first", "second"):  # captured, then replayed
         np.testing.assert_allclose(gpu[key], cpu["first"], atol=tolerance)
+
+
+@pytest.mark.parametrize("mesh", ["triangles", "quads"])
+def test_the_bind_s_hinge_sensitivities_are_the_squared_angle_gradients_over_their_median(mesh):
+    points, counts, indices = meshes.icosphere(2) if mesh == "triangles" else meshes.quad_sphere(4)
+    points = points + np.random.default_rng(5).normal(scale=0.03, size=points.shape)
+    hinges = build_hinges(counts, indices, points)
+    gradients = hinge_angle_gradients(points, hinges.vertices)
+    grad2 = np.einsum("hmk,hmk->h", gradients, gradients)
+    np.testing.assert_allclose(hinges.sensitivity, grad2 / np.median(grad2), rtol=1e-12)
+    np.testing.assert_allclose(hinges.rest_angle, hinge_angles(points, hinges.vertices), rtol=0, atol=1e-14)

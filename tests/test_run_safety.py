@@ -520,4 +520,6 @@ def test_the_state_holds_the_dynamics_not_the_shot_with_the_usual_permissions(tm
         os.umask(mask)
         output_mode = stat.S_IMODE((folder / "take.usdc").stat().st_mode)
         assert stat.S_IMODE(state.stat().st_mode) == 0o666 & ~mask == output_mode
-    assert sizes["1:10"] == sizes["1:30"]
+    # The same arrays either way; only the digits of the measures' text and their compression differ
+    # (one frame of the sheet's points would add more than that).
+    assert abs(sizes["1:30"] - sizes["1:10"]) <= 64, sizes

@@ -74,9 +74,8 @@ def build_hinges(face_vertex_counts, face_vertex_indices, rest_points: np.ndarra
     inner_hinges = _diagonal_hinges(counts, indices, starts)
     vertices, share = _merge(np.concatenate([edge_hinges[0], inner_hinges[0]]),
                              np.concatenate([edge_hinges[1], inner_hinges[1]]))
-    angle, gradients, valid = _angles_and_gradients(rest, vertices)
-    vertices, share, angle, gradients = vertices[valid], share[valid], angle[valid], gradients[valid]
-    grad2 = np.einsum("hmk,hmk->h", gradients, gradients)
+    angle, grad2, valid = _angles_and_sensitivities(rest, vertices)
+    vertices, share, angle, grad2 = vertices[valid], share[valid], angle[valid], grad2[valid]
     sensitivity = grad2 / np.median(grad2) if grad2.size else grad2
 
     flat = vertices.ravel()
@@ -136,7 +135,8 @@ def _merge(vertices: np.ndarray, share: np.ndarray):
     vertices = np.where(mirror[:, None], vertices[:, [1, 0, 3, 2]], vertices).astype(np.int64)
     if not len(vertices):
         return vertices.reshape(0, 4), share
-    order = np.lexsort(vertices.T[::-1])  # rows by a, then b, c, d (np.unique(axis=0) is far slower)
+    n = int(vertices.max()) + 1  # rows by (a, b), then (c, d): np.unique(axis=0) is far slower
+    order = np.lexsort((vertices[:, 2] * n + vertices[:, 3], vertices[:, 0] * n + vertices[:, 1]))
     rows = vertices[order]
     head = np.concatenate([[True], np.any(rows[1:] != rows[:-1], axis=1)])
     group = np.cumsum(head) - 1
@@ -151,6 +151,41 @@ def hinge_angles(points, vertices: np.ndarray) -> np.ndarray:
 def hinge_angle_gradients(points, vertices: np.ndarray) -> np.ndarray:
     """(H, 4, 3) derivative of each hinge's angle with respect to its four corners."""
     return _angles_and_gradients(np.asarray(points, dtype=np.float64), np.asarray(vertices))[1]
+
+
+def _angles_and_sensitivities(points: np.ndarray, vertices: np.ndarray):
+    """Each hinge's angle, |d angle / d corners|^2 and validity, as :func:`_angles_and_gradients`
+    gives them, without the (H, 4, 3) gradients a million-vertex bind cannot afford to stack."""
+    a = points[vertices[:, 0]]
+    edge, wing_c, wing_d = (points[vertices[:, m]] - a for m in (1, 2, 3))
+    n1, n2 = _cross(edge, wing_c), _cross(wing_d, edge)
+    length2 = _dot(edge, edge)
+    q1, q2 = _dot(n1, n1), _dot(n2, n2)
+    valid = (length2 > 0.0) & (q1 > 1e-24 * length2 ** 2) & (q2 > 1e-24 * length2 ** 2)
+    length2, q1, q2 = (np.where(valid, v, 1.0) for v in (length2, q1, q2))
+    length = np.sqrt(length2)
+    # atan2 of sin and cos scaled by |n1| |n2| |e| (the angle of _angles_and_gradients).
+    angle = np.arctan2(_dot(_cross(n2, n1), edge), length * _dot(n1, n2))
+    # g_c = n1 |e| / q1 and g_d = n2 |e| / q2; g_a and g_b combine n1 / q1 and n2 / q2 by the wings'
+    # positions along e (|n1|^2 = q1, |n2|^2 = q2, their dot product the cross terms').
+    c_along, d_along = _dot(wing_c, edge) / length, _dot(wing_d, edge) / length
+    coupling = 2.0 * _dot(n1, n2) / (q1 * q2)
+    ga2 = (c_along - length) ** 2 / q1 + (d_along - length) ** 2 / q2 + (c_along - length) * (d_along - length) * coupling
+    gb2 = c_along ** 2 / q1 + d_along ** 2 / q2 + c_along * d_along * coupling
+    grad2 = ga2 + gb2 + length2 / q1 + length2 / q2
+    return np.where(valid, angle, 0.0), np.where(valid, grad2, 0.0), valid
+
+
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    out = np.empty_like(a)
+    out[:, 0] = a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1]
+    out[:, 1] = a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2]
+    out[:, 2] = a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]
+    return out
+
+
+def _dot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    return a[:, 0] * b[:, 0] + a[:, 1] * b[:, 1] + a[:, 2] * b[:, 2]
 
 
 def _angles_and_gradients(points: np.ndarray, vertices: np.ndarray):
