@@ -475,7 +475,9 @@ def _measure_in_child(source: Path, folder: Path, preset: str, frames: int, args
                "--folder", str(folder), "--preset-frames", str(frames), "--split-frames", str(args.split_frames),
                "--answer", str(answer)] + (["--device", args.device] if args.device else []) + (
                    ["--no-report"] if args.no_report else [])
-    subprocess.run(command, check=True, env={**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])})
+    # The checkout first, then whatever the caller's path holds (the GPU machine's packages live there).
+    path = os.pathsep.join(p for p in (str(Path(__file__).resolve().parents[1]), os.environ.get("PYTHONPATH")) if p)
+    subprocess.run(command, check=True, env={**os.environ, "PYTHONPATH": path})
     return json.loads(answer.read_text())
 
 

@@ -179,3 +179,12 @@ def one_bending_iteration(x, target, attract, hinge_vertices, rest_angle, hinge_
             num[v] += hinge_weight[h] * (x[v] + moves[h].get(v, 0.0))
             den[v] += hinge_weight[h]
     return num / den[:, None]
+
+
+def enclosed_volume(topology, points):
+    """(1/6) sum of w x_a . (x_b x x_c) over ``topology.triangles`` and their weights, in NumPy about
+    the points' mean (``core.model.enclosed_volume`` computes the determinants on a device)."""
+    x = np.asarray(points, dtype=np.float64)
+    x = x - x.mean(axis=0)
+    a, b, c = (x[topology.triangles[:, m]] for m in range(3))
+    return float(np.einsum("ij,ij->i", a, np.cross(b, c)) @ topology.triangle_weights / 6.0)

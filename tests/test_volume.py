@@ -6,6 +6,7 @@ from devices import ON_EVERY_DEVICE
 import meshes
 import numpy as np
 import pytest
+import reference
 import warp as wp
 
 import pyramid_warp as pw
@@ -21,14 +22,14 @@ MESHES = {"triangles": lambda: meshes.icosphere(2), "quads": lambda: meshes.quad
 
 
 def volume_gradient_reference(topology, points, vertices, step=1e-6):
-    """d V / d x at ``vertices`` by central differences of ``enclosed_volume`` (float64)."""
+    """d V / d x at ``vertices`` by central differences of the float64 enclosed volume (NumPy)."""
     grad = np.zeros((len(vertices), 3))
     for row, v in enumerate(vertices):
         for k in range(3):
             up, down = points.copy(), points.copy()
             up[v, k] += step
             down[v, k] -= step
-            grad[row, k] = (enclosed_volume(topology, up) - enclosed_volume(topology, down)) / (2.0 * step)
+            grad[row, k] = (reference.enclosed_volume(topology, up) - reference.enclosed_volume(topology, down)) / (2.0 * step)
     return grad
 
 
@@ -53,12 +54,12 @@ def test_the_volume_gradient_is_the_derivative_of_the_enclosed_volume(name, devi
     origin = 5
     m = measured(model, x, origin, device)
     sample = np.arange(0, len(points), 5)
-    reference = volume_gradient_reference(model.topology, x, sample)
-    np.testing.assert_allclose(m[sample, KL.MEASURE_GRAD2], np.sum(reference ** 2, axis=1), rtol=1e-7, atol=1e-12)
-    np.testing.assert_allclose(m[sample, KL.MEASURE_VOLUME], np.einsum("ij,ij->i", x[sample] - x[origin], reference),
+    expected = volume_gradient_reference(model.topology, x, sample)
+    np.testing.assert_allclose(m[sample, KL.MEASURE_GRAD2], np.sum(expected ** 2, axis=1), rtol=1e-7, atol=1e-12)
+    np.testing.assert_allclose(m[sample, KL.MEASURE_VOLUME], np.einsum("ij,ij->i", x[sample] - x[origin], expected),
                                rtol=1e-6, atol=1e-9)
     # The terms add up to three times the volume (the gradients of a closed mesh sum to zero).
-    assert m[:, KL.MEASURE_VOLUME].sum() / 3.0 == pytest.approx(enclosed_volume(model.topology, x), rel=1e-12)
+    assert m[:, KL.MEASURE_VOLUME].sum() / 3.0 == pytest.approx(reference.enclosed_volume(model.topology, x), rel=1e-12)
 
 
 def test_a_quad_is_one_wedge_a_corner_and_a_triangle_keeps_its_pair():
