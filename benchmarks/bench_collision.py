@@ -52,7 +52,7 @@ def main() -> None:
                              "breathing points, or all three runs")
     args = parser.parse_args()
 
-    wp.config.quiet = True
+    wp.config.log_level = wp.LOG_WARNING
     wp.init()
     device = args.device or ("cuda:0" if wp.is_cuda_available() else "cpu")
     points, counts, indices = scenes.grid_sheet(args.grid - 1, 2.0, plane="xy")

@@ -265,7 +265,7 @@ def main() -> None:
     if args.table:
         print(markdown(json.loads(args.output.read_text())))
         return
-    wp.config.quiet = True
+    wp.config.log_level = wp.LOG_WARNING
     wp.init()
     device = wp.get_device(args.device)
     results = json.loads(args.output.read_text()) if args.output.is_file() else {}

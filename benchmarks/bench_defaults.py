@@ -41,7 +41,7 @@ def main(argv=None) -> int:
     parser.add_argument("--json", type=Path)
     parser.add_argument("--cache", type=Path, default=Path(__file__).resolve().parent / ".cache")
     args = parser.parse_args(argv)
-    wp.config.quiet = True
+    wp.config.log_level = wp.LOG_WARNING
     device = wp.get_device(args.device)
     results = []
     for character in args.characters:

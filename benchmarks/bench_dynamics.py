@@ -62,7 +62,7 @@ def main() -> None:
     parser.add_argument("--warmup", type=int, default=3)
     parser.add_argument("--json", type=Path)
     args = parser.parse_args()
-    wp.config.quiet = True
+    wp.config.log_level = wp.LOG_WARNING
     device = wp.get_device(args.device)
     where = device.name if device.is_cuda else f"{platform.processor() or platform.machine()} CPU"
     rows = []

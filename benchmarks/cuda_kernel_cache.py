@@ -34,7 +34,7 @@ def main(argv=None) -> int:
 
     import warp as wp
 
-    wp.config.quiet = True
+    wp.config.log_level = wp.LOG_WARNING
     import pyramid_warp.kernels as kernels
 
     wanted = {name for name in args.only.split(",") if name}

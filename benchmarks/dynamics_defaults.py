@@ -56,7 +56,7 @@ def main() -> None:
     parser.add_argument("--dampings", default="0.3,0.5,0.8")
     parser.add_argument("--masses", default="1e-4,1e-3,1e-2")
     args = parser.parse_args()
-    wp.config.quiet = True
+    wp.config.log_level = wp.LOG_WARNING
     if not args.asset.is_file():
         sys.exit(f"{args.asset} not found (pass --asset)")
     with tempfile.TemporaryDirectory() as tmp:

@@ -324,7 +324,7 @@ def main(argv=None) -> int:
     parser.add_argument("--bend", type=float, default=60.0, help="elbow angle of the pose, degrees")
     parser.add_argument("--json", type=Path, help="also write the records here")
     args = parser.parse_args(argv)
-    wp.config.quiet = True
+    wp.config.log_level = wp.LOG_WARNING
     wp.init()
     device = wp.get_device(args.device)
     device_name = device.name if device.is_cuda else (platform.processor() or "CPU")

@@ -206,7 +206,7 @@ def main(argv=None) -> int:
                   for image in ((c, args.out / f"quality_{c}.png"), (f"{c}, bend-angle change", args.out / f"dihedral_{c}.png"))]
         write_results(args.results_md, summary, images, machine)
         return 0
-    wp.config.quiet = True
+    wp.config.log_level = wp.LOG_WARNING
     args.out.mkdir(parents=True, exist_ok=True)
     device = str(wp.get_device(args.device))
 

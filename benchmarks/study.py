@@ -306,7 +306,7 @@ def run(meshes, configurations, device: str = "cpu", repeats: int = 3, reference
         reference_iterations: int = 40_000, output: Path | None = None, log=print) -> dict:
     """The study on ``meshes`` (``--meshes`` names); written to ``output`` (JSON, and CSV beside it)
     after every mesh, merged into what is there from other meshes."""
-    wp.config.quiet = True
+    wp.config.log_level = wp.LOG_WARNING
     wp.init()
     results = {"machine": machine(device), "meshes": {}}
     if output is not None and output.is_file():

@@ -238,7 +238,6 @@ def _task_context(options, gpus_per_task: float):
 def _quiet_warp() -> None:
     import warp as wp
 
-    wp.config.quiet = True
     wp.config.log_level = wp.LOG_WARNING
 
 

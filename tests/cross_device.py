@@ -236,7 +236,7 @@ def cpu_result(name: str) -> dict:
 
 
 def main(path: str) -> None:
-    wp.config.quiet = True
+    wp.config.log_level = wp.LOG_WARNING
     arrays = {}
     for name, run in CASES.items():
         for key, value in run("cpu").items():
