@@ -21,6 +21,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
+#: Hinges measured at once at bind (their float64 temporaries, about 1.5 MB each, stay in cache).
+MEASURE_BLOCK = 1 << 16
+
+
 @dataclass(frozen=True)
 class Hinges:
     """The hinges of a mesh, each an edge with two consistently wound wings.
@@ -74,7 +78,10 @@ def build_hinges(face_vertex_counts, face_vertex_indices, rest_points: np.ndarra
     inner_hinges = _diagonal_hinges(counts, indices, starts)
     vertices, share = _merge(np.concatenate([edge_hinges[0], inner_hinges[0]]),
                              np.concatenate([edge_hinges[1], inner_hinges[1]]))
-    angle, grad2, valid = _angles_and_sensitivities(rest, vertices)
+    # In blocks that stay in cache: the whole mesh's (H, 3) temporaries make it memory-bound.
+    blocks = [_angles_and_sensitivities(rest, vertices[start:start + MEASURE_BLOCK])
+              for start in range(0, max(len(vertices), 1), MEASURE_BLOCK)]
+    angle, grad2, valid = (np.concatenate(parts) for parts in zip(*blocks))
     vertices, share, angle, grad2 = vertices[valid], share[valid], angle[valid], grad2[valid]
     sensitivity = grad2 / np.median(grad2) if grad2.size else grad2
 
