@@ -21,6 +21,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .topology import corners_along_faces
+
 #: Hinges measured at once at bind (their float64 temporaries, about 1.5 MB each, stay in cache).
 MEASURE_BLOCK = 1 << 16
 
@@ -65,17 +67,9 @@ def build_hinges(face_vertex_counts, face_vertex_indices, rest_points: np.ndarra
     n = len(rest)
     counts = np.asarray(face_vertex_counts, dtype=np.int64).ravel()
     indices = np.asarray(face_vertex_indices, dtype=np.int64).ravel()
-    starts = np.concatenate(([0], np.cumsum(counts)[:-1]))
-    face = np.repeat(np.arange(len(counts)), counts)
-    local = np.arange(len(indices)) - starts[face]
-    size = counts[face]
-
-    def corner(offset):
-        """The vertex ``offset`` corners along each corner's face."""
-        return indices[starts[face] + (local + offset) % size]
-
+    corner, _ = corners_along_faces(counts, indices)
     edge_hinges = _edge_hinges(n, corner(0), corner(1), corner(2), corner(-1))
-    inner_hinges = _diagonal_hinges(counts, indices, starts)
+    inner_hinges = _diagonal_hinges(counts, indices)
     vertices, share = _merge(np.concatenate([edge_hinges[0], inner_hinges[0]]),
                              np.concatenate([edge_hinges[1], inner_hinges[1]]))
     # In blocks that stay in cache: the whole mesh's (H, 3) temporaries make it memory-bound.
@@ -115,10 +109,11 @@ def _edge_hinges(n: int, start, end, after, before):
     return hinges, np.full(len(hinges), 0.5)
 
 
-def _diagonal_hinges(counts, indices, starts):
+def _diagonal_hinges(counts, indices):
     """Hinges inside polygons of four corners or more: for the fan from every corner k, each of its
     diagonals (k, k + j) between the triangles (k, k + j - 1, k + j) and (k, k + j, k + j + 1), with
     a share of 1 / n."""
+    starts = np.concatenate(([0], np.cumsum(counts)[:-1]))
     per_face = np.where(counts >= 4, counts * (counts - 3), 0)
     if not per_face.any():
         return np.zeros((0, 4), dtype=np.int64), np.zeros(0)
@@ -152,17 +147,32 @@ def _merge(vertices: np.ndarray, share: np.ndarray):
 
 def hinge_angles(points, vertices: np.ndarray) -> np.ndarray:
     """Signed bend angle of each hinge (the convention of ``kernels/bending.py``): 0 when flat."""
-    return _angles_and_gradients(np.asarray(points, dtype=np.float64), np.asarray(vertices))[0]
+    return _angles_and_sensitivities(np.asarray(points, dtype=np.float64), np.asarray(vertices))[0]
 
 
 def hinge_angle_gradients(points, vertices: np.ndarray) -> np.ndarray:
-    """(H, 4, 3) derivative of each hinge's angle with respect to its four corners."""
-    return _angles_and_gradients(np.asarray(points, dtype=np.float64), np.asarray(vertices))[1]
+    """(H, 4, 3) derivative of each hinge's angle with respect to its four corners (Bridson et al.
+    2003; the hinge kernel's)."""
+    points = np.asarray(points, dtype=np.float64)
+    a, b, c, d = (points[np.asarray(vertices)[:, m]] for m in range(4))
+    edge = b - a
+    length = np.linalg.norm(edge, axis=1)
+    n1, n2 = np.cross(edge, c - a), np.cross(d - a, edge)
+    q1, q2 = np.einsum("ij,ij->i", n1, n1), np.einsum("ij,ij->i", n2, n2)
+    length, q1, q2 = (np.where(v > 0.0, v, 1.0) for v in (length, q1, q2))
+    unit = edge / length[:, None]
+    along = lambda p, q: np.einsum("ij,ij->i", p - q, unit)[:, None]
+    gc = n1 * (length / q1)[:, None]
+    gd = n2 * (length / q2)[:, None]
+    ga = n1 * along(c, b) / q1[:, None] + n2 * along(d, b) / q2[:, None]
+    gb = -(n1 * along(c, a) / q1[:, None] + n2 * along(d, a) / q2[:, None])
+    return np.stack([ga, gb, gc, gd], axis=1)
 
 
 def _angles_and_sensitivities(points: np.ndarray, vertices: np.ndarray):
-    """Each hinge's angle, |d angle / d corners|^2 and validity, as :func:`_angles_and_gradients`
-    gives them, without the (H, 4, 3) gradients a million-vertex bind cannot afford to stack."""
+    """Each hinge's angle, |d angle / d corners|^2 (of :func:`hinge_angle_gradients`) and validity (no
+    collapsed edge or triangle), without the (H, 4, 3) gradients a million-vertex bind cannot afford
+    to stack."""
     a = points[vertices[:, 0]]
     edge, wing_c, wing_d = (points[vertices[:, m]] - a for m in (1, 2, 3))
     n1, n2 = _cross(edge, wing_c), _cross(wing_d, edge)
@@ -171,7 +181,7 @@ def _angles_and_sensitivities(points: np.ndarray, vertices: np.ndarray):
     valid = (length2 > 0.0) & (q1 > 1e-24 * length2 ** 2) & (q2 > 1e-24 * length2 ** 2)
     length2, q1, q2 = (np.where(valid, v, 1.0) for v in (length2, q1, q2))
     length = np.sqrt(length2)
-    # atan2 of sin and cos scaled by |n1| |n2| |e| (the angle of _angles_and_gradients).
+    # atan2 of the angle's sine and cosine, both scaled by |n1| |n2| |e|.
     angle = np.arctan2(_dot(_cross(n2, n1), edge), length * _dot(n1, n2))
     # g_c = n1 |e| / q1 and g_d = n2 |e| / q2; g_a and g_b combine n1 / q1 and n2 / q2 by the wings'
     # positions along e (|n1|^2 = q1, |n2|^2 = q2, their dot product the cross terms').
@@ -193,22 +203,3 @@ def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 def _dot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return a[:, 0] * b[:, 0] + a[:, 1] * b[:, 1] + a[:, 2] * b[:, 2]
-
-
-def _angles_and_gradients(points: np.ndarray, vertices: np.ndarray):
-    a, b, c, d = (points[vertices[:, m]] for m in range(4))
-    edge = b - a
-    length = np.linalg.norm(edge, axis=1)
-    n1, n2 = np.cross(edge, c - a), np.cross(d - a, edge)
-    q1, q2 = np.einsum("ij,ij->i", n1, n1), np.einsum("ij,ij->i", n2, n2)
-    valid = (length > 0.0) & (q1 > 1e-24 * length ** 4) & (q2 > 1e-24 * length ** 4)
-    length, q1, q2 = (np.where(valid, v, 1.0) for v in (length, q1, q2))
-    unit = edge / length[:, None]
-    m1, m2 = n1 / np.sqrt(q1)[:, None], n2 / np.sqrt(q2)[:, None]
-    angle = np.arctan2(np.einsum("ij,ij->i", np.cross(m2, m1), unit), np.einsum("ij,ij->i", m1, m2))
-    along = lambda p, q: np.einsum("ij,ij->i", p - q, unit)[:, None]
-    gc = n1 * (length / q1)[:, None]
-    gd = n2 * (length / q2)[:, None]
-    ga = n1 * along(c, b) / q1[:, None] + n2 * along(d, b) / q2[:, None]
-    gb = -(n1 * along(c, a) / q1[:, None] + n2 * along(d, a) / q2[:, None])
-    return np.where(valid, angle, 0.0), np.stack([ga, gb, gc, gd], axis=1), valid

@@ -231,6 +231,22 @@ def build_topology(num_points: int, face_vertex_counts, face_vertex_indices, non
     )
 
 
+def corners_along_faces(counts: np.ndarray, indices: np.ndarray):
+    """For every corner of the polygons (int64 ``counts`` and ``indices``, as in USD): a function
+    ``corner(offset)`` giving the vertex ``offset`` corners along that corner's face in winding order
+    (0: its own, -1: the one before it), and the size of that corner's face."""
+    starts = np.concatenate(([0], np.cumsum(counts)[:-1]))
+    face = np.repeat(np.arange(len(counts)), counts)
+    first = starts[face]
+    local = np.arange(len(indices)) - first
+    size = counts[face]
+
+    def corner(offset: int) -> np.ndarray:
+        return indices[first + (local + offset) % size]
+
+    return corner, size
+
+
 def _rings(num_points: int, counts: np.ndarray, indices: np.ndarray, raise_error: bool):
     """The ordered one-rings of validated polygons (``_order_rings``), and each corner's vertex and
     next vertex in its face."""

@@ -17,7 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .topology import polygon_triangles, triangle_fans
+from .topology import corners_along_faces, polygon_triangles, triangle_fans
 
 
 @dataclass(frozen=True)
@@ -34,14 +34,7 @@ def volume_wedges(num_points: int, face_vertex_counts, face_vertex_indices) -> V
     """The wedges of every vertex of a polygon mesh, in the order of its faces."""
     counts = np.asarray(face_vertex_counts, dtype=np.int64).ravel()
     indices = np.asarray(face_vertex_indices, dtype=np.int64).ravel()
-    starts = np.concatenate(([0], np.cumsum(counts)[:-1]))
-    face = np.repeat(np.arange(len(counts)), counts)
-    local = np.arange(len(indices)) - starts[face]
-    size = counts[face]
-
-    def corner(offset):
-        return indices[starts[face] + (local + offset) % size]
-
+    corner, size = corners_along_faces(counts, indices)
     after, opposite, before = corner(1), corner(2), corner(-1)
     triangle, quad = size == 3, size == 4
     none = np.full(len(indices), -1)
