@@ -33,7 +33,7 @@ import numpy as np  # noqa: E402
 import warp as wp  # noqa: E402
 
 import pyramid_warp as pw  # noqa: E402
-from benchmarks.profile_solve import CONSTRAINT_SETS, bent_tube, parse_settings  # noqa: E402
+from benchmarks.profile_solve import CONSTRAINT_SETS, add_mesh_arguments, bent_tube, parse_settings  # noqa: E402
 from pyramid_warp.core import model as core_model  # noqa: E402
 from pyramid_warp.core.bind import FreezeReason, compute_pyramid_coordinates  # noqa: E402
 from pyramid_warp.core.hinges import build_hinges  # noqa: E402
@@ -144,12 +144,7 @@ def markdown(record: dict) -> str:
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--device", default="cpu")
-    parser.add_argument("--points", type=int, nargs="+", default=[100_000])
-    parser.add_argument("--constraints", nargs="+", default=["defaults", "pyramid-only"],
-                        choices=sorted(CONSTRAINT_SETS))
-    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                        help="a SolverConfig setting (repeatable)")
+    add_mesh_arguments(parser)
     parser.add_argument("--host-only", action="store_true",
                         help="only the host steps (no probes, no Deformer): for the CPU at 1M, where the "
                              "probes' sweeps take minutes")

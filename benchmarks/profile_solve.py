@@ -312,14 +312,19 @@ def markdown(record: dict, device_name: str) -> str:
     return "\n".join(lines)
 
 
-def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+def add_mesh_arguments(parser: argparse.ArgumentParser) -> None:
+    """The flags that choose the device, the tubes and the constraint sets (shared with profile_bind.py)."""
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--points", type=int, nargs="+", default=[100_000])
     parser.add_argument("--constraints", nargs="+", default=["defaults", "pyramid-only"],
                         choices=sorted(CONSTRAINT_SETS))
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                         help="a SolverConfig setting (repeatable)")
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    add_mesh_arguments(parser)
     parser.add_argument("--solves", type=int, default=10)
     parser.add_argument("--bend", type=float, default=60.0, help="elbow angle of the pose, degrees")
     parser.add_argument("--json", type=Path, help="also write the records here")
