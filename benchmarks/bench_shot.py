@@ -164,6 +164,8 @@ def _kernel_modules() -> dict[str, str]:
         for value in vars(module).values():
             if isinstance(value, wp.Kernel):
                 keys[value.key] = name
+        for variant in getattr(module, "SWEEP_VARIANTS", ()):  # the sweep's variants, modules of their own
+            keys[variant.kernel_name] = name
     return keys
 
 

@@ -8,7 +8,8 @@ CACHE_DIR, a Warp kernel cache: on the GPU machine, ``WARP_CACHE_PATH=CACHE_DIR`
 instead.  The machine compiling needs the same Warp version and this checkout's sources (a module
 is found by the hash of its code).  ``--arch 90`` is Hopper (H100, H200); cubins, not PTX, since
 the GPU machine's driver may be older than this machine's NVRTC.  Modules already in CACHE_DIR
-are skipped.
+are skipped.  With ``pyramid`` (or all), every variant of the sweep the solver can launch is
+compiled too (``kernels.pyramid.SWEEP_VARIANTS``, each a module of its own).
 """
 
 from __future__ import annotations
@@ -47,7 +48,22 @@ def main(argv=None) -> int:
         began = time.perf_counter()
         built = wp.compile_aot_module(module, arch=args.arch, use_ptx=False)
         print(f"{name}: {len(built)} file(s) in {time.perf_counter() - began:.1f} s", flush=True)
+    if not wanted or "pyramid" in wanted:
+        compile_sweep_variants(wp, args.arch)
     return 0
+
+
+def compile_sweep_variants(wp, arch: int) -> None:
+    """Every variant of the sweep the solver can launch (``kernels.pyramid.SWEEP_VARIANTS``), float32
+    and float64: each is a module of its own, which the loop over the kernel modules does not see."""
+    from pyramid_warp.kernels import pyramid
+
+    began = time.perf_counter()
+    files = 0
+    for variant in pyramid.SWEEP_VARIANTS:
+        files += len(wp.compile_aot_module(pyramid.sweep_kernel(variant).module, arch=arch, use_ptx=False))
+    print(f"pyramid sweep: {len(pyramid.SWEEP_VARIANTS)} variants, {files} file(s) in "
+          f"{time.perf_counter() - began:.1f} s", flush=True)
 
 
 if __name__ == "__main__":

@@ -2,6 +2,7 @@
 
     python benchmarks/profile_solve.py --device cuda:0 --points 100000 --constraints defaults pyramid-only
     python benchmarks/profile_solve.py --device cpu --points 100000 --set bending_weight=0 --iterations 20
+    python benchmarks/profile_solve.py --device cuda:0 --points 1000000 --constraints defaults --hinge-gather in_sweep separate
 
 The mesh is the bending closed tube of ``bench_pipeline.py`` (``scenes.tube_mesh``, 200 segments a
 ring, capped so the volume term is on), solved toward its elbow bent by ``--bend`` degrees.  Each
@@ -14,7 +15,8 @@ capture), then timed over ``--solves`` solves of one device-resident input:
 * on the CPU, every launch of the package timed by the host clock (Warp runs CPU launches
   synchronously; a launch split over CPU threads counts once, by its wall time).
 
-The table has one row per kernel: launches a solve, microseconds a launch and a solve, and the share of
+``--hinge-gather`` profiles the bending term's paths (the ``hinge_gather`` setting: the sweep
+gathering its hinges, or ``hinge_projections`` before it) side by side.  The table has one row per kernel: launches a solve, microseconds a launch and a solve, and the share of
 the solve's kernel time.  Kernels of ``kernels.loop_control`` (reductions, checks, the control block)
 are summed on a line of their own: the issue-21 target is at most 10% of a solve.
 
@@ -47,7 +49,9 @@ import warp as wp  # noqa: E402
 import pyramid_warp as pw  # noqa: E402
 from bench_solver import time_per_iteration  # noqa: E402
 from pyramid_warp import scenes  # noqa: E402
+from pyramid_warp.kernels import pyramid as pyramid_kernels  # noqa: E402
 from pyramid_warp.kernels import smoothing  # noqa: E402
+from pyramid_warp.settings import HINGE_GATHER_PATHS  # noqa: E402
 
 SEGMENTS = 200
 #: Named constraint sets; ``--set key=value`` changes any setting on top of each.
@@ -60,6 +64,8 @@ CONSTRAINT_SETS = {
 }
 #: The kernels the reduction target counts: loop control's reductions, checks and control block.
 LOOP_CONTROL_MODULE = "pyramid_warp.kernels.loop_control"
+#: The sweep's kernels (one a set of terms: ``kernels.pyramid.SweepVariant``) start with this.
+SWEEP_KERNEL = "pyramid_iteration"
 
 
 def bent_tube(points: int, bend_degrees: float):
@@ -166,7 +172,9 @@ def profile(points: int, constraints: str, settings: dict, device, solves: int, 
         deformer.solve(pose_device, out=result)
     stats = deformer.stats
     wp.synchronize_device(device)
+    solver = deformer.solver
     record = dict(constraints=constraints, settings=settings, vertices=deformer.num_solver_points,
+                  hinge_gather=solver.hinge_gather if solver.uses_bending else None,
                   hinges=deformer.solver.hinges.count if deformer.solver.hinges is not None else 0,
                   iterations=stats.iterations, rollbacks=stats.rollbacks, rho=stats.rho,
                   final_residual=stats.final_residual, bind_s=bind_s)
@@ -211,15 +219,19 @@ def profile(points: int, constraints: str, settings: dict, device, solves: int, 
     loop = [r for r in rows if r["module"] == LOOP_CONTROL_MODULE]
     record["loop_control_ms_per_solve"] = sum(r["us_per_solve"] for r in loop) * 1e-3
     record["loop_control_launches"] = sum(r["launches"] for r in loop)
-    sweep = [r for r in rows if r["kernel"] == "pyramid_iteration"]
+    # The sweep's variant of the plain iterations (the most launched: the two-level correction's
+    # iterations launch one of their own).
+    sweep = sorted((r for r in rows if r["kernel"].startswith(SWEEP_KERNEL)), key=lambda r: -r["launches"])
     if sweep:
+        record["sweep_kernel"] = sweep[0]["kernel"]
         record["floor"] = byte_floor(deformer, device, sweep[0]["us_per_launch"])
     return record
 
 
 def sweep_bytes(solver) -> int:
     """Bytes one unchecked iteration's sweep (``pyramid_iteration``) must move for the solver's terms:
-    each array it reads or writes counted once (x_k once, however many rings gather it)."""
+    each array it reads or writes counted once (x_k once, however many rings gather it; a hinge's
+    data once, however many of its corners project it)."""
     model = solver.model
     n, slots = model.num_points, len(model.topology.ring_neighbors)
     real, vec, index, flag = np.dtype(model.numpy_dtype).itemsize, 3 * np.dtype(model.numpy_dtype).itemsize, 4, 1
@@ -231,7 +243,11 @@ def sweep_bytes(solver) -> int:
     if solver.uses_edges:
         total += slots * 2 * real
     if solver.uses_bending:
-        total += n * (index + real) + len(solver.hinges.hinge) * vec  # slot offsets, weight sum; weighted moves
+        total += n * (index + real)  # slot offsets, weight sum
+        if solver.hinge_gather == "in_sweep":  # per slot its hinge corner; per hinge corners, weight, rest, band
+            total += len(solver.hinges.hinge) * index + solver.hinges.count * (4 * index + 4 * real)
+        else:
+            total += len(solver.hinges.hinge) * vec  # the weighted moves of hinge_projections
     if solver.volume_weight > 0.0:
         wedges = model.volume_weights.shape[0]
         total += n * (index + 2 * 8) + wedges * (4 * index + real)  # wedge offsets, two float64 measures; corners, weight
@@ -266,11 +282,14 @@ def byte_floor(deformer, device, sweep_us: float, iterations: int = 50, repeats:
 
 
 def _kernel_modules() -> dict[str, str]:
-    """Kernel key -> module name of every kernel of the package's imported kernel modules."""
+    """Kernel key -> module name of every kernel of the package's imported kernel modules (the sweep's
+    variants, modules of their own, under ``kernels.pyramid``)."""
     keys = {}
     for name in [n for n in sys.modules if n.startswith("pyramid_warp.kernels.")]:
         for kernel in wp.get_module(name).kernels.values():
             keys[kernel.key] = name
+    for variant in pyramid_kernels.SWEEP_VARIANTS:
+        keys[variant.kernel_name] = pyramid_kernels.__name__
     return keys
 
 
@@ -283,8 +302,9 @@ def _short_name(activity: str, modules: dict[str, str]) -> str:
 
 
 def markdown(record: dict, device_name: str) -> str:
+    gather = f", hinges {record['hinge_gather']}" if record.get("hinge_gather") else ""
     lines = [f"### {record['constraints']}{' ' + json.dumps(record['settings']) if record['settings'] else ''}: "
-             f"{record['vertices']} vertices, {record['hinges']} hinges, {device_name}",
+             f"{record['vertices']} vertices, {record['hinges']} hinges{gather}, {device_name}",
              "",
              f"{record['iterations']} iterations (rho {record['rho']:.4f}, {record['rollbacks']} rollbacks, "
              f"final residual {record['final_residual']:.2e}); bind {record['bind_s']:.2f} s; "
@@ -305,7 +325,7 @@ def markdown(record: dict, device_name: str) -> str:
     floor = record.get("floor")
     if floor:
         lines += ["",
-                  f"Sweep `pyramid_iteration` {floor['sweep_us']:.1f} µs a launch; byte floor {floor['floor_us']:.1f} µs "
+                  f"Sweep `{record['sweep_kernel']}` {floor['sweep_us']:.1f} µs a launch; byte floor {floor['floor_us']:.1f} µs "
                   f"({floor['sweep_bytes'] / 1e6:.2f} MB at {floor['copy_gb_s']:.1f} GB/s, a vec3 copy of the mesh "
                   f"{floor['copy_us']:.1f} µs): **{floor['sweep_over_floor']:.2f}x the floor**; smoothing sweep "
                   f"{floor['smoothing_us']:.1f} µs: **{floor['sweep_over_smoothing']:.2f}x smoothing**"]
@@ -326,6 +346,9 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     add_mesh_arguments(parser)
     parser.add_argument("--solves", type=int, default=10)
+    parser.add_argument("--hinge-gather", nargs="+", default=["auto"], choices=HINGE_GATHER_PATHS,
+                        help="the bending term's path (the hinge_gather setting); several are profiled side by side "
+                             "(constraint sets without bending once)")
     parser.add_argument("--bend", type=float, default=60.0, help="elbow angle of the pose, degrees")
     parser.add_argument("--json", type=Path, help="also write the records here")
     args = parser.parse_args(argv)
@@ -338,10 +361,13 @@ def main(argv=None) -> int:
     records = []
     for points in args.points:
         for constraints in args.constraints:
-            record = profile(points, constraints, settings, device, args.solves, args.bend)
-            record.update(device=str(device), device_name=device_name)
-            records.append(record)
-            print(markdown(record, device_name) + "\n", flush=True)
+            bending = pw.SolverConfig(**{**CONSTRAINT_SETS[constraints], **settings}).bending_weight > 0.0
+            for gather in args.hinge_gather if bending else args.hinge_gather[:1]:
+                record = profile(points, constraints, {**settings, "hinge_gather": gather} if bending else settings,
+                                 device, args.solves, args.bend)
+                record.update(device=str(device), device_name=device_name)
+                records.append(record)
+                print(markdown(record, device_name) + "\n", flush=True)
     if args.json:
         args.json.write_text(json.dumps(records, indent=1))
     return 0

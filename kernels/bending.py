@@ -4,12 +4,17 @@ and the input's.
 A hinge is an edge (a, b) with its two triangles (a, b, c) and (b, a, d) (``core/hinges.py``).  Its
 projection moves the four corners the least distance that brings the bend angle into the allowed
 band (one Gauss-Newton step along the angle's gradient, Bridson et al. 2003): corner m moves by
-g_m (goal - theta) / sum |g|^2.  ``hinge_projections`` computes every hinge once per iteration
-(one thread per hinge, writing its four corners' moves, times the hinge's weight, into their
-vertices' slots); in the sweep each vertex adds its slots in a row (an edge end or a wing of each,
-``add_bending``) and its hinges' total weight, fixed per weight set, so the global step stays a
-weighted mean of projections, as for every other constraint, and nothing is accumulated by
-atomics.
+g_m (goal - theta) / sum |g|^2 (``hinge_projection``).  Each vertex adds its hinges' moves, times
+each hinge's weight, in the order of its slots (an edge end or a wing of each), and its hinges'
+total weight, fixed per weight set, so the global step stays a weighted mean of projections, as for
+every other constraint, and nothing is accumulated by atomics.  Two paths give the same sums:
+
+* separate: ``hinge_projections`` computes every hinge once per iteration (one thread a hinge,
+  writing its four corners' moves into their vertices' slots) and the sweep adds its slots
+  (``add_bending``): the least arithmetic, the CPU's path;
+* gathered: the sweep projects each of its vertex's hinges itself (``add_gathered_bending``), four
+  times the arithmetic but no moves written and read back and no launch: the GPU's path, where the
+  sweep is bound by memory, not arithmetic.
 
 The band is [rest + min(d, 0), rest + max(d, 0)] with d the input's change of the angle
 (``bending_band``, once per solve): the skin may bend as far as its input bends at a joint, and no
@@ -27,17 +32,17 @@ def _bundle_type(scalar, vec):
     class BendingTerm:
         """Hinges of the mesh and, per vertex, the hinges it belongs to (CSR over ``offsets``)."""
 
-        enabled: int
         offsets: wp.array(dtype=wp.int32)  # per vertex: its slots (one per hinge it is a corner of)
-        corner_slot: wp.array(dtype=wp.int32)  # per hinge corner (4 h + corner): its vertex's slot
+        corner_slot: wp.array(dtype=wp.int32)  # per hinge corner 4 h + corner (separate path): its slot
+        slot_corner: wp.array(dtype=wp.int32)  # per slot (gathered path): its hinge corner 4 h + corner
         vertices: wp.array(dtype=wp.vec4i)  # per hinge: edge a, b; wings c, d
         weight: wp.array(dtype=scalar)  # per hinge: the setting times the hinge's angle sensitivity
-        slot_weight: wp.array(dtype=scalar)  # per slot: its hinge's weight (for the energy)
+        slot_weight: wp.array(dtype=scalar)  # per slot (separate path): its hinge's weight (for the energy)
         vertex_weight: wp.array(dtype=scalar)  # per vertex: the sum of its slots' weights
         rest_angle: wp.array(dtype=scalar)
         band_low: wp.array(dtype=scalar)  # per hinge: allowed change below the rest angle (<= 0)
         band_high: wp.array(dtype=scalar)  # per hinge: allowed change above it (>= 0)
-        moves: wp.array(dtype=vec)  # per slot: its hinge's weight times the projection's move of its vertex
+        moves: wp.array(dtype=vec)  # per slot (separate path): its hinge's weight times its vertex's move
 
     BendingTerm.__name__ = BendingTerm.__qualname__ = f"BendingTerm_{scalar.__name__}"
     return wp.struct(BendingTerm)
@@ -85,29 +90,27 @@ def hinge_angle(pb: Any, n1: Any, n2: Any):
 
 
 @wp.func
-def write_move(bending: Any, h: int, corner: int, move: Any):
-    bending.moves[bending.corner_slot[4 * h + corner]] = move
-
-
-@wp.kernel
-def hinge_projections(first: int, bending: Any, x_curr: wp.array(dtype=Any)):
-    """Per hinge ``first + tid``: the move of each of its vertices that brings the bend angle into
-    its band (zero where it is inside, or where the hinge has collapsed), times the hinge's weight."""
-    h = wp.tid() + first
+def hinge_projection(bending: Any, x: wp.array(dtype=Any), h: int):
+    """Hinge h's projection at the iterate x: the angle's gradients g_a, g_b, g_c, g_d at its four
+    corners (Bridson et al. 2003; they sum to zero) and the step s = w (goal - theta) / sum |g|^2,
+    so that corner m moves by w times its projection's move, g_m s; everything zero where the angle
+    is inside its band, the hinge has collapsed or its weight w is 0.  Returns (g_a, g_b, g_c, g_d,
+    s, w).  ``hinge_projections`` and the gathering sweep (``add_gathered_bending``) both project
+    with it."""
     corners = bending.vertices[h]
-    pb, pc, pd, n1, n2 = hinge_frame(x_curr, corners)
+    pb, pc, pd, n1, n2 = hinge_frame(x, corners)
     zero = pb[0] - pb[0]
-    ma = pb - pb
-    mb = ma
-    mc = ma
-    md = ma
+    ga = pb - pb
+    gb = ga
+    gc = ga
+    gd = ga
+    step = zero
     theta, valid = hinge_angle(pb, n1, n2)
     weight = bending.weight[h]
     if weight > zero and valid != 0:
         bent = wrap_angle(theta - bending.rest_angle[h])
         goal = wp.clamp(bent, bending.band_low[h], bending.band_high[h])
         if goal != bent:
-            # d theta / d corner (Bridson et al. 2003; the four sum to zero).
             length = wp.length(pb)
             unit = pb / length
             q1 = wp.length_sq(n1)
@@ -118,14 +121,20 @@ def hinge_projections(first: int, bending: Any, x_curr: wp.array(dtype=Any)):
             gb = -(n1 * (wp.dot(pc, unit) / q1) + n2 * (wp.dot(pd, unit) / q2))
             norm = wp.length_sq(ga) + wp.length_sq(gb) + wp.length_sq(gc) + wp.length_sq(gd)
             step = weight * (goal - bent) / norm
-            ma = ga * step
-            mb = gb * step
-            mc = gc * step
-            md = gd * step
-    write_move(bending, h, 0, ma)
-    write_move(bending, h, 1, mb)
-    write_move(bending, h, 2, mc)
-    write_move(bending, h, 3, md)
+    return ga, gb, gc, gd, step, weight
+
+
+@wp.kernel
+def hinge_projections(first: int, bending: Any, x_curr: wp.array(dtype=Any)):
+    """Per hinge ``first + tid``: the move of each of its vertices that brings the bend angle into
+    its band (zero where it is inside, or where the hinge has collapsed), times the hinge's weight,
+    into its vertex's slot (``add_bending`` adds them up)."""
+    h = wp.tid() + first
+    ga, gb, gc, gd, step, weight = hinge_projection(bending, x_curr, h)
+    bending.moves[bending.corner_slot[4 * h]] = ga * step
+    bending.moves[bending.corner_slot[4 * h + 1]] = gb * step
+    bending.moves[bending.corner_slot[4 * h + 2]] = gc * step
+    bending.moves[bending.corner_slot[4 * h + 3]] = gd * step
 
 
 @wp.func
@@ -145,6 +154,33 @@ def add_bending(bending: Any, i: int, x: Any, numerator: Any, denominator: Any, 
             w = bending.slot_weight[slot]
             if w > zero:
                 energy += wp.length_sq(bending.moves[slot]) / w
+    return numerator, denominator, energy
+
+
+@wp.func
+def add_gathered_bending(bending: Any, x_curr: wp.array(dtype=Any), i: int, x: Any, numerator: Any,
+                         denominator: Any, energy: Any, measure: int):
+    """``add_bending`` without ``hinge_projections``: vertex i projects each of its hinges itself
+    from the iterate (``hinge_projection``, the same numbers) and adds its own corner's move, so no
+    move is written to memory and read back; a hinge is projected once by each of its four
+    corners.  Slots in the same order, so the sums are those of ``add_bending``."""
+    zero = x[0] - x[0]
+    for slot in range(bending.offsets[i], bending.offsets[i + 1]):
+        corner = bending.slot_corner[slot]
+        ga, gb, gc, gd, step, weight = hinge_projection(bending, x_curr, corner >> 2)
+        role = corner & 3
+        gradient = ga
+        if role == 1:
+            gradient = gb
+        elif role == 2:
+            gradient = gc
+        elif role == 3:
+            gradient = gd
+        move = gradient * step
+        numerator += move
+        if measure != 0 and weight > zero:
+            energy += wp.length_sq(move) / weight
+    denominator += bending.vertex_weight[i]
     return numerator, denominator, energy
 
 

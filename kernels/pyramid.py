@@ -5,7 +5,8 @@ only its own vertex, so results are deterministic and identical between runs.  K
 over the float type (``float32`` by default, ``float64`` for reference runs); the overloads are
 instantiated at the bottom of the module, before any launch.
 
-Iteration k (``pyramid_iteration``) fuses three steps per vertex i:
+Iteration k (``pyramid_iteration``, one kernel per set of terms: ``sweep_kernel``) fuses three
+steps per vertex i:
 
 1. local step: every constraint's projection, one ``@wp.func`` each (ShapeOp's projection and
    weight): ``pyramid_projection`` (Algorithm 1 from the ring of x_k), closeness to the input and to
@@ -17,6 +18,11 @@ Iteration k (``pyramid_iteration``) fuses three steps per vertex i:
 3. Chebyshev semi-iterative mixing with x_{k-1} (Wang 2015), omega read from a device-side schedule
    (the closed form of the recurrence: ``loop_control.chebyshev_schedule`` at the start of a solve,
    rewritten by ``loop_control.finalize_check`` after a rollback).
+
+The sweep is specialised per set of terms (``SweepVariant``): one source, whose terms are chosen at
+code generation (``wp.static``), so a variant neither branches on nor loads the terms it leaves
+out; the pyramid-only sweep is the plain ring gather.  The solver picks the variant from its terms
+(``solver/sweep.py``).
 
 The sweep reads its inputs as ``wp.struct`` bundles (``BUNDLES``, one set per float type): the
 static ring data (``PyramidCoordinates``), the per-solve painted weights, pins and input
@@ -31,11 +37,12 @@ separate pass over the mesh measures the volume inside the loop (except after a 
 which moves the iterate after the sweep: ``volume_measures`` then measures it as it is left).
 """
 
+from dataclasses import dataclass
 from typing import Any
 
 import warp as wp
 
-from .bending import BENDING_BUNDLES, add_bending
+from .bending import BENDING_BUNDLES, add_bending, add_gathered_bending
 from .loop_control import MEASURE_ENERGY, MEASURE_GRAD2, MEASURE_RESIDUAL, MEASURE_VOLUME, LoopControl
 
 
@@ -67,14 +74,12 @@ def _bundle_types(scalar, vec):
     class InertiaTerm:
         """Closeness to the inertial prediction (dynamics: mass / h^2)."""
 
-        enabled: int
         weight: wp.array(dtype=scalar)
         target: wp.array(dtype=vec)
 
     class EdgeStrainTerm:
         """ShapeOp edge strain: every ring edge's length clamped to [min, max] x its rest length."""
 
-        enabled: int
         weight: wp.array(dtype=scalar)  # per ring slot
         rest_length: wp.array(dtype=scalar)  # per ring slot
         strain_min: wp.float64
@@ -224,113 +229,177 @@ def volume_move(grad: Any, volume_lambda: wp.float64):
     return type(grad[0])(volume_lambda) * grad
 
 
-@wp.kernel
-def pyramid_iteration(
-    iteration: int,
-    first: int,
-    coords: Any,
-    terms: Any,
-    inertia: Any,
-    edges: Any,
-    bending: Any,
-    volume_weight: wp.float64,
-    volume_origin: int,
-    omega_schedule: wp.array(dtype=wp.float64),
-    x_prev: wp.array(dtype=Any),
-    x_curr: wp.array(dtype=Any),
-    x_next: wp.array(dtype=Any),
-    control: wp.array(dtype=LoopControl),
-    measure: int,
-    measures: wp.array2d(dtype=wp.float64),
-    store_residual: int,
-    residuals: wp.array(dtype=wp.vec3d),
-):
-    """Iteration k for vertex ``first + tid``: the local step (every constraint's projection), the
-    global step (their weighted mean, damped by the stiffness) and the Chebyshev mixing.  ``first``
-    lets a CPU launch be split into contiguous ranges run side by side.  With the volume term, every
-    vertex (locked ones too) writes its share of the next iterate's volume, about the current
-    position of ``volume_origin`` (``volume_measures_ahead``).  With ``store_residual``, the sweep's
-    residual sum_c w_c (p_c - x_i) (the global step's numerator, 0 for a locked or fully stiff
-    vertex) goes to ``residuals`` for the two-level correction (``coarse.py``)."""
-    i = wp.tid() + first
-    ctl = control[0]
-    if iteration > ctl.stop_iteration:
-        return
-    t = terms.target[i]
-    x = x_curr[i]
-    zero = x[0] - x[0]
-    one = zero + type(zero)(1.0)
-    # Per-vertex loads issued before the ring's dependent gathers, so that they overlap.
-    w_pyr = terms.pyramid_weight[i]
-    w_att = terms.attract_weight[i]
-    s_i = terms.stiffness[i]
-    omega = omega_schedule[iteration]
-    xp = x
-    if omega != wp.float64(1.0):  # x_{k-1} is only read once acceleration is on
-        xp = x_prev[i]
+#: How the sweep adds the bending term: not at all, from ``hinge_projections``' moves, or projecting
+#: its vertex's hinges itself (``kernels/bending.py``).
+BENDING_MODES = ("off", "separate", "in_sweep")
 
-    has_volume = volume_weight > wp.float64(0.0)
-    grad = x - x
-    if has_volume:
-        grad = volume_gradient(coords.volume_offsets, coords.volume_corners, coords.volume_weights, x_curr, i, x)
 
-    if terms.locked[i] != wp.uint8(0):
-        x_next[i] = t
-        if has_volume:
-            volume_measures_ahead(measures, i, x, x_curr[volume_origin], grad, t)
+@dataclass(frozen=True)
+class SweepVariant:
+    """The terms one specialisation of the sweep computes; it neither loads nor tests the others.
+
+    The pyramid projection and the attraction are always on (their weights are per vertex, zero
+    where painted off).  ``residual``: the sweep writes its residual for the two-level correction
+    (``coarse.py``), on the iterations that correct."""
+
+    inertia: bool = False
+    edges: bool = False
+    bending: str = "off"  # one of BENDING_MODES
+    volume: bool = False
+    residual: bool = False
+
+    @property
+    def kernel_name(self) -> str:
+        """The kernel's name (``pyramid_iteration`` and the terms on), as profiles and CUDA activities show it."""
+        terms = [name for name, on in (("inertia", self.inertia), ("edges", self.edges),
+                                       ("bending", self.bending == "separate"), ("hinges", self.bending == "in_sweep"),
+                                       ("volume", self.volume), ("residual", self.residual)) if on]
+        return "_".join(["pyramid_iteration", *(terms or ["pyramid_only"])])
+
+
+def _sweep_kernel(variant: SweepVariant):
+    """The sweep of ``variant``: one source, the terms chosen at code generation (``wp.static``)."""
+    INERTIA, EDGES, VOLUME, RESIDUAL = variant.inertia, variant.edges, variant.volume, variant.residual
+    BENDING, GATHER = variant.bending != "off", variant.bending == "in_sweep"
+
+    def pyramid_iteration(
+        iteration: int,
+        first: int,
+        coords: Any,
+        terms: Any,
+        inertia: Any,
+        edges: Any,
+        bending: Any,
+        volume_weight: wp.float64,
+        volume_origin: int,
+        omega_schedule: wp.array(dtype=wp.float64),
+        x_prev: wp.array(dtype=Any),
+        x_curr: wp.array(dtype=Any),
+        x_next: wp.array(dtype=Any),
+        control: wp.array(dtype=LoopControl),
+        measure: int,
+        measures: wp.array2d(dtype=wp.float64),
+        residuals: wp.array(dtype=wp.vec3d),
+    ):
+        """Iteration k for vertex ``first + tid``: the local step (every constraint's projection), the
+        global step (their weighted mean, damped by the stiffness) and the Chebyshev mixing.  ``first``
+        lets a CPU launch be split into contiguous ranges run side by side.  With the volume term, every
+        vertex (locked ones too) writes its share of the next iterate's volume, about the current
+        position of ``volume_origin`` (``volume_measures_ahead``).  With the residual, the sweep's
+        residual sum_c w_c (p_c - x_i) (the global step's numerator, 0 for a locked or fully stiff
+        vertex) goes to ``residuals`` for the two-level correction (``coarse.py``).  The bundles of
+        the terms that are off are passed and never read."""
+        i = wp.tid() + first
+        ctl = control[0]
+        if iteration > ctl.stop_iteration:
+            return
+        t = terms.target[i]
+        x = x_curr[i]
+        zero = x[0] - x[0]
+        one = zero + type(zero)(1.0)
+        # Per-vertex loads issued before the ring's dependent gathers, so that they overlap.
+        w_pyr = terms.pyramid_weight[i]
+        w_att = terms.attract_weight[i]
+        s_i = terms.stiffness[i]
+        omega = omega_schedule[iteration]
+        xp = x
+        if omega != wp.float64(1.0):  # x_{k-1} is only read once acceleration is on
+            xp = x_prev[i]
+
+        grad = x - x
+        if wp.static(VOLUME):
+            grad = volume_gradient(coords.volume_offsets, coords.volume_corners, coords.volume_weights, x_curr, i, x)
+
+        if terms.locked[i] != wp.uint8(0):
+            x_next[i] = t
+            if wp.static(VOLUME):
+                volume_measures_ahead(measures, i, x, x_curr[volume_origin], grad, t)
+            if measure != 0:
+                measures[i, MEASURE_RESIDUAL] = wp.float64(0.0)
+                measures[i, MEASURE_ENERGY] = wp.float64(0.0)
+            if wp.static(RESIDUAL):
+                residuals[i] = wp.vec3d(0.0, 0.0, 0.0)
+            return
+
+        # Local step: the projections; global step: their weighted mean (a direct assignment while only
+        # per-vertex constraints are on, one Jacobi sweep once edge strain or bending couples vertices),
+        # summed as moves from x: a projection that leaves x where it is adds exactly nothing, and no
+        # absolute position is rounded in the sums.
+        z, has_pyramid = pyramid_projection(coords, x_curr, i, x, w_pyr)
+        numerator = x - x
+        denominator = zero
+        energy = zero
+        if has_pyramid != 0:
+            numerator, denominator, energy = add_projection(numerator, denominator, energy, z, w_pyr, x)
+        numerator, denominator, energy = add_projection(numerator, denominator, energy, t, w_att, x)
+        if wp.static(INERTIA):
+            numerator, denominator, energy = add_projection(numerator, denominator, energy, inertia.target[i],
+                                                            inertia.weight[i], x)
+        if wp.static(EDGES):
+            numerator, denominator, energy = add_edge_strain(edges, coords, x_curr, i, x, numerator, denominator, energy)
+        if wp.static(GATHER):
+            numerator, denominator, energy = add_gathered_bending(bending, x_curr, i, x, numerator, denominator, energy,
+                                                                  measure)
+        elif wp.static(BENDING):
+            numerator, denominator, energy = add_bending(bending, i, x, numerator, denominator, energy, measure)
+        if wp.static(VOLUME):
+            if coords.volume_offsets[i + 1] > coords.volume_offsets[i]:
+                w_vol = type(zero)(volume_weight)
+                numerator += w_vol * volume_move(grad, ctl.volume_lambda)
+                denominator += w_vol
+
+        step = x - x
+        if denominator > zero:
+            step = numerator / denominator
+        damped = (one - s_i) * step  # x_hat - x_k, the StretchMesh-damped update
+
+        # Chebyshev: x_{k+1} = omega (gamma (x_hat - x_k) + x_k - x_{k-1}) + x_{k-1}; omega = 1 is the
+        # plain (under-relaxed) sweep.
+        relaxed = x + type(zero)(ctl.gamma) * damped
+        x_new = type(zero)(omega) * (relaxed - xp) + xp
+        x_next[i] = x_new
+        if wp.static(VOLUME):
+            volume_measures_ahead(measures, i, x, x_curr[volume_origin], grad, x_new)
+        if wp.static(RESIDUAL):
+            held = wp.vec3d(0.0, 0.0, 0.0)
+            if s_i < one:
+                held = wp.vec3d(numerator)
+            residuals[i] = held
+
         if measure != 0:
-            measures[i, MEASURE_RESIDUAL] = wp.float64(0.0)
-            measures[i, MEASURE_ENERGY] = wp.float64(0.0)
-        if store_residual != 0:
-            residuals[i] = wp.vec3d(0.0, 0.0, 0.0)
-        return
+            free = wp.float64(0.0)
+            if s_i < one:
+                free = wp.float64(1.0)
+            measures[i, MEASURE_RESIDUAL] = free * wp.float64(wp.length_sq(step))
+            measures[i, MEASURE_ENERGY] = wp.float64(0.5) * wp.float64(energy)
 
-    # Local step: the projections; global step: their weighted mean (a direct assignment while only
-    # per-vertex constraints are on, one Jacobi sweep once edge strain couples vertices), summed as
-    # moves from x: a projection that leaves x where it is adds exactly nothing, and no absolute
-    # position is rounded in the sums.
-    z, has_pyramid = pyramid_projection(coords, x_curr, i, x, w_pyr)
-    numerator = x - x
-    denominator = zero
-    energy = zero
-    if has_pyramid != 0:
-        numerator, denominator, energy = add_projection(numerator, denominator, energy, z, w_pyr, x)
-    numerator, denominator, energy = add_projection(numerator, denominator, energy, t, w_att, x)
-    if inertia.enabled != 0:
-        numerator, denominator, energy = add_projection(numerator, denominator, energy, inertia.target[i], inertia.weight[i], x)
-    if edges.enabled != 0:
-        numerator, denominator, energy = add_edge_strain(edges, coords, x_curr, i, x, numerator, denominator, energy)
-    if bending.enabled != 0:
-        numerator, denominator, energy = add_bending(bending, i, x, numerator, denominator, energy, measure)
-    if has_volume and coords.volume_offsets[i + 1] > coords.volume_offsets[i]:
-        w_vol = type(zero)(volume_weight)
-        numerator += w_vol * volume_move(grad, ctl.volume_lambda)
-        denominator += w_vol
+    # A module of its own per variant: a process compiles only the variants it launches.
+    return wp.kernel(pyramid_iteration, module="unique", name=variant.kernel_name)
 
-    step = x - x
-    if denominator > zero:
-        step = numerator / denominator
-    damped = (one - s_i) * step  # x_hat - x_k, the StretchMesh-damped update
 
-    # Chebyshev: x_{k+1} = omega (gamma (x_hat - x_k) + x_k - x_{k-1}) + x_{k-1}; omega = 1 is the
-    # plain (under-relaxed) sweep.
-    relaxed = x + type(zero)(ctl.gamma) * damped
-    x_new = type(zero)(omega) * (relaxed - xp) + xp
-    x_next[i] = x_new
-    if has_volume:
-        volume_measures_ahead(measures, i, x, x_curr[volume_origin], grad, x_new)
-    if store_residual != 0:
-        held = wp.vec3d(0.0, 0.0, 0.0)
-        if s_i < one:
-            held = wp.vec3d(numerator)
-        residuals[i] = held
+#: Every variant the solver launches: each combination of the terms (the bending term on either path).
+SWEEP_VARIANTS = tuple(SweepVariant(inertia, edges, bending, volume, residual)
+                       for inertia in (False, True) for edges in (False, True) for bending in BENDING_MODES
+                       for volume in (False, True) for residual in (False, True))
+_sweep_kernels: dict = {}
 
-    if measure != 0:
-        free = wp.float64(0.0)
-        if s_i < one:
-            free = wp.float64(1.0)
-        measures[i, MEASURE_RESIDUAL] = free * wp.float64(wp.length_sq(step))
-        measures[i, MEASURE_ENERGY] = wp.float64(0.5) * wp.float64(energy)
+
+def sweep_kernel(variant: SweepVariant):
+    """The sweep kernel of ``variant``, generic over the float type with its float32 and float64
+    overloads, generated on first use (a process builds and compiles only the variants it launches;
+    ``benchmarks/cuda_kernel_cache.py`` builds them all)."""
+    kernel = _sweep_kernels.get(variant)
+    if kernel is None:
+        if variant.bending not in BENDING_MODES:
+            raise ValueError(f"bending mode must be one of {', '.join(BENDING_MODES)}, got {variant.bending!r}")
+        kernel = _sweep_kernel(variant)
+        for scalar, vec in ((wp.float32, wp.vec3f), (wp.float64, wp.vec3d)):
+            coords, terms, inertia, edges = BUNDLES[scalar]
+            wp.overload(kernel, {"coords": coords, "terms": terms, "inertia": inertia, "edges": edges,
+                                 "bending": BENDING_BUNDLES[scalar], "x_prev": wp.array(dtype=vec),
+                                 "x_curr": wp.array(dtype=vec), "x_next": wp.array(dtype=vec)})
+        _sweep_kernels[variant] = kernel
+    return kernel
 
 
 @wp.kernel
@@ -379,13 +448,9 @@ def initial_iterate(
 
 
 def _instantiate() -> None:
-    """Float32 and float64 overloads of every generic kernel, compiled as one module."""
+    """Float32 and float64 overloads of the module's generic kernels, compiled as one module (the
+    sweep's variants are modules of their own: ``sweep_kernel``)."""
     for scalar, vec in ((wp.float32, wp.vec3f), (wp.float64, wp.vec3d)):
-        coords, terms, inertia, edges = BUNDLES[scalar]
-        wp.overload(pyramid_iteration, {"coords": coords, "terms": terms, "inertia": inertia, "edges": edges,
-                                        "bending": BENDING_BUNDLES[scalar],
-                                        "x_prev": wp.array(dtype=vec), "x_curr": wp.array(dtype=vec),
-                                        "x_next": wp.array(dtype=vec)})
         wp.overload(volume_measures, {"volume_weights": wp.array(dtype=scalar), "x_curr": wp.array(dtype=vec)})
         wp.overload(
             initial_iterate,

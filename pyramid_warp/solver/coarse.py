@@ -23,10 +23,9 @@ from collections import deque
 import numpy as np
 import warp as wp
 
-from ..kernels import bending as KB
 from ..kernels import coarse as KC
-from ..kernels import pyramid as K
 from ..launch import launch, launch_vertices
+from .sweep import launch_sweep
 
 #: Free vertices per region, and the bounds of the region count: smaller regions hold more of the
 #: slow slide (benchmarks/RESULTS.md, "Two-level correction"), and at most MAX_REGIONS keep the dense
@@ -292,8 +291,6 @@ class _RestSweep:
         rest = model.rest_points - model.rest_points.mean(axis=0)
         self.rest = wp.array(rest.astype(model.numpy_dtype), dtype=model.vec3, device=solver.device)
         _, self.terms, self.inertia, self.edges = solver._bundles(self.rest, self.rest)
-        self.inertia.enabled = solver._probe_inertia.enabled
-        self.edges.enabled = solver._edges.enabled
         self.edges.strain_min = self.edges.strain_max = 1.0
         self.start = wp.empty_like(self.rest)
         self.result = wp.empty_like(self.rest)
@@ -306,10 +303,6 @@ class _RestSweep:
         centred rest pose)."""
         solver, model = self.solver, self.solver.model
         self.start.assign(points.astype(model.numpy_dtype))
-        if solver.uses_bending:
-            launch_vertices(KB.hinge_projections, solver.hinges.count, [], [solver._bending, self.start], solver.device)
-        launch_vertices(K.pyramid_iteration, model.num_points, [0],
-                        [solver._coords, self.terms, self.inertia, self.edges, solver._bending,
-                         wp.float64(0.0), 0, solver._omega, self.start, self.start, self.result, solver._control, 0,
-                         solver._measures, 1, self.residuals], solver.device)
+        launch_sweep(solver, 0, self.terms, self.inertia, self.edges, 0.0, self.start, self.start, self.result, False,
+                     self.residuals)
         return self.residuals.numpy().copy()  # a CPU array's numpy() is a view of it

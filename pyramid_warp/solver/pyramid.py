@@ -25,6 +25,7 @@ from ..kernels import pyramid as K
 from ..launch import launch, launch_tiled, launch_vertices
 from ..settings import SolverConfig
 from .coarse import CoarseCorrection
+from .sweep import bending_bundle, hinge_gather_path, launch_sweep
 
 #: Plain iterations of the automatic rho probe (a power iteration on the linearised sweep).
 RHO_PROBE_ITERATIONS = 96
@@ -280,7 +281,9 @@ class PyramidSolver:
             topology = model.topology
             hinges = build_hinges(topology.face_vertex_counts, topology.face_vertex_indices, model.rest_points)
         self.hinges = hinges
-        self._bending = self._bending_bundle()
+        #: The bending term's path on this device: "in_sweep" or "separate" (``solver/sweep.py``).
+        self.hinge_gather = hinge_gather_path(config.hinge_gather, self.device)
+        self._bending = bending_bundle(model, hinges, self.hinge_gather, self.device)
         # The solve's bundles point at each step's control arrays; until the first step, and for the
         # inertial prediction of weights without inertia (never read then), at the rest pose.
         rest = model.rest_points_device
@@ -309,7 +312,7 @@ class PyramidSolver:
     # ------------------------------------------------------------------ precompute
     def _bundles(self, target: wp.array, inertia_target: wp.array) -> tuple:
         """The sweep's struct bundles over this solver's buffers, toward ``target`` (and
-        ``inertia_target``); the ``enabled`` flags follow :meth:`set_weights`."""
+        ``inertia_target``); which of them the sweep reads follows :meth:`set_weights`."""
         model, cfg = self.model, self.config
         coords_type, terms_type, inertia_type, edges_type = K.BUNDLES[model.scalar]
         coords = coords_type()
@@ -322,33 +325,11 @@ class PyramidSolver:
         terms.pyramid_weight, terms.attract_weight, terms.stiffness = self._pyramid_w, self._attract_w, self._stiffness
         terms.locked, terms.target = self._locked, target
         inertia = inertia_type()
-        inertia.enabled, inertia.weight, inertia.target = 0, self._inertia_w, inertia_target
+        inertia.weight, inertia.target = self._inertia_w, inertia_target
         edges = edges_type()
-        edges.enabled, edges.weight, edges.rest_length = 0, self._edge_w, model.edge_rest_length_device
+        edges.weight, edges.rest_length = self._edge_w, model.edge_rest_length_device
         edges.strain_min, edges.strain_max = cfg.edge_strain_min, cfg.edge_strain_max
         return coords, terms, inertia, edges
-
-    def _bending_bundle(self):
-        """The bending term's bundle over the hinges (one-slot placeholders without them)."""
-        model, hinges = self.model, self.hinges
-        n, dtype = model.num_points, model.numpy_dtype
-        count = hinges.count if hinges is not None else 0
-        bundle = KB.BENDING_BUNDLES[model.scalar]()
-        with wp.ScopedDevice(self.device):
-            bundle.enabled = 0
-            bundle.offsets = wp.array(hinges.offsets if hinges is not None else np.zeros(n + 1, np.int32), dtype=wp.int32)
-            bundle.corner_slot = wp.array(hinges.corner_slot if count else np.zeros(4, np.int32),
-                                          dtype=wp.int32)
-            bundle.vertices = wp.array(hinges.vertices if count else np.zeros((1, 4), np.int32),
-                                       dtype=wp.vec4i)
-            rest_angle = hinges.rest_angle if count else np.zeros(1)
-            bundle.rest_angle = wp.array(rest_angle.astype(dtype), dtype=model.scalar)
-            bundle.weight, bundle.band_low, bundle.band_high = (wp.zeros(len(rest_angle), dtype=model.scalar) for _ in range(3))
-            slots = max(len(hinges.hinge) if count else 0, 1)
-            bundle.slot_weight = wp.zeros(slots, dtype=model.scalar)
-            bundle.vertex_weight = wp.zeros(n, dtype=model.scalar)
-            bundle.moves = wp.zeros(slots, dtype=model.vec3)
-        return bundle
 
     def bending_weights(self) -> np.ndarray | None:
         """Per-hinge weights of the bending term from the config (None when it is off or the mesh
@@ -376,12 +357,10 @@ class PyramidSolver:
                 raise ValueError("bending weights need one value per hinge (PyramidSolver.bending_weights)")
             self._bending.weight.assign(weights.bending.astype(dtype))
             slot_weight = weights.bending[self.hinges.hinge]
-            self._bending.slot_weight.assign(slot_weight.astype(dtype))
+            if self.hinge_gather == "separate":
+                self._bending.slot_weight.assign(slot_weight.astype(dtype))
             self._bending.vertex_weight.assign(self._per_slot_vertex_sum(slot_weight).astype(dtype))
         self._weights = weights
-        self._inertia.enabled = self._probe_inertia.enabled = int(weights.inertia is not None)
-        self._edges.enabled = int(weights.edge is not None)
-        self._bending.enabled = int(weights.bending is not None)
         self._weights_signature = weights.signature()
         self._num_free = float(np.count_nonzero((weights.stiffness < 1.0) & (weights.locked == 0)))
         self._restoring_share = restoring_share(weights, self._sweep_weight(weights))
@@ -409,7 +388,7 @@ class PyramidSolver:
 
     def _sweep_weight(self, weights: ConstraintWeights) -> np.ndarray:
         """Each vertex's sum of constraint weights, the global step's denominator (as
-        ``kernels.pyramid.pyramid_iteration`` adds them up)."""
+        the sweep, ``kernels.pyramid.pyramid_iteration``, adds them up)."""
         model = self.model
         n = model.num_points
         total = weights.pyramid + weights.attract
@@ -746,13 +725,8 @@ class PyramidSolver:
         model = self.model
         n = model.num_points
         x_prev, x_curr, x_next = self._x[(k - 1) % 3], self._x[k % 3], self._x[(k + 1) % 3]
-        if self.uses_bending:
-            launch_vertices(KB.hinge_projections, self.hinges.count, [], [self._bending, x_curr], self.device)
-        launch_vertices(K.pyramid_iteration, n, [k],
-                        [self._coords, terms, inertia, self._edges, self._bending, wp.float64(self.volume_weight),
-                         self._volume_origin, self._omega, x_prev, x_curr, x_next, self._control, int(check),
-                         self._measures, int(coarse is not None),
-                         self._coarse_residuals if coarse is None else coarse.residuals], self.device)
+        launch_sweep(self, k, terms, inertia, self._edges, self.volume_weight, x_prev, x_curr, x_next, check,
+                     None if coarse is None else coarse.residuals)
         if coarse is not None:
             coarse.launch(k, self._control, x_curr, x_next, self.device)
         if contacts is not None:

@@ -1,0 +1,73 @@
+"""The sweep's launch: which specialisation of ``kernels.pyramid.pyramid_iteration`` a solver's terms
+need (``kernels.pyramid.SweepVariant``), the bending bundle of the path its hinges take, and the
+launches of one sweep.
+
+The bending term takes one of two paths (``kernels/bending.py``), chosen per solver by the
+``hinge_gather`` setting: on CUDA the sweep gathers its vertex's hinges itself (the sweep is bound by
+memory there, and projecting a hinge at each of its four corners costs less than writing its moves
+and reading them back in a second launch); on the CPU, bound by arithmetic, ``hinge_projections``
+projects each hinge once before the sweep.  Both give the same sums.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import warp as wp
+
+from ..kernels import bending as KB
+from ..kernels import pyramid as K
+from ..launch import launch_vertices
+
+
+def hinge_gather_path(setting: str, device) -> str:
+    """The bending path for the ``hinge_gather`` setting on ``device``: ``"in_sweep"`` or
+    ``"separate"`` as set, and for ``"auto"`` the sweep's gather on CUDA, the separate projections on
+    the CPU."""
+    if setting == "auto":
+        return "in_sweep" if wp.get_device(device).is_cuda else "separate"
+    return setting
+
+
+def bending_bundle(model, hinges, path: str, device):
+    """The bending term's bundle over ``hinges`` for ``path`` (one-slot placeholders for the arrays the
+    other path reads, and for all of them without hinges); its weights come with the weight set."""
+    n, dtype = model.num_points, model.numpy_dtype
+    count = hinges.count if hinges is not None else 0
+    slots = len(hinges.hinge) if count else 0
+    separate, gathered = count and path == "separate", count and path == "in_sweep"
+    bundle = KB.BENDING_BUNDLES[model.scalar]()
+    with wp.ScopedDevice(device):
+        bundle.offsets = wp.array(hinges.offsets if hinges is not None else np.zeros(n + 1, np.int32), dtype=wp.int32)
+        bundle.vertices = wp.array(hinges.vertices if count else np.zeros((1, 4), np.int32), dtype=wp.vec4i)
+        rest_angle = hinges.rest_angle if count else np.zeros(1)
+        bundle.rest_angle = wp.array(rest_angle.astype(dtype), dtype=model.scalar)
+        bundle.weight, bundle.band_low, bundle.band_high = (wp.zeros(len(rest_angle), dtype=model.scalar) for _ in range(3))
+        bundle.vertex_weight = wp.zeros(n, dtype=model.scalar)
+        bundle.corner_slot = wp.array(hinges.corner_slot if separate else np.zeros(4, np.int32), dtype=wp.int32)
+        bundle.slot_weight = wp.zeros(slots if separate else 1, dtype=model.scalar)
+        bundle.moves = wp.zeros(slots if separate else 1, dtype=model.vec3)
+        slot_corner = 4 * hinges.hinge + hinges.role if gathered else np.zeros(1, np.int32)
+        bundle.slot_corner = wp.array(slot_corner.astype(np.int32), dtype=wp.int32)
+    return bundle
+
+
+def sweep_variant(solver, volume: bool, residual: bool) -> K.SweepVariant:
+    """The sweep of ``solver``'s uploaded terms (volume and the residual's store as the launch needs)."""
+    return K.SweepVariant(inertia=solver.uses_inertia, edges=solver.uses_edges,
+                          bending=solver.hinge_gather if solver.uses_bending else "off", volume=volume,
+                          residual=residual)
+
+
+def launch_sweep(solver, iteration: int, terms, inertia, edges, volume_weight: float, x_prev: wp.array,
+                 x_curr: wp.array, x_next: wp.array, measure: bool, residuals: wp.array | None) -> None:
+    """One sweep of ``solver`` from ``x_curr`` into ``x_next`` over the bundles ``terms``, ``inertia``
+    and ``edges`` (the solve's or a probe's): on the separate bending path the hinge projections
+    first, then the sweep's variant; ``volume_weight`` 0 leaves the volume term out, ``residuals``
+    (None: not stored) receives the sweep's residual for the two-level correction."""
+    variant = sweep_variant(solver, volume_weight > 0.0, residuals is not None)
+    if variant.bending == "separate":
+        launch_vertices(KB.hinge_projections, solver.hinges.count, [], [solver._bending, x_curr], solver.device)
+    launch_vertices(K.sweep_kernel(variant), solver.model.num_points, [iteration],
+                    [solver._coords, terms, inertia, edges, solver._bending, wp.float64(volume_weight),
+                     solver._volume_origin, solver._omega, x_prev, x_curr, x_next, solver._control, int(measure),
+                     solver._measures, solver._coarse_residuals if residuals is None else residuals], solver.device)
