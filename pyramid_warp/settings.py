@@ -296,7 +296,7 @@ class SolverConfig:
     hinge_gather: str = _setting(
         "auto", "Numerics and device",
         "how the sweep adds the bending term: `in_sweep`, each vertex projects its own hinges in the sweep "
-        "(four times the arithmetic, no extra launch or memory traffic); `separate`, one kernel projects every "
+        "(four times the arithmetic, but no moves written and read back and no extra launch); `separate`, one kernel projects every "
         "hinge once before the sweep; `auto`, `in_sweep` on CUDA and `separate` on the CPU (the same "
         "result to rounding)", Allowed(choices=HINGE_GATHER_PATHS))
 
