@@ -373,8 +373,9 @@ def _sweep_kernel(variant: SweepVariant):
             measures[i, MEASURE_RESIDUAL] = free * wp.float64(wp.length_sq(step))
             measures[i, MEASURE_ENERGY] = wp.float64(0.5) * wp.float64(energy)
 
-    # A module of its own per variant: a process compiles only the variants it launches.
-    return wp.kernel(pyramid_iteration, module="unique", name=variant.kernel_name)
+    # A module of its own per variant: a process compiles only the variants it launches (forward only:
+    # nothing differentiates the sweep).
+    return wp.kernel(pyramid_iteration, module="unique", name=variant.kernel_name, enable_backward=False)
 
 
 #: Every variant the solver launches: each combination of the terms (the bending term on either path).
