@@ -1,6 +1,7 @@
 """The sweep's specialisations: the bending term gathered in the sweep and projected separately give
 the same solve, and a variant leaves out exactly the terms it is not given."""
 
+from devices import ON_EVERY_DEVICE
 import meshes
 import numpy as np
 import pytest
@@ -25,15 +26,18 @@ def bent_open_triangles():
     return rest, counts, indices, meshes.joint_bend(rest, 0.9)
 
 
+@ON_EVERY_DEVICE
 @pytest.mark.parametrize("mesh", [bent_quad_tube, bent_open_triangles])
 @pytest.mark.parametrize("solver", ["jacobi", "chebyshev"])
-@pytest.mark.parametrize("precision, bound", [("float64", 1e-12), ("float32", 1e-6)])
-def test_hinges_gathered_in_the_sweep_solve_as_the_separate_projections(mesh, solver, precision, bound):
+@pytest.mark.parametrize("precision, bound", [("float64", 1e-12), ("float32", 1e-5)])
+def test_hinges_gathered_in_the_sweep_solve_as_the_separate_projections(mesh, solver, precision, bound, device):
+    """Bounds in the input's diagonal: float64 round-off, and float32's after 50 iterations (CUDA may
+    contract the two paths' products differently)."""
     rest, counts, indices, pose = mesh()
     results, rhos = {}, {}
     for path in ("in_sweep", "separate"):
         config = pw.SolverConfig(iterations=50, solver=solver, precision=precision, hinge_gather=path)
-        deformer = pw.Deformer(rest, counts, indices, config=config)
+        deformer = pw.Deformer(rest, counts, indices, config=config, device=device)
         assert deformer.solver.hinge_gather == path and deformer.solver.uses_bending
         results[path] = np.asarray(deformer.solve(pose), dtype=np.float64)
         rhos[path] = deformer.stats.rho
@@ -43,17 +47,17 @@ def test_hinges_gathered_in_the_sweep_solve_as_the_separate_projections(mesh, so
     assert np.abs(results["in_sweep"] - results["separate"]).max() <= bound * meshes.diagonal(pose)
 
 
-def test_auto_gathers_the_hinges_on_cuda_and_projects_them_separately_on_the_cpu():
-    from pyramid_warp.solver.sweep import hinge_gather_path
-
-    assert hinge_gather_path("auto", "cpu") == "separate"
-    assert hinge_gather_path("in_sweep", "cpu") == "in_sweep"
+@ON_EVERY_DEVICE
+def test_auto_gathers_the_hinges_on_cuda_and_projects_them_separately_on_the_cpu(device):
     rest, counts, indices, _ = bent_quad_tube()
-    solver = pw.Deformer(rest, counts, indices).solver
-    assert solver.hinge_gather == "separate"
-    assert solver._bending.moves.shape[0] == len(solver.hinges.hinge)
-    gathering = pw.Deformer(rest, counts, indices, config=pw.SolverConfig(hinge_gather="in_sweep")).solver
-    assert gathering._bending.moves.shape[0] == 1  # no per-slot moves allocated on the gathering path
+    solver = pw.Deformer(rest, counts, indices, device=device).solver
+    expected = "in_sweep" if wp.get_device(device).is_cuda else "separate"
+    assert solver.hinge_gather == expected
+    # Each path allocates only what it reads: the per-slot moves are the separate path's.
+    assert solver._bending.moves.shape[0] == (1 if expected == "in_sweep" else len(solver.hinges.hinge))
+    for path in ("in_sweep", "separate"):
+        config = pw.SolverConfig(hinge_gather=path)
+        assert pw.Deformer(rest, counts, indices, config=config, device=device).solver.hinge_gather == path
 
 
 def test_a_setting_names_the_paths_it_accepts():
