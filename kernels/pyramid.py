@@ -3,15 +3,16 @@
 One thread per vertex, gather only (no atomics): every kernel reads the current iterate and writes
 only its own vertex, so results are deterministic and identical between runs.  Kernels are generic
 over the float type (``float32`` by default, ``float64`` for reference runs); the overloads are
-instantiated at the bottom of the module, before any launch.
+instantiated at the bottom of the module, before any launch (a sweep variant's when it is first
+asked for: ``sweep_kernel``).
 
 Iteration k (``pyramid_iteration``, one kernel per set of terms: ``sweep_kernel``) fuses three
 steps per vertex i:
 
 1. local step: every constraint's projection, one ``@wp.func`` each (ShapeOp's projection and
    weight): ``pyramid_projection`` (Algorithm 1 from the ring of x_k), closeness to the input and to
-   the inertial prediction (``add_projection``), ``add_edge_strain``, ``add_bending`` (the hinges'
-   bend angles, ``bending.py``), ``volume_move``;
+   the inertial prediction (``add_projection``), ``add_edge_strain``, ``add_bending`` or
+   ``add_gathered_bending`` (the hinges' bend angles, ``bending.py``), ``volume_move``;
 2. global step: the weighted mean of the projections (a direct assignment when only per-vertex
    constraints are active, one matrix-free Jacobi sweep once edge strain or bending couples vertices), damped by
    the StretchMesh stiffness;
@@ -252,7 +253,8 @@ class SweepVariant:
     def kernel_name(self) -> str:
         """The kernel's name (``pyramid_iteration`` and the terms on), as profiles and CUDA activities show it."""
         terms = [name for name, on in (("inertia", self.inertia), ("edges", self.edges),
-                                       ("bending", self.bending == "separate"), ("hinges", self.bending == "in_sweep"),
+                                       ("bending", self.bending == "separate"),
+                                       ("bending_in_sweep", self.bending == "in_sweep"),
                                        ("volume", self.volume), ("residual", self.residual)) if on]
         return "_".join(["pyramid_iteration", *(terms or ["pyramid_only"])])
 
