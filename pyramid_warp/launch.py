@@ -12,7 +12,8 @@ The thread count is the cores this process may run on, or ``PYRAMID_WARP_CPU_THR
 Every launch of the package goes through :func:`launch`, which hands Warp the concrete overload of
 a generic kernel: Warp otherwise infers it from the arguments at every launch, in Python, which
 costs more than a small kernel runs and, on CUDA, most of a frame's host time outside the captured
-loop.  The overloads exist from import (each kernels module instantiates its own); the
+loop.  The overloads exist before any launch (each kernels module instantiates its own at import, the
+sweep's variants theirs when first asked for: ``kernels.pyramid.sweep_kernel``); the
 lookup is cached per kernel and argument types.
 """
 
