@@ -40,6 +40,11 @@ def _count(flag: str, low: int, high: int):
     return parse
 
 
+def _writers(text: str) -> int | None:
+    """``--writers``: "auto" (None) or a count of 1 or more."""
+    return None if text == "auto" else _count("--writers", 1, 256)(text)
+
+
 class _Renamed(argparse.Action):
     """``--substeps``, which meant collision steps here and dynamics steps in --set: a usage error
     naming both settings, so that neither meaning is guessed."""
@@ -133,6 +138,10 @@ def _build_parser() -> argparse.ArgumentParser:
     deform.add_argument("--authoring", choices=AUTHORING_MODES, default="auto",
                         help="where USD authoring runs, overlapped with the solve (default auto: a writer process "
                         "of its own on CUDA, a thread on the CPU)")
+    deform.add_argument("--writers", type=_writers, default=None, metavar="N",
+                        help="USD writer processes (default auto: 1 below 50k points a frame, more for big meshes "
+                        "on CUDA, within the cores); N > 1 writes the frames as value-clip layers beside OUTPUT "
+                        "(docs/outputs.md)")
     _add_allow_stacked(deform)
     deform.add_argument("--quiet", action="store_true",
                         help="print errors only (no progress, results or warnings; --report keeps the figures and "
@@ -243,7 +252,7 @@ def _run_deform(args) -> int:
     options = DeformOptions(
         input=args.input, output=args.output, **_shared_deform_fields(args), report=args.report,
         preview=args.preview, write_preview=not args.no_preview, state_every=args.state_every,
-        resume=args.resume, allow_stacked=args.allow_stacked,
+        resume=args.resume, allow_stacked=args.allow_stacked, writers=args.writers,
     )
     if args.state_every < 0:
         raise ValueError(f"--state-every {args.state_every}: must be >= 0")

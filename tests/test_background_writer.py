@@ -169,7 +169,8 @@ def automatic_process(monkeypatch):
     """Make "auto" choose the writer process, as it does on CUDA, for a run on the CPU device."""
     chosen = frame_loop.authoring_mode
     monkeypatch.setattr(frame_loop, "authoring_mode",
-                        lambda authoring, device: "process" if authoring == "auto" else chosen(authoring, device))
+                        lambda authoring, device, writers=None: "process" if authoring == "auto"
+                        else chosen(authoring, device, writers))
 
 
 @pytest.mark.skipif(os.name != "posix", reason="the writer process is POSIX only")

@@ -256,15 +256,18 @@ class ProcessHandoff(InlineWriter):
         self.writer.flush()
 
 
-def authoring_mode(authoring: str, device: str) -> str:
+def authoring_mode(authoring: str, device: str, writers: int | None = None) -> str:
     """Where USD authoring runs for ``authoring`` (one of :data:`AUTHORING_MODES`) on ``device``:
     "auto" is a writer process on CUDA (inline off POSIX systems) and a thread on the CPU (module
-    doc); a run falls back to inline when an automatic writer process cannot start."""
+    doc), and writer processes wherever several ``writers`` are asked for (app/writer_pool.py); a
+    run falls back to inline when an automatic writer process cannot start."""
     if authoring not in AUTHORING_MODES:
         raise ValueError(f"authoring must be one of {', '.join(AUTHORING_MODES)}, got {authoring!r}")
     if authoring == "process" and os.name != "posix":
         raise ValueError("authoring 'process' needs a POSIX system (it passes file descriptors to the child)")
     if authoring == "auto":
+        if writers is not None and writers > 1 and os.name == "posix":
+            return "process"
         if not wp.get_device(device).is_cuda:
             return "thread"
         return "process" if os.name == "posix" else "inline"

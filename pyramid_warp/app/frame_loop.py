@@ -41,6 +41,7 @@ from .kernel_load import load_kernels
 from .outputs import OutputPlan, input_files, remove_dead_partials
 from .progress import Progress
 from .report import REPORT_UNITS, dynamics_summary, mesh_row, stage_row
+from .writer_pool import BLOCK_FRAMES, WriterPool, register_pool_outputs, remove_stale_clips, writer_count
 from .writer_process import WriterProcess, WriterProcessError
 
 
@@ -77,6 +78,9 @@ class DeformOptions:
     # ``--chunk``: write only ``frames``, part of a shot, as a chunk layer in the folder ``output``
     # names (app/chunks.py).
     chunk: ChunkRequest | None = None
+    # ``--writers``: USD writer processes; several write the frames as value-clip layers beside the
+    # output (app/writer_pool.py).  None: automatic (writer_pool.writer_count).
+    writers: int | None = None
 
 
 def resolve_device(name: str | None) -> str:
@@ -185,16 +189,18 @@ def _plan_and_run(options: DeformOptions, progress: Progress | None, plan: Outpu
             f"removed {len(removed)} partial file(s) left by a run that ended without cleaning up: "
             + ", ".join(str(path) for path in removed))
     device = resolve_device(options.device)
-    mode = authoring_mode(options.authoring, device)
-    # A writer process starts now, so that its imports overlap reading and binding.
-    with WriterProcess() if mode == "process" else contextlib.nullcontext() as process:
+    mode = authoring_mode(options.authoring, device, options.writers)
+    # A writer process starts now, so that its imports overlap reading and binding; a pool's others
+    # start once the meshes' sizes are known (the stack stops them with the run).
+    with (WriterProcess() if mode == "process" else contextlib.nullcontext()) as process, contextlib.ExitStack() as pools:
         return _deform(options, progress, plan, output_path, preview_path, report_path, t_begin, device,
-                       mode, process, watch, kept)
+                       mode, process, watch, kept, read, pools)
 
 
 def _deform(options: DeformOptions, progress: Progress | None, plan: OutputPlan, output_path: Path,
             preview_path: Path | None, report_path: Path | None, t_begin: float, device: str, mode: str,
-            process: WriterProcess | None, watch: InputWatch, kept: KeptState) -> dict:
+            process: WriterProcess | None, watch: InputWatch, kept: KeptState, read: dict,
+            pools: contextlib.ExitStack) -> dict:
     stage = open_stage(options.input)
     metrics = read_stage_metrics(stage)
     progress = progress or Progress(quiet=True)
@@ -268,8 +274,21 @@ def _deform(options: DeformOptions, progress: Progress | None, plan: OutputPlan,
             return early
         output_path = chunk.path
         times, solved = chunk.loop_times()
+    dynamic_state = (any(config.dynamics for config in configs.values()) and options.state_every > 0) or options.resume
+    one_layer = ("a --chunk run writes one chunk layer" if chunk is not None else
+                 "a dynamic shot saving its state (--state-every) writes one layer" if dynamic_state else None)
+    writers = writer_count(options.writers, mode,
+                           sum(skin.num_points for skin in skins), len(times), one_layer)
+    pool_paths = []
+    if writers > 1:
+        pool_paths = register_pool_outputs(plan, output_path, writers)
+        plan.check_inputs(read)
+        remove_dead_partials(pool_paths)
+        pool = pools.enter_context(WriterPool(process, writers))  # started now: their imports overlap binding
+        progress.note(f"USD authoring by {writers} writer processes, into the value-clip layers "
+                      f"{pool_paths[0].name} to {pool_paths[-2].name} beside {output_path.name} (--writers)")
     plan.check_space(_output_estimates(skins, outputs, len(times), int(solved.sum()), output_path, preview_path,
-                                       report_path))
+                                       report_path, pool_paths[:-1]))
     t_bind = time.perf_counter()
     jobs = []
     for skin in skins:
@@ -336,7 +355,10 @@ def _deform(options: DeformOptions, progress: Progress | None, plan: OutputPlan,
     if keeps_state or resume_time is not None:
         kept.paths, kept.time = state_files, resume_time
     partial = {"partial_path": state_files.frames, "keep_partial": True} if keeps_state else {}
-    if process is not None:
+    if writers > 1:
+        writer = pool.open(*delta, num_points, plan, len(times), preview_path=preview_path,
+                           save_every=options.save_every, provenance=provenance)
+    elif process is not None:
         writer = process.open(*delta, num_points, plan, preview_path=preview_path, save_every=options.save_every,
                               provenance=provenance, **partial)
     else:
@@ -457,7 +479,8 @@ def _deform(options: DeformOptions, progress: Progress | None, plan: OutputPlan,
             "other_s": max(0.0, total_s - setup_s - compile_s - bind_s - read_s - solve_s - write_s),
             "authoring_s": authoring.busy_s,  # USD authoring, overlapped with the loop or its device work
             "authoring": authoring.mode,  # where it ran: "inline", "thread" or "process"
-            "output_bytes": plan.size(output_path),
+            "writers": writers,  # USD writer processes (several: the samples are in value-clip layers)
+            "output_bytes": sum(plan.size(path) for path in [output_path, *pool_paths]),
             "preview_bytes": 0 if preview_path is None else plan.size(preview_path),
             "max_displacement": worst["displacement"],
             "max_displacement_frame": worst["time"],
@@ -482,7 +505,12 @@ def _deform(options: DeformOptions, progress: Progress | None, plan: OutputPlan,
             report["state"] = str(state_files.state) if options.state_every > 0 else None
     if report_path is not None:  # the last file: a failure here still leaves no output behind
         plan.write_bytes(report_path, (json.dumps(report, indent=2) + "\n").encode())
+    if pool_paths:
+        report["clip_layers"] = [str(path) for path in pool_paths[:-1]]
+        report["clip_manifest"] = str(pool_paths[-1])
     plan.commit()
+    if chunk is None:  # clip layers an earlier run of this output wrote and this one replaced
+        remove_stale_clips(output_path, len(pool_paths[:-1]))
     if keeps_state:  # the output holds the state's frames now
         state_files.frames.unlink(missing_ok=True)
     kept.paths = None
@@ -506,10 +534,15 @@ PREVIEW_BYTES = 512
 
 
 def _output_estimates(skins: list[SkinSource], outputs: list[MeshOutput], written: int, solved: int,
-                      output_path: Path, preview_path: Path | None, report_path: Path | None) -> dict[Path, int]:
-    """What each output is expected to take, for the disk-space check before solving."""
-    estimates = {output_path: estimated_delta_bytes([skin.num_points for skin in skins], written,
-                                                    [output.velocities for output in outputs])}
+                      output_path: Path, preview_path: Path | None, report_path: Path | None,
+                      clip_paths: list[Path]) -> dict[Path, int]:
+    """What each output is expected to take, for the disk-space check before solving (with
+    ``clip_paths``, the samples are in those layers, a block's border frame in two of them)."""
+    delta = estimated_delta_bytes([skin.num_points for skin in skins], written, [output.velocities for output in outputs])
+    estimates = {output_path: delta}
+    if clip_paths:
+        estimates = {output_path: PREVIEW_BYTES}
+        estimates.update({path: delta * (BLOCK_FRAMES + 1) // (BLOCK_FRAMES * len(clip_paths)) for path in clip_paths})
     if preview_path is not None:
         estimates[preview_path] = PREVIEW_BYTES
     if report_path is not None:

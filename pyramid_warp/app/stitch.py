@@ -19,10 +19,11 @@ import os
 from dataclasses import dataclass
 from pathlib import Path
 
-from pxr import Sdf, Usd, Vt
+from pxr import Sdf
 
 from ..errors import InputError
 from ..settings import OUTPUT_SUFFIXES
+from ..usd.clips import author_clip_sets, clip_manifest, clip_set
 from ..usd.stage import TIME_EPSILON
 from ..usd.writer import preview_path_for
 from .chunks import CHUNK_DATA_KEY, read_chunk_metadata, time_sampled_paths
@@ -185,29 +186,18 @@ def _result_layer(chunks: list[Chunk], output_path: Path, manifest_path: Path) -
         "input": chunks[0].meta["input"], "key": chunks[0].meta["key"], "mode": _modes(chunks),
         "shot": chunks[0].meta["shot"], "chunks": [[_relative(c.path, folder), c.first, c.last] for c in chunks]})
     result.customLayerData = data
-    # Authored on the specs (the clips API would compose the layer, and so open the clips, before it
-    # is saved where their relative paths resolve).  Keys of UsdClipsAPIInfoKeys, the "default" set.
-    clip_set = {
-        "assetPaths": Sdf.AssetPathArray([_relative(chunk.path, folder) for chunk in chunks]),
-        "active": Vt.Vec2dArray([(chunk.first, k) for k, chunk in enumerate(chunks)]),
-        # Stage time is clip time; a pair at each clip's start keeps the mapping exact at the switches.
-        "times": Vt.Vec2dArray([(chunk.first, chunk.first) for chunk in chunks] + [(chunks[-1].last, chunks[-1].last)]),
-        "manifestAssetPath": Sdf.AssetPath(_relative(manifest_path, folder)),
-    }
-    for root in result.rootPrims:
-        root.SetInfo("clips", {"default": {**clip_set, "primPath": str(root.path)}})
+    # Stage time is clip time; a pair at each clip's start keeps the mapping exact at the switches.
+    clips = clip_set([_relative(chunk.path, folder) for chunk in chunks],
+                     [(chunk.first, k) for k, chunk in enumerate(chunks)],
+                     [chunk.first for chunk in chunks] + [chunks[-1].last], _relative(manifest_path, folder))
+    author_clip_sets(result, clips)
     return result
 
 
 def _manifest_layer(chunks: list[Chunk], result: Sdf.Layer) -> Sdf.Layer:
     """Which attributes the clips hold values for, under every root prim."""
     layers = [Sdf.Layer.FindOrOpen(str(chunk.path)) for chunk in chunks]
-    manifest = Sdf.Layer.CreateAnonymous("manifest.usda")
-    for root in result.rootPrims:
-        generated = Usd.ClipsAPI.GenerateClipManifestFromLayers(layers, root.path)
-        Sdf.CreatePrimInLayer(manifest, root.path)
-        Sdf.CopySpec(generated, root.path, manifest, root.path)
-    return manifest
+    return clip_manifest(layers, [root.path for root in result.rootPrims])
 
 
 def _metadata_only(layer: Sdf.Layer) -> Sdf.Layer:

@@ -10,8 +10,8 @@ few bytes saying where it lies.
 
 Messages are pickled tuples over a socket pair, answered in order::
 
-    frame loop -> child: ("init", {...}) once, then ("write", path, t, slot, has_extent),
-                         ("end_frame", t), ("save",), ("finish",), ("abort",)
+    frame loop -> child: ("init", {...}) once, then ("write", path, t, slot, has_extent, author),
+                         ("end_frame", t, author), ("begin_run",), ("save",), ("finish",), ("abort",)
     child -> frame loop: ("ready",) once its imports are done, ("authored", frames, busy_s) after
                          each end_frame, ("saved",), ("finished", busy_s),
                          ("error", category, message, traceback)
@@ -129,10 +129,11 @@ class WriterProcess:
 
     def open(self, output_path, input_path, input_layer, metrics, meshes: list[MeshOutput], num_points: dict,
              plan, preview_path=None, save_every: int | None = None, provenance: dict | None = None,
-             partial_path=None, keep_partial: bool = False, depth: int | None = None) -> "WriterProcess":
+             partial_path=None, keep_partial: bool = False, depth: int | None = None,
+             provenance_role: str = "delta") -> "WriterProcess":
         """Have the child start the layer, as ``DeltaLayerWriter(output_path, input_path,
         input_layer, metrics, meshes, plan, preview_path, save_every, provenance, partial_path,
-        keep_partial)`` would; ``num_points`` gives each mesh's point count.  ``depth``: how many
+        keep_partial, provenance_role)`` would; ``num_points`` gives each mesh's point count.  ``depth``: how many
         frames the loop may run ahead; by default ``save_every`` or :data:`DEFAULT_DEPTH` (the
         child's saves come in bursts, and the loop keeps going meanwhile), within
         :data:`RING_BYTES`.  Returns this writer."""
@@ -159,13 +160,15 @@ class WriterProcess:
             "meshes": [mesh.to_plain() for mesh in meshes], "num_points": num_points,
             "slots": self._slots, "memory_bytes": size, "temporaries": temporaries,
             "preview": None if preview_path is None else str(preview_path), "save_every": save_every,
-            "provenance": provenance, "partial": str(partial), "keep_partial": bool(keep_partial),
+            "provenance": provenance, "provenance_role": provenance_role, "partial": str(partial),
+            "keep_partial": bool(keep_partial),
         }))
         return self
 
-    def write(self, path, t: float, local_points: np.ndarray, extent: np.ndarray | None = None) -> None:
+    def write(self, path, t: float, local_points: np.ndarray, extent: np.ndarray | None = None,
+              author: bool = True) -> None:
         """Hand mesh ``path``'s ``local_points`` (N, 3) at time ``t`` over, with their ``extent``
-        ((2, 3); the child computes it when not given)."""
+        ((2, 3); the child computes it when not given); ``author`` as DeltaLayerWriter.write's."""
         self._receive(until=None)
         key = str(path)
         view = self._views[key]
@@ -179,12 +182,16 @@ class WriterProcess:
         slot[:count] = local_points
         if extent is not None:
             slot[count:] = extent
-        self._send(("write", key, float(t), self._frames_sent % self._slots, extent is not None))
+        self._send(("write", key, float(t), self._frames_sent % self._slots, extent is not None, bool(author)))
 
-    def end_frame(self, t: float) -> None:
-        """Call after every mesh of frame ``t`` is handed over."""
-        self._send(("end_frame", float(t)))
+    def end_frame(self, t: float, author: bool = True) -> None:
+        """Call after every mesh of frame ``t`` is handed over (``author``: as they were)."""
+        self._send(("end_frame", float(t), bool(author)))
         self._frames_sent += 1
+
+    def begin_run(self) -> None:
+        """The frames handed over next do not continue the ones before (DeltaLayerWriter.begin_run)."""
+        self._send(("begin_run",))
 
     def flush(self) -> None:
         """Wait until every frame handed over is authored."""
@@ -199,7 +206,16 @@ class WriterProcess:
     def finish(self) -> None:
         """Have the child finish and save the layer and the preview to their temporaries, and wait
         for it to exit."""
+        self.request_finish()
+        self.wait_finished()
+
+    def request_finish(self) -> None:
+        """The first half of :meth:`finish`: have the child finish, without waiting (so that
+        several writers finish their layers at once)."""
         self._send(("finish",))
+
+    def wait_finished(self) -> None:
+        """The second half of :meth:`finish`: wait for the child to have finished, and to exit."""
         self._receive(until="finished")
         self._process.wait()
         self._finished = True
@@ -340,18 +356,22 @@ def serve(connection: Connection, memory_fd: int) -> None:
                                   [MeshOutput.from_plain(mesh) for mesh in init["meshes"]],
                                   _ReservedTemporaries(init["temporaries"]), preview_path=init["preview"],
                                   save_every=init["save_every"], provenance=init["provenance"],
-                                  partial_path=init["partial"], keep_partial=init["keep_partial"])
+                                  partial_path=init["partial"], keep_partial=init["keep_partial"],
+                                  provenance_role=init["provenance_role"])
         while True:
             message = connection.recv()
             kind = message[0]
             began = time.perf_counter()
             if kind == "write":
-                _, path, t, slot, has_extent = message
+                _, path, t, slot, has_extent, author = message
                 frame = views[path][slot]
-                writer.write(Sdf.Path(path), t, frame[:-2], extent=frame[-2:] if has_extent else None)
+                writer.write(Sdf.Path(path), t, frame[:-2], extent=frame[-2:] if has_extent else None, author=author)
+                busy_s += time.perf_counter() - began
+            elif kind == "begin_run":
+                writer.begin_run()
                 busy_s += time.perf_counter() - began
             elif kind == "end_frame":
-                writer.end_frame(message[1])
+                writer.end_frame(message[1], author=message[2])
                 frames += 1
                 busy_s += time.perf_counter() - began
                 connection.send(("authored", frames, busy_s))

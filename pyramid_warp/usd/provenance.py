@@ -29,14 +29,16 @@ def provenance_record(*, version: str, input_path: str, frames: str, preset: str
 
 
 def stamp_layer(layer: Sdf.Layer, record: dict, role: str) -> None:
-    """Author ``record`` (see :func:`provenance_record`) on ``layer`` as its ``role`` ("delta" or
-    "preview"): ``customLayerData`` (``creator`` and :data:`PROVENANCE_KEY`) and ``documentation``,
+    """Author ``record`` (see :func:`provenance_record`) on ``layer`` as its ``role`` ("delta",
+    "preview", or a delta's value "clip" or clip "manifest", app/writer_pool.py): ``customLayerData`` (``creator`` and :data:`PROVENANCE_KEY`) and ``documentation``,
     replacing what was copied from the input's metadata."""
     data = dict(layer.customLayerData)
     data["creator"] = f"{TOOL} {record['version']}"
     data[PROVENANCE_KEY] = _usd_values({**record, "layer": role})
     layer.customLayerData = data
-    what = "deformed points (over specs)" if role == "delta" else "the deformation layered over its input"
+    what = {"delta": "deformed points (over specs)", "preview": "the deformation layered over its input",
+            "clip": "deformed points of some frames, a value clip of the delta beside it",
+            "manifest": "the attributes the delta's value clips hold"}[role]
     layer.documentation = f"{what}, written by {TOOL} {record['version']} from {record['input']}"
 
 

@@ -19,6 +19,7 @@ import numpy as np
 from pxr import Sdf, Tf, Usd, UsdGeom, UsdSkel, UsdUtils, Vt
 
 from ..errors import InputError
+from .clips import author_clip_sets
 from .composition import delta_spec_path, spec_path_of_ancestor
 from .provenance import stamp_layer
 from .stage import StageMetrics
@@ -148,13 +149,15 @@ class DeltaLayerWriter:
     stage beside it, and the plan renames both into place.
     ``input_layer`` is the layer whose metadata the delta copies: the input's root layer, or a layer
     holding a copy of its metadata.  ``provenance`` (``usd.provenance.provenance_record``) says what
-    wrote the layer, in its ``customLayerData`` and the preview's.  Whether the overs will show is
+    wrote the layer, in its ``customLayerData`` (as ``provenance_role``: "delta", or "clip" for a
+    layer of samples that a delta's value clips read) and the preview's.  Whether the overs will show is
     :func:`check_overrides_win`'s to say, before the first frame.
     """
 
     def __init__(self, output_path, input_path, input_layer: Sdf.Layer, metrics: StageMetrics,
                  meshes: list[MeshOutput], plan, preview_path=None, save_every: int | None = None,
-                 provenance: dict | None = None, partial_path=None, keep_partial: bool = False):
+                 provenance: dict | None = None, partial_path=None, keep_partial: bool = False,
+                 provenance_role: str = "delta"):
         # Absolute but not resolved: through a symlinked folder, USD anchors the preview's sublayer
         # paths at the folder as given, so the relative paths are computed from it too.
         self.output_path = Path(os.path.abspath(output_path))
@@ -175,9 +178,11 @@ class DeltaLayerWriter:
         self._copy_metadata(input_layer, self._layer, default_prim=meshes[0].path)
         self._provenance = provenance
         if provenance is not None:
-            stamp_layer(self._layer, provenance, "delta")
+            stamp_layer(self._layer, provenance, provenance_role)
         self._attrs = {}
-        self._history: dict[Sdf.Path, list[tuple[float, np.ndarray]]] = {}
+        # Per mesh, the last frames as (time, points, authored here), for the velocities.
+        self._history: dict[Sdf.Path, list[tuple[float, np.ndarray, bool]]] = {}
+        self._last_time: dict[Sdf.Path, float] = {}
         for mesh in meshes:
             self._attrs[mesh.path] = self._author_mesh(mesh)
             self._history[mesh.path] = []
@@ -218,10 +223,20 @@ class DeltaLayerWriter:
             relationship.targetPathList.ClearEditsAndMakeExplicit()
         return attrs
 
-    def write(self, path: Sdf.Path, t: float, local_points: np.ndarray, extent: np.ndarray | None = None) -> None:
+    def write(self, path: Sdf.Path, t: float, local_points: np.ndarray, extent: np.ndarray | None = None,
+              author: bool = True) -> None:
         """Author ``local_points`` (N,3, mesh-local) for mesh ``path`` at time ``t`` with their
         ``extent`` ((2, 3) min and max corners, computed here when not given); times must increase
-        per mesh."""
+        per mesh.  ``author`` False: a neighbouring frame another layer holds, used only for the
+        velocities of the frames beside it (a clip layer's borders, app/writer_pool.py)."""
+        last = self._last_time.get(path)
+        if last is not None and t <= last:
+            raise ValueError(f"{path}: time {t} written after {last}")
+        self._last_time[path] = t
+        if not author:
+            if "velocities" in self._attrs[path]:
+                self._add_to_history(path, (t, np.array(local_points, dtype=np.float32), False))
+            return
         attrs = self._attrs[path]
         vt_points = vec3f_array(local_points)
         # The velocity history reads the authored copy (never written again), not the caller's
@@ -231,24 +246,44 @@ class DeltaLayerWriter:
         vt_extent = (UsdGeom.PointBased.ComputeExtent(vt_points) if extent is None
                      else Vt.Vec3fArray.FromNumpy(np.asarray(extent, dtype=np.float32)))
         self._layer.SetTimeSample(attrs["extent"].path, t, vt_extent)
-        history = self._history[path]
-        if history and t <= history[-1][0]:
-            raise ValueError(f"{path}: time {t} written after {history[-1][0]}")
         velocities = "velocities" in attrs
         written = (2 if velocities else 1) * points.nbytes + 24  # points, velocities (a frame later), extent
         self._unsaved_bytes += written
         self._data_bytes += written
-        if not velocities:
-            history[:] = [(t, None)]  # the order check's last time only
-            return
-        history.append((t, points))
-        if len(history) >= 2:
+        if velocities:
+            self._add_to_history(path, (t, points, True))
+
+    def _add_to_history(self, path, entry) -> None:
+        """Keep the last frames of ``path`` and author the velocity of the one before ``entry``
+        (central differences: it needs the frames on both sides)."""
+        history = self._history[path]
+        history.append(entry)
+        if len(history) >= 2 and history[-2][2]:
             self._write_velocity(path, history[-2], history[-3] if len(history) >= 3 else history[-2], history[-1])
         if len(history) > 2:
             history.pop(0)
 
-    def end_frame(self, t: float) -> None:
-        """Call after every mesh of frame ``t`` is written; saves periodically."""
+    def begin_run(self) -> None:
+        """Start a run of frames that does not continue the frames written so far (the next block
+        of a clip layer, app/writer_pool.py): the last frame written gets its velocity from the
+        frames before it, and no velocity differences across the gap."""
+        self._finish_velocities()
+
+    def _finish_velocities(self) -> None:
+        for path, history in self._history.items():
+            if "velocities" in self._attrs[path] and history and history[-1][2]:
+                if len(history) == 1:  # a single frame does not move
+                    self._layer.SetTimeSample(self._attrs[path]["velocities"].path, history[0][0],
+                                              Vt.Vec3fArray.FromNumpy(np.zeros_like(history[0][1])))
+                else:
+                    self._write_velocity(path, history[-1], history[-2], history[-1])
+            history.clear()
+
+    def end_frame(self, t: float, author: bool = True) -> None:
+        """Call after every mesh of frame ``t`` is written (``author``: as they were); saves
+        periodically."""
+        if not author:
+            return
         self.times.append(float(t))
         self._frames_since_save += 1
         due = (self._unsaved_bytes >= SAVE_BYTES if self._save_every is None
@@ -274,17 +309,17 @@ class DeltaLayerWriter:
             array = vec3f_array(velocity)
         self._layer.SetTimeSample(self._attrs[path]["velocities"].path, current[0], array)
 
+    def author_clips(self, clips: dict, times: list[float]) -> None:
+        """Make this layer, which holds no samples itself, read them from value clips: ``clips``
+        (:func:`~pyramid_warp.usd.clips.clip_set`) on every root prim, and the frame range of
+        ``times`` (app/writer_pool.py)."""
+        author_clip_sets(self._layer, clips)
+        self.times = [float(t) for t in times]
+
     def finish(self) -> None:
         """Finish velocities and metadata and write the layer, and the preview stage when one is
         planned, to their temporary siblings; the run's OutputPlan renames them."""
-        for path, history in self._history.items():
-            if "velocities" not in self._attrs[path]:
-                continue
-            if len(history) == 1:  # a single frame does not move
-                self._layer.SetTimeSample(self._attrs[path]["velocities"].path, history[0][0],
-                                          Vt.Vec3fArray.FromNumpy(np.zeros_like(history[0][1])))
-            elif history:
-                self._write_velocity(path, history[-1], history[-2], history[-1])
+        self._finish_velocities()
         if self.times:
             self._layer.startTimeCode, self._layer.endTimeCode = self.times[0], self.times[-1]
         output = self._plan.temporary(self.output_path)
