@@ -58,11 +58,12 @@ def test_huge_iteration_counts_get_a_range_not_an_array_error(sheet, capsys):
     assert "--set iterations=1000000: must be an integer from 0 to 100000" in capsys.readouterr().err
 
 
-@pytest.mark.parametrize("flag", ["--collision-substeps", "--save-every"])
+@pytest.mark.parametrize("flag", ["--collision-substeps", "--save-every", "--writers"])
 def test_each_count_flag_names_itself(sheet, capsys, flag):
     err = _usage_error(capsys, ["deform", str(sheet), "-o", "x.usdc", flag, "0"])
     assert re.search(rf"argument {flag}: 0 is out of range: {flag} takes 1 to", err), err
-    other = {"--collision-substeps": "--save-every", "--save-every": "--collision-substeps"}[flag]
+    other = {"--collision-substeps": "--save-every", "--save-every": "--collision-substeps",
+             "--writers": "--save-every"}[flag]
     assert other not in err.splitlines()[-1]
 
 

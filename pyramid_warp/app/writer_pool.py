@@ -13,17 +13,16 @@ the delta's metadata and the way a user layers it over the input are unchanged.
 
 The composed samples are the single writer's, bit for bit, at every written time and between them:
 
-* Each writer also authors the first frame of the block after each of its blocks (its clip is
-  active up to that frame), so a query between a block's last frame and the next block's first
-  interpolates the same two samples a single layer holds.
 * Velocities are central differences over the written times: each writer is also handed the frame
-  before each block and the one after that border frame, which it uses for those differences
-  only and does not author (with every mesh's velocities off, they are not sent).
+  before each of its blocks and the one after it, which it uses for those differences only and
+  does not author (with every mesh's velocities off, they are not sent).
+* Between a block's last frame and the next block's first, USD interpolates the two samples, each
+  read from the clip active at its time: the two a single layer holds.
 * The clip times map stage time to itself with a pair at every written time, so no sample is
   read at an interpolated clip time.
 
 A block's frames wait in its writer's ring until authored, so each writer's ring holds
-``BLOCK_FRAMES + 3`` frames (about 1.5 GB for 8 writers of a million points).  Errors, signals and
+``BLOCK_FRAMES + 3`` frames (about 1.1 GB for 8 writers of a million points).  Errors, signals and
 aborts behave as one writer's: the first error any writer sends surfaces at the frame loop's next
 call, and leaving the pool's ``with`` block without :meth:`WriterPool.finish` stops every writer.
 """
@@ -43,9 +42,9 @@ from ..usd.provenance import PROVENANCE_KEY, TOOL, stamp_layer
 from ..usd.writer import DeltaLayerWriter, MeshOutput
 from .writer_process import WriterProcess
 
-#: Frames a writer authors in a row.  Each block costs its writer one extra frame authored (the next
-#: block's first) and two handed over for velocities, so longer blocks waste less; but a block
-#: waits in its writer's ring while the others author theirs, so longer blocks take more memory.
+#: Frames a writer authors in a row.  Each block costs the frame loop two more frames to hand over
+#: (its neighbours, for the velocities), so longer blocks waste less; but a block waits in its
+#: writer's ring while the others author theirs, so longer blocks take more memory.
 BLOCK_FRAMES = 8
 #: Automatic writer count: one writer below this many points a frame (all meshes together) ...
 POOL_FROM_POINTS = 50_000
@@ -101,9 +100,7 @@ def frame_recipients(index: int, frames: int, writers: int, velocities: bool) ->
     last_block = (frames - 1) // BLOCK_FRAMES
     owner = block % writers
     recipients = [(owner, True, offset == 0 and (block == 0 or not velocities))]
-    if block > 0 and offset == 0:  # the previous block's clip holds it too, for interpolation
-        recipients.append(((block - 1) % writers, True, False))
-    if velocities and block > 0 and offset == 1:  # for the velocity of that border frame
+    if velocities and block > 0 and offset == 0:  # for the velocity of the previous block's last frame
         recipients.append(((block - 1) % writers, False, False))
     if velocities and block < last_block and offset == BLOCK_FRAMES - 1:  # for the next block's first velocity
         recipients.append(((block + 1) % writers, False, True))

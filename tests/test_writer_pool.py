@@ -1,0 +1,221 @@
+"""USD authoring by several writer processes (app/writer_pool.py): the output composes to the
+single writer's samples bit for bit (points, extent, velocities, at and between the written times),
+is valid USD, and a failing, killed or interrupted run leaves nothing and no process behind."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from pxr import Sdf, Usd
+from test_writer_process import children_of, state_of
+from usd_test_helpers import checkout_env, file_hash, validation_errors
+
+from pyramid_warp import scenes
+from pyramid_warp.app import writer_pool, writer_process
+from pyramid_warp.app.frame_loop import DeformOptions, deform
+from pyramid_warp.app.outputs import OutputPlan
+from pyramid_warp.app.progress import Progress
+from pyramid_warp.app.writer_pool import BLOCK_FRAMES, WriterPool, frame_recipients, writer_count
+from pyramid_warp.cli import main
+from pyramid_warp.errors import InputError
+from pyramid_warp.usd.stage import open_stage, read_stage_metrics
+from pyramid_warp.usd.writer import MeshOutput
+
+pytestmark = pytest.mark.skipif(not sys.platform.startswith("linux"),
+                                reason="writer processes are POSIX only; these tests watch them through /proc")
+
+MESH = "/Arm/Body"
+FRAMES = 30  # four blocks: three writers, one of them authoring two blocks
+
+
+@pytest.fixture(scope="module")
+def arm(tmp_path_factory):
+    return scenes.write_arm_scene(tmp_path_factory.mktemp("arm") / "arm.usda", frames=FRAMES)
+
+
+def composed(preview: Path, name: str, times) -> dict[float, bytes]:
+    stage = Usd.Stage.Open(str(preview))
+    attr = stage.GetPrimAtPath(MESH).GetAttribute(name)
+    return {t: np.asarray(attr.Get(t)).tobytes() for t in times}
+
+
+def every_quarter_frame() -> list[float]:
+    return [1.0 + 0.25 * k for k in range(4 * (FRAMES - 1) + 1)]
+
+
+@pytest.mark.parametrize("velocities", [True, False])
+def test_three_writers_compose_to_the_single_writers_samples(arm, tmp_path, velocities):
+    settings = {} if velocities else {"write_velocities": False}
+    reports = {n: deform(DeformOptions(input=arm, output=tmp_path / f"w{n}" / "out.usdc", device="cpu", writers=n,
+                                       settings=settings)) for n in (1, 3)}
+    assert reports[1]["summary"]["writers"] == 1 and reports[3]["summary"]["writers"] == 3
+    assert reports[3]["summary"]["authoring"] == "process" and "clip_layers" not in reports[1]
+    previews = {n: Path(report["preview"]) for n, report in reports.items()}
+    names = ["points", "extent"] + (["velocities"] if velocities else [])
+    for name in names:
+        single, pooled = (composed(previews[n], name, every_quarter_frame()) for n in (1, 3))
+        assert [t for t in single if single[t] != pooled[t]] == []
+        stages = [Usd.Stage.Open(str(previews[n])) for n in (1, 3)]
+        samples = [stage.GetPrimAtPath(MESH).GetAttribute(name).GetTimeSamples() for stage in stages]
+        assert samples[0] == samples[1] == [float(t) for t in range(1, FRAMES + 1)]
+    pooled_stage = Usd.Stage.Open(str(previews[3]))
+    assert bool(pooled_stage.GetPrimAtPath(MESH).GetAttribute("velocities").GetTimeSamples()) == velocities
+    # What lies beside the output, and how the delta reads it.
+    folder = tmp_path / "w3"
+    assert sorted(p.name for p in folder.iterdir()) == [
+        "out.clip1.usdc", "out.clip2.usdc", "out.clip3.usdc", "out.manifest.usda", "out.preview.usda", "out.usdc"]
+    delta = Sdf.Layer.FindOrOpen(str(folder / "out.usdc"))
+    clips = delta.GetPrimAtPath("/Arm").GetInfo("clips")["default"]
+    assert [path.path for path in clips["assetPaths"]] == ["out.clip1.usdc", "out.clip2.usdc", "out.clip3.usdc"]
+    assert [tuple(pair) for pair in clips["active"]] == [(1.0, 0.0), (9.0, 1.0), (17.0, 2.0), (25.0, 0.0)]
+    assert (delta.startTimeCode, delta.endTimeCode) == (1.0, float(FRAMES))
+    assert validation_errors(Usd.Stage.Open(str(folder / "out.usdc"))) == []
+    assert validation_errors(pooled_stage) == validation_errors(Usd.Stage.Open(str(previews[1])))
+    assert reports[3]["summary"]["output_bytes"] == sum(
+        (folder / name).stat().st_size for name in ("out.usdc", "out.clip1.usdc", "out.clip2.usdc",
+                                                     "out.clip3.usdc", "out.manifest.usda"))
+
+
+def test_every_frame_goes_to_its_blocks_writer_and_the_neighbours_velocities_need():
+    frames, writers = 4 * BLOCK_FRAMES + 3, 3
+    handed = {w: [] for w in range(writers)}
+    for i in range(frames):
+        for writer, author, begins in frame_recipients(i, frames, writers, velocities=True):
+            handed[writer].append((i, author, begins))
+    blocks = [range(b * BLOCK_FRAMES, min((b + 1) * BLOCK_FRAMES, frames)) for b in range((frames - 1) // BLOCK_FRAMES + 1)]
+    for b, block in enumerate(blocks):
+        expected = ([(block[0] - 1, False, True)] if b else [])  # the frame before, for the first velocity
+        expected += [(i, True, not expected and i == block[0]) for i in block]
+        if b + 1 < len(blocks):  # the frame after, for the last velocity
+            expected += [(block[-1] + 1, False, False)]
+        got = handed[b % writers]
+        assert got[:len(expected)] == expected, b
+        handed[b % writers] = got[len(expected):]
+    assert handed == {w: [] for w in range(writers)}
+    # Without velocities, each frame goes to its block's writer only.
+    assert [frame_recipients(i, frames, writers, velocities=False) for i in range(frames)] == [
+        [((i // BLOCK_FRAMES) % writers, True, i % BLOCK_FRAMES == 0)] for i in range(frames)]
+
+
+def test_the_automatic_writer_count():
+    assert writer_count(None, "process", 49_999, 240, cores=16) == 1
+    assert writer_count(None, "process", 100_000, 240, cores=16) == 2
+    assert writer_count(None, "process", 1_000_000, 240, cores=16) == 8
+    assert writer_count(None, "process", 1_000_000, 240, cores=6) == 4  # two cores for the frame loop
+    assert writer_count(None, "process", 1_000_000, 20, cores=16) == 3  # no more writers than blocks
+    assert writer_count(None, "thread", 1_000_000, 240, cores=16) == 1
+    assert writer_count(None, "process", 1_000_000, 240, "a --chunk run writes one chunk layer", cores=16) == 1
+    assert writer_count(4, "process", 10, 240) == 4 and writer_count(4, "process", 10, 12) == 2
+    with pytest.raises(InputError, match="--writers 3: a --chunk run writes one chunk layer; use --writers 1"):
+        writer_count(3, "process", 10, 240, "a --chunk run writes one chunk layer")
+    with pytest.raises(InputError, match="--writers 2: .* authoring 'thread' runs in this one"):
+        writer_count(2, "thread", 10, 240)
+
+
+def test_several_writers_refused_for_a_dynamic_shot_saving_its_state(arm, tmp_path, capsys):
+    code = main(["deform", str(arm), "-o", str(tmp_path / "out.usdc"), "--device", "cpu", "--writers", "2",
+                 "--dynamics"])
+    err = capsys.readouterr().err
+    assert code == 2 and "--writers 2: a dynamic shot saving its state (--state-every) writes one layer" in err
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_an_error_in_one_writer_comes_back_with_its_traceback_and_leaves_nothing(arm, tmp_path):
+    stage = open_stage(arm)
+    count = len(stage.GetPrimAtPath(MESH).GetAttribute("points").Get())
+    output = tmp_path / "out.usdc"
+    plan = OutputPlan()
+    plan.add("-o", output)
+    writer_pool.register_pool_outputs(plan, output, 2)
+    pool = WriterPool(writer_process.WriterProcess(), 2)
+    points = np.zeros((count, 3), np.float32)
+    with plan, pool:
+        pool.open(output, arm, stage.GetRootLayer(), read_stage_metrics(stage), [MeshOutput(path=Sdf.Path(MESH), skinned=True)],
+                  {Sdf.Path(MESH): count}, plan, frames=20)
+        for t in range(1, BLOCK_FRAMES + 2):  # into the second writer's block
+            pool.write(Sdf.Path(MESH), float(t), points)
+            pool.end_frame(float(t))
+        pool.write(Sdf.Path(MESH), 0.5, points)  # before its last frame: the second writer refuses it
+        with pytest.raises(writer_process.WriterProcessError, match="ValueError: .* written after") as caught:
+            pool.end_frame(0.5)
+            pool.flush()
+    assert "in write" in str(caught.value.__cause__)  # the writer's own traceback
+    assert all(writer._process.poll() is not None for writer in pool._writers)
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_a_writer_killed_mid_shot_fails_the_run_keeping_the_previous_output(arm, tmp_path, capsys, monkeypatch):
+    out = tmp_path / "out"
+    out.mkdir()
+    assert main(["deform", str(arm), "-o", str(out / "arm.usdc"), "--device", "cpu", "--writers", "3"]) == 0
+    before = {path.name: file_hash(path) for path in out.iterdir()}
+    started = []
+    init = writer_process.WriterProcess.__init__
+
+    def record(self, *args, **kwargs):
+        init(self, *args, **kwargs)
+        started.append(self)
+
+    monkeypatch.setattr(writer_process.WriterProcess, "__init__", record)
+    frame = Progress.frame
+
+    def frame_then_kill(self, t, *args):
+        frame(self, t, *args)
+        if t == BLOCK_FRAMES + 2:
+            os.kill(started[1]._process.pid, signal.SIGKILL)
+
+    monkeypatch.setattr(Progress, "frame", frame_then_kill)
+    capsys.readouterr()
+    code = main(["deform", str(arm), "-o", str(out / "arm.usdc"), "--device", "cpu", "--writers", "3"])
+    err = capsys.readouterr().err
+    assert code == 1, err
+    assert "the USD writer process exited (code -9) before the run ended" in err
+    assert {path.name: file_hash(path) for path in out.iterdir()} == before
+    assert len(started) == 3 and all(state_of(writer._process.pid) is None for writer in started)  # all reaped
+
+
+def test_fewer_writers_remove_the_clip_layers_the_earlier_run_left(arm, tmp_path):
+    output = tmp_path / "out.usdc"
+    keep = tmp_path / "out.clip9.usdc"  # a user's file of the same pattern, not a clip layer of ours
+    Sdf.Layer.CreateNew(str(keep)).Save()
+    deform(DeformOptions(input=arm, output=output, device="cpu", writers=3, write_preview=False))
+    deform(DeformOptions(input=arm, output=output, device="cpu", writers=2, write_preview=False))
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["out.clip1.usdc", "out.clip2.usdc", "out.clip9.usdc",
+                                                         "out.manifest.usda", "out.usdc"]
+    deform(DeformOptions(input=arm, output=output, device="cpu", writers=1, write_preview=False))
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["out.clip9.usdc", "out.usdc"]
+    assert not Sdf.Layer.FindOrOpen(str(output)).GetPrimAtPath("/Arm").HasInfo("clips")
+
+
+def test_a_signal_mid_shot_stops_every_writer_and_leaves_nothing(tmp_path):
+    shot = scenes.write_arm_scene(tmp_path / "arm.usda", frames=3000)
+    out = tmp_path / "out"
+    out.mkdir()
+    process = subprocess.Popen(
+        [sys.executable, "-m", "pyramid_warp", "deform", str(shot), "-o", str(out / "arm.usdc"), "--device", "cpu",
+         "--save-every", "1", "--writers", "3"],
+        env=checkout_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    lines = []
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline:
+        line = process.stderr.readline()
+        lines.append(line)
+        if line.startswith("frame ") and f"({BLOCK_FRAMES * 2 + 2}/3000)" in line:  # every writer has frames
+            break
+        assert line or process.poll() is None, "".join(lines)
+    children = children_of(process.pid)
+    assert len(children) == 3
+    process.send_signal(signal.SIGTERM)
+    _, rest = process.communicate(timeout=60)
+    err = "".join(lines) + rest
+    assert process.returncode == 128 + signal.SIGTERM, err
+    assert err.rstrip("\n").splitlines()[-1] == "pyramid-warp: error: stopped by SIGTERM (nothing was written)"
+    assert list(out.iterdir()) == []
+    assert all(state_of(child) is None for child in children)
