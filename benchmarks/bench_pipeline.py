@@ -2,7 +2,8 @@
 
     python benchmarks/bench_pipeline.py [--points 100000] [--frames 100] [--device cuda:0]
                                         [--input skel|points] [--iterations N] [--pyramid-only]
-                                        [--authoring inline,process] [--repeats 2] [--folder DIR]
+                                        [--authoring inline,process] [--writers 1,2,4,8] [--repeats 2]
+                                        [--folder DIR]
 
 Before/after on one card in one call (the issue-7 comparison): ``git archive 4ba828b pyramid_warp
 kernels benchmarks | tar -x -C base`` beside the checkout, then run this script from ``base`` and from
@@ -12,7 +13,9 @@ Builds a tube of about ``--points`` points bending over ``--frames`` frames, eit
 UsdSkel (read = skinning on the device) or as time-sampled points in a usdc file (read = USD reads),
 runs a short warm-up (kernel compilation), then the timed deform, and prints the device, frames per
 second and the read/solve/write split (write: the frame loop's own share; USD authoring runs on the
-writer thread, overlapped, and is printed beside it).
+writer thread, overlapped, and is printed beside it).  ``--writers`` measures each writer-process
+count in turn (DeformOptions.writers, app/writer_pool.py; "auto" for the automatic count); USD
+authoring is then summed over the writers.
 """
 
 from __future__ import annotations
@@ -95,9 +98,10 @@ def run(args) -> list[dict]:
     results = []
     for _ in range(args.repeats):
         for authoring in args.authoring.split(","):
-            result = measure(source, folder, args, settings, authoring)
-            result["input_build_s"] = build_s
-            results.append(result)
+            for writers in args.writers:
+                result = measure(source, folder, args, settings, authoring, writers)
+                result["input_build_s"] = build_s
+                results.append(result)
     if not args.keep:
         for path in folder.iterdir():
             path.unlink()
@@ -106,9 +110,9 @@ def run(args) -> list[dict]:
     return results
 
 
-def measure(source: Path, folder: Path, args, settings: dict, authoring: str) -> dict:
+def measure(source: Path, folder: Path, args, settings: dict, authoring: str, writers: int | None) -> dict:
     report = deform(DeformOptions(input=source, output=folder / "bench_out.usdc", device=args.device,
-                                  settings=settings, authoring=authoring))
+                                  settings=settings, authoring=authoring, writers=writers))
     s = report["summary"]
     frames = s["frames"]
     points = report["meshes"][0]["points"]
@@ -129,6 +133,7 @@ def measure(source: Path, folder: Path, args, settings: dict, authoring: str) ->
         "write_ms_per_frame": 1e3 * s["write_s"] / frames,
         "authoring_ms_per_frame": 1e3 * s.get("authoring_s", s["write_s"]) / frames,
         "authoring": s.get("authoring", "none"),
+        "writers": s.get("writers", 1),
         "io_over_solve": (s["read_s"] + s["write_s"]) / max(s["solve_s"], 1e-12),
         "output_mb": s["output_bytes"] / 1e6,
         # Frames the safeguard rolled back (each re-solved with plain sweeps at three times the cost).
@@ -136,20 +141,21 @@ def measure(source: Path, folder: Path, args, settings: dict, authoring: str) ->
     }
     if wp.get_device(s["device"]).is_cuda and not args.no_device_timing:
         try:
-            result.update(device_timing(source, folder, args.device, settings, authoring,
+            result.update(device_timing(source, folder, args.device, settings, authoring, writers,
                                         result["solve_ms_per_frame"]))
         except Exception as exc:  # noqa: BLE001 - the figures above stand without it
             result["device_timing_error"] = f"{type(exc).__name__}: {exc}"
     return result
 
 
-def device_timing(source: Path, folder: Path, device, settings: dict, authoring: str, solve_ms_per_frame: float) -> dict:
+def device_timing(source: Path, folder: Path, device, settings: dict, authoring: str, writers: int | None,
+                  solve_ms_per_frame: float) -> dict:
     """CUDA only: the same deform again under Warp's activity timing (events around every kernel,
     graph launch and copy, so its own frame rate is not reported): the device's busy time a frame,
     and the solve's host overhead beyond it (the untimed run's solve time minus the device time)."""
     wp.timing_begin(cuda_filter=wp.TIMING_KERNEL | wp.TIMING_GRAPH | wp.TIMING_MEMCPY | wp.TIMING_MEMSET)
     report = deform(DeformOptions(input=source, output=folder / "timed_out.usdc", device=device, settings=settings,
-                                  authoring=authoring))
+                                  authoring=authoring, writers=writers))
     activities = wp.timing_end()
     frames = report["summary"]["frames"]
     device_ms = sum(a.elapsed for a in activities) / frames  # TimingResult.elapsed is in milliseconds
@@ -169,6 +175,9 @@ def main(argv=None) -> int:
     parser.add_argument("--authoring", type=_modes, default="auto", metavar="MODE[,MODE...]",
                         help="where USD authoring runs (DeformOptions.authoring; auto: a process on CUDA); "
                         "several modes are measured in turn")
+    parser.add_argument("--writers", type=_writer_counts, default=[None], metavar="N[,N...]",
+                        help="USD writer processes (DeformOptions.writers; default auto); several counts are "
+                        "measured in turn, e.g. 1,2,4,8")
     parser.add_argument("--repeats", type=int, default=1, help="run the modes this many times, alternated")
     parser.add_argument("--no-device-timing", action="store_true",
                         help="CUDA: skip the second, activity-timed deform of each run")
@@ -179,7 +188,8 @@ def main(argv=None) -> int:
     results = run(args)
     for r in results:
         print(f"device {r['device']} ({r['device_name']}), {r['input']} input, {r['points']} points, "
-              f"{r['frames']} frames, {r['iterations']} iterations, authoring {r['authoring']}")
+              f"{r['frames']} frames, {r['iterations']} iterations, authoring {r['authoring']}, "
+              f"{r['writers']} writer(s)")
         print(f"  {r['fps']:.1f} frames/s end to end ({r['total_s']:.2f} s, setup {r['setup_s']:.2f} s); "
               f"frame loop {r['fps_frame_loop']:.1f} frames/s")
         print(f"  per frame: read {r['read_ms_per_frame']:.2f} ms, solve {r['solve_ms_per_frame']:.2f} ms, "
@@ -191,6 +201,15 @@ def main(argv=None) -> int:
                   f"activities); solve host overhead beyond it {r['solve_host_overhead_ms_per_frame']:.3f} ms")
     print(json.dumps(results))
     return 0
+
+
+def _writer_counts(text: str) -> list[int | None]:
+    counts = []
+    for word in text.split(","):
+        if word != "auto" and not (word.isdigit() and int(word) >= 1):
+            raise argparse.ArgumentTypeError(f"{word!r} is not a writer count (1 or more, or auto)")
+        counts.append(None if word == "auto" else int(word))
+    return counts
 
 
 def _modes(text: str) -> str:

@@ -10,7 +10,8 @@ depends on where the device work runs:
   is bounded, so a slow writer holds the frame loop back instead of letting memory grow on a long
   shot.
 * On CUDA, in a process of its own (:class:`ProcessHandoff` with a
-  :class:`~pyramid_warp.app.writer_process.WriterProcess`): the frame loop's thread only copies each
+  :class:`~pyramid_warp.app.writer_process.WriterProcess`, or several for a big mesh: a
+  :class:`~pyramid_warp.app.writer_pool.WriterPool`): the frame loop's thread only copies each
   frame into memory it shares with that process, once the next frame's device work is enqueued,
   and the authoring shares neither its thread nor its GIL.  A thread does not do there: a frame is
   some forty short Warp calls, each releasing the GIL and taking it back, and a thread's USD calls
@@ -276,7 +277,8 @@ def authoring_mode(authoring: str, device: str, writers: int | None = None) -> s
 
 def frame_writer(writer, meshes: dict, device: str, authoring: str = "auto") -> _FrameHandoff:
     """The hand-over for a run on ``device`` (see :func:`authoring_mode`); for "process", ``writer``
-    is the :class:`~pyramid_warp.app.writer_process.WriterProcess` that authors."""
+    is the :class:`~pyramid_warp.app.writer_process.WriterProcess` that authors (or the
+    :class:`~pyramid_warp.app.writer_pool.WriterPool` of several)."""
     mode = authoring_mode(authoring, device)
     handoff = {"inline": InlineWriter, "thread": BackgroundWriter, "process": ProcessHandoff}[mode]
     return handoff(writer, meshes, device)
