@@ -40,9 +40,9 @@ def arm(tmp_path_factory):
     return scenes.write_arm_scene(tmp_path_factory.mktemp("arm") / "arm.usda", frames=FRAMES)
 
 
-def composed(preview: Path, name: str, times) -> dict[float, bytes]:
+def composed(preview: Path, name: str, times, mesh: str = MESH) -> dict[float, bytes]:
     stage = Usd.Stage.Open(str(preview))
-    attr = stage.GetPrimAtPath(MESH).GetAttribute(name)
+    attr = stage.GetPrimAtPath(mesh).GetAttribute(name)
     return {t: np.asarray(attr.Get(t)).tobytes() for t in times}
 
 
@@ -219,3 +219,18 @@ def test_a_signal_mid_shot_stops_every_writer_and_leaves_nothing(tmp_path):
     assert err.rstrip("\n").splitlines()[-1] == "pyramid-warp: error: stopped by SIGTERM (nothing was written)"
     assert list(out.iterdir()) == []
     assert all(state_of(child) is None for child in children)
+
+
+def test_a_mesh_defined_in_a_variant_composes_the_same_through_the_clips(tmp_path):
+    """The delta's overs live inside the variant that defines the mesh; the clips carry them there
+    too (on a sub-frame grid: 25 frames, four blocks)."""
+    from usd_production_scenes import write_variant_scene
+
+    scene = write_variant_scene(tmp_path / "variants.usda")
+    previews = [Path(deform(DeformOptions(input=scene, output=tmp_path / f"w{n}" / "out.usdc", device="cpu",
+                                          writers=n, frames="1:4x0.125"))["preview"]) for n in (1, 2)]
+    times = [1.0 + k / 16 for k in range(49)]
+    for name in ("points", "extent", "velocities"):
+        single, pooled = (composed(preview, name, times, "/Char/Body") for preview in previews)
+        assert [t for t in times if single[t] != pooled[t]] == [], name
+    assert Sdf.Layer.FindOrOpen(str(tmp_path / "w2" / "out.usdc")).GetPrimAtPath("/Char").HasInfo("clips")

@@ -22,7 +22,8 @@ The composed samples are the single writer's, bit for bit, at every written time
   read at an interpolated clip time.
 
 A block's frames wait in its writer's ring until authored, so each writer's ring holds
-``BLOCK_FRAMES + 3`` frames (about 1.1 GB for 8 writers of a million points).  Errors, signals and
+``BLOCK_FRAMES + 3`` frames (about 1.1 GB for 8 writers of a million points), within
+:data:`POOL_RING_BYTES` in all.  Errors, signals and
 aborts behave as one writer's: the first error any writer sends surfaces at the frame loop's next
 call, and leaving the pool's ``with`` block without :meth:`WriterPool.finish` stops every writer.
 """
@@ -55,6 +56,10 @@ POINTS_PER_WRITER = 125_000
 MAX_AUTO_WRITERS = 8
 #: Cores the frame loop's own process needs (its thread, the device driver's).
 FRAME_LOOP_CORES = 2
+#: The most memory the writers' rings take together: each holds a block and its neighbours
+#: (``BLOCK_FRAMES + 3`` frames) up to this; meshes too big for that get shorter rings, and the frame
+#: loop then waits for a block's writer sooner.
+POOL_RING_BYTES = 2 << 30
 
 
 def clip_path_for(output: Path, index: int) -> Path:
@@ -121,17 +126,18 @@ class WriterPool:
     def __init__(self, first: WriterProcess, writers: int):
         if writers < 2:
             raise ValueError("a pool has two writers or more")
-        self._writers = [first]
-        try:
-            self._writers.extend(WriterProcess() for _ in range(writers - 1))
-        except BaseException:
-            self.abort()
-            raise
         self._index = None
         self._finished = False
         self._recipients = None
         self._frame = 0
         self.times: list[float] = []
+        self._writers = [first]
+        try:
+            for _ in range(writers - 1):
+                self._writers.append(WriterProcess())
+        except BaseException:
+            self.abort()
+            raise
 
     @property
     def count(self) -> int:
@@ -159,9 +165,11 @@ class WriterPool:
         self._roots = sorted({Sdf.Path(str(mesh.spec_path)).GetPrefixes()[0] for mesh in meshes})
         self.clip_paths = [clip_path_for(self.output_path, k + 1) for k in range(self.count)]
         self.manifest_path = manifest_path_for(self.output_path)
+        frame_bytes = sum((int(count) + 2) * 12 for count in num_points.values())
+        depth = max(2, min(BLOCK_FRAMES + 2, POOL_RING_BYTES // (self.count * frame_bytes) - 1))
         for writer, clip in zip(self._writers, self.clip_paths):
             writer.open(clip, input_path, input_layer, metrics, meshes, num_points, plan, save_every=save_every,
-                        provenance=provenance, provenance_role="clip", depth=BLOCK_FRAMES + 2)
+                        provenance=provenance, provenance_role="clip", depth=depth)
         self._index = DeltaLayerWriter(self.output_path, input_path, input_layer, metrics, meshes, plan,
                                        preview_path=preview_path, provenance=provenance)
         return self
