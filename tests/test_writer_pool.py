@@ -40,6 +40,12 @@ def arm(tmp_path_factory):
     return scenes.write_arm_scene(tmp_path_factory.mktemp("arm") / "arm.usda", frames=FRAMES)
 
 
+@pytest.fixture(scope="module")
+def long_shot(tmp_path_factory):
+    """A shot long enough to be stopped in the middle."""
+    return scenes.write_arm_scene(tmp_path_factory.mktemp("long") / "arm.usda", frames=3000)
+
+
 def composed(preview: Path, name: str, times, mesh: str = MESH) -> dict[float, bytes]:
     stage = Usd.Stage.Open(str(preview))
     attr = stage.GetPrimAtPath(mesh).GetAttribute(name)
@@ -194,14 +200,17 @@ def test_fewer_writers_remove_the_clip_layers_the_earlier_run_left(arm, tmp_path
     assert not Sdf.Layer.FindOrOpen(str(output)).GetPrimAtPath("/Arm").HasInfo("clips")
 
 
-def test_a_signal_mid_shot_stops_every_writer_and_leaves_nothing(tmp_path):
-    shot = scenes.write_arm_scene(tmp_path / "arm.usda", frames=3000)
+@pytest.mark.parametrize("name", ["SIGTERM", "SIGINT"])
+def test_a_signal_mid_shot_stops_every_writer_and_leaves_nothing(long_shot, tmp_path, name):
+    """SIGTERM to the run, or Ctrl-C as a terminal sends it (SIGINT to the whole foreground process
+    group: the writers, in sessions of their own, do not get it, and the run stops them)."""
+    number = getattr(signal, name)
     out = tmp_path / "out"
     out.mkdir()
     process = subprocess.Popen(
-        [sys.executable, "-m", "pyramid_warp", "deform", str(shot), "-o", str(out / "arm.usdc"), "--device", "cpu",
+        [sys.executable, "-m", "pyramid_warp", "deform", str(long_shot), "-o", str(out / "arm.usdc"), "--device", "cpu",
          "--save-every", "1", "--writers", "3"],
-        env=checkout_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        env=checkout_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
     lines = []
     deadline = time.monotonic() + 120
     while time.monotonic() < deadline:
@@ -212,11 +221,14 @@ def test_a_signal_mid_shot_stops_every_writer_and_leaves_nothing(tmp_path):
         assert line or process.poll() is None, "".join(lines)
     children = children_of(process.pid)
     assert len(children) == 3
-    process.send_signal(signal.SIGTERM)
+    if number == signal.SIGINT:
+        os.killpg(process.pid, number)
+    else:
+        process.send_signal(number)
     _, rest = process.communicate(timeout=60)
     err = "".join(lines) + rest
-    assert process.returncode == 128 + signal.SIGTERM, err
-    assert err.rstrip("\n").splitlines()[-1] == "pyramid-warp: error: stopped by SIGTERM (nothing was written)"
+    assert process.returncode == 128 + number, err
+    assert err.rstrip("\n").splitlines()[-1] == f"pyramid-warp: error: stopped by {name} (nothing was written)"
     assert list(out.iterdir()) == []
     assert all(state_of(child) is None for child in children)
 
