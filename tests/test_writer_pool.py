@@ -4,6 +4,7 @@ is valid USD, and a failing, killed or interrupted run leaves nothing and no pro
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import subprocess
@@ -160,7 +161,15 @@ def test_an_error_in_one_writer_comes_back_with_its_traceback_and_leaves_nothing
 def test_a_writer_killed_mid_shot_fails_the_run_keeping_the_previous_output(arm, tmp_path, capsys, monkeypatch):
     out = tmp_path / "out"
     out.mkdir()
-    assert main(["deform", str(arm), "-o", str(out / "arm.usdc"), "--device", "cpu", "--writers", "3"]) == 0
+    assert main(["deform", str(arm), "-o", str(out / "arm.usdc"), "--device", "cpu", "--writers", "3",
+                 "--report", str(tmp_path / "report.json")]) == 0
+    report = json.loads((tmp_path / "report.json").read_text())
+    assert report["clip_layers"] == [str(out / f"arm.clip{k}.usdc") for k in (1, 2, 3)]
+    assert report["clip_manifest"] == str(out / "arm.manifest.usda") and report["summary"]["writers"] == 3
+    said = capsys.readouterr()
+    assert "USD authoring by 3 writer processes, into the value-clip layers arm.clip1.usdc to arm.clip3.usdc" in said.err
+    assert ("its samples, by 3 writer processes, are in the value-clip layers arm.clip1.usdc to arm.clip3.usdc "
+            "and arm.manifest.usda beside it") in said.out
     before = {path.name: file_hash(path) for path in out.iterdir()}
     started = []
     init = writer_process.WriterProcess.__init__
@@ -178,7 +187,6 @@ def test_a_writer_killed_mid_shot_fails_the_run_keeping_the_previous_output(arm,
             os.kill(started[1]._process.pid, signal.SIGKILL)
 
     monkeypatch.setattr(Progress, "frame", frame_then_kill)
-    capsys.readouterr()
     code = main(["deform", str(arm), "-o", str(out / "arm.usdc"), "--device", "cpu", "--writers", "3"])
     err = capsys.readouterr().err
     assert code == 1, err

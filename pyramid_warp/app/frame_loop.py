@@ -41,7 +41,7 @@ from .kernel_load import load_kernels
 from .outputs import OutputPlan, input_files, remove_dead_partials
 from .progress import Progress
 from .report import REPORT_UNITS, dynamics_summary, mesh_row, stage_row
-from .writer_pool import BLOCK_FRAMES, WriterPool, register_pool_outputs, remove_stale_clips, writer_count
+from .writer_pool import WriterPool, register_pool_outputs, remove_stale_clips, writer_count
 from .writer_process import WriterProcess, WriterProcessError
 
 
@@ -503,11 +503,11 @@ def _deform(options: DeformOptions, progress: Progress | None, plan: OutputPlan,
             report["state"] = None if chunk.state_path is None else str(chunk.state_path)
         else:
             report["state"] = str(state_files.state) if options.state_every > 0 else None
-    if report_path is not None:  # the last file: a failure here still leaves no output behind
-        plan.write_bytes(report_path, (json.dumps(report, indent=2) + "\n").encode())
     if pool_paths:
         report["clip_layers"] = [str(path) for path in pool_paths[:-1]]
         report["clip_manifest"] = str(pool_paths[-1])
+    if report_path is not None:  # the last file: a failure here still leaves no output behind
+        plan.write_bytes(report_path, (json.dumps(report, indent=2) + "\n").encode())
     plan.commit()
     if chunk is None:  # clip layers an earlier run of this output wrote and this one replaced
         remove_stale_clips(output_path, len(pool_paths[:-1]))
@@ -537,12 +537,12 @@ def _output_estimates(skins: list[SkinSource], outputs: list[MeshOutput], writte
                       output_path: Path, preview_path: Path | None, report_path: Path | None,
                       clip_paths: list[Path]) -> dict[Path, int]:
     """What each output is expected to take, for the disk-space check before solving (with
-    ``clip_paths``, the samples are in those layers, a block's border frame in two of them)."""
+    ``clip_paths``, the samples are shared among those layers)."""
     delta = estimated_delta_bytes([skin.num_points for skin in skins], written, [output.velocities for output in outputs])
     estimates = {output_path: delta}
     if clip_paths:
         estimates = {output_path: PREVIEW_BYTES}
-        estimates.update({path: delta * (BLOCK_FRAMES + 1) // (BLOCK_FRAMES * len(clip_paths)) for path in clip_paths})
+        estimates.update({path: -(-delta // len(clip_paths)) for path in clip_paths})
     if preview_path is not None:
         estimates[preview_path] = PREVIEW_BYTES
     if report_path is not None:

@@ -264,15 +264,23 @@ def remove_stale_clips(output: Path, clip_layers: int) -> list[Path]:
     stale = [path for path in stale if _role(path) == "clip"]
     if clip_layers == 0 and _role(manifest_path_for(output)) == "manifest":
         stale.append(manifest_path_for(output))
+    removed = []
     for path in stale:
-        path.unlink(missing_ok=True)
-    return stale
+        try:
+            path.unlink()
+        except OSError:  # not ours to fail the run over: its outputs are in place
+            continue
+        removed.append(path)
+    return removed
 
 
 def _role(path: Path) -> str | None:
     """The provenance role of the layer at ``path`` this tool wrote (None: not one of ours)."""
     if not path.is_file():
         return None
-    layer = Sdf.Layer.OpenAsAnonymous(str(path), metadataOnly=True)
+    try:
+        layer = Sdf.Layer.OpenAsAnonymous(str(path), metadataOnly=True)
+    except Exception:  # noqa: BLE001 - unreadable: not a layer this tool wrote
+        return None
     record = None if layer is None else layer.customLayerData.get(PROVENANCE_KEY)
     return str(record.get("layer")) if isinstance(record, dict) and record.get("tool") == TOOL else None
