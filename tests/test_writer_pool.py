@@ -254,3 +254,12 @@ def test_a_mesh_defined_in_a_variant_composes_the_same_through_the_clips(tmp_pat
         single, pooled = (composed(preview, name, times, "/Char/Body") for preview in previews)
         assert [t for t in times if single[t] != pooled[t]] == [], name
     assert Sdf.Layer.FindOrOpen(str(tmp_path / "w2" / "out.usdc")).GetPrimAtPath("/Char").HasInfo("clips")
+
+
+def test_a_clip_layer_that_would_overwrite_the_input_is_refused_before_solving(tmp_path, capsys):
+    source = scenes.write_arm_scene(tmp_path / "shot.clip2.usdc", frames=FRAMES)
+    before = file_hash(source)
+    code = main(["deform", str(source), "-o", str(tmp_path / "shot.usdc"), "--device", "cpu", "--writers", "3"])
+    err = capsys.readouterr().err
+    assert code == 2 and f"writer 2's clip layer {tmp_path / 'shot.clip2.usdc'} is the input" in err, err
+    assert file_hash(source) == before and sorted(p.name for p in tmp_path.iterdir()) == ["shot.clip2.usdc"]
