@@ -93,7 +93,8 @@ def writer_count(requested: int | None, mode: str, points_per_frame: int, frames
         return min(requested, blocks)
     if mode != "process" or one_layer_reason is not None or points_per_frame < POOL_FROM_POINTS:
         return 1
-    cores = os.cpu_count() or 1 if cores is None else cores
+    if cores is None:  # the cores this process may run on (a container's or a farm slot's limit)
+        cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
     wanted = max(2, math.ceil(points_per_frame / POINTS_PER_WRITER))
     return max(1, min(wanted, MAX_AUTO_WRITERS, cores - FRAME_LOOP_CORES, blocks))
 
