@@ -23,9 +23,9 @@ The composed samples are the single writer's, bit for bit, at every written time
 
 A block's frames wait in its writer's ring until authored, so each writer's ring holds
 ``BLOCK_FRAMES + 3`` frames (about 1.1 GB for 8 writers of a million points), within
-:data:`POOL_RING_BYTES` in all.  Errors, signals and
-aborts behave as one writer's: the first error any writer sends surfaces at the frame loop's next
-call, and leaving the pool's ``with`` block without :meth:`WriterPool.finish` stops every writer.
+:data:`POOL_RING_BYTES` in all.  Errors, signals and aborts behave as one writer's: the first error
+any writer sends surfaces at the frame loop's next call, and leaving the pool's ``with`` block
+without :meth:`WriterPool.finish` stops every writer.
 """
 
 from __future__ import annotations
@@ -49,8 +49,8 @@ from .writer_process import WriterProcess
 BLOCK_FRAMES = 8
 #: Automatic writer count: one writer below this many points a frame (all meshes together) ...
 POOL_FROM_POINTS = 50_000
-#: ... and above it one writer per this many points a frame (a writer authors some 20 million
-#: points a second), at least two ...
+#: ... and above it one writer per this many points a frame, at least two (docs/outputs.md says
+#: why) ...
 POINTS_PER_WRITER = 125_000
 #: ... and at most this many, nor more than the cores left beside the frame loop.
 MAX_AUTO_WRITERS = 8
