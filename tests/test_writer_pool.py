@@ -9,6 +9,7 @@ import os
 import signal
 import subprocess
 import sys
+import textwrap
 import time
 from pathlib import Path
 
@@ -135,17 +136,9 @@ def test_several_writers_refused_for_a_dynamic_shot_saving_its_state(arm, tmp_pa
 
 
 def test_an_error_in_one_writer_comes_back_with_its_traceback_and_leaves_nothing(arm, tmp_path):
-    stage = open_stage(arm)
-    count = len(stage.GetPrimAtPath(MESH).GetAttribute("points").Get())
-    output = tmp_path / "out.usdc"
-    plan = OutputPlan()
-    plan.add("-o", output)
-    writer_pool.register_pool_outputs(plan, output, 2)
-    pool = WriterPool(writer_process.WriterProcess(), 2)
+    pool, plan, count = start_pool(arm, tmp_path / "out.usdc", 2, 20)
     points = np.zeros((count, 3), np.float32)
     with plan, pool:
-        pool.open(output, arm, stage.GetRootLayer(), read_stage_metrics(stage), [MeshOutput(path=Sdf.Path(MESH), skinned=True)],
-                  {Sdf.Path(MESH): count}, plan, frames=20)
         for t in range(1, BLOCK_FRAMES + 2):  # into the second writer's block
             pool.write(Sdf.Path(MESH), float(t), points)
             pool.end_frame(float(t))
@@ -156,6 +149,47 @@ def test_an_error_in_one_writer_comes_back_with_its_traceback_and_leaves_nothing
     assert "in write" in str(caught.value.__cause__)  # the writer's own traceback
     assert all(writer._process.poll() is not None for writer in pool._writers)
     assert list(tmp_path.iterdir()) == []
+
+
+def start_pool(arm: Path, output: Path, writers: int, frames: int):
+    """A WriterPool of ``writers`` over the arm's skin, opened for ``frames`` frames, with its plan
+    and the skin's point count."""
+    stage = open_stage(arm)
+    count = len(stage.GetPrimAtPath(MESH).GetAttribute("points").Get())
+    plan = OutputPlan()
+    plan.add("-o", output)
+    writer_pool.register_pool_outputs(plan, output, writers)
+    pool = WriterPool(writer_process.WriterProcess(), writers)
+    pool.open(output, arm, stage.GetRootLayer(), read_stage_metrics(stage), [MeshOutput(path=Sdf.Path(MESH), skinned=True)],
+              {Sdf.Path(MESH): count}, plan, frames=frames)
+    return pool, plan, count
+
+
+def test_a_parent_that_dies_takes_every_writer_with_it(arm, tmp_path):
+    script = textwrap.dedent(f"""
+        import os, signal, sys
+        import numpy as np
+        from pathlib import Path
+        from pxr import Sdf
+        sys.path.insert(0, {str(Path(__file__).parent)!r})
+        from test_writer_pool import MESH, start_pool
+        pool, plan, count = start_pool(Path({str(arm)!r}), Path({str(tmp_path / "out.usdc")!r}), 3, 30)
+        for t in range(1, 20):  # every writer has a block
+            pool.write(Sdf.Path(MESH), float(t), np.zeros((count, 3), np.float32))
+            pool.end_frame(float(t))
+        pool.flush()
+        print(*[writer._process.pid for writer in pool._writers], flush=True)
+        os.kill(os.getpid(), signal.SIGKILL)
+    """)
+    parent = subprocess.run([sys.executable, "-c", script], env=checkout_env(), capture_output=True, text=True,
+                            timeout=120)
+    assert parent.returncode == -signal.SIGKILL, parent.stderr
+    children = [int(pid) for pid in parent.stdout.split()]
+    assert len(children) == 3
+    deadline = time.monotonic() + 30
+    while any(state_of(child) not in (None, "Z") for child in children) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert all(state_of(child) in (None, "Z") for child in children)
 
 
 def test_a_writer_killed_mid_shot_fails_the_run_keeping_the_previous_output(arm, tmp_path, capsys, monkeypatch):
