@@ -97,7 +97,8 @@ def test_every_frame_goes_to_its_blocks_writer_and_the_neighbours_velocities_nee
     for i in range(frames):
         for writer, author, begins in frame_recipients(i, frames, writers, velocities=True):
             handed[writer].append((i, author, begins))
-    blocks = [range(b * BLOCK_FRAMES, min((b + 1) * BLOCK_FRAMES, frames)) for b in range((frames - 1) // BLOCK_FRAMES + 1)]
+    blocks = [range(b * BLOCK_FRAMES, min((b + 1) * BLOCK_FRAMES, frames))
+              for b in range((frames - 1) // BLOCK_FRAMES + 1)]
     for b, block in enumerate(blocks):
         expected = ([(block[0] - 1, False, True)] if b else [])  # the frame before, for the first velocity
         expected += [(i, True, not expected and i == block[0]) for i in block]
@@ -160,8 +161,8 @@ def start_pool(arm: Path, output: Path, writers: int, frames: int):
     plan.add("-o", output)
     writer_pool.register_pool_outputs(plan, output, writers)
     pool = WriterPool(writer_process.WriterProcess(), writers)
-    pool.open(output, arm, stage.GetRootLayer(), read_stage_metrics(stage), [MeshOutput(path=Sdf.Path(MESH), skinned=True)],
-              {Sdf.Path(MESH): count}, plan, frames=frames)
+    pool.open(output, arm, stage.GetRootLayer(), read_stage_metrics(stage),
+              [MeshOutput(path=Sdf.Path(MESH), skinned=True)], {Sdf.Path(MESH): count}, plan, frames=frames)
     return pool, plan, count
 
 

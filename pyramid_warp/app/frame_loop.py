@@ -192,7 +192,8 @@ def _plan_and_run(options: DeformOptions, progress: Progress | None, plan: Outpu
     mode = authoring_mode(options.authoring, device, options.writers)
     # A writer process starts now, so that its imports overlap reading and binding; a pool's others
     # start once the meshes' sizes are known (the stack stops them with the run).
-    with (WriterProcess() if mode == "process" else contextlib.nullcontext()) as process, contextlib.ExitStack() as pools:
+    first = WriterProcess() if mode == "process" else contextlib.nullcontext()
+    with first as process, contextlib.ExitStack() as pools:
         return _deform(options, progress, plan, output_path, preview_path, report_path, t_begin, device,
                        mode, process, watch, kept, read, pools)
 
@@ -538,7 +539,8 @@ def _output_estimates(skins: list[SkinSource], outputs: list[MeshOutput], writte
                       clip_paths: list[Path]) -> dict[Path, int]:
     """What each output is expected to take, for the disk-space check before solving (with
     ``clip_paths``, the samples are shared among those layers)."""
-    delta = estimated_delta_bytes([skin.num_points for skin in skins], written, [output.velocities for output in outputs])
+    delta = estimated_delta_bytes([skin.num_points for skin in skins], written,
+                                  [output.velocities for output in outputs])
     estimates = {output_path: delta}
     if clip_paths:
         estimates = {output_path: PREVIEW_BYTES}

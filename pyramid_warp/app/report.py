@@ -109,7 +109,8 @@ def report_summary_lines(report: dict, startup_s: float | None = None) -> list[s
         f"wrote {report['output']} ({s['output_bytes'] / 1e6:.2f} MB, frames {f['written'][0]:g} to {f['written'][1]:g})",
     ] + ([f"its samples, by {s['writers']} writer processes, are in the value-clip layers "
           f"{Path(report['clip_layers'][0]).name} to {Path(report['clip_layers'][-1]).name} and "
-          f"{Path(report['clip_manifest']).name} beside it"] if report.get("clip_layers") else []) + ([f"preview: {report['preview']}"] if report["preview"] else []) + (
+          f"{Path(report['clip_manifest']).name} beside it"] if report.get("clip_layers") else []) + (
+        [f"preview: {report['preview']}"] if report["preview"] else []) + (
         [f"report: {report['report']}"] if report.get("report") else []) + [
         f"largest displacement from the input: {s['max_displacement']:.4g} scene units"
         + (f" ({s['max_displacement_mesh']}, frame {s['max_displacement_frame']:g})" if s["max_displacement_mesh"] else ""),

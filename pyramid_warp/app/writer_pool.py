@@ -253,8 +253,8 @@ def register_pool_outputs(plan, output: Path, writers: int) -> list[Path]:
 def remove_stale_clips(output: Path, clip_layers: int) -> list[Path]:
     """After a run's outputs landed: remove what an earlier run with more writers left beside
     ``output`` and this run replaced: clip layers beyond ``clip_layers`` (this run's; 0 for one
-    layer) and, for one layer, the manifest.  Only files this tool wrote as such (their provenance's role says so).  Returns
-    the files removed."""
+    layer) and, for one layer, the manifest.  Only files this tool wrote as such (their
+    provenance's role says so).  Returns the files removed."""
     pattern = re.compile(rf"{re.escape(output.stem)}\.clip(\d+)\.usdc")
     try:
         names = os.listdir(output.parent)

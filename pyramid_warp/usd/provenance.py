@@ -30,8 +30,9 @@ def provenance_record(*, version: str, input_path: str, frames: str, preset: str
 
 def stamp_layer(layer: Sdf.Layer, record: dict, role: str) -> None:
     """Author ``record`` (see :func:`provenance_record`) on ``layer`` as its ``role`` ("delta",
-    "preview", or a delta's value "clip" or clip "manifest", app/writer_pool.py): ``customLayerData`` (``creator`` and :data:`PROVENANCE_KEY`) and ``documentation``,
-    replacing what was copied from the input's metadata."""
+    "preview", or a delta's value "clip" or clip "manifest", app/writer_pool.py):
+    ``customLayerData`` (``creator`` and :data:`PROVENANCE_KEY`) and ``documentation``, replacing
+    what was copied from the input's metadata."""
     data = dict(layer.customLayerData)
     data["creator"] = f"{TOOL} {record['version']}"
     data[PROVENANCE_KEY] = _usd_values({**record, "layer": role})

@@ -150,8 +150,8 @@ class DeltaLayerWriter:
     ``input_layer`` is the layer whose metadata the delta copies: the input's root layer, or a layer
     holding a copy of its metadata.  ``provenance`` (``usd.provenance.provenance_record``) says what
     wrote the layer, in its ``customLayerData`` (as ``provenance_role``: "delta", or "clip" for a
-    layer of samples that a delta's value clips read) and the preview's.  Whether the overs will show is
-    :func:`check_overrides_win`'s to say, before the first frame.
+    layer of samples that a delta's value clips read) and the preview's.  Whether the overs will
+    show is :func:`check_overrides_win`'s to say, before the first frame.
     """
 
     def __init__(self, output_path, input_path, input_layer: Sdf.Layer, metrics: StageMetrics,
