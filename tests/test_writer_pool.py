@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 from pxr import Sdf, Usd
 from test_writer_process import children_of, state_of
-from usd_test_helpers import checkout_env, file_hash, validation_errors
+from usd_test_helpers import checkout_env, file_hash, validation_errors, write_sheet_stage
 
 from pyramid_warp import scenes
 from pyramid_warp.app import writer_pool, writer_process
@@ -298,3 +298,37 @@ def test_a_clip_layer_that_would_overwrite_the_input_is_refused_before_solving(t
     err = capsys.readouterr().err
     assert code == 2 and f"writer 2's clip layer {tmp_path / 'shot.clip2.usdc'} is the input" in err, err
     assert file_hash(source) == before and sorted(p.name for p in tmp_path.iterdir()) == ["shot.clip2.usdc"]
+
+
+def test_two_meshes_one_without_velocities_compose_the_same_with_edge_block_sizes(tmp_path):
+    """Every mesh of a frame goes to the same writers; a mesh with its velocities off ignores the
+    frames handed over for the other's; a last block of one frame, and a shot of whole blocks."""
+    from pxr import UsdGeom, Vt
+
+    source = write_sheet_stage(tmp_path / "sheet.usda", frames=2 * BLOCK_FRAMES + 1)
+    stage = Usd.Stage.Open(str(source))
+    first = stage.GetPrimAtPath("/World/Sheet")
+    second = UsdGeom.Mesh.Define(stage, "/World/Other")
+    for name in ("faceVertexCounts", "faceVertexIndices"):
+        second.GetPrim().CreateAttribute(name, Sdf.ValueTypeNames.IntArray).Set(first.GetAttribute(name).Get())
+    second.GetPrim().CreateAttribute("pyramid:role", Sdf.ValueTypeNames.String, custom=True).Set("skin")
+    second.GetPrim().CreateAttribute("pyramid:writeVelocities", Sdf.ValueTypeNames.Bool, custom=True).Set(False)
+    points = first.GetAttribute("points")
+    for t in points.GetTimeSamples():
+        lifted = np.asarray(points.Get(t), np.float32) * np.float32(1.0 + 0.01 * t) + np.float32(3.0)
+        second.CreatePointsAttr().Set(Vt.Vec3fArray.FromNumpy(lifted), t)
+    stage.GetRootLayer().Save()
+    for frames in (f"1:{2 * BLOCK_FRAMES + 1}", f"1:{2 * BLOCK_FRAMES}"):
+        folder = tmp_path / frames.replace(":", "-")
+        previews = [Path(deform(DeformOptions(input=source, output=folder / f"w{n}" / "out.usdc", device="cpu",
+                                              writers=n, frames=frames))["preview"]) for n in (1, 2)]
+        assert (folder / "w2" / "out.clip2.usdc").is_file()
+        last = float(frames.split(":")[1])
+        times = [1.0 + k / 4 for k in range(int(4 * (last - 1)) + 1)]
+        for mesh, names in (("/World/Sheet", ("points", "extent", "velocities")),
+                            ("/World/Other", ("points", "extent"))):
+            for name in names:
+                single, pooled = (composed(preview, name, times, mesh) for preview in previews)
+                assert [t for t in times if single[t] != pooled[t]] == [], (frames, mesh, name)
+        pooled_stage = Usd.Stage.Open(str(previews[1]))
+        assert not pooled_stage.GetPrimAtPath("/World/Other").GetAttribute("velocities").GetTimeSamples()
