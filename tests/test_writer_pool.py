@@ -332,3 +332,13 @@ def test_two_meshes_one_without_velocities_compose_the_same_with_edge_block_size
                 assert [t for t in times if single[t] != pooled[t]] == [], (frames, mesh, name)
         pooled_stage = Usd.Stage.Open(str(previews[1]))
         assert not pooled_stage.GetPrimAtPath("/World/Other").GetAttribute("velocities").GetTimeSamples()
+
+
+def test_a_shot_shorter_than_the_writers_blocks_says_how_many_writers_it_got(tmp_path, capsys):
+    short = scenes.write_arm_scene(tmp_path / "short.usda", frames=12)
+    out = tmp_path / "out" / "out.usdc"
+    assert main(["deform", str(short), "-o", str(out), "--device", "cpu", "--writers", "3", "--no-preview"]) == 0
+    err = capsys.readouterr().err
+    assert "--writers 3: the 12 written frame(s) make 2 block(s) of 8, so 2 writer(s) author them" in err
+    assert sorted(p.name for p in out.parent.iterdir()) == [
+        "out.clip1.usdc", "out.clip2.usdc", "out.manifest.usda", "out.usdc"]

@@ -41,7 +41,7 @@ from .kernel_load import load_kernels
 from .outputs import OutputPlan, input_files, remove_dead_partials
 from .progress import Progress
 from .report import REPORT_UNITS, dynamics_summary, mesh_row, stage_row
-from .writer_pool import WriterPool, register_pool_outputs, remove_stale_clips, writer_count
+from .writer_pool import BLOCK_FRAMES, WriterPool, register_pool_outputs, remove_stale_clips, writer_count
 from .writer_process import WriterProcess, WriterProcessError
 
 
@@ -280,6 +280,9 @@ def _deform(options: DeformOptions, progress: Progress | None, plan: OutputPlan,
                  "a dynamic shot saving its state (--state-every) writes one layer" if dynamic_state else None)
     writers = writer_count(options.writers, mode,
                            sum(skin.num_points for skin in skins), len(times), one_layer)
+    if options.writers is not None and writers < options.writers:
+        progress.note(f"--writers {options.writers}: the {len(times)} written frame(s) make "
+                      f"{-(-len(times) // BLOCK_FRAMES)} block(s) of {BLOCK_FRAMES}, so {writers} writer(s) author them")
     pool_paths = []
     if writers > 1:
         pool_paths = register_pool_outputs(plan, output_path, writers)
