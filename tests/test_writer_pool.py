@@ -243,11 +243,10 @@ def test_fewer_writers_remove_the_clip_layers_the_earlier_run_left(arm, tmp_path
     assert not Sdf.Layer.FindOrOpen(str(output)).GetPrimAtPath("/Arm").HasInfo("clips")
 
 
-@pytest.mark.parametrize("name", ["SIGTERM", "SIGINT"])
-def test_a_signal_mid_shot_stops_every_writer_and_leaves_nothing(long_shot, tmp_path, name):
-    """SIGTERM to the run, or Ctrl-C as a terminal sends it (SIGINT to the whole foreground process
-    group: the writers, in sessions of their own, do not get it, and the run stops them)."""
-    number = getattr(signal, name)
+def test_ctrl_c_mid_shot_stops_every_writer_and_leaves_nothing(long_shot, tmp_path):
+    """Ctrl-C as a terminal sends it: SIGINT to the whole foreground process group.  The writers, in
+    sessions of their own, do not get it; the run stops them (SIGTERM to the run alone is
+    test_writer_process's case, the same path)."""
     out = tmp_path / "out"
     out.mkdir()
     process = subprocess.Popen(
@@ -264,14 +263,11 @@ def test_a_signal_mid_shot_stops_every_writer_and_leaves_nothing(long_shot, tmp_
         assert line or process.poll() is None, "".join(lines)
     children = children_of(process.pid)
     assert len(children) == 3
-    if number == signal.SIGINT:
-        os.killpg(process.pid, number)
-    else:
-        process.send_signal(number)
+    os.killpg(process.pid, signal.SIGINT)
     _, rest = process.communicate(timeout=60)
     err = "".join(lines) + rest
-    assert process.returncode == 128 + number, err
-    assert err.rstrip("\n").splitlines()[-1] == f"pyramid-warp: error: stopped by {name} (nothing was written)"
+    assert process.returncode == 128 + signal.SIGINT, err
+    assert err.rstrip("\n").splitlines()[-1] == "pyramid-warp: error: stopped by SIGINT (nothing was written)"
     assert list(out.iterdir()) == []
     assert all(state_of(child) is None for child in children)
 
