@@ -10,7 +10,8 @@ depends on where the device work runs:
   is bounded, so a slow writer holds the frame loop back instead of letting memory grow on a long
   shot.
 * On CUDA, in a process of its own (:class:`ProcessHandoff` with a
-  :class:`~pyramid_warp.app.writer_process.WriterProcess`): the frame loop's thread only copies each
+  :class:`~pyramid_warp.app.writer_process.WriterProcess`, or several for a big mesh: a
+  :class:`~pyramid_warp.app.writer_pool.WriterPool`): the frame loop's thread only copies each
   frame into memory it shares with that process, once the next frame's device work is enqueued,
   and the authoring shares neither its thread nor its GIL.  A thread does not do there: a frame is
   some forty short Warp calls, each releasing the GIL and taking it back, and a thread's USD calls
@@ -256,15 +257,18 @@ class ProcessHandoff(InlineWriter):
         self.writer.flush()
 
 
-def authoring_mode(authoring: str, device: str) -> str:
+def authoring_mode(authoring: str, device: str, writers: int | None = None) -> str:
     """Where USD authoring runs for ``authoring`` (one of :data:`AUTHORING_MODES`) on ``device``:
     "auto" is a writer process on CUDA (inline off POSIX systems) and a thread on the CPU (module
-    doc); a run falls back to inline when an automatic writer process cannot start."""
+    doc), and writer processes wherever several ``writers`` are asked for (app/writer_pool.py); a
+    run falls back to inline when an automatic writer process cannot start."""
     if authoring not in AUTHORING_MODES:
         raise ValueError(f"authoring must be one of {', '.join(AUTHORING_MODES)}, got {authoring!r}")
     if authoring == "process" and os.name != "posix":
         raise ValueError("authoring 'process' needs a POSIX system (it passes file descriptors to the child)")
     if authoring == "auto":
+        if writers is not None and writers > 1 and os.name == "posix":
+            return "process"
         if not wp.get_device(device).is_cuda:
             return "thread"
         return "process" if os.name == "posix" else "inline"
@@ -273,7 +277,8 @@ def authoring_mode(authoring: str, device: str) -> str:
 
 def frame_writer(writer, meshes: dict, device: str, authoring: str = "auto") -> _FrameHandoff:
     """The hand-over for a run on ``device`` (see :func:`authoring_mode`); for "process", ``writer``
-    is the :class:`~pyramid_warp.app.writer_process.WriterProcess` that authors."""
+    is the :class:`~pyramid_warp.app.writer_process.WriterProcess` that authors (or the
+    :class:`~pyramid_warp.app.writer_pool.WriterPool` of several)."""
     mode = authoring_mode(authoring, device)
     handoff = {"inline": InlineWriter, "thread": BackgroundWriter, "process": ProcessHandoff}[mode]
     return handoff(writer, meshes, device)
