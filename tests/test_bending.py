@@ -12,6 +12,7 @@ import pyramid_warp as pw
 from pyramid_warp.core.hinges import build_hinges, hinge_angle_gradients, hinge_angles
 from pyramid_warp.quality import bind_quality
 from pyramid_warp.solver.pyramid import SolverControl, SolverState
+from test_remaining_estimate import elbow
 
 
 def rotation(axis, angle):
@@ -67,6 +68,23 @@ def test_hinges_of_a_quad_mesh_are_both_corner_pairings_of_every_edge_and_both_d
         assert (c, d) in ((ab[0], ba[0]), (ab[1], ba[1]))  # the two "after" wings, the two "before" wings
         seen.add((a, b, c, d))
     assert len(seen) == 2 * len(topology.edges)
+
+
+@pytest.mark.parametrize("bend", [70.0, 90.0, 110.0])
+def test_the_sweep_reaches_its_fixed_point_on_a_bent_quad_elbow(bend):
+    """float64, production settings: the residual falls to 1e-10 of the diagonal with no rollback, by
+    Chebyshev (at 110° by plain Jacobi sweeps too, to the same point).  Whether the plain sweep contracts there
+    depends on the hinge set and the pose (docs/invariance.md, "Hinges and convergence"): one hinge an
+    edge with midpoint wings, or the corner pairings without the diagonals, cycle at some of these bends."""
+    rest, counts, indices, bent, attract = elbow(bend)
+    results = []
+    for solver in ("chebyshev", "jacobi") if bend == 110.0 else ("chebyshev",):
+        d = pw.Deformer(rest, counts, indices, config=pw.SolverConfig(
+            precision="float64", iterations=6000, tolerance=1e-10, height_mode="scale_safe", solver=solver))
+        results.append(d.solve(bent, maps=pw.PaintedMaps(attract=attract)))
+        assert d.stats.converged and d.stats.rollbacks == 0, (solver, d.stats.final_residual, d.stats.rollbacks)
+        assert d.stats.final_residual <= 1e-10
+    assert np.abs(results[-1] - results[0]).max() <= 1e-7 * meshes.diagonal(bent)
 
 
 @pytest.mark.parametrize("mesh", ["triangles", "quads"])

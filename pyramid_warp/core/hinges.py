@@ -10,9 +10,9 @@ the two "before" wings, half each, one hinge of share 1 between two triangles.  
 follow the winding, never the first corner, so a rotated corner list gives the same hinges; a
 triangle mesh has exactly the hinges of its edges.
 
-A wing at the midpoint of a quad's far edge (one hinge an edge, a third of these hinges) is as
-invariant, but the plain sweep does not reach a fixed point with it: a bent quad elbow in float64
-cycles at a residual of 5e-5 of the diagonal, where these hinges converge below 1e-10.
+Cheaper sets (one hinge an edge, with midpoint or corner wings; no diagonals) are as invariant,
+but the plain sweep reaches its fixed point at fewer poses with them: a hinge held far outside its
+band makes the Gauss-Newton projection push outward (docs/invariance.md, "Hinges and convergence").
 """
 
 from __future__ import annotations
