@@ -12,7 +12,8 @@ triangle mesh has exactly the hinges of its edges.
 
 Cheaper sets (one hinge an edge, with midpoint or corner wings; no diagonals) are as invariant,
 but the plain sweep reaches its fixed point at fewer poses with them: a hinge held far outside its
-band makes the Gauss-Newton projection push outward (docs/invariance.md, "Hinges and convergence").
+band makes the Gauss-Newton projection push outward, where the rest of the sweep already expands
+(docs/invariance.md, "Hinges and convergence").
 """
 
 from __future__ import annotations
