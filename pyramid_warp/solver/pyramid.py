@@ -25,7 +25,7 @@ from ..kernels import pyramid as K
 from ..launch import launch, launch_tiled, launch_vertices
 from ..settings import SolverConfig
 from .coarse import CoarseCorrection
-from .sweep import bending_bundle, hinge_gather_path, launch_sweep
+from .sweep import bending_bundle, hinge_gather_path, launch_sweep, load_sweep_kernels
 
 #: Plain iterations of the automatic rho probe (a power iteration on the linearised sweep).
 RHO_PROBE_ITERATIONS = 96
@@ -674,6 +674,7 @@ class PyramidSolver:
                self._inertia.target.ptr, self._rho, self._num_free, self._stop_residual, id(self._coarse))
         graph = self._graphs.get(key)
         if graph is None:
+            load_sweep_kernels(self, residual=self._coarse is not None)
             with wp.ScopedCapture(device=self.device) as capture:
                 self._record_solve(target, start, out, contacts)
             graph = capture.graph

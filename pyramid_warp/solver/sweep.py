@@ -58,6 +58,15 @@ def sweep_variant(solver, volume: bool, residual: bool) -> K.SweepVariant:
                           residual=residual)
 
 
+def load_sweep_kernels(solver, residual: bool) -> None:
+    """Load the sweep variants a solve of ``solver`` launches (with the residual's store too when
+    ``residual``), so that none is built or loaded inside a graph capture: drivers before CUDA 12.3
+    cannot load a module there, and a first build would be timed as the first frame's solve."""
+    volume = solver.volume_weight > 0.0
+    for store in sorted({False, residual}):
+        wp.load_module(K.sweep_kernel(sweep_variant(solver, volume, store)).module, device=solver.device)
+
+
 def launch_sweep(solver, iteration: int, terms, inertia, edges, volume_weight: float, x_prev: wp.array,
                  x_curr: wp.array, x_next: wp.array, measure: bool, residuals: wp.array | None) -> None:
     """One sweep of ``solver`` from ``x_curr`` into ``x_next`` over the bundles ``terms``, ``inertia``
