@@ -82,8 +82,8 @@ def bind_steps(rest, counts, indices, config: pw.SolverConfig, device, probes: b
                                        non_manifold=config.non_manifold, device=str(device))
     hinges = None
     if config.bending_weight > 0.0:
-        with clock("bending hinges (core/hinges.py)", vertices=n) as row:
-            hinges = build_hinges(welding.face_vertex_counts, welding.face_vertex_indices, welded)
+        with clock(f"bending hinges (core/hinges.py, kernels/bind.py on {device})", vertices=n) as row:
+            hinges = build_hinges(welding.face_vertex_counts, welding.face_vertex_indices, welded, str(device))
             row["hinges"] = hinges.count
     if not probes:
         return clock.rows

@@ -3,7 +3,11 @@
 
 * ``pyramid_coordinates``: the pyramid coordinates of every vertex (below);
 * ``vertex_frames``: the rest frames the bind probes draw their noise in;
-* ``triangle_determinants``: the enclosed volume's per-triangle terms.
+* ``triangle_determinants``: the enclosed volume's per-triangle terms;
+* ``hinge_measures``: each bending hinge's rest angle, squared angle gradient and validity
+  (``core.hinges``; ``tests/bind_reference.py`` has the same in NumPy);
+* ``hinge_slots``: the per-vertex hinge slots from the hinges' corners sorted by vertex;
+* ``counting_sort``: one stable pass of the bind's sorts on the CPU (a GPU uses Warp's radix sort).
 
 ``pyramid_coordinates`` computes for vertex v, from its ordered one-ring in the rest pose, what
 ``tests/bind_reference.py`` computes with NumPy for all vertices at once, in the same
@@ -301,3 +305,96 @@ def triangle_determinants(
     t = first + wp.tid()
     corners = triangles[t]
     determinants[t] = wp.dot(points[corners[0]], wp.cross(points[corners[1]], points[corners[2]]))
+
+
+#: A hinge triangle whose squared area (|n|^2 of its normal) is at most this times |e|^4 is collapsed.
+COLLAPSED_HINGE = wp.constant(wp.float64(1e-24))
+
+
+@wp.kernel
+def hinge_measures(
+    first: int,
+    points: wp.array(dtype=wp.vec3d),
+    vertices: wp.array(dtype=wp.vec4i),
+    angle: wp.array(dtype=wp.float64),
+    gradient_norm2: wp.array(dtype=wp.float64),
+    valid: wp.array(dtype=wp.uint8),
+):
+    """Hinge h's signed bend angle (``kernels/bending.py``'s convention, 0 when flat), |d angle / d
+    corners|^2 (Bridson et al. 2003, summed over the four corners without forming the gradients) and
+    whether it is measurable (no collapsed edge or triangle); angle and gradient are 0 when it is not.
+
+    g_c = n1 |e| / q1 and g_d = n2 |e| / q2; g_a and g_b combine n1 / q1 and n2 / q2 by the wings'
+    positions along e (|n1|^2 = q1, |n2|^2 = q2, their dot product the cross terms')."""
+    h = first + wp.tid()
+    corners = vertices[h]
+    a = points[corners[0]]
+    edge = points[corners[1]] - a
+    wing_c = points[corners[2]] - a
+    wing_d = points[corners[3]] - a
+    n1 = wp.cross(edge, wing_c)
+    n2 = wp.cross(wing_d, edge)
+    length2 = wp.dot(edge, edge)
+    q1 = wp.dot(n1, n1)
+    q2 = wp.dot(n2, n2)
+    zero = wp.float64(0.0)
+    threshold = COLLAPSED_HINGE * length2 * length2
+    if not (length2 > zero and q1 > threshold and q2 > threshold):
+        angle[h] = zero
+        gradient_norm2[h] = zero
+        valid[h] = wp.uint8(0)
+        return
+    length = wp.sqrt(length2)
+    cosine = wp.dot(n1, n2)
+    # atan2 of the angle's sine and cosine, both scaled by |n1| |n2| |e|.
+    angle[h] = wp.atan2(wp.dot(wp.cross(n2, n1), edge), length * cosine)
+    c_along = wp.dot(wing_c, edge) / length
+    d_along = wp.dot(wing_d, edge) / length
+    coupling = wp.float64(2.0) * cosine / (q1 * q2)
+    c_from_b = c_along - length
+    d_from_b = d_along - length
+    ga2 = c_from_b * c_from_b / q1 + d_from_b * d_from_b / q2 + c_from_b * d_from_b * coupling
+    gb2 = c_along * c_along / q1 + d_along * d_along / q2 + c_along * d_along * coupling
+    gradient_norm2[h] = ga2 + gb2 + length2 / q1 + length2 / q2
+    valid[h] = wp.uint8(1)
+
+
+@wp.kernel
+def hinge_slots(
+    first: int,
+    sorted_corners: wp.array(dtype=wp.int32),
+    hinge: wp.array(dtype=wp.int32),
+    role: wp.array(dtype=wp.int32),
+    corner_slot: wp.array(dtype=wp.int32),
+):
+    """Slot s of the per-vertex hinge lists holds corner ``sorted_corners[s]`` (4 h + m: corner m of
+    hinge h, the corners sorted by vertex, ties in corner order): its hinge and role, and the slot of
+    that corner (the inverse)."""
+    s = first + wp.tid()
+    corner = sorted_corners[s]
+    hinge[s] = corner // 4
+    role[s] = corner - 4 * (corner // 4)
+    corner_slot[corner] = s
+
+
+@wp.kernel
+def counting_sort(
+    keys: wp.array(dtype=wp.int32),
+    order_in: wp.array(dtype=wp.int32),
+    counts: wp.array(dtype=wp.int32),
+    order_out: wp.array(dtype=wp.int32),
+):
+    """One thread: the items of ``order_in`` stably sorted by their keys (``keys[item]``, in
+    [0, len(counts) - 1)) into ``order_out``; ``counts`` comes zeroed.  O(items + keys) in one
+    pass of each, where a radix sort makes several."""
+    items = order_in.shape[0]
+    for i in range(items):
+        counts[keys[order_in[i]] + 1] += 1
+    for k in range(1, counts.shape[0]):
+        counts[k] += counts[k - 1]
+    for i in range(items):
+        item = order_in[i]
+        key = keys[item]
+        place = counts[key]
+        counts[key] = place + 1
+        order_out[place] = item

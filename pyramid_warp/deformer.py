@@ -13,7 +13,7 @@ import numpy as np
 import warp as wp
 
 from .core.bind import FreezeReason, count_reasons
-from .core.hinges import build_hinges
+from .core.hinges import build_hinges, load_hinge_kernels
 from .core.maps import PaintedMaps
 from .core.model import Model, build_model
 from .core.topology import Welding, build_topology, weld_vertices
@@ -102,11 +102,13 @@ class Deformer:
             self.welding: Welding = weld_vertices(rest, face_vertex_counts, face_vertex_indices,
                                                   self.config.weld_tolerance * diagonal)
         welded_rest = self.welding.collapse(rest) - self.rest_origin
+        if self.config.bending_weight > 0.0:
+            load_hinge_kernels(self.device)  # not loaded from two threads at once
         with ThreadPoolExecutor(max_workers=1) as pool:
             # The hinges need only the polygons and the rest points: built beside the one-rings
-            # (NumPy releases the GIL in its array work).
+            # (NumPy and Warp's launches release the GIL in their array work).
             hinges_built = (pool.submit(build_hinges, self.welding.face_vertex_counts,
-                                        self.welding.face_vertex_indices, welded_rest)
+                                        self.welding.face_vertex_indices, welded_rest, self.device)
                             if self.config.bending_weight > 0.0 else None)
             model = self._bind(rest, welded_rest, face_vertex_counts, face_vertex_indices, step)
             hinges = None

@@ -1,6 +1,7 @@
-"""The bind's pyramid coordinates in NumPy, every vertex at once (float64): the reference the bind
-kernel (``kernels/bind.py``) is tested against, in the kernel's order of operations, with
-:func:`reconstruct` (Algorithm 1 for every vertex)."""
+"""The bind in NumPy, every vertex and hinge at once (float64): the reference the bind kernels
+(``kernels/bind.py``) are tested against, in the kernels' order of operations: the pyramid
+coordinates with :func:`reconstruct` (Algorithm 1 for every vertex), and the bending hinges
+(:func:`host_hinges`)."""
 
 from __future__ import annotations
 
@@ -9,6 +10,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from pyramid_warp.core.bind import MAX_ABS_WEIGHT_SUM, FreezeReason, PyramidCoordinates
+from pyramid_warp.core.hinges import Hinges
+from pyramid_warp.core.hinges import _diagonal_hinges as diagonal_hinges
+from pyramid_warp.core.topology import corners_along_faces
 from pyramid_warp.core.topology import Topology
 from pyramid_warp.kernels import bind as KBIND
 
@@ -217,3 +221,94 @@ def _cross(a, b):
 
 def _magnitude(points):
     return np.abs(points).max(axis=1)
+
+
+def host_hinges(face_vertex_counts, face_vertex_indices, rest_points: np.ndarray) -> Hinges:
+    """:func:`pyramid_warp.core.hinges.build_hinges` in NumPy: the edges paired by a stable argsort,
+    the copies of a hinge merged by a lexsort, the angles and sensitivities of
+    :func:`host_hinge_measures`, the slots by a stable argsort."""
+    rest = np.asarray(rest_points, dtype=np.float64)
+    n = len(rest)
+    counts = np.asarray(face_vertex_counts, dtype=np.int64).ravel()
+    indices = np.asarray(face_vertex_indices, dtype=np.int64).ravel()
+    corner, _ = corners_along_faces(counts, indices)
+    edge_hinges = _host_edge_hinges(n, corner(0), corner(1), corner(2), corner(-1))
+    inner_hinges = diagonal_hinges(counts, indices)
+    vertices, share = _host_merge(np.concatenate([edge_hinges[0], inner_hinges[0]]),
+                                  np.concatenate([edge_hinges[1], inner_hinges[1]]))
+    angle, grad2, valid = host_hinge_measures(rest, vertices)
+    vertices, share, angle, grad2 = vertices[valid], share[valid], angle[valid], grad2[valid]
+    sensitivity = grad2 / np.median(grad2) if grad2.size else grad2
+
+    flat = vertices.ravel()
+    slots = np.argsort(flat, kind="stable")
+    offsets = np.concatenate([[0], np.cumsum(np.bincount(flat, minlength=n))])
+    corner_slot = np.empty(flat.size, dtype=np.int32)
+    corner_slot[slots] = np.arange(flat.size)
+    return Hinges(vertices=vertices.astype(np.int32), share=share, rest_angle=angle, sensitivity=sensitivity,
+                  offsets=offsets.astype(np.int32), hinge=(slots // 4).astype(np.int32),
+                  role=(slots % 4).astype(np.int32), corner_slot=corner_slot)
+
+
+def _host_edge_hinges(n: int, start, end, after, before):
+    """Hinges (a, b, c, d) across the edges shared by two faces wound against each other: per
+    half-edge (start -> end) its face's wings ``after`` (the corner after end) and ``before`` (the
+    one before start); the two faces' "after" wings make one hinge, their "before" wings another,
+    half each."""
+    key = np.minimum(start, end) * (n + 1) + np.maximum(start, end)
+    order = np.argsort(key, kind="stable")
+    sorted_key = key[order]
+    pair = np.flatnonzero(sorted_key[1:] == sorted_key[:-1])
+    # An edge used by three or more faces has runs longer than two: not a hinge.
+    pair = pair[~np.isin(pair - 1, pair) & ~np.isin(pair + 1, pair)]
+    first, second = order[pair], order[pair + 1]
+    consistent = start[first] == end[second]
+    first, second = first[consistent], second[consistent]
+    a, b = start[first], end[first]
+    hinges = np.concatenate([np.stack([a, b, after[first], after[second]], axis=1),
+                             np.stack([a, b, before[first], before[second]], axis=1)])
+    return hinges, np.full(len(hinges), 0.5)
+
+
+def _host_merge(vertices: np.ndarray, share: np.ndarray):
+    """Each hinge written with a < b (its mirror (b, a, d, c) is the same hinge), and the copies of
+    one hinge merged into one, their shares summed (a quad's diagonal from either end, the one
+    hinge between two triangles); sorted by corners, so the order does not depend on the listing."""
+    mirror = vertices[:, 0] > vertices[:, 1]
+    vertices = np.where(mirror[:, None], vertices[:, [1, 0, 3, 2]], vertices).astype(np.int64)
+    if not len(vertices):
+        return vertices.reshape(0, 4), share
+    n = int(vertices.max()) + 1  # rows by (a, b), then (c, d): np.unique(axis=0) is far slower
+    order = np.lexsort((vertices[:, 2] * n + vertices[:, 3], vertices[:, 0] * n + vertices[:, 1]))
+    rows = vertices[order]
+    head = np.concatenate([[True], np.any(rows[1:] != rows[:-1], axis=1)])
+    group = np.cumsum(head) - 1
+    return rows[head], np.bincount(group, weights=share[order], minlength=int(head.sum()))
+
+
+def host_hinge_measures(points: np.ndarray, vertices: np.ndarray):
+    """Each hinge's angle, |d angle / d corners|^2 (of ``hinge_angle_gradients``) and validity (no
+    collapsed edge or triangle) in NumPy: the reference ``kernels.bind.hinge_measures`` is tested
+    against, in its order of operations."""
+    a = points[vertices[:, 0]]
+    edge, wing_c, wing_d = (points[vertices[:, m]] - a for m in (1, 2, 3))
+    n1, n2 = _cross(edge, wing_c), _cross(wing_d, edge)
+    length2 = _dot(edge, edge)
+    q1, q2 = _dot(n1, n1), _dot(n2, n2)
+    valid = (length2 > 0.0) & (q1 > 1e-24 * length2 ** 2) & (q2 > 1e-24 * length2 ** 2)
+    length2, q1, q2 = (np.where(valid, v, 1.0) for v in (length2, q1, q2))
+    length = np.sqrt(length2)
+    # atan2 of the angle's sine and cosine, both scaled by |n1| |n2| |e|.
+    angle = np.arctan2(_dot(_cross(n2, n1), edge), length * _dot(n1, n2))
+    # g_c = n1 |e| / q1 and g_d = n2 |e| / q2; g_a and g_b combine n1 / q1 and n2 / q2 by the wings'
+    # positions along e (|n1|^2 = q1, |n2|^2 = q2, their dot product the cross terms').
+    c_along, d_along = _dot(wing_c, edge) / length, _dot(wing_d, edge) / length
+    coupling = 2.0 * _dot(n1, n2) / (q1 * q2)
+    ga2 = (c_along - length) ** 2 / q1 + (d_along - length) ** 2 / q2 + (c_along - length) * (d_along - length) * coupling
+    gb2 = c_along ** 2 / q1 + d_along ** 2 / q2 + c_along * d_along * coupling
+    grad2 = ga2 + gb2 + length2 / q1 + length2 / q2
+    return np.where(valid, angle, 0.0), np.where(valid, grad2, 0.0), valid
+
+
+def _dot(a, b):
+    return a[:, 0] * b[:, 0] + a[:, 1] * b[:, 1] + a[:, 2] * b[:, 2]

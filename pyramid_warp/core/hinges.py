@@ -20,11 +20,11 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+import warp as wp
 
+from ..kernels import bind as KBIND
+from ..launch import launch_vertices
 from .topology import corners_along_faces
-
-#: Hinges measured at once at bind (their float64 temporaries, about 1.5 MB each, stay in cache).
-MEASURE_BLOCK = 1 << 16
 
 
 @dataclass(frozen=True)
@@ -59,47 +59,54 @@ class Hinges:
         return len(self.vertices)
 
 
-def build_hinges(face_vertex_counts, face_vertex_indices, rest_points: np.ndarray) -> Hinges:
+def build_hinges(face_vertex_counts, face_vertex_indices, rest_points: np.ndarray, device: str = "cpu") -> Hinges:
     """The hinges of a polygon mesh (``Topology.face_vertex_counts`` / ``face_vertex_indices``) at
     ``rest_points``.  Edges on an open boundary, edges of more than two faces, edges wound the same
-    way by both faces and hinges with a collapsed rest triangle are left out."""
+    way by both faces and hinges with a collapsed rest triangle are left out.
+
+    Which corners form hinges is found on the host; the sorts and the per-hinge arithmetic (rest
+    angles, sensitivities, the per-vertex slots) run on ``device`` in float64
+    (``kernels.bind.hinge_measures`` and ``hinge_slots``).  Call :func:`load_hinge_kernels` first
+    when another thread may load ``kernels.bind`` at the same time."""
     rest = np.asarray(rest_points, dtype=np.float64)
     n = len(rest)
     counts = np.asarray(face_vertex_counts, dtype=np.int64).ravel()
-    indices = np.asarray(face_vertex_indices, dtype=np.int64).ravel()
+    indices = np.asarray(face_vertex_indices).ravel().astype(np.int32)  # vertex ids: int32 like Hinges'
     corner, _ = corners_along_faces(counts, indices)
-    edge_hinges = _edge_hinges(n, corner(0), corner(1), corner(2), corner(-1))
+    edge_hinges = _edge_hinges(n, corner(0), corner(1), corner(2), corner(-1), device)
     inner_hinges = _diagonal_hinges(counts, indices)
     vertices, share = _merge(np.concatenate([edge_hinges[0], inner_hinges[0]]),
-                             np.concatenate([edge_hinges[1], inner_hinges[1]]))
-    # In blocks that stay in cache: the whole mesh's (H, 3) temporaries make it memory-bound.
-    blocks = [_angles_and_sensitivities(rest, vertices[start:start + MEASURE_BLOCK])
-              for start in range(0, max(len(vertices), 1), MEASURE_BLOCK)]
-    angle, grad2, valid = (np.concatenate(parts) for parts in zip(*blocks))
-    vertices, share, angle, grad2 = vertices[valid], share[valid], angle[valid], grad2[valid]
-    sensitivity = grad2 / np.median(grad2) if grad2.size else grad2
-
-    flat = vertices.ravel()
-    slots = np.argsort(flat, kind="stable")
-    offsets = np.concatenate([[0], np.cumsum(np.bincount(flat, minlength=n))])
-    corner_slot = np.empty(flat.size, dtype=np.int32)
-    corner_slot[slots] = np.arange(flat.size)
-    return Hinges(vertices=vertices.astype(np.int32), share=share, rest_angle=angle, sensitivity=sensitivity,
-                  offsets=offsets.astype(np.int32), hinge=(slots // 4).astype(np.int32),
-                  role=(slots % 4).astype(np.int32), corner_slot=corner_slot)
+                             np.concatenate([edge_hinges[1], inner_hinges[1]]), device)
+    with wp.ScopedDevice(device):
+        angle, grad2, valid = _measure(_on_device(rest, wp.vec3d, device), vertices, device)
+        if not valid.all():
+            keep = valid != 0
+            vertices, share, angle, grad2 = vertices[keep], share[keep], angle[keep], grad2[keep]
+        sensitivity = grad2 / np.median(grad2) if grad2.size else grad2
+        offsets, hinge, role, corner_slot = _slots(n, vertices, device)
+    return Hinges(vertices=vertices, share=share, rest_angle=angle, sensitivity=sensitivity,
+                  offsets=offsets, hinge=hinge, role=role, corner_slot=corner_slot)
 
 
-def _edge_hinges(n: int, start, end, after, before):
+def load_hinge_kernels(device: str) -> None:
+    """Load the hinge kernels' module on ``device`` (Warp loads a module on its first launch, which
+    must not happen on two threads at once: the bind builds the hinges beside the pyramid
+    coordinates, whose kernels share the module)."""
+    wp.load_module(KBIND, device=device)
+
+
+def _edge_hinges(n: int, start, end, after, before, device):
     """Hinges (a, b, c, d) across the edges shared by two faces wound against each other: per
     half-edge (start -> end) its face's wings ``after`` (the corner after end) and ``before`` (the
     one before start); the two faces' "after" wings make one hinge, their "before" wings another,
     half each."""
-    key = np.minimum(start, end) * (n + 1) + np.maximum(start, end)
-    order = np.argsort(key, kind="stable")
-    sorted_key = key[order]
-    pair = np.flatnonzero(sorted_key[1:] == sorted_key[:-1])
+    low, high = np.minimum(start, end), np.maximum(start, end)
+    order = stable_order([low.astype(np.int32, copy=False), high.astype(np.int32, copy=False)], n, device)
+    sorted_key = (low * np.int64(n + 1) + high)[order]
+    same = sorted_key[1:] == sorted_key[:-1]
     # An edge used by three or more faces has runs longer than two: not a hinge.
-    pair = pair[~np.isin(pair - 1, pair) & ~np.isin(pair + 1, pair)]
+    alone = np.concatenate([[True], ~same[:-1]]) & np.concatenate([~same[1:], [True]]) if same.size else same
+    pair = np.flatnonzero(same & alone)
     first, second = order[pair], order[pair + 1]
     consistent = start[first] == end[second]
     first, second = first[consistent], second[consistent]
@@ -116,38 +123,110 @@ def _diagonal_hinges(counts, indices):
     starts = np.concatenate(([0], np.cumsum(counts)[:-1]))
     per_face = np.where(counts >= 4, counts * (counts - 3), 0)
     if not per_face.any():
-        return np.zeros((0, 4), dtype=np.int64), np.zeros(0)
+        return np.zeros((0, 4), dtype=indices.dtype), np.zeros(0)
     face = np.repeat(np.arange(len(counts)), per_face)
     m = np.arange(per_face.sum()) - np.repeat(np.cumsum(per_face) - per_face, per_face)
     size = counts[face]
     k, j = m // (size - 3), m % (size - 3) + 2
 
-    def at(offset):
-        return indices[starts[face] + (k + offset) % size]
+    def at(offset):  # offset in [0, size]: k + offset wraps at most once
+        along = k + offset
+        return indices[starts[face] + np.where(along >= size, along - size, along)]
 
     hinges = np.stack([at(j), at(0), at(j - 1), at(j + 1)], axis=1)
     return hinges, 1.0 / size
 
 
-def _merge(vertices: np.ndarray, share: np.ndarray):
+def _merge(vertices: np.ndarray, share: np.ndarray, device):
     """Each hinge written with a < b (its mirror (b, a, d, c) is the same hinge), and the copies of
     one hinge merged into one, their shares summed (a quad's diagonal from either end, the one
     hinge between two triangles); sorted by corners, so the order does not depend on the listing."""
-    mirror = vertices[:, 0] > vertices[:, 1]
-    vertices = np.where(mirror[:, None], vertices[:, [1, 0, 3, 2]], vertices).astype(np.int64)
     if not len(vertices):
-        return vertices.reshape(0, 4), share
-    n = int(vertices.max()) + 1  # rows by (a, b), then (c, d): np.unique(axis=0) is far slower
-    order = np.lexsort((vertices[:, 2] * n + vertices[:, 3], vertices[:, 0] * n + vertices[:, 1]))
-    rows = vertices[order]
-    head = np.concatenate([[True], np.any(rows[1:] != rows[:-1], axis=1)])
-    group = np.cumsum(head) - 1
-    return rows[head], np.bincount(group, weights=share[order], minlength=int(head.sum()))
+        return np.zeros((0, 4), dtype=np.int32), share
+    mirror = vertices[:, 0] > vertices[:, 1]
+    columns = [np.where(mirror, vertices[:, swap], vertices[:, m]).astype(np.int32, copy=False)
+               for m, swap in enumerate((1, 0, 3, 2))]
+    order = stable_order(columns, int(vertices.max()) + 1, device)
+    rows = np.empty((len(order), 4), dtype=np.int32)
+    for m, column in enumerate(columns):
+        rows[:, m] = column[order]
+    head = np.empty(len(order), dtype=bool)
+    head[0] = True
+    np.any(rows[1:] != rows[:-1], axis=1, out=head[1:])
+    group = np.cumsum(head, dtype=np.int32) - 1
+    return rows[head], np.bincount(group, weights=share[order], minlength=int(group[-1]) + 1)
 
 
-def hinge_angles(points, vertices: np.ndarray) -> np.ndarray:
-    """Signed bend angle of each hinge (the convention of ``kernels/bending.py``): 0 when flat."""
-    return _angles_and_sensitivities(np.asarray(points, dtype=np.float64), np.asarray(vertices))[0]
+def stable_order(columns: list[np.ndarray], size: int, device) -> np.ndarray:
+    """The permutation (int32) that sorts rows by ``columns`` (int32 in [0, size), the most
+    significant first), ties in row order: a stable pass a column from the last, each a one-thread
+    counting sort on the CPU (:func:`counting_pass`), Warp's radix sort on a GPU (:func:`radix_pass`)."""
+    order = np.arange(len(columns[0]), dtype=np.int32)
+    if len(order) < 2:
+        return order
+    on_cpu = wp.get_device(device).is_cpu
+    for column in reversed(columns):
+        order = counting_pass(column, order, size) if on_cpu else radix_pass(column, order, size, device)
+    return order
+
+
+def counting_pass(keys: np.ndarray, order: np.ndarray, size: int) -> np.ndarray:
+    """``order`` stably sorted by ``keys[order]`` (int32 in [0, size)) on the CPU, in one pass of the
+    items (``kernels.bind.counting_sort``)."""
+    sorted_order = np.empty(len(order), dtype=np.int32)
+    wp.launch(KBIND.counting_sort, dim=1, device="cpu",
+              inputs=[_on_device(keys, wp.int32, "cpu"), _on_device(order, wp.int32, "cpu"),
+                      wp.zeros(size + 1, dtype=wp.int32, device="cpu"), _on_device(sorted_order, wp.int32, "cpu")])
+    return sorted_order
+
+
+def radix_pass(keys: np.ndarray, order: np.ndarray, size: int, device) -> np.ndarray:
+    """``order`` stably sorted by ``keys[order]`` (int32 in [0, size)): Warp's radix sort."""
+    count = len(order)
+    # The radix sort wants room for twice the items in both arrays.
+    sorted_keys, sorted_order = np.empty(2 * count, dtype=np.int32), np.empty(2 * count, dtype=np.int32)
+    sorted_keys[:count], sorted_order[:count] = keys[order], order
+    keys_device, order_device = wp.array(sorted_keys, device=device), wp.array(sorted_order, device=device)
+    wp.utils.radix_sort_pairs(keys_device, order_device, count, end_bit=max(size - 1, 1).bit_length())
+    return order_device[:count].numpy()
+
+
+def _on_device(values: np.ndarray, dtype, device) -> wp.array:
+    """``values`` as a Warp array on ``device``: the same memory on the CPU, a copy on a GPU."""
+    return wp.array(values, dtype=dtype, device=device, copy=False)
+
+
+def _measure(points: wp.array, vertices: np.ndarray, device):
+    """Each hinge's angle, |d angle / d corners|^2 and validity at ``points`` (``kernels.bind.hinge_measures``)."""
+    count = len(vertices)
+    slots = max(count, 1)
+    angle, grad2 = wp.empty(slots, dtype=wp.float64), wp.empty(slots, dtype=wp.float64)
+    valid = wp.empty(slots, dtype=wp.uint8)
+    corners = _on_device(np.ascontiguousarray(vertices, dtype=np.int32).reshape(-1, 4), wp.vec4i, device)
+    launch_vertices(KBIND.hinge_measures, count, [], [points, corners, angle, grad2, valid], device)
+    return angle.numpy()[:count], grad2.numpy()[:count], valid.numpy()[:count]
+
+
+def _slots(n: int, vertices: np.ndarray, device):
+    """The per-vertex hinge slots (CSR over the offsets, in hinge order within a vertex): offsets,
+    hinge, role and corner_slot of :class:`Hinges` (``kernels.bind.hinge_slots``)."""
+    flat = vertices.ravel()
+    offsets = np.zeros(n + 1, dtype=np.int32)
+    np.cumsum(np.bincount(flat, minlength=n), out=offsets[1:])
+    sorted_corners = stable_order([flat], n, device)
+    size = max(len(flat), 1)
+    hinge, role, corner_slot = (wp.empty(size, dtype=wp.int32) for _ in range(3))
+    launch_vertices(KBIND.hinge_slots, len(flat), [], [_on_device(sorted_corners, wp.int32, device), hinge, role,
+                                                       corner_slot], device)
+    return offsets, hinge.numpy()[:len(flat)], role.numpy()[:len(flat)], corner_slot.numpy()[:len(flat)]
+
+
+def hinge_angles(points, vertices: np.ndarray, device: str = "cpu") -> np.ndarray:
+    """Signed bend angle of each hinge (the convention of ``kernels/bending.py``): 0 when flat; the
+    bind's rest angles are these at the rest pose."""
+    with wp.ScopedDevice(device):
+        points = _on_device(np.ascontiguousarray(points, dtype=np.float64), wp.vec3d, device)
+        return _measure(points, np.asarray(vertices), device)[0]
 
 
 def hinge_angle_gradients(points, vertices: np.ndarray) -> np.ndarray:
@@ -167,39 +246,3 @@ def hinge_angle_gradients(points, vertices: np.ndarray) -> np.ndarray:
     ga = n1 * along(c, b) / q1[:, None] + n2 * along(d, b) / q2[:, None]
     gb = -(n1 * along(c, a) / q1[:, None] + n2 * along(d, a) / q2[:, None])
     return np.stack([ga, gb, gc, gd], axis=1)
-
-
-def _angles_and_sensitivities(points: np.ndarray, vertices: np.ndarray):
-    """Each hinge's angle, |d angle / d corners|^2 (of :func:`hinge_angle_gradients`) and validity (no
-    collapsed edge or triangle), without the (H, 4, 3) gradients a million-vertex bind cannot afford
-    to stack."""
-    a = points[vertices[:, 0]]
-    edge, wing_c, wing_d = (points[vertices[:, m]] - a for m in (1, 2, 3))
-    n1, n2 = _cross(edge, wing_c), _cross(wing_d, edge)
-    length2 = _dot(edge, edge)
-    q1, q2 = _dot(n1, n1), _dot(n2, n2)
-    valid = (length2 > 0.0) & (q1 > 1e-24 * length2 ** 2) & (q2 > 1e-24 * length2 ** 2)
-    length2, q1, q2 = (np.where(valid, v, 1.0) for v in (length2, q1, q2))
-    length = np.sqrt(length2)
-    # atan2 of the angle's sine and cosine, both scaled by |n1| |n2| |e|.
-    angle = np.arctan2(_dot(_cross(n2, n1), edge), length * _dot(n1, n2))
-    # g_c = n1 |e| / q1 and g_d = n2 |e| / q2; g_a and g_b combine n1 / q1 and n2 / q2 by the wings'
-    # positions along e (|n1|^2 = q1, |n2|^2 = q2, their dot product the cross terms').
-    c_along, d_along = _dot(wing_c, edge) / length, _dot(wing_d, edge) / length
-    coupling = 2.0 * _dot(n1, n2) / (q1 * q2)
-    ga2 = (c_along - length) ** 2 / q1 + (d_along - length) ** 2 / q2 + (c_along - length) * (d_along - length) * coupling
-    gb2 = c_along ** 2 / q1 + d_along ** 2 / q2 + c_along * d_along * coupling
-    grad2 = ga2 + gb2 + length2 / q1 + length2 / q2
-    return np.where(valid, angle, 0.0), np.where(valid, grad2, 0.0), valid
-
-
-def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    out = np.empty_like(a)
-    out[:, 0] = a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1]
-    out[:, 1] = a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2]
-    out[:, 2] = a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]
-    return out
-
-
-def _dot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    return a[:, 0] * b[:, 0] + a[:, 1] * b[:, 1] + a[:, 2] * b[:, 2]

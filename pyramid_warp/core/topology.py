@@ -232,7 +232,7 @@ def build_topology(num_points: int, face_vertex_counts, face_vertex_indices, non
 
 
 def corners_along_faces(counts: np.ndarray, indices: np.ndarray):
-    """For every corner of the polygons (int64 ``counts`` and ``indices``, as in USD): a function
+    """For every corner of the polygons (int64 ``counts``, integer ``indices``, as in USD): a function
     ``corner(offset)`` giving the vertex ``offset`` corners along that corner's face in winding order
     (0: its own, -1: the one before it), and the size of that corner's face."""
     starts = np.concatenate(([0], np.cumsum(counts)[:-1]))
@@ -240,9 +240,18 @@ def corners_along_faces(counts: np.ndarray, indices: np.ndarray):
     first = starts[face]
     local = np.arange(len(indices)) - first
     size = counts[face]
+    smallest = int(size.min()) if len(size) else 0
 
     def corner(offset: int) -> np.ndarray:
-        return indices[first + (local + offset) % size]
+        along = local + offset
+        # Within the smallest face's size one wrap suffices (cheaper than a modulo).
+        if 0 < offset <= smallest:
+            along = np.where(along >= size, along - size, along)
+        elif -smallest <= offset < 0:
+            along = np.where(along < 0, along + size, along)
+        elif offset:
+            along %= size
+        return indices[first + along]
 
     return corner, size
 
