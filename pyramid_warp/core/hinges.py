@@ -147,14 +147,17 @@ def _merge(vertices: np.ndarray, share: np.ndarray, device):
     columns = [np.where(mirror, vertices[:, swap], vertices[:, m]).astype(np.int32, copy=False)
                for m, swap in enumerate((1, 0, 3, 2))]
     order = stable_order(columns, int(vertices.max()) + 1, device)
-    rows = np.empty((len(order), 4), dtype=np.int32)
-    for m, column in enumerate(columns):
-        rows[:, m] = column[order]
-    head = np.empty(len(order), dtype=bool)
+    columns = [column[order] for column in columns]
+    head = np.zeros(len(order), dtype=bool)
     head[0] = True
-    np.any(rows[1:] != rows[:-1], axis=1, out=head[1:])
-    group = np.cumsum(head, dtype=np.int32) - 1
-    return rows[head], np.bincount(group, weights=share[order], minlength=int(group[-1]) + 1)
+    for column in columns:
+        head[1:] |= column[1:] != column[:-1]
+    starts = np.flatnonzero(head)
+    merged = np.empty((len(starts), 4), dtype=np.int32)
+    for m, column in enumerate(columns):
+        merged[:, m] = column[starts]
+    # The copies of a hinge are consecutive: their shares summed in the order they were listed.
+    return merged, np.add.reduceat(share[order], starts)
 
 
 def stable_order(columns: list[np.ndarray], size: int, device) -> np.ndarray:
