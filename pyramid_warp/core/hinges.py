@@ -68,16 +68,18 @@ def build_hinges(face_vertex_counts, face_vertex_indices, rest_points: np.ndarra
     angles, sensitivities, the per-vertex slots) run on ``device`` in float64
     (``kernels.bind.hinge_measures`` and ``hinge_slots``).  Call :func:`load_hinge_kernels` first
     when another thread may load ``kernels.bind`` at the same time."""
-    rest = np.asarray(rest_points, dtype=np.float64)
+    rest = np.ascontiguousarray(rest_points, dtype=np.float64)
     n = len(rest)
     counts = np.asarray(face_vertex_counts, dtype=np.int64).ravel()
     indices = np.asarray(face_vertex_indices).ravel().astype(np.int32)  # vertex ids: int32 like Hinges'
     corner, _ = corners_along_faces(counts, indices)
-    edge_hinges = _edge_hinges(n, corner(0), corner(1), corner(2), corner(-1), device)
-    inner_hinges = _diagonal_hinges(counts, indices)
-    vertices, share = _merge(np.concatenate([edge_hinges[0], inner_hinges[0]]),
-                             np.concatenate([edge_hinges[1], inner_hinges[1]]), device)
+    # Scoped: the bind builds the hinges on a thread of their own, where no device is current.
     with wp.ScopedDevice(device):
+        edge_hinges = _edge_hinges(n, corner(0), corner(1), corner(2), corner(-1), device)
+        inner_hinges = _diagonal_hinges(counts, indices)
+        vertices, share = _merge(np.concatenate([edge_hinges[0], inner_hinges[0]]),
+                                 np.concatenate([edge_hinges[1], inner_hinges[1]]), device)
+        del edge_hinges, inner_hinges
         angle, grad2, valid = _measure(_on_device(rest, wp.vec3d, device), vertices, device)
         if not valid.all():
             keep = valid != 0
