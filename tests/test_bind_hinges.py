@@ -38,6 +38,19 @@ def open_grid_with_degenerate_triangles():
     return points, counts, indices
 
 
+def grid_with_a_fin_and_a_flipped_face():
+    """A triangle grid with a third face on one interior edge (a fin: no hinge there) and one face
+    wound against its neighbours (its edges are no hinges either)."""
+    points, counts, indices = meshes.bumpy_grid(10)
+    triangles = indices.reshape(-1, 3).copy()
+    a, b, _ = triangles[44]
+    fin_tip = len(points)
+    points = np.vstack([points, 0.5 * (points[a] + points[b]) + [0.0, 0.0, 0.3]])
+    triangles[100] = triangles[100, ::-1]
+    triangles = np.vstack([triangles, [a, b, fin_tip]])
+    return points, np.full(len(triangles), 3), triangles.ravel()
+
+
 def quad_tube():
     return tube_mesh(24, 16, 6.0, 1.0)
 
@@ -56,6 +69,7 @@ def cesium_man():
 
 
 MESHES = {"quad tube": quad_tube, "open grid, degenerate triangles": open_grid_with_degenerate_triangles,
+          "fin and flipped face": grid_with_a_fin_and_a_flipped_face,
           "polygons": lambda: meshes.polygon_sphere(2), "CesiumMan": cesium_man}
 
 
@@ -75,6 +89,15 @@ def test_the_device_hinges_agree_with_the_numpy_reference(mesh, device):
     reference = host_hinges(counts, indices, points)
     assert reference.count > 100
     assert_hinges_agree(build_hinges(counts, indices, points, device), reference)
+
+
+def test_a_fin_and_a_flipped_face_lose_their_hinges():
+    points, counts, indices = grid_with_a_fin_and_a_flipped_face()
+    intact = meshes.bumpy_grid(10)
+    hinges = build_hinges(counts, indices, points)
+    # The fin's edge and the flipped face's three edges, both pairings of each lost.
+    assert build_hinges(intact[1], intact[2], intact[0]).count - hinges.count == 4
+    assert np.all(hinges.vertices < len(points) - 1)  # the fin's tip is in no hinge
 
 
 def test_the_reference_leaves_the_collapsed_hinges_out():

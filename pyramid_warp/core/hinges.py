@@ -105,10 +105,9 @@ def _edge_hinges(n: int, start, end, after, before, device):
     low, high = np.minimum(start, end), np.maximum(start, end)
     order = stable_order([low.astype(np.int32, copy=False), high.astype(np.int32, copy=False)], n, device)
     sorted_key = (low * np.int64(n + 1) + high)[order]
-    same = sorted_key[1:] == sorted_key[:-1]
-    # An edge used by three or more faces has runs longer than two: not a hinge.
-    alone = np.concatenate([[True], ~same[:-1]]) & np.concatenate([~same[1:], [True]]) if same.size else same
-    pair = np.flatnonzero(same & alone)
+    same = np.concatenate([[False], sorted_key[1:] == sorted_key[:-1], [False]])
+    # Runs of two equal keys: an edge used by three or more faces has a longer run, and is no hinge.
+    pair = np.flatnonzero(same[1:-1] & ~same[:-2] & ~same[2:])
     first, second = order[pair], order[pair + 1]
     consistent = start[first] == end[second]
     first, second = first[consistent], second[consistent]
