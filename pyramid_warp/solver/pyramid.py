@@ -425,8 +425,12 @@ class PyramidSolver:
 
     def _per_slot_vertex_sum(self, per_slot: np.ndarray) -> np.ndarray:
         """Per vertex, the sum of a per-hinge-slot value over its slots (``Hinges.offsets``)."""
-        n = self.model.num_points
-        return np.bincount(np.repeat(np.arange(n), np.diff(self.hinges.offsets)), weights=per_slot, minlength=n)
+        starts = self.hinges.offsets[:-1]
+        # Over the contiguous slot lists (no per-slot vertex ids to expand); a vertex without slots adds 0.
+        has_slots = starts < self.hinges.offsets[1:]
+        total = np.zeros(self.model.num_points)
+        total[has_slots] = np.add.reduceat(per_slot, starts[has_slots]) if has_slots.any() else 0.0
+        return total
 
     def set_scale_safe(self, mask: np.ndarray) -> None:
         """Which vertices rebuild their height from scale-safe slopes (the rest use the absolute
