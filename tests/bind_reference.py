@@ -11,9 +11,10 @@ import numpy as np
 
 from pyramid_warp.core.bind import MAX_ABS_WEIGHT_SUM, FreezeReason, PyramidCoordinates
 from pyramid_warp.core.hinges import Hinges
+# Which corners form hinges is the product's (the reference pairs and merges them on its own).
 from pyramid_warp.core.hinges import _diagonal_hinges as diagonal_hinges
-from pyramid_warp.core.topology import corners_along_faces
-from pyramid_warp.core.topology import Topology
+from pyramid_warp.core.hinges import _hinges_across as hinges_across
+from pyramid_warp.core.topology import Topology, corners_along_faces
 from pyramid_warp.kernels import bind as KBIND
 
 
@@ -251,10 +252,8 @@ def host_hinges(face_vertex_counts, face_vertex_indices, rest_points: np.ndarray
 
 
 def _host_edge_hinges(n: int, start, end, after, before):
-    """Hinges (a, b, c, d) across the edges shared by two faces wound against each other: per
-    half-edge (start -> end) its face's wings ``after`` (the corner after end) and ``before`` (the
-    one before start); the two faces' "after" wings make one hinge, their "before" wings another,
-    half each."""
+    """The product's hinges across edges (``_hinges_across``), its half-edges paired by a stable
+    argsort of the edge keys."""
     key = np.minimum(start, end) * (n + 1) + np.maximum(start, end)
     order = np.argsort(key, kind="stable")
     sorted_key = key[order]
@@ -263,11 +262,7 @@ def _host_edge_hinges(n: int, start, end, after, before):
     pair = pair[~np.isin(pair - 1, pair) & ~np.isin(pair + 1, pair)]
     first, second = order[pair], order[pair + 1]
     consistent = start[first] == end[second]
-    first, second = first[consistent], second[consistent]
-    a, b = start[first], end[first]
-    hinges = np.concatenate([np.stack([a, b, after[first], after[second]], axis=1),
-                             np.stack([a, b, before[first], before[second]], axis=1)])
-    return hinges, np.full(len(hinges), 0.5)
+    return hinges_across(start, end, after, before, first[consistent], second[consistent])
 
 
 def _host_merge(vertices: np.ndarray, share: np.ndarray):

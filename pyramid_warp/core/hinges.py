@@ -98,10 +98,16 @@ def load_hinge_kernels(device: str) -> None:
 
 
 def _edge_hinges(n: int, start, end, after, before, device):
-    """Hinges (a, b, c, d) across the edges shared by two faces wound against each other: per
-    half-edge (start -> end) its face's wings ``after`` (the corner after end) and ``before`` (the
-    one before start); the two faces' "after" wings make one hinge, their "before" wings another,
-    half each."""
+    """Hinges (a, b, c, d) across the edges shared by two faces wound against each other
+    (:func:`_hinges_across` the half-edge pairs of :func:`_half_edge_pairs`)."""
+    first, second = _half_edge_pairs(n, start, end, device)
+    return _hinges_across(start, end, after, before, first, second)
+
+
+def _half_edge_pairs(n: int, start, end, device):
+    """The two half-edges (start -> end, per corner) of every edge used by exactly two faces, the
+    first in corner order first, in the order of their edges' (lower, higher) vertex ids; both
+    faces wound against each other (the second runs end -> start)."""
     low, high = np.minimum(start, end), np.maximum(start, end)
     order = stable_order([low.astype(np.int32, copy=False), high.astype(np.int32, copy=False)], n, device)
     sorted_key = (low * np.int64(n + 1) + high)[order]
@@ -110,7 +116,13 @@ def _edge_hinges(n: int, start, end, after, before, device):
     pair = np.flatnonzero(same[1:-1] & ~same[:-2] & ~same[2:])
     first, second = order[pair], order[pair + 1]
     consistent = start[first] == end[second]
-    first, second = first[consistent], second[consistent]
+    return first[consistent], second[consistent]
+
+
+def _hinges_across(start, end, after, before, first, second):
+    """The hinges across the edges of half-edge pairs (``first``, ``second``): per half-edge its
+    face's wings ``after`` (the corner after end) and ``before`` (the one before start); the two
+    faces' "after" wings make one hinge, their "before" wings another, half each."""
     a, b = start[first], end[first]
     hinges = np.concatenate([np.stack([a, b, after[first], after[second]], axis=1),
                              np.stack([a, b, before[first], before[second]], axis=1)])
