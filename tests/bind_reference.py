@@ -290,7 +290,8 @@ def host_hinge_measures(points: np.ndarray, vertices: np.ndarray):
     n1, n2 = _cross(edge, wing_c), _cross(wing_d, edge)
     length2 = _dot(edge, edge)
     q1, q2 = _dot(n1, n1), _dot(n2, n2)
-    valid = (length2 > 0.0) & (q1 > 1e-24 * length2 ** 2) & (q2 > 1e-24 * length2 ** 2)
+    threshold = float(KBIND.COLLAPSED_HINGE) * length2 * length2
+    valid = (length2 > 0.0) & (q1 > threshold) & (q2 > threshold)
     length2, q1, q2 = (np.where(valid, v, 1.0) for v in (length2, q1, q2))
     length = np.sqrt(length2)
     # atan2 of the angle's sine and cosine, both scaled by |n1| |n2| |e|.
