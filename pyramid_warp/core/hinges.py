@@ -169,7 +169,7 @@ def _merge(vertices: np.ndarray, share: np.ndarray, device):
     merged = np.empty((len(starts), 4), dtype=np.int32)
     for m, column in enumerate(columns):
         merged[:, m] = column[starts]
-    # The copies of a hinge are consecutive: their shares summed in the order they were listed.
+    # The copies of a hinge are consecutive: their shares summed over each run.
     return merged, np.add.reduceat(share[order], starts)
 
 
