@@ -7,7 +7,9 @@ can be captured in a CUDA graph: ``start_loop_control`` sets the control block, 
 (``bounds_partials`` -> ``merge_bounds`` -> ``finalize_bounds``) stores the residual's normalising
 diagonal, every checked iteration runs ``block_sums`` -> ``finalize_check`` -> ``apply_checkpoint``
 (with the volume term, ``block_sums`` -> ``finalize_volume`` after every sweep sets its multiplier
-for the next one, from the volume that sweep measured ahead), and ``select_result`` copies out the iterate the loop stopped on.
+for the next one, from the volume that sweep measured ahead), then ``remaining_estimate`` (the
+distance to the fixed point the checked residual stands for, and the accuracy stop), and
+``select_result`` copies out the iterate the loop stopped on.
 
 A reduction is two launches: ``block_sums`` (tiled, one partial sum per block) and the finalising
 kernel, one block whose threads add the partials and then all take the same decision (lane 0
@@ -44,6 +46,21 @@ PLAIN_DIVERGENCE_RATIO = wp.constant(10.0)
 STALL_ITERATIONS = 64
 #: After this many rollbacks in one solve the solver stops at the last good checkpoint.
 MAX_ROLLBACKS = wp.constant(10)
+#: The remaining estimate reads the sweep's slow rate from the residual's decay over the last this
+#: many iterations (two checks at the default interval), and over the second half of the run since
+#: the last restart, whichever reads slower.
+ESTIMATE_WINDOW = wp.constant(16)
+#: The gap 1 - rate that the estimate uses is the one read divided by this: over a finite window
+#: faster modes still decay beside the slowest one, so the decay reads a gap too wide (the estimate
+#: too low); measured on the tubes, arms and CesiumMan, the slowest mode's own gap is at most 1.5x
+#: narrower than the one read.
+ESTIMATE_GAP_SAFETY = wp.constant(2.0)
+#: The slowest rate the estimate assumes: where the residual rises or stops falling above round-off,
+#: the estimate is the residual times 1 / (1 - this), i.e. it cannot confirm a target.
+SLOWEST_RATE = wp.constant(1.0 - 1.0e-5)
+#: A residual within this many times the float type's resolution of the coordinates is round-off: its
+#: decay is not read, and the estimate keeps the rate read last above it.
+ROUND_OFF_MARGIN = wp.constant(4.0)
 
 
 @wp.struct
@@ -61,8 +78,11 @@ class LoopControl:
     rollbacks: wp.int32
     action: wp.int32  # what apply_checkpoint does after the current check
     diagonal: wp.float64  # bounding-box diagonal of the input (residual normalisation)
+    coordinate_scale: wp.float64  # the input's largest coordinate magnitude (the float type's resolution)
     num_free: wp.float64  # vertices that are neither locked nor fully stiff (residual normalisation)
     input_finite: wp.int32  # 0 when the input holds a NaN or an infinity (found by the bounds pass)
+    remaining_estimate: wp.float64  # the last check's estimated distance to the fixed point (remaining_estimate)
+    slow_rate: wp.float64  # the plain sweep's slow rate the last residual above round-off read (remaining_estimate)
     volume_lambda: wp.float64  # multiplier of the volume projection at the current iterate
     volume_grad2: wp.float64  # sum |grad_i V|^2 at the current iterate (the multiplier's denominator)
     rest_volume: wp.float64
@@ -156,8 +176,11 @@ def start_loop_control(
     ctl.rollbacks = 0
     ctl.action = ACTION_NONE
     ctl.diagonal = wp.float64(1.0)
+    ctl.coordinate_scale = wp.float64(0.0)
     ctl.num_free = num_free
     ctl.input_finite = 1
+    ctl.remaining_estimate = wp.float64(-1.0)
+    ctl.slow_rate = wp.float64(0.0)
     ctl.volume_lambda = wp.float64(0.0)
     ctl.volume_grad2 = wp.float64(0.0)
     ctl.rest_volume = rest_volume
@@ -252,6 +275,93 @@ def finalize_check(
             j += wp.block_dim()
 
 
+@wp.func
+def plain_rate(decay: wp.float64, omega: wp.float64, gamma: wp.float64):
+    """The plain sweep's eigenvalue lambda of an error mode that decays by ``decay`` an iteration under
+    x_{k+1} = omega (x_k + gamma u_k - x_{k-1}) + x_{k-1}, u_k = (lambda - 1) e_k: the larger root z of
+    z^2 - omega mu z + omega - 1 = 0 with mu = 1 - gamma (1 - lambda), solved for lambda.  Chebyshev
+    damps every mode below its rho to |z| = sqrt(omega - 1); a decay that fast says only that the
+    slow modes are gone, and reads as lambda = rho."""
+    mu = decay
+    if omega > wp.float64(1.0):
+        z = wp.max(decay, wp.sqrt(omega - wp.float64(1.0)))
+        mu = (z * z + omega - wp.float64(1.0)) / (omega * z)
+    return wp.float64(1.0) - (wp.float64(1.0) - mu) / gamma
+
+
+@wp.func
+def window_rate(history: wp.array(dtype=wp.float64), iteration: int, back: int, first: int, interval: int,
+                omega: wp.float64, gamma: wp.float64):
+    """The plain sweep's rate read from the residual's decay from the check at or before ``back``
+    (none before ``first``: 0) to ``iteration``; 1 where the residual did not fall."""
+    if back < first or interval <= 0:
+        return wp.float64(0.0)
+    j = (back // interval) * interval
+    if j < first:
+        return wp.float64(0.0)
+    start = history[j]
+    now = history[iteration]
+    if not (start > wp.float64(0.0)) or not (now < start):
+        return wp.float64(1.0)
+    decay = wp.pow(now / start, wp.float64(1.0) / wp.float64(iteration - j))
+    return plain_rate(decay, omega, gamma)
+
+
+@wp.kernel
+def remaining_estimate(
+    iteration: int,
+    interval: int,
+    accuracy: float,
+    restoring_share: float,
+    epsilon: float,
+    chebyshev: int,
+    delay: int,
+    control: wp.array(dtype=LoopControl),
+    residual_history: wp.array(dtype=wp.float64),
+    omega_schedule: wp.array(dtype=wp.float64),
+):
+    """Single thread, after ``finalize_check``: the distance of x_{k+1} from the fixed point the
+    iteration converges to, as a share of the diagonal (``ctl.remaining_estimate``), and the accuracy
+    stop (``accuracy`` > 0).
+
+    The residual r_k is the plain sweep's update at x_k, whichever way x_k was reached (plain sweeps,
+    Chebyshev or the two-level correction), so |x_k - x*| <= r_k / (1 - lambda), lambda the plain
+    sweep's slowest rate on the pose being solved; x_{k+1} is one step further: the estimate is
+    r_k lambda / (1 - lambda).  r_k counts at least the sweep's round-off (``epsilon``, the float
+    type's, of the largest coordinate: an update the float type cannot resolve).  lambda is the
+    slowest of the rates the residual's decay reads over the last ``ESTIMATE_WINDOW`` iterations and
+    over the second half of the run since the last restart (an accelerated decay turned back into
+    the plain sweep's rate by ``plain_rate``; at round-off, ``ROUND_OFF_MARGIN``, the rate read
+    last), and 1 - ``restoring_share`` (the rate at which the sweep pulls a translation of the skin
+    back: its slowest modes are at least that slow); its gap is narrowed by
+    ``ESTIMATE_GAP_SAFETY``, and it is at most ``SLOWEST_RATE``.  No stop after a rollback, nor
+    without a restoring share."""
+    ctl = control[0]
+    if iteration > ctl.stop_iteration:
+        return
+    resolution = wp.float64(epsilon) * ctl.coordinate_scale / ctl.diagonal
+    residual = wp.sqrt(residual_history[iteration] * residual_history[iteration] + resolution * resolution)
+    first = ctl.restart_iteration
+    if chebyshev != 0 and ctl.rho > wp.float64(0.0):
+        first = first + delay
+    if residual_history[iteration] > wp.float64(ROUND_OFF_MARGIN) * resolution:
+        omega = omega_schedule[iteration]
+        ctl.slow_rate = wp.max(
+            window_rate(residual_history, iteration, iteration - ESTIMATE_WINDOW, first, interval, omega, ctl.gamma),
+            window_rate(residual_history, iteration, wp.min((first + iteration) // 2, iteration - ESTIMATE_WINDOW),
+                        first, interval, omega, ctl.gamma))
+    rate = wp.max(wp.float64(1.0) - wp.float64(restoring_share), ctl.slow_rate)
+    rate = wp.min(wp.float64(1.0) - (wp.float64(1.0) - rate) / wp.float64(ESTIMATE_GAP_SAFETY), wp.float64(SLOWEST_RATE))
+    estimate = residual * rate / (wp.float64(1.0) - rate)
+    if not wp.isfinite(estimate):
+        estimate = wp.float64(1.0e300)
+    ctl.remaining_estimate = estimate
+    if (accuracy > 0.0 and restoring_share > 0.0 and ctl.action != ACTION_ROLLBACK
+            and estimate <= wp.float64(accuracy)):
+        ctl.stop_iteration = iteration
+    control[0] = ctl
+
+
 @wp.kernel
 def finalize_volume(iteration: int, partials: wp.array2d(dtype=wp.float64), control: wp.array(dtype=LoopControl)):
     """One block: the multiplier of the linearised volume projection, x_i -> x_i + lambda g_i
@@ -327,7 +437,8 @@ def merge_bounds(lower: wp.array(dtype=wp.vec3d), upper: wp.array(dtype=wp.vec3d
 
 @wp.kernel
 def finalize_bounds(lower: wp.array(dtype=wp.vec3d), upper: wp.array(dtype=wp.vec3d), control: wp.array(dtype=LoopControl)):
-    """Single thread: store the input's bounding-box diagonal (at least a tiny positive value)."""
+    """Single thread: store the input's bounding-box diagonal (at least a tiny positive value) and its
+    largest coordinate magnitude."""
     big = wp.float64(1.0e300)
     lo = wp.vec3d(big, big, big)
     hi = wp.vec3d(-big, -big, -big)
@@ -343,6 +454,10 @@ def finalize_bounds(lower: wp.array(dtype=wp.vec3d), upper: wp.array(dtype=wp.ve
     if not wp.isfinite(diagonal) or diagonal <= wp.float64(1.0e-300):
         diagonal = wp.float64(1.0)
     ctl.diagonal = diagonal
+    scale = wp.float64(0.0)
+    for c in range(3):
+        scale = wp.max(scale, wp.max(wp.abs(lo[c]), wp.abs(hi[c])))
+    ctl.coordinate_scale = scale
     control[0] = ctl
 
 

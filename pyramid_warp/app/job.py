@@ -19,7 +19,6 @@ from ..settings import MAX_ITERATIONS, UP_VECTORS, SolverConfig
 from ..solver.dynamics import energy_grew
 from ..solver.height_probe import MAX_STRAIN_RATIO
 from ..solver.output import FrameOutput, carry_displacement
-from ..solver.pyramid import ACCURACY_MARGIN
 from ..usd.reader import SkinSource, SolveFrame
 from . import shot_state
 from .background_writer import HostFrame
@@ -478,8 +477,7 @@ class SkinJob:
         if self.config.accuracy > 0.0 and row["iteration_cap_reached"]:
             estimate = row["remaining_estimate"]
             reached = ("no estimate (nothing attracts the skin)" if estimate is None else
-                       f"remaining estimate {estimate:.2g}; a frame stops below {self.config.accuracy / ACCURACY_MARGIN:g}, "
-                       f"{ACCURACY_MARGIN:g}x under the target, as the estimate can read low")
+                       f"remaining estimate {estimate:.2g}")
             warnings.append(f"{self.skin.path}: accuracy {self.config.accuracy:g} not confirmed in {row['iterations']} "
                             f"iterations ({reached}); raise iterations, or accuracy to what the frame reached")
         elif self.config.tolerance > 0.0 and row["iteration_cap_reached"]:

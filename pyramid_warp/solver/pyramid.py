@@ -63,11 +63,6 @@ BENDING_SENSITIVITY_CAP = 30.0
 #: The bending band's dead band, in ulps of pi of the solve's float type: an angle is measured to a
 #: few ulps of its size, so a change that small is round-off, not a bend to undo.
 BENDING_DEAD_BAND_ULPS = 16.0
-#: The accuracy target stops a solve once its remaining estimate is this many times below the target:
-#: the estimate assumes the error is a uniform slide, while the slowest error gathers where the
-#: attraction is weakest, so the estimate reads up to about 1.5x low on the painted elbow
-#: (benchmarks/RESULTS.md "Speed and accuracy" measures it on every mesh of the study).
-ACCURACY_MARGIN = 2.0
 
 
 @dataclass
@@ -113,8 +108,10 @@ class SolveStats:
         solve_ms: wall time of the solve, including the result's copy to the host.
         remaining_estimate: estimated RMS distance of the result from the fixed point the
             iteration converges to, divided by the input's bounding-box diagonal: the last residual
-            over :func:`restoring_share`; NaN where nothing was measured, or nothing free is pulled
-            toward a fixed point (no attraction: then pins alone hold the skin).
+            times rho / (1 - rho), rho the plain sweep's slow rate read from this solve's own residual
+            decay, at least 1 - :func:`restoring_share` (``kernels.loop_control.remaining_estimate``);
+            NaN where nothing was measured, or nothing free is pulled toward a fixed point (no
+            attraction: then pins alone hold the skin).
     """
 
     iterations: int = 0
@@ -290,7 +287,6 @@ class PyramidSolver:
         self._weights: ConstraintWeights | None = None
         self._num_free = 0.0
         self._restoring_share = 0.0
-        self._stop_residual = config.tolerance
         self._step_target = rest  # the input of the last step (named on a non-finite error)
         self._rho_cache: dict[tuple, float] = {}
         self._coarse_cache: dict[tuple, CoarseCorrection] = {}
@@ -385,7 +381,6 @@ class PyramidSolver:
         self._weights_signature = weights.signature()
         self._num_free = float(np.count_nonzero((weights.stiffness < 1.0) & (weights.locked == 0)))
         self._restoring_share = restoring_share(weights, self._sweep_weight(weights))
-        self._stop_residual = self.stop_residual()
 
     def coarse_correction(self) -> CoarseCorrection:
         """The two-level correction of the uploaded weights (``solver/coarse.py``), built on first use
@@ -397,15 +392,6 @@ class PyramidSolver:
             free = (weights.stiffness < 1.0) & (weights.locked == 0) & (sweep_weight > 0.0)
             self._coarse_cache[key] = CoarseCorrection(self, free, sweep_weight)
         return self._coarse_cache[key]
-
-    def stop_residual(self) -> float:
-        """The residual at which the loop stops for the uploaded weights: ``tolerance``, or the
-        residual whose remaining estimate (residual over :func:`restoring_share`) is ``accuracy``
-        over ``ACCURACY_MARGIN``, whichever is larger; 0 (run every iteration) when neither is set.
-        A host value fixed per weight set, so the device-side check tests the accuracy target with no
-        host synchronisation."""
-        cfg = self.config
-        return max(cfg.tolerance, cfg.accuracy * self._restoring_share / ACCURACY_MARGIN)
 
     def _sweep_weight(self, weights: ConstraintWeights) -> np.ndarray:
         """Each vertex's sum of constraint weights, the global step's denominator (as
@@ -445,6 +431,13 @@ class PyramidSolver:
         """Whether a step runs the automatic rho probe (:meth:`estimate_rho`) for new weights."""
         cfg = self.config
         return cfg.solver == "chebyshev" and cfg.iterations > cfg.chebyshev_delay and cfg.rho <= 0.0
+
+    @property
+    def stops_early(self) -> bool:
+        """Whether a solve can stop before its cap: a tolerance, or an accuracy target with a restoring
+        share for the remaining estimate (``kernels.loop_control.remaining_estimate``)."""
+        cfg = self.config
+        return cfg.check_interval > 0 and (cfg.tolerance > 0.0 or (cfg.accuracy > 0.0 and self._restoring_share > 0.0))
 
     @property
     def uses_edges(self) -> bool:
@@ -526,6 +519,10 @@ class PyramidSolver:
         checks = self._check_iterations(cfg.iterations)
         checks = checks[checks < run]
         residuals = residuals_host.numpy()[checks] if checks.size else np.zeros(0)
+        measured = residuals.size and self._restoring_share > 0.0 and control["remaining_estimate"] >= 0.0
+        estimate = float(control["remaining_estimate"]) if measured else float("nan")
+        converged = bool(residuals.size and ((cfg.tolerance > 0.0 and residuals[-1] <= cfg.tolerance)
+                                             or (cfg.accuracy > 0.0 and estimate <= cfg.accuracy)))
         return SolveStats(
             iterations=run,
             residual_history=residuals,
@@ -533,10 +530,9 @@ class PyramidSolver:
             energy_history=energies_host.numpy()[checks] if checks.size else np.zeros(0),
             rollbacks=int(control["rollbacks"]),
             rho=self._rho,
-            converged=bool(self._stop_residual > 0.0 and residuals.size and residuals[-1] <= self._stop_residual),
+            converged=converged,
             solve_ms=(time.perf_counter() - self._began) * 1e3,
-            remaining_estimate=residuals[-1] / self._restoring_share if residuals.size and self._restoring_share > 0.0
-            else float("nan"),
+            remaining_estimate=estimate,
         )
 
     def estimate_rho(self) -> float:
@@ -692,7 +688,7 @@ class PyramidSolver:
             self._record_solve(target, start, out, contacts)
             return
         key = (id(contacts), self.uses_edges, self.uses_inertia, self.uses_bending, target.ptr, start.ptr, out.ptr,
-               self._inertia.target.ptr, self._rho, self._num_free, self._stop_residual, id(self._coarse))
+               self._inertia.target.ptr, self._rho, self._num_free, self._restoring_share, id(self._coarse))
         graph = self._graphs.get(key)
         if graph is None:
             with wp.ScopedCapture(device=self.device) as capture:
@@ -709,11 +705,12 @@ class PyramidSolver:
         # accuracy target the loop ends at the check that stopped it instead of launching the rest of
         # the cap (which would return at once, as on CUDA).  Without one nothing stops early, and the
         # loop reads nothing back.
-        stops_on_host = not self.device.is_cuda and self._stop_residual > 0.0
+        stops_on_host = not self.device.is_cuda and self.stops_early
         for k in range(cfg.iterations):
             coarse = self._coarse if self._coarse is not None and (k + 1) % cfg.coarse_interval == 0 else None
-            self._launch_iteration(k, k in checks, cfg.divergence_ratio, KL.STALL_ITERATIONS, self._stop_residual,
-                                   self._terms, self._inertia, self._residuals, self._energies, contacts, coarse)
+            self._launch_iteration(k, k in checks, cfg.divergence_ratio, KL.STALL_ITERATIONS, cfg.tolerance,
+                                   self._terms, self._inertia, self._residuals, self._energies, contacts, coarse,
+                                   cfg.accuracy)
             if stops_on_host and k in checks and self._control.numpy()[0]["stop_iteration"] <= k:
                 break
         launch(KL.select_result, dim=self.model.num_points, device=self.device,
@@ -737,12 +734,14 @@ class PyramidSolver:
         launch_tiled(finalize, 1, self._block_dim, inputs, self.device)
 
     def _launch_iteration(self, k: int, check: bool, divergence_ratio: float, stall_iterations: int, tolerance: float,
-                          terms, inertia, residuals: wp.array, energies: wp.array, contacts=None, coarse=None) -> None:
+                          terms, inertia, residuals: wp.array, energies: wp.array, contacts=None, coarse=None,
+                          accuracy: float = 0.0) -> None:
         """Launch iteration k: the fused sweep (over ``terms`` and ``inertia``, the bundles of the
         solve or of a probe), the two-level correction when ``coarse`` is given (before collision pass
         2, which it must not undo), collision pass 2, and on measuring iterations the device-side
-        reduction, check and checkpoint (the safeguard's tests: ``kernels.loop_control.finalize_check``;
-        a probe passes a ratio of 1e30 and no stall test)."""
+        reduction, check, remaining estimate (stopping at ``accuracy`` when positive) and checkpoint
+        (the safeguard's tests: ``kernels.loop_control.finalize_check``; a probe passes a ratio of
+        1e30 and no stall test)."""
         model = self.model
         n = model.num_points
         x_prev, x_curr, x_next = self._x[(k - 1) % 3], self._x[k % 3], self._x[(k + 1) % 3]
@@ -768,4 +767,7 @@ class PyramidSolver:
                                [k, self._partials, float(tolerance), float(divergence_ratio), int(stall_iterations),
                                 RESIDUAL_FLOOR[model.precision], self._control, residuals, energies,
                                 int(self._chebyshev), int(self.config.chebyshev_delay), self._omega])
+        launch(KL.remaining_estimate, dim=1, device=self.device,
+               inputs=[k, int(self.config.check_interval), float(accuracy), float(self._restoring_share),
+                       float(np.finfo(model.numpy_dtype).eps), int(self._chebyshev), int(self.config.chebyshev_delay), self._control, residuals, self._omega])
         launch(KL.apply_checkpoint, dim=n, device=self.device, inputs=[self._control, x_curr, x_next, self._checkpoint])
