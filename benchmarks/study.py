@@ -25,7 +25,9 @@ iteration run, the error against the reference (RMS and max over the vertices, a
 input's bounding-box diagonal, and the RMS as a share of the converged move), the skin figures of
 ``pyramid_warp.quality`` (strain, dihedral, volume, folds), the final residual, the solver's own
 remaining estimate and its ratio to the measured error, rollbacks, and the iterations run (fewer
-than the cap where a tolerance or an accuracy target stopped the frame).
+than the cap where a tolerance or an accuracy target stopped the frame).  Per mesh, ``estimate``
+summarises how often and by how much the estimate is below the measured error, over every row and
+at the accuracy stops (:func:`estimate_summary`).
 
 Rows go to ``--output`` (JSON, one file per device) and beside it as CSV; ``--plot`` draws the
 pictures of RESULTS.md "Speed and accuracy" from one or more such files (``study_plots.py``, needs
@@ -107,6 +109,8 @@ SWEEP = (
     Configuration("accuracy 1e-4", {"accuracy": 1e-4}, (2000,)),
     Configuration("accuracy 1e-5", {"accuracy": 1e-5}, (4000,)),
     Configuration("jacobi, accuracy 1e-4", {"solver": "jacobi", "accuracy": 1e-4}, (8000,)),
+    Configuration("two-level", {"coarse_correction": True}, SOME_ITERATIONS),
+    Configuration("two-level, accuracy 1e-4", {"coarse_correction": True, "accuracy": 1e-4}, (2000,)),
     *(Configuration(f"preset {name}", {k: v for k, v in settings.items() if k != "iterations"},
                     (settings.get("iterations", SolverConfig.iterations),))
       for name, settings in PRESETS.items()),
@@ -252,11 +256,36 @@ def study_mesh(case: convergence.Case, frame_index: int, configurations, device:
             f" {row['error_max']:.2e} max ({row['remaining_share']:.2f} of the move), estimate x"
             f"{row['estimate_over_error'] or float('nan'):.2f}, strain {quality['strain_rms']:.4f},"
             f" rollbacks {row['rollbacks']}, {ms:.1f} ms")
+    summary = estimate_summary(rows)
+    log(f"  estimate below the error in {summary['below']} of {summary['rows']} rows (lowest {summary['lowest']});"
+        f" at {summary['stops']} accuracy stops {summary['stops_lowest']} to {summary['stops_highest']} times the error,"
+        f" {summary['stops_met']} met their target")
     return {
         "mesh": case.label, "points": int(len(case.rest)), "frame": frame_index + 1, "diagonal": diagonal,
-        "input_quality": frame_quality(quality_model, points),
+        "input_quality": frame_quality(quality_model, points), "estimate": summary,
         "references": [{"energy": dict(key), **info} for key, (_, info) in references.items()],
         "rows": rows,
+    }
+
+
+def estimate_summary(rows: list[dict]) -> dict:
+    """How often, and by how much, the solver's remaining estimate is below the error measured against
+    the converged reference: over every row with an estimate, and at the rows an accuracy target
+    stopped (``stops``: the estimate over the error there, lowest and highest, and how many of
+    them met their target against the reference)."""
+    rated = [r for r in rows if r["estimate_over_error"] is not None]
+    low = [r for r in rated if r["estimate_over_error"] < 1.0]
+    stops = [r for r in rated if r.get("accuracy") and r["converged"]]
+    worst = min(low, key=lambda r: r["estimate_over_error"]) if low else None
+    return {
+        "rows": len(rated), "below": len(low),
+        "lowest": worst["estimate_over_error"] if worst else None,
+        "lowest_row": f"{worst['configuration']}, {worst['iterations']} it, {worst['rollbacks']} rollback(s)" if worst else None,
+        "lowest_without_rollbacks": min((r["estimate_over_error"] for r in low if not r["rollbacks"]), default=None),
+        "stops": len(stops), "stops_below": sum(r["estimate_over_error"] < 1.0 for r in stops),
+        "stops_met": sum(r["met_accuracy"] for r in stops),
+        "stops_lowest": min((r["estimate_over_error"] for r in stops), default=None),
+        "stops_highest": max((r["estimate_over_error"] for r in stops), default=None),
     }
 
 
@@ -298,7 +327,8 @@ def merged(previous: dict | None, entry: dict) -> dict:
     kept = [r for r in previous["rows"] if (r["configuration"], r["iterations_cap"]) not in done]
     energies = [r["energy"] for r in entry["references"]]
     references = [r for r in previous["references"] if r["energy"] not in energies]
-    return {**entry, "rows": kept + entry["rows"], "references": references + entry["references"],
+    rows = kept + entry["rows"]
+    return {**entry, "rows": rows, "references": references + entry["references"], "estimate": estimate_summary(rows),
             "seconds": previous.get("seconds", 0.0) + entry["seconds"]}
 
 

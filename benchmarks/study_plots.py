@@ -183,23 +183,26 @@ def draw_all(studies: list[dict], folder: Path) -> list[Path]:
     return paths + ([terms] if terms else [])
 
 
-def estimate_line(rows: list[dict]) -> str:
-    """How often the solver's remaining estimate is below the measured error, and by how much."""
-    rated = [r for r in rows if r["estimate_over_error"] is not None]
-    low = [r for r in rated if r["estimate_over_error"] < 1.0]
-    if not low:
-        return f"The remaining estimate is at or above the measured error in all {len(rated)} rows."
-    worst = min(low, key=lambda r: r["estimate_over_error"])
-    return (f"The remaining estimate is below the measured error in {len(low)} of {len(rated)} rows; lowest "
-            f"{worst['estimate_over_error']:.2f} of it ({worst['configuration']}, {worst['iterations']} it, "
-            f"{worst['rollbacks']} rollback(s)); without rollbacks lowest "
-            + (f"{min(r['estimate_over_error'] for r in low if not r['rollbacks']):.2f}."
-               if any(not r["rollbacks"] for r in low) else "none."))
+def estimate_line(summary: dict) -> str:
+    """How often the solver's remaining estimate is below the measured error, and by how much
+    (``study.estimate_summary``)."""
+    text = (f"The remaining estimate is at or above the measured error in all {summary['rows']} rows"
+            if not summary["below"] else
+            f"The remaining estimate is below the measured error in {summary['below']} of {summary['rows']} rows; lowest "
+            f"{summary['lowest']:.2f} of it ({summary['lowest_row']}); without rollbacks lowest "
+            + (f"{summary['lowest_without_rollbacks']:.2f}" if summary["lowest_without_rollbacks"] is not None else "none"))
+    if summary["stops"]:
+        text += (f". At the {summary['stops']} accuracy stops it reads {summary['stops_lowest']:.2f} to "
+                 f"{summary['stops_highest']:.2f} times the error ({summary['stops_below']} below it); "
+                 f"{summary['stops_met']} of {summary['stops']} met their target against the reference")
+    return text + "."
 
 
 def markdown(study: dict, iterations=(5, 20, 80, 320)) -> str:
     """RESULTS.md's tables of one study file: per mesh, every row at the usual counts, every
     stopped row (tolerance, accuracy) and every preset, then the iterations to each target per solver."""
+    from study import estimate_summary
+
     machine = study["machine"]
     lines = [f"{machine['device_name']} ({machine['device']}), Warp {machine['warp']}, commit {machine['commit']}, "
              f"{machine['date']}.", ""]
@@ -222,7 +225,7 @@ def markdown(study: dict, iterations=(5, 20, 80, 320)) -> str:
                          f" {r['ms_per_iteration']:.2f} | {r['error_rms']:.1e} | {r['error_max']:.1e} |"
                          f" {r['remaining_share']:.2f} | {ratio} | {r['strain_rms']:.4f} | {r['dihedral_rms_deg']:.2f} |"
                          f" {volume} | {r['rollbacks']} |")
-        lines += ["", estimate_line(mesh["rows"]), "",
+        lines += ["", estimate_line(estimate_summary(mesh["rows"])), "",
                   "| solver | " + " | ".join(f"it to {t:g}" for t in TARGETS) + " |", "|" + " --- |" * (1 + len(TARGETS))]
         for solver in SOLVERS:
             own = [r for r in mesh["rows"] if r["configuration"] == solver]

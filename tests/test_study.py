@@ -35,4 +35,9 @@ def test_the_tiny_study_runs_and_its_rows_make_sense(tmp_path):
     assert by[("chebyshev", 80)]["error_rms"] < 0.7 * by[("jacobi", 80)]["error_rms"]
     target = by[("accuracy 1e-3, float64", 1000)]
     assert target["converged"] and target["iterations"] < 1000 and target["met_accuracy"]
+    assert target["estimate_over_error"] >= 1.0
+    summary = mesh["estimate"]
+    assert summary["rows"] == len(rows) and summary["below"] == sum(r["estimate_over_error"] < 1.0 for r in rows)
+    assert (summary["stops"], summary["stops_below"], summary["stops_met"]) == (1, 0, 1)
+    assert summary["stops_lowest"] == summary["stops_highest"] == target["estimate_over_error"]
     assert (tmp_path / "study.csv").read_text().count("\n") == len(rows) + 1
