@@ -257,9 +257,10 @@ def study_mesh(case: convergence.Case, frame_index: int, configurations, device:
             f"{row['estimate_over_error'] or float('nan'):.2f}, strain {quality['strain_rms']:.4f},"
             f" rollbacks {row['rollbacks']}, {ms:.1f} ms")
     summary = estimate_summary(rows)
-    log(f"  estimate below the error in {summary['below']} of {summary['rows']} rows (lowest {summary['lowest']});"
-        f" at {summary['stops']} accuracy stops {summary['stops_lowest']} to {summary['stops_highest']} times the error,"
-        f" {summary['stops_met']} met their target")
+    log(f"  estimate below the error in {summary['below']} of {summary['rows']} rows"
+        + (f" (lowest {summary['lowest']:.2f})" if summary["below"] else "")
+        + (f"; at {summary['stops']} accuracy stops {summary['stops_lowest']:.2f} to {summary['stops_highest']:.2f}"
+           f" times the error, {summary['stops_met']} met their target" if summary["stops"] else ""))
     return {
         "mesh": case.label, "points": int(len(case.rest)), "frame": frame_index + 1, "diagonal": diagonal,
         "input_quality": frame_quality(quality_model, points), "estimate": summary,
