@@ -293,7 +293,8 @@ def plain_rate(decay: wp.float64, omega: wp.float64, gamma: wp.float64):
 def window_rate(history: wp.array(dtype=wp.float64), iteration: int, back: int, first: int, interval: int,
                 omega: wp.float64, gamma: wp.float64):
     """The plain sweep's rate read from the residual's decay from the check at or before ``back``
-    (none before ``first``: 0) to ``iteration``; 1 where the residual did not fall."""
+    to ``iteration``: 0 where there is no such check at or after ``first``, -1 where the residual
+    did not fall."""
     if back < first or interval <= 0:
         return wp.float64(0.0)
     j = (back // interval) * interval
@@ -302,7 +303,7 @@ def window_rate(history: wp.array(dtype=wp.float64), iteration: int, back: int, 
     start = history[j]
     now = history[iteration]
     if not (start > wp.float64(0.0)) or not (now < start):
-        return wp.float64(1.0)
+        return wp.float64(-1.0)
     decay = wp.pow(now / start, wp.float64(1.0) / wp.float64(iteration - j))
     return plain_rate(decay, omega, gamma)
 
@@ -331,8 +332,9 @@ def remaining_estimate(
     type's, of the largest coordinate: an update the float type cannot resolve).  lambda is the
     slowest of the rates the residual's decay reads over the last ``ESTIMATE_WINDOW`` iterations and
     over the second half of the run since the last restart (an accelerated decay turned back into
-    the plain sweep's rate by ``plain_rate``; at round-off, ``ROUND_OFF_MARGIN``, the rate read
-    last), and 1 - ``restoring_share`` (the rate at which the sweep pulls a translation of the skin
+    the plain sweep's rate by ``plain_rate``; a window over which the residual rose reads nothing
+    while the other fell, and 1 where it rose over both; at round-off, ``ROUND_OFF_MARGIN``, the
+    rate read last), and 1 - ``restoring_share`` (the rate at which the sweep pulls a translation of the skin
     back: its slowest modes are at least that slow); its gap is narrowed by
     ``ESTIMATE_GAP_SAFETY``, and it is at most ``SLOWEST_RATE``.  No stop after a rollback, nor
     without a restoring share."""
@@ -346,10 +348,12 @@ def remaining_estimate(
         first = first + delay
     if residual_history[iteration] > wp.float64(ROUND_OFF_MARGIN) * resolution:
         omega = omega_schedule[iteration]
-        ctl.slow_rate = wp.max(
-            window_rate(residual_history, iteration, iteration - ESTIMATE_WINDOW, first, interval, omega, ctl.gamma),
-            window_rate(residual_history, iteration, wp.min((first + iteration) // 2, iteration - ESTIMATE_WINDOW),
-                        first, interval, omega, ctl.gamma))
+        recent = window_rate(residual_history, iteration, iteration - ESTIMATE_WINDOW, first, interval, omega, ctl.gamma)
+        half = window_rate(residual_history, iteration, wp.min((first + iteration) // 2, iteration - ESTIMATE_WINDOW),
+                           first, interval, omega, ctl.gamma)
+        ctl.slow_rate = wp.max(recent, half)
+        if ctl.slow_rate <= wp.float64(0.0) and wp.min(recent, half) < wp.float64(0.0):
+            ctl.slow_rate = wp.float64(1.0)  # the residual rose over every window there is
     rate = wp.max(wp.float64(1.0) - wp.float64(restoring_share), ctl.slow_rate)
     rate = wp.min(wp.float64(1.0) - (wp.float64(1.0) - rate) / wp.float64(ESTIMATE_GAP_SAFETY), wp.float64(SLOWEST_RATE))
     estimate = residual * rate / (wp.float64(1.0) - rate)

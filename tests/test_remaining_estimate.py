@@ -127,6 +127,11 @@ def test_a_stalled_or_rising_residual_cannot_confirm_a_target():
     control = estimate_of(rising, accuracy=0.01)
     assert control["stop_iteration"] == 200 and control["slow_rate"] == 1.0
     assert control["remaining_estimate"] == pytest.approx(rising[-1] * K.SLOWEST_RATE / (1.0 - K.SLOWEST_RATE))
+    # A recent bump (edge strain switching on) over a decay that the second half still shows: that decay.
+    bumped = decaying[:200].copy()
+    bumped[190:] *= 1.5
+    rate = estimate_of(bumped)["slow_rate"]
+    assert 0.99 < rate < 0.995
     # Without a window yet (the first checks), the rate is the restoring share's.
     control = estimate_of(decaying[:9], share=0.01)
     rate = 1.0 - 0.01 / K.ESTIMATE_GAP_SAFETY
