@@ -129,7 +129,8 @@ def reference(case: Case, points: np.ndarray, tolerance: float, device,
 
 
 def decay_estimate(stats) -> float:
-    """The alternative the report does not use, for comparison: the last residual over 1 - lambda, with
+    """A plainer decay estimate than the report's, for comparison (one window, no gap safety, no
+    restoring-share bound): the last residual over 1 - lambda, with
     lambda the sweep's slow eigenvalue read from the residual's decay q per iteration over the checks
     of the run's second half (plain sweeps decay by lambda, Chebyshev with rho by the larger root of
     z^2 - omega lambda z + omega - 1, omega = 2 / (1 + sqrt(1 - rho^2)))."""
@@ -164,8 +165,8 @@ def bench_case(case: Case, frame_index: int, device, iterations, repeats: int, t
     # A candidate the solver does not use: Chebyshev with rho = 1 - restoring share, the eigenvalue
     # of the slow sliding modes (the automatic probe from rest-pose noise reads faster modes).
     probe = variants[(SOLVERS[0], iterations[-1])]
-    _, stats, _ = solve_from(probe, case, points, None)
-    slow_rho = 1.0 - stats.final_residual / stats.remaining_estimate
+    solve_from(probe, case, points, None)  # uploads the weights the share is of
+    slow_rho = 1.0 - probe.solver.restoring_share
     for n in iterations:
         variants[(SLOW_RHO, n)] = case.deformer(device, solver="chebyshev", iterations=n, rho=round(slow_rho, 6))
     results = {key: solve_from(d, case, points, None) for key, d in variants.items()}  # warm: rho probe, kernels

@@ -433,6 +433,12 @@ class PyramidSolver:
         return cfg.solver == "chebyshev" and cfg.iterations > cfg.chebyshev_delay and cfg.rho <= 0.0
 
     @property
+    def restoring_share(self) -> float:
+        """:func:`restoring_share` of the uploaded weights (0 before :meth:`set_weights`): 1 minus the
+        slowest rate the remaining estimate assumes."""
+        return self._restoring_share
+
+    @property
     def stops_early(self) -> bool:
         """Whether a solve can stop before its cap: a tolerance, or an accuracy target with a restoring
         share for the remaining estimate (``kernels.loop_control.remaining_estimate``)."""
