@@ -55,8 +55,8 @@ ESTIMATE_WINDOW = wp.constant(16)
 #: too low); measured on the tubes, arms and CesiumMan, the slowest mode's own gap is at most 1.5x
 #: narrower than the one read.
 ESTIMATE_GAP_SAFETY = wp.constant(2.0)
-#: The slowest rate the estimate assumes: where the residual rises or stops falling above round-off,
-#: the estimate is the residual times 1 / (1 - this), i.e. it cannot confirm a target.
+#: The slowest rate the estimate assumes: where the residual stops falling above round-off, the
+#: estimate is about the residual times 1 / (1 - this), i.e. it cannot confirm a target.
 SLOWEST_RATE = wp.constant(1.0 - 1.0e-5)
 #: A residual within this many times the float type's resolution of the coordinates is round-off: its
 #: decay is not read, and the estimate keeps the rate read last above it.
@@ -332,9 +332,9 @@ def remaining_estimate(
     type's, of the largest coordinate: an update the float type cannot resolve).  lambda is the
     slowest of the rates the residual's decay reads over the last ``ESTIMATE_WINDOW`` iterations and
     over the second half of the run since the last restart (an accelerated decay turned back into
-    the plain sweep's rate by ``plain_rate``; a window over which the residual rose reads nothing
-    while the other fell, and 1 where it rose over both; at round-off, ``ROUND_OFF_MARGIN``, the
-    rate read last), and 1 - ``restoring_share`` (the rate at which the sweep pulls a translation of the skin
+    the plain sweep's rate by ``plain_rate``; a window over which the residual rose reads nothing,
+    and where it rose over both, or the residual is round-off (``ROUND_OFF_MARGIN``), the rate read
+    last stays), and 1 - ``restoring_share`` (the rate at which the sweep pulls a translation of the skin
     back: its slowest modes are at least that slow); its gap is narrowed by
     ``ESTIMATE_GAP_SAFETY``, and it is at most ``SLOWEST_RATE``.  No stop after a rollback, nor
     without a restoring share."""
@@ -351,9 +351,11 @@ def remaining_estimate(
         recent = window_rate(residual_history, iteration, iteration - ESTIMATE_WINDOW, first, interval, omega, ctl.gamma)
         half = window_rate(residual_history, iteration, wp.min((first + iteration) // 2, iteration - ESTIMATE_WINDOW),
                            first, interval, omega, ctl.gamma)
-        ctl.slow_rate = wp.max(recent, half)
-        if ctl.slow_rate <= wp.float64(0.0) and wp.min(recent, half) < wp.float64(0.0):
-            ctl.slow_rate = wp.float64(1.0)  # the residual rose over every window there is
+        # A window over which the residual rose reads nothing; where it rose over both (a band of edge
+        # strain switching on lifts it for a few iterations), the rate read before stays, and the
+        # estimate grows with the residual.
+        if wp.max(recent, half) > wp.float64(0.0) or wp.min(recent, half) >= wp.float64(0.0):
+            ctl.slow_rate = wp.max(recent, half)
     rate = wp.max(wp.float64(1.0) - wp.float64(restoring_share), ctl.slow_rate)
     rate = wp.min(wp.float64(1.0) - (wp.float64(1.0) - rate) / wp.float64(ESTIMATE_GAP_SAFETY), wp.float64(SLOWEST_RATE))
     estimate = residual * rate / (wp.float64(1.0) - rate)

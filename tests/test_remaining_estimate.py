@@ -119,15 +119,22 @@ def test_the_rate_read_from_plain_and_accelerated_decay_is_the_sweeps_eigenvalue
     assert z < slow and control["slow_rate"] == pytest.approx(slow, abs=2e-5)
 
 
-def test_a_stalled_or_rising_residual_cannot_confirm_a_target():
+def test_a_stalled_residual_cannot_confirm_a_target_and_a_rise_keeps_the_rate_read():
     decaying = 1e-3 * 0.99 ** np.arange(400)
     stopped = estimate_of(decaying, accuracy=0.01)
     assert 200 < stopped["stop_iteration"] < 399 and stopped["remaining_estimate"] <= 0.01
-    rising = np.concatenate([decaying[:100], decaying[100] * 1.01 ** np.arange(100)])
-    control = estimate_of(rising, accuracy=0.01)
-    assert control["stop_iteration"] == 200 and control["slow_rate"] == 1.0
-    assert control["remaining_estimate"] == pytest.approx(rising[-1] * K.SLOWEST_RATE / (1.0 - K.SLOWEST_RATE))
-    # A recent bump (edge strain switching on) over a decay that the second half still shows: that decay.
+    stalled = np.concatenate([decaying[:100], decaying[100] * (1.0 - 1e-7) ** np.arange(100)])
+    control = estimate_of(stalled, accuracy=0.01)
+    assert control["stop_iteration"] == 200 and control["slow_rate"] > 1.0 - 1e-5
+    assert control["remaining_estimate"] == pytest.approx(stalled[-1] * K.SLOWEST_RATE / (1.0 - K.SLOWEST_RATE), rel=0.01)
+    # A residual lifted 8-fold over both windows (CesiumMan at 80 iterations): the rate read before it.
+    lifted = decaying[:200].copy()
+    lifted[195:] *= 8.0
+    control = estimate_of(lifted, accuracy=0.01)
+    rate = 1.0 - (1.0 - 0.99) / K.ESTIMATE_GAP_SAFETY
+    assert control["slow_rate"] == pytest.approx(0.99, abs=1e-9)
+    assert control["remaining_estimate"] == pytest.approx(lifted[-1] * rate / (1.0 - rate))
+    # A recent bump over a decay that the second half still shows: that decay.
     bumped = decaying[:200].copy()
     bumped[190:] *= 1.5
     rate = estimate_of(bumped)["slow_rate"]

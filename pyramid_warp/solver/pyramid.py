@@ -434,8 +434,8 @@ class PyramidSolver:
 
     @property
     def restoring_share(self) -> float:
-        """:func:`restoring_share` of the uploaded weights (0 before :meth:`set_weights`): 1 minus the
-        slowest rate the remaining estimate assumes."""
+        """:func:`restoring_share` of the uploaded weights (0 before :meth:`set_weights`): the remaining
+        estimate's rate is never faster than 1 minus this."""
         return self._restoring_share
 
     @property
