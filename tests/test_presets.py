@@ -16,7 +16,7 @@ from pyramid_warp.settings import PRESETS, preset_overrides, skin_settings
 from pyramid_warp.usd.schema import read_prim_settings
 
 #: The most RMS error (share of the diagonal, against the converged float64 solve of the preset's
-#: own terms) docs/presets.md states for each preset on this elbow (measured 1.6e-2, 2.8e-2, 4.4e-7).
+#: own terms) docs/presets.md states for each preset on this elbow (measured 1.8e-2, 2.7e-2, 4.4e-7).
 STATED_ERROR = {"preview": 2.5e-2, "production": 3.5e-2, "reference": 1e-6}
 SETTINGS = {"height_mode": "scale_safe"}
 
