@@ -52,8 +52,8 @@ MAX_ROLLBACKS = wp.constant(10)
 ESTIMATE_WINDOW = wp.constant(16)
 #: The gap 1 - rate that the estimate uses is the one read divided by this: over a finite window
 #: faster modes still decay beside the slowest one, so the decay reads a gap too wide (the estimate
-#: too low); measured on the tubes, arms and CesiumMan, the slowest mode's own gap is at most 1.5x
-#: narrower than the one read.
+#: too low).  benchmarks/RESULTS.md ("The remaining estimate, read on the pose solved") measures
+#: the factor over the true error this leaves.
 ESTIMATE_GAP_SAFETY = wp.constant(2.0)
 #: The slowest rate the estimate assumes: where the residual stops falling above round-off, the
 #: estimate is about the residual times 1 / (1 - this), i.e. it cannot confirm a target.
@@ -334,8 +334,8 @@ def remaining_estimate(
     over the second half of the run since the last restart (an accelerated decay turned back into
     the plain sweep's rate by ``plain_rate``; a window over which the residual rose reads nothing,
     and where it rose over both, or the residual is round-off (``ROUND_OFF_MARGIN``), the rate read
-    last stays), and 1 - ``restoring_share`` (the rate at which the sweep pulls a translation of the skin
-    back: its slowest modes are at least that slow); its gap is narrowed by
+    last stays), and 1 - ``restoring_share`` (the rate at which the sweep pulls a translation of the
+    skin back: its slowest modes are at least that slow); its gap is narrowed by
     ``ESTIMATE_GAP_SAFETY``, and it is at most ``SLOWEST_RATE``.  No stop after a rollback, nor
     without a restoring share."""
     ctl = control[0]
