@@ -37,7 +37,8 @@ once, untimed, at twice the reference's substeps: ``reference_change_max`` and `
 reference's own distance from it, what the errors cannot resolve below.
 
 Rows go to ``--output`` (JSON, with the machine, Warp version, commit and date of
-``study.machine``) and beside it as CSV.
+``study.machine``) and beside it as CSV; the Markdown tables of RESULTS.md are printed at the end
+(``--table FILE.json`` prints them again from a rows file).
 """
 
 from __future__ import annotations
@@ -265,6 +266,37 @@ def run(collision_points: int, collision_frames: int, dynamic_shot_name: str, dy
     return results
 
 
+def _cell(value, digits: str) -> str:
+    return "n/a" if value is None else format(value, digits)
+
+
+def markdown_tables(results: dict) -> str:
+    """One Markdown table per shot (``results`` as :func:`run` returns it)."""
+    m = results["machine"]
+    lines = [f"{m['device_name']} ({m['device']}), Warp {m['warp']}, commit {m['commit']}, {m['date']}; "
+             f"median of {results['repeats']} runs."]
+    for shot in results["shots"].values():
+        lines += ["", f"**{shot['kind']}**: {shot['shot']}, {shot['points']} vertices; against "
+                  f"{shot['reference_substeps']} substeps, which differ from {2 * shot['reference_substeps']} by "
+                  f"{shot['reference_change_max']:.1e} max, {shot['reference_change_rms']:.1e} RMS"
+                  + (f"; the input has {shot['input_penetrations']} vertex-frames inside the collider (deepest "
+                     f"{shot['input_max_penetration_depth']:.2f})" if "input_penetrations" in shot else ""), "",
+                  f"| {shot['setting']} | ms / frame | solve ms / frame | error max | error RMS | vertex-frames off "
+                  "(> 1e-3) | inside the collider | strain RMS | strain p99 | dihedral RMS ° | volume | new folds "
+                  "| flipped | rollbacks | max lag | finite |",
+                  "|" + " --- |" * 16]
+        for r in shot["rows"]:
+            volume = "n/a" if r["volume_change"] is None else f"{100 * r['volume_change']:.2f}%"
+            lag = r.get("max_lag_share")
+            lines.append(
+                f"| {r['substeps']}{' (reference)' if r['reference'] else ''} | {r['ms_per_frame']:.1f} "
+                f"| {r['solve_ms_per_frame']:.1f} | {r['error_max']:.1e} | {r['error_rms']:.1e} | {r['vertices_off']} "
+                f"| {_cell(r['penetrations'], 'd')} | {r['strain_rms']:.4f} | {r['strain_p99']:.3f} "
+                f"| {r['dihedral_rms_deg']:.2f} | {volume} | {r['new_folds']} | {r['flipped_faces']} | {r['rollbacks']} "
+                f"| {'n/a' if lag is None else f'{100 * lag:.2f}%'} | {'yes' if r['finite'] else 'NO'} |")
+    return "\n".join(lines)
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--parts", nargs="+", choices=["collision", "dynamics"], default=["collision", "dynamics"])
@@ -279,7 +311,11 @@ def main(argv=None) -> int:
     parser.add_argument("--device", default="cpu", help="cpu or cuda:N")
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--output", type=Path, help="JSON rows (default benchmarks/results/study_substeps_<device>.json)")
+    parser.add_argument("--table", type=Path, metavar="JSON", help="print the Markdown tables of a rows file and stop")
     args = parser.parse_args(argv)
+    if args.table:
+        print(markdown_tables(json.loads(args.table.read_text())))
+        return 0
     sizes = dict(TINY) if args.tiny else {
         "collision_points": args.collision_points, "collision_frames": args.collision_frames,
         "dynamic_shot": args.dynamic_shot, "dynamic_frames": args.dynamic_frames,
@@ -288,9 +324,10 @@ def main(argv=None) -> int:
     if min(sizes["substeps"]) < 1 or sizes["reference_substeps"] <= max(sizes["substeps"]):
         parser.error("--substeps must be at least 1 and below --reference-substeps")
     output = args.output or HERE / "results" / f"study_substeps_{args.device.split(':')[0]}.json"
-    run(sizes["collision_points"], sizes["collision_frames"], sizes["dynamic_shot"], sizes["dynamic_frames"],
-        sizes["preroll_frames"], tuple(args.parts), sizes["substeps"], sizes["reference_substeps"], args.device,
-        sizes["repeats"], output)
+    results = run(sizes["collision_points"], sizes["collision_frames"], sizes["dynamic_shot"], sizes["dynamic_frames"],
+                  sizes["preroll_frames"], tuple(args.parts), sizes["substeps"], sizes["reference_substeps"],
+                  args.device, sizes["repeats"], output)
+    print(markdown_tables(results))
     return 0
 
 
