@@ -32,6 +32,51 @@ def test_rings_are_cyclic_and_counter_clockwise(mesh):
         assert np.dot(turning, face_normal_sum[v]) > 0.0  # counter-clockwise about the winding normal
 
 
+def _walked_rings(num_points, counts, indices):
+    """Each vertex's ring by walking its corners one at a time (the definition, per vertex): from its
+    smallest corner without a predecessor (an open fan) or else its smallest corner, on to the
+    corner whose outgoing neighbour is this corner's incoming one."""
+    starts = np.cumsum(counts) - counts
+    corners = [(int(indices[s + k]), int(indices[s + (k + 1) % n]), int(indices[s + (k - 1) % n]))
+               for s, n in zip(starts, counts) for k in range(n)]
+    at = [[] for _ in range(num_points)]
+    for c, (v, _, _) in enumerate(corners):
+        at[v].append(c)
+    rings, boundary = [], []
+    for v in range(num_points):
+        by_next = {corners[c][1]: c for c in at[v]}
+        successor = {c: by_next.get(corners[c][2]) for c in at[v]}
+        heads = sorted(set(at[v]) - set(successor.values()))
+        walk = [heads[0] if heads else min(at[v])] if at[v] else []
+        while walk and successor[walk[-1]] is not None and successor[walk[-1]] != walk[0]:
+            walk.append(successor[walk[-1]])
+        ring = [corners[c][1] for c in walk] + ([corners[walk[-1]][2]] if heads else [])
+        rings.append(ring)
+        boundary.append(bool(heads))
+    return rings, boundary
+
+
+def _open_mixed_mesh():
+    """A bumpy quad grid with a hole, some quads split into triangles and a pentagon: open fans,
+    several valences and face sizes."""
+    points, counts, indices = meshes.bumpy_grid(7, quads=True)
+    quads = indices.reshape(-1, 4)
+    kept = np.delete(quads, [17], axis=0)  # a hole: an inner boundary
+    faces = [list(q) for q in kept[:20]] + [t for q in kept[20:30] for t in ([q[0], q[1], q[2]], [q[0], q[2], q[3]])]
+    faces += [list(q) for q in kept[30:]]
+    return points, np.array([len(f) for f in faces]), np.concatenate(faces)
+
+
+@pytest.mark.parametrize("mesh", [_open_mixed_mesh(), meshes.mixed_cone(), meshes.tube(6, 8), meshes.icosphere(2)])
+def test_rings_match_a_walk_vertex_by_vertex(mesh):
+    points, counts, indices = mesh
+    topo = pw.build_topology(len(points), counts, indices)
+    rings, boundary = _walked_rings(len(points), counts, indices)
+    assert [topo.ring_neighbors[topo.ring_offsets[v]:topo.ring_offsets[v + 1]].tolist()
+            for v in range(len(points))] == rings
+    assert topo.is_boundary.tolist() == boundary
+
+
 def test_boundary_fan_runs_from_boundary_to_boundary():
     points, counts, indices = meshes.bumpy_grid(4, quads=True)
     topo = pw.build_topology(len(points), counts, indices)

@@ -259,19 +259,29 @@ def corners_along_faces(counts: np.ndarray, indices: np.ndarray):
 def _rings(num_points: int, counts: np.ndarray, indices: np.ndarray, raise_error: bool):
     """The ordered one-rings of validated polygons (``_order_rings``), and each corner's vertex and
     next vertex in its face."""
-    starts = np.concatenate(([0], np.cumsum(counts)[:-1]))
-    face_of_corner = np.repeat(np.arange(len(counts)), counts)
-    local = np.arange(len(indices)) - np.repeat(starts, counts)
-    nxt = starts[face_of_corner] + (local + 1) % counts[face_of_corner]
-    prv = starts[face_of_corner] + (local - 1) % counts[face_of_corner]
+    next_corner, previous_corner = _neighbour_corners(counts)
     vertex = indices
-    next_vertex = indices[nxt]
-    prev_vertex = indices[prv]
+    next_vertex = indices[next_corner]
+    prev_vertex = indices[previous_corner]
+    del next_corner, previous_corner
     out_key = vertex * np.int64(num_points) + next_vertex
     order = np.argsort(out_key)
-    bad_edge_vertices = _non_manifold_edges(vertex, next_vertex, face_of_corner, out_key, order, raise_error)
+    bad_edge_vertices = _non_manifold_edges(vertex, next_vertex, counts, out_key, order, raise_error)
     return (*_order_rings(num_points, vertex, next_vertex, prev_vertex, out_key, order, bad_edge_vertices,
                           raise_error), vertex, next_vertex)
+
+
+def _neighbour_corners(counts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The next and the previous corner of every corner in its face's winding (int32 corner ids):
+    the neighbouring id, except where a face's corner list wraps around."""
+    ends = np.cumsum(counts)
+    starts = ends - counts
+    total = int(ends[-1]) if len(ends) else 0
+    next_corner = np.arange(1, total + 1, dtype=np.int32)
+    next_corner[ends - 1] = starts
+    previous_corner = np.arange(-1, total - 1, dtype=np.int32)
+    previous_corner[starts] = ends - 1
+    return next_corner, previous_corner
 
 
 def triangle_fans(num_points: int, triangles, weights) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -404,7 +414,7 @@ def _validate_faces(num_points: int, counts: np.ndarray, indices: np.ndarray) ->
     if bad.size:
         raise ValueError(f"face_vertex_indices at positions {bad[:10].tolist()} are outside [0, {num_points})")
     # A repeated vertex inside one face shows up as a duplicate (face, vertex) pair.
-    face_of_corner = np.repeat(np.arange(len(counts)), counts)
+    face_of_corner = np.repeat(np.arange(len(counts), dtype=np.int32), counts)
     pairs = np.sort(face_of_corner * np.int64(num_points) + indices)
     repeated = pairs[1:][pairs[1:] == pairs[:-1]]
     if repeated.size:
@@ -412,12 +422,12 @@ def _validate_faces(num_points: int, counts: np.ndarray, indices: np.ndarray) ->
         raise ValueError(f"faces {faces[:10].tolist()} use the same vertex twice")
 
 
-def _non_manifold_edges(vertex: np.ndarray, next_vertex: np.ndarray, face_of_corner: np.ndarray,
+def _non_manifold_edges(vertex: np.ndarray, next_vertex: np.ndarray, counts: np.ndarray,
                         key: np.ndarray, order: np.ndarray, raise_error: bool) -> np.ndarray:
     """Each directed half-edge may exist once; a second copy means an edge shared by more than two
     faces, or two neighbouring faces wound in opposite directions.  Returns the vertices at such
-    edges (or raises naming the first edge).  ``key``: each corner's half-edge as one integer,
-    ``order`` sorting it."""
+    edges (or raises naming the first edge and its faces, of ``counts`` corners each).  ``key``:
+    each corner's half-edge as one integer, ``order`` sorting it."""
     sorted_key = key[order]
     dup = np.flatnonzero(sorted_key[1:] == sorted_key[:-1])
     if dup.size and not raise_error:  # any order finds the duplicates and their vertices
@@ -425,6 +435,7 @@ def _non_manifold_edges(vertex: np.ndarray, next_vertex: np.ndarray, face_of_cor
         return np.unique(np.concatenate([vertex[corners], next_vertex[corners]]))
     if dup.size:
         # The error names the first pair in corner order.
+        face_of_corner = np.repeat(np.arange(len(counts)), counts)
         order = np.argsort(key, kind="stable")
         dup = np.flatnonzero(key[order][1:] == key[order][:-1])
         c0, c1 = order[dup[0]], order[dup[0] + 1]
@@ -471,8 +482,8 @@ def _order_rings(num_points: int, vertex: np.ndarray, next_vertex: np.ndarray, p
     # chain that misses some of its vertex's corners leaves them to another fan: a bow-tie vertex.
     corners_at = np.bincount(vertex, minlength=num_points)
     chained = np.flatnonzero(corners_at)
-    by_vertex = np.argsort(vertex, kind="stable")
-    start = by_vertex[(np.cumsum(corners_at) - corners_at)[chained]]  # the smallest corner of each vertex
+    # ``order`` lists each vertex's corners together (its key's leading digit): the smallest of each run.
+    start = np.minimum.reduceat(order, (np.cumsum(corners_at) - corners_at)[chained]) if chained.size else chained
     open_heads = np.flatnonzero(predecessor < 0)
     if open_heads.size:
         open_heads = open_heads[np.argsort(vertex[open_heads], kind="stable")]
@@ -481,14 +492,15 @@ def _order_rings(num_points: int, vertex: np.ndarray, next_vertex: np.ndarray, p
         first_open = np.full(num_points, -1, dtype=np.int64)
         first_open[vertex[open_heads[leading]]] = open_heads[leading]
         start = np.where(first_open[chained] >= 0, first_open[chained], start)
-    rank = np.zeros(num_corners, dtype=np.int64)
-    length = np.ones(chained.size, dtype=np.int64)
+    rank = np.zeros(num_corners, dtype=np.int32)
+    length = np.ones(chained.size, dtype=np.int32)
+    chain_corners = corners_at[chained]
     current = start.copy()
     walking = np.arange(chained.size)
     step = 1
     while walking.size:
         following = successor[current[walking]]
-        going = (following >= 0) & (following != start[walking]) & (length[walking] < corners_at[chained[walking]])
+        going = (following >= 0) & (following != start[walking]) & (length[walking] < chain_corners[walking])
         walking, following = walking[going], following[going]
         rank[following] = step
         current[walking] = following
@@ -497,7 +509,7 @@ def _order_rings(num_points: int, vertex: np.ndarray, next_vertex: np.ndarray, p
     head = np.zeros(num_corners, dtype=bool)
     head[start] = True
 
-    bowtie = chained[length < corners_at[chained]]
+    bowtie = chained[length < chain_corners]
     if bowtie.size and raise_error:
         raise ValueError(f"vertices {bowtie[:10].tolist()} are non-manifold: their faces form more than one fan; "
                          f"{bowtie.size} such vertices ({FREEZE_HINT})")
