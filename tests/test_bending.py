@@ -1,6 +1,9 @@
 """The bending constraint: hinge data, its projection against an independent float64 reference,
 rest and rigid motion kept, the band between rest and the input."""
 
+import dataclasses
+from types import SimpleNamespace
+
 from devices import ON_EVERY_DEVICE
 import meshes
 import numpy as np
@@ -10,8 +13,10 @@ import warp as wp
 
 import pyramid_warp as pw
 from pyramid_warp.core.hinges import build_hinges, hinge_angle_gradients, hinge_angles
+from pyramid_warp.kernels import bending as KB
 from pyramid_warp.quality import bind_quality
 from pyramid_warp.solver.pyramid import SolverControl, SolverState
+from pyramid_warp.solver.sweep import vertex_hinge_weights
 from test_remaining_estimate import elbow
 
 
@@ -218,3 +223,44 @@ def test_the_bind_s_hinge_sensitivities_are_the_squared_angle_gradients_over_the
     grad2 = np.einsum("hmk,hmk->h", gradients, gradients)
     np.testing.assert_allclose(hinges.sensitivity, grad2 / np.median(grad2), rtol=1e-12)
     np.testing.assert_allclose(hinges.rest_angle, hinge_angles(points, hinges.vertices), rtol=0, atol=1e-14)
+
+
+@pytest.mark.parametrize("gather", ["separate", "in_sweep"])
+def test_per_vertex_hinge_weights_are_numpy_s_sums_to_the_bit(gather):
+    points, counts, indices = meshes.mixed_cone()
+    deformer = pw.Deformer(points, counts, indices, config=pw.SolverConfig(
+        hinge_gather=gather, precision="float32", stability_probe=False, height_mode="absolute"))
+    solver = deformer.solver
+    rng = np.random.default_rng(3)
+    # Weights over many magnitudes, so that any other order of the additions rounds differently.
+    bending = rng.random(solver.hinges.count) * 10.0 ** rng.uniform(-6, 3, solver.hinges.count)
+    solver.set_weights(dataclasses.replace(deformer.constraint_weights(), bending=bending))
+    slot_weight = bending[solver.hinges.hinge]
+    starts = solver.hinges.offsets[:-1]
+    has_slots = starts < solver.hinges.offsets[1:]
+    expected = np.zeros(len(starts))
+    expected[has_slots] = np.add.reduceat(slot_weight, starts[has_slots])
+    np.testing.assert_array_equal(solver._bending.vertex_weight.numpy(), expected.astype(np.float32))
+    if gather == "separate":
+        np.testing.assert_array_equal(solver._bending.slot_weight.numpy(), slot_weight.astype(np.float32))
+
+
+@pytest.mark.parametrize("slots", [0, 1, 7, 8, 9, 128, 129, 130, 249, 1000, KB.PAIRWISE_MAX_ITEMS + 1,
+                                   KB.PAIRWISE_MAX_ITEMS + 2, 9000])
+def test_the_device_slot_sums_add_as_numpy_s_reduceat(slots):
+    rng = np.random.default_rng(slots)
+    count = 50
+    hinge_weight = rng.random(count) * 10.0 ** rng.uniform(-8, 3, count)
+    lengths = np.array([slots, 3, slots // 2 + 5])
+    offsets = np.concatenate([[0], np.cumsum(lengths)]).astype(np.int32)
+    hinge = rng.integers(0, count, offsets[-1]).astype(np.int32)
+    hinges = SimpleNamespace(offsets=offsets, hinge=hinge)
+    bundle = KB.BENDING_BUNDLES[wp.float32]()
+    bundle.offsets = wp.array(offsets, dtype=wp.int32, device="cpu")
+    role = rng.integers(0, 4, len(hinge)).astype(np.int32)
+    for codes in [(wp.array(hinge, dtype=wp.int32, device="cpu"), 0),
+                  (wp.array(4 * hinge + role, dtype=wp.int32, device="cpu"), 2)]:
+        sums = vertex_hinge_weights(bundle, codes, hinges, hinge_weight, "cpu")
+        expected = [np.add.reduceat(hinge_weight[hinge[a:b]], [0])[0] if b > a else 0.0
+                    for a, b in zip(offsets[:-1], offsets[1:])]
+        np.testing.assert_array_equal(sums, expected)

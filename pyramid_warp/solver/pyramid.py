@@ -25,7 +25,8 @@ from ..kernels import pyramid as K
 from ..launch import launch, launch_tiled, launch_vertices
 from ..settings import SolverConfig
 from .coarse import CoarseCorrection
-from .sweep import bending_bundle, hinge_gather_path, launch_sweep, load_sweep_kernels
+from .sweep import (bending_bundle, hinge_gather_path, launch_sweep, load_sweep_kernels, slot_hinge_codes,
+                    upload_slot_weights, vertex_hinge_weights)
 
 #: Plain iterations of the automatic rho probe (a power iteration on the linearised sweep).
 RHO_PROBE_ITERATIONS = 96
@@ -284,6 +285,9 @@ class PyramidSolver:
         #: The bending term's path on this device: "in_sweep" or "separate" (``solver/sweep.py``).
         self.hinge_gather = hinge_gather_path(config.hinge_gather, self.device)
         self._bending = bending_bundle(model, hinges, self.hinge_gather, self.device)
+        self._slot_hinges = slot_hinge_codes(self._bending, hinges, self.hinge_gather, self.device) if hinges is not None else None
+        # The per-vertex hinge weight sums of the last bending weights asked for: (weights, sums).
+        self._vertex_bending: tuple[np.ndarray, np.ndarray] | None = None
         # The solve's bundles point at each step's control arrays; until the first step, and for the
         # inertial prediction of weights without inertia (never read then), at the rest pose.
         rest = model.rest_points_device
@@ -356,10 +360,9 @@ class PyramidSolver:
             if self.hinges is None or len(weights.bending) != self.hinges.count:
                 raise ValueError("bending weights need one value per hinge (PyramidSolver.bending_weights)")
             self._bending.weight.assign(weights.bending.astype(dtype))
-            slot_weight = weights.bending[self.hinges.hinge]
             if self.hinge_gather == "separate":
-                self._bending.slot_weight.assign(slot_weight.astype(dtype))
-            self._bending.vertex_weight.assign(self._per_slot_vertex_sum(slot_weight).astype(dtype))
+                upload_slot_weights(self._bending, weights.bending, self.device)
+            self._bending.vertex_weight.assign(self._vertex_bending_weight(weights.bending).astype(dtype))
         self._weights = weights
         self._weights_signature = weights.signature()
         self._num_free = float(np.count_nonzero((weights.stiffness < 1.0) & (weights.locked == 0)))
@@ -397,19 +400,18 @@ class PyramidSolver:
         if weights.edge is not None:
             total = total + np.bincount(model.ring_owner, weights=weights.edge, minlength=n)
         if weights.bending is not None:
-            total = total + self._per_slot_vertex_sum(weights.bending[self.hinges.hinge])
+            total = total + self._vertex_bending_weight(weights.bending)
         if self.volume_weight > 0.0:
             total = total + self.volume_weight * (np.bincount(model.topology.face_vertex_indices, minlength=n) > 0)
         return total
 
-    def _per_slot_vertex_sum(self, per_slot: np.ndarray) -> np.ndarray:
-        """Per vertex, the sum of a per-hinge-slot value over its slots (``Hinges.offsets``)."""
-        starts = self.hinges.offsets[:-1]
-        # Over the contiguous slot lists (no per-slot vertex ids to expand); a vertex without slots adds 0.
-        has_slots = starts < self.hinges.offsets[1:]
-        total = np.zeros(self.model.num_points)
-        total[has_slots] = np.add.reduceat(per_slot, starts[has_slots]) if has_slots.any() else 0.0
-        return total
+    def _vertex_bending_weight(self, bending: np.ndarray) -> np.ndarray:
+        """Per vertex, the sum of its hinge slots' weights for per-hinge ``bending`` weights, summed on
+        the device (``solver/sweep.py``); kept for the weights last asked for."""
+        if self._vertex_bending is None or self._vertex_bending[0] is not bending:
+            self._vertex_bending = (bending, vertex_hinge_weights(self._bending, self._slot_hinges, self.hinges,
+                                                                   bending, self.device))
+        return self._vertex_bending[1]
 
     def set_scale_safe(self, mask: np.ndarray) -> None:
         """Which vertices rebuild their height from scale-safe slopes (the rest use the absolute

@@ -51,6 +51,42 @@ def bending_bundle(model, hinges, path: str, device):
     return bundle
 
 
+def slot_hinge_codes(bundle, hinges, path: str, device) -> tuple[wp.array, int]:
+    """Each bending slot's hinge on ``device`` as ``(codes, shift)``, the hinge of slot s being
+    ``codes[s] >> shift``: the gathered path's ``slot_corner`` (4 h + corner), else the slot list
+    ``Hinges.hinge`` (the same memory on the CPU)."""
+    if path == "in_sweep":
+        return bundle.slot_corner, 2
+    return wp.array(hinges.hinge, dtype=wp.int32, device=device, copy=False), 0
+
+
+def vertex_hinge_weights(bundle, slot_codes: tuple[wp.array, int], hinges, hinge_weight: np.ndarray,
+                         device) -> np.ndarray:
+    """Per vertex, the sum of its slots' hinge weights (float64, ``np.add.reduceat`` over its slots to
+    the last bit) for per-hinge ``hinge_weight``, summed on ``device`` (``kernels.bending.slot_weight_sum``)
+    with no per-slot array on the host."""
+    n = len(hinges.offsets) - 1
+    codes, shift = slot_codes
+    with wp.ScopedDevice(device):
+        weight = wp.array(np.ascontiguousarray(hinge_weight, dtype=np.float64), dtype=wp.float64, copy=False)
+        sums = wp.empty(max(n, 1), dtype=wp.float64)
+        launch_vertices(KB.slot_weight_sum, n, [], [bundle.offsets, codes, shift, weight, sums], device)
+    total = sums.numpy()[:n]
+    # Runs past the kernel's pairwise depth (a vertex in thousands of hinges) are NumPy's to add.
+    for v in np.flatnonzero(np.diff(hinges.offsets) > KB.PAIRWISE_MAX_ITEMS + 1):
+        slots = hinges.hinge[hinges.offsets[v]:hinges.offsets[v + 1]]
+        total[v] = np.add.reduceat(hinge_weight[slots], [0])[0]
+    return total
+
+
+def upload_slot_weights(bundle, hinge_weight: np.ndarray, device) -> None:
+    """The separate path's per-slot weights (each its hinge's), set on ``device`` from the per-hinge
+    ``hinge_weight`` (``kernels.bending.hinge_slot_weights``)."""
+    with wp.ScopedDevice(device):
+        weight = wp.array(np.ascontiguousarray(hinge_weight, dtype=np.float64), dtype=wp.float64, copy=False)
+        wp.launch(KB.hinge_slot_weights, dim=4 * len(hinge_weight), inputs=[bundle.corner_slot, weight, bundle.slot_weight])
+
+
 def sweep_variant(solver, volume: bool, residual: bool) -> K.SweepVariant:
     """The sweep of ``solver``'s uploaded terms (volume and the residual's store as the launch needs)."""
     return K.SweepVariant(inertia=solver.uses_inertia, edges=solver.uses_edges,
