@@ -207,9 +207,12 @@ def build_topology(num_points: int, face_vertex_counts, face_vertex_indices, non
     if non_manifold not in NON_MANIFOLD_POLICIES:
         raise ValueError(f"non_manifold policy {non_manifold!r} is not one of {NON_MANIFOLD_POLICIES}")
     counts = np.asarray(face_vertex_counts, dtype=np.int64).ravel()
-    indices = np.asarray(face_vertex_indices, dtype=np.int64).ravel()
+    indices = np.asarray(face_vertex_indices).ravel()
+    if indices.dtype != np.int32:  # USD's own type is validated as it is
+        indices = indices.astype(np.int64)
     num_points = int(num_points)
     _validate_faces(num_points, counts, indices)
+    indices = indices.astype(np.int32)  # in range: int32 per corner, half the memory of int64
 
     ring_offsets, ring_neighbors, is_boundary, bad, vertex, next_vertex = _rings(
         num_points, counts, indices, raise_error=non_manifold == "error")
@@ -220,7 +223,7 @@ def build_topology(num_points: int, face_vertex_counts, face_vertex_indices, non
     return Topology(
         num_points=num_points,
         face_vertex_counts=counts.astype(np.int32),
-        face_vertex_indices=indices.astype(np.int32),
+        face_vertex_indices=indices,
         triangles=triangles,
         triangle_weights=triangle_weights,
         ring_offsets=ring_offsets,
