@@ -292,6 +292,14 @@ def hinge_slot_weights(corner_slot: wp.array(dtype=wp.int32), hinge_weight: wp.a
     slot_weight[corner_slot[k]] = slot_weight.dtype(hinge_weight[k // 4])
 
 
+@wp.kernel
+def slot_corners(corner_slot: wp.array(dtype=wp.int32), slot_corner: wp.array(dtype=wp.int32)):
+    """Per hinge corner k = 4 h + m: its slot's entry of the gathered path's ``slot_corner`` (the
+    inverse of ``corner_slot``)."""
+    k = wp.tid()
+    slot_corner[corner_slot[k]] = k
+
+
 for _scalar, _vec in ((wp.float32, wp.vec3f), (wp.float64, wp.vec3d)):
     wp.overload(bending_band, {"bending": BENDING_BUNDLES[_scalar], "target": wp.array(dtype=_vec)})
     wp.overload(hinge_projections, {"bending": BENDING_BUNDLES[_scalar], "x_curr": wp.array(dtype=_vec)})

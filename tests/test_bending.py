@@ -226,7 +226,7 @@ def test_the_bind_s_hinge_sensitivities_are_the_squared_angle_gradients_over_the
 
 
 @pytest.mark.parametrize("gather", ["separate", "in_sweep"])
-def test_per_vertex_hinge_weights_are_numpy_s_sums_to_the_bit(gather):
+def test_the_slot_arrays_and_per_vertex_hinge_weights_are_exact(gather):
     points, counts, indices = meshes.mixed_cone()
     deformer = pw.Deformer(points, counts, indices, config=pw.SolverConfig(
         hinge_gather=gather, precision="float32", stability_probe=False, height_mode="absolute"))
@@ -243,6 +243,8 @@ def test_per_vertex_hinge_weights_are_numpy_s_sums_to_the_bit(gather):
     np.testing.assert_array_equal(solver._bending.vertex_weight.numpy(), expected.astype(np.float32))
     if gather == "separate":
         np.testing.assert_array_equal(solver._bending.slot_weight.numpy(), slot_weight.astype(np.float32))
+    else:  # the gathered path's hinge corner of every slot
+        np.testing.assert_array_equal(solver._bending.slot_corner.numpy(), 4 * solver.hinges.hinge + solver.hinges.role)
 
 
 @pytest.mark.parametrize("slots", [0, 1, 7, 8, 9, 128, 129, 130, 249, 1000, KB.PAIRWISE_MAX_ITEMS + 1,

@@ -46,8 +46,10 @@ def bending_bundle(model, hinges, path: str, device):
         bundle.corner_slot = wp.array(hinges.corner_slot if separate else np.zeros(4, np.int32), dtype=wp.int32)
         bundle.slot_weight = wp.zeros(slots if separate else 1, dtype=model.scalar)
         bundle.moves = wp.zeros(slots if separate else 1, dtype=model.vec3)
-        slot_corner = 4 * hinges.hinge + hinges.role if gathered else np.zeros(1, np.int32)
-        bundle.slot_corner = wp.array(slot_corner.astype(np.int32), dtype=wp.int32)
+        bundle.slot_corner = wp.zeros(slots if gathered else 1, dtype=wp.int32)
+        if gathered:  # the inverse of the corner slots, on the device: no per-slot pass on the host
+            corner_slot = wp.array(hinges.corner_slot, dtype=wp.int32, copy=False)
+            wp.launch(KB.slot_corners, dim=len(hinges.corner_slot), inputs=[corner_slot, bundle.slot_corner])
     return bundle
 
 
