@@ -133,22 +133,27 @@ def _hinges_across(start, end, after, before, first, second):
 def _diagonal_hinges(counts, indices):
     """Hinges inside polygons of four corners or more: for the fan from every corner k, each of its
     diagonals (k, k + j) between the triangles (k, k + j - 1, k + j) and (k, k + j, k + j + 1), with
-    a share of 1 / n."""
-    starts = np.concatenate(([0], np.cumsum(counts)[:-1]))
+    a share of 1 / n; face by face, in that order within a face."""
+    starts = np.cumsum(counts) - counts
     per_face = np.where(counts >= 4, counts * (counts - 3), 0)
     if not per_face.any():
         return np.zeros((0, 4), dtype=indices.dtype), np.zeros(0)
-    face = np.repeat(np.arange(len(counts)), per_face)
-    m = np.arange(per_face.sum()) - np.repeat(np.cumsum(per_face) - per_face, per_face)
-    size = counts[face]
-    k, j = m // (size - 3), m % (size - 3) + 2
-
-    def at(offset):  # offset in [0, size]: k + offset wraps at most once
-        along = k + offset
-        return indices[starts[face] + np.where(along >= size, along - size, along)]
-
-    hinges = np.stack([at(j), at(0), at(j - 1), at(j + 1)], axis=1)
-    return hinges, 1.0 / size
+    first_hinge = np.cumsum(per_face) - per_face
+    hinges = np.empty((int(per_face.sum()), 4), dtype=indices.dtype)
+    share = np.empty(len(hinges))
+    # Which corners a polygon's diagonals join depends on its size only: one template per size, laid
+    # over all polygons of that size at once.
+    for n in np.unique(counts[counts >= 4]).tolist():
+        m = np.arange(n * (n - 3))
+        k, j = m // (n - 3), m % (n - 3) + 2
+        template = np.stack([(k + j) % n, k, (k + j - 1) % n, (k + j + 1) % n], axis=1)
+        faces = np.flatnonzero(counts == n)
+        rows = (first_hinge[faces][:, None] + m).ravel()
+        face_starts = starts[faces][:, None]
+        for column in range(4):
+            hinges[rows, column] = indices[(face_starts + template[:, column]).ravel()]
+        share[rows] = 1.0 / n
+    return hinges, share
 
 
 def _merge(vertices: np.ndarray, share: np.ndarray, device):
