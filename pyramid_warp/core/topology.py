@@ -238,25 +238,16 @@ def corners_along_faces(counts: np.ndarray, indices: np.ndarray):
     """For every corner of the polygons (int64 ``counts``, integer ``indices``, as in USD): a function
     ``corner(offset)`` giving the vertex ``offset`` corners along that corner's face in winding order
     (0: its own, -1: the one before it), and the size of that corner's face."""
-    starts = np.concatenate(([0], np.cumsum(counts)[:-1]))
-    face = np.repeat(np.arange(len(counts)), counts)
-    first = starts[face]
-    local = np.arange(len(indices)) - first
-    size = counts[face]
-    smallest = int(size.min()) if len(size) else 0
+    next_corner, previous_corner = _neighbour_corners(counts)
 
     def corner(offset: int) -> np.ndarray:
-        along = local + offset
-        # Within the smallest face's size one wrap suffices (cheaper than a modulo).
-        if 0 < offset <= smallest:
-            along = np.where(along >= size, along - size, along)
-        elif -smallest <= offset < 0:
-            along = np.where(along < 0, along + size, along)
-        elif offset:
-            along %= size
-        return indices[first + along]
+        step = next_corner if offset > 0 else previous_corner
+        along = None
+        for _ in range(abs(offset)):  # a step along the face at a time, wrapping at its end
+            along = step if along is None else step[along]
+        return indices.copy() if along is None else indices[along]
 
-    return corner, size
+    return corner, np.repeat(counts, counts)
 
 
 def _rings(num_points: int, counts: np.ndarray, indices: np.ndarray, raise_error: bool):
