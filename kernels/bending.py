@@ -200,87 +200,15 @@ def bending_band(bending: Any, target: wp.array(dtype=Any), dead_band: wp.float6
     bending.band_high[h] = wp.max(change, type(change)(0.0)) + slack
 
 
-#: Pairwise sums (``slot_weight_sum``) follow NumPy's ``np.add.reduce`` of float64 to the last bit:
-#: blocks of up to this many items summed with eight running sums ...
-PAIRWISE_BLOCK = 128
-#: ... and longer runs halved, to this depth: runs of up to this many items (longer ones are left
-#: to NumPy by the caller).
-PAIRWISE_MAX_ITEMS = 3848
-
-
-@wp.func
-def _slot_weight(slot_code: wp.array(dtype=wp.int32), shift: int, hinge_weight: wp.array(dtype=wp.float64), s: int):
-    return hinge_weight[slot_code[s] >> shift]
-
-
-@wp.func
-def _pairwise_block(slot_code: wp.array(dtype=wp.int32), shift: int, hinge_weight: wp.array(dtype=wp.float64),
-                    start: int, count: int):
-    """NumPy's pairwise sum of at most ``PAIRWISE_BLOCK`` slot weights: a plain sum below eight,
-    else eight interleaved sums combined as a tree, then the remainder."""
-    if count < 8:
-        total = wp.float64(0.0)
-        for k in range(count):
-            total += _slot_weight(slot_code, shift, hinge_weight, start + k)
-        return total
-    r0 = _slot_weight(slot_code, shift, hinge_weight, start)
-    r1 = _slot_weight(slot_code, shift, hinge_weight, start + 1)
-    r2 = _slot_weight(slot_code, shift, hinge_weight, start + 2)
-    r3 = _slot_weight(slot_code, shift, hinge_weight, start + 3)
-    r4 = _slot_weight(slot_code, shift, hinge_weight, start + 4)
-    r5 = _slot_weight(slot_code, shift, hinge_weight, start + 5)
-    r6 = _slot_weight(slot_code, shift, hinge_weight, start + 6)
-    r7 = _slot_weight(slot_code, shift, hinge_weight, start + 7)
-    whole = count - count % 8
-    for i in range(8, whole, 8):
-        r0 += _slot_weight(slot_code, shift, hinge_weight, start + i)
-        r1 += _slot_weight(slot_code, shift, hinge_weight, start + i + 1)
-        r2 += _slot_weight(slot_code, shift, hinge_weight, start + i + 2)
-        r3 += _slot_weight(slot_code, shift, hinge_weight, start + i + 3)
-        r4 += _slot_weight(slot_code, shift, hinge_weight, start + i + 4)
-        r5 += _slot_weight(slot_code, shift, hinge_weight, start + i + 5)
-        r6 += _slot_weight(slot_code, shift, hinge_weight, start + i + 6)
-        r7 += _slot_weight(slot_code, shift, hinge_weight, start + i + 7)
-    total = ((r0 + r1) + (r2 + r3)) + ((r4 + r5) + (r6 + r7))
-    for i in range(whole, count):
-        total += _slot_weight(slot_code, shift, hinge_weight, start + i)
-    return total
-
-
-def _halving(inner):
-    """One level of NumPy's pairwise recursion over ``inner`` (Warp functions do not recurse):
-    a run longer than a block splits at half its length, rounded down to a multiple of eight."""
-
-    @wp.func
-    def halved(slot_code: wp.array(dtype=wp.int32), shift: int, hinge_weight: wp.array(dtype=wp.float64),
-               start: int, count: int):
-        if count <= PAIRWISE_BLOCK:
-            return _pairwise_block(slot_code, shift, hinge_weight, start, count)
-        half = count // 2
-        half -= half % 8
-        return (inner(slot_code, shift, hinge_weight, start, half)
-                + inner(slot_code, shift, hinge_weight, start + half, count - half))
-
-    return halved
-
-
-_pairwise_sum = _pairwise_block
-for _level in range(5):
-    _pairwise_sum = _halving(_pairwise_sum)
-
-
 @wp.kernel
 def slot_weight_sum(first: int, offsets: wp.array(dtype=wp.int32), slot_code: wp.array(dtype=wp.int32), shift: int,
                     hinge_weight: wp.array(dtype=wp.float64), vertex_sum: wp.array(dtype=wp.float64)):
     """Per vertex: the float64 sum of its slots' hinge weights (the hinge of slot s is
-    ``slot_code[s] >> shift``), in the order and rounding of ``np.add.reduceat`` over its slots (the
-    first, then the pairwise sum of the rest; runs up to ``PAIRWISE_MAX_ITEMS + 1`` slots)."""
+    ``slot_code[s] >> shift``), added in slot order, so every device rounds it alike."""
     i = first + wp.tid()
-    start, end = offsets[i], offsets[i + 1]
     total = wp.float64(0.0)
-    if end > start:
-        total = _slot_weight(slot_code, shift, hinge_weight, start) + _pairwise_sum(
-            slot_code, shift, hinge_weight, start + 1, end - start - 1)
+    for s in range(offsets[i], offsets[i + 1]):
+        total += hinge_weight[slot_code[s] >> shift]
     vertex_sum[i] = total
 
 

@@ -236,10 +236,7 @@ def test_the_slot_arrays_and_per_vertex_hinge_weights_are_exact(gather):
     bending = rng.random(solver.hinges.count) * 10.0 ** rng.uniform(-6, 3, solver.hinges.count)
     solver.set_weights(dataclasses.replace(deformer.constraint_weights(), bending=bending))
     slot_weight = bending[solver.hinges.hinge]
-    starts = solver.hinges.offsets[:-1]
-    has_slots = starts < solver.hinges.offsets[1:]
-    expected = np.zeros(len(starts))
-    expected[has_slots] = np.add.reduceat(slot_weight, starts[has_slots])
+    expected = slot_sums_in_order(solver.hinges.offsets, slot_weight)
     np.testing.assert_array_equal(solver._bending.vertex_weight.numpy(), expected.astype(np.float32))
     if gather == "separate":
         np.testing.assert_array_equal(solver._bending.slot_weight.numpy(), slot_weight.astype(np.float32))
@@ -247,9 +244,14 @@ def test_the_slot_arrays_and_per_vertex_hinge_weights_are_exact(gather):
         np.testing.assert_array_equal(solver._bending.slot_corner.numpy(), 4 * solver.hinges.hinge + solver.hinges.role)
 
 
-@pytest.mark.parametrize("slots", [0, 1, 7, 8, 9, 128, 129, 130, 249, 1000, KB.PAIRWISE_MAX_ITEMS + 1,
-                                   KB.PAIRWISE_MAX_ITEMS + 2, 9000])
-def test_the_device_slot_sums_add_as_numpy_s_reduceat(slots):
+def slot_sums_in_order(offsets, slot_weight):
+    """Per vertex, its slots' weights added one after the other (np.bincount adds in input order)."""
+    owner = np.repeat(np.arange(len(offsets) - 1), np.diff(offsets))
+    return np.bincount(owner, weights=slot_weight, minlength=len(offsets) - 1)
+
+
+@pytest.mark.parametrize("slots", [0, 1, 7, 8, 9, 128, 1000, 9000])
+def test_the_device_slot_sums_add_in_slot_order(slots):
     rng = np.random.default_rng(slots)
     count = 50
     hinge_weight = rng.random(count) * 10.0 ** rng.uniform(-8, 3, count)
@@ -263,6 +265,4 @@ def test_the_device_slot_sums_add_as_numpy_s_reduceat(slots):
     for codes in [(wp.array(hinge, dtype=wp.int32, device="cpu"), 0),
                   (wp.array(4 * hinge + role, dtype=wp.int32, device="cpu"), 2)]:
         sums = vertex_hinge_weights(bundle, codes, hinges, hinge_weight, "cpu")
-        expected = [np.add.reduceat(hinge_weight[hinge[a:b]], [0])[0] if b > a else 0.0
-                    for a, b in zip(offsets[:-1], offsets[1:])]
-        np.testing.assert_array_equal(sums, expected)
+        np.testing.assert_array_equal(sums, slot_sums_in_order(offsets, hinge_weight[hinge]))

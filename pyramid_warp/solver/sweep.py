@@ -64,21 +64,16 @@ def slot_hinge_codes(bundle, hinges, path: str, device) -> tuple[wp.array, int]:
 
 def vertex_hinge_weights(bundle, slot_codes: tuple[wp.array, int], hinges, hinge_weight: np.ndarray,
                          device) -> np.ndarray:
-    """Per vertex, the sum of its slots' hinge weights (float64, ``np.add.reduceat`` over its slots to
-    the last bit) for per-hinge ``hinge_weight``, summed on ``device`` (``kernels.bending.slot_weight_sum``)
-    with no per-slot array on the host."""
+    """Per vertex, the sum of its slots' hinge weights (float64, added in slot order) for per-hinge
+    ``hinge_weight``, summed on ``device`` (``kernels.bending.slot_weight_sum``) with no per-slot
+    array on the host."""
     n = len(hinges.offsets) - 1
     codes, shift = slot_codes
     with wp.ScopedDevice(device):
         weight = wp.array(np.ascontiguousarray(hinge_weight, dtype=np.float64), dtype=wp.float64, copy=False)
         sums = wp.empty(max(n, 1), dtype=wp.float64)
         launch_vertices(KB.slot_weight_sum, n, [], [bundle.offsets, codes, shift, weight, sums], device)
-    total = sums.numpy()[:n]
-    # Runs past the kernel's pairwise depth (a vertex in thousands of hinges) are NumPy's to add.
-    for v in np.flatnonzero(np.diff(hinges.offsets) > KB.PAIRWISE_MAX_ITEMS + 1):
-        slots = hinges.hinge[hinges.offsets[v]:hinges.offsets[v + 1]]
-        total[v] = np.add.reduceat(hinge_weight[slots], [0])[0]
-    return total
+    return sums.numpy()[:n]
 
 
 def upload_slot_weights(bundle, hinge_weight: np.ndarray, device) -> None:
