@@ -102,20 +102,27 @@ class Deformer:
             self.welding: Welding = weld_vertices(rest, face_vertex_counts, face_vertex_indices,
                                                   self.config.weld_tolerance * diagonal)
         welded_rest = self.welding.collapse(rest) - self.rest_origin
-        if self.config.bending_weight > 0.0:
+        bending = self.config.bending_weight > 0.0
+        # On the CPU the hinges are built on a second thread beside the one-rings (NumPy and Warp's
+        # CPU launches release the GIL).  Not on CUDA: Warp work on a second thread there leaves every
+        # later graph capture failing ("unknown stream"), so they are built after the bind, here.
+        beside = bending and wp.get_device(self.device).is_cpu
+        if beside:
             load_hinge_kernels(self.device)  # not loaded from two threads at once
         with ThreadPoolExecutor(max_workers=1) as pool:
-            # The hinges need only the polygons and the rest points: built beside the one-rings
-            # (NumPy and Warp's launches release the GIL in their array work).
             hinges_built = (pool.submit(build_hinges, self.welding.face_vertex_counts,
                                         self.welding.face_vertex_indices, welded_rest, self.device)
-                            if self.config.bending_weight > 0.0 else None)
+                            if beside else None)
             model = self._bind(rest, welded_rest, face_vertex_counts, face_vertex_indices, step)
             hinges = None
             if hinges_built is not None:
                 with step(f"waiting for the bending hinges of {len(self.welding.face_vertex_counts)} faces "
                           "(built on a second thread beside the one-rings)"):
                     hinges = hinges_built.result()
+            elif bending:
+                with step(f"bending hinges of {len(self.welding.face_vertex_counts)} faces"):
+                    hinges = build_hinges(self.welding.face_vertex_counts, self.welding.face_vertex_indices,
+                                          welded_rest, self.device)
         if self.welding.degenerate.any():  # coincident corners of one face are left unwelded, and frozen
             degenerate = np.zeros(model.num_points, dtype=bool)
             degenerate[self.welding.representative[self.welding.degenerate]] = True

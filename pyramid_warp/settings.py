@@ -297,8 +297,8 @@ class SolverConfig:
         "auto", "Numerics and device",
         "how the sweep adds the bending term: `in_sweep`, each vertex projects its own hinges in the sweep "
         "(four times the arithmetic, but no moves written and read back and no extra launch); `separate`, one kernel projects every "
-        "hinge once before the sweep; `auto`, `in_sweep` on CUDA and `separate` on the CPU (the same "
-        "result to rounding)", Allowed(choices=HINGE_GATHER_PATHS))
+        "hinge once before the sweep; `auto`, `separate` (the same result to rounding; `in_sweep` measured 2.6x "
+        "slower on an H100 and 3x on the CPU, benchmarks/RESULTS.md)", Allowed(choices=HINGE_GATHER_PATHS))
 
     def __post_init__(self) -> None:
         self.validate()

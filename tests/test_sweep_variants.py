@@ -48,13 +48,14 @@ def test_hinges_gathered_in_the_sweep_solve_as_the_separate_projections(mesh, so
 
 
 @ON_EVERY_DEVICE
-def test_auto_gathers_the_hinges_on_cuda_and_projects_them_separately_on_the_cpu(device):
+def test_auto_projects_the_hinges_separately_on_every_device(device):
     rest, counts, indices, _ = bent_quad_tube()
     solver = pw.Deformer(rest, counts, indices, device=device).solver
-    expected = "in_sweep" if wp.get_device(device).is_cuda else "separate"
-    assert solver.hinge_gather == expected
+    assert solver.hinge_gather == "separate"
     # Each path allocates only what it reads: the per-slot moves are the separate path's.
-    assert solver._bending.moves.shape[0] == (1 if expected == "in_sweep" else len(solver.hinges.hinge))
+    assert solver._bending.moves.shape[0] == len(solver.hinges.hinge)
+    gathered = pw.Deformer(rest, counts, indices, config=pw.SolverConfig(hinge_gather="in_sweep"), device=device)
+    assert gathered.solver._bending.moves.shape[0] == 1
     for path in ("in_sweep", "separate"):
         config = pw.SolverConfig(hinge_gather=path)
         assert pw.Deformer(rest, counts, indices, config=config, device=device).solver.hinge_gather == path

@@ -280,7 +280,7 @@ class PyramidSolver:
             hinges = build_hinges(topology.face_vertex_counts, topology.face_vertex_indices, model.rest_points)
         self.hinges = hinges
         #: The bending term's path on this device: "in_sweep" or "separate" (``solver/sweep.py``).
-        self.hinge_gather = hinge_gather_path(config.hinge_gather, self.device)
+        self.hinge_gather = hinge_gather_path(config.hinge_gather)
         self._bending = bending_bundle(model, hinges, self.hinge_gather, self.device)
         self._slot_hinges = slot_hinge_codes(self._bending, hinges, self.hinge_gather, self.device) if hinges is not None else None
         # The per-vertex hinge weight sums of the last bending weights asked for: (weights, sums).

@@ -3,10 +3,10 @@ need (``kernels.pyramid.SweepVariant``), the bending bundle of the path its hing
 launches of one sweep.
 
 The bending term takes one of two paths (``kernels/bending.py``), chosen per solver by the
-``hinge_gather`` setting: on CUDA the sweep gathers its vertex's hinges itself (the sweep is bound by
-memory there, and projecting a hinge at each of its four corners costs less than writing its moves
-and reading them back in a second launch); on the CPU, bound by arithmetic, ``hinge_projections``
-projects each hinge once before the sweep.  Both give the same sums.
+``hinge_gather`` setting, that give the same sums: ``hinge_projections`` projects each hinge once
+before the sweep (``separate``, what ``auto`` takes on every device), or each vertex projects its own
+hinges in the sweep (``in_sweep``: no moves written and read back and no launch, but four times the
+hinge arithmetic; measured slower on the CPU and on an H100, benchmarks/RESULTS.md).
 """
 
 from __future__ import annotations
@@ -19,13 +19,10 @@ from ..kernels import pyramid as K
 from ..launch import launch_vertices
 
 
-def hinge_gather_path(setting: str, device) -> str:
-    """The bending path for the ``hinge_gather`` setting on ``device``: ``"in_sweep"`` or
-    ``"separate"`` as set, and for ``"auto"`` the sweep's gather on CUDA, the separate projections on
-    the CPU."""
-    if setting == "auto":
-        return "in_sweep" if wp.get_device(device).is_cuda else "separate"
-    return setting
+def hinge_gather_path(setting: str) -> str:
+    """The bending path for the ``hinge_gather`` setting: ``"in_sweep"`` or ``"separate"`` as set,
+    ``"separate"`` for ``"auto"`` on every device (the faster wherever it was measured)."""
+    return "separate" if setting == "auto" else setting
 
 
 def bending_bundle(model, hinges, path: str, device):
