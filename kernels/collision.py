@@ -171,8 +171,9 @@ def resolve_step(
     """Resolve the step x -> p of skin vertex i against every collider in range; the colliders end
     the step at the pose s = slot / slots.  Reads the vertex's contact cache from ``records``; its
     ``history`` rows are read by the narrow phase and updated with what it finds, its ``captured``
-    and ``capture_direction`` rows decided toward ``target`` at the pose ``capture_s`` when that is
-    >= 0 (see ``contact_tangential``).
+    and ``capture_direction`` rows decided toward ``target`` (whose surface normal is
+    ``records.input_normal[i]``) at the pose ``capture_s`` when that is >= 0 (see
+    ``contact_tangential``).
 
     Sequential rounds project onto one collider after the other until none moves the point by more
     than its tolerance.  A point still moved after MAX_ROUNDS is pinched: averaged projections then
@@ -186,6 +187,7 @@ def resolve_step(
     cached_face = records.cache_face[i]
     in_range, only = colliders_in_range(meshes, capsules, x, p, swept)
     queries = int(0)
+    target_normal = records.input_normal[i]
     # Captured vertices first: one held by a collider on an earlier frame is decided again at its
     # first step of a frame in range of it even when it does not touch it (the solve may have
     # lifted it off), and the step's end is kept ahead of the horizon of each collider holding it,
@@ -196,7 +198,7 @@ def resolve_step(
         if (capture_s >= 0.0 and held < 0 and wp.length_sq(records.capture_direction[row]) > 0.0
                 and posed_at(meshes, transforms, c, s, capture_s) != 0
                 and collider_in_range(meshes, capsules, c, wp.min(x, p), wp.max(x, p), swept)):
-            held, direction = captures(meshes, capsules, transforms, c, x, target, s, capture_s,
+            held, direction = captures(meshes, capsules, transforms, c, x, target, target_normal, s, capture_s,
                                        records.capture_direction[row])
             records.captured[row] = held
             records.capture_direction[row] = direction
@@ -237,7 +239,7 @@ def resolve_step(
             n = wp.quat_rotate(pose_end.rotation, n)
             anchor = to_world(pose_end, anchor)
             q, held_queries = contact_tangential(meshes, capsules, transforms, only, q, p, anchor, n, s, friction,
-                                                 target, capture_s, records, record_row + only)
+                                                 target, target_normal, capture_s, records, record_row + only)
             queries += held_queries
             # (unless the push brings another collider into range: then the rounds below)
             still, last = colliders_in_range(meshes, capsules, x, q, swept)
@@ -285,7 +287,7 @@ def resolve_step(
                         confirmed = int(1)
                     if r == 0:
                         q, held_queries = contact_tangential(meshes, capsules, transforms, c, q, p, ct.anchor,
-                                                             ct.normal, s, friction, target, capture_s, records,
+                                                             ct.normal, s, friction, target, target_normal, capture_s, records,
                                                              record_row + c)
                         queries += held_queries
                     correction = wp.length(q - p)
@@ -346,6 +348,22 @@ def to_vec3f(src: wp.array(dtype=Any), dst: wp.array(dtype=wp.vec3)):
 
 
 @wp.kernel
+def accumulate_normals(points: wp.array(dtype=wp.vec3), triangles: wp.array(dtype=wp.int32),
+                       normals: wp.array(dtype=wp.vec3)):
+    """Add each triangle's area-weighted normal to its corners' (``normals`` zeroed before): the
+    input's surface normals (``CollisionRecords.input_normal``), which only pass 1's capture reads
+    (up to length and sign)."""
+    t = wp.tid()
+    i = triangles[3 * t]
+    j = triangles[3 * t + 1]
+    k = triangles[3 * t + 2]
+    n = wp.cross(points[j] - points[i], points[k] - points[i])
+    wp.atomic_add(normals, i, n)
+    wp.atomic_add(normals, j, n)
+    wp.atomic_add(normals, k, n)
+
+
+@wp.kernel
 def broad_phase(
     previous: wp.array(dtype=wp.vec3),
     target: wp.array(dtype=wp.vec3),
@@ -397,7 +415,7 @@ def pass1_substep(
     """One pass-1 substep for a listed vertex: step ``step_fraction`` of the way from its current
     position to its target, against the colliders at frame parameter s = slot / slots, with friction;
     each contact decides whether the collider captures the vertex (``contact_tangential``), at the
-    pose s_end where ``target`` is reached."""
+    pose s_end where ``target`` is reached (``records.input_normal``: the input's surface normals)."""
     tid = wp.tid()
     if tid >= candidate_count[0]:
         return

@@ -97,7 +97,9 @@ class CollisionRecords:
     ``queries`` (BVH queries this frame), and the contact cache ``cache_collider`` /
     ``cache_face``: the mesh collider and face of its last contact or nearest face (-1: none),
     which lets a convex collider decide most steps without a BVH query (topology is fixed, so it
-    stays meaningful across frames; every use re-checks it against the current pose).
+    stays meaningful across frames; every use re-checks it against the current pose), and
+    ``input_normal``: the surface normal of the skin's input at the vertex (area-weighted, not
+    unit; zero where the skin's faces are not known), written by each pass 1 for its capture.
 
     Per vertex and collider c, row i * colliders + c: ``history`` (what the vertex last knew of
     the collider, kept across frames), ``captured`` (1 while the collider captures the vertex, 0
@@ -110,6 +112,7 @@ class CollisionRecords:
     queries: wp.array(dtype=wp.int32)
     cache_collider: wp.array(dtype=wp.int32)
     cache_face: wp.array(dtype=wp.int32)
+    input_normal: wp.array(dtype=wp.vec3)
     history: wp.array(dtype=History)
     captured: wp.array(dtype=wp.int32)
     capture_direction: wp.array(dtype=wp.vec3)

@@ -59,15 +59,36 @@ def shadow_chord_captures(t0: float, t1: float):
 
 
 @wp.func
+def pushed_across_input(a_local: wp.vec3, b_local: wp.vec3, middle_local: wp.vec3, normal_local: wp.vec3,
+                        thickness: float):
+    """Whether the vertex at ``a_local`` lies more than a thickness across its input's surface (the
+    plane through ``b_local`` across ``normal_local``) on the side of the collider's middle: the
+    collider has gone through the skin there.  A collider pressing into the skin, or ploughing
+    along it short of its middle, has its middle on the skin's outside and pushes the vertex
+    inward or along: that skin slides round it.  Without a normal (zero) it says yes."""
+    length = wp.length(normal_local)
+    if length <= 0.0:
+        return int(1)
+    n = normal_local / length
+    middle_side = wp.dot(middle_local - b_local, n)
+    across = wp.dot(a_local - b_local, n)
+    if middle_side < 0.0:
+        across = -across
+    return int(middle_side != 0.0 and across > thickness)
+
+
+@wp.func
 def captures(meshes: MeshColliders, capsules: CapsuleColliders, transforms: ColliderTransforms, c: int, a: wp.vec3,
-             b: wp.vec3, s: float, s_end: float, pushed: wp.vec3):
+             b: wp.vec3, normal: wp.vec3, s: float, s_end: float, pushed: wp.vec3):
     """Whether collider c *captures* a vertex in contact with it at ``a`` (world, at the pose s of
     the contact, within the thickness layer) whose target is ``b`` (world).  Returns (1 if
     captured, the direction it is held along, in the collider's local space).
 
     The vertex is captured when the target lies in the collider's shadow along the direction the
     collider pushes it: the line through b along that direction passes more than a thickness deep
-    through the collider, and b lies beyond it or inside it past the chord's middle (closed
+    through the collider, b lies beyond it or inside it past the chord's middle, and, where the
+    input's surface normal ``normal`` (world, at b; zero: unknown) is known, the collider's middle and
+    the vertex lie across that surface from where the skin was (``pushed_across_input``; closed
     colliders only: an open one has no inside, and the history keeps a vertex on its side of the
     sheet, round whose edge it may go).  The direction is ``pushed``
     for a vertex captured before (stored in the collider's local space, so it turns with the collider),
@@ -102,6 +123,11 @@ def captures(meshes: MeshColliders, capsules: CapsuleColliders, transforms: Coll
             if wp.length(toward) <= thickness:
                 return 0, none
             u = wp.normalize(toward)
+        middle = to_local(mesh_pose(transforms, c, 1.0), 0.5 * (meshes.lower[c] + meshes.upper[c]))
+        if transforms.mesh_rigid[c] == 0 and shift[3] > 0.0:
+            middle = middle - wp.vec3(shift[0], shift[1], shift[2]) * (1.0 - s)
+        if pushed_across_input(a_local, b_local, middle, wp.quat_rotate_inv(pose_end.rotation, normal), thickness) == 0:
+            return 0, none
         mesh = meshes.ids[c]
         reach = 2.0 * meshes.depth_reach[c] / pose_end.scale + wp.length(a_local - b_local)
         # (up to 3 BVH queries; the caller counts 2: the third only for a vertex found captured)
@@ -145,6 +171,9 @@ def captures(meshes: MeshColliders, capsules: CapsuleColliders, transforms: Coll
             return 0, none
         u = wp.normalize(toward)
     if radius <= 0.0:
+        return 0, none
+    if pushed_across_input(a_local, b_local, wp.vec3(0.0), wp.quat_rotate_inv(pose_end.rotation, normal),
+                           capsules.thickness[k]) == 0:
         return 0, none
     top = wp.vec3(0.0, 0.0, half)
     far = wp.length(b_local) + half + radius + 1.0  # beyond the capsule on either side of b
@@ -228,6 +257,7 @@ def contact_tangential(
     s: float,
     friction: int,
     target: wp.vec3,
+    target_normal: wp.vec3,
     capture_s: float,
     records: CollisionRecords,
     row: int,
@@ -246,7 +276,7 @@ def contact_tangential(
     held = records.captured[row]
     queries = int(0)
     if capture_s >= 0.0 and held < 0 and posed_at(meshes, transforms, c, s, capture_s) != 0:
-        held, direction = captures(meshes, capsules, transforms, c, anchor, target, s, capture_s,
+        held, direction = captures(meshes, capsules, transforms, c, anchor, target, target_normal, s, capture_s,
                                    records.capture_direction[row])
         records.captured[row] = held
         records.capture_direction[row] = direction

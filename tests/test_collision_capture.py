@@ -33,6 +33,13 @@ def skin_mesh(kind):
     return closed_body(1.6, 2)  # the collider ends inside it
 
 
+def skin_pipeline(colliders, skin_kind, substeps=4):
+    """The pipeline as the product builds it: told the skin's faces."""
+    points, counts, indices = skin_mesh(skin_kind)
+    return CollisionPipeline(colliders, len(points), substeps=substeps, face_vertex_counts=counts,
+                             face_vertex_indices=indices)
+
+
 def solve_frames(pipeline, deformer, skin, frames):
     """The product's frame loop: pass 1 from the previous output to the input, then the solve with
     pass 2 after every iteration."""
@@ -75,7 +82,7 @@ def test_frictionless_collider_crossing_the_input_keeps_every_met_vertex_ahead(k
     # Pass 1 alone: a captured vertex is held where it met the collider, which is the exact answer
     # of sticky friction (what test_collision_continuous checks with friction 10): on the surface
     # plus the thickness, at the entry point, for those it met face-on.
-    pass1, reports = run(CollisionPipeline([collider], len(skin), substeps=substeps), skin, frames)
+    pass1, reports = run(skin_pipeline([collider], skin_kind, substeps), skin, frames)
     lateral = lambda v: v - np.outer(v @ d, d)  # noqa: E731
     facing = met & (np.linalg.norm(lateral(entry), axis=1) < 0.6 * RADIUS)
     for f in range(1, frames):
@@ -90,7 +97,7 @@ def test_frictionless_collider_crossing_the_input_keeps_every_met_vertex_ahead(k
     # (Pass 2 puts a vertex a thickness from the nearest point of a faceted collider; near one of
     # its corners the distance to the nearest face plane, which ``depth`` measures, is a little
     # less: the layer is checked to 10 % of the thickness.)
-    pipeline = CollisionPipeline([collider], len(skin), substeps=substeps)
+    pipeline = skin_pipeline([collider], skin_kind, substeps)
     for f, out in enumerate(solve_frames(pipeline, bound_deformer(skin_kind), skin, frames)):
         assert np.isfinite(out).all()
         assert depth(out, f).max() < -0.9 * THICKNESS, f"frame {f}: a vertex is inside"
@@ -108,7 +115,7 @@ def test_a_captured_vertex_is_released_once_its_input_is_reachable(away):
     gone = [0.0, 0.0, -TRAVEL] if away == "back" else [20.0, 0.0, 0.5 * TRAVEL]
     path = lambda t: np.array(gone if t >= 5 else [0.0, 0.0, -TRAVEL if t == 0 else 0.5 * TRAVEL])  # noqa: E731
     collider = make_collider("sphere", path, friction=0.0)[0]
-    results, _ = run(CollisionPipeline([collider], len(skin), substeps=4), skin, 7)
+    results, _ = run(skin_pipeline([collider], "sheet"), skin, 7)
     assert (np.abs(results[4][:, 2]) > 1.0).sum() >= 3  # carried until frame 4
     for f in (5, 6):
         np.testing.assert_allclose(results[f], skin, atol=1e-5)
@@ -126,11 +133,13 @@ def exact_sphere_push(points, center, radius):
 
 
 def pressed_sheet_run(substeps, friction):
-    sheet, _, _ = grid_sheet(41, 3.0)
+    sheet, counts, indices = grid_sheet(41, 3.0)
     radius, depth_in = 0.5, 0.15
     center = lambda t: np.array([-0.8 + 0.1 * t, 0.0, radius - depth_in])  # noqa: E731
     collider = SphereCollider(center, radius, thickness=THICKNESS, friction_static=friction, friction_kinetic=friction)
-    results, _ = run(CollisionPipeline([collider], len(sheet), substeps=substeps), sheet, 17)
+    pipeline = CollisionPipeline([collider], len(sheet), substeps=substeps, face_vertex_counts=counts,
+                                 face_vertex_indices=indices)
+    results, _ = run(pipeline, sheet, 17)
     return sheet, center, radius + THICKNESS, results
 
 
@@ -168,10 +177,11 @@ def test_a_tube_sliding_along_a_capsule_inside_it_is_not_dragged(through_solver)
     axis = lambda t: np.array([[-half - 1.5 + 0.25 * t, 0.0, 0.0], [half - 1.5 + 0.25 * t, 0.0, 0.0]])  # noqa: E731
     collider = CapsuleCollider(axis, radius, thickness=THICKNESS)
     frames = 13
+    pipeline = CollisionPipeline([collider], len(skin), face_vertex_counts=counts, face_vertex_indices=indices)
     if through_solver:
-        results = solve_frames(CollisionPipeline([collider], len(skin)), pw.Deformer(skin, counts, indices), skin, frames)
+        results = solve_frames(pipeline, pw.Deformer(skin, counts, indices), skin, frames)
     else:
-        results, _ = run(CollisionPipeline([collider], len(skin)), skin, frames)
+        results, _ = run(pipeline, skin, frames)
     for f, out in enumerate(results):
         a, b = axis(f)
         assert capsule_depth(out, a, b, radius).max() < -THICKNESS * (1.0 - 1e-3), f"frame {f}"

@@ -123,8 +123,12 @@ class SkinJob:
         colliders = read_colliders(stage, collider_paths, device=device, frame=self.fixed_frame)
         # With dynamics, pass 1 runs per dynamics substep: collision_substeps steps in each.
         steps = self.config.collision_substeps * (self.config.dynamics_substeps if self.config.dynamics else 1)
+        # The welded polygons tell pass 1 which side of the skin a collider is on (capture).
+        welding = self.deformer.welding
         self.collisions = CollisionPipeline(colliders, num_skin_points=self.deformer.num_solver_points,
-                                            device=device, substeps=steps)
+                                            device=device, substeps=steps,
+                                            face_vertex_counts=welding.face_vertex_counts,
+                                            face_vertex_indices=welding.face_vertex_indices)
         self.previous_output = wp.zeros(self.deformer.num_solver_points, dtype=self.deformer.model.vec3, device=device)
         self._raw_input = wp.zeros(self.deformer.num_solver_points, dtype=self.deformer.model.vec3, device=device)
         if "collision_weight" in self.weights:

@@ -42,10 +42,16 @@ class CollisionPipeline:
     S)`` (pass 1 over the substep's share of the pass-1 steps) and its solve's pass 2 meets the
     colliders at the substep's end.
 
+    ``face_vertex_counts`` and ``face_vertex_indices`` (the skin's polygons over its points) let pass 1
+    tell a collider that went through the skin from one pressing into it or ploughing along it
+    short of its middle: only the first captures (docs/collisions.md).  Without them every collider
+    that crossed a vertex's input along its push is taken to have gone through the skin.
+
     Build one only when the scene has colliders (an empty collider list is an error).
     """
 
-    def __init__(self, colliders: Sequence[Collider], num_skin_points: int, device="cpu", substeps: int = 4):
+    def __init__(self, colliders: Sequence[Collider], num_skin_points: int, device="cpu", substeps: int = 4,
+                 face_vertex_counts=None, face_vertex_indices=None):
         colliders = list(colliders)
         if not colliders:
             raise ValueError("CollisionPipeline needs at least one collider (build none for a scene without colliders)")
@@ -60,6 +66,7 @@ class CollisionPipeline:
         # Loaded now, so that the first resolve_iterate never compiles or loads inside a graph capture.
         wp.load_module(kc, device=self.device)
         self.state = CollisionState(self.model, self.num_skin_points, self.substeps)
+        self._skin_triangles = self._fan_triangles(face_vertex_counts, face_vertex_indices)
         self._mesh_views, self._capsules, self._transforms = self._collider_structs()
         self.poses = ColliderPoses(self.model, self.state, self.substeps, self._mesh_views, self._capsules,
                                    self._transforms)
@@ -67,6 +74,25 @@ class CollisionPipeline:
         self._pass2_launches: dict = {}  # vec3 dtype -> recorded pass2_resolve launch
         self._time = None
         self._frame_started = False
+
+    def _fan_triangles(self, face_vertex_counts, face_vertex_indices) -> wp.array | None:
+        """The skin's polygons as fan triangles (a flat int32 array on the device), or None."""
+        if face_vertex_counts is None and face_vertex_indices is None:
+            return None
+        if face_vertex_counts is None or face_vertex_indices is None:
+            raise ValueError("CollisionPipeline: give both face_vertex_counts and face_vertex_indices, or neither")
+        counts = np.asarray(face_vertex_counts, dtype=np.int64).reshape(-1)
+        indices = np.asarray(face_vertex_indices, dtype=np.int64).reshape(-1)
+        if (counts < 3).any() or counts.sum() != len(indices):
+            raise ValueError(f"CollisionPipeline: {len(counts)} faces of at least 3 vertices need "
+                             f"{counts.sum()} face vertex indices, got {len(indices)}")
+        if len(indices) and (indices.min() < 0 or indices.max() >= self.num_skin_points):
+            raise ValueError(f"CollisionPipeline: face vertex indices must lie in [0, {self.num_skin_points})")
+        starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+        corner = np.concatenate([np.arange(1, c - 1) for c in counts]) if len(counts) else np.zeros(0, np.int64)
+        first = np.repeat(starts, counts - 2)
+        triangles = np.stack([indices[first], indices[first + corner], indices[first + corner + 1]], axis=1)
+        return wp.array(triangles.reshape(-1).astype(np.int32), dtype=wp.int32, device=self.device)
 
     def _collider_structs(self):
         """Kernel views of the colliders.  Pass-1 substeps alternate two BVHs per moving mesh, so
@@ -216,6 +242,11 @@ class CollisionPipeline:
             launch(collider_setup.history_reset, dim=len(state.records.history), inputs=[], outputs=[state.records],
                    device=dev)
             state.records.capture_direction.zero_()
+        normals = state.records.input_normal
+        normals.zero_()
+        if self._skin_triangles is not None:
+            launch(kc.accumulate_normals, dim=len(self._skin_triangles) // 3, inputs=[target, self._skin_triangles],
+                   outputs=[normals], device=dev)
         substeps = self.substeps
         displacement_scale = 1.0 / substeps if has_previous else 0.0
         moving = [k for k, m in enumerate(state.mesh_moving) if m] if has_previous else []

@@ -165,6 +165,7 @@ class CollisionState:
         self.records.queries = wp.zeros(n, dtype=wp.int32, device=d)
         self.records.cache_collider = wp.full(n, -1, dtype=wp.int32, device=d)
         self.records.cache_face = wp.full(n, -1, dtype=wp.int32, device=d)
+        self.records.input_normal = wp.zeros(n, dtype=wp.vec3, device=d)
         self.records.history = wp.zeros(rows, dtype=History, device=d)
         self.records.captured = wp.full(rows, -1, dtype=wp.int32, device=d)
         self.records.capture_direction = wp.zeros(rows, dtype=wp.vec3, device=d)
