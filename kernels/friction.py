@@ -59,22 +59,36 @@ def shadow_chord_captures(t0: float, t1: float):
 
 
 @wp.func
-def pushed_across_input(a_local: wp.vec3, b_local: wp.vec3, middle_local: wp.vec3, normal_local: wp.vec3,
-                        thickness: float):
-    """Whether the vertex at ``a_local`` lies more than a thickness across its input's surface (the
-    plane through ``b_local`` across ``normal_local``) on the side of the collider's middle: the
-    collider has gone through the skin there.  A collider pressing into the skin, or ploughing
-    along it short of its middle, has its middle on the skin's outside and pushes the vertex
-    inward or along: that skin slides round it.  Without a normal (zero) it says yes."""
-    length = wp.length(normal_local)
-    if length <= 0.0:
+def collider_middle(meshes: MeshColliders, transforms: ColliderTransforms, c: int, s: float):
+    """(the middle of collider c at frame parameter s, world: a capsule's centre, the centre of a
+    mesh's bounds carried by its transform or translation; 1 if it is known there: a mesh whose
+    points deform is known only at the frame's end)."""
+    if c >= meshes.count:
+        return capsule_pose(transforms, c - meshes.count, s).position, 1
+    middle = 0.5 * (meshes.lower[c] + meshes.upper[c])
+    if transforms.mesh_rigid[c] != 0:
+        return to_world(mesh_pose(transforms, c, s), to_local(mesh_pose(transforms, c, 1.0), middle)), 1
+    shift = meshes.translation[c]
+    if meshes.motion[c] > 0.0 and shift[3] > 0.0:
+        return middle - wp.vec3(shift[0], shift[1], shift[2]) * (1.0 - s), 1
+    return middle, int(meshes.motion[c] <= 0.0 or s == 1.0)
+
+
+@wp.func
+def went_through_input(meshes: MeshColliders, transforms: ColliderTransforms, c: int, b: wp.vec3, normal: wp.vec3,
+                       s_end: float):
+    """Whether collider c went through the skin at the input b over the frame: its middle lies on one
+    side of the input's surface (the plane through b across ``normal``, world) at the frame's start
+    and on the other at s_end.  A collider pressing into the skin short of its middle, or ploughing
+    along it however fast, keeps its middle on the skin's outside.  Without a normal (zero) or a
+    middle known at both poses it says yes."""
+    if wp.length_sq(normal) == 0.0:
         return int(1)
-    n = normal_local / length
-    middle_side = wp.dot(middle_local - b_local, n)
-    across = wp.dot(a_local - b_local, n)
-    if middle_side < 0.0:
-        across = -across
-    return int(middle_side != 0.0 and across > thickness)
+    start, start_known = collider_middle(meshes, transforms, c, 0.0)
+    end, end_known = collider_middle(meshes, transforms, c, s_end)
+    if start_known == 0 or end_known == 0:
+        return int(1)
+    return int(wp.dot(start - b, normal) * wp.dot(end - b, normal) < 0.0)
 
 
 @wp.func
@@ -86,13 +100,13 @@ def captures(meshes: MeshColliders, capsules: CapsuleColliders, transforms: Coll
 
     The vertex is captured when the target lies in the collider's shadow along the direction the
     collider pushes it: the line through b along that direction passes more than a thickness deep
-    through the collider, b lies beyond it or inside it past the chord's middle, and, where the
-    input's surface normal ``normal`` (world, at b; zero: unknown) is known, the collider's middle and
-    the vertex lie across that surface from where the skin was (``pushed_across_input``; closed
+    through the collider and b lies beyond it or inside it past the chord's middle (closed
     colliders only: an open one has no inside, and the history keeps a vertex on its side of the
     sheet, round whose edge it may go).  The direction is ``pushed``
     for a vertex captured before (stored in the collider's local space, so it turns with the collider),
-    else the one from b to a.
+    else the one from b to a.  A vertex not captured before is captured only where the collider went
+    through the skin at b in this frame (``went_through_input``, from the input's surface normal
+    ``normal``, world; zero: unknown).
 
     Frictionless, such a vertex would slide over the surface toward the face nearest to b, that is
     round the collider's silhouette and out on its far side: the collider would pass through the
@@ -106,6 +120,8 @@ def captures(meshes: MeshColliders, capsules: CapsuleColliders, transforms: Coll
     step ending at s_end (its BVH holds no other pose; earlier steps slide); one whose points
     translate is exact (b is taken back by the rest of the translation)."""
     none = wp.vec3(0.0)
+    if wp.length_sq(pushed) == 0.0 and went_through_input(meshes, transforms, c, b, normal, s_end) == 0:
+        return 0, none
     if c < meshes.count:
         if meshes.closed[c] == 0:
             return 0, none  # (no inside: the history keeps the vertex on its side of the sheet)
@@ -123,11 +139,6 @@ def captures(meshes: MeshColliders, capsules: CapsuleColliders, transforms: Coll
             if wp.length(toward) <= thickness:
                 return 0, none
             u = wp.normalize(toward)
-        middle = to_local(mesh_pose(transforms, c, 1.0), 0.5 * (meshes.lower[c] + meshes.upper[c]))
-        if transforms.mesh_rigid[c] == 0 and shift[3] > 0.0:
-            middle = middle - wp.vec3(shift[0], shift[1], shift[2]) * (1.0 - s)
-        if pushed_across_input(a_local, b_local, middle, wp.quat_rotate_inv(pose_end.rotation, normal), thickness) == 0:
-            return 0, none
         mesh = meshes.ids[c]
         reach = 2.0 * meshes.depth_reach[c] / pose_end.scale + wp.length(a_local - b_local)
         # (up to 3 BVH queries; the caller counts 2: the third only for a vertex found captured)
@@ -171,9 +182,6 @@ def captures(meshes: MeshColliders, capsules: CapsuleColliders, transforms: Coll
             return 0, none
         u = wp.normalize(toward)
     if radius <= 0.0:
-        return 0, none
-    if pushed_across_input(a_local, b_local, wp.vec3(0.0), wp.quat_rotate_inv(pose_end.rotation, normal),
-                           capsules.thickness[k]) == 0:
         return 0, none
     top = wp.vec3(0.0, 0.0, half)
     far = wp.length(b_local) + half + radius + 1.0  # beyond the capsule on either side of b
