@@ -8,6 +8,7 @@ import functools
 import numpy as np
 import pytest
 from collision_scenes import convex_depth, grid_sheet, icosphere, translation
+from pxr import Gf, Sdf, Usd, UsdGeom, Vt
 
 import pyramid_warp as pw
 from pyramid_warp.collision import CollisionPipeline, MeshCollider, SphereCollider
@@ -94,3 +95,42 @@ def test_skin_faces_are_checked():
         CollisionPipeline([collider], len(points), face_vertex_counts=counts)
     with pytest.raises(ValueError, match=r"\[0, 441\)"):
         CollisionPipeline([collider], len(points), face_vertex_counts=counts, face_vertex_indices=indices + 1)
+
+
+def test_the_deform_command_lets_skin_a_ploughing_ball_has_left_back_to_its_input(tmp_path):
+    # The same shot as a stage through pw.deform_stage (the command's path, which tells pass 1 the
+    # skin's faces): the output is back on the input once the ball has left, and held nowhere.  (The
+    # sheet drifts along y, so that it has an animation to deform; compared in its own space.)
+    points, counts, indices = sheet()
+    drift = lambda f: np.array([0.0, 0.01 * f, 0.0])  # noqa: E731
+    stage = Usd.Stage.CreateNew(str(tmp_path / "plough.usda"))
+    stage.SetStartTimeCode(0)
+    stage.SetEndTimeCode(FRAMES - 1)
+    skin = UsdGeom.Mesh.Define(stage, "/World/Sheet")
+    skin.CreatePointsAttr(Vt.Vec3fArray.FromNumpy(points.astype(np.float32)))
+    skin.CreateFaceVertexCountsAttr(Vt.IntArray.FromNumpy(np.asarray(counts, np.int32)))
+    skin.CreateFaceVertexIndicesAttr(Vt.IntArray.FromNumpy(np.asarray(indices, np.int32)))
+    skin.GetPrim().CreateAttribute("pyramid:role", Sdf.ValueTypeNames.String, custom=True).Set("skin")
+    carry = skin.AddTranslateOp()
+    for f in range(FRAMES):
+        carry.Set(Gf.Vec3d(*drift(f)), f)
+    ball = UsdGeom.Sphere.Define(stage, "/World/Ball")
+    ball.CreateRadiusAttr(RADIUS)
+    ball.GetPrim().CreateAttribute("pyramid:thickness", Sdf.ValueTypeNames.Float, custom=True).Set(THICKNESS)
+    move = ball.AddTranslateOp()
+    for f in range(FRAMES):
+        move.Set(Gf.Vec3d(*center(f)), f)
+    stage.GetRootLayer().Save()
+
+    report = pw.deform_stage(tmp_path / "plough.usda", tmp_path / "out.usda", colliders=("/World/Ball",),
+                             device="cpu")
+    composed = Usd.Stage.Open(report["preview"])
+    preview = UsdGeom.Mesh(composed.GetPrimAtPath("/World/Sheet"))
+    for f in range(FRAMES):
+        out = np.asarray(preview.GetPointsAttr().Get(f), np.float64)
+        gap = np.linalg.norm(out - (center(f) - drift(f)), axis=1) - RADIUS
+        assert gap.min() > 0.9 * THICKNESS, f"frame {f}: a vertex is inside the ball"
+        off = np.linalg.norm(out - points, axis=1)
+        assert off[gap > CLEAR].max() < 0.1, f"frame {f}: skin the ball does not touch is held"
+        if center(f)[0] - RADIUS > points[:, 0].max() + CLEAR:
+            np.testing.assert_allclose(out, points, atol=1e-4, err_msg=f"frame {f}")
