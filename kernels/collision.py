@@ -287,8 +287,8 @@ def resolve_step(
                         confirmed = int(1)
                     if r == 0:
                         q, held_queries = contact_tangential(meshes, capsules, transforms, c, q, p, ct.anchor,
-                                                             ct.normal, s, friction, target, target_normal, capture_s, records,
-                                                             record_row + c)
+                                                             ct.normal, s, friction, target, target_normal, capture_s,
+                                                             records, record_row + c)
                         queries += held_queries
                     correction = wp.length(q - p)
                     last_hits += 1

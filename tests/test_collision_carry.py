@@ -29,7 +29,8 @@ def center(t):
 
 def make_collider(kind):
     if kind == "sphere":
-        return SphereCollider(center, RADIUS, thickness=THICKNESS), lambda p, f: RADIUS - np.linalg.norm(p - center(f), axis=1)
+        depth = lambda p, f: RADIUS - np.linalg.norm(p - center(f), axis=1)  # noqa: E731
+        return SphereCollider(center, RADIUS, thickness=THICKNESS), depth
     vertices, faces = icosphere(RADIUS, 3)
     collider = MeshCollider(faces, vertices, transform=lambda t: translation(center(t)), thickness=THICKNESS)
     return collider, lambda p, f: convex_depth(p, vertices + center(f), faces)
