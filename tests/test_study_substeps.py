@@ -40,11 +40,13 @@ def test_the_tiny_substep_study_runs_and_its_rows_make_sense(tmp_path):
     assert shots["collision"]["input_penetrations"] > 0
     assert all(row["penetrations"] == 0 and row["max_penetration_depth"] == 0.0 for row in collision.values())
     assert all(row["contacts_per_frame"] > 0 for row in collision.values())
-    # One pass-1 step meets the fast collider elsewhere: far beyond what the reference itself moves
-    # when its steps are doubled.  (Between the counts the error need not fall: where the skin is
-    # captured by the collider depends on the step its first contact falls in; RESULTS.md.)
-    assert collision[1]["error_rms"] > 10.0 * shots["collision"]["reference_change_rms"]
-    assert collision[1]["error_max"] > 1e-2 and collision[1]["vertices_off"] > 0
+    # One pass-1 step meets the fast collider elsewhere, beyond what the reference itself moves when
+    # its steps are doubled, and the error falls as the steps rise (the skin the collider pushes
+    # ahead slides round it, wherever its steps fall; RESULTS.md).
+    assert collision[1]["error_rms"] > 2.0 * shots["collision"]["reference_change_rms"]
+    assert collision[1]["vertices_off"] > 0
+    errors = [row["error_rms"] for row in shots["collision"]["rows"] if not row["reference"]]
+    assert all(later < earlier for earlier, later in zip(errors, errors[1:])), errors
 
     dynamics = [row for row in shots["dynamics"]["rows"] if not row["reference"]]
     for measure in ("error_rms", "error_max"):
