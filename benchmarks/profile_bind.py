@@ -10,7 +10,7 @@ built on a second thread beside the one-rings and pyramid coordinates), each tim
 clock and by ``time.process_time`` (the CPU time of every thread of the process: above the wall
 where NumPy or Warp's CPU launches use several cores).  The device steps (the probes) wait for the
 device before their clock stops.  Then the same mesh is bound once more by ``Deformer`` itself: its
-wall time and the steps it announces (``Deformer.bind_seconds``), the hinges overlapped.
+wall time and the steps it announces (``Deformer.bind_seconds``), the hinges overlapped with the one-rings on the CPU (built after them on CUDA).
 
 A first bind in the process (not timed) loads the kernels, so no step pays for compiling or
 loading a module.
@@ -75,7 +75,7 @@ def bind_steps(rest, counts, indices, config: pw.SolverConfig, device, probes: b
         coords = compute_pyramid_coordinates(topology, welded, config.degenerate_tolerance, str(device))
         row["frozen"] = int(np.count_nonzero(coords.degeneracy))
     with clock("enclosed volume", triangles=len(topology.triangles)):
-        core_model.enclosed_volume(topology, welded)
+        core_model.enclosed_volume(topology, welded, str(device))
     with clock("build_model in all (the three above and the uploads)", vertices=n):
         model = core_model.build_model(welded, welding.face_vertex_counts, welding.face_vertex_indices,
                                        precision=config.precision, degenerate_tolerance=config.degenerate_tolerance,
@@ -135,7 +135,7 @@ def markdown(record: dict) -> str:
         lines.append(f"| {row['step']} | {row['wall_s']:.3f} | {row['cpu_s']:.3f} | {details} |")
     if "deformer_wall_s" not in record:
         return "\n".join(lines)
-    lines.append(f"| **Deformer(...)** (hinges overlapped) | **{record['deformer_wall_s']:.3f}** | "
+    lines.append(f"| **Deformer(...)** (hinges overlapped on the CPU) | **{record['deformer_wall_s']:.3f}** | "
                  f"{record['deformer_cpu_s']:.3f} | |")
     for step, seconds in record["deformer_steps"].items():
         lines.append(f"| &nbsp;&nbsp;{step} | {seconds:.3f} | | |")

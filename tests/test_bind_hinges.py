@@ -8,6 +8,7 @@ from devices import ON_EVERY_DEVICE
 import meshes
 import numpy as np
 import pytest
+import warp as wp
 from usd_test_helpers import asset
 
 import pyramid_warp as pw
@@ -73,12 +74,14 @@ MESHES = {"quad tube": quad_tube, "open grid, degenerate triangles": open_grid_w
           "polygons": lambda: meshes.polygon_sphere(2), "CesiumMan": cesium_man}
 
 
-def assert_hinges_agree(ours, reference):
+def assert_hinges_agree(ours, reference, angle_tolerance=1e-13):
     for field in TOPOLOGY_FIELDS:
         np.testing.assert_array_equal(getattr(ours, field), getattr(reference, field), err_msg=field)
         assert getattr(ours, field).dtype == getattr(reference, field).dtype, field
-    # Angles are O(1) radians; sensitivities are relative to their median.
-    np.testing.assert_allclose(ours.rest_angle, reference.rest_angle, rtol=1e-13, atol=1e-13)
+    # Angles are O(1) radians, compared on the circle: a hinge folded flat onto itself is pi or -pi by
+    # the sign of a zero.  Sensitivities are relative to their median.
+    difference = np.angle(np.exp(1j * (ours.rest_angle - reference.rest_angle)))
+    assert np.abs(difference).max() <= angle_tolerance
     np.testing.assert_allclose(ours.sensitivity, reference.sensitivity, rtol=1e-13)
 
 
@@ -88,7 +91,10 @@ def test_the_device_hinges_agree_with_the_numpy_reference(mesh, device):
     points, counts, indices = MESHES[mesh]()
     reference = host_hinges(counts, indices, points)
     assert reference.count > 100
-    assert_hinges_agree(build_hinges(counts, indices, points, device), reference)
+    # CUDA contracts products into fused multiply-adds: the near-folded hinges of nearly degenerate
+    # triangles (the open grid's, the polygon sphere's) round their angle up to ~4e-9 apart there.
+    tolerance = 1e-8 if wp.get_device(device).is_cuda else 1e-13
+    assert_hinges_agree(build_hinges(counts, indices, points, device), reference, tolerance)
 
 
 def test_a_fin_and_a_flipped_face_lose_their_hinges():
