@@ -2,7 +2,6 @@
 
     python benchmarks/profile_solve.py --device cuda:0 --points 100000 --constraints defaults pyramid-only
     python benchmarks/profile_solve.py --device cpu --points 100000 --set bending_weight=0 --iterations 20
-    python benchmarks/profile_solve.py --device cuda:0 --points 1000000 --constraints defaults --hinge-gather in_sweep separate
 
 The mesh is the bending closed tube of ``bench_pipeline.py`` (``scenes.tube_mesh``, 200 segments a
 ring, capped so the volume term is on), solved toward its elbow bent by ``--bend`` degrees.  Each
@@ -15,8 +14,7 @@ capture), then timed over ``--solves`` solves of one device-resident input:
 * on the CPU, every launch of the package timed by the host clock (Warp runs CPU launches
   synchronously; a launch split over CPU threads counts once, by its wall time).
 
-``--hinge-gather`` profiles the bending term's paths (the ``hinge_gather`` setting: the sweep
-gathering its hinges, or ``hinge_projections`` before it) side by side.  The table has one row per kernel: launches a solve, microseconds a launch and a solve, and the share of
+The table has one row per kernel: launches a solve, microseconds a launch and a solve, and the share of
 the solve's kernel time.  Kernels of ``kernels.loop_control`` (reductions, checks, the control block)
 are summed on a line of their own: the issue-21 target is at most 10% of a solve.
 
@@ -51,7 +49,6 @@ from bench_solver import time_per_iteration  # noqa: E402
 from pyramid_warp import scenes  # noqa: E402
 from pyramid_warp.kernels import pyramid as pyramid_kernels  # noqa: E402
 from pyramid_warp.kernels import smoothing  # noqa: E402
-from pyramid_warp.settings import HINGE_GATHER_PATHS  # noqa: E402
 
 SEGMENTS = 200
 #: Named constraint sets; ``--set key=value`` changes any setting on top of each.
@@ -172,9 +169,7 @@ def profile(points: int, constraints: str, settings: dict, device, solves: int, 
         deformer.solve(pose_device, out=result)
     stats = deformer.stats
     wp.synchronize_device(device)
-    solver = deformer.solver
     record = dict(constraints=constraints, settings=settings, vertices=deformer.num_solver_points,
-                  hinge_gather=solver.hinge_gather if solver.uses_bending else None,
                   hinges=deformer.solver.hinges.count if deformer.solver.hinges is not None else 0,
                   iterations=stats.iterations, rollbacks=stats.rollbacks, rho=stats.rho,
                   final_residual=stats.final_residual, bind_s=bind_s)
@@ -230,8 +225,7 @@ def profile(points: int, constraints: str, settings: dict, device, solves: int, 
 
 def sweep_bytes(solver) -> int:
     """Bytes one unchecked iteration's sweep (``pyramid_iteration``) must move for the solver's terms:
-    each array it reads or writes counted once (x_k once, however many rings gather it; a hinge's
-    data once, however many of its corners project it)."""
+    each array it reads or writes counted once (x_k once, however many rings gather it)."""
     model = solver.model
     n, slots = model.num_points, len(model.topology.ring_neighbors)
     real, vec, index, flag = np.dtype(model.numpy_dtype).itemsize, 3 * np.dtype(model.numpy_dtype).itemsize, 4, 1
@@ -243,11 +237,7 @@ def sweep_bytes(solver) -> int:
     if solver.uses_edges:
         total += slots * 2 * real
     if solver.uses_bending:
-        total += n * (index + real)  # slot offsets, weight sum
-        if solver.hinge_gather == "in_sweep":  # per slot its hinge corner; per hinge corners, weight, rest, band
-            total += len(solver.hinges.hinge) * index + solver.hinges.count * (4 * index + 4 * real)
-        else:
-            total += len(solver.hinges.hinge) * vec  # the weighted moves of hinge_projections
+        total += n * (index + real) + len(solver.hinges.hinge) * vec  # slot offsets, weight sum; weighted moves
     if solver.volume_weight > 0.0:
         wedges = model.volume_weights.shape[0]
         total += n * (index + 2 * 8) + wedges * (4 * index + real)  # wedge offsets, two float64 measures; corners, weight
@@ -302,9 +292,8 @@ def _short_name(activity: str, modules: dict[str, str]) -> str:
 
 
 def markdown(record: dict, device_name: str) -> str:
-    gather = f", hinges {record['hinge_gather']}" if record.get("hinge_gather") else ""
     lines = [f"### {record['constraints']}{' ' + json.dumps(record['settings']) if record['settings'] else ''}: "
-             f"{record['vertices']} vertices, {record['hinges']} hinges{gather}, {device_name}",
+             f"{record['vertices']} vertices, {record['hinges']} hinges, {device_name}",
              "",
              f"{record['iterations']} iterations (rho {record['rho']:.4f}, {record['rollbacks']} rollbacks, "
              f"final residual {record['final_residual']:.2e}); bind {record['bind_s']:.2f} s; "
@@ -346,9 +335,6 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     add_mesh_arguments(parser)
     parser.add_argument("--solves", type=int, default=10)
-    parser.add_argument("--hinge-gather", nargs="+", default=["auto"], choices=HINGE_GATHER_PATHS,
-                        help="the bending term's path (the hinge_gather setting); several are profiled side by side "
-                             "(constraint sets without bending once)")
     parser.add_argument("--bend", type=float, default=60.0, help="elbow angle of the pose, degrees")
     parser.add_argument("--json", type=Path, help="also write the records here")
     args = parser.parse_args(argv)
@@ -361,13 +347,10 @@ def main(argv=None) -> int:
     records = []
     for points in args.points:
         for constraints in args.constraints:
-            bending = pw.SolverConfig(**{**CONSTRAINT_SETS[constraints], **settings}).bending_weight > 0.0
-            for gather in args.hinge_gather if bending else args.hinge_gather[:1]:
-                record = profile(points, constraints, {**settings, "hinge_gather": gather} if bending else settings,
-                                 device, args.solves, args.bend)
-                record.update(device=str(device), device_name=device_name)
-                records.append(record)
-                print(markdown(record, device_name) + "\n", flush=True)
+            record = profile(points, constraints, settings, device, args.solves, args.bend)
+            record.update(device=str(device), device_name=device_name)
+            records.append(record)
+            print(markdown(record, device_name) + "\n", flush=True)
     if args.json:
         args.json.write_text(json.dumps(records, indent=1))
     return 0

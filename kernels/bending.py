@@ -7,14 +7,11 @@ band (one Gauss-Newton step along the angle's gradient, Bridson et al. 2003): co
 g_m (goal - theta) / sum |g|^2 (``hinge_projection``).  Each vertex adds its hinges' moves, times
 each hinge's weight, in the order of its slots (an edge end or a wing of each), and its hinges'
 total weight, fixed per weight set, so the global step stays a weighted mean of projections, as for
-every other constraint, and nothing is accumulated by atomics.  Two paths give the same sums:
-
-* separate: ``hinge_projections`` computes every hinge once per iteration (one thread a hinge,
-  writing its four corners' moves into their vertices' slots) and the sweep adds its slots
-  (``add_bending``): the least arithmetic, the CPU's path;
-* gathered: the sweep projects each of its vertex's hinges itself (``add_gathered_bending``), four
-  times the arithmetic but no moves written and read back and no launch: the GPU's path, where the
-  sweep is bound by memory, not arithmetic.
+every other constraint, and nothing is accumulated by atomics.  ``hinge_projections`` computes every
+hinge once per iteration (one thread a hinge, writing its four corners' moves into their vertices'
+slots) and the sweep adds its slots (``add_bending``).  Projecting each vertex's hinges inside the
+sweep instead saves writing and reading back the moves but projects every hinge four times: it
+measured 2.6x slower on an H100 and 3x on the CPU (benchmarks/RESULTS.md, "third round").
 
 The band is [rest + min(d, 0), rest + max(d, 0)] with d the input's change of the angle
 (``bending_band``, once per solve): the skin may bend as far as its input bends at a joint, and no
@@ -34,7 +31,6 @@ def _bundle_type(scalar, vec):
 
         offsets: wp.array(dtype=wp.int32)  # per vertex: its slots (one per hinge it is a corner of)
         corner_slot: wp.array(dtype=wp.int32)  # per hinge corner 4 h + corner (separate path): its slot
-        slot_corner: wp.array(dtype=wp.int32)  # per slot (gathered path): its hinge corner 4 h + corner
         vertices: wp.array(dtype=wp.vec4i)  # per hinge: edge a, b; wings c, d
         weight: wp.array(dtype=scalar)  # per hinge: the setting times the hinge's angle sensitivity
         slot_weight: wp.array(dtype=scalar)  # per slot (separate path): its hinge's weight (for the energy)
@@ -95,8 +91,7 @@ def hinge_projection(bending: Any, x: wp.array(dtype=Any), h: int):
     corners (Bridson et al. 2003; they sum to zero) and the step s = w (goal - theta) / sum |g|^2,
     so that corner m moves by w times its projection's move, g_m s; everything zero where the angle
     is inside its band, the hinge has collapsed or its weight w is 0.  Returns (g_a, g_b, g_c, g_d,
-    s, w).  ``hinge_projections`` and the gathering sweep (``add_gathered_bending``) both project
-    with it."""
+    s, w)."""
     corners = bending.vertices[h]
     pb, pc, pd, n1, n2 = hinge_frame(x, corners)
     zero = pb[0] - pb[0]
@@ -157,33 +152,6 @@ def add_bending(bending: Any, i: int, x: Any, numerator: Any, denominator: Any, 
     return numerator, denominator, energy
 
 
-@wp.func
-def add_gathered_bending(bending: Any, x_curr: wp.array(dtype=Any), i: int, x: Any, numerator: Any,
-                         denominator: Any, energy: Any, measure: int):
-    """``add_bending`` without ``hinge_projections``: vertex i projects each of its hinges itself
-    from the iterate (``hinge_projection``, the same numbers) and adds its own corner's move, so no
-    move is written to memory and read back; a hinge is projected once by each of its four
-    corners.  Slots in the same order, so the sums are those of ``add_bending``."""
-    zero = x[0] - x[0]
-    for slot in range(bending.offsets[i], bending.offsets[i + 1]):
-        corner = bending.slot_corner[slot]
-        ga, gb, gc, gd, step, weight = hinge_projection(bending, x_curr, corner >> 2)
-        role = corner & 3
-        gradient = ga
-        if role == 1:
-            gradient = gb
-        elif role == 2:
-            gradient = gc
-        elif role == 3:
-            gradient = gd
-        move = gradient * step
-        numerator += move
-        if measure != 0 and weight > zero:
-            energy += wp.length_sq(move) / weight
-    denominator += bending.vertex_weight[i]
-    return numerator, denominator, energy
-
-
 @wp.kernel
 def bending_band(bending: Any, target: wp.array(dtype=Any), dead_band: wp.float64):
     """Per hinge: the band its angle may take in this solve, between the rest angle and the input's,
@@ -201,14 +169,14 @@ def bending_band(bending: Any, target: wp.array(dtype=Any), dead_band: wp.float6
 
 
 @wp.kernel
-def slot_weight_sum(first: int, offsets: wp.array(dtype=wp.int32), slot_code: wp.array(dtype=wp.int32), shift: int,
+def slot_weight_sum(first: int, offsets: wp.array(dtype=wp.int32), slot_hinge: wp.array(dtype=wp.int32),
                     hinge_weight: wp.array(dtype=wp.float64), vertex_sum: wp.array(dtype=wp.float64)):
-    """Per vertex: the float64 sum of its slots' hinge weights (the hinge of slot s is
-    ``slot_code[s] >> shift``), added in slot order, so every device rounds it alike."""
+    """Per vertex: the float64 sum of its slots' hinge weights (slot s belongs to hinge
+    ``slot_hinge[s]``), added in slot order, so every device rounds it alike."""
     i = first + wp.tid()
     total = wp.float64(0.0)
     for s in range(offsets[i], offsets[i + 1]):
-        total += hinge_weight[slot_code[s] >> shift]
+        total += hinge_weight[slot_hinge[s]]
     vertex_sum[i] = total
 
 
@@ -218,14 +186,6 @@ def hinge_slot_weights(corner_slot: wp.array(dtype=wp.int32), hinge_weight: wp.a
     """Per hinge corner 4 h + m: its slot's weight, the hinge's (separate path)."""
     k = wp.tid()
     slot_weight[corner_slot[k]] = slot_weight.dtype(hinge_weight[k // 4])
-
-
-@wp.kernel
-def slot_corners(corner_slot: wp.array(dtype=wp.int32), slot_corner: wp.array(dtype=wp.int32)):
-    """Per hinge corner k = 4 h + m: its slot's entry of the gathered path's ``slot_corner`` (the
-    inverse of ``corner_slot``)."""
-    k = wp.tid()
-    slot_corner[corner_slot[k]] = k
 
 
 for _scalar, _vec in ((wp.float32, wp.vec3f), (wp.float64, wp.vec3d)):

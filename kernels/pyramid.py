@@ -11,8 +11,8 @@ steps per vertex i:
 
 1. local step: every constraint's projection, one ``@wp.func`` each (ShapeOp's projection and
    weight): ``pyramid_projection`` (Algorithm 1 from the ring of x_k), closeness to the input and to
-   the inertial prediction (``add_projection``), ``add_edge_strain``, ``add_bending`` or
-   ``add_gathered_bending`` (the hinges' bend angles, ``bending.py``), ``volume_move``;
+   the inertial prediction (``add_projection``), ``add_edge_strain``, ``add_bending`` (the hinges'
+   bend angles, ``bending.py``), ``volume_move``;
 2. global step: the weighted mean of the projections (a direct assignment when only per-vertex
    constraints are active, one matrix-free Jacobi sweep once edge strain or bending couples vertices), damped by
    the StretchMesh stiffness;
@@ -43,7 +43,7 @@ from typing import Any
 
 import warp as wp
 
-from .bending import BENDING_BUNDLES, add_bending, add_gathered_bending
+from .bending import BENDING_BUNDLES, add_bending
 from .loop_control import MEASURE_ENERGY, MEASURE_GRAD2, MEASURE_RESIDUAL, MEASURE_VOLUME, LoopControl
 
 
@@ -230,11 +230,6 @@ def volume_move(grad: Any, volume_lambda: wp.float64):
     return type(grad[0])(volume_lambda) * grad
 
 
-#: How the sweep adds the bending term: not at all, from ``hinge_projections``' moves, or projecting
-#: its vertex's hinges itself (``kernels/bending.py``).
-BENDING_MODES = ("off", "separate", "in_sweep")
-
-
 @dataclass(frozen=True)
 class SweepVariant:
     """The terms one specialisation of the sweep computes; it neither loads nor tests the others.
@@ -245,7 +240,7 @@ class SweepVariant:
 
     inertia: bool = False
     edges: bool = False
-    bending: str = "off"  # one of BENDING_MODES
+    bending: bool = False  # the moves of ``hinge_projections`` (kernels/bending.py)
     volume: bool = False
     residual: bool = False
 
@@ -253,16 +248,15 @@ class SweepVariant:
     def kernel_name(self) -> str:
         """The kernel's name (``pyramid_iteration`` and the terms on), as profiles and CUDA activities show it."""
         terms = [name for name, on in (("inertia", self.inertia), ("edges", self.edges),
-                                       ("bending", self.bending == "separate"),
-                                       ("bending_in_sweep", self.bending == "in_sweep"),
+                                       ("bending", self.bending),
                                        ("volume", self.volume), ("residual", self.residual)) if on]
         return "_".join(["pyramid_iteration", *(terms or ["pyramid_only"])])
 
 
 def _sweep_kernel(variant: SweepVariant):
     """The sweep of ``variant``: one source, the terms chosen at code generation (``wp.static``)."""
-    INERTIA, EDGES, VOLUME, RESIDUAL = variant.inertia, variant.edges, variant.volume, variant.residual
-    BENDING, GATHER = variant.bending != "off", variant.bending == "in_sweep"
+    INERTIA, EDGES, BENDING = variant.inertia, variant.edges, variant.bending
+    VOLUME, RESIDUAL = variant.volume, variant.residual
 
     def pyramid_iteration(
         iteration: int,
@@ -339,10 +333,7 @@ def _sweep_kernel(variant: SweepVariant):
                                                             inertia.weight[i], x)
         if wp.static(EDGES):
             numerator, denominator, energy = add_edge_strain(edges, coords, x_curr, i, x, numerator, denominator, energy)
-        if wp.static(GATHER):
-            numerator, denominator, energy = add_gathered_bending(bending, x_curr, i, x, numerator, denominator, energy,
-                                                                  measure)
-        elif wp.static(BENDING):
+        if wp.static(BENDING):
             numerator, denominator, energy = add_bending(bending, i, x, numerator, denominator, energy, measure)
         if wp.static(VOLUME):
             if coords.volume_offsets[i + 1] > coords.volume_offsets[i]:
@@ -380,9 +371,9 @@ def _sweep_kernel(variant: SweepVariant):
     return wp.kernel(pyramid_iteration, module="unique", name=variant.kernel_name, enable_backward=False)
 
 
-#: Every variant the solver launches: each combination of the terms (the bending term on either path).
+#: Every variant the solver launches: each combination of the terms.
 SWEEP_VARIANTS = tuple(SweepVariant(inertia, edges, bending, volume, residual)
-                       for inertia in (False, True) for edges in (False, True) for bending in BENDING_MODES
+                       for inertia in (False, True) for edges in (False, True) for bending in (False, True)
                        for volume in (False, True) for residual in (False, True))
 _sweep_kernels: dict = {}
 
@@ -393,8 +384,6 @@ def sweep_kernel(variant: SweepVariant):
     ``benchmarks/cuda_kernel_cache.py`` builds them all)."""
     kernel = _sweep_kernels.get(variant)
     if kernel is None:
-        if variant.bending not in BENDING_MODES:
-            raise ValueError(f"bending mode must be one of {', '.join(BENDING_MODES)}, got {variant.bending!r}")
         kernel = _sweep_kernel(variant)
         for scalar, vec in ((wp.float32, wp.vec3f), (wp.float64, wp.vec3d)):
             coords, terms, inertia, edges = BUNDLES[scalar]

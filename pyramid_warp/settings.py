@@ -20,8 +20,6 @@ AUTHORING_MODES = ("auto", "inline", "thread", "process")
 MAX_ITERATIONS = 100_000
 HEIGHT_MODES = ("auto", "absolute", "scale_safe")
 PRECISIONS = ("float32", "float64")
-#: How the sweep adds the bending term (``solver/sweep.py``).
-HINGE_GATHER_PATHS = ("auto", "in_sweep", "separate")
 #: Settings that were renamed, old name -> new.  An old name stops with the new one: it is not kept
 #: as a second spelling (``substeps`` read as collision steps on the command line, dynamics steps in
 #: --set).
@@ -293,12 +291,6 @@ class SolverConfig:
     cuda_graph: bool = _setting(
         True, "Numerics and device", "capture the iteration loop in a CUDA graph on CUDA devices (replayed "
         "every frame)")
-    hinge_gather: str = _setting(
-        "auto", "Numerics and device",
-        "how the sweep adds the bending term: `in_sweep`, each vertex projects its own hinges in the sweep "
-        "(four times the arithmetic, but no moves written and read back and no extra launch); `separate`, one kernel projects every "
-        "hinge once before the sweep; `auto`, `separate` (the same result to rounding; `in_sweep` measured 2.6x "
-        "slower on an H100 and 3x on the CPU, benchmarks/RESULTS.md)", Allowed(choices=HINGE_GATHER_PATHS))
 
     def __post_init__(self) -> None:
         self.validate()

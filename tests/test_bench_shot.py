@@ -69,7 +69,7 @@ def test_the_cuda_split_sorts_warps_activity_names_by_kernel_module():
     def mangled(kernel):  # a generic kernel launches as one of its overloads
         return (next(iter(kernel.overloads.values())) if kernel.is_generic else kernel).get_mangled_name()
 
-    sweep = pyramid.sweep_kernel(pyramid.SweepVariant(edges=True, bending="separate", volume=True))
+    sweep = pyramid.sweep_kernel(pyramid.SweepVariant(edges=True, bending=True, volume=True))
     wp.load_module(sweep.module, device="cpu")
     names = {f"forward kernel {mangled(sweep)}": 1.0,
              f"forward kernel {mangled(collision.pass2_resolve)}": 2.0,

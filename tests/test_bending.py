@@ -225,11 +225,10 @@ def test_the_bind_s_hinge_sensitivities_are_the_squared_angle_gradients_over_the
     np.testing.assert_allclose(hinges.rest_angle, hinge_angles(points, hinges.vertices), rtol=0, atol=1e-14)
 
 
-@pytest.mark.parametrize("gather", ["separate", "in_sweep"])
-def test_the_slot_arrays_and_per_vertex_hinge_weights_are_exact(gather):
+def test_the_slot_arrays_and_per_vertex_hinge_weights_are_exact():
     points, counts, indices = meshes.mixed_cone()
     deformer = pw.Deformer(points, counts, indices, config=pw.SolverConfig(
-        hinge_gather=gather, precision="float32", stability_probe=False, height_mode="absolute"))
+        precision="float32", stability_probe=False, height_mode="absolute"))
     solver = deformer.solver
     rng = np.random.default_rng(3)
     # Weights over many magnitudes, so that any other order of the additions rounds differently.
@@ -238,10 +237,7 @@ def test_the_slot_arrays_and_per_vertex_hinge_weights_are_exact(gather):
     slot_weight = bending[solver.hinges.hinge]
     expected = slot_sums_in_order(solver.hinges.offsets, slot_weight)
     np.testing.assert_array_equal(solver._bending.vertex_weight.numpy(), expected.astype(np.float32))
-    if gather == "separate":
-        np.testing.assert_array_equal(solver._bending.slot_weight.numpy(), slot_weight.astype(np.float32))
-    else:  # the gathered path's hinge corner of every slot
-        np.testing.assert_array_equal(solver._bending.slot_corner.numpy(), 4 * solver.hinges.hinge + solver.hinges.role)
+    np.testing.assert_array_equal(solver._bending.slot_weight.numpy(), slot_weight.astype(np.float32))
 
 
 def slot_sums_in_order(offsets, slot_weight):
@@ -261,8 +257,5 @@ def test_the_device_slot_sums_add_in_slot_order(slots):
     hinges = SimpleNamespace(offsets=offsets, hinge=hinge)
     bundle = KB.BENDING_BUNDLES[wp.float32]()
     bundle.offsets = wp.array(offsets, dtype=wp.int32, device="cpu")
-    role = rng.integers(0, 4, len(hinge)).astype(np.int32)
-    for codes in [(wp.array(hinge, dtype=wp.int32, device="cpu"), 0),
-                  (wp.array(4 * hinge + role, dtype=wp.int32, device="cpu"), 2)]:
-        sums = vertex_hinge_weights(bundle, codes, hinges, hinge_weight, "cpu")
-        np.testing.assert_array_equal(sums, slot_sums_in_order(offsets, hinge_weight[hinge]))
+    sums = vertex_hinge_weights(bundle, wp.array(hinge, dtype=wp.int32, device="cpu"), hinges, hinge_weight, "cpu")
+    np.testing.assert_array_equal(sums, slot_sums_in_order(offsets, hinge_weight[hinge]))

@@ -25,8 +25,8 @@ from ..kernels import pyramid as K
 from ..launch import launch, launch_tiled, launch_vertices
 from ..settings import SolverConfig
 from .coarse import CoarseCorrection
-from .sweep import (bending_bundle, hinge_gather_path, launch_sweep, load_sweep_kernels, slot_hinge_codes,
-                    upload_slot_weights, vertex_hinge_weights)
+from .sweep import (bending_bundle, launch_sweep, load_sweep_kernels, slot_hinges, upload_slot_weights,
+                    vertex_hinge_weights)
 
 #: Plain iterations of the automatic rho probe (a power iteration on the linearised sweep).
 RHO_PROBE_ITERATIONS = 96
@@ -279,10 +279,8 @@ class PyramidSolver:
             topology = model.topology
             hinges = build_hinges(topology.face_vertex_counts, topology.face_vertex_indices, model.rest_points)
         self.hinges = hinges
-        #: The bending term's path on this device: "in_sweep" or "separate" (``solver/sweep.py``).
-        self.hinge_gather = hinge_gather_path(config.hinge_gather)
-        self._bending = bending_bundle(model, hinges, self.hinge_gather, self.device)
-        self._slot_hinges = slot_hinge_codes(self._bending, hinges, self.hinge_gather, self.device) if hinges is not None else None
+        self._bending = bending_bundle(model, hinges, self.device)
+        self._slot_hinges = slot_hinges(hinges, self.device) if hinges is not None else None
         # The per-vertex hinge weight sums of the last bending weights asked for: (weights, sums).
         self._vertex_bending: tuple[np.ndarray, np.ndarray] | None = None
         # The solve's bundles point at each step's control arrays; until the first step, and for the
@@ -356,8 +354,7 @@ class PyramidSolver:
             if self.hinges is None or len(weights.bending) != self.hinges.count:
                 raise ValueError("bending weights need one value per hinge (PyramidSolver.bending_weights)")
             self._bending.weight.assign(weights.bending.astype(dtype))
-            if self.hinge_gather == "separate":
-                upload_slot_weights(self._bending, weights.bending, self.device)
+            upload_slot_weights(self._bending, weights.bending, self.device)
             self._bending.vertex_weight.assign(self._vertex_bending_weight(weights.bending).astype(dtype))
         self._weights = weights
         self._weights_signature = weights.signature()
