@@ -277,7 +277,8 @@ class PyramidSolver:
             hinges = None
         elif hinges is None:
             topology = model.topology
-            hinges = build_hinges(topology.face_vertex_counts, topology.face_vertex_indices, model.rest_points)
+            hinges = build_hinges(topology.face_vertex_counts, topology.face_vertex_indices, model.rest_points,
+                                  str(self.device))
         self.hinges = hinges
         self._bending = bending_bundle(model, hinges, self.device)
         self._slot_hinges = slot_hinges(hinges, self.device) if hinges is not None else None
