@@ -91,7 +91,7 @@ def hinge_projection(bending: Any, x: wp.array(dtype=Any), h: int):
     corners (Bridson et al. 2003; they sum to zero) and the step s = w (goal - theta) / sum |g|^2,
     so that corner m moves by w times its projection's move, g_m s; everything zero where the angle
     is inside its band, the hinge has collapsed or its weight w is 0.  Returns (g_a, g_b, g_c, g_d,
-    s, w)."""
+    s)."""
     corners = bending.vertices[h]
     pb, pc, pd, n1, n2 = hinge_frame(x, corners)
     zero = pb[0] - pb[0]
@@ -116,7 +116,7 @@ def hinge_projection(bending: Any, x: wp.array(dtype=Any), h: int):
             gb = -(n1 * (wp.dot(pc, unit) / q1) + n2 * (wp.dot(pd, unit) / q2))
             norm = wp.length_sq(ga) + wp.length_sq(gb) + wp.length_sq(gc) + wp.length_sq(gd)
             step = weight * (goal - bent) / norm
-    return ga, gb, gc, gd, step, weight
+    return ga, gb, gc, gd, step
 
 
 @wp.kernel
@@ -125,7 +125,7 @@ def hinge_projections(first: int, bending: Any, x_curr: wp.array(dtype=Any)):
     its band (zero where it is inside, or where the hinge has collapsed), times the hinge's weight,
     into its vertex's slot (``add_bending`` adds them up)."""
     h = wp.tid() + first
-    ga, gb, gc, gd, step, weight = hinge_projection(bending, x_curr, h)
+    ga, gb, gc, gd, step = hinge_projection(bending, x_curr, h)
     bending.moves[bending.corner_slot[4 * h]] = ga * step
     bending.moves[bending.corner_slot[4 * h + 1]] = gb * step
     bending.moves[bending.corner_slot[4 * h + 2]] = gc * step
@@ -181,14 +181,13 @@ def slot_weight_sum(first: int, offsets: wp.array(dtype=wp.int32), slot_hinge: w
 
 
 @wp.kernel
-def hinge_slot_weights(corner_slot: wp.array(dtype=wp.int32), hinge_weight: wp.array(dtype=wp.float64),
-                       slot_weight: wp.array(dtype=Any)):
-    """Per hinge corner 4 h + m: its slot's weight, the hinge's (separate path)."""
+def hinge_slot_weights(bending: Any):
+    """Per hinge corner 4 h + m: its slot's weight, the hinge's."""
     k = wp.tid()
-    slot_weight[corner_slot[k]] = slot_weight.dtype(hinge_weight[k // 4])
+    bending.slot_weight[bending.corner_slot[k]] = bending.weight[k // 4]
 
 
 for _scalar, _vec in ((wp.float32, wp.vec3f), (wp.float64, wp.vec3d)):
     wp.overload(bending_band, {"bending": BENDING_BUNDLES[_scalar], "target": wp.array(dtype=_vec)})
     wp.overload(hinge_projections, {"bending": BENDING_BUNDLES[_scalar], "x_curr": wp.array(dtype=_vec)})
-    wp.overload(hinge_slot_weights, {"slot_weight": wp.array(dtype=_scalar)})
+    wp.overload(hinge_slot_weights, {"bending": BENDING_BUNDLES[_scalar]})

@@ -25,7 +25,7 @@ from ..kernels import pyramid as K
 from ..launch import launch, launch_tiled, launch_vertices
 from ..settings import SolverConfig
 from .coarse import CoarseCorrection
-from .sweep import (bending_bundle, launch_sweep, load_sweep_kernels, slot_hinges, upload_slot_weights,
+from .sweep import (bending_bundle, launch_sweep, load_sweep_kernels, slot_hinges, spread_slot_weights,
                     vertex_hinge_weights)
 
 #: Plain iterations of the automatic rho probe (a power iteration on the linearised sweep).
@@ -355,7 +355,7 @@ class PyramidSolver:
             if self.hinges is None or len(weights.bending) != self.hinges.count:
                 raise ValueError("bending weights need one value per hinge (PyramidSolver.bending_weights)")
             self._bending.weight.assign(weights.bending.astype(dtype))
-            upload_slot_weights(self._bending, weights.bending, self.device)
+            spread_slot_weights(self._bending, self.hinges.count, self.device)
             self._bending.vertex_weight.assign(self._vertex_bending_weight(weights.bending).astype(dtype))
         self._weights = weights
         self._weights_signature = weights.signature()

@@ -50,12 +50,10 @@ def vertex_hinge_weights(bundle, slot_hinge: wp.array, hinges, hinge_weight: np.
     return sums.numpy()[:n]
 
 
-def upload_slot_weights(bundle, hinge_weight: np.ndarray, device) -> None:
-    """The per-slot weights (each its hinge's), set on ``device`` from the per-hinge
-    ``hinge_weight`` (``kernels.bending.hinge_slot_weights``)."""
-    with wp.ScopedDevice(device):
-        weight = wp.array(np.ascontiguousarray(hinge_weight, dtype=np.float64), dtype=wp.float64, copy=False)
-        wp.launch(KB.hinge_slot_weights, dim=4 * len(hinge_weight), inputs=[bundle.corner_slot, weight, bundle.slot_weight])
+def spread_slot_weights(bundle, count: int, device) -> None:
+    """The per-slot weights (each its hinge's), set on ``device`` from the bundle's per-hinge weights
+    of ``count`` hinges (``kernels.bending.hinge_slot_weights``)."""
+    wp.launch(KB.hinge_slot_weights, dim=4 * count, inputs=[bundle], device=device)
 
 
 def sweep_variant(solver, volume: bool, residual: bool) -> K.SweepVariant:
