@@ -119,10 +119,10 @@ class Deformer:
                 with step(f"waiting for the bending hinges of {len(self.welding.face_vertex_counts)} faces "
                           "(built on a second thread beside the one-rings)"):
                     hinges = hinges_built.result()
-            elif bending:
-                with step(f"bending hinges of {len(self.welding.face_vertex_counts)} faces"):
-                    hinges = build_hinges(self.welding.face_vertex_counts, self.welding.face_vertex_indices,
-                                          welded_rest, self.device)
+        if bending and not beside:
+            with step(f"bending hinges of {len(self.welding.face_vertex_counts)} faces"):
+                hinges = build_hinges(self.welding.face_vertex_counts, self.welding.face_vertex_indices,
+                                      welded_rest, self.device)
         if self.welding.degenerate.any():  # coincident corners of one face are left unwelded, and frozen
             degenerate = np.zeros(model.num_points, dtype=bool)
             degenerate[self.welding.representative[self.welding.degenerate]] = True
