@@ -14,6 +14,7 @@ from typing import Sequence
 import numpy as np
 import warp as wp
 
+from ..core.topology import triangulate, validate_faces
 from ..core.validation import check_finite_points, check_map
 from ..kernels import collision as kc
 from ..kernels import collider_setup
@@ -81,18 +82,13 @@ class CollisionPipeline:
             return None
         if face_vertex_counts is None or face_vertex_indices is None:
             raise ValueError("CollisionPipeline: give both face_vertex_counts and face_vertex_indices, or neither")
-        counts = np.asarray(face_vertex_counts, dtype=np.int64).reshape(-1)
-        indices = np.asarray(face_vertex_indices, dtype=np.int64).reshape(-1)
-        if (counts < 3).any() or counts.sum() != len(indices):
-            raise ValueError(f"CollisionPipeline: {len(counts)} faces of at least 3 vertices need "
-                             f"{counts.sum()} face vertex indices, got {len(indices)}")
-        if len(indices) and (indices.min() < 0 or indices.max() >= self.num_skin_points):
-            raise ValueError(f"CollisionPipeline: face vertex indices must lie in [0, {self.num_skin_points})")
-        starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
-        corner = np.concatenate([np.arange(1, c - 1) for c in counts]) if len(counts) else np.zeros(0, np.int64)
-        first = np.repeat(starts, counts - 2)
-        triangles = np.stack([indices[first], indices[first + corner], indices[first + corner + 1]], axis=1)
-        return wp.array(triangles.reshape(-1).astype(np.int32), dtype=wp.int32, device=self.device)
+        counts = np.asarray(face_vertex_counts, dtype=np.int64).ravel()
+        indices = np.asarray(face_vertex_indices, dtype=np.int64).ravel()
+        try:
+            validate_faces(self.num_skin_points, counts, indices)
+        except ValueError as exc:
+            raise ValueError(f"CollisionPipeline: the skin's faces: {exc}") from None
+        return wp.array(triangulate(counts, indices).ravel(), dtype=wp.int32, device=self.device)
 
     def _collider_structs(self):
         """Kernel views of the colliders.  Pass-1 substeps alternate two BVHs per moving mesh, so

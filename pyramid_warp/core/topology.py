@@ -115,7 +115,7 @@ def weld_vertices(points, face_vertex_counts, face_vertex_indices, tolerance: fl
     counts = np.asarray(face_vertex_counts, dtype=np.int64).ravel()
     indices = np.asarray(face_vertex_indices, dtype=np.int64).ravel()
     n = len(points)
-    _validate_faces(n, counts, indices)  # name bad faces in the mesh as given, before any merge
+    validate_faces(n, counts, indices)  # name bad faces in the mesh as given, before any merge
     none = np.zeros(n, dtype=bool)
     if tolerance <= 0.0 or n == 0:
         return Welding(np.arange(n), np.ones(n, dtype=np.int64), counts, indices, none)
@@ -211,7 +211,7 @@ def build_topology(num_points: int, face_vertex_counts, face_vertex_indices, non
     if indices.dtype != np.int32:  # USD's own type is validated as it is
         indices = indices.astype(np.int64)
     num_points = int(num_points)
-    _validate_faces(num_points, counts, indices)
+    validate_faces(num_points, counts, indices)
     indices = indices.astype(np.int32)  # in range: int32 per corner, half the memory of int64
 
     ring_offsets, ring_neighbors, is_boundary, bad, vertex, next_vertex = _rings(
@@ -391,7 +391,10 @@ def triangulate(face_vertex_counts, face_vertex_indices, holes=(), left_handed: 
     return tris[:, ::-1].copy() if left_handed else tris
 
 
-def _validate_faces(num_points: int, counts: np.ndarray, indices: np.ndarray) -> None:
+def validate_faces(num_points: int, counts: np.ndarray, indices: np.ndarray) -> None:
+    """Raise ``ValueError`` naming the first faces or indices at fault: no face at all, a face of
+    fewer than 3 vertices, counts that do not add up to the indices, an index outside [0, ``num_points``), a
+    vertex repeated inside one face (``counts``, ``indices``: flat integer arrays)."""
     if counts.size == 0:
         raise ValueError("mesh has no faces")
     small = np.flatnonzero(counts < 3)
