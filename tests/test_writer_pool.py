@@ -16,14 +16,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 from pxr import Sdf, Usd
-from test_writer_process import children_of, state_of
+from test_writer_process import children_of, kill_a_writer_after_frame, state_of
 from usd_test_helpers import checkout_env, file_hash, validation_errors, write_sheet_stage
 
 from pyramid_warp import scenes
 from pyramid_warp.app import writer_pool, writer_process
 from pyramid_warp.app.frame_loop import DeformOptions, deform
 from pyramid_warp.app.outputs import OutputPlan
-from pyramid_warp.app.progress import Progress
 from pyramid_warp.app.writer_pool import BLOCK_FRAMES, WriterPool, frame_recipients, writer_count
 from pyramid_warp.cli import main
 from pyramid_warp.errors import InputError
@@ -206,22 +205,7 @@ def test_a_writer_killed_mid_shot_fails_the_run_keeping_the_previous_output(arm,
     assert ("its samples, by 3 writer processes, are in the value-clip layers arm.clip1.usdc to arm.clip3.usdc "
             "and arm.manifest.usda beside it") in said.out
     before = {path.name: file_hash(path) for path in out.iterdir()}
-    started = []
-    init = writer_process.WriterProcess.__init__
-
-    def record(self, *args, **kwargs):
-        init(self, *args, **kwargs)
-        started.append(self)
-
-    monkeypatch.setattr(writer_process.WriterProcess, "__init__", record)
-    frame = Progress.frame
-
-    def frame_then_kill(self, t, *args):
-        frame(self, t, *args)
-        if t == BLOCK_FRAMES + 2:
-            os.kill(started[1]._process.pid, signal.SIGKILL)
-
-    monkeypatch.setattr(Progress, "frame", frame_then_kill)
+    started = kill_a_writer_after_frame(monkeypatch, BLOCK_FRAMES + 2, 1)
     code = main(["deform", str(arm), "-o", str(out / "arm.usdc"), "--device", "cpu", "--writers", "3"])
     err = capsys.readouterr().err
     assert code == 1, err

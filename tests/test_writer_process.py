@@ -133,7 +133,9 @@ def test_an_error_in_the_child_comes_back_with_its_traceback(arm, tmp_path):
     assert not [p.name for p in tmp_path.iterdir() if ".partial" in p.name]  # the plan removed the delta
 
 
-def test_a_child_that_dies_mid_shot_fails_the_run_with_nothing_written(arm, tmp_path, capsys, monkeypatch):
+def kill_a_writer_after_frame(monkeypatch, frame_time: float, writer: int) -> list:
+    """Record every writer process the run starts (the list returned) and SIGKILL the ``writer``-th
+    once the frame loop reports the frame at ``frame_time``."""
     started = []
     init = writer_process.WriterProcess.__init__
 
@@ -146,10 +148,15 @@ def test_a_child_that_dies_mid_shot_fails_the_run_with_nothing_written(arm, tmp_
 
     def frame_then_kill(self, t, *args):
         frame(self, t, *args)
-        if t == 3:
-            os.kill(started[0]._process.pid, signal.SIGKILL)
+        if t == frame_time:
+            os.kill(started[writer]._process.pid, signal.SIGKILL)
 
     monkeypatch.setattr(Progress, "frame", frame_then_kill)
+    return started
+
+
+def test_a_child_that_dies_mid_shot_fails_the_run_with_nothing_written(arm, tmp_path, capsys, monkeypatch):
+    started = kill_a_writer_after_frame(monkeypatch, 3, 0)
     out = tmp_path / "out"
     out.mkdir()
     code = main(["deform", str(arm), "-o", str(out / "arm.usdc"), "--device", "cpu", "--authoring", "process",
