@@ -23,7 +23,7 @@ from pxr import Sdf
 
 from ..errors import InputError
 from ..settings import OUTPUT_SUFFIXES
-from ..usd.clips import author_clip_sets, clip_manifest, clip_set
+from ..usd.clips import author_clip_sets, clip_manifest, clip_set, manifest_path_for
 from ..usd.stage import TIME_EPSILON
 from ..usd.writer import preview_path_for
 from .chunks import CHUNK_DATA_KEY, read_chunk_metadata, time_sampled_paths
@@ -49,11 +49,6 @@ class Chunk:
 
     def describe(self) -> str:
         return f"chunk {self.given} (frames {self.first:g} to {self.last:g})"
-
-
-def manifest_path_for(output: Path) -> Path:
-    """``shot.usdc`` -> ``shot.manifest.usda`` beside it."""
-    return output.with_name(output.stem + ".manifest.usda")
 
 
 def stitch(chunk_paths, output, preview=None, write_preview: bool = True, report=None) -> dict:

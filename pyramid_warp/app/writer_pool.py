@@ -38,7 +38,7 @@ from pathlib import Path
 from pxr import Sdf
 
 from ..errors import InputError
-from ..usd.clips import clip_manifest, clip_set
+from ..usd.clips import clip_manifest, clip_set, manifest_path_for
 from ..usd.provenance import PROVENANCE_KEY, TOOL, stamp_layer
 from ..usd.writer import DeltaLayerWriter, MeshOutput
 from .writer_process import WriterProcess
@@ -65,11 +65,6 @@ POOL_RING_BYTES = 2 << 30
 def clip_path_for(output: Path, index: int) -> Path:
     """``shot.usdc``, writer 1 -> ``shot.clip1.usdc`` beside it (always usdc: the samples' layers)."""
     return output.with_name(f"{output.stem}.clip{index}.usdc")
-
-
-def manifest_path_for(output: Path) -> Path:
-    """``shot.usdc`` -> ``shot.manifest.usda`` beside it (as ``stitch`` names it)."""
-    return output.with_name(output.stem + ".manifest.usda")
 
 
 def writer_count(requested: int | None, mode: str, points_per_frame: int, frames: int,

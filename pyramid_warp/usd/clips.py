@@ -5,7 +5,14 @@ manifest asset paths are written as given (the callers make them relative to the
 
 from __future__ import annotations
 
+from pathlib import Path
+
 from pxr import Sdf, Usd, Vt
+
+
+def manifest_path_for(output: Path) -> Path:
+    """``shot.usdc`` -> ``shot.manifest.usda`` beside it: where a layer's clip manifest goes."""
+    return output.with_name(output.stem + ".manifest.usda")
 
 
 def clip_set(asset_paths: list[str], active: list[tuple[float, int]], times: list[float],
