@@ -69,6 +69,7 @@ wp.config.log_level = wp.LOG_WARNING  # set before the kernels' import starts Wa
 from pxr import Gf, Sdf, Usd, UsdGeom, UsdValidation, Vt  # noqa: E402
 
 import pyramid_warp as pw  # noqa: E402
+from kernel_names import kernel_modules  # noqa: E402
 from pyramid_warp import scenes  # noqa: E402
 from pyramid_warp.app.progress import Progress  # noqa: E402
 from pyramid_warp.settings import PRESETS  # noqa: E402
@@ -152,21 +153,9 @@ def write_shot_scene(path: Path, points: int, frames: int) -> Path:
 # --- the kernel split ------------------------------------------------------------------------------
 
 
-def _kernel_modules() -> dict[str, str]:
+def _kernel_parts() -> dict[str, str]:
     """Every kernel key of pyramid_warp.kernels -> its module's short name (``"collision"``)."""
-    import importlib
-
-    import pyramid_warp.kernels as kernels_package
-
-    keys = {}
-    for name in {m for modules in KERNEL_PARTS.values() for m in modules} | {"smoothing"}:
-        module = importlib.import_module(f"{kernels_package.__name__}.{name}")
-        for value in vars(module).values():
-            if isinstance(value, wp.Kernel):
-                keys[value.key] = name
-        for variant in getattr(module, "SWEEP_VARIANTS", ()):  # the sweep's variants, modules of their own
-            keys[variant.kernel_name] = name
-    return keys
+    return {key: module.rsplit(".", 1)[-1] for key, module in kernel_modules().items()}
 
 
 def _part_of_module(module: str) -> str:
@@ -181,7 +170,7 @@ class CpuKernelClock:
 
     def __init__(self):
         self.intervals: dict[str, list[tuple[float, float]]] = {part: [] for part in SPLIT_PARTS}
-        self._keys = _kernel_modules()
+        self._keys = _kernel_parts()
         self._counting = False
 
     def begin(self) -> None:
@@ -248,7 +237,7 @@ def _union_length(spans: list[tuple[float, float]]) -> float:
 def cuda_split_milliseconds(activities) -> dict[str, float]:
     """Warp's CUDA activities (``wp.timing_end``) summed by part of the frame: kernels by their
     module, the BVH refits (Warp's built-in kernels) as collide, copies and fills as copies."""
-    keys = _kernel_modules()
+    keys = _kernel_parts()
     by_part = dict.fromkeys(SPLIT_PARTS, 0.0)
     for activity in activities:
         name = activity.name

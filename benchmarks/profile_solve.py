@@ -46,8 +46,8 @@ import warp as wp  # noqa: E402
 
 import pyramid_warp as pw  # noqa: E402
 from bench_solver import time_per_iteration  # noqa: E402
+from kernel_names import kernel_key, kernel_modules  # noqa: E402
 from pyramid_warp import scenes  # noqa: E402
-from pyramid_warp.kernels import pyramid as pyramid_kernels  # noqa: E402
 from pyramid_warp.kernels import smoothing  # noqa: E402
 
 SEGMENTS = 200
@@ -196,9 +196,9 @@ def profile(points: int, constraints: str, settings: dict, device, solves: int, 
             deformer.solve(pose_device, out=result)
         activities = wp.timing_end()
         deformer.solver.config = graphed
-        modules = _kernel_modules()
+        modules = kernel_modules()
         for a in activities:
-            name = _short_name(a.name.removeprefix("forward kernel "), modules)
+            name = kernel_key(a.name.removeprefix("forward kernel "), modules)
             key = (name, modules.get(name, ""))
             seconds[key] += a.elapsed * 1e-3
             calls[key] += 1
@@ -269,26 +269,6 @@ def byte_floor(deformer, device, sweep_us: float, iterations: int = 50, repeats:
     return dict(sweep_bytes=sweep_bytes(deformer.solver), copy_us=copy_s * 1e6, copy_gb_s=bandwidth * 1e-9,
                 floor_us=floor_s * 1e6, sweep_us=sweep_us, sweep_over_floor=sweep_us * 1e-6 / floor_s,
                 smoothing_us=smoothing_s * 1e6, sweep_over_smoothing=sweep_us * 1e-6 / smoothing_s)
-
-
-def _kernel_modules() -> dict[str, str]:
-    """Kernel key -> module name of every kernel of the package's imported kernel modules (the sweep's
-    variants, modules of their own, under ``kernels.pyramid``)."""
-    keys = {}
-    for name in [n for n in sys.modules if n.startswith("pyramid_warp.kernels.")]:
-        for kernel in wp.get_module(name).kernels.values():
-            keys[kernel.key] = name
-    for variant in pyramid_kernels.SWEEP_VARIANTS:
-        keys[variant.kernel_name] = pyramid_kernels.__name__
-    return keys
-
-
-def _short_name(activity: str, modules: dict[str, str]) -> str:
-    """A CUDA activity's kernel name without Warp's hash and suffix."""
-    for key in sorted(modules, key=len, reverse=True):
-        if activity == key or activity.startswith(key + "_"):
-            return key
-    return activity
 
 
 def markdown(record: dict, device_name: str) -> str:
