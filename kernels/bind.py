@@ -6,6 +6,8 @@
 * ``triangle_determinants``: the enclosed volume's per-triangle terms;
 * ``hinge_measures``: each bending hinge's rest angle, squared angle gradient and validity
   (``core.hinges``; ``tests/bind_reference.py`` has the same in NumPy);
+* ``canonical_hinges``, ``sort_hinge_runs`` and ``merged_hinges``: the copies of each hinge merged
+  into one (``core.hinges._merge``);
 * ``hinge_slots``: the per-vertex hinge slots from the hinges' corners sorted by vertex;
 * ``counting_sort``: one stable pass of the bind's sorts on the CPU (a GPU uses Warp's radix sort).
 
@@ -357,6 +359,87 @@ def hinge_measures(
     gb2 = c_along * c_along / q1 + d_along * d_along / q2 + c_along * d_along * coupling
     gradient_norm2[h] = ga2 + gb2 + length2 / q1 + length2 / q2
     valid[h] = wp.uint8(1)
+
+
+@wp.kernel
+def canonical_hinges(
+    first: int,
+    hinges: wp.array(dtype=wp.vec4i),
+    canonical: wp.array(dtype=wp.vec4i),
+    low: wp.array(dtype=wp.int32),
+):
+    """Hinge h written with a < b: (a, b, c, d), or its mirror (b, a, d, c), the same hinge; and its
+    edge's lower end a, the key it is first sorted by."""
+    h = first + wp.tid()
+    corners = hinges[h]
+    if corners[0] > corners[1]:
+        corners = wp.vec4i(corners[1], corners[0], corners[3], corners[2])
+    canonical[h] = corners
+    low[h] = corners[0]
+
+
+@wp.func
+def hinge_precedes(p: wp.vec4i, q: wp.vec4i):
+    """Whether hinge p comes before q by (b, c, d) (both of one edge end a)."""
+    if p[1] != q[1]:
+        return p[1] < q[1]
+    if p[2] != q[2]:
+        return p[2] < q[2]
+    return p[3] < q[3]
+
+
+@wp.kernel
+def sort_hinge_runs(
+    first: int,
+    run_offsets: wp.array(dtype=wp.int32),
+    canonical: wp.array(dtype=wp.vec4i),
+    order: wp.array(dtype=wp.int32),
+    distinct: wp.array(dtype=wp.uint8),
+):
+    """The run of vertex a (``order[run_offsets[a]:run_offsets[a + 1]]``, the hinges whose edge's
+    lower end is a, stably sorted by it) sorted by (b, c, d) in place, ties in run order (an insertion
+    sort: a vertex has a handful of hinges, arriving nearly sorted), and each slot of the run marked
+    ``distinct`` where its hinge is not the one before it."""
+    a = first + wp.tid()
+    begin = run_offsets[a]
+    end = run_offsets[a + 1]
+    for s in range(begin + 1, end):
+        item = order[s]
+        corners = canonical[item]
+        j = s
+        while j > begin and hinge_precedes(corners, canonical[order[j - 1]]):
+            order[j] = order[j - 1]
+            j -= 1
+        order[j] = item
+    for s in range(begin, end):
+        mark = wp.uint8(1)
+        if s > begin:
+            p = canonical[order[s]]
+            q = canonical[order[s - 1]]
+            if p[1] == q[1] and p[2] == q[2] and p[3] == q[3]:
+                mark = wp.uint8(0)
+        distinct[s] = mark
+
+
+@wp.kernel
+def merged_hinges(
+    first: int,
+    starts: wp.array(dtype=wp.int32),
+    order: wp.array(dtype=wp.int32),
+    canonical: wp.array(dtype=wp.vec4i),
+    share: wp.array(dtype=wp.float64),
+    merged: wp.array(dtype=wp.vec4i),
+    merged_share: wp.array(dtype=wp.float64),
+):
+    """Merged hinge j: the copies ``order[starts[j]:starts[j + 1]]`` of one hinge, their shares
+    added in that order."""
+    j = first + wp.tid()
+    begin = starts[j]
+    merged[j] = canonical[order[begin]]
+    total = share[order[begin]]
+    for s in range(begin + 1, starts[j + 1]):
+        total += share[order[s]]
+    merged_share[j] = total
 
 
 @wp.kernel

@@ -15,6 +15,8 @@ costs more than a small kernel runs and, on CUDA, most of a frame's host time ou
 loop.  The overloads exist before any launch (each kernels module instantiates its own at import, the
 sweep's variants theirs when first asked for: ``kernels.pyramid.sweep_kernel``); the
 lookup is cached per kernel and argument types.
+
+A large array the bind fills on the CPU is allocated by :func:`empty`, in NumPy's memory.
 """
 
 from __future__ import annotations
@@ -22,6 +24,7 @@ from __future__ import annotations
 import os
 from concurrent.futures import ThreadPoolExecutor
 
+import numpy as np
 import warp as wp
 
 #: Ranges smaller than this are not worth a thread (the hand-off costs tens of microseconds).
@@ -40,6 +43,17 @@ def cpu_threads() -> int:
             raise ValueError(f"PYRAMID_WARP_CPU_THREADS must be at least 1, got {count}")
         return count
     return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+
+
+def empty(count: int, dtype, device) -> wp.array:
+    """``wp.empty(count, dtype=dtype)`` on ``device``, on the CPU in memory NumPy allocates: NumPy
+    asks the kernel to back a large allocation with huge pages, and a first write to Warp's own host
+    allocation of the same size costs several times more (its 4 KB pages each fault)."""
+    if not wp.get_device(device).is_cpu:
+        return wp.empty(count, dtype=dtype, device=device)
+    scalar = wp.dtype_to_numpy(getattr(dtype, "_wp_scalar_type_", dtype))
+    return wp.array(np.empty((count, *getattr(dtype, "_shape_", ())), dtype=scalar), dtype=dtype, device="cpu",
+                    copy=False)
 
 
 _overloads: dict = {}

@@ -24,7 +24,7 @@ import numpy as np
 import warp as wp
 
 from ..kernels import bind as KBIND
-from ..launch import launch_vertices
+from ..launch import empty, launch_vertices
 from .topology import corners_along_faces
 
 
@@ -159,24 +159,36 @@ def _diagonal_hinges(counts, indices):
 def _merge(vertices: np.ndarray, share: np.ndarray, device):
     """Each hinge written with a < b (its mirror (b, a, d, c) is the same hinge), and the copies of
     one hinge merged into one, their shares summed (a quad's diagonal from either end, the one
-    hinge between two triangles); sorted by corners, so the order does not depend on the listing."""
-    if not len(vertices):
+    hinge between two triangles); sorted by corners, so the order does not depend on the listing.
+
+    On ``device``: the rows written with a < b (``kernels.bind.canonical_hinges``), a stable sort by
+    a (:func:`stable_order`), then each vertex's run sorted by (b, c, d) and its copies marked
+    (``sort_hinge_runs``): the order a stable sort by all four corners gives, in one sort pass of
+    the hinges instead of four; the copies merged in that order (``merged_hinges``)."""
+    count = len(vertices)
+    if not count:
         return np.zeros((0, 4), dtype=np.int32), share
-    mirror = vertices[:, 0] > vertices[:, 1]
-    columns = [np.where(mirror, vertices[:, swap], vertices[:, m]).astype(np.int32, copy=False)
-               for m, swap in enumerate((1, 0, 3, 2))]
-    order = stable_order(columns, int(vertices.max()) + 1, device)
-    columns = [column[order] for column in columns]
-    head = np.zeros(len(order), dtype=bool)
-    head[0] = True
-    for column in columns:
-        head[1:] |= column[1:] != column[:-1]
-    starts = np.flatnonzero(head)
-    merged = np.empty((len(starts), 4), dtype=np.int32)
-    for m, column in enumerate(columns):
-        merged[:, m] = column[starts]
-    # The copies of a hinge are consecutive: their shares summed over each run.
-    return merged, np.add.reduceat(share[order], starts)
+    rows = _on_device(np.ascontiguousarray(vertices, dtype=np.int32).reshape(-1, 4), wp.vec4i, device)
+    canonical, low = empty(count, wp.vec4i, device), empty(count, wp.int32, device)
+    launch_vertices(KBIND.canonical_hinges, count, [], [rows, canonical, low], device)
+    low = low.numpy()
+    size = int(low.max()) + 1
+    order = stable_order([low], size, device)
+    run_offsets = np.zeros(size + 1, dtype=np.int32)
+    np.cumsum(np.bincount(low, minlength=size), out=run_offsets[1:])
+    del low
+    order = _on_device(order, wp.int32, device)
+    distinct = empty(count, wp.uint8, device)
+    launch_vertices(KBIND.sort_hinge_runs, size, [], [_on_device(run_offsets, wp.int32, device), canonical, order,
+                                                      distinct], device)
+    starts = np.flatnonzero(distinct.numpy()).astype(np.int32)
+    merged_count = len(starts)
+    merged, merged_share = empty(merged_count, wp.vec4i, device), empty(merged_count, wp.float64, device)
+    launch_vertices(KBIND.merged_hinges, merged_count, [],
+                    [_on_device(np.append(starts, np.int32(count)), wp.int32, device), order, canonical,
+                     _on_device(np.ascontiguousarray(share, dtype=np.float64), wp.float64, device), merged,
+                     merged_share], device)
+    return merged.numpy().reshape(-1, 4), merged_share.numpy()
 
 
 def stable_order(columns: list[np.ndarray], size: int, device) -> np.ndarray:
@@ -198,7 +210,8 @@ def counting_pass(keys: np.ndarray, order: np.ndarray, size: int) -> np.ndarray:
     sorted_order = np.empty(len(order), dtype=np.int32)
     wp.launch(KBIND.counting_sort, dim=1, device="cpu",
               inputs=[_on_device(keys, wp.int32, "cpu"), _on_device(order, wp.int32, "cpu"),
-                      wp.zeros(size + 1, dtype=wp.int32, device="cpu"), _on_device(sorted_order, wp.int32, "cpu")])
+                      _on_device(np.zeros(size + 1, dtype=np.int32), wp.int32, "cpu"),
+                      _on_device(sorted_order, wp.int32, "cpu")])
     return sorted_order
 
 
@@ -222,8 +235,7 @@ def _measure(points: wp.array, vertices: np.ndarray, device):
     """Each hinge's angle, |d angle / d corners|^2 and validity at ``points`` (``kernels.bind.hinge_measures``)."""
     count = len(vertices)
     slots = max(count, 1)
-    angle, grad2 = wp.empty(slots, dtype=wp.float64), wp.empty(slots, dtype=wp.float64)
-    valid = wp.empty(slots, dtype=wp.uint8)
+    angle, grad2, valid = empty(slots, wp.float64, device), empty(slots, wp.float64, device), empty(slots, wp.uint8, device)
     corners = _on_device(np.ascontiguousarray(vertices, dtype=np.int32).reshape(-1, 4), wp.vec4i, device)
     launch_vertices(KBIND.hinge_measures, count, [], [points, corners, angle, grad2, valid], device)
     return angle.numpy()[:count], grad2.numpy()[:count], valid.numpy()[:count]
@@ -237,7 +249,7 @@ def _slots(n: int, vertices: np.ndarray, device):
     np.cumsum(np.bincount(flat, minlength=n), out=offsets[1:])
     sorted_corners = stable_order([flat], n, device)
     size = max(len(flat), 1)
-    hinge, role, corner_slot = (wp.empty(size, dtype=wp.int32) for _ in range(3))
+    hinge, role, corner_slot = (empty(size, wp.int32, device) for _ in range(3))
     launch_vertices(KBIND.hinge_slots, len(flat), [], [_on_device(sorted_corners, wp.int32, device), hinge, role,
                                                        corner_slot], device)
     return offsets, hinge.numpy()[:len(flat)], role.numpy()[:len(flat)], corner_slot.numpy()[:len(flat)]
