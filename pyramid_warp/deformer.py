@@ -13,9 +13,9 @@ import numpy as np
 import warp as wp
 
 from .core.bind import FreezeReason, count_reasons
-from .core.hinges import build_hinges, load_hinge_kernels
+from .core.hinges import Hinges, build_hinges
 from .core.maps import PaintedMaps
-from .core.model import Model, build_model
+from .core.model import Model, build_model, mesh_connectivity
 from .core.topology import Welding, build_topology, weld_vertices
 from .core.validation import (
     bbox_diagonal,
@@ -59,8 +59,8 @@ class Deformer:
         device: Warp device, ``"cpu"`` or ``"cuda:N"``.
         up_axis: unit vector of "up" for gravity in dynamics.
         on_bind_step: optional callable given a line saying which bind step starts and how large
-            it is (welding, the one-rings, the pyramid coordinates, what is left of the bending
-            hinges, the stability probe, the solver, the rho probe, the height probe);
+            it is (welding, the bending hinges, the one-rings (built beside the hinges), the pyramid
+            coordinates, the stability probe, the solver, the rho probe, the height probe);
             :attr:`bind_seconds` keeps each step's wall time (they add up to the bind's).
 
     Raises ``ValueError`` naming faces, edges or vertices for invalid meshes, and for non-manifold
@@ -102,27 +102,7 @@ class Deformer:
             self.welding: Welding = weld_vertices(rest, face_vertex_counts, face_vertex_indices,
                                                   self.config.weld_tolerance * diagonal)
         welded_rest = self.welding.collapse(rest) - self.rest_origin
-        bending = self.config.bending_weight > 0.0
-        # On the CPU the hinges are built on a second thread beside the one-rings (NumPy and Warp's
-        # CPU launches release the GIL).  Not on CUDA: Warp work on a second thread there leaves every
-        # later graph capture failing ("unknown stream"), so they are built after the bind, here.
-        beside = bending and wp.get_device(self.device).is_cpu
-        if beside:
-            load_hinge_kernels(self.device)  # not loaded from two threads at once
-        with ThreadPoolExecutor(max_workers=1) as pool:
-            hinges_built = (pool.submit(build_hinges, self.welding.face_vertex_counts,
-                                        self.welding.face_vertex_indices, welded_rest, self.device)
-                            if beside else None)
-            model = self._bind(rest, welded_rest, face_vertex_counts, face_vertex_indices, step)
-            hinges = None
-            if hinges_built is not None:
-                with step(f"waiting for the bending hinges of {len(self.welding.face_vertex_counts)} faces "
-                          "(built on a second thread beside the one-rings)"):
-                    hinges = hinges_built.result()
-        if bending and not beside:
-            with step(f"bending hinges of {len(self.welding.face_vertex_counts)} faces"):
-                hinges = build_hinges(self.welding.face_vertex_counts, self.welding.face_vertex_indices,
-                                      welded_rest, self.device)
+        model, hinges = self._bind(rest, welded_rest, face_vertex_counts, face_vertex_indices, step)
         if self.welding.degenerate.any():  # coincident corners of one face are left unwelded, and frozen
             degenerate = np.zeros(model.num_points, dtype=bool)
             degenerate[self.welding.representative[self.welding.degenerate]] = True
@@ -216,20 +196,38 @@ class Deformer:
 
         return step
 
-    def _bind(self, rest: np.ndarray, welded_rest: np.ndarray, face_vertex_counts, face_vertex_indices, step) -> Model:
-        try:
-            return build_model(welded_rest, self.welding.face_vertex_counts,
-                               self.welding.face_vertex_indices, precision=self.config.precision,
-                               degenerate_tolerance=self.config.degenerate_tolerance,
-                               non_manifold=self.config.non_manifold, device=self.device, step=step)
-        except ValueError as exc:
-            if self.welding.is_identity:
-                raise
-            # Name the mesh as given when it is at fault; otherwise the fault is the welding's.
-            build_topology(len(rest), face_vertex_counts, face_vertex_indices, self.config.non_manifold)
-            raise ValueError(f"after welding coincident vertices (weld_tolerance = {self.config.weld_tolerance:g}), "
-                             f"in welded vertex ids: {exc}; the mesh as given is valid, so lower weld_tolerance "
-                             "or set it to 0") from None
+    def _bind(self, rest: np.ndarray, welded_rest: np.ndarray, face_vertex_counts, face_vertex_indices,
+              step) -> tuple[Model, Hinges | None]:
+        """The welded mesh's model and its bending hinges (None with bending off).  The one-rings and
+        the volume's wedges (NumPy, which releases the GIL) are built on a second thread while this
+        one builds the hinges: Warp's work stays on the bind's thread (CUDA work from another thread
+        leaves every later graph capture failing, "unknown stream")."""
+        config, welding = self.config, self.welding
+        counts, indices, n = welding.face_vertex_counts, welding.face_vertex_indices, welding.num_points
+        bending = config.bending_weight > 0.0
+        hinges = None
+        with ThreadPoolExecutor(max_workers=1) as pool:
+            built = pool.submit(mesh_connectivity, n, counts, indices, config.non_manifold)
+            if bending:
+                with step(f"bending hinges of {len(counts)} faces (the one-rings of {n} vertices are built beside "
+                          "them, on a second thread)"):
+                    hinges = build_hinges(counts, indices, welded_rest, self.device)
+            with step(f"waiting for the one-rings of {n} vertices (built on a second thread beside the hinges)"
+                      if bending else f"one-rings of {n} vertices"):
+                try:
+                    connectivity = built.result()
+                except ValueError as exc:
+                    if welding.is_identity:
+                        raise
+                    # Name the mesh as given when it is at fault; otherwise the fault is the welding's.
+                    build_topology(len(rest), face_vertex_counts, face_vertex_indices, config.non_manifold)
+                    raise ValueError(f"after welding coincident vertices (weld_tolerance = {config.weld_tolerance:g}), "
+                                     f"in welded vertex ids: {exc}; the mesh as given is valid, so lower "
+                                     "weld_tolerance or set it to 0") from None
+        model = build_model(welded_rest, counts, indices, precision=config.precision,
+                            degenerate_tolerance=config.degenerate_tolerance, non_manifold=config.non_manifold,
+                            device=self.device, step=step, connectivity=connectivity)
+        return model, hinges
 
     @property
     def num_points(self) -> int:

@@ -126,9 +126,10 @@ def test_the_bind_announces_and_times_its_steps():
     d = pw.Deformer(points, counts, indices, config=pw.SolverConfig(height_mode="auto"), on_bind_step=steps.append)
     n, faces = len(points), len(counts)
     assert steps == [f"welding coincident vertices of {n} points",
-                     f"one-rings of {n} vertices",
+                     f"bending hinges of {faces} faces (the one-rings of {n} vertices are built beside them, "
+                     "on a second thread)",
+                     f"waiting for the one-rings of {n} vertices (built on a second thread beside the hinges)",
                      f"pyramid coordinates of {n} vertices on cpu",
-                     f"waiting for the bending hinges of {faces} faces (built on a second thread beside the one-rings)",
                      f"stability probe of {n} vertices (freezes vertices whose sweep grows)",
                      "solver buffers",
                      f"rho probe of {n} vertices (Chebyshev's spectral radius: 96 sweeps, then up to 3 accelerated checks)",

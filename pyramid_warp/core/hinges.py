@@ -65,16 +65,14 @@ def build_hinges(face_vertex_counts, face_vertex_indices, rest_points: np.ndarra
     ``rest_points``.  Edges on an open boundary, edges of more than two faces, edges wound the same
     way by both faces and hinges with a collapsed rest triangle are left out.
 
-    Which corners form hinges is found on the host; the sorts and the per-hinge arithmetic (rest
-    angles, sensitivities, the per-vertex slots) run on ``device`` in float64
-    (``kernels.bind.hinge_measures`` and ``hinge_slots``).  Call :func:`load_hinge_kernels` first
-    when another thread may load ``kernels.bind`` at the same time."""
+    Which corners form hinges is found on the host; the sorts, the merge of each hinge's copies and
+    the per-hinge arithmetic (rest angles, sensitivities, the per-vertex slots) run on ``device``, in
+    float64 (``kernels/bind.py``)."""
     rest = np.ascontiguousarray(rest_points, dtype=np.float64)
     n = len(rest)
     counts = np.asarray(face_vertex_counts, dtype=np.int64).ravel()
     indices = np.asarray(face_vertex_indices).ravel().astype(np.int32)  # vertex ids: int32 like Hinges'
     corner, _ = corners_along_faces(counts, indices)
-    # Scoped: the bind builds the hinges on a thread of their own, where no device is current.
     with wp.ScopedDevice(device):
         edge_hinges = _edge_hinges(n, corner(0), corner(1), corner(2), corner(-1), device)
         inner_hinges = _diagonal_hinges(counts, indices)
@@ -89,13 +87,6 @@ def build_hinges(face_vertex_counts, face_vertex_indices, rest_points: np.ndarra
         offsets, hinge, role, corner_slot = _slots(n, vertices, device)
     return Hinges(vertices=vertices, share=share, rest_angle=angle, sensitivity=sensitivity,
                   offsets=offsets, hinge=hinge, role=role, corner_slot=corner_slot)
-
-
-def load_hinge_kernels(device: str) -> None:
-    """Load the hinge kernels' module on ``device`` (Warp loads a module on its first launch, which
-    must not happen on two threads at once: the bind builds the hinges beside the pyramid
-    coordinates, whose kernels share the module)."""
-    wp.load_module(KBIND, device=device)
 
 
 def _edge_hinges(n: int, start, end, after, before, device):

@@ -20,7 +20,7 @@ from .bind import (
 )
 from .topology import Topology, build_topology
 from .validation import check_finite_points
-from .volume import volume_wedges
+from .volume import VolumeWedges, volume_wedges
 
 SCALAR_TYPES = {"float32": (wp.float32, wp.vec3f, np.float32), "float64": (wp.float64, wp.vec3d, np.float64)}
 
@@ -55,8 +55,9 @@ class Model:
     heights: wp.array
     edge_rest_length_device: wp.array
     rest_points_device: wp.array
-    #: Rest-pose quantities computed on first use (the probes' vertex frames), shared by the copies
-    #: :meth:`with_frozen` makes: they have the same rest pose and rings.
+    #: Rest-pose quantities computed on first use (the probes' vertex frames, the volume's origin
+    #: vertex, the bending hinges' device arrays), shared by the copies :meth:`with_frozen` makes:
+    #: they have the same rest pose and rings.
     derived: dict = dataclasses.field(default_factory=dict, compare=False, repr=False)
 
     @property
@@ -87,24 +88,35 @@ class Model:
         return np.repeat(np.arange(self.num_points), self.topology.valence)
 
 
+def mesh_connectivity(num_points: int, face_vertex_counts, face_vertex_indices,
+                      non_manifold: str = "error") -> tuple[Topology, VolumeWedges]:
+    """The host part of a bind, NumPy only: the validated one-rings (:func:`build_topology`, which
+    raises its ``ValueError`` for invalid topology) and the volume gradient's wedges.  No Warp call,
+    so it may run on any thread (NumPy releases the GIL)."""
+    topology = build_topology(num_points, face_vertex_counts, face_vertex_indices, non_manifold)
+    return topology, volume_wedges(topology.num_points, topology.face_vertex_counts, topology.face_vertex_indices)
+
+
 def build_model(rest_points, face_vertex_counts, face_vertex_indices, *, precision: str = "float32",
                 degenerate_tolerance: float = 1e-6, non_manifold: str = "error", device: str = "cpu",
-                step: Callable[[str], AbstractContextManager] | None = None) -> Model:
+                step: Callable[[str], AbstractContextManager] | None = None,
+                connectivity: tuple[Topology, VolumeWedges] | None = None) -> Model:
     """Bind: validate the mesh, order its rings, compute pyramid coordinates (float64, on ``device``)
     and upload them.  ``step``: called with a line naming each of the two long steps (the one-rings,
     the pyramid coordinates with the rest lengths, the volume and the uploads), a context manager
-    around it (``Deformer`` times them).
+    around it (``Deformer`` times them).  ``connectivity``: :func:`mesh_connectivity` of these faces
+    and ``non_manifold`` when already built (``Deformer`` builds it beside the bending hinges).
 
     Raises ``ValueError`` for invalid topology (naming faces, edges or vertices) and for rest points
     that are not finite (naming the first vertex).
     """
     step = step or (lambda description: nullcontext())
     rest = check_finite_points(rest_points, "rest points")
-    with step(f"one-rings of {len(rest)} vertices"):
-        topology = build_topology(len(rest), face_vertex_counts, face_vertex_indices, non_manifold)
+    if connectivity is None:
+        with step(f"one-rings of {len(rest)} vertices"):
+            connectivity = mesh_connectivity(len(rest), face_vertex_counts, face_vertex_indices, non_manifold)
+    topology, wedges = connectivity
     diagonal = float(np.linalg.norm(rest.max(axis=0) - rest.min(axis=0))) if len(rest) else 0.0
-
-    wedges = volume_wedges(topology.num_points, topology.face_vertex_counts, topology.face_vertex_indices)
     scalar, vec3, np_dtype = SCALAR_TYPES[precision]
     with wp.ScopedDevice(device), step(f"pyramid coordinates of {len(rest)} vertices on {wp.get_device(device)}"):
         ring_offsets = wp.array(topology.ring_offsets, dtype=wp.int32)
