@@ -49,11 +49,20 @@ def empty(count: int, dtype, device) -> wp.array:
     """``wp.empty(count, dtype=dtype)`` on ``device``, on the CPU in memory NumPy allocates: NumPy
     asks the kernel to back a large allocation with huge pages, and a first write to Warp's own host
     allocation of the same size costs several times more (its 4 KB pages each fault)."""
-    if not wp.get_device(device).is_cpu:
-        return wp.empty(count, dtype=dtype, device=device)
+    return _host_backed(np.empty, count, dtype, device) if wp.get_device(device).is_cpu else (
+        wp.empty(count, dtype=dtype, device=device))
+
+
+def zeros(count: int, dtype, device) -> wp.array:
+    """``wp.zeros(count, dtype=dtype)`` on ``device``, on the CPU in NumPy's memory (see :func:`empty`)."""
+    return _host_backed(np.zeros, count, dtype, device) if wp.get_device(device).is_cpu else (
+        wp.zeros(count, dtype=dtype, device=device))
+
+
+def _host_backed(allocate, count: int, dtype, device) -> wp.array:
     scalar = wp.dtype_to_numpy(getattr(dtype, "_wp_scalar_type_", dtype))
-    return wp.array(np.empty((count, *getattr(dtype, "_shape_", ())), dtype=scalar), dtype=dtype, device="cpu",
-                    copy=False)
+    values = allocate((count, *getattr(dtype, "_shape_", ())), dtype=scalar)
+    return wp.array(values, dtype=dtype, device=device, copy=False)
 
 
 _overloads: dict = {}

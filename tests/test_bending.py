@@ -15,7 +15,7 @@ import pyramid_warp as pw
 from pyramid_warp.core.hinges import build_hinges, hinge_angle_gradients, hinge_angles
 from pyramid_warp.kernels import bending as KB
 from pyramid_warp.quality import bind_quality
-from pyramid_warp.solver.pyramid import SolverControl, SolverState
+from pyramid_warp.solver.pyramid import PyramidSolver, SolverControl, SolverState
 from pyramid_warp.solver.sweep import vertex_hinge_weights
 from test_remaining_estimate import elbow
 
@@ -238,6 +238,23 @@ def test_the_slot_arrays_and_per_vertex_hinge_weights_are_exact():
     expected = slot_sums_in_order(solver.hinges.offsets, slot_weight)
     np.testing.assert_array_equal(solver._bending.vertex_weight.numpy(), expected.astype(np.float32))
     np.testing.assert_array_equal(solver._bending.slot_weight.numpy(), slot_weight.astype(np.float32))
+
+
+def test_the_solvers_of_one_bind_share_one_upload_of_the_hinges():
+    points, counts, indices = meshes.mixed_cone()
+    deformer = pw.Deformer(points, counts, indices)  # its stability probe solved on a solver of its own
+    probe = PyramidSolver(deformer.model.with_frozen(np.zeros(deformer.num_solver_points, bool), 0), deformer.config,
+                          hinges=deformer.solver.hinges)
+    twin = deformer.with_loop_settings(solver="jacobi")
+    for solver in (probe, twin.solver):
+        for name in ("offsets", "vertices", "rest_angle", "corner_slot"):
+            assert getattr(solver._bending, name).ptr == getattr(deformer.solver._bending, name).ptr, name
+        assert solver._slot_hinges.ptr == deformer.solver._slot_hinges.ptr
+        # What a solve writes is each solver's own.
+        for name in ("weight", "band_low", "band_high", "vertex_weight", "slot_weight", "moves"):
+            assert getattr(solver._bending, name).ptr != getattr(deformer.solver._bending, name).ptr, name
+    np.testing.assert_array_equal(deformer.solver._bending.rest_angle.numpy(),
+                                  deformer.solver.hinges.rest_angle.astype(np.float32))
 
 
 def slot_sums_in_order(offsets, slot_weight):

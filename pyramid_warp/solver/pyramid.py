@@ -25,7 +25,7 @@ from ..kernels import pyramid as K
 from ..launch import launch, launch_tiled, launch_vertices
 from ..settings import SolverConfig
 from .coarse import CoarseCorrection
-from .sweep import (bending_bundle, launch_sweep, load_sweep_kernels, slot_hinges, spread_slot_weights,
+from .sweep import (bending_bundle, hinge_arrays, launch_sweep, load_sweep_kernels, spread_slot_weights,
                     vertex_hinge_weights)
 
 #: Plain iterations of the automatic rho probe (a power iteration on the linearised sweep).
@@ -281,7 +281,7 @@ class PyramidSolver:
                                   str(self.device))
         self.hinges = hinges
         self._bending = bending_bundle(model, hinges, self.device)
-        self._slot_hinges = slot_hinges(hinges, self.device) if hinges is not None else None
+        self._slot_hinges = hinge_arrays(model, hinges, self.device)[4] if hinges is not None else None
         # The per-vertex hinge weight sums of the last bending weights asked for: (weights, sums).
         self._vertex_bending: tuple[np.ndarray, np.ndarray] | None = None
         # The solve's bundles point at each step's control arrays; until the first step, and for the
@@ -304,8 +304,13 @@ class PyramidSolver:
         # measures nothing physical, so the term stays off there.
         self.volume_weight = config.volume_weight if n and not model.topology.is_boundary.any() else 0.0
         # The enclosed volume is summed about this vertex's current position: the one nearest the
-        # rest pose's mean, in the middle of the mesh whatever its pose.
-        self._volume_origin = int(np.argmin(np.linalg.norm(model.rest_points - model.rest_points.mean(axis=0), axis=1))) if n else 0
+        # rest pose's mean, in the middle of the mesh whatever its pose (a rest-pose quantity, found
+        # once per model).
+        if "volume_origin" not in model.derived:
+            rest_points = model.rest_points
+            model.derived["volume_origin"] = (
+                int(np.argmin(np.linalg.norm(rest_points - rest_points.mean(axis=0), axis=1))) if n else 0)
+        self._volume_origin = model.derived["volume_origin"]
         self.set_scale_safe(np.full(n, config.height_mode == "scale_safe"))
 
     # ------------------------------------------------------------------ precompute

@@ -10,32 +10,46 @@ import warp as wp
 
 from ..kernels import bending as KB
 from ..kernels import pyramid as K
-from ..launch import launch_vertices
+from ..launch import launch_vertices, zeros
 
 
 def bending_bundle(model, hinges, device):
-    """The bending term's bundle over ``hinges`` (one-slot placeholders without hinges); its weights
-    come with the weight set."""
-    n, dtype = model.num_points, model.numpy_dtype
+    """The bending term's bundle over ``hinges`` (one-slot placeholders without hinges): the hinges'
+    own arrays (:func:`hinge_arrays`) and zeroed per-solver ones; its weights come with the weight set."""
+    n = model.num_points
     count = hinges.count if hinges is not None else 0
     slots = len(hinges.hinge) if count else 1
     bundle = KB.BENDING_BUNDLES[model.scalar]()
-    with wp.ScopedDevice(device):
-        bundle.offsets = wp.array(hinges.offsets if hinges is not None else np.zeros(n + 1, np.int32), dtype=wp.int32)
-        bundle.vertices = wp.array(hinges.vertices if count else np.zeros((1, 4), np.int32), dtype=wp.vec4i)
-        rest_angle = hinges.rest_angle if count else np.zeros(1)
-        bundle.rest_angle = wp.array(rest_angle.astype(dtype), dtype=model.scalar)
-        bundle.weight, bundle.band_low, bundle.band_high = (wp.zeros(len(rest_angle), dtype=model.scalar) for _ in range(3))
-        bundle.vertex_weight = wp.zeros(n, dtype=model.scalar)
-        bundle.corner_slot = wp.array(hinges.corner_slot if count else np.zeros(4, np.int32), dtype=wp.int32)
-        bundle.slot_weight = wp.zeros(slots, dtype=model.scalar)
-        bundle.moves = wp.zeros(slots, dtype=model.vec3)
+    if count:
+        bundle.offsets, bundle.vertices, bundle.rest_angle, bundle.corner_slot, _ = hinge_arrays(model, hinges, device)
+    else:  # placeholders of one slot
+        with wp.ScopedDevice(device):
+            bundle.offsets = wp.array(hinges.offsets if hinges is not None else np.zeros(n + 1, np.int32), dtype=wp.int32)
+            bundle.vertices = wp.zeros(1, dtype=wp.vec4i)
+            bundle.rest_angle = wp.zeros(1, dtype=model.scalar)
+            bundle.corner_slot = wp.zeros(4, dtype=wp.int32)
+    bundle.weight, bundle.band_low, bundle.band_high = (zeros(max(count, 1), model.scalar, device) for _ in range(3))
+    bundle.vertex_weight = zeros(n, model.scalar, device)
+    bundle.slot_weight = zeros(slots, model.scalar, device)
+    bundle.moves = zeros(slots, model.vec3, device)
     return bundle
 
 
-def slot_hinges(hinges, device) -> wp.array:
-    """Each bending slot's hinge (``Hinges.hinge``) on ``device`` (the same memory on the CPU)."""
-    return wp.array(hinges.hinge, dtype=wp.int32, device=device, copy=False)
+def hinge_arrays(model, hinges, device) -> tuple[wp.array, ...]:
+    """``hinges``' arrays on ``device`` (offsets, vertices, rest angles in the model's float type,
+    corner slots, and each slot's hinge), made once per model and hinges (kept in ``model.derived``):
+    the bind's stability probe, the deformer's solver and its loop-settings twins share one upload.
+    On the CPU the integer arrays are the hinges' own memory."""
+    cached = model.derived.get("hinge_arrays")
+    if cached is None or cached[0] is not hinges:
+        def on_device(values, dtype):
+            return wp.array(np.ascontiguousarray(values), dtype=dtype, device=device, copy=False)
+
+        arrays = (on_device(hinges.offsets, wp.int32), on_device(hinges.vertices, wp.vec4i),
+                  on_device(hinges.rest_angle.astype(model.numpy_dtype), model.scalar),
+                  on_device(hinges.corner_slot, wp.int32), on_device(hinges.hinge, wp.int32))
+        cached = model.derived["hinge_arrays"] = (hinges, arrays)
+    return cached[1]
 
 
 def vertex_hinge_weights(bundle, slot_hinge: wp.array, hinges, hinge_weight: np.ndarray, device) -> np.ndarray:
