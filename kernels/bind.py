@@ -4,8 +4,9 @@
 * ``pyramid_coordinates``: the pyramid coordinates of every vertex (below);
 * ``vertex_frames``: the rest frames the bind probes draw their noise in;
 * ``triangle_determinants``: the enclosed volume's per-triangle terms;
-* ``hinge_measures``: each bending hinge's rest angle, squared angle gradient and validity
-  (``core.hinges``; ``tests/bind_reference.py`` has the same in NumPy);
+* ``hinge_measures``: each bending hinge's rest angle (measured as the solve measures it:
+  ``kernels.bending.hinge_angle``), squared angle gradient and validity (``core.hinges``;
+  ``tests/bind_reference.py`` has the same in NumPy);
 * ``canonical_hinges``, ``sort_hinge_runs`` and ``merged_hinges``: the copies of each hinge merged
   into one (``core.hinges._merge``);
 * ``hinge_slots``: the per-vertex hinge slots from the hinges' corners sorted by vertex;
@@ -29,6 +30,8 @@ computed.
 """
 
 import warp as wp
+
+from .bending import hinge_angle, hinge_frame
 
 #: Bits of the degeneracy mask (``core.bind.FreezeReason`` takes its values from these).
 LOW_VALENCE = wp.constant(1)
@@ -322,20 +325,15 @@ def hinge_measures(
     gradient_norm2: wp.array(dtype=wp.float64),
     valid: wp.array(dtype=wp.uint8),
 ):
-    """Hinge h's signed bend angle (``kernels/bending.py``'s convention, 0 when flat), |d angle / d
-    corners|^2 (Bridson et al. 2003, summed over the four corners without forming the gradients) and
-    whether it is measurable (no collapsed edge or triangle); angle and gradient are 0 when it is not.
+    """Hinge h's signed bend angle (the solve's own ``kernels.bending.hinge_angle`` of its
+    ``hinge_frame``, 0 when flat), |d angle / d corners|^2 (Bridson et al. 2003, summed over the four
+    corners without forming the gradients) and whether it is measurable (no collapsed edge or
+    triangle); angle and gradient are 0 when it is not.
 
     g_c = n1 |e| / q1 and g_d = n2 |e| / q2; g_a and g_b combine n1 / q1 and n2 / q2 by the wings'
     positions along e (|n1|^2 = q1, |n2|^2 = q2, their dot product the cross terms')."""
     h = first + wp.tid()
-    corners = vertices[h]
-    a = points[corners[0]]
-    edge = points[corners[1]] - a
-    wing_c = points[corners[2]] - a
-    wing_d = points[corners[3]] - a
-    n1 = wp.cross(edge, wing_c)
-    n2 = wp.cross(wing_d, edge)
+    edge, wing_c, wing_d, n1, n2 = hinge_frame(points, vertices[h])
     length2 = wp.dot(edge, edge)
     q1 = wp.dot(n1, n1)
     q2 = wp.dot(n2, n2)
@@ -346,10 +344,10 @@ def hinge_measures(
         gradient_norm2[h] = zero
         valid[h] = wp.uint8(0)
         return
+    theta, _ = hinge_angle(edge, n1, n2)  # measurable: the test above is the stricter one
+    angle[h] = theta
     length = wp.sqrt(length2)
     cosine = wp.dot(n1, n2)
-    # atan2 of the angle's sine and cosine, both scaled by |n1| |n2| |e|.
-    angle[h] = wp.atan2(wp.dot(wp.cross(n2, n1), edge), length * cosine)
     c_along = wp.dot(wing_c, edge) / length
     d_along = wp.dot(wing_d, edge) / length
     coupling = wp.float64(2.0) * cosine / (q1 * q2)
