@@ -15,7 +15,7 @@ ROOT = Path(__file__).resolve().parents[1]
 #: layer; groups of one layer do not import each other.
 LAYERS = (
     {"kernels": ("pyramid_warp.kernels",)},
-    {"base": ("pyramid_warp.errors", "pyramid_warp.launch", "pyramid_warp.version")},
+    {"base": ("pyramid_warp.device", "pyramid_warp.errors", "pyramid_warp.launch", "pyramid_warp.version")},
     {"core": ("pyramid_warp.core",)},
     {"settings": ("pyramid_warp.settings",)},
     {"solver": ("pyramid_warp.solver",), "collision": ("pyramid_warp.collision",),

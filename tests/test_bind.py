@@ -20,7 +20,7 @@ def test_weights_slopes_heights_match_the_reference(mesh):
     rng = np.random.default_rng(3)
     points = points + rng.normal(scale=0.005, size=points.shape)  # irregular, still well conditioned
     topo = build_topology(len(points), counts, indices)
-    coords = compute_pyramid_coordinates(topo, points)
+    coords = compute_pyramid_coordinates(topo, points, device="cpu")
     assert not coords.frozen.any()
     for v in range(len(points)):
         w, s, b = reference.bind_vertex(points, reference.ring_of(topo, v), v)
@@ -34,7 +34,7 @@ def test_weights_slopes_heights_match_the_reference(mesh):
 def test_rest_pose_is_its_own_reconstruction_in_float64(mode):
     points, counts, indices = meshes.bumpy_grid(7)
     topo = build_topology(len(points), counts, indices)
-    coords = compute_pyramid_coordinates(topo, points)
+    coords = compute_pyramid_coordinates(topo, points, device="cpu")
     free = ~coords.frozen
     assert np.abs(reconstruct(topo, coords, points, mode) - points)[free].max() < 1e-13
 
@@ -44,27 +44,27 @@ def test_degenerate_vertices_are_frozen_with_their_reason():
     # onto a line) and a ring with coincident neighbours.
     points, counts, indices = meshes.bumpy_grid(5, quads=True)
     topo = build_topology(len(points), counts, indices)
-    coords = compute_pyramid_coordinates(topo, points)
+    coords = compute_pyramid_coordinates(topo, points, device="cpu")
     assert sorted(coords.frozen_ids().tolist()) == [0, 4, 20, 24]
     assert all(coords.degeneracy[v] & FreezeReason.LOW_VALENCE for v in (0, 4, 20, 24))
 
     collinear = points.copy()
     collinear[[1, 5, 7, 11], :] = collinear[6] + np.array([[0, 0, 0.1], [0, 0, 0.2], [0, 0, -0.1], [0, 0, -0.2]])  # ring of 6 on a line
-    coords = compute_pyramid_coordinates(build_topology(len(points), counts, indices), collinear)
+    coords = compute_pyramid_coordinates(build_topology(len(points), counts, indices), collinear, device="cpu")
     assert coords.degeneracy[6] & FreezeReason.COLLINEAR_RING
 
     # Neighbours folded onto each other collapse the ring: its normal goes first.
     folded = points.copy()
     folded[7] = folded[5]
     folded[11] = folded[1]
-    coords = compute_pyramid_coordinates(build_topology(len(points), counts, indices), folded)
+    coords = compute_pyramid_coordinates(build_topology(len(points), counts, indices), folded, device="cpu")
     assert coords.degeneracy[6] == FreezeReason.COLLINEAR_RING
     # Vertex 6 straight above neighbour 1 along its (neighbours-only) ring normal: both project to
     # one point of the plane, so the mean-value weight of that neighbour is undefined.
     normal = ring_geometry(topo, points).area_vector[6]
     coincident = points.copy()
     coincident[6] = points[1] + 0.2 * normal / np.linalg.norm(normal)
-    coords = compute_pyramid_coordinates(topo, coincident)
+    coords = compute_pyramid_coordinates(topo, coincident, device="cpu")
     assert coords.degeneracy[6] == FreezeReason.COINCIDENT_NEIGHBOURS
     for c in (coords.weights, coords.slopes, coords.heights):
         assert np.isfinite(c).all()
@@ -75,7 +75,7 @@ def test_ill_conditioned_weights_are_frozen():
     # weights extrapolate with |w| sums of 114 and 388, which float32 cannot reproduce.
     points, counts, indices = meshes.mixed_cone(14)
     points = points + np.random.default_rng(3).normal(scale=0.02, size=points.shape)
-    coords = compute_pyramid_coordinates(build_topology(len(points), counts, indices), points)
+    coords = compute_pyramid_coordinates(build_topology(len(points), counts, indices), points, device="cpu")
     assert coords.frozen_ids().tolist() == [8, 9]
     assert all(coords.degeneracy[v] == FreezeReason.ILL_CONDITIONED for v in (8, 9))
 
@@ -85,7 +85,7 @@ def test_straight_wedge_uses_the_exact_limit_weights():
     points, counts, indices = meshes.bumpy_grid(5)
     points[:, 2] = 0.0
     topo = build_topology(len(points), counts, indices)
-    coords = compute_pyramid_coordinates(topo, points)
+    coords = compute_pyramid_coordinates(topo, points, device="cpu")
     v = 2  # middle of the bottom edge: neighbours 3 and 1 bound the straight wedge
     ring = reference.ring_of(topo, v)
     assert coords.straight_wedge[v]
@@ -108,7 +108,7 @@ def test_a_straight_border_nudged_by_round_off_binds_every_vertex(scale):
     for nudge in (1e-7, 1e-6):
         noisy = (points + nudge * edge * rng.standard_normal(points.shape) * [1, 1, 0]) * scale
         topo = build_topology(len(noisy), counts, indices)
-        coords = compute_pyramid_coordinates(topo, noisy)
+        coords = compute_pyramid_coordinates(topo, noisy, device="cpu")
         assert not np.any(coords.degeneracy & FreezeReason.NOT_REPRODUCED), nudge
         valence = np.diff(topo.ring_offsets)
         assert np.count_nonzero(coords.degeneracy) == np.count_nonzero(valence < 3) == 4  # the corners
@@ -116,6 +116,24 @@ def test_a_straight_border_nudged_by_round_off_binds_every_vertex(scale):
         # sigma at most over the border): float32 round-off of the rest pose, nothing more.
         moved = np.linalg.norm(reconstruct(topo, coords, noisy, "scale_safe") - noisy, axis=1)
         assert moved.max() <= 8.0 * nudge * edge * scale
+
+
+def test_the_coordinates_and_the_volume_called_alone_run_on_the_default_device(monkeypatch):
+    # As the command chooses (the first CUDA device when there is one): asked once each, then used.
+    from pyramid_warp.core import bind as core_bind
+    from pyramid_warp.core import model as core_model
+
+    asked = []
+    monkeypatch.setattr(core_bind, "default_device", lambda: asked.append("coordinates") or "cpu")
+    monkeypatch.setattr(core_model, "default_device", lambda: asked.append("volume") or "cpu")
+    points, counts, indices = meshes.quad_sphere(3)
+    topo = build_topology(len(points), counts, indices)
+    coords = compute_pyramid_coordinates(topo, points)
+    volume = core_model.enclosed_volume(topo, points)
+    assert asked == ["coordinates", "volume"]
+    np.testing.assert_array_equal(coords.weights, compute_pyramid_coordinates(topo, points, device="cpu").weights)
+    assert volume == core_model.enclosed_volume(topo, points, "cpu")
+    assert volume == pytest.approx(reference.enclosed_volume(topo, points), rel=1e-13)
 
 
 def test_the_bind_announces_and_times_its_steps():
@@ -208,7 +226,7 @@ def test_the_bind_kernel_computes_what_the_numpy_bind_does():
     for name, (points, counts, indices, tolerance) in _kernel_cases().items():
         topo = build_topology(len(points), counts, indices)
         host = host_pyramid_coordinates(topo, points, tolerance)
-        kernel = compute_pyramid_coordinates(topo, points, tolerance)
+        kernel = compute_pyramid_coordinates(topo, points, tolerance, device="cpu")
         np.testing.assert_array_equal(kernel.degeneracy, host.degeneracy, err_msg=name)
         np.testing.assert_array_equal(kernel.straight_wedge, host.straight_wedge, err_msg=name)
         for field in ("weights", "slopes", "heights", "edge_length"):

@@ -60,7 +60,7 @@ def test_hinges_and_volume_triangles_do_not_depend_on_the_first_corner():
         corners = points[indices[start:start + count]]
         reference += np.dot(corners.mean(axis=0), np.cross(corners, np.roll(corners, -1, axis=0)).sum(axis=0)) / 6.0
     for listed in (indices, rotated):
-        assert abs(enclosed_volume(pw.build_topology(len(points), counts, listed), points) - reference) <= 1e-14 * abs(reference)
+        assert abs(enclosed_volume(pw.build_topology(len(points), counts, listed), points, "cpu") - reference) <= 1e-14 * abs(reference)
 
 
 # ----------------------------------------------------------------------------- the rows

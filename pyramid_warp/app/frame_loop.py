@@ -16,6 +16,7 @@ import warp as wp
 
 from ..version import __version__
 from ..errors import InputError
+from ..device import default_device
 from ..settings import OUTPUT_SUFFIXES, canonical_setting_names, load_config_file, skin_settings
 from ..usd.reader import SkinSource, load_skins
 from ..usd.schema import read_painted_weights, read_prim_settings
@@ -86,7 +87,7 @@ class DeformOptions:
 def resolve_device(name: str | None) -> str:
     """``None``/``"auto"`` -> ``cuda:0`` when Warp sees a GPU, else ``cpu``; otherwise validated."""
     if name is None or name == "auto":
-        return "cuda:0" if wp.get_cuda_device_count() > 0 else "cpu"
+        return default_device()
     if name.startswith("cuda") and wp.get_cuda_device_count() == 0:  # asking Warp would print driver errors
         raise InputError(f"--device {name!r}: this machine has no CUDA device (or no CUDA driver); use --device cpu")
     try:

@@ -27,6 +27,7 @@ import numpy as np
 import warp as wp
 
 from ..kernels import bind as KBIND
+from ..device import default_device
 from ..launch import launch_vertices
 from .topology import Topology
 
@@ -108,14 +109,16 @@ def count_reasons(degeneracy: np.ndarray) -> dict[str, int]:
 
 
 def compute_pyramid_coordinates(topology: Topology, rest_points, tolerance: float = 1e-6,
-                                device: str = "cpu") -> PyramidCoordinates:
+                                device: str | None = None) -> PyramidCoordinates:
     """Bind: pyramid coordinates of every vertex of ``rest_points`` (float64 throughout), one thread
-    a vertex on ``device`` (``kernels.bind.pyramid_coordinates``).
+    a vertex on ``device`` (``kernels.bind.pyramid_coordinates``; None: the first CUDA device when
+    there is one, else the CPU, as the command chooses).
 
     ``tolerance`` is relative to each vertex's mean ring edge length: rings whose normal, projected
     distances or straight wedges fall within it are degenerate or handled by the limit policy.
     """
-    return pyramid_coordinates_on_device(topology, rest_points, tolerance, device)[0]
+    return pyramid_coordinates_on_device(topology, rest_points, tolerance,
+                                         default_device() if device is None else device)[0]
 
 
 def pyramid_coordinates_on_device(topology: Topology, rest_points, tolerance: float, device: str,

@@ -12,6 +12,7 @@ import numpy as np
 import warp as wp
 
 from ..kernels import bind as KBIND
+from ..device import default_device
 from ..launch import launch_vertices
 from .bind import (
     FreezeReason,
@@ -145,11 +146,13 @@ def build_model(rest_points, face_vertex_counts, face_vertex_indices, *, precisi
         )
 
 
-def enclosed_volume(topology: Topology, points, device: str = "cpu") -> float:
+def enclosed_volume(topology: Topology, points, device: str | None = None) -> float:
     """(1/6) sum over the weighted triangles of the faces (``Topology.triangles``) of
     x_a . (x_b x x_c): the enclosed volume of a closed mesh (float64), the quantity whose gradient
     the solver's volume term follows.  Taken about the points' mean: the same volume, without the
-    digits a mesh far from the origin would lose.  The determinants are computed on ``device``."""
+    digits a mesh far from the origin would lose.  The determinants are computed on ``device``
+    (None: the first CUDA device when there is one, else the CPU, as the command chooses)."""
+    device = default_device() if device is None else device
     x = np.asarray(points, dtype=np.float64)
     x = x - x.mean(axis=0) if len(x) else x
     triangles = np.ascontiguousarray(topology.triangles, dtype=np.int32).reshape(-1, 3)
