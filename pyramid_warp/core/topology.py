@@ -302,7 +302,9 @@ def polygon_triangles(face_vertex_counts, face_vertex_indices) -> tuple[np.ndarr
     written from its smallest vertex; the same triangle from two faces (duplicate faces) is merged
     into its first."""
     counts = np.asarray(face_vertex_counts, dtype=np.int64)
-    indices = np.asarray(face_vertex_indices, dtype=np.int64)
+    indices = np.asarray(face_vertex_indices)
+    # Vertex ids in int32 where they fit (any mesh the solver takes): half the bytes to move.
+    indices = indices.astype(np.int32 if not indices.size or indices.max() < 2**31 else np.int64, copy=False)
     starts = np.concatenate(([0], np.cumsum(counts)[:-1]))
     # Which triangles a polygon's fans give, and how often, depends on its size only: one template
     # per size, laid over all polygons of that size at once.
@@ -312,21 +314,31 @@ def polygon_triangles(face_vertex_counts, face_vertex_indices) -> tuple[np.ndarr
     for n, (corners, _) in templates.items():
         per_face[counts == n] = len(corners)
     first_triangle = np.cumsum(per_face) - per_face
-    tris = np.empty((int(per_face.sum()), 3), dtype=np.int64)
+    tris = np.empty((int(per_face.sum()), 3), dtype=indices.dtype)
     weights = np.empty(len(tris))
     for n, (corners, share) in templates.items():
         faces = np.flatnonzero(counts == n)
-        rows = (first_triangle[faces][:, None] + np.arange(len(corners))).ravel()
-        tris[rows] = indices[(starts[faces][:, None, None] + corners).reshape(-1, 3)]
-        weights[rows] = np.tile(share, len(faces))
+        # Each polygon's corners as a row, then the template's triangles taken from the rows.
+        polygons = indices[starts[faces][:, None] + np.arange(n)]
+        block = polygons[:, corners.ravel()].reshape(-1, 3)
+        if faces.size == len(counts):  # one size of polygon: the block is every triangle
+            tris[:], weights[:] = block, np.tile(share, len(faces))
+        else:
+            rows = (first_triangle[faces][:, None] + np.arange(len(corners))).ravel()
+            tris[rows], weights[rows] = block, np.tile(share, len(faces))
     # Written from the smallest vertex (the winding kept), so that equal triangles have equal rows.
+    a, b, c = tris[:, 0], tris[:, 1], tris[:, 2]
     lowest = np.argmin(tris, axis=1)
-    tris = np.take_along_axis(tris, (lowest[:, None] + np.arange(3)) % 3, axis=1)
-    first, inverse = _first_rows(tris, int(indices.max()) + 1 if indices.size else 1)
-    if first.size < len(tris):
+    first_is_b, first_is_c = lowest == 1, lowest == 2
+    tris = np.stack([np.where(first_is_b, b, np.where(first_is_c, c, a)),
+                     np.where(first_is_b, c, np.where(first_is_c, a, b)),
+                     np.where(first_is_b, a, np.where(first_is_c, b, c))], axis=1)
+    merged = _first_rows(tris, int(indices.max()) + 1 if indices.size else 1)
+    if merged is not None:
+        first, inverse = merged
         weights = np.bincount(inverse, weights=weights, minlength=first.size)
         tris = tris[first]
-    return tris.astype(np.int32), weights
+    return tris.astype(np.int32, copy=False), weights
 
 
 def _fan_template(n: int) -> tuple[np.ndarray, np.ndarray]:
@@ -346,14 +358,16 @@ def _fan_template(n: int) -> tuple[np.ndarray, np.ndarray]:
     return np.array([t for t, _ in listed]), np.array([w for _, w in listed])
 
 
-def _first_rows(rows: np.ndarray, bound: int) -> tuple[np.ndarray, np.ndarray]:
+def _first_rows(rows: np.ndarray, bound: int) -> tuple[np.ndarray, np.ndarray] | None:
     """For (M, 3) non-negative int rows below ``bound``: the index of each distinct row's first
-    copy, in order, and the distinct row of every row (indices into the first array)."""
+    copy, in order, and the distinct row of every row (indices into the first array); None when
+    every row is distinct."""
     m = len(rows)
     if bound ** 3 < 2 ** 62:
-        key = (rows[:, 0] * bound + rows[:, 1]) * bound + rows[:, 2]
+        wide = rows.astype(np.int64)
+        key = (wide[:, 0] * bound + wide[:, 1]) * bound + wide[:, 2]
         if not _has_repeats(key):  # the usual mesh: no duplicate faces, nothing to merge
-            return np.arange(m), np.arange(m)
+            return None
         order = np.argsort(key, kind="stable")
         ordered = key[order]
         new = np.ones(m, dtype=bool)
@@ -364,7 +378,7 @@ def _first_rows(rows: np.ndarray, bound: int) -> tuple[np.ndarray, np.ndarray]:
         new = np.ones(m, dtype=bool)
         new[1:] = np.any(ordered[1:] != ordered[:-1], axis=1)
     if new.all():
-        return np.arange(m), np.arange(m)
+        return None
     group = np.empty(m, dtype=np.int64)
     group[order] = np.cumsum(new) - 1
     first_of_group = order[new]  # the stable sort puts each row's first copy first

@@ -33,15 +33,16 @@ class VolumeWedges:
 def volume_wedges(num_points: int, face_vertex_counts, face_vertex_indices) -> VolumeWedges:
     """The wedges of every vertex of a polygon mesh, in the order of its faces."""
     counts = np.asarray(face_vertex_counts, dtype=np.int64).ravel()
-    indices = np.asarray(face_vertex_indices, dtype=np.int64).ravel()
+    indices = np.asarray(face_vertex_indices).ravel().astype(np.int32)  # vertex ids: int32 like the wedges'
     corner, size = corners_along_faces(counts, indices)
     after, opposite, before = corner(1), corner(2), corner(-1)
     triangle, quad = size == 3, size == 4
-    none = np.full(len(indices), -1)
-    small = triangle | quad
+    none = np.int32(-1)
+    small = np.flatnonzero(triangle | quad)
+    quad, after, opposite, before = quad[small], after[small], opposite[small], before[small]
     corners = np.stack([after, np.where(quad, opposite, none), np.where(quad, opposite, before),
-                        np.where(quad, before, none)], axis=1)[small]
-    weights = np.where(quad, 0.5, 1.0)[small]
+                        np.where(quad, before, none)], axis=1)
+    weights = np.where(quad, 0.5, 1.0)
     owner = indices[small]
 
     large = counts >= 5
@@ -49,12 +50,12 @@ def volume_wedges(num_points: int, face_vertex_counts, face_vertex_indices) -> V
         in_large = np.repeat(large, counts)
         triangles, triangle_weights = polygon_triangles(counts[large], indices[in_large])
         fan_offsets, fan_pairs, fan_weights = triangle_fans(num_points, triangles, triangle_weights)
-        absent = np.full(len(fan_pairs), -1)
+        absent = np.full(len(fan_pairs), none)
         corners = np.concatenate([corners, np.stack([fan_pairs[:, 0], absent, fan_pairs[:, 1], absent], axis=1)])
         weights = np.concatenate([weights, fan_weights])
-        owner = np.concatenate([owner, np.repeat(np.arange(num_points), np.diff(fan_offsets))])
+        owner = np.concatenate([owner, np.repeat(np.arange(num_points, dtype=np.int32), np.diff(fan_offsets))])
 
     order = np.argsort(owner, kind="stable")
     offsets = np.zeros(num_points + 1, dtype=np.int32)
     offsets[1:] = np.cumsum(np.bincount(owner, minlength=num_points))
-    return VolumeWedges(offsets=offsets, corners=corners[order].astype(np.int32), weights=weights[order])
+    return VolumeWedges(offsets=offsets, corners=corners[order], weights=weights[order])
