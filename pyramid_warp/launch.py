@@ -16,7 +16,8 @@ loop.  The overloads exist before any launch (each kernels module instantiates i
 sweep's variants theirs when first asked for: ``kernels.pyramid.sweep_kernel``); the
 lookup is cached per kernel and argument types.
 
-A large array the bind fills on the CPU is allocated by :func:`empty`, in NumPy's memory.
+A large array the bind fills or uploads on the CPU is allocated in NumPy's memory (:func:`empty`,
+:func:`zeros`, :func:`to_device`).
 """
 
 from __future__ import annotations
@@ -57,6 +58,15 @@ def zeros(count: int, dtype, device) -> wp.array:
     """``wp.zeros(count, dtype=dtype)`` on ``device``, on the CPU in NumPy's memory (see :func:`empty`)."""
     return _host_backed(np.zeros, count, dtype, device) if wp.get_device(device).is_cpu else (
         wp.zeros(count, dtype=dtype, device=device))
+
+
+def to_device(values, dtype, device) -> wp.array:
+    """A copy of ``values`` as a Warp array of ``dtype`` on ``device``, on the CPU in NumPy's memory
+    (see :func:`empty`)."""
+    scalar = wp.dtype_to_numpy(getattr(dtype, "_wp_scalar_type_", dtype))
+    if not wp.get_device(device).is_cpu:
+        return wp.array(np.asarray(values, dtype=scalar), dtype=dtype, device=device)
+    return wp.array(np.array(values, dtype=scalar), dtype=dtype, device=device, copy=False)
 
 
 def _host_backed(allocate, count: int, dtype, device) -> wp.array:

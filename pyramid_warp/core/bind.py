@@ -28,7 +28,7 @@ import warp as wp
 
 from ..kernels import bind as KBIND
 from ..device import default_device
-from ..launch import launch_vertices
+from ..launch import empty, launch_vertices, to_device
 from .topology import Topology
 
 
@@ -128,20 +128,19 @@ def pyramid_coordinates_on_device(topology: Topology, rest_points, tolerance: fl
     the rings already on ``device`` when given (int32 ``ring_offsets`` and ``ring_neighbors``)."""
     rest = np.asarray(rest_points, dtype=np.float64)
     n_pts, n_slots = topology.num_points, len(topology.ring_neighbors)
-    with wp.ScopedDevice(device):
-        if ring_offsets is None:
-            ring_offsets = wp.array(topology.ring_offsets, dtype=wp.int32)
-            ring_neighbors = wp.array(topology.ring_neighbors, dtype=wp.int32)
-        slots = max(n_slots, 1)
-        weights, slopes, edge_rest = (wp.empty(slots, dtype=wp.float64) for _ in range(3))
-        sorted_angle, sorted_slot = wp.empty(slots, dtype=wp.float64), wp.empty(slots, dtype=wp.int32)
-        heights, edge_length = wp.empty(n_pts, dtype=wp.float64), wp.empty(n_pts, dtype=wp.float64)
-        degeneracy, straight = wp.empty(n_pts, dtype=wp.int32), wp.empty(n_pts, dtype=wp.uint8)
-        launch_vertices(KBIND.pyramid_coordinates, n_pts, [],
-                        [ring_offsets, ring_neighbors, wp.array(rest, dtype=wp.vec3d),
-                         wp.array(topology.non_manifold.astype(np.uint8), dtype=wp.uint8), float(tolerance),
-                         sorted_angle, sorted_slot, weights, slopes, heights, degeneracy, straight, edge_length,
-                         edge_rest], device)
+    if ring_offsets is None:
+        ring_offsets = to_device(topology.ring_offsets, wp.int32, device)
+        ring_neighbors = to_device(topology.ring_neighbors, wp.int32, device)
+    slots = max(n_slots, 1)
+    weights, slopes, edge_rest, sorted_angle = (empty(slots, wp.float64, device) for _ in range(4))
+    sorted_slot = empty(slots, wp.int32, device)
+    heights, edge_length = empty(n_pts, wp.float64, device), empty(n_pts, wp.float64, device)
+    degeneracy, straight = empty(n_pts, wp.int32, device), empty(n_pts, wp.uint8, device)
+    launch_vertices(KBIND.pyramid_coordinates, n_pts, [],
+                    [ring_offsets, ring_neighbors, to_device(rest, wp.vec3d, device),
+                     to_device(topology.non_manifold, wp.uint8, device), float(tolerance),
+                     sorted_angle, sorted_slot, weights, slopes, heights, degeneracy, straight, edge_length,
+                     edge_rest], device)
     coords = PyramidCoordinates(weights=weights.numpy()[:n_slots], slopes=slopes.numpy()[:n_slots],
                                 heights=heights.numpy(), degeneracy=degeneracy.numpy(),
                                 straight_wedge=straight.numpy().astype(bool), edge_length=edge_length.numpy())

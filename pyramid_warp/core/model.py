@@ -13,7 +13,7 @@ import warp as wp
 
 from ..kernels import bind as KBIND
 from ..device import default_device
-from ..launch import launch_vertices
+from ..launch import empty, launch_vertices, to_device
 from .bind import (
     FreezeReason,
     PyramidCoordinates,
@@ -118,10 +118,10 @@ def build_model(rest_points, face_vertex_counts, face_vertex_indices, *, precisi
             connectivity = mesh_connectivity(len(rest), face_vertex_counts, face_vertex_indices, non_manifold)
     topology, wedges = connectivity
     diagonal = float(np.linalg.norm(rest.max(axis=0) - rest.min(axis=0))) if len(rest) else 0.0
-    scalar, vec3, np_dtype = SCALAR_TYPES[precision]
-    with wp.ScopedDevice(device), step(f"pyramid coordinates of {len(rest)} vertices on {wp.get_device(device)}"):
-        ring_offsets = wp.array(topology.ring_offsets, dtype=wp.int32)
-        ring_neighbors = wp.array(topology.ring_neighbors, dtype=wp.int32)
+    scalar, vec3, _ = SCALAR_TYPES[precision]
+    with step(f"pyramid coordinates of {len(rest)} vertices on {wp.get_device(device)}"):
+        ring_offsets = to_device(topology.ring_offsets, wp.int32, device)
+        ring_neighbors = to_device(topology.ring_neighbors, wp.int32, device)
         coords, edge_rest = pyramid_coordinates_on_device(topology, rest, degenerate_tolerance, device,
                                                           ring_offsets, ring_neighbors)
         return Model(
@@ -135,14 +135,14 @@ def build_model(rest_points, face_vertex_counts, face_vertex_indices, *, precisi
             precision=precision,
             ring_offsets=ring_offsets,
             ring_neighbors=ring_neighbors,
-            volume_offsets=wp.array(wedges.offsets, dtype=wp.int32),
-            volume_corners=wp.array(wedges.corners, dtype=wp.vec4i),
-            volume_weights=wp.array(wedges.weights.astype(np_dtype), dtype=scalar),
-            mvc_weights=wp.array(coords.weights.astype(np_dtype), dtype=scalar),
-            slopes=wp.array(coords.slopes.astype(np_dtype), dtype=scalar),
-            heights=wp.array(coords.heights.astype(np_dtype), dtype=scalar),
-            edge_rest_length_device=wp.array(edge_rest.astype(np_dtype), dtype=scalar),
-            rest_points_device=wp.array(rest.astype(np_dtype), dtype=vec3),
+            volume_offsets=to_device(wedges.offsets, wp.int32, device),
+            volume_corners=to_device(wedges.corners, wp.vec4i, device),
+            volume_weights=to_device(wedges.weights, scalar, device),
+            mvc_weights=to_device(coords.weights, scalar, device),
+            slopes=to_device(coords.slopes, scalar, device),
+            heights=to_device(coords.heights, scalar, device),
+            edge_rest_length_device=to_device(edge_rest, scalar, device),
+            rest_points_device=to_device(rest, vec3, device),
         )
 
 
@@ -156,8 +156,7 @@ def enclosed_volume(topology: Topology, points, device: str | None = None) -> fl
     x = np.asarray(points, dtype=np.float64)
     x = x - x.mean(axis=0) if len(x) else x
     triangles = np.ascontiguousarray(topology.triangles, dtype=np.int32).reshape(-1, 3)
-    with wp.ScopedDevice(device):
-        determinants = wp.empty(len(triangles), dtype=wp.float64)
-        launch_vertices(KBIND.triangle_determinants, len(triangles), [],
-                        [wp.array(triangles, dtype=wp.vec3i), wp.array(x, dtype=wp.vec3d), determinants], device)
+    determinants = empty(len(triangles), wp.float64, device)
+    launch_vertices(KBIND.triangle_determinants, len(triangles), [],
+                    [to_device(triangles, wp.vec3i, device), to_device(x, wp.vec3d, device), determinants], device)
     return float(determinants.numpy() @ topology.triangle_weights / 6.0)
