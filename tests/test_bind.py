@@ -163,6 +163,28 @@ def test_the_bind_announces_and_times_its_steps():
     assert d.solver._rho_cache == rho and d.stats.rho == next(iter(rho.values())) > 0.0
 
 
+def test_the_bind_launches_every_kernel_from_its_own_thread(monkeypatch):
+    # Warp's CUDA work from a second thread leaves every later graph capture failing ("unknown
+    # stream"): only NumPy runs beside the bind, whatever the device.
+    import threading
+
+    import pyramid_warp as pw
+    import warp as wp
+
+    threads = set()
+    launch = wp.launch
+
+    def recorded(*args, **kwargs):
+        threads.add(threading.current_thread())
+        return launch(*args, **kwargs)
+
+    monkeypatch.setattr(wp, "launch", recorded)
+    points, counts, indices = meshes.tube(rings=12, segments=12)
+    d = pw.Deformer(points, counts, indices, config=pw.SolverConfig(height_mode="auto"))
+    assert d.solver.uses_bending and d.solver.hinges.count > 0
+    assert threads == {threading.current_thread()}
+
+
 def test_deform_says_what_the_set_up_is_doing(tmp_path, monkeypatch):
     import io
 
