@@ -292,9 +292,11 @@ class Deformer:
             locked |= self.dynamics_model.locked
         edge = None
         if cfg.edge_strain_weight > 0.0:
-            painted = ones if maps.edge_strain is None else maps.edge_strain
-            owner = self.model.ring_owner
-            edge = cfg.edge_strain_weight * 0.5 * (painted[owner] + painted[self.model.topology.ring_neighbors])
+            if maps.edge_strain is None:  # every slot the setting (the mean of two ends painted 1)
+                edge = np.full(len(self.model.topology.ring_neighbors), cfg.edge_strain_weight)
+            else:
+                painted, owner = maps.edge_strain, self.model.ring_owner
+                edge = cfg.edge_strain_weight * 0.5 * (painted[owner] + painted[self.model.topology.ring_neighbors])
             if not np.any(edge > 0.0):
                 edge = None  # nothing couples vertices: keep the direct assignment
         return ConstraintWeights(pyramid=pyramid, attract=attract_map, stiffness=stiffness_map, locked=locked,

@@ -284,6 +284,7 @@ class PyramidSolver:
         self._slot_hinges = hinge_arrays(model, hinges, self.device)[4] if hinges is not None else None
         # The per-vertex hinge weight sums of the last bending weights asked for: (weights, sums).
         self._vertex_bending: tuple[np.ndarray, np.ndarray] | None = None
+        self._bending_weights: np.ndarray | None = None
         # The solve's bundles point at each step's control arrays; until the first step, and for the
         # inertial prediction of weights without inertia (never read then), at the rest pose.
         rest = model.rest_points_device
@@ -341,7 +342,12 @@ class PyramidSolver:
         ``BENDING_SENSITIVITY_CAP``, times its share of the bend it measures (``Hinges.share``)."""
         if self.hinges is None or not self.hinges.count:
             return None
-        return self.config.bending_weight * np.minimum(self.hinges.sensitivity, BENDING_SENSITIVITY_CAP) * self.hinges.share
+        if self._bending_weights is None:  # fixed per solver: one array (read-only), whose vertex sums are kept
+            weights = self.config.bending_weight * np.minimum(self.hinges.sensitivity, BENDING_SENSITIVITY_CAP)
+            weights *= self.hinges.share
+            weights.setflags(write=False)
+            self._bending_weights = weights
+        return self._bending_weights
 
     def set_weights(self, weights: ConstraintWeights) -> None:
         """Upload per-vertex constraint weights (no-op for the weights already uploaded)."""
