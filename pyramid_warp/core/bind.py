@@ -26,8 +26,8 @@ from dataclasses import dataclass
 import numpy as np
 import warp as wp
 
-from ..kernels import bind as KBIND
 from ..device import default_device
+from ..kernels import bind as KBIND
 from ..launch import empty, launch_vertices, to_device
 from .topology import Topology
 
