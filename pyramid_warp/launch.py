@@ -54,10 +54,10 @@ def empty(count: int, dtype, device) -> wp.array:
         wp.empty(count, dtype=dtype, device=device))
 
 
-def zeros(count: int, dtype, device) -> wp.array:
-    """``wp.zeros(count, dtype=dtype)`` on ``device``, on the CPU in NumPy's memory (see :func:`empty`)."""
-    return _host_backed(np.zeros, count, dtype, device) if wp.get_device(device).is_cpu else (
-        wp.zeros(count, dtype=dtype, device=device))
+def zeros(shape: int | tuple[int, ...], dtype, device) -> wp.array:
+    """``wp.zeros(shape, dtype=dtype)`` on ``device``, on the CPU in NumPy's memory (see :func:`empty`)."""
+    return _host_backed(np.zeros, shape, dtype, device) if wp.get_device(device).is_cpu else (
+        wp.zeros(shape, dtype=dtype, device=device))
 
 
 def to_device(values, dtype, device) -> wp.array:
@@ -69,9 +69,10 @@ def to_device(values, dtype, device) -> wp.array:
     return wp.array(np.array(values, dtype=scalar), dtype=dtype, device=device, copy=False)
 
 
-def _host_backed(allocate, count: int, dtype, device) -> wp.array:
+def _host_backed(allocate, shape: int | tuple[int, ...], dtype, device) -> wp.array:
     scalar = wp.dtype_to_numpy(getattr(dtype, "_wp_scalar_type_", dtype))
-    values = allocate((count, *getattr(dtype, "_shape_", ())), dtype=scalar)
+    shape = (shape,) if isinstance(shape, int) else tuple(shape)
+    values = allocate((*shape, *getattr(dtype, "_shape_", ())), dtype=scalar)
     return wp.array(values, dtype=dtype, device=device, copy=False)
 
 

@@ -22,7 +22,7 @@ from ..kernels import bending as KB
 from ..kernels import bind as KBIND
 from ..kernels import loop_control as KL
 from ..kernels import pyramid as K
-from ..launch import launch, launch_tiled, launch_vertices
+from ..launch import launch, launch_tiled, launch_vertices, zeros
 from ..settings import SolverConfig
 from .coarse import CoarseCorrection
 from .sweep import (bending_bundle, hinge_arrays, launch_sweep, load_sweep_kernels, spread_slot_weights,
@@ -235,17 +235,16 @@ class PyramidSolver:
         self.device = wp.get_device(model.device)
         n = model.num_points
         vec3, scalar = model.vec3, model.scalar
+        device = self.device
+        # The per-vertex buffers (zeros: on the CPU in NumPy's memory, ``launch.zeros``).
+        self._x = [zeros(n, vec3, device) for _ in range(3)]
+        self._checkpoint = zeros(n, vec3, device)
+        self._pyramid_w, self._attract_w, self._stiffness = (zeros(n, scalar, device) for _ in range(3))
+        self._locked, self._scale_safe = zeros(n, wp.uint8, device), zeros(n, wp.uint8, device)
+        self._inertia_w = zeros(n, scalar, device)
+        self._edge_w = zeros(max(len(model.topology.ring_neighbors), 1), scalar, device)
+        self._measures = zeros((n, KL.NUM_MEASURES), wp.float64, device)
         with wp.ScopedDevice(self.device):
-            self._x = [wp.zeros(n, dtype=vec3) for _ in range(3)]
-            self._checkpoint = wp.zeros(n, dtype=vec3)
-            self._pyramid_w = wp.zeros(n, dtype=scalar)
-            self._attract_w = wp.zeros(n, dtype=scalar)
-            self._stiffness = wp.zeros(n, dtype=scalar)
-            self._locked = wp.zeros(n, dtype=wp.uint8)
-            self._scale_safe = wp.zeros(n, dtype=wp.uint8)
-            self._inertia_w = wp.zeros(n, dtype=scalar)
-            self._edge_w = wp.zeros(max(len(model.topology.ring_neighbors), 1), dtype=scalar)
-            self._measures = wp.zeros((n, KL.NUM_MEASURES), dtype=wp.float64)
             # CUDA: enough blocks to fill the GPU, a few rows a thread.  CPU: one thread (a CPU block)
             # adding the rows in order, which streams them from memory fastest.
             self._block_dim = KL.REDUCTION_BLOCK_DIM if self.device.is_cuda else 1
