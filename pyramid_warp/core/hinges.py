@@ -209,10 +209,10 @@ def counting_pass(keys: np.ndarray, order: np.ndarray, size: int) -> np.ndarray:
 def radix_pass(keys: np.ndarray, order: np.ndarray, size: int, device) -> np.ndarray:
     """``order`` stably sorted by ``keys[order]`` (int32 in [0, size)): Warp's radix sort."""
     count = len(order)
-    # The radix sort wants room for twice the items in both arrays.
-    sorted_keys, sorted_order = np.empty(2 * count, dtype=np.int32), np.empty(2 * count, dtype=np.int32)
-    sorted_keys[:count], sorted_order[:count] = keys[order], order
-    keys_device, order_device = wp.array(sorted_keys, device=device), wp.array(sorted_order, device=device)
+    # The radix sort wants room for twice the items in both arrays: only the items are uploaded.
+    keys_device, order_device = empty(2 * count, wp.int32, device), empty(2 * count, wp.int32, device)
+    keys_device[:count].assign(np.ascontiguousarray(keys[order], dtype=np.int32))
+    order_device[:count].assign(np.ascontiguousarray(order, dtype=np.int32))
     wp.utils.radix_sort_pairs(keys_device, order_device, count, end_bit=max(size - 1, 1).bit_length())
     return order_device[:count].numpy()
 
