@@ -9,7 +9,8 @@
   ``tests/bind_reference.py`` has the same in NumPy);
 * ``canonical_hinges``, ``sort_hinge_runs`` and ``merged_hinges``: the copies of each hinge merged
   into one (``core.hinges._merge``);
-* ``hinge_slots``: the per-vertex hinge slots from the hinges' corners sorted by vertex;
+* ``hinge_slots``: the per-vertex hinge slots from the hinges' corners sorted by vertex (on the
+  CPU ``scatter_hinge_slots`` sorts and writes them in one pass);
 * ``counting_sort``: one stable pass of the bind's sorts on the CPU (a GPU uses Warp's radix sort).
 
 ``pyramid_coordinates`` computes for vertex v, from its ordered one-ring in the rest pose, what
@@ -456,6 +457,27 @@ def hinge_slots(
     hinge[s] = corner // 4
     role[s] = corner - 4 * (corner // 4)
     corner_slot[corner] = s
+
+
+@wp.kernel
+def scatter_hinge_slots(
+    corner_vertex: wp.array(dtype=wp.int32),
+    cursor: wp.array(dtype=wp.int32),
+    hinge: wp.array(dtype=wp.int32),
+    role: wp.array(dtype=wp.int32),
+    corner_slot: wp.array(dtype=wp.int32),
+):
+    """One thread (the CPU's ``hinge_slots``): corner c = 4 h + m of the hinges, in order, takes the
+    next slot of its vertex ``corner_vertex[c]`` (``cursor`` comes holding each vertex's first slot):
+    the corners sorted by vertex, ties in corner order, in one pass, each slot's hinge and role and
+    each corner's slot written as it goes."""
+    for c in range(corner_vertex.shape[0]):
+        v = corner_vertex[c]
+        s = cursor[v]
+        cursor[v] = s + 1
+        hinge[s] = c // 4
+        role[s] = c - 4 * (c // 4)
+        corner_slot[c] = s
 
 
 @wp.kernel

@@ -234,15 +234,22 @@ def _measure(points: wp.array, vertices: np.ndarray, device):
 
 def _slots(n: int, vertices: np.ndarray, device):
     """The per-vertex hinge slots (CSR over the offsets, in hinge order within a vertex): offsets,
-    hinge, role and corner_slot of :class:`Hinges` (``kernels.bind.hinge_slots``)."""
-    flat = vertices.ravel()
+    hinge, role and corner_slot of :class:`Hinges`.  The corners sorted by vertex, stably: on the CPU
+    by one pass that writes each corner's slot as it goes (``kernels.bind.scatter_hinge_slots``), on
+    a GPU by :func:`stable_order` and ``kernels.bind.hinge_slots``."""
+    flat = np.ascontiguousarray(vertices.ravel(), dtype=np.int32)
     offsets = np.zeros(n + 1, dtype=np.int32)
     np.cumsum(np.bincount(flat, minlength=n), out=offsets[1:])
-    sorted_corners = stable_order([flat], n, device)
     size = max(len(flat), 1)
     hinge, role, corner_slot = (empty(size, wp.int32, device) for _ in range(3))
-    launch_vertices(KBIND.hinge_slots, len(flat), [], [_on_device(sorted_corners, wp.int32, device), hinge, role,
-                                                       corner_slot], device)
+    if wp.get_device(device).is_cpu:
+        wp.launch(KBIND.scatter_hinge_slots, dim=1, device="cpu",
+                  inputs=[_on_device(flat, wp.int32, "cpu"), _on_device(offsets[:-1].copy(), wp.int32, "cpu"), hinge,
+                          role, corner_slot])
+    else:
+        sorted_corners = stable_order([flat], n, device)
+        launch_vertices(KBIND.hinge_slots, len(flat), [], [_on_device(sorted_corners, wp.int32, device), hinge, role,
+                                                           corner_slot], device)
     return offsets, hinge.numpy()[:len(flat)], role.numpy()[:len(flat)], corner_slot.numpy()[:len(flat)]
 
 
