@@ -57,8 +57,8 @@ class Model:
     edge_rest_length_device: wp.array
     rest_points_device: wp.array
     #: Rest-pose quantities computed on first use (the probes' vertex frames, the volume's origin
-    #: vertex, the bending hinges' device arrays), shared by the copies :meth:`with_frozen` makes:
-    #: they have the same rest pose and rings.
+    #: vertex, the bending hinges' device arrays, each ring slot's vertex), shared by the copies
+    #: :meth:`with_frozen` makes: they have the same rest pose and rings.
     derived: dict = dataclasses.field(default_factory=dict, compare=False, repr=False)
 
     @property
@@ -85,8 +85,12 @@ class Model:
 
     @property
     def ring_owner(self) -> np.ndarray:
-        """(E,) the vertex each ring slot belongs to."""
-        return np.repeat(np.arange(self.num_points), self.topology.valence)
+        """(E,) the vertex each ring slot belongs to (read-only, made once per model)."""
+        owner = self.derived.get("ring_owner")
+        if owner is None:
+            owner = self.derived["ring_owner"] = np.repeat(np.arange(self.num_points), self.topology.valence)
+            owner.setflags(write=False)
+        return owner
 
 
 def mesh_connectivity(num_points: int, face_vertex_counts, face_vertex_indices,
