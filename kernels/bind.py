@@ -4,9 +4,13 @@
 * ``pyramid_coordinates``: the pyramid coordinates of every vertex (below);
 * ``vertex_frames``: the rest frames the bind probes draw their noise in;
 * ``triangle_determinants``: the enclosed volume's per-triangle terms;
-* ``hinge_measures``: each bending hinge's rest angle, squared angle gradient and validity
-  (``core.hinges``; ``tests/bind_reference.py`` has the same in NumPy);
-* ``hinge_slots``: the per-vertex hinge slots from the hinges' corners sorted by vertex;
+* ``hinge_measures``: each bending hinge's rest angle (measured as the solve measures it:
+  ``kernels.bending.hinge_angle``), squared angle gradient and validity (``core.hinges``;
+  ``tests/bind_reference.py`` has the same in NumPy);
+* ``canonical_hinges``, ``sort_hinge_runs`` and ``merged_hinges``: the copies of each hinge merged
+  into one (``core.hinges._merge``);
+* ``hinge_slots``: the per-vertex hinge slots from the hinges' corners sorted by vertex (on the
+  CPU ``scatter_hinge_slots`` sorts and writes them in one pass);
 * ``counting_sort``: one stable pass of the bind's sorts on the CPU (a GPU uses Warp's radix sort).
 
 ``pyramid_coordinates`` computes for vertex v, from its ordered one-ring in the rest pose, what
@@ -27,6 +31,8 @@ computed.
 """
 
 import warp as wp
+
+from .bending import hinge_angle, hinge_frame
 
 #: Bits of the degeneracy mask (``core.bind.FreezeReason`` takes its values from these).
 LOW_VALENCE = wp.constant(1)
@@ -320,20 +326,15 @@ def hinge_measures(
     gradient_norm2: wp.array(dtype=wp.float64),
     valid: wp.array(dtype=wp.uint8),
 ):
-    """Hinge h's signed bend angle (``kernels/bending.py``'s convention, 0 when flat), |d angle / d
-    corners|^2 (Bridson et al. 2003, summed over the four corners without forming the gradients) and
-    whether it is measurable (no collapsed edge or triangle); angle and gradient are 0 when it is not.
+    """Hinge h's signed bend angle (the solve's own ``kernels.bending.hinge_angle`` of its
+    ``hinge_frame``, 0 when flat), |d angle / d corners|^2 (Bridson et al. 2003, summed over the four
+    corners without forming the gradients) and whether it is measurable (no collapsed edge or
+    triangle); angle and gradient are 0 when it is not.
 
     g_c = n1 |e| / q1 and g_d = n2 |e| / q2; g_a and g_b combine n1 / q1 and n2 / q2 by the wings'
     positions along e (|n1|^2 = q1, |n2|^2 = q2, their dot product the cross terms')."""
     h = first + wp.tid()
-    corners = vertices[h]
-    a = points[corners[0]]
-    edge = points[corners[1]] - a
-    wing_c = points[corners[2]] - a
-    wing_d = points[corners[3]] - a
-    n1 = wp.cross(edge, wing_c)
-    n2 = wp.cross(wing_d, edge)
+    edge, wing_c, wing_d, n1, n2 = hinge_frame(points, vertices[h])
     length2 = wp.dot(edge, edge)
     q1 = wp.dot(n1, n1)
     q2 = wp.dot(n2, n2)
@@ -344,10 +345,10 @@ def hinge_measures(
         gradient_norm2[h] = zero
         valid[h] = wp.uint8(0)
         return
+    theta, _ = hinge_angle(edge, n1, n2)  # measurable: the test above is the stricter one
+    angle[h] = theta
     length = wp.sqrt(length2)
     cosine = wp.dot(n1, n2)
-    # atan2 of the angle's sine and cosine, both scaled by |n1| |n2| |e|.
-    angle[h] = wp.atan2(wp.dot(wp.cross(n2, n1), edge), length * cosine)
     c_along = wp.dot(wing_c, edge) / length
     d_along = wp.dot(wing_d, edge) / length
     coupling = wp.float64(2.0) * cosine / (q1 * q2)
@@ -357,6 +358,87 @@ def hinge_measures(
     gb2 = c_along * c_along / q1 + d_along * d_along / q2 + c_along * d_along * coupling
     gradient_norm2[h] = ga2 + gb2 + length2 / q1 + length2 / q2
     valid[h] = wp.uint8(1)
+
+
+@wp.kernel
+def canonical_hinges(
+    first: int,
+    hinges: wp.array(dtype=wp.vec4i),
+    canonical: wp.array(dtype=wp.vec4i),
+    low: wp.array(dtype=wp.int32),
+):
+    """Hinge h written with a < b: (a, b, c, d), or its mirror (b, a, d, c), the same hinge; and its
+    edge's lower end a, the key it is first sorted by."""
+    h = first + wp.tid()
+    corners = hinges[h]
+    if corners[0] > corners[1]:
+        corners = wp.vec4i(corners[1], corners[0], corners[3], corners[2])
+    canonical[h] = corners
+    low[h] = corners[0]
+
+
+@wp.func
+def hinge_precedes(p: wp.vec4i, q: wp.vec4i):
+    """Whether hinge p comes before q by (b, c, d) (both of one edge end a)."""
+    if p[1] != q[1]:
+        return p[1] < q[1]
+    if p[2] != q[2]:
+        return p[2] < q[2]
+    return p[3] < q[3]
+
+
+@wp.kernel
+def sort_hinge_runs(
+    first: int,
+    run_offsets: wp.array(dtype=wp.int32),
+    canonical: wp.array(dtype=wp.vec4i),
+    order: wp.array(dtype=wp.int32),
+    distinct: wp.array(dtype=wp.uint8),
+):
+    """The run of vertex a (``order[run_offsets[a]:run_offsets[a + 1]]``, the hinges whose edge's
+    lower end is a, stably sorted by it) sorted by (b, c, d) in place, ties in run order (an insertion
+    sort: a vertex has a handful of hinges, arriving nearly sorted), and each slot of the run marked
+    ``distinct`` where its hinge is not the one before it."""
+    a = first + wp.tid()
+    begin = run_offsets[a]
+    end = run_offsets[a + 1]
+    for s in range(begin + 1, end):
+        item = order[s]
+        corners = canonical[item]
+        j = s
+        while j > begin and hinge_precedes(corners, canonical[order[j - 1]]):
+            order[j] = order[j - 1]
+            j -= 1
+        order[j] = item
+    for s in range(begin, end):
+        mark = wp.uint8(1)
+        if s > begin:
+            p = canonical[order[s]]
+            q = canonical[order[s - 1]]
+            if p[1] == q[1] and p[2] == q[2] and p[3] == q[3]:
+                mark = wp.uint8(0)
+        distinct[s] = mark
+
+
+@wp.kernel
+def merged_hinges(
+    first: int,
+    starts: wp.array(dtype=wp.int32),
+    order: wp.array(dtype=wp.int32),
+    canonical: wp.array(dtype=wp.vec4i),
+    share: wp.array(dtype=wp.float64),
+    merged: wp.array(dtype=wp.vec4i),
+    merged_share: wp.array(dtype=wp.float64),
+):
+    """Merged hinge j: the copies ``order[starts[j]:starts[j + 1]]`` of one hinge, their shares
+    added in that order."""
+    j = first + wp.tid()
+    begin = starts[j]
+    merged[j] = canonical[order[begin]]
+    total = share[order[begin]]
+    for s in range(begin + 1, starts[j + 1]):
+        total += share[order[s]]
+    merged_share[j] = total
 
 
 @wp.kernel
@@ -375,6 +457,27 @@ def hinge_slots(
     hinge[s] = corner // 4
     role[s] = corner - 4 * (corner // 4)
     corner_slot[corner] = s
+
+
+@wp.kernel
+def scatter_hinge_slots(
+    corner_vertex: wp.array(dtype=wp.int32),
+    cursor: wp.array(dtype=wp.int32),
+    hinge: wp.array(dtype=wp.int32),
+    role: wp.array(dtype=wp.int32),
+    corner_slot: wp.array(dtype=wp.int32),
+):
+    """One thread (the CPU's ``hinge_slots``): corner c = 4 h + m of the hinges, in order, takes the
+    next slot of its vertex ``corner_vertex[c]`` (``cursor`` comes holding each vertex's first slot):
+    the corners sorted by vertex, ties in corner order, in one pass, each slot's hinge and role and
+    each corner's slot written as it goes."""
+    for c in range(corner_vertex.shape[0]):
+        v = corner_vertex[c]
+        s = cursor[v]
+        cursor[v] = s + 1
+        hinge[s] = c // 4
+        role[s] = c - 4 * (c // 4)
+        corner_slot[c] = s
 
 
 @wp.kernel

@@ -15,6 +15,9 @@ costs more than a small kernel runs and, on CUDA, most of a frame's host time ou
 loop.  The overloads exist before any launch (each kernels module instantiates its own at import, the
 sweep's variants theirs when first asked for: ``kernels.pyramid.sweep_kernel``); the
 lookup is cached per kernel and argument types.
+
+A large array the bind fills or uploads on the CPU is allocated in NumPy's memory (:func:`empty`,
+:func:`zeros`, :func:`to_device`).
 """
 
 from __future__ import annotations
@@ -22,6 +25,7 @@ from __future__ import annotations
 import os
 from concurrent.futures import ThreadPoolExecutor
 
+import numpy as np
 import warp as wp
 
 #: Ranges smaller than this are not worth a thread (the hand-off costs tens of microseconds).
@@ -40,6 +44,36 @@ def cpu_threads() -> int:
             raise ValueError(f"PYRAMID_WARP_CPU_THREADS must be at least 1, got {count}")
         return count
     return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+
+
+def empty(count: int, dtype, device) -> wp.array:
+    """``wp.empty(count, dtype=dtype)`` on ``device``, on the CPU in memory NumPy allocates: NumPy
+    asks the kernel to back a large allocation with huge pages, and a first write to Warp's own host
+    allocation of the same size costs several times more (its 4 KB pages each fault)."""
+    return _host_backed(np.empty, count, dtype, device) if wp.get_device(device).is_cpu else (
+        wp.empty(count, dtype=dtype, device=device))
+
+
+def zeros(shape: int | tuple[int, ...], dtype, device) -> wp.array:
+    """``wp.zeros(shape, dtype=dtype)`` on ``device``, on the CPU in NumPy's memory (see :func:`empty`)."""
+    return _host_backed(np.zeros, shape, dtype, device) if wp.get_device(device).is_cpu else (
+        wp.zeros(shape, dtype=dtype, device=device))
+
+
+def to_device(values, dtype, device) -> wp.array:
+    """A copy of ``values`` as a Warp array of ``dtype`` on ``device``, on the CPU in NumPy's memory
+    (see :func:`empty`)."""
+    scalar = wp.dtype_to_numpy(getattr(dtype, "_wp_scalar_type_", dtype))
+    if not wp.get_device(device).is_cpu:
+        return wp.array(np.asarray(values, dtype=scalar), dtype=dtype, device=device)
+    return wp.array(np.array(values, dtype=scalar), dtype=dtype, device=device, copy=False)
+
+
+def _host_backed(allocate, shape: int | tuple[int, ...], dtype, device) -> wp.array:
+    scalar = wp.dtype_to_numpy(getattr(dtype, "_wp_scalar_type_", dtype))
+    shape = (shape,) if isinstance(shape, int) else tuple(shape)
+    values = allocate((*shape, *getattr(dtype, "_shape_", ())), dtype=scalar)
+    return wp.array(values, dtype=dtype, device=device, copy=False)
 
 
 _overloads: dict = {}

@@ -11,8 +11,9 @@ from dataclasses import dataclass
 import numpy as np
 import warp as wp
 
+from ..device import default_device
 from ..kernels import bind as KBIND
-from ..launch import launch_vertices
+from ..launch import empty, launch_vertices, to_device
 from .bind import (
     FreezeReason,
     PyramidCoordinates,
@@ -20,7 +21,7 @@ from .bind import (
 )
 from .topology import Topology, build_topology
 from .validation import check_finite_points
-from .volume import volume_wedges
+from .volume import VolumeWedges, volume_wedges
 
 SCALAR_TYPES = {"float32": (wp.float32, wp.vec3f, np.float32), "float64": (wp.float64, wp.vec3d, np.float64)}
 
@@ -55,7 +56,8 @@ class Model:
     heights: wp.array
     edge_rest_length_device: wp.array
     rest_points_device: wp.array
-    #: Rest-pose quantities computed on first use (the probes' vertex frames), shared by the copies
+    #: Rest-pose quantities computed on first use (the probes' vertex frames, the volume's origin
+    #: vertex, the bending hinges' device arrays, each ring slot's vertex), shared by the copies
     #: :meth:`with_frozen` makes: they have the same rest pose and rings.
     derived: dict = dataclasses.field(default_factory=dict, compare=False, repr=False)
 
@@ -83,32 +85,47 @@ class Model:
 
     @property
     def ring_owner(self) -> np.ndarray:
-        """(E,) the vertex each ring slot belongs to."""
-        return np.repeat(np.arange(self.num_points), self.topology.valence)
+        """(E,) the vertex each ring slot belongs to (read-only, made once per model)."""
+        owner = self.derived.get("ring_owner")
+        if owner is None:
+            owner = self.derived["ring_owner"] = np.repeat(np.arange(self.num_points), self.topology.valence)
+            owner.setflags(write=False)
+        return owner
+
+
+def mesh_connectivity(num_points: int, face_vertex_counts, face_vertex_indices,
+                      non_manifold: str = "error") -> tuple[Topology, VolumeWedges]:
+    """The host part of a bind, NumPy only: the validated one-rings (:func:`build_topology`, which
+    raises its ``ValueError`` for invalid topology) and the volume gradient's wedges.  No Warp call,
+    so it may run on any thread (NumPy releases the GIL)."""
+    topology = build_topology(num_points, face_vertex_counts, face_vertex_indices, non_manifold)
+    return topology, volume_wedges(topology.num_points, topology.face_vertex_counts, topology.face_vertex_indices)
 
 
 def build_model(rest_points, face_vertex_counts, face_vertex_indices, *, precision: str = "float32",
                 degenerate_tolerance: float = 1e-6, non_manifold: str = "error", device: str = "cpu",
-                step: Callable[[str], AbstractContextManager] | None = None) -> Model:
+                step: Callable[[str], AbstractContextManager] | None = None,
+                connectivity: tuple[Topology, VolumeWedges] | None = None) -> Model:
     """Bind: validate the mesh, order its rings, compute pyramid coordinates (float64, on ``device``)
     and upload them.  ``step``: called with a line naming each of the two long steps (the one-rings,
     the pyramid coordinates with the rest lengths, the volume and the uploads), a context manager
-    around it (``Deformer`` times them).
+    around it (``Deformer`` times them).  ``connectivity``: :func:`mesh_connectivity` of these faces
+    and ``non_manifold`` when already built (``Deformer`` builds it beside the bending hinges).
 
     Raises ``ValueError`` for invalid topology (naming faces, edges or vertices) and for rest points
     that are not finite (naming the first vertex).
     """
     step = step or (lambda description: nullcontext())
     rest = check_finite_points(rest_points, "rest points")
-    with step(f"one-rings of {len(rest)} vertices"):
-        topology = build_topology(len(rest), face_vertex_counts, face_vertex_indices, non_manifold)
+    if connectivity is None:
+        with step(f"one-rings of {len(rest)} vertices"):
+            connectivity = mesh_connectivity(len(rest), face_vertex_counts, face_vertex_indices, non_manifold)
+    topology, wedges = connectivity
     diagonal = float(np.linalg.norm(rest.max(axis=0) - rest.min(axis=0))) if len(rest) else 0.0
-
-    wedges = volume_wedges(topology.num_points, topology.face_vertex_counts, topology.face_vertex_indices)
-    scalar, vec3, np_dtype = SCALAR_TYPES[precision]
-    with wp.ScopedDevice(device), step(f"pyramid coordinates of {len(rest)} vertices on {wp.get_device(device)}"):
-        ring_offsets = wp.array(topology.ring_offsets, dtype=wp.int32)
-        ring_neighbors = wp.array(topology.ring_neighbors, dtype=wp.int32)
+    scalar, vec3, _ = SCALAR_TYPES[precision]
+    with step(f"pyramid coordinates of {len(rest)} vertices on {wp.get_device(device)}"):
+        ring_offsets = to_device(topology.ring_offsets, wp.int32, device)
+        ring_neighbors = to_device(topology.ring_neighbors, wp.int32, device)
         coords, edge_rest = pyramid_coordinates_on_device(topology, rest, degenerate_tolerance, device,
                                                           ring_offsets, ring_neighbors)
         return Model(
@@ -122,27 +139,28 @@ def build_model(rest_points, face_vertex_counts, face_vertex_indices, *, precisi
             precision=precision,
             ring_offsets=ring_offsets,
             ring_neighbors=ring_neighbors,
-            volume_offsets=wp.array(wedges.offsets, dtype=wp.int32),
-            volume_corners=wp.array(wedges.corners, dtype=wp.vec4i),
-            volume_weights=wp.array(wedges.weights.astype(np_dtype), dtype=scalar),
-            mvc_weights=wp.array(coords.weights.astype(np_dtype), dtype=scalar),
-            slopes=wp.array(coords.slopes.astype(np_dtype), dtype=scalar),
-            heights=wp.array(coords.heights.astype(np_dtype), dtype=scalar),
-            edge_rest_length_device=wp.array(edge_rest.astype(np_dtype), dtype=scalar),
-            rest_points_device=wp.array(rest.astype(np_dtype), dtype=vec3),
+            volume_offsets=to_device(wedges.offsets, wp.int32, device),
+            volume_corners=to_device(wedges.corners, wp.vec4i, device),
+            volume_weights=to_device(wedges.weights, scalar, device),
+            mvc_weights=to_device(coords.weights, scalar, device),
+            slopes=to_device(coords.slopes, scalar, device),
+            heights=to_device(coords.heights, scalar, device),
+            edge_rest_length_device=to_device(edge_rest, scalar, device),
+            rest_points_device=to_device(rest, vec3, device),
         )
 
 
-def enclosed_volume(topology: Topology, points, device: str = "cpu") -> float:
+def enclosed_volume(topology: Topology, points, device: str | None = None) -> float:
     """(1/6) sum over the weighted triangles of the faces (``Topology.triangles``) of
     x_a . (x_b x x_c): the enclosed volume of a closed mesh (float64), the quantity whose gradient
     the solver's volume term follows.  Taken about the points' mean: the same volume, without the
-    digits a mesh far from the origin would lose.  The determinants are computed on ``device``."""
+    digits a mesh far from the origin would lose.  The determinants are computed on ``device``
+    (None: the first CUDA device when there is one, else the CPU, as the command chooses)."""
+    device = default_device() if device is None else device
     x = np.asarray(points, dtype=np.float64)
     x = x - x.mean(axis=0) if len(x) else x
     triangles = np.ascontiguousarray(topology.triangles, dtype=np.int32).reshape(-1, 3)
-    with wp.ScopedDevice(device):
-        determinants = wp.empty(len(triangles), dtype=wp.float64)
-        launch_vertices(KBIND.triangle_determinants, len(triangles), [],
-                        [wp.array(triangles, dtype=wp.vec3i), wp.array(x, dtype=wp.vec3d), determinants], device)
+    determinants = empty(len(triangles), wp.float64, device)
+    launch_vertices(KBIND.triangle_determinants, len(triangles), [],
+                    [to_device(triangles, wp.vec3i, device), to_device(x, wp.vec3d, device), determinants], device)
     return float(determinants.numpy() @ topology.triangle_weights / 6.0)

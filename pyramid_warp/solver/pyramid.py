@@ -22,10 +22,10 @@ from ..kernels import bending as KB
 from ..kernels import bind as KBIND
 from ..kernels import loop_control as KL
 from ..kernels import pyramid as K
-from ..launch import launch, launch_tiled, launch_vertices
+from ..launch import launch, launch_tiled, launch_vertices, zeros
 from ..settings import SolverConfig
 from .coarse import CoarseCorrection
-from .sweep import (bending_bundle, launch_sweep, load_sweep_kernels, slot_hinges, spread_slot_weights,
+from .sweep import (bending_bundle, hinge_arrays, launch_sweep, load_sweep_kernels, spread_slot_weights,
                     vertex_hinge_weights)
 
 #: Plain iterations of the automatic rho probe (a power iteration on the linearised sweep).
@@ -235,17 +235,16 @@ class PyramidSolver:
         self.device = wp.get_device(model.device)
         n = model.num_points
         vec3, scalar = model.vec3, model.scalar
+        device = self.device
+        # The per-vertex buffers (zeros: on the CPU in NumPy's memory, ``launch.zeros``).
+        self._x = [zeros(n, vec3, device) for _ in range(3)]
+        self._checkpoint = zeros(n, vec3, device)
+        self._pyramid_w, self._attract_w, self._stiffness = (zeros(n, scalar, device) for _ in range(3))
+        self._locked, self._scale_safe = zeros(n, wp.uint8, device), zeros(n, wp.uint8, device)
+        self._inertia_w = zeros(n, scalar, device)
+        self._edge_w = zeros(max(len(model.topology.ring_neighbors), 1), scalar, device)
+        self._measures = zeros((n, KL.NUM_MEASURES), wp.float64, device)
         with wp.ScopedDevice(self.device):
-            self._x = [wp.zeros(n, dtype=vec3) for _ in range(3)]
-            self._checkpoint = wp.zeros(n, dtype=vec3)
-            self._pyramid_w = wp.zeros(n, dtype=scalar)
-            self._attract_w = wp.zeros(n, dtype=scalar)
-            self._stiffness = wp.zeros(n, dtype=scalar)
-            self._locked = wp.zeros(n, dtype=wp.uint8)
-            self._scale_safe = wp.zeros(n, dtype=wp.uint8)
-            self._inertia_w = wp.zeros(n, dtype=scalar)
-            self._edge_w = wp.zeros(max(len(model.topology.ring_neighbors), 1), dtype=scalar)
-            self._measures = wp.zeros((n, KL.NUM_MEASURES), dtype=wp.float64)
             # CUDA: enough blocks to fill the GPU, a few rows a thread.  CPU: one thread (a CPU block)
             # adding the rows in order, which streams them from memory fastest.
             self._block_dim = KL.REDUCTION_BLOCK_DIM if self.device.is_cuda else 1
@@ -281,9 +280,10 @@ class PyramidSolver:
                                   str(self.device))
         self.hinges = hinges
         self._bending = bending_bundle(model, hinges, self.device)
-        self._slot_hinges = slot_hinges(hinges, self.device) if hinges is not None else None
+        self._slot_hinges = hinge_arrays(model, hinges, self.device)[4] if hinges is not None else None
         # The per-vertex hinge weight sums of the last bending weights asked for: (weights, sums).
         self._vertex_bending: tuple[np.ndarray, np.ndarray] | None = None
+        self._bending_weights: np.ndarray | None = None
         # The solve's bundles point at each step's control arrays; until the first step, and for the
         # inertial prediction of weights without inertia (never read then), at the rest pose.
         rest = model.rest_points_device
@@ -304,8 +304,13 @@ class PyramidSolver:
         # measures nothing physical, so the term stays off there.
         self.volume_weight = config.volume_weight if n and not model.topology.is_boundary.any() else 0.0
         # The enclosed volume is summed about this vertex's current position: the one nearest the
-        # rest pose's mean, in the middle of the mesh whatever its pose.
-        self._volume_origin = int(np.argmin(np.linalg.norm(model.rest_points - model.rest_points.mean(axis=0), axis=1))) if n else 0
+        # rest pose's mean, in the middle of the mesh whatever its pose (a rest-pose quantity, found
+        # once per model).
+        if "volume_origin" not in model.derived:
+            rest_points = model.rest_points
+            model.derived["volume_origin"] = (
+                int(np.argmin(np.linalg.norm(rest_points - rest_points.mean(axis=0), axis=1))) if n else 0)
+        self._volume_origin = model.derived["volume_origin"]
         self.set_scale_safe(np.full(n, config.height_mode == "scale_safe"))
 
     # ------------------------------------------------------------------ precompute
@@ -336,7 +341,12 @@ class PyramidSolver:
         ``BENDING_SENSITIVITY_CAP``, times its share of the bend it measures (``Hinges.share``)."""
         if self.hinges is None or not self.hinges.count:
             return None
-        return self.config.bending_weight * np.minimum(self.hinges.sensitivity, BENDING_SENSITIVITY_CAP) * self.hinges.share
+        if self._bending_weights is None:  # fixed per solver: one array (read-only), whose vertex sums are kept
+            weights = self.config.bending_weight * np.minimum(self.hinges.sensitivity, BENDING_SENSITIVITY_CAP)
+            weights *= self.hinges.share
+            weights.setflags(write=False)
+            self._bending_weights = weights
+        return self._bending_weights
 
     def set_weights(self, weights: ConstraintWeights) -> None:
         """Upload per-vertex constraint weights (no-op for the weights already uploaded)."""
