@@ -246,8 +246,8 @@ def untimed(value):
 
 @pytest.mark.parametrize("mode", ["inline", "process"])
 def test_inline_authoring_runs_while_the_device_solves_the_next_frame(scene_dir, tmp_path, monkeypatch, mode):
-    """Inline, the frame is authored there; handed to a writer process, its copy into the shared
-    memory is made there."""
+    """Inline, the frame is authored there; a writer process is handed it there (the device's
+    copy already put it in the memory they share)."""
     events = []
     launch, finish = job_module.SkinJob.launch, job_module.SkinJob.finish
     monkeypatch.setattr(job_module.SkinJob, "launch",

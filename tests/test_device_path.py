@@ -1,6 +1,7 @@
 """A frame that stays on the device: Deformer.solve(out=...) / launch agree with the host path, the
 welding runs on the device, non-finite device input is still named, and a solved frame of the
-pipeline copies one array of points (plus one small record) to the host."""
+pipeline copies one array of points (plus one small record) to the host: on CUDA, one copy into the
+writer's buffer; on the CPU device, none (its kernels write the buffer)."""
 
 from devices import ON_EVERY_DEVICE
 import meshes
@@ -102,7 +103,8 @@ def test_a_solved_frame_copies_one_array_of_points_to_the_host(tmp_path, monkeyp
     mirrors = {id(solver._control_host), id(solver._residuals_host), id(solver._energies_host)}
     frames = 6  # frames 3 to 8
     to_buffers = [n for dest, n in copies if dest in buffers]
-    assert to_buffers == [job.skin.num_points + 2] * frames  # the points and their extent, in one copy
+    one_copy = 0 if wp.get_device(job.deformer.device).is_cpu else 1  # on the CPU the kernels write the buffer
+    assert to_buffers == [job.skin.num_points + 2] * frames * one_copy  # the points and their extent, in one copy
     assert [dest for dest, _ in copies if dest in records] == [id(job.output.record_host)] * frames
     assert set(reads) <= records | mirrors, "a solved frame read a device array back"
 
@@ -176,7 +178,8 @@ def test_a_dynamic_frame_enqueues_its_substeps_without_waiting(tmp_path, monkeyp
              id(stepper._measure_host), id(state.report_counts), id(state.report_deepest), id(state.candidate_count)}
     small |= {id(a) for slot in stepper._records.host_slots for a in slot}
     frames = 6  # frames 3 to 8
-    assert [n for dest, n in copies if dest in buffers] == [job.skin.num_points + 2] * frames  # points and extent
+    one_copy = 0 if wp.get_device(device).is_cpu else 1  # on the CPU the kernels write the buffer
+    assert [n for dest, n in copies if dest in buffers] == [job.skin.num_points + 2] * frames * one_copy
     assert not any(launching for _, launching in reads) and not any(waits), "a frame waited while enqueued"
     # The writer's host buffers are read where it authors them (on this thread, inline, on CUDA).
     assert {array for array, _ in reads} <= small | buffers, "a dynamic frame read a device array back"

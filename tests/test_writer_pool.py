@@ -10,6 +10,7 @@ import signal
 import subprocess
 import sys
 import textwrap
+import threading
 import time
 from pathlib import Path
 
@@ -17,7 +18,7 @@ import numpy as np
 import pytest
 from pxr import Sdf, Usd
 from test_writer_process import children_of, kill_a_writer_after_frame, state_of
-from usd_test_helpers import checkout_env, file_hash, validation_errors, write_sheet_stage
+from usd_test_helpers import checkout_env, file_hash, layer_samples, validation_errors, write_sheet_stage
 
 from pyramid_warp import scenes
 from pyramid_warp.app import writer_pool, writer_process
@@ -27,7 +28,7 @@ from pyramid_warp.app.writer_pool import BLOCK_FRAMES, WriterPool, frame_recipie
 from pyramid_warp.cli import main
 from pyramid_warp.errors import InputError
 from pyramid_warp.usd.stage import open_stage, read_stage_metrics
-from pyramid_warp.usd.writer import MeshOutput
+from pyramid_warp.usd.writer import DeltaLayerWriter, MeshOutput
 
 pytestmark = pytest.mark.skipif(not sys.platform.startswith("linux"),
                                 reason="writer processes are POSIX only; these tests watch them through /proc")
@@ -151,6 +152,65 @@ def test_an_error_in_one_writer_comes_back_with_its_traceback_and_leaves_nothing
     assert list(tmp_path.iterdir()) == []
 
 
+def test_a_frame_two_writers_are_handed_keeps_its_slot_until_both_have_authored_it(arm, tmp_path, monkeypatch):
+    """A block's last frame goes to the next block's writer too, for its first velocity, from the
+    same slot of the one ring: with that writer stopped, the frame loop waits rather than refill the
+    slot under it, and the composed samples are the single writer's."""
+    stage = open_stage(arm)
+    count = len(stage.GetPrimAtPath(MESH).GetAttribute("points").Get())
+    monkeypatch.setattr(writer_pool, "POOL_RING_BYTES", 3 * (count + 2) * 12)  # a ring of 3 slots
+    frames = 2 * BLOCK_FRAMES
+    pool, plan, _ = start_pool(arm, tmp_path / "pool" / "out.usdc", 2, frames)
+    handed = []
+
+    def points_at(t):  # a different shape each frame: the velocities tell the frames apart
+        return (np.arange(count * 3, dtype=np.float32).reshape(count, 3) * np.float32(0.01) * np.float32(t * t))
+
+    def hand_over(times):
+        for t in times:
+            frame = pool.frame_buffer(MESH)
+            frame.points()[:] = points_at(t)
+            frame.extent()[:] = [points_at(t).min(axis=0), points_at(t).max(axis=0)]
+            pool.write(Sdf.Path(MESH), float(t), frame)
+            pool.end_frame(float(t))
+            handed.append(t)
+
+    second = pool._writers[1]._process.pid  # block 2's writer, also handed frame 8
+    with plan, pool:
+        hand_over(range(1, BLOCK_FRAMES))
+        pool.flush()
+        os.kill(second, signal.SIGSTOP)
+        try:
+            producer = threading.Thread(target=hand_over, args=(range(BLOCK_FRAMES, frames + 1),))
+            producer.start()
+            time.sleep(1.0)
+            # Frame 11 would take frame 8's slot, which the stopped writer has not read yet.
+            assert handed == list(range(1, BLOCK_FRAMES + 3))
+        finally:
+            os.kill(second, signal.SIGCONT)
+        producer.join(timeout=60)
+        assert handed == list(range(1, frames + 1))
+        pool.finish()
+        plan.commit()
+    single_plan = OutputPlan()
+    single_plan.add("-o", tmp_path / "single.usdc")
+    with single_plan:
+        single = DeltaLayerWriter(tmp_path / "single.usdc", arm, stage.GetRootLayer(), read_stage_metrics(stage),
+                                  [MeshOutput(path=Sdf.Path(MESH), skinned=True)], single_plan)
+        for t in range(1, frames + 1):
+            single.write(Sdf.Path(MESH), float(t), points_at(t))
+            single.end_frame(float(t))
+        single.finish()
+        single_plan.commit()
+    expected = layer_samples(tmp_path / "single.usdc")
+    pooled_stage = Usd.Stage.Open(str(tmp_path / "pool" / "out.usdc"))
+    pooled = pooled_stage.GetPrimAtPath(MESH)
+    for name in ("points", "velocities"):
+        attr = pooled.GetAttribute(name)
+        assert [t for t in range(1, frames + 1)
+                if np.asarray(attr.Get(float(t))).tobytes() != expected[(f"{MESH}.{name}", float(t))]] == []
+
+
 def start_pool(arm: Path, output: Path, writers: int, frames: int):
     """A WriterPool of ``writers`` over the arm's skin, opened for ``frames`` frames, with its plan
     and the skin's point count."""
@@ -184,7 +244,7 @@ def test_a_parent_that_dies_takes_every_writer_with_it(arm, tmp_path):
     parent = subprocess.run([sys.executable, "-c", script], env=checkout_env(), capture_output=True, text=True,
                             timeout=120)
     assert parent.returncode == -signal.SIGKILL, parent.stderr
-    children = [int(pid) for pid in parent.stdout.split()]
+    children = [int(pid) for pid in parent.stdout.splitlines()[-1].split()]  # after Warp's start-up lines
     assert len(children) == 3
     deadline = time.monotonic() + 30
     while any(state_of(child) not in (None, "Z") for child in children) and time.monotonic() < deadline:

@@ -8,6 +8,7 @@ import os
 import signal
 import subprocess
 import sys
+import tempfile
 import textwrap
 import threading
 import time
@@ -15,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import warp as wp
 from pxr import Sdf
 from usd_test_helpers import checkout_env, layer_samples
 
@@ -119,6 +121,66 @@ def test_a_stopped_child_holds_the_frame_loop_back_after_its_ring(arm, tmp_path)
         assert samples[(f"{MESH}.points", float(t))] == frame_points(t, count).tobytes()
 
 
+def test_a_frame_filled_in_place_is_not_refilled_before_the_child_authors_it(arm, tmp_path):
+    """The frame loop fills the ring's frames in place (the device's one copy lands there) and hands
+    them over uncopied: with the child stopped, it waits for a slot once every slot holds a frame
+    not yet authored, and never refills a frame under the child."""
+    count, depth = 50, 2
+    writer, plan = start_writer(arm, tmp_path / "out.usdc", count, depth)
+    handed = []
+
+    def extent_of(t):
+        points = frame_points(t, count)
+        return np.array([points.min(axis=0), points.max(axis=0)])
+
+    def hand_over(frames):
+        for t in frames:
+            frame = writer.frame_buffer(MESH)
+            frame.points()[:] = frame_points(t, count)
+            frame.extent()[:] = extent_of(t)
+            writer.write(MESH, float(t), frame)
+            writer.end_frame(float(t))
+            handed.append(t)
+
+    with plan:
+        hand_over([1])
+        writer.flush()
+        os.kill(writer._process.pid, signal.SIGSTOP)
+        try:
+            producer = threading.Thread(target=hand_over, args=(range(2, 10),))
+            producer.start()
+            time.sleep(1.0)
+            # depth + 1 slots: frame 1's is free again (authored), frames 2 to 4 fill them, frame 5 waits.
+            assert handed == [1, 2, 3, 4]
+        finally:
+            os.kill(writer._process.pid, signal.SIGCONT)
+        producer.join(timeout=60)
+        assert handed == list(range(1, 10))
+        writer.finish()
+        plan.commit()
+    samples = layer_samples(tmp_path / "out.usdc")
+    for t in range(1, 10):  # each frame as it was filled, not a later frame that reused its slot
+        assert samples[(f"{MESH}.points", float(t))] == frame_points(t, count).tobytes()
+        assert samples[(f"{MESH}.extent", float(t))] == extent_of(t).astype(np.float32).tobytes()
+
+
+@pytest.mark.cuda
+def test_the_ring_is_page_locked_for_a_cuda_device_and_its_copy_lands_as_sent():
+    """On CUDA the device's copy goes straight into the memory the writers map, page-locked so that
+    it is asynchronous."""
+    count = 1000
+    data = np.random.default_rng(0).normal(size=(count + 2, 3)).astype(np.float32)
+    with tempfile.TemporaryFile() as memory_file:
+        ring = writer_process.FrameRing(memory_file, {MESH: count}, 3, "cuda:0")
+        assert ring.pinned
+        frame = ring.acquire(MESH)
+        wp.copy(frame.packed, wp.array(data, dtype=wp.vec3f, device="cuda:0"))
+        wp.synchronize_device("cuda:0")
+        assert frame.packed.numpy().tobytes() == data.tobytes()
+        ring.close()
+        assert not ring.pinned
+
+
 def test_an_error_in_the_child_comes_back_with_its_traceback(arm, tmp_path):
     writer, plan = start_writer(arm, tmp_path / "out.usdc", 20)
     with plan, writer:
@@ -185,7 +247,7 @@ def test_a_parent_that_dies_takes_its_writer_process_with_it(arm, tmp_path):
     parent = subprocess.run([sys.executable, "-c", script], env=checkout_env(), capture_output=True, text=True,
                             timeout=120)
     assert parent.returncode == -signal.SIGKILL, parent.stderr
-    child = int(parent.stdout.split()[0])
+    child = int(parent.stdout.split()[-1])  # after Warp's start-up lines
     deadline = time.monotonic() + 30
     while state_of(child) not in (None, "Z") and time.monotonic() < deadline:
         time.sleep(0.05)

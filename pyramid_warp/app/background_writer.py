@@ -1,9 +1,10 @@
 """USD authoring overlapped with the device work of the next frame, in one of three places.
 
 The frame loop hands each frame's points over in a small ring of reused host buffers (pinned on
-CUDA devices, so the one device-to-host copy per frame runs at full speed) and goes on launching the
-next frame; a buffer comes back into use only after its frame is authored.  Where the authoring runs
-depends on where the device work runs:
+CUDA devices, so the one device-to-host copy per frame runs at full speed; on the CPU device the
+frame's last kernels write into them) and goes on launching the next frame; a buffer comes back into
+use only after its frame is authored.  Where the authoring runs depends on where the device work
+runs:
 
 * On the CPU device, on a thread of its own (:class:`BackgroundWriter`).  Warp's CPU kernels run
   inside their launch with the GIL released, so the thread's USD calls run beside them.  Its queue
@@ -11,9 +12,11 @@ depends on where the device work runs:
   shot.
 * On CUDA, in a process of its own (:class:`ProcessHandoff` with a
   :class:`~pyramid_warp.app.writer_process.WriterProcess`, or several for a big mesh: a
-  :class:`~pyramid_warp.app.writer_pool.WriterPool`): the frame loop's thread only copies each
-  frame into memory it shares with that process, once the next frame's device work is enqueued,
-  and the authoring shares neither its thread nor its GIL.  A thread does not do there: a frame is
+  :class:`~pyramid_warp.app.writer_pool.WriterPool`): the ring's buffers are in memory the frame
+  loop shares with those processes (:class:`~pyramid_warp.app.writer_process.FrameRing`), so the
+  device's copy is the frame's only one; the loop's thread only says where each frame lies, once
+  the next frame's device work is enqueued, and the authoring shares neither its thread nor its
+  GIL.  A thread does not do there: a frame is
   some forty short Warp calls, each releasing the GIL and taking it back, and a thread's USD calls
   hold it for a millisecond at a time (a new 100k-point array is that long in page faults alone),
   so the loop would wait out nearly all of the thread's authoring (the modes' figures:
@@ -46,10 +49,14 @@ _STOP = object()
 class HostFrame:
     """One mesh's solved frame as the device hands it over, in one copy: ``packed`` holds the
     mesh-local float32 points followed by the extent's min and max corners (``num_points + 2``
-    vec3f on the host, pinned on CUDA)."""
+    vec3f on the host, pinned on CUDA).  ``slot``: its place in a writer process's
+    :class:`~pyramid_warp.app.writer_process.FrameRing` (None: a buffer of this process's own);
+    ``has_extent`` False where only the points were filled in."""
 
     packed: wp.array
     num_points: int
+    slot: int | None = None
+    has_extent: bool = True
 
     def points(self) -> np.ndarray:
         return self.packed.numpy()[: self.num_points]
@@ -70,14 +77,16 @@ class _FrameHandoff:
     def __init__(self, writer, meshes: dict, device: str, depth: int = 2):
         self.writer = writer
         self.depth = max(1, int(depth))
-        pinned = wp.get_device(device).is_cuda
-        self._rings = {
-            path: [HostFrame(wp.empty(count + 2, dtype=wp.vec3f, device="cpu", pinned=pinned), count)
-                   for _ in range(self.depth + 2)]
-            for path, count in meshes.items()
-        }
+        self._rings = self._host_rings(meshes, device)
         self._next = {path: 0 for path in meshes}
         self._busy_s = 0.0
+
+    def _host_rings(self, meshes: dict, device: str) -> dict:
+        """Each mesh's ring of ``depth + 2`` host buffers (pinned for a CUDA ``device``)."""
+        pinned = wp.get_device(device).is_cuda
+        return {path: [HostFrame(wp.empty(count + 2, dtype=wp.vec3f, device="cpu", pinned=pinned), count)
+                       for _ in range(self.depth + 2)]
+                for path, count in meshes.items()}
 
     @property
     def busy_s(self) -> float:
@@ -236,16 +245,31 @@ class BackgroundWriter(_FrameHandoff):
 
 
 class ProcessHandoff(InlineWriter):
-    """Hands each frame to a :class:`~pyramid_warp.app.writer_process.WriterProcess` when the
-    inline writer would author it (once the next frame's device work is enqueued, so the copy into
-    the memory shared with that process overlaps the device); the authoring runs in that process,
-    and :attr:`busy_s` is that process's time in it."""
+    """Hands each frame to a :class:`~pyramid_warp.app.writer_process.WriterProcess` (or a pool of
+    them) when the inline writer would author it, once the next frame's device work is enqueued;
+    the authoring runs in that process, and :attr:`busy_s` is that process's time in it.  The
+    buffers are the writer's (:meth:`~pyramid_warp.app.writer_process.WriterProcess.frame_buffer`,
+    in the memory it shares with the process), handed over without a copy; :meth:`buffer` waits only
+    while every one of them still holds a frame not yet authored."""
 
     mode = "process"
 
     @property
     def busy_s(self) -> float:
         return self.writer.busy_s
+
+    def _host_rings(self, meshes: dict, device: str) -> dict:
+        return {}  # the writer's ring, in the memory it shares with its process
+
+    def buffer(self, path) -> HostFrame:
+        return self.writer.frame_buffer(path)
+
+    def _author(self, item) -> None:
+        if item[0] == "write":
+            _, path, t, points = item
+            self.writer.write(path, t, points)  # a frame of the writer's ring as it is; an array copied into it
+        else:
+            self.writer.end_frame(item[1])
 
     def flush(self) -> None:
         """Wait until everything handed over is authored (re-raises the process's error)."""

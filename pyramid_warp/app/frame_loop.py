@@ -361,10 +361,10 @@ def _deform(options: DeformOptions, progress: Progress | None, plan: OutputPlan,
     partial = {"partial_path": state_files.frames, "keep_partial": True} if keeps_state else {}
     if writers > 1:
         writer = pool.open(*delta, num_points, plan, len(times), preview_path=preview_path,
-                           save_every=options.save_every, provenance=provenance)
+                           save_every=options.save_every, provenance=provenance, device=device)
     elif process is not None:
         writer = process.open(*delta, num_points, plan, preview_path=preview_path, save_every=options.save_every,
-                              provenance=provenance, **partial)
+                              provenance=provenance, device=device, **partial)
     else:
         writer = DeltaLayerWriter(*delta, plan, preview_path=preview_path, save_every=options.save_every,
                                   provenance=provenance, **partial)

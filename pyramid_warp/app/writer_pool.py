@@ -21,9 +21,11 @@ The composed samples are the single writer's, bit for bit, at every written time
 * The clip times map stage time to itself with a pair at every written time, so no sample is
   read at an interpolated clip time.
 
-A block's frames wait in its writer's ring until authored, so each writer's ring holds
-``BLOCK_FRAMES + 3`` frames (about 1.1 GB for 8 writers of a million points), within
-:data:`POOL_RING_BYTES` in all.  Errors, signals and aborts behave as one writer's: the first error
+The frames come in one :class:`~pyramid_warp.app.writer_process.FrameRing` that every writer
+maps, filled in place by the device's copy: a frame handed to two writers (a block's neighbour) is
+not copied again, and its slot is reused once both have authored it.  A block's frames wait there
+until authored, so the ring holds ``BLOCK_FRAMES + 3`` frames a writer (about 1.1 GB for 8 writers
+of a million points), within :data:`POOL_RING_BYTES`.  Errors, signals and aborts behave as one writer's: the first error
 any writer sends surfaces at the frame loop's next call, and leaving the pool's ``with`` block
 without :meth:`WriterPool.finish` stops every writer.
 """
@@ -41,7 +43,7 @@ from ..errors import InputError
 from ..usd.clips import clip_manifest, clip_set, manifest_path_for
 from ..usd.provenance import PROVENANCE_KEY, TOOL, stamp_layer
 from ..usd.writer import DeltaLayerWriter, MeshOutput
-from .writer_process import WriterProcess
+from .writer_process import FrameRing, WriterProcess
 
 #: Frames a writer authors in a row.  Each block costs the frame loop two more frames to hand over
 #: (its neighbours, for the velocities), so longer blocks waste less; but a block waits in its
@@ -56,9 +58,9 @@ POINTS_PER_WRITER = 125_000
 MAX_AUTO_WRITERS = 8
 #: Cores the frame loop's own process needs (its thread, the device driver's).
 FRAME_LOOP_CORES = 2
-#: The most memory the writers' rings take together: each holds a block and its neighbours
-#: (``BLOCK_FRAMES + 3`` frames) up to this; meshes too big for that get shorter rings, and the frame
-#: loop then waits for a block's writer sooner.
+#: The most memory the writers' ring takes: a block and its neighbours (``BLOCK_FRAMES + 3``
+#: frames) a writer, up to this; meshes too big for that get a shorter ring, and the frame loop then
+#: waits for a block's writer sooner.
 POOL_RING_BYTES = 2 << 30
 
 
@@ -114,7 +116,7 @@ class WriterPool:
     ``flush``, ``finish``, ``abort``, ``busy_s``), for the frame loop's process hand-over.
 
     ``first`` is a writer process already started (deform starts one before reading, so that its
-    imports overlap); the others start here.  :meth:`open` takes the arguments of
+    imports overlap); the others start here, mapping its memory file (the pool's one ring).  :meth:`open` takes the arguments of
     :meth:`WriterProcess.open`, the plan having registered :func:`clip_path_for` each writer and
     :func:`manifest_path_for` the output, and the number of frames that will be written.
     """
@@ -126,11 +128,12 @@ class WriterPool:
         self._finished = False
         self._recipients = None
         self._frame = 0
+        self._ring = None
         self.times: list[float] = []
         self._writers = [first]
         try:
             for _ in range(writers - 1):
-                self._writers.append(WriterProcess())
+                self._writers.append(WriterProcess(memory_file=first.memory_file))
         except BaseException:
             self.abort()
             raise
@@ -150,9 +153,10 @@ class WriterPool:
 
     def open(self, output_path, input_path, input_layer, metrics, meshes: list[MeshOutput], num_points: dict, plan,
              frames: int, preview_path=None, save_every: int | None = None,
-             provenance: dict | None = None) -> "WriterPool":
+             provenance: dict | None = None, device="cpu") -> "WriterPool":
         """Start every writer's clip layer and, here, the delta layer (written at :meth:`finish`);
-        ``frames``: how many frames the run writes.  Returns this pool."""
+        ``frames``: how many frames the run writes; ``device``: where they are solved (the ring is
+        page-locked for a CUDA device).  Returns this pool."""
         self.output_path = Path(os.path.abspath(output_path))
         self._plan = plan
         self._frames = int(frames)
@@ -162,16 +166,22 @@ class WriterPool:
         self.clip_paths = [clip_path_for(self.output_path, k + 1) for k in range(self.count)]
         self.manifest_path = manifest_path_for(self.output_path)
         frame_bytes = sum((int(count) + 2) * 12 for count in num_points.values())
-        depth = max(2, min(BLOCK_FRAMES + 2, POOL_RING_BYTES // (self.count * frame_bytes) - 1))
+        slots = max(3, min(self.count * (BLOCK_FRAMES + 3), POOL_RING_BYTES // frame_bytes))
+        self._ring = FrameRing(self._writers[0].memory_file, num_points, slots, device)
         for writer, clip in zip(self._writers, self.clip_paths):
             writer.open(clip, input_path, input_layer, metrics, meshes, num_points, plan, save_every=save_every,
-                        provenance=provenance, provenance_role="clip", depth=depth)
+                        provenance=provenance, provenance_role="clip", ring=self._ring)
         self._index = DeltaLayerWriter(self.output_path, input_path, input_layer, metrics, meshes, plan,
                                        preview_path=preview_path, provenance=provenance)
         return self
 
+    def frame_buffer(self, path):
+        """The ring's next frame of mesh ``path`` to fill (WriterProcess.frame_buffer)."""
+        return self._ring.acquire(path)
+
     def write(self, path, t: float, local_points, extent=None) -> None:
-        """Hand mesh ``path``'s frame at ``t`` to the writers that need it (module doc)."""
+        """Hand mesh ``path``'s frame at ``t`` (a frame of :meth:`frame_buffer`, or points copied
+        into the ring once) to the writers that need it (module doc)."""
         if self._recipients is None:
             if self._frame >= self._frames:
                 raise ValueError(f"frame {t:g} is past the {self._frames} frames the pool was opened for")
@@ -179,8 +189,10 @@ class WriterPool:
             for writer, _, begins_run in self._recipients:
                 if begins_run:
                     self._writers[writer].begin_run()
+        if not self._ring.holds(path, local_points):
+            local_points = self._ring.fill(path, local_points, extent)
         for writer, author, _ in self._recipients:
-            self._writers[writer].write(path, t, local_points, extent, author=author)
+            self._writers[writer].write(path, t, local_points, author=author)
 
     def end_frame(self, t: float) -> None:
         for writer, author, _ in self._recipients or ():
@@ -220,11 +232,14 @@ class WriterPool:
             self.times)
         self._index.finish()
         self._finished = True
+        self._ring.close()
 
     def abort(self) -> None:
         """Stop every writer without saving (the run's OutputPlan removes the temporaries)."""
         for writer in self._writers:
             writer.abort()
+        if self._ring is not None:
+            self._ring.close()
         if self._index is not None:
             self._index.abort()
 

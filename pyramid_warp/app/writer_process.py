@@ -4,9 +4,10 @@ Once the solve is one captured CUDA graph, what is left of a frame on the frame 
 USD authoring (new Vt arrays, the velocities and the layer's periodic saves: milliseconds a frame
 for 100k points; benchmarks/RESULTS.md).  A writer thread cannot take it
 off that thread's budget, because its USD calls hold the GIL a millisecond at a time
-(background_writer's module doc).  Here a child process owns the :class:`DeltaLayerWriter`; the
-frame loop copies each mesh's frame into a ring of slots in memory both processes map, and sends a
-few bytes saying where it lies.
+(background_writer's module doc).  Here a child process owns the :class:`DeltaLayerWriter`; each
+mesh's frames are handed over in a :class:`FrameRing` of slots in memory both processes map, which
+the device's one copy of a solved frame fills in place, and the frame loop sends a few bytes saying
+where it lies.
 
 Messages are pickled tuples over a socket pair, answered in order::
 
@@ -25,6 +26,8 @@ that dies never leaves it behind.  POSIX only (it passes file descriptors to the
 
 from __future__ import annotations
 
+import ctypes
+import dataclasses
 import mmap
 import os
 import socket
@@ -37,9 +40,11 @@ from multiprocessing.connection import Connection
 from pathlib import Path
 
 import numpy as np
+import warp as wp
 from pxr import Sdf, UsdUtils
 
 from ..usd.writer import DeltaLayerWriter, MeshOutput
+from .background_writer import HostFrame
 from .input_watch import read_usdc_without_mmap
 
 _VEC3F_BYTES = 12
@@ -78,29 +83,138 @@ def _memory_bytes(num_points: dict[str, int], slots: int) -> int:
     return max(1, sum(slots * (count + 2) * _VEC3F_BYTES for count in num_points.values()))
 
 
+class FrameRing:
+    """The frames handed to writer processes, in memory they all map (``memory_file``, which each
+    child was given at its start): per mesh, ``slots`` :class:`HostFrame` s over that memory,
+    handed out round-robin by :meth:`acquire` to be filled in place (by the device's one copy of a
+    solved frame) and reused once every writer the frame was handed to (:meth:`claim`) has authored
+    it.  On a CUDA ``device`` the memory is page-locked where the driver allows
+    (:func:`pin_host_memory`), so that copy runs asynchronously at full speed.
+
+    The memory stays mapped while any of its frames is referenced (it is never unmapped under
+    one); :meth:`close` undoes the page-locking."""
+
+    def __init__(self, memory_file, num_points: dict, slots: int, device="cpu"):
+        self.num_points = {str(path): int(count) for path, count in num_points.items()}
+        self.slots = max(2, int(slots))  # one being filled while the one before is authored
+        self.memory_bytes = _memory_bytes(self.num_points, self.slots)
+        os.ftruncate(memory_file.fileno(), self.memory_bytes)
+        memory = mmap.mmap(memory_file.fileno(), self.memory_bytes)
+        self._unpin = pin_host_memory(memory, device)
+        views = _frame_views(memory, self.num_points, self.slots)
+        self._frames = {
+            path: [HostFrame(wp.array(view[slot], dtype=wp.vec3f, device="cpu", copy=False), view.shape[1] - 2, slot)
+                   for slot in range(self.slots)]
+            for path, view in views.items()}
+        self._next = dict.fromkeys(self._frames, 0)
+        # Per mesh and slot: (writer, frames it must have authored) for each writer handed the slot's frame.
+        self._claims = {path: [[] for _ in range(self.slots)] for path in self._frames}
+
+    @property
+    def pinned(self) -> bool:
+        """Whether the memory is page-locked for a CUDA device's copies."""
+        return self._unpin is not None
+
+    def acquire(self, path) -> HostFrame:
+        """The next frame of mesh ``path`` to fill: waits (reading the writers' answers) only while
+        every writer handed that slot's last frame has not authored it yet."""
+        key = str(path)
+        slot = self._next[key]
+        for writer, frames in self._claims[key][slot]:
+            writer.wait_authored(frames)
+        self._claims[key][slot] = []
+        self._next[key] = (slot + 1) % self.slots
+        return self._frames[key][slot]
+
+    def holds(self, path, frame) -> bool:
+        """Whether ``frame`` is one of this ring's frames of mesh ``path``."""
+        frames = self._frames.get(str(path), ())
+        return (isinstance(frame, HostFrame) and frame.slot is not None and frame.slot < len(frames)
+                and frame.packed is frames[frame.slot].packed)
+
+    def fill(self, path, local_points, extent=None) -> HostFrame:
+        """The next frame of mesh ``path`` (:meth:`acquire`), holding a copy of ``local_points``
+        ((N, 3)) and ``extent`` ((2, 3); without it, the frame says it has none)."""
+        count = self.num_points[str(path)]
+        if np.shape(local_points) != (count, 3):
+            raise ValueError(f"{path}: {np.shape(local_points)} points handed over, the mesh has ({count}, 3)")
+        frame = self.acquire(path)
+        frame.points()[:] = local_points
+        if extent is None:
+            return dataclasses.replace(frame, has_extent=False)
+        frame.extent()[:] = extent
+        return frame
+
+    def claim(self, path, slot: int, writer: "WriterProcess", frames: int) -> None:
+        """Keep ``slot`` of mesh ``path`` from reuse until ``writer`` has authored ``frames`` frames."""
+        self._claims[str(path)][slot].append((writer, frames))
+
+    def close(self) -> None:
+        """Undo the page-locking (after the device's last copy into it)."""
+        if self._unpin is not None:
+            unpin, self._unpin = self._unpin, None
+            unpin()
+
+
+#: cuMemHostRegister's flag: the page-locking holds for every CUDA context.
+_CU_MEMHOSTREGISTER_PORTABLE = 1
+
+
+def pin_host_memory(memory: mmap.mmap, device):
+    """Page-lock ``memory`` for CUDA ``device``'s copies (the CUDA driver's cuMemHostRegister), as
+    Warp's pinned arrays are, so that a copy from the device into it is asynchronous and runs at
+    full speed.  Returns the function that undoes it (waiting for the device first), or None: on a
+    CPU device, or where the driver refuses (the copies into it then wait for the device)."""
+    device = wp.get_device(device)
+    if not device.is_cuda:
+        return None
+    try:
+        driver = ctypes.CDLL("libcuda.so.1")
+        register, unregister = driver.cuMemHostRegister_v2, driver.cuMemHostUnregister
+    except (OSError, AttributeError):
+        return None
+    register.argtypes, register.restype = [ctypes.c_void_p, ctypes.c_size_t, ctypes.c_uint], ctypes.c_int
+    unregister.argtypes, unregister.restype = [ctypes.c_void_p], ctypes.c_int
+    address = np.frombuffer(memory, dtype=np.uint8).ctypes.data
+    with wp.ScopedDevice(device):
+        if register(address, len(memory), _CU_MEMHOSTREGISTER_PORTABLE) != 0:
+            return None
+
+    def unpin() -> None:
+        wp.synchronize_device(device)
+        with wp.ScopedDevice(device):
+            unregister(address)
+
+    return unpin
+
+
 class WriterProcess:
     """A :class:`DeltaLayerWriter` running in a child process, with its interface: ``write``,
     ``end_frame``, ``save``, ``finish`` and ``abort``.
 
     Constructing it starts the child, which imports USD while the run reads and binds; :meth:`open`
-    then gives it the layer to write.  ``write`` copies the frame into the shared ring and returns;
-    the caller may reuse its array at once.  Up to ``depth`` frames may be handed over ahead of the
-    child's authoring before ``write`` waits for it, so a slow child holds the frame loop back
-    instead of letting memory grow.  An error in the child surfaces at the next call (an OSError as
+    then gives it the layer to write and the :class:`FrameRing` its frames come in (its own, or a
+    pool's that its ``memory_file`` maps).  :meth:`frame_buffer` gives the ring's next frame to
+    fill in place, and ``write`` hands such a frame over without copying it; any other array it
+    copies into the ring, and the caller may reuse that array at once.  Up to ``depth`` frames may
+    be handed over ahead of the child's authoring before the ring waits for it, so a slow child
+    holds the frame loop back instead of letting memory grow.  An error in the child surfaces at the next call (an OSError as
     itself, anything else as WriterProcessError, with the child's traceback as its cause); ``busy_s`` is the child's time in USD
     authoring so far.  Leaving its ``with`` block without :meth:`finish` aborts it.
     """
 
-    def __init__(self):
+    def __init__(self, memory_file=None):
         self._ready = False
         self._frames_sent = 0
         self._frames_authored = 0
         self.busy_s = 0.0
-        self._views = {}
-        self._memory = None
+        self._ring = None
+        self._owns_ring = False
         self._finished = False
         # Sized in open(); the descriptor is the child's from the start, a resize reaches it too.
-        self._memory_file = _anonymous_file()
+        # Writers of one pool share the first one's (their frames come in one ring).
+        self._memory_file = _anonymous_file() if memory_file is None else memory_file
+        self._owns_memory_file = memory_file is None
         ours, theirs = socket.socketpair()
         try:
             self._executable = python_executable()
@@ -130,13 +244,15 @@ class WriterProcess:
     def open(self, output_path, input_path, input_layer, metrics, meshes: list[MeshOutput], num_points: dict,
              plan, preview_path=None, save_every: int | None = None, provenance: dict | None = None,
              partial_path=None, keep_partial: bool = False, depth: int | None = None,
-             provenance_role: str = "delta") -> "WriterProcess":
+             provenance_role: str = "delta", device="cpu", ring: FrameRing | None = None) -> "WriterProcess":
         """Have the child start the layer, as ``DeltaLayerWriter(output_path, input_path,
         input_layer, metrics, meshes, plan, preview_path, save_every, provenance, partial_path,
         keep_partial, provenance_role)`` would; ``num_points`` gives each mesh's point count.  ``depth``: how many
         frames the loop may run ahead; by default ``save_every`` or :data:`DEFAULT_DEPTH` (the
         child's saves come in bursts, and the loop keeps going meanwhile), within
-        :data:`RING_BYTES`.  Returns this writer."""
+        :data:`RING_BYTES`.  The frames come in a ring of ``depth + 1`` slots, page-locked for a
+        CUDA ``device``; or in ``ring``, a pool's over this writer's ``memory_file``.  Returns this
+        writer."""
         self.wait_ready()
         output_path = Path(os.path.abspath(output_path))
         preview_path = None if preview_path is None else Path(os.path.abspath(preview_path))
@@ -146,43 +262,38 @@ class WriterProcess:
             temporaries[str(preview_path)] = str(plan.temporary(preview_path))
         partial = plan.scratch(output_path) if partial_path is None else Path(partial_path)
         num_points = {str(path): int(count) for path, count in num_points.items()}
-        if depth is None:
-            frame_bytes = _memory_bytes(num_points, 1)
-            depth = min(int(save_every or DEFAULT_DEPTH), RING_BYTES // frame_bytes - 1)
-        self._slots = max(1, int(depth)) + 1
-        size = _memory_bytes(num_points, self._slots)
-        os.ftruncate(self._memory_file.fileno(), size)
-        self._memory = mmap.mmap(self._memory_file.fileno(), size)
-        self._views = _frame_views(self._memory, num_points, self._slots)
+        if ring is None:
+            if depth is None:
+                frame_bytes = _memory_bytes(num_points, 1)
+                depth = min(int(save_every or DEFAULT_DEPTH), RING_BYTES // frame_bytes - 1)
+            ring, self._owns_ring = FrameRing(self._memory_file, num_points, max(1, int(depth)) + 1, device), True
+        self._ring = ring
         self._send(("init", {
             "output": str(output_path), "input": str(Path(os.path.abspath(input_path))),
             "input_metadata": _metadata_text(input_layer), "metrics": metrics,
             "meshes": [mesh.to_plain() for mesh in meshes], "num_points": num_points,
-            "slots": self._slots, "memory_bytes": size, "temporaries": temporaries,
+            "slots": ring.slots, "memory_bytes": ring.memory_bytes, "temporaries": temporaries,
             "preview": None if preview_path is None else str(preview_path), "save_every": save_every,
             "provenance": provenance, "provenance_role": provenance_role, "partial": str(partial),
             "keep_partial": bool(keep_partial),
         }))
         return self
 
-    def write(self, path, t: float, local_points: np.ndarray, extent: np.ndarray | None = None,
+    def frame_buffer(self, path) -> HostFrame:
+        """The ring's next frame of mesh ``path`` to fill (waits while the child has not authored
+        the frame it held), for :meth:`write`."""
+        return self._ring.acquire(path)
+
+    def write(self, path, t: float, local_points, extent: np.ndarray | None = None,
               author: bool = True) -> None:
-        """Hand mesh ``path``'s ``local_points`` (N, 3) at time ``t`` over, with their ``extent``
-        ((2, 3); the child computes it when not given); ``author`` as DeltaLayerWriter.write's."""
+        """Hand mesh ``path``'s frame at time ``t`` over: a :class:`HostFrame` of this writer's
+        ring (:meth:`frame_buffer`), as it is, or ``local_points`` (N, 3) copied into the ring, with
+        their ``extent`` ((2, 3); the child computes it when not given); ``author`` as
+        DeltaLayerWriter.write's.  The frame's slot is reused once the child has authored it."""
         self._receive(until=None)
-        key = str(path)
-        view = self._views[key]
-        count = view.shape[1] - 2
-        if np.shape(local_points) != (count, 3):
-            raise ValueError(f"{path}: {np.shape(local_points)} points handed over, the mesh has ({count}, 3)")
-        # The slot held frame (sent - slots); it is free once the child has authored that frame.
-        while self._frames_authored < self._frames_sent - self._slots + 1:
-            self._receive(until="authored")
-        slot = view[self._frames_sent % self._slots]
-        slot[:count] = local_points
-        if extent is not None:
-            slot[count:] = extent
-        self._send(("write", key, float(t), self._frames_sent % self._slots, extent is not None, bool(author)))
+        frame = local_points if self._ring.holds(path, local_points) else self._ring.fill(path, local_points, extent)
+        self._send(("write", str(path), float(t), frame.slot, frame.has_extent, bool(author)))
+        self._ring.claim(path, frame.slot, self, self._frames_sent + 1)
 
     def end_frame(self, t: float, author: bool = True) -> None:
         """Call after every mesh of frame ``t`` is handed over (``author``: as they were)."""
@@ -195,7 +306,11 @@ class WriterProcess:
 
     def flush(self) -> None:
         """Wait until every frame handed over is authored."""
-        while self._frames_authored < self._frames_sent:
+        self.wait_authored(self._frames_sent)
+
+    def wait_authored(self, frames: int) -> None:
+        """Wait until the child has authored the first ``frames`` frames handed over."""
+        while self._frames_authored < frames:
             self._receive(until="authored")
 
     def save(self) -> None:
@@ -238,10 +353,15 @@ class WriterProcess:
 
     def _close(self) -> None:
         self._connection.close()
-        self._views = {}
-        if self._memory is not None:
-            self._memory.close()
-        self._memory_file.close()
+        if self._owns_ring:
+            self._ring.close()
+        if self._owns_memory_file:
+            self._memory_file.close()
+
+    @property
+    def memory_file(self):
+        """The file the child maps its frames from (a pool's other writers are given it)."""
+        return self._memory_file
 
     def _send(self, message) -> None:
         try:

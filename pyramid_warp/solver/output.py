@@ -1,5 +1,6 @@
 """A solved frame's device work after the solve, so that the frame crosses to the host once: the
-output points in the mesh's local space and their extent, copied into the writer's host buffer, and
+output points in the mesh's local space and their extent, copied into the writer's host buffer (on
+the CPU device, written there by the kernels: no copy at all), and
 the frame record (largest displacement, edge-strain RMS of the output and of the input) copied into
 a small host mirror; and the rollback fallback's carried displacement.  The kernels are
 ``kernels.frame``'s; the application layer calls these and launches none itself."""
@@ -30,8 +31,9 @@ class FrameOutput:
         neighbor = model.topology.ring_neighbors[slots]
         threads = min(256, max(num_points, 1))
         with wp.ScopedDevice(device):
-            self._local_points = wp.zeros(num_points + 2, dtype=wp.vec3f)  # the points, then their extent
-            self._local_points_only = self._local_points[:num_points]
+            # The points, then their extent; on the CPU device the kernels write the host buffer itself.
+            self._in_place = wp.get_device(device).is_cpu
+            self._local_points = None if self._in_place else wp.zeros(num_points + 2, dtype=wp.vec3f)
             self._extent_partials = (wp.zeros(threads, dtype=wp.vec3d), wp.zeros(threads, dtype=wp.vec3d))
             self._strain_sample = (wp.array(owner.astype(np.int32), dtype=wp.int32),
                                    wp.array(neighbor.astype(np.int32), dtype=wp.int32),
@@ -46,15 +48,18 @@ class FrameOutput:
                 host_packed: wp.array) -> None:
         """Enqueue, without waiting: ``result`` (welded, in the solve frame) taken to the mesh's local
         space by the float64 affine ``to_local`` (row-vector 4x4, as USD's) with its extent after it, both
-        copied into ``host_packed``; and the record of ``result`` against ``target`` (the input in
-        the mesh's vertex order) and ``welded_input`` (the input in the solver's order)."""
+        copied into ``host_packed`` (or, on the CPU device, written straight into it); and the record
+        of ``result`` against ``target`` (the input in the mesh's vertex order) and ``welded_input``
+        (the input in the solver's order)."""
         device, n = self._device, self.num_points
+        packed = host_packed if self._in_place else self._local_points
         launch(KF.output_points, dim=n, device=device,
-               inputs=[result, self._representative, wp.mat44d(to_local.T), self._local_points])
+               inputs=[result, self._representative, wp.mat44d(to_local.T), packed])
         lower, upper = self._extent_partials
-        launch(KL.bounds_partials, dim=lower.shape[0], device=device, inputs=[self._local_points_only, lower, upper])
-        launch(KF.extent_finish, dim=1, device=device, inputs=[lower, upper, self._local_points, n])
-        wp.copy(host_packed, self._local_points)
+        launch(KL.bounds_partials, dim=lower.shape[0], device=device, inputs=[packed[:n], lower, upper])
+        launch(KF.extent_finish, dim=1, device=device, inputs=[lower, upper, packed, n])
+        if not self._in_place:
+            wp.copy(host_packed, self._local_points)
         owner, neighbor, rest = self._strain_sample
         launch(KF.record_partials, dim=self._record_partials.shape[0], device=device,
                inputs=[result, welded_input, target, self._representative, owner, neighbor, rest,
