@@ -56,27 +56,22 @@ def test_a_solved_frame_copies_one_array_of_points_to_the_host(tmp_path, monkeyp
     import threading
 
     from pyramid_warp import scenes
-    from pyramid_warp.app import background_writer
     from pyramid_warp.app import job as job_module
     from pyramid_warp.app.frame_loop import DeformOptions, deform
 
     scene = scenes.write_arm_scene(tmp_path / "arm.usda", frames=8)
     jobs, buffers, copies, reads, now = [], set(), [], [], {"t": 0.0}
-    real_init, real_launch, real_buffer = job_module.SkinJob.__init__, job_module.SkinJob.launch, background_writer._FrameHandoff.buffer
+    real_init, real_launch = job_module.SkinJob.__init__, job_module.SkinJob.launch
     real_copy, real_numpy = wp.copy, wp.array.numpy
 
     def init(self, *args, **kwargs):
         real_init(self, *args, **kwargs)
         jobs.append(self)
 
-    def launch(self, t, frame, target, host_points):
+    def launch(self, t, frame, target, host_points):  # host_points: the writer's buffer (its ring's, on CUDA)
         now["t"] = t
+        buffers.add(id(host_points.packed))
         return real_launch(self, t, frame, target, host_points)
-
-    def buffer(self, path):
-        frame = real_buffer(self, path)
-        buffers.add(id(frame.packed))
-        return frame
 
     def watched(t):
         return threading.current_thread() is threading.main_thread() and now["t"] >= 3.0
@@ -93,7 +88,6 @@ def test_a_solved_frame_copies_one_array_of_points_to_the_host(tmp_path, monkeyp
 
     monkeypatch.setattr(job_module.SkinJob, "__init__", init)
     monkeypatch.setattr(job_module.SkinJob, "launch", launch)
-    monkeypatch.setattr(background_writer._FrameHandoff, "buffer", buffer)
     monkeypatch.setattr(wp, "copy", copy)
     monkeypatch.setattr(wp.array, "numpy", numpy)
     deform(DeformOptions(input=scene, output=tmp_path / "out.usdc", device="cpu"))
@@ -118,30 +112,25 @@ def test_a_dynamic_frame_enqueues_its_substeps_without_waiting(tmp_path, monkeyp
     import threading
 
     from pyramid_warp import scenes
-    from pyramid_warp.app import background_writer
     from pyramid_warp.app import job as job_module
     from pyramid_warp.app.frame_loop import DeformOptions, deform
 
     scene = scenes.write_belly_scene(tmp_path / "belly.usda", frames=8)
     jobs, buffers, copies, reads, waits, phase = [], set(), [], [], [], {"t": 0.0, "launching": False}
-    real_init, real_launch, real_buffer = job_module.SkinJob.__init__, job_module.SkinJob.launch, background_writer._FrameHandoff.buffer
+    real_init, real_launch = job_module.SkinJob.__init__, job_module.SkinJob.launch
     real_copy, real_numpy, real_sync = wp.copy, wp.array.numpy, wp.synchronize_device
 
     def init(self, *args, **kwargs):
         real_init(self, *args, **kwargs)
         jobs.append(self)
 
-    def launch(self, t, frame, target, host_points):
+    def launch(self, t, frame, target, host_points):  # host_points: the writer's buffer (its ring's, on CUDA)
         phase.update(t=t, launching=True)
+        buffers.add(id(host_points.packed))
         try:
             return real_launch(self, t, frame, target, host_points)
         finally:
             phase["launching"] = False
-
-    def buffer(self, path):
-        frame = real_buffer(self, path)
-        buffers.add(id(frame.packed))
-        return frame
 
     def watched():
         return threading.current_thread() is threading.main_thread() and phase["t"] >= 3.0
@@ -163,7 +152,6 @@ def test_a_dynamic_frame_enqueues_its_substeps_without_waiting(tmp_path, monkeyp
 
     monkeypatch.setattr(job_module.SkinJob, "__init__", init)
     monkeypatch.setattr(job_module.SkinJob, "launch", launch)
-    monkeypatch.setattr(background_writer._FrameHandoff, "buffer", buffer)
     monkeypatch.setattr(wp, "copy", copy)
     monkeypatch.setattr(wp.array, "numpy", numpy)
     monkeypatch.setattr(wp, "synchronize_device", synchronize_device)

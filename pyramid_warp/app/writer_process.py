@@ -97,7 +97,8 @@ class FrameRing:
     def __init__(self, memory_file, num_points: dict, slots: int, device="cpu"):
         self.num_points = {str(path): int(count) for path, count in num_points.items()}
         self.slots = max(2, int(slots))  # one being filled while the one before is authored
-        self.memory_bytes = _memory_bytes(self.num_points, self.slots)
+        # Whole pages: what the driver page-locks.
+        self.memory_bytes = -(-_memory_bytes(self.num_points, self.slots) // mmap.PAGESIZE) * mmap.PAGESIZE
         os.ftruncate(memory_file.fileno(), self.memory_bytes)
         memory = mmap.mmap(memory_file.fileno(), self.memory_bytes)
         self._unpin = pin_host_memory(memory, device)
