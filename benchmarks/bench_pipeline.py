@@ -131,6 +131,9 @@ def measure(source: Path, folder: Path, args, settings: dict, authoring: str, wr
         "read_ms_per_frame": 1e3 * s["read_s"] / frames,
         "solve_ms_per_frame": 1e3 * s["solve_s"] / frames,
         "write_ms_per_frame": 1e3 * s["write_s"] / frames,
+        # The frame loop's hand-over itself, without what follows the last frame (write_finish_s).
+        "handoff_ms_per_frame": 1e3 * (s["write_s"] - s["write_finish_s"]) / frames,
+        "write_finish_s": s["write_finish_s"],
         "authoring_ms_per_frame": 1e3 * s.get("authoring_s", s["write_s"]) / frames,
         "authoring": s.get("authoring", "none"),
         "writers": s.get("writers", 1),
@@ -195,6 +198,8 @@ def main(argv=None) -> int:
         print(f"  per frame: read {r['read_ms_per_frame']:.2f} ms, solve {r['solve_ms_per_frame']:.2f} ms, "
               f"write {r['write_ms_per_frame']:.2f} ms (USD authoring {r['authoring_ms_per_frame']:.2f} ms, "
               f"{r['authoring']}); (read + write) / solve = {r['io_over_solve']:.2f}")
+        print(f"  write: hand-over {r['handoff_ms_per_frame']:.2f} ms a frame, then {r['write_finish_s']:.2f} s after the "
+              f"last frame (its authoring and the saves)")
         print(f"  output {r['output_mb']:.1f} MB; {r['frames_rolled_back']} frame(s) rolled back by the safeguard")
         if "device_ms_per_frame" in r:
             print(f"  device busy {r['device_ms_per_frame']:.3f} ms a frame ({r['device_activities_per_frame']:.0f} "

@@ -84,6 +84,8 @@ def test_the_shot_is_authored_in_the_child_only(arm, tmp_path, monkeypatch):
     monkeypatch.setattr(DeltaLayerWriter, "write", lambda self, *a, **k: (authored_here.append(a[1]), write(self, *a, **k)))
     report = deform(DeformOptions(input=arm, output=tmp_path / "out.usdc", device="cpu", authoring="process"))
     assert report["summary"]["authoring"] == "process" and report["summary"]["authoring_s"] > 0.0
+    # What follows the last frame (the child's last frames and its save) is part of the loop's write time.
+    assert 0.0 < report["summary"]["write_finish_s"] <= report["summary"]["write_s"]
     assert authored_here == []
     samples = layer_samples(report["output"])
     assert sorted(t for (attr, t) in samples if attr == f"{MESH}.points") == [float(t) for t in range(1, 13)]

@@ -444,7 +444,8 @@ def _deform(options: DeformOptions, progress: Progress | None, plan: OutputPlan,
         authoring.close()
         writer.finish()
         chunk_description = None if chunk is None else chunk.finish(plan, outputs, device)
-        write_s += time.perf_counter() - t5
+        write_finish_s = time.perf_counter() - t5
+        write_s += write_finish_s
 
     total_s = time.perf_counter() - t_begin
     setup_s = t_bind - t_begin - compile_s
@@ -480,6 +481,7 @@ def _deform(options: DeformOptions, progress: Progress | None, plan: OutputPlan,
             "read_s": read_s,
             "solve_s": solve_s,
             "write_s": write_s,  # the frame loop's share: handing frames over, and the last ones at the end
+            "write_finish_s": write_finish_s,  # the part of write_s after the last frame: the last frames, the saves
             "other_s": max(0.0, total_s - setup_s - compile_s - bind_s - read_s - solve_s - write_s),
             "authoring_s": authoring.busy_s,  # USD authoring, overlapped with the loop or its device work
             "authoring": authoring.mode,  # where it ran: "inline", "thread" or "process"
