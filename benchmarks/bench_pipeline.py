@@ -198,8 +198,8 @@ def main(argv=None) -> int:
         print(f"  per frame: read {r['read_ms_per_frame']:.2f} ms, solve {r['solve_ms_per_frame']:.2f} ms, "
               f"write {r['write_ms_per_frame']:.2f} ms (USD authoring {r['authoring_ms_per_frame']:.2f} ms, "
               f"{r['authoring']}); (read + write) / solve = {r['io_over_solve']:.2f}")
-        print(f"  write: hand-over {r['handoff_ms_per_frame']:.2f} ms a frame, then {r['write_finish_s']:.2f} s after the "
-              f"last frame (its authoring and the saves)")
+        print(f"  write: hand-over {r['handoff_ms_per_frame']:.2f} ms a frame, then {r['write_finish_s']:.2f} s "
+              f"after the last frame (its authoring and the saves)")
         print(f"  output {r['output_mb']:.1f} MB; {r['frames_rolled_back']} frame(s) rolled back by the safeguard")
         if "device_ms_per_frame" in r:
             print(f"  device busy {r['device_ms_per_frame']:.3f} ms a frame ({r['device_activities_per_frame']:.0f} "

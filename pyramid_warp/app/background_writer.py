@@ -16,10 +16,10 @@ runs:
   loop shares with those processes (:class:`~pyramid_warp.app.writer_process.FrameRing`), so the
   device's copy is the frame's only one; the loop's thread only says where each frame lies, once
   the next frame's device work is enqueued, and the authoring shares neither its thread nor its
-  GIL.  A thread does not do there: a frame is
-  some forty short Warp calls, each releasing the GIL and taking it back, and a thread's USD calls
-  hold it for a millisecond at a time (a new 100k-point array is that long in page faults alone),
-  so the loop would wait out nearly all of the thread's authoring (the modes' figures:
+  GIL.  A thread does not do there: a frame is some forty short Warp calls, each releasing the GIL
+  and taking it back, and a thread's USD calls hold it for a millisecond at a time (a new
+  100k-point array is that long in page faults alone), so the loop would wait out nearly all of
+  the thread's authoring (the modes' figures:
   benchmarks/RESULTS.md, "End to end").
 * Inline, on the frame loop's own thread (:class:`InlineWriter`), at the same point: on CUDA where
   no writer process can start (auto then falls back to it, saying so), or on request.

@@ -25,9 +25,9 @@ The frames come in one :class:`~pyramid_warp.app.writer_process.FrameRing` that 
 maps, filled in place by the device's copy: a frame handed to two writers (a block's neighbour) is
 not copied again, and its slot is reused once both have authored it.  A block's frames wait there
 until authored, so the ring holds ``BLOCK_FRAMES + 3`` frames a writer (about 1.1 GB for 8 writers
-of a million points), within :data:`POOL_RING_BYTES`.  Errors, signals and aborts behave as one writer's: the first error
-any writer sends surfaces at the frame loop's next call, and leaving the pool's ``with`` block
-without :meth:`WriterPool.finish` stops every writer.
+of a million points), within :data:`POOL_RING_BYTES`.  Errors, signals and aborts behave as one
+writer's: the first error any writer sends surfaces at the frame loop's next call, and leaving the
+pool's ``with`` block without :meth:`WriterPool.finish` stops every writer.
 """
 
 from __future__ import annotations
@@ -116,9 +116,10 @@ class WriterPool:
     ``flush``, ``finish``, ``abort``, ``busy_s``), for the frame loop's process hand-over.
 
     ``first`` is a writer process already started (deform starts one before reading, so that its
-    imports overlap); the others start here, mapping its memory file (the pool's one ring).  :meth:`open` takes the arguments of
-    :meth:`WriterProcess.open`, the plan having registered :func:`clip_path_for` each writer and
-    :func:`manifest_path_for` the output, and the number of frames that will be written.
+    imports overlap); the others start here, mapping its memory file (the pool's one ring).
+    :meth:`open` takes the arguments of :meth:`WriterProcess.open`, the plan having registered
+    :func:`clip_path_for` each writer and :func:`manifest_path_for` the output, and the number of
+    frames that will be written.
     """
 
     def __init__(self, first: WriterProcess, writers: int):

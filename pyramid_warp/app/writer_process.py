@@ -199,9 +199,10 @@ class WriterProcess:
     fill in place, and ``write`` hands such a frame over without copying it; any other array it
     copies into the ring, and the caller may reuse that array at once.  Up to ``depth`` frames may
     be handed over ahead of the child's authoring before the ring waits for it, so a slow child
-    holds the frame loop back instead of letting memory grow.  An error in the child surfaces at the next call (an OSError as
-    itself, anything else as WriterProcessError, with the child's traceback as its cause); ``busy_s`` is the child's time in USD
-    authoring so far.  Leaving its ``with`` block without :meth:`finish` aborts it.
+    holds the frame loop back instead of letting memory grow.  An error in the child surfaces at
+    the next call (an OSError as itself, anything else as WriterProcessError, with the child's
+    traceback as its cause); ``busy_s`` is the child's time in USD authoring so far.  Leaving its
+    ``with`` block without :meth:`finish` aborts it.
     """
 
     def __init__(self, memory_file=None):
