@@ -211,7 +211,50 @@ def test_a_frame_two_writers_are_handed_keeps_its_slot_until_both_have_authored_
                 if np.asarray(attr.Get(float(t))).tobytes() != expected[(f"{MESH}.{name}", float(t))]] == []
 
 
-def start_pool(arm: Path, output: Path, writers: int, frames: int):
+def test_a_stopped_writer_holds_only_its_own_frames_slots(arm, tmp_path, monkeypatch):
+    """Writers author out of order: with the first writer stopped on a frame, the frame loop goes
+    on handing the next block to the second through the ring's other slots, refilling none under
+    the stopped writer."""
+    stage = open_stage(arm)
+    count = len(stage.GetPrimAtPath(MESH).GetAttribute("points").Get())
+    monkeypatch.setattr(writer_pool, "POOL_RING_BYTES", 3 * (count + 2) * 12)  # a ring of 3 slots
+    frames = 2 * BLOCK_FRAMES
+    pool, plan, _ = start_pool(arm, tmp_path / "out.usdc", 2, frames, velocities=False)
+    handed = []
+
+    def points_at(t):
+        return np.arange(count * 3, dtype=np.float32).reshape(count, 3) * np.float32(t)
+
+    def hand_over(times):
+        for t in times:
+            frame = pool.frame_buffer(MESH)
+            frame.points()[:] = points_at(t)
+            frame.extent()[:] = [points_at(t).min(axis=0), points_at(t).max(axis=0)]
+            pool.write(Sdf.Path(MESH), float(t), frame)
+            pool.end_frame(float(t))
+            handed.append(t)
+
+    first = pool._writers[0]._process.pid  # block 1's writer
+    with plan, pool:
+        hand_over(range(1, BLOCK_FRAMES))
+        pool.flush()
+        os.kill(first, signal.SIGSTOP)
+        try:
+            hand_over([BLOCK_FRAMES])  # block 1's last frame, which the stopped writer holds on to
+            producer = threading.Thread(target=hand_over, args=(range(BLOCK_FRAMES + 1, frames + 1),))
+            producer.start()
+            producer.join(timeout=30)
+            assert handed == list(range(1, frames + 1))  # block 2 went by in the other two slots
+        finally:
+            os.kill(first, signal.SIGCONT)
+        pool.finish()
+        plan.commit()
+    pooled_stage = Usd.Stage.Open(str(tmp_path / "out.usdc"))
+    attr = pooled_stage.GetPrimAtPath(MESH).GetAttribute("points")
+    assert [t for t in range(1, frames + 1) if np.asarray(attr.Get(float(t))).tobytes() != points_at(t).tobytes()] == []
+
+
+def start_pool(arm: Path, output: Path, writers: int, frames: int, velocities: bool = True):
     """A WriterPool of ``writers`` over the arm's skin, opened for ``frames`` frames, with its plan
     and the skin's point count."""
     stage = open_stage(arm)
@@ -221,7 +264,8 @@ def start_pool(arm: Path, output: Path, writers: int, frames: int):
     writer_pool.register_pool_outputs(plan, output, writers)
     pool = WriterPool(writer_process.WriterProcess(), writers)
     pool.open(output, arm, stage.GetRootLayer(), read_stage_metrics(stage),
-              [MeshOutput(path=Sdf.Path(MESH), skinned=True)], {Sdf.Path(MESH): count}, plan, frames=frames)
+              [MeshOutput(path=Sdf.Path(MESH), skinned=True, velocities=velocities)], {Sdf.Path(MESH): count}, plan,
+              frames=frames)
     return pool, plan, count
 
 

@@ -166,6 +166,27 @@ def test_a_frame_filled_in_place_is_not_refilled_before_the_child_authors_it(arm
         assert samples[(f"{MESH}.extent", float(t))] == extent_of(t).astype(np.float32).tobytes()
 
 
+def test_a_writer_that_keeps_up_gets_the_same_slot_back(arm, tmp_path):
+    """The lowest free slot is taken: while the child keeps up, one slot serves every frame, its
+    pages mapped and warm in both processes (a fresh slot costs page faults in both)."""
+    count = 50
+    writer, plan = start_writer(arm, tmp_path / "out.usdc", count, depth=4)
+    slots = []
+    with plan:
+        for t in range(1, 6):
+            frame = writer.frame_buffer(MESH)
+            slots.append(frame.slot)
+            frame.points()[:] = frame_points(t, count)
+            writer.write(MESH, float(t), frame)
+            writer.end_frame(float(t))
+            writer.flush()
+        writer.finish()
+        plan.commit()
+    assert slots == [0] * 5
+    samples = layer_samples(tmp_path / "out.usdc")
+    assert [t for t in range(1, 6) if samples[(f"{MESH}.points", float(t))] != frame_points(t, count).tobytes()] == []
+
+
 @pytest.mark.cuda
 def test_the_ring_is_page_locked_for_a_cuda_device_and_its_copy_lands_as_sent():
     """On CUDA the device's copy goes straight into the memory the writers map, page-locked so that

@@ -37,6 +37,7 @@ import tempfile
 import time
 import traceback
 from multiprocessing.connection import Connection
+from multiprocessing.connection import wait as wait_for_any
 from pathlib import Path
 
 import numpy as np
@@ -86,10 +87,13 @@ def _memory_bytes(num_points: dict[str, int], slots: int) -> int:
 class FrameRing:
     """The frames handed to writer processes, in memory they all map (``memory_file``, which each
     child was given at its start): per mesh, ``slots`` :class:`HostFrame` s over that memory,
-    handed out round-robin by :meth:`acquire` to be filled in place (by the device's one copy of a
-    solved frame) and reused once every writer the frame was handed to (:meth:`claim`) has authored
-    it.  On a CUDA ``device`` the memory is page-locked where the driver allows
-    (:func:`pin_host_memory`), so that copy runs asynchronously at full speed.
+    handed out by :meth:`acquire` to be filled in place (by the device's one copy of a solved
+    frame) and reused once every writer the frame was handed to (:meth:`claim`) has authored it.
+    The lowest free slot is taken, so while the writers keep up the same few slots come back, their
+    pages mapped and warm in both processes; the frame loop waits only while every slot holds a
+    frame not yet authored (several writers author out of order).  On a CUDA ``device`` the memory
+    is page-locked where the driver allows (:func:`pin_host_memory`), so that copy runs
+    asynchronously at full speed.
 
     The memory stays mapped while any of its frames is referenced (it is never unmapped under
     one); :meth:`close` undoes the page-locking."""
@@ -107,9 +111,10 @@ class FrameRing:
             path: [HostFrame(wp.array(view[slot], dtype=wp.vec3f, device="cpu", copy=False), view.shape[1] - 2, slot)
                    for slot in range(self.slots)]
             for path, view in views.items()}
-        self._next = dict.fromkeys(self._frames, 0)
         # Per mesh and slot: (writer, frames it must have authored) for each writer handed the slot's frame.
         self._claims = {path: [[] for _ in range(self.slots)] for path in self._frames}
+        # Per mesh: the slots acquired and not handed over yet (no claim keeps them from reuse).
+        self._held = {path: set() for path in self._frames}
 
     @property
     def pinned(self) -> bool:
@@ -117,14 +122,23 @@ class FrameRing:
         return self._unpin is not None
 
     def acquire(self, path) -> HostFrame:
-        """The next frame of mesh ``path`` to fill: waits (reading the writers' answers) only while
-        every writer handed that slot's last frame has not authored it yet."""
+        """A frame of mesh ``path`` to fill: the lowest slot whose last frame every writer handed it
+        has authored, by the answers the writers have sent; while there is none, waits for the next
+        answer of a writer that still holds one.  It is the caller's until handed over
+        (:meth:`claim`)."""
         key = str(path)
-        slot = self._next[key]
-        for writer, frames in self._claims[key][slot]:
-            writer.wait_authored(frames)
-        self._claims[key][slot] = []
-        self._next[key] = (slot + 1) % self.slots
+        claims, held = self._claims[key], self._held[key]
+        while True:
+            for writer in {writer for slot_claims in claims for writer, _ in slot_claims}:
+                writer.read_answers()
+            slot = next((slot for slot in range(self.slots) if slot not in held
+                         and all(writer.has_authored(frames) for writer, frames in claims[slot])), None)
+            if slot is not None:
+                break
+            wait_for_any({writer for slot in range(self.slots) if slot not in held
+                          for writer, frames in claims[slot] if not writer.has_authored(frames)})
+        claims[slot] = []
+        held.add(slot)
         return self._frames[key][slot]
 
     def holds(self, path, frame) -> bool:
@@ -147,8 +161,11 @@ class FrameRing:
         return frame
 
     def claim(self, path, slot: int, writer: "WriterProcess", frames: int) -> None:
-        """Keep ``slot`` of mesh ``path`` from reuse until ``writer`` has authored ``frames`` frames."""
-        self._claims[str(path)][slot].append((writer, frames))
+        """``slot`` of mesh ``path`` is handed to ``writer``: keep it from reuse until that writer
+        has authored ``frames`` frames."""
+        key = str(path)
+        self._held[key].discard(slot)
+        self._claims[key][slot].append((writer, frames))
 
     def close(self) -> None:
         """Undo the page-locking (after the device's last copy into it)."""
@@ -314,6 +331,20 @@ class WriterProcess:
         """Wait until the child has authored the first ``frames`` frames handed over."""
         while self._frames_authored < frames:
             self._receive(until="authored")
+
+    def read_answers(self) -> None:
+        """Read the answers the child has sent so far, without waiting (raises its error)."""
+        self._receive(until=None)
+
+    def has_authored(self, frames: int) -> bool:
+        """Whether, by the answers read so far, the child has authored the first ``frames`` frames
+        handed over."""
+        return self._frames_authored >= frames
+
+    def fileno(self) -> int:
+        """The descriptor the child's answers arrive on (``multiprocessing.connection.wait`` on
+        several writers waits for the first answer)."""
+        return self._connection.fileno()
 
     def save(self) -> None:
         """Have the child save the frames authored so far to the layer's partial file."""
