@@ -187,6 +187,14 @@ def test_a_writer_that_keeps_up_gets_the_same_slot_back(arm, tmp_path):
     assert [t for t in range(1, 6) if samples[(f"{MESH}.points", float(t))] != frame_points(t, count).tobytes()] == []
 
 
+def test_a_ring_whose_frames_are_all_taken_says_so_instead_of_waiting_for_ever():
+    with tempfile.TemporaryFile() as memory_file:
+        ring = writer_process.FrameRing(memory_file, {MESH: 10}, 2)
+        assert [ring.acquire(MESH).slot for _ in range(2)] == [0, 1]  # taken, never handed to a writer
+        with pytest.raises(RuntimeError, match="all 2 frames of the ring are taken and none handed over"):
+            ring.acquire(MESH)
+
+
 @pytest.mark.cuda
 def test_the_ring_is_page_locked_for_a_cuda_device_and_its_copy_lands_as_sent():
     """On CUDA the device's copy goes straight into the memory the writers map, page-locked so that

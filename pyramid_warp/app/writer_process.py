@@ -128,6 +128,8 @@ class FrameRing:
         (:meth:`claim`)."""
         key = str(path)
         claims, held = self._claims[key], self._held[key]
+        if len(held) == self.slots:  # nothing to wait for: no writer holds a slot
+            raise RuntimeError(f"{path}: all {self.slots} frames of the ring are taken and none handed over")
         while True:
             for writer in {writer for slot_claims in claims for writer, _ in slot_claims}:
                 writer.read_answers()
