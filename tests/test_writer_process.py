@@ -21,7 +21,7 @@ from pxr import Sdf
 from usd_test_helpers import checkout_env, layer_samples
 
 from pyramid_warp import scenes
-from pyramid_warp.app import writer_process
+from pyramid_warp.app import frame_ring, writer_process
 from pyramid_warp.app.frame_loop import DeformOptions, deform
 from pyramid_warp.app.outputs import OutputPlan
 from pyramid_warp.app.progress import Progress
@@ -187,9 +187,17 @@ def test_a_writer_that_keeps_up_gets_the_same_slot_back(arm, tmp_path):
     assert [t for t in range(1, 6) if samples[(f"{MESH}.points", float(t))] != frame_points(t, count).tobytes()] == []
 
 
+def test_the_writer_process_starts_without_importing_warp():
+    """The child runs app/writer_process.py: Warp there would cost its start and its exit (which a
+    writer's finish waits for) tenths of a second each."""
+    code = "import sys, pyramid_warp.app.writer_process; print('warp' in sys.modules)"
+    child = subprocess.run([sys.executable, "-c", code], env=checkout_env(), capture_output=True, text=True, timeout=60)
+    assert child.stdout.split() == ["False"], child.stderr
+
+
 def test_a_ring_whose_frames_are_all_taken_says_so_instead_of_waiting_for_ever():
     with tempfile.TemporaryFile() as memory_file:
-        ring = writer_process.FrameRing(memory_file, {MESH: 10}, 2)
+        ring = frame_ring.FrameRing(memory_file, {MESH: 10}, 2)
         assert [ring.acquire(MESH).slot for _ in range(2)] == [0, 1]  # taken, never handed to a writer
         with pytest.raises(RuntimeError, match="all 2 frames of the ring are taken and none handed over"):
             ring.acquire(MESH)
@@ -202,7 +210,7 @@ def test_the_ring_is_page_locked_for_a_cuda_device_and_its_copy_lands_as_sent():
     count = 1000
     data = np.random.default_rng(0).normal(size=(count + 2, 3)).astype(np.float32)
     with tempfile.TemporaryFile() as memory_file:
-        ring = writer_process.FrameRing(memory_file, {MESH: count}, 3, "cuda:0")
+        ring = frame_ring.FrameRing(memory_file, {MESH: count}, 3, "cuda:0")
         assert ring.pinned
         frame = ring.acquire(MESH)
         wp.copy(frame.packed, wp.array(data, dtype=wp.vec3f, device="cuda:0"))

@@ -13,7 +13,7 @@ runs:
 * On CUDA, in a process of its own (:class:`ProcessHandoff` with a
   :class:`~pyramid_warp.app.writer_process.WriterProcess`, or several for a big mesh: a
   :class:`~pyramid_warp.app.writer_pool.WriterPool`): the ring's buffers are in memory the frame
-  loop shares with those processes (:class:`~pyramid_warp.app.writer_process.FrameRing`), so the
+  loop shares with those processes (:class:`~pyramid_warp.app.frame_ring.FrameRing`), so the
   device's copy is the frame's only one; the loop's thread only says where each frame lies, once
   the next frame's device work is enqueued, and the authoring shares neither its thread nor its
   GIL.  A thread does not do there: a frame is some forty short Warp calls, each releasing the GIL
@@ -49,8 +49,8 @@ _STOP = object()
 class HostFrame:
     """One mesh's solved frame as the device hands it over, in one copy: ``packed`` holds the
     mesh-local float32 points followed by the extent's min and max corners (``num_points + 2``
-    vec3f on the host, pinned on CUDA).  ``slot``: its place in a writer process's
-    :class:`~pyramid_warp.app.writer_process.FrameRing` (None: a buffer of this process's own);
+    vec3f on the host, pinned on CUDA).  ``slot``: its place in the writer processes'
+    :class:`~pyramid_warp.app.frame_ring.FrameRing` (None: a buffer of this process's own);
     ``has_extent`` False where only the points were filled in."""
 
     packed: wp.array

@@ -21,7 +21,7 @@ The composed samples are the single writer's, bit for bit, at every written time
 * The clip times map stage time to itself with a pair at every written time, so no sample is
   read at an interpolated clip time.
 
-The frames come in one :class:`~pyramid_warp.app.writer_process.FrameRing` that every writer
+The frames come in one :class:`~pyramid_warp.app.frame_ring.FrameRing` that every writer
 maps, filled in place by the device's copy: a frame handed to two writers (a block's neighbour) is
 not copied again, and its slot is reused once both have authored it.  A block's frames wait there
 until authored, so the ring holds ``BLOCK_FRAMES + 3`` frames a writer (about 1.1 GB for 8 writers
@@ -43,7 +43,8 @@ from ..errors import InputError
 from ..usd.clips import clip_manifest, clip_set, manifest_path_for
 from ..usd.provenance import PROVENANCE_KEY, TOOL, stamp_layer
 from ..usd.writer import DeltaLayerWriter, MeshOutput
-from .writer_process import FrameRing, WriterProcess
+from .frame_ring import FrameRing
+from .writer_process import WriterProcess
 
 #: Frames a writer authors in a row.  Each block costs the frame loop two more frames to hand over
 #: (its neighbours, for the velocities), so longer blocks waste less; but a block waits in its

@@ -5,7 +5,8 @@ USD authoring (new Vt arrays, the velocities and the layer's periodic saves: mil
 for 100k points; benchmarks/RESULTS.md).  A writer thread cannot take it
 off that thread's budget, because its USD calls hold the GIL a millisecond at a time
 (background_writer's module doc).  Here a child process owns the :class:`DeltaLayerWriter`; each
-mesh's frames are handed over in a :class:`FrameRing` of slots in memory both processes map, which
+mesh's frames are handed over in a :class:`~pyramid_warp.app.frame_ring.FrameRing` of slots in
+memory both processes map, which
 the device's one copy of a solved frame fills in place, and the frame loop sends a few bytes saying
 where it lies.
 
@@ -26,8 +27,6 @@ that dies never leaves it behind.  POSIX only (it passes file descriptors to the
 
 from __future__ import annotations
 
-import ctypes
-import dataclasses
 import mmap
 import os
 import socket
@@ -37,16 +36,19 @@ import tempfile
 import time
 import traceback
 from multiprocessing.connection import Connection
-from multiprocessing.connection import wait as wait_for_any
 from pathlib import Path
 
+from typing import TYPE_CHECKING
+
 import numpy as np
-import warp as wp
 from pxr import Sdf, UsdUtils
 
 from ..usd.writer import DeltaLayerWriter, MeshOutput
-from .background_writer import HostFrame
 from .input_watch import read_usdc_without_mmap
+
+if TYPE_CHECKING:
+    from .background_writer import HostFrame
+    from .frame_ring import FrameRing
 
 _VEC3F_BYTES = 12
 #: The most memory the ring of handed-over frames takes by default (it keeps at least two frames).
@@ -70,7 +72,7 @@ class _ChildTraceback(Exception):
         return "\n\n" + self.args[0]
 
 
-def _frame_views(memory, num_points: dict[str, int], slots: int) -> dict[str, np.ndarray]:
+def frame_views(memory, num_points: dict[str, int], slots: int) -> dict[str, np.ndarray]:
     """Each mesh's ring in the shared memory: (slots, num_points + 2, 3) float32, its points followed
     by their extent's min and max corners.  Both processes lay it out with this function."""
     views, offset = {}, 0
@@ -80,132 +82,9 @@ def _frame_views(memory, num_points: dict[str, int], slots: int) -> dict[str, np
     return views
 
 
-def _memory_bytes(num_points: dict[str, int], slots: int) -> int:
+def ring_bytes(num_points: dict[str, int], slots: int) -> int:
+    """The bytes of the frames' memory laid out by :func:`frame_views`."""
     return max(1, sum(slots * (count + 2) * _VEC3F_BYTES for count in num_points.values()))
-
-
-class FrameRing:
-    """The frames handed to writer processes, in memory they all map (``memory_file``, which each
-    child was given at its start): per mesh, ``slots`` :class:`HostFrame` s over that memory,
-    handed out by :meth:`acquire` to be filled in place (by the device's one copy of a solved
-    frame) and reused once every writer the frame was handed to (:meth:`claim`) has authored it.
-    The lowest free slot is taken, so while the writers keep up the same few slots come back, their
-    pages mapped and warm in both processes; the frame loop waits only while every slot holds a
-    frame not yet authored (several writers author out of order).  On a CUDA ``device`` the memory
-    is page-locked where the driver allows (:func:`pin_host_memory`), so that copy runs
-    asynchronously at full speed.
-
-    The memory stays mapped while any of its frames is referenced (it is never unmapped under
-    one); :meth:`close` undoes the page-locking."""
-
-    def __init__(self, memory_file, num_points: dict, slots: int, device="cpu"):
-        self.num_points = {str(path): int(count) for path, count in num_points.items()}
-        self.slots = max(2, int(slots))  # one being filled while the one before is authored
-        # Whole pages: what the driver page-locks.
-        self.memory_bytes = -(-_memory_bytes(self.num_points, self.slots) // mmap.PAGESIZE) * mmap.PAGESIZE
-        os.ftruncate(memory_file.fileno(), self.memory_bytes)
-        memory = mmap.mmap(memory_file.fileno(), self.memory_bytes)
-        self._unpin = pin_host_memory(memory, device)
-        views = _frame_views(memory, self.num_points, self.slots)
-        self._frames = {
-            path: [HostFrame(wp.array(view[slot], dtype=wp.vec3f, device="cpu", copy=False), view.shape[1] - 2, slot)
-                   for slot in range(self.slots)]
-            for path, view in views.items()}
-        # Per mesh and slot: (writer, frames it must have authored) for each writer handed the slot's frame.
-        self._claims = {path: [[] for _ in range(self.slots)] for path in self._frames}
-        # Per mesh: the slots acquired and not handed over yet (no claim keeps them from reuse).
-        self._held = {path: set() for path in self._frames}
-
-    @property
-    def pinned(self) -> bool:
-        """Whether the memory is page-locked for a CUDA device's copies."""
-        return self._unpin is not None
-
-    def acquire(self, path) -> HostFrame:
-        """A frame of mesh ``path`` to fill: the lowest slot whose last frame every writer handed it
-        has authored, by the answers the writers have sent; while there is none, waits for the next
-        answer of a writer that still holds one.  It is the caller's until handed over
-        (:meth:`claim`)."""
-        key = str(path)
-        claims, held = self._claims[key], self._held[key]
-        if len(held) == self.slots:  # nothing to wait for: no writer holds a slot
-            raise RuntimeError(f"{path}: all {self.slots} frames of the ring are taken and none handed over")
-        while True:
-            for writer in {writer for slot_claims in claims for writer, _ in slot_claims}:
-                writer.read_answers()
-            slot = next((slot for slot in range(self.slots) if slot not in held
-                         and all(writer.has_authored(frames) for writer, frames in claims[slot])), None)
-            if slot is not None:
-                break
-            wait_for_any({writer for slot in range(self.slots) if slot not in held
-                          for writer, frames in claims[slot] if not writer.has_authored(frames)})
-        claims[slot] = []
-        held.add(slot)
-        return self._frames[key][slot]
-
-    def holds(self, path, frame) -> bool:
-        """Whether ``frame`` is one of this ring's frames of mesh ``path``."""
-        frames = self._frames.get(str(path), ())
-        return (isinstance(frame, HostFrame) and frame.slot is not None and frame.slot < len(frames)
-                and frame.packed is frames[frame.slot].packed)
-
-    def fill(self, path, local_points, extent=None) -> HostFrame:
-        """The next frame of mesh ``path`` (:meth:`acquire`), holding a copy of ``local_points``
-        ((N, 3)) and ``extent`` ((2, 3); without it, the frame says it has none)."""
-        count = self.num_points[str(path)]
-        if np.shape(local_points) != (count, 3):
-            raise ValueError(f"{path}: {np.shape(local_points)} points handed over, the mesh has ({count}, 3)")
-        frame = self.acquire(path)
-        frame.points()[:] = local_points
-        if extent is None:
-            return dataclasses.replace(frame, has_extent=False)
-        frame.extent()[:] = extent
-        return frame
-
-    def claim(self, path, slot: int, writer: "WriterProcess", frames: int) -> None:
-        """``slot`` of mesh ``path`` is handed to ``writer``: keep it from reuse until that writer
-        has authored ``frames`` frames."""
-        key = str(path)
-        self._held[key].discard(slot)
-        self._claims[key][slot].append((writer, frames))
-
-    def close(self) -> None:
-        """Undo the page-locking (after the device's last copy into it)."""
-        if self._unpin is not None:
-            unpin, self._unpin = self._unpin, None
-            unpin()
-
-
-#: cuMemHostRegister's flag: the page-locking holds for every CUDA context.
-_CU_MEMHOSTREGISTER_PORTABLE = 1
-
-
-def pin_host_memory(memory: mmap.mmap, device):
-    """Page-lock ``memory`` for CUDA ``device``'s copies (the CUDA driver's cuMemHostRegister), as
-    Warp's pinned arrays are, so that a copy from the device into it is asynchronous and runs at
-    full speed.  Returns the function that undoes it (waiting for the device first), or None: on a
-    CPU device, or where the driver refuses (the copies into it then wait for the device)."""
-    device = wp.get_device(device)
-    if not device.is_cuda:
-        return None
-    try:
-        driver = ctypes.CDLL("libcuda.so.1")
-        register, unregister = driver.cuMemHostRegister_v2, driver.cuMemHostUnregister
-    except (OSError, AttributeError):
-        return None
-    register.argtypes, register.restype = [ctypes.c_void_p, ctypes.c_size_t, ctypes.c_uint], ctypes.c_int
-    unregister.argtypes, unregister.restype = [ctypes.c_void_p], ctypes.c_int
-    address = np.frombuffer(memory, dtype=np.uint8).ctypes.data
-    with wp.ScopedDevice(device):
-        if register(address, len(memory), _CU_MEMHOSTREGISTER_PORTABLE) != 0:
-            return None
-
-    def unpin() -> None:
-        wp.synchronize_device(device)
-        with wp.ScopedDevice(device):
-            unregister(address)
-
-    return unpin
 
 
 class WriterProcess:
@@ -213,7 +92,8 @@ class WriterProcess:
     ``end_frame``, ``save``, ``finish`` and ``abort``.
 
     Constructing it starts the child, which imports USD while the run reads and binds; :meth:`open`
-    then gives it the layer to write and the :class:`FrameRing` its frames come in (its own, or a
+    then gives it the layer to write and the :class:`~pyramid_warp.app.frame_ring.FrameRing` its
+    frames come in (its own, or a
     pool's that its ``memory_file`` maps).  :meth:`frame_buffer` gives the ring's next frame to
     fill in place, and ``write`` hands such a frame over without copying it; any other array it
     copies into the ring, and the caller may reuse that array at once.  Up to ``depth`` frames may
@@ -284,8 +164,11 @@ class WriterProcess:
         partial = plan.scratch(output_path) if partial_path is None else Path(partial_path)
         num_points = {str(path): int(count) for path, count in num_points.items()}
         if ring is None:
+            # Imported here: the child runs this module and must start without Warp.
+            from .frame_ring import FrameRing
+
             if depth is None:
-                frame_bytes = _memory_bytes(num_points, 1)
+                frame_bytes = ring_bytes(num_points, 1)
                 depth = min(int(save_every or DEFAULT_DEPTH), RING_BYTES // frame_bytes - 1)
             ring, self._owns_ring = FrameRing(self._memory_file, num_points, max(1, int(depth)) + 1, device), True
         self._ring = ring
@@ -504,7 +387,7 @@ def serve(connection: Connection, memory_fd: int) -> None:
             return
         init = message[1]
         memory = mmap.mmap(memory_fd, init["memory_bytes"])
-        views = _frame_views(memory, init["num_points"], init["slots"])
+        views = frame_views(memory, init["num_points"], init["slots"])
         input_metadata = Sdf.Layer.CreateAnonymous("input_metadata.usda")
         input_metadata.ImportFromString(init["input_metadata"])
         writer = DeltaLayerWriter(init["output"], init["input"], input_metadata, init["metrics"],

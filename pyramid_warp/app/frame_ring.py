@@ -1,0 +1,147 @@
+"""The frames handed to writer processes, in memory the frame loop and every writer process map:
+the device's one copy of a solved frame lands there (app/writer_process.py says what the child does
+with it, app/writer_pool.py how several writers share one ring).  A module apart from
+writer_process.py: the child runs that one, and starts without importing Warp."""
+
+from __future__ import annotations
+
+import ctypes
+import dataclasses
+import mmap
+import os
+from multiprocessing.connection import wait as wait_for_any
+
+from typing import TYPE_CHECKING
+
+import numpy as np
+import warp as wp
+
+from .background_writer import HostFrame
+from .writer_process import frame_views, ring_bytes
+
+if TYPE_CHECKING:
+    from .writer_process import WriterProcess
+
+
+class FrameRing:
+    """The frames handed to writer processes, in memory they all map (``memory_file``, which each
+    child was given at its start): per mesh, ``slots`` :class:`HostFrame` s over that memory,
+    handed out by :meth:`acquire` to be filled in place (by the device's one copy of a solved
+    frame) and reused once every writer the frame was handed to (:meth:`claim`) has authored it.
+    The lowest free slot is taken, so while the writers keep up the same few slots come back, their
+    pages mapped and warm in both processes; the frame loop waits only while every slot holds a
+    frame not yet authored (several writers author out of order).  On a CUDA ``device`` the memory
+    is page-locked where the driver allows (:func:`pin_host_memory`), so that copy runs
+    asynchronously at full speed.
+
+    The memory stays mapped while any of its frames is referenced (it is never unmapped under
+    one); :meth:`close` undoes the page-locking."""
+
+    def __init__(self, memory_file, num_points: dict, slots: int, device="cpu"):
+        self.num_points = {str(path): int(count) for path, count in num_points.items()}
+        self.slots = max(2, int(slots))  # one being filled while the one before is authored
+        # Whole pages: what the driver page-locks.
+        self.memory_bytes = -(-ring_bytes(self.num_points, self.slots) // mmap.PAGESIZE) * mmap.PAGESIZE
+        os.ftruncate(memory_file.fileno(), self.memory_bytes)
+        memory = mmap.mmap(memory_file.fileno(), self.memory_bytes)
+        self._unpin = pin_host_memory(memory, device)
+        views = frame_views(memory, self.num_points, self.slots)
+        self._frames = {
+            path: [HostFrame(wp.array(view[slot], dtype=wp.vec3f, device="cpu", copy=False), view.shape[1] - 2, slot)
+                   for slot in range(self.slots)]
+            for path, view in views.items()}
+        # Per mesh and slot: (writer, frames it must have authored) for each writer handed the slot's frame.
+        self._claims = {path: [[] for _ in range(self.slots)] for path in self._frames}
+        # Per mesh: the slots acquired and not handed over yet (no claim keeps them from reuse).
+        self._held = {path: set() for path in self._frames}
+
+    @property
+    def pinned(self) -> bool:
+        """Whether the memory is page-locked for a CUDA device's copies."""
+        return self._unpin is not None
+
+    def acquire(self, path) -> HostFrame:
+        """A frame of mesh ``path`` to fill: the lowest slot whose last frame every writer handed it
+        has authored, by the answers the writers have sent; while there is none, waits for the next
+        answer of a writer that still holds one.  It is the caller's until handed over
+        (:meth:`claim`)."""
+        key = str(path)
+        claims, held = self._claims[key], self._held[key]
+        if len(held) == self.slots:  # nothing to wait for: no writer holds a slot
+            raise RuntimeError(f"{path}: all {self.slots} frames of the ring are taken and none handed over")
+        while True:
+            for writer in {writer for slot_claims in claims for writer, _ in slot_claims}:
+                writer.read_answers()
+            slot = next((slot for slot in range(self.slots) if slot not in held
+                         and all(writer.has_authored(frames) for writer, frames in claims[slot])), None)
+            if slot is not None:
+                break
+            wait_for_any({writer for slot in range(self.slots) if slot not in held
+                          for writer, frames in claims[slot] if not writer.has_authored(frames)})
+        claims[slot] = []
+        held.add(slot)
+        return self._frames[key][slot]
+
+    def holds(self, path, frame) -> bool:
+        """Whether ``frame`` is one of this ring's frames of mesh ``path``."""
+        frames = self._frames.get(str(path), ())
+        return (isinstance(frame, HostFrame) and frame.slot is not None and frame.slot < len(frames)
+                and frame.packed is frames[frame.slot].packed)
+
+    def fill(self, path, local_points, extent=None) -> HostFrame:
+        """The next frame of mesh ``path`` (:meth:`acquire`), holding a copy of ``local_points``
+        ((N, 3)) and ``extent`` ((2, 3); without it, the frame says it has none)."""
+        count = self.num_points[str(path)]
+        if np.shape(local_points) != (count, 3):
+            raise ValueError(f"{path}: {np.shape(local_points)} points handed over, the mesh has ({count}, 3)")
+        frame = self.acquire(path)
+        frame.points()[:] = local_points
+        if extent is None:
+            return dataclasses.replace(frame, has_extent=False)
+        frame.extent()[:] = extent
+        return frame
+
+    def claim(self, path, slot: int, writer: "WriterProcess", frames: int) -> None:
+        """``slot`` of mesh ``path`` is handed to ``writer``: keep it from reuse until that writer
+        has authored ``frames`` frames."""
+        key = str(path)
+        self._held[key].discard(slot)
+        self._claims[key][slot].append((writer, frames))
+
+    def close(self) -> None:
+        """Undo the page-locking (after the device's last copy into it)."""
+        if self._unpin is not None:
+            unpin, self._unpin = self._unpin, None
+            unpin()
+
+
+#: cuMemHostRegister's flag: the page-locking holds for every CUDA context.
+_CU_MEMHOSTREGISTER_PORTABLE = 1
+
+
+def pin_host_memory(memory: mmap.mmap, device):
+    """Page-lock ``memory`` for CUDA ``device``'s copies (the CUDA driver's cuMemHostRegister), as
+    Warp's pinned arrays are, so that a copy from the device into it is asynchronous and runs at
+    full speed.  Returns the function that undoes it (waiting for the device first), or None: on a
+    CPU device, or where the driver refuses (the copies into it then wait for the device)."""
+    device = wp.get_device(device)
+    if not device.is_cuda:
+        return None
+    try:
+        driver = ctypes.CDLL("libcuda.so.1")
+        register, unregister = driver.cuMemHostRegister_v2, driver.cuMemHostUnregister
+    except (OSError, AttributeError):
+        return None
+    register.argtypes, register.restype = [ctypes.c_void_p, ctypes.c_size_t, ctypes.c_uint], ctypes.c_int
+    unregister.argtypes, unregister.restype = [ctypes.c_void_p], ctypes.c_int
+    address = np.frombuffer(memory, dtype=np.uint8).ctypes.data
+    with wp.ScopedDevice(device):
+        if register(address, len(memory), _CU_MEMHOSTREGISTER_PORTABLE) != 0:
+            return None
+
+    def unpin() -> None:
+        wp.synchronize_device(device)
+        with wp.ScopedDevice(device):
+            unregister(address)
+
+    return unpin
