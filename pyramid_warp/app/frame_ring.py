@@ -10,7 +10,6 @@ import dataclasses
 import mmap
 import os
 from multiprocessing.connection import wait as wait_for_any
-
 from typing import TYPE_CHECKING
 
 import numpy as np
