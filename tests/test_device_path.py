@@ -1,6 +1,7 @@
 """A frame that stays on the device: Deformer.solve(out=...) / launch agree with the host path, the
 welding runs on the device, non-finite device input is still named, and a solved frame of the
-pipeline copies one array of points (plus one small record) to the host."""
+pipeline copies one array of points (plus one small record) to the host: on CUDA, one copy into the
+writer's buffer; on the CPU device, none (its kernels write the buffer)."""
 
 from devices import ON_EVERY_DEVICE
 import meshes
@@ -55,27 +56,22 @@ def test_a_solved_frame_copies_one_array_of_points_to_the_host(tmp_path, monkeyp
     import threading
 
     from pyramid_warp import scenes
-    from pyramid_warp.app import background_writer
     from pyramid_warp.app import job as job_module
     from pyramid_warp.app.frame_loop import DeformOptions, deform
 
     scene = scenes.write_arm_scene(tmp_path / "arm.usda", frames=8)
     jobs, buffers, copies, reads, now = [], set(), [], [], {"t": 0.0}
-    real_init, real_launch, real_buffer = job_module.SkinJob.__init__, job_module.SkinJob.launch, background_writer._FrameHandoff.buffer
+    real_init, real_launch = job_module.SkinJob.__init__, job_module.SkinJob.launch
     real_copy, real_numpy = wp.copy, wp.array.numpy
 
     def init(self, *args, **kwargs):
         real_init(self, *args, **kwargs)
         jobs.append(self)
 
-    def launch(self, t, frame, target, host_points):
+    def launch(self, t, frame, target, host_points):  # host_points: the writer's buffer (its ring's, on CUDA)
         now["t"] = t
+        buffers.add(id(host_points.packed))
         return real_launch(self, t, frame, target, host_points)
-
-    def buffer(self, path):
-        frame = real_buffer(self, path)
-        buffers.add(id(frame.packed))
-        return frame
 
     def watched(t):
         return threading.current_thread() is threading.main_thread() and now["t"] >= 3.0
@@ -92,7 +88,6 @@ def test_a_solved_frame_copies_one_array_of_points_to_the_host(tmp_path, monkeyp
 
     monkeypatch.setattr(job_module.SkinJob, "__init__", init)
     monkeypatch.setattr(job_module.SkinJob, "launch", launch)
-    monkeypatch.setattr(background_writer._FrameHandoff, "buffer", buffer)
     monkeypatch.setattr(wp, "copy", copy)
     monkeypatch.setattr(wp.array, "numpy", numpy)
     deform(DeformOptions(input=scene, output=tmp_path / "out.usdc", device="cpu"))
@@ -102,7 +97,8 @@ def test_a_solved_frame_copies_one_array_of_points_to_the_host(tmp_path, monkeyp
     mirrors = {id(solver._control_host), id(solver._residuals_host), id(solver._energies_host)}
     frames = 6  # frames 3 to 8
     to_buffers = [n for dest, n in copies if dest in buffers]
-    assert to_buffers == [job.skin.num_points + 2] * frames  # the points and their extent, in one copy
+    one_copy = 0 if wp.get_device(job.deformer.device).is_cpu else 1  # on the CPU the kernels write the buffer
+    assert to_buffers == [job.skin.num_points + 2] * frames * one_copy  # the points and their extent, in one copy
     assert [dest for dest, _ in copies if dest in records] == [id(job.output.record_host)] * frames
     assert set(reads) <= records | mirrors, "a solved frame read a device array back"
 
@@ -116,30 +112,25 @@ def test_a_dynamic_frame_enqueues_its_substeps_without_waiting(tmp_path, monkeyp
     import threading
 
     from pyramid_warp import scenes
-    from pyramid_warp.app import background_writer
     from pyramid_warp.app import job as job_module
     from pyramid_warp.app.frame_loop import DeformOptions, deform
 
     scene = scenes.write_belly_scene(tmp_path / "belly.usda", frames=8)
     jobs, buffers, copies, reads, waits, phase = [], set(), [], [], [], {"t": 0.0, "launching": False}
-    real_init, real_launch, real_buffer = job_module.SkinJob.__init__, job_module.SkinJob.launch, background_writer._FrameHandoff.buffer
+    real_init, real_launch = job_module.SkinJob.__init__, job_module.SkinJob.launch
     real_copy, real_numpy, real_sync = wp.copy, wp.array.numpy, wp.synchronize_device
 
     def init(self, *args, **kwargs):
         real_init(self, *args, **kwargs)
         jobs.append(self)
 
-    def launch(self, t, frame, target, host_points):
+    def launch(self, t, frame, target, host_points):  # host_points: the writer's buffer (its ring's, on CUDA)
         phase.update(t=t, launching=True)
+        buffers.add(id(host_points.packed))
         try:
             return real_launch(self, t, frame, target, host_points)
         finally:
             phase["launching"] = False
-
-    def buffer(self, path):
-        frame = real_buffer(self, path)
-        buffers.add(id(frame.packed))
-        return frame
 
     def watched():
         return threading.current_thread() is threading.main_thread() and phase["t"] >= 3.0
@@ -161,7 +152,6 @@ def test_a_dynamic_frame_enqueues_its_substeps_without_waiting(tmp_path, monkeyp
 
     monkeypatch.setattr(job_module.SkinJob, "__init__", init)
     monkeypatch.setattr(job_module.SkinJob, "launch", launch)
-    monkeypatch.setattr(background_writer._FrameHandoff, "buffer", buffer)
     monkeypatch.setattr(wp, "copy", copy)
     monkeypatch.setattr(wp.array, "numpy", numpy)
     monkeypatch.setattr(wp, "synchronize_device", synchronize_device)
@@ -176,7 +166,8 @@ def test_a_dynamic_frame_enqueues_its_substeps_without_waiting(tmp_path, monkeyp
              id(stepper._measure_host), id(state.report_counts), id(state.report_deepest), id(state.candidate_count)}
     small |= {id(a) for slot in stepper._records.host_slots for a in slot}
     frames = 6  # frames 3 to 8
-    assert [n for dest, n in copies if dest in buffers] == [job.skin.num_points + 2] * frames  # points and extent
+    one_copy = 0 if wp.get_device(device).is_cpu else 1  # on the CPU the kernels write the buffer
+    assert [n for dest, n in copies if dest in buffers] == [job.skin.num_points + 2] * frames * one_copy
     assert not any(launching for _, launching in reads) and not any(waits), "a frame waited while enqueued"
     # The writer's host buffers are read where it authors them (on this thread, inline, on CUDA).
     assert {array for array, _ in reads} <= small | buffers, "a dynamic frame read a device array back"

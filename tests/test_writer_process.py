@@ -8,6 +8,7 @@ import os
 import signal
 import subprocess
 import sys
+import tempfile
 import textwrap
 import threading
 import time
@@ -15,11 +16,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import warp as wp
 from pxr import Sdf
 from usd_test_helpers import checkout_env, layer_samples
 
 from pyramid_warp import scenes
-from pyramid_warp.app import writer_process
+from pyramid_warp.app import frame_ring, writer_process
 from pyramid_warp.app.frame_loop import DeformOptions, deform
 from pyramid_warp.app.outputs import OutputPlan
 from pyramid_warp.app.progress import Progress
@@ -82,6 +84,8 @@ def test_the_shot_is_authored_in_the_child_only(arm, tmp_path, monkeypatch):
     monkeypatch.setattr(DeltaLayerWriter, "write", lambda self, *a, **k: (authored_here.append(a[1]), write(self, *a, **k)))
     report = deform(DeformOptions(input=arm, output=tmp_path / "out.usdc", device="cpu", authoring="process"))
     assert report["summary"]["authoring"] == "process" and report["summary"]["authoring_s"] > 0.0
+    # What follows the last frame (the child's last frames and its save) is part of the loop's write time.
+    assert 0.0 < report["summary"]["write_finish_s"] <= report["summary"]["write_s"]
     assert authored_here == []
     samples = layer_samples(report["output"])
     assert sorted(t for (attr, t) in samples if attr == f"{MESH}.points") == [float(t) for t in range(1, 13)]
@@ -117,6 +121,103 @@ def test_a_stopped_child_holds_the_frame_loop_back_after_its_ring(arm, tmp_path)
     samples = layer_samples(tmp_path / "out.usdc")
     for t in range(1, 10):  # each frame as handed over, not a later frame that reused its slot
         assert samples[(f"{MESH}.points", float(t))] == frame_points(t, count).tobytes()
+
+
+def test_a_frame_filled_in_place_is_not_refilled_before_the_child_authors_it(arm, tmp_path):
+    """The frame loop fills the ring's frames in place (the device's one copy lands there) and hands
+    them over uncopied: with the child stopped, it waits for a slot once every slot holds a frame
+    not yet authored, and never refills a frame under the child."""
+    count, depth = 50, 2
+    writer, plan = start_writer(arm, tmp_path / "out.usdc", count, depth)
+    handed = []
+
+    def extent_of(t):
+        points = frame_points(t, count)
+        return np.array([points.min(axis=0), points.max(axis=0)])
+
+    def hand_over(frames):
+        for t in frames:
+            frame = writer.frame_buffer(MESH)
+            frame.points()[:] = frame_points(t, count)
+            frame.extent()[:] = extent_of(t)
+            writer.write(MESH, float(t), frame)
+            writer.end_frame(float(t))
+            handed.append(t)
+
+    with plan:
+        hand_over([1])
+        writer.flush()
+        os.kill(writer._process.pid, signal.SIGSTOP)
+        try:
+            producer = threading.Thread(target=hand_over, args=(range(2, 10),))
+            producer.start()
+            time.sleep(1.0)
+            # depth + 1 slots: frame 1's is free again (authored), frames 2 to 4 fill them, frame 5 waits.
+            assert handed == [1, 2, 3, 4]
+        finally:
+            os.kill(writer._process.pid, signal.SIGCONT)
+        producer.join(timeout=60)
+        assert handed == list(range(1, 10))
+        writer.finish()
+        plan.commit()
+    samples = layer_samples(tmp_path / "out.usdc")
+    for t in range(1, 10):  # each frame as it was filled, not a later frame that reused its slot
+        assert samples[(f"{MESH}.points", float(t))] == frame_points(t, count).tobytes()
+        assert samples[(f"{MESH}.extent", float(t))] == extent_of(t).astype(np.float32).tobytes()
+
+
+def test_a_writer_that_keeps_up_gets_the_same_slot_back(arm, tmp_path):
+    """The lowest free slot is taken: while the child keeps up, one slot serves every frame, its
+    pages mapped and warm in both processes (a fresh slot costs page faults in both)."""
+    count = 50
+    writer, plan = start_writer(arm, tmp_path / "out.usdc", count, depth=4)
+    slots = []
+    with plan:
+        for t in range(1, 6):
+            frame = writer.frame_buffer(MESH)
+            slots.append(frame.slot)
+            frame.points()[:] = frame_points(t, count)
+            writer.write(MESH, float(t), frame)
+            writer.end_frame(float(t))
+            writer.flush()
+        writer.finish()
+        plan.commit()
+    assert slots == [0] * 5
+    samples = layer_samples(tmp_path / "out.usdc")
+    assert [t for t in range(1, 6) if samples[(f"{MESH}.points", float(t))] != frame_points(t, count).tobytes()] == []
+
+
+def test_the_writer_process_starts_without_importing_warp():
+    """The child runs app/writer_process.py: Warp there would cost its start and its exit (which a
+    writer's finish waits for) tenths of a second each."""
+    code = "import sys, pyramid_warp.app.writer_process; print('warp' in sys.modules)"
+    child = subprocess.run([sys.executable, "-c", code], env=checkout_env(), capture_output=True, text=True, timeout=60)
+    assert child.stdout.split() == ["False"], child.stderr
+
+
+def test_a_ring_whose_frames_are_all_taken_says_so_instead_of_waiting_for_ever():
+    with tempfile.TemporaryFile() as memory_file:
+        ring = frame_ring.FrameRing(memory_file, {MESH: 10}, 2)
+        assert [ring.acquire(MESH).slot for _ in range(2)] == [0, 1]  # taken, never handed to a writer
+        with pytest.raises(RuntimeError, match="all 2 frames of the ring are taken and none handed over"):
+            ring.acquire(MESH)
+
+
+@pytest.mark.cuda
+def test_the_ring_is_page_locked_for_a_cuda_device_and_its_copy_lands_as_sent():
+    """On CUDA the device's copy goes straight into the memory the writers map, page-locked so that
+    it is asynchronous."""
+    count = 1000
+    data = np.random.default_rng(0).normal(size=(count + 2, 3)).astype(np.float32)
+    with tempfile.TemporaryFile() as memory_file:
+        ring = frame_ring.FrameRing(memory_file, {MESH: count}, 3, "cuda:0")
+        assert ring.pinned
+        frame = ring.acquire(MESH)
+        wp.copy(frame.packed, wp.array(data, dtype=wp.vec3f, device="cuda:0"))
+        wp.synchronize_device("cuda:0")
+        assert frame.packed.numpy().tobytes() == data.tobytes()
+        ring.close()
+        assert not ring.pinned
 
 
 def test_an_error_in_the_child_comes_back_with_its_traceback(arm, tmp_path):
@@ -185,7 +286,7 @@ def test_a_parent_that_dies_takes_its_writer_process_with_it(arm, tmp_path):
     parent = subprocess.run([sys.executable, "-c", script], env=checkout_env(), capture_output=True, text=True,
                             timeout=120)
     assert parent.returncode == -signal.SIGKILL, parent.stderr
-    child = int(parent.stdout.split()[0])
+    child = int(parent.stdout.split()[-1])  # after Warp's start-up lines
     deadline = time.monotonic() + 30
     while state_of(child) not in (None, "Z") and time.monotonic() < deadline:
         time.sleep(0.05)

@@ -362,10 +362,10 @@ def _deform(options: DeformOptions, progress: Progress | None, plan: OutputPlan,
     partial = {"partial_path": state_files.frames, "keep_partial": True} if keeps_state else {}
     if writers > 1:
         writer = pool.open(*delta, num_points, plan, len(times), preview_path=preview_path,
-                           save_every=options.save_every, provenance=provenance)
+                           save_every=options.save_every, provenance=provenance, device=device)
     elif process is not None:
         writer = process.open(*delta, num_points, plan, preview_path=preview_path, save_every=options.save_every,
-                              provenance=provenance, **partial)
+                              provenance=provenance, device=device, **partial)
     else:
         writer = DeltaLayerWriter(*delta, plan, preview_path=preview_path, save_every=options.save_every,
                                   provenance=provenance, **partial)
@@ -445,7 +445,8 @@ def _deform(options: DeformOptions, progress: Progress | None, plan: OutputPlan,
         authoring.close()
         writer.finish()
         chunk_description = None if chunk is None else chunk.finish(plan, outputs, device)
-        write_s += time.perf_counter() - t5
+        write_finish_s = time.perf_counter() - t5
+        write_s += write_finish_s
 
     total_s = time.perf_counter() - t_begin
     setup_s = t_bind - t_begin - compile_s
@@ -481,6 +482,7 @@ def _deform(options: DeformOptions, progress: Progress | None, plan: OutputPlan,
             "read_s": read_s,
             "solve_s": solve_s,
             "write_s": write_s,  # the frame loop's share: handing frames over, and the last ones at the end
+            "write_finish_s": write_finish_s,  # the part of write_s after the last frame: the last frames, the saves
             "other_s": max(0.0, total_s - setup_s - compile_s - bind_s - read_s - solve_s - write_s),
             "authoring_s": authoring.busy_s,  # USD authoring, overlapped with the loop or its device work
             "authoring": authoring.mode,  # where it ran: "inline", "thread" or "process"

@@ -4,9 +4,11 @@ Once the solve is one captured CUDA graph, what is left of a frame on the frame 
 USD authoring (new Vt arrays, the velocities and the layer's periodic saves: milliseconds a frame
 for 100k points; benchmarks/RESULTS.md).  A writer thread cannot take it
 off that thread's budget, because its USD calls hold the GIL a millisecond at a time
-(background_writer's module doc).  Here a child process owns the :class:`DeltaLayerWriter`; the
-frame loop copies each mesh's frame into a ring of slots in memory both processes map, and sends a
-few bytes saying where it lies.
+(background_writer's module doc).  Here a child process owns the :class:`DeltaLayerWriter`; each
+mesh's frames are handed over in a :class:`~pyramid_warp.app.frame_ring.FrameRing` of slots in
+memory both processes map, which
+the device's one copy of a solved frame fills in place, and the frame loop sends a few bytes saying
+where it lies.
 
 Messages are pickled tuples over a socket pair, answered in order::
 
@@ -36,11 +38,17 @@ import traceback
 from multiprocessing.connection import Connection
 from pathlib import Path
 
+from typing import TYPE_CHECKING
+
 import numpy as np
 from pxr import Sdf, UsdUtils
 
 from ..usd.writer import DeltaLayerWriter, MeshOutput
 from .input_watch import read_usdc_without_mmap
+
+if TYPE_CHECKING:
+    from .background_writer import HostFrame
+    from .frame_ring import FrameRing
 
 _VEC3F_BYTES = 12
 #: The most memory the ring of handed-over frames takes by default (it keeps at least two frames).
@@ -64,7 +72,7 @@ class _ChildTraceback(Exception):
         return "\n\n" + self.args[0]
 
 
-def _frame_views(memory, num_points: dict[str, int], slots: int) -> dict[str, np.ndarray]:
+def frame_views(memory, num_points: dict[str, int], slots: int) -> dict[str, np.ndarray]:
     """Each mesh's ring in the shared memory: (slots, num_points + 2, 3) float32, its points followed
     by their extent's min and max corners.  Both processes lay it out with this function."""
     views, offset = {}, 0
@@ -74,7 +82,8 @@ def _frame_views(memory, num_points: dict[str, int], slots: int) -> dict[str, np
     return views
 
 
-def _memory_bytes(num_points: dict[str, int], slots: int) -> int:
+def ring_bytes(num_points: dict[str, int], slots: int) -> int:
+    """The bytes of the frames' memory laid out by :func:`frame_views`."""
     return max(1, sum(slots * (count + 2) * _VEC3F_BYTES for count in num_points.values()))
 
 
@@ -83,24 +92,30 @@ class WriterProcess:
     ``end_frame``, ``save``, ``finish`` and ``abort``.
 
     Constructing it starts the child, which imports USD while the run reads and binds; :meth:`open`
-    then gives it the layer to write.  ``write`` copies the frame into the shared ring and returns;
-    the caller may reuse its array at once.  Up to ``depth`` frames may be handed over ahead of the
-    child's authoring before ``write`` waits for it, so a slow child holds the frame loop back
-    instead of letting memory grow.  An error in the child surfaces at the next call (an OSError as
-    itself, anything else as WriterProcessError, with the child's traceback as its cause); ``busy_s`` is the child's time in USD
-    authoring so far.  Leaving its ``with`` block without :meth:`finish` aborts it.
+    then gives it the layer to write and the :class:`~pyramid_warp.app.frame_ring.FrameRing` its
+    frames come in (its own, or a
+    pool's that its ``memory_file`` maps).  :meth:`frame_buffer` gives the ring's next frame to
+    fill in place, and ``write`` hands such a frame over without copying it; any other array it
+    copies into the ring, and the caller may reuse that array at once.  Up to ``depth`` frames may
+    be handed over ahead of the child's authoring before the ring waits for it, so a slow child
+    holds the frame loop back instead of letting memory grow.  An error in the child surfaces at
+    the next call (an OSError as itself, anything else as WriterProcessError, with the child's
+    traceback as its cause); ``busy_s`` is the child's time in USD authoring so far.  Leaving its
+    ``with`` block without :meth:`finish` aborts it.
     """
 
-    def __init__(self):
+    def __init__(self, memory_file=None):
         self._ready = False
         self._frames_sent = 0
         self._frames_authored = 0
         self.busy_s = 0.0
-        self._views = {}
-        self._memory = None
+        self._ring = None
+        self._owns_ring = False
         self._finished = False
         # Sized in open(); the descriptor is the child's from the start, a resize reaches it too.
-        self._memory_file = _anonymous_file()
+        # Writers of one pool share the first one's (their frames come in one ring).
+        self._memory_file = _anonymous_file() if memory_file is None else memory_file
+        self._owns_memory_file = memory_file is None
         ours, theirs = socket.socketpair()
         try:
             self._executable = python_executable()
@@ -130,13 +145,15 @@ class WriterProcess:
     def open(self, output_path, input_path, input_layer, metrics, meshes: list[MeshOutput], num_points: dict,
              plan, preview_path=None, save_every: int | None = None, provenance: dict | None = None,
              partial_path=None, keep_partial: bool = False, depth: int | None = None,
-             provenance_role: str = "delta") -> "WriterProcess":
+             provenance_role: str = "delta", device="cpu", ring: FrameRing | None = None) -> "WriterProcess":
         """Have the child start the layer, as ``DeltaLayerWriter(output_path, input_path,
         input_layer, metrics, meshes, plan, preview_path, save_every, provenance, partial_path,
         keep_partial, provenance_role)`` would; ``num_points`` gives each mesh's point count.  ``depth``: how many
         frames the loop may run ahead; by default ``save_every`` or :data:`DEFAULT_DEPTH` (the
         child's saves come in bursts, and the loop keeps going meanwhile), within
-        :data:`RING_BYTES`.  Returns this writer."""
+        :data:`RING_BYTES`.  The frames come in a ring of ``depth + 1`` slots, page-locked for a
+        CUDA ``device``; or in ``ring``, a pool's over this writer's ``memory_file``.  Returns this
+        writer."""
         self.wait_ready()
         output_path = Path(os.path.abspath(output_path))
         preview_path = None if preview_path is None else Path(os.path.abspath(preview_path))
@@ -146,43 +163,41 @@ class WriterProcess:
             temporaries[str(preview_path)] = str(plan.temporary(preview_path))
         partial = plan.scratch(output_path) if partial_path is None else Path(partial_path)
         num_points = {str(path): int(count) for path, count in num_points.items()}
-        if depth is None:
-            frame_bytes = _memory_bytes(num_points, 1)
-            depth = min(int(save_every or DEFAULT_DEPTH), RING_BYTES // frame_bytes - 1)
-        self._slots = max(1, int(depth)) + 1
-        size = _memory_bytes(num_points, self._slots)
-        os.ftruncate(self._memory_file.fileno(), size)
-        self._memory = mmap.mmap(self._memory_file.fileno(), size)
-        self._views = _frame_views(self._memory, num_points, self._slots)
+        if ring is None:
+            # Imported here: the child runs this module and must start without Warp.
+            from .frame_ring import FrameRing
+
+            if depth is None:
+                frame_bytes = ring_bytes(num_points, 1)
+                depth = min(int(save_every or DEFAULT_DEPTH), RING_BYTES // frame_bytes - 1)
+            ring, self._owns_ring = FrameRing(self._memory_file, num_points, max(1, int(depth)) + 1, device), True
+        self._ring = ring
         self._send(("init", {
             "output": str(output_path), "input": str(Path(os.path.abspath(input_path))),
             "input_metadata": _metadata_text(input_layer), "metrics": metrics,
             "meshes": [mesh.to_plain() for mesh in meshes], "num_points": num_points,
-            "slots": self._slots, "memory_bytes": size, "temporaries": temporaries,
+            "slots": ring.slots, "memory_bytes": ring.memory_bytes, "temporaries": temporaries,
             "preview": None if preview_path is None else str(preview_path), "save_every": save_every,
             "provenance": provenance, "provenance_role": provenance_role, "partial": str(partial),
             "keep_partial": bool(keep_partial),
         }))
         return self
 
-    def write(self, path, t: float, local_points: np.ndarray, extent: np.ndarray | None = None,
+    def frame_buffer(self, path) -> HostFrame:
+        """The ring's next frame of mesh ``path`` to fill (waits while the child has not authored
+        the frame it held), for :meth:`write`."""
+        return self._ring.acquire(path)
+
+    def write(self, path, t: float, local_points, extent: np.ndarray | None = None,
               author: bool = True) -> None:
-        """Hand mesh ``path``'s ``local_points`` (N, 3) at time ``t`` over, with their ``extent``
-        ((2, 3); the child computes it when not given); ``author`` as DeltaLayerWriter.write's."""
+        """Hand mesh ``path``'s frame at time ``t`` over: a :class:`HostFrame` of this writer's
+        ring (:meth:`frame_buffer`), as it is, or ``local_points`` (N, 3) copied into the ring, with
+        their ``extent`` ((2, 3); the child computes it when not given); ``author`` as
+        DeltaLayerWriter.write's.  The frame's slot is reused once the child has authored it."""
         self._receive(until=None)
-        key = str(path)
-        view = self._views[key]
-        count = view.shape[1] - 2
-        if np.shape(local_points) != (count, 3):
-            raise ValueError(f"{path}: {np.shape(local_points)} points handed over, the mesh has ({count}, 3)")
-        # The slot held frame (sent - slots); it is free once the child has authored that frame.
-        while self._frames_authored < self._frames_sent - self._slots + 1:
-            self._receive(until="authored")
-        slot = view[self._frames_sent % self._slots]
-        slot[:count] = local_points
-        if extent is not None:
-            slot[count:] = extent
-        self._send(("write", key, float(t), self._frames_sent % self._slots, extent is not None, bool(author)))
+        frame = local_points if self._ring.holds(path, local_points) else self._ring.fill(path, local_points, extent)
+        self._send(("write", str(path), float(t), frame.slot, frame.has_extent, bool(author)))
+        self._ring.claim(path, frame.slot, self, self._frames_sent + 1)
 
     def end_frame(self, t: float, author: bool = True) -> None:
         """Call after every mesh of frame ``t`` is handed over (``author``: as they were)."""
@@ -195,8 +210,26 @@ class WriterProcess:
 
     def flush(self) -> None:
         """Wait until every frame handed over is authored."""
-        while self._frames_authored < self._frames_sent:
+        self.wait_authored(self._frames_sent)
+
+    def wait_authored(self, frames: int) -> None:
+        """Wait until the child has authored the first ``frames`` frames handed over."""
+        while self._frames_authored < frames:
             self._receive(until="authored")
+
+    def read_answers(self) -> None:
+        """Read the answers the child has sent so far, without waiting (raises its error)."""
+        self._receive(until=None)
+
+    def has_authored(self, frames: int) -> bool:
+        """Whether, by the answers read so far, the child has authored the first ``frames`` frames
+        handed over."""
+        return self._frames_authored >= frames
+
+    def fileno(self) -> int:
+        """The descriptor the child's answers arrive on (``multiprocessing.connection.wait`` on
+        several writers waits for the first answer)."""
+        return self._connection.fileno()
 
     def save(self) -> None:
         """Have the child save the frames authored so far to the layer's partial file."""
@@ -238,10 +271,15 @@ class WriterProcess:
 
     def _close(self) -> None:
         self._connection.close()
-        self._views = {}
-        if self._memory is not None:
-            self._memory.close()
-        self._memory_file.close()
+        if self._owns_ring:
+            self._ring.close()
+        if self._owns_memory_file:
+            self._memory_file.close()
+
+    @property
+    def memory_file(self):
+        """The file the child maps its frames from (a pool's other writers are given it)."""
+        return self._memory_file
 
     def _send(self, message) -> None:
         try:
@@ -349,7 +387,7 @@ def serve(connection: Connection, memory_fd: int) -> None:
             return
         init = message[1]
         memory = mmap.mmap(memory_fd, init["memory_bytes"])
-        views = _frame_views(memory, init["num_points"], init["slots"])
+        views = frame_views(memory, init["num_points"], init["slots"])
         input_metadata = Sdf.Layer.CreateAnonymous("input_metadata.usda")
         input_metadata.ImportFromString(init["input_metadata"])
         writer = DeltaLayerWriter(init["output"], init["input"], input_metadata, init["metrics"],
