@@ -10,16 +10,12 @@ import dataclasses
 import mmap
 import os
 from multiprocessing.connection import wait as wait_for_any
-from typing import TYPE_CHECKING
 
 import numpy as np
 import warp as wp
 
 from .background_writer import HostFrame
-from .writer_process import frame_views, ring_bytes
-
-if TYPE_CHECKING:
-    from .writer_process import WriterProcess
+from .frame_layout import frame_views, ring_bytes
 
 
 class FrameRing:
@@ -100,9 +96,10 @@ class FrameRing:
         frame.extent()[:] = extent
         return frame
 
-    def claim(self, path, slot: int, writer: "WriterProcess", frames: int) -> None:
-        """``slot`` of mesh ``path`` is handed to ``writer``: keep it from reuse until that writer
-        has authored ``frames`` frames."""
+    def claim(self, path, slot: int, writer, frames: int) -> None:
+        """``slot`` of mesh ``path`` is handed to ``writer`` (a WriterProcess: its ``read_answers``
+        and ``has_authored`` are what the ring asks of it): keep it from reuse until that writer has
+        authored ``frames`` frames."""
         key = str(path)
         self._held[key].discard(slot)
         self._claims[key][slot].append((writer, frames))

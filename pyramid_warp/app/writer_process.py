@@ -44,13 +44,13 @@ import numpy as np
 from pxr import Sdf, UsdUtils
 
 from ..usd.writer import DeltaLayerWriter, MeshOutput
+from .frame_layout import frame_views, ring_bytes
 from .input_watch import read_usdc_without_mmap
 
 if TYPE_CHECKING:
     from .background_writer import HostFrame
     from .frame_ring import FrameRing
 
-_VEC3F_BYTES = 12
 #: The most memory the ring of handed-over frames takes by default (it keeps at least two frames).
 RING_BYTES = 256 << 20
 #: How many frames the loop may run ahead of the child's authoring when the layer saves by bytes.
@@ -70,21 +70,6 @@ class _ChildTraceback(Exception):
 
     def __str__(self) -> str:
         return "\n\n" + self.args[0]
-
-
-def frame_views(memory, num_points: dict[str, int], slots: int) -> dict[str, np.ndarray]:
-    """Each mesh's ring in the shared memory: (slots, num_points + 2, 3) float32, its points followed
-    by their extent's min and max corners.  Both processes lay it out with this function."""
-    views, offset = {}, 0
-    for path, count in num_points.items():
-        views[path] = np.ndarray((slots, count + 2, 3), dtype=np.float32, buffer=memory, offset=offset)
-        offset += slots * (count + 2) * _VEC3F_BYTES
-    return views
-
-
-def ring_bytes(num_points: dict[str, int], slots: int) -> int:
-    """The bytes of the frames' memory laid out by :func:`frame_views`."""
-    return max(1, sum(slots * (count + 2) * _VEC3F_BYTES for count in num_points.values()))
 
 
 class WriterProcess:
