@@ -65,11 +65,12 @@ LOOP_CONTROL_MODULE = "pyramid_warp.kernels.loop_control"
 SWEEP_KERNEL = "pyramid_iteration"
 
 
-def bent_tube(points: int, bend_degrees: float, segments: int = SEGMENTS):
-    """The closed tube of about ``points`` points, ``segments`` a ring (the valence of its caps'
-    centre vertices), and its pose with the far half turned about Z."""
-    rings = max(points // segments, 2)
-    rest, counts, indices = scenes.tube_mesh(rings, segments, 30.0, 4.0)
+def bent_tube(points: int, bend_degrees: float, segments: int = SEGMENTS, cap: str = "fan"):
+    """The closed tube of about ``points`` points, ``segments`` a ring, its ends closed as ``cap``
+    says (``scenes.TUBE_CAPS``: a fan's centre has ``segments`` neighbours), and its pose with the far
+    half turned about Z."""
+    rings = max((points - 2 * scenes.cap_points(segments, cap)) // segments, 2)
+    rest, counts, indices = scenes.tube_mesh(rings, segments, 30.0, 4.0, cap=cap)
     share = np.clip((rest[:, 0] - 10.0) / 10.0, 0.0, 1.0)[:, None]  # 0 before the elbow, 1 after
     pivot = np.array([15.0, 0.0, 0.0])
     pose = (1.0 - share) * rest + share * ((rest - pivot) @ scenes.rotation_z(bend_degrees) + pivot)
@@ -159,8 +160,8 @@ def kernel_rows(seconds: dict, calls: dict, solves: int) -> list[dict]:
 
 
 def profile(points: int, constraints: str, settings: dict, device, solves: int, bend: float,
-            segments: int = SEGMENTS) -> dict:
-    rest, counts, indices, pose = bent_tube(points, bend, segments)
+            segments: int = SEGMENTS, cap: str = "fan") -> dict:
+    rest, counts, indices, pose = bent_tube(points, bend, segments, cap)
     config = pw.SolverConfig(**{**CONSTRAINT_SETS[constraints], **settings})
     began = time.perf_counter()
     deformer = pw.Deformer(rest, counts, indices, config=config, device=str(device))
@@ -171,7 +172,7 @@ def profile(points: int, constraints: str, settings: dict, device, solves: int, 
         deformer.solve(pose_device, out=result)
     stats = deformer.stats
     wp.synchronize_device(device)
-    record = dict(constraints=constraints, settings=settings, vertices=deformer.num_solver_points, segments=segments,
+    record = dict(constraints=constraints, settings=settings, vertices=deformer.num_solver_points, segments=segments, cap=cap,
                   hinges=deformer.solver.hinges.count if deformer.solver.hinges is not None else 0,
                   iterations=stats.iterations, rollbacks=stats.rollbacks, rho=stats.rho,
                   final_residual=stats.final_residual, bind_s=bind_s)
@@ -275,7 +276,8 @@ def byte_floor(deformer, device, sweep_us: float, iterations: int = 50, repeats:
 
 def markdown(record: dict, device_name: str) -> str:
     lines = [f"### {record['constraints']}{' ' + json.dumps(record['settings']) if record['settings'] else ''}: "
-             f"{record['vertices']} vertices ({record['segments']} a ring), {record['hinges']} hinges, {device_name}",
+             f"{record['vertices']} vertices ({record['segments']} a ring, {record['cap']} caps), {record['hinges']} hinges, "
+             f"{device_name}",
              "",
              f"{record['iterations']} iterations (rho {record['rho']:.4f}, {record['rollbacks']} rollbacks, "
              f"final residual {record['final_residual']:.2e}); bind {record['bind_s']:.2f} s; "
@@ -321,6 +323,9 @@ def main(argv=None) -> int:
     parser.add_argument("--segments", type=int, default=SEGMENTS,
                         help="points a ring of the tube, which is also the valence of the two caps' centre vertices: "
                              "on a GPU a sweep that runs in one wave takes as long as its slowest vertex")
+    parser.add_argument("--cap", choices=scenes.TUBE_CAPS, default="fan",
+                        help="how the tube's ends are closed: fan (a centre with --segments neighbours) or graded "
+                             "(shrinking rings, at most 7 neighbours a vertex)")
     parser.add_argument("--json", type=Path, help="also write the records here")
     args = parser.parse_args(argv)
     wp.config.log_level = wp.LOG_WARNING
@@ -329,11 +334,11 @@ def main(argv=None) -> int:
     device_name = device.name if device.is_cuda else (platform.processor() or "CPU")
     settings = parse_settings(args.set)
     print(f"device {device} ({device_name}), warp {wp.__version__}, {args.solves} solves a figure, "
-          f"{args.segments} points a ring\n")
+          f"{args.segments} points a ring, {args.cap} caps\n")
     records = []
     for points in args.points:
         for constraints in args.constraints:
-            record = profile(points, constraints, settings, device, args.solves, args.bend, args.segments)
+            record = profile(points, constraints, settings, device, args.solves, args.bend, args.segments, args.cap)
             record.update(device=str(device), device_name=device_name)
             records.append(record)
             print(markdown(record, device_name) + "\n", flush=True)

@@ -24,11 +24,22 @@ TIME_CODES_PER_SECOND = 24.0
 METERS_PER_UNIT = 0.01
 
 
-def tube_mesh(rings: int, segments: int, length: float, radius: float, capped: bool = True):
+#: How a tube's ends are closed: one centre vertex fanned to the last ring (``"fan"``: a pole whose
+#: valence is the ring's size), or rings of shrinking size down to a small fan (``"graded"``: every
+#: vertex has about six neighbours, as on a character's mesh).
+TUBE_CAPS = ("fan", "graded")
+#: Vertices each ring of a graded cap has fewer than the ring outside it (six keeps its triangles
+#: near equilateral: the rings' edges and the gaps between rings are then about as long).
+_GRADED_CAP_STEP = 6
+
+
+def tube_mesh(rings: int, segments: int, length: float, radius: float, capped: bool = True, cap: str = "fan"):
     """A tube along +X from 0 to ``length``: ``rings`` x ``segments`` points, outward-wound quads,
-    and (``capped``) one centre point and a triangle fan per end, making it closed.
+    and (``capped``) its ends closed as ``cap`` says (:data:`TUBE_CAPS`), making it closed.
 
     Returns (points (N,3) float64, face_vertex_counts, face_vertex_indices)."""
+    if cap not in TUBE_CAPS:
+        raise ValueError(f"cap {cap!r}: expected one of {TUBE_CAPS}")
     x = np.linspace(0.0, length, rings)
     angle = np.linspace(0.0, 2.0 * np.pi, segments, endpoint=False)
     ring_x, ring_a = np.meshgrid(x, angle, indexing="ij")
@@ -40,15 +51,66 @@ def tube_mesh(rings: int, segments: int, length: float, radius: float, capped: b
     counts = [np.full(len(quads), 4)]
     indices = [quads.ravel()]
     if capped:
-        start, end = len(points), len(points) + 1
-        points = np.vstack([points, [[0.0, 0.0, 0.0], [length, 0.0, 0.0]]])
-        s = np.arange(segments)
-        first = np.stack([np.full(segments, start), (s + 1) % segments, s], axis=1)
-        last_ring = (rings - 1) * segments
-        last = np.stack([np.full(segments, end), last_ring + s, last_ring + (s + 1) % segments], axis=1)
-        counts.append(np.full(2 * segments, 3))
-        indices.append(np.concatenate([first, last]).ravel())
+        ends = ((0.0, np.arange(segments), True), (length, (rings - 1) * segments + np.arange(segments), False))
+        for end_x, rim, facing_back in ends:
+            cap_points, triangles = _disk_cap(len(points), rim, segments, end_x, radius, facing_back,
+                                              _GRADED_CAP_STEP if cap == "graded" else segments)
+            points = np.vstack([points, cap_points])
+            counts.append(np.full(len(triangles), 3))
+            indices.append(triangles.ravel())
     return points, np.concatenate(counts).astype(np.int32), np.concatenate(indices).astype(np.int32)
+
+
+def cap_points(segments: int, cap: str) -> int:
+    """The points :func:`tube_mesh` adds to close one end of a tube of ``segments`` a ring."""
+    return 1 + (sum(range(segments - _GRADED_CAP_STEP, 2, -_GRADED_CAP_STEP)) if cap == "graded" else 0)
+
+
+def _disk_cap(first: int, rim: np.ndarray, segments: int, end_x: float, radius: float, facing_back: bool,
+              step: int):
+    """The flat disk closing a tube's end at ``end_x``: rings of ``step`` fewer vertices each (radius
+    shrinking with the count, so their edges keep the rim's length), stitched to each other by
+    angle, and a centre fanned to the last ring (with ``step`` = ``segments``: to the rim).  New vertices are numbered from ``first``; the
+    triangles face -X at the start (``facing_back``), +X at the end.  Returns (points, triangles)."""
+    points, triangles = [], []
+    outer, outer_count, outer_phase = rim, segments, 0.0
+    count = segments - step
+    while count >= 3:
+        phase = outer_phase + 0.5 * 2.0 * np.pi / outer_count  # between the outer ring's vertices
+        a = phase + 2.0 * np.pi * np.arange(count) / count
+        r = radius * count / segments
+        ring = first + sum(len(p) for p in points) + np.arange(count)
+        points.append(np.stack([np.full(count, end_x), r * np.cos(a), r * np.sin(a)], axis=1))
+        triangles.append(_stitch(outer, outer_phase, ring, phase, facing_back))
+        outer, outer_count, outer_phase = ring, count, phase
+        count -= step
+    centre = first + sum(len(p) for p in points)
+    points.append(np.array([[end_x, 0.0, 0.0]]))
+    nxt = np.roll(outer, -1)
+    fan = np.stack([np.full(len(outer), centre), nxt, outer] if facing_back else [np.full(len(outer), centre), outer, nxt], axis=1)
+    triangles.append(fan)
+    return np.vstack(points), np.vstack(triangles)
+
+
+def _stitch(outer: np.ndarray, outer_phase: float, inner: np.ndarray, inner_phase: float, facing_back: bool) -> np.ndarray:
+    """Triangles between two concentric rings (vertex k of a ring of m at angle phase + 2 pi k / m,
+    the inner ring's first vertex after the outer's), walking both by angle: each step advances the
+    ring whose next vertex comes first."""
+    m, k = len(outer), len(inner)
+    p, q = 0, -1  # the outer ring's vertex 0 and the inner ring's last, both about angle phase
+    triangles = []
+    while p < m or q < k - 1:
+        next_outer = outer_phase + 2.0 * np.pi * (p + 1) / m
+        next_inner = inner_phase + 2.0 * np.pi * (q + 1) / k
+        if q == k - 1 or (p < m and next_outer <= next_inner):
+            o0, o1, i0 = outer[p % m], outer[(p + 1) % m], inner[q % k]
+            triangles.append((o1, o0, i0) if facing_back else (o0, o1, i0))
+            p += 1
+        else:
+            i0, i1, o0 = inner[q % k], inner[(q + 1) % k], outer[p % m]
+            triangles.append((i0, i1, o0) if facing_back else (i1, i0, o0))
+            q += 1
+    return np.array(triangles, dtype=np.int64)
 
 
 #: Sheet planes: (axis along consecutive vertex ids, axis along rows); the normal is their cross product.
@@ -136,7 +198,7 @@ def _smoothstep(edge0: float, edge1: float, x):
 
 
 def write_arm_scene(path, frames: int = 24, rings: int = 13, segments: int = 12, length: float = 30.0,
-                    radius: float = 4.0, bend_degrees: float = 110.0) -> Path:
+                    radius: float = 4.0, bend_degrees: float = 110.0, cap: str = "fan") -> Path:
     """The demo scene: an arm tube bending at the elbow, skinned with UsdSkel.
 
     /Arm (SkelRoot) holds /Arm/Skeleton (shoulder, elbow, wrist along +X, with /Arm/Skeleton/Anim
@@ -144,7 +206,8 @@ def write_arm_scene(path, frames: int = 24, rings: int = 13, segments: int = 12,
     (``pyramid:role = "skin"``), weighted to the shoulder and elbow with a smooth blend at the
     elbow.  A painted ``primvars:pyramid:attract`` map is lower at the elbow, where the skin may
     slide, than along the bones.  The skin asks for scale-safe heights (``pyramid:heightMode``):
-    a coarse tube bending this far settles better with them (docs/concepts.md, "Pyramid coordinates")."""
+    a coarse tube bending this far settles better with them (docs/concepts.md, "Pyramid coordinates").
+    ``cap``: how the tube's ends are closed (:data:`TUBE_CAPS`)."""
     stage = _new_stage(frames, "Arm", root_schema=UsdSkel.Root)
 
     half = 0.5 * length
@@ -170,7 +233,7 @@ def write_arm_scene(path, frames: int = 24, rings: int = 13, segments: int = 12,
         rotations.Set(Vt.QuatfArray([shoulder, elbow, Gf.Quatf(1.0)]), f)
     UsdSkel.BindingAPI.Apply(skeleton.GetPrim()).CreateAnimationSourceRel().SetTargets([anim.GetPath()])
 
-    points, counts, indices = tube_mesh(rings, segments, length, radius)
+    points, counts, indices = tube_mesh(rings, segments, length, radius, cap=cap)
     body = _define_mesh(stage, "/Arm/Body", points, counts, indices, role=SKIN_ROLE)
     binding = UsdSkel.BindingAPI.Apply(body.GetPrim())
     binding.CreateSkeletonRel().SetTargets([skeleton.GetPath()])
