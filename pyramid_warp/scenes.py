@@ -53,42 +53,46 @@ def tube_mesh(rings: int, segments: int, length: float, radius: float, capped: b
     if capped:
         ends = ((0.0, np.arange(segments), True), (length, (rings - 1) * segments + np.arange(segments), False))
         for end_x, rim, facing_back in ends:
-            cap_points, triangles = _disk_cap(len(points), rim, segments, end_x, radius, facing_back,
-                                              _GRADED_CAP_STEP if cap == "graded" else segments)
-            points = np.vstack([points, cap_points])
+            disk, triangles = _disk_cap(len(points), rim, segments, end_x, radius, facing_back, cap)
+            points = np.vstack([points, disk])
             counts.append(np.full(len(triangles), 3))
             indices.append(triangles.ravel())
     return points, np.concatenate(counts).astype(np.int32), np.concatenate(indices).astype(np.int32)
 
 
+def cap_rings(segments: int, cap: str) -> list[int]:
+    """The sizes of the rings inside the rim that ``cap`` adds to close one end of a tube of
+    ``segments`` a ring, outermost first (a graded cap's lose ``_GRADED_CAP_STEP`` each, down to
+    three; a fan has none: its centre is fanned to the rim)."""
+    return list(range(segments - _GRADED_CAP_STEP, 2, -_GRADED_CAP_STEP)) if cap == "graded" else []
+
+
 def cap_points(segments: int, cap: str) -> int:
-    """The points :func:`tube_mesh` adds to close one end of a tube of ``segments`` a ring."""
-    return 1 + (sum(range(segments - _GRADED_CAP_STEP, 2, -_GRADED_CAP_STEP)) if cap == "graded" else 0)
+    """The points :func:`tube_mesh` adds to close one end of a tube of ``segments`` a ring: its
+    rings' and the centre."""
+    return sum(cap_rings(segments, cap)) + 1
 
 
 def _disk_cap(first: int, rim: np.ndarray, segments: int, end_x: float, radius: float, facing_back: bool,
-              step: int):
-    """The flat disk closing a tube's end at ``end_x``: rings of ``step`` fewer vertices each (radius
+              cap: str):
+    """The flat disk closing a tube's end at ``end_x``: the rings of :func:`cap_rings` (radius
     shrinking with the count, so their edges keep the rim's length), stitched to each other by
-    angle, and a centre fanned to the last ring (with ``step`` = ``segments``: to the rim).  New vertices are numbered from ``first``; the
-    triangles face -X at the start (``facing_back``), +X at the end.  Returns (points, triangles)."""
+    angle, and a centre fanned to the last ring (a fan cap's: the rim).  New vertices are numbered
+    from ``first``; the triangles face -X at the start (``facing_back``), +X at the end.  Returns
+    (points, triangles)."""
     points, triangles = [], []
-    outer, outer_count, outer_phase = rim, segments, 0.0
-    count = segments - step
-    while count >= 3:
-        phase = outer_phase + 0.5 * 2.0 * np.pi / outer_count  # between the outer ring's vertices
+    outer, outer_phase, next_vertex = rim, 0.0, first
+    for count in cap_rings(segments, cap):
+        phase = outer_phase + np.pi / len(outer)  # between the outer ring's vertices
         a = phase + 2.0 * np.pi * np.arange(count) / count
         r = radius * count / segments
-        ring = first + sum(len(p) for p in points) + np.arange(count)
+        ring = next_vertex + np.arange(count)
         points.append(np.stack([np.full(count, end_x), r * np.cos(a), r * np.sin(a)], axis=1))
         triangles.append(_stitch(outer, outer_phase, ring, phase, facing_back))
-        outer, outer_count, outer_phase = ring, count, phase
-        count -= step
-    centre = first + sum(len(p) for p in points)
+        outer, outer_phase, next_vertex = ring, phase, next_vertex + count
     points.append(np.array([[end_x, 0.0, 0.0]]))
-    nxt = np.roll(outer, -1)
-    fan = np.stack([np.full(len(outer), centre), nxt, outer] if facing_back else [np.full(len(outer), centre), outer, nxt], axis=1)
-    triangles.append(fan)
+    centre, nxt = np.full(len(outer), next_vertex), np.roll(outer, -1)
+    triangles.append(np.stack([centre, nxt, outer] if facing_back else [centre, outer, nxt], axis=1))
     return np.vstack(points), np.vstack(triangles)
 
 
