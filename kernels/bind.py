@@ -441,6 +441,16 @@ def merged_hinges(
     merged_share[j] = total
 
 
+@wp.func
+def place_corner(corner: int, s: int, hinge: wp.array(dtype=wp.int32), role: wp.array(dtype=wp.int32),
+                 corner_slot: wp.array(dtype=wp.int32)):
+    """Corner ``corner`` = 4 h + m of the hinges takes slot ``s``: the slot's hinge h and role m, and
+    the corner's slot."""
+    hinge[s] = corner // 4
+    role[s] = corner - 4 * (corner // 4)
+    corner_slot[corner] = s
+
+
 @wp.kernel
 def hinge_slots(
     first: int,
@@ -453,10 +463,7 @@ def hinge_slots(
     hinge h, the corners sorted by vertex, ties in corner order): its hinge and role, and the slot of
     that corner (the inverse)."""
     s = first + wp.tid()
-    corner = sorted_corners[s]
-    hinge[s] = corner // 4
-    role[s] = corner - 4 * (corner // 4)
-    corner_slot[corner] = s
+    place_corner(sorted_corners[s], s, hinge, role, corner_slot)
 
 
 @wp.kernel
@@ -475,9 +482,7 @@ def scatter_hinge_slots(
         v = corner_vertex[c]
         s = cursor[v]
         cursor[v] = s + 1
-        hinge[s] = c // 4
-        role[s] = c - 4 * (c // 4)
-        corner_slot[c] = s
+        place_corner(c, s, hinge, role, corner_slot)
 
 
 @wp.kernel
