@@ -17,7 +17,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 from pxr import Sdf, Usd
-from test_writer_process import children_of, kill_a_writer_after_frame, state_of
+from test_writer_process import (children_of, hand_over_in_place, handed_while_stopped, kill_a_writer_after_frame,
+                                 state_of)
 from usd_test_helpers import checkout_env, file_hash, layer_samples, validation_errors, write_sheet_stage
 
 from pyramid_warp import scenes
@@ -167,28 +168,15 @@ def test_a_frame_two_writers_are_handed_keeps_its_slot_until_both_have_authored_
         return (np.arange(count * 3, dtype=np.float32).reshape(count, 3) * np.float32(0.01) * np.float32(t * t))
 
     def hand_over(times):
-        for t in times:
-            frame = pool.frame_buffer(MESH)
-            frame.points()[:] = points_at(t)
-            frame.extent()[:] = [points_at(t).min(axis=0), points_at(t).max(axis=0)]
-            pool.write(Sdf.Path(MESH), float(t), frame)
-            pool.end_frame(float(t))
-            handed.append(t)
+        hand_over_in_place(pool, times, points_at, handed)
 
     second = pool._writers[1]._process.pid  # block 2's writer, also handed frame 8
     with plan, pool:
         hand_over(range(1, BLOCK_FRAMES))
         pool.flush()
-        os.kill(second, signal.SIGSTOP)
-        try:
-            producer = threading.Thread(target=hand_over, args=(range(BLOCK_FRAMES, frames + 1),))
-            producer.start()
-            time.sleep(1.0)
-            # Frame 11 would take frame 8's slot, which the stopped writer has not read yet.
-            assert handed == list(range(1, BLOCK_FRAMES + 3))
-        finally:
-            os.kill(second, signal.SIGCONT)
-        producer.join(timeout=60)
+        # Frame 11 would take frame 8's slot, which the stopped writer has not read yet.
+        assert (handed_while_stopped(second, hand_over, range(BLOCK_FRAMES, frames + 1), handed)
+                == list(range(1, BLOCK_FRAMES + 3)))
         assert handed == list(range(1, frames + 1))
         pool.finish()
         plan.commit()
@@ -226,13 +214,7 @@ def test_a_stopped_writer_holds_only_its_own_frames_slots(arm, tmp_path, monkeyp
         return np.arange(count * 3, dtype=np.float32).reshape(count, 3) * np.float32(t)
 
     def hand_over(times):
-        for t in times:
-            frame = pool.frame_buffer(MESH)
-            frame.points()[:] = points_at(t)
-            frame.extent()[:] = [points_at(t).min(axis=0), points_at(t).max(axis=0)]
-            pool.write(Sdf.Path(MESH), float(t), frame)
-            pool.end_frame(float(t))
-            handed.append(t)
+        hand_over_in_place(pool, times, points_at, handed)
 
     first = pool._writers[0]._process.pid  # block 1's writer
     with plan, pool:

@@ -78,6 +78,35 @@ def children_of(pid: int) -> list[int]:
     return found
 
 
+def hand_over_in_place(writer, times, points_at, handed: list) -> None:
+    """Hand frames ``times`` of the arm's skin to ``writer`` (a WriterProcess or a WriterPool),
+    filled in place in its ring: the points ``points_at(t)`` and their extent; each time joins
+    ``handed`` once it is handed over."""
+    for t in times:
+        points = points_at(t)
+        frame = writer.frame_buffer(MESH)
+        frame.points()[:] = points
+        frame.extent()[:] = [points.min(axis=0), points.max(axis=0)]
+        writer.write(MESH, float(t), frame)
+        writer.end_frame(float(t))
+        handed.append(t)
+
+
+def handed_while_stopped(pid: int, hand_over, times, handed: list) -> list:
+    """What ``hand_over(times)``, run on a thread while process ``pid`` is stopped, has handed over
+    after a second; the process is resumed and the thread has finished when this returns."""
+    os.kill(pid, signal.SIGSTOP)
+    try:
+        producer = threading.Thread(target=hand_over, args=(times,))
+        producer.start()
+        time.sleep(1.0)
+        before = list(handed)
+    finally:
+        os.kill(pid, signal.SIGCONT)
+    producer.join(timeout=60)
+    return before
+
+
 def test_the_shot_is_authored_in_the_child_only(arm, tmp_path, monkeypatch):
     authored_here = []
     write = DeltaLayerWriter.write
@@ -105,16 +134,8 @@ def test_a_stopped_child_holds_the_frame_loop_back_after_its_ring(arm, tmp_path)
     with plan:
         hand_over([1])
         writer.flush()  # frame 1 authored: the stop below lands on a child that is serving
-        os.kill(writer._process.pid, signal.SIGSTOP)
-        try:
-            producer = threading.Thread(target=hand_over, args=(range(2, 10),))
-            producer.start()
-            time.sleep(1.0)
-            # depth + 1 slots: the frames in them are handed over, the next one waits for a slot.
-            assert handed == [1, 2, 3, 4]
-        finally:
-            os.kill(writer._process.pid, signal.SIGCONT)
-        producer.join(timeout=60)
+        # depth + 1 slots: the frames in them are handed over, the next one waits for a slot.
+        assert handed_while_stopped(writer._process.pid, hand_over, range(2, 10), handed) == [1, 2, 3, 4]
         assert handed == list(range(1, 10))
         writer.finish()
         plan.commit()
@@ -136,27 +157,13 @@ def test_a_frame_filled_in_place_is_not_refilled_before_the_child_authors_it(arm
         return np.array([points.min(axis=0), points.max(axis=0)])
 
     def hand_over(frames):
-        for t in frames:
-            frame = writer.frame_buffer(MESH)
-            frame.points()[:] = frame_points(t, count)
-            frame.extent()[:] = extent_of(t)
-            writer.write(MESH, float(t), frame)
-            writer.end_frame(float(t))
-            handed.append(t)
+        hand_over_in_place(writer, frames, lambda t: frame_points(t, count), handed)
 
     with plan:
         hand_over([1])
         writer.flush()
-        os.kill(writer._process.pid, signal.SIGSTOP)
-        try:
-            producer = threading.Thread(target=hand_over, args=(range(2, 10),))
-            producer.start()
-            time.sleep(1.0)
-            # depth + 1 slots: frame 1's is free again (authored), frames 2 to 4 fill them, frame 5 waits.
-            assert handed == [1, 2, 3, 4]
-        finally:
-            os.kill(writer._process.pid, signal.SIGCONT)
-        producer.join(timeout=60)
+        # depth + 1 slots: frame 1's is free again (authored), frames 2 to 4 fill them, frame 5 waits.
+        assert handed_while_stopped(writer._process.pid, hand_over, range(2, 10), handed) == [1, 2, 3, 4]
         assert handed == list(range(1, 10))
         writer.finish()
         plan.commit()
