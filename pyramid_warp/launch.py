@@ -17,7 +17,7 @@ sweep's variants theirs when first asked for: ``kernels.pyramid.sweep_kernel``);
 lookup is cached per kernel and argument types.
 
 A large array the bind fills or uploads on the CPU is allocated in NumPy's memory (:func:`empty`,
-:func:`zeros`, :func:`to_device`).
+:func:`zeros`, :func:`to_device`); :func:`shared_on_device` uses a NumPy array's own memory there.
 """
 
 from __future__ import annotations
@@ -67,6 +67,12 @@ def to_device(values, dtype, device) -> wp.array:
     if not wp.get_device(device).is_cpu:
         return wp.array(np.asarray(values, dtype=scalar), dtype=dtype, device=device)
     return wp.array(np.array(values, dtype=scalar), dtype=dtype, device=device, copy=False)
+
+
+def shared_on_device(values, dtype, device) -> wp.array:
+    """``values`` (NumPy, of ``dtype``'s scalars) as a Warp array on ``device``: the same memory on
+    the CPU (contiguous ``values`` are not copied), a copy on a GPU."""
+    return wp.array(np.ascontiguousarray(values), dtype=dtype, device=device, copy=False)
 
 
 def _host_backed(allocate, shape: int | tuple[int, ...], dtype, device) -> wp.array:

@@ -24,7 +24,7 @@ import numpy as np
 import warp as wp
 
 from ..kernels import bind as KBIND
-from ..launch import empty, launch_vertices
+from ..launch import empty, launch_vertices, shared_on_device
 from .topology import corners_along_faces
 
 
@@ -79,7 +79,7 @@ def build_hinges(face_vertex_counts, face_vertex_indices, rest_points: np.ndarra
         vertices, share = _merge(np.concatenate([edge_hinges[0], inner_hinges[0]]),
                                  np.concatenate([edge_hinges[1], inner_hinges[1]]), device)
         del edge_hinges, inner_hinges
-        angle, grad2, valid = _measure(_on_device(rest, wp.vec3d, device), vertices, device)
+        angle, grad2, valid = _measure(shared_on_device(rest, wp.vec3d, device), vertices, device)
         if not valid.all():
             keep = valid != 0
             vertices, share, angle, grad2 = vertices[keep], share[keep], angle[keep], grad2[keep]
@@ -159,7 +159,7 @@ def _merge(vertices: np.ndarray, share: np.ndarray, device):
     count = len(vertices)
     if not count:
         return np.zeros((0, 4), dtype=np.int32), share
-    rows = _on_device(np.ascontiguousarray(vertices, dtype=np.int32).reshape(-1, 4), wp.vec4i, device)
+    rows = shared_on_device(np.ascontiguousarray(vertices, dtype=np.int32).reshape(-1, 4), wp.vec4i, device)
     canonical, low = empty(count, wp.vec4i, device), empty(count, wp.int32, device)
     launch_vertices(KBIND.canonical_hinges, count, [], [rows, canonical, low], device)
     low = low.numpy()
@@ -168,16 +168,16 @@ def _merge(vertices: np.ndarray, share: np.ndarray, device):
     run_offsets = np.zeros(size + 1, dtype=np.int32)
     np.cumsum(np.bincount(low, minlength=size), out=run_offsets[1:])
     del low
-    order = _on_device(order, wp.int32, device)
+    order = shared_on_device(order, wp.int32, device)
     distinct = empty(count, wp.uint8, device)
-    launch_vertices(KBIND.sort_hinge_runs, size, [], [_on_device(run_offsets, wp.int32, device), canonical, order,
+    launch_vertices(KBIND.sort_hinge_runs, size, [], [shared_on_device(run_offsets, wp.int32, device), canonical, order,
                                                       distinct], device)
     starts = np.flatnonzero(distinct.numpy()).astype(np.int32)
     merged_count = len(starts)
     merged, merged_share = empty(merged_count, wp.vec4i, device), empty(merged_count, wp.float64, device)
     launch_vertices(KBIND.merged_hinges, merged_count, [],
-                    [_on_device(np.append(starts, np.int32(count)), wp.int32, device), order, canonical,
-                     _on_device(np.ascontiguousarray(share, dtype=np.float64), wp.float64, device), merged,
+                    [shared_on_device(np.append(starts, np.int32(count)), wp.int32, device), order, canonical,
+                     shared_on_device(np.ascontiguousarray(share, dtype=np.float64), wp.float64, device), merged,
                      merged_share], device)
     return merged.numpy().reshape(-1, 4), merged_share.numpy()
 
@@ -200,9 +200,9 @@ def counting_pass(keys: np.ndarray, order: np.ndarray, size: int) -> np.ndarray:
     items (``kernels.bind.counting_sort``)."""
     sorted_order = np.empty(len(order), dtype=np.int32)
     wp.launch(KBIND.counting_sort, dim=1, device="cpu",
-              inputs=[_on_device(keys, wp.int32, "cpu"), _on_device(order, wp.int32, "cpu"),
-                      _on_device(np.zeros(size + 1, dtype=np.int32), wp.int32, "cpu"),
-                      _on_device(sorted_order, wp.int32, "cpu")])
+              inputs=[shared_on_device(keys, wp.int32, "cpu"), shared_on_device(order, wp.int32, "cpu"),
+                      shared_on_device(np.zeros(size + 1, dtype=np.int32), wp.int32, "cpu"),
+                      shared_on_device(sorted_order, wp.int32, "cpu")])
     return sorted_order
 
 
@@ -217,17 +217,12 @@ def radix_pass(keys: np.ndarray, order: np.ndarray, size: int, device) -> np.nda
     return order_device[:count].numpy()
 
 
-def _on_device(values: np.ndarray, dtype, device) -> wp.array:
-    """``values`` as a Warp array on ``device``: the same memory on the CPU, a copy on a GPU."""
-    return wp.array(values, dtype=dtype, device=device, copy=False)
-
-
 def _measure(points: wp.array, vertices: np.ndarray, device):
     """Each hinge's angle, |d angle / d corners|^2 and validity at ``points`` (``kernels.bind.hinge_measures``)."""
     count = len(vertices)
     slots = max(count, 1)
     angle, grad2, valid = empty(slots, wp.float64, device), empty(slots, wp.float64, device), empty(slots, wp.uint8, device)
-    corners = _on_device(np.ascontiguousarray(vertices, dtype=np.int32).reshape(-1, 4), wp.vec4i, device)
+    corners = shared_on_device(np.ascontiguousarray(vertices, dtype=np.int32).reshape(-1, 4), wp.vec4i, device)
     launch_vertices(KBIND.hinge_measures, count, [], [points, corners, angle, grad2, valid], device)
     return angle.numpy()[:count], grad2.numpy()[:count], valid.numpy()[:count]
 
@@ -244,11 +239,11 @@ def _slots(n: int, vertices: np.ndarray, device):
     hinge, role, corner_slot = (empty(size, wp.int32, device) for _ in range(3))
     if wp.get_device(device).is_cpu:
         wp.launch(KBIND.scatter_hinge_slots, dim=1, device="cpu",
-                  inputs=[_on_device(flat, wp.int32, "cpu"), _on_device(offsets[:-1].copy(), wp.int32, "cpu"), hinge,
+                  inputs=[shared_on_device(flat, wp.int32, "cpu"), shared_on_device(offsets[:-1].copy(), wp.int32, "cpu"), hinge,
                           role, corner_slot])
     else:
         sorted_corners = stable_order([flat], n, device)
-        launch_vertices(KBIND.hinge_slots, len(flat), [], [_on_device(sorted_corners, wp.int32, device), hinge, role,
+        launch_vertices(KBIND.hinge_slots, len(flat), [], [shared_on_device(sorted_corners, wp.int32, device), hinge, role,
                                                            corner_slot], device)
     return offsets, hinge.numpy()[:len(flat)], role.numpy()[:len(flat)], corner_slot.numpy()[:len(flat)]
 
@@ -257,7 +252,7 @@ def hinge_angles(points, vertices: np.ndarray, device: str = "cpu") -> np.ndarra
     """Signed bend angle of each hinge (the convention of ``kernels/bending.py``): 0 when flat; the
     bind's rest angles are these at the rest pose."""
     with wp.ScopedDevice(device):
-        points = _on_device(np.ascontiguousarray(points, dtype=np.float64), wp.vec3d, device)
+        points = shared_on_device(np.ascontiguousarray(points, dtype=np.float64), wp.vec3d, device)
         return _measure(points, np.asarray(vertices), device)[0]
 
 

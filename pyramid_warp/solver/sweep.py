@@ -10,7 +10,7 @@ import warp as wp
 
 from ..kernels import bending as KB
 from ..kernels import pyramid as K
-from ..launch import launch_vertices, zeros
+from ..launch import launch_vertices, shared_on_device, zeros
 
 
 def bending_bundle(model, hinges, device):
@@ -42,12 +42,9 @@ def hinge_arrays(model, hinges, device) -> tuple[wp.array, ...]:
     On the CPU the integer arrays are the hinges' own memory."""
     cached = model.derived.get("hinge_arrays")
     if cached is None or cached[0] is not hinges:
-        def on_device(values, dtype):
-            return wp.array(np.ascontiguousarray(values), dtype=dtype, device=device, copy=False)
-
-        arrays = (on_device(hinges.offsets, wp.int32), on_device(hinges.vertices, wp.vec4i),
-                  on_device(hinges.rest_angle.astype(model.numpy_dtype), model.scalar),
-                  on_device(hinges.corner_slot, wp.int32), on_device(hinges.hinge, wp.int32))
+        arrays = (shared_on_device(hinges.offsets, wp.int32, device), shared_on_device(hinges.vertices, wp.vec4i, device),
+                  shared_on_device(hinges.rest_angle.astype(model.numpy_dtype), model.scalar, device),
+                  shared_on_device(hinges.corner_slot, wp.int32, device), shared_on_device(hinges.hinge, wp.int32, device))
         cached = model.derived["hinge_arrays"] = (hinges, arrays)
     return cached[1]
 
