@@ -43,6 +43,7 @@ from ..errors import InputError
 from ..usd.clips import clip_manifest, clip_set, manifest_path_for
 from ..usd.provenance import PROVENANCE_KEY, TOOL, stamp_layer
 from ..usd.writer import DeltaLayerWriter, MeshOutput
+from .frame_layout import ring_bytes
 from .frame_ring import FrameRing
 from .writer_process import WriterProcess
 
@@ -167,7 +168,7 @@ class WriterPool:
         self._roots = sorted({Sdf.Path(str(mesh.spec_path)).GetPrefixes()[0] for mesh in meshes})
         self.clip_paths = [clip_path_for(self.output_path, k + 1) for k in range(self.count)]
         self.manifest_path = manifest_path_for(self.output_path)
-        frame_bytes = sum((int(count) + 2) * 12 for count in num_points.values())
+        frame_bytes = ring_bytes(num_points, 1)
         slots = max(3, min(self.count * (BLOCK_FRAMES + 3), POOL_RING_BYTES // frame_bytes))
         self._ring = FrameRing(self._writers[0].memory_file, num_points, slots, device)
         for writer, clip in zip(self._writers, self.clip_paths):
