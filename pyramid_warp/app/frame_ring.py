@@ -77,15 +77,14 @@ class FrameRing:
         held.add(slot)
         return self._frames[key][slot]
 
-    def holds(self, path, frame) -> bool:
-        """Whether ``frame`` is one of this ring's frames of mesh ``path``."""
+    def frame_of(self, path, local_points, extent=None) -> HostFrame:
+        """The frame to hand over for mesh ``path``: ``local_points`` itself when it is one of this
+        ring's frames (filled in place), else the next frame (:meth:`acquire`) holding a copy of
+        ``local_points`` ((N, 3)) and ``extent`` ((2, 3); without it, the frame says it has none)."""
         frames = self._frames.get(str(path), ())
-        return (isinstance(frame, HostFrame) and frame.slot is not None and frame.slot < len(frames)
-                and frame.packed is frames[frame.slot].packed)
-
-    def fill(self, path, local_points, extent=None) -> HostFrame:
-        """The next frame of mesh ``path`` (:meth:`acquire`), holding a copy of ``local_points``
-        ((N, 3)) and ``extent`` ((2, 3); without it, the frame says it has none)."""
+        if (isinstance(local_points, HostFrame) and local_points.slot is not None and local_points.slot < len(frames)
+                and local_points.packed is frames[local_points.slot].packed):
+            return local_points
         count = self.num_points[str(path)]
         if np.shape(local_points) != (count, 3):
             raise ValueError(f"{path}: {np.shape(local_points)} points handed over, the mesh has ({count}, 3)")

@@ -192,10 +192,9 @@ class WriterPool:
             for writer, _, begins_run in self._recipients:
                 if begins_run:
                     self._writers[writer].begin_run()
-        if not self._ring.holds(path, local_points):
-            local_points = self._ring.fill(path, local_points, extent)
+        frame = self._ring.frame_of(path, local_points, extent)  # one copy into the ring at most
         for writer, author, _ in self._recipients:
-            self._writers[writer].write(path, t, local_points, author=author)
+            self._writers[writer].write(path, t, frame, author=author)
 
     def end_frame(self, t: float) -> None:
         for writer, author, _ in self._recipients or ():

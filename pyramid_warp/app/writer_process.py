@@ -180,7 +180,7 @@ class WriterProcess:
         their ``extent`` ((2, 3); the child computes it when not given); ``author`` as
         DeltaLayerWriter.write's.  The frame's slot is reused once the child has authored it."""
         self._receive(until=None)
-        frame = local_points if self._ring.holds(path, local_points) else self._ring.fill(path, local_points, extent)
+        frame = self._ring.frame_of(path, local_points, extent)
         self._send(("write", str(path), float(t), frame.slot, frame.has_extent, bool(author)))
         self._ring.claim(path, frame.slot, self, self._frames_sent + 1)
 
