@@ -41,7 +41,7 @@ import pyramid_warp as pw  # noqa: E402
 from pyramid_warp import scenes  # noqa: E402
 from pyramid_warp.core.validation import bbox_diagonal  # noqa: E402
 from pyramid_warp.quality import bind_quality, fold_mask, frame_quality  # noqa: E402
-from pyramid_warp.solver.pyramid import SolverControl, SolverState  # noqa: E402
+from pyramid_warp.solver.state import SolverControl, SolverState  # noqa: E402
 
 HERE = Path(__file__).resolve().parent
 #: Arm tube resolutions (rings, segments) by vertex count.

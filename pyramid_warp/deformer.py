@@ -34,7 +34,8 @@ from .solver.dynamics import (
     vertex_areas,
 )
 from .solver.height_probe import absolute_heights_fail
-from .solver.pyramid import PyramidSolver, SolverControl, SolverState, SolveStats, StepRecord
+from .solver.pyramid import PyramidSolver
+from .solver.state import SolverControl, SolverState, SolveStats, StepRecord
 from .solver.weights import ConstraintWeights
 
 __all__ = ["Deformer", "SolveStats"]

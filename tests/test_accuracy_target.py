@@ -103,7 +103,7 @@ def jacobi_continue(deformer, target, start, attract):
     """One more chunk of a Jacobi solve toward ``target`` from ``start``."""
     import warp as wp
 
-    from pyramid_warp.solver.pyramid import SolverControl, SolverState
+    from pyramid_warp.solver.state import SolverControl, SolverState
 
     model = deformer.model
     deformer.input_state.points.assign(deformer.to_solver(target).astype(model.numpy_dtype))

@@ -15,7 +15,8 @@ import pyramid_warp as pw
 from pyramid_warp.core.hinges import build_hinges, hinge_angle_gradients, hinge_angles
 from pyramid_warp.kernels import bending as KB
 from pyramid_warp.quality import bind_quality
-from pyramid_warp.solver.pyramid import PyramidSolver, SolverControl, SolverState
+from pyramid_warp.solver.pyramid import PyramidSolver
+from pyramid_warp.solver.state import SolverControl, SolverState
 from pyramid_warp.solver.sweep import vertex_hinge_weights
 from test_remaining_estimate import elbow
 

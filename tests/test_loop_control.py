@@ -12,7 +12,7 @@ from pyramid_warp.kernels import pyramid as KP
 
 import pyramid_warp as pw
 from pyramid_warp.launch import launch, launch_blocks, launch_tiled
-from pyramid_warp.solver.pyramid import SolverControl, SolverState
+from pyramid_warp.solver.state import SolverControl, SolverState
 
 DEVICES = ["cpu", "cpu-blocks", pytest.param("cuda:0", marks=pytest.mark.cuda)]
 

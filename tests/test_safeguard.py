@@ -122,7 +122,8 @@ def solve_again(d, **settings):
     with other settings, in the solver's vertex order: (result, stats)."""
     import dataclasses
 
-    from pyramid_warp.solver.pyramid import PyramidSolver, SolverControl, SolverState
+    from pyramid_warp.solver.pyramid import PyramidSolver
+    from pyramid_warp.solver.state import SolverControl, SolverState
 
     settings.setdefault("rho", d.stats.rho)  # the deformer's estimate (no second probe)
     solver = PyramidSolver(d.model, dataclasses.replace(d.config, **settings))

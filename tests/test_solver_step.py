@@ -8,7 +8,8 @@ import pytest
 import warp as wp
 
 import pyramid_warp as pw
-from pyramid_warp.solver.pyramid import PyramidSolver, SolverControl, SolverState
+from pyramid_warp.solver.pyramid import PyramidSolver
+from pyramid_warp.solver.state import SolverControl, SolverState
 
 
 def bent_tube():

@@ -15,7 +15,7 @@ from pyramid_warp.core.volume import volume_wedges
 from pyramid_warp.kernels import loop_control as KL
 from pyramid_warp.kernels import pyramid as K
 from pyramid_warp.launch import launch_tiled
-from pyramid_warp.solver.pyramid import SolverControl, SolverState
+from pyramid_warp.solver.state import SolverControl, SolverState
 
 MESHES = {"triangles": lambda: meshes.icosphere(2), "quads": lambda: meshes.quad_sphere(4),
           "ngons": lambda: meshes.polygon_sphere(2)}

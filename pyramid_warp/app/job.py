@@ -21,7 +21,7 @@ from ..settings import MAX_ITERATIONS, UP_VECTORS, SolverConfig
 from ..solver.dynamics import energy_grew
 from ..solver.height_probe import MAX_STRAIN_RATIO
 from ..solver.output import FrameOutput, carry_displacement
-from ..solver.pyramid import StepRecord
+from ..solver.state import StepRecord
 from ..usd.reader import SkinSource, SolveFrame
 from . import shot_state
 from .background_writer import HostFrame

@@ -32,7 +32,7 @@ from ..core.maps import PaintedMaps
 from ..kernels import dynamics as KD
 from ..launch import launch
 from ..settings import SolverConfig
-from .pyramid import SolverControl, SolverState
+from .state import SolverControl, SolverState
 
 #: Input displacement over a frame, as a share of the diagonal, under which the input counts as at
 #: rest (then a passive system can only lose energy, so a rise is the solver's fault).

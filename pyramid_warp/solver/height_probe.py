@@ -89,7 +89,7 @@ def absolute_heights_fail(solver, weights, step=None) -> tuple[bool, dict]:
     import warp as wp
 
     from .probes import RHO_PROBE_ITERATIONS, RHO_VERIFY_ATTEMPTS
-    from .pyramid import SolverControl, SolverState
+    from .state import SolverControl, SolverState
 
     step = step or (lambda description: contextlib.nullcontext())
     model = solver.model
