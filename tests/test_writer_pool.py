@@ -261,7 +261,7 @@ def start_pool(arm: Path, output: Path, writers: int, frames: int, velocities: b
     pool = WriterPool(writer_process.WriterProcess(), writers)
     pool.open(output, arm, stage.GetRootLayer(), read_stage_metrics(stage),
               [MeshOutput(path=Sdf.Path(MESH), skinned=True, velocities=velocities)], {Sdf.Path(MESH): count}, plan,
-              frames=frames)
+              frames=frames, device="cpu")
     return pool, plan, count
 
 

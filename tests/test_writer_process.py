@@ -47,7 +47,7 @@ def start_writer(arm: Path, output: Path, count: int, depth: int = 2):
     plan.add("-o", output)
     writer = writer_process.WriterProcess().open(output, arm, stage.GetRootLayer(), read_stage_metrics(stage),
                                                  [MeshOutput(path=MESH, skinned=True)], {MESH: count}, plan,
-                                                 save_every=1, depth=depth)
+                                                 save_every=1, depth=depth, device="cpu")
     return writer, plan
 
 
@@ -204,7 +204,7 @@ def test_the_writer_process_starts_without_importing_warp():
 
 def test_a_ring_whose_frames_are_all_taken_says_so_instead_of_waiting_for_ever():
     with tempfile.TemporaryFile() as memory_file:
-        ring = frame_ring.FrameRing(memory_file, {MESH: 10}, 2)
+        ring = frame_ring.FrameRing(memory_file, {MESH: 10}, 2, device="cpu")
         assert [ring.acquire(MESH).slot for _ in range(2)] == [0, 1]  # taken, never handed to a writer
         with pytest.raises(RuntimeError, match="all 2 frames of the ring are taken and none handed over"):
             ring.acquire(MESH)
@@ -225,7 +225,7 @@ def test_the_ring_is_page_locked_for_a_cuda_device_and_its_copy_lands_as_sent():
     count = 1000
     data = np.random.default_rng(0).normal(size=(count + 2, 3)).astype(np.float32)
     with writer_process.anonymous_memory_file() as memory_file:
-        ring = frame_ring.FrameRing(memory_file, {MESH: count}, 3, "cuda:0")
+        ring = frame_ring.FrameRing(memory_file, {MESH: count}, 3, device="cuda:0")
         assert ring.pinned
         frame = ring.acquire(MESH)
         wp.copy(frame.packed, wp.array(data, dtype=wp.vec3f, device="cuda:0"))
@@ -295,7 +295,7 @@ def test_a_ring_the_cuda_driver_refuses_stays_usable_and_says_why(monkeypatch):
     monkeypatch.setattr(frame_ring, "_cuda_driver", lambda: (lambda address, size, flags: 2, lambda address: 0,
                                                              lambda status: f"CUDA_ERROR_OUT_OF_MEMORY ({status})"))
     with writer_process.anonymous_memory_file() as memory_file:
-        ring = frame_ring.FrameRing(memory_file, {MESH: count}, 3, "cuda:0")
+        ring = frame_ring.FrameRing(memory_file, {MESH: count}, 3, device="cuda:0")
         assert not ring.pinned
         assert "not page-locked for cuda:0's copies" in ring.warning
         assert "returned CUDA_ERROR_OUT_OF_MEMORY (2)" in ring.warning

@@ -25,15 +25,17 @@ class FrameRing:
     frame) and reused once every writer the frame was handed to (:meth:`claim`) has authored it.
     The lowest free slot is taken, so while the writers keep up the same few slots come back, their
     pages mapped and warm in both processes; the frame loop waits only while every slot holds a
-    frame not yet authored (several writers author out of order).  On a CUDA ``device`` the memory
-    is page-locked where the driver allows (:func:`pin_host_memory`), so that copy runs
-    asynchronously at full speed; where the driver refuses, :attr:`warning` says so and what to do,
-    and the frames still arrive, each copy staged by the driver.
+    frame not yet authored (several writers author out of order).  ``device`` is the frame loop's,
+    whose copies fill the frames: always given, so that no ring goes unlocked by omission.  On a
+    CUDA device the memory is page-locked where the driver allows (:func:`pin_host_memory`), so that
+    copy runs asynchronously at full speed; where the driver refuses, :attr:`warning` says so and
+    what to do, and the frames still arrive, each copy staged by the driver.
 
     The memory stays mapped while any of its frames is referenced (it is never unmapped under
     one); :meth:`close` undoes the page-locking."""
 
-    def __init__(self, memory_file, num_points: dict, slots: int, device="cpu"):
+    def __init__(self, memory_file, num_points: dict, slots: int, *, device: str):
+        self.device = wp.get_device(device)
         self.num_points = {str(path): int(count) for path, count in num_points.items()}
         self.slots = max(2, int(slots))  # one being filled while the one before is authored
         # Whole pages: what the driver page-locks.
@@ -44,10 +46,10 @@ class FrameRing:
         #: device is the CPU): the run's warning.
         self.warning: str | None = None
         try:
-            self._unpin = pin_host_memory(memory, device)
+            self._unpin = pin_host_memory(memory, self.device)
         except PageLockRefused as refusal:
             self._unpin = None
-            self.warning = not_page_locked_warning(self.memory_bytes, self.slots, wp.get_device(device), refusal)
+            self.warning = not_page_locked_warning(self.memory_bytes, self.slots, self.device, refusal)
         views = frame_views(memory, self.num_points, self.slots)
         self._frames = {
             path: [HostFrame(wp.array(view[slot], dtype=wp.vec3f, device="cpu", copy=False), view.shape[1] - 2, slot)
@@ -62,6 +64,10 @@ class FrameRing:
     def pinned(self) -> bool:
         """Whether the memory is page-locked for a CUDA device's copies."""
         return self._unpin is not None
+
+    def made_for(self, device) -> bool:
+        """Whether this ring's memory was set up for ``device``'s copies."""
+        return wp.get_device(device) == self.device
 
     def acquire(self, path) -> HostFrame:
         """A frame of mesh ``path`` to fill: the lowest slot whose last frame every writer handed it

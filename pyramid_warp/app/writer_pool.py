@@ -162,10 +162,10 @@ class WriterPool:
 
     def open(self, output_path, input_path, input_layer, metrics, meshes: list[MeshOutput], num_points: dict, plan,
              frames: int, preview_path=None, save_every: int | None = None,
-             provenance: dict | None = None, device="cpu") -> "WriterPool":
+             provenance: dict | None = None, *, device: str) -> "WriterPool":
         """Start every writer's clip layer and, here, the delta layer (written at :meth:`finish`);
-        ``frames``: how many frames the run writes; ``device``: where they are solved (the ring is
-        page-locked for a CUDA device).  Returns this pool."""
+        ``frames``: how many frames the run writes; ``device``: the frame loop's, whose copies fill
+        the frames (the ring is page-locked for a CUDA device).  Returns this pool."""
         self.output_path = Path(os.path.abspath(output_path))
         self._plan = plan
         self._frames = int(frames)
@@ -176,10 +176,10 @@ class WriterPool:
         self.manifest_path = manifest_path_for(self.output_path)
         frame_bytes = ring_bytes(num_points, 1)
         slots = max(3, min(self.count * (BLOCK_FRAMES + 3), POOL_RING_BYTES // frame_bytes))
-        self._ring = FrameRing(self._writers[0].memory_file, num_points, slots, device)
+        self._ring = FrameRing(self._writers[0].memory_file, num_points, slots, device=device)
         for writer, clip in zip(self._writers, self.clip_paths):
             writer.open(clip, input_path, input_layer, metrics, meshes, num_points, plan, save_every=save_every,
-                        provenance=provenance, provenance_role="clip", ring=self._ring)
+                        provenance=provenance, provenance_role="clip", device=device, ring=self._ring)
         self._index = DeltaLayerWriter(self.output_path, input_path, input_layer, metrics, meshes, plan,
                                        preview_path=preview_path, provenance=provenance)
         return self

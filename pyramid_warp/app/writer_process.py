@@ -133,15 +133,16 @@ class WriterProcess:
     def open(self, output_path, input_path, input_layer, metrics, meshes: list[MeshOutput], num_points: dict,
              plan, preview_path=None, save_every: int | None = None, provenance: dict | None = None,
              partial_path=None, keep_partial: bool = False, depth: int | None = None,
-             provenance_role: str = "delta", device="cpu", ring: FrameRing | None = None) -> "WriterProcess":
+             provenance_role: str = "delta", *, device: str, ring: FrameRing | None = None) -> "WriterProcess":
         """Have the child start the layer, as ``DeltaLayerWriter(output_path, input_path,
         input_layer, metrics, meshes, plan, preview_path, save_every, provenance, partial_path,
         keep_partial, provenance_role)`` would; ``num_points`` gives each mesh's point count.  ``depth``: how many
         frames the loop may run ahead; by default ``save_every`` or :data:`DEFAULT_DEPTH` (the
         child's saves come in bursts, and the loop keeps going meanwhile), within
-        :data:`RING_BYTES`, at least :data:`MIN_DEPTH`.  The frames come in a ring of ``depth + 1``
-        slots, page-locked for a CUDA ``device``; or in ``ring``, a pool's over this writer's
-        ``memory_file``.  Returns this writer."""
+        :data:`RING_BYTES`, at least :data:`MIN_DEPTH`.  ``device``: the frame loop's, whose copies
+        fill the frames.  The frames come in a ring of ``depth + 1`` slots, page-locked for a CUDA
+        device; or in ``ring``, a pool's over this writer's ``memory_file``, set up for ``device``.
+        Returns this writer."""
         self.wait_ready()
         output_path = Path(os.path.abspath(output_path))
         preview_path = None if preview_path is None else Path(os.path.abspath(preview_path))
@@ -158,7 +159,10 @@ class WriterProcess:
             if depth is None:
                 frame_bytes = ring_bytes(num_points, 1)
                 depth = min(int(save_every or DEFAULT_DEPTH), RING_BYTES // frame_bytes - 1)
-            ring, self._owns_ring = FrameRing(self._memory_file, num_points, max(MIN_DEPTH, int(depth)) + 1, device), True
+            ring, self._owns_ring = FrameRing(self._memory_file, num_points, max(MIN_DEPTH, int(depth)) + 1,
+                                              device=device), True
+        elif not ring.made_for(device):
+            raise ValueError(f"the ring was set up for {ring.device}'s copies, not {device}'s")
         self._ring = ring
         self._send(("init", {
             "output": str(output_path), "input": str(Path(os.path.abspath(input_path))),
