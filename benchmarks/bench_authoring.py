@@ -59,9 +59,9 @@ def run_mode(mode: str, scene: Path, folder: Path, frames: list[tuple[np.ndarray
         if mode != "process":
             writer = DeltaLayerWriter(*delta, plan)
         elif writers > 1:
-            writer = process.open(*delta, {MESH: count}, plan, frames=len(frames), device="cpu")
+            writer = process.open(*delta, {MESH: count}, plan, frames=len(frames), device="cpu", frames_in_flight=1)
         else:
-            writer = process.open(*delta, {MESH: count}, plan, device="cpu")
+            writer = process.open(*delta, {MESH: count}, plan, device="cpu", frames_in_flight=1)
         with writer, frame_writer(writer, {MESH: count}, "cpu", mode) as authoring:
             loop_s = 0.0
             for t, (points, extent) in enumerate(frames, start=1):

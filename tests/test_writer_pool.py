@@ -261,7 +261,7 @@ def start_pool(arm: Path, output: Path, writers: int, frames: int, velocities: b
     pool = WriterPool(writer_process.WriterProcess(), writers)
     pool.open(output, arm, stage.GetRootLayer(), read_stage_metrics(stage),
               [MeshOutput(path=Sdf.Path(MESH), skinned=True, velocities=velocities)], {Sdf.Path(MESH): count}, plan,
-              frames=frames, device="cpu")
+              frames=frames, device="cpu", frames_in_flight=1)
     return pool, plan, count
 
 

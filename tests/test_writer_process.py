@@ -47,7 +47,8 @@ def start_writer(arm: Path, output: Path, count: int, depth: int = 2):
     plan.add("-o", output)
     writer = writer_process.WriterProcess().open(output, arm, stage.GetRootLayer(), read_stage_metrics(stage),
                                                  [MeshOutput(path=MESH, skinned=True)], {MESH: count}, plan,
-                                                 save_every=1, depth=depth, device="cpu")
+                                                 save_every=1, depth=depth, device="cpu",
+                                                 frames_in_flight=1)
     return writer, plan
 
 

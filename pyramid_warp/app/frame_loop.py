@@ -367,12 +367,15 @@ def _deform(options: DeformOptions, progress: Progress | None, plan: OutputPlan,
     if keeps_state or resume_time is not None:
         kept.paths, kept.time = state_files, resume_time
     partial = {"partial_path": state_files.frames, "keep_partial": True} if keeps_state else {}
+    overlap = _overlaps_frames(options, jobs, chunk)
+    frames_in_flight = 2 if overlap else 1  # the writers' ring holds them and the one before
     if writers > 1:
         writer = pool.open(*delta, num_points, plan, len(times), preview_path=preview_path,
-                           save_every=options.save_every, provenance=provenance, device=device)
+                           save_every=options.save_every, provenance=provenance, device=device,
+                           frames_in_flight=frames_in_flight)
     elif process is not None:
         writer = process.open(*delta, num_points, plan, preview_path=preview_path, save_every=options.save_every,
-                              provenance=provenance, device=device, **partial)
+                              provenance=provenance, device=device, frames_in_flight=frames_in_flight, **partial)
     else:
         writer = DeltaLayerWriter(*delta, plan, preview_path=preview_path, save_every=options.save_every,
                                   provenance=provenance, **partial)
@@ -380,7 +383,6 @@ def _deform(options: DeformOptions, progress: Progress | None, plan: OutputPlan,
         warnings.extend(writer.warnings)  # a ring the driver would not page-lock
     solved_since_state = 0
     authoring = frame_writer(writer, num_points, device, mode)
-    overlap = _overlaps_frames(options, jobs, chunk)
     in_flight = None  # (time, host buffers) of the solved frame launched and not finished (overlap)
 
     def launch_frame(t: float) -> tuple[float, list]:

@@ -35,9 +35,11 @@ class FrameRing:
     one); :meth:`close` undoes the page-locking."""
 
     def __init__(self, memory_file, num_points: dict, slots: int, *, device: str):
+        if slots < 2:  # one being filled while the one before is authored (ring_frames)
+            raise ValueError(f"a ring holds two frames or more, not {slots}")
         self.device = wp.get_device(device)
         self.num_points = {str(path): int(count) for path, count in num_points.items()}
-        self.slots = max(2, int(slots))  # one being filled while the one before is authored
+        self.slots = int(slots)
         # Whole pages: what the driver page-locks.
         self.memory_bytes = -(-ring_bytes(self.num_points, self.slots) // mmap.PAGESIZE) * mmap.PAGESIZE
         os.ftruncate(memory_file.fileno(), self.memory_bytes)
@@ -122,6 +124,17 @@ class FrameRing:
         if self._unpin is not None:
             unpin, self._unpin = self._unpin, None
             unpin()
+
+
+def ring_frames(num_points: dict, wanted: int, max_bytes: int | None, frames_in_flight: int) -> int:
+    """How many frames a ring of meshes of ``num_points`` holds: ``wanted``, or as many as fit in
+    ``max_bytes`` (their points and extents; None: no bound) where that is fewer.  Never fewer than
+    the frame loop holds at once, though, which a ring that small could not hand it: each of its
+    ``frames_in_flight`` solved frames (1 or 2) being filled, and the frame written before them,
+    which waits to be handed over until the next one is launched (background_writer.ProcessHandoff).
+    Only a mesh too big for that many frames in ``max_bytes`` exceeds the bound, by those frames."""
+    fits = int(wanted) if max_bytes is None else min(int(wanted), max_bytes // ring_bytes(num_points, 1))
+    return max(int(frames_in_flight) + 1, fits)
 
 
 #: cuMemHostRegister's flag: the page-locking holds for every CUDA context.

@@ -43,8 +43,7 @@ from ..errors import InputError
 from ..usd.clips import clip_manifest, clip_set, manifest_path_for
 from ..usd.provenance import PROVENANCE_KEY, TOOL, stamp_layer
 from ..usd.writer import DeltaLayerWriter, MeshOutput
-from .frame_layout import ring_bytes
-from .frame_ring import FrameRing
+from .frame_ring import FrameRing, ring_frames
 from .writer_process import WriterProcess
 
 #: Frames a writer authors in a row.  Each block costs the frame loop two more frames to hand over
@@ -62,7 +61,8 @@ MAX_AUTO_WRITERS = 8
 FRAME_LOOP_CORES = 2
 #: The most memory the writers' ring takes: a block and its neighbours (``BLOCK_FRAMES + 3``
 #: frames) a writer, up to this; meshes too big for that get a shorter ring, and the frame loop then
-#: waits for a block's writer sooner.
+#: waits for a block's writer sooner (never shorter than the frames the loop holds at once:
+#: ``frame_ring.ring_frames``).
 POOL_RING_BYTES = 2 << 30
 
 
@@ -162,10 +162,11 @@ class WriterPool:
 
     def open(self, output_path, input_path, input_layer, metrics, meshes: list[MeshOutput], num_points: dict, plan,
              frames: int, preview_path=None, save_every: int | None = None,
-             provenance: dict | None = None, *, device: str) -> "WriterPool":
+             provenance: dict | None = None, *, device: str, frames_in_flight: int) -> "WriterPool":
         """Start every writer's clip layer and, here, the delta layer (written at :meth:`finish`);
-        ``frames``: how many frames the run writes; ``device``: the frame loop's, whose copies fill
-        the frames (the ring is page-locked for a CUDA device).  Returns this pool."""
+        ``frames``: how many frames the run writes; ``device`` and ``frames_in_flight``: the frame
+        loop's, whose copies fill the frames (the ring is page-locked for a CUDA device) and who
+        holds ``frames_in_flight + 1`` of them at once (the ring's fewest).  Returns this pool."""
         self.output_path = Path(os.path.abspath(output_path))
         self._plan = plan
         self._frames = int(frames)
@@ -174,12 +175,12 @@ class WriterPool:
         self._roots = sorted({Sdf.Path(str(mesh.spec_path)).GetPrefixes()[0] for mesh in meshes})
         self.clip_paths = [clip_path_for(self.output_path, k + 1) for k in range(self.count)]
         self.manifest_path = manifest_path_for(self.output_path)
-        frame_bytes = ring_bytes(num_points, 1)
-        slots = max(3, min(self.count * (BLOCK_FRAMES + 3), POOL_RING_BYTES // frame_bytes))
+        slots = ring_frames(num_points, self.count * (BLOCK_FRAMES + 3), POOL_RING_BYTES, frames_in_flight)
         self._ring = FrameRing(self._writers[0].memory_file, num_points, slots, device=device)
         for writer, clip in zip(self._writers, self.clip_paths):
             writer.open(clip, input_path, input_layer, metrics, meshes, num_points, plan, save_every=save_every,
-                        provenance=provenance, provenance_role="clip", device=device, ring=self._ring)
+                        provenance=provenance, provenance_role="clip", device=device,
+                        frames_in_flight=frames_in_flight, ring=self._ring)
         self._index = DeltaLayerWriter(self.output_path, input_path, input_layer, metrics, meshes, plan,
                                        preview_path=preview_path, provenance=provenance)
         return self

@@ -44,20 +44,18 @@ import numpy as np
 from pxr import Sdf, UsdUtils
 
 from ..usd.writer import DeltaLayerWriter, MeshOutput
-from .frame_layout import frame_views, ring_bytes
+from .frame_layout import frame_views
 from .input_watch import read_usdc_without_mmap
 
 if TYPE_CHECKING:
     from .background_writer import HostFrame
     from .frame_ring import FrameRing
 
-#: The most memory the ring of handed-over frames takes by default (it keeps at least MIN_DEPTH + 1 frames).
+#: The most memory the ring of handed-over frames takes by default: only a mesh too big for the
+#: frames the loop holds at once exceeds it (``frame_ring.ring_frames``).
 RING_BYTES = 256 << 20
 #: How many frames the loop may run ahead of the child's authoring when the layer saves by bytes.
 DEFAULT_DEPTH = 25
-#: The fewest frames the loop runs ahead: with two frames in flight it fills one while the one
-#: before it, written, waits to be handed over (app/frame_loop.py).
-MIN_DEPTH = 2
 #: How long a child may take to import USD and say it is ready (it takes about 0.5 s; a program
 #: that is not a Python interpreter may never answer).
 STARTUP_TIMEOUT_S = 60.0
@@ -133,16 +131,18 @@ class WriterProcess:
     def open(self, output_path, input_path, input_layer, metrics, meshes: list[MeshOutput], num_points: dict,
              plan, preview_path=None, save_every: int | None = None, provenance: dict | None = None,
              partial_path=None, keep_partial: bool = False, depth: int | None = None,
-             provenance_role: str = "delta", *, device: str, ring: FrameRing | None = None) -> "WriterProcess":
+             provenance_role: str = "delta", *, device: str, frames_in_flight: int,
+             ring: FrameRing | None = None) -> "WriterProcess":
         """Have the child start the layer, as ``DeltaLayerWriter(output_path, input_path,
         input_layer, metrics, meshes, plan, preview_path, save_every, provenance, partial_path,
         keep_partial, provenance_role)`` would; ``num_points`` gives each mesh's point count.  ``depth``: how many
         frames the loop may run ahead; by default ``save_every`` or :data:`DEFAULT_DEPTH` (the
         child's saves come in bursts, and the loop keeps going meanwhile), within
-        :data:`RING_BYTES`, at least :data:`MIN_DEPTH`.  ``device``: the frame loop's, whose copies
-        fill the frames.  The frames come in a ring of ``depth + 1`` slots, page-locked for a CUDA
-        device; or in ``ring``, a pool's over this writer's ``memory_file``, set up for ``device``.
-        Returns this writer."""
+        :data:`RING_BYTES`.  ``device`` and ``frames_in_flight``: the frame loop's; its device's
+        copies fill the frames, and it holds ``frames_in_flight + 1`` of them at once.  The frames
+        come in a ring of ``depth + 1`` slots, at least the frames the loop holds
+        (``frame_ring.ring_frames``), page-locked for a CUDA device; or in ``ring``, a pool's over
+        this writer's ``memory_file``, set up for ``device``.  Returns this writer."""
         self.wait_ready()
         output_path = Path(os.path.abspath(output_path))
         preview_path = None if preview_path is None else Path(os.path.abspath(preview_path))
@@ -154,15 +154,16 @@ class WriterProcess:
         num_points = {str(path): int(count) for path, count in num_points.items()}
         if ring is None:
             # Imported here: the child runs this module and must start without Warp.
-            from .frame_ring import FrameRing
+            from .frame_ring import FrameRing, ring_frames
 
-            if depth is None:
-                frame_bytes = ring_bytes(num_points, 1)
-                depth = min(int(save_every or DEFAULT_DEPTH), RING_BYTES // frame_bytes - 1)
-            ring, self._owns_ring = FrameRing(self._memory_file, num_points, max(MIN_DEPTH, int(depth)) + 1,
-                                              device=device), True
+            bound = RING_BYTES if depth is None else None  # a depth asked for is kept
+            wanted = int((save_every or DEFAULT_DEPTH) if depth is None else depth) + 1
+            slots = ring_frames(num_points, wanted, bound, frames_in_flight)
+            ring, self._owns_ring = FrameRing(self._memory_file, num_points, slots, device=device), True
         elif not ring.made_for(device):
             raise ValueError(f"the ring was set up for {ring.device}'s copies, not {device}'s")
+        elif ring.slots <= frames_in_flight:
+            raise ValueError(f"a ring of {ring.slots} frames cannot serve a loop of {frames_in_flight} frames in flight")
         self._ring = ring
         self._send(("init", {
             "output": str(output_path), "input": str(Path(os.path.abspath(input_path))),
