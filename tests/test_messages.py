@@ -18,7 +18,7 @@ from pyramid_warp import scenes
 from pyramid_warp.app import kernel_load
 from pyramid_warp.app import progress as progress_module
 from pyramid_warp.app.frame_loop import DeformOptions, deform
-from pyramid_warp.app.job import ADVICE_MARGIN, SETTLE_RESIDUAL, SkinJob
+from pyramid_warp.app.settle import ADVICE_MARGIN, SETTLE_RESIDUAL, SettleVerdicts
 from pyramid_warp.app.progress import Progress
 from pyramid_warp.app.report import REPORT_UNITS, TIMING_PARTS, frame_warning_lines, report_warning_lines
 from pyramid_warp.cli import main
@@ -64,16 +64,16 @@ def test_the_advised_count_extrapolates_the_residuals_and_none_when_they_stop_fa
     target = ADVICE_MARGIN * SETTLE_RESIDUAL
     geometric = SimpleNamespace(substep_stats=[_stats([4e-3, 2e-3], [8, 16], 16)])
     # Halving every 8 iterations from 2e-3 reaches 5e-4 after 16 more; 1/iterations would need 64.
-    assert SkinJob._iterations_to_settle(None, geometric) == int(np.ceil(16 * 2e-3 / target))
+    assert SettleVerdicts._iterations_to_settle(None, geometric) == int(np.ceil(16 * 2e-3 / target))
     fast = SimpleNamespace(substep_stats=[_stats([1e-1, 2e-3], [8, 16], 16)])
-    assert SkinJob._iterations_to_settle(None, fast) == 64  # the slower of the two extrapolations
+    assert SettleVerdicts._iterations_to_settle(None, fast) == 64  # the slower of the two extrapolations
     slow = SimpleNamespace(substep_stats=[_stats([2.1e-3, 2e-3], [8, 16], 16)])
     rate = (2e-3 / 2.1e-3) ** (1 / 8)
-    assert SkinJob._iterations_to_settle(None, slow) == int(np.ceil(16 + np.log(target / 2e-3) / np.log(rate)))
+    assert SettleVerdicts._iterations_to_settle(None, slow) == int(np.ceil(16 + np.log(target / 2e-3) / np.log(rate)))
     rising = SimpleNamespace(substep_stats=[_stats([2e-3, 3e-3], [8, 16], 16)])
-    assert SkinJob._iterations_to_settle(None, rising) is None
+    assert SettleVerdicts._iterations_to_settle(None, rising) is None
     settled = SimpleNamespace(substep_stats=[_stats([1e-3, 1e-4], [8, 16], 16)])
-    assert SkinJob._iterations_to_settle(None, settled) == 0
+    assert SettleVerdicts._iterations_to_settle(None, settled) == 0
 
 
 def _pushed_rigged_simple(path, depth_centre: float = 0.5):

@@ -8,7 +8,8 @@ from pathlib import Path
 
 from ..settings import preset_overrides
 from ..usd.stage import StageMetrics
-from .job import SETTLE_RESIDUAL, SkinJob
+from .job import SkinJob
+from .settle import SETTLE_RESIDUAL
 
 SCENE_UNITS = "scene units (times the stage's metersPerUnit: metres)"
 SHARE_OF_DIAGONAL = "share of the input's bounding-box diagonal (1 = the whole diagonal)"
