@@ -16,7 +16,8 @@ from usd_test_helpers import asset, composed_world_points, diagonal, layer_sampl
 from pyramid_warp import scenes
 from pyramid_warp.app import shot_state
 from pyramid_warp.app.frame_loop import DeformOptions, deform
-from pyramid_warp.app.job import FALLBACK_ITERATION_FACTOR, SkinJob
+from pyramid_warp.app.fallback import FALLBACK_ITERATION_FACTOR
+from pyramid_warp.app.job import SkinJob
 from pyramid_warp.app.report import report_summary_lines
 from pyramid_warp.cli import main
 from pyramid_warp.errors import InputError

@@ -479,7 +479,8 @@ def test_a_rolled_back_frame_with_colliders_is_re_solved_as_a_safe_run_solves_it
     first solve taken as rolled back, the belly shot pushed by its ball is, bit for bit, the shot a
     run of plain sweeps writes (and its report's collision figures are that run's); so is the tube
     that a ball drops into from 12 radii in one frame."""
-    from pyramid_warp.app.job import FALLBACK_ITERATION_FACTOR, SkinJob
+    from pyramid_warp.app.fallback import FALLBACK_ITERATION_FACTOR
+    from pyramid_warp.app.job import SkinJob
 
     original = SkinJob._stats_of
 

@@ -1,6 +1,6 @@
 """One ``SkinJob`` per deformed mesh: its Deformer, painted maps, (only when colliders are selected)
-its CollisionPipeline, the frame it is solved in, and the fallback for a solve the safeguard rolled
-back."""
+its CollisionPipeline, the frame it is solved in, each frame's launch and finish, and the state it
+leaves to resume from."""
 
 from __future__ import annotations
 
@@ -18,16 +18,14 @@ from ..errors import InputError
 from ..quality import bind_quality, frame_quality, summarize_frames
 from ..settings import UP_VECTORS, SolverConfig
 from ..solver.dynamics import energy_grew
-from ..solver.output import FrameOutput, carry_displacement
+from ..solver.output import FrameOutput
 from ..solver.pyramid import StepRecord
 from ..usd.reader import SkinSource, SolveFrame
 from . import shot_state
 from .background_writer import HostFrame
+from .fallback import RollbackFallback
 from .settle import SettleVerdicts
 
-#: A frame the safeguard rolled back is solved again with plain sweeps and this many times the
-#: configured iterations (plain sweeps converge more slowly than Chebyshev's, but they do not ring).
-FALLBACK_ITERATION_FACTOR = 3
 @dataclass
 class _FrameSlot:
     """The buffers a frame in flight keeps apart from the next frame's: its solve's stats (and, on
@@ -58,7 +56,7 @@ class _Launched:
     preroll: dict | None = None
 
 
-class SkinJob(SettleVerdicts):
+class SkinJob(RollbackFallback, SettleVerdicts):
     """A skin being deformed: its Deformer, painted maps, collisions and per-frame statistics.
 
     Solve frame: each frame is solved in ``skin.solve_frame(t)`` (world space translated to the
@@ -66,15 +64,9 @@ class SkinJob(SettleVerdicts):
     state from one frame to the next (collisions, dynamics) keeps the first frame's, ``fixed_frame``,
     so that its history stays in one space.
 
-    Rollback fallback: when the safeguard rolled a solve back, the frame may have stopped at an
-    early checkpoint (the input itself, at worst) while its neighbours converged: a pop in the
-    animation.  Such a frame is solved again with plain Jacobi sweeps and more iterations (with
-    dynamics, stepped again from the state the frame started from); if that rolls back too, the
-    frame keeps the previous frame's displacement from the input, which is continuous in time (kept
-    out of the colliders as pass 2 keeps an iteration; with dynamics, the state is set to that result).  Either way the dynamics state, the history and the
-    report follow the frame's decided result.  The report and the summary say which was done.
-
-    Mixed in from modules of their own: whether each frame settled (:class:`~.settle.SettleVerdicts`).
+    Mixed in from modules of their own: the fallback for a solve the safeguard rolled back
+    (:class:`~.fallback.RollbackFallback`) and whether each frame settled
+    (:class:`~.settle.SettleVerdicts`).
     """
 
     def __init__(self, skin: SkinSource, config: SolverConfig, rest: np.ndarray, rest_source: str,
@@ -99,7 +91,6 @@ class SkinJob(SettleVerdicts):
         # Dynamics: the previous frame's measures and the shot's peak energy.
         self.previous_measures = None
         self.peak_energy = 0.0
-        self._safe_deformer = None
         self._launched: collections.deque[_Launched] = collections.deque()  # launched, not finished
         self._slots: list[_FrameSlot] = []  # the buffers of the frames in flight (launch)
         try:
@@ -409,42 +400,6 @@ class SkinJob(SettleVerdicts):
                                    welded=self.collisions is not None, record=record)
         except ValueError as exc:
             raise InputError(f"prim {self.skin.path}, frame {t:g}: {exc}") from None
-
-    def _fall_back(self, t, solve_input, raw_input, contacts, time_step, rolled_back) -> tuple[wp.array, str]:
-        """A result continuous in time for a frame the safeguard rolled back, and what was done (the
-        history buffers still hold the previous frame).  ``self._decided_by`` becomes the deformer
-        whose dynamics stepper holds the frame's outcome."""
-        dynamics = self.config.dynamics
-        stepper = self.deformer.dynamics_stepper
-        safe = self._safe()
-        if dynamics:  # the safe deformer steps the shared state again from the frame's start
-            stepper.restart_frame(self.deformer.dynamic_state)
-        out = self._launch_solve(safe, t, solve_input, contacts, time_step)
-        if not safe.stats.rollbacks:
-            self._decided_by = safe
-            return out, f"re-solved with plain Jacobi sweeps ({safe.config.iterations} iterations)"
-        if self.previous_time is None:
-            if dynamics:  # the state is the re-solve's
-                self._decided_by = safe
-                return out, "kept the re-solve's rolled-back result (no earlier frame to continue from)"
-            return rolled_back, "kept the rolled-back result (no earlier frame to continue from)"
-        carried = wp.empty_like(rolled_back)
-        carry_displacement(self._welded_input(), self._previous_result, self._previous_raw, carried)
-        if contacts is not None:  # the move from the previous result, resolved like an iteration's
-            contacts.resolve_iterate(self.previous_output, carried)
-        if dynamics:
-            stepper.restart_frame(self.deformer.dynamic_state)
-            stepper.settle(self.deformer.dynamic_state, carried)
-        return carried, "kept the previous frame's displacement"
-
-    def _safe(self):
-        """The fallback deformer: the same bind and settings (and dynamics state), plain sweeps, more
-        iterations."""
-        if self._safe_deformer is None:
-            # Plain sweeps read only a tenfold rise as divergence (kernels.loop_control.finalize_check).
-            self._safe_deformer = self.deformer.with_loop_settings(
-                solver="jacobi", iterations=max(1, self.config.iterations) * FALLBACK_ITERATION_FACTOR)
-        return self._safe_deformer
 
     def quality_summary(self) -> dict | None:
         """The worst value of each quality figure and its frame (``<name>_frame``), when measured."""
