@@ -163,7 +163,8 @@ class WriterProcess:
         elif not ring.made_for(device):
             raise ValueError(f"the ring was set up for {ring.device}'s copies, not {device}'s")
         elif ring.slots <= frames_in_flight:
-            raise ValueError(f"a ring of {ring.slots} frames cannot serve a loop of {frames_in_flight} frames in flight")
+            raise ValueError(f"a ring of {ring.slots} frames cannot serve a loop of {frames_in_flight} "
+                             "frames in flight")
         self._ring = ring
         self._send(("init", {
             "output": str(output_path), "input": str(Path(os.path.abspath(input_path))),
