@@ -4,9 +4,7 @@ leaves to resume from."""
 
 from __future__ import annotations
 
-import collections
 import json
-from dataclasses import dataclass
 
 import numpy as np
 import warp as wp
@@ -19,44 +17,15 @@ from ..quality import bind_quality, frame_quality, summarize_frames
 from ..settings import UP_VECTORS, SolverConfig
 from ..solver.dynamics import energy_grew
 from ..solver.output import FrameOutput
-from ..solver.pyramid import StepRecord
 from ..usd.reader import SkinSource, SolveFrame
 from . import shot_state
 from .background_writer import HostFrame
 from .fallback import RollbackFallback
+from .in_flight import InFlightFrames, Launched
 from .settle import SettleVerdicts
 
-@dataclass
-class _FrameSlot:
-    """The buffers a frame in flight keeps apart from the next frame's: its solve's stats (and, on
-    CUDA, the event that ends its device work), its frame record and collision report on the host,
-    the device state it started from (``SkinJob._carried_arrays``) and, where the report measures
-    skin quality, its result and input on the host."""
 
-    step: StepRecord
-    record_host: wp.array
-    collision_report: tuple | None
-    carried: list
-    quality: tuple[wp.array, wp.array] | None
-
-
-@dataclass
-class _Launched:
-    """A frame launched and not finished: its time, solve frame, input and host buffer, the
-    previous solved frame's time when it was launched, and its slot (None: launched alone)."""
-
-    t: float
-    frame: SolveFrame
-    target: wp.array
-    host_points: HostFrame
-    previous_time: float | None
-    slot: _FrameSlot | None
-    solve_args: tuple = ()
-    result: wp.array | None = None
-    preroll: dict | None = None
-
-
-class SkinJob(RollbackFallback, SettleVerdicts):
+class SkinJob(InFlightFrames, RollbackFallback, SettleVerdicts):
     """A skin being deformed: its Deformer, painted maps, collisions and per-frame statistics.
 
     Solve frame: each frame is solved in ``skin.solve_frame(t)`` (world space translated to the
@@ -64,8 +33,9 @@ class SkinJob(RollbackFallback, SettleVerdicts):
     state from one frame to the next (collisions, dynamics) keeps the first frame's, ``fixed_frame``,
     so that its history stays in one space.
 
-    Mixed in from modules of their own: the fallback for a solve the safeguard rolled back
-    (:class:`~.fallback.RollbackFallback`) and whether each frame settled
+    Mixed in from modules of their own: the frames launched and not finished, and the buffers of
+    those in flight (:class:`~.in_flight.InFlightFrames`), the fallback for a solve the safeguard
+    rolled back (:class:`~.fallback.RollbackFallback`) and whether each frame settled
     (:class:`~.settle.SettleVerdicts`).
     """
 
@@ -91,8 +61,6 @@ class SkinJob(RollbackFallback, SettleVerdicts):
         # Dynamics: the previous frame's measures and the shot's peak energy.
         self.previous_measures = None
         self.peak_energy = 0.0
-        self._launched: collections.deque[_Launched] = collections.deque()  # launched, not finished
-        self._slots: list[_FrameSlot] = []  # the buffers of the frames in flight (launch)
         try:
             self.deformer = Deformer(rest, skin.face_vertex_counts, skin.face_vertex_indices, config=config,
                                      device=device, up_axis=UP_VECTORS[up_axis], on_bind_step=on_bind_step)
@@ -171,7 +139,7 @@ class SkinJob(RollbackFallback, SettleVerdicts):
         if in_flight and not self.can_overlap:
             raise ValueError(f"prim {self.skin.path}: a dynamic frame cannot be launched in flight")
         slot = self._free_slot() if in_flight else None
-        launched = _Launched(t, frame, target, host_points, self.previous_time, slot)
+        launched = Launched(t, frame, target, host_points, self.previous_time, slot)
         if slot is not None:
             for kept, live in zip(slot.carried, self._carried_arrays()):
                 wp.copy(kept, live)
@@ -210,44 +178,6 @@ class SkinJob(RollbackFallback, SettleVerdicts):
                 wp.get_stream(self.deformer.device).record_event(slot.step.event)
         self._launched.append(launched)
 
-    @property
-    def can_overlap(self) -> bool:
-        """Whether this job's frames may be launched in flight (:meth:`launch`).  Not with dynamics:
-        the stepper keeps one set of what the host reads after a frame (its substeps' records, its
-        frame measures) and one copy of the state the frame started from, which a rolled-back
-        frame's fallback restarts from; the next frame's launch would overwrite them all."""
-        return not self.config.dynamics
-
-    def _carried_arrays(self) -> list[wp.array]:
-        """The device state a frame starts from and leaves for the next: the history (the fallback's
-        displacement, pass 1's start) and the collision records kept across frames."""
-        arrays = [self._previous_result, self._previous_raw]
-        if self.collisions is not None:
-            arrays += [self.previous_output, *self.collisions.carried_arrays()]
-        return arrays
-
-    def _free_slot(self) -> _FrameSlot:
-        """The buffers of a frame in flight that no launched frame holds (two sets, made on first use)."""
-        if not self._slots:
-            with wp.ScopedDevice(self.deformer.device):
-                self._slots = [_FrameSlot(
-                    step=self.deformer.solver.new_step_record(),
-                    record_host=self.output.new_record_host(),
-                    collision_report=None if self.collisions is None else self.collisions.new_report_host(),
-                    carried=[wp.empty_like(a) for a in self._carried_arrays()],
-                    quality=None if self.quality is None else self._quality_hosts())
-                    for _ in range(2)]
-        held = [launched.slot for launched in self._launched]
-        return next(slot for slot in self._slots if all(slot is not h for h in held))
-
-    def _quality_hosts(self) -> tuple[wp.array, wp.array]:
-        """Host buffers (pinned on CUDA) for a frame's result and input, which the quality figures
-        read: a read of the device arrays would wait for the frame launched after it too."""
-        pinned = wp.get_device(self.deformer.device).is_cuda
-        result, target = self.deformer.result_state.points, self.skin.num_points
-        return (wp.empty(result.shape, dtype=result.dtype, device="cpu", pinned=pinned),
-                wp.empty(target, dtype=wp.vec3, device="cpu", pinned=pinned))
-
     def finish(self) -> dict:
         """Wait for the frame launched first of those not finished; the fallback for a rolled-back
         solve; the report row (the host points are then ready to write)."""
@@ -267,23 +197,7 @@ class SkinJob(RollbackFallback, SettleVerdicts):
         result, target = slot.quality if slot.quality is not None else (None, None)
         return self._row(launched, stats, None, self.output.record(slot.record_host), collisions, result, target)
 
-    def _solve_again(self, launched: _Launched) -> dict:
-        """Frame ``launched`` (in flight) as the serial loop solves it: once the device has done the
-        frames launched after it, they are dropped, the frame is solved again from the state it
-        started from (and falls back, or raises for a non-finite input, as the serial loop does),
-        and they are launched again."""
-        wp.synchronize_device(self.deformer.device)
-        later, self._launched = list(self._launched), collections.deque()
-        for kept, live in zip(launched.slot.carried, self._carried_arrays()):
-            wp.copy(live, kept)
-        self.previous_time = launched.previous_time
-        self.launch(launched.t, launched.frame, launched.target, launched.host_points)
-        row = self.finish()
-        for frame in later:
-            self.launch(frame.t, frame.frame, frame.target, frame.host_points, in_flight=True)
-        return row
-
-    def _finish_serial(self, launched: _Launched) -> dict:
+    def _finish_serial(self, launched: Launched) -> dict:
         """:meth:`finish` of a frame launched alone: its stats, its fallback, its history."""
         t = launched.t
         solve_input, raw_input, contacts, time_step = launched.solve_args
@@ -302,7 +216,7 @@ class SkinJob(RollbackFallback, SettleVerdicts):
         self.previous_time = t
         return row
 
-    def _row(self, launched: _Launched, stats, fallback: str | None, record: dict, collisions: dict | None,
+    def _row(self, launched: Launched, stats, fallback: str | None, record: dict, collisions: dict | None,
              result: wp.array | None, target: wp.array | None) -> dict:
         """The report row of frame ``launched``: ``stats`` of its first solve, the ``fallback`` done
         (None: none), its frame ``record`` and ``collisions`` report, and its decided ``result`` and
