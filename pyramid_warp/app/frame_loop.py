@@ -151,7 +151,7 @@ def deform(options: DeformOptions, progress: Progress | None = None) -> dict:
     if options.frames_in_flight not in (1, 2):
         raise ValueError(f"frames_in_flight must be 1 or 2, got {options.frames_in_flight!r}")
     plan, output_path, preview_path, report_path = plan_outputs(options)
-    kept = KeptState(output_path)
+    kept = shot_state.KeptState(output_path)
     try:
         with plan:
             return _plan_and_run(options, progress, plan, output_path, preview_path, report_path, t_begin, kept)
@@ -160,28 +160,9 @@ def deform(options: DeformOptions, progress: Progress | None = None) -> dict:
         raise
 
 
-class KeptState:
-    """The dynamics state a run leaves when it stops: its files and frame, filled in as the run
-    goes (``paths`` None: the run saves none)."""
-
-    def __init__(self, output: Path):
-        self.output = output
-        self.paths: shot_state.StatePaths | None = None
-        self.time: float | None = None  # the frame of the last state saved (or resumed from)
-
-    def settle(self, exc: BaseException) -> None:
-        """After a failure: keep a saved state and say so on ``exc`` (``exc.kept_state``, the words
-        the command prints), or remove the partial frames of a run that saved none."""
-        if self.paths is None:
-            return
-        if self.time is None:
-            shot_state.discard_state(self.paths)
-        else:
-            exc.kept_state = shot_state.kept_message(self.paths, self.time, self.output)
-
-
 def _plan_and_run(options: DeformOptions, progress: Progress | None, plan: OutputPlan, output_path: Path,
-                  preview_path: Path | None, report_path: Path | None, t_begin: float, kept: KeptState) -> dict:
+                  preview_path: Path | None, report_path: Path | None, t_begin: float,
+                  kept: shot_state.KeptState) -> dict:
     """deform's checks before the input is read, then the run (inside the plan)."""
     for folder in plan.created_folders:
         (progress or Progress(quiet=True)).note(f"made folder {folder}")
@@ -208,7 +189,7 @@ def _plan_and_run(options: DeformOptions, progress: Progress | None, plan: Outpu
 
 def _deform(options: DeformOptions, progress: Progress | None, plan: OutputPlan, output_path: Path,
             preview_path: Path | None, report_path: Path | None, t_begin: float, device: str, mode: str,
-            process: WriterProcess | None, watch: InputWatch, kept: KeptState, read: dict,
+            process: WriterProcess | None, watch: InputWatch, kept: shot_state.KeptState, read: dict,
             pools: contextlib.ExitStack) -> dict:
     stage = open_stage(options.input)
     metrics = read_stage_metrics(stage)

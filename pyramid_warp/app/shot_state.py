@@ -161,3 +161,22 @@ def saved_frames(frames: Path, mesh_paths: list, until: float) -> list[tuple[flo
         raise InputError(f"--resume: {frames} lacks some meshes at time {incomplete[0]:g}")
     return saved
 
+
+class KeptState:
+    """The dynamics state a run leaves when it stops: its files and frame, filled in as the run
+    goes (``paths`` None: the run saves none)."""
+
+    def __init__(self, output: Path):
+        self.output = output
+        self.paths: StatePaths | None = None
+        self.time: float | None = None  # the frame of the last state saved (or resumed from)
+
+    def settle(self, exc: BaseException) -> None:
+        """After a failure: keep a saved state and say so on ``exc`` (``exc.kept_state``, the words
+        the command prints), or remove the partial frames of a run that saved none."""
+        if self.paths is None:
+            return
+        if self.time is None:
+            discard_state(self.paths)
+        else:
+            exc.kept_state = kept_message(self.paths, self.time, self.output)
