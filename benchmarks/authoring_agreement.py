@@ -20,7 +20,8 @@ sys.path[:0] = [str(ROOT), str(ROOT / "tests")]  # run from a source checkout; t
 from characters import ASSETS, CHARACTERS  # noqa: E402
 from usd_test_helpers import layer_samples  # noqa: E402
 
-from pyramid_warp.app.frame_loop import DeformOptions, deform  # noqa: E402
+from pyramid_warp.app.frame_loop import deform  # noqa: E402
+from pyramid_warp.app.options import DeformOptions  # noqa: E402
 from pyramid_warp.app.progress import Progress  # noqa: E402
 
 

@@ -34,7 +34,8 @@ from pxr import Usd, UsdGeom
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from pyramid_warp import scenes  # noqa: E402
 from pyramid_warp.app.chunks import ChunkRequest  # noqa: E402
-from pyramid_warp.app.frame_loop import DeformOptions, deform  # noqa: E402
+from pyramid_warp.app.frame_loop import deform  # noqa: E402
+from pyramid_warp.app.options import DeformOptions  # noqa: E402
 from pyramid_warp.app.stitch import stitch  # noqa: E402
 from pyramid_warp.farm import FarmSpec, run_farm  # noqa: E402
 

@@ -35,7 +35,8 @@ import warp as wp  # noqa: E402
 from pxr import Sdf, Usd, UsdGeom, Vt  # noqa: E402
 
 from pyramid_warp import scenes  # noqa: E402
-from pyramid_warp.app.frame_loop import DeformOptions, deform  # noqa: E402
+from pyramid_warp.app.frame_loop import deform  # noqa: E402
+from pyramid_warp.app.options import DeformOptions  # noqa: E402
 from pyramid_warp.settings import AUTHORING_MODES  # noqa: E402
 from pyramid_warp.usd.schema import ROLE_ATTR, SKIN_ROLE
 

@@ -24,7 +24,8 @@ import warp as wp
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from pxr import Usd, UsdGeom  # noqa: E402
 
-from pyramid_warp.app.frame_loop import DeformOptions, deform  # noqa: E402
+from pyramid_warp.app.frame_loop import deform  # noqa: E402
+from pyramid_warp.app.options import DeformOptions  # noqa: E402
 
 ASSET = Path(__file__).resolve().parents[2] / "shared/assets/usd-wg/CesiumMan.usdz"
 MESH = "/CesiumMan/Geom/Z_UP/Armature/Skeleton_torso_joint_1_3/Cesium_Man_2"

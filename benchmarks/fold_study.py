@@ -25,7 +25,8 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a source checkout
 
 from pyramid_warp import scenes  # noqa: E402
-from pyramid_warp.app.frame_loop import DeformOptions, deform  # noqa: E402
+from pyramid_warp.app.frame_loop import deform  # noqa: E402
+from pyramid_warp.app.options import DeformOptions  # noqa: E402
 
 
 def parse_settings(text: str) -> dict:

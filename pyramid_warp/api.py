@@ -48,7 +48,8 @@ def deform_stage(input_path: str | os.PathLike, output_path: str | os.PathLike, 
     installed (the host application owns them); a ``KeyboardInterrupt`` still leaves no partial
     output behind.
     """
-    from .app.frame_loop import DeformOptions, deform
+    from .app.frame_loop import deform
+    from .app.options import DeformOptions
 
     options = DeformOptions(
         input=Path(input_path), output=Path(output_path), meshes=tuple(meshes), colliders=tuple(colliders),

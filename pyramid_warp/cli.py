@@ -250,7 +250,8 @@ def _shared_deform_fields(args) -> dict:
 
 
 def _run_deform(args) -> int:
-    from .app.frame_loop import DeformOptions, deform
+    from .app.frame_loop import deform
+    from .app.options import DeformOptions
     from .app.progress import Progress
 
     options = DeformOptions(
@@ -342,7 +343,8 @@ def _run_inspect(args) -> int:
 
 def _run_demo(args) -> int:
     from . import scenes
-    from .app.frame_loop import DeformOptions, deform
+    from .app.frame_loop import deform
+    from .app.options import DeformOptions
     from .app.progress import Progress
 
     folder = args.output_dir

@@ -291,7 +291,7 @@ def _stitch_task(chunk_paths: list[str], output: str, *chunks) -> dict:
 
 def _run_shots(ray, spec: FarmSpec, shots: list[Path], board, echo, runner) -> list[dict]:
     from .app.chunks import ChunkRequest, chunk_file_name, frame_label
-    from .app.frame_loop import DeformOptions
+    from .app.options import DeformOptions
 
     chunks_dir = (spec.output_dir / CHUNKS_FOLDER).resolve()
     task_options = {"max_retries": spec.retries, "num_cpus": 1}

@@ -119,7 +119,8 @@ def test_following_the_accuracy_advice_clears_the_warning(tmp_path):
     """A frame that runs its whole cap short of --accuracy says so and advises more iterations;
     following that once (a higher cap) stops every frame at the target, and the warning is gone."""
     from pyramid_warp import scenes
-    from pyramid_warp.app.frame_loop import DeformOptions, deform
+    from pyramid_warp.app.frame_loop import deform
+    from pyramid_warp.app.options import DeformOptions
 
     scene = scenes.write_arm_scene(tmp_path / "arm.usda")
 

@@ -16,7 +16,8 @@ from pyramid_warp.app import frame_loop, writer_process
 from pyramid_warp.app import job as job_module
 from pyramid_warp.app.background_writer import (BackgroundWriter, InlineWriter, ProcessHandoff, authoring_mode,
                                                 frame_writer)
-from pyramid_warp.app.frame_loop import DeformOptions, deform
+from pyramid_warp.app.frame_loop import deform
+from pyramid_warp.app.options import DeformOptions
 from pyramid_warp.app.report import report_summary_lines, report_warning_lines
 
 

@@ -17,7 +17,8 @@ from usd_test_helpers import checkout_env, composed_world_points, diagonal, vali
 
 from pyramid_warp import scenes
 from pyramid_warp.app.chunks import ChunkRequest, read_chunk_metadata, time_sampled_paths
-from pyramid_warp.app.frame_loop import DeformOptions, deform
+from pyramid_warp.app.frame_loop import deform
+from pyramid_warp.app.options import DeformOptions
 from pyramid_warp.cli import main
 
 MESH = "/Arm/Body"

@@ -76,7 +76,8 @@ def test_no_frame_after_the_first_infers_a_kernel_overload(tmp_path, monkeypatch
     from warp._src.context import Kernel
 
     from pyramid_warp import scenes
-    from pyramid_warp.app.frame_loop import DeformOptions, deform
+    from pyramid_warp.app.frame_loop import deform
+    from pyramid_warp.app.options import DeformOptions
 
     scene = scenes.write_belly_scene(tmp_path / "belly.usda", frames=8)
     real = Kernel.infer_argument_types

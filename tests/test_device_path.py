@@ -57,7 +57,8 @@ def test_a_solved_frame_copies_one_array_of_points_to_the_host(tmp_path, monkeyp
 
     from pyramid_warp import scenes
     from pyramid_warp.app import job as job_module
-    from pyramid_warp.app.frame_loop import DeformOptions, deform
+    from pyramid_warp.app.frame_loop import deform
+    from pyramid_warp.app.options import DeformOptions
 
     scene = scenes.write_arm_scene(tmp_path / "arm.usda", frames=8)
     jobs, buffers, copies, reads, now = [], set(), [], [], {"t": 0.0}
@@ -115,7 +116,8 @@ def test_a_dynamic_frame_enqueues_its_substeps_without_waiting(tmp_path, monkeyp
 
     from pyramid_warp import scenes
     from pyramid_warp.app import job as job_module
-    from pyramid_warp.app.frame_loop import DeformOptions, deform
+    from pyramid_warp.app.frame_loop import deform
+    from pyramid_warp.app.options import DeformOptions
 
     scene = scenes.write_belly_scene(tmp_path / "belly.usda", frames=8)
     jobs, buffers, copies, reads, waits, phase = [], set(), [], [], [], {"t": 0.0, "launching": False}

@@ -15,7 +15,8 @@ from usd_test_helpers import asset, composed_world_points, diagonal, layer_sampl
 
 from pyramid_warp import scenes
 from pyramid_warp.app import shot_state
-from pyramid_warp.app.frame_loop import DeformOptions, deform
+from pyramid_warp.app.frame_loop import deform
+from pyramid_warp.app.options import DeformOptions
 from pyramid_warp.app.fallback import FALLBACK_ITERATION_FACTOR
 from pyramid_warp.app.job import SkinJob
 from pyramid_warp.app.report import report_summary_lines

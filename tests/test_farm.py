@@ -17,7 +17,8 @@ from usd_test_helpers import composed_world_points, diagonal
 
 from pyramid_warp import scenes
 from pyramid_warp.app.chunks import read_chunk_metadata
-from pyramid_warp.app.frame_loop import DeformOptions, deform
+from pyramid_warp.app.frame_loop import deform
+from pyramid_warp.app.options import DeformOptions
 from pyramid_warp.cli import main
 from pyramid_warp.farm import FarmSpec, _start_ray, keeping_signal_handlers, run_farm, solve_chunk
 

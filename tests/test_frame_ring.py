@@ -15,7 +15,8 @@ from usd_test_helpers import layer_samples
 from pyramid_warp import scenes
 from pyramid_warp.app import frame_ring, writer_pool, writer_process
 from pyramid_warp.app.frame_layout import ring_bytes
-from pyramid_warp.app.frame_loop import DeformOptions, deform
+from pyramid_warp.app.frame_loop import deform
+from pyramid_warp.app.options import DeformOptions
 from pyramid_warp.app.frame_ring import FrameRing, ring_frames
 from pyramid_warp.app.writer_pool import WriterPool
 from pyramid_warp.app.writer_process import WriterProcess

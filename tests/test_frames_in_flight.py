@@ -21,7 +21,8 @@ from usd_test_helpers import write_sheet_stage
 from pyramid_warp import scenes
 from pyramid_warp.app import background_writer
 from pyramid_warp.app.chunks import ChunkRequest
-from pyramid_warp.app.frame_loop import DeformOptions, deform
+from pyramid_warp.app.frame_loop import deform
+from pyramid_warp.app.options import DeformOptions
 from pyramid_warp.app.job import SkinJob
 from pyramid_warp.deformer import Deformer
 from pyramid_warp.errors import InputError

@@ -10,7 +10,8 @@ from usd_test_helpers import composed_world_points
 
 import pyramid_warp as pw
 from pyramid_warp import scenes
-from pyramid_warp.app.frame_loop import DeformOptions, deform
+from pyramid_warp.app.frame_loop import deform
+from pyramid_warp.app.options import DeformOptions
 from pyramid_warp.cli import main
 from pyramid_warp.core.hinges import build_hinges
 from pyramid_warp.core.bind import FreezeReason

@@ -17,7 +17,8 @@ from usd_test_helpers import asset, file_hash, write_sheet_stage
 from pyramid_warp import scenes
 from pyramid_warp.app import kernel_load
 from pyramid_warp.app import progress as progress_module
-from pyramid_warp.app.frame_loop import DeformOptions, deform
+from pyramid_warp.app.frame_loop import deform
+from pyramid_warp.app.options import DeformOptions
 from pyramid_warp.app.settle import ADVICE_MARGIN, SETTLE_RESIDUAL, SettleVerdicts
 from pyramid_warp.app.progress import Progress
 from pyramid_warp.app.report import REPORT_UNITS, TIMING_PARTS, frame_warning_lines, report_warning_lines

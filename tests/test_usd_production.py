@@ -22,7 +22,8 @@ from usd_test_helpers import (
 
 from pyramid_warp import scenes
 from pyramid_warp.app import job as job_module
-from pyramid_warp.app.frame_loop import DeformOptions, deform
+from pyramid_warp.app.frame_loop import deform
+from pyramid_warp.app.options import DeformOptions
 from pyramid_warp.app.inspect import format_inspect, inspect
 from pyramid_warp.app.outputs import OutputPlan
 from pyramid_warp.app.report import report_warning_lines

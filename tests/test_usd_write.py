@@ -14,7 +14,8 @@ from usd_test_helpers import (
 )
 
 from pyramid_warp import scenes
-from pyramid_warp.app.frame_loop import DeformOptions, deform
+from pyramid_warp.app.frame_loop import deform
+from pyramid_warp.app.options import DeformOptions
 from pyramid_warp.app.outputs import OutputPlan
 from pyramid_warp.usd.reader import load_skins
 from pyramid_warp.usd.stage import open_stage, read_stage_metrics, select_skin_prims

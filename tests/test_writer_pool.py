@@ -23,7 +23,8 @@ from usd_test_helpers import checkout_env, file_hash, layer_samples, validation_
 
 from pyramid_warp import scenes
 from pyramid_warp.app import writer_pool, writer_process
-from pyramid_warp.app.frame_loop import DeformOptions, deform
+from pyramid_warp.app.frame_loop import deform
+from pyramid_warp.app.options import DeformOptions
 from pyramid_warp.app.outputs import OutputPlan
 from pyramid_warp.app.writer_pool import BLOCK_FRAMES, WriterPool, frame_recipients, writer_count
 from pyramid_warp.cli import main

@@ -22,7 +22,8 @@ from usd_test_helpers import checkout_env, layer_samples
 
 from pyramid_warp import scenes
 from pyramid_warp.app import frame_ring, writer_process
-from pyramid_warp.app.frame_loop import DeformOptions, deform
+from pyramid_warp.app.frame_loop import deform
+from pyramid_warp.app.options import DeformOptions
 from pyramid_warp.app.outputs import OutputPlan
 from pyramid_warp.app.progress import Progress
 from pyramid_warp.cli import main
