@@ -171,12 +171,12 @@ def test_deform_says_what_the_set_up_is_doing(tmp_path, monkeypatch):
     import io
 
     from pyramid_warp import scenes
-    from pyramid_warp.app import frame_loop
+    from pyramid_warp.app import frame_loop, run_setup
     from pyramid_warp.app.options import DeformOptions
     from pyramid_warp.app.progress import Progress
 
     source = scenes.write_arm_scene(tmp_path / "arm.usdc", frames=2, rings=8, segments=10)
-    monkeypatch.setattr(frame_loop, "BIND_STEP_LINES_POINTS", 0)  # announce the steps of this small mesh too
+    monkeypatch.setattr(run_setup, "BIND_STEP_LINES_POINTS", 0)  # announce the steps of this small mesh too
     stream = io.StringIO()
     frame_loop.deform(DeformOptions(input=source, output=tmp_path / "out.usdc", device="cpu"),
                       Progress(stream=stream, bar=False))

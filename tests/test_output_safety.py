@@ -191,12 +191,12 @@ def test_two_outputs_may_not_be_one_file(tmp_path, capsys):
 
 def test_the_check_comes_before_the_input_is_read(tmp_path, capsys, monkeypatch):
     shot = write_sheet_stage(tmp_path / "shot.usda")
-    from pyramid_warp.app import frame_loop
+    from pyramid_warp.app import run_setup
 
     def never(*args, **kwargs):
         raise AssertionError("the stage was opened before the outputs were checked")
 
-    monkeypatch.setattr(frame_loop, "open_stage", never)
+    monkeypatch.setattr(run_setup, "open_stage", never)
     _refused(capsys, ["deform", str(shot), "-o", str(shot)], "is the input")
 
 
@@ -460,9 +460,9 @@ def test_unwritable_paths_fail_before_the_first_frame(tmp_path, capsys, monkeypa
 
     monkeypatch.setattr(Path, "mkdir", mkdir)
     before = _snapshot(tmp_path)
-    from pyramid_warp.app import frame_loop
+    from pyramid_warp.app import run_setup
 
-    monkeypatch.setattr(frame_loop, "SkinJob", None)  # nothing may be bound or solved
+    monkeypatch.setattr(run_setup, "SkinJob", None)  # nothing may be bound or solved
     _refused(capsys, ["deform", "shot.usda", *argv], needle)
     assert _snapshot(tmp_path) == before
 

@@ -199,13 +199,13 @@ class _Usage:
 
 
 def test_outputs_that_cannot_fit_are_refused_before_solving(tmp_path, capsys, monkeypatch):
-    from pyramid_warp.app import frame_loop, outputs
+    from pyramid_warp.app import outputs, run_setup
 
     shot = write_sheet_stage(tmp_path / "shot.usda", frames=200)
     out_dir = tmp_path / "out"
     out_dir.mkdir()
     monkeypatch.setattr(outputs.shutil, "disk_usage", lambda folder: _Usage(50_000))
-    monkeypatch.setattr(frame_loop, "SkinJob", None)  # nothing may be bound or solved
+    monkeypatch.setattr(run_setup, "SkinJob", None)  # nothing may be bound or solved
     code = main(["deform", str(shot), "-o", str(out_dir / "take.usdc"), "--no-preview", "--quiet", "--device", "cpu"])
     err = capsys.readouterr().err
     assert code == 2, err

@@ -36,8 +36,8 @@ from ..usd.stage import (
     select_skins,
 )
 from ..usd.writer import MeshOutput, check_overrides_win
-from .frame_loop import frame_range
 from .report import stage_row
+from .run_setup import frame_range
 
 
 def inspect(input_path, meshes=(), colliders=(), frames: str | None = None, allow_stacked: bool = False) -> dict:

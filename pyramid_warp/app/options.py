@@ -47,6 +47,6 @@ class DeformOptions:
     writers: int | None = None
     # Solved frames on the device at once: 2 enqueues a frame before the one before it is waited
     # for, so that the device does not idle while the host reads, launches and hands frames over;
-    # 1 solves one frame at a time.  Never changes what is written (_overlaps_frames: where the
-    # loop solves one at a time regardless).
+    # 1 solves one frame at a time.  Never changes what is written (run_setup._overlaps_frames: where
+    # the loop solves one at a time regardless).
     frames_in_flight: int = 2
