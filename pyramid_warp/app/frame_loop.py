@@ -25,7 +25,7 @@ from .interrupt import raise_if_interrupted
 from .options import DeformOptions
 from .outputs import OutputPlan, input_files, remove_dead_partials
 from .progress import Progress
-from .report import REPORT_UNITS, dynamics_summary, mesh_row, stage_row
+from .report import run_report
 from .run_setup import set_up_run
 from .writer_pool import remove_stale_clips
 from .writer_process import WriterProcess
@@ -248,71 +248,10 @@ def _deform(options: DeformOptions, progress: Progress | None, plan: OutputPlan,
         write_finish_s = time.perf_counter() - t5
         write_s += write_finish_s
 
-    total_s = time.perf_counter() - t_begin
-    setup_s = run.t_bind - t_begin - run.compile_s
-    report = {
-        "tool": "pyramid-warp",
-        "input": str(Path(options.input).resolve()),
-        "output": str(output_path),
-        "preview": None if preview_path is None else str(preview_path),
-        "report": None if report_path is None else str(report_path),
-        "device": device,
-        # What each figure is measured in (docs/troubleshooting.md, "The report").
-        "units": REPORT_UNITS,
-        "selection": {"how": run.selection.how, "kinds": run.selection.kinds, "summary": run.selection.describe()},
-        "stage": stage_row(metrics),
-        "frames": {
-            "spec": run.grid.spec,
-            "stride": run.grid.stride,
-            "solved": [float(times[solved][0]), float(times[solved][-1])],
-            "solved_count": int(solved.sum()),
-            "written": [float(times[0]), float(times[-1])],
-            "written_count": len(times),
-        },
-        "meshes": [mesh_row(job, [str(p.GetPath()) for p in run.collider_prims]) for job in jobs],
-        "per_frame": frame_rows,
-        "summary": {
-            "frames": int(solved.sum()),
-            "device": device,
-            "total_s": total_s,
-            # Where the time went; the parts add up to total_s.
-            "setup_s": setup_s,  # checking the outputs, opening the stage, reading the skins and settings
-            "compile_s": run.compile_s,  # compiling (first run) or loading the kernels
-            "bind_s": run.bind_s,  # building each skin's solver (rest pose, coordinates, probes)
-            "read_s": read_s,
-            "solve_s": solve_s,
-            "write_s": write_s,  # the frame loop's share: handing frames over, and the last ones at the end
-            "write_finish_s": write_finish_s,  # the part of write_s after the last frame: the last frames, the saves
-            "other_s": max(0.0, total_s - setup_s - run.compile_s - run.bind_s - read_s - solve_s - write_s),
-            "authoring_s": authoring.busy_s,  # USD authoring, overlapped with the loop or its device work
-            "authoring": authoring.mode,  # where it ran: "inline", "thread" or "process"
-            "writers": run.writers,  # USD writer processes (several: the samples are in value-clip layers)
-            "output_bytes": sum(plan.size(path) for path in [output_path, *run.pool_paths]),
-            "preview_bytes": 0 if preview_path is None else plan.size(preview_path),
-            "max_displacement": worst["displacement"],
-            "max_displacement_frame": worst["time"],
-            "max_displacement_mesh": worst["mesh"],
-            "frames_with_warnings": warning_frames,
-            "warnings": run.warnings,
-            "unsettled": [r for r in (job.settle_report() for job in jobs) if r is not None],
-            "strained": [r for job in jobs for r in job.strain_report()],
-            "quality": {str(job.skin.path): job.quality_summary() for job in jobs if job.quality_rows},
-        },
-    }
-    if chunk is not None:
-        report["chunk"] = {**chunk_description, "status": "solved"}
-        report["frames"]["written"] = [chunk_description["times"][0], chunk_description["times"][-1]]
-        report["frames"]["written_count"] = len(chunk_description["times"])
-    if dynamic:
-        report["summary"]["dynamics"] = dynamics_summary(jobs, frame_rows)
-        report["frames"]["resumed_after"] = resume_time
-        if chunk is not None:
-            report["state"] = None if chunk.state_path is None else str(chunk.state_path)
-        else:
-            report["state"] = str(state_files.state) if options.state_every > 0 else None
-    if run.pool_paths:
-        report["clip_layers"] = [str(path) for path in run.pool_paths[:-1]]
-        report["clip_manifest"] = str(run.pool_paths[-1])
+    report = run_report(options, run, device, preview_path, report_path, plan, time.perf_counter() - t_begin,
+                        t_begin, read_s=read_s, solve_s=solve_s, write_s=write_s, write_finish_s=write_finish_s,
+                        frame_rows=frame_rows, worst=worst, warning_frames=warning_frames, authoring=authoring,
+                        chunk_description=chunk_description)
     if report_path is not None:  # the last file: a failure here still leaves no output behind
         plan.write_bytes(report_path, (json.dumps(report, indent=2) + "\n").encode())
     plan.commit()

@@ -1,4 +1,5 @@
-"""The run report: stage and mesh rows for the JSON report, and the summary lines printed at the end."""
+"""The run report: the JSON report of a run (its stage, mesh, frame and summary rows), and the summary
+lines printed at the end."""
 
 from __future__ import annotations
 
@@ -9,6 +10,9 @@ from pathlib import Path
 from ..settings import preset_overrides
 from ..usd.stage import StageMetrics
 from .job import SkinJob
+from .options import DeformOptions
+from .outputs import OutputPlan
+from .run_setup import RunSetup
 from .settle import SETTLE_RESIDUAL
 
 SCENE_UNITS = "scene units (times the stage's metersPerUnit: metres)"
@@ -281,3 +285,80 @@ def _dynamics_warning_lines(summary: dict) -> list[str]:
             lines.append(f"warning: {path}: the jiggle energy grew while the input stood still on {len(frames)} "
                          f"frame(s) from {frames[0]:g} (raise iterations or dynamics_substeps)")
     return lines
+
+
+def run_report(options: DeformOptions, run: RunSetup, device: str, preview_path: Path | None,
+               report_path: Path | None, plan: OutputPlan, total_s: float, t_begin: float, *, read_s: float,
+               solve_s: float, write_s: float, write_finish_s: float, frame_rows: list[dict], worst: dict,
+               warning_frames: list[float], authoring, chunk_description: dict | None) -> dict:
+    """The JSON report of a run set up as ``run`` on ``device`` that took ``total_s`` from
+    ``t_begin``: what was read, solved and written, ``frame_rows`` (a row per solved frame), where
+    the time went (the frame loop's ``read_s``, ``solve_s`` and ``write_s``, of which
+    ``write_finish_s`` after the last frame), the ``worst`` displacement, the frames with warnings,
+    and every skin's unsettled, strained and quality account; ``authoring``: the frame loop's
+    hand-over; ``chunk_description``: a --chunk run's (``ChunkRun.finish``)."""
+    setup_s = run.t_bind - t_begin - run.compile_s
+    report = {
+        "tool": "pyramid-warp",
+        "input": str(Path(options.input).resolve()),
+        "output": str(run.output_path),
+        "preview": None if preview_path is None else str(preview_path),
+        "report": None if report_path is None else str(report_path),
+        "device": device,
+        # What each figure is measured in (docs/troubleshooting.md, "The report").
+        "units": REPORT_UNITS,
+        "selection": {"how": run.selection.how, "kinds": run.selection.kinds, "summary": run.selection.describe()},
+        "stage": stage_row(run.metrics),
+        "frames": {
+            "spec": run.grid.spec,
+            "stride": run.grid.stride,
+            "solved": [float(run.times[run.solved][0]), float(run.times[run.solved][-1])],
+            "solved_count": int(run.solved.sum()),
+            "written": [float(run.times[0]), float(run.times[-1])],
+            "written_count": len(run.times),
+        },
+        "meshes": [mesh_row(job, [str(p.GetPath()) for p in run.collider_prims]) for job in run.jobs],
+        "per_frame": frame_rows,
+        "summary": {
+            "frames": int(run.solved.sum()),
+            "device": device,
+            "total_s": total_s,
+            # Where the time went; the parts add up to total_s.
+            "setup_s": setup_s,  # checking the outputs, opening the stage, reading the skins and settings
+            "compile_s": run.compile_s,  # compiling (first run) or loading the kernels
+            "bind_s": run.bind_s,  # building each skin's solver (rest pose, coordinates, probes)
+            "read_s": read_s,
+            "solve_s": solve_s,
+            "write_s": write_s,  # the frame loop's share: handing frames over, and the last ones at the end
+            "write_finish_s": write_finish_s,  # the part of write_s after the last frame: the last frames, the saves
+            "other_s": max(0.0, total_s - setup_s - run.compile_s - run.bind_s - read_s - solve_s - write_s),
+            "authoring_s": authoring.busy_s,  # USD authoring, overlapped with the loop or its device work
+            "authoring": authoring.mode,  # where it ran: "inline", "thread" or "process"
+            "writers": run.writers,  # USD writer processes (several: the samples are in value-clip layers)
+            "output_bytes": sum(plan.size(path) for path in [run.output_path, *run.pool_paths]),
+            "preview_bytes": 0 if preview_path is None else plan.size(preview_path),
+            "max_displacement": worst["displacement"],
+            "max_displacement_frame": worst["time"],
+            "max_displacement_mesh": worst["mesh"],
+            "frames_with_warnings": warning_frames,
+            "warnings": run.warnings,
+            "unsettled": [r for r in (job.settle_report() for job in run.jobs) if r is not None],
+            "strained": [r for job in run.jobs for r in job.strain_report()],
+            "quality": {str(job.skin.path): job.quality_summary() for job in run.jobs if job.quality_rows},
+        },
+    }
+    if run.chunk is not None:
+        report["chunk"] = {**chunk_description, "status": "solved"}
+        report["frames"]["written"] = [chunk_description["times"][0], chunk_description["times"][-1]]
+        report["frames"]["written_count"] = len(chunk_description["times"])
+    if run.dynamic:
+        report["summary"]["dynamics"] = dynamics_summary(run.jobs, frame_rows)
+        report["frames"]["resumed_after"] = run.resume_time
+        if run.chunk is not None:
+            report["state"] = None if run.chunk.state_path is None else str(run.chunk.state_path)
+        else:
+            report["state"] = str(run.state_files.state) if options.state_every > 0 else None
+    if run.pool_paths:
+        report["clip_layers"] = [str(path) for path in run.pool_paths[:-1]]
+        report["clip_manifest"] = str(run.pool_paths[-1])
+    return report
