@@ -23,7 +23,8 @@ from usd_test_helpers import checkout_env, file_hash, layer_samples, validation_
 
 from pyramid_warp import scenes
 from pyramid_warp.app import writer_pool, writer_process
-from pyramid_warp.app.frame_loop import DeformOptions, deform
+from pyramid_warp.app.frame_loop import deform
+from pyramid_warp.app.options import DeformOptions
 from pyramid_warp.app.outputs import OutputPlan
 from pyramid_warp.app.writer_pool import BLOCK_FRAMES, WriterPool, frame_recipients, writer_count
 from pyramid_warp.cli import main
@@ -261,7 +262,7 @@ def start_pool(arm: Path, output: Path, writers: int, frames: int, velocities: b
     pool = WriterPool(writer_process.WriterProcess(), writers)
     pool.open(output, arm, stage.GetRootLayer(), read_stage_metrics(stage),
               [MeshOutput(path=Sdf.Path(MESH), skinned=True, velocities=velocities)], {Sdf.Path(MESH): count}, plan,
-              frames=frames)
+              frames=frames, device="cpu", frames_in_flight=1)
     return pool, plan, count
 
 

@@ -25,17 +25,21 @@ class FrameRing:
     frame) and reused once every writer the frame was handed to (:meth:`claim`) has authored it.
     The lowest free slot is taken, so while the writers keep up the same few slots come back, their
     pages mapped and warm in both processes; the frame loop waits only while every slot holds a
-    frame not yet authored (several writers author out of order).  On a CUDA ``device`` the memory
-    is page-locked where the driver allows (:func:`pin_host_memory`), so that copy runs
-    asynchronously at full speed; where the driver refuses, :attr:`warning` says so and what to do,
-    and the frames still arrive, each copy staged by the driver.
+    frame not yet authored (several writers author out of order).  ``device`` is the frame loop's,
+    whose copies fill the frames: always given, so that no ring goes unlocked by omission.  On a
+    CUDA device the memory is page-locked where the driver allows (:func:`pin_host_memory`), so that
+    copy runs asynchronously at full speed; where the driver refuses, :attr:`warning` says so and
+    what to do, and the frames still arrive, each copy staged by the driver.
 
     The memory stays mapped while any of its frames is referenced (it is never unmapped under
     one); :meth:`close` undoes the page-locking."""
 
-    def __init__(self, memory_file, num_points: dict, slots: int, device="cpu"):
+    def __init__(self, memory_file, num_points: dict, slots: int, *, device: str):
+        if slots < 2:  # one being filled while the one before is authored (ring_frames)
+            raise ValueError(f"a ring holds two frames or more, not {slots}")
+        self.device = wp.get_device(device)
         self.num_points = {str(path): int(count) for path, count in num_points.items()}
-        self.slots = max(2, int(slots))  # one being filled while the one before is authored
+        self.slots = int(slots)
         # Whole pages: what the driver page-locks.
         self.memory_bytes = -(-ring_bytes(self.num_points, self.slots) // mmap.PAGESIZE) * mmap.PAGESIZE
         os.ftruncate(memory_file.fileno(), self.memory_bytes)
@@ -44,10 +48,10 @@ class FrameRing:
         #: device is the CPU): the run's warning.
         self.warning: str | None = None
         try:
-            self._unpin = pin_host_memory(memory, device)
+            self._unpin = pin_host_memory(memory, self.device)
         except PageLockRefused as refusal:
             self._unpin = None
-            self.warning = not_page_locked_warning(self.memory_bytes, self.slots, wp.get_device(device), refusal)
+            self.warning = not_page_locked_warning(self.memory_bytes, self.slots, self.device, refusal)
         views = frame_views(memory, self.num_points, self.slots)
         self._frames = {
             path: [HostFrame(wp.array(view[slot], dtype=wp.vec3f, device="cpu", copy=False), view.shape[1] - 2, slot)
@@ -62,6 +66,10 @@ class FrameRing:
     def pinned(self) -> bool:
         """Whether the memory is page-locked for a CUDA device's copies."""
         return self._unpin is not None
+
+    def made_for(self, device) -> bool:
+        """Whether this ring's memory was set up for ``device``'s copies."""
+        return wp.get_device(device) == self.device
 
     def acquire(self, path) -> HostFrame:
         """A frame of mesh ``path`` to fill: the lowest slot whose last frame every writer handed it
@@ -116,6 +124,17 @@ class FrameRing:
         if self._unpin is not None:
             unpin, self._unpin = self._unpin, None
             unpin()
+
+
+def ring_frames(num_points: dict, wanted: int, max_bytes: int | None, frames_in_flight: int) -> int:
+    """How many frames a ring of meshes of ``num_points`` holds: ``wanted``, or as many as fit in
+    ``max_bytes`` (their points and extents; None: no bound) where that is fewer.  Never fewer than
+    the frame loop holds at once, though, which a ring that small could not hand it: each of its
+    ``frames_in_flight`` solved frames (1 or 2) being filled, and the frame written before them,
+    which waits to be handed over until the next one is launched (background_writer.ProcessHandoff).
+    Only a mesh too big for that many frames in ``max_bytes`` exceeds the bound, by those frames."""
+    fits = int(wanted) if max_bytes is None else min(int(wanted), max_bytes // ring_bytes(num_points, 1))
+    return max(int(frames_in_flight) + 1, fits)
 
 
 #: cuMemHostRegister's flag: the page-locking holds for every CUDA context.

@@ -1,13 +1,10 @@
 """One ``SkinJob`` per deformed mesh: its Deformer, painted maps, (only when colliders are selected)
-its CollisionPipeline, the frame it is solved in, and the fallback for a solve the safeguard rolled
-back."""
+its CollisionPipeline, the frame it is solved in, each frame's launch and finish, and the state it
+leaves to resume from."""
 
 from __future__ import annotations
 
-import collections
 import json
-import math
-from dataclasses import dataclass
 
 import numpy as np
 import warp as wp
@@ -16,60 +13,18 @@ from pxr import Usd
 from ..core.maps import PaintedMaps
 from ..deformer import Deformer
 from ..errors import InputError
-from ..quality import bind_quality, frame_quality, summarize_frames
-from ..settings import MAX_ITERATIONS, UP_VECTORS, SolverConfig
-from ..solver.dynamics import energy_grew
-from ..solver.height_probe import MAX_STRAIN_RATIO
-from ..solver.output import FrameOutput, carry_displacement
-from ..solver.state import StepRecord
+from ..settings import UP_VECTORS, SolverConfig
+from ..solver.output import FrameOutput
 from ..usd.reader import SkinSource, SolveFrame
 from . import shot_state
 from .background_writer import HostFrame
-
-#: A frame the safeguard rolled back is solved again with plain sweeps and this many times the
-#: configured iterations (plain sweeps converge more slowly than Chebyshev's, but they do not ring).
-FALLBACK_ITERATION_FACTOR = 3
-#: A frame whose final residual is above this, or that rolled back, did not settle.
-SETTLE_RESIDUAL = 1e-3
-#: The iteration count advised for a frame still converging aims at this share of SETTLE_RESIDUAL,
-#: so that following the advice once settles the frame.
-ADVICE_MARGIN = 0.5
-#: ... nor did one whose skin came out more than ``MAX_STRAIN_RATIO`` times as strained as its
-#: input, and strained by more than this (edge strain RMS): a collapse the residual cannot see.
-COLLAPSE_STRAIN = 0.05
+from .fallback import RollbackFallback
+from .frame_row import FrameReport
+from .in_flight import InFlightFrames, Launched
+from .settle import SettleVerdicts
 
 
-@dataclass
-class _FrameSlot:
-    """The buffers a frame in flight keeps apart from the next frame's: its solve's stats (and, on
-    CUDA, the event that ends its device work), its frame record and collision report on the host,
-    the device state it started from (``SkinJob._carried_arrays``) and, where the report measures
-    skin quality, its result and input on the host."""
-
-    step: StepRecord
-    record_host: wp.array
-    collision_report: tuple | None
-    carried: list
-    quality: tuple[wp.array, wp.array] | None
-
-
-@dataclass
-class _Launched:
-    """A frame launched and not finished: its time, solve frame, input and host buffer, the
-    previous solved frame's time when it was launched, and its slot (None: launched alone)."""
-
-    t: float
-    frame: SolveFrame
-    target: wp.array
-    host_points: HostFrame
-    previous_time: float | None
-    slot: _FrameSlot | None
-    solve_args: tuple = ()
-    result: wp.array | None = None
-    preroll: dict | None = None
-
-
-class SkinJob:
+class SkinJob(InFlightFrames, RollbackFallback, SettleVerdicts, FrameReport):
     """A skin being deformed: its Deformer, painted maps, collisions and per-frame statistics.
 
     Solve frame: each frame is solved in ``skin.solve_frame(t)`` (world space translated to the
@@ -77,13 +32,10 @@ class SkinJob:
     state from one frame to the next (collisions, dynamics) keeps the first frame's, ``fixed_frame``,
     so that its history stays in one space.
 
-    Rollback fallback: when the safeguard rolled a solve back, the frame may have stopped at an
-    early checkpoint (the input itself, at worst) while its neighbours converged: a pop in the
-    animation.  Such a frame is solved again with plain Jacobi sweeps and more iterations (with
-    dynamics, stepped again from the state the frame started from); if that rolls back too, the
-    frame keeps the previous frame's displacement from the input, which is continuous in time (kept
-    out of the colliders as pass 2 keeps an iteration; with dynamics, the state is set to that result).  Either way the dynamics state, the history and the
-    report follow the frame's decided result.  The report and the summary say which was done.
+    Mixed in from modules of their own: the frames launched and not finished, and the buffers of
+    those in flight (:class:`~.in_flight.InFlightFrames`), the fallback for a solve the safeguard
+    rolled back (:class:`~.fallback.RollbackFallback`), whether each frame settled
+    (:class:`~.settle.SettleVerdicts`) and each frame's report row (:class:`~.frame_row.FrameReport`).
     """
 
     def __init__(self, skin: SkinSource, config: SolverConfig, rest: np.ndarray, rest_source: str,
@@ -92,6 +44,7 @@ class SkinJob:
                  on_bind_step=None, preset: str = "production"):
         """``on_bind_step``: passed to :class:`~pyramid_warp.Deformer` (a line per bind step);
         ``preset``: the preset ``config`` starts from (reported beside its overrides)."""
+        super().__init__()
         self.skin = skin
         self.config = config
         self.preset = preset  # the preset ``config`` starts from (settings.skin_settings)
@@ -107,9 +60,6 @@ class SkinJob:
         # Dynamics: the previous frame's measures and the shot's peak energy.
         self.previous_measures = None
         self.peak_energy = 0.0
-        self._safe_deformer = None
-        self._launched: collections.deque[_Launched] = collections.deque()  # launched, not finished
-        self._slots: list[_FrameSlot] = []  # the buffers of the frames in flight (launch)
         try:
             self.deformer = Deformer(rest, skin.face_vertex_counts, skin.face_vertex_indices, config=config,
                                      device=device, up_axis=UP_VECTORS[up_axis], on_bind_step=on_bind_step)
@@ -117,15 +67,6 @@ class SkinJob:
             raise InputError(f"prim {skin.path}: {exc}") from None
         self._solve_maps = PaintedMaps.of(weights)
         self._allocate_frame_buffers(device)
-        self.quality = None
-        self.quality_rows: list[dict] = []
-        # (time, residual, edge strain, the input's edge strain) of the frames that did not settle,
-        # and of those that converged strained, by what holds the strain.
-        self.unsettled_frames: list[tuple] = []
-        self.strained_frames: dict[str, list[tuple]] = {"contact": [], "constraints": []}
-        self._iterations_needed = 0  # the most any still-converging frame needs (0: none measured)
-        self._not_converging = False  # a frame whose residual did not fall: more iterations do not help
-        self._collapsed_absolute = False  # a frame absolute heights collapsed: scale-safe heights help
 
     def _allocate_frame_buffers(self, device: str) -> None:
         """Device buffers a frame reuses (pass 1's are made with the colliders): the previous frame's
@@ -135,13 +76,6 @@ class SkinJob:
             self._previous_result = wp.zeros(model.num_points, dtype=model.vec3)
             self._previous_raw = wp.zeros(model.num_points, dtype=model.vec3)
         self.output = FrameOutput(model, self.deformer.representative_device, self.skin.num_points, device)
-
-    def measure_quality(self) -> None:
-        """Record the skin-quality figures of every solved frame (``pyramid_warp.quality``) in its
-        report row; bound here, from the rest pose the deformer uses."""
-        self.quality = bind_quality(self.deformer.from_solver(self.deformer.model.rest_points),
-                                    self.skin.face_vertex_counts, self.skin.face_vertex_indices,
-                                    self.config.weld_tolerance, device=self.deformer.device)
 
     def frame_at(self, t: float) -> SolveFrame:
         """The frame frame ``t`` is solved in."""
@@ -195,7 +129,7 @@ class SkinJob:
         if in_flight and not self.can_overlap:
             raise ValueError(f"prim {self.skin.path}: a dynamic frame cannot be launched in flight")
         slot = self._free_slot() if in_flight else None
-        launched = _Launched(t, frame, target, host_points, self.previous_time, slot)
+        launched = Launched(t, frame, target, host_points, self.previous_time, slot)
         if slot is not None:
             for kept, live in zip(slot.carried, self._carried_arrays()):
                 wp.copy(kept, live)
@@ -234,44 +168,6 @@ class SkinJob:
                 wp.get_stream(self.deformer.device).record_event(slot.step.event)
         self._launched.append(launched)
 
-    @property
-    def can_overlap(self) -> bool:
-        """Whether this job's frames may be launched in flight (:meth:`launch`).  Not with dynamics:
-        the stepper keeps one set of what the host reads after a frame (its substeps' records, its
-        frame measures) and one copy of the state the frame started from, which a rolled-back
-        frame's fallback restarts from; the next frame's launch would overwrite them all."""
-        return not self.config.dynamics
-
-    def _carried_arrays(self) -> list[wp.array]:
-        """The device state a frame starts from and leaves for the next: the history (the fallback's
-        displacement, pass 1's start) and the collision records kept across frames."""
-        arrays = [self._previous_result, self._previous_raw]
-        if self.collisions is not None:
-            arrays += [self.previous_output, *self.collisions.carried_arrays()]
-        return arrays
-
-    def _free_slot(self) -> _FrameSlot:
-        """The buffers of a frame in flight that no launched frame holds (two sets, made on first use)."""
-        if not self._slots:
-            with wp.ScopedDevice(self.deformer.device):
-                self._slots = [_FrameSlot(
-                    step=self.deformer.solver.new_step_record(),
-                    record_host=self.output.new_record_host(),
-                    collision_report=None if self.collisions is None else self.collisions.new_report_host(),
-                    carried=[wp.empty_like(a) for a in self._carried_arrays()],
-                    quality=None if self.quality is None else self._quality_hosts())
-                    for _ in range(2)]
-        held = [launched.slot for launched in self._launched]
-        return next(slot for slot in self._slots if all(slot is not h for h in held))
-
-    def _quality_hosts(self) -> tuple[wp.array, wp.array]:
-        """Host buffers (pinned on CUDA) for a frame's result and input, which the quality figures
-        read: a read of the device arrays would wait for the frame launched after it too."""
-        pinned = wp.get_device(self.deformer.device).is_cuda
-        result, target = self.deformer.result_state.points, self.skin.num_points
-        return (wp.empty(result.shape, dtype=result.dtype, device="cpu", pinned=pinned),
-                wp.empty(target, dtype=wp.vec3, device="cpu", pinned=pinned))
-
     def finish(self) -> dict:
         """Wait for the frame launched first of those not finished; the fallback for a rolled-back
         solve; the report row (the host points are then ready to write)."""
@@ -291,23 +187,7 @@ class SkinJob:
         result, target = slot.quality if slot.quality is not None else (None, None)
         return self._row(launched, stats, None, self.output.record(slot.record_host), collisions, result, target)
 
-    def _solve_again(self, launched: _Launched) -> dict:
-        """Frame ``launched`` (in flight) as the serial loop solves it: once the device has done the
-        frames launched after it, they are dropped, the frame is solved again from the state it
-        started from (and falls back, or raises for a non-finite input, as the serial loop does),
-        and they are launched again."""
-        wp.synchronize_device(self.deformer.device)
-        later, self._launched = list(self._launched), collections.deque()
-        for kept, live in zip(launched.slot.carried, self._carried_arrays()):
-            wp.copy(live, kept)
-        self.previous_time = launched.previous_time
-        self.launch(launched.t, launched.frame, launched.target, launched.host_points)
-        row = self.finish()
-        for frame in later:
-            self.launch(frame.t, frame.frame, frame.target, frame.host_points, in_flight=True)
-        return row
-
-    def _finish_serial(self, launched: _Launched) -> dict:
+    def _finish_serial(self, launched: Launched) -> dict:
         """:meth:`finish` of a frame launched alone: its stats, its fallback, its history."""
         t = launched.t
         solve_input, raw_input, contacts, time_step = launched.solve_args
@@ -324,56 +204,6 @@ class SkinJob:
         collisions = None if self.collisions is None else self.collisions.frame_report()
         row = self._row(launched, stats, fallback, record, collisions, result, launched.target)
         self.previous_time = t
-        return row
-
-    def _row(self, launched: _Launched, stats, fallback: str | None, record: dict, collisions: dict | None,
-             result: wp.array | None, target: wp.array | None) -> dict:
-        """The report row of frame ``launched``: ``stats`` of its first solve, the ``fallback`` done
-        (None: none), its frame ``record`` and ``collisions`` report, and its decided ``result`` and
-        its input ``target``, read back for the quality figures."""
-        t = launched.t
-        # The row describes the result that was kept: a kept re-solve's iterations, residual and
-        # rollbacks (a frame re-solved cleanly has settled), beside the first solve's rollbacks.
-        decided = self._decided_by
-        kept = stats if decided is self.deformer else decided.stats
-        residuals = [r for r in (s.final_residual for s in decided.substep_stats) if np.isfinite(r)]
-        remaining = [r for r in (s.remaining_estimate for s in decided.substep_stats) if np.isfinite(r)]
-        row = {
-            "iterations": int(kept.iterations),
-            # The largest over the substeps; None (null in JSON) where nothing was measured: no
-            # iteration ran or checks are off.
-            "residual": float(max(residuals)) if residuals else None,
-            # The distance to the converged result the residual stands for (docs/concepts.md, "Speed against accuracy").
-            "remaining_estimate": float(max(remaining)) if remaining else None,
-            "solve_ms": float(stats.solve_ms + (kept.solve_ms if kept is not stats else 0.0)),
-            # Every configured iteration ran: the tolerance (when set) was not reached first.
-            "iteration_cap_reached": not bool(kept.converged),
-            "rollbacks": int(stats.rollbacks),
-            "kept_rollbacks": int(kept.rollbacks),
-            "frozen_vertices": int(np.asarray(stats.frozen_vertices).size),
-            **record,
-        }
-        if fallback:
-            row["fallback"] = fallback
-        if launched.preroll is not None:
-            row["preroll"] = launched.preroll
-        if self.config.dynamics:
-            row["dynamics"] = self._dynamics_row()
-        if collisions is not None:
-            row["collisions"] = {k: (float(v) if k == "max_penetration" else int(v)) for k, v in collisions.items()}
-        if self.quality is not None:  # the report's quality figures read the frame back
-            out = self.deformer.from_solver(result.numpy().astype(np.float64))
-            row["quality"] = frame_quality(self.quality, out, target.numpy())
-            self.quality_rows.append({**row["quality"], "time": t})
-        verdict = self._verdict(row, stats, decided)
-        row["settled"] = verdict in (None, "contact", "constraints")
-        figures = (t, row["residual"], row["strain_rms"], row["input_strain_rms"])
-        if verdict in ("contact", "constraints"):
-            row["strain_held_by"] = verdict
-            self.strained_frames[verdict].append(figures)
-        elif verdict is not None:
-            row["unsettled"] = verdict
-            self.unsettled_frames.append(figures)
         return row
 
     def _enqueue_output(self, result: wp.array, record_host: wp.array | None = None) -> None:
@@ -425,153 +255,6 @@ class SkinJob:
         except ValueError as exc:
             raise InputError(f"prim {self.skin.path}, frame {t:g}: {exc}") from None
 
-    def _fall_back(self, t, solve_input, raw_input, contacts, time_step, rolled_back) -> tuple[wp.array, str]:
-        """A result continuous in time for a frame the safeguard rolled back, and what was done (the
-        history buffers still hold the previous frame).  ``self._decided_by`` becomes the deformer
-        whose dynamics stepper holds the frame's outcome."""
-        dynamics = self.config.dynamics
-        stepper = self.deformer.dynamics_stepper
-        safe = self._safe()
-        if dynamics:  # the safe deformer steps the shared state again from the frame's start
-            stepper.restart_frame(self.deformer.dynamic_state)
-        out = self._launch_solve(safe, t, solve_input, contacts, time_step)
-        if not safe.stats.rollbacks:
-            self._decided_by = safe
-            return out, f"re-solved with plain Jacobi sweeps ({safe.config.iterations} iterations)"
-        if self.previous_time is None:
-            if dynamics:  # the state is the re-solve's
-                self._decided_by = safe
-                return out, "kept the re-solve's rolled-back result (no earlier frame to continue from)"
-            return rolled_back, "kept the rolled-back result (no earlier frame to continue from)"
-        carried = wp.empty_like(rolled_back)
-        carry_displacement(self._welded_input(), self._previous_result, self._previous_raw, carried)
-        if contacts is not None:  # the move from the previous result, resolved like an iteration's
-            contacts.resolve_iterate(self.previous_output, carried)
-        if dynamics:
-            stepper.restart_frame(self.deformer.dynamic_state)
-            stepper.settle(self.deformer.dynamic_state, carried)
-        return carried, "kept the previous frame's displacement"
-
-    def _safe(self):
-        """The fallback deformer: the same bind and settings (and dynamics state), plain sweeps, more
-        iterations."""
-        if self._safe_deformer is None:
-            # Plain sweeps read only a tenfold rise as divergence (kernels.loop_control.finalize_check).
-            self._safe_deformer = self.deformer.with_loop_settings(
-                solver="jacobi", iterations=max(1, self.config.iterations) * FALLBACK_ITERATION_FACTOR)
-        return self._safe_deformer
-
-    @staticmethod
-    def _collapsed(row: dict) -> bool:
-        return row["strain_rms"] > max(MAX_STRAIN_RATIO * row["input_strain_rms"], COLLAPSE_STRAIN)
-
-    @staticmethod
-    def _converged(row: dict) -> bool:
-        # No residual (no iteration ran, or checks are off) is no evidence of not settling.
-        residual_ok = row["residual"] is None or row["residual"] <= SETTLE_RESIDUAL
-        return row["kept_rollbacks"] == 0 and residual_ok
-
-    def _stretched_by_jiggle(self, row: dict) -> bool:
-        """A dynamic frame that converged with its skin strained: the jiggle itself stretches it (the
-        inertia outweighs the shape term), which more iterations cannot change."""
-        return bool(self.config.dynamics) and self._converged(row) and self._collapsed(row)
-
-    def _verdict(self, row: dict, stats, decided) -> str | None:
-        """Why frame ``row`` is not simply settled, or None when it is.  A solve that has not
-        converged is ``"converging"`` (its residual still falls: more iterations help, and how many
-        is measured) or ``"not_converging"`` (rolled back, or a residual that stopped falling: more
-        iterations do not help).  One that converged with its skin strained is ``"contact"``
-        (colliders pushed vertices on the frame: the dent), ``"collapsed"`` (absolute heights
-        collapsed the skin: scale-safe heights help) or ``"constraints"`` (pins, stiffness or
-        conflicting weights hold the strain).  ``"contact"`` and ``"constraints"`` settled: their
-        strain is the result, not a solve cut short."""
-        if row.get("preroll", {}).get("unsettled"):  # the shot starts from a rolled-back state
-            self._not_converging = True
-            return "not_converging"
-        converged, collapsed = self._converged(row), self._collapsed(row)
-        if converged and (not collapsed or self._stretched_by_jiggle(row)):
-            return None
-        if not converged:  # first settle the solve; its strain is judged once it has converged
-            needed = None if stats.rollbacks or row["kept_rollbacks"] else self._iterations_to_settle(decided)
-            if needed is None:
-                self._not_converging = True
-                return "not_converging"
-            self._iterations_needed = max(self._iterations_needed, needed)
-            return "converging"
-        collisions = row.get("collisions", {})
-        if collisions.get("pass1_resolved", 0) + collisions.get("pass2_resolved", 0):
-            return "contact"
-        if self.deformer.height_mode == "absolute":
-            self._collapsed_absolute = True
-            return "collapsed"
-        return "constraints"
-
-    def _iterations_to_settle(self, deformer) -> int | None:
-        """Iterations that bring every substep's residual to ADVICE_MARGIN x SETTLE_RESIDUAL, from the
-        residuals measured; None when a residual stopped falling.  The larger of two extrapolations
-        is taken: geometric from the last two checks, and a residual falling only as 1 / iterations
-        (the slowest decay the solver shows before its rate sets in), so that the count suffices."""
-        target = ADVICE_MARGIN * SETTLE_RESIDUAL
-        needed = 0.0
-        for substep in deformer.substep_stats:
-            history, at = np.asarray(substep.residual_history), np.asarray(substep.residual_iterations)
-            if not history.size or not np.isfinite(history[-1]) or history[-1] <= target:
-                continue
-            ran = max(int(substep.iterations), 1)
-            estimate = ran * history[-1] / target
-            if history.size >= 2:
-                if not history[-1] < history[-2]:
-                    return None
-                rate = (history[-1] / history[-2]) ** (1.0 / max(int(at[-1] - at[-2]), 1))
-                estimate = max(estimate, ran + math.log(target / history[-1]) / math.log(rate))
-            needed = max(needed, estimate)
-        return int(math.ceil(needed))
-
-    def setting_to_try(self) -> str | None:
-        """What to change so that the unsettled frames settle, where something measured will:
-        scale-safe heights where absolute ones collapsed the skin, else the iteration count the
-        still-converging frames' residuals call for (rounded up to a multiple of 10).  None when no
-        setting is known to help (a residual that does not fall)."""
-        if self._collapsed_absolute:
-            return "--set height_mode=scale_safe"
-        advised = -(-self._iterations_needed // 10) * 10
-        if 0 < advised <= MAX_ITERATIONS:
-            return f"--iterations {advised}"
-        return None
-
-    def settle_report(self) -> dict | None:
-        """The frames that did not settle, their largest residual and strain, whether one's residual
-        stopped falling, and the setting to try (None: none known to help); None when all settled."""
-        if not self.unsettled_frames:
-            return None
-        return {"mesh": str(self.skin.path), **_frame_figures(self.unsettled_frames), "try": self.setting_to_try(),
-                "iterations_needed": self._iterations_needed or None, "not_converging": self._not_converging,
-                "height_mode": self.deformer.height_mode}
-
-    def strain_report(self) -> list[dict]:
-        """Frames whose solve converged with the skin strained beyond its input, by what holds the
-        strain: ``"contact"`` with the colliders (the dent) or the ``"constraints"``."""
-        return [{"mesh": str(self.skin.path), "held_by": cause, **_frame_figures(frames)}
-                for cause, frames in self.strained_frames.items() if frames]
-
-    def quality_summary(self) -> dict | None:
-        """The worst value of each quality figure and its frame (``<name>_frame``), when measured."""
-        if not self.quality_rows:
-            return None
-        summary = summarize_frames(self.quality_rows)
-        return {k: (self.quality_rows[v]["time"] if k.endswith("_frame") else v) for k, v in summary.items()}
-
-    def _dynamics_row(self) -> dict:
-        """The dynamic step's truth for the report: lag, energies (of the deformer that decided the
-        frame), the number of substeps."""
-        deformer = self._decided_by
-        measures = deformer.dynamics_stepper.frame_measures()
-        measures["energy_grew"] = energy_grew(self.previous_measures, measures, self.peak_energy)
-        measures["substeps"] = len(deformer.substep_stats)
-        self.peak_energy = max(self.peak_energy, measures["jiggle_energy"])
-        self.previous_measures = {k: measures[k] for k in ("jiggle_energy", "input_motion", "noise_energy")}
-        return measures
-
     def state_record(self, input_path, device: str) -> dict:
         """Everything this skin needs to resume after the frame just solved (see shot_state): the
         dynamics state, and the history the next frame's collisions and fallback start from."""
@@ -604,40 +287,3 @@ class SkinJob:
     def fingerprint(self, input_path, device: str) -> str:
         return shot_state.run_fingerprint(self.config, num_points=self.skin.num_points, time_step=self.time_step,
                                           input_path=input_path, device=device)
-
-    def frame_warnings(self, row: dict) -> list[str]:
-        warnings = []
-        dynamics = row.get("dynamics")
-        if dynamics and dynamics["lag_share"] > self.config.lag_warning:
-            warnings.append(f"{self.skin.path}: the skin lags {dynamics['lag_share']:.2%} of the diagonal behind the "
-                            f"input (lag_warning {self.config.lag_warning:.2%})")
-        if dynamics and dynamics["energy_grew"]:
-            warnings.append(f"{self.skin.path}: the jiggle energy grew to {dynamics['jiggle_energy']:.4g} while the "
-                            "input stood still (the dynamic step is not converging: more iterations or dynamics_substeps)")
-        if row["rollbacks"]:
-            text = f"{self.skin.path}: the safeguard rolled back {row['rollbacks']} time(s)"
-            warnings.append(f"{text}; {row['fallback']}" if row.get("fallback") else text)
-        if self._stretched_by_jiggle(row):
-            warnings.append(f"{self.skin.path}: the jiggle stretches the skin (edge strain {row['strain_rms']:.2g} against "
-                            f"the input's {row['input_strain_rms']:.2g}); stiffen it: a higher jiggle_frequency, "
-                            "jiggleFrequency or follow painted up")
-        if self.config.accuracy > 0.0 and row["iteration_cap_reached"]:
-            estimate = row["remaining_estimate"]
-            reached = ("no estimate (nothing attracts the skin)" if estimate is None else
-                       f"remaining estimate {estimate:.2g}")
-            warnings.append(f"{self.skin.path}: accuracy {self.config.accuracy:g} not confirmed in {row['iterations']} "
-                            f"iterations ({reached}); raise iterations, or accuracy to what the frame reached")
-        elif self.config.tolerance > 0.0 and row["iteration_cap_reached"]:
-            warnings.append(f"{self.skin.path}: not converged after {row['iterations']} iterations")
-        pinched = row.get("collisions", {}).get("pinched", 0)
-        if pinched:
-            warnings.append(f"{self.skin.path}: {pinched} pinched vertex(es) resolved softly")
-        return warnings
-
-
-def _frame_figures(frames: list[tuple]) -> dict:
-    """The report's account of (time, residual, strain, input strain) rows: the frames and the worst figures."""
-    residuals = [r for _, r, _, _ in frames if r is not None]
-    worst = max(frames, key=lambda f: f[2])
-    return {"frames": [f[0] for f in frames], "residual_max": max(residuals) if residuals else None,
-            "strain_rms_max": worst[2], "input_strain_rms_at_max": worst[3]}
