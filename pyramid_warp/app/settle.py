@@ -9,16 +9,16 @@ import math
 import numpy as np
 
 from ..settings import MAX_ITERATIONS
-from ..solver.height_probe import MAX_STRAIN_RATIO
+from ..solver.height_probe import MAX_STRAIN_RATIO, SETTLE_RESIDUAL
 
-#: A frame whose final residual is above this, or that rolled back, did not settle.
-SETTLE_RESIDUAL = 1e-3
+#: A frame whose final residual is above SETTLE_RESIDUAL (the bound the bind's height probe settles
+#: by), or that rolled back, did not settle; nor did one whose skin came out more than
+#: ``MAX_STRAIN_RATIO`` times as strained as its input, and strained by more than this (edge strain
+#: RMS): a collapse the residual cannot see.
+COLLAPSE_STRAIN = 0.05
 #: The iteration count advised for a frame still converging aims at this share of SETTLE_RESIDUAL,
 #: so that following the advice once settles the frame.
 ADVICE_MARGIN = 0.5
-#: ... nor did one whose skin came out more than ``MAX_STRAIN_RATIO`` times as strained as its
-#: input, and strained by more than this (edge strain RMS): a collapse the residual cannot see.
-COLLAPSE_STRAIN = 0.05
 
 
 class SettleVerdicts:

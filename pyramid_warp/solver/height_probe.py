@@ -29,7 +29,8 @@ PROBE_BLEND = 0.2
 #: Absolute heights fail the probe when they leave the skin this many times more strained than
 #: the probe pose itself (the characters that keep them stay below 1; a collapsing tube is far above).
 MAX_STRAIN_RATIO = 2.0
-#: ... or when the probe solve does not settle to this residual.
+#: ... or when the probe solve does not settle to this residual (a frame of the command settles by
+#: the same bound: ``app/settle.py``).
 SETTLE_RESIDUAL = 1e-3
 
 
