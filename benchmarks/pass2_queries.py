@@ -27,12 +27,14 @@ from pyramid_warp.collision import pipeline as P  # noqa: E402
 
 def timed_pass2(rows: list):
     """``CollisionPipeline.resolve_iterate`` wrapped to append (launch µs, vertices that queried,
-    most queries of one vertex) per launch to ``rows``."""
+    most queries of one vertex, how many of those had a cached face when the launch began) per
+    launch to ``rows``."""
     resolve = P.CollisionPipeline.resolve_iterate
 
     def resolve_timed(self, x_prev, x_next):
         device = wp.get_device(self.device)
         before = self.state.records.queries.numpy().copy()
+        cached = self.state.records.cache_face.numpy() >= 0
         wp.synchronize_device(device)
         began = time.perf_counter()
         if device.is_cuda:
@@ -44,7 +46,7 @@ def timed_pass2(rows: list):
         wp.synchronize_device(device)
         took = wp.get_event_elapsed_time(start, stop) * 1e3 if device.is_cuda else (time.perf_counter() - began) * 1e6
         queried = self.state.records.queries.numpy() - before
-        rows.append((took, int((queried > 0).sum()), int(queried.max())))
+        rows.append((took, int((queried > 0).sum()), int(queried.max()), int(((queried > 0) & cached).sum())))
 
     return resolve_timed
 
@@ -64,7 +66,8 @@ def main(argv=None) -> int:
     print(f"## pass 2 on the graded arm, {points} points, production, {len(r)} launches, {device}")
     print(f"launch us: median {np.median(r[:, 0]):.1f}, min {r[:, 0].min():.1f}, max {r[:, 0].max():.1f}")
     print(f"vertices querying a launch: median {np.median(r[:, 1]):.0f}, max {r[:, 1].max():.0f}; "
-          f"most queries of one vertex {r[:, 2].max():.0f}")
+          f"most queries of one vertex {r[:, 2].max():.0f}; of the querying vertices, {r[:, 3].sum() / max(r[:, 1].sum(), 1):.2f} "
+          f"had a cached face that did not decide")
     for low, high in ((0, 1), (1, 10), (10, 50), (50, 200), (200, 10**9)):
         chosen = (r[:, 1] >= low) & (r[:, 1] < high)
         if chosen.any():
