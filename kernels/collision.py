@@ -228,10 +228,20 @@ def resolve_step(
         if motion > 0.0:
             translation = meshes.translation[only]
             carried = wp.vec3(translation[0], translation[1], translation[2]) * displacement_scale
-        decided, q, n, anchor, hit = convex_face_contact(
-            meshes.ids[only], cached_face, meshes.thickness[only] / pose_end.scale,
-            to_local(pose_start, x) + carried, to_local(pose_end, p),
-        )
+        local_x = to_local(pose_start, x) + carried
+        local_p = to_local(pose_end, p)
+        local_thickness = meshes.thickness[only] / pose_end.scale
+        decided, q, n, anchor, hit = convex_face_contact(meshes.ids[only], cached_face, local_thickness, local_x, local_p)
+        # Any face's plane proves as much as the cached one's: where the step left the cached face,
+        # the faces across its edges, where a vertex sliding over the collider goes next, are tried
+        # before the BVH (and the one that decides is cached).
+        neighbors = meshes.face_neighbors[meshes.face_first[only] + cached_face]
+        for k in range(3):
+            if decided == 0 and neighbors[k] >= 0:
+                decided, q, n, anchor, hit = convex_face_contact(meshes.ids[only], neighbors[k], local_thickness,
+                                                                 local_x, local_p)
+                if decided != 0:
+                    face = neighbors[k]
         if decided != 0:
             if hit == 0:
                 return p, 0, 0, float(0.0), queries, face_collider, face
@@ -246,7 +256,7 @@ def resolve_step(
             if still == 1:
                 known = records.history[record_row + only]
                 known.side = 1
-                known.face = cached_face
+                known.face = face
                 records.history[record_row + only] = known
                 correction = wp.length(q - p)
                 if correction > step_tolerance(meshes.thickness[only], q):

@@ -41,6 +41,9 @@ class MeshColliders:
     # j = 0..slots, row per collider; +inf for meshes that are not one closed component.
     concavity: wp.array(dtype=float)
     slots: int
+    # The faces across each face's edges (CollisionModel.face_neighbors), collider c's from face_first[c].
+    face_neighbors: wp.array(dtype=wp.vec3i)
+    face_first: wp.array(dtype=wp.int32)
 
 
 @wp.struct

@@ -236,6 +236,49 @@ def test_cached_faces_of_a_convex_collider_skip_queries_with_the_queried_result(
     assert cached_reports[2]["queries"] < 0.05 * queried_reports[2]["queries"]
 
 
+def sheet_under_sliding_sphere(decide, frames=5):
+    """The sheet of :func:`sheet_under_static_sphere` pressed by an icosphere that slides along x by a
+    fifth of its radius a frame, so the vertices it touches slide across its faces.  ``decide``:
+    "queries" (every step by BVH queries), "cached face" (a convex collider's cached face only) or
+    "neighbours" (the cached face, then the faces across its edges)."""
+    sheet, counts, indices = grid_sheet(25, 2.0)
+    vertices, faces = icosphere(0.4, 3)
+    center = np.array([-0.2, -0.03, 0.25])
+    collider = MeshCollider(faces, lambda t: vertices + center + [0.08 * t, 0.0, 0.0], thickness=0.02)
+    if decide == "queries":
+        object.__setattr__(collider, "convexity_edges", None)
+    if decide != "neighbours":
+        object.__setattr__(collider, "face_neighbors", None)
+    deformer = pw.Deformer(sheet, counts, indices, config=meshes.pyramid_config(iterations=20))
+    pipeline = CollisionPipeline([collider], len(sheet))
+    previous, outputs, reports = None, [], []
+    for f in range(frames):
+        pipeline.begin_frame(None if f == 0 else f - 1, f)
+        out = deformer.solve(pipeline.resolve_input(previous, sheet), contacts=pipeline)
+        previous = out
+        outputs.append(out)
+        reports.append(pipeline.frame_report())
+    return [vertices + center + [0.08 * f, 0.0, 0.0] for f in range(frames)], faces, outputs, reports
+
+
+def test_the_faces_next_to_a_convex_colliders_cached_face_decide_a_sliding_contact_as_the_queries_do():
+    spheres, faces, near, near_reports = sheet_under_sliding_sphere("neighbours")
+    _, _, cached, cached_reports = sheet_under_sliding_sphere("cached face")
+    _, _, queried, queried_reports = sheet_under_sliding_sphere("queries")
+    for f in range(len(spheres)):
+        np.testing.assert_allclose(near[f], queried[f], atol=1e-5)
+        assert abs(near_reports[f]["pass2_resolved"] - queried_reports[f]["pass2_resolved"]) <= 2
+        assert convex_depth(near[f], spheres[f], faces).max() < -0.02 * (1.0 - 1e-3), f"frame {f}"
+        assert near_reports[f]["max_penetration"] < 1e-3 * 0.02
+    assert min(r["pass2_resolved"] for r in near_reports) > 20
+    # While the sphere slides, the cached face alone leaves steps to the BVH that its neighbours decide.
+    sliding = range(1, len(spheres))
+    queries = {name: sum(reports[f]["queries"] for f in sliding)
+               for name, reports in (("queried", queried_reports), ("cached", cached_reports), ("near", near_reports))}
+    assert queries["cached"] < 0.2 * queries["queried"]
+    assert queries["near"] < 0.75 * queries["cached"]  # measured: 0.60
+
+
 def test_frames_read_nothing_back_and_allocate_nothing_after_the_first(monkeypatch):
     """begin_frame + pass 1 + 20 pass-2 calls: no device read-back, no synchronisation and no array
     allocation once the first frame has run, and the same launches every frame; only frame_report

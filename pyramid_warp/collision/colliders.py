@@ -121,6 +121,7 @@ class MeshCollider:
             raise ValueError(f"collider {name}: triangle {bad} indexes a point outside 0..{self.num_points - 1}")
         self.closed, self.triangles = orient_closed_mesh(tris.astype(np.int64), reference)
         self.convexity_edges = convexity_edges(self.triangles.astype(np.int64), self.num_points) if self.closed else None
+        self.face_neighbors = None if self.convexity_edges is None else face_neighbors(self.triangles, self.num_points)
         if not self.closed:
             logger.info("collider %s is open (not a closed, consistently wound surface): no inside", name)
         self.reference_points = reference
@@ -325,6 +326,14 @@ def convexity_edges(triangles: np.ndarray, num_points: int) -> np.ndarray | None
     rt, rk = reverse[own] // 3, reverse[own] % 3
     d = triangles[rt, (rk + 2) % 3]
     return np.stack([a, b, c, d], axis=1).astype(np.int32)
+
+
+def face_neighbors(triangles: np.ndarray, num_points: int) -> np.ndarray:
+    """For a closed mesh: (T, 3) int32, the triangle across each edge of each triangle (edge k from
+    corner k to corner k + 1).  A convex collider's contact may be decided by any face near the
+    cached one (``kernels.narrow_phase.convex_face_contact``): these are the ones tried next."""
+    reverse = _reverse_edges(triangles.astype(np.int64), num_points)
+    return (reverse // 3).reshape(-1, 3).astype(np.int32)
 
 
 def vec3_array(values, device) -> wp.array:

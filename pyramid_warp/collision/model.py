@@ -25,7 +25,9 @@ class CollisionModel:
     ``rest_points`` (vec3: local points of a rigid collider, reference points of any other; the
     pose every BVH of it is built at), ``rigid_bvh`` (a rigid collider's ``wp.Mesh`` over its
     ``rest_points``, queried in its local space; None for the others) and ``convexity_edges`` (vec4i
-    edges to test per pose; None for a mesh that cannot be convex).  Arrays over the mesh colliders:
+    edges to test per pose; None for a mesh that cannot be convex).  ``face_neighbors`` (vec3i: the
+    faces across each face's edges, of every mesh collider that can be convex, one after the other
+    from ``face_first[c]``; rows of -1 for the others).  Arrays over the mesh colliders:
     ``local_lower`` / ``local_upper`` / ``local_radius`` (bounds of ``rest_points``), ``mesh_rigid``
     and ``mesh_closed`` (0/1) and the contact settings ``mesh_thickness``, ``mesh_friction_static``,
     ``mesh_friction_kinetic``; the same settings over the capsules (``capsule_*``)."""
@@ -38,6 +40,8 @@ class CollisionModel:
     rest_points: tuple[wp.array, ...]
     rigid_bvh: tuple[wp.Mesh | None, ...]
     convexity_edges: tuple[wp.array | None, ...]
+    face_neighbors: wp.array
+    face_first: wp.array
     local_lower: wp.array
     local_upper: wp.array
     local_radius: wp.array
@@ -71,6 +75,9 @@ def build_collision_model(colliders: Sequence[Collider], device) -> CollisionMod
     local = [c.local_points if c.rigid else c.reference_points for c in meshes]
     rest_points = tuple(vec3_array(p, device) for p in local)
     mesh_settings, capsule_settings = _settings_arrays(meshes, device), _settings_arrays(capsules, device)
+    neighbors = [c.face_neighbors if c.face_neighbors is not None else np.full((len(c.triangles), 3), -1, np.int32)
+                 for c in meshes]
+    face_first = np.cumsum([0] + [len(n) for n in neighbors[:-1]]) if meshes else np.zeros(1)
     return CollisionModel(
         device=device,
         meshes=meshes,
@@ -84,6 +91,9 @@ def build_collision_model(colliders: Sequence[Collider], device) -> CollisionMod
             None if c.convexity_edges is None else wp.array(c.convexity_edges, dtype=wp.vec4i, device=device)
             for c in meshes
         ),
+        face_neighbors=wp.array(np.concatenate(neighbors) if meshes else np.full((1, 3), -1, np.int32),
+                                dtype=wp.vec3i, device=device),
+        face_first=wp.array(np.asarray(face_first, np.int32), dtype=wp.int32, device=device),
         local_lower=vec3_array([p.min(axis=0) for p in local], device),
         local_upper=vec3_array([p.max(axis=0) for p in local], device),
         local_radius=float_array([np.linalg.norm(p, axis=1).max() for p in local], device),

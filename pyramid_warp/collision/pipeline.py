@@ -113,6 +113,7 @@ class CollisionPipeline:
             meshes.concavity = state.mesh_concavity
             meshes.translation = state.mesh_translation
             meshes.slots = self.substeps
+            meshes.face_neighbors, meshes.face_first = model.face_neighbors, model.face_first
             views.append(meshes)
 
         capsules = CapsuleColliders()
