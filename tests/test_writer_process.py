@@ -197,9 +197,9 @@ def test_a_writer_that_keeps_up_gets_the_same_slot_back(arm, tmp_path):
 
 
 def test_the_writer_process_starts_without_importing_warp():
-    """The child runs app/writer_process.py: Warp there would cost its start and its exit (which a
+    """The child runs app/writer_child.py: Warp there would cost its start and its exit (which a
     writer's finish waits for) tenths of a second each."""
-    code = "import sys, pyramid_warp.app.writer_process; print('warp' in sys.modules)"
+    code = "import sys, pyramid_warp.app.writer_child; print('warp' in sys.modules)"
     child = subprocess.run([sys.executable, "-c", code], env=checkout_env(), capture_output=True, text=True, timeout=60)
     assert child.stdout.split() == ["False"], child.stderr
 
@@ -434,5 +434,5 @@ def test_a_writer_process_that_cannot_start_fails_the_run_saying_what_it_ran(arm
     err = capsys.readouterr().err
     assert code == 1, err
     assert "the USD writer process exited (code 1) before it was ready" in err
-    assert "it ran /bin/false -m pyramid_warp.app.writer_process" in err and "PYRAMID_WARP_PYTHON" in err
+    assert "it ran /bin/false -m pyramid_warp.app.writer_child" in err and "PYRAMID_WARP_PYTHON" in err
     assert list(out.iterdir()) == []

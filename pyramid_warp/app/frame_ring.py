@@ -1,7 +1,7 @@
 """The frames handed to writer processes, in memory the frame loop and every writer process map:
-the device's one copy of a solved frame lands there (app/writer_process.py says what the child does
-with it, app/writer_pool.py how several writers share one ring).  A module apart from
-writer_process.py: the child runs that one, and starts without importing Warp."""
+the device's one copy of a solved frame lands there (app/writer_child.py says what the child does
+with it, app/writer_pool.py how several writers share one ring).  The child maps the ring through
+frame_layout.py alone: it starts without importing Warp, which this module needs."""
 
 from __future__ import annotations
 

@@ -4,7 +4,8 @@ Once the solve is one captured CUDA graph, what is left of a frame on the frame 
 USD authoring (new Vt arrays, the velocities and the layer's periodic saves: milliseconds a frame
 for 100k points; benchmarks/RESULTS.md).  A writer thread cannot take it
 off that thread's budget, because its USD calls hold the GIL a millisecond at a time
-(background_writer's module doc).  Here a child process owns the :class:`DeltaLayerWriter`; each
+(background_writer's module doc).  Here a child process (app/writer_child.py) owns the
+:class:`~pyramid_warp.usd.writer.DeltaLayerWriter`; each
 mesh's frames are handed over in a :class:`~pyramid_warp.app.frame_ring.FrameRing` of slots in
 memory both processes map, which
 the device's one copy of a solved frame fills in place, and the frame loop sends a few bytes saying
@@ -27,14 +28,11 @@ that dies never leaves it behind.  POSIX only (it passes file descriptors to the
 
 from __future__ import annotations
 
-import mmap
 import os
 import socket
 import subprocess
 import sys
 import tempfile
-import time
-import traceback
 from multiprocessing.connection import Connection
 from pathlib import Path
 
@@ -43,13 +41,12 @@ from typing import TYPE_CHECKING
 import numpy as np
 from pxr import Sdf, UsdUtils
 
-from ..usd.writer import DeltaLayerWriter, MeshOutput
-from .frame_layout import frame_views
+from ..usd.writer import MeshOutput
+from .frame_ring import FrameRing, ring_frames
 from .input_watch import read_usdc_without_mmap
 
 if TYPE_CHECKING:
     from .background_writer import HostFrame
-    from .frame_ring import FrameRing
 
 #: The most memory the ring of handed-over frames takes by default: only a mesh too big for the
 #: frames the loop holds at once exceeds it (``frame_ring.ring_frames``).
@@ -59,6 +56,8 @@ DEFAULT_DEPTH = 25
 #: How long a child may take to import USD and say it is ready (it takes about 0.5 s; a program
 #: that is not a Python interpreter may never answer).
 STARTUP_TIMEOUT_S = 60.0
+#: The module the child runs (``python -m``).
+CHILD_MODULE = "pyramid_warp.app.writer_child"
 
 
 class WriterProcessError(RuntimeError):
@@ -74,8 +73,8 @@ class _ChildTraceback(Exception):
 
 
 class WriterProcess:
-    """A :class:`DeltaLayerWriter` running in a child process, with its interface: ``write``,
-    ``end_frame``, ``save``, ``finish`` and ``abort``.
+    """A :class:`~pyramid_warp.usd.writer.DeltaLayerWriter` running in a child process, with its
+    interface: ``write``, ``end_frame``, ``save``, ``finish`` and ``abort``.
 
     Constructing it starts the child, which imports USD while the run reads and binds; :meth:`open`
     then gives it the layer to write and the :class:`~pyramid_warp.app.frame_ring.FrameRing` its
@@ -106,7 +105,7 @@ class WriterProcess:
         try:
             self._executable = python_executable()
             self._process = subprocess.Popen(
-                [self._executable, "-m", "pyramid_warp.app.writer_process", str(theirs.fileno()),
+                [self._executable, "-m", CHILD_MODULE, str(theirs.fileno()),
                  str(self._memory_file.fileno())],
                 pass_fds=(theirs.fileno(), self._memory_file.fileno()), start_new_session=True,
                 stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, env=_child_environment())
@@ -153,9 +152,6 @@ class WriterProcess:
         partial = plan.scratch(output_path) if partial_path is None else Path(partial_path)
         num_points = {str(path): int(count) for path, count in num_points.items()}
         if ring is None:
-            # Imported here: the child runs this module and must start without Warp.
-            from .frame_ring import FrameRing, ring_frames
-
             bound = RING_BYTES if depth is None else None  # a depth asked for is kept
             wanted = int((save_every or DEFAULT_DEPTH) if depth is None else depth) + 1
             slots = ring_frames(num_points, wanted, bound, frames_in_flight)
@@ -309,7 +305,7 @@ class WriterProcess:
                 return
 
     def _what_ran(self) -> str:
-        return (f"it ran {self._executable} -m pyramid_warp.app.writer_process (where this Python is embedded "
+        return (f"it ran {self._executable} -m {CHILD_MODULE} (where this Python is embedded "
                 f"in another program, set {PYTHON_ENV} to a Python interpreter)")
 
     def __enter__(self) -> "WriterProcess":
@@ -366,91 +362,3 @@ def _rebuild_error(category: str, message, child_traceback: str) -> BaseExceptio
         error = WriterProcessError(message)
     error.__cause__ = _ChildTraceback(child_traceback)
     return error
-
-
-class _ReservedTemporaries:
-    """The run's OutputPlan as the child's writer sees it: the temporary files reserved for it."""
-
-    def __init__(self, paths: dict[str, str]):
-        self._paths = {Path(output): Path(temporary) for output, temporary in paths.items()}
-
-    def temporary(self, path) -> Path:
-        return self._paths[Path(path)]
-
-
-def serve(connection: Connection, memory_fd: int) -> None:
-    """The child's side: author what the frame loop hands over until it says finish or abort, or
-    goes away.  Any error is sent back, once, and ends the child."""
-    busy_s, frames = 0.0, 0
-    try:
-        connection.send(("ready",))
-        message = connection.recv()
-        if message[0] != "init":  # aborted before the run began writing
-            return
-        init = message[1]
-        memory = mmap.mmap(memory_fd, init["memory_bytes"])
-        views = frame_views(memory, init["num_points"], init["slots"])
-        input_metadata = Sdf.Layer.CreateAnonymous("input_metadata.usda")
-        input_metadata.ImportFromString(init["input_metadata"])
-        writer = DeltaLayerWriter(init["output"], init["input"], input_metadata, init["metrics"],
-                                  [MeshOutput.from_plain(mesh) for mesh in init["meshes"]],
-                                  _ReservedTemporaries(init["temporaries"]), preview_path=init["preview"],
-                                  save_every=init["save_every"], provenance=init["provenance"],
-                                  partial_path=init["partial"], keep_partial=init["keep_partial"],
-                                  provenance_role=init["provenance_role"])
-        while True:
-            message = connection.recv()
-            kind = message[0]
-            began = time.perf_counter()
-            if kind == "write":
-                _, path, t, slot, has_extent, author = message
-                frame = views[path][slot]
-                writer.write(Sdf.Path(path), t, frame[:-2], extent=frame[-2:] if has_extent else None, author=author)
-                busy_s += time.perf_counter() - began
-            elif kind == "begin_run":
-                writer.begin_run()
-                busy_s += time.perf_counter() - began
-            elif kind == "end_frame":
-                writer.end_frame(message[1], author=message[2])
-                frames += 1
-                busy_s += time.perf_counter() - began
-                connection.send(("authored", frames, busy_s))
-            elif kind == "save":
-                writer.save()
-                busy_s += time.perf_counter() - began
-                connection.send(("saved",))
-            elif kind == "finish":
-                writer.finish()
-                busy_s += time.perf_counter() - began
-                connection.send(("finished", busy_s))
-                return
-            else:  # abort
-                writer.abort()
-                return
-    except EOFError:  # the frame loop is gone: nothing to save, nobody to tell
-        return
-    except BaseException as exc:  # noqa: BLE001 - sent to the frame loop, never lost
-        category = "os" if isinstance(exc, OSError) else "other"
-        # An OSError comes back as itself (errno and file kept: the run names the user's path).
-        message = ((exc.errno, exc.strerror or str(exc), exc.filename) if category == "os"
-                   else f"{type(exc).__name__}: {exc}")
-        try:
-            connection.send(("error", category, message, traceback.format_exc()))
-        except OSError:
-            pass
-
-
-def main(argv: list[str]) -> int:
-    connection = Connection(int(argv[0]))
-    serve(connection, int(argv[1]))
-    connection.close()
-    return 0
-
-
-if __name__ == "__main__":
-    status = main(sys.argv[1:])
-    # Everything is saved and answered by now: skip the interpreter's teardown (freeing the authored
-    # layer and USD's modules), which the frame loop would otherwise wait for at the end of a run.
-    sys.stdout.flush()
-    sys.stderr.flush()
-    os._exit(status)
