@@ -93,7 +93,7 @@ def run_farm(spec: FarmSpec, echo=None, chunk_runner=None) -> dict:
     ``chunk_runner(job, progress)`` solves one chunk in a task (default :func:`solve_chunk`).
 
     Uses the Ray this process already initialised, else starts one (and stops it at the end)."""
-    from .app.outputs import write_file_atomically
+    from .app.partial_files import write_file_atomically
 
     t_begin = time.perf_counter()
     shots = _check_spec(spec)

@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 from pxr import Gf, Sdf, Usd, UsdGeom, UsdSkel, Vt
 
-from .app.outputs import write_file_atomically
+from .app.partial_files import write_file_atomically
 from .usd.schema import COLLIDER_ROLE, ROLE_ATTR, SKIN_ROLE
 
 TIME_CODES_PER_SECOND = 24.0

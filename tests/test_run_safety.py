@@ -398,7 +398,7 @@ def test_a_later_run_removes_only_dead_runs_partial_files(tmp_path, capsys):
     import subprocess
     import sys
 
-    from pyramid_warp.app.outputs import _owner_tag
+    from pyramid_warp.app.partial_files import _owner_tag
 
     shot = write_sheet_stage(tmp_path / "shot.usda")
     host = _owner_tag().rsplit("-", 1)[0]

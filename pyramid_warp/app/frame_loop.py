@@ -23,7 +23,8 @@ from .chunks import check_chunk_folder
 from .input_watch import InputWatch
 from .interrupt import raise_if_interrupted
 from .options import DeformOptions
-from .outputs import OutputPlan, input_files, remove_dead_partials
+from .outputs import OutputPlan, input_files
+from .partial_files import remove_dead_partials
 from .progress import Progress
 from .report import run_report
 from .run_setup import set_up_run

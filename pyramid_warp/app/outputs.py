@@ -11,27 +11,25 @@ references, payloads, value clips) or an asset it uses.  Paths are compared reso
 followed) *and* by inode (hard links), never as strings.
 
 Temporary siblings are created with ``O_EXCL`` in the output's own folder (so the final rename is
-atomic and can never replace an existing file by accident); :meth:`OutputPlan.commit` renames them
-all with the run's signals deferred, and :meth:`OutputPlan.discard` removes whatever was written.
+atomic and can never replace an existing file by accident; partial_files.py makes them);
+:meth:`OutputPlan.commit` renames them all with the run's signals deferred, and
+:meth:`OutputPlan.discard` removes whatever was written.
 """
 
 from __future__ import annotations
 
 import errno
-import hashlib
 import os
-import re
 import shutil
-import socket
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
 from ..errors import InputError
 from .interrupt import RunInterrupted, raise_if_interrupted, signals_deferred
+from .partial_files import new_sibling, remove_if_present
 
-__all__ = ["NoSpaceError", "OutputPlan", "PlannedOutput", "format_bytes", "input_files", "remove_dead_partials",
-           "write_file_atomically"]
+__all__ = ["NoSpaceError", "OutputPlan", "PlannedOutput", "format_bytes", "input_files"]
 
 
 @dataclass(frozen=True)
@@ -125,8 +123,8 @@ class OutputPlan:
             raise ValueError(f"{path} is not a planned output")
         previous = self._pending.pop(path, None)
         if previous is not None:
-            _remove(previous)
-        self._pending[path] = _new_sibling(path)
+            remove_if_present(previous)
+        self._pending[path] = new_sibling(path)
         return self._pending[path]
 
     def scratch(self, path: Path) -> Path:
@@ -136,7 +134,7 @@ class OutputPlan:
         path = Path(path)
         if not any(p.path == path for p in self._outputs):
             raise ValueError(f"{path} is not a planned output")
-        scratch = _new_sibling(path)
+        scratch = new_sibling(path)
         self._scratch[scratch] = path
         return scratch
 
@@ -240,7 +238,7 @@ class OutputPlan:
         """Remove every temporary written so far, and (before a commit) the folders :meth:`add`
         made that are still empty; the outputs themselves were never touched."""
         for temp in self._pending.values():
-            _remove(temp)
+            remove_if_present(temp)
         self._pending.clear()
         self._remove_scratch()
         if not self._committed:
@@ -254,7 +252,7 @@ class OutputPlan:
 
     def _remove_scratch(self) -> None:
         for path in self._scratch:
-            _remove(path)
+            remove_if_present(path)
         self._scratch.clear()
 
 
@@ -277,16 +275,6 @@ def format_bytes(size: float) -> str:
         size /= 1000
         scale += 1
     return f"{size:.0f} B" if scale == 0 else f"{size:.1f} {units[scale]}"
-
-
-def _new_sibling(path: Path) -> Path:
-    """A new, empty, hidden file beside ``path`` with its extension (``O_EXCL``), named after it and
-    the process that owns it (see :func:`remove_dead_partials`), with the usual permissions."""
-    handle, name = tempfile.mkstemp(prefix=f".{path.stem}.{_owner_tag()}.", suffix=f".partial{path.suffix}",
-                                    dir=path.parent)
-    os.close(handle)
-    os.chmod(name, 0o666 & ~_umask())  # mkstemp makes files private
-    return Path(name)
 
 
 def input_files(input_path) -> dict[Path, str]:
@@ -368,81 +356,3 @@ def _same_file(a: Path, b: Path) -> bool:
     except OSError:
         return False
     return (sa.st_dev, sa.st_ino) == (sb.st_dev, sb.st_ino)
-
-
-def write_file_atomically(path, data: bytes) -> None:
-    """Write ``data`` to ``path`` through a temporary sibling and a rename (a single file outside
-    a run, such as the example scenes)."""
-    path = Path(path)
-    temp = _new_sibling(path)
-    try:
-        temp.write_bytes(data)
-        os.replace(temp, path)
-    except BaseException:
-        _remove(temp)
-        raise
-
-
-def _owner_tag() -> str:
-    """``host-space-pid``: which process owns a partial file.  The host and its process-id space
-    (the boot and the pid namespace: containers of one host may share a hostname, never a pid
-    namespace) because an output folder may be shared by processes whose ids mean nothing here."""
-    host = re.sub(r"[^A-Za-z0-9-]", "-", socket.gethostname()) or "host"
-    return f"{host}-{_process_space()}-{os.getpid()}"
-
-
-def _process_space() -> str:
-    """Eight hex digits naming this boot's pid namespace ("0" where the system does not say)."""
-    try:
-        boot = Path("/proc/sys/kernel/random/boot_id").read_text().strip()
-        namespace = os.stat("/proc/self/ns/pid").st_ino
-    except OSError:
-        return "0"
-    return hashlib.sha1(f"{boot}/{namespace}".encode()).hexdigest()[:8]
-
-
-def remove_dead_partials(paths) -> list[Path]:
-    """Remove the partial files beside each of ``paths`` that a run on this host left when it died
-    (killed, or crashed by a signal): those whose owning process no longer exists.  A live run's,
-    another host's and any other file are never touched.  Returns the files removed."""
-    host = _owner_tag().rsplit("-", 1)[0]  # this host and process-id space
-    removed = []
-    for path in paths:
-        path = Path(path)
-        pattern = re.compile(rf"\.{re.escape(path.stem)}\.{re.escape(host)}-(\d+)\.[^.]+"
-                             rf"\.partial{re.escape(path.suffix)}")
-        try:
-            names = os.listdir(path.parent)
-        except OSError:
-            continue
-        for name in names:
-            match = pattern.fullmatch(name)
-            if match and not _process_exists(int(match.group(1))):
-                _remove(path.parent / name)
-                removed.append(path.parent / name)
-    return removed
-
-
-def _process_exists(pid: int) -> bool:
-    if pid == os.getpid():
-        return True
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:  # another user's: alive
-        return True
-    return True
-
-
-def _remove(path: Path) -> None:
-    try:
-        os.unlink(path)
-    except FileNotFoundError:
-        pass
-
-
-def _umask() -> int:
-    mask = os.umask(0)
-    os.umask(mask)
-    return mask

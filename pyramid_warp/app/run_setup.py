@@ -39,7 +39,8 @@ from .chunks import ChunkRun
 from .job import SkinJob
 from .kernel_load import load_kernels
 from .options import DeformOptions
-from .outputs import OutputPlan, input_files, remove_dead_partials
+from .outputs import OutputPlan, input_files
+from .partial_files import remove_dead_partials
 from .progress import Progress
 from .writer_pool import BLOCK_FRAMES, WriterPool, register_pool_outputs, writer_count
 from .writer_process import WriterProcess, WriterProcessError

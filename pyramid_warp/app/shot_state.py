@@ -25,7 +25,8 @@ import numpy as np
 from pxr import Sdf, Tf
 
 from ..errors import InputError
-from .outputs import OutputPlan, write_file_atomically
+from .outputs import OutputPlan
+from .partial_files import write_file_atomically
 
 STATE_VERSION = 1
 
