@@ -494,9 +494,11 @@ def pass2_resolve(
         meshes, capsules, transforms, records, i, x, p0, s, 0.0, 0, 0, swept, int(pose[1]), p0, -1.0,
     )
     records.penetration[i] = w * remaining
-    if nq > 0:
+    # (written only when it changed: by a query, or by a face next to the cached one deciding)
+    if nq > 0 or face != records.cache_face[i]:
         records.cache_collider[i] = collider
         records.cache_face[i] = face
+    if nq > 0:
         records.queries[i] = records.queries[i] + nq
     if wp.length_sq(p - p0) > 0.0:
         x_next[i] = type(v)(p0 + w * (p - p0))
