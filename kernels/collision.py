@@ -235,13 +235,14 @@ def resolve_step(
         # Any face's plane proves as much as the cached one's: where the step left the cached face,
         # the faces across its edges, where a vertex sliding over the collider goes next, are tried
         # before the BVH (and the one that decides is cached).
-        neighbors = meshes.face_neighbors[meshes.face_first[only] + cached_face]
-        for k in range(3):
-            if decided == 0 and neighbors[k] >= 0:
-                decided, q, n, anchor, hit = convex_face_contact(meshes.ids[only], neighbors[k], local_thickness,
-                                                                 local_x, local_p)
-                if decided != 0:
-                    face = neighbors[k]
+        if decided == 0:
+            neighbors = meshes.face_neighbors[meshes.face_first[only] + cached_face]
+            for k in range(3):
+                if decided == 0 and neighbors[k] >= 0:
+                    decided, q, n, anchor, hit = convex_face_contact(meshes.ids[only], neighbors[k],
+                                                                     local_thickness, local_x, local_p)
+                    if decided != 0:
+                        face = neighbors[k]
         if decided != 0:
             if hit == 0:
                 return p, 0, 0, float(0.0), queries, face_collider, face

@@ -198,15 +198,10 @@ def collision_kernels_unknown():
     return np.float32(CONCAVITY_UNKNOWN)
 
 
-def sheet_under_static_sphere(convex, frames=3):
-    """A 25 x 25 sheet pressed by a still icosphere, through the Deformer; the same input every
-    frame, so after the first frame nothing moves near the collider."""
+def pressed_sheet(collider, frames):
+    """A 25 x 25 sheet under ``collider``, the same input every frame, through the Deformer and
+    both collision passes: each frame's result and collision report."""
     sheet, counts, indices = grid_sheet(25, 2.0)
-    vertices, faces = icosphere(0.4, 3)
-    center = np.array([0.02, -0.03, 0.25])
-    collider = MeshCollider(faces, vertices + center, thickness=0.02)
-    if not convex:
-        object.__setattr__(collider, "convexity_edges", None)  # take the BVH-query path everywhere
     deformer = pw.Deformer(sheet, counts, indices, config=meshes.pyramid_config(iterations=20))
     pipeline = CollisionPipeline([collider], len(sheet))
     previous, outputs, reports = None, [], []
@@ -216,7 +211,18 @@ def sheet_under_static_sphere(convex, frames=3):
         previous = out
         outputs.append(out)
         reports.append(pipeline.frame_report())
-    return vertices + center, faces, outputs, reports
+    return outputs, reports
+
+
+def sheet_under_static_sphere(convex, frames=3):
+    """The sheet of :func:`pressed_sheet` pressed by a still icosphere: after the first frame
+    nothing moves near the collider."""
+    vertices, faces = icosphere(0.4, 3)
+    center = np.array([0.02, -0.03, 0.25])
+    collider = MeshCollider(faces, vertices + center, thickness=0.02)
+    if not convex:
+        object.__setattr__(collider, "convexity_edges", None)  # take the BVH-query path everywhere
+    return (vertices + center, faces, *pressed_sheet(collider, frames))
 
 
 def test_cached_faces_of_a_convex_collider_skip_queries_with_the_queried_result():
@@ -237,11 +243,10 @@ def test_cached_faces_of_a_convex_collider_skip_queries_with_the_queried_result(
 
 
 def sheet_under_sliding_sphere(decide, frames=5):
-    """The sheet of :func:`sheet_under_static_sphere` pressed by an icosphere that slides along x by a
-    fifth of its radius a frame, so the vertices it touches slide across its faces.  ``decide``:
-    "queries" (every step by BVH queries), "cached face" (a convex collider's cached face only) or
+    """The sheet of :func:`pressed_sheet` pressed by an icosphere that slides along x by a fifth of
+    its radius a frame, so the vertices it touches slide across its faces.  ``decide``: "queries"
+    (every step by BVH queries), "cached face" (a convex collider's cached face only) or
     "neighbours" (the cached face, then the faces across its edges)."""
-    sheet, counts, indices = grid_sheet(25, 2.0)
     vertices, faces = icosphere(0.4, 3)
     center = np.array([-0.2, -0.03, 0.25])
     collider = MeshCollider(faces, lambda t: vertices + center + [0.08 * t, 0.0, 0.0], thickness=0.02)
@@ -249,16 +254,8 @@ def sheet_under_sliding_sphere(decide, frames=5):
         object.__setattr__(collider, "convexity_edges", None)
     if decide != "neighbours":
         object.__setattr__(collider, "face_neighbors", None)
-    deformer = pw.Deformer(sheet, counts, indices, config=meshes.pyramid_config(iterations=20))
-    pipeline = CollisionPipeline([collider], len(sheet))
-    previous, outputs, reports = None, [], []
-    for f in range(frames):
-        pipeline.begin_frame(None if f == 0 else f - 1, f)
-        out = deformer.solve(pipeline.resolve_input(previous, sheet), contacts=pipeline)
-        previous = out
-        outputs.append(out)
-        reports.append(pipeline.frame_report())
-    return [vertices + center + [0.08 * f, 0.0, 0.0] for f in range(frames)], faces, outputs, reports
+    spheres = [vertices + center + [0.08 * f, 0.0, 0.0] for f in range(frames)]
+    return (spheres, faces, *pressed_sheet(collider, frames))
 
 
 def test_the_faces_next_to_a_convex_colliders_cached_face_decide_a_sliding_contact_as_the_queries_do():
@@ -276,7 +273,7 @@ def test_the_faces_next_to_a_convex_colliders_cached_face_decide_a_sliding_conta
     queries = {name: sum(reports[f]["queries"] for f in sliding)
                for name, reports in (("queried", queried_reports), ("cached", cached_reports), ("near", near_reports))}
     assert queries["cached"] < 0.2 * queries["queried"]
-    assert queries["near"] < 0.75 * queries["cached"]  # measured: 0.60
+    assert queries["near"] < 0.75 * queries["cached"]  # measured: 0.57
 
 
 def test_frames_read_nothing_back_and_allocate_nothing_after_the_first(monkeypatch):

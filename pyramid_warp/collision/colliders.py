@@ -120,8 +120,10 @@ class MeshCollider:
             bad = int(np.flatnonzero((tris < 0).any(axis=1) | (tris >= self.num_points).any(axis=1))[0])
             raise ValueError(f"collider {name}: triangle {bad} indexes a point outside 0..{self.num_points - 1}")
         self.closed, self.triangles = orient_closed_mesh(tris.astype(np.int64), reference)
-        self.convexity_edges = convexity_edges(self.triangles.astype(np.int64), self.num_points) if self.closed else None
-        self.face_neighbors = None if self.convexity_edges is None else face_neighbors(self.triangles, self.num_points)
+        self.convexity_edges = self.face_neighbors = None
+        if self.closed:
+            self.convexity_edges, self.face_neighbors = convexity_topology(self.triangles.astype(np.int64),
+                                                                           self.num_points)
         if not self.closed:
             logger.info("collider %s is open (not a closed, consistently wound surface): no inside", name)
         self.reference_points = reference
@@ -311,29 +313,27 @@ def orient_closed_mesh(triangles: np.ndarray, points: np.ndarray) -> tuple[bool,
     return True, oriented.astype(np.int32)
 
 
-def convexity_edges(triangles: np.ndarray, num_points: int) -> np.ndarray | None:
-    """For a closed mesh of one piece: (E, 4) int32 rows (a, b, c, d), one per edge: triangle a, b, c
-    and the corner d of the neighbour across its edge a-b.  The mesh is convex exactly when no d
-    rises above the plane of its a, b, c (``kernels.collider_setup.mesh_concavity`` tests that per pose).
-    None for any other mesh (open, or several pieces), which is never treated as convex."""
+def convexity_topology(triangles: np.ndarray, num_points: int) -> tuple[np.ndarray | None, np.ndarray | None]:
+    """For a closed mesh of one piece, from one table of its edges' reverses:
+
+    * (E, 4) int32 rows (a, b, c, d), one per edge: triangle a, b, c and the corner d of the
+      neighbour across its edge a-b.  The mesh is convex exactly when no d rises above the plane of
+      its a, b, c (``kernels.collider_setup.mesh_concavity`` tests that per pose);
+    * (T, 3) int32, the triangle across each edge of each triangle (edge k from corner k to corner
+      k + 1).  A convex collider's contact may be decided by any face near the cached one
+      (``kernels.narrow_phase.convex_face_contact``): these are the ones tried next.
+
+    (None, None) for any other mesh (open, or several pieces), which is never treated as convex."""
     reverse = _reverse_edges(triangles, num_points)
     if reverse is None or np.any(_components(len(triangles), reverse) != 0):
-        return None
+        return None, None
     edge = np.arange(3 * len(triangles))
     own = edge < reverse  # each undirected edge once
     t, k = edge[own] // 3, edge[own] % 3
     a, b, c = triangles[t, k], triangles[t, (k + 1) % 3], triangles[t, (k + 2) % 3]
     rt, rk = reverse[own] // 3, reverse[own] % 3
     d = triangles[rt, (rk + 2) % 3]
-    return np.stack([a, b, c, d], axis=1).astype(np.int32)
-
-
-def face_neighbors(triangles: np.ndarray, num_points: int) -> np.ndarray:
-    """For a closed mesh: (T, 3) int32, the triangle across each edge of each triangle (edge k from
-    corner k to corner k + 1).  A convex collider's contact may be decided by any face near the
-    cached one (``kernels.narrow_phase.convex_face_contact``): these are the ones tried next."""
-    reverse = _reverse_edges(triangles.astype(np.int64), num_points)
-    return (reverse // 3).reshape(-1, 3).astype(np.int32)
+    return np.stack([a, b, c, d], axis=1).astype(np.int32), (reverse // 3).reshape(-1, 3).astype(np.int32)
 
 
 def vec3_array(values, device) -> wp.array:
